@@ -1,0 +1,1 @@
+"""nemopose.data"""

@@ -1,0 +1,5 @@
+"""Meshes: the container, file I/O, cuboids, decimation."""
+
+from .types import Mesh
+
+__all__ = ["Mesh"]
