@@ -16,5 +16,55 @@ def main():
     """nemopose: robust category-level 3D pose estimation with Neural Mesh Models (NeMo)."""
 
 
+@main.command()
+@click.option(
+    "--cad",
+    "cad_dir",
+    required=True,
+    type=click.Path(exists=True, file_okay=False, path_type=str),
+    help="PASCAL3D+ CAD folder of one class (CAD/<cls>/ holding 01.off, 02.off, ...).",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    required=True,
+    type=click.Path(file_okay=False, path_type=str),
+    help="Output folder for the cuboid meshes (created when missing).",
+)
+@click.option(
+    "--mode",
+    type=click.Choice(["single", "multi"]),
+    default="multi",
+    show_default=True,
+    help="single: one cuboid over all subtypes (01.off); multi: one cuboid per subtype (NN.off).",
+)
+@click.option(
+    "--vertices",
+    "target_vertices",
+    type=click.IntRange(min=1),
+    default=1000,
+    show_default=True,
+    help="Target vertex count N; the grid spacing is sqrt(box surface / N).",
+)
+@click.option(
+    "--coverage",
+    type=click.FloatRange(0.0, 1.0, min_open=True),
+    default=0.99,
+    show_default=True,
+    help="Per axis, the box is the narrowest interval holding this fraction of the CAD vertices.",
+)
+def cuboid(cad_dir, out_dir, mode, target_vertices, coverage):
+    """Build NeMo cuboid meshes from a class's CAD models."""
+    from .mesh import make_cuboids, read_off
+
+    try:
+        paths = make_cuboids(cad_dir, out_dir, mode=mode, target_vertices=target_vertices, coverage=coverage)
+    except ValueError as err:  # bad CAD files: report the file and line, not a traceback
+        raise click.ClickException(str(err)) from None
+    for path in paths:
+        mesh = read_off(path)
+        click.echo(f"wrote {path} ({mesh.num_vertices} vertices, {mesh.num_faces} faces)")
+
+
 if __name__ == "__main__":  # python -m nemopose.cli
     main()
