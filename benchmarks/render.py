@@ -47,7 +47,7 @@ def main():
     args = parser.parse_args()
     device = torch.device(args.device)
     gen = torch.Generator().manual_seed(0)
-    mesh = cuboid_mesh(torch.tensor([-0.4, -0.9, -0.3]), torch.tensor([0.4, 0.9, 0.3]), target_vertices=1000)
+    mesh = cuboid_mesh(torch.tensor([-0.25, -0.55, -0.2]), torch.tensor([0.25, 0.55, 0.2]), target_vertices=1000)
     mesh = mesh.to(device)
     features = torch.nn.functional.normalize(torch.randn(mesh.num_vertices, 128, generator=gen), dim=1).to(device)
     results = []

@@ -152,8 +152,9 @@ def test_background_cells_are_free_distinct_and_padded():
         assert len(picked) == len(set(picked)) == min(5, int((~occupied[b]).sum()))
         assert not any(occupied[b, c] for c in picked)
     assert sample_background_cells(occupied, 20, None).shape == (50, 20)  # more than h * w cells
-    again = sample_background_cells(occupied, 5, torch.Generator().manual_seed(3).manual_seed(3))
-    assert again.shape == cells.shape
+    one = sample_background_cells(occupied, 5, torch.Generator().manual_seed(7))
+    assert torch.equal(one, sample_background_cells(occupied, 5, torch.Generator().manual_seed(7)))
+    assert not torch.equal(one, sample_background_cells(occupied, 5, torch.Generator().manual_seed(8)))
 
 
 def test_sampled_background_never_hits_a_visible_vertex_cell():
@@ -216,3 +217,23 @@ def test_few_adam_steps_on_one_image_reduce_the_loss():
         bank.update_clutter(out.background_features)
         losses.append(float(out.loss.detach()))
     assert losses[-1] < 0.5 * losses[0], losses
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_loss_and_bank_updates_on_cuda_match_cpu():
+    features, vertices_pix, visible, subtype, bank = tiny_case()
+    features = features.detach()
+    bg = torch.tensor([[1, 5, 11, 7, 3], [0, 2, -1, 9, 10], [4, 6, 8, -1, -1]])
+    cpu = contrastive_loss(features, vertices_pix, visible, subtype, bank, background_cells=bg)
+    bank_gpu = bank.to("cuda")  # .to() moves the module in place: rebuild the CPU copy afterwards
+    gpu = contrastive_loss(
+        features.cuda(), vertices_pix.cuda(), visible.cuda(), subtype.cuda(), bank_gpu, background_cells=bg.cuda()
+    )
+    torch.testing.assert_close(gpu.loss.cpu(), cpu.loss)
+    sampled = contrastive_loss(
+        features.cuda(), vertices_pix.cuda(), visible.cuda(), subtype.cuda(), bank_gpu,
+        generator=torch.Generator().manual_seed(0),  # a CPU generator works with CUDA inputs
+    )
+    bank_gpu.update_vertices(subtype.cuda(), sampled.vertex_features, sampled.visible)
+    bank_gpu.update_clutter(sampled.background_features)
+    assert bank_gpu.vertex_features.is_cuda and int(bank_gpu.clutter_pointer.cpu()) == sampled.background_features.shape[0] % 4

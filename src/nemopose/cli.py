@@ -66,5 +66,48 @@ def cuboid(cad_dir, out_dir, mode, target_vertices, coverage):
         click.echo(f"wrote {path} ({mesh.num_vertices} vertices, {mesh.num_faces} faces)")
 
 
+@main.command()
+@click.option(
+    "--out",
+    "out_dir",
+    required=True,
+    type=click.Path(file_okay=False, path_type=str),
+    help="Output folder of the prepared dataset (new or empty, or an earlier run to resume).",
+)
+@click.option(
+    "--categories",
+    multiple=True,
+    metavar="NAME[,NAME...]",
+    help="Categories to make (repeat or comma-separate; default: all of car, aeroplane, chair, bottle).",
+)
+@click.option("--n-train", type=click.IntRange(min=0), default=200, show_default=True, help="Training images per category.")
+@click.option(
+    "--n-test",
+    type=click.IntRange(min=0),
+    default=100,
+    show_default=True,
+    help="Test images per category (each also gets occluded copies L1, L2, L3).",
+)
+@click.option("--seed", type=int, default=0, show_default=True, help="Master seed; the same seed gives the same images.")
+@click.option(
+    "--workers", type=click.IntRange(min=1), default=2, show_default=True, help="Rendering processes (1: no subprocesses)."
+)
+@click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
+def synth(out_dir, categories, n_train, n_test, seed, workers, progress):
+    """Make the embedded synthetic benchmark (a PASCAL3D+ stand-in with occlusion levels L0-L3)."""
+    from .data.synthetic.generate import SynthConfig, generate_synthetic
+
+    names = tuple(n.strip() for item in categories for n in item.split(",") if n.strip())
+    try:
+        config = SynthConfig(categories=names, n_train=n_train, n_test=n_test, seed=seed).resolved()
+        manifest = generate_synthetic(out_dir, config, workers=workers, progress=progress)
+    except ValueError as err:  # unknown category, a folder holding something else
+        raise click.ClickException(str(err)) from None
+    for name, info in sorted(manifest.categories.items()):
+        counts = ", ".join(f"{split} {n}" for split, n in sorted(info.splits.items()))
+        click.echo(f"{name}: {counts}")
+    click.echo(f"wrote {out_dir}")
+
+
 if __name__ == "__main__":  # python -m nemopose.cli
     main()

@@ -155,7 +155,7 @@ def load_image(path, expected_size=None, record_file=None, field_name="image") -
         raise PreparedFormatError(where, f"image file {path} does not exist", field_name)
     try:
         with Image.open(path) as pil:
-            array = np.asarray(pil.convert("RGB"))
+            array = np.array(pil.convert("RGB"))
     except (OSError, ValueError) as err:
         raise PreparedFormatError(where, f"cannot read image {path}: {err}", field_name) from err
     if expected_size is not None and tuple(array.shape[:2]) != tuple(expected_size):
@@ -179,7 +179,7 @@ def load_mask(path, expected_size=None, record_file=None, field_name="object_mas
                 mask = np.asarray(data["mask"]).astype(bool)
         else:
             with Image.open(path) as pil:
-                mask = np.asarray(pil.convert("L")) > 0
+                mask = np.array(pil.convert("L")) > 0
     except (OSError, ValueError) as err:
         if isinstance(err, PreparedFormatError):
             raise

@@ -76,7 +76,7 @@ def _torchvision_resnet(backbone: str, pretrained: str, progress: bool) -> nn.Mo
     url = weights.url
     cache_file = f"{torch.hub.get_dir()}/checkpoints/{url.rsplit('/', 1)[-1]}"
     try:
-        state = torch.hub.load_state_dict_from_url(url, progress=progress, check_hash=True)
+        state = torch.hub.load_state_dict_from_url(url, map_location="cpu", progress=progress, check_hash=True)
     except (urllib.error.URLError, OSError, RuntimeError) as err:
         # URLError/OSError: no network or unwritable cache; RuntimeError: hash mismatch
         # or a truncated file.

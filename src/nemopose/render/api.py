@@ -184,12 +184,17 @@ def vertex_visibility(
     rel_tol: float = 1e-2,
     znear: float = 1e-3,
 ) -> torch.Tensor:
-    """Which vertices are seen at each pose.
+    """Which vertices are seen at each pose, from the z-buffer.
 
     A vertex is visible when it projects inside the image, lies in front of the camera,
-    and its depth is within ``rel_tol`` (relative) of the z-buffer at its pixel, or the
-    face drawn there is one of its own faces (so vertices on silhouettes and edges count).
+    and at one of the four pixel centres around its projection the drawn face is one
+    of its own faces or the z-buffer depth is at least its depth (within ``rel_tol``,
+    relative). Looking at four centres keeps vertices that sit exactly on the
+    silhouette, where the nearest centre may fall just outside the object.
 
+    Args:
+        vertices: (V, 3) CAD frame (or (B, V, 3)); faces: (F, 3).
+        camera: B poses, in the pixel frame of ``image_size``.
     Returns:
         (B, V) bool.
     """
@@ -198,20 +203,26 @@ def vertex_visibility(
     if points_pix.shape[0] == 1 and camera.batch_size > 1:
         points_pix = points_pix.expand(camera.batch_size, -1, -1)
     with torch.no_grad():
+        points_pix = points_pix.detach()
         fragments = rasterize(points_pix, faces, image_size, znear=znear)
         B, V = points_pix.shape[:2]
+        device = points_pix.device
         x, y, depth = points_pix.unbind(-1)
-        j = torch.floor(x).long()
-        i = torch.floor(y).long()
-        inside = (j >= 0) & (j < W) & (i >= 0) & (i < H) & (depth >= znear)
-        jc, ic = j.clamp(0, W - 1), i.clamp(0, H - 1)
-        b = torch.arange(B, device=points_pix.device)[:, None].expand(B, V)
-        zbuf = fragments.depth[b, ic, jc]
-        face_there = fragments.pix_to_face[b, ic, jc]
-        own = torch.zeros(B, V, dtype=torch.bool, device=points_pix.device)
-        hit = face_there >= 0
-        corners = faces.to(points_pix.device)[face_there.clamp(min=0)]  # (B, V, 3)
-        vid = torch.arange(V, device=points_pix.device)[None, :, None]
-        own = hit & (corners == vid).any(-1)
-        depth_ok = hit & (depth <= zbuf * (1 + rel_tol))
-        return inside & (own | depth_ok)
+        inside = (x >= 0) & (x < W) & (y >= 0) & (y < H) & (depth >= znear)
+        b = torch.arange(B, device=device)[:, None].expand(B, V)
+        vid = torch.arange(V, device=device)[None, :, None]
+        faces = faces.to(device)
+        j0 = torch.floor(x - 0.5).long()
+        i0 = torch.floor(y - 0.5).long()
+        seen = torch.zeros(B, V, dtype=torch.bool, device=device)
+        for di in (0, 1):
+            for dj in (0, 1):
+                i, j = i0 + di, j0 + dj
+                valid = (i >= 0) & (i < H) & (j >= 0) & (j < W)
+                ic, jc = i.clamp(0, H - 1), j.clamp(0, W - 1)
+                face_there = fragments.pix_to_face[b, ic, jc]
+                hit = valid & (face_there >= 0)
+                own = (faces[face_there.clamp(min=0)] == vid).any(-1)
+                not_behind = depth <= fragments.depth[b, ic, jc] * (1 + rel_tol)
+                seen |= hit & (own | not_behind)
+        return inside & seen

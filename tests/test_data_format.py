@@ -1,0 +1,157 @@
+"""Prepared-format records, manifest and the viewpoint split: round trips and clear errors."""
+
+import json
+import math
+
+import pytest
+
+from nemopose.data.format import (
+    FORMAT_NAME,
+    CategoryInfo,
+    Manifest,
+    PreparedFormatError,
+    Record,
+    azimuth_is_seen,
+    read_manifest,
+    read_records,
+    split_seen_unseen,
+    write_manifest,
+    write_records,
+)
+
+
+def make_record(**over) -> Record:
+    values = dict(
+        id="a",
+        image="train/images/a.jpg",
+        azimuth=0.5,
+        elevation=0.1,
+        theta=-0.05,
+        distance=5.5,
+        principal=(336.0, 128.0),
+        focal=1.1,
+        viewport=3000.0,
+        cad_index=2,
+        box=(10.0, 20.0, 300.0, 200.0),
+        object_mask="train/masks/a_object.png",
+        occluder_mask=None,
+        occlusion=0.0,
+        level=0,
+        extra={"resize_rate": 1.1},
+    )
+    values.update(over)
+    return Record(**values)
+
+
+def test_records_round_trip_keeps_extra_fields(tmp_path):
+    records = [make_record(), make_record(id="b", level=2, occlusion=0.45, occluder_mask="test_L2/masks/b.png")]
+    path = tmp_path / "records.jsonl"
+    write_records(path, records)
+    assert read_records(path) == records
+    assert json.loads(path.read_text().splitlines()[0])["resize_rate"] == 1.1
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("azimuth", None, "missing"),
+        ("azimuth", "0.5", "finite number"),
+        ("distance", 0.0, "positive"),
+        ("distance", math.inf, "finite"),
+        ("principal", [1.0], "list of 2"),
+        ("box", [5.0, 5.0, 4.0, 9.0], "x2 > x1"),
+        ("cad_index", 0, "1-based"),
+        ("cad_index", 1.0, "1-based"),
+        ("occlusion", 1.5, "fraction"),
+        ("level", 4, "0-3"),
+        ("image", "", "relative path"),
+    ],
+)
+def test_malformed_records_name_file_line_and_field(tmp_path, field, value, message):
+    good = make_record().to_json()
+    bad = dict(good, id="b")
+    if value is None:
+        del bad[field]
+    else:
+        bad[field] = value
+    path = tmp_path / "records.jsonl"
+    path.write_text(json.dumps(good) + "\n" + json.dumps(bad) + "\n")
+    with pytest.raises(PreparedFormatError, match=message) as info:
+        read_records(path)
+    text = str(info.value)
+    assert str(path) in text and "line 2" in text and f"field '{field}'" in text
+    assert isinstance(info.value, ValueError)
+
+
+def test_invalid_json_duplicate_ids_and_missing_files(tmp_path):
+    path = tmp_path / "records.jsonl"
+    path.write_text(json.dumps(make_record().to_json()) + "\n{not json\n")
+    with pytest.raises(PreparedFormatError, match="line 2.*not valid JSON"):
+        read_records(path)
+    path.write_text(json.dumps(make_record().to_json()) + "\n\n" + json.dumps(make_record().to_json()) + "\n")
+    with pytest.raises(PreparedFormatError, match="duplicate id 'a'"):
+        read_records(path)
+    with pytest.raises(PreparedFormatError, match="does not exist"):
+        read_records(tmp_path / "nope.jsonl")
+
+
+def manifest() -> Manifest:
+    return Manifest(
+        categories={
+            "car": CategoryInfo(crop_size=(256, 672), num_subtypes=3, meshes={"cad": 3, "single_cuboid": 1}, splits={"train": 4}),
+        },
+        created={"tool": "test"},
+    )
+
+
+def test_manifest_round_trip(tmp_path):
+    write_manifest(tmp_path, manifest())
+    back = read_manifest(tmp_path)
+    assert back.categories == manifest().categories
+    assert back.created == {"tool": "test"}
+    assert back.mesh_types == ["cad", "single_cuboid"] and back.splits == ["train"]
+
+
+@pytest.mark.parametrize(
+    "edit, field, message",
+    [
+        (lambda m: m.update(version=2), "version", "unsupported format version 2"),
+        (lambda m: m.update(version="1"), "version", "unsupported"),
+        (lambda m: m.update(format="other"), "format", FORMAT_NAME),
+        (lambda m: m["categories"]["car"].update(crop_size=[256]), "categories.car.crop_size", "positive integers"),
+        (lambda m: m["categories"]["car"].update(num_subtypes=0), "categories.car.num_subtypes", "positive"),
+        (lambda m: m["categories"]["car"]["meshes"].update(sphere=1), "categories.car.meshes", "unknown mesh types"),
+        (lambda m: m.update(categories={}), "categories", "non-empty"),
+    ],
+)
+def test_bad_manifests_name_the_field(tmp_path, edit, field, message):
+    obj = manifest().to_json()
+    edit(obj)
+    (tmp_path / "manifest.json").write_text(json.dumps(obj))
+    with pytest.raises(PreparedFormatError, match=message) as info:
+        read_manifest(tmp_path)
+    assert f"field '{field}'" in str(info.value) and "manifest.json" in str(info.value)
+
+
+def test_missing_or_broken_manifest(tmp_path):
+    with pytest.raises(PreparedFormatError, match="does not exist"):
+        read_manifest(tmp_path)
+    (tmp_path / "manifest.json").write_text("{")
+    with pytest.raises(PreparedFormatError, match="not valid JSON"):
+        read_manifest(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "degrees, seen",
+    [(0, True), (44.99, True), (45, False), (90, False), (134.99, False), (135, True), (180, True),
+     (224.99, True), (225, False), (314.99, False), (315, True), (359.99, True), (-10, True), (370, True), (-90, False)],
+)
+def test_azimuth_bins_of_the_unseen_pose_split(degrees, seen):
+    assert azimuth_is_seen(math.radians(degrees)) is seen
+
+
+def test_split_seen_unseen_partitions_in_order():
+    records = [make_record(id=str(k), azimuth=math.radians(d)) for k, d in enumerate([10, 60, 170, 250, 330])]
+    seen, unseen = split_seen_unseen(records)
+    assert [r.id for r in seen] == ["0", "2", "4"]
+    assert [r.id for r in unseen] == ["1", "3"]
