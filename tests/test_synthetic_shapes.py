@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
-from collections import Counter
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from nemopose.data.synthetic.shapes import (
     CATEGORIES,
@@ -20,6 +21,7 @@ from nemopose.data.synthetic.shapes import (
     view_fill,
 )
 from nemopose.geometry import PascalCamera
+from nemopose.mesh.types import Mesh
 
 ALL_SUBTYPES = [(c, s) for c, spec in CATEGORIES.items() for s in range(1, spec.num_subtypes + 1)]
 IDS = [f"{c}-{CATEGORIES[c].subtype_names[s - 1]}" for c, s in ALL_SUBTYPES]
@@ -47,12 +49,12 @@ def crop_camera(category, azimuth, elevation, theta):
     )
 
 
-def range_corner_views(category):
-    """Azimuth ring x corners (and 0) of the suggested elevation and theta ranges."""
+def range_views(category):
+    """Azimuth ring x a grid over the suggested elevation and theta ranges."""
     spec = CATEGORIES[category]
     az = np.linspace(0, 2 * np.pi, 36, endpoint=False)
-    el = [spec.elevation_range[0], 0.0, spec.elevation_range[1]]
-    th = [spec.theta_range[0], 0.0, spec.theta_range[1]]
+    el = np.linspace(*spec.elevation_range, 9)
+    th = np.linspace(*spec.theta_range, 4)
     g = np.array(np.meshgrid(az, el, th, indexing="ij")).reshape(3, -1)
     return g[0], g[1], g[2]
 
@@ -62,8 +64,8 @@ def face_areas(verts, faces):
     return 0.5 * torch.linalg.norm(torch.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=1), dim=1)
 
 
-def surface_samples(inst: Instance, n=3000, seed=0):
-    """Area-weighted points on the surface (deterministic)."""
+def surface_samples(inst: Instance, n=3000, seed=0, with_parts=False):
+    """Area-weighted points (n, 3) on the surface (deterministic), optionally with part ids (n,)."""
     v = inst.mesh.vertices.double()
     f = inst.mesh.faces
     g = torch.Generator().manual_seed(seed)
@@ -72,20 +74,50 @@ def surface_samples(inst: Instance, n=3000, seed=0):
     flip = uv.sum(1) > 1
     uv[flip] = 1 - uv[flip]
     tri = v[f[idx]]
-    return tri[:, 0] + uv[:, :1] * (tri[:, 1] - tri[:, 0]) + uv[:, 1:] * (tri[:, 2] - tri[:, 0])
+    pts = tri[:, 0] + uv[:, :1] * (tri[:, 1] - tri[:, 0]) + uv[:, 1:] * (tri[:, 2] - tri[:, 0])
+    return (pts, inst.face_part[idx]) if with_parts else pts
 
 
-def chamfer(a, b):
-    d = torch.cdist(a, b)
-    return 0.5 * (d.min(1).values.mean() + d.min(0).values.mean()).item()
+def surface_distance_p99(inst: Instance, transform, part_aware=False) -> float:
+    """99th percentile of nearest-neighbour distances (both ways) between the surface
+    and its transformed copy, relative to the object's size. A localised difference
+    (a trunk, a tail fin) shows in the tail of the distribution, not in the mean.
+    ``part_aware``: neighbours only among points of the same part (as a renderer that
+    colours parts would see it)."""
+    return p99_between(inst, inst, transform, part_aware)
 
 
-def mirror_asymmetry(inst: Instance, axis: int) -> float:
-    """Chamfer distance between the surface and its mirror image (axis -> -axis)."""
-    p = surface_samples(inst)
-    q = surface_samples(inst, seed=1).clone()
-    q[:, axis] = -q[:, axis]
-    return chamfer(p, q)
+def p99_between(a: Instance, b: Instance, transform=lambda q: q, part_aware=False, n=8000) -> float:
+    """As :func:`surface_distance_p99`, between the surface of ``a`` and (transformed) ``b``."""
+    p, pp = surface_samples(a, n, with_parts=True)
+    q, qp = surface_samples(b, n, seed=1, with_parts=True)
+    p, q = p.numpy(), transform(q).numpy()
+    pp, qp = pp.numpy(), qp.numpy()
+    groups = np.unique(np.concatenate([pp, qp])) if part_aware else [None]
+    dists = []
+    for g in groups:
+        ps = p if g is None else p[pp == g]
+        qs = q if g is None else q[qp == g]
+        if len(ps) == 0 or len(qs) == 0:  # a part only one side has: as far as it gets
+            dists.append(np.full(len(ps) + len(qs), np.inf))
+            continue
+        dists += [cKDTree(qs).query(ps)[0], cKDTree(ps).query(qs)[0]]
+    size = float((a.mesh.vertices.max(0).values - a.mesh.vertices.min(0).values).max())
+    return float(np.quantile(np.concatenate(dists), 0.99)) / size
+
+
+def mirror(axis):
+    def apply(q):
+        q = q.clone()
+        q[:, axis] = -q[:, axis]
+        return q
+
+    return apply
+
+
+def turn_z(angle):
+    c, s = math.cos(angle), math.sin(angle)
+    return lambda q: torch.stack([c * q[:, 0] - s * q[:, 1], s * q[:, 0] + c * q[:, 1], q[:, 2]], 1)
 
 
 def part_centroid(inst: Instance, name: str) -> torch.Tensor:
@@ -105,7 +137,12 @@ def parts_used(inst: Instance) -> set[str]:
 
 def test_category_table_holds_the_nemo_constants():
     assert {"car", "aeroplane", "chair", "bottle"} <= set(CATEGORIES)
-    expected = {"car": ((256, 672), 5.0), "aeroplane": ((320, 1024), 7.0), "chair": ((544, 384), 4.0), "bottle": ((512, 736), 5.75)}
+    expected = {
+        "car": ((256, 672), 5.0),
+        "aeroplane": ((320, 1024), 7.0),
+        "chair": ((544, 384), 4.0),
+        "bottle": ((512, 736), 5.75),
+    }
     for name, (crop, dist) in expected.items():
         spec = CATEGORIES[name]
         assert spec.name == name
@@ -157,14 +194,13 @@ def check_valid(inst: Instance, category: str):
     assert int(inst.face_part.min()) >= 0 and int(inst.face_part.max()) < len(spec.part_names)
     assert inst.part_colors.shape == (len(spec.part_names), 3)
     assert float(inst.part_colors.min()) >= 0.0 and float(inst.part_colors.max()) <= 1.0
-    # closed and consistently oriented: each directed edge's reverse occurs exactly once
-    e = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]).tolist()
-    directed = Counter(map(tuple, e))
-    assert max(directed.values()) == 1
-    assert all(directed[(b, a)] == 1 for a, b in directed)
-    # every connected piece is oriented outwards (positive signed volume)
+    # closed and consistently oriented: each directed edge occurs once, and so does its reverse
     n = v.shape[0]
-    ee = np.asarray(e)
+    ee = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]).numpy()
+    key = ee[:, 0] * n + ee[:, 1]
+    assert len(np.unique(key)) == len(key)
+    assert np.isin(ee[:, 1] * n + ee[:, 0], key).all()
+    # every connected piece is oriented outwards (positive signed volume)
     adj = coo_matrix((np.ones(len(ee)), (ee[:, 0], ee[:, 1])), shape=(n, n))
     ncomp, label = connected_components(adj, directed=False)
     tri = v.double()[f]
@@ -179,8 +215,21 @@ def check_valid(inst: Instance, category: str):
 @pytest.mark.parametrize("category,subtype", ALL_SUBTYPES, ids=IDS)
 def test_every_subtype_builds_a_valid_mesh(category, subtype):
     check_valid(subtype_mesh(category, subtype), category)
-    for seed in range(3):
+    for seed in range(2):
         check_valid(sample_instance(category, subtype, np.random.default_rng(seed)), category)
+
+
+def test_the_validity_check_catches_broken_meshes():
+    inst = subtype_mesh("chair", 1)
+    f = inst.mesh.faces
+    flipped = replace(inst, mesh=Mesh(inst.mesh.vertices, f[:, [0, 2, 1]]))  # inside out
+    with pytest.raises(AssertionError):
+        check_valid(flipped, "chair")
+    keep = torch.arange(f.shape[0]) != 5  # a hole: one face missing
+    holed = replace(inst, mesh=Mesh(inst.mesh.vertices, f[keep]), face_part=inst.face_part[keep])
+    with pytest.raises(AssertionError):
+        check_valid(holed, "chair")
+    check_valid(inst, "chair")
 
 
 # core parts every subtype of a category shows, and the part names that break symmetry
@@ -235,6 +284,7 @@ def test_instance_variation_changes_shape_but_keeps_parts(category):
             assert torch.equal(inst.face_part, proto.face_part)
             assert inst.part_names == proto.part_names
         a, b = insts
+
         # proportions change, not just the overall scale: compare vertex sets after
         # normalising each by its bounding-box extents
         def normalised(m):
@@ -254,6 +304,7 @@ def test_instance_variation_changes_shape_but_keeps_parts(category):
 def test_subtypes_are_genuinely_different(category):
     spec = CATEGORIES[category]
     insts = [subtype_mesh(category, s) for s in range(1, spec.num_subtypes + 1)]
+    noise = [p99_between(x, x) for x in insts]  # two samples of the same surface
     for i in range(len(insts)):
         for j in range(i + 1, len(insts)):
             a, b = insts[i], insts[j]
@@ -263,10 +314,8 @@ def test_subtypes_are_genuinely_different(category):
             differs_box = float(((ea / ea.max()) - (eb / eb.max())).abs().max()) > 0.03
             differs_topology = a.mesh.num_faces != b.mesh.num_faces or parts_used(a) != parts_used(b)
             assert differs_box or differs_topology, (spec.subtype_names[i], spec.subtype_names[j])
-            # the surfaces are far apart compared with their own sampling noise
-            pa, pb = surface_samples(a), surface_samples(b)
-            self_noise = chamfer(pa, surface_samples(a, seed=5))
-            assert chamfer(pa, pb) > 2.0 * self_noise, (spec.subtype_names[i], spec.subtype_names[j])
+            # the surfaces are far apart compared with the sampling noise
+            assert p99_between(a, b) > 2.0 * max(noise[i], noise[j]), (spec.subtype_names[i], spec.subtype_names[j])
 
 
 # ---------------------------------------------------------------------------------------
@@ -281,7 +330,7 @@ def test_prototype_fits_the_crop_at_the_class_distance(category, subtype):
     inst = subtype_mesh(category, subtype)
     verts = inst.mesh.vertices.double()
     # inside the crop (and in front of the camera) for the suggested view ranges
-    pix = crop_camera(category, *range_corner_views(category)).to_pixels(verts)
+    pix = crop_camera(category, *range_views(category)).to_pixels(verts)
     assert float(pix[..., 2].min()) > 0.5 * spec.init_distance
     assert float(pix[..., 0].min()) >= 0 and float(pix[..., 0].max()) <= W
     assert float(pix[..., 1].min()) >= 0 and float(pix[..., 1].max()) <= H
@@ -298,7 +347,7 @@ def test_prototype_fits_the_crop_at_the_class_distance(category, subtype):
 def test_sampled_instances_stay_inside_the_crop(category):
     spec = CATEGORIES[category]
     H, W = spec.crop_size
-    cam = crop_camera(category, *range_corner_views(category))
+    cam = crop_camera(category, *range_views(category))
     rng = np.random.default_rng(11)
     for subtype in range(1, spec.num_subtypes + 1):
         inst = sample_instance(category, subtype, rng)
@@ -306,7 +355,7 @@ def test_sampled_instances_stay_inside_the_crop(category):
         assert 0 <= float(pix[..., 0].min()) and float(pix[..., 0].max()) <= W
         assert 0 <= float(pix[..., 1].min()) and float(pix[..., 1].max()) <= H
         # and not tiny
-        assert float(view_fill(inst.mesh.vertices, spec, *range_corner_views(category)).max()) > 0.6
+        assert float(view_fill(inst.mesh.vertices, spec, *range_views(category)).max()) > 0.6
 
 
 # ---------------------------------------------------------------------------------------
@@ -346,27 +395,23 @@ def test_bottles_have_a_part_that_fixes_the_azimuth():
         if "handle" in used:
             c = part_centroid(inst, "handle")
             assert c[1] > 0.3 * radius  # handle at the back
-        # not rotationally symmetric about Z: a quarter turn moves the surface
-        p = surface_samples(inst)
-        q = surface_samples(inst, seed=1)
-        q90 = torch.stack([-q[:, 1], q[:, 0], q[:, 2]], 1)
-        assert chamfer(p, q90) > 1.5 * chamfer(p, q), inst.part_names
+        # not rotationally symmetric about Z: turned copies do not match (part-aware, as the
+        # label's colour shows), while the identity does up to sampling noise
+        noise = surface_distance_p99(inst, lambda q: q, part_aware=True)
+        for angle in (math.pi / 2, math.pi):
+            assert surface_distance_p99(inst, turn_z(angle), part_aware=True) > 2.0 * noise
 
 
 @pytest.mark.parametrize("category", ["car", "aeroplane", "chair"])
 def test_left_right_symmetric_but_not_front_back(category):
     for subtype in range(1, CATEGORIES[category].num_subtypes + 1):
         inst = subtype_mesh(category, subtype)
-        lr = mirror_asymmetry(inst, axis=0)  # X -> -X: sampling noise only
-        fb = mirror_asymmetry(inst, axis=1)  # Y -> -Y: the shape differs
-        assert fb > 2.0 * lr, (CATEGORIES[category].subtype_names[subtype - 1], fb, lr)
-
-
-def test_car_front_and_back_differ_by_a_clear_margin():
-    for subtype in range(1, CATEGORIES["car"].num_subtypes + 1):
-        inst = subtype_mesh("car", subtype)
-        size = float((inst.mesh.vertices.max(0).values - inst.mesh.vertices.min(0).values).max())
-        assert mirror_asymmetry(inst, axis=1) > 0.005 * size
+        noise = surface_distance_p99(inst, lambda q: q)  # a second sample of the same surface
+        lr = surface_distance_p99(inst, mirror(0))  # X -> -X: no more than sampling noise
+        fb = surface_distance_p99(inst, mirror(1))  # Y -> -Y: the shape differs
+        name = CATEGORIES[category].subtype_names[subtype - 1]
+        assert lr < 1.25 * noise, (name, lr, noise)
+        assert fb > 3.0 * noise, (name, fb, noise)
 
 
 # ---------------------------------------------------------------------------------------

@@ -301,11 +301,16 @@ def render_cutout(rng: np.random.Generator, categories, size: int = 192) -> np.n
     """An object-like occluder: a random instance of one of ``categories`` rendered at a
     random viewpoint into an RGBA image (alpha = its mask), long side about ``size``."""
     from ...geometry import PascalCamera
-    from .shapes import CATEGORIES, sample_instance
+    from .shapes import CATEGORIES, subtype_mesh
+    from .textures import random_color
 
     category = categories[int(rng.integers(len(categories)))]
     spec = CATEGORIES[category]
-    instance = benchmark_instance(sample_instance(category, int(rng.integers(1, spec.num_subtypes + 1)), rng), category)
+    # The subtype prototype (cached per process) with fresh colours and texture: cheaper
+    # than a new instance, and an occluder needs no proportion variation.
+    proto = subtype_mesh(category, int(rng.integers(1, spec.num_subtypes + 1)))
+    colors = torch.tensor(np.stack([random_color(rng) for _ in range(proto.part_colors.shape[0])]), dtype=torch.float32)
+    instance = replace(proto, part_colors=colors, texture_seed=int(rng.integers(2**31)))
     vp = sample_viewpoint(rng, REFERENCE_DISTANCE)
     radius = float(instance.mesh.vertices.norm(dim=1).max())
     focal_pixels = 0.45 * size * vp.distance / max(radius, 1e-6)

@@ -22,9 +22,22 @@ Frame and conventions (the PASCAL3D+ CAD convention, see ``docs/conventions.md``
   fixed per category (``CategorySpec.part_names``) so that part ids mean the same thing
   for every subtype. Not every subtype uses every part.
 
+Subtypes (1-based, in this order) and parts:
+
+* car: sedan, hatchback, suv (roof rails, spare wheel), pickup (open bed), van (panel
+  sides); parts body, window, tyre, rim, headlight, taillight, bumper, grille.
+* aeroplane: airliner (low swept wing, two engines), fighter (delta wing, canopy),
+  propeller (high straight wing with struts, propeller, fixed gear), glider (long thin
+  wing, T-tail); parts fuselage, wing, tail, engine, window, propeller, gear.
+* chair: four_legged (back posts, panel, stretchers), office (five-star base, casters,
+  gas column, armrests), stool_with_back (tall splayed legs, foot ring, curved back
+  band), armchair (boxy upholstered); parts seat, back, leg, arm, base, caster.
+* bottle: wine, water (grooves), jug (spout and handle), flask (flat body); parts body,
+  neck, cap, label, handle.
+
 Symmetry: cars, aeroplanes and chairs are mirror-symmetric left/right (X -> -X) as the
 real objects are, never front/back. Real bottles are nearly rotationally symmetric;
-to make their pose defined, every bottle carries a parts that breaks the symmetry: a
+to make their pose defined, every bottle carries a part that breaks the symmetry: a
 label patch on the front (-Y) side (wine, water bottle, flask) or a handle at the back
 (+Y) with a spout at the front (jug). The flask also has a flat, non-round body.
 
@@ -54,6 +67,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+from scipy.spatial import ConvexHull
 
 from nemopose.geometry import PascalCamera
 from nemopose.mesh.types import Mesh
@@ -273,7 +287,16 @@ def _octagon(hx, hy, chamfer) -> np.ndarray:
     """(8, 2) rectangle of half sizes (hx, hy) with corners cut by ``chamfer``."""
     c = min(chamfer, 0.9 * min(hx, hy))
     return np.array(
-        [[hx, -hy + c], [hx, hy - c], [hx - c, hy], [-hx + c, hy], [-hx, hy - c], [-hx, -hy + c], [-hx + c, -hy], [hx - c, -hy]]
+        [
+            [hx, -hy + c],
+            [hx, hy - c],
+            [hx - c, hy],
+            [-hx + c, hy],
+            [-hx, hy - c],
+            [-hx, -hy + c],
+            [-hx + c, -hy],
+            [hx - c, -hy],
+        ]
     )
 
 
@@ -488,7 +511,9 @@ def _car(p: dict) -> _Parts:
     ring = _superellipse(1.0, 1.0, 4.0, 20)
     rings = []
     for t, top, bot, hw in prof:
-        rings.append(np.c_[ring[:, 0] * hw * W / 2, np.full(len(ring), y_at(t)), (top + bot) / 2 + ring[:, 1] * (top - bot) / 2])
+        rings.append(
+            np.c_[ring[:, 0] * hw * W / 2, np.full(len(ring), y_at(t)), (top + bot) / 2 + ring[:, 1] * (top - bot) / 2]
+        )
     P.add("body", _loft(np.stack(rings)))
 
     # cabin / greenhouse: trapezoid sections; windshield and rear glass from the slopes
@@ -547,7 +572,10 @@ def _car(p: dict) -> _Parts:
     yf, yr = -L / 2, L / 2
     hl_w = p["light_w"]
     P.add_mirrored("headlight", lambda s: _box([s * 0.33 * W, yf + 0.06, hood - 0.11], [hl_w, 0.07, 0.055], bevel=0.02))
-    P.add("grille", _box([0.0, yf + 0.03, 0.5 * (hood - 0.2 + zb + 0.22)], [0.2 * W, 0.045, 0.5 * (hood - 0.2 - zb - 0.22)]))
+    P.add(
+        "grille",
+        _box([0.0, yf + 0.03, 0.5 * (hood - 0.2 + zb + 0.22)], [0.2 * W, 0.045, 0.5 * (hood - 0.2 - zb - 0.22)]),
+    )
     P.add("bumper", _box([0.0, yf + 0.02, zb + 0.13], [0.47 * W, 0.06, 0.09], bevel=0.03))
     P.add("bumper", _box([0.0, yr - 0.02, zb + 0.15], [0.47 * W, 0.06, 0.09], bevel=0.03))
     tl_z = deck - 0.14
@@ -556,8 +584,18 @@ def _car(p: dict) -> _Parts:
     if p["bed"]:  # pickup bed walls and tailgate
         y0, y1 = y_at(cd + 0.02), y_at(1.0) - 0.03
         top = belt + 0.02
-        P.add_mirrored("body", lambda s: _box([s * 0.47 * W, 0.5 * (y0 + y1), 0.5 * (deck + top)], [0.035, 0.5 * (y1 - y0), 0.5 * (top - deck) + 0.03]))
+        P.add_mirrored(
+            "body",
+            lambda s: _box(
+                [s * 0.47 * W, 0.5 * (y0 + y1), 0.5 * (deck + top)], [0.035, 0.5 * (y1 - y0), 0.5 * (top - deck) + 0.03]
+            ),
+        )
         P.add("body", _box([0.0, y1 - 0.03, 0.5 * (deck + top)], [0.47 * W, 0.035, 0.5 * (top - deck) + 0.03]))
+    if p["rails"]:  # SUV: roof rails
+        y0, y1 = y_at(cb + 0.03), y_at(cc - 0.02)
+        for s in (1.0, -1.0):
+            x = s * 0.8 * ht
+            P.add("bumper", _beam([x, y0, roof + 0.02], [x, y1, roof + 0.02], 0.025, 0.045, up=(0, 0, 1)))
     if p["spare"]:  # SUV: spare wheel on the tailgate
         zs = 0.5 * (deck + zb) + 0.2
         P.add("tyre", _cylinder([0.0, yr - 0.05, zs], [0.0, yr + 0.2, zs], 0.85 * r, K=16))
@@ -601,29 +639,105 @@ def _car_params(**over) -> dict:
     d.setdefault("bed", (0, 0))
     d.setdefault("spare", (0, 0))
     d.setdefault("pillar", (1, 0))
+    d.setdefault("rails", (0, 0))
     d.setdefault("panel_from", (2.0, 0))
     return d
 
 
 _CAR_SUBTYPES = (
-    ("sedan", _car_params(hood=(0.88, 0.08), belt=(0.95, 0.06), deck=(1.0, 0.06), roof=(1.45, 0.06),
-                          cab_a=(0.33, 0.08), cab_b=(0.47, 0.06), cab_c=(0.68, 0.05), cab_d=(0.82, 0.04))),
-    ("hatchback", _car_params(length=(4.1, 0.1), hood=(0.85, 0.08), belt=(0.95, 0.06), deck=(1.0, 0.06),
-                              roof=(1.5, 0.06), cab_a=(0.30, 0.08), cab_b=(0.47, 0.06), cab_c=(0.80, 0.04),
-                              cab_d=(0.95, 0.01), axle_f=(0.16, 0.1), axle_r=(0.83, 0.03))),
-    ("suv", _car_params(length=(4.7, 0.1), width=(1.9, 0.06), z_bottom=(0.42, 0.12), hood=(1.1, 0.06),
-                        belt=(1.18, 0.06), deck=(1.25, 0.06), roof=(1.8, 0.06), wheel_r=(0.39, 0.08),
-                        cab_a=(0.30, 0.08), cab_b=(0.42, 0.06), cab_c=(0.90, 0.03), cab_d=(0.95, 0.01),
-                        spare=(1, 0))),
-    ("pickup", _car_params(length=(5.3, 0.1), width=(1.95, 0.06), z_bottom=(0.45, 0.12), hood=(1.15, 0.06),
-                           belt=(1.2, 0.06), deck=(0.95, 0.06), roof=(1.85, 0.05), wheel_r=(0.4, 0.08),
-                           cab_a=(0.30, 0.06), cab_b=(0.38, 0.06), cab_c=(0.55, 0.04), cab_d=(0.58, 0.02),
-                           axle_f=(0.16, 0.1), axle_r=(0.78, 0.04), step=(1, 0), bed=(1, 0), pillar=(0, 0))),
-    ("van", _car_params(length=(4.9, 0.1), width=(1.95, 0.06), z_bottom=(0.35, 0.12), hood=(0.95, 0.08),
-                        belt=(1.05, 0.06), deck=(1.2, 0.06), roof=(1.95, 0.06), wheel_r=(0.34, 0.08),
-                        cab_a=(0.12, 0.1), cab_b=(0.30, 0.06), cab_c=(0.97, 0.005), cab_d=(0.99, 0.003),
-                        axle_f=(0.13, 0.1), axle_r=(0.83, 0.03), panel_from=(0.34, 0.05), pillar=(0, 0),
-                        cab_hw_top=(0.84, 0.04))),
+    (
+        "sedan",
+        _car_params(
+            hood=(0.88, 0.08),
+            belt=(0.95, 0.06),
+            deck=(1.0, 0.06),
+            roof=(1.45, 0.06),
+            cab_a=(0.33, 0.08),
+            cab_b=(0.47, 0.06),
+            cab_c=(0.68, 0.05),
+            cab_d=(0.82, 0.04),
+        ),
+    ),
+    (
+        "hatchback",
+        _car_params(
+            length=(4.0, 0.1),
+            hood=(0.85, 0.08),
+            belt=(0.95, 0.06),
+            deck=(1.0, 0.06),
+            roof=(1.47, 0.06),
+            cab_a=(0.30, 0.08),
+            cab_b=(0.47, 0.06),
+            cab_c=(0.72, 0.04),
+            cab_d=(0.96, 0.01),
+            axle_f=(0.16, 0.1),
+            axle_r=(0.84, 0.03),
+        ),
+    ),
+    (
+        "suv",
+        _car_params(
+            length=(4.7, 0.1),
+            width=(1.9, 0.06),
+            z_bottom=(0.5, 0.12),
+            hood=(1.15, 0.06),
+            belt=(1.22, 0.06),
+            deck=(1.28, 0.06),
+            roof=(1.85, 0.06),
+            wheel_r=(0.42, 0.08),
+            wheel_w=(0.28, 0.12),
+            cab_a=(0.30, 0.08),
+            cab_b=(0.40, 0.06),
+            cab_c=(0.93, 0.02),
+            cab_d=(0.95, 0.01),
+            spare=(1, 0),
+            rails=(1, 0),
+        ),
+    ),
+    (
+        "pickup",
+        _car_params(
+            length=(5.3, 0.1),
+            width=(1.95, 0.06),
+            z_bottom=(0.45, 0.12),
+            hood=(1.15, 0.06),
+            belt=(1.2, 0.06),
+            deck=(0.95, 0.06),
+            roof=(1.85, 0.05),
+            wheel_r=(0.4, 0.08),
+            cab_a=(0.30, 0.06),
+            cab_b=(0.38, 0.06),
+            cab_c=(0.55, 0.04),
+            cab_d=(0.58, 0.02),
+            axle_f=(0.16, 0.1),
+            axle_r=(0.78, 0.04),
+            step=(1, 0),
+            bed=(1, 0),
+            pillar=(0, 0),
+        ),
+    ),
+    (
+        "van",
+        _car_params(
+            length=(4.9, 0.1),
+            width=(1.95, 0.06),
+            z_bottom=(0.35, 0.12),
+            hood=(0.95, 0.08),
+            belt=(1.05, 0.06),
+            deck=(1.2, 0.06),
+            roof=(1.95, 0.06),
+            wheel_r=(0.34, 0.08),
+            cab_a=(0.12, 0.1),
+            cab_b=(0.30, 0.06),
+            cab_c=(0.97, 0.005),
+            cab_d=(0.99, 0.003),
+            axle_f=(0.13, 0.1),
+            axle_r=(0.83, 0.03),
+            panel_from=(0.34, 0.05),
+            pillar=(0, 0),
+            cab_hw_top=(0.84, 0.04),
+        ),
+    ),
 )
 
 
@@ -672,26 +786,76 @@ def _airliner(p: dict) -> _Parts:
     P.add("fuselage", _fuselage(st, [0, y0, -0.2 * R], [0, y1, 0.65 * R]))
     hs = p["span"] / 2
     wle = np.array([0.0, p["wing_y"] * L, -0.55 * R])
-    P.add("wing", _wing(wle, hs, p["root_chord"] * L, p["tip_chord"] * L, p["sweep"], p["dihedral"], 0.12, root_half=0.8 * R))
+    P.add(
+        "wing",
+        _wing(wle, hs, p["root_chord"] * L, p["tip_chord"] * L, p["sweep"], p["dihedral"], 0.12, root_half=0.8 * R),
+    )
     # engines under the wings, ahead of the leading edge
     ex = p["engine_x"] * hs
     ey = wle[1] + ex * math.tan(p["sweep"])
     ez = wle[2] + ex * math.tan(p["dihedral"]) - 1.1 * p["engine_r"]
     el = p["engine_len"] * L
     for s in (1.0, -1.0):
-        P.add("engine", _cylinder([s * ex, ey - 0.55 * el, ez], [s * ex, ey + 0.45 * el, ez], p["engine_r"], 0.75 * p["engine_r"], K=14))
-        P.add("engine", _box([s * ex, ey + 0.1 * el, ez + 0.75 * p["engine_r"]], [0.12 * p["engine_r"], 0.3 * el, 0.45 * p["engine_r"]]))
+        P.add(
+            "engine",
+            _cylinder(
+                [s * ex, ey - 0.55 * el, ez], [s * ex, ey + 0.45 * el, ez], p["engine_r"], 0.75 * p["engine_r"], K=14
+            ),
+        )
+        P.add(
+            "engine",
+            _box(
+                [s * ex, ey + 0.1 * el, ez + 0.75 * p["engine_r"]],
+                [0.12 * p["engine_r"], 0.3 * el, 0.45 * p["engine_r"]],
+            ),
+        )
     # tail
     fy = y1 - p["fin_root"] * L * 1.05
-    P.add("tail", _fin([0.0, fy, 0.45 * R], p["fin_h"] * L, p["fin_root"] * L, 0.4 * p["fin_root"] * L, p["fin_sweep"], 0.11, root_below=0.4 * R))
+    P.add(
+        "tail",
+        _fin(
+            [0.0, fy, 0.45 * R],
+            p["fin_h"] * L,
+            p["fin_root"] * L,
+            0.4 * p["fin_root"] * L,
+            p["fin_sweep"],
+            0.11,
+            root_below=0.4 * R,
+        ),
+    )
     sy = y1 - 0.2 * tail - p["stab_root"] * L
-    P.add("tail", _wing([0.0, sy, 0.35 * R], p["stab_span"] * L / 2, p["stab_root"] * L, 0.4 * p["stab_root"] * L, p["fin_sweep"] * 0.8, 0.07, 0.10, root_half=0.3 * R, n=2, K=12))
+    P.add(
+        "tail",
+        _wing(
+            [0.0, sy, 0.35 * R],
+            p["stab_span"] * L / 2,
+            p["stab_root"] * L,
+            0.4 * p["stab_root"] * L,
+            p["fin_sweep"] * 0.8,
+            0.07,
+            0.10,
+            root_half=0.3 * R,
+            n=2,
+            K=12,
+        ),
+    )
     # windows: cockpit windscreen and passenger window strips
     P.add("window", _ellipsoid([0.0, y0 + 2.0, 0.5 * R], [0.55 * R, 0.75 * R, 0.33 * R], n_lat=6, K=12))
     wl = 0.5 * (L - 8.0 - tail)
-    P.add_mirrored("window", lambda s: _ellipsoid([s * 0.955 * R, y0 + 6.0 + wl, 0.28 * R], [0.07 * R, wl, 0.08 * R], n_lat=4, K=10))
+    P.add_mirrored(
+        "window",
+        lambda s: _ellipsoid([s * 0.955 * R, y0 + 6.0 + wl, 0.28 * R], [0.07 * R, wl, 0.08 * R], n_lat=4, K=10),
+    )
     # landing gear (retracted look: small fairing bumps under the belly)
-    P.add("gear", _ellipsoid([0.0, wle[1] + 0.5 * p["root_chord"] * L, -0.9 * R], [0.7 * R, 0.25 * L * p["root_chord"] * 2, 0.25 * R], n_lat=4, K=10))
+    P.add(
+        "gear",
+        _ellipsoid(
+            [0.0, wle[1] + 0.5 * p["root_chord"] * L, -0.9 * R],
+            [0.7 * R, 0.5 * p["root_chord"] * L, 0.25 * R],
+            n_lat=4,
+            K=10,
+        ),
+    )
     return P
 
 
@@ -717,8 +881,25 @@ def _fighter(p: dict) -> _Parts:
     P.add("wing", _wing(le, hs, root, p["tip_chord"] * L, p["sweep"], -0.03, 0.05, root_half=0.9 * R, n=2))
     # tail fin and small all-moving stabilisers
     fr = p["fin_root"] * L
-    P.add("tail", _fin([0.0, y1 - 1.1 * fr, 0.7 * R], p["fin_h"] * L, fr, 0.3 * fr, p["fin_sweep"], 0.06, root_below=0.5 * R))
-    P.add("tail", _wing([0.0, y1 - 0.2 * L, -0.1 * R], p["stab_span"] * L / 2, 0.17 * L, 0.06 * L, 0.7, 0.0, 0.05, root_half=R, n=1, K=12))
+    P.add(
+        "tail",
+        _fin([0.0, y1 - 1.1 * fr, 0.7 * R], p["fin_h"] * L, fr, 0.3 * fr, p["fin_sweep"], 0.06, root_below=0.5 * R),
+    )
+    P.add(
+        "tail",
+        _wing(
+            [0.0, y1 - 0.2 * L, -0.1 * R],
+            p["stab_span"] * L / 2,
+            0.17 * L,
+            0.06 * L,
+            0.7,
+            0.0,
+            0.05,
+            root_half=R,
+            n=1,
+            K=12,
+        ),
+    )
     # canopy, chin intake, nozzle
     P.add("window", _ellipsoid([0.0, y0 + 1.05 * nose, 0.85 * R], [0.55 * R, 0.12 * L, 0.6 * R], n_lat=6, K=12))
     P.add("engine", _box([0.0, y0 + nose + 0.1 * L, -0.95 * R], [0.6 * R, 0.12 * L, 0.4 * R], bevel=0.15 * R))
@@ -747,18 +928,56 @@ def _prop_plane(p: dict) -> _Parts:
     wz = 0.05 * R + hh
     wy = y0 + p["wing_y"] * L
     P.add("wing", _wing([0.0, wy, wz], hs, chord, 0.8 * chord, 0.0, p["dihedral"], 0.13, root_half=R, n=2))
-    P.add_mirrored("wing", lambda s: _tube([[s * 0.9 * R, wy + 0.5 * chord, -0.5 * hh], [s * 0.45 * hs, wy + 0.3 * chord, wz]], 0.035 * R * 3, K=6))
+    P.add_mirrored(
+        "wing",
+        lambda s: _tube(
+            [[s * 0.9 * R, wy + 0.5 * chord, -0.5 * hh], [s * 0.45 * hs, wy + 0.3 * chord, wz]], 0.1 * R, K=6
+        ),
+    )
     # tail
     fr = p["fin_root"] * L
-    P.add("tail", _fin([0.0, y1 - 1.05 * fr, 0.45 * R + 0.25 * hh], p["fin_h"] * L, fr, 0.55 * fr, p["fin_sweep"], 0.1, root_below=0.3 * R))
-    P.add("tail", _wing([0.0, y1 - 0.9 * fr, 0.4 * R], p["stab_span"] * L / 2, 0.13 * L, 0.09 * L, 0.1, 0.0, 0.1, root_half=0.3 * R, n=1, K=12))
+    P.add(
+        "tail",
+        _fin(
+            [0.0, y1 - 1.05 * fr, 0.45 * R + 0.25 * hh],
+            p["fin_h"] * L,
+            fr,
+            0.55 * fr,
+            p["fin_sweep"],
+            0.1,
+            root_below=0.3 * R,
+        ),
+    )
+    P.add(
+        "tail",
+        _wing(
+            [0.0, y1 - 0.9 * fr, 0.4 * R],
+            p["stab_span"] * L / 2,
+            0.13 * L,
+            0.09 * L,
+            0.1,
+            0.0,
+            0.1,
+            root_half=0.3 * R,
+            n=1,
+            K=12,
+        ),
+    )
     # propeller: spinner and a two-blade propeller in the XZ plane
     P.add("propeller", _ellipsoid([0.0, y0 - 0.1, 0.0], [0.28 * R, 0.35 * R, 0.28 * R], n_lat=5, K=10))
     blade = p["prop_r"]
     P.add("propeller", _box([0.0, y0 - 0.22 * R, 0.0], [0.09 * R, 0.03 * R, blade], rotation=_rot_y(0.35)))
     # windscreen and side windows
-    P.add("window", _ellipsoid([0.0, y0 + 0.23 * L, 0.6 * hh], [0.85 * R, 0.12 * L, 0.42 * hh], n_lat=6, K=12, rotation=_rot_x(-0.5)))
-    P.add_mirrored("window", lambda s: _ellipsoid([s * 0.93 * R, y0 + 0.38 * L, 0.45 * hh], [0.1 * R, 0.09 * L, 0.3 * hh], n_lat=4, K=10))
+    P.add(
+        "window",
+        _ellipsoid(
+            [0.0, y0 + 0.23 * L, 0.6 * hh], [0.85 * R, 0.12 * L, 0.42 * hh], n_lat=6, K=12, rotation=_rot_x(-0.5)
+        ),
+    )
+    P.add_mirrored(
+        "window",
+        lambda s: _ellipsoid([s * 0.93 * R, y0 + 0.38 * L, 0.45 * hh], [0.1 * R, 0.09 * L, 0.3 * hh], n_lat=4, K=10),
+    )
     # fixed tricycle landing gear
     gz = -hh - 0.8 * p["wheel_r"]
     for x, y in ((1.5 * R, y0 + 0.45 * L), (-1.5 * R, y0 + 0.45 * L), (0.0, y0 + 0.1 * L)):
@@ -783,14 +1002,41 @@ def _glider(p: dict) -> _Parts:
     P.add("fuselage", _fuselage(st, [0, y0, -0.12 * R], [0, y1, 0.25 * R]))
     hs = p["span"] / 2
     wy = y0 + p["wing_y"] * L
-    P.add("wing", _wing([0.0, wy, 0.45 * R], hs, p["root_chord"] * L, p["tip_chord"] * L, -0.02, p["dihedral"], 0.14, root_half=0.5 * R, n=3))
+    P.add(
+        "wing",
+        _wing(
+            [0.0, wy, 0.45 * R],
+            hs,
+            p["root_chord"] * L,
+            p["tip_chord"] * L,
+            -0.02,
+            p["dihedral"],
+            0.14,
+            root_half=0.5 * R,
+            n=3,
+        ),
+    )
     # T-tail: the stabiliser sits on top of the fin
     fr = p["fin_root"] * L
     fh = p["fin_h"] * L
     fy = y1 - 1.05 * fr
     P.add("tail", _fin([0.0, fy, 0.25 * R + 0.5 * boom], fh, fr, 0.6 * fr, p["fin_sweep"], 0.1, root_below=0.5 * boom))
     top = 0.25 * R + 0.5 * boom + fh
-    P.add("tail", _wing([0.0, fy + fh * math.tan(p["fin_sweep"]) - 0.05 * fr, top - 0.02 * fr], p["stab_span"] * L / 2, 0.7 * fr, 0.4 * fr, 0.05, 0.0, 0.09, root_half=0.0, n=1, K=12))
+    P.add(
+        "tail",
+        _wing(
+            [0.0, fy + fh * math.tan(p["fin_sweep"]) - 0.05 * fr, top - 0.02 * fr],
+            p["stab_span"] * L / 2,
+            0.7 * fr,
+            0.4 * fr,
+            0.05,
+            0.0,
+            0.09,
+            root_half=0.0,
+            n=1,
+            K=12,
+        ),
+    )
     # big canopy, single main wheel
     P.add("window", _ellipsoid([0.0, y0 + 0.24 * L, 0.75 * R], [0.7 * R, 0.17 * L, 0.6 * R], n_lat=6, K=12))
     P.add("gear", _cylinder([-0.15 * R, wy + 0.2, -1.05 * R], [0.15 * R, wy + 0.2, -1.05 * R], 0.5 * R, K=12))
@@ -798,20 +1044,79 @@ def _glider(p: dict) -> _Parts:
 
 
 _AEROPLANE_SUBTYPES = (
-    ("airliner", dict(length=(38.0, 0.12), radius=(2.0, 0.12), tail_len=(0.27, 0.1), span=(34.0, 0.12),
-                      wing_y=(-0.12, 0.15), root_chord=(0.19, 0.12), tip_chord=(0.045, 0.15), sweep=(0.45, 0.15),
-                      dihedral=(0.09, 0.2), engine_x=(0.35, 0.12), engine_r=(1.05, 0.12), engine_len=(0.11, 0.1),
-                      fin_h=(0.2, 0.12), fin_root=(0.15, 0.1), fin_sweep=(0.65, 0.1), stab_span=(0.34, 0.1),
-                      stab_root=(0.1, 0.1))),
-    ("fighter", dict(length=(15.0, 0.1), radius=(0.75, 0.12), nose_len=(0.3, 0.12), span=(9.5, 0.12),
-                     wing_y=(-0.12, 0.2), root_chord=(0.48, 0.1), tip_chord=(0.04, 0.2), sweep=(0.95, 0.1),
-                     fin_h=(0.22, 0.12), fin_root=(0.22, 0.1), fin_sweep=(0.8, 0.1), stab_span=(0.42, 0.12))),
-    ("propeller", dict(length=(8.3, 0.1), radius=(0.55, 0.1), span=(11.0, 0.12), root_chord=(0.18, 0.1),
-                       wing_y=(0.24, 0.08), dihedral=(0.03, 0.3), fin_root=(0.17, 0.1), fin_h=(0.16, 0.12),
-                       fin_sweep=(0.6, 0.15), stab_span=(0.42, 0.12), prop_r=(0.95, 0.1), wheel_r=(0.22, 0.12))),
-    ("glider", dict(length=(8.3, 0.1), radius=(0.4, 0.1), boom_r=(0.28, 0.12), span=(17.0, 0.12),
-                    wing_y=(0.34, 0.06), root_chord=(0.13, 0.1), tip_chord=(0.05, 0.12), dihedral=(0.05, 0.3),
-                    fin_root=(0.13, 0.1), fin_h=(0.14, 0.12), fin_sweep=(0.35, 0.15), stab_span=(0.36, 0.12))),
+    (
+        "airliner",
+        dict(
+            length=(38.0, 0.12),
+            radius=(2.0, 0.12),
+            tail_len=(0.27, 0.1),
+            span=(34.0, 0.12),
+            wing_y=(-0.12, 0.15),
+            root_chord=(0.19, 0.12),
+            tip_chord=(0.045, 0.15),
+            sweep=(0.45, 0.15),
+            dihedral=(0.09, 0.2),
+            engine_x=(0.35, 0.12),
+            engine_r=(1.05, 0.12),
+            engine_len=(0.11, 0.1),
+            fin_h=(0.2, 0.12),
+            fin_root=(0.15, 0.1),
+            fin_sweep=(0.65, 0.1),
+            stab_span=(0.34, 0.1),
+            stab_root=(0.1, 0.1),
+        ),
+    ),
+    (
+        "fighter",
+        dict(
+            length=(15.0, 0.1),
+            radius=(0.75, 0.12),
+            nose_len=(0.3, 0.12),
+            span=(9.5, 0.12),
+            wing_y=(-0.12, 0.2),
+            root_chord=(0.48, 0.1),
+            tip_chord=(0.04, 0.2),
+            sweep=(0.95, 0.1),
+            fin_h=(0.22, 0.12),
+            fin_root=(0.22, 0.1),
+            fin_sweep=(0.8, 0.1),
+            stab_span=(0.42, 0.12),
+        ),
+    ),
+    (
+        "propeller",
+        dict(
+            length=(8.3, 0.1),
+            radius=(0.55, 0.1),
+            span=(11.0, 0.12),
+            root_chord=(0.18, 0.1),
+            wing_y=(0.24, 0.08),
+            dihedral=(0.03, 0.3),
+            fin_root=(0.17, 0.1),
+            fin_h=(0.16, 0.12),
+            fin_sweep=(0.6, 0.15),
+            stab_span=(0.42, 0.12),
+            prop_r=(0.95, 0.1),
+            wheel_r=(0.22, 0.12),
+        ),
+    ),
+    (
+        "glider",
+        dict(
+            length=(8.3, 0.1),
+            radius=(0.4, 0.1),
+            boom_r=(0.28, 0.12),
+            span=(17.0, 0.12),
+            wing_y=(0.34, 0.06),
+            root_chord=(0.13, 0.1),
+            tip_chord=(0.05, 0.12),
+            dihedral=(0.05, 0.3),
+            fin_root=(0.13, 0.1),
+            fin_h=(0.14, 0.12),
+            fin_sweep=(0.35, 0.15),
+            stab_span=(0.36, 0.12),
+        ),
+    ),
 )
 _AEROPLANE_BUILDERS = {"airliner": _airliner, "fighter": _fighter, "propeller": _prop_plane, "glider": _glider}
 
@@ -843,7 +1148,16 @@ def _four_leg_chair(p: dict) -> _Parts:
     yc = sd - lg + (zc - sh) * math.tan(tilt)
     P.add("back", _box([0.0, yc, zc], [sw - 1.5 * lg, 0.012, 0.5 * ph], bevel=0.005, rotation=_rot_x(-tilt)))
     zr = sh + 0.35 * (top - sh)
-    P.add("back", _beam([sw - lg, sd - lg + (zr - sh) * math.tan(tilt), zr], [-(sw - lg), sd - lg + (zr - sh) * math.tan(tilt), zr], 0.5 * lg, 0.01, up=(0, 0, 1)))
+    P.add(
+        "back",
+        _beam(
+            [sw - lg, sd - lg + (zr - sh) * math.tan(tilt), zr],
+            [-(sw - lg), sd - lg + (zr - sh) * math.tan(tilt), zr],
+            0.5 * lg,
+            0.01,
+            up=(0, 0, 1),
+        ),
+    )
     return P
 
 
@@ -871,7 +1185,16 @@ def _office_chair(p: dict) -> _Parts:
     bz0, bz1 = sh + 0.1, sh + 0.1 + p["back_h"]
     by = sd + 0.03
     P.add("back", _beam([0.0, sd - 0.1, sh - 0.06], [0.0, by + 0.03, sh - 0.06], 0.03, 0.012, up=(0, 0, 1)))
-    P.add("back", _beam([0.0, by + 0.03, sh - 0.06], [0.0, by + 0.01 + (0.3 * (bz1 - bz0)) * math.tan(tilt), bz0 + 0.3 * (bz1 - bz0)], 0.03, 0.012, up=(0, 1, 0)))
+    P.add(
+        "back",
+        _beam(
+            [0.0, by + 0.03, sh - 0.06],
+            [0.0, by + 0.01 + (0.3 * (bz1 - bz0)) * math.tan(tilt), bz0 + 0.3 * (bz1 - bz0)],
+            0.03,
+            0.012,
+            up=(0, 1, 0),
+        ),
+    )
     ring = _superellipse(p["back_w"] / 2, 0.03, 3.0, 16)
     rings = []
     for t in np.linspace(0.0, 1.0, 6):
@@ -882,7 +1205,10 @@ def _office_chair(p: dict) -> _Parts:
     # armrests
     ax = sw + 0.01
     for s in (1.0, -1.0):
-        P.add("arm", _beam([s * (ax - 0.04), 0.05, sh - 0.03], [s * ax, 0.05, sh + p["arm_h"]], 0.015, 0.025, up=(0, 1, 0)))
+        P.add(
+            "arm",
+            _beam([s * (ax - 0.04), 0.05, sh - 0.03], [s * ax, 0.05, sh + p["arm_h"]], 0.015, 0.025, up=(0, 1, 0)),
+        )
         P.add("arm", _box([s * ax, 0.02, sh + p["arm_h"] + 0.015], [0.035, 0.13, 0.018], bevel=0.01))
     return P
 
@@ -909,8 +1235,15 @@ def _bar_stool(p: dict) -> _Parts:
     half = p["band_half_angle"]
     P.add(
         "back",
-        _arc_slab(lambda phi, z: np.full_like(phi, 0.95 * sr + 0.012 + (z - sh) * 0.25), math.pi - half, math.pi + half,
-                  np.linspace(bt - p["band_h"], bt, 3), 0.0, 0.022, n=9),
+        _arc_slab(
+            lambda phi, z: np.full_like(phi, 0.95 * sr + 0.012 + (z - sh) * 0.25),
+            math.pi - half,
+            math.pi + half,
+            np.linspace(bt - p["band_h"], bt, 3),
+            0.0,
+            0.022,
+            n=9,
+        ),
     )
     return P
 
@@ -926,11 +1259,22 @@ def _armchair(p: dict) -> _Parts:
     at = p["arm_w"]
     bd = p["back_d"]
     ct = p["cushion_t"]
-    P.add("seat", _box([0.0, -0.5 * bd + 0.02, lh + fh + ct / 2], [W - at - 0.005, D - 0.5 * bd - 0.015, ct / 2], bevel=0.04))
+    P.add(
+        "seat",
+        _box([0.0, -0.5 * bd + 0.02, lh + fh + ct / 2], [W - at - 0.005, D - 0.5 * bd - 0.015, ct / 2], bevel=0.04),
+    )
     top = p["back_top"]
     tilt = p["back_tilt"]
     zc = 0.5 * (lh + fh + top)
-    P.add("back", _box([0.0, D - bd / 2 + 0.5 * (top - lh - fh) * math.tan(tilt) * 0.5, zc], [W - 0.005, bd / 2, 0.5 * (top - lh - fh)], bevel=0.05, rotation=_rot_x(-tilt)))
+    P.add(
+        "back",
+        _box(
+            [0.0, D - bd / 2 + 0.5 * (top - lh - fh) * math.tan(tilt) * 0.5, zc],
+            [W - 0.005, bd / 2, 0.5 * (top - lh - fh)],
+            bevel=0.05,
+            rotation=_rot_x(-tilt),
+        ),
+    )
     ah = p["arm_h"]
     for s in (1.0, -1.0):
         P.add("arm", _box([s * (W - at / 2), -0.02, lh + fh + ah / 2], [at / 2, D - 0.03, ah / 2], bevel=0.04))
@@ -938,19 +1282,70 @@ def _armchair(p: dict) -> _Parts:
 
 
 _CHAIR_SUBTYPES = (
-    ("four_legged", dict(seat_w=(0.44, 0.1), seat_d=(0.42, 0.1), seat_h=(0.46, 0.08), seat_t=(0.035, 0.15),
-                         leg=(0.036, 0.15), back_tilt=(0.14, 0.3), back_top=(0.9, 0.08), panel_h=(0.2, 0.2))),
-    ("office", dict(seat_h=(0.48, 0.08), base_r=(0.32, 0.1), seat_w=(0.5, 0.08), seat_d=(0.48, 0.08),
-                    seat_t=(0.08, 0.15), back_tilt=(0.18, 0.3), back_h=(0.5, 0.12), back_w=(0.42, 0.1),
-                    arm_h=(0.2, 0.15))),
-    ("stool_with_back", dict(seat_h=(0.74, 0.08), seat_r=(0.19, 0.1), seat_t=(0.05, 0.15), leg_top=(0.13, 0.1),
-                             leg_foot=(0.25, 0.1), leg_t=(0.016, 0.15), foot_z=(0.27, 0.1), back_top=(1.0, 0.06),
-                             band_h=(0.11, 0.15), band_half_angle=(0.8, 0.15))),
-    ("armchair", dict(width=(0.82, 0.1), depth=(0.8, 0.08), leg_h=(0.1, 0.2), frame_h=(0.22, 0.12),
-                      cushion_t=(0.12, 0.15), back_d=(0.18, 0.15), back_top=(0.86, 0.08), back_tilt=(0.12, 0.3),
-                      arm_w=(0.13, 0.15), arm_h=(0.26, 0.12))),
+    (
+        "four_legged",
+        dict(
+            seat_w=(0.44, 0.1),
+            seat_d=(0.42, 0.1),
+            seat_h=(0.46, 0.08),
+            seat_t=(0.035, 0.15),
+            leg=(0.036, 0.15),
+            back_tilt=(0.14, 0.3),
+            back_top=(0.9, 0.08),
+            panel_h=(0.2, 0.2),
+        ),
+    ),
+    (
+        "office",
+        dict(
+            seat_h=(0.48, 0.08),
+            base_r=(0.32, 0.1),
+            seat_w=(0.5, 0.08),
+            seat_d=(0.48, 0.08),
+            seat_t=(0.08, 0.15),
+            back_tilt=(0.18, 0.3),
+            back_h=(0.5, 0.12),
+            back_w=(0.42, 0.1),
+            arm_h=(0.2, 0.15),
+        ),
+    ),
+    (
+        "stool_with_back",
+        dict(
+            seat_h=(0.74, 0.08),
+            seat_r=(0.19, 0.1),
+            seat_t=(0.05, 0.15),
+            leg_top=(0.13, 0.1),
+            leg_foot=(0.25, 0.1),
+            leg_t=(0.016, 0.15),
+            foot_z=(0.27, 0.1),
+            back_top=(1.0, 0.06),
+            band_h=(0.11, 0.15),
+            band_half_angle=(0.8, 0.15),
+        ),
+    ),
+    (
+        "armchair",
+        dict(
+            width=(0.82, 0.1),
+            depth=(0.8, 0.08),
+            leg_h=(0.1, 0.2),
+            frame_h=(0.22, 0.12),
+            cushion_t=(0.12, 0.15),
+            back_d=(0.18, 0.15),
+            back_top=(0.86, 0.08),
+            back_tilt=(0.12, 0.3),
+            arm_w=(0.13, 0.15),
+            arm_h=(0.26, 0.12),
+        ),
+    ),
 )
-_CHAIR_BUILDERS = {"four_legged": _four_leg_chair, "office": _office_chair, "stool_with_back": _bar_stool, "armchair": _armchair}
+_CHAIR_BUILDERS = {
+    "four_legged": _four_leg_chair,
+    "office": _office_chair,
+    "stool_with_back": _bar_stool,
+    "armchair": _armchair,
+}
 
 
 # ----------------------------------------------------------------------------------------
@@ -997,11 +1392,24 @@ def _wine_bottle(p: dict) -> _Parts:
     r, h, nr = p["radius"], p["height"], p["neck_r"]
     zb = p["body_h"] * h
     zn = zb + p["shoulder"] * h
-    zs = [0.0, 0.006, zb, zb + 0.25 * (zn - zb), zb + 0.55 * (zn - zb), zn, zn + 0.15 * (h - zn), h - 0.012, h - 0.011, h]
+    zs = [
+        0.0,
+        0.006,
+        zb,
+        zb + 0.25 * (zn - zb),
+        zb + 0.55 * (zn - zb),
+        zn,
+        zn + 0.15 * (h - zn),
+        h - 0.012,
+        h - 0.011,
+        h,
+    ]
     rs = [0.93 * r, r, r, 0.93 * r, 0.7 * r, nr * 1.08, nr, nr, 1.12 * nr, 1.08 * nr]
     _bottle_body(P, zs, rs, zn)
     P.add("cap", _cylinder([0, 0, h - p["capsule"] * h], [0, 0, h + 0.002], 1.14 * nr, K=_BOTTLE_K))
-    _label(P, lambda phi, z: np.full_like(phi, r), p["label_z"] * zb, (p["label_z"] + p["label_h"]) * zb, p["label_angle"])
+    _label(
+        P, lambda phi, z: np.full_like(phi, r), p["label_z"] * zb, (p["label_z"] + p["label_h"]) * zb, p["label_angle"]
+    )
     return P
 
 
@@ -1060,21 +1468,74 @@ def _flask(p: dict) -> _Parts:
 
     _bottle_body(P, zs, np.zeros(len(zs)), zb + 0.06 * h, radius)
     P.add("cap", _cylinder([0, 0, h - 0.25 * (h - zb)], [0, 0, h + p["cap_h"] * h], 1.25 * nr, K=_BOTTLE_K))
-    P.add("label", _arc_slab(lambda phi, z: flat(phi, a, b), -p["label_angle"], p["label_angle"],
-                             np.linspace(0.2 * zb, 0.8 * zb, 3), 0.002, 0.0012, n=10))
+    P.add(
+        "label",
+        _arc_slab(
+            lambda phi, z: flat(phi, a, b),
+            -p["label_angle"],
+            p["label_angle"],
+            np.linspace(0.2 * zb, 0.8 * zb, 3),
+            0.002,
+            0.0012,
+            n=10,
+        ),
+    )
     return P
 
 
 _BOTTLE_SUBTYPES = (
-    ("wine", dict(radius=(0.038, 0.1), height=(0.31, 0.08), neck_r=(0.0145, 0.1), body_h=(0.6, 0.08),
-                  shoulder=(0.14, 0.15), capsule=(0.15, 0.15), label_z=(0.28, 0.15), label_h=(0.45, 0.15),
-                  label_angle=(0.95, 0.15))),
-    ("water", dict(radius=(0.034, 0.1), height=(0.23, 0.1), neck_r=(0.014, 0.1), body_h=(0.7, 0.06),
-                   groove_z=(0.3, 0.15), cap_h=(0.08, 0.15), label_angle=(1.4, 0.12))),
-    ("jug", dict(radius=(0.07, 0.1), height=(0.22, 0.1), waist=(0.72, 0.08), rim=(0.8, 0.06), spout=(0.35, 0.2),
-                 handle_z=(0.55, 0.08), handle_reach=(0.7, 0.12), handle_h=(0.55, 0.1), handle_t=(0.1, 0.15))),
-    ("flask", dict(half_w=(0.055, 0.1), half_d=(0.018, 0.12), height=(0.16, 0.08), neck_r=(0.011, 0.1),
-                   body_h=(0.78, 0.05), cap_h=(0.1, 0.15), label_angle=(1.1, 0.1))),
+    (
+        "wine",
+        dict(
+            radius=(0.038, 0.1),
+            height=(0.31, 0.08),
+            neck_r=(0.0145, 0.1),
+            body_h=(0.6, 0.08),
+            shoulder=(0.14, 0.15),
+            capsule=(0.15, 0.15),
+            label_z=(0.28, 0.15),
+            label_h=(0.45, 0.15),
+            label_angle=(0.95, 0.15),
+        ),
+    ),
+    (
+        "water",
+        dict(
+            radius=(0.034, 0.1),
+            height=(0.23, 0.1),
+            neck_r=(0.014, 0.1),
+            body_h=(0.7, 0.06),
+            groove_z=(0.3, 0.15),
+            cap_h=(0.08, 0.15),
+            label_angle=(1.4, 0.12),
+        ),
+    ),
+    (
+        "jug",
+        dict(
+            radius=(0.07, 0.1),
+            height=(0.22, 0.1),
+            waist=(0.72, 0.08),
+            rim=(0.8, 0.06),
+            spout=(0.35, 0.2),
+            handle_z=(0.55, 0.08),
+            handle_reach=(0.7, 0.12),
+            handle_h=(0.55, 0.1),
+            handle_t=(0.1, 0.15),
+        ),
+    ),
+    (
+        "flask",
+        dict(
+            half_w=(0.055, 0.1),
+            half_d=(0.018, 0.12),
+            height=(0.16, 0.08),
+            neck_r=(0.011, 0.1),
+            body_h=(0.78, 0.05),
+            cap_h=(0.1, 0.15),
+            label_angle=(1.1, 0.1),
+        ),
+    ),
 )
 _BOTTLE_BUILDERS = {"wine": _wine_bottle, "water": _water_bottle, "jug": _jug, "flask": _flask}
 
@@ -1121,11 +1582,16 @@ _PALETTES: dict[str, dict[str, _Swatch]] = {
         "handle": ((0.12, 0.36, 0.16), (0.0, 1.0), (0.2, 0.9), (0.15, 0.8)),
     },
 }
-# parts that share the colour of another part (neck and handle continue the bottle's glass)
-_SAME_COLOUR = {"bottle": {"neck": "body", "handle": "body"}}
+# parts that usually share another part's material: part -> (source part, probability)
+_SHARED_COLOUR = {
+    "car": {"bumper": ("body", 0.3)},
+    "chair": {"back": ("seat", 0.6), "arm": ("seat", 0.6)},
+    "bottle": {"neck": ("body", 0.8), "handle": ("body", 0.8)},
+}
 
 
 def _part_colours(category: str, part_names, rng: np.random.Generator | None) -> torch.Tensor:
+    """(P, 3) RGB per part: the palette's prototype colours, or random ones from its HSV ranges."""
     pal = _PALETTES[category]
     out = {}
     for name in part_names:
@@ -1134,11 +1600,10 @@ def _part_colours(category: str, part_names, rng: np.random.Generator | None) ->
             out[name] = proto
         else:
             out[name] = colorsys.hsv_to_rgb(rng.uniform(*h) % 1.0, rng.uniform(*s), rng.uniform(*v))
-    for name, src in _SAME_COLOUR.get(category, {}).items():
-        if rng is not None and rng.uniform() < 0.8:  # usually the same glass, sometimes not
-            out[name] = tuple(np.clip(np.asarray(out[src]) * rng.uniform(0.9, 1.1), 0.0, 1.0))
-        elif rng is None:
-            out[name] = out[src]
+    if rng is not None:
+        for name, (src, prob) in _SHARED_COLOUR.get(category, {}).items():
+            if rng.uniform() < prob:  # same material, slightly different shade
+                out[name] = tuple(np.clip(np.asarray(out[src]) * rng.uniform(0.9, 1.1), 0.0, 1.0))
     return torch.tensor([out[n] for n in part_names], dtype=torch.float32)
 
 
@@ -1179,24 +1644,31 @@ def _spec(name, parts, crop, dist, elev, theta, max_fill) -> CategorySpec:
 #: The per-category constants (crop sizes and distances as NeMo uses them for PASCAL3D+).
 CATEGORIES: dict[str, CategorySpec] = {
     "car": _spec("car", CAR_PARTS, (256, 672), 5.0, (-0.05, 0.2), (-0.06, 0.06), 0.92),
-    "aeroplane": _spec("aeroplane", AEROPLANE_PARTS, (320, 1024), 7.0, (-0.1, 0.17), (-0.05, 0.05), 0.9),
+    "aeroplane": _spec("aeroplane", AEROPLANE_PARTS, (320, 1024), 7.0, (-0.1, 0.17), (-0.05, 0.05), 0.88),
     "chair": _spec("chair", CHAIR_PARTS, (544, 384), 4.0, (-0.1, 0.5), (-0.15, 0.15), 0.92),
     "bottle": _spec("bottle", BOTTLE_PARTS, (512, 736), 5.75, (-0.15, 0.4), (-0.1, 0.1), 0.88),
 }
 
 
-def _design_views(spec: CategorySpec, n_azimuth: int = 24):
-    """(azimuth, elevation, theta) grid over the suggested ranges that sizing uses."""
+def _design_views(spec: CategorySpec, n_azimuth: int = 24, n_elevation: int = 7, n_theta: int = 5):
+    """(azimuth, elevation, theta), each (B,): the grid over the suggested ranges that sizing uses.
+
+    Interior elevations matter: a tall object's image is highest at an elevation inside
+    the range (``h cos e + depth sin e``), not at its ends.
+    """
     az = np.linspace(spec.azimuth_range[0], spec.azimuth_range[1], n_azimuth, endpoint=False)
-    el = sorted(_interval(spec.elevation_range))
-    th = sorted(_interval(spec.theta_range))
+    el = _grid(spec.elevation_range, n_elevation)
+    th = _grid(spec.theta_range, n_theta)
     grid = np.array(np.meshgrid(az, el, th, indexing="ij")).reshape(3, -1)
     return grid[0], grid[1], grid[2]
 
 
-def _interval(rng: tuple[float, float]) -> set:
-    """The ends of a range, and 0 when it lies inside."""
-    return {x for x in (rng[0], 0.0, rng[1]) if rng[0] <= x <= rng[1]}
+def _grid(rng: tuple[float, float], n: int) -> np.ndarray:
+    """``n`` evenly spaced values over a range, plus 0 when it lies inside."""
+    values = set(np.linspace(rng[0], rng[1], n).tolist())
+    if rng[0] <= 0.0 <= rng[1]:
+        values.add(0.0)
+    return np.array(sorted(values))
 
 
 def view_fill(verts_obj: torch.Tensor, spec: CategorySpec, azimuth, elevation, theta, distance=None) -> torch.Tensor:
@@ -1225,9 +1697,22 @@ def _normalise(verts: np.ndarray, spec: CategorySpec, target: float) -> np.ndarr
     lo, hi = verts.min(0), verts.max(0)
     verts = (verts - 0.5 * (lo + hi)) / (hi - lo).max()  # largest side 1: camera safely outside
     views = _design_views(spec)
+    # pixel coordinates are linear-fractional in the point, so their extremes over the
+    # shape are reached at vertices of its convex hull: project only those
+    hull = torch.from_numpy(verts[ConvexHull(verts).vertices])
+    cam = spec.camera(*views, dtype=torch.float64)
+    rotated = (hull @ cam.R_cam_obj.transpose(-1, -2)).numpy()  # (B, N, 3), scale-free
+    H, W = spec.crop_size
+    fp, d = spec.viewport * spec.focal, spec.init_distance
     scale = 1.0
-    for _ in range(6):  # perspective makes the fill slightly non-linear in the scale
-        fill = float(view_fill(torch.from_numpy(verts * scale), spec, *views).max())
+    for _ in range(20):  # perspective makes the fill slightly non-linear in the scale
+        depth = d - scale * rotated[..., 2]
+        fill = max(
+            float(np.abs(fp * scale * rotated[..., 0] / depth).max()) / (W / 2),
+            float(np.abs(fp * scale * rotated[..., 1] / depth).max()) / (H / 2),
+        )
+        if abs(fill / target - 1.0) < 1e-6:
+            break
         scale *= target / fill
     return verts * scale
 

@@ -1,0 +1,191 @@
+"""PreparedDataset: loader round trip, projected vertices and visibility, cache, errors, collate."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import nemopose.data.dataset as dataset_module
+from nemopose.data import PreparedDataset, PreparedFormatError, collate
+from nemopose.data.format import (
+    CategoryInfo,
+    Manifest,
+    Record,
+    read_category_meshes,
+    save_image,
+    save_mask,
+    write_category_meshes,
+    write_manifest,
+    write_records,
+)
+from nemopose.geometry import project_points
+from nemopose.mesh import cuboid_mesh
+
+H, W = 64, 96
+VIEWPORT = 100.0  # 20 pixels per CAD unit at distance 5: the boxes fit the small crop
+
+
+def record(rid, cad_index=1, azimuth=0.0, elevation=0.0, box=(0.0, 0.0, W, H), **over):
+    values = dict(
+        id=rid,
+        image=f"train/images/{rid}.png",
+        azimuth=azimuth,
+        elevation=elevation,
+        theta=0.0,
+        distance=5.0,
+        principal=(W / 2, H / 2),
+        focal=1.0,
+        viewport=VIEWPORT,
+        cad_index=cad_index,
+        box=box,
+        object_mask=f"train/masks/{rid}_object.png",
+    )
+    values.update(over)
+    return Record(**values)
+
+
+@pytest.fixture
+def root(tmp_path):
+    """A tiny prepared dataset: category 'box', subtypes a unit cube and a 2x1x1 bar."""
+    cad = [
+        cuboid_mesh(torch.tensor([-0.5, -0.5, -0.5]), torch.tensor([0.5, 0.5, 0.5]), 300),
+        cuboid_mesh(torch.tensor([-1.0, -0.5, -0.5]), torch.tensor([1.0, 0.5, 0.5]), 300),
+    ]
+    counts = write_category_meshes(tmp_path, "box", cad, target_vertices=200)
+    rng = np.random.default_rng(0)
+    records = [
+        record("r0"),
+        record("r1", cad_index=2, azimuth=0.4, elevation=0.3),
+        record("r2", box=(0.0, 0.0, W / 2, H)),  # left half only
+    ]
+    for r in records:
+        save_image(tmp_path / "box" / r.image, rng.integers(0, 256, size=(H, W, 3), dtype=np.uint8))
+        save_mask(tmp_path / "box" / r.object_mask, rng.random((H, W)) < 0.3)
+    write_records(tmp_path / "box" / "train" / "records.jsonl", records)
+    write_manifest(
+        tmp_path,
+        Manifest(categories={"box": CategoryInfo(crop_size=(H, W), num_subtypes=2, meshes=counts, splits={"train": 3})}),
+    )
+    return tmp_path
+
+
+def test_samples_carry_the_record_fields_and_files(root):
+    ds = PreparedDataset(root, "box", "train", mesh_type="cad")
+    assert len(ds) == 3
+    s = ds[1]
+    assert s["id"] == "r1" and s["category"] == "box"
+    assert s["image"].shape == (3, H, W) and s["image"].dtype == torch.float32
+    assert 0.0 <= float(s["image"].min()) and float(s["image"].max()) <= 1.0
+    from PIL import Image
+
+    raw = np.asarray(Image.open(root / "box" / "train" / "images" / "r1.png"))
+    np.testing.assert_allclose(s["image"].permute(1, 2, 0).numpy() * 255.0, raw, atol=1e-3)
+    mask = np.asarray(Image.open(root / "box" / "train" / "masks" / "r1_object.png")) > 0
+    assert s["has_object_mask"] is True and torch.equal(s["object_mask"], torch.from_numpy(mask))
+    assert s["occluder_mask"].dtype == torch.bool and not s["occluder_mask"].any()
+    assert (s["azimuth"], s["elevation"], s["viewport"], s["cad_index"], s["level"], s["occlusion"]) == (0.4, 0.3, VIEWPORT, 2, 0, 0.0)
+    assert s["principal"].tolist() == [W / 2, H / 2] and s["box"].tolist() == [0.0, 0.0, W, H]
+    assert s["mesh_index"] == 1
+    assert len(ds.meshes("cad")) == 2 and len(ds.meshes("single_cuboid")) == 1
+
+
+def test_vertices_2d_match_the_toolkit_projection(root):
+    for mesh_type in ("cad", "multi_cuboid", "single_cuboid"):
+        ds = PreparedDataset(root, "box", "train", mesh_type=mesh_type)
+        for i in range(len(ds)):
+            s = ds[i]
+            mesh = ds.meshes()[s["mesh_index"]]
+            expected = project_points(
+                mesh.vertices.double(), s["azimuth"], s["elevation"], s["theta"], s["distance"], s["principal"].double(), s["focal"], s["viewport"]
+            )
+            np.testing.assert_allclose(s["vertices_2d"].numpy(), expected.numpy(), atol=1e-3)
+        assert ds[1]["mesh_index"] == (0 if mesh_type == "single_cuboid" else 1)
+
+
+def test_visibility_front_view_and_box(root):
+    ds = PreparedDataset(root, "box", "train", mesh_type="cad")
+    verts = ds.meshes()[0].vertices
+    x, y, z = verts.unbind(-1)
+    interior = (x.abs() < 0.45) & (z.abs() < 0.45)
+    front = interior & (y < -0.49)  # faces the camera at azimuth 0, elevation 0
+    back = interior & (y > 0.49)
+    s = ds[0]
+    assert s["visible"][front].all() and not s["visible"][back].any()
+    # The same view with the object box on the left half: only the left half stays visible.
+    s2 = ds[2]
+    left = s2["vertices_2d"][:, 0] <= W / 2
+    assert torch.equal(s2["visible"], s["visible"] & left)
+    assert s2["visible"].any() and not s2["visible"][front & ~left].any()
+
+
+def test_projection_is_cached_and_invalidated_when_records_change(root, monkeypatch):
+    first = PreparedDataset(root, "box", "train", mesh_type="multi_cuboid")
+    cache = root / "box" / "train" / "vertices_multi_cuboid.npz"
+    assert cache.is_file()
+
+    def fail(*args, **kwargs):
+        raise AssertionError("recomputed although the cache is valid")
+
+    monkeypatch.setattr(dataset_module, "project_records", fail)
+    second = PreparedDataset(root, "box", "train", mesh_type="multi_cuboid")
+    for i in range(3):
+        assert torch.equal(first[i]["vertices_2d"], second[i]["vertices_2d"])
+        assert torch.equal(first[i]["visible"], second[i]["visible"])
+    # Changing a record invalidates the cache.
+    path = root / "box" / "train" / "records.jsonl"
+    lines = path.read_text().splitlines()
+    obj = json.loads(lines[0])
+    obj["azimuth"] = 1.0
+    lines[0] = json.dumps(obj)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(AssertionError, match="recomputed"):
+        PreparedDataset(root, "box", "train", mesh_type="multi_cuboid")
+
+
+def test_mesh_type_none_skips_vertices(root):
+    s = PreparedDataset(root, "box", "train", mesh_type=None)[0]
+    assert "vertices_2d" not in s and "visible" not in s and "mesh_index" not in s
+
+
+def test_collate_pads_vertices_and_works_with_a_dataloader(root):
+    ds = PreparedDataset(root, "box", "train", mesh_type="cad")
+    counts = [ds[i]["vertices_2d"].shape[0] for i in range(3)]
+    assert counts[0] != counts[1]
+    loader = torch.utils.data.DataLoader(ds, batch_size=3, collate_fn=collate)
+    batch = next(iter(loader))
+    vmax = max(counts)
+    assert batch["image"].shape == (3, 3, H, W)
+    assert batch["vertices_2d"].shape == (3, vmax, 2) and batch["visible"].shape == (3, vmax)
+    assert batch["num_vertices"].tolist() == counts
+    for k in range(3):
+        assert not batch["visible"][k, counts[k]:].any()
+        assert torch.equal(batch["vertices_2d"][k, : counts[k]], ds[k]["vertices_2d"])
+    assert batch["id"] == ["r0", "r1", "r2"] and batch["cad_index"].tolist() == [1, 2, 1]
+    assert batch["azimuth"].dtype == torch.float32 and batch["has_object_mask"].dtype == torch.bool
+
+
+def test_errors_name_the_file_and_field(root):
+    with pytest.raises(PreparedFormatError, match="no split 'test'"):
+        PreparedDataset(root, "box", "test")
+    with pytest.raises(PreparedFormatError, match="no category 'car'"):
+        PreparedDataset(root, "car", "train")
+    ds = PreparedDataset(root, "box", "train", mesh_type=None)
+    (root / "box" / "train" / "images" / "r1.png").unlink()
+    with pytest.raises(PreparedFormatError, match=r"records.jsonl.*field 'image'.*does not exist"):
+        ds[1]
+    save_image(root / "box" / "train" / "images" / "r1.png", np.zeros((H + 1, W, 3), dtype=np.uint8))
+    with pytest.raises(PreparedFormatError, match=f"is {H + 1}x{W}, expected {H}x{W}"):
+        ds[1]
+    write_records(root / "box" / "train" / "records.jsonl", [record("r0", cad_index=3)])
+    with pytest.raises(PreparedFormatError, match="cad_index 3 > num_subtypes 2"):
+        PreparedDataset(root, "box", "train", mesh_type=None)
+    (root / "box" / "meshes" / "cad" / "02.off").unlink()
+    with pytest.raises(PreparedFormatError, match="02.off.*does not exist"):
+        read_category_meshes(root, "box", "cad", 2)
+    obj = json.loads((root / "manifest.json").read_text())
+    obj["version"] = 99
+    (root / "manifest.json").write_text(json.dumps(obj))
+    with pytest.raises(PreparedFormatError, match="manifest.json, field 'version': unsupported format version 99"):
+        PreparedDataset(root, "box", "train")
+

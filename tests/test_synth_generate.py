@@ -1,0 +1,205 @@
+"""``nemopose synth`` end to end on a tiny benchmark: determinism, resume, splits, bands,
+re-projection of the stored CAD meshes, loader round trip and the CLI."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+import nemopose.data.synthetic.generate as generate_module
+from nemopose.cli import main
+from nemopose.data import PreparedDataset, collate, read_manifest, read_records
+from nemopose.data.format import OCCLUSION_BANDS, STANDARD_SPLITS, azimuth_is_seen, load_mask
+from nemopose.data.synthetic.generate import SynthConfig, SynthConfigMismatch, generate_synthetic
+from nemopose.geometry import PascalCamera
+from nemopose.render import rasterize_mesh
+
+CATEGORY = "chair"
+# Cut-outs of other categories are exercised in test_synth_components / test_synth_render.
+CONFIG = dict(categories=(CATEGORY,), n_test=2, seed=11, cutout_probability=0.0)
+
+
+def files(root: Path) -> dict:
+    """Every image, mask and records file below root -> its bytes."""
+    out = {}
+    for path in sorted(root.rglob("*")):
+        if path.suffix in (".jpg", ".png", ".jsonl") and not path.name.startswith("."):
+            out[str(path.relative_to(root))] = path.read_bytes()
+    return out
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory):
+    """Run A: one process, 1 train image, then resumed with 3; run B: fresh, 2 workers."""
+    base = tmp_path_factory.mktemp("synth")
+    a, b = base / "a", base / "b"
+    generate_synthetic(a, SynthConfig(n_train=1, **CONFIG), workers=1, progress=False)
+    calls = []
+    original = generate_module._make_task
+
+    def counting(out, config, category, split, index):
+        calls.append((split, index))
+        return original(out, config, category, split, index)
+
+    generate_module._make_task = counting
+    try:
+        generate_synthetic(a, SynthConfig(n_train=3, **CONFIG), workers=1, progress=False)
+    finally:
+        generate_module._make_task = original
+    generate_synthetic(b, SynthConfig(n_train=3, **CONFIG), workers=2, progress=False)
+    return a, b, calls
+
+
+def test_fixed_seed_is_deterministic_across_workers_and_resume(made):
+    a, b, calls = made
+    # The resumed run made only the two new train images.
+    assert sorted(calls) == [("train", 1), ("train", 2)]
+    fa, fb = files(a), files(b)
+    assert fa.keys() == fb.keys() and len(fa) > 10
+    for name in fa:
+        assert fa[name] == fb[name], name
+    # A different seed gives different images.
+    other = a.parent / "c"
+    generate_synthetic(other, SynthConfig(n_train=1, categories=(CATEGORY,), n_test=0, seed=12), workers=1, progress=False)
+    assert (other / CATEGORY / "train/images/train_000000.jpg").read_bytes() != fa[f"{CATEGORY}/train/images/train_000000.jpg"]
+
+
+def test_manifest_splits_and_meshes(made):
+    a, _, _ = made
+    manifest = read_manifest(a)
+    info = manifest.categories[CATEGORY]
+    assert set(STANDARD_SPLITS) <= set(info.splits)
+    assert info.splits["train"] == 3 and all(info.splits[s] == 2 for s in ("test", "test_L1", "test_L2", "test_L3"))
+    assert info.crop_size == (544, 384) and info.meshes["cad"] == info.num_subtypes == info.meshes["multi_cuboid"]
+    assert info.meshes["single_cuboid"] == 1
+    assert manifest.created["tool"] == "nemopose synth" and manifest.created["settings"]["seed"] == 11
+    root = a / CATEGORY
+    test = read_records(root / "test/records.jsonl")
+    for level in (1, 2, 3):
+        occluded = read_records(root / f"test_L{level}/records.jsonl")
+        assert [r.id for r in occluded] == [r.id for r in test]
+        for r0, r in zip(test, occluded):
+            assert (r.azimuth, r.elevation, r.theta, r.distance, r.cad_index, r.box) == (
+                r0.azimuth, r0.elevation, r0.theta, r0.distance, r0.cad_index, r0.box
+            )
+            assert r.level == level and r.image != r0.image and r.object_mask == r0.object_mask
+    train = read_records(root / "train/records.jsonl")
+    seen = read_records(root / "train_seen/records.jsonl")
+    assert [r.id for r in seen] == [r.id for r in train if azimuth_is_seen(r.azimuth)]
+    ts, tu = read_records(root / "test_seen/records.jsonl"), read_records(root / "test_unseen/records.jsonl")
+    assert sorted(r.id for r in ts + tu) == sorted(r.id for r in test)
+    assert all(azimuth_is_seen(r.azimuth) for r in ts) and not any(azimuth_is_seen(r.azimuth) for r in tu)
+
+
+def test_occlusion_ratios_fall_in_their_bands_and_match_the_masks(made):
+    a, _, _ = made
+    root = a / CATEGORY
+    for level in (1, 2, 3):
+        for r in read_records(root / f"test_L{level}/records.jsonl"):
+            lo, hi = OCCLUSION_BANDS[level]
+            assert lo <= r.occlusion <= hi
+            obj = load_mask(root / r.object_mask)
+            occ = load_mask(root / r.occluder_mask)
+            assert r.occlusion == pytest.approx((obj & occ).sum() / obj.sum(), abs=1e-9)
+    for r in read_records(root / "test/records.jsonl"):
+        assert r.level == 0 and r.occlusion == 0.0 and r.occluder_mask is None
+
+
+def test_annotated_pose_reprojects_the_stored_cad_onto_the_object_mask(made):
+    a, _, _ = made
+    for split in ("train", "test", "test_L3"):
+        ds = PreparedDataset(a, CATEGORY, split, mesh_type="cad")
+        for i in range(len(ds)):
+            s = ds[i]
+            mesh = ds.meshes()[s["mesh_index"]]
+            cam = PascalCamera(
+                azimuth=torch.tensor([s["azimuth"]], dtype=torch.float64),
+                elevation=torch.tensor([s["elevation"]], dtype=torch.float64),
+                theta=torch.tensor([s["theta"]], dtype=torch.float64),
+                distance=torch.tensor([s["distance"]], dtype=torch.float64),
+                principal=s["principal"][None].double(),
+                focal=s["focal"],
+                viewport=s["viewport"],
+            )
+            projected = rasterize_mesh(mesh.vertices.double(), mesh.faces, cam, s["image"].shape[1:])
+            m, obj = projected.mask[0], s["object_mask"]
+            iou = float((m & obj).sum()) / float((m | obj).sum())
+            # The CAD is the subtype prototype; the image shows a varied instance of it.
+            assert iou > 0.7, (split, s["id"], iou)
+            assert s["visible"].sum() > 20
+
+
+def test_loader_round_trip_over_all_splits(made):
+    a, _, _ = made
+    for split in STANDARD_SPLITS:
+        ds = PreparedDataset(a, CATEGORY, split, mesh_type="single_cuboid")
+        records = read_records(a / CATEGORY / split / "records.jsonl")
+        assert len(ds) == len(records)
+        if not len(ds):
+            continue
+        batch = collate([ds[i] for i in range(len(ds))])
+        assert batch["image"].shape[1:] == (3, 544, 384)
+        assert batch["id"] == [r.id for r in records]
+        np.testing.assert_allclose(batch["azimuth"].numpy(), [r.azimuth for r in records], rtol=1e-6)
+        assert batch["has_object_mask"].all()
+        level = {"test_L1": 1, "test_L2": 2, "test_L3": 3}.get(split, 0)
+        assert (batch["level"] == level).all()
+        assert batch["occluder_mask"].any() == (level > 0)
+        # Image intensities look like a photo, not a blank canvas.
+        assert float(batch["image"].std()) > 0.05
+
+
+def test_resume_after_an_interruption_and_settings_mismatch(made, tmp_path):
+    a, _, _ = made
+    out = tmp_path / "resume"
+    generate_synthetic(out, SynthConfig(n_train=2, **dict(CONFIG, n_test=0)), workers=1, progress=False)
+    before = files(out)
+    # Simulate a crash: the manifest is gone and the progress log ends in a torn line.
+    (out / "manifest.json").unlink()
+    with open(out / CATEGORY / ".synth_progress.jsonl", "a") as f:
+        f.write('{"split": "train", "index": 1, "rec')
+
+    def fail(*args):
+        raise AssertionError("a finished image was made again")
+
+    original = generate_module._make_task
+    generate_module._make_task = fail
+    try:
+        generate_synthetic(out, SynthConfig(n_train=2, **dict(CONFIG, n_test=0)), workers=1, progress=False)
+    finally:
+        generate_module._make_task = original
+    assert files(out) == before and (out / "manifest.json").is_file()
+    with pytest.raises(SynthConfigMismatch, match="seed differ"):
+        generate_synthetic(out, SynthConfig(n_train=2, **dict(CONFIG, n_test=0, seed=5)), workers=1, progress=False)
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(SynthConfigMismatch, match="not empty"):
+        generate_synthetic(foreign, SynthConfig(n_train=1, **CONFIG), workers=1, progress=False)
+
+
+def test_cli_synth(made, tmp_path):
+    a, _, _ = made
+    runner = CliRunner()
+    settings = json.loads((a / "synth_config.json").read_text())
+    assert settings["n_train"] == 3
+    # Same settings as run A: everything is done already, the command only rewrites the index.
+    result = runner.invoke(
+        main,
+        ["synth", "--out", str(a), "--categories", CATEGORY, "--n-train", "3", "--n-test", "2", "--seed", "11", "--no-progress", "--workers", "1"],
+    )
+    # Run A used cutout_probability=0, which the CLI does not expose: a settings mismatch.
+    assert result.exit_code == 1 and "cutout_probability differ" in result.output
+    result = runner.invoke(main, ["synth", "--out", str(tmp_path / "x"), "--categories", "car,spaceship"])
+    assert result.exit_code == 1 and "unknown synthetic categories ['spaceship']" in result.output
+    result = runner.invoke(
+        main, ["synth", "--out", str(tmp_path / "y"), "--categories", "bottle", "--n-train", "1", "--n-test", "0", "--workers", "1", "--no-progress"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "bottle: " in result.output and "train 1" in result.output
+    assert read_manifest(tmp_path / "y").categories["bottle"].splits["train"] == 1
+    assert math.isfinite(PreparedDataset(tmp_path / "y", "bottle", "train")[0]["azimuth"])
