@@ -70,14 +70,14 @@ def test_a_blob_lands_where_to_crop_says(rate, px, py, dx, dy):
     sigma = 4.0
     blob = 255.0 * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * sigma**2))
     image = np.clip(blob + 0.5, 0, 255).astype(np.uint8)
-    window = crop_window((h, w), (px, py), rate, (64, 96))
+    window = crop_window((h, w), (px, py), rate, (128, 160))
     out = apply_crop(image, window).astype(np.float64)
-    cy_crop, cx_crop = (np.mgrid[0:64, 0:96] + 0.5)
+    cy_crop, cx_crop = np.mgrid[0:128, 0:160] + 0.5
     total = out.sum()
     measured = np.array([(out * cx_crop).sum() / total, (out * cy_crop).sum() / total])
     expected = window.to_crop([cx, cy])
     # The principal point itself lands at the crop centre.
-    np.testing.assert_allclose(window.to_crop([px, py]), [48.0, 32.0], atol=1e-9)
+    np.testing.assert_allclose(window.to_crop([px, py]), [80.0, 64.0], atol=1e-9)
     np.testing.assert_allclose(measured, expected, atol=0.12 + 0.05 / rate)
 
 

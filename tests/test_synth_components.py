@@ -125,17 +125,32 @@ def test_occlusion_is_deterministic_and_validates_input():
         occlude(image, np.zeros((64, 64), dtype=bool), 1, np.random.default_rng(0))
 
 
-@settings(max_examples=20, deadline=None)
-@given(seed=st.integers(0, 10_000), s1=st.floats(2.0, 60.0), grow=st.floats(1.01, 3.0))
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), s1=st.floats(6.0, 60.0), grow=st.floats(1.1, 3.0))
 def test_shape_occluders_are_nested_in_their_scale(seed, s1, grow):
-    """Star-shaped about the centre: a larger scale covers everything a smaller one does,
-    which is what makes the bisection on the scale hit any target ratio."""
+    """Star-shaped about the centre: a larger scale covers what a smaller one does (up
+    to a one-pixel band along the outline, from rasterization), which is what makes the
+    bisection on the scale hit any target ratio."""
     occ = ShapeOccluder(np.random.default_rng(seed))
-    small = occ.mask(s1, (50.0, 40.0), (80, 100))
-    large = occ.mask(s1 * grow, (50.0, 40.0), (80, 100))
-    # Pixel rasterization of the outline may differ by a pixel at the border.
-    assert (small & ~large).sum() <= 0.02 * small.sum() + 4
-    assert large.sum() >= small.sum()
+    small = occ.mask(s1, (50.5, 40.5), (80, 100))
+    large = occ.mask(s1 * grow, (50.5, 40.5), (80, 100))
+    outline = occ.unit * s1
+    perimeter = float(np.linalg.norm(np.roll(outline, -1, axis=0) - outline, axis=1).sum())
+    assert (small & ~large).sum() <= perimeter
+    assert large.sum() >= small.sum() - perimeter
+    assert small[40, 50] and large[40, 50]  # the centre is inside
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_random_polygons_wrap_around_their_centre(seed):
+    from nemopose.data.synthetic.background import random_polygon
+
+    pts = np.array(random_polygon(np.random.default_rng(seed), 10.0, -5.0, 3.0))
+    angles = np.sort(np.arctan2(pts[:, 1] + 5.0, pts[:, 0] - 10.0))
+    gaps = np.diff(np.concatenate([angles, angles[:1] + 2 * np.pi]))
+    assert gaps.max() < np.pi  # so the centre lies inside and every ray leaves once
+    radii = np.hypot(pts[:, 0] - 10.0, pts[:, 1] + 5.0)
+    assert radii.min() >= 3.0 * 0.6 - 1e-9 and radii.max() <= 3.0 * 1.4 + 1e-9
 
 
 def test_cutout_occluder_rejects_empty_alpha():

@@ -107,3 +107,26 @@ def test_cutouts_are_object_shaped_rgba():
     alpha = rgba[..., 3] > 0
     assert 0.05 < alpha.mean() < 0.9
     assert not alpha[0].any() and not alpha[-1].any()  # fits inside its patch
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_synthesizing_only_the_crop_footprint_gives_the_same_crop(seed):
+    """The generator renders only the part of the original image the crop reads: cropping
+    that part must give the crop of the whole original."""
+    from nemopose.data.crop import apply_crop, crop_window
+    from nemopose.data.synthetic.generate import _footprint
+
+    rng = np.random.default_rng(seed)
+    h, w = int(rng.integers(60, 200)), int(rng.integers(60, 200))
+    image = rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
+    rate = float(rng.uniform(0.4, 2.0))
+    principal = (float(rng.uniform(0.2, 0.8) * w), float(rng.uniform(0.2, 0.8) * h))
+    crop_size = (int(rng.integers(20, 90)), int(rng.integers(20, 90)))
+    full = crop_window((h, w), principal, rate, crop_size)
+    x0, y0, x1, y1 = _footprint(full)
+    sub = crop_window((y1 - y0, x1 - x0), (principal[0] - x0, principal[1] - y0), rate, crop_size)
+    assert sub.valid_region() == full.valid_region()
+    a = apply_crop(image[y0:y1, x0:x1], sub).astype(int)
+    b = apply_crop(image, full).astype(int)
+    # Equal up to the rounding of the filter weights (the source offsets differ).
+    assert np.abs(a - b).max() <= 1

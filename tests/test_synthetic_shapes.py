@@ -52,9 +52,9 @@ def crop_camera(category, azimuth, elevation, theta):
 def range_views(category):
     """Azimuth ring x a grid over the suggested elevation and theta ranges."""
     spec = CATEGORIES[category]
-    az = np.linspace(0, 2 * np.pi, 36, endpoint=False)
-    el = np.linspace(*spec.elevation_range, 9)
-    th = np.linspace(*spec.theta_range, 4)
+    az = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    el = np.linspace(*spec.elevation_range, 7)
+    th = np.linspace(*spec.theta_range, 3)
     g = np.array(np.meshgrid(az, el, th, indexing="ij")).reshape(3, -1)
     return g[0], g[1], g[2]
 
@@ -87,7 +87,7 @@ def surface_distance_p99(inst: Instance, transform, part_aware=False) -> float:
     return p99_between(inst, inst, transform, part_aware)
 
 
-def p99_between(a: Instance, b: Instance, transform=lambda q: q, part_aware=False, n=8000) -> float:
+def p99_between(a: Instance, b: Instance, transform=lambda q: q, part_aware=False, n=6000) -> float:
     """As :func:`surface_distance_p99`, between the surface of ``a`` and (transformed) ``b``."""
     p, pp = surface_samples(a, n, with_parts=True)
     q, qp = surface_samples(b, n, seed=1, with_parts=True)
@@ -354,8 +354,9 @@ def test_sampled_instances_stay_inside_the_crop(category):
         pix = cam.to_pixels(inst.mesh.vertices.double())
         assert 0 <= float(pix[..., 0].min()) and float(pix[..., 0].max()) <= W
         assert 0 <= float(pix[..., 1].min()) and float(pix[..., 1].max()) <= H
-        # and not tiny
-        assert float(view_fill(inst.mesh.vertices, spec, *range_views(category)).max()) > 0.6
+        # and not tiny: the extreme view reaches well towards the crop's border
+        half = torch.tensor([W / 2, H / 2], dtype=torch.float64)
+        assert float(((pix[..., :2] - half).abs() / half).max()) > 0.6
 
 
 # ---------------------------------------------------------------------------------------

@@ -93,7 +93,13 @@ def cuboid(cad_dir, out_dir, mode, target_vertices, coverage):
     "--workers", type=click.IntRange(min=1), default=2, show_default=True, help="Rendering processes (1: no subprocesses)."
 )
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
-def synth(out_dir, categories, n_train, n_test, seed, workers, progress):
+@click.option(
+    "--preview",
+    type=click.Path(dir_okay=False, path_type=str),
+    default=None,
+    help="Also save a contact sheet (one test image per category at L0-L3) to this .jpg/.png file.",
+)
+def synth(out_dir, categories, n_train, n_test, seed, workers, progress, preview):
     """Make the embedded synthetic benchmark (a PASCAL3D+ stand-in with occlusion levels L0-L3)."""
     from .data.synthetic.generate import SynthConfig, generate_synthetic
 
@@ -107,6 +113,408 @@ def synth(out_dir, categories, n_train, n_test, seed, workers, progress):
         counts = ", ".join(f"{split} {n}" for split, n in sorted(info.splits.items()))
         click.echo(f"{name}: {counts}")
     click.echo(f"wrote {out_dir}")
+    if preview:
+        from .data.synthetic.preview import preview_sheet
+
+        try:
+            click.echo(f"wrote {preview_sheet(out_dir, preview)}")
+        except ValueError as err:  # e.g. --n-test 0: nothing to show
+            raise click.ClickException(str(err)) from None
+
+
+# -- nemopose train (engine helper) ---------------------------------------------------------
+from .engine.config import PRESETS as _TRAIN_PRESETS  # noqa: E402 - light module (no torch)
+from .engine.config import click_options as _train_config_options  # noqa: E402
+
+
+@main.command("train")
+@click.option(
+    "--out",
+    "run_dir",
+    required=True,
+    type=click.Path(file_okay=False, path_type=str),
+    help="Run folder: config.json, metrics.jsonl and checkpoints/ go here.",
+)
+@click.option(
+    "--preset",
+    type=click.Choice(sorted(_TRAIN_PRESETS)),
+    default=None,
+    help="Named settings to start from (default: paper; with --resume: the run's saved config.json).",
+)
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(exists=True, dir_okay=False, path_type=str),
+    default=None,
+    help="A saved config.json to start from instead of a preset; flags still override it.",
+)
+@click.option(
+    "--resume",
+    is_flag=True,
+    default=False,
+    help="Continue exactly from the latest checkpoint in --out (starts fresh when there is none).",
+)
+@_train_config_options
+def train_command(run_dir, preset, config_file, resume, **options):
+    """Train a NeMo model (backbone + neural mesh feature banks) on one category.
+
+    Several GPUs or nodes: torchrun --nproc_per_node N -m nemopose train ...
+    """
+    import logging
+    from pathlib import Path
+
+    from .data import PreparedFormatError
+    from .engine.checkpoint import CheckpointError
+    from .engine.config import CONFIG_FILE, ConfigError, apply_overrides, cli_overrides, load_config
+    from .engine.trainer import NonFiniteLossError, train
+    from .model import PretrainedWeightsUnavailable
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        saved = Path(run_dir) / CONFIG_FILE
+        if config_file is not None:
+            base = load_config(config_file)
+        elif resume and preset is None and saved.is_file():
+            base = load_config(saved)
+        else:
+            base = _TRAIN_PRESETS[preset or "paper"]
+        config = apply_overrides(base, cli_overrides(options))
+        result = train(config, run_dir, resume=resume)
+    except (ConfigError, PreparedFormatError, CheckpointError, PretrainedWeightsUnavailable, NonFiniteLossError) as err:
+        raise click.ClickException(str(err)) from None
+    from .engine.distributed import is_main_process
+
+    if is_main_process():
+        click.echo(f"trained {result.step} steps; latest checkpoint: {result.checkpoint}")
+
+
+# -- nemopose evaluate / infer / visualize (pose helper) --------------------------------------
+_INIT_SAMPLES = ("1", "6", "12", "36", "72", "144")
+
+
+def _pose_options(translation_default: bool):
+    """The render-and-compare settings shared by evaluate, infer and visualize."""
+
+    def decorate(func):
+        options = [
+            click.option(
+                "--init-samples",
+                type=click.Choice(_INIT_SAMPLES),
+                default="144",
+                show_default=True,
+                help="Initial poses scored before refining the best (12 azimuths x 4 elevations x 3 thetas = 144).",
+            ),
+            click.option("--steps", type=click.IntRange(min=0), default=300, show_default=True, help="Adam steps of the refinement."),
+            click.option(
+                "--lr", type=click.FloatRange(min=0, min_open=True), default=0.05, show_default=True, help="Adam learning rate (x0.2 every 100 steps)."
+            ),
+            click.option(
+                "--clutter/--no-clutter",
+                default=True,
+                show_default=True,
+                help="Use the clutter model (--no-clutter: the paper's 'w/o outlier' ablation).",
+            ),
+            click.option(
+                "--clutter-centers",
+                type=click.IntRange(min=1),
+                default=1,
+                show_default=True,
+                help="Clutter vectors (1: the normalised mean of the clutter bank; more: k-means centres, best per pixel).",
+            ),
+            click.option(
+                "--translation/--no-translation",
+                default=translation_default,
+                show_default=True,
+                help="Also optimise a 2D shift of the object centre (for objects not centred in the crop).",
+            ),
+            click.option(
+                "--solver-batch",
+                type=click.IntRange(min=1),
+                default=32,
+                show_default=True,
+                help="Pose hypotheses (image x subtype) optimised together.",
+            ),
+            click.option(
+                "--backend",
+                type=click.Choice(["auto", "numba", "torch"]),
+                default="auto",
+                show_default=True,
+                help="Objective kernel: numba (CPU), torch (any device), auto (numba on CPU, torch on CUDA).",
+            ),
+            click.option(
+                "--device",
+                type=click.Choice(["auto", "cpu", "cuda"]),
+                default="auto",
+                show_default=True,
+                help="Where features and poses are computed (auto: CUDA when available).",
+            ),
+        ]
+        for option in reversed(options):
+            func = option(func)
+        return func
+
+    return decorate
+
+
+def _pose_config(init_samples, steps, lr, clutter, translation, solver_batch, backend):
+    from .pose import PoseConfig
+
+    return PoseConfig(
+        init_samples=int(init_samples), steps=steps, lr=lr, clutter=clutter, translation=translation,
+        batch_size=solver_batch, backend=backend,
+    )
+
+
+@main.command("evaluate")
+@click.option(
+    "--checkpoint",
+    required=True,
+    type=click.Path(exists=True, path_type=str),
+    help="A checkpoint file, or a training run folder (its latest checkpoint).",
+)
+@click.option(
+    "--data",
+    "data_root",
+    required=True,
+    type=click.Path(exists=True, file_okay=False, path_type=str),
+    help="Prepared dataset folder (holding manifest.json).",
+)
+@click.option(
+    "--splits",
+    default="test,test_L1,test_L2,test_L3",
+    show_default=True,
+    metavar="SPLIT[,SPLIT...]",
+    help="Splits of the model's category to evaluate (L0-L3 are test, test_L1, test_L2, test_L3).",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    required=True,
+    type=click.Path(file_okay=False, path_type=str),
+    help="Output folder: predictions/*.jsonl, metrics.json, table.md (a rerun resumes).",
+)
+@click.option(
+    "--subtype",
+    type=click.Choice(["given", "all", "both"]),
+    default="given",
+    show_default=True,
+    help="given: the ground-truth subtype's mesh (paper); all: every subtype, lowest loss wins ('w/o subtype'); both.",
+)
+@click.option("--batch-size", type=click.IntRange(min=1), default=32, show_default=True, help="Images per feature-extraction batch.")
+@click.option("--num-workers", type=click.IntRange(min=0), default=2, show_default=True, help="Image loading processes.")
+@click.option("--name", "model_name", default=None, help="Model name in the tables (default: from the mesh type, e.g. NeMo-MultiCuboid).")
+@click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
+@_pose_options(translation_default=False)
+def evaluate_command(checkpoint, data_root, splits, out_dir, subtype, batch_size, num_workers, model_name, progress, **pose):
+    """Estimate poses on test splits; write predictions, metrics and the paper's Table 1.
+
+    Several processes: torchrun --nproc_per_node N -m nemopose evaluate ... (images are
+    sharded over the processes, rank 0 merges).
+    """
+    from .data import PreparedFormatError
+    from .engine.checkpoint import CheckpointError
+    from .eval.evaluate import EvalError, evaluate
+    from .model import BankInputError
+    from .pose import SolverInputError
+
+    names = tuple(s.strip() for s in splits.split(",") if s.strip())
+    if not names:
+        raise click.BadParameter("give at least one split", param_hint="--splits")
+    device, centers = pose.pop("device"), pose.pop("clutter_centers")
+    try:
+        summary = evaluate(
+            checkpoint, data_root, out_dir, splits=names, pose_config=_pose_config(**pose), subtype=subtype,
+            clutter_centers=centers, batch_size=batch_size, num_workers=num_workers, device=device,
+            model_name=model_name, progress=progress,
+        )
+    except (EvalError, CheckpointError, PreparedFormatError, SolverInputError, BankInputError) as err:
+        raise click.ClickException(str(err)) from None
+    for key in sorted(summary.solved):
+        click.echo(f"{summary.category} {key}: solved {summary.solved[key]}, already done {summary.skipped[key]}")
+    if summary.table_file is not None:
+        click.echo(f"wrote {summary.metrics_file} and {summary.table_file}")
+
+
+# -- nemopose prepare (real datasets) -------------------------------------------------------
+
+
+def _names(values) -> tuple[str, ...]:
+    """``--categories a,b --categories c`` -> ``("a", "b", "c")``."""
+    return tuple(n.strip() for item in values for n in item.split(",") if n.strip())
+
+
+def _crop_size_option(ctx, param, value):
+    if value is None:
+        return None
+    from .data.prepare.common import parse_crop_size
+
+    try:
+        return parse_crop_size(value)
+    except ValueError as err:
+        raise click.BadParameter(str(err)) from None
+
+
+def _prepare_common_options(func):
+    """Options shared by every ``nemopose prepare`` command."""
+    options = [
+        click.option(
+            "--out",
+            "out_dir",
+            required=True,
+            type=click.Path(file_okay=False, path_type=str),
+            help="Output folder of the prepared dataset (new or empty, or an earlier run to resume or extend).",
+        ),
+        click.option(
+            "--workers",
+            type=click.IntRange(min=1),
+            default=None,
+            help="Processes reading and cropping images (default: min(4, CPUs); 1: no subprocesses).",
+        ),
+        click.option("--strict", is_flag=True, default=False, help="Stop at the first skipped item, naming the file and field."),
+        click.option(
+            "--crop-size",
+            metavar="HxW",
+            default=None,
+            callback=_crop_size_option,
+            help="Crop size for every category instead of the default ones (e.g. 256x672; use multiples of 32).",
+        ),
+        click.option(
+            "--cad-vertices",
+            type=click.IntRange(min=4),
+            default=1700,
+            show_default=True,
+            help="Decimate each CAD model to about this many vertices (the 'cad' meshes).",
+        ),
+        click.option(
+            "--cuboid-vertices",
+            type=click.IntRange(min=1),
+            default=1000,
+            show_default=True,
+            help="Target vertex count of the multi_cuboid / single_cuboid meshes.",
+        ),
+        click.option(
+            "--jpeg-quality", type=click.IntRange(1, 100), default=95, show_default=True, help="JPEG quality of the crops."
+        ),
+        click.option("--progress/--no-progress", default=True, show_default=True, help="Show progress bars."),
+    ]
+    for option in reversed(options):
+        func = option(func)
+    return func
+
+
+def _report_prepared(result) -> None:
+    from .data.prepare import format_summary
+
+    click.echo(format_summary(result.summary))
+    skipped = len(result.problems)
+    click.echo(f"wrote {result.out} ({skipped} skipped items listed in {result.out / 'prepare_problems.jsonl'})")
+
+
+@main.group("prepare")
+def prepare_group():
+    """Convert a real dataset (PASCAL3D+, OccludedPASCAL3D+, ObjectNet3D) to the prepared format."""
+
+
+@prepare_group.command("pascal3d")
+@click.option(
+    "--root",
+    required=True,
+    type=click.Path(exists=True, file_okay=False, path_type=str),
+    help="The PASCAL3D+_release1.1 folder (Annotations, Images, Image_sets, CAD).",
+)
+@click.option(
+    "--categories",
+    multiple=True,
+    metavar="NAME[,NAME...]",
+    help="Classes to prepare (repeat or comma-separate; default: all 12 PASCAL3D+ classes).",
+)
+@click.option(
+    "--occluded-root",
+    type=click.Path(exists=True, file_okay=False, path_type=str),
+    default=None,
+    help="The OccludedPASCAL3D+ folder (images, annotations, lists): adds test_L1, test_L2, test_L3.",
+)
+@click.option(
+    "--coarse-fallback",
+    is_flag=True,
+    default=False,
+    help="Keep objects with distance 0 using their coarse viewpoint and the 224/min(box side) scale (default: skip them).",
+)
+@_prepare_common_options
+def prepare_pascal3d_command(root, categories, occluded_root, coarse_fallback, out_dir, workers, strict, crop_size, cad_vertices, cuboid_vertices, jpeg_quality, progress):
+    """PASCAL3D+ ImageNet subset: train from the *_imagenet_train lists, test from *_imagenet_val."""
+    from .data.prepare import prepare_pascal3d
+
+    try:
+        result = prepare_pascal3d(
+            root,
+            out_dir,
+            _names(categories) or None,
+            occluded_root=occluded_root,
+            workers=workers,
+            strict=strict,
+            coarse_fallback=coarse_fallback,
+            crop_size=crop_size,
+            cad_vertices=cad_vertices,
+            cuboid_vertices=cuboid_vertices,
+            jpeg_quality=jpeg_quality,
+            progress=progress,
+        )
+    except ValueError as err:  # PrepareError and bad arguments: the file and field, no traceback
+        raise click.ClickException(str(err)) from None
+    _report_prepared(result)
+
+
+@prepare_group.command("objectnet3d")
+@click.option(
+    "--root",
+    required=True,
+    type=click.Path(exists=True, file_okay=False, path_type=str),
+    help="The ObjectNet3D folder (Annotations, Images, Image_sets, CAD/off).",
+)
+@click.option(
+    "--categories",
+    multiple=True,
+    metavar="NAME[,NAME...]",
+    help="Classes to prepare (repeat or comma-separate; default: the 18 classes reported for NeMo).",
+)
+@click.option(
+    "--objects",
+    type=click.Choice(["first", "all"]),
+    default="first",
+    show_default=True,
+    help="Per image and class: the first object of the class, or every object of it.",
+)
+@click.option(
+    "--test-list",
+    type=click.Choice(["val", "test"]),
+    default="val",
+    show_default=True,
+    help="The Image_sets list used as the test split.",
+)
+@_prepare_common_options
+def prepare_objectnet3d_command(root, categories, objects, test_list, out_dir, workers, strict, crop_size, cad_vertices, cuboid_vertices, jpeg_quality, progress):
+    """ObjectNet3D: train from Image_sets/train.txt, test from val.txt; all objects, occluded and truncated included."""
+    from .data.prepare import prepare_objectnet3d
+
+    try:
+        result = prepare_objectnet3d(
+            root,
+            out_dir,
+            _names(categories) or None,
+            workers=workers,
+            strict=strict,
+            objects=objects,
+            test_list=test_list,
+            crop_size=crop_size,
+            cad_vertices=cad_vertices,
+            cuboid_vertices=cuboid_vertices,
+            jpeg_quality=jpeg_quality,
+            progress=progress,
+        )
+    except ValueError as err:
+        raise click.ClickException(str(err)) from None
+    _report_prepared(result)
 
 
 if __name__ == "__main__":  # python -m nemopose.cli

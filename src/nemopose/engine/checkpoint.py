@@ -29,7 +29,6 @@ so a killed run leaves either the old or the new checkpoint, never a torn one.
 from __future__ import annotations
 
 import os
-import pickle
 import re
 import tempfile
 from dataclasses import dataclass
@@ -135,7 +134,7 @@ def load_checkpoint(path_or_run_dir, map_location="cpu") -> dict:
     path = _resolve(path_or_run_dir)
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
-    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as err:  # torn or foreign files
+    except Exception as err:  # noqa: BLE001 - unpickling foreign or torn bytes can raise almost any error type
         raise CheckpointError(f"{path}: cannot read checkpoint ({type(err).__name__}: {err})") from err
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a nemopose checkpoint (field 'format' is not {CHECKPOINT_FORMAT!r})")
@@ -181,12 +180,12 @@ class TrainedNeMo:
 
 def build_models(state: dict, device="cpu"):
     """The extractor and banks of a checkpoint state, weights loaded (train mode)."""
-    from ..model import FeatureExtractor, NeuralMeshModel
+    from ..model import NeuralMeshModel
     from .config import config_from_json
 
     path = state.get("path", "<checkpoint>")
     config = config_from_json(state["config"], f"{path} (field 'config')")
-    extractor = FeatureExtractor(backbone=config.backbone, pretrained="none", feature_dim=config.feature_dim, progress=False)
+    extractor = config.build_extractor(pretrained="none", progress=False)
     bank = NeuralMeshModel(**state["bank_args"])
     try:
         extractor.load_state_dict(state["extractor"])

@@ -72,6 +72,9 @@ class TrainConfig:
     backbone: Literal["resnet50", "resnet18"] = _f("resnet50", "Feature backbone (resnet50 as in the paper; resnet18 for CPU work).")
     pretrained: Literal["imagenet", "none"] = _f("imagenet", "Backbone initialisation: torchvision ImageNet weights or random.")
     feature_dim: int = _f(128, "Length of the unit feature vectors (128 in the paper).")
+    decoder_channels: tuple[int, ...] = _f(
+        (), "Widths of the two decoder stages (comma-separated; empty: the backbone's default, 512,256 for resnet50)."
+    )
     batch_norm: Literal["sync", "local", "frozen"] = _f(
         "sync",
         "BatchNorm statistics: sync = over the whole (micro-)batch of all processes (equals a single-process run); "
@@ -113,7 +116,8 @@ class TrainConfig:
     seed: int = _f(0, "Seed of the model initialisation, the data order, background cells and augmentation.")
     device: Literal["auto", "cpu", "cuda"] = _f("auto", "Device: cuda when available (auto), or force cpu / cuda.")
     num_workers: int = _f(4, "DataLoader worker processes per training process (0: load in the main process).")
-    checkpoint_every: int = _f(500, "Write a checkpoint every this many steps (0: only at epoch ends and at the end).")
+    checkpoint_every: int = _f(500, "Write a checkpoint every this many steps (0: never by step count).")
+    checkpoint_epochs: int = _f(1, "Also write one at the end of every this many epochs (0: never by epoch); always at the end.")
     keep_checkpoints: int = _f(2, "How many of the newest checkpoints to keep (older ones are deleted).")
     log_every: int = _f(10, "Append a line to metrics.jsonl every this many steps (and at the last step).")
     progress: bool = _f(True, "Show a progress bar (on the main process).")
@@ -127,7 +131,7 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ConfigError(f"TrainConfig.{name} must be >= 1; got {getattr(self, name)}")
-        for name in ("max_steps", "num_background", "num_workers", "checkpoint_every"):
+        for name in ("max_steps", "num_background", "num_workers", "checkpoint_every", "checkpoint_epochs"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"TrainConfig.{name} must be >= 0; got {getattr(self, name)}")
         checks = {
@@ -145,6 +149,8 @@ class TrainConfig:
                 raise ConfigError(f"TrainConfig.{name} is out of range: {getattr(self, name)!r}")
         if any(m < 0 for m in self.lr_milestones) or list(self.lr_milestones) != sorted(self.lr_milestones):
             raise ConfigError(f"TrainConfig.lr_milestones must be non-negative epochs in increasing order; got {self.lr_milestones}")
+        if self.decoder_channels and (len(self.decoder_channels) != 2 or min(self.decoder_channels) < 1):
+            raise ConfigError(f"TrainConfig.decoder_channels must be empty or two positive widths; got {self.decoder_channels}")
         if self.batch_size < self.accumulation_steps:
             raise ConfigError(
                 f"TrainConfig.batch_size ({self.batch_size}) must be at least accumulation_steps ({self.accumulation_steps})"
@@ -164,6 +170,19 @@ class TrainConfig:
             clutter_reg_weight=self.clutter_reg_weight,
         )
 
+    def build_extractor(self, pretrained: str | None = None, progress: bool = True):
+        """The :class:`nemopose.model.FeatureExtractor` of this config (``pretrained``
+        overrides the config's initialisation, e.g. ``'none'`` before loading weights)."""
+        from ..model import FeatureExtractor
+
+        return FeatureExtractor(
+            backbone=self.backbone,
+            pretrained=pretrained or self.pretrained,
+            feature_dim=self.feature_dim,
+            decoder_channels=self.decoder_channels or None,
+            progress=progress,
+        )
+
     def check_ready(self) -> None:
         """Raise :class:`ConfigError` unless the fields a run needs are set."""
         for name, flag in (("data", "--data"), ("category", "--category")):
@@ -173,6 +192,7 @@ class TrainConfig:
     def to_json(self) -> dict:
         out = asdict(self)
         out["lr_milestones"] = list(self.lr_milestones)
+        out["decoder_channels"] = list(self.decoder_channels)
         return out
 
     def changed_fields(self, other: "TrainConfig") -> list[str]:
@@ -338,7 +358,18 @@ def apply_overrides(base: TrainConfig, overrides: dict) -> TrainConfig:
 
 #: Fields that may change when a run is resumed (they do not change what a step computes).
 RESUMABLE_FIELDS = frozenset(
-    {"epochs", "max_steps", "device", "num_workers", "checkpoint_every", "keep_checkpoints", "log_every", "progress", "data"}
+    {
+        "epochs",
+        "max_steps",
+        "device",
+        "num_workers",
+        "checkpoint_every",
+        "checkpoint_epochs",
+        "keep_checkpoints",
+        "log_every",
+        "progress",
+        "data",
+    }
 )
 
 PRESETS: dict[str, TrainConfig] = {

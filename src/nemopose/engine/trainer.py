@@ -28,8 +28,8 @@ single-process step up to float rounding; ``local`` keeps per-process statistics
 (the equality then only holds for BN-free parts), ``frozen`` uses the running statistics.
 Accumulation chunks have their own BN statistics, as in any accumulation scheme.
 
-Checkpoints are written by rank 0 every ``checkpoint_every`` steps, at every epoch end
-and at the end; ``resume=True`` continues from the latest one exactly: the data order,
+Checkpoints are written by rank 0 every ``checkpoint_every`` steps, at the end of every
+``checkpoint_epochs``-th epoch and at the end; ``resume=True`` continues from the latest one exactly: the data order,
 background cells and augmentation are functions of ``(seed, epoch, index)``, the
 learning rate is a function of the step, and the model, banks, optimiser, scaler and RNG
 states are restored.
@@ -50,7 +50,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..model import FeatureExtractor, NeuralMeshModel, contrastive_loss
+from ..model import NeuralMeshModel, contrastive_loss
 from . import distributed as D
 from .batches import StepBatchSampler, TrainingSamples, sample_seed, steps_per_epoch
 from .checkpoint import (
@@ -228,7 +228,7 @@ class Trainer:
         pretrained = "none" if state is not None else config.pretrained
         if pretrained == "imagenet" and not self.is_main:
             D.barrier()  # let rank 0 fill the torch hub cache first
-        extractor = FeatureExtractor(config.backbone, pretrained, config.feature_dim, progress=self.is_main)
+        extractor = config.build_extractor(pretrained, progress=self.is_main)
         if pretrained == "imagenet" and self.is_main:
             D.barrier()
         bank_generator = torch.Generator().manual_seed(sample_seed(config.seed, 0, -1, _BANK_SEED_STREAM))
@@ -502,7 +502,9 @@ class Trainer:
                         metrics_file.flush()
                     bar.set_postfix(loss=f"{stats['loss']:.4f}", img_s=f"{rate:.1f}", refresh=False)
                 bar.update(1)
-                if (cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0) or epoch_end or self.step == end:
+                by_steps = cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0
+                by_epochs = epoch_end and cfg.checkpoint_epochs and (self.step // self.steps_per_epoch) % cfg.checkpoint_epochs == 0
+                if by_steps or by_epochs or self.step == end:
                     self.save()
         finally:
             bar.close()

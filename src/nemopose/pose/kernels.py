@@ -53,7 +53,7 @@ def objective_kernel(
     width,
     znear,
     min_depth,
-    sim,  # (S, H*W, Vmax) float32: sim[s, p, v]
+    sim,  # (S, Vmax, H*W) float32: sim[s, v, p]
     s_clu,  # (S, H*W) float32
     base,  # (S, H*W) float32: relu(-s_clu) (unused without clutter)
     sim_index,  # (B,) int64: row of sim / s_clu / base of each element
@@ -144,7 +144,7 @@ def objective_kernel(
             w2 = ((px - x0) * (y1 - y0) - (py - y0) * (x1 - x0)) * inv_area
             q0, q1, q2 = w0 / z0, w1 / z1, w2 / z2
             Q = q0 + q1 + q2
-            g0, g1, g2 = sim[s, n, c0], sim[s, n, c1], sim[s, n, c2]
+            g0, g1, g2 = sim[s, c0, n], sim[s, c1, n], sim[s, c2, n]
             s_obj = (q0 * g0 + q1 * g1 + q2 * g2) / Q
             if want_maps:
                 out_obj[b, n] = s_obj
@@ -220,11 +220,11 @@ def objective_kernel(
 
 @numba.njit(parallel=True, cache=True)
 def grid_scores_kernel(
-    pose_start,  # (G + 1,) int64: entries of pose g are pose_start[g]:pose_start[g+1]
-    pix,  # (Q,) int64 covered pixel
+    pose_index,  # (Q,) int64: the pre-rendered pose of each covered-pixel entry
+    pix,  # (Q,) int64 covered pixel (entries sorted by pixel, so a pixel's sim column is reused)
     corners,  # (Q, 3) int64 vertex ids
     bary,  # (Q, 3) float32
-    sim,  # (S, H*W, V) float32
+    sim,  # (S, Vmax, H*W) float32
     s_clu,  # (S, H*W) float32
     base,  # (S, H*W) float32
     rows,  # (E,) int64: sim rows to score
@@ -232,21 +232,20 @@ def grid_scores_kernel(
     out,  # (E, G) float64: S of every element at every pre-rendered pose
 ):
     E = rows.shape[0]
-    G = pose_start.shape[0] - 1
-    for task in numba.prange(E * G):
-        e = task // G
-        g = task - e * G
+    G = out.shape[1]
+    for e in numba.prange(E):
         s = rows[e]
-        total = 0.0
-        for q in range(pose_start[g], pose_start[g + 1]):
+        acc = np.zeros(G)
+        for q in range(pix.shape[0]):
             n = pix[q]
             s_obj = (
-                bary[q, 0] * sim[s, n, corners[q, 0]]
-                + bary[q, 1] * sim[s, n, corners[q, 1]]
-                + bary[q, 2] * sim[s, n, corners[q, 2]]
+                bary[q, 0] * sim[s, corners[q, 0], n]
+                + bary[q, 1] * sim[s, corners[q, 1], n]
+                + bary[q, 2] * sim[s, corners[q, 2], n]
             )
             if use_clutter:
-                total += max(s_obj - s_clu[s, n], 0.0) - base[s, n]
+                acc[pose_index[q]] += max(s_obj - s_clu[s, n], 0.0) - base[s, n]
             else:
-                total += s_obj
-        out[e, g] = total
+                acc[pose_index[q]] += s_obj
+        for g in range(G):
+            out[e, g] = acc[g]

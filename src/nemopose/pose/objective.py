@@ -12,7 +12,7 @@ and without the clutter model (the paper's "w/o outlier" ablation)
 (``s_clu > s_obj``) are the predicted occluder map.
 
 Everything here works on :class:`ImageScores`, the per-image precomputation
-``sim[p, v] = <theta_v, F_p>``; see ``kernels.py`` for how the loss reduces to a sum
+``sim[v, p] = <theta_v, F_p>``; see ``kernels.py`` for how the loss reduces to a sum
 over covered pixels. Two implementations of the same numbers:
 
 * :func:`covered_sum` with ``backend="numba"``: one fused CPU kernel, analytic gradient;
@@ -28,10 +28,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from ..render.fragments import barycentric_and_depth
-from ..render.kernels import select_faces_numba, select_faces_torch
+from ..render.kernels import select_faces_torch
 
 __all__ = [
     "ImageScores",
@@ -103,7 +104,7 @@ class ImageScores:
     """Per-element similarity tables of the objective (element = image x mesh hypothesis).
 
     Attributes:
-        sim: (S, h * w, Vmax) float32; ``sim[s, p, v] = <theta_v, F_p>`` for the mesh and
+        sim: (S, Vmax, h * w) float32; ``sim[s, v, p] = <theta_v, F_p>`` for the mesh and
             image of row ``s``, pixel ``p = i * w + j``; rows ``v >= V_m`` are zero.
         s_clu: (S, h * w) clutter score ``max_k <c_k, F_p>`` (zeros without clutter).
         base: (S, h * w) ``relu(-s_clu)``, an uncovered pixel's share of ``L``.
@@ -151,12 +152,13 @@ def image_scores(
     B, D, h, w = features.shape
     E = image_index.shape[0]
     flat = features.reshape(B, D, h * w).to(torch.float32)
-    sim = torch.zeros(E, h * w, max_vertices, dtype=torch.float32, device=features.device)
-    for m in torch.unique(mesh_index).tolist():
-        rows = torch.nonzero(mesh_index == m).squeeze(1)
-        bank = banks[m].to(flat)
-        # (n, h*w, D) @ (D, V_m)
-        sim[rows, :, : bank.shape[0]] = torch.matmul(flat[image_index[rows]].transpose(1, 2), bank.T)
+    # banks zero-padded to Vmax rows, so one batched product fills the whole table
+    padded = torch.zeros(len(banks), max_vertices, D, dtype=torch.float32, device=features.device)
+    for m, bank in enumerate(banks):
+        padded[m, : bank.shape[0]] = bank.to(flat)
+    sim = torch.empty(E, max_vertices, h * w, dtype=torch.float32, device=features.device)
+    for part in torch.arange(E, device=features.device).split(8):  # bounded temporaries
+        torch.bmm(padded[mesh_index[part]], flat[image_index[part]], out=sim[part[0] : part[-1] + 1])
     if clutter is None:
         s_clu = torch.zeros(E, h * w, dtype=torch.float32, device=features.device)
         base = torch.zeros_like(s_clu)
@@ -183,69 +185,98 @@ def _resolve_backend(backend: str, device: torch.device) -> str:
     return backend
 
 
+def _kernel_args(R, t, principal, focal_pixels, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_index, znear):
+    """The leading arguments of ``objective_kernel`` (CPU float64 / int64 numpy arrays)."""
+    h, w = scores.size
+    f64 = lambda x: x.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
+    face_range = mesh_set.face_range(mesh_index)
+    return (
+        f64(mesh_set.vertices), mesh_set.num_vertices.contiguous().numpy(), mesh_index.contiguous().numpy(),
+        f64(R), f64(t), f64(principal), f64(focal_pixels),
+        mesh_set.faces.contiguous().numpy(), face_range[:, 0].contiguous().numpy(), face_range[:, 1].contiguous().numpy(),
+        h, w, float(znear), _MIN_DEPTH, scores.sim.numpy(), scores.s_clu.numpy(), scores.base.numpy(),
+        sim_index.contiguous().numpy(), scores.clutter,
+    )
+
+
+# PascalCamera.to_pixels' default: depths below it are clamped in the division
+_MIN_DEPTH = 1e-6
+
+
 class _CoveredSumNumba(torch.autograd.Function):
-    """``S`` per element from the fused kernel; the backward uses the gradient the same
-    kernel call computed (the face choice is piecewise constant)."""
+    """``S`` per element from the fused kernel. The kernel also returns the exact
+    gradient with respect to ``R_cam_obj``, ``t_cam_obj`` and the principal point (the
+    face choice is piecewise constant), which the backward hands on."""
 
     @staticmethod
-    def forward(ctx, points_pix, faces, face_range, scores, sim_index, znear, want_grad):
+    def forward(ctx, R, t, principal, focal_pixels, mesh_set, mesh_index, scores, sim_index, znear, want_grad):
         from .kernels import objective_kernel
 
-        B, V = points_pix.shape[:2]
-        h, w = scores.size
-        pts = points_pix.detach().to(torch.float64).contiguous()
+        B = mesh_index.shape[0]
         out_sum = torch.empty(B, dtype=torch.float64)
-        out_grad = torch.empty(B, V, 3, dtype=torch.float64) if want_grad else torch.empty(1, 1, 3, dtype=torch.float64)
-        dummy_face = torch.empty(1, 1, dtype=torch.int64)
-        dummy_obj = torch.empty(1, 1, dtype=torch.float32)
+        grad_R = torch.zeros(B, 3, 3, dtype=torch.float64)
+        grad_t = torch.zeros(B, 3, dtype=torch.float64)
+        grad_p = torch.zeros(B, 2, dtype=torch.float64)
         if B:
             objective_kernel(
-                pts.numpy(), faces.contiguous().numpy(), face_range[:, 0].contiguous().numpy(),
-                face_range[:, 1].contiguous().numpy(), h, w, float(znear), scores.sim.numpy(),
-                scores.s_clu.numpy(), scores.base.numpy(), sim_index.contiguous().numpy(), scores.clutter,
-                bool(want_grad), False, out_sum.numpy(), out_grad.numpy(), dummy_face.numpy(), dummy_obj.numpy(),
+                *_kernel_args(R, t, principal, focal_pixels, mesh_set, mesh_index, scores, sim_index, znear), bool(want_grad), False,
+                out_sum.numpy(), grad_R.numpy(), grad_t.numpy(), grad_p.numpy(),
+                np.empty((1, 1), dtype=np.int64), np.empty((1, 1), dtype=np.float32),
             )
-        if want_grad:
-            ctx.save_for_backward(out_grad)
         ctx.want_grad = want_grad
-        ctx.dtype = points_pix.dtype
-        return out_sum.to(points_pix.dtype)
+        ctx.save_for_backward(grad_R, grad_t, grad_p)
+        ctx.dtypes = (R.dtype, t.dtype, principal.dtype)
+        return out_sum.to(R.dtype)
 
     @staticmethod
     def backward(ctx, grad_sum):
         if not ctx.want_grad:
             raise RuntimeError("covered_sum was called with want_grad=False; no gradient is available")
-        (grad,) = ctx.saved_tensors
-        grad_points = (grad * grad_sum.to(grad)[:, None, None]).to(ctx.dtype)
-        return grad_points, None, None, None, None, None, None
+        grad_R, grad_t, grad_p = ctx.saved_tensors
+        g = grad_sum.to(torch.float64)
+        return (
+            (grad_R * g[:, None, None]).to(ctx.dtypes[0]),
+            (grad_t * g[:, None]).to(ctx.dtypes[1]),
+            (grad_p * g[:, None]).to(ctx.dtypes[2]),
+            None, None, None, None, None, None, None,
+        )
 
 
-def _covered_terms_torch(points_pix, faces, face_range, scores, sim_index, znear):
-    """Per covered pixel: element, pixel, face and differentiable ``s_obj`` (torch)."""
+def _covered_terms_torch(camera, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_index, znear):
+    """Per covered pixel: element, sim row, pixel, and differentiable ``s_obj`` (torch)."""
     h, w = scores.size
+    points_pix = camera.to_pixels(mesh_set.vertices[mesh_index].to(camera.azimuth.dtype), min_depth=_MIN_DEPTH)
     B = points_pix.shape[0]
     device = points_pix.device
-    select = select_faces_numba if device.type == "cpu" else select_faces_torch
-    pix_to_face = select(points_pix.detach(), faces, (h, w), face_range, znear).reshape(-1)
+    faces = mesh_set.faces
+    face_range = mesh_set.face_range(mesh_index)
+    # the renderer's device-agnostic face selection, also on the CPU: this path is the
+    # one CUDA runs, and the oracle of the fused kernel
+    pix_to_face = select_faces_torch(points_pix.detach(), faces, (h, w), face_range, znear).reshape(-1)
     covered = torch.nonzero(pix_to_face >= 0).squeeze(1)
     b = torch.div(covered, h * w, rounding_mode="floor")
     pix = covered - b * (h * w)
-    face = pix_to_face[covered]
-    corners = faces[face]  # (P, 3)
+    corners = faces[pix_to_face[covered]]  # (P, 3)
     tri = points_pix[b[:, None], corners]  # (P, 3, 3)
     i = torch.div(pix, w, rounding_mode="floor")
     j = pix - i * w
     bary, _, _ = barycentric_and_depth(tri, j.to(tri.dtype) + 0.5, i.to(tri.dtype) + 0.5)
     rows = sim_index[b]
-    g = scores.sim[rows[:, None], pix[:, None], corners].to(bary.dtype)  # (P, 3)
+    g = scores.sim[rows[:, None], corners, pix[:, None]].to(bary.dtype)  # (P, 3)
     s_obj = (bary * g).sum(-1)
     return b, rows, pix, pix_to_face.reshape(B, h * w), s_obj
 
 
+def _contributions(s_obj, rows, pix, scores: ImageScores):
+    if scores.clutter:
+        return torch.relu(s_obj - scores.s_clu[rows, pix].to(s_obj)) - scores.base[rows, pix].to(s_obj)
+    return s_obj
+
+
 def covered_sum(
-    points_pix: torch.Tensor,
-    faces: torch.Tensor,
-    face_range: torch.Tensor,
+    camera,
+    mesh_set: MeshSet,
+    mesh_index: torch.Tensor,
     scores: ImageScores,
     sim_index: torch.Tensor,
     *,
@@ -256,27 +287,28 @@ def covered_sum(
     """The covered-pixel sum ``S`` of each element (see ``kernels.py``), differentiable.
 
     Args:
-        points_pix: (B, Vmax, 3) ``(x_pix, y_pix, depth)`` in the feature map's pixels.
-        faces, face_range: a :class:`MeshSet`'s faces and the (B, 2) rows of each
-            element's mesh.
+        camera: :class:`~nemopose.geometry.PascalCamera` with B poses in the feature
+            map's pixels (``crop_camera.scaled(1 / stride)``); gradients flow to its
+            angles, distance and principal point.
+        mesh_set, mesh_index: the meshes and the (B,) mesh of each element.
         scores: the similarity tables; ``sim_index`` (B,) picks each element's row.
         backend: "numba" (CPU, fused kernel), "torch" (any device) or "auto".
         want_grad: numba only: also compute the gradient (needed for ``backward``).
     Returns:
         (B,) ``S``; ``L = loss_from_sum(S, scores, sim_index)``.
     """
-    backend = _resolve_backend(backend, points_pix.device)
+    backend = _resolve_backend(backend, camera.azimuth.device)
     if backend == "numba":
-        return _CoveredSumNumba.apply(points_pix, faces, face_range, scores, sim_index, znear, want_grad)
-    b, rows, pix, _, s_obj = _covered_terms_torch(points_pix, faces, face_range, scores, sim_index, znear)
-    if scores.clutter:
-        contrib = torch.relu(s_obj - scores.s_clu[rows, pix].to(s_obj)) - scores.base[rows, pix].to(s_obj)
-    else:
-        contrib = s_obj
-    return torch.zeros(points_pix.shape[0], dtype=s_obj.dtype, device=s_obj.device).index_add(0, b, contrib)
+        return _CoveredSumNumba.apply(
+            camera.R_cam_obj, camera.t_cam_obj, camera.principal, camera.focal_pixels, mesh_set, mesh_index,
+            scores, sim_index, znear, want_grad,
+        )
+    b, rows, pix, _, s_obj = _covered_terms_torch(camera, mesh_set, mesh_index, scores, sim_index, znear)
+    contrib = _contributions(s_obj, rows, pix, scores)
+    return torch.zeros(mesh_index.shape[0], dtype=s_obj.dtype, device=s_obj.device).index_add(0, b, contrib)
 
 
-def score_maps(points_pix, faces, face_range, scores: ImageScores, sim_index, *, znear=1e-3, backend="auto"):
+def score_maps(camera, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_index, *, znear=1e-3, backend="auto"):
     """Per-pixel maps at the given poses (no gradient).
 
     Returns:
@@ -284,8 +316,8 @@ def score_maps(points_pix, faces, face_range, scores: ImageScores, sim_index, *,
         empty), S (B,) float64 covered-pixel sums.
     """
     h, w = scores.size
-    B = points_pix.shape[0]
-    backend = _resolve_backend(backend, points_pix.device)
+    B = mesh_index.shape[0]
+    backend = _resolve_backend(backend, camera.azimuth.device)
     if backend == "numba":
         from .kernels import objective_kernel
 
@@ -294,22 +326,17 @@ def score_maps(points_pix, faces, face_range, scores: ImageScores, sim_index, *,
         out_obj = torch.empty(B, h * w, dtype=torch.float32)
         if B:
             objective_kernel(
-                points_pix.detach().to(torch.float64).contiguous().numpy(), faces.contiguous().numpy(),
-                face_range[:, 0].contiguous().numpy(), face_range[:, 1].contiguous().numpy(), h, w, float(znear),
-                scores.sim.numpy(), scores.s_clu.numpy(), scores.base.numpy(), sim_index.contiguous().numpy(),
-                scores.clutter, False, True, out_sum.numpy(), torch.empty(1, 1, 3, dtype=torch.float64).numpy(),
-                out_face.numpy(), out_obj.numpy(),
+                *_kernel_args(camera.R_cam_obj, camera.t_cam_obj, camera.principal, camera.focal_pixels, mesh_set,
+                              mesh_index, scores, sim_index, znear), False, True,
+                out_sum.numpy(), np.empty((1, 3, 3)), np.empty((1, 3)), np.empty((1, 2)), out_face.numpy(), out_obj.numpy(),
             )
         return (out_face >= 0).reshape(B, h, w), out_obj.reshape(B, h, w), out_sum
     with torch.no_grad():
-        b, rows, pix, p2f, s_obj = _covered_terms_torch(points_pix, faces, face_range, scores, sim_index, znear)
-        obj = torch.zeros(B * h * w, dtype=torch.float32, device=points_pix.device)
+        b, rows, pix, p2f, s_obj = _covered_terms_torch(camera, mesh_set, mesh_index, scores, sim_index, znear)
+        obj = torch.zeros(B * h * w, dtype=torch.float32, device=s_obj.device)
         obj[b * (h * w) + pix] = s_obj.to(torch.float32)
-        if scores.clutter:
-            contrib = torch.relu(s_obj - scores.s_clu[rows, pix].to(s_obj)) - scores.base[rows, pix].to(s_obj)
-        else:
-            contrib = s_obj
-        total = torch.zeros(B, dtype=torch.float64, device=points_pix.device).index_add(0, b, contrib.to(torch.float64))
+        contrib = _contributions(s_obj, rows, pix, scores).to(torch.float64)
+        total = torch.zeros(B, dtype=torch.float64, device=s_obj.device).index_add(0, b, contrib)
         return (p2f >= 0).reshape(B, h, w), obj.reshape(B, h, w), total
 
 

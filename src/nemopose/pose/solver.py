@@ -29,7 +29,7 @@ is where the refinement starts, with the exact intrinsics.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Sequence
 
 import torch
@@ -38,7 +38,7 @@ from ..geometry import PascalCamera, camera_position
 from .grid import INIT_GRIDS, class_distance, init_poses
 from .objective import OBJECTIVE_BACKENDS, ImageScores, MeshSet, covered_sum, image_scores, loss_from_sum, score_maps
 
-__all__ = ["PoseConfig", "PoseResult", "PoseSolver", "pose_from_camera_position", "SolverInputError"]
+__all__ = ["PoseConfig", "PoseResult", "PoseSolver", "SolverInputError", "adam_update", "pose_from_camera_position"]
 
 
 class SolverInputError(ValueError):
@@ -153,6 +153,27 @@ class PoseResult:
         return PoseResult(**{n: torch.cat([getattr(r, n) for r in results]) for n in names})
 
 
+def adam_update(grad, exp_avg, exp_avg_sq, step, lr, betas, eps) -> torch.Tensor:
+    """One Adam step for every row of a (E, P) parameter tensor, each row on its own clock.
+
+    Args:
+        grad: (E, P) gradient; exp_avg, exp_avg_sq: (E, P) moments, updated in place.
+        step: (E,) int64, updates already applied to each row (0 before the first).
+        lr: (E,) learning rate of each row; betas, eps: as ``torch.optim.Adam``.
+    Returns:
+        (E, P) the update to subtract from the parameters (``torch.optim.Adam``'s rule,
+        bias corrections taken at ``step + 1``).
+    """
+    b1, b2 = betas
+    exp_avg.mul_(b1).add_(grad, alpha=1 - b1)
+    exp_avg_sq.mul_(b2).addcmul_(grad, grad, value=1 - b2)
+    t = (step + 1).to(grad.dtype)
+    bias1 = 1 - b1**t
+    bias2 = 1 - b2**t
+    denom = (exp_avg_sq / bias2[:, None]).sqrt() + eps
+    return (lr / bias1)[:, None] * exp_avg / denom
+
+
 def pose_from_camera_position(C: torch.Tensor):
     """Camera centre (..., 3) in the CAD frame -> (azimuth, elevation, distance), each (...).
 
@@ -167,8 +188,8 @@ def pose_from_camera_position(C: torch.Tensor):
 class _GridFragments:
     """Covered pixels of every pre-rendered initial pose of one mesh, pose by pose."""
 
-    pose_start: torch.Tensor  # (G + 1,)
-    pose_index: torch.Tensor  # (Q,)
+    pose_index: torch.Tensor  # (Q,) entries sorted by pixel
+
     pix: torch.Tensor  # (Q,)
     corners: torch.Tensor  # (Q, 3) vertex ids of the mesh
     bary: torch.Tensor  # (Q, 3) float32
@@ -223,6 +244,8 @@ class PoseSolver:
                 raise SolverInputError(f"expected clutter of shape (K, {self.feature_dim}); got {shape}")
         self.config = config
         self.device = torch.device(device)
+        if config.backend == "numba" and self.device.type != "cpu":
+            raise SolverInputError(f"the numba backend runs on the CPU; got device {self.device} (use backend 'torch' or 'auto')")
         # float64 geometry on the CPU (cheap, and the kernel works in float64); float32 elsewhere
         self.dtype = torch.float64 if self.device.type == "cpu" else torch.float32
         self.meshes = meshes
@@ -273,10 +296,8 @@ class PoseSolver:
         with torch.no_grad():
             frag = rasterize(camera.to_pixels(verts), faces, tuple(size), znear=self.config.znear)
         flat = frag.pix_to_face.reshape(G, -1)
-        pose_index, pix = torch.nonzero(flat >= 0, as_tuple=True)  # row-major: sorted by pose
-        counts = torch.bincount(pose_index, minlength=G)
+        pix, pose_index = torch.nonzero(flat.T >= 0, as_tuple=True)  # sorted by pixel, then pose
         grid = _GridFragments(
-            pose_start=torch.cat([torch.zeros(1, dtype=torch.int64), counts.cumsum(0)]).to(self.device),
             pose_index=pose_index.to(self.device),
             pix=pix.to(self.device),
             corners=faces[flat[pose_index, pix]].to(self.device),
@@ -303,7 +324,7 @@ class PoseSolver:
 
             out = torch.empty(rows.shape[0], G, dtype=torch.float64)
             grid_scores_kernel(
-                grid.pose_start.numpy(), grid.pix.numpy(), grid.corners.numpy(), grid.bary.numpy(), scores.sim.numpy(),
+                grid.pose_index.numpy(), grid.pix.numpy(), grid.corners.numpy(), grid.bary.numpy(), scores.sim.numpy(),
                 scores.s_clu.numpy(), scores.base.numpy(), rows.numpy(), scores.clutter, out.numpy(),
             )
             return out
@@ -312,7 +333,7 @@ class PoseSolver:
         chunk = max(1, 2**24 // max(3 * Q, 1))
         sums = []
         for part in rows.split(chunk):
-            g = scores.sim[part[:, None, None], grid.pix[None, :, None], grid.corners[None]]  # (n, Q, 3)
+            g = scores.sim[part[:, None, None], grid.corners[None], grid.pix[None, :, None]]  # (n, Q, 3)
             s_obj = (g * grid.bary[None]).sum(-1)
             if scores.clutter:
                 contrib = torch.relu(s_obj - scores.s_clu[part][:, grid.pix]) - scores.base[part][:, grid.pix]
@@ -321,6 +342,26 @@ class PoseSolver:
             total = torch.zeros(part.shape[0], G, dtype=torch.float64, device=self.device)
             sums.append(total.index_add_(1, grid.pose_index, contrib.to(torch.float64)))
         return torch.cat(sums)
+
+    def _initial_shift(self, scores: ImageScores, el: _Elements, stride: float) -> torch.Tensor:
+        """(E, 2) start shift of the principal point, in feature cells, for ``translation``.
+
+        The object is looked for where some vertex explains a cell better than clutter
+        does: the shift moves the principal point onto the centroid of those cells,
+        weighted by the margin. Without such cells (or without clutter) it is zero.
+        """
+        E = el.image.shape[0]
+        if not scores.clutter:
+            return torch.zeros(E, 2, dtype=self.dtype, device=self.device)
+        h, w = scores.size
+        margin = torch.relu(scores.sim.amax(1) - scores.s_clu).reshape(E, h, w).to(self.dtype)  # (E, h, w)
+        total = margin.sum((1, 2))
+        ys = torch.arange(h, dtype=self.dtype, device=self.device) + 0.5
+        xs = torch.arange(w, dtype=self.dtype, device=self.device) + 0.5
+        cx = (margin.sum(1) * xs).sum(1) / total.clamp(min=1e-12)
+        cy = (margin.sum(2) * ys).sum(1) / total.clamp(min=1e-12)
+        shift = torch.stack([cx, cy], 1) - el.principal / stride
+        return torch.where((total > 0)[:, None], shift, torch.zeros_like(shift))
 
     # ------------------------------------------------------------------ projection
     def _camera(self, params: torch.Tensor, elements: _Elements, stride: float) -> PascalCamera:
@@ -331,9 +372,6 @@ class PoseSolver:
         return PascalCamera(azimuth, elevation, params[:, 3], distance, principal, elements.focal, elements.viewport).scaled(
             1.0 / stride
         )
-
-    def _points(self, params, elements, vertices, stride):
-        return self._camera(params, elements, stride).to_pixels(vertices)
 
     # ------------------------------------------------------------------ solving
     def solve(
@@ -401,7 +439,9 @@ class PoseSolver:
         E = el.image.shape[0]
         scores = image_scores(features, self.banks, self.clutter, el.image, el.mesh, self.mesh_set.max_vertices)
         sim_index = torch.arange(E, device=self.device)
-        init_losses = self._score_grid(scores, el, stride)  # (E, G)
+        shift = self._initial_shift(scores, el, stride) if cfg.translation else None
+        grid_el = el if shift is None else replace(el, principal=el.principal + shift * stride)
+        init_losses = self._score_grid(scores, grid_el, stride)  # (E, G)
         init_loss, init_index = init_losses.min(dim=1)
         start = self.grid.to(self.device, self.dtype)[init_index]  # (E, 3)
         C = camera_position(start[:, 0], start[:, 1], self.start_distance * el.focal)
@@ -409,16 +449,14 @@ class PoseSolver:
         params = torch.zeros(E, n_params, dtype=self.dtype, device=self.device)
         params[:, :3] = C
         params[:, 3] = start[:, 2]
-        vertices = self.mesh_set.vertices[el.mesh]  # (E, Vmax, 3)
-        face_range = self.mesh_set.face_range(el.mesh)
-        faces = self.mesh_set.faces
+        if shift is not None:
+            params[:, 4:6] = shift
         if cfg.steps:
-            params = self._refine(params, el, vertices, faces, face_range, scores, sim_index, stride)
+            params = self._refine(params, el, scores, sim_index, stride)
         with torch.no_grad():
             camera = self._camera(params, el, stride)
-            points = camera.to_pixels(vertices)
             covered, s_obj, total = score_maps(
-                points, faces, face_range, scores, sim_index, znear=cfg.znear, backend=cfg.backend
+                camera, self.mesh_set, el.mesh, scores, sim_index, znear=cfg.znear, backend=cfg.backend
             )
             loss = loss_from_sum(total.to(torch.float64), scores, sim_index)
             h, w = scores.size
@@ -437,18 +475,17 @@ class PoseSolver:
             occluder=occluder.cpu(),
         )
 
-    def _refine(self, params, el, vertices, faces, face_range, scores, sim_index, stride):
+    def _refine(self, params, el, scores, sim_index, stride):
         """Adam, vectorised over elements: each row has its own moments, step and lr."""
         cfg = self.config
-        b1, b2 = cfg.betas
         m = torch.zeros_like(params)
         v = torch.zeros_like(params)
         step = torch.zeros(params.shape[0], dtype=torch.int64, device=params.device)
         params = params.clone()
         for _ in range(cfg.steps):
             p = params.detach().requires_grad_(True)
-            points = self._points(p, el, vertices, stride)
-            S = covered_sum(points, faces, face_range, scores, sim_index, znear=cfg.znear, backend=cfg.backend)
+            camera = self._camera(p, el, stride)
+            S = covered_sum(camera, self.mesh_set, el.mesh, scores, sim_index, znear=cfg.znear, backend=cfg.backend)
             # d L / d S = -1 / N per element; summing over elements keeps them independent
             (-S.sum() / scores.num_pixels).backward()
             grad = p.grad
@@ -456,13 +493,7 @@ class PoseSolver:
             finite = torch.isfinite(grad).all(1, keepdim=True)
             grad = torch.where(finite, grad, torch.zeros_like(grad))
             with torch.no_grad():
-                lr = cfg.lr_at(step).to(params)
-                t = (step + 1).to(params.dtype)
-                m.mul_(b1).add_((1 - b1) * grad)
-                v.mul_(b2).add_((1 - b2) * grad * grad)
-                m_hat = m / (1 - b1**t)[:, None]
-                v_hat = v / (1 - b2**t)[:, None]
-                update = lr[:, None] * m_hat / (v_hat.sqrt() + cfg.eps)
+                update = adam_update(grad, m, v, step, cfg.lr_at(step).to(params), cfg.betas, cfg.eps)
                 params = params - torch.where(finite, update, torch.zeros_like(update))
                 step += 1
         return params.detach()
@@ -510,12 +541,10 @@ class PoseSolver:
         scores = image_scores(features, self.banks, self.clutter, zero, zero + subtype, self.mesh_set.max_vertices)
         P = camera.batch_size
         cam = camera.to(self.device, self.dtype).scaled(1.0 / stride)
-        vertices = self.mesh_set.vertices[subtype]
         sim_index = torch.zeros(P, dtype=torch.int64, device=self.device)
-        face_range = self.mesh_set.face_range(torch.full((P,), subtype, dtype=torch.int64, device=self.device))
+        mesh_index = torch.full((P,), subtype, dtype=torch.int64, device=self.device)
         with torch.no_grad():
             _, _, total = score_maps(
-                cam.to_pixels(vertices), self.mesh_set.faces, face_range, scores, sim_index,
-                znear=self.config.znear, backend=self.config.backend,
+                cam, self.mesh_set, mesh_index, scores, sim_index, znear=self.config.znear, backend=self.config.backend
             )
         return loss_from_sum(total.to(torch.float64), scores, sim_index).cpu()

@@ -1,13 +1,14 @@
 """Cluttered backgrounds: smooth colour fields, textured regions, random shapes, blur.
 
 Never flat: every background mixes a low-frequency colour field, a few large textured
-regions (walls, floors, fabric) and tens of smaller solid or textured shapes.
+regions (walls, floors, fabric) and tens of smaller solid or textured shapes, sharp or
+out of focus.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from PIL import Image, ImageDraw, ImageFilter
+from PIL import Image, ImageDraw
 
 from .textures import random_color, random_texture, value_noise
 
@@ -19,12 +20,13 @@ def _rgb255(color: np.ndarray) -> tuple[int, int, int]:
 
 
 def random_polygon(rng: np.random.Generator, cx: float, cy: float, radius: float, n: int | None = None, jitter: float = 0.4):
-    """A star-shaped polygon around ``(cx, cy)``: list of ``(x, y)`` pixel tuples.
+    """A polygon star-shaped about ``(cx, cy)`` (which lies inside it): ``(x, y)`` tuples.
 
-    The radius varies by ``jitter`` around ``radius`` over ``n`` sorted random angles.
+    ``n`` corners at jittered, evenly spread angles (gaps below 180 degrees), radius
+    ``radius`` times ``1 +- jitter``.
     """
     n = int(rng.integers(3, 12)) if n is None else n
-    angles = np.sort(rng.uniform(0, 2 * np.pi, size=n))
+    angles = (np.arange(n) + rng.uniform(-0.35, 0.35, size=n)) * (2 * np.pi / n) + rng.uniform(0, 2 * np.pi)
     radii = radius * (1.0 + jitter * rng.uniform(-1, 1, size=n))
     return [(float(cx + r * np.cos(a)), float(cy + r * np.sin(a))) for a, r in zip(angles, radii)]
 
@@ -48,7 +50,18 @@ def draw_random_shape(draw: ImageDraw.ImageDraw, rng: np.random.Generator, w: in
 
 
 def cluttered_background(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
-    """A random cluttered background, uint8 ``(h, w, 3)``."""
+    """A random cluttered background, uint8 ``(h, w, 3)``.
+
+    Half of the backgrounds are drawn at half resolution and upsampled: a cheap defocus,
+    so that sharpness alone does not tell the object from its surroundings.
+    """
+    if rng.random() < 0.5:
+        small = _clutter(rng, max(h // 2, 1), max(w // 2, 1))
+        return np.asarray(Image.fromarray(small).resize((w, h), Image.Resampling.BILINEAR))
+    return _clutter(rng, h, w)
+
+
+def _clutter(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     # 1. Low-frequency colour field between two random colours, plus per-channel drift.
     c1, c2 = random_color(rng), random_color(rng)
     t = value_noise(rng, max(h // 4, 2), max(w // 4, 2), rng.uniform(2, 6))
@@ -84,8 +97,4 @@ def cluttered_background(rng: np.random.Generator, h: int, w: int) -> np.ndarray
         mdraw = ImageDraw.Draw(mask)
         mdraw.polygon(random_polygon(rng, box / 2, box / 2, size), fill=255)
         base.paste(tex, (int(rng.uniform(-box / 2, w - box / 2)), int(rng.uniform(-box / 2, h - box / 2))), mask)
-
-    # 4. Optional defocus.
-    if rng.random() < 0.5:
-        base = base.filter(ImageFilter.GaussianBlur(radius=float(rng.uniform(0.5, 2.5))))
     return np.asarray(base)

@@ -228,6 +228,21 @@ def _photometric(image: np.ndarray, rng: np.random.Generator, noise_sd) -> np.nd
     return out
 
 
+def _footprint(window) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)``: integer region of the original image that the crop's valid
+    pixels read, widened by the bilinear filter's support and clipped to the image."""
+    cx0, cy0, cx1, cy1 = window.valid_region()
+    ox, oy = window.origin
+    r = window.rate
+    h, w = window.image_size
+    margin = int(math.ceil(2.0 / r)) + 2
+    x0 = max(0, int(math.floor((cx0 + ox) / r)) - margin)
+    y0 = max(0, int(math.floor((cy0 + oy) / r)) - margin)
+    x1 = min(w, int(math.ceil((cx1 + ox) / r)) + margin)
+    y1 = min(h, int(math.ceil((cy1 + oy) / r)) + margin)
+    return x0, y0, max(x1, x0 + 1), max(y1, y0 + 1)
+
+
 def synthesize_sample(category: str, rng: np.random.Generator, config: SynthConfig = SynthConfig(), instance=None, cad_index=None) -> SynthSample:
     """Make one prepared synthetic image of ``category``.
 
@@ -249,36 +264,48 @@ def synthesize_sample(category: str, rng: np.random.Generator, config: SynthConf
     for _ in range(10):
         vp = sample_viewpoint(rng, spec.init_distance, config.viewpoints)
         rate = vp.distance / REFERENCE_DISTANCE
-        # The "original" photo: about the crop's footprint, random principal point.
+        # The "original" photo: a little larger than the crop's footprint, with a random
+        # principal point (crops near its border get zero padding, as real ones do).
         ho = max(16, int(round(Hc / rate * rng.uniform(*config.original_scale))))
         wo = max(16, int(round(Wc / rate * rng.uniform(*config.original_scale))))
         principal = (
             wo / 2.0 + float(np.clip(rng.normal(0, config.principal_jitter), -0.2, 0.2)) * wo,
             ho / 2.0 + float(np.clip(rng.normal(0, config.principal_jitter), -0.2, 0.2)) * ho,
         )
+        full_window = crop_window((ho, wo), principal, rate, (Hc, Wc))
+        # Only the part of the original that the crop sees (plus the resize filter's
+        # reach) is synthesized: the crop is the same, the work is smaller.
+        fx0, fy0, fx1, fy1 = _footprint(full_window)
+        sub_principal = (principal[0] - fx0, principal[1] - fy0)
         camera = PascalCamera(
             azimuth=torch.tensor([vp.azimuth], dtype=torch.float64),
             elevation=torch.tensor([vp.elevation], dtype=torch.float64),
             theta=torch.tensor([vp.theta], dtype=torch.float64),
             distance=torch.tensor([vp.distance], dtype=torch.float64),
-            principal=torch.tensor([principal], dtype=torch.float64),
+            principal=torch.tensor([sub_principal], dtype=torch.float64),
             focal=FOCAL,
             viewport=VIEWPORT,
         )
         light = sample_light(rng)
-        background = cluttered_background(rng, ho, wo)
-        rendered = render_instance(instance, camera, (ho, wo), light)
+        sub_size = (fy1 - fy0, fx1 - fx0)
+        background = cluttered_background(rng, *sub_size)
+        rendered = render_instance(instance, camera, sub_size, light)
         if rendered.mask.sum() >= 64:
             break
     else:
         raise RuntimeError(f"{category}: the object stayed (almost) invisible in 10 viewpoints")
     mask = rendered.mask
     composite = np.where(mask[..., None], np.clip(rendered.rgb * 255.0 + 0.5, 0, 255).astype(np.uint8), background)
-    ys, xs = np.nonzero(mask)
-    # Tight box in continuous pixel coordinates: column j covers [j, j + 1).
-    box_orig = (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
-
-    window = crop_window((ho, wo), principal, rate, (Hc, Wc))
+    # The object box in the original image: the projected mesh (its silhouette is the
+    # union of its projected faces), clipped to the image.
+    points = camera.to_pixels(instance.mesh.vertices.to(torch.float64))[0, :, :2].numpy() + np.array([fx0, fy0])
+    box_orig = (
+        float(np.clip(points[:, 0].min(), 0, wo)),
+        float(np.clip(points[:, 1].min(), 0, ho)),
+        float(np.clip(points[:, 0].max(), 0, wo)),
+        float(np.clip(points[:, 1].max(), 0, ho)),
+    )
+    window = crop_window(sub_size, sub_principal, rate, (Hc, Wc))
     crop = apply_crop(composite, window)
     crop = _photometric(crop, rng, config.noise_sd)
     object_mask = crop_mask(mask, window)
@@ -291,13 +318,13 @@ def synthesize_sample(category: str, rng: np.random.Generator, config: SynthConf
         principal=window.principal_crop,
         focal=window.crop_focal(FOCAL),
         viewport=VIEWPORT,
-        box=tuple(float(v) for v in window.box_to_crop(box_orig)),
+        box=tuple(float(v) for v in full_window.box_to_crop(box_orig)),
         rate=rate,
         original_size=(ho, wo),
     )
 
 
-def render_cutout(rng: np.random.Generator, categories, size: int = 192) -> np.ndarray:
+def render_cutout(rng: np.random.Generator, categories, size: int = 256) -> np.ndarray:
     """An object-like occluder: a random instance of one of ``categories`` rendered at a
     random viewpoint into an RGBA image (alpha = its mask), long side about ``size``."""
     from ...geometry import PascalCamera
@@ -380,15 +407,21 @@ def _make_task(out: Path, config: SynthConfig, category: str, split: str, index:
     if split == "test":
         others = [c for c in config.categories if c != category] or [category]
         for level in (1, 2, 3):
-            lrng = image_rng(config.seed, category, split, index, level)
-            result = occlude(
-                sample.image,
-                sample.object_mask,
-                level,
-                lrng,
-                cutout_source=lambda g: render_cutout(g, others),
-                cutout_probability=config.cutout_probability,
-            )
+            for attempt in range(3):
+                try:
+                    result = occlude(
+                        sample.image,
+                        sample.object_mask,
+                        level,
+                        image_rng(config.seed, category, split, index, level, attempt),
+                        cutout_source=lambda g: render_cutout(g, others),
+                        cutout_probability=config.cutout_probability,
+                    )
+                    break
+                except OcclusionError as err:
+                    failure = err
+            else:
+                raise OcclusionError(f"{category} {rid} level {level}: {failure}")
             name = f"test_L{level}"
             save_image(cat_dir / _image_name(name, rid), result.image, config.jpeg_quality)
             save_mask(cat_dir / _mask_name(name, rid, "occluder"), result.occluder_mask)

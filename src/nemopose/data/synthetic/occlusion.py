@@ -67,6 +67,10 @@ class ShapeOccluder:
         self.unit = pts @ np.array([[c, s], [-s, c]])  # (n, 2) rotated outline
         self.texture_seed = int(rng.integers(2**31))
 
+    def max_scale(self, limit: float) -> float:
+        """Largest scale worth trying (any, up to ``limit``: drawn polygons stay sharp)."""
+        return limit
+
     def mask(self, scale: float, centre, size) -> np.ndarray:
         H, W = size
         img = Image.new("1", (W, H), 0)
@@ -100,6 +104,10 @@ class CutoutOccluder:
         ys, xs = np.nonzero(rgba[..., 3] >= 128)
         self.rgba = Image.fromarray(np.ascontiguousarray(rgba[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1]))
         self.half_diag = 0.5 * float(np.hypot(*self.rgba.size))
+
+    def max_scale(self, limit: float) -> float:
+        """At most twice the native size: more would look blocky."""
+        return min(limit, 2.0 * self.half_diag)
 
     def _placed(self, scale: float, centre, size):
         H, W = size
@@ -205,7 +213,10 @@ def occlude(
         k = int(rng.integers(1, 4))
         union = np.zeros((H, W), dtype=bool)
         placed = []
-        for j in range(k):
+        ratio = 0.0
+        # k occluders share the target; a few spares make up for cut-outs that cannot
+        # grow enough (they are not enlarged beyond twice their native size).
+        for j in range(k + 3):
             free = object_mask & ~union
             fy, fx = np.nonzero(free)
             if fy.size == 0:
@@ -213,12 +224,15 @@ def occlude(
             pick = rng.integers(fy.size)
             centre = np.array([fx[pick], fy[pick]], dtype=np.float64) + rng.normal(0, 0.15 * box_size, size=2)
             occ = new_occluder()
-            scale, m, covered = _bisect_scale(occ, centre, (H, W), union, object_mask, target * (j + 1) / k, area, s_max)
+            goal = target * min(j + 1, k) / k
+            scale, m, covered = _bisect_scale(occ, centre, (H, W), union, object_mask, goal, area, occ.max_scale(s_max))
             if covered > hi:
-                break
+                continue
             union |= m
             placed.append((occ, scale, centre, m))
-        ratio = occlusion_ratio(union, object_mask)
+            ratio = occlusion_ratio(union, object_mask)
+            if j + 1 >= k and ratio >= lo:
+                break
         if lo <= ratio <= hi:
             break
     else:
@@ -239,7 +253,7 @@ def occlude(
             centre = np.array([bx[pick], by[pick]], dtype=np.float64)
             occ = new_occluder()
             goal = min(bg_target, bg_ratio + rng.uniform(0.05, 0.25))
-            scale, m, covered = _bisect_scale(occ, centre, (H, W), union, background, goal, bg_area, s_max)
+            scale, m, covered = _bisect_scale(occ, centre, (H, W), union, background, goal, bg_area, occ.max_scale(s_max))
             trial = union | m
             if lo <= occlusion_ratio(trial, object_mask) <= hi:
                 union = trial

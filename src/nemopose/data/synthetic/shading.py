@@ -89,28 +89,32 @@ def render_instance(instance, camera, image_size, light: Light) -> RenderedObjec
     if not mask.any():
         return RenderedObject(rgb, mask)
     face = p2f[mask]  # (N,)
-    bary = frags.bary[0].numpy()[mask]  # (N, 3)
-    verts_np = verts.numpy()
+    bary = frags.bary[0].numpy()[mask].astype(np.float32)  # (N, 3)
     faces_np = faces.numpy()
-    corners = verts_np[faces_np[face]]  # (N, 3, 3)
-    points_obj = np.einsum("nk,nkd->nd", bary, corners)
+    verts_obj = verts.numpy().astype(np.float32)
+    R = camera.R_cam_obj[0].to(torch.float64).numpy().astype(np.float32)
+    t = camera.t_cam_obj[0].to(torch.float64).numpy().astype(np.float32)
+    verts_cam = verts_obj @ R.T + t
 
-    # Face normals, rotated into the camera frame and turned towards the viewer (meshes
-    # need not be consistently oriented; there is no backface culling).
-    tri = verts_np[faces_np]
+    def at_pixels(per_vertex):  # barycentric interpolation, (V, 3) -> (N, 3)
+        corners = per_vertex[faces_np[face]]  # (N, 3, 3)
+        return np.einsum("nk,nkd->nd", bary, corners)
+
+    points_obj = at_pixels(verts_obj)
+    points_cam = at_pixels(verts_cam)
+
+    # Face normals in the camera frame, turned towards the viewer (meshes need not be
+    # consistently oriented; there is no backface culling).
+    tri = verts_cam[faces_np]
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-    R = camera.R_cam_obj[0].to(torch.float64).numpy()
-    t = camera.t_cam_obj[0].to(torch.float64).numpy()
-    n_cam = normals[face] @ R.T  # (N, 3)
-    p_cam = points_obj @ R.T + t
-    view = -p_cam / np.linalg.norm(p_cam, axis=1, keepdims=True)
-    flip = np.sum(n_cam * view, axis=1) < 0
-    n_cam[flip] *= -1
+    normals /= np.maximum(np.sqrt(np.einsum("fd,fd->f", normals, normals)), 1e-12)[:, None]
+    n_cam = normals[face]  # (N, 3)
+    view = -points_cam / np.sqrt(np.einsum("nd,nd->n", points_cam, points_cam))[:, None]
+    n_cam *= np.where(np.einsum("nd,nd->n", n_cam, view) < 0, -1.0, 1.0).astype(np.float32)[:, None]
 
     # Albedo: part colour with its solid texture.
     face_part = np.asarray(instance.face_part)
-    part_colors = np.asarray(instance.part_colors, dtype=np.float64)
+    part_colors = np.asarray(instance.part_colors, dtype=np.float32)
     part = face_part[face]
     albedo = part_colors[part]
     for p, tex in enumerate(part_textures(instance.texture_seed, part_colors.shape[0])):
@@ -118,12 +122,13 @@ def render_instance(instance, camera, image_size, light: Light) -> RenderedObjec
         if sel.any():
             albedo[sel] = tex.apply(albedo[sel], points_obj[sel])
 
-    l = light.direction
+    l = light.direction.astype(np.float32)
     lambert = np.clip(n_cam @ l, 0.0, None)
     half = l[None, :] + view
-    half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-12)
-    spec = np.clip(np.sum(n_cam * half, axis=1), 0.0, None) ** light.shininess
-    shaded = albedo * (light.ambient + light.diffuse * lambert)[:, None] * light.color[None, :]
-    shaded += (light.specular * spec)[:, None] * light.color[None, :]
+    half /= np.maximum(np.sqrt(np.einsum("nd,nd->n", half, half)), 1e-12)[:, None]
+    spec = np.clip(np.einsum("nd,nd->n", n_cam, half), 0.0, None) ** np.float32(light.shininess)
+    color = light.color.astype(np.float32)[None, :]
+    shaded = albedo * (light.ambient + light.diffuse * lambert)[:, None] * color
+    shaded += (light.specular * spec)[:, None] * color
     rgb[mask] = np.clip(shaded, 0.0, 1.0)
     return RenderedObject(rgb, mask)

@@ -1,0 +1,70 @@
+"""Checkpoint files: atomic writes, latest/prune, clear errors for bad files."""
+
+import pytest
+import torch
+
+import nemopose.engine.checkpoint as ckpt
+from nemopose.engine.checkpoint import (
+    CheckpointError,
+    checkpoint_path,
+    latest_checkpoint,
+    list_checkpoints,
+    load_checkpoint,
+    load_for_inference,
+    prune_checkpoints,
+    save_checkpoint,
+)
+
+
+def test_save_is_atomic_and_a_failed_write_keeps_the_old_file(tmp_path, monkeypatch):
+    path = tmp_path / "checkpoints" / "step_00000001.pt"
+    save_checkpoint(path, {"a": torch.arange(3)})
+    assert torch.equal(torch.load(path)["a"], torch.arange(3))
+
+    def broken_save(obj, f):
+        f.write(b"half a checkpoint")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(ckpt.torch, "save", broken_save)
+    with pytest.raises(OSError, match="disk full"):
+        save_checkpoint(path, {"a": torch.arange(5)})
+    monkeypatch.undo()
+    assert torch.equal(torch.load(path)["a"], torch.arange(3))
+    assert sorted(p.name for p in path.parent.iterdir()) == ["step_00000001.pt"]  # no temporary file left
+
+
+def test_latest_ignores_temporary_and_foreign_files_and_prune_keeps_the_newest(tmp_path):
+    assert latest_checkpoint(tmp_path) is None
+    for step in (2, 10, 7):
+        save_checkpoint(checkpoint_path(tmp_path, step), {"step": step})
+    (tmp_path / "checkpoints" / ".step_00000099.pt.abc.tmp").write_bytes(b"torn")
+    (tmp_path / "checkpoints" / "notes.txt").write_text("x")
+    assert [p.name for p in list_checkpoints(tmp_path)] == ["step_00000002.pt", "step_00000007.pt", "step_00000010.pt"]
+    assert latest_checkpoint(tmp_path).name == "step_00000010.pt"
+    removed = prune_checkpoints(tmp_path, keep=2)
+    assert [p.name for p in removed] == ["step_00000002.pt"]
+    assert [p.name for p in list_checkpoints(tmp_path)] == ["step_00000007.pt", "step_00000010.pt"]
+
+
+def test_bad_checkpoints_raise_errors_naming_the_file(tmp_path):
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "nope.pt")
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_for_inference(tmp_path)
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"this is not a checkpoint")
+    with pytest.raises(CheckpointError, match="garbage.pt"):
+        load_checkpoint(garbage)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"model": torch.zeros(2)}, foreign)
+    with pytest.raises(CheckpointError, match=r"foreign\.pt.*not a nemopose checkpoint"):
+        load_for_inference(foreign)
+    partial = tmp_path / "partial.pt"
+    torch.save({"format": ckpt.CHECKPOINT_FORMAT, "version": ckpt.CHECKPOINT_VERSION, "config": {}}, partial)
+    with pytest.raises(CheckpointError, match=r"partial\.pt.*lacks field 'category'"):
+        load_checkpoint(partial)
+    # code in a pickle is refused (weights-only loading)
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": ckpt.CHECKPOINT_FORMAT, "obj": pytest.raises}, evil)
+    with pytest.raises(CheckpointError, match="evil.pt"):
+        load_checkpoint(evil)

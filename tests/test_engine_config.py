@@ -1,0 +1,131 @@
+"""TrainConfig: presets, JSON round trip, clear errors, CLI options; the learning-rate schedules."""
+
+import json
+import math
+from dataclasses import fields, replace
+
+import pytest
+from click.testing import CliRunner
+
+from nemopose.cli import main
+from nemopose.engine.config import (
+    PRESETS,
+    ConfigError,
+    TrainConfig,
+    apply_overrides,
+    config_from_json,
+    load_config,
+    save_config,
+)
+from nemopose.engine.schedule import learning_rate
+
+
+def test_paper_preset_holds_the_published_setup():
+    p = PRESETS["paper"]
+    assert (p.backbone, p.pretrained, p.lr, p.weight_decay, p.batch_size, p.epochs) == ("resnet50", "imagenet", 1e-4, 1e-4, 108, 800)
+    assert (p.temperature, p.num_background, p.remove_near_pix, p.clutter_weight, p.clutter_reg_weight) == (0.07, 5, 48.0, 0.005, 0.1)
+    assert (p.num_clutter, p.bank_momentum, p.feature_dim) == (2560, 0.9, 128)
+    q = PRESETS["cpu-quick"]
+    assert (q.backbone, q.pretrained, q.device) == ("resnet18", "none", "cpu") and q.batch_size < p.batch_size
+
+
+def test_json_round_trip_and_loss_config(tmp_path):
+    cfg = replace(PRESETS["cpu-quick"], data="/x", category="car", lr_milestones=(3, 7), decoder_channels=(64, 32), amp=True)
+    path = save_config(cfg, tmp_path)
+    assert path.name == "config.json"
+    back = load_config(tmp_path)
+    assert back == cfg and back.lr_milestones == (3, 7)
+    loss = back.loss_config()
+    assert (loss.temperature, loss.stride, loss.remove_near_pix) == (cfg.temperature, 8, cfg.remove_near_pix)
+
+
+def test_unknown_key_wrong_type_and_range_name_the_file_and_key(tmp_path):
+    path = tmp_path / "config.json"
+    good = TrainConfig().to_json()
+    path.write_text(json.dumps({**good, "lerning_rate": 0.1}))
+    with pytest.raises(ConfigError, match=r"config\.json.*unknown key 'lerning_rate'"):
+        load_config(path)
+    path.write_text(json.dumps({**good, "batch_size": "many"}))
+    with pytest.raises(ConfigError, match=r"config\.json.*batch_size.*integer"):
+        load_config(path)
+    path.write_text(json.dumps({**good, "backbone": "vgg"}))
+    with pytest.raises(ConfigError, match=r"backbone.*resnet50"):
+        load_config(path)
+    path.write_text(json.dumps({**good, "lr": -1}))
+    with pytest.raises(ConfigError, match=r"lr"):
+        load_config(path)
+    path.write_text("{not json")
+    with pytest.raises(ConfigError, match=r"config\.json.*not valid JSON"):
+        load_config(path)
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "missing.json")
+    # ints are accepted for float fields and become floats; missing keys take defaults
+    cfg = config_from_json({"lr": 1, "epochs": 3})
+    assert cfg.lr == 1.0 and isinstance(cfg.lr, float) and cfg.epochs == 3 and cfg.batch_size == 108
+
+
+def test_bad_values_raise_config_error():
+    with pytest.raises(ConfigError, match="accumulation_steps"):
+        TrainConfig(batch_size=2, accumulation_steps=4)
+    with pytest.raises(ConfigError, match="lr_milestones"):
+        TrainConfig(lr_milestones=(5, 3))
+    with pytest.raises(ConfigError, match="amp"):
+        TrainConfig(amp="yes")
+    with pytest.raises(ConfigError, match="decoder_channels"):
+        TrainConfig(decoder_channels=(8,))
+    with pytest.raises(ConfigError, match="--data"):
+        TrainConfig(category="car").check_ready()
+    with pytest.raises(ConfigError, match="nonsense"):
+        apply_overrides(TrainConfig(), {"nonsense": 1})
+
+
+def test_every_field_has_a_cli_option_with_help():
+    result = CliRunner().invoke(main, ["train", "--help"], terminal_width=200)
+    assert result.exit_code == 0, result.output
+    for f in fields(TrainConfig):
+        assert f.metadata["help"].strip()
+        flag = "--" + f.metadata.get("flag", f.name).replace("_", "-")
+        assert flag in result.output, flag
+    for flag in ("--out", "--preset", "--resume", "--config", "--amp / --no-amp"):
+        assert flag in result.output
+
+
+def test_cli_errors_are_clean(tmp_path):
+    result = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "run"), "--preset", "cpu-quick", "--category", "x"])
+    assert result.exit_code != 0 and "--data" in result.output and "Traceback" not in result.output
+    result = CliRunner().invoke(
+        main, ["train", "--out", str(tmp_path / "run"), "--data", str(tmp_path), "--category", "x", "--lr-milestones", "1,a"]
+    )
+    assert result.exit_code != 0 and "comma-separated integers" in result.output
+
+
+# -- learning-rate schedules ----------------------------------------------------------------
+
+
+def test_constant_schedule():
+    cfg = TrainConfig(lr=3e-4)
+    assert [learning_rate(cfg, s, 10, 1000) for s in (0, 5, 999)] == [3e-4] * 3
+
+
+def test_step_schedule_compounds_at_the_milestones():
+    cfg = TrainConfig(lr=1e-4, lr_schedule="step", lr_milestones=(2, 4), lr_gamma=0.2)
+    spe = 10  # steps per epoch
+    expected = {0: 1e-4, 19: 1e-4, 20: 2e-5, 39: 2e-5, 40: 4e-6, 95: 4e-6}
+    for step, lr in expected.items():
+        assert learning_rate(cfg, step, spe, 100) == pytest.approx(lr, rel=1e-12), step
+    # three milestones compound to gamma ** 3
+    cfg3 = replace(cfg, lr_milestones=(1, 2, 3), lr_gamma=0.5)
+    assert learning_rate(cfg3, 30, spe, 100) == pytest.approx(1e-4 * 0.125)
+
+
+def test_cosine_schedule_hand_values():
+    cfg = TrainConfig(lr=1e-3, lr_min=1e-5, lr_schedule="cosine")
+    total = 200
+    assert learning_rate(cfg, 0, 10, total) == pytest.approx(1e-3)
+    assert learning_rate(cfg, 100, 10, total) == pytest.approx(1e-5 + (1e-3 - 1e-5) * 0.5)
+    assert learning_rate(cfg, 50, 10, total) == pytest.approx(1e-5 + (1e-3 - 1e-5) * 0.5 * (1 + math.cos(math.pi / 4)))
+    assert learning_rate(cfg, 200, 10, total) == pytest.approx(1e-5)
+    lrs = [learning_rate(cfg, s, 10, total) for s in range(total)]
+    assert all(a >= b for a, b in zip(lrs, lrs[1:]))
+    with pytest.raises(ValueError):
+        learning_rate(cfg, -1, 10, total)

@@ -1,0 +1,124 @@
+"""DDP: ``torchrun --nproc_per_node 2 -m nemopose train`` (gloo, CPU) equals one process.
+
+Two steps with a global batch of 4 split into 2 accumulation chunks, each chunk split
+over the two processes (one image per process per chunk), synchronised BatchNorm in
+training mode. Each DDP step is compared with the single-process step from the same
+state (step 1 from the same initialisation; step 2 by resuming a single process from the
+DDP checkpoint of step 1, so Adam's amplification of rounding noise in step 1 cannot
+hide or fake a difference): parameters, BN statistics, Adam moments, feature banks and
+the logged losses must agree to float tolerance.
+"""
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from dataclasses import replace
+
+import pytest
+import torch
+
+from nemopose.engine import TrainConfig
+from nemopose.engine.checkpoint import checkpoint_path, load_checkpoint
+from nemopose.engine.toydata import write_toy_dataset
+from nemopose.engine.trainer import train
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def assert_same_state(a: dict, b: dict, lr: float) -> None:
+    """Checkpoints ``a`` and ``b`` made by the same step from the same state agree to float
+    rounding. Adam divides every gradient element by its own magnitude, so rounding noise
+    in an element whose gradient is ~0 can flip its update sign (a change of up to 2 lr):
+    parameters must agree to 1% of lr except for a 1e-4 share of elements, and everywhere
+    within 2 lr; gradient moments, BN statistics and banks must agree closely."""
+    assert a["step"] == b["step"]
+    for p, state in b["optimizer"]["state"].items():
+        for key in ("exp_avg", "exp_avg_sq"):
+            got, ref = a["optimizer"]["state"][p][key], state[key]
+            assert float((got - ref).norm()) <= 1e-3 * float(ref.norm()) + 1e-12, (p, key)
+    off = total = 0
+    for name, ref in b["extractor"].items():
+        got = a["extractor"][name]
+        if not ref.is_floating_point():
+            assert torch.equal(got, ref), name
+        elif "running" in name:  # BN statistics of the synchronised batches
+            assert torch.allclose(got, ref, rtol=1e-4, atol=1e-5), name
+        else:
+            diff = (got - ref).abs()
+            assert float(diff.max()) <= 2.1 * lr, name
+            off += int((diff > 0.01 * lr).sum())
+            total += diff.numel()
+    assert off <= 1e-4 * total, (off, total)
+    for name in ("vertex_features", "clutter_features", "num_vertices", "clutter_pointer"):
+        assert torch.allclose(a["banks"][name].double(), b["banks"][name].double(), atol=1e-5), name
+
+
+def test_two_gloo_processes_equal_a_single_process_run(tmp_path):
+    root = write_toy_dataset(tmp_path / "toy", 8, num_subtypes=2)
+    config = TrainConfig(
+        data=str(root),
+        category="box",
+        backbone="resnet18",
+        pretrained="none",
+        feature_dim=16,
+        decoder_channels=(32, 16),
+        batch_size=4,
+        accumulation_steps=2,
+        max_steps=2,
+        lr=1e-3,
+        num_workers=0,
+        num_clutter=12,  # small: the FIFO wraps within the two steps
+        remove_near_pix=6.0,
+        batch_norm="sync",
+        device="cpu",
+        progress=False,
+        log_every=1,
+        checkpoint_every=1,
+    )
+    flags = []
+    for name, value in config.to_json().items():
+        flag = "--" + ("mesh" if name == "mesh_type" else name).replace("_", "-")
+        if isinstance(value, bool):
+            flags.append(flag if value else f"--no-{flag[2:]}")
+        elif isinstance(value, list):
+            flags += [flag, ",".join(str(v) for v in value)]
+        else:
+            flags += [flag, str(value)]
+    port = _free_port()
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc_per_node", "2"]
+    cmd += ["--master_addr", "127.0.0.1", "--master_port", str(port), "-m", "nemopose", "train"]
+    cmd += ["--out", str(tmp_path / "ddp"), *flags]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+
+    ddp1, ddp2 = (load_checkpoint(checkpoint_path(tmp_path / "ddp", step)) for step in (1, 2))
+
+    # step 1 from the same initial state
+    train(replace(config, max_steps=1), tmp_path / "single")
+    single1 = load_checkpoint(tmp_path / "single")
+    assert_same_state(ddp1, single1, config.lr)
+    # step 2 from the same state: resume a single process from the DDP checkpoint of step 1
+    target = checkpoint_path(tmp_path / "from_ddp", 1)
+    target.parent.mkdir(parents=True)
+    shutil.copy(checkpoint_path(tmp_path / "ddp", 1), target)
+    train(config, tmp_path / "from_ddp", resume=True)
+    single2 = load_checkpoint(tmp_path / "from_ddp")
+    assert single2["step"] == 2
+    assert_same_state(ddp2, single2, config.lr)
+    assert int(single2["banks"]["clutter_pointer"]) == (2 * 4 * 5) % 12  # 5 background cells per image
+
+    # only rank 0 wrote: one metrics line per step, with the single-process losses
+    ddp_lines = [json.loads(x) for x in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()]
+    single_lines = [json.loads(x) for x in (tmp_path / "single" / "metrics.jsonl").read_text().splitlines()]
+    single_lines += [json.loads(x) for x in (tmp_path / "from_ddp" / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in ddp_lines] == [m["step"] for m in single_lines] == [1, 2]
+    for x, y in zip(ddp_lines, single_lines):
+        assert x["loss"] == pytest.approx(y["loss"], rel=1e-5)

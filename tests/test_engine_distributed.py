@@ -1,0 +1,115 @@
+"""Rank logic: no-ops on one process; gathers and GlobalBatchNorm2d on two gloo processes."""
+
+import os
+import socket
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+from torch import nn
+
+from nemopose.engine import distributed as D
+
+
+def test_single_process_helpers_are_no_ops(monkeypatch):
+    monkeypatch.delenv("WORLD_SIZE", raising=False)
+    ctx = D.init_distributed("cpu")
+    assert (ctx.rank, ctx.world_size, ctx.backend, ctx.owns_group) == (0, 1, None, False)
+    assert D.is_main_process() and D.world_size() == 1 and D.rank() == 0
+    t = torch.arange(6.0).reshape(3, 2)
+    assert D.all_gather_tensors(t)[0] is t and D.all_gather_cat(t) is t and D.all_reduce_sum(t) is t
+    module = nn.Linear(2, 2)
+    assert D.wrap_ddp(module, ctx) is module and D.unwrap(module) is module
+    bn = nn.Sequential(nn.BatchNorm2d(3))
+    assert D.convert_batchnorm(bn, "sync", ctx) is bn and isinstance(bn[0], nn.BatchNorm2d)
+    with pytest.raises(ValueError, match="batch_norm"):
+        D.convert_batchnorm(bn, "magic", ctx)
+    with pytest.raises(ValueError, match="device"):
+        D.resolve_device("tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="CUDA is not available"):
+            D.resolve_device("cuda")
+
+
+def test_global_batchnorm_converts_and_matches_batchnorm_on_one_process():
+    net = nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4))
+    net[1].weight.data.uniform_(0.5, 1.5)
+    ref = nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4))
+    ref.load_state_dict(net.state_dict())
+    D.GlobalBatchNorm2d.convert(net)
+    assert isinstance(net[1], D.GlobalBatchNorm2d)
+    x = torch.randn(2, 3, 6, 6)
+    assert torch.allclose(net(x), ref(x), atol=1e-6)
+    assert torch.allclose(net[1].running_var, ref[1].running_var)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _worker(rank: int, world: int, port: int, x_all: torch.Tensor, g_all: torch.Tensor, state: dict, out_dir: str):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    ctx = D.init_distributed("cpu")
+    try:
+        assert ctx.owns_group and ctx.backend == "gloo" and D.is_distributed()
+        # variable-size gathers: rank r has r + 1 rows (and rank 0 once has none)
+        mine = torch.full((rank + 1, 2), float(rank))
+        parts = D.all_gather_tensors(mine)
+        empty = D.all_gather_tensors(torch.zeros(0 if rank == 0 else 2, 3))
+        total = D.all_reduce_sum(torch.tensor([float(rank + 1)]))
+        # GlobalBatchNorm2d on this rank's share of the batch (rank 0: 1 image, rank 1: 2 images)
+        bn = D.GlobalBatchNorm2d(3)
+        bn.load_state_dict(state)
+        lo, hi = (0, 1) if rank == 0 else (1, 3)
+        x = x_all[lo:hi].clone().requires_grad_(True)
+        y = bn(x)
+        (y * g_all[lo:hi]).sum().backward()
+        torch.save(
+            {
+                "parts": parts,
+                "empty": [p.shape for p in empty],
+                "total": total,
+                "y": y.detach(),
+                "gx": x.grad,
+                "gw": bn.weight.grad,
+                "gb": bn.bias.grad,
+                "running_mean": bn.running_mean,
+                "running_var": bn.running_var,
+            },
+            os.path.join(out_dir, f"rank{rank}.pt"),
+        )
+    finally:
+        D.shutdown_distributed(ctx)
+
+
+def test_gathers_and_global_batchnorm_on_two_gloo_processes(tmp_path):
+    torch.manual_seed(0)
+    x_all = torch.randn(3, 3, 4, 5) * 2 + 1
+    g_all = torch.randn(3, 3, 4, 5)
+    ref = nn.BatchNorm2d(3)
+    ref.weight.data.uniform_(0.5, 1.5)
+    ref.bias.data.uniform_(-0.5, 0.5)
+    state = {k: v.clone() for k, v in ref.state_dict().items()}
+    mp.spawn(_worker, args=(2, _free_port(), x_all, g_all, state, str(tmp_path)), nprocs=2, join=True)
+    r = [torch.load(tmp_path / f"rank{i}.pt") for i in range(2)]
+
+    for res in r:
+        assert [p.tolist() for p in res["parts"]] == [[[0.0, 0.0]], [[1.0, 1.0], [1.0, 1.0]]]
+        assert [tuple(s) for s in res["empty"]] == [(0, 3), (2, 3)]
+        assert float(res["total"]) == 3.0
+
+    # oracle: plain BatchNorm2d on the whole batch in one process
+    x = x_all.clone().requires_grad_(True)
+    y = ref(x)
+    (y * g_all).sum().backward()
+    assert torch.allclose(torch.cat([r[0]["y"], r[1]["y"]]), y.detach(), atol=1e-5)
+    assert torch.allclose(torch.cat([r[0]["gx"], r[1]["gx"]]), x.grad, atol=1e-5)
+    # parameter gradients are per-rank shares that DDP sums (averages) later
+    assert torch.allclose(r[0]["gw"] + r[1]["gw"], ref.weight.grad, atol=1e-5)
+    assert torch.allclose(r[0]["gb"] + r[1]["gb"], ref.bias.grad, atol=1e-5)
+    for res in r:
+        assert torch.allclose(res["running_mean"], ref.running_mean, atol=1e-6)
+        assert torch.allclose(res["running_var"], ref.running_var, atol=1e-6)

@@ -1,0 +1,173 @@
+"""The training loop end to end on tiny data: CLI smoke run, exact resume, NaN guard, learning."""
+
+import json
+from dataclasses import replace
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+import nemopose.engine.trainer as trainer_module
+from nemopose.cli import main
+from nemopose.data import PreparedDataset
+from nemopose.engine import ConfigError, TrainConfig, load_config
+from nemopose.engine.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint, load_for_inference
+from nemopose.engine.diagnostics import vertex_retrieval
+from nemopose.engine.toydata import write_toy_dataset
+from nemopose.engine.trainer import NonFiniteLossError, Trainer, train
+
+
+@pytest.fixture(scope="module")
+def toy_root(tmp_path_factory):
+    """8 coloured-box images of 64 x 64, two subtypes."""
+    return write_toy_dataset(tmp_path_factory.mktemp("toy"), 8, num_subtypes=2)
+
+
+def tiny(root, **over) -> TrainConfig:
+    """A ResNet18 with a narrow decoder and small banks: fast on a CPU."""
+    values = dict(
+        data=str(root),
+        category="box",
+        backbone="resnet18",
+        pretrained="none",
+        feature_dim=16,
+        decoder_channels=(32, 16),
+        batch_size=4,
+        epochs=100,
+        num_workers=0,
+        num_clutter=32,
+        remove_near_pix=6.0,
+        device="cpu",
+        progress=False,
+        log_every=1,
+        checkpoint_every=0,
+    )
+    values.update(over)
+    return TrainConfig(**values)
+
+
+def read_metrics(run):
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_cli_smoke_run_of_two_iterations_writes_a_complete_run(toy_root, tmp_path):
+    run = tmp_path / "run"
+    args = ["train", "--preset", "cpu-quick", "--data", str(toy_root), "--category", "box", "--mesh", "multi_cuboid"]
+    args += ["--out", str(run), "--max-steps", "2", "--batch-size", "2", "--num-workers", "1", "--no-progress"]
+    args += ["--feature-dim", "16", "--decoder-channels", "32,16", "--num-clutter", "32", "--remove-near-pix", "6"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    assert "trained 2 steps" in result.output
+
+    config = load_config(run)
+    assert (config.backbone, config.batch_size, config.max_steps, config.decoder_channels) == ("resnet18", 2, 2, (32, 16))
+    metrics = read_metrics(run)
+    assert [m["step"] for m in metrics] == [1, 2]
+    for m in metrics:
+        assert set(m) >= {"step", "epoch", "loss", "contrastive", "clutter_reg", "lr", "images_per_s"}
+        assert all(isinstance(m[k], float) and m[k] == m[k] for k in ("loss", "contrastive", "lr", "images_per_s"))
+        assert m["loss"] == pytest.approx(m["contrastive"] + 0.1 * m["clutter_reg"])
+    assert latest_checkpoint(run).name == "step_00000002.pt"
+
+    # the checkpoint alone is enough for inference
+    model = load_for_inference(run)
+    dataset = PreparedDataset(toy_root, "box", "train", mesh_type="multi_cuboid")
+    assert (model.category, model.mesh_type, model.crop_size, model.step) == ("box", "multi_cuboid", (64, 64), 2)
+    assert model.config == config and not model.extractor.training
+    assert len(model.meshes) == 2
+    for mesh, ref in zip(model.meshes, dataset.meshes()):
+        assert torch.equal(mesh.vertices, ref.vertices) and torch.equal(mesh.faces, ref.faces)
+    assert model.mesh_model.num_vertices.tolist() == [m.num_vertices for m in dataset.meshes()]
+    with torch.no_grad():
+        features = model.extractor(dataset[0]["image"][None])
+    assert features.shape == (1, 16, 8, 8)
+    assert torch.allclose(features.norm(dim=1), torch.ones(1, 8, 8), atol=1e-5)
+
+
+def _same_state(a: dict, b: dict) -> None:
+    for key in ("extractor", "banks"):
+        assert a[key].keys() == b[key].keys()
+        for name in a[key]:
+            assert torch.equal(a[key][name], b[key][name]), f"{key}.{name}"
+    sa, sb = a["optimizer"]["state"], b["optimizer"]["state"]
+    assert sa.keys() == sb.keys()
+    for p in sa:
+        for name in sa[p]:
+            assert torch.equal(torch.as_tensor(sa[p][name]), torch.as_tensor(sb[p][name])), f"optimizer {p} {name}"
+
+
+def test_resume_continues_exactly(toy_root, tmp_path):
+    # 8 images, batch 4 -> 2 steps per epoch; accumulation, augmentation and a step
+    # schedule are on, so every stream that could drift is exercised.
+    cfg = tiny(toy_root, accumulation_steps=2, augment="photometric", lr=1e-3, lr_schedule="step", lr_milestones=(1,))
+    straight = tmp_path / "straight"
+    train(replace(cfg, max_steps=4), straight)
+
+    split = tmp_path / "split"
+    train(replace(cfg, max_steps=1), split)
+    # a run killed after logging step 2 but before its next checkpoint
+    with open(split / "metrics.jsonl", "a") as f:
+        f.write(json.dumps({"step": 2, "loss": 123.0}) + "\n" + '{"step": 3, "lo')
+    result = train(replace(cfg, max_steps=4), split, resume=True)
+    assert result.step == 4
+
+    a, b = load_checkpoint(straight), load_checkpoint(split)
+    assert a["step"] == b["step"] == 4 and a["epoch"] == 2
+    _same_state(a, b)
+    ma, mb = read_metrics(straight), read_metrics(split)
+    assert [m["step"] for m in mb] == [1, 2, 3, 4]
+    for x, y in zip(ma, mb):
+        assert (x["loss"], x["lr"]) == (y["loss"], y["lr"])
+    assert [m["lr"] for m in ma] == pytest.approx([1e-3, 1e-3, 2e-4, 2e-4])
+    # epoch ends and the end write checkpoints; two are kept
+    assert [p.name for p in list_checkpoints(straight)] == ["step_00000002.pt", "step_00000004.pt"]
+
+
+def test_nonfinite_loss_stops_naming_the_step(toy_root, tmp_path, monkeypatch):
+    calls = {"n": 0}
+    real_loss = trainer_module.contrastive_loss
+
+    def poisoned(*args, **kwargs):
+        out = real_loss(*args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] == 3:  # the third step's loss
+            out.contrastive = out.contrastive * float("nan")
+            out.loss = out.contrastive + out.clutter_reg
+        return out
+
+    monkeypatch.setattr(trainer_module, "contrastive_loss", poisoned)
+    run = tmp_path / "run"
+    cfg = tiny(toy_root, checkpoint_every=1, max_steps=4)
+    with pytest.raises(NonFiniteLossError, match=r"step 3 \(epoch 1\)") as info:
+        train(cfg, run)
+    assert info.value.step == 3
+    state = load_checkpoint(run)  # the last good step is on disk, finite
+    assert state["step"] == 2
+    assert all(bool(torch.isfinite(v).all()) for v in state["extractor"].values() if v.is_floating_point())
+    assert [m["step"] for m in read_metrics(run)] == [1, 2]
+    monkeypatch.undo()
+
+    # the run folder is protected, a resumed run must keep its settings ...
+    with pytest.raises(ConfigError, match="already holds checkpoints"):
+        Trainer(cfg, run)
+    with pytest.raises(ConfigError, match=r"lr \(saved: lr=0\.0001\)"):
+        Trainer(replace(cfg, lr=1e-3), run, resume=True)
+    # ... and continues from the last checkpoint (a runtime field may change)
+    result = train(replace(cfg, max_steps=3), run, resume=True)
+    assert result.step == 3 and [m["step"] for m in read_metrics(run)] == [1, 2, 3]
+
+
+def test_trained_tiny_model_features_identify_vertices(tmp_path):
+    """A few steps on coloured boxes: the feature at a vertex retrieves its own bank row."""
+    root = write_toy_dataset(tmp_path / "toy", 8, num_subtypes=1, seed=1)
+    cfg = tiny(root, feature_dim=32, decoder_channels=(64, 32), batch_size=8, lr=1e-3, bank_momentum=0.5, num_clutter=40)
+    cfg = replace(cfg, max_steps=8, checkpoint_epochs=0)  # banks with little memory: a short run
+    trainer = Trainer(cfg, tmp_path / "run")
+    before = vertex_retrieval(trainer.extractor, trainer.bank, trainer.dataset, k=5)
+    trainer.fit()
+    after = vertex_retrieval(trainer.extractor, trainer.bank, trainer.dataset, k=5)
+    trainer.close()
+    assert before["num_vertices"] == after["num_vertices"] > 100
+    assert before["topk"] < 2.5 * before["chance_topk"] < 0.3  # untrained: about chance (5 / 54)
+    assert after["topk"] > 0.5 and after["topk"] > 5 * after["chance_topk"]
+    assert after["top1"] > 2 * before["top1"]

@@ -1,0 +1,246 @@
+"""``evaluate``: poses on prepared splits, resume, sharding (in one process and under two
+gloo processes), the tables, and the CLI with a really trained tiny checkpoint.
+
+Most tests use an *oracle* model: its "extractor" returns, for each toy image, the
+mesh's own vertex features rendered at the image's annotated pose over a cluttered
+background. The solver must then find the annotated pose, so the rows the tests compare
+are meaningful poses, not the degenerate output of an untrained network.
+"""
+
+import hashlib
+import json
+import math
+import os
+import socket
+from dataclasses import replace
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+import torch.nn.functional as F
+from click.testing import CliRunner
+from torch import nn
+
+from nemopose.cli import main
+from nemopose.data import PreparedDataset
+from nemopose.data.format import read_manifest, read_records, write_manifest, write_records
+from nemopose.engine.checkpoint import TrainedNeMo
+from nemopose.engine.toydata import write_toy_dataset
+from nemopose.eval.evaluate import EvalError, evaluate, merge_shards, read_predictions, shard_indices, write_reports
+from nemopose.geometry import PascalCamera
+from nemopose.model import NeuralMeshModel
+from nemopose.pose import PoseConfig
+from nemopose.render import render_features
+
+D = 16
+CONFIG = PoseConfig(init_samples=144, steps=60)
+
+
+def add_test_splits(root, category="box", levels=(("test", 0), ("test_L1", 1))):
+    """Copy the toy train records into test splits (same images, their own level)."""
+    records = read_records(root / category / "train" / "records.jsonl")
+    for split, level in levels:
+        write_records(root / category / split / "records.jsonl", [replace(r, level=level) for r in records])
+    manifest = read_manifest(root)
+    info = manifest.categories[category]
+    splits = {**info.splits, **{split: len(records) for split, _ in levels}}
+    write_manifest(root, replace(manifest, categories={category: replace(info, splits=splits)}))
+    return root
+
+
+def _key(image: torch.Tensor) -> str:
+    return hashlib.sha1((image * 255).round().to(torch.uint8).numpy().tobytes()).hexdigest()
+
+
+class OracleExtractor(nn.Module):
+    """Looks each image up by content and returns its precomputed feature map."""
+
+    def __init__(self, table: dict):
+        super().__init__()
+        self.table = table
+        self.calls = 0
+
+    def forward(self, images):
+        self.calls += images.shape[0]
+        return torch.stack([self.table[_key(im)] for im in images])
+
+
+def oracle_model(root) -> TrainedNeMo:
+    dataset = PreparedDataset(root, "box", "train", mesh_type=None)
+    meshes = dataset.meshes("multi_cuboid")
+    g = torch.Generator().manual_seed(0)
+    bank = NeuralMeshModel([m.num_vertices for m in meshes], feature_dim=D, num_clutter=4, generator=g)
+    clutter = F.normalize(torch.randn(D, generator=g), dim=0)
+    bank.clutter_features.copy_(clutter.expand(4, D))
+    H, W = dataset.image_size
+    table = {}
+    for n, record in enumerate(dataset.records):
+        sample = dataset[n]
+        s = record.cad_index - 1
+        f64 = lambda v: torch.tensor([v], dtype=torch.float64)  # noqa: E731
+        camera = PascalCamera(
+            f64(record.azimuth), f64(record.elevation), f64(record.theta), f64(record.distance),
+            torch.tensor([record.principal], dtype=torch.float64), f64(record.focal), f64(record.viewport),
+        ).scaled(1 / 8)
+        vbank = bank.vertex_bank(s).double()
+        rendered, mask = render_features(meshes[s].vertices.double(), meshes[s].faces, vbank, camera, (H // 8, W // 8))
+        noise = torch.randn(1, D, H // 8, W // 8, generator=g, dtype=torch.float64)
+        background = F.normalize(1.5 * clutter[None, :, None, None].double() + 0.6 * noise, dim=1)
+        table[_key(sample["image"])] = torch.where(mask[:, None], F.normalize(rendered, dim=1), background)[0].float()
+    return TrainedNeMo(
+        extractor=OracleExtractor(table), mesh_model=bank, meshes=meshes, mesh_type="multi_cuboid", category="box",
+        crop_size=(H, W), config=None, step=7, path="oracle",
+    )
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    root = write_toy_dataset(tmp_path_factory.mktemp("toy"), 6, crop_size=(128, 128), num_subtypes=2, target_vertices=120)
+    return add_test_splits(root)
+
+
+@pytest.fixture(scope="module")
+def unsharded(toy, tmp_path_factory):
+    """One full evaluation (both subtype modes, two splits) shared by several tests."""
+    out = tmp_path_factory.mktemp("unsharded")
+    summary = evaluate(oracle_model(toy), toy, out, splits=("test", "test_L1"), pose_config=CONFIG, subtype="both",
+                       batch_size=4, num_workers=0, device="cpu", progress=False)
+    return out, summary
+
+
+def _rows(out, split="test", mode="given"):
+    return read_predictions(out / "predictions" / "box" / f"{split}.{mode}.jsonl")
+
+
+def test_shard_indices_partition_the_rows():
+    parts = [shard_indices(10, r, 3) for r in range(3)]
+    assert parts == [[0, 3, 6, 9], [1, 4, 7], [2, 5, 8]]
+    assert sorted(sum(parts, [])) == list(range(10))
+    with pytest.raises(ValueError, match="rank"):
+        shard_indices(10, 3, 3)
+
+
+def test_evaluate_recovers_poses_and_writes_the_tables(toy, unsharded):
+    out, summary = unsharded
+    assert summary.solved == {"test.given": 6, "test.all": 6, "test_L1.given": 6, "test_L1.all": 6}
+    ids = [r.id for r in read_records(toy / "box" / "test" / "records.jsonl")]
+    for split in ("test", "test_L1"):
+        for mode in ("given", "all"):
+            rows = _rows(out, split, mode)
+            assert [r["id"] for r in rows] == ids  # merged in dataset order
+            assert max(r["error_deg"] for r in rows) < 3.0
+            assert all(r["subtype"] == r["gt_subtype"] for r in rows)
+            assert all(r["mode"] == mode and r["split"] == split for r in rows)
+    assert {r["level"] for r in _rows(out, "test_L1")} == {1}
+    assert not list((out / "predictions" / "box").glob("*.rank*.jsonl"))  # shards merged away
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics) == {"NeMo-MultiCuboid", "NeMo-MultiCuboid w/o subtype"}
+    mean = metrics["NeMo-MultiCuboid"]["test"]["mean"]
+    assert mean["count"] == 6 and mean["acc_pi_6"] == 1.0 and mean["acc_pi_18"] == 1.0
+    errors = sorted(r["error_deg"] for r in _rows(out))
+    assert mean["median_error_deg"] == pytest.approx((errors[2] + errors[3]) / 2)
+    table = (out / "table.md").read_text()
+    row = next(line for line in table.splitlines() if line.startswith("| NeMo-MultiCuboid |"))
+    cells = [c.strip() for c in row.split("|")[1:-1]]
+    assert cells[1:5] == ["100.0", "100.0", "-", "-"]  # Acc pi/6 at L0, L1; no L2, L3 here
+
+
+def test_resume_skips_finished_images(toy, unsharded, tmp_path):
+    out, _ = unsharded
+    first = _rows(out)
+    model = oracle_model(toy)
+    run = tmp_path / "resume"
+    (run / "predictions" / "box").mkdir(parents=True)
+    for name in ("settings.json",):
+        (run / "predictions" / "box" / name).write_text((out / "predictions" / "box" / name).read_text())
+    # four finished images, and a line torn by a killed run
+    lines = [json.dumps(r, sort_keys=True) for r in first[:4]]
+    (run / "predictions" / "box" / "test.given.jsonl").write_text("\n".join(lines) + "\n" + lines[0][:30])
+    summary = evaluate(model, toy, run, splits=("test",), pose_config=CONFIG, subtype="given", batch_size=4,
+                       num_workers=0, device="cpu", progress=False)
+    assert summary.solved == {"test.given": 2} and summary.skipped == {"test.given": 4}
+    assert model.extractor.calls == 2  # only the missing images were even looked at
+    again = _rows(run)
+    assert [r["id"] for r in again] == [r["id"] for r in first]
+    for a, b in zip(again, first):
+        assert a["azimuth"] == pytest.approx(b["azimuth"], abs=1e-6) and a["loss"] == pytest.approx(b["loss"], abs=1e-6)
+    # a third run has nothing to do
+    summary = evaluate(model, toy, run, splits=("test",), pose_config=CONFIG, batch_size=4, num_workers=0, device="cpu",
+                       progress=False)
+    assert summary.solved == {"test.given": 0} and model.extractor.calls == 2
+
+
+def test_other_settings_in_the_same_folder_are_refused(toy, unsharded):
+    out, _ = unsharded
+    with pytest.raises(EvalError, match=r"settings\.json.*'pose'"):
+        evaluate(oracle_model(toy), toy, out, splits=("test",), pose_config=replace(CONFIG, steps=5),
+                 num_workers=0, device="cpu", progress=False)
+
+
+def _compare(rows_a, rows_b):
+    assert [r["id"] for r in rows_a] == [r["id"] for r in rows_b]
+    for a, b in zip(rows_a, rows_b):
+        for key in ("azimuth", "elevation", "theta", "distance", "loss", "error"):
+            assert a[key] == pytest.approx(b[key], abs=1e-6), key
+        assert a["init_index"] == b["init_index"] and a["subtype"] == b["subtype"]
+
+
+def test_sharded_equals_unsharded(toy, unsharded, tmp_path):
+    out, _ = unsharded
+    model = oracle_model(toy)
+    for rank in range(2):
+        summary = evaluate(model, toy, tmp_path, splits=("test",), pose_config=CONFIG, subtype="all", batch_size=2,
+                           num_workers=0, device="cpu", rank=rank, world_size=2, progress=False)
+        assert summary.solved == {"test.all": 3} and summary.table_file is None
+    assert len(list((tmp_path / "predictions" / "box").glob("test.all.rank*.jsonl"))) == 2
+    ids = [r.id for r in read_records(toy / "box" / "test" / "records.jsonl")]
+    merge_shards(tmp_path, "box", "test", "all", ids)
+    write_reports(tmp_path)
+    _compare(_rows(tmp_path, mode="all"), _rows(out, mode="all"))
+    sharded = json.loads((tmp_path / "metrics.json").read_text())
+    full = json.loads((out / "metrics.json").read_text())
+    for cat, values in full["NeMo-MultiCuboid w/o subtype"]["test"].items():
+        assert sharded["NeMo-MultiCuboid w/o subtype"]["test"][cat] == pytest.approx(values)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _worker(rank, world, port, root, out):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    evaluate(oracle_model(root), root, out, splits=("test",), pose_config=CONFIG, subtype="given", batch_size=2,
+             num_workers=0, device="cpu", progress=False)
+
+
+def test_two_gloo_processes_shard_and_merge(toy, unsharded, tmp_path):
+    out, _ = unsharded
+    mp.start_processes(_worker, args=(2, _free_port(), toy, tmp_path), nprocs=2, join=True, start_method="spawn")
+    _compare(_rows(tmp_path), _rows(out))
+    assert not list((tmp_path / "predictions" / "box").glob("*.rank*.jsonl"))
+    assert (tmp_path / "table.md").is_file()
+
+
+def test_cli_evaluate_with_a_trained_checkpoint(tmp_path):
+    from nemopose.engine import TrainConfig, train
+
+    root = add_test_splits(write_toy_dataset(tmp_path / "toy", 4, num_subtypes=2), levels=(("test", 0),))
+    cfg = TrainConfig(data=str(root), category="box", backbone="resnet18", pretrained="none", feature_dim=16,
+                      decoder_channels=(32, 16), batch_size=4, epochs=1, max_steps=1, num_workers=0, num_clutter=32,
+                      remove_near_pix=6.0, device="cpu", progress=False, checkpoint_every=0)
+    train(cfg, tmp_path / "run")
+    args = ["evaluate", "--checkpoint", str(tmp_path / "run"), "--data", str(root), "--splits", "test", "--out",
+            str(tmp_path / "out"), "--subtype", "both", "--init-samples", "6", "--steps", "3", "--batch-size", "2",
+            "--num-workers", "0", "--device", "cpu", "--no-progress", "--name", "Tiny"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    assert "box test.given: solved 4, already done 0" in result.output
+    rows = _rows(tmp_path / "out")
+    assert len(rows) == 4 and all(0 <= r["error"] <= math.pi for r in rows)
+    assert "| Tiny w/o subtype |" in (tmp_path / "out" / "table.md").read_text()
+    # bad input: an unknown split is named, no traceback
+    result = CliRunner().invoke(main, args[:5] + ["--splits", "test_L9"] + args[7:])
+    assert result.exit_code != 0 and "test_L9" in result.output and "Traceback" not in result.output
