@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -56,8 +57,11 @@ def main():
         torch.set_num_threads(threads[0])
         numba.set_num_threads(threads[1])
         t0 = time.perf_counter()
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         generate_synthetic(Path(tmp) / "train", SynthConfig(categories=("car",), n_train=args.train, n_test=0), workers=args.workers, progress=False)
         t_train = time.perf_counter() - t0
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        worker_cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
         t0 = time.perf_counter()
         generate_synthetic(Path(tmp) / "test", SynthConfig(categories=("car",), n_train=0, n_test=args.test), workers=args.workers, progress=False)
         t_test = time.perf_counter() - t0
@@ -72,10 +76,12 @@ def main():
         test_images_per_s=round(test_rate, 2) if test_rate else None,
         seconds_per_1000_train_images=round(1000 / train_rate, 1) if train_rate else None,
         cpu_seconds_per_train_image=round(cpu_per_image, 4),
+        worker_cpu_seconds_per_train_image=round(worker_cpu / args.train, 4) if args.train and args.workers > 1 else None,
         two_free_cores_images_per_s=round(2 / cpu_per_image, 2),
         target_images_per_s=round(1000 / 120, 2),
         note="wall times include starting the worker processes and suffer from other load on the machine; "
-        "two_free_cores_images_per_s is 2 / (CPU seconds per image of one single-threaded process)",
+        "two_free_cores_images_per_s is 2 / (CPU seconds per image of one single-threaded process); "
+        "worker_cpu_seconds_per_train_image also counts the workers' start-up (imports)",
     )
     print(json.dumps(result))
 

@@ -212,3 +212,18 @@ def test_cli_synth(made, tmp_path):
     assert "bottle: " in result.output and "train 1" in result.output
     assert read_manifest(tmp_path / "y").categories["bottle"].splits["train"] == 1
     assert math.isfinite(PreparedDataset(tmp_path / "y", "bottle", "train")[0]["azimuth"])
+
+
+def test_preview_sheet_shows_each_level(made, tmp_path):
+    from PIL import Image
+
+    from nemopose.data.synthetic.preview import preview_sheet
+
+    a, _, _ = made
+    path = preview_sheet(a, tmp_path / "sheet.png", tile_size=(60, 160))
+    sheet = np.asarray(Image.open(path).convert("RGB")).astype(int)
+    assert sheet.shape == (60, 4 * 160 + 3 * 4, 3)  # one category, four levels
+    tiles = [sheet[:, j * 164 : j * 164 + 160] for j in range(4)]
+    # The occluded tiles differ from the clean one, more so at higher levels.
+    diffs = [np.abs(t - tiles[0]).mean() for t in tiles[1:]]
+    assert min(diffs) > 1.0 and diffs[2] > diffs[0]

@@ -8,6 +8,7 @@ import torch
 
 from nemopose.data.crop import REFERENCE_DISTANCE
 from nemopose.data.synthetic.generate import (
+    crop_size_for,
     SynthConfig,
     benchmark_instance,
     cad_scale,
@@ -69,11 +70,14 @@ def test_benchmark_prototypes_fit_the_crop_at_the_reference_distance():
         assert cad_scale(name) == pytest.approx(REFERENCE_DISTANCE / spec.init_distance)
 
 
-@pytest.mark.parametrize("category", ["car", "chair"])
-def test_annotation_reprojects_the_rendered_instance_onto_the_mask(category):
-    config = SynthConfig()
+@pytest.mark.parametrize("category,image_scale", [("car", 1.0), ("chair", 1.0), ("car", 0.5), ("chair", 0.5)])
+def test_annotation_reprojects_the_rendered_instance_onto_the_mask(category, image_scale):
+    config = SynthConfig(image_scale=image_scale)
     sample = synthesize_sample(category, image_rng(3, category, "train", 0), config)
-    H, W = CATEGORIES[category].crop_size
+    H, W = crop_size_for(CATEGORIES[category], image_scale)
+    if image_scale != 1.0:
+        assert (H, W) != tuple(CATEGORIES[category].crop_size) and H % 32 == 0 and W % 32 == 0
+        assert sample.viewport == pytest.approx(3000 * image_scale)
     assert sample.image.shape == (H, W, 3) and sample.object_mask.shape == (H, W)
     assert sample.principal == (W / 2, H / 2)
     assert sample.focal == pytest.approx(sample.rate) and sample.rate == pytest.approx(sample.viewpoint.distance / 5)

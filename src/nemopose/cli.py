@@ -99,13 +99,20 @@ def cuboid(cad_dir, out_dir, mode, target_vertices, coverage):
     default=None,
     help="Also save a contact sheet (one test image per category at L0-L3) to this .jpg/.png file.",
 )
-def synth(out_dir, categories, n_train, n_test, seed, workers, progress, preview):
+@click.option(
+    "--image-scale",
+    type=click.FloatRange(0.05, 4.0),
+    default=1.0,
+    show_default=True,
+    help="Resolution relative to PASCAL3D+ (viewport 3000 x scale; class crops scaled, multiples of 32).",
+)
+def synth(out_dir, categories, n_train, n_test, seed, workers, progress, preview, image_scale):
     """Make the embedded synthetic benchmark (a PASCAL3D+ stand-in with occlusion levels L0-L3)."""
     from .data.synthetic.generate import SynthConfig, generate_synthetic
 
     names = tuple(n.strip() for item in categories for n in item.split(",") if n.strip())
     try:
-        config = SynthConfig(categories=names, n_train=n_train, n_test=n_test, seed=seed).resolved()
+        config = SynthConfig(categories=names, n_train=n_train, n_test=n_test, seed=seed, image_scale=image_scale).resolved()
         manifest = generate_synthetic(out_dir, config, workers=workers, progress=progress)
     except ValueError as err:  # unknown category, a folder holding something else
         raise click.ClickException(str(err)) from None
@@ -515,6 +522,102 @@ def prepare_objectnet3d_command(root, categories, objects, test_list, out_dir, w
     except ValueError as err:
         raise click.ClickException(str(err)) from None
     _report_prepared(result)
+
+
+@main.command("infer")
+@click.option(
+    "--checkpoint",
+    required=True,
+    type=click.Path(exists=True, path_type=str),
+    help="A checkpoint file, or a training run folder (its latest checkpoint).",
+)
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True, path_type=str), metavar="IMAGE_OR_DIR...")
+@click.option(
+    "--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=str), help="Output folder: poses.jsonl and overlays."
+)
+@click.option("--focal", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True, help="Camera focal (PASCAL3D+ units).")
+@click.option(
+    "--viewport", type=click.FloatRange(min=0, min_open=True), default=3000.0, show_default=True, help="Camera viewport (pixels per focal unit)."
+)
+@click.option("--batch-size", type=click.IntRange(min=1), default=8, show_default=True, help="Images per batch.")
+@click.option("--overlays/--no-overlays", default=True, show_default=True, help="Write <stem>_overlay.png per image.")
+@_pose_options(translation_default=True)
+def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, overlays, **pose):
+    """Poses of plain JPEG/PNG images of the model's category, with overlays."""
+    from .engine.checkpoint import CheckpointError
+    from .eval.evaluate import EvalError
+    from .eval.visualize import infer
+    from .model import BankInputError
+    from .pose import SolverInputError
+
+    device, centers = pose.pop("device"), pose.pop("clutter_centers")
+    try:
+        rows = infer(
+            checkpoint, list(inputs), out_dir, pose_config=_pose_config(**pose), clutter_centers=centers, focal=focal,
+            viewport=viewport, batch_size=batch_size, device=device, overlays=overlays,
+        )
+    except (EvalError, CheckpointError, SolverInputError, BankInputError) as err:
+        raise click.ClickException(str(err)) from None
+    for row in rows:
+        click.echo(
+            f"{row['file']}: azimuth {row['azimuth_deg']:.1f}, elevation {row['elevation_deg']:.1f}, "
+            f"theta {row['theta_deg']:.1f} deg, distance {row['distance']:.2f}, subtype {row['subtype'] + 1}"
+        )
+    click.echo(f"wrote {out_dir}/poses.jsonl")
+
+
+@main.command("visualize")
+@click.option(
+    "--checkpoint",
+    required=True,
+    type=click.Path(exists=True, path_type=str),
+    help="A checkpoint file, or a training run folder (its latest checkpoint).",
+)
+@click.option(
+    "--data",
+    "data_root",
+    required=True,
+    type=click.Path(exists=True, file_okay=False, path_type=str),
+    help="Prepared dataset folder (holding manifest.json).",
+)
+@click.option("--split", default="test", show_default=True, help="Split of the model's category.")
+@click.option("--ids", default=None, metavar="ID[,ID...]", help="Record ids to draw (default: the first --count records).")
+@click.option("--count", type=click.IntRange(min=1), default=4, show_default=True, help="Images to draw when --ids is not given.")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=str), help="Output folder for the PNG files.")
+@click.option(
+    "--subtype",
+    type=click.Choice(["given", "all"]),
+    default="given",
+    show_default=True,
+    help="given: the ground-truth subtype's mesh; all: every subtype, lowest loss wins.",
+)
+@click.option("--landscape/--no-landscape", default=True, show_default=True, help="Draw the loss landscape panel.")
+@click.option(
+    "--landscape-step", type=click.FloatRange(min=0, min_open=True), default=5.0, show_default=True, help="Landscape sampling step (degrees)."
+)
+@_pose_options(translation_default=False)
+def visualize_command(checkpoint, data_root, split, ids, count, out_dir, subtype, landscape, landscape_step, **pose):
+    """The paper's figure panels for chosen images: input, mesh at the prediction,
+    occluder localisation and the loss landscape around the ground truth."""
+    from .data import PreparedFormatError
+    from .engine.checkpoint import CheckpointError
+    from .eval.evaluate import EvalError
+    from .eval.visualize import visualize
+    from .model import BankInputError
+    from .pose import SolverInputError
+
+    device, centers = pose.pop("device"), pose.pop("clutter_centers")
+    id_list = [i.strip() for i in ids.split(",") if i.strip()] if ids else None
+    try:
+        paths = visualize(
+            checkpoint, data_root, split, out_dir, ids=id_list, count=count, pose_config=_pose_config(**pose),
+            subtype=subtype, clutter_centers=centers, landscape=landscape, step_deg=landscape_step, device=device,
+        )
+    except (EvalError, CheckpointError, PreparedFormatError, SolverInputError, BankInputError) as err:
+        raise click.ClickException(str(err)) from None
+    for path in paths:
+        if not path.stem.endswith(("_input", "_mesh", "_occluder")):
+            click.echo(f"wrote {path}")
 
 
 if __name__ == "__main__":  # python -m nemopose.cli

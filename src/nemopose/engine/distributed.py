@@ -28,6 +28,8 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from .config import ConfigError
+
 __all__ = [
     "DistContext",
     "resolve_device",
@@ -70,13 +72,13 @@ class DistContext:
 
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:
     """``'auto'`` -> ``cuda:<local_rank>`` when CUDA is available, else ``cpu``;
-    ``'cuda'`` raises ValueError when CUDA is not available."""
+    ``'cuda'`` raises :class:`ConfigError` (a ValueError) when CUDA is not available."""
     if name not in ("auto", "cpu", "cuda"):
-        raise ValueError(f"device must be auto, cpu or cuda; got {name!r}")
+        raise ConfigError(f"device must be auto, cpu or cuda; got {name!r}")
     if name == "cpu" or (name == "auto" and not torch.cuda.is_available()):
         return torch.device("cpu")
     if not torch.cuda.is_available():
-        raise ValueError("device 'cuda' was requested but CUDA is not available (use --device cpu or auto)")
+        raise ConfigError("device 'cuda' was requested but CUDA is not available (use --device cpu or auto)")
     return torch.device("cuda", local_rank % max(1, torch.cuda.device_count()))
 
 

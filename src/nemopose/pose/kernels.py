@@ -1,12 +1,12 @@
 """The render-and-compare objective as one fused CPU kernel (numba), with its gradient.
 
 The solver never renders the 128-d features. Per image it precomputes the similarity of
-every vertex feature with every feature-map cell, ``sim[p, v] = <theta_v, F_p>``, and the
+every vertex feature with every feature-map cell, ``sim[v, p] = <theta_v, F_p>``, and the
 clutter score ``s_clu[p]``. Rendering the vertex features at a pose and taking the dot
 product with ``F`` is linear in the features, so at a covered pixel ``p`` drawn by face
 ``(v0, v1, v2)`` with perspective-correct barycentrics ``b``::
 
-    s_obj(p) = <sum_k b_k theta_{v_k}, F_p> = sum_k b_k sim[p, v_k]
+    s_obj(p) = <sum_k b_k theta_{v_k}, F_p> = sum_k b_k sim[v_k, p]
 
 and ``s_obj = 0`` where no face covers ``p``. The clutter-robust loss of
 ``method-facts.md``, ``L = 1 - mean_p max(s_obj, s_clu) + mean_p s_clu`` over all
@@ -19,12 +19,20 @@ because an uncovered pixel contributes ``max(0, s_clu) - s_clu = relu(-s_clu)``.
 "w/o outlier" variant drops the clutter model: ``L = 1 - S / N`` with
 ``S = sum_{p covered} s_obj(p)``.
 
-``objective_kernel`` rasterizes each element (hard z-buffer, the same rules as
-``nemopose.render.kernels``: pixel centres, inclusive edges, faces with a corner in
-front of ``znear`` culled, the nearest face wins and the lower index on ties),
-accumulates ``S`` and, on request, the exact gradient ``dS / d points_pix`` (the face
-choice itself is piecewise constant). The torch path in ``objective.py`` computes the
-same quantities with autograd and is the oracle the tests compare against.
+``objective_kernel`` handles one element (image x pose x mesh) per parallel task: it
+projects the mesh exactly as :meth:`nemopose.geometry.PascalCamera.to_pixels` does,
+rasterizes it (hard z-buffer, the same rules as ``nemopose.render.kernels``: pixel
+centres, inclusive edges, faces with a corner in front of ``znear`` culled, the nearest
+face wins and the lower index on ties), accumulates ``S`` and, on request, the exact
+gradient of ``S`` with respect to the camera's ``R_cam_obj``, ``t_cam_obj`` and
+principal point (the face choice itself is piecewise constant), by hand-written chain
+rule through the perspective-correct barycentrics and the projection. The torch path
+in ``objective.py`` computes the same quantities with autograd and is the oracle the
+tests compare against.
+
+``grid_scores_kernel`` scores pre-rendered poses (the initial grid): their covered
+pixels, corner vertices and barycentrics are fixed, so only the similarity gathers and
+the loss remain, for every element at every pose.
 """
 
 from __future__ import annotations

@@ -81,7 +81,8 @@ class SynthConfig:
         seed: master seed.
         viewpoints: the viewpoint distribution.
         original_scale: the "original" image is the crop's footprint times a factor
-            drawn uniformly from this range (per side): below 1, crops get zero padding.
+            drawn uniformly from this range (per side); with the principal-point
+            jitter, some crops reach past its border and get zero padding.
         principal_jitter: sd of the original principal point around the image centre,
             as a fraction of the image size.
         cuboid_vertices: target vertex count of the derived cuboid meshes.
@@ -89,6 +90,10 @@ class SynthConfig:
         noise_sd: range of the sensor noise sd (grey levels).
         cutout_probability: share of occluders that are rendered objects of other
             categories (the others are textured polygons and ellipses).
+        image_scale: resolution of the whole benchmark relative to PASCAL3D+: the camera's
+            viewport is ``3000 * image_scale`` and the class crops are scaled by it
+            (rounded to multiples of 32 for the stride-8 backbone). Objects and poses are
+            the same; ``0.5`` gives car crops of 128 x 352, cheap enough for CPU demos.
     """
 
     categories: tuple[str, ...] = ()
@@ -102,8 +107,11 @@ class SynthConfig:
     jpeg_quality: int = 95
     noise_sd: tuple[float, float] = (0.0, 4.0)
     cutout_probability: float = 0.4
+    image_scale: float = 1.0
 
     def __post_init__(self):
+        if not 0.05 <= self.image_scale <= 4.0:
+            raise ValueError(f"image_scale must be in [0.05, 4]; got {self.image_scale}")
         if self.n_train < 0 or self.n_test < 0:
             raise ValueError(f"n_train and n_test must be >= 0; got {self.n_train}, {self.n_test}")
         if not 1 <= self.jpeg_quality <= 100:
@@ -140,6 +148,13 @@ class SynthConfig:
         for key in ("categories", "n_train", "n_test"):
             out.pop(key)
         return out
+
+
+def crop_size_for(spec, image_scale: float) -> tuple[int, int]:
+    """The class crop (H, W) at ``image_scale``: multiples of 32, at least 32."""
+    if image_scale == 1.0:
+        return tuple(int(v) for v in spec.crop_size)
+    return tuple(max(32, int(math.floor(v * image_scale / 32.0 + 0.5)) * 32) for v in spec.crop_size)
 
 
 def cad_scale(category: str) -> float:
@@ -260,7 +275,8 @@ def synthesize_sample(category: str, rng: np.random.Generator, config: SynthConf
         instance = benchmark_instance(sample_instance(category, cad_index, rng), category)
     elif cad_index is None:
         raise ValueError("cad_index is required with an explicit instance")
-    Hc, Wc = (int(v) for v in spec.crop_size)
+    Hc, Wc = crop_size_for(spec, config.image_scale)
+    viewport = VIEWPORT * config.image_scale
     for _ in range(10):
         vp = sample_viewpoint(rng, spec.init_distance, config.viewpoints)
         rate = vp.distance / REFERENCE_DISTANCE
@@ -284,7 +300,7 @@ def synthesize_sample(category: str, rng: np.random.Generator, config: SynthConf
             distance=torch.tensor([vp.distance], dtype=torch.float64),
             principal=torch.tensor([sub_principal], dtype=torch.float64),
             focal=FOCAL,
-            viewport=VIEWPORT,
+            viewport=viewport,
         )
         light = sample_light(rng)
         sub_size = (fy1 - fy0, fx1 - fx0)
@@ -317,7 +333,7 @@ def synthesize_sample(category: str, rng: np.random.Generator, config: SynthConf
         viewpoint=vp,
         principal=window.principal_crop,
         focal=window.crop_focal(FOCAL),
-        viewport=VIEWPORT,
+        viewport=viewport,
         box=tuple(float(v) for v in full_window.box_to_crop(box_orig)),
         rate=rate,
         original_size=(ho, wo),
@@ -570,7 +586,7 @@ def generate_synthetic(out, config: SynthConfig = SynthConfig(), workers: int = 
         for name, records in splits.items():
             write_records(out / c / name / "records.jsonl", records)
         categories[c] = CategoryInfo(
-            crop_size=tuple(int(v) for v in spec.crop_size),
+            crop_size=crop_size_for(spec, config.image_scale),
             num_subtypes=spec.num_subtypes,
             meshes=mesh_counts,
             splits={name: len(r) for name, r in splits.items()},

@@ -1,0 +1,125 @@
+"""Figure panels, ``visualize`` and ``infer`` (the latter two on the oracle model)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from PIL import Image
+from pose_oracle import oracle_model
+
+from nemopose.cli import main
+from nemopose.data.format import read_records
+from nemopose.engine.toydata import write_toy_dataset
+from nemopose.eval.evaluate import EvalError
+from nemopose.eval.figures import OCCLUDER_COLOURS, loss_landscapes, mesh_overlay, occluder_image
+from nemopose.eval.visualize import infer, letterbox, visualize
+from nemopose.eval.evaluate import build_solver
+from nemopose.geometry import PascalCamera
+from nemopose.mesh import cuboid_mesh
+from nemopose.pose import PoseConfig
+from nemopose.render import rasterize_mesh
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    return write_toy_dataset(tmp_path_factory.mktemp("toy"), 3, crop_size=(128, 128), num_subtypes=1, target_vertices=120, seed=3)
+
+
+def test_occluder_image_colours_and_upsampling():
+    silhouette = np.array([[0, 1], [1, 1]], dtype=bool)
+    occluder = np.array([[1, 0], [0, 1]], dtype=bool)  # (0, 0) is outside the mesh: background
+    rgb = occluder_image(silhouette, occluder)
+    assert tuple(rgb[0, 0]) == OCCLUDER_COLOURS["background"]
+    assert tuple(rgb[0, 1]) == tuple(rgb[1, 0]) == OCCLUDER_COLOURS["visible"]
+    assert tuple(rgb[1, 1]) == OCCLUDER_COLOURS["occluded"]
+    big = occluder_image(silhouette, occluder, (16, 16))  # each cell becomes 8 x 8 pixels
+    assert big.shape == (16, 16, 3)
+    assert (big[8:, 8:] == np.asarray(OCCLUDER_COLOURS["occluded"])).all()
+    assert (big[:8, :8] == np.asarray(OCCLUDER_COLOURS["background"])).all()
+
+
+def test_mesh_overlay_tints_exactly_the_silhouette():
+    mesh = cuboid_mesh(torch.tensor([-0.3, -0.5, -0.2]), torch.tensor([0.3, 0.5, 0.2]), target_vertices=100)
+    camera = PascalCamera(torch.tensor([0.6]), torch.tensor([0.3]), torch.tensor([0.1]), torch.tensor([5.0]),
+                          torch.tensor([[48.0, 32.0]]), 1.0, 150.0)
+    image = np.full((64, 96, 3), 0.5)
+    out = mesh_overlay(image, mesh, camera)
+    mask = rasterize_mesh(mesh.vertices.double(), mesh.faces, camera.to(torch.float64), (64, 96)).mask[0].numpy()
+    assert mask.sum() > 100
+    changed = (np.abs(out - image) > 1e-9).any(-1)
+    assert np.array_equal(changed, mask)
+    assert out.min() >= 0 and out.max() <= 1
+
+
+def test_loss_landscape_is_lowest_at_the_ground_truth(toy):
+    model = oracle_model(toy)
+    record = read_records(toy / "box" / "train" / "records.jsonl")[0]
+    solver = build_solver(model, PoseConfig(), "cpu")
+    from nemopose.data import PreparedDataset
+
+    sample = PreparedDataset(toy, "box", "train", mesh_type=None)[0]
+    features = model.extractor(sample["image"][None])[0]
+    f64 = lambda v: torch.tensor([v], dtype=torch.float64)  # noqa: E731
+    camera = PascalCamera(f64(record.azimuth), f64(record.elevation), f64(record.theta), f64(record.distance),
+                          torch.tensor([record.principal], dtype=torch.float64), f64(record.focal), f64(record.viewport))
+    scapes = loss_landscapes(solver, features, camera, 0, step_deg=10.0)
+    assert set(scapes) == {"azimuth", "elevation", "theta"}
+    for name, (offsets, losses) in scapes.items():
+        assert offsets[0] == -offsets[-1] and 0.0 in offsets
+        assert abs(offsets[np.argmin(losses)]) <= 10.0, name
+
+
+def test_visualize_writes_the_four_panels(toy, tmp_path):
+    model = oracle_model(toy)
+    ids = [r.id for r in read_records(toy / "box" / "train" / "records.jsonl")][1:3]
+    paths = visualize(model, toy, "train", tmp_path, ids=ids, pose_config=PoseConfig(steps=30), step_deg=15.0, device="cpu")
+    names = sorted(p.name for p in paths)
+    assert names == sorted(f"{i}{s}.png" for i in ids for s in ("", "_input", "_mesh", "_occluder"))
+    for p in paths:
+        with Image.open(p) as im:
+            assert im.format == "PNG" and im.size[0] > 50
+    with Image.open(tmp_path / f"{ids[0]}_occluder.png") as im:
+        assert im.size == (128, 128)
+    with pytest.raises(EvalError, match="no record with id 'nope'"):
+        visualize(model, toy, "train", tmp_path, ids=["nope"], device="cpu")
+
+
+def test_letterbox_keeps_the_aspect_and_centres():
+    image = np.zeros((50, 100, 3), dtype=np.uint8)
+    image[:, :50] = 255
+    crop, scale, (x0, y0) = letterbox(image, (64, 64))
+    assert scale == pytest.approx(0.64) and (x0, y0) == (0, 16)
+    assert crop[:16].max() == 0 and crop[48:].max() == 0  # padding above and below
+    assert crop[30, 10].min() == pytest.approx(1.0) and crop[30, 50].max() == 0.0
+
+
+def test_infer_finds_the_poses_of_plain_images(toy, tmp_path):
+    model = oracle_model(toy)
+    records = read_records(toy / "box" / "train" / "records.jsonl")
+    rows = infer(model, toy / "box" / "train" / "images", tmp_path, pose_config=PoseConfig(translation=True, steps=150),
+                 viewport=records[0].viewport, device="cpu")
+    assert [r["file"].split("/")[-1] for r in rows] == [f"{r.id}.png" for r in records]
+    from nemopose.eval.metrics import pose_errors
+
+    for row, record in zip(rows, records):
+        err = pose_errors(([row["azimuth"]], [row["elevation"]], [row["theta"]]), ([record.azimuth], [record.elevation], [record.theta]))
+        # a 16 x 16 feature map of an object about 10 cells wide, its centre unknown:
+        # a few degrees (with the centre given, as in evaluate, it is below 3)
+        assert math.degrees(err.item()) < 8.0
+        # the object centre found in the original image is the annotated principal point
+        assert np.allclose(row["centre"], record.principal, atol=4.0)
+        assert (tmp_path / f"{record.id}_overlay.png").is_file()
+    lines = (tmp_path / "poses.jsonl").read_text().splitlines()
+    assert [json.loads(line)["file"] for line in lines] == [r["file"] for r in rows]
+
+
+def test_cli_infer_rejects_files_that_are_not_images(tmp_path):
+    bad = tmp_path / "broken.png"
+    bad.write_text("not a png")
+    ckpt = tmp_path / "fake.pt"
+    ckpt.write_text("x")
+    result = CliRunner().invoke(main, ["infer", "--checkpoint", str(ckpt), str(bad), "--out", str(tmp_path / "o"), "--device", "cpu"])
+    assert result.exit_code != 0 and "fake.pt" in result.output and "Traceback" not in result.output
