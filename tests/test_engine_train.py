@@ -171,3 +171,21 @@ def test_trained_tiny_model_features_identify_vertices(tmp_path):
     assert before["topk"] < 2.5 * before["chance_topk"] < 0.3  # untrained: about chance (5 / 54)
     assert after["topk"] > 0.5 and after["topk"] > 5 * after["chance_topk"]
     assert after["top1"] > 2 * before["top1"]
+
+
+def test_cli_trains_on_the_synthetic_benchmark(tmp_path):
+    """``nemopose synth`` output (car crops 256 x 672, ~1000-vertex cuboids) -> two CPU steps."""
+    from nemopose.data.synthetic.generate import SynthConfig, generate_synthetic
+
+    data = tmp_path / "synth"
+    generate_synthetic(data, SynthConfig(categories=("car",), n_train=2, n_test=0), workers=1, progress=False)
+    run = tmp_path / "run"
+    args = ["train", "--preset", "cpu-quick", "--data", str(data), "--category", "car", "--out", str(run)]
+    args += ["--max-steps", "2", "--batch-size", "2", "--num-workers", "0", "--no-progress"]
+    args += ["--feature-dim", "16", "--decoder-channels", "32,16"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    assert [m["step"] for m in read_metrics(run)] == [1, 2]
+    model = load_for_inference(run / "checkpoints" / "step_00000002.pt")
+    assert model.crop_size == (256, 672) and model.category == "car" and model.mesh_type == "multi_cuboid"
+    assert len(model.meshes) == model.mesh_model.num_subtypes and min(m.num_vertices for m in model.meshes) > 500

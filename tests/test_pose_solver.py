@@ -9,7 +9,8 @@ import torch.nn.functional as F
 from nemopose.geometry import PascalCamera, camera_position, pose_to_rotation, rotation_error
 from nemopose.mesh import cuboid_mesh
 from nemopose.pose import INIT_GRIDS, PoseConfig, PoseSolver, SolverInputError, adam_update, init_poses
-from nemopose.pose.solver import pose_from_camera_position
+from nemopose.pose.objective import MeshSet, covered_sum, covered_sum_with_camera_grads, image_scores
+from nemopose.pose.solver import camera_parameter_gradient, pose_from_camera_position
 from nemopose.render import render_features
 
 CROP = (256, 672)
@@ -80,6 +81,32 @@ def test_camera_position_round_trip():
     az, el, dist = pose_from_camera_position(camera_position(a, e, d))
     assert torch.allclose(torch.remainder(az, 2 * math.pi), a, atol=1e-12)
     assert torch.allclose(el, e, atol=1e-12) and torch.allclose(dist, d, atol=1e-12)
+
+
+def test_hand_chain_rule_to_the_parameters_equals_autograd():
+    # the solver's CPU path: kernel gradient w.r.t. the camera, then the chain rule by hand
+    mesh = _mesh(n=150)
+    bank = _bank(mesh, 21)
+    features, _, _ = _scene(mesh, bank, **POSES, seed=22)
+    mesh_set = MeshSet.from_meshes([mesh], dtype=torch.float64)
+    rows = torch.arange(4)
+    scores = image_scores(features, [bank], CLUTTER, rows, torch.zeros(4, dtype=torch.long), mesh_set.max_vertices)
+    g = torch.Generator().manual_seed(23)
+    C = camera_position(torch.tensor(POSES["azimuth"]) + 0.1, torch.tensor(POSES["elevation"]) - 0.05, torch.tensor(POSES["distance"]))
+    params = torch.cat([C, torch.tensor(POSES["theta"])[:, None] + 0.05, torch.randn(4, 2, generator=g)], 1).double()
+
+    def camera_of(p):
+        azimuth, elevation, distance = pose_from_camera_position(p[:, :3])
+        principal = PRINCIPAL.double() + p[:, 4:6] * STRIDE
+        return PascalCamera(azimuth, elevation, p[:, 3], distance, principal).scaled(1 / STRIDE)
+
+    p = params.clone().requires_grad_(True)
+    weights = torch.tensor([1.0, 2.0, -1.0, 0.5], dtype=torch.float64)
+    (covered_sum(camera_of(p), mesh_set, torch.zeros(4, dtype=torch.long), scores, rows, backend="torch") * weights).sum().backward()
+    _, gR, gt, gp = covered_sum_with_camera_grads(camera_of(params), mesh_set, torch.zeros(4, dtype=torch.long), scores, rows)
+    mine = camera_parameter_gradient(params, params[:, 3], gR * weights[:, None, None], gt * weights[:, None], gp * weights[:, None], True)
+    assert p.grad.abs().max() > 0
+    assert torch.allclose(mine, p.grad, rtol=1e-7, atol=1e-12)
 
 
 def test_init_grids():

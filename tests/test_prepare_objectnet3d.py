@@ -99,10 +99,13 @@ def build_tree(base):
     write_truncated_jpeg(root / "Images" / "o7.JPEG")
     write_record(root / "Annotations" / "o7.mat", "o7.JPEG", IMAGE, [obj("knife", (10, 10, 50, 50), 1, k1)])
 
+    # val: o8 an annotation file that is not a MATLAB file.
+    (root / "Annotations" / "o8.mat").write_bytes(b"garbage" * 20)
+
     sets = root / "Image_sets"
     sets.mkdir(parents=True)
     (sets / "train.txt").write_text("o1\no2\no3\no4\no5\n")
-    (sets / "val.txt").write_text("o6\no7\n")
+    (sets / "val.txt").write_text("o6\no7\no8\n")
     (sets / "test.txt").write_text("o6\n")
     (sets / "classes.txt").write_text("\n".join(sorted(set(OBJECTNET3D_CLASSES) | {"car"})) + "\n")
     for name, meshes in (("knife", KNIFE), ("pen", PEN), ("car", CAR)):
@@ -154,6 +157,7 @@ def test_counts_fallbacks_and_ignored_objects(prepared):
     assert summary["pen"]["test"]["kept"] == 1
     assert summary["*"]["train"]["skipped"] == {"missing_annotation": 1}
     assert summary["*"]["train"]["ignored"] == {"other_class_object": 1}
+    assert summary["*"]["test"]["skipped"] == {"bad_annotation": 1}  # o8: reported, not fatal
     assert set(read_manifest(prepared).categories) == {"knife", "pen"}
 
 
@@ -205,18 +209,25 @@ def test_all_objects_mode_and_test_list(tree, tmp_path):
     assert read_records(records_path(tmp_path / "all", "knife", "test")) == []  # test.txt lists no knife
 
 
-def test_automatic_crop_size_holds_the_objects(tree, tmp_path):
+def test_automatic_crop_size_follows_the_boxes(tree, tmp_path):
+    """Without --crop-size: per axis the 95 % quantile of twice the farthest box edge from
+    the principal point (crop scale), rounded up to a multiple of 32, at least 64, over
+    every annotated object that was planned (also those whose image then failed)."""
     _, root, _ = tree
     result = run(root, tmp_path / "auto")
     assert result.exit_code == 0, result.output
-    info = read_manifest(tmp_path / "auto").categories["pen"]
-    H, W = info.crop_size
-    assert H % 32 == 0 and W % 32 == 0 and H >= 64 and W >= 64
-    for split in ("train", "test"):
-        for r in read_records(records_path(tmp_path / "auto", "pen", split)):
-            x1, y1, x2, y2 = r.box
+    for category in ("knife", "pen"):
+        H, W = read_manifest(tmp_path / "auto").categories[category].crop_size
+        recs = [r for split in ("train", "test") for r in read_records(records_path(tmp_path / "auto", category, split))]
+        need_w = [2 * max(r.principal[0] - r.box[0], r.box[2] - r.principal[0]) for r in recs]
+        need_h = [2 * max(r.principal[1] - r.box[1], r.box[3] - r.principal[1]) for r in recs]
+        if category == "knife":  # o3 (no image) and o7 (bad JPEG): box (10, 10, 50, 50), principal (50, 60), rate 1
+            need_w += [80.0, 80.0]
+            need_h += [100.0, 100.0]
+        side = lambda need: max(64, 32 * math.ceil(np.quantile(need, 0.95) / 32 - 1e-9))  # noqa: E731
+        assert (H, W) == (side(need_h), side(need_w))
+        for r in recs:
             assert r.principal == (W / 2, H / 2)
-            assert 0 <= x1 and x2 <= W and 0 <= y1 and y2 <= H
 
 
 def test_strict_names_the_file(tree, tmp_path):

@@ -11,12 +11,14 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 
 import numpy as np
 import pytest
 import scipy.io
 import torch
 from click.testing import CliRunner
+from PIL import Image
 
 from nemopose.cli import main
 from nemopose.data import PreparedDataset, read_manifest, read_records
@@ -143,7 +145,7 @@ def build_tree(base):
     (occ / "lists").mkdir(parents=True)
     for level, items in OCCLUDERS.items():
         folder = f"carFGL{level}_BGL{level}"
-        names = list(items) + ["v_c"]
+        names = list(items) + ["v_c"] + (["v_b"] if level == 2 else [])
         (occ / "lists" / f"{folder}.txt").write_text("".join(f"{rid}.JPEG\n" for rid in names))
         for rid, (rows, cols) in items.items():
             occluder = np.zeros(IMAGE, dtype=bool)
@@ -159,6 +161,9 @@ def build_tree(base):
     small[10:20, 10:20] = True
     write_jpeg(occ / "images" / "carFGL2_BGL2" / "v_c.JPEG", paint([(small, OCCLUDER_RGB)], (100, 150)))
     write_occlusion_npz(occ / "annotations" / "carFGL2_BGL2" / "v_c.npz", small)
+    # v_b at level 2: a corrupt .npz.
+    write_jpeg(occ / "images" / "carFGL2_BGL2" / "v_b.JPEG", paint([(masks["v_b"], OBJECT_RGB)], IMAGE))
+    (occ / "annotations" / "carFGL2_BGL2" / "v_b.npz").write_bytes(b"PK\x03\x04 not a zip archive")
     # No level-3 list for car, no lists at all for bus.
     return root, occ, masks, occluders
 
@@ -237,7 +242,7 @@ EXPECTED_CAR = {
     },
     "test": {"kept": 3, "skipped": {"bad_image": 1}, "fallbacks": {}, "ignored": {}},
     "test_L1": {"kept": 2, "skipped": {"missing_occlusion_annotation": 1}, "fallbacks": {"object_mask": 1}, "ignored": {}},
-    "test_L2": {"kept": 1, "skipped": {"size_mismatch": 1}, "fallbacks": {}, "ignored": {}},
+    "test_L2": {"kept": 1, "skipped": {"bad_occlusion_annotation": 1, "size_mismatch": 1}, "fallbacks": {}, "ignored": {}},
     "test_L3": {"kept": 0, "skipped": {"missing_list": 1}, "fallbacks": {}, "ignored": {}},
     "train_seen": {"kept": 2, "skipped": {}, "fallbacks": {}, "ignored": {}},
     "test_seen": {"kept": 2, "skipped": {}, "fallbacks": {}, "ignored": {}},
@@ -258,7 +263,7 @@ def test_counts_and_skip_reasons(prepared):
     # The printed summary names every reason.
     out = prepared["output"]
     assert "car/train: 3 kept; skipped 8 (bad_image 1, coarse_only 1" in out
-    assert "car/test_L2: 1 kept; skipped 1 (size_mismatch 1)" in out
+    assert "car/test_L2: 1 kept; skipped 2 (bad_occlusion_annotation 1, size_mismatch 1)" in out
 
 
 def test_each_skipped_item_is_listed_with_file_and_field(prepared):
@@ -274,7 +279,9 @@ def test_each_skipped_item_is_listed_with_file_and_field(prepared):
     assert by_id[("train", "n0_other")]["field"] == "objects(1).class"
     assert by_id[("test_L2", "v_c")]["field"] == "record.imgsize"
     assert by_id[("test_L1", "v_c")]["path"].endswith("carFGL1_BGL1/v_c.npz")
-    assert len(lines) == 8 + 1 + 1 + 1 + 1 + 3  # car train, test, L1, L2, L3; bus L1-L3
+    assert by_id[("test_L2", "v_b")]["reason"] == "bad_occlusion_annotation"
+    assert by_id[("test_L2", "v_b")]["path"].endswith("carFGL2_BGL2/v_b.npz")
+    assert len(lines) == 8 + 1 + 1 + 2 + 1 + 3  # car train, test, L1, L2, L3; bus L1-L3
     examples = read_manifest(prepared["out"]).created["problem_examples"]
     assert examples["bad_image"][0]["path"] in {p["path"] for p in lines if p["reason"] == "bad_image"}
 
@@ -407,6 +414,24 @@ def test_rerun_resumes_without_redoing_finished_crops(prepared):
     assert not stale.exists()
     after = {s: (records_path(out, "car", s)).read_text() for s in EXPECTED_CAR}
     assert after == before
+
+
+def test_rerun_with_other_settings_redoes_the_affected_outputs(prepared, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(prepared["out"], out)
+    image = out / "car" / "test_L1" / "images" / "v_a.jpg"
+    mask = out / "car" / "test_L1" / "masks" / "v_a_occluder.png"
+    foreign = out / "car" / "test" / "images" / "v_b.jpg"
+    Image.new("RGB", (CROP[1], CROP[0])).save(foreign)  # right size, but not made by prepare
+    stamps = {p: p.stat().st_mtime_ns for p in (image, mask)}
+    args = [out if a == str(prepared["out"]) else a for a in prepared["args"]]
+    result = run_cli([str(a) for a in args] + ["--jpeg-quality", "80"])
+    assert result.exit_code == 0, result.output
+    assert image.stat().st_mtime_ns != stamps[image]  # the JPEG quality changed: re-encoded
+    assert mask.stat().st_mtime_ns == stamps[mask]  # masks do not depend on it
+    assert red_pixels(load_image(foreign)).sum() > 300  # replaced by the real crop
+    for split in EXPECTED_CAR:
+        assert records_path(out, "car", split).read_text() == records_path(prepared["out"], "car", split).read_text()
 
 
 def test_strict_stops_at_the_first_problem_and_writes_no_records(prepared, tmp_path):

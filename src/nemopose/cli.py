@@ -620,5 +620,158 @@ def visualize_command(checkpoint, data_root, split, ids, count, out_dir, subtype
             click.echo(f"wrote {path}")
 
 
+# -- nemopose baseline train / evaluate (baseline helper) -------------------------------------
+
+
+def _baseline_int_list(ctx, param, value):
+    if value is None:
+        return None
+    try:
+        return tuple(int(v) for v in value.split(",") if v.strip())
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated integers; got {value!r}") from None
+
+
+@main.group("baseline")
+def baseline_group():
+    """Pose-as-classification baselines (Res50-Specific / Res50-General of the paper)."""
+
+
+@baseline_group.command("train")
+@click.option(
+    "--data", required=True, type=click.Path(exists=True, file_okay=False, path_type=str), help="Prepared dataset folder (holding manifest.json)."
+)
+@click.option(
+    "--mode",
+    required=True,
+    type=click.Choice(["specific", "general"]),
+    help="specific: one network per category (OUT/<category>/); general: one network for all categories (OUT/general/).",
+)
+@click.option(
+    "--category",
+    "categories",
+    multiple=True,
+    metavar="NAME[,NAME...]",
+    help="Categories to train (repeat or comma-separate; default: every category of the dataset).",
+)
+@click.option("--backbone", type=click.Choice(["resnet50", "resnet18"]), default=None, help="ResNet trunk (resnet18 for CPU runs). [default: resnet50]")
+@click.option(
+    "--pretrained", type=click.Choice(["imagenet", "none"]), default=None, help="Trunk initialisation: torchvision ImageNet weights or random. [default: imagenet]"
+)
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=str), help="Output folder holding one run folder per network.")
+@click.option("--epochs", type=click.IntRange(min=1), default=None, help="Epochs (passes over the training split). [default: 60]")
+@click.option("--max-steps", type=click.IntRange(min=0), default=None, help="Stop after this many optimiser steps per network (0: no limit). [default: 0]")
+@click.option("--batch-size", type=click.IntRange(min=1), default=None, help="Images per optimiser step (over all processes). [default: 64]")
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="Adam learning rate before the schedule. [default: 1e-4]")
+@click.option("--weight-decay", type=click.FloatRange(min=0), default=None, help="Adam weight decay. [default: 1e-4]")
+@click.option(
+    "--lr-schedule",
+    type=click.Choice(["constant", "step", "cosine"]),
+    default=None,
+    help="constant; step = lr * gamma^(milestones passed); cosine = lr to 0 over the run. [default: step]",
+)
+@click.option(
+    "--lr-milestones", type=str, default=None, callback=_baseline_int_list, metavar="N[,N...]", help="Epochs of the step schedule. [default: 40]"
+)
+@click.option("--lr-gamma", type=click.FloatRange(min=0, min_open=True), default=None, help="Factor of the step schedule at each milestone. [default: 0.1]")
+@click.option("--azimuth-bins", type=click.IntRange(min=1), default=None, help="Azimuth classes over 360 degrees (bin 0 centred on 0). [default: 24]")
+@click.option("--elevation-bins", type=click.IntRange(min=1), default=None, help="Elevation classes over [-90, 90] degrees. [default: 12]")
+@click.option("--theta-bins", type=click.IntRange(min=1), default=None, help="In-plane rotation classes over 360 degrees (bin 0 centred on 0). [default: 24]")
+@click.option(
+    "--input-scale",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Resize every crop by this factor (general mode letterboxes all crops into the largest crop size first). [default: 1]",
+)
+@click.option("--augment", type=click.Choice(["none", "photometric"]), default=None, help="Colour jitter, blur and noise (labels stay valid). [default: none]")
+@click.option("--amp/--no-amp", default=None, help="bfloat16 autocast on CUDA (ignored on CPU). [default: no-amp]")
+@click.option("--split", type=str, default=None, help="Training split (e.g. train, train_seen). [default: train]")
+@click.option("--seed", type=int, default=None, help="Seed of the initialisation, data order and augmentation. [default: 0]")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="auto: CUDA when available. [default: auto]")
+@click.option("--num-workers", type=click.IntRange(min=0), default=None, help="DataLoader worker processes (0: main process). [default: 4]")
+@click.option("--checkpoint-every", type=click.IntRange(min=0), default=None, help="Checkpoint every this many steps (0: never by count). [default: 500]")
+@click.option("--checkpoint-epochs", type=click.IntRange(min=0), default=None, help="Also checkpoint every this many epochs (0: never by epoch). [default: 1]")
+@click.option("--keep-checkpoints", type=click.IntRange(min=1), default=None, help="Newest checkpoints kept per run. [default: 2]")
+@click.option("--log-every", type=click.IntRange(min=1), default=None, help="A metrics.jsonl line every this many steps. [default: 10]")
+@click.option("--progress/--no-progress", default=None, help="Show a progress bar. [default: progress]")
+@click.option("--resume", is_flag=True, default=False, help="Continue every run exactly from its latest checkpoint in --out (finished runs are skipped).")
+def baseline_train_command(data, mode, categories, out_dir, resume, **options):
+    """Train pose classifiers (specific: one per category; general: one for all)."""
+    import logging
+
+    from .data import PreparedFormatError
+    from .engine.checkpoint import CheckpointError
+    from .engine.config import ConfigError
+    from .engine.trainer import NonFiniteLossError
+    from .model import PretrainedWeightsUnavailable
+    from .baseline.train import train_baselines
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    overrides = {k: v for k, v in options.items() if v is not None}
+    try:
+        results = train_baselines(out_dir, data, mode, _names(categories) or None, resume=resume, overrides=overrides)
+    except (ConfigError, PreparedFormatError, CheckpointError, PretrainedWeightsUnavailable, NonFiniteLossError) as err:
+        raise click.ClickException(str(err)) from None
+    from .engine.distributed import is_main_process
+
+    if is_main_process():
+        for result in results:
+            click.echo(f"{result.run_dir}: trained {result.step} steps; latest checkpoint: {result.checkpoint}")
+
+
+@baseline_group.command("evaluate")
+@click.option(
+    "--checkpoint",
+    required=True,
+    type=click.Path(exists=True, path_type=str),
+    help="A checkpoint file, a run folder (its latest checkpoint), or a 'baseline train --out' folder (all its runs).",
+)
+@click.option(
+    "--data", "data_root", required=True, type=click.Path(exists=True, file_okay=False, path_type=str), help="Prepared dataset folder (holding manifest.json)."
+)
+@click.option(
+    "--splits",
+    default="test,test_L1,test_L2,test_L3",
+    show_default=True,
+    metavar="SPLIT[,SPLIT...]",
+    help="Splits to evaluate for every category (L0-L3 are test, test_L1, test_L2, test_L3).",
+)
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=str), help="Output folder: predictions/, metrics.json, table.md (a rerun resumes).")
+@click.option("--category", "categories", multiple=True, metavar="NAME[,NAME...]", help="Only these categories (default: every category of the checkpoints).")
+@click.option(
+    "--refine",
+    type=click.Choice(["none", "soft"]),
+    default="none",
+    show_default=True,
+    help="none: the arg-max bin's centre; soft: soft-argmax over that bin and its neighbours (stays in the bin).",
+)
+@click.option("--batch-size", type=click.IntRange(min=1), default=32, show_default=True, help="Images per forward pass.")
+@click.option("--num-workers", type=click.IntRange(min=0), default=2, show_default=True, help="Image loading processes.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="auto: CUDA when available.")
+@click.option("--name", "model_name", default=None, help="Model name in the tables (default: e.g. Res50-Specific, Res18-General (soft)).")
+@click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
+def baseline_evaluate_command(checkpoint, data_root, splits, out_dir, categories, refine, batch_size, num_workers, device, model_name, progress):
+    """Predict poses with trained classifiers; write predictions, metrics.json and table.md."""
+    from .data import PreparedFormatError
+    from .engine.checkpoint import CheckpointError
+    from .eval.evaluate import EvalError
+    from .baseline.evaluate import evaluate_baseline
+    from .baseline.model import BaselineInputError
+
+    names = tuple(s.strip() for s in splits.split(",") if s.strip())
+    if not names:
+        raise click.BadParameter("give at least one split", param_hint="--splits")
+    try:
+        summary = evaluate_baseline(
+            checkpoint, data_root, out_dir, splits=names, categories=_names(categories) or None, refine=refine,
+            batch_size=batch_size, num_workers=num_workers, device=device, model_name=model_name, progress=progress,
+        )
+    except (EvalError, CheckpointError, PreparedFormatError, BaselineInputError) as err:
+        raise click.ClickException(str(err)) from None
+    for key in sorted(summary.solved):
+        click.echo(f"{key}: predicted {summary.solved[key]}, already done {summary.skipped[key]}")
+    click.echo(f"wrote {summary.metrics_file} and {summary.table_file}")
+
+
 if __name__ == "__main__":  # python -m nemopose.cli
     main()

@@ -93,7 +93,17 @@ class StepBatchSampler(torch.utils.data.Sampler):
     yields ``accumulation_steps`` lists of ``(epoch, index)`` keys (this process's part of
     each chunk, see :func:`split_step`), which :class:`TrainingSamples` understands."""
 
-    def __init__(self, num_samples: int, batch_size: int, accumulation_steps: int, world_size: int, rank: int, seed: int, start_step: int, end_step: int):
+    def __init__(
+        self,
+        num_samples: int,
+        batch_size: int,
+        accumulation_steps: int,
+        world_size: int,
+        rank: int,
+        seed: int,
+        start_step: int,
+        end_step: int,
+    ):
         self.num_samples = int(num_samples)
         self.batch = effective_batch_size(num_samples, batch_size)
         self.spe = steps_per_epoch(num_samples, batch_size)

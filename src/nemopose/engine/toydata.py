@@ -72,7 +72,8 @@ def write_toy_dataset(
 
     root = Path(root)
     h, w = (int(v) for v in crop_size)
-    cad = [cuboid_mesh(torch.tensor(lo, dtype=torch.float64), torch.tensor(hi, dtype=torch.float64), 400) for lo, hi in toy_boxes(num_subtypes)]
+    boxes = toy_boxes(num_subtypes)
+    cad = [cuboid_mesh(torch.tensor(lo, dtype=torch.float64), torch.tensor(hi, dtype=torch.float64), 400) for lo, hi in boxes]
     counts = write_category_meshes(root, category, cad, target_vertices)
     distance = 5.0
     viewport = fill * min(h, w) * distance / 1.6  # the box diagonal is about 1.6 units

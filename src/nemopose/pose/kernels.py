@@ -42,7 +42,188 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["objective_kernel", "grid_scores_kernel"]
+__all__ = ["objective_kernel", "objective_kernel_serial", "grid_scores_kernel", "grid_scores_kernel_serial"]
+
+
+@numba.njit(cache=True)
+def _objective_element(
+    b,
+    vertices,  # (M, Vmax, 3) float64 CAD-frame vertices of every mesh
+    num_vertices,  # (M,) int64
+    mesh_index,  # (B,) int64
+    R,  # (B, 3, 3) float64 R_cam_obj
+    t,  # (B, 3) float64 t_cam_obj
+    principal,  # (B, 2) float64 (px, py) in feature pixels
+    focal_pixels,  # (B,) float64 viewport * focal in feature pixels
+    faces,  # (F, 3) int64, indices into the element's own mesh
+    face_start,  # (B,) int64
+    face_end,  # (B,) int64
+    height,
+    width,
+    znear,
+    min_depth,
+    sim,  # (S, Vmax, H*W) float32: sim[s, v, p]
+    s_clu,  # (S, H*W) float32
+    base,  # (S, H*W) float32: relu(-s_clu) (unused without clutter)
+    sim_index,  # (B,) int64: row of sim / s_clu / base of each element
+    use_clutter,
+    want_grad,
+    want_maps,
+    out_sum,  # (B,) float64: S
+    out_grad_R,  # (B, 3, 3) float64: dS / dR (written when want_grad)
+    out_grad_t,  # (B, 3) float64: dS / dt
+    out_grad_principal,  # (B, 2) float64: dS / dprincipal
+    out_face,  # (B, H*W) int64: winning face or -1 (written when want_maps)
+    out_obj,  # (B, H*W) float32: s_obj, 0 where empty (written when want_maps)
+):
+    """Element ``b``: projection, z-buffer, ``S`` and (optionally) its gradient and maps."""
+    n_pix = height * width
+    m = mesh_index[b]
+    V = num_vertices[m]
+    fp = focal_pixels[b]
+    # -- projection, exactly as PascalCamera.to_pixels ----------------------------
+    points = np.empty((V, 3))
+    cam = np.empty((V, 3))
+    for v in range(V):
+        X, Y, Z = vertices[m, v, 0], vertices[m, v, 1], vertices[m, v, 2]
+        cx = R[b, 0, 0] * X + R[b, 0, 1] * Y + R[b, 0, 2] * Z + t[b, 0]
+        cy = R[b, 1, 0] * X + R[b, 1, 1] * Y + R[b, 1, 2] * Z + t[b, 1]
+        cz = R[b, 2, 0] * X + R[b, 2, 1] * Y + R[b, 2, 2] * Z + t[b, 2]
+        cam[v, 0], cam[v, 1], cam[v, 2] = cx, cy, cz
+        depth = -cz
+        safe = max(depth, min_depth)
+        points[v, 0] = principal[b, 0] + fp * cx / safe
+        points[v, 1] = principal[b, 1] - fp * cy / safe
+        points[v, 2] = depth
+    # -- z-buffer ----------------------------------------------------------------
+    zbuf = np.full(n_pix, np.inf)
+    p2f = np.full(n_pix, -1, dtype=np.int64)
+    for f in range(face_start[b], face_end[b]):
+        i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
+        x0, y0, z0 = points[i0, 0], points[i0, 1], points[i0, 2]
+        x1, y1, z1 = points[i1, 0], points[i1, 1], points[i1, 2]
+        x2, y2, z2 = points[i2, 0], points[i2, 1], points[i2, 2]
+        if z0 < znear or z1 < znear or z2 < znear:
+            continue
+        area = (x2 - x0) * (y1 - y0) - (y2 - y0) * (x1 - x0)
+        if area == 0.0 or not math.isfinite(area):
+            continue
+        jmin = max(0, int(math.ceil(min(x0, x1, x2) - 0.5)))
+        jmax = min(width - 1, int(math.floor(max(x0, x1, x2) - 0.5)))
+        imin = max(0, int(math.ceil(min(y0, y1, y2) - 0.5)))
+        imax = min(height - 1, int(math.floor(max(y0, y1, y2) - 0.5)))
+        if jmin > jmax or imin > imax:
+            continue
+        inv_area = 1.0 / area
+        for i in range(imin, imax + 1):
+            py = i + 0.5
+            for j in range(jmin, jmax + 1):
+                px = j + 0.5
+                w0 = ((px - x1) * (y2 - y1) - (py - y1) * (x2 - x1)) * inv_area
+                w1 = ((px - x2) * (y0 - y2) - (py - y2) * (x0 - x2)) * inv_area
+                w2 = ((px - x0) * (y1 - y0) - (py - y0) * (x1 - x0)) * inv_area
+                if w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0:
+                    z = 1.0 / (w0 / z0 + w1 / z1 + w2 / z2)
+                    n = i * width + j
+                    if z < zbuf[n]:
+                        zbuf[n] = z
+                        p2f[n] = f
+    # -- scores and gradient at the covered pixels ---------------------------------
+    s = sim_index[b]
+    total = 0.0
+    grad = np.zeros((V, 3)) if want_grad else np.zeros((1, 3))
+    for n in range(n_pix):
+        f = p2f[n]
+        if want_maps:
+            out_face[b, n] = f
+            out_obj[b, n] = 0.0
+        if f < 0:
+            continue
+        i = n // width
+        py = i + 0.5
+        px = n - i * width + 0.5
+        c0, c1, c2 = faces[f, 0], faces[f, 1], faces[f, 2]
+        x0, y0, z0 = points[c0, 0], points[c0, 1], points[c0, 2]
+        x1, y1, z1 = points[c1, 0], points[c1, 1], points[c1, 2]
+        x2, y2, z2 = points[c2, 0], points[c2, 1], points[c2, 2]
+        inv_area = 1.0 / ((x2 - x0) * (y1 - y0) - (y2 - y0) * (x1 - x0))
+        w0 = ((px - x1) * (y2 - y1) - (py - y1) * (x2 - x1)) * inv_area
+        w1 = ((px - x2) * (y0 - y2) - (py - y2) * (x0 - x2)) * inv_area
+        w2 = ((px - x0) * (y1 - y0) - (py - y0) * (x1 - x0)) * inv_area
+        q0, q1, q2 = w0 / z0, w1 / z1, w2 / z2
+        Q = q0 + q1 + q2
+        g0, g1, g2 = sim[s, c0, n], sim[s, c1, n], sim[s, c2, n]
+        s_obj = (q0 * g0 + q1 * g1 + q2 * g2) / Q
+        if want_maps:
+            out_obj[b, n] = s_obj
+        if use_clutter:
+            d = s_obj - s_clu[s, n]
+            total += max(d, 0.0) - base[s, n]
+            active = d > 0.0
+        else:
+            total += s_obj
+            active = True
+        if not (want_grad and active):
+            continue
+        # s_obj = sum_k q_k g_k / Q with q_k = w_k / z_k and w_k = e_k / area, e_k the
+        # edge function opposite corner k: ds/dw_k = u_k, ds/dz_k = -u_k w_k / z_k.
+        u0 = (g0 - s_obj) / (Q * z0)
+        u1 = (g1 - s_obj) / (Q * z1)
+        u2 = (g2 - s_obj) / (Q * z2)
+        U = u0 * w0 + u1 * w1 + u2 * w2
+        # d e_k for e = (px - ax)(by - ay) - (py - ay)(bx - ax), a = corner k+1, b = k+2:
+        # de/dax = py - by, de/day = bx - px, de/dbx = ay - py, de/dby = px - ax;
+        # then minus U * d area, area = (x2 - x0)(y1 - y0) - (y2 - y0)(x1 - x0).
+        grad[c0, 0] += (u1 * (y2 - py) + u2 * (py - y1) - U * (y2 - y1)) * inv_area
+        grad[c0, 1] += (u1 * (px - x2) + u2 * (x1 - px) - U * (x1 - x2)) * inv_area
+        grad[c0, 2] -= u0 * w0 / z0
+        grad[c1, 0] += (u0 * (py - y2) + u2 * (y0 - py) - U * (y0 - y2)) * inv_area
+        grad[c1, 1] += (u0 * (x2 - px) + u2 * (px - x0) - U * (x2 - x0)) * inv_area
+        grad[c1, 2] -= u1 * w1 / z1
+        grad[c2, 0] += (u0 * (y1 - py) + u1 * (py - y0) - U * (y1 - y0)) * inv_area
+        grad[c2, 1] += (u0 * (px - x1) + u1 * (x0 - px) - U * (x0 - x1)) * inv_area
+        grad[c2, 2] -= u2 * w2 / z2
+    out_sum[b] = total
+    if not want_grad:
+        return
+    # -- chain rule through the projection to R, t and the principal point ----------
+    gR = np.zeros((3, 3))
+    gt = np.zeros(3)
+    gpx = 0.0
+    gpy = 0.0
+    for v in range(V):
+        gx, gy, gz = grad[v, 0], grad[v, 1], grad[v, 2]
+        if gx == 0.0 and gy == 0.0 and gz == 0.0:
+            continue
+        depth = points[v, 2]
+        if depth < min_depth:
+            continue  # clamped depth: never part of a drawn face (znear > min_depth)
+        cx, cy = cam[v, 0], cam[v, 1]
+        gcx = gx * fp / depth
+        gcy = -gy * fp / depth
+        # d x / d depth = -fp cx / depth^2, d y / d depth = fp cy / depth^2; depth = -cz
+        gcz = -(gz - gx * fp * cx / (depth * depth) + gy * fp * cy / (depth * depth))
+        X, Y, Z = vertices[m, v, 0], vertices[m, v, 1], vertices[m, v, 2]
+        gR[0, 0] += gcx * X
+        gR[0, 1] += gcx * Y
+        gR[0, 2] += gcx * Z
+        gR[1, 0] += gcy * X
+        gR[1, 1] += gcy * Y
+        gR[1, 2] += gcy * Z
+        gR[2, 0] += gcz * X
+        gR[2, 1] += gcz * Y
+        gR[2, 2] += gcz * Z
+        gt[0] += gcx
+        gt[1] += gcy
+        gt[2] += gcz
+        gpx += gx
+        gpy += gy
+    for r in range(3):
+        out_grad_t[b, r] = gt[r]
+        for c in range(3):
+            out_grad_R[b, r, c] = gR[r, c]
+    out_grad_principal[b, 0] = gpx
+    out_grad_principal[b, 1] = gpy
 
 
 @numba.njit(parallel=True, cache=True)
@@ -75,155 +256,85 @@ def objective_kernel(
     out_face,  # (B, H*W) int64: winning face or -1 (written when want_maps)
     out_obj,  # (B, H*W) float32: s_obj, 0 where empty (written when want_maps)
 ):
-    B = mesh_index.shape[0]
-    n_pix = height * width
-    for b in numba.prange(B):
-        m = mesh_index[b]
-        V = num_vertices[m]
-        fp = focal_pixels[b]
-        # -- projection, exactly as PascalCamera.to_pixels ----------------------------
-        points = np.empty((V, 3))
-        cam = np.empty((V, 3))
-        for v in range(V):
-            X, Y, Z = vertices[m, v, 0], vertices[m, v, 1], vertices[m, v, 2]
-            cx = R[b, 0, 0] * X + R[b, 0, 1] * Y + R[b, 0, 2] * Z + t[b, 0]
-            cy = R[b, 1, 0] * X + R[b, 1, 1] * Y + R[b, 1, 2] * Z + t[b, 1]
-            cz = R[b, 2, 0] * X + R[b, 2, 1] * Y + R[b, 2, 2] * Z + t[b, 2]
-            cam[v, 0], cam[v, 1], cam[v, 2] = cx, cy, cz
-            depth = -cz
-            safe = max(depth, min_depth)
-            points[v, 0] = principal[b, 0] + fp * cx / safe
-            points[v, 1] = principal[b, 1] - fp * cy / safe
-            points[v, 2] = depth
-        # -- z-buffer ----------------------------------------------------------------
-        zbuf = np.full(n_pix, np.inf)
-        p2f = np.full(n_pix, -1, dtype=np.int64)
-        for f in range(face_start[b], face_end[b]):
-            i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
-            x0, y0, z0 = points[i0, 0], points[i0, 1], points[i0, 2]
-            x1, y1, z1 = points[i1, 0], points[i1, 1], points[i1, 2]
-            x2, y2, z2 = points[i2, 0], points[i2, 1], points[i2, 2]
-            if z0 < znear or z1 < znear or z2 < znear:
-                continue
-            area = (x2 - x0) * (y1 - y0) - (y2 - y0) * (x1 - x0)
-            if area == 0.0 or not math.isfinite(area):
-                continue
-            jmin = max(0, int(math.ceil(min(x0, x1, x2) - 0.5)))
-            jmax = min(width - 1, int(math.floor(max(x0, x1, x2) - 0.5)))
-            imin = max(0, int(math.ceil(min(y0, y1, y2) - 0.5)))
-            imax = min(height - 1, int(math.floor(max(y0, y1, y2) - 0.5)))
-            if jmin > jmax or imin > imax:
-                continue
-            inv_area = 1.0 / area
-            for i in range(imin, imax + 1):
-                py = i + 0.5
-                for j in range(jmin, jmax + 1):
-                    px = j + 0.5
-                    w0 = ((px - x1) * (y2 - y1) - (py - y1) * (x2 - x1)) * inv_area
-                    w1 = ((px - x2) * (y0 - y2) - (py - y2) * (x0 - x2)) * inv_area
-                    w2 = ((px - x0) * (y1 - y0) - (py - y0) * (x1 - x0)) * inv_area
-                    if w0 >= 0.0 and w1 >= 0.0 and w2 >= 0.0:
-                        z = 1.0 / (w0 / z0 + w1 / z1 + w2 / z2)
-                        n = i * width + j
-                        if z < zbuf[n]:
-                            zbuf[n] = z
-                            p2f[n] = f
-        # -- scores and gradient at the covered pixels ---------------------------------
-        s = sim_index[b]
-        total = 0.0
-        grad = np.zeros((V, 3)) if want_grad else np.zeros((1, 3))
-        for n in range(n_pix):
-            f = p2f[n]
-            if want_maps:
-                out_face[b, n] = f
-                out_obj[b, n] = 0.0
-            if f < 0:
-                continue
-            i = n // width
-            py = i + 0.5
-            px = n - i * width + 0.5
-            c0, c1, c2 = faces[f, 0], faces[f, 1], faces[f, 2]
-            x0, y0, z0 = points[c0, 0], points[c0, 1], points[c0, 2]
-            x1, y1, z1 = points[c1, 0], points[c1, 1], points[c1, 2]
-            x2, y2, z2 = points[c2, 0], points[c2, 1], points[c2, 2]
-            inv_area = 1.0 / ((x2 - x0) * (y1 - y0) - (y2 - y0) * (x1 - x0))
-            w0 = ((px - x1) * (y2 - y1) - (py - y1) * (x2 - x1)) * inv_area
-            w1 = ((px - x2) * (y0 - y2) - (py - y2) * (x0 - x2)) * inv_area
-            w2 = ((px - x0) * (y1 - y0) - (py - y0) * (x1 - x0)) * inv_area
-            q0, q1, q2 = w0 / z0, w1 / z1, w2 / z2
-            Q = q0 + q1 + q2
-            g0, g1, g2 = sim[s, c0, n], sim[s, c1, n], sim[s, c2, n]
-            s_obj = (q0 * g0 + q1 * g1 + q2 * g2) / Q
-            if want_maps:
-                out_obj[b, n] = s_obj
-            if use_clutter:
-                d = s_obj - s_clu[s, n]
-                total += max(d, 0.0) - base[s, n]
-                active = d > 0.0
-            else:
-                total += s_obj
-                active = True
-            if not (want_grad and active):
-                continue
-            # s_obj = sum_k q_k g_k / Q with q_k = w_k / z_k and w_k = e_k / area, e_k the
-            # edge function opposite corner k: ds/dw_k = u_k, ds/dz_k = -u_k w_k / z_k.
-            u0 = (g0 - s_obj) / (Q * z0)
-            u1 = (g1 - s_obj) / (Q * z1)
-            u2 = (g2 - s_obj) / (Q * z2)
-            U = u0 * w0 + u1 * w1 + u2 * w2
-            # d e_k for e = (px - ax)(by - ay) - (py - ay)(bx - ax), a = corner k+1, b = k+2:
-            # de/dax = py - by, de/day = bx - px, de/dbx = ay - py, de/dby = px - ax;
-            # then minus U * d area, area = (x2 - x0)(y1 - y0) - (y2 - y0)(x1 - x0).
-            grad[c0, 0] += (u1 * (y2 - py) + u2 * (py - y1) - U * (y2 - y1)) * inv_area
-            grad[c0, 1] += (u1 * (px - x2) + u2 * (x1 - px) - U * (x1 - x2)) * inv_area
-            grad[c0, 2] -= u0 * w0 / z0
-            grad[c1, 0] += (u0 * (py - y2) + u2 * (y0 - py) - U * (y0 - y2)) * inv_area
-            grad[c1, 1] += (u0 * (x2 - px) + u2 * (px - x0) - U * (x2 - x0)) * inv_area
-            grad[c1, 2] -= u1 * w1 / z1
-            grad[c2, 0] += (u0 * (y1 - py) + u1 * (py - y0) - U * (y1 - y0)) * inv_area
-            grad[c2, 1] += (u0 * (px - x1) + u1 * (x0 - px) - U * (x0 - x1)) * inv_area
-            grad[c2, 2] -= u2 * w2 / z2
-        out_sum[b] = total
-        if not want_grad:
-            continue
-        # -- chain rule through the projection to R, t and the principal point ----------
-        gR = np.zeros((3, 3))
-        gt = np.zeros(3)
-        gpx = 0.0
-        gpy = 0.0
-        for v in range(V):
-            gx, gy, gz = grad[v, 0], grad[v, 1], grad[v, 2]
-            if gx == 0.0 and gy == 0.0 and gz == 0.0:
-                continue
-            depth = points[v, 2]
-            if depth < min_depth:
-                continue  # clamped depth: never part of a drawn face (znear > min_depth)
-            cx, cy = cam[v, 0], cam[v, 1]
-            gcx = gx * fp / depth
-            gcy = -gy * fp / depth
-            # d x / d depth = -fp cx / depth^2, d y / d depth = fp cy / depth^2; depth = -cz
-            gcz = -(gz - gx * fp * cx / (depth * depth) + gy * fp * cy / (depth * depth))
-            X, Y, Z = vertices[m, v, 0], vertices[m, v, 1], vertices[m, v, 2]
-            gR[0, 0] += gcx * X
-            gR[0, 1] += gcx * Y
-            gR[0, 2] += gcx * Z
-            gR[1, 0] += gcy * X
-            gR[1, 1] += gcy * Y
-            gR[1, 2] += gcy * Z
-            gR[2, 0] += gcz * X
-            gR[2, 1] += gcz * Y
-            gR[2, 2] += gcz * Z
-            gt[0] += gcx
-            gt[1] += gcy
-            gt[2] += gcz
-            gpx += gx
-            gpy += gy
-        for r in range(3):
-            out_grad_t[b, r] = gt[r]
-            for c in range(3):
-                out_grad_R[b, r, c] = gR[r, c]
-        out_grad_principal[b, 0] = gpx
-        out_grad_principal[b, 1] = gpy
+    """All elements, one parallel task each (see the module docstring)."""
+    for b in numba.prange(mesh_index.shape[0]):
+        _objective_element(
+            b, vertices, num_vertices, mesh_index, R, t, principal, focal_pixels, faces, face_start,
+            face_end, height, width, znear, min_depth, sim, s_clu, base, sim_index, use_clutter, want_grad,
+            want_maps, out_sum, out_grad_R, out_grad_t, out_grad_principal, out_face, out_obj,
+        )
+
+
+@numba.njit(cache=True)
+def objective_kernel_serial(
+    vertices,  # (M, Vmax, 3) float64 CAD-frame vertices of every mesh
+    num_vertices,  # (M,) int64
+    mesh_index,  # (B,) int64
+    R,  # (B, 3, 3) float64 R_cam_obj
+    t,  # (B, 3) float64 t_cam_obj
+    principal,  # (B, 2) float64 (px, py) in feature pixels
+    focal_pixels,  # (B,) float64 viewport * focal in feature pixels
+    faces,  # (F, 3) int64, indices into the element's own mesh
+    face_start,  # (B,) int64
+    face_end,  # (B,) int64
+    height,
+    width,
+    znear,
+    min_depth,
+    sim,  # (S, Vmax, H*W) float32: sim[s, v, p]
+    s_clu,  # (S, H*W) float32
+    base,  # (S, H*W) float32: relu(-s_clu) (unused without clutter)
+    sim_index,  # (B,) int64: row of sim / s_clu / base of each element
+    use_clutter,
+    want_grad,
+    want_maps,
+    out_sum,  # (B,) float64: S
+    out_grad_R,  # (B, 3, 3) float64: dS / dR (written when want_grad)
+    out_grad_t,  # (B, 3) float64: dS / dt
+    out_grad_principal,  # (B, 2) float64: dS / dprincipal
+    out_face,  # (B, H*W) int64: winning face or -1 (written when want_maps)
+    out_obj,  # (B, H*W) float32: s_obj, 0 where empty (written when want_maps)
+):
+    """The same on the calling thread: for one element a parallel launch costs more than it saves."""
+    for b in range(mesh_index.shape[0]):
+        _objective_element(
+            b, vertices, num_vertices, mesh_index, R, t, principal, focal_pixels, faces, face_start,
+            face_end, height, width, znear, min_depth, sim, s_clu, base, sim_index, use_clutter, want_grad,
+            want_maps, out_sum, out_grad_R, out_grad_t, out_grad_principal, out_face, out_obj,
+        )
+
+
+@numba.njit(cache=True)
+def _grid_element(
+    e,
+    pose_index,  # (Q,) int64: the pre-rendered pose of each covered-pixel entry
+    pix,  # (Q,) int64 covered pixel (entries sorted by pixel, so a pixel's sim column is reused)
+    corners,  # (Q, 3) int64 vertex ids
+    bary,  # (Q, 3) float32
+    sim,  # (S, Vmax, H*W) float32
+    s_clu,  # (S, H*W) float32
+    base,  # (S, H*W) float32
+    rows,  # (E,) int64: sim rows to score
+    use_clutter,
+    out,  # (E, G) float64: S of every element at every pre-rendered pose
+):
+    """Element ``e`` at every pre-rendered pose."""
+    G = out.shape[1]
+    s = rows[e]
+    acc = np.zeros(G)
+    for q in range(pix.shape[0]):
+        n = pix[q]
+        s_obj = (
+            bary[q, 0] * sim[s, corners[q, 0], n]
+            + bary[q, 1] * sim[s, corners[q, 1], n]
+            + bary[q, 2] * sim[s, corners[q, 2], n]
+        )
+        if use_clutter:
+            acc[pose_index[q]] += max(s_obj - s_clu[s, n], 0.0) - base[s, n]
+        else:
+            acc[pose_index[q]] += s_obj
+    for g in range(G):
+        out[e, g] = acc[g]
 
 
 @numba.njit(parallel=True, cache=True)
@@ -239,21 +350,28 @@ def grid_scores_kernel(
     use_clutter,
     out,  # (E, G) float64: S of every element at every pre-rendered pose
 ):
-    E = rows.shape[0]
-    G = out.shape[1]
-    for e in numba.prange(E):
-        s = rows[e]
-        acc = np.zeros(G)
-        for q in range(pix.shape[0]):
-            n = pix[q]
-            s_obj = (
-                bary[q, 0] * sim[s, corners[q, 0], n]
-                + bary[q, 1] * sim[s, corners[q, 1], n]
-                + bary[q, 2] * sim[s, corners[q, 2], n]
-            )
-            if use_clutter:
-                acc[pose_index[q]] += max(s_obj - s_clu[s, n], 0.0) - base[s, n]
-            else:
-                acc[pose_index[q]] += s_obj
-        for g in range(G):
-            out[e, g] = acc[g]
+    """Every element at every pre-rendered pose, one parallel task per element."""
+    for e in numba.prange(rows.shape[0]):
+        _grid_element(
+            e, pose_index, pix, corners, bary, sim, s_clu, base, rows, use_clutter, out,
+        )
+
+
+@numba.njit(cache=True)
+def grid_scores_kernel_serial(
+    pose_index,  # (Q,) int64: the pre-rendered pose of each covered-pixel entry
+    pix,  # (Q,) int64 covered pixel (entries sorted by pixel, so a pixel's sim column is reused)
+    corners,  # (Q, 3) int64 vertex ids
+    bary,  # (Q, 3) float32
+    sim,  # (S, Vmax, H*W) float32
+    s_clu,  # (S, H*W) float32
+    base,  # (S, H*W) float32
+    rows,  # (E,) int64: sim rows to score
+    use_clutter,
+    out,  # (E, G) float64: S of every element at every pre-rendered pose
+):
+    """The same on the calling thread."""
+    for e in range(rows.shape[0]):
+        _grid_element(
+            e, pose_index, pix, corners, bary, sim, s_clu, base, rows, use_clutter, out,
+        )

@@ -39,6 +39,7 @@ __all__ = [
     "MeshSet",
     "image_scores",
     "covered_sum",
+    "covered_sum_with_camera_grads",
     "loss_from_sum",
     "score_maps",
     "dense_loss",
@@ -199,6 +200,14 @@ def _kernel_args(R, t, principal, focal_pixels, mesh_set: MeshSet, mesh_index, s
     )
 
 
+def _objective_kernel(num_elements: int):
+    """The parallel kernel, or the serial one for a single element (a parallel launch
+    then only adds the cost of waking the worker threads)."""
+    from .kernels import objective_kernel, objective_kernel_serial
+
+    return objective_kernel if num_elements > 1 else objective_kernel_serial
+
+
 # PascalCamera.to_pixels' default: depths below it are clamped in the division
 _MIN_DEPTH = 1e-6
 
@@ -210,15 +219,13 @@ class _CoveredSumNumba(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, R, t, principal, focal_pixels, mesh_set, mesh_index, scores, sim_index, znear, want_grad):
-        from .kernels import objective_kernel
-
         B = mesh_index.shape[0]
         out_sum = torch.empty(B, dtype=torch.float64)
         grad_R = torch.zeros(B, 3, 3, dtype=torch.float64)
         grad_t = torch.zeros(B, 3, dtype=torch.float64)
         grad_p = torch.zeros(B, 2, dtype=torch.float64)
         if B:
-            objective_kernel(
+            _objective_kernel(B)(
                 *_kernel_args(R, t, principal, focal_pixels, mesh_set, mesh_index, scores, sim_index, znear), bool(want_grad), False,
                 out_sum.numpy(), grad_R.numpy(), grad_t.numpy(), grad_p.numpy(),
                 np.empty((1, 1), dtype=np.int64), np.empty((1, 1), dtype=np.float32),
@@ -240,6 +247,28 @@ class _CoveredSumNumba(torch.autograd.Function):
             (grad_p * g[:, None]).to(ctx.dtypes[2]),
             None, None, None, None, None, None, None,
         )
+
+
+def covered_sum_with_camera_grads(camera, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_index, *, znear=1e-3):
+    """The fused kernel without autograd: ``S`` and its exact gradient (CPU only).
+
+    Returns:
+        S (B,), dS/dR_cam_obj (B, 3, 3), dS/dt_cam_obj (B, 3), dS/dprincipal (B, 2), all
+        float64, for ``camera`` in feature pixels (see :func:`covered_sum`).
+    """
+    B = mesh_index.shape[0]
+    out_sum = torch.empty(B, dtype=torch.float64)
+    grad_R = torch.zeros(B, 3, 3, dtype=torch.float64)
+    grad_t = torch.zeros(B, 3, dtype=torch.float64)
+    grad_p = torch.zeros(B, 2, dtype=torch.float64)
+    if B:
+        _objective_kernel(B)(
+            *_kernel_args(camera.R_cam_obj, camera.t_cam_obj, camera.principal, camera.focal_pixels, mesh_set,
+                          mesh_index, scores, sim_index, znear), True, False,
+            out_sum.numpy(), grad_R.numpy(), grad_t.numpy(), grad_p.numpy(),
+            np.empty((1, 1), dtype=np.int64), np.empty((1, 1), dtype=np.float32),
+        )
+    return out_sum, grad_R, grad_t, grad_p
 
 
 def _covered_terms_torch(camera, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_index, znear):
@@ -319,13 +348,11 @@ def score_maps(camera, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_i
     B = mesh_index.shape[0]
     backend = _resolve_backend(backend, camera.azimuth.device)
     if backend == "numba":
-        from .kernels import objective_kernel
-
         out_sum = torch.empty(B, dtype=torch.float64)
         out_face = torch.empty(B, h * w, dtype=torch.int64)
         out_obj = torch.empty(B, h * w, dtype=torch.float32)
         if B:
-            objective_kernel(
+            _objective_kernel(B)(
                 *_kernel_args(camera.R_cam_obj, camera.t_cam_obj, camera.principal, camera.focal_pixels, mesh_set,
                               mesh_index, scores, sim_index, znear), False, True,
                 out_sum.numpy(), np.empty((1, 3, 3)), np.empty((1, 3)), np.empty((1, 2)), out_face.numpy(), out_obj.numpy(),

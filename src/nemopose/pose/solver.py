@@ -34,11 +34,28 @@ from typing import Sequence
 
 import torch
 
-from ..geometry import PascalCamera, camera_position
+from ..geometry import PascalCamera, camera_position, rot_x, rot_z
 from .grid import INIT_GRIDS, class_distance, init_poses
-from .objective import OBJECTIVE_BACKENDS, ImageScores, MeshSet, covered_sum, image_scores, loss_from_sum, score_maps
+from .objective import (
+    OBJECTIVE_BACKENDS,
+    ImageScores,
+    MeshSet,
+    covered_sum,
+    covered_sum_with_camera_grads,
+    image_scores,
+    loss_from_sum,
+    score_maps,
+)
 
-__all__ = ["PoseConfig", "PoseResult", "PoseSolver", "SolverInputError", "adam_update", "pose_from_camera_position"]
+__all__ = [
+    "PoseConfig",
+    "PoseResult",
+    "PoseSolver",
+    "SolverInputError",
+    "adam_update",
+    "camera_parameter_gradient",
+    "pose_from_camera_position",
+]
 
 
 class SolverInputError(ValueError):
@@ -172,6 +189,51 @@ def adam_update(grad, exp_avg, exp_avg_sq, step, lr, betas, eps) -> torch.Tensor
     bias2 = 1 - b2**t
     denom = (exp_avg_sq / bias2[:, None]).sqrt() + eps
     return (lr / bias1)[:, None] * exp_avg / denom
+
+
+def camera_parameter_gradient(params: torch.Tensor, theta, grad_R, grad_t, grad_principal, translation: bool) -> torch.Tensor:
+    """Chain rule from the camera's R_cam_obj, t_cam_obj and principal point to the
+    solver's parameters (camera centre ``C``, theta[, principal shift in feature cells]).
+
+    ``R = Rz(theta) Rx(e - pi/2) Rz(-a)`` and ``t = (0, 0, -|C|)`` with
+    ``a = atan2(C_x, -C_y)``, ``e = atan2(C_z, |C_xy|)``; the principal point in feature
+    pixels moves one-to-one with the shift.
+
+    Args:
+        params: (E, 4) or (E, 6); theta: (E,); grad_R (E, 3, 3), grad_t (E, 3),
+            grad_principal (E, 2): gradients of a scalar with respect to the camera.
+    Returns:
+        (E, 4) or (E, 6) gradient with respect to ``params``.
+    """
+    x, y, z = params[:, 0], params[:, 1], params[:, 2]
+    azimuth, elevation, distance = pose_from_camera_position(params[:, :3])
+    rz_t, rx_b, rz_g = rot_z(theta), rot_x(elevation - math.pi / 2), rot_z(-azimuth)
+
+    def d_rot_z(angle):  # d Rz / d angle
+        c, s = torch.cos(angle), torch.sin(angle)
+        zero = torch.zeros_like(angle)
+        return torch.stack([torch.stack([-s, -c, zero], -1), torch.stack([c, -s, zero], -1), torch.stack([zero, zero, zero], -1)], -2)
+
+    def d_rot_x(angle):  # d Rx / d angle
+        c, s = torch.cos(angle), torch.sin(angle)
+        zero = torch.zeros_like(angle)
+        return torch.stack([torch.stack([zero, zero, zero], -1), torch.stack([zero, -s, -c], -1), torch.stack([zero, c, -s], -1)], -2)
+
+    g_theta = (grad_R * (d_rot_z(theta) @ rx_b @ rz_g)).sum((1, 2))
+    g_elev = (grad_R * (rz_t @ d_rot_x(elevation - math.pi / 2) @ rz_g)).sum((1, 2))
+    g_azim = -(grad_R * (rz_t @ rx_b @ d_rot_z(-azimuth))).sum((1, 2))
+    g_dist = -grad_t[:, 2]
+    r2 = x * x + y * y
+    h = torch.sqrt(r2)
+    d2 = distance * distance
+    grad = torch.zeros_like(params)
+    grad[:, 0] = g_azim * (-y / r2) + g_elev * (-z / d2) * (x / h) + g_dist * x / distance
+    grad[:, 1] = g_azim * (x / r2) + g_elev * (-z / d2) * (y / h) + g_dist * y / distance
+    grad[:, 2] = g_elev * (h / d2) + g_dist * z / distance
+    grad[:, 3] = g_theta
+    if translation:
+        grad[:, 4:6] = grad_principal
+    return grad
 
 
 def pose_from_camera_position(C: torch.Tensor):
@@ -320,10 +382,11 @@ class PoseSolver:
     def _grid_sums(self, scores: ImageScores, rows: torch.Tensor, grid: _GridFragments, G: int) -> torch.Tensor:
         backend = self.config.backend
         if backend == "numba" or (backend == "auto" and self.device.type == "cpu"):
-            from .kernels import grid_scores_kernel
+            from .kernels import grid_scores_kernel, grid_scores_kernel_serial
 
             out = torch.empty(rows.shape[0], G, dtype=torch.float64)
-            grid_scores_kernel(
+            kernel = grid_scores_kernel if rows.shape[0] > 1 else grid_scores_kernel_serial
+            kernel(
                 grid.pose_index.numpy(), grid.pix.numpy(), grid.corners.numpy(), grid.bary.numpy(), scores.sim.numpy(),
                 scores.s_clu.numpy(), scores.base.numpy(), rows.numpy(), scores.clutter, out.numpy(),
             )
@@ -482,13 +545,24 @@ class PoseSolver:
         v = torch.zeros_like(params)
         step = torch.zeros(params.shape[0], dtype=torch.int64, device=params.device)
         params = params.clone()
+        fused = cfg.backend == "numba" or (cfg.backend == "auto" and self.device.type == "cpu")
         for _ in range(cfg.steps):
-            p = params.detach().requires_grad_(True)
-            camera = self._camera(p, el, stride)
-            S = covered_sum(camera, self.mesh_set, el.mesh, scores, sim_index, znear=cfg.znear, backend=cfg.backend)
-            # d L / d S = -1 / N per element; summing over elements keeps them independent
-            (-S.sum() / scores.num_pixels).backward()
-            grad = p.grad
+            # d L / d S = -1 / N per element; each element's loss depends on its own row only
+            if fused:
+                # the kernel's own gradient and the chain rule by hand: no autograd graph
+                with torch.no_grad():
+                    camera = self._camera(params, el, stride)
+                    _, gR, gt, gp = covered_sum_with_camera_grads(
+                        camera, self.mesh_set, el.mesh, scores, sim_index, znear=cfg.znear
+                    )
+                    grad = camera_parameter_gradient(params, params[:, 3], gR, gt, gp, cfg.translation)
+                    grad = grad * (-1.0 / scores.num_pixels)
+            else:
+                p = params.detach().requires_grad_(True)
+                camera = self._camera(p, el, stride)
+                S = covered_sum(camera, self.mesh_set, el.mesh, scores, sim_index, znear=cfg.znear, backend=cfg.backend)
+                (-S.sum() / scores.num_pixels).backward()
+                grad = p.grad
             # an element whose gradient is not finite (e.g. a degenerate camera) stops moving
             finite = torch.isfinite(grad).all(1, keepdim=True)
             grad = torch.where(finite, grad, torch.zeros_like(grad))

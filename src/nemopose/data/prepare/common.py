@@ -21,6 +21,8 @@ temporary name and renamed; stale temporary files of a killed run are removed on
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import math
 import os
@@ -39,12 +41,11 @@ from ..format import (
     Manifest,
     PreparedFormatError,
     Record,
+    atomic_write_bytes,
     atomic_write_text,
     mesh_paths,
     read_manifest,
     records_path,
-    save_image,
-    save_mask,
     split_seen_unseen,
     write_manifest,
     write_records,
@@ -428,29 +429,52 @@ class _Outcome:
     notes: tuple[str, ...] = ()
 
 
-def _image_valid(path: Path, size_hw) -> bool:
-    """A finished output: the file opens as an image of the expected ``(H, W)``."""
+_SIGNATURE_KEY = "nemopose-crop"
+
+
+def _signature(*parts) -> str:
+    """A short hash of what a crop depends on, stored in the file to validate a resume."""
+    return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode("utf-8")).hexdigest()[:16]
+
+
+def _stored_signature(path: Path, size_hw) -> str | None:
+    """The signature of a finished output of size ``(H, W)``, or None (missing, wrong size,
+    unreadable, made by something else)."""
     from PIL import Image
 
     if not path.is_file():
-        return False
+        return None
     try:
         with Image.open(path) as im:
-            return (im.height, im.width) == tuple(size_hw)
+            if (im.height, im.width) != tuple(size_hw):
+                return None
+            value = im.info.get("comment") if im.format == "JPEG" else im.info.get(_SIGNATURE_KEY)
     except (OSError, ValueError, SyntaxError):
-        return False
+        return None
+    if isinstance(value, bytes):
+        value = value.decode("ascii", errors="replace")
+    if isinstance(value, str) and value.startswith(f"{_SIGNATURE_KEY}:"):
+        return value.split(":", 1)[1]
+    return None
 
 
-def _decode(path: Path, header_only: bool):
-    """``(rgb array or None, (h, w))``; raises OSError/ValueError for a bad file."""
+def _save_jpeg(path: Path, image: np.ndarray, quality: int, signature: str) -> None:
     from PIL import Image
 
-    with Image.open(path) as im:
-        size = (im.height, im.width)
-        if header_only:
-            return None, size
-        im.load()
-        return np.asarray(im.convert("RGB")), size
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="JPEG", quality=quality, comment=f"{_SIGNATURE_KEY}:{signature}")
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _save_mask(path: Path, mask: np.ndarray, signature: str) -> None:
+    """A 1-bit PNG (as :func:`nemopose.data.format.save_mask`) carrying the signature."""
+    from PIL import Image, PngImagePlugin
+
+    info = PngImagePlugin.PngInfo()
+    info.add_text(_SIGNATURE_KEY, f"{_SIGNATURE_KEY}:{signature}")
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(mask, dtype=bool)).save(buf, format="PNG", pnginfo=info)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _problem(plan: CropPlan, reason: str, path, message: str, field_name: str | None = None) -> _Outcome:
@@ -459,7 +483,12 @@ def _problem(plan: CropPlan, reason: str, path, message: str, field_name: str | 
 
 @dataclass(frozen=True)
 class ImageJob:
-    """Crop every plan of one source image into ``out``."""
+    """Crop every plan of one source image into ``out``.
+
+    An output is reused when it exists with the crop size and carries the signature of
+    the same source, resize rate, principal point, crop size and JPEG quality (a JPEG
+    comment / PNG text chunk); otherwise it is (re)written atomically.
+    """
 
     source: str
     plans: tuple
@@ -472,21 +501,30 @@ class ImageJob:
         source = Path(self.source)
         if not source.is_file():
             return [_problem(p, "missing_image", source, "image file does not exist") for p in self.plans]
-        out = Path(self.out)
-        done = all(self._outputs_done(p, out) for p in self.plans)
+        bad = (OSError, ValueError, SyntaxError, Image.DecompressionBombError)
         try:
-            rgb, size = _decode(source, header_only=done)
-        except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as err:
+            with Image.open(source) as im:
+                size = (im.height, im.width)
+        except bad as err:
             return [_problem(p, "bad_image", source, f"cannot decode the image ({type(err).__name__}: {err})") for p in self.plans]
-        return [self._crop(p, out, rgb, size, done) for p in self.plans]
+        out = Path(self.out)
+        todo = [not self._image_done(p, out, size) for p in self.plans]
+        rgb = None
+        if any(todo):
+            try:
+                with Image.open(source) as im:
+                    im.load()
+                    rgb = np.asarray(im.convert("RGB"))
+            except bad as err:
+                return [_problem(p, "bad_image", source, f"cannot decode the image ({type(err).__name__}: {err})") for p in self.plans]
+        return [self._crop(p, out, rgb, size, not t) for p, t in zip(self.plans, todo)]
 
-    @staticmethod
-    def _outputs_done(plan: CropPlan, out: Path) -> bool:
-        cat = out / plan.category
-        paths = [cat / image_name(plan.split, plan.id)]
-        if plan.occlusion_file is not None:
-            paths.append(cat / mask_name(plan.split, plan.id, "occluder"))
-        return all(_image_valid(p, plan.crop_size) for p in paths)
+    def _geometry(self, plan: CropPlan, size) -> list:
+        return [plan.extra.get("source_image"), list(size), plan.pose.rate, list(plan.pose.principal), list(plan.crop_size)]
+
+    def _image_done(self, plan: CropPlan, out: Path, size) -> bool:
+        path = out / plan.category / image_name(plan.split, plan.id)
+        return _stored_signature(path, plan.crop_size) == _signature("image", self._geometry(plan, size), self.jpeg_quality)
 
     def _crop(self, plan: CropPlan, out: Path, rgb, size, done: bool) -> _Outcome:
         from .occluded import OcclusionFileError, read_occlusion_file
@@ -495,11 +533,12 @@ class ImageJob:
         cat = out / plan.category
         if plan.expected_size is not None and tuple(plan.expected_size) != tuple(size):
             if plan.occlusion_file is not None:
+                # The crop window comes from the original annotation: it must be the same image frame.
                 return _problem(
                     plan, "size_mismatch", self.source,
                     f"the occluded image is {size[0]}x{size[1]} but the original annotation says {plan.expected_size[0]}x{plan.expected_size[1]}",
                     "record.imgsize",
-                )
+                )  # fmt: skip
             notes.append("imgsize_mismatch")  # the annotation's imgsize is informative only
         window = crop_window(size, plan.pose.principal, plan.pose.rate, plan.crop_size)
         extra = dict(plan.extra)
@@ -516,19 +555,17 @@ class ImageJob:
                     plan, "size_mismatch", plan.occlusion_file,
                     f"occluder_mask is {occ.occluder_mask.shape[0]}x{occ.occluder_mask.shape[1]} but the image is {size[0]}x{size[1]}",
                     "occluder_mask",
-                )
+                )  # fmt: skip
             if occ.image_size is not None and occ.image_size != tuple(size):
                 return _problem(
                     plan, "size_mismatch", plan.occlusion_file,
                     f"box gives an image of {occ.image_size[0]}x{occ.image_size[1]} but the image is {size[0]}x{size[1]}",
                     "box",
-                )
+                )  # fmt: skip
             object_mask = occ.object_mask
-            if object_mask is not None and object_mask.shape != tuple(size):
+            if object_mask is None or object_mask.shape != tuple(size):
                 object_mask = None
-                notes.append("object_mask")  # unusable object mask: occlusion unknown
-            elif object_mask is None:
-                notes.append("object_mask")
+                notes.append("object_mask")  # no usable object mask: the occlusion ratio is unknown
             occluder = occ.occluder_mask
             extra["box_occlusion"] = _box_fraction(occluder, plan.bbox)
             if object_mask is not None and object_mask.any():
@@ -537,15 +574,22 @@ class ImageJob:
                 extra["background_occlusion"] = float((background & occluder).sum() / max(int(background.sum()), 1))
             if occ.source is not None:
                 extra["occluded_source"] = occ.source
+            mask_sig = _signature("mask", self._geometry(plan, size), plan.extra.get("occlusion_annotation"))
             occluder_rel = mask_name(plan.split, plan.id, "occluder")
+            masks = [(occluder_rel, occluder)]
             if object_mask is not None:
                 object_rel = mask_name(plan.split, plan.id, "object")
-            if not done:
-                if object_mask is not None:
-                    save_mask(cat / object_rel, crop_mask(object_mask, window))
-                save_mask(cat / occluder_rel, crop_mask(occluder, window))
+                masks.append((object_rel, object_mask))
+            for rel, mask in masks:
+                if _stored_signature(cat / rel, plan.crop_size) != mask_sig:
+                    _save_mask(cat / rel, crop_mask(mask, window), mask_sig)
         if not done:
-            save_image(cat / image_name(plan.split, plan.id), apply_crop(rgb, window), self.jpeg_quality)
+            _save_jpeg(
+                cat / image_name(plan.split, plan.id),
+                apply_crop(rgb, window),
+                self.jpeg_quality,
+                _signature("image", self._geometry(plan, size), self.jpeg_quality),
+            )
         if notes:
             extra["fallbacks"] = sorted(set(notes))
         record = Record(
@@ -609,8 +653,10 @@ class _Runner:
 
     def __exit__(self, *exc):
         if self.pool is not None:
-            # terminate(): on an error (strict mode, Ctrl-C) do not wait for queued tasks.
-            self.pool.terminate() if exc[0] is not None else self.pool.close()
+            if exc[0] is not None:
+                self.pool.terminate()  # an error (strict mode, Ctrl-C): do not wait for queued tasks
+            else:
+                self.pool.close()
             self.pool.join()
         return False
 

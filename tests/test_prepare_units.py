@@ -1,0 +1,240 @@
+"""Units of ``nemopose.data.prepare``: annotation reading, pose resolution, crop sizes, npz files."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.io
+
+from nemopose.data.prepare import (
+    AnnotationError,
+    OcclusionFileError,
+    PrepareError,
+    Problem,
+    auto_crop_size,
+    format_summary,
+    parse_crop_size,
+    read_annotation,
+    read_occlusion_file,
+)
+from nemopose.data.prepare.annotation import ObjectAnnotation
+from nemopose.data.prepare.common import CropPlan, Skip, SourcePose, check_object, load_cad_folder
+from nemopose.data.prepare.objectnet3d import objectnet_pose
+from nemopose.data.prepare.occluded import read_occluded_list
+from nemopose.data.prepare.pascal3d import PASCAL3D_CROP_SIZES, pascal_pose
+
+from prepare_fixtures import EMPTY, asymmetric_mesh, pascal_object, write_cad, write_occlusion_npz, write_record
+
+
+def full_vp(**kw):
+    vp = dict(azimuth=90.0, elevation=30.0, theta=-45.0, distance=6.0, focal=1.0, px=100.0, py=50.0, viewport=3000.0, azimuth_coarse=90.0, elevation_coarse=30.0)
+    vp.update(kw)
+    return vp
+
+
+def one_object(tmp_path, **kw):
+    obj = pascal_object("car", (10.0, 20.0, 110.0, 60.0), 2, full_vp(), truncated=1)
+    obj.update(kw)
+    path = write_record(tmp_path / "a.mat", "a.JPEG", (120, 160), [obj])
+    return path, read_annotation(path)
+
+
+def test_read_annotation_values(tmp_path):
+    path, ann = one_object(tmp_path)
+    assert ann.filename == "a.JPEG" and ann.image_size == (120, 160)  # imgsize is [W, H, depth]
+    (o,) = ann.objects
+    assert o.error is None and o.class_name == "car" and o.bbox == (10.0, 20.0, 110.0, 60.0) and o.cad_index == 2
+    assert o.truncated is True and o.occluded is False
+    assert o.viewpoint["azimuth"] == 90.0 and o.viewpoint["px"] == 100.0  # degrees, as annotated
+
+
+def test_empty_and_missing_fields_read_as_none(tmp_path):
+    path, ann = one_object(tmp_path, cad_index=EMPTY, bbox=EMPTY, viewpoint={"azimuth": 10.0, "distance": EMPTY})
+    (o,) = ann.objects
+    assert o.cad_index is None and o.bbox is None
+    assert o.viewpoint["azimuth"] == 10.0 and o.viewpoint["distance"] is None and o.viewpoint["theta"] is None
+    path, ann = one_object(tmp_path, viewpoint=EMPTY)
+    assert ann.objects[0].has_viewpoint is False
+    empty = write_record(tmp_path / "e.mat", "e.JPEG", (10, 10), None)
+    assert read_annotation(empty).objects == ()
+
+
+def test_malformed_field_is_kept_per_object_with_its_name(tmp_path):
+    good = pascal_object("car", (1.0, 2.0, 3.0, 4.0), 1, full_vp())
+    bad = pascal_object("bus", (1.0, 2.0, 3.0), 1, full_vp())  # three numbers
+    worse = pascal_object("car", (1.0, 2.0, 3.0, 4.0), 1.5, full_vp())  # not an integer
+    path = write_record(tmp_path / "m.mat", "m.JPEG", (10, 10), [good, bad, worse])
+    objects = read_annotation(path).objects
+    assert objects[0].error is None
+    assert objects[1].error.field == "objects(2).bbox" and objects[1].class_name == "bus"
+    assert "expected 4 numbers" in str(objects[1].error) and str(path) in str(objects[1].error)
+    assert objects[2].error.field == "objects(3).cad_index"
+    with pytest.raises(Skip) as info:
+        check_object(objects[1], path, 3)
+    assert info.value.reason == "bad_annotation" and info.value.field == "objects(2).bbox"
+
+
+def test_unreadable_annotation_files_name_the_file(tmp_path):
+    junk = tmp_path / "junk.mat"
+    junk.write_bytes(b"not a matlab file at all" * 10)
+    with pytest.raises(AnnotationError, match="junk.mat"):
+        read_annotation(junk)
+    truncated = tmp_path / "t.mat"
+    data = one_object(tmp_path)[0].read_bytes()
+    truncated.write_bytes(data[: len(data) // 2])
+    with pytest.raises(AnnotationError, match="t.mat"):
+        read_annotation(truncated)
+    other = tmp_path / "other.mat"
+    scipy.io.savemat(other, {"something": np.ones((2, 2))})
+    with pytest.raises(AnnotationError) as info:
+        read_annotation(other)
+    assert info.value.field == "record" and "something" in str(info.value)
+    with pytest.raises(AnnotationError, match="does not exist"):
+        read_annotation(tmp_path / "absent.mat")
+
+
+def test_check_object_reasons():
+    base = dict(index=0, class_name="car", bbox=(0.0, 0.0, 10.0, 10.0), cad_index=2)
+    assert check_object(ObjectAnnotation(**base), "p", 2) == ((0.0, 0.0, 10.0, 10.0), 2)
+    cases = {
+        "missing_bbox": dict(base, bbox=None),
+        "bad_bbox": dict(base, bbox=(5.0, 0.0, 5.0, 10.0)),
+        "missing_cad_index": dict(base, cad_index=None),
+        "bad_cad_index": dict(base, cad_index=3),
+    }
+    for reason, values in cases.items():
+        with pytest.raises(Skip) as info:
+            check_object(ObjectAnnotation(**values), "p", 2)
+        assert info.value.reason == reason
+
+
+def _obj(vp, bbox=(10.0, 20.0, 110.0, 60.0)):
+    return ObjectAnnotation(index=0, class_name="car", bbox=bbox, cad_index=1, viewpoint={**{k: None for k in full_vp()}, **vp}, has_viewpoint=True)
+
+
+def test_pascal_pose_converts_degrees_and_scales_by_distance():
+    pose, fallbacks, extra = pascal_pose(_obj(full_vp()), "p", (10.0, 20.0, 110.0, 60.0))
+    assert (pose.azimuth, pose.elevation, pose.theta) == pytest.approx((math.pi / 2, math.pi / 6, -math.pi / 4))
+    assert pose.distance == 6.0 and pose.rate == pytest.approx(1.2) and pose.principal == (100.0, 50.0)
+    assert pose.focal == 1.0 and pose.viewport == 3000.0 and fallbacks == () and extra == {}
+    pose, fallbacks, _ = pascal_pose(_obj(full_vp(theta=None, focal=None, viewport=None)), "p", (0, 0, 1, 1))
+    assert pose.theta == 0.0 and pose.focal == 1.0 and pose.viewport == 3000.0
+    assert sorted(fallbacks) == ["focal", "theta", "viewport"]
+
+
+def test_pascal_pose_skips_coarse_only_and_missing_fields():
+    with pytest.raises(Skip) as info:
+        pascal_pose(_obj(full_vp(distance=0.0)), "p", (0, 0, 1, 1))
+    assert info.value.reason == "coarse_only" and info.value.field == "objects(1).viewpoint.distance"
+    for name in ("azimuth", "elevation", "distance", "px", "py"):
+        with pytest.raises(Skip) as info:
+            pascal_pose(_obj(full_vp(**{name: None})), "p", (0, 0, 1, 1))
+        assert info.value.reason == "missing_field" and info.value.field == f"objects(1).viewpoint.{name}"
+    with pytest.raises(Skip) as info:
+        pascal_pose(ObjectAnnotation(index=3, bbox=(0, 0, 1, 1)), "p", (0, 0, 1, 1))
+    assert info.value.reason == "missing_viewpoint" and info.value.field == "objects(4).viewpoint"
+
+
+def test_pascal_coarse_fallback():
+    bbox = (10.0, 20.0, 110.0, 76.0)  # shorter side 56 px -> rate 224 / 56 = 4
+    pose, fallbacks, extra = pascal_pose(_obj(full_vp(distance=0.0, azimuth_coarse=45.0, elevation_coarse=15.0)), "p", bbox, coarse_fallback=True)
+    assert pose.rate == pytest.approx(4.0) and pose.principal == (60.0, 48.0)
+    assert (pose.azimuth, pose.elevation, pose.theta) == pytest.approx((math.pi / 4, math.pi / 12, 0.0))
+    assert pose.distance == 5.0 and pose.focal * pose.rate == pytest.approx(1.0)  # the crop's camera: distance 5, focal 1
+    assert fallbacks == ("coarse_viewpoint",) and extra == {"pose_source": "coarse"}
+
+
+def test_objectnet_pose_fallbacks():
+    vp = {"azimuth_coarse": 30.0, "elevation_coarse": -10.0}
+    pose, fallbacks, _ = objectnet_pose(_obj(vp, bbox=(10.0, 20.0, 50.0, 40.0)), "p", (10.0, 20.0, 50.0, 40.0))
+    assert pose.azimuth == pytest.approx(math.radians(30)) and pose.elevation == pytest.approx(math.radians(-10))
+    assert (pose.theta, pose.distance, pose.focal, pose.viewport, pose.rate) == (0.0, 5.0, 1.0, 2000.0, 1.0)
+    assert pose.principal == (30.0, 30.0)
+    assert sorted(fallbacks) == ["azimuth", "distance", "elevation", "focal", "principal", "theta", "viewport"]
+    pose, fallbacks, _ = objectnet_pose(_obj(dict(full_vp(), distance=0.0)), "p", (0, 0, 1, 1))
+    assert fallbacks == ("distance",) and pose.distance == 5.0 and pose.principal == (100.0, 50.0)
+    with pytest.raises(Skip) as info:
+        objectnet_pose(_obj({"elevation": 3.0}), "p", (0, 0, 1, 1))
+    assert info.value.reason == "missing_field" and info.value.field == "objects(1).viewpoint.azimuth"
+
+
+def _plan(principal, bbox, rate):
+    pose = SourcePose(0.0, 0.0, 0.0, 5.0, 1.0, 3000.0, principal, rate)
+    return CropPlan("c", "train", "x", (0,), "img", pose, bbox, 1)
+
+
+def test_auto_crop_size_hand_worked():
+    # Needs: widths 2 * max(50-10, 70-50) * 1 = 80 and 2 * 30 * 2 = 120; heights 2 * 25 = 50 and 2 * 12 * 2 = 48.
+    plans = [_plan((50.0, 50.0), (10.0, 25.0, 70.0, 75.0), 1.0), _plan((40.0, 40.0), (10.0, 28.0, 60.0, 50.0), 2.0)]
+    assert auto_crop_size(plans, quantile=1.0) == (64, 128)  # heights 50 -> 64 (the minimum), widths 120 -> 128
+    assert auto_crop_size(plans, quantile=0.0) == (64, 96)  # the smallest needs: 48 -> 64, 80 -> 96
+    assert auto_crop_size([]) == (256, 256)
+    assert auto_crop_size([_plan((0.0, 0.0), (-3000.0, -10.0, 10.0, 10.0), 1.0)]) == (64, 1024)  # clipped
+
+
+def test_published_crop_sizes_are_multiples_of_32():
+    assert len(PASCAL3D_CROP_SIZES) == 12 and PASCAL3D_CROP_SIZES["car"] == (256, 672)
+    assert all(h % 32 == 0 and w % 32 == 0 for h, w in PASCAL3D_CROP_SIZES.values())
+
+
+def test_parse_crop_size():
+    assert parse_crop_size("256x672") == (256, 672) and parse_crop_size(" 96 X 128 ") == (96, 128)
+    assert parse_crop_size("32,64") == (32, 64)
+    for bad in ("256", "0x10", "axb", "-1x5"):
+        with pytest.raises(ValueError, match="crop size"):
+            parse_crop_size(bad)
+
+
+def test_read_occlusion_file(tmp_path):
+    occluder = np.zeros((12, 16), dtype=bool)
+    occluder[2:5, 3:9] = True
+    obj = np.zeros((12, 16), dtype=bool)
+    obj[4:10, 4:12] = True
+    path = write_occlusion_npz(tmp_path / "a.npz", occluder, obj, source="car_imagenet/a.JPEG")
+    occ = read_occlusion_file(path)
+    assert np.array_equal(occ.occluder_mask, occluder) and np.array_equal(occ.object_mask, obj)
+    assert occ.image_size == (12, 16) and occ.source == "car_imagenet/a.JPEG" and occ.category == "car"
+    assert read_occlusion_file(write_occlusion_npz(tmp_path / "b.npz", occluder)).object_mask is None
+    np.savez(tmp_path / "c.npz", mask=obj)
+    with pytest.raises(OcclusionFileError) as info:
+        read_occlusion_file(tmp_path / "c.npz")
+    assert info.value.field == "occluder_mask" and "c.npz" in str(info.value)
+    np.savez(tmp_path / "d.npz", occluder_mask=np.zeros(5))
+    with pytest.raises(OcclusionFileError, match="2-D"):
+        read_occlusion_file(tmp_path / "d.npz")
+    (tmp_path / "e.npz").write_bytes(b"PK\x03\x04 broken zip")
+    with pytest.raises(OcclusionFileError, match="e.npz"):
+        read_occlusion_file(tmp_path / "e.npz")
+
+
+def test_read_occluded_list(tmp_path):
+    (tmp_path / "l.txt").write_text("n01_1.JPEG\n\n  n01_2.JPEG \nn01_3\n")
+    assert read_occluded_list(tmp_path / "l.txt") == [("n01_1", "n01_1.JPEG"), ("n01_2", "n01_2.JPEG"), ("n01_3", "n01_3")]
+
+
+def test_cad_folder_rules(tmp_path):
+    mesh = asymmetric_mesh(subdivisions=1)
+    write_cad(tmp_path / "ok", None, "car", [mesh, mesh])
+    assert len(load_cad_folder(tmp_path / "ok")) == 2
+    write_cad(tmp_path / "gap", None, "car", [mesh, mesh, mesh])
+    (tmp_path / "gap" / "02.off").unlink()
+    with pytest.raises(PrepareError, match="02.off is missing"):
+        load_cad_folder(tmp_path / "gap")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(PrepareError, match="found none"):
+        load_cad_folder(tmp_path / "empty")
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "01.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n")
+    with pytest.raises(PrepareError, match="01.off"):
+        load_cad_folder(tmp_path / "bad")
+
+
+def test_problem_and_summary_formatting():
+    with pytest.raises(ValueError, match="unknown skip reason"):
+        Problem("because", "p", "m")
+    error = Problem("bad_image", "/d/a.JPEG", "cannot decode", None, "car", "train", "a").error()
+    assert isinstance(error, ValueError) and str(error) == "/d/a.JPEG: car/train a: cannot decode [bad_image]"
+    text = format_summary({"car": {"train": {"kept": 3, "skipped": {"bad_image": 1, "coarse_only": 2}, "fallbacks": {"theta": 1}, "ignored": {}}}})
+    assert text == "car/train: 3 kept; skipped 3 (bad_image 1, coarse_only 2); fallbacks 1 (theta 1)"
