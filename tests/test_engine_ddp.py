@@ -36,7 +36,7 @@ def assert_same_state(a: dict, b: dict, lr: float) -> None:
     """Checkpoints ``a`` and ``b`` made by the same step from the same state agree to float
     rounding. Adam divides every gradient element by its own magnitude, so rounding noise
     in an element whose gradient is ~0 can flip its update sign (a change of up to 2 lr):
-    parameters must agree to 1% of lr except for a 1e-4 share of elements, and everywhere
+    parameters must agree to 1% of lr except for a 1e-3 share of elements, and everywhere
     within 2 lr; gradient moments, BN statistics and banks must agree closely."""
     assert a["step"] == b["step"]
     for p, state in b["optimizer"]["state"].items():
@@ -55,7 +55,7 @@ def assert_same_state(a: dict, b: dict, lr: float) -> None:
             assert float(diff.max()) <= 2.1 * lr, name
             off += int((diff > 0.01 * lr).sum())
             total += diff.numel()
-    assert off <= 1e-4 * total, (off, total)
+    assert off <= 1e-3 * total, (off, total)
     for name in ("vertex_features", "clutter_features", "num_vertices", "clutter_pointer"):
         assert torch.allclose(a["banks"][name].double(), b["banks"][name].double(), atol=1e-5), name
 

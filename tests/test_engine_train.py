@@ -97,11 +97,12 @@ def _same_state(a: dict, b: dict) -> None:
 
 
 def test_resume_continues_exactly(toy_root, tmp_path):
-    # 8 images, batch 4 -> 2 steps per epoch; accumulation, augmentation and a step
-    # schedule are on, so every stream that could drift is exercised.
-    cfg = tiny(toy_root, accumulation_steps=2, augment="photometric", lr=1e-3, lr_schedule="step", lr_milestones=(1,))
+    # 8 images, batch 3 -> 2 steps per epoch (2 images left out); uneven accumulation
+    # chunks (1 + 2 images), augmentation and a step schedule are on, so every stream
+    # that could drift is exercised.
+    cfg = tiny(toy_root, batch_size=3, accumulation_steps=2, augment="photometric", lr=1e-3, lr_schedule="step", lr_milestones=(1,))
     straight = tmp_path / "straight"
-    train(replace(cfg, max_steps=4), straight)
+    train(replace(cfg, max_steps=4, checkpoint_epochs=0), straight)  # checkpoint settings do not change results
 
     split = tmp_path / "split"
     train(replace(cfg, max_steps=1), split)
@@ -119,8 +120,9 @@ def test_resume_continues_exactly(toy_root, tmp_path):
     for x, y in zip(ma, mb):
         assert (x["loss"], x["lr"]) == (y["loss"], y["lr"])
     assert [m["lr"] for m in ma] == pytest.approx([1e-3, 1e-3, 2e-4, 2e-4])
-    # epoch ends and the end write checkpoints; two are kept
-    assert [p.name for p in list_checkpoints(straight)] == ["step_00000002.pt", "step_00000004.pt"]
+    # the end of the first run, the epoch end and the end wrote checkpoints; the newest two are kept
+    assert [p.name for p in list_checkpoints(split)] == ["step_00000002.pt", "step_00000004.pt"]
+    assert [p.name for p in list_checkpoints(straight)] == ["step_00000004.pt"]
 
 
 def test_nonfinite_loss_stops_naming_the_step(toy_root, tmp_path, monkeypatch):
@@ -161,7 +163,7 @@ def test_trained_tiny_model_features_identify_vertices(tmp_path):
     """A few steps on coloured boxes: the feature at a vertex retrieves its own bank row."""
     root = write_toy_dataset(tmp_path / "toy", 8, num_subtypes=1, seed=1)
     cfg = tiny(root, feature_dim=32, decoder_channels=(64, 32), batch_size=8, lr=1e-3, bank_momentum=0.5, num_clutter=40)
-    cfg = replace(cfg, max_steps=8, checkpoint_epochs=0)  # banks with little memory: a short run
+    cfg = replace(cfg, max_steps=6, checkpoint_epochs=0)  # banks with little memory: a short run
     trainer = Trainer(cfg, tmp_path / "run")
     before = vertex_retrieval(trainer.extractor, trainer.bank, trainer.dataset, k=5)
     trainer.fit()

@@ -9,8 +9,7 @@ import torch.nn.functional as F
 from nemopose.geometry import PascalCamera, camera_position, pose_to_rotation, rotation_error
 from nemopose.mesh import cuboid_mesh
 from nemopose.pose import INIT_GRIDS, PoseConfig, PoseSolver, SolverInputError, adam_update, init_poses
-from nemopose.pose.objective import MeshSet, covered_sum, covered_sum_with_camera_grads, image_scores
-from nemopose.pose.solver import camera_parameter_gradient, pose_from_camera_position
+from nemopose.pose.solver import pose_from_camera_position
 from nemopose.render import render_features
 
 CROP = (256, 672)
@@ -81,32 +80,6 @@ def test_camera_position_round_trip():
     az, el, dist = pose_from_camera_position(camera_position(a, e, d))
     assert torch.allclose(torch.remainder(az, 2 * math.pi), a, atol=1e-12)
     assert torch.allclose(el, e, atol=1e-12) and torch.allclose(dist, d, atol=1e-12)
-
-
-def test_hand_chain_rule_to_the_parameters_equals_autograd():
-    # the solver's CPU path: kernel gradient w.r.t. the camera, then the chain rule by hand
-    mesh = _mesh(n=150)
-    bank = _bank(mesh, 21)
-    features, _, _ = _scene(mesh, bank, **POSES, seed=22)
-    mesh_set = MeshSet.from_meshes([mesh], dtype=torch.float64)
-    rows = torch.arange(4)
-    scores = image_scores(features, [bank], CLUTTER, rows, torch.zeros(4, dtype=torch.long), mesh_set.max_vertices)
-    g = torch.Generator().manual_seed(23)
-    C = camera_position(torch.tensor(POSES["azimuth"]) + 0.1, torch.tensor(POSES["elevation"]) - 0.05, torch.tensor(POSES["distance"]))
-    params = torch.cat([C, torch.tensor(POSES["theta"])[:, None] + 0.05, torch.randn(4, 2, generator=g)], 1).double()
-
-    def camera_of(p):
-        azimuth, elevation, distance = pose_from_camera_position(p[:, :3])
-        principal = PRINCIPAL.double() + p[:, 4:6] * STRIDE
-        return PascalCamera(azimuth, elevation, p[:, 3], distance, principal).scaled(1 / STRIDE)
-
-    p = params.clone().requires_grad_(True)
-    weights = torch.tensor([1.0, 2.0, -1.0, 0.5], dtype=torch.float64)
-    (covered_sum(camera_of(p), mesh_set, torch.zeros(4, dtype=torch.long), scores, rows, backend="torch") * weights).sum().backward()
-    _, gR, gt, gp = covered_sum_with_camera_grads(camera_of(params), mesh_set, torch.zeros(4, dtype=torch.long), scores, rows)
-    mine = camera_parameter_gradient(params, params[:, 3], gR * weights[:, None, None], gt * weights[:, None], gp * weights[:, None], True)
-    assert p.grad.abs().max() > 0
-    assert torch.allclose(mine, p.grad, rtol=1e-7, atol=1e-12)
 
 
 def test_init_grids():
@@ -205,6 +178,25 @@ def test_batching_does_not_couple_images():
     for name in ("azimuth", "elevation", "theta", "distance", "loss", "init_index"):
         assert torch.allclose(getattr(together, name).double(), getattr(alone, name).double(), atol=1e-9), name
     assert torch.equal(together.occluder, alone.occluder)
+
+
+@pytest.mark.parametrize("translation", [False, True])
+def test_fused_cpu_refinement_equals_the_torch_loop(translation):
+    # the CPU runs Adam inside one kernel call; CUDA runs the torch loop with autograd
+    mesh = _mesh(n=150)
+    bank = _bank(mesh, 31)
+    features, _, _ = _scene(mesh, bank, **POSES, seed=32)
+    results = {}
+    for backend in ("numba", "torch"):
+        config = PoseConfig(steps=40, init_samples=12, translation=translation, backend=backend)
+        solver = PoseSolver([mesh], [bank], CLUTTER, config, category="car")
+        results[backend] = solver.solve(features, PRINCIPAL, subtype=torch.zeros(4, dtype=torch.long), stride=STRIDE)
+    fused, loop = results["numba"], results["torch"]
+    assert not torch.equal(fused.init_loss, fused.loss)  # it moved
+    for name in ("azimuth", "elevation", "theta", "distance", "principal", "loss"):
+        assert torch.allclose(getattr(fused, name), getattr(loop, name), atol=1e-8), name
+    assert torch.equal(fused.init_index, loop.init_index)
+    assert torch.equal(fused.occluder, loop.occluder) and torch.equal(fused.silhouette, loop.silhouette)
 
 
 def test_without_subtype_picks_the_right_mesh():

@@ -660,7 +660,7 @@ def baseline_group():
 )
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=str), help="Output folder holding one run folder per network.")
 @click.option("--epochs", type=click.IntRange(min=1), default=None, help="Epochs (passes over the training split). [default: 60]")
-@click.option("--max-steps", type=click.IntRange(min=0), default=None, help="Stop after this many optimiser steps per network (0: no limit). [default: 0]")
+@click.option("--max-steps", type=click.IntRange(min=0), default=None, help="Stop after this many optimiser steps per network (0: no limit); the schedule still spans --epochs. [default: 0]")
 @click.option("--batch-size", type=click.IntRange(min=1), default=None, help="Images per optimiser step (over all processes). [default: 64]")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="Adam learning rate before the schedule. [default: 1e-4]")
 @click.option("--weight-decay", type=click.FloatRange(min=0), default=None, help="Adam weight decay. [default: 1e-4]")
@@ -668,7 +668,7 @@ def baseline_group():
     "--lr-schedule",
     type=click.Choice(["constant", "step", "cosine"]),
     default=None,
-    help="constant; step = lr * gamma^(milestones passed); cosine = lr to 0 over the run. [default: step]",
+    help="constant; step = lr * gamma^(milestones passed); cosine = lr to 0 over --epochs. [default: step]",
 )
 @click.option(
     "--lr-milestones", type=str, default=None, callback=_baseline_int_list, metavar="N[,N...]", help="Epochs of the step schedule. [default: 40]"

@@ -126,8 +126,8 @@ def load_baseline(path_or_run_dir, device="cpu") -> TrainedBaseline:
 
     state = load_baseline_checkpoint(path_or_run_dir)
     path = state["path"]
-    config = config_from_json(state["config"], f"{path} (field 'config')")
     try:
+        config = config_from_json(state["config"], f"{path} (field 'config')")
         bins = PoseBins.from_json(state["bins"], f"{path}, field 'bins'")
         layout = InputLayout.from_json(state["layout"], f"{path}, field 'layout'")
     except ValueError as err:

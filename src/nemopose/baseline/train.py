@@ -20,11 +20,12 @@ the optimiser step. Under ``torchrun`` each process takes its part of every batc
 (DDP, synchronised BatchNorm) and weights its loss so the step equals the
 single-process one.
 
-Several crops sizes (``general``): see :class:`~nemopose.baseline.model.InputLayout`.
+Several crop sizes (``general``): see :class:`~nemopose.baseline.model.InputLayout`.
 """
 
 from __future__ import annotations
 
+import bisect
 import json
 import logging
 import time
@@ -81,8 +82,6 @@ class BaselineSamples(torch.utils.data.Dataset):
         """``(dataset position, index inside it)`` of a concatenated index."""
         if not 0 <= index < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} samples")
-        import bisect
-
         k = bisect.bisect_right(self.offsets, index) - 1
         return k, index - self.offsets[k]
 
@@ -95,9 +94,8 @@ class BaselineSamples(torch.utils.data.Dataset):
         if self.augment == "photometric":
             g = torch.Generator().manual_seed(sample_seed(self.seed, epoch, index, STREAM_AUGMENT))
             image = photometric_jitter(image, g)
-        labels = self.bins.labels(
-            torch.tensor([sample["azimuth"]]), torch.tensor([sample["elevation"]]), torch.tensor([sample["theta"]])
-        )[0]
+        pose = [torch.tensor([float(sample[k])], dtype=torch.float64) for k in ("azimuth", "elevation", "theta")]
+        labels = self.bins.labels(*pose)[0]
         return {"image": self.layout.apply(image, dataset.category), "labels": labels, "category_index": k, "index": int(index)}
 
 
@@ -251,7 +249,9 @@ class BaselineTrainer:
         batch means, accuracies the share of crops whose arg-max bin is the true one).
         """
         cfg, dev, world = self.config, self.device, self.ctx.world_size
-        lr = learning_rate(cfg, step, self.steps_per_epoch, max(1, self.total_steps))
+        # The schedule spans the planned epochs; max_steps only stops early (so a resume
+        # with another max_steps keeps the rates).
+        lr = learning_rate(cfg, step, self.steps_per_epoch, cfg.epochs * self.steps_per_epoch)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         self.model.train()

@@ -94,7 +94,7 @@ class TrainConfig:
     clutter_reg_weight: float = _f(0.1, "Weight of mean(background feature . vertex bank) in the loss.")
     # -- optimisation
     epochs: int = _f(800, "Epochs to train (passes over the training split).")
-    max_steps: int = _f(0, "Stop after this many optimiser steps in total (0: no limit besides --epochs).")
+    max_steps: int = _f(0, "Stop after this many optimiser steps in total (0: no limit); the schedule still spans --epochs.")
     batch_size: int = _f(108, "Global batch: images per optimiser step over all processes and accumulation steps.")
     accumulation_steps: int = _f(1, "Split each batch into this many chunks whose gradients are accumulated.")
     lr: float = _f(1e-4, "Adam learning rate (before the schedule).")
@@ -102,7 +102,7 @@ class TrainConfig:
     lr_schedule: Literal["constant", "step", "cosine"] = _f(
         "constant",
         "Learning-rate schedule: constant; step = lr * gamma^(number of milestones <= epoch); "
-        "cosine = from lr to --lr-min over all steps.",
+        "cosine = from lr to --lr-min over all steps of --epochs.",
     )
     lr_milestones: tuple[int, ...] = _f((), "Epochs at which the step schedule multiplies the lr by --lr-gamma (comma-separated).")
     lr_gamma: float = _f(0.2, "Factor of the step schedule at each milestone (compounding).")

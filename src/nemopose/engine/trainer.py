@@ -377,7 +377,8 @@ class Trainer:
             timings[name] = timings.get(name, 0.0) + now - since
             return now
 
-        lr = learning_rate(cfg, step, self.steps_per_epoch, max(1, self.total_steps))
+        # The schedule spans the planned epochs; --max-steps only stops early.
+        lr = learning_rate(cfg, step, self.steps_per_epoch, cfg.epochs * self.steps_per_epoch)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         self._set_train_mode()

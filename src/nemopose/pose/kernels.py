@@ -33,16 +33,27 @@ tests compare against.
 ``grid_scores_kernel`` scores pre-rendered poses (the initial grid): their covered
 pixels, corner vertices and barycentrics are fixed, so only the similarity gathers and
 the loss remain, for every element at every pose.
+
+``refine_kernel`` is the whole CPU refinement: for each element (one parallel task, no
+synchronisation between steps) it runs all Adam steps, each one the camera from the
+parameters, ``objective_kernel``'s work with its gradient, the chain rule to the
+parameters and the update, exactly as the torch loop of ``solver.py`` does.
+
+The kernels are serial over a range ``start:stop`` of elements and release the GIL;
+:func:`run_in_threads` runs disjoint ranges on a few threads (``numba.get_num_threads()``).
+One launch per call, no parallel-loop compilation, and a single element costs no
+thread wake-ups.
 """
 
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
 
-__all__ = ["objective_kernel", "objective_kernel_serial", "grid_scores_kernel", "grid_scores_kernel_serial"]
+__all__ = ["objective_kernel", "grid_scores_kernel", "refine_kernel", "run_in_threads"]
 
 
 @numba.njit(cache=True)
@@ -226,8 +237,10 @@ def _objective_element(
     out_grad_principal[b, 1] = gpy
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(nogil=True, cache=True)
 def objective_kernel(
+    start,
+    stop,
     vertices,  # (M, Vmax, 3) float64 CAD-frame vertices of every mesh
     num_vertices,  # (M,) int64
     mesh_index,  # (B,) int64
@@ -256,47 +269,9 @@ def objective_kernel(
     out_face,  # (B, H*W) int64: winning face or -1 (written when want_maps)
     out_obj,  # (B, H*W) float32: s_obj, 0 where empty (written when want_maps)
 ):
-    """All elements, one parallel task each (see the module docstring)."""
-    for b in numba.prange(mesh_index.shape[0]):
-        _objective_element(
-            b, vertices, num_vertices, mesh_index, R, t, principal, focal_pixels, faces, face_start,
-            face_end, height, width, znear, min_depth, sim, s_clu, base, sim_index, use_clutter, want_grad,
-            want_maps, out_sum, out_grad_R, out_grad_t, out_grad_principal, out_face, out_obj,
-        )
-
-
-@numba.njit(cache=True)
-def objective_kernel_serial(
-    vertices,  # (M, Vmax, 3) float64 CAD-frame vertices of every mesh
-    num_vertices,  # (M,) int64
-    mesh_index,  # (B,) int64
-    R,  # (B, 3, 3) float64 R_cam_obj
-    t,  # (B, 3) float64 t_cam_obj
-    principal,  # (B, 2) float64 (px, py) in feature pixels
-    focal_pixels,  # (B,) float64 viewport * focal in feature pixels
-    faces,  # (F, 3) int64, indices into the element's own mesh
-    face_start,  # (B,) int64
-    face_end,  # (B,) int64
-    height,
-    width,
-    znear,
-    min_depth,
-    sim,  # (S, Vmax, H*W) float32: sim[s, v, p]
-    s_clu,  # (S, H*W) float32
-    base,  # (S, H*W) float32: relu(-s_clu) (unused without clutter)
-    sim_index,  # (B,) int64: row of sim / s_clu / base of each element
-    use_clutter,
-    want_grad,
-    want_maps,
-    out_sum,  # (B,) float64: S
-    out_grad_R,  # (B, 3, 3) float64: dS / dR (written when want_grad)
-    out_grad_t,  # (B, 3) float64: dS / dt
-    out_grad_principal,  # (B, 2) float64: dS / dprincipal
-    out_face,  # (B, H*W) int64: winning face or -1 (written when want_maps)
-    out_obj,  # (B, H*W) float32: s_obj, 0 where empty (written when want_maps)
-):
-    """The same on the calling thread: for one element a parallel launch costs more than it saves."""
-    for b in range(mesh_index.shape[0]):
+    """Elements ``start:stop`` (see the module docstring); releases the GIL, so threads
+    can run disjoint ranges at once (:func:`run_in_threads`)."""
+    for b in range(start, stop):
         _objective_element(
             b, vertices, num_vertices, mesh_index, R, t, principal, focal_pixels, faces, face_start,
             face_end, height, width, znear, min_depth, sim, s_clu, base, sim_index, use_clutter, want_grad,
@@ -337,8 +312,10 @@ def _grid_element(
         out[e, g] = acc[g]
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(nogil=True, cache=True)
 def grid_scores_kernel(
+    start,
+    stop,
     pose_index,  # (Q,) int64: the pre-rendered pose of each covered-pixel entry
     pix,  # (Q,) int64 covered pixel (entries sorted by pixel, so a pixel's sim column is reused)
     corners,  # (Q, 3) int64 vertex ids
@@ -350,28 +327,173 @@ def grid_scores_kernel(
     use_clutter,
     out,  # (E, G) float64: S of every element at every pre-rendered pose
 ):
-    """Every element at every pre-rendered pose, one parallel task per element."""
-    for e in numba.prange(rows.shape[0]):
+    """Elements ``start:stop`` at every pre-rendered pose (GIL released)."""
+    for e in range(start, stop):
         _grid_element(
             e, pose_index, pix, corners, bary, sim, s_clu, base, rows, use_clutter, out,
         )
 
 
 @numba.njit(cache=True)
-def grid_scores_kernel_serial(
-    pose_index,  # (Q,) int64: the pre-rendered pose of each covered-pixel entry
-    pix,  # (Q,) int64 covered pixel (entries sorted by pixel, so a pixel's sim column is reused)
-    corners,  # (Q, 3) int64 vertex ids
-    bary,  # (Q, 3) float32
-    sim,  # (S, Vmax, H*W) float32
-    s_clu,  # (S, H*W) float32
-    base,  # (S, H*W) float32
-    rows,  # (E,) int64: sim rows to score
-    use_clutter,
-    out,  # (E, G) float64: S of every element at every pre-rendered pose
+def _mul3(a, b):
+    """3 x 3 matrix product (plain loops: cheaper to compile than numba's matmul)."""
+    out = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+    return out
+
+
+@numba.njit(cache=True)
+def _rot(axis, c, s, derivative):
+    """Rz or Rx (``axis`` 2 or 0) of the angle with cosine c and sine s, or its derivative."""
+    out = np.zeros((3, 3))
+    i, j = (0, 1) if axis == 2 else (1, 2)
+    out[i, i] = -s if derivative else c
+    out[i, j] = -c if derivative else -s
+    out[j, i] = c if derivative else s
+    out[j, j] = -s if derivative else c
+    if not derivative:
+        k = 2 if axis == 2 else 0
+        out[k, k] = 1.0
+    return out
+
+
+@numba.njit(cache=True)
+def _rotations(azimuth, elevation, theta, R, dR_da, dR_de, dR_dt):
+    """``R = Rz(theta) Rx(e - pi/2) Rz(-a)`` and its derivatives, written into 3 x 3 arrays."""
+    ca, sa = math.cos(-azimuth), math.sin(-azimuth)
+    cb, sb = math.cos(elevation - 0.5 * math.pi), math.sin(elevation - 0.5 * math.pi)
+    ct, st = math.cos(theta), math.sin(theta)
+    rz_t, rx_b, rz_g = _rot(2, ct, st, False), _rot(0, cb, sb, False), _rot(2, ca, sa, False)
+    R[:, :] = _mul3(_mul3(rz_t, rx_b), rz_g)
+    dR_dt[:, :] = _mul3(_mul3(_rot(2, ct, st, True), rx_b), rz_g)
+    dR_de[:, :] = _mul3(_mul3(rz_t, _rot(0, cb, sb, True)), rz_g)
+    dR_da[:, :] = -_mul3(_mul3(rz_t, rx_b), _rot(2, ca, sa, True))  # d(-a)/da = -1
+
+
+@numba.njit(cache=True)
+def _refine_element(
+    b,
+    params,  # (B, P) float64: camera centre C (3), theta[, shift (2) in feature cells]; updated in place
+    base_principal,  # (B, 2) float64 principal point in feature pixels before the shift
+    steps,
+    lr,
+    lr_decay,
+    lr_decay_every,
+    beta1,
+    beta2,
+    eps,
+    grad_scale,  # dL/dS = -1 / N
+    vertices, num_vertices, mesh_index, R, t, principal, focal_pixels, faces, face_start, face_end,
+    height, width, znear, min_depth, sim, s_clu, base, sim_index, use_clutter,
+    out_sum, out_grad_R, out_grad_t, out_grad_principal, out_face, out_obj,
 ):
-    """The same on the calling thread."""
-    for e in range(rows.shape[0]):
-        _grid_element(
-            e, pose_index, pix, corners, bary, sim, s_clu, base, rows, use_clutter, out,
+    P = params.shape[1]
+    m = np.zeros(P)
+    v = np.zeros(P)
+    grad = np.zeros(P)
+    Rm = np.empty((3, 3))
+    dR_da = np.empty((3, 3))
+    dR_de = np.empty((3, 3))
+    dR_dt = np.empty((3, 3))
+    for step in range(steps):
+        x, y, z, theta = params[b, 0], params[b, 1], params[b, 2], params[b, 3]
+        r2 = x * x + y * y
+        h = math.sqrt(r2)
+        d = math.sqrt(r2 + z * z)
+        azimuth = math.atan2(x, -y)
+        elevation = math.atan2(z, h)
+        _rotations(azimuth, elevation, theta, Rm, dR_da, dR_de, dR_dt)
+        for i in range(3):
+            for j in range(3):
+                R[b, i, j] = Rm[i, j]
+        t[b, 0] = 0.0
+        t[b, 1] = 0.0
+        t[b, 2] = -d
+        principal[b, 0] = base_principal[b, 0] + (params[b, 4] if P > 4 else 0.0)
+        principal[b, 1] = base_principal[b, 1] + (params[b, 5] if P > 4 else 0.0)
+        _objective_element(
+            b, vertices, num_vertices, mesh_index, R, t, principal, focal_pixels, faces, face_start,
+            face_end, height, width, znear, min_depth, sim, s_clu, base, sim_index, use_clutter, True,
+            False, out_sum, out_grad_R, out_grad_t, out_grad_principal, out_face, out_obj,
         )
+        # chain rule to the parameters: dS/d(a, e, theta) = <dS/dR, dR/d(a, e, theta)>,
+        # dS/dd = -dS/dt_z; a = atan2(x, -y), e = atan2(z, |xy|), d = |C| give
+        # da/dx = -y/r2, da/dy = x/r2, de/dz = h/d2, de/dh = -z/d2 (dh/dx = x/h), dd/dC = C/d
+        g_a = 0.0
+        g_e = 0.0
+        g_t = 0.0
+        for i in range(3):
+            for j in range(3):
+                g = out_grad_R[b, i, j]
+                g_a += g * dR_da[i, j]
+                g_e += g * dR_de[i, j]
+                g_t += g * dR_dt[i, j]
+        g_d = -out_grad_t[b, 2]
+        d2 = d * d
+        grad[0] = g_a * (-y / r2) + g_e * (-z / d2) * (x / h) + g_d * x / d
+        grad[1] = g_a * (x / r2) + g_e * (-z / d2) * (y / h) + g_d * y / d
+        grad[2] = g_e * (h / d2) + g_d * z / d
+        grad[3] = g_t
+        if P > 4:
+            grad[4] = out_grad_principal[b, 0]
+            grad[5] = out_grad_principal[b, 1]
+        finite = True
+        for k in range(P):
+            grad[k] *= grad_scale
+            if not math.isfinite(grad[k]):
+                finite = False
+        if not finite:
+            continue  # a degenerate camera stops moving (its pose, so its gradient, stays)
+        # Adam (torch.optim.Adam's rule), learning rate lr * lr_decay ** (step // every)
+        rate = lr * lr_decay ** (step // lr_decay_every)
+        bias1 = 1.0 - beta1 ** (step + 1)
+        bias2 = 1.0 - beta2 ** (step + 1)
+        for k in range(P):
+            m[k] = beta1 * m[k] + (1.0 - beta1) * grad[k]
+            v[k] = beta2 * v[k] + (1.0 - beta2) * grad[k] * grad[k]
+            params[b, k] -= (rate / bias1) * m[k] / (math.sqrt(v[k] / bias2) + eps)
+
+
+@numba.njit(nogil=True, cache=True)
+def refine_kernel(
+    start,
+    stop,
+    params, base_principal, steps, lr, lr_decay, lr_decay_every, beta1, beta2, eps, grad_scale,
+    vertices, num_vertices, mesh_index, R, t, principal, focal_pixels, faces, face_start, face_end,
+    height, width, znear, min_depth, sim, s_clu, base, sim_index, use_clutter,
+    out_sum, out_grad_R, out_grad_t, out_grad_principal, out_face, out_obj,
+):
+    """The whole Adam refinement of elements ``start:stop`` (GIL released)."""
+    for b in range(start, stop):
+        _refine_element(
+            b, params, base_principal, steps, lr, lr_decay, lr_decay_every, beta1, beta2, eps, grad_scale,
+            vertices, num_vertices, mesh_index, R, t, principal, focal_pixels, faces, face_start, face_end,
+            height, width, znear, min_depth, sim, s_clu, base, sim_index, use_clutter, out_sum, out_grad_R,
+            out_grad_t, out_grad_principal, out_face, out_obj,
+        )
+
+
+_POOL: dict[int, ThreadPoolExecutor] = {}
+
+
+def run_in_threads(kernel, count: int, *args, chunks_per_thread: int = 4) -> None:
+    """``kernel(start, stop, *args)`` over ``0:count`` in disjoint ranges on threads.
+
+    Elements never share output rows, so the ranges can run at once. Up to
+    ``numba.get_num_threads()`` threads (``NUMBA_NUM_THREADS``); a few ranges per thread
+    even out elements of different cost.
+    """
+    threads = max(1, min(numba.get_num_threads(), count))
+    if threads == 1:
+        kernel(0, count, *args)
+        return
+    pool = _POOL.get(threads)
+    if pool is None:
+        pool = _POOL[threads] = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="nemopose-pose")
+    parts = min(count, threads * chunks_per_thread)
+    bounds = [count * k // parts for k in range(parts + 1)]
+    futures = [pool.submit(kernel, bounds[k], bounds[k + 1], *args) for k in range(parts)]
+    for future in futures:
+        future.result()

@@ -33,13 +33,14 @@ import torch
 
 from ..render.fragments import barycentric_and_depth
 from ..render.kernels import select_faces_torch
+from .kernels import objective_kernel, refine_kernel, run_in_threads
 
 __all__ = [
     "ImageScores",
     "MeshSet",
     "image_scores",
     "covered_sum",
-    "covered_sum_with_camera_grads",
+    "refine_fused",
     "loss_from_sum",
     "score_maps",
     "dense_loss",
@@ -200,14 +201,6 @@ def _kernel_args(R, t, principal, focal_pixels, mesh_set: MeshSet, mesh_index, s
     )
 
 
-def _objective_kernel(num_elements: int):
-    """The parallel kernel, or the serial one for a single element (a parallel launch
-    then only adds the cost of waking the worker threads)."""
-    from .kernels import objective_kernel, objective_kernel_serial
-
-    return objective_kernel if num_elements > 1 else objective_kernel_serial
-
-
 # PascalCamera.to_pixels' default: depths below it are clamped in the division
 _MIN_DEPTH = 1e-6
 
@@ -225,7 +218,8 @@ class _CoveredSumNumba(torch.autograd.Function):
         grad_t = torch.zeros(B, 3, dtype=torch.float64)
         grad_p = torch.zeros(B, 2, dtype=torch.float64)
         if B:
-            _objective_kernel(B)(
+            run_in_threads(
+                objective_kernel, B,
                 *_kernel_args(R, t, principal, focal_pixels, mesh_set, mesh_index, scores, sim_index, znear), bool(want_grad), False,
                 out_sum.numpy(), grad_R.numpy(), grad_t.numpy(), grad_p.numpy(),
                 np.empty((1, 1), dtype=np.int64), np.empty((1, 1), dtype=np.float32),
@@ -249,26 +243,33 @@ class _CoveredSumNumba(torch.autograd.Function):
         )
 
 
-def covered_sum_with_camera_grads(camera, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_index, *, znear=1e-3):
-    """The fused kernel without autograd: ``S`` and its exact gradient (CPU only).
+def refine_fused(params, base_principal, camera, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_index, *,
+                 steps: int, lr: float, lr_decay: float, lr_decay_every: int, betas, eps: float, znear=1e-3):
+    """The whole Adam refinement in one CPU kernel call (``kernels.refine_kernel``).
 
+    Args:
+        params: (E, 4) or (E, 6) start parameters (camera centre, theta[, shift in
+            feature cells]); not modified.
+        base_principal: (E, 2) principal point in feature pixels before the shift.
+        camera: the start camera in feature pixels (its focal length is used).
+        steps, lr, lr_decay, lr_decay_every, betas, eps: the Adam settings
+            (``PoseConfig``); the loss is ``L = 1 - (T + S) / N`` per element.
     Returns:
-        S (B,), dS/dR_cam_obj (B, 3, 3), dS/dt_cam_obj (B, 3), dS/dprincipal (B, 2), all
-        float64, for ``camera`` in feature pixels (see :func:`covered_sum`).
+        (E, P) float64 parameters after ``steps`` updates.
     """
-    B = mesh_index.shape[0]
-    out_sum = torch.empty(B, dtype=torch.float64)
-    grad_R = torch.zeros(B, 3, 3, dtype=torch.float64)
-    grad_t = torch.zeros(B, 3, dtype=torch.float64)
-    grad_p = torch.zeros(B, 2, dtype=torch.float64)
-    if B:
-        _objective_kernel(B)(
-            *_kernel_args(camera.R_cam_obj, camera.t_cam_obj, camera.principal, camera.focal_pixels, mesh_set,
-                          mesh_index, scores, sim_index, znear), True, False,
-            out_sum.numpy(), grad_R.numpy(), grad_t.numpy(), grad_p.numpy(),
-            np.empty((1, 1), dtype=np.int64), np.empty((1, 1), dtype=np.float32),
-        )
-    return out_sum, grad_R, grad_t, grad_p
+    E = mesh_index.shape[0]
+    work = params.detach().to(torch.float64).clone().contiguous()
+    if E == 0 or steps == 0:
+        return work
+    args = _kernel_args(camera.R_cam_obj, camera.t_cam_obj, camera.principal, camera.focal_pixels, mesh_set, mesh_index,
+                        scores, sim_index, znear)
+    run_in_threads(
+        refine_kernel, E, work.numpy(), base_principal.detach().to(torch.float64).contiguous().numpy(), int(steps), float(lr),
+        float(lr_decay), int(lr_decay_every), float(betas[0]), float(betas[1]), float(eps), -1.0 / scores.num_pixels,
+        *args, np.empty(E), np.empty((E, 3, 3)), np.empty((E, 3)), np.empty((E, 2)),
+        np.empty((1, 1), dtype=np.int64), np.empty((1, 1), dtype=np.float32),
+    )
+    return work
 
 
 def _covered_terms_torch(camera, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_index, znear):
@@ -352,7 +353,8 @@ def score_maps(camera, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_i
         out_face = torch.empty(B, h * w, dtype=torch.int64)
         out_obj = torch.empty(B, h * w, dtype=torch.float32)
         if B:
-            _objective_kernel(B)(
+            run_in_threads(
+                objective_kernel, B,
                 *_kernel_args(camera.R_cam_obj, camera.t_cam_obj, camera.principal, camera.focal_pixels, mesh_set,
                               mesh_index, scores, sim_index, znear), False, True,
                 out_sum.numpy(), np.empty((1, 3, 3)), np.empty((1, 3)), np.empty((1, 2)), out_face.numpy(), out_obj.numpy(),

@@ -7,10 +7,12 @@ and refine it with Adam through the rasterizer on the clutter-robust loss.
 Batching: the unit of work is an *element*, one (image, mesh hypothesis) pair. With the
 ground-truth subtype every image is one element; "w/o subtype" makes one element per
 subtype mesh and keeps the lowest final loss. Up to ``PoseConfig.batch_size`` elements
-are solved together: one kernel call per step rasterizes and scores all of them, and
-Adam runs vectorised over a (E, P) parameter tensor with per-element step counts and
-learning rates. The summed loss does not couple elements (each element's loss depends
-only on its own parameters), so the result is the same at any batch size.
+are solved together, each with its own parameters, Adam moments, step count and
+learning-rate schedule. On the CPU the whole refinement of a batch is one kernel call
+(one parallel task per element, all steps inside it); on CUDA it is a torch loop whose
+every step rasterizes and scores all elements at once and updates a (E, P) parameter
+tensor with a vectorised Adam. The summed loss does not couple elements (each element's
+loss depends only on its own parameters), so the result is the same at any batch size.
 
 Parameters (as in the published release): the camera centre ``C`` in the CAD frame
 (3 numbers) and the in-plane rotation ``theta``; optionally a 2D shift of the principal
@@ -34,16 +36,16 @@ from typing import Sequence
 
 import torch
 
-from ..geometry import PascalCamera, camera_position, rot_x, rot_z
+from ..geometry import PascalCamera, camera_position
 from .grid import INIT_GRIDS, class_distance, init_poses
 from .objective import (
     OBJECTIVE_BACKENDS,
     ImageScores,
     MeshSet,
     covered_sum,
-    covered_sum_with_camera_grads,
     image_scores,
     loss_from_sum,
+    refine_fused,
     score_maps,
 )
 
@@ -53,7 +55,6 @@ __all__ = [
     "PoseSolver",
     "SolverInputError",
     "adam_update",
-    "camera_parameter_gradient",
     "pose_from_camera_position",
 ]
 
@@ -189,51 +190,6 @@ def adam_update(grad, exp_avg, exp_avg_sq, step, lr, betas, eps) -> torch.Tensor
     bias2 = 1 - b2**t
     denom = (exp_avg_sq / bias2[:, None]).sqrt() + eps
     return (lr / bias1)[:, None] * exp_avg / denom
-
-
-def camera_parameter_gradient(params: torch.Tensor, theta, grad_R, grad_t, grad_principal, translation: bool) -> torch.Tensor:
-    """Chain rule from the camera's R_cam_obj, t_cam_obj and principal point to the
-    solver's parameters (camera centre ``C``, theta[, principal shift in feature cells]).
-
-    ``R = Rz(theta) Rx(e - pi/2) Rz(-a)`` and ``t = (0, 0, -|C|)`` with
-    ``a = atan2(C_x, -C_y)``, ``e = atan2(C_z, |C_xy|)``; the principal point in feature
-    pixels moves one-to-one with the shift.
-
-    Args:
-        params: (E, 4) or (E, 6); theta: (E,); grad_R (E, 3, 3), grad_t (E, 3),
-            grad_principal (E, 2): gradients of a scalar with respect to the camera.
-    Returns:
-        (E, 4) or (E, 6) gradient with respect to ``params``.
-    """
-    x, y, z = params[:, 0], params[:, 1], params[:, 2]
-    azimuth, elevation, distance = pose_from_camera_position(params[:, :3])
-    rz_t, rx_b, rz_g = rot_z(theta), rot_x(elevation - math.pi / 2), rot_z(-azimuth)
-
-    def d_rot_z(angle):  # d Rz / d angle
-        c, s = torch.cos(angle), torch.sin(angle)
-        zero = torch.zeros_like(angle)
-        return torch.stack([torch.stack([-s, -c, zero], -1), torch.stack([c, -s, zero], -1), torch.stack([zero, zero, zero], -1)], -2)
-
-    def d_rot_x(angle):  # d Rx / d angle
-        c, s = torch.cos(angle), torch.sin(angle)
-        zero = torch.zeros_like(angle)
-        return torch.stack([torch.stack([zero, zero, zero], -1), torch.stack([zero, -s, -c], -1), torch.stack([zero, c, -s], -1)], -2)
-
-    g_theta = (grad_R * (d_rot_z(theta) @ rx_b @ rz_g)).sum((1, 2))
-    g_elev = (grad_R * (rz_t @ d_rot_x(elevation - math.pi / 2) @ rz_g)).sum((1, 2))
-    g_azim = -(grad_R * (rz_t @ rx_b @ d_rot_z(-azimuth))).sum((1, 2))
-    g_dist = -grad_t[:, 2]
-    r2 = x * x + y * y
-    h = torch.sqrt(r2)
-    d2 = distance * distance
-    grad = torch.zeros_like(params)
-    grad[:, 0] = g_azim * (-y / r2) + g_elev * (-z / d2) * (x / h) + g_dist * x / distance
-    grad[:, 1] = g_azim * (x / r2) + g_elev * (-z / d2) * (y / h) + g_dist * y / distance
-    grad[:, 2] = g_elev * (h / d2) + g_dist * z / distance
-    grad[:, 3] = g_theta
-    if translation:
-        grad[:, 4:6] = grad_principal
-    return grad
 
 
 def pose_from_camera_position(C: torch.Tensor):
@@ -382,11 +338,11 @@ class PoseSolver:
     def _grid_sums(self, scores: ImageScores, rows: torch.Tensor, grid: _GridFragments, G: int) -> torch.Tensor:
         backend = self.config.backend
         if backend == "numba" or (backend == "auto" and self.device.type == "cpu"):
-            from .kernels import grid_scores_kernel, grid_scores_kernel_serial
+            from .kernels import grid_scores_kernel, run_in_threads
 
             out = torch.empty(rows.shape[0], G, dtype=torch.float64)
-            kernel = grid_scores_kernel if rows.shape[0] > 1 else grid_scores_kernel_serial
-            kernel(
+            run_in_threads(
+                grid_scores_kernel, rows.shape[0],
                 grid.pose_index.numpy(), grid.pix.numpy(), grid.corners.numpy(), grid.bary.numpy(), scores.sim.numpy(),
                 scores.s_clu.numpy(), scores.base.numpy(), rows.numpy(), scores.clutter, out.numpy(),
             )
@@ -539,37 +495,43 @@ class PoseSolver:
         )
 
     def _refine(self, params, el, scores, sim_index, stride):
-        """Adam, vectorised over elements: each row has its own moments, step and lr."""
+        """Adam, vectorised over elements: each row has its own moments, step and lr.
+
+        On the CPU the whole loop runs inside one kernel call (``refine_fused``);
+        elsewhere (and with ``backend="torch"``) it is a torch loop with autograd
+        through the torch objective, the same rule step for step.
+        """
         cfg = self.config
+        if cfg.backend == "numba" or (cfg.backend == "auto" and self.device.type == "cpu"):
+            with torch.no_grad():
+                camera = self._camera(params, el, stride)
+            out = refine_fused(
+                params, el.principal / stride, camera, self.mesh_set, el.mesh, scores, sim_index, steps=cfg.steps,
+                lr=cfg.lr, lr_decay=cfg.lr_decay, lr_decay_every=cfg.lr_decay_every, betas=cfg.betas, eps=cfg.eps,
+                znear=cfg.znear,
+            )
+            return out.to(params.dtype)
         m = torch.zeros_like(params)
         v = torch.zeros_like(params)
         step = torch.zeros(params.shape[0], dtype=torch.int64, device=params.device)
         params = params.clone()
-        fused = cfg.backend == "numba" or (cfg.backend == "auto" and self.device.type == "cpu")
         for _ in range(cfg.steps):
+            p = params.detach().requires_grad_(True)
+            camera = self._camera(p, el, stride)
+            S = covered_sum(camera, self.mesh_set, el.mesh, scores, sim_index, znear=cfg.znear, backend=cfg.backend)
             # d L / d S = -1 / N per element; each element's loss depends on its own row only
-            if fused:
-                # the kernel's own gradient and the chain rule by hand: no autograd graph
-                with torch.no_grad():
-                    camera = self._camera(params, el, stride)
-                    _, gR, gt, gp = covered_sum_with_camera_grads(
-                        camera, self.mesh_set, el.mesh, scores, sim_index, znear=cfg.znear
-                    )
-                    grad = camera_parameter_gradient(params, params[:, 3], gR, gt, gp, cfg.translation)
-                    grad = grad * (-1.0 / scores.num_pixels)
-            else:
-                p = params.detach().requires_grad_(True)
-                camera = self._camera(p, el, stride)
-                S = covered_sum(camera, self.mesh_set, el.mesh, scores, sim_index, znear=cfg.znear, backend=cfg.backend)
-                (-S.sum() / scores.num_pixels).backward()
-                grad = p.grad
+            (-S.sum() / scores.num_pixels).backward()
+            grad = p.grad
             # an element whose gradient is not finite (e.g. a degenerate camera) stops moving
             finite = torch.isfinite(grad).all(1, keepdim=True)
             grad = torch.where(finite, grad, torch.zeros_like(grad))
             with torch.no_grad():
-                update = adam_update(grad, m, v, step, cfg.lr_at(step).to(params), cfg.betas, cfg.eps)
+                m_new, v_new = m.clone(), v.clone()
+                update = adam_update(grad, m_new, v_new, step, cfg.lr_at(step).to(params), cfg.betas, cfg.eps)
                 params = params - torch.where(finite, update, torch.zeros_like(update))
-                step += 1
+                m = torch.where(finite, m_new, m)
+                v = torch.where(finite, v_new, v)
+                step += finite.squeeze(1).long()
         return params.detach()
 
     def _choose(self, per_element: dict, image: torch.Tensor, mesh: torch.Tensor, B: int) -> PoseResult:
