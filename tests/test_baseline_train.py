@@ -17,7 +17,8 @@ from nemopose.baseline.train import train_baseline
 from nemopose.cli import main
 from nemopose.data import PreparedDataset
 from nemopose.data.format import Manifest, read_manifest, read_records, write_manifest, write_records
-from nemopose.engine.checkpoint import list_checkpoints
+from nemopose.baseline.binning import PoseBins
+from nemopose.engine.checkpoint import CheckpointError, list_checkpoints, save_checkpoint
 from nemopose.engine.config import ConfigError
 from nemopose.engine.toydata import write_toy_dataset
 from nemopose.engine.trainer import NonFiniteLossError
@@ -260,6 +261,14 @@ def test_evaluate_specific_runs_of_an_output_folder(toy, specific_runs, tmp_path
     assert summary.solved == {"box test": 4, "wide test": 4}
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert metrics["Res18-Specific"]["test"]["mean"]["count"] == 8
+    # a damaged checkpoint names the file and field
+    state = {k: v for k, v in load_baseline_checkpoint(out / "box").items() if k != "path"}
+    bad = save_checkpoint(tmp_path / "bad.pt", {**state, "bins": {**state["bins"], "azimuth": {**state["bins"]["azimuth"], "count": 0}}})
+    with pytest.raises(CheckpointError, match="bad.pt, field 'bins.azimuth'"):
+        load_baseline(bad)
+    other = save_checkpoint(tmp_path / "other.pt", {**state, "bins": PoseBins.default(12, 12, 24).to_json()})
+    with pytest.raises(CheckpointError, match="other.pt: weights do not fit"):
+        load_baseline(other)
     with pytest.raises(EvalError, match="knows category 'bus'"):
         evaluate_baseline(out, toy, tmp_path / "eval2", splits=("test",), categories=["bus"], device="cpu", progress=False)
     with pytest.raises(EvalError, match="test_L3"):
