@@ -26,6 +26,7 @@ import platform
 import statistics
 import time
 
+import numba
 import torch
 import torch.nn.functional as F
 
@@ -123,6 +124,7 @@ def main():
                 steps=args.steps,
                 torch=torch.__version__,
                 torch_threads=torch.get_num_threads(),
+                numba_threads=numba.get_num_threads(),
                 cpu_count=os.cpu_count(),
                 results=results,
             ),

@@ -264,7 +264,7 @@ def test_evaluate_specific_runs_of_an_output_folder(toy, specific_runs, tmp_path
     # a damaged checkpoint names the file and field
     state = {k: v for k, v in load_baseline_checkpoint(out / "box").items() if k != "path"}
     bad = save_checkpoint(tmp_path / "bad.pt", {**state, "bins": {**state["bins"], "azimuth": {**state["bins"]["azimuth"], "count": 0}}})
-    with pytest.raises(CheckpointError, match="bad.pt, field 'bins.azimuth'"):
+    with pytest.raises(CheckpointError, match="bad.pt, field bins.azimuth: bin count"):
         load_baseline(bad)
     other = save_checkpoint(tmp_path / "other.pt", {**state, "bins": PoseBins.default(12, 12, 24).to_json()})
     with pytest.raises(CheckpointError, match="other.pt: weights do not fit"):

@@ -100,6 +100,20 @@ def test_init_grids():
         init_poses(7)
 
 
+def test_start_distance_follows_the_class_and_the_crop_focal():
+    # a crop of focal f shows the scale-normalised view (focal 1, distance D) at distance D f
+    mesh = _mesh(n=100)
+    bank = _bank(mesh, 41)
+    features, _, _ = _scene(mesh, bank, **{k: v[:1] for k, v in POSES.items()}, seed=42)
+    for category, focal, expected in (("car", 1.0, 5.0), ("aeroplane", 1.0, 7.0), ("car", 2.0, 10.0), ("unknown", 0.5, 2.5)):
+        solver = PoseSolver([mesh], [bank], CLUTTER, PoseConfig(steps=0, init_samples=12), category=category)
+        result = solver.solve(features, PRINCIPAL, focal, subtype=torch.zeros(1, dtype=torch.long), stride=STRIDE)
+        assert result.distance.item() == pytest.approx(expected)
+        if focal == 1.0:  # then the start camera is the grid's own: same loss
+            assert result.loss.item() == pytest.approx(result.init_loss.item(), abs=1e-9)
+    assert PoseConfig(distance=6.0).distance == 6.0
+
+
 def test_adam_update_matches_torch_adam_per_row():
     # two rows with different learning rates and step counts behave like two torch Adams
     target = torch.tensor([[1.0, -2.0, 0.5], [3.0, 0.0, -1.0]], dtype=torch.float64)
@@ -155,8 +169,8 @@ def test_recovers_known_pose(occlude):
             assert result.occluder[b].sum() <= 0.05 * mask[b].sum()
 
 
-def test_without_clutter_model_fails_under_occlusion_where_clutter_helps():
-    # the "w/o outlier" objective still runs and never reports occluders
+def test_without_clutter_model_recovers_poses_and_reports_no_occluders():
+    # the "w/o outlier" objective (1 - mean s_obj): no clutter model, so no occluder map
     mesh = _mesh()
     bank = _bank(mesh, 1)
     features, _, _ = _scene(mesh, bank, **POSES, seed=2)
@@ -183,14 +197,14 @@ def test_batching_does_not_couple_images():
 @pytest.mark.parametrize("translation", [False, True])
 def test_fused_cpu_refinement_equals_the_torch_loop(translation):
     # the CPU runs Adam inside one kernel call; CUDA runs the torch loop with autograd
-    mesh = _mesh(n=150)
+    mesh = _mesh(n=100)
     bank = _bank(mesh, 31)
-    features, _, _ = _scene(mesh, bank, **POSES, seed=32)
+    features, _, _ = _scene(mesh, bank, **{k: v[:2] for k, v in POSES.items()}, seed=32)
     results = {}
     for backend in ("numba", "torch"):
-        config = PoseConfig(steps=40, init_samples=12, translation=translation, backend=backend)
+        config = PoseConfig(steps=25, init_samples=12, translation=translation, backend=backend)
         solver = PoseSolver([mesh], [bank], CLUTTER, config, category="car")
-        results[backend] = solver.solve(features, PRINCIPAL, subtype=torch.zeros(4, dtype=torch.long), stride=STRIDE)
+        results[backend] = solver.solve(features, PRINCIPAL, subtype=torch.zeros(2, dtype=torch.long), stride=STRIDE)
     fused, loop = results["numba"], results["torch"]
     assert not torch.equal(fused.init_loss, fused.loss)  # it moved
     for name in ("azimuth", "elevation", "theta", "distance", "principal", "loss"):

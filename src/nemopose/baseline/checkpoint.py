@@ -128,8 +128,8 @@ def load_baseline(path_or_run_dir, device="cpu") -> TrainedBaseline:
     path = state["path"]
     try:
         config = config_from_json(state["config"], f"{path} (field 'config')")
-        bins = PoseBins.from_json(state["bins"], f"{path}, field 'bins'")
-        layout = InputLayout.from_json(state["layout"], f"{path}, field 'layout'")
+        bins = PoseBins.from_json(state["bins"], f"{path}, field bins")
+        layout = InputLayout.from_json(state["layout"], f"{path}, field layout")
     except ValueError as err:
         raise CheckpointError(str(err)) from None
     model = PoseClassifier(config.backbone, "none", bins.counts, progress=False)

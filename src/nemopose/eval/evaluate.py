@@ -335,15 +335,17 @@ def evaluate(
         trained = checkpoint if isinstance(checkpoint, TrainedNeMo) else load_for_inference(checkpoint, dev)
         category = trained.category
         solver = build_solver(trained, pose_config, dev, clutter_centers)
+        # what changes a prediction (the solver's batch size and backend do not)
+        pose_settings = {k: v for k, v in asdict(pose_config).items() if k not in ("batch_size", "backend")}
+        pose_settings["betas"] = list(pose_config.betas)
         settings = dict(
             model=model_name or default_model_name(trained.mesh_type),
             mesh_type=trained.mesh_type,
-            pose=asdict(pose_config),
+            pose=pose_settings,
             clutter_centers=clutter_centers,
             checkpoint=str(trained.path),
             checkpoint_step=trained.step,
         )
-        settings["pose"]["betas"] = list(pose_config.betas)
         if rank == 0:
             _check_settings(out_dir, category, settings)
         if use_group:

@@ -335,28 +335,27 @@ def grid_scores_kernel(
 
 
 @numba.njit(cache=True)
-def _mul3(a, b):
-    """3 x 3 matrix product (plain loops: cheaper to compile than numba's matmul)."""
-    out = np.zeros((3, 3))
+def _mul3(a, b, out):
+    """``out = a @ b`` for 3 x 3 arrays (plain loops compile much faster than matmul)."""
     for i in range(3):
         for j in range(3):
             out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
-    return out
 
 
 @numba.njit(cache=True)
-def _rot(axis, c, s, derivative):
-    """Rz or Rx (``axis`` 2 or 0) of the angle with cosine c and sine s, or its derivative."""
-    out = np.zeros((3, 3))
+def _rot(axis, c, s, derivative, out):
+    """Rz (``axis`` 2) or Rx (``axis`` 0) of the angle with cosine c and sine s, or its
+    derivative with respect to the angle, written into ``out``."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = 0.0
     i, j = (0, 1) if axis == 2 else (1, 2)
-    out[i, i] = -s if derivative else c
-    out[i, j] = -c if derivative else -s
-    out[j, i] = c if derivative else s
-    out[j, j] = -s if derivative else c
-    if not derivative:
+    if derivative:
+        out[i, i], out[i, j], out[j, i], out[j, j] = -s, -c, c, -s
+    else:
+        out[i, i], out[i, j], out[j, i], out[j, j] = c, -s, s, c
         k = 2 if axis == 2 else 0
         out[k, k] = 1.0
-    return out
 
 
 @numba.njit(cache=True)
@@ -365,11 +364,24 @@ def _rotations(azimuth, elevation, theta, R, dR_da, dR_de, dR_dt):
     ca, sa = math.cos(-azimuth), math.sin(-azimuth)
     cb, sb = math.cos(elevation - 0.5 * math.pi), math.sin(elevation - 0.5 * math.pi)
     ct, st = math.cos(theta), math.sin(theta)
-    rz_t, rx_b, rz_g = _rot(2, ct, st, False), _rot(0, cb, sb, False), _rot(2, ca, sa, False)
-    R[:, :] = _mul3(_mul3(rz_t, rx_b), rz_g)
-    dR_dt[:, :] = _mul3(_mul3(_rot(2, ct, st, True), rx_b), rz_g)
-    dR_de[:, :] = _mul3(_mul3(rz_t, _rot(0, cb, sb, True)), rz_g)
-    dR_da[:, :] = -_mul3(_mul3(rz_t, rx_b), _rot(2, ca, sa, True))  # d(-a)/da = -1
+    rz_t, rx_b, rz_g = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    d, left = np.empty((3, 3)), np.empty((3, 3))
+    _rot(2, ct, st, False, rz_t)
+    _rot(0, cb, sb, False, rx_b)
+    _rot(2, ca, sa, False, rz_g)
+    _mul3(rz_t, rx_b, left)
+    _mul3(left, rz_g, R)
+    _rot(2, ca, sa, True, d)
+    _mul3(left, d, dR_da)
+    for i in range(3):
+        for j in range(3):
+            dR_da[i, j] = -dR_da[i, j]  # d(-a)/da = -1
+    _rot(2, ct, st, True, d)
+    _mul3(d, rx_b, left)
+    _mul3(left, rz_g, dR_dt)
+    _rot(0, cb, sb, True, d)
+    _mul3(rz_t, d, left)
+    _mul3(left, rz_g, dR_de)
 
 
 @numba.njit(cache=True)

@@ -59,6 +59,10 @@ __all__ = [
 ]
 
 
+#: Pre-rendered initial grids kept (one per mesh, principal point and viewport).
+_GRID_CACHE_SIZE = 32
+
+
 class SolverInputError(ValueError):
     """Inputs of the pose solver have the wrong shape or meaning."""
 
@@ -321,6 +325,8 @@ class PoseSolver:
             corners=faces[flat[pose_index, pix]].to(self.device),
             bary=frag.bary.reshape(G, -1, 3)[pose_index, pix].to(self.device, torch.float32),
         )
+        if len(self._grid_cache) >= _GRID_CACHE_SIZE:  # per-image principal points (translation): keep it bounded
+            self._grid_cache.pop(next(iter(self._grid_cache)))
         self._grid_cache[key] = grid
         return grid
 
