@@ -773,5 +773,32 @@ def baseline_evaluate_command(checkpoint, data_root, splits, out_dir, categories
     click.echo(f"wrote {summary.metrics_file} and {summary.table_file}")
 
 
+@main.command("demo")
+@click.option(
+    "--out", "out_dir", default="demo-out", show_default=True, type=click.Path(file_okay=False, path_type=str),
+    help="Output folder (data, runs, evaluations, figures, results.md); a rerun reuses finished stages.",
+)
+@click.option("--quick", is_flag=True, help="The same pipeline, smaller (about 3 minutes on two CPU cores).")
+@click.option(
+    "--preset", type=click.Choice(["default", "quick", "smoke"]), default=None,
+    help="Sizes by name (--quick = quick; smoke only proves the pipeline runs).",
+)
+@click.option("--ablations", is_flag=True, help="Also the w/o-outlier, w/o-subtype and initial-pose-count ablations (Tables 4, 5).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="Device for training and pose solving.")
+def demo_command(out_dir, quick, preset, ablations, device):
+    """The paper's experiments end to end on the embedded synthetic benchmark: data,
+    NeMo (MultiCuboid, SingleCuboid) and baseline training, evaluation on L0-L3 and
+    seen/unseen poses, tables and figures."""
+    from .demo import PRESETS, run_demo
+
+    if quick and preset not in (None, "quick"):
+        raise click.UsageError("--quick and --preset disagree")
+    settings = PRESETS[preset or ("quick" if quick else "default")]
+    try:
+        run_demo(out_dir, settings, ablations=ablations, device=device)
+    except ValueError as err:  # every nemopose input error is a ValueError naming its source
+        raise click.ClickException(str(err)) from None
+
+
 if __name__ == "__main__":  # python -m nemopose.cli
     main()

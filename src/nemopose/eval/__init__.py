@@ -1,6 +1,8 @@
 """Evaluation: pose metrics and tables (``metrics``), the ``evaluate`` run over prepared
-test splits (``evaluate``), and the paper's figure panels (``figures``)."""
+test splits with resumable, shardable prediction files (``evaluate``), the paper's
+figure panels (``figures``), and ``visualize`` / ``infer`` (``visualize``)."""
 
+from .evaluate import EvalError, EvalSummary, evaluate, merge_shards, read_predictions, shard_indices, write_reports
 from .metrics import (
     LEVEL_SPLITS,
     PoseMetrics,
@@ -11,6 +13,7 @@ from .metrics import (
     summarize,
     table1_markdown,
 )
+from .visualize import infer, visualize
 
 __all__ = [
     "LEVEL_SPLITS",
@@ -21,4 +24,13 @@ __all__ = [
     "pose_errors",
     "summarize",
     "table1_markdown",
+    "EvalError",
+    "EvalSummary",
+    "evaluate",
+    "merge_shards",
+    "read_predictions",
+    "shard_indices",
+    "write_reports",
+    "infer",
+    "visualize",
 ]

@@ -6,7 +6,7 @@ objective, and the batched optimiser.
 """
 
 from .grid import CLASS_DISTANCES, DEFAULT_DISTANCE, INIT_GRIDS, class_distance, init_poses
-from .objective import ImageScores, MeshSet, covered_sum, dense_loss, image_scores, loss_from_sum, score_maps
+from .objective import ImageScores, MeshSet, covered_sum, dense_loss, image_scores, loss_from_sum, refine_fused, score_maps
 from .solver import PoseConfig, PoseResult, PoseSolver, SolverInputError, adam_update, pose_from_camera_position
 
 __all__ = [
@@ -21,6 +21,7 @@ __all__ = [
     "dense_loss",
     "image_scores",
     "loss_from_sum",
+    "refine_fused",
     "score_maps",
     "PoseConfig",
     "PoseResult",
