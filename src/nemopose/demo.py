@@ -45,6 +45,9 @@ class DemoSettings:
     """Test images per category (each also at occlusion levels L1-L3)."""
     image_scale: float
     """Resolution relative to PASCAL3D+ (``nemopose synth --image-scale``)."""
+    cuboid_vertices: int = 1000
+    """Target vertices of the cuboid meshes; at a reduced image scale fewer vertices keep
+    the paper's ratio of vertices to feature-map cells (~1000 per 32 x 84)."""
     backbone: str = "resnet18"
     """Backbone of NeMo and of the baseline."""
     nemo_epochs: int = 20
@@ -72,15 +75,19 @@ class DemoSettings:
 
 PRESETS: dict[str, DemoSettings] = {
     # about 15 minutes on two CPU cores
-    "default": DemoSettings(categories=("car", "aeroplane"), n_train=240, n_test=60, image_scale=0.25, nemo_epochs=12, baseline_epochs=12),
+    "default": DemoSettings(
+        categories=("car",), n_train=300, n_test=60, image_scale=0.25, cuboid_vertices=120, nemo_epochs=12,
+        baseline_epochs=12,
+    ),
     # about 3 minutes on two CPU cores: the same pipeline, smaller
     "quick": DemoSettings(
-        categories=("car",), n_train=96, n_test=24, image_scale=0.25, nemo_epochs=6, baseline_epochs=6, pose_steps=100, figures=1
+        categories=("car",), n_train=100, n_test=20, image_scale=0.25, cuboid_vertices=120, nemo_epochs=4,
+        baseline_epochs=4, pose_steps=100, figures=1,
     ),
     # seconds: only proves the pipeline runs (the CI smoke test)
     "smoke": DemoSettings(
-        categories=("car",), n_train=8, n_test=4, image_scale=0.125, nemo_epochs=1, baseline_epochs=1, batch_size=4,
-        init_samples=12, pose_steps=3, figures=1,
+        categories=("car",), n_train=8, n_test=4, image_scale=0.125, cuboid_vertices=60, nemo_epochs=1,
+        baseline_epochs=1, batch_size=4, init_samples=12, pose_steps=3, figures=1,
     ),
 }
 
@@ -210,7 +217,7 @@ def run_demo(
             data,
             SynthConfig(
                 categories=settings.categories, n_train=settings.n_train, n_test=settings.n_test, seed=settings.seed,
-                image_scale=settings.image_scale,
+                image_scale=settings.image_scale, cuboid_vertices=settings.cuboid_vertices,
             ).resolved(),
             workers=2,
         ),
