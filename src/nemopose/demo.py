@@ -76,8 +76,8 @@ class DemoSettings:
 PRESETS: dict[str, DemoSettings] = {
     # about 15 minutes on two CPU cores
     "default": DemoSettings(
-        categories=("car",), n_train=300, n_test=60, image_scale=0.25, cuboid_vertices=120, nemo_epochs=12,
-        baseline_epochs=12,
+        categories=("car",), n_train=300, n_test=60, image_scale=0.25, cuboid_vertices=120, nemo_epochs=11,
+        baseline_epochs=10,
     ),
     # about 3 minutes on two CPU cores: the same pipeline, smaller
     "quick": DemoSettings(

@@ -1,0 +1,43 @@
+"""The demo's pipeline end to end at a tiny size (the CI smoke test of ``nemopose demo``)."""
+
+import json
+import re
+
+from click.testing import CliRunner
+
+from nemopose.cli import main
+
+
+def _cells(markdown: str, row: str) -> list[float]:
+    line = next(line for line in markdown.splitlines() if line.startswith(f"| {row} |"))
+    return [float(c) for c in re.findall(r"\|\s*([0-9.]+)\s*(?=\|)", line)]
+
+
+def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
+    out = tmp_path / "demo"
+    result = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    text = (out / "results.md").read_text()
+    results = json.loads((out / "results.json").read_text())
+    for model in ("NeMo-MultiCuboid", "NeMo-SingleCuboid", "Res18-Specific"):
+        # Table 1: 12 cells (Acc pi/6, Acc pi/18, MedErr at L0-L3); Table 3: 6 cells
+        cells = _cells(text.split("## Table 3")[0], model)
+        assert len(cells) == 12
+        assert all(0 <= c <= 100 for c in cells[:8]) and all(0 <= c <= 180 for c in cells[8:])
+        assert len(_cells(text.split("## Table 3")[1], model)) == 6
+        for split in ("test", "test_L1", "test_L2", "test_L3"):
+            mean = results["table1"][model][split]["mean"]
+            assert mean["count"] == 4 and 0 <= mean["acc_pi_6"] <= 1
+        assert results["table3"][model]["test_seen"]["mean"]["count"] + results["table3"][model]["test_unseen"]["mean"]["count"] == 4
+    assert list((out / "figures").glob("*.png"))
+
+    # a rerun reuses every finished stage
+    again = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu"])
+    assert again.exit_code == 0, again.output
+    stage_lines = [line for line in again.output.splitlines() if line.startswith("[")]
+    assert stage_lines and all(line.endswith("done earlier, reused") for line in stage_lines)
+
+
+def test_demo_rejects_contradicting_presets(tmp_path):
+    result = CliRunner().invoke(main, ["demo", "--quick", "--preset", "smoke", "--out", str(tmp_path)])
+    assert result.exit_code != 0 and "disagree" in result.output
