@@ -96,7 +96,8 @@ class _Stages:
     """Runs named stages once: a stage whose marker holds the same settings is skipped."""
 
     def __init__(self, out: Path, settings: dict, echo: Callable[[str], None]):
-        self.out, self.settings, self.echo = out, settings, echo
+        # compared with the JSON read back from a marker, so normalise it the same way
+        self.out, self.settings, self.echo = out, json.loads(json.dumps(settings)), echo
         self.marker_dir = out / ".stages"
         self.marker_dir.mkdir(parents=True, exist_ok=True)
         self.start = time.perf_counter()
