@@ -26,9 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
-
-from ..engine.checkpoint import CheckpointError, checkpoint_dir, latest_checkpoint
+from ..engine.checkpoint import CheckpointError, latest_checkpoint, read_checkpoint_file, resolve_checkpoint
 
 __all__ = [
     "BASELINE_CHECKPOINT_FORMAT",
@@ -42,18 +40,6 @@ __all__ = [
 BASELINE_CHECKPOINT_FORMAT = "nemopose-baseline-checkpoint"
 BASELINE_CHECKPOINT_VERSION = 1
 _REQUIRED = ("config", "mode", "categories", "layout", "bins", "model", "step")
-
-
-def _resolve(path_or_run_dir) -> Path:
-    path = Path(path_or_run_dir)
-    if path.is_dir():
-        latest = latest_checkpoint(path)
-        if latest is None:
-            raise CheckpointError(f"{checkpoint_dir(path)}: no checkpoint (step_*.pt) in run directory {path}")
-        return latest
-    if not path.is_file():
-        raise CheckpointError(f"{path}: checkpoint file does not exist")
-    return path
 
 
 def find_runs(path) -> list[Path]:
@@ -78,11 +64,8 @@ def find_runs(path) -> list[Path]:
 def load_baseline_checkpoint(path_or_run_dir, map_location="cpu") -> dict:
     """Read and validate a baseline checkpoint (a file, or a run folder's latest); the
     dict gets ``'path'`` added. Errors name the file and the field."""
-    path = _resolve(path_or_run_dir)
-    try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # noqa: BLE001 - unpickling foreign or torn bytes can raise almost any error type
-        raise CheckpointError(f"{path}: cannot read checkpoint ({type(err).__name__}: {err})") from err
+    path = resolve_checkpoint(path_or_run_dir)
+    state = read_checkpoint_file(path, map_location)
     if not isinstance(state, dict) or state.get("format") != BASELINE_CHECKPOINT_FORMAT:
         hint = " (a NeMo checkpoint: use nemopose evaluate)" if isinstance(state, dict) and state.get("format") == "nemopose-checkpoint" else ""
         raise CheckpointError(f"{path}: not a nemopose baseline checkpoint (field 'format' is not {BASELINE_CHECKPOINT_FORMAT!r}){hint}")

@@ -49,6 +49,8 @@ __all__ = [
     "load_checkpoint",
     "prune_checkpoints",
     "load_for_inference",
+    "read_checkpoint_file",
+    "resolve_checkpoint",
 ]
 
 CHECKPOINT_FORMAT = "nemopose-checkpoint"
@@ -113,7 +115,8 @@ def prune_checkpoints(run_dir, keep: int) -> list[Path]:
     return doomed
 
 
-def _resolve(path_or_run_dir) -> Path:
+def resolve_checkpoint(path_or_run_dir) -> Path:
+    """A checkpoint file itself, or the latest checkpoint of a run directory."""
     path = Path(path_or_run_dir)
     if path.is_dir():
         latest = latest_checkpoint(path)
@@ -125,17 +128,23 @@ def _resolve(path_or_run_dir) -> Path:
     return path
 
 
+def read_checkpoint_file(path: Path, map_location="cpu") -> dict:
+    """``torch.load`` (tensors and plain data only) with a :class:`CheckpointError` naming
+    the file when the bytes cannot be read."""
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # noqa: BLE001 - unpickling foreign or torn bytes can raise almost any error type
+        raise CheckpointError(f"{path}: cannot read checkpoint ({type(err).__name__}: {err})") from err
+
+
 def load_checkpoint(path_or_run_dir, map_location="cpu") -> dict:
     """Read and validate a checkpoint (a file, or the latest one of a run directory).
 
     The dict gets ``'path'`` (str) added. Raises :class:`CheckpointError` naming the file
     when it is missing, unreadable, not a nemopose checkpoint, or lacks a key.
     """
-    path = _resolve(path_or_run_dir)
-    try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # noqa: BLE001 - unpickling foreign or torn bytes can raise almost any error type
-        raise CheckpointError(f"{path}: cannot read checkpoint ({type(err).__name__}: {err})") from err
+    path = resolve_checkpoint(path_or_run_dir)
+    state = read_checkpoint_file(path, map_location)
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a nemopose checkpoint (field 'format' is not {CHECKPOINT_FORMAT!r})")
     if state.get("version") != CHECKPOINT_VERSION:
