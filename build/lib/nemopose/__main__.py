@@ -1,0 +1,5 @@
+"""``python -m nemopose`` (and ``torchrun -m nemopose``) runs the command line."""
+
+from .cli import main
+
+main()

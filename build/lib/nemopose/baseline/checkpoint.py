@@ -1,0 +1,132 @@
+"""Baseline checkpoints: what they hold, loading them, and finding the runs of a folder.
+
+A checkpoint (``<run_dir>/checkpoints/step_00001234.pt``, written atomically by
+:func:`nemopose.engine.checkpoint.save_checkpoint`, read with ``weights_only=True``):
+
+======================  ===========================================================
+``format``, ``version`` ``'nemopose-baseline-checkpoint'``, 1
+``config``              the run's :class:`BaselineConfig` as a JSON-like dict
+``mode``                ``'specific'`` or ``'general'``; ``categories``: list of str
+``layout``              :class:`InputLayout` as JSON (crop sizes, scale, canvas)
+``bins``                :class:`PoseBins` as JSON
+``model``               :class:`PoseClassifier` state dict
+``optimizer``           Adam state dict
+``step``                optimiser steps done; ``epoch``: epoch of the next step;
+                        ``steps_per_epoch``, ``num_samples``: the data order it assumes
+``nemopose_version``    str
+======================  ===========================================================
+
+A ``nemopose baseline train --out DIR`` folder holds one run folder per network:
+``DIR/<category>/`` for each specific network, ``DIR/general/`` for the general one
+(:func:`find_runs`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..engine.checkpoint import CheckpointError, latest_checkpoint, read_checkpoint_file, resolve_checkpoint
+
+__all__ = [
+    "BASELINE_CHECKPOINT_FORMAT",
+    "BASELINE_CHECKPOINT_VERSION",
+    "TrainedBaseline",
+    "load_baseline_checkpoint",
+    "load_baseline",
+    "find_runs",
+]
+
+BASELINE_CHECKPOINT_FORMAT = "nemopose-baseline-checkpoint"
+BASELINE_CHECKPOINT_VERSION = 1
+_REQUIRED = ("config", "mode", "categories", "layout", "bins", "model", "step")
+
+
+def find_runs(path) -> list[Path]:
+    """The checkpoints a path stands for: a checkpoint file itself; the latest checkpoint
+    of a run folder; or, for a ``baseline train --out`` folder, the latest checkpoint of
+    each run folder inside it (sorted by name). Raises :class:`CheckpointError` when
+    there is none."""
+    path = Path(path)
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
+        raise CheckpointError(f"{path}: no such checkpoint file or folder")
+    latest = latest_checkpoint(path)
+    if latest is not None:
+        return [latest]
+    found = [c for sub in sorted(p for p in path.iterdir() if p.is_dir()) if (c := latest_checkpoint(sub)) is not None]
+    if not found:
+        raise CheckpointError(f"{path}: no checkpoint (checkpoints/step_*.pt) in it or in its run folders")
+    return found
+
+
+def load_baseline_checkpoint(path_or_run_dir, map_location="cpu") -> dict:
+    """Read and validate a baseline checkpoint (a file, or a run folder's latest); the
+    dict gets ``'path'`` added. Errors name the file and the field."""
+    path = resolve_checkpoint(path_or_run_dir)
+    state = read_checkpoint_file(path, map_location)
+    if not isinstance(state, dict) or state.get("format") != BASELINE_CHECKPOINT_FORMAT:
+        hint = " (a NeMo checkpoint: use nemopose evaluate)" if isinstance(state, dict) and state.get("format") == "nemopose-checkpoint" else ""
+        raise CheckpointError(f"{path}: not a nemopose baseline checkpoint (field 'format' is not {BASELINE_CHECKPOINT_FORMAT!r}){hint}")
+    if state.get("version") != BASELINE_CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: unsupported baseline checkpoint version {state.get('version')!r} (field 'version')")
+    missing = [k for k in _REQUIRED if k not in state]
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint lacks field '{missing[0]}'")
+    state["path"] = str(path)
+    return state
+
+
+@dataclass
+class TrainedBaseline:
+    """A trained classifier ready for prediction.
+
+    Attributes:
+        model: the :class:`~nemopose.baseline.model.PoseClassifier`, in eval mode.
+        config: the run's :class:`~nemopose.baseline.config.BaselineConfig`.
+        bins: its :class:`~nemopose.baseline.binning.PoseBins`.
+        layout: its :class:`~nemopose.baseline.model.InputLayout`.
+        mode: ``'specific'`` or ``'general'``; ``categories``: the categories it knows.
+        step: optimiser steps trained; ``path``: the checkpoint file.
+    """
+
+    model: object
+    config: object
+    bins: object
+    layout: object
+    mode: str
+    categories: list
+    step: int = 0
+    path: str = ""
+
+
+def load_baseline(path_or_run_dir, device="cpu") -> TrainedBaseline:
+    """Load a baseline checkpoint for prediction; everything needed is inside it."""
+    from .binning import PoseBins
+    from .config import config_from_json
+    from .model import InputLayout, PoseClassifier
+
+    state = load_baseline_checkpoint(path_or_run_dir)
+    path = state["path"]
+    try:
+        config = config_from_json(state["config"], f"{path} (field 'config')")
+        bins = PoseBins.from_json(state["bins"], f"{path}, field bins")
+        layout = InputLayout.from_json(state["layout"], f"{path}, field layout")
+    except ValueError as err:
+        raise CheckpointError(str(err)) from None
+    model = PoseClassifier(config.backbone, "none", bins.counts, progress=False)
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as err:
+        raise CheckpointError(f"{path}: weights do not fit the model of its config (field 'model'): {err}") from err
+    return TrainedBaseline(
+        model=model.to(device).eval(),
+        config=config,
+        bins=bins,
+        layout=layout,
+        mode=str(state["mode"]),
+        categories=[str(c) for c in state["categories"]],
+        step=int(state["step"]),
+        path=path,
+    )

@@ -1,0 +1,407 @@
+"""Training the classification baselines (``nemopose baseline train``).
+
+One optimiser step on a global batch of ``B`` crops: the network scores the bins of
+the three angles and the loss is the sum of the three cross-entropies, averaged over
+the batch::
+
+    L = (1 / B) sum_i [CE(azimuth_i) + CE(elevation_i) + CE(theta_i)]
+
+Adam with the learning-rate schedule of :func:`nemopose.engine.schedule.learning_rate`.
+The conventions are NeMo training's (:mod:`nemopose.engine.trainer`), built from the same
+helpers: the data order is :func:`nemopose.engine.batches.epoch_order` of
+``(seed, epoch)`` through :class:`~nemopose.engine.batches.StepBatchSampler`, and the
+augmentation of a sample is drawn from ``sample_seed(seed, epoch, index)``, so a resumed
+run sees exactly the batches it would have seen; the ResNet has no dropout, so model,
+optimiser and step restore the run exactly. Checkpoints are written atomically every
+``checkpoint_every`` steps, at the end of every ``checkpoint_epochs``-th epoch and at the
+end; ``metrics.jsonl`` gets a line every ``log_every`` steps; a tqdm bar shows progress;
+a non-finite loss raises :class:`~nemopose.engine.trainer.NonFiniteLossError` before
+the optimiser step. Under ``torchrun`` each process takes its part of every batch
+(DDP, synchronised BatchNorm) and weights its loss so the step equals the
+single-process one.
+
+Several crop sizes (``general``): see :class:`~nemopose.baseline.model.InputLayout`.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import logging
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+from ..engine import distributed as D
+from ..engine.augment import photometric_jitter
+from ..engine.batches import STREAM_AUGMENT, StepBatchSampler, sample_seed, steps_per_epoch
+from ..engine.checkpoint import checkpoint_path, latest_checkpoint, prune_checkpoints, save_checkpoint
+from ..engine.config import ConfigError
+from ..engine.schedule import learning_rate
+from ..engine.trainer import METRICS_FILE, NonFiniteLossError, TrainResult
+from .checkpoint import BASELINE_CHECKPOINT_FORMAT, BASELINE_CHECKPOINT_VERSION, load_baseline_checkpoint
+from .config import RESUMABLE_FIELDS, BaselineConfig, config_from_json, load_baseline_config, save_baseline_config
+from .model import InputLayout, PoseClassifier
+
+__all__ = ["BaselineSamples", "BaselineTrainer", "train_baseline", "train_baselines", "run_name"]
+
+log = logging.getLogger(__name__)
+
+
+class BaselineSamples(torch.utils.data.Dataset):
+    """Training view of one or more :class:`~nemopose.data.PreparedDataset` (opened with
+    ``mesh_type=None``), concatenated in the given order.
+
+    ``samples[(epoch, index)]`` (``index`` over the concatenation) is a dict with
+
+    ==================  ==========================================================
+    ``image``           (3, Hc, Wc) float in [0, 1]: the crop placed by the layout
+                        (augmented when enabled)
+    ``labels``          (3,) int64 bins of (azimuth, elevation, theta)
+    ``category_index``  int, position of the sample's category in ``datasets``
+    ``index``           int, the index over the concatenation
+    ==================  ==========================================================
+    """
+
+    def __init__(self, datasets, layout: InputLayout, bins, seed: int = 0, augment: str = "none"):
+        if augment not in ("none", "photometric"):
+            raise ValueError(f"augment must be none or photometric; got {augment!r}")
+        self.datasets = list(datasets)
+        self.layout, self.bins, self.seed, self.augment = layout, bins, int(seed), augment
+        self.offsets = [0]
+        for d in self.datasets:
+            self.offsets.append(self.offsets[-1] + len(d))
+
+    def __len__(self) -> int:
+        return self.offsets[-1]
+
+    def locate(self, index: int) -> tuple[int, int]:
+        """``(dataset position, index inside it)`` of a concatenated index."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} samples")
+        k = bisect.bisect_right(self.offsets, index) - 1
+        return k, index - self.offsets[k]
+
+    def __getitem__(self, key) -> dict:
+        epoch, index = key
+        k, local = self.locate(int(index))
+        dataset = self.datasets[k]
+        sample = dataset[local]
+        image = sample["image"]
+        if self.augment == "photometric":
+            g = torch.Generator().manual_seed(sample_seed(self.seed, epoch, index, STREAM_AUGMENT))
+            image = photometric_jitter(image, g)
+        pose = [torch.tensor([float(sample[k])], dtype=torch.float64) for k in ("azimuth", "elevation", "theta")]
+        labels = self.bins.labels(*pose)[0]
+        return {"image": self.layout.apply(image, dataset.category), "labels": labels, "category_index": k, "index": int(index)}
+
+
+def _open_datasets(config: BaselineConfig, progress: bool):
+    from ..data import PreparedDataset
+
+    return [PreparedDataset(config.data, c, config.split, mesh_type=None, progress=progress) for c in config.categories]
+
+
+class BaselineTrainer:
+    """Builds a baseline run and trains it (see the module docstring).
+
+    Args:
+        config: the run's settings (``categories`` set; one for ``specific``).
+        run_dir: the run folder (``config.json``, ``metrics.jsonl``, ``checkpoints/``).
+        resume: continue from the latest checkpoint of ``run_dir`` (start fresh when
+            there is none); without it ``run_dir`` must not hold checkpoints.
+
+    Raises:
+        ConfigError: inconsistent settings, a folder that already holds a run, or a
+            resumed run whose settings changed (other than :data:`RESUMABLE_FIELDS`).
+        PreparedFormatError: an unknown category or split, malformed data.
+    """
+
+    def __init__(self, config: BaselineConfig, run_dir, *, resume: bool = False):
+        config.check_ready()
+        self.run_dir = Path(run_dir)
+        self.ctx = D.init_distributed(config.device)
+        try:
+            self._setup(config, resume)
+        except BaseException:
+            D.shutdown_distributed(self.ctx)
+            raise
+
+    def _setup(self, config: BaselineConfig, resume: bool) -> None:
+        ctx = self.ctx
+        self.device, self.is_main = ctx.device, ctx.is_main
+        state = None
+        latest = latest_checkpoint(self.run_dir)
+        if latest is not None and not resume:
+            raise ConfigError(f"{self.run_dir} already holds checkpoints ({latest.name}); pass --resume or choose a new --out")
+        if resume and latest is not None:
+            state = load_baseline_checkpoint(latest)
+            saved = config_from_json(state["config"], f"{latest} (field 'config')")
+            changed = [n for n in config.changed_fields(saved) if n not in RESUMABLE_FIELDS]
+            if changed:
+                raise ConfigError(
+                    f"cannot resume {self.run_dir} with other settings: {', '.join(changed)} "
+                    f"(saved: {', '.join(f'{n}={getattr(saved, n)!r}' for n in changed)}); "
+                    f"only {', '.join(sorted(RESUMABLE_FIELDS))} may change"
+                )
+        self.config = config
+        self.bins = config.bins()
+
+        datasets = _open_datasets(config, progress=self.is_main)
+        self.layout = InputLayout.build({d.category: d.image_size for d in datasets}, config.input_scale)
+        self.samples = BaselineSamples(datasets, self.layout, self.bins, config.seed, config.augment)
+        self.num_samples = len(self.samples)
+        if self.num_samples == 0:
+            raise ConfigError(f"split {config.split!r} of {', '.join(config.categories)} is empty")
+        if state is not None and int(state.get("num_samples", -1)) != self.num_samples:
+            raise ConfigError(
+                f"cannot resume: the checkpoint was trained on {state.get('num_samples')} images, the split now has {self.num_samples}"
+            )
+        if state is not None and state["layout"] != self.layout.to_json():
+            raise ConfigError(f"cannot resume: the crop sizes changed (checkpoint {state['layout']}, data now {self.layout.to_json()})")
+        batch = min(config.batch_size, self.num_samples)
+        if batch < ctx.world_size:
+            raise ConfigError(f"the global batch ({batch} images) must be at least the number of processes ({ctx.world_size})")
+        if batch < config.batch_size and self.is_main:
+            log.warning("the split has only %d images; using a global batch of %d instead of %d", batch, batch, config.batch_size)
+        self.steps_per_epoch = steps_per_epoch(self.num_samples, config.batch_size)
+        self.total_steps = config.epochs * self.steps_per_epoch
+        if config.max_steps:
+            self.total_steps = min(self.total_steps, config.max_steps)
+
+        torch.manual_seed(config.seed)
+        pretrained = "none" if state is not None else config.pretrained
+        if pretrained == "imagenet" and not self.is_main:
+            D.barrier()  # rank 0 fills the torch hub cache first
+        model = PoseClassifier(config.backbone, pretrained, self.bins.counts, progress=self.is_main)
+        if pretrained == "imagenet" and self.is_main:
+            D.barrier()
+        if state is not None:
+            model.load_state_dict(state["model"])
+        model = D.convert_batchnorm(model, "sync", ctx).to(self.device)
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        self.step = 0
+        if state is not None:
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.step = int(state["step"])
+        self.use_amp = bool(config.amp and self.device.type == "cuda")
+        if config.amp and not self.use_amp and self.is_main:
+            log.warning("--amp is ignored on %s (autocast is used on CUDA only)", self.device)
+        if self.device.type == "cuda":
+            torch.backends.cudnn.benchmark = True
+        self.model = D.wrap_ddp(model, ctx)
+        self.last_checkpoint = latest if state is not None else None
+        self.last_metrics: dict = {}
+        if self.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            save_baseline_config(config, self.run_dir)
+            _trim_metrics(self.run_dir / METRICS_FILE, self.step)
+
+    # ------------------------------------------------------------------ checkpoints
+    def checkpoint_state(self) -> dict:
+        """The dict a checkpoint holds (see :mod:`nemopose.baseline.checkpoint`)."""
+        from .. import __version__
+
+        return {
+            "format": BASELINE_CHECKPOINT_FORMAT,
+            "version": BASELINE_CHECKPOINT_VERSION,
+            "nemopose_version": __version__,
+            "config": self.config.to_json(),
+            "mode": self.config.mode,
+            "categories": list(self.config.categories),
+            "layout": self.layout.to_json(),
+            "bins": self.bins.to_json(),
+            "model": {k: v.detach().cpu() for k, v in D.unwrap(self.model).state_dict().items()},
+            "optimizer": self.optimizer.state_dict(),
+            "step": self.step,
+            "epoch": self.step // self.steps_per_epoch,
+            "steps_per_epoch": self.steps_per_epoch,
+            "num_samples": self.num_samples,
+        }
+
+    def save(self) -> Path | None:
+        """Write a checkpoint of the current step (rank 0) and prune old ones."""
+        path = None
+        if self.is_main:
+            path = save_checkpoint(checkpoint_path(self.run_dir, self.step), self.checkpoint_state())
+            prune_checkpoints(self.run_dir, self.config.keep_checkpoints)
+            self.last_checkpoint = path
+        return path
+
+    def make_loader(self, start_step: int, end_step: int):
+        from ..data import collate
+
+        cfg = self.config
+        sampler = StepBatchSampler(self.num_samples, cfg.batch_size, 1, self.ctx.world_size, self.ctx.rank, cfg.seed, start_step, end_step)
+        return torch.utils.data.DataLoader(
+            self.samples, batch_sampler=sampler, num_workers=cfg.num_workers, collate_fn=collate, pin_memory=self.device.type == "cuda"
+        )
+
+    # ------------------------------------------------------------------ one step
+    def train_step(self, batch: dict, step: int) -> dict:
+        """Optimiser step ``step`` (0-based) on this process's part of the batch.
+
+        Returns ``{'loss', 'loss_azimuth', 'loss_elevation', 'loss_theta', 'acc_azimuth',
+        'acc_elevation', 'acc_theta', 'lr', 'images'}`` over the global batch (losses are
+        batch means, accuracies the share of crops whose arg-max bin is the true one).
+        """
+        cfg, dev, world = self.config, self.device, self.ctx.world_size
+        # The schedule spans the planned epochs; max_steps only stops early (so a resume
+        # with another max_steps keeps the rates).
+        lr = learning_rate(cfg, step, self.steps_per_epoch, cfg.epochs * self.steps_per_epoch)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        self.model.train()
+        images = batch["image"].to(dev, non_blocking=True)
+        labels = batch["labels"].to(dev, non_blocking=True)
+        n_global = float(D.all_reduce_sum(torch.tensor([float(images.shape[0])], dtype=torch.float64, device=dev)))
+        self.optimizer.zero_grad(set_to_none=True)
+        with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=self.use_amp):
+            logits = self.model(images)
+        sums = []
+        for i, name in enumerate(self.bins.NAMES):
+            sums.append(F.cross_entropy(logits[name].float(), labels[:, i], reduction="sum"))
+        local = torch.stack(sums).sum()
+        stats = torch.stack(
+            [s.detach().double() for s in sums]
+            + [(logits[name].detach().argmax(1) == labels[:, i]).sum().double() for i, name in enumerate(self.bins.NAMES)]
+            + [(~torch.isfinite(local.detach())).double()]
+        )
+        stats = D.all_reduce_sum(stats)
+        epoch = step // self.steps_per_epoch
+        if float(stats[-1]) > 0:
+            last = f"; the last checkpoint is {self.last_checkpoint}" if self.last_checkpoint else ""
+            raise NonFiniteLossError(
+                f"non-finite loss at step {step + 1} (epoch {epoch}); stopping before the optimiser step{last}", step=step + 1, epoch=epoch
+            )
+        # DDP averages the gradients over the processes: scale so the result is the
+        # gradient of the global batch mean.
+        (local * (world / n_global)).backward()
+        self.optimizer.step()
+        means = [float(v) / n_global for v in stats[:6]]
+        out = {"loss": sum(means[:3])}
+        for i, name in enumerate(self.bins.NAMES):
+            out[f"loss_{name}"] = means[i]
+            out[f"acc_{name}"] = means[3 + i]
+        out.update(lr=lr, images=int(n_global))
+        return out
+
+    # ------------------------------------------------------------------ the loop
+    def fit(self) -> TrainResult:
+        """Train from the current step to the end (``epochs`` / ``max_steps``)."""
+        from tqdm import tqdm
+
+        cfg = self.config
+        start, end = self.step, self.total_steps
+        if start >= end:
+            if self.is_main:
+                log.info("nothing to do: %s is at step %d of %d", self.run_dir, start, end)
+            return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics)
+        loader = iter(self.make_loader(start, end))
+        desc = f"baseline {self.config.mode} {','.join(self.config.categories) if self.config.mode == 'specific' else ''}".strip()
+        bar = tqdm(total=end, initial=start, unit="step", desc=desc, disable=not (self.is_main and cfg.progress), dynamic_ncols=True)
+        metrics_file = open(self.run_dir / METRICS_FILE, "a", encoding="utf-8") if self.is_main else None
+        t_start = t_log = time.perf_counter()
+        images_since_log = 0
+        try:
+            for step in range(start, end):
+                stats = self.train_step(next(loader), step)
+                self.step = step + 1
+                images_since_log += stats.pop("images")
+                epoch_end = self.step % self.steps_per_epoch == 0
+                if self.step % cfg.log_every == 0 or self.step == end or epoch_end:
+                    now = time.perf_counter()
+                    rate = images_since_log / max(now - t_log, 1e-9)
+                    t_log, images_since_log = now, 0
+                    entry = {"step": self.step, "epoch": step // self.steps_per_epoch, **stats, "images_per_s": rate, "elapsed_s": now - t_start}
+                    self.last_metrics = entry
+                    if metrics_file is not None:
+                        metrics_file.write(json.dumps(entry) + "\n")
+                        metrics_file.flush()
+                    bar.set_postfix(loss=f"{stats['loss']:.4f}", img_s=f"{rate:.1f}", refresh=False)
+                bar.update(1)
+                by_steps = cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0
+                by_epochs = epoch_end and cfg.checkpoint_epochs and (self.step // self.steps_per_epoch) % cfg.checkpoint_epochs == 0
+                if by_steps or by_epochs or self.step == end:
+                    self.save()
+        finally:
+            bar.close()
+            if metrics_file is not None:
+                metrics_file.close()
+        D.barrier()
+        return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics)
+
+    def close(self) -> None:
+        D.shutdown_distributed(self.ctx)
+
+
+def _trim_metrics(path: Path, step: int) -> None:
+    """Drop metrics lines of steps after ``step`` (written by a run killed after its last
+    checkpoint; a resumed run recomputes them), and a torn last line."""
+    if not path.is_file():
+        return
+    from ..data.format import atomic_write_text
+
+    kept = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(entry, dict) and int(entry.get("step", 0)) <= step:
+            kept.append(line)
+    atomic_write_text(path, "".join(line + "\n" for line in kept))
+
+
+def train_baseline(config: BaselineConfig, run_dir, *, resume: bool = False) -> TrainResult:
+    """Train one baseline network (see :class:`BaselineTrainer`)."""
+    trainer = BaselineTrainer(config, run_dir, resume=resume)
+    try:
+        return trainer.fit()
+    finally:
+        trainer.close()
+
+
+def run_name(mode: str, category: str | None = None) -> str:
+    """The run folder name inside a ``baseline train --out`` folder."""
+    return "general" if mode == "general" else str(category)
+
+
+def train_baselines(out_dir, data: str, mode: str, categories=None, *, resume: bool = False, overrides: dict | None = None) -> list[TrainResult]:
+    """Train the baseline networks of ``mode`` into ``out_dir``.
+
+    ``specific``: one network per category, each in ``out_dir/<category>/`` (one after
+    the other); ``general``: one network for all categories in ``out_dir/general/``.
+
+    Args:
+        data: the prepared dataset folder.
+        categories: category names (default: every category of the manifest).
+        resume: continue every run from its latest checkpoint (finished runs do nothing).
+        overrides: :class:`BaselineConfig` fields to set (e.g. ``{'epochs': 10}``); on
+            resume they apply on top of each run's saved ``config.json``.
+    Returns:
+        one :class:`~nemopose.engine.trainer.TrainResult` per network.
+    """
+    from ..data import read_manifest
+
+    if mode not in ("specific", "general"):
+        raise ConfigError(f"mode must be specific or general; got {mode!r}")
+    overrides = dict(overrides or {})
+    for key in ("data", "mode", "categories"):
+        overrides.pop(key, None)
+    names = list(categories or sorted(read_manifest(data).categories))
+    groups = [(run_name(mode, c), (c,)) for c in names] if mode == "specific" else [(run_name(mode), tuple(names))]
+    results = []
+    for name, cats in groups:
+        run_dir = Path(out_dir) / name
+        saved = run_dir / "config.json"
+        base = load_baseline_config(saved) if resume and saved.is_file() else BaselineConfig()
+        try:
+            config = replace(base, **overrides, data=str(data), mode=mode, categories=cats)
+        except TypeError as err:
+            raise ConfigError(str(err)) from None
+        results.append(train_baseline(config, run_dir, resume=resume))
+    return results

@@ -1,0 +1,804 @@
+"""The ``nemopose`` command line. Thin: each command parses options and calls the library.
+
+Heavy imports happen inside the commands so that ``nemopose --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import click
+
+from . import __version__
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="nemopose")
+def main():
+    """nemopose: robust category-level 3D pose estimation with Neural Mesh Models (NeMo)."""
+
+
+@main.command()
+@click.option(
+    "--cad",
+    "cad_dir",
+    required=True,
+    type=click.Path(exists=True, file_okay=False, path_type=str),
+    help="PASCAL3D+ CAD folder of one class (CAD/<cls>/ holding 01.off, 02.off, ...).",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    required=True,
+    type=click.Path(file_okay=False, path_type=str),
+    help="Output folder for the cuboid meshes (created when missing).",
+)
+@click.option(
+    "--mode",
+    type=click.Choice(["single", "multi"]),
+    default="multi",
+    show_default=True,
+    help="single: one cuboid over all subtypes (01.off); multi: one cuboid per subtype (NN.off).",
+)
+@click.option(
+    "--vertices",
+    "target_vertices",
+    type=click.IntRange(min=1),
+    default=1000,
+    show_default=True,
+    help="Target vertex count N; the grid spacing is sqrt(box surface / N).",
+)
+@click.option(
+    "--coverage",
+    type=click.FloatRange(0.0, 1.0, min_open=True),
+    default=0.99,
+    show_default=True,
+    help="Per axis, the box is the narrowest interval holding this fraction of the CAD vertices.",
+)
+def cuboid(cad_dir, out_dir, mode, target_vertices, coverage):
+    """Build NeMo cuboid meshes from a class's CAD models."""
+    from .mesh import make_cuboids, read_off
+
+    try:
+        paths = make_cuboids(cad_dir, out_dir, mode=mode, target_vertices=target_vertices, coverage=coverage)
+    except ValueError as err:  # bad CAD files: report the file and line, not a traceback
+        raise click.ClickException(str(err)) from None
+    for path in paths:
+        mesh = read_off(path)
+        click.echo(f"wrote {path} ({mesh.num_vertices} vertices, {mesh.num_faces} faces)")
+
+
+@main.command()
+@click.option(
+    "--out",
+    "out_dir",
+    required=True,
+    type=click.Path(file_okay=False, path_type=str),
+    help="Output folder of the prepared dataset (new or empty, or an earlier run to resume).",
+)
+@click.option(
+    "--categories",
+    multiple=True,
+    metavar="NAME[,NAME...]",
+    help="Categories to make (repeat or comma-separate; default: all of car, aeroplane, chair, bottle).",
+)
+@click.option("--n-train", type=click.IntRange(min=0), default=200, show_default=True, help="Training images per category.")
+@click.option(
+    "--n-test",
+    type=click.IntRange(min=0),
+    default=100,
+    show_default=True,
+    help="Test images per category (each also gets occluded copies L1, L2, L3).",
+)
+@click.option("--seed", type=int, default=0, show_default=True, help="Master seed; the same seed gives the same images.")
+@click.option(
+    "--workers", type=click.IntRange(min=1), default=2, show_default=True, help="Rendering processes (1: no subprocesses)."
+)
+@click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
+@click.option(
+    "--preview",
+    type=click.Path(dir_okay=False, path_type=str),
+    default=None,
+    help="Also save a contact sheet (one test image per category at L0-L3) to this .jpg/.png file.",
+)
+@click.option(
+    "--image-scale",
+    type=click.FloatRange(0.05, 4.0),
+    default=1.0,
+    show_default=True,
+    help="Resolution relative to PASCAL3D+ (viewport 3000 x scale; class crops scaled, multiples of 32).",
+)
+def synth(out_dir, categories, n_train, n_test, seed, workers, progress, preview, image_scale):
+    """Make the embedded synthetic benchmark (a PASCAL3D+ stand-in with occlusion levels L0-L3)."""
+    from .data.synthetic.generate import SynthConfig, generate_synthetic
+
+    names = tuple(n.strip() for item in categories for n in item.split(",") if n.strip())
+    try:
+        config = SynthConfig(categories=names, n_train=n_train, n_test=n_test, seed=seed, image_scale=image_scale).resolved()
+        manifest = generate_synthetic(out_dir, config, workers=workers, progress=progress)
+    except ValueError as err:  # unknown category, a folder holding something else
+        raise click.ClickException(str(err)) from None
+    for name, info in sorted(manifest.categories.items()):
+        counts = ", ".join(f"{split} {n}" for split, n in sorted(info.splits.items()))
+        click.echo(f"{name}: {counts}")
+    click.echo(f"wrote {out_dir}")
+    if preview:
+        from .data.synthetic.preview import preview_sheet
+
+        try:
+            click.echo(f"wrote {preview_sheet(out_dir, preview)}")
+        except ValueError as err:  # e.g. --n-test 0: nothing to show
+            raise click.ClickException(str(err)) from None
+
+
+# -- nemopose train (engine helper) ---------------------------------------------------------
+from .engine.config import PRESETS as _TRAIN_PRESETS  # noqa: E402 - light module (no torch)
+from .engine.config import click_options as _train_config_options  # noqa: E402
+
+
+@main.command("train")
+@click.option(
+    "--out",
+    "run_dir",
+    required=True,
+    type=click.Path(file_okay=False, path_type=str),
+    help="Run folder: config.json, metrics.jsonl and checkpoints/ go here.",
+)
+@click.option(
+    "--preset",
+    type=click.Choice(sorted(_TRAIN_PRESETS)),
+    default=None,
+    help="Named settings to start from (default: paper; with --resume: the run's saved config.json).",
+)
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(exists=True, dir_okay=False, path_type=str),
+    default=None,
+    help="A saved config.json to start from instead of a preset; flags still override it.",
+)
+@click.option(
+    "--resume",
+    is_flag=True,
+    default=False,
+    help="Continue exactly from the latest checkpoint in --out (starts fresh when there is none).",
+)
+@_train_config_options
+def train_command(run_dir, preset, config_file, resume, **options):
+    """Train a NeMo model (backbone + neural mesh feature banks) on one category.
+
+    Several GPUs or nodes: torchrun --nproc_per_node N -m nemopose train ...
+    """
+    import logging
+    from pathlib import Path
+
+    from .data import PreparedFormatError
+    from .engine.checkpoint import CheckpointError
+    from .engine.config import CONFIG_FILE, ConfigError, apply_overrides, cli_overrides, load_config
+    from .engine.trainer import NonFiniteLossError, train
+    from .model import PretrainedWeightsUnavailable
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        saved = Path(run_dir) / CONFIG_FILE
+        if config_file is not None:
+            base = load_config(config_file)
+        elif resume and preset is None and saved.is_file():
+            base = load_config(saved)
+        else:
+            base = _TRAIN_PRESETS[preset or "paper"]
+        config = apply_overrides(base, cli_overrides(options))
+        result = train(config, run_dir, resume=resume)
+    except (ConfigError, PreparedFormatError, CheckpointError, PretrainedWeightsUnavailable, NonFiniteLossError) as err:
+        raise click.ClickException(str(err)) from None
+    from .engine.distributed import is_main_process
+
+    if is_main_process():
+        click.echo(f"trained {result.step} steps; latest checkpoint: {result.checkpoint}")
+
+
+# -- nemopose evaluate / infer / visualize (pose helper) --------------------------------------
+_INIT_SAMPLES = ("1", "6", "12", "36", "72", "144")
+
+
+def _pose_options(translation_default: bool):
+    """The render-and-compare settings shared by evaluate, infer and visualize."""
+
+    def decorate(func):
+        options = [
+            click.option(
+                "--init-samples",
+                type=click.Choice(_INIT_SAMPLES),
+                default="144",
+                show_default=True,
+                help="Initial poses scored before refining the best (12 azimuths x 4 elevations x 3 thetas = 144).",
+            ),
+            click.option("--steps", type=click.IntRange(min=0), default=300, show_default=True, help="Adam steps of the refinement."),
+            click.option(
+                "--lr", type=click.FloatRange(min=0, min_open=True), default=0.05, show_default=True, help="Adam learning rate (x0.2 every 100 steps)."
+            ),
+            click.option(
+                "--clutter/--no-clutter",
+                default=True,
+                show_default=True,
+                help="Use the clutter model (--no-clutter: the paper's 'w/o outlier' ablation).",
+            ),
+            click.option(
+                "--clutter-centers",
+                type=click.IntRange(min=1),
+                default=1,
+                show_default=True,
+                help="Clutter vectors (1: the normalised mean of the clutter bank; more: k-means centres, best per pixel).",
+            ),
+            click.option(
+                "--translation/--no-translation",
+                default=translation_default,
+                show_default=True,
+                help="Also optimise a 2D shift of the object centre (for objects not centred in the crop).",
+            ),
+            click.option(
+                "--solver-batch",
+                type=click.IntRange(min=1),
+                default=32,
+                show_default=True,
+                help="Pose hypotheses (image x subtype) optimised together.",
+            ),
+            click.option(
+                "--backend",
+                type=click.Choice(["auto", "numba", "torch"]),
+                default="auto",
+                show_default=True,
+                help="Objective kernel: numba (CPU), torch (any device), auto (numba on CPU, torch on CUDA).",
+            ),
+            click.option(
+                "--device",
+                type=click.Choice(["auto", "cpu", "cuda"]),
+                default="auto",
+                show_default=True,
+                help="Where features and poses are computed (auto: CUDA when available).",
+            ),
+        ]
+        for option in reversed(options):
+            func = option(func)
+        return func
+
+    return decorate
+
+
+def _pose_config(init_samples, steps, lr, clutter, translation, solver_batch, backend):
+    from .pose import PoseConfig
+
+    return PoseConfig(
+        init_samples=int(init_samples), steps=steps, lr=lr, clutter=clutter, translation=translation,
+        batch_size=solver_batch, backend=backend,
+    )
+
+
+@main.command("evaluate")
+@click.option(
+    "--checkpoint",
+    required=True,
+    type=click.Path(exists=True, path_type=str),
+    help="A checkpoint file, or a training run folder (its latest checkpoint).",
+)
+@click.option(
+    "--data",
+    "data_root",
+    required=True,
+    type=click.Path(exists=True, file_okay=False, path_type=str),
+    help="Prepared dataset folder (holding manifest.json).",
+)
+@click.option(
+    "--splits",
+    default="test,test_L1,test_L2,test_L3",
+    show_default=True,
+    metavar="SPLIT[,SPLIT...]",
+    help="Splits of the model's category to evaluate (L0-L3 are test, test_L1, test_L2, test_L3).",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    required=True,
+    type=click.Path(file_okay=False, path_type=str),
+    help="Output folder: predictions/*.jsonl, metrics.json, table.md (a rerun resumes).",
+)
+@click.option(
+    "--subtype",
+    type=click.Choice(["given", "all", "both"]),
+    default="given",
+    show_default=True,
+    help="given: the ground-truth subtype's mesh (paper); all: every subtype, lowest loss wins ('w/o subtype'); both.",
+)
+@click.option("--batch-size", type=click.IntRange(min=1), default=32, show_default=True, help="Images per feature-extraction batch.")
+@click.option("--num-workers", type=click.IntRange(min=0), default=2, show_default=True, help="Image loading processes.")
+@click.option("--name", "model_name", default=None, help="Model name in the tables (default: from the mesh type, e.g. NeMo-MultiCuboid).")
+@click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
+@_pose_options(translation_default=False)
+def evaluate_command(checkpoint, data_root, splits, out_dir, subtype, batch_size, num_workers, model_name, progress, **pose):
+    """Estimate poses on test splits; write predictions, metrics and the paper's Table 1.
+
+    Several processes: torchrun --nproc_per_node N -m nemopose evaluate ... (images are
+    sharded over the processes, rank 0 merges).
+    """
+    from .data import PreparedFormatError
+    from .engine.checkpoint import CheckpointError
+    from .eval.evaluate import EvalError, evaluate
+    from .model import BankInputError
+    from .pose import SolverInputError
+
+    names = tuple(s.strip() for s in splits.split(",") if s.strip())
+    if not names:
+        raise click.BadParameter("give at least one split", param_hint="--splits")
+    device, centers = pose.pop("device"), pose.pop("clutter_centers")
+    try:
+        summary = evaluate(
+            checkpoint, data_root, out_dir, splits=names, pose_config=_pose_config(**pose), subtype=subtype,
+            clutter_centers=centers, batch_size=batch_size, num_workers=num_workers, device=device,
+            model_name=model_name, progress=progress,
+        )
+    except (EvalError, CheckpointError, PreparedFormatError, SolverInputError, BankInputError) as err:
+        raise click.ClickException(str(err)) from None
+    for key in sorted(summary.solved):
+        click.echo(f"{summary.category} {key}: solved {summary.solved[key]}, already done {summary.skipped[key]}")
+    if summary.table_file is not None:
+        click.echo(f"wrote {summary.metrics_file} and {summary.table_file}")
+
+
+# -- nemopose prepare (real datasets) -------------------------------------------------------
+
+
+def _names(values) -> tuple[str, ...]:
+    """``--categories a,b --categories c`` -> ``("a", "b", "c")``."""
+    return tuple(n.strip() for item in values for n in item.split(",") if n.strip())
+
+
+def _crop_size_option(ctx, param, value):
+    if value is None:
+        return None
+    from .data.prepare.common import parse_crop_size
+
+    try:
+        return parse_crop_size(value)
+    except ValueError as err:
+        raise click.BadParameter(str(err)) from None
+
+
+def _prepare_common_options(func):
+    """Options shared by every ``nemopose prepare`` command."""
+    options = [
+        click.option(
+            "--out",
+            "out_dir",
+            required=True,
+            type=click.Path(file_okay=False, path_type=str),
+            help="Output folder of the prepared dataset (new or empty, or an earlier run to resume or extend).",
+        ),
+        click.option(
+            "--workers",
+            type=click.IntRange(min=1),
+            default=None,
+            help="Processes reading and cropping images (default: min(4, CPUs); 1: no subprocesses).",
+        ),
+        click.option("--strict", is_flag=True, default=False, help="Stop at the first skipped item, naming the file and field."),
+        click.option(
+            "--crop-size",
+            metavar="HxW",
+            default=None,
+            callback=_crop_size_option,
+            help="Crop size for every category instead of the default ones (e.g. 256x672; use multiples of 32).",
+        ),
+        click.option(
+            "--cad-vertices",
+            type=click.IntRange(min=4),
+            default=1700,
+            show_default=True,
+            help="Decimate each CAD model to about this many vertices (the 'cad' meshes).",
+        ),
+        click.option(
+            "--cuboid-vertices",
+            type=click.IntRange(min=1),
+            default=1000,
+            show_default=True,
+            help="Target vertex count of the multi_cuboid / single_cuboid meshes.",
+        ),
+        click.option(
+            "--jpeg-quality", type=click.IntRange(1, 100), default=95, show_default=True, help="JPEG quality of the crops."
+        ),
+        click.option("--progress/--no-progress", default=True, show_default=True, help="Show progress bars."),
+    ]
+    for option in reversed(options):
+        func = option(func)
+    return func
+
+
+def _report_prepared(result) -> None:
+    from .data.prepare import format_summary
+
+    click.echo(format_summary(result.summary))
+    skipped = len(result.problems)
+    click.echo(f"wrote {result.out} ({skipped} skipped items listed in {result.out / 'prepare_problems.jsonl'})")
+
+
+@main.group("prepare")
+def prepare_group():
+    """Convert a real dataset (PASCAL3D+, OccludedPASCAL3D+, ObjectNet3D) to the prepared format."""
+
+
+@prepare_group.command("pascal3d")
+@click.option(
+    "--root",
+    required=True,
+    type=click.Path(exists=True, file_okay=False, path_type=str),
+    help="The PASCAL3D+_release1.1 folder (Annotations, Images, Image_sets, CAD).",
+)
+@click.option(
+    "--categories",
+    multiple=True,
+    metavar="NAME[,NAME...]",
+    help="Classes to prepare (repeat or comma-separate; default: all 12 PASCAL3D+ classes).",
+)
+@click.option(
+    "--occluded-root",
+    type=click.Path(exists=True, file_okay=False, path_type=str),
+    default=None,
+    help="The OccludedPASCAL3D+ folder (images, annotations, lists): adds test_L1, test_L2, test_L3.",
+)
+@click.option(
+    "--coarse-fallback",
+    is_flag=True,
+    default=False,
+    help="Keep objects with distance 0 using their coarse viewpoint and the 224/min(box side) scale (default: skip them).",
+)
+@_prepare_common_options
+def prepare_pascal3d_command(root, categories, occluded_root, coarse_fallback, out_dir, workers, strict, crop_size, cad_vertices, cuboid_vertices, jpeg_quality, progress):
+    """PASCAL3D+ ImageNet subset: train from the *_imagenet_train lists, test from *_imagenet_val."""
+    from .data.prepare import prepare_pascal3d
+
+    try:
+        result = prepare_pascal3d(
+            root,
+            out_dir,
+            _names(categories) or None,
+            occluded_root=occluded_root,
+            workers=workers,
+            strict=strict,
+            coarse_fallback=coarse_fallback,
+            crop_size=crop_size,
+            cad_vertices=cad_vertices,
+            cuboid_vertices=cuboid_vertices,
+            jpeg_quality=jpeg_quality,
+            progress=progress,
+        )
+    except ValueError as err:  # PrepareError and bad arguments: the file and field, no traceback
+        raise click.ClickException(str(err)) from None
+    _report_prepared(result)
+
+
+@prepare_group.command("objectnet3d")
+@click.option(
+    "--root",
+    required=True,
+    type=click.Path(exists=True, file_okay=False, path_type=str),
+    help="The ObjectNet3D folder (Annotations, Images, Image_sets, CAD/off).",
+)
+@click.option(
+    "--categories",
+    multiple=True,
+    metavar="NAME[,NAME...]",
+    help="Classes to prepare (repeat or comma-separate; default: the 18 classes reported for NeMo).",
+)
+@click.option(
+    "--objects",
+    type=click.Choice(["first", "all"]),
+    default="first",
+    show_default=True,
+    help="Per image and class: the first object of the class, or every object of it.",
+)
+@click.option(
+    "--test-list",
+    type=click.Choice(["val", "test"]),
+    default="val",
+    show_default=True,
+    help="The Image_sets list used as the test split.",
+)
+@_prepare_common_options
+def prepare_objectnet3d_command(root, categories, objects, test_list, out_dir, workers, strict, crop_size, cad_vertices, cuboid_vertices, jpeg_quality, progress):
+    """ObjectNet3D: train from Image_sets/train.txt, test from val.txt; all objects, occluded and truncated included."""
+    from .data.prepare import prepare_objectnet3d
+
+    try:
+        result = prepare_objectnet3d(
+            root,
+            out_dir,
+            _names(categories) or None,
+            workers=workers,
+            strict=strict,
+            objects=objects,
+            test_list=test_list,
+            crop_size=crop_size,
+            cad_vertices=cad_vertices,
+            cuboid_vertices=cuboid_vertices,
+            jpeg_quality=jpeg_quality,
+            progress=progress,
+        )
+    except ValueError as err:
+        raise click.ClickException(str(err)) from None
+    _report_prepared(result)
+
+
+@main.command("infer")
+@click.option(
+    "--checkpoint",
+    required=True,
+    type=click.Path(exists=True, path_type=str),
+    help="A checkpoint file, or a training run folder (its latest checkpoint).",
+)
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True, path_type=str), metavar="IMAGE_OR_DIR...")
+@click.option(
+    "--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=str), help="Output folder: poses.jsonl and overlays."
+)
+@click.option("--focal", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True, help="Camera focal (PASCAL3D+ units).")
+@click.option(
+    "--viewport", type=click.FloatRange(min=0, min_open=True), default=3000.0, show_default=True, help="Camera viewport (pixels per focal unit)."
+)
+@click.option("--batch-size", type=click.IntRange(min=1), default=8, show_default=True, help="Images per batch.")
+@click.option("--overlays/--no-overlays", default=True, show_default=True, help="Write <stem>_overlay.png per image.")
+@_pose_options(translation_default=True)
+def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, overlays, **pose):
+    """Poses of plain JPEG/PNG images of the model's category, with overlays."""
+    from .engine.checkpoint import CheckpointError
+    from .eval.evaluate import EvalError
+    from .eval.visualize import infer
+    from .model import BankInputError
+    from .pose import SolverInputError
+
+    device, centers = pose.pop("device"), pose.pop("clutter_centers")
+    try:
+        rows = infer(
+            checkpoint, list(inputs), out_dir, pose_config=_pose_config(**pose), clutter_centers=centers, focal=focal,
+            viewport=viewport, batch_size=batch_size, device=device, overlays=overlays,
+        )
+    except (EvalError, CheckpointError, SolverInputError, BankInputError) as err:
+        raise click.ClickException(str(err)) from None
+    for row in rows:
+        click.echo(
+            f"{row['file']}: azimuth {row['azimuth_deg']:.1f}, elevation {row['elevation_deg']:.1f}, "
+            f"theta {row['theta_deg']:.1f} deg, distance {row['distance']:.2f}, subtype {row['subtype'] + 1}"
+        )
+    click.echo(f"wrote {out_dir}/poses.jsonl")
+
+
+@main.command("visualize")
+@click.option(
+    "--checkpoint",
+    required=True,
+    type=click.Path(exists=True, path_type=str),
+    help="A checkpoint file, or a training run folder (its latest checkpoint).",
+)
+@click.option(
+    "--data",
+    "data_root",
+    required=True,
+    type=click.Path(exists=True, file_okay=False, path_type=str),
+    help="Prepared dataset folder (holding manifest.json).",
+)
+@click.option("--split", default="test", show_default=True, help="Split of the model's category.")
+@click.option("--ids", default=None, metavar="ID[,ID...]", help="Record ids to draw (default: the first --count records).")
+@click.option("--count", type=click.IntRange(min=1), default=4, show_default=True, help="Images to draw when --ids is not given.")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=str), help="Output folder for the PNG files.")
+@click.option(
+    "--subtype",
+    type=click.Choice(["given", "all"]),
+    default="given",
+    show_default=True,
+    help="given: the ground-truth subtype's mesh; all: every subtype, lowest loss wins.",
+)
+@click.option("--landscape/--no-landscape", default=True, show_default=True, help="Draw the loss landscape panel.")
+@click.option(
+    "--landscape-step", type=click.FloatRange(min=0, min_open=True), default=5.0, show_default=True, help="Landscape sampling step (degrees)."
+)
+@_pose_options(translation_default=False)
+def visualize_command(checkpoint, data_root, split, ids, count, out_dir, subtype, landscape, landscape_step, **pose):
+    """The paper's figure panels for chosen images: input, mesh at the prediction,
+    occluder localisation and the loss landscape around the ground truth."""
+    from .data import PreparedFormatError
+    from .engine.checkpoint import CheckpointError
+    from .eval.evaluate import EvalError
+    from .eval.visualize import visualize
+    from .model import BankInputError
+    from .pose import SolverInputError
+
+    device, centers = pose.pop("device"), pose.pop("clutter_centers")
+    id_list = [i.strip() for i in ids.split(",") if i.strip()] if ids else None
+    try:
+        paths = visualize(
+            checkpoint, data_root, split, out_dir, ids=id_list, count=count, pose_config=_pose_config(**pose),
+            subtype=subtype, clutter_centers=centers, landscape=landscape, step_deg=landscape_step, device=device,
+        )
+    except (EvalError, CheckpointError, PreparedFormatError, SolverInputError, BankInputError) as err:
+        raise click.ClickException(str(err)) from None
+    for path in paths:
+        if not path.stem.endswith(("_input", "_mesh", "_occluder")):
+            click.echo(f"wrote {path}")
+
+
+# -- nemopose baseline train / evaluate (baseline helper) -------------------------------------
+
+
+def _baseline_int_list(ctx, param, value):
+    if value is None:
+        return None
+    try:
+        return tuple(int(v) for v in value.split(",") if v.strip())
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated integers; got {value!r}") from None
+
+
+@main.group("baseline")
+def baseline_group():
+    """Pose-as-classification baselines (Res50-Specific / Res50-General of the paper)."""
+
+
+@baseline_group.command("train")
+@click.option(
+    "--data", required=True, type=click.Path(exists=True, file_okay=False, path_type=str), help="Prepared dataset folder (holding manifest.json)."
+)
+@click.option(
+    "--mode",
+    required=True,
+    type=click.Choice(["specific", "general"]),
+    help="specific: one network per category (OUT/<category>/); general: one network for all categories (OUT/general/).",
+)
+@click.option(
+    "--category",
+    "categories",
+    multiple=True,
+    metavar="NAME[,NAME...]",
+    help="Categories to train (repeat or comma-separate; default: every category of the dataset).",
+)
+@click.option("--backbone", type=click.Choice(["resnet50", "resnet18"]), default=None, help="ResNet trunk (resnet18 for CPU runs). [default: resnet50]")
+@click.option(
+    "--pretrained", type=click.Choice(["imagenet", "none"]), default=None, help="Trunk initialisation: torchvision ImageNet weights or random. [default: imagenet]"
+)
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=str), help="Output folder holding one run folder per network.")
+@click.option("--epochs", type=click.IntRange(min=1), default=None, help="Epochs (passes over the training split). [default: 60]")
+@click.option("--max-steps", type=click.IntRange(min=0), default=None, help="Stop after this many optimiser steps per network (0: no limit); the schedule still spans --epochs. [default: 0]")
+@click.option("--batch-size", type=click.IntRange(min=1), default=None, help="Images per optimiser step (over all processes). [default: 64]")
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="Adam learning rate before the schedule. [default: 1e-4]")
+@click.option("--weight-decay", type=click.FloatRange(min=0), default=None, help="Adam weight decay. [default: 1e-4]")
+@click.option(
+    "--lr-schedule",
+    type=click.Choice(["constant", "step", "cosine"]),
+    default=None,
+    help="constant; step = lr * gamma^(milestones passed); cosine = lr to 0 over --epochs. [default: step]",
+)
+@click.option(
+    "--lr-milestones", type=str, default=None, callback=_baseline_int_list, metavar="N[,N...]", help="Epochs of the step schedule. [default: 40]"
+)
+@click.option("--lr-gamma", type=click.FloatRange(min=0, min_open=True), default=None, help="Factor of the step schedule at each milestone. [default: 0.1]")
+@click.option("--azimuth-bins", type=click.IntRange(min=1), default=None, help="Azimuth classes over 360 degrees (bin 0 centred on 0). [default: 24]")
+@click.option("--elevation-bins", type=click.IntRange(min=1), default=None, help="Elevation classes over [-90, 90] degrees. [default: 12]")
+@click.option("--theta-bins", type=click.IntRange(min=1), default=None, help="In-plane rotation classes over 360 degrees (bin 0 centred on 0). [default: 24]")
+@click.option(
+    "--input-scale",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Resize every crop by this factor (general mode letterboxes all crops into the largest crop size first). [default: 1]",
+)
+@click.option("--augment", type=click.Choice(["none", "photometric"]), default=None, help="Colour jitter, blur and noise (labels stay valid). [default: none]")
+@click.option("--amp/--no-amp", default=None, help="bfloat16 autocast on CUDA (ignored on CPU). [default: no-amp]")
+@click.option("--split", type=str, default=None, help="Training split (e.g. train, train_seen). [default: train]")
+@click.option("--seed", type=int, default=None, help="Seed of the initialisation, data order and augmentation. [default: 0]")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="auto: CUDA when available. [default: auto]")
+@click.option("--num-workers", type=click.IntRange(min=0), default=None, help="DataLoader worker processes (0: main process). [default: 4]")
+@click.option("--checkpoint-every", type=click.IntRange(min=0), default=None, help="Checkpoint every this many steps (0: never by count). [default: 500]")
+@click.option("--checkpoint-epochs", type=click.IntRange(min=0), default=None, help="Also checkpoint every this many epochs (0: never by epoch). [default: 1]")
+@click.option("--keep-checkpoints", type=click.IntRange(min=1), default=None, help="Newest checkpoints kept per run. [default: 2]")
+@click.option("--log-every", type=click.IntRange(min=1), default=None, help="A metrics.jsonl line every this many steps. [default: 10]")
+@click.option("--progress/--no-progress", default=None, help="Show a progress bar. [default: progress]")
+@click.option("--resume", is_flag=True, default=False, help="Continue every run exactly from its latest checkpoint in --out (finished runs are skipped).")
+def baseline_train_command(data, mode, categories, out_dir, resume, **options):
+    """Train pose classifiers (specific: one per category; general: one for all)."""
+    import logging
+
+    from .data import PreparedFormatError
+    from .engine.checkpoint import CheckpointError
+    from .engine.config import ConfigError
+    from .engine.trainer import NonFiniteLossError
+    from .model import PretrainedWeightsUnavailable
+    from .baseline.train import train_baselines
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    overrides = {k: v for k, v in options.items() if v is not None}
+    try:
+        results = train_baselines(out_dir, data, mode, _names(categories) or None, resume=resume, overrides=overrides)
+    except (ConfigError, PreparedFormatError, CheckpointError, PretrainedWeightsUnavailable, NonFiniteLossError) as err:
+        raise click.ClickException(str(err)) from None
+    from .engine.distributed import is_main_process
+
+    if is_main_process():
+        for result in results:
+            click.echo(f"{result.run_dir}: trained {result.step} steps; latest checkpoint: {result.checkpoint}")
+
+
+@baseline_group.command("evaluate")
+@click.option(
+    "--checkpoint",
+    required=True,
+    type=click.Path(exists=True, path_type=str),
+    help="A checkpoint file, a run folder (its latest checkpoint), or a 'baseline train --out' folder (all its runs).",
+)
+@click.option(
+    "--data", "data_root", required=True, type=click.Path(exists=True, file_okay=False, path_type=str), help="Prepared dataset folder (holding manifest.json)."
+)
+@click.option(
+    "--splits",
+    default="test,test_L1,test_L2,test_L3",
+    show_default=True,
+    metavar="SPLIT[,SPLIT...]",
+    help="Splits to evaluate for every category (L0-L3 are test, test_L1, test_L2, test_L3).",
+)
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=str), help="Output folder: predictions/, metrics.json, table.md (a rerun resumes).")
+@click.option("--category", "categories", multiple=True, metavar="NAME[,NAME...]", help="Only these categories (default: every category of the checkpoints).")
+@click.option(
+    "--refine",
+    type=click.Choice(["none", "soft"]),
+    default="none",
+    show_default=True,
+    help="none: the arg-max bin's centre; soft: soft-argmax over that bin and its neighbours (stays in the bin).",
+)
+@click.option("--batch-size", type=click.IntRange(min=1), default=32, show_default=True, help="Images per forward pass.")
+@click.option("--num-workers", type=click.IntRange(min=0), default=2, show_default=True, help="Image loading processes.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="auto: CUDA when available.")
+@click.option("--name", "model_name", default=None, help="Model name in the tables (default: e.g. Res50-Specific, Res18-General (soft)).")
+@click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
+def baseline_evaluate_command(checkpoint, data_root, splits, out_dir, categories, refine, batch_size, num_workers, device, model_name, progress):
+    """Predict poses with trained classifiers; write predictions, metrics.json and table.md."""
+    from .data import PreparedFormatError
+    from .engine.checkpoint import CheckpointError
+    from .eval.evaluate import EvalError
+    from .baseline.evaluate import evaluate_baseline
+    from .baseline.model import BaselineInputError
+
+    names = tuple(s.strip() for s in splits.split(",") if s.strip())
+    if not names:
+        raise click.BadParameter("give at least one split", param_hint="--splits")
+    try:
+        summary = evaluate_baseline(
+            checkpoint, data_root, out_dir, splits=names, categories=_names(categories) or None, refine=refine,
+            batch_size=batch_size, num_workers=num_workers, device=device, model_name=model_name, progress=progress,
+        )
+    except (EvalError, CheckpointError, PreparedFormatError, BaselineInputError) as err:
+        raise click.ClickException(str(err)) from None
+    for key in sorted(summary.solved):
+        click.echo(f"{key}: predicted {summary.solved[key]}, already done {summary.skipped[key]}")
+    click.echo(f"wrote {summary.metrics_file} and {summary.table_file}")
+
+
+@main.command("demo")
+@click.option(
+    "--out", "out_dir", default="demo-out", show_default=True, type=click.Path(file_okay=False, path_type=str),
+    help="Output folder (data, runs, evaluations, figures, results.md); a rerun reuses finished stages.",
+)
+@click.option("--quick", is_flag=True, help="The same pipeline, smaller (about 3 minutes on two CPU cores).")
+@click.option(
+    "--preset", type=click.Choice(["default", "quick", "smoke"]), default=None,
+    help="Sizes by name (--quick = quick; smoke only proves the pipeline runs).",
+)
+@click.option("--ablations", is_flag=True, help="Also the w/o-outlier, w/o-subtype and initial-pose-count ablations (Tables 4, 5).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="Device for training and pose solving.")
+def demo_command(out_dir, quick, preset, ablations, device):
+    """The paper's experiments end to end on the embedded synthetic benchmark: data,
+    NeMo (MultiCuboid, SingleCuboid) and baseline training, evaluation on L0-L3 and
+    seen/unseen poses, tables and figures."""
+    from .demo import PRESETS, run_demo
+
+    if quick and preset not in (None, "quick"):
+        raise click.UsageError("--quick and --preset disagree")
+    settings = PRESETS[preset or ("quick" if quick else "default")]
+    try:
+        run_demo(out_dir, settings, ablations=ablations, device=device)
+    except ValueError as err:  # every nemopose input error is a ValueError naming its source
+        raise click.ClickException(str(err)) from None
+
+
+if __name__ == "__main__":  # python -m nemopose.cli
+    main()

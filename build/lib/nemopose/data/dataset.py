@@ -1,0 +1,328 @@
+"""``PreparedDataset``: the one way nemopose reads images and annotations.
+
+A sample (``dataset[i]``) is a dict with these keys (the training and pose engines rely
+on them):
+
+======================  ===============================================================
+``id``                  str
+``category``            str
+``image``               FloatTensor (3, H, W), RGB in [0, 1]
+``azimuth`` ...         ``azimuth``, ``elevation``, ``theta`` (radians), ``distance``,
+                        ``focal``, ``viewport``: float
+``principal``           FloatTensor (2,) ``(px, py)`` crop pixels
+``cad_index``           int, 1-based subtype
+``box``                 FloatTensor (4,) ``[x1, y1, x2, y2]`` crop pixels
+``object_mask``         BoolTensor (H, W); all False when unknown (see ``has_object_mask``)
+``has_object_mask``     bool
+``occluder_mask``       BoolTensor (H, W); all False when there is no occluder
+``occlusion``           float, fraction of the object covered (0 for L0 or unknown)
+``level``               int 0-3
+``vertices_2d``         FloatTensor (V, 2) crop pixels ``(x, y)`` of the chosen mesh's
+                        vertices projected with the annotated pose
+``visible``             BoolTensor (V,): not hidden in the z-buffer, inside the crop and
+                        inside the object box
+``mesh_index``          int, 0-based row of :meth:`PreparedDataset.meshes` used
+======================  ===============================================================
+
+The last three are absent when the dataset is opened with ``mesh_type=None``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .format import (
+    MESH_TYPES,
+    PreparedFormatError,
+    Record,
+    atomic_write_bytes,
+    load_image,
+    load_mask,
+    mesh_paths,
+    read_category_meshes,
+    read_manifest,
+    read_records,
+    records_path,
+)
+
+__all__ = ["PreparedDataset", "collate", "project_records"]
+
+log = logging.getLogger(__name__)
+
+# Bump when the way vertices/visibility are computed changes: old caches are recomputed.
+_CACHE_VERSION = 1
+
+
+def _mesh_index(record: Record, mesh_type: str, num_meshes: int, path) -> int:
+    if mesh_type == "single_cuboid":
+        return 0
+    index = record.cad_index - 1
+    if index >= num_meshes:
+        raise PreparedFormatError(
+            path, f"record {record.id!r} has cad_index {record.cad_index} but only {num_meshes} {mesh_type} meshes exist", "cad_index"
+        )
+    return index
+
+
+def project_records(records, meshes, mesh_type: str, image_size, chunk: int = 32, path="<records>", progress: bool = False):
+    """Projected vertices and visibility of each record's mesh at its annotated pose.
+
+    Args:
+        records: sequence of :class:`Record`.
+        meshes: list of :class:`~nemopose.mesh.Mesh` of ``mesh_type`` (subtype 1 first).
+        image_size: ``(H, W)`` crop size.
+    Returns:
+        list of ``(mesh_index, vertices_2d (V, 2) float32 ndarray, visible (V,) bool ndarray)``.
+    """
+    from ..geometry import PascalCamera
+    from ..render import vertex_visibility
+
+    H, W = image_size
+    results: list = [None] * len(records)
+    by_mesh: dict[int, list[int]] = {}
+    for n, r in enumerate(records):
+        by_mesh.setdefault(_mesh_index(r, mesh_type, len(meshes), path), []).append(n)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(records), desc=f"projecting {mesh_type} vertices", unit="img")
+    for m, rows in by_mesh.items():
+        verts = meshes[m].vertices.to(torch.float64)
+        faces = meshes[m].faces
+        for start in range(0, len(rows), chunk):
+            part = [records[n] for n in rows[start : start + chunk]]
+            camera = PascalCamera(
+                azimuth=torch.tensor([r.azimuth for r in part], dtype=torch.float64),
+                elevation=torch.tensor([r.elevation for r in part], dtype=torch.float64),
+                theta=torch.tensor([r.theta for r in part], dtype=torch.float64),
+                distance=torch.tensor([r.distance for r in part], dtype=torch.float64),
+                principal=torch.tensor([r.principal for r in part], dtype=torch.float64),
+                focal=torch.tensor([r.focal for r in part], dtype=torch.float64),
+                viewport=torch.tensor([r.viewport for r in part], dtype=torch.float64),
+            )
+            points = camera.to_pixels(verts)  # (B, V, 3)
+            visible = vertex_visibility(verts, faces, camera, (H, W))  # in the crop, not hidden
+            box = torch.tensor([r.box for r in part], dtype=torch.float64)  # (B, 4)
+            x, y = points[..., 0], points[..., 1]
+            in_box = (x >= box[:, None, 0]) & (x <= box[:, None, 2]) & (y >= box[:, None, 1]) & (y <= box[:, None, 3])
+            visible = visible & in_box
+            for k, n in enumerate(rows[start : start + chunk]):
+                results[n] = (m, points[k, :, :2].to(torch.float32).numpy(), visible[k].numpy().astype(bool))
+            if bar is not None:
+                bar.update(len(part))
+    if bar is not None:
+        bar.close()
+    return results
+
+
+class PreparedDataset(torch.utils.data.Dataset):
+    """One category and split of a prepared dataset (see ``docs/data-format.md``).
+
+    Args:
+        root: the dataset directory (holding ``manifest.json``).
+        category: a category of the manifest.
+        split: a split of that category (e.g. ``train``, ``test_L2``, ``test_unseen``).
+        mesh_type: ``cad``, ``multi_cuboid`` or ``single_cuboid``: whose vertices
+            ``vertices_2d`` / ``visible`` describe; None to skip them.
+        cache: keep projected vertices in ``<split>/vertices_<mesh_type>.npz`` (recomputed
+            when the records or meshes change); if the folder is read-only the
+            projection is kept in memory only.
+        progress: show a progress bar while projecting.
+
+    Raises:
+        PreparedFormatError: unknown format version, missing or malformed files; the
+            message names the file and the field.
+    """
+
+    def __init__(self, root, category: str, split: str, mesh_type: str | None = "multi_cuboid", *, cache: bool = True, progress: bool = False):
+        self.root = Path(root)
+        self.manifest = read_manifest(self.root)
+        manifest_path = self.root / "manifest.json"
+        if category not in self.manifest.categories:
+            raise PreparedFormatError(
+                manifest_path, f"no category {category!r}; available: {sorted(self.manifest.categories)}", "categories"
+            )
+        info = self.manifest.categories[category]
+        if split not in info.splits:
+            raise PreparedFormatError(
+                manifest_path, f"category {category!r} has no split {split!r}; available: {sorted(info.splits)}", f"categories.{category}.splits"
+            )
+        if mesh_type is not None and mesh_type not in MESH_TYPES:
+            raise ValueError(f"unknown mesh_type {mesh_type!r}; expected one of {list(MESH_TYPES)} or None")
+        if mesh_type is not None and info.meshes.get(mesh_type, 0) == 0:
+            raise PreparedFormatError(manifest_path, f"category {category!r} has no {mesh_type} meshes", f"categories.{category}.meshes")
+        self.category = category
+        self.split = split
+        self.mesh_type = mesh_type
+        self.image_size = tuple(info.crop_size)
+        self.category_dir = self.root / category
+        self.records_file = records_path(self.root, category, split)
+        self.records = read_records(self.records_file)
+        for n, r in enumerate(self.records):
+            if r.cad_index > info.num_subtypes:
+                raise PreparedFormatError(
+                    self.records_file, f"record {r.id!r}: cad_index {r.cad_index} > num_subtypes {info.num_subtypes}", "cad_index", n + 1
+                )
+        self._meshes: dict[str, list] = {}
+        self._projection = None
+        if mesh_type is not None:
+            self._projection = self._load_projection(cache, progress)
+
+    # -- meshes ------------------------------------------------------------------------
+    def meshes(self, mesh_type: str | None = None) -> list:
+        """The meshes of ``mesh_type`` (default: the dataset's), subtype 1 first."""
+        mesh_type = mesh_type or self.mesh_type
+        if mesh_type is None:
+            raise ValueError("no mesh_type given and the dataset was opened with mesh_type=None")
+        if mesh_type not in self._meshes:
+            count = self.manifest.categories[self.category].meshes.get(mesh_type, 0)
+            if count == 0:
+                raise PreparedFormatError(self.root / "manifest.json", f"category {self.category!r} has no {mesh_type} meshes", "meshes")
+            self._meshes[mesh_type] = read_category_meshes(self.root, self.category, mesh_type, count)
+        return self._meshes[mesh_type]
+
+    # -- projected vertices, cached ------------------------------------------------------
+    def _signature(self) -> str:
+        h = hashlib.sha256()
+        h.update(f"v{_CACHE_VERSION} {self.mesh_type} {self.image_size}".encode())
+        h.update(self.records_file.read_bytes())
+        count = self.manifest.categories[self.category].meshes[self.mesh_type]
+        for path in mesh_paths(self.root, self.category, self.mesh_type, count):
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
+        return h.hexdigest()
+
+    def _load_projection(self, cache: bool, progress: bool):
+        meshes = self.meshes(self.mesh_type)
+        cache_file = self.records_file.parent / f"vertices_{self.mesh_type}.npz"
+        signature = self._signature()
+        if cache and cache_file.is_file():
+            try:
+                with np.load(cache_file) as data:
+                    if str(data["signature"]) == signature:
+                        counts = data["num_vertices"]
+                        verts, vis, index = data["vertices_2d"], data["visible"], data["mesh_index"]
+                        return [
+                            (int(index[n]), verts[n, : counts[n]].copy(), vis[n, : counts[n]].copy()) for n in range(len(counts))
+                        ]
+            except (OSError, KeyError, ValueError) as err:
+                log.warning("ignoring unreadable vertex cache %s (%s)", cache_file, err)
+        projection = project_records(self.records, meshes, self.mesh_type, self.image_size, path=self.records_file, progress=progress)
+        if cache:
+            self._write_cache(cache_file, signature, projection)
+        return projection
+
+    @staticmethod
+    def _write_cache(cache_file: Path, signature: str, projection) -> None:
+        import io
+
+        n = len(projection)
+        vmax = max((p[1].shape[0] for p in projection), default=0)
+        verts = np.zeros((n, vmax, 2), dtype=np.float32)
+        vis = np.zeros((n, vmax), dtype=bool)
+        counts = np.zeros(n, dtype=np.int64)
+        index = np.zeros(n, dtype=np.int64)
+        for k, (m, v, s) in enumerate(projection):
+            counts[k], index[k] = v.shape[0], m
+            verts[k, : v.shape[0]] = v
+            vis[k, : v.shape[0]] = s
+        buf = io.BytesIO()
+        np.savez_compressed(buf, signature=np.array(signature), vertices_2d=verts, visible=vis, num_vertices=counts, mesh_index=index)
+        try:
+            atomic_write_bytes(cache_file, buf.getvalue())
+        except OSError as err:
+            log.warning("cannot write vertex cache %s (%s); keeping it in memory", cache_file, err)
+
+    # -- samples -------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __getitem__(self, index: int) -> dict:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} samples")
+        r = self.records[index]
+        H, W = self.image_size
+        where = f"{self.records_file} (record {r.id!r})"
+        image = load_image(self.category_dir / r.image, (H, W), where, "image")
+        sample = {
+            "id": r.id,
+            "category": self.category,
+            "image": torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0),
+            "azimuth": r.azimuth,
+            "elevation": r.elevation,
+            "theta": r.theta,
+            "distance": r.distance,
+            "focal": r.focal,
+            "viewport": r.viewport,
+            "principal": torch.tensor(r.principal, dtype=torch.float32),
+            "cad_index": r.cad_index,
+            "box": torch.tensor(r.box, dtype=torch.float32),
+            "occlusion": float(r.occlusion or 0.0),
+            "level": r.level,
+        }
+        if r.object_mask is not None:
+            sample["object_mask"] = torch.from_numpy(load_mask(self.category_dir / r.object_mask, (H, W), where, "object_mask"))
+            sample["has_object_mask"] = True
+        else:
+            sample["object_mask"] = torch.zeros(H, W, dtype=torch.bool)
+            sample["has_object_mask"] = False
+        if r.occluder_mask is not None:
+            sample["occluder_mask"] = torch.from_numpy(load_mask(self.category_dir / r.occluder_mask, (H, W), where, "occluder_mask"))
+        else:
+            sample["occluder_mask"] = torch.zeros(H, W, dtype=torch.bool)
+        if self._projection is not None:
+            m, verts, vis = self._projection[index]
+            sample["vertices_2d"] = torch.from_numpy(verts)
+            sample["visible"] = torch.from_numpy(vis)
+            sample["mesh_index"] = m
+        return sample
+
+
+def collate(samples: list[dict]) -> dict:
+    """Batch samples for a ``torch.utils.data.DataLoader``.
+
+    Tensors of equal shape are stacked; ``vertices_2d`` (B, Vmax, 2) and ``visible``
+    (B, Vmax) are zero/False padded to the largest mesh of the batch (a ``num_vertices``
+    (B,) int64 tensor says how many rows are real); numbers become tensors (float32,
+    int64, bool); strings become lists.
+    """
+    if not samples:
+        raise ValueError("cannot collate an empty batch")
+    keys = samples[0].keys()
+    for s in samples[1:]:
+        if s.keys() != keys:
+            raise ValueError(f"samples have different keys: {sorted(keys)} vs {sorted(s.keys())}")
+    batch: dict = {}
+    for key in keys:
+        values = [s[key] for s in samples]
+        if key in ("vertices_2d", "visible"):
+            continue
+        first = values[0]
+        if isinstance(first, torch.Tensor):
+            batch[key] = torch.stack(values)
+        elif isinstance(first, bool):
+            batch[key] = torch.tensor(values, dtype=torch.bool)
+        elif isinstance(first, int):
+            batch[key] = torch.tensor(values, dtype=torch.int64)
+        elif isinstance(first, float):
+            batch[key] = torch.tensor(values, dtype=torch.float32)
+        else:
+            batch[key] = list(values)
+    if "vertices_2d" in keys:
+        counts = [s["vertices_2d"].shape[0] for s in samples]
+        vmax = max(counts)
+        verts = torch.zeros(len(samples), vmax, 2, dtype=samples[0]["vertices_2d"].dtype)
+        vis = torch.zeros(len(samples), vmax, dtype=torch.bool)
+        for k, s in enumerate(samples):
+            verts[k, : counts[k]] = s["vertices_2d"]
+            vis[k, : counts[k]] = s["visible"]
+        batch["vertices_2d"] = verts
+        batch["visible"] = vis
+        batch["num_vertices"] = torch.tensor(counts, dtype=torch.int64)
+    return batch

@@ -1,0 +1,542 @@
+"""The prepared-dataset format: manifest, annotation records, file layout and I/O.
+
+Every other part of nemopose reads data only through this format (see
+``docs/data-format.md``), so real datasets and the synthetic benchmark are
+interchangeable. Layout of one prepared dataset::
+
+    <root>/manifest.json
+    <root>/<category>/meshes/<mesh_type>/01.off, 02.off, ...
+    <root>/<category>/<split>/records.jsonl
+    <root>/<category>/<split>/images/<id>.jpg|png
+    <root>/<category>/<split>/masks/<id>_object.png, <id>_occluder.png
+
+Paths inside records are relative to ``<root>/<category>`` (so a split may reuse the
+images of another split). All angles are radians.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+from PIL import Image
+
+__all__ = [
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "SUPPORTED_VERSIONS",
+    "MESH_TYPES",
+    "STANDARD_SPLITS",
+    "OCCLUSION_SPLITS",
+    "SEEN_AZIMUTH_BINS_DEG",
+    "UNSEEN_AZIMUTH_BINS_DEG",
+    "PreparedFormatError",
+    "Record",
+    "CategoryInfo",
+    "Manifest",
+    "read_manifest",
+    "write_manifest",
+    "read_records",
+    "write_records",
+    "records_path",
+    "mesh_dir",
+    "mesh_paths",
+    "write_category_meshes",
+    "read_category_meshes",
+    "azimuth_is_seen",
+    "split_seen_unseen",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "save_image",
+    "save_mask",
+    "load_image",
+    "load_mask",
+]
+
+FORMAT_NAME = "nemopose-prepared"
+FORMAT_VERSION = 1
+SUPPORTED_VERSIONS = (1,)
+#: ``cad``: the subtype CAD models; ``multi_cuboid``: one fitted box per subtype;
+#: ``single_cuboid``: one box over all subtypes (a single file, ``01.off``).
+MESH_TYPES = ("cad", "multi_cuboid", "single_cuboid")
+#: Splits every prepared category should have (the viewpoint ones may be empty).
+STANDARD_SPLITS = ("train", "test", "test_L1", "test_L2", "test_L3", "train_seen", "test_seen", "test_unseen")
+#: Occluded copies of ``test``: split name -> occlusion level.
+OCCLUSION_SPLITS = {"test": 0, "test_L1": 1, "test_L2": 2, "test_L3": 3}
+#: Occlusion bands of the object area (fraction), per level (OccludedPASCAL3D+ FGL1..3).
+OCCLUSION_BANDS = {0: (0.0, 0.0), 1: (0.2, 0.4), 2: (0.4, 0.6), 3: (0.6, 0.8)}
+#: Azimuth bins (degrees, [lo, hi)) of the unseen-pose experiment: front and rear are seen.
+SEEN_AZIMUTH_BINS_DEG = ((0.0, 45.0), (135.0, 225.0), (315.0, 360.0))
+UNSEEN_AZIMUTH_BINS_DEG = ((45.0, 135.0), (225.0, 315.0))
+
+
+class PreparedFormatError(ValueError):
+    """A prepared dataset is malformed; the message names the file and the field."""
+
+    def __init__(self, path, message: str, field_name: str | None = None, line: int | None = None):
+        where = str(path)
+        if line is not None:
+            where += f", line {line}"
+        if field_name is not None:
+            where += f", field '{field_name}'"
+        super().__init__(f"{where}: {message}")
+        self.path = str(path)
+        self.field = field_name
+        self.line = line
+
+
+# -- atomic file writes ----------------------------------------------------------------
+
+
+def atomic_write_bytes(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder + rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def _encode_image(array: np.ndarray, suffix: str, quality: int = 95) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    pil = Image.fromarray(array)
+    if suffix in (".jpg", ".jpeg"):
+        pil.save(buf, format="JPEG", quality=quality)
+    elif suffix == ".png":
+        pil.save(buf, format="PNG", compress_level=1)
+    else:
+        raise ValueError(f"unsupported image suffix {suffix!r} (use .jpg or .png)")
+    return buf.getvalue()
+
+
+def save_image(path, image: np.ndarray, quality: int = 95) -> None:
+    """Atomically save a uint8 RGB image ``(H, W, 3)`` as JPEG (``quality``) or PNG by suffix."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"expected a uint8 (H, W, 3) image; got {image.dtype} {image.shape}")
+    atomic_write_bytes(path, _encode_image(image, Path(path).suffix.lower(), quality))
+
+
+def save_mask(path, mask: np.ndarray) -> None:
+    """Atomically save a boolean mask ``(H, W)`` as a 1-bit PNG."""
+    mask = np.asarray(mask)
+    if mask.ndim != 2:
+        raise ValueError(f"expected a mask of shape (H, W); got {mask.shape}")
+    import io
+
+    buf = io.BytesIO()
+    Image.fromarray(mask.astype(bool)).save(buf, format="PNG")
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_image(path, expected_size=None, record_file=None, field_name="image") -> np.ndarray:
+    """uint8 RGB ``(H, W, 3)``; errors name the record file and field that refer to it."""
+    path = Path(path)
+    where = record_file if record_file is not None else path
+    if not path.is_file():
+        raise PreparedFormatError(where, f"image file {path} does not exist", field_name)
+    try:
+        with Image.open(path) as pil:
+            array = np.array(pil.convert("RGB"))
+    except (OSError, ValueError) as err:
+        raise PreparedFormatError(where, f"cannot read image {path}: {err}", field_name) from err
+    if expected_size is not None and tuple(array.shape[:2]) != tuple(expected_size):
+        raise PreparedFormatError(
+            where, f"image {path} is {array.shape[0]}x{array.shape[1]}, expected {expected_size[0]}x{expected_size[1]}", field_name
+        )
+    return array
+
+
+def load_mask(path, expected_size=None, record_file=None, field_name="object_mask") -> np.ndarray:
+    """bool ``(H, W)`` from a PNG (non-zero = True) or an ``.npz`` with key ``mask``."""
+    path = Path(path)
+    where = record_file if record_file is not None else path
+    if not path.is_file():
+        raise PreparedFormatError(where, f"mask file {path} does not exist", field_name)
+    try:
+        if path.suffix.lower() == ".npz":
+            with np.load(path) as data:
+                if "mask" not in data:
+                    raise PreparedFormatError(where, f"mask file {path} has no array 'mask'", field_name)
+                mask = np.asarray(data["mask"]).astype(bool)
+        else:
+            with Image.open(path) as pil:
+                mask = np.array(pil.convert("L")) > 0
+    except (OSError, ValueError) as err:
+        if isinstance(err, PreparedFormatError):
+            raise
+        raise PreparedFormatError(where, f"cannot read mask {path}: {err}", field_name) from err
+    if mask.ndim != 2 or (expected_size is not None and tuple(mask.shape) != tuple(expected_size)):
+        raise PreparedFormatError(where, f"mask {path} has shape {mask.shape}, expected {tuple(expected_size)}", field_name)
+    return mask
+
+
+# -- records -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Record:
+    """One annotated image of a split (one line of ``records.jsonl``).
+
+    Angles in radians; pixel quantities in crop pixels (x right, y down, see
+    ``docs/conventions.md``). The camera ``(azimuth, elevation, theta, distance,
+    principal, focal, viewport)`` projects the CAD model onto this crop exactly.
+
+    Attributes:
+        id: unique within the split; occluded copies share the id of their ``test`` image.
+        image: image path relative to ``<root>/<category>``.
+        azimuth, elevation, theta: radians.
+        distance: camera distance (CAD units), > 0.
+        principal: ``(px, py)`` crop pixels.
+        focal: focal of the crop's camera (annotated focal times the resize rate).
+        viewport: ``M`` (3000 for PASCAL3D+); pixels per unit of focal.
+        cad_index: 1-based CAD subtype.
+        box: ``[x1, y1, x2, y2]`` object box in crop pixels (may reach outside the crop).
+        object_mask, occluder_mask: mask paths relative to ``<root>/<category>`` or None.
+        occlusion: fraction of the object's visible area covered by occluders (0 for L0),
+            or None when unknown.
+        level: occlusion level 0-3.
+        extra: other keys of the line, kept as they are (e.g. ``resize_rate``, ``source``).
+    """
+
+    id: str
+    image: str
+    azimuth: float
+    elevation: float
+    theta: float
+    distance: float
+    principal: tuple[float, float]
+    focal: float
+    viewport: float
+    cad_index: int
+    box: tuple[float, float, float, float]
+    object_mask: str | None = None
+    occluder_mask: str | None = None
+    occlusion: float | None = 0.0
+    level: int = 0
+    extra: dict = field(default_factory=dict)
+
+    _FLOATS = ("azimuth", "elevation", "theta", "distance", "focal", "viewport")
+
+    def to_json(self) -> dict:
+        out = {k: v for k, v in asdict(self).items() if k != "extra"}
+        out["principal"] = [float(v) for v in self.principal]
+        out["box"] = [float(v) for v in self.box]
+        out.update(self.extra)
+        return out
+
+    @classmethod
+    def from_json(cls, obj: Any, path="<records>", line: int | None = None) -> "Record":
+        """Validate one decoded JSON line; errors name ``path``, ``line`` and the field."""
+
+        def fail(name, message):
+            raise PreparedFormatError(path, message, name, line)
+
+        if not isinstance(obj, dict):
+            fail(None, f"expected a JSON object; got {type(obj).__name__}")
+        known = {f for f in cls.__dataclass_fields__ if f != "extra"}
+        values: dict[str, Any] = {}
+
+        def get(name, required=True):
+            if name not in obj or obj[name] is None:
+                if required:
+                    fail(name, "missing")
+                return None
+            return obj[name]
+
+        def number(name, value):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                fail(name, f"expected a finite number; got {value!r}")
+            return float(value)
+
+        def vector(name, n):
+            value = get(name)
+            if not isinstance(value, (list, tuple)) or len(value) != n:
+                fail(name, f"expected a list of {n} numbers; got {value!r}")
+            return tuple(number(name, v) for v in value)
+
+        rid = get("id")
+        if not isinstance(rid, str) or not rid:
+            fail("id", f"expected a non-empty string; got {rid!r}")
+        values["id"] = rid
+        image = get("image")
+        if not isinstance(image, str) or not image:
+            fail("image", f"expected a relative path string; got {image!r}")
+        values["image"] = image
+        for name in cls._FLOATS:
+            values[name] = number(name, get(name))
+        if values["distance"] <= 0:
+            fail("distance", f"must be positive; got {values['distance']}")
+        if values["focal"] <= 0 or values["viewport"] <= 0:
+            bad = "focal" if values["focal"] <= 0 else "viewport"
+            fail(bad, f"must be positive; got {values[bad]}")
+        values["principal"] = vector("principal", 2)
+        values["box"] = vector("box", 4)
+        x1, y1, x2, y2 = values["box"]
+        if not (x2 > x1 and y2 > y1):
+            fail("box", f"expected x2 > x1 and y2 > y1; got {list(values['box'])}")
+        cad = get("cad_index")
+        if isinstance(cad, bool) or not isinstance(cad, int) or cad < 1:
+            fail("cad_index", f"expected a 1-based integer; got {cad!r}")
+        values["cad_index"] = cad
+        for name in ("object_mask", "occluder_mask"):
+            value = get(name, required=False)
+            if value is not None and (not isinstance(value, str) or not value):
+                fail(name, f"expected a relative path string or null; got {value!r}")
+            values[name] = value
+        occ = get("occlusion", required=False)
+        if occ is not None:
+            occ = number("occlusion", occ)
+            if not 0.0 <= occ <= 1.0:
+                fail("occlusion", f"expected a fraction in [0, 1]; got {occ}")
+        values["occlusion"] = occ
+        level = obj.get("level", 0)
+        if isinstance(level, bool) or not isinstance(level, int) or not 0 <= level <= 3:
+            fail("level", f"expected an integer 0-3; got {level!r}")
+        values["level"] = level
+        values["extra"] = {k: v for k, v in obj.items() if k not in known}
+        return cls(**values)
+
+
+def records_path(root, category: str, split: str) -> Path:
+    return Path(root) / category / split / "records.jsonl"
+
+
+def read_records(path) -> list[Record]:
+    """All records of a ``records.jsonl`` file (blank lines skipped); ids must be unique."""
+    path = Path(path)
+    if not path.is_file():
+        raise PreparedFormatError(path, "records file does not exist")
+    records = []
+    seen: dict[str, int] = {}
+    with open(path, encoding="utf-8") as f:
+        for number, text in enumerate(f, start=1):
+            if not text.strip():
+                continue
+            try:
+                obj = json.loads(text)
+            except json.JSONDecodeError as err:
+                raise PreparedFormatError(path, f"not valid JSON ({err.msg})", line=number) from err
+            record = Record.from_json(obj, path, number)
+            if record.id in seen:
+                raise PreparedFormatError(path, f"duplicate id {record.id!r} (first on line {seen[record.id]})", "id", number)
+            seen[record.id] = number
+            records.append(record)
+    return records
+
+
+def write_records(path, records: Iterable[Record]) -> None:
+    """Atomically write records as JSON lines."""
+    lines = [json.dumps(r.to_json(), sort_keys=True) for r in records]
+    atomic_write_text(path, "".join(line + "\n" for line in lines))
+
+
+# -- the manifest ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CategoryInfo:
+    """Per-category entry of the manifest.
+
+    Attributes:
+        crop_size: ``(H, W)`` of every image of the category.
+        num_subtypes: number of CAD subtypes (``cad_index`` runs 1..num_subtypes).
+        meshes: mesh type -> number of ``.off`` files under ``meshes/<mesh_type>/``.
+        splits: split name -> number of records.
+    """
+
+    crop_size: tuple[int, int]
+    num_subtypes: int
+    meshes: dict[str, int]
+    splits: dict[str, int]
+
+    def to_json(self) -> dict:
+        return {
+            "crop_size": list(self.crop_size),
+            "num_subtypes": self.num_subtypes,
+            "meshes": dict(self.meshes),
+            "splits": dict(self.splits),
+        }
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """``manifest.json``: what a prepared dataset holds and how it was made.
+
+    Attributes:
+        categories: category name -> :class:`CategoryInfo`.
+        created: free-form provenance (tool, arguments, source dataset, date, version).
+        format, version: always ``FORMAT_NAME`` / a supported version when read back.
+    """
+
+    categories: dict[str, CategoryInfo]
+    created: dict = field(default_factory=dict)
+    format: str = FORMAT_NAME
+    version: int = FORMAT_VERSION
+
+    @property
+    def mesh_types(self) -> list[str]:
+        return sorted({m for info in self.categories.values() for m in info.meshes})
+
+    @property
+    def splits(self) -> list[str]:
+        return sorted({s for info in self.categories.values() for s in info.splits})
+
+    def to_json(self) -> dict:
+        return {
+            "format": self.format,
+            "version": self.version,
+            "categories": {name: info.to_json() for name, info in sorted(self.categories.items())},
+            "mesh_types": self.mesh_types,
+            "splits": self.splits,
+            "created": self.created,
+        }
+
+
+def write_manifest(root, manifest: Manifest) -> None:
+    atomic_write_text(Path(root) / "manifest.json", json.dumps(manifest.to_json(), indent=2, sort_keys=True) + "\n")
+
+
+def read_manifest(root) -> Manifest:
+    """Read and validate ``<root>/manifest.json``."""
+    path = Path(root) / "manifest.json"
+    if not path.is_file():
+        raise PreparedFormatError(path, "manifest.json does not exist (is this a prepared dataset directory?)")
+    try:
+        obj = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise PreparedFormatError(path, f"not valid JSON ({err})") from err
+    if not isinstance(obj, dict):
+        raise PreparedFormatError(path, "expected a JSON object")
+    if obj.get("format") != FORMAT_NAME:
+        raise PreparedFormatError(path, f"expected {FORMAT_NAME!r}; got {obj.get('format')!r}", "format")
+    version = obj.get("version")
+    if isinstance(version, bool) or version not in SUPPORTED_VERSIONS:
+        raise PreparedFormatError(
+            path, f"unsupported format version {version!r} (this nemopose reads {list(SUPPORTED_VERSIONS)})", "version"
+        )
+    cats = obj.get("categories")
+    if not isinstance(cats, dict) or not cats:
+        raise PreparedFormatError(path, "expected a non-empty object of categories", "categories")
+    categories = {}
+    for name, entry in cats.items():
+        prefix = f"categories.{name}"
+        if not isinstance(entry, dict):
+            raise PreparedFormatError(path, "expected an object", prefix)
+        size = entry.get("crop_size")
+        if (
+            not isinstance(size, list)
+            or len(size) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)
+        ):
+            raise PreparedFormatError(path, f"expected [H, W] positive integers; got {size!r}", f"{prefix}.crop_size")
+        nsub = entry.get("num_subtypes")
+        if isinstance(nsub, bool) or not isinstance(nsub, int) or nsub < 1:
+            raise PreparedFormatError(path, f"expected a positive integer; got {nsub!r}", f"{prefix}.num_subtypes")
+        for key in ("meshes", "splits"):
+            value = entry.get(key)
+            if not isinstance(value, dict) or not all(
+                isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in value.values()
+            ):
+                raise PreparedFormatError(path, f"expected an object of counts; got {value!r}", f"{prefix}.{key}")
+        unknown = set(entry["meshes"]) - set(MESH_TYPES)
+        if unknown:
+            raise PreparedFormatError(path, f"unknown mesh types {sorted(unknown)} (known: {list(MESH_TYPES)})", f"{prefix}.meshes")
+        categories[name] = CategoryInfo(
+            crop_size=(size[0], size[1]), num_subtypes=nsub, meshes=dict(entry["meshes"]), splits=dict(entry["splits"])
+        )
+    created = obj.get("created", {})
+    if not isinstance(created, dict):
+        raise PreparedFormatError(path, "expected an object", "created")
+    return Manifest(categories=categories, created=created, format=FORMAT_NAME, version=version)
+
+
+# -- meshes ------------------------------------------------------------------------------
+
+
+def mesh_dir(root, category: str, mesh_type: str) -> Path:
+    if mesh_type not in MESH_TYPES:
+        raise ValueError(f"unknown mesh type {mesh_type!r}; expected one of {list(MESH_TYPES)}")
+    return Path(root) / category / "meshes" / mesh_type
+
+
+def mesh_paths(root, category: str, mesh_type: str, count: int) -> list[Path]:
+    """``meshes/<mesh_type>/01.off .. NN.off`` (two digits, 1-based, like PASCAL3D+)."""
+    return [mesh_dir(root, category, mesh_type) / f"{i:02d}.off" for i in range(1, count + 1)]
+
+
+def write_category_meshes(root, category: str, cad_meshes, target_vertices: int = 1000) -> dict[str, int]:
+    """Write the CAD subtype meshes and the cuboids derived from them, atomically.
+
+    Args:
+        cad_meshes: list of :class:`~nemopose.mesh.Mesh`, subtype 1 first.
+        target_vertices: about how many grid vertices each cuboid gets.
+    Returns:
+        mesh type -> number of files written (for :class:`CategoryInfo`).
+    """
+    from ..mesh import multi_cuboid, single_cuboid, write_off
+
+    cad_meshes = list(cad_meshes)
+    if not cad_meshes:
+        raise ValueError(f"category {category!r} has no CAD meshes")
+    meshes = {
+        "cad": cad_meshes,
+        "multi_cuboid": list(multi_cuboid(cad_meshes, target_vertices)),
+        "single_cuboid": [single_cuboid(cad_meshes, target_vertices)],
+    }
+    counts = {}
+    for mesh_type, items in meshes.items():
+        for path, mesh in zip(mesh_paths(root, category, mesh_type, len(items)), items):
+            write_off(mesh, path)  # atomic
+        counts[mesh_type] = len(items)
+    return counts
+
+
+def read_category_meshes(root, category: str, mesh_type: str, count: int) -> list:
+    """The ``count`` meshes of a mesh type; errors name the missing file."""
+    from ..mesh import read_off
+
+    meshes = []
+    for path in mesh_paths(root, category, mesh_type, count):
+        if not path.is_file():
+            raise PreparedFormatError(path, f"mesh file of {category}/{mesh_type} does not exist")
+        try:
+            meshes.append(read_off(path))
+        except (OSError, ValueError) as err:
+            raise PreparedFormatError(path, f"cannot read mesh: {err}") from err
+    return meshes
+
+
+# -- the unseen-pose split -----------------------------------------------------------------
+
+
+def azimuth_is_seen(azimuth: float) -> bool:
+    """True when ``azimuth`` (radians, any range) lies in a seen bin (front or rear)."""
+    deg = math.degrees(float(azimuth)) % 360.0
+    return any(lo <= deg < hi for lo, hi in SEEN_AZIMUTH_BINS_DEG)
+
+
+def split_seen_unseen(records: Iterable[Record]) -> tuple[list[Record], list[Record]]:
+    """Partition records by azimuth bin: ``(seen, unseen)``, order kept."""
+    seen, unseen = [], []
+    for r in records:
+        (seen if azimuth_is_seen(r.azimuth) else unseen).append(r)
+    return seen, unseen

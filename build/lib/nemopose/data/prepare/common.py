@@ -1,0 +1,922 @@
+"""Shared machinery of ``nemopose prepare``: plans, skips, the worker pool, the writer.
+
+A preparation runs in two parallel phases over a process pool:
+
+1. **plan** (one task per annotation file): read the annotation, pick the object, resolve
+   the pose (degrees -> radians, documented fallbacks) into a :class:`CropPlan` in
+   original-image pixels, or a :class:`Problem` (a skipped item and its reason);
+2. **crop** (one job per source image): decode the image, cut the PASCAL3D+ crop of every
+   plan that uses it (:mod:`nemopose.data.crop`), write image and masks atomically and
+   return the record in crop pixels.
+
+Then the driver writes the meshes, every split's ``records.jsonl`` (atomically, at the
+end), a ``prepare_problems.jsonl`` listing each skipped item, and the manifest last, with
+the summary (counts per split: kept, skipped by reason, fallbacks by field) under
+``created.summary``. A rerun into the same folder resumes: crops whose files exist with
+the right size are not recomputed (records are always rebuilt from the annotations, which
+is cheap). With ``strict`` the first problem stops the run with a :class:`PrepareError`
+naming the file and the field; nothing is left half-written (every file is written to a
+temporary name and renamed; stale temporary files of a killed run are removed on rerun).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import os
+import re
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field, replace
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from ..crop import apply_crop, crop_mask, crop_window
+from ..format import (
+    CategoryInfo,
+    Manifest,
+    PreparedFormatError,
+    Record,
+    atomic_write_bytes,
+    atomic_write_text,
+    mesh_paths,
+    read_manifest,
+    records_path,
+    split_seen_unseen,
+    write_manifest,
+    write_records,
+)
+
+__all__ = [
+    "PrepareError",
+    "REASONS",
+    "Problem",
+    "Skip",
+    "SourcePose",
+    "CropPlan",
+    "PlanBatch",
+    "PrepareResult",
+    "CategorySpec",
+    "parse_crop_size",
+    "auto_crop_size",
+    "default_workers",
+    "load_cad_folder",
+    "write_meshes",
+    "run_preparation",
+    "format_summary",
+    "image_name",
+    "mask_name",
+    "valid_id",
+    "read_id_list",
+    "check_object",
+]
+
+#: Skip reasons (the keys of ``summary[category][split]['skipped']``) and what they mean.
+REASONS = {
+    "missing_annotation": "the annotation file does not exist",
+    "bad_annotation": "the annotation file, or a field of the chosen object, cannot be read",
+    "no_objects": "the annotation lists no objects",
+    "other_class": "the object to use (object 0) is of another class",
+    "missing_viewpoint": "the object has no viewpoint",
+    "missing_field": "a required viewpoint field is empty",
+    "coarse_only": "distance == 0: only the coarse viewpoint is annotated (see --coarse-fallback)",
+    "missing_bbox": "the object has no bounding box",
+    "bad_bbox": "the bounding box has no positive width or height",
+    "missing_cad_index": "the object has no CAD subtype (cad_index is empty)",
+    "bad_cad_index": "cad_index is not one of the CAD models found",
+    "missing_image": "the image file does not exist",
+    "bad_image": "the image file cannot be decoded",
+    "missing_list": "an image list of the split does not exist",
+    "missing_occlusion_annotation": "the OccludedPASCAL3D+ .npz file does not exist",
+    "bad_occlusion_annotation": "the OccludedPASCAL3D+ .npz file or one of its arrays cannot be used",
+    "size_mismatch": "the occluded image or its masks differ in size from the original annotation",
+    "bad_id": "the image id is not a safe file name",
+}
+
+_MARKER = "prepare.json"
+_PROBLEMS_FILE = "prepare_problems.jsonl"
+_SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
+
+
+class PrepareError(ValueError):
+    """Preparation cannot go on; the message names the file and, where known, the field.
+
+    Attributes:
+        path, field: where the problem is; reason: a key of :data:`REASONS` or None.
+    """
+
+    def __init__(self, path, message: str, field_name: str | None = None, reason: str | None = None):
+        self.path = str(path)
+        self.field = field_name
+        self.reason = reason
+        where = self.path if field_name is None else f"{self.path}, field '{field_name}'"
+        super().__init__(f"{where}: {message}")
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One skipped item (an object, an image or a list file) and why.
+
+    Attributes:
+        reason: a key of :data:`REASONS`.
+        path: the file at fault; field: the field inside it (MATLAB style) or None.
+        message: what is wrong, for people.
+        category, split: where the item would have gone (``"*"`` when not known, e.g. an
+            unreadable ObjectNet3D annotation whose classes are unknown).
+        id: the image id, or None.
+    """
+
+    reason: str
+    path: str
+    message: str
+    field: str | None = None
+    category: str = "*"
+    split: str = "*"
+    id: str | None = None
+
+    def __post_init__(self):
+        if self.reason not in REASONS:
+            raise ValueError(f"unknown skip reason {self.reason!r}; expected one of {sorted(REASONS)}")
+
+    def to_json(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if v is not None}
+
+    def error(self) -> PrepareError:
+        what = f"{self.category}/{self.split} {self.id}: " if self.id else ""
+        return PrepareError(self.path, f"{what}{self.message} [{self.reason}]", self.field, self.reason)
+
+
+class Skip(Exception):
+    """Raised inside a plan task to skip the current item (turned into a :class:`Problem`)."""
+
+    def __init__(self, reason: str, path, message: str, field_name: str | None = None):
+        super().__init__(message)
+        self.reason = reason
+        self.path = str(path)
+        self.message = message
+        self.field = field_name
+
+    def problem(self, category: str, split: str, rid: str | None) -> Problem:
+        return Problem(self.reason, self.path, self.message, self.field, category, split, rid)
+
+
+@dataclass(frozen=True)
+class SourcePose:
+    """A resolved viewpoint in the original image.
+
+    Attributes:
+        azimuth, elevation, theta: radians.
+        distance: what the record stores (> 0).
+        focal, viewport: annotated (or default) focal and viewport ``M``.
+        principal: ``(px, py)`` in original-image pixels (used as annotated, see
+            ``docs/conventions.md``).
+        rate: the resize rate to the crop (``distance / 5``, or the box fallback).
+    """
+
+    azimuth: float
+    elevation: float
+    theta: float
+    distance: float
+    focal: float
+    viewport: float
+    principal: tuple[float, float]
+    rate: float
+
+
+@dataclass(frozen=True)
+class CropPlan:
+    """Everything needed to cut one crop and write its record (original-image pixels).
+
+    Attributes:
+        category, split, id: where the record goes (``id`` unique within the split).
+        order: sort key of the record within its split (list order).
+        source_image: absolute path of the image to crop.
+        pose: the resolved viewpoint.
+        bbox: ``(x1, y1, x2, y2)`` object box, original pixels.
+        cad_index: 1-based CAD subtype.
+        level: occlusion level 0-3.
+        extra: extra record keys (provenance, flags).
+        fallbacks: viewpoint fields that took a default (counted in the summary).
+        occlusion_file: the OccludedPASCAL3D+ ``.npz`` with the occluder and object masks.
+        expected_size: ``(H, W)`` the annotation gives for the image, or None.
+        crop_size: ``(H, W)`` of the crop, set by the driver before cropping.
+    """
+
+    category: str
+    split: str
+    id: str
+    order: tuple
+    source_image: str
+    pose: SourcePose
+    bbox: tuple[float, float, float, float]
+    cad_index: int
+    level: int = 0
+    extra: dict = field(default_factory=dict)
+    fallbacks: tuple[str, ...] = ()
+    occlusion_file: str | None = None
+    expected_size: tuple[int, int] | None = None
+    crop_size: tuple[int, int] | None = None
+
+    @property
+    def key(self) -> tuple[str, str, str]:
+        return (self.category, self.split, self.id)
+
+
+@dataclass
+class PlanBatch:
+    """What one plan task produced.
+
+    Attributes:
+        plans: crops to make; problems: skipped items;
+        ignored: ``(category, split, what)`` for items left out on purpose (objects of
+            classes not being prepared, further objects of an image, repeated list lines).
+    """
+
+    plans: list = field(default_factory=list)
+    problems: list = field(default_factory=list)
+    ignored: list = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class CategorySpec:
+    """One category to prepare.
+
+    Attributes:
+        name: category name.
+        cad_models: the undecimated CAD subtypes (subtype 1 first).
+        splits: the splits to write (``train_seen``/``test_seen``/``test_unseen`` are
+            derived from ``train``/``test`` and need not be listed).
+        crop_size: ``(H, W)``, or None to derive it from the annotations
+            (:func:`auto_crop_size`).
+    """
+
+    name: str
+    cad_models: tuple
+    splits: tuple[str, ...]
+    crop_size: tuple[int, int] | None = None
+
+
+@dataclass(frozen=True)
+class PrepareResult:
+    """What a preparation wrote: the manifest, the summary and every skipped item."""
+
+    out: Path
+    manifest: Manifest
+    summary: dict
+    problems: tuple[Problem, ...]
+
+
+# -- small helpers ------------------------------------------------------------------------
+
+
+def valid_id(rid: str) -> bool:
+    """True when ``rid`` can be used as a file name (letters, digits, ``_ . -``)."""
+    return bool(_SAFE_ID.match(rid))
+
+
+def image_name(split: str, rid: str) -> str:
+    """Record path of a crop, relative to ``<out>/<category>``."""
+    return f"{split}/images/{rid}.jpg"
+
+
+def mask_name(split: str, rid: str, what: str) -> str:
+    """Record path of a mask (``what``: ``object`` or ``occluder``)."""
+    return f"{split}/masks/{rid}_{what}.png"
+
+
+def read_id_list(path) -> list[str]:
+    """Ids of an image list (one per line, blank lines skipped), in order."""
+    return [line.strip() for line in Path(path).read_text(encoding="utf-8", errors="replace").splitlines() if line.strip()]
+
+
+def check_object(obj, path, num_subtypes: int) -> tuple[tuple[float, float, float, float], int]:
+    """The box and CAD subtype of an annotated object, or :class:`Skip`.
+
+    Args:
+        obj: an :class:`~nemopose.data.prepare.annotation.ObjectAnnotation`.
+        num_subtypes: CAD models found for the class (``cad_index`` must be 1..this).
+    Returns:
+        ``(bbox, cad_index)``.
+    """
+    if obj.error is not None:
+        raise Skip("bad_annotation", path, obj.error.reason_message, obj.error.field)
+    if obj.bbox is None:
+        raise Skip("missing_bbox", path, "the bounding box is empty", obj.field_name("bbox"))
+    x1, y1, x2, y2 = obj.bbox
+    if not (x2 > x1 and y2 > y1):
+        raise Skip("bad_bbox", path, f"expected x2 > x1 and y2 > y1; got {list(obj.bbox)}", obj.field_name("bbox"))
+    if obj.cad_index is None:
+        raise Skip("missing_cad_index", path, "cad_index is empty", obj.field_name("cad_index"))
+    if not 1 <= obj.cad_index <= num_subtypes:
+        raise Skip("bad_cad_index", path, f"cad_index {obj.cad_index} is not in 1..{num_subtypes} (the CAD models found)", obj.field_name("cad_index"))
+    return obj.bbox, obj.cad_index
+
+
+def default_workers() -> int:
+    """``min(4, number of CPUs)``."""
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+def parse_crop_size(text: str) -> tuple[int, int]:
+    """``"HxW"`` (or ``"H,W"``) -> ``(H, W)`` positive integers."""
+    match = re.fullmatch(r"\s*(\d+)\s*[xX,]\s*(\d+)\s*", str(text))
+    if match is None:
+        raise ValueError(f"expected a crop size as HxW, e.g. 256x672; got {text!r}")
+    h, w = int(match.group(1)), int(match.group(2))
+    if h <= 0 or w <= 0:
+        raise ValueError(f"expected a positive crop size; got {text!r}")
+    return h, w
+
+
+def auto_crop_size(plans: Iterable[CropPlan], quantile: float = 0.95, multiple: int = 32, min_side: int = 64, max_side: int = 1024) -> tuple[int, int]:
+    """A crop size for a class without a published one, from its annotations.
+
+    The crop is centred on the principal point, so an object needs, per axis, twice its
+    farthest box edge from the principal point, at crop scale (``rate``). The size is the
+    ``quantile`` of that need over ``plans``, rounded up to a multiple of ``multiple``
+    (the backbone strides) and clipped to ``[min_side, max_side]``.
+
+    Returns:
+        ``(H, W)``; ``(256, 256)`` when there are no plans.
+    """
+    heights, widths = [], []
+    for p in plans:
+        px, py = p.pose.principal
+        x1, y1, x2, y2 = p.bbox
+        widths.append(2.0 * max(px - x1, x2 - px, 0.0) * p.pose.rate)
+        heights.append(2.0 * max(py - y1, y2 - py, 0.0) * p.pose.rate)
+    if not widths:
+        return (256, 256)
+
+    def side(values):
+        need = float(np.quantile(np.asarray(values), quantile))
+        return int(min(max(multiple * math.ceil(need / multiple), min_side), max_side))
+
+    return side(heights), side(widths)
+
+
+# -- meshes -------------------------------------------------------------------------------
+
+_CAD_NAME = re.compile(r"^(\d{2})\.off$")
+
+
+def load_cad_folder(folder) -> list:
+    """The CAD subtypes ``01.off, 02.off, ...`` of a folder (other files are ignored).
+
+    Raises:
+        PrepareError: no such files, a gap in the numbering (``cad_index`` addresses
+            models by number), or a file that cannot be parsed.
+    """
+    from ...mesh import read_off
+
+    folder = Path(folder)
+    numbered = {}
+    for path in folder.iterdir() if folder.is_dir() else ():
+        match = _CAD_NAME.match(path.name)
+        if match and path.is_file() and int(match.group(1)) >= 1:
+            numbered[int(match.group(1))] = path
+    if not numbered:
+        raise PrepareError(folder, "expected CAD models named 01.off, 02.off, ...; found none")
+    missing = sorted(set(range(1, max(numbered) + 1)) - set(numbered))
+    if missing:
+        raise PrepareError(folder, f"CAD models are numbered 1..{max(numbered)} but {', '.join(f'{m:02d}.off' for m in missing)} is missing")
+    models = []
+    for k in sorted(numbered):
+        try:
+            models.append(read_off(numbered[k]))
+        except (OSError, ValueError) as err:
+            raise PrepareError(numbered[k], f"cannot read the CAD model: {err}") from None
+        if models[-1].num_vertices == 0 or models[-1].num_faces == 0:
+            raise PrepareError(numbered[k], "the CAD model has no vertices or no faces")
+    return models
+
+
+def write_meshes(out, category: str, cad_models: Sequence, cad_vertices: int = 1700, cuboid_vertices: int = 1000) -> dict[str, int]:
+    """Write ``cad`` (each model decimated to about ``cad_vertices``), ``multi_cuboid`` and
+    ``single_cuboid`` (both fitted to the *undecimated* models) atomically.
+
+    Returns:
+        mesh type -> number of ``.off`` files written.
+    """
+    from ...mesh import decimate, multi_cuboid, single_cuboid, write_off
+
+    models = list(cad_models)
+    meshes = {
+        "cad": [decimate(m, cad_vertices) for m in models],
+        "multi_cuboid": list(multi_cuboid(models, cuboid_vertices)),
+        "single_cuboid": [single_cuboid(models, cuboid_vertices)],
+    }
+    counts = {}
+    for mesh_type, items in meshes.items():
+        for path, mesh in zip(mesh_paths(out, category, mesh_type, len(items)), items):
+            write_off(mesh, path)
+        counts[mesh_type] = len(items)
+    return counts
+
+
+# -- the crop job (phase 2) ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Outcome:
+    key: tuple
+    record: dict | None = None
+    problem: Problem | None = None
+    notes: tuple[str, ...] = ()
+
+
+_SIGNATURE_KEY = "nemopose-crop"
+
+
+def _signature(*parts) -> str:
+    """A short hash of what a crop depends on, stored in the file to validate a resume."""
+    return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode("utf-8")).hexdigest()[:16]
+
+
+def _stored_signature(path: Path, size_hw) -> str | None:
+    """The signature of a finished output of size ``(H, W)``, or None (missing, wrong size,
+    unreadable, made by something else)."""
+    from PIL import Image
+
+    if not path.is_file():
+        return None
+    try:
+        with Image.open(path) as im:
+            if (im.height, im.width) != tuple(size_hw):
+                return None
+            value = im.info.get("comment") if im.format == "JPEG" else im.info.get(_SIGNATURE_KEY)
+    except (OSError, ValueError, SyntaxError):
+        return None
+    if isinstance(value, bytes):
+        value = value.decode("ascii", errors="replace")
+    if isinstance(value, str) and value.startswith(f"{_SIGNATURE_KEY}:"):
+        return value.split(":", 1)[1]
+    return None
+
+
+def _save_jpeg(path: Path, image: np.ndarray, quality: int, signature: str) -> None:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="JPEG", quality=quality, comment=f"{_SIGNATURE_KEY}:{signature}")
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _save_mask(path: Path, mask: np.ndarray, signature: str) -> None:
+    """A 1-bit PNG (as :func:`nemopose.data.format.save_mask`) carrying the signature."""
+    from PIL import Image, PngImagePlugin
+
+    info = PngImagePlugin.PngInfo()
+    info.add_text(_SIGNATURE_KEY, f"{_SIGNATURE_KEY}:{signature}")
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(mask, dtype=bool)).save(buf, format="PNG", pnginfo=info)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _problem(plan: CropPlan, reason: str, path, message: str, field_name: str | None = None) -> _Outcome:
+    return _Outcome(plan.key, problem=Problem(reason, str(path), message, field_name, plan.category, plan.split, plan.id))
+
+
+@dataclass(frozen=True)
+class ImageJob:
+    """Crop every plan of one source image into ``out``.
+
+    An output is reused when it exists with the crop size and carries the signature of
+    the same source, resize rate, principal point, crop size and JPEG quality (a JPEG
+    comment / PNG text chunk); otherwise it is (re)written atomically.
+    """
+
+    source: str
+    plans: tuple
+    out: str
+    jpeg_quality: int = 95
+
+    def run(self) -> list[_Outcome]:
+        from PIL import Image
+
+        source = Path(self.source)
+        if not source.is_file():
+            return [_problem(p, "missing_image", source, "image file does not exist") for p in self.plans]
+        bad = (OSError, ValueError, SyntaxError, Image.DecompressionBombError)
+        try:
+            with Image.open(source) as im:
+                size = (im.height, im.width)
+        except bad as err:
+            return [_problem(p, "bad_image", source, f"cannot decode the image ({type(err).__name__}: {err})") for p in self.plans]
+        out = Path(self.out)
+        todo = [not self._image_done(p, out, size) for p in self.plans]
+        rgb = None
+        if any(todo):
+            try:
+                with Image.open(source) as im:
+                    im.load()
+                    rgb = np.asarray(im.convert("RGB"))
+            except bad as err:
+                return [_problem(p, "bad_image", source, f"cannot decode the image ({type(err).__name__}: {err})") for p in self.plans]
+        return [self._crop(p, out, rgb, size, not t) for p, t in zip(self.plans, todo)]
+
+    def _geometry(self, plan: CropPlan, size) -> list:
+        return [plan.extra.get("source_image"), list(size), plan.pose.rate, list(plan.pose.principal), list(plan.crop_size)]
+
+    def _image_done(self, plan: CropPlan, out: Path, size) -> bool:
+        path = out / plan.category / image_name(plan.split, plan.id)
+        return _stored_signature(path, plan.crop_size) == _signature("image", self._geometry(plan, size), self.jpeg_quality)
+
+    def _crop(self, plan: CropPlan, out: Path, rgb, size, done: bool) -> _Outcome:
+        from .occluded import OcclusionFileError, read_occlusion_file
+
+        notes = list(plan.fallbacks)
+        cat = out / plan.category
+        if plan.expected_size is not None and tuple(plan.expected_size) != tuple(size):
+            if plan.occlusion_file is not None:
+                # The crop window comes from the original annotation: it must be the same image frame.
+                return _problem(
+                    plan, "size_mismatch", self.source,
+                    f"the occluded image is {size[0]}x{size[1]} but the original annotation says {plan.expected_size[0]}x{plan.expected_size[1]}",
+                    "record.imgsize",
+                )  # fmt: skip
+            notes.append("imgsize_mismatch")  # the annotation's imgsize is informative only
+        window = crop_window(size, plan.pose.principal, plan.pose.rate, plan.crop_size)
+        extra = dict(plan.extra)
+        extra.update({"resize_rate": plan.pose.rate, "original_size": [int(size[0]), int(size[1])]})
+        object_rel = occluder_rel = None
+        occlusion = 0.0 if plan.level == 0 else None
+        if plan.occlusion_file is not None:
+            try:
+                occ = read_occlusion_file(plan.occlusion_file)
+            except OcclusionFileError as err:
+                return _problem(plan, "bad_occlusion_annotation", err.path, err.reason_message, err.field)
+            if occ.occluder_mask.shape != tuple(size):
+                return _problem(
+                    plan, "size_mismatch", plan.occlusion_file,
+                    f"occluder_mask is {occ.occluder_mask.shape[0]}x{occ.occluder_mask.shape[1]} but the image is {size[0]}x{size[1]}",
+                    "occluder_mask",
+                )  # fmt: skip
+            if occ.image_size is not None and occ.image_size != tuple(size):
+                return _problem(
+                    plan, "size_mismatch", plan.occlusion_file,
+                    f"box gives an image of {occ.image_size[0]}x{occ.image_size[1]} but the image is {size[0]}x{size[1]}",
+                    "box",
+                )  # fmt: skip
+            object_mask = occ.object_mask
+            if object_mask is None or object_mask.shape != tuple(size):
+                object_mask = None
+                notes.append("object_mask")  # no usable object mask: the occlusion ratio is unknown
+            occluder = occ.occluder_mask
+            extra["box_occlusion"] = _box_fraction(occluder, plan.bbox)
+            if object_mask is not None and object_mask.any():
+                occlusion = float((object_mask & occluder).sum() / object_mask.sum())
+                background = ~object_mask
+                extra["background_occlusion"] = float((background & occluder).sum() / max(int(background.sum()), 1))
+            if occ.source is not None:
+                extra["occluded_source"] = occ.source
+            mask_sig = _signature("mask", self._geometry(plan, size), plan.extra.get("occlusion_annotation"))
+            occluder_rel = mask_name(plan.split, plan.id, "occluder")
+            masks = [(occluder_rel, occluder)]
+            if object_mask is not None:
+                object_rel = mask_name(plan.split, plan.id, "object")
+                masks.append((object_rel, object_mask))
+            for rel, mask in masks:
+                if _stored_signature(cat / rel, plan.crop_size) != mask_sig:
+                    _save_mask(cat / rel, crop_mask(mask, window), mask_sig)
+        if not done:
+            _save_jpeg(
+                cat / image_name(plan.split, plan.id),
+                apply_crop(rgb, window),
+                self.jpeg_quality,
+                _signature("image", self._geometry(plan, size), self.jpeg_quality),
+            )
+        if notes:
+            extra["fallbacks"] = sorted(set(notes))
+        record = Record(
+            id=plan.id,
+            image=image_name(plan.split, plan.id),
+            azimuth=plan.pose.azimuth,
+            elevation=plan.pose.elevation,
+            theta=plan.pose.theta,
+            distance=plan.pose.distance,
+            principal=window.principal_crop,
+            focal=window.crop_focal(plan.pose.focal),
+            viewport=plan.pose.viewport,
+            cad_index=plan.cad_index,
+            box=tuple(float(v) for v in window.box_to_crop(plan.bbox)),
+            object_mask=object_rel,
+            occluder_mask=occluder_rel,
+            occlusion=occlusion,
+            level=plan.level,
+            extra=extra,
+        )
+        return _Outcome(plan.key, record=record.to_json(), notes=tuple(sorted(set(notes))))
+
+
+def _box_fraction(mask: np.ndarray, bbox) -> float:
+    """Fraction of the pixels inside ``bbox`` (clipped to the image) where ``mask`` is set."""
+    h, w = mask.shape
+    x1, y1, x2, y2 = bbox
+    c0, r0 = max(int(math.floor(x1)), 0), max(int(math.floor(y1)), 0)
+    c1, r1 = min(int(math.ceil(x2)), w), min(int(math.ceil(y2)), h)
+    if c1 <= c0 or r1 <= r0:
+        return 0.0
+    return float(mask[r0:r1, c0:c1].mean())
+
+
+# -- the pool ----------------------------------------------------------------------------
+
+
+def _run_task(task):
+    return task.run()
+
+
+def _init_worker() -> None:
+    # Workers decode and resize images; keep each to one thread so N workers use N cores.
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+
+
+class _Runner:
+    """Runs tasks in this process (``workers == 1``) or in a spawn pool made on first use."""
+
+    def __init__(self, workers: int):
+        self.workers = int(workers)
+        self.pool = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self.pool is not None:
+            if exc[0] is not None:
+                self.pool.terminate()  # an error (strict mode, Ctrl-C): do not wait for queued tasks
+            else:
+                self.pool.close()
+            self.pool.join()
+        return False
+
+    def map(self, tasks: list, chunksize: int = 1):
+        if self.workers == 1 or len(tasks) <= 1:
+            for task in tasks:
+                yield task.run()
+            return
+        if self.pool is None:
+            import multiprocessing as mp
+
+            # spawn: safe with the thread pools of torch / numba in the parent.
+            self.pool = mp.get_context("spawn").Pool(self.workers, initializer=_init_worker)
+        yield from self.pool.imap_unordered(_run_task, tasks, chunksize=chunksize)
+
+
+# -- the output folder -------------------------------------------------------------------
+
+
+def _check_out(out: Path, kind: str) -> None:
+    """``out`` must be new, empty, or an earlier ``nemopose prepare <kind>`` run."""
+    marker = out / _MARKER
+    if marker.is_file():
+        try:
+            previous = json.loads(marker.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise PrepareError(marker, f"unreadable ({err}); use a new --out folder") from None
+        if not isinstance(previous, dict) or previous.get("kind") != kind:
+            got = previous.get("kind") if isinstance(previous, dict) else None
+            raise PrepareError(marker, f"this folder was prepared from {got!r}, not {kind!r}; use a new --out folder", "kind")
+        return
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise PrepareError(out, f"not empty and not made by 'nemopose prepare {kind}'; choose a new or empty folder")
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(marker, json.dumps({"kind": kind}, indent=2) + "\n")
+
+
+def _remove_stale_temporaries(folder: Path) -> None:
+    """Remove ``.<name>.<random>.tmp`` files that a killed run left (see ``atomic_write_bytes``)."""
+    if not folder.is_dir():
+        return
+    for path in folder.rglob(".*.tmp"):
+        if path.is_file():
+            path.unlink()
+
+
+def _earlier_problem_lines(path: Path, redone: set) -> list[str]:
+    if not path.is_file():
+        return []
+    kept = []
+    for text in path.read_text(encoding="utf-8").splitlines():
+        try:
+            entry = json.loads(text)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(entry, dict) and entry.get("category") not in redone:
+            kept.append(text + "\n")
+    return kept
+
+
+# -- summary ---------------------------------------------------------------------------
+
+
+def _empty_split() -> dict:
+    return {"kept": 0, "skipped": {}, "fallbacks": {}, "ignored": {}}
+
+
+def _build_summary(categories, records, problems, ignored, fallbacks) -> dict:
+    summary: dict = {}
+    for spec in categories:
+        summary[spec.name] = {s: _empty_split() for s in spec.splits}
+        for split, items in records[spec.name].items():
+            summary[spec.name].setdefault(split, _empty_split())["kept"] = len(items)
+
+    def entry(category, split):
+        return summary.setdefault(category, {}).setdefault(split, _empty_split())
+
+    for (category, split, reason), n in Counter((p.category, p.split, p.reason) for p in problems).items():
+        entry(category, split)["skipped"][reason] = n
+    for (category, split, what), n in Counter(ignored).items():
+        entry(category, split)["ignored"][what] = n
+    for (category, split, what), n in fallbacks.items():
+        entry(category, split)["fallbacks"][what] = n
+    for splits in summary.values():
+        for item in splits.values():
+            for key in ("skipped", "fallbacks", "ignored"):
+                item[key] = dict(sorted(item[key].items()))
+    return summary
+
+
+def format_summary(summary: dict) -> str:
+    """One line per category and split: kept, skipped by reason, fallbacks, ignored."""
+    lines = []
+    for category in sorted(summary):
+        for split in sorted(summary[category]):
+            item = summary[category][split]
+            parts = [f"{item.get('kept', 0)} kept"]
+            for key, label in (("skipped", "skipped"), ("fallbacks", "fallbacks"), ("ignored", "ignored")):
+                counts = item.get(key) or {}
+                if counts:
+                    total = sum(counts.values())
+                    detail = ", ".join(f"{k} {v}" for k, v in counts.items())
+                    parts.append(f"{label} {total} ({detail})")
+            lines.append(f"{category}/{split}: " + "; ".join(parts))
+    return "\n".join(lines)
+
+
+# -- the driver ------------------------------------------------------------------------
+
+
+def run_preparation(
+    *,
+    kind: str,
+    out,
+    categories: Sequence[CategorySpec],
+    tasks: Sequence,
+    created: dict,
+    workers: int = 1,
+    strict: bool = False,
+    progress: bool = True,
+    jpeg_quality: int = 95,
+    cad_vertices: int = 1700,
+    cuboid_vertices: int = 1000,
+    problems: Sequence[Problem] = (),
+    ignored: Sequence[tuple[str, str, str]] = (),
+) -> PrepareResult:
+    """Run both phases and write the prepared dataset (see the module docstring).
+
+    Args:
+        kind: source dataset name (``pascal3d``, ``objectnet3d``); a folder holds one kind.
+        out: output folder (new, empty, or an earlier run of the same kind to resume).
+        categories: what to prepare.
+        tasks: plan tasks, objects with ``run() -> PlanBatch`` (picklable).
+        created: provenance for ``manifest.created`` (root, settings).
+        workers: processes (1: in this process).
+        strict: raise :class:`PrepareError` at the first problem.
+        problems: problems found before planning (e.g. missing occlusion lists).
+        ignored: ``(category, split, what)`` items left out before planning.
+    Returns:
+        :class:`PrepareResult`.
+    """
+    from tqdm import tqdm
+
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1; got {workers}")
+    out = Path(out)
+    problems = list(problems)
+    if strict and problems:
+        raise problems[0].error()
+    _check_out(out, kind)
+    for spec in categories:
+        _remove_stale_temporaries(out / spec.name)
+    mesh_counts = {spec.name: write_meshes(out, spec.name, spec.cad_models, cad_vertices, cuboid_vertices) for spec in categories}
+
+    plans: list[CropPlan] = []
+    ignored = list(ignored)
+    records: dict = {spec.name: defaultdict(list) for spec in categories}
+    fallbacks: Counter = Counter()
+    with _Runner(workers) as runner:
+        bar = tqdm(total=len(tasks), desc="annotations", unit="file", disable=not progress)
+        for batch in runner.map(list(tasks), chunksize=max(1, min(32, len(tasks) // (4 * workers) or 1))):
+            if strict and batch.problems:
+                raise batch.problems[0].error()
+            plans.extend(batch.plans)
+            problems.extend(batch.problems)
+            ignored.extend(batch.ignored)
+            bar.update(1)
+        bar.close()
+
+        crop_sizes = {}
+        for spec in categories:
+            crop_sizes[spec.name] = spec.crop_size or auto_crop_size(
+                p for p in plans if p.category == spec.name and p.split in ("train", "test")
+            )
+        by_source: dict[str, list[CropPlan]] = defaultdict(list)
+        for p in plans:
+            by_source[p.source_image].append(replace(p, crop_size=crop_sizes[p.category]))
+        jobs = [ImageJob(src, tuple(items), str(out), jpeg_quality) for src, items in sorted(by_source.items())]
+        order = {p.key: p.order for p in plans}
+        bar = tqdm(total=len(jobs), desc="images", unit="img", disable=not progress)
+        for outcomes in runner.map(jobs, chunksize=1 if len(jobs) < 64 * workers else 4):
+            for o in outcomes:
+                if o.problem is not None:
+                    if strict:
+                        raise o.problem.error()
+                    problems.append(o.problem)
+                    continue
+                category, split, _ = o.key
+                records[category][split].append((order[o.key], o.record))
+                for note in o.notes:
+                    fallbacks[(category, split, note)] += 1
+            bar.update(1)
+        bar.close()
+
+    # Records (sorted by list order), the derived viewpoint splits, meshes, the manifest.
+    split_records: dict = {}
+    for spec in categories:
+        by_split = {}
+        for split in spec.splits:
+            items = sorted(records[spec.name].get(split, []), key=lambda t: t[0])
+            by_split[split] = [Record.from_json(r, f"<{spec.name}/{split}>") for _, r in items]
+        if "train" in by_split:
+            by_split["train_seen"], _ = split_seen_unseen(by_split["train"])
+        if "test" in by_split:
+            by_split["test_seen"], by_split["test_unseen"] = split_seen_unseen(by_split["test"])
+        split_records[spec.name] = by_split
+    summary = _build_summary(
+        [replace(spec, splits=tuple(split_records[spec.name])) for spec in categories],
+        split_records,
+        problems,
+        ignored,
+        fallbacks,
+    )
+    for spec in categories:
+        for split, items in split_records[spec.name].items():
+            write_records(records_path(out, spec.name, split), items)
+    problems.sort(key=lambda p: (p.category, p.split, p.reason, p.path, p.id or ""))
+    lines = [json.dumps(p.to_json(), sort_keys=True) + "\n" for p in problems]
+    # Keep the lines of earlier runs about categories this run did not redo.
+    lines = _earlier_problem_lines(out / _PROBLEMS_FILE, {spec.name for spec in categories} | {"*"}) + lines
+    atomic_write_text(out / _PROBLEMS_FILE, "".join(lines))
+
+    from ... import __version__
+
+    infos = {
+        spec.name: CategoryInfo(
+            crop_size=tuple(int(v) for v in crop_sizes[spec.name]),
+            num_subtypes=len(spec.cad_models),
+            meshes=mesh_counts[spec.name],
+            splits={split: len(items) for split, items in split_records[spec.name].items()},
+        )
+        for spec in categories
+    }
+    examples: dict = defaultdict(list)
+    for p in problems:
+        if len(examples[p.reason]) < 10:
+            examples[p.reason].append(p.to_json())
+    created = dict(created)
+    created.update(
+        {
+            "tool": f"nemopose prepare {kind}",
+            "nemopose_version": __version__,
+            "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "summary": summary,
+            "problem_examples": dict(examples),
+            "problems_file": _PROBLEMS_FILE,
+        }
+    )
+    manifest = Manifest(categories=infos, created=created)
+    if (out / "manifest.json").is_file():
+        # Keep the categories of earlier runs into this folder that this run did not redo.
+        try:
+            previous = read_manifest(out)
+        except PreparedFormatError:
+            previous = None
+        if previous is not None:
+            merged = {k: v for k, v in previous.categories.items() if k not in infos}
+            merged.update(infos)
+            old_summary = previous.created.get("summary", {}) if isinstance(previous.created.get("summary"), dict) else {}
+            created["summary"] = {**{k: v for k, v in old_summary.items() if k in merged}, **summary}
+            manifest = Manifest(categories=merged, created=created)
+    write_manifest(out, manifest)
+    return PrepareResult(out=out, manifest=manifest, summary=summary, problems=tuple(problems))

@@ -1,0 +1,287 @@
+"""``nemopose prepare objectnet3d``: ObjectNet3D -> prepared format.
+
+Layout (``dataset-formats.md``)::
+
+    Images/<id>.JPEG   Annotations/<id>.mat   (one file per image, objects of all classes)
+    Image_sets/{train,val,test}.txt, classes.txt   CAD/off/<cls>/NN.off
+
+``Image_sets/train.txt`` -> ``train``, ``Image_sets/val.txt`` (or ``--test-list``) ->
+``test``. Every listed image is used, occluded and truncated objects included; per image
+and class the first object of that class (``objects="first"``, id ``<id>``) or every
+object of it (``objects="all"``, id ``<id>_<k>`` with ``k`` the 0-based object index).
+Objects of classes not being prepared are counted as ignored.
+
+The viewpoint may lack fields; the documented fallbacks, each counted in the summary:
+fine angles -> ``*_coarse``; ``theta`` 0; ``distance`` 5 (also when it is 0); ``focal``
+1; ``viewport`` 2000; principal point at the box centre. The crop then follows the
+PASCAL3D+ rule (scale ``distance / 5``, centred on the principal point). ObjectNet3D has
+no published crop sizes: they are derived per class from the annotations
+(:func:`~nemopose.data.prepare.common.auto_crop_size`) unless ``crop_size`` is given.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..crop import REFERENCE_DISTANCE, resize_rate
+from .annotation import AnnotationError, read_annotation
+from .common import (
+    CategorySpec,
+    CropPlan,
+    PlanBatch,
+    PrepareError,
+    PrepareResult,
+    Problem,
+    Skip,
+    SourcePose,
+    check_object,
+    default_workers,
+    load_cad_folder,
+    read_id_list,
+    run_preparation,
+    valid_id,
+)
+
+__all__ = ["OBJECTNET3D_CLASSES", "OBJECTNET3D_VIEWPORT", "OBJECT_MODES", "objectnet_pose", "ObjectNetTask", "prepare_objectnet3d"]
+
+#: The 18 classes reported for NeMo on ObjectNet3D.
+OBJECTNET3D_CLASSES = (
+    "bed", "bookshelf", "calculator", "cellphone", "computer", "cabinet", "guitar", "iron", "knife",
+    "microwave", "pen", "pot", "rifle", "slipper", "stove", "toilet", "tub", "wheelchair",
+)  # fmt: skip
+OBJECTNET3D_VIEWPORT = 2000.0
+OBJECT_MODES = ("first", "all")
+
+
+def objectnet_pose(obj, path, bbox) -> tuple[SourcePose, tuple[str, ...], dict]:
+    """Resolve an ObjectNet3D viewpoint (degrees) with the documented fallbacks.
+
+    Returns:
+        ``(pose, fallbacks, extra)``; ``fallbacks`` names each field that took a default
+        (``azimuth``/``elevation`` when the coarse value was used, ``theta``,
+        ``distance``, ``focal``, ``viewport``, ``principal``).
+    Raises:
+        Skip: ``missing_viewpoint``, or ``missing_field`` when neither the fine nor the
+            coarse azimuth / elevation is annotated.
+    """
+    if not obj.has_viewpoint:
+        raise Skip("missing_viewpoint", path, "the viewpoint is empty", obj.field_name("viewpoint"))
+    vp = obj.viewpoint
+    fallbacks = []
+
+    def angle(name):
+        if vp.get(name) is not None:
+            return vp[name]
+        if vp.get(f"{name}_coarse") is not None:
+            fallbacks.append(name)
+            return vp[f"{name}_coarse"]
+        raise Skip("missing_field", path, f"viewpoint.{name} and viewpoint.{name}_coarse are empty", obj.field_name(f"viewpoint.{name}"))
+
+    def positive(name, default):
+        value = vp.get(name)
+        if value is None or value <= 0:
+            fallbacks.append(name)
+            return default
+        return value
+
+    azimuth, elevation = angle("azimuth"), angle("elevation")
+    theta = vp.get("theta")
+    if theta is None:
+        fallbacks.append("theta")
+        theta = 0.0
+    distance = positive("distance", REFERENCE_DISTANCE)
+    focal = positive("focal", 1.0)
+    viewport = positive("viewport", OBJECTNET3D_VIEWPORT)
+    if vp.get("px") is None or vp.get("py") is None:
+        fallbacks.append("principal")
+        x1, y1, x2, y2 = bbox
+        principal = ((x1 + x2) / 2.0, (y1 + y2) / 2.0)
+    else:
+        principal = (vp["px"], vp["py"])
+    pose = SourcePose(
+        azimuth=math.radians(azimuth),
+        elevation=math.radians(elevation),
+        theta=math.radians(theta),
+        distance=distance,
+        focal=focal,
+        viewport=viewport,
+        principal=principal,
+        rate=resize_rate(distance),
+    )
+    return pose, tuple(fallbacks), {}
+
+
+@dataclass(frozen=True)
+class ObjectNetTask:
+    """Plan the objects of the prepared classes in one listed ObjectNet3D image.
+
+    Attributes:
+        root: the ObjectNet3D root; split, id, order: the list entry.
+        subtypes: ``(class, number of CAD models)`` of every class being prepared.
+        objects: ``first`` or ``all`` (see the module docstring).
+    """
+
+    root: str
+    split: str
+    id: str
+    order: int
+    subtypes: tuple
+    objects: str = "first"
+
+    def run(self) -> PlanBatch:
+        batch = PlanBatch()
+        root = Path(self.root)
+        annotation = root / "Annotations" / f"{self.id}.mat"
+        try:
+            if not valid_id(self.id):
+                raise Skip("bad_id", root / "Image_sets", f"image id {self.id!r} is not a safe file name")
+            if not annotation.is_file():
+                raise Skip("missing_annotation", annotation, "annotation file does not exist")
+            try:
+                ann = read_annotation(annotation)
+            except AnnotationError as err:
+                raise Skip("bad_annotation", annotation, err.reason_message, err.field) from None
+            if not ann.objects:
+                raise Skip("no_objects", annotation, "record.objects is empty", "record.objects")
+        except Skip as skip:
+            # The classes of an unreadable image are unknown: counted under "*".
+            batch.problems.append(skip.problem("*", self.split, self.id))
+            return batch
+        image = root / "Images" / f"{self.id}.JPEG"
+        if not image.is_file() and ann.filename and (root / "Images" / ann.filename).is_file():
+            image = root / "Images" / ann.filename
+        subtypes = dict(self.subtypes)
+        taken = set()
+        for obj in ann.objects:
+            category = obj.class_name
+            if category is None:
+                message = obj.error.reason_message if obj.error is not None else "the class is empty"
+                field = obj.error.field if obj.error is not None else obj.field_name("class")
+                batch.problems.append(Problem("bad_annotation", str(annotation), message, field, "*", self.split, self.id))
+                continue
+            if category not in subtypes:
+                batch.ignored.append(("*", self.split, "other_class_object"))
+                continue
+            if self.objects == "first" and category in taken:
+                batch.ignored.append((category, self.split, "further_object"))
+                continue
+            taken.add(category)
+            rid = self.id if self.objects == "first" else f"{self.id}_{obj.index}"
+            try:
+                bbox, cad_index = check_object(obj, annotation, subtypes[category])
+                pose, fallbacks, extra = objectnet_pose(obj, annotation, bbox)
+            except Skip as skip:
+                batch.problems.append(skip.problem(category, self.split, rid))
+                continue
+            extra.update(
+                {
+                    "dataset": "objectnet3d",
+                    "source_image": image.relative_to(root).as_posix(),
+                    "annotation": annotation.relative_to(root).as_posix(),
+                    "object_index": obj.index,
+                    "truncated": obj.truncated,
+                    "occluded": obj.occluded,
+                    "difficult": obj.difficult,
+                }
+            )
+            batch.plans.append(
+                CropPlan(
+                    category=category,
+                    split=self.split,
+                    id=rid,
+                    order=(self.order, obj.index),
+                    source_image=str(image),
+                    pose=pose,
+                    bbox=bbox,
+                    cad_index=cad_index,
+                    extra=extra,
+                    fallbacks=fallbacks,
+                    expected_size=ann.image_size,
+                )
+            )
+        return batch
+
+
+def prepare_objectnet3d(
+    root,
+    out,
+    categories=None,
+    *,
+    workers: int | None = None,
+    strict: bool = False,
+    objects: str = "first",
+    test_list: str = "val",
+    crop_size: tuple[int, int] | None = None,
+    cad_vertices: int = 1700,
+    cuboid_vertices: int = 1000,
+    jpeg_quality: int = 95,
+    progress: bool = True,
+) -> PrepareResult:
+    """Prepare ObjectNet3D classes (default: the 18 of the NeMo paper).
+
+    Args:
+        root: the ObjectNet3D folder (``Annotations``, ``Images``, ``Image_sets``, ``CAD/off``).
+        out: output folder (new, empty, or an earlier run to resume / extend).
+        categories: class names (default :data:`OBJECTNET3D_CLASSES`).
+        workers: processes (default ``min(4, CPUs)``).
+        strict: stop at the first problem with a :class:`PrepareError`.
+        objects: ``first`` (one object per image and class) or ``all``.
+        test_list: the ``Image_sets/<name>.txt`` used as ``test`` (``val`` or ``test``).
+        crop_size: ``(H, W)`` for every class (default: derived from the annotations).
+    Raises:
+        PrepareError: a missing folder or list, an unknown class, unreadable CAD models,
+            an output folder holding something else, or (strict) any skipped item.
+    """
+    if objects not in OBJECT_MODES:
+        raise ValueError(f"objects must be one of {OBJECT_MODES}; got {objects!r}")
+    root = Path(root)
+    for sub in ("Annotations", "Images", "Image_sets", "CAD"):
+        if not (root / sub).is_dir():
+            raise PrepareError(root / sub, "missing: expected the ObjectNet3D layout (Annotations, Images, Image_sets, CAD/off)")
+    names = tuple(categories) if categories else OBJECTNET3D_CLASSES
+    if len(set(names)) != len(names):
+        raise ValueError(f"categories repeat a name: {list(names)}")
+    classes_file = root / "Image_sets" / "classes.txt"
+    if classes_file.is_file():
+        known = set(read_id_list(classes_file))
+        unknown = [n for n in names if n not in known]
+        if unknown:
+            raise PrepareError(classes_file, f"does not list the classes {unknown}")
+    models = {name: load_cad_folder(root / "CAD" / "off" / name) for name in names}
+    tasks = []
+    for split, list_name in (("train", "train"), ("test", test_list)):
+        path = root / "Image_sets" / f"{list_name}.txt"
+        if not path.is_file():
+            raise PrepareError(path, "image list does not exist")
+        seen = set()
+        for n, rid in enumerate(read_id_list(path)):
+            if rid not in seen:
+                seen.add(rid)
+                tasks.append(ObjectNetTask(str(root), split, rid, n, tuple((c, len(models[c])) for c in names), objects))
+    specs = [CategorySpec(name, tuple(models[name]), ("train", "test"), tuple(crop_size) if crop_size else None) for name in names]
+    settings = {
+        "categories": list(names),
+        "objects": objects,
+        "test_list": test_list,
+        "crop_size": list(crop_size) if crop_size else None,
+        "cad_vertices": cad_vertices,
+        "cuboid_vertices": cuboid_vertices,
+        "jpeg_quality": jpeg_quality,
+        "strict": strict,
+    }
+    created = {"source": {"dataset": "ObjectNet3D", "root": str(root)}, "settings": settings}
+    return run_preparation(
+        kind="objectnet3d",
+        out=out,
+        categories=specs,
+        tasks=tasks,
+        created=created,
+        workers=workers or default_workers(),
+        strict=strict,
+        progress=progress,
+        jpeg_quality=jpeg_quality,
+        cad_vertices=cad_vertices,
+        cuboid_vertices=cuboid_vertices,
+    )

@@ -1,0 +1,134 @@
+"""OccludedPASCAL3D+: the occluded copies of the PASCAL3D+ ImageNet val images.
+
+Layout (``dataset-formats.md``)::
+
+    images/<cls>FGL<k>_BGL<k>/<id>.JPEG
+    annotations/<cls>FGL<k>_BGL<k>/<id>.npz
+    lists/<cls>FGL<k>_BGL<k>.txt            (lines "<id>.JPEG")
+
+``.npz`` keys (loaded with ``allow_pickle=True``): ``source`` (str), ``occluder_mask``
+(bool H x W, full resolution), ``mask`` (the object mask), ``box`` (float32 (6,)
+``[y0, y1, x0, x1, img_h, img_w]``), ``occluder_box`` (k x 6), ``category`` and
+``occluder_level`` (broken in the release, always ``'G'``: ignored; the level comes from
+the folder name). The pose is the original PASCAL3D+ annotation of the same ``<id>``.
+"""
+
+from __future__ import annotations
+
+import pickle
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["OCCLUSION_LEVELS", "occluded_folder", "OcclusionFileError", "OcclusionAnnotation", "read_occlusion_file", "read_occluded_list"]
+
+#: level -> folder suffix (FGL<k>_BGL<k>: 20-40 / 40-60 / 60-80 % of the object occluded).
+OCCLUSION_LEVELS = {1: "FGL1_BGL1", 2: "FGL2_BGL2", 3: "FGL3_BGL3"}
+
+
+def occluded_folder(category: str, level: int) -> str:
+    """``<cls>FGL<k>_BGL<k>``, the folder / list name of a class and level."""
+    return f"{category}{OCCLUSION_LEVELS[level]}"
+
+
+class OcclusionFileError(ValueError):
+    """An OccludedPASCAL3D+ ``.npz`` file or one of its arrays cannot be used."""
+
+    def __init__(self, path, message: str, field_name: str | None = None):
+        self.path = str(path)
+        self.field = field_name
+        self.reason_message = message
+        where = self.path if field_name is None else f"{self.path}, field '{field_name}'"
+        super().__init__(f"{where}: {message}")
+
+
+@dataclass(frozen=True)
+class OcclusionAnnotation:
+    """The parts of an OccludedPASCAL3D+ ``.npz`` that preparation uses.
+
+    Attributes:
+        occluder_mask: bool ``(H, W)`` full-resolution occluder mask.
+        object_mask: bool ``(H, W)`` object mask, or None when absent / not 2-D.
+        image_size: ``(H, W)`` from ``box[4:6]``, or None.
+        source: the original image path the file names, or None.
+        category: the class the file names, or None.
+    """
+
+    occluder_mask: np.ndarray
+    object_mask: np.ndarray | None
+    image_size: tuple[int, int] | None
+    source: str | None
+    category: str | None
+
+
+def _text(value) -> str | None:
+    array = np.asarray(value)
+    if array.size != 1:
+        return None
+    item = array.reshape(-1)[0]
+    if isinstance(item, bytes):
+        item = item.decode("utf-8", errors="replace")
+    return str(item) if isinstance(item, (str, np.str_)) else None
+
+
+def _mask(value) -> np.ndarray | None:
+    array = np.asarray(value)
+    if array.dtype == object and array.size == 1:
+        array = np.asarray(array.reshape(-1)[0])
+    if array.ndim == 3 and array.shape[2] == 1:
+        array = array[:, :, 0]
+    if array.ndim != 2 or array.size == 0 or array.dtype.kind not in "biuf":
+        return None
+    return array != 0
+
+
+def read_occlusion_file(path) -> OcclusionAnnotation:
+    """Read one OccludedPASCAL3D+ annotation.
+
+    Raises:
+        OcclusionFileError: unreadable file, or no usable ``occluder_mask``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise OcclusionFileError(path, "the .npz file does not exist")
+    try:
+        with np.load(path, allow_pickle=True) as data:
+            arrays = {key: data[key] for key in data.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, pickle.UnpicklingError) as err:
+        raise OcclusionFileError(path, f"cannot read the .npz file ({type(err).__name__}: {err})") from None
+    if "occluder_mask" not in arrays:
+        raise OcclusionFileError(path, f"missing; the file has {sorted(arrays)}", "occluder_mask")
+    occluder = _mask(arrays["occluder_mask"])
+    if occluder is None:
+        shape = np.asarray(arrays["occluder_mask"]).shape
+        raise OcclusionFileError(path, f"expected a 2-D boolean mask; got shape {shape}", "occluder_mask")
+    image_size = None
+    if "box" in arrays:
+        box = np.asarray(arrays["box"])
+        if box.dtype.kind in "iuf" and box.size >= 6:
+            h, w = float(box.reshape(-1)[4]), float(box.reshape(-1)[5])
+            if h > 0 and w > 0:
+                image_size = (int(round(h)), int(round(w)))
+    return OcclusionAnnotation(
+        occluder_mask=occluder,
+        object_mask=_mask(arrays["mask"]) if "mask" in arrays else None,
+        image_size=image_size,
+        source=_text(arrays["source"]) if "source" in arrays else None,
+        category=_text(arrays["category"]) if "category" in arrays else None,
+    )
+
+
+def read_occluded_list(path) -> list[tuple[str, str]]:
+    """``(id, file name)`` of each line of a ``lists/<cls>FGL<k>_BGL<k>.txt``, in order.
+
+    Lines are ``<id>.JPEG``; the id is the name without its extension. Blank lines are
+    skipped.
+    """
+    items = []
+    for line in Path(path).read_text(encoding="utf-8", errors="replace").splitlines():
+        name = line.strip()
+        if name:
+            items.append((Path(name).stem if Path(name).suffix else name, name))
+    return items

@@ -1,0 +1,406 @@
+"""``nemopose prepare pascal3d``: PASCAL3D+ release 1.1 (and OccludedPASCAL3D+) -> prepared format.
+
+The preparation the published NeMo numbers use (``method-facts.md``, "Data preparation"):
+
+* only the ImageNet subset: ``Image_sets/<cls>_imagenet_train.txt`` -> ``train``,
+  ``..._val.txt`` -> ``test``; only object 0 of each image;
+* scale by ``rate = distance / 5``; crop a fixed per-class size centred on the principal
+  point, zero-padded (:mod:`nemopose.data.crop`); angles degrees -> radians;
+* meshes: ``cad`` (each subtype decimated to about 1700 vertices, as the paper did),
+  ``multi_cuboid`` and ``single_cuboid`` fitted to the undecimated CAD models;
+* with OccludedPASCAL3D+: ``test_L1..test_L3`` from ``FGL1_BGL1..FGL3_BGL3``, the same
+  crop applied to the occluded image and to the occluder / object masks, the pose of
+  the original annotation of the same id;
+* the unseen-pose splits ``train_seen``, ``test_seen``, ``test_unseen`` from the azimuth bins.
+
+Objects with ``distance == 0`` have only a coarse viewpoint and are skipped
+(``coarse_only``), unless ``coarse_fallback``: then the coarse azimuth / elevation are
+used, theta 0, the scale fallback ``224 / min(box side)``, the principal point at the box
+centre, and the record's camera is the distance-5 camera the normalisation aims at.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..crop import REFERENCE_DISTANCE, resize_rate
+from .annotation import AnnotationError, read_annotation
+from .common import (
+    CategorySpec,
+    PlanBatch,
+    PrepareError,
+    PrepareResult,
+    Problem,
+    Skip,
+    SourcePose,
+    CropPlan,
+    check_object,
+    default_workers,
+    load_cad_folder,
+    read_id_list,
+    run_preparation,
+    valid_id,
+)
+from .occluded import OCCLUSION_LEVELS, occluded_folder, read_occluded_list
+
+__all__ = [
+    "PASCAL3D_CLASSES",
+    "PASCAL3D_CROP_SIZES",
+    "PASCAL3D_SUBTYPES",
+    "PASCAL3D_VIEWPORT",
+    "pascal_pose",
+    "load_pascal_cad",
+    "PascalTask",
+    "prepare_pascal3d",
+]
+
+PASCAL3D_CLASSES = (
+    "aeroplane", "bicycle", "boat", "bottle", "bus", "car",
+    "chair", "diningtable", "motorbike", "sofa", "train", "tvmonitor",
+)  # fmt: skip
+#: Crop sizes (H, W) of the published preparation (multiples of 32).
+PASCAL3D_CROP_SIZES = {
+    "car": (256, 672),
+    "aeroplane": (320, 1024),
+    "bicycle": (608, 608),
+    "boat": (480, 1120),
+    "bottle": (512, 736),
+    "bus": (320, 800),
+    "chair": (544, 384),
+    "diningtable": (320, 800),
+    "motorbike": (512, 512),
+    "sofa": (352, 736),
+    "train": (256, 608),
+    "tvmonitor": (480, 480),
+}
+#: CAD subtypes per class in the release (informative; the models found are used).
+PASCAL3D_SUBTYPES = {
+    "aeroplane": 8, "bicycle": 6, "boat": 6, "bottle": 8, "bus": 6, "car": 10,
+    "chair": 10, "diningtable": 6, "motorbike": 5, "sofa": 6, "train": 4, "tvmonitor": 4,
+}  # fmt: skip
+PASCAL3D_VIEWPORT = 3000.0
+
+
+def pascal_pose(obj, path, bbox, coarse_fallback: bool = False) -> tuple[SourcePose, tuple[str, ...], dict]:
+    """Resolve a PASCAL3D+ viewpoint (degrees) into a :class:`SourcePose` (radians).
+
+    Required: ``azimuth``, ``elevation``, ``distance``, ``px``, ``py``. Defaults, each
+    reported in the returned fallbacks: ``theta`` 0, ``focal`` 1, ``viewport`` 3000.
+    ``distance == 0`` (coarse only) is skipped unless ``coarse_fallback`` (see the module
+    docstring).
+
+    Args:
+        obj: the :class:`~nemopose.data.prepare.annotation.ObjectAnnotation`.
+        path: its annotation file (for messages).
+        bbox: ``(x1, y1, x2, y2)`` (for the coarse fallback).
+    Returns:
+        ``(pose, fallbacks, extra record keys)``.
+    Raises:
+        Skip: ``missing_viewpoint``, ``missing_field`` or ``coarse_only``.
+    """
+    if not obj.has_viewpoint:
+        raise Skip("missing_viewpoint", path, "the viewpoint is empty", obj.field_name("viewpoint"))
+    vp = obj.viewpoint
+    fallbacks = []
+
+    def required(name):
+        value = vp.get(name)
+        if value is None:
+            raise Skip("missing_field", path, f"viewpoint.{name} is empty", obj.field_name(f"viewpoint.{name}"))
+        return value
+
+    def optional(name, default):
+        value = vp.get(name)
+        if value is None:
+            fallbacks.append(name)
+            return default
+        return value
+
+    distance = required("distance")
+    focal = optional("focal", 1.0)
+    viewport = optional("viewport", PASCAL3D_VIEWPORT)
+    if focal <= 0 or viewport <= 0:
+        bad = "focal" if focal <= 0 else "viewport"
+        raise Skip("missing_field", path, f"viewpoint.{bad} must be positive; got {vp.get(bad)}", obj.field_name(f"viewpoint.{bad}"))
+    if distance <= 0:
+        if not coarse_fallback:
+            raise Skip(
+                "coarse_only", path, f"distance is {distance}: only the coarse viewpoint is annotated", obj.field_name("viewpoint.distance")
+            )
+        azimuth = required("azimuth_coarse")
+        elevation = required("elevation_coarse")
+        rate = resize_rate(0.0, bbox)
+        x1, y1, x2, y2 = bbox
+        # No continuous fit: the crop's camera is the distance-5 camera the box
+        # normalisation aims at, i.e. crop focal = annotated focal (rate cancels).
+        pose = SourcePose(
+            azimuth=math.radians(azimuth),
+            elevation=math.radians(elevation),
+            theta=0.0,
+            distance=REFERENCE_DISTANCE,
+            focal=focal / rate,
+            viewport=viewport,
+            principal=((x1 + x2) / 2.0, (y1 + y2) / 2.0),
+            rate=rate,
+        )
+        return pose, tuple(fallbacks) + ("coarse_viewpoint",), {"pose_source": "coarse"}
+    azimuth = required("azimuth")
+    elevation = required("elevation")
+    px, py = required("px"), required("py")
+    theta = optional("theta", 0.0)
+    pose = SourcePose(
+        azimuth=math.radians(azimuth),
+        elevation=math.radians(elevation),
+        theta=math.radians(theta),
+        distance=distance,
+        focal=focal,
+        viewport=viewport,
+        principal=(px, py),
+        rate=resize_rate(distance),
+    )
+    return pose, tuple(fallbacks), {}
+
+
+def load_pascal_cad(root, category: str) -> list:
+    """The CAD subtypes of a class: ``CAD/<cls>/NN.off``, else ``CAD/<cls>.mat``."""
+    from ...mesh import MeshFormatError, read_pascal_cad_mat
+
+    cad = Path(root) / "CAD"
+    folder = cad / category
+    if folder.is_dir() and any(p.suffix.lower() == ".off" for p in folder.iterdir()):
+        return load_cad_folder(folder)
+    mat = cad / f"{category}.mat"
+    if mat.is_file():
+        try:
+            models = read_pascal_cad_mat(mat)
+        except MeshFormatError as err:
+            raise PrepareError(mat, f"cannot read the CAD models: {err}") from None
+        if not models:
+            raise PrepareError(mat, "holds no CAD models")
+        return models
+    raise PrepareError(folder, f"no CAD models for {category!r}: expected {folder}/01.off, ... or {mat}")
+
+
+@dataclass(frozen=True)
+class PascalTask:
+    """Plan one listed PASCAL3D+ image (object 0), for ``test``/``train`` or an occluded copy.
+
+    Attributes:
+        root: the PASCAL3D+ root; category, split, id, order: where the record goes.
+        num_subtypes: CAD models found for the class.
+        coarse_fallback: keep ``distance == 0`` objects (see :func:`pascal_pose`).
+        occluded_image, occlusion_file, level: the OccludedPASCAL3D+ image, its ``.npz``
+            and the level, for ``test_L<k>``; None / 0 otherwise.
+    """
+
+    root: str
+    category: str
+    split: str
+    id: str
+    order: tuple
+    num_subtypes: int
+    coarse_fallback: bool = False
+    occluded_image: str | None = None
+    occlusion_file: str | None = None
+    level: int = 0
+    occluded_root: str | None = None
+
+    def run(self) -> PlanBatch:
+        try:
+            return PlanBatch(plans=[self._plan()])
+        except Skip as skip:
+            return PlanBatch(problems=[skip.problem(self.category, self.split, self.id)])
+
+    def _plan(self) -> CropPlan:
+        root = Path(self.root)
+        folder = f"{self.category}_imagenet"
+        annotation = root / "Annotations" / folder / f"{self.id}.mat"
+        if not valid_id(self.id):
+            raise Skip("bad_id", root / "Image_sets", f"image id {self.id!r} is not a safe file name")
+        if self.occlusion_file is not None and not Path(self.occlusion_file).is_file():
+            raise Skip("missing_occlusion_annotation", self.occlusion_file, "the .npz file does not exist")
+        if not annotation.is_file():
+            raise Skip("missing_annotation", annotation, "annotation file does not exist")
+        try:
+            ann = read_annotation(annotation)
+        except AnnotationError as err:
+            raise Skip("bad_annotation", annotation, err.reason_message, err.field) from None
+        if not ann.objects:
+            raise Skip("no_objects", annotation, "record.objects is empty", "record.objects")
+        obj = ann.objects[0]  # the published preparation uses object 0 only
+        if obj.error is None and obj.class_name is not None and obj.class_name != self.category:
+            raise Skip("other_class", annotation, f"object 0 is a {obj.class_name!r}, not a {self.category!r}", obj.field_name("class"))
+        bbox, cad_index = check_object(obj, annotation, self.num_subtypes)
+        pose, fallbacks, extra = pascal_pose(obj, annotation, bbox, self.coarse_fallback)
+        if self.occluded_image is not None:
+            image = Path(self.occluded_image)
+            source_rel = _relative(image, Path(self.occluded_root) if self.occluded_root else image.parent)
+            extra["occlusion_annotation"] = _relative(Path(self.occlusion_file), Path(self.occluded_root) if self.occluded_root else image.parent)
+        else:
+            image = root / "Images" / folder / f"{self.id}.JPEG"
+            if not image.is_file() and ann.filename and (root / "Images" / folder / ann.filename).is_file():
+                image = root / "Images" / folder / ann.filename
+            source_rel = _relative(image, root)
+        extra.update(
+            {
+                "dataset": "pascal3d" if self.level == 0 else "occluded_pascal3d",
+                "source_image": source_rel,
+                "annotation": _relative(annotation, root),
+                "object_index": obj.index,
+                "truncated": obj.truncated,
+                "occluded": obj.occluded,
+                "difficult": obj.difficult,
+            }
+        )
+        return CropPlan(
+            category=self.category,
+            split=self.split,
+            id=self.id,
+            order=self.order,
+            source_image=str(image),
+            pose=pose,
+            bbox=bbox,
+            cad_index=cad_index,
+            level=self.level,
+            extra=extra,
+            fallbacks=fallbacks,
+            occlusion_file=self.occlusion_file,
+            expected_size=ann.image_size,
+        )
+
+
+def _relative(path: Path, root: Path) -> str:
+    try:
+        return path.relative_to(root).as_posix()
+    except ValueError:
+        return str(path)
+
+
+def _list_ids(path: Path) -> tuple[list[str], int]:
+    """Ids of a list file, first occurrence kept; and how many repeats were dropped."""
+    seen, ids = set(), []
+    for rid in read_id_list(path):
+        if rid not in seen:
+            seen.add(rid)
+            ids.append(rid)
+    return ids, sum(1 for _ in read_id_list(path)) - len(ids)
+
+
+def prepare_pascal3d(
+    root,
+    out,
+    categories=None,
+    *,
+    occluded_root=None,
+    workers: int | None = None,
+    strict: bool = False,
+    coarse_fallback: bool = False,
+    crop_size: tuple[int, int] | None = None,
+    cad_vertices: int = 1700,
+    cuboid_vertices: int = 1000,
+    jpeg_quality: int = 95,
+    progress: bool = True,
+) -> PrepareResult:
+    """Prepare PASCAL3D+ (ImageNet subset), optionally with OccludedPASCAL3D+.
+
+    Args:
+        root: ``PASCAL3D+_release1.1`` (holding ``Annotations``, ``Images``,
+            ``Image_sets``, ``CAD``).
+        out: output folder (new, empty, or an earlier run to resume / extend).
+        categories: class names (default: the 12 PASCAL3D+ classes).
+        occluded_root: the OccludedPASCAL3D+ folder (``images``, ``annotations``,
+            ``lists``); adds ``test_L1..test_L3``.
+        workers: processes (default ``min(4, CPUs)``).
+        strict: stop at the first problem with a :class:`PrepareError`.
+        coarse_fallback: keep ``distance == 0`` objects with their coarse viewpoint.
+        crop_size: ``(H, W)`` for every class instead of the published sizes (classes
+            without a published size get :func:`~nemopose.data.prepare.common.auto_crop_size`).
+        cad_vertices: decimation target of the ``cad`` meshes.
+        cuboid_vertices: target vertex count of the cuboids.
+    Raises:
+        PrepareError: a missing folder or list, unreadable CAD models, an output folder
+            holding something else, or (strict) any skipped item.
+    """
+    root = Path(root)
+    for sub in ("Annotations", "Images", "Image_sets", "CAD"):
+        if not (root / sub).is_dir():
+            raise PrepareError(root / sub, "missing: expected the PASCAL3D+ release layout (Annotations, Images, Image_sets, CAD)")
+    names = tuple(categories) if categories else PASCAL3D_CLASSES
+    if len(set(names)) != len(names):
+        raise ValueError(f"categories repeat a name: {list(names)}")
+    occ_root = Path(occluded_root) if occluded_root is not None else None
+    if occ_root is not None:
+        for sub in ("images", "annotations", "lists"):
+            if not (occ_root / sub).is_dir():
+                raise PrepareError(occ_root / sub, "missing: expected the OccludedPASCAL3D+ layout (images, annotations, lists)")
+
+    specs, tasks, early_problems, ignored_tasks = [], [], [], []
+    for category in names:
+        lists = {split: root / "Image_sets" / f"{category}_imagenet_{name}.txt" for split, name in (("train", "train"), ("test", "val"))}
+        for path in lists.values():
+            if not path.is_file():
+                known = "" if category in PASCAL3D_CLASSES else f" ({category!r} is not a PASCAL3D+ class: {', '.join(PASCAL3D_CLASSES)})"
+                raise PrepareError(path, f"image list does not exist{known}")
+        models = load_pascal_cad(root, category)
+        splits = ["train", "test"]
+        for split, path in lists.items():
+            ids, repeats = _list_ids(path)
+            if repeats:
+                ignored_tasks.append((category, split, "repeated_list_line", repeats))
+            tasks.extend(
+                PascalTask(str(root), category, split, rid, (n,), len(models), coarse_fallback) for n, rid in enumerate(ids)
+            )
+        if occ_root is not None:
+            for level in sorted(OCCLUSION_LEVELS):
+                folder = occluded_folder(category, level)
+                split = f"test_L{level}"
+                splits.append(split)
+                list_file = occ_root / "lists" / f"{folder}.txt"
+                if not list_file.is_file():
+                    early_problems.append(Problem("missing_list", str(list_file), "the OccludedPASCAL3D+ list does not exist", None, category, split))
+                    continue
+                seen = set()
+                for n, (rid, name) in enumerate(read_occluded_list(list_file)):
+                    if rid in seen:
+                        ignored_tasks.append((category, split, "repeated_list_line", 1))
+                        continue
+                    seen.add(rid)
+                    tasks.append(
+                        PascalTask(
+                            str(root), category, split, rid, (n,), len(models), coarse_fallback,
+                            occluded_image=str(occ_root / "images" / folder / name),
+                            occlusion_file=str(occ_root / "annotations" / folder / f"{rid}.npz"),
+                            level=level,
+                            occluded_root=str(occ_root),
+                        )
+                    )  # fmt: skip
+        size = crop_size if crop_size is not None else PASCAL3D_CROP_SIZES.get(category)
+        specs.append(CategorySpec(category, tuple(models), tuple(splits), tuple(size) if size else None))
+
+    settings = {
+        "categories": list(names),
+        "coarse_fallback": coarse_fallback,
+        "crop_size": list(crop_size) if crop_size else None,
+        "cad_vertices": cad_vertices,
+        "cuboid_vertices": cuboid_vertices,
+        "jpeg_quality": jpeg_quality,
+        "strict": strict,
+    }
+    created = {"source": {"dataset": "PASCAL3D+", "root": str(root), "occluded_root": str(occ_root) if occ_root else None}, "settings": settings}
+    return run_preparation(
+        kind="pascal3d",
+        out=out,
+        categories=specs,
+        tasks=tasks,
+        created=created,
+        workers=workers or default_workers(),
+        strict=strict,
+        progress=progress,
+        jpeg_quality=jpeg_quality,
+        cad_vertices=cad_vertices,
+        cuboid_vertices=cuboid_vertices,
+        problems=early_problems,
+        ignored=[(c, s, what) for c, s, what, n in ignored_tasks for _ in range(n)],
+    )

@@ -1,0 +1,616 @@
+"""The synthetic benchmark generator behind ``nemopose synth``.
+
+For each image: sample a subtype and an instance of it (proportions, colours, textures),
+a PASCAL3D+-like viewpoint and a light; render the textured object with the project's
+rasterizer into a larger "original" image with a cluttered background and a random
+principal point; then prepare it exactly as real PASCAL3D+ images are prepared
+(:mod:`nemopose.data.crop`: resize by ``distance / 5``, crop centred on the principal
+point). Each test image also gets three occluded copies (levels L1-L3,
+:mod:`.occlusion`). The viewpoint splits ``train_seen`` / ``test_seen`` /
+``test_unseen`` follow the 45-degree azimuth bins of the unseen-pose experiment.
+
+Deterministic: every image draws from its own generator seeded by
+``(seed, category, split, index)``, so results do not depend on the number of workers,
+on the order of completion, or on ``n_train`` / ``n_test``. Resumable: finished images
+are logged in ``<category>/.synth_progress.jsonl`` and skipped on a rerun; the records
+files and the manifest are written (atomically) at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import zlib
+from dataclasses import asdict, dataclass, field, replace
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..crop import REFERENCE_DISTANCE, apply_crop, crop_mask, crop_window
+from ..format import (
+    CategoryInfo,
+    Manifest,
+    PreparedFormatError,
+    Record,
+    atomic_write_text,
+    read_manifest,
+    save_image,
+    save_mask,
+    split_seen_unseen,
+    write_category_meshes,
+    write_manifest,
+    write_records,
+)
+from .background import cluttered_background
+from .occlusion import OcclusionError, occlude
+from .shading import render_instance, sample_light
+from .viewpoints import Viewpoint, ViewpointDistribution, sample_viewpoint
+
+__all__ = [
+    "SynthConfig",
+    "SynthSample",
+    "SynthConfigMismatch",
+    "synthesize_sample",
+    "generate_synthetic",
+    "image_rng",
+    "cad_scale",
+    "benchmark_instance",
+    "render_cutout",
+]
+
+VIEWPORT = 3000.0
+FOCAL = 1.0
+_SPLIT_CODES = {"train": 0, "test": 1}
+_CONFIG_FILE = "synth_config.json"
+_PROGRESS_FILE = ".synth_progress.jsonl"
+
+
+class SynthConfigMismatch(ValueError):
+    """The output folder holds a benchmark made with other settings."""
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Settings of the synthetic benchmark.
+
+    Attributes:
+        categories: category names of ``shapes.CATEGORIES`` (empty: all of them).
+        n_train, n_test: images per category (each test image also gets L1-L3 copies).
+        seed: master seed.
+        viewpoints: the viewpoint distribution.
+        original_scale: the "original" image is the crop's footprint times a factor
+            drawn uniformly from this range (per side); with the principal-point
+            jitter, some crops reach past its border and get zero padding.
+        principal_jitter: sd of the original principal point around the image centre,
+            as a fraction of the image size.
+        cuboid_vertices: target vertex count of the derived cuboid meshes.
+        jpeg_quality: quality of the stored JPEG images.
+        noise_sd: range of the sensor noise sd (grey levels).
+        cutout_probability: share of occluders that are rendered objects of other
+            categories (the others are textured polygons and ellipses).
+        image_scale: resolution of the whole benchmark relative to PASCAL3D+: the camera's
+            viewport is ``3000 * image_scale`` and the class crops are scaled by it
+            (rounded to multiples of 32 for the stride-8 backbone). Objects and poses are
+            the same; ``0.5`` gives car crops of 128 x 352, cheap enough for CPU demos.
+    """
+
+    categories: tuple[str, ...] = ()
+    n_train: int = 200
+    n_test: int = 100
+    seed: int = 0
+    viewpoints: ViewpointDistribution = field(default_factory=ViewpointDistribution)
+    original_scale: tuple[float, float] = (1.1, 1.5)
+    principal_jitter: float = 0.04
+    cuboid_vertices: int = 1000
+    jpeg_quality: int = 95
+    noise_sd: tuple[float, float] = (0.0, 4.0)
+    cutout_probability: float = 0.4
+    image_scale: float = 1.0
+
+    def __post_init__(self):
+        if not 0.05 <= self.image_scale <= 4.0:
+            raise ValueError(f"image_scale must be in [0.05, 4]; got {self.image_scale}")
+        if self.n_train < 0 or self.n_test < 0:
+            raise ValueError(f"n_train and n_test must be >= 0; got {self.n_train}, {self.n_test}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be in 1..100; got {self.jpeg_quality}")
+
+    def resolved(self) -> "SynthConfig":
+        """The config with ``categories`` filled in and checked against ``shapes``."""
+        from .shapes import CATEGORIES
+
+        cats = tuple(self.categories) or tuple(CATEGORIES)
+        unknown = [c for c in cats if c not in CATEGORIES]
+        if unknown:
+            raise ValueError(f"unknown synthetic categories {unknown}; available: {sorted(CATEGORIES)}")
+        if len(set(cats)) != len(cats):
+            raise ValueError(f"categories listed twice: {list(cats)}")
+        return replace(self, categories=cats)
+
+    def to_json(self) -> dict:
+        out = asdict(self)
+        out["categories"] = list(self.categories)
+        return out
+
+    @classmethod
+    def from_json(cls, obj: dict) -> "SynthConfig":
+        obj = dict(obj)
+        vp = obj.pop("viewpoints", {})
+        vp = {k: tuple(v) if isinstance(v, list) else v for k, v in vp.items()}
+        obj = {k: tuple(v) if isinstance(v, list) else v for k, v in obj.items()}
+        return cls(viewpoints=ViewpointDistribution(**vp), **obj)
+
+    def image_settings(self) -> dict:
+        """Everything that changes the pixels or annotations of an image (not the counts)."""
+        out = self.to_json()
+        for key in ("categories", "n_train", "n_test"):
+            out.pop(key)
+        return out
+
+
+def crop_size_for(spec, image_scale: float) -> tuple[int, int]:
+    """The class crop (H, W) at ``image_scale``: multiples of 32, at least 32."""
+    if image_scale == 1.0:
+        return tuple(int(v) for v in spec.crop_size)
+    return tuple(max(32, int(math.floor(v * image_scale / 32.0 + 0.5)) * 32) for v in spec.crop_size)
+
+
+def cad_scale(category: str) -> float:
+    """Scale from the ``shapes`` frame to the benchmark's CAD frame.
+
+    ``shapes`` sizes every prototype for the crop camera at the category's
+    ``init_distance`` (focal 1), while the PASCAL3D+ crop rule shows every object as it
+    would appear at distance 5. Scaling the object by ``5 / init_distance`` is exactly
+    equivalent (object and distance scaled together project identically), so the crops
+    show the shapes as designed: inside the crop for the suggested views.
+    """
+    from .shapes import CATEGORIES
+
+    return REFERENCE_DISTANCE / float(CATEGORIES[category].init_distance)
+
+
+def benchmark_instance(instance, category: str):
+    """``instance`` with its mesh in the benchmark's CAD frame (see :func:`cad_scale`)."""
+    from ...mesh import Mesh
+
+    mesh = instance.mesh
+    return replace(instance, mesh=Mesh(mesh.vertices * cad_scale(category), mesh.faces))
+
+
+def image_rng(seed: int, category: str, split: str, index: int, *extra: int) -> np.random.Generator:
+    """The generator of one image: a pure function of its identity."""
+    return np.random.default_rng([int(seed), zlib.crc32(category.encode()), _SPLIT_CODES[split], int(index), *extra])
+
+
+@dataclass(frozen=True)
+class SynthSample:
+    """One prepared synthetic image before it is written.
+
+    Attributes:
+        image: uint8 (H, W, 3) crop; object_mask: bool (H, W) object pixels in the crop.
+        instance: the rendered ``shapes.Instance``; cad_index: its 1-based subtype.
+        viewpoint: radians / CAD units.
+        principal, focal, viewport: the crop's camera (focal = 1 * rate).
+        box: ``[x1, y1, x2, y2]`` object box in crop pixels (the tight box of the object
+            in the original image, mapped into the crop; it may reach outside the crop).
+        rate: the resize rate ``distance / 5``; original_size: (h, w) of the original.
+    """
+
+    image: np.ndarray
+    object_mask: np.ndarray
+    instance: object
+    cad_index: int
+    viewpoint: Viewpoint
+    principal: tuple[float, float]
+    focal: float
+    viewport: float
+    box: tuple[float, float, float, float]
+    rate: float
+    original_size: tuple[int, int]
+
+    def camera(self):
+        """The :class:`~nemopose.geometry.PascalCamera` of the crop (float64)."""
+        from ...geometry import PascalCamera
+
+        vp = self.viewpoint
+        t = lambda v: torch.tensor([float(v)], dtype=torch.float64)  # noqa: E731
+        return PascalCamera(
+            azimuth=t(vp.azimuth),
+            elevation=t(vp.elevation),
+            theta=t(vp.theta),
+            distance=t(vp.distance),
+            principal=torch.tensor([self.principal], dtype=torch.float64),
+            focal=t(self.focal),
+            viewport=t(self.viewport),
+        )
+
+
+def _photometric(image: np.ndarray, rng: np.random.Generator, noise_sd) -> np.ndarray:
+    """Camera-like global changes: gamma, contrast, brightness (one lookup table), then
+    Gaussian sensor noise."""
+    gamma = float(np.exp(rng.uniform(-0.15, 0.15)))
+    contrast = float(rng.uniform(0.85, 1.15))
+    brightness = float(rng.uniform(-0.06, 0.06))
+    levels = np.arange(256) / 255.0
+    lut = np.clip(((levels**gamma - 0.5) * contrast + 0.5 + brightness) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    out = lut[image]
+    sd = float(rng.uniform(*noise_sd))
+    if sd > 0:
+        noisy = out.astype(np.float32) + rng.standard_normal(size=out.shape, dtype=np.float32) * np.float32(sd)
+        out = np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
+    return out
+
+
+def _footprint(window) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)``: integer region of the original image that the crop's valid
+    pixels read, widened by the bilinear filter's support and clipped to the image."""
+    cx0, cy0, cx1, cy1 = window.valid_region()
+    ox, oy = window.origin
+    r = window.rate
+    h, w = window.image_size
+    margin = int(math.ceil(2.0 / r)) + 2
+    x0 = max(0, int(math.floor((cx0 + ox) / r)) - margin)
+    y0 = max(0, int(math.floor((cy0 + oy) / r)) - margin)
+    x1 = min(w, int(math.ceil((cx1 + ox) / r)) + margin)
+    y1 = min(h, int(math.ceil((cy1 + oy) / r)) + margin)
+    return x0, y0, max(x1, x0 + 1), max(y1, y0 + 1)
+
+
+def synthesize_sample(category: str, rng: np.random.Generator, config: SynthConfig = SynthConfig(), instance=None, cad_index=None) -> SynthSample:
+    """Make one prepared synthetic image of ``category``.
+
+    Args:
+        rng: the image's generator (see :func:`image_rng`).
+        instance, cad_index: render this instance (in the benchmark's CAD frame, see
+            :func:`benchmark_instance`) of this 1-based subtype instead of sampling one.
+    """
+    from ...geometry import PascalCamera
+    from .shapes import CATEGORIES, sample_instance
+
+    spec = CATEGORIES[category]
+    if instance is None:
+        cad_index = int(rng.integers(1, spec.num_subtypes + 1))
+        instance = benchmark_instance(sample_instance(category, cad_index, rng), category)
+    elif cad_index is None:
+        raise ValueError("cad_index is required with an explicit instance")
+    Hc, Wc = crop_size_for(spec, config.image_scale)
+    viewport = VIEWPORT * config.image_scale
+    for _ in range(10):
+        vp = sample_viewpoint(rng, spec.init_distance, config.viewpoints)
+        rate = vp.distance / REFERENCE_DISTANCE
+        # The "original" photo: a little larger than the crop's footprint, with a random
+        # principal point (crops near its border get zero padding, as real ones do).
+        ho = max(16, int(round(Hc / rate * rng.uniform(*config.original_scale))))
+        wo = max(16, int(round(Wc / rate * rng.uniform(*config.original_scale))))
+        principal = (
+            wo / 2.0 + float(np.clip(rng.normal(0, config.principal_jitter), -0.2, 0.2)) * wo,
+            ho / 2.0 + float(np.clip(rng.normal(0, config.principal_jitter), -0.2, 0.2)) * ho,
+        )
+        full_window = crop_window((ho, wo), principal, rate, (Hc, Wc))
+        # Only the part of the original that the crop sees (plus the resize filter's
+        # reach) is synthesized: the crop is the same, the work is smaller.
+        fx0, fy0, fx1, fy1 = _footprint(full_window)
+        sub_principal = (principal[0] - fx0, principal[1] - fy0)
+        camera = PascalCamera(
+            azimuth=torch.tensor([vp.azimuth], dtype=torch.float64),
+            elevation=torch.tensor([vp.elevation], dtype=torch.float64),
+            theta=torch.tensor([vp.theta], dtype=torch.float64),
+            distance=torch.tensor([vp.distance], dtype=torch.float64),
+            principal=torch.tensor([sub_principal], dtype=torch.float64),
+            focal=FOCAL,
+            viewport=viewport,
+        )
+        light = sample_light(rng)
+        sub_size = (fy1 - fy0, fx1 - fx0)
+        background = cluttered_background(rng, *sub_size)
+        rendered = render_instance(instance, camera, sub_size, light)
+        if rendered.mask.sum() >= 64:
+            break
+    else:
+        raise RuntimeError(f"{category}: the object stayed (almost) invisible in 10 viewpoints")
+    mask = rendered.mask
+    composite = np.where(mask[..., None], np.clip(rendered.rgb * 255.0 + 0.5, 0, 255).astype(np.uint8), background)
+    # The object box in the original image: the projected mesh (its silhouette is the
+    # union of its projected faces), clipped to the image.
+    points = camera.to_pixels(instance.mesh.vertices.to(torch.float64))[0, :, :2].numpy() + np.array([fx0, fy0])
+    box_orig = (
+        float(np.clip(points[:, 0].min(), 0, wo)),
+        float(np.clip(points[:, 1].min(), 0, ho)),
+        float(np.clip(points[:, 0].max(), 0, wo)),
+        float(np.clip(points[:, 1].max(), 0, ho)),
+    )
+    window = crop_window(sub_size, sub_principal, rate, (Hc, Wc))
+    crop = apply_crop(composite, window)
+    crop = _photometric(crop, rng, config.noise_sd)
+    object_mask = crop_mask(mask, window)
+    return SynthSample(
+        image=crop,
+        object_mask=object_mask,
+        instance=instance,
+        cad_index=cad_index,
+        viewpoint=vp,
+        principal=window.principal_crop,
+        focal=window.crop_focal(FOCAL),
+        viewport=viewport,
+        box=tuple(float(v) for v in full_window.box_to_crop(box_orig)),
+        rate=rate,
+        original_size=(ho, wo),
+    )
+
+
+def render_cutout(rng: np.random.Generator, categories, size: int = 256) -> np.ndarray:
+    """An object-like occluder: a random instance of one of ``categories`` rendered at a
+    random viewpoint into an RGBA image (alpha = its mask), long side about ``size``."""
+    from ...geometry import PascalCamera
+    from .shapes import CATEGORIES, subtype_mesh
+    from .textures import random_color
+
+    category = categories[int(rng.integers(len(categories)))]
+    spec = CATEGORIES[category]
+    # The subtype prototype (cached per process) with fresh colours and texture: cheaper
+    # than a new instance, and an occluder needs no proportion variation.
+    proto = subtype_mesh(category, int(rng.integers(1, spec.num_subtypes + 1)))
+    colors = torch.tensor(np.stack([random_color(rng) for _ in range(proto.part_colors.shape[0])]), dtype=torch.float32)
+    instance = replace(proto, part_colors=colors, texture_seed=int(rng.integers(2**31)))
+    vp = sample_viewpoint(rng, REFERENCE_DISTANCE)
+    radius = float(instance.mesh.vertices.norm(dim=1).max())
+    focal_pixels = 0.45 * size * vp.distance / max(radius, 1e-6)
+    camera = PascalCamera(
+        azimuth=torch.tensor([vp.azimuth], dtype=torch.float64),
+        elevation=torch.tensor([vp.elevation], dtype=torch.float64),
+        theta=torch.tensor([rng.uniform(-math.pi, math.pi)], dtype=torch.float64),
+        distance=torch.tensor([vp.distance], dtype=torch.float64),
+        principal=torch.tensor([[size / 2.0, size / 2.0]], dtype=torch.float64),
+        focal=focal_pixels / VIEWPORT,
+        viewport=VIEWPORT,
+    )
+    rendered = render_instance(instance, camera, (size, size), sample_light(rng))
+    rgba = np.zeros((size, size, 4), dtype=np.uint8)
+    rgba[..., :3] = np.clip(rendered.rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    rgba[..., 3] = rendered.mask.astype(np.uint8) * 255
+    if not rendered.mask.any():  # cannot happen for a centred object; keep occlude() safe
+        rgba[size // 4 : 3 * size // 4, size // 4 : 3 * size // 4] = 255
+    return rgba
+
+
+# -- writing -------------------------------------------------------------------------------
+
+
+def _record(sample: SynthSample, rid: str, image: str, object_mask: str, **kwargs) -> Record:
+    vp = sample.viewpoint
+    extra = {"resize_rate": sample.rate, "original_size": list(sample.original_size), "synthetic": True}
+    extra.update(kwargs.pop("extra", {}))
+    return Record(
+        id=rid,
+        image=image,
+        azimuth=vp.azimuth,
+        elevation=vp.elevation,
+        theta=vp.theta,
+        distance=vp.distance,
+        principal=tuple(sample.principal),
+        focal=sample.focal,
+        viewport=sample.viewport,
+        cad_index=sample.cad_index,
+        box=sample.box,
+        object_mask=object_mask,
+        extra=extra,
+        **kwargs,
+    )
+
+
+def _image_name(split: str, rid: str) -> str:
+    return f"{split}/images/{rid}.jpg"
+
+
+def _mask_name(split: str, rid: str, what: str) -> str:
+    return f"{split}/masks/{rid}_{what}.png"
+
+
+def _make_task(out: Path, config: SynthConfig, category: str, split: str, index: int) -> dict:
+    """Generate, write and describe one train image, or one test image and its L1-L3 copies.
+
+    Returns ``{split: record_json}`` for every split the task feeds.
+    """
+    cat_dir = out / category
+    rid = f"{split}_{index:06d}"
+    rng = image_rng(config.seed, category, split, index)
+    sample = synthesize_sample(category, rng, config)
+    save_image(cat_dir / _image_name(split, rid), sample.image, config.jpeg_quality)
+    save_mask(cat_dir / _mask_name(split, rid, "object"), sample.object_mask)
+    records = {split: _record(sample, rid, _image_name(split, rid), _mask_name(split, rid, "object"), occlusion=0.0, level=0)}
+    if split == "test":
+        others = [c for c in config.categories if c != category] or [category]
+        for level in (1, 2, 3):
+            for attempt in range(3):
+                try:
+                    result = occlude(
+                        sample.image,
+                        sample.object_mask,
+                        level,
+                        image_rng(config.seed, category, split, index, level, attempt),
+                        cutout_source=lambda g: render_cutout(g, others),
+                        cutout_probability=config.cutout_probability,
+                    )
+                    break
+                except OcclusionError as err:
+                    failure = err
+            else:
+                raise OcclusionError(f"{category} {rid} level {level}: {failure}")
+            name = f"test_L{level}"
+            save_image(cat_dir / _image_name(name, rid), result.image, config.jpeg_quality)
+            save_mask(cat_dir / _mask_name(name, rid, "occluder"), result.occluder_mask)
+            records[name] = _record(
+                sample,
+                rid,
+                _image_name(name, rid),
+                _mask_name(split, rid, "object"),
+                occluder_mask=_mask_name(name, rid, "occluder"),
+                occlusion=result.occlusion,
+                level=level,
+                extra={"background_occlusion": result.background_occlusion, "num_occluders": result.num_occluders},
+            )
+    return {name: r.to_json() for name, r in records.items()}
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(out: str, config_json: dict, single_thread: bool) -> None:
+    if single_thread:
+        torch.set_num_threads(1)
+        try:
+            import numba
+
+            numba.set_num_threads(1)
+        except (ImportError, ValueError):
+            pass
+    _WORKER["out"] = Path(out)
+    _WORKER["config"] = SynthConfig.from_json(config_json)
+
+
+def _run_task(task):
+    category, split, index = task
+    return task, _make_task(_WORKER["out"], _WORKER["config"], category, split, index)
+
+
+def _read_progress(path: Path) -> dict:
+    """Finished tasks ``{(split, index): records}``; a torn last line is ignored."""
+    done = {}
+    if not path.is_file():
+        return done
+    with open(path, encoding="utf-8") as f:
+        for text in f:
+            try:
+                entry = json.loads(text)
+                done[(entry["split"], int(entry["index"]))] = entry["records"]
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+                continue
+    return done
+
+
+def _check_config(out: Path, config: SynthConfig) -> None:
+    path = out / _CONFIG_FILE
+    if path.is_file():
+        try:
+            old = SynthConfig.from_json(json.loads(path.read_text(encoding="utf-8")))
+        except (json.JSONDecodeError, TypeError, ValueError) as err:
+            raise SynthConfigMismatch(f"{path}: unreadable synth settings ({err}); use a new --out folder") from err
+        if old.image_settings() != config.image_settings():
+            changed = sorted(k for k, v in config.image_settings().items() if old.image_settings().get(k) != v)
+            raise SynthConfigMismatch(
+                f"{out} holds a synthetic benchmark made with other settings ({', '.join(changed)} differ); "
+                "use a new --out folder or the same settings to resume"
+            )
+    elif (out / "manifest.json").exists() or (out.exists() and any(out.iterdir())):
+        raise SynthConfigMismatch(f"{out} is not empty and was not made by 'nemopose synth'; choose an empty or new folder")
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(config.to_json(), indent=2, sort_keys=True) + "\n")
+
+
+def generate_synthetic(out, config: SynthConfig = SynthConfig(), workers: int = 2, progress: bool = True) -> Manifest:
+    """Write the synthetic benchmark into ``out`` (resuming a previous run) and return its manifest.
+
+    Args:
+        out: output folder (new, empty, or a previous run with the same image settings;
+            the counts and categories may change between runs).
+        config: the settings.
+        workers: processes rendering in parallel (1: in this process).
+        progress: show a tqdm progress bar.
+    Raises:
+        SynthConfigMismatch: ``out`` holds something else.
+    """
+    from tqdm import tqdm
+
+    from .shapes import CATEGORIES, subtype_mesh
+
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1; got {workers}")
+    config = config.resolved()
+    out = Path(out)
+    _check_config(out, config)
+
+    progress_files = {c: out / c / _PROGRESS_FILE for c in config.categories}
+    done = {c: _read_progress(progress_files[c]) for c in config.categories}
+    tasks = []
+    for c in config.categories:
+        for split, n in (("train", config.n_train), ("test", config.n_test)):
+            tasks.extend((c, split, i) for i in range(n) if (split, i) not in done[c])
+    # Interleave categories so the bar's rate is representative from the start.
+    tasks.sort(key=lambda t: (t[2], t[1], t[0]))
+
+    handles = {}
+    try:
+        for c in config.categories:
+            progress_files[c].parent.mkdir(parents=True, exist_ok=True)
+            handles[c] = open(progress_files[c], "a", encoding="utf-8")
+        bar = tqdm(total=len(tasks), desc="synth", unit="task", disable=not progress)
+
+        def finish(task, records):
+            c, split, index = task
+            handles[c].write(json.dumps({"split": split, "index": index, "records": records}) + "\n")
+            handles[c].flush()
+            done[c][(split, index)] = records
+            bar.update(1)
+
+        if workers == 1 or len(tasks) <= 1:
+            _init_worker(str(out), config.to_json(), single_thread=False)
+            for task in tasks:
+                finish(*_run_task(task))
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")  # fork-safe with torch / numba thread pools
+            with ctx.Pool(workers, initializer=_init_worker, initargs=(str(out), config.to_json(), True)) as pool:
+                for task, records in pool.imap_unordered(_run_task, tasks, chunksize=1):
+                    finish(task, records)
+        bar.close()
+    finally:
+        for h in handles.values():
+            h.close()
+
+    # Meshes, records and the manifest (atomic writes; the manifest last).
+    categories = {}
+    for c in config.categories:
+        spec = CATEGORIES[c]
+        cad = [benchmark_instance(subtype_mesh(c, s), c).mesh for s in range(1, spec.num_subtypes + 1)]
+        mesh_counts = write_category_meshes(out, c, cad, config.cuboid_vertices)
+        splits: dict[str, list[Record]] = {name: [] for name in ("train", "test", "test_L1", "test_L2", "test_L3")}
+        for split, n in (("train", config.n_train), ("test", config.n_test)):
+            for i in range(n):
+                for name, rec in done[c][(split, i)].items():
+                    splits[name].append(Record.from_json(rec, progress_files[c]))
+        splits["train_seen"], _ = split_seen_unseen(splits["train"])
+        splits["test_seen"], splits["test_unseen"] = split_seen_unseen(splits["test"])
+        for name, records in splits.items():
+            write_records(out / c / name / "records.jsonl", records)
+        categories[c] = CategoryInfo(
+            crop_size=crop_size_for(spec, config.image_scale),
+            num_subtypes=spec.num_subtypes,
+            meshes=mesh_counts,
+            splits={name: len(r) for name, r in splits.items()},
+        )
+    from ... import __version__
+
+    manifest = Manifest(
+        categories=categories,
+        created={
+            "tool": "nemopose synth",
+            "nemopose_version": __version__,
+            "source": "synthetic",
+            "settings": config.to_json(),
+            "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        },
+    )
+    # Keep categories of earlier runs into the same folder that this run did not list.
+    if (out / "manifest.json").is_file():
+        try:
+            previous = read_manifest(out)
+            merged = dict(previous.categories)
+            merged.update(categories)
+            manifest = replace(manifest, categories=merged)
+        except PreparedFormatError:
+            pass
+    write_manifest(out, manifest)
+    return manifest

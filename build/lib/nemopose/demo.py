@@ -1,0 +1,346 @@
+"""``nemopose demo``: the paper's experiments, end to end, on the embedded synthetic benchmark.
+
+Stages (each one's outputs are reused when they are already complete, so an interrupted
+demo resumes where it stopped)::
+
+    <out>/data/                       the synthetic benchmark (nemopose synth)
+    <out>/runs/<category>/nemo-<mesh>[-seen]/   NeMo training runs (train / train_seen)
+    <out>/runs/baseline[-seen]/<category>/      pose-as-classification baselines
+    <out>/eval/<model>/               predictions, metrics.json, table.md per model
+    <out>/figures/                    figure panels (overlay, occluder map, loss landscape)
+    <out>/results.md, results.json    Tables 1 and 3 (and 4, 5 with --ablations)
+
+Everything is ordinary library calls (the same ones ``nemopose synth``, ``train``,
+``baseline train``, ``evaluate`` and ``visualize`` make), so every number in the tables
+can be reproduced stage by stage from the command line.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Callable
+
+import click
+
+__all__ = ["DemoSettings", "PRESETS", "run_demo"]
+
+MESH_TYPES = ("multi_cuboid", "single_cuboid")
+TEST_SPLITS = ("test", "test_L1", "test_L2", "test_L3")
+VIEW_SPLITS = ("test_seen", "test_unseen")
+INIT_ABLATION = (144, 72, 36, 12, 6, 1)
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """Sizes of one demo run (see :data:`PRESETS`)."""
+
+    categories: tuple[str, ...]
+    """Synthetic categories to use."""
+    n_train: int
+    """Training images per category."""
+    n_test: int
+    """Test images per category (each also at occlusion levels L1-L3)."""
+    image_scale: float
+    """Resolution relative to PASCAL3D+ (``nemopose synth --image-scale``)."""
+    cuboid_vertices: int = 1000
+    """Target vertices of the cuboid meshes; at a reduced image scale fewer vertices keep
+    the paper's ratio of vertices to feature-map cells (~1000 per 32 x 84)."""
+    backbone: str = "resnet18"
+    """Backbone of NeMo and of the baseline."""
+    nemo_epochs: int = 20
+    """NeMo training epochs."""
+    baseline_epochs: int = 20
+    """Baseline training epochs."""
+    batch_size: int = 16
+    """Training batch."""
+    lr: float = 1e-3
+    """Adam learning rate (from scratch: higher than the paper's fine-tuning 1e-4)."""
+    init_samples: int = 144
+    """Initial poses scored by the solver."""
+    pose_steps: int = 300
+    """Adam steps of the pose refinement."""
+    viewpoint_experiment: bool = True
+    """Also train on the seen poses only and test on seen / unseen (Table 3)."""
+    figures: int = 3
+    """Images drawn as figure panels."""
+    seed: int = 0
+    """Master seed of the benchmark and the training runs."""
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+PRESETS: dict[str, DemoSettings] = {
+    # about 15 minutes on two CPU cores
+    "default": DemoSettings(
+        categories=("car",), n_train=300, n_test=60, image_scale=0.25, cuboid_vertices=120, nemo_epochs=11,
+        baseline_epochs=10,
+    ),
+    # about 3 minutes on two CPU cores: the same pipeline, smaller
+    "quick": DemoSettings(
+        categories=("car",), n_train=100, n_test=20, image_scale=0.25, cuboid_vertices=120, nemo_epochs=4,
+        baseline_epochs=4, pose_steps=100, figures=1,
+    ),
+    # seconds: only proves the pipeline runs (the CI smoke test)
+    "smoke": DemoSettings(
+        categories=("car",), n_train=8, n_test=4, image_scale=0.125, cuboid_vertices=60, nemo_epochs=1,
+        baseline_epochs=1, batch_size=4, init_samples=12, pose_steps=3, figures=1,
+    ),
+}
+
+
+class _Stages:
+    """Runs named stages once: a stage whose marker holds the same settings is skipped."""
+
+    def __init__(self, out: Path, settings: dict, echo: Callable[[str], None]):
+        # compared with the JSON read back from a marker, so normalise it the same way
+        self.out, self.settings, self.echo = out, json.loads(json.dumps(settings)), echo
+        self.marker_dir = out / ".stages"
+        self.marker_dir.mkdir(parents=True, exist_ok=True)
+        self.start = time.perf_counter()
+
+    def run(self, name: str, fn: Callable[[], object]) -> None:
+        from .data.format import atomic_write_text
+
+        marker = self.marker_dir / f"{name}.json"
+        if marker.is_file() and json.loads(marker.read_text()).get("settings") == self.settings:
+            self.echo(f"[{self._clock()}] {name}: done earlier, reused")
+            return
+        self.echo(f"[{self._clock()}] {name} ...")
+        t0 = time.perf_counter()
+        fn()
+        atomic_write_text(marker, json.dumps({"settings": self.settings, "seconds": time.perf_counter() - t0}) + "\n")
+        self.echo(f"[{self._clock()}] {name}: finished in {time.perf_counter() - t0:.0f} s")
+
+    def _clock(self) -> str:
+        s = int(time.perf_counter() - self.start)
+        return f"{s // 60:02d}:{s % 60:02d}"
+
+
+def _nemo_config(settings: DemoSettings, data: Path, category: str, mesh: str, split: str, device: str):
+    from .engine.config import PRESETS as TRAIN_PRESETS
+
+    return replace(
+        TRAIN_PRESETS["cpu-quick"],
+        data=str(data),
+        category=category,
+        mesh_type=mesh,
+        split=split,
+        backbone=settings.backbone,
+        pretrained="none",
+        epochs=settings.nemo_epochs,
+        batch_size=settings.batch_size,
+        lr=settings.lr,
+        lr_schedule="cosine",
+        # "remove near" is 48 pixels at PASCAL3D+ resolution
+        remove_near_pix=48.0 * settings.image_scale,
+        augment="photometric",
+        seed=settings.seed,
+        device=device,
+        num_workers=1,
+        checkpoint_every=0,
+        checkpoint_epochs=max(1, settings.nemo_epochs // 3),
+        progress=True,
+    )
+
+
+def _baseline_overrides(settings: DemoSettings, split: str, device: str) -> dict:
+    return dict(
+        split=split,
+        backbone=settings.backbone,
+        pretrained="none",
+        epochs=settings.baseline_epochs,
+        batch_size=settings.batch_size,
+        lr=settings.lr,
+        lr_schedule="cosine",
+        augment="photometric",
+        seed=settings.seed,
+        device=device,
+        num_workers=1,
+        checkpoint_every=0,
+        checkpoint_epochs=max(1, settings.baseline_epochs // 3),
+    )
+
+
+def _model_names(backbone: str) -> dict[str, str]:
+    res = "Res50" if backbone == "resnet50" else "Res18"
+    return {"multi_cuboid": "NeMo-MultiCuboid", "single_cuboid": "NeMo-SingleCuboid", "baseline": f"{res}-Specific"}
+
+
+def _read_metrics(eval_dir: Path) -> dict:
+    path = eval_dir / "metrics.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _metrics_table(models: dict, levels) -> str:
+    """Markdown table of class means; ``models``: name -> metrics.json model entry."""
+    from .eval.metrics import PoseMetrics, table1_markdown
+
+    means = {
+        name: {split: PoseMetrics(**cats["mean"]) for split, cats in by_split.items() if "mean" in cats}
+        for name, by_split in models.items()
+    }
+    return table1_markdown(means, levels=levels)
+
+
+def run_demo(
+    out,
+    settings: DemoSettings,
+    *,
+    ablations: bool = False,
+    device: str = "auto",
+    echo: Callable[[str], None] = click.echo,
+) -> Path:
+    """Run (or resume) the demo into ``out``; returns the path of ``results.md``."""
+    from .baseline.evaluate import evaluate_baseline
+    from .baseline.train import train_baselines
+    from .data.format import atomic_write_text
+    from .data.synthetic.generate import SynthConfig, generate_synthetic
+    from .engine.trainer import train
+    from .eval.evaluate import evaluate
+    from .eval.visualize import visualize
+    from .pose import PoseConfig
+
+    out = Path(out)
+    data = out / "data"
+    stages = _Stages(out, {**settings.to_json(), "ablations": ablations}, echo)
+    names = _model_names(settings.backbone)
+    pose = PoseConfig(init_samples=settings.init_samples, steps=settings.pose_steps)
+    cats = list(settings.categories)
+    view_experiment = settings.viewpoint_experiment
+
+    stages.run(
+        "synthetic benchmark",
+        lambda: generate_synthetic(
+            data,
+            SynthConfig(
+                categories=settings.categories, n_train=settings.n_train, n_test=settings.n_test, seed=settings.seed,
+                image_scale=settings.image_scale, cuboid_vertices=settings.cuboid_vertices,
+            ).resolved(),
+            workers=2,
+        ),
+    )
+
+    # -- training ----------------------------------------------------------------------------
+    train_splits = [("train", "")] + ([("train_seen", "-seen")] if view_experiment else [])
+    for split, suffix in train_splits:
+        for category in cats:
+            for mesh in MESH_TYPES:
+                run_dir = out / "runs" / category / f"nemo-{mesh}{suffix}"
+                config = _nemo_config(settings, data, category, mesh, split, device)
+                stages.run(f"train {names[mesh]} {category} ({split})", lambda c=config, r=run_dir: train(c, r, resume=True))
+        stages.run(
+            f"train {names['baseline']} ({split})",
+            lambda s=split, x=suffix: train_baselines(
+                out / "runs" / f"baseline{x}", str(data), "specific", cats, resume=True,
+                overrides=_baseline_overrides(settings, s, device),
+            ),
+        )
+
+    # -- evaluation --------------------------------------------------------------------------
+    eval_jobs = [("", TEST_SPLITS)] + ([("-seen", VIEW_SPLITS)] if view_experiment else [])
+    for suffix, splits in eval_jobs:
+        for mesh in MESH_TYPES:
+            eval_dir = out / "eval" / f"nemo-{mesh}{suffix}"
+            for category in cats:
+                stages.run(
+                    f"evaluate {names[mesh]}{suffix} {category}",
+                    lambda d=eval_dir, c=category, m=mesh, sp=splits, x=suffix: evaluate(
+                        out / "runs" / c / f"nemo-{m}{x}", data, d, splits=sp, pose_config=pose,
+                        device=device, model_name=names[m], rank=0, world_size=1,
+                    ),
+                )
+        stages.run(
+            f"evaluate {names['baseline']}{suffix}",
+            lambda x=suffix, sp=splits: evaluate_baseline(
+                out / "runs" / f"baseline{x}", data, out / "eval" / f"baseline{x}", splits=sp, device=device,
+                model_name=names["baseline"],
+            ),
+        )
+
+    if ablations:
+        first = cats
+        for mesh in ("multi_cuboid",):
+            for category in first:
+                run_dir = out / "runs" / category / f"nemo-{mesh}"
+                stages.run(
+                    f"ablation w/o outlier {category}",
+                    lambda r=run_dir: evaluate(
+                        r, data, out / "eval" / "ablation-no-outlier", splits=TEST_SPLITS,
+                        pose_config=replace(pose, clutter=False), device=device, model_name="NeMo w/o outlier",
+                        rank=0, world_size=1,
+                    ),
+                )
+                stages.run(
+                    f"ablation w/o subtype {category}",
+                    lambda r=run_dir: evaluate(
+                        r, data, out / "eval" / "ablation-no-subtype", splits=TEST_SPLITS, pose_config=pose,
+                        subtype="all", device=device, model_name=names[mesh], rank=0, world_size=1,
+                    ),
+                )
+                for n in INIT_ABLATION:
+                    stages.run(
+                        f"ablation {n} initial poses {category}",
+                        lambda r=run_dir, k=n: evaluate(
+                            r, data, out / "eval" / f"ablation-init-{k}", splits=("test",),
+                            pose_config=replace(pose, init_samples=k), device=device, model_name=f"{k} initial poses",
+                            rank=0, world_size=1,
+                        ),
+                    )
+
+    stages.run(
+        "figures",
+        lambda: visualize(
+            out / "runs" / cats[0] / "nemo-multi_cuboid", data, "test_L2", out / "figures", count=settings.figures,
+            pose_config=pose, device=device,
+        ),
+    )
+
+    # -- tables --------------------------------------------------------------------------------
+    results: dict = {"settings": settings.to_json(), "ablations": ablations}
+    table1 = {}
+    for key in ("baseline", "nemo-multi_cuboid", "nemo-single_cuboid"):
+        table1.update(_read_metrics(out / "eval" / key))
+    results["table1"] = table1
+    parts = [
+        "# nemopose demo results\n",
+        f"Synthetic benchmark: categories {', '.join(cats)}; {settings.n_train} training and {settings.n_test} test "
+        f"images per category (each test image also at occlusion levels L1-L3); image scale {settings.image_scale} of "
+        f"PASCAL3D+; backbone {settings.backbone} trained from scratch. Class means weighted by image count; "
+        "accuracies in percent, MedErr in degrees.\n",
+        "## Table 1: pose estimation under occlusion (L0 = no occluder)\n",
+        _metrics_table(table1, ("L0", "L1", "L2", "L3")),
+    ]
+    if view_experiment:
+        table3 = {}
+        for key in ("baseline-seen", "nemo-multi_cuboid-seen", "nemo-single_cuboid-seen"):
+            table3.update(_read_metrics(out / "eval" / key))
+        results["table3"] = table3
+        parts += ["\n## Table 3: trained on seen poses (front and rear), tested on seen and unseen\n",
+                  _metrics_table(table3, VIEW_SPLITS)]
+    if ablations:
+        table4 = {**_read_metrics(out / "eval" / "nemo-multi_cuboid"), **_read_metrics(out / "eval" / "ablation-no-outlier")}
+        table4 = {k: v for k, v in table4.items() if k in (names["multi_cuboid"], "NeMo w/o outlier")}
+        subtype = _read_metrics(out / "eval" / "ablation-no-subtype")
+        table5 = {}
+        for n in INIT_ABLATION:
+            table5.update(_read_metrics(out / "eval" / f"ablation-init-{n}"))
+        results.update(table4=table4, table5=table5, without_subtype=subtype)
+        parts += [
+            "\n## Table 4: ablation (NeMo-MultiCuboid)\n", _metrics_table({**table4, **subtype}, ("L0", "L1", "L2", "L3")),
+            "\n## Table 5: number of initial poses (NeMo-MultiCuboid, L0)\n", _metrics_table(table5, ("L0",)),
+        ]
+    figures = sorted((out / "figures").glob("*.png"))
+    panels = [p for p in figures if not p.stem.endswith(("_input", "_mesh", "_occluder", "_landscape"))]
+    if panels:
+        parts.append("\n## Figures\n")
+        parts += [f"![{p.stem}](figures/{p.name})" for p in panels]
+    text = "\n".join(parts) + "\n"
+    atomic_write_text(out / "results.json", json.dumps(results, indent=2, sort_keys=True) + "\n")
+    atomic_write_text(out / "results.md", text)
+    echo("\n" + text)
+    echo(f"wrote {out / 'results.md'}")
+    return out / "results.md"

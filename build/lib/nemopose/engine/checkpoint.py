@@ -1,0 +1,235 @@
+"""Checkpoints: atomic writes, finding the latest, and loading a trained model for inference.
+
+A checkpoint (``<run_dir>/checkpoints/step_00001234.pt``, a ``torch.save`` dict of
+tensors and plain Python values, read with ``weights_only=True``) holds everything that
+training needs to continue exactly and everything inference needs, with nothing else:
+
+======================  ===========================================================
+``format``, ``version`` ``'nemopose-checkpoint'``, 1
+``config``              the run's :class:`TrainConfig` as JSON-like dict
+``category``            str
+``mesh_type``           ``'multi_cuboid'``, ``'single_cuboid'`` or ``'cad'``
+``crop_size``           ``[H, W]`` of the training crops
+``meshes``              list of ``{'vertices': (V, 3) float, 'faces': (F, 3) int64}``,
+                        one per subtype (bank), in subtype order
+``extractor``           ``FeatureExtractor`` state dict
+``banks``               ``NeuralMeshModel`` state dict; ``bank_args`` its constructor
+                        arguments
+``optimizer``           Adam state dict; ``scaler``: GradScaler state dict or None
+``step``                optimiser steps done; ``epoch``: epoch of the next step;
+                        ``steps_per_epoch``, ``num_samples``: the data order it assumes
+``rng``                 torch / CUDA / numpy / python RNG states of rank 0
+``nemopose_version``    str
+======================  ===========================================================
+
+Writes go to a temporary file in the same folder, then ``os.replace`` (atomic on POSIX),
+so a killed run leaves either the old or the new checkpoint, never a torn one.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_VERSION",
+    "CheckpointError",
+    "TrainedNeMo",
+    "checkpoint_dir",
+    "checkpoint_path",
+    "list_checkpoints",
+    "latest_checkpoint",
+    "save_checkpoint",
+    "load_checkpoint",
+    "prune_checkpoints",
+    "load_for_inference",
+    "read_checkpoint_file",
+    "resolve_checkpoint",
+]
+
+CHECKPOINT_FORMAT = "nemopose-checkpoint"
+CHECKPOINT_VERSION = 1
+_NAME = re.compile(r"^step_(\d{8,})\.pt$")
+_REQUIRED = ("config", "category", "mesh_type", "crop_size", "meshes", "extractor", "banks", "bank_args", "step")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, unreadable or malformed; the message names the file."""
+
+
+def checkpoint_dir(run_dir) -> Path:
+    return Path(run_dir) / "checkpoints"
+
+
+def checkpoint_path(run_dir, step: int) -> Path:
+    """``<run_dir>/checkpoints/step_<step, 8 digits>.pt``."""
+    return checkpoint_dir(run_dir) / f"step_{int(step):08d}.pt"
+
+
+def list_checkpoints(run_dir) -> list[Path]:
+    """The checkpoints of a run, oldest (lowest step) first; temporary files are ignored."""
+    folder = checkpoint_dir(run_dir)
+    if not folder.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in folder.iterdir() if (m := _NAME.match(p.name)) and p.is_file()]
+    return [p for _, p in sorted(found)]
+
+
+def latest_checkpoint(run_dir) -> Path | None:
+    """The checkpoint with the highest step in ``run_dir``, or None when there is none."""
+    found = list_checkpoints(run_dir)
+    return found[-1] if found else None
+
+
+def save_checkpoint(path, state: dict) -> Path:
+    """Write ``state`` with ``torch.save`` to ``path`` atomically (temporary file, fsync,
+    ``os.replace``); the folder is created when missing. Returns ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def prune_checkpoints(run_dir, keep: int) -> list[Path]:
+    """Delete all but the ``keep`` newest checkpoints; returns the deleted paths."""
+    found = list_checkpoints(run_dir)
+    doomed = found[: max(0, len(found) - max(1, int(keep)))]
+    for p in doomed:
+        p.unlink(missing_ok=True)
+    return doomed
+
+
+def resolve_checkpoint(path_or_run_dir) -> Path:
+    """A checkpoint file itself, or the latest checkpoint of a run directory."""
+    path = Path(path_or_run_dir)
+    if path.is_dir():
+        latest = latest_checkpoint(path)
+        if latest is None:
+            raise CheckpointError(f"{checkpoint_dir(path)}: no checkpoint (step_*.pt) in run directory {path}")
+        return latest
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint file does not exist")
+    return path
+
+
+def read_checkpoint_file(path: Path, map_location="cpu") -> dict:
+    """``torch.load`` (tensors and plain data only) with a :class:`CheckpointError` naming
+    the file when the bytes cannot be read."""
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # noqa: BLE001 - unpickling foreign or torn bytes can raise almost any error type
+        raise CheckpointError(f"{path}: cannot read checkpoint ({type(err).__name__}: {err})") from err
+
+
+def load_checkpoint(path_or_run_dir, map_location="cpu") -> dict:
+    """Read and validate a checkpoint (a file, or the latest one of a run directory).
+
+    The dict gets ``'path'`` (str) added. Raises :class:`CheckpointError` naming the file
+    when it is missing, unreadable, not a nemopose checkpoint, or lacks a key.
+    """
+    path = resolve_checkpoint(path_or_run_dir)
+    state = read_checkpoint_file(path, map_location)
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not a nemopose checkpoint (field 'format' is not {CHECKPOINT_FORMAT!r})")
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: unsupported checkpoint version {state.get('version')!r} (field 'version')")
+    missing = [k for k in _REQUIRED if k not in state]
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint lacks field '{missing[0]}'")
+    state["path"] = str(path)
+    return state
+
+
+@dataclass
+class TrainedNeMo:
+    """A trained NeMo model of one category, ready for render-and-compare.
+
+    Attributes:
+        extractor: the :class:`~nemopose.model.FeatureExtractor`, in eval mode.
+        mesh_model: the :class:`~nemopose.model.NeuralMeshModel` (vertex banks per
+            subtype + clutter bank), in eval mode.
+        meshes: one :class:`~nemopose.mesh.Mesh` per subtype, in subtype (bank) order:
+            index ``cad_index - 1`` for ``cad`` / ``multi_cuboid``; a single mesh for
+            ``single_cuboid``. Vertex ``v`` of ``meshes[s]`` has bank row
+            ``mesh_model.vertex_bank(s)[v]``.
+        mesh_type: ``'multi_cuboid'``, ``'single_cuboid'`` or ``'cad'``.
+        category: the category name.
+        crop_size: ``(H, W)`` of the training crops (inference uses the same crops).
+        config: the run's :class:`~nemopose.engine.config.TrainConfig`.
+        step: optimiser steps the model was trained for.
+        path: the checkpoint file.
+    """
+
+    extractor: object
+    mesh_model: object
+    meshes: list
+    mesh_type: str
+    category: str
+    crop_size: tuple[int, int]
+    config: object
+    step: int = 0
+    path: str = ""
+
+
+def build_models(state: dict, device="cpu"):
+    """The extractor and banks of a checkpoint state, weights loaded (train mode)."""
+    from ..model import NeuralMeshModel
+    from .config import config_from_json
+
+    path = state.get("path", "<checkpoint>")
+    config = config_from_json(state["config"], f"{path} (field 'config')")
+    extractor = config.build_extractor(pretrained="none", progress=False)
+    bank = NeuralMeshModel(**state["bank_args"])
+    try:
+        extractor.load_state_dict(state["extractor"])
+        bank.load_state_dict(state["banks"])
+    except RuntimeError as err:
+        raise CheckpointError(f"{path}: weights do not fit the model of its config (fields 'extractor'/'banks'): {err}") from err
+    return config, extractor.to(device), bank.to(device)
+
+
+def load_for_inference(path_or_run_dir, device="cpu") -> TrainedNeMo:
+    """Load a checkpoint (a file, or a run directory's latest) for inference.
+
+    Nothing else is needed: the meshes, banks, weights and settings are all inside.
+    Raises :class:`CheckpointError` naming the file when it is missing or malformed.
+    """
+    from ..mesh import Mesh
+
+    state = load_checkpoint(path_or_run_dir, map_location="cpu")
+    path = state["path"]
+    config, extractor, bank = build_models(state, device)
+    try:
+        meshes = [Mesh(m["vertices"], m["faces"]) for m in state["meshes"]]
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"{path}: malformed field 'meshes' ({err})") from err
+    if len(meshes) != bank.num_subtypes or any(m.num_vertices != int(n) for m, n in zip(meshes, bank.num_vertices)):
+        raise CheckpointError(f"{path}: field 'meshes' does not match the vertex banks")
+    h, w = (int(v) for v in state["crop_size"])
+    return TrainedNeMo(
+        extractor=extractor.eval(),
+        mesh_model=bank.eval(),
+        meshes=[m.to(device) for m in meshes],
+        mesh_type=str(state["mesh_type"]),
+        category=str(state["category"]),
+        crop_size=(h, w),
+        config=config,
+        step=int(state["step"]),
+        path=path,
+    )

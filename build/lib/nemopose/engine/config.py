@@ -1,0 +1,393 @@
+"""``TrainConfig``: every setting of a training run, typed, with help text, and presets.
+
+The resolved config is written to ``<run_dir>/config.json`` at the start of every run and
+read back with :func:`load_config` (unknown keys, wrong types and out-of-range values
+raise :class:`ConfigError` naming the file and the key). The ``nemopose train`` command
+builds one option per field from the ``help`` metadata (:func:`click_options`), so the
+CLI and the config cannot drift apart.
+
+Presets (:data:`PRESETS`):
+
+* ``paper``: the published setup (ResNet50, ImageNet weights, Adam lr 1e-4,
+  weight decay 1e-4, global batch 108, 800 epochs, constant learning rate);
+* ``gpu-quick``: one GPU, a shorter run (batch 32, 100 epochs, bfloat16 autocast);
+* ``cpu-quick``: a small CPU run (ResNet18 from scratch, batch 8, 2 epochs).
+
+This module is light (no torch import) so that ``nemopose --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import json
+import typing
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Literal
+
+__all__ = [
+    "TrainConfig",
+    "ConfigError",
+    "PRESETS",
+    "RESUMABLE_FIELDS",
+    "load_config",
+    "save_config",
+    "config_from_json",
+    "click_options",
+    "cli_overrides",
+    "apply_overrides",
+    "CONFIG_FILE",
+]
+
+CONFIG_FILE = "config.json"
+
+
+class ConfigError(ValueError):
+    """A training setting is missing, malformed or inconsistent; the message names it."""
+
+
+def _f(default, help: str, **extra):
+    """A dataclass field with CLI help (and optional ``flag`` name) in its metadata."""
+    return field(default=default, metadata={"help": help, **extra})
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of one NeMo training run (one category, one mesh type).
+
+    ``batch_size`` is the *global* batch: the images of one optimiser step summed over
+    all processes and all accumulation steps. Each step's batch is split into
+    ``accumulation_steps`` consecutive chunks, and each chunk into ``world_size``
+    consecutive per-process parts, so the result does not depend on how many processes
+    share the work (see :mod:`nemopose.engine.trainer`).
+    """
+
+    # -- data
+    data: str = _f("", "Prepared dataset folder (holding manifest.json).")
+    category: str = _f("", "Category to train (one model per category).")
+    mesh_type: Literal["multi_cuboid", "single_cuboid", "cad"] = _f(
+        "multi_cuboid", "Mesh of the neural mesh model: one cuboid per subtype, one for all, or the CAD models.", flag="mesh"
+    )
+    split: str = _f("train", "Split of the prepared dataset to train on (e.g. train, train_seen).")
+    # -- model
+    backbone: Literal["resnet50", "resnet18"] = _f("resnet50", "Feature backbone (resnet50 as in the paper; resnet18 for CPU work).")
+    pretrained: Literal["imagenet", "none"] = _f("imagenet", "Backbone initialisation: torchvision ImageNet weights or random.")
+    feature_dim: int = _f(128, "Length of the unit feature vectors (128 in the paper).")
+    decoder_channels: tuple[int, ...] = _f(
+        (), "Widths of the two decoder stages (comma-separated; empty: the backbone's default, 512,256 for resnet50)."
+    )
+    batch_norm: Literal["sync", "local", "frozen"] = _f(
+        "sync",
+        "BatchNorm statistics: sync = over the whole (micro-)batch of all processes (equals a single-process run); "
+        "local = per process; frozen = running statistics fixed (eval-mode BN), affine parameters trained.",
+    )
+    # -- feature banks
+    num_clutter: int = _f(2560, "Rows of the clutter (background) feature bank (num_noise * max_group = 5 * 512).")
+    bank_momentum: float = _f(0.9, "Momentum m of the vertex bank update theta <- normalize(m theta + (1 - m) mean f).")
+    vertex_mean: Literal["visible", "batch"] = _f(
+        "visible", "Vertex bank update mean: over the images where the vertex is visible, or over the batch (release)."
+    )
+    # -- loss
+    temperature: float = _f(0.07, "Softmax temperature T of the logits f . theta / T.")
+    num_background: int = _f(5, "Background cells sampled per image (never a vertex cell).")
+    remove_near_pix: float = _f(48.0, "Vertices closer than this many crop pixels (2D) are not negatives of each other.")
+    clutter_weight: float = _f(0.005, "Weight of the clutter logits inside the softmax denominator.")
+    clutter_reg_weight: float = _f(0.1, "Weight of mean(background feature . vertex bank) in the loss.")
+    # -- optimisation
+    epochs: int = _f(800, "Epochs to train (passes over the training split).")
+    max_steps: int = _f(0, "Stop after this many optimiser steps in total (0: no limit); the schedule still spans --epochs.")
+    batch_size: int = _f(108, "Global batch: images per optimiser step over all processes and accumulation steps.")
+    accumulation_steps: int = _f(1, "Split each batch into this many chunks whose gradients are accumulated.")
+    lr: float = _f(1e-4, "Adam learning rate (before the schedule).")
+    weight_decay: float = _f(1e-4, "Adam weight decay (L2 added to the gradient, as torch.optim.Adam does).")
+    lr_schedule: Literal["constant", "step", "cosine"] = _f(
+        "constant",
+        "Learning-rate schedule: constant; step = lr * gamma^(number of milestones <= epoch); "
+        "cosine = from lr to --lr-min over all steps of --epochs.",
+    )
+    lr_milestones: tuple[int, ...] = _f((), "Epochs at which the step schedule multiplies the lr by --lr-gamma (comma-separated).")
+    lr_gamma: float = _f(0.2, "Factor of the step schedule at each milestone (compounding).")
+    lr_min: float = _f(0.0, "Final learning rate of the cosine schedule.")
+    amp: bool = _f(False, "Mixed precision (torch.autocast) on CUDA; the loss stays float32. Ignored on CPU.")
+    amp_dtype: Literal["bfloat16", "float16"] = _f("bfloat16", "Autocast dtype; float16 adds a gradient scaler.")
+    augment: Literal["none", "photometric"] = _f(
+        "none", "Training augmentation: photometric = colour jitter, blur and noise (annotations stay valid)."
+    )
+    # -- runtime
+    seed: int = _f(0, "Seed of the model initialisation, the data order, background cells and augmentation.")
+    device: Literal["auto", "cpu", "cuda"] = _f("auto", "Device: cuda when available (auto), or force cpu / cuda.")
+    num_workers: int = _f(4, "DataLoader worker processes per training process (0: load in the main process).")
+    checkpoint_every: int = _f(500, "Write a checkpoint every this many steps (0: never by step count).")
+    checkpoint_epochs: int = _f(1, "Also write one at the end of every this many epochs (0: never by epoch); always at the end.")
+    keep_checkpoints: int = _f(2, "How many of the newest checkpoints to keep (older ones are deleted).")
+    log_every: int = _f(10, "Append a line to metrics.jsonl every this many steps (and at the last step).")
+    progress: bool = _f(True, "Show a progress bar (on the main process).")
+
+    def __post_init__(self):
+        for f in fields(self):
+            _check_type(f, getattr(self, f.name), f"TrainConfig.{f.name}")
+            if _field_type(f) is float:  # JSON and Python may give ints for float fields
+                object.__setattr__(self, f.name, float(getattr(self, f.name)))
+        positive = ("feature_dim", "num_clutter", "epochs", "batch_size", "accumulation_steps", "keep_checkpoints", "log_every")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ConfigError(f"TrainConfig.{name} must be >= 1; got {getattr(self, name)}")
+        for name in ("max_steps", "num_background", "num_workers", "checkpoint_every", "checkpoint_epochs"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"TrainConfig.{name} must be >= 0; got {getattr(self, name)}")
+        checks = {
+            "lr": self.lr > 0,
+            "weight_decay": self.weight_decay >= 0,
+            "lr_gamma": self.lr_gamma > 0,
+            "lr_min": 0 <= self.lr_min <= self.lr,
+            "temperature": self.temperature > 0,
+            "clutter_weight": self.clutter_weight > 0,
+            "remove_near_pix": self.remove_near_pix >= 0,
+            "bank_momentum": 0.0 <= self.bank_momentum <= 1.0,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ConfigError(f"TrainConfig.{name} is out of range: {getattr(self, name)!r}")
+        if any(m < 0 for m in self.lr_milestones) or list(self.lr_milestones) != sorted(self.lr_milestones):
+            raise ConfigError(f"TrainConfig.lr_milestones must be non-negative epochs in increasing order; got {self.lr_milestones}")
+        if self.decoder_channels and (len(self.decoder_channels) != 2 or min(self.decoder_channels) < 1):
+            raise ConfigError(f"TrainConfig.decoder_channels must be empty or two positive widths; got {self.decoder_channels}")
+        if self.batch_size < self.accumulation_steps:
+            raise ConfigError(
+                f"TrainConfig.batch_size ({self.batch_size}) must be at least accumulation_steps ({self.accumulation_steps})"
+            )
+
+    # -- derived settings ----------------------------------------------------------------
+    def loss_config(self):
+        """The :class:`nemopose.model.ContrastiveLossConfig` of this run (stride 8)."""
+        from ..model import ContrastiveLossConfig
+
+        return ContrastiveLossConfig(
+            temperature=self.temperature,
+            stride=8,
+            num_background=self.num_background,
+            remove_near_pix=self.remove_near_pix,
+            clutter_weight=self.clutter_weight,
+            clutter_reg_weight=self.clutter_reg_weight,
+        )
+
+    def build_extractor(self, pretrained: str | None = None, progress: bool = True):
+        """The :class:`nemopose.model.FeatureExtractor` of this config (``pretrained``
+        overrides the config's initialisation, e.g. ``'none'`` before loading weights)."""
+        from ..model import FeatureExtractor
+
+        return FeatureExtractor(
+            backbone=self.backbone,
+            pretrained=pretrained or self.pretrained,
+            feature_dim=self.feature_dim,
+            decoder_channels=self.decoder_channels or None,
+            progress=progress,
+        )
+
+    def check_ready(self) -> None:
+        """Raise :class:`ConfigError` unless the fields a run needs are set."""
+        for name, flag in (("data", "--data"), ("category", "--category")):
+            if not getattr(self, name):
+                raise ConfigError(f"TrainConfig.{name} is not set (pass {flag})")
+
+    def to_json(self) -> dict:
+        out = asdict(self)
+        out["lr_milestones"] = list(self.lr_milestones)
+        out["decoder_channels"] = list(self.decoder_channels)
+        return out
+
+    def changed_fields(self, other: "TrainConfig") -> list[str]:
+        """Names of the fields whose values differ between ``self`` and ``other``."""
+        return [f.name for f in fields(self) if getattr(self, f.name) != getattr(other, f.name)]
+
+
+# -- type checks and JSON -----------------------------------------------------------------
+
+
+_HINTS: dict = {}
+
+
+def _field_type(f):
+    if not _HINTS:
+        _HINTS.update(typing.get_type_hints(TrainConfig))
+    return _HINTS[f.name]
+
+
+def _check_type(f, value, name: str) -> None:
+    kind = _field_type(f)
+    origin = typing.get_origin(kind)
+    if origin is Literal:
+        if value not in typing.get_args(kind):
+            raise ConfigError(f"{name} must be one of {list(typing.get_args(kind))}; got {value!r}")
+    elif kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name} must be true or false; got {value!r}")
+    elif kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{name} must be an integer; got {value!r}")
+    elif kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{name} must be a number; got {value!r}")
+    elif kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{name} must be a string; got {value!r}")
+    elif origin is tuple:
+        if not isinstance(value, tuple) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
+            raise ConfigError(f"{name} must be a list of integers; got {value!r}")
+    else:  # pragma: no cover - a new field of an unsupported type
+        raise TypeError(f"unsupported config field type {kind} for {f.name}")
+
+
+def config_from_json(obj: Any, path="<config>") -> TrainConfig:
+    """Build a :class:`TrainConfig` from decoded JSON; missing keys take their defaults.
+
+    Raises:
+        ConfigError: not an object, an unknown key, a wrong type or an out-of-range value;
+            the message names ``path`` and the key.
+    """
+    if not isinstance(obj, dict):
+        raise ConfigError(f"{path}: expected a JSON object of training settings; got {type(obj).__name__}")
+    known = {f.name: f for f in fields(TrainConfig)}
+    unknown = sorted(set(obj) - set(known))
+    if unknown:
+        raise ConfigError(f"{path}: unknown key '{unknown[0]}' (known keys: {', '.join(sorted(known))})")
+    values = {}
+    for key, value in obj.items():
+        if typing.get_origin(_field_type(known[key])) is tuple and isinstance(value, list):
+            value = tuple(value)
+        values[key] = value
+    try:
+        return TrainConfig(**values)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
+
+
+def save_config(config: TrainConfig, run_dir) -> Path:
+    """Write ``<run_dir>/config.json`` atomically; returns its path."""
+    from ..data.format import atomic_write_text
+
+    path = Path(run_dir) / CONFIG_FILE
+    atomic_write_text(path, json.dumps(config.to_json(), indent=2, sort_keys=True) + "\n")
+    return path
+
+
+def load_config(path) -> TrainConfig:
+    """Read a config file, or ``<run_dir>/config.json`` when ``path`` is a folder."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / CONFIG_FILE
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file does not exist")
+    try:
+        obj = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: not valid JSON ({err})") from None
+    return config_from_json(obj, path)
+
+
+# -- CLI options --------------------------------------------------------------------------
+
+
+def _flag(f) -> str:
+    return "--" + f.metadata.get("flag", f.name).replace("_", "-")
+
+
+def _parse_int_list(ctx, param, value):
+    if value is None:
+        return None
+    import click
+
+    try:
+        return tuple(int(v) for v in value.split(",") if v.strip())
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated integers; got {value!r}") from None
+
+
+def click_options(func):
+    """Decorate a click command with one option per :class:`TrainConfig` field.
+
+    Every option defaults to None ("not given"); :func:`cli_overrides` collects the
+    given ones. Option names are the field names with dashes (``mesh_type`` is
+    ``--mesh``); booleans are ``--x/--no-x`` switches.
+    """
+    import click
+
+    defaults = TrainConfig()
+    for f in reversed(fields(TrainConfig)):
+        kind = _field_type(f)
+        origin = typing.get_origin(kind)
+        flag = _flag(f)
+        help_text = f"{f.metadata['help']} [default: {_show(getattr(defaults, f.name))}; presets may change it]"
+        kwargs: dict = dict(default=None, help=help_text)
+        if origin is Literal:
+            option = click.option(flag, f.name, type=click.Choice(list(typing.get_args(kind))), **kwargs)
+        elif kind is bool:
+            option = click.option(f"{flag}/--no-{flag[2:]}", f.name, **kwargs)
+        elif kind is int:
+            option = click.option(flag, f.name, type=int, **kwargs)
+        elif kind is float:
+            option = click.option(flag, f.name, type=float, **kwargs)
+        elif origin is tuple:
+            option = click.option(flag, f.name, type=str, callback=_parse_int_list, metavar="N[,N...]", **kwargs)
+        else:
+            option = click.option(flag, f.name, type=str, **kwargs)
+        func = option(func)
+    return func
+
+
+def _show(value) -> str:
+    if isinstance(value, tuple):
+        return ",".join(str(v) for v in value) or "none"
+    if value == "":
+        return "none"
+    return str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def cli_overrides(options: dict) -> dict:
+    """The :class:`TrainConfig` fields given on the command line (non-None values)."""
+    names = {f.name for f in fields(TrainConfig)}
+    return {k: v for k, v in options.items() if k in names and v is not None}
+
+
+def apply_overrides(base: TrainConfig, overrides: dict) -> TrainConfig:
+    """``base`` with ``overrides`` applied; errors name the field."""
+    try:
+        return replace(base, **overrides)
+    except TypeError as err:
+        raise ConfigError(str(err)) from None
+
+
+#: Fields that may change when a run is resumed (they do not change what a step computes).
+RESUMABLE_FIELDS = frozenset(
+    {
+        "epochs",
+        "max_steps",
+        "device",
+        "num_workers",
+        "checkpoint_every",
+        "checkpoint_epochs",
+        "keep_checkpoints",
+        "log_every",
+        "progress",
+        "data",
+    }
+)
+
+PRESETS: dict[str, TrainConfig] = {
+    "paper": TrainConfig(
+        backbone="resnet50", pretrained="imagenet", lr=1e-4, weight_decay=1e-4, batch_size=108, epochs=800, lr_schedule="constant"
+    ),
+    "gpu-quick": TrainConfig(
+        backbone="resnet50", pretrained="imagenet", batch_size=32, epochs=100, amp=True, amp_dtype="bfloat16", checkpoint_every=500
+    ),
+    "cpu-quick": TrainConfig(
+        backbone="resnet18",
+        pretrained="none",
+        batch_size=8,
+        epochs=2,
+        num_clutter=512,
+        num_workers=2,
+        checkpoint_every=50,
+        log_every=1,
+        device="cpu",
+    ),
+}

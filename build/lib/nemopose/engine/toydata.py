@@ -1,0 +1,126 @@
+"""A tiny prepared dataset of coloured boxes, for engine tests, benchmarks and smoke runs.
+
+``write_toy_dataset`` writes a real prepared dataset (``docs/data-format.md``: manifest,
+records, PNG images, masks and ``cad`` / ``multi_cuboid`` / ``single_cuboid`` meshes) of
+one category whose subtypes are boxes of different proportions. Each box is painted with
+a smooth colour field of its CAD-frame position, ``rgb = 0.5 + 0.45 sin(k p + phase)``,
+so the appearance around a vertex tells which vertex it is; backgrounds are random
+blotchy noise. It is small enough (64 x 64 crops by default) to train a ResNet18 on a
+CPU in seconds, and its images carry real annotations (the PASCAL3D+ camera), so
+:class:`~nemopose.data.PreparedDataset` projects and z-buffers the vertices exactly as
+for real data. It is not a benchmark: use ``nemopose synth`` for that.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["write_toy_dataset", "toy_boxes"]
+
+
+def toy_boxes(num_subtypes: int) -> list[tuple[tuple[float, float, float], tuple[float, float, float]]]:
+    """``(box_min, box_max)`` of each subtype: subtype ``s`` is ``(1 + 0.35 s) x 1 x 1/(1 + 0.25 s)``."""
+    boxes = []
+    for s in range(num_subtypes):
+        half = (0.5 * (1.0 + 0.35 * s), 0.5, 0.5 / (1.0 + 0.25 * s))
+        boxes.append((tuple(-h for h in half), half))
+    return boxes
+
+
+def _colours(verts_obj: torch.Tensor) -> torch.Tensor:
+    k = torch.tensor([3.1, 3.7, 4.3], dtype=verts_obj.dtype)
+    phase = torch.tensor([0.3, 1.9, 4.1], dtype=verts_obj.dtype)
+    return 0.5 + 0.45 * torch.sin(verts_obj * k + phase)
+
+
+def _background(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    coarse = rng.random((max(2, h // 8), max(2, w // 8), 3))
+    up = np.kron(coarse, np.ones((8, 8, 1)))[:h, :w]
+    if up.shape[:2] != (h, w):  # crops that are not multiples of 8
+        up = np.pad(up, ((0, h - up.shape[0]), (0, w - up.shape[1]), (0, 0)), mode="edge")
+    return 0.15 + 0.7 * (0.7 * up + 0.3 * rng.random((h, w, 3)))
+
+
+def write_toy_dataset(
+    root,
+    num_images: int = 8,
+    *,
+    crop_size: tuple[int, int] = (64, 64),
+    num_subtypes: int = 2,
+    target_vertices: int = 60,
+    category: str = "box",
+    seed: int = 0,
+    fill: float = 0.6,
+) -> Path:
+    """Write a toy prepared dataset into ``root`` (split ``train``); returns ``root``.
+
+    Args:
+        num_images: images of the split; image ``i`` shows subtype ``i % num_subtypes + 1``.
+        crop_size: ``(H, W)``, multiples of 32 for the backbone.
+        num_subtypes: boxes of different proportions (:func:`toy_boxes`).
+        target_vertices: about how many vertices each cuboid mesh gets.
+        fill: the unit box spans about this share of the smaller crop side.
+    """
+    from ..data.format import CategoryInfo, Manifest, Record, save_image, save_mask, write_category_meshes, write_manifest, write_records
+    from ..geometry import PascalCamera
+    from ..mesh import cuboid_mesh
+    from ..render import render_features
+
+    root = Path(root)
+    h, w = (int(v) for v in crop_size)
+    boxes = toy_boxes(num_subtypes)
+    cad = [cuboid_mesh(torch.tensor(lo, dtype=torch.float64), torch.tensor(hi, dtype=torch.float64), 400) for lo, hi in boxes]
+    counts = write_category_meshes(root, category, cad, target_vertices)
+    distance = 5.0
+    viewport = fill * min(h, w) * distance / 1.6  # the box diagonal is about 1.6 units
+    rng = np.random.default_rng(seed)
+    records = []
+    for i in range(num_images):
+        sub = i % num_subtypes
+        azimuth = float(rng.uniform(0.0, 2.0 * math.pi))
+        elevation = float(rng.uniform(0.1, 0.6))
+        theta = float(rng.uniform(-0.2, 0.2))
+        principal = (w / 2 + float(rng.uniform(-0.08, 0.08)) * w, h / 2 + float(rng.uniform(-0.08, 0.08)) * h)
+        camera = PascalCamera(
+            azimuth=torch.tensor([azimuth], dtype=torch.float64),
+            elevation=torch.tensor([elevation], dtype=torch.float64),
+            theta=torch.tensor([theta], dtype=torch.float64),
+            distance=torch.tensor([distance], dtype=torch.float64),
+            principal=torch.tensor([principal], dtype=torch.float64),
+            focal=1.0,
+            viewport=viewport,
+        )
+        mesh = cad[sub]
+        rgb, mask = render_features(mesh.vertices, mesh.faces, _colours(mesh.vertices), camera, (h, w))
+        rgb = rgb[0].permute(1, 2, 0).numpy()
+        mask = mask[0].numpy()
+        image = np.where(mask[..., None], rgb, _background(rng, h, w))
+        image = np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        rid = f"toy_{i:05d}"
+        ys, xs = np.nonzero(mask)
+        box = (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)) if len(xs) else (0.0, 0.0, float(w), float(h))
+        record = Record(
+            id=rid,
+            image=f"train/images/{rid}.png",
+            azimuth=azimuth,
+            elevation=elevation,
+            theta=theta,
+            distance=distance,
+            principal=principal,
+            focal=1.0,
+            viewport=viewport,
+            cad_index=sub + 1,
+            box=box,
+            object_mask=f"train/masks/{rid}_object.png",
+        )
+        save_image(root / category / record.image, image)
+        save_mask(root / category / record.object_mask, mask)
+        records.append(record)
+    write_records(root / category / "train" / "records.jsonl", records)
+    info = CategoryInfo(crop_size=(h, w), num_subtypes=num_subtypes, meshes=counts, splits={"train": len(records)})
+    write_manifest(root, Manifest(categories={category: info}, created={"tool": "nemopose.engine.toydata", "seed": seed}))
+    return root

@@ -1,0 +1,530 @@
+"""The NeMo training loop (``nemopose train``).
+
+One optimiser step on a global batch of ``B`` images (``B`` over all processes and
+accumulation chunks, see :mod:`nemopose.engine.batches`):
+
+1. for each accumulation chunk ``k``, each process runs the backbone on its part,
+   computes :func:`~nemopose.model.contrastive_loss` against the feature banks (which do
+   not change during the step) and back-propagates its share of the global objective;
+2. the optimiser (Adam) steps once, with the learning rate of the schedule;
+3. the vertex features, visibility, subtypes and background features of every
+   process and chunk are all-gathered in global-batch order and every process applies
+   the same bank update (:meth:`NeuralMeshModel.update_vertices` /
+   :meth:`~NeuralMeshModel.update_clutter`), so the banks stay identical everywhere.
+
+The global objective is that of one process on the whole batch::
+
+    L = mean over all visible vertices of the batch (cross-entropy)
+      + clutter_reg_weight * mean over all background cells of the batch (g . mean theta)
+
+The loss averages over visible vertices, so plain per-process means would weight an
+image by how many vertices its neighbours show. Instead each part ``(k, r)`` weights its
+means by its share of the global counts, ``n_vis(k, r) / N_vis`` and
+``n_bg(k, r) / N_bg``, which are known before the forward pass (visibility and the
+background cells come with the batch); DDP averages gradients over the ``W`` processes,
+so each process multiplies its loss by ``W``. With BatchNorm in ``sync`` mode (the
+statistics of each chunk span all processes) a step on ``W`` processes equals the
+single-process step up to float rounding; ``local`` keeps per-process statistics
+(the equality then only holds for BN-free parts), ``frozen`` uses the running statistics.
+Accumulation chunks have their own BN statistics, as in any accumulation scheme.
+
+Checkpoints are written by rank 0 every ``checkpoint_every`` steps, at the end of every
+``checkpoint_epochs``-th epoch and at the end; ``resume=True`` continues from the latest one exactly: the data order,
+background cells and augmentation are functions of ``(seed, epoch, index)``, the
+learning rate is a function of the step, and the model, banks, optimiser, scaler and RNG
+states are restored.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..model import NeuralMeshModel, contrastive_loss
+from . import distributed as D
+from .batches import StepBatchSampler, TrainingSamples, sample_seed, steps_per_epoch
+from .checkpoint import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    checkpoint_path,
+    latest_checkpoint,
+    load_checkpoint,
+    prune_checkpoints,
+    save_checkpoint,
+)
+from .config import RESUMABLE_FIELDS, ConfigError, TrainConfig, config_from_json, save_config
+from .schedule import learning_rate
+
+__all__ = ["NonFiniteLossError", "TrainResult", "Trainer", "train", "METRICS_FILE"]
+
+log = logging.getLogger(__name__)
+
+METRICS_FILE = "metrics.jsonl"
+_BANK_SEED_STREAM = 7
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss of a step was NaN or infinite; ``step`` (1-based) and ``epoch`` name it.
+    Raised before the optimiser step, so the model and the last checkpoint stay finite."""
+
+    def __init__(self, message: str, step: int, epoch: int):
+        super().__init__(message)
+        self.step = step
+        self.epoch = epoch
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns: the run folder, optimiser steps done, the last
+    checkpoint written (None when no step ran) and the last metrics line."""
+
+    run_dir: Path
+    step: int
+    checkpoint: Path | None
+    metrics: dict = field(default_factory=dict)
+
+
+def _rng_state() -> dict:
+    np_state = np.random.get_state()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "name": np_state[0],
+            "keys": torch.from_numpy(np_state[1].astype(np.int64)),
+            "pos": int(np_state[2]),
+            "has_gauss": int(np_state[3]),
+            "gauss": float(np_state[4]),
+        },
+        "python": random.getstate(),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    if "cuda" in state and torch.cuda.is_available() and len(state["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+
+
+def _pad_rows(x: torch.Tensor, rows: int) -> torch.Tensor:
+    """Zero-pad dim 1 of (B, V, ...) to ``rows``."""
+    if x.shape[1] == rows:
+        return x
+    pad = x.new_zeros((x.shape[0], rows - x.shape[1], *x.shape[2:]))
+    return torch.cat([x, pad], dim=1)
+
+
+class Trainer:
+    """Builds everything a run needs and trains it (see the module docstring).
+
+    Args:
+        config: the run's settings.
+        run_dir: output folder (``config.json``, ``metrics.jsonl``, ``checkpoints/``).
+        resume: continue from the latest checkpoint of ``run_dir`` (start fresh when
+            there is none); without it ``run_dir`` must not hold checkpoints.
+        dataset: an opened :class:`~nemopose.data.PreparedDataset` to use instead of
+            opening ``config.data`` (its meshes and crop size are used).
+
+    Raises:
+        ConfigError: inconsistent settings, a run folder that already holds a run, or
+            a resumed run whose settings changed (other than :data:`RESUMABLE_FIELDS`).
+    """
+
+    def __init__(self, config: TrainConfig, run_dir, *, resume: bool = False, dataset=None):
+        if dataset is None:
+            config.check_ready()
+        self.run_dir = Path(run_dir)
+        self.ctx = D.init_distributed(config.device)
+        try:
+            self._setup(config, resume, dataset)
+        except BaseException:
+            D.shutdown_distributed(self.ctx)
+            raise
+
+    # ------------------------------------------------------------------ setup
+    def _setup(self, config: TrainConfig, resume: bool, dataset) -> None:
+        ctx = self.ctx
+        self.device = ctx.device
+        self.is_main = ctx.is_main
+        state = None
+        latest = latest_checkpoint(self.run_dir)
+        if latest is not None and not resume:
+            raise ConfigError(f"{self.run_dir} already holds checkpoints ({latest.name}); pass --resume or choose a new --out")
+        if resume and latest is not None:
+            state = load_checkpoint(latest, map_location="cpu")
+            saved = config_from_json(state["config"], f"{latest} (field 'config')")
+            changed = [name for name in config.changed_fields(saved) if name not in RESUMABLE_FIELDS]
+            if changed:
+                raise ConfigError(
+                    f"cannot resume {self.run_dir} with other settings: {', '.join(changed)} "
+                    f"(saved: {', '.join(f'{n}={getattr(saved, n)!r}' for n in changed)}); "
+                    f"only {', '.join(sorted(RESUMABLE_FIELDS))} may change"
+                )
+        elif resume and self.is_main:
+            log.info("no checkpoint in %s; starting a new run", self.run_dir)
+        self.config = config
+
+        # Data: rank 0 opens the dataset first so that it writes the vertex cache once.
+        if dataset is None:
+            from ..data import PreparedDataset
+
+            def open_dataset():
+                return PreparedDataset(config.data, config.category, config.split, mesh_type=config.mesh_type, progress=self.is_main)
+
+            if self.is_main:
+                dataset = open_dataset()
+            D.barrier()
+            if not self.is_main:
+                dataset = open_dataset()
+        self.dataset = dataset
+        self.meshes = list(dataset.meshes(dataset.mesh_type))
+        self.crop_size = tuple(int(v) for v in dataset.image_size)
+        if self.crop_size[0] % 32 or self.crop_size[1] % 32:
+            raise ConfigError(f"crop size {self.crop_size} of {config.category!r} is not a multiple of 32 (the backbone's stride)")
+        self.num_samples = len(dataset)
+        if self.num_samples == 0:
+            raise ConfigError(f"split {config.split!r} of {config.category!r} is empty")
+        self.steps_per_epoch = steps_per_epoch(self.num_samples, config.batch_size)
+        self.total_steps = config.epochs * self.steps_per_epoch
+        if config.max_steps:
+            self.total_steps = min(self.total_steps, config.max_steps)
+        batch = min(config.batch_size, self.num_samples)
+        if batch < config.accumulation_steps * ctx.world_size:
+            raise ConfigError(
+                f"the global batch ({batch} images) must be at least accumulation_steps * processes "
+                f"({config.accumulation_steps} * {ctx.world_size})"
+            )
+        if batch < config.batch_size and self.is_main:
+            log.warning("the split has only %d images; using a global batch of %d instead of %d", batch, batch, config.batch_size)
+        if state is not None and (int(state.get("num_samples", -1)) != self.num_samples):
+            raise ConfigError(
+                f"cannot resume: the checkpoint was trained on {state.get('num_samples')} images, the split now has {self.num_samples}"
+            )
+
+        # Model and banks.
+        _seed_everything(config.seed)
+        pretrained = "none" if state is not None else config.pretrained
+        if pretrained == "imagenet" and not self.is_main:
+            D.barrier()  # let rank 0 fill the torch hub cache first
+        extractor = config.build_extractor(pretrained, progress=self.is_main)
+        if pretrained == "imagenet" and self.is_main:
+            D.barrier()
+        bank_generator = torch.Generator().manual_seed(sample_seed(config.seed, 0, -1, _BANK_SEED_STREAM))
+        self.bank_args = dict(
+            num_vertices=[m.num_vertices for m in self.meshes],
+            feature_dim=config.feature_dim,
+            num_clutter=config.num_clutter,
+            momentum=config.bank_momentum,
+            vertex_mean=config.vertex_mean,
+        )
+        bank = NeuralMeshModel(**self.bank_args, generator=bank_generator)
+        if state is not None:
+            extractor.load_state_dict(state["extractor"])
+            bank.load_state_dict(state["banks"])
+        extractor = D.convert_batchnorm(extractor, config.batch_norm, ctx).to(self.device)
+        self.extractor = extractor
+        self.bank = bank.to(self.device)
+        self.loss_config = config.loss_config()
+        self.optimizer = torch.optim.Adam(extractor.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        self.use_amp = bool(config.amp and self.device.type == "cuda")
+        self.amp_dtype = torch.bfloat16 if config.amp_dtype == "bfloat16" else torch.float16
+        self.scaler = torch.amp.GradScaler("cuda") if self.use_amp and self.amp_dtype == torch.float16 else None
+        if config.amp and not self.use_amp and self.is_main:
+            log.warning("--amp is ignored on %s (autocast is used on CUDA only)", self.device)
+        self.step = 0
+        if state is not None:
+            self.optimizer.load_state_dict(state["optimizer"])
+            if self.scaler is not None and state.get("scaler"):
+                self.scaler.load_state_dict(state["scaler"])
+            self.step = int(state["step"])
+            if "rng" in state:
+                _set_rng_state(state["rng"])
+        if self.device.type == "cuda":
+            torch.backends.cudnn.benchmark = True
+        # With synchronised or frozen BN the buffers agree on every process already.
+        self.model = D.wrap_ddp(extractor, ctx, broadcast_buffers=config.batch_norm == "local")
+        self.last_checkpoint = latest if state is not None else None
+        self.last_metrics: dict = {}
+
+        if self.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            save_config(config, self.run_dir)
+            self._trim_metrics(self.step)
+
+    # ------------------------------------------------------------------ helpers
+    def _trim_metrics(self, step: int) -> None:
+        """Drop metrics lines of steps after ``step`` (left by a run killed after its
+        last checkpoint; they are recomputed)."""
+        path = self.run_dir / METRICS_FILE
+        if not path.is_file():
+            return
+        kept = []
+        for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                entry = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a torn last line
+            if isinstance(entry, dict) and int(entry.get("step", 0)) <= step:
+                kept.append(line)
+        from ..data.format import atomic_write_text
+
+        atomic_write_text(path, "".join(line + "\n" for line in kept))
+
+    def _set_train_mode(self) -> None:
+        self.model.train()
+        if self.config.batch_norm == "frozen":
+            for m in self.model.modules():
+                if isinstance(m, (nn.BatchNorm2d, nn.SyncBatchNorm)):
+                    m.eval()
+
+    def checkpoint_state(self) -> dict:
+        """The dict a checkpoint holds (see :mod:`nemopose.engine.checkpoint`)."""
+        from .. import __version__
+
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "nemopose_version": __version__,
+            "config": self.config.to_json(),
+            "category": self.config.category or getattr(self.dataset, "category", ""),
+            "mesh_type": self.dataset.mesh_type,
+            "crop_size": list(self.crop_size),
+            "meshes": [{"vertices": m.vertices.detach().cpu(), "faces": m.faces.detach().cpu()} for m in self.meshes],
+            "extractor": {k: v.detach().cpu() for k, v in D.unwrap(self.model).state_dict().items()},
+            "banks": {k: v.detach().cpu() for k, v in self.bank.state_dict().items()},
+            "bank_args": dict(self.bank_args),
+            "optimizer": self.optimizer.state_dict(),
+            "scaler": self.scaler.state_dict() if self.scaler is not None else None,
+            "step": self.step,
+            "epoch": self.step // self.steps_per_epoch,
+            "steps_per_epoch": self.steps_per_epoch,
+            "num_samples": self.num_samples,
+            "rng": _rng_state(),
+        }
+
+    def save(self) -> Path | None:
+        """Write a checkpoint of the current step (rank 0) and prune old ones."""
+        path = None
+        if self.is_main:
+            path = save_checkpoint(checkpoint_path(self.run_dir, self.step), self.checkpoint_state())
+            prune_checkpoints(self.run_dir, self.config.keep_checkpoints)
+            self.last_checkpoint = path
+        return path
+
+    def make_loader(self, start_step: int, end_step: int):
+        """DataLoader yielding this process's ``accumulation_steps`` micro-batches per step."""
+        from ..data import collate
+
+        cfg = self.config
+        samples = TrainingSamples(self.dataset, cfg.seed, cfg.num_background, self.loss_config.stride, cfg.augment)
+        sampler = StepBatchSampler(
+            self.num_samples, cfg.batch_size, cfg.accumulation_steps, self.ctx.world_size, self.ctx.rank, cfg.seed, start_step, end_step
+        )
+        return torch.utils.data.DataLoader(
+            samples,
+            batch_sampler=sampler,
+            num_workers=cfg.num_workers,
+            collate_fn=collate,
+            pin_memory=self.device.type == "cuda",
+            persistent_workers=False,
+        )
+
+    # ------------------------------------------------------------------ one step
+    def train_step(self, micro_batches: list[dict], step: int, timings: dict | None = None) -> dict:
+        """Run optimiser step ``step`` (0-based) on this process's micro-batches.
+
+        Args:
+            micro_batches: ``accumulation_steps`` collated batches of
+                :class:`TrainingSamples` (this process's part of each chunk).
+            step: the step index (sets the learning rate; names a non-finite loss).
+            timings: when given, seconds per phase are added to it (synchronising CUDA):
+                ``forward`` (backbone), ``loss``, ``backward``, ``optimizer``, ``banks``.
+        Returns:
+            ``{'loss', 'contrastive', 'clutter_reg', 'lr', 'images'}`` of the global batch.
+        Raises:
+            NonFiniteLossError: on every process when any process saw a non-finite loss.
+        """
+        cfg, dev = self.config, self.device
+        world = self.ctx.world_size
+
+        def tick(name, since):
+            if timings is None:
+                return since
+            if dev.type == "cuda":
+                torch.cuda.synchronize(dev)
+            now = time.perf_counter()
+            timings[name] = timings.get(name, 0.0) + now - since
+            return now
+
+        # The schedule spans the planned epochs; --max-steps only stops early.
+        lr = learning_rate(cfg, step, self.steps_per_epoch, cfg.epochs * self.steps_per_epoch)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        self._set_train_mode()
+        self.bank.eval()
+
+        # Global counts of loss terms (known before the forward pass) -> the weights.
+        local = torch.tensor(
+            [[float(b["visible"].sum()), float((b["background_cells"] >= 0).sum()), float(b["image"].shape[0])] for b in micro_batches],
+            dtype=torch.float64,
+            device=dev,
+        )
+        totals = D.all_reduce_sum(local.sum(0))
+        n_vis, n_bg, n_img = (max(1.0, float(v)) for v in totals)
+
+        self.optimizer.zero_grad(set_to_none=True)
+        sums = torch.zeros(3, dtype=torch.float64, device=dev)  # weighted contrastive, weighted reg, non-finite
+        kept = []
+        t = time.perf_counter()
+        for k, batch in enumerate(micro_batches):
+            images = batch["image"].to(dev, non_blocking=True)
+            verts = batch["vertices_2d"].to(dev, non_blocking=True)
+            visible = batch["visible"].to(dev, non_blocking=True)
+            subtype = batch["mesh_index"].to(dev, non_blocking=True)
+            cells = batch["background_cells"].to(dev, non_blocking=True)
+            sync = D.no_sync(self.model) if k < len(micro_batches) - 1 else contextlib.nullcontext()
+            with sync:
+                with torch.autocast(device_type=dev.type, dtype=self.amp_dtype, enabled=self.use_amp):
+                    features = self.model(images)
+                t = tick("forward", t)
+                out = contrastive_loss(features.float(), verts, visible, subtype, self.bank, self.loss_config, background_cells=cells)
+                w_vis = float(local[k, 0]) / n_vis
+                w_bg = float(local[k, 1]) / n_bg
+                loss = (w_vis * out.contrastive + cfg.clutter_reg_weight * w_bg * out.clutter_reg) * world
+                t = tick("loss", t)
+                (self.scaler.scale(loss) if self.scaler is not None else loss).backward()
+                t = tick("backward", t)
+            if bool(torch.isfinite(out.loss).item()):
+                sums[0] += w_vis * out.contrastive.detach().double()
+                sums[1] += w_bg * out.clutter_reg.detach().double()
+            else:
+                sums[2] += 1.0
+            kept.append((out.vertex_features, out.visible, subtype, out.background_features))
+
+        sums = D.all_reduce_sum(sums)
+        epoch = step // self.steps_per_epoch
+        if float(sums[2]) > 0:
+            last = f"; the last checkpoint is {self.last_checkpoint}" if self.last_checkpoint else ""
+            raise NonFiniteLossError(
+                f"non-finite loss at step {step + 1} (epoch {epoch}); stopping before the optimiser step{last}",
+                step=step + 1,
+                epoch=epoch,
+            )
+        if self.scaler is not None:
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+        else:
+            self.optimizer.step()
+        t = tick("optimizer", t)
+
+        # Bank update from the whole global batch, in global order (chunk, then rank).
+        vmax = self.bank.max_vertices
+        feats, vis, subs, bgs = [], [], [], []
+        for f_v, v, s, g in kept:
+            feats.append(D.all_gather_cat(_pad_rows(f_v, vmax)))
+            vis.append(D.all_gather_cat(_pad_rows(v, vmax)))
+            subs.append(D.all_gather_cat(s))
+            bgs.append(D.all_gather_cat(g))
+        self.bank.update_vertices(torch.cat(subs), torch.cat(feats), torch.cat(vis))
+        self.bank.update_clutter(torch.cat(bgs))
+        tick("banks", t)
+
+        contrastive, reg = float(sums[0]), float(sums[1])
+        return {
+            "loss": contrastive + cfg.clutter_reg_weight * reg,
+            "contrastive": contrastive,
+            "clutter_reg": reg,
+            "lr": lr,
+            "images": int(n_img),
+        }
+
+    # ------------------------------------------------------------------ the loop
+    def fit(self) -> TrainResult:
+        """Train from the current step to the end (``epochs`` / ``max_steps``)."""
+        from tqdm import tqdm
+
+        cfg = self.config
+        start, end = self.step, self.total_steps
+        if start >= end:
+            if self.is_main:
+                log.info("nothing to do: the run is at step %d of %d", start, end)
+            return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics)
+        loader = iter(self.make_loader(start, end))
+        bar = tqdm(total=end, initial=start, unit="step", desc="train", disable=not (self.is_main and cfg.progress), dynamic_ncols=True)
+        metrics_file = open(self.run_dir / METRICS_FILE, "a", encoding="utf-8") if self.is_main else None
+        t_start = t_log = time.perf_counter()
+        images_since_log = 0
+        try:
+            for step in range(start, end):
+                micro = [next(loader) for _ in range(cfg.accumulation_steps)]
+                stats = self.train_step(micro, step)
+                self.step = step + 1
+                images_since_log += stats["images"]
+                epoch_end = self.step % self.steps_per_epoch == 0
+                if self.step % cfg.log_every == 0 or self.step == end or epoch_end:
+                    now = time.perf_counter()
+                    rate = images_since_log / max(now - t_log, 1e-9)
+                    t_log, images_since_log = now, 0
+                    entry = {
+                        "step": self.step,
+                        "epoch": step // self.steps_per_epoch,
+                        "loss": stats["loss"],
+                        "contrastive": stats["contrastive"],
+                        "clutter_reg": stats["clutter_reg"],
+                        "lr": stats["lr"],
+                        "images_per_s": rate,
+                        "elapsed_s": now - t_start,
+                    }
+                    self.last_metrics = entry
+                    if metrics_file is not None:
+                        metrics_file.write(json.dumps(entry) + "\n")
+                        metrics_file.flush()
+                    bar.set_postfix(loss=f"{stats['loss']:.4f}", img_s=f"{rate:.1f}", refresh=False)
+                bar.update(1)
+                by_steps = cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0
+                by_epochs = epoch_end and cfg.checkpoint_epochs and (self.step // self.steps_per_epoch) % cfg.checkpoint_epochs == 0
+                if by_steps or by_epochs or self.step == end:
+                    self.save()
+        finally:
+            bar.close()
+            if metrics_file is not None:
+                metrics_file.close()
+        D.barrier()
+        return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics)
+
+    def close(self) -> None:
+        """Leave the process group if this trainer created it."""
+        D.shutdown_distributed(self.ctx)
+
+
+def train(config: TrainConfig, run_dir, *, resume: bool = False, dataset=None) -> TrainResult:
+    """Train a NeMo model (see :class:`Trainer`); returns a :class:`TrainResult`.
+
+    Under ``torchrun`` every process calls this; rank 0 writes the run folder.
+    """
+    trainer = Trainer(config, run_dir, resume=resume, dataset=dataset)
+    try:
+        return trainer.fit()
+    finally:
+        trainer.close()

@@ -1,0 +1,36 @@
+"""Evaluation: pose metrics and tables (``metrics``), the ``evaluate`` run over prepared
+test splits with resumable, shardable prediction files (``evaluate``), the paper's
+figure panels (``figures``), and ``visualize`` / ``infer`` (``visualize``)."""
+
+from .evaluate import EvalError, EvalSummary, evaluate, merge_shards, read_predictions, shard_indices, write_reports
+from .metrics import (
+    LEVEL_SPLITS,
+    PoseMetrics,
+    category_table_markdown,
+    class_mean,
+    metrics_by_category,
+    pose_errors,
+    summarize,
+    table1_markdown,
+)
+from .visualize import infer, visualize
+
+__all__ = [
+    "LEVEL_SPLITS",
+    "PoseMetrics",
+    "category_table_markdown",
+    "class_mean",
+    "metrics_by_category",
+    "pose_errors",
+    "summarize",
+    "table1_markdown",
+    "EvalError",
+    "EvalSummary",
+    "evaluate",
+    "merge_shards",
+    "read_predictions",
+    "shard_indices",
+    "write_reports",
+    "infer",
+    "visualize",
+]

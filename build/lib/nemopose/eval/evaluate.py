@@ -1,0 +1,417 @@
+"""``nemopose evaluate``: poses for the test splits of a prepared dataset, and the tables.
+
+Layout of an output folder (several categories may share one; each category's
+checkpoint is evaluated by its own call)::
+
+    <out>/predictions/<category>/settings.json          pose settings + checkpoint they came from
+    <out>/predictions/<category>/<split>.<mode>.jsonl   one JSON line per image (see below)
+    <out>/predictions/<category>/<split>.<mode>.rank<r>.jsonl   shard files while running
+    <out>/metrics.json      {model: {split: {category: metrics, "mean": class mean}}}
+    <out>/table.md          the paper's Table 1 (class means) + per-category tables
+
+``mode`` is ``given`` (the ground-truth subtype, the paper's setting) or ``all``
+("w/o subtype": every subtype's mesh, the lowest loss wins); they are reported as two
+models, ``<name>`` and ``<name> w/o subtype``.
+
+Resumable: predictions are appended per finished batch (flush + fsync), and a rerun
+skips every image whose id is already in the split's prediction or shard files. Under
+``torchrun`` image ``i`` of a split goes to rank ``i % world_size``; each rank appends to
+its own shard file, and rank 0 merges the shards (in dataset order, atomically) once all
+ranks are done, then writes the metrics and tables from every prediction file in
+``<out>``.
+
+A prediction line holds the predicted pose, the ground truth and the rotation error::
+
+    {"id", "category", "split", "level", "mode", "azimuth", "elevation", "theta",
+     "distance", "principal", "subtype", "loss", "init_loss", "init_index",
+     "occluded_fraction", "gt_azimuth", "gt_elevation", "gt_theta", "gt_distance",
+     "gt_subtype", "error", "error_deg"}
+
+(angles in radians, ``subtype`` 0-based; ``error`` is the geodesic rotation error).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import torch
+
+from ..data.format import PreparedFormatError, atomic_write_text
+from .metrics import category_table_markdown, metrics_by_category, pose_errors, table1_markdown
+
+__all__ = [
+    "EvalError",
+    "EvalSummary",
+    "SUBTYPE_MODES",
+    "evaluate",
+    "shard_indices",
+    "read_predictions",
+    "merge_shards",
+    "write_reports",
+    "default_model_name",
+    "build_solver",
+]
+
+log = logging.getLogger(__name__)
+
+#: ``--subtype`` choices -> the prediction modes they run.
+SUBTYPE_MODES = {"given": ("given",), "all": ("all",), "both": ("given", "all")}
+_MODEL_NAMES = {"multi_cuboid": "NeMo-MultiCuboid", "single_cuboid": "NeMo-SingleCuboid", "cad": "NeMo"}
+
+
+class EvalError(ValueError):
+    """Evaluation inputs or outputs are inconsistent; the message names the file or field."""
+
+
+@dataclass
+class EvalSummary:
+    """What one ``evaluate`` call did (on this process)."""
+
+    category: str
+    solved: dict = field(default_factory=dict)  # "<split>.<mode>" -> images solved now
+    skipped: dict = field(default_factory=dict)  # "<split>.<mode>" -> images already done
+    metrics_file: Path | None = None
+    table_file: Path | None = None
+
+
+def default_model_name(mesh_type: str) -> str:
+    return _MODEL_NAMES.get(mesh_type, f"NeMo-{mesh_type}")
+
+
+def shard_indices(n: int, rank: int, world_size: int) -> list[int]:
+    """The dataset rows one process handles: ``i % world_size == rank``."""
+    if world_size < 1 or not 0 <= rank < world_size:
+        raise ValueError(f"expected 0 <= rank < world_size; got rank {rank}, world_size {world_size}")
+    return list(range(rank, n, world_size))
+
+
+# -- prediction files ------------------------------------------------------------------------
+
+
+def _prediction_dir(out_dir, category: str) -> Path:
+    return Path(out_dir) / "predictions" / category
+
+
+def _merged_file(out_dir, category, split, mode) -> Path:
+    return _prediction_dir(out_dir, category) / f"{split}.{mode}.jsonl"
+
+
+def _shard_file(out_dir, category, split, mode, rank) -> Path:
+    return _prediction_dir(out_dir, category) / f"{split}.{mode}.rank{rank}.jsonl"
+
+
+def _shard_files(out_dir, category, split, mode) -> list[Path]:
+    folder = _prediction_dir(out_dir, category)
+    if not folder.is_dir():
+        return []
+    prefix = f"{split}.{mode}.rank"
+    return sorted(p for p in folder.iterdir() if p.name.startswith(prefix) and p.name.endswith(".jsonl"))
+
+
+def read_predictions(path) -> list[dict]:
+    """The JSON lines of a prediction file ([] when it does not exist).
+
+    A torn last line (a run killed while writing) is ignored; any other malformed line
+    raises :class:`EvalError` naming the file and the line.
+    """
+    path = Path(path)
+    if not path.is_file():
+        return []
+    lines = path.read_text(encoding="utf-8").split("\n")
+    rows = []
+    for number, text in enumerate(lines, start=1):
+        if not text.strip():
+            continue
+        try:
+            row = json.loads(text)
+        except json.JSONDecodeError as err:
+            if number == len(lines):  # the last line has no newline: torn write
+                log.warning("%s: ignoring a torn last line", path)
+                continue
+            raise EvalError(f"{path}: line {number} is not valid JSON ({err.msg})") from err
+        if not isinstance(row, dict) or "id" not in row:
+            raise EvalError(f"{path}: line {number} is not a prediction (field 'id' missing)")
+        rows.append(row)
+    return rows
+
+
+def _done_ids(out_dir, category, split, mode) -> set[str]:
+    done = {r["id"] for r in read_predictions(_merged_file(out_dir, category, split, mode))}
+    for shard in _shard_files(out_dir, category, split, mode):
+        done |= {r["id"] for r in read_predictions(shard)}
+    return done
+
+
+def _append_rows(path: Path, rows: Sequence[dict]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a", encoding="utf-8") as f:
+        for row in rows:
+            f.write(json.dumps(row, sort_keys=True) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def merge_shards(out_dir, category: str, split: str, mode: str, order: Sequence[str] | None = None) -> Path:
+    """Fold the shard files of a split into its prediction file (atomically), in ``order``
+    (dataset ids; others after them), one row per id; the shard files are removed."""
+    merged = _merged_file(out_dir, category, split, mode)
+    shards = _shard_files(out_dir, category, split, mode)
+    rows: dict[str, dict] = {}
+    for path in [merged] + shards:
+        for row in read_predictions(path):
+            rows.setdefault(row["id"], row)
+    rank_of = {rid: n for n, rid in enumerate(order or [])}
+    ordered = sorted(rows.values(), key=lambda r: (rank_of.get(r["id"], len(rank_of)), r["id"]))
+    merged.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(merged, "".join(json.dumps(r, sort_keys=True) + "\n" for r in ordered))
+    for path in shards:
+        path.unlink(missing_ok=True)
+    return merged
+
+
+def _check_settings(out_dir, category: str, settings: dict) -> None:
+    """Refuse to mix predictions made with different settings in one folder.
+
+    Everything that changes a prediction must match the folder's ``settings.json``; the
+    model name (cosmetic) and the checkpoint's file path may change (the name is updated).
+    """
+    path = _prediction_dir(out_dir, category) / "settings.json"
+    cosmetic = ("model", "checkpoint")
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as err:
+            raise EvalError(f"{path}: not valid JSON ({err.msg})") from err
+        changed = sorted(k for k in settings if k not in cosmetic and old.get(k) != settings[k])
+        if changed:
+            raise EvalError(
+                f"{path}: the predictions in this folder were made with other settings "
+                f"(field {changed[0]!r}: {old.get(changed[0])!r} there, {settings[changed[0]]!r} now); use another --out"
+            )
+        if old.get("model") == settings["model"]:
+            return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(settings, indent=2, sort_keys=True) + "\n")
+
+
+# -- reports ---------------------------------------------------------------------------------
+
+
+def write_reports(out_dir, model_name: str | None = None) -> tuple[Path, Path]:
+    """Metrics of every prediction file in ``out_dir`` -> ``metrics.json`` and ``table.md``.
+
+    Models: for each category's ``settings.json`` its ``model`` name; mode ``all`` gets
+    " w/o subtype" appended. ``model_name`` overrides the names of all categories.
+    """
+    out_dir = Path(out_dir)
+    rows_by_model: dict[str, list[dict]] = {}
+    root = out_dir / "predictions"
+    for cat_dir in sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []:
+        settings_file = cat_dir / "settings.json"
+        name = model_name
+        if name is None and settings_file.is_file():
+            name = json.loads(settings_file.read_text(encoding="utf-8")).get("model")
+        name = name or "NeMo"
+        for path in sorted(cat_dir.glob("*.jsonl")):
+            if ".rank" in path.name:
+                continue  # unmerged shards of a run in progress
+            for row in read_predictions(path):
+                model = name if row.get("mode", "given") == "given" else f"{name} w/o subtype"
+                rows_by_model.setdefault(model, []).append(row)
+    metrics = {model: metrics_by_category(rows) for model, rows in rows_by_model.items()}
+    as_json = {m: {s: {c: v.to_json() for c, v in cats.items()} for s, cats in by.items()} for m, by in metrics.items()}
+    metrics_file = out_dir / "metrics.json"
+    atomic_write_text(metrics_file, json.dumps(as_json, indent=2, sort_keys=True) + "\n")
+    parts = ["# Pose estimation results\n", "Class means (weighted by image count); accuracies in percent, MedErr in degrees.\n"]
+    parts.append(table1_markdown({m: {s: cats["mean"] for s, cats in by.items()} for m, by in metrics.items()}))
+    for model, by_split in metrics.items():
+        for split, cats in by_split.items():
+            parts.append(f"\n## {model}, {split}\n")
+            parts.append(category_table_markdown(cats, split))
+    table_file = out_dir / "table.md"
+    atomic_write_text(table_file, "\n".join(parts))
+    return metrics_file, table_file
+
+
+# -- the run -----------------------------------------------------------------------------------
+
+
+def build_solver(trained, pose_config, device, clutter_centers: int = 1):
+    """A :class:`~nemopose.pose.PoseSolver` for a :class:`~nemopose.engine.checkpoint.TrainedNeMo`."""
+    from ..pose import PoseSolver
+
+    bank = trained.mesh_model
+    banks = [bank.vertex_bank(s) for s in range(bank.num_subtypes)]
+    clutter = bank.clutter_centers(clutter_centers) if pose_config.clutter else None
+    return PoseSolver(trained.meshes, banks, clutter, pose_config, category=trained.category, device=device)
+
+
+def _gt_subtype(cad_index: torch.Tensor, mesh_type: str, num_meshes: int, where: str) -> torch.Tensor:
+    if mesh_type == "single_cuboid" or num_meshes == 1:
+        return torch.zeros_like(cad_index)
+    subtype = cad_index - 1
+    if int(subtype.max()) >= num_meshes:
+        raise EvalError(f"{where}: cad_index {int(cad_index.max())} but the checkpoint has {num_meshes} {mesh_type} meshes (field 'cad_index')")
+    return subtype
+
+
+def _rows(batch: dict, result, split: str, mode: str, category: str, gt_subtype: torch.Tensor) -> list[dict]:
+    pred = (result.azimuth, result.elevation, result.theta)
+    gt = (batch["azimuth"].double(), batch["elevation"].double(), batch["theta"].double())
+    errors = pose_errors(pred, gt)
+    rows = []
+    for b, rec in enumerate(result.records()):
+        error = float(errors[b])
+        row = dict(id=batch["id"][b], category=category, split=split, level=int(batch["level"][b]), mode=mode, **rec)
+        row.update(
+            gt_azimuth=float(gt[0][b]), gt_elevation=float(gt[1][b]), gt_theta=float(gt[2][b]),
+            gt_distance=float(batch["distance"][b]), gt_subtype=int(gt_subtype[b]), error=error, error_deg=math.degrees(error),
+        )
+        rows.append(row)
+    return rows
+
+
+def evaluate(
+    checkpoint,
+    data_root,
+    out_dir,
+    *,
+    splits: Sequence[str] = ("test", "test_L1", "test_L2", "test_L3"),
+    pose_config=None,
+    subtype: str = "given",
+    clutter_centers: int = 1,
+    batch_size: int = 32,
+    num_workers: int = 2,
+    device: str = "auto",
+    model_name: str | None = None,
+    rank: int | None = None,
+    world_size: int | None = None,
+    progress: bool = True,
+) -> EvalSummary:
+    """Evaluate a trained model on splits of a prepared dataset (see the module doc).
+
+    Args:
+        checkpoint: a checkpoint file, a training run directory (its latest checkpoint), or
+            an already loaded :class:`~nemopose.engine.checkpoint.TrainedNeMo` (on ``device``).
+        data_root: the prepared dataset (holding ``manifest.json``).
+        out_dir: where predictions, metrics and tables go (created when missing).
+        splits: splits of the model's category to evaluate.
+        pose_config: :class:`~nemopose.pose.PoseConfig` (default: the published settings).
+        subtype: "given", "all" (w/o subtype) or "both".
+        clutter_centers: clutter vectors (1: the normalised mean of the clutter bank).
+        batch_size: images per feature-extraction and solver batch.
+        device: "auto", "cpu" or "cuda".
+        rank, world_size: this process's shard; None: from torchrun's environment (one
+            process when unset). With explicit values no process group is used, and the
+            merge and reports happen only when ``world_size`` is 1 (call
+            :func:`merge_shards` / :func:`write_reports` yourself otherwise).
+    """
+    from torch.utils.data import DataLoader, Subset
+
+    from ..data import PreparedDataset, collate
+    from ..engine.checkpoint import TrainedNeMo, load_for_inference
+    from ..engine.distributed import barrier, init_distributed, resolve_device, shutdown_distributed
+    from ..pose import PoseConfig
+
+    if subtype not in SUBTYPE_MODES:
+        raise EvalError(f"subtype must be one of {sorted(SUBTYPE_MODES)}; got {subtype!r}")
+    pose_config = pose_config or PoseConfig()
+    ctx = None
+    if rank is None or world_size is None:
+        ctx = init_distributed(device)
+        rank, world_size, dev = ctx.rank, ctx.world_size, ctx.device
+        use_group = ctx.world_size > 1
+    else:
+        dev = resolve_device(device)
+        use_group = False
+    out_dir = Path(out_dir)
+    try:
+        trained = checkpoint if isinstance(checkpoint, TrainedNeMo) else load_for_inference(checkpoint, dev)
+        category = trained.category
+        solver = build_solver(trained, pose_config, dev, clutter_centers)
+        # what changes a prediction (the solver's batch size and backend do not)
+        pose_settings = {k: v for k, v in asdict(pose_config).items() if k not in ("batch_size", "backend")}
+        pose_settings["betas"] = list(pose_config.betas)
+        settings = dict(
+            model=model_name or default_model_name(trained.mesh_type),
+            mesh_type=trained.mesh_type,
+            pose=pose_settings,
+            clutter_centers=clutter_centers,
+            checkpoint=str(trained.path),
+            checkpoint_step=trained.step,
+        )
+        if rank == 0:
+            _check_settings(out_dir, category, settings)
+        if use_group:
+            barrier()
+        summary = EvalSummary(category=category)
+        modes = SUBTYPE_MODES[subtype]
+        for split in splits:
+            try:
+                dataset = PreparedDataset(data_root, category, split, mesh_type=None)
+            except PreparedFormatError as err:
+                raise EvalError(str(err)) from err
+            if tuple(dataset.image_size) != tuple(trained.crop_size):
+                raise EvalError(
+                    f"{dataset.records_file}: crops are {dataset.image_size[0]}x{dataset.image_size[1]} but the model "
+                    f"was trained on {trained.crop_size[0]}x{trained.crop_size[1]} crops"
+                )
+            ids = [r.id for r in dataset.records]
+            mine = shard_indices(len(dataset), rank, world_size)
+            done = {mode: _done_ids(out_dir, category, split, mode) for mode in modes}
+            todo = [i for i in mine if any(ids[i] not in done[mode] for mode in modes)]
+            for mode in modes:
+                summary.skipped[f"{split}.{mode}"] = sum(ids[i] in done[mode] for i in mine)
+                summary.solved[f"{split}.{mode}"] = 0
+            if todo:
+                loader = DataLoader(
+                    Subset(dataset, todo), batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate
+                )
+                bar = None
+                if progress:
+                    from tqdm import tqdm
+
+                    bar = tqdm(total=len(todo), desc=f"{category} {split}", unit="img", disable=rank != 0)
+                for batch in loader:
+                    with torch.no_grad():
+                        features = trained.extractor(batch["image"].to(dev))
+                    gt_sub = _gt_subtype(batch["cad_index"], trained.mesh_type, len(trained.meshes), str(dataset.records_file))
+                    for mode in modes:
+                        keep = [b for b, rid in enumerate(batch["id"]) if rid not in done[mode]]
+                        if not keep:
+                            continue
+                        sel = torch.tensor(keep)
+                        result = solver.solve(
+                            features[sel.to(features.device)],
+                            batch["principal"][sel],
+                            batch["focal"][sel],
+                            batch["viewport"][sel],
+                            subtype=gt_sub[sel] if mode == "given" else None,
+                        )
+                        part = {k: (v[sel] if isinstance(v, torch.Tensor) else [v[b] for b in keep]) for k, v in batch.items()}
+                        rows = _rows(part, result, split, mode, category, gt_sub[sel])
+                        _append_rows(_shard_file(out_dir, category, split, mode, rank), rows)
+                        summary.solved[f"{split}.{mode}"] += len(rows)
+                    if bar is not None:
+                        bar.update(len(batch["id"]))
+                if bar is not None:
+                    bar.close()
+            if use_group:
+                barrier()
+            if rank == 0 and (use_group or world_size == 1):
+                for mode in modes:
+                    merge_shards(out_dir, category, split, mode, ids)
+        if rank == 0 and (use_group or world_size == 1):
+            summary.metrics_file, summary.table_file = write_reports(out_dir)
+        if use_group:
+            barrier()
+        return summary
+    finally:
+        if ctx is not None:
+            shutdown_distributed(ctx)

@@ -1,0 +1,226 @@
+"""``nemopose visualize`` and ``nemopose infer``: figure panels for dataset images, and
+poses with overlays for plain images.
+
+``visualize`` runs the solver on chosen images of a prepared split and writes, per
+image, the paper's four panels (``figures.py``): input, mesh at the prediction,
+occluder localisation and the loss landscape around the ground truth.
+
+``infer`` takes plain JPEG/PNG files of a trained category. Each image is scaled to fit
+the model's crop (aspect kept, zero padding), the principal point is put at the crop
+centre and the object centre is optimised too (``translation``), since nothing says
+where the object is. The subtype is unknown, so every subtype's mesh is tried. The
+camera is PASCAL3D+'s (focal 1, viewport 3000) unless given. Output: ``poses.jsonl``
+(one line per file, angles in radians and degrees) and ``<stem>_overlay.png``
+(the crop with the mesh at the predicted pose, beside the occluder map).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from ..data.format import atomic_write_text
+from .evaluate import EvalError, build_solver
+from .figures import loss_landscapes, mesh_overlay, occluder_image, predicted_offsets_deg, save_panels, save_png
+
+__all__ = ["visualize", "infer", "IMAGE_SUFFIXES", "letterbox"]
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
+def _load_model(checkpoint, device):
+    from ..engine.checkpoint import TrainedNeMo, load_for_inference
+    from ..engine.distributed import resolve_device
+
+    dev = resolve_device(device) if isinstance(device, str) else torch.device(device)
+    trained = checkpoint if isinstance(checkpoint, TrainedNeMo) else load_for_inference(checkpoint, dev)
+    return trained, dev
+
+
+def _camera(row: dict, focal, viewport) -> PascalCamera:
+    from ..geometry import PascalCamera
+
+    f64 = lambda v: torch.tensor([float(v)], dtype=torch.float64)  # noqa: E731
+    return PascalCamera(
+        f64(row["azimuth"]), f64(row["elevation"]), f64(row["theta"]), f64(row["distance"]),
+        torch.tensor([row["principal"]], dtype=torch.float64), f64(focal), f64(viewport),
+    )
+
+
+def visualize(
+    checkpoint,
+    data_root,
+    split: str,
+    out_dir,
+    *,
+    ids: Sequence[str] | None = None,
+    count: int = 4,
+    pose_config=None,
+    subtype: str = "given",
+    clutter_centers: int = 1,
+    landscape: bool = True,
+    step_deg: float = 5.0,
+    device: str = "auto",
+) -> list[Path]:
+    """Figure panels for images of a prepared split (``ids``, or the first ``count``).
+
+    Returns the paths written: per image ``<id>.png`` (2 x 2 figure) and its panels.
+    """
+    from ..data import PreparedDataset
+    from ..pose import PoseConfig
+
+    pose_config = pose_config or PoseConfig()
+    trained, dev = _load_model(checkpoint, device)
+    solver = build_solver(trained, pose_config, dev, clutter_centers)
+    dataset = PreparedDataset(data_root, trained.category, split, mesh_type=None)
+    index = {r.id: n for n, r in enumerate(dataset.records)}
+    if ids:
+        missing = [i for i in ids if i not in index]
+        if missing:
+            raise EvalError(f"{dataset.records_file}: no record with id {missing[0]!r} (field 'id')")
+        rows = [index[i] for i in ids]
+    else:
+        rows = list(range(min(count, len(dataset))))
+    paths = []
+    for n in rows:
+        sample = dataset[n]
+        with torch.no_grad():
+            features = trained.extractor(sample["image"][None].to(dev))
+        gt_sub = 0 if trained.mesh_type == "single_cuboid" or len(trained.meshes) == 1 else sample["cad_index"] - 1
+        result = solver.solve(
+            features, sample["principal"], sample["focal"], sample["viewport"],
+            subtype=torch.tensor([gt_sub]) if subtype == "given" else None,
+        )
+        pred = result.records()[0]
+        image = sample["image"].permute(1, 2, 0).numpy().astype(np.float64)
+        overlay = mesh_overlay(image, trained.meshes[pred["subtype"]], _camera(pred, sample["focal"], sample["viewport"]))
+        occ = occluder_image(result.silhouette[0].numpy(), result.occluder[0].numpy(), image.shape[:2])
+        gt = dict(azimuth=sample["azimuth"], elevation=sample["elevation"], theta=sample["theta"])
+        scapes = None
+        if landscape:
+            gt_row = dict(gt, distance=sample["distance"], principal=sample["principal"].tolist())
+            scapes = loss_landscapes(
+                solver, features[0], _camera(gt_row, sample["focal"], sample["viewport"]), gt_sub, step_deg=step_deg
+            )
+        error = math.degrees(float(_error(pred, gt)))
+        title = f"{trained.category} {split} {sample['id']}: error {error:.1f} deg, loss {pred['loss']:.3f}"
+        stem = str(sample["id"]).replace("/", "_")
+        paths += save_panels(out_dir, stem, image, overlay, occ, scapes, predicted_offsets_deg(pred, gt), title)
+    return paths
+
+
+def _error(pred: dict, gt: dict) -> torch.Tensor:
+    from .metrics import pose_errors
+
+    return pose_errors(([pred["azimuth"]], [pred["elevation"]], [pred["theta"]]), ([gt["azimuth"]], [gt["elevation"]], [gt["theta"]]))[0]
+
+
+def letterbox(image: np.ndarray, size: tuple[int, int]):
+    """Scale an (h, w, 3) uint8 image to fit (H, W), aspect kept, centred, zero-padded.
+
+    Returns:
+        (H, W, 3) float RGB in [0, 1], the scale, and the ``(x0, y0)`` offset of the
+        scaled image in the crop (crop pixel = original pixel * scale + offset).
+    """
+    from PIL import Image
+
+    H, W = size
+    h, w = image.shape[:2]
+    scale = min(H / h, W / w)
+    nh, nw = max(1, round(h * scale)), max(1, round(w * scale))
+    resized = np.asarray(Image.fromarray(image).resize((nw, nh), Image.Resampling.BILINEAR))
+    out = np.zeros((H, W, 3), dtype=np.float64)
+    y0, x0 = (H - nh) // 2, (W - nw) // 2
+    out[y0 : y0 + nh, x0 : x0 + nw] = resized / 255.0
+    return out, scale, (x0, y0)
+
+
+def _image_files(inputs) -> list[Path]:
+    inputs = [Path(p) for p in ([inputs] if isinstance(inputs, (str, Path)) else inputs)]
+    files = []
+    for p in inputs:
+        if p.is_dir():
+            files += sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_SUFFIXES)
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise EvalError(f"{p}: no such image file or folder")
+    if not files:
+        raise EvalError(f"{', '.join(map(str, inputs))}: no JPEG or PNG images found")
+    return files
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGB"))
+    except (UnidentifiedImageError, OSError) as err:
+        raise EvalError(f"{path}: not a readable image ({err})") from err
+
+
+def infer(
+    checkpoint,
+    inputs,
+    out_dir,
+    *,
+    pose_config=None,
+    clutter_centers: int = 1,
+    focal: float = 1.0,
+    viewport: float = 3000.0,
+    batch_size: int = 8,
+    device: str = "auto",
+    overlays: bool = True,
+) -> list[dict]:
+    """Poses of plain images (files or folders of JPEG/PNG) of the model's category.
+
+    Returns the rows written to ``<out_dir>/poses.jsonl``: ``file``, ``azimuth``,
+    ``elevation``, ``theta`` (radians) and ``*_deg``, ``distance``, ``subtype``,
+    ``loss``, ``principal`` (crop pixels) and ``centre`` (the object centre in the
+    original image's pixels).
+    """
+    from ..pose import PoseConfig
+
+    pose_config = pose_config or PoseConfig(translation=True)
+    trained, dev = _load_model(checkpoint, device)
+    solver = build_solver(trained, pose_config, dev, clutter_centers)
+    files = _image_files(inputs)
+    H, W = trained.crop_size
+    out_dir = Path(out_dir)
+    rows = []
+    for start in range(0, len(files), batch_size):
+        part = files[start : start + batch_size]
+        crops, frames = [], []
+        for path in part:
+            crop, scale, offset = letterbox(_read_rgb(path), (H, W))
+            crops.append(crop)
+            frames.append((scale, offset))
+        images = torch.from_numpy(np.stack(crops)).permute(0, 3, 1, 2).float()
+        with torch.no_grad():
+            features = trained.extractor(images.to(dev))
+        result = solver.solve(features, torch.tensor([W / 2, H / 2]), focal, viewport, subtype=None)
+        for b, (path, rec) in enumerate(zip(part, result.records())):
+            scale, (x0, y0) = frames[b]
+            px, py = rec["principal"]
+            row = dict(
+                file=str(path),
+                **rec,
+                azimuth_deg=math.degrees(rec["azimuth"]),
+                elevation_deg=math.degrees(rec["elevation"]),
+                theta_deg=math.degrees(rec["theta"]),
+                centre=[(px - x0) / scale, (py - y0) / scale],
+            )
+            rows.append(row)
+            if overlays:
+                overlay = mesh_overlay(crops[b], trained.meshes[rec["subtype"]], _camera(rec, focal, viewport))
+                occ = occluder_image(result.silhouette[b].numpy(), result.occluder[b].numpy(), (H, W))
+                save_png(out_dir / f"{path.stem}_overlay.png", np.concatenate([overlay, occ], axis=1))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out_dir / "poses.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
+    return rows

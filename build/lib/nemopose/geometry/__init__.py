@@ -1,0 +1,15 @@
+"""Geometry in the PASCAL3D+ convention: rotations, the camera, projection, pose error."""
+
+from .camera import PascalCamera, camera_position, project_points
+from .rotations import pose_to_rotation, rot_x, rot_z, rotation_error, rotation_to_pose
+
+__all__ = [
+    "PascalCamera",
+    "camera_position",
+    "project_points",
+    "pose_to_rotation",
+    "rotation_to_pose",
+    "rotation_error",
+    "rot_x",
+    "rot_z",
+]

@@ -1,0 +1,184 @@
+"""The NeMo feature extractor: a ResNet with a UNet-like decoder back to stride 8.
+
+``FeatureExtractor`` maps an RGB image to a map of unit-length feature vectors, one per
+8 x 8 pixel cell::
+
+    image (B, 3, H, W) in [0, 1]
+      -> ImageNet mean/std normalisation (done here, inside the module)
+      -> ResNet stem + layer1, layer2 (stride 8), layer3 (stride 16), layer4 (stride 32)
+      -> stage 1: bilinear x2 of layer4, concatenate layer3, 2 x (conv3x3-BN-ReLU)
+      -> stage 2: bilinear x2 of stage 1, concatenate layer2, 2 x (conv3x3-BN-ReLU)
+      -> 1x1 conv with bias (the same layer at training and test) to ``feature_dim``
+      -> L2 normalisation over the channels at every location
+      -> features (B, feature_dim, H / 8, W / 8)
+
+Feature cell ``(i, j)`` covers crop pixels ``[8 j, 8 j + 8) x [8 i, 8 i + 8)`` (x, y), so
+crop pixel ``(x, y)`` belongs to cell ``(floor(y / 8), floor(x / 8))``.
+
+The published release applies the final linear layer with its bias while training and
+without it at test time; here one layer (with bias) is used everywhere.
+"""
+
+from __future__ import annotations
+
+import urllib.error
+from typing import Literal, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = [
+    "FeatureExtractor",
+    "InputSizeError",
+    "PretrainedWeightsUnavailable",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "BACKBONES",
+]
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+# name -> (output channels of layer2, layer3, layer4; default decoder widths of stage 1, 2).
+# ResNet50 follows the paper (256 channels at stride 8); ResNet18 (for CPU work) halves
+# the decoder as its layers are 4x narrower.
+BACKBONES: dict[str, tuple[tuple[int, int, int], tuple[int, int]]] = {
+    "resnet50": ((512, 1024, 2048), (512, 256)),
+    "resnet18": ((128, 256, 512), (256, 128)),
+}
+
+
+class PretrainedWeightsUnavailable(ValueError):
+    """ImageNet weights were requested but could not be loaded (no network, bad file)."""
+
+
+class InputSizeError(ValueError):
+    """The image tensor does not have the shape the feature extractor needs."""
+
+
+def _torchvision_resnet(backbone: str, pretrained: str, progress: bool) -> nn.Module:
+    """Build a torchvision ResNet, loading ImageNet weights through ``torch.hub``.
+
+    The weights are fetched with ``torch.hub.load_state_dict_from_url``, which reads
+    ``<torch.hub.get_dir()>/checkpoints/<file>`` when it is already there.
+    """
+    import torchvision.models as tvm
+
+    if backbone == "resnet50":
+        net, weights = tvm.resnet50(weights=None), tvm.ResNet50_Weights.IMAGENET1K_V2
+    elif backbone == "resnet18":
+        net, weights = tvm.resnet18(weights=None), tvm.ResNet18_Weights.IMAGENET1K_V1
+    else:  # pragma: no cover - checked by the caller
+        raise ValueError(backbone)
+    if pretrained == "none":
+        return net
+    url = weights.url
+    cache_file = f"{torch.hub.get_dir()}/checkpoints/{url.rsplit('/', 1)[-1]}"
+    try:
+        state = torch.hub.load_state_dict_from_url(url, map_location="cpu", progress=progress, check_hash=True)
+    except (urllib.error.URLError, OSError, RuntimeError) as err:
+        # URLError/OSError: no network or unwritable cache; RuntimeError: hash mismatch
+        # or a truncated file.
+        raise PretrainedWeightsUnavailable(
+            f"could not load ImageNet weights for {backbone} ({weights}) from {url}: {err}. "
+            f"Download that file on a machine with network access and place it at "
+            f"{cache_file} (the torch hub cache, see torch.hub.get_dir() / $TORCH_HOME), "
+            f"or train from scratch with --pretrained none."
+        ) from err
+    net.load_state_dict(state)
+    return net
+
+
+def _conv_bn_relu(in_ch: int, out_ch: int) -> list[nn.Module]:
+    return [nn.Conv2d(in_ch, out_ch, 3, padding=1, bias=False), nn.BatchNorm2d(out_ch), nn.ReLU(inplace=True)]
+
+
+class _UpStage(nn.Module):
+    """Bilinear x2 upsample, concatenate the skip, two conv3x3-BN-ReLU."""
+
+    def __init__(self, in_ch: int, skip_ch: int, out_ch: int):
+        super().__init__()
+        self.convs = nn.Sequential(*_conv_bn_relu(in_ch + skip_ch, out_ch), *_conv_bn_relu(out_ch, out_ch))
+
+    def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
+        x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+        return self.convs(torch.cat([x, skip], dim=1))
+
+
+class FeatureExtractor(nn.Module):
+    """ResNet + two-stage decoder + linear map + L2 norm; stride 8.
+
+    Args:
+        backbone: ``'resnet50'`` (the paper's) or ``'resnet18'`` (small, for CPU work).
+        pretrained: ``'imagenet'`` loads torchvision's ImageNet weights (ResNet50:
+            ``IMAGENET1K_V2``, ResNet18: ``IMAGENET1K_V1``) from the torch hub cache or the
+            network, raising :class:`PretrainedWeightsUnavailable` when neither works;
+            ``'none'`` starts from random weights.
+        feature_dim: length of the output feature vectors (128 in the paper).
+        decoder_channels: output widths of the two decoder stages (stride 16, stride 8);
+            default ``(512, 256)`` for ResNet50 and ``(256, 128)`` for ResNet18.
+        progress: show a download progress bar.
+
+    Input: (B, 3, H, W) RGB in [0, 1], H and W multiples of 32. The ImageNet mean/std
+    normalisation is applied inside ``forward``; do not normalise beforehand.
+    Output: (B, feature_dim, H / 8, W / 8), unit L2 norm along dim 1 at every location.
+    """
+
+    stride: int = 8
+
+    def __init__(
+        self,
+        backbone: Literal["resnet50", "resnet18"] = "resnet50",
+        pretrained: Literal["imagenet", "none"] = "imagenet",
+        feature_dim: int = 128,
+        decoder_channels: Sequence[int] | None = None,
+        progress: bool = True,
+    ):
+        super().__init__()
+        if backbone not in BACKBONES:
+            raise ValueError(f"backbone must be one of {sorted(BACKBONES)}; got {backbone!r}")
+        if pretrained not in ("imagenet", "none"):
+            raise ValueError(f"pretrained must be 'imagenet' or 'none'; got {pretrained!r}")
+        if feature_dim < 1:
+            raise ValueError(f"feature_dim must be positive; got {feature_dim}")
+        (c2, c3, c4), default_dec = BACKBONES[backbone]
+        dec = tuple(default_dec if decoder_channels is None else decoder_channels)
+        if len(dec) != 2 or min(dec) < 1:
+            raise ValueError(f"decoder_channels must be two positive widths; got {decoder_channels!r}")
+        self.backbone_name = backbone
+        self.feature_dim = feature_dim
+
+        net = _torchvision_resnet(backbone, pretrained, progress)
+        self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1)  # stride 4
+        self.layer2, self.layer3, self.layer4 = net.layer2, net.layer3, net.layer4  # 8, 16, 32
+        self.up1 = _UpStage(c4, c3, dec[0])  # -> stride 16
+        self.up2 = _UpStage(dec[0], c2, dec[1])  # -> stride 8
+        self.head = nn.Conv2d(dec[1], feature_dim, 1, bias=True)
+
+        # Constants, not parameters: non-persistent so checkpoints stay independent of them,
+        # but still moved by .to().
+        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def check_input(self, images: torch.Tensor) -> None:
+        """Raise :class:`InputSizeError` unless ``images`` is (B, 3, H, W), H, W % 32 == 0."""
+        if images.dim() != 4 or images.shape[1] != 3:
+            raise InputSizeError(f"expected images of shape (B, 3, H, W); got {tuple(images.shape)}")
+        h, w = images.shape[-2:]
+        if h % 32 or w % 32 or h == 0 or w == 0:
+            raise InputSizeError(
+                f"image height and width must be positive multiples of 32 (the ResNet's "
+                f"coarsest stride); got H={h}, W={w}"
+            )
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) RGB in [0, 1] -> (B, feature_dim, H / 8, W / 8) unit features."""
+        self.check_input(images)
+        x = (images - self.pixel_mean) / self.pixel_std
+        x4 = self.stem(x)
+        x8 = self.layer2(x4)
+        x16 = self.layer3(x8)
+        x32 = self.layer4(x16)
+        y = self.up2(self.up1(x32, x16), x8)
+        return F.normalize(self.head(y), dim=1)

@@ -1,0 +1,243 @@
+"""NeMo's contrastive training loss, vectorised over the batch.
+
+For each image ``b`` (mesh subtype ``s = subtype[b]``) and each visible vertex ``r``
+(projected inside the feature map), with ``f_r`` the feature at the vertex's cell
+``(floor(y / stride), floor(x / stride))``::
+
+    logit_rj = f_r . theta_sj / T                  for vertex rows j of subtype s,
+                                                   except j != r within remove_near_pix
+                                                   crop pixels of r ("remove near")
+    logit_rk = f_r . c_k / T + ln(clutter_weight)  for every clutter row k
+    ce_r     = -logit_rr + logsumexp_j,k(logit)
+
+``L = mean_r ce_r + clutter_reg_weight * mean_n (g_n . mean_j theta_{s_n j})`` where the
+first mean runs over all visible vertices of the batch and the second over background
+features ``g_n`` sampled at ``num_background`` random cells per image that hold no
+visible vertex. ``ln(clutter_weight)`` (= ln 0.005) down-weights the clutter terms
+inside the softmax denominator. The banks (:class:`NeuralMeshModel`) get no gradient; the
+sampled features are returned, detached, for the bank updates after the optimiser step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from .feature_bank import BankInputError, NeuralMeshModel
+
+__all__ = [
+    "ContrastiveLossConfig",
+    "ContrastiveLossOutput",
+    "contrastive_loss",
+    "vertex_cells",
+    "remove_near_mask",
+    "sample_background_cells",
+]
+
+
+@dataclass(frozen=True)
+class ContrastiveLossConfig:
+    """Constants of the contrastive loss (defaults: the published setup)."""
+
+    temperature: float = field(default=0.07, metadata={"help": "softmax temperature T of the logits f . theta / T"})
+    stride: int = field(default=8, metadata={"help": "crop pixels per feature cell (the backbone's stride)"})
+    num_background: int = field(default=5, metadata={"help": "background cells sampled per image (never a vertex cell)"})
+    remove_near_pix: float = field(
+        default=48.0, metadata={"help": "vertices closer than this (crop pixels, 2D) are not negatives of each other"}
+    )
+    clutter_weight: float = field(
+        default=0.005, metadata={"help": "weight of the clutter terms in the softmax denominator (adds ln of it)"}
+    )
+    clutter_reg_weight: float = field(
+        default=0.1, metadata={"help": "weight of mean(background feature . vertex bank) in the loss"}
+    )
+
+    def __post_init__(self):
+        if self.temperature <= 0 or self.stride < 1 or self.num_background < 0:
+            raise ValueError(f"invalid ContrastiveLossConfig: {self}")
+        if not 0 < self.clutter_weight or self.remove_near_pix < 0:
+            raise ValueError(f"invalid ContrastiveLossConfig: {self}")
+
+
+@dataclass
+class ContrastiveLossOutput:
+    """What :func:`contrastive_loss` returns.
+
+    Attributes:
+        loss: () total loss, differentiable w.r.t. the feature map.
+        contrastive: () mean cross-entropy over visible vertices (0 when there are none).
+        clutter_reg: () mean background-feature . vertex-bank similarity (unweighted).
+        vertex_features: (B, V, D) detached features at the vertex cells; zero where
+            ``visible`` is False. Feed to :meth:`NeuralMeshModel.update_vertices`.
+        visible: (B, V) bool, the input visibility AND "projects inside the feature map";
+            the vertices that entered the loss.
+        background_features: (N, D) detached features at the valid background cells, in
+            image order. Feed to :meth:`NeuralMeshModel.update_clutter`.
+        background_cells: (B, num_background) int64 flat cell indices ``i * w + j``;
+            -1 where an image had no free cell left.
+    """
+
+    loss: torch.Tensor
+    contrastive: torch.Tensor
+    clutter_reg: torch.Tensor
+    vertex_features: torch.Tensor
+    visible: torch.Tensor
+    background_features: torch.Tensor
+    background_cells: torch.Tensor
+
+
+def vertex_cells(vertices_pix: torch.Tensor, stride: int, map_size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Feature cells of projected vertices.
+
+    Args:
+        vertices_pix: (B, V, 2) crop-pixel positions ``(x, y)``.
+        stride: crop pixels per cell.
+        map_size: ``(h, w)`` of the feature map.
+    Returns:
+        flat (B, V) int64 cell index ``floor(y / stride) * w + floor(x / stride)``, 0 where
+        outside; inside (B, V) bool, True where the cell lies in the map (False for
+        non-finite positions).
+    """
+    h, w = map_size
+    finite = torch.isfinite(vertices_pix).all(-1)
+    cell = torch.floor(torch.where(finite[..., None], vertices_pix, -1.0) / stride).long()
+    cx, cy = cell[..., 0], cell[..., 1]
+    inside = finite & (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
+    return torch.where(inside, cy * w + cx, 0), inside
+
+
+def remove_near_mask(vertices_pix: torch.Tensor, threshold: float) -> torch.Tensor:
+    """(B, V, V) bool: ``[b, r, j]`` is True where ``j != r`` and vertex ``j`` lies closer
+    than ``threshold`` crop pixels to vertex ``r`` in image ``b`` (so ``j`` is removed
+    from ``r``'s negatives). Non-finite positions are never near anything.
+
+    Args:
+        vertices_pix: (B, V, 2) crop-pixel positions ``(x, y)``.
+    """
+    d2 = (vertices_pix[:, :, None, :] - vertices_pix[:, None, :, :]).pow(2).sum(-1)
+    eye = torch.eye(vertices_pix.shape[1], dtype=torch.bool, device=vertices_pix.device)
+    return (d2 < threshold * threshold) & ~eye
+
+
+def sample_background_cells(
+    occupied: torch.Tensor, num: int, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """Pick ``num`` distinct free cells per image, uniformly at random.
+
+    Args:
+        occupied: (B, h * w) bool, True for cells that must not be picked.
+        num: cells per image.
+        generator: random generator (its device is used for the draw).
+    Returns:
+        (B, num) int64 flat cell indices; -1 where an image has fewer than ``num`` free cells.
+    """
+    b, hw = occupied.shape
+    device = generator.device if generator is not None else occupied.device
+    scores = torch.rand(b, hw, generator=generator, device=device).to(occupied.device)
+    scores = scores.masked_fill(occupied, -1.0)  # free cells score in [0, 1), taken first
+    k = min(num, hw)
+    top, cells = scores.topk(k, dim=1)
+    cells = torch.where(top >= 0, cells, -1)
+    if k < num:
+        cells = torch.cat([cells, cells.new_full((b, num - k), -1)], dim=1)
+    return cells
+
+
+def contrastive_loss(
+    features: torch.Tensor,
+    vertices_pix: torch.Tensor,
+    visible: torch.Tensor,
+    subtype: torch.Tensor,
+    bank: NeuralMeshModel,
+    config: ContrastiveLossConfig | None = None,
+    *,
+    generator: torch.Generator | None = None,
+    background_cells: torch.Tensor | None = None,
+) -> ContrastiveLossOutput:
+    """NeMo's contrastive loss for one batch (see the module docstring).
+
+    Args:
+        features: (B, D, h, w) unit feature maps from :class:`FeatureExtractor`.
+        vertices_pix: (B, V, 2) projected positions ``(x, y)`` of every vertex in crop
+            pixels (rows ``v >= V_s`` of a subtype are padding, ignored). All real rows
+            take part in "remove near", visible or not.
+        visible: (B, V) bool; vertices outside the feature map are dropped as well.
+        subtype: (B,) int64, mesh subtype of each image.
+        bank: the feature banks; V may differ from ``bank.max_vertices`` but must be at
+            least ``V_s`` for each image's subtype.
+        config: loss constants.
+        generator: random generator for the background cells.
+        background_cells: (B, num_background) int64 flat cell indices ``i * w + j`` to use
+            instead of sampling (-1 for none); the caller is responsible for them.
+    Returns:
+        :class:`ContrastiveLossOutput`.
+    """
+    cfg = config or ContrastiveLossConfig()
+    if features.dim() != 4 or features.shape[1] != bank.feature_dim:
+        raise BankInputError(f"expected features of shape (B, {bank.feature_dim}, h, w); got {tuple(features.shape)}")
+    bsz, dim, h, w = features.shape
+    if vertices_pix.dim() != 3 or vertices_pix.shape[0] != bsz or vertices_pix.shape[2] != 2:
+        raise BankInputError(f"expected vertices_pix of shape (B={bsz}, V, 2); got {tuple(vertices_pix.shape)}")
+    nv = vertices_pix.shape[1]
+    subtype = bank.check_subtype(subtype).to(features.device)
+    if visible.shape != (bsz, nv):
+        raise BankInputError(f"expected visible of shape {(bsz, nv)}; got {tuple(visible.shape)}")
+    bank.check_visible(subtype, visible)
+    theta, valid = bank.batch_banks(subtype, nv)  # (B, V, D), (B, V)
+    short = (bank.num_vertices[subtype] > nv).nonzero()
+    if short.numel():
+        b = int(short[0, 0])
+        raise BankInputError(
+            f"vertices_pix has {nv} rows but image {b} (subtype {int(subtype[b])}) needs "
+            f"{int(bank.num_vertices[subtype[b]])}"
+        )
+    theta = theta.to(features.dtype)
+
+    flat_map = features.flatten(2).transpose(1, 2)  # (B, h*w, D)
+    cells, inside = vertex_cells(vertices_pix.detach(), cfg.stride, (h, w))
+    vis = visible & inside
+    f_v = torch.gather(flat_map, 1, cells[..., None].expand(-1, -1, dim))  # (B, V, D)
+
+    # ---- contrastive cross-entropy over visible vertices
+    inv_t = 1.0 / cfg.temperature
+    logit_v = torch.bmm(f_v, theta.transpose(1, 2)) * inv_t  # (B, V, V): [b, r, j]
+    clutter = bank.clutter_features.to(features)
+    logit_c = (f_v @ clutter.T) * inv_t + math.log(cfg.clutter_weight)  # (B, V, K)
+    keep = valid[:, None, :] & ~remove_near_mask(vertices_pix.detach(), cfg.remove_near_pix)
+    lse = torch.logsumexp(torch.cat([logit_v.masked_fill(~keep, -math.inf), logit_c], dim=2), dim=2)
+    ce = lse - torch.diagonal(logit_v, dim1=1, dim2=2)  # (B, V)
+    contrastive = ce[vis].mean() if vis.any() else features.sum() * 0.0
+
+    # ---- background cells and the clutter regulariser
+    if background_cells is None:
+        occupied = torch.zeros(bsz, h * w, dtype=torch.int32, device=features.device).scatter_add_(1, cells, vis.int()) > 0
+        bg_cells = sample_background_cells(occupied, cfg.num_background, generator)
+    else:
+        bg_cells = torch.as_tensor(background_cells, device=features.device).long()
+        in_range = bg_cells.numel() == 0 or (int(bg_cells.min()) >= -1 and int(bg_cells.max()) < h * w)
+        if bg_cells.dim() != 2 or bg_cells.shape[0] != bsz or not in_range:
+            raise BankInputError(
+                f"expected background_cells of shape (B={bsz}, n) with values in [-1, {h * w}); "
+                f"got {tuple(bg_cells.shape)}"
+            )
+    bg_valid = bg_cells >= 0
+    g = torch.gather(flat_map, 1, bg_cells.clamp(min=0)[..., None].expand(-1, -1, dim))[bg_valid]  # (N, D)
+    if g.shape[0]:
+        mean_theta = bank.vertex_features.sum(1) / bank.num_vertices[:, None]  # (S, D); padding rows are 0
+        bg_subtype = subtype[:, None].expand_as(bg_cells)[bg_valid]
+        clutter_reg = (g * mean_theta[bg_subtype].to(g)).sum(-1).mean()
+    else:
+        clutter_reg = features.sum() * 0.0
+
+    loss = contrastive + cfg.clutter_reg_weight * clutter_reg
+    return ContrastiveLossOutput(
+        loss=loss,
+        contrastive=contrastive,
+        clutter_reg=clutter_reg,
+        vertex_features=(f_v * vis[..., None]).detach(),
+        visible=vis,
+        background_features=g.detach(),
+        background_cells=bg_cells,
+    )

@@ -1,0 +1,592 @@
+"""Batched render-and-compare pose estimation (``method-facts.md``, "Inference").
+
+For each image: extract the feature map once (the caller does), score every pose of the
+initial grid (pre-rendered once per mesh and reused for every image), keep the best,
+and refine it with Adam through the rasterizer on the clutter-robust loss.
+
+Batching: the unit of work is an *element*, one (image, mesh hypothesis) pair. With the
+ground-truth subtype every image is one element; "w/o subtype" makes one element per
+subtype mesh and keeps the lowest final loss. Up to ``PoseConfig.batch_size`` elements
+are solved together, each with its own parameters, Adam moments, step count and
+learning-rate schedule. On the CPU the whole refinement of a batch is one kernel call
+(one parallel task per element, all steps inside it); on CUDA it is a torch loop whose
+every step rasterizes and scores all elements at once and updates a (E, P) parameter
+tensor with a vectorised Adam. The summed loss does not couple elements (each element's
+loss depends only on its own parameters), so the result is the same at any batch size.
+
+Parameters (as in the published release): the camera centre ``C`` in the CAD frame
+(3 numbers) and the in-plane rotation ``theta``; optionally a 2D shift of the principal
+point, in feature cells, for images whose object is not centred. From ``C``:
+``distance = |C|``, ``azimuth = atan2(C_x, -C_y)``, ``elevation = atan2(C_z, |C_xy|)``
+(the inverse of :func:`nemopose.geometry.camera_position`).
+
+Intrinsics are the annotation's (focal, viewport, principal point), scaled to the
+feature map by ``1 / stride``. The initial grid is rendered once per (mesh, principal
+point, viewport) at focal 1 and the start distance ``D`` of the class: the crop rule
+shows every object as it appears at focal 1 and distance 5, and a crop whose camera has
+focal ``f`` shows the same image (up to perspective strength) at distance ``D f``, which
+is where the refinement starts, with the exact intrinsics.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Sequence
+
+import torch
+
+from ..geometry import PascalCamera, camera_position
+from .grid import INIT_GRIDS, class_distance, init_poses
+from .objective import (
+    OBJECTIVE_BACKENDS,
+    ImageScores,
+    MeshSet,
+    covered_sum,
+    image_scores,
+    loss_from_sum,
+    refine_fused,
+    score_maps,
+)
+
+__all__ = [
+    "PoseConfig",
+    "PoseResult",
+    "PoseSolver",
+    "SolverInputError",
+    "adam_update",
+    "pose_from_camera_position",
+]
+
+
+#: Pre-rendered initial grids kept (one per mesh, principal point and viewport).
+_GRID_CACHE_SIZE = 32
+
+
+class SolverInputError(ValueError):
+    """Inputs of the pose solver have the wrong shape or meaning."""
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """Settings of the render-and-compare search (defaults: the published ones)."""
+
+    init_samples: int = 144
+    """Poses of the initial grid scored before refining the best (1, 6, 12, 36, 72, 144)."""
+    steps: int = 300
+    """Adam steps of the refinement (0: return the best initial pose)."""
+    lr: float = 0.05
+    """Adam learning rate at the start."""
+    betas: tuple[float, float] = (0.4, 0.6)
+    """Adam betas."""
+    eps: float = 1e-8
+    """Adam epsilon."""
+    lr_decay: float = 0.2
+    """The learning rate is multiplied by this every ``lr_decay_every`` steps (compounding)."""
+    lr_decay_every: int = 100
+    """Steps between learning-rate decays."""
+    clutter: bool = True
+    """Use the clutter model (False: the paper's "w/o outlier" ablation, loss 1 - mean s_obj)."""
+    translation: bool = False
+    """Also optimise a 2D shift of the principal point (objects not centred in the crop)."""
+    distance: float | None = None
+    """Start distance at focal 1; None: the category's (``grid.CLASS_DISTANCES``)."""
+    batch_size: int = 32
+    """Elements (image x subtype hypotheses) optimised together; memory ~ 4 B * V * h * w each."""
+    backend: str = "auto"
+    """Objective backend: numba (CPU kernel), torch (any device) or auto."""
+    znear: float = 1e-3
+    """Faces with a corner closer than this (feature-pixel depth units = CAD units) are culled."""
+
+    def __post_init__(self):
+        if self.init_samples not in INIT_GRIDS:
+            raise SolverInputError(f"init_samples must be one of {sorted(INIT_GRIDS)}; got {self.init_samples}")
+        if self.steps < 0 or self.lr_decay_every < 1 or self.batch_size < 1:
+            raise SolverInputError("steps must be >= 0, lr_decay_every and batch_size >= 1")
+        if not (self.lr > 0 and 0 <= self.betas[0] < 1 and 0 <= self.betas[1] < 1 and self.lr_decay > 0):
+            raise SolverInputError(f"bad Adam settings lr={self.lr}, betas={self.betas}, lr_decay={self.lr_decay}")
+        if self.distance is not None and not self.distance > 0:
+            raise SolverInputError(f"distance must be positive; got {self.distance}")
+        if self.backend not in OBJECTIVE_BACKENDS:
+            raise SolverInputError(f"backend must be one of {OBJECTIVE_BACKENDS}; got {self.backend!r}")
+
+    def lr_at(self, step: torch.Tensor) -> torch.Tensor:
+        """Learning rate at (E,) step indices: ``lr * lr_decay ** (step // lr_decay_every)``."""
+        return self.lr * self.lr_decay ** torch.div(step, self.lr_decay_every, rounding_mode="floor").to(torch.float64)
+
+
+@dataclass
+class PoseResult:
+    """Poses of B images (all tensors on the CPU, row ``b`` = image ``b``).
+
+    Attributes:
+        azimuth, elevation, theta: (B,) radians; distance: (B,) CAD units.
+        principal: (B, 2) final principal point in crop pixels (moved only with
+            ``translation``).
+        loss: (B,) final loss; init_loss: (B,) loss of the chosen initial pose.
+        init_index: (B,) row of ``grid.init_poses(init_samples)`` the refinement started from.
+        subtype: (B,) 0-based mesh index of the answer.
+        subtype_loss: (B, M) final loss per mesh tried (NaN where not tried).
+        silhouette: (B, h, w) bool, feature cells the mesh covers at the final pose.
+        occluder: (B, h, w) bool, covered cells where clutter explains the feature better
+            (``s_clu > s_obj``): the predicted occluder map. All False without clutter.
+    """
+
+    azimuth: torch.Tensor
+    elevation: torch.Tensor
+    theta: torch.Tensor
+    distance: torch.Tensor
+    principal: torch.Tensor
+    loss: torch.Tensor
+    init_loss: torch.Tensor
+    init_index: torch.Tensor
+    subtype: torch.Tensor
+    subtype_loss: torch.Tensor
+    silhouette: torch.Tensor
+    occluder: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.azimuth.shape[0]
+
+    def records(self) -> list[dict]:
+        """JSON-friendly rows (radians; the occluder map is left out)."""
+        out = []
+        for b in range(len(self)):
+            out.append(
+                dict(
+                    azimuth=float(self.azimuth[b]),
+                    elevation=float(self.elevation[b]),
+                    theta=float(self.theta[b]),
+                    distance=float(self.distance[b]),
+                    principal=[float(v) for v in self.principal[b]],
+                    loss=float(self.loss[b]),
+                    init_loss=float(self.init_loss[b]),
+                    init_index=int(self.init_index[b]),
+                    subtype=int(self.subtype[b]),
+                    subtype_loss=[None if math.isnan(v) else float(v) for v in self.subtype_loss[b].tolist()],
+                    occluded_fraction=float(self.occluder[b].sum() / self.silhouette[b].sum().clamp(min=1)),
+                )
+            )
+        return out
+
+    @staticmethod
+    def cat(results: Sequence["PoseResult"]) -> "PoseResult":
+        names = PoseResult.__dataclass_fields__
+        return PoseResult(**{n: torch.cat([getattr(r, n) for r in results]) for n in names})
+
+
+def adam_update(grad, exp_avg, exp_avg_sq, step, lr, betas, eps) -> torch.Tensor:
+    """One Adam step for every row of a (E, P) parameter tensor, each row on its own clock.
+
+    Args:
+        grad: (E, P) gradient; exp_avg, exp_avg_sq: (E, P) moments, updated in place.
+        step: (E,) int64, updates already applied to each row (0 before the first).
+        lr: (E,) learning rate of each row; betas, eps: as ``torch.optim.Adam``.
+    Returns:
+        (E, P) the update to subtract from the parameters (``torch.optim.Adam``'s rule,
+        bias corrections taken at ``step + 1``).
+    """
+    b1, b2 = betas
+    exp_avg.mul_(b1).add_(grad, alpha=1 - b1)
+    exp_avg_sq.mul_(b2).addcmul_(grad, grad, value=1 - b2)
+    t = (step + 1).to(grad.dtype)
+    bias1 = 1 - b1**t
+    bias2 = 1 - b2**t
+    denom = (exp_avg_sq / bias2[:, None]).sqrt() + eps
+    return (lr / bias1)[:, None] * exp_avg / denom
+
+
+def pose_from_camera_position(C: torch.Tensor):
+    """Camera centre (..., 3) in the CAD frame -> (azimuth, elevation, distance), each (...).
+
+    Inverse of :func:`nemopose.geometry.camera_position`; azimuth in (-pi, pi].
+    """
+    x, y, z = C.unbind(-1)
+    horizontal = torch.sqrt(x * x + y * y)
+    return torch.atan2(x, -y), torch.atan2(z, horizontal), torch.sqrt(x * x + y * y + z * z)
+
+
+@dataclass
+class _GridFragments:
+    """Covered pixels of every pre-rendered initial pose of one mesh, pose by pose."""
+
+    pose_index: torch.Tensor  # (Q,) entries sorted by pixel
+
+    pix: torch.Tensor  # (Q,)
+    corners: torch.Tensor  # (Q, 3) vertex ids of the mesh
+    bary: torch.Tensor  # (Q, 3) float32
+
+
+@dataclass
+class _Elements:
+    image: torch.Tensor  # (E,) image row
+    mesh: torch.Tensor  # (E,) mesh index
+    principal: torch.Tensor  # (E, 2) crop pixels
+    focal: torch.Tensor  # (E,)
+    viewport: torch.Tensor  # (E,)
+
+
+class PoseSolver:
+    """Render-and-compare pose estimation for one category.
+
+    Args:
+        meshes: the category's meshes (``nemopose.mesh.Mesh``), subtype order.
+        vertex_banks: per mesh its vertex features (V_m, D), unit rows.
+        clutter: (K, D) clutter model (the best of K vectors per pixel); ignored
+            (may be None) when ``config.clutter`` is False.
+        config: :class:`PoseConfig`.
+        category: picks the start distance when ``config.distance`` is None.
+        device: where the work happens ("cpu" or "cuda").
+    """
+
+    def __init__(
+        self,
+        meshes,
+        vertex_banks: Sequence[torch.Tensor],
+        clutter: torch.Tensor | None,
+        config: PoseConfig = PoseConfig(),
+        *,
+        category: str | None = None,
+        device="cpu",
+    ):
+        meshes = list(meshes)
+        banks = list(vertex_banks)
+        if not meshes or len(banks) != len(meshes):
+            raise SolverInputError(f"expected one vertex bank per mesh; got {len(banks)} banks for {len(meshes)} meshes")
+        dims = {b.shape[-1] for b in banks}
+        for m, (mesh, bank) in enumerate(zip(meshes, banks)):
+            if bank.dim() != 2 or bank.shape[0] != mesh.num_vertices:
+                raise SolverInputError(f"vertex bank {m}: expected shape ({mesh.num_vertices}, D); got {tuple(bank.shape)}")
+        if len(dims) != 1:
+            raise SolverInputError(f"vertex banks have different feature lengths {sorted(dims)}")
+        self.feature_dim = dims.pop()
+        if config.clutter:
+            if clutter is None or clutter.dim() != 2 or clutter.shape[1] != self.feature_dim or clutter.shape[0] < 1:
+                shape = None if clutter is None else tuple(clutter.shape)
+                raise SolverInputError(f"expected clutter of shape (K, {self.feature_dim}); got {shape}")
+        self.config = config
+        self.device = torch.device(device)
+        if config.backend == "numba" and self.device.type != "cpu":
+            raise SolverInputError(f"the numba backend runs on the CPU; got device {self.device} (use backend 'torch' or 'auto')")
+        # float64 geometry on the CPU (cheap, and the kernel works in float64); float32 elsewhere
+        self.dtype = torch.float64 if self.device.type == "cpu" else torch.float32
+        self.meshes = meshes
+        self.mesh_set = MeshSet.from_meshes(meshes, dtype=self.dtype, device=self.device)
+        self.banks = [b.detach().to(self.device, torch.float32) for b in banks]
+        self.clutter = clutter.detach().to(self.device, torch.float32) if config.clutter else None
+        self.start_distance = float(config.distance if config.distance is not None else class_distance(category))
+        self.grid = init_poses(config.init_samples, torch.float64)
+        self._grid_cache: dict[tuple, _GridFragments] = {}
+
+    @property
+    def num_meshes(self) -> int:
+        return self.mesh_set.num_meshes
+
+    # ------------------------------------------------------------------ inputs
+    def _check_features(self, features: torch.Tensor) -> torch.Tensor:
+        if features.dim() != 4 or features.shape[1] != self.feature_dim:
+            raise SolverInputError(f"expected features of shape (B, {self.feature_dim}, h, w); got {tuple(features.shape)}")
+        return features.detach().to(self.device, torch.float32)
+
+    def _per_image(self, value, name: str, B: int, shape=()) -> torch.Tensor:
+        t = torch.as_tensor(value, dtype=torch.float64)
+        if t.dim() == len(shape):
+            t = t.expand(B, *shape)
+        if tuple(t.shape) != (B, *shape):
+            raise SolverInputError(f"expected {name} of shape {(B, *shape)}; got {tuple(t.shape)}")
+        if not torch.isfinite(t).all():
+            raise SolverInputError(f"{name} must be finite")
+        return t.to(self.device, self.dtype)
+
+    # ------------------------------------------------------------------ the grid
+    def _grid_fragments(self, mesh: int, size, principal, viewport: float, stride: float) -> _GridFragments:
+        key = (mesh, tuple(size), round(float(principal[0]), 6), round(float(principal[1]), 6), round(viewport, 6), stride)
+        cached = self._grid_cache.get(key)
+        if cached is not None:
+            return cached
+        from ..render import rasterize
+
+        G = self.grid.shape[0]
+        camera = PascalCamera(
+            self.grid[:, 0], self.grid[:, 1], self.grid[:, 2], torch.full((G,), self.start_distance, dtype=torch.float64),
+            torch.tensor([float(principal[0]), float(principal[1])], dtype=torch.float64), 1.0, float(viewport),
+        ).scaled(1.0 / stride)
+        n = int(self.mesh_set.num_vertices[mesh])
+        lo, hi = (int(v) for v in self.mesh_set.face_offsets[mesh : mesh + 2])
+        verts = self.mesh_set.vertices[mesh, :n].detach().cpu().to(torch.float64)
+        faces = self.mesh_set.faces[lo:hi].cpu()
+        with torch.no_grad():
+            frag = rasterize(camera.to_pixels(verts), faces, tuple(size), znear=self.config.znear)
+        flat = frag.pix_to_face.reshape(G, -1)
+        pix, pose_index = torch.nonzero(flat.T >= 0, as_tuple=True)  # sorted by pixel, then pose
+        grid = _GridFragments(
+            pose_index=pose_index.to(self.device),
+            pix=pix.to(self.device),
+            corners=faces[flat[pose_index, pix]].to(self.device),
+            bary=frag.bary.reshape(G, -1, 3)[pose_index, pix].to(self.device, torch.float32),
+        )
+        if len(self._grid_cache) >= _GRID_CACHE_SIZE:  # per-image principal points (translation): keep it bounded
+            self._grid_cache.pop(next(iter(self._grid_cache)))
+        self._grid_cache[key] = grid
+        return grid
+
+    def _score_grid(self, scores: ImageScores, elements: _Elements, stride: float) -> torch.Tensor:
+        """(E, G) loss of every element at every initial pose."""
+        E, G = elements.image.shape[0], self.grid.shape[0]
+        out = torch.empty(E, G, dtype=torch.float64, device=self.device)
+        keys = torch.cat([elements.mesh[:, None].to(elements.principal), elements.principal, elements.viewport[:, None]], 1)
+        for key in torch.unique(keys, dim=0):
+            rows = torch.nonzero((keys == key).all(1)).squeeze(1)
+            grid = self._grid_fragments(int(key[0]), scores.size, key[1:3].tolist(), float(key[3]), stride)
+            out[rows] = self._grid_sums(scores, rows, grid, G)
+        return loss_from_sum(out, scores, torch.arange(E, device=self.device))
+
+    def _grid_sums(self, scores: ImageScores, rows: torch.Tensor, grid: _GridFragments, G: int) -> torch.Tensor:
+        backend = self.config.backend
+        if backend == "numba" or (backend == "auto" and self.device.type == "cpu"):
+            from .kernels import grid_scores_kernel, run_in_threads
+
+            out = torch.empty(rows.shape[0], G, dtype=torch.float64)
+            run_in_threads(
+                grid_scores_kernel, rows.shape[0],
+                grid.pose_index.numpy(), grid.pix.numpy(), grid.corners.numpy(), grid.bary.numpy(), scores.sim.numpy(),
+                scores.s_clu.numpy(), scores.base.numpy(), rows.numpy(), scores.clutter, out.numpy(),
+            )
+            return out
+        # torch: gather (chunk, Q, 3) similarities, a few elements at a time
+        Q = grid.pix.shape[0]
+        chunk = max(1, 2**24 // max(3 * Q, 1))
+        sums = []
+        for part in rows.split(chunk):
+            g = scores.sim[part[:, None, None], grid.corners[None], grid.pix[None, :, None]]  # (n, Q, 3)
+            s_obj = (g * grid.bary[None]).sum(-1)
+            if scores.clutter:
+                contrib = torch.relu(s_obj - scores.s_clu[part][:, grid.pix]) - scores.base[part][:, grid.pix]
+            else:
+                contrib = s_obj
+            total = torch.zeros(part.shape[0], G, dtype=torch.float64, device=self.device)
+            sums.append(total.index_add_(1, grid.pose_index, contrib.to(torch.float64)))
+        return torch.cat(sums)
+
+    def _initial_shift(self, scores: ImageScores, el: _Elements, stride: float) -> torch.Tensor:
+        """(E, 2) start shift of the principal point, in feature cells, for ``translation``.
+
+        The object is looked for where some vertex explains a cell better than clutter
+        does: the shift moves the principal point onto the centroid of those cells,
+        weighted by the margin. Without such cells (or without clutter) it is zero.
+        """
+        E = el.image.shape[0]
+        if not scores.clutter:
+            return torch.zeros(E, 2, dtype=self.dtype, device=self.device)
+        h, w = scores.size
+        margin = torch.relu(scores.sim.amax(1) - scores.s_clu).reshape(E, h, w).to(self.dtype)  # (E, h, w)
+        total = margin.sum((1, 2))
+        ys = torch.arange(h, dtype=self.dtype, device=self.device) + 0.5
+        xs = torch.arange(w, dtype=self.dtype, device=self.device) + 0.5
+        cx = (margin.sum(1) * xs).sum(1) / total.clamp(min=1e-12)
+        cy = (margin.sum(2) * ys).sum(1) / total.clamp(min=1e-12)
+        shift = torch.stack([cx, cy], 1) - el.principal / stride
+        return torch.where((total > 0)[:, None], shift, torch.zeros_like(shift))
+
+    # ------------------------------------------------------------------ projection
+    def _camera(self, params: torch.Tensor, elements: _Elements, stride: float) -> PascalCamera:
+        azimuth, elevation, distance = pose_from_camera_position(params[:, :3])
+        principal = elements.principal
+        if self.config.translation:
+            principal = principal + params[:, 4:6] * stride
+        return PascalCamera(azimuth, elevation, params[:, 3], distance, principal, elements.focal, elements.viewport).scaled(
+            1.0 / stride
+        )
+
+    # ------------------------------------------------------------------ solving
+    def solve(
+        self,
+        features: torch.Tensor,
+        principal,
+        focal=1.0,
+        viewport=3000.0,
+        subtype=None,
+        *,
+        stride: float = 8.0,
+        progress: bool = False,
+    ) -> PoseResult:
+        """Estimate the pose of each of B images.
+
+        Args:
+            features: (B, D, h, w) unit feature maps (``h = H / stride`` of the crop).
+            principal: (B, 2) or (2,) principal point ``(px, py)`` in crop pixels.
+            focal, viewport: (B,) or scalars, the crop camera's (see ``Record``).
+            subtype: (B,) 0-based mesh index per image (the paper's setting), or None to
+                try every mesh and keep the lowest final loss ("w/o subtype").
+            stride: crop pixels per feature cell.
+            progress: show a progress bar over element batches.
+        Returns:
+            :class:`PoseResult`.
+        """
+        features = self._check_features(features)
+        B = features.shape[0]
+        principal = self._per_image(principal, "principal", B, (2,))
+        focal = self._per_image(focal, "focal", B)
+        viewport = self._per_image(viewport, "viewport", B)
+        if (focal <= 0).any() or (viewport <= 0).any():
+            raise SolverInputError("focal and viewport must be positive")
+        M = self.num_meshes
+        if subtype is None:
+            image = torch.arange(B, device=self.device).repeat_interleave(M)
+            mesh = torch.arange(M, device=self.device).repeat(B)
+        else:
+            mesh = torch.as_tensor(subtype, device=self.device).long().reshape(-1)
+            if mesh.shape != (B,):
+                raise SolverInputError(f"expected subtype of shape ({B},); got {tuple(mesh.shape)}")
+            if mesh.numel() and (int(mesh.min()) < 0 or int(mesh.max()) >= M):
+                raise SolverInputError(f"subtype indices must lie in [0, {M}); got [{int(mesh.min())}, {int(mesh.max())}]")
+            image = torch.arange(B, device=self.device)
+        E = image.shape[0]
+        parts = []
+        chunks = list(torch.arange(E, device=self.device).split(self.config.batch_size))
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=E, desc="solving poses", unit="hyp")
+        for rows in chunks:
+            el = _Elements(image[rows], mesh[rows], principal[image[rows]], focal[image[rows]], viewport[image[rows]])
+            parts.append(self._solve_elements(features, el, stride))
+            if bar is not None:
+                bar.update(rows.shape[0])
+        if bar is not None:
+            bar.close()
+        per_element = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+        return self._choose(per_element, image, mesh, B)
+
+    def _solve_elements(self, features, el: _Elements, stride: float) -> dict:
+        cfg = self.config
+        E = el.image.shape[0]
+        scores = image_scores(features, self.banks, self.clutter, el.image, el.mesh, self.mesh_set.max_vertices)
+        sim_index = torch.arange(E, device=self.device)
+        shift = self._initial_shift(scores, el, stride) if cfg.translation else None
+        grid_el = el if shift is None else replace(el, principal=el.principal + shift * stride)
+        init_losses = self._score_grid(scores, grid_el, stride)  # (E, G)
+        init_loss, init_index = init_losses.min(dim=1)
+        start = self.grid.to(self.device, self.dtype)[init_index]  # (E, 3)
+        C = camera_position(start[:, 0], start[:, 1], self.start_distance * el.focal)
+        n_params = 6 if cfg.translation else 4
+        params = torch.zeros(E, n_params, dtype=self.dtype, device=self.device)
+        params[:, :3] = C
+        params[:, 3] = start[:, 2]
+        if shift is not None:
+            params[:, 4:6] = shift
+        if cfg.steps:
+            params = self._refine(params, el, scores, sim_index, stride)
+        with torch.no_grad():
+            camera = self._camera(params, el, stride)
+            covered, s_obj, total = score_maps(
+                camera, self.mesh_set, el.mesh, scores, sim_index, znear=cfg.znear, backend=cfg.backend
+            )
+            loss = loss_from_sum(total.to(torch.float64), scores, sim_index)
+            h, w = scores.size
+            occluder = covered & (scores.s_clu.reshape(E, h, w) > s_obj) if scores.clutter else torch.zeros_like(covered)
+            principal = camera.principal * stride
+        return dict(
+            azimuth=torch.remainder(camera.azimuth, 2 * math.pi).to(torch.float64).cpu(),
+            elevation=camera.elevation.to(torch.float64).cpu(),
+            theta=torch.remainder(camera.theta + math.pi, 2 * math.pi).to(torch.float64).cpu() - math.pi,
+            distance=camera.distance.to(torch.float64).cpu(),
+            principal=principal.to(torch.float64).cpu(),
+            loss=loss.cpu(),
+            init_loss=init_loss.to(torch.float64).cpu(),
+            init_index=init_index.cpu(),
+            silhouette=covered.cpu(),
+            occluder=occluder.cpu(),
+        )
+
+    def _refine(self, params, el, scores, sim_index, stride):
+        """Adam, vectorised over elements: each row has its own moments, step and lr.
+
+        On the CPU the whole loop runs inside one kernel call (``refine_fused``);
+        elsewhere (and with ``backend="torch"``) it is a torch loop with autograd
+        through the torch objective, the same rule step for step.
+        """
+        cfg = self.config
+        if cfg.backend == "numba" or (cfg.backend == "auto" and self.device.type == "cpu"):
+            with torch.no_grad():
+                camera = self._camera(params, el, stride)
+            out = refine_fused(
+                params, el.principal / stride, camera, self.mesh_set, el.mesh, scores, sim_index, steps=cfg.steps,
+                lr=cfg.lr, lr_decay=cfg.lr_decay, lr_decay_every=cfg.lr_decay_every, betas=cfg.betas, eps=cfg.eps,
+                znear=cfg.znear,
+            )
+            return out.to(params.dtype)
+        m = torch.zeros_like(params)
+        v = torch.zeros_like(params)
+        step = torch.zeros(params.shape[0], dtype=torch.int64, device=params.device)
+        params = params.clone()
+        for _ in range(cfg.steps):
+            p = params.detach().requires_grad_(True)
+            camera = self._camera(p, el, stride)
+            S = covered_sum(camera, self.mesh_set, el.mesh, scores, sim_index, znear=cfg.znear, backend=cfg.backend)
+            # d L / d S = -1 / N per element; each element's loss depends on its own row only
+            (-S.sum() / scores.num_pixels).backward()
+            grad = p.grad
+            # an element whose gradient is not finite (e.g. a degenerate camera) stops moving
+            finite = torch.isfinite(grad).all(1, keepdim=True)
+            grad = torch.where(finite, grad, torch.zeros_like(grad))
+            with torch.no_grad():
+                m_new, v_new = m.clone(), v.clone()
+                update = adam_update(grad, m_new, v_new, step, cfg.lr_at(step).to(params), cfg.betas, cfg.eps)
+                params = params - torch.where(finite, update, torch.zeros_like(update))
+                m = torch.where(finite, m_new, m)
+                v = torch.where(finite, v_new, v)
+                step += finite.squeeze(1).long()
+        return params.detach()
+
+    def _choose(self, per_element: dict, image: torch.Tensor, mesh: torch.Tensor, B: int) -> PoseResult:
+        """Per image, the element (mesh hypothesis) with the lowest final loss."""
+        image, mesh = image.cpu(), mesh.cpu()
+        loss = per_element["loss"]
+        subtype_loss = torch.full((B, self.num_meshes), float("nan"), dtype=torch.float64)
+        subtype_loss[image, mesh] = loss
+        best = torch.full((B,), -1, dtype=torch.int64)
+        best_loss = torch.full((B,), float("inf"), dtype=torch.float64)
+        # elements are few per image; a stable argmin over (image, loss) without a Python loop
+        order = torch.argsort(loss, stable=True)
+        order = order[torch.argsort(image[order], stable=True)]
+        first = torch.ones_like(order, dtype=torch.bool)
+        first[1:] = image[order][1:] != image[order][:-1]
+        chosen = order[first]
+        best[image[chosen]] = chosen
+        best_loss[image[chosen]] = loss[chosen]
+        pick = {k: v[best] for k, v in per_element.items()}
+        return PoseResult(subtype=mesh[best], subtype_loss=subtype_loss, **pick)
+
+    # ------------------------------------------------------------------ landscapes
+    def losses_at(
+        self, features: torch.Tensor, camera: PascalCamera, subtype: int = 0, *, stride: float = 8.0
+    ) -> torch.Tensor:
+        """The loss of one image at P given poses (for loss landscapes).
+
+        Args:
+            features: (1, D, h, w) or (D, h, w).
+            camera: P poses in crop pixels (intrinsics included).
+            subtype: 0-based mesh index.
+        Returns:
+            (P,) float64 losses.
+        """
+        if features.dim() == 3:
+            features = features[None]
+        features = self._check_features(features)
+        if features.shape[0] != 1:
+            raise SolverInputError(f"expected the features of one image; got a batch of {features.shape[0]}")
+        if not 0 <= subtype < self.num_meshes:
+            raise SolverInputError(f"subtype must lie in [0, {self.num_meshes}); got {subtype}")
+        zero = torch.zeros(1, dtype=torch.int64, device=self.device)
+        scores = image_scores(features, self.banks, self.clutter, zero, zero + subtype, self.mesh_set.max_vertices)
+        P = camera.batch_size
+        cam = camera.to(self.device, self.dtype).scaled(1.0 / stride)
+        sim_index = torch.zeros(P, dtype=torch.int64, device=self.device)
+        mesh_index = torch.full((P,), subtype, dtype=torch.int64, device=self.device)
+        with torch.no_grad():
+            _, _, total = score_maps(
+                cam, self.mesh_set, mesh_index, scores, sim_index, znear=self.config.znear, backend=self.config.backend
+            )
+        return loss_from_sum(total.to(torch.float64), scores, sim_index).cpu()
