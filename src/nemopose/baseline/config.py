@@ -11,17 +11,14 @@ names and meaning of :class:`~nemopose.engine.config.TrainConfig`'s, so the sche
 
 from __future__ import annotations
 
-import json
 import typing
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Literal
 
-from ..engine.config import ConfigError
+from ..engine.config import CONFIG_FILE, ConfigError, read_config_file, save_config
 
 __all__ = ["BaselineConfig", "RESUMABLE_FIELDS", "CONFIG_FILE", "load_baseline_config", "save_baseline_config", "config_from_json"]
-
-CONFIG_FILE = "config.json"
 
 
 @dataclass(frozen=True)
@@ -177,22 +174,10 @@ def config_from_json(obj, path="<config>") -> BaselineConfig:
 
 def save_baseline_config(config: BaselineConfig, run_dir) -> Path:
     """Write ``<run_dir>/config.json`` atomically; returns its path."""
-    from ..data.format import atomic_write_text
-
-    path = Path(run_dir) / CONFIG_FILE
-    atomic_write_text(path, json.dumps(config.to_json(), indent=2, sort_keys=True) + "\n")
-    return path
+    return save_config(config, run_dir)
 
 
 def load_baseline_config(path) -> BaselineConfig:
     """Read a saved config (a ``config.json`` file or a run folder holding one)."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / CONFIG_FILE
-    if not path.is_file():
-        raise ConfigError(f"{path}: config file does not exist")
-    try:
-        obj = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{path}: not valid JSON ({err})") from None
+    obj, path = read_config_file(path)
     return config_from_json(obj, path)

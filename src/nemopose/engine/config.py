@@ -31,6 +31,7 @@ __all__ = [
     "RESUMABLE_FIELDS",
     "load_config",
     "save_config",
+    "read_config_file",
     "config_from_json",
     "click_options",
     "cli_overrides",
@@ -261,8 +262,8 @@ def config_from_json(obj: Any, path="<config>") -> TrainConfig:
         raise ConfigError(f"{path}: {err}") from None
 
 
-def save_config(config: TrainConfig, run_dir) -> Path:
-    """Write ``<run_dir>/config.json`` atomically; returns its path."""
+def save_config(config, run_dir) -> Path:
+    """Write ``<run_dir>/config.json`` atomically (any config with ``to_json()``); returns its path."""
     from ..data.format import atomic_write_text
 
     path = Path(run_dir) / CONFIG_FILE
@@ -272,6 +273,13 @@ def save_config(config: TrainConfig, run_dir) -> Path:
 
 def load_config(path) -> TrainConfig:
     """Read a config file, or ``<run_dir>/config.json`` when ``path`` is a folder."""
+    obj, path = read_config_file(path)
+    return config_from_json(obj, path)
+
+
+def read_config_file(path) -> tuple[Any, Path]:
+    """The JSON of a config file (or of ``<run_dir>/config.json``) and the file's path;
+    :class:`ConfigError` naming the file when it is missing or not JSON."""
     path = Path(path)
     if path.is_dir():
         path = path / CONFIG_FILE
@@ -281,7 +289,7 @@ def load_config(path) -> TrainConfig:
         obj = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ConfigError(f"{path}: not valid JSON ({err})") from None
-    return config_from_json(obj, path)
+    return obj, path
 
 
 # -- CLI options --------------------------------------------------------------------------
