@@ -237,3 +237,57 @@ def test_gradcheck_projection_and_camera():
 
     assert torch.autograd.gradcheck(camera_pixels, (pose, pts))
     assert torch.autograd.gradcheck(toolkit_pixels, (pose, pts))
+
+
+def _composed_pixels(c: PascalCamera, v: torch.Tensor, min_depth: float = 1e-6) -> torch.Tensor:
+    """to_pixels written as its definition: to_camera, then the pinhole division."""
+    cam = c.to_camera(v)
+    depth = -cam[..., 2]
+    safe = depth.clamp(min=min_depth)
+    fp = c.focal_pixels[:, None]
+    return torch.stack([c.principal[:, None, 0] + fp * cam[..., 0] / safe,
+                        c.principal[:, None, 1] - fp * cam[..., 1] / safe, depth], -1)
+
+
+@pytest.mark.parametrize("shared_points", [True, False])
+def test_fused_to_pixels_equals_composition_with_gradients(shared_points):
+    # every camera field and the points get the composition's gradient, including points
+    # behind the camera (the clamped branch) and a shared (N, 3) point set
+    g = torch.Generator().manual_seed(3)
+    B, N = 4, 7
+    fields = dict(
+        azimuth=torch.rand(B, generator=g, dtype=torch.float64) * 6.0,
+        elevation=torch.rand(B, generator=g, dtype=torch.float64) - 0.5,
+        theta=torch.randn(B, generator=g, dtype=torch.float64) * 0.3,
+        distance=torch.tensor([5.0, 4.0, 0.3, 6.0], dtype=torch.float64),  # camera 2 sits inside the points
+        principal=torch.rand(B, 2, generator=g, dtype=torch.float64) * 50,
+        focal=torch.rand(B, generator=g, dtype=torch.float64) + 0.5,
+        viewport=torch.full((B,), 300.0, dtype=torch.float64),
+    )
+    shape = (N, 3) if shared_points else (B, N, 3)
+    pts = torch.randn(*shape, generator=g, dtype=torch.float64)
+    up = torch.randn(B, N, 3, generator=g, dtype=torch.float64)
+    results = []
+    for fn in (lambda c, v: c.to_pixels(v), _composed_pixels):
+        leaves = {k: v.clone().requires_grad_(True) for k, v in fields.items()}
+        v = pts.clone().requires_grad_(True)
+        out = fn(PascalCamera(**leaves), v)
+        grads = torch.autograd.grad((out * up).sum(), [v, *leaves.values()])
+        results.append((out, grads))
+    (out_a, grads_a), (out_b, grads_b) = results
+    assert ((out_b[..., 2] < 1e-6).any()), "the case must include points behind the camera"
+    assert torch.allclose(out_a, out_b, rtol=1e-12, atol=1e-9)
+    for ga, gb in zip(grads_a, grads_b):
+        assert torch.allclose(ga, gb, rtol=1e-9, atol=1e-9)
+
+
+def test_gradcheck_to_pixels_all_fields():
+    pts = (torch.rand(5, 3, dtype=torch.float64) - 0.5).requires_grad_(True)
+    pose = torch.tensor([[0.7, 0.2, 0.1, 5.0, 30.0, 20.0, 1.2], [2.0, -0.3, -0.2, 4.0, 10.0, 12.0, 0.8]],
+                        dtype=torch.float64, requires_grad=True)
+
+    def pixels(p, v):
+        c = PascalCamera(p[:, 0], p[:, 1], p[:, 2], p[:, 3], p[:, 4:6], p[:, 6], 100.0)
+        return c.to_pixels(v)
+
+    assert torch.autograd.gradcheck(pixels, (pose, pts))

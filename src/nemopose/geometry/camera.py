@@ -220,11 +220,90 @@ class PascalCamera:
         uses ``min_depth`` instead, so the result stays finite (and meaningless): the
         renderer culls every face with such a vertex, and callers can test
         ``depth >= min_depth``.
+
+        The same function as :meth:`to_camera` followed by the pinhole division, fused
+        into one autograd node with a closed-form backward (the renderer calls this at
+        every optimisation step, where dozens of tiny autograd nodes cost more than the
+        arithmetic). Gradients reach every field and the points.
         """
-        cam = self.to_camera(points_obj)
-        depth = -cam[..., 2]
-        safe_depth = torch.clamp(depth, min=min_depth)
-        fp = self.focal_pixels[:, None]
-        x = self.principal[:, None, 0] + fp * cam[..., 0] / safe_depth
-        y = self.principal[:, None, 1] - fp * cam[..., 1] / safe_depth
-        return torch.stack([x, y, depth], dim=-1)
+        if points_obj.dim() == 2:
+            points_obj = points_obj[None]
+        return _ProjectToPixels.apply(
+            points_obj, self.azimuth, self.elevation, self.theta, self.distance, self.focal_pixels, self.principal,
+            float(min_depth),
+        )
+
+
+def _rotation_and_derivatives(azimuth, elevation, theta, with_derivatives: bool):
+    """``R = Rz(theta) Rx(elevation - pi/2) Rz(-azimuth)`` (B, 3, 3) in closed form, and
+    optionally its derivatives with respect to the three angles (each (B, 3, 3))."""
+    ca, sa = torch.cos(azimuth), torch.sin(azimuth)
+    ce, se = torch.cos(elevation), torch.sin(elevation)
+    ct, st = torch.cos(theta), torch.sin(theta)
+    zero = torch.zeros_like(ca)
+    # M = Rx(e - pi/2) Rz(-a); R = Rz(theta) M
+    M = torch.stack([ca, sa, zero, -se * sa, se * ca, ce, ce * sa, -ce * ca, se], -1).view(-1, 3, 3)
+    Rz = torch.stack([ct, -st, zero, st, ct, zero, zero, zero, torch.ones_like(ca)], -1).view(-1, 3, 3)
+    R = Rz @ M
+    if not with_derivatives:
+        return R, None
+    dM_da = torch.stack([-sa, ca, zero, -se * ca, -se * sa, zero, ce * ca, ce * sa, zero], -1).view(-1, 3, 3)
+    dM_de = torch.stack([zero, zero, zero, -ce * sa, ce * ca, -se, -se * sa, se * ca, ce], -1).view(-1, 3, 3)
+    dRz_dt = torch.stack([-st, -ct, zero, ct, -st, zero, zero, zero, zero], -1).view(-1, 3, 3)
+    return R, (Rz @ dM_da, Rz @ dM_de, dRz_dt @ M)
+
+
+class _ProjectToPixels(torch.autograd.Function):
+    """(B or 1, N, 3) CAD points -> (B, N, 3) ``(x_pix, y_pix, depth)``; see ``to_pixels``."""
+
+    @staticmethod
+    def forward(ctx, points, azimuth, elevation, theta, distance, focal_pixels, principal, min_depth):
+        R, _ = _rotation_and_derivatives(azimuth, elevation, theta, False)
+        cam = torch.matmul(points, R.transpose(-1, -2))  # (B, N, 3)
+        cam_x, cam_y = cam[..., 0], cam[..., 1]
+        depth = distance[:, None] - cam[..., 2]  # -(z_cam), z_cam = (R p)_z - d
+        safe = depth.clamp(min=min_depth)
+        scale = focal_pixels[:, None] / safe
+        out = torch.stack([principal[:, None, 0] + scale * cam_x, principal[:, None, 1] - scale * cam_y, depth], -1)
+        ctx.save_for_backward(points, azimuth, elevation, theta, focal_pixels, cam, safe, depth)
+        ctx.min_depth = min_depth
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        points, azimuth, elevation, theta, focal_pixels, cam, safe, depth = ctx.saved_tensors
+        need = ctx.needs_input_grad
+        gx, gy, gdepth = grad.unbind(-1)
+        cam_x, cam_y = cam[..., 0], cam[..., 1]
+        inv = 1.0 / safe
+        fp = focal_pixels[:, None]
+        # x = px + fp cx / safe, y = py - fp cy / safe, depth = d - cz
+        g_cx = gx * fp * inv
+        g_cy = -gy * fp * inv
+        g_safe = (gy * cam_y - gx * cam_x) * fp * inv * inv
+        g_depth = gdepth + torch.where(depth >= ctx.min_depth, g_safe, torch.zeros_like(g_safe))
+        g_cam = torch.stack([g_cx, g_cy, -g_depth], -1)  # (B, N, 3)
+        g_points = g_a = g_e = g_t = g_d = g_fp = g_pp = None
+        R, dR = _rotation_and_derivatives(azimuth, elevation, theta, any(need[1:4]))
+        if need[0]:
+            g_points = g_cam @ R
+            if points.shape[0] == 1 and g_points.shape[0] != 1:
+                g_points = g_points.sum(0, keepdim=True)
+        if any(need[1:4]):
+            g_R = g_cam.transpose(-1, -2) @ points  # (B, 3, 3): sum_n g_cam[n] (x) p[n]
+            g_a, g_e, g_t = ((g_R * d).sum((-1, -2)) for d in dR)
+        if need[4]:
+            g_d = g_depth.sum(-1)
+        if need[5]:
+            g_fp = ((gx * cam_x - gy * cam_y) * inv).sum(-1)
+        if need[6]:
+            g_pp = torch.stack([gx.sum(-1), gy.sum(-1)], -1)
+        inputs = (points, azimuth, elevation, theta, depth[:, 0], focal_pixels, None)
+        grads = [g_points, g_a, g_e, g_t, g_d, g_fp, g_pp]
+        # a camera batch of 1 with a batch of point sets broadcasts: sum back to the input's shape
+        for k, (g, x) in enumerate(zip(grads[:6], inputs[:6])):
+            if g is not None and g.shape != x.shape:
+                grads[k] = g.sum_to_size(x.shape)
+        if g_pp is not None and g_pp.shape[0] != focal_pixels.shape[0]:
+            grads[6] = g_pp.sum_to_size(focal_pixels.shape[0], 2)
+        return (*grads, None)

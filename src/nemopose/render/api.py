@@ -8,7 +8,7 @@ from typing import Sequence
 import torch
 
 from ..geometry import PascalCamera
-from .fragments import Fragments, fragments_from_kernel, fragments_from_pix_to_face, interpolate
+from .fragments import Fragments, fragments_from_kernel, fragments_from_pix_to_face, interpolate_channels_first
 from .kernels import rasterize_numba, select_faces_torch
 
 __all__ = [
@@ -165,14 +165,13 @@ def render_features(
         image_size: (H, W) of the output.
     Returns:
         features: (B, D, H, W), barycentric interpolation of the features of the closest
-            face, zero where no face covers the pixel (a channels-first view of a
-            (B, H, W, D) tensor);
+            face, zero where no face covers the pixel (contiguous on CPU);
         mask: (B, H, W) bool coverage.
     """
     fragments = rasterize_mesh(vertices, faces, camera, image_size, face_range=face_range, znear=znear, backend=backend)
     interp_backend = "auto" if backend == "auto" else ("numba" if backend == "numba" else "torch")
-    features = interpolate(fragments, faces.to(vertices.device), vertex_features, backend=interp_backend)
-    return features.permute(0, 3, 1, 2), fragments.mask
+    features = interpolate_channels_first(fragments, faces.to(vertices.device), vertex_features, backend=interp_backend)
+    return features, fragments.mask
 
 
 def vertex_visibility(

@@ -12,7 +12,14 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["Fragments", "fragments_from_kernel", "fragments_from_pix_to_face", "interpolate", "pixel_centers"]
+__all__ = [
+    "Fragments",
+    "fragments_from_kernel",
+    "fragments_from_pix_to_face",
+    "interpolate",
+    "interpolate_channels_first",
+    "pixel_centers",
+]
 
 
 @dataclass(frozen=True)
@@ -109,34 +116,24 @@ def fragments_from_pix_to_face(pix_to_face: torch.Tensor, points_pix: torch.Tens
 
 
 class _BaryDepthFromKernel(torch.autograd.Function):
-    """Barycentrics and depth computed by the CPU kernel in the forward pass; the
-    backward recomputes them in torch at the covered pixels and differentiates that,
-    so the gradient is exactly the one of :func:`fragments_from_pix_to_face`."""
+    """Barycentrics and depth computed by the CPU kernel in the forward pass, with the
+    kernel's hand-written backward (the gradient of :func:`barycentric_and_depth` at
+    the covered pixels; the tests hold it against the torch path and the oracle)."""
 
     @staticmethod
     def forward(ctx, points_pix, faces, pix_to_face, bary, depth):
+        ctx.set_materialize_grads(False)  # an unused depth gives None, not a zero tensor
         ctx.save_for_backward(points_pix, faces, pix_to_face)
         return bary.to(points_pix.dtype), depth.to(points_pix.dtype)
 
     @staticmethod
     def backward(ctx, grad_bary, grad_depth):
+        from .kernels import bary_depth_backward_numba
+
         points_pix, faces, pix_to_face = ctx.saved_tensors
-        with torch.enable_grad():
-            pts = points_pix.detach().requires_grad_(True)
-            covered, bary_p, depth_p = _bary_depth_covered(pix_to_face, pts, faces)
-            outputs, grads = [], []
-            if grad_bary is not None:
-                outputs.append(bary_p)
-                grads.append(grad_bary.reshape(-1, 3)[covered])
-            if grad_depth is not None:
-                outputs.append(depth_p)
-                grads.append(grad_depth.reshape(-1)[covered])
-            if not outputs or covered.numel() == 0:
-                return torch.zeros_like(points_pix), None, None, None, None
-            (grad_points,) = torch.autograd.grad(outputs, [pts], grads, allow_unused=True)
-        if grad_points is None:
-            grad_points = torch.zeros_like(points_pix)
-        return grad_points, None, None, None, None
+        if grad_bary is None and grad_depth is None:
+            return None, None, None, None, None
+        return bary_depth_backward_numba(points_pix, faces, pix_to_face, grad_bary, grad_depth), None, None, None, None
 
 
 def fragments_from_kernel(points_pix, faces, pix_to_face, bary, depth) -> Fragments:
@@ -159,9 +156,17 @@ def interpolate(
         vertex_attributes: (V, D) shared by the batch, or (B, V, D).
         backend: "auto" (numba kernels for CPU tensors), "numba" or "torch".
     Returns:
-        (B, H, W, D), zero where no face covers the pixel.
+        (B, H, W, D), zero where no face covers the pixel (a view of the channels-first
+        (B, D, H, W) result of :func:`interpolate_channels_first`).
     """
-    from .interp import interpolate_pixels
+    return interpolate_channels_first(fragments, faces, vertex_attributes, backend).permute(0, 2, 3, 1)
+
+
+def interpolate_channels_first(
+    fragments: Fragments, faces: torch.Tensor, vertex_attributes: torch.Tensor, backend: str = "auto"
+) -> torch.Tensor:
+    """As :func:`interpolate`, but returns (B, D, H, W), the layout of feature maps."""
+    from .interp import interpolate_channels_first as interpolate_pixels
 
     p2f = fragments.pix_to_face
     B, H, W = p2f.shape
@@ -175,6 +180,6 @@ def interpolate(
     else:
         raise ValueError(f"expected vertex_attributes of shape (V, D) or (B, V, D); got {tuple(vertex_attributes.shape)}")
     out = interpolate_pixels(
-        p2f.reshape(-1), fragments.bary.reshape(-1, 3), faces, table, verts_per_image, H * W, backend=backend
+        p2f.reshape(B, H * W), fragments.bary.reshape(B, H * W, 3), faces, table, verts_per_image, backend=backend
     )
-    return out.reshape(B, H, W, -1)
+    return out.reshape(B, -1, H, W)

@@ -1,161 +1,227 @@
 """Interpolation of per-vertex attributes at pixels (the bandwidth-heavy part).
 
+The output is channels-first, ``(B, D, P)`` for ``P = H * W`` pixels, because that is
+the layout of the feature maps it is compared with: upstream gradients then arrive
+contiguous and no (B, D, H, W) copy is made in either direction.
+
 Two implementations with identical results:
 
 * ``_interpolate_torch``: plain torch indexing over the covered pixels; any device,
   autograd for free.
-* ``_InterpolateNumba``: CPU kernels (numba, parallel over pixels) with a hand-written
-  backward. They write every output element once (zeros where empty) and avoid the
-  (P, 3, D) temporaries of the torch version: with D = 128 features for ~10^5 pixels
-  this is where the time goes.
+* ``_InterpolateNumba``: CPU kernels (numba) with a hand-written backward that makes
+  one pass over the upstream gradient for both the barycentric and the attribute
+  gradient. With D = 128 features for ~10^5 pixels this is where the time goes.
 """
 
 from __future__ import annotations
 
 import numba
+import numpy as np
 import torch
 
-__all__ = ["interpolate_pixels"]
+__all__ = ["interpolate_channels_first"]
 
 
 @numba.njit(parallel=True, cache=True)
-def _forward_kernel(pix_to_face, bary, faces, table, verts_per_image, pixels_per_image, out):
-    n_pixels = pix_to_face.shape[0]
-    D = table.shape[1]
-    for n in numba.prange(n_pixels):
-        f = pix_to_face[n]
-        if f < 0:
-            for d in range(D):
-                out[n, d] = 0.0
-            continue
-        offset = (n // pixels_per_image) * verts_per_image
-        c0, c1, c2 = faces[f, 0] + offset, faces[f, 1] + offset, faces[f, 2] + offset
-        w0, w1, w2 = bary[n, 0], bary[n, 1], bary[n, 2]
-        for d in range(D):
-            out[n, d] = w0 * table[c0, d] + w1 * table[c1, d] + w2 * table[c2, d]
-
-
-@numba.njit(parallel=True, cache=True)
-def _backward_bary_kernel(pix_to_face, faces, table, verts_per_image, pixels_per_image, grad_out, grad_bary):
-    n_pixels = pix_to_face.shape[0]
-    D = table.shape[1]
-    for n in numba.prange(n_pixels):
-        f = pix_to_face[n]
-        if f < 0:
-            grad_bary[n, 0] = 0.0
-            grad_bary[n, 1] = 0.0
-            grad_bary[n, 2] = 0.0
-            continue
-        offset = (n // pixels_per_image) * verts_per_image
-        for k in range(3):
-            c = faces[f, k] + offset
-            acc = 0.0
-            for d in range(D):
-                acc += grad_out[n, d] * table[c, d]
-            grad_bary[n, k] = acc
-
-
-@numba.njit(parallel=True, cache=True)
-def _backward_table_kernel(pix_to_face, bary, faces, verts_per_image, pixels_per_image, grad_out, grad_table, n_chunks):
-    # Columns are split into chunks, one per parallel task, so no two tasks write the
-    # same element (a vertex is shared by many pixels).
-    n_pixels = pix_to_face.shape[0]
-    D = grad_out.shape[1]
-    chunk = (D + n_chunks - 1) // n_chunks
-    for t in numba.prange(n_chunks):
-        d0 = t * chunk
-        d1 = min(D, d0 + chunk)
-        for n in range(n_pixels):
-            f = pix_to_face[n]
+def _corner_kernel(pix_to_face, faces, verts_per_image, corners):
+    # corners[b, p] = the three attribute rows of the face drawn at pixel p (-1: empty)
+    B, P = pix_to_face.shape
+    for b in numba.prange(B):
+        offset = b * verts_per_image
+        for p in range(P):
+            f = pix_to_face[b, p]
             if f < 0:
-                continue
-            offset = (n // pixels_per_image) * verts_per_image
-            for k in range(3):
-                c = faces[f, k] + offset
-                w = bary[n, k]
-                for d in range(d0, d1):
-                    grad_table[c, d] += w * grad_out[n, d]
+                corners[b, p, 0] = -1
+                corners[b, p, 1] = -1
+                corners[b, p, 2] = -1
+            else:
+                corners[b, p, 0] = faces[f, 0] + offset
+                corners[b, p, 1] = faces[f, 1] + offset
+                corners[b, p, 2] = faces[f, 2] + offset
 
 
-def _interpolate_torch(pix_to_face, bary, faces, table, verts_per_image, pixels_per_image):
-    covered = torch.nonzero(pix_to_face >= 0).squeeze(1)
-    corners = faces[pix_to_face[covered]]
+# Pixels are processed in tiles: attributes are combined pixel-major (contiguous rows of
+# the (V, D) table, which vectorises), and the tile is transposed on its way to or from
+# the channels-first (B, D, P) array.
+_TILE = 32
+
+
+@numba.njit(parallel=True, cache=True)
+def _forward_kernel(corners, bary, table, n_pchunks, out):
+    # One task per (image, chunk of pixels); each writes its own out[b, :, p0:p1].
+    B, P = corners.shape[0], corners.shape[1]
+    D = table.shape[1]
+    chunk = (P + n_pchunks - 1) // n_pchunks
+    for task in numba.prange(B * n_pchunks):
+        b = task // n_pchunks
+        p0 = (task % n_pchunks) * chunk
+        p1 = min(P, p0 + chunk)
+        tile = np.empty((_TILE, D), dtype=out.dtype)
+        for t0 in range(p0, p1, _TILE):
+            n = min(_TILE, p1 - t0)
+            for q in range(n):
+                c0 = corners[b, t0 + q, 0]
+                if c0 < 0:
+                    for d in range(D):
+                        tile[q, d] = 0.0
+                    continue
+                c1, c2 = corners[b, t0 + q, 1], corners[b, t0 + q, 2]
+                w0, w1, w2 = bary[b, t0 + q, 0], bary[b, t0 + q, 1], bary[b, t0 + q, 2]
+                for d in range(D):
+                    tile[q, d] = w0 * table[c0, d] + w1 * table[c1, d] + w2 * table[c2, d]
+            for d in range(D):
+                for q in range(n):
+                    out[b, d, t0 + q] = tile[q, d]
+
+
+@numba.njit(parallel=True, cache=True)
+def _backward_kernel(corners, bary, table, grad_out, n_pchunks, n_slots, want_bary, want_table, grad_bary, grad_table):
+    # Work items are (image, chunk of pixels), dealt round-robin to ``n_slots`` parallel
+    # slots; slot s adds attribute gradients into its own grad_table[s], so no two
+    # threads add into the same element and the sum order is fixed (deterministic).
+    B, P = corners.shape[0], corners.shape[1]
+    D = table.shape[1]
+    chunk = (P + n_pchunks - 1) // n_pchunks
+    n_items = B * n_pchunks
+    for s in numba.prange(n_slots):
+        acc = grad_table[s]
+        tile = np.empty((_TILE, D), dtype=grad_out.dtype)
+        for item in range(s, n_items, n_slots):
+            b = item // n_pchunks
+            p0 = (item % n_pchunks) * chunk
+            p1 = min(P, p0 + chunk)
+            for t0 in range(p0, p1, _TILE):
+                n = min(_TILE, p1 - t0)
+                for d in range(D):
+                    for q in range(n):
+                        tile[q, d] = grad_out[b, d, t0 + q]
+                for q in range(n):
+                    p = t0 + q
+                    c0 = corners[b, p, 0]
+                    if c0 < 0:
+                        if want_bary:
+                            grad_bary[b, p, 0] = 0.0
+                            grad_bary[b, p, 1] = 0.0
+                            grad_bary[b, p, 2] = 0.0
+                        continue
+                    c1, c2 = corners[b, p, 1], corners[b, p, 2]
+                    if want_bary:
+                        g0 = g1 = g2 = 0.0
+                        for d in range(D):
+                            g = tile[q, d]
+                            g0 += g * table[c0, d]
+                            g1 += g * table[c1, d]
+                            g2 += g * table[c2, d]
+                        grad_bary[b, p, 0] = g0
+                        grad_bary[b, p, 1] = g1
+                        grad_bary[b, p, 2] = g2
+                    if want_table:
+                        w0, w1, w2 = bary[b, p, 0], bary[b, p, 1], bary[b, p, 2]
+                        for d in range(D):
+                            g = tile[q, d]
+                            acc[c0, d] += w0 * g
+                            acc[c1, d] += w1 * g
+                            acc[c2, d] += w2 * g
+
+
+def _interpolate_torch(pix_to_face, bary, faces, table, verts_per_image):
+    B, P = pix_to_face.shape
+    flat = pix_to_face.reshape(-1)
+    covered = torch.nonzero(flat >= 0).squeeze(1)
+    corners = faces[flat[covered]]
     if verts_per_image:
-        corners = corners + (torch.div(covered, pixels_per_image, rounding_mode="floor") * verts_per_image)[:, None]
-    w = bary[covered]
+        corners = corners + (torch.div(covered, P, rounding_mode="floor") * verts_per_image)[:, None]
+    w = bary.reshape(-1, 3)[covered]
     values = w[:, 0:1] * table[corners[:, 0]] + w[:, 1:2] * table[corners[:, 1]] + w[:, 2:3] * table[corners[:, 2]]
-    out = torch.zeros(pix_to_face.shape[0], table.shape[1], dtype=values.dtype, device=values.device)
-    return out.index_put((covered,), values)
+    out = torch.zeros(B * P, table.shape[1], dtype=values.dtype, device=values.device)
+    return out.index_put((covered,), values).reshape(B, P, -1).permute(0, 2, 1)
 
 
 class _InterpolateNumba(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, pix_to_face, bary, faces, table, verts_per_image, pixels_per_image):
+    def forward(ctx, pix_to_face, bary, faces, table, verts_per_image):
+        B, P = pix_to_face.shape
         dtype = torch.promote_types(bary.dtype, table.dtype)
         bary_c = bary.detach().to(dtype).contiguous()
         table_c = table.detach().to(dtype).contiguous()
-        out = torch.empty(pix_to_face.shape[0], table.shape[1], dtype=dtype)
-        args = (verts_per_image, pixels_per_image)
-        _forward_kernel(pix_to_face.numpy(), bary_c.numpy(), faces.numpy(), table_c.numpy(), *args, out.numpy())
-        ctx.save_for_backward(pix_to_face, bary_c, faces, table_c)
-        ctx.args = args
+        corners = np.empty((B, P, 3), dtype=np.int64)
+        _corner_kernel(pix_to_face.numpy(), faces.numpy(), verts_per_image, corners)
+        D = table_c.shape[1]
+        out = torch.empty(B, D, P, dtype=dtype)
+        n_pchunks = max(1, -(-numba.get_num_threads() // max(B, 1)))
+        if B and P and D:
+            _forward_kernel(corners, bary_c.numpy(), table_c.numpy(), n_pchunks, out.numpy())
+        ctx.save_for_backward(bary_c, table_c)
+        ctx.corners = corners
+        ctx.per_image = verts_per_image > 0
         ctx.dtypes = (bary.dtype, table.dtype)
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
-        pix_to_face, bary, faces, table = ctx.saved_tensors
-        grad_out = grad_out.to(table.dtype)
-        if grad_out.stride(-1) != 1:
-            grad_out = grad_out.contiguous()
-        grad_bary = grad_table = None
-        if ctx.needs_input_grad[1]:
-            grad_bary = torch.empty_like(bary)
-            _backward_bary_kernel(
-                pix_to_face.numpy(), faces.numpy(), table.numpy(), *ctx.args, grad_out.numpy(), grad_bary.numpy()
+        bary, table = ctx.saved_tensors
+        corners = ctx.corners
+        want_bary, want_table = bool(ctx.needs_input_grad[1]), bool(ctx.needs_input_grad[3])
+        if not (want_bary or want_table):
+            return None, None, None, None, None
+        B, P = corners.shape[0], corners.shape[1]
+        V, D = table.shape
+        grad_out = grad_out.to(table.dtype).contiguous()
+        threads = numba.get_num_threads()
+        if ctx.per_image:
+            # each image owns its rows of the table: whole images per work item, and all
+            # slots add into one shared table (a stride-0 view) without ever colliding
+            n_pchunks = 1
+            n_slots = max(1, min(threads, B))
+            grad_table = torch.zeros(1, V, D, dtype=table.dtype) if want_table else torch.zeros(1, 1, 1, dtype=table.dtype)
+            table_slots = grad_table.expand(n_slots, -1, -1)
+        else:
+            n_pchunks = max(1, -(-threads // max(B, 1)))
+            n_slots = max(1, min(threads, B * n_pchunks))
+            if want_table:
+                grad_table = table_slots = torch.zeros(n_slots, V, D, dtype=table.dtype)
+            else:
+                grad_table = torch.zeros(1, 1, 1, dtype=table.dtype)
+                table_slots = grad_table.expand(n_slots, -1, -1)
+        grad_bary = torch.empty(B, P, 3, dtype=table.dtype) if want_bary else torch.empty(1, 1, 3, dtype=table.dtype)
+        if B and P and D:
+            _backward_kernel(
+                corners, bary.numpy(), table.numpy(), grad_out.numpy(), n_pchunks, n_slots, want_bary, want_table,
+                grad_bary.numpy(), table_slots.numpy(),
             )
-            grad_bary = grad_bary.to(ctx.dtypes[0])
-        if ctx.needs_input_grad[3]:
-            grad_table = torch.zeros_like(table)
-            n_chunks = max(1, min(numba.get_num_threads(), table.shape[1]))
-            _backward_table_kernel(
-                pix_to_face.numpy(), bary.numpy(), faces.numpy(), *ctx.args, grad_out.numpy(), grad_table.numpy(), n_chunks
-            )
-            grad_table = grad_table.to(ctx.dtypes[1])
-        return None, grad_bary, None, grad_table, None, None
+        gb = grad_bary.to(ctx.dtypes[0]) if want_bary else None
+        gt = grad_table.sum(0).to(ctx.dtypes[1]) if want_table else None
+        return None, gb, None, gt, None
 
 
-def interpolate_pixels(
+def interpolate_channels_first(
     pix_to_face: torch.Tensor,
     bary: torch.Tensor,
     faces: torch.Tensor,
     table: torch.Tensor,
     verts_per_image: int = 0,
-    pixels_per_image: int = 1,
     backend: str = "auto",
 ) -> torch.Tensor:
-    """``out[n] = sum_k bary[n, k] * table[faces[pix_to_face[n], k] + offset(n)]``, 0 if empty.
+    """``out[b, :, p] = sum_k bary[b, p, k] * table[faces[pix_to_face[b, p], k] + b * verts_per_image]``.
 
     Args:
-        pix_to_face: (N,) int64 over all pixels of the batch, -1 = empty.
-        bary: (N, 3) weights.
+        pix_to_face: (B, P) int64, -1 = empty (the output is 0 there).
+        bary: (B, P, 3) weights.
         faces: (F, 3) int64.
-        table: (V, D) attributes, or (B * V, D) per-image tables with
-            ``verts_per_image = V`` (then ``offset(n) = (n // pixels_per_image) * V``).
+        table: (V, D) attributes shared by the batch, or (B * V, D) per-image tables
+            with ``verts_per_image = V``.
         backend: "auto" (numba for CPU float tensors, torch otherwise), "numba", "torch".
     Returns:
-        (N, D)
+        (B, D, P); differentiable with respect to ``bary`` and ``table``.
     """
     on_cpu = all(t.device.type == "cpu" for t in (pix_to_face, bary, table))
     floating = table.dtype in (torch.float32, torch.float64) and bary.dtype in (torch.float32, torch.float64)
     if backend == "auto":
         backend = "numba" if on_cpu and floating else "torch"
     if backend == "torch":
-        return _interpolate_torch(pix_to_face, bary, faces, table, verts_per_image, pixels_per_image)
+        return _interpolate_torch(pix_to_face, bary, faces, table, verts_per_image)
     if backend != "numba":
         raise ValueError(f"unknown interpolation backend {backend!r}; expected 'auto', 'numba' or 'torch'")
     if not (on_cpu and floating):
         raise ValueError("the numba interpolation backend needs float32/float64 CPU tensors")
-    return _InterpolateNumba.apply(
-        pix_to_face.contiguous(), bary, faces.contiguous(), table, int(verts_per_image), int(pixels_per_image)
-    )
+    return _InterpolateNumba.apply(pix_to_face.contiguous(), bary, faces.contiguous(), table, int(verts_per_image))

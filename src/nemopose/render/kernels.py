@@ -20,7 +20,7 @@ import numba
 import numpy as np
 import torch
 
-__all__ = ["rasterize_numba", "select_faces_numba", "select_faces_torch"]
+__all__ = ["bary_depth_backward_numba", "rasterize_numba", "select_faces_numba", "select_faces_torch"]
 
 
 @numba.njit(parallel=True, cache=True)
@@ -86,6 +86,86 @@ def _zbuffer_kernel(points, faces, face_start, face_end, znear, n_bands, pix_to_
                 bary[b, i, j, 0] = w0 / z0 * z
                 bary[b, i, j, 1] = w1 / z1 * z
                 bary[b, i, j, 2] = w2 / z2 * z
+
+
+@numba.njit(parallel=True, cache=True)
+def _bary_depth_backward_kernel(points, faces, pix_to_face, grad_bary, grad_depth, want_bary, want_depth, grad_points):
+    # The chain rule of the barycentrics and depth above, per covered pixel, written out:
+    #   e_k: edge functions, l_k = e_k / area, q_k = l_k / z_k, s = sum q, bary_k = q_k / s,
+    #   depth = 1 / s.  Images are independent (grad_points[b] belongs to image b).
+    B, H, W = pix_to_face.shape
+    for b in numba.prange(B):
+        for i in range(H):
+            py = i + 0.5
+            for j in range(W):
+                f = pix_to_face[b, i, j]
+                if f < 0:
+                    continue
+                px = j + 0.5
+                i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
+                x0, y0, z0 = points[b, i0, 0], points[b, i0, 1], points[b, i0, 2]
+                x1, y1, z1 = points[b, i1, 0], points[b, i1, 1], points[b, i1, 2]
+                x2, y2, z2 = points[b, i2, 0], points[b, i2, 1], points[b, i2, 2]
+                area = (x2 - x0) * (y1 - y0) - (y2 - y0) * (x1 - x0)
+                e0 = (px - x1) * (y2 - y1) - (py - y1) * (x2 - x1)
+                e1 = (px - x2) * (y0 - y2) - (py - y2) * (x0 - x2)
+                e2 = (px - x0) * (y1 - y0) - (py - y0) * (x1 - x0)
+                l0, l1, l2 = e0 / area, e1 / area, e2 / area
+                q0, q1, q2 = l0 / z0, l1 / z1, l2 / z2
+                depth = 1.0 / (q0 + q1 + q2)
+                # d loss / d q_k
+                gq0 = gq1 = gq2 = 0.0
+                if want_bary:
+                    gb0, gb1, gb2 = grad_bary[b, i, j, 0], grad_bary[b, i, j, 1], grad_bary[b, i, j, 2]
+                    mean = (gb0 * q0 + gb1 * q1 + gb2 * q2) * depth
+                    gq0 = (gb0 - mean) * depth
+                    gq1 = (gb1 - mean) * depth
+                    gq2 = (gb2 - mean) * depth
+                if want_depth:
+                    gd = grad_depth[b, i, j] * depth * depth
+                    gq0 -= gd
+                    gq1 -= gd
+                    gq2 -= gd
+                gl0, gl1, gl2 = gq0 / z0, gq1 / z1, gq2 / z2
+                grad_points[b, i0, 2] -= gq0 * q0 / z0
+                grad_points[b, i1, 2] -= gq1 * q1 / z1
+                grad_points[b, i2, 2] -= gq2 * q2 / z2
+                ge0, ge1, ge2 = gl0 / area, gl1 / area, gl2 / area
+                ga = -(gl0 * l0 + gl1 * l1 + gl2 * l2) / area
+                # e(a, b) = (px - ax)(by - ay) - (py - ay)(bx - ax): d/dax = py - by,
+                # d/day = bx - px, d/dbx = ay - py, d/dby = px - ax.  e0 = e(v1, v2),
+                # e1 = e(v2, v0), e2 = e(v0, v1); area = e(v0, v1) at p = v2.
+                gx0 = ge1 * (y2 - py) + ge2 * (py - y1) + ga * (y2 - y1)
+                gy0 = ge1 * (px - x2) + ge2 * (x1 - px) + ga * (x1 - x2)
+                gx1 = ge0 * (py - y2) + ge2 * (y0 - py) + ga * (y0 - y2)
+                gy1 = ge0 * (x2 - px) + ge2 * (px - x0) + ga * (x2 - x0)
+                gx2 = ge0 * (y1 - py) + ge1 * (py - y0) + ga * (y1 - y0)
+                gy2 = ge0 * (px - x1) + ge1 * (x0 - px) + ga * (x0 - x1)
+                grad_points[b, i0, 0] += gx0
+                grad_points[b, i0, 1] += gy0
+                grad_points[b, i1, 0] += gx1
+                grad_points[b, i1, 1] += gy1
+                grad_points[b, i2, 0] += gx2
+                grad_points[b, i2, 1] += gy2
+
+
+def bary_depth_backward_numba(points_pix, faces, pix_to_face, grad_bary, grad_depth):
+    """Gradient of a loss with respect to ``points_pix`` (B, V, 3), given its gradients
+    with respect to the kernel's ``bary`` (B, H, W, 3) and ``depth`` (B, H, W) (either
+    may be None). The same function as differentiating
+    :func:`nemopose.render.fragments.barycentric_and_depth`, in one pass over the pixels."""
+    pts = points_pix.detach().to(device="cpu", dtype=torch.float64).contiguous()
+    grad_points = torch.zeros_like(pts)
+    B, H, W = pix_to_face.shape
+    dummy = np.zeros((1, 1, 1, 3))
+    gb = dummy if grad_bary is None else grad_bary.detach().to(torch.float64).contiguous().numpy()
+    gd = dummy[..., 0] if grad_depth is None else grad_depth.detach().to(torch.float64).contiguous().numpy()
+    if B and H and W:
+        _bary_depth_backward_kernel(
+            pts.numpy(), faces.to(dtype=torch.int64).contiguous().numpy(), pix_to_face.contiguous().numpy(), gb, gd,
+            grad_bary is not None, grad_depth is not None, grad_points.numpy(),
+        )
+    return grad_points.to(points_pix.dtype)
 
 
 def _face_range(face_range: torch.Tensor | None, batch: int, n_faces: int) -> torch.Tensor:
