@@ -10,6 +10,7 @@ from nemopose.geometry import PascalCamera
 from nemopose.mesh import cuboid_mesh
 from nemopose.render import (
     interpolate,
+    interpolate_channels_first,
     pack_meshes,
     rasterize,
     rasterize_mesh,
@@ -344,3 +345,43 @@ def test_vertices_outside_image_are_not_visible():
     vis = vertex_visibility(m.vertices, m.faces, c, (64, 64))[0]
     assert not vis[m.vertices[:, 0] < -0.1].any()
     assert vis[m.vertices[:, 0] > 0.1].any()
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_numba_interpolation_independent_of_thread_count(batch):
+    # the kernels split work by thread count (pixel chunks at B = 1, slots of images at
+    # B = 3); results must not depend on it, and the output is contiguous channels-first
+    import numba
+
+    verts, faces = _cuboid("cpu")
+    pts = _camera(batch, "cpu").to_pixels(verts)
+    g = torch.Generator().manual_seed(2)
+    feats = torch.randn(verts.shape[0], 8, generator=g, dtype=torch.float64)
+    per_image = torch.randn(batch, verts.shape[0], 3, generator=g, dtype=torch.float64)
+    up = torch.randn(batch, 8, 32, 42, generator=g, dtype=torch.float64)
+    up2 = torch.randn(batch, 3, 32, 42, generator=g, dtype=torch.float64)
+    before = numba.get_num_threads()
+    results = []
+    try:
+        for threads in sorted({1, before}):
+            numba.set_num_threads(threads)
+            p = pts.detach().clone().requires_grad_(True)
+            f, q = feats.clone().requires_grad_(True), per_image.clone().requires_grad_(True)
+            frag = rasterize(p, faces, (32, 42), backend="numba")
+            a = interpolate_channels_first(frag, faces, f, backend="numba")
+            b = interpolate_channels_first(frag, faces, q, backend="numba")
+            assert a.is_contiguous() and a.shape == (batch, 8, 32, 42)
+            results.append((a, b, *torch.autograd.grad((a * up).sum() + (b * up2).sum(), [p, f, q])))
+    finally:
+        numba.set_num_threads(before)
+    for x, y in zip(results[0], results[-1]):
+        assert torch.allclose(x, y, rtol=1e-12, atol=1e-12)
+    # and equal to the torch path
+    p = pts.detach().clone().requires_grad_(True)
+    f, q = feats.clone().requires_grad_(True), per_image.clone().requires_grad_(True)
+    frag = rasterize(p, faces, (32, 42), backend="torch")
+    a = interpolate_channels_first(frag, faces, f, backend="torch")
+    b = interpolate_channels_first(frag, faces, q, backend="torch")
+    expected = (a, b, *torch.autograd.grad((a * up).sum() + (b * up2).sum(), [p, f, q]))
+    for x, y in zip(results[0], expected):
+        assert torch.allclose(x, y, atol=1e-9)

@@ -1,9 +1,11 @@
 """Fragments: what the rasterizer says about every pixel, and the differentiable part.
 
 The discrete decision (which face is closest at a pixel) comes from one of the kernels
-in ``kernels.py``; everything continuous (barycentrics, depth, attribute interpolation)
-is computed here in torch from that decision, so autograd reaches vertex positions and
-camera parameters while the face selection itself has no gradient.
+in ``kernels.py`` and has no gradient. The continuous part (barycentrics, depth) is
+differentiable with respect to the screen-space vertices, so gradients reach vertex
+positions and camera parameters: on the torch path by autograd through
+:func:`barycentric_and_depth`, on the CPU path by the kernel's hand-written backward
+(the same function, checked against the torch path and the oracle in the tests).
 """
 
 from __future__ import annotations
