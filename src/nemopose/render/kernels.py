@@ -231,30 +231,29 @@ def select_faces_torch(points_pix, faces, image_size, face_range=None, znear=1e-
     ny = (imax - imin + 1).clamp(min=0)
     count = torch.where(valid, nx * ny, torch.zeros_like(nx)).to(torch.int64)  # (B, F)
 
-    per_image = count.sum(1)
+    # one device -> host transfer per call (not one per image): the group boundaries and
+    # candidate totals are planned on the host
+    per_image = count.sum(1).tolist()
     start = 0
     while start < B:
         # group consecutive images while the candidate count stays bounded
-        stop = start + 1
-        total = int(per_image[start])
-        while stop < B and total + int(per_image[stop]) <= max_candidates:
-            total += int(per_image[stop])
+        stop, total = start + 1, per_image[start]
+        while stop < B and total + per_image[stop] <= max_candidates:
+            total += per_image[stop]
             stop += 1
-        _zbuffer_group(
-            slice(start, stop), tri, count, jmin, imin, nx, area, H, W, pix_to_face
-        )
+        _zbuffer_group(slice(start, stop), total, tri, count, jmin, imin, nx, area, H, W, pix_to_face)
         start = stop
     return pix_to_face
 
 
-def _zbuffer_group(group, tri, count, jmin, imin, nx, area, H, W, pix_to_face):
+def _zbuffer_group(group, total, tri, count, jmin, imin, nx, area, H, W, pix_to_face):
     device = tri.device
     cnt = count[group].reshape(-1)
-    total = int(cnt.sum())
     if total == 0:
         return
     n_faces = tri.shape[1]
-    pair = torch.repeat_interleave(torch.arange(cnt.numel(), device=device), cnt)  # (b_local * F + f)
+    # output_size given: no device sync to size the result
+    pair = torch.repeat_interleave(torch.arange(cnt.numel(), device=device), cnt, output_size=total)  # b_local * F + f
     first = torch.cumsum(cnt, 0) - cnt
     local = torch.arange(total, device=device) - first[pair]
     b_local = torch.div(pair, n_faces, rounding_mode="floor")
@@ -274,16 +273,15 @@ def _zbuffer_group(group, tri, count, jmin, imin, nx, area, H, W, pix_to_face):
     w1 = ((px - x2) * (y0 - y2) - (py - y2) * (x0 - x2)) * inv_area
     w2 = ((px - x0) * (y1 - y0) - (py - y0) * (x1 - x0)) * inv_area
     inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0)
-    depth = 1.0 / (w0 / z0 + w1 / z1 + w2 / z2)
-    pix = ((b * H + i) * W + j)[inside]
-    depth = depth[inside]
-    f = f[inside]
+    # masked with where (not boolean indexing) so that nothing waits for the device
+    depth = torch.where(inside, 1.0 / (w0 / z0 + w1 / z1 + w2 / z2), math.inf)
+    pix = (b * H + i) * W + j
     n_pix = pix_to_face.numel()
     zbuf = torch.full((n_pix,), math.inf, dtype=depth.dtype, device=device)
     zbuf.scatter_reduce_(0, pix, depth, reduce="amin")
-    winner = depth == zbuf[pix]
-    best = torch.full((n_pix,), torch.iinfo(torch.int64).max, dtype=torch.int64, device=device)
-    best.scatter_reduce_(0, pix[winner], f[winner], reduce="amin")
+    none = torch.iinfo(torch.int64).max
+    winner = inside & (depth == zbuf[pix])
+    best = torch.full((n_pix,), none, dtype=torch.int64, device=device)
+    best.scatter_reduce_(0, pix, torch.where(winner, f, none), reduce="amin")
     flat = pix_to_face.view(-1)
-    hit = best != torch.iinfo(torch.int64).max
-    flat[hit] = best[hit]
+    flat.copy_(torch.where(best != none, best, flat))
