@@ -30,6 +30,11 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
             assert mean["count"] == 4 and 0 <= mean["acc_pi_6"] <= 1
         assert results["table3"][model]["test_seen"]["mean"]["count"] + results["table3"][model]["test_unseen"]["mean"]["count"] == 4
     assert list((out / "figures").glob("*.png"))
+    # the smoke preset fine-tunes SingleCuboid from the MultiCuboid backbone of the same split
+    for suffix in ("", "-seen"):
+        single = json.loads((out / "runs" / "car" / f"nemo-single_cuboid{suffix}" / "config.json").read_text())
+        assert single["init_from"] == str(out / "runs" / "car" / f"nemo-multi_cuboid{suffix}")
+    assert "fine-tuned for 1 epoch(s) from the MultiCuboid backbone" in text
 
     # a rerun reuses every finished stage
     again = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu"])

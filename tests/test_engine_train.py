@@ -191,3 +191,21 @@ def test_cli_trains_on_the_synthetic_benchmark(tmp_path):
     model = load_for_inference(run / "checkpoints" / "step_00000002.pt")
     assert model.crop_size == (256, 672) and model.category == "car" and model.mesh_type == "multi_cuboid"
     assert len(model.meshes) == model.mesh_model.num_subtypes and min(m.num_vertices for m in model.meshes) > 500
+
+
+def test_init_from_starts_the_backbone_from_another_run(toy_root, tmp_path):
+    # a SingleCuboid run fine-tuned from a MultiCuboid run: same backbone weights at
+    # step 0, fresh banks of the new mesh; a different backbone is refused by name
+    source = tmp_path / "multi"
+    train(tiny(toy_root, max_steps=2), source)
+    trained = load_checkpoint(source)["extractor"]
+    start = Trainer(tiny(toy_root, mesh_type="single_cuboid", init_from=str(source)), tmp_path / "single")
+    for name, value in start.extractor.state_dict().items():
+        assert torch.equal(value, trained[name]), name
+    assert len(start.bank_args["num_vertices"]) == 1  # the single cuboid's bank, not the source's two
+    fresh = Trainer(tiny(toy_root, mesh_type="single_cuboid"), tmp_path / "fresh")
+    assert not all(torch.equal(v, trained[k]) for k, v in fresh.extractor.state_dict().items())
+    with pytest.raises(ConfigError, match="decoder_channels"):
+        Trainer(tiny(toy_root, decoder_channels=(16, 16), init_from=str(source)), tmp_path / "other")
+    with pytest.raises(ConfigError, match="init-from"):
+        Trainer(tiny(toy_root, init_from=str(tmp_path / "missing")), tmp_path / "none")

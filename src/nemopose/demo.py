@@ -51,9 +51,17 @@ class DemoSettings:
     backbone: str = "resnet18"
     """Backbone of NeMo and of the baseline."""
     nemo_epochs: int = 20
-    """NeMo training epochs."""
+    """NeMo-MultiCuboid training epochs (and NeMo-SingleCuboid's without ``single_from_multi``)."""
     baseline_epochs: int = 20
     """Baseline training epochs."""
+    single_from_multi: bool = False
+    """Start NeMo-SingleCuboid from the trained MultiCuboid backbone (``--init-from``) and
+    fine-tune it for ``single_epochs``, instead of training it from scratch: on two CPU
+    cores this buys the main model most of the budget."""
+    single_epochs: int = 0
+    """Fine-tuning epochs of NeMo-SingleCuboid with ``single_from_multi``."""
+    seen_epochs: int = 0
+    """Epochs of the NeMo-MultiCuboid and baseline runs on ``train_seen`` (0: as on ``train``)."""
     batch_size: int = 16
     """Training batch."""
     lr: float = 1e-3
@@ -76,8 +84,8 @@ class DemoSettings:
 PRESETS: dict[str, DemoSettings] = {
     # about 15 minutes on two CPU cores
     "default": DemoSettings(
-        categories=("car",), n_train=300, n_test=60, image_scale=0.25, cuboid_vertices=120, nemo_epochs=11,
-        baseline_epochs=10,
+        categories=("car",), n_train=1200, n_test=60, image_scale=0.25, cuboid_vertices=120, nemo_epochs=4,
+        baseline_epochs=4, single_from_multi=True, single_epochs=1, seen_epochs=2,
     ),
     # about 3 minutes on two CPU cores: the same pipeline, smaller
     "quick": DemoSettings(
@@ -87,7 +95,8 @@ PRESETS: dict[str, DemoSettings] = {
     # seconds: only proves the pipeline runs (the CI smoke test)
     "smoke": DemoSettings(
         categories=("car",), n_train=8, n_test=4, image_scale=0.125, cuboid_vertices=60, nemo_epochs=1,
-        baseline_epochs=1, batch_size=4, init_samples=12, pose_steps=3, figures=1,
+        baseline_epochs=1, batch_size=4, init_samples=12, pose_steps=3, figures=1, single_from_multi=True,
+        single_epochs=1,
     ),
 }
 
@@ -120,9 +129,14 @@ class _Stages:
         return f"{s // 60:02d}:{s % 60:02d}"
 
 
-def _nemo_config(settings: DemoSettings, data: Path, category: str, mesh: str, split: str, device: str):
+def _nemo_config(settings: DemoSettings, data: Path, category: str, mesh: str, split: str, device: str, init_from: str = ""):
     from .engine.config import PRESETS as TRAIN_PRESETS
 
+    epochs = settings.nemo_epochs
+    if split == "train_seen" and settings.seen_epochs:
+        epochs = settings.seen_epochs
+    if init_from:
+        epochs = settings.single_epochs
     return replace(
         TRAIN_PRESETS["cpu-quick"],
         data=str(data),
@@ -131,7 +145,8 @@ def _nemo_config(settings: DemoSettings, data: Path, category: str, mesh: str, s
         split=split,
         backbone=settings.backbone,
         pretrained="none",
-        epochs=settings.nemo_epochs,
+        init_from=init_from,
+        epochs=epochs,
         batch_size=settings.batch_size,
         lr=settings.lr,
         lr_schedule="cosine",
@@ -142,17 +157,18 @@ def _nemo_config(settings: DemoSettings, data: Path, category: str, mesh: str, s
         device=device,
         num_workers=1,
         checkpoint_every=0,
-        checkpoint_epochs=max(1, settings.nemo_epochs // 3),
+        checkpoint_epochs=max(1, epochs // 3),
         progress=True,
     )
 
 
 def _baseline_overrides(settings: DemoSettings, split: str, device: str) -> dict:
+    epochs = settings.seen_epochs if split == "train_seen" and settings.seen_epochs else settings.baseline_epochs
     return dict(
         split=split,
         backbone=settings.backbone,
         pretrained="none",
-        epochs=settings.baseline_epochs,
+        epochs=epochs,
         batch_size=settings.batch_size,
         lr=settings.lr,
         lr_schedule="cosine",
@@ -161,7 +177,7 @@ def _baseline_overrides(settings: DemoSettings, split: str, device: str) -> dict
         device=device,
         num_workers=1,
         checkpoint_every=0,
-        checkpoint_epochs=max(1, settings.baseline_epochs // 3),
+        checkpoint_epochs=max(1, epochs // 3),
     )
 
 
@@ -230,7 +246,10 @@ def run_demo(
         for category in cats:
             for mesh in MESH_TYPES:
                 run_dir = out / "runs" / category / f"nemo-{mesh}{suffix}"
-                config = _nemo_config(settings, data, category, mesh, split, device)
+                init_from = ""
+                if mesh == "single_cuboid" and settings.single_from_multi:
+                    init_from = str(out / "runs" / category / f"nemo-multi_cuboid{suffix}")
+                config = _nemo_config(settings, data, category, mesh, split, device, init_from)
                 stages.run(f"train {names[mesh]} {category} ({split})", lambda c=config, r=run_dir: train(c, r, resume=True))
         stages.run(
             f"train {names['baseline']} ({split})",
@@ -309,8 +328,10 @@ def run_demo(
         "# nemopose demo results\n",
         f"Synthetic benchmark: categories {', '.join(cats)}; {settings.n_train} training and {settings.n_test} test "
         f"images per category (each test image also at occlusion levels L1-L3); image scale {settings.image_scale} of "
-        f"PASCAL3D+; backbone {settings.backbone} trained from scratch. Class means weighted by image count; "
-        "accuracies in percent, MedErr in degrees.\n",
+        f"PASCAL3D+; backbone {settings.backbone} trained from scratch"
+        + (f" (NeMo-SingleCuboid: fine-tuned for {settings.single_epochs} epoch(s) from the MultiCuboid backbone)"
+           if settings.single_from_multi else "")
+        + ". Class means weighted by image count; accuracies in percent, MedErr in degrees.\n",
         "## Table 1: pose estimation under occlusion (L0 = no occluder)\n",
         _metrics_table(table1, ("L0", "L1", "L2", "L3")),
     ]

@@ -72,6 +72,11 @@ class TrainConfig:
     # -- model
     backbone: Literal["resnet50", "resnet18"] = _f("resnet50", "Feature backbone (resnet50 as in the paper; resnet18 for CPU work).")
     pretrained: Literal["imagenet", "none"] = _f("imagenet", "Backbone initialisation: torchvision ImageNet weights or random.")
+    init_from: str = _f(
+        "",
+        "Start the backbone from a NeMo checkpoint (file or run folder) instead of --pretrained, e.g. another mesh "
+        "type's run; the feature banks start afresh. Empty: no.",
+    )
     feature_dim: int = _f(128, "Length of the unit feature vectors (128 in the paper).")
     decoder_channels: tuple[int, ...] = _f(
         (), "Widths of the two decoder stages (comma-separated; empty: the backbone's default, 512,256 for resnet50)."

@@ -224,7 +224,7 @@ class Trainer:
 
         # Model and banks.
         _seed_everything(config.seed)
-        pretrained = "none" if state is not None else config.pretrained
+        pretrained = "none" if state is not None or config.init_from else config.pretrained
         if pretrained == "imagenet" and not self.is_main:
             D.barrier()  # let rank 0 fill the torch hub cache first
         extractor = config.build_extractor(pretrained, progress=self.is_main)
@@ -242,6 +242,8 @@ class Trainer:
         if state is not None:
             extractor.load_state_dict(state["extractor"])
             bank.load_state_dict(state["banks"])
+        elif config.init_from:
+            self._init_backbone(extractor, config)
         extractor = D.convert_batchnorm(extractor, config.batch_norm, ctx).to(self.device)
         self.extractor = extractor
         self.bank = bank.to(self.device)
@@ -273,6 +275,24 @@ class Trainer:
             self._trim_metrics(self.step)
 
     # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _init_backbone(extractor: nn.Module, config: TrainConfig) -> None:
+        """Load the backbone weights of the checkpoint ``config.init_from`` (fine-tuning)."""
+        from .checkpoint import CheckpointError
+
+        try:
+            source = load_checkpoint(config.init_from, map_location="cpu")
+        except CheckpointError as err:
+            raise ConfigError(f"--init-from: {err}") from err
+        saved = config_from_json(source["config"], f"{source['path']} (field 'config')")
+        for name in ("backbone", "feature_dim", "decoder_channels"):
+            if getattr(saved, name) != getattr(config, name):
+                raise ConfigError(
+                    f"--init-from {source['path']}: its {name} is {getattr(saved, name)!r}, this run's is "
+                    f"{getattr(config, name)!r} (field 'config.{name}')"
+                )
+        extractor.load_state_dict(source["extractor"])
+
     def _trim_metrics(self, step: int) -> None:
         """Drop metrics lines of steps after ``step`` (left by a run killed after its
         last checkpoint; they are recomputed)."""
