@@ -270,6 +270,7 @@ class _ProjectToPixels(torch.autograd.Function):
         return out
 
     @staticmethod
+    @torch.autograd.function.once_differentiable  # the closed form is first-order only
     def backward(ctx, grad):
         points, azimuth, elevation, theta, focal_pixels, cam, safe, depth = ctx.saved_tensors
         need = ctx.needs_input_grad

@@ -129,6 +129,7 @@ class _BaryDepthFromKernel(torch.autograd.Function):
         return bary.to(points_pix.dtype), depth.to(points_pix.dtype)
 
     @staticmethod
+    @torch.autograd.function.once_differentiable
     def backward(ctx, grad_bary, grad_depth):
         from .kernels import bary_depth_backward_numba
 

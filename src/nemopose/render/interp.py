@@ -158,6 +158,7 @@ class _InterpolateNumba(torch.autograd.Function):
         return out
 
     @staticmethod
+    @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
         bary, table = ctx.saved_tensors
         corners = ctx.corners

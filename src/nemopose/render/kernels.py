@@ -23,6 +23,18 @@ import torch
 __all__ = ["bary_depth_backward_numba", "rasterize_numba", "select_faces_numba", "select_faces_torch"]
 
 
+@numba.njit(inline="always", cache=True)
+def _triangle(points, faces, b, f):
+    """Vertex indices and (x, y, depth) corners of face ``f`` in image ``b``."""
+    i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
+    return (
+        i0, i1, i2,
+        points[b, i0, 0], points[b, i0, 1], points[b, i0, 2],
+        points[b, i1, 0], points[b, i1, 1], points[b, i1, 2],
+        points[b, i2, 0], points[b, i2, 1], points[b, i2, 2],
+    )
+
+
 @numba.njit(parallel=True, cache=True)
 def _zbuffer_kernel(points, faces, face_start, face_end, znear, n_bands, pix_to_face, zbuf, bary):
     B, H, W = pix_to_face.shape
@@ -33,10 +45,7 @@ def _zbuffer_kernel(points, faces, face_start, face_end, znear, n_bands, pix_to_
         row0 = (task % n_bands) * band_height
         row1 = min(H, row0 + band_height)
         for f in range(face_start[b], face_end[b]):
-            i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
-            x0, y0, z0 = points[b, i0, 0], points[b, i0, 1], points[b, i0, 2]
-            x1, y1, z1 = points[b, i1, 0], points[b, i1, 1], points[b, i1, 2]
-            x2, y2, z2 = points[b, i2, 0], points[b, i2, 1], points[b, i2, 2]
+            i0, i1, i2, x0, y0, z0, x1, y1, z1, x2, y2, z2 = _triangle(points, faces, b, f)
             if z0 < znear or z1 < znear or z2 < znear:
                 continue
             area = (x2 - x0) * (y1 - y0) - (y2 - y0) * (x1 - x0)
@@ -74,10 +83,7 @@ def _zbuffer_kernel(points, faces, face_start, face_end, znear, n_bands, pix_to_
                     bary[b, i, j, 2] = 0.0
                     continue
                 px = j + 0.5
-                i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
-                x0, y0, z0 = points[b, i0, 0], points[b, i0, 1], points[b, i0, 2]
-                x1, y1, z1 = points[b, i1, 0], points[b, i1, 1], points[b, i1, 2]
-                x2, y2, z2 = points[b, i2, 0], points[b, i2, 1], points[b, i2, 2]
+                i0, i1, i2, x0, y0, z0, x1, y1, z1, x2, y2, z2 = _triangle(points, faces, b, f)
                 inv_area = 1.0 / ((x2 - x0) * (y1 - y0) - (y2 - y0) * (x1 - x0))
                 w0 = ((px - x1) * (y2 - y1) - (py - y1) * (x2 - x1)) * inv_area
                 w1 = ((px - x2) * (y0 - y2) - (py - y2) * (x0 - x2)) * inv_area
@@ -102,10 +108,7 @@ def _bary_depth_backward_kernel(points, faces, pix_to_face, grad_bary, grad_dept
                 if f < 0:
                     continue
                 px = j + 0.5
-                i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
-                x0, y0, z0 = points[b, i0, 0], points[b, i0, 1], points[b, i0, 2]
-                x1, y1, z1 = points[b, i1, 0], points[b, i1, 1], points[b, i1, 2]
-                x2, y2, z2 = points[b, i2, 0], points[b, i2, 1], points[b, i2, 2]
+                i0, i1, i2, x0, y0, z0, x1, y1, z1, x2, y2, z2 = _triangle(points, faces, b, f)
                 area = (x2 - x0) * (y1 - y0) - (y2 - y0) * (x1 - x0)
                 e0 = (px - x1) * (y2 - y1) - (py - y1) * (x2 - x1)
                 e1 = (px - x2) * (y0 - y2) - (py - y2) * (x0 - x2)
