@@ -84,13 +84,13 @@ class DemoSettings:
 PRESETS: dict[str, DemoSettings] = {
     # about 15 minutes on two CPU cores
     "default": DemoSettings(
-        categories=("car",), n_train=1200, n_test=60, image_scale=0.25, cuboid_vertices=120, nemo_epochs=4,
+        categories=("car",), n_train=1200, n_test=100, image_scale=0.25, cuboid_vertices=120, nemo_epochs=4,
         baseline_epochs=4, single_from_multi=True, single_epochs=1, seen_epochs=2,
     ),
     # about 3 minutes on two CPU cores: the same pipeline, smaller
     "quick": DemoSettings(
-        categories=("car",), n_train=100, n_test=20, image_scale=0.25, cuboid_vertices=120, nemo_epochs=4,
-        baseline_epochs=4, pose_steps=100, figures=1,
+        categories=("car",), n_train=300, n_test=20, image_scale=0.25, cuboid_vertices=120, nemo_epochs=2,
+        baseline_epochs=2, single_from_multi=True, single_epochs=1, seen_epochs=1, pose_steps=100, figures=1,
     ),
     # seconds: only proves the pipeline runs (the CI smoke test)
     "smoke": DemoSettings(
