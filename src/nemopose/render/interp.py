@@ -43,10 +43,13 @@ def _corner_kernel(pix_to_face, faces, verts_per_image, corners):
 # Pixels are processed in tiles: attributes are combined pixel-major (contiguous rows of
 # the (V, D) table, which vectorises), and the tile is transposed on its way to or from
 # the channels-first (B, D, P) array.
-_TILE = 32
+_TILE = 64
+# Reassociation lets LLVM vectorise the per-pixel dot products over the D channels (sums
+# in another order: differences at the last bits); no NaN/inf assumptions are made.
+_FASTMATH = {"reassoc", "contract"}
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, cache=True, fastmath=_FASTMATH)
 def _forward_kernel(corners, bary, table, n_pchunks, out):
     # One task per (image, chunk of pixels); each writes its own out[b, :, p0:p1].
     B, P = corners.shape[0], corners.shape[1]
@@ -74,7 +77,7 @@ def _forward_kernel(corners, bary, table, n_pchunks, out):
                     out[b, d, t0 + q] = tile[q, d]
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, cache=True, fastmath=_FASTMATH)
 def _backward_kernel(corners, bary, table, grad_out, n_pchunks, n_slots, want_bary, want_table, grad_bary, grad_table):
     # Work items are (image, chunk of pixels), dealt round-robin to ``n_slots`` parallel
     # slots; slot s adds attribute gradients into its own grad_table[s], so no two
@@ -92,8 +95,10 @@ def _backward_kernel(corners, bary, table, grad_out, n_pchunks, n_slots, want_ba
             p1 = min(P, p0 + chunk)
             for t0 in range(p0, p1, _TILE):
                 n = min(_TILE, p1 - t0)
-                for d in range(D):
-                    for q in range(n):
+                # q outer, d inner (strided reads, contiguous writes): measured ~3x faster
+                # here than the other order, which the forward keeps for its writes
+                for q in range(n):
+                    for d in range(D):
                         tile[q, d] = grad_out[b, d, t0 + q]
                 for q in range(n):
                     p = t0 + q

@@ -161,8 +161,9 @@ def bary_depth_backward_numba(points_pix, faces, pix_to_face, grad_bary, grad_de
     grad_points = torch.zeros_like(pts)
     B, H, W = pix_to_face.shape
     dummy = np.zeros((1, 1, 1, 3))
-    gb = dummy if grad_bary is None else grad_bary.detach().to(torch.float64).contiguous().numpy()
-    gd = dummy[..., 0] if grad_depth is None else grad_depth.detach().to(torch.float64).contiguous().numpy()
+    # float32 or float64 gradients as they come (the kernel computes in float64 anyway)
+    gb = dummy if grad_bary is None else grad_bary.detach().contiguous().numpy()
+    gd = dummy[..., 0] if grad_depth is None else grad_depth.detach().contiguous().numpy()
     if B and H and W:
         _bary_depth_backward_kernel(
             pts.numpy(), faces.to(dtype=torch.int64).contiguous().numpy(), pix_to_face.contiguous().numpy(), gb, gd,
@@ -183,7 +184,8 @@ def rasterize_numba(points_pix, faces, image_size, face_range=None, znear=1e-3):
     """CPU fast path: face selection, barycentrics and depth in one kernel (no autograd).
 
     Arguments as :func:`nemopose.render.rasterize`. Returns ``pix_to_face`` (B, H, W)
-    int64, ``bary`` (B, H, W, 3) and ``depth`` (B, H, W) in float64.
+    int64, ``bary`` (B, H, W, 3) in the dtype of ``points_pix`` (float32 or float64;
+    computed in float64) and ``depth`` (B, H, W) in float64.
     """
     H, W = image_size
     B = points_pix.shape[0]
@@ -192,7 +194,7 @@ def rasterize_numba(points_pix, faces, image_size, face_range=None, znear=1e-3):
     fr = _face_range(face_range, B, faces.shape[0]).numpy()
     pix_to_face = np.full((B, H, W), -1, dtype=np.int64)
     zbuf = np.full((B, H, W), np.inf, dtype=np.float64)
-    bary = np.empty((B, H, W, 3), dtype=np.float64)
+    bary = np.empty((B, H, W, 3), dtype=np.float32 if points_pix.dtype == torch.float32 else np.float64)
     n_bands = max(1, min(H, math.ceil(2 * numba.get_num_threads() / max(B, 1))))
     if B and H and W:
         _zbuffer_kernel(pts, fcs, fr[:, 0].copy(), fr[:, 1].copy(), float(znear), n_bands, pix_to_face, zbuf, bary)

@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# The checks that need an NVIDIA GPU, in one short run (about 5 minutes on one H100):
+#   1. the test suite's device-parametrised tests on CUDA (renderer kernels against the
+#      oracle, gradients, pose solver, loss);
+#   2. renderer, pose-solver and training speed on CUDA (JSON into $OUT or ./cuda-check/).
+# The pose figure answers the issue's question "the 10.8k-image PASCAL3D+ test set in
+# under 10 minutes on one GPU": multiply seconds_per_image at the large batch by 10800
+# (feature extraction adds one ResNet50 forward per image, see the training benchmark).
+#
+#   bash benchmarks/cuda_check.sh            # after `bash dev.sh test` has built .venv
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+OUT=${OUT:-cuda-check}
+mkdir -p "$OUT"
+"$PY" -c "import torch; assert torch.cuda.is_available(), 'no CUDA device'; print(torch.cuda.get_device_name())"
+"$PY" -m pytest -q -k "cuda" -p no:cacheprovider tests 2>&1 | tail -5 | tee "$OUT/pytest_cuda.txt"
+"$PY" benchmarks/render.py --device cuda --backend torch --repeats 11 > "$OUT/render_cuda.json"
+"$PY" benchmarks/pose.py --devices cuda --batches 1,32,256 > "$OUT/pose_cuda.json"
+"$PY" benchmarks/train.py --device cuda --backbones resnet50 --batch-size 32 --crop 256x672 --amp > "$OUT/train_cuda.json"
+echo "wrote $OUT/"
