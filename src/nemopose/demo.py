@@ -50,6 +50,9 @@ class DemoSettings:
     the paper's ratio of vertices to feature-map cells (~1000 per 32 x 84)."""
     backbone: str = "resnet18"
     """Backbone of NeMo and of the baseline."""
+    decoder_channels: tuple[int, ...] = ()
+    """Widths of NeMo's two decoder stages (empty: the backbone's default, 256 / 128 for
+    ResNet18); narrower ones train faster on a CPU."""
     nemo_epochs: int = 20
     """NeMo-MultiCuboid training epochs (and NeMo-SingleCuboid's without ``single_from_multi``)."""
     baseline_epochs: int = 20
@@ -84,8 +87,8 @@ class DemoSettings:
 PRESETS: dict[str, DemoSettings] = {
     # about 15 minutes on two CPU cores
     "default": DemoSettings(
-        categories=("car",), n_train=1200, n_test=100, image_scale=0.25, cuboid_vertices=120, nemo_epochs=4,
-        baseline_epochs=4, single_from_multi=True, single_epochs=1, seen_epochs=2,
+        categories=("car",), n_train=1200, n_test=100, image_scale=0.25, cuboid_vertices=120, nemo_epochs=5,
+        baseline_epochs=5, decoder_channels=(128, 64), single_from_multi=True, single_epochs=1, seen_epochs=2,
     ),
     # about 3 minutes on two CPU cores: the same pipeline, smaller
     "quick": DemoSettings(
@@ -144,6 +147,7 @@ def _nemo_config(settings: DemoSettings, data: Path, category: str, mesh: str, s
         mesh_type=mesh,
         split=split,
         backbone=settings.backbone,
+        decoder_channels=tuple(settings.decoder_channels),
         pretrained="none",
         init_from=init_from,
         epochs=epochs,
