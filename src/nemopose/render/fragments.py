@@ -14,6 +14,9 @@ from dataclasses import dataclass
 
 import torch
 
+from .interp import interpolate_channels_first as interpolate_attributes
+from .kernels import bary_depth_backward_numba
+
 __all__ = [
     "Fragments",
     "fragments_from_kernel",
@@ -131,8 +134,6 @@ class _BaryDepthFromKernel(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_bary, grad_depth):
-        from .kernels import bary_depth_backward_numba
-
         points_pix, faces, pix_to_face = ctx.saved_tensors
         if grad_bary is None and grad_depth is None:
             return None, None, None, None, None
@@ -169,8 +170,6 @@ def interpolate_channels_first(
     fragments: Fragments, faces: torch.Tensor, vertex_attributes: torch.Tensor, backend: str = "auto"
 ) -> torch.Tensor:
     """As :func:`interpolate`, but returns (B, D, H, W), the layout of feature maps."""
-    from .interp import interpolate_channels_first as interpolate_pixels
-
     p2f = fragments.pix_to_face
     B, H, W = p2f.shape
     if vertex_attributes.dim() == 3:
@@ -182,7 +181,7 @@ def interpolate_channels_first(
         verts_per_image, table = 0, vertex_attributes
     else:
         raise ValueError(f"expected vertex_attributes of shape (V, D) or (B, V, D); got {tuple(vertex_attributes.shape)}")
-    out = interpolate_pixels(
+    out = interpolate_attributes(
         p2f.reshape(B, H * W), fragments.bary.reshape(B, H * W, 3), faces, table, verts_per_image, backend=backend
     )
     return out.reshape(B, -1, H, W)

@@ -173,22 +173,13 @@ class _InterpolateNumba(torch.autograd.Function):
         B, P = corners.shape[0], corners.shape[1]
         V, D = table.shape
         grad_out = grad_out.to(table.dtype).contiguous()
-        threads = numba.get_num_threads()
-        if ctx.per_image:
-            # each image owns its rows of the table: whole images per work item, and all
-            # slots add into one shared table (a stride-0 view) without ever colliding
-            n_pchunks = 1
-            n_slots = max(1, min(threads, B))
-            grad_table = torch.zeros(1, V, D, dtype=table.dtype) if want_table else torch.zeros(1, 1, 1, dtype=table.dtype)
-            table_slots = grad_table.expand(n_slots, -1, -1)
-        else:
-            n_pchunks = max(1, -(-threads // max(B, 1)))
-            n_slots = max(1, min(threads, B * n_pchunks))
-            if want_table:
-                grad_table = table_slots = torch.zeros(n_slots, V, D, dtype=table.dtype)
-            else:
-                grad_table = torch.zeros(1, 1, 1, dtype=table.dtype)
-                table_slots = grad_table.expand(n_slots, -1, -1)
+        # Per-image tables: each image owns its rows, so work items are whole images and all
+        # slots can add into one shared table (a stride-0 view) without ever colliding.
+        n_pchunks = 1 if ctx.per_image else max(1, -(-numba.get_num_threads() // max(B, 1)))
+        n_slots = max(1, min(numba.get_num_threads(), B * n_pchunks))
+        rows = n_slots if want_table and not ctx.per_image else 1
+        grad_table = torch.zeros(rows, V if want_table else 1, D if want_table else 1, dtype=table.dtype)
+        table_slots = grad_table.expand(n_slots, -1, -1)
         grad_bary = torch.empty(B, P, 3, dtype=table.dtype) if want_bary else torch.empty(1, 1, 3, dtype=table.dtype)
         if B and P and D:
             _backward_kernel(
