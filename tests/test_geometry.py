@@ -291,3 +291,22 @@ def test_gradcheck_to_pixels_all_fields():
         return c.to_pixels(v)
 
     assert torch.autograd.gradcheck(pixels, (pose, pts))
+
+
+def test_fused_to_pixels_one_camera_many_point_sets():
+    # a batch-1 camera broadcast over (B, N, 3) points: every field's gradient keeps its shape
+    g = torch.Generator().manual_seed(4)
+    fields = dict(azimuth=torch.tensor([0.4]), elevation=torch.tensor([0.2]), theta=torch.tensor([0.1]),
+                  distance=torch.tensor([5.0]), principal=torch.tensor([[30.0, 20.0]]), focal=torch.tensor([1.1]),
+                  viewport=torch.tensor([300.0]))
+    fields = {k: v.double() for k, v in fields.items()}
+    pts = torch.randn(3, 6, 3, generator=g, dtype=torch.float64)
+    up = torch.randn(3, 6, 3, generator=g, dtype=torch.float64)
+    results = []
+    for fn in (lambda c, v: c.to_pixels(v), _composed_pixels):
+        leaves = {k: v.clone().requires_grad_(True) for k, v in fields.items()}
+        v = pts.clone().requires_grad_(True)
+        grads = torch.autograd.grad((fn(PascalCamera(**leaves), v) * up).sum(), [v, *leaves.values()])
+        results.append(grads)
+    for ga, gb in zip(*results):
+        assert ga.shape == gb.shape and torch.allclose(ga, gb, rtol=1e-9, atol=1e-9)

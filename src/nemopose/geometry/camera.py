@@ -265,14 +265,14 @@ class _ProjectToPixels(torch.autograd.Function):
         safe = depth.clamp(min=min_depth)
         scale = focal_pixels[:, None] / safe
         out = torch.stack([principal[:, None, 0] + scale * cam_x, principal[:, None, 1] - scale * cam_y, depth], -1)
-        ctx.save_for_backward(points, azimuth, elevation, theta, focal_pixels, cam, safe, depth)
+        ctx.save_for_backward(points, azimuth, elevation, theta, distance, focal_pixels, principal, cam, safe, depth)
         ctx.min_depth = min_depth
         return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable  # the closed form is first-order only
     def backward(ctx, grad):
-        points, azimuth, elevation, theta, focal_pixels, cam, safe, depth = ctx.saved_tensors
+        points, azimuth, elevation, theta, distance, focal_pixels, principal, cam, safe, depth = ctx.saved_tensors
         need = ctx.needs_input_grad
         gx, gy, gdepth = grad.unbind(-1)
         cam_x, cam_y = cam[..., 0], cam[..., 1]
@@ -288,8 +288,6 @@ class _ProjectToPixels(torch.autograd.Function):
         R, dR = _rotation_and_derivatives(azimuth, elevation, theta, any(need[1:4]))
         if need[0]:
             g_points = g_cam @ R
-            if points.shape[0] == 1 and g_points.shape[0] != 1:
-                g_points = g_points.sum(0, keepdim=True)
         if any(need[1:4]):
             g_R = g_cam.transpose(-1, -2) @ points  # (B, 3, 3): sum_n g_cam[n] (x) p[n]
             g_a, g_e, g_t = ((g_R * d).sum((-1, -2)) for d in dR)
@@ -299,12 +297,9 @@ class _ProjectToPixels(torch.autograd.Function):
             g_fp = ((gx * cam_x - gy * cam_y) * inv).sum(-1)
         if need[6]:
             g_pp = torch.stack([gx.sum(-1), gy.sum(-1)], -1)
-        inputs = (points, azimuth, elevation, theta, depth[:, 0], focal_pixels, None)
+        # broadcast inputs (one point set for B cameras, one camera for B point sets): sum
+        # each gradient back to its input's shape
+        inputs = (points, azimuth, elevation, theta, distance, focal_pixels, principal)
         grads = [g_points, g_a, g_e, g_t, g_d, g_fp, g_pp]
-        # a camera batch of 1 with a batch of point sets broadcasts: sum back to the input's shape
-        for k, (g, x) in enumerate(zip(grads[:6], inputs[:6])):
-            if g is not None and g.shape != x.shape:
-                grads[k] = g.sum_to_size(x.shape)
-        if g_pp is not None and g_pp.shape[0] != focal_pixels.shape[0]:
-            grads[6] = g_pp.sum_to_size(focal_pixels.shape[0], 2)
+        grads = [g if g is None or g.shape == x.shape else g.sum_to_size(x.shape) for g, x in zip(grads, inputs)]
         return (*grads, None)
