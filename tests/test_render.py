@@ -253,9 +253,10 @@ def test_interpolation_backends_agree_with_gradients():
     verts, faces = _cuboid("cpu")
     pts = _camera(3, "cpu").to_pixels(verts).requires_grad_(True)
     feats = torch.randn(verts.shape[0], 16, dtype=torch.float64, requires_grad=True)
-    per_image = torch.randn(3, verts.shape[0], 5, dtype=torch.float64, requires_grad=True)
+    # 16 and 13 channels: whole blocks of the kernels' transposes, and a remainder
+    per_image = torch.randn(3, verts.shape[0], 13, dtype=torch.float64, requires_grad=True)
     up = torch.randn(3, 32, 42, 16, dtype=torch.float64)
-    up2 = torch.randn(3, 32, 42, 5, dtype=torch.float64)
+    up2 = torch.randn(3, 32, 42, 13, dtype=torch.float64)
     results = []
     for backend in FAST:
         frag = rasterize(pts, faces, (32, 42), backend=backend)
@@ -303,9 +304,14 @@ def test_packed_meshes_equal_separate_renders():
 def test_render_features_shapes_and_errors():
     verts, faces = _cuboid("cpu", torch.float32)
     c = _camera(2, "cpu", torch.float32)
-    out, mask = render_features(verts, faces, torch.randn(verts.shape[0], 128), c, (32, 42))
+    feats = torch.randn(verts.shape[0], 128)
+    out, mask = render_features(verts, faces, feats, c, (32, 42))
     assert out.shape == (2, 128, 32, 42) and mask.shape == (2, 32, 42) and mask.dtype == torch.bool
-    assert (out.permute(0, 2, 3, 1)[~mask] == 0).all()
+    assert out.is_contiguous() and (out.permute(0, 2, 3, 1)[~mask] == 0).all()
+    # float32 at NeMo's width: the numba kernels equal the torch path (up to summation order)
+    frag = rasterize_mesh(verts, faces, c, (32, 42))
+    slow = interpolate_channels_first(frag, faces, feats, backend="torch")
+    assert torch.allclose(out, slow, atol=1e-5)
     with pytest.raises(ValueError, match=r"points_pix of shape \(B, V, 3\)"):
         rasterize(torch.zeros(5, 3), faces, (4, 4))
     with pytest.raises(ValueError, match="int64"):

@@ -22,37 +22,32 @@ import torch
 __all__ = ["interpolate_channels_first"]
 
 
-@numba.njit(parallel=True, cache=True)
-def _corner_kernel(pix_to_face, faces, verts_per_image, corners):
-    # corners[b, p] = the three attribute rows of the face drawn at pixel p (-1: empty)
-    B, P = pix_to_face.shape
-    for b in numba.prange(B):
-        offset = b * verts_per_image
-        for p in range(P):
-            f = pix_to_face[b, p]
-            if f < 0:
-                corners[b, p, 0] = -1
-                corners[b, p, 1] = -1
-                corners[b, p, 2] = -1
-            else:
-                corners[b, p, 0] = faces[f, 0] + offset
-                corners[b, p, 1] = faces[f, 1] + offset
-                corners[b, p, 2] = faces[f, 2] + offset
-
-
 # Pixels are processed in tiles: attributes are combined pixel-major (contiguous rows of
 # the (V, D) table, which vectorises), and the tile is transposed on its way to or from
-# the channels-first (B, D, P) array.
-_TILE = 64
+# the channels-first (B, D, P) array, _BLOCK channels at a time (one AVX2 register of
+# float32; measured fastest of 4/8/16, and ~30 % faster than a plain column-by-column
+# transpose).
+_TILE = 128
+_BLOCK = 8
 # Reassociation lets LLVM vectorise the per-pixel dot products over the D channels (sums
 # in another order: differences at the last bits); no NaN/inf assumptions are made.
 _FASTMATH = {"reassoc", "contract"}
 
 
+@numba.njit(inline="always")
+def _corners(pix_to_face, faces, verts_per_image, b, p):
+    # The three attribute rows of the face drawn at pixel p of image b; c0 = -1 when empty.
+    f = pix_to_face[b, p]
+    if f < 0:
+        return -1, -1, -1
+    offset = b * verts_per_image
+    return faces[f, 0] + offset, faces[f, 1] + offset, faces[f, 2] + offset
+
+
 @numba.njit(parallel=True, cache=True, fastmath=_FASTMATH)
-def _forward_kernel(corners, bary, table, n_pchunks, out):
+def _forward_kernel(pix_to_face, faces, verts_per_image, bary, table, n_pchunks, out):
     # One task per (image, chunk of pixels); each writes its own out[b, :, p0:p1].
-    B, P = corners.shape[0], corners.shape[1]
+    B, P = pix_to_face.shape
     D = table.shape[1]
     chunk = (P + n_pchunks - 1) // n_pchunks
     for task in numba.prange(B * n_pchunks):
@@ -63,26 +58,33 @@ def _forward_kernel(corners, bary, table, n_pchunks, out):
         for t0 in range(p0, p1, _TILE):
             n = min(_TILE, p1 - t0)
             for q in range(n):
-                c0 = corners[b, t0 + q, 0]
+                c0, c1, c2 = _corners(pix_to_face, faces, verts_per_image, b, t0 + q)
                 if c0 < 0:
                     for d in range(D):
                         tile[q, d] = 0.0
                     continue
-                c1, c2 = corners[b, t0 + q, 1], corners[b, t0 + q, 2]
                 w0, w1, w2 = bary[b, t0 + q, 0], bary[b, t0 + q, 1], bary[b, t0 + q, 2]
                 for d in range(D):
                     tile[q, d] = w0 * table[c0, d] + w1 * table[c1, d] + w2 * table[c2, d]
-            for d in range(D):
+            full = D - D % _BLOCK
+            for d0 in range(0, full, _BLOCK):
                 for q in range(n):
+                    for d in range(_BLOCK):  # a constant trip count: unrolled and vectorised
+                        out[b, d0 + d, t0 + q] = tile[q, d0 + d]
+            for q in range(n):
+                for d in range(full, D):
                     out[b, d, t0 + q] = tile[q, d]
 
 
 @numba.njit(parallel=True, cache=True, fastmath=_FASTMATH)
-def _backward_kernel(corners, bary, table, grad_out, n_pchunks, n_slots, want_bary, want_table, grad_bary, grad_table):
+def _backward_kernel(
+    pix_to_face, faces, verts_per_image, bary, table, grad_out, n_pchunks, n_slots, want_bary, want_table, grad_bary,
+    grad_table,
+):
     # Work items are (image, chunk of pixels), dealt round-robin to ``n_slots`` parallel
     # slots; slot s adds attribute gradients into its own grad_table[s], so no two
     # threads add into the same element and the sum order is fixed (deterministic).
-    B, P = corners.shape[0], corners.shape[1]
+    B, P = pix_to_face.shape
     D = table.shape[1]
     chunk = (P + n_pchunks - 1) // n_pchunks
     n_items = B * n_pchunks
@@ -95,21 +97,23 @@ def _backward_kernel(corners, bary, table, grad_out, n_pchunks, n_slots, want_ba
             p1 = min(P, p0 + chunk)
             for t0 in range(p0, p1, _TILE):
                 n = min(_TILE, p1 - t0)
-                # q outer, d inner (strided reads, contiguous writes): measured ~3x faster
-                # here than the other order, which the forward keeps for its writes
+                full = D - D % _BLOCK
+                for d0 in range(0, full, _BLOCK):
+                    for q in range(n):
+                        for d in range(_BLOCK):
+                            tile[q, d0 + d] = grad_out[b, d0 + d, t0 + q]
                 for q in range(n):
-                    for d in range(D):
+                    for d in range(full, D):
                         tile[q, d] = grad_out[b, d, t0 + q]
                 for q in range(n):
                     p = t0 + q
-                    c0 = corners[b, p, 0]
+                    c0, c1, c2 = _corners(pix_to_face, faces, verts_per_image, b, p)
                     if c0 < 0:
                         if want_bary:
                             grad_bary[b, p, 0] = 0.0
                             grad_bary[b, p, 1] = 0.0
                             grad_bary[b, p, 2] = 0.0
                         continue
-                    c1, c2 = corners[b, p, 1], corners[b, p, 2]
                     if want_bary:
                         g0 = g1 = g2 = 0.0
                         for d in range(D):
@@ -127,6 +131,18 @@ def _backward_kernel(corners, bary, table, grad_out, n_pchunks, n_slots, want_ba
                             acc[c0, d] += w0 * g
                             acc[c1, d] += w1 * g
                             acc[c2, d] += w2 * g
+
+
+def _empty_cpu(shape, dtype: torch.dtype) -> torch.Tensor:
+    """An uninitialised CPU tensor whose memory comes from NumPy.
+
+    Why: NumPy asks Linux for transparent huge pages on large arrays (``madvise``) and
+    torch's CPU allocator does not (unless ``THP_MEM_ALLOC_ENABLE=1``). A B = 144 feature
+    render is 200 MB of fresh memory, and first-touch faults on 4 KiB pages cost more than
+    computing it: measured 57 ms against 18 ms to allocate and fill it on 2 cores.
+    """
+    np_dtype = np.float32 if dtype == torch.float32 else np.float64
+    return torch.from_numpy(np.empty(shape, dtype=np_dtype))
 
 
 def _interpolate_torch(pix_to_face, bary, faces, table, verts_per_image):
@@ -149,42 +165,41 @@ class _InterpolateNumba(torch.autograd.Function):
         dtype = torch.promote_types(bary.dtype, table.dtype)
         bary_c = bary.detach().to(dtype).contiguous()
         table_c = table.detach().to(dtype).contiguous()
-        corners = np.empty((B, P, 3), dtype=np.int64)
-        _corner_kernel(pix_to_face.numpy(), faces.numpy(), verts_per_image, corners)
         D = table_c.shape[1]
-        out = torch.empty(B, D, P, dtype=dtype)
+        out = _empty_cpu((B, D, P), dtype)
         n_pchunks = max(1, -(-numba.get_num_threads() // max(B, 1)))
         if B and P and D:
-            _forward_kernel(corners, bary_c.numpy(), table_c.numpy(), n_pchunks, out.numpy())
-        ctx.save_for_backward(bary_c, table_c)
-        ctx.corners = corners
-        ctx.per_image = verts_per_image > 0
+            _forward_kernel(
+                pix_to_face.numpy(), faces.numpy(), verts_per_image, bary_c.numpy(), table_c.numpy(), n_pchunks, out.numpy()
+            )
+        ctx.save_for_backward(pix_to_face, faces, bary_c, table_c)
+        ctx.verts_per_image = verts_per_image
         ctx.dtypes = (bary.dtype, table.dtype)
         return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
-        bary, table = ctx.saved_tensors
-        corners = ctx.corners
+        pix_to_face, faces, bary, table = ctx.saved_tensors
         want_bary, want_table = bool(ctx.needs_input_grad[1]), bool(ctx.needs_input_grad[3])
         if not (want_bary or want_table):
             return None, None, None, None, None
-        B, P = corners.shape[0], corners.shape[1]
+        B, P = pix_to_face.shape
         V, D = table.shape
         grad_out = grad_out.to(table.dtype).contiguous()
         # Per-image tables: each image owns its rows, so work items are whole images and all
         # slots can add into one shared table (a stride-0 view) without ever colliding.
-        n_pchunks = 1 if ctx.per_image else max(1, -(-numba.get_num_threads() // max(B, 1)))
+        per_image = ctx.verts_per_image > 0
+        n_pchunks = 1 if per_image else max(1, -(-numba.get_num_threads() // max(B, 1)))
         n_slots = max(1, min(numba.get_num_threads(), B * n_pchunks))
-        rows = n_slots if want_table and not ctx.per_image else 1
+        rows = n_slots if want_table and not per_image else 1
         grad_table = torch.zeros(rows, V if want_table else 1, D if want_table else 1, dtype=table.dtype)
         table_slots = grad_table.expand(n_slots, -1, -1)
         grad_bary = torch.empty(B, P, 3, dtype=table.dtype) if want_bary else torch.empty(1, 1, 3, dtype=table.dtype)
         if B and P and D:
             _backward_kernel(
-                corners, bary.numpy(), table.numpy(), grad_out.numpy(), n_pchunks, n_slots, want_bary, want_table,
-                grad_bary.numpy(), table_slots.numpy(),
+                pix_to_face.numpy(), faces.numpy(), ctx.verts_per_image, bary.numpy(), table.numpy(), grad_out.numpy(),
+                n_pchunks, n_slots, want_bary, want_table, grad_bary.numpy(), table_slots.numpy(),
             )
         gb = grad_bary.to(ctx.dtypes[0]) if want_bary else None
         gt = grad_table.sum(0).to(ctx.dtypes[1]) if want_table else None
