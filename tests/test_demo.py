@@ -42,6 +42,16 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
     stage_lines = [line for line in again.output.splitlines() if line.startswith("[")]
     assert stage_lines and all(line.endswith("done earlier, reused") for line in stage_lines)
 
+    # --ablations reuses all of that and only adds its own evaluations (Tables 4 and 5)
+    more = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu", "--ablations"])
+    assert more.exit_code == 0, more.output
+    ran = [line for line in more.output.splitlines() if line.startswith("[") and line.endswith(" ...")]
+    assert ran and all(" ablation " in line for line in ran)
+    text = (out / "results.md").read_text()
+    assert "## Table 4" in text and "## Table 5" in text
+    for row in ("NeMo w/o outlier", "1 initial poses", "144 initial poses"):
+        assert _cells(text.split("## Table 4")[1], row)
+
 
 def test_demo_rejects_contradicting_presets(tmp_path):
     result = CliRunner().invoke(main, ["demo", "--quick", "--preset", "smoke", "--out", str(tmp_path)])

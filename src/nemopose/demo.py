@@ -226,7 +226,8 @@ def run_demo(
 
     out = Path(out)
     data = out / "data"
-    stages = _Stages(out, {**settings.to_json(), "ablations": ablations}, echo)
+    # the fingerprint leaves out --ablations: it only adds stages, and changes none
+    stages = _Stages(out, settings.to_json(), echo)
     names = _model_names(settings.backbone)
     pose = PoseConfig(init_samples=settings.init_samples, steps=settings.pose_steps)
     cats = list(settings.categories)
