@@ -37,6 +37,13 @@ def test_camera_centre_signs():
     assert torch.allclose(camera_position(0.0, 90 * D, 5.0), torch.tensor([0.0, 0.0, 5.0]), atol=1e-6)
 
 
+def test_camera_centre_plain_numbers_follow_the_tensors_device():
+    # "meta" stands in for CUDA: a Python distance must not become a CPU tensor beside it
+    az = torch.zeros(4, device="meta")
+    C = camera_position(az, az, 5.0)
+    assert C.device.type == "meta" and C.shape == (4, 3)
+
+
 def test_object_origin_lands_on_principal_point_at_depth_d():
     c = cam(a=37 * D, e=12 * D, t=5 * D, d=4.0)
     assert torch.allclose(c.to_camera(torch.zeros(1, 3, dtype=torch.float64))[0, 0], torch.tensor([0, 0, -4.0], dtype=torch.float64))

@@ -320,6 +320,27 @@ def test_render_features_shapes_and_errors():
         rasterize(torch.zeros(1, 5, 3), faces[:1] % 5, (4, 4), backend="opengl")
 
 
+def test_interpolation_refuses_attributes_on_another_device():
+    verts, faces = _cuboid("cpu")
+    frag = rasterize(_camera(1, "cpu").to_pixels(verts), faces, (8, 8))
+    with pytest.raises(ValueError, match="vertex attributes are on meta"):
+        interpolate_channels_first(frag, faces, torch.zeros(verts.shape[0], 4, device="meta"))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_render_on_cuda_with_cpu_faces_and_face_ranges_matches_cpu():
+    # users pass a mesh's faces and packed face ranges from wherever they were built
+    verts, faces = _cuboid("cpu")
+    feats = torch.randn(verts.shape[0], 8, dtype=torch.float64)
+    c = _camera(2, "cpu")
+    fr = torch.tensor([[0, faces.shape[0]], [0, faces.shape[0] // 2]])
+    out, mask = render_features(verts, faces, feats, c, (32, 42), face_range=fr)
+    pts = c.to("cuda").to_pixels(verts.cuda())
+    frag = rasterize(pts, faces, (32, 42), face_range=fr)
+    gpu = interpolate_channels_first(frag, faces, feats.cuda())
+    assert torch.equal(frag.mask.cpu(), mask) and torch.allclose(gpu.cpu(), out)
+
+
 # ---- visibility -----------------------------------------------------------------------------
 
 

@@ -17,7 +17,7 @@ __all__ = ["vertex_retrieval"]
 
 
 @torch.no_grad()
-def vertex_retrieval(extractor, mesh_model, dataset, k: int = 5, batch_size: int = 8, device="cpu", stride: int = 8) -> dict:
+def vertex_retrieval(extractor, mesh_model, dataset, k: int = 5, batch_size: int = 8, device=None, stride: int = 8) -> dict:
     """Top-1 / top-``k`` vertex retrieval accuracy of ``extractor`` features against the banks.
 
     Args:
@@ -25,6 +25,7 @@ def vertex_retrieval(extractor, mesh_model, dataset, k: int = 5, batch_size: int
         mesh_model: the :class:`~nemopose.model.NeuralMeshModel` of the same run.
         dataset: a :class:`~nemopose.data.PreparedDataset` opened with the run's mesh type.
         k: the retrieval depth.
+        device: where to extract features (default: the extractor's device).
     Returns:
         ``{'top1', 'topk', 'chance_topk', 'num_vertices'}``: accuracies over all visible
         vertices (inside the feature map), the expected top-``k`` accuracy of random
@@ -32,6 +33,8 @@ def vertex_retrieval(extractor, mesh_model, dataset, k: int = 5, batch_size: int
     """
     from ..data import collate
 
+    if device is None:
+        device = next(extractor.parameters()).device
     was_training = extractor.training
     extractor.eval()
     hits1 = hitsk = total = 0

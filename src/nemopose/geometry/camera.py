@@ -35,8 +35,9 @@ def camera_position(azimuth, elevation, distance) -> torch.Tensor:
     Returns:
         (..., 3)
     """
+    device = next((x.device for x in (azimuth, elevation, distance) if isinstance(x, torch.Tensor)), None)
     azimuth, elevation, distance = torch.broadcast_tensors(
-        torch.as_tensor(azimuth), torch.as_tensor(elevation), torch.as_tensor(distance)
+        *(x if isinstance(x, torch.Tensor) else torch.as_tensor(x, device=device) for x in (azimuth, elevation, distance))
     )
     ce = torch.cos(elevation)
     return distance[..., None] * torch.stack(

@@ -226,7 +226,13 @@ def interpolate_channels_first(
     Returns:
         (B, D, P); differentiable with respect to ``bary`` and ``table``.
     """
-    on_cpu = all(t.device.type == "cpu" for t in (pix_to_face, bary, table))
+    if table.device != pix_to_face.device or bary.device != pix_to_face.device:
+        raise ValueError(
+            f"vertex attributes are on {table.device} and barycentrics on {bary.device}, but the fragments are on "
+            f"{pix_to_face.device}; move them to one device"
+        )
+    faces = faces.to(pix_to_face.device)  # like rasterize, accept the mesh's faces wherever they are
+    on_cpu = pix_to_face.device.type == "cpu"
     floating = table.dtype in (torch.float32, torch.float64) and bary.dtype in (torch.float32, torch.float64)
     if backend == "auto":
         backend = "numba" if on_cpu and floating else "torch"

@@ -166,18 +166,19 @@ def bary_depth_backward_numba(points_pix, faces, pix_to_face, grad_bary, grad_de
     gd = dummy[..., 0] if grad_depth is None else grad_depth.detach().contiguous().numpy()
     if B and H and W:
         _bary_depth_backward_kernel(
-            pts.numpy(), faces.to(dtype=torch.int64).contiguous().numpy(), pix_to_face.contiguous().numpy(), gb, gd,
+            pts.numpy(), faces.to(device="cpu", dtype=torch.int64).contiguous().numpy(), pix_to_face.contiguous().numpy(), gb, gd,
             grad_bary is not None, grad_depth is not None, grad_points.numpy(),
         )
     return grad_points.to(points_pix.dtype)
 
 
-def _face_range(face_range: torch.Tensor | None, batch: int, n_faces: int) -> torch.Tensor:
+def _face_range(face_range: torch.Tensor | None, batch: int, n_faces: int, device="cpu") -> torch.Tensor:
+    """(B, 2) int64 ``[start, end)`` of each image's faces, on ``device``."""
     if face_range is None:
-        fr = torch.zeros(batch, 2, dtype=torch.int64)
+        fr = torch.zeros(batch, 2, dtype=torch.int64, device=device)
         fr[:, 1] = n_faces
         return fr
-    return face_range.to(device="cpu", dtype=torch.int64)
+    return face_range.to(device=device, dtype=torch.int64)
 
 
 def rasterize_numba(points_pix, faces, image_size, face_range=None, znear=1e-3):
@@ -219,7 +220,7 @@ def select_faces_torch(points_pix, faces, image_size, face_range=None, znear=1e-
     pix_to_face = torch.full((B, H, W), -1, dtype=torch.int64, device=device)
     if B == 0 or H == 0 or W == 0 or faces.shape[0] == 0:
         return pix_to_face
-    fr = _face_range(face_range, B, faces.shape[0]).to(device)
+    fr = _face_range(face_range, B, faces.shape[0], device)
     pts = points_pix.detach().to(torch.float64)
     faces = faces.to(device)
     tri = pts[:, faces]  # (B, F, 3, 3)
