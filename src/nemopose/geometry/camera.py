@@ -35,9 +35,10 @@ def camera_position(azimuth, elevation, distance) -> torch.Tensor:
     Returns:
         (..., 3)
     """
-    device = next((x.device for x in (azimuth, elevation, distance) if isinstance(x, torch.Tensor)), None)
+    args = (azimuth, elevation, distance)
+    device = next((x.device for x in args if isinstance(x, torch.Tensor)), None)  # plain numbers follow the tensors
     azimuth, elevation, distance = torch.broadcast_tensors(
-        *(x if isinstance(x, torch.Tensor) else torch.as_tensor(x, device=device) for x in (azimuth, elevation, distance))
+        *(x if isinstance(x, torch.Tensor) else torch.as_tensor(x, device=device) for x in args)
     )
     ce = torch.cos(elevation)
     return distance[..., None] * torch.stack(

@@ -170,7 +170,8 @@ class _InterpolateNumba(torch.autograd.Function):
         n_pchunks = max(1, -(-numba.get_num_threads() // max(B, 1)))
         if B and P and D:
             _forward_kernel(
-                pix_to_face.numpy(), faces.numpy(), verts_per_image, bary_c.numpy(), table_c.numpy(), n_pchunks, out.numpy()
+                pix_to_face.numpy(), faces.numpy(), verts_per_image, bary_c.numpy(), table_c.numpy(), n_pchunks,
+                out.numpy(),
             )
         ctx.save_for_backward(pix_to_face, faces, bary_c, table_c)
         ctx.verts_per_image = verts_per_image

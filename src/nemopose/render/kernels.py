@@ -165,9 +165,10 @@ def bary_depth_backward_numba(points_pix, faces, pix_to_face, grad_bary, grad_de
     gb = dummy if grad_bary is None else grad_bary.detach().contiguous().numpy()
     gd = dummy[..., 0] if grad_depth is None else grad_depth.detach().contiguous().numpy()
     if B and H and W:
+        faces_np = faces.to(device="cpu", dtype=torch.int64).contiguous().numpy()
         _bary_depth_backward_kernel(
-            pts.numpy(), faces.to(device="cpu", dtype=torch.int64).contiguous().numpy(), pix_to_face.contiguous().numpy(), gb, gd,
-            grad_bary is not None, grad_depth is not None, grad_points.numpy(),
+            pts.numpy(), faces_np, pix_to_face.contiguous().numpy(), gb, gd, grad_bary is not None,
+            grad_depth is not None, grad_points.numpy(),
         )
     return grad_points.to(points_pix.dtype)
 
