@@ -132,14 +132,15 @@ class _Stages:
         return f"{s // 60:02d}:{s % 60:02d}"
 
 
+def _epochs(settings: DemoSettings, split: str, epochs: int) -> int:
+    """``epochs``, or ``seen_epochs`` for runs on ``train_seen`` when that is set."""
+    return settings.seen_epochs if split == "train_seen" and settings.seen_epochs else epochs
+
+
 def _nemo_config(settings: DemoSettings, data: Path, category: str, mesh: str, split: str, device: str, init_from: str = ""):
     from .engine.config import PRESETS as TRAIN_PRESETS
 
-    epochs = settings.nemo_epochs
-    if split == "train_seen" and settings.seen_epochs:
-        epochs = settings.seen_epochs
-    if init_from:
-        epochs = settings.single_epochs
+    epochs = settings.single_epochs if init_from else _epochs(settings, split, settings.nemo_epochs)
     return replace(
         TRAIN_PRESETS["cpu-quick"],
         data=str(data),
@@ -167,7 +168,7 @@ def _nemo_config(settings: DemoSettings, data: Path, category: str, mesh: str, s
 
 
 def _baseline_overrides(settings: DemoSettings, split: str, device: str) -> dict:
-    epochs = settings.seen_epochs if split == "train_seen" and settings.seen_epochs else settings.baseline_epochs
+    epochs = _epochs(settings, split, settings.baseline_epochs)
     return dict(
         split=split,
         backbone=settings.backbone,
