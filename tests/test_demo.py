@@ -3,6 +3,7 @@
 import json
 import re
 
+import pytest
 from click.testing import CliRunner
 
 from nemopose.cli import main
@@ -29,6 +30,21 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
             mean = results["table1"][model][split]["mean"]
             assert mean["count"] == 4 and 0 <= mean["acc_pi_6"] <= 1
         assert results["table3"][model]["test_seen"]["mean"]["count"] + results["table3"][model]["test_unseen"]["mean"]["count"] == 4
+    # each NeMo model's gap to the baseline, with its paired interval, per table column
+    assert "## How sure these gaps are" in text
+    for table, key, splits in (
+        ("Table 1", "table1", ("test", "test_L1", "test_L2", "test_L3")),
+        ("Table 3", "table3", ("test_seen", "test_unseen")),
+    ):
+        for model in ("NeMo-MultiCuboid", "NeMo-SingleCuboid"):
+            gaps = results["differences"][table][model]
+            assert sorted(gaps) == sorted(splits)
+            for split, gap in gaps.items():
+                nemo, baseline = (results[key][m][split]["mean"] for m in (model, "Res18-Specific"))
+                assert gap["count"] == nemo["count"]
+                assert gap["difference"] == pytest.approx(nemo["acc_pi_6"] - baseline["acc_pi_6"])
+                if gap["count"] >= 2:
+                    assert gap["low"] <= gap["difference"] <= gap["high"]
     assert list((out / "figures").glob("*.png"))
     # the smoke preset fine-tunes SingleCuboid from the MultiCuboid backbone of the same split
     for suffix in ("", "-seen"):

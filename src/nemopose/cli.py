@@ -773,6 +773,44 @@ def baseline_evaluate_command(checkpoint, data_root, splits, out_dir, categories
     click.echo(f"wrote {summary.metrics_file} and {summary.table_file}")
 
 
+@main.command("compare")
+@click.argument("eval_a", type=click.Path(exists=True, file_okay=False, path_type=str))
+@click.argument("eval_b", type=click.Path(exists=True, file_okay=False, path_type=str))
+@click.option(
+    "--splits", default=None, metavar="SPLIT[,SPLIT...]",
+    help="Splits to compare (default: every split both folders have).",
+)
+@click.option(
+    "--threshold-deg", type=click.FloatRange(0, 180, min_open=True), default=30.0, show_default=True,
+    help="An image is right when its rotation error is below this (30: Acc pi/6, 10: Acc pi/18).",
+)
+@click.option(
+    "--confidence", type=click.FloatRange(0, 1, min_open=True, max_open=True), default=0.95, show_default=True,
+    help="Level of the bootstrap interval of the difference.",
+)
+@click.option("--name-a", default="A", show_default=True, help="Column name of EVAL_A's accuracy.")
+@click.option("--name-b", default="B", show_default=True, help="Column name of EVAL_B's accuracy.")
+def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, name_b):
+    """Accuracy of EVAL_A minus EVAL_B on the same test images, with a paired-bootstrap
+    confidence interval per split (EVAL_A, EVAL_B: folders of `evaluate` or
+    `baseline evaluate`)."""
+    import math
+
+    from .eval.compare import compare_evaluations, comparison_markdown
+    from .eval.evaluate import EvalError
+
+    names = None
+    if splits is not None:
+        names = [s.strip() for s in splits.split(",") if s.strip()]
+        if not names:
+            raise click.BadParameter("give at least one split", param_hint="--splits")
+    try:
+        rows = compare_evaluations(eval_a, eval_b, names, threshold=math.radians(threshold_deg), confidence=confidence)
+    except EvalError as err:
+        raise click.ClickException(str(err)) from None
+    click.echo(comparison_markdown(rows, name_a, name_b), nl=False)
+
+
 @main.command("demo")
 @click.option(
     "--out", "out_dir", default="demo-out", show_default=True, type=click.Path(file_okay=False, path_type=str),

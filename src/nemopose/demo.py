@@ -207,6 +207,22 @@ def _metrics_table(models: dict, levels) -> str:
     return table1_markdown(means, levels=levels)
 
 
+def _differences(out: Path, names: dict, suffix: str, splits, labels) -> tuple[str, dict]:
+    """Each NeMo model's Acc pi/6 minus the baseline's on the same images, with paired
+    bootstrap intervals: a markdown table (one row per NeMo model, one column per split)
+    and its JSON."""
+    from .eval.compare import compare_evaluations
+
+    baseline = out / "eval" / f"baseline{suffix}"
+    lines = ["| Model | " + " | ".join(labels) + " |", "|---|" + ":---:|" * len(labels)]
+    as_json = {}
+    for mesh in MESH_TYPES:
+        rows = compare_evaluations(out / "eval" / f"nemo-{mesh}{suffix}", baseline, splits)
+        as_json[names[mesh]] = {r.split: r.to_json() for r in rows}
+        lines.append(f"| {names[mesh]} | " + " | ".join(r.summary() for r in rows) + " |")
+    return "\n".join(lines) + "\n", as_json
+
+
 def run_demo(
     out,
     settings: DemoSettings,
@@ -348,6 +364,22 @@ def run_demo(
         results["table3"] = table3
         parts += ["\n## Table 3: trained on seen poses (front and rear), tested on seen and unseen\n",
                   _metrics_table(table3, VIEW_SPLITS)]
+    # how much of each gap to the baseline could be chance
+    sure, results["differences"] = [], {}
+    for title, suffix, splits, labels in (
+        ("Table 1", "", TEST_SPLITS, ("L0", "L1", "L2", "L3")),
+        ("Table 3", "-seen", VIEW_SPLITS, ("seen", "unseen")),
+    )[: 2 if view_experiment else 1]:
+        table, as_json = _differences(out, names, suffix, splits, labels)
+        results["differences"][title] = as_json
+        sure += [f"\n{title}:\n", table]
+    parts += [
+        "\n## How sure these gaps are\n",
+        f"Acc pi/6 of each NeMo model minus {names['baseline']}'s, in points, on the same test images "
+        f"({settings.n_test} per occlusion level; seen and unseen split the L0 images), with the 95 % interval of "
+        "a paired bootstrap over images (`nemopose compare`). Where the interval includes 0, the gap may be chance.\n",
+        *sure,
+    ]
     if ablations:
         table4 = {**_read_metrics(out / "eval" / "nemo-multi_cuboid"), **_read_metrics(out / "eval" / "ablation-no-outlier")}
         table4 = {k: v for k, v in table4.items() if k in (names["multi_cuboid"], "NeMo w/o outlier")}

@@ -1,7 +1,9 @@
 """Evaluation: pose metrics and tables (``metrics``), the ``evaluate`` run over prepared
-test splits with resumable, shardable prediction files (``evaluate``), the paper's
+test splits with resumable, shardable prediction files (``evaluate``), paired accuracy
+differences of two evaluated models with bootstrap intervals (``compare``), the paper's
 figure panels (``figures``), and ``visualize`` / ``infer`` (``visualize``)."""
 
+from .compare import AccuracyDifference, accuracy_difference, compare_evaluations
 from .evaluate import EvalError, EvalSummary, evaluate, merge_shards, read_predictions, shard_indices, write_reports
 from .metrics import (
     LEVEL_SPLITS,
@@ -16,6 +18,9 @@ from .metrics import (
 from .visualize import infer, visualize
 
 __all__ = [
+    "AccuracyDifference",
+    "accuracy_difference",
+    "compare_evaluations",
     "LEVEL_SPLITS",
     "PoseMetrics",
     "category_table_markdown",
