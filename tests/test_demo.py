@@ -72,3 +72,22 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
 def test_demo_rejects_contradicting_presets(tmp_path):
     result = CliRunner().invoke(main, ["demo", "--quick", "--preset", "smoke", "--out", str(tmp_path)])
     assert result.exit_code != 0 and "disagree" in result.output
+
+
+def test_cli_offers_every_demo_preset():
+    from nemopose.demo import PRESETS
+
+    (option,) = [p for p in main.commands["demo"].params if p.name == "preset"]
+    assert sorted(option.type.choices) == sorted(PRESETS)
+
+
+def test_long_preset_is_the_default_recipe_trained_longer_and_tested_on_more_images():
+    from dataclasses import asdict
+
+    from nemopose.demo import PRESETS
+
+    default, long = asdict(PRESETS["default"]), asdict(PRESETS["long"])
+    scaled = {"nemo_epochs": 2, "baseline_epochs": 2, "single_epochs": 2, "seen_epochs": 2, "n_test": 3}
+    for name, factor in scaled.items():
+        assert long.pop(name) == factor * default.pop(name), name
+    assert long == default  # the same benchmark, model and solver otherwise

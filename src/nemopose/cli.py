@@ -818,8 +818,9 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
 )
 @click.option("--quick", is_flag=True, help="The same pipeline, smaller (about 3 minutes on two CPU cores).")
 @click.option(
-    "--preset", type=click.Choice(["default", "quick", "smoke"]), default=None,
-    help="Sizes by name (--quick = quick; smoke only proves the pipeline runs).",
+    "--preset", type=click.Choice(["default", "long", "quick", "smoke"]), default=None,
+    help="Sizes by name (--quick = quick; long: twice the training and three times the test images of "
+    "default, about 30 minutes on two CPU cores; smoke only proves the pipeline runs).",
 )
 @click.option("--ablations", is_flag=True, help="Also the w/o-outlier, w/o-subtype and initial-pose-count ablations (Tables 4, 5).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="Device for training and pose solving.")
