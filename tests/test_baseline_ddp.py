@@ -4,17 +4,16 @@
 One step with a global batch of 4 (two images per process), synchronised BatchNorm in
 training mode, from the same seeded initialisation. The single process sees the same
 four images (the step's batch is split by rank in order), so parameters, BN statistics,
-Adam moments and the logged losses must agree to float tolerance.
+Adam moments (``ddp_checks``) and the logged losses must agree to float tolerance.
 """
 
 import json
 import os
-import socket
 import subprocess
 import sys
 
 import pytest
-import torch
+from ddp_checks import assert_same_adam_moments, assert_same_weights, free_port
 
 from nemopose.baseline.checkpoint import load_baseline_checkpoint
 from nemopose.baseline.config import BaselineConfig
@@ -25,18 +24,12 @@ from nemopose.engine.toydata import write_toy_dataset
 LR = 1e-3
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_two_gloo_processes_equal_a_single_process_step(tmp_path):
     root = write_toy_dataset(tmp_path / "toy", 8, crop_size=(32, 64), category="box", num_subtypes=1, target_vertices=30)
     common = ["--mode", "specific", "--category", "box", "--backbone", "resnet18", "--pretrained", "none"]
     common += ["--batch-size", "4", "--max-steps", "1", "--lr", str(LR), "--augment", "photometric", "--device", "cpu"]
     common += ["--num-workers", "0", "--log-every", "1", "--no-progress"]
-    port = _free_port()
+    port = free_port()
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc_per_node", "2"]
     cmd += ["--master_addr", "127.0.0.1", "--master_port", str(port), "-m", "nemopose", "baseline", "train"]
     cmd += ["--data", str(root), "--out", str(tmp_path / "ddp"), *common]
@@ -54,22 +47,8 @@ def test_two_gloo_processes_equal_a_single_process_step(tmp_path):
     (single_file,) = list_checkpoints(tmp_path / "single" / "box")
     ddp, single = load_baseline_checkpoint(ddp_file), load_baseline_checkpoint(single_file)
     assert ddp["step"] == single["step"] == 1
-    for name, ref in single["model"].items():
-        got = ddp["model"][name]
-        if not ref.is_floating_point():
-            assert torch.equal(got, ref), name
-        elif "running" in name:  # BN statistics of the synchronised batch
-            assert torch.allclose(got, ref, rtol=1e-4, atol=1e-5), name
-        else:
-            # Adam's first step moves every element by about lr * sign(grad): rounding noise
-            # can flip the sign only where the gradient is ~0
-            diff = (got - ref).abs()
-            assert float(diff.max()) <= 2.1 * LR, name
-            assert int((diff > 0.01 * LR).sum()) <= max(1, 1e-3 * diff.numel()), name
-    for p, state in single["optimizer"]["state"].items():
-        for key in ("exp_avg", "exp_avg_sq"):
-            got, ref = ddp["optimizer"]["state"][p][key], state[key]
-            assert float((got - ref).norm()) <= 1e-3 * float(ref.norm()) + 1e-12, (p, key)
+    assert_same_weights(ddp["model"], single["model"], LR)
+    assert_same_adam_moments(ddp["optimizer"], single["optimizer"])
 
     # only rank 0 wrote the metrics, with the single-process loss of the global batch
     (ddp_line,) = [json.loads(x) for x in (tmp_path / "ddp" / "box" / "metrics.jsonl").read_text().splitlines()]

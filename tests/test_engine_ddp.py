@@ -12,13 +12,13 @@ the logged losses must agree to float tolerance.
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 from dataclasses import replace
 
 import pytest
 import torch
+from ddp_checks import assert_same_adam_moments, assert_same_weights, free_port
 
 from nemopose.engine import TrainConfig
 from nemopose.engine.checkpoint import checkpoint_path, load_checkpoint
@@ -26,36 +26,12 @@ from nemopose.engine.toydata import write_toy_dataset
 from nemopose.engine.trainer import train
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def assert_same_state(a: dict, b: dict, lr: float) -> None:
     """Checkpoints ``a`` and ``b`` made by the same step from the same state agree to float
-    rounding. Adam divides every gradient element by its own magnitude, so rounding noise
-    in an element whose gradient is ~0 can flip its update sign (a change of up to 2 lr):
-    parameters must agree to 1% of lr except for a 1e-3 share of elements, and everywhere
-    within 2 lr; gradient moments, BN statistics and banks must agree closely."""
+    rounding: weights and Adam moments (see ``ddp_checks``) and the feature banks."""
     assert a["step"] == b["step"]
-    for p, state in b["optimizer"]["state"].items():
-        for key in ("exp_avg", "exp_avg_sq"):
-            got, ref = a["optimizer"]["state"][p][key], state[key]
-            assert float((got - ref).norm()) <= 1e-3 * float(ref.norm()) + 1e-12, (p, key)
-    off = total = 0
-    for name, ref in b["extractor"].items():
-        got = a["extractor"][name]
-        if not ref.is_floating_point():
-            assert torch.equal(got, ref), name
-        elif "running" in name:  # BN statistics of the synchronised batches
-            assert torch.allclose(got, ref, rtol=1e-4, atol=1e-5), name
-        else:
-            diff = (got - ref).abs()
-            assert float(diff.max()) <= 2.1 * lr, name
-            off += int((diff > 0.01 * lr).sum())
-            total += diff.numel()
-    assert off <= 1e-3 * total, (off, total)
+    assert_same_adam_moments(a["optimizer"], b["optimizer"])
+    assert_same_weights(a["extractor"], b["extractor"], lr)
     for name in ("vertex_features", "clutter_features", "num_vertices", "clutter_pointer"):
         assert torch.allclose(a["banks"][name].double(), b["banks"][name].double(), atol=1e-5), name
 
@@ -91,7 +67,7 @@ def test_two_gloo_processes_equal_a_single_process_run(tmp_path):
             flags += [flag, ",".join(str(v) for v in value)]
         else:
             flags += [flag, str(value)]
-    port = _free_port()
+    port = free_port()
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc_per_node", "2"]
     cmd += ["--master_addr", "127.0.0.1", "--master_port", str(port), "-m", "nemopose", "train"]
     cmd += ["--out", str(tmp_path / "ddp"), *flags]

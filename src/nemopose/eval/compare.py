@@ -14,6 +14,8 @@ equals the tables' image-weighted class mean.
 Prediction files are ``<eval dir>/predictions/<category>/<split>.<mode>.jsonl``
 (``nemopose evaluate`` and ``nemopose baseline evaluate`` both write them). A folder
 with several modes of a split (NeMo's ``given`` and ``all``) is read in mode ``given``.
+Two folders must hold the same images: the same keys, and for each key the same
+ground-truth angles (equal ids from two benchmark draws are different images).
 """
 
 from __future__ import annotations
