@@ -371,21 +371,20 @@ def run_demo(
         parts += ["\n## Table 3: trained on seen poses (front and rear), tested on seen and unseen\n",
                   _metrics_table(table3, VIEW_SPLITS)]
     # how much of each gap to the baseline could be chance
-    sure, results["differences"] = [], {}
-    for title, suffix, splits, labels in (
-        ("Table 1", "", TEST_SPLITS, ("L0", "L1", "L2", "L3")),
-        ("Table 3", "-seen", VIEW_SPLITS, ("seen", "unseen")),
-    )[: 2 if view_experiment else 1]:
-        table, as_json = _differences(out, names, suffix, splits, labels)
-        results["differences"][title] = as_json
-        sure += [f"\n{title}:\n", table]
+    gap_tables = [("Table 1", "", TEST_SPLITS, ("L0", "L1", "L2", "L3"))]
+    if view_experiment:
+        gap_tables.append(("Table 3", "-seen", VIEW_SPLITS, ("seen", "unseen")))
     parts += [
         "\n## How sure these gaps are\n",
         f"Acc pi/6 of each NeMo model minus {names['baseline']}'s, in points, on the same test images "
-        f"({settings.n_test} per occlusion level; seen and unseen split the L0 images), with the 95 % interval of "
-        "a paired bootstrap over images (`nemopose compare`). Where the interval includes 0, the gap may be chance.\n",
-        *sure,
+        f"({settings.n_test} per occlusion level{'; seen and unseen split the L0 images' if view_experiment else ''}), "
+        "with the 95 % interval of a paired bootstrap over images (`nemopose compare`). Where the interval "
+        "includes 0, the gap may be chance.\n",
     ]
+    results["differences"] = {}
+    for title, suffix, splits, labels in gap_tables:
+        table, results["differences"][title] = _differences(out, names, suffix, splits, labels)
+        parts += [f"\n{title}:\n", table]
     if ablations:
         table4 = {**_read_metrics(out / "eval" / "nemo-multi_cuboid"), **_read_metrics(out / "eval" / "ablation-no-outlier")}
         table4 = {k: v for k, v in table4.items() if k in (names["multi_cuboid"], "NeMo w/o outlier")}
