@@ -159,3 +159,5 @@ def test_compare_command(folders):
     assert lines[2].startswith("| test_L3 | 4 | 75.0 | 25.0 | +50.0 |")
     bad = CliRunner().invoke(main, ["compare", str(nemo), str(base), "--splits", "test_L1"])
     assert bad.exit_code != 0 and "no predictions of split 'test_L1'" in bad.output and "Traceback" not in bad.output
+    empty = CliRunner().invoke(main, ["compare", str(nemo), str(base), "--splits", " , "])
+    assert empty.exit_code == 2 and "give at least one split" in empty.output

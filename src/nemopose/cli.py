@@ -324,9 +324,7 @@ def evaluate_command(checkpoint, data_root, splits, out_dir, subtype, batch_size
     from .model import BankInputError
     from .pose import SolverInputError
 
-    names = tuple(s.strip() for s in splits.split(",") if s.strip())
-    if not names:
-        raise click.BadParameter("give at least one split", param_hint="--splits")
+    names = _split_names(splits)
     device, centers = pose.pop("device"), pose.pop("clutter_centers")
     try:
         summary = evaluate(
@@ -343,6 +341,14 @@ def evaluate_command(checkpoint, data_root, splits, out_dir, subtype, batch_size
 
 
 # -- nemopose prepare (real datasets) -------------------------------------------------------
+
+
+def _split_names(splits: str) -> tuple[str, ...]:
+    """``--splits test,test_L1`` -> ``("test", "test_L1")``; an empty list is a usage error."""
+    names = tuple(s.strip() for s in splits.split(",") if s.strip())
+    if not names:
+        raise click.BadParameter("give at least one split", param_hint="--splits")
+    return names
 
 
 def _names(values) -> tuple[str, ...]:
@@ -758,9 +764,7 @@ def baseline_evaluate_command(checkpoint, data_root, splits, out_dir, categories
     from .baseline.evaluate import evaluate_baseline
     from .baseline.model import BaselineInputError
 
-    names = tuple(s.strip() for s in splits.split(",") if s.strip())
-    if not names:
-        raise click.BadParameter("give at least one split", param_hint="--splits")
+    names = _split_names(splits)
     try:
         summary = evaluate_baseline(
             checkpoint, data_root, out_dir, splits=names, categories=_names(categories) or None, refine=refine,
@@ -799,11 +803,7 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
     from .eval.compare import compare_evaluations, comparison_markdown
     from .eval.evaluate import EvalError
 
-    names = None
-    if splits is not None:
-        names = [s.strip() for s in splits.split(",") if s.strip()]
-        if not names:
-            raise click.BadParameter("give at least one split", param_hint="--splits")
+    names = None if splits is None else _split_names(splits)
     try:
         rows = compare_evaluations(eval_a, eval_b, names, threshold=math.radians(threshold_deg), confidence=confidence)
     except EvalError as err:
