@@ -107,17 +107,18 @@ def accuracy_difference(
     return AccuracyDifference(split, n, float(right_a.mean()), float(right_b.mean()), diff, low, high, confidence)
 
 
-def _split_files(eval_dir: Path, split: str) -> dict[str, list[Path]]:
-    """mode -> merged prediction files of ``split`` over all categories."""
-    by_mode: dict[str, list[Path]] = {}
+def _prediction_files(eval_dir: Path) -> dict[str, dict[str, list[Path]]]:
+    """split -> mode -> merged prediction files over all categories (unmerged shards of a
+    run in progress, ``<split>.<mode>.rank<k>.jsonl``, are left out)."""
+    files: dict[str, dict[str, list[Path]]] = {}
     root = eval_dir / "predictions"
-    for cat_dir in sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []:
-        for path in sorted(cat_dir.glob(f"{split}.*.jsonl")):
-            mode = path.name[len(split) + 1 : -len(".jsonl")]
-            if "." in mode:  # e.g. "given.rank0": an unmerged shard
-                continue
-            by_mode.setdefault(mode, []).append(path)
-    return by_mode
+    for path in sorted(root.glob("*/*.jsonl")) if root.is_dir() else []:
+        parts = path.name[: -len(".jsonl")].split(".")
+        if len(parts) != 2:
+            continue
+        split, mode = parts
+        files.setdefault(split, {}).setdefault(mode, []).append(path)
+    return files
 
 
 def split_errors(eval_dir, split: str) -> dict[tuple[str, str], float]:
@@ -136,7 +137,7 @@ _GT_FIELDS = ("gt_azimuth", "gt_elevation", "gt_theta")
 def _split_predictions(eval_dir, split: str) -> dict[tuple[str, str], tuple[float, tuple]]:
     """``(category, id) -> (error, ground-truth angles or None)``; see :func:`split_errors`."""
     eval_dir = Path(eval_dir)
-    by_mode = _split_files(eval_dir, split)
+    by_mode = _prediction_files(eval_dir).get(split, {})
     if not by_mode:
         raise EvalError(f"{eval_dir}: no predictions of split {split!r} (expected predictions/<category>/{split}.<mode>.jsonl)")
     if "given" in by_mode:
@@ -166,14 +167,6 @@ def _check_same_images(a: dict, b: dict, where: str) -> None:
                             "were they evaluated on different data?")
 
 
-def _splits_of(eval_dir: Path) -> set[str]:
-    root = eval_dir / "predictions"
-    names = set()
-    for path in root.glob("*/*.jsonl") if root.is_dir() else []:
-        names.add(path.name.split(".", 1)[0])
-    return names
-
-
 def compare_evaluations(
     eval_a, eval_b, splits: Sequence[str] | None = None, *, threshold: float = math.pi / 6,
     confidence: float = 0.95, seed: int = 0,
@@ -188,7 +181,7 @@ def compare_evaluations(
     """
     eval_a, eval_b = Path(eval_a), Path(eval_b)
     if splits is None:
-        splits = sorted(_splits_of(eval_a) & _splits_of(eval_b))
+        splits = sorted(_prediction_files(eval_a).keys() & _prediction_files(eval_b).keys())
         if not splits:
             raise EvalError(f"{eval_a} and {eval_b} have no evaluated split in common")
     out = []
