@@ -50,6 +50,7 @@ def _forward_kernel(pix_to_face, faces, verts_per_image, bary, table, n_pchunks,
     B, P = pix_to_face.shape
     D = table.shape[1]
     chunk = (P + n_pchunks - 1) // n_pchunks
+    full = D - D % _BLOCK  # channels moved in whole blocks; the rest one by one
     for task in numba.prange(B * n_pchunks):
         b = task // n_pchunks
         p0 = (task % n_pchunks) * chunk
@@ -66,7 +67,6 @@ def _forward_kernel(pix_to_face, faces, verts_per_image, bary, table, n_pchunks,
                 w0, w1, w2 = bary[b, t0 + q, 0], bary[b, t0 + q, 1], bary[b, t0 + q, 2]
                 for d in range(D):
                     tile[q, d] = w0 * table[c0, d] + w1 * table[c1, d] + w2 * table[c2, d]
-            full = D - D % _BLOCK
             for d0 in range(0, full, _BLOCK):
                 for q in range(n):
                     for d in range(_BLOCK):  # a constant trip count: unrolled and vectorised
@@ -87,6 +87,7 @@ def _backward_kernel(
     B, P = pix_to_face.shape
     D = table.shape[1]
     chunk = (P + n_pchunks - 1) // n_pchunks
+    full = D - D % _BLOCK  # channels moved in whole blocks; the rest one by one
     n_items = B * n_pchunks
     for s in numba.prange(n_slots):
         acc = grad_table[s]
@@ -97,7 +98,6 @@ def _backward_kernel(
             p1 = min(P, p0 + chunk)
             for t0 in range(p0, p1, _TILE):
                 n = min(_TILE, p1 - t0)
-                full = D - D % _BLOCK
                 for d0 in range(0, full, _BLOCK):
                     for q in range(n):
                         for d in range(_BLOCK):
