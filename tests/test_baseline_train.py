@@ -283,3 +283,11 @@ def test_cli_errors_are_clear(toy, tmp_path):
     assert "Traceback" not in result.output
     result = CliRunner().invoke(main, ["baseline", "evaluate", "--checkpoint", str(tmp_path), "--data", str(toy), "--out", str(tmp_path / "o")])
     assert result.exit_code != 0 and "no checkpoint" in result.output
+
+
+def test_progress_false_silences_every_bar(toy, tmp_path, capfd):
+    for progress in (False, True):
+        capfd.readouterr()
+        train_baseline(tiny(toy, max_steps=1, progress=progress), tmp_path / f"run-{progress}")
+        err = capfd.readouterr().err
+        assert ("step" in err) if progress else err == ""

@@ -209,3 +209,13 @@ def test_init_from_starts_the_backbone_from_another_run(toy_root, tmp_path):
         Trainer(tiny(toy_root, decoder_channels=(16, 16), init_from=str(source)), tmp_path / "other")
     with pytest.raises(ConfigError, match="init-from"):
         Trainer(tiny(toy_root, init_from=str(tmp_path / "missing")), tmp_path / "none")
+
+
+def test_progress_false_silences_every_bar(tmp_path, capfd):
+    # fresh datasets, so that the vertex projection (with its own bar) is not cached yet
+    for progress in (False, True):
+        root = write_toy_dataset(tmp_path / f"toy-{progress}", 4, num_subtypes=1)
+        capfd.readouterr()
+        train(tiny(root, max_steps=1, progress=progress), tmp_path / f"run-{progress}")
+        err = capfd.readouterr().err
+        assert ("projecting" in err and "train" in err) if progress else err == ""

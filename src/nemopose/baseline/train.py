@@ -150,7 +150,7 @@ class BaselineTrainer:
         self.config = config
         self.bins = config.bins()
 
-        datasets = _open_datasets(config, progress=self.is_main)
+        datasets = _open_datasets(config, progress=self.is_main and config.progress)
         self.layout = InputLayout.build({d.category: d.image_size for d in datasets}, config.input_scale)
         self.samples = BaselineSamples(datasets, self.layout, self.bins, config.seed, config.augment)
         self.num_samples = len(self.samples)
@@ -176,7 +176,7 @@ class BaselineTrainer:
         pretrained = "none" if state is not None else config.pretrained
         if pretrained == "imagenet" and not self.is_main:
             D.barrier()  # rank 0 fills the torch hub cache first
-        model = PoseClassifier(config.backbone, pretrained, self.bins.counts, progress=self.is_main)
+        model = PoseClassifier(config.backbone, pretrained, self.bins.counts, progress=self.is_main and config.progress)
         if pretrained == "imagenet" and self.is_main:
             D.barrier()
         if state is not None:

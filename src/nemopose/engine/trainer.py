@@ -190,7 +190,7 @@ class Trainer:
             from ..data import PreparedDataset
 
             def open_dataset():
-                return PreparedDataset(config.data, config.category, config.split, mesh_type=config.mesh_type, progress=self.is_main)
+                return PreparedDataset(config.data, config.category, config.split, mesh_type=config.mesh_type, progress=self.is_main and config.progress)
 
             if self.is_main:
                 dataset = open_dataset()
@@ -227,7 +227,7 @@ class Trainer:
         pretrained = "none" if state is not None or config.init_from else config.pretrained
         if pretrained == "imagenet" and not self.is_main:
             D.barrier()  # let rank 0 fill the torch hub cache first
-        extractor = config.build_extractor(pretrained, progress=self.is_main)
+        extractor = config.build_extractor(pretrained, progress=self.is_main and config.progress)
         if pretrained == "imagenet" and self.is_main:
             D.barrier()
         bank_generator = torch.Generator().manual_seed(sample_seed(config.seed, 0, -1, _BANK_SEED_STREAM))
