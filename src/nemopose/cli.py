@@ -415,9 +415,14 @@ def _prepare_common_options(func):
     return func
 
 
-def _report_prepared(result) -> None:
+def _run_prepare(prepare, root: str, categories, out_dir: str, **options) -> None:
+    """Run a ``prepare_*`` converter with the command's options and print its summary."""
     from .data.prepare import format_summary
 
+    try:
+        result = prepare(root, out_dir, _names(categories) or None, **options)
+    except ValueError as err:  # PrepareError and bad arguments: the file and field, no traceback
+        raise click.ClickException(str(err)) from None
     click.echo(format_summary(result.summary))
     skipped = len(result.problems)
     click.echo(f"wrote {result.out} ({skipped} skipped items listed in {result.out / 'prepare_problems.jsonl'})")
@@ -454,28 +459,11 @@ def prepare_group():
     help="Keep objects with distance 0 using their coarse viewpoint and the 224/min(box side) scale (default: skip them).",
 )
 @_prepare_common_options
-def prepare_pascal3d_command(root, categories, occluded_root, coarse_fallback, out_dir, workers, strict, crop_size, cad_vertices, cuboid_vertices, jpeg_quality, progress):
+def prepare_pascal3d_command(root, categories, occluded_root, coarse_fallback, **common):
     """PASCAL3D+ ImageNet subset: train from the *_imagenet_train lists, test from *_imagenet_val."""
     from .data.prepare import prepare_pascal3d
 
-    try:
-        result = prepare_pascal3d(
-            root,
-            out_dir,
-            _names(categories) or None,
-            occluded_root=occluded_root,
-            workers=workers,
-            strict=strict,
-            coarse_fallback=coarse_fallback,
-            crop_size=crop_size,
-            cad_vertices=cad_vertices,
-            cuboid_vertices=cuboid_vertices,
-            jpeg_quality=jpeg_quality,
-            progress=progress,
-        )
-    except ValueError as err:  # PrepareError and bad arguments: the file and field, no traceback
-        raise click.ClickException(str(err)) from None
-    _report_prepared(result)
+    _run_prepare(prepare_pascal3d, root, categories, occluded_root=occluded_root, coarse_fallback=coarse_fallback, **common)
 
 
 @prepare_group.command("objectnet3d")
@@ -506,28 +494,11 @@ def prepare_pascal3d_command(root, categories, occluded_root, coarse_fallback, o
     help="The Image_sets list used as the test split.",
 )
 @_prepare_common_options
-def prepare_objectnet3d_command(root, categories, objects, test_list, out_dir, workers, strict, crop_size, cad_vertices, cuboid_vertices, jpeg_quality, progress):
+def prepare_objectnet3d_command(root, categories, objects, test_list, **common):
     """ObjectNet3D: train from Image_sets/train.txt, test from val.txt; all objects, occluded and truncated included."""
     from .data.prepare import prepare_objectnet3d
 
-    try:
-        result = prepare_objectnet3d(
-            root,
-            out_dir,
-            _names(categories) or None,
-            workers=workers,
-            strict=strict,
-            objects=objects,
-            test_list=test_list,
-            crop_size=crop_size,
-            cad_vertices=cad_vertices,
-            cuboid_vertices=cuboid_vertices,
-            jpeg_quality=jpeg_quality,
-            progress=progress,
-        )
-    except ValueError as err:
-        raise click.ClickException(str(err)) from None
-    _report_prepared(result)
+    _run_prepare(prepare_objectnet3d, root, categories, objects=objects, test_list=test_list, **common)
 
 
 @main.command("infer")

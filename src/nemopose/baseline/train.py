@@ -28,7 +28,6 @@ from __future__ import annotations
 import bisect
 import json
 import logging
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -41,7 +40,7 @@ from ..engine.batches import STREAM_AUGMENT, StepBatchSampler, sample_seed, step
 from ..engine.checkpoint import checkpoint_path, latest_checkpoint, prune_checkpoints, save_checkpoint
 from ..engine.config import ConfigError
 from ..engine.schedule import learning_rate
-from ..engine.trainer import METRICS_FILE, NonFiniteLossError, TrainResult
+from ..engine.trainer import METRICS_FILE, NonFiniteLossError, TrainResult, fit_steps
 from .checkpoint import BASELINE_CHECKPOINT_FORMAT, BASELINE_CHECKPOINT_VERSION, load_baseline_checkpoint
 from .config import RESUMABLE_FIELDS, BaselineConfig, config_from_json, load_baseline_config, save_baseline_config
 from .model import InputLayout, PoseClassifier
@@ -292,47 +291,8 @@ class BaselineTrainer:
     # ------------------------------------------------------------------ the loop
     def fit(self) -> TrainResult:
         """Train from the current step to the end (``epochs`` / ``max_steps``)."""
-        from tqdm import tqdm
-
-        cfg = self.config
-        start, end = self.step, self.total_steps
-        if start >= end:
-            if self.is_main:
-                log.info("nothing to do: %s is at step %d of %d", self.run_dir, start, end)
-            return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics)
-        loader = iter(self.make_loader(start, end))
-        desc = f"baseline {self.config.mode} {','.join(self.config.categories) if self.config.mode == 'specific' else ''}".strip()
-        bar = tqdm(total=end, initial=start, unit="step", desc=desc, disable=not (self.is_main and cfg.progress), dynamic_ncols=True)
-        metrics_file = open(self.run_dir / METRICS_FILE, "a", encoding="utf-8") if self.is_main else None
-        t_start = t_log = time.perf_counter()
-        images_since_log = 0
-        try:
-            for step in range(start, end):
-                stats = self.train_step(next(loader), step)
-                self.step = step + 1
-                images_since_log += stats.pop("images")
-                epoch_end = self.step % self.steps_per_epoch == 0
-                if self.step % cfg.log_every == 0 or self.step == end or epoch_end:
-                    now = time.perf_counter()
-                    rate = images_since_log / max(now - t_log, 1e-9)
-                    t_log, images_since_log = now, 0
-                    entry = {"step": self.step, "epoch": step // self.steps_per_epoch, **stats, "images_per_s": rate, "elapsed_s": now - t_start}
-                    self.last_metrics = entry
-                    if metrics_file is not None:
-                        metrics_file.write(json.dumps(entry) + "\n")
-                        metrics_file.flush()
-                    bar.set_postfix(loss=f"{stats['loss']:.4f}", img_s=f"{rate:.1f}", refresh=False)
-                bar.update(1)
-                by_steps = cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0
-                by_epochs = epoch_end and cfg.checkpoint_epochs and (self.step // self.steps_per_epoch) % cfg.checkpoint_epochs == 0
-                if by_steps or by_epochs or self.step == end:
-                    self.save()
-        finally:
-            bar.close()
-            if metrics_file is not None:
-                metrics_file.close()
-        D.barrier()
-        return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics)
+        cats = ",".join(self.config.categories) if self.config.mode == "specific" else ""
+        return fit_steps(self, f"baseline {self.config.mode} {cats}".strip(), next)
 
     def close(self) -> None:
         D.shutdown_distributed(self.ctx)
