@@ -37,10 +37,10 @@ import torch.nn.functional as F
 from ..engine import distributed as D
 from ..engine.augment import photometric_jitter
 from ..engine.batches import STREAM_AUGMENT, StepBatchSampler, sample_seed, steps_per_epoch
-from ..engine.checkpoint import checkpoint_path, latest_checkpoint, prune_checkpoints, save_checkpoint
+from ..engine.checkpoint import latest_checkpoint
 from ..engine.config import ConfigError
 from ..engine.schedule import learning_rate
-from ..engine.trainer import METRICS_FILE, NonFiniteLossError, TrainResult, fit_steps
+from ..engine.trainer import METRICS_FILE, NonFiniteLossError, StepTrainer, TrainResult
 from .checkpoint import BASELINE_CHECKPOINT_FORMAT, BASELINE_CHECKPOINT_VERSION, load_baseline_checkpoint
 from .config import RESUMABLE_FIELDS, BaselineConfig, config_from_json, load_baseline_config, save_baseline_config
 from .model import InputLayout, PoseClassifier
@@ -104,7 +104,7 @@ def _open_datasets(config: BaselineConfig, progress: bool):
     return [PreparedDataset(config.data, c, config.split, mesh_type=None, progress=progress) for c in config.categories]
 
 
-class BaselineTrainer:
+class BaselineTrainer(StepTrainer):
     """Builds a baseline run and trains it (see the module docstring).
 
     Args:
@@ -221,15 +221,6 @@ class BaselineTrainer:
             "num_samples": self.num_samples,
         }
 
-    def save(self) -> Path | None:
-        """Write a checkpoint of the current step (rank 0) and prune old ones."""
-        path = None
-        if self.is_main:
-            path = save_checkpoint(checkpoint_path(self.run_dir, self.step), self.checkpoint_state())
-            prune_checkpoints(self.run_dir, self.config.keep_checkpoints)
-            self.last_checkpoint = path
-        return path
-
     def make_loader(self, start_step: int, end_step: int):
         from ..data import collate
 
@@ -292,10 +283,7 @@ class BaselineTrainer:
     def fit(self) -> TrainResult:
         """Train from the current step to the end (``epochs`` / ``max_steps``)."""
         cats = ",".join(self.config.categories) if self.config.mode == "specific" else ""
-        return fit_steps(self, f"baseline {self.config.mode} {cats}".strip(), next)
-
-    def close(self) -> None:
-        D.shutdown_distributed(self.ctx)
+        return self.run_steps(f"baseline {self.config.mode} {cats}".strip(), next)
 
 
 def _trim_metrics(path: Path, step: int) -> None:

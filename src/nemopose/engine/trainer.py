@@ -136,7 +136,88 @@ def _pad_rows(x: torch.Tensor, rows: int) -> torch.Tensor:
     return torch.cat([x, pad], dim=1)
 
 
-class Trainer:
+class StepTrainer:
+    """The step loop and checkpoint writing that NeMo's :class:`Trainer` and the
+    baseline's trainer share.
+
+    A subclass sets ``config`` (with ``log_every``, ``checkpoint_every``,
+    ``checkpoint_epochs``, ``keep_checkpoints``, ``progress``), ``step``,
+    ``total_steps``, ``steps_per_epoch``, ``is_main``, ``ctx`` (the process group), ``run_dir``,
+    ``last_checkpoint``, ``last_metrics``, and defines ``make_loader(start, end)``,
+    ``checkpoint_state()`` and ``train_step(batch, step)``, which returns scalar stats
+    with ``images`` and ``loss``.
+    """
+
+    def save(self) -> Path | None:
+        """Write a checkpoint of the current step (rank 0) and prune old ones."""
+        path = None
+        if self.is_main:
+            path = save_checkpoint(checkpoint_path(self.run_dir, self.step), self.checkpoint_state())
+            prune_checkpoints(self.run_dir, self.config.keep_checkpoints)
+            self.last_checkpoint = path
+        return path
+
+    def run_steps(self, desc: str, next_batch: Callable[[Iterator], object]) -> TrainResult:
+        """Train from ``self.step`` to ``self.total_steps``.
+
+        A progress bar; a ``metrics.jsonl`` line every ``log_every`` steps, at every
+        epoch end and at the last step (``step``, ``epoch``, the step's stats but
+        ``images``, ``images_per_s``, ``elapsed_s``); a checkpoint every
+        ``checkpoint_every`` steps, every ``checkpoint_epochs`` epochs and at the end; a
+        barrier across processes at the end.
+
+        Args:
+            desc: the progress bar's label.
+            next_batch: ``next_batch(loader)`` is what ``train_step`` takes.
+        """
+        from tqdm import tqdm
+
+        cfg = self.config
+        start, end = self.step, self.total_steps
+        if start >= end:
+            if self.is_main:
+                log.info("nothing to do: %s is at step %d of %d", self.run_dir, start, end)
+            return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics)
+        spe = self.steps_per_epoch
+        loader = iter(self.make_loader(start, end))
+        bar = tqdm(total=end, initial=start, unit="step", desc=desc, disable=not (self.is_main and cfg.progress), dynamic_ncols=True)
+        metrics_file = open(self.run_dir / METRICS_FILE, "a", encoding="utf-8") if self.is_main else None
+        t_start = t_log = time.perf_counter()
+        images_since_log = 0
+        try:
+            for step in range(start, end):
+                stats = dict(self.train_step(next_batch(loader), step))
+                self.step = step + 1
+                images_since_log += stats.pop("images")
+                epoch_end = self.step % spe == 0
+                if self.step % cfg.log_every == 0 or self.step == end or epoch_end:
+                    now = time.perf_counter()
+                    rate = images_since_log / max(now - t_log, 1e-9)
+                    t_log, images_since_log = now, 0
+                    entry = {"step": self.step, "epoch": step // spe, **stats, "images_per_s": rate, "elapsed_s": now - t_start}
+                    self.last_metrics = entry
+                    if metrics_file is not None:
+                        metrics_file.write(json.dumps(entry) + "\n")
+                        metrics_file.flush()
+                    bar.set_postfix(loss=f"{stats['loss']:.4f}", img_s=f"{rate:.1f}", refresh=False)
+                bar.update(1)
+                by_steps = cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0
+                by_epochs = epoch_end and cfg.checkpoint_epochs and (self.step // spe) % cfg.checkpoint_epochs == 0
+                if by_steps or by_epochs or self.step == end:
+                    self.save()
+        finally:
+            bar.close()
+            if metrics_file is not None:
+                metrics_file.close()
+        D.barrier()
+        return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics)
+
+    def close(self) -> None:
+        """Leave the process group if this trainer created it (``ctx``)."""
+        D.shutdown_distributed(self.ctx)
+
+
+class Trainer(StepTrainer):
     """Builds everything a run needs and trains it (see the module docstring).
 
     Args:
@@ -344,15 +425,6 @@ class Trainer:
             "rng": _rng_state(),
         }
 
-    def save(self) -> Path | None:
-        """Write a checkpoint of the current step (rank 0) and prune old ones."""
-        path = None
-        if self.is_main:
-            path = save_checkpoint(checkpoint_path(self.run_dir, self.step), self.checkpoint_state())
-            prune_checkpoints(self.run_dir, self.config.keep_checkpoints)
-            self.last_checkpoint = path
-        return path
-
     def make_loader(self, start_step: int, end_step: int):
         """DataLoader yielding this process's ``accumulation_steps`` micro-batches per step."""
         from ..data import collate
@@ -484,72 +556,7 @@ class Trainer:
     def fit(self) -> TrainResult:
         """Train from the current step to the end (``epochs`` / ``max_steps``)."""
         accumulation = self.config.accumulation_steps
-        return fit_steps(self, "train", lambda loader: [next(loader) for _ in range(accumulation)])
-
-    def close(self) -> None:
-        """Leave the process group if this trainer created it."""
-        D.shutdown_distributed(self.ctx)
-
-
-def fit_steps(trainer, desc: str, next_batch: Callable[[Iterator], object]) -> TrainResult:
-    """The step loop of both trainers (NeMo's :class:`Trainer` and the baseline's).
-
-    From ``trainer.step`` to ``trainer.total_steps``: a progress bar; a ``metrics.jsonl``
-    line every ``log_every`` steps, at every epoch end and at the last step (``step``,
-    ``epoch``, the step's stats but ``images``, ``images_per_s``, ``elapsed_s``); a
-    checkpoint every ``checkpoint_every`` steps, every ``checkpoint_epochs`` epochs and
-    at the end; a barrier across processes at the end.
-
-    Args:
-        trainer: has ``config`` (``log_every``, ``checkpoint_every``,
-            ``checkpoint_epochs``, ``progress``), ``step``, ``total_steps``,
-            ``steps_per_epoch``, ``is_main``, ``run_dir``, ``last_checkpoint``,
-            ``last_metrics``, ``make_loader(start, end)``, ``save()`` and
-            ``train_step(batch, step)`` returning scalar stats with ``images`` and ``loss``.
-        desc: the progress bar's label.
-        next_batch: ``next_batch(loader)`` is what ``train_step`` takes.
-    """
-    from tqdm import tqdm
-
-    cfg = trainer.config
-    start, end = trainer.step, trainer.total_steps
-    if start >= end:
-        if trainer.is_main:
-            log.info("nothing to do: %s is at step %d of %d", trainer.run_dir, start, end)
-        return TrainResult(trainer.run_dir, trainer.step, trainer.last_checkpoint, trainer.last_metrics)
-    spe = trainer.steps_per_epoch
-    loader = iter(trainer.make_loader(start, end))
-    bar = tqdm(total=end, initial=start, unit="step", desc=desc, disable=not (trainer.is_main and cfg.progress), dynamic_ncols=True)
-    metrics_file = open(trainer.run_dir / METRICS_FILE, "a", encoding="utf-8") if trainer.is_main else None
-    t_start = t_log = time.perf_counter()
-    images_since_log = 0
-    try:
-        for step in range(start, end):
-            stats = dict(trainer.train_step(next_batch(loader), step))
-            trainer.step = step + 1
-            images_since_log += stats.pop("images")
-            epoch_end = trainer.step % spe == 0
-            if trainer.step % cfg.log_every == 0 or trainer.step == end or epoch_end:
-                now = time.perf_counter()
-                rate = images_since_log / max(now - t_log, 1e-9)
-                t_log, images_since_log = now, 0
-                entry = {"step": trainer.step, "epoch": step // spe, **stats, "images_per_s": rate, "elapsed_s": now - t_start}
-                trainer.last_metrics = entry
-                if metrics_file is not None:
-                    metrics_file.write(json.dumps(entry) + "\n")
-                    metrics_file.flush()
-                bar.set_postfix(loss=f"{stats['loss']:.4f}", img_s=f"{rate:.1f}", refresh=False)
-            bar.update(1)
-            by_steps = cfg.checkpoint_every and trainer.step % cfg.checkpoint_every == 0
-            by_epochs = epoch_end and cfg.checkpoint_epochs and (trainer.step // spe) % cfg.checkpoint_epochs == 0
-            if by_steps or by_epochs or trainer.step == end:
-                trainer.save()
-    finally:
-        bar.close()
-        if metrics_file is not None:
-            metrics_file.close()
-    D.barrier()
-    return TrainResult(trainer.run_dir, trainer.step, trainer.last_checkpoint, trainer.last_metrics)
+        return self.run_steps("train", lambda loader: [next(loader) for _ in range(accumulation)])
 
 
 def train(config: TrainConfig, run_dir, *, resume: bool = False, dataset=None) -> TrainResult:
