@@ -59,6 +59,19 @@ def test_bad_checkpoints_raise_errors_naming_the_file(tmp_path):
     torch.save({"model": torch.zeros(2)}, foreign)
     with pytest.raises(CheckpointError, match=r"foreign\.pt.*not a nemopose checkpoint"):
         load_for_inference(foreign)
+    # each loader names the command that reads the other kind
+    from nemopose.baseline.checkpoint import BASELINE_CHECKPOINT_FORMAT, load_baseline_checkpoint
+
+    baseline = tmp_path / "baseline.pt"
+    torch.save({"format": BASELINE_CHECKPOINT_FORMAT, "version": 1}, baseline)
+    with pytest.raises(CheckpointError, match=r"baseline\.pt: not a nemopose checkpoint .*use nemopose baseline evaluate"):
+        load_checkpoint(baseline)
+    nemo = tmp_path / "nemo.pt"
+    torch.save({"format": ckpt.CHECKPOINT_FORMAT, "version": ckpt.CHECKPOINT_VERSION}, nemo)
+    with pytest.raises(CheckpointError, match=r"nemo\.pt: not a nemopose baseline checkpoint .*use nemopose evaluate"):
+        load_baseline_checkpoint(nemo)
+    with pytest.raises(CheckpointError, match=r"foreign\.pt: not a nemopose baseline checkpoint \(field 'format'[^(]*$"):
+        load_baseline_checkpoint(foreign)
     partial = tmp_path / "partial.pt"
     torch.save({"format": ckpt.CHECKPOINT_FORMAT, "version": ckpt.CHECKPOINT_VERSION, "config": {}}, partial)
     with pytest.raises(CheckpointError, match=r"partial\.pt.*lacks field 'category'"):

@@ -26,7 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..engine.checkpoint import CheckpointError, latest_checkpoint, read_checkpoint_file, resolve_checkpoint
+from ..engine.checkpoint import CheckpointError, latest_checkpoint, read_run_checkpoint
 
 __all__ = [
     "BASELINE_CHECKPOINT_FORMAT",
@@ -64,18 +64,11 @@ def find_runs(path) -> list[Path]:
 def load_baseline_checkpoint(path_or_run_dir, map_location="cpu") -> dict:
     """Read and validate a baseline checkpoint (a file, or a run folder's latest); the
     dict gets ``'path'`` added. Errors name the file and the field."""
-    path = resolve_checkpoint(path_or_run_dir)
-    state = read_checkpoint_file(path, map_location)
-    if not isinstance(state, dict) or state.get("format") != BASELINE_CHECKPOINT_FORMAT:
-        hint = " (a NeMo checkpoint: use nemopose evaluate)" if isinstance(state, dict) and state.get("format") == "nemopose-checkpoint" else ""
-        raise CheckpointError(f"{path}: not a nemopose baseline checkpoint (field 'format' is not {BASELINE_CHECKPOINT_FORMAT!r}){hint}")
-    if state.get("version") != BASELINE_CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path}: unsupported baseline checkpoint version {state.get('version')!r} (field 'version')")
-    missing = [k for k in _REQUIRED if k not in state]
-    if missing:
-        raise CheckpointError(f"{path}: checkpoint lacks field '{missing[0]}'")
-    state["path"] = str(path)
-    return state
+    return read_run_checkpoint(
+        path_or_run_dir, fmt=BASELINE_CHECKPOINT_FORMAT, version=BASELINE_CHECKPOINT_VERSION, required=_REQUIRED,
+        what="baseline checkpoint", hints={"nemopose-checkpoint": "a NeMo checkpoint: use nemopose evaluate"},
+        map_location=map_location,
+    )
 
 
 @dataclass

@@ -137,23 +137,42 @@ def read_checkpoint_file(path: Path, map_location="cpu") -> dict:
         raise CheckpointError(f"{path}: cannot read checkpoint ({type(err).__name__}: {err})") from err
 
 
-def load_checkpoint(path_or_run_dir, map_location="cpu") -> dict:
-    """Read and validate a checkpoint (a file, or the latest one of a run directory).
+def read_run_checkpoint(
+    path_or_run_dir, *, fmt: str, version: int, required, what: str, hints: dict | None = None, map_location="cpu"
+) -> dict:
+    """Read a checkpoint (a file, or the latest one of a run directory) and check its
+    ``format``, ``version`` and ``required`` keys; the dict gets ``'path'`` (str) added.
 
-    The dict gets ``'path'`` (str) added. Raises :class:`CheckpointError` naming the file
-    when it is missing, unreadable, not a nemopose checkpoint, or lacks a key.
+    Args:
+        fmt, version: what the ``format`` and ``version`` fields must hold.
+        what: the kind named in errors (e.g. ``"checkpoint"``, ``"baseline checkpoint"``).
+        hints: other ``format`` values -> a hint appended to the error (which command
+            reads that kind).
+    Raises:
+        CheckpointError: naming the file (and the field) when it is missing,
+            unreadable, of another format or version, or lacks a key.
     """
     path = resolve_checkpoint(path_or_run_dir)
     state = read_checkpoint_file(path, map_location)
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: not a nemopose checkpoint (field 'format' is not {CHECKPOINT_FORMAT!r})")
-    if state.get("version") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path}: unsupported checkpoint version {state.get('version')!r} (field 'version')")
-    missing = [k for k in _REQUIRED if k not in state]
+    if not isinstance(state, dict) or state.get("format") != fmt:
+        hint = (hints or {}).get(state.get("format")) if isinstance(state, dict) else None
+        raise CheckpointError(f"{path}: not a nemopose {what} (field 'format' is not {fmt!r}){f' ({hint})' if hint else ''}")
+    if state.get("version") != version:
+        raise CheckpointError(f"{path}: unsupported {what} version {state.get('version')!r} (field 'version')")
+    missing = [k for k in required if k not in state]
     if missing:
         raise CheckpointError(f"{path}: checkpoint lacks field '{missing[0]}'")
     state["path"] = str(path)
     return state
+
+
+def load_checkpoint(path_or_run_dir, map_location="cpu") -> dict:
+    """Read and validate a NeMo checkpoint (see :func:`read_run_checkpoint`)."""
+    return read_run_checkpoint(
+        path_or_run_dir, fmt=CHECKPOINT_FORMAT, version=CHECKPOINT_VERSION, required=_REQUIRED, what="checkpoint",
+        hints={"nemopose-baseline-checkpoint": "a baseline checkpoint: use nemopose baseline evaluate"},
+        map_location=map_location,
+    )
 
 
 @dataclass
