@@ -179,3 +179,21 @@ def test_cli_evaluate_with_a_trained_checkpoint(tmp_path):
     # bad input: an unknown split is named, no traceback
     result = CliRunner().invoke(main, args[:5] + ["--splits", "test_L9"] + args[7:])
     assert result.exit_code != 0 and "test_L9" in result.output and "Traceback" not in result.output
+
+
+def test_check_settings_refuses_any_changed_field_but_the_cosmetic_ones(tmp_path):
+    from nemopose.eval.evaluate import check_settings, prediction_dir
+
+    base = {"model": "A", "checkpoint": "/x/step_1.pt", "steps": 300}
+    check_settings(tmp_path, "car", base)
+    saved = prediction_dir(tmp_path, "car") / "settings.json"
+    # the model name and the checkpoint's path may change, and are updated
+    check_settings(tmp_path, "car", {**base, "model": "B", "checkpoint": "/y/step_1.pt"})
+    assert json.loads(saved.read_text())["model"] == "B"
+    with pytest.raises(EvalError, match="field 'steps': 300 there, 100 now"):
+        check_settings(tmp_path, "car", {**base, "model": "B", "steps": 100})
+    # a field only one side has is a change too
+    with pytest.raises(EvalError, match="field 'lr'"):
+        check_settings(tmp_path, "car", {**base, "model": "B", "lr": 0.05})
+    with pytest.raises(EvalError, match="field 'steps': 300 there, None now"):
+        check_settings(tmp_path, "car", {"model": "B", "checkpoint": "/y/step_1.pt"})

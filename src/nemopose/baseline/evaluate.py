@@ -31,17 +31,15 @@ One process; a forward pass per image is cheap next to NeMo's render-and-compare
 
 from __future__ import annotations
 
-import json
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
 import torch
 
-from ..data.format import PreparedFormatError, atomic_write_text
-from ..eval.evaluate import EvalError, merge_shards, read_predictions, write_reports
+from ..data.format import PreparedFormatError
+from ..eval.evaluate import EvalError, append_rows, check_settings, merge_shards, prediction_dir, read_predictions, write_reports
 from ..eval.metrics import pose_errors
 
 __all__ = ["BaselineEvalSummary", "evaluate_baseline", "default_model_name", "PREDICTION_MODE"]
@@ -66,42 +64,9 @@ def default_model_name(backbone: str, mode: str, refine: str = "none") -> str:
     return f"Res{depth}-{mode.capitalize()}" + (" (soft)" if refine == "soft" else "")
 
 
-def _prediction_dir(out_dir, category: str) -> Path:
-    return Path(out_dir) / "predictions" / category
-
-
 def _files(out_dir, category: str, split: str) -> tuple[Path, Path]:
-    folder = _prediction_dir(out_dir, category)
+    folder = prediction_dir(out_dir, category)
     return folder / f"{split}.{PREDICTION_MODE}.jsonl", folder / f"{split}.{PREDICTION_MODE}.rank0.jsonl"
-
-
-def _append(path: Path, rows: Sequence[dict]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a", encoding="utf-8") as f:
-        for row in rows:
-            f.write(json.dumps(row, sort_keys=True) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _check_settings(out_dir, category: str, settings: dict) -> None:
-    """Write ``settings.json``, or refuse when the folder holds predictions made otherwise
-    (only the model name and the checkpoint's path may differ)."""
-    path = _prediction_dir(out_dir, category) / "settings.json"
-    if path.is_file():
-        try:
-            old = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as err:
-            raise EvalError(f"{path}: not valid JSON ({err.msg})") from err
-        changed = sorted(k for k in set(settings) | set(old) if k not in ("model", "checkpoint") and old.get(k) != settings.get(k))
-        if changed:
-            raise EvalError(
-                f"{path}: the predictions in this folder were made with other settings "
-                f"(field {changed[0]!r}: {old.get(changed[0])!r} there, {settings.get(changed[0])!r} now); use another --out"
-            )
-        if old.get("model") == settings["model"] and old.get("checkpoint") == settings["checkpoint"]:
-            return
-    atomic_write_text(path, json.dumps(settings, indent=2, sort_keys=True) + "\n")
 
 
 @torch.no_grad()
@@ -216,7 +181,7 @@ def evaluate_baseline(
             checkpoint=str(trained.path),
             checkpoint_step=trained.step,
         )
-        _check_settings(out_dir, category, settings)
+        check_settings(out_dir, category, settings)
         for split in splits:
             try:
                 dataset = PreparedDataset(data_root, category, split, mesh_type=None)
@@ -244,7 +209,7 @@ def evaluate_baseline(
                 for batch in loader:
                     angles, bins, conf = _predict(trained, batch["image"], category, refine, dev)
                     rows = _rows(batch, angles, bins, conf, trained, category, split, refine)
-                    _append(shard, rows)
+                    append_rows(shard, rows)
                     summary.solved[key] += len(rows)
                     if bar is not None:
                         bar.update(len(rows))

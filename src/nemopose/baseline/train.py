@@ -26,7 +26,6 @@ Several crop sizes (``general``): see :class:`~nemopose.baseline.model.InputLayo
 from __future__ import annotations
 
 import bisect
-import json
 import logging
 from dataclasses import replace
 from pathlib import Path
@@ -40,7 +39,7 @@ from ..engine.batches import STREAM_AUGMENT, StepBatchSampler, sample_seed, step
 from ..engine.checkpoint import latest_checkpoint
 from ..engine.config import ConfigError
 from ..engine.schedule import learning_rate
-from ..engine.trainer import METRICS_FILE, NonFiniteLossError, StepTrainer, TrainResult
+from ..engine.trainer import METRICS_FILE, NonFiniteLossError, StepTrainer, TrainResult, trim_metrics
 from .checkpoint import BASELINE_CHECKPOINT_FORMAT, BASELINE_CHECKPOINT_VERSION, load_baseline_checkpoint
 from .config import RESUMABLE_FIELDS, BaselineConfig, config_from_json, load_baseline_config, save_baseline_config
 from .model import InputLayout, PoseClassifier
@@ -197,7 +196,7 @@ class BaselineTrainer(StepTrainer):
         if self.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             save_baseline_config(config, self.run_dir)
-            _trim_metrics(self.run_dir / METRICS_FILE, self.step)
+            trim_metrics(self.run_dir / METRICS_FILE, self.step)
 
     # ------------------------------------------------------------------ checkpoints
     def checkpoint_state(self) -> dict:
@@ -284,24 +283,6 @@ class BaselineTrainer(StepTrainer):
         """Train from the current step to the end (``epochs`` / ``max_steps``)."""
         cats = ",".join(self.config.categories) if self.config.mode == "specific" else ""
         return self.run_steps(f"baseline {self.config.mode} {cats}".strip(), next)
-
-
-def _trim_metrics(path: Path, step: int) -> None:
-    """Drop metrics lines of steps after ``step`` (written by a run killed after its last
-    checkpoint; a resumed run recomputes them), and a torn last line."""
-    if not path.is_file():
-        return
-    from ..data.format import atomic_write_text
-
-    kept = []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            entry = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(entry, dict) and int(entry.get("step", 0)) <= step:
-            kept.append(line)
-    atomic_write_text(path, "".join(line + "\n" for line in kept))
 
 
 def train_baseline(config: BaselineConfig, run_dir, *, resume: bool = False) -> TrainResult:

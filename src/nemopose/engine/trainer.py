@@ -136,6 +136,24 @@ def _pad_rows(x: torch.Tensor, rows: int) -> torch.Tensor:
     return torch.cat([x, pad], dim=1)
 
 
+def trim_metrics(path: Path, step: int) -> None:
+    """Drop ``metrics.jsonl`` lines of steps after ``step`` (left by a run killed after its
+    last checkpoint; the resumed run recomputes them) and a torn last line."""
+    if not path.is_file():
+        return
+    from ..data.format import atomic_write_text
+
+    kept = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a torn last line
+        if isinstance(entry, dict) and int(entry.get("step", 0)) <= step:
+            kept.append(line)
+    atomic_write_text(path, "".join(line + "\n" for line in kept))
+
+
 class StepTrainer:
     """The step loop and checkpoint writing that NeMo's :class:`Trainer` and the
     baseline's trainer share.
@@ -354,7 +372,7 @@ class Trainer(StepTrainer):
         if self.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             save_config(config, self.run_dir)
-            self._trim_metrics(self.step)
+            trim_metrics(self.run_dir / METRICS_FILE, self.step)
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -374,24 +392,6 @@ class Trainer(StepTrainer):
                     f"{getattr(config, name)!r} (field 'config.{name}')"
                 )
         extractor.load_state_dict(source["extractor"])
-
-    def _trim_metrics(self, step: int) -> None:
-        """Drop metrics lines of steps after ``step`` (left by a run killed after its
-        last checkpoint; they are recomputed)."""
-        path = self.run_dir / METRICS_FILE
-        if not path.is_file():
-            return
-        kept = []
-        for line in path.read_text(encoding="utf-8").splitlines():
-            try:
-                entry = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a torn last line
-            if isinstance(entry, dict) and int(entry.get("step", 0)) <= step:
-                kept.append(line)
-        from ..data.format import atomic_write_text
-
-        atomic_write_text(path, "".join(line + "\n" for line in kept))
 
     def _set_train_mode(self) -> None:
         self.model.train()

@@ -94,20 +94,21 @@ def shard_indices(n: int, rank: int, world_size: int) -> list[int]:
 # -- prediction files ------------------------------------------------------------------------
 
 
-def _prediction_dir(out_dir, category: str) -> Path:
+def prediction_dir(out_dir, category: str) -> Path:
+    """``<out>/predictions/<category>``: prediction files and ``settings.json``."""
     return Path(out_dir) / "predictions" / category
 
 
 def _merged_file(out_dir, category, split, mode) -> Path:
-    return _prediction_dir(out_dir, category) / f"{split}.{mode}.jsonl"
+    return prediction_dir(out_dir, category) / f"{split}.{mode}.jsonl"
 
 
 def _shard_file(out_dir, category, split, mode, rank) -> Path:
-    return _prediction_dir(out_dir, category) / f"{split}.{mode}.rank{rank}.jsonl"
+    return prediction_dir(out_dir, category) / f"{split}.{mode}.rank{rank}.jsonl"
 
 
 def _shard_files(out_dir, category, split, mode) -> list[Path]:
-    folder = _prediction_dir(out_dir, category)
+    folder = prediction_dir(out_dir, category)
     if not folder.is_dir():
         return []
     prefix = f"{split}.{mode}.rank"
@@ -148,7 +149,8 @@ def _done_ids(out_dir, category, split, mode) -> set[str]:
     return done
 
 
-def _append_rows(path: Path, rows: Sequence[dict]) -> None:
+def append_rows(path: Path, rows: Sequence[dict]) -> None:
+    """Append prediction lines durably (flush + fsync: a killed run keeps what it wrote)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a", encoding="utf-8") as f:
         for row in rows:
@@ -175,26 +177,28 @@ def merge_shards(out_dir, category: str, split: str, mode: str, order: Sequence[
     return merged
 
 
-def _check_settings(out_dir, category: str, settings: dict) -> None:
+def check_settings(out_dir, category: str, settings: dict) -> None:
     """Refuse to mix predictions made with different settings in one folder.
 
-    Everything that changes a prediction must match the folder's ``settings.json``; the
-    model name (cosmetic) and the checkpoint's file path may change (the name is updated).
+    Everything that changes a prediction must match the folder's ``settings.json`` (a
+    field there and not here, or here and not there, counts as a change); the model
+    name (cosmetic) and the checkpoint's file path may change, and are then updated.
+    Shared by ``nemopose evaluate`` and ``nemopose baseline evaluate``.
     """
-    path = _prediction_dir(out_dir, category) / "settings.json"
+    path = prediction_dir(out_dir, category) / "settings.json"
     cosmetic = ("model", "checkpoint")
     if path.is_file():
         try:
             old = json.loads(path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as err:
             raise EvalError(f"{path}: not valid JSON ({err.msg})") from err
-        changed = sorted(k for k in settings if k not in cosmetic and old.get(k) != settings[k])
+        changed = sorted(k for k in set(settings) | set(old) if k not in cosmetic and old.get(k) != settings.get(k))
         if changed:
             raise EvalError(
                 f"{path}: the predictions in this folder were made with other settings "
-                f"(field {changed[0]!r}: {old.get(changed[0])!r} there, {settings[changed[0]]!r} now); use another --out"
+                f"(field {changed[0]!r}: {old.get(changed[0])!r} there, {settings.get(changed[0])!r} now); use another --out"
             )
-        if old.get("model") == settings["model"]:
+        if all(old.get(k) == settings.get(k) for k in cosmetic):
             return
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(settings, indent=2, sort_keys=True) + "\n")
@@ -347,7 +351,7 @@ def evaluate(
             checkpoint_step=trained.step,
         )
         if rank == 0:
-            _check_settings(out_dir, category, settings)
+            check_settings(out_dir, category, settings)
         if use_group:
             barrier()
         summary = EvalSummary(category=category)
@@ -396,7 +400,7 @@ def evaluate(
                         )
                         part = {k: (v[sel] if isinstance(v, torch.Tensor) else [v[b] for b in keep]) for k, v in batch.items()}
                         rows = _rows(part, result, split, mode, category, gt_sub[sel])
-                        _append_rows(_shard_file(out_dir, category, split, mode, rank), rows)
+                        append_rows(_shard_file(out_dir, category, split, mode, rank), rows)
                         summary.solved[f"{split}.{mode}"] += len(rows)
                     if bar is not None:
                         bar.update(len(batch["id"]))
