@@ -28,6 +28,7 @@ import numpy as np
 from PIL import Image
 
 __all__ = [
+    "FileFieldError",
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "SUPPORTED_VERSIONS",
@@ -76,8 +77,16 @@ SEEN_AZIMUTH_BINS_DEG = ((0.0, 45.0), (135.0, 225.0), (315.0, 360.0))
 UNSEEN_AZIMUTH_BINS_DEG = ((45.0, 135.0), (225.0, 315.0))
 
 
-class PreparedFormatError(ValueError):
-    """A prepared dataset is malformed; the message names the file and the field."""
+class FileFieldError(ValueError):
+    """A file (and, where known, a field or line of it) that cannot be used.
+
+    The message reads ``<path>[, line N][, field 'F']: <message>``. Base of the data
+    errors (prepared datasets, annotations, occlusion files, preparation).
+
+    Attributes:
+        path: the file; field: the field path or None; line: 1-based line or None;
+        reason_message: the message without the location.
+    """
 
     def __init__(self, path, message: str, field_name: str | None = None, line: int | None = None):
         where = str(path)
@@ -89,6 +98,11 @@ class PreparedFormatError(ValueError):
         self.path = str(path)
         self.field = field_name
         self.line = line
+        self.reason_message = message
+
+
+class PreparedFormatError(FileFieldError):
+    """A prepared dataset is malformed; the message names the file and the field."""
 
 
 # -- atomic file writes ----------------------------------------------------------------

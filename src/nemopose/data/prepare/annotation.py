@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..format import FileFieldError
+
 __all__ = [
     "AnnotationError",
     "VIEWPOINT_FIELDS",
@@ -54,20 +56,13 @@ VIEWPOINT_FIELDS = (
 )
 
 
-class AnnotationError(ValueError):
+class AnnotationError(FileFieldError):
     """An annotation file or one of its fields cannot be read.
 
     Attributes:
         path: the file.
         field: MATLAB-style field path (``objects(1).bbox``) or None for the whole file.
     """
-
-    def __init__(self, path, message: str, field_name: str | None = None):
-        self.path = str(path)
-        self.field = field_name
-        self.reason_message = message
-        where = self.path if field_name is None else f"{self.path}, field '{field_name}'"
-        super().__init__(f"{where}: {message}")
 
 
 @dataclass(frozen=True)

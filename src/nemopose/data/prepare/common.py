@@ -38,6 +38,7 @@ import numpy as np
 from ..crop import apply_crop, crop_mask, crop_window
 from ..format import (
     CategoryInfo,
+    FileFieldError,
     Manifest,
     PreparedFormatError,
     Record,
@@ -102,7 +103,7 @@ _PROBLEMS_FILE = "prepare_problems.jsonl"
 _SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 
 
-class PrepareError(ValueError):
+class PrepareError(FileFieldError):
     """Preparation cannot go on; the message names the file and, where known, the field.
 
     Attributes:
@@ -110,11 +111,8 @@ class PrepareError(ValueError):
     """
 
     def __init__(self, path, message: str, field_name: str | None = None, reason: str | None = None):
-        self.path = str(path)
-        self.field = field_name
+        super().__init__(path, message, field_name)
         self.reason = reason
-        where = self.path if field_name is None else f"{self.path}, field '{field_name}'"
-        super().__init__(f"{where}: {message}")
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..format import FileFieldError
+
 __all__ = ["OCCLUSION_LEVELS", "occluded_folder", "OcclusionFileError", "OcclusionAnnotation", "read_occlusion_file", "read_occluded_list"]
 
 #: level -> folder suffix (FGL<k>_BGL<k>: 20-40 / 40-60 / 60-80 % of the object occluded).
@@ -33,15 +35,8 @@ def occluded_folder(category: str, level: int) -> str:
     return f"{category}{OCCLUSION_LEVELS[level]}"
 
 
-class OcclusionFileError(ValueError):
+class OcclusionFileError(FileFieldError):
     """An OccludedPASCAL3D+ ``.npz`` file or one of its arrays cannot be used."""
-
-    def __init__(self, path, message: str, field_name: str | None = None):
-        self.path = str(path)
-        self.field = field_name
-        self.reason_message = message
-        where = self.path if field_name is None else f"{self.path}, field '{field_name}'"
-        super().__init__(f"{where}: {message}")
 
 
 @dataclass(frozen=True)
