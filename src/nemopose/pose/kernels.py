@@ -107,6 +107,12 @@ def _objective_element(
         points[v, 1] = principal[b, 1] - fp * cy / safe
         points[v, 2] = depth
     # -- z-buffer ----------------------------------------------------------------
+    # The renderer's rules (render/kernels._zbuffer_kernel: near culling, pixel centres
+    # at +0.5, perspective-correct depth, first face wins ties), written again here
+    # rather than called: numba's on-disk cache does not notice edits to a function of
+    # another module, so a shared helper could leave this kernel stale.
+    # tests/test_pose_objective.py::test_fast_paths_equal_the_dense_formula holds the
+    # two to the same result.
     zbuf = np.full(n_pix, np.inf)
     p2f = np.full(n_pix, -1, dtype=np.int64)
     for f in range(face_start[b], face_end[b]):
