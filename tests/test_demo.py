@@ -69,6 +69,13 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
         assert _cells(text.split("## Table 4")[1], row)
 
 
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="needs a machine without CUDA")
+def test_demo_without_cuda_refuses_device_cuda_before_any_stage(tmp_path):
+    result = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(tmp_path / "d"), "--device", "cuda"])
+    assert result.exit_code != 0 and "CUDA is not available" in result.output
+    assert not (tmp_path / "d" / "data").exists()
+
+
 def test_demo_rejects_contradicting_presets(tmp_path):
     result = CliRunner().invoke(main, ["demo", "--quick", "--preset", "smoke", "--out", str(tmp_path)])
     assert result.exit_code != 0 and "disagree" in result.output

@@ -247,6 +247,9 @@ def run_demo(
     from .eval.visualize import visualize
     from .pose import PoseConfig
 
+    from .engine.distributed import resolve_device
+
+    resolve_device(device)  # an unusable --device fails now, not after the benchmark is made
     out = Path(out)
     data = out / "data"
     # the fingerprint leaves out --ablations: it only adds stages, and changes none
