@@ -345,7 +345,7 @@ def evaluate_command(checkpoint, data_root, splits, out_dir, subtype, batch_size
 
 def _split_names(splits: str) -> tuple[str, ...]:
     """``--splits test,test_L1`` -> ``("test", "test_L1")``; an empty list is a usage error."""
-    names = tuple(s.strip() for s in splits.split(",") if s.strip())
+    names = _names((splits,))
     if not names:
         raise click.BadParameter("give at least one split", param_hint="--splits")
     return names

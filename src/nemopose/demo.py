@@ -242,12 +242,11 @@ def run_demo(
     from .baseline.train import train_baselines
     from .data.format import atomic_write_text
     from .data.synthetic.generate import SynthConfig, generate_synthetic
+    from .engine.distributed import resolve_device
     from .engine.trainer import train
     from .eval.evaluate import evaluate
     from .eval.visualize import visualize
     from .pose import PoseConfig
-
-    from .engine.distributed import resolve_device
 
     resolve_device(device)  # an unusable --device fails now, not after the benchmark is made
     out = Path(out)

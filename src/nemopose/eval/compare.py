@@ -51,10 +51,13 @@ class AccuracyDifference:
         """A dict with NaN as None (strict JSON)."""
         return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in asdict(self).items()}
 
+    def interval(self) -> str | None:
+        """``"-4.0 to +18.0"``: the interval in points (None without one)."""
+        return None if math.isnan(self.low) else f"{_points(self.low, True)} to {_points(self.high, True)}"
+
     def summary(self) -> str:
         """``"+7.0 (-4.0 to +18.0)"``: the difference and its interval in points."""
-        interval = "no interval" if math.isnan(self.low) else f"{_points(self.low, True)} to {_points(self.high, True)}"
-        return f"{_points(self.difference, True)} ({interval})"
+        return f"{_points(self.difference, True)} ({self.interval() or 'no interval'})"
 
 
 def accuracy_difference(
@@ -134,10 +137,11 @@ def split_errors(eval_dir, split: str) -> dict[tuple[str, str], float]:
 _GT_FIELDS = ("gt_azimuth", "gt_elevation", "gt_theta")
 
 
-def _split_predictions(eval_dir, split: str) -> dict[tuple[str, str], tuple[float, tuple]]:
-    """``(category, id) -> (error, ground-truth angles or None)``; see :func:`split_errors`."""
+def _split_predictions(eval_dir, split: str, files: dict | None = None) -> dict[tuple[str, str], tuple[float, tuple]]:
+    """``(category, id) -> (error, ground-truth angles or None)``; see :func:`split_errors`.
+    ``files``: the folder's :func:`_prediction_files`, when the caller has them."""
     eval_dir = Path(eval_dir)
-    by_mode = _prediction_files(eval_dir).get(split, {})
+    by_mode = (files if files is not None else _prediction_files(eval_dir)).get(split, {})
     if not by_mode:
         raise EvalError(f"{eval_dir}: no predictions of split {split!r} (expected predictions/<category>/{split}.<mode>.jsonl)")
     if "given" in by_mode:
@@ -180,13 +184,14 @@ def compare_evaluations(
         EvalError: a split missing from a folder, or the two ran on different images.
     """
     eval_a, eval_b = Path(eval_a), Path(eval_b)
+    files_a, files_b = _prediction_files(eval_a), _prediction_files(eval_b)
     if splits is None:
-        splits = sorted(_prediction_files(eval_a).keys() & _prediction_files(eval_b).keys())
+        splits = sorted(files_a.keys() & files_b.keys())
         if not splits:
             raise EvalError(f"{eval_a} and {eval_b} have no evaluated split in common")
     out = []
     for split in splits:
-        a, b = _split_predictions(eval_a, split), _split_predictions(eval_b, split)
+        a, b = _split_predictions(eval_a, split, files_a), _split_predictions(eval_b, split, files_b)
         _check_same_images(a, b, f"{eval_a} vs {eval_b}, {split}")
         errors_a = {k: e for k, (e, _) in a.items()}
         errors_b = {k: e for k, (e, _) in b.items()}
@@ -211,8 +216,8 @@ def comparison_markdown(rows: Sequence[AccuracyDifference], name_a: str = "A", n
         "|---|:---:|:---:|:---:|:---:|:---:|",
     ]
     for r in rows:
-        interval = "-" if math.isnan(r.low) else f"{_points(r.low, True)} to {_points(r.high, True)}"
         lines.append(
-            f"| {r.split} | {r.count} | {_points(r.accuracy_a)} | {_points(r.accuracy_b)} | {_points(r.difference, True)} | {interval} |"
+            f"| {r.split} | {r.count} | {_points(r.accuracy_a)} | {_points(r.accuracy_b)} | {_points(r.difference, True)} "
+            f"| {r.interval() or '-'} |"
         )
     return "\n".join(lines) + "\n"
