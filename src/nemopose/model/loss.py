@@ -108,17 +108,25 @@ def vertex_cells(vertices_pix: torch.Tensor, stride: int, map_size: tuple[int, i
     return torch.where(inside, cy * w + cx, 0), inside
 
 
-def remove_near_mask(vertices_pix: torch.Tensor, threshold: float) -> torch.Tensor:
+def remove_near_mask(vertices_pix: torch.Tensor, threshold: float, rows: torch.Tensor | None = None) -> torch.Tensor:
     """(B, V, V) bool: ``[b, r, j]`` is True where ``j != r`` and vertex ``j`` lies closer
     than ``threshold`` crop pixels to vertex ``r`` in image ``b`` (so ``j`` is removed
     from ``r``'s negatives). Non-finite positions are never near anything.
 
     Args:
         vertices_pix: (B, V, 2) crop-pixel positions ``(x, y)``.
+        rows: optional (B, P) int64 vertex indices ``r``: then the result is (B, P, V),
+            row ``[b, p]`` being row ``rows[b, p]`` of the full mask.
     """
-    d2 = (vertices_pix[:, :, None, :] - vertices_pix[:, None, :, :]).pow(2).sum(-1)
-    eye = torch.eye(vertices_pix.shape[1], dtype=torch.bool, device=vertices_pix.device)
-    return (d2 < threshold * threshold) & ~eye
+    bsz, nv, _ = vertices_pix.shape
+    if rows is None:
+        rows = torch.arange(nv, device=vertices_pix.device).expand(bsz, nv)
+    query = torch.gather(vertices_pix, 1, rows[..., None].expand(-1, -1, 2))  # (B, P, 2)
+    # x and y apart: a (B, P, V, 2) difference tensor would be the largest array of a step
+    dx = query[:, :, None, 0] - vertices_pix[:, None, :, 0]
+    dy = query[:, :, None, 1] - vertices_pix[:, None, :, 1]
+    itself = rows[..., None] == torch.arange(nv, device=vertices_pix.device)
+    return (dx * dx + dy * dy < threshold * threshold) & ~itself
 
 
 def sample_background_cells(
@@ -201,14 +209,25 @@ def contrastive_loss(
     f_v = torch.gather(flat_map, 1, cells[..., None].expand(-1, -1, dim))  # (B, V, D)
 
     # ---- contrastive cross-entropy over visible vertices
+    # Only visible rows are loss terms, so they are packed first: row p < counts[b] of
+    # image b is vertex rows[b, p]. With ~1000-vertex meshes about half the rows are
+    # hidden, and the (rows x vertices) arrays are most of a training step's memory.
+    counts = vis.sum(1)
+    width = max(1, int(counts.max())) if vis.numel() else 1
+    rows = torch.sort((~vis).to(torch.int8), dim=1, stable=True).indices[:, :width]  # visible first, in order
+    packed = torch.arange(width, device=vis.device)[None, :] < counts[:, None]  # (B, P)
+    f_p = torch.gather(f_v, 1, rows[..., None].expand(-1, -1, dim))  # (B, P, D)
     inv_t = 1.0 / cfg.temperature
-    logit_v = torch.bmm(f_v, theta.transpose(1, 2)) * inv_t  # (B, V, V): [b, r, j]
+    logit_v = torch.bmm(f_p, theta.transpose(1, 2)) * inv_t  # (B, P, V): [b, p, j]
+    keep = valid[:, None, :] & ~remove_near_mask(vertices_pix.detach(), cfg.remove_near_pix, rows)
     clutter = bank.clutter_features.to(features)
-    logit_c = (f_v @ clutter.T) * inv_t + math.log(cfg.clutter_weight)  # (B, V, K)
-    keep = valid[:, None, :] & ~remove_near_mask(vertices_pix.detach(), cfg.remove_near_pix)
-    lse = torch.logsumexp(torch.cat([logit_v.masked_fill(~keep, -math.inf), logit_c], dim=2), dim=2)
-    ce = lse - torch.diagonal(logit_v, dim1=1, dim2=2)  # (B, V)
-    contrastive = ce[vis].mean() if vis.any() else features.sum() * 0.0
+    logit_c = (f_p @ clutter.T) * inv_t + math.log(cfg.clutter_weight)  # (B, P, K)
+    # masked: the lowest finite value rather than -inf, so that a padding row with every
+    # vertex masked has a finite (zero) gradient instead of 0 * nan
+    masked = logit_v.masked_fill(~keep, torch.finfo(logit_v.dtype).min)
+    lse = torch.logaddexp(torch.logsumexp(masked, 2), torch.logsumexp(logit_c, 2))
+    ce = lse - torch.gather(logit_v, 2, rows[..., None])[..., 0]  # (B, P): minus the own row's logit
+    contrastive = ce[packed].mean() if vis.any() else features.sum() * 0.0
 
     # ---- background cells and the clutter regulariser
     if background_cells is None:
