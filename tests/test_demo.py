@@ -2,6 +2,7 @@
 
 import json
 import re
+import shutil
 
 import pytest
 from click.testing import CliRunner
@@ -57,6 +58,14 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
     assert again.exit_code == 0, again.output
     stage_lines = [line for line in again.output.splitlines() if line.startswith("[")]
     assert stage_lines and all(line.endswith("done earlier, reused") for line in stage_lines)
+
+    # a stage whose outputs were deleted runs again, and only that one
+    shutil.rmtree(out / "eval" / "baseline")
+    redo = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu"])
+    assert redo.exit_code == 0, redo.output
+    ran = [line for line in redo.output.splitlines() if line.startswith("[") and line.endswith(" ...")]
+    assert len(ran) == 1 and ran[0].endswith("] evaluate Res18-Specific ..."), redo.output
+    assert json.loads((out / "results.json").read_text())["table1"] == results["table1"]
 
     # --ablations reuses all of that and only adds its own evaluations (Tables 4 and 5)
     more = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu", "--ablations"])

@@ -21,7 +21,7 @@ import json
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import click
 
@@ -120,11 +120,17 @@ class _Stages:
         self.marker_dir.mkdir(parents=True, exist_ok=True)
         self.start = time.perf_counter()
 
-    def run(self, name: str, fn: Callable[[], object]) -> None:
+    def run(self, name: str, fn: Callable[[], object], outputs: Sequence[Path] = ()) -> None:
+        """Run ``fn`` unless its marker holds the same settings and every path of
+        ``outputs`` (what the stage writes) still exists; a deleted output reruns it."""
         from .data.format import atomic_write_text
 
         marker = self.marker_dir / f"{name}.json"
-        if marker.is_file() and json.loads(marker.read_text()).get("settings") == self.settings:
+        if (
+            marker.is_file()
+            and json.loads(marker.read_text()).get("settings") == self.settings
+            and all(Path(p).exists() for p in outputs)
+        ):
             self.echo(f"[{self._clock()}] {name}: done earlier, reused")
             return
         self.echo(f"[{self._clock()}] {name} ...")
@@ -268,6 +274,7 @@ def run_demo(
             ).resolved(),
             workers=2,
         ),
+        outputs=[data / "manifest.json"],
     )
 
     # -- training ----------------------------------------------------------------------------
@@ -280,13 +287,17 @@ def run_demo(
                 if mesh == "single_cuboid" and settings.single_from_multi:
                     init_from = str(out / "runs" / category / f"nemo-multi_cuboid{suffix}")
                 config = _nemo_config(settings, data, category, mesh, split, device, init_from)
-                stages.run(f"train {names[mesh]} {category} ({split})", lambda c=config, r=run_dir: train(c, r, resume=True))
+                stages.run(
+                    f"train {names[mesh]} {category} ({split})", lambda c=config, r=run_dir: train(c, r, resume=True),
+                    outputs=[run_dir / "checkpoints"],
+                )
         stages.run(
             f"train {names['baseline']} ({split})",
             lambda s=split, x=suffix: train_baselines(
                 out / "runs" / f"baseline{x}", str(data), "specific", cats, resume=True,
                 overrides=_baseline_overrides(settings, s, device),
             ),
+            outputs=[out / "runs" / f"baseline{suffix}"],
         )
 
     # -- evaluation --------------------------------------------------------------------------
@@ -301,6 +312,7 @@ def run_demo(
                         out / "runs" / c / f"nemo-{m}{x}", data, d, splits=sp, pose_config=pose,
                         device=device, model_name=names[m], rank=0, world_size=1,
                     ),
+                    outputs=[eval_dir / "metrics.json", eval_dir / "predictions" / category],
                 )
         stages.run(
             f"evaluate {names['baseline']}{suffix}",
@@ -308,6 +320,7 @@ def run_demo(
                 out / "runs" / f"baseline{x}", data, out / "eval" / f"baseline{x}", splits=sp, device=device,
                 model_name=names["baseline"],
             ),
+            outputs=[out / "eval" / f"baseline{suffix}" / "metrics.json"],
         )
 
     if ablations:
@@ -322,6 +335,7 @@ def run_demo(
                         pose_config=replace(pose, clutter=False), device=device, model_name="NeMo w/o outlier",
                         rank=0, world_size=1,
                     ),
+                    outputs=[out / "eval" / "ablation-no-outlier" / "metrics.json"],
                 )
                 stages.run(
                     f"ablation w/o subtype {category}",
@@ -329,6 +343,7 @@ def run_demo(
                         r, data, out / "eval" / "ablation-no-subtype", splits=TEST_SPLITS, pose_config=pose,
                         subtype="all", device=device, model_name=names[mesh], rank=0, world_size=1,
                     ),
+                    outputs=[out / "eval" / "ablation-no-subtype" / "metrics.json"],
                 )
                 for n in INIT_ABLATION:
                     stages.run(
@@ -338,6 +353,7 @@ def run_demo(
                             pose_config=replace(pose, init_samples=k), device=device, model_name=f"{k} initial poses",
                             rank=0, world_size=1,
                         ),
+                        outputs=[out / "eval" / f"ablation-init-{n}" / "metrics.json"],
                     )
 
     stages.run(
@@ -346,6 +362,7 @@ def run_demo(
             out / "runs" / cats[0] / "nemo-multi_cuboid", data, "test_L2", out / "figures", count=settings.figures,
             pose_config=pose, device=device,
         ),
+        outputs=[out / "figures"],
     )
 
     # -- tables --------------------------------------------------------------------------------
