@@ -114,7 +114,7 @@ def test_checkpoint_errors_name_the_file(tmp_path):
         load_baseline(nemo)
     torn = tmp_path / "torn.pt"
     torn.write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="torn.pt: cannot read"):
+    with pytest.raises(CheckpointError, match="torn.pt: not a checkpoint file"):
         load_baseline(torn)
     partial = save_checkpoint(tmp_path / "partial.pt", {"format": "nemopose-baseline-checkpoint", "version": 1, "config": {}})
     with pytest.raises(CheckpointError, match="lacks field 'mode'"):

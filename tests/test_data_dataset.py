@@ -189,3 +189,28 @@ def test_errors_name_the_file_and_field(root):
     with pytest.raises(PreparedFormatError, match="manifest.json, field 'version': unsupported format version 99"):
         PreparedDataset(root, "box", "train")
 
+
+
+def test_a_bad_file_read_in_a_loader_worker_gives_the_same_one_line_error(root):
+    ds = PreparedDataset(root, "box", "train", mesh_type=None)
+    (root / "box" / "train" / "images" / "r1.png").write_text("not an image")
+    with pytest.raises(PreparedFormatError) as direct:
+        ds[1]
+    loader = torch.utils.data.DataLoader(ds, batch_size=3, num_workers=1, collate_fn=collate)
+    with pytest.raises(PreparedFormatError) as in_worker:
+        next(iter(loader))
+    # torch re-raises a worker's error as type(err)(traceback text): only its message is kept
+    assert str(in_worker.value) == str(direct.value) and "r1.png" in str(direct.value)
+    assert "Traceback" not in str(in_worker.value)
+
+
+def test_file_errors_survive_pickling():
+    import pickle
+
+    from nemopose.data.prepare.annotation import AnnotationError
+    from nemopose.data.prepare.common import PrepareError
+
+    for err in (PreparedFormatError("a/records.jsonl", "bad", "box", line=3), AnnotationError("x.mat", "no field", "objects(1).bbox"),
+                PrepareError("root/Images", "missing", reason="missing_image")):
+        back = pickle.loads(pickle.dumps(err))
+        assert type(back) is type(err) and str(back) == str(err)

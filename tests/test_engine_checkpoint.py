@@ -1,5 +1,7 @@
 """Checkpoint files: atomic writes, latest/prune, clear errors for bad files."""
 
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -14,6 +16,9 @@ from nemopose.engine.checkpoint import (
     prune_checkpoints,
     save_checkpoint,
 )
+from nemopose.engine.config import PRESETS
+from nemopose.engine.toydata import write_toy_dataset
+from nemopose.engine.trainer import train
 
 
 def test_save_is_atomic_and_a_failed_write_keeps_the_old_file(tmp_path, monkeypatch):
@@ -81,3 +86,29 @@ def test_bad_checkpoints_raise_errors_naming_the_file(tmp_path):
     torch.save({"format": ckpt.CHECKPOINT_FORMAT, "obj": pytest.raises}, evil)
     with pytest.raises(CheckpointError, match="evil.pt"):
         load_checkpoint(evil)
+
+
+def test_non_checkpoint_files_get_a_short_message_and_the_camera_field_is_checked(tmp_path):
+    notes = tmp_path / "config.json"
+    notes.write_text('{"lr": 0.001}')
+    with pytest.raises(CheckpointError, match=r"config\.json: not a checkpoint file") as info:
+        load_checkpoint(notes)
+    assert "weights_only" not in str(info.value)  # torch's advice does not apply to a foreign file
+
+    root = write_toy_dataset(tmp_path / "toy", 4, crop_size=(64, 64), num_subtypes=1, target_vertices=60, seed=0)
+    config = replace(
+        PRESETS["cpu-quick"], data=str(root), category="box", mesh_type="single_cuboid", max_steps=1, batch_size=2,
+        num_workers=0, feature_dim=8, decoder_channels=(16, 8), num_clutter=16, progress=False,
+    )
+    run = tmp_path / "run"
+    train(config, run)
+    state = load_checkpoint(run)
+    assert load_for_inference(run).camera == (pytest.approx(1.0), pytest.approx(state["camera"]["viewport"]))
+    for bad, expect in (({"focal": 1.0}, "malformed field 'camera'"), ({"focal": 1.0, "viewport": -3.0}, "positive")):
+        path = tmp_path / "bad" / "step_00000001.pt"
+        save_checkpoint(path, {**{k: v for k, v in state.items() if k != "path"}, "camera": bad})
+        with pytest.raises(CheckpointError, match=expect):
+            load_for_inference(path)
+    old = tmp_path / "old" / "step_00000001.pt"  # written before checkpoints held the camera
+    save_checkpoint(old, {k: v for k, v in state.items() if k not in ("path", "camera")})
+    assert load_for_inference(old).camera is None

@@ -3,6 +3,7 @@
 import json
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
@@ -78,6 +79,11 @@ def test_cli_smoke_run_of_two_iterations_writes_a_complete_run(toy_root, tmp_pat
     for mesh, ref in zip(model.meshes, dataset.meshes()):
         assert torch.equal(mesh.vertices, ref.vertices) and torch.equal(mesh.faces, ref.faces)
     assert model.mesh_model.num_vertices.tolist() == [m.num_vertices for m in dataset.meshes()]
+    # the training images' camera, which `infer` assumes for plain images
+    assert model.camera == (
+        pytest.approx(float(np.median([r.focal for r in dataset.records]))),
+        pytest.approx(float(np.median([r.viewport for r in dataset.records]))),
+    )
     with torch.no_grad():
         features = model.extractor(dataset[0]["image"][None])
     assert features.shape == (1, 16, 8, 8)

@@ -197,3 +197,10 @@ def test_check_settings_refuses_any_changed_field_but_the_cosmetic_ones(tmp_path
         check_settings(tmp_path, "car", {**base, "model": "B", "lr": 0.05})
     with pytest.raises(EvalError, match="field 'steps': 300 there, None now"):
         check_settings(tmp_path, "car", {"model": "B", "checkpoint": "/y/step_1.pt"})
+
+
+def test_split_and_category_lists_drop_repeats():
+    from nemopose.cli import _names
+
+    # `--splits "test, test"` once evaluated test twice and reported the second pass only
+    assert _names(("test, test_L1", "test,", " test_L1")) == ("test", "test_L1")

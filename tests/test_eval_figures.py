@@ -123,3 +123,39 @@ def test_cli_infer_rejects_files_that_are_not_images(tmp_path):
     ckpt.write_text("x")
     result = CliRunner().invoke(main, ["infer", "--checkpoint", str(ckpt), str(bad), "--out", str(tmp_path / "o"), "--device", "cpu"])
     assert result.exit_code != 0 and "fake.pt" in result.output and "Traceback" not in result.output
+
+
+def test_infer_assumes_the_training_camera_stored_with_the_model(toy, tmp_path):
+    from dataclasses import replace
+
+    records = read_records(toy / "box" / "train" / "records.jsonl")
+    images = toy / "box" / "train" / "images"
+    config = PoseConfig(translation=True, steps=20)
+    given = infer(oracle_model(toy), images, tmp_path / "a", pose_config=config, viewport=records[0].viewport, device="cpu")
+    model = replace(oracle_model(toy), camera=(1.0, records[0].viewport))
+    stored = infer(model, images, tmp_path / "b", pose_config=config, device="cpu", overlays=False)
+    assert [r["viewport"] for r in stored] == [records[0].viewport] * len(records)
+    for a, b in zip(given, stored):
+        assert (a["azimuth"], a["elevation"], a["theta"], a["loss"]) == (b["azimuth"], b["elevation"], b["theta"], b["loss"])
+    # a model that does not say falls back to PASCAL3D+'s camera
+    unknown = infer(oracle_model(toy), images, tmp_path / "c", pose_config=replace(config, steps=0), device="cpu", overlays=False)
+    assert {(r["focal"], r["viewport"]) for r in unknown} == {(1.0, 3000.0)}
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+@pytest.mark.parametrize("command", ["evaluate", "infer", "visualize", "baseline evaluate"])
+def test_device_cuda_without_cuda_is_a_one_line_error(tmp_path, command):
+    ckpt = tmp_path / "model.pt"
+    ckpt.write_text("x")
+    (tmp_path / "data").mkdir()
+    image = tmp_path / "a.png"
+    Image.new("RGB", (8, 8)).save(image)
+    args = {
+        "evaluate": ["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "data"), "--out", str(tmp_path / "e")],
+        "infer": ["infer", "--checkpoint", str(ckpt), str(image), "--out", str(tmp_path / "o")],
+        "visualize": ["visualize", "--checkpoint", str(ckpt), "--data", str(tmp_path / "data"), "--out", str(tmp_path / "v")],
+        "baseline evaluate": ["baseline", "evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "data"), "--out", str(tmp_path / "b")],
+    }[command]
+    result = CliRunner().invoke(main, args + ["--device", "cuda"])
+    assert result.exit_code == 1 and "CUDA is not available" in result.output, result.output
+    assert result.exception is None or isinstance(result.exception, SystemExit)

@@ -128,6 +128,16 @@ def test_pretrained_weights_are_loaded_from_torch_hub(monkeypatch):
     torch.testing.assert_close(m.layer4[1].conv2.weight, reference["layer4.1.conv2.weight"], rtol=0, atol=0)
 
     requested.clear()
-    with pytest.raises(RuntimeError):  # resnet50 asks for its own (V2) file; shapes don't fit resnet18's
+    # resnet50 asks for its own (V2) file; a file holding resnet18's weights is named as such
+    with pytest.raises(PretrainedWeightsUnavailable, match=r"resnet50-.*\.pth: does not hold the ImageNet weights of resnet50"):
         FeatureExtractor("resnet50", "imagenet")
     assert requested == [torchvision.models.ResNet50_Weights.IMAGENET1K_V2.url]
+
+
+def test_a_corrupt_cached_weights_file_is_named(monkeypatch, tmp_path):
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
+    name = torchvision.models.ResNet18_Weights.IMAGENET1K_V1.url.rsplit("/", 1)[-1]
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / name).write_text("garbage\n")  # read from the cache: no download, no hash check
+    with pytest.raises(PretrainedWeightsUnavailable, match=rf"checkpoints/{name}: not readable as the ImageNet weights"):
+        FeatureExtractor("resnet18", "imagenet")

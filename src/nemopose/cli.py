@@ -5,9 +5,29 @@ Heavy imports happen inside the commands so that ``nemopose --help`` stays fast.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import click
 
 from . import __version__
+
+
+def _user_errors() -> tuple[type[Exception], ...]:
+    """The library's errors about bad input or settings. Each names its file and field,
+    so the commands report it as one ``Error:`` line, never as a traceback."""
+    from .baseline.model import BaselineInputError
+    from .data.format import FileFieldError
+    from .engine.checkpoint import CheckpointError
+    from .engine.config import ConfigError
+    from .engine.trainer import NonFiniteLossError
+    from .eval.evaluate import EvalError
+    from .model import BankInputError, PretrainedWeightsUnavailable
+    from .pose import SolverInputError
+
+    return (
+        ConfigError, FileFieldError, CheckpointError, PretrainedWeightsUnavailable, NonFiniteLossError, EvalError,
+        SolverInputError, BankInputError, BaselineInputError,
+    )
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -168,13 +188,9 @@ def train_command(run_dir, preset, config_file, resume, **options):
     Several GPUs or nodes: torchrun --nproc_per_node N -m nemopose train ...
     """
     import logging
-    from pathlib import Path
 
-    from .data import PreparedFormatError
-    from .engine.checkpoint import CheckpointError
-    from .engine.config import CONFIG_FILE, ConfigError, apply_overrides, cli_overrides, load_config
-    from .engine.trainer import NonFiniteLossError, train
-    from .model import PretrainedWeightsUnavailable
+    from .engine.config import CONFIG_FILE, apply_overrides, cli_overrides, load_config
+    from .engine.trainer import train
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -187,7 +203,7 @@ def train_command(run_dir, preset, config_file, resume, **options):
             base = _TRAIN_PRESETS[preset or "paper"]
         config = apply_overrides(base, cli_overrides(options))
         result = train(config, run_dir, resume=resume)
-    except (ConfigError, PreparedFormatError, CheckpointError, PretrainedWeightsUnavailable, NonFiniteLossError) as err:
+    except _user_errors() as err:
         raise click.ClickException(str(err)) from None
     from .engine.distributed import is_main_process
 
@@ -318,11 +334,7 @@ def evaluate_command(checkpoint, data_root, splits, out_dir, subtype, batch_size
     Several processes: torchrun --nproc_per_node N -m nemopose evaluate ... (images are
     sharded over the processes, rank 0 merges).
     """
-    from .data import PreparedFormatError
-    from .engine.checkpoint import CheckpointError
-    from .eval.evaluate import EvalError, evaluate
-    from .model import BankInputError
-    from .pose import SolverInputError
+    from .eval.evaluate import evaluate
 
     names = _split_names(splits)
     device, centers = pose.pop("device"), pose.pop("clutter_centers")
@@ -332,7 +344,7 @@ def evaluate_command(checkpoint, data_root, splits, out_dir, subtype, batch_size
             clutter_centers=centers, batch_size=batch_size, num_workers=num_workers, device=device,
             model_name=model_name, progress=progress,
         )
-    except (EvalError, CheckpointError, PreparedFormatError, SolverInputError, BankInputError) as err:
+    except _user_errors() as err:
         raise click.ClickException(str(err)) from None
     for key in sorted(summary.solved):
         click.echo(f"{summary.category} {key}: solved {summary.solved[key]}, already done {summary.skipped[key]}")
@@ -352,8 +364,8 @@ def _split_names(splits: str) -> tuple[str, ...]:
 
 
 def _names(values) -> tuple[str, ...]:
-    """``--categories a,b --categories c`` -> ``("a", "b", "c")``."""
-    return tuple(n.strip() for item in values for n in item.split(",") if n.strip())
+    """``--categories a,b --categories c,a`` -> ``("a", "b", "c")`` (first mention order)."""
+    return tuple(dict.fromkeys(n.strip() for item in values for n in item.split(",") if n.strip()))
 
 
 def _crop_size_option(ctx, param, value):
@@ -512,20 +524,28 @@ def prepare_objectnet3d_command(root, categories, objects, test_list, **common):
 @click.option(
     "--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=str), help="Output folder: poses.jsonl and overlays."
 )
-@click.option("--focal", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True, help="Camera focal (PASCAL3D+ units).")
 @click.option(
-    "--viewport", type=click.FloatRange(min=0, min_open=True), default=3000.0, show_default=True, help="Camera viewport (pixels per focal unit)."
+    "--focal",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Camera focal (PASCAL3D+ units). [default: the training images', stored in the checkpoint; else 1]",
+)
+@click.option(
+    "--viewport",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Camera viewport (pixels per focal unit). [default: the training images', stored in the checkpoint; else 3000]",
 )
 @click.option("--batch-size", type=click.IntRange(min=1), default=8, show_default=True, help="Images per batch.")
 @click.option("--overlays/--no-overlays", default=True, show_default=True, help="Write <stem>_overlay.png per image.")
 @_pose_options(translation_default=True)
 def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, overlays, **pose):
-    """Poses of plain JPEG/PNG images of the model's category, with overlays."""
-    from .engine.checkpoint import CheckpointError
-    from .eval.evaluate import EvalError
+    """Poses of plain JPEG/PNG images of the model's category, with overlays.
+
+    Writes OUT/poses.jsonl (angles in radians and degrees; subtype is the 0-based mesh
+    index, cad_index - 1) and OUT/<stem>_overlay.png per image.
+    """
     from .eval.visualize import infer
-    from .model import BankInputError
-    from .pose import SolverInputError
 
     device, centers = pose.pop("device"), pose.pop("clutter_centers")
     try:
@@ -533,14 +553,14 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, over
             checkpoint, list(inputs), out_dir, pose_config=_pose_config(**pose), clutter_centers=centers, focal=focal,
             viewport=viewport, batch_size=batch_size, device=device, overlays=overlays,
         )
-    except (EvalError, CheckpointError, SolverInputError, BankInputError) as err:
+    except _user_errors() as err:
         raise click.ClickException(str(err)) from None
     for row in rows:
         click.echo(
             f"{row['file']}: azimuth {row['azimuth_deg']:.1f}, elevation {row['elevation_deg']:.1f}, "
-            f"theta {row['theta_deg']:.1f} deg, distance {row['distance']:.2f}, subtype {row['subtype'] + 1}"
+            f"theta {row['theta_deg']:.1f} deg, distance {row['distance']:.2f}, subtype {row['subtype']}"
         )
-    click.echo(f"wrote {out_dir}/poses.jsonl")
+    click.echo(f"wrote {Path(out_dir) / 'poses.jsonl'}")
 
 
 @main.command("visualize")
@@ -576,12 +596,7 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, over
 def visualize_command(checkpoint, data_root, split, ids, count, out_dir, subtype, landscape, landscape_step, **pose):
     """The paper's figure panels for chosen images: input, mesh at the prediction,
     occluder localisation and the loss landscape around the ground truth."""
-    from .data import PreparedFormatError
-    from .engine.checkpoint import CheckpointError
-    from .eval.evaluate import EvalError
     from .eval.visualize import visualize
-    from .model import BankInputError
-    from .pose import SolverInputError
 
     device, centers = pose.pop("device"), pose.pop("clutter_centers")
     id_list = [i.strip() for i in ids.split(",") if i.strip()] if ids else None
@@ -590,7 +605,7 @@ def visualize_command(checkpoint, data_root, split, ids, count, out_dir, subtype
             checkpoint, data_root, split, out_dir, ids=id_list, count=count, pose_config=_pose_config(**pose),
             subtype=subtype, clutter_centers=centers, landscape=landscape, step_deg=landscape_step, device=device,
         )
-    except (EvalError, CheckpointError, PreparedFormatError, SolverInputError, BankInputError) as err:
+    except _user_errors() as err:
         raise click.ClickException(str(err)) from None
     for path in paths:
         if not path.stem.endswith(("_input", "_mesh", "_occluder")):
@@ -676,18 +691,13 @@ def baseline_train_command(data, mode, categories, out_dir, resume, **options):
     """Train pose classifiers (specific: one per category; general: one for all)."""
     import logging
 
-    from .data import PreparedFormatError
-    from .engine.checkpoint import CheckpointError
-    from .engine.config import ConfigError
-    from .engine.trainer import NonFiniteLossError
-    from .model import PretrainedWeightsUnavailable
     from .baseline.train import train_baselines
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     overrides = {k: v for k, v in options.items() if v is not None}
     try:
         results = train_baselines(out_dir, data, mode, _names(categories) or None, resume=resume, overrides=overrides)
-    except (ConfigError, PreparedFormatError, CheckpointError, PretrainedWeightsUnavailable, NonFiniteLossError) as err:
+    except _user_errors() as err:
         raise click.ClickException(str(err)) from None
     from .engine.distributed import is_main_process
 
@@ -729,11 +739,7 @@ def baseline_train_command(data, mode, categories, out_dir, resume, **options):
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
 def baseline_evaluate_command(checkpoint, data_root, splits, out_dir, categories, refine, batch_size, num_workers, device, model_name, progress):
     """Predict poses with trained classifiers; write predictions, metrics.json and table.md."""
-    from .data import PreparedFormatError
-    from .engine.checkpoint import CheckpointError
-    from .eval.evaluate import EvalError
     from .baseline.evaluate import evaluate_baseline
-    from .baseline.model import BaselineInputError
 
     names = _split_names(splits)
     try:
@@ -741,7 +747,7 @@ def baseline_evaluate_command(checkpoint, data_root, splits, out_dir, categories
             checkpoint, data_root, out_dir, splits=names, categories=_names(categories) or None, refine=refine,
             batch_size=batch_size, num_workers=num_workers, device=device, model_name=model_name, progress=progress,
         )
-    except (EvalError, CheckpointError, PreparedFormatError, BaselineInputError) as err:
+    except _user_errors() as err:
         raise click.ClickException(str(err)) from None
     for key in sorted(summary.solved):
         click.echo(f"{key}: predicted {summary.solved[key]}, already done {summary.skipped[key]}")
@@ -768,7 +774,8 @@ def baseline_evaluate_command(checkpoint, data_root, splits, out_dir, categories
 def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, name_b):
     """Accuracy of EVAL_A minus EVAL_B on the same test images, with a paired-bootstrap
     confidence interval per split (EVAL_A, EVAL_B: folders of `evaluate` or
-    `baseline evaluate`)."""
+    `baseline evaluate`). A folder evaluated with `--subtype both` is compared through
+    its `given` (ground-truth subtype) predictions."""
     import math
 
     from .eval.compare import compare_evaluations, comparison_markdown
@@ -787,7 +794,7 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
     "--out", "out_dir", default="demo-out", show_default=True, type=click.Path(file_okay=False, path_type=str),
     help="Output folder (data, runs, evaluations, figures, results.md); a rerun reuses finished stages.",
 )
-@click.option("--quick", is_flag=True, help="The same pipeline, smaller (about 3 minutes on two CPU cores).")
+@click.option("--quick", is_flag=True, help="The same pipeline, smaller (under 3 minutes on two CPU cores).")
 @click.option(
     "--preset", type=click.Choice(["default", "long", "quick", "smoke"]), default=None,
     help="Sizes by name (--quick = quick; long: twice the training and three times the test images of "

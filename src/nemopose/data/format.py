@@ -85,10 +85,23 @@ class FileFieldError(ValueError):
 
     Attributes:
         path: the file; field: the field path or None; line: 1-based line or None;
-        reason_message: the message without the location.
+        reason_message: the message without the location. When the error was rebuilt
+        from its text alone (see below), path, field and line are None and
+        reason_message is the whole message.
+
+    ``FileFieldError(text)`` with a single argument rebuilds an error from its text, as
+    torch's DataLoader does for an error raised in a worker process (``type(err)(text)``
+    with the worker's whole traceback as the text) and as unpickling does. Only the
+    traceback's last line is kept, so the user reads the same one-line message as
+    without workers.
     """
 
-    def __init__(self, path, message: str, field_name: str | None = None, line: int | None = None):
+    def __init__(self, path, message: str | None = None, field_name: str | None = None, line: int | None = None):
+        if message is None:
+            text = _last_line_of(str(path), type(self).__name__)
+            super().__init__(text)
+            self.path, self.field, self.line, self.reason_message = None, None, None, text
+            return
         where = str(path)
         if line is not None:
             where += f", line {line}"
@@ -99,6 +112,16 @@ class FileFieldError(ValueError):
         self.field = field_name
         self.line = line
         self.reason_message = message
+
+
+def _last_line_of(text: str, class_name: str) -> str:
+    """The message of a formatted traceback (its last line, less ``module.Class: ``);
+    plain messages are returned unchanged."""
+    if "Traceback (most recent call last)" not in text:
+        return text
+    last = text.rstrip().splitlines()[-1]
+    head, sep, rest = last.partition(": ")
+    return rest if sep and head.rsplit(".", 1)[-1] == class_name else last
 
 
 class PreparedFormatError(FileFieldError):

@@ -10,6 +10,8 @@ training needs to continue exactly and everything inference needs, with nothing 
 ``category``            str
 ``mesh_type``           ``'multi_cuboid'``, ``'single_cuboid'`` or ``'cad'``
 ``crop_size``           ``[H, W]`` of the training crops
+``camera``              ``{'focal', 'viewport'}``: the training records' median
+                        intrinsics, or None (optional: older checkpoints lack it)
 ``meshes``              list of ``{'vertices': (V, 3) float, 'faces': (F, 3) int64}``,
                         one per subtype (bank), in subtype order
 ``extractor``           ``FeatureExtractor`` state dict
@@ -31,6 +33,7 @@ from __future__ import annotations
 import os
 import re
 import tempfile
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -131,10 +134,16 @@ def resolve_checkpoint(path_or_run_dir) -> Path:
 def read_checkpoint_file(path: Path, map_location="cpu") -> dict:
     """``torch.load`` (tensors and plain data only) with a :class:`CheckpointError` naming
     the file when the bytes cannot be read."""
+    if not zipfile.is_zipfile(path):  # torch.save writes zip archives; anything else is foreign or torn
+        raise CheckpointError(
+            f"{path}: not a checkpoint file (checkpoints are torch.save zip archives; this one is not, or it is cut short)"
+        )
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # noqa: BLE001 - unpickling foreign or torn bytes can raise almost any error type
-        raise CheckpointError(f"{path}: cannot read checkpoint ({type(err).__name__}: {err})") from err
+        # torch's own text goes on with advice on weights_only that does not apply here
+        reason = str(err).strip().split(". ")[0]
+        raise CheckpointError(f"{path}: cannot read checkpoint ({type(err).__name__}: {reason})") from err
 
 
 def read_run_checkpoint(
@@ -190,6 +199,8 @@ class TrainedNeMo:
         mesh_type: ``'multi_cuboid'``, ``'single_cuboid'`` or ``'cad'``.
         category: the category name.
         crop_size: ``(H, W)`` of the training crops (inference uses the same crops).
+        camera: ``(focal, viewport)`` of the training images (their median), which
+            ``infer`` assumes for plain images; None when the checkpoint does not say.
         config: the run's :class:`~nemopose.engine.config.TrainConfig`.
         step: optimiser steps the model was trained for.
         path: the checkpoint file.
@@ -204,6 +215,7 @@ class TrainedNeMo:
     config: object
     step: int = 0
     path: str = ""
+    camera: tuple[float, float] | None = None
 
 
 def build_models(state: dict, device="cpu"):
@@ -241,6 +253,14 @@ def load_for_inference(path_or_run_dir, device="cpu") -> TrainedNeMo:
     if len(meshes) != bank.num_subtypes or any(m.num_vertices != int(n) for m, n in zip(meshes, bank.num_vertices)):
         raise CheckpointError(f"{path}: field 'meshes' does not match the vertex banks")
     h, w = (int(v) for v in state["crop_size"])
+    camera = state.get("camera")
+    if camera is not None:
+        try:
+            camera = (float(camera["focal"]), float(camera["viewport"]))
+        except (KeyError, TypeError, ValueError) as err:
+            raise CheckpointError(f"{path}: malformed field 'camera' ({err!r}); expected {{'focal': f, 'viewport': v}}") from err
+        if not (camera[0] > 0 and camera[1] > 0):
+            raise CheckpointError(f"{path}: field 'camera' must hold positive focal and viewport; got {camera}")
     return TrainedNeMo(
         extractor=extractor.eval(),
         mesh_model=bank.eval(),
@@ -251,4 +271,5 @@ def load_for_inference(path_or_run_dir, device="cpu") -> TrainedNeMo:
         config=config,
         step=int(state["step"]),
         path=path,
+        camera=camera,
     )

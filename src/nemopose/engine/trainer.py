@@ -412,6 +412,7 @@ class Trainer(StepTrainer):
             "category": self.config.category or getattr(self.dataset, "category", ""),
             "mesh_type": self.dataset.mesh_type,
             "crop_size": list(self.crop_size),
+            "camera": self.training_camera(),
             "meshes": [{"vertices": m.vertices.detach().cpu(), "faces": m.faces.detach().cpu()} for m in self.meshes],
             "extractor": {k: v.detach().cpu() for k, v in D.unwrap(self.model).state_dict().items()},
             "banks": {k: v.detach().cpu() for k, v in self.bank.state_dict().items()},
@@ -423,6 +424,17 @@ class Trainer(StepTrainer):
             "steps_per_epoch": self.steps_per_epoch,
             "num_samples": self.num_samples,
             "rng": _rng_state(),
+        }
+
+    def training_camera(self) -> dict | None:
+        """``{'focal', 'viewport'}``: the training records' median intrinsics (what
+        ``infer`` assumes for plain images), or None when the dataset has no records."""
+        records = getattr(self.dataset, "records", None)
+        if not records:
+            return None
+        return {
+            "focal": float(np.median([r.focal for r in records])),
+            "viewport": float(np.median([r.viewport for r in records])),
         }
 
     def make_loader(self, start_step: int, end_step: int):

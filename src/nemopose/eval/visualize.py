@@ -9,9 +9,12 @@ occluder localisation and the loss landscape around the ground truth.
 the model's crop (aspect kept, zero padding), the principal point is put at the crop
 centre and the object centre is optimised too (``translation``), since nothing says
 where the object is. The subtype is unknown, so every subtype's mesh is tried. The
-camera is PASCAL3D+'s (focal 1, viewport 3000) unless given. Output: ``poses.jsonl``
-(one line per file, angles in radians and degrees) and ``<stem>_overlay.png``
-(the crop with the mesh at the predicted pose, beside the occluder map).
+camera is the one the model was trained with (the checkpoint's ``camera``: the
+training images' median focal and viewport) unless given, else PASCAL3D+'s (focal 1,
+viewport 3000); a model trained on ``synth --image-scale s`` data expects viewport
+``3000 s``. Output: ``poses.jsonl`` (one line per file, angles in radians and degrees)
+and ``<stem>_overlay.png`` (the crop with the mesh at the predicted pose, beside the
+occluder map).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import numpy as np
 import torch
 
 from ..data.format import atomic_write_text
+from ..geometry import PASCAL3D_FOCAL, PASCAL3D_VIEWPORT, PascalCamera
 from .evaluate import EvalError, build_solver
 from .figures import loss_landscapes, mesh_overlay, occluder_image, predicted_offsets_deg, save_panels, save_png
 
@@ -43,8 +47,6 @@ def _load_model(checkpoint, device):
 
 
 def _camera(row: dict, focal, viewport) -> PascalCamera:
-    from ..geometry import PascalCamera
-
     f64 = lambda v: torch.tensor([float(v)], dtype=torch.float64)  # noqa: E731
     return PascalCamera(
         f64(row["azimuth"]), f64(row["elevation"]), f64(row["theta"]), f64(row["distance"]),
@@ -172,8 +174,8 @@ def infer(
     *,
     pose_config=None,
     clutter_centers: int = 1,
-    focal: float = 1.0,
-    viewport: float = 3000.0,
+    focal: float | None = None,
+    viewport: float | None = None,
     batch_size: int = 8,
     device: str = "auto",
     overlays: bool = True,
@@ -182,13 +184,19 @@ def infer(
 
     Returns the rows written to ``<out_dir>/poses.jsonl``: ``file``, ``azimuth``,
     ``elevation``, ``theta`` (radians) and ``*_deg``, ``distance``, ``subtype``,
-    ``loss``, ``principal`` (crop pixels) and ``centre`` (the object centre in the
-    original image's pixels).
+    ``loss``, ``principal`` (crop pixels), ``centre`` (the object centre in the
+    original image's pixels), ``focal`` and ``viewport`` (the camera used).
+
+    ``focal`` / ``viewport``: None takes the training camera stored in the checkpoint,
+    or PASCAL3D+'s (1, 3000) when the checkpoint has none.
     """
     from ..pose import PoseConfig
 
     pose_config = pose_config or PoseConfig(translation=True)
     trained, dev = _load_model(checkpoint, device)
+    default_focal, default_viewport = trained.camera or (PASCAL3D_FOCAL, PASCAL3D_VIEWPORT)
+    focal = default_focal if focal is None else float(focal)
+    viewport = default_viewport if viewport is None else float(viewport)
     solver = build_solver(trained, pose_config, dev, clutter_centers)
     files = _image_files(inputs)
     H, W = trained.crop_size
@@ -215,6 +223,8 @@ def infer(
                 elevation_deg=math.degrees(rec["elevation"]),
                 theta_deg=math.degrees(rec["theta"]),
                 centre=[(px - x0) / scale, (py - y0) / scale],
+                focal=focal,
+                viewport=viewport,
             )
             rows.append(row)
             if overlays:

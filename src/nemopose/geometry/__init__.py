@@ -1,10 +1,12 @@
 """Geometry in the PASCAL3D+ convention: rotations, the camera, projection, pose error."""
 
-from .camera import PascalCamera, camera_position, project_points
+from .camera import PASCAL3D_FOCAL, PASCAL3D_VIEWPORT, PascalCamera, camera_position, project_points
 from .rotations import pose_to_rotation, rot_x, rot_z, rotation_error, rotation_to_pose
 
 __all__ = [
     "PascalCamera",
+    "PASCAL3D_FOCAL",
+    "PASCAL3D_VIEWPORT",
     "camera_position",
     "project_points",
     "pose_to_rotation",

@@ -24,7 +24,10 @@ import torch
 
 from .rotations import pose_to_rotation, rot_x, rot_z
 
-__all__ = ["PascalCamera", "camera_position", "project_points"]
+__all__ = ["PascalCamera", "camera_position", "project_points", "PASCAL3D_FOCAL", "PASCAL3D_VIEWPORT"]
+
+#: PASCAL3D+'s intrinsics at full resolution; ``synth --image-scale s`` data uses ``s * 3000``.
+PASCAL3D_FOCAL, PASCAL3D_VIEWPORT = 1.0, 3000.0
 
 
 def camera_position(azimuth, elevation, distance) -> torch.Tensor:
@@ -53,8 +56,8 @@ def project_points(
     theta,
     distance,
     principal,
-    focal=1.0,
-    viewport=3000.0,
+    focal=PASCAL3D_FOCAL,
+    viewport=PASCAL3D_VIEWPORT,
 ) -> torch.Tensor:
     """Project CAD points to pixels step by step as the PASCAL3D+ toolkit does.
 
@@ -119,8 +122,8 @@ class PascalCamera:
     theta: torch.Tensor
     distance: torch.Tensor
     principal: torch.Tensor
-    focal: torch.Tensor | float = 1.0
-    viewport: torch.Tensor | float = 3000.0
+    focal: torch.Tensor | float = PASCAL3D_FOCAL
+    viewport: torch.Tensor | float = PASCAL3D_VIEWPORT
 
     def __post_init__(self):
         a = torch.as_tensor(self.azimuth)

@@ -21,7 +21,9 @@ without it at test time; here one layer (with bias) is used everywhere.
 
 from __future__ import annotations
 
+import pickle
 import urllib.error
+import zipfile
 from typing import Literal, Sequence
 
 import torch
@@ -75,18 +77,30 @@ def _torchvision_resnet(backbone: str, pretrained: str, progress: bool) -> nn.Mo
         return net
     url = weights.url
     cache_file = f"{torch.hub.get_dir()}/checkpoints/{url.rsplit('/', 1)[-1]}"
+    advice = (
+        f"Download that file on a machine with network access and place it at "
+        f"{cache_file} (the torch hub cache, see torch.hub.get_dir() / $TORCH_HOME), "
+        f"or train from scratch with --pretrained none."
+    )
     try:
         state = torch.hub.load_state_dict_from_url(url, map_location="cpu", progress=progress, check_hash=True)
-    except (urllib.error.URLError, OSError, RuntimeError) as err:
-        # URLError/OSError: no network or unwritable cache; RuntimeError: hash mismatch
-        # or a truncated file.
+    except (urllib.error.URLError, OSError) as err:  # no network, or an unwritable cache
         raise PretrainedWeightsUnavailable(
-            f"could not load ImageNet weights for {backbone} ({weights}) from {url}: {err}. "
-            f"Download that file on a machine with network access and place it at "
-            f"{cache_file} (the torch hub cache, see torch.hub.get_dir() / $TORCH_HOME), "
-            f"or train from scratch with --pretrained none."
+            f"could not load ImageNet weights for {backbone} ({weights}) from {url}: {err}. {advice}"
         ) from err
-    net.load_state_dict(state)
+    except (RuntimeError, ValueError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile) as err:
+        # a hash mismatch, or a corrupt / foreign cached file that fails to unpickle
+        raise PretrainedWeightsUnavailable(
+            f"{cache_file}: not readable as the ImageNet weights of {backbone} ({weights}; "
+            f"{type(err).__name__}: {err}). Delete it, or replace it with the file from {url}. {advice}"
+        ) from err
+    try:
+        net.load_state_dict(state)
+    except RuntimeError as err:  # the file holds other weights (missing keys, other shapes)
+        raise PretrainedWeightsUnavailable(
+            f"{cache_file}: does not hold the ImageNet weights of {backbone} ({weights}; {err}). "
+            f"Delete it, or replace it with the file from {url}."
+        ) from err
     return net
 
 

@@ -277,7 +277,6 @@ def _covered_terms_torch(camera, mesh_set: MeshSet, mesh_index, scores: ImageSco
     h, w = scores.size
     points_pix = camera.to_pixels(mesh_set.vertices[mesh_index].to(camera.azimuth.dtype), min_depth=_MIN_DEPTH)
     B = points_pix.shape[0]
-    device = points_pix.device
     faces = mesh_set.faces
     face_range = mesh_set.face_range(mesh_index)
     # the renderer's device-agnostic face selection, also on the CPU: this path is the

@@ -36,7 +36,7 @@ from typing import Sequence
 
 import torch
 
-from ..geometry import PascalCamera, camera_position
+from ..geometry import PASCAL3D_FOCAL, PASCAL3D_VIEWPORT, PascalCamera, camera_position
 from .grid import INIT_GRIDS, class_distance, init_poses
 from .objective import (
     OBJECTIVE_BACKENDS,
@@ -403,8 +403,8 @@ class PoseSolver:
         self,
         features: torch.Tensor,
         principal,
-        focal=1.0,
-        viewport=3000.0,
+        focal=PASCAL3D_FOCAL,
+        viewport=PASCAL3D_VIEWPORT,
         subtype=None,
         *,
         stride: float = 8.0,

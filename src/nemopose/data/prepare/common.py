@@ -110,8 +110,8 @@ class PrepareError(FileFieldError):
         path, field: where the problem is; reason: a key of :data:`REASONS` or None.
     """
 
-    def __init__(self, path, message: str, field_name: str | None = None, reason: str | None = None):
-        super().__init__(path, message, field_name)
+    def __init__(self, path, message: str | None = None, field_name: str | None = None, reason: str | None = None):
+        super().__init__(path, message, field_name)  # one argument: rebuilt from its text
         self.reason = reason
 
 
