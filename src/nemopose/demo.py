@@ -87,18 +87,18 @@ class DemoSettings:
 PRESETS: dict[str, DemoSettings] = {
     # about 15 minutes on two CPU cores
     "default": DemoSettings(
-        categories=("car",), n_train=1200, n_test=100, image_scale=0.25, cuboid_vertices=120, nemo_epochs=5,
+        categories=("car",), n_train=1200, n_test=100, image_scale=0.25, cuboid_vertices=480, nemo_epochs=5,
         baseline_epochs=5, decoder_channels=(128, 64), single_from_multi=True, single_epochs=1, seen_epochs=2,
     ),
     # about 30 minutes on two CPU cores: twice the training of "default", three times the
     # test images (narrower confidence intervals)
     "long": DemoSettings(
-        categories=("car",), n_train=1200, n_test=300, image_scale=0.25, cuboid_vertices=120, nemo_epochs=10,
+        categories=("car",), n_train=1200, n_test=300, image_scale=0.25, cuboid_vertices=480, nemo_epochs=10,
         baseline_epochs=10, decoder_channels=(128, 64), single_from_multi=True, single_epochs=2, seen_epochs=4,
     ),
     # about 3 minutes on two CPU cores: the same pipeline, smaller
     "quick": DemoSettings(
-        categories=("car",), n_train=300, n_test=20, image_scale=0.25, cuboid_vertices=120, nemo_epochs=2,
+        categories=("car",), n_train=300, n_test=20, image_scale=0.25, cuboid_vertices=480, nemo_epochs=2,
         baseline_epochs=2, single_from_multi=True, single_epochs=1, seen_epochs=1, pose_steps=100, figures=1,
     ),
     # seconds: only proves the pipeline runs (the CI smoke test)
