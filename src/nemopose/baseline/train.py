@@ -39,7 +39,7 @@ from ..engine.batches import STREAM_AUGMENT, StepBatchSampler, sample_seed, step
 from ..engine.checkpoint import latest_checkpoint
 from ..engine.config import ConfigError
 from ..engine.schedule import learning_rate
-from ..engine.trainer import METRICS_FILE, NonFiniteLossError, StepTrainer, TrainResult, trim_metrics
+from ..engine.trainer import METRICS_FILE, NonFiniteLossError, StepTrainer, TrainResult, adam_optimizer, trim_metrics
 from .checkpoint import BASELINE_CHECKPOINT_FORMAT, BASELINE_CHECKPOINT_VERSION, load_baseline_checkpoint
 from .config import RESUMABLE_FIELDS, BaselineConfig, config_from_json, load_baseline_config, save_baseline_config
 from .model import InputLayout, PoseClassifier
@@ -180,7 +180,7 @@ class BaselineTrainer(StepTrainer):
         if state is not None:
             model.load_state_dict(state["model"])
         model = D.convert_batchnorm(model, "sync", ctx).to(self.device)
-        self.optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        self.optimizer = adam_optimizer(model.parameters(), config.lr, config.weight_decay)
         self.step = 0
         if state is not None:
             self.optimizer.load_state_dict(state["optimizer"])
