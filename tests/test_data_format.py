@@ -12,6 +12,7 @@ from nemopose.data.format import (
     PreparedFormatError,
     Record,
     azimuth_is_seen,
+    open_for_append,
     read_manifest,
     read_records,
     split_seen_unseen,
@@ -155,3 +156,20 @@ def test_split_seen_unseen_partitions_in_order():
     seen, unseen = split_seen_unseen(records)
     assert [r.id for r in seen] == ["0", "2", "4"]
     assert [r.id for r in unseen] == ["1", "3"]
+
+
+def test_open_for_append_cuts_a_torn_last_line_and_keeps_whole_ones(tmp_path):
+    log = tmp_path / "new" / "log.jsonl"
+    with open_for_append(log) as f:  # a missing file and folder are created
+        f.write('{"a": 1}\n')
+    log.write_text(log.read_text() + '{"a": 2, "b')  # killed mid-write
+    with open_for_append(log) as f:
+        f.write('{"a": 3}\n')
+    assert [json.loads(line)["a"] for line in log.read_text().splitlines()] == [1, 3]
+    with open_for_append(log) as f:  # a whole last line is kept
+        f.write('{"a": 4}\n')
+    assert log.read_text().count("\n") == 3
+    log.write_text('{"only": "torn')
+    with open_for_append(log) as f:
+        f.write("é\n")
+    assert log.read_text(encoding="utf-8") == "é\n"

@@ -52,6 +52,7 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
         single = json.loads((out / "runs" / "car" / f"nemo-single_cuboid{suffix}" / "config.json").read_text())
         assert single["init_from"] == str(out / "runs" / "car" / f"nemo-multi_cuboid{suffix}")
     assert "fine-tuned for 1 epoch(s) from the MultiCuboid backbone" in text
+    assert "master seed 0 (benchmark draw and training runs)" in text
 
     # a rerun reuses every finished stage
     again = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu"])
@@ -107,3 +108,22 @@ def test_long_preset_is_the_default_recipe_trained_longer_and_tested_on_more_ima
     for name, factor in scaled.items():
         assert long.pop(name) == factor * default.pop(name), name
     assert long == default  # the same benchmark, model and solver otherwise
+
+
+def test_demo_seed_repeats_the_whole_experiment_with_another_draw_and_training_seed(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    import nemopose.demo as demo
+
+    seen = []
+    monkeypatch.setattr(demo, "run_demo", lambda out, settings, **kw: seen.append(settings))
+    result = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--seed", "3", "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    assert seen == [replace(demo.PRESETS["smoke"], seed=3)]
+    # the seed reaches every training run (the benchmark's SynthConfig takes settings.seed directly)
+    nemo = demo._nemo_config(seen[0], tmp_path, "car", "multi_cuboid", "train", "cpu")
+    assert nemo.seed == 3 and demo._baseline_overrides(seen[0], "train", "cpu")["seed"] == 3
+    # without --seed, the preset's own
+    CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(tmp_path)])
+    assert seen[1] == demo.PRESETS["smoke"]
+    assert CliRunner().invoke(main, ["demo", "--seed", "-1", "--out", str(tmp_path)]).exit_code != 0

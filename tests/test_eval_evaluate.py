@@ -105,6 +105,22 @@ def test_resume_skips_finished_images(toy, unsharded, tmp_path):
     assert summary.solved == {"test.given": 0} and model.extractor.calls == 2
 
 
+def test_resume_after_a_kill_mid_write_of_the_shard_file(toy, unsharded, tmp_path):
+    """The realistic kill: rows are appended to the shard file while solving, so that is
+    where a torn line is left; the resumed run appends after it."""
+    out, _ = unsharded
+    first = _rows(out)
+    run = tmp_path / "killed"
+    (run / "predictions" / "box").mkdir(parents=True)
+    (run / "predictions" / "box" / "settings.json").write_text((out / "predictions" / "box" / "settings.json").read_text())
+    lines = [json.dumps(r, sort_keys=True) for r in first[:3]]
+    (run / "predictions" / "box" / "test.given.rank0.jsonl").write_text("\n".join(lines) + "\n" + lines[0][:30])
+    summary = evaluate(oracle_model(toy), toy, run, splits=("test",), pose_config=CONFIG, subtype="given", batch_size=4,
+                       num_workers=0, device="cpu", progress=False)
+    assert summary.solved == {"test.given": 3} and summary.skipped == {"test.given": 3}
+    assert [r["id"] for r in _rows(run)] == [r["id"] for r in first]
+
+
 def test_other_settings_in_the_same_folder_are_refused(toy, unsharded):
     out, _ = unsharded
     with pytest.raises(EvalError, match=r"settings\.json.*'pose'"):

@@ -142,6 +142,74 @@ def test_infer_assumes_the_training_camera_stored_with_the_model(toy, tmp_path):
     assert {(r["focal"], r["viewport"]) for r in unknown} == {(1.0, 3000.0)}
 
 
+def _counting_solver(monkeypatch) -> list[int]:
+    """Patch infer's solver so that each solve records how many images it was given."""
+    import importlib
+
+    visualize_module = importlib.import_module("nemopose.eval.visualize")  # the package exports a function of that name
+    solved = []
+
+    def build(*args, **kwargs):
+        solver = build_solver(*args, **kwargs)
+        solve = solver.solve
+        solver.solve = lambda features, *a, **k: solved.append(len(features)) or solve(features, *a, **k)
+        return solver
+
+    monkeypatch.setattr(visualize_module, "build_solver", build)
+    return solved
+
+
+def test_infer_resumes_and_solves_only_images_without_a_row(toy, tmp_path, monkeypatch):
+    solved = _counting_solver(monkeypatch)
+    images = sorted((toy / "box" / "train" / "images").glob("*.png"))
+    config = PoseConfig(translation=True, steps=5)
+    first = infer(oracle_model(toy), images[:2], tmp_path, pose_config=config, batch_size=1, device="cpu")
+    assert solved == [1, 1]
+    poses = tmp_path / "poses.jsonl"
+    # a run killed while writing its last row leaves a torn line: that image is solved again
+    text = poses.read_text()
+    poses.write_text(text + text.splitlines()[0][:40])
+    again = infer(oracle_model(toy), images[1::-1] + [images[2]], tmp_path, pose_config=config, batch_size=1, device="cpu")
+    assert solved == [1, 1, 1]  # only the third image
+    assert [r["file"] for r in again] == [str(images[1]), str(images[0]), str(images[2])]
+    assert again[:2] == first[::-1]  # the finished rows are read back, not recomputed
+    lines = [json.loads(line) for line in poses.read_text().splitlines() if line.endswith("}")]
+    assert [r["file"] for r in lines] == [str(p) for p in images]
+    # everything finished: nothing is solved, and the rows come back in input order
+    assert infer(oracle_model(toy), images, tmp_path, pose_config=config, device="cpu") == [again[1], again[0], again[2]]
+    assert solved == [1, 1, 1]
+    # other settings into the same folder are refused, naming the field
+    with pytest.raises(EvalError, match=r"infer-settings.json.*'viewport'"):
+        infer(oracle_model(toy), images, tmp_path, pose_config=config, viewport=123.0, device="cpu")
+    with pytest.raises(EvalError, match=r"infer-settings.json.*'pose'"):
+        infer(oracle_model(toy), images, tmp_path, pose_config=PoseConfig(translation=True, steps=6), device="cpu")
+
+
+def test_infer_overlays_of_files_with_the_same_stem_do_not_overwrite_each_other(toy, tmp_path):
+    source = sorted((toy / "box" / "train" / "images").glob("*.png"))
+    for folder, image in (("a", source[0]), ("b", source[1])):
+        (tmp_path / folder).mkdir()
+        (tmp_path / folder / "x.png").write_bytes(image.read_bytes())
+    inputs = [tmp_path / "a", tmp_path / "b", tmp_path / "a" / "x.png"]  # the last one is a repeat
+    rows = infer(oracle_model(toy), inputs, tmp_path / "out", pose_config=PoseConfig(translation=True, steps=0), device="cpu")
+    assert [r["overlay"] for r in rows] == ["x_overlay.png", "x-2_overlay.png"]
+    first, second = (np.asarray(Image.open(tmp_path / "out" / r["overlay"])) for r in rows)
+    assert first.shape == second.shape and not np.array_equal(first, second)
+
+
+def test_infer_reads_photos_upright_by_their_exif_orientation(tmp_path):
+    from nemopose.eval.visualize import _read_rgb
+
+    pixels = np.zeros((10, 20, 3), dtype=np.uint8)
+    pixels[:, :5] = 255  # a white band at the left of the stored image
+    exif = Image.Exif()
+    exif[0x0112] = 6  # "rotate 90 degrees clockwise to display", as phones write it
+    Image.fromarray(pixels).save(tmp_path / "phone.jpg", exif=exif, quality=95)
+    upright = _read_rgb(tmp_path / "phone.jpg")
+    assert upright.shape == (20, 10, 3)
+    assert upright[:5].mean() > 200 and upright[8:].mean() < 50  # the band is now at the top
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 @pytest.mark.parametrize("command", ["evaluate", "infer", "visualize", "baseline evaluate"])
 def test_device_cuda_without_cuda_is_a_one_line_error(tmp_path, command):

@@ -182,6 +182,9 @@ def test_resume_after_an_interruption_and_settings_mismatch(made, tmp_path):
     finally:
         generate_module._make_task = original
     assert files(out) == before and (out / "manifest.json").is_file()
+    # the torn line was cut off when the log was opened again, not left for a later append to glue onto
+    log = (out / CATEGORY / ".synth_progress.jsonl").read_text()
+    assert log.endswith("\n") and all(json.loads(line)["split"] == "train" for line in log.splitlines())
     with pytest.raises(SynthConfigMismatch, match="seed differ"):
         generate_synthetic(out, SynthConfig(n_train=2, **dict(CONFIG, n_test=0, seed=5)), workers=1, progress=False)
     foreign = tmp_path / "foreign"

@@ -538,12 +538,14 @@ def prepare_objectnet3d_command(root, categories, objects, test_list, **common):
 )
 @click.option("--batch-size", type=click.IntRange(min=1), default=8, show_default=True, help="Images per batch.")
 @click.option("--overlays/--no-overlays", default=True, show_default=True, help="Write <stem>_overlay.png per image.")
+@click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
 @_pose_options(translation_default=True)
-def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, overlays, **pose):
+def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, overlays, progress, **pose):
     """Poses of plain JPEG/PNG images of the model's category, with overlays.
 
     Writes OUT/poses.jsonl (angles in radians and degrees; subtype is the 0-based mesh
-    index, cad_index - 1) and OUT/<stem>_overlay.png per image.
+    index, cad_index - 1) and OUT/<stem>_overlay.png per image. A rerun into the same
+    OUT solves only the images that are not in poses.jsonl yet.
     """
     from .eval.visualize import infer
 
@@ -551,7 +553,7 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, over
     try:
         rows = infer(
             checkpoint, list(inputs), out_dir, pose_config=_pose_config(**pose), clutter_centers=centers, focal=focal,
-            viewport=viewport, batch_size=batch_size, device=device, overlays=overlays,
+            viewport=viewport, batch_size=batch_size, device=device, overlays=overlays, progress=progress,
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
@@ -802,15 +804,24 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
 )
 @click.option("--ablations", is_flag=True, help="Also the w/o-outlier, w/o-subtype and initial-pose-count ablations (Tables 4, 5).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="Device for training and pose solving.")
-def demo_command(out_dir, quick, preset, ablations, device):
+@click.option(
+    "--seed", type=click.IntRange(min=0), default=None,
+    help="Master seed of the benchmark draw and of every training run [default: the preset's, 0]; another seed "
+    "repeats the whole experiment independently (use another --out).",
+)
+def demo_command(out_dir, quick, preset, ablations, device, seed):
     """The paper's experiments end to end on the embedded synthetic benchmark: data,
     NeMo (MultiCuboid, SingleCuboid) and baseline training, evaluation on L0-L3 and
     seen/unseen poses, tables and figures."""
+    from dataclasses import replace
+
     from .demo import PRESETS, run_demo
 
     if quick and preset not in (None, "quick"):
         raise click.UsageError("--quick and --preset disagree")
     settings = PRESETS[preset or ("quick" if quick else "default")]
+    if seed is not None:
+        settings = replace(settings, seed=seed)
     try:
         run_demo(out_dir, settings, ablations=ablations, device=device)
     except ValueError as err:  # every nemopose input error is a ValueError naming its source

@@ -378,6 +378,7 @@ def run_demo(
         f"PASCAL3D+; backbone {settings.backbone} trained from scratch"
         + (f" (NeMo-SingleCuboid: fine-tuned for {settings.single_epochs} epoch(s) from the MultiCuboid backbone)"
            if settings.single_from_multi else "")
+        + f"; master seed {settings.seed} (benchmark draw and training runs)"
         + ". Class means weighted by image count; accuracies in percent, MedErr in degrees.\n",
         "## Table 1: pose estimation under occlusion (L0 = no occluder)\n",
         _metrics_table(table1, ("L0", "L1", "L2", "L3")),

@@ -150,6 +150,21 @@ def atomic_write_text(path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def open_for_append(path):
+    """Open a JSON-lines log for appending (text, UTF-8), after cutting off a torn last
+    line: the bytes after its last newline, left by a process killed mid-write. Without
+    the cut, the first line appended would be glued to the torn one and corrupt the file
+    for every later reader."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.is_file():
+        with open(path, "rb+") as f:
+            data = f.read()
+            if data and not data.endswith(b"\n"):
+                f.truncate(data.rfind(b"\n") + 1)  # rfind is -1 when the only line is torn
+    return open(path, "a", encoding="utf-8")
+
+
 def _encode_image(array: np.ndarray, suffix: str, quality: int = 95) -> bytes:
     import io
 

@@ -42,7 +42,7 @@ from typing import Sequence
 
 import torch
 
-from ..data.format import PreparedFormatError, atomic_write_text
+from ..data.format import PreparedFormatError, atomic_write_text, open_for_append
 from .metrics import category_table_markdown, metrics_by_category, pose_errors, table1_markdown
 
 __all__ = [
@@ -115,8 +115,9 @@ def _shard_files(out_dir, category, split, mode) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.name.startswith(prefix) and p.name.endswith(".jsonl"))
 
 
-def read_predictions(path) -> list[dict]:
-    """The JSON lines of a prediction file ([] when it does not exist).
+def read_predictions(path, key: str = "id") -> list[dict]:
+    """The JSON lines of a prediction file ([] when it does not exist); every line must
+    hold the field ``key`` (``id`` for dataset predictions, ``file`` for ``infer``'s).
 
     A torn last line (a run killed while writing) is ignored; any other malformed line
     raises :class:`EvalError` naming the file and the line.
@@ -136,8 +137,8 @@ def read_predictions(path) -> list[dict]:
                 log.warning("%s: ignoring a torn last line", path)
                 continue
             raise EvalError(f"{path}: line {number} is not valid JSON ({err.msg})") from err
-        if not isinstance(row, dict) or "id" not in row:
-            raise EvalError(f"{path}: line {number} is not a prediction (field 'id' missing)")
+        if not isinstance(row, dict) or key not in row:
+            raise EvalError(f"{path}: line {number} is not a prediction (field {key!r} missing)")
         rows.append(row)
     return rows
 
@@ -151,8 +152,7 @@ def _done_ids(out_dir, category, split, mode) -> set[str]:
 
 def append_rows(path: Path, rows: Sequence[dict]) -> None:
     """Append prediction lines durably (flush + fsync: a killed run keeps what it wrote)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a", encoding="utf-8") as f:
+    with open_for_append(path) as f:
         for row in rows:
             f.write(json.dumps(row, sort_keys=True) + "\n")
         f.flush()
@@ -177,6 +177,14 @@ def merge_shards(out_dir, category: str, split: str, mode: str, order: Sequence[
     return merged
 
 
+def pose_settings_json(pose_config) -> dict:
+    """The fields of a :class:`~nemopose.pose.PoseConfig` that change a prediction (the
+    solver's batch size and backend do not), as JSON values."""
+    settings = {k: v for k, v in asdict(pose_config).items() if k not in ("batch_size", "backend")}
+    settings["betas"] = list(pose_config.betas)
+    return settings
+
+
 def check_settings(out_dir, category: str, settings: dict) -> None:
     """Refuse to mix predictions made with different settings in one folder.
 
@@ -185,8 +193,12 @@ def check_settings(out_dir, category: str, settings: dict) -> None:
     name (cosmetic) and the checkpoint's file path may change, and are then updated.
     Shared by ``nemopose evaluate`` and ``nemopose baseline evaluate``.
     """
-    path = prediction_dir(out_dir, category) / "settings.json"
-    cosmetic = ("model", "checkpoint")
+    check_settings_file(prediction_dir(out_dir, category) / "settings.json", settings)
+
+
+def check_settings_file(path: Path, settings: dict, cosmetic: Sequence[str] = ("model", "checkpoint")) -> None:
+    """:func:`check_settings` against the settings file ``path`` (written when missing)."""
+    path, settings = Path(path), json.loads(json.dumps(settings))  # compared as read back
     if path.is_file():
         try:
             old = json.loads(path.read_text(encoding="utf-8"))
@@ -339,13 +351,10 @@ def evaluate(
         trained = checkpoint if isinstance(checkpoint, TrainedNeMo) else load_for_inference(checkpoint, dev)
         category = trained.category
         solver = build_solver(trained, pose_config, dev, clutter_centers)
-        # what changes a prediction (the solver's batch size and backend do not)
-        pose_settings = {k: v for k, v in asdict(pose_config).items() if k not in ("batch_size", "backend")}
-        pose_settings["betas"] = list(pose_config.betas)
         settings = dict(
             model=model_name or default_model_name(trained.mesh_type),
             mesh_type=trained.mesh_type,
-            pose=pose_settings,
+            pose=pose_settings_json(pose_config),
             clutter_centers=clutter_centers,
             checkpoint=str(trained.path),
             checkpoint_step=trained.step,

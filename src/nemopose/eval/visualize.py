@@ -14,12 +14,12 @@ training images' median focal and viewport) unless given, else PASCAL3D+'s (foca
 viewport 3000); a model trained on ``synth --image-scale s`` data expects viewport
 ``3000 s``. Output: ``poses.jsonl`` (one line per file, angles in radians and degrees)
 and ``<stem>_overlay.png`` (the crop with the mesh at the predicted pose, beside the
-occluder map).
+occluder map). A rerun into the same folder solves only the images not yet in
+``poses.jsonl``.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Sequence
@@ -27,7 +27,6 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..data.format import atomic_write_text
 from ..geometry import PASCAL3D_FOCAL, PASCAL3D_VIEWPORT, PascalCamera
 from .evaluate import EvalError, build_solver
 from .figures import loss_landscapes, mesh_overlay, occluder_image, predicted_offsets_deg, save_panels, save_png
@@ -143,26 +142,43 @@ def letterbox(image: np.ndarray, size: tuple[int, int]):
 
 
 def _image_files(inputs) -> list[Path]:
+    """The image files named by ``inputs`` (files, or folders of JPEG/PNG), each once, in order."""
     inputs = [Path(p) for p in ([inputs] if isinstance(inputs, (str, Path)) else inputs)]
-    files = []
+    files: dict[Path, Path] = {}  # resolved -> as given
     for p in inputs:
         if p.is_dir():
-            files += sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_SUFFIXES)
+            found = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_SUFFIXES)
         elif p.is_file():
-            files.append(p)
+            found = [p]
         else:
             raise EvalError(f"{p}: no such image file or folder")
+        for q in found:
+            files.setdefault(q.resolve(), q)
     if not files:
         raise EvalError(f"{', '.join(map(str, inputs))}: no JPEG or PNG images found")
-    return files
+    return list(files.values())
+
+
+def _overlay_names(files: Sequence[Path]) -> list[str]:
+    """``<stem>_overlay.png`` per file; files that share a stem (``a/x.jpg``, ``b/x.png``)
+    get ``<stem>-2_overlay.png``, ``-3``, ... in input order, so none overwrites another."""
+    seen: dict[str, int] = {}
+    names = []
+    for path in files:
+        seen[path.stem] = seen.get(path.stem, 0) + 1
+        suffix = "" if seen[path.stem] == 1 else f"-{seen[path.stem]}"
+        names.append(f"{path.stem}{suffix}_overlay.png")
+    return names
 
 
 def _read_rgb(path: Path) -> np.ndarray:
-    from PIL import Image, UnidentifiedImageError
+    """(H, W, 3) uint8 RGB of an image file, upright as a viewer shows it (EXIF orientation
+    applied: phone photos are often stored sideways with an orientation tag)."""
+    from PIL import Image, ImageOps, UnidentifiedImageError
 
     try:
         with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"))
+            return np.asarray(ImageOps.exif_transpose(im).convert("RGB"))
     except (UnidentifiedImageError, OSError) as err:
         raise EvalError(f"{path}: not a readable image ({err})") from err
 
@@ -179,31 +195,56 @@ def infer(
     batch_size: int = 8,
     device: str = "auto",
     overlays: bool = True,
+    progress: bool = False,
 ) -> list[dict]:
     """Poses of plain images (files or folders of JPEG/PNG) of the model's category.
 
-    Returns the rows written to ``<out_dir>/poses.jsonl``: ``file``, ``azimuth``,
-    ``elevation``, ``theta`` (radians) and ``*_deg``, ``distance``, ``subtype``,
-    ``loss``, ``principal`` (crop pixels), ``centre`` (the object centre in the
-    original image's pixels), ``focal`` and ``viewport`` (the camera used).
+    Returns one row per input file, in input order, as in ``<out_dir>/poses.jsonl``:
+    ``file`` (as given), ``azimuth``, ``elevation``, ``theta`` (radians) and ``*_deg``,
+    ``distance``, ``subtype``, ``loss``, ``principal`` (crop pixels), ``centre`` (the
+    object centre in the original image's pixels, upright as displayed), ``focal`` and
+    ``viewport`` (the camera used) and ``overlay`` (its file name, or None).
+
+    Resumable: rows are appended per finished batch, and a rerun into the same
+    ``out_dir`` solves only the files that have no row yet; ``out_dir/infer-settings.json``
+    refuses a rerun with other settings (model, camera, solver).
 
     ``focal`` / ``viewport``: None takes the training camera stored in the checkpoint,
     or PASCAL3D+'s (1, 3000) when the checkpoint has none.
     """
     from ..pose import PoseConfig
+    from .evaluate import append_rows, check_settings_file, pose_settings_json, read_predictions
 
     pose_config = pose_config or PoseConfig(translation=True)
     trained, dev = _load_model(checkpoint, device)
     default_focal, default_viewport = trained.camera or (PASCAL3D_FOCAL, PASCAL3D_VIEWPORT)
     focal = default_focal if focal is None else float(focal)
     viewport = default_viewport if viewport is None else float(viewport)
-    solver = build_solver(trained, pose_config, dev, clutter_centers)
     files = _image_files(inputs)
-    H, W = trained.crop_size
+    names = dict(zip(files, _overlay_names(files)))
     out_dir = Path(out_dir)
-    rows = []
-    for start in range(0, len(files), batch_size):
-        part = files[start : start + batch_size]
+    poses_file = out_dir / "poses.jsonl"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    check_settings_file(
+        out_dir / "infer-settings.json",
+        dict(
+            checkpoint=str(trained.path), checkpoint_step=trained.step, category=trained.category,
+            mesh_type=trained.mesh_type, pose=pose_settings_json(pose_config), clutter_centers=clutter_centers,
+            focal=focal, viewport=viewport, overlays=overlays,
+        ),
+        cosmetic=("checkpoint",),
+    )
+    done = {row["file"]: row for row in read_predictions(poses_file, key="file")}
+    todo = [path for path in files if str(path) not in done]
+    solver = build_solver(trained, pose_config, dev, clutter_centers) if todo else None
+    H, W = trained.crop_size
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), desc="infer", unit="img")
+    for start in range(0, len(todo), batch_size):
+        part = todo[start : start + batch_size]
         crops, frames = [], []
         for path in part:
             crop, scale, offset = letterbox(_read_rgb(path), (H, W))
@@ -213,6 +254,7 @@ def infer(
         with torch.no_grad():
             features = trained.extractor(images.to(dev))
         result = solver.solve(features, torch.tensor([W / 2, H / 2]), focal, viewport, subtype=None)
+        rows = []
         for b, (path, rec) in enumerate(zip(part, result.records())):
             scale, (x0, y0) = frames[b]
             px, py = rec["principal"]
@@ -225,12 +267,18 @@ def infer(
                 centre=[(px - x0) / scale, (py - y0) / scale],
                 focal=focal,
                 viewport=viewport,
+                overlay=names[path] if overlays else None,
             )
-            rows.append(row)
             if overlays:
                 overlay = mesh_overlay(crops[b], trained.meshes[rec["subtype"]], _camera(rec, focal, viewport))
                 occ = occluder_image(result.silhouette[b].numpy(), result.occluder[b].numpy(), (H, W))
-                save_png(out_dir / f"{path.stem}_overlay.png", np.concatenate([overlay, occ], axis=1))
-    out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out_dir / "poses.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
-    return rows
+                save_png(out_dir / names[path], np.concatenate([overlay, occ], axis=1))
+            rows.append(row)
+        # the overlays exist before their rows: a row on file means that image is finished
+        append_rows(poses_file, rows)
+        done.update((row["file"], row) for row in rows)
+        if bar is not None:
+            bar.update(len(part))
+    if bar is not None:
+        bar.close()
+    return [done[str(path)] for path in files]

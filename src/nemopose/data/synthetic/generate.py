@@ -35,6 +35,7 @@ from ..format import (
     PreparedFormatError,
     Record,
     atomic_write_text,
+    open_for_append,
     read_manifest,
     save_image,
     save_mask,
@@ -543,8 +544,7 @@ def generate_synthetic(out, config: SynthConfig = SynthConfig(), workers: int = 
     handles = {}
     try:
         for c in config.categories:
-            progress_files[c].parent.mkdir(parents=True, exist_ok=True)
-            handles[c] = open(progress_files[c], "a", encoding="utf-8")
+            handles[c] = open_for_append(progress_files[c])
         bar = tqdm(total=len(tasks), desc="synth", unit="task", disable=not progress)
 
         def finish(task, records):
