@@ -195,6 +195,12 @@ def test_infer_overlays_of_files_with_the_same_stem_do_not_overwrite_each_other(
     assert [r["overlay"] for r in rows] == ["x_overlay.png", "x-2_overlay.png"]
     first, second = (np.asarray(Image.open(tmp_path / "out" / r["overlay"])) for r in rows)
     assert first.shape == second.shape and not np.array_equal(first, second)
+    # a later run into the same folder does not take the names of the earlier overlays either
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "x.png").write_bytes(source[2].read_bytes())
+    (later,) = infer(oracle_model(toy), tmp_path / "c", tmp_path / "out", pose_config=PoseConfig(translation=True, steps=0), device="cpu")
+    assert later["overlay"] == "x-3_overlay.png"
+    assert np.array_equal(np.asarray(Image.open(tmp_path / "out" / "x_overlay.png")), first)
 
 
 def test_infer_reads_photos_upright_by_their_exif_orientation(tmp_path):

@@ -159,16 +159,16 @@ def _image_files(inputs) -> list[Path]:
     return list(files.values())
 
 
-def _overlay_names(files: Sequence[Path]) -> list[str]:
-    """``<stem>_overlay.png`` per file; files that share a stem (``a/x.jpg``, ``b/x.png``)
-    get ``<stem>-2_overlay.png``, ``-3``, ... in input order, so none overwrites another."""
-    seen: dict[str, int] = {}
-    names = []
-    for path in files:
-        seen[path.stem] = seen.get(path.stem, 0) + 1
-        suffix = "" if seen[path.stem] == 1 else f"-{seen[path.stem]}"
-        names.append(f"{path.stem}{suffix}_overlay.png")
-    return names
+def _overlay_name(stem: str, taken: set[str]) -> str:
+    """``<stem>_overlay.png``, or ``<stem>-2_overlay.png``, ``-3``, ... when that name is
+    ``taken`` (files that share a stem, ``a/x.jpg`` and ``b/x.png``, must not overwrite
+    each other's overlay); the name is added to ``taken``."""
+    name, k = f"{stem}_overlay.png", 1
+    while name in taken:
+        k += 1
+        name = f"{stem}-{k}_overlay.png"
+    taken.add(name)
+    return name
 
 
 def _read_rgb(path: Path) -> np.ndarray:
@@ -221,7 +221,6 @@ def infer(
     focal = default_focal if focal is None else float(focal)
     viewport = default_viewport if viewport is None else float(viewport)
     files = _image_files(inputs)
-    names = dict(zip(files, _overlay_names(files)))
     out_dir = Path(out_dir)
     poses_file = out_dir / "poses.jsonl"
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -236,6 +235,8 @@ def infer(
     )
     done = {row["file"]: row for row in read_predictions(poses_file, key="file")}
     todo = [path for path in files if str(path) not in done]
+    taken = {row["overlay"] for row in done.values() if row.get("overlay")}  # by earlier runs into out_dir
+    names = {path: _overlay_name(path.stem, taken) for path in todo}
     solver = build_solver(trained, pose_config, dev, clutter_centers) if todo else None
     H, W = trained.crop_size
     bar = None
