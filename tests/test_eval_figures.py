@@ -177,6 +177,9 @@ def test_infer_resumes_and_solves_only_images_without_a_row(toy, tmp_path, monke
     assert [r["file"] for r in lines] == [str(p) for p in images]
     # everything finished: nothing is solved, and the rows come back in input order
     assert infer(oracle_model(toy), images, tmp_path, pose_config=config, device="cpu") == [again[1], again[0], again[2]]
+    # the same file under another spelling of its path is the same image
+    monkeypatch.chdir(images[0].parent)
+    assert infer(oracle_model(toy), ["./" + images[0].name], tmp_path, pose_config=config, device="cpu") == [first[0]]
     assert solved == [1, 1, 1]
     # other settings into the same folder are refused, naming the field
     with pytest.raises(EvalError, match=r"infer-settings.json.*'viewport'"):

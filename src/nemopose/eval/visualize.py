@@ -233,8 +233,10 @@ def infer(
         ),
         cosmetic=("checkpoint",),
     )
-    done = {row["file"]: row for row in read_predictions(poses_file, key="file")}
-    todo = [path for path in files if str(path) not in done]
+    # keyed by the resolved path, so that "photos/a.jpg" and "./photos/a.jpg" are one image
+    key = lambda file: str(Path(file).resolve())  # noqa: E731
+    done = {key(row["file"]): row for row in read_predictions(poses_file, key="file")}
+    todo = [path for path in files if key(path) not in done]
     taken = {row["overlay"] for row in done.values() if row.get("overlay")}  # by earlier runs into out_dir
     names = {path: _overlay_name(path.stem, taken) for path in todo}
     solver = build_solver(trained, pose_config, dev, clutter_centers) if todo else None
@@ -277,9 +279,9 @@ def infer(
             rows.append(row)
         # the overlays exist before their rows: a row on file means that image is finished
         append_rows(poses_file, rows)
-        done.update((row["file"], row) for row in rows)
+        done.update((key(row["file"]), row) for row in rows)
         if bar is not None:
             bar.update(len(part))
     if bar is not None:
         bar.close()
-    return [done[str(path)] for path in files]
+    return [done[key(path)] for path in files]
