@@ -80,17 +80,21 @@ def test_evaluate_recovers_poses_and_writes_the_tables(toy, unsharded):
     assert cells[1:5] == ["100.0", "100.0", "-", "-"]  # Acc pi/6 at L0, L1; no L2, L3 here
 
 
+def _killed_run(out, run, file_name: str, count: int):
+    """A run folder holding ``out``'s settings and, in ``file_name``, the first ``count``
+    of its test predictions followed by a line torn by a killed run."""
+    (run / "predictions" / "box").mkdir(parents=True)
+    (run / "predictions" / "box" / "settings.json").write_text((out / "predictions" / "box" / "settings.json").read_text())
+    lines = [json.dumps(r, sort_keys=True) for r in _rows(out)[:count]]
+    (run / "predictions" / "box" / file_name).write_text("\n".join(lines) + "\n" + lines[0][:30])
+    return run
+
+
 def test_resume_skips_finished_images(toy, unsharded, tmp_path):
     out, _ = unsharded
     first = _rows(out)
     model = oracle_model(toy)
-    run = tmp_path / "resume"
-    (run / "predictions" / "box").mkdir(parents=True)
-    for name in ("settings.json",):
-        (run / "predictions" / "box" / name).write_text((out / "predictions" / "box" / name).read_text())
-    # four finished images, and a line torn by a killed run
-    lines = [json.dumps(r, sort_keys=True) for r in first[:4]]
-    (run / "predictions" / "box" / "test.given.jsonl").write_text("\n".join(lines) + "\n" + lines[0][:30])
+    run = _killed_run(out, tmp_path / "resume", "test.given.jsonl", 4)  # four finished images
     summary = evaluate(model, toy, run, splits=("test",), pose_config=CONFIG, subtype="given", batch_size=4,
                        num_workers=0, device="cpu", progress=False)
     assert summary.solved == {"test.given": 2} and summary.skipped == {"test.given": 4}
@@ -110,11 +114,7 @@ def test_resume_after_a_kill_mid_write_of_the_shard_file(toy, unsharded, tmp_pat
     where a torn line is left; the resumed run appends after it."""
     out, _ = unsharded
     first = _rows(out)
-    run = tmp_path / "killed"
-    (run / "predictions" / "box").mkdir(parents=True)
-    (run / "predictions" / "box" / "settings.json").write_text((out / "predictions" / "box" / "settings.json").read_text())
-    lines = [json.dumps(r, sort_keys=True) for r in first[:3]]
-    (run / "predictions" / "box" / "test.given.rank0.jsonl").write_text("\n".join(lines) + "\n" + lines[0][:30])
+    run = _killed_run(out, tmp_path / "killed", "test.given.rank0.jsonl", 3)
     summary = evaluate(oracle_model(toy), toy, run, splits=("test",), pose_config=CONFIG, subtype="given", batch_size=4,
                        num_workers=0, device="cpu", progress=False)
     assert summary.solved == {"test.given": 3} and summary.skipped == {"test.given": 3}
