@@ -123,7 +123,7 @@ def test_resume_after_a_kill_mid_write_of_the_shard_file(toy, unsharded, tmp_pat
 
 def test_other_settings_in_the_same_folder_are_refused(toy, unsharded):
     out, _ = unsharded
-    with pytest.raises(EvalError, match=r"settings\.json.*'pose'"):
+    with pytest.raises(EvalError, match=r"settings\.json.*'pose.steps': 60 there, 5 now"):
         evaluate(oracle_model(toy), toy, out, splits=("test",), pose_config=replace(CONFIG, steps=5),
                  num_workers=0, device="cpu", progress=False)
 
@@ -213,6 +213,10 @@ def test_check_settings_refuses_any_changed_field_but_the_cosmetic_ones(tmp_path
         check_settings(tmp_path, "car", {**base, "model": "B", "lr": 0.05})
     with pytest.raises(EvalError, match="field 'steps': 300 there, None now"):
         check_settings(tmp_path, "car", {"model": "B", "checkpoint": "/y/step_1.pt"})
+    # a nested setting is named by its path, not by the whole dict around it
+    check_settings(tmp_path / "nested", "car", {**base, "pose": {"lr": 0.05, "steps": 300}})
+    with pytest.raises(EvalError, match=r"field 'pose.steps': 300 there, 100 now\)"):
+        check_settings(tmp_path / "nested", "car", {**base, "pose": {"lr": 0.05, "steps": 100}})
 
 
 def test_split_and_category_lists_drop_repeats():

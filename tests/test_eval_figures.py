@@ -184,7 +184,7 @@ def test_infer_resumes_and_solves_only_images_without_a_row(toy, tmp_path, monke
     # other settings into the same folder are refused, naming the field
     with pytest.raises(EvalError, match=r"infer-settings.json.*'viewport'"):
         infer(oracle_model(toy), images, tmp_path, pose_config=config, viewport=123.0, device="cpu")
-    with pytest.raises(EvalError, match=r"infer-settings.json.*'pose'"):
+    with pytest.raises(EvalError, match=r"infer-settings.json.*'pose.steps': 5 there, 6 now"):
         infer(oracle_model(toy), images, tmp_path, pose_config=PoseConfig(translation=True, steps=6), device="cpu")
 
 

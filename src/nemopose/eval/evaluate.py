@@ -185,6 +185,20 @@ def pose_settings_json(pose_config) -> dict:
     return settings
 
 
+def _first_difference(old: dict, new: dict, prefix: str = ""):
+    """``(dotted field name, old value, new value)`` of the first field (in sorted order,
+    nested dicts descended into: ``pose.steps``) that differs, or None; a field that one
+    side lacks is None there."""
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), new.get(key)
+        if a == b:
+            continue
+        if isinstance(a, dict) and isinstance(b, dict):
+            return _first_difference(a, b, f"{prefix}{key}.")
+        return f"{prefix}{key}", a, b
+    return None
+
+
 def check_settings(out_dir, category: str, settings: dict) -> None:
     """Refuse to mix predictions made with different settings in one folder.
 
@@ -204,11 +218,13 @@ def check_settings_file(path: Path, settings: dict, cosmetic: Sequence[str] = ("
             old = json.loads(path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as err:
             raise EvalError(f"{path}: not valid JSON ({err.msg})") from err
-        changed = sorted(k for k in set(settings) | set(old) if k not in cosmetic and old.get(k) != settings.get(k))
+        changed = _first_difference({k: v for k, v in old.items() if k not in cosmetic},
+                                    {k: v for k, v in settings.items() if k not in cosmetic})
         if changed:
+            name, there, now = changed
             raise EvalError(
                 f"{path}: the predictions in this folder were made with other settings "
-                f"(field {changed[0]!r}: {old.get(changed[0])!r} there, {settings.get(changed[0])!r} now); use another --out"
+                f"(field {name!r}: {there!r} there, {now!r} now); use another --out"
             )
         if all(old.get(k) == settings.get(k) for k in cosmetic):
             return
