@@ -13,6 +13,7 @@ import nemopose.baseline.train as train_module
 from nemopose.baseline.checkpoint import find_runs, load_baseline, load_baseline_checkpoint
 from nemopose.baseline.config import BaselineConfig, load_baseline_config
 from nemopose.baseline.evaluate import evaluate_baseline
+from nemopose.baseline.model import InputLayout
 from nemopose.baseline.train import train_baseline
 from nemopose.cli import main
 from nemopose.data import PreparedDataset
@@ -124,15 +125,29 @@ def general_runs(toy, tmp_path_factory):
     args = ["baseline", "train", "--data", str(toy), "--mode", "general", "--category", "box,wide", "--backbone", "resnet18"]
     args += ["--pretrained", "none", "--out", str(straight), "--max-steps", "4", "--batch-size", "4", "--device", "cpu", "--lr", "1e-3"]
     args += ["--num-workers", "0", "--no-progress", "--augment", "photometric", "--lr-schedule", "cosine", "--epochs", "3"]
-    args += ["--log-every", "1", "--checkpoint-every", "0", "--input-scale", "1"]
+    args += ["--log-every", "1", "--checkpoint-every", "0", "--input-scale", "1", "--occluder-patches", "0.5"]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     cfg = load_baseline_config(straight / "general")
+    assert cfg.occluder_patches == 0.5
     train_baseline(replace(cfg, max_steps=2), split)
     with open(split / "metrics.jsonl", "a") as f:  # a run killed after logging step 3, before its checkpoint
         f.write(json.dumps({"step": 3, "loss": 123.0}) + "\n" + '{"step": 4, "lo')
     resumed = train_baseline(cfg, split, resume=True)
     return straight, split, resumed, cfg
+
+
+def test_occluder_patches_change_images_not_labels(toy):
+    datasets = [PreparedDataset(toy, "box", "train", mesh_type=None)]
+    layout, bins = InputLayout.build({"box": SIZES["box"]}), PoseBins.default()
+    plain = train_module.BaselineSamples(datasets, layout, bins, seed=0)
+    occluded = train_module.BaselineSamples(datasets, layout, bins, seed=0, occluder_patches=1.0)
+    for i in range(len(plain)):
+        a, b = plain[(0, i)], occluded[(0, i)]
+        assert torch.equal(a["labels"], b["labels"]) and not torch.equal(a["image"], b["image"])
+        assert torch.equal(occluded[(0, i)]["image"], b["image"])
+    with pytest.raises(ConfigError, match="occluder_patches"):
+        BaselineConfig(occluder_patches=1.5)
 
 
 def test_resume_continues_exactly(general_runs):

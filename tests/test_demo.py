@@ -127,3 +127,19 @@ def test_demo_seed_repeats_the_whole_experiment_with_another_draw_and_training_s
     CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(tmp_path)])
     assert seen[1] == demo.PRESETS["smoke"]
     assert CliRunner().invoke(main, ["demo", "--seed", "-1", "--out", str(tmp_path)]).exit_code != 0
+
+
+def test_demo_occluder_patches_reach_nemo_and_the_baseline_alike(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    import nemopose.demo as demo
+
+    seen = []
+    monkeypatch.setattr(demo, "run_demo", lambda out, settings, **kw: seen.append(settings))
+    result = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--occluder-patches", "0.3", "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    assert seen == [replace(demo.PRESETS["smoke"], occluder_patches=0.3)]
+    for mesh, init_from in (("multi_cuboid", ""), ("single_cuboid", "x.pt")):
+        assert demo._nemo_config(seen[0], tmp_path, "car", mesh, "train", "cpu", init_from).occluder_patches == 0.3
+    assert demo._baseline_overrides(seen[0], "train_seen", "cpu")["occluder_patches"] == 0.3
+    assert CliRunner().invoke(main, ["demo", "--occluder-patches", "1.5", "--out", str(tmp_path)]).exit_code != 0

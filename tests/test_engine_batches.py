@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from nemopose.data import PreparedDataset
-from nemopose.engine.augment import photometric_jitter
+from nemopose.engine.augment import OccluderPatches, covered_vertices, paste_patches, photometric_jitter
 from nemopose.engine.batches import (
     StepBatchSampler,
     TrainingSamples,
@@ -106,3 +106,92 @@ def test_photometric_jitter_parts():
     assert torch.allclose(out, out[:, :1, :1].expand_as(out), atol=1e-6)
     with pytest.raises(ValueError, match=r"\(3, H, W\)"):
         photometric_jitter(torch.zeros(1, 4, 4), g)
+
+
+def _coded_image(h, w, offset):
+    """(3, h, w) whose pixel (y, x) holds (y, x, offset): every pixel tells where it is from."""
+    yy, xx = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+    return torch.stack([yy, xx, torch.full((h, w), float(offset))])
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_paste_patches_copies_blocks_of_the_source_onto_the_object(seed):
+    h, w = 40, 96
+    image, source = _coded_image(h, w, 0), _coded_image(50, 70, 1)
+    box = (10.0, 5.0, 80.0, 35.0)
+    out, covered = paste_patches(image, box, source, torch.Generator().manual_seed(seed))
+    assert out.shape == image.shape and covered.shape == (h, w) and covered.dtype == torch.bool
+    # Uncovered pixels are untouched; covered ones are source pixels.
+    assert torch.equal(out[:, ~covered], image[:, ~covered])
+    assert bool((out[2, covered] == 1).all()) and bool(covered.any())
+    # Each patch is a translated block of the source: within a patch, source position minus
+    # image position is constant, so the offsets seen are at most max_patches many.
+    ys, xs = torch.nonzero(covered, as_tuple=True)
+    shifts = {(int(a), int(b)) for a, b in zip((out[0, ys, xs] - ys).tolist(), (out[1, ys, xs] - xs).tolist())}
+    assert 1 <= len(shifts) <= OccluderPatches().max_patches
+    # Patches are centred inside the box and together no larger than max_cover of it.
+    assert int(covered.sum()) <= OccluderPatches().max_cover * 70 * 30 * 1.15 + 8
+    # Deterministic in the generator.
+    again, covered2 = paste_patches(image, box, source, torch.Generator().manual_seed(seed))
+    assert torch.equal(again, out) and torch.equal(covered2, covered)
+
+
+def test_paste_patches_cover_a_fraction_of_the_box_on_average_and_handle_odd_boxes():
+    image, source = torch.zeros(3, 64, 160), torch.ones(3, 64, 160)
+    box = (20.0, 8.0, 140.0, 56.0)
+    g = torch.Generator().manual_seed(0)
+    fractions = [float(paste_patches(image, box, source, g)[1][8:56, 20:140].float().mean()) for _ in range(200)]
+    mean = sum(fractions) / len(fractions)
+    # Patches may overlap or reach out of the box (their centres are inside it), so the
+    # covered fraction of the box is at most max_cover and, on average, near its middle.
+    assert 0.0 < min(fractions) and max(fractions) <= 0.6 * 1.1 and 0.25 < mean < 0.45, (min(fractions), mean, max(fractions))
+    # A box outside the image: nothing to cover. A source smaller than the patch: clipped.
+    out, covered = paste_patches(image, (-50.0, -50.0, -10.0, -10.0), source, g)
+    assert not covered.any() and torch.equal(out, image)
+    out, covered = paste_patches(image, (0.0, 0.0, 160.0, 64.0), torch.ones(3, 6, 9), g, OccluderPatches(min_cover=0.9, max_cover=0.9))
+    assert covered.any() and bool((out[:, covered] == 1).all())
+    with pytest.raises(ValueError, match="equal C"):
+        paste_patches(image, box, torch.ones(1, 8, 8), g)
+
+
+def test_covered_vertices_against_a_loop():
+    covered = torch.rand(12, 20, generator=torch.Generator().manual_seed(3)) > 0.5
+    verts = torch.tensor([[0.0, 0.0], [19.99, 11.5], [20.0, 3.0], [-0.01, 2.0], [5.5, 7.2], [3.0, 12.0], [7.9, 0.1]])
+    expected = [0 <= x < 20 and 0 <= y < 12 and bool(covered[int(y // 1), int(x // 1)]) for x, y in verts.tolist()]
+    assert covered_vertices(verts, covered).tolist() == expected
+
+
+def test_occluder_patches_hide_the_covered_vertices_and_free_their_cells(toy):
+    plain = TrainingSamples(toy, seed=0, num_background=5)
+    occl = TrainingSamples(toy, seed=0, num_background=5, occluder_patches=1.0)
+    changed = 0
+    for index in range(len(toy)):
+        raw, a, b = toy[index], plain[(1, index)], occl[(1, index)]
+        assert torch.equal(a["vertices_2d"], b["vertices_2d"]) and a["mesh_index"] == b["mesh_index"]
+        covered = torch.any(b["image"] != raw["image"], dim=0)
+        # Visible = visible without patches and not on a pixel that changed.
+        assert torch.equal(b["visible"], a["visible"] & ~covered_vertices(raw["vertices_2d"], covered))
+        cells, _ = vertex_cells(raw["vertices_2d"][None], 8, (8, 8))
+        assert not set(b["background_cells"].tolist()) & set(cells[0][b["visible"]].tolist())
+        changed += int(bool(covered.any()))
+        assert torch.equal(occl[(1, index)]["image"], b["image"])  # deterministic
+    assert changed == len(toy)
+    # The patches come from other training images, and are redrawn every epoch.
+    assert not torch.equal(occl[(2, 0)]["image"], occl[(1, 0)]["image"])
+    half = TrainingSamples(toy, seed=0, num_background=5, occluder_patches=0.5)
+    hits = sum(not torch.equal(half[(e, i)]["image"], toy[i]["image"]) for e in range(6) for i in range(len(toy)))
+    assert 6 <= hits <= 30  # about half of 36
+
+
+def test_patches_are_cut_from_the_source_outside_its_object_box():
+    image, source = torch.zeros(3, 40, 100), _coded_image(40, 100, 1)
+    params = OccluderPatches(min_cover=0.05, max_cover=0.1, source_tries=32)
+    source_box = (0.0, 0.0, 60.0, 40.0)  # the source's object fills its left 60 columns
+    from_box = {True: 0, False: 0}
+    for seed in range(20):
+        for with_box in (True, False):
+            out, covered = paste_patches(
+                image, (20.0, 10.0, 80.0, 30.0), source, torch.Generator().manual_seed(seed), params, source_box if with_box else None
+            )
+            from_box[with_box] += int((out[1, covered] < 60).sum())
+    assert from_box[True] == 0 and from_box[False] > 0

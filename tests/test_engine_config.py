@@ -73,6 +73,8 @@ def test_bad_values_raise_config_error():
         TrainConfig(amp="yes")
     with pytest.raises(ConfigError, match="decoder_channels"):
         TrainConfig(decoder_channels=(8,))
+    with pytest.raises(ConfigError, match="occluder_patches"):
+        TrainConfig(occluder_patches=-0.1)
     with pytest.raises(ConfigError, match="--data"):
         TrainConfig(category="car").check_ready()
     with pytest.raises(ConfigError, match="nonsense"):

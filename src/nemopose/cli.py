@@ -678,6 +678,12 @@ def baseline_group():
     help="Resize every crop by this factor (general mode letterboxes all crops into the largest crop size first). [default: 1]",
 )
 @click.option("--augment", type=click.Choice(["none", "photometric"]), default=None, help="Colour jitter, blur and noise (labels stay valid). [default: none]")
+@click.option(
+    "--occluder-patches",
+    type=click.FloatRange(0, 1),
+    default=None,
+    help="Chance per training image of patches of another training image pasted over the object (occlusion augmentation). [default: 0]",
+)
 @click.option("--amp/--no-amp", default=None, help="bfloat16 autocast on CUDA (ignored on CPU). [default: no-amp]")
 @click.option("--split", type=str, default=None, help="Training split (e.g. train, train_seen). [default: train]")
 @click.option("--seed", type=int, default=None, help="Seed of the initialisation, data order and augmentation. [default: 0]")
@@ -809,7 +815,12 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
     help="Master seed of the benchmark draw and of every training run [default: the preset's, 0]; another seed "
     "repeats the whole experiment independently (use another --out).",
 )
-def demo_command(out_dir, quick, preset, ablations, device, seed):
+@click.option(
+    "--occluder-patches", type=click.FloatRange(0, 1), default=None,
+    help="Occlusion augmentation for NeMo and the baseline alike: the chance per training image of patches of "
+    "another training image pasted over the object [default: the preset's, 0].",
+)
+def demo_command(out_dir, quick, preset, ablations, device, seed, occluder_patches):
     """The paper's experiments end to end on the embedded synthetic benchmark: data,
     NeMo (MultiCuboid, SingleCuboid) and baseline training, evaluation on L0-L3 and
     seen/unseen poses, tables and figures."""
@@ -822,6 +833,8 @@ def demo_command(out_dir, quick, preset, ablations, device, seed):
     settings = PRESETS[preset or ("quick" if quick else "default")]
     if seed is not None:
         settings = replace(settings, seed=seed)
+    if occluder_patches is not None:
+        settings = replace(settings, occluder_patches=occluder_patches)
     try:
         run_demo(out_dir, settings, ablations=ablations, device=device)
     except ValueError as err:  # every nemopose input error is a ValueError naming its source

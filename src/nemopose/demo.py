@@ -69,6 +69,9 @@ class DemoSettings:
     """Training batch."""
     lr: float = 1e-3
     """Adam learning rate (from scratch: higher than the paper's fine-tuning 1e-4)."""
+    occluder_patches: float = 0.0
+    """Chance per training image of occlusion augmentation (patches of another training
+    image over the object), the same for NeMo and the baseline; 0 as in the paper."""
     init_samples: int = 144
     """Initial poses scored by the solver."""
     pose_steps: int = 300
@@ -170,6 +173,7 @@ def _nemo_config(settings: DemoSettings, data: Path, category: str, mesh: str, s
         # "remove near" is 48 pixels at PASCAL3D+ resolution
         remove_near_pix=48.0 * settings.image_scale,
         augment="photometric",
+        occluder_patches=settings.occluder_patches,
         seed=settings.seed,
         device=device,
         num_workers=1,
@@ -190,6 +194,7 @@ def _baseline_overrides(settings: DemoSettings, split: str, device: str) -> dict
         lr=settings.lr,
         lr_schedule="cosine",
         augment="photometric",
+        occluder_patches=settings.occluder_patches,
         seed=settings.seed,
         device=device,
         num_workers=1,
@@ -379,6 +384,8 @@ def run_demo(
         + (f" (NeMo-SingleCuboid: fine-tuned for {settings.single_epochs} epoch(s) from the MultiCuboid backbone)"
            if settings.single_from_multi else "")
         + f"; master seed {settings.seed} (benchmark draw and training runs)"
+        + (f"; occlusion augmentation (patches of other training images) on {settings.occluder_patches:.0%} of the "
+           "training images of every model" if settings.occluder_patches else "")
         + ". Class means weighted by image count; accuracies in percent, MedErr in degrees.\n",
         "## Table 1: pose estimation under occlusion (L0 = no occluder)\n",
         _metrics_table(table1, ("L0", "L1", "L2", "L3")),

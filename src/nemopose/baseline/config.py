@@ -40,6 +40,8 @@ class BaselineConfig:
             schedule (as in :class:`~nemopose.engine.config.TrainConfig`).
         augment: ``none`` or ``photometric`` (colour jitter, blur, noise; no geometric
             change, so the pose labels stay valid).
+        occluder_patches: chance per training image of occlusion augmentation (patches
+            of another training image over the object, as for NeMo; the labels stay).
         amp: bfloat16 autocast on CUDA (ignored on CPU).
         seed, device, num_workers: data order / initialisation seed, ``auto|cpu|cuda``,
             DataLoader workers.
@@ -67,6 +69,7 @@ class BaselineConfig:
     lr_gamma: float = 0.1
     lr_min: float = 0.0
     augment: Literal["none", "photometric"] = "none"
+    occluder_patches: float = 0.0
     amp: bool = False
     seed: int = 0
     device: Literal["auto", "cpu", "cuda"] = "auto"
@@ -117,6 +120,7 @@ class BaselineConfig:
             "weight_decay": self.weight_decay >= 0,
             "lr_gamma": self.lr_gamma > 0,
             "lr_min": 0 <= self.lr_min <= self.lr,
+            "occluder_patches": 0.0 <= self.occluder_patches <= 1.0,
         }
         for name, ok in checks.items():
             if not ok:

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 
 from ..engine import distributed as D
 from ..engine.augment import photometric_jitter
-from ..engine.batches import STREAM_AUGMENT, StepBatchSampler, sample_seed, steps_per_epoch
+from ..engine.batches import STREAM_AUGMENT, STREAM_OCCLUDE, StepBatchSampler, occlude_sample, sample_seed, steps_per_epoch
 from ..engine.checkpoint import latest_checkpoint
 from ..engine.config import ConfigError
 from ..engine.schedule import learning_rate
@@ -64,11 +64,12 @@ class BaselineSamples(torch.utils.data.Dataset):
     ==================  ==========================================================
     """
 
-    def __init__(self, datasets, layout: InputLayout, bins, seed: int = 0, augment: str = "none"):
+    def __init__(self, datasets, layout: InputLayout, bins, seed: int = 0, augment: str = "none", occluder_patches: float = 0.0):
         if augment not in ("none", "photometric"):
             raise ValueError(f"augment must be none or photometric; got {augment!r}")
         self.datasets = list(datasets)
         self.layout, self.bins, self.seed, self.augment = layout, bins, int(seed), augment
+        self.occluder_patches = float(occluder_patches)
         self.offsets = [0]
         for d in self.datasets:
             self.offsets.append(self.offsets[-1] + len(d))
@@ -89,6 +90,12 @@ class BaselineSamples(torch.utils.data.Dataset):
         dataset = self.datasets[k]
         sample = dataset[local]
         image = sample["image"]
+        # Patches come from another image of the same category, as for NeMo.
+        occluded = occlude_sample(
+            image, sample["box"], dataset, local, self.occluder_patches, sample_seed(self.seed, epoch, index, STREAM_OCCLUDE)
+        )
+        if occluded is not None:
+            image = occluded[0]
         if self.augment == "photometric":
             g = torch.Generator().manual_seed(sample_seed(self.seed, epoch, index, STREAM_AUGMENT))
             image = photometric_jitter(image, g)
@@ -150,7 +157,7 @@ class BaselineTrainer(StepTrainer):
 
         datasets = _open_datasets(config, progress=self.is_main and config.progress)
         self.layout = InputLayout.build({d.category: d.image_size for d in datasets}, config.input_scale)
-        self.samples = BaselineSamples(datasets, self.layout, self.bins, config.seed, config.augment)
+        self.samples = BaselineSamples(datasets, self.layout, self.bins, config.seed, config.augment, config.occluder_patches)
         self.num_samples = len(self.samples)
         if self.num_samples == 0:
             raise ConfigError(f"split {config.split!r} of {', '.join(config.categories)} is empty")

@@ -7,7 +7,8 @@ Everything random about a training sample is a pure function of ``(seed, epoch, 
   step ``p`` of the epoch takes its entries ``[p B, (p + 1) B)`` (``B`` the global
   batch; an incomplete last batch is dropped);
 * the background cells of a sample (the 5 random non-vertex cells of the loss) and its
-  augmentation are drawn from generators seeded by ``(seed, epoch, index)``.
+  augmentation (photometric; occluder patches, with the other training image they are
+  cut from) are drawn from generators seeded by ``(seed, epoch, index)``.
 
 So a resumed run sees exactly the batches it would have seen, and a run on ``W``
 processes sees exactly the single-process batches: the global batch of a step is cut
@@ -21,7 +22,7 @@ import numpy as np
 import torch
 
 from ..model import sample_background_cells, vertex_cells
-from .augment import photometric_jitter
+from .augment import covered_vertices, paste_patches, photometric_jitter
 
 __all__ = [
     "sample_seed",
@@ -34,9 +35,11 @@ __all__ = [
     "STREAM_ORDER",
     "STREAM_BACKGROUND",
     "STREAM_AUGMENT",
+    "STREAM_OCCLUDE",
+    "occlude_sample",
 ]
 
-STREAM_ORDER, STREAM_BACKGROUND, STREAM_AUGMENT = 0, 1, 2
+STREAM_ORDER, STREAM_BACKGROUND, STREAM_AUGMENT, STREAM_OCCLUDE = 0, 1, 2, 3
 
 
 def sample_seed(seed: int, epoch: int, index: int, stream: int) -> int:
@@ -49,6 +52,26 @@ def _generator(seed: int) -> torch.Generator:
     g = torch.Generator()
     g.manual_seed(seed)
     return g
+
+
+def occlude_sample(image: torch.Tensor, box, dataset, index: int, chance: float, seed: int):
+    """Occlusion augmentation of sample ``index`` of ``dataset``, or None.
+
+    With probability ``chance`` (drawn from ``seed``), pastes patches cut from another
+    sample of ``dataset`` (drawn uniformly from the others; from where it shows the least
+    of its object's box) over ``box`` with
+    :func:`~nemopose.engine.augment.paste_patches` and returns ``(patched, covered)``
+    ((3, H, W) and (H, W) bool); otherwise None.
+    """
+    if chance <= 0 or len(dataset) < 2:
+        return None
+    g = _generator(seed)
+    if float(torch.rand((), generator=g)) >= chance:
+        return None
+    other = int(torch.randint(len(dataset) - 1, (), generator=g))
+    other += other >= index  # any sample but this one
+    source = dataset[other]
+    return paste_patches(image, box, source["image"], g, source_box=source["box"])
 
 
 def epoch_order(num_samples: int, seed: int, epoch: int) -> torch.Tensor:
@@ -133,7 +156,8 @@ class TrainingSamples(torch.utils.data.Dataset):
     ==================  ==========================================================
     ``image``           (3, H, W) float in [0, 1] (augmented when enabled)
     ``vertices_2d``     (V, 2) crop pixels of the sample's mesh vertices
-    ``visible``         (V,) bool: visible (dataset) and inside the feature map
+    ``visible``         (V,) bool: visible (dataset), inside the feature map and not
+                        under an occluder patch of the augmentation
     ``mesh_index``      int, the mesh subtype (bank) of the sample
     ``background_cells``(num_background,) int64 flat feature cells ``i * w + j`` that
                         hold no visible vertex (-1 where none is left)
@@ -144,13 +168,14 @@ class TrainingSamples(torch.utils.data.Dataset):
     map), so ``visible.sum()`` is exactly the sample's number of loss terms.
     """
 
-    def __init__(self, dataset, seed: int, num_background: int, stride: int = 8, augment: str = "none"):
+    def __init__(self, dataset, seed: int, num_background: int, stride: int = 8, augment: str = "none", occluder_patches: float = 0.0):
         if getattr(dataset, "mesh_type", None) is None:
             raise ValueError("the training dataset must be opened with a mesh_type")
         if augment not in ("none", "photometric"):
             raise ValueError(f"augment must be none or photometric; got {augment!r}")
         self.dataset = dataset
         self.seed, self.num_background, self.stride, self.augment = int(seed), int(num_background), int(stride), augment
+        self.occluder_patches = float(occluder_patches)
         h, w = (int(v) for v in dataset.image_size)
         self.map_size = (h // stride, w // stride)
 
@@ -163,13 +188,19 @@ class TrainingSamples(torch.utils.data.Dataset):
         verts = sample["vertices_2d"].to(torch.float32)
         cells, inside = vertex_cells(verts[None], self.stride, self.map_size)
         visible = sample["visible"].to(torch.bool) & inside[0]
+        image = sample["image"]
+        occluded = occlude_sample(
+            image, sample["box"], self.dataset, index, self.occluder_patches, sample_seed(self.seed, epoch, index, STREAM_OCCLUDE)
+        )
+        if occluded is not None:
+            image, covered = occluded
+            visible &= ~covered_vertices(verts, covered)
         h, w = self.map_size
         occupied = torch.zeros(1, h * w, dtype=torch.bool)
         occupied[0, cells[0][visible]] = True
         background = sample_background_cells(
             occupied, self.num_background, _generator(sample_seed(self.seed, epoch, index, STREAM_BACKGROUND))
         )[0]
-        image = sample["image"]
         if self.augment == "photometric":
             image = photometric_jitter(image, _generator(sample_seed(self.seed, epoch, index, STREAM_AUGMENT)))
         return {

@@ -118,6 +118,11 @@ class TrainConfig:
     augment: Literal["none", "photometric"] = _f(
         "none", "Training augmentation: photometric = colour jitter, blur and noise (annotations stay valid)."
     )
+    occluder_patches: float = _f(
+        0.0,
+        "Chance per training image of occlusion augmentation: patches of another training image pasted over "
+        "the object (CutMix-like); the vertices under them count as hidden.",
+    )
     # -- runtime
     seed: int = _f(0, "Seed of the model initialisation, the data order, background cells and augmentation.")
     device: Literal["auto", "cpu", "cuda"] = _f("auto", "Device: cuda when available (auto), or force cpu / cuda.")
@@ -149,6 +154,7 @@ class TrainConfig:
             "clutter_weight": self.clutter_weight > 0,
             "remove_near_pix": self.remove_near_pix >= 0,
             "bank_momentum": 0.0 <= self.bank_momentum <= 1.0,
+            "occluder_patches": 0.0 <= self.occluder_patches <= 1.0,
         }
         for name, ok in checks.items():
             if not ok:
