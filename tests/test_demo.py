@@ -110,22 +110,30 @@ def test_long_preset_is_the_default_recipe_trained_longer_and_tested_on_more_ima
     assert long == default  # the same benchmark, model and solver otherwise
 
 
+def _demo_settings_from_cli(monkeypatch, tmp_path, *args):
+    """The DemoSettings that ``nemopose demo --preset smoke ARGS`` hands to run_demo."""
+    import nemopose.demo as demo
+
+    seen = []
+    monkeypatch.setattr(demo, "run_demo", lambda out, settings, **kw: seen.append(settings))
+    result = CliRunner().invoke(main, ["demo", "--preset", "smoke", *args, "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    (settings,) = seen
+    return settings
+
+
 def test_demo_seed_repeats_the_whole_experiment_with_another_draw_and_training_seed(tmp_path, monkeypatch):
     from dataclasses import replace
 
     import nemopose.demo as demo
 
-    seen = []
-    monkeypatch.setattr(demo, "run_demo", lambda out, settings, **kw: seen.append(settings))
-    result = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--seed", "3", "--out", str(tmp_path)])
-    assert result.exit_code == 0, result.output
-    assert seen == [replace(demo.PRESETS["smoke"], seed=3)]
+    settings = _demo_settings_from_cli(monkeypatch, tmp_path, "--seed", "3")
+    assert settings == replace(demo.PRESETS["smoke"], seed=3)
     # the seed reaches every training run (the benchmark's SynthConfig takes settings.seed directly)
-    nemo = demo._nemo_config(seen[0], tmp_path, "car", "multi_cuboid", "train", "cpu")
-    assert nemo.seed == 3 and demo._baseline_overrides(seen[0], "train", "cpu")["seed"] == 3
+    nemo = demo._nemo_config(settings, tmp_path, "car", "multi_cuboid", "train", "cpu")
+    assert nemo.seed == 3 and demo._baseline_overrides(settings, "train", "cpu")["seed"] == 3
     # without --seed, the preset's own
-    CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(tmp_path)])
-    assert seen[1] == demo.PRESETS["smoke"]
+    assert _demo_settings_from_cli(monkeypatch, tmp_path) == demo.PRESETS["smoke"]
     assert CliRunner().invoke(main, ["demo", "--seed", "-1", "--out", str(tmp_path)]).exit_code != 0
 
 
@@ -134,12 +142,9 @@ def test_demo_occluder_patches_reach_nemo_and_the_baseline_alike(tmp_path, monke
 
     import nemopose.demo as demo
 
-    seen = []
-    monkeypatch.setattr(demo, "run_demo", lambda out, settings, **kw: seen.append(settings))
-    result = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--occluder-patches", "0.3", "--out", str(tmp_path)])
-    assert result.exit_code == 0, result.output
-    assert seen == [replace(demo.PRESETS["smoke"], occluder_patches=0.3)]
+    settings = _demo_settings_from_cli(monkeypatch, tmp_path, "--occluder-patches", "0.3")
+    assert settings == replace(demo.PRESETS["smoke"], occluder_patches=0.3)
     for mesh, init_from in (("multi_cuboid", ""), ("single_cuboid", "x.pt")):
-        assert demo._nemo_config(seen[0], tmp_path, "car", mesh, "train", "cpu", init_from).occluder_patches == 0.3
-    assert demo._baseline_overrides(seen[0], "train_seen", "cpu")["occluder_patches"] == 0.3
+        assert demo._nemo_config(settings, tmp_path, "car", mesh, "train", "cpu", init_from).occluder_patches == 0.3
+    assert demo._baseline_overrides(settings, "train_seen", "cpu")["occluder_patches"] == 0.3
     assert CliRunner().invoke(main, ["demo", "--occluder-patches", "1.5", "--out", str(tmp_path)]).exit_code != 0
