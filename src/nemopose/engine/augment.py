@@ -20,7 +20,7 @@ then clip to ``[0, 1]``.
 :func:`paste_patches` is occlusion augmentation in the manner of CutMix: rectangles and
 ellipses cut from another training image are pasted over the object box, and it returns
 the covered pixels, so that the caller marks the vertices under a patch as not visible
-(NeMo then neither trains their features there nor keeps those cells out of the
+(NeMo then does not train their features there, and their cells may be drawn as
 background samples). It uses nothing of the synthetic benchmark's occluders: the
 patches are plain shapes filled with training images.
 """
@@ -147,7 +147,7 @@ def paste_patches(
     for _ in range(n):
         aspect = params.max_aspect ** _uniform(generator, -1.0, 1.0)
         ellipse = float(torch.rand((), generator=generator)) < 0.5
-        # An ellipse of the same area as a w x h rectangle has axes 4/pi larger.
+        # The ellipse inscribed in its bounding box fills pi/4 of it: sides sqrt(4/pi) longer keep the area.
         grow = (4.0 / torch.pi) ** 0.5 if ellipse else 1.0
         pw = min(W, Ws, max(2, int(round(grow * (area * aspect) ** 0.5))))
         ph = min(H, Hs, max(2, int(round(grow * (area / aspect) ** 0.5))))
