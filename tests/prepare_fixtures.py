@@ -190,3 +190,15 @@ def blue_pixels(image: np.ndarray) -> np.ndarray:
 def iou(a: np.ndarray, b: np.ndarray) -> float:
     union = np.logical_or(a, b).sum()
     return float(np.logical_and(a, b).sum() / union) if union else 1.0
+
+
+def corrupt_middle(path, length: int = 16) -> Path:
+    """Overwrite ``length`` bytes in the middle of a file with 0xFF (a corrupt compressed
+    stream, as a bad disk or an interrupted copy leaves it)."""
+    path = Path(path)
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + length] = b"\xff" * length
+    path.write_bytes(bytes(data))
+    return path
+

@@ -3,6 +3,7 @@
 import json
 import math
 
+import numpy as np
 import pytest
 
 from nemopose.data.format import (
@@ -12,13 +13,16 @@ from nemopose.data.format import (
     PreparedFormatError,
     Record,
     azimuth_is_seen,
+    load_mask,
     open_for_append,
     read_manifest,
     read_records,
+    save_mask,
     split_seen_unseen,
     write_manifest,
     write_records,
 )
+from prepare_fixtures import corrupt_middle
 
 
 def make_record(**over) -> Record:
@@ -173,3 +177,23 @@ def test_open_for_append_cuts_a_torn_last_line_and_keeps_whole_ones(tmp_path):
     with open_for_append(log) as f:
         f.write("é\n")
     assert log.read_text(encoding="utf-8") == "é\n"
+
+
+def test_masks_load_from_png_and_npz_and_bad_files_name_the_record(tmp_path):
+    mask = np.random.default_rng(0).random((48, 64)) > 0.5
+    save_mask(tmp_path / "m.png", mask)
+    np.savez_compressed(tmp_path / "m.npz", mask=mask)
+    assert np.array_equal(load_mask(tmp_path / "m.png", (48, 64)), mask)
+    assert np.array_equal(load_mask(tmp_path / "m.npz", (48, 64)), mask)
+    records = tmp_path / "records.jsonl"
+    with pytest.raises(PreparedFormatError, match="shape"):
+        load_mask(tmp_path / "m.npz", (48, 60), records)
+    # a corrupt compressed stream (zlib's error or a bad CRC) and a truncated PNG
+    with pytest.raises(PreparedFormatError) as info:
+        load_mask(corrupt_middle(tmp_path / "m.npz"), (48, 64), records, "occluder_mask")
+    assert info.value.field == "occluder_mask" and "m.npz" in str(info.value) and "records.jsonl" in str(info.value)
+    data = (tmp_path / "m.png").read_bytes()
+    (tmp_path / "m.png").write_bytes(data[: len(data) // 2])
+    with pytest.raises(PreparedFormatError, match=r"m\.png"):
+        load_mask(tmp_path / "m.png", (48, 64), records)
+

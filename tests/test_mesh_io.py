@@ -18,6 +18,8 @@ from nemopose.mesh import (
     write_off,
 )
 
+from prepare_fixtures import corrupt_middle
+
 
 def random_mesh(n_vertices=20, n_faces=30, dtype=torch.float32, seed=0):
     g = torch.Generator().manual_seed(seed)
@@ -306,3 +308,14 @@ def test_pascal_cad_mat_errors(tmp_path):
     garbage = write_text(tmp_path / "chair.mat", "this is not a MATLAB file\n" * 20)
     with pytest.raises(MeshFormatError, match=r"chair\.mat"):
         read_pascal_cad_mat(garbage)
+    # truncated (an interrupted download) and corrupt compressed files are named too
+    whole = tmp_path / "tvmonitor.mat"
+    good = np.array([(v.astype(float), f.astype(float) + 1)], dtype=[("vertices", "O"), ("faces", "O")]).reshape(1, 1)
+    scipy.io.savemat(whole, {"tvmonitor": good}, do_compression=True)
+    assert np.allclose(read_pascal_cad_mat(whole)[0].vertices.numpy(), v)
+    data = whole.read_bytes()
+    (tmp_path / "bicycle.mat").write_bytes(data[: len(data) // 2])
+    with pytest.raises(MeshFormatError, match=r"bicycle\.mat: cannot read the MATLAB"):
+        read_pascal_cad_mat(tmp_path / "bicycle.mat")
+    with pytest.raises(MeshFormatError, match=r"tvmonitor\.mat: cannot read the MATLAB"):
+        read_pascal_cad_mat(corrupt_middle(whole))

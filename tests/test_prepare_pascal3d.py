@@ -179,7 +179,7 @@ def prepared(tmp_path_factory):
     root, occ, masks, occluders = build_tree(base)
     out = base / "prepared"
     args = ["--root", str(root), "--out", str(out), "--occluded-root", str(occ), "--categories", "car,bus"]
-    args += ["--crop-size", f"{CROP[0]}x{CROP[1]}", "--cad-vertices", str(CAD_VERTICES), "--workers", "1"]
+    args += ["--crop-size", f"{CROP[0]}x{CROP[1]}", "--cad-vertices", str(CAD_VERTICES), "--workers", "1", "--skip-coarse"]
     result = run_cli(args)
     assert result.exit_code == 0, result.output
     return {"root": root, "occ": occ, "out": out, "masks": masks, "occluders": occluders, "args": args, "output": result.output}
@@ -436,7 +436,8 @@ def test_rerun_with_other_settings_redoes_the_affected_outputs(prepared, tmp_pat
 
 def test_strict_stops_at_the_first_problem_and_writes_no_records(prepared, tmp_path):
     out = tmp_path / "strict"
-    args = ["--root", str(prepared["root"]), "--out", str(out), "--categories", "car", "--crop-size", "96x128", "--workers", "1", "--strict"]
+    args = ["--root", str(prepared["root"]), "--out", str(out), "--categories", "car", "--crop-size", "96x128", "--workers", "1"]
+    args += ["--strict", "--skip-coarse"]
     result = CliRunner().invoke(main, ["prepare", "pascal3d", *args, "--no-progress"])
     assert result.exit_code == 1
     assert "n0_coarse.mat, field 'objects(1).viewpoint.distance'" in result.output
@@ -446,10 +447,10 @@ def test_strict_stops_at_the_first_problem_and_writes_no_records(prepared, tmp_p
     assert not list(out.rglob("*.tmp"))
 
 
-def test_coarse_fallback_keeps_distance_zero_objects(prepared, tmp_path):
+def test_distance_zero_objects_are_kept_with_their_coarse_viewpoint_by_default(prepared, tmp_path):
     out = tmp_path / "coarse"
     args = ["--root", str(prepared["root"]), "--out", str(out), "--categories", "car", "--crop-size", "96x128", "--workers", "1"]
-    result = run_cli(args + ["--coarse-fallback"])
+    result = run_cli(args)  # the published preparation: no --skip-coarse
     assert result.exit_code == 0, result.output
     r = records({"out": out}, "car", "train")["n0_coarse"]
     assert r.azimuth == pytest.approx(math.radians(45)) and r.elevation == pytest.approx(math.radians(10)) and r.theta == 0
@@ -466,7 +467,7 @@ def test_coarse_fallback_keeps_distance_zero_objects(prepared, tmp_path):
 def test_parallel_workers_give_the_same_records(prepared, tmp_path):
     out = tmp_path / "parallel"
     args = ["--root", str(prepared["root"]), "--out", str(out), "--occluded-root", str(prepared["occ"]), "--categories", "car,bus"]
-    args += ["--crop-size", f"{CROP[0]}x{CROP[1]}", "--cad-vertices", str(CAD_VERTICES), "--workers", "2"]
+    args += ["--crop-size", f"{CROP[0]}x{CROP[1]}", "--cad-vertices", str(CAD_VERTICES), "--workers", "2", "--skip-coarse"]
     result = run_cli(args)
     assert result.exit_code == 0, result.output
     for split in EXPECTED_CAR:

@@ -20,12 +20,20 @@ from nemopose.data.prepare import (
     read_occlusion_file,
 )
 from nemopose.data.prepare.annotation import ObjectAnnotation
-from nemopose.data.prepare.common import CropPlan, Skip, SourcePose, check_object, load_cad_folder
+from nemopose.data.prepare.common import CropPlan, Skip, SourcePose, _box_fraction, check_object, load_cad_folder
 from nemopose.data.prepare.objectnet3d import objectnet_pose
 from nemopose.data.prepare.occluded import read_occluded_list
 from nemopose.data.prepare.pascal3d import PASCAL3D_CROP_SIZES, pascal_pose
 
-from prepare_fixtures import EMPTY, asymmetric_mesh, pascal_object, write_cad, write_occlusion_npz, write_record
+from prepare_fixtures import (
+    EMPTY,
+    asymmetric_mesh,
+    corrupt_middle,
+    pascal_object,
+    write_cad,
+    write_occlusion_npz,
+    write_record,
+)
 
 
 def full_vp(**kw):
@@ -86,6 +94,12 @@ def test_unreadable_annotation_files_name_the_file(tmp_path):
     truncated.write_bytes(data[: len(data) // 2])
     with pytest.raises(AnnotationError, match="t.mat"):
         read_annotation(truncated)
+    # a compressed file (as the real annotations are) with a corrupt stream: zlib's error
+    compressed = tmp_path / "z.mat"
+    scipy.io.savemat(compressed, scipy.io.loadmat(one_object(tmp_path)[0]), do_compression=True)
+    assert read_annotation(compressed).filename == read_annotation(one_object(tmp_path)[0]).filename
+    with pytest.raises(AnnotationError, match=r"z\.mat: cannot read the MATLAB"):
+        read_annotation(corrupt_middle(compressed))
     other = tmp_path / "other.mat"
     scipy.io.savemat(other, {"something": np.ones((2, 2))})
     with pytest.raises(AnnotationError) as info:
@@ -126,7 +140,7 @@ def test_pascal_pose_converts_degrees_and_scales_by_distance():
 
 def test_pascal_pose_skips_coarse_only_and_missing_fields():
     with pytest.raises(Skip) as info:
-        pascal_pose(_obj(full_vp(distance=0.0)), "p", (0, 0, 1, 1))
+        pascal_pose(_obj(full_vp(distance=0.0)), "p", (0, 0, 1, 1), coarse_fallback=False)
     assert info.value.reason == "coarse_only" and info.value.field == "objects(1).viewpoint.distance"
     for name in ("azimuth", "elevation", "distance", "px", "py"):
         with pytest.raises(Skip) as info:
@@ -139,7 +153,7 @@ def test_pascal_pose_skips_coarse_only_and_missing_fields():
 
 def test_pascal_coarse_fallback():
     bbox = (10.0, 20.0, 110.0, 76.0)  # shorter side 56 px -> rate 224 / 56 = 4
-    pose, fallbacks, extra = pascal_pose(_obj(full_vp(distance=0.0, azimuth_coarse=45.0, elevation_coarse=15.0)), "p", bbox, coarse_fallback=True)
+    pose, fallbacks, extra = pascal_pose(_obj(full_vp(distance=0.0, azimuth_coarse=45.0, elevation_coarse=15.0)), "p", bbox)
     assert pose.rate == pytest.approx(4.0) and pose.principal == (60.0, 48.0)
     assert (pose.azimuth, pose.elevation, pose.theta) == pytest.approx((math.pi / 4, math.pi / 12, 0.0))
     assert pose.distance == 5.0 and pose.focal * pose.rate == pytest.approx(1.0)  # the crop's camera: distance 5, focal 1
@@ -153,8 +167,18 @@ def test_objectnet_pose_fallbacks():
     assert (pose.theta, pose.distance, pose.focal, pose.viewport, pose.rate) == (0.0, 5.0, 1.0, 2000.0, 1.0)
     assert pose.principal == (30.0, 30.0)
     assert sorted(fallbacks) == ["azimuth", "distance", "elevation", "focal", "principal", "theta", "viewport"]
-    pose, fallbacks, _ = objectnet_pose(_obj(dict(full_vp(), distance=0.0)), "p", (0, 0, 1, 1))
+    pose, fallbacks, _ = objectnet_pose(_obj(dict(full_vp(), distance=None)), "p", (0, 0, 1, 1))
     assert fallbacks == ("distance",) and pose.distance == 5.0 and pose.principal == (100.0, 50.0)
+    assert pose.theta == pytest.approx(math.radians(-45))
+    # distance 0: only the coarse viewpoint is valid (as in PASCAL3D+); the fine angles,
+    # theta and the principal point are not used
+    coarse_only = full_vp(distance=0.0, azimuth=0.0, elevation=0.0, azimuth_coarse=135.0, elevation_coarse=15.0)
+    pose, fallbacks, extra = objectnet_pose(_obj(coarse_only), "p", (10.0, 20.0, 50.0, 40.0))
+    assert (pose.azimuth, pose.elevation, pose.theta) == pytest.approx((math.radians(135), math.radians(15), 0.0))
+    assert pose.distance == 5.0 and pose.principal == (30.0, 30.0) and pose.rate == 1.0
+    assert set(fallbacks) == {"distance", "principal", "coarse_viewpoint"} and extra == {"pose_source": "coarse"}
+    pose, _, _ = objectnet_pose(_obj(dict(coarse_only, azimuth_coarse=None)), "p", (10.0, 20.0, 50.0, 40.0))
+    assert pose.azimuth == 0.0 and pose.elevation == pytest.approx(math.radians(15))  # no coarse azimuth: the fine one
     with pytest.raises(Skip) as info:
         objectnet_pose(_obj({"elevation": 3.0}), "p", (0, 0, 1, 1))
     assert info.value.reason == "missing_field" and info.value.field == "objects(1).viewpoint.azimuth"
@@ -207,6 +231,22 @@ def test_read_occlusion_file(tmp_path):
     (tmp_path / "e.npz").write_bytes(b"PK\x03\x04 broken zip")
     with pytest.raises(OcclusionFileError, match="e.npz"):
         read_occlusion_file(tmp_path / "e.npz")
+    # np.savez_compressed with a corrupt stream: zlib's error or a bad CRC, named
+    big = np.random.default_rng(0).random((64, 64)) > 0.5
+    np.savez_compressed(tmp_path / "f.npz", occluder_mask=big, mask=big)
+    with pytest.raises(OcclusionFileError, match=r"f\.npz: cannot read"):
+        read_occlusion_file(corrupt_middle(tmp_path / "f.npz"))
+
+
+def test_box_fraction_reads_the_box_as_1_based_inclusive_pixels():
+    mask = np.zeros((10, 20), dtype=bool)
+    mask[:, 0] = True  # 0-based column 0 = MATLAB column 1
+    assert _box_fraction(mask, (1, 1, 2, 10)) == pytest.approx(0.5)  # columns 1-2, all 10 rows
+    assert _box_fraction(mask, (1, 1, 1, 5)) == pytest.approx(1.0)  # a one-pixel-wide box
+    assert _box_fraction(mask, (2, 1, 20, 10)) == 0.0
+    assert _box_fraction(mask, (1.4, 1, 2.6, 10)) == 0.0  # only the pixel centred at 2 is inside
+    assert _box_fraction(mask, (-5, -5, 40, 40)) == pytest.approx(0.05)  # clipped to the image
+    assert _box_fraction(mask, (30, 1, 40, 10)) == 0.0  # outside
 
 
 def test_read_occluded_list(tmp_path):

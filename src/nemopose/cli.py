@@ -465,10 +465,11 @@ def prepare_group():
     help="The OccludedPASCAL3D+ folder (images, annotations, lists): adds test_L1, test_L2, test_L3.",
 )
 @click.option(
-    "--coarse-fallback",
-    is_flag=True,
-    default=False,
-    help="Keep objects with distance 0 using their coarse viewpoint and the 224/min(box side) scale (default: skip them).",
+    "--coarse-fallback/--skip-coarse",
+    default=True,
+    show_default=True,
+    help="Objects with distance 0 (coarse viewpoint only): keep them with their coarse viewpoint and the "
+    "224/min(box side) scale, as the published preparation does, or skip them (reason coarse_only).",
 )
 @_prepare_common_options
 def prepare_pascal3d_command(root, categories, occluded_root, coarse_fallback, **common):

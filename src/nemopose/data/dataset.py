@@ -38,6 +38,7 @@ import torch
 
 from .format import (
     MESH_TYPES,
+    NPZ_READ_ERRORS,
     PreparedFormatError,
     Record,
     atomic_write_bytes,
@@ -211,7 +212,7 @@ class PreparedDataset(torch.utils.data.Dataset):
                         return [
                             (int(index[n]), verts[n, : counts[n]].copy(), vis[n, : counts[n]].copy()) for n in range(len(counts))
                         ]
-            except (OSError, KeyError, ValueError) as err:
+            except (KeyError, *NPZ_READ_ERRORS) as err:
                 log.warning("ignoring unreadable vertex cache %s (%s)", cache_file, err)
         projection = project_records(self.records, meshes, self.mesh_type, self.image_size, path=self.records_file, progress=progress)
         if cache:

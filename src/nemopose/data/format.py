@@ -19,7 +19,10 @@ from __future__ import annotations
 import json
 import math
 import os
+import pickle
 import tempfile
+import zipfile
+import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
@@ -58,6 +61,7 @@ __all__ = [
     "save_mask",
     "load_image",
     "load_mask",
+    "NPZ_READ_ERRORS",
 ]
 
 FORMAT_NAME = "nemopose-prepared"
@@ -75,6 +79,11 @@ OCCLUSION_BANDS = {0: (0.0, 0.0), 1: (0.2, 0.4), 2: (0.4, 0.6), 3: (0.6, 0.8)}
 #: Azimuth bins (degrees, [lo, hi)) of the unseen-pose experiment: front and rear are seen.
 SEEN_AZIMUTH_BINS_DEG = ((0.0, 45.0), (135.0, 225.0), (315.0, 360.0))
 UNSEEN_AZIMUTH_BINS_DEG = ((45.0, 135.0), (225.0, 315.0))
+
+
+#: What reading an ``.npz`` file (``np.load`` and its arrays) raises when the file is
+#: truncated, corrupt (a bad zip directory or compressed stream) or not an npz at all.
+NPZ_READ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, pickle.UnpicklingError)
 
 
 class FileFieldError(ValueError):
@@ -232,7 +241,7 @@ def load_mask(path, expected_size=None, record_file=None, field_name="object_mas
         else:
             with Image.open(path) as pil:
                 mask = np.array(pil.convert("L")) > 0
-    except (OSError, ValueError) as err:
+    except NPZ_READ_ERRORS as err:  # PIL's errors are OSError or ValueError too
         if isinstance(err, PreparedFormatError):
             raise
         raise PreparedFormatError(where, f"cannot read mask {path}: {err}", field_name) from err

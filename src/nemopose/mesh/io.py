@@ -18,6 +18,7 @@ import math
 import os
 import re
 import tempfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +34,8 @@ __all__ = [
     "write_obj",
     "read_mesh",
     "read_pascal_cad_mat",
+    "load_mat",
+    "UnreadableMatError",
 ]
 
 
@@ -50,6 +53,29 @@ class MeshFormatError(ValueError):
         self.line = line
         where = f"{self.path}" if line is None else f"{self.path}, line {line}"
         super().__init__(f"{where}: {message}")
+
+
+class UnreadableMatError(ValueError):
+    """A file that ``scipy.io.loadmat`` cannot read; the message says why, not where
+    (callers add the file and raise their own error)."""
+
+
+def load_mat(path) -> dict:
+    """``scipy.io.loadmat(path)`` with default options.
+
+    Raises:
+        UnreadableMatError: for every way a file can be unreadable, so that callers can
+            name the file instead of passing on a traceback from inside scipy.
+    """
+    import scipy.io
+    from scipy.io.matlab import MatReadError
+
+    try:
+        return scipy.io.loadmat(path)
+    except (MatReadError, ValueError, TypeError, NotImplementedError, OSError, EOFError, IndexError, zlib.error) as err:
+        # truncated files (OSError, EOFError; IndexError below the 128-byte header),
+        # corrupt compressed variables (zlib.error), non-MATLAB and v7.3 (HDF5) files
+        raise UnreadableMatError(f"cannot read the MATLAB (v5) file ({type(err).__name__}: {err})") from None
 
 
 # --------------------------------------------------------------------------- helpers
@@ -308,14 +334,11 @@ def read_pascal_cad_mat(path, *, dtype: torch.dtype | None = None) -> list[Mesh]
     Raises:
         MeshFormatError: naming the file and the variable / field that is wrong.
     """
-    import scipy.io
-
     path = Path(path)
     try:
-        contents = scipy.io.loadmat(path)
-    except (ValueError, NotImplementedError, TypeError) as err:
-        # scipy raises these for non-MATLAB files and for v7.3 (HDF5) files.
-        raise MeshFormatError(path, f"expected a MATLAB (v5) .mat file; scipy says: {err}") from None
+        contents = load_mat(path)
+    except UnreadableMatError as err:
+        raise MeshFormatError(path, str(err)) from None
 
     candidates = {
         name: value

@@ -269,15 +269,13 @@ def read_annotation(path) -> ImageAnnotation:
     Raises:
         AnnotationError: the file is missing, not a MATLAB v5 file, or has no ``record``.
     """
-    import scipy.io
-    from scipy.io.matlab import MatReadError
+    from ...mesh.io import UnreadableMatError, load_mat
 
     path = Path(path)
     if not path.is_file():
         raise AnnotationError(path, "annotation file does not exist")
     try:
-        contents = scipy.io.loadmat(path)
-    except (MatReadError, ValueError, TypeError, NotImplementedError, OSError, EOFError) as err:
-        # scipy raises these for truncated files, non-MATLAB files and v7.3 (HDF5) files.
-        raise AnnotationError(path, f"cannot read the MATLAB file ({type(err).__name__}: {err})") from None
+        contents = load_mat(path)
+    except UnreadableMatError as err:
+        raise AnnotationError(path, str(err)) from None
     return parse_record(contents, path)

@@ -612,11 +612,15 @@ class ImageJob:
 
 
 def _box_fraction(mask: np.ndarray, bbox) -> float:
-    """Fraction of the pixels inside ``bbox`` (clipped to the image) where ``mask`` is set."""
+    """Fraction of the pixels inside ``bbox`` (clipped to the image) where ``mask`` is set.
+
+    ``bbox`` is an annotated ``[x1, y1, x2, y2]`` in MATLAB's 1-based pixels, inclusive:
+    the 0-based column ``j`` is inside when ``x1 <= j + 1 <= x2`` (rows alike).
+    """
     h, w = mask.shape
     x1, y1, x2, y2 = bbox
-    c0, r0 = max(int(math.floor(x1)), 0), max(int(math.floor(y1)), 0)
-    c1, r1 = min(int(math.ceil(x2)), w), min(int(math.ceil(y2)), h)
+    c0, r0 = max(math.ceil(x1) - 1, 0), max(math.ceil(y1) - 1, 0)
+    c1, r1 = min(math.floor(x2), w), min(math.floor(y2), h)
     if c1 <= c0 or r1 <= r0:
         return 0.0
     return float(mask[r0:r1, c0:c1].mean())

@@ -58,6 +58,11 @@ OBJECT_MODES = ("first", "all")
 def objectnet_pose(obj, path, bbox) -> tuple[SourcePose, tuple[str, ...], dict]:
     """Resolve an ObjectNet3D viewpoint (degrees) with the documented fallbacks.
 
+    An annotated ``distance`` of 0 means, as in PASCAL3D+, that only the coarse viewpoint
+    is valid: the coarse azimuth / elevation are used (the fine ones when the coarse are
+    empty), theta 0, distance 5 and the box centre as principal point, and ``fallbacks``
+    holds ``coarse_viewpoint`` (``extra``: ``pose_source`` ``coarse``).
+
     Returns:
         ``(pose, fallbacks, extra)``; ``fallbacks`` names each field that took a default
         (``azimuth``/``elevation`` when the coarse value was used, ``theta``,
@@ -70,13 +75,17 @@ def objectnet_pose(obj, path, bbox) -> tuple[SourcePose, tuple[str, ...], dict]:
         raise Skip("missing_viewpoint", path, "the viewpoint is empty", obj.field_name("viewpoint"))
     vp = obj.viewpoint
     fallbacks = []
+    coarse_only = vp.get("distance") is not None and vp["distance"] <= 0
 
     def angle(name):
+        coarse = vp.get(f"{name}_coarse")
+        if coarse_only and coarse is not None:
+            return coarse
         if vp.get(name) is not None:
             return vp[name]
-        if vp.get(f"{name}_coarse") is not None:
+        if coarse is not None:
             fallbacks.append(name)
-            return vp[f"{name}_coarse"]
+            return coarse
         raise Skip("missing_field", path, f"viewpoint.{name} and viewpoint.{name}_coarse are empty", obj.field_name(f"viewpoint.{name}"))
 
     def positive(name, default):
@@ -87,14 +96,14 @@ def objectnet_pose(obj, path, bbox) -> tuple[SourcePose, tuple[str, ...], dict]:
         return value
 
     azimuth, elevation = angle("azimuth"), angle("elevation")
-    theta = vp.get("theta")
+    theta = 0.0 if coarse_only else vp.get("theta")
     if theta is None:
         fallbacks.append("theta")
         theta = 0.0
     distance = positive("distance", REFERENCE_DISTANCE)
     focal = positive("focal", 1.0)
     viewport = positive("viewport", OBJECTNET3D_VIEWPORT)
-    if vp.get("px") is None or vp.get("py") is None:
+    if coarse_only or vp.get("px") is None or vp.get("py") is None:
         fallbacks.append("principal")
         x1, y1, x2, y2 = bbox
         principal = ((x1 + x2) / 2.0, (y1 + y2) / 2.0)
@@ -110,6 +119,8 @@ def objectnet_pose(obj, path, bbox) -> tuple[SourcePose, tuple[str, ...], dict]:
         principal=principal,
         rate=resize_rate(distance),
     )
+    if coarse_only:
+        return pose, tuple(fallbacks) + ("coarse_viewpoint",), {"pose_source": "coarse"}
     return pose, tuple(fallbacks), {}
 
 

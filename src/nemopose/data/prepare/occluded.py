@@ -15,14 +15,12 @@ the folder name). The pose is the original PASCAL3D+ annotation of the same ``<i
 
 from __future__ import annotations
 
-import pickle
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..format import FileFieldError
+from ..format import NPZ_READ_ERRORS, FileFieldError
 
 __all__ = ["OCCLUSION_LEVELS", "occluded_folder", "OcclusionFileError", "OcclusionAnnotation", "read_occlusion_file", "read_occluded_list"]
 
@@ -91,7 +89,7 @@ def read_occlusion_file(path) -> OcclusionAnnotation:
     try:
         with np.load(path, allow_pickle=True) as data:
             arrays = {key: data[key] for key in data.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, pickle.UnpicklingError) as err:
+    except NPZ_READ_ERRORS as err:
         raise OcclusionFileError(path, f"cannot read the .npz file ({type(err).__name__}: {err})") from None
     if "occluder_mask" not in arrays:
         raise OcclusionFileError(path, f"missing; the file has {sorted(arrays)}", "occluder_mask")

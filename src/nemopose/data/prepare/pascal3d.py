@@ -13,10 +13,11 @@ The preparation the published NeMo numbers use (``method-facts.md``, "Data prepa
   the original annotation of the same id;
 * the unseen-pose splits ``train_seen``, ``test_seen``, ``test_unseen`` from the azimuth bins.
 
-Objects with ``distance == 0`` have only a coarse viewpoint and are skipped
-(``coarse_only``), unless ``coarse_fallback``: then the coarse azimuth / elevation are
-used, theta 0, the scale fallback ``224 / min(box side)``, the principal point at the box
-centre, and the record's camera is the distance-5 camera the normalisation aims at.
+Objects with ``distance == 0`` have only a coarse viewpoint. As in the published
+preparation they are kept (``coarse_fallback``, the default): the coarse azimuth /
+elevation are used, theta 0, the scale fallback ``224 / min(box side)``, the principal
+point at the box centre, and the record's camera is the distance-5 camera the
+normalisation aims at. With ``coarse_fallback=False`` they are skipped (``coarse_only``).
 """
 
 from __future__ import annotations
@@ -83,13 +84,13 @@ PASCAL3D_SUBTYPES = {
 PASCAL3D_VIEWPORT = 3000.0
 
 
-def pascal_pose(obj, path, bbox, coarse_fallback: bool = False) -> tuple[SourcePose, tuple[str, ...], dict]:
+def pascal_pose(obj, path, bbox, coarse_fallback: bool = True) -> tuple[SourcePose, tuple[str, ...], dict]:
     """Resolve a PASCAL3D+ viewpoint (degrees) into a :class:`SourcePose` (radians).
 
     Required: ``azimuth``, ``elevation``, ``distance``, ``px``, ``py``. Defaults, each
     reported in the returned fallbacks: ``theta`` 0, ``focal`` 1, ``viewport`` 3000.
-    ``distance == 0`` (coarse only) is skipped unless ``coarse_fallback`` (see the module
-    docstring).
+    ``distance == 0`` (coarse only) takes the coarse viewpoint, or is skipped when
+    ``coarse_fallback`` is False (see the module docstring).
 
     Args:
         obj: the :class:`~nemopose.data.prepare.annotation.ObjectAnnotation`.
@@ -201,7 +202,7 @@ class PascalTask:
     id: str
     order: tuple
     num_subtypes: int
-    coarse_fallback: bool = False
+    coarse_fallback: bool = True
     occluded_image: str | None = None
     occlusion_file: str | None = None
     level: int = 0
@@ -296,7 +297,7 @@ def prepare_pascal3d(
     occluded_root=None,
     workers: int | None = None,
     strict: bool = False,
-    coarse_fallback: bool = False,
+    coarse_fallback: bool = True,
     crop_size: tuple[int, int] | None = None,
     cad_vertices: int = 1700,
     cuboid_vertices: int = 1000,
