@@ -64,8 +64,9 @@ def test_sampler_covers_each_epoch_once_and_resumes_mid_epoch():
     assert merged == full[:2]
 
 
-def test_training_samples_filter_visibility_and_pick_free_background_cells(toy):
-    samples = TrainingSamples(toy, seed=0, num_background=5)
+@pytest.mark.parametrize("rule", ["no_vertex", "no_visible_vertex"])
+def test_training_samples_filter_visibility_and_pick_free_background_cells(toy, rule):
+    samples = TrainingSamples(toy, seed=0, num_background=5, background_rule=rule)
     for index in range(len(toy)):
         raw = toy[index]
         s = samples[(0, index)]
@@ -74,7 +75,8 @@ def test_training_samples_filter_visibility_and_pick_free_background_cells(toy):
         assert torch.equal(s["visible"], raw["visible"] & inside[0])
         bg = s["background_cells"]
         assert bg.shape == (5,) and bool((bg >= 0).all()) and len(set(bg.tolist())) == 5
-        assert not set(bg.tolist()) & set(cells[0][s["visible"]].tolist())
+        blocking = inside[0] if rule == "no_vertex" else s["visible"]
+        assert not set(bg.tolist()) & set(cells[0][blocking].tolist())
     assert torch.equal(samples[(0, 1)]["background_cells"], samples[(0, 1)]["background_cells"])
     draws = {tuple(samples[(e, 1)]["background_cells"].tolist()) for e in range(4)}
     assert len(draws) > 1  # a new draw every epoch
@@ -164,18 +166,22 @@ def test_covered_vertices_against_a_loop():
 def test_occluder_patches_hide_the_covered_vertices_and_free_their_cells(toy):
     plain = TrainingSamples(toy, seed=0, num_background=5)
     occl = TrainingSamples(toy, seed=0, num_background=5, occluder_patches=1.0)
-    changed = 0
+    changed = on_patch = 0
     for index in range(len(toy)):
         raw, a, b = toy[index], plain[(1, index)], occl[(1, index)]
         assert torch.equal(a["vertices_2d"], b["vertices_2d"]) and a["mesh_index"] == b["mesh_index"]
         covered = torch.any(b["image"] != raw["image"], dim=0)
         # Visible = visible without patches and not on a pixel that changed.
         assert torch.equal(b["visible"], a["visible"] & ~covered_vertices(raw["vertices_2d"], covered))
-        cells, _ = vertex_cells(raw["vertices_2d"][None], 8, (8, 8))
+        cells, inside = vertex_cells(raw["vertices_2d"][None], 8, (8, 8))
         assert not set(b["background_cells"].tolist()) & set(cells[0][b["visible"]].tolist())
+        # the default rule (no vertex in the cell) does not count the vertices under a patch
+        under_patch = covered_vertices(raw["vertices_2d"], covered)
+        assert not set(b["background_cells"].tolist()) & set(cells[0][inside[0] & ~under_patch].tolist())
+        on_patch += len(set(b["background_cells"].tolist()) & set(cells[0][inside[0] & under_patch].tolist()))
         changed += int(bool(covered.any()))
         assert torch.equal(occl[(1, index)]["image"], b["image"])  # deterministic
-    assert changed == len(toy)
+    assert changed == len(toy) and on_patch > 0  # background cells are drawn on the patches too
     # The patches come from other training images, and are redrawn every epoch.
     assert not torch.equal(occl[(2, 0)]["image"], occl[(1, 0)]["image"])
     half = TrainingSamples(toy, seed=0, num_background=5, occluder_patches=0.5)

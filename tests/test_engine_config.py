@@ -25,6 +25,10 @@ def test_paper_preset_holds_the_published_setup():
     assert (p.backbone, p.pretrained, p.lr, p.weight_decay, p.batch_size, p.epochs) == ("resnet50", "imagenet", 1e-4, 1e-4, 108, 800)
     assert (p.temperature, p.num_background, p.remove_near_pix, p.clutter_weight, p.clutter_reg_weight) == (0.07, 5, 48.0, 0.005, 0.1)
     assert (p.num_clutter, p.bank_momentum, p.feature_dim) == (2560, 0.9, 128)
+    # the release's rules: bank means over the whole batch, background cells off every vertex
+    g = PRESETS["gpu-quick"]
+    assert (p.vertex_mean, p.background_cells) == (g.vertex_mean, g.background_cells) == ("batch", "no_vertex")
+    assert p.loss_config().background_cells == "no_vertex"
     q = PRESETS["cpu-quick"]
     assert (q.backbone, q.pretrained, q.device) == ("resnet18", "none", "cpu") and q.batch_size < p.batch_size
 

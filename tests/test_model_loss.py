@@ -157,17 +157,26 @@ def test_background_cells_are_free_distinct_and_padded():
     assert not torch.equal(one, sample_background_cells(occupied, 5, torch.Generator().manual_seed(8)))
 
 
-def test_sampled_background_never_hits_a_visible_vertex_cell():
+@pytest.mark.parametrize("rule", ["no_vertex", "no_visible_vertex"])
+def test_sampled_background_never_hits_a_blocked_cell(rule):
     features, vertices_pix, visible, subtype, bank = tiny_case(seed=2)
-    cfg = ContrastiveLossConfig()
+    cfg = ContrastiveLossConfig(background_cells=rule)
+    flat, inside = vertex_cells(vertices_pix, 8, (3, 4))
+    real = torch.arange(7)[None, :] < bank.num_vertices[subtype][:, None]  # padding rows are no vertices
+    seen = set()
     for seed in range(20):
         out = contrastive_loss(features, vertices_pix, visible, subtype, bank, cfg, generator=torch.Generator().manual_seed(seed))
-        flat, _ = vertex_cells(vertices_pix, 8, (3, 4))
         for b in range(3):
-            vertex_cells_b = set(flat[b][out.visible[b]].tolist())
-            picked = out.background_cells[b].tolist()
-            assert not vertex_cells_b & {c for c in picked if c >= 0}
-            assert sum(c >= 0 for c in picked) == min(5, 12 - len(vertex_cells_b))
+            blocking = out.visible[b] if rule == "no_visible_vertex" else real[b] & inside[b]
+            blocked = set(flat[b][blocking].tolist())
+            picked = {c for c in out.background_cells[b].tolist() if c >= 0}
+            assert not blocked & picked
+            assert len(picked) == min(5, 12 - len(blocked))
+            seen |= {(b, c) for c in picked}
+    hidden_only = {(b, c) for b in range(3) for c in set(flat[b][real[b] & inside[b] & ~visible[b]].tolist())}
+    hidden_only -= {(b, c) for b in range(3) for c in flat[b][visible[b] & inside[b]].tolist()}
+    assert hidden_only  # the case has cells that only hidden vertices fall in ...
+    assert bool(hidden_only & seen) == (rule == "no_visible_vertex")  # ... drawn only under the looser rule
 
 
 def test_no_visible_vertex_gives_zero_contrastive_term_and_finite_gradient():

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..model import sample_background_cells, vertex_cells
+from ..model import BACKGROUND_RULES, sample_background_cells, vertex_cells
 from .augment import covered_vertices, paste_patches, photometric_jitter
 
 __all__ = [
@@ -160,7 +160,9 @@ class TrainingSamples(torch.utils.data.Dataset):
                         under an occluder patch of the augmentation
     ``mesh_index``      int, the mesh subtype (bank) of the sample
     ``background_cells``(num_background,) int64 flat feature cells ``i * w + j`` that
-                        hold no visible vertex (-1 where none is left)
+                        hold no vertex (``background_rule`` ``no_vertex``; a vertex
+                        under an occluder patch does not count) or no visible vertex
+                        (``no_visible_vertex``); -1 where none is left
     ``index``           int, the dataset index
     ==================  ==========================================================
 
@@ -168,11 +170,23 @@ class TrainingSamples(torch.utils.data.Dataset):
     map), so ``visible.sum()`` is exactly the sample's number of loss terms.
     """
 
-    def __init__(self, dataset, seed: int, num_background: int, stride: int = 8, augment: str = "none", occluder_patches: float = 0.0):
+    def __init__(
+        self,
+        dataset,
+        seed: int,
+        num_background: int,
+        stride: int = 8,
+        augment: str = "none",
+        occluder_patches: float = 0.0,
+        background_rule: str = "no_vertex",
+    ):
         if getattr(dataset, "mesh_type", None) is None:
             raise ValueError("the training dataset must be opened with a mesh_type")
         if augment not in ("none", "photometric"):
             raise ValueError(f"augment must be none or photometric; got {augment!r}")
+        if background_rule not in BACKGROUND_RULES:
+            raise ValueError(f"background_rule must be one of {BACKGROUND_RULES}; got {background_rule!r}")
+        self.background_rule = background_rule
         self.dataset = dataset
         self.seed, self.num_background, self.stride, self.augment = int(seed), int(num_background), int(stride), augment
         self.occluder_patches = float(occluder_patches)
@@ -192,12 +206,15 @@ class TrainingSamples(torch.utils.data.Dataset):
         occluded = occlude_sample(
             image, sample["box"], self.dataset, index, self.occluder_patches, sample_seed(self.seed, epoch, index, STREAM_OCCLUDE)
         )
+        blocking = inside[0].clone() if self.background_rule == "no_vertex" else visible.clone()
         if occluded is not None:
             image, covered = occluded
-            visible &= ~covered_vertices(verts, covered)
+            under_patch = covered_vertices(verts, covered)
+            visible &= ~under_patch
+            blocking &= ~under_patch  # the patch's cells are background, whatever is behind them
         h, w = self.map_size
         occupied = torch.zeros(1, h * w, dtype=torch.bool)
-        occupied[0, cells[0][visible]] = True
+        occupied[0, cells[0][blocking]] = True
         background = sample_background_cells(
             occupied, self.num_background, _generator(sample_seed(self.seed, epoch, index, STREAM_BACKGROUND))
         )[0]

@@ -94,7 +94,12 @@ class TrainConfig:
     )
     # -- loss
     temperature: float = _f(0.07, "Softmax temperature T of the logits f . theta / T.")
-    num_background: int = _f(5, "Background cells sampled per image (never a vertex cell).")
+    num_background: int = _f(5, "Background cells sampled per image (see background_cells).")
+    background_cells: Literal["no_vertex", "no_visible_vertex"] = _f(
+        "no_visible_vertex",
+        "Cells the background cells are drawn from: no_vertex = cells without any projected vertex, visible or "
+        "hidden (the release, and the paper presets); no_visible_vertex = cells without a visible vertex.",
+    )
     remove_near_pix: float = _f(48.0, "Vertices closer than this many crop pixels (2D) are not negatives of each other.")
     clutter_weight: float = _f(0.005, "Weight of the clutter logits inside the softmax denominator.")
     clutter_reg_weight: float = _f(0.1, "Weight of mean(background feature . vertex bank) in the loss.")
@@ -177,6 +182,7 @@ class TrainConfig:
             temperature=self.temperature,
             stride=8,
             num_background=self.num_background,
+            background_cells=self.background_cells,
             remove_near_pix=self.remove_near_pix,
             clutter_weight=self.clutter_weight,
             clutter_reg_weight=self.clutter_reg_weight,
@@ -393,11 +399,13 @@ RESUMABLE_FIELDS = frozenset(
 
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(
-        backbone="resnet50", pretrained="imagenet", lr=1e-4, weight_decay=1e-4, batch_size=108, epochs=800, lr_schedule="constant"
-    ),
+        backbone="resnet50", pretrained="imagenet", lr=1e-4, weight_decay=1e-4, batch_size=108, epochs=800, lr_schedule="constant",
+        background_cells="no_vertex", vertex_mean="batch",
+    ),  # fmt: skip
     "gpu-quick": TrainConfig(
-        backbone="resnet50", pretrained="imagenet", batch_size=32, epochs=100, amp=True, amp_dtype="bfloat16", checkpoint_every=500
-    ),
+        backbone="resnet50", pretrained="imagenet", batch_size=32, epochs=100, amp=True, amp_dtype="bfloat16", checkpoint_every=500,
+        background_cells="no_vertex", vertex_mean="batch",
+    ),  # fmt: skip
     "cpu-quick": TrainConfig(
         backbone="resnet18",
         pretrained="none",

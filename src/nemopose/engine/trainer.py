@@ -450,7 +450,9 @@ class Trainer(StepTrainer):
         from ..data import collate
 
         cfg = self.config
-        samples = TrainingSamples(self.dataset, cfg.seed, cfg.num_background, self.loss_config.stride, cfg.augment, cfg.occluder_patches)
+        samples = TrainingSamples(
+            self.dataset, cfg.seed, cfg.num_background, self.loss_config.stride, cfg.augment, cfg.occluder_patches, cfg.background_cells
+        )
         sampler = StepBatchSampler(
             self.num_samples, cfg.batch_size, cfg.accumulation_steps, self.ctx.world_size, self.ctx.rank, cfg.seed, start_step, end_step
         )

@@ -16,6 +16,7 @@ from .backbone import (
 )
 from .feature_bank import BankInputError, NeuralMeshModel
 from .loss import (
+    BACKGROUND_RULES,
     ContrastiveLossConfig,
     ContrastiveLossOutput,
     contrastive_loss,
@@ -33,6 +34,7 @@ __all__ = [
     "PretrainedWeightsUnavailable",
     "BankInputError",
     "NeuralMeshModel",
+    "BACKGROUND_RULES",
     "ContrastiveLossConfig",
     "ContrastiveLossOutput",
     "contrastive_loss",

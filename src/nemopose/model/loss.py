@@ -34,7 +34,15 @@ __all__ = [
     "vertex_cells",
     "remove_near_mask",
     "sample_background_cells",
+    "BACKGROUND_RULES",
 ]
+
+#: Which feature cells may be drawn as background cells (``background_cells``):
+#: ``no_vertex``: no projected mesh vertex inside the map falls in the cell, visible or
+#: hidden (the release excludes the cells of all its keypoints; with a dense mesh this
+#: keeps them off the object); ``no_visible_vertex``: no visible vertex falls in it, so
+#: cells showing only hidden vertices (on the object) may be drawn.
+BACKGROUND_RULES = ("no_vertex", "no_visible_vertex")
 
 
 @dataclass(frozen=True)
@@ -44,6 +52,13 @@ class ContrastiveLossConfig:
     temperature: float = field(default=0.07, metadata={"help": "softmax temperature T of the logits f . theta / T"})
     stride: int = field(default=8, metadata={"help": "crop pixels per feature cell (the backbone's stride)"})
     num_background: int = field(default=5, metadata={"help": "background cells sampled per image (never a vertex cell)"})
+    background_cells: str = field(
+        default="no_vertex",
+        metadata={
+            "help": "cells background cells are drawn from: no_vertex = no projected vertex (visible or hidden) in "
+            "the cell, as in the release; no_visible_vertex = no visible vertex"
+        },
+    )
     remove_near_pix: float = field(
         default=48.0, metadata={"help": "vertices closer than this (crop pixels, 2D) are not negatives of each other"}
     )
@@ -57,7 +72,7 @@ class ContrastiveLossConfig:
     def __post_init__(self):
         if self.temperature <= 0 or self.stride < 1 or self.num_background < 0:
             raise ValueError(f"invalid ContrastiveLossConfig: {self}")
-        if not 0 < self.clutter_weight or self.remove_near_pix < 0:
+        if not 0 < self.clutter_weight or self.remove_near_pix < 0 or self.background_cells not in BACKGROUND_RULES:
             raise ValueError(f"invalid ContrastiveLossConfig: {self}")
 
 
@@ -231,7 +246,8 @@ def contrastive_loss(
 
     # ---- background cells and the clutter regulariser
     if background_cells is None:
-        occupied = torch.zeros(bsz, h * w, dtype=torch.int32, device=features.device).scatter_add_(1, cells, vis.int()) > 0
+        blocking = vis if cfg.background_cells == "no_visible_vertex" else valid & inside
+        occupied = torch.zeros(bsz, h * w, dtype=torch.int32, device=features.device).scatter_add_(1, cells, blocking.int()) > 0
         bg_cells = sample_background_cells(occupied, cfg.num_background, generator)
     else:
         bg_cells = torch.as_tensor(background_cells, device=features.device).long()
