@@ -12,8 +12,10 @@ object of it (``objects="all"``, id ``<id>_<k>`` with ``k`` the 0-based object i
 Objects of classes not being prepared are counted as ignored.
 
 The viewpoint may lack fields; the documented fallbacks, each counted in the summary:
-fine angles -> ``*_coarse``; ``theta`` 0; ``distance`` 5 (also when it is 0); ``focal``
-1; ``viewport`` 2000; principal point at the box centre. The crop then follows the
+fine angles -> ``*_coarse``; ``theta`` 0; ``distance`` 5; ``focal`` 1; ``viewport``
+2000; principal point at the box centre. An annotated distance of 0 means, as in
+PASCAL3D+, that only the coarse viewpoint is valid: the coarse angles, theta 0, distance
+5 and the box centre are used (``coarse_viewpoint``). The crop then follows the
 PASCAL3D+ rule (scale ``distance / 5``, centred on the principal point). ObjectNet3D has
 no published crop sizes: they are derived per class from the annotations
 (:func:`~nemopose.data.prepare.common.auto_crop_size`) unless ``crop_size`` is given.
