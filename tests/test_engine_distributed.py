@@ -31,6 +31,17 @@ def test_single_process_helpers_are_no_ops(monkeypatch):
             D.resolve_device("cuda")
 
 
+def test_more_processes_than_gpus_is_refused_before_nccl(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    monkeypatch.setattr(D.dist, "is_initialized", lambda: False)
+    monkeypatch.setattr(D.dist, "init_process_group", lambda **kw: pytest.fail("must not reach NCCL"))
+    for name, value in (("WORLD_SIZE", "4"), ("RANK", "2"), ("LOCAL_RANK", "2")):
+        monkeypatch.setenv(name, value)
+    with pytest.raises(ValueError, match=r"LOCAL_RANK is 2 but 2 CUDA devices.*nproc_per_node 2"):
+        D.init_distributed("cuda")
+
+
 def test_global_batchnorm_converts_and_matches_batchnorm_on_one_process():
     net = nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4))
     net[1].weight.data.uniform_(0.5, 1.5)

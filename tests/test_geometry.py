@@ -14,6 +14,7 @@ from nemopose.geometry import (
     project_points,
     rotation_error,
     rotation_to_pose,
+    wrap_angle,
 )
 
 D = math.pi / 180
@@ -167,6 +168,23 @@ def test_rotation_to_pose_batched_and_float32():
     a2, e2, t2 = rotation_to_pose(R)
     assert a2.shape == (4, 5)
     assert torch.allclose(pose_to_rotation(a2, e2, t2), R, atol=1e-5)
+
+
+@settings(max_examples=80, deadline=None)
+@given(x=st.floats(-50, 50), start=st.sampled_from([0.0, -math.pi]), dtype=st.sampled_from([torch.float32, torch.float64]))
+def test_wrap_angle_lands_in_its_interval_and_keeps_the_angle(x, start, dtype):
+    w = wrap_angle(torch.tensor(x, dtype=dtype), start)
+    assert start <= float(w) < start + 2 * math.pi
+    turns = (float(w) - x) / (2 * math.pi)
+    assert turns == pytest.approx(round(turns), abs=1e-5 if dtype == torch.float32 else 1e-12)
+
+
+def test_wrap_angle_tiny_negative_angles_do_not_round_up_to_2pi():
+    # remainder alone gives exactly 2 pi here (float32 at -1e-8, float64 at -1e-20)
+    for x, dtype in ((-1e-8, torch.float32), (-1e-20, torch.float64)):
+        assert float(torch.remainder(torch.tensor(x, dtype=dtype), 2 * math.pi)) >= 2 * math.pi
+        assert 0.0 <= float(wrap_angle(torch.tensor(x, dtype=dtype))) < 2 * math.pi
+    assert float(wrap_angle(torch.tensor(-1e-20, dtype=torch.float64), -math.pi)) < math.pi
 
 
 def test_rotation_to_pose_shape_error():

@@ -48,8 +48,8 @@ def vertex_retrieval(extractor, mesh_model, dataset, k: int = 5, batch_size: int
             visible = batch["visible"].to(device) & inside
             f_v = torch.gather(features.flatten(2).transpose(1, 2), 1, cells[..., None].expand(-1, -1, d))  # (B, V, D)
             subtype = batch["mesh_index"].to(device)
-            theta, valid = mesh_model.batch_banks(subtype, f_v.shape[1])  # (B, V, D), (B, V)
-            sim = torch.bmm(f_v, theta.to(f_v).transpose(1, 2)).masked_fill(~valid[:, None, :], -float("inf"))
+            theta, valid = mesh_model.batch_banks(subtype, f_v.shape[1])  # (B, V, D), (B, V) on the banks' device
+            sim = torch.bmm(f_v, theta.to(f_v).transpose(1, 2)).masked_fill(~valid.to(device)[:, None, :], -float("inf"))
             own = torch.diagonal(sim, dim1=1, dim2=2)  # (B, V)
             rank = (sim > own[..., None]).sum(-1)  # rows strictly more similar than the own row
             hits1 += int((rank[visible] < 1).sum())

@@ -110,6 +110,12 @@ def init_distributed(device: str = "auto") -> DistContext:
         raise RuntimeError("WORLD_SIZE > 1 but this torch build has no torch.distributed")
     rank_ = _env_int("RANK", 0)
     backend = "nccl" if dev.type == "cuda" else "gloo"
+    if dev.type == "cuda" and local_rank >= torch.cuda.device_count():
+        # resolve_device would wrap round, and NCCL refuses two processes on one GPU
+        raise ConfigError(
+            f"LOCAL_RANK is {local_rank} but {torch.cuda.device_count()} CUDA devices are visible: NCCL needs one GPU "
+            f"per process (torchrun --nproc_per_node {torch.cuda.device_count()} or fewer)"
+        )
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
     kwargs = {"device_id": dev} if dev.type == "cuda" else {}

@@ -360,7 +360,7 @@ def evaluate(
         rank, world_size, dev = ctx.rank, ctx.world_size, ctx.device
         use_group = ctx.world_size > 1
     else:
-        dev = resolve_device(device)
+        dev = resolve_device(device, rank)  # manual shards on one machine: one GPU each, round robin
         use_group = False
     out_dir = Path(out_dir)
     try:

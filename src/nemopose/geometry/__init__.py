@@ -1,7 +1,7 @@
 """Geometry in the PASCAL3D+ convention: rotations, the camera, projection, pose error."""
 
 from .camera import PASCAL3D_FOCAL, PASCAL3D_VIEWPORT, PascalCamera, camera_position, project_points
-from .rotations import pose_to_rotation, rot_x, rot_z, rotation_error, rotation_to_pose
+from .rotations import pose_to_rotation, rot_x, rot_z, rotation_error, rotation_to_pose, wrap_angle
 
 __all__ = [
     "PascalCamera",
@@ -14,4 +14,5 @@ __all__ = [
     "rotation_error",
     "rot_x",
     "rot_z",
+    "wrap_angle",
 ]

@@ -24,6 +24,7 @@ __all__ = [
     "pose_to_rotation",
     "rotation_to_pose",
     "rotation_error",
+    "wrap_angle",
 ]
 
 
@@ -143,10 +144,14 @@ def rotation_to_pose(R: torch.Tensor, gimbal_eps: float | None = None):
     elevation = torch.where(
         locked, torch.where(top, torch.full_like(elevation, math.pi / 2), torch.full_like(elevation, -math.pi / 2)), elevation
     )
-    azimuth = torch.remainder(azimuth, 2 * math.pi)
-    # remainder can return exactly 2 pi for tiny negative inputs in float32
-    azimuth = torch.where(azimuth >= 2 * math.pi, azimuth - 2 * math.pi, azimuth)
-    return azimuth, elevation, theta
+    return wrap_angle(azimuth), elevation, theta
+
+
+def wrap_angle(angle: torch.Tensor, start: float = 0.0) -> torch.Tensor:
+    """``angle`` (radians, any shape) wrapped into ``[start, start + 2 pi)``."""
+    wrapped = torch.remainder(angle - start, 2 * math.pi)
+    # remainder rounds to exactly 2 pi for tiny negative inputs (in float32 already for -1e-8)
+    return torch.where(wrapped >= 2 * math.pi, wrapped - 2 * math.pi, wrapped) + start
 
 
 def rotation_error(R_pred: torch.Tensor, R_gt: torch.Tensor) -> torch.Tensor:

@@ -36,7 +36,7 @@ from typing import Sequence
 
 import torch
 
-from ..geometry import PASCAL3D_FOCAL, PASCAL3D_VIEWPORT, PascalCamera, camera_position
+from ..geometry import PASCAL3D_FOCAL, PASCAL3D_VIEWPORT, PascalCamera, camera_position, wrap_angle
 from .grid import INIT_GRIDS, class_distance, init_poses
 from .objective import (
     OBJECTIVE_BACKENDS,
@@ -488,9 +488,10 @@ class PoseSolver:
             occluder = covered & (scores.s_clu.reshape(E, h, w) > s_obj) if scores.clutter else torch.zeros_like(covered)
             principal = camera.principal * stride
         return dict(
-            azimuth=torch.remainder(camera.azimuth, 2 * math.pi).to(torch.float64).cpu(),
+            # wrapped in float64: a float32 remainder on CUDA can round up to 2 pi
+            azimuth=wrap_angle(camera.azimuth.to(torch.float64)).cpu(),
             elevation=camera.elevation.to(torch.float64).cpu(),
-            theta=torch.remainder(camera.theta + math.pi, 2 * math.pi).to(torch.float64).cpu() - math.pi,
+            theta=wrap_angle(camera.theta.to(torch.float64), -math.pi).cpu(),
             distance=camera.distance.to(torch.float64).cpu(),
             principal=principal.to(torch.float64).cpu(),
             loss=loss.cpu(),
