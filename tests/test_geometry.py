@@ -171,11 +171,11 @@ def test_rotation_to_pose_batched_and_float32():
 
 
 @settings(max_examples=80, deadline=None)
-@given(x=st.floats(-50, 50), start=st.sampled_from([0.0, -math.pi]), dtype=st.sampled_from([torch.float32, torch.float64]))
-def test_wrap_angle_lands_in_its_interval_and_keeps_the_angle(x, start, dtype):
-    w = wrap_angle(torch.tensor(x, dtype=dtype), start)
-    assert start <= float(w) < start + 2 * math.pi
-    turns = (float(w) - x) / (2 * math.pi)
+@given(x=st.floats(-50, 50), wrap=st.sampled_from(["0,2pi", "-pi,pi"]), dtype=st.sampled_from([torch.float32, torch.float64]))
+def test_wrap_angle_lands_in_its_interval_and_keeps_the_angle(x, wrap, dtype):
+    w = float(wrap_angle(torch.tensor(x, dtype=dtype), wrap))
+    assert (0.0 <= w < 2 * math.pi) if wrap == "0,2pi" else (-math.pi < w <= math.pi)
+    turns = (w - x) / (2 * math.pi)
     assert turns == pytest.approx(round(turns), abs=1e-5 if dtype == torch.float32 else 1e-12)
 
 
@@ -184,7 +184,7 @@ def test_wrap_angle_tiny_negative_angles_do_not_round_up_to_2pi():
     for x, dtype in ((-1e-8, torch.float32), (-1e-20, torch.float64)):
         assert float(torch.remainder(torch.tensor(x, dtype=dtype), 2 * math.pi)) >= 2 * math.pi
         assert 0.0 <= float(wrap_angle(torch.tensor(x, dtype=dtype))) < 2 * math.pi
-    assert float(wrap_angle(torch.tensor(-1e-20, dtype=torch.float64), -math.pi)) < math.pi
+    assert -math.pi < float(wrap_angle(torch.tensor(-1e-20, dtype=torch.float64), "-pi,pi")) <= math.pi
 
 
 def test_rotation_to_pose_shape_error():

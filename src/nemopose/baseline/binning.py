@@ -42,24 +42,13 @@ from typing import Literal
 
 import torch
 
+from ..geometry.rotations import WRAPS, wrap_angle
+
 __all__ = ["AngleBins", "PoseBins", "REFINE_MODES", "wrap_angle"]
 
 TWO_PI = 2.0 * math.pi
 #: ``decode`` modes: the bin centre, or the soft-argmax within the bin's neighbourhood.
 REFINE_MODES = ("none", "soft")
-_WRAPS = ("0,2pi", "-pi,pi")
-
-
-def wrap_angle(angle: torch.Tensor, wrap: str) -> torch.Tensor:
-    """Angles (any shape, radians) wrapped into ``[0, 2 pi)`` (``'0,2pi'``) or
-    ``(-pi, pi]`` (``'-pi,pi'``), the azimuth and theta ranges of nemopose.geometry."""
-    if wrap == "0,2pi":
-        out = torch.remainder(angle, TWO_PI)
-        # remainder of a tiny negative number can round up to exactly 2 pi
-        return torch.where(out >= TWO_PI, torch.zeros_like(out), out)
-    if wrap == "-pi,pi":
-        return math.pi - wrap_angle(math.pi - angle, "0,2pi")
-    raise ValueError(f"wrap must be one of {_WRAPS}; got {wrap!r}")
 
 
 @dataclass(frozen=True)
@@ -85,8 +74,8 @@ class AngleBins:
     def __post_init__(self):
         if isinstance(self.count, bool) or not isinstance(self.count, int) or self.count < 1:
             raise ValueError(f"bin count must be a positive integer; got {self.count!r}")
-        if self.wrap not in _WRAPS:
-            raise ValueError(f"wrap must be one of {_WRAPS}; got {self.wrap!r}")
+        if self.wrap not in WRAPS:
+            raise ValueError(f"wrap must be one of {WRAPS}; got {self.wrap!r}")
         if not self.circular and not (math.isfinite(self.low) and math.isfinite(self.high) and self.high > self.low):
             raise ValueError(f"linear bins need finite low < high; got [{self.low}, {self.high}]")
 

@@ -147,11 +147,19 @@ def rotation_to_pose(R: torch.Tensor, gimbal_eps: float | None = None):
     return wrap_angle(azimuth), elevation, theta
 
 
-def wrap_angle(angle: torch.Tensor, start: float = 0.0) -> torch.Tensor:
-    """``angle`` (radians, any shape) wrapped into ``[start, start + 2 pi)``."""
-    wrapped = torch.remainder(angle - start, 2 * math.pi)
-    # remainder rounds to exactly 2 pi for tiny negative inputs (in float32 already for -1e-8)
-    return torch.where(wrapped >= 2 * math.pi, wrapped - 2 * math.pi, wrapped) + start
+WRAPS = ("0,2pi", "-pi,pi")
+
+
+def wrap_angle(angle: torch.Tensor, wrap: str = "0,2pi") -> torch.Tensor:
+    """Angles (any shape, radians) wrapped into ``[0, 2 pi)`` (``'0,2pi'``, the azimuth
+    range) or ``(-pi, pi]`` (``'-pi,pi'``, the theta range)."""
+    if wrap == "0,2pi":
+        out = torch.remainder(angle, 2 * math.pi)
+        # remainder rounds to exactly 2 pi for tiny negative inputs (in float32 already for -1e-8)
+        return torch.where(out >= 2 * math.pi, torch.zeros_like(out), out)
+    if wrap == "-pi,pi":
+        return math.pi - wrap_angle(math.pi - angle, "0,2pi")
+    raise ValueError(f"wrap must be one of {WRAPS}; got {wrap!r}")
 
 
 def rotation_error(R_pred: torch.Tensor, R_gt: torch.Tensor) -> torch.Tensor:

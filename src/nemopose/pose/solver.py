@@ -491,7 +491,7 @@ class PoseSolver:
             # wrapped in float64: a float32 remainder on CUDA can round up to 2 pi
             azimuth=wrap_angle(camera.azimuth.to(torch.float64)).cpu(),
             elevation=camera.elevation.to(torch.float64).cpu(),
-            theta=wrap_angle(camera.theta.to(torch.float64), -math.pi).cpu(),
+            theta=wrap_angle(camera.theta.to(torch.float64), "-pi,pi").cpu(),
             distance=camera.distance.to(torch.float64).cpu(),
             principal=principal.to(torch.float64).cpu(),
             loss=loss.cpu(),
