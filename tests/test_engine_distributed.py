@@ -42,6 +42,27 @@ def test_more_processes_than_gpus_is_refused_before_nccl(monkeypatch):
         D.init_distributed("cuda")
 
 
+def test_process_group_timeout_comes_from_the_environment(monkeypatch):
+    from datetime import timedelta
+
+    seen = []
+    monkeypatch.setattr(D.dist, "is_initialized", lambda: False)
+    monkeypatch.setattr(D.dist, "init_process_group", lambda **kw: seen.append(kw))
+    for name, value in (("WORLD_SIZE", "2"), ("RANK", "1"), ("LOCAL_RANK", "1")):
+        monkeypatch.setenv(name, value)
+    monkeypatch.delenv(D.DIST_TIMEOUT_ENV, raising=False)
+    D.init_distributed("cpu")
+    monkeypatch.setenv(D.DIST_TIMEOUT_ENV, "2.5")
+    D.init_distributed("cpu")
+    assert [kw["timeout"] for kw in seen] == [timedelta(minutes=60), timedelta(seconds=150)]
+    assert seen[0]["backend"] == "gloo" and seen[0]["rank"] == 1 and seen[0]["world_size"] == 2
+    for bad in ("0", "-1", "ten", "nan", "inf"):
+        monkeypatch.setenv(D.DIST_TIMEOUT_ENV, bad)
+        with pytest.raises(ValueError, match=f"NEMOPOSE_DIST_TIMEOUT must be a positive number of minutes; got '{bad}'"):
+            D.init_distributed("cpu")
+    assert len(seen) == 2  # refused before joining a group
+
+
 def test_global_batchnorm_converts_and_matches_batchnorm_on_one_process():
     net = nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4))
     net[1].weight.data.uniform_(0.5, 1.5)

@@ -11,6 +11,10 @@ and joins the group with NCCL on CUDA and gloo on CPU. Without those variables (
 plain ``nemopose train``) everything here is a no-op on one process: collectives return
 their input, :func:`wrap_ddp` returns the module unchanged.
 
+Collectives and barriers time out after ``NEMOPOSE_DIST_TIMEOUT`` minutes (default 60,
+against torch's 10 for NCCL): the other ranks wait in a barrier while rank 0 alone
+writes the vertex cache of a large split or fetches ImageNet weights.
+
 Under several processes the BatchNorm layers can be synchronised
 (:func:`convert_batchnorm`, mode ``'sync'``): the statistics of every BN layer are
 computed over the whole batch of all processes, so a step equals the single-process
@@ -21,8 +25,10 @@ has none, :class:`GlobalBatchNorm2d` does the same with ``all_reduce`` (any back
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 from dataclasses import dataclass
+from datetime import timedelta
 
 import torch
 import torch.distributed as dist
@@ -92,12 +98,31 @@ def _env_int(name: str, default: int) -> int:
         raise ValueError(f"environment variable {name} must be an integer; got {value!r}") from None
 
 
+DIST_TIMEOUT_ENV = "NEMOPOSE_DIST_TIMEOUT"
+DEFAULT_DIST_TIMEOUT_MIN = 60.0
+
+
+def dist_timeout() -> timedelta:
+    """How long a collective may wait: ``NEMOPOSE_DIST_TIMEOUT`` minutes, default 60."""
+    value = os.environ.get(DIST_TIMEOUT_ENV, "")
+    if value == "":
+        return timedelta(minutes=DEFAULT_DIST_TIMEOUT_MIN)
+    try:
+        minutes = float(value)
+    except ValueError:
+        minutes = math.nan
+    if not (math.isfinite(minutes) and minutes > 0):
+        raise ConfigError(f"environment variable {DIST_TIMEOUT_ENV} must be a positive number of minutes; got {value!r}")
+    return timedelta(minutes=minutes)
+
+
 def init_distributed(device: str = "auto") -> DistContext:
     """Join the process group described by torchrun's environment (env://), if any.
 
     ``WORLD_SIZE`` unset or 1: a single process, no group. Otherwise the backend is
-    NCCL on CUDA and gloo on CPU, and the CUDA device is ``cuda:LOCAL_RANK``. When a
-    group already exists (created by the caller) it is used as it is.
+    NCCL on CUDA and gloo on CPU, the CUDA device is ``cuda:LOCAL_RANK`` and the
+    timeout is :func:`dist_timeout`. When a group already exists (created by the
+    caller) it is used as it is.
     """
     world = _env_int("WORLD_SIZE", 1)
     local_rank = _env_int("LOCAL_RANK", 0)
@@ -109,6 +134,7 @@ def init_distributed(device: str = "auto") -> DistContext:
     if not dist.is_available():  # pragma: no cover - torch builds without distributed
         raise RuntimeError("WORLD_SIZE > 1 but this torch build has no torch.distributed")
     rank_ = _env_int("RANK", 0)
+    timeout = dist_timeout()
     backend = "nccl" if dev.type == "cuda" else "gloo"
     if dev.type == "cuda" and local_rank >= torch.cuda.device_count():
         # resolve_device would wrap round, and NCCL refuses two processes on one GPU
@@ -119,7 +145,7 @@ def init_distributed(device: str = "auto") -> DistContext:
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
     kwargs = {"device_id": dev} if dev.type == "cuda" else {}
-    dist.init_process_group(backend=backend, init_method="env://", rank=rank_, world_size=world, **kwargs)
+    dist.init_process_group(backend=backend, init_method="env://", rank=rank_, world_size=world, timeout=timeout, **kwargs)
     return DistContext(rank_, world, local_rank, dev, backend, owns_group=True)
 
 
