@@ -3,6 +3,7 @@ resume, the non-finite guard, general mode over two crop sizes, evaluation and i
 
 import json
 import math
+import shutil
 from dataclasses import replace
 
 import pytest
@@ -17,7 +18,7 @@ from nemopose.baseline.model import InputLayout
 from nemopose.baseline.train import train_baseline
 from nemopose.cli import main
 from nemopose.data import PreparedDataset
-from nemopose.data.format import Manifest, read_manifest, read_records, write_manifest, write_records
+from nemopose.data.format import Manifest, read_manifest, read_records, records_path, write_manifest, write_records
 from nemopose.baseline.binning import PoseBins
 from nemopose.engine.checkpoint import CheckpointError, list_checkpoints, save_checkpoint
 from nemopose.engine.config import ConfigError
@@ -288,6 +289,16 @@ def test_evaluate_specific_runs_of_an_output_folder(toy, specific_runs, tmp_path
         evaluate_baseline(out, toy, tmp_path / "eval2", splits=("test",), categories=["bus"], device="cpu", progress=False)
     with pytest.raises(EvalError, match="test_L3"):
         evaluate_baseline(out, toy, tmp_path / "eval3", splits=("test_L3",), device="cpu", progress=False)
+    # every category's splits are opened before any is predicted
+    with pytest.raises(EvalError, match="no split 'test_L9'"):
+        evaluate_baseline(out, toy, tmp_path / "eval4", splits=("test", "test_L9"), device="cpu", progress=False)
+    assert not list((tmp_path / "eval4").rglob("*.jsonl"))
+    # predictions of other records (ids recur across datasets) are not resumed into
+    other = shutil.copytree(toy, tmp_path / "other")
+    records = read_records(records_path(other, "wide", "test"))
+    write_records(records_path(other, "wide", "test"), records[::-1])
+    with pytest.raises(EvalError, match=r"wide.data\.json: the 'test' predictions in this folder were made from other records"):
+        evaluate_baseline(out, other, tmp_path / "eval", splits=("test",), device="cpu", num_workers=0, progress=False)
 
 
 def test_cli_errors_are_clear(toy, tmp_path):

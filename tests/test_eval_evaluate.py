@@ -128,6 +128,42 @@ def test_other_settings_in_the_same_folder_are_refused(toy, unsharded):
                  num_workers=0, device="cpu", progress=False)
 
 
+def test_other_data_in_the_same_folder_is_refused(toy, unsharded, tmp_path):
+    """Ids like test_000000 recur across datasets, so resuming by id into a folder made
+    from other records would mix their predictions; a new split is welcome."""
+    import shutil
+
+    from nemopose.data.format import records_path, write_records
+
+    out, _ = unsharded
+    data_file = out / "predictions" / "box" / "data.json"
+    recorded = json.loads(data_file.read_text())
+    assert set(recorded) == {"test", "test_L1"}
+    assert recorded["test"]["records"] == str(records_path(toy, "box", "test").resolve())
+    other = shutil.copytree(toy, tmp_path / "other")
+    records = read_records(records_path(other, "box", "test"))
+    write_records(records_path(other, "box", "test"), [replace(records[0], azimuth=records[0].azimuth + 0.5)] + records[1:])
+    model = oracle_model(toy)
+    with pytest.raises(EvalError, match=r"data\.json: the 'test' predictions in this folder were made from other records"):
+        evaluate(model, other, out, splits=("test",), pose_config=CONFIG, subtype="both", num_workers=0, device="cpu",
+                 progress=False)
+    assert model.extractor.calls == 0
+    # the same records under another path are the same data: all done already
+    summary = evaluate(model, tmp_path / "other", out, splits=("test_L1",), pose_config=CONFIG, subtype="both",
+                       num_workers=0, device="cpu", progress=False)
+    assert summary.solved == {"test_L1.given": 0, "test_L1.all": 0} and model.extractor.calls == 0
+    assert json.loads(data_file.read_text()) == {**recorded, "test_L1": {**recorded["test_L1"], "records": str(
+        records_path(other, "box", "test_L1").resolve())}}
+
+
+def test_every_split_is_opened_before_any_is_solved(toy, tmp_path):
+    model = oracle_model(toy)
+    with pytest.raises(EvalError, match=r"category 'box' has no split 'test_L9'"):
+        evaluate(model, toy, tmp_path / "typo", splits=("test", "test_L9"), pose_config=CONFIG, num_workers=0,
+                 device="cpu", progress=False)
+    assert model.extractor.calls == 0 and not list((tmp_path / "typo").rglob("*.jsonl"))
+
+
 def _compare(rows_a, rows_b):
     assert [r["id"] for r in rows_a] == [r["id"] for r in rows_b]
     for a, b in zip(rows_a, rows_b):

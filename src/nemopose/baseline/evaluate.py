@@ -38,8 +38,17 @@ from typing import Sequence
 
 import torch
 
-from ..data.format import PreparedFormatError
-from ..eval.evaluate import EvalError, append_rows, check_settings, merge_shards, prediction_dir, read_predictions, write_reports
+from ..eval.evaluate import (
+    EvalError,
+    append_rows,
+    check_data,
+    check_settings,
+    merge_shards,
+    open_splits,
+    prediction_dir,
+    read_predictions,
+    write_reports,
+)
 from ..eval.metrics import pose_errors
 
 __all__ = ["BaselineEvalSummary", "evaluate_baseline", "default_model_name", "PREDICTION_MODE"]
@@ -143,15 +152,13 @@ def evaluate_baseline(
     """
     from torch.utils.data import DataLoader, Subset
 
-    from ..data import PreparedDataset, collate
+    from ..data import collate
     from ..engine.distributed import resolve_device
     from .binning import REFINE_MODES
     from .checkpoint import find_runs, load_baseline
 
     if refine not in REFINE_MODES:
         raise EvalError(f"refine must be one of {list(REFINE_MODES)}; got {refine!r}")
-    if not splits:
-        raise EvalError("no split to evaluate")
     dev = resolve_device(device)
     out_dir = Path(out_dir)
     runs = [load_baseline(path, dev) for path in find_runs(checkpoint)]
@@ -166,7 +173,8 @@ def evaluate_baseline(
     if unknown:
         raise EvalError(f"no checkpoint under {checkpoint} knows category {unknown[0]!r} (known: {sorted(owner)})")
 
-    summary = BaselineEvalSummary()
+    # every category's splits open (and their folders are checked) before any is evaluated
+    plans = []
     for category in wanted:
         trained = owner[category]
         cfg = trained.config
@@ -181,18 +189,14 @@ def evaluate_baseline(
             checkpoint=str(trained.path),
             checkpoint_step=trained.step,
         )
+        datasets = open_splits(data_root, category, splits, trained.layout.crop_sizes[category], f" of {category!r}")
         check_settings(out_dir, category, settings)
-        for split in splits:
-            try:
-                dataset = PreparedDataset(data_root, category, split, mesh_type=None)
-            except PreparedFormatError as err:
-                raise EvalError(str(err)) from err
-            if tuple(dataset.image_size) != tuple(trained.layout.crop_sizes[category]):
-                h, w = trained.layout.crop_sizes[category]
-                raise EvalError(
-                    f"{dataset.records_file}: crops are {dataset.image_size[0]}x{dataset.image_size[1]} but the model "
-                    f"was trained on {h}x{w} crops of {category!r}"
-                )
+        check_data(out_dir, category, datasets)
+        plans.append((category, trained, datasets))
+
+    summary = BaselineEvalSummary()
+    for category, trained, datasets in plans:
+        for split, dataset in zip(splits, datasets):
             merged, shard = _files(out_dir, category, split)
             done = {r["id"] for r in read_predictions(merged)} | {r["id"] for r in read_predictions(shard)}
             ids = [r.id for r in dataset.records]

@@ -188,6 +188,11 @@ class PreparedDataset(torch.utils.data.Dataset):
             self._meshes[mesh_type] = read_category_meshes(self.root, self.category, mesh_type, count)
         return self._meshes[mesh_type]
 
+    def records_digest(self) -> str:
+        """sha256 of the split's records file: which images and annotations these are
+        (ids like ``test_000000`` recur across datasets and benchmark draws)."""
+        return hashlib.sha256(self.records_file.read_bytes()).hexdigest()
+
     # -- projected vertices, cached ------------------------------------------------------
     def _signature(self) -> str:
         h = hashlib.sha256()

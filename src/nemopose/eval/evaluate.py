@@ -4,6 +4,7 @@ Layout of an output folder (several categories may share one; each category's
 checkpoint is evaluated by its own call)::
 
     <out>/predictions/<category>/settings.json          pose settings + checkpoint they came from
+    <out>/predictions/<category>/data.json              per split: the records file they were made from
     <out>/predictions/<category>/<split>.<mode>.jsonl   one JSON line per image (see below)
     <out>/predictions/<category>/<split>.<mode>.rank<r>.jsonl   shard files while running
     <out>/metrics.json      {model: {split: {category: metrics, "mean": class mean}}}
@@ -14,7 +15,9 @@ checkpoint is evaluated by its own call)::
 models, ``<name>`` and ``<name> w/o subtype``.
 
 Resumable: predictions are appended per finished batch (flush + fsync), and a rerun
-skips every image whose id is already in the split's prediction or shard files. Under
+skips every image whose id is already in the split's prediction or shard files, provided
+the split's records are the ones the folder's predictions were made from (``data.json``;
+otherwise it is refused: use another ``--out``). Under
 ``torchrun`` image ``i`` of a split goes to rank ``i % world_size``; each rank appends to
 its own shard file, and rank 0 merges the shards (in dataset order, atomically) once all
 ranks are done, then writes the metrics and tables from every prediction file in
@@ -232,6 +235,60 @@ def check_settings_file(path: Path, settings: dict, cosmetic: Sequence[str] = ("
     atomic_write_text(path, json.dumps(settings, indent=2, sort_keys=True) + "\n")
 
 
+def open_splits(data_root, category: str, splits: Sequence[str], crop_size, trained_on: str = "") -> list:
+    """Every split's :class:`~nemopose.data.PreparedDataset`, all opened before any is
+    evaluated, so that a misspelt split or a crop-size mismatch stops the run at once.
+
+    ``crop_size`` (H, W) is the model's; ``trained_on`` ends the mismatch message (for
+    example ``" of 'car'"``)."""
+    from ..data import PreparedDataset
+
+    if not splits:
+        raise EvalError("no split to evaluate")
+    datasets = []
+    for split in splits:
+        try:
+            dataset = PreparedDataset(data_root, category, split, mesh_type=None)
+        except PreparedFormatError as err:
+            raise EvalError(str(err)) from err
+        if tuple(dataset.image_size) != tuple(crop_size):
+            raise EvalError(
+                f"{dataset.records_file}: crops are {dataset.image_size[0]}x{dataset.image_size[1]} but the model "
+                f"was trained on {crop_size[0]}x{crop_size[1]} crops{trained_on}"
+            )
+        datasets.append(dataset)
+    return datasets
+
+
+def check_data(out_dir, category: str, datasets: Sequence) -> None:
+    """Refuse to mix predictions made on different data in one folder.
+
+    ``<out>/predictions/<category>/data.json`` keeps, per split, the records file and its
+    sha256 (:meth:`~nemopose.data.PreparedDataset.records_digest`). A split evaluated
+    before must have the same records, since a rerun resumes by image id and ids recur
+    across datasets; a new split is added. Shared by both ``evaluate`` commands."""
+    path = prediction_dir(out_dir, category) / "data.json"
+    old = {}
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as err:
+            raise EvalError(f"{path}: not valid JSON ({err.msg})") from err
+    merged = dict(old)
+    for dataset in datasets:
+        entry = {"records": str(Path(dataset.records_file).resolve()), "sha256": dataset.records_digest()}
+        before = old.get(dataset.split)
+        if isinstance(before, dict) and before.get("sha256") != entry["sha256"]:
+            raise EvalError(
+                f"{path}: the {dataset.split!r} predictions in this folder were made from other records "
+                f"({before.get('records')}) than {dataset.records_file}; use another --out"
+            )
+        merged[dataset.split] = entry
+    if merged != old:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, json.dumps(merged, indent=2, sort_keys=True) + "\n")
+
+
 # -- reports ---------------------------------------------------------------------------------
 
 
@@ -346,7 +403,7 @@ def evaluate(
     """
     from torch.utils.data import DataLoader, Subset
 
-    from ..data import PreparedDataset, collate
+    from ..data import collate
     from ..engine.checkpoint import TrainedNeMo, load_for_inference
     from ..engine.distributed import barrier, init_distributed, resolve_device, shutdown_distributed
     from ..pose import PoseConfig
@@ -375,22 +432,15 @@ def evaluate(
             checkpoint=str(trained.path),
             checkpoint_step=trained.step,
         )
+        datasets = open_splits(data_root, category, splits, trained.crop_size)
         if rank == 0:
             check_settings(out_dir, category, settings)
+            check_data(out_dir, category, datasets)
         if use_group:
             barrier()
         summary = EvalSummary(category=category)
         modes = SUBTYPE_MODES[subtype]
-        for split in splits:
-            try:
-                dataset = PreparedDataset(data_root, category, split, mesh_type=None)
-            except PreparedFormatError as err:
-                raise EvalError(str(err)) from err
-            if tuple(dataset.image_size) != tuple(trained.crop_size):
-                raise EvalError(
-                    f"{dataset.records_file}: crops are {dataset.image_size[0]}x{dataset.image_size[1]} but the model "
-                    f"was trained on {trained.crop_size[0]}x{trained.crop_size[1]} crops"
-                )
+        for split, dataset in zip(splits, datasets):
             ids = [r.id for r in dataset.records]
             mine = shard_indices(len(dataset), rank, world_size)
             done = {mode: _done_ids(out_dir, category, split, mode) for mode in modes}
