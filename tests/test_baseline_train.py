@@ -84,7 +84,7 @@ def specific_runs(toy, tmp_path_factory):
 def test_cli_smoke_run_of_two_iterations_writes_a_complete_run(specific_runs):
     out, args, result = specific_runs
     assert result.exit_code == 0, result.output
-    assert result.output.count("trained 2 steps") == 2
+    assert result.output.count("finished at step 2;") == 2
     for cat in SIZES:
         run = out / cat
         config = load_baseline_config(run)

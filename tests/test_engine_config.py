@@ -105,6 +105,27 @@ def test_cli_errors_are_clean(tmp_path):
     assert result.exit_code != 0 and "comma-separated integers" in result.output
 
 
+def test_path_fields_are_stored_absolute_so_a_run_resumes_from_any_directory(tmp_path, monkeypatch):
+    from nemopose.baseline.config import BaselineConfig
+    from nemopose.baseline.config import config_from_json as baseline_from_json
+
+    monkeypatch.chdir(tmp_path)
+    cfg = TrainConfig(data="data/synth", category="car", init_from="runs/multi")
+    assert (cfg.data, cfg.init_from) == (str(tmp_path / "data" / "synth"), str(tmp_path / "runs" / "multi"))
+    assert TrainConfig().data == "" and TrainConfig().init_from == ""  # unset stays unset
+    assert json.loads(save_config(cfg, tmp_path).read_text())["data"] == str(tmp_path / "data" / "synth")
+    # a config.json written with relative paths (an earlier version) reads them against the working directory
+    assert config_from_json({"data": "../d", "category": "car"}).data == str(tmp_path.parent / "d")
+    assert BaselineConfig(data="d", categories=("car",)).data == str(tmp_path / "d")
+    assert baseline_from_json({"data": "d"}).data == str(tmp_path / "d")
+
+
+def test_resume_of_a_folder_without_a_run_says_so(tmp_path):
+    result = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "ghost"), "--resume"])
+    assert result.exit_code != 0 and "Traceback" not in result.output
+    assert f"{tmp_path / 'ghost'} holds no run to resume (no config.json); check --out" in result.output
+
+
 # -- learning-rate schedules ----------------------------------------------------------------
 
 

@@ -58,7 +58,7 @@ def test_cli_smoke_run_of_two_iterations_writes_a_complete_run(toy_root, tmp_pat
     args += ["--feature-dim", "16", "--decoder-channels", "32,16", "--num-clutter", "32", "--remove-near-pix", "6"]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
-    assert "trained 2 steps" in result.output
+    assert "finished at step 2;" in result.output
 
     config = load_config(run)
     assert (config.backbone, config.batch_size, config.max_steps, config.decoder_channels) == ("resnet18", 2, 2, (32, 16))

@@ -185,7 +185,7 @@ def test_resume_after_an_interruption_and_settings_mismatch(made, tmp_path):
     # the torn line was cut off when the log was opened again, not left for a later append to glue onto
     log = (out / CATEGORY / ".synth_progress.jsonl").read_text()
     assert log.endswith("\n") and all(json.loads(line)["split"] == "train" for line in log.splitlines())
-    with pytest.raises(SynthConfigMismatch, match="seed differ"):
+    with pytest.raises(SynthConfigMismatch, match="seed: 11 there, 5 now"):
         generate_synthetic(out, SynthConfig(n_train=2, **dict(CONFIG, n_test=0, seed=5)), workers=1, progress=False)
     foreign = tmp_path / "foreign"
     foreign.mkdir()
@@ -205,7 +205,7 @@ def test_cli_synth(made, tmp_path):
         ["synth", "--out", str(a), "--categories", CATEGORY, "--n-train", "3", "--n-test", "2", "--seed", "11", "--no-progress", "--workers", "1"],
     )
     # Run A used cutout_probability=0, which the CLI does not expose: a settings mismatch.
-    assert result.exit_code == 1 and "cutout_probability differ" in result.output
+    assert result.exit_code == 1 and "cutout_probability: 0.0 there, 0.4 now" in result.output
     result = runner.invoke(main, ["synth", "--out", str(tmp_path / "x"), "--categories", "car,spaceship"])
     assert result.exit_code == 1 and "unknown synthetic categories ['spaceship']" in result.output
     result = runner.invoke(

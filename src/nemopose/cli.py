@@ -189,7 +189,7 @@ def train_command(run_dir, preset, config_file, resume, **options):
     """
     import logging
 
-    from .engine.config import CONFIG_FILE, apply_overrides, cli_overrides, load_config
+    from .engine.config import CONFIG_FILE, ConfigError, apply_overrides, cli_overrides, load_config
     from .engine.trainer import train
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -199,6 +199,11 @@ def train_command(run_dir, preset, config_file, resume, **options):
             base = load_config(config_file)
         elif resume and preset is None and saved.is_file():
             base = load_config(saved)
+        elif resume and not options.get("data"):
+            raise ConfigError(
+                f"{run_dir} holds no run to resume (no {CONFIG_FILE}); check --out, or pass --data and --category "
+                "to start a new run there"
+            )
         else:
             base = _TRAIN_PRESETS[preset or "paper"]
         config = apply_overrides(base, cli_overrides(options))
@@ -208,7 +213,7 @@ def train_command(run_dir, preset, config_file, resume, **options):
     from .engine.distributed import is_main_process
 
     if is_main_process():
-        click.echo(f"trained {result.step} steps; latest checkpoint: {result.checkpoint}")
+        click.echo(f"finished at step {result.step}; latest checkpoint: {result.checkpoint}")
 
 
 # -- nemopose evaluate / infer / visualize (pose helper) --------------------------------------
@@ -712,7 +717,7 @@ def baseline_train_command(data, mode, categories, out_dir, resume, **options):
 
     if is_main_process():
         for result in results:
-            click.echo(f"{result.run_dir}: trained {result.step} steps; latest checkpoint: {result.checkpoint}")
+            click.echo(f"{result.run_dir}: finished at step {result.step}; latest checkpoint: {result.checkpoint}")
 
 
 @baseline_group.command("evaluate")

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Literal
 
-from ..engine.config import CONFIG_FILE, ConfigError, read_config_file, save_config
+from ..engine.config import CONFIG_FILE, ConfigError, absolute_paths, read_config_file, save_config
 
 __all__ = ["BaselineConfig", "RESUMABLE_FIELDS", "CONFIG_FILE", "load_baseline_config", "save_baseline_config", "config_from_json"]
 
@@ -108,6 +108,7 @@ class BaselineConfig:
             elif kind == tuple[str, ...]:
                 if not isinstance(value, tuple) or any(not isinstance(v, str) or not v for v in value):
                     raise ConfigError(f"{where} must be a list of category names; got {value!r}")
+        absolute_paths(self, ("data",))
         for name in ("azimuth_bins", "elevation_bins", "theta_bins", "epochs", "batch_size", "keep_checkpoints", "log_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"BaselineConfig.{name} must be >= 1; got {getattr(self, name)}")

@@ -19,10 +19,11 @@ This module is light (no torch import) so that ``nemopose --help`` stays fast.
 from __future__ import annotations
 
 import json
+import os
 import typing
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Sequence
 
 __all__ = [
     "TrainConfig",
@@ -143,6 +144,7 @@ class TrainConfig:
             _check_type(f, getattr(self, f.name), f"TrainConfig.{f.name}")
             if _field_type(f) is float:  # JSON and Python may give ints for float fields
                 object.__setattr__(self, f.name, float(getattr(self, f.name)))
+        absolute_paths(self, ("data", "init_from"))
         positive = ("feature_dim", "num_clutter", "epochs", "batch_size", "accumulation_steps", "keep_checkpoints", "log_every")
         for name in positive:
             if getattr(self, name) < 1:
@@ -277,6 +279,16 @@ def config_from_json(obj: Any, path="<config>") -> TrainConfig:
         return TrainConfig(**values)
     except ConfigError as err:
         raise ConfigError(f"{path}: {err}") from None
+
+
+def absolute_paths(config, names: Sequence[str]) -> None:
+    """Make the path fields ``names`` of a (frozen) config absolute, against the working
+    directory, so that a saved ``config.json`` still finds them from another one (empty
+    fields stay empty). Called by the configs' ``__post_init__``."""
+    for name in names:
+        value = getattr(config, name)
+        if value:
+            object.__setattr__(config, name, os.path.abspath(value))
 
 
 def save_config(config, run_dir) -> Path:

@@ -498,10 +498,11 @@ def _check_config(out: Path, config: SynthConfig) -> None:
             old = SynthConfig.from_json(json.loads(path.read_text(encoding="utf-8")))
         except (json.JSONDecodeError, TypeError, ValueError) as err:
             raise SynthConfigMismatch(f"{path}: unreadable synth settings ({err}); use a new --out folder") from err
-        if old.image_settings() != config.image_settings():
-            changed = sorted(k for k, v in config.image_settings().items() if old.image_settings().get(k) != v)
+        before, now = old.image_settings(), config.image_settings()
+        if before != now:
+            changed = "; ".join(f"{k}: {before.get(k)!r} there, {v!r} now" for k, v in sorted(now.items()) if before.get(k) != v)
             raise SynthConfigMismatch(
-                f"{out} holds a synthetic benchmark made with other settings ({', '.join(changed)} differ); "
+                f"{out} holds a synthetic benchmark made with other settings ({changed}); "
                 "use a new --out folder or the same settings to resume"
             )
     elif (out / "manifest.json").exists() or (out.exists() and any(out.iterdir())):
