@@ -197,3 +197,17 @@ def test_masks_load_from_png_and_npz_and_bad_files_name_the_record(tmp_path):
     with pytest.raises(PreparedFormatError, match=r"m\.png"):
         load_mask(tmp_path / "m.png", (48, 64), records)
 
+
+
+def test_load_image_scales_16_bit_grey_and_names_the_record_for_float_images(tmp_path):
+    from PIL import Image
+
+    from nemopose.data.format import load_image
+
+    grey = np.array([[0, 257, 65535], [32896, 1000, 514]], dtype=np.uint16)
+    Image.fromarray(grey).save(tmp_path / "g.png")
+    rgb = load_image(tmp_path / "g.png", expected_size=(2, 3))
+    assert rgb.dtype == np.uint8 and rgb[..., 1].tolist() == [[0, 1, 255], [128, 4, 2]]
+    Image.fromarray(np.zeros((2, 3), dtype=np.float32)).save(tmp_path / "f.tif")
+    with pytest.raises(PreparedFormatError, match=r"records.jsonl.*f.tif: 32-bit float images are not supported"):
+        load_image(tmp_path / "f.tif", record_file=tmp_path / "records.jsonl")

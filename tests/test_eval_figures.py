@@ -219,6 +219,32 @@ def test_infer_reads_photos_upright_by_their_exif_orientation(tmp_path):
     assert upright[:5].mean() > 200 and upright[8:].mean() < 50  # the band is now at the top
 
 
+def test_infer_scales_16_bit_grey_images_and_lists_the_common_formats(tmp_path):
+    from nemopose.eval.evaluate import EvalError
+    from nemopose.eval.visualize import _image_files, _read_rgb
+
+    grey = (np.arange(4 * 6, dtype=np.uint16).reshape(4, 6) * 2849)  # 0 .. 65527
+    Image.fromarray(grey).save(tmp_path / "depth16.png")
+    assert Image.open(tmp_path / "depth16.png").mode.startswith("I")
+    rgb = _read_rgb(tmp_path / "depth16.png")
+    assert rgb.dtype == np.uint8 and rgb.shape == (4, 6, 3)
+    assert np.array_equal(rgb[..., 0], np.round(grey / 257.0).astype(np.uint8))  # scaled, not clipped to white
+    assert np.array_equal(rgb[..., 0], rgb[..., 2])
+    Image.fromarray(np.full((3, 3), 0.5, dtype=np.float32)).save(tmp_path / "float.tif")
+    with pytest.raises(EvalError, match=r"float.tif: not a readable image \(32-bit float images are not supported"):
+        _read_rgb(tmp_path / "float.tif")
+    # a folder yields the same formats as naming the files one by one
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for name in ("a.webp", "b.BMP", "c.tiff", "d.jpg"):
+        Image.fromarray(np.zeros((4, 4, 3), dtype=np.uint8)).save(folder / name)
+    (folder / "notes.txt").write_text("not an image")
+    assert [q.name for q in _image_files(folder)] == ["a.webp", "b.BMP", "c.tiff", "d.jpg"]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(EvalError, match=r"empty: no images found \(.jpg, .jpeg, .png"):
+        _image_files(tmp_path / "empty")
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 @pytest.mark.parametrize("command", ["evaluate", "infer", "visualize", "baseline evaluate"])
 def test_device_cuda_without_cuda_is_a_one_line_error(tmp_path, command):

@@ -547,7 +547,7 @@ def prepare_objectnet3d_command(root, categories, objects, test_list, **common):
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
 @_pose_options(translation_default=True)
 def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, overlays, progress, **pose):
-    """Poses of plain JPEG/PNG images of the model's category, with overlays.
+    """Poses of plain images (JPEG, PNG, BMP, TIFF, WebP) of the model's category, with overlays.
 
     Writes OUT/poses.jsonl (angles in radians and degrees; subtype is the 0-based mesh
     index, cad_index - 1) and OUT/<stem>_overlay.png per image. A rerun into the same

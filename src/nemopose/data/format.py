@@ -208,6 +208,21 @@ def save_mask(path, mask: np.ndarray) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def rgb_array(image) -> np.ndarray:
+    """uint8 RGB ``(H, W, 3)`` of a PIL image of any mode.
+
+    ``convert("RGB")`` clips 16- and 32-bit grey values at 255, so a 16-bit PNG would
+    come out white: those (modes ``I;16*`` and ``I``) are scaled from 0-65535 instead.
+    Float images (mode ``F``) have no agreed range and raise ValueError."""
+    mode = image.mode
+    if mode.startswith("I;16") or mode == "I":
+        grey = np.asarray(image).astype(np.float64) / 257.0
+        return np.repeat(np.clip(np.round(grey), 0, 255).astype(np.uint8)[:, :, None], 3, axis=2)
+    if mode == "F":
+        raise ValueError("32-bit float images are not supported (store 8- or 16-bit integers)")
+    return np.array(image.convert("RGB"))
+
+
 def load_image(path, expected_size=None, record_file=None, field_name="image") -> np.ndarray:
     """uint8 RGB ``(H, W, 3)``; errors name the record file and field that refer to it."""
     path = Path(path)
@@ -216,7 +231,7 @@ def load_image(path, expected_size=None, record_file=None, field_name="image") -
         raise PreparedFormatError(where, f"image file {path} does not exist", field_name)
     try:
         with Image.open(path) as pil:
-            array = np.array(pil.convert("RGB"))
+            array = rgb_array(pil)
     except (OSError, ValueError) as err:
         raise PreparedFormatError(where, f"cannot read image {path}: {err}", field_name) from err
     if expected_size is not None and tuple(array.shape[:2]) != tuple(expected_size):

@@ -5,7 +5,7 @@ poses with overlays for plain images.
 image, the paper's four panels (``figures.py``): input, mesh at the prediction,
 occluder localisation and the loss landscape around the ground truth.
 
-``infer`` takes plain JPEG/PNG files of a trained category. Each image is scaled to fit
+``infer`` takes plain images (JPEG, PNG, ...) of a trained category. Each image is scaled to fit
 the model's crop (aspect kept, zero padding), the principal point is put at the crop
 centre and the object centre is optimised too (``translation``), since nothing says
 where the object is. The subtype is unknown, so every subtype's mesh is tried. The
@@ -33,7 +33,8 @@ from .figures import loss_landscapes, mesh_overlay, occluder_image, predicted_of
 
 __all__ = ["visualize", "infer", "IMAGE_SUFFIXES", "letterbox"]
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+#: the files ``infer`` takes from a folder (a file named on its own may be any format Pillow reads)
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 
 
 def _load_model(checkpoint, device):
@@ -142,7 +143,7 @@ def letterbox(image: np.ndarray, size: tuple[int, int]):
 
 
 def _image_files(inputs) -> list[Path]:
-    """The image files named by ``inputs`` (files, or folders of JPEG/PNG), each once, in order."""
+    """The image files named by ``inputs`` (files, or folders: their ``IMAGE_SUFFIXES`` files), each once, in order."""
     inputs = [Path(p) for p in ([inputs] if isinstance(inputs, (str, Path)) else inputs)]
     files: dict[Path, Path] = {}  # resolved -> as given
     for p in inputs:
@@ -155,7 +156,7 @@ def _image_files(inputs) -> list[Path]:
         for q in found:
             files.setdefault(q.resolve(), q)
     if not files:
-        raise EvalError(f"{', '.join(map(str, inputs))}: no JPEG or PNG images found")
+        raise EvalError(f"{', '.join(map(str, inputs))}: no images found ({', '.join(IMAGE_SUFFIXES)})")
     return list(files.values())
 
 
@@ -176,10 +177,12 @@ def _read_rgb(path: Path) -> np.ndarray:
     applied: phone photos are often stored sideways with an orientation tag)."""
     from PIL import Image, ImageOps, UnidentifiedImageError
 
+    from ..data.format import rgb_array
+
     try:
         with Image.open(path) as im:
-            return np.asarray(ImageOps.exif_transpose(im).convert("RGB"))
-    except (UnidentifiedImageError, OSError) as err:
+            return rgb_array(ImageOps.exif_transpose(im))
+    except (UnidentifiedImageError, OSError, ValueError) as err:
         raise EvalError(f"{path}: not a readable image ({err})") from err
 
 
@@ -197,7 +200,7 @@ def infer(
     overlays: bool = True,
     progress: bool = False,
 ) -> list[dict]:
-    """Poses of plain images (files or folders of JPEG/PNG) of the model's category.
+    """Poses of plain images (files, or folders of JPEG/PNG/BMP/TIFF/WebP) of the model's category.
 
     Returns one row per input file, in input order, as in ``<out_dir>/poses.jsonl``:
     ``file`` (as given), ``azimuth``, ``elevation``, ``theta`` (radians) and ``*_deg``,

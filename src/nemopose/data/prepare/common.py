@@ -47,6 +47,7 @@ from ..format import (
     mesh_paths,
     read_manifest,
     records_path,
+    rgb_array,
     split_seen_unseen,
     write_manifest,
     write_records,
@@ -512,7 +513,7 @@ class ImageJob:
             try:
                 with Image.open(source) as im:
                     im.load()
-                    rgb = np.asarray(im.convert("RGB"))
+                    rgb = rgb_array(im)
             except bad as err:
                 return [_problem(p, "bad_image", source, f"cannot decode the image ({type(err).__name__}: {err})") for p in self.plans]
         return [self._crop(p, out, rgb, size, not t) for p, t in zip(self.plans, todo)]
