@@ -96,6 +96,35 @@ def test_every_field_has_a_cli_option_with_help():
         assert flag in result.output
 
 
+def test_every_baseline_field_has_a_flag_that_errors_name():
+    from nemopose.baseline.config import BaselineConfig
+
+    result = CliRunner().invoke(main, ["baseline", "train", "--help"], terminal_width=200)
+    assert result.exit_code == 0, result.output
+    for f in fields(BaselineConfig):
+        assert "--" + f.metadata.get("flag", f.name).replace("_", "-") in result.output, f.name
+    with pytest.raises(ConfigError, match=r"^BaselineConfig.lr_min \(--lr-min\) must be in \[0, lr = 0.0001\]; got 1.0$"):
+        BaselineConfig(lr_min=1.0)
+    with pytest.raises(ConfigError, match=r"^BaselineConfig.categories \(--category\) must be a list of names; got \(''"):
+        BaselineConfig(categories=("",))
+
+
+@pytest.mark.parametrize(
+    "values, message",
+    [
+        (dict(batch_size=0), "TrainConfig.batch_size (--batch-size) must be >= 1; got 0"),
+        (dict(occluder_patches=2.0), "TrainConfig.occluder_patches (--occluder-patches) must be in [0, 1]; got 2.0"),
+        (dict(mesh_type="x"), "TrainConfig.mesh_type (--mesh) must be one of ['multi_cuboid', 'single_cuboid', 'cad']; got 'x'"),
+        (dict(lr=0.01, lr_min=0.1), "TrainConfig.lr_min (--lr-min) must be in [0, lr = 0.01]; got 0.1"),
+        (dict(num_workers=-1), "TrainConfig.num_workers (--num-workers) must be >= 0; got -1"),
+    ],
+)
+def test_errors_name_the_key_the_flag_and_the_allowed_range(values, message):
+    with pytest.raises(ConfigError) as err:
+        TrainConfig(**values)
+    assert str(err.value) == message
+
+
 def test_cli_errors_are_clean(tmp_path):
     result = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "run"), "--preset", "cpu-quick", "--category", "x"])
     assert result.exit_code != 0 and "--data" in result.output and "Traceback" not in result.output

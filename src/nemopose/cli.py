@@ -674,6 +674,7 @@ def baseline_group():
     "--lr-milestones", type=str, default=None, callback=_baseline_int_list, metavar="N[,N...]", help="Epochs of the step schedule. [default: 40]"
 )
 @click.option("--lr-gamma", type=click.FloatRange(min=0, min_open=True), default=None, help="Factor of the step schedule at each milestone. [default: 0.1]")
+@click.option("--lr-min", type=click.FloatRange(min=0), default=None, help="Learning rate the cosine schedule ends at (at most --lr). [default: 0]")
 @click.option("--azimuth-bins", type=click.IntRange(min=1), default=None, help="Azimuth classes over 360 degrees (bin 0 centred on 0). [default: 24]")
 @click.option("--elevation-bins", type=click.IntRange(min=1), default=None, help="Elevation classes over [-90, 90] degrees. [default: 12]")
 @click.option("--theta-bins", type=click.IntRange(min=1), default=None, help="In-plane rotation classes over 360 degrees (bin 0 centred on 0). [default: 24]")

@@ -12,11 +12,20 @@ names and meaning of :class:`~nemopose.engine.config.TrainConfig`'s, so the sche
 from __future__ import annotations
 
 import typing
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Literal
 
-from ..engine.config import CONFIG_FILE, ConfigError, absolute_paths, read_config_file, save_config
+from ..engine.config import (
+    CONFIG_FILE,
+    ConfigError,
+    absolute_paths,
+    check_field_type,
+    check_ranges,
+    field_label,
+    read_config_file,
+    save_config,
+)
 
 __all__ = ["BaselineConfig", "RESUMABLE_FIELDS", "CONFIG_FILE", "load_baseline_config", "save_baseline_config", "config_from_json"]
 
@@ -51,7 +60,7 @@ class BaselineConfig:
 
     data: str = ""
     mode: Literal["specific", "general"] = "specific"
-    categories: tuple[str, ...] = ()
+    categories: tuple[str, ...] = field(default=(), metadata={"flag": "category"})
     split: str = "train"
     backbone: Literal["resnet50", "resnet18"] = "resnet50"
     pretrained: Literal["imagenet", "none"] = "imagenet"
@@ -83,51 +92,29 @@ class BaselineConfig:
     def __post_init__(self):
         hints = typing.get_type_hints(BaselineConfig)
         for f in fields(self):
-            name, value, kind = f.name, getattr(self, f.name), hints[f.name]
-            where = f"BaselineConfig.{name}"
-            origin = typing.get_origin(kind)
-            if origin is Literal:
-                if value not in typing.get_args(kind):
-                    raise ConfigError(f"{where} must be one of {list(typing.get_args(kind))}; got {value!r}")
-            elif kind is bool:
-                if not isinstance(value, bool):
-                    raise ConfigError(f"{where} must be true or false; got {value!r}")
-            elif kind is int:
-                if isinstance(value, bool) or not isinstance(value, int):
-                    raise ConfigError(f"{where} must be an integer; got {value!r}")
-            elif kind is float:
-                if isinstance(value, bool) or not isinstance(value, (int, float)):
-                    raise ConfigError(f"{where} must be a number; got {value!r}")
-                object.__setattr__(self, name, float(value))
-            elif kind is str:
-                if not isinstance(value, str):
-                    raise ConfigError(f"{where} must be a string; got {value!r}")
-            elif kind == tuple[int, ...]:
-                if not isinstance(value, tuple) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
-                    raise ConfigError(f"{where} must be a list of integers; got {value!r}")
-            elif kind == tuple[str, ...]:
-                if not isinstance(value, tuple) or any(not isinstance(v, str) or not v for v in value):
-                    raise ConfigError(f"{where} must be a list of category names; got {value!r}")
+            check_field_type(hints[f.name], getattr(self, f.name), field_label("BaselineConfig", f))
+            if hints[f.name] is float:  # JSON and Python may give ints for float fields
+                object.__setattr__(self, f.name, float(getattr(self, f.name)))
         absolute_paths(self, ("data",))
-        for name in ("azimuth_bins", "elevation_bins", "theta_bins", "epochs", "batch_size", "keep_checkpoints", "log_every"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"BaselineConfig.{name} must be >= 1; got {getattr(self, name)}")
-        for name in ("max_steps", "num_workers", "checkpoint_every", "checkpoint_epochs"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"BaselineConfig.{name} must be >= 0; got {getattr(self, name)}")
-        checks = {
-            "input_scale": self.input_scale > 0,
-            "lr": self.lr > 0,
-            "weight_decay": self.weight_decay >= 0,
-            "lr_gamma": self.lr_gamma > 0,
-            "lr_min": 0 <= self.lr_min <= self.lr,
-            "occluder_patches": 0.0 <= self.occluder_patches <= 1.0,
-        }
-        for name, ok in checks.items():
-            if not ok:
-                raise ConfigError(f"BaselineConfig.{name} is out of range: {getattr(self, name)!r}")
-        if list(self.lr_milestones) != sorted(self.lr_milestones) or any(m < 0 for m in self.lr_milestones):
-            raise ConfigError(f"BaselineConfig.lr_milestones must be non-negative epochs in increasing order; got {self.lr_milestones}")
+        at_least_1 = ("azimuth_bins", "elevation_bins", "theta_bins", "epochs", "batch_size", "keep_checkpoints", "log_every")
+        at_least_0 = ("max_steps", "num_workers", "checkpoint_every", "checkpoint_epochs")
+        check_ranges(
+            self,
+            {
+                **{name: (getattr(self, name) >= 1, ">= 1") for name in at_least_1},
+                **{name: (getattr(self, name) >= 0, ">= 0") for name in at_least_0},
+                "input_scale": (self.input_scale > 0, "> 0"),
+                "lr": (self.lr > 0, "> 0"),
+                "weight_decay": (self.weight_decay >= 0, ">= 0"),
+                "lr_gamma": (self.lr_gamma > 0, "> 0"),
+                "lr_min": (0 <= self.lr_min <= self.lr, f"in [0, lr = {self.lr}]"),
+                "occluder_patches": (0.0 <= self.occluder_patches <= 1.0, "in [0, 1]"),
+                "lr_milestones": (
+                    all(m >= 0 for m in self.lr_milestones) and list(self.lr_milestones) == sorted(self.lr_milestones),
+                    "non-negative epochs in increasing order",
+                ),
+            },
+        )
         if len(set(self.categories)) != len(self.categories):
             raise ConfigError(f"BaselineConfig.categories has duplicates: {list(self.categories)}")
         if self.mode == "specific" and len(self.categories) > 1:

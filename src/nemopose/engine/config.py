@@ -141,35 +141,36 @@ class TrainConfig:
 
     def __post_init__(self):
         for f in fields(self):
-            _check_type(f, getattr(self, f.name), f"TrainConfig.{f.name}")
+            check_field_type(_field_type(f), getattr(self, f.name), field_label("TrainConfig", f))
             if _field_type(f) is float:  # JSON and Python may give ints for float fields
                 object.__setattr__(self, f.name, float(getattr(self, f.name)))
         absolute_paths(self, ("data", "init_from"))
-        positive = ("feature_dim", "num_clutter", "epochs", "batch_size", "accumulation_steps", "keep_checkpoints", "log_every")
-        for name in positive:
-            if getattr(self, name) < 1:
-                raise ConfigError(f"TrainConfig.{name} must be >= 1; got {getattr(self, name)}")
-        for name in ("max_steps", "num_background", "num_workers", "checkpoint_every", "checkpoint_epochs"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"TrainConfig.{name} must be >= 0; got {getattr(self, name)}")
-        checks = {
-            "lr": self.lr > 0,
-            "weight_decay": self.weight_decay >= 0,
-            "lr_gamma": self.lr_gamma > 0,
-            "lr_min": 0 <= self.lr_min <= self.lr,
-            "temperature": self.temperature > 0,
-            "clutter_weight": self.clutter_weight > 0,
-            "remove_near_pix": self.remove_near_pix >= 0,
-            "bank_momentum": 0.0 <= self.bank_momentum <= 1.0,
-            "occluder_patches": 0.0 <= self.occluder_patches <= 1.0,
-        }
-        for name, ok in checks.items():
-            if not ok:
-                raise ConfigError(f"TrainConfig.{name} is out of range: {getattr(self, name)!r}")
-        if any(m < 0 for m in self.lr_milestones) or list(self.lr_milestones) != sorted(self.lr_milestones):
-            raise ConfigError(f"TrainConfig.lr_milestones must be non-negative epochs in increasing order; got {self.lr_milestones}")
-        if self.decoder_channels and (len(self.decoder_channels) != 2 or min(self.decoder_channels) < 1):
-            raise ConfigError(f"TrainConfig.decoder_channels must be empty or two positive widths; got {self.decoder_channels}")
+        at_least_1 = ("feature_dim", "num_clutter", "epochs", "batch_size", "accumulation_steps", "keep_checkpoints", "log_every")
+        at_least_0 = ("max_steps", "num_background", "num_workers", "checkpoint_every", "checkpoint_epochs")
+        check_ranges(
+            self,
+            {
+                **{name: (getattr(self, name) >= 1, ">= 1") for name in at_least_1},
+                **{name: (getattr(self, name) >= 0, ">= 0") for name in at_least_0},
+                "lr": (self.lr > 0, "> 0"),
+                "weight_decay": (self.weight_decay >= 0, ">= 0"),
+                "lr_gamma": (self.lr_gamma > 0, "> 0"),
+                "lr_min": (0 <= self.lr_min <= self.lr, f"in [0, lr = {self.lr}]"),
+                "temperature": (self.temperature > 0, "> 0"),
+                "clutter_weight": (self.clutter_weight > 0, "> 0"),
+                "remove_near_pix": (self.remove_near_pix >= 0, ">= 0"),
+                "bank_momentum": (0.0 <= self.bank_momentum <= 1.0, "in [0, 1]"),
+                "occluder_patches": (0.0 <= self.occluder_patches <= 1.0, "in [0, 1]"),
+                "lr_milestones": (
+                    all(m >= 0 for m in self.lr_milestones) and list(self.lr_milestones) == sorted(self.lr_milestones),
+                    "non-negative epochs in increasing order",
+                ),
+                "decoder_channels": (
+                    not self.decoder_channels or (len(self.decoder_channels) == 2 and min(self.decoder_channels) >= 1),
+                    "empty or two positive widths",
+                ),
+            },
+        )
         if self.batch_size < self.accumulation_steps:
             raise ConfigError(
                 f"TrainConfig.batch_size ({self.batch_size}) must be at least accumulation_steps ({self.accumulation_steps})"
@@ -232,29 +233,50 @@ def _field_type(f):
     return _HINTS[f.name]
 
 
-def _check_type(f, value, name: str) -> None:
-    kind = _field_type(f)
+def field_label(owner: str, f) -> str:
+    """How an error names a config field: ``TrainConfig.batch_size (--batch-size)``, its
+    config key and its command-line flag."""
+    return f"{owner}.{f.name} ({_flag(f)})"
+
+
+def check_ranges(config, rules: dict) -> None:
+    """Raise :class:`ConfigError` for the first field of ``rules`` (name -> (ok, the
+    rule in words)) that is not ok; the message names the field, its flag and the rule."""
+    by_name = {f.name: f for f in fields(config)}
+    for name, (ok, rule) in rules.items():
+        if not ok:
+            where = field_label(type(config).__name__, by_name[name])
+            raise ConfigError(f"{where} must be {rule}; got {getattr(config, name)!r}")
+
+
+def check_field_type(kind, value, where: str) -> None:
+    """Raise :class:`ConfigError` unless ``value`` fits the field type ``kind`` (a
+    Literal, bool, int, float, str, tuple of ints or tuple of non-empty strings);
+    ``where`` names the field in the message. Shared by the NeMo and baseline configs."""
     origin = typing.get_origin(kind)
     if origin is Literal:
         if value not in typing.get_args(kind):
-            raise ConfigError(f"{name} must be one of {list(typing.get_args(kind))}; got {value!r}")
+            raise ConfigError(f"{where} must be one of {list(typing.get_args(kind))}; got {value!r}")
     elif kind is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{name} must be true or false; got {value!r}")
+            raise ConfigError(f"{where} must be true or false; got {value!r}")
     elif kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{name} must be an integer; got {value!r}")
+            raise ConfigError(f"{where} must be an integer; got {value!r}")
     elif kind is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{name} must be a number; got {value!r}")
+            raise ConfigError(f"{where} must be a number; got {value!r}")
     elif kind is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{name} must be a string; got {value!r}")
+            raise ConfigError(f"{where} must be a string; got {value!r}")
+    elif kind == tuple[str, ...]:
+        if not isinstance(value, tuple) or any(not isinstance(v, str) or not v for v in value):
+            raise ConfigError(f"{where} must be a list of names; got {value!r}")
     elif origin is tuple:
         if not isinstance(value, tuple) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
-            raise ConfigError(f"{name} must be a list of integers; got {value!r}")
+            raise ConfigError(f"{where} must be a list of integers; got {value!r}")
     else:  # pragma: no cover - a new field of an unsupported type
-        raise TypeError(f"unsupported config field type {kind} for {f.name}")
+        raise TypeError(f"unsupported config field type {kind} for {where}")
 
 
 def config_from_json(obj: Any, path="<config>") -> TrainConfig:
