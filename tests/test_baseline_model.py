@@ -110,7 +110,7 @@ def test_checkpoint_errors_name_the_file(tmp_path):
     with pytest.raises(CheckpointError, match="no checkpoint"):
         find_runs(tmp_path)
     nemo = save_checkpoint(checkpoint_path(tmp_path / "nemo", 1), {"format": "nemopose-checkpoint", "version": 1})
-    with pytest.raises(CheckpointError, match="use nemopose evaluate"):
+    with pytest.raises(CheckpointError, match="it is a NeMo checkpoint, which nemopose evaluate"):
         load_baseline(nemo)
     torn = tmp_path / "torn.pt"
     torn.write_bytes(b"not a checkpoint")

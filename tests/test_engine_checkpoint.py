@@ -69,11 +69,11 @@ def test_bad_checkpoints_raise_errors_naming_the_file(tmp_path):
 
     baseline = tmp_path / "baseline.pt"
     torch.save({"format": BASELINE_CHECKPOINT_FORMAT, "version": 1}, baseline)
-    with pytest.raises(CheckpointError, match=r"baseline\.pt: not a nemopose checkpoint .*use nemopose baseline evaluate"):
+    with pytest.raises(CheckpointError, match=r"baseline\.pt: not a nemopose checkpoint .*it is a baseline checkpoint, which the nemopose baseline commands read"):
         load_checkpoint(baseline)
     nemo = tmp_path / "nemo.pt"
     torch.save({"format": ckpt.CHECKPOINT_FORMAT, "version": ckpt.CHECKPOINT_VERSION}, nemo)
-    with pytest.raises(CheckpointError, match=r"nemo\.pt: not a nemopose baseline checkpoint .*use nemopose evaluate"):
+    with pytest.raises(CheckpointError, match=r"nemo\.pt: not a nemopose baseline checkpoint .*it is a NeMo checkpoint, which nemopose evaluate"):
         load_baseline_checkpoint(nemo)
     with pytest.raises(CheckpointError, match=r"foreign\.pt: not a nemopose baseline checkpoint \(field 'format'[^(]*$"):
         load_baseline_checkpoint(foreign)

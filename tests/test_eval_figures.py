@@ -8,7 +8,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 from PIL import Image
-from pose_oracle import oracle_model
+from pose_oracle import add_test_splits, oracle_model
 
 from nemopose.cli import main
 from nemopose.data.format import read_records
@@ -77,12 +77,18 @@ def test_visualize_writes_the_four_panels(toy, tmp_path):
     ids = [r.id for r in read_records(toy / "box" / "train" / "records.jsonl")][1:3]
     paths = visualize(model, toy, "train", tmp_path, ids=ids, pose_config=PoseConfig(steps=30), step_deg=15.0, device="cpu")
     names = sorted(p.name for p in paths)
-    assert names == sorted(f"{i}{s}.png" for i in ids for s in ("", "_input", "_mesh", "_occluder"))
+    assert names == sorted(f"train-{i}{s}.png" for i in ids for s in ("", "_input", "_mesh", "_occluder"))
     for p in paths:
         with Image.open(p) as im:
             assert im.format == "PNG" and im.size[0] > 50
-    with Image.open(tmp_path / f"{ids[0]}_occluder.png") as im:
+    with Image.open(tmp_path / f"train-{ids[0]}_occluder.png") as im:
         assert im.size == (128, 128)
+    # the same image of another split (test and test_L1 share their ids) does not overwrite them
+    add_test_splits(toy)
+    shared = read_records(toy / "box" / "test" / "records.jsonl")[0].id
+    first = visualize(model, toy, "test", tmp_path, ids=[shared], pose_config=PoseConfig(steps=3), landscape=False, device="cpu")
+    second = visualize(model, toy, "test_L1", tmp_path, ids=[shared], pose_config=PoseConfig(steps=3), landscape=False, device="cpu")
+    assert not set(first) & set(second) and all(p.is_file() for p in first + second)
     with pytest.raises(EvalError, match="no record with id 'nope'"):
         visualize(model, toy, "train", tmp_path, ids=["nope"], device="cpu")
 

@@ -66,7 +66,7 @@ def load_baseline_checkpoint(path_or_run_dir, map_location="cpu") -> dict:
     dict gets ``'path'`` added. Errors name the file and the field."""
     return read_run_checkpoint(
         path_or_run_dir, fmt=BASELINE_CHECKPOINT_FORMAT, version=BASELINE_CHECKPOINT_VERSION, required=_REQUIRED,
-        what="baseline checkpoint", hints={"nemopose-checkpoint": "a NeMo checkpoint: use nemopose evaluate"},
+        what="baseline checkpoint", hints={"nemopose-checkpoint": "it is a NeMo checkpoint, which nemopose evaluate, infer and visualize read"},
         map_location=map_location,
     )
 

@@ -179,7 +179,7 @@ def load_checkpoint(path_or_run_dir, map_location="cpu") -> dict:
     """Read and validate a NeMo checkpoint (see :func:`read_run_checkpoint`)."""
     return read_run_checkpoint(
         path_or_run_dir, fmt=CHECKPOINT_FORMAT, version=CHECKPOINT_VERSION, required=_REQUIRED, what="checkpoint",
-        hints={"nemopose-baseline-checkpoint": "a baseline checkpoint: use nemopose baseline evaluate"},
+        hints={"nemopose-baseline-checkpoint": "it is a baseline checkpoint, which the nemopose baseline commands read"},
         map_location=map_location,
     )
 

@@ -71,7 +71,8 @@ def visualize(
 ) -> list[Path]:
     """Figure panels for images of a prepared split (``ids``, or the first ``count``).
 
-    Returns the paths written: per image ``<id>.png`` (2 x 2 figure) and its panels.
+    Returns the paths written: per image ``<split>-<id>.png`` (2 x 2 figure) and its
+    panels ``<split>-<id>_input.png``, ``_mesh.png``, ``_occluder.png``.
     """
     from ..data import PreparedDataset
     from ..pose import PoseConfig
@@ -111,7 +112,8 @@ def visualize(
             )
         error = math.degrees(float(_error(pred, gt)))
         title = f"{trained.category} {split} {sample['id']}: error {error:.1f} deg, loss {pred['loss']:.3f}"
-        stem = str(sample["id"]).replace("/", "_")
+        # the split in the name: test and test_L1..L3 share their image ids
+        stem = f"{split}-{sample['id']}".replace("/", "_")
         paths += save_panels(out_dir, stem, image, overlay, occ, scapes, predicted_offsets_deg(pred, gt), title)
     return paths
 
