@@ -96,7 +96,8 @@ def test_unreadable_annotation_files_name_the_file(tmp_path):
         read_annotation(truncated)
     # a compressed file (as the real annotations are) with a corrupt stream: zlib's error
     compressed = tmp_path / "z.mat"
-    scipy.io.savemat(compressed, scipy.io.loadmat(one_object(tmp_path)[0]), do_compression=True)
+    variables = {k: v for k, v in scipy.io.loadmat(one_object(tmp_path)[0]).items() if not k.startswith("__")}
+    scipy.io.savemat(compressed, variables, do_compression=True)
     assert read_annotation(compressed).filename == read_annotation(one_object(tmp_path)[0]).filename
     with pytest.raises(AnnotationError, match=r"z\.mat: cannot read the MATLAB"):
         read_annotation(corrupt_middle(compressed))
