@@ -1,6 +1,7 @@
 """The fast rasterizer paths against the dense reference, gradients, and pins."""
 
 import math
+import os
 
 import pytest
 import torch
@@ -377,9 +378,8 @@ def test_vertices_outside_image_are_not_visible():
 @pytest.mark.parametrize("batch", [1, 3])
 def test_numba_interpolation_independent_of_thread_count(batch):
     # the kernels split work by thread count (pixel chunks at B = 1, slots of images at
-    # B = 3); results must not depend on it, and the output is contiguous channels-first
-    import numba
-
+    # B = 3); results must not depend on it, and the output is contiguous channels-first.
+    # The kernels take torch's thread count (render/threads.py).
     verts, faces = _cuboid("cpu")
     pts = _camera(batch, "cpu").to_pixels(verts)
     g = torch.Generator().manual_seed(2)
@@ -387,11 +387,11 @@ def test_numba_interpolation_independent_of_thread_count(batch):
     per_image = torch.randn(batch, verts.shape[0], 3, generator=g, dtype=torch.float64)
     up = torch.randn(batch, 8, 32, 42, generator=g, dtype=torch.float64)
     up2 = torch.randn(batch, 3, 32, 42, generator=g, dtype=torch.float64)
-    before = numba.get_num_threads()
+    before = torch.get_num_threads()
     results = []
     try:
-        for threads in sorted({1, before}):
-            numba.set_num_threads(threads)
+        for threads in sorted({1, 2, before}):
+            torch.set_num_threads(threads)
             p = pts.detach().clone().requires_grad_(True)
             f, q = feats.clone().requires_grad_(True), per_image.clone().requires_grad_(True)
             frag = rasterize(p, faces, (32, 42), backend="numba")
@@ -400,7 +400,7 @@ def test_numba_interpolation_independent_of_thread_count(batch):
             assert a.is_contiguous() and a.shape == (batch, 8, 32, 42)
             results.append((a, b, *torch.autograd.grad((a * up).sum() + (b * up2).sum(), [p, f, q])))
     finally:
-        numba.set_num_threads(before)
+        torch.set_num_threads(before)
     for x, y in zip(results[0], results[-1]):
         assert torch.allclose(x, y, rtol=1e-12, atol=1e-12)
     # and equal to the torch path
@@ -412,3 +412,36 @@ def test_numba_interpolation_independent_of_thread_count(batch):
     expected = (a, b, *torch.autograd.grad((a * up).sum() + (b * up2).sum(), [p, f, q]))
     for x, y in zip(results[0], expected):
         assert torch.allclose(x, y, atol=1e-9)
+
+
+def test_kernels_keep_to_torchs_thread_count_and_leave_it_unchanged():
+    """OMP_NUM_THREADS=1 (what torchrun sets per process) limits the numba kernels too,
+    and starting numba's OpenMP pool does not raise torch's own count behind its back."""
+    import subprocess
+    import sys
+    import textwrap
+
+    script = textwrap.dedent(
+        """
+        import numba, torch
+        from nemopose.geometry import PascalCamera
+        from nemopose.mesh import cuboid_mesh
+        from nemopose.render import interpolate_channels_first, rasterize
+        assert torch.get_num_threads() == 1
+        mesh = cuboid_mesh(torch.tensor([-0.3, -0.6, -0.2]), torch.tensor([0.3, 0.6, 0.2]), target_vertices=100)
+        verts, faces = mesh.vertices.to(torch.float64), mesh.faces
+        camera = PascalCamera(*(torch.tensor([v], dtype=torch.float64) for v in (0.5, 0.2, 0.1, 4.0)),
+                              torch.tensor([16.0, 16.0], dtype=torch.float64), 1.0, 32.0)
+        pts = camera.to_pixels(verts).requires_grad_(True)
+        frag = rasterize(pts, faces, (32, 32), backend="numba")
+        out = interpolate_channels_first(frag, faces, torch.randn(verts.shape[0], 4, dtype=torch.float64), backend="numba")
+        out.sum().backward()
+        print(torch.get_num_threads(), numba.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
+        """
+    )
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env.pop("NUMBA_NUM_THREADS", None)
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    torch_count, numba_count, pool = map(int, done.stdout.split())
+    assert (torch_count, numba_count) == (1, 1) and pool >= 1

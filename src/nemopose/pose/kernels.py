@@ -40,7 +40,7 @@ parameters, ``objective_kernel``'s work with its gradient, the chain rule to the
 parameters and the update, exactly as the torch loop of ``solver.py`` does.
 
 The kernels are serial over a range ``start:stop`` of elements and release the GIL;
-:func:`run_in_threads` runs disjoint ranges on a few threads (``numba.get_num_threads()``).
+:func:`run_in_threads` runs disjoint ranges on a few threads (torch's thread count).
 One launch per call, no parallel-loop compilation, and a single element costs no
 thread wake-ups.
 """
@@ -52,6 +52,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
+
+from ..render.threads import kernel_threads
 
 __all__ = ["objective_kernel", "grid_scores_kernel", "refine_kernel", "run_in_threads"]
 
@@ -500,10 +502,10 @@ def run_in_threads(kernel, count: int, *args, chunks_per_thread: int = 4) -> Non
     """``kernel(start, stop, *args)`` over ``0:count`` in disjoint ranges on threads.
 
     Elements never share output rows, so the ranges can run at once. Up to
-    ``numba.get_num_threads()`` threads (``NUMBA_NUM_THREADS``); a few ranges per thread
-    even out elements of different cost.
+    :func:`~nemopose.render.threads.kernel_threads` threads (torch's count); a few ranges
+    per thread even out elements of different cost.
     """
-    threads = max(1, min(numba.get_num_threads(), count))
+    threads = max(1, min(kernel_threads(), count))
     if threads == 1:
         kernel(0, count, *args)
         return

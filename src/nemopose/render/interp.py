@@ -19,6 +19,8 @@ import numba
 import numpy as np
 import torch
 
+from .threads import with_torch_threads
+
 __all__ = ["interpolate_channels_first"]
 
 
@@ -160,6 +162,7 @@ def _interpolate_torch(pix_to_face, bary, faces, table, verts_per_image):
 
 class _InterpolateNumba(torch.autograd.Function):
     @staticmethod
+    @with_torch_threads
     def forward(ctx, pix_to_face, bary, faces, table, verts_per_image):
         B, P = pix_to_face.shape
         dtype = torch.promote_types(bary.dtype, table.dtype)
@@ -180,6 +183,7 @@ class _InterpolateNumba(torch.autograd.Function):
 
     @staticmethod
     @torch.autograd.function.once_differentiable
+    @with_torch_threads
     def backward(ctx, grad_out):
         pix_to_face, faces, bary, table = ctx.saved_tensors
         want_bary, want_table = bool(ctx.needs_input_grad[1]), bool(ctx.needs_input_grad[3])

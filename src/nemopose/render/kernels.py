@@ -20,6 +20,8 @@ import numba
 import numpy as np
 import torch
 
+from .threads import with_torch_threads
+
 __all__ = ["bary_depth_backward_numba", "rasterize_numba", "select_faces_numba", "select_faces_torch"]
 
 
@@ -152,6 +154,7 @@ def _bary_depth_backward_kernel(points, faces, pix_to_face, grad_bary, grad_dept
                 grad_points[b, i2, 1] += gy2
 
 
+@with_torch_threads
 def bary_depth_backward_numba(points_pix, faces, pix_to_face, grad_bary, grad_depth):
     """Gradient of a loss with respect to ``points_pix`` (B, V, 3), given its gradients
     with respect to the kernel's ``bary`` (B, H, W, 3) and ``depth`` (B, H, W) (either
@@ -182,6 +185,7 @@ def _face_range(face_range: torch.Tensor | None, batch: int, n_faces: int, devic
     return face_range.to(device=device, dtype=torch.int64)
 
 
+@with_torch_threads
 def rasterize_numba(points_pix, faces, image_size, face_range=None, znear=1e-3):
     """CPU fast path: face selection, barycentrics and depth in one kernel (no autograd).
 
