@@ -134,7 +134,9 @@ def general_runs(toy, tmp_path_factory):
     train_baseline(replace(cfg, max_steps=2), split)
     with open(split / "metrics.jsonl", "a") as f:  # a run killed after logging step 3, before its checkpoint
         f.write(json.dumps({"step": 3, "loss": 123.0}) + "\n" + '{"step": 4, "lo')
+    (split / "checkpoints" / ".step_00000003.pt.k1ll3d.tmp").write_bytes(b"a checkpoint write cut short")
     resumed = train_baseline(cfg, split, resume=True)
+    assert not list((split / "checkpoints").glob("*.tmp"))  # removed on resume
     return straight, split, resumed, cfg
 
 

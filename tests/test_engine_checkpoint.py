@@ -38,6 +38,37 @@ def test_save_is_atomic_and_a_failed_write_keeps_the_old_file(tmp_path, monkeypa
     assert sorted(p.name for p in path.parent.iterdir()) == ["step_00000001.pt"]  # no temporary file left
 
 
+def test_ctrl_c_while_writing_is_a_keyboard_interrupt_and_leaves_no_file(tmp_path, monkeypatch):
+    """torch's zip writer raises its own error when closing a file cut short by Ctrl-C;
+    what comes out is the interrupt, not something that reads like corruption."""
+    path = tmp_path / "checkpoints" / "step_00000001.pt"
+
+    def interrupted_save(obj, f):
+        try:
+            f.write(b"half")
+            raise KeyboardInterrupt
+        finally:
+            raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 121022016 vs 121021904")
+
+    monkeypatch.setattr(ckpt.torch, "save", interrupted_save)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(path, {"a": torch.arange(3)})
+    assert list(path.parent.iterdir()) == []
+
+
+def test_partial_checkpoint_writes_are_removed_and_nothing_else(tmp_path):
+    from nemopose.engine.checkpoint import remove_partial_checkpoints
+
+    assert remove_partial_checkpoints(tmp_path) == []
+    save_checkpoint(checkpoint_path(tmp_path, 3), {"step": 3})
+    folder = tmp_path / "checkpoints"
+    for name in (".step_00000004.pt.x1y2.tmp", ".step_00000005.pt.abc.tmp", ".notes.txt.abc.tmp", "step_00000006.pt.tmp"):
+        (folder / name).write_bytes(b"torn")
+    removed = remove_partial_checkpoints(tmp_path)
+    assert [p.name for p in removed] == [".step_00000004.pt.x1y2.tmp", ".step_00000005.pt.abc.tmp"]
+    assert sorted(p.name for p in folder.iterdir()) == [".notes.txt.abc.tmp", "step_00000003.pt", "step_00000006.pt.tmp"]
+
+
 def test_latest_ignores_temporary_and_foreign_files_and_prune_keeps_the_newest(tmp_path):
     assert latest_checkpoint(tmp_path) is None
     for step in (2, 10, 7):

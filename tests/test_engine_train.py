@@ -112,11 +112,15 @@ def test_resume_continues_exactly(toy_root, tmp_path):
 
     split = tmp_path / "split"
     train(replace(cfg, max_steps=1), split)
-    # a run killed after logging step 2 but before its next checkpoint
+    # a run killed after logging step 2 but before its next checkpoint, and killed once
+    # more while writing a checkpoint
     with open(split / "metrics.jsonl", "a") as f:
         f.write(json.dumps({"step": 2, "loss": 123.0}) + "\n" + '{"step": 3, "lo')
+    partial = split / "checkpoints" / ".step_00000002.pt.k1ll3d.tmp"
+    partial.write_bytes(b"half a checkpoint")
     result = train(replace(cfg, max_steps=4), split, resume=True)
     assert result.step == 4
+    assert not partial.exists() and not list((split / "checkpoints").glob("*.tmp"))
 
     a, b = load_checkpoint(straight), load_checkpoint(split)
     assert a["step"] == b["step"] == 4 and a["epoch"] == 2

@@ -51,6 +51,7 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "prune_checkpoints",
+    "remove_partial_checkpoints",
     "load_for_inference",
     "read_checkpoint_file",
     "resolve_checkpoint",
@@ -91,8 +92,10 @@ def latest_checkpoint(run_dir) -> Path | None:
 
 
 def save_checkpoint(path, state: dict) -> Path:
-    """Write ``state`` with ``torch.save`` to ``path`` atomically (temporary file, fsync,
-    ``os.replace``); the folder is created when missing. Returns ``path``."""
+    """Write ``state`` with ``torch.save`` to ``path`` atomically (temporary file
+    ``.<name>.*.tmp``, fsync, ``os.replace``); the folder is created when missing.
+    Returns ``path``. Ctrl-C while writing raises KeyboardInterrupt, not the error that
+    torch's zip writer then raises on closing the cut-short file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -102,11 +105,30 @@ def save_checkpoint(path, state: dict) -> Path:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        cause = err
+        while cause is not None and not isinstance(cause, KeyboardInterrupt):
+            cause = cause.__context__
+        if cause is not None and cause is not err:
+            raise KeyboardInterrupt from None
         raise
     return path
+
+
+def remove_partial_checkpoints(run_dir) -> list[Path]:
+    """Delete the temporary files of checkpoint writes that a killed run left in
+    ``<run_dir>/checkpoints`` (``.step_*.pt.*.tmp``); returns them. Only for the one
+    process that trains into ``run_dir``, when it starts: a running writer's file looks
+    the same."""
+    folder = checkpoint_dir(run_dir)
+    if not folder.is_dir():
+        return []
+    doomed = sorted(p for p in folder.glob(".step_*.pt.*.tmp") if p.is_file())
+    for p in doomed:
+        p.unlink(missing_ok=True)
+    return doomed
 
 
 def prune_checkpoints(run_dir, keep: int) -> list[Path]:

@@ -60,6 +60,7 @@ from .checkpoint import (
     latest_checkpoint,
     load_checkpoint,
     prune_checkpoints,
+    remove_partial_checkpoints,
     save_checkpoint,
 )
 from .config import RESUMABLE_FIELDS, ConfigError, TrainConfig, config_from_json, save_config
@@ -279,6 +280,9 @@ class Trainer(StepTrainer):
         latest = latest_checkpoint(self.run_dir)
         if latest is not None and not resume:
             raise ConfigError(f"{self.run_dir} already holds checkpoints ({latest.name}); pass --resume or choose a new --out")
+        if self.is_main:
+            for partial in remove_partial_checkpoints(self.run_dir):
+                log.info("removed %s, a checkpoint write cut short by an earlier run", partial.name)
         if resume and latest is not None:
             state = load_checkpoint(latest, map_location="cpu")
             saved = config_from_json(state["config"], f"{latest} (field 'config')")
