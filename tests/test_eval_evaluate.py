@@ -199,8 +199,10 @@ def _free_port() -> int:
 def _worker(rank, world, port, root, out):
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
     torch.set_num_threads(1)
-    evaluate(oracle_model(root), root, out, splits=("test",), pose_config=CONFIG, subtype="given", batch_size=2,
-             num_workers=0, device="cpu", progress=False)
+    summary = evaluate(oracle_model(root), root, out, splits=("test",), pose_config=CONFIG, subtype="given", batch_size=2,
+                       num_workers=0, device="cpu", progress=False)
+    (out / f"summary{rank}.json").write_text(json.dumps({"rank": summary.rank, "solved": summary.solved,
+                                                          "skipped": summary.skipped}))
 
 
 def test_two_gloo_processes_shard_and_merge(toy, unsharded, tmp_path):
@@ -209,6 +211,10 @@ def test_two_gloo_processes_shard_and_merge(toy, unsharded, tmp_path):
     _compare(_rows(tmp_path), _rows(out))
     assert not list((tmp_path / "predictions" / "box").glob("*.rank*.jsonl"))
     assert (tmp_path / "table.md").is_file()
+    # every process reports the group's totals (the CLI prints rank 0's)
+    for rank in (0, 1):
+        summary = json.loads((tmp_path / f"summary{rank}.json").read_text())
+        assert summary == {"rank": rank, "solved": {"test.given": 6}, "skipped": {"test.given": 0}}
 
 
 def test_cli_evaluate_with_a_trained_checkpoint(tmp_path):

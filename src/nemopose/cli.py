@@ -210,9 +210,7 @@ def train_command(run_dir, preset, config_file, resume, **options):
         result = train(config, run_dir, resume=resume)
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
-    from .engine.distributed import is_main_process
-
-    if is_main_process():
+    if result.is_main:
         click.echo(f"finished at step {result.step}; latest checkpoint: {result.checkpoint}")
 
 
@@ -351,6 +349,8 @@ def evaluate_command(checkpoint, data_root, splits, out_dir, subtype, batch_size
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
+    if summary.rank != 0:
+        return
     for key in sorted(summary.solved):
         click.echo(f"{summary.category} {key}: solved {summary.solved[key]}, already done {summary.skipped[key]}")
     if summary.table_file is not None:
@@ -714,9 +714,7 @@ def baseline_train_command(data, mode, categories, out_dir, resume, **options):
         results = train_baselines(out_dir, data, mode, _names(categories) or None, resume=resume, overrides=overrides)
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
-    from .engine.distributed import is_main_process
-
-    if is_main_process():
+    if all(result.is_main for result in results):
         for result in results:
             click.echo(f"{result.run_dir}: finished at step {result.step}; latest checkpoint: {result.checkpoint}")
 

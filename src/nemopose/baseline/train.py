@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from ..engine import distributed as D
 from ..engine.augment import photometric_jitter
 from ..engine.batches import STREAM_AUGMENT, STREAM_OCCLUDE, StepBatchSampler, occlude_sample, sample_seed, steps_per_epoch
-from ..engine.checkpoint import latest_checkpoint, remove_partial_checkpoints
+from ..engine.checkpoint import latest_checkpoint
 from ..engine.config import ConfigError
 from ..engine.schedule import learning_rate
 from ..engine.trainer import METRICS_FILE, NonFiniteLossError, StepTrainer, TrainResult, adam_optimizer, trim_metrics
@@ -142,9 +142,7 @@ class BaselineTrainer(StepTrainer):
         latest = latest_checkpoint(self.run_dir)
         if latest is not None and not resume:
             raise ConfigError(f"{self.run_dir} already holds checkpoints ({latest.name}); pass --resume or choose a new --out")
-        if self.is_main:
-            for partial in remove_partial_checkpoints(self.run_dir):
-                log.info("removed %s, a checkpoint write cut short by an earlier run", partial.name)
+        self.remove_partial_writes()
         if resume and latest is not None:
             state = load_baseline_checkpoint(latest)
             saved = config_from_json(state["config"], f"{latest} (field 'config')")

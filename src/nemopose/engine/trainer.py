@@ -93,6 +93,8 @@ class TrainResult:
     step: int
     checkpoint: Path | None
     metrics: dict = field(default_factory=dict)
+    is_main: bool = True
+    """Whether this process is rank 0 (the one that writes files and reports)."""
 
 
 def _rng_state() -> dict:
@@ -175,6 +177,12 @@ class StepTrainer:
     with ``images`` and ``loss``.
     """
 
+    def remove_partial_writes(self) -> None:
+        """Rank 0, before training: delete the checkpoint writes that a killed run cut short."""
+        if self.is_main:
+            for partial in remove_partial_checkpoints(self.run_dir):
+                log.info("removed %s, a checkpoint write cut short by an earlier run", partial.name)
+
     def save(self) -> Path | None:
         """Write a checkpoint of the current step (rank 0) and prune old ones."""
         path = None
@@ -204,7 +212,7 @@ class StepTrainer:
         if start >= end:
             if self.is_main:
                 log.info("nothing to do: %s is at step %d of %d", self.run_dir, start, end)
-            return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics)
+            return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics, self.is_main)
         spe = self.steps_per_epoch
         loader = iter(self.make_loader(start, end))
         bar = tqdm(total=end, initial=start, unit="step", desc=desc, disable=not (self.is_main and cfg.progress), dynamic_ncols=True)
@@ -237,7 +245,7 @@ class StepTrainer:
             if metrics_file is not None:
                 metrics_file.close()
         D.barrier()
-        return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics)
+        return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics, self.is_main)
 
     def close(self) -> None:
         """Leave the process group if this trainer created it (``ctx``)."""
@@ -280,9 +288,7 @@ class Trainer(StepTrainer):
         latest = latest_checkpoint(self.run_dir)
         if latest is not None and not resume:
             raise ConfigError(f"{self.run_dir} already holds checkpoints ({latest.name}); pass --resume or choose a new --out")
-        if self.is_main:
-            for partial in remove_partial_checkpoints(self.run_dir):
-                log.info("removed %s, a checkpoint write cut short by an earlier run", partial.name)
+        self.remove_partial_writes()
         if resume and latest is not None:
             state = load_checkpoint(latest, map_location="cpu")
             saved = config_from_json(state["config"], f"{latest} (field 'config')")

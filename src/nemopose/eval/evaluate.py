@@ -74,13 +74,15 @@ class EvalError(ValueError):
 
 @dataclass
 class EvalSummary:
-    """What one ``evaluate`` call did (on this process)."""
+    """What one ``evaluate`` call did: over all processes of a torchrun group, over this
+    process's shard with explicit ``rank`` / ``world_size``."""
 
     category: str
     solved: dict = field(default_factory=dict)  # "<split>.<mode>" -> images solved now
     skipped: dict = field(default_factory=dict)  # "<split>.<mode>" -> images already done
     metrics_file: Path | None = None
     table_file: Path | None = None
+    rank: int = 0
 
 
 def default_model_name(mesh_type: str) -> str:
@@ -405,7 +407,7 @@ def evaluate(
 
     from ..data import collate
     from ..engine.checkpoint import TrainedNeMo, load_for_inference
-    from ..engine.distributed import barrier, init_distributed, resolve_device, shutdown_distributed
+    from ..engine.distributed import all_reduce_sum, barrier, init_distributed, resolve_device, shutdown_distributed
     from ..pose import PoseConfig
 
     if subtype not in SUBTYPE_MODES:
@@ -438,7 +440,7 @@ def evaluate(
             check_data(out_dir, category, datasets)
         if use_group:
             barrier()
-        summary = EvalSummary(category=category)
+        summary = EvalSummary(category=category, rank=rank)
         modes = SUBTYPE_MODES[subtype]
         for split, dataset in zip(splits, datasets):
             ids = [r.id for r in dataset.records]
@@ -489,7 +491,11 @@ def evaluate(
         if rank == 0 and (use_group or world_size == 1):
             summary.metrics_file, summary.table_file = write_reports(out_dir)
         if use_group:
-            barrier()
+            keys = sorted(summary.solved)
+            mine = torch.tensor([[summary.solved[k], summary.skipped[k]] for k in keys], dtype=torch.int64, device=dev)
+            counts = all_reduce_sum(mine)  # on the group's device: NCCL reduces CUDA tensors only
+            for key, (solved, skipped) in zip(keys, counts.tolist()):
+                summary.solved[key], summary.skipped[key] = solved, skipped
         return summary
     finally:
         if ctx is not None:
