@@ -75,6 +75,7 @@ def test_two_gloo_processes_equal_a_single_process_run(tmp_path):
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert proc.stdout.count("finished at step 2;") == 1  # rank 0 reports, rank 1 does not
+    assert "FutureWarning" not in proc.stderr, proc.stderr[-3000:]
 
     ddp1, ddp2 = (load_checkpoint(checkpoint_path(tmp_path / "ddp", step)) for step in (1, 2))
 

@@ -25,6 +25,7 @@ has none, :class:`GlobalBatchNorm2d` does the same with ``all_reduce`` (any back
 from __future__ import annotations
 
 import contextlib
+import inspect
 import math
 import os
 from dataclasses import dataclass
@@ -240,7 +241,13 @@ def wrap_ddp(module: nn.Module, ctx: DistContext, broadcast_buffers: bool = True
     from torch.nn.parallel import DistributedDataParallel
 
     device_ids = [ctx.device.index] if ctx.device.type == "cuda" else None
-    return DistributedDataParallel(module, device_ids=device_ids, broadcast_buffers=broadcast_buffers)
+    # newer torch renames broadcast_buffers (with a FutureWarning on every rank); the new
+    # name also copies rank 0's buffers once at construction, where all ranks agree anyway
+    if "forward_sync_buffers" in inspect.signature(DistributedDataParallel).parameters:
+        buffers = {"forward_sync_buffers": broadcast_buffers}
+    else:
+        buffers = {"broadcast_buffers": broadcast_buffers}
+    return DistributedDataParallel(module, device_ids=device_ids, **buffers)
 
 
 def unwrap(module: nn.Module) -> nn.Module:
