@@ -185,3 +185,17 @@ def test_cosine_schedule_hand_values():
     assert all(a >= b for a, b in zip(lrs, lrs[1:]))
     with pytest.raises(ValueError):
         learning_rate(cfg, -1, 10, total)
+
+
+def test_ctrl_c_says_how_to_continue(tmp_path, monkeypatch):
+    import nemopose.engine.trainer as trainer_module
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(trainer_module, "train", interrupted)
+    args = ["train", "--preset", "cpu-quick", "--data", str(tmp_path), "--category", "car", "--out", str(tmp_path / "run")]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 130 and "Traceback" not in result.output
+    assert "Interrupted. Finished work is kept: the same command continues it" in result.output
+    assert "add --resume" in result.output

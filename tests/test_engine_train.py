@@ -12,7 +12,7 @@ import nemopose.engine.trainer as trainer_module
 from nemopose.cli import main
 from nemopose.data import PreparedDataset
 from nemopose.engine import ConfigError, TrainConfig, load_config
-from nemopose.engine.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint, load_for_inference
+from nemopose.engine.checkpoint import CheckpointError, latest_checkpoint, list_checkpoints, load_checkpoint, load_for_inference
 from nemopose.engine.diagnostics import vertex_retrieval
 from nemopose.engine.toydata import write_toy_dataset
 from nemopose.engine.trainer import NonFiniteLossError, Trainer, train
@@ -164,6 +164,14 @@ def test_nonfinite_loss_stops_naming_the_step(toy_root, tmp_path, monkeypatch):
         Trainer(cfg, run)
     with pytest.raises(ConfigError, match=r"lr \(saved: lr=0\.0001\)"):
         Trainer(replace(cfg, lr=1e-3), run, resume=True)
+    # a damaged latest checkpoint says what a resume would take instead
+    latest = run / "checkpoints" / "step_00000002.pt"
+    good = latest.read_bytes()
+    latest.write_bytes(good[: len(good) // 2])
+    assert sorted(p.name for p in (run / "checkpoints").glob("step_*.pt")) == ["step_00000001.pt", "step_00000002.pt"]
+    with pytest.raises(CheckpointError, match=r"step_00000002\.pt: .*; delete it to resume from step_00000001\.pt$"):
+        Trainer(cfg, run, resume=True)
+    latest.write_bytes(good)
     # ... and continues from the last checkpoint (a runtime field may change)
     result = train(replace(cfg, max_steps=3), run, resume=True)
     assert result.step == 3 and [m["step"] for m in read_metrics(run)] == [1, 2, 3]

@@ -30,7 +30,22 @@ def _user_errors() -> tuple[type[Exception], ...]:
     )
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class _Commands(click.Group):
+    """The command group; Ctrl-C ends a command with a word on resuming, not just "Aborted!"."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt:
+            click.echo(
+                "\nInterrupted. Finished work is kept: the same command continues it "
+                "(nemopose train and baseline train: add --resume).",
+                err=True,
+            )
+            ctx.exit(130)
+
+
+@click.group(cls=_Commands, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="nemopose")
 def main():
     """nemopose: robust category-level 3D pose estimation with Neural Mesh Models (NeMo)."""

@@ -144,7 +144,7 @@ class BaselineTrainer(StepTrainer):
             raise ConfigError(f"{self.run_dir} already holds checkpoints ({latest.name}); pass --resume or choose a new --out")
         self.remove_partial_writes()
         if resume and latest is not None:
-            state = load_baseline_checkpoint(latest)
+            state = self.read_latest(latest, load_baseline_checkpoint)
             saved = config_from_json(state["config"], f"{latest} (field 'config')")
             changed = [n for n in config.changed_fields(saved) if n not in RESUMABLE_FIELDS]
             if changed:

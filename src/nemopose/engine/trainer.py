@@ -56,8 +56,10 @@ from .batches import StepBatchSampler, TrainingSamples, sample_seed, steps_per_e
 from .checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
+    CheckpointError,
     checkpoint_path,
     latest_checkpoint,
+    list_checkpoints,
     load_checkpoint,
     prune_checkpoints,
     remove_partial_checkpoints,
@@ -177,6 +179,16 @@ class StepTrainer:
     with ``images`` and ``loss``.
     """
 
+    def read_latest(self, latest: Path, load: Callable[[Path], dict]) -> dict:
+        """``load(latest)`` to resume from; when the file cannot be read, the error says
+        which earlier checkpoint a resume would take once it is deleted."""
+        try:
+            return load(latest)
+        except CheckpointError as err:
+            earlier = list_checkpoints(self.run_dir)[:-1]
+            advice = f"delete it to resume from {earlier[-1].name}" if earlier else "delete it to start the run afresh"
+            raise CheckpointError(f"{err}; {advice}") from err
+
     def remove_partial_writes(self) -> None:
         """Rank 0, before training: delete the checkpoint writes that a killed run cut short."""
         if self.is_main:
@@ -290,7 +302,7 @@ class Trainer(StepTrainer):
             raise ConfigError(f"{self.run_dir} already holds checkpoints ({latest.name}); pass --resume or choose a new --out")
         self.remove_partial_writes()
         if resume and latest is not None:
-            state = load_checkpoint(latest, map_location="cpu")
+            state = self.read_latest(latest, lambda path: load_checkpoint(path, map_location="cpu"))
             saved = config_from_json(state["config"], f"{latest} (field 'config')")
             changed = [name for name in config.changed_fields(saved) if name not in RESUMABLE_FIELDS]
             if changed:
@@ -396,8 +408,6 @@ class Trainer(StepTrainer):
     @staticmethod
     def _init_backbone(extractor: nn.Module, config: TrainConfig) -> None:
         """Load the backbone weights of the checkpoint ``config.init_from`` (fine-tuning)."""
-        from .checkpoint import CheckpointError
-
         try:
             source = load_checkpoint(config.init_from, map_location="cpu")
         except CheckpointError as err:
