@@ -1,6 +1,7 @@
 """The training loop end to end on tiny data: CLI smoke run, exact resume, NaN guard, learning."""
 
 import json
+import os
 from dataclasses import replace
 
 import numpy as np
@@ -175,6 +176,34 @@ def test_nonfinite_loss_stops_naming_the_step(toy_root, tmp_path, monkeypatch):
     # ... and continues from the last checkpoint (a runtime field may change)
     result = train(replace(cfg, max_steps=3), run, resume=True)
     assert result.step == 3 and [m["step"] for m in read_metrics(run)] == [1, 2, 3]
+
+
+def test_a_second_training_into_a_busy_run_folder_is_refused(toy_root, tmp_path):
+    """E.g. a rerun while the workers of a killed torchrun still train there."""
+    import subprocess
+    import sys
+
+    run = tmp_path / "run"
+    first = Trainer(tiny(toy_root, max_steps=1), run)
+    try:
+        with pytest.raises(ConfigError, match=rf"{run} is being trained into by process {os.getpid()} on "):
+            Trainer(tiny(toy_root, max_steps=1), run, resume=True)
+    finally:
+        first.close()
+    # another process holding the lock (and it ends with that process)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import fcntl, sys, time; f = open(sys.argv[1], 'a+'); fcntl.flock(f, fcntl.LOCK_EX); "
+         "f.write('process 4242 on elsewhere'); f.flush(); print('locked', flush=True); time.sleep(60)", str(run / ".lock")],
+        stdout=subprocess.PIPE, text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(ConfigError, match="being trained into by process 4242 on elsewhere; wait for it"):
+            Trainer(tiny(toy_root, max_steps=1), run, resume=True)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert train(tiny(toy_root, max_steps=1), run, resume=True).step == 1  # free again
 
 
 def test_trained_tiny_model_features_identify_vertices(tmp_path):

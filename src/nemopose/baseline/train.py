@@ -132,12 +132,13 @@ class BaselineTrainer(StepTrainer):
         try:
             self._setup(config, resume)
         except BaseException:
-            D.shutdown_distributed(self.ctx)
+            self.close()
             raise
 
     def _setup(self, config: BaselineConfig, resume: bool) -> None:
         ctx = self.ctx
         self.device, self.is_main = ctx.device, ctx.is_main
+        self.lock_run_dir()
         state = None
         latest = latest_checkpoint(self.run_dir)
         if latest is not None and not resume:

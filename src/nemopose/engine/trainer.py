@@ -40,7 +40,9 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import random
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -259,8 +261,41 @@ class StepTrainer:
         D.barrier()
         return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics, self.is_main)
 
+    def lock_run_dir(self) -> None:
+        """Rank 0: hold an exclusive lock on ``<run_dir>/.lock`` until :meth:`close` (or
+        the process ends), so that a second training into the same folder is refused
+        rather than interleaving its checkpoints with this one's; for example a rerun
+        while the workers of a killed ``torchrun`` still run."""
+        self._lock = None
+        if not self.is_main:
+            return
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - Windows: no advisory locks
+            return
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        handle = open(self.run_dir / ".lock", "a+", encoding="utf-8")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            lines = handle.read().split("\n")
+            holder = next((line.strip() for line in reversed(lines) if line.strip()), "another process")
+            handle.close()
+            raise ConfigError(f"{self.run_dir} is being trained into by {holder}; wait for it to end or stop it") from None
+        handle.truncate(0)
+        handle.write(f"process {os.getpid()} on {socket.gethostname()}\n")
+        handle.flush()
+        self._lock = handle
+
     def close(self) -> None:
-        """Leave the process group if this trainer created it (``ctx``)."""
+        """Release the run folder's lock and leave the process group if this trainer
+        created it (``ctx``)."""
+        lock = getattr(self, "_lock", None)
+        if lock is not None:
+            lock.truncate(0)
+            lock.close()  # releases the lock
+            self._lock = None
         D.shutdown_distributed(self.ctx)
 
 
@@ -288,7 +323,7 @@ class Trainer(StepTrainer):
         try:
             self._setup(config, resume, dataset)
         except BaseException:
-            D.shutdown_distributed(self.ctx)
+            self.close()
             raise
 
     # ------------------------------------------------------------------ setup
@@ -296,6 +331,7 @@ class Trainer(StepTrainer):
         ctx = self.ctx
         self.device = ctx.device
         self.is_main = ctx.is_main
+        self.lock_run_dir()
         state = None
         latest = latest_checkpoint(self.run_dir)
         if latest is not None and not resume:
