@@ -26,7 +26,6 @@ import platform
 import statistics
 import time
 
-import numba
 import torch
 import torch.nn.functional as F
 
@@ -34,6 +33,7 @@ from nemopose.geometry import PascalCamera, pose_to_rotation, rotation_error
 from nemopose.mesh import Mesh, cuboid_mesh
 from nemopose.pose import PoseConfig, PoseSolver
 from nemopose.render import render_features
+from nemopose.render.threads import kernel_threads
 
 CROP = (256, 672)
 STRIDE = 8
@@ -124,7 +124,7 @@ def main():
                 steps=args.steps,
                 torch=torch.__version__,
                 torch_threads=torch.get_num_threads(),
-                numba_threads=numba.get_num_threads(),
+                kernel_threads=kernel_threads(),
                 cpu_count=os.cpu_count(),
                 results=results,
             ),

@@ -188,6 +188,11 @@ def test_a_second_training_into_a_busy_run_folder_is_refused(toy_root, tmp_path)
     try:
         with pytest.raises(ConfigError, match=rf"{run} is being trained into by process {os.getpid()} on "):
             Trainer(tiny(toy_root, max_steps=1), run, resume=True)
+        # a forked child (a DataLoader worker) does not keep the lock alive
+        child = os.fork()
+        if child == 0:
+            os._exit(0 if first._lock.closed else 1)
+        assert os.waitpid(child, 0)[1] == 0
     finally:
         first.close()
     # another process holding the lock (and it ends with that process)
@@ -204,6 +209,19 @@ def test_a_second_training_into_a_busy_run_folder_is_refused(toy_root, tmp_path)
         holder.kill()
         holder.wait()
     assert train(tiny(toy_root, max_steps=1), run, resume=True).step == 1  # free again
+
+
+def test_a_file_system_without_locks_trains_unlocked(toy_root, tmp_path, monkeypatch, caplog):
+    import errno
+    import fcntl
+
+    def no_locks(*args):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    with caplog.at_level("WARNING"):
+        assert train(tiny(toy_root, max_steps=1), tmp_path / "run").step == 1
+    assert "training without the lock" in caplog.text
 
 
 def test_trained_tiny_model_features_identify_vertices(tmp_path):

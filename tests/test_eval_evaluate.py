@@ -156,6 +156,15 @@ def test_other_data_in_the_same_folder_is_refused(toy, unsharded, tmp_path):
         records_path(other, "box", "test_L1").resolve())}}
 
 
+def test_a_data_json_that_is_not_an_object_is_refused_by_name(toy, tmp_path):
+    folder = tmp_path / "out" / "predictions" / "box"
+    folder.mkdir(parents=True)
+    (folder / "data.json").write_text("[1, 2]")
+    with pytest.raises(EvalError, match=r"data\.json: expected a JSON object of splits; got list"):
+        evaluate(oracle_model(toy), toy, tmp_path / "out", splits=("test",), pose_config=CONFIG, num_workers=0,
+                 device="cpu", progress=False)
+
+
 def test_every_split_is_opened_before_any_is_solved(toy, tmp_path):
     model = oracle_model(toy)
     with pytest.raises(EvalError, match=r"category 'box' has no split 'test_L9'"):

@@ -214,7 +214,7 @@ def train_command(run_dir, preset, config_file, resume, **options):
             base = load_config(config_file)
         elif resume and preset is None and saved.is_file():
             base = load_config(saved)
-        elif resume and not options.get("data"):
+        elif resume and not options.get("data") and not saved.is_file():
             raise ConfigError(
                 f"{run_dir} holds no run to resume (no {CONFIG_FILE}); check --out, or pass --data and --category "
                 "to start a new run there"

@@ -169,6 +169,21 @@ def trim_metrics(path: Path, step: int) -> None:
     atomic_write_text(path, "".join(line + "\n" for line in kept))
 
 
+#: Run-folder locks this process holds. A forked child (a DataLoader worker) closes its
+#: copies, so that a worker kept alive by an error's traceback cannot keep a lock.
+_HELD_LOCKS: set = set()
+
+
+def _close_inherited_locks() -> None:
+    for handle in list(_HELD_LOCKS):
+        handle.close()
+    _HELD_LOCKS.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_close_inherited_locks)
+
+
 class StepTrainer:
     """The step loop and checkpoint writing that NeMo's :class:`Trainer` and the
     baseline's trainer share.
@@ -283,16 +298,22 @@ class StepTrainer:
             holder = next((line.strip() for line in reversed(lines) if line.strip()), "another process")
             handle.close()
             raise ConfigError(f"{self.run_dir} is being trained into by {holder}; wait for it to end or stop it") from None
+        except OSError as err:  # a file system without flock (some Lustre and FUSE mounts)
+            handle.close()
+            log.warning("cannot lock %s (%s); training without the lock", self.run_dir / ".lock", err)
+            return
         handle.truncate(0)
         handle.write(f"process {os.getpid()} on {socket.gethostname()}\n")
         handle.flush()
         self._lock = handle
+        _HELD_LOCKS.add(handle)
 
     def close(self) -> None:
         """Release the run folder's lock and leave the process group if this trainer
         created it (``ctx``)."""
         lock = getattr(self, "_lock", None)
         if lock is not None:
+            _HELD_LOCKS.discard(lock)
             lock.truncate(0)
             lock.close()  # releases the lock
             self._lock = None

@@ -276,6 +276,8 @@ def check_data(out_dir, category: str, datasets: Sequence) -> None:
             old = json.loads(path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as err:
             raise EvalError(f"{path}: not valid JSON ({err.msg})") from err
+        if not isinstance(old, dict):
+            raise EvalError(f"{path}: expected a JSON object of splits; got {type(old).__name__}")
     merged = dict(old)
     for dataset in datasets:
         entry = {"records": str(Path(dataset.records_file).resolve()), "sha256": dataset.records_digest()}
