@@ -36,7 +36,6 @@ import torch.nn.functional as F
 from ..engine import distributed as D
 from ..engine.augment import photometric_jitter
 from ..engine.batches import STREAM_AUGMENT, STREAM_OCCLUDE, StepBatchSampler, occlude_sample, sample_seed, steps_per_epoch
-from ..engine.checkpoint import latest_checkpoint
 from ..engine.config import ConfigError
 from ..engine.schedule import learning_rate
 from ..engine.trainer import METRICS_FILE, NonFiniteLossError, StepTrainer, TrainResult, adam_optimizer, trim_metrics
@@ -138,22 +137,7 @@ class BaselineTrainer(StepTrainer):
     def _setup(self, config: BaselineConfig, resume: bool) -> None:
         ctx = self.ctx
         self.device, self.is_main = ctx.device, ctx.is_main
-        self.lock_run_dir()
-        state = None
-        latest = latest_checkpoint(self.run_dir)
-        if latest is not None and not resume:
-            raise ConfigError(f"{self.run_dir} already holds checkpoints ({latest.name}); pass --resume or choose a new --out")
-        self.remove_partial_writes()
-        if resume and latest is not None:
-            state = self.read_latest(latest, load_baseline_checkpoint)
-            saved = config_from_json(state["config"], f"{latest} (field 'config')")
-            changed = [n for n in config.changed_fields(saved) if n not in RESUMABLE_FIELDS]
-            if changed:
-                raise ConfigError(
-                    f"cannot resume {self.run_dir} with other settings: {', '.join(changed)} "
-                    f"(saved: {', '.join(f'{n}={getattr(saved, n)!r}' for n in changed)}); "
-                    f"only {', '.join(sorted(RESUMABLE_FIELDS))} may change"
-                )
+        state = self.open_run(config, resume, load_baseline_checkpoint, config_from_json, RESUMABLE_FIELDS)
         self.config = config
         self.bins = config.bins()
 
@@ -200,7 +184,7 @@ class BaselineTrainer(StepTrainer):
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = True
         self.model = D.wrap_ddp(model, ctx)
-        self.last_checkpoint = latest if state is not None else None
+        self.last_checkpoint = Path(state["path"]) if state is not None else None  # read_run_checkpoint adds it
         self.last_metrics: dict = {}
         if self.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)

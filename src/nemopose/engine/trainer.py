@@ -196,21 +196,43 @@ class StepTrainer:
     with ``images`` and ``loss``.
     """
 
-    def read_latest(self, latest: Path, load: Callable[[Path], dict]) -> dict:
-        """``load(latest)`` to resume from; when the file cannot be read, the error says
-        which earlier checkpoint a resume would take once it is deleted."""
+    def open_run(self, config, resume: bool, load: Callable[[Path], dict], config_from_json, resumable) -> dict | None:
+        """Take the run folder for this run; the checkpoint state to resume from, or None.
+
+        Rank 0 locks ``run_dir`` (:meth:`lock_run_dir`) and deletes the checkpoint writes a
+        killed run cut short. Without ``resume`` a folder holding checkpoints is refused;
+        with it the latest is read with ``load`` (an unreadable one names the earlier
+        checkpoint a resume takes once it is deleted), and its config, read back with
+        ``config_from_json``, may differ from ``config`` only in the ``resumable`` fields.
+        """
+        self.lock_run_dir()
+        latest = latest_checkpoint(self.run_dir)
+        if latest is not None and not resume:
+            raise ConfigError(f"{self.run_dir} already holds checkpoints ({latest.name}); pass --resume or choose a new --out")
+        if self.is_main:
+            for partial in remove_partial_checkpoints(self.run_dir):
+                log.info("removed %s, a checkpoint write cut short by an earlier run", partial.name)
+        if not resume:
+            return None
+        if latest is None:
+            if self.is_main:
+                log.info("no checkpoint in %s; starting a new run", self.run_dir)
+            return None
         try:
-            return load(latest)
+            state = load(latest)
         except CheckpointError as err:
             earlier = list_checkpoints(self.run_dir)[:-1]
             advice = f"delete it to resume from {earlier[-1].name}" if earlier else "delete it to start the run afresh"
             raise CheckpointError(f"{err}; {advice}") from err
-
-    def remove_partial_writes(self) -> None:
-        """Rank 0, before training: delete the checkpoint writes that a killed run cut short."""
-        if self.is_main:
-            for partial in remove_partial_checkpoints(self.run_dir):
-                log.info("removed %s, a checkpoint write cut short by an earlier run", partial.name)
+        saved = config_from_json(state["config"], f"{latest} (field 'config')")
+        changed = [name for name in config.changed_fields(saved) if name not in resumable]
+        if changed:
+            raise ConfigError(
+                f"cannot resume {self.run_dir} with other settings: {', '.join(changed)} "
+                f"(saved: {', '.join(f'{n}={getattr(saved, n)!r}' for n in changed)}); "
+                f"only {', '.join(sorted(resumable))} may change"
+            )
+        return state
 
     def save(self) -> Path | None:
         """Write a checkpoint of the current step (rank 0) and prune old ones."""
@@ -352,24 +374,9 @@ class Trainer(StepTrainer):
         ctx = self.ctx
         self.device = ctx.device
         self.is_main = ctx.is_main
-        self.lock_run_dir()
-        state = None
-        latest = latest_checkpoint(self.run_dir)
-        if latest is not None and not resume:
-            raise ConfigError(f"{self.run_dir} already holds checkpoints ({latest.name}); pass --resume or choose a new --out")
-        self.remove_partial_writes()
-        if resume and latest is not None:
-            state = self.read_latest(latest, lambda path: load_checkpoint(path, map_location="cpu"))
-            saved = config_from_json(state["config"], f"{latest} (field 'config')")
-            changed = [name for name in config.changed_fields(saved) if name not in RESUMABLE_FIELDS]
-            if changed:
-                raise ConfigError(
-                    f"cannot resume {self.run_dir} with other settings: {', '.join(changed)} "
-                    f"(saved: {', '.join(f'{n}={getattr(saved, n)!r}' for n in changed)}); "
-                    f"only {', '.join(sorted(RESUMABLE_FIELDS))} may change"
-                )
-        elif resume and self.is_main:
-            log.info("no checkpoint in %s; starting a new run", self.run_dir)
+        state = self.open_run(
+            config, resume, lambda path: load_checkpoint(path, map_location="cpu"), config_from_json, RESUMABLE_FIELDS
+        )
         self.config = config
 
         # Data: rank 0 opens the dataset first so that it writes the vertex cache once.
@@ -453,7 +460,7 @@ class Trainer(StepTrainer):
             torch.backends.cudnn.benchmark = True
         # With synchronised or frozen BN the buffers agree on every process already.
         self.model = D.wrap_ddp(extractor, ctx, broadcast_buffers=config.batch_norm == "local")
-        self.last_checkpoint = latest if state is not None else None
+        self.last_checkpoint = Path(state["path"]) if state is not None else None  # read_run_checkpoint adds it
         self.last_metrics: dict = {}
 
         if self.is_main:
