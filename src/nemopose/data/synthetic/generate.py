@@ -460,13 +460,7 @@ _WORKER: dict = {}
 
 def _init_worker(out: str, config_json: dict, single_thread: bool) -> None:
     if single_thread:
-        torch.set_num_threads(1)
-        try:
-            import numba
-
-            numba.set_num_threads(1)
-        except (ImportError, ValueError):
-            pass
+        torch.set_num_threads(1)  # the numba kernels follow torch's count (render/threads.py)
     _WORKER["out"] = Path(out)
     _WORKER["config"] = SynthConfig.from_json(config_json)
 
