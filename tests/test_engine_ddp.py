@@ -100,3 +100,35 @@ def test_two_gloo_processes_equal_a_single_process_run(tmp_path):
     assert [m["step"] for m in ddp_lines] == [m["step"] for m in single_lines] == [1, 2]
     for x, y in zip(ddp_lines, single_lines):
         assert x["loss"] == pytest.approx(y["loss"], rel=1e-5)
+
+
+def test_a_refusal_on_rank0_stops_every_rank_under_a_plain_launcher(tmp_path):
+    """Launched without torchrun (as srun does: each process gets its RANK), rank 0's
+    refusal of a locked run folder must stop rank 1 too, instead of leaving it in the
+    next collective until the timeout."""
+    import fcntl
+
+    root = write_toy_dataset(tmp_path / "toy", 4)
+    run = tmp_path / "run"
+    run.mkdir()
+    with open(run / ".lock", "a+") as held:  # another training holds the folder
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        held.write("process 123 on elsewhere\n")
+        held.flush()
+        port = free_port()
+        cmd = [sys.executable, "-m", "nemopose", "train", "--data", str(root), "--category", "box", "--out", str(run),
+               "--backbone", "resnet18", "--pretrained", "none", "--device", "cpu", "--no-progress"]
+        procs = []
+        for rank in (0, 1):
+            env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port),
+                   "RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": "2", "NEMOPOSE_DIST_TIMEOUT": "1"}
+            procs.append(subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+        try:
+            outputs = [p.communicate(timeout=45) for p in procs]  # the timeout: 60 s
+        finally:
+            for p in procs:
+                p.kill()
+    (out0, err0), (out1, err1) = outputs
+    assert procs[0].returncode == 1 and "is being trained into by process 123 on elsewhere" in err0, err0[-2000:]
+    assert procs[1].returncode == 1, err1[-2000:]
+    assert "stopped: rank 0 failed: ConfigError:" in err1 and "Traceback" not in err0 + err1, err1[-2000:]

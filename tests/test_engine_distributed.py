@@ -1,7 +1,10 @@
-"""Rank logic: no-ops on one process; gathers and GlobalBatchNorm2d on two gloo processes."""
+"""Rank logic: no-ops on one process; gathers, GlobalBatchNorm2d and rank 0's shared
+outcome (``on_main`` / ``main_first``) on two gloo processes."""
 
+import json
 import os
 import socket
+from pathlib import Path
 
 import pytest
 import torch
@@ -145,3 +148,55 @@ def test_gathers_and_global_batchnorm_on_two_gloo_processes(tmp_path):
     for res in r:
         assert torch.allclose(res["running_mean"], ref.running_mean, atol=1e-6)
         assert torch.allclose(res["running_var"], ref.running_var, atol=1e-6)
+
+
+def _outcome_worker(rank: int, world: int, port: int, out_dir: str):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    os.environ[D.DIST_TIMEOUT_ENV] = "0.5"  # a rank left waiting fails in 30 s instead of hanging the test
+    torch.set_num_threads(1)
+    ctx = D.init_distributed("cpu")
+    record = {}
+    marker = Path(out_dir) / "marker"
+
+    def first():
+        if rank == 0:
+            marker.write_text("rank 0 was here")
+        return marker.read_text()  # the other ranks fail here unless rank 0 went first
+
+    def fail():
+        raise ValueError(f"bad field 'x' on rank {rank}")
+
+    try:
+        record["first"] = D.main_first(first)
+        record["on_main"] = D.on_main(lambda: f"ran on rank {rank}")
+        for name, helper in (("on_main_failure", D.on_main), ("main_first_failure", D.main_first)):
+            try:
+                helper(fail)
+            except Exception as err:
+                record[name] = [type(err).__name__, str(err)]
+        record["group_still_works"] = float(D.all_reduce_sum(torch.ones(1)))
+    finally:
+        (Path(out_dir) / f"rank{rank}.json").write_text(json.dumps(record))
+        D.shutdown_distributed(ctx)
+
+
+def test_work_on_rank0_shares_its_outcome_with_every_rank(tmp_path):
+    mp.spawn(_outcome_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
+    r0, r1 = (json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1))
+    assert r0["first"] == r1["first"] == "rank 0 was here"
+    assert r0["on_main"] == "ran on rank 0" and r1["on_main"] is None
+    for name in ("on_main_failure", "main_first_failure"):
+        assert r0[name] == ["ValueError", "bad field 'x' on rank 0"]
+        # rank 1 stops at once, naming rank 0's error, and does not run the work itself
+        assert r1[name] == ["PeerFailed", "rank 0 failed: ValueError: bad field 'x' on rank 0"]
+    assert r0["group_still_works"] == r1["group_still_works"] == 2.0
+
+
+def test_on_one_process_the_work_just_runs():
+    def fail():
+        raise ValueError("plain")
+
+    assert D.on_main(lambda: 3) == 3 and D.main_first(lambda: 4) == 4
+    for helper in (D.on_main, D.main_first):
+        with pytest.raises(ValueError, match="plain"):
+            helper(fail)

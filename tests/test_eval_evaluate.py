@@ -10,6 +10,7 @@ are meaningful poses, not the degenerate output of an untrained network.
 import json
 import math
 import os
+import shutil
 import socket
 from dataclasses import replace
 
@@ -224,6 +225,30 @@ def test_two_gloo_processes_shard_and_merge(toy, unsharded, tmp_path):
     for rank in (0, 1):
         summary = json.loads((tmp_path / f"summary{rank}.json").read_text())
         assert summary == {"rank": rank, "solved": {"test.given": 6}, "skipped": {"test.given": 0}}
+
+
+def _refused_worker(rank, world, port, root, out):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    os.environ["NEMOPOSE_DIST_TIMEOUT"] = "0.5"  # a rank left waiting fails in 30 s instead of hanging the test
+    torch.set_num_threads(1)
+    try:
+        evaluate(oracle_model(root), root, out, splits=("test",), pose_config=replace(CONFIG, steps=59), batch_size=2,
+                 num_workers=0, device="cpu", progress=False)
+        outcome = ["solved"]
+    except Exception as err:
+        outcome = [type(err).__name__, str(err)]
+    (out / f"outcome{rank}.json").write_text(json.dumps(outcome))
+
+
+def test_a_refusal_on_rank0_stops_every_process(toy, unsharded, tmp_path):
+    """Rank 0 alone checks the folder's settings; when it refuses, rank 1 stops too."""
+    out, _ = unsharded
+    shutil.copytree(out / "predictions", tmp_path / "predictions")  # made with steps=60
+    mp.start_processes(_refused_worker, args=(2, _free_port(), toy, tmp_path), nprocs=2, join=True, start_method="spawn")
+    kind0, msg0 = json.loads((tmp_path / "outcome0.json").read_text())
+    kind1, msg1 = json.loads((tmp_path / "outcome1.json").read_text())
+    assert kind0 == "EvalError" and "steps" in msg0
+    assert kind1 == "PeerFailed" and msg1 == f"rank 0 failed: EvalError: {msg0}"
 
 
 def test_cli_evaluate_with_a_trained_checkpoint(tmp_path):

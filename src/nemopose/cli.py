@@ -5,6 +5,7 @@ Heavy imports happen inside the commands so that ``nemopose --help`` stays fast.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import click
@@ -31,11 +32,21 @@ def _user_errors() -> tuple[type[Exception], ...]:
 
 
 class _Commands(click.Group):
-    """The command group; Ctrl-C ends a command with a word on resuming, not just "Aborted!"."""
+    """The command group; Ctrl-C ends a command with a word on resuming, not just
+    "Aborted!"; a rank that stops because rank 0 failed exits with 1 and one line, since
+    rank 0 prints the error itself."""
 
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
+        except Exception as err:
+            # PeerFailed lives with torch; a command that never loaded it cannot raise it
+            # (and --help must not import torch)
+            distributed = sys.modules.get("nemopose.engine.distributed")
+            if distributed is None or not isinstance(err, distributed.PeerFailed):
+                raise
+            click.echo(f"stopped: {err}", err=True)
+            ctx.exit(1)
         except KeyboardInterrupt:
             click.echo(
                 "\nInterrupted. Finished work is kept: the same command continues it "

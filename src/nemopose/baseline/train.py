@@ -165,11 +165,11 @@ class BaselineTrainer(StepTrainer):
 
         torch.manual_seed(config.seed)
         pretrained = "none" if state is not None else config.pretrained
-        if pretrained == "imagenet" and not self.is_main:
-            D.barrier()  # rank 0 fills the torch hub cache first
-        model = PoseClassifier(config.backbone, pretrained, self.bins.counts, progress=self.is_main and config.progress)
-        if pretrained == "imagenet" and self.is_main:
-            D.barrier()
+        def build_model():
+            return PoseClassifier(config.backbone, pretrained, self.bins.counts, progress=self.is_main and config.progress)
+
+        # rank 0 fills the torch hub cache first
+        model = D.main_first(build_model) if pretrained == "imagenet" else build_model()
         if state is not None:
             model.load_state_dict(state["model"])
         model = D.convert_batchnorm(model, "sync", ctx).to(self.device)
@@ -186,10 +186,12 @@ class BaselineTrainer(StepTrainer):
         self.model = D.wrap_ddp(model, ctx)
         self.last_checkpoint = Path(state["path"]) if state is not None else None  # read_run_checkpoint adds it
         self.last_metrics: dict = {}
-        if self.is_main:
+        def write_config():
             self.run_dir.mkdir(parents=True, exist_ok=True)
             save_baseline_config(config, self.run_dir)
             trim_metrics(self.run_dir / METRICS_FILE, self.step)
+
+        D.on_main(write_config)
 
     # ------------------------------------------------------------------ checkpoints
     def checkpoint_state(self) -> dict:

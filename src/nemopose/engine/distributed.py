@@ -15,6 +15,12 @@ Collectives and barriers time out after ``NEMOPOSE_DIST_TIMEOUT`` minutes (defau
 against torch's 10 for NCCL): the other ranks wait in a barrier while rank 0 alone
 writes the vertex cache of a large split or fetches ImageNet weights.
 
+What rank 0 alone does (the run-folder lock, evaluate's checks, the vertex cache)
+runs through :func:`on_main` or :func:`main_first`, which tell the other ranks when it
+failed: they raise :class:`PeerFailed` at once instead of waiting for rank 0 in the
+next collective until the timeout (torchrun stops them anyway; ``srun`` and other
+launchers do not).
+
 Under several processes the BatchNorm layers can be synchronised
 (:func:`convert_batchnorm`, mode ``'sync'``): the statistics of every BN layer are
 computed over the whole batch of all processes, so a step equals the single-process
@@ -51,6 +57,9 @@ __all__ = [
     "all_gather_tensors",
     "all_gather_cat",
     "broadcast_object",
+    "PeerFailed",
+    "on_main",
+    "main_first",
     "wrap_ddp",
     "unwrap",
     "no_sync",
@@ -228,6 +237,47 @@ def broadcast_object(obj, src: int = 0):
     box = [obj]
     dist.broadcast_object_list(box, src=src)
     return box[0]
+
+
+class PeerFailed(RuntimeError):
+    """Raised on the other ranks when rank 0 failed in :func:`on_main` or
+    :func:`main_first`; rank 0 raises the error itself (the command line prints only
+    rank 0's)."""
+
+
+def _share_main_outcome(fn):
+    """Rank 0: ``fn()``, then tell every rank whether it raised. Other ranks: None,
+    or :class:`PeerFailed` naming rank 0's error."""
+    if rank() == 0:
+        try:
+            result = fn()
+        except BaseException as err:
+            broadcast_object(f"{type(err).__name__}: {err}")
+            raise
+        broadcast_object(None)
+        return result
+    failure = broadcast_object(None)
+    if failure is not None:
+        raise PeerFailed(f"rank 0 failed: {failure}")
+    return None
+
+
+def on_main(fn):
+    """``fn()`` on rank 0 only (its result there, None elsewhere); when it raises, every
+    other rank raises :class:`PeerFailed`. On one process: ``fn()``."""
+    if not is_distributed():
+        return fn()
+    return _share_main_outcome(fn)
+
+
+def main_first(fn):
+    """``fn()`` on rank 0, then on the other ranks: for work rank 0 must do first, such
+    as filling a cache that the others then read. When rank 0's call raises, the others
+    raise :class:`PeerFailed` instead of calling ``fn``. On one process: ``fn()``."""
+    if not is_distributed():
+        return fn()
+    result = _share_main_outcome(fn)
+    return result if rank() == 0 else fn()
 
 
 def wrap_ddp(module: nn.Module, ctx: DistContext, broadcast_buffers: bool = True) -> nn.Module:

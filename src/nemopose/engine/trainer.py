@@ -199,13 +199,14 @@ class StepTrainer:
     def open_run(self, config, resume: bool, load: Callable[[Path], dict], config_from_json, resumable) -> dict | None:
         """Take the run folder for this run; the checkpoint state to resume from, or None.
 
-        Rank 0 locks ``run_dir`` (:meth:`lock_run_dir`) and deletes the checkpoint writes a
+        Rank 0 locks ``run_dir`` (:meth:`lock_run_dir`; when it cannot, every rank
+        stops) and deletes the checkpoint writes a
         killed run cut short. Without ``resume`` a folder holding checkpoints is refused;
         with it the latest is read with ``load`` (an unreadable one names the earlier
         checkpoint a resume takes once it is deleted), and its config, read back with
         ``config_from_json``, may differ from ``config`` only in the ``resumable`` fields.
         """
-        self.lock_run_dir()
+        D.on_main(self.lock_run_dir)
         latest = latest_checkpoint(self.run_dir)
         if latest is not None and not resume:
             raise ConfigError(f"{self.run_dir} already holds checkpoints ({latest.name}); pass --resume or choose a new --out")
@@ -235,13 +236,16 @@ class StepTrainer:
         return state
 
     def save(self) -> Path | None:
-        """Write a checkpoint of the current step (rank 0) and prune old ones."""
-        path = None
-        if self.is_main:
+        """Write a checkpoint of the current step (rank 0) and prune old ones; the path
+        on rank 0, None on the others."""
+
+        def write() -> Path:
             path = save_checkpoint(checkpoint_path(self.run_dir, self.step), self.checkpoint_state())
             prune_checkpoints(self.run_dir, self.config.keep_checkpoints)
             self.last_checkpoint = path
-        return path
+            return path
+
+        return D.on_main(write)
 
     def run_steps(self, desc: str, next_batch: Callable[[Iterator], object]) -> TrainResult:
         """Train from ``self.step`` to ``self.total_steps``.
@@ -383,14 +387,11 @@ class Trainer(StepTrainer):
         if dataset is None:
             from ..data import PreparedDataset
 
-            def open_dataset():
-                return PreparedDataset(config.data, config.category, config.split, mesh_type=config.mesh_type, progress=self.is_main and config.progress)
-
-            if self.is_main:
-                dataset = open_dataset()
-            D.barrier()
-            if not self.is_main:
-                dataset = open_dataset()
+            dataset = D.main_first(
+                lambda: PreparedDataset(
+                    config.data, config.category, config.split, mesh_type=config.mesh_type, progress=self.is_main and config.progress
+                )
+            )
         self.dataset = dataset
         self.meshes = list(dataset.meshes(dataset.mesh_type))
         self.crop_size = tuple(int(v) for v in dataset.image_size)
@@ -419,11 +420,11 @@ class Trainer(StepTrainer):
         # Model and banks.
         _seed_everything(config.seed)
         pretrained = "none" if state is not None or config.init_from else config.pretrained
-        if pretrained == "imagenet" and not self.is_main:
-            D.barrier()  # let rank 0 fill the torch hub cache first
-        extractor = config.build_extractor(pretrained, progress=self.is_main and config.progress)
-        if pretrained == "imagenet" and self.is_main:
-            D.barrier()
+        def build_extractor():
+            return config.build_extractor(pretrained, progress=self.is_main and config.progress)
+
+        # rank 0 fills the torch hub cache first
+        extractor = D.main_first(build_extractor) if pretrained == "imagenet" else build_extractor()
         bank_generator = torch.Generator().manual_seed(sample_seed(config.seed, 0, -1, _BANK_SEED_STREAM))
         self.bank_args = dict(
             num_vertices=[m.num_vertices for m in self.meshes],
@@ -463,10 +464,12 @@ class Trainer(StepTrainer):
         self.last_checkpoint = Path(state["path"]) if state is not None else None  # read_run_checkpoint adds it
         self.last_metrics: dict = {}
 
-        if self.is_main:
+        def write_config():
             self.run_dir.mkdir(parents=True, exist_ok=True)
             save_config(config, self.run_dir)
             trim_metrics(self.run_dir / METRICS_FILE, self.step)
+
+        D.on_main(write_config)
 
     # ------------------------------------------------------------------ helpers
     @staticmethod

@@ -409,7 +409,7 @@ def evaluate(
 
     from ..data import collate
     from ..engine.checkpoint import TrainedNeMo, load_for_inference
-    from ..engine.distributed import all_reduce_sum, barrier, init_distributed, resolve_device, shutdown_distributed
+    from ..engine.distributed import all_reduce_sum, barrier, init_distributed, on_main, resolve_device, shutdown_distributed
     from ..pose import PoseConfig
 
     if subtype not in SUBTYPE_MODES:
@@ -437,13 +437,25 @@ def evaluate(
             checkpoint_step=trained.step,
         )
         datasets = open_splits(data_root, category, splits, trained.crop_size)
-        if rank == 0:
+        modes = SUBTYPE_MODES[subtype]
+
+        def on_rank0(fn, *args):
+            """``fn(*args)`` on rank 0 alone; in a group every rank stops when it raises."""
+            if use_group:
+                return on_main(lambda: fn(*args))
+            return fn(*args) if rank == 0 else None
+
+        def check_out_dir():
             check_settings(out_dir, category, settings)
             check_data(out_dir, category, datasets)
-        if use_group:
-            barrier()
+
+        on_rank0(check_out_dir)
+        def merge_split(split, ids):
+            for mode in modes:
+                merge_shards(out_dir, category, split, mode, ids)
+
+        merges_here = use_group or world_size == 1  # manual shards are merged by the caller
         summary = EvalSummary(category=category, rank=rank)
-        modes = SUBTYPE_MODES[subtype]
         for split, dataset in zip(splits, datasets):
             ids = [r.id for r in dataset.records]
             mine = shard_indices(len(dataset), rank, world_size)
@@ -487,11 +499,12 @@ def evaluate(
                     bar.close()
             if use_group:
                 barrier()
-            if rank == 0 and (use_group or world_size == 1):
-                for mode in modes:
-                    merge_shards(out_dir, category, split, mode, ids)
-        if rank == 0 and (use_group or world_size == 1):
-            summary.metrics_file, summary.table_file = write_reports(out_dir)
+            if merges_here:
+                on_rank0(merge_split, split, ids)
+        if merges_here:
+            reports = on_rank0(write_reports, out_dir)
+            if rank == 0:
+                summary.metrics_file, summary.table_file = reports
         if use_group:
             keys = sorted(summary.solved)
             mine = torch.tensor([[summary.solved[k], summary.skipped[k]] for k in keys], dtype=torch.int64, device=dev)
