@@ -165,7 +165,8 @@ def _counting_solver(monkeypatch) -> list[int]:
     return solved
 
 
-def test_infer_resumes_and_solves_only_images_without_a_row(toy, tmp_path, monkeypatch):
+def test_infer_resumes_and_solves_only_images_without_a_row(toy, tmp_path, monkeypatch, caplog):
+    caplog.set_level("INFO", logger="nemopose.eval.visualize")
     solved = _counting_solver(monkeypatch)
     images = sorted((toy / "box" / "train" / "images").glob("*.png"))
     config = PoseConfig(translation=True, steps=5)
@@ -177,6 +178,7 @@ def test_infer_resumes_and_solves_only_images_without_a_row(toy, tmp_path, monke
     poses.write_text(text + text.splitlines()[0][:40])
     again = infer(oracle_model(toy), images[1::-1] + [images[2]], tmp_path, pose_config=config, batch_size=1, device="cpu")
     assert solved == [1, 1, 1]  # only the third image
+    assert "poses.jsonl holds the poses of 2 of these 3 images already; solving the other 1" in caplog.text
     assert [r["file"] for r in again] == [str(images[1]), str(images[0]), str(images[2])]
     assert again[:2] == first[::-1]  # the finished rows are read back, not recomputed
     lines = [json.loads(line) for line in poses.read_text().splitlines() if line.endswith("}")]

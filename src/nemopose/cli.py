@@ -579,8 +579,11 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, over
     index, cad_index - 1) and OUT/<stem>_overlay.png per image. A rerun into the same
     OUT solves only the images that are not in poses.jsonl yet.
     """
+    import logging
+
     from .eval.visualize import infer
 
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     device, centers = pose.pop("device"), pose.pop("clutter_centers")
     try:
         rows = infer(

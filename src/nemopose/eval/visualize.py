@@ -20,6 +20,7 @@ occluder map). A rerun into the same folder solves only the images not yet in
 
 from __future__ import annotations
 
+import logging
 import math
 from pathlib import Path
 from typing import Sequence
@@ -30,6 +31,8 @@ import torch
 from ..geometry import PASCAL3D_FOCAL, PASCAL3D_VIEWPORT, PascalCamera
 from .evaluate import EvalError, build_solver
 from .figures import loss_landscapes, mesh_overlay, occluder_image, predicted_offsets_deg, save_panels, save_png
+
+log = logging.getLogger(__name__)
 
 __all__ = ["visualize", "infer", "IMAGE_SUFFIXES", "letterbox"]
 
@@ -242,6 +245,9 @@ def infer(
     key = lambda file: str(Path(file).resolve())  # noqa: E731
     done = {key(row["file"]): row for row in read_predictions(poses_file, key="file")}
     todo = [path for path in files if key(path) not in done]
+    if len(todo) < len(files):
+        log.info("%s holds the poses of %d of these %d images already; solving the other %d",
+                 poses_file, len(files) - len(todo), len(files), len(todo))
     taken = {row["overlay"] for row in done.values() if row.get("overlay")}  # by earlier runs into out_dir
     names = {path: _overlay_name(path.stem, taken) for path in todo}
     solver = build_solver(trained, pose_config, dev, clutter_centers) if todo else None
