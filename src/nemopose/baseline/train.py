@@ -165,6 +165,7 @@ class BaselineTrainer(StepTrainer):
 
         torch.manual_seed(config.seed)
         pretrained = "none" if state is not None else config.pretrained
+
         def build_model():
             return PoseClassifier(config.backbone, pretrained, self.bins.counts, progress=self.is_main and config.progress)
 
@@ -186,6 +187,7 @@ class BaselineTrainer(StepTrainer):
         self.model = D.wrap_ddp(model, ctx)
         self.last_checkpoint = Path(state["path"]) if state is not None else None  # read_run_checkpoint adds it
         self.last_metrics: dict = {}
+
         def write_config():
             self.run_dir.mkdir(parents=True, exist_ok=True)
             save_baseline_config(config, self.run_dir)

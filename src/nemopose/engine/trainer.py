@@ -420,6 +420,7 @@ class Trainer(StepTrainer):
         # Model and banks.
         _seed_everything(config.seed)
         pretrained = "none" if state is not None or config.init_from else config.pretrained
+
         def build_extractor():
             return config.build_extractor(pretrained, progress=self.is_main and config.progress)
 

@@ -450,6 +450,7 @@ def evaluate(
             check_data(out_dir, category, datasets)
 
         on_rank0(check_out_dir)
+
         def merge_split(split, ids):
             for mode in modes:
                 merge_shards(out_dir, category, split, mode, ids)
