@@ -21,7 +21,7 @@ import torch
 from ddp_checks import assert_same_adam_moments, assert_same_weights, free_port
 
 from nemopose.engine import TrainConfig
-from nemopose.engine.checkpoint import checkpoint_path, load_checkpoint
+from nemopose.engine.checkpoint import checkpoint_path, list_checkpoints, load_checkpoint
 from nemopose.engine.toydata import write_toy_dataset
 from nemopose.engine.trainer import train
 
@@ -132,3 +132,44 @@ def test_a_refusal_on_rank0_stops_every_rank_under_a_plain_launcher(tmp_path):
     assert procs[0].returncode == 1 and "is being trained into by process 123 on elsewhere" in err0, err0[-2000:]
     assert procs[1].returncode == 1, err1[-2000:]
     assert "stopped: rank 0 failed: ConfigError:" in err1 and "Traceback" not in err0 + err1, err1[-2000:]
+
+
+def _resume_worker(rank, port, root, run, out):
+    import nemopose.engine.trainer as trainer_module
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE="2", LOCAL_RANK=str(rank))
+    os.environ["NEMOPOSE_DIST_TIMEOUT"] = "0.5"  # a rank left waiting fails in 30 s instead of hanging the test
+    torch.set_num_threads(1)
+    if rank == 1:  # as if rank 1's node had the run folder on a disk of its own
+        trainer_module.latest_checkpoint = lambda run_dir: None
+    try:
+        train(_tiny(root, max_steps=2), run, resume=True)
+        outcome = ["trained"]
+    except Exception as err:
+        outcome = [type(err).__name__, str(err)]
+    (out / f"outcome{rank}.json").write_text(json.dumps(outcome))
+
+
+def _tiny(root, **over):
+    values = dict(data=str(root), category="box", backbone="resnet18", pretrained="none", feature_dim=16,
+                  decoder_channels=(32, 16), batch_size=4, num_workers=0, num_clutter=12, remove_near_pix=6.0,
+                  device="cpu", progress=False, checkpoint_every=1)
+    values.update(over)
+    return TrainConfig(**values)
+
+
+def test_a_resume_is_refused_when_a_rank_does_not_see_rank0s_checkpoint(tmp_path):
+    import torch.multiprocessing as mp
+
+    root = write_toy_dataset(tmp_path / "toy", 4)
+    run = tmp_path / "run"
+    train(_tiny(root, max_steps=1), run)
+    mp.start_processes(_resume_worker, args=(free_port(), root, run, tmp_path), nprocs=2, join=True, start_method="spawn")
+    kind0, msg0 = json.loads((tmp_path / "outcome0.json").read_text())
+    kind1, msg1 = json.loads((tmp_path / "outcome1.json").read_text())
+    assert kind1 == "ConfigError" and msg1 == (
+        f"rank 1 sees no checkpoint in {run}, rank 0 sees step_00000001.pt: the run folder must be on a file system "
+        "that every node shares"
+    )
+    assert kind0 == "PeerFailed" and msg0 == f"rank 1 failed: ConfigError: {msg1}"
+    assert [p.name for p in list_checkpoints(run)] == ["step_00000001.pt"]  # nothing was trained

@@ -1,5 +1,5 @@
 """Rank logic: no-ops on one process; gathers, GlobalBatchNorm2d and rank 0's shared
-outcome (``on_main`` / ``main_first``) on two gloo processes."""
+outcome (``on_main`` / ``main_first`` / ``on_every_rank``) on two gloo processes."""
 
 import json
 import os
@@ -43,6 +43,28 @@ def test_more_processes_than_gpus_is_refused_before_nccl(monkeypatch):
         monkeypatch.setenv(name, value)
     with pytest.raises(ValueError, match=r"LOCAL_RANK is 2 but 2 CUDA devices.*nproc_per_node 2"):
         D.init_distributed("cuda")
+    # torchrun (LOCAL_WORLD_SIZE set) with two processes on a one-GPU node is refused too
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    with pytest.raises(ValueError, match=r"LOCAL_RANK is 1 but 1 CUDA devices"):
+        D.init_distributed("cuda")
+
+
+def test_a_launcher_giving_each_process_its_own_gpu_uses_cuda_0(monkeypatch):
+    # srun --gpus-per-task 1: every process sees one GPU, LOCAL_RANK still counts 0..N-1
+    joined = {}
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setattr(torch.cuda, "set_device", lambda dev: joined.setdefault("current", dev))
+    monkeypatch.setattr(D.dist, "is_initialized", lambda: False)
+    monkeypatch.setattr(D.dist, "init_process_group", lambda **kw: joined.update(kw))
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    for name, value in (("WORLD_SIZE", "4"), ("RANK", "3"), ("LOCAL_RANK", "3")):
+        monkeypatch.setenv(name, value)
+    ctx = D.init_distributed("cuda")
+    assert ctx.device == torch.device("cuda", 0) == joined["current"] == joined["device_id"]
+    assert (ctx.rank, ctx.world_size, joined["backend"]) == (3, 4, "nccl")
 
 
 def test_process_group_timeout_comes_from_the_environment(monkeypatch):
@@ -174,6 +196,17 @@ def _outcome_worker(rank: int, world: int, port: int, out_dir: str):
                 helper(fail)
             except Exception as err:
                 record[name] = [type(err).__name__, str(err)]
+        record["every_rank"] = D.on_every_rank(lambda: rank * 10)
+
+        def fail_on_rank1():
+            if rank == 1:
+                raise ValueError("rank 1 sees another folder")
+            return "fine here"
+
+        try:
+            D.on_every_rank(fail_on_rank1)
+        except Exception as err:
+            record["every_rank_failure"] = [type(err).__name__, str(err)]
         record["group_still_works"] = float(D.all_reduce_sum(torch.ones(1)))
     finally:
         (Path(out_dir) / f"rank{rank}.json").write_text(json.dumps(record))
@@ -189,6 +222,10 @@ def test_work_on_rank0_shares_its_outcome_with_every_rank(tmp_path):
         assert r0[name] == ["ValueError", "bad field 'x' on rank 0"]
         # rank 1 stops at once, naming rank 0's error, and does not run the work itself
         assert r1[name] == ["PeerFailed", "rank 0 failed: ValueError: bad field 'x' on rank 0"]
+    assert (r0["every_rank"], r1["every_rank"]) == (0, 10)
+    # a failure on any rank stops every rank: rank 0 too, naming rank 1's error
+    assert r1["every_rank_failure"] == ["ValueError", "rank 1 sees another folder"]
+    assert r0["every_rank_failure"] == ["PeerFailed", "rank 1 failed: ValueError: rank 1 sees another folder"]
     assert r0["group_still_works"] == r1["group_still_works"] == 2.0
 
 
@@ -196,7 +233,7 @@ def test_on_one_process_the_work_just_runs():
     def fail():
         raise ValueError("plain")
 
-    assert D.on_main(lambda: 3) == 3 and D.main_first(lambda: 4) == 4
-    for helper in (D.on_main, D.main_first):
+    assert D.on_main(lambda: 3) == 3 and D.main_first(lambda: 4) == 4 and D.on_every_rank(lambda: 5) == 5
+    for helper in (D.on_main, D.main_first, D.on_every_rank):
         with pytest.raises(ValueError, match="plain"):
             helper(fail)

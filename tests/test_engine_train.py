@@ -136,6 +136,23 @@ def test_resume_continues_exactly(toy_root, tmp_path):
     assert [p.name for p in list_checkpoints(straight)] == ["step_00000004.pt"]
 
 
+def test_training_with_float16_amp_on_each_device_resumes(toy_root, tmp_path, device):
+    # on CUDA: autocast, the GradScaler and its checkpointed state; on the CPU --amp is
+    # ignored (with a warning) and the run is exact
+    cfg = tiny(toy_root, device=device.type, amp=True, amp_dtype="float16", lr=1e-3)
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    train(replace(cfg, max_steps=3), straight)
+    train(replace(cfg, max_steps=2), split)
+    assert train(replace(cfg, max_steps=3), split, resume=True).step == 3
+    a, b = load_checkpoint(straight), load_checkpoint(split)
+    assert a["step"] == b["step"] == 3
+    assert bool(a.get("scaler")) == bool(b.get("scaler")) == (device.type == "cuda")
+    la, lb = ([m["loss"] for m in read_metrics(run)] for run in (straight, split))
+    assert all(np.isfinite(la)) and len(la) == len(lb) == 3
+    # cuDNN picks its algorithms per run, so CUDA agrees to rounding, not bit for bit
+    assert lb == (la if device.type == "cpu" else pytest.approx(la, rel=1e-2))
+
+
 def test_nonfinite_loss_stops_naming_the_step(toy_root, tmp_path, monkeypatch):
     calls = {"n": 0}
     real_loss = trainer_module.contrastive_loss

@@ -165,3 +165,30 @@ def test_backward_without_gradient_request_fails_clearly():
     S = covered_sum(camera, mesh_set, mesh_index[:1], scores, torch.arange(1), backend="numba", want_grad=False)
     with pytest.raises(RuntimeError, match="want_grad=False"):
         S.sum().backward()
+
+
+def test_torch_path_on_each_device_takes_cpu_index_tensors(device):
+    # the public API on a GPU: features, meshes and camera there, the index tensors
+    # made on the CPU (torch.arange without a device)
+    meshes, banks, clutter, features, mesh_index = _problem(seed=5)
+    B = features.shape[0]
+    rows = torch.arange(B)
+    _, camera = _camera(B, seed=6)
+    want_scores = image_scores(features, banks, clutter, rows, mesh_index, MeshSet.from_meshes(meshes).max_vertices)
+    want = covered_sum(camera, MeshSet.from_meshes(meshes, dtype=torch.float64), mesh_index, want_scores, rows, backend="numba")
+    mesh_set = MeshSet.from_meshes(meshes, dtype=torch.float64, device=device)
+    scores = image_scores(features.to(device), [b.to(device) for b in banks], clutter.to(device), rows, mesh_index,
+                          mesh_set.max_vertices)
+    got = covered_sum(camera.to(device), mesh_set, mesh_index, scores, rows, backend="auto")
+    assert torch.allclose(got.cpu(), want, atol=1e-5)
+    covered, _, total = score_maps(camera.to(device), mesh_set, mesh_index, scores, rows)
+    assert covered.any() and torch.allclose(total.cpu(), want, atol=1e-5)
+
+
+def test_the_numba_backend_names_the_tensors_off_the_cpu():
+    meshes, banks, clutter, features, mesh_index = _problem(seed=5)
+    mesh_set = MeshSet.from_meshes(meshes, dtype=torch.float64, device="meta")
+    scores = image_scores(features, banks, clutter, torch.arange(4), mesh_index, mesh_set.max_vertices)
+    _, camera = _camera(4, seed=6)
+    with pytest.raises(ValueError, match="numba objective backend needs CPU tensors .*meshes on meta"):
+        covered_sum(camera, mesh_set, mesh_index, scores, torch.arange(4), backend="numba")

@@ -267,3 +267,37 @@ def test_bad_inputs_name_the_field():
         solver.solve(torch.zeros(1, D, 16, 42), PRINCIPAL, subtype=torch.tensor([1]))
     with pytest.raises(SolverInputError, match="principal"):
         solver.solve(torch.zeros(2, D, 16, 42), torch.zeros(3, 2))
+
+
+@pytest.mark.parametrize("translation, clutter, given", [(True, True, False), (False, False, True)])
+def test_the_torch_path_on_each_device_equals_the_cpu_kernels(device, translation, clutter, given):
+    # the path CUDA runs (torch backend, float32 there) against the fused CPU kernels:
+    # translation, no clutter model, subtype search and losses_at included
+    boxes = [_mesh(n=100), _mesh(lo=(-0.2, -0.25, -0.35), hi=(0.2, 0.25, 0.35), n=100)]
+    banks = [_bank(boxes[0], 41), _bank(boxes[1], 42)]
+    poses = {k: v[:2] for k, v in POSES.items()}
+    features = torch.cat([
+        _scene(boxes[0], banks[0], **{k: v[:1] for k, v in poses.items()}, seed=43)[0],
+        _scene(boxes[1], banks[1], **{k: v[1:] for k, v in poses.items()}, seed=44)[0],
+    ])
+    subtype = torch.tensor([0, 1]) if given else None
+    results, solvers = {}, {}
+    for where, backend in (("cpu", "numba"), (device, "torch")):
+        config = PoseConfig(steps=30, init_samples=12, translation=translation, clutter=clutter, backend=backend)
+        solvers[backend] = PoseSolver(boxes, banks, CLUTTER if clutter else None, config, category="car", device=where)
+        results[backend] = solvers[backend].solve(features.to(where), PRINCIPAL, subtype=subtype, stride=STRIDE)
+    fused, loop = results["numba"], results["torch"]
+    tol = 1e-8 if device.type == "cpu" else 2e-3  # float64 on the CPU, float32 on CUDA
+    assert fused.subtype.tolist() == loop.subtype.tolist() == [0, 1]
+    for name in ("azimuth", "elevation", "theta", "distance", "principal", "loss"):
+        got, want = getattr(loop, name).double().cpu(), getattr(fused, name).double()
+        assert torch.allclose(got, want, atol=tol * (100 if name == "principal" else 1)), (name, got, want)
+    assert (_errors_deg(loop, poses["azimuth"], poses["elevation"], poses["theta"]) < 3.0).all()
+    silhouettes_agree = (loop.silhouette.cpu() == fused.silhouette).float().mean()
+    assert silhouettes_agree >= (1.0 if device.type == "cpu" else 0.99)
+    offsets = torch.linspace(-0.6, 0.6, 7, dtype=torch.float64)
+    sweep = PascalCamera(poses["azimuth"][0] + offsets, torch.full((7,), poses["elevation"][0]),
+                         torch.full((7,), poses["theta"][0]), torch.full((7,), poses["distance"][0]), PRINCIPAL)
+    want = solvers["numba"].losses_at(features[0], sweep, stride=STRIDE)
+    got = solvers["torch"].losses_at(features[0].to(device), sweep, stride=STRIDE)
+    assert torch.allclose(got.double().cpu(), want.double(), atol=tol) and int(want.argmin()) == 3

@@ -60,6 +60,7 @@ __all__ = [
     "PeerFailed",
     "on_main",
     "main_first",
+    "on_every_rank",
     "wrap_ddp",
     "unwrap",
     "no_sync",
@@ -130,14 +131,17 @@ def init_distributed(device: str = "auto") -> DistContext:
     """Join the process group described by torchrun's environment (env://), if any.
 
     ``WORLD_SIZE`` unset or 1: a single process, no group. Otherwise the backend is
-    NCCL on CUDA and gloo on CPU, the CUDA device is ``cuda:LOCAL_RANK`` and the
-    timeout is :func:`dist_timeout`. When a group already exists (created by the
-    caller) it is used as it is.
+    NCCL on CUDA and gloo on CPU, the CUDA device is ``cuda:LOCAL_RANK`` (``cuda:0``
+    where each process sees one GPU of its own, as with ``srun --gpus-per-task 1``) and
+    the timeout is :func:`dist_timeout`. When a group already exists (created by the
+    caller) it is used as it is, and the process's current CUDA device is set.
     """
     world = _env_int("WORLD_SIZE", 1)
     local_rank = _env_int("LOCAL_RANK", 0)
     dev = resolve_device(device, local_rank)
     if dist.is_available() and dist.is_initialized():
+        if dev.type == "cuda":
+            torch.cuda.set_device(dev)  # object collectives (broadcast_object) use the current device
         return DistContext(dist.get_rank(), dist.get_world_size(), local_rank, dev, dist.get_backend(), owns_group=False)
     if world <= 1:
         return DistContext(0, 1, 0, dev, None)
@@ -146,7 +150,10 @@ def init_distributed(device: str = "auto") -> DistContext:
     rank_ = _env_int("RANK", 0)
     timeout = dist_timeout()
     backend = "nccl" if dev.type == "cuda" else "gloo"
-    if dev.type == "cuda" and local_rank >= torch.cuda.device_count():
+    # torchrun sets LOCAL_WORLD_SIZE: its processes share the node's GPUs. Other launchers
+    # may give each process one GPU of its own (then it is cuda:0 whatever LOCAL_RANK).
+    shared_gpus = "LOCAL_WORLD_SIZE" in os.environ or torch.cuda.device_count() > 1
+    if dev.type == "cuda" and shared_gpus and local_rank >= torch.cuda.device_count():
         # resolve_device would wrap round, and NCCL refuses two processes on one GPU
         raise ConfigError(
             f"LOCAL_RANK is {local_rank} but {torch.cuda.device_count()} CUDA devices are visible: NCCL needs one GPU "
@@ -240,9 +247,9 @@ def broadcast_object(obj, src: int = 0):
 
 
 class PeerFailed(RuntimeError):
-    """Raised on the other ranks when rank 0 failed in :func:`on_main` or
-    :func:`main_first`; rank 0 raises the error itself (the command line prints only
-    rank 0's)."""
+    """Raised on the other ranks when one rank failed in :func:`on_main`,
+    :func:`main_first` or :func:`on_every_rank`; the failing rank raises the error
+    itself (the command line prints only that one)."""
 
 
 def _share_main_outcome(fn):
@@ -278,6 +285,28 @@ def main_first(fn):
         return fn()
     result = _share_main_outcome(fn)
     return result if rank() == 0 else fn()
+
+
+def on_every_rank(fn):
+    """``fn()`` on every rank, which must call no collective itself; when it raises on
+    any rank, every rank raises: its own error, or :class:`PeerFailed` naming the first
+    rank that failed. For checks whose outcome may differ between ranks (what each
+    node's file system shows). On one process: ``fn()``."""
+    if not is_distributed():
+        return fn()
+    result, own, failure = None, None, None
+    try:
+        result = fn()
+    except Exception as err:
+        own, failure = err, f"{type(err).__name__}: {err}"
+    failures = [None] * world_size()
+    dist.all_gather_object(failures, failure)
+    if own is not None:
+        raise own
+    for r, message in enumerate(failures):
+        if message is not None:
+            raise PeerFailed(f"rank {r} failed: {message}")
+    return result
 
 
 def wrap_ddp(module: nn.Module, ctx: DistContext, broadcast_buffers: bool = True) -> nn.Module:

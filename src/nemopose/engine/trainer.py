@@ -199,15 +199,30 @@ class StepTrainer:
     def open_run(self, config, resume: bool, load: Callable[[Path], dict], config_from_json, resumable) -> dict | None:
         """Take the run folder for this run; the checkpoint state to resume from, or None.
 
-        Rank 0 locks ``run_dir`` (:meth:`lock_run_dir`; when it cannot, every rank
-        stops) and deletes the checkpoint writes a
-        killed run cut short. Without ``resume`` a folder holding checkpoints is refused;
-        with it the latest is read with ``load`` (an unreadable one names the earlier
-        checkpoint a resume takes once it is deleted), and its config, read back with
-        ``config_from_json``, may differ from ``config`` only in the ``resumable`` fields.
+        Rank 0 locks ``run_dir`` (:meth:`lock_run_dir`) and deletes the checkpoint writes
+        a killed run cut short. Without ``resume`` a folder holding checkpoints is
+        refused; with it every rank reads the latest with ``load`` (an unreadable one
+        names the earlier checkpoint a resume takes once it is deleted), and its config,
+        read back with ``config_from_json``, may differ from ``config`` only in the
+        ``resumable`` fields. Every rank must see the latest checkpoint rank 0 sees; when
+        any rank fails here, every rank stops.
         """
         D.on_main(self.lock_run_dir)
         latest = latest_checkpoint(self.run_dir)
+        # every rank reads the checkpoint itself, so every rank must see the one rank 0 sees
+        seen_by_rank0 = D.broadcast_object(latest)
+        return D.on_every_rank(
+            lambda: self._take_run(latest, seen_by_rank0, config, resume, load, config_from_json, resumable)
+        )
+
+    def _take_run(self, latest, seen_by_rank0, config, resume, load, config_from_json, resumable) -> dict | None:
+        """:meth:`open_run` on one rank, after the lock (no collectives here)."""
+        if latest != seen_by_rank0:
+            raise ConfigError(
+                f"rank {self.ctx.rank} sees {latest.name if latest else 'no checkpoint'} in {self.run_dir}, rank 0 sees "
+                f"{seen_by_rank0.name if seen_by_rank0 else 'none'}: the run folder must be on a file system that "
+                "every node shares"
+            )
         if latest is not None and not resume:
             raise ConfigError(f"{self.run_dir} already holds checkpoints ({latest.name}); pass --resume or choose a new --out")
         if self.is_main:

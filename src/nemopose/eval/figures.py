@@ -53,7 +53,7 @@ def mesh_overlay(image: np.ndarray, mesh, camera: PascalCamera, colour=(0.2, 0.5
     from ..render import rasterize
 
     H, W = image.shape[:2]
-    camera = camera.to(torch.float64)
+    camera = camera.to("cpu", torch.float64)  # drawn on the CPU, whatever device the pose came from
     verts = mesh.vertices.detach().cpu().to(torch.float64)
     faces = mesh.faces.cpu()
     points = camera.to_pixels(verts)
@@ -112,17 +112,18 @@ def loss_landscapes(solver, features, camera: PascalCamera, subtype: int = 0, *,
         elevation and theta (+-90 degrees), the other parameters held at ``camera``.
     """
     spans = {"azimuth": 180.0, "elevation": 90.0, "theta": 90.0}
+    camera = camera.to("cpu", torch.float64)  # the sweep is built on the CPU; losses_at moves it
     out = {}
     for name, span in spans.items():
         offsets = np.arange(-span, span + 1e-9, step_deg)
         K = offsets.shape[0]
-        values = {k: getattr(camera, k).to(torch.float64).reshape(1).expand(K).clone() for k in ("azimuth", "elevation", "theta", "distance")}
+        values = {k: getattr(camera, k).reshape(1).expand(K).clone() for k in ("azimuth", "elevation", "theta", "distance")}
         values[name] = values[name] + torch.as_tensor(np.radians(offsets))
         sweep = PascalCamera(
             **values,
-            principal=camera.principal.to(torch.float64).expand(K, 2),
-            focal=camera.focal.to(torch.float64).expand(K),
-            viewport=camera.viewport.to(torch.float64).expand(K),
+            principal=camera.principal.expand(K, 2),
+            focal=camera.focal.expand(K),
+            viewport=camera.viewport.expand(K),
         )
         out[name] = (offsets, solver.losses_at(features, sweep, subtype, stride=stride).numpy())
     return out

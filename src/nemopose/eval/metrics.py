@@ -63,7 +63,7 @@ def pose_errors(pred, gt) -> torch.Tensor:
     Returns:
         (N,) float64 geodesic angles in [0, pi].
     """
-    as64 = lambda v: torch.as_tensor(v, dtype=torch.float64)  # noqa: E731
+    as64 = lambda v: torch.as_tensor(v, dtype=torch.float64, device="cpu")  # noqa: E731
     R_pred = pose_to_rotation(*(as64(v) for v in pred))
     R_gt = pose_to_rotation(*(as64(v) for v in gt))
     return rotation_error(R_pred, R_gt)

@@ -153,14 +153,16 @@ def image_scores(
     """
     B, D, h, w = features.shape
     E = image_index.shape[0]
+    image_index, mesh_index = image_index.to(features.device), mesh_index.to(features.device)
     flat = features.reshape(B, D, h * w).to(torch.float32)
     # banks zero-padded to Vmax rows, so one batched product fills the whole table
     padded = torch.zeros(len(banks), max_vertices, D, dtype=torch.float32, device=features.device)
     for m, bank in enumerate(banks):
         padded[m, : bank.shape[0]] = bank.to(flat)
     sim = torch.empty(E, max_vertices, h * w, dtype=torch.float32, device=features.device)
-    for part in torch.arange(E, device=features.device).split(8):  # bounded temporaries
-        torch.bmm(padded[mesh_index[part]], flat[image_index[part]], out=sim[part[0] : part[-1] + 1])
+    for lo in range(0, E, 8):  # bounded temporaries
+        hi = min(lo + 8, E)
+        torch.bmm(padded[mesh_index[lo:hi]], flat[image_index[lo:hi]], out=sim[lo:hi])
     if clutter is None:
         s_clu = torch.zeros(E, h * w, dtype=torch.float32, device=features.device)
         base = torch.zeros_like(s_clu)
@@ -177,13 +179,18 @@ def loss_from_sum(covered: torch.Tensor, scores: ImageScores, sim_index: torch.T
     return 1.0 - (total + covered) / scores.num_pixels
 
 
-def _resolve_backend(backend: str, device: torch.device) -> str:
+def _resolve_backend(backend: str, camera, mesh_set: MeshSet, scores: ImageScores) -> str:
+    """"numba" or "torch": "auto" takes numba when the camera, the meshes and the
+    scores are all on the CPU."""
     if backend not in OBJECTIVE_BACKENDS:
         raise ValueError(f"unknown objective backend {backend!r}; expected one of {OBJECTIVE_BACKENDS}")
+    devices = {"camera": camera.azimuth.device, "meshes": mesh_set.vertices.device, "scores": scores.sim.device}
+    on_cpu = all(device.type == "cpu" for device in devices.values())
     if backend == "auto":
-        return "numba" if device.type == "cpu" else "torch"
-    if backend == "numba" and device.type != "cpu":
-        raise ValueError("the numba objective backend needs CPU tensors; use backend='torch' on other devices")
+        return "numba" if on_cpu else "torch"
+    if backend == "numba" and not on_cpu:
+        found = ", ".join(f"{name} on {device}" for name, device in devices.items())
+        raise ValueError(f"the numba objective backend needs CPU tensors ({found}); use backend='torch' on other devices")
     return backend
 
 
@@ -257,6 +264,7 @@ def refine_fused(params, base_principal, camera, mesh_set: MeshSet, mesh_index, 
     Returns:
         (E, P) float64 parameters after ``steps`` updates.
     """
+    _resolve_backend("numba", camera, mesh_set, scores)  # refuses other devices by name
     E = mesh_index.shape[0]
     work = params.detach().to(torch.float64).clone().contiguous()
     if E == 0 or steps == 0:
@@ -290,7 +298,7 @@ def _covered_terms_torch(camera, mesh_set: MeshSet, mesh_index, scores: ImageSco
     i = torch.div(pix, w, rounding_mode="floor")
     j = pix - i * w
     bary, _, _ = barycentric_and_depth(tri, j.to(tri.dtype) + 0.5, i.to(tri.dtype) + 0.5)
-    rows = sim_index[b]
+    rows = sim_index.to(b.device)[b]
     g = scores.sim[rows[:, None], corners, pix[:, None]].to(bary.dtype)  # (P, 3)
     s_obj = (bary * g).sum(-1)
     return b, rows, pix, pix_to_face.reshape(B, h * w), s_obj
@@ -326,7 +334,7 @@ def covered_sum(
     Returns:
         (B,) ``S``; ``L = loss_from_sum(S, scores, sim_index)``.
     """
-    backend = _resolve_backend(backend, camera.azimuth.device)
+    backend = _resolve_backend(backend, camera, mesh_set, scores)
     if backend == "numba":
         return _CoveredSumNumba.apply(
             camera.R_cam_obj, camera.t_cam_obj, camera.principal, camera.focal_pixels, mesh_set, mesh_index,
@@ -346,7 +354,7 @@ def score_maps(camera, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_i
     """
     h, w = scores.size
     B = mesh_index.shape[0]
-    backend = _resolve_backend(backend, camera.azimuth.device)
+    backend = _resolve_backend(backend, camera, mesh_set, scores)
     if backend == "numba":
         out_sum = torch.empty(B, dtype=torch.float64)
         out_face = torch.empty(B, h * w, dtype=torch.int64)
