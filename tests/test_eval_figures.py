@@ -54,6 +54,20 @@ def test_mesh_overlay_tints_exactly_the_silhouette():
     assert out.min() >= 0 and out.max() <= 1
 
 
+def test_figures_and_errors_take_a_pose_on_any_device(device):
+    from nemopose.eval.metrics import pose_errors
+
+    mesh = cuboid_mesh(torch.tensor([-0.3, -0.5, -0.2]), torch.tensor([0.3, 0.5, 0.2]), target_vertices=100)
+    camera = PascalCamera(torch.tensor([0.6]), torch.tensor([0.3]), torch.tensor([0.1]), torch.tensor([5.0]),
+                          torch.tensor([[48.0, 32.0]]), 1.0, 150.0)
+    image = np.full((64, 96, 3), 0.5)
+    assert np.array_equal(mesh_overlay(image, mesh, camera.to(device)), mesh_overlay(image, mesh, camera))
+    pred = [torch.tensor([0.1, 0.2], device=device)] * 3
+    gt = [torch.tensor([0.1, 0.7])] * 3
+    errors = pose_errors(pred, gt)
+    assert errors.device.type == "cpu" and errors[0] == pytest.approx(0.0, abs=1e-7) and errors[1] > 0.4
+
+
 def test_loss_landscape_is_lowest_at_the_ground_truth(toy):
     model = oracle_model(toy)
     record = read_records(toy / "box" / "train" / "records.jsonl")[0]
