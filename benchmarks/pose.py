@@ -13,7 +13,7 @@ For reference: the published implementation needs about 8-11 GPU-seconds per ima
 the same loop on PyTorch3D's CPU kernels took 47.7 s per image at batch 1 and 39.9 s at
 batch 8 on a 2-core machine of the kind this project is built on.
 
-    python benchmarks/pose.py [--devices cpu,cuda] [--batches 1,32] [--repeats 1] [--steps 300]
+    python benchmarks/pose.py [--devices cpu,cuda] [--batches 1,32] [--repeats 1] [--steps 300] [--translation]
 """
 
 from __future__ import annotations
@@ -62,13 +62,13 @@ def scene(mesh, bank, clutter, n, seed):
     return features, (azimuth, elevation, theta), float(mask.float().mean())
 
 
-def run(device: str, batch: int, repeats: int, steps: int, init_samples: int) -> dict:
+def run(device: str, batch: int, repeats: int, steps: int, init_samples: int, translation: bool = False) -> dict:
     dev = torch.device(device)
     g = torch.Generator().manual_seed(0)
     mesh = car_cuboid()
     bank = F.normalize(torch.randn(mesh.num_vertices, D, generator=g), dim=1)
     clutter = F.normalize(torch.randn(1, D, generator=g), dim=1)
-    config = PoseConfig(steps=steps, init_samples=init_samples, batch_size=batch)
+    config = PoseConfig(steps=steps, init_samples=init_samples, batch_size=batch, translation=translation)
     solver = PoseSolver([mesh], [bank], clutter, config, category="car", device=dev)
     principal = torch.tensor([CROP[1] / 2, CROP[0] / 2])
     warm, _, _ = scene(mesh, bank, clutter, batch, seed=1)
@@ -106,11 +106,12 @@ def main():
     parser.add_argument("--repeats", type=int, default=1, help="timed batches per setting")
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--init-samples", type=int, default=144)
+    parser.add_argument("--translation", action="store_true", help="also solve the principal point (infer's setting)")
     args = parser.parse_args()
     results = []
     for device in [d for d in args.devices.split(",") if d]:
         for batch in [int(b) for b in args.batches.split(",") if b]:
-            results.append(run(device, batch, args.repeats, args.steps, args.init_samples))
+            results.append(run(device, batch, args.repeats, args.steps, args.init_samples, args.translation))
     mesh = car_cuboid()
     print(
         json.dumps(
@@ -122,6 +123,7 @@ def main():
                 feature_dim=D,
                 init_samples=args.init_samples,
                 steps=args.steps,
+                translation=args.translation,
                 torch=torch.__version__,
                 torch_threads=torch.get_num_threads(),
                 kernel_threads=kernel_threads(),

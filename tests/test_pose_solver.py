@@ -301,3 +301,22 @@ def test_the_torch_path_on_each_device_equals_the_cpu_kernels(device, translatio
     want = solvers["numba"].losses_at(features[0], sweep, stride=STRIDE)
     got = solvers["torch"].losses_at(features[0].to(device), sweep, stride=STRIDE)
     assert torch.allclose(got.double().cpu(), want.double(), atol=tol) and int(want.argmin()) == 3
+
+
+def test_initial_poses_at_a_whole_cell_shift_equal_a_rendering_at_the_shifted_principal_point():
+    # translation scores the initial poses at each image's own start shift; they are cut
+    # from one rendering on a larger canvas, which must equal rendering them again there
+    from nemopose.pose.solver import _grid_window
+
+    mesh = _mesh(n=150)
+    solver = PoseSolver([mesh], [_bank(mesh, 51)], CLUTTER, PoseConfig(init_samples=36), category="car")
+    size = (CROP[0] // STRIDE, CROP[1] // STRIDE)
+    pad = solver.shift_range(size)
+    assert pad == (8, 21)
+    canvas = solver._grid_fragments(0, size, PRINCIPAL, 3000.0, STRIDE, pad)
+    for dx, dy in [(0, 0), (3, -2), (-21, 8), (21, -8), (-7, 5)]:
+        want = solver._grid_fragments(0, size, PRINCIPAL + torch.tensor([dx, dy]) * STRIDE, 3000.0, STRIDE)
+        got = _grid_window(canvas, size, pad, (dx, dy))
+        assert want.pix.numel() > 1000
+        assert torch.equal(got.pix, want.pix) and torch.equal(got.pose_index, want.pose_index), (dx, dy)
+        assert torch.equal(got.corners, want.corners) and torch.allclose(got.bary, want.bary, atol=1e-5)

@@ -31,7 +31,7 @@ is where the refinement starts, with the exact intrinsics.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Sequence
 
 import torch
@@ -217,6 +217,24 @@ class _GridFragments:
     bary: torch.Tensor  # (Q, 3) float32
 
 
+def _grid_window(canvas: _GridFragments, size, pad, shift) -> _GridFragments:
+    """The fragments of the (h, w) = ``size`` map whose principal point is moved by
+    ``shift`` = (dx, dy) whole cells, cut from ``canvas`` (rendered with ``pad`` = (ph,
+    pw), see :meth:`PoseSolver._grid_fragments`): map pixel (i, j) is canvas pixel
+    (i + ph - dy, j + pw - dx). Needs ``|dx| <= pw`` and ``|dy| <= ph``; the order (by
+    pixel, then pose) is kept."""
+    (h, w), (ph, pw), (dx, dy) = size, pad, shift
+    if ph == pw == 0:
+        return canvas
+    wc = w + 2 * pw
+    i = torch.div(canvas.pix, wc, rounding_mode="floor") - (ph - dy)
+    j = canvas.pix - (i + (ph - dy)) * wc - (pw - dx)
+    keep = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+    return _GridFragments(
+        pose_index=canvas.pose_index[keep], pix=(i * w + j)[keep], corners=canvas.corners[keep], bary=canvas.bary[keep]
+    )
+
+
 @dataclass
 class _Elements:
     image: torch.Tensor  # (E,) image row
@@ -299,17 +317,24 @@ class PoseSolver:
         return t.to(self.device, self.dtype)
 
     # ------------------------------------------------------------------ the grid
-    def _grid_fragments(self, mesh: int, size, principal, viewport: float, stride: float) -> _GridFragments:
-        key = (mesh, tuple(size), round(float(principal[0]), 6), round(float(principal[1]), 6), round(viewport, 6), stride)
+    def _grid_fragments(self, mesh: int, size, principal, viewport: float, stride: float, pad=(0, 0)) -> _GridFragments:
+        """The initial poses of ``mesh`` rendered once (cached) on a canvas of the feature
+        map's ``size`` (h, w) grown by ``pad`` (ph, pw) cells on every side, the principal
+        point moved with it; :func:`_grid_window` cuts out the map at a whole-cell shift."""
+        key = (mesh, tuple(size), round(float(principal[0]), 6), round(float(principal[1]), 6), round(viewport, 6), stride,
+               tuple(pad))
         cached = self._grid_cache.get(key)
         if cached is not None:
             return cached
         from ..render import rasterize
 
         G = self.grid.shape[0]
+        (h, w), (ph, pw) = size, pad
+        size = (h + 2 * ph, w + 2 * pw)
+        centre = [float(principal[0]) + pw * stride, float(principal[1]) + ph * stride]
         camera = PascalCamera(
             self.grid[:, 0], self.grid[:, 1], self.grid[:, 2], torch.full((G,), self.start_distance, dtype=torch.float64),
-            torch.tensor([float(principal[0]), float(principal[1])], dtype=torch.float64), 1.0, float(viewport),
+            torch.tensor(centre, dtype=torch.float64), 1.0, float(viewport),
         ).scaled(1.0 / stride)
         n = int(self.mesh_set.num_vertices[mesh])
         lo, hi = (int(v) for v in self.mesh_set.face_offsets[mesh : mesh + 2])
@@ -325,21 +350,39 @@ class PoseSolver:
             corners=faces[flat[pose_index, pix]].to(self.device),
             bary=frag.bary.reshape(G, -1, 3)[pose_index, pix].to(self.device, torch.float32),
         )
-        if len(self._grid_cache) >= _GRID_CACHE_SIZE:  # per-image principal points (translation): keep it bounded
+        if len(self._grid_cache) >= _GRID_CACHE_SIZE:  # many principal points or crop sizes: keep it bounded
             self._grid_cache.pop(next(iter(self._grid_cache)))
         self._grid_cache[key] = grid
         return grid
 
-    def _score_grid(self, scores: ImageScores, elements: _Elements, stride: float) -> torch.Tensor:
-        """(E, G) loss of every element at every initial pose."""
+    def _score_grid(self, scores: ImageScores, elements: _Elements, stride: float, shift=None) -> torch.Tensor:
+        """(E, G) loss of every element at every initial pose.
+
+        ``shift``: (E, 2) whole feature cells ``(dx, dy)`` within :meth:`shift_range`
+        that move each element's principal point (``translation``), or None. A shifted
+        rendering is the unshifted one moved by whole pixels, so every shift is cut from
+        one rendering on a larger canvas instead of rendering the poses again per image.
+        """
         E, G = elements.image.shape[0], self.grid.shape[0]
         out = torch.empty(E, G, dtype=torch.float64, device=self.device)
-        keys = torch.cat([elements.mesh[:, None].to(elements.principal), elements.principal, elements.viewport[:, None]], 1)
+        pad = (0, 0) if shift is None else self.shift_range(scores.size)
+        if shift is None:
+            shift = torch.zeros(E, 2, device=self.device)
+        keys = torch.cat([elements.mesh[:, None].to(elements.principal), elements.principal, elements.viewport[:, None],
+                          shift.to(elements.principal)], 1)
         for key in torch.unique(keys, dim=0):
             rows = torch.nonzero((keys == key).all(1)).squeeze(1)
-            grid = self._grid_fragments(int(key[0]), scores.size, key[1:3].tolist(), float(key[3]), stride)
+            canvas = self._grid_fragments(int(key[0]), scores.size, key[1:3].tolist(), float(key[3]), stride, pad)
+            grid = _grid_window(canvas, scores.size, pad, (int(key[4]), int(key[5])))
             out[rows] = self._grid_sums(scores, rows, grid, G)
         return loss_from_sum(out, scores, torch.arange(E, device=self.device))
+
+    @staticmethod
+    def shift_range(size) -> tuple[int, int]:
+        """(ph, pw): the largest start shift of the principal point in whole feature cells
+        (half the map each way), for ``translation``."""
+        h, w = size
+        return (h + 1) // 2, (w + 1) // 2
 
     def _grid_sums(self, scores: ImageScores, rows: torch.Tensor, grid: _GridFragments, G: int) -> torch.Tensor:
         backend = self.config.backend
@@ -373,7 +416,9 @@ class PoseSolver:
 
         The object is looked for where some vertex explains a cell better than clutter
         does: the shift moves the principal point onto the centroid of those cells,
-        weighted by the margin. Without such cells (or without clutter) it is zero.
+        weighted by the margin, rounded to whole cells within :meth:`shift_range` (the
+        initial poses are scored at whole-cell shifts; the refinement then moves it
+        freely). Without such cells (or without clutter) it is zero.
         """
         E = el.image.shape[0]
         if not scores.clutter:
@@ -386,6 +431,9 @@ class PoseSolver:
         cx = (margin.sum(1) * xs).sum(1) / total.clamp(min=1e-12)
         cy = (margin.sum(2) * ys).sum(1) / total.clamp(min=1e-12)
         shift = torch.stack([cx, cy], 1) - el.principal / stride
+        ph, pw = self.shift_range((h, w))
+        limit = torch.tensor([pw, ph], dtype=self.dtype, device=self.device)
+        shift = torch.maximum(torch.minimum(torch.round(shift), limit), -limit)
         return torch.where((total > 0)[:, None], shift, torch.zeros_like(shift))
 
     # ------------------------------------------------------------------ projection
@@ -465,8 +513,7 @@ class PoseSolver:
         scores = image_scores(features, self.banks, self.clutter, el.image, el.mesh, self.mesh_set.max_vertices)
         sim_index = torch.arange(E, device=self.device)
         shift = self._initial_shift(scores, el, stride) if cfg.translation else None
-        grid_el = el if shift is None else replace(el, principal=el.principal + shift * stride)
-        init_losses = self._score_grid(scores, grid_el, stride)  # (E, G)
+        init_losses = self._score_grid(scores, el, stride, shift)  # (E, G)
         init_loss, init_index = init_losses.min(dim=1)
         start = self.grid.to(self.device, self.dtype)[init_index]  # (E, 3)
         C = camera_position(start[:, 0], start[:, 1], self.start_distance * el.focal)
