@@ -6,7 +6,8 @@
 #   2. renderer, pose-solver and training speed on CUDA (JSON into $OUT or ./cuda-check/).
 # The pose figure answers the issue's question "the 10.8k-image PASCAL3D+ test set in
 # under 10 minutes on one GPU": multiply seconds_per_image at the large batch by 10800
-# (feature extraction adds one ResNet50 forward per image, see the training benchmark).
+# and add 10800 / inference_images_per_s of train_cuda.json (one ResNet50 forward per
+# image). pose_cuda_translation.json is infer's setting (the principal point solved too).
 #
 #   bash benchmarks/cuda_check.sh            # after `bash dev.sh test` has built .venv
 set -euo pipefail
@@ -21,5 +22,6 @@ mkdir -p "$OUT"
 tail -5 "$OUT/pytest_cuda.txt"
 "$PY" benchmarks/render.py --device cuda --backend torch --repeats 11 > "$OUT/render_cuda.json"
 "$PY" benchmarks/pose.py --devices cuda --batches 1,32,256 > "$OUT/pose_cuda.json"
+"$PY" benchmarks/pose.py --devices cuda --batches 32 --translation > "$OUT/pose_cuda_translation.json"
 "$PY" benchmarks/train.py --device cuda --backbones resnet50 --batch-size 32 --crop 256x672 --amp > "$OUT/train_cuda.json"
 echo "wrote $OUT/"

@@ -12,8 +12,10 @@ difference is what NeMo adds around the backbone (loss and banks) and should be 
 Keys per backbone: ``images_per_s`` (full step), ``step_s`` / ``backbone_only_step_s``
 (medians), ``share_outside_backbone`` = 1 - backbone_only / full,
 ``share_loss_and_banks_forward`` (the loss forward and the bank updates measured inside
-the full step, without their share of the backward) and ``phases_s`` (median seconds of
-forward, loss, backward, optimizer, banks in the full step). The two kinds of step are
+the full step, without their share of the backward), ``phases_s`` (median seconds of
+forward, loss, backward, optimizer, banks in the full step) and
+``inference_images_per_s`` (the backbone's forward as ``evaluate`` runs it: eval mode, no
+gradient, float32, same batch). The two kinds of step are
 interleaved so that changes of machine load hit both alike.
 """
 
@@ -86,6 +88,19 @@ def bench_backbone(name: str, root, args) -> dict:
                 full.append(t1 - t0)
                 backbone.append(t2 - t1)
                 phases.append(timings)
+        # feature extraction as evaluate runs it: eval mode, no gradient, float32
+        extractor = trainer.extractor
+        extractor.eval()
+        inference = []
+        with torch.no_grad():
+            for i, batch in enumerate(batches):
+                images = batch["image"].to(device)
+                _sync(device)
+                t0 = time.perf_counter()
+                extractor(images)
+                _sync(device)
+                if i:
+                    inference.append(time.perf_counter() - t0)
         num_vertices = trainer.bank.num_vertices.tolist()
         trainer.close()
     step = statistics.median(full)
@@ -99,6 +114,7 @@ def bench_backbone(name: str, root, args) -> dict:
         "step_s": step,
         "backbone_only_step_s": only,
         "share_outside_backbone": max(0.0, 1.0 - only / step),
+        "inference_images_per_s": args.batch_size / statistics.median(inference),
         "share_loss_and_banks_forward": statistics.median((p["loss"] + p["banks"]) / t for p, t in zip(phases, full)),
         "phases_s": {k: statistics.median(p.get(k, 0.0) for p in phases) for k in phases[0]},
     }
