@@ -45,14 +45,18 @@ def car_cuboid() -> Mesh:
     return Mesh(cube.vertices * torch.tensor([0.5, 1.1, 0.4]), cube.faces)
 
 
-def scene(mesh, bank, clutter, n, seed):
-    """n feature maps of the mesh at random poses over clutter, and the poses."""
+def scene(mesh, bank, clutter, n, seed, off_centre: bool = False):
+    """n feature maps of the mesh at random poses over clutter, and the poses; with
+    ``off_centre`` each object's principal point is moved by up to 64 x 32 crop pixels
+    from the crop centre (which the solver is told), as ``--translation`` has to find."""
     g = torch.Generator().manual_seed(seed)
     azimuth = torch.rand(n, generator=g, dtype=torch.float64) * 2 * math.pi
     elevation = torch.rand(n, generator=g, dtype=torch.float64) * 0.6 - 0.1
     theta = (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * 0.4
     distance = 4.6 + 0.8 * torch.rand(n, generator=g, dtype=torch.float64)
-    principal = torch.tensor([CROP[1] / 2, CROP[0] / 2], dtype=torch.float64)
+    principal = torch.tensor([CROP[1] / 2, CROP[0] / 2], dtype=torch.float64).repeat(n, 1)
+    if off_centre:
+        principal = principal + (torch.rand(n, 2, generator=g, dtype=torch.float64) * 2 - 1) * torch.tensor([64.0, 32.0])
     camera = PascalCamera(azimuth, elevation, theta, distance, principal)
     h, w = CROP[0] // STRIDE, CROP[1] // STRIDE
     rendered, mask = render_features(mesh.vertices.double(), mesh.faces, bank.double(), camera.scaled(1 / STRIDE), (h, w))
@@ -71,12 +75,12 @@ def run(device: str, batch: int, repeats: int, steps: int, init_samples: int, tr
     config = PoseConfig(steps=steps, init_samples=init_samples, batch_size=batch, translation=translation)
     solver = PoseSolver([mesh], [bank], clutter, config, category="car", device=dev)
     principal = torch.tensor([CROP[1] / 2, CROP[0] / 2])
-    warm, _, _ = scene(mesh, bank, clutter, batch, seed=1)
+    warm, _, _ = scene(mesh, bank, clutter, batch, seed=1, off_centre=translation)
     # warm-up: numba compilation, CUDA context, the cached initial-pose fragments
     solver.solve(warm.to(dev), principal, subtype=torch.zeros(batch, dtype=torch.long), stride=STRIDE)
     times, errors, coverage = [], [], []
     for r in range(repeats):
-        features, gt, cov = scene(mesh, bank, clutter, batch, seed=100 + r)
+        features, gt, cov = scene(mesh, bank, clutter, batch, seed=100 + r, off_centre=translation)
         features = features.to(dev)
         if dev.type == "cuda":
             torch.cuda.synchronize()
@@ -106,7 +110,9 @@ def main():
     parser.add_argument("--repeats", type=int, default=1, help="timed batches per setting")
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--init-samples", type=int, default=144)
-    parser.add_argument("--translation", action="store_true", help="also solve the principal point (infer's setting)")
+    parser.add_argument(
+        "--translation", action="store_true", help="also solve the principal point (infer's setting), objects off-centre"
+    )
     args = parser.parse_args()
     results = []
     for device in [d for d in args.devices.split(",") if d]:

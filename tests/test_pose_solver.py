@@ -312,11 +312,25 @@ def test_initial_poses_at_a_whole_cell_shift_equal_a_rendering_at_the_shifted_pr
     solver = PoseSolver([mesh], [_bank(mesh, 51)], CLUTTER, PoseConfig(init_samples=36), category="car")
     size = (CROP[0] // STRIDE, CROP[1] // STRIDE)
     pad = solver.shift_range(size)
-    assert pad == (8, 21)
+    assert pad == size == (16, 42)
     canvas = solver._grid_fragments(0, size, PRINCIPAL, 3000.0, STRIDE, pad)
-    for dx, dy in [(0, 0), (3, -2), (-21, 8), (21, -8), (-7, 5)]:
+    for dx, dy in [(0, 0), (3, -2), (-30, 10), (30, -9), (-7, 5)]:  # beyond half the map too
         want = solver._grid_fragments(0, size, PRINCIPAL + torch.tensor([dx, dy]) * STRIDE, 3000.0, STRIDE)
         got = _grid_window(canvas, size, pad, (dx, dy))
-        assert want.pix.numel() > 1000
+        assert want.pix.numel() > 500
         assert torch.equal(got.pix, want.pix) and torch.equal(got.pose_index, want.pose_index), (dx, dy)
         assert torch.equal(got.corners, want.corners) and torch.allclose(got.bary, want.bary, atol=1e-5)
+
+
+def test_translation_finds_an_object_far_from_the_principal_point_it_is_given():
+    # the object near the bottom-right corner, the solver told the top-left one: the
+    # start shift (about 33 x 10 cells) is more than half the map
+    mesh = _mesh(n=150)
+    bank = _bank(mesh, 41)
+    pose = {k: [v[0], v[2]] for k, v in POSES.items()}
+    true_principal = torch.tensor([560.0, 190.0])
+    features, _, _ = _scene(mesh, bank, **pose, principal=true_principal, seed=5)
+    solver = PoseSolver([mesh], [bank], CLUTTER, PoseConfig(translation=True), category="car")
+    result = solver.solve(features, torch.tensor([40.0, 30.0]), subtype=torch.zeros(2, dtype=torch.long), stride=STRIDE)
+    assert (_errors_deg(result, pose["azimuth"], pose["elevation"], pose["theta"]) < 3.0).all()
+    assert torch.allclose(result.principal.float(), true_principal.expand(2, 2), atol=16.0)

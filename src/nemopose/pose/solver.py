@@ -22,7 +22,9 @@ point, in feature cells, for images whose object is not centred. From ``C``:
 
 Intrinsics are the annotation's (focal, viewport, principal point), scaled to the
 feature map by ``1 / stride``. The initial grid is rendered once per (mesh, principal
-point, viewport) at focal 1 and the start distance ``D`` of the class: the crop rule
+point, viewport) at focal 1 and the start distance ``D`` of the class (with translation
+on a canvas padded by the map's size on every side, from which each image's whole-cell
+start shift is cut): the crop rule
 shows every object as it appears at focal 1 and distance 5, and a crop whose camera has
 focal ``f`` shows the same image (up to perspective strength) at distance ``D f``, which
 is where the refinement starts, with the exact intrinsics.
@@ -358,16 +360,20 @@ class PoseSolver:
     def _score_grid(self, scores: ImageScores, elements: _Elements, stride: float, shift=None) -> torch.Tensor:
         """(E, G) loss of every element at every initial pose.
 
-        ``shift``: (E, 2) whole feature cells ``(dx, dy)`` within :meth:`shift_range`
-        that move each element's principal point (``translation``), or None. A shifted
-        rendering is the unshifted one moved by whole pixels, so every shift is cut from
-        one rendering on a larger canvas instead of rendering the poses again per image.
+        ``shift``: (E, 2) start shifts ``(dx, dy)`` of each element's principal point in
+        feature cells (``translation``), or None. The poses are scored at the shift
+        rounded to whole cells and clamped to :meth:`shift_range`: a shifted rendering is
+        the unshifted one moved by whole pixels, so every shift is cut from one rendering
+        on a larger canvas instead of rendering the poses again per image.
         """
         E, G = elements.image.shape[0], self.grid.shape[0]
         out = torch.empty(E, G, dtype=torch.float64, device=self.device)
-        pad = (0, 0) if shift is None else self.shift_range(scores.size)
-        if shift is None:
-            shift = torch.zeros(E, 2, device=self.device)
+        pad = self.shift_range(scores.size)
+        if shift is None or not shift.any():
+            shift, pad = torch.zeros(E, 2, device=self.device), (0, 0)
+        else:
+            limit = torch.tensor([pad[1], pad[0]], dtype=shift.dtype, device=shift.device)
+            shift = torch.maximum(torch.minimum(torch.round(shift), limit), -limit)
         keys = torch.cat([elements.mesh[:, None].to(elements.principal), elements.principal, elements.viewport[:, None],
                           shift.to(elements.principal)], 1)
         for key in torch.unique(keys, dim=0):
@@ -379,10 +385,11 @@ class PoseSolver:
 
     @staticmethod
     def shift_range(size) -> tuple[int, int]:
-        """(ph, pw): the largest start shift of the principal point in whole feature cells
-        (half the map each way), for ``translation``."""
+        """(ph, pw) = (h, w): the largest start shift, in feature cells, at which the
+        initial poses are scored (``translation``): the map's size, which reaches every
+        cell from a principal point anywhere in the crop."""
         h, w = size
-        return (h + 1) // 2, (w + 1) // 2
+        return h, w
 
     def _grid_sums(self, scores: ImageScores, rows: torch.Tensor, grid: _GridFragments, G: int) -> torch.Tensor:
         backend = self.config.backend
@@ -416,9 +423,7 @@ class PoseSolver:
 
         The object is looked for where some vertex explains a cell better than clutter
         does: the shift moves the principal point onto the centroid of those cells,
-        weighted by the margin, rounded to whole cells within :meth:`shift_range` (the
-        initial poses are scored at whole-cell shifts; the refinement then moves it
-        freely). Without such cells (or without clutter) it is zero.
+        weighted by the margin. Without such cells (or without clutter) it is zero.
         """
         E = el.image.shape[0]
         if not scores.clutter:
@@ -431,9 +436,6 @@ class PoseSolver:
         cx = (margin.sum(1) * xs).sum(1) / total.clamp(min=1e-12)
         cy = (margin.sum(2) * ys).sum(1) / total.clamp(min=1e-12)
         shift = torch.stack([cx, cy], 1) - el.principal / stride
-        ph, pw = self.shift_range((h, w))
-        limit = torch.tensor([pw, ph], dtype=self.dtype, device=self.device)
-        shift = torch.maximum(torch.minimum(torch.round(shift), limit), -limit)
         return torch.where((total > 0)[:, None], shift, torch.zeros_like(shift))
 
     # ------------------------------------------------------------------ projection
