@@ -207,6 +207,16 @@ def _outcome_worker(rank: int, world: int, port: int, out_dir: str):
             D.on_every_rank(fail_on_rank1)
         except Exception as err:
             record["every_rank_failure"] = [type(err).__name__, str(err)]
+
+        def fail_after_rank0():
+            if rank == 1:
+                raise ValueError("rank 1 cannot read the cache")
+            return "fine on rank 0"
+
+        try:
+            D.main_first(fail_after_rank0)
+        except Exception as err:
+            record["main_first_rank1_failure"] = [type(err).__name__, str(err)]
         record["group_still_works"] = float(D.all_reduce_sum(torch.ones(1)))
     finally:
         (Path(out_dir) / f"rank{rank}.json").write_text(json.dumps(record))
@@ -226,6 +236,9 @@ def test_work_on_rank0_shares_its_outcome_with_every_rank(tmp_path):
     # a failure on any rank stops every rank: rank 0 too, naming rank 1's error
     assert r1["every_rank_failure"] == ["ValueError", "rank 1 sees another folder"]
     assert r0["every_rank_failure"] == ["PeerFailed", "rank 1 failed: ValueError: rank 1 sees another folder"]
+    # main_first: rank 0 went first and succeeded, rank 1 failed after it: rank 0 stops too
+    assert r1["main_first_rank1_failure"] == ["ValueError", "rank 1 cannot read the cache"]
+    assert r0["main_first_rank1_failure"] == ["PeerFailed", "rank 1 failed: ValueError: rank 1 cannot read the cache"]
     assert r0["group_still_works"] == r1["group_still_works"] == 2.0
 
 

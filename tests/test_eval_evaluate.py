@@ -251,6 +251,38 @@ def test_a_refusal_on_rank0_stops_every_process(toy, unsharded, tmp_path):
     assert kind1 == "PeerFailed" and msg1 == f"rank 0 failed: EvalError: {msg0}"
 
 
+def _failing_worker(rank, world, port, root, out):
+    import importlib
+
+    evaluate_module = importlib.import_module("nemopose.eval.evaluate")  # the package's name `evaluate` is the function
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    os.environ["NEMOPOSE_DIST_TIMEOUT"] = "0.5"  # a rank left waiting fails in 30 s instead of hanging the test
+    torch.set_num_threads(1)
+    if rank == 1:  # rank 1 runs out of memory while solving its shard
+        build = evaluate_module.build_solver
+
+        def failing_solver(*args, **kwargs):
+            solver = build(*args, **kwargs)
+            solver.solve = lambda *a, **k: (_ for _ in ()).throw(RuntimeError("CUDA out of memory"))
+            return solver
+
+        evaluate_module.build_solver = failing_solver
+    try:
+        evaluate(oracle_model(root), root, out, splits=("test",), pose_config=CONFIG, batch_size=2, num_workers=0,
+                 device="cpu", progress=False)
+        outcome = ["solved"]
+    except Exception as err:
+        outcome = [type(err).__name__, str(err)]
+    (out / f"outcome{rank}.json").write_text(json.dumps(outcome))
+
+
+def test_a_failure_while_one_process_solves_stops_every_process(toy, tmp_path):
+    mp.start_processes(_failing_worker, args=(2, _free_port(), toy, tmp_path), nprocs=2, join=True, start_method="spawn")
+    assert json.loads((tmp_path / "outcome1.json").read_text()) == ["RuntimeError", "CUDA out of memory"]
+    assert json.loads((tmp_path / "outcome0.json").read_text()) == ["PeerFailed", "rank 1 failed: RuntimeError: CUDA out of memory"]
+    assert not (tmp_path / "predictions" / "box" / "test.given.jsonl").exists()  # nothing merged
+
+
 def test_cli_evaluate_with_a_trained_checkpoint(tmp_path):
     from nemopose.engine import TrainConfig, train
 

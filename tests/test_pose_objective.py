@@ -179,9 +179,9 @@ def test_torch_path_on_each_device_takes_cpu_index_tensors(device):
     mesh_set = MeshSet.from_meshes(meshes, dtype=torch.float64, device=device)
     scores = image_scores(features.to(device), [b.to(device) for b in banks], clutter.to(device), rows, mesh_index,
                           mesh_set.max_vertices)
-    got = covered_sum(camera.to(device), mesh_set, mesh_index, scores, rows, backend="auto")
+    got = covered_sum(camera.to(device), mesh_set, mesh_index, scores, rows, backend="torch")
     assert torch.allclose(got.cpu(), want, atol=1e-5)
-    covered, _, total = score_maps(camera.to(device), mesh_set, mesh_index, scores, rows)
+    covered, _, total = score_maps(camera.to(device), mesh_set, mesh_index, scores, rows, backend="torch")
     assert covered.any() and torch.allclose(total.cpu(), want, atol=1e-5)
 
 

@@ -141,7 +141,7 @@ class BaselineTrainer(StepTrainer):
         self.config = config
         self.bins = config.bins()
 
-        datasets = _open_datasets(config, progress=self.is_main and config.progress)
+        datasets = D.on_every_rank(lambda: _open_datasets(config, progress=self.is_main and config.progress))
         self.layout = InputLayout.build({d.category: d.image_size for d in datasets}, config.input_scale)
         self.samples = BaselineSamples(datasets, self.layout, self.bins, config.seed, config.augment, config.occluder_patches)
         self.num_samples = len(self.samples)

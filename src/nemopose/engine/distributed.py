@@ -280,11 +280,12 @@ def on_main(fn):
 def main_first(fn):
     """``fn()`` on rank 0, then on the other ranks: for work rank 0 must do first, such
     as filling a cache that the others then read. When rank 0's call raises, the others
-    raise :class:`PeerFailed` instead of calling ``fn``. On one process: ``fn()``."""
+    raise :class:`PeerFailed` instead of calling ``fn``; when another rank's call
+    raises, every rank stops (:func:`on_every_rank`). On one process: ``fn()``."""
     if not is_distributed():
         return fn()
     result = _share_main_outcome(fn)
-    return result if rank() == 0 else fn()
+    return on_every_rank(lambda: result if rank() == 0 else fn())
 
 
 def on_every_rank(fn):
@@ -297,7 +298,7 @@ def on_every_rank(fn):
     result, own, failure = None, None, None
     try:
         result = fn()
-    except Exception as err:
+    except BaseException as err:  # Ctrl-C too: the other ranks must not wait for this one
         own, failure = err, f"{type(err).__name__}: {err}"
     failures = [None] * world_size()
     dist.all_gather_object(failures, failure)

@@ -409,7 +409,7 @@ def evaluate(
 
     from ..data import collate
     from ..engine.checkpoint import TrainedNeMo, load_for_inference
-    from ..engine.distributed import all_reduce_sum, barrier, init_distributed, on_main, resolve_device, shutdown_distributed
+    from ..engine.distributed import all_reduce_sum, init_distributed, on_every_rank, on_main, resolve_device, shutdown_distributed
     from ..pose import PoseConfig
 
     if subtype not in SUBTYPE_MODES:
@@ -425,9 +425,25 @@ def evaluate(
         use_group = False
     out_dir = Path(out_dir)
     try:
-        trained = checkpoint if isinstance(checkpoint, TrainedNeMo) else load_for_inference(checkpoint, dev)
+
+        def in_group(fn, *args):
+            """``fn(*args)`` on every rank (no collectives inside); in a group, when it
+            raises on any rank, every rank stops instead of waiting for that one."""
+            return on_every_rank(lambda: fn(*args)) if use_group else fn(*args)
+
+        def on_rank0(fn, *args):
+            """``fn(*args)`` on rank 0 alone; in a group every rank stops when it raises."""
+            if use_group:
+                return on_main(lambda: fn(*args))
+            return fn(*args) if rank == 0 else None
+
+        def load():
+            trained = checkpoint if isinstance(checkpoint, TrainedNeMo) else load_for_inference(checkpoint, dev)
+            solver = build_solver(trained, pose_config, dev, clutter_centers)
+            return trained, solver, open_splits(data_root, trained.category, splits, trained.crop_size)
+
+        trained, solver, datasets = in_group(load)
         category = trained.category
-        solver = build_solver(trained, pose_config, dev, clutter_centers)
         settings = dict(
             model=model_name or default_model_name(trained.mesh_type),
             mesh_type=trained.mesh_type,
@@ -436,27 +452,58 @@ def evaluate(
             checkpoint=str(trained.path),
             checkpoint_step=trained.step,
         )
-        datasets = open_splits(data_root, category, splits, trained.crop_size)
         modes = SUBTYPE_MODES[subtype]
-
-        def on_rank0(fn, *args):
-            """``fn(*args)`` on rank 0 alone; in a group every rank stops when it raises."""
-            if use_group:
-                return on_main(lambda: fn(*args))
-            return fn(*args) if rank == 0 else None
 
         def check_out_dir():
             check_settings(out_dir, category, settings)
             check_data(out_dir, category, datasets)
 
         on_rank0(check_out_dir)
+        summary = EvalSummary(category=category, rank=rank)
+
+        def solve_shard(split, dataset, todo, done):
+            """Solve this process's unfinished images ``todo`` of ``split``, appending
+            rows to its shard file."""
+            if not todo:
+                return
+            loader = DataLoader(
+                Subset(dataset, todo), batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate
+            )
+            bar = None
+            if progress:
+                from tqdm import tqdm
+
+                bar = tqdm(total=len(todo), desc=f"{category} {split}", unit="img", disable=rank != 0)
+            for batch in loader:
+                with torch.no_grad():
+                    features = trained.extractor(batch["image"].to(dev))
+                gt_sub = _gt_subtype(batch["cad_index"], trained.mesh_type, len(trained.meshes), str(dataset.records_file))
+                for mode in modes:
+                    keep = [b for b, rid in enumerate(batch["id"]) if rid not in done[mode]]
+                    if not keep:
+                        continue
+                    sel = torch.tensor(keep)
+                    result = solver.solve(
+                        features[sel.to(features.device)],
+                        batch["principal"][sel],
+                        batch["focal"][sel],
+                        batch["viewport"][sel],
+                        subtype=gt_sub[sel] if mode == "given" else None,
+                    )
+                    part = {k: (v[sel] if isinstance(v, torch.Tensor) else [v[b] for b in keep]) for k, v in batch.items()}
+                    rows = _rows(part, result, split, mode, category, gt_sub[sel])
+                    append_rows(_shard_file(out_dir, category, split, mode, rank), rows)
+                    summary.solved[f"{split}.{mode}"] += len(rows)
+                if bar is not None:
+                    bar.update(len(batch["id"]))
+            if bar is not None:
+                bar.close()
 
         def merge_split(split, ids):
             for mode in modes:
                 merge_shards(out_dir, category, split, mode, ids)
 
         merges_here = use_group or world_size == 1  # manual shards are merged by the caller
-        summary = EvalSummary(category=category, rank=rank)
         for split, dataset in zip(splits, datasets):
             ids = [r.id for r in dataset.records]
             mine = shard_indices(len(dataset), rank, world_size)
@@ -465,41 +512,9 @@ def evaluate(
             for mode in modes:
                 summary.skipped[f"{split}.{mode}"] = sum(ids[i] in done[mode] for i in mine)
                 summary.solved[f"{split}.{mode}"] = 0
-            if todo:
-                loader = DataLoader(
-                    Subset(dataset, todo), batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate
-                )
-                bar = None
-                if progress:
-                    from tqdm import tqdm
-
-                    bar = tqdm(total=len(todo), desc=f"{category} {split}", unit="img", disable=rank != 0)
-                for batch in loader:
-                    with torch.no_grad():
-                        features = trained.extractor(batch["image"].to(dev))
-                    gt_sub = _gt_subtype(batch["cad_index"], trained.mesh_type, len(trained.meshes), str(dataset.records_file))
-                    for mode in modes:
-                        keep = [b for b, rid in enumerate(batch["id"]) if rid not in done[mode]]
-                        if not keep:
-                            continue
-                        sel = torch.tensor(keep)
-                        result = solver.solve(
-                            features[sel.to(features.device)],
-                            batch["principal"][sel],
-                            batch["focal"][sel],
-                            batch["viewport"][sel],
-                            subtype=gt_sub[sel] if mode == "given" else None,
-                        )
-                        part = {k: (v[sel] if isinstance(v, torch.Tensor) else [v[b] for b in keep]) for k, v in batch.items()}
-                        rows = _rows(part, result, split, mode, category, gt_sub[sel])
-                        append_rows(_shard_file(out_dir, category, split, mode, rank), rows)
-                        summary.solved[f"{split}.{mode}"] += len(rows)
-                    if bar is not None:
-                        bar.update(len(batch["id"]))
-                if bar is not None:
-                    bar.close()
-            if use_group:
-                barrier()
+            # on every rank, even one with nothing to do: in a group it is also the barrier
+            # before rank 0 merges the shards
+            in_group(solve_shard, split, dataset, todo, done)
             if merges_here:
                 on_rank0(merge_split, split, ids)
         if merges_here:
