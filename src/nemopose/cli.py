@@ -31,6 +31,13 @@ def _user_errors() -> tuple[type[Exception], ...]:
     )
 
 
+def _log_info_to_stderr() -> None:
+    """Show the library's INFO messages (resumes, skipped work) on stderr."""
+    import logging
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+
+
 class _Commands(click.Group):
     """The command group; Ctrl-C ends a command with a word on resuming, not just
     "Aborted!"; a rank that stops because rank 0 failed exits with 1 and one line, since
@@ -213,12 +220,10 @@ def train_command(run_dir, preset, config_file, resume, **options):
 
     Several GPUs or nodes: torchrun --nproc_per_node N -m nemopose train ...
     """
-    import logging
-
     from .engine.config import CONFIG_FILE, ConfigError, apply_overrides, cli_overrides, load_config
     from .engine.trainer import train
 
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    _log_info_to_stderr()
     try:
         saved = Path(run_dir) / CONFIG_FILE
         if config_file is not None:
@@ -579,11 +584,9 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, over
     index, cad_index - 1) and OUT/<stem>_overlay.png per image. A rerun into the same
     OUT solves only the images that are not in poses.jsonl yet.
     """
-    import logging
-
     from .eval.visualize import infer
 
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    _log_info_to_stderr()
     device, centers = pose.pop("device"), pose.pop("clutter_centers")
     try:
         rows = infer(
@@ -733,11 +736,9 @@ def baseline_group():
 @click.option("--resume", is_flag=True, default=False, help="Continue every run exactly from its latest checkpoint in --out (finished runs are skipped).")
 def baseline_train_command(data, mode, categories, out_dir, resume, **options):
     """Train pose classifiers (specific: one per category; general: one for all)."""
-    import logging
-
     from .baseline.train import train_baselines
 
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    _log_info_to_stderr()
     overrides = {k: v for k, v in options.items() if v is not None}
     try:
         results = train_baselines(out_dir, data, mode, _names(categories) or None, resume=resume, overrides=overrides)
