@@ -188,57 +188,50 @@ def _outcome_worker(rank: int, world: int, port: int, out_dir: str):
     def fail():
         raise ValueError(f"bad field 'x' on rank {rank}")
 
+    def fail_on_rank1():
+        if rank == 1:
+            raise ValueError("rank 1 cannot read the cache")
+        return "fine on rank 0"
+
+    def outcome(helper, fn):
+        try:
+            return ["returned", helper(fn)]
+        except Exception as err:
+            return [type(err).__name__, str(err)]
+
     try:
         record["first"] = D.main_first(first)
         record["on_main"] = D.on_main(lambda: f"ran on rank {rank}")
-        for name, helper in (("on_main_failure", D.on_main), ("main_first_failure", D.main_first)):
-            try:
-                helper(fail)
-            except Exception as err:
-                record[name] = [type(err).__name__, str(err)]
         record["every_rank"] = D.on_every_rank(lambda: rank * 10)
-
-        def fail_on_rank1():
-            if rank == 1:
-                raise ValueError("rank 1 sees another folder")
-            return "fine here"
-
-        try:
-            D.on_every_rank(fail_on_rank1)
-        except Exception as err:
-            record["every_rank_failure"] = [type(err).__name__, str(err)]
-
-        def fail_after_rank0():
-            if rank == 1:
-                raise ValueError("rank 1 cannot read the cache")
-            return "fine on rank 0"
-
-        try:
-            D.main_first(fail_after_rank0)
-        except Exception as err:
-            record["main_first_rank1_failure"] = [type(err).__name__, str(err)]
+        for helper in (D.on_main, D.main_first, D.on_every_rank):
+            for fn in (fail, fail_on_rank1):
+                record[f"{helper.__name__} {fn.__name__}"] = outcome(helper, fn)
         record["group_still_works"] = float(D.all_reduce_sum(torch.ones(1)))
     finally:
         (Path(out_dir) / f"rank{rank}.json").write_text(json.dumps(record))
         D.shutdown_distributed(ctx)
 
 
-def test_work_on_rank0_shares_its_outcome_with_every_rank(tmp_path):
+def test_the_helpers_stop_every_rank_when_one_fails(tmp_path):
     mp.spawn(_outcome_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
     r0, r1 = (json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1))
     assert r0["first"] == r1["first"] == "rank 0 was here"
     assert r0["on_main"] == "ran on rank 0" and r1["on_main"] is None
-    for name in ("on_main_failure", "main_first_failure"):
-        assert r0[name] == ["ValueError", "bad field 'x' on rank 0"]
-        # rank 1 stops at once, naming rank 0's error, and does not run the work itself
-        assert r1[name] == ["PeerFailed", "rank 0 failed: ValueError: bad field 'x' on rank 0"]
     assert (r0["every_rank"], r1["every_rank"]) == (0, 10)
-    # a failure on any rank stops every rank: rank 0 too, naming rank 1's error
-    assert r1["every_rank_failure"] == ["ValueError", "rank 1 sees another folder"]
-    assert r0["every_rank_failure"] == ["PeerFailed", "rank 1 failed: ValueError: rank 1 sees another folder"]
-    # main_first: rank 0 went first and succeeded, rank 1 failed after it: rank 0 stops too
-    assert r1["main_first_rank1_failure"] == ["ValueError", "rank 1 cannot read the cache"]
-    assert r0["main_first_rank1_failure"] == ["PeerFailed", "rank 1 failed: ValueError: rank 1 cannot read the cache"]
+    rank0_failed = "rank 0 failed: ValueError: bad field 'x' on rank 0"
+    rank1_failed = "rank 1 failed: ValueError: rank 1 cannot read the cache"
+    own = {r: ["ValueError", f"bad field 'x' on rank {r}"] for r in (0, 1)}
+    cache = ["ValueError", "rank 1 cannot read the cache"]
+    expected = {  # (rank 0's outcome, rank 1's): a rank that did not fail itself stops, naming the one that did
+        "on_main fail": (own[0], ["PeerFailed", rank0_failed]),
+        "on_main fail_on_rank1": (["returned", "fine on rank 0"], ["returned", None]),  # rank 1 does not run it
+        "main_first fail": (own[0], ["PeerFailed", rank0_failed]),  # rank 1 does not run it after rank 0 failed
+        "main_first fail_on_rank1": (["PeerFailed", rank1_failed], cache),
+        "on_every_rank fail": (own[0], own[1]),
+        "on_every_rank fail_on_rank1": (["PeerFailed", rank1_failed], cache),
+    }
+    for key, (want0, want1) in expected.items():
+        assert (r0[key], r1[key]) == (want0, want1), key
     assert r0["group_still_works"] == r1["group_still_works"] == 2.0
 
 
