@@ -32,7 +32,9 @@ tests compare against.
 
 ``grid_scores_kernel`` scores pre-rendered poses (the initial grid): their covered
 pixels, corner vertices and barycentrics are fixed, so only the similarity gathers and
-the loss remain, for every element at every pose.
+the loss remain, for every element at every pose. The poses may be rendered on a canvas
+larger than the map; each element then reads the map's window at its own offset (its
+whole-cell start shift under ``translation``).
 
 ``refine_kernel`` is the whole CPU refinement: for each element (one parallel task, no
 synchronisation between steps) it runs all Adam steps, each one the camera from the
@@ -291,9 +293,13 @@ def objective_kernel(
 def _grid_element(
     e,
     pose_index,  # (Q,) int64: the pre-rendered pose of each covered-pixel entry
-    pix,  # (Q,) int64 covered pixel (entries sorted by pixel, so a pixel's sim column is reused)
+    canvas_i,  # (Q,) int64 covered pixel's row on the canvas (entries sorted by pixel, so a
+    canvas_j,  # (Q,) int64   pixel's sim column is reused) and its column
     corners,  # (Q, 3) int64 vertex ids
     bary,  # (Q, 3) float32
+    offset,  # (E, 2) int64: map pixel (i, j) of element e is canvas pixel (i, j) + offset[e]
+    height,
+    width,  # the feature map's size
     sim,  # (S, Vmax, H*W) float32
     s_clu,  # (S, H*W) float32
     base,  # (S, H*W) float32
@@ -301,12 +307,17 @@ def _grid_element(
     use_clutter,
     out,  # (E, G) float64: S of every element at every pre-rendered pose
 ):
-    """Element ``e`` at every pre-rendered pose."""
+    """Element ``e`` at every pre-rendered pose, cut from the canvas at its offset."""
     G = out.shape[1]
     s = rows[e]
+    oi, oj = offset[e, 0], offset[e, 1]
     acc = np.zeros(G)
-    for q in range(pix.shape[0]):
-        n = pix[q]
+    for q in range(canvas_i.shape[0]):
+        i = canvas_i[q] - oi
+        j = canvas_j[q] - oj
+        if i < 0 or i >= height or j < 0 or j >= width:
+            continue
+        n = i * width + j
         s_obj = (
             bary[q, 0] * sim[s, corners[q, 0], n]
             + bary[q, 1] * sim[s, corners[q, 1], n]
@@ -325,9 +336,13 @@ def grid_scores_kernel(
     start,
     stop,
     pose_index,  # (Q,) int64: the pre-rendered pose of each covered-pixel entry
-    pix,  # (Q,) int64 covered pixel (entries sorted by pixel, so a pixel's sim column is reused)
+    canvas_i,  # (Q,) int64 covered pixel's row and column on the canvas the poses were
+    canvas_j,  # (Q,) int64   rendered on (entries sorted by pixel)
     corners,  # (Q, 3) int64 vertex ids
     bary,  # (Q, 3) float32
+    offset,  # (E, 2) int64: map pixel (i, j) of element e is canvas pixel (i, j) + offset[e]
+    height,
+    width,  # the feature map's size
     sim,  # (S, Vmax, H*W) float32
     s_clu,  # (S, H*W) float32
     base,  # (S, H*W) float32
@@ -338,7 +353,8 @@ def grid_scores_kernel(
     """Elements ``start:stop`` at every pre-rendered pose (GIL released)."""
     for e in range(start, stop):
         _grid_element(
-            e, pose_index, pix, corners, bary, sim, s_clu, base, rows, use_clutter, out,
+            e, pose_index, canvas_i, canvas_j, corners, bary, offset, height, width, sim, s_clu, base, rows,
+            use_clutter, out,
         )
 
 

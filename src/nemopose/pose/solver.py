@@ -374,13 +374,11 @@ class PoseSolver:
         else:
             limit = torch.tensor([pad[1], pad[0]], dtype=shift.dtype, device=shift.device)
             shift = torch.maximum(torch.minimum(torch.round(shift), limit), -limit)
-        keys = torch.cat([elements.mesh[:, None].to(elements.principal), elements.principal, elements.viewport[:, None],
-                          shift.to(elements.principal)], 1)
+        keys = torch.cat([elements.mesh[:, None].to(elements.principal), elements.principal, elements.viewport[:, None]], 1)
         for key in torch.unique(keys, dim=0):
             rows = torch.nonzero((keys == key).all(1)).squeeze(1)
             canvas = self._grid_fragments(int(key[0]), scores.size, key[1:3].tolist(), float(key[3]), stride, pad)
-            grid = _grid_window(canvas, scores.size, pad, (int(key[4]), int(key[5])))
-            out[rows] = self._grid_sums(scores, rows, grid, G)
+            out[rows] = self._grid_sums(scores, rows, canvas, G, pad, shift[rows].to(torch.int64))
         return loss_from_sum(out, scores, torch.arange(E, device=self.device))
 
     @staticmethod
@@ -391,19 +389,36 @@ class PoseSolver:
         h, w = size
         return h, w
 
-    def _grid_sums(self, scores: ImageScores, rows: torch.Tensor, grid: _GridFragments, G: int) -> torch.Tensor:
+    def _grid_sums(self, scores: ImageScores, rows, canvas: _GridFragments, G: int, pad, shift) -> torch.Tensor:
+        """(n, G) covered-pixel sums of the elements ``rows`` at every initial pose, each
+        cut from ``canvas`` (rendered with ``pad``) at its whole-cell ``shift`` (n, 2)."""
+        (h, w), (ph, pw) = scores.size, pad
         backend = self.config.backend
         if backend == "numba" or (backend == "auto" and self.device.type == "cpu"):
             from .kernels import grid_scores_kernel, run_in_threads
 
+            wc = w + 2 * pw
+            canvas_i = torch.div(canvas.pix, wc, rounding_mode="floor")
+            offset = torch.tensor([ph, pw], dtype=torch.int64) - shift.flip(1)  # (dy, dx) -> canvas - map
             out = torch.empty(rows.shape[0], G, dtype=torch.float64)
             run_in_threads(
                 grid_scores_kernel, rows.shape[0],
-                grid.pose_index.numpy(), grid.pix.numpy(), grid.corners.numpy(), grid.bary.numpy(), scores.sim.numpy(),
-                scores.s_clu.numpy(), scores.base.numpy(), rows.numpy(), scores.clutter, out.numpy(),
+                canvas.pose_index.numpy(), canvas_i.numpy(), (canvas.pix - canvas_i * wc).numpy(), canvas.corners.numpy(),
+                canvas.bary.numpy(), offset.contiguous().numpy(), h, w, scores.sim.numpy(), scores.s_clu.numpy(),
+                scores.base.numpy(), rows.numpy(), scores.clutter, out.numpy(),
             )
             return out
-        # torch: gather (chunk, Q, 3) similarities, a few elements at a time
+        out = torch.empty(rows.shape[0], G, dtype=torch.float64, device=self.device)
+        keys, which = torch.unique(shift, dim=0, return_inverse=True)
+        for k, key in enumerate(keys.tolist()):
+            grid = _grid_window(canvas, (h, w), pad, key)
+            part = rows[which == k]
+            out[which == k] = self._window_sums_torch(scores, part, grid, G)
+        return out
+
+    def _window_sums_torch(self, scores: ImageScores, rows, grid: _GridFragments, G: int) -> torch.Tensor:
+        """:meth:`_grid_sums` on any device, for elements sharing one window ``grid``:
+        gathers (chunk, Q, 3) similarities, a few elements at a time."""
         Q = grid.pix.shape[0]
         chunk = max(1, 2**24 // max(3 * Q, 1))
         sums = []
