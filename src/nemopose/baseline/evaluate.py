@@ -204,7 +204,10 @@ def evaluate_baseline(
             key = f"{category} {split}"
             summary.skipped[key], summary.solved[key] = len(ids) - len(todo), 0
             if todo:
-                loader = DataLoader(Subset(dataset, todo), batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate)
+                loader = DataLoader(
+                    Subset(dataset, todo), batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate,
+                    pin_memory=dev.type == "cuda",
+                )
                 bar = None
                 if progress:
                     from tqdm import tqdm

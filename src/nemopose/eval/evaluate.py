@@ -467,7 +467,8 @@ def evaluate(
             if not todo:
                 return
             loader = DataLoader(
-                Subset(dataset, todo), batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate
+                Subset(dataset, todo), batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate,
+                pin_memory=dev.type == "cuda",
             )
             bar = None
             if progress:
@@ -476,7 +477,7 @@ def evaluate(
                 bar = tqdm(total=len(todo), desc=f"{category} {split}", unit="img", disable=rank != 0)
             for batch in loader:
                 with torch.no_grad():
-                    features = trained.extractor(batch["image"].to(dev))
+                    features = trained.extractor(batch["image"].to(dev, non_blocking=True))
                 gt_sub = _gt_subtype(batch["cad_index"], trained.mesh_type, len(trained.meshes), str(dataset.records_file))
                 for mode in modes:
                     keep = [b for b, rid in enumerate(batch["id"]) if rid not in done[mode]]
