@@ -229,8 +229,8 @@ def _grid_window(canvas: _GridFragments, size, pad, shift) -> _GridFragments:
     if ph == pw == 0:
         return canvas
     wc = w + 2 * pw
-    i = torch.div(canvas.pix, wc, rounding_mode="floor") - (ph - dy)
-    j = canvas.pix - (i + (ph - dy)) * wc - (pw - dx)
+    row = torch.div(canvas.pix, wc, rounding_mode="floor")  # on the canvas
+    i, j = row - (ph - dy), canvas.pix - row * wc - (pw - dx)  # on the map
     keep = (i >= 0) & (i < h) & (j >= 0) & (j < w)
     return _GridFragments(
         pose_index=canvas.pose_index[keep], pix=(i * w + j)[keep], corners=canvas.corners[keep], bary=canvas.bary[keep]
