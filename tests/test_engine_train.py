@@ -153,6 +153,17 @@ def test_training_with_float16_amp_on_each_device_resumes(toy_root, tmp_path, de
     assert lb == (la if device.type == "cpu" else pytest.approx(la, rel=1e-2))
 
 
+def test_bfloat16_is_flagged_on_gpus_without_it(monkeypatch):
+    from nemopose.engine.trainer import slow_bfloat16
+
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device: "Tesla T4")
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device: (7, 5))
+    assert slow_bfloat16(torch.device("cuda", 0)) == "Tesla T4 (compute capability 7.5) has no native bfloat16"
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device: (9, 0))
+    assert slow_bfloat16(torch.device("cuda", 0)) is None
+    assert slow_bfloat16(torch.device("cpu")) is None
+
+
 def test_nonfinite_loss_stops_naming_the_step(toy_root, tmp_path, monkeypatch):
     calls = {"n": 0}
     real_loss = trainer_module.contrastive_loss

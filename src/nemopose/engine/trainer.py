@@ -151,6 +151,18 @@ def adam_optimizer(parameters, lr: float, weight_decay: float) -> torch.optim.Ad
     return torch.optim.Adam(parameters, lr=lr, weight_decay=weight_decay, fused=True)
 
 
+def slow_bfloat16(device: torch.device) -> str | None:
+    """Why bfloat16 autocast is slow on ``device``: a GPU below compute capability 8
+    (V100, T4, ...) has no native bfloat16, so torch emulates it; None where it is native
+    (or not CUDA)."""
+    if device.type != "cuda":
+        return None
+    major, minor = torch.cuda.get_device_capability(device)
+    if major >= 8:
+        return None
+    return f"{torch.cuda.get_device_name(device)} (compute capability {major}.{minor}) has no native bfloat16"
+
+
 def trim_metrics(path: Path, step: int) -> None:
     """Drop ``metrics.jsonl`` lines of steps after ``step`` (left by a run killed after its
     last checkpoint; the resumed run recomputes them) and a torn last line."""
@@ -465,6 +477,9 @@ class Trainer(StepTrainer):
         self.scaler = torch.amp.GradScaler("cuda") if self.use_amp and self.amp_dtype == torch.float16 else None
         if config.amp and not self.use_amp and self.is_main:
             log.warning("--amp is ignored on %s (autocast is used on CUDA only)", self.device)
+        slow = slow_bfloat16(self.device) if self.use_amp and self.amp_dtype == torch.bfloat16 else None
+        if slow and self.is_main:
+            log.warning("%s: bfloat16 autocast is emulated there; --amp-dtype float16 is faster", slow)
         self.step = 0
         if state is not None:
             self.optimizer.load_state_dict(state["optimizer"])
