@@ -38,9 +38,7 @@ from ..engine.augment import photometric_jitter
 from ..engine.batches import STREAM_AUGMENT, STREAM_OCCLUDE, StepBatchSampler, occlude_sample, sample_seed, steps_per_epoch
 from ..engine.config import ConfigError
 from ..engine.schedule import learning_rate
-from ..engine.trainer import (
-    METRICS_FILE, NonFiniteLossError, StepTrainer, TrainResult, adam_optimizer, slow_bfloat16, trim_metrics,
-)
+from ..engine.trainer import METRICS_FILE, NonFiniteLossError, StepTrainer, TrainResult, adam_optimizer, trim_metrics
 from .checkpoint import BASELINE_CHECKPOINT_FORMAT, BASELINE_CHECKPOINT_VERSION, load_baseline_checkpoint
 from .config import RESUMABLE_FIELDS, BaselineConfig, config_from_json, load_baseline_config, save_baseline_config
 from .model import InputLayout, PoseClassifier
@@ -181,12 +179,7 @@ class BaselineTrainer(StepTrainer):
         if state is not None:
             self.optimizer.load_state_dict(state["optimizer"])
             self.step = int(state["step"])
-        self.use_amp = bool(config.amp and self.device.type == "cuda")
-        if config.amp and not self.use_amp and self.is_main:
-            log.warning("--amp is ignored on %s (autocast is used on CUDA only)", self.device)
-        slow = slow_bfloat16(self.device) if self.use_amp else None
-        if slow and self.is_main:
-            log.warning("%s: the baseline's bfloat16 autocast is emulated there; train it without --amp", slow)
+        self.use_amp = self.autocast_enabled(config.amp, torch.bfloat16, "train the baseline without --amp")
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = True
         self.model = D.wrap_ddp(model, ctx)

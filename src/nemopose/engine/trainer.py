@@ -262,6 +262,19 @@ class StepTrainer:
             )
         return state
 
+    def autocast_enabled(self, amp: bool, dtype: torch.dtype, bfloat16_advice: str) -> bool:
+        """Whether to autocast: ``amp`` on CUDA. Rank 0 warns when ``--amp`` is ignored
+        (not CUDA) and when bfloat16 is emulated on this GPU (:func:`slow_bfloat16`),
+        with ``bfloat16_advice`` on what to do instead."""
+        use = bool(amp and self.device.type == "cuda")
+        if self.is_main:
+            if amp and not use:
+                log.warning("--amp is ignored on %s (autocast is used on CUDA only)", self.device)
+            slow = slow_bfloat16(self.device) if use and dtype == torch.bfloat16 else None
+            if slow:
+                log.warning("%s: bfloat16 autocast is emulated there; %s", slow, bfloat16_advice)
+        return use
+
     def save(self) -> Path | None:
         """Write a checkpoint of the current step (rank 0) and prune old ones; the path
         on rank 0, None on the others."""
@@ -330,13 +343,12 @@ class StepTrainer:
         return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics, self.is_main)
 
     def lock_run_dir(self) -> None:
-        """Rank 0: hold an exclusive lock on ``<run_dir>/.lock`` until :meth:`close` (or
-        the process ends), so that a second training into the same folder is refused
-        rather than interleaving its checkpoints with this one's; for example a rerun
-        while the workers of a killed ``torchrun`` still run."""
+        """Hold an exclusive lock on ``<run_dir>/.lock`` until :meth:`close` (or the
+        process ends), so that a second training into the same folder is refused rather
+        than interleaving its checkpoints with this one's; for example a rerun while the
+        workers of a killed ``torchrun`` still run. Rank 0 alone calls it
+        (:meth:`open_run`)."""
         self._lock = None
-        if not self.is_main:
-            return
         try:
             import fcntl
         except ImportError:  # pragma: no cover - Windows: no advisory locks
@@ -472,14 +484,9 @@ class Trainer(StepTrainer):
         self.bank = bank.to(self.device)
         self.loss_config = config.loss_config()
         self.optimizer = adam_optimizer(extractor.parameters(), config.lr, config.weight_decay)
-        self.use_amp = bool(config.amp and self.device.type == "cuda")
         self.amp_dtype = torch.bfloat16 if config.amp_dtype == "bfloat16" else torch.float16
+        self.use_amp = self.autocast_enabled(config.amp, self.amp_dtype, "--amp-dtype float16 is faster")
         self.scaler = torch.amp.GradScaler("cuda") if self.use_amp and self.amp_dtype == torch.float16 else None
-        if config.amp and not self.use_amp and self.is_main:
-            log.warning("--amp is ignored on %s (autocast is used on CUDA only)", self.device)
-        slow = slow_bfloat16(self.device) if self.use_amp and self.amp_dtype == torch.bfloat16 else None
-        if slow and self.is_main:
-            log.warning("%s: bfloat16 autocast is emulated there; --amp-dtype float16 is faster", slow)
         self.step = 0
         if state is not None:
             self.optimizer.load_state_dict(state["optimizer"])
