@@ -127,6 +127,10 @@ def test_other_settings_in_the_same_folder_are_refused(toy, unsharded):
     with pytest.raises(EvalError, match=r"settings\.json.*'pose.steps': 60 there, 5 now"):
         evaluate(oracle_model(toy), toy, out, splits=("test",), pose_config=replace(CONFIG, steps=5),
                  num_workers=0, device="cpu", progress=False)
+    # the torch solver (float32, as on CUDA) does not resume the numba kernels' predictions
+    with pytest.raises(EvalError, match=r"settings\.json.*'pose.backend': 'numba' there, 'torch' now"):
+        evaluate(oracle_model(toy), toy, out, splits=("test",), pose_config=replace(CONFIG, backend="torch"),
+                 num_workers=0, device="cpu", progress=False)
 
 
 def test_other_data_in_the_same_folder_is_refused(toy, unsharded, tmp_path):

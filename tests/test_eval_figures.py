@@ -2,6 +2,7 @@
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -208,6 +209,9 @@ def test_infer_resumes_and_solves_only_images_without_a_row(toy, tmp_path, monke
         infer(oracle_model(toy), images, tmp_path, pose_config=config, viewport=123.0, device="cpu")
     with pytest.raises(EvalError, match=r"infer-settings.json.*'pose.steps': 5 there, 6 now"):
         infer(oracle_model(toy), images, tmp_path, pose_config=PoseConfig(translation=True, steps=6), device="cpu")
+    # so are the torch solver's float32 numbers beside the numba kernels' float64 ones
+    with pytest.raises(EvalError, match=r"infer-settings.json.*'pose.backend': 'numba' there, 'torch' now"):
+        infer(oracle_model(toy), images, tmp_path, pose_config=replace(config, backend="torch"), device="cpu")
 
 
 def test_infer_overlays_of_files_with_the_same_stem_do_not_overwrite_each_other(toy, tmp_path):

@@ -182,11 +182,15 @@ def merge_shards(out_dir, category: str, split: str, mode: str, order: Sequence[
     return merged
 
 
-def pose_settings_json(pose_config) -> dict:
-    """The fields of a :class:`~nemopose.pose.PoseConfig` that change a prediction (the
-    solver's batch size and backend do not), as JSON values."""
-    settings = {k: v for k, v in asdict(pose_config).items() if k not in ("batch_size", "backend")}
-    settings["betas"] = list(pose_config.betas)
+def pose_settings_json(solver) -> dict:
+    """What changes a :class:`~nemopose.pose.PoseSolver`'s predictions, as JSON values: its
+    config's fields but the batch size, and where it computes (``device``: "cpu" or
+    "cuda"; ``backend``: "numba", float64 CPU kernels, or "torch", a float32 loop). The
+    two backends agree to about 1e-3 rad, so that one folder never mixes them."""
+    config = solver.config
+    settings = {k: v for k, v in asdict(config).items() if k not in ("batch_size", "backend")}
+    settings["betas"] = list(config.betas)
+    settings["device"], settings["backend"] = solver.device.type, solver.backend
     return settings
 
 
@@ -447,7 +451,7 @@ def evaluate(
         settings = dict(
             model=model_name or default_model_name(trained.mesh_type),
             mesh_type=trained.mesh_type,
-            pose=pose_settings_json(pose_config),
+            pose=pose_settings_json(solver),
             clutter_centers=clutter_centers,
             checkpoint=str(trained.path),
             checkpoint_step=trained.step,

@@ -232,11 +232,12 @@ def infer(
     out_dir = Path(out_dir)
     poses_file = out_dir / "poses.jsonl"
     out_dir.mkdir(parents=True, exist_ok=True)
+    solver = build_solver(trained, pose_config, dev, clutter_centers)
     check_settings_file(
         out_dir / "infer-settings.json",
         dict(
             checkpoint=str(trained.path), checkpoint_step=trained.step, category=trained.category,
-            mesh_type=trained.mesh_type, pose=pose_settings_json(pose_config), clutter_centers=clutter_centers,
+            mesh_type=trained.mesh_type, pose=pose_settings_json(solver), clutter_centers=clutter_centers,
             focal=focal, viewport=viewport, overlays=overlays,
         ),
         cosmetic=("checkpoint",),
@@ -250,7 +251,6 @@ def infer(
                  poses_file, len(files) - len(todo), len(files), len(todo))
     taken = {row["overlay"] for row in done.values() if row.get("overlay")}  # by earlier runs into out_dir
     names = {path: _overlay_name(path.stem, taken) for path in todo}
-    solver = build_solver(trained, pose_config, dev, clutter_centers) if todo else None
     H, W = trained.crop_size
     bar = None
     if progress and todo:

@@ -288,6 +288,8 @@ class PoseSolver:
         self.device = torch.device(device)
         if config.backend == "numba" and self.device.type != "cpu":
             raise SolverInputError(f"the numba backend runs on the CPU; got device {self.device} (use backend 'torch' or 'auto')")
+        # numba: the fused float64 CPU kernels; torch: a float32 autograd loop (any device)
+        self.backend = "numba" if config.backend == "numba" or (config.backend == "auto" and self.device.type == "cpu") else "torch"
         # float64 geometry on the CPU (cheap, and the kernel works in float64); float32 elsewhere
         self.dtype = torch.float64 if self.device.type == "cpu" else torch.float32
         self.meshes = meshes
@@ -393,8 +395,7 @@ class PoseSolver:
         """(n, G) covered-pixel sums of the elements ``rows`` at every initial pose, each
         cut from ``canvas`` (rendered with ``pad``) at its whole-cell ``shift`` (n, 2)."""
         (h, w), (ph, pw) = scores.size, pad
-        backend = self.config.backend
-        if backend == "numba" or (backend == "auto" and self.device.type == "cpu"):
+        if self.backend == "numba":
             from .kernels import grid_scores_kernel, run_in_threads
 
             wc = w + 2 * pw
@@ -545,7 +546,7 @@ class PoseSolver:
         with torch.no_grad():
             camera = self._camera(params, el, stride)
             covered, s_obj, total = score_maps(
-                camera, self.mesh_set, el.mesh, scores, sim_index, znear=cfg.znear, backend=cfg.backend
+                camera, self.mesh_set, el.mesh, scores, sim_index, znear=cfg.znear, backend=self.backend
             )
             loss = loss_from_sum(total.to(torch.float64), scores, sim_index)
             h, w = scores.size
@@ -573,7 +574,7 @@ class PoseSolver:
         through the torch objective, the same rule step for step.
         """
         cfg = self.config
-        if cfg.backend == "numba" or (cfg.backend == "auto" and self.device.type == "cpu"):
+        if self.backend == "numba":
             with torch.no_grad():
                 camera = self._camera(params, el, stride)
             out = refine_fused(
@@ -589,7 +590,7 @@ class PoseSolver:
         for _ in range(cfg.steps):
             p = params.detach().requires_grad_(True)
             camera = self._camera(p, el, stride)
-            S = covered_sum(camera, self.mesh_set, el.mesh, scores, sim_index, znear=cfg.znear, backend=cfg.backend)
+            S = covered_sum(camera, self.mesh_set, el.mesh, scores, sim_index, znear=cfg.znear, backend=self.backend)
             # d L / d S = -1 / N per element; each element's loss depends on its own row only
             (-S.sum() / scores.num_pixels).backward()
             grad = p.grad
@@ -652,6 +653,6 @@ class PoseSolver:
         mesh_index = torch.full((P,), subtype, dtype=torch.int64, device=self.device)
         with torch.no_grad():
             _, _, total = score_maps(
-                cam, self.mesh_set, mesh_index, scores, sim_index, znear=self.config.znear, backend=self.config.backend
+                cam, self.mesh_set, mesh_index, scores, sim_index, znear=self.config.znear, backend=self.backend
             )
         return loss_from_sum(total.to(torch.float64), scores, sim_index).cpu()
