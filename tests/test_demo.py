@@ -53,6 +53,8 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
         assert single["init_from"] == str(out / "runs" / "car" / f"nemo-multi_cuboid{suffix}")
     assert "fine-tuned for 1 epoch(s) from the MultiCuboid backbone" in text
     assert "master seed 0 (benchmark draw and training runs)" in text
+    # the preset's caveat is printed with its tables
+    assert "**Note:** Toy sizes: these numbers only show that the pipeline runs." in text
 
     # a rerun reuses every finished stage
     again = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu"])
@@ -148,3 +150,16 @@ def test_demo_occluder_patches_reach_nemo_and_the_baseline_alike(tmp_path, monke
         assert demo._nemo_config(settings, tmp_path, "car", mesh, "train", "cpu", init_from).occluder_patches == 0.3
     assert demo._baseline_overrides(settings, "train_seen", "cpu")["occluder_patches"] == 0.3
     assert CliRunner().invoke(main, ["demo", "--occluder-patches", "1.5", "--out", str(tmp_path)]).exit_code != 0
+
+
+def test_quick_demo_says_its_models_are_too_briefly_trained(tmp_path, monkeypatch):
+    import nemopose.demo as demo
+
+    seen = []
+    monkeypatch.setattr(demo, "run_demo", lambda out, settings, **kw: seen.append(kw["note"]))
+    for args in (["--quick"], ["--preset", "default"]):
+        result = CliRunner().invoke(main, ["demo", *args, "--out", str(tmp_path)])
+        assert result.exit_code == 0, result.output
+    quick, default = seen
+    assert "36 NeMo-MultiCuboid steps, where the default preset takes 375" in quick and "not how the methods compare" in quick
+    assert default == ""

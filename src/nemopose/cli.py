@@ -837,7 +837,10 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
     "--out", "out_dir", default="demo-out", show_default=True, type=click.Path(file_okay=False, path_type=str),
     help="Output folder (data, runs, evaluations, figures, results.md); a rerun reuses finished stages.",
 )
-@click.option("--quick", is_flag=True, help="The same pipeline, smaller (under 3 minutes on two CPU cores).")
+@click.option(
+    "--quick", is_flag=True,
+    help="The same pipeline, smaller (under 3 minutes on two CPU cores; too little training for accurate models).",
+)
 @click.option(
     "--preset", type=click.Choice(["default", "long", "quick", "smoke"]), default=None,
     help="Sizes by name (--quick = quick; long: twice the training and three times the test images of "
@@ -861,17 +864,18 @@ def demo_command(out_dir, quick, preset, ablations, device, seed, occluder_patch
     seen/unseen poses, tables and figures."""
     from dataclasses import replace
 
-    from .demo import PRESETS, run_demo
+    from .demo import PRESET_NOTES, PRESETS, run_demo
 
     if quick and preset not in (None, "quick"):
         raise click.UsageError("--quick and --preset disagree")
-    settings = PRESETS[preset or ("quick" if quick else "default")]
+    preset = preset or ("quick" if quick else "default")
+    settings = PRESETS[preset]
     if seed is not None:
         settings = replace(settings, seed=seed)
     if occluder_patches is not None:
         settings = replace(settings, occluder_patches=occluder_patches)
     try:
-        run_demo(out_dir, settings, ablations=ablations, device=device)
+        run_demo(out_dir, settings, ablations=ablations, device=device, note=PRESET_NOTES.get(preset, ""))
     except ValueError as err:  # every nemopose input error is a ValueError naming its source
         raise click.ClickException(str(err)) from None
 

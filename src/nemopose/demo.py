@@ -112,6 +112,20 @@ PRESETS: dict[str, DemoSettings] = {
     ),
 }
 
+# What a preset's tables can and cannot show; printed with its results (not part of the
+# settings, so it never invalidates finished stages).
+def _nemo_steps(preset: str) -> int:
+    s = PRESETS[preset]
+    return s.n_train // s.batch_size * s.nemo_epochs
+
+
+PRESET_NOTES: dict[str, str] = {
+    "quick": f"These models trained for under a minute each ({_nemo_steps('quick')} NeMo-MultiCuboid steps, where the "
+    f"default preset takes {_nemo_steps('default')}), too briefly to be accurate: the tables show the pipeline and "
+    "the layout of its outputs, not how the methods compare (run the default preset for that).",
+    "smoke": "Toy sizes: these numbers only show that the pipeline runs.",
+}
+
 
 class _Stages:
     """Runs named stages once: a stage whose marker holds the same settings is skipped."""
@@ -246,9 +260,11 @@ def run_demo(
     *,
     ablations: bool = False,
     device: str = "auto",
+    note: str = "",
     echo: Callable[[str], None] = click.echo,
 ) -> Path:
-    """Run (or resume) the demo into ``out``; returns the path of ``results.md``."""
+    """Run (or resume) the demo into ``out``; returns the path of ``results.md``.
+    ``note`` (e.g. :data:`PRESET_NOTES`) is written under the results' heading."""
     from .baseline.evaluate import evaluate_baseline
     from .baseline.train import train_baselines
     from .data.format import atomic_write_text
@@ -387,6 +403,7 @@ def run_demo(
         + (f"; occlusion augmentation (patches of other training images) on {settings.occluder_patches:.0%} of the "
            "training images of every model" if settings.occluder_patches else "")
         + ". Class means weighted by image count; accuracies in percent, MedErr in degrees.\n",
+        *([f"**Note:** {note}\n"] if note else []),
         "## Table 1: pose estimation under occlusion (L0 = no occluder)\n",
         _metrics_table(table1, ("L0", "L1", "L2", "L3")),
     ]
