@@ -625,13 +625,13 @@ class Trainer(StepTrainer):
         self.bank.eval()
 
         # Global counts of loss terms (known before the forward pass) -> the weights.
+        # counted on the host (the batches are still there), so reading a weight is no device sync
         local = torch.tensor(
             [[float(b["visible"].sum()), float((b["background_cells"] >= 0).sum()), float(b["image"].shape[0])] for b in micro_batches],
             dtype=torch.float64,
-            device=dev,
         )
-        totals = D.all_reduce_sum(local.sum(0))
-        n_vis, n_bg, n_img = (max(1.0, float(v)) for v in totals)
+        totals = D.all_reduce_sum(local.sum(0).to(dev))
+        n_vis, n_bg, n_img = (max(1.0, v) for v in totals.tolist())  # one device sync
 
         self.optimizer.zero_grad(set_to_none=True)
         sums = torch.zeros(3, dtype=torch.float64, device=dev)  # weighted contrastive, weighted reg, non-finite
@@ -655,16 +655,17 @@ class Trainer(StepTrainer):
                 t = tick("loss", t)
                 (self.scaler.scale(loss) if self.scaler is not None else loss).backward()
                 t = tick("backward", t)
-            if bool(torch.isfinite(out.loss).item()):
-                sums[0] += w_vis * out.contrastive.detach().double()
-                sums[1] += w_bg * out.clutter_reg.detach().double()
-            else:
-                sums[2] += 1.0
+            # summed on the device, checked once after the last micro-batch
+            finite = torch.isfinite(out.loss.detach())
+            zero = torch.zeros((), dtype=torch.float64, device=dev)
+            sums[0] += torch.where(finite, w_vis * out.contrastive.detach().double(), zero)
+            sums[1] += torch.where(finite, w_bg * out.clutter_reg.detach().double(), zero)
+            sums[2] += (~finite).double()
             kept.append((out.vertex_features, out.visible, subtype, out.background_features))
 
-        sums = D.all_reduce_sum(sums)
+        contrastive, reg, non_finite = D.all_reduce_sum(sums).tolist()
         epoch = step // self.steps_per_epoch
-        if float(sums[2]) > 0:
+        if non_finite > 0:
             last = f"; the last checkpoint is {self.last_checkpoint}" if self.last_checkpoint else ""
             raise NonFiniteLossError(
                 f"non-finite loss at step {step + 1} (epoch {epoch}); stopping before the optimiser step{last}",
@@ -690,7 +691,6 @@ class Trainer(StepTrainer):
         self.bank.update_clutter(torch.cat(bgs))
         tick("banks", t)
 
-        contrastive, reg = float(sums[0]), float(sums[1])
         return {
             "loss": contrastive + cfg.clutter_reg_weight * reg,
             "contrastive": contrastive,
