@@ -306,7 +306,7 @@ def test_the_torch_path_on_each_device_equals_the_cpu_kernels(device, translatio
 def test_initial_poses_at_a_whole_cell_shift_equal_a_rendering_at_the_shifted_principal_point():
     # translation scores the initial poses at each image's own start shift; they are cut
     # from one rendering on a larger canvas, which must equal rendering them again there
-    from nemopose.pose.solver import _grid_window
+    from nemopose.pose.solver import _window_pixels
 
     mesh = _mesh(n=150)
     solver = PoseSolver([mesh], [_bank(mesh, 51)], CLUTTER, PoseConfig(init_samples=36), category="car")
@@ -314,12 +314,14 @@ def test_initial_poses_at_a_whole_cell_shift_equal_a_rendering_at_the_shifted_pr
     pad = solver.shift_range(size)
     assert pad == size == (16, 42)
     canvas = solver._grid_fragments(0, size, PRINCIPAL, 3000.0, STRIDE, pad)
-    for dx, dy in [(0, 0), (3, -2), (-30, 10), (30, -9), (-7, 5)]:  # beyond half the map too
+    shifts = [(0, 0), (3, -2), (-30, 10), (30, -9), (-7, 5)]  # beyond half the map too
+    pixels, on = _window_pixels(canvas, size, pad, torch.tensor(shifts))  # every window at once
+    for (dx, dy), pix, keep in zip(shifts, pixels, on):
         want = solver._grid_fragments(0, size, PRINCIPAL + torch.tensor([dx, dy]) * STRIDE, 3000.0, STRIDE)
-        got = _grid_window(canvas, size, pad, (dx, dy))
         assert want.pix.numel() > 500
-        assert torch.equal(got.pix, want.pix) and torch.equal(got.pose_index, want.pose_index), (dx, dy)
-        assert torch.equal(got.corners, want.corners) and torch.allclose(got.bary, want.bary, atol=1e-5)
+        # the canvas keeps its (pixel, pose) order, so the window's fragments come in the rendering's order
+        assert torch.equal(pix[keep], want.pix) and torch.equal(canvas.pose_index[keep], want.pose_index), (dx, dy)
+        assert torch.equal(canvas.corners[keep], want.corners) and torch.allclose(canvas.bary[keep], want.bary, atol=1e-5)
 
 
 def test_translation_finds_an_object_far_from_the_principal_point_it_is_given():

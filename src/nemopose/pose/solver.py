@@ -219,22 +219,25 @@ class _GridFragments:
     bary: torch.Tensor  # (Q, 3) float32
 
 
-def _grid_window(canvas: _GridFragments, size, pad, shift) -> _GridFragments:
-    """The fragments of the (h, w) = ``size`` map whose principal point is moved by
-    ``shift`` = (dx, dy) whole cells, cut from ``canvas`` (rendered with ``pad`` = (ph,
-    pw), see :meth:`PoseSolver._grid_fragments`): map pixel (i, j) is canvas pixel
-    (i + ph - dy, j + pw - dx). Needs ``|dx| <= pw`` and ``|dy| <= ph``; the order (by
-    pixel, then pose) is kept."""
-    (h, w), (ph, pw), (dx, dy) = size, pad, shift
-    if ph == pw == 0:
-        return canvas
+def _window_pixels(canvas: _GridFragments, size, pad, shift: torch.Tensor):
+    """Where ``canvas``'s fragments (rendered with ``pad`` = (ph, pw), see
+    :meth:`PoseSolver._grid_fragments`) fall on the (h, w) = ``size`` map of each of n
+    elements whose principal point is moved by ``shift`` (n, 2) = (dx, dy) whole cells:
+    map pixel (i, j) is canvas pixel (i + ph - dy, j + pw - dx). Needs ``|dx| <= pw`` and
+    ``|dy| <= ph``.
+
+    Returns:
+        pix (n, Q) int64 map pixel ``i * w + j`` of each fragment (0 where off the map),
+        on (n, Q) bool: the fragment lies on the map.
+    """
+    (h, w), (ph, pw) = size, pad
     wc = w + 2 * pw
     row = torch.div(canvas.pix, wc, rounding_mode="floor")  # on the canvas
-    i, j = row - (ph - dy), canvas.pix - row * wc - (pw - dx)  # on the map
-    keep = (i >= 0) & (i < h) & (j >= 0) & (j < w)
-    return _GridFragments(
-        pose_index=canvas.pose_index[keep], pix=(i * w + j)[keep], corners=canvas.corners[keep], bary=canvas.bary[keep]
-    )
+    col = canvas.pix - row * wc
+    i = row[None] - (ph - shift[:, 1:2])
+    j = col[None] - (pw - shift[:, 0:1])
+    on = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+    return torch.where(on, i * w + j, torch.zeros_like(i)), on
 
 
 @dataclass
@@ -324,7 +327,7 @@ class PoseSolver:
     def _grid_fragments(self, mesh: int, size, principal, viewport: float, stride: float, pad=(0, 0)) -> _GridFragments:
         """The initial poses of ``mesh`` rendered once (cached) on a canvas of the feature
         map's ``size`` (h, w) grown by ``pad`` (ph, pw) cells on every side, the principal
-        point moved with it; :func:`_grid_window` cuts out the map at a whole-cell shift."""
+        point moved with it; :func:`_window_pixels` places the map in it at a whole-cell shift."""
         key = (mesh, tuple(size), round(float(principal[0]), 6), round(float(principal[1]), 6), round(viewport, 6), stride,
                tuple(pad))
         cached = self._grid_cache.get(key)
@@ -409,29 +412,26 @@ class PoseSolver:
                 scores.base.numpy(), rows.numpy(), scores.clutter, out.numpy(),
             )
             return out
-        out = torch.empty(rows.shape[0], G, dtype=torch.float64, device=self.device)
-        keys, which = torch.unique(shift, dim=0, return_inverse=True)
-        for k, key in enumerate(keys.tolist()):
-            grid = _grid_window(canvas, (h, w), pad, key)
-            part = rows[which == k]
-            out[which == k] = self._window_sums_torch(scores, part, grid, G)
-        return out
+        return self._window_sums_torch(scores, rows, canvas, G, pad, shift)
 
-    def _window_sums_torch(self, scores: ImageScores, rows, grid: _GridFragments, G: int) -> torch.Tensor:
-        """:meth:`_grid_sums` on any device, for elements sharing one window ``grid``:
-        gathers (chunk, Q, 3) similarities, a few elements at a time."""
-        Q = grid.pix.shape[0]
+    def _window_sums_torch(self, scores: ImageScores, rows, canvas: _GridFragments, G: int, pad, shift) -> torch.Tensor:
+        """:meth:`_grid_sums` on any device: gathers (chunk, Q, 3) similarities of a few
+        elements at a time, each at its own window of the canvas (no loop over shifts)."""
+        Q = canvas.pix.shape[0]
         chunk = max(1, 2**24 // max(3 * Q, 1))
         sums = []
-        for part in rows.split(chunk):
-            g = scores.sim[part[:, None, None], grid.corners[None], grid.pix[None, :, None]]  # (n, Q, 3)
-            s_obj = (g * grid.bary[None]).sum(-1)
+        for part, part_shift in zip(rows.split(chunk), shift.split(chunk)):
+            pix, on = _window_pixels(canvas, scores.size, pad, part_shift)  # (n, Q)
+            g = scores.sim[part[:, None, None], canvas.corners[None], pix[:, :, None]]  # (n, Q, 3)
+            s_obj = (g * canvas.bary[None]).sum(-1)
             if scores.clutter:
-                contrib = torch.relu(s_obj - scores.s_clu[part][:, grid.pix]) - scores.base[part][:, grid.pix]
+                at = (part[:, None], pix)
+                contrib = torch.relu(s_obj - scores.s_clu[at]) - scores.base[at]
             else:
                 contrib = s_obj
+            contrib = torch.where(on, contrib, torch.zeros_like(contrib))
             total = torch.zeros(part.shape[0], G, dtype=torch.float64, device=self.device)
-            sums.append(total.index_add_(1, grid.pose_index, contrib.to(torch.float64)))
+            sums.append(total.index_add_(1, canvas.pose_index, contrib.to(torch.float64)))
         return torch.cat(sums)
 
     def _initial_shift(self, scores: ImageScores, el: _Elements, stride: float) -> torch.Tensor:
