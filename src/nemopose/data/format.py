@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import pickle
-import tempfile
 import zipfile
 import zlib
 from dataclasses import asdict, dataclass, field
@@ -29,6 +27,8 @@ from typing import Any, Iterable
 
 import numpy as np
 from PIL import Image
+
+from ..atomic import atomic_file
 
 __all__ = [
     "FileFieldError",
@@ -141,18 +141,9 @@ class PreparedFormatError(FileFieldError):
 
 
 def atomic_write_bytes(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder + rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write ``data`` to ``path`` atomically (see :mod:`nemopose.atomic`); make parents."""
+    with atomic_file(path, "wb") as f:
+        f.write(data)
 
 
 def atomic_write_text(path, text: str) -> None:

@@ -30,14 +30,14 @@ so a killed run leaves either the old or the new checkpoint, never a torn one.
 
 from __future__ import annotations
 
-import os
 import re
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+
+from ..atomic import atomic_file
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -97,17 +97,10 @@ def save_checkpoint(path, state: dict) -> Path:
     Returns ``path``. Ctrl-C while writing raises KeyboardInterrupt, not the error that
     torch's zip writer then raises on closing the cut-short file."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as f:
+        with atomic_file(path, "wb", fsync=True) as f:
             torch.save(state, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
     except BaseException as err:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
         cause = err
         while cause is not None and not isinstance(cause, KeyboardInterrupt):
             cause = cause.__context__

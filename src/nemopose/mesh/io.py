@@ -15,15 +15,14 @@ renamed over the target, so a crash never leaves a half-written mesh behind.
 from __future__ import annotations
 
 import math
-import os
 import re
-import tempfile
 import zlib
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from ..atomic import atomic_file
 from .types import Mesh
 
 __all__ = [
@@ -127,22 +126,10 @@ def _format_floats(mesh: Mesh) -> tuple[np.ndarray, str]:
 
 
 def _atomic_write_text(path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file and ``os.replace``; make parents."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        # Leave no temporary file behind, whatever went wrong; the error still propagates.
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    """Write ``text`` to ``path`` atomically (see :mod:`nemopose.atomic`); make parents."""
+    with atomic_file(path, "w", fsync=True) as fh:
+        fh.write(text)
+    return Path(path)
 
 
 # --------------------------------------------------------------------------- OFF

@@ -1,0 +1,64 @@
+"""Atomic file writes, shared by every layer (meshes, datasets, checkpoints, results).
+
+A file is written to a temporary file in its own folder and renamed over its path, so a
+reader (or a resumed run) sees either the old file or the whole new one, never half of
+one. The temporary file gets the permissions that a plain ``open(path, "w")`` would give
+(``0o666`` less the umask): ``tempfile.mkstemp`` makes it ``0o600``, which would leave
+datasets, checkpoints and results unreadable to the rest of a group on a shared machine.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+import threading
+from pathlib import Path
+
+__all__ = ["atomic_file", "current_umask"]
+
+_umask_lock = threading.Lock()
+
+
+def current_umask() -> int:
+    """The process's file-creation mask (read without changing it where Linux allows)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except OSError:
+        pass
+    with _umask_lock:  # elsewhere: set it and put it back
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return mask
+
+
+@contextlib.contextmanager
+def atomic_file(path, mode: str = "wb", *, fsync: bool = False):
+    """Open a temporary file beside ``path`` (its folder is created when missing); when
+    the ``with`` block ends without an error, rename it over ``path`` (after an fsync,
+    with ``fsync``). On any error, Ctrl-C included, the temporary file is removed and
+    ``path`` is left as it was.
+
+    Args:
+        mode: "wb" or "w" (text, UTF-8).
+    """
+    if mode not in ("wb", "w"):
+        raise ValueError(f"mode must be 'wb' or 'w'; got {mode!r}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        os.fchmod(fd, 0o666 & ~current_umask())
+        with os.fdopen(fd, mode, **({"encoding": "utf-8"} if mode == "w" else {})) as handle:
+            yield handle
+            handle.flush()
+            if fsync:
+                os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

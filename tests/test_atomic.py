@@ -1,0 +1,58 @@
+"""Atomic writes (``nemopose.atomic``): whole files or none, with the umask's permissions."""
+
+import os
+import stat
+
+import pytest
+import torch
+
+from nemopose.atomic import atomic_file, current_umask
+
+
+@pytest.fixture
+def umask_027():
+    old = os.umask(0o027)
+    yield
+    os.umask(old)
+
+
+def _mode(path) -> int:
+    return stat.S_IMODE(os.stat(path).st_mode)
+
+
+def test_current_umask_reads_the_mask_without_changing_it(umask_027):
+    assert current_umask() == 0o027
+    assert current_umask() == 0o027  # still the same after reading it
+
+
+def test_every_writer_gives_its_files_the_permissions_of_a_plain_open(tmp_path, umask_027):
+    # mkstemp alone makes 0600 files, unreadable to the group on a shared machine
+    from nemopose.data.format import atomic_write_text
+    from nemopose.engine.checkpoint import save_checkpoint
+    from nemopose.mesh import cuboid_mesh
+    from nemopose.mesh.io import write_off
+
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    atomic_write_text(tmp_path / "a.json", "{}")
+    save_checkpoint(tmp_path / "run" / "step.pt", {"step": 1})
+    mesh = cuboid_mesh(torch.tensor([-1.0, -1.0, -1.0]), torch.tensor([1.0, 1.0, 1.0]))
+    write_off(mesh, tmp_path / "m.off")
+    assert _mode(plain) == 0o640
+    for path in ("a.json", "run/step.pt", "m.off"):
+        assert _mode(tmp_path / path) == 0o640, path
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary_file(tmp_path):
+    path = tmp_path / "f.txt"
+    with atomic_file(path, "w") as fh:
+        fh.write("old")
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_file(path, "w") as fh:
+            fh.write("half of the new")
+            raise KeyboardInterrupt
+    assert path.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.txt"]
+    with pytest.raises(ValueError, match="mode must be"):
+        with atomic_file(path, "a"):
+            pass
