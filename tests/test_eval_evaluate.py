@@ -161,6 +161,33 @@ def test_other_data_in_the_same_folder_is_refused(toy, unsharded, tmp_path):
         records_path(other, "box", "test_L1").resolve())}}
 
 
+def test_a_folder_whose_first_run_failed_before_any_prediction_takes_new_settings_and_data(toy, tmp_path):
+    """A run that stops on a missing image has written settings.json and data.json but
+    no prediction: its folder is not "made with other settings"."""
+    from nemopose.data.format import records_path, write_records
+
+    data = shutil.copytree(toy, tmp_path / "data")
+    image = data / "box" / read_records(records_path(data, "box", "test"))[2].image
+    hidden = image.rename(image.with_suffix(".hidden"))
+    out = tmp_path / "out"
+    with pytest.raises(Exception, match=image.name):
+        evaluate(oracle_model(toy), data, out, splits=("test",), pose_config=replace(CONFIG, steps=5), num_workers=0,
+                 device="cpu", progress=False)
+    folder = out / "predictions" / "box"
+    assert (folder / "settings.json").is_file() and not list(folder.glob("*.jsonl"))
+    hidden.rename(image)
+    records = read_records(records_path(data, "box", "test"))
+    write_records(records_path(data, "box", "test"), [replace(records[0], azimuth=records[0].azimuth + 0.5)] + records[1:])
+    summary = evaluate(oracle_model(toy), data, out, splits=("test",), pose_config=CONFIG, num_workers=0, device="cpu",
+                       progress=False)
+    assert summary.solved == {"test.given": len(records)}
+    assert json.loads((folder / "settings.json").read_text())["pose"]["steps"] == CONFIG.steps
+    # with predictions on file, the folder's settings hold again
+    with pytest.raises(EvalError, match=r"'pose.steps': 60 there, 5 now"):
+        evaluate(oracle_model(toy), data, out, splits=("test",), pose_config=replace(CONFIG, steps=5), num_workers=0,
+                 device="cpu", progress=False)
+
+
 def test_a_data_json_that_is_not_an_object_is_refused_by_name(toy, tmp_path):
     folder = tmp_path / "out" / "predictions" / "box"
     folder.mkdir(parents=True)
@@ -312,8 +339,12 @@ def test_cli_evaluate_with_a_trained_checkpoint(tmp_path):
 def test_check_settings_refuses_any_changed_field_but_the_cosmetic_ones(tmp_path):
     from nemopose.eval.evaluate import check_settings, prediction_dir
 
+    def predicted(out):  # settings hold a folder once it has predictions
+        (prediction_dir(out, "car") / "test.given.jsonl").write_text('{"id": "a"}\n')
+
     base = {"model": "A", "checkpoint": "/x/step_1.pt", "steps": 300}
     check_settings(tmp_path, "car", base)
+    predicted(tmp_path)
     saved = prediction_dir(tmp_path, "car") / "settings.json"
     # the model name and the checkpoint's path may change, and are updated
     check_settings(tmp_path, "car", {**base, "model": "B", "checkpoint": "/y/step_1.pt"})
@@ -327,6 +358,7 @@ def test_check_settings_refuses_any_changed_field_but_the_cosmetic_ones(tmp_path
         check_settings(tmp_path, "car", {"model": "B", "checkpoint": "/y/step_1.pt"})
     # a nested setting is named by its path, not by the whole dict around it
     check_settings(tmp_path / "nested", "car", {**base, "pose": {"lr": 0.05, "steps": 300}})
+    predicted(tmp_path / "nested")
     with pytest.raises(EvalError, match=r"field 'pose.steps': 300 there, 100 now\)"):
         check_settings(tmp_path / "nested", "car", {**base, "pose": {"lr": 0.05, "steps": 100}})
 

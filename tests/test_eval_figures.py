@@ -212,6 +212,11 @@ def test_infer_resumes_and_solves_only_images_without_a_row(toy, tmp_path, monke
     # so are the torch solver's float32 numbers beside the numba kernels' float64 ones
     with pytest.raises(EvalError, match=r"infer-settings.json.*'pose.backend': 'numba' there, 'torch' now"):
         infer(oracle_model(toy), images, tmp_path, pose_config=replace(config, backend="torch"), device="cpu")
+    # settings whose run wrote no row yet (it failed before) do not hold a folder
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    (fresh / "infer-settings.json").write_text((tmp_path / "infer-settings.json").read_text())
+    assert len(infer(oracle_model(toy), images[:1], fresh, pose_config=config, viewport=123.0, device="cpu")) == 1
 
 
 def test_infer_overlays_of_files_with_the_same_stem_do_not_overwrite_each_other(toy, tmp_path):

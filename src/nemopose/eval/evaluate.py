@@ -208,21 +208,35 @@ def _first_difference(old: dict, new: dict, prefix: str = ""):
     return None
 
 
+def _holds_predictions(folder: Path, split: str | None = None) -> bool:
+    """Whether ``folder`` has a non-empty prediction file (merged or a shard), of
+    ``split`` or of any split."""
+    if not folder.is_dir():
+        return False
+    prefix = f"{split}." if split is not None else ""
+    return any(p.name.startswith(prefix) and p.suffix == ".jsonl" and p.stat().st_size > 0 for p in folder.iterdir())
+
+
 def check_settings(out_dir, category: str, settings: dict) -> None:
     """Refuse to mix predictions made with different settings in one folder.
 
     Everything that changes a prediction must match the folder's ``settings.json`` (a
     field there and not here, or here and not there, counts as a change); the model
     name (cosmetic) and the checkpoint's file path may change, and are then updated.
-    Shared by ``nemopose evaluate`` and ``nemopose baseline evaluate``.
+    A folder without predictions yet (a run that failed before its first) takes the new
+    settings. Shared by ``nemopose evaluate`` and ``nemopose baseline evaluate``.
     """
-    check_settings_file(prediction_dir(out_dir, category) / "settings.json", settings)
+    folder = prediction_dir(out_dir, category)
+    check_settings_file(folder / "settings.json", settings, in_use=_holds_predictions(folder))
 
 
-def check_settings_file(path: Path, settings: dict, cosmetic: Sequence[str] = ("model", "checkpoint")) -> None:
-    """:func:`check_settings` against the settings file ``path`` (written when missing)."""
+def check_settings_file(
+    path: Path, settings: dict, cosmetic: Sequence[str] = ("model", "checkpoint"), in_use: bool = True
+) -> None:
+    """:func:`check_settings` against the settings file ``path`` (written when missing);
+    ``in_use``: whether results made with it exist (otherwise it is simply replaced)."""
     path, settings = Path(path), json.loads(json.dumps(settings))  # compared as read back
-    if path.is_file():
+    if path.is_file() and in_use:
         try:
             old = json.loads(path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as err:
@@ -272,8 +286,10 @@ def check_data(out_dir, category: str, datasets: Sequence) -> None:
     ``<out>/predictions/<category>/data.json`` keeps, per split, the records file and its
     sha256 (:meth:`~nemopose.data.PreparedDataset.records_digest`). A split evaluated
     before must have the same records, since a rerun resumes by image id and ids recur
-    across datasets; a new split is added. Shared by both ``evaluate`` commands."""
-    path = prediction_dir(out_dir, category) / "data.json"
+    across datasets; a new split, or one without predictions yet, is (re)written. Shared by
+    both ``evaluate`` commands."""
+    folder = prediction_dir(out_dir, category)
+    path = folder / "data.json"
     old = {}
     if path.is_file():
         try:
@@ -286,7 +302,8 @@ def check_data(out_dir, category: str, datasets: Sequence) -> None:
     for dataset in datasets:
         entry = {"records": str(Path(dataset.records_file).resolve()), "sha256": dataset.records_digest()}
         before = old.get(dataset.split)
-        if isinstance(before, dict) and before.get("sha256") != entry["sha256"]:
+        # an entry without predictions (a run that failed before its first) is replaced
+        if isinstance(before, dict) and before.get("sha256") != entry["sha256"] and _holds_predictions(folder, dataset.split):
             raise EvalError(
                 f"{path}: the {dataset.split!r} predictions in this folder were made from other records "
                 f"({before.get('records')}) than {dataset.records_file}; use another --out"

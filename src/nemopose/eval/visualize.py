@@ -241,6 +241,7 @@ def infer(
             focal=focal, viewport=viewport, overlays=overlays,
         ),
         cosmetic=("checkpoint",),
+        in_use=poses_file.is_file() and poses_file.stat().st_size > 0,
     )
     # keyed by the resolved path, so that "photos/a.jpg" and "./photos/a.jpg" are one image
     key = lambda file: str(Path(file).resolve())  # noqa: E731
