@@ -187,6 +187,10 @@ def test_resume_after_an_interruption_and_settings_mismatch(made, tmp_path):
     assert log.endswith("\n") and all(json.loads(line)["split"] == "train" for line in log.splitlines())
     with pytest.raises(SynthConfigMismatch, match="seed: 11 there, 5 now"):
         generate_synthetic(out, SynthConfig(n_train=2, **dict(CONFIG, n_test=0, seed=5)), workers=1, progress=False)
+    # counts may grow between runs, never shrink: the records of finished images stay
+    with pytest.raises(SynthConfigMismatch, match=r"holds 2 train images, so --n-train 1 would drop 1 of them"):
+        generate_synthetic(out, SynthConfig(n_train=1, **dict(CONFIG, n_test=0)), workers=1, progress=False)
+    assert files(out) == before
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")

@@ -485,6 +485,27 @@ def _read_progress(path: Path) -> dict:
     return done
 
 
+def _check_counts(out: Path, config: SynthConfig) -> None:
+    """A rerun may add images, never drop finished ones from the records: runs trained
+    and evaluated on the benchmark would silently change (a typo in --n-train would do)."""
+    if not (out / "manifest.json").is_file():
+        return  # interrupted before its first records: nothing was published yet
+    try:
+        previous = read_manifest(out).categories
+    except PreparedFormatError:
+        return
+    for c in config.categories:
+        if c not in previous:
+            continue
+        for split, n in (("train", config.n_train), ("test", config.n_test)):
+            held = previous[c].splits.get(split, 0)
+            if n < held:
+                raise SynthConfigMismatch(
+                    f"{out / c}: holds {held} {split} images, so --n-{split} {n} would drop {held - n} of them from its "
+                    f"records; use --n-{split} {held} or more, or a new --out folder"
+                )
+
+
 def _check_config(out: Path, config: SynthConfig) -> None:
     path = out / _CONFIG_FILE
     if path.is_file():
@@ -499,6 +520,7 @@ def _check_config(out: Path, config: SynthConfig) -> None:
                 f"{out} holds a synthetic benchmark made with other settings ({changed}); "
                 "use a new --out folder or the same settings to resume"
             )
+        _check_counts(out, config)
     elif (out / "manifest.json").exists() or (out.exists() and any(out.iterdir())):
         raise SynthConfigMismatch(f"{out} is not empty and was not made by 'nemopose synth'; choose an empty or new folder")
     out.mkdir(parents=True, exist_ok=True)
@@ -510,7 +532,7 @@ def generate_synthetic(out, config: SynthConfig = SynthConfig(), workers: int = 
 
     Args:
         out: output folder (new, empty, or a previous run with the same image settings;
-            the counts and categories may change between runs).
+            categories may be added and counts raised between runs, never lowered).
         config: the settings.
         workers: processes rendering in parallel (1: in this process).
         progress: show a tqdm progress bar.
