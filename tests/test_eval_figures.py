@@ -2,7 +2,9 @@
 
 import json
 import math
+import shutil
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -235,6 +237,31 @@ def test_infer_overlays_of_files_with_the_same_stem_do_not_overwrite_each_other(
     (later,) = infer(oracle_model(toy), tmp_path / "c", tmp_path / "out", pose_config=PoseConfig(translation=True, steps=0), device="cpu")
     assert later["overlay"] == "x-3_overlay.png"
     assert np.array_equal(np.asarray(Image.open(tmp_path / "out" / "x_overlay.png")), first)
+
+
+def test_infer_skips_unreadable_files_and_solves_the_rest_of_their_batch(toy, tmp_path, caplog):
+    source = sorted((toy / "box" / "train" / "images").glob("*.png"))[:2]
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    good = [shutil.copy(p, photos / f"{k}_good.png") for k, p in enumerate(source)]
+    data = source[0].read_bytes()
+    (photos / "1_cut.png").write_bytes(data[: len(data) // 2])  # truncated
+    (photos / "1_fake.jpg").write_text("not a JPEG")
+    config = PoseConfig(translation=True, steps=0)
+    caplog.set_level("WARNING", logger="nemopose")
+    rows = infer(oracle_model(toy), photos, tmp_path / "out", pose_config=config, batch_size=4, device="cpu")
+    assert [Path(r["file"]).name for r in rows] == ["0_good.png", "1_good.png"]
+    assert "skipped " in caplog.text and "1_fake.jpg: not a readable image" in caplog.text and "1_cut.png" in caplog.text
+    assert "2 of the 4 files are not readable images and have no pose" in caplog.text
+    lines = (tmp_path / "out" / "poses.jsonl").read_text().splitlines()
+    assert [Path(json.loads(line)["file"]).name for line in lines] == ["0_good.png", "1_good.png"]
+    # the skipped files have no row, so a rerun tries them again (once fixed, they are solved)
+    shutil.copy(good[0], photos / "1_cut.png")
+    again = infer(oracle_model(toy), photos, tmp_path / "out", pose_config=config, batch_size=4, device="cpu")
+    assert [Path(r["file"]).name for r in again] == ["0_good.png", "1_cut.png", "1_good.png"]
+    # nothing readable at all is an error, not an empty result
+    with pytest.raises(EvalError, match=r"none of the 1 input files is a readable image \(first: .*1_fake.jpg\)"):
+        infer(oracle_model(toy), [photos / "1_fake.jpg"], tmp_path / "out2", pose_config=config, device="cpu")
 
 
 def test_infer_reads_photos_upright_by_their_exif_orientation(tmp_path):

@@ -581,8 +581,9 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, over
     """Poses of plain images (JPEG, PNG, BMP, TIFF, WebP) of the model's category, with overlays.
 
     Writes OUT/poses.jsonl (angles in radians and degrees; subtype is the 0-based mesh
-    index, cad_index - 1) and OUT/<stem>_overlay.png per image. A rerun into the same
-    OUT solves only the images that are not in poses.jsonl yet.
+    index, cad_index - 1) and OUT/<stem>_overlay.png per image. A file that is not a
+    readable image is skipped with a warning (and tried again by a rerun). A rerun into
+    the same OUT solves only the images that are not in poses.jsonl yet.
     """
     from .eval.visualize import infer
 

@@ -207,11 +207,15 @@ def infer(
 ) -> list[dict]:
     """Poses of plain images (files, or folders of JPEG/PNG/BMP/TIFF/WebP) of the model's category.
 
-    Returns one row per input file, in input order, as in ``<out_dir>/poses.jsonl``:
+    Returns one row per readable input file, in input order, as in ``<out_dir>/poses.jsonl``:
     ``file`` (as given), ``azimuth``, ``elevation``, ``theta`` (radians) and ``*_deg``,
     ``distance``, ``subtype``, ``loss``, ``principal`` (crop pixels), ``centre`` (the
     object centre in the original image's pixels, upright as displayed), ``focal`` and
     ``viewport`` (the camera used) and ``overlay`` (its file name, or None).
+
+    A file that is not a readable image (truncated, or not an image at all) is skipped
+    with a warning naming it, and gets no row, so a rerun tries it again; when no input
+    is readable, EvalError.
 
     Resumable: rows are appended per finished batch, and a rerun into the same
     ``out_dir`` solves only the files that have no row yet; ``out_dir/infer-settings.json``
@@ -258,13 +262,24 @@ def infer(
         from tqdm import tqdm
 
         bar = tqdm(total=len(todo), desc="infer", unit="img")
+    unreadable = []
     for start in range(0, len(todo), batch_size):
-        part = todo[start : start + batch_size]
-        crops, frames = [], []
-        for path in part:
-            crop, scale, offset = letterbox(_read_rgb(path), (H, W))
+        crops, frames, part = [], [], []
+        for path in todo[start : start + batch_size]:
+            try:
+                image = _read_rgb(path)
+            except EvalError as err:
+                log.warning("skipped %s", err)
+                unreadable.append(path)
+                continue
+            crop, scale, offset = letterbox(image, (H, W))
             crops.append(crop)
             frames.append((scale, offset))
+            part.append(path)
+        if bar is not None:
+            bar.update(len(todo[start : start + batch_size]) - len(part))
+        if not part:
+            continue
         images = torch.from_numpy(np.stack(crops)).permute(0, 3, 1, 2).float()
         with torch.no_grad():
             features = trained.extractor(images.to(dev))
@@ -296,4 +311,9 @@ def infer(
             bar.update(len(part))
     if bar is not None:
         bar.close()
-    return [done[key(path)] for path in files]
+    if unreadable:
+        if len(unreadable) == len(files):
+            raise EvalError(f"none of the {len(files)} input files is a readable image (first: {unreadable[0]})")
+        log.warning("%d of the %d files are not readable images and have no pose: %s", len(unreadable), len(files),
+                    ", ".join(str(p) for p in unreadable))
+    return [done[key(path)] for path in files if key(path) in done]
