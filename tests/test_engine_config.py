@@ -201,5 +201,5 @@ def test_ctrl_c_says_how_to_continue(tmp_path, monkeypatch):
     args = ["train", "--preset", "cpu-quick", "--data", str(tmp_path), "--category", "car", "--out", str(tmp_path / "run")]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 130 and "Traceback" not in result.output
-    assert "Interrupted. Finished work is kept: the same command continues it" in result.output
+    assert "Interrupted. Finished work is kept: run the same command again to continue it" in result.output
     assert "add --resume" in result.output

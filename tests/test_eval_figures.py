@@ -110,6 +110,25 @@ def test_visualize_writes_the_four_panels(toy, tmp_path):
         visualize(model, toy, "train", tmp_path, ids=["nope"], device="cpu")
 
 
+
+def test_visualize_command_draws_a_whole_short_split_and_says_so(tmp_path, caplog):
+    from nemopose.engine.config import TrainConfig
+    from nemopose.engine.trainer import train
+
+    root = write_toy_dataset(tmp_path / "toy", num_images=3)
+    cfg = TrainConfig(data=str(root), category="box", backbone="resnet18", pretrained="none", feature_dim=16,
+                      decoder_channels=(32, 16), batch_size=3, epochs=1, max_steps=1, num_workers=0, num_clutter=32,
+                      device="cpu", progress=False, checkpoint_every=0)
+    train(cfg, tmp_path / "run")
+    args = ["visualize", "--checkpoint", str(tmp_path / "run"), "--data", str(root), "--split", "train", "--count", "7",
+            "--out", str(tmp_path / "v"), "--no-landscape", "--steps", "2", "--no-progress", "--device", "cpu"]
+    caplog.set_level("INFO", logger="nemopose")
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    assert "holds 3 images; drawing all of them" in caplog.text
+    assert len(list((tmp_path / "v").glob("train-*_input.png"))) == 3
+
+
 def test_letterbox_keeps_the_aspect_and_centres():
     image = np.zeros((50, 100, 3), dtype=np.uint8)
     image[:, :50] = 255

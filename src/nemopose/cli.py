@@ -56,8 +56,8 @@ class _Commands(click.Group):
             ctx.exit(1)
         except KeyboardInterrupt:
             click.echo(
-                "\nInterrupted. Finished work is kept: the same command continues it "
-                "(nemopose train and baseline train: add --resume).",
+                "\nInterrupted. Finished work is kept: run the same command again to continue it "
+                "(to continue a training, add --resume).",
                 err=True,
             )
             ctx.exit(130)
@@ -633,18 +633,21 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, over
 @click.option(
     "--landscape-step", type=click.FloatRange(min=0, min_open=True), default=5.0, show_default=True, help="Landscape sampling step (degrees)."
 )
+@click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
 @_pose_options(translation_default=False)
-def visualize_command(checkpoint, data_root, split, ids, count, out_dir, subtype, landscape, landscape_step, **pose):
+def visualize_command(checkpoint, data_root, split, ids, count, out_dir, subtype, landscape, landscape_step, progress, **pose):
     """The paper's figure panels for chosen images: input, mesh at the prediction,
     occluder localisation and the loss landscape around the ground truth."""
     from .eval.visualize import visualize
 
+    _log_info_to_stderr()
     device, centers = pose.pop("device"), pose.pop("clutter_centers")
     id_list = [i.strip() for i in ids.split(",") if i.strip()] if ids else None
     try:
         paths = visualize(
             checkpoint, data_root, split, out_dir, ids=id_list, count=count, pose_config=_pose_config(**pose),
             subtype=subtype, clutter_centers=centers, landscape=landscape, step_deg=landscape_step, device=device,
+            progress=progress,
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None

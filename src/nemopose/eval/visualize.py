@@ -71,8 +71,10 @@ def visualize(
     landscape: bool = True,
     step_deg: float = 5.0,
     device: str = "auto",
+    progress: bool = False,
 ) -> list[Path]:
-    """Figure panels for images of a prepared split (``ids``, or the first ``count``).
+    """Figure panels for images of a prepared split (``ids``, or the first ``count``;
+    all of them, with a note in the log, when the split has fewer).
 
     Returns the paths written: per image ``<split>-<id>.png`` (2 x 2 figure) and its
     panels ``<split>-<id>_input.png``, ``_mesh.png``, ``_occluder.png``.
@@ -92,7 +94,13 @@ def visualize(
         rows = [index[i] for i in ids]
     else:
         rows = list(range(min(count, len(dataset))))
+        if count > len(dataset):
+            log.info("%s holds %d images; drawing all of them", dataset.records_file, len(dataset))
     paths = []
+    if progress:
+        from tqdm import tqdm
+
+        rows = tqdm(rows, desc=f"visualize {split}", unit="img")
     for n in rows:
         sample = dataset[n]
         with torch.no_grad():
