@@ -150,13 +150,19 @@ def test_compare_evaluations_errors_name_the_folder(folders, tmp_path):
         split_errors(broken, "test")
 
 
-def test_compare_command(folders):
+def test_compare_command(folders, tmp_path):
     nemo, base = folders
     result = CliRunner().invoke(main, ["compare", str(nemo), str(base), "--splits", "test_L3", "--name-a", "NeMo", "--name-b", "Res18"])
     assert result.exit_code == 0, result.output
     lines = result.output.strip().splitlines()
-    assert lines[0].startswith("| split | images | NeMo | Res18 | difference | 95 % interval |")
-    assert lines[2].startswith("| test_L3 | 4 | 75.0 | 25.0 | +50.0 |")
+    assert lines[0] == "Accuracy (rotation error below 30 degrees), in percent:"
+    assert lines[2].startswith("| split | images | NeMo | Res18 | difference | 95 % interval |")
+    assert lines[4].startswith("| test_L3 | 4 | 75.0 | 25.0 | +50.0 |")
+    # a folder that is not an evaluation is named as such
+    run = tmp_path / "a-run-folder"
+    run.mkdir()
+    wrong = CliRunner().invoke(main, ["compare", str(nemo), str(run)])
+    assert wrong.exit_code == 1 and f"{run}: holds no predictions" in wrong.output
     bad = CliRunner().invoke(main, ["compare", str(nemo), str(base), "--splits", "test_L1"])
     assert bad.exit_code != 0 and "no predictions of split 'test_L1'" in bad.output and "Traceback" not in bad.output
     empty = CliRunner().invoke(main, ["compare", str(nemo), str(base), "--splits", " , "])

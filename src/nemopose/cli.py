@@ -833,6 +833,7 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
         rows = compare_evaluations(eval_a, eval_b, names, threshold=math.radians(threshold_deg), confidence=confidence)
     except EvalError as err:
         raise click.ClickException(str(err)) from None
+    click.echo(f"Accuracy (rotation error below {threshold_deg:g} degrees), in percent:\n")
     click.echo(comparison_markdown(rows, name_a, name_b), nl=False)
 
 

@@ -185,6 +185,12 @@ def compare_evaluations(
     """
     eval_a, eval_b = Path(eval_a), Path(eval_b)
     files_a, files_b = _prediction_files(eval_a), _prediction_files(eval_b)
+    for folder, files in ((eval_a, files_a), (eval_b, files_b)):
+        if not files:
+            raise EvalError(
+                f"{folder}: holds no predictions (predictions/<category>/<split>.<mode>.jsonl); expected the --out "
+                "folder of a finished nemopose evaluate or baseline evaluate"
+            )
     if splits is None:
         splits = sorted(files_a.keys() & files_b.keys())
         if not splits:
