@@ -128,6 +128,10 @@ def test_resume_continues_exactly(toy_root, tmp_path):
     _same_state(a, b)
     ma, mb = read_metrics(straight), read_metrics(split)
     assert [m["step"] for m in mb] == [1, 2, 3, 4]
+    # the resumed run's clock goes on from its checkpoint's, as its checkpoints do
+    clock = [m["elapsed_s"] for m in mb]
+    assert all(0 < x < y for x, y in zip(clock, clock[1:])), clock
+    assert b["elapsed_s"] >= clock[-1] > load_checkpoint(split / "checkpoints" / "step_00000002.pt")["elapsed_s"] > 0
     for x, y in zip(ma, mb):
         assert (x["loss"], x["lr"]) == (y["loss"], y["lr"])
     assert [m["lr"] for m in ma] == pytest.approx([1e-3, 1e-3, 2e-4, 2e-4])

@@ -176,9 +176,11 @@ class BaselineTrainer(StepTrainer):
         model = D.convert_batchnorm(model, "sync", ctx).to(self.device)
         self.optimizer = adam_optimizer(model.parameters(), config.lr, config.weight_decay)
         self.step = 0
+        self.elapsed_s = 0.0  # training seconds of the run so far, earlier runs included
         if state is not None:
             self.optimizer.load_state_dict(state["optimizer"])
             self.step = int(state["step"])
+            self.elapsed_s = float(state.get("elapsed_s", 0.0))
         self.use_amp = self.autocast_enabled(config.amp, torch.bfloat16, "train the baseline without --amp")
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = True
@@ -210,6 +212,7 @@ class BaselineTrainer(StepTrainer):
             "model": {k: v.detach().cpu() for k, v in D.unwrap(self.model).state_dict().items()},
             "optimizer": self.optimizer.state_dict(),
             "step": self.step,
+            "elapsed_s": self.elapsed_s,
             "epoch": self.step // self.steps_per_epoch,
             "steps_per_epoch": self.steps_per_epoch,
             "num_samples": self.num_samples,

@@ -313,18 +313,20 @@ class StepTrainer:
         bar = tqdm(total=end, initial=start, unit="step", desc=desc, disable=not (self.is_main and cfg.progress), dynamic_ncols=True)
         metrics_file = open(self.run_dir / METRICS_FILE, "a", encoding="utf-8") if self.is_main else None
         t_start = t_log = time.perf_counter()
+        elapsed_before = self.elapsed_s  # a resumed run's clock goes on from its checkpoint's
         images_since_log = 0
         try:
             for step in range(start, end):
                 stats = dict(self.train_step(next_batch(loader), step))
                 self.step = step + 1
+                self.elapsed_s = elapsed_before + time.perf_counter() - t_start
                 images_since_log += stats.pop("images")
                 epoch_end = self.step % spe == 0
                 if self.step % cfg.log_every == 0 or self.step == end or epoch_end:
                     now = time.perf_counter()
                     rate = images_since_log / max(now - t_log, 1e-9)
                     t_log, images_since_log = now, 0
-                    entry = {"step": self.step, "epoch": step // spe, **stats, "images_per_s": rate, "elapsed_s": now - t_start}
+                    entry = {"step": self.step, "epoch": step // spe, **stats, "images_per_s": rate, "elapsed_s": self.elapsed_s}
                     self.last_metrics = entry
                     if metrics_file is not None:
                         metrics_file.write(json.dumps(entry) + "\n")
@@ -488,11 +490,13 @@ class Trainer(StepTrainer):
         self.use_amp = self.autocast_enabled(config.amp, self.amp_dtype, "--amp-dtype float16 is faster")
         self.scaler = torch.amp.GradScaler("cuda") if self.use_amp and self.amp_dtype == torch.float16 else None
         self.step = 0
+        self.elapsed_s = 0.0  # training seconds of the run so far, earlier runs included
         if state is not None:
             self.optimizer.load_state_dict(state["optimizer"])
             if self.scaler is not None and state.get("scaler"):
                 self.scaler.load_state_dict(state["scaler"])
             self.step = int(state["step"])
+            self.elapsed_s = float(state.get("elapsed_s", 0.0))
             if "rng" in state:
                 _set_rng_state(state["rng"])
         if self.device.type == "cuda":
@@ -553,6 +557,7 @@ class Trainer(StepTrainer):
             "optimizer": self.optimizer.state_dict(),
             "scaler": self.scaler.state_dict() if self.scaler is not None else None,
             "step": self.step,
+            "elapsed_s": self.elapsed_s,
             "epoch": self.step // self.steps_per_epoch,
             "steps_per_epoch": self.steps_per_epoch,
             "num_samples": self.num_samples,
