@@ -212,7 +212,8 @@ from .engine.config import click_options as _train_config_options  # noqa: E402
     "--resume",
     is_flag=True,
     default=False,
-    help="Continue exactly from the latest checkpoint in --out (starts fresh when there is none).",
+    help="Continue exactly from the latest checkpoint in --out, with its saved config.json; where --out holds no "
+    "checkpoint yet, start from step 0 (a folder without config.json then needs --data and --category).",
 )
 @_train_config_options
 def train_command(run_dir, preset, config_file, resume, **options):
