@@ -177,6 +177,11 @@ def test_errors_name_the_file_and_field(root):
     save_image(root / "box" / "train" / "images" / "r1.png", np.zeros((H + 1, W, 3), dtype=np.uint8))
     with pytest.raises(PreparedFormatError, match=f"is {H + 1}x{W}, expected {H}x{W}"):
         ds[1]
+    # a split whose files are missing is refused when it is opened, naming the first
+    (root / "box" / "train" / "images" / "r1.png").unlink()
+    (root / "box" / "train" / "images" / "r2.png").unlink()
+    with pytest.raises(PreparedFormatError, match=r"records.jsonl, line 2, field 'image'.*r1.png does not exist \(and 1 more"):
+        PreparedDataset(root, "box", "train", mesh_type=None)
     write_records(root / "box" / "train" / "records.jsonl", [record("r0", cad_index=3)])
     with pytest.raises(PreparedFormatError, match="cad_index 3 > num_subtypes 2"):
         PreparedDataset(root, "box", "train", mesh_type=None)

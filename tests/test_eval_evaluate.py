@@ -162,20 +162,21 @@ def test_other_data_in_the_same_folder_is_refused(toy, unsharded, tmp_path):
 
 
 def test_a_folder_whose_first_run_failed_before_any_prediction_takes_new_settings_and_data(toy, tmp_path):
-    """A run that stops on a missing image has written settings.json and data.json but
-    no prediction: its folder is not "made with other settings"."""
+    """A run that stops on an unreadable image has written settings.json and data.json
+    but no prediction: its folder is not "made with other settings"."""
     from nemopose.data.format import records_path, write_records
 
     data = shutil.copytree(toy, tmp_path / "data")
     image = data / "box" / read_records(records_path(data, "box", "test"))[2].image
-    hidden = image.rename(image.with_suffix(".hidden"))
+    good = image.read_bytes()
+    image.write_bytes(good[:40])  # cut short
     out = tmp_path / "out"
     with pytest.raises(Exception, match=image.name):
         evaluate(oracle_model(toy), data, out, splits=("test",), pose_config=replace(CONFIG, steps=5), num_workers=0,
                  device="cpu", progress=False)
     folder = out / "predictions" / "box"
     assert (folder / "settings.json").is_file() and not list(folder.glob("*.jsonl"))
-    hidden.rename(image)
+    image.write_bytes(good)
     records = read_records(records_path(data, "box", "test"))
     write_records(records_path(data, "box", "test"), [replace(records[0], azimuth=records[0].azimuth + 0.5)] + records[1:])
     summary = evaluate(oracle_model(toy), data, out, splits=("test",), pose_config=CONFIG, num_workers=0, device="cpu",

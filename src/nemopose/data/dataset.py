@@ -170,10 +170,25 @@ class PreparedDataset(torch.utils.data.Dataset):
                 raise PreparedFormatError(
                     self.records_file, f"record {r.id!r}: cad_index {r.cad_index} > num_subtypes {info.num_subtypes}", "cad_index", n + 1
                 )
+        self._check_files_exist()
         self._meshes: dict[str, list] = {}
         self._projection = None
         if mesh_type is not None:
             self._projection = self._load_projection(cache, progress)
+
+    def _check_files_exist(self) -> None:
+        """Every image and mask a record names is there: a missing file is reported
+        when the split is opened, not an hour into a training (one stat per file)."""
+        missing = [
+            (n, r, name, path)
+            for n, r in enumerate(self.records)
+            for name in ("image", "object_mask", "occluder_mask")
+            if getattr(r, name) is not None and not (path := self.category_dir / getattr(r, name)).is_file()
+        ]
+        if missing:
+            n, r, name, path = missing[0]
+            more = f" (and {len(missing) - 1} more files of this split)" if len(missing) > 1 else ""
+            raise PreparedFormatError(self.records_file, f"record {r.id!r}: {path} does not exist{more}", name, n + 1)
 
     # -- meshes ------------------------------------------------------------------------
     def meshes(self, mesh_type: str | None = None) -> list:
