@@ -20,9 +20,36 @@ def _mode(path) -> int:
     return stat.S_IMODE(os.stat(path).st_mode)
 
 
-def test_current_umask_reads_the_mask_without_changing_it(umask_027):
+def test_current_umask_reads_the_mask_without_changing_it(umask_027, monkeypatch):
     assert current_umask() == 0o027
     assert current_umask() == 0o027  # still the same after reading it
+    # without /proc/self/status: the mask when the module was imported
+    import builtins
+
+    import nemopose.atomic as atomic
+
+    real_open = builtins.open
+
+    def without_proc(file, *args, **kwargs):
+        if str(file) == "/proc/self/status":
+            raise OSError("no /proc here")
+        return real_open(file, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "open", without_proc)
+    assert current_umask() == atomic._UMASK_AT_IMPORT
+
+
+def test_a_file_system_that_refuses_chmod_still_gets_the_file_and_no_descriptor_leaks(tmp_path, monkeypatch):
+    def refuse(fd, mode):
+        raise PermissionError("EPERM")
+
+    monkeypatch.setattr(os, "fchmod", refuse)
+    open_fds = len(os.listdir("/proc/self/fd"))
+    for k in range(5):
+        with atomic_file(tmp_path / f"{k}.txt", "w") as fh:
+            fh.write("x")
+    assert sorted(p.read_text() for p in tmp_path.iterdir()) == ["x"] * 5
+    assert len(os.listdir("/proc/self/fd")) == open_fds
 
 
 def test_every_writer_gives_its_files_the_permissions_of_a_plain_open(tmp_path, umask_027):

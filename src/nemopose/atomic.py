@@ -2,9 +2,10 @@
 
 A file is written to a temporary file in its own folder and renamed over its path, so a
 reader (or a resumed run) sees either the old file or the whole new one, never half of
-one. The temporary file gets the permissions that a plain ``open(path, "w")`` would give
-(``0o666`` less the umask): ``tempfile.mkstemp`` makes it ``0o600``, which would leave
-datasets, checkpoints and results unreadable to the rest of a group on a shared machine.
+one. The temporary file is given mode ``0o666`` less the umask, what ``open`` gives a new
+file: ``tempfile.mkstemp`` makes it ``0o600``, which would leave datasets, checkpoints and
+results unreadable to the rest of a group on a shared machine. (A replaced file does not
+keep its old mode, and a folder's default ACL is not consulted.)
 """
 
 from __future__ import annotations
@@ -12,27 +13,32 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
-import threading
 from pathlib import Path
 
 __all__ = ["atomic_file", "current_umask"]
 
-_umask_lock = threading.Lock()
+def _umask_at_import() -> int:
+    # Reading the umask means setting it; done once, while importing (before this
+    # process's threads create files), for systems without /proc/self/status.
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_UMASK_AT_IMPORT = _umask_at_import()
 
 
 def current_umask() -> int:
-    """The process's file-creation mask (read without changing it where Linux allows)."""
+    """The process's file-creation mask: read from ``/proc/self/status`` where Linux
+    has it (so a later ``os.umask`` counts), else the mask when this module was imported."""
     try:
         with open("/proc/self/status", encoding="ascii") as status:
             for line in status:
                 if line.startswith("Umask:"):
                     return int(line.split()[1], 8)
-    except OSError:
+    except (OSError, ValueError):
         pass
-    with _umask_lock:  # elsewhere: set it and put it back
-        mask = os.umask(0o022)
-        os.umask(mask)
-    return mask
+    return _UMASK_AT_IMPORT
 
 
 @contextlib.contextmanager
@@ -51,8 +57,11 @@ def atomic_file(path, mode: str = "wb", *, fsync: bool = False):
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        os.fchmod(fd, 0o666 & ~current_umask())
         with os.fdopen(fd, mode, **({"encoding": "utf-8"} if mode == "w" else {})) as handle:
+            try:  # best effort: some file systems refuse it, and Windows has no fchmod
+                os.fchmod(handle.fileno(), 0o666 & ~current_umask())
+            except (OSError, AttributeError):
+                pass
             yield handle
             handle.flush()
             if fsync:
