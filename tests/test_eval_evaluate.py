@@ -364,6 +364,29 @@ def test_check_settings_refuses_any_changed_field_but_the_cosmetic_ones(tmp_path
         check_settings(tmp_path / "nested", "car", {**base, "pose": {"lr": 0.05, "steps": 100}})
 
 
+def test_what_counts_as_predictions_and_older_settings_files(tmp_path, caplog):
+    from nemopose.eval.evaluate import _holds_predictions, check_settings, prediction_dir, prediction_files
+
+    folder = prediction_dir(tmp_path, "car")
+    folder.mkdir(parents=True)
+    (folder / "test.given.jsonl").write_text("")  # an empty file is no prediction
+    (folder / "notes.jsonl").write_text("x\n")  # nor is a file of another name
+    (folder / "test.given.rankx.jsonl").write_text("x\n")
+    assert not _holds_predictions(folder)
+    (folder / "test_L1.all.rank3.jsonl").write_text('{"id": "a"}\n')  # a shard alone is
+    assert _holds_predictions(folder) and _holds_predictions(folder, "test_L1") and not _holds_predictions(folder, "test")
+    assert [(f.split, f.mode, f.rank) for f in prediction_files(folder)] == [("test", "given", None), ("test_L1", "all", 3)]
+    # a settings file of an older nemopose, without the solver's device and backend, still resumes
+    old = {"model": "A", "checkpoint": "x.pt", "pose": {"steps": 300}}
+    (folder / "settings.json").write_text(json.dumps(old))
+    caplog.set_level("WARNING", logger="nemopose")
+    check_settings(tmp_path, "car", {**old, "pose": {"steps": 300, "device": "cpu", "backend": "numba"}})
+    assert "older nemopose that did not record pose.device and pose.backend" in caplog.text
+    assert json.loads((folder / "settings.json").read_text())["pose"] == {"steps": 300, "device": "cpu", "backend": "numba"}
+    with pytest.raises(EvalError, match="'pose.backend': 'numba' there, 'torch' now"):
+        check_settings(tmp_path, "car", {**old, "pose": {"steps": 300, "device": "cpu", "backend": "torch"}})
+
+
 def test_split_and_category_lists_drop_repeats():
     from nemopose.cli import _names
 

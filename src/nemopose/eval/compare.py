@@ -27,7 +27,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .evaluate import EvalError, read_predictions
+from .evaluate import EvalError, prediction_files, read_predictions
 
 __all__ = ["AccuracyDifference", "accuracy_difference", "split_errors", "compare_evaluations", "comparison_markdown"]
 
@@ -115,12 +115,10 @@ def _prediction_files(eval_dir: Path) -> dict[str, dict[str, list[Path]]]:
     run in progress, ``<split>.<mode>.rank<k>.jsonl``, are left out)."""
     files: dict[str, dict[str, list[Path]]] = {}
     root = eval_dir / "predictions"
-    for path in sorted(root.glob("*/*.jsonl")) if root.is_dir() else []:
-        parts = path.name[: -len(".jsonl")].split(".")
-        if len(parts) != 2:
-            continue
-        split, mode = parts
-        files.setdefault(split, {}).setdefault(mode, []).append(path)
+    for cat_dir in sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []:
+        for file in prediction_files(cat_dir):
+            if file.rank is None:
+                files.setdefault(file.split, {}).setdefault(file.mode, []).append(file.path)
     return files
 
 

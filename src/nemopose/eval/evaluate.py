@@ -104,6 +104,30 @@ def prediction_dir(out_dir, category: str) -> Path:
     return Path(out_dir) / "predictions" / category
 
 
+@dataclass(frozen=True)
+class PredictionFile:
+    """What a prediction file's name says: ``<split>.<mode>.jsonl`` (merged) or
+    ``<split>.<mode>.rank<r>.jsonl`` (rank ``r``'s shard, while a run is unfinished)."""
+
+    path: Path
+    split: str
+    mode: str
+    rank: int | None  # None: the merged file
+
+
+def prediction_files(folder) -> list[PredictionFile]:
+    """The prediction files of a category folder, sorted by name (other files ignored)."""
+    folder = Path(folder)
+    found = []
+    for path in sorted(folder.glob("*.jsonl")) if folder.is_dir() else []:
+        parts = path.name[: -len(".jsonl")].split(".")
+        if len(parts) == 2:
+            found.append(PredictionFile(path, parts[0], parts[1], None))
+        elif len(parts) == 3 and parts[2].startswith("rank") and parts[2][4:].isdigit():
+            found.append(PredictionFile(path, parts[0], parts[1], int(parts[2][4:])))
+    return found
+
+
 def _merged_file(out_dir, category, split, mode) -> Path:
     return prediction_dir(out_dir, category) / f"{split}.{mode}.jsonl"
 
@@ -113,11 +137,8 @@ def _shard_file(out_dir, category, split, mode, rank) -> Path:
 
 
 def _shard_files(out_dir, category, split, mode) -> list[Path]:
-    folder = prediction_dir(out_dir, category)
-    if not folder.is_dir():
-        return []
-    prefix = f"{split}.{mode}.rank"
-    return sorted(p for p in folder.iterdir() if p.name.startswith(prefix) and p.name.endswith(".jsonl"))
+    return [f.path for f in prediction_files(prediction_dir(out_dir, category))
+            if (f.split, f.mode) == (split, mode) and f.rank is not None]
 
 
 def read_predictions(path, key: str = "id") -> list[dict]:
@@ -186,7 +207,7 @@ def pose_settings_json(solver) -> dict:
     """What changes a :class:`~nemopose.pose.PoseSolver`'s predictions, as JSON values: its
     config's fields but the batch size, and where it computes (``device``: "cpu" or
     "cuda"; ``backend``: "numba", float64 CPU kernels, or "torch", a float32 loop). The
-    two backends agree to about 1e-3 rad, so that one folder never mixes them."""
+    backends' poses differ by up to about 1e-3 rad, so one folder must not mix them."""
     config = solver.config
     settings = {k: v for k, v in asdict(config).items() if k not in ("batch_size", "backend")}
     settings["betas"] = list(config.betas)
@@ -211,10 +232,14 @@ def _first_difference(old: dict, new: dict, prefix: str = ""):
 def _holds_predictions(folder: Path, split: str | None = None) -> bool:
     """Whether ``folder`` has a non-empty prediction file (merged or a shard), of
     ``split`` or of any split."""
-    if not folder.is_dir():
-        return False
-    prefix = f"{split}." if split is not None else ""
-    return any(p.name.startswith(prefix) and p.suffix == ".jsonl" and p.stat().st_size > 0 for p in folder.iterdir())
+
+    def non_empty(path: Path) -> bool:
+        try:
+            return path.stat().st_size > 0
+        except FileNotFoundError:  # a shard merged away meanwhile: its rows are in the merged file
+            return False
+
+    return any(non_empty(f.path) for f in prediction_files(folder) if split is None or f.split == split)
 
 
 def check_settings(out_dir, category: str, settings: dict) -> None:
@@ -230,6 +255,25 @@ def check_settings(out_dir, category: str, settings: dict) -> None:
     check_settings_file(folder / "settings.json", settings, in_use=_holds_predictions(folder))
 
 
+# Settings fields that a later nemopose added: a file written before lacks them.
+_ADDED_SETTINGS = (("pose", "device"), ("pose", "backend"))
+
+
+def _upgrade_settings(path: Path, old: dict, settings: dict) -> bool:
+    """Fill the fields of :data:`_ADDED_SETTINGS` that ``old`` (read from ``path``)
+    lacks with this run's values, so that an older folder still resumes; says so."""
+    filled = []
+    for outer, inner in _ADDED_SETTINGS:
+        there, here = old.get(outer), settings.get(outer)
+        if isinstance(there, dict) and isinstance(here, dict) and inner not in there and inner in here:
+            there[inner] = here[inner]
+            filled.append(f"{outer}.{inner} {here[inner]!r}")
+    if filled:
+        log.warning("%s was written by an older nemopose that did not record %s; taking them to be this run's (%s)",
+                    path, " and ".join(f.split(" ")[0] for f in filled), ", ".join(filled))
+    return bool(filled)
+
+
 def check_settings_file(
     path: Path, settings: dict, cosmetic: Sequence[str] = ("model", "checkpoint"), in_use: bool = True
 ) -> None:
@@ -241,6 +285,7 @@ def check_settings_file(
             old = json.loads(path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as err:
             raise EvalError(f"{path}: not valid JSON ({err.msg})") from err
+        upgraded = _upgrade_settings(path, old, settings)
         changed = _first_difference({k: v for k, v in old.items() if k not in cosmetic},
                                     {k: v for k, v in settings.items() if k not in cosmetic})
         if changed:
@@ -249,7 +294,7 @@ def check_settings_file(
                 f"{path}: the predictions in this folder were made with other settings "
                 f"(field {name!r}: {there!r} there, {now!r} now); use another --out"
             )
-        if all(old.get(k) == settings.get(k) for k in cosmetic):
+        if all(old.get(k) == settings.get(k) for k in cosmetic) and not upgraded:
             return
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(settings, indent=2, sort_keys=True) + "\n")
@@ -332,10 +377,10 @@ def write_reports(out_dir, model_name: str | None = None) -> tuple[Path, Path]:
         if name is None and settings_file.is_file():
             name = json.loads(settings_file.read_text(encoding="utf-8")).get("model")
         name = name or "NeMo"
-        for path in sorted(cat_dir.glob("*.jsonl")):
-            if ".rank" in path.name:
+        for file in prediction_files(cat_dir):
+            if file.rank is not None:
                 continue  # unmerged shards of a run in progress
-            for row in read_predictions(path):
+            for row in read_predictions(file.path):
                 model = name if row.get("mode", "given") == "given" else f"{name} w/o subtype"
                 rows_by_model.setdefault(model, []).append(row)
     metrics = {model: metrics_by_category(rows) for model, rows in rows_by_model.items()}
