@@ -1,6 +1,7 @@
 """The batched pose solver on feature maps rendered from a known pose."""
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -322,6 +323,33 @@ def test_initial_poses_at_a_whole_cell_shift_equal_a_rendering_at_the_shifted_pr
         # the canvas keeps its (pixel, pose) order, so the window's fragments come in the rendering's order
         assert torch.equal(pix[keep], want.pix) and torch.equal(canvas.pose_index[keep], want.pose_index), (dx, dy)
         assert torch.equal(canvas.corners[keep], want.corners) and torch.allclose(canvas.bary[keep], want.bary, atol=1e-5)
+
+
+@pytest.mark.parametrize("clutter", [True, False])
+def test_grid_scores_of_the_torch_path_equal_the_numba_kernel_at_every_shift(clutter):
+    # the initial-pose sums straight from both implementations, at shifts up to the
+    # canvas's edge in each direction, a repeated one, and without translation
+    from nemopose.pose.objective import image_scores
+
+    mesh = _mesh(n=150)
+    bank = _bank(mesh, 61)
+    config = PoseConfig(init_samples=36, clutter=clutter)
+    solvers = {b: PoseSolver([mesh], [bank], CLUTTER, replace(config, backend=b), category="car") for b in ("numba", "torch")}
+    features = _scene(mesh, bank, [0.3, 2.0, 4.0], [0.2, 0.0, 0.4], [0.0, 0.1, -0.1], [5.0, 5.5, 4.5], seed=8)[0]
+    solver = solvers["numba"]
+    size = tuple(features.shape[-2:])
+    ph, pw = solver.shift_range(size)
+    rows = torch.tensor([0, 1, 2, 2, 1, 0])
+    shifts = torch.tensor([[0, 0], [pw, ph], [-pw, -ph], [pw, -ph], [-pw, ph], [3, -2]])
+    scores = image_scores(features, solver.banks, solver.clutter, torch.arange(3), torch.zeros(3, dtype=torch.long),
+                          solver.mesh_set.max_vertices)
+    G = solver.grid.shape[0]
+    for pad, shift in (((ph, pw), shifts), ((0, 0), torch.zeros_like(shifts))):
+        canvas = solver._grid_fragments(0, size, PRINCIPAL.tolist(), 3000.0, STRIDE, pad)
+        want = solvers["numba"]._grid_sums(scores, rows, canvas, G, pad, shift)
+        got = solvers["torch"]._grid_sums(scores, rows, canvas, G, pad, shift)
+        assert want.abs().max() > 1.0
+        assert torch.allclose(got, want, rtol=1e-5, atol=1e-4), (pad, (got - want).abs().max())
 
 
 def test_translation_finds_an_object_far_from_the_principal_point_it_is_given():

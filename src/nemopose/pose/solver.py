@@ -418,10 +418,15 @@ class PoseSolver:
         """:meth:`_grid_sums` on any device: gathers (chunk, Q, 3) similarities of a few
         elements at a time, each at its own window of the canvas (no loop over shifts)."""
         Q = canvas.pix.shape[0]
-        chunk = max(1, 2**24 // max(3 * Q, 1))
+        # about 2**24 gathered values per chunk, counting the (n, Q) int64 windows as 3 more
+        chunk = max(1, 2**24 // max(6 * Q, 1))
+        shifted = tuple(pad) != (0, 0)
         sums = []
         for part, part_shift in zip(rows.split(chunk), shift.split(chunk)):
-            pix, on = _window_pixels(canvas, scores.size, pad, part_shift)  # (n, Q)
+            if shifted:
+                pix, on = _window_pixels(canvas, scores.size, pad, part_shift)  # (n, Q)
+            else:  # no translation: the canvas is the map
+                pix, on = canvas.pix.expand(part.shape[0], Q), None
             g = scores.sim[part[:, None, None], canvas.corners[None], pix[:, :, None]]  # (n, Q, 3)
             s_obj = (g * canvas.bary[None]).sum(-1)
             if scores.clutter:
@@ -429,7 +434,8 @@ class PoseSolver:
                 contrib = torch.relu(s_obj - scores.s_clu[at]) - scores.base[at]
             else:
                 contrib = s_obj
-            contrib = torch.where(on, contrib, torch.zeros_like(contrib))
+            if on is not None:
+                contrib = torch.where(on, contrib, torch.zeros_like(contrib))
             total = torch.zeros(part.shape[0], G, dtype=torch.float64, device=self.device)
             sums.append(total.index_add_(1, canvas.pose_index, contrib.to(torch.float64)))
         return torch.cat(sums)
