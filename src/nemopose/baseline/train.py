@@ -175,12 +175,9 @@ class BaselineTrainer(StepTrainer):
             model.load_state_dict(state["model"])
         model = D.convert_batchnorm(model, "sync", ctx).to(self.device)
         self.optimizer = adam_optimizer(model.parameters(), config.lr, config.weight_decay)
-        self.step = 0
-        self.elapsed_s = 0.0  # training seconds of the run so far, earlier runs included
+        self.restore_clock(state)
         if state is not None:
             self.optimizer.load_state_dict(state["optimizer"])
-            self.step = int(state["step"])
-            self.elapsed_s = float(state.get("elapsed_s", 0.0))
         self.use_amp = self.autocast_enabled(config.amp, torch.bfloat16, "train the baseline without --amp")
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = True

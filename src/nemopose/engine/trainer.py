@@ -208,6 +208,15 @@ class StepTrainer:
     with ``images`` and ``loss``.
     """
 
+    step: int = 0
+    elapsed_s: float = 0.0
+    """Training seconds of the run so far, earlier runs into the folder included."""
+
+    def restore_clock(self, state: dict | None) -> None:
+        """``step`` and ``elapsed_s`` from the checkpoint ``state`` resumed (None: a new run)."""
+        self.step = int(state["step"]) if state is not None else 0
+        self.elapsed_s = float(state.get("elapsed_s", 0.0)) if state is not None else 0.0
+
     def open_run(self, config, resume: bool, load: Callable[[Path], dict], config_from_json, resumable) -> dict | None:
         """Take the run folder for this run; the checkpoint state to resume from, or None.
 
@@ -489,14 +498,11 @@ class Trainer(StepTrainer):
         self.amp_dtype = torch.bfloat16 if config.amp_dtype == "bfloat16" else torch.float16
         self.use_amp = self.autocast_enabled(config.amp, self.amp_dtype, "--amp-dtype float16 is faster")
         self.scaler = torch.amp.GradScaler("cuda") if self.use_amp and self.amp_dtype == torch.float16 else None
-        self.step = 0
-        self.elapsed_s = 0.0  # training seconds of the run so far, earlier runs included
+        self.restore_clock(state)
         if state is not None:
             self.optimizer.load_state_dict(state["optimizer"])
             if self.scaler is not None and state.get("scaler"):
                 self.scaler.load_state_dict(state["scaler"])
-            self.step = int(state["step"])
-            self.elapsed_s = float(state.get("elapsed_s", 0.0))
             if "rng" in state:
                 _set_rng_state(state["rng"])
         if self.device.type == "cuda":
@@ -635,7 +641,7 @@ class Trainer(StepTrainer):
             [[float(b["visible"].sum()), float((b["background_cells"] >= 0).sum()), float(b["image"].shape[0])] for b in micro_batches],
             dtype=torch.float64,
         )
-        totals = D.all_reduce_sum(local.sum(0).to(dev))
+        totals = D.all_reduce_sum(local.sum(0).to(dev)) if world > 1 else local.sum(0)
         n_vis, n_bg, n_img = (max(1.0, v) for v in totals.tolist())  # one device sync
 
         self.optimizer.zero_grad(set_to_none=True)
