@@ -278,9 +278,35 @@ def test_infer_skips_unreadable_files_and_solves_the_rest_of_their_batch(toy, tm
     shutil.copy(good[0], photos / "1_cut.png")
     again = infer(oracle_model(toy), photos, tmp_path / "out", pose_config=config, batch_size=4, device="cpu")
     assert [Path(r["file"]).name for r in again] == ["0_good.png", "1_cut.png", "1_good.png"]
+    # overlay names go to the files read: an unreadable x.jpg does not push b/x.png to x-2
+    (photos / "b").mkdir()
+    (photos / "a.jpg").write_text("not a JPEG")
+    shutil.copy(good[0], photos / "b" / "a.png")
+    (row,) = infer(oracle_model(toy), [photos / "a.jpg", photos / "b" / "a.png"], tmp_path / "out3", pose_config=config,
+                   device="cpu")
+    assert row["overlay"] == "a_overlay.png"
     # nothing readable at all is an error, not an empty result
     with pytest.raises(EvalError, match=r"none of the 1 input files is a readable image \(first: .*1_fake.jpg\)"):
         infer(oracle_model(toy), [photos / "1_fake.jpg"], tmp_path / "out2", pose_config=config, device="cpu")
+
+
+def test_infer_command_exits_with_1_when_files_were_skipped(tmp_path, monkeypatch):
+    import importlib
+
+    visualize_module = importlib.import_module("nemopose.eval.visualize")  # the package's `visualize` is the function
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for name in ("a.png", "b.png", "c.png"):
+        Image.new("RGB", (8, 8)).save(photos / name)
+    row = dict(file="", azimuth_deg=1.0, elevation_deg=2.0, theta_deg=3.0, distance=5.0, subtype=0)
+    monkeypatch.setattr(visualize_module, "infer", lambda ckpt, inputs, out, **kw: [dict(row, file=str(photos / "a.png"))])
+    ckpt = tmp_path / "model.pt"
+    ckpt.write_text("x")
+    result = CliRunner().invoke(main, ["infer", "--checkpoint", str(ckpt), str(photos), "--out", str(tmp_path / "o")])
+    assert result.exit_code == 1, result.output
+    assert "a.png: azimuth 1.0" in result.output
+    assert "2 of the 3 files are not readable images and have no pose" in result.output
 
 
 def test_infer_reads_photos_upright_by_their_exif_orientation(tmp_path):
@@ -298,7 +324,7 @@ def test_infer_reads_photos_upright_by_their_exif_orientation(tmp_path):
 
 def test_infer_scales_16_bit_grey_images_and_lists_the_common_formats(tmp_path):
     from nemopose.eval.evaluate import EvalError
-    from nemopose.eval.visualize import _image_files, _read_rgb
+    from nemopose.eval.visualize import _read_rgb, image_files
 
     grey = (np.arange(4 * 6, dtype=np.uint16).reshape(4, 6) * 2849)  # 0 .. 65527
     Image.fromarray(grey).save(tmp_path / "depth16.png")
@@ -316,10 +342,10 @@ def test_infer_scales_16_bit_grey_images_and_lists_the_common_formats(tmp_path):
     for name in ("a.webp", "b.BMP", "c.tiff", "d.jpg"):
         Image.fromarray(np.zeros((4, 4, 3), dtype=np.uint8)).save(folder / name)
     (folder / "notes.txt").write_text("not an image")
-    assert [q.name for q in _image_files(folder)] == ["a.webp", "b.BMP", "c.tiff", "d.jpg"]
+    assert [q.name for q in image_files(folder)] == ["a.webp", "b.BMP", "c.tiff", "d.jpg"]
     (tmp_path / "empty").mkdir()
     with pytest.raises(EvalError, match=r"empty: no images found \(.jpg, .jpeg, .png"):
-        _image_files(tmp_path / "empty")
+        image_files(tmp_path / "empty")
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")

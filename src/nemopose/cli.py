@@ -583,14 +583,16 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, over
 
     Writes OUT/poses.jsonl (angles in radians and degrees; subtype is the 0-based mesh
     index, cad_index - 1) and OUT/<stem>_overlay.png per image. A file that is not a
-    readable image is skipped with a warning (and tried again by a rerun). A rerun into
-    the same OUT solves only the images that are not in poses.jsonl yet.
+    readable image is skipped with a warning (and tried again by a rerun); the command
+    then exits with status 1 after solving the others. A rerun into the same OUT solves
+    only the images that are not in poses.jsonl yet.
     """
-    from .eval.visualize import infer
+    from .eval.visualize import image_files, infer
 
     _log_info_to_stderr()
     device, centers = pose.pop("device"), pose.pop("clutter_centers")
     try:
+        files = image_files(list(inputs))
         rows = infer(
             checkpoint, list(inputs), out_dir, pose_config=_pose_config(**pose), clutter_centers=centers, focal=focal,
             viewport=viewport, batch_size=batch_size, device=device, overlays=overlays, progress=progress,
@@ -603,6 +605,11 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, over
             f"theta {row['theta_deg']:.1f} deg, distance {row['distance']:.2f}, subtype {row['subtype']}"
         )
     click.echo(f"wrote {Path(out_dir) / 'poses.jsonl'}")
+    if len(rows) < len(files):  # the others were named in the warnings
+        raise click.ClickException(
+            f"{len(files) - len(rows)} of the {len(files)} files are not readable images and have no pose (see the "
+            "warnings above); the others are done"
+        )
 
 
 @main.command("visualize")

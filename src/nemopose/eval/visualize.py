@@ -155,7 +155,7 @@ def letterbox(image: np.ndarray, size: tuple[int, int]):
     return out, scale, (x0, y0)
 
 
-def _image_files(inputs) -> list[Path]:
+def image_files(inputs) -> list[Path]:
     """The image files named by ``inputs`` (files, or folders: their ``IMAGE_SUFFIXES`` files), each once, in order."""
     inputs = [Path(p) for p in ([inputs] if isinstance(inputs, (str, Path)) else inputs)]
     files: dict[Path, Path] = {}  # resolved -> as given
@@ -195,7 +195,7 @@ def _read_rgb(path: Path) -> np.ndarray:
     try:
         with Image.open(path) as im:
             return rgb_array(ImageOps.exif_transpose(im))
-    except (UnidentifiedImageError, OSError, ValueError) as err:
+    except (UnidentifiedImageError, Image.DecompressionBombError, OSError, ValueError) as err:
         raise EvalError(f"{path}: not a readable image ({err})") from err
 
 
@@ -240,7 +240,7 @@ def infer(
     default_focal, default_viewport = trained.camera or (PASCAL3D_FOCAL, PASCAL3D_VIEWPORT)
     focal = default_focal if focal is None else float(focal)
     viewport = default_viewport if viewport is None else float(viewport)
-    files = _image_files(inputs)
+    files = image_files(inputs)
     out_dir = Path(out_dir)
     poses_file = out_dir / "poses.jsonl"
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -263,7 +263,7 @@ def infer(
         log.info("%s holds the poses of %d of these %d images already; solving the other %d",
                  poses_file, len(files) - len(todo), len(files), len(todo))
     taken = {row["overlay"] for row in done.values() if row.get("overlay")}  # by earlier runs into out_dir
-    names = {path: _overlay_name(path.stem, taken) for path in todo}
+    names = {}  # overlay names, given as files are read (an unreadable file takes none)
     H, W = trained.crop_size
     bar = None
     if progress and todo:
@@ -284,6 +284,7 @@ def infer(
             crops.append(crop)
             frames.append((scale, offset))
             part.append(path)
+            names[path] = _overlay_name(path.stem, taken)
         if bar is not None:
             bar.update(len(todo[start : start + batch_size]) - len(part))
         if not part:
@@ -322,6 +323,6 @@ def infer(
     if unreadable:
         if len(unreadable) == len(files):
             raise EvalError(f"none of the {len(files)} input files is a readable image (first: {unreadable[0]})")
-        log.warning("%d of the %d files are not readable images and have no pose: %s", len(unreadable), len(files),
-                    ", ".join(str(p) for p in unreadable))
+        listed = ", ".join(str(p) for p in unreadable[:5]) + (f" and {len(unreadable) - 5} more" if len(unreadable) > 5 else "")
+        log.warning("%d of the %d files are not readable images and have no pose: %s", len(unreadable), len(files), listed)
     return [done[key(path)] for path in files if key(path) in done]
