@@ -80,6 +80,11 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
     for row in ("NeMo w/o outlier", "1 initial poses", "144 initial poses"):
         assert _cells(text.split("## Table 4")[1], row)
 
+    # another seed into the same folder is refused in the demo's terms, before any training
+    other = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu", "--seed", "5"])
+    assert other.exit_code == 1 and "seed: 0 there, 5 now" in other.output
+    assert "give the demo another --out" in other.output and "Traceback" not in other.output
+
 
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="needs a machine without CUDA")
 def test_demo_without_cuda_refuses_device_cuda_before_any_stage(tmp_path):
@@ -161,5 +166,5 @@ def test_quick_demo_says_its_models_are_too_briefly_trained(tmp_path, monkeypatc
         result = CliRunner().invoke(main, ["demo", *args, "--out", str(tmp_path)])
         assert result.exit_code == 0, result.output
     quick, default = seen
-    assert "36 NeMo-MultiCuboid steps, where the default preset takes 375" in quick and "not how the methods compare" in quick
+    assert "only 36 NeMo-MultiCuboid steps (the default preset: 375)" in quick and "not how the methods compare" in quick
     assert default == ""

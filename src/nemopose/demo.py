@@ -112,17 +112,17 @@ PRESETS: dict[str, DemoSettings] = {
     ),
 }
 
-# What a preset's tables can and cannot show; printed with its results (not part of the
-# settings, so it never invalidates finished stages).
 def _nemo_steps(preset: str) -> int:
     s = PRESETS[preset]
     return s.n_train // s.batch_size * s.nemo_epochs
 
 
+# What a preset's tables can and cannot show; printed with its results (not part of the
+# settings, so it never invalidates finished stages).
 PRESET_NOTES: dict[str, str] = {
-    "quick": f"These models trained for under a minute each ({_nemo_steps('quick')} NeMo-MultiCuboid steps, where the "
-    f"default preset takes {_nemo_steps('default')}), too briefly to be accurate: the tables show the pipeline and "
-    "the layout of its outputs, not how the methods compare (run the default preset for that).",
+    "quick": f"These models trained for only {_nemo_steps('quick')} NeMo-MultiCuboid steps (the default preset: "
+    f"{_nemo_steps('default')}), too few to be accurate: the tables show the pipeline and the layout of its outputs, "
+    "not how the methods compare (run the default preset for that).",
     "smoke": "Toy sizes: these numbers only show that the pipeline runs.",
 }
 
@@ -268,7 +268,7 @@ def run_demo(
     from .baseline.evaluate import evaluate_baseline
     from .baseline.train import train_baselines
     from .data.format import atomic_write_text
-    from .data.synthetic.generate import SynthConfig, generate_synthetic
+    from .data.synthetic.generate import SynthConfig, SynthConfigMismatch, generate_synthetic
     from .engine.distributed import resolve_device
     from .engine.trainer import train
     from .eval.evaluate import evaluate
@@ -285,18 +285,18 @@ def run_demo(
     cats = list(settings.categories)
     view_experiment = settings.viewpoint_experiment
 
-    stages.run(
-        "synthetic benchmark",
-        lambda: generate_synthetic(
-            data,
-            SynthConfig(
-                categories=settings.categories, n_train=settings.n_train, n_test=settings.n_test, seed=settings.seed,
-                image_scale=settings.image_scale, cuboid_vertices=settings.cuboid_vertices,
-            ).resolved(),
-            workers=2,
-        ),
-        outputs=[data / "manifest.json"],
-    )
+    def make_benchmark():
+        config = SynthConfig(
+            categories=settings.categories, n_train=settings.n_train, n_test=settings.n_test, seed=settings.seed,
+            image_scale=settings.image_scale, cuboid_vertices=settings.cuboid_vertices,
+        ).resolved()
+        try:
+            return generate_synthetic(data, config, workers=2)
+        except SynthConfigMismatch as err:  # it names synth's options, not the demo's
+            raise SynthConfigMismatch(f"{err}. This demo folder holds another preset's or seed's benchmark: give the "
+                                      "demo another --out") from None
+
+    stages.run("synthetic benchmark", make_benchmark, outputs=[data / "manifest.json"])
 
     # -- training ----------------------------------------------------------------------------
     train_splits = [("train", "")] + ([("train_seen", "-seen")] if view_experiment else [])

@@ -485,20 +485,19 @@ def _read_progress(path: Path) -> dict:
     return done
 
 
+def _count_lines(path: Path) -> int:
+    if not path.is_file():
+        return 0
+    with open(path, "rb") as lines:
+        return sum(1 for line in lines if line.strip())
+
+
 def _check_counts(out: Path, config: SynthConfig) -> None:
     """A rerun may add images, never drop finished ones from the records: runs trained
     and evaluated on the benchmark would silently change (a typo in --n-train would do)."""
-    if not (out / "manifest.json").is_file():
-        return  # interrupted before its first records: nothing was published yet
-    try:
-        previous = read_manifest(out).categories
-    except PreparedFormatError:
-        return
     for c in config.categories:
-        if c not in previous:
-            continue
         for split, n in (("train", config.n_train), ("test", config.n_test)):
-            held = previous[c].splits.get(split, 0)
+            held = _count_lines(out / c / split / "records.jsonl")  # 0 before the first run's end
             if n < held:
                 raise SynthConfigMismatch(
                     f"{out / c}: holds {held} {split} images, so --n-{split} {n} would drop {held - n} of them from its "
