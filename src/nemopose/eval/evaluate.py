@@ -26,11 +26,12 @@ ranks are done, then writes the metrics and tables from every prediction file in
 A prediction line holds the predicted pose, the ground truth and the rotation error::
 
     {"id", "category", "split", "level", "mode", "azimuth", "elevation", "theta",
-     "distance", "principal", "subtype", "loss", "init_loss", "init_index",
+     "distance", "principal", "subtype", "loss", "init_loss", "init_index", "subtype_loss",
      "occluded_fraction", "gt_azimuth", "gt_elevation", "gt_theta", "gt_distance",
      "gt_subtype", "error", "error_deg"}
 
-(angles in radians, ``subtype`` 0-based; ``error`` is the geodesic rotation error).
+(angles in radians, ``subtype`` 0-based; ``error`` is the geodesic rotation error;
+every field: ``docs/outputs.md``).
 """
 
 from __future__ import annotations
