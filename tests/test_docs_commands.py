@@ -16,7 +16,7 @@ DOCUMENTS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 
 def _fenced_lines(text: str):
     """Command lines of the fenced code blocks, continuation lines joined, comments cut."""
-    for block in re.findall(r"^```[a-z]*\n(.*?)^```", text, flags=re.S | re.M):
+    for block in re.findall(r"^```[^\n]*\n(.*?)^```", text, flags=re.S | re.M):
         for line in block.replace("\\\n", " ").splitlines():
             yield line.split(" # ")[0].split("  #")[0]
 
@@ -27,21 +27,18 @@ def _inline_spans(text: str):
 
 
 def documented_commands() -> list[tuple[str, list[str]]]:
-    """(where, argv after ``nemopose``) of every documented nemopose command line."""
+    """(where, argv after ``nemopose``) of every documented nemopose command line in code
+    (fenced blocks and inline spans); ``bash dev.sh demo ...`` counts as ``nemopose demo ...``."""
     found = []
     for doc in DOCUMENTS:
         text = doc.read_text(encoding="utf-8")
-        for line in [*_fenced_lines(text), *_inline_spans(text)]:
-            # "nemopose train ..." or "torchrun ... -m nemopose train ..."
-            match = re.search(r"(?:^|\s|-m )nemopose ([a-z].*)$", line.strip())
-            if not match:
-                continue
-            try:
-                argv = shlex.split(match.group(1).replace("[", " ").replace("]", " "))
-            except ValueError:
-                continue
-            if argv and argv[0] in main.commands:
-                found.append((f"{doc.name}: {line.strip()[:80]}", argv))
+        for code in [*_fenced_lines(text), *_inline_spans(text)]:
+            for line in re.split(r"&&|;", code):
+                # "nemopose train ...", "torchrun ... -m nemopose train ..." or "bash dev.sh demo ..."
+                line = re.sub(r"\bdev\.sh demo\b", "nemopose demo", line.strip())
+                match = re.search(r"(?:^|\s|-m )nemopose ([a-z].*)$", line)
+                if match:
+                    found.append((f"{doc.name}: {line[:80]}", match.group(1).replace("[", " ").replace("]", " ")))
     return found
 
 
@@ -69,8 +66,12 @@ def _problems(command: click.Command, args: list[str]) -> list[str]:
         param = options.get(name)
         if param is not None and isinstance(param.type, click.Choice) and not param.is_flag:
             value = token.split("=", 1)[1] if "=" in token else (args[k + 1] if k + 1 < len(args) else "")
-            # placeholders (DIR, cpu|cuda) are not values
-            if value and "|" not in value and not value.isupper() and value not in param.type.choices:
+            choices = list(param.type.choices)
+            if not param.type.case_sensitive:
+                value, choices = value.lower(), [c.lower() for c in choices]
+            # placeholders (DIR, cpu|cuda, <name>, $VAR) are not values
+            placeholder = "|" in value or value.isupper() or value.startswith(("<", "$"))
+            if value and not placeholder and value not in choices:
                 problems.append(f"{name} {value}: not one of {list(param.type.choices)}")
     return problems
 
@@ -79,14 +80,19 @@ COMMANDS = documented_commands()
 
 
 def test_the_docs_show_every_command():
-    shown = {" ".join(argv[:2]) if argv[0] in ("baseline", "prepare") else argv[0] for _, argv in COMMANDS}
+    shown = set()
+    for _, line in COMMANDS:
+        words = line.split()
+        shown.add(" ".join(words[:2]) if words[0] in ("baseline", "prepare") else words[0])
     expected = {"synth", "train", "evaluate", "visualize", "infer", "compare", "demo", "cuboid", "baseline train",
                 "baseline evaluate", "prepare pascal3d", "prepare objectnet3d"}
     assert expected <= shown, sorted(expected - shown)
 
 
-@pytest.mark.parametrize("where, argv", COMMANDS, ids=[where for where, _ in COMMANDS])
-def test_documented_command_lines_use_options_that_exist(where, argv):
+@pytest.mark.parametrize("where, line", COMMANDS, ids=[where for where, _ in COMMANDS])
+def test_documented_command_lines_use_options_that_exist(where, line):
+    argv = shlex.split(line)  # a line the shell could not split is an error too
+    assert argv[0] in main.commands, f"{where}: no command {argv[0]!r}"
     command, rest = _resolve(argv)
     assert not isinstance(command, click.Group), f"{where}: {argv[0]} needs a subcommand"
     assert not _problems(command, rest), where
