@@ -195,7 +195,6 @@ def test_errors_name_the_file_and_field(root):
         PreparedDataset(root, "box", "train")
 
 
-
 def test_a_bad_file_read_in_a_loader_worker_gives_the_same_one_line_error(root):
     ds = PreparedDataset(root, "box", "train", mesh_type=None)
     (root / "box" / "train" / "images" / "r1.png").write_text("not an image")

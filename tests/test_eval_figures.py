@@ -110,7 +110,6 @@ def test_visualize_writes_the_four_panels(toy, tmp_path):
         visualize(model, toy, "train", tmp_path, ids=["nope"], device="cpu")
 
 
-
 def test_visualize_command_draws_a_whole_short_split_and_says_so(tmp_path, caplog):
     from nemopose.engine.config import TrainConfig
     from nemopose.engine.trainer import train
