@@ -319,3 +319,12 @@ def test_progress_false_silences_every_bar(toy, tmp_path, capfd):
         train_baseline(tiny(toy, max_steps=1, progress=progress), tmp_path / f"run-{progress}")
         err = capfd.readouterr().err
         assert ("step" in err) if progress else err == ""
+
+
+def test_an_unknown_split_is_refused_before_the_run_folder_is_made(toy, tmp_path):
+    from nemopose.baseline.train import BaselineTrainer
+    from nemopose.data import PreparedFormatError
+
+    with pytest.raises(PreparedFormatError, match="has no split 'nope'"):
+        BaselineTrainer(tiny(toy, split="nope"), tmp_path / "run")
+    assert not (tmp_path / "run").exists()

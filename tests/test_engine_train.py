@@ -316,3 +316,13 @@ def test_progress_false_silences_every_bar(tmp_path, capfd):
         train(tiny(root, max_steps=1, progress=progress), tmp_path / f"run-{progress}")
         err = capfd.readouterr().err
         assert ("projecting" in err and "train" in err) if progress else err == ""
+
+
+def test_an_unknown_split_or_category_is_refused_before_the_run_folder_is_made(toy_root, tmp_path):
+    from nemopose.data import PreparedFormatError
+
+    with pytest.raises(PreparedFormatError, match="has no split 'nope'"):
+        train(tiny(toy_root, split="nope"), tmp_path / "a")
+    with pytest.raises(PreparedFormatError, match="no category 'car'"):
+        train(tiny(toy_root, category="car"), tmp_path / "b")
+    assert not list(tmp_path.iterdir())

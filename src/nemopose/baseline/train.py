@@ -125,7 +125,11 @@ class BaselineTrainer(StepTrainer):
     """
 
     def __init__(self, config: BaselineConfig, run_dir, *, resume: bool = False):
+        from ..data.dataset import check_split
+
         config.check_ready()
+        for category in config.categories:  # before the run folder is made
+            check_split(config.data, category, config.split)
         self.run_dir = Path(run_dir)
         self.ctx = D.init_distributed(config.device)
         try:

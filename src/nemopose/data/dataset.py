@@ -51,7 +51,7 @@ from .format import (
     records_path,
 )
 
-__all__ = ["PreparedDataset", "collate", "project_records"]
+__all__ = ["PreparedDataset", "check_split", "collate", "project_records"]
 
 log = logging.getLogger(__name__)
 
@@ -122,6 +122,31 @@ def project_records(records, meshes, mesh_type: str, image_size, chunk: int = 32
     return results
 
 
+def check_split(root, category: str, split: str, mesh_type: str | None = None):
+    """The manifest of the prepared dataset ``root``, after checking that it has
+    ``category``, its ``split`` and (unless None) its ``mesh_type`` meshes; reads the
+    manifest alone, so callers can check before they start anything.
+
+    Raises:
+        PreparedFormatError: naming the manifest and the field.
+    """
+    root = Path(root)
+    manifest = read_manifest(root)
+    manifest_path = root / "manifest.json"
+    if category not in manifest.categories:
+        raise PreparedFormatError(manifest_path, f"no category {category!r}; available: {sorted(manifest.categories)}", "categories")
+    info = manifest.categories[category]
+    if split not in info.splits:
+        raise PreparedFormatError(
+            manifest_path, f"category {category!r} has no split {split!r}; available: {sorted(info.splits)}", f"categories.{category}.splits"
+        )
+    if mesh_type is not None and mesh_type not in MESH_TYPES:
+        raise ValueError(f"unknown mesh_type {mesh_type!r}; expected one of {list(MESH_TYPES)} or None")
+    if mesh_type is not None and info.meshes.get(mesh_type, 0) == 0:
+        raise PreparedFormatError(manifest_path, f"category {category!r} has no {mesh_type} meshes", f"categories.{category}.meshes")
+    return manifest
+
+
 class PreparedDataset(torch.utils.data.Dataset):
     """One category and split of a prepared dataset (see ``docs/data-format.md``).
 
@@ -143,21 +168,8 @@ class PreparedDataset(torch.utils.data.Dataset):
 
     def __init__(self, root, category: str, split: str, mesh_type: str | None = "multi_cuboid", *, cache: bool = True, progress: bool = False):
         self.root = Path(root)
-        self.manifest = read_manifest(self.root)
-        manifest_path = self.root / "manifest.json"
-        if category not in self.manifest.categories:
-            raise PreparedFormatError(
-                manifest_path, f"no category {category!r}; available: {sorted(self.manifest.categories)}", "categories"
-            )
+        self.manifest = check_split(self.root, category, split, mesh_type)
         info = self.manifest.categories[category]
-        if split not in info.splits:
-            raise PreparedFormatError(
-                manifest_path, f"category {category!r} has no split {split!r}; available: {sorted(info.splits)}", f"categories.{category}.splits"
-            )
-        if mesh_type is not None and mesh_type not in MESH_TYPES:
-            raise ValueError(f"unknown mesh_type {mesh_type!r}; expected one of {list(MESH_TYPES)} or None")
-        if mesh_type is not None and info.meshes.get(mesh_type, 0) == 0:
-            raise PreparedFormatError(manifest_path, f"category {category!r} has no {mesh_type} meshes", f"categories.{category}.meshes")
         self.category = category
         self.split = split
         self.mesh_type = mesh_type

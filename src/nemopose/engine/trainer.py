@@ -414,7 +414,10 @@ class Trainer(StepTrainer):
 
     def __init__(self, config: TrainConfig, run_dir, *, resume: bool = False, dataset=None):
         if dataset is None:
+            from ..data.dataset import check_split
+
             config.check_ready()
+            check_split(config.data, config.category, config.split, config.mesh_type)  # before the run folder is made
         self.run_dir = Path(run_dir)
         self.ctx = D.init_distributed(config.device)
         try:
