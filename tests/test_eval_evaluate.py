@@ -222,6 +222,10 @@ def test_sharded_equals_unsharded(toy, unsharded, tmp_path):
                            num_workers=0, device="cpu", rank=rank, world_size=2, progress=False)
         assert summary.solved == {"test.all": 3} and summary.table_file is None
     assert len(list((tmp_path / "predictions" / "box").glob("test.all.rank*.jsonl"))) == 2
+    # a manual shard checks the folder itself: rank 1 with other settings is refused
+    with pytest.raises(EvalError, match=r"'pose.steps': 60 there, 5 now"):
+        evaluate(model, toy, tmp_path, splits=("test",), pose_config=replace(CONFIG, steps=5), subtype="all",
+                 num_workers=0, device="cpu", rank=1, world_size=2, progress=False)
     ids = [r.id for r in read_records(toy / "box" / "test" / "records.jsonl")]
     merge_shards(tmp_path, "box", "test", "all", ids)
     write_reports(tmp_path)

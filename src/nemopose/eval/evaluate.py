@@ -525,7 +525,10 @@ def evaluate(
             check_settings(out_dir, category, settings)
             check_data(out_dir, category, datasets)
 
-        on_rank0(check_out_dir)
+        if use_group:
+            on_main(check_out_dir)  # the others wait, and stop when it refuses
+        else:
+            check_out_dir()  # manual shards run on their own: each process checks the folder
         summary = EvalSummary(category=category, rank=rank)
 
         def solve_shard(split, dataset, todo, done):
