@@ -226,6 +226,15 @@ def test_sharded_equals_unsharded(toy, unsharded, tmp_path):
     with pytest.raises(EvalError, match=r"'pose.steps': 60 there, 5 now"):
         evaluate(model, toy, tmp_path, splits=("test",), pose_config=replace(CONFIG, steps=5), subtype="all",
                  num_workers=0, device="cpu", rank=1, world_size=2, progress=False)
+    # even before any shard has appended a row: shards start on their own
+    from nemopose.eval.evaluate import check_settings, prediction_dir
+
+    fresh = tmp_path / "fresh"
+    check_settings(fresh, "box", {"model": "A", "steps": 60})  # what rank 0 wrote as it started
+    assert not list(prediction_dir(fresh, "box").glob("*.jsonl"))
+    with pytest.raises(EvalError, match=r"fresh/predictions/box/settings.json: .* made with other settings"):
+        evaluate(model, toy, fresh, splits=("test",), pose_config=CONFIG, subtype="all", num_workers=0, device="cpu",
+                 rank=1, world_size=2, progress=False)
     ids = [r.id for r in read_records(toy / "box" / "test" / "records.jsonl")]
     merge_shards(tmp_path, "box", "test", "all", ids)
     write_reports(tmp_path)
@@ -375,11 +384,15 @@ def test_what_counts_as_predictions_and_older_settings_files(tmp_path, caplog):
     folder.mkdir(parents=True)
     (folder / "test.given.jsonl").write_text("")  # an empty file is no prediction
     (folder / "notes.jsonl").write_text("x\n")  # nor is a file of another name
-    (folder / "test.given.rankx.jsonl").write_text("x\n")
     assert not _holds_predictions(folder)
     (folder / "test_L1.all.rank3.jsonl").write_text('{"id": "a"}\n')  # a shard alone is
     assert _holds_predictions(folder) and _holds_predictions(folder, "test_L1") and not _holds_predictions(folder, "test")
     assert [(f.split, f.mode, f.rank) for f in prediction_files(folder)] == [("test", "given", None), ("test_L1", "all", 3)]
+    # a split's name may hold dots: names are read from the right
+    (folder / "test.v2.given.rank0.jsonl").write_text('{"id": "a"}\n')
+    (folder / "test.v2.given.jsonl").write_text("")
+    dotted = [(f.split, f.mode, f.rank) for f in prediction_files(folder) if f.split == "test.v2"]
+    assert dotted == [("test.v2", "given", None), ("test.v2", "given", 0)] and _holds_predictions(folder, "test.v2")
     # a settings file of an older nemopose, without the solver's device and backend, still resumes
     old = {"model": "A", "checkpoint": "x.pt", "pose": {"steps": 300}}
     (folder / "settings.json").write_text(json.dumps(old))

@@ -40,6 +40,7 @@ import json
 import logging
 import math
 import os
+import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -121,11 +122,14 @@ def prediction_files(folder) -> list[PredictionFile]:
     folder = Path(folder)
     found = []
     for path in sorted(folder.glob("*.jsonl")) if folder.is_dir() else []:
-        parts = path.name[: -len(".jsonl")].split(".")
-        if len(parts) == 2:
-            found.append(PredictionFile(path, parts[0], parts[1], None))
-        elif len(parts) == 3 and parts[2].startswith("rank") and parts[2][4:].isdigit():
-            found.append(PredictionFile(path, parts[0], parts[1], int(parts[2][4:])))
+        # read from the right: a split's name may hold dots itself
+        head, _, last = path.name[: -len(".jsonl")].rpartition(".")
+        rank = None
+        if re.fullmatch(r"rank[0-9]+", last, flags=re.ASCII) and "." in head:
+            rank = int(last[4:])
+            head, _, last = head.rpartition(".")
+        if head and last:
+            found.append(PredictionFile(path, head, last, rank))
     return found
 
 
@@ -243,17 +247,19 @@ def _holds_predictions(folder: Path, split: str | None = None) -> bool:
     return any(non_empty(f.path) for f in prediction_files(folder) if split is None or f.split == split)
 
 
-def check_settings(out_dir, category: str, settings: dict) -> None:
+def check_settings(out_dir, category: str, settings: dict, *, in_use: bool | None = None) -> None:
     """Refuse to mix predictions made with different settings in one folder.
 
     Everything that changes a prediction must match the folder's ``settings.json`` (a
     field there and not here, or here and not there, counts as a change); the model
     name (cosmetic) and the checkpoint's file path may change, and are then updated.
     A folder without predictions yet (a run that failed before its first) takes the new
-    settings. Shared by ``nemopose evaluate`` and ``nemopose baseline evaluate``.
+    settings, unless ``in_use`` says the settings on file hold anyway (None: whether the
+    folder has predictions). Shared by ``nemopose evaluate`` and ``nemopose baseline evaluate``.
     """
     folder = prediction_dir(out_dir, category)
-    check_settings_file(folder / "settings.json", settings, in_use=_holds_predictions(folder))
+    in_use = _holds_predictions(folder) if in_use is None else in_use
+    check_settings_file(folder / "settings.json", settings, in_use=in_use)
 
 
 # Settings fields that a later nemopose added: a file written before lacks them.
@@ -326,14 +332,14 @@ def open_splits(data_root, category: str, splits: Sequence[str], crop_size, trai
     return datasets
 
 
-def check_data(out_dir, category: str, datasets: Sequence) -> None:
+def check_data(out_dir, category: str, datasets: Sequence, *, in_use: bool | None = None) -> None:
     """Refuse to mix predictions made on different data in one folder.
 
     ``<out>/predictions/<category>/data.json`` keeps, per split, the records file and its
     sha256 (:meth:`~nemopose.data.PreparedDataset.records_digest`). A split evaluated
     before must have the same records, since a rerun resumes by image id and ids recur
-    across datasets; a new split, or one without predictions yet, is (re)written. Shared by
-    both ``evaluate`` commands."""
+    across datasets; a new split, or one without predictions yet, is (re)written (``in_use``
+    as in :func:`check_settings`). Shared by both ``evaluate`` commands."""
     folder = prediction_dir(out_dir, category)
     path = folder / "data.json"
     old = {}
@@ -349,7 +355,8 @@ def check_data(out_dir, category: str, datasets: Sequence) -> None:
         entry = {"records": str(Path(dataset.records_file).resolve()), "sha256": dataset.records_digest()}
         before = old.get(dataset.split)
         # an entry without predictions (a run that failed before its first) is replaced
-        if isinstance(before, dict) and before.get("sha256") != entry["sha256"] and _holds_predictions(folder, dataset.split):
+        held = _holds_predictions(folder, dataset.split) if in_use is None else in_use
+        if isinstance(before, dict) and before.get("sha256") != entry["sha256"] and held:
             raise EvalError(
                 f"{path}: the {dataset.split!r} predictions in this folder were made from other records "
                 f"({before.get('records')}) than {dataset.records_file}; use another --out"
@@ -521,9 +528,14 @@ def evaluate(
         )
         modes = SUBTYPE_MODES[subtype]
 
+        # Manual shards start on their own: one that has not appended yet must not let
+        # another with a typo in its settings take the folder over, so for them the
+        # settings on file always hold.
+        strict = True if not use_group and world_size > 1 else None
+
         def check_out_dir():
-            check_settings(out_dir, category, settings)
-            check_data(out_dir, category, datasets)
+            check_settings(out_dir, category, settings, in_use=strict)
+            check_data(out_dir, category, datasets, in_use=strict)
 
         if use_group:
             on_main(check_out_dir)  # the others wait, and stop when it refuses
