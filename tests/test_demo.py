@@ -80,10 +80,9 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
     for row in ("NeMo w/o outlier", "1 initial poses", "144 initial poses"):
         assert _cells(text.split("## Table 4")[1], row)
 
-    # another seed into the same folder is refused in the demo's terms, before any training
+    # another seed into the same folder is refused, naming it, before any training
     other = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu", "--seed", "5"])
-    assert other.exit_code == 1 and "seed: 0 there, 5 now" in other.output
-    assert "give the demo another --out" in other.output and "Traceback" not in other.output
+    assert other.exit_code == 1 and "seed: 0 there, 5 now" in other.output and "Traceback" not in other.output
 
 
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="needs a machine without CUDA")
@@ -155,6 +154,19 @@ def test_demo_occluder_patches_reach_nemo_and_the_baseline_alike(tmp_path, monke
         assert demo._nemo_config(settings, tmp_path, "car", mesh, "train", "cpu", init_from).occluder_patches == 0.3
     assert demo._baseline_overrides(settings, "train_seen", "cpu")["occluder_patches"] == 0.3
     assert CliRunner().invoke(main, ["demo", "--occluder-patches", "1.5", "--out", str(tmp_path)]).exit_code != 0
+
+
+def test_a_smaller_preset_into_a_demo_folder_is_refused_in_the_demos_terms(tmp_path, monkeypatch):
+    from nemopose.data.synthetic import generate
+
+    def holds_more(out, config, workers=2, progress=True):
+        raise generate.SynthCountsMismatch(f"{out}/car: holds 1200 train images, so --n-train 300 would drop 900")
+
+    monkeypatch.setattr(generate, "generate_synthetic", holds_more)
+    result = CliRunner().invoke(main, ["demo", "--quick", "--out", str(tmp_path / "d"), "--device", "cpu"])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert "holds a larger benchmark, made by another preset; give the demo another --out" in result.output
+    assert "--n-train" not in result.output
 
 
 def test_quick_demo_says_its_models_are_too_briefly_trained(tmp_path, monkeypatch):

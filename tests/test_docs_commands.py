@@ -66,11 +66,11 @@ def _problems(command: click.Command, args: list[str]) -> list[str]:
         param = options.get(name)
         if param is not None and isinstance(param.type, click.Choice) and not param.is_flag:
             value = token.split("=", 1)[1] if "=" in token else (args[k + 1] if k + 1 < len(args) else "")
+            # placeholders (DIR, cpu|cuda, <name>, $VAR) are not values
+            placeholder = "|" in value or value.isupper() or value.startswith(("<", "$"))
             choices = list(param.type.choices)
             if not param.type.case_sensitive:
                 value, choices = value.lower(), [c.lower() for c in choices]
-            # placeholders (DIR, cpu|cuda, <name>, $VAR) are not values
-            placeholder = "|" in value or value.isupper() or value.startswith(("<", "$"))
             if value and not placeholder and value not in choices:
                 problems.append(f"{name} {value}: not one of {list(param.type.choices)}")
     return problems

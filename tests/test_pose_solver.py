@@ -326,7 +326,7 @@ def test_initial_poses_at_a_whole_cell_shift_equal_a_rendering_at_the_shifted_pr
 
 
 @pytest.mark.parametrize("clutter", [True, False])
-def test_grid_scores_of_the_torch_path_equal_the_numba_kernel_at_every_shift(clutter):
+def test_grid_scores_of_the_torch_path_equal_the_numba_kernel_at_every_shift(clutter, monkeypatch):
     # the initial-pose sums straight from both implementations, at shifts up to the
     # canvas's edge in each direction, a repeated one, and without translation
     from nemopose.pose.objective import image_scores
@@ -350,6 +350,10 @@ def test_grid_scores_of_the_torch_path_equal_the_numba_kernel_at_every_shift(clu
         got = solvers["torch"]._grid_sums(scores, rows, canvas, G, pad, shift)
         assert want.abs().max() > 1.0
         assert torch.allclose(got, want, rtol=1e-5, atol=1e-4), (pad, (got - want).abs().max())
+        # in chunks of one element each, the same numbers
+        with monkeypatch.context() as patch:
+            patch.setattr("nemopose.pose.solver._GATHER_BUDGET", 1)
+            assert torch.equal(solvers["torch"]._grid_sums(scores, rows, canvas, G, pad, shift), got)
 
 
 def test_translation_finds_an_object_far_from_the_principal_point_it_is_given():

@@ -11,15 +11,18 @@ keep its old mode, and a folder's default ACL is not consulted.)
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import tempfile
 from pathlib import Path
 
 __all__ = ["atomic_file", "current_umask"]
 
+log = logging.getLogger(__name__)
+
 def _umask_at_import() -> int:
-    # Reading the umask means setting it; done once, while importing (before this
-    # process's threads create files), for systems without /proc/self/status.
+    # Reading the umask means setting it for a moment (another thread creating a file
+    # then would get 0o022): done once, at import, for systems without /proc/self/status.
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
@@ -60,8 +63,8 @@ def atomic_file(path, mode: str = "wb", *, fsync: bool = False):
         with os.fdopen(fd, mode, **({"encoding": "utf-8"} if mode == "w" else {})) as handle:
             try:  # best effort: some file systems refuse it, and Windows has no fchmod
                 os.fchmod(handle.fileno(), 0o666 & ~current_umask())
-            except (OSError, AttributeError):
-                pass
+            except (OSError, AttributeError) as err:
+                log.debug("%s keeps mkstemp's permissions (%s)", path, err)
             yield handle
             handle.flush()
             if fsync:

@@ -113,8 +113,10 @@ PRESETS: dict[str, DemoSettings] = {
 }
 
 def _nemo_steps(preset: str) -> int:
+    from .engine.batches import steps_per_epoch
+
     s = PRESETS[preset]
-    return s.n_train // s.batch_size * s.nemo_epochs
+    return steps_per_epoch(s.n_train, s.batch_size) * s.nemo_epochs
 
 
 # What a preset's tables can and cannot show; printed with its results (not part of the
@@ -268,7 +270,7 @@ def run_demo(
     from .baseline.evaluate import evaluate_baseline
     from .baseline.train import train_baselines
     from .data.format import atomic_write_text
-    from .data.synthetic.generate import SynthConfig, SynthConfigMismatch, generate_synthetic
+    from .data.synthetic.generate import SynthConfig, SynthCountsMismatch, generate_synthetic
     from .engine.distributed import resolve_device
     from .engine.trainer import train
     from .eval.evaluate import evaluate
@@ -292,9 +294,10 @@ def run_demo(
         ).resolved()
         try:
             return generate_synthetic(data, config, workers=2)
-        except SynthConfigMismatch as err:  # it names synth's options, not the demo's
-            raise SynthConfigMismatch(f"{err}. This demo folder holds another preset's or seed's benchmark: give the "
-                                      "demo another --out") from None
+        except SynthCountsMismatch:  # its message names synth's options, which the demo does not have
+            raise SynthCountsMismatch(
+                f"{data} holds a larger benchmark, made by another preset; give the demo another --out"
+            ) from None
 
     stages.run("synthetic benchmark", make_benchmark, outputs=[data / "manifest.json"])
 

@@ -208,6 +208,10 @@ def pose_from_camera_position(C: torch.Tensor):
     return torch.atan2(x, -y), torch.atan2(z, horizontal), torch.sqrt(x * x + y * y + z * z)
 
 
+# Values gathered per chunk by the torch grid scoring (bounds its temporary memory).
+_GATHER_BUDGET = 2**24
+
+
 @dataclass
 class _GridFragments:
     """Covered pixels of every pre-rendered initial pose of one mesh, pose by pose."""
@@ -418,9 +422,9 @@ class PoseSolver:
         """:meth:`_grid_sums` on any device: gathers (chunk, Q, 3) similarities of a few
         elements at a time, each at its own window of the canvas (no loop over shifts)."""
         Q = canvas.pix.shape[0]
-        # about 2**24 gathered values per chunk, counting the (n, Q) int64 windows as 3 more
-        chunk = max(1, 2**24 // max(6 * Q, 1))
         shifted = tuple(pad) != (0, 0)
+        # about _GATHER_BUDGET gathered values per chunk, counting (n, Q) int64 windows as 3 more
+        chunk = max(1, _GATHER_BUDGET // max((6 if shifted else 3) * Q, 1))
         sums = []
         for part, part_shift in zip(rows.split(chunk), shift.split(chunk)):
             if shifted:

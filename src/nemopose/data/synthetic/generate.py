@@ -72,6 +72,10 @@ class SynthConfigMismatch(ValueError):
     """The output folder holds a benchmark made with other settings."""
 
 
+class SynthCountsMismatch(SynthConfigMismatch):
+    """The output folder holds more finished images than the new counts keep."""
+
+
 @dataclass(frozen=True)
 class SynthConfig:
     """Settings of the synthetic benchmark.
@@ -499,7 +503,7 @@ def _check_counts(out: Path, config: SynthConfig) -> None:
         for split, n in (("train", config.n_train), ("test", config.n_test)):
             held = _count_lines(out / c / split / "records.jsonl")  # 0 before the first run's end
             if n < held:
-                raise SynthConfigMismatch(
+                raise SynthCountsMismatch(
                     f"{out / c}: holds {held} {split} images, so --n-{split} {n} would drop {held - n} of them from its "
                     f"records; use --n-{split} {held} or more, or a new --out folder"
                 )
