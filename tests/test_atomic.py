@@ -39,6 +39,16 @@ def test_current_umask_reads_the_mask_without_changing_it(umask_027, monkeypatch
     assert current_umask() == atomic._UMASK_AT_IMPORT
 
 
+def test_importing_reads_the_real_umask_and_leaves_it_as_it_was():
+    import subprocess
+    import sys
+
+    code = ("import os; os.umask(0o027); import nemopose.atomic as a; "
+            "print(oct(a._UMASK_AT_IMPORT), oct(os.umask(0)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["0o27", "0o27"]
+
+
 def test_a_file_system_that_refuses_chmod_still_gets_the_file_and_no_descriptor_leaks(tmp_path, monkeypatch):
     def refuse(fd, mode):
         raise PermissionError("EPERM")

@@ -306,6 +306,30 @@ def test_infer_command_exits_with_1_when_files_were_skipped(tmp_path, monkeypatc
     assert result.exit_code == 1, result.output
     assert "a.png: azimuth 1.0" in result.output
     assert "2 of the 3 files are not readable images and have no pose" in result.output
+    # every file solved: status 0
+    every = [dict(row, file=str(photos / n)) for n in ("a.png", "b.png", "c.png")]
+    monkeypatch.setattr(visualize_module, "infer", lambda ckpt, inputs, out, **kw: every)
+    result = CliRunner().invoke(main, ["infer", "--checkpoint", str(ckpt), str(photos), "--out", str(tmp_path / "o")])
+    assert result.exit_code == 0 and "not readable" not in result.output, result.output
+
+
+def test_unreadable_images_include_decompression_bombs_and_are_summed_up_briefly(toy, tmp_path, monkeypatch, caplog):
+    from nemopose.eval.visualize import _read_rgb
+
+    Image.new("RGB", (40, 40)).save(tmp_path / "big.png")
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 10)  # PIL refuses images over twice this
+    with pytest.raises(EvalError, match=r"big.png: not a readable image"):
+        _read_rgb(tmp_path / "big.png")
+    monkeypatch.undo()
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    shutil.copy(sorted((toy / "box" / "train" / "images").glob("*.png"))[0], photos / "good.png")
+    for k in range(7):
+        (photos / f"bad{k}.jpg").write_text("not a JPEG")
+    caplog.set_level("WARNING", logger="nemopose")
+    infer(oracle_model(toy), photos, tmp_path / "out", pose_config=PoseConfig(translation=True, steps=0), device="cpu")
+    summary = next(r.message for r in caplog.records if "have no pose" in r.message)
+    assert summary.startswith("7 of the 8 files") and summary.endswith("bad4.jpg and 2 more")
 
 
 def test_infer_reads_photos_upright_by_their_exif_orientation(tmp_path):

@@ -191,6 +191,10 @@ def test_resume_after_an_interruption_and_settings_mismatch(made, tmp_path):
     with pytest.raises(SynthConfigMismatch, match=r"holds 2 train images, so --n-train 1 would drop 1 of them"):
         generate_synthetic(out, SynthConfig(n_train=1, **dict(CONFIG, n_test=0)), workers=1, progress=False)
     assert files(out) == before
+    # counted from the records themselves: a lost or corrupt manifest does not let it through
+    (out / "manifest.json").write_text("{not json")
+    with pytest.raises(SynthConfigMismatch, match=r"holds 2 train images"):
+        generate_synthetic(out, SynthConfig(n_train=1, **dict(CONFIG, n_test=0)), workers=1, progress=False)
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")
