@@ -645,7 +645,7 @@ class Trainer(StepTrainer):
             dtype=torch.float64,
         )
         totals = D.all_reduce_sum(local.sum(0).to(dev)) if world > 1 else local.sum(0)
-        n_vis, n_bg, n_img = (max(1.0, v) for v in totals.tolist())  # one device sync
+        n_vis, n_bg, n_img = (max(1.0, v) for v in totals.tolist())  # one device sync (in a group)
 
         self.optimizer.zero_grad(set_to_none=True)
         sums = torch.zeros(3, dtype=torch.float64, device=dev)  # weighted contrastive, weighted reg, non-finite
