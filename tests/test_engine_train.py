@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 from dataclasses import replace
 
 import numpy as np
@@ -326,3 +327,16 @@ def test_an_unknown_split_or_category_is_refused_before_the_run_folder_is_made(t
     with pytest.raises(PreparedFormatError, match="no category 'car'"):
         train(tiny(toy_root, category="car"), tmp_path / "b")
     assert not list(tmp_path.iterdir())
+    # a failure after the lock (here: no images at all) leaves no folder holding only .lock
+    from nemopose.data.format import records_path, write_records
+
+    empty = shutil.copytree(toy_root, tmp_path / "empty-data")
+    write_records(records_path(empty, "box", "train"), [])
+    with pytest.raises(Exception, match="is empty"):
+        train(tiny(empty), tmp_path / "c")
+    assert not (tmp_path / "c").exists()
+    # a folder that existed before is kept
+    (tmp_path / "d").mkdir()
+    with pytest.raises(Exception, match="is empty"):
+        train(tiny(empty), tmp_path / "d")
+    assert (tmp_path / "d").is_dir()

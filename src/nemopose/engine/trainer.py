@@ -364,6 +364,7 @@ class StepTrainer:
             import fcntl
         except ImportError:  # pragma: no cover - Windows: no advisory locks
             return
+        self._made_run_dir = not self.run_dir.exists()
         self.run_dir.mkdir(parents=True, exist_ok=True)
         handle = open(self.run_dir / ".lock", "a+", encoding="utf-8")
         try:
@@ -386,13 +387,23 @@ class StepTrainer:
 
     def close(self) -> None:
         """Release the run folder's lock and leave the process group if this trainer
-        created it (``ctx``)."""
+        created it (``ctx``). A run folder this run made and left holding nothing but
+        the lock (it failed before writing anything) is removed."""
         lock = getattr(self, "_lock", None)
         if lock is not None:
+            lock_file = self.run_dir / ".lock"
+            empty = getattr(self, "_made_run_dir", False) and [p.name for p in self.run_dir.iterdir()] == [".lock"]
+            if empty:
+                lock_file.unlink()  # while still holding it: a process that opens .lock now makes a new one
             _HELD_LOCKS.discard(lock)
             lock.truncate(0)
             lock.close()  # releases the lock
             self._lock = None
+            if empty:
+                try:
+                    self.run_dir.rmdir()
+                except OSError:  # someone started a run there meanwhile
+                    pass
         D.shutdown_distributed(self.ctx)
 
 
