@@ -223,6 +223,14 @@ class _GridFragments:
     bary: torch.Tensor  # (Q, 3) float32
 
 
+def _canvas_cells(canvas: _GridFragments, size, pad) -> tuple[torch.Tensor, torch.Tensor]:
+    """(Q,) row and column on the canvas (the (h, w) = ``size`` map grown by ``pad`` =
+    (ph, pw) on every side) of each of ``canvas``'s fragments."""
+    wc = size[1] + 2 * pad[1]
+    row = torch.div(canvas.pix, wc, rounding_mode="floor")
+    return row, canvas.pix - row * wc
+
+
 def _window_pixels(canvas: _GridFragments, size, pad, shift: torch.Tensor):
     """Where ``canvas``'s fragments (rendered with ``pad`` = (ph, pw), see
     :meth:`PoseSolver._grid_fragments`) fall on the (h, w) = ``size`` map of each of n
@@ -235,9 +243,7 @@ def _window_pixels(canvas: _GridFragments, size, pad, shift: torch.Tensor):
         on (n, Q) bool: the fragment lies on the map.
     """
     (h, w), (ph, pw) = size, pad
-    wc = w + 2 * pw
-    row = torch.div(canvas.pix, wc, rounding_mode="floor")  # on the canvas
-    col = canvas.pix - row * wc
+    row, col = _canvas_cells(canvas, size, pad)
     i = row[None] - (ph - shift[:, 1:2])
     j = col[None] - (pw - shift[:, 0:1])
     on = (i >= 0) & (i < h) & (j >= 0) & (j < w)
@@ -405,13 +411,12 @@ class PoseSolver:
         if self.backend == "numba":
             from .kernels import grid_scores_kernel, run_in_threads
 
-            wc = w + 2 * pw
-            canvas_i = torch.div(canvas.pix, wc, rounding_mode="floor")
+            canvas_i, canvas_j = _canvas_cells(canvas, scores.size, pad)
             offset = torch.tensor([ph, pw], dtype=torch.int64) - shift.flip(1)  # (dy, dx) -> canvas - map
             out = torch.empty(rows.shape[0], G, dtype=torch.float64)
             run_in_threads(
                 grid_scores_kernel, rows.shape[0],
-                canvas.pose_index.numpy(), canvas_i.numpy(), (canvas.pix - canvas_i * wc).numpy(), canvas.corners.numpy(),
+                canvas.pose_index.numpy(), canvas_i.numpy(), canvas_j.numpy(), canvas.corners.numpy(),
                 canvas.bary.numpy(), offset.contiguous().numpy(), h, w, scores.sim.numpy(), scores.s_clu.numpy(),
                 scores.base.numpy(), rows.numpy(), scores.clutter, out.numpy(),
             )
