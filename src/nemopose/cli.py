@@ -592,9 +592,9 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, over
     _log_info_to_stderr()
     device, centers = pose.pop("device"), pose.pop("clutter_centers")
     try:
-        files = image_files(list(inputs))
+        files = image_files(list(inputs))  # listed once: infer solves these, the status counts these
         rows = infer(
-            checkpoint, list(inputs), out_dir, pose_config=_pose_config(**pose), clutter_centers=centers, focal=focal,
+            checkpoint, files, out_dir, pose_config=_pose_config(**pose), clutter_centers=centers, focal=focal,
             viewport=viewport, batch_size=batch_size, device=device, overlays=overlays, progress=progress,
         )
     except _user_errors() as err:
