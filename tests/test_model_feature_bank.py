@@ -155,3 +155,12 @@ def test_clutter_centers_mean_and_two_clusters():
     torch.testing.assert_close(centers[order[1]], torch.nn.functional.normalize(b.mean(0), dim=0))
     with pytest.raises(BankInputError):
         bank.clutter_centers(k=41)
+
+
+def test_clutter_centers_empty_cluster_keeps_its_centre():
+    # two distinct rows but three centres: farthest-point picks e1, e2, then e1 again,
+    # whose duplicate loses every row to the first e1 centre (argmax takes the first)
+    bank = NeuralMeshModel([1], feature_dim=2, num_clutter=4)
+    bank.clutter_features.copy_(torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, 1.0]]))
+    centers = bank.clutter_centers(k=3)
+    torch.testing.assert_close(centers, torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 0.0]]))

@@ -260,8 +260,11 @@ class NeuralMeshModel(nn.Module):
         centers = bank[chosen].clone()
         for _ in range(iterations):
             assign = (bank @ centers.T).argmax(1)  # (K,)
-            sums = torch.zeros_like(centers).index_add_(0, assign, bank)
-            count = torch.bincount(assign, minlength=k)
+            # a one-hot product, not index_add_: CUDA's atomic adds would make the
+            # centres (and so every pose) differ from run to run in the last bits
+            members = F.one_hot(assign, k).to(bank.dtype)  # (K, k)
+            sums = members.T @ bank
+            count = members.sum(0)
             # An empty cluster keeps its previous centre.
             centers = torch.where((count > 0)[:, None], F.normalize(sums, dim=-1), centers)
         return centers
