@@ -186,11 +186,23 @@ def test_nonfinite_loss_stops_naming_the_step(toy_root, tmp_path, monkeypatch):
     cfg = tiny(toy_root, checkpoint_every=1, max_steps=4)
     with pytest.raises(NonFiniteLossError, match=r"step 3 \(epoch 1\)") as info:
         train(cfg, run)
-    assert info.value.step == 3
+    assert info.value.step == 3 and "float16" not in str(info.value)
     state = load_checkpoint(run)  # the last good step is on disk, finite
     assert state["step"] == 2
     assert all(bool(torch.isfinite(v).all()) for v in state["extractor"].values() if v.is_floating_point())
     assert [m["step"] for m in read_metrics(run)] == [1, 2]
+    monkeypatch.undo()
+
+    # under a gradient scaler (float16 autocast, CUDA only) the message says what to try
+    monkeypatch.setattr(trainer_module, "contrastive_loss", poisoned)
+    calls["n"] = 0
+    scaled = Trainer(replace(cfg, max_steps=3), tmp_path / "scaled")
+    scaled.scaler = torch.amp.GradScaler("cpu")
+    try:
+        with pytest.raises(NonFiniteLossError, match=r"step 3 .*--amp-dtype bfloat16"):
+            scaled.fit()
+    finally:
+        scaled.close()
     monkeypatch.undo()
 
     # the run folder is protected, a resumed run must keep its settings ...
