@@ -171,7 +171,7 @@ def write_occlusion_npz(path, occluder_mask, object_mask=None, image_size_hw=Non
         "occluder_level": np.array("G"),
     }
     if object_mask is not None:
-        arrays["mask"] = object_mask.astype(bool)
+        arrays["mask"] = np.asarray(object_mask)  # its dtype as given (bool, or a grey uint8 mask)
     np.savez(path, **arrays)
     return path
 

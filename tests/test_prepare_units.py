@@ -30,6 +30,7 @@ from prepare_fixtures import (
     asymmetric_mesh,
     corrupt_middle,
     pascal_object,
+    struct_array,
     write_cad,
     write_occlusion_npz,
     write_record,
@@ -159,6 +160,15 @@ def test_pascal_coarse_fallback():
     assert (pose.azimuth, pose.elevation, pose.theta) == pytest.approx((math.pi / 4, math.pi / 12, 0.0))
     assert pose.distance == 5.0 and pose.focal * pose.rate == pytest.approx(1.0)  # the crop's camera: distance 5, focal 1
     assert fallbacks == ("coarse_viewpoint",) and extra == {"pose_source": "coarse"}
+    # with distance 0 only the coarse fields are valid: a focal or viewport of 0 there is
+    # no reason to skip the object (it is where a fine fit's camera would be)
+    pose, fallbacks, _ = pascal_pose(_obj(full_vp(distance=0.0, focal=0.0, viewport=0.0)), "p", bbox)
+    assert pose.focal * pose.rate == pytest.approx(1.0) and pose.viewport == 3000.0
+    assert set(fallbacks) == {"focal", "viewport", "coarse_viewpoint"}
+    for name in ("focal", "viewport"):  # a fine fit still needs both
+        with pytest.raises(Skip) as info:
+            pascal_pose(_obj(full_vp(**{name: 0.0})), "p", bbox)
+        assert info.value.reason == "missing_field" and info.value.field == f"objects(1).viewpoint.{name}"
 
 
 def test_objectnet_pose_fallbacks():
@@ -176,7 +186,9 @@ def test_objectnet_pose_fallbacks():
     coarse_only = full_vp(distance=0.0, azimuth=0.0, elevation=0.0, azimuth_coarse=135.0, elevation_coarse=15.0)
     pose, fallbacks, extra = objectnet_pose(_obj(coarse_only), "p", (10.0, 20.0, 50.0, 40.0))
     assert (pose.azimuth, pose.elevation, pose.theta) == pytest.approx((math.radians(135), math.radians(15), 0.0))
-    assert pose.distance == 5.0 and pose.principal == (30.0, 30.0) and pose.rate == 1.0
+    # ... and, as in PASCAL3D+, the box sets the scale: 224 px on its shorter side (20 px)
+    assert pose.distance == 5.0 and pose.principal == (30.0, 30.0) and pose.rate == pytest.approx(224 / 20)
+    assert pose.focal * pose.rate == pytest.approx(1.0)  # the crop's camera: distance 5, focal 1
     assert set(fallbacks) == {"distance", "principal", "coarse_viewpoint"} and extra == {"pose_source": "coarse"}
     pose, _, _ = objectnet_pose(_obj(dict(coarse_only, azimuth_coarse=None)), "p", (10.0, 20.0, 50.0, 40.0))
     assert pose.azimuth == 0.0 and pose.elevation == pytest.approx(math.radians(15))  # no coarse azimuth: the fine one
@@ -222,6 +234,12 @@ def test_read_occlusion_file(tmp_path):
     assert np.array_equal(occ.occluder_mask, occluder) and np.array_equal(occ.object_mask, obj)
     assert occ.image_size == (12, 16) and occ.source == "car_imagenet/a.JPEG" and occ.category == "car"
     assert read_occlusion_file(write_occlusion_npz(tmp_path / "b.npz", occluder)).object_mask is None
+    # a grey uint8 object mask (anti-aliased rim) is cut at half its range; 0/1 reads as is
+    grey = obj.astype(np.uint8) * 255
+    grey[3, 4:12] = 60  # a soft rim row above the object
+    grey[0, 0] = 2  # noise
+    assert np.array_equal(read_occlusion_file(write_occlusion_npz(tmp_path / "g.npz", occluder, grey)).object_mask, obj)
+    assert np.array_equal(read_occlusion_file(write_occlusion_npz(tmp_path / "h.npz", occluder, obj.astype(np.uint8))).object_mask, obj)
     np.savez(tmp_path / "c.npz", mask=obj)
     with pytest.raises(OcclusionFileError) as info:
         read_occlusion_file(tmp_path / "c.npz")
@@ -252,7 +270,8 @@ def test_box_fraction_reads_the_box_as_1_based_inclusive_pixels():
 
 def test_read_occluded_list(tmp_path):
     (tmp_path / "l.txt").write_text("n01_1.JPEG\n\n  n01_2.JPEG \nn01_3\n")
-    assert read_occluded_list(tmp_path / "l.txt") == [("n01_1", "n01_1.JPEG"), ("n01_2", "n01_2.JPEG"), ("n01_3", "n01_3")]
+    # a line without an extension is an id (the list's own lines name <id>.JPEG)
+    assert read_occluded_list(tmp_path / "l.txt") == [("n01_1", "n01_1.JPEG"), ("n01_2", "n01_2.JPEG"), ("n01_3", "n01_3.JPEG")]
 
 
 def test_cad_folder_rules(tmp_path):
@@ -279,3 +298,26 @@ def test_problem_and_summary_formatting():
     assert isinstance(error, ValueError) and str(error) == "/d/a.JPEG: car/train a: cannot decode [bad_image]"
     text = format_summary({"car": {"train": {"kept": 3, "skipped": {"bad_image": 1, "coarse_only": 2}, "fallbacks": {"theta": 1}, "ignored": {}}}})
     assert text == "car/train: 3 kept; skipped 3 (bad_image 1, coarse_only 2); fallbacks 1 (theta 1)"
+
+
+def test_objectnet_first_object_mode_takes_the_first_usable_object(tmp_path):
+    from nemopose.data.prepare.objectnet3d import ObjectNetTask
+
+    vp = full_vp(viewport=2000.0)
+    objects = [
+        pascal_object("pen", (10.0, 20.0, 50.0, 40.0), EMPTY, vp),  # no cad_index: skipped
+        pascal_object("pen", (60.0, 20.0, 90.0, 40.0), 1, vp),
+        pascal_object("pen", (60.0, 50.0, 90.0, 70.0), 1, vp),  # a further object
+    ]
+    write_record(tmp_path / "Annotations" / "n1.mat", "n1.JPEG", (120, 160), objects)
+    batch = ObjectNetTask(str(tmp_path), "test", "n1", 0, (("pen", 1),), objects="first").run()
+    assert [(p.id, p.order) for p in batch.plans] == [("n1", (0, 1))]  # the second object stands in
+    assert [(p.reason, p.field) for p in batch.problems] == [("missing_cad_index", "objects(1).cad_index")]
+    assert batch.ignored == [("pen", "test", "further_object")]
+
+
+def test_image_size_from_a_voc_style_size_struct(tmp_path):
+    record = {"filename": "a.JPEG", "size": {"width": 160.0, "height": 120.0, "depth": 3.0},
+              "objects": struct_array([pascal_object("car", (1.0, 2.0, 3.0, 4.0), 1, full_vp())])}
+    scipy.io.savemat(tmp_path / "a.mat", {"record": record})
+    assert read_annotation(tmp_path / "a.mat").image_size == (120, 160)  # (H, W)

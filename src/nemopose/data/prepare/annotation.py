@@ -250,6 +250,12 @@ def parse_record(contents: dict, path) -> ImageAnnotation:
         if np.asarray(size).dtype.kind not in "biuf":
             raise AnnotationError(path, f"expected [W, H, depth] numbers; got dtype {np.asarray(size).dtype}", "record.imgsize")
         image_size = (int(wh[1]), int(wh[0]))
+    elif (size_struct := _struct(_get(rec, "size"))) is not None:
+        # the VOC-style record.size.{width, height}, for files without imgsize
+        width = _scalar(_get(size_struct, "width"), path, "record.size.width")
+        height = _scalar(_get(size_struct, "height"), path, "record.size.height")
+        if width and height:
+            image_size = (int(height), int(width))
     objs = _get(rec, "objects")
     objects: list[ObjectAnnotation] = []
     if objs is not None:

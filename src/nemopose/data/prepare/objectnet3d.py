@@ -7,7 +7,8 @@ Layout (``dataset-formats.md``)::
 
 ``Image_sets/train.txt`` -> ``train``, ``Image_sets/val.txt`` (or ``--test-list``) ->
 ``test``. Every listed image is used, occluded and truncated objects included; per image
-and class the first object of that class (``objects="first"``, id ``<id>``) or every
+and class the first usable object of that class (``objects="first"``, id ``<id>``; an
+object skipped for its annotation is counted and the next one stands in) or every
 object of it (``objects="all"``, id ``<id>_<k>`` with ``k`` the 0-based object index).
 Objects of classes not being prepared are counted as ignored.
 
@@ -15,8 +16,10 @@ The viewpoint may lack fields; the documented fallbacks, each counted in the sum
 fine angles -> ``*_coarse``; ``theta`` 0; ``distance`` 5; ``focal`` 1; ``viewport``
 2000; principal point at the box centre. An annotated distance of 0 means, as in
 PASCAL3D+, that only the coarse viewpoint is valid: the coarse angles, theta 0, distance
-5 and the box centre are used (``coarse_viewpoint``). The crop then follows the
-PASCAL3D+ rule (scale ``distance / 5``, centred on the principal point). ObjectNet3D has
+5 and the box centre are used (``coarse_viewpoint``), and as in PASCAL3D+ such an object
+is scaled to 224 pixels on its box's shorter side (the crop's focal is the annotated one).
+Otherwise the crop follows the PASCAL3D+ rule (scale ``distance / 5``, centred on the
+principal point). ObjectNet3D has
 no published crop sizes: they are derived per class from the annotations
 (:func:`~nemopose.data.prepare.common.auto_crop_size`) unless ``crop_size`` is given.
 """
@@ -111,15 +114,18 @@ def objectnet_pose(obj, path, bbox) -> tuple[SourcePose, tuple[str, ...], dict]:
         principal = ((x1 + x2) / 2.0, (y1 + y2) / 2.0)
     else:
         principal = (vp["px"], vp["py"])
+    # without a distance the box sets the scale (as in PASCAL3D+), and the crop's
+    # camera is the distance-5 one that scale aims at: crop focal = annotated focal
+    rate = resize_rate(0.0, bbox) if coarse_only else resize_rate(distance)
     pose = SourcePose(
         azimuth=math.radians(azimuth),
         elevation=math.radians(elevation),
         theta=math.radians(theta),
         distance=distance,
-        focal=focal,
+        focal=focal / rate if coarse_only else focal,
         viewport=viewport,
         principal=principal,
-        rate=resize_rate(distance),
+        rate=rate,
     )
     if coarse_only:
         return pose, tuple(fallbacks) + ("coarse_viewpoint",), {"pose_source": "coarse"}
@@ -180,14 +186,15 @@ class ObjectNetTask:
             if self.objects == "first" and category in taken:
                 batch.ignored.append((category, self.split, "further_object"))
                 continue
-            taken.add(category)
             rid = self.id if self.objects == "first" else f"{self.id}_{obj.index}"
             try:
                 bbox, cad_index = check_object(obj, annotation, subtypes[category])
                 pose, fallbacks, extra = objectnet_pose(obj, annotation, bbox)
             except Skip as skip:
+                # counted; with objects="first" the class's next object may stand in
                 batch.problems.append(skip.problem(category, self.split, rid))
                 continue
+            taken.add(category)
             extra.update(
                 {
                     "dataset": "objectnet3d",

@@ -74,7 +74,12 @@ def _mask(value) -> np.ndarray | None:
         array = array[:, :, 0]
     if array.ndim != 2 or array.size == 0 or array.dtype.kind not in "biuf":
         return None
-    return array != 0
+    if array.dtype.kind == "b":
+        return array
+    # A grey mask (0-255, or a soft 0-1 one) is cut at half its range: its anti-aliased
+    # rim is not object. A 0/1 or 0/255 mask reads the same either way.
+    full = 255.0 if float(array.max()) > 1.0 else 1.0
+    return array > full / 2
 
 
 def read_occlusion_file(path) -> OcclusionAnnotation:
@@ -116,12 +121,12 @@ def read_occlusion_file(path) -> OcclusionAnnotation:
 def read_occluded_list(path) -> list[tuple[str, str]]:
     """``(id, file name)`` of each line of a ``lists/<cls>FGL<k>_BGL<k>.txt``, in order.
 
-    Lines are ``<id>.JPEG``; the id is the name without its extension. Blank lines are
-    skipped.
+    Lines are ``<id>.JPEG``; the id is the name without its extension. A line without an
+    extension is taken as an id (``<id>.JPEG``). Blank lines are skipped.
     """
     items = []
     for line in Path(path).read_text(encoding="utf-8", errors="replace").splitlines():
         name = line.strip()
         if name:
-            items.append((Path(name).stem if Path(name).suffix else name, name))
+            items.append((Path(name).stem, name) if Path(name).suffix else (name, f"{name}.JPEG"))
     return items

@@ -17,7 +17,8 @@ Objects with ``distance == 0`` have only a coarse viewpoint. As in the published
 preparation they are kept (``coarse_fallback``, the default): the coarse azimuth /
 elevation are used, theta 0, the scale fallback ``224 / min(box side)``, the principal
 point at the box centre, and the record's camera is the distance-5 camera the
-normalisation aims at. With ``coarse_fallback=False`` they are skipped (``coarse_only``).
+normalisation aims at (a focal or viewport of 0, which only the fine fit needs, takes
+its default). With ``coarse_fallback=False`` they are skipped (``coarse_only``).
 """
 
 from __future__ import annotations
@@ -122,14 +123,18 @@ def pascal_pose(obj, path, bbox, coarse_fallback: bool = True) -> tuple[SourcePo
     distance = required("distance")
     focal = optional("focal", 1.0)
     viewport = optional("viewport", PASCAL3D_VIEWPORT)
-    if focal <= 0 or viewport <= 0:
-        bad = "focal" if focal <= 0 else "viewport"
-        raise Skip("missing_field", path, f"viewpoint.{bad} must be positive; got {vp.get(bad)}", obj.field_name(f"viewpoint.{bad}"))
     if distance <= 0:
         if not coarse_fallback:
             raise Skip(
                 "coarse_only", path, f"distance is {distance}: only the coarse viewpoint is annotated", obj.field_name("viewpoint.distance")
             )
+        # only the coarse fields are valid here, so a focal or viewport of 0 is no error
+        if focal <= 0:
+            focal = 1.0
+            fallbacks.append("focal")
+        if viewport <= 0:
+            viewport = PASCAL3D_VIEWPORT
+            fallbacks.append("viewport")
         azimuth = required("azimuth_coarse")
         elevation = required("elevation_coarse")
         rate = resize_rate(0.0, bbox)
@@ -147,6 +152,9 @@ def pascal_pose(obj, path, bbox, coarse_fallback: bool = True) -> tuple[SourcePo
             rate=rate,
         )
         return pose, tuple(fallbacks) + ("coarse_viewpoint",), {"pose_source": "coarse"}
+    if focal <= 0 or viewport <= 0:
+        bad = "focal" if focal <= 0 else "viewport"
+        raise Skip("missing_field", path, f"viewpoint.{bad} must be positive; got {vp.get(bad)}", obj.field_name(f"viewpoint.{bad}"))
     azimuth = required("azimuth")
     elevation = required("elevation")
     px, py = required("px"), required("py")
