@@ -155,6 +155,11 @@ def test_azimuth_bins_of_the_unseen_pose_split(degrees, seen):
     assert azimuth_is_seen(math.radians(degrees)) is seen
 
 
+def test_a_tiny_negative_azimuth_is_seen():
+    assert math.degrees(-1e-18) % 360.0 == 360.0  # what the wrap alone would give
+    assert azimuth_is_seen(-1e-18) is True
+
+
 def test_split_seen_unseen_partitions_in_order():
     records = [make_record(id=str(k), azimuth=math.radians(d)) for k, d in enumerate([10, 60, 170, 250, 330])]
     seen, unseen = split_seen_unseen(records)

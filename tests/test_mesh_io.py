@@ -128,6 +128,9 @@ def test_off_counts_on_the_next_line_and_glued(tmp_path):
     for m in (a, b, c):
         assert m.faces.tolist() == [[0, 1, 2]]
         assert m.num_vertices == 3
+    bom = tmp_path / "bom.off"  # as some Windows tools save text
+    bom.write_bytes("\ufeffOFF\n3 1 0\n".encode("utf-8") + body.encode())
+    assert read_off(bom).faces.tolist() == [[0, 1, 2]]
 
 
 def test_off_coff_vertex_colours_ignored(tmp_path):

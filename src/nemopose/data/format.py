@@ -598,6 +598,8 @@ def read_category_meshes(root, category: str, mesh_type: str, count: int) -> lis
 def azimuth_is_seen(azimuth: float) -> bool:
     """True when ``azimuth`` (radians, any range) lies in a seen bin (front or rear)."""
     deg = math.degrees(float(azimuth)) % 360.0
+    if deg >= 360.0:  # a tiny negative angle rounds up to 360, which no bin holds
+        deg = 0.0
     return any(lo <= deg < hi for lo, hi in SEEN_AZIMUTH_BINS_DEG)
 
 

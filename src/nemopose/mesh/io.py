@@ -82,7 +82,7 @@ def load_mat(path) -> dict:
 
 def _lines(path: Path):
     """Yield ``(line_number, tokens)`` for every line with content (``#`` comments removed)."""
-    with open(path, encoding="utf-8", errors="replace") as fh:
+    with open(path, encoding="utf-8-sig", errors="replace") as fh:  # -sig: a leading BOM is no header
         for number, raw in enumerate(fh, start=1):
             content = raw.split("#", 1)[0].split()
             if content:
