@@ -352,3 +352,21 @@ def test_an_unknown_split_or_category_is_refused_before_the_run_folder_is_made(t
     with pytest.raises(Exception, match="is empty"):
         train(tiny(empty), tmp_path / "d")
     assert (tmp_path / "d").is_dir()
+
+
+def test_a_dataset_handed_in_must_be_the_one_the_config_names(toy_root, tmp_path):
+    from nemopose.data import PreparedDataset
+
+    cfg = tiny(toy_root, max_steps=1)
+    multi = PreparedDataset(toy_root, "box", "train", mesh_type="multi_cuboid")
+    for field, value, needle in (
+        ("mesh_type", "single_cuboid", "mesh_type 'multi_cuboid' but the config says 'single_cuboid'"),
+        ("split", "test", "split 'train' but the config says 'test'"),
+        ("data", str(tmp_path), "config.data is"),
+        ("data", "", "config.data is"),
+    ):
+        with pytest.raises(ConfigError, match=needle):
+            Trainer(replace(cfg, **{field: value}), tmp_path / field, dataset=multi)
+        assert not (tmp_path / field).exists()  # refused before the run folder is made
+    result = train(cfg, tmp_path / "ok", dataset=multi)  # the one it names: trains
+    assert result.step == 1 and load_checkpoint(tmp_path / "ok")["step"] == 1

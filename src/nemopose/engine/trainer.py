@@ -407,6 +407,22 @@ class StepTrainer:
         D.shutdown_distributed(self.ctx)
 
 
+def _check_dataset_matches(config: TrainConfig, dataset) -> None:
+    """A dataset handed to :class:`Trainer` must be the one ``config`` (and so the run
+    folder's ``config.json`` and checkpoints) names; ConfigError naming the field if not."""
+    given = {"category": dataset.category, "split": dataset.split, "mesh_type": dataset.mesh_type}
+    for name, value in given.items():
+        if getattr(config, name) != value:
+            raise ConfigError(
+                f"the dataset given has {name} {value!r} but the config says {getattr(config, name)!r}; "
+                f"set config.{name} to match (it is what the run folder records)"
+            )
+    if not config.data or Path(config.data).resolve() != Path(dataset.root).resolve():
+        raise ConfigError(
+            f"the dataset given is under {dataset.root} but config.data is {config.data}; set config.data to match"
+        )
+
+
 class Trainer(StepTrainer):
     """Builds everything a run needs and trains it (see the module docstring).
 
@@ -416,7 +432,9 @@ class Trainer(StepTrainer):
         resume: continue from the latest checkpoint of ``run_dir`` (start fresh when
             there is none); without it ``run_dir`` must not hold checkpoints.
         dataset: an opened :class:`~nemopose.data.PreparedDataset` to use instead of
-            opening ``config.data`` (its meshes and crop size are used).
+            opening ``config.data`` (its meshes and crop size are used); it must be the
+            split that ``config`` names (data, category, split, mesh type), which is
+            what the run folder records.
 
     Raises:
         ConfigError: inconsistent settings, a run folder that already holds a run, or
@@ -429,6 +447,8 @@ class Trainer(StepTrainer):
 
             config.check_ready()
             check_split(config.data, config.category, config.split, config.mesh_type)  # before the run folder is made
+        else:
+            _check_dataset_matches(config, dataset)
         self.run_dir = Path(run_dir)
         self.ctx = D.init_distributed(config.device)
         try:
