@@ -1,6 +1,7 @@
 """PreparedDataset: loader round trip, projected vertices and visibility, cache, errors, collate."""
 
 import json
+import logging
 
 import numpy as np
 import pytest
@@ -165,7 +166,7 @@ def test_collate_pads_vertices_and_works_with_a_dataloader(root):
     assert batch["azimuth"].dtype == torch.float32 and batch["has_object_mask"].dtype == torch.bool
 
 
-def test_errors_name_the_file_and_field(root):
+def test_errors_name_the_file_and_field(root, caplog):
     with pytest.raises(PreparedFormatError, match="no split 'test'"):
         PreparedDataset(root, "box", "test")
     with pytest.raises(PreparedFormatError, match="no category 'car'"):
@@ -185,6 +186,12 @@ def test_errors_name_the_file_and_field(root):
     write_records(root / "box" / "train" / "records.jsonl", [record("r0", cad_index=3)])
     with pytest.raises(PreparedFormatError, match="cad_index 3 > num_subtypes 2"):
         PreparedDataset(root, "box", "train", mesh_type=None)
+    # records the manifest does not count: the records file is what is used, with a warning
+    write_records(root / "box" / "train" / "records.jsonl", [record("r0")])
+    listed = json.loads((root / "manifest.json").read_text())["categories"]["box"]["splits"]["train"]
+    with caplog.at_level(logging.WARNING, logger="nemopose.data.dataset"):
+        assert len(PreparedDataset(root, "box", "train", mesh_type=None)) == 1
+    assert "holds 1 records but" in caplog.text and f"lists {listed} for split 'train'" in caplog.text
     (root / "box" / "meshes" / "cad" / "02.off").unlink()
     with pytest.raises(PreparedFormatError, match="02.off.*does not exist"):
         read_category_meshes(root, "box", "cad", 2)

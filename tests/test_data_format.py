@@ -70,6 +70,9 @@ def test_records_round_trip_keeps_extra_fields(tmp_path):
         ("occlusion", 1.5, "fraction"),
         ("level", 4, "0-3"),
         ("image", "", "relative path"),
+        ("elevation", 15.0, "radians.*degrees"),  # an angle written in degrees
+        ("azimuth", -350.0, "radians"),
+        ("theta", 12.0, "radians"),
     ],
 )
 def test_malformed_records_name_file_line_and_field(tmp_path, field, value, message):
@@ -127,6 +130,8 @@ def test_manifest_round_trip(tmp_path):
         (lambda m: m["categories"]["car"].update(num_subtypes=0), "categories.car.num_subtypes", "positive"),
         (lambda m: m["categories"]["car"]["meshes"].update(sphere=1), "categories.car.meshes", "unknown mesh types"),
         (lambda m: m.update(categories={}), "categories", "non-empty"),
+        (lambda m: m["categories"]["car"]["meshes"].update(cad=2), "categories.car.meshes.cad", "2 cad meshes for 3 subtypes"),
+        (lambda m: m["categories"]["car"]["meshes"].update(single_cuboid=3), "categories.car.meshes.single_cuboid", "expected 1"),
     ],
 )
 def test_bad_manifests_name_the_field(tmp_path, edit, field, message):

@@ -18,7 +18,7 @@ from nemopose.data.format import read_records
 from nemopose.engine.toydata import write_toy_dataset
 from nemopose.eval.evaluate import EvalError
 from nemopose.eval.figures import OCCLUDER_COLOURS, loss_landscapes, mesh_overlay, occluder_image
-from nemopose.eval.visualize import infer, letterbox, visualize
+from nemopose.eval.visualize import estimate_poses, infer, letterbox, visualize
 from nemopose.eval.evaluate import build_solver
 from nemopose.geometry import PascalCamera
 from nemopose.mesh import cuboid_mesh
@@ -155,6 +155,27 @@ def test_infer_finds_the_poses_of_plain_images(toy, tmp_path):
         assert (tmp_path / f"{record.id}_overlay.png").is_file()
     lines = (tmp_path / "poses.jsonl").read_text().splitlines()
     assert [json.loads(line)["file"] for line in lines] == [r["file"] for r in rows]
+
+
+def test_estimate_poses_of_in_memory_images_equals_infer_on_their_files(toy, tmp_path):
+    records = read_records(toy / "box" / "train" / "records.jsonl")
+    files = sorted((toy / "box" / "train" / "images").iterdir())
+    config = PoseConfig(translation=True, steps=20)
+    model = oracle_model(toy)
+    on_files = infer(model, files, tmp_path, pose_config=config, viewport=records[0].viewport, device="cpu", overlays=False)
+    pil = [Image.open(f) for f in files]
+    arrays = [np.asarray(im.convert("RGBA")) for im in pil]  # (H, W, 4): the alpha is dropped
+    for images in (pil, arrays):
+        rows = estimate_poses(model, images, pose_config=config, viewport=records[0].viewport, batch_size=2, device="cpu")
+        assert rows == [{k: v for k, v in r.items() if k not in ("file", "overlay")} for r in on_files]
+    grey = np.asarray(pil[0].convert("L"))
+    from nemopose.eval.visualize import _as_rgb
+
+    assert np.array_equal(_as_rgb(grey, 0), np.repeat(grey[:, :, None], 3, axis=2))  # (H, W): grey
+    for bad, needle in ((grey.astype(np.float32), "images\\[1\\]: .*shape \\(128, 128\\) and dtype float32"),
+                        ("a.png", "images\\[1\\]: .*got str")):
+        with pytest.raises(EvalError, match=needle):
+            estimate_poses(model, [grey, bad], device="cpu")
 
 
 def test_cli_infer_rejects_files_that_are_not_images(tmp_path):

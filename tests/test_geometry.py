@@ -29,7 +29,7 @@ def pix(camera, point):
     return camera.to_pixels(torch.tensor([point], dtype=torch.float64))[0, 0]
 
 
-# ---- convention pins (each sign worked out by hand from method-facts.md) -------------
+# ---- convention pins (each sign worked out by hand from the PASCAL3D+ camera, docs/conventions.md) -------------
 
 
 def test_camera_centre_signs():

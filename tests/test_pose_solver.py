@@ -268,6 +268,13 @@ def test_bad_inputs_name_the_field():
         solver.solve(torch.zeros(1, D, 16, 42), PRINCIPAL, subtype=torch.tensor([1]))
     with pytest.raises(SolverInputError, match="principal"):
         solver.solve(torch.zeros(2, D, 16, 42), torch.zeros(3, 2))
+    unit = torch.nn.functional.normalize(torch.randn(1, D, 16, 42, generator=torch.Generator().manual_seed(0)), dim=1)
+    solver.solve(unit.to(torch.bfloat16).float(), PRINCIPAL)  # bfloat16 rounding is within the tolerance
+    for scale in (3.0, 0.2):  # a backbone without its normalisation
+        with pytest.raises(SolverInputError, match=r"unit feature vectors.*672 of 672 cells.*normalize"):
+            solver.solve(unit * scale, PRINCIPAL)
+        with pytest.raises(SolverInputError, match="unit feature vectors"):
+            solver.losses_at(unit[0] * scale, PascalCamera(*(torch.tensor([v]) for v in (1.0, 0.2, 0.1, 5.0)), PRINCIPAL), stride=8)
 
 
 @pytest.mark.parametrize("translation, clutter, given", [(True, True, False), (False, False, True)])

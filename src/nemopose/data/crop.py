@@ -1,6 +1,6 @@
 """The PASCAL3D+ crop rule, shared by the synthetic benchmark and real-data preparation.
 
-The published NeMo numbers use this preparation (see ``method-facts.md``):
+The published NeMo numbers use this preparation (the paper's release):
 
 1. resize the whole image by ``rate = distance / 5`` so that every object appears as it
    would at distance 5 (fallback when ``distance <= 0``: ``rate = 224 / min(box side)``);

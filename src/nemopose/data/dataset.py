@@ -177,6 +177,10 @@ class PreparedDataset(torch.utils.data.Dataset):
         self.category_dir = self.root / category
         self.records_file = records_path(self.root, category, split)
         self.records = read_records(self.records_file)
+        listed = info.splits.get(split)
+        if listed is not None and listed != len(self.records):  # the records file is what counts
+            log.warning("%s holds %d records but %s lists %d for split %r; using the records",
+                        self.records_file, len(self.records), self.root / "manifest.json", listed, split)
         for n, r in enumerate(self.records):
             if r.cad_index > info.num_subtypes:
                 raise PreparedFormatError(

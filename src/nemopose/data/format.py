@@ -350,6 +350,9 @@ class Record:
         values["image"] = image
         for name in cls._FLOATS:
             values[name] = number(name, get(name))
+        for name in ("azimuth", "elevation", "theta"):  # a full turn of slack: wrapped or not
+            if abs(values[name]) > 2 * math.pi + 1e-6:
+                fail(name, f"expected radians (at most 2 pi in size); got {values[name]} (degrees? use math.radians)")
         if values["distance"] <= 0:
             fail("distance", f"must be positive; got {values['distance']}")
         if values["focal"] <= 0 or values["viewport"] <= 0:
@@ -527,6 +530,12 @@ def read_manifest(root) -> Manifest:
         unknown = set(entry["meshes"]) - set(MESH_TYPES)
         if unknown:
             raise PreparedFormatError(path, f"unknown mesh types {sorted(unknown)} (known: {list(MESH_TYPES)})", f"{prefix}.meshes")
+        for mesh_type, count in entry["meshes"].items():  # one mesh per subtype; a single cuboid for all
+            wanted = 1 if mesh_type == "single_cuboid" else nsub
+            if count != wanted:
+                raise PreparedFormatError(
+                    path, f"{count} {mesh_type} meshes for {nsub} subtypes (expected {wanted})", f"{prefix}.meshes.{mesh_type}"
+                )
         categories[name] = CategoryInfo(
             crop_size=(size[0], size[1]), num_subtypes=nsub, meshes=dict(entry["meshes"]), splits=dict(entry["splits"])
         )

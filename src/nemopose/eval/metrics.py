@@ -1,4 +1,4 @@
-"""Pose metrics and the tables that report them (``method-facts.md``, "Evaluation").
+"""Pose metrics and the tables that report them (as the NeMo paper reports them).
 
 * error: the geodesic angle between the predicted and the ground-truth rotation
   ``R = Rz(theta) Rx(elevation - pi/2) Rz(-azimuth)`` (``nemopose.geometry``);

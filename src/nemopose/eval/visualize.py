@@ -34,7 +34,7 @@ from .figures import loss_landscapes, mesh_overlay, occluder_image, predicted_of
 
 log = logging.getLogger(__name__)
 
-__all__ = ["visualize", "infer", "IMAGE_SUFFIXES", "letterbox"]
+__all__ = ["visualize", "infer", "estimate_poses", "IMAGE_SUFFIXES", "letterbox"]
 
 #: the files ``infer`` takes from a folder (a file named on its own may be any format Pillow reads)
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
@@ -199,6 +199,103 @@ def _read_rgb(path: Path) -> np.ndarray:
         raise EvalError(f"{path}: not a readable image ({err})") from err
 
 
+def _as_rgb(image, index: int) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of an in-memory image: a PIL image (any mode, EXIF
+    orientation applied) or a uint8 array (H, W), (H, W, 3) or (H, W, 4)."""
+    from PIL import Image, ImageOps
+
+    from ..data.format import rgb_array
+
+    if isinstance(image, Image.Image):
+        return rgb_array(ImageOps.exif_transpose(image))
+    array = np.asarray(image) if isinstance(image, np.ndarray) else None
+    if array is None or array.dtype != np.uint8 or not (array.ndim == 2 or (array.ndim == 3 and array.shape[2] in (3, 4))):
+        got = f"an array of shape {array.shape} and dtype {array.dtype}" if array is not None else type(image).__name__
+        raise EvalError(f"images[{index}]: expected a PIL image or a uint8 array (H, W), (H, W, 3) or (H, W, 4); got {got}")
+    if array.ndim == 2:
+        return np.repeat(array[:, :, None], 3, axis=2)
+    return np.ascontiguousarray(array[:, :, :3])
+
+
+def _inference_camera(trained, focal, viewport) -> tuple[float, float]:
+    """The ``(focal, viewport)`` to solve with: those given, else the checkpoint's training
+    camera, else PASCAL3D+'s."""
+    default_focal, default_viewport = trained.camera or (PASCAL3D_FOCAL, PASCAL3D_VIEWPORT)
+    return (default_focal if focal is None else float(focal), default_viewport if viewport is None else float(viewport))
+
+
+def _solve_rgb(trained, solver, rgb: list, focal: float, viewport: float, device):
+    """Letterbox (H, W, 3) uint8 images into the model's crop and solve them in one batch.
+
+    Returns ``(rows, crops, result)``: per image the fields of ``poses.jsonl`` but
+    ``file`` and ``overlay``; the (B, H, W, 3) float crops; the solver's result."""
+    H, W = trained.crop_size
+    crops, frames = [], []
+    for image in rgb:
+        crop, scale, offset = letterbox(image, (H, W))
+        crops.append(crop)
+        frames.append((scale, offset))
+    images = torch.from_numpy(np.stack(crops)).permute(0, 3, 1, 2).float()
+    with torch.no_grad():
+        features = trained.extractor(images.to(device))
+    result = solver.solve(features, torch.tensor([W / 2, H / 2]), focal, viewport, subtype=None)
+    rows = []
+    for (scale, (x0, y0)), rec in zip(frames, result.records()):
+        px, py = rec["principal"]
+        rows.append(dict(
+            **rec,
+            azimuth_deg=math.degrees(rec["azimuth"]),
+            elevation_deg=math.degrees(rec["elevation"]),
+            theta_deg=math.degrees(rec["theta"]),
+            centre=[(px - x0) / scale, (py - y0) / scale],
+            focal=focal,
+            viewport=viewport,
+        ))
+    return rows, crops, result
+
+
+def estimate_poses(
+    model,
+    images: Sequence,
+    *,
+    pose_config=None,
+    clutter_centers: int = 1,
+    focal: float | None = None,
+    viewport: float | None = None,
+    batch_size: int = 8,
+    device: str = "auto",
+) -> list[dict]:
+    """Poses of in-memory images (video frames, PIL images): :func:`infer` without files.
+
+    Args:
+        model: a run folder, checkpoint file or loaded
+            :class:`~nemopose.engine.checkpoint.TrainedNeMo` (then ``device`` is where
+            its tensors are).
+        images: PIL images (any mode; EXIF orientation applied) or uint8 arrays
+            (H, W), (H, W, 3) RGB or (H, W, 4) RGBA, of any size: each is scaled to fit the
+            model's crop as :func:`infer` does.
+        pose_config: the solver's settings (default: ``PoseConfig(translation=True)``).
+        focal, viewport: the camera (None: the checkpoint's training camera).
+    Returns:
+        One dict per image, in order, with the fields of ``infer``'s ``poses.jsonl``
+        except ``file`` and ``overlay`` (``docs/outputs.md``): angles in radians and
+        ``*_deg``, ``distance``, ``subtype``, ``loss``, ``principal`` (crop pixels),
+        ``centre`` (the object centre in the image's own pixels), ``focal``, ``viewport``.
+    Raises:
+        EvalError: an image that is neither, naming its index.
+    """
+    from ..pose import PoseConfig
+
+    rgb = [_as_rgb(image, k) for k, image in enumerate(images)]  # every image checked before any is solved
+    trained, dev = _load_model(model, device)
+    focal, viewport = _inference_camera(trained, focal, viewport)
+    solver = build_solver(trained, pose_config or PoseConfig(translation=True), dev, clutter_centers)
+    rows = []
+    for start in range(0, len(rgb), batch_size):
+        rows.extend(_solve_rgb(trained, solver, rgb[start : start + batch_size], focal, viewport, dev)[0])
+    return rows
+
+
 def infer(
     checkpoint,
     inputs,
@@ -237,9 +334,7 @@ def infer(
 
     pose_config = pose_config or PoseConfig(translation=True)
     trained, dev = _load_model(checkpoint, device)
-    default_focal, default_viewport = trained.camera or (PASCAL3D_FOCAL, PASCAL3D_VIEWPORT)
-    focal = default_focal if focal is None else float(focal)
-    viewport = default_viewport if viewport is None else float(viewport)
+    focal, viewport = _inference_camera(trained, focal, viewport)
     files = image_files(inputs)
     out_dir = Path(out_dir)
     poses_file = out_dir / "poses.jsonl"
@@ -272,42 +367,24 @@ def infer(
         bar = tqdm(total=len(todo), desc="infer", unit="img")
     unreadable = []
     for start in range(0, len(todo), batch_size):
-        crops, frames, part = [], [], []
+        rgb, part = [], []
         for path in todo[start : start + batch_size]:
             try:
-                image = _read_rgb(path)
+                rgb.append(_read_rgb(path))
             except EvalError as err:
                 log.warning("skipped %s", err)
                 unreadable.append(path)
                 continue
-            crop, scale, offset = letterbox(image, (H, W))
-            crops.append(crop)
-            frames.append((scale, offset))
             part.append(path)
             names[path] = _overlay_name(path.stem, taken)
         if bar is not None:
             bar.update(len(todo[start : start + batch_size]) - len(part))
         if not part:
             continue
-        images = torch.from_numpy(np.stack(crops)).permute(0, 3, 1, 2).float()
-        with torch.no_grad():
-            features = trained.extractor(images.to(dev))
-        result = solver.solve(features, torch.tensor([W / 2, H / 2]), focal, viewport, subtype=None)
+        solved, crops, result = _solve_rgb(trained, solver, rgb, focal, viewport, dev)
         rows = []
-        for b, (path, rec) in enumerate(zip(part, result.records())):
-            scale, (x0, y0) = frames[b]
-            px, py = rec["principal"]
-            row = dict(
-                file=str(path),
-                **rec,
-                azimuth_deg=math.degrees(rec["azimuth"]),
-                elevation_deg=math.degrees(rec["elevation"]),
-                theta_deg=math.degrees(rec["theta"]),
-                centre=[(px - x0) / scale, (py - y0) / scale],
-                focal=focal,
-                viewport=viewport,
-                overlay=names[path] if overlays else None,
-            )
+        for b, (path, rec) in enumerate(zip(part, solved)):
+            row = dict(file=str(path), **rec, overlay=names[path] if overlays else None)
             if overlays:
                 overlay = mesh_overlay(crops[b], trained.meshes[rec["subtype"]], _camera(rec, focal, viewport))
                 occ = occluder_image(result.silhouette[b].numpy(), result.occluder[b].numpy(), (H, W))

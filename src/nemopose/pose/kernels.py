@@ -8,8 +8,8 @@ product with ``F`` is linear in the features, so at a covered pixel ``p`` drawn 
 
     s_obj(p) = <sum_k b_k theta_{v_k}, F_p> = sum_k b_k sim[v_k, p]
 
-and ``s_obj = 0`` where no face covers ``p``. The clutter-robust loss of
-``method-facts.md``, ``L = 1 - mean_p max(s_obj, s_clu) + mean_p s_clu`` over all
+and ``s_obj = 0`` where no face covers ``p``. The clutter-robust loss (``objective.py``),
+``L = 1 - mean_p max(s_obj, s_clu) + mean_p s_clu`` over all
 ``N`` feature pixels, splits into a constant and a sum over covered pixels only::
 
     L = 1 - (T + S) / N,   T = sum_p relu(-s_clu[p]),

@@ -1,4 +1,4 @@
-"""The clutter-robust render-and-compare objective (``method-facts.md``, "Inference").
+"""The clutter-robust render-and-compare objective (NeMo, ICLR 2021, and its release).
 
 For a feature map ``F`` (D, h, w) of unit vectors, a mesh with vertex features
 ``theta`` (V, D) and a clutter model ``c`` (K, D), at a pose whose rendering has

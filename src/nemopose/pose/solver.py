@@ -1,4 +1,4 @@
-"""Batched render-and-compare pose estimation (``method-facts.md``, "Inference").
+"""Batched render-and-compare pose estimation (NeMo, ICLR 2021, and its release).
 
 For each image: extract the feature map once (the caller does), score every pose of the
 initial grid (pre-rendered once per mesh and reused for every image), keep the best,
@@ -321,7 +321,17 @@ class PoseSolver:
     def _check_features(self, features: torch.Tensor) -> torch.Tensor:
         if features.dim() != 4 or features.shape[1] != self.feature_dim:
             raise SolverInputError(f"expected features of shape (B, {self.feature_dim}, h, w); got {tuple(features.shape)}")
-        return features.detach().to(self.device, torch.float32)
+        features = features.detach().to(self.device, torch.float32)
+        # The objective compares cosines: other lengths change what it means, silently.
+        # Zero vectors (masked cells) pass; the tolerance leaves room for bfloat16 features.
+        norms = features.norm(dim=1)
+        off = ((norms - 1).abs() > 0.05) & (norms > 1e-6)
+        if bool(off.any()):  # one device sync per call
+            raise SolverInputError(
+                f"expected unit feature vectors along dim 1; {int(off.sum())} of {norms.numel()} cells have norms in "
+                f"[{float(norms.min()):.3g}, {float(norms.max()):.3g}] (apply torch.nn.functional.normalize(features, dim=1))"
+            )
+        return features
 
     def _per_image(self, value, name: str, B: int, shape=()) -> torch.Tensor:
         t = torch.as_tensor(value, dtype=torch.float64)

@@ -2,7 +2,7 @@
 
 ``scipy.io.loadmat(path)`` (default options) gives ``mat['record']``, a (1, 1) struct;
 ``rec = mat['record'][0, 0]``; ``rec['objects']`` has shape (1, n) and each field of
-object ``i`` is a small 2-D array (see ``dataset-formats.md``)::
+object ``i`` is a small 2-D array::
 
     rec['filename'][0]                      image file name
     rec['imgsize'][0]                       [W, H, depth]

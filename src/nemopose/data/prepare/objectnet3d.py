@@ -1,6 +1,6 @@
 """``nemopose prepare objectnet3d``: ObjectNet3D -> prepared format.
 
-Layout (``dataset-formats.md``)::
+Layout of the release::
 
     Images/<id>.JPEG   Annotations/<id>.mat   (one file per image, objects of all classes)
     Image_sets/{train,val,test}.txt, classes.txt   CAD/off/<cls>/NN.off

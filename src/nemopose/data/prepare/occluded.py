@@ -1,6 +1,6 @@
 """OccludedPASCAL3D+: the occluded copies of the PASCAL3D+ ImageNet val images.
 
-Layout (``dataset-formats.md``)::
+Layout of the release::
 
     images/<cls>FGL<k>_BGL<k>/<id>.JPEG
     annotations/<cls>FGL<k>_BGL<k>/<id>.npz

@@ -1,6 +1,6 @@
 """``nemopose prepare pascal3d``: PASCAL3D+ release 1.1 (and OccludedPASCAL3D+) -> prepared format.
 
-The preparation the published NeMo numbers use (``method-facts.md``, "Data preparation"):
+The preparation the published NeMo numbers use (the paper's release):
 
 * only the ImageNet subset: ``Image_sets/<cls>_imagenet_train.txt`` -> ``train``,
   ``..._val.txt`` -> ``test``; only object 0 of each image;
