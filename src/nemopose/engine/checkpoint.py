@@ -204,7 +204,10 @@ class TrainedNeMo:
     """A trained NeMo model of one category, ready for render-and-compare.
 
     Attributes:
-        extractor: the :class:`~nemopose.model.FeatureExtractor`, in eval mode.
+        extractor: the :class:`~nemopose.model.FeatureExtractor`, in eval mode. One
+            built by hand may hold any module that maps (B, 3, H, W) RGB in [0, 1] to
+            (B, D, H / 8, W / 8) unit features, D the banks' feature size; ``evaluate``,
+            ``infer`` and ``estimate_poses`` take it as it is.
         mesh_model: the :class:`~nemopose.model.NeuralMeshModel` (vertex banks per
             subtype + clutter bank), in eval mode.
         meshes: one :class:`~nemopose.mesh.Mesh` per subtype, in subtype (bank) order:
