@@ -277,6 +277,25 @@ def test_bad_inputs_name_the_field():
             solver.losses_at(unit[0] * scale, PascalCamera(*(torch.tensor([v]) for v in (1.0, 0.2, 0.1, 5.0)), PRINCIPAL), stride=8)
 
 
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_a_refinement_step_turns_the_camera_alike_whatever_the_crop_focal(backend):
+    # Adam's first step moves every parameter by lr: the camera centre is held as C / f,
+    # as in the release's fixed-focal frame, so a crop of a far object (focal 2.5) is
+    # refined at the same angular pace as one at focal 1 (with C itself, 2.5 x slower)
+    mesh = _mesh(n=150)
+    bank = _bank(mesh, 3)
+    features, _, _ = _scene(mesh, bank, [1.0], [0.2], [0.1], [5.0], seed=4)
+    config = PoseConfig(steps=1, backend=backend)
+    solver = PoseSolver([mesh], [bank], CLUTTER, config, category="car")
+    for focal in (1.0, 2.5):
+        result = solver.solve(features, PRINCIPAL, focal=focal)
+        start = solver.grid[result.init_index]  # (1, 3): azimuth, elevation, theta
+        before = camera_position(start[:, 0], start[:, 1], torch.tensor([solver.start_distance], dtype=torch.float64))
+        after = camera_position(result.azimuth, result.elevation, result.distance / focal)
+        torch.testing.assert_close((after - before).abs(), torch.full((1, 3), config.lr, dtype=torch.float64), rtol=1e-3, atol=1e-6)
+        assert abs(float(result.theta[0] - start[0, 2])) == pytest.approx(config.lr, rel=1e-3)
+
+
 @pytest.mark.parametrize("translation, clutter, given", [(True, True, False), (False, False, True)])
 def test_the_torch_path_on_each_device_equals_the_cpu_kernels(device, translation, clutter, given):
     # the path CUDA runs (torch backend, float32 there) against the fused CPU kernels:

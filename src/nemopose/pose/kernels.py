@@ -411,8 +411,9 @@ def _rotations(azimuth, elevation, theta, R, dR_da, dR_de, dR_dt):
 @numba.njit(cache=True)
 def _refine_element(
     b,
-    params,  # (B, P) float64: camera centre C (3), theta[, shift (2) in feature cells]; updated in place
+    params,  # (B, P) float64: camera centre C / f (3), theta[, shift (2) in feature cells]; updated in place
     base_principal,  # (B, 2) float64 principal point in feature pixels before the shift
+    distance_scale,  # (B,) float64: the crop focal f; the camera centre is f * params[b, :3]
     steps,
     lr,
     lr_decay,
@@ -437,7 +438,7 @@ def _refine_element(
         x, y, z, theta = params[b, 0], params[b, 1], params[b, 2], params[b, 3]
         r2 = x * x + y * y
         h = math.sqrt(r2)
-        d = math.sqrt(r2 + z * z)
+        d = math.sqrt(r2 + z * z)  # the distance at focal 1
         azimuth = math.atan2(x, -y)
         elevation = math.atan2(z, h)
         _rotations(azimuth, elevation, theta, Rm, dR_da, dR_de, dR_dt)
@@ -446,7 +447,7 @@ def _refine_element(
                 R[b, i, j] = Rm[i, j]
         t[b, 0] = 0.0
         t[b, 1] = 0.0
-        t[b, 2] = -d
+        t[b, 2] = -d * distance_scale[b]
         principal[b, 0] = base_principal[b, 0] + (params[b, 4] if P > 4 else 0.0)
         principal[b, 1] = base_principal[b, 1] + (params[b, 5] if P > 4 else 0.0)
         _objective_element(
@@ -455,7 +456,7 @@ def _refine_element(
             False, out_sum, out_grad_R, out_grad_t, out_grad_principal, out_face, out_obj,
         )
         # chain rule to the parameters: dS/d(a, e, theta) = <dS/dR, dR/d(a, e, theta)>,
-        # dS/dd = -dS/dt_z; a = atan2(x, -y), e = atan2(z, |xy|), d = |C| give
+        # dS/dd = -f dS/dt_z; a = atan2(x, -y), e = atan2(z, |xy|), d = |C| give
         # da/dx = -y/r2, da/dy = x/r2, de/dz = h/d2, de/dh = -z/d2 (dh/dx = x/h), dd/dC = C/d
         g_a = 0.0
         g_e = 0.0
@@ -466,7 +467,7 @@ def _refine_element(
                 g_a += g * dR_da[i, j]
                 g_e += g * dR_de[i, j]
                 g_t += g * dR_dt[i, j]
-        g_d = -out_grad_t[b, 2]
+        g_d = -out_grad_t[b, 2] * distance_scale[b]
         d2 = d * d
         grad[0] = g_a * (-y / r2) + g_e * (-z / d2) * (x / h) + g_d * x / d
         grad[1] = g_a * (x / r2) + g_e * (-z / d2) * (y / h) + g_d * y / d
@@ -496,7 +497,7 @@ def _refine_element(
 def refine_kernel(
     start,
     stop,
-    params, base_principal, steps, lr, lr_decay, lr_decay_every, beta1, beta2, eps, grad_scale,
+    params, base_principal, distance_scale, steps, lr, lr_decay, lr_decay_every, beta1, beta2, eps, grad_scale,
     vertices, num_vertices, mesh_index, R, t, principal, focal_pixels, faces, face_start, face_end,
     height, width, znear, min_depth, sim, s_clu, base, sim_index, use_clutter,
     out_sum, out_grad_R, out_grad_t, out_grad_principal, out_face, out_obj,
@@ -504,7 +505,7 @@ def refine_kernel(
     """The whole Adam refinement of elements ``start:stop`` (GIL released)."""
     for b in range(start, stop):
         _refine_element(
-            b, params, base_principal, steps, lr, lr_decay, lr_decay_every, beta1, beta2, eps, grad_scale,
+            b, params, base_principal, distance_scale, steps, lr, lr_decay, lr_decay_every, beta1, beta2, eps, grad_scale,
             vertices, num_vertices, mesh_index, R, t, principal, focal_pixels, faces, face_start, face_end,
             height, width, znear, min_depth, sim, s_clu, base, sim_index, use_clutter, out_sum, out_grad_R,
             out_grad_t, out_grad_principal, out_face, out_obj,

@@ -250,14 +250,15 @@ class _CoveredSumNumba(torch.autograd.Function):
         )
 
 
-def refine_fused(params, base_principal, camera, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_index, *,
-                 steps: int, lr: float, lr_decay: float, lr_decay_every: int, betas, eps: float, znear=1e-3):
+def refine_fused(params, base_principal, distance_scale, camera, mesh_set: MeshSet, mesh_index, scores: ImageScores,
+                 sim_index, *, steps: int, lr: float, lr_decay: float, lr_decay_every: int, betas, eps: float, znear=1e-3):
     """The whole Adam refinement in one CPU kernel call (``kernels.refine_kernel``).
 
     Args:
-        params: (E, 4) or (E, 6) start parameters (camera centre, theta[, shift in
-            feature cells]); not modified.
+        params: (E, 4) or (E, 6) start parameters (camera centre divided by the crop
+            focal, theta[, shift in feature cells]); not modified.
         base_principal: (E, 2) principal point in feature pixels before the shift.
+        distance_scale: (E,) the crop focal ``f``: the camera centre is ``f * params[:, :3]``.
         camera: the start camera in feature pixels (its focal length is used).
         steps, lr, lr_decay, lr_decay_every, betas, eps: the Adam settings
             (``PoseConfig``); the loss is ``L = 1 - (T + S) / N`` per element.
@@ -272,7 +273,8 @@ def refine_fused(params, base_principal, camera, mesh_set: MeshSet, mesh_index, 
     args = _kernel_args(camera.R_cam_obj, camera.t_cam_obj, camera.principal, camera.focal_pixels, mesh_set, mesh_index,
                         scores, sim_index, znear)
     run_in_threads(
-        refine_kernel, E, work.numpy(), base_principal.detach().to(torch.float64).contiguous().numpy(), int(steps), float(lr),
+        refine_kernel, E, work.numpy(), base_principal.detach().to(torch.float64).contiguous().numpy(),
+        distance_scale.detach().to(torch.float64).contiguous().numpy(), int(steps), float(lr),
         float(lr_decay), int(lr_decay_every), float(betas[0]), float(betas[1]), float(eps), -1.0 / scores.num_pixels,
         *args, np.empty(E), np.empty((E, 3, 3)), np.empty((E, 3)), np.empty((E, 2)),
         np.empty((1, 1), dtype=np.int64), np.empty((1, 1), dtype=np.float32),

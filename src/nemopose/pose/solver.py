@@ -16,9 +16,13 @@ loss depends only on its own parameters), so the result is the same at any batch
 
 Parameters (as in the published release): the camera centre ``C`` in the CAD frame
 (3 numbers) and the in-plane rotation ``theta``; optionally a 2D shift of the principal
-point, in feature cells, for images whose object is not centred. From ``C``:
-``distance = |C|``, ``azimuth = atan2(C_x, -C_y)``, ``elevation = atan2(C_z, |C_xy|)``
-(the inverse of :func:`nemopose.geometry.camera_position`).
+point, in feature cells, for images whose object is not centred. The centre is held
+divided by the crop's focal ``f`` (``C / f``, about the class distance ``D`` for every
+crop), because Adam moves each parameter by about ``lr`` per step: in the release's
+frame (one fixed focal, objects scaled to distance 5) that is the same angle for every
+image, whereas ``C`` itself (``|C| = D f``) would turn a crop of a far object (large
+``f``) more slowly. From ``C``: ``distance = |C|``, ``azimuth = atan2(C_x, -C_y)``,
+``elevation = atan2(C_z, |C_xy|)`` (the inverse of :func:`nemopose.geometry.camera_position`).
 
 Intrinsics are the annotation's (focal, viewport, principal point), scaled to the
 feature map by ``1 / stride``. The initial grid is rendered once per (mesh, principal
@@ -481,7 +485,10 @@ class PoseSolver:
 
     # ------------------------------------------------------------------ projection
     def _camera(self, params: torch.Tensor, elements: _Elements, stride: float) -> PascalCamera:
+        # params hold C / f: Adam's steps (about lr per coordinate) then mean the same
+        # angle for every crop focal, as in the release's fixed-focal frame
         azimuth, elevation, distance = pose_from_camera_position(params[:, :3])
+        distance = distance * elements.focal
         principal = elements.principal
         if self.config.translation:
             principal = principal + params[:, 4:6] * stride
@@ -559,7 +566,7 @@ class PoseSolver:
         init_losses = self._score_grid(scores, el, stride, shift)  # (E, G)
         init_loss, init_index = init_losses.min(dim=1)
         start = self.grid.to(self.device, self.dtype)[init_index]  # (E, 3)
-        C = camera_position(start[:, 0], start[:, 1], self.start_distance * el.focal)
+        C = camera_position(start[:, 0], start[:, 1], torch.full_like(el.focal, self.start_distance))  # at focal 1
         n_params = 6 if cfg.translation else 4
         params = torch.zeros(E, n_params, dtype=self.dtype, device=self.device)
         params[:, :3] = C
@@ -603,7 +610,7 @@ class PoseSolver:
             with torch.no_grad():
                 camera = self._camera(params, el, stride)
             out = refine_fused(
-                params, el.principal / stride, camera, self.mesh_set, el.mesh, scores, sim_index, steps=cfg.steps,
+                params, el.principal / stride, el.focal, camera, self.mesh_set, el.mesh, scores, sim_index, steps=cfg.steps,
                 lr=cfg.lr, lr_decay=cfg.lr_decay, lr_decay_every=cfg.lr_decay_every, betas=cfg.betas, eps=cfg.eps,
                 znear=cfg.znear,
             )
