@@ -128,10 +128,10 @@ def test_pretrained_weights_are_loaded_from_torch_hub(monkeypatch):
     torch.testing.assert_close(m.layer4[1].conv2.weight, reference["layer4.1.conv2.weight"], rtol=0, atol=0)
 
     requested.clear()
-    # resnet50 asks for its own (V2) file; a file holding resnet18's weights is named as such
+    # resnet50 asks for its own (V1) file; a file holding resnet18's weights is named as such
     with pytest.raises(PretrainedWeightsUnavailable, match=r"resnet50-.*\.pth: does not hold the ImageNet weights of resnet50"):
         FeatureExtractor("resnet50", "imagenet")
-    assert requested == [torchvision.models.ResNet50_Weights.IMAGENET1K_V2.url]
+    assert requested == [torchvision.models.ResNet50_Weights.IMAGENET1K_V1.url]  # the release's weights
 
 
 def test_a_corrupt_cached_weights_file_is_named(monkeypatch, tmp_path):

@@ -68,7 +68,8 @@ def _torchvision_resnet(backbone: str, pretrained: str, progress: bool) -> nn.Mo
     import torchvision.models as tvm
 
     if backbone == "resnet50":
-        net, weights = tvm.resnet50(weights=None), tvm.ResNet50_Weights.IMAGENET1K_V2
+        # V1: the weights of torchvision's old pretrained=True, which the published release used
+        net, weights = tvm.resnet50(weights=None), tvm.ResNet50_Weights.IMAGENET1K_V1
     elif backbone == "resnet18":
         net, weights = tvm.resnet18(weights=None), tvm.ResNet18_Weights.IMAGENET1K_V1
     else:  # pragma: no cover - checked by the caller
@@ -126,7 +127,7 @@ class FeatureExtractor(nn.Module):
     Args:
         backbone: ``'resnet50'`` (the paper's) or ``'resnet18'`` (small, for CPU work).
         pretrained: ``'imagenet'`` loads torchvision's ImageNet weights (ResNet50:
-            ``IMAGENET1K_V2``, ResNet18: ``IMAGENET1K_V1``) from the torch hub cache or the
+            ``IMAGENET1K_V1`` each, as the release's ``pretrained=True``) from the torch hub cache or the
             network, raising :class:`PretrainedWeightsUnavailable` when neither works;
             ``'none'`` starts from random weights.
         feature_dim: length of the output feature vectors (128 in the paper).
