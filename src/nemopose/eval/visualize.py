@@ -15,7 +15,8 @@ viewport 3000); a model trained on ``synth --image-scale s`` data expects viewpo
 ``3000 s``. Output: ``poses.jsonl`` (one line per file, angles in radians and degrees)
 and ``<stem>_overlay.png`` (the crop with the mesh at the predicted pose, beside the
 occluder map). A rerun into the same folder solves only the images not yet in
-``poses.jsonl``.
+``poses.jsonl``. ``estimate_poses`` does the same for images in memory (PIL images or
+uint8 arrays) and returns the rows, writing nothing.
 """
 
 from __future__ import annotations
