@@ -55,7 +55,8 @@ BUS_MESHES = [asymmetric_mesh(scale=(0.07, 0.03, 0.03), nose=0.01, subdivisions=
 
 TRAIN = {
     "n0_good1": dict(azimuth=30, elevation=15, theta=5, distance=5.0, px=80, py=60, cad=1),
-    "n0_good2": dict(azimuth=200, elevation=10, theta=-10, distance=4.5, px=50, py=55, cad=2),
+    # annotated past a full turn: the records hold azimuth 200 and theta -10, the same rotation
+    "n0_good2": dict(azimuth=560, elevation=10, theta=350, distance=4.5, px=50, py=55, cad=2),
     "n0_good3": dict(azimuth=100, elevation=20, theta=EMPTY, distance=5.5, px=95, py=65, cad=1),
     "n0_coarse": dict(azimuth=0, elevation=0, theta=0, distance=0.0, px=0, py=0, cad=1, azimuth_coarse=45, elevation_coarse=10),
     "n0_noaz": dict(azimuth=EMPTY, elevation=10, theta=0, distance=5.0, px=80, py=60, cad=1),
@@ -301,10 +302,11 @@ def test_crop_is_centred_on_the_principal_point_and_the_pose_projects_onto_the_o
         r = dataset.records[i]
         spec = specs[r.id]
         assert tuple(sample["principal"].tolist()) == (W / 2, H / 2)
-        # degrees -> radians at the edge, the annotated pose kept.
-        assert r.azimuth == pytest.approx(math.radians(spec["azimuth"]))
+        # degrees -> radians at the edge, the annotated pose kept (azimuth in [0, 360),
+        # theta in (-180, 180])
+        assert r.azimuth == pytest.approx(math.radians(spec["azimuth"] % 360))
         assert r.elevation == pytest.approx(math.radians(spec["elevation"]))
-        assert r.theta == pytest.approx(math.radians(drawn_pose(spec)["theta"]))
+        assert r.theta == pytest.approx(math.radians(180 - (180 - drawn_pose(spec)["theta"]) % 360))
         assert r.distance == spec["distance"] and r.viewport == 3000.0
         rate = spec["distance"] / 5.0
         assert r.focal == pytest.approx(rate) and r.extra["resize_rate"] == pytest.approx(rate)

@@ -594,9 +594,11 @@ class ImageJob:
         record = Record(
             id=plan.id,
             image=image_name(plan.split, plan.id),
-            azimuth=plan.pose.azimuth,
+            # the same rotation with the angles in their ranges ([0, 2 pi), (-pi, pi]): an
+            # annotated azimuth of 370 degrees is 10, and records hold at most 2 pi
+            azimuth=_wrapped(plan.pose.azimuth, "0,2pi"),
             elevation=plan.pose.elevation,
-            theta=plan.pose.theta,
+            theta=_wrapped(plan.pose.theta, "-pi,pi"),
             distance=plan.pose.distance,
             principal=window.principal_crop,
             focal=window.crop_focal(plan.pose.focal),
@@ -610,6 +612,15 @@ class ImageJob:
             extra=extra,
         )
         return _Outcome(plan.key, record=record.to_json(), notes=tuple(sorted(set(notes))))
+
+
+def _wrapped(angle: float, wrap: str) -> float:
+    """``angle`` (radians) wrapped as :func:`nemopose.geometry.wrap_angle` does."""
+    import torch
+
+    from ...geometry import wrap_angle
+
+    return float(wrap_angle(torch.tensor(float(angle), dtype=torch.float64), wrap))
 
 
 def _box_fraction(mask: np.ndarray, bbox) -> float:
