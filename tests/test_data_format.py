@@ -72,7 +72,7 @@ def test_records_round_trip_keeps_extra_fields(tmp_path):
         ("image", "", "relative path"),
         ("elevation", 15.0, "radians.*degrees"),  # an angle written in degrees
         ("azimuth", -350.0, "radians"),
-        ("theta", 12.0, "radians"),
+        ("theta", 13.0, "at most 4 pi"),
     ],
 )
 def test_malformed_records_name_file_line_and_field(tmp_path, field, value, message):

@@ -409,3 +409,14 @@ def test_device_cuda_without_cuda_is_a_one_line_error(tmp_path, command):
     result = CliRunner().invoke(main, args + ["--device", "cuda"])
     assert result.exit_code == 1 and "CUDA is not available" in result.output, result.output
     assert result.exception is None or isinstance(result.exception, SystemExit)
+
+
+def test_a_loaded_model_is_solved_where_its_weights_are(toy, monkeypatch):
+    from nemopose.engine import distributed
+    from nemopose.eval.visualize import _load_model
+
+    # as if "auto" meant a GPU: a model loaded on the CPU still runs on the CPU
+    monkeypatch.setattr(distributed, "resolve_device", lambda name, local_rank=0: torch.device("meta"))
+    model = replace(oracle_model(toy), extractor=torch.nn.Conv2d(3, 8, 1))
+    assert _load_model(model, "auto")[1] == torch.device("cpu")
+    assert _load_model(model, "meta")[1] == torch.device("meta")  # asked for: as asked

@@ -296,10 +296,11 @@ def test_a_refinement_step_turns_the_camera_alike_whatever_the_crop_focal(backen
         assert abs(float(result.theta[0] - start[0, 2])) == pytest.approx(config.lr, rel=1e-3)
 
 
-@pytest.mark.parametrize("translation, clutter, given", [(True, True, False), (False, False, True)])
-def test_the_torch_path_on_each_device_equals_the_cpu_kernels(device, translation, clutter, given):
+@pytest.mark.parametrize("translation, clutter, given, focal", [(True, True, False, 1.0), (False, False, True, 2.5)])
+def test_the_torch_path_on_each_device_equals_the_cpu_kernels(device, translation, clutter, given, focal):
     # the path CUDA runs (torch backend, float32 there) against the fused CPU kernels:
-    # translation, no clutter model, subtype search and losses_at included
+    # translation, no clutter model, subtype search, a crop focal other than 1 (the
+    # refinement's C / f) and losses_at included
     boxes = [_mesh(n=100), _mesh(lo=(-0.2, -0.25, -0.35), hi=(0.2, 0.25, 0.35), n=100)]
     banks = [_bank(boxes[0], 41), _bank(boxes[1], 42)]
     poses = {k: v[:2] for k, v in POSES.items()}
@@ -312,7 +313,7 @@ def test_the_torch_path_on_each_device_equals_the_cpu_kernels(device, translatio
     for where, backend in (("cpu", "numba"), (device, "torch")):
         config = PoseConfig(steps=30, init_samples=12, translation=translation, clutter=clutter, backend=backend)
         solvers[backend] = PoseSolver(boxes, banks, CLUTTER if clutter else None, config, category="car", device=where)
-        results[backend] = solvers[backend].solve(features.to(where), PRINCIPAL, subtype=subtype, stride=STRIDE)
+        results[backend] = solvers[backend].solve(features.to(where), PRINCIPAL, focal=focal, subtype=subtype, stride=STRIDE)
     fused, loop = results["numba"], results["torch"]
     tol = 1e-8 if device.type == "cpu" else 2e-3  # float64 on the CPU, float32 on CUDA
     assert fused.subtype.tolist() == loop.subtype.tolist() == [0, 1]

@@ -240,6 +240,11 @@ def test_read_occlusion_file(tmp_path):
     grey[0, 0] = 2  # noise
     assert np.array_equal(read_occlusion_file(write_occlusion_npz(tmp_path / "g.npz", occluder, grey)).object_mask, obj)
     assert np.array_equal(read_occlusion_file(write_occlusion_npz(tmp_path / "h.npz", occluder, obj.astype(np.uint8))).object_mask, obj)
+    soft = obj * 0.9
+    soft[3, 4:12] = 0.2  # a soft float mask: cut at 0.5
+    assert np.array_equal(read_occlusion_file(write_occlusion_npz(tmp_path / "s.npz", occluder, soft)).object_mask, obj)
+    for labels in (obj.astype(np.uint8) * 2, obj * 0.4):  # label values, a faint mask: nonzero counts
+        assert np.array_equal(read_occlusion_file(write_occlusion_npz(tmp_path / "l.npz", occluder, labels)).object_mask, obj)
     np.savez(tmp_path / "c.npz", mask=obj)
     with pytest.raises(OcclusionFileError) as info:
         read_occlusion_file(tmp_path / "c.npz")

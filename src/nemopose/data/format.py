@@ -350,9 +350,11 @@ class Record:
         values["image"] = image
         for name in cls._FLOATS:
             values[name] = number(name, get(name))
-        for name in ("azimuth", "elevation", "theta"):  # a full turn of slack: wrapped or not
-            if abs(values[name]) > 2 * math.pi + 1e-6:
-                fail(name, f"expected radians (at most 2 pi in size); got {values[name]} (degrees? use math.radians)")
+        # Angles written in degrees are refused. The rotations (azimuth, theta) may lie a
+        # turn past their range, as records prepared before the angles were wrapped do.
+        for name, turns in (("azimuth", 2), ("elevation", 1), ("theta", 2)):
+            if abs(values[name]) > turns * 2 * math.pi + 1e-6:
+                fail(name, f"expected radians (at most {2 * turns} pi in size); got {values[name]} (degrees? use math.radians)")
         if values["distance"] <= 0:
             fail("distance", f"must be positive; got {values['distance']}")
         if values["focal"] <= 0 or values["viewport"] <= 0:

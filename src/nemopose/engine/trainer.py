@@ -713,7 +713,7 @@ class Trainer(StepTrainer):
         if non_finite > 0:
             last = f"; the last checkpoint is {self.last_checkpoint}" if self.last_checkpoint else ""
             if self.scaler is not None:  # the scaler guards the backward pass, not the forward
-                last += "; float16 autocast can overflow in the forward pass, where bfloat16 (--amp-dtype bfloat16) cannot"
+                last += "; float16 autocast can overflow in the forward pass, which bfloat16 (--amp-dtype bfloat16) rarely does"
             raise NonFiniteLossError(
                 f"non-finite loss at step {step + 1} (epoch {epoch}); stopping before the optimiser step{last}",
                 step=step + 1,

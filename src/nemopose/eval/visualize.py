@@ -45,6 +45,10 @@ def _load_model(checkpoint, device):
     from ..engine.checkpoint import TrainedNeMo, load_for_inference
     from ..engine.distributed import resolve_device
 
+    if isinstance(checkpoint, TrainedNeMo) and device == "auto":
+        # a loaded model is solved where its weights are
+        weights = next(iter(checkpoint.extractor.parameters()), None) if hasattr(checkpoint.extractor, "parameters") else None
+        return checkpoint, weights.device if weights is not None else torch.device("cpu")
     dev = resolve_device(device) if isinstance(device, str) else torch.device(device)
     trained = checkpoint if isinstance(checkpoint, TrainedNeMo) else load_for_inference(checkpoint, dev)
     return trained, dev
@@ -270,8 +274,8 @@ def estimate_poses(
 
     Args:
         model: a run folder, checkpoint file or loaded
-            :class:`~nemopose.engine.checkpoint.TrainedNeMo` (then ``device`` is where
-            its tensors are).
+            :class:`~nemopose.engine.checkpoint.TrainedNeMo` (``device="auto"`` then
+            solves where its weights are).
         images: PIL images (any mode; EXIF orientation applied) or uint8 arrays
             (H, W), (H, W, 3) RGB or (H, W, 4) RGBA, of any size: each is scaled to fit the
             model's crop as :func:`infer` does.

@@ -250,15 +250,17 @@ class _CoveredSumNumba(torch.autograd.Function):
         )
 
 
-def refine_fused(params, base_principal, distance_scale, camera, mesh_set: MeshSet, mesh_index, scores: ImageScores,
-                 sim_index, *, steps: int, lr: float, lr_decay: float, lr_decay_every: int, betas, eps: float, znear=1e-3):
+def refine_fused(params, base_principal, camera, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_index, *,
+                 steps: int, lr: float, lr_decay: float, lr_decay_every: int, betas, eps: float, znear=1e-3,
+                 distance_scale=None):
     """The whole Adam refinement in one CPU kernel call (``kernels.refine_kernel``).
 
     Args:
         params: (E, 4) or (E, 6) start parameters (camera centre divided by the crop
             focal, theta[, shift in feature cells]); not modified.
         base_principal: (E, 2) principal point in feature pixels before the shift.
-        distance_scale: (E,) the crop focal ``f``: the camera centre is ``f * params[:, :3]``.
+        distance_scale: (E,) the crop focal ``f``: the camera centre is ``f * params[:, :3]``
+            (None: ones, i.e. ``params`` holds the centre itself).
         camera: the start camera in feature pixels (its focal length is used).
         steps, lr, lr_decay, lr_decay_every, betas, eps: the Adam settings
             (``PoseConfig``); the loss is ``L = 1 - (T + S) / N`` per element.
@@ -270,6 +272,8 @@ def refine_fused(params, base_principal, distance_scale, camera, mesh_set: MeshS
     work = params.detach().to(torch.float64).clone().contiguous()
     if E == 0 or steps == 0:
         return work
+    if distance_scale is None:
+        distance_scale = torch.ones(E, dtype=torch.float64)
     args = _kernel_args(camera.R_cam_obj, camera.t_cam_obj, camera.principal, camera.focal_pixels, mesh_set, mesh_index,
                         scores, sim_index, znear)
     run_in_threads(

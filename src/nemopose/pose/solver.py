@@ -329,7 +329,7 @@ class PoseSolver:
         # The objective compares cosines: other lengths change what it means, silently.
         # Zero vectors (masked cells) pass; the tolerance leaves room for bfloat16 features.
         norms = features.norm(dim=1)
-        off = ((norms - 1).abs() > 0.05) & (norms > 1e-6)
+        off = ~torch.isfinite(norms) | (((norms - 1).abs() > 0.05) & (norms > 1e-6))
         if bool(off.any()):  # one device sync per call
             raise SolverInputError(
                 f"expected unit feature vectors along dim 1; {int(off.sum())} of {norms.numel()} cells have norms in "
@@ -610,9 +610,9 @@ class PoseSolver:
             with torch.no_grad():
                 camera = self._camera(params, el, stride)
             out = refine_fused(
-                params, el.principal / stride, el.focal, camera, self.mesh_set, el.mesh, scores, sim_index, steps=cfg.steps,
+                params, el.principal / stride, camera, self.mesh_set, el.mesh, scores, sim_index, steps=cfg.steps,
                 lr=cfg.lr, lr_decay=cfg.lr_decay, lr_decay_every=cfg.lr_decay_every, betas=cfg.betas, eps=cfg.eps,
-                znear=cfg.znear,
+                znear=cfg.znear, distance_scale=el.focal,
             )
             return out.to(params.dtype)
         m = torch.zeros_like(params)

@@ -431,6 +431,10 @@ class _Outcome:
 _SIGNATURE_KEY = "nemopose-crop"
 
 
+#: version of the rule that reads OccludedPASCAL3D+ masks; 2: grey masks cut at half range
+MASK_RULE = 2
+
+
 def _signature(*parts) -> str:
     """A short hash of what a crop depends on, stored in the file to validate a resume."""
     return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode("utf-8")).hexdigest()[:16]
@@ -573,7 +577,8 @@ class ImageJob:
                 extra["background_occlusion"] = float((background & occluder).sum() / max(int(background.sum()), 1))
             if occ.source is not None:
                 extra["occluded_source"] = occ.source
-            mask_sig = _signature("mask", self._geometry(plan, size), plan.extra.get("occlusion_annotation"))
+            # MASK_RULE: how the .npz masks are read (occluded._mask); a change remakes the files
+            mask_sig = _signature("mask", MASK_RULE, self._geometry(plan, size), plan.extra.get("occlusion_annotation"))
             occluder_rel = mask_name(plan.split, plan.id, "occluder")
             masks = [(occluder_rel, occluder)]
             if object_mask is not None:

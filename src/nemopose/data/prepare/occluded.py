@@ -76,10 +76,13 @@ def _mask(value) -> np.ndarray | None:
         return None
     if array.dtype.kind == "b":
         return array
-    # A grey mask (0-255, or a soft 0-1 one) is cut at half its range: its anti-aliased
-    # rim is not object. A 0/1 or 0/255 mask reads the same either way.
-    full = 255.0 if float(array.max()) > 1.0 else 1.0
-    return array > full / 2
+    # A grey mask (0-255, or a soft 0-1 float one) is cut at half its range: its
+    # anti-aliased rim is not object. Anything else (0/1, labels such as 0/2, a soft mask
+    # that never reaches half) counts every nonzero value, so no mask comes out empty.
+    top = float(array.max())
+    full = 255.0 if top > 1.0 else 1.0
+    grey = top > full / 2 and (array.dtype.kind == "f" or top > 127)
+    return array > full / 2 if grey else array != 0
 
 
 def read_occlusion_file(path) -> OcclusionAnnotation:
