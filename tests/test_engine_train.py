@@ -370,3 +370,29 @@ def test_a_dataset_handed_in_must_be_the_one_the_config_names(toy_root, tmp_path
         assert not (tmp_path / field).exists()  # refused before the run folder is made
     result = train(cfg, tmp_path / "ok", dataset=multi)  # the one it names: trains
     assert result.step == 1 and load_checkpoint(tmp_path / "ok")["step"] == 1
+
+
+def test_a_feature_extractor_of_your_own_trains_resumes_and_loads(toy_root, tmp_path):
+    from custom_extractor import TinyNet
+
+    from nemopose.eval import estimate_poses
+    from nemopose.pose import PoseConfig
+
+    cfg = tiny(toy_root, extractor="custom_extractor:tiny", max_steps=2, checkpoint_every=1)
+    train(cfg, tmp_path / "run")
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["extractor"] == "custom_extractor:tiny"
+    assert train(replace(cfg, max_steps=3), tmp_path / "run", resume=True).step == 3  # rebuilt from the config
+    model = load_for_inference(tmp_path / "run")
+    assert isinstance(model.extractor, TinyNet)
+    (pose,) = estimate_poses(model, [np.zeros((64, 64, 3), np.uint8)], pose_config=PoseConfig(steps=2))
+    assert np.isfinite(pose["azimuth"])
+    for name, needle in (
+        ("custom_extractor:unnormalized", "norms in .*expected unit vectors"),
+        ("custom_extractor:stride_four", r"shape \(4, 16, 16, 16\).*expected \(4, 16, 8, 8\)"),
+        ("custom_extractor:not_a_module", "returned int, not a torch.nn.Module"),
+        ("custom_extractor:nothing", "has no 'nothing'"),
+        ("no_such_module:f", "cannot import no_such_module"),
+        ("custom_extractor", "expected 'package.module:function'"),
+    ):
+        with pytest.raises(ConfigError, match=needle):
+            train(replace(cfg, extractor=name), tmp_path / name.replace(":", "-"))

@@ -78,6 +78,13 @@ class TrainConfig:
         "Start the backbone from a NeMo checkpoint (file or run folder) instead of --pretrained, e.g. another mesh "
         "type's run; the feature banks start afresh. Empty: no.",
     )
+    extractor: str = _f(
+        "",
+        "A feature extractor of your own, as 'package.module:function': called as function(config, pretrained) "
+        "(pretrained: 'imagenet' or 'none') it returns an nn.Module mapping (B, 3, H, W) RGB in [0, 1] to "
+        "(B, feature_dim, H/8, W/8) unit features; it must be importable wherever the run is loaded. "
+        "Empty: the ResNet of --backbone with its decoder.",
+    )
     feature_dim: int = _f(128, "Length of the unit feature vectors (128 in the paper).")
     decoder_channels: tuple[int, ...] = _f(
         (), "Widths of the two decoder stages (comma-separated; empty: the backbone's default, 512,256 for resnet50)."
@@ -192,10 +199,13 @@ class TrainConfig:
         )
 
     def build_extractor(self, pretrained: str | None = None, progress: bool = True):
-        """The :class:`nemopose.model.FeatureExtractor` of this config (``pretrained``
-        overrides the config's initialisation, e.g. ``'none'`` before loading weights)."""
+        """The feature extractor of this config: :class:`nemopose.model.FeatureExtractor`,
+        or the ``extractor`` factory's module (``pretrained`` overrides the config's
+        initialisation, e.g. ``'none'`` before loading weights)."""
         from ..model import FeatureExtractor
 
+        if self.extractor:
+            return _custom_extractor(self, pretrained or self.pretrained)
         return FeatureExtractor(
             backbone=self.backbone,
             pretrained=pretrained or self.pretrained,
@@ -277,6 +287,29 @@ def check_field_type(kind, value, where: str) -> None:
             raise ConfigError(f"{where} must be a list of integers; got {value!r}")
     else:  # pragma: no cover - a new field of an unsupported type
         raise TypeError(f"unsupported config field type {kind} for {where}")
+
+
+def _custom_extractor(config: "TrainConfig", pretrained: str):
+    """``config.extractor`` ('package.module:function') imported and called; ConfigError
+    naming the field when it cannot be imported or does not return a module."""
+    import importlib
+
+    import torch.nn as nn
+
+    where = f"extractor {config.extractor!r}"
+    module_name, _, function_name = config.extractor.partition(":")
+    if not module_name or not function_name:
+        raise ConfigError(f"{where}: expected 'package.module:function'")
+    try:
+        factory = getattr(importlib.import_module(module_name), function_name)
+    except ImportError as err:
+        raise ConfigError(f"{where}: cannot import {module_name} ({err}); it must be importable (on PYTHONPATH)") from err
+    except AttributeError:
+        raise ConfigError(f"{where}: module {module_name} has no {function_name!r}") from None
+    extractor = factory(config, pretrained)
+    if not isinstance(extractor, nn.Module):
+        raise ConfigError(f"{where}: returned {type(extractor).__name__}, not a torch.nn.Module")
+    return extractor
 
 
 def config_from_json(obj: Any, path="<config>") -> TrainConfig:

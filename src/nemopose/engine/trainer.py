@@ -545,6 +545,7 @@ class Trainer(StepTrainer):
         self.model = D.wrap_ddp(extractor, ctx, broadcast_buffers=config.batch_norm == "local")
         self.last_checkpoint = Path(state["path"]) if state is not None else None  # read_run_checkpoint adds it
         self.last_metrics: dict = {}
+        self._features_checked = False
 
         def write_config():
             self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -562,13 +563,29 @@ class Trainer(StepTrainer):
         except CheckpointError as err:
             raise ConfigError(f"--init-from: {err}") from err
         saved = config_from_json(source["config"], f"{source['path']} (field 'config')")
-        for name in ("backbone", "feature_dim", "decoder_channels"):
+        for name in ("backbone", "extractor", "feature_dim", "decoder_channels"):
             if getattr(saved, name) != getattr(config, name):
                 raise ConfigError(
                     f"--init-from {source['path']}: its {name} is {getattr(saved, name)!r}, this run's is "
                     f"{getattr(config, name)!r} (field 'config.{name}')"
                 )
         extractor.load_state_dict(source["extractor"])
+
+    def _check_features(self, features: torch.Tensor, images: torch.Tensor) -> None:
+        """The extractor's output is (B, feature_dim, H / stride, W / stride) unit vectors
+        (one device sync, at the first step); ConfigError naming the extractor if not."""
+        cfg, stride = self.config, self.loss_config.stride
+        name = f"the extractor {cfg.extractor!r}" if cfg.extractor else f"the {cfg.backbone} extractor"
+        B, _, H, W = images.shape
+        want = (B, cfg.feature_dim, H // stride, W // stride)
+        if tuple(features.shape) != want:
+            raise ConfigError(f"{name} gave features of shape {tuple(features.shape)} for images {tuple(images.shape)}; "
+                              f"expected {want} (stride {stride}, feature_dim {cfg.feature_dim})")
+        norms = features.detach().float().norm(dim=1)
+        if not bool(((norms - 1).abs() <= 0.05).all()):
+            raise ConfigError(f"{name} gave feature vectors of norms in [{float(norms.min()):.3g}, {float(norms.max()):.3g}]; "
+                              "expected unit vectors (end it with torch.nn.functional.normalize(x, dim=1))")
+        self._features_checked = True
 
     def _set_train_mode(self) -> None:
         self.model.train()
@@ -692,6 +709,8 @@ class Trainer(StepTrainer):
             with sync:
                 with torch.autocast(device_type=dev.type, dtype=self.amp_dtype, enabled=self.use_amp):
                     features = self.model(images)
+                if not self._features_checked:  # once per run: a custom extractor's contract
+                    self._check_features(features, images)
                 t = tick("forward", t)
                 out = contrastive_loss(features.float(), verts, visible, subtype, self.bank, self.loss_config, background_cells=cells)
                 w_vis = float(local[k, 0]) / n_vis
