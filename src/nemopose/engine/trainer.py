@@ -709,7 +709,7 @@ class Trainer(StepTrainer):
             with sync:
                 with torch.autocast(device_type=dev.type, dtype=self.amp_dtype, enabled=self.use_amp):
                     features = self.model(images)
-                if not self._features_checked:  # once per run: a custom extractor's contract
+                if not self._features_checked:  # once per run: the extractor's contract (--extractor)
                     self._check_features(features, images)
                 t = tick("forward", t)
                 out = contrastive_loss(features.float(), verts, visible, subtype, self.bank, self.loss_config, background_cells=cells)

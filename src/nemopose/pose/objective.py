@@ -259,11 +259,11 @@ def refine_fused(params, base_principal, camera, mesh_set: MeshSet, mesh_index, 
         params: (E, 4) or (E, 6) start parameters (camera centre divided by the crop
             focal, theta[, shift in feature cells]); not modified.
         base_principal: (E, 2) principal point in feature pixels before the shift.
-        distance_scale: (E,) the crop focal ``f``: the camera centre is ``f * params[:, :3]``
-            (None: ones, i.e. ``params`` holds the centre itself).
         camera: the start camera in feature pixels (its focal length is used).
         steps, lr, lr_decay, lr_decay_every, betas, eps: the Adam settings
             (``PoseConfig``); the loss is ``L = 1 - (T + S) / N`` per element.
+        distance_scale: (E,) the crop focal ``f``: the camera centre is ``f * params[:, :3]``
+            (None: ones, i.e. ``params`` holds the centre itself).
     Returns:
         (E, P) float64 parameters after ``steps`` updates.
     """
