@@ -36,3 +36,14 @@ def stride_four(config, pretrained):
 
 def not_a_module(config, pretrained):
     return 3
+
+
+class _ZeroFirstColumn(TinyNet):
+    def forward(self, images):
+        out = super().forward(images).clone()
+        out[..., 0] = 0.0  # masked cells: zero vectors, which the contract allows
+        return out
+
+
+def zero_column(config, pretrained):
+    return _ZeroFirstColumn(config.feature_dim)

@@ -382,6 +382,10 @@ def test_a_feature_extractor_of_your_own_trains_resumes_and_loads(toy_root, tmp_
     train(cfg, tmp_path / "run")
     assert json.loads((tmp_path / "run" / "config.json").read_text())["extractor"] == "custom_extractor:tiny"
     assert train(replace(cfg, max_steps=3), tmp_path / "run", resume=True).step == 3  # rebuilt from the config
+    # ... and from the run folder's config.json alone, as `nemopose train --resume` does
+    result = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "run"), "--resume", "--max-steps", "4"])
+    assert result.exit_code == 0, result.output
+    assert load_checkpoint(tmp_path / "run")["step"] == 4
     model = load_for_inference(tmp_path / "run")
     assert isinstance(model.extractor, TinyNet)
     (pose,) = estimate_poses(model, [np.zeros((64, 64, 3), np.uint8)], pose_config=PoseConfig(steps=2))
@@ -396,3 +400,7 @@ def test_a_feature_extractor_of_your_own_trains_resumes_and_loads(toy_root, tmp_
     ):
         with pytest.raises(ConfigError, match=needle):
             train(replace(cfg, extractor=name), tmp_path / name.replace(":", "-"))
+    assert train(replace(cfg, extractor="custom_extractor:zero_column", max_steps=1), tmp_path / "zeros").step == 1
+    # fine-tuning between runs of one extractor: the unused backbone setting does not matter
+    tuned = train(replace(cfg, backbone="resnet50", init_from=str(tmp_path / "run"), max_steps=1), tmp_path / "tuned")
+    assert tuned.step == 1

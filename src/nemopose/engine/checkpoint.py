@@ -257,7 +257,9 @@ def load_for_inference(path_or_run_dir, device="cpu") -> TrainedNeMo:
     """Load a checkpoint (a file, or a run directory's latest) for inference.
 
     Nothing else is needed: the meshes, banks, weights and settings are all inside.
-    Raises :class:`CheckpointError` naming the file when it is missing or malformed.
+    Raises :class:`CheckpointError` naming the file when it is missing or malformed, and
+    :class:`~nemopose.engine.config.ConfigError` when its ``extractor`` (a module of
+    your own) cannot be imported here.
     """
     from ..mesh import Mesh
 

@@ -82,7 +82,8 @@ class TrainConfig:
         "",
         "A feature extractor of your own, as 'package.module:function': called as function(config, pretrained) "
         "(pretrained: 'imagenet' or 'none') it returns an nn.Module mapping (B, 3, H, W) RGB in [0, 1] to "
-        "(B, feature_dim, H/8, W/8) unit features; it must be importable wherever the run is loaded. "
+        "(B, feature_dim, H/8, W/8) unit features; it must be importable wherever the run is loaded "
+        "(PYTHONPATH=. for a module in the working directory). --backbone and --decoder-channels are then unused. "
         "Empty: the ResNet of --backbone with its decoder.",
     )
     feature_dim: int = _f(128, "Length of the unit feature vectors (128 in the paper).")
@@ -303,7 +304,10 @@ def _custom_extractor(config: "TrainConfig", pretrained: str):
     try:
         factory = getattr(importlib.import_module(module_name), function_name)
     except ImportError as err:
-        raise ConfigError(f"{where}: cannot import {module_name} ({err}); it must be importable (on PYTHONPATH)") from err
+        raise ConfigError(
+            f"{where}: cannot import {module_name} ({err}); it must be importable (on PYTHONPATH, e.g. PYTHONPATH=. for a "
+            "module in the working directory)"
+        ) from err
     except AttributeError:
         raise ConfigError(f"{where}: module {module_name} has no {function_name!r}") from None
     extractor = factory(config, pretrained)

@@ -508,8 +508,9 @@ class Trainer(StepTrainer):
         def build_extractor():
             return config.build_extractor(pretrained, progress=self.is_main and config.progress)
 
-        # rank 0 fills the torch hub cache first
-        extractor = D.main_first(build_extractor) if pretrained == "imagenet" else build_extractor()
+        # rank 0 fills the torch hub cache first; a module of your own (--extractor) may
+        # import on one node and not on another, so every rank says how its build went
+        extractor = D.main_first(build_extractor) if pretrained == "imagenet" else D.on_every_rank(build_extractor)
         bank_generator = torch.Generator().manual_seed(sample_seed(config.seed, 0, -1, _BANK_SEED_STREAM))
         self.bank_args = dict(
             num_vertices=[m.num_vertices for m in self.meshes],
@@ -563,7 +564,9 @@ class Trainer(StepTrainer):
         except CheckpointError as err:
             raise ConfigError(f"--init-from: {err}") from err
         saved = config_from_json(source["config"], f"{source['path']} (field 'config')")
-        for name in ("backbone", "extractor", "feature_dim", "decoder_channels"):
+        # a network of your own ignores backbone and decoder_channels
+        names = ("extractor", "feature_dim") if config.extractor else ("backbone", "extractor", "feature_dim", "decoder_channels")
+        for name in names:
             if getattr(saved, name) != getattr(config, name):
                 raise ConfigError(
                     f"--init-from {source['path']}: its {name} is {getattr(saved, name)!r}, this run's is "
@@ -581,9 +584,11 @@ class Trainer(StepTrainer):
         if tuple(features.shape) != want:
             raise ConfigError(f"{name} gave features of shape {tuple(features.shape)} for images {tuple(images.shape)}; "
                               f"expected {want} (stride {stride}, feature_dim {cfg.feature_dim})")
+        # as the solver: zero cells pass, and NaN is left to the non-finite-loss stop
         norms = features.detach().float().norm(dim=1)
-        if not bool(((norms - 1).abs() <= 0.05).all()):
-            raise ConfigError(f"{name} gave feature vectors of norms in [{float(norms.min()):.3g}, {float(norms.max()):.3g}]; "
+        off = ((norms - 1).abs() > 0.05) & (norms > 1e-6) & torch.isfinite(norms)
+        if bool(off.any()):
+            raise ConfigError(f"{name} gave feature vectors of norms in [{float(norms[off].min()):.3g}, {float(norms[off].max()):.3g}]; "
                               "expected unit vectors (end it with torch.nn.functional.normalize(x, dim=1))")
         self._features_checked = True
 
@@ -710,7 +715,7 @@ class Trainer(StepTrainer):
                 with torch.autocast(device_type=dev.type, dtype=self.amp_dtype, enabled=self.use_amp):
                     features = self.model(images)
                 if not self._features_checked:  # once per run: the extractor's contract (--extractor)
-                    self._check_features(features, images)
+                    D.on_every_rank(lambda: self._check_features(features, images))
                 t = tick("forward", t)
                 out = contrastive_loss(features.float(), verts, visible, subtype, self.bank, self.loss_config, background_cells=cells)
                 w_vis = float(local[k, 0]) / n_vis
