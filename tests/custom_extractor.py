@@ -47,3 +47,10 @@ class _ZeroFirstColumn(TinyNet):
 
 def zero_column(config, pretrained):
     return _ZeroFirstColumn(config.feature_dim)
+
+
+def unnormalized_on_rank1(config, pretrained):
+    """Normalised everywhere but on rank 1 (as if one node ran another version of the module)."""
+    import os
+
+    return TinyNet(config.feature_dim, normalize=os.environ.get("RANK") != "1")

@@ -173,3 +173,27 @@ def test_a_resume_is_refused_when_a_rank_does_not_see_rank0s_checkpoint(tmp_path
     )
     assert kind0 == "PeerFailed" and msg0 == f"rank 1 failed: ConfigError: {msg1}"
     assert [p.name for p in list_checkpoints(run)] == ["step_00000001.pt"]  # nothing was trained
+
+
+def _extractor_worker(rank, port, root, run, out):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE="2", LOCAL_RANK=str(rank))
+    os.environ["NEMOPOSE_DIST_TIMEOUT"] = "0.5"  # a rank left waiting fails in 30 s instead of hanging the test
+    torch.set_num_threads(1)
+    try:
+        train(_tiny(root, max_steps=1, extractor="custom_extractor:unnormalized_on_rank1"), run)
+        outcome = ["trained"]
+    except Exception as err:
+        outcome = [type(err).__name__, str(err)]
+    (out / f"extractor{rank}.json").write_text(json.dumps(outcome))
+
+
+def test_an_extractor_that_breaks_its_contract_on_one_rank_stops_every_rank(tmp_path):
+    import torch.multiprocessing as mp
+
+    root = write_toy_dataset(tmp_path / "toy", 4)
+    mp.start_processes(_extractor_worker, args=(free_port(), root, tmp_path / "run", tmp_path), nprocs=2, join=True,
+                       start_method="spawn")
+    kind0, msg0 = json.loads((tmp_path / "extractor0.json").read_text())
+    kind1, msg1 = json.loads((tmp_path / "extractor1.json").read_text())
+    assert kind1 == "ConfigError" and "custom_extractor:unnormalized_on_rank1" in msg1 and "expected unit vectors" in msg1
+    assert kind0 == "PeerFailed" and msg0 == f"rank 1 failed: ConfigError: {msg1}"
