@@ -76,8 +76,20 @@ def specific_runs(toy, tmp_path_factory):
     out = tmp_path_factory.mktemp("specific")
     args = ["baseline", "train", "--data", str(toy), "--mode", "specific", "--category", "box,wide", "--backbone", "resnet18"]
     args += ["--pretrained", "none", "--out", str(out), "--max-steps", "2", "--batch-size", "2", "--device", "cpu"]
-    args += ["--num-workers", "1", "--log-every", "1", "--no-progress"]
-    result = CliRunner().invoke(main, args)
+    args += ["--num-workers", "1", "--log-every", "1", "--no-progress", "--deterministic"]
+    steps_deterministic = []
+    original = train_module.BaselineTrainer.train_step
+
+    def spy(self, *a, **k):
+        steps_deterministic.append((torch.are_deterministic_algorithms_enabled(), torch.backends.cudnn.deterministic))
+        return original(self, *a, **k)
+
+    train_module.BaselineTrainer.train_step = spy
+    try:
+        result = CliRunner().invoke(main, args)
+    finally:
+        train_module.BaselineTrainer.train_step = original
+    assert steps_deterministic == [(True, True)] * 4 and not torch.are_deterministic_algorithms_enabled()
     return out, args, result
 
 
@@ -89,6 +101,7 @@ def test_cli_smoke_run_of_two_iterations_writes_a_complete_run(specific_runs):
         run = out / cat
         config = load_baseline_config(run)
         assert (config.mode, config.categories, config.backbone, config.max_steps, config.batch_size) == ("specific", (cat,), "resnet18", 2, 2)
+        assert config.deterministic  # --deterministic (held during the steps: the fixture checks)
         metrics = read_metrics(run)
         assert [m["step"] for m in metrics] == [1, 2]
         for m in metrics:
@@ -236,7 +249,7 @@ def test_evaluate_writes_predictions_and_metrics_and_resumes(toy, general_runs, 
                 assert row["azimuth"] == pytest.approx(float(model.bins.azimuth.centre(torch.tensor(row["bins"][0]))))
                 assert all(0 < c <= 1 for c in row["confidence"])
         settings = json.loads((out / "predictions" / cat / "settings.json").read_text())
-        assert settings["model"] == "Res18-General" and settings["refine"] == "none"
+        assert settings["model"] == "Res18-General" and settings["refine"] == "none" and settings["device"] == "cpu"
     metrics = json.loads((out / "metrics.json").read_text())
     table = metrics["Res18-General"]
     for split in ("test", "test_L1"):
@@ -250,7 +263,13 @@ def test_evaluate_writes_predictions_and_metrics_and_resumes(toy, general_runs, 
     path = out / "predictions" / "wide" / "test.classify.jsonl"
     lines = path.read_text().splitlines()
     path.write_text("\n".join(lines[:2]) + "\n")
+    # ... from a settings file of an older nemopose that recorded no device: taken as this run's
+    settings_file = out / "predictions" / "wide" / "settings.json"
+    old_settings = json.loads(settings_file.read_text())
+    assert old_settings.pop("device") == "cpu"
+    settings_file.write_text(json.dumps(old_settings))
     again = CliRunner().invoke(main, args)
+    assert json.loads(settings_file.read_text())["device"] == "cpu"
     assert again.exit_code == 0, again.output
     assert "wide test: predicted 2, already done 2" in again.output and "box test: predicted 0, already done 4" in again.output
     # the same rows again (up to float noise: the refilled images ran in a smaller batch)

@@ -141,6 +141,44 @@ def test_resume_continues_exactly(toy_root, tmp_path):
     assert [p.name for p in list_checkpoints(straight)] == ["step_00000004.pt"]
 
 
+def _determinism_state():
+    return (
+        torch.are_deterministic_algorithms_enabled(),
+        torch.is_deterministic_algorithms_warn_only_enabled(),
+        torch.backends.cudnn.deterministic,
+        torch.backends.cudnn.benchmark,
+    )
+
+
+def test_deterministic_mode_holds_during_the_steps_and_repeats_a_run_on_each_device(toy_root, tmp_path, device, monkeypatch):
+    # --deterministic: deterministic torch ops (warn-only) and cuDNN for the steps, the
+    # process-wide settings restored after; on CUDA two runs then agree bit for bit
+    monkeypatch.setenv("CUBLAS_WORKSPACE_CONFIG", "")
+    monkeypatch.delenv("CUBLAS_WORKSPACE_CONFIG")  # restored (absent) after the test
+    seen = []
+    original = Trainer.train_step
+
+    def spy(self, *args, **kwargs):
+        seen.append(_determinism_state())
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(Trainer, "train_step", spy)
+    before = _determinism_state()
+    cfg = tiny(toy_root, device=device.type, deterministic=True, lr=1e-3, max_steps=2)
+    first, second = tmp_path / "first", tmp_path / "second"
+    train(cfg, first)
+    train(cfg, second)
+    assert seen == [(True, True, True, False)] * 4
+    assert _determinism_state() == before
+    assert os.environ["CUBLAS_WORKSPACE_CONFIG"] == ":4096:8"
+    assert load_config(first).deterministic is True
+    _same_state(load_checkpoint(first), load_checkpoint(second))
+    # a runtime field: a resumed run may turn it off
+    seen.clear()
+    assert train(replace(cfg, deterministic=False, max_steps=3), first, resume=True).step == 3
+    assert seen == [before] and load_config(first).deterministic is False
+
+
 def test_training_with_float16_amp_on_each_device_resumes(toy_root, tmp_path, device):
     # on CUDA: autocast, the GradScaler and its checkpointed state; on the CPU --amp is
     # ignored (with a warning) and the run is exact

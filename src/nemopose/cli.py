@@ -739,6 +739,11 @@ def baseline_group():
 @click.option("--split", type=str, default=None, help="Training split (e.g. train, train_seen). [default: train]")
 @click.option("--seed", type=int, default=None, help="Seed of the initialisation, data order and augmentation. [default: 0]")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="auto: CUDA when available. [default: auto]")
+@click.option(
+    "--deterministic/--no-deterministic",
+    default=None,
+    help="Deterministic CUDA kernels (warn-only; cuDNN not benchmarked): a CUDA run repeats its numbers, more slowly. [default: no-deterministic]",
+)
 @click.option("--num-workers", type=click.IntRange(min=0), default=None, help="DataLoader worker processes (0: main process). [default: 4]")
 @click.option("--checkpoint-every", type=click.IntRange(min=0), default=None, help="Checkpoint every this many steps (0: never by count). [default: 500]")
 @click.option("--checkpoint-epochs", type=click.IntRange(min=0), default=None, help="Also checkpoint every this many epochs (0: never by epoch). [default: 1]")

@@ -54,6 +54,8 @@ class BaselineConfig:
         amp: bfloat16 autocast on CUDA (ignored on CPU).
         seed, device, num_workers: data order / initialisation seed, ``auto|cpu|cuda``,
             DataLoader workers.
+        deterministic: deterministic CUDA kernels (as in
+            :class:`~nemopose.engine.config.TrainConfig`).
         checkpoint_every, checkpoint_epochs, keep_checkpoints, log_every, progress: as
             in :class:`~nemopose.engine.config.TrainConfig`.
     """
@@ -82,6 +84,7 @@ class BaselineConfig:
     amp: bool = False
     seed: int = 0
     device: Literal["auto", "cpu", "cuda"] = "auto"
+    deterministic: bool = False
     num_workers: int = 4
     checkpoint_every: int = 500
     checkpoint_epochs: int = 1
@@ -145,7 +148,7 @@ class BaselineConfig:
 
 #: Fields that may change when a run is resumed (they do not change what a step computes).
 RESUMABLE_FIELDS = frozenset(
-    {"data", "epochs", "max_steps", "device", "num_workers", "checkpoint_every", "checkpoint_epochs", "keep_checkpoints", "log_every", "progress"}
+    {"data", "epochs", "max_steps", "device", "deterministic", "num_workers", "checkpoint_every", "checkpoint_epochs", "keep_checkpoints", "log_every", "progress"}
 )
 
 

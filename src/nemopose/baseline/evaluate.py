@@ -188,6 +188,7 @@ def evaluate_baseline(
             refine=refine,
             checkpoint=str(trained.path),
             checkpoint_step=trained.step,
+            device=dev.type,  # CPU and CUDA round differently: their predictions are not mixed
         )
         datasets = open_splits(data_root, category, splits, trained.layout.crop_sizes[category], f" of {category!r}")
         check_settings(out_dir, category, settings)

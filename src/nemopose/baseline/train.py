@@ -38,7 +38,15 @@ from ..engine.augment import photometric_jitter
 from ..engine.batches import STREAM_AUGMENT, STREAM_OCCLUDE, StepBatchSampler, occlude_sample, sample_seed, steps_per_epoch
 from ..engine.config import ConfigError
 from ..engine.schedule import learning_rate
-from ..engine.trainer import METRICS_FILE, NonFiniteLossError, StepTrainer, TrainResult, adam_optimizer, trim_metrics
+from ..engine.trainer import (
+    METRICS_FILE,
+    NonFiniteLossError,
+    StepTrainer,
+    TrainResult,
+    adam_optimizer,
+    request_determinism,
+    trim_metrics,
+)
 from .checkpoint import BASELINE_CHECKPOINT_FORMAT, BASELINE_CHECKPOINT_VERSION, load_baseline_checkpoint
 from .config import RESUMABLE_FIELDS, BaselineConfig, config_from_json, load_baseline_config, save_baseline_config
 from .model import InputLayout, PoseClassifier
@@ -131,6 +139,7 @@ class BaselineTrainer(StepTrainer):
         for category in config.categories:  # before the run folder is made
             check_split(config.data, category, config.split)
         self.run_dir = Path(run_dir)
+        request_determinism(config.deterministic)  # before any CUDA work
         self.ctx = D.init_distributed(config.device)
         try:
             self._setup(config, resume)
@@ -183,7 +192,7 @@ class BaselineTrainer(StepTrainer):
         if state is not None:
             self.optimizer.load_state_dict(state["optimizer"])
         self.use_amp = self.autocast_enabled(config.amp, torch.bfloat16, "train the baseline without --amp")
-        if self.device.type == "cuda":
+        if self.device.type == "cuda" and not config.deterministic:
             torch.backends.cudnn.benchmark = True
         self.model = D.wrap_ddp(model, ctx)
         self.last_checkpoint = Path(state["path"]) if state is not None else None  # read_run_checkpoint adds it

@@ -140,6 +140,11 @@ class TrainConfig:
     # -- runtime
     seed: int = _f(0, "Seed of the model initialisation, the data order, background cells and augmentation.")
     device: Literal["auto", "cpu", "cuda"] = _f("auto", "Device: cuda when available (auto), or force cpu / cuda.")
+    deterministic: bool = _f(
+        False,
+        "Deterministic CUDA kernels (torch.use_deterministic_algorithms, warn-only; cuDNN not benchmarked): "
+        "a CUDA run repeats its numbers, more slowly. CPU training is deterministic anyway.",
+    )
     num_workers: int = _f(4, "DataLoader worker processes per training process (0: load in the main process).")
     checkpoint_every: int = _f(500, "Write a checkpoint every this many steps (0: never by step count).")
     checkpoint_epochs: int = _f(1, "Also write one at the end of every this many epochs (0: never by epoch); always at the end.")
@@ -458,6 +463,7 @@ RESUMABLE_FIELDS = frozenset(
         "epochs",
         "max_steps",
         "device",
+        "deterministic",
         "num_workers",
         "checkpoint_every",
         "checkpoint_epochs",

@@ -185,6 +185,38 @@ def trim_metrics(path: Path, step: int) -> None:
 #: copies, so that a worker kept alive by an error's traceback cannot keep a lock.
 _HELD_LOCKS: set = set()
 
+# cuBLAS repeats its results only with a fixed workspace, set before its first call
+# (NVIDIA's cuBLAS documentation, "Results reproducibility").
+CUBLAS_WORKSPACE_CONFIG = ":4096:8"
+
+
+def request_determinism(enabled: bool) -> None:
+    """Called before a ``deterministic`` run's first CUDA work: fixes cuBLAS's workspace
+    (``CUBLAS_WORKSPACE_CONFIG``) unless the environment already sets it."""
+    if enabled:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", CUBLAS_WORKSPACE_CONFIG)
+
+
+@contextlib.contextmanager
+def deterministic_algorithms(enabled: bool):
+    """Within the block (when ``enabled``): ``torch.use_deterministic_algorithms`` in
+    warn-only mode (an op without a deterministic CUDA version warns, naming itself,
+    rather than stopping the run) and deterministic, unbenchmarked cuDNN. The previous
+    settings are restored afterwards, since they are process-wide."""
+    if not enabled:
+        yield
+        return
+    cudnn = torch.backends.cudnn
+    saved = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled(),
+             cudnn.benchmark, cudnn.deterministic)  # fmt: skip
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    cudnn.benchmark, cudnn.deterministic = False, True
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(saved[0], warn_only=saved[1])
+        cudnn.benchmark, cudnn.deterministic = saved[2], saved[3]
+
 
 def _close_inherited_locks() -> None:
     for handle in list(_HELD_LOCKS):
@@ -201,7 +233,7 @@ class StepTrainer:
     baseline's trainer share.
 
     A subclass sets ``config`` (with ``log_every``, ``checkpoint_every``,
-    ``checkpoint_epochs``, ``keep_checkpoints``, ``progress``), ``step``,
+    ``checkpoint_epochs``, ``keep_checkpoints``, ``progress``, ``deterministic``), ``step``,
     ``total_steps``, ``steps_per_epoch``, ``is_main``, ``ctx`` (the process group), ``run_dir``,
     ``last_checkpoint``, ``last_metrics``, and defines ``make_loader(start, end)``,
     ``checkpoint_state()`` and ``train_step(batch, step)``, which returns scalar stats
@@ -324,32 +356,33 @@ class StepTrainer:
         t_start = t_log = time.perf_counter()
         elapsed_before = self.elapsed_s  # a resumed run's clock goes on from its checkpoint's
         images_since_log = 0
-        try:
-            for step in range(start, end):
-                stats = dict(self.train_step(next_batch(loader), step))
-                self.step = step + 1
-                self.elapsed_s = elapsed_before + time.perf_counter() - t_start
-                images_since_log += stats.pop("images")
-                epoch_end = self.step % spe == 0
-                if self.step % cfg.log_every == 0 or self.step == end or epoch_end:
-                    now = time.perf_counter()
-                    rate = images_since_log / max(now - t_log, 1e-9)
-                    t_log, images_since_log = now, 0
-                    entry = {"step": self.step, "epoch": step // spe, **stats, "images_per_s": rate, "elapsed_s": self.elapsed_s}
-                    self.last_metrics = entry
-                    if metrics_file is not None:
-                        metrics_file.write(json.dumps(entry) + "\n")
-                        metrics_file.flush()
-                    bar.set_postfix(loss=f"{stats['loss']:.4f}", img_s=f"{rate:.1f}", refresh=False)
-                bar.update(1)
-                by_steps = cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0
-                by_epochs = epoch_end and cfg.checkpoint_epochs and (self.step // spe) % cfg.checkpoint_epochs == 0
-                if by_steps or by_epochs or self.step == end:
-                    self.save()
-        finally:
-            bar.close()
-            if metrics_file is not None:
-                metrics_file.close()
+        with deterministic_algorithms(cfg.deterministic):
+            try:
+                for step in range(start, end):
+                    stats = dict(self.train_step(next_batch(loader), step))
+                    self.step = step + 1
+                    self.elapsed_s = elapsed_before + time.perf_counter() - t_start
+                    images_since_log += stats.pop("images")
+                    epoch_end = self.step % spe == 0
+                    if self.step % cfg.log_every == 0 or self.step == end or epoch_end:
+                        now = time.perf_counter()
+                        rate = images_since_log / max(now - t_log, 1e-9)
+                        t_log, images_since_log = now, 0
+                        entry = {"step": self.step, "epoch": step // spe, **stats, "images_per_s": rate, "elapsed_s": self.elapsed_s}
+                        self.last_metrics = entry
+                        if metrics_file is not None:
+                            metrics_file.write(json.dumps(entry) + "\n")
+                            metrics_file.flush()
+                        bar.set_postfix(loss=f"{stats['loss']:.4f}", img_s=f"{rate:.1f}", refresh=False)
+                    bar.update(1)
+                    by_steps = cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0
+                    by_epochs = epoch_end and cfg.checkpoint_epochs and (self.step // spe) % cfg.checkpoint_epochs == 0
+                    if by_steps or by_epochs or self.step == end:
+                        self.save()
+            finally:
+                bar.close()
+                if metrics_file is not None:
+                    metrics_file.close()
         D.barrier()
         return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics, self.is_main)
 
@@ -450,6 +483,7 @@ class Trainer(StepTrainer):
         else:
             _check_dataset_matches(config, dataset)
         self.run_dir = Path(run_dir)
+        request_determinism(config.deterministic)  # before any CUDA work
         self.ctx = D.init_distributed(config.device)
         try:
             self._setup(config, resume, dataset)
@@ -540,7 +574,7 @@ class Trainer(StepTrainer):
                 self.scaler.load_state_dict(state["scaler"])
             if "rng" in state:
                 _set_rng_state(state["rng"])
-        if self.device.type == "cuda":
+        if self.device.type == "cuda" and not config.deterministic:
             torch.backends.cudnn.benchmark = True
         # With synchronised or frozen BN the buffers agree on every process already.
         self.model = D.wrap_ddp(extractor, ctx, broadcast_buffers=config.batch_norm == "local")

@@ -262,8 +262,9 @@ def check_settings(out_dir, category: str, settings: dict, *, in_use: bool | Non
     check_settings_file(folder / "settings.json", settings, in_use=in_use)
 
 
-# Settings fields that a later nemopose added: a file written before lacks them.
-_ADDED_SETTINGS = (("pose", "device"), ("pose", "backend"))
+# Settings fields that a later nemopose added: a file written before lacks them
+# ((outer, inner): settings[outer][inner]; outer None: a top-level field).
+_ADDED_SETTINGS = (("pose", "device"), ("pose", "backend"), (None, "device"))
 
 
 def _upgrade_settings(path: Path, old: dict, settings: dict) -> bool:
@@ -271,10 +272,10 @@ def _upgrade_settings(path: Path, old: dict, settings: dict) -> bool:
     lacks with this run's values, so that an older folder still resumes; says so."""
     filled = []
     for outer, inner in _ADDED_SETTINGS:
-        there, here = old.get(outer), settings.get(outer)
+        there, here = (old, settings) if outer is None else (old.get(outer), settings.get(outer))
         if isinstance(there, dict) and isinstance(here, dict) and inner not in there and inner in here:
             there[inner] = here[inner]
-            filled.append(f"{outer}.{inner} {here[inner]!r}")
+            filled.append(f"{inner if outer is None else outer + '.' + inner} {here[inner]!r}")
     if filled:
         log.warning("%s was written by an older nemopose that did not record %s; taking them to be this run's (%s)",
                     path, " and ".join(f.split(" ")[0] for f in filled), ", ".join(filled))
