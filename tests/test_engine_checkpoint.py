@@ -135,7 +135,9 @@ def test_non_checkpoint_files_get_a_short_message_and_the_camera_field_is_checke
     train(config, run)
     state = load_checkpoint(run)
     assert load_for_inference(run).camera == (pytest.approx(1.0), pytest.approx(state["camera"]["viewport"]))
-    for bad, expect in (({"focal": 1.0}, "malformed field 'camera'"), ({"focal": 1.0, "viewport": -3.0}, "positive")):
+    cases = [({"focal": 1.0}, "malformed field 'camera'"), ({"focal": 1.0, "viewport": -3.0}, "positive")]
+    cases += [({"focal": 1.0, "viewport": 3.0, "object_size": bad}, "'camera.object_size' must be a positive number") for bad in (0.0, "9", float("nan"))]
+    for bad, expect in cases:
         path = tmp_path / "bad" / "step_00000001.pt"
         save_checkpoint(path, {**{k: v for k, v in state.items() if k != "path"}, "camera": bad})
         with pytest.raises(CheckpointError, match=expect):
@@ -143,3 +145,7 @@ def test_non_checkpoint_files_get_a_short_message_and_the_camera_field_is_checke
     old = tmp_path / "old" / "step_00000001.pt"  # written before checkpoints held the camera
     save_checkpoint(old, {k: v for k, v in state.items() if k not in ("path", "camera")})
     assert load_for_inference(old).camera is None
+    older = tmp_path / "older" / "step_00000001.pt"  # written before the camera held the object size
+    save_checkpoint(older, {**{k: v for k, v in state.items() if k != "path"}, "camera": {"focal": 1.0, "viewport": 3.0}})
+    assert (load_for_inference(older).camera, load_for_inference(older).object_size) == ((1.0, 3.0), None)
+    assert load_for_inference(run).object_size == pytest.approx(state["camera"]["object_size"])

@@ -86,6 +86,9 @@ def test_cli_smoke_run_of_two_iterations_writes_a_complete_run(toy_root, tmp_pat
         pytest.approx(float(np.median([r.focal for r in dataset.records]))),
         pytest.approx(float(np.median([r.viewport for r in dataset.records]))),
     )
+    # and their object size, to which infer frames a given box
+    sizes = [((r.box[2] - r.box[0]) * (r.box[3] - r.box[1])) ** 0.5 for r in dataset.records]
+    assert model.object_size == pytest.approx(float(np.median(sizes))) and 0 < model.object_size < 64
     with torch.no_grad():
         features = model.extractor(dataset[0]["image"][None])
     assert features.shape == (1, 16, 8, 8)

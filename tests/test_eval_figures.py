@@ -306,7 +306,7 @@ def test_infer_skips_unreadable_files_and_solves_the_rest_of_their_batch(toy, tm
                    device="cpu")
     assert row["overlay"] == "a_overlay.png"
     # nothing readable at all is an error, not an empty result
-    with pytest.raises(EvalError, match=r"none of the 1 input files is a readable image \(first: .*1_fake.jpg\)"):
+    with pytest.raises(EvalError, match=r"none of the 1 input files got a pose: they are not readable images \(first: .*1_fake.jpg\)"):
         infer(oracle_model(toy), [photos / "1_fake.jpg"], tmp_path / "out2", pose_config=config, device="cpu")
 
 
@@ -420,3 +420,162 @@ def test_a_loaded_model_is_solved_where_its_weights_are(toy, monkeypatch):
     model = replace(oracle_model(toy), extractor=torch.nn.Conv2d(3, 8, 1))
     assert _load_model(model, "auto")[1] == torch.device("cpu")
     assert _load_model(model, "meta")[1] == torch.device("meta")  # asked for: as asked
+
+
+def _bilinear_reference(image: np.ndarray, size, scale: float, offset) -> np.ndarray:
+    """Crop pixel (v, u) samples the image at ((u + 0.5 - x0) / s, (v + 0.5 - y0) / s)
+    (continuous coordinates) bilinearly, edges clamped; zero where that is outside the image."""
+    H, W = size
+    h, w = image.shape[:2]
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    x, y = (u - offset[0]) / scale, (v - offset[1]) / scale
+    inside = (x >= 0) & (x <= w) & (y >= 0) & (y <= h)
+    px, py = np.clip(x - 0.5, 0, w - 1), np.clip(y - 0.5, 0, h - 1)
+    i0, j0 = np.floor(py).astype(int), np.floor(px).astype(int)
+    i1, j1 = np.minimum(i0 + 1, h - 1), np.minimum(j0 + 1, w - 1)
+    a, b = (py - i0)[..., None], (px - j0)[..., None]
+    img = image.astype(np.float64) / 255
+    out = (1 - a) * ((1 - b) * img[i0, j0] + b * img[i0, j1]) + a * ((1 - b) * img[i1, j0] + b * img[i1, j1])
+    return np.where(inside[..., None], out, 0.0)
+
+
+def test_box_crop_frames_the_box_at_the_training_object_size():
+    from nemopose.eval.visualize import box_crop
+
+    rng = np.random.default_rng(0)
+    image = (rng.random((30, 50, 3)) * 255).astype(np.uint8)
+    box = [38.0, 10.0, 50.0, 18.0]  # 12 x 8, centre (44, 14), at the image's right edge
+    crop, scale, (x0, y0) = box_crop(image, box, (48, 64), object_size=2.5 * math.sqrt(96))
+    assert scale == pytest.approx(2.5)
+    assert (44 * scale + x0, 14 * scale + y0) == pytest.approx((32, 24))  # box centre -> crop centre
+    # the pixels are the image sampled through that frame (upscaled: plain bilinear)
+    ref = _bilinear_reference(image, (48, 64), scale, (x0, y0))
+    covered = ref.any(axis=2)
+    assert covered[:, :46].all() and not covered[:, 48:].any()  # the image ends at crop x = 50 * 2.5 + x0 = 47
+    inner = np.zeros_like(covered)
+    inner[1:-1, 1:-1] = covered[:-2, :-2] & covered[2:, 2:]  # away from the image's edge in the crop
+    assert np.abs(crop - ref)[inner].max() < 1.5 / 255
+    assert crop[~covered].max() == 0.0
+    # shrinking (antialiased by Pillow) keeps the frame: a bright block lands where the frame says
+    marker = np.zeros((200, 300, 3), dtype=np.uint8)
+    marker[100:120, 40:60] = 255
+    crop, scale, (x0, y0) = box_crop(marker, [0, 0, 300, 200], (32, 64), object_size=math.sqrt(300 * 200) / 8)
+    assert scale == pytest.approx(1 / 8)
+    weights = crop[..., 0]
+    v, u = np.mgrid[0:32, 0:64] + 0.5
+    centroid = ((weights * u).sum() / weights.sum(), (weights * v).sum() / weights.sum())
+    assert centroid == pytest.approx((50 * scale + x0, 110 * scale + y0), abs=0.05)
+    for bad, needle in (([1, 2, 3], "four finite"), ([5, 0, 5, 10], "x2 > x1"), ([0, 0, float("nan"), 1], "four finite"),
+                        ([400, 0, 500, 10], "does not overlap the 300 x 200 image")):
+        with pytest.raises(EvalError, match=needle):
+            box_crop(marker, bad, (32, 64), 10.0)
+
+
+def _photos_of_training_crops(toy, folder: Path, margin=(25, 13)):
+    """Each training crop pasted into a larger black photo at ``margin`` (x, y), and a box
+    centred on the crop's centre, of the size ``object_size`` below: framing the box then
+    gives back the training crop exactly (scale 1, whole-pixel offset)."""
+    records = read_records(toy / "box" / "train" / "records.jsonl")
+    folder.mkdir()
+    dx, dy = margin
+    half = 30.0
+    boxes = {}
+    for record in records:
+        crop = np.asarray(Image.open(toy / "box" / "train" / "images" / f"{record.id}.png").convert("RGB"))
+        H, W = crop.shape[:2]
+        photo = np.zeros((H + 2 * dy + 7, W + 2 * dx + 11, 3), dtype=np.uint8)
+        photo[dy : dy + H, dx : dx + W] = crop
+        Image.fromarray(photo).save(folder / f"{record.id}.png")
+        boxes[f"{record.id}.png"] = [W / 2 + dx - half, H / 2 + dy - half, W / 2 + dx + half, H / 2 + dy + half]
+    return records, boxes, 2 * half
+
+
+def test_infer_crops_around_given_boxes(toy, tmp_path, caplog):
+    from nemopose.eval.metrics import pose_errors
+    from nemopose.eval.visualize import read_boxes
+
+    records, boxes, size = _photos_of_training_crops(toy, tmp_path / "photos")
+    # an image without a box is fitted whole: here a training crop itself, which the oracle knows
+    shutil.copy(toy / "box" / "train" / "images" / f"{records[0].id}.png", tmp_path / "photos" / "extra.png")
+    csv = tmp_path / "photos" / "boxes.csv"
+    csv.write_text("file,x1,y1,x2,y2\n" + "".join(f"{f},{','.join(map(str, b))}\n" for f, b in boxes.items()))
+    model = replace(oracle_model(toy), object_size=size)
+    config = PoseConfig(translation=True, steps=150)
+    caplog.set_level("INFO", logger="nemopose")
+    rows = infer(model, tmp_path / "photos", tmp_path / "out", pose_config=config, viewport=records[0].viewport, device="cpu",
+                 boxes=csv)
+    assert "1 of the 4 images have no box: they are fitted into the crop whole" in caplog.text
+    by_name = {Path(r["file"]).name: r for r in rows}
+    assert by_name["extra.png"]["box"] is None
+    for record in records:
+        row = by_name[f"{record.id}.png"]
+        assert row["box"] == boxes[f"{record.id}.png"]
+        err = pose_errors(([row["azimuth"]], [row["elevation"]], [row["theta"]]), ([record.azimuth], [record.elevation], [record.theta]))
+        assert math.degrees(err.item()) < 8.0  # as on the crops themselves (test above): the oracle saw its crop
+        # the object centre, in the photo's pixels: the annotated principal point moved by the margin
+        assert np.allclose(row["centre"], np.add(record.principal, (25, 13)), atol=4.0)
+    # the same boxes as JSON lines, or as a mapping, give the same rows; in memory too
+    jsonl = tmp_path / "boxes.jsonl"
+    jsonl.write_text("".join(json.dumps({"file": f"photos/{f}", "box": b}) + "\n" for f, b in boxes.items()))
+    assert read_boxes(jsonl) == read_boxes(csv)
+    files = [tmp_path / "photos" / f for f in boxes]
+    again = infer(model, files, tmp_path / "out2", pose_config=config, viewport=records[0].viewport, device="cpu", overlays=False,
+                  boxes={str(f): boxes[f.name] for f in files})
+    assert [r["azimuth"] for r in again] == [by_name[f.name]["azimuth"] for f in files]
+    memory = estimate_poses(model, [Image.open(f) for f in files], boxes=[boxes[f.name] for f in files], pose_config=config,
+                            viewport=records[0].viewport, device="cpu")
+    assert [r["azimuth"] for r in memory] == [r["azimuth"] for r in again]
+    # other boxes into the same folder are refused; a folder made without boxes keeps its settings
+    moved = {k: [v[0] + 1, *v[1:]] for k, v in boxes.items()}
+    with pytest.raises(EvalError, match=r"infer-settings.json.*'boxes_sha256'"):
+        infer(model, files, tmp_path / "out2", pose_config=config, viewport=records[0].viewport, device="cpu",
+              boxes={str(tmp_path / "photos" / k): v for k, v in moved.items()})
+    # a checkpoint without the training object size needs one given
+    with pytest.raises(EvalError, match=r"does not record its training crops' object size.*--object-size"):
+        infer(oracle_model(toy), files, tmp_path / "out3", pose_config=config, device="cpu", boxes=csv)
+    assert len(infer(oracle_model(toy), files[:1], tmp_path / "out3", pose_config=replace(config, steps=0), device="cpu",
+                     boxes=csv, object_size=size)) == 1
+
+
+def test_boxes_files_are_checked_naming_the_line_and_field(toy, tmp_path, caplog):
+    from nemopose.eval.visualize import read_boxes
+
+    def boxes_file(name, text):
+        path = tmp_path / name
+        path.write_text(text)
+        return path
+
+    cases = [
+        ("a.csv", "file,x1,y1,x2\na.png,1,2,3\n", r"a.csv: the header must name the columns file,x1,y1,x2,y2; missing y2"),
+        ("b.csv", "file,x1,y1,x2,y2\na.png,1,2,x,4\n", r"b.csv line 2: field 'box': expected a box .*four finite"),
+        ("c.csv", "file,x1,y1,x2,y2\na.png,1,2,3,4\n./a.png,0,0,5,5\n", r"c.csv line 3: ./a.png has a box on line 2 already"),
+        ("d.jsonl", '{"file": "a.png", "box": [1, 2, 3, 4]}\n{"file": "b.png", "box": [1, 2, 3\n', r"d.jsonl line 2: not valid JSON"),
+        ("e.jsonl", '{"file": "a.png"}\n', r'e.jsonl line 1: expected an object with fields "file" and "box"'),
+        ("f.jsonl", '{"file": 3, "box": [1, 2, 3, 4]}\n', r"f.jsonl line 1: field 'file': expected an image path"),
+        ("g.jsonl", '{"file": "a.png", "box": [3, 2, 1, 4]}\n', r"g.jsonl line 1: field 'box': expected x2 > x1"),
+        ("h.csv", "file,x1,y1,x2,y2\n", r"h.csv: no boxes"),
+    ]
+    for name, text, needle in cases:
+        with pytest.raises(EvalError, match=needle):
+            read_boxes(boxes_file(name, text))
+    # boxes that name none of the inputs (a path taken from the wrong folder) stop the run
+    records, boxes, size = _photos_of_training_crops(toy, tmp_path / "photos")
+    wrong = boxes_file("wrong.csv", "file,x1,y1,x2,y2\n" + "".join(f"{f},{','.join(map(str, b))}\n" for f, b in boxes.items()))
+    model = replace(oracle_model(toy), object_size=size)
+    with pytest.raises(EvalError, match=r"none of the 3 boxes names one of the input images .*taken from that file's folder"):
+        infer(model, tmp_path / "photos", tmp_path / "out", device="cpu", boxes=wrong)
+    # some unmatched: a warning; a box that misses its image: that image is skipped like an unreadable one
+    name = f"{records[0].id}.png"
+    rest = "".join(f"{f},{','.join(map(str, b))}\n" for f, b in boxes.items() if f != name)
+    mixed = boxes_file("photos/mixed.csv", f"file,x1,y1,x2,y2\n{name},5000,0,5100,50\n{rest}not-there.png,0,0,5,5\n")
+    caplog.set_level("INFO", logger="nemopose")
+    rows = infer(model, tmp_path / "photos", tmp_path / "out", pose_config=PoseConfig(translation=True, steps=0), device="cpu",
+                 boxes=mixed)
+    assert name not in [Path(r["file"]).name for r in rows] and len(rows) == 2
+    assert "1 of the 4 boxes name files that are not among the inputs" in caplog.text
+    assert f"{name}: box [5000.0, 0.0, 5100.0, 50.0] does not overlap the" in caplog.text
+    assert "are not readable images (or their box misses them) and have no pose" in caplog.text
+    # the CLI: --object-size needs --boxes
+    result = CliRunner().invoke(main, ["infer", "--checkpoint", str(wrong), str(tmp_path / "photos"), "--out", str(tmp_path / "o"),
+                                       "--object-size", "40"])
+    assert result.exit_code == 2 and "--object-size frames the boxes of --boxes" in result.output

@@ -574,28 +574,50 @@ def prepare_objectnet3d_command(root, categories, objects, test_list, **common):
     default=None,
     help="Camera viewport (pixels per focal unit). [default: the training images', stored in the checkpoint; else 3000]",
 )
+@click.option(
+    "--boxes",
+    type=click.Path(exists=True, dir_okay=False, path_type=str),
+    default=None,
+    help="The objects' boxes: CSV with columns file,x1,y1,x2,y2 (.csv) or JSON lines {\"file\", \"box\"}, in image "
+    "pixels; relative files are taken from this file's folder. A boxed image is cropped around its box as the "
+    "training crops frame their objects; others are fitted whole.",
+)
+@click.option(
+    "--object-size",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="With --boxes: the size sqrt(box area) a box is scaled to, in crop pixels. [default: the training crops' median, stored in the checkpoint]",
+)
 @click.option("--batch-size", type=click.IntRange(min=1), default=8, show_default=True, help="Images per batch.")
 @click.option("--overlays/--no-overlays", default=True, show_default=True, help="Write <stem>_overlay.png per image.")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
 @_pose_options(translation_default=True)
-def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, overlays, progress, **pose):
+def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_size, batch_size, overlays, progress, **pose):
     """Poses of plain images (JPEG, PNG, BMP, TIFF, WebP) of the model's category, with overlays.
 
+    Each image is fitted into the model's crop whole, so the object should fill it about
+    as it filled the training crops; or give the objects' boxes (--boxes, e.g. from a
+    detector) to have each image cropped around its object.
+
     Writes OUT/poses.jsonl (angles in radians and degrees; subtype is the 0-based mesh
-    index, cad_index - 1) and OUT/<stem>_overlay.png per image. A file that is not a
-    readable image is skipped with a warning (and tried again by a rerun); the command
-    then exits with status 1 after solving the others. A rerun into the same OUT solves
-    only the images that are not in poses.jsonl yet.
+    index, cad_index - 1) and OUT/<stem>_overlay.png per image (at crop resolution). A
+    file that is not a readable image, or whose box misses it, is skipped with a warning
+    (and tried again by a rerun); the command then exits with status 1 after solving the
+    others. A rerun into the same OUT solves only the images that are not in poses.jsonl
+    yet.
     """
     from .eval.visualize import image_files, infer
 
     _log_info_to_stderr()
     device, centers = pose.pop("device"), pose.pop("clutter_centers")
+    if object_size is not None and boxes is None:
+        raise click.UsageError("--object-size frames the boxes of --boxes; give --boxes too")
     try:
         files = image_files(list(inputs))  # listed once: infer solves these, the status counts these
         rows = infer(
             checkpoint, files, out_dir, pose_config=_pose_config(**pose), clutter_centers=centers, focal=focal,
             viewport=viewport, batch_size=batch_size, device=device, overlays=overlays, progress=progress,
+            boxes=boxes, object_size=object_size,
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
@@ -607,8 +629,8 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, batch_size, over
     click.echo(f"wrote {Path(out_dir) / 'poses.jsonl'}")
     if len(rows) < len(files):  # the others were named in the warnings
         raise click.ClickException(
-            f"{len(files) - len(rows)} of the {len(files)} files are not readable images and have no pose (see the "
-            "warnings above); the others are done"
+            f"{len(files) - len(rows)} of the {len(files)} files are not readable images{' (or their box misses them)' if boxes else ''} "
+            "and have no pose (see the warnings above); the others are done"
         )
 
 

@@ -10,8 +10,10 @@ training needs to continue exactly and everything inference needs, with nothing 
 ``category``            str
 ``mesh_type``           ``'multi_cuboid'``, ``'single_cuboid'`` or ``'cad'``
 ``crop_size``           ``[H, W]`` of the training crops
-``camera``              ``{'focal', 'viewport'}``: the training records' median
-                        intrinsics, or None (optional: older checkpoints lack it)
+``camera``              ``{'focal', 'viewport', 'object_size'}``: the training
+                        records' median intrinsics and object size (``sqrt`` of the
+                        box area, crop pixels), or None (optional: older checkpoints
+                        lack it, or its ``object_size``)
 ``meshes``              list of ``{'vertices': (V, 3) float, 'faces': (F, 3) int64}``,
                         one per subtype (bank), in subtype order
 ``extractor``           ``FeatureExtractor`` state dict
@@ -30,6 +32,7 @@ so a killed run leaves either the old or the new checkpoint, never a torn one.
 
 from __future__ import annotations
 
+import math
 import re
 import zipfile
 from dataclasses import dataclass
@@ -219,6 +222,9 @@ class TrainedNeMo:
         crop_size: ``(H, W)`` of the training crops (inference uses the same crops).
         camera: ``(focal, viewport)`` of the training images (their median), which
             ``infer`` assumes for plain images; None when the checkpoint does not say.
+        object_size: the training crops' median object size, ``sqrt`` of the box area
+            in crop pixels (``infer`` frames a given box to it); None when the
+            checkpoint does not say (made by an older nemopose).
         config: the run's :class:`~nemopose.engine.config.TrainConfig`.
         step: optimiser steps the model was trained for.
         path: the checkpoint file.
@@ -234,6 +240,7 @@ class TrainedNeMo:
     step: int = 0
     path: str = ""
     camera: tuple[float, float] | None = None
+    object_size: float | None = None
 
 
 def build_models(state: dict, device="cpu"):
@@ -281,6 +288,13 @@ def load_for_inference(path_or_run_dir, device="cpu") -> TrainedNeMo:
             raise CheckpointError(f"{path}: malformed field 'camera' ({err!r}); expected {{'focal': f, 'viewport': v}}") from err
         if not (camera[0] > 0 and camera[1] > 0):
             raise CheckpointError(f"{path}: field 'camera' must hold positive focal and viewport; got {camera}")
+        object_size = state["camera"].get("object_size")
+        if object_size is not None:
+            if not isinstance(object_size, (int, float)) or not object_size > 0 or not math.isfinite(object_size):
+                raise CheckpointError(f"{path}: field 'camera.object_size' must be a positive number; got {object_size!r}")
+            object_size = float(object_size)
+    else:
+        object_size = None
     return TrainedNeMo(
         extractor=extractor.eval(),
         mesh_model=bank.eval(),
@@ -292,4 +306,5 @@ def load_for_inference(path_or_run_dir, device="cpu") -> TrainedNeMo:
         step=int(state["step"]),
         path=path,
         camera=camera,
+        object_size=object_size,
     )

@@ -40,6 +40,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import random
 import socket
@@ -661,14 +662,17 @@ class Trainer(StepTrainer):
         }
 
     def training_camera(self) -> dict | None:
-        """``{'focal', 'viewport'}``: the training records' median intrinsics (what
-        ``infer`` assumes for plain images), or None when the dataset has no records."""
+        """``{'focal', 'viewport', 'object_size'}``: the training records' median
+        intrinsics and object size (``sqrt`` of the box area, crop pixels), which
+        ``infer`` assumes for plain images and uses to frame a given box; None when the
+        dataset has no records."""
         records = getattr(self.dataset, "records", None)
         if not records:
             return None
         return {
             "focal": float(np.median([r.focal for r in records])),
             "viewport": float(np.median([r.viewport for r in records])),
+            "object_size": float(np.median([math.sqrt((r.box[2] - r.box[0]) * (r.box[3] - r.box[1])) for r in records])),
         }
 
     def make_loader(self, start_step: int, end_step: int):

@@ -17,6 +17,12 @@ and ``<stem>_overlay.png`` (the crop with the mesh at the predicted pose, beside
 occluder map). A rerun into the same folder solves only the images not yet in
 ``poses.jsonl``. ``estimate_poses`` does the same for images in memory (PIL images or
 uint8 arrays) and returns the rows, writing nothing.
+
+A whole photo fits the crop only when it is framed like the training crops. Given the
+object's box (``boxes``: from a detector or drawn by hand), the crop is instead cut
+around it as the training crops frame their objects (:func:`box_crop`): the box centre
+at the crop centre, scaled so that ``sqrt`` of the box area is the training crops'
+median object size (the checkpoint's ``object_size``).
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ from .figures import loss_landscapes, mesh_overlay, occluder_image, predicted_of
 
 log = logging.getLogger(__name__)
 
-__all__ = ["visualize", "infer", "estimate_poses", "IMAGE_SUFFIXES", "letterbox"]
+__all__ = ["visualize", "infer", "estimate_poses", "IMAGE_SUFFIXES", "letterbox", "box_crop", "read_boxes"]
 
 #: the files ``infer`` takes from a folder (a file named on its own may be any format Pillow reads)
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
@@ -160,6 +166,135 @@ def letterbox(image: np.ndarray, size: tuple[int, int]):
     return out, scale, (x0, y0)
 
 
+def _check_box(box, where: str) -> tuple[float, float, float, float]:
+    """``box`` as four floats ``x1 < x2``, ``y1 < y2``; EvalError naming ``where`` if not."""
+    try:
+        values = tuple(float(v) for v in box)
+    except (TypeError, ValueError):
+        values = ()
+    if len(values) != 4 or not all(math.isfinite(v) for v in values):
+        raise EvalError(f"{where}: expected a box [x1, y1, x2, y2] of four finite numbers; got {box!r}")
+    x1, y1, x2, y2 = values
+    if not (x2 > x1 and y2 > y1):
+        raise EvalError(f"{where}: expected x2 > x1 and y2 > y1; got {list(values)}")
+    return values
+
+
+def box_crop(image: np.ndarray, box, size: tuple[int, int], object_size: float):
+    """Cut an (H, W) crop from an (h, w, 3) uint8 image that frames ``box`` as the
+    training crops frame their objects: the box centre at the crop centre, the image
+    scaled so that ``sqrt`` of the box area is ``object_size`` crop pixels; where the crop
+    reaches outside the image it is zero.
+
+    Args:
+        box: ``[x1, y1, x2, y2]`` in the image's pixels (continuous coordinates: the
+            image spans ``[0, w] x [0, h]``), overlapping the image.
+    Returns:
+        As :func:`letterbox`: (H, W, 3) float RGB in [0, 1], the scale, and the
+        ``(x0, y0)`` offset (crop pixel = original pixel * scale + offset).
+    Raises:
+        EvalError: a malformed box, or one that does not overlap the image.
+    """
+    from PIL import Image
+
+    H, W = size
+    h, w = image.shape[:2]
+    x1, y1, x2, y2 = box = _check_box(box, "box")
+    _check_overlap(box, image, "box_crop")
+    scale = float(object_size) / math.sqrt((x2 - x1) * (y2 - y1))
+    x0, y0 = W / 2 - scale * (x1 + x2) / 2, H / 2 - scale * (y1 + y2) / 2
+    out = np.zeros((H, W, 3), dtype=np.float64)
+    # the crop pixels the image covers, whole pixels; the source box is mapped back from them exactly
+    cx0, cy0 = max(0, math.ceil(x0)), max(0, math.ceil(y0))
+    cx1, cy1 = min(W, math.floor(x0 + w * scale)), min(H, math.floor(y0 + h * scale))
+    if cx1 > cx0 and cy1 > cy0:
+        source = (
+            max(0.0, (cx0 - x0) / scale), max(0.0, (cy0 - y0) / scale),
+            min(float(w), (cx1 - x0) / scale), min(float(h), (cy1 - y0) / scale),
+        )  # fmt: skip
+        resized = Image.fromarray(image).resize((cx1 - cx0, cy1 - cy0), Image.Resampling.BILINEAR, box=source, reducing_gap=2.0)
+        out[cy0:cy1, cx0:cx1] = np.asarray(resized) / 255.0
+    return out, scale, (x0, y0)
+
+
+def read_boxes(path) -> dict[str, tuple[float, float, float, float]]:
+    """Object boxes for :func:`infer` from a file: CSV with a header naming the columns
+    ``file,x1,y1,x2,y2`` (``.csv``), or JSON lines ``{"file": ..., "box": [x1, y1, x2,
+    y2]}`` (any other suffix). Boxes are in the image's pixels, upright as displayed.
+    A relative ``file`` is taken from the boxes file's folder.
+
+    Returns:
+        ``{resolved image path: (x1, y1, x2, y2)}``.
+    Raises:
+        EvalError: naming the file, the line and the field (a missing column, a
+            malformed box, one image named twice).
+    """
+    import csv
+    import json
+
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as err:
+        raise EvalError(f"{path}: cannot read the boxes file ({err})") from err
+    entries = []  # (line number, file, box)
+    if path.suffix.lower() == ".csv":
+        reader = csv.DictReader(text.splitlines())
+        missing = [c for c in ("file", "x1", "y1", "x2", "y2") if c not in (reader.fieldnames or [])]
+        if missing:
+            raise EvalError(f"{path}: the header must name the columns file,x1,y1,x2,y2; missing {', '.join(missing)}")
+        for row in reader:
+            line = reader.line_num
+            entries.append((line, row["file"], [row[c] for c in ("x1", "y1", "x2", "y2")]))
+    else:
+        for line, raw in enumerate(text.splitlines(), start=1):
+            if not raw.strip():
+                continue
+            try:
+                obj = json.loads(raw)
+            except json.JSONDecodeError as err:
+                raise EvalError(f"{path} line {line}: not valid JSON ({err.msg})") from err
+            if not isinstance(obj, dict) or "file" not in obj or "box" not in obj:
+                raise EvalError(f'{path} line {line}: expected an object with fields "file" and "box"')
+            entries.append((line, obj["file"], obj["box"]))
+    boxes, first_line = {}, {}
+    for line, name, box in entries:
+        if not isinstance(name, str) or not name.strip():
+            raise EvalError(f"{path} line {line}: field 'file': expected an image path; got {name!r}")
+        values = _check_box(box, f"{path} line {line}: field 'box'")
+        key = str((path.parent / name.strip()).resolve())
+        if key in boxes:
+            raise EvalError(f"{path} line {line}: {name} has a box on line {first_line[key]} already (one object per image)")
+        boxes[key], first_line[key] = values, line
+    if not boxes:
+        raise EvalError(f"{path}: no boxes")
+    return boxes
+
+
+def _check_overlap(box, image: np.ndarray, where: str) -> None:
+    """EvalError naming ``where`` when ``box`` does not overlap the (h, w, 3) ``image``."""
+    h, w = image.shape[:2]
+    x1, y1, x2, y2 = box
+    if x2 <= 0 or y2 <= 0 or x1 >= w or y1 >= h:
+        raise EvalError(f"{where}: box {list(box)} does not overlap the {w} x {h} image")
+
+
+def _framing_size(trained, object_size) -> float:
+    """The object size (crop pixels) to frame boxes to: ``object_size`` when given,
+    else the checkpoint's; EvalError when neither says."""
+    if object_size is not None:
+        if not (float(object_size) > 0 and math.isfinite(float(object_size))):
+            raise EvalError(f"object_size must be a positive number of crop pixels; got {object_size!r}")
+        return float(object_size)
+    if trained.object_size is None:
+        raise EvalError(
+            f"{trained.path} does not record its training crops' object size (made by an older nemopose), so a box "
+            "cannot be framed like them; give the object size in crop pixels (--object-size: sqrt of a typical "
+            "training box's area), or retrain"
+        )
+    return trained.object_size
+
+
 def image_files(inputs) -> list[Path]:
     """The image files named by ``inputs`` (files, or folders: their ``IMAGE_SUFFIXES`` files), each once, in order."""
     inputs = [Path(p) for p in ([inputs] if isinstance(inputs, (str, Path)) else inputs)]
@@ -229,15 +364,21 @@ def _inference_camera(trained, focal, viewport) -> tuple[float, float]:
     return (default_focal if focal is None else float(focal), default_viewport if viewport is None else float(viewport))
 
 
-def _solve_rgb(trained, solver, rgb: list, focal: float, viewport: float, device):
-    """Letterbox (H, W, 3) uint8 images into the model's crop and solve them in one batch.
+def _solve_rgb(trained, solver, rgb: list, focal: float, viewport: float, device, boxes=None, object_size=None):
+    """Bring (H, W, 3) uint8 images into the model's crop and solve them in one batch:
+    letterboxed whole, or (where ``boxes[b]`` is a box) framed by :func:`box_crop` to
+    ``object_size`` crop pixels.
 
     Returns ``(rows, crops, result)``: per image the fields of ``poses.jsonl`` but
     ``file`` and ``overlay``; the (B, H, W, 3) float crops; the solver's result."""
     H, W = trained.crop_size
+    boxes = boxes if boxes is not None else [None] * len(rgb)
     crops, frames = [], []
-    for image in rgb:
-        crop, scale, offset = letterbox(image, (H, W))
+    for image, box in zip(rgb, boxes):
+        if box is None:
+            crop, scale, offset = letterbox(image, (H, W))
+        else:
+            crop, scale, offset = box_crop(image, box, (H, W), object_size)
         crops.append(crop)
         frames.append((scale, offset))
     images = torch.from_numpy(np.stack(crops)).permute(0, 3, 1, 2).float()
@@ -245,7 +386,7 @@ def _solve_rgb(trained, solver, rgb: list, focal: float, viewport: float, device
         features = trained.extractor(images.to(device))
     result = solver.solve(features, torch.tensor([W / 2, H / 2]), focal, viewport, subtype=None)
     rows = []
-    for (scale, (x0, y0)), rec in zip(frames, result.records()):
+    for (scale, (x0, y0)), rec, box in zip(frames, result.records(), boxes):
         px, py = rec["principal"]
         rows.append(dict(
             **rec,
@@ -255,6 +396,7 @@ def _solve_rgb(trained, solver, rgb: list, focal: float, viewport: float, device
             centre=[(px - x0) / scale, (py - y0) / scale],
             focal=focal,
             viewport=viewport,
+            box=list(box) if box is not None else None,
         ))
     return rows, crops, result
 
@@ -269,6 +411,8 @@ def estimate_poses(
     viewport: float | None = None,
     batch_size: int = 8,
     device: str = "auto",
+    boxes: Sequence | None = None,
+    object_size: float | None = None,
 ) -> list[dict]:
     """Poses of in-memory images (video frames, PIL images): :func:`infer` without files.
 
@@ -279,25 +423,40 @@ def estimate_poses(
         images: PIL images (any mode; EXIF orientation applied) or uint8 arrays
             (H, W), (H, W, 3) RGB or (H, W, 4) RGBA, of any size: each is scaled to fit the
             model's crop as :func:`infer` does.
-        pose_config: the solver's settings (default: ``PoseConfig(translation=True)``).
+        pose_config: the solver's settings (default: ``PoseConfig(translation=True)``;
+            a config of your own should keep ``translation=True`` unless the objects
+            are centred in the crop).
         focal, viewport: the camera (None: the checkpoint's training camera).
+        boxes: None, or one entry per image: None (letterboxed whole) or the object's
+            box ``[x1, y1, x2, y2]`` in that image's pixels, framed as :func:`infer`
+            frames boxes.
+        object_size: the size to frame boxes to, in crop pixels (None: the checkpoint's).
     Returns:
         One dict per image, in order, with the fields of ``infer``'s ``poses.jsonl``
         except ``file`` and ``overlay`` (``docs/outputs.md``): angles in radians and
         ``*_deg``, ``distance``, ``subtype``, ``loss``, ``principal`` (crop pixels),
-        ``centre`` (the object centre in the image's own pixels), ``focal``, ``viewport``.
+        ``centre`` (the object centre in the image's own pixels), ``focal``, ``viewport``,
+        ``box``.
     Raises:
-        EvalError: an image that is neither, naming its index.
+        EvalError: an image that is neither, or a malformed box, naming its index.
     """
     from ..pose import PoseConfig
 
     rgb = [_as_rgb(image, k) for k, image in enumerate(images)]  # every image checked before any is solved
+    if boxes is not None and len(boxes) != len(rgb):
+        raise EvalError(f"boxes: expected one entry per image ({len(rgb)}); got {len(boxes)}")
+    boxes = [None if b is None else _check_box(b, f"boxes[{k}]") for k, b in enumerate(boxes or [None] * len(rgb))]
     trained, dev = _load_model(model, device)
+    size = _framing_size(trained, object_size) if any(b is not None for b in boxes) else None
+    for k, (image, box) in enumerate(zip(rgb, boxes)):
+        if box is not None:
+            _check_overlap(box, image, f"boxes[{k}]")
     focal, viewport = _inference_camera(trained, focal, viewport)
     solver = build_solver(trained, pose_config or PoseConfig(translation=True), dev, clutter_centers)
     rows = []
     for start in range(0, len(rgb), batch_size):
-        rows.extend(_solve_rgb(trained, solver, rgb[start : start + batch_size], focal, viewport, dev)[0])
+        part = slice(start, start + batch_size)
+        rows.extend(_solve_rgb(trained, solver, rgb[part], focal, viewport, dev, boxes[part], size)[0])
     return rows
 
 
@@ -314,6 +473,8 @@ def infer(
     device: str = "auto",
     overlays: bool = True,
     progress: bool = False,
+    boxes=None,
+    object_size: float | None = None,
 ) -> list[dict]:
     """Poses of plain images (files, or folders of JPEG/PNG/BMP/TIFF/WebP) of the model's category.
 
@@ -333,30 +494,60 @@ def infer(
 
     ``focal`` / ``viewport``: None takes the training camera stored in the checkpoint,
     or PASCAL3D+'s (1, 3000) when the checkpoint has none.
+
+    ``boxes``: the objects' boxes, as a file for :func:`read_boxes` or a mapping ``{image
+    file: [x1, y1, x2, y2]}`` (image pixels, upright as displayed). An image with a
+    box is framed by :func:`box_crop` to ``object_size`` crop pixels (None: the
+    checkpoint's); one without is letterboxed whole. A box that does not overlap its
+    image is skipped like an unreadable file; boxes of files that are not among the
+    inputs are reported.
     """
+    import hashlib
+    import json
+
     from ..pose import PoseConfig
     from .evaluate import append_rows, check_settings_file, pose_settings_json, read_predictions
 
     pose_config = pose_config or PoseConfig(translation=True)
+    # keyed by the resolved path, so that "photos/a.jpg" and "./photos/a.jpg" are one image
+    key = lambda file: str(Path(file).resolve())  # noqa: E731
+    if boxes is not None and not isinstance(boxes, dict):
+        boxes = read_boxes(boxes)
+    elif boxes is not None:
+        boxes = {key(f): _check_box(b, f"boxes[{str(f)!r}]") for f, b in boxes.items()}
     trained, dev = _load_model(checkpoint, device)
     focal, viewport = _inference_camera(trained, focal, viewport)
     files = image_files(inputs)
+    size = _framing_size(trained, object_size) if boxes else None
     out_dir = Path(out_dir)
     poses_file = out_dir / "poses.jsonl"
     out_dir.mkdir(parents=True, exist_ok=True)
     solver = build_solver(trained, pose_config, dev, clutter_centers)
+    settings = dict(
+        checkpoint=str(trained.path), checkpoint_step=trained.step, category=trained.category,
+        mesh_type=trained.mesh_type, pose=pose_settings_json(solver), clutter_centers=clutter_centers,
+        focal=focal, viewport=viewport, overlays=overlays,
+    )
+    if boxes:  # recorded only when given, so a folder made without boxes (or before them) resumes without
+        listed = json.dumps(sorted((f, list(b)) for f, b in boxes.items()))
+        settings.update(boxes_sha256=hashlib.sha256(listed.encode()).hexdigest(), object_size=size)
     check_settings_file(
-        out_dir / "infer-settings.json",
-        dict(
-            checkpoint=str(trained.path), checkpoint_step=trained.step, category=trained.category,
-            mesh_type=trained.mesh_type, pose=pose_settings_json(solver), clutter_centers=clutter_centers,
-            focal=focal, viewport=viewport, overlays=overlays,
-        ),
-        cosmetic=("checkpoint",),
+        out_dir / "infer-settings.json", settings, cosmetic=("checkpoint",),
         in_use=poses_file.is_file() and poses_file.stat().st_size > 0,
     )
-    # keyed by the resolved path, so that "photos/a.jpg" and "./photos/a.jpg" are one image
-    key = lambda file: str(Path(file).resolve())  # noqa: E731
+    if boxes:
+        inputs_known = {key(path) for path in files}
+        unmatched = [f for f in boxes if f not in inputs_known]
+        if len(unmatched) == len(boxes):
+            raise EvalError(
+                f"none of the {len(boxes)} boxes names one of the input images (first box: {unmatched[0]}; first "
+                f"input: {key(files[0])}); a relative path in a boxes file is taken from that file's folder"
+            )
+        if unmatched:
+            log.warning("%d of the %d boxes name files that are not among the inputs (first: %s)", len(unmatched), len(boxes), unmatched[0])
+        without = sum(key(path) not in boxes for path in files)
+        if without:
+            log.info("%d of the %d images have no box: they are fitted into the crop whole", without, len(files))
     done = {key(row["file"]): row for row in read_predictions(poses_file, key="file")}
     todo = [path for path in files if key(path) not in done]
     if len(todo) < len(files):
@@ -372,21 +563,26 @@ def infer(
         bar = tqdm(total=len(todo), desc="infer", unit="img")
     unreadable = []
     for start in range(0, len(todo), batch_size):
-        rgb, part = [], []
+        rgb, part, part_boxes = [], [], []
         for path in todo[start : start + batch_size]:
+            box = boxes.get(key(path)) if boxes else None
             try:
-                rgb.append(_read_rgb(path))
+                image = _read_rgb(path)
+                if box is not None:
+                    _check_overlap(box, image, str(path))
             except EvalError as err:
                 log.warning("skipped %s", err)
                 unreadable.append(path)
                 continue
+            rgb.append(image)
             part.append(path)
+            part_boxes.append(box)
             names[path] = _overlay_name(path.stem, taken)
         if bar is not None:
             bar.update(len(todo[start : start + batch_size]) - len(part))
         if not part:
             continue
-        solved, crops, result = _solve_rgb(trained, solver, rgb, focal, viewport, dev)
+        solved, crops, result = _solve_rgb(trained, solver, rgb, focal, viewport, dev, part_boxes, size)
         rows = []
         for b, (path, rec) in enumerate(zip(part, solved)):
             row = dict(file=str(path), **rec, overlay=names[path] if overlays else None)
@@ -403,8 +599,9 @@ def infer(
     if bar is not None:
         bar.close()
     if unreadable:
+        what = "readable images" + (" (or their box misses them)" if boxes else "")
         if len(unreadable) == len(files):
-            raise EvalError(f"none of the {len(files)} input files is a readable image (first: {unreadable[0]})")
+            raise EvalError(f"none of the {len(files)} input files got a pose: they are not {what} (first: {unreadable[0]})")
         listed = ", ".join(str(p) for p in unreadable[:5]) + (f" and {len(unreadable) - 5} more" if len(unreadable) > 5 else "")
-        log.warning("%d of the %d files are not readable images and have no pose: %s", len(unreadable), len(files), listed)
+        log.warning("%d of the %d files are not %s and have no pose: %s", len(unreadable), len(files), what, listed)
     return [done[key(path)] for path in files if key(path) in done]
