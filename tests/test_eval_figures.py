@@ -366,7 +366,7 @@ def test_infer_reads_photos_upright_by_their_exif_orientation(tmp_path):
     assert upright[:5].mean() > 200 and upright[8:].mean() < 50  # the band is now at the top
 
 
-def test_infer_scales_16_bit_grey_images_and_lists_the_common_formats(tmp_path):
+def test_infer_scales_16_bit_grey_images_and_lists_the_common_formats(tmp_path, caplog):
     from nemopose.eval.evaluate import EvalError
     from nemopose.eval.visualize import _read_rgb, image_files
 
@@ -386,7 +386,10 @@ def test_infer_scales_16_bit_grey_images_and_lists_the_common_formats(tmp_path):
     for name in ("a.webp", "b.BMP", "c.tiff", "d.jpg"):
         Image.fromarray(np.zeros((4, 4, 3), dtype=np.uint8)).save(folder / name)
     (folder / "notes.txt").write_text("not an image")
+    (folder / ".DS_Store").write_text("hidden: not named")
+    caplog.set_level("INFO", logger="nemopose")
     assert [q.name for q in image_files(folder)] == ["a.webp", "b.BMP", "c.tiff", "d.jpg"]
+    assert "photos: left out 1 files without an image suffix" in caplog.text and caplog.text.rstrip().endswith("notes.txt")
     (tmp_path / "empty").mkdir()
     with pytest.raises(EvalError, match=r"empty: no images found \(.jpg, .jpeg, .png"):
         image_files(tmp_path / "empty")

@@ -2,8 +2,10 @@
 
 import itertools
 import math
+import shutil
 
 import numpy as np
+
 import pytest
 import torch
 from click.testing import CliRunner
@@ -235,6 +237,20 @@ def test_make_cuboids_single(cad_dir, tmp_path):
     mesh = read_off(paths[0])
     assert torch.allclose(mesh.bounds(), torch.tensor([[-1.0, 0, 0], [1, 2, 1]]))
     check_cuboid(mesh, [-1.0, 0, 0], [1, 2, 1])
+
+
+def test_make_cuboids_reads_obj_cad_files_and_refuses_two_files_of_one_subtype(cad_dir, tmp_path):
+    from nemopose.mesh import write_obj
+
+    obj = tmp_path / "CAD" / "speaker"
+    write_obj(read_off(cad_dir / "02.off"), obj / "02.OBJ")
+    shutil.copy(cad_dir / "01.off", obj / "01.off")
+    paths = make_cuboids(obj, tmp_path / "out", "multi", 300)
+    assert [p.name for p in paths] == ["01.off", "02.off"]  # always written as .off, under the subtype's number
+    assert torch.allclose(read_off(paths[1]).bounds(), torch.tensor([[-1.0, 0, 0], [1, 1, 1]]))
+    shutil.copy(cad_dir / "02.off", obj / "02.off")
+    with pytest.raises(ValueError, match=r"subtype 02 has two CAD files, 02.OBJ and 02.off; keep one"):
+        make_cuboids(obj, tmp_path / "out", "multi", 300)
 
 
 def test_make_cuboids_errors(tmp_path, cad_dir):

@@ -75,7 +75,7 @@ def main():
     "cad_dir",
     required=True,
     type=click.Path(exists=True, file_okay=False, path_type=str),
-    help="PASCAL3D+ CAD folder of one class (CAD/<cls>/ holding 01.off, 02.off, ...).",
+    help="CAD folder of one class (PASCAL3D+: CAD/<cls>/) holding 01.off, 02.off, ... (or .obj files), one per subtype.",
 )
 @click.option(
     "--out",

@@ -301,7 +301,12 @@ def image_files(inputs) -> list[Path]:
     files: dict[Path, Path] = {}  # resolved -> as given
     for p in inputs:
         if p.is_dir():
-            found = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_SUFFIXES)
+            entries = sorted(q for q in p.iterdir() if q.is_file())
+            found = [q for q in entries if q.suffix.lower() in IMAGE_SUFFIXES]
+            others = [q.name for q in entries if q.suffix.lower() not in IMAGE_SUFFIXES and not q.name.startswith(".")]
+            if others:  # name them: a photo saved as .jfif or .heic would otherwise vanish unnoticed
+                log.info("%s: left out %d files without an image suffix (%s): %s", p, len(others), " ".join(IMAGE_SUFFIXES),
+                         ", ".join(others[:5]) + (" ..." if len(others) > 5 else ""))
         elif p.is_file():
             found = [p]
         else:

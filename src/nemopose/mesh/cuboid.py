@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from .io import read_off, write_off
+from .io import read_mesh, write_off
 from .types import Mesh
 
 __all__ = ["fit_box", "cuboid_mesh", "single_cuboid", "multi_cuboid", "make_cuboids", "CUBOID_MODES"]
@@ -42,7 +42,7 @@ _FACES = (
     (2, 0, 1, 0),  # -z: y x x = -z
 )
 
-_CAD_NAME = re.compile(r"^(\d{2})\.off$")
+_CAD_NAME = re.compile(r"^(\d{2})\.(off|obj)$", re.IGNORECASE)
 
 
 def fit_box(vertices: torch.Tensor, coverage: float = 0.99) -> torch.Tensor:
@@ -153,14 +153,18 @@ def multi_cuboid(meshes, target_vertices: int = 1000, coverage: float = 0.99) ->
     return out
 
 
-def _cad_files(cad_dir: Path) -> list[Path]:
-    """The ``NN.off`` files (two digits, 1-based) of a PASCAL3D+ ``CAD/<cls>/`` folder, by number."""
-    found = []
-    for p in cad_dir.iterdir():
+def _cad_files(cad_dir: Path) -> list[tuple[int, Path]]:
+    """``(number, path)`` of the ``NN.off`` / ``NN.obj`` files (two digits, 1-based) of a
+    CAD folder (PASCAL3D+'s ``CAD/<cls>/``), by number; ValueError when a number has both."""
+    found: dict[int, Path] = {}
+    for p in sorted(cad_dir.iterdir()):
         match = _CAD_NAME.match(p.name)
         if match and int(match.group(1)) >= 1 and p.is_file():
-            found.append((int(match.group(1)), p))
-    return [p for _, p in sorted(found)]
+            number = int(match.group(1))
+            if number in found:
+                raise ValueError(f"{cad_dir}: subtype {number:02d} has two CAD files, {found[number].name} and {p.name}; keep one")
+            found[number] = p
+    return sorted(found.items())
 
 
 def make_cuboids(
@@ -168,10 +172,11 @@ def make_cuboids(
 ) -> list[Path]:
     """Build the cuboid meshes of one class from its PASCAL3D+ CAD folder.
 
-    Reads every ``NN.off`` (two digits, 1-based) in ``cad_dir`` (``CAD/<cls>/``); other
-    files are ignored. ``mode="multi"`` writes one cuboid per subtype under the subtype's
-    own name (``out_dir/01.off``, ``02.off``, ...), so ``cad_index`` keeps addressing the
-    same file; ``mode="single"`` writes one cuboid over all subtypes to ``out_dir/01.off``.
+    Reads every ``NN.off`` or ``NN.obj`` (two digits, 1-based) in ``cad_dir``
+    (``CAD/<cls>/``); other files are ignored. ``mode="multi"`` writes one cuboid per
+    subtype under the subtype's own number (``out_dir/01.off``, ``02.off``, ...), so
+    ``cad_index`` keeps addressing the same subtype; ``mode="single"`` writes one cuboid
+    over all subtypes to ``out_dir/01.off``.
     Files are written atomically; ``out_dir`` is created when missing.
 
     Returns:
@@ -181,12 +186,12 @@ def make_cuboids(
         raise ValueError(f"expected mode in {CUBOID_MODES}; got {mode!r}")
     cad_dir, out_dir = Path(cad_dir), Path(out_dir)
     if not cad_dir.is_dir():
-        raise ValueError(f"{cad_dir}: expected a CAD folder holding 01.off, 02.off, ...; it is not a directory")
+        raise ValueError(f"{cad_dir}: expected a CAD folder holding 01.off, 02.off, ... (or .obj); it is not a directory")
     files = _cad_files(cad_dir)
     if not files:
-        raise ValueError(f"{cad_dir}: expected CAD files named 01.off, 02.off, ...; found none")
-    meshes = [read_off(p) for p in files]
+        raise ValueError(f"{cad_dir}: expected CAD files named 01.off, 02.off, ... (or 01.obj, ...); found none")
+    meshes = [read_mesh(p) for _, p in files]
     if mode == "single":
         return [write_off(single_cuboid(meshes, target_vertices, coverage), out_dir / "01.off")]
     cuboids = multi_cuboid(meshes, target_vertices, coverage)
-    return [write_off(c, out_dir / p.name) for c, p in zip(cuboids, files)]
+    return [write_off(c, out_dir / f"{number:02d}.off") for c, (number, _) in zip(cuboids, files)]
