@@ -500,6 +500,10 @@ def infer(
     ``focal`` / ``viewport``: None takes the training camera stored in the checkpoint,
     or PASCAL3D+'s (1, 3000) when the checkpoint has none.
 
+    ``pose_config``: None is ``PoseConfig(translation=True)``, as on the command line; a
+    config of your own should keep ``translation=True`` (``PoseConfig()`` has it off),
+    since nothing says where in a plain image the object is.
+
     ``boxes``: the objects' boxes, as a file for :func:`read_boxes` or a mapping ``{image
     file: [x1, y1, x2, y2]}`` (image pixels, upright as displayed). An image with a
     box is framed by :func:`box_crop` to ``object_size`` crop pixels (None: the
