@@ -550,7 +550,7 @@ def test_boxes_files_are_checked_naming_the_line_and_field(toy, tmp_path, caplog
 
     cases = [
         ("a.csv", "file,x1,y1,x2\na.png,1,2,3\n", r"a.csv: the header must name the columns file,x1,y1,x2,y2; missing y2"),
-        ("b.csv", "file,x1,y1,x2,y2\na.png,1,2,x,4\n", r"b.csv line 2: field 'box': expected a box .*four finite"),
+        ("b.csv", "file,x1,y1,x2,y2\na.png,1,2,x,4\n", r"b.csv line 2: columns x1,y1,x2,y2: expected a box .*four finite"),
         ("c.csv", "file,x1,y1,x2,y2\na.png,1,2,3,4\n./a.png,0,0,5,5\n", r"c.csv line 3: ./a.png has a box on line 2 already"),
         ("d.jsonl", '{"file": "a.png", "box": [1, 2, 3, 4]}\n{"file": "b.png", "box": [1, 2, 3\n', r"d.jsonl line 2: not valid JSON"),
         ("e.jsonl", '{"file": "a.png"}\n', r'e.jsonl line 1: expected an object with fields "file" and "box"'),

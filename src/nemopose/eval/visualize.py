@@ -261,7 +261,8 @@ def read_boxes(path) -> dict[str, tuple[float, float, float, float]]:
     for line, name, box in entries:
         if not isinstance(name, str) or not name.strip():
             raise EvalError(f"{path} line {line}: field 'file': expected an image path; got {name!r}")
-        values = _check_box(box, f"{path} line {line}: field 'box'")
+        field = "columns x1,y1,x2,y2" if path.suffix.lower() == ".csv" else "field 'box'"
+        values = _check_box(box, f"{path} line {line}: {field}")
         key = str((path.parent / name.strip()).resolve())
         if key in boxes:
             raise EvalError(f"{path} line {line}: {name} has a box on line {first_line[key]} already (one object per image)")
