@@ -249,7 +249,7 @@ def test_evaluate_writes_predictions_and_metrics_and_resumes(toy, general_runs, 
                 assert row["azimuth"] == pytest.approx(float(model.bins.azimuth.centre(torch.tensor(row["bins"][0]))))
                 assert all(0 < c <= 1 for c in row["confidence"])
         settings = json.loads((out / "predictions" / cat / "settings.json").read_text())
-        assert settings["model"] == "Res18-General" and settings["refine"] == "none" and settings["device"] == "cpu"
+        assert settings["model"] == "Res18-General" and settings["refine"] == "none" and settings["device"] == "cpu" and len(settings["weights_sha256"]) == 64
     metrics = json.loads((out / "metrics.json").read_text())
     table = metrics["Res18-General"]
     for split in ("test", "test_L1"):

@@ -131,6 +131,13 @@ def test_other_settings_in_the_same_folder_are_refused(toy, unsharded):
     with pytest.raises(EvalError, match=r"settings\.json.*'pose.backend': 'numba' there, 'torch' now"):
         evaluate(oracle_model(toy), toy, out, splits=("test",), pose_config=replace(CONFIG, backend="torch"),
                  num_workers=0, device="cpu", progress=False)
+    # nor other weights under the same checkpoint name and step (a run retrained into its folder)
+    retrained = oracle_model(toy)
+    with torch.no_grad():
+        retrained.mesh_model.vertex_features[0, 0] *= -1
+    assert retrained.path == oracle_model(toy).path and retrained.step == oracle_model(toy).step
+    with pytest.raises(EvalError, match=r"settings\.json.*'weights_sha256': '[0-9a-f]{64}' there, '[0-9a-f]{64}' now"):
+        evaluate(retrained, toy, out, splits=("test",), pose_config=CONFIG, num_workers=0, device="cpu", progress=False)
 
 
 def test_other_data_in_the_same_folder_is_refused(toy, unsharded, tmp_path):

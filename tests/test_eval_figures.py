@@ -250,6 +250,11 @@ def test_infer_resumes_and_solves_only_images_without_a_row(toy, tmp_path, monke
         infer(oracle_model(toy), images, tmp_path, pose_config=config, viewport=123.0, device="cpu")
     with pytest.raises(EvalError, match=r"infer-settings.json.*'pose.steps': 5 there, 6 now"):
         infer(oracle_model(toy), images, tmp_path, pose_config=PoseConfig(translation=True, steps=6), device="cpu")
+    retrained = oracle_model(toy)  # same checkpoint name and step, other weights
+    with torch.no_grad():
+        retrained.mesh_model.clutter_features.neg_()
+    with pytest.raises(EvalError, match=r"infer-settings.json.*'weights_sha256'"):
+        infer(retrained, images, tmp_path, pose_config=config, device="cpu")
     # so are the torch solver's float32 numbers beside the numba kernels' float64 ones
     with pytest.raises(EvalError, match=r"infer-settings.json.*'pose.backend': 'numba' there, 'torch' now"):
         infer(oracle_model(toy), images, tmp_path, pose_config=replace(config, backend="torch"), device="cpu")

@@ -153,6 +153,7 @@ def evaluate_baseline(
     from torch.utils.data import DataLoader, Subset
 
     from ..data import collate
+    from ..engine.checkpoint import weights_sha256
     from ..engine.distributed import resolve_device
     from .binning import REFINE_MODES
     from .checkpoint import find_runs, load_baseline
@@ -188,6 +189,7 @@ def evaluate_baseline(
             refine=refine,
             checkpoint=str(trained.path),
             checkpoint_step=trained.step,
+            weights_sha256=weights_sha256(trained.model),  # a retrained run at the same step differs
             device=dev.type,  # CPU and CUDA round differently: their predictions are not mixed
         )
         datasets = open_splits(data_root, category, splits, trained.layout.crop_sizes[category], f" of {category!r}")

@@ -58,6 +58,7 @@ __all__ = [
     "load_for_inference",
     "read_checkpoint_file",
     "resolve_checkpoint",
+    "weights_sha256",
 ]
 
 CHECKPOINT_FORMAT = "nemopose-checkpoint"
@@ -98,19 +99,51 @@ def save_checkpoint(path, state: dict) -> Path:
     """Write ``state`` with ``torch.save`` to ``path`` atomically (temporary file
     ``.<name>.*.tmp``, fsync, ``os.replace``); the folder is created when missing.
     Returns ``path``. Ctrl-C while writing raises KeyboardInterrupt, not the error that
-    torch's zip writer then raises on closing the cut-short file."""
+    torch's zip writer then raises on closing the cut-short file; a full disk raises
+    ``OSError(ENOSPC)`` naming the file, where torch reports only a position mismatch."""
+    import errno
+    import shutil
+
     path = Path(path)
     try:
         with atomic_file(path, "wb", fsync=True) as f:
             torch.save(state, f)
     except BaseException as err:
         cause = err
-        while cause is not None and not isinstance(cause, KeyboardInterrupt):
+        while cause is not None and not isinstance(cause, (KeyboardInterrupt, OSError)):
             cause = cause.__context__
-        if cause is not None and cause is not err:
+        if isinstance(cause, KeyboardInterrupt) and cause is not err:
             raise KeyboardInterrupt from None
+        if isinstance(err, RuntimeError) and (isinstance(cause, OSError) or _disk_nearly_full(path.parent, shutil)):
+            raise OSError(errno.ENOSPC, f"cannot write the checkpoint {path}: no space left on the device ({err})") from err
         raise
     return path
+
+
+def _disk_nearly_full(folder: Path, shutil) -> bool:
+    """Whether the file system of ``folder`` has less than 1 MiB free (torch's zip writer
+    reports a full disk as a RuntimeError about file positions)."""
+    try:
+        return shutil.disk_usage(folder).free < 2**20
+    except OSError:
+        return False
+
+
+def weights_sha256(*modules) -> str:
+    """sha256 over the state dicts of ``modules`` (names, dtypes, shapes and values, in
+    order): which weights made a set of predictions, whatever file they came from."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for module in modules:
+        if not hasattr(module, "state_dict"):  # a plain callable (an extractor of your own) holds no weights to hash
+            digest.update(f"<{type(module).__qualname__}>".encode())
+            continue
+        for name, tensor in module.state_dict().items():
+            value = tensor.detach().cpu().contiguous()
+            digest.update(f"{name}|{value.dtype}|{tuple(value.shape)}|".encode())
+            digest.update(value.reshape(-1).view(torch.uint8).numpy().tobytes())  # bit for bit, bfloat16 too
+    return digest.hexdigest()
 
 
 def remove_partial_checkpoints(run_dir) -> list[Path]:

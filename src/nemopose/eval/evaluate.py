@@ -264,7 +264,7 @@ def check_settings(out_dir, category: str, settings: dict, *, in_use: bool | Non
 
 # Settings fields that a later nemopose added: a file written before lacks them
 # ((outer, inner): settings[outer][inner]; outer None: a top-level field).
-_ADDED_SETTINGS = (("pose", "device"), ("pose", "backend"), (None, "device"))
+_ADDED_SETTINGS = (("pose", "device"), ("pose", "backend"), (None, "device"), (None, "weights_sha256"))
 
 
 def _upgrade_settings(path: Path, old: dict, settings: dict) -> bool:
@@ -483,7 +483,7 @@ def evaluate(
     from torch.utils.data import DataLoader, Subset
 
     from ..data import collate
-    from ..engine.checkpoint import TrainedNeMo, load_for_inference
+    from ..engine.checkpoint import TrainedNeMo, load_for_inference, weights_sha256
     from ..engine.distributed import all_reduce_sum, init_distributed, on_every_rank, on_main, resolve_device, shutdown_distributed
     from ..pose import PoseConfig
 
@@ -526,6 +526,7 @@ def evaluate(
             clutter_centers=clutter_centers,
             checkpoint=str(trained.path),
             checkpoint_step=trained.step,
+            weights_sha256=weights_sha256(trained.extractor, trained.mesh_model),  # a retrained run at the same step differs
         )
         modes = SUBTYPE_MODES[subtype]
 

@@ -515,6 +515,7 @@ def infer(
     import hashlib
     import json
 
+    from ..engine.checkpoint import weights_sha256
     from ..pose import PoseConfig
     from .evaluate import append_rows, check_settings_file, pose_settings_json, read_predictions
 
@@ -537,6 +538,7 @@ def infer(
         checkpoint=str(trained.path), checkpoint_step=trained.step, category=trained.category,
         mesh_type=trained.mesh_type, pose=pose_settings_json(solver), clutter_centers=clutter_centers,
         focal=focal, viewport=viewport, overlays=overlays,
+        weights_sha256=weights_sha256(trained.extractor, trained.mesh_model),  # a retrained run at the same step differs
     )
     if boxes:  # recorded only when given, so a folder made without boxes (or before them) resumes without
         listed = json.dumps(sorted((f, list(b)) for f, b in boxes.items()))
