@@ -149,3 +149,25 @@ def test_non_checkpoint_files_get_a_short_message_and_the_camera_field_is_checke
     save_checkpoint(older, {**{k: v for k, v in state.items() if k != "path"}, "camera": {"focal": 1.0, "viewport": 3.0}})
     assert (load_for_inference(older).camera, load_for_inference(older).object_size) == ((1.0, 3.0), None)
     assert load_for_inference(run).object_size == pytest.approx(state["camera"]["object_size"])
+
+
+def test_a_full_disk_while_writing_a_checkpoint_names_the_file(tmp_path, monkeypatch):
+    import errno
+    import shutil
+    from collections import namedtuple
+
+    def save_on_a_full_disk(state, f):
+        f.write(b"PK" * 100)
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 68712832 vs 68712724")
+
+    monkeypatch.setattr(torch, "save", save_on_a_full_disk)
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: namedtuple("usage", "total used free")(10, 10, 0))
+    path = tmp_path / "checkpoints" / "step_00000003.pt"
+    with pytest.raises(OSError, match=r"cannot write the checkpoint .*step_00000003.pt: no space left") as info:
+        save_checkpoint(path, {"step": 3})
+    assert info.value.errno == errno.ENOSPC
+    assert not path.exists() and list(path.parent.iterdir()) == []  # the temporary file is removed
+    # with space left, torch's own error stands
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: namedtuple("usage", "total used free")(10**12, 0, 10**12))
+    with pytest.raises(RuntimeError, match="unexpected pos"):
+        save_checkpoint(path, {"step": 3})

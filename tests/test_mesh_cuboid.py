@@ -287,3 +287,15 @@ def test_cli_cuboid_reports_bad_file(cad_dir, tmp_path):
     assert result.exit_code == 1
     assert "02.off, line 6" in result.output
     assert "Traceback" not in result.output
+
+
+def test_an_output_folder_that_cannot_be_made_is_one_line_naming_it(cad_dir, tmp_path):
+    # every command: an OSError (here: --out under a file; also a read-only or full disk)
+    # is reported as the path and the reason, not a traceback
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    for args in (["cuboid", "--cad", str(cad_dir), "--out", str(blocker / "sub")],
+                 ["synth", "--out", str(blocker / "sub"), "--n-train", "1", "--n-test", "1", "--no-progress"]):
+        result = CliRunner().invoke(main, args)
+        assert result.exit_code == 1 and isinstance(result.exception, SystemExit), (result.exception, result.output)
+        assert f"Error: Not a directory: {blocker / 'sub'}" in result.output and "Traceback" not in result.output

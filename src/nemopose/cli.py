@@ -41,11 +41,15 @@ def _log_info_to_stderr() -> None:
 class _Commands(click.Group):
     """The command group; Ctrl-C ends a command with a word on resuming, not just
     "Aborted!"; a rank that stops because rank 0 failed exits with 1 and one line, since
-    rank 0 prints the error itself."""
+    rank 0 prints the error itself; an OSError (a folder that cannot be written, a full
+    disk) is one line naming the path."""
 
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
+        except OSError as err:  # an output folder that cannot be written, a full disk: the path and why
+            where = f": {err.filename}" if err.filename else ""
+            raise click.ClickException(f"{err.strerror or err}{where}") from None
         except Exception as err:
             # PeerFailed lives with torch; a command that never loaded it cannot raise it
             # (and --help must not import torch)
