@@ -96,6 +96,11 @@ def test_invalid_json_duplicate_ids_and_missing_files(tmp_path):
     path.write_text(json.dumps(make_record().to_json()) + "\n{not json\n")
     with pytest.raises(PreparedFormatError, match="line 2.*not valid JSON"):
         read_records(path)
+    path.write_bytes(json.dumps(make_record().to_json()).encode() + b"\n\xff\xfe\n")  # not UTF-8
+    with pytest.raises(PreparedFormatError, match=r"records.jsonl, line 2: not UTF-8 text \(invalid start byte at byte 0\)"):
+        read_records(path)
+    path.write_bytes(b"\xef\xbb\xbf" + json.dumps(make_record().to_json()).encode() + b"\n")  # a BOM, as Windows editors write
+    assert [r.id for r in read_records(path)] == ["a"]
     path.write_text(json.dumps(make_record().to_json()) + "\n\n" + json.dumps(make_record().to_json()) + "\n")
     with pytest.raises(PreparedFormatError, match="duplicate id 'a'"):
         read_records(path)

@@ -416,3 +416,13 @@ def test_split_and_category_lists_drop_repeats():
 
     # `--splits "test, test"` once evaluated test twice and reported the second pass only
     assert _names(("test, test_L1", "test,", " test_L1")) == ("test", "test_L1")
+
+
+def test_prediction_files_that_are_not_utf8_name_the_line(tmp_path, caplog):
+    path = tmp_path / "test.given.jsonl"
+    path.write_bytes(b'{"id": "a"}\n\xff\n{"id": "b"}\n')
+    with pytest.raises(EvalError, match=r"test.given.jsonl: line 2 is not UTF-8 text"):
+        read_predictions(path)
+    path.write_bytes(b'{"id": "a"}\n{"id": "b\xff')  # a torn last line, cut inside a character
+    assert read_predictions(path) == [{"id": "a"}] and "ignoring a torn last line" in caplog.text
+

@@ -185,6 +185,18 @@ def test_resume_after_an_interruption_and_settings_mismatch(made, tmp_path):
     # the torn line was cut off when the log was opened again, not left for a later append to glue onto
     log = (out / CATEGORY / ".synth_progress.jsonl").read_text()
     assert log.endswith("\n") and all(json.loads(line)["split"] == "train" for line in log.splitlines())
+    # a garbled line in the log, and an image deleted since: that image alone is made again, the same
+    with open(out / CATEGORY / ".synth_progress.jsonl", "ab") as f:
+        f.write(b'\xff\xfe{"split": "train"}\n')
+    deleted = sorted((out / CATEGORY / "train" / "images").iterdir())[1]
+    deleted.unlink()
+    remade = []
+    generate_module._make_task = lambda *args: remade.append(args[3:]) or original(*args)
+    try:
+        generate_synthetic(out, SynthConfig(n_train=2, **dict(CONFIG, n_test=0)), workers=1, progress=False)
+    finally:
+        generate_module._make_task = original
+    assert remade == [("train", 1)] and files(out) == before
     with pytest.raises(SynthConfigMismatch, match="seed: 11 there, 5 now"):
         generate_synthetic(out, SynthConfig(n_train=2, **dict(CONFIG, n_test=0, seed=5)), workers=1, progress=False)
     # counts may grow between runs, never shrink: the records of finished images stay

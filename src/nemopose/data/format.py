@@ -399,8 +399,12 @@ def read_records(path) -> list[Record]:
         raise PreparedFormatError(path, "records file does not exist")
     records = []
     seen: dict[str, int] = {}
-    with open(path, encoding="utf-8") as f:
-        for number, text in enumerate(f, start=1):
+    with open(path, "rb") as f:
+        for number, raw in enumerate(f, start=1):
+            try:
+                text = raw.decode("utf-8-sig" if number == 1 else "utf-8")
+            except UnicodeDecodeError as err:
+                raise PreparedFormatError(path, f"not UTF-8 text ({err.reason} at byte {err.start})", line=number) from err
             if not text.strip():
                 continue
             try:

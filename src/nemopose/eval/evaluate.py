@@ -156,18 +156,20 @@ def read_predictions(path, key: str = "id") -> list[dict]:
     path = Path(path)
     if not path.is_file():
         return []
-    lines = path.read_text(encoding="utf-8").split("\n")
+    lines = path.read_bytes().split(b"\n")
     rows = []
-    for number, text in enumerate(lines, start=1):
-        if not text.strip():
-            continue
+    for number, raw in enumerate(lines, start=1):
         try:
+            text = raw.decode("utf-8")
+            if not text.strip():
+                continue
             row = json.loads(text)
-        except json.JSONDecodeError as err:
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
             if number == len(lines):  # the last line has no newline: torn write
                 log.warning("%s: ignoring a torn last line", path)
                 continue
-            raise EvalError(f"{path}: line {number} is not valid JSON ({err.msg})") from err
+            what = "UTF-8 text" if isinstance(err, UnicodeDecodeError) else "valid JSON"
+            raise EvalError(f"{path}: line {number} is not {what} ({getattr(err, 'msg', None) or err.reason})") from err
         if not isinstance(row, dict) or key not in row:
             raise EvalError(f"{path}: line {number} is not a prediction (field {key!r} missing)")
         rows.append(row)

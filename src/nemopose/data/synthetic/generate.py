@@ -475,18 +475,34 @@ def _run_task(task):
 
 
 def _read_progress(path: Path) -> dict:
-    """Finished tasks ``{(split, index): records}``; a torn last line is ignored."""
+    """Finished tasks ``{(split, index): {split: record}}`` of ``<out>/<category>/.synth_progress.jsonl``.
+
+    A line that cannot be read (torn by a kill, or garbled) and a task whose image or
+    mask files are missing or empty (deleted since) do not count as finished, so a rerun
+    makes them again."""
     done = {}
     if not path.is_file():
         return done
-    with open(path, encoding="utf-8") as f:
-        for text in f:
+    category_dir = path.parent
+    with open(path, "rb") as f:
+        for raw in f:
             try:
-                entry = json.loads(text)
-                done[(entry["split"], int(entry["index"]))] = entry["records"]
-            except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+                entry = json.loads(raw.decode("utf-8"))
+                records = entry["records"]
+                files = [r[k] for r in records.values() for k in ("image", "object_mask", "occluder_mask") if r.get(k)]
+                key = (entry["split"], int(entry["index"]))
+            except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError):
                 continue
+            if all(_nonempty_file(category_dir / name) for name in files):
+                done[key] = records
     return done
+
+
+def _nonempty_file(path: Path) -> bool:
+    try:
+        return path.stat().st_size > 0
+    except OSError:
+        return False
 
 
 def _count_lines(path: Path) -> int:
