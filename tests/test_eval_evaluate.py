@@ -426,3 +426,41 @@ def test_prediction_files_that_are_not_utf8_name_the_line(tmp_path, caplog):
     path.write_bytes(b'{"id": "a"}\n{"id": "b\xff')  # a torn last line, cut inside a character
     assert read_predictions(path) == [{"id": "a"}] and "ignoring a torn last line" in caplog.text
 
+
+
+def test_a_folder_whose_predictions_were_edited_or_lost_their_settings_is_refused(toy, unsharded, tmp_path):
+    from nemopose.pose import SolverInputError
+
+    out, _ = unsharded
+    run = lambda folder: evaluate(oracle_model(toy), toy, folder, splits=("test",), pose_config=CONFIG, num_workers=0,  # noqa: E731
+                                  device="cpu", progress=False)
+    # a row whose error cannot be counted (missing, text, NaN) stops the tables, naming the file and the image
+    for bad in ("drop", "x", float("nan"), 4.0):
+        copy = tmp_path / f"bad-{bad}"
+        shutil.copytree(out, copy)
+        path = copy / "predictions" / "box" / "test.given.jsonl"
+        rows = [json.loads(line) for line in path.read_text().splitlines()]
+        if bad == "drop":
+            del rows[0]["error"]
+        else:
+            rows[0]["error"] = bad
+        path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        with pytest.raises(EvalError, match=rf"test.given.jsonl: prediction '{rows[0]['id']}' has no rotation 'error' in \[0, pi\]"):
+            write_reports(copy)
+    # a row of an image the split does not have would be counted: refused
+    copy = tmp_path / "foreign"
+    shutil.copytree(out, copy)
+    path = copy / "predictions" / "box" / "test.given.jsonl"
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join([lines[0].replace(json.loads(lines[0])["id"], "nosuch"), *lines[1:]]) + "\n")
+    with pytest.raises(EvalError, match=r"holds predictions of ids that .*records.jsonl does not have \(first: 'nosuch'\)"):
+        run(copy)
+    # predictions without their settings.json: what made them is unknown
+    copy = tmp_path / "no-settings"
+    shutil.copytree(out, copy)
+    (copy / "predictions" / "box" / "settings.json").unlink()
+    with pytest.raises(EvalError, match=r"holds predictions but no settings.json"):
+        run(copy)
+    # an infinite step size is refused before it fills a folder with NaN poses
+    with pytest.raises(SolverInputError, match=r"lr=inf"):
+        PoseConfig(lr=float("inf"))

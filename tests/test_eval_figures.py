@@ -255,6 +255,11 @@ def test_infer_resumes_and_solves_only_images_without_a_row(toy, tmp_path, monke
         retrained.mesh_model.clutter_features.neg_()
     with pytest.raises(EvalError, match=r"infer-settings.json.*'weights_sha256'"):
         infer(retrained, images, tmp_path, pose_config=config, device="cpu")
+    lost = tmp_path / "lost"  # poses whose settings file is gone: what made them is unknown
+    shutil.copytree(tmp_path, lost, ignore=shutil.ignore_patterns("lost"))
+    (lost / "infer-settings.json").unlink()
+    with pytest.raises(EvalError, match=r"poses.jsonl holds poses but .*infer-settings.json is missing"):
+        infer(oracle_model(toy), images, lost, pose_config=config, device="cpu")
     # so are the torch solver's float32 numbers beside the numba kernels' float64 ones
     with pytest.raises(EvalError, match=r"infer-settings.json.*'pose.backend': 'numba' there, 'torch' now"):
         infer(oracle_model(toy), images, tmp_path, pose_config=replace(config, backend="torch"), device="cpu")

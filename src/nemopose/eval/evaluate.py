@@ -260,8 +260,13 @@ def check_settings(out_dir, category: str, settings: dict, *, in_use: bool | Non
     folder has predictions). Shared by ``nemopose evaluate`` and ``nemopose baseline evaluate``.
     """
     folder = prediction_dir(out_dir, category)
-    in_use = _holds_predictions(folder) if in_use is None else in_use
-    check_settings_file(folder / "settings.json", settings, in_use=in_use)
+    holds = _holds_predictions(folder)
+    if holds and not (folder / "settings.json").is_file():
+        raise EvalError(
+            f"{folder} holds predictions but no settings.json, so what made them is unknown; use another --out, or "
+            "delete the predictions to make them again"
+        )
+    check_settings_file(folder / "settings.json", settings, in_use=holds if in_use is None else in_use)
 
 
 # Settings fields that a later nemopose added: a file written before lacks them
@@ -373,6 +378,19 @@ def check_data(out_dir, category: str, datasets: Sequence, *, in_use: bool | Non
 # -- reports ---------------------------------------------------------------------------------
 
 
+def _check_row(row: dict, path: Path) -> None:
+    """A prediction row that the metrics can count: ``category`` and ``split`` strings
+    and a rotation ``error`` in [0, pi]; EvalError naming the file and the id if not."""
+    error = row.get("error")
+    if not (isinstance(row.get("category"), str) and isinstance(row.get("split"), str)):
+        raise EvalError(f"{path}: prediction {row.get('id')!r} has no 'category' or 'split'; remove the line to solve it again")
+    if isinstance(error, bool) or not isinstance(error, (int, float)) or not 0 <= error <= math.pi + 1e-6:
+        raise EvalError(
+            f"{path}: prediction {row.get('id')!r} has no rotation 'error' in [0, pi] (got {error!r}); remove the line "
+            "to solve it again"
+        )
+
+
 def write_reports(out_dir, model_name: str | None = None) -> tuple[Path, Path]:
     """Metrics of every prediction file in ``out_dir`` -> ``metrics.json`` and ``table.md``.
 
@@ -392,6 +410,7 @@ def write_reports(out_dir, model_name: str | None = None) -> tuple[Path, Path]:
             if file.rank is not None:
                 continue  # unmerged shards of a run in progress
             for row in read_predictions(file.path):
+                _check_row(row, file.path)
                 model = name if row.get("mode", "given") == "given" else f"{name} w/o subtype"
                 rows_by_model.setdefault(model, []).append(row)
     metrics = {model: metrics_by_category(rows) for model, rows in rows_by_model.items()}
@@ -595,6 +614,14 @@ def evaluate(
             ids = [r.id for r in dataset.records]
             mine = shard_indices(len(dataset), rank, world_size)
             done = {mode: _done_ids(out_dir, category, split, mode) for mode in modes}
+            known = set(ids)
+            for mode in modes:
+                foreign = sorted(done[mode] - known)
+                if foreign:
+                    raise EvalError(
+                        f"{_merged_file(out_dir, category, split, mode)} (or its shards) holds predictions of ids that "
+                        f"{dataset.records_file} does not have (first: {foreign[0]!r}); remove those lines or use another --out"
+                    )
             todo = [i for i in mine if any(ids[i] not in done[mode] for mode in modes)]
             for mode in modes:
                 summary.skipped[f"{split}.{mode}"] = sum(ids[i] in done[mode] for i in mine)

@@ -543,10 +543,13 @@ def infer(
     if boxes:  # recorded only when given, so a folder made without boxes (or before them) resumes without
         listed = json.dumps(sorted((f, list(b)) for f, b in boxes.items()))
         settings.update(boxes_sha256=hashlib.sha256(listed.encode()).hexdigest(), object_size=size)
-    check_settings_file(
-        out_dir / "infer-settings.json", settings, cosmetic=("checkpoint",),
-        in_use=poses_file.is_file() and poses_file.stat().st_size > 0,
-    )
+    in_use = poses_file.is_file() and poses_file.stat().st_size > 0
+    if in_use and not (out_dir / "infer-settings.json").is_file():
+        raise EvalError(
+            f"{poses_file} holds poses but {out_dir / 'infer-settings.json'} is missing, so what made them is unknown; "
+            "use another --out, or delete poses.jsonl to solve them again"
+        )
+    check_settings_file(out_dir / "infer-settings.json", settings, cosmetic=("checkpoint",), in_use=in_use)
     if boxes:
         inputs_known = {key(path) for path in files}
         unmatched = [f for f in boxes if f not in inputs_known]

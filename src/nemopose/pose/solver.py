@@ -109,9 +109,9 @@ class PoseConfig:
             raise SolverInputError(f"init_samples must be one of {sorted(INIT_GRIDS)}; got {self.init_samples}")
         if self.steps < 0 or self.lr_decay_every < 1 or self.batch_size < 1:
             raise SolverInputError("steps must be >= 0, lr_decay_every and batch_size >= 1")
-        if not (self.lr > 0 and 0 <= self.betas[0] < 1 and 0 <= self.betas[1] < 1 and self.lr_decay > 0):
-            raise SolverInputError(f"bad Adam settings lr={self.lr}, betas={self.betas}, lr_decay={self.lr_decay}")
-        if self.distance is not None and not self.distance > 0:
+        if not (0 < self.lr < math.inf and 0 <= self.betas[0] < 1 and 0 <= self.betas[1] < 1 and 0 < self.lr_decay < math.inf):
+            raise SolverInputError(f"bad Adam settings lr={self.lr}, betas={self.betas}, lr_decay={self.lr_decay} (lr: --lr)")
+        if self.distance is not None and not 0 < self.distance < math.inf:
             raise SolverInputError(f"distance must be positive; got {self.distance}")
         if self.backend not in OBJECTIVE_BACKENDS:
             raise SolverInputError(f"backend must be one of {OBJECTIVE_BACKENDS}; got {self.backend!r}")
