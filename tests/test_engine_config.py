@@ -69,6 +69,11 @@ def test_unknown_key_wrong_type_and_range_name_the_file_and_key(tmp_path):
 
 
 def test_bad_values_raise_config_error():
+    from nemopose.baseline.config import BaselineConfig
+
+    for cls in (TrainConfig, BaselineConfig):  # --lr inf trained to a "non-finite loss" that did not name --lr
+        with pytest.raises(ConfigError, match=r"Config.lr (\(--lr\) )?must be a finite number; got inf"):
+            cls(lr=float("inf"))
     with pytest.raises(ConfigError, match="accumulation_steps"):
         TrainConfig(batch_size=2, accumulation_steps=4)
     with pytest.raises(ConfigError, match="lr_milestones"):

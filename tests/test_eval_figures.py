@@ -592,3 +592,12 @@ def test_boxes_files_are_checked_naming_the_line_and_field(toy, tmp_path, caplog
     result = CliRunner().invoke(main, ["infer", "--checkpoint", str(wrong), str(tmp_path / "photos"), "--out", str(tmp_path / "o"),
                                        "--object-size", "40"])
     assert result.exit_code == 2 and "--object-size frames the boxes of --boxes" in result.output
+
+
+@pytest.mark.parametrize("option", ["--focal", "--viewport", "--lr"])
+def test_infinite_or_nan_numbers_are_refused_naming_the_option(tmp_path, option):
+    ckpt = tmp_path / "model.pt"
+    ckpt.write_text("x")
+    for value in ("nan", "inf"):
+        result = CliRunner().invoke(main, ["infer", "--checkpoint", str(ckpt), str(ckpt), "--out", str(tmp_path / "o"), option, value])
+        assert result.exit_code == 2 and f"Invalid value for '{option}': {value} is not a finite number" in result.output

@@ -5,6 +5,7 @@ Heavy imports happen inside the commands so that ``nemopose --help`` stays fast.
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -29,6 +30,17 @@ def _user_errors() -> tuple[type[Exception], ...]:
         ConfigError, FileFieldError, CheckpointError, PretrainedWeightsUnavailable, NonFiniteLossError, EvalError,
         SolverInputError, BankInputError, BaselineInputError,
     )
+
+
+class _FiniteFloatRange(click.FloatRange):
+    """click's FloatRange without inf and nan (which pass its comparisons), refused
+    naming the option."""
+
+    def convert(self, value, param, ctx):
+        number = super().convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{number} is not a finite number.", param, ctx)
+        return number
 
 
 def _log_info_to_stderr() -> None:
@@ -105,7 +117,7 @@ def main():
 )
 @click.option(
     "--coverage",
-    type=click.FloatRange(0.0, 1.0, min_open=True),
+    type=_FiniteFloatRange(0.0, 1.0, min_open=True),
     default=0.99,
     show_default=True,
     help="Per axis, the box is the narrowest interval holding this fraction of the CAD vertices.",
@@ -158,7 +170,7 @@ def cuboid(cad_dir, out_dir, mode, target_vertices, coverage):
 )
 @click.option(
     "--image-scale",
-    type=click.FloatRange(0.05, 4.0),
+    type=_FiniteFloatRange(0.05, 4.0),
     default=1.0,
     show_default=True,
     help="Resolution relative to PASCAL3D+ (viewport 3000 x scale; class crops scaled, multiples of 32).",
@@ -268,7 +280,7 @@ def _pose_options(translation_default: bool):
             ),
             click.option("--steps", type=click.IntRange(min=0), default=300, show_default=True, help="Adam steps of the refinement."),
             click.option(
-                "--lr", type=click.FloatRange(min=0, min_open=True), default=0.05, show_default=True, help="Adam learning rate (x0.2 every 100 steps)."
+                "--lr", type=_FiniteFloatRange(min=0, min_open=True), default=0.05, show_default=True, help="Adam learning rate (x0.2 every 100 steps)."
             ),
             click.option(
                 "--clutter/--no-clutter",
@@ -568,13 +580,13 @@ def prepare_objectnet3d_command(root, categories, objects, test_list, **common):
 )
 @click.option(
     "--focal",
-    type=click.FloatRange(min=0, min_open=True),
+    type=_FiniteFloatRange(min=0, min_open=True),
     default=None,
     help="Camera focal (PASCAL3D+ units). [default: the training images', stored in the checkpoint; else 1]",
 )
 @click.option(
     "--viewport",
-    type=click.FloatRange(min=0, min_open=True),
+    type=_FiniteFloatRange(min=0, min_open=True),
     default=None,
     help="Camera viewport (pixels per focal unit). [default: the training images', stored in the checkpoint; else 3000]",
 )
@@ -588,7 +600,7 @@ def prepare_objectnet3d_command(root, categories, objects, test_list, **common):
 )
 @click.option(
     "--object-size",
-    type=click.FloatRange(min=0, min_open=True),
+    type=_FiniteFloatRange(min=0, min_open=True),
     default=None,
     help="With --boxes: the size sqrt(box area) a box is scaled to, in crop pixels. [default: the training crops' median, stored in the checkpoint]",
 )
@@ -665,7 +677,7 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
 )
 @click.option("--landscape/--no-landscape", default=True, show_default=True, help="Draw the loss landscape panel.")
 @click.option(
-    "--landscape-step", type=click.FloatRange(min=0, min_open=True), default=5.0, show_default=True, help="Landscape sampling step (degrees)."
+    "--landscape-step", type=_FiniteFloatRange(min=0, min_open=True), default=5.0, show_default=True, help="Landscape sampling step (degrees)."
 )
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
 @_pose_options(translation_default=False)
@@ -732,8 +744,8 @@ def baseline_group():
 @click.option("--epochs", type=click.IntRange(min=1), default=None, help="Epochs (passes over the training split). [default: 60]")
 @click.option("--max-steps", type=click.IntRange(min=0), default=None, help="Stop after this many optimiser steps per network (0: no limit); the schedule still spans --epochs. [default: 0]")
 @click.option("--batch-size", type=click.IntRange(min=1), default=None, help="Images per optimiser step (over all processes). [default: 64]")
-@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="Adam learning rate before the schedule. [default: 1e-4]")
-@click.option("--weight-decay", type=click.FloatRange(min=0), default=None, help="Adam weight decay. [default: 1e-4]")
+@click.option("--lr", type=_FiniteFloatRange(min=0, min_open=True), default=None, help="Adam learning rate before the schedule. [default: 1e-4]")
+@click.option("--weight-decay", type=_FiniteFloatRange(min=0), default=None, help="Adam weight decay. [default: 1e-4]")
 @click.option(
     "--lr-schedule",
     type=click.Choice(["constant", "step", "cosine"]),
@@ -743,21 +755,21 @@ def baseline_group():
 @click.option(
     "--lr-milestones", type=str, default=None, callback=_baseline_int_list, metavar="N[,N...]", help="Epochs of the step schedule. [default: 40]"
 )
-@click.option("--lr-gamma", type=click.FloatRange(min=0, min_open=True), default=None, help="Factor of the step schedule at each milestone. [default: 0.1]")
-@click.option("--lr-min", type=click.FloatRange(min=0), default=None, help="Learning rate the cosine schedule ends at (at most --lr). [default: 0]")
+@click.option("--lr-gamma", type=_FiniteFloatRange(min=0, min_open=True), default=None, help="Factor of the step schedule at each milestone. [default: 0.1]")
+@click.option("--lr-min", type=_FiniteFloatRange(min=0), default=None, help="Learning rate the cosine schedule ends at (at most --lr). [default: 0]")
 @click.option("--azimuth-bins", type=click.IntRange(min=1), default=None, help="Azimuth classes over 360 degrees (bin 0 centred on 0). [default: 24]")
 @click.option("--elevation-bins", type=click.IntRange(min=1), default=None, help="Elevation classes over [-90, 90] degrees. [default: 12]")
 @click.option("--theta-bins", type=click.IntRange(min=1), default=None, help="In-plane rotation classes over 360 degrees (bin 0 centred on 0). [default: 24]")
 @click.option(
     "--input-scale",
-    type=click.FloatRange(min=0, min_open=True),
+    type=_FiniteFloatRange(min=0, min_open=True),
     default=None,
     help="Resize every crop by this factor (general mode letterboxes all crops into the largest crop size first). [default: 1]",
 )
 @click.option("--augment", type=click.Choice(["none", "photometric"]), default=None, help="Colour jitter, blur and noise (labels stay valid). [default: none]")
 @click.option(
     "--occluder-patches",
-    type=click.FloatRange(0, 1),
+    type=_FiniteFloatRange(0, 1),
     default=None,
     help="Chance per training image of patches of another training image pasted over the object (occlusion augmentation). [default: 0]",
 )
@@ -848,11 +860,11 @@ def baseline_evaluate_command(checkpoint, data_root, splits, out_dir, categories
     help="Splits to compare (default: every split both folders have).",
 )
 @click.option(
-    "--threshold-deg", type=click.FloatRange(0, 180, min_open=True), default=30.0, show_default=True,
+    "--threshold-deg", type=_FiniteFloatRange(0, 180, min_open=True), default=30.0, show_default=True,
     help="An image is right when its rotation error is below this (30: Acc pi/6, 10: Acc pi/18).",
 )
 @click.option(
-    "--confidence", type=click.FloatRange(0, 1, min_open=True, max_open=True), default=0.95, show_default=True,
+    "--confidence", type=_FiniteFloatRange(0, 1, min_open=True, max_open=True), default=0.95, show_default=True,
     help="Level of the bootstrap interval of the difference.",
 )
 @click.option("--name-a", default="A", show_default=True, help="Column name of EVAL_A's accuracy.")
@@ -898,7 +910,7 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
     "repeats the whole experiment independently (use another --out).",
 )
 @click.option(
-    "--occluder-patches", type=click.FloatRange(0, 1), default=None,
+    "--occluder-patches", type=_FiniteFloatRange(0, 1), default=None,
     help="Occlusion augmentation for NeMo and the baseline alike: the chance per training image of patches of "
     "another training image pasted over the object [default: the preset's, 0].",
 )

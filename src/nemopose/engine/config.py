@@ -19,6 +19,7 @@ This module is light (no torch import) so that ``nemopose --help`` stays fast.
 from __future__ import annotations
 
 import json
+import math
 import os
 import typing
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -282,6 +283,8 @@ def check_field_type(kind, value, where: str) -> None:
     elif kind is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where} must be a number; got {value!r}")
+        if not math.isfinite(value):  # an infinite lr trains to NaN, and no float field means "unbounded"
+            raise ConfigError(f"{where} must be a finite number; got {value!r}")
     elif kind is str:
         if not isinstance(value, str):
             raise ConfigError(f"{where} must be a string; got {value!r}")
