@@ -330,6 +330,10 @@ def test_cli_errors_are_clear(toy, tmp_path):
     assert "Traceback" not in result.output
     result = CliRunner().invoke(main, ["baseline", "evaluate", "--checkpoint", str(tmp_path), "--data", str(toy), "--out", str(tmp_path / "o")])
     assert result.exit_code != 0 and "no checkpoint" in result.output
+    small = [a if a != "bus" else "box" for a in args] + ["--input-scale", "0.01"]
+    result = CliRunner().invoke(main, small)
+    assert result.exit_code == 1 and isinstance(result.exception, SystemExit), result.exception
+    assert "Error: the network input 0x0 is smaller than 32 pixels (raise --input-scale)" in result.output
 
 
 def test_progress_false_silences_every_bar(toy, tmp_path, capfd):

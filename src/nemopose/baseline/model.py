@@ -35,7 +35,8 @@ TRUNK_CHANNELS = {"resnet50": 2048, "resnet18": 512}
 
 
 class BaselineInputError(ValueError):
-    """An image does not fit the baseline's input layout (wrong category or size)."""
+    """An image does not fit the baseline's input layout (wrong category or size), or
+    the layout is too small for the network."""
 
 
 @dataclass(frozen=True)
@@ -64,7 +65,7 @@ class InputLayout:
             raise ValueError(f"crop sizes must be positive; got {sizes}")
         canvas = (round(scale * max(h for h, _ in sizes.values())), round(scale * max(w for _, w in sizes.values())))
         if min(canvas) < 32:
-            raise ValueError(f"the network input {canvas[0]}x{canvas[1]} is smaller than 32 pixels (raise --input-scale)")
+            raise BaselineInputError(f"the network input {canvas[0]}x{canvas[1]} is smaller than 32 pixels (raise --input-scale)")
         return cls(crop_sizes=sizes, scale=float(scale), canvas=canvas)
 
     def placement(self, category: str) -> tuple[int, int, int, int]:
