@@ -445,3 +445,9 @@ def test_a_feature_extractor_of_your_own_trains_resumes_and_loads(toy_root, tmp_
     # fine-tuning between runs of one extractor: the unused backbone setting does not matter
     tuned = train(replace(cfg, backbone="resnet50", init_from=str(tmp_path / "run"), max_steps=1), tmp_path / "tuned")
     assert tuned.step == 1
+
+
+def test_crops_that_are_not_multiples_of_32_are_refused_naming_the_manifest_field(tmp_path):
+    root = write_toy_dataset(tmp_path / "odd", 2, crop_size=(48, 64), num_subtypes=1)
+    with pytest.raises(ConfigError, match=r"manifest.json: field 'categories.box.crop_size': \[48, 64\] is not a multiple of 32"):
+        train(tiny(root, max_steps=1), tmp_path / "run")

@@ -256,6 +256,13 @@ def test_make_cuboids_reads_obj_cad_files_and_refuses_two_files_of_one_subtype(c
 def test_make_cuboids_errors(tmp_path, cad_dir):
     with pytest.raises(ValueError, match="mode"):
         make_cuboids(cad_dir, tmp_path / "o", "double")
+    flat = tmp_path / "flat"
+    flat.mkdir()
+    (flat / "01.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    with pytest.raises(ValueError, match=r"flat/01.off: its box holding 0.99 of the vertices is flat .*raise --coverage"):
+        make_cuboids(flat, tmp_path / "o", "multi")
+    with pytest.raises(ValueError, match=r"car/01.off: its box holding 0.001 of the vertices is flat"):
+        make_cuboids(cad_dir, tmp_path / "o", "single", coverage=0.001)
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(ValueError, match=r"empty.*01\.off"):

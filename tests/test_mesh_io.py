@@ -322,3 +322,14 @@ def test_pascal_cad_mat_errors(tmp_path):
         read_pascal_cad_mat(tmp_path / "bicycle.mat")
     with pytest.raises(MeshFormatError, match=r"tvmonitor\.mat: cannot read the MATLAB"):
         read_pascal_cad_mat(corrupt_middle(whole))
+
+
+def test_a_mesh_without_vertices_or_faces_is_refused_naming_the_file(tmp_path):
+    from nemopose.mesh import read_mesh
+
+    cases = {"none.off": "OFF\n0 0 0\n", "points.off": "OFF\n1 0 0\n0 0 0\n", "points.obj": "v 0 0 0\nv 1 0 0\n", "empty.obj": "# nothing\n"}
+    for name, text in cases.items():
+        (tmp_path / name).write_text(text)
+        with pytest.raises(MeshFormatError, match=rf"{name}.*expected a mesh with vertices and faces"):
+            read_mesh(tmp_path / name)
+

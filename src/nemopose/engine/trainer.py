@@ -515,7 +515,10 @@ class Trainer(StepTrainer):
         self.meshes = list(dataset.meshes(dataset.mesh_type))
         self.crop_size = tuple(int(v) for v in dataset.image_size)
         if self.crop_size[0] % 32 or self.crop_size[1] % 32:
-            raise ConfigError(f"crop size {self.crop_size} of {config.category!r} is not a multiple of 32 (the backbone's stride)")
+            raise ConfigError(
+                f"{Path(dataset.root) / 'manifest.json'}: field 'categories.{dataset.category}.crop_size': "
+                f"{list(self.crop_size)} is not a multiple of 32 (the backbone's stride)"
+            )
         self.num_samples = len(dataset)
         if self.num_samples == 0:
             raise ConfigError(f"split {config.split!r} of {config.category!r} is empty")
