@@ -32,6 +32,10 @@ def _user_errors() -> tuple[type[Exception], ...]:
     )
 
 
+# NeMo's cuboids have about 1000 vertices; far more only fills the memory (100 million did)
+_MAX_CUBOID_VERTICES = 100_000
+
+
 class _FiniteFloatRange(click.FloatRange):
     """click's FloatRange without inf and nan (which pass its comparisons), refused
     naming the option."""
@@ -110,7 +114,7 @@ def main():
 @click.option(
     "--vertices",
     "target_vertices",
-    type=click.IntRange(min=1),
+    type=click.IntRange(min=1, max=_MAX_CUBOID_VERTICES),
     default=1000,
     show_default=True,
     help="Target vertex count N; the grid spacing is sqrt(box surface / N).",
@@ -465,7 +469,7 @@ def _prepare_common_options(func):
         ),
         click.option(
             "--cuboid-vertices",
-            type=click.IntRange(min=1),
+            type=click.IntRange(min=1, max=_MAX_CUBOID_VERTICES),
             default=1000,
             show_default=True,
             help="Target vertex count of the multi_cuboid / single_cuboid meshes.",
@@ -677,7 +681,7 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
 )
 @click.option("--landscape/--no-landscape", default=True, show_default=True, help="Draw the loss landscape panel.")
 @click.option(
-    "--landscape-step", type=_FiniteFloatRange(min=0, min_open=True), default=5.0, show_default=True, help="Landscape sampling step (degrees)."
+    "--landscape-step", type=_FiniteFloatRange(min=0.1), default=5.0, show_default=True, help="Landscape sampling step (degrees; 360 / step losses per angle)."
 )
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
 @_pose_options(translation_default=False)
