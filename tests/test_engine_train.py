@@ -436,6 +436,8 @@ def test_a_feature_extractor_of_your_own_trains_resumes_and_loads(toy_root, tmp_
         ("custom_extractor:stride_four", r"shape \(4, 16, 16, 16\).*expected \(4, 16, 8, 8\)"),
         ("custom_extractor:not_a_module", "returned int, not a torch.nn.Module"),
         ("custom_extractor:nothing", "has no 'nothing'"),
+        ("os:getcwd", r"must take \(config, pretrained\); getcwd\(\) does not"),
+        ("math:pi", "'pi' is not a function"),
         ("no_such_module:f", "cannot import no_such_module"),
         ("custom_extractor", "expected 'package.module:function'"),
     ):

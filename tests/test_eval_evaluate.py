@@ -461,6 +461,24 @@ def test_a_folder_whose_predictions_were_edited_or_lost_their_settings_is_refuse
     (copy / "predictions" / "box" / "settings.json").unlink()
     with pytest.raises(EvalError, match=r"holds predictions but no settings.json"):
         run(copy)
+    # a baseline evaluated into a NeMo folder: the folder's kind is named, not a field of it
+    from nemopose.eval.evaluate import check_settings
+
+    with pytest.raises(EvalError, match=r"settings.json: this folder holds predictions of another kind of model "
+                                        r"\(render-and-compare \(NeMo\), not classification\)"):
+        check_settings(out, "box", {"model": "Res18-Specific", "method": "classification", "device": "cpu"})
+    # records edited in place since the predictions were made: said so
+    from nemopose.data.format import records_path, write_records
+
+    data = shutil.copytree(toy, tmp_path / "data")
+    quick = replace(CONFIG, init_samples=6, steps=2)
+    evaluate(oracle_model(toy), data, tmp_path / "edited", splits=("test",), pose_config=quick, num_workers=0, device="cpu",
+             progress=False)
+    records = read_records(records_path(data, "box", "test"))
+    write_records(records_path(data, "box", "test"), [replace(records[0], azimuth=records[0].azimuth + 0.5)] + records[1:])
+    with pytest.raises(EvalError, match=r"made from another version of .*test/records.jsonl \(it changed since"):
+        evaluate(oracle_model(toy), data, tmp_path / "edited", splits=("test",), pose_config=quick, num_workers=0,
+                 device="cpu", progress=False)
     # an infinite step size is refused before it fills a folder with NaN poses
     with pytest.raises(SolverInputError, match=r"lr=inf"):
         PoseConfig(lr=float("inf"))

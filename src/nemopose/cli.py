@@ -245,8 +245,12 @@ def train_command(run_dir, preset, config_file, resume, **options):
     from .engine.trainer import train
 
     _log_info_to_stderr()
+    saved = Path(run_dir) / CONFIG_FILE
+    if preset is not None and config_file is not None:
+        raise click.UsageError("--preset and --config both give the settings to start from; give one of them")
+    if preset is not None and resume and saved.is_file():
+        raise click.UsageError(f"--resume continues with {saved}; --preset does not apply to it (leave it out)")
     try:
-        saved = Path(run_dir) / CONFIG_FILE
         if config_file is not None:
             base = load_config(config_file)
         elif resume and preset is None and saved.is_file():

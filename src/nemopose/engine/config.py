@@ -302,6 +302,7 @@ def _custom_extractor(config: "TrainConfig", pretrained: str):
     """``config.extractor`` ('package.module:function') imported and called; ConfigError
     naming the field when it cannot be imported or does not return a module."""
     import importlib
+    import inspect
 
     import torch.nn as nn
 
@@ -318,6 +319,14 @@ def _custom_extractor(config: "TrainConfig", pretrained: str):
         ) from err
     except AttributeError:
         raise ConfigError(f"{where}: module {module_name} has no {function_name!r}") from None
+    if not callable(factory):
+        raise ConfigError(f"{where}: {function_name!r} is not a function")
+    try:
+        inspect.signature(factory).bind(config, pretrained)
+    except TypeError as err:
+        raise ConfigError(f"{where}: must take (config, pretrained); {function_name}{inspect.signature(factory)} does not ({err})") from None
+    except ValueError:  # a builtin without a readable signature: let the call tell
+        pass
     extractor = factory(config, pretrained)
     if not isinstance(extractor, nn.Module):
         raise ConfigError(f"{where}: returned {type(extractor).__name__}, not a torch.nn.Module")

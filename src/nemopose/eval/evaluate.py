@@ -300,6 +300,12 @@ def check_settings_file(
             old = json.loads(path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as err:
             raise EvalError(f"{path}: not valid JSON ({err.msg})") from err
+        kind = lambda d: d.get("method", "render-and-compare (NeMo)" if "mesh_type" in d else None)  # noqa: E731
+        if isinstance(old, dict) and kind(old) != kind(settings):
+            raise EvalError(
+                f"{path}: this folder holds predictions of another kind of model ({kind(old)}, not {kind(settings)}); "
+                "use another --out"
+            )
         upgraded = _upgrade_settings(path, old, settings)
         changed = _first_difference({k: v for k, v in old.items() if k not in cosmetic},
                                     {k: v for k, v in settings.items() if k not in cosmetic})
@@ -365,9 +371,12 @@ def check_data(out_dir, category: str, datasets: Sequence, *, in_use: bool | Non
         # an entry without predictions (a run that failed before its first) is replaced
         held = _holds_predictions(folder, dataset.split) if in_use is None else in_use
         if isinstance(before, dict) and before.get("sha256") != entry["sha256"] and held:
+            same_file = before.get("records") == entry["records"]
             raise EvalError(
-                f"{path}: the {dataset.split!r} predictions in this folder were made from other records "
-                f"({before.get('records')}) than {dataset.records_file}; use another --out"
+                f"{path}: the {dataset.split!r} predictions in this folder were made from "
+                + (f"another version of {dataset.records_file} (it changed since: its sha256 differs)" if same_file
+                   else f"other records ({before.get('records')}) than {dataset.records_file}")
+                + "; use another --out"
             )
         merged[dataset.split] = entry
     if merged != old:

@@ -247,7 +247,10 @@ class NeuralMeshModel(nn.Module):
         """
         bank = self.clutter_features
         if not 1 <= k <= bank.shape[0]:
-            raise BankInputError(f"k must lie in [1, {bank.shape[0]}]; got {k}")
+            raise BankInputError(
+                f"clutter centres (--clutter-centers): k must lie in [1, {bank.shape[0]}], the rows of the model's clutter "
+                f"bank (its num_clutter); got {k}"
+            )
         mean = F.normalize(bank.mean(0, keepdim=True), dim=-1)
         if k == 1:
             return mean
