@@ -224,6 +224,18 @@ def test_parse_crop_size():
             parse_crop_size(bad)
 
 
+def test_prepare_warns_of_a_crop_size_nemo_cannot_train_on(tmp_path):
+    from click.testing import CliRunner
+
+    from nemopose.cli import main
+
+    for size, warned in (("100x100", True), ("96x128", False)):
+        result = CliRunner().invoke(main, ["prepare", "pascal3d", "--root", str(tmp_path), "--out", str(tmp_path / "o"),
+                                           "--crop-size", size])
+        assert result.exit_code != 0  # an empty root: the warning comes first, when the option is read
+        assert (f"warning: --crop-size {size} is not a multiple of 32" in result.output) == warned, result.output
+
+
 def test_read_occlusion_file(tmp_path):
     occluder = np.zeros((12, 16), dtype=bool)
     occluder[2:5, 3:9] = True

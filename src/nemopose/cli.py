@@ -435,9 +435,16 @@ def _crop_size_option(ctx, param, value):
     from .data.prepare.common import parse_crop_size
 
     try:
-        return parse_crop_size(value)
+        size = parse_crop_size(value)
     except ValueError as err:
         raise click.BadParameter(str(err)) from None
+    if size[0] % 32 or size[1] % 32:  # found out only at training time otherwise
+        click.echo(
+            f"warning: --crop-size {size[0]}x{size[1]} is not a multiple of 32: NeMo's backbone (stride 8, "
+            "decoder from stride 32) refuses such crops; the classification baselines take them",
+            err=True,
+        )
+    return size
 
 
 def _prepare_common_options(func):
