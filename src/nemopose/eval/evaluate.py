@@ -301,7 +301,7 @@ def check_settings_file(
         except json.JSONDecodeError as err:
             raise EvalError(f"{path}: not valid JSON ({err.msg})") from err
         kind = lambda d: d.get("method", "render-and-compare (NeMo)" if "mesh_type" in d else None)  # noqa: E731
-        if isinstance(old, dict) and kind(old) != kind(settings):
+        if isinstance(old, dict) and None not in (kind(old), kind(settings)) and kind(old) != kind(settings):
             raise EvalError(
                 f"{path}: this folder holds predictions of another kind of model ({kind(old)}, not {kind(settings)}); "
                 "use another --out"
