@@ -158,11 +158,16 @@ def test_resume_of_a_folder_without_a_run_says_so(tmp_path):
     result = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "ghost"), "--resume"])
     assert result.exit_code != 0 and "Traceback" not in result.output
     assert f"{tmp_path / 'ghost'} holds no run to resume (no config.json); check --out" in result.output
-    # --preset does not apply to a saved run, nor beside --config: each says so
-    save_config(TrainConfig(data=str(tmp_path / "d"), category="car"), tmp_path / "real")
+    # --preset with --resume: refused, naming the field, when it does not give the saved run
+    save_config(replace(PRESETS["paper"], data=str(tmp_path / "d"), category="car"), tmp_path / "real")
     result = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "real"), "--resume", "--preset", "cpu-quick"])
     assert result.exit_code == 2 and "holds no run" not in result.output
-    assert f"--resume continues with {tmp_path / 'real' / 'config.json'}; --preset does not apply to it" in result.output
+    assert "--preset cpu-quick with these flags gives category = ''" in result.output and "leave --preset out" in result.output
+    # and taken when it does (a job script that always passes the same line): the run starts (here: no data)
+    same = ["train", "--out", str(tmp_path / "real"), "--resume", "--preset", "paper", "--data", str(tmp_path / "d"),
+            "--category", "car", "--epochs", "3"]  # epochs may change on resume
+    result = CliRunner().invoke(main, same)
+    assert "--preset" not in result.output and "manifest.json" in result.output, result.output
     result = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "new"), "--preset", "cpu-quick", "--config",
                                        str(tmp_path / "real" / "config.json")])
     assert result.exit_code == 2 and "--preset and --config both give the settings to start from" in result.output

@@ -179,7 +179,8 @@ def test_deterministic_mode_holds_during_the_steps_and_repeats_a_run_on_each_dev
     # a runtime field: a resumed run may turn it off
     seen.clear()
     assert train(replace(cfg, deterministic=False, max_steps=3), first, resume=True).step == 3
-    assert seen == [before] and load_config(first).deterministic is False
+    # (on CUDA a run without --deterministic benchmarks cuDNN: the fourth field is then True)
+    assert [state[:3] for state in seen] == [before[:3]] and load_config(first).deterministic is False
 
 
 def test_training_with_float16_amp_on_each_device_resumes(toy_root, tmp_path, device):

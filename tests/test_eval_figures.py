@@ -478,7 +478,12 @@ def test_box_crop_frames_the_box_at_the_training_object_size():
     v, u = np.mgrid[0:32, 0:64] + 0.5
     centroid = ((weights * u).sum() / weights.sum(), (weights * v).sum() / weights.sum())
     assert centroid == pytest.approx((50 * scale + x0, 110 * scale + y0), abs=0.05)
+    # an image edge within rounding of a crop pixel's edge still fills that pixel (no black column)
+    edge = np.full((100, 50, 3), 200, dtype=np.uint8)  # the image's width fills the crop: x0 = 7e-15
+    crop, scale, (x0, y0) = box_crop(edge, [0, 0, 50, 100], (96, 96), object_size=96 / 50 * math.sqrt(50 * 100))
+    assert 0 < x0 < 1e-12 and (crop[48, [0, 95]] > 0.7).all()
     for bad, needle in (([1, 2, 3], "four finite"), ([5, 0, 5, 10], "x2 > x1"), ([0, 0, float("nan"), 1], "four finite"),
+                        ([True, 0, 5, 5], "four finite"),
                         ([400, 0, 500, 10], "does not overlap the 300 x 200 image")):
         with pytest.raises(EvalError, match=needle):
             box_crop(marker, bad, (32, 64), 10.0)
@@ -535,10 +540,15 @@ def test_infer_crops_around_given_boxes(toy, tmp_path, caplog):
     again = infer(model, files, tmp_path / "out2", pose_config=config, viewport=records[0].viewport, device="cpu", overlays=False,
                   boxes={str(f): boxes[f.name] for f in files})
     assert [r["azimuth"] for r in again] == [by_name[f.name]["azimuth"] for f in files]
-    memory = estimate_poses(model, [Image.open(f) for f in files], boxes=[boxes[f.name] for f in files], pose_config=config,
-                            viewport=records[0].viewport, device="cpu")
+    memory = estimate_poses(model, [Image.open(f) for f in files], boxes=np.array([boxes[f.name] for f in files]),
+                            pose_config=config, viewport=records[0].viewport, device="cpu")  # a detector's (N, 4) array
     assert [r["azimuth"] for r in memory] == [r["azimuth"] for r in again]
-    # other boxes into the same folder are refused; a folder made without boxes keeps its settings
+    with pytest.raises(EvalError, match=r"boxes\[0\]: expected a box \[x1, y1, x2, y2\] of four finite numbers; got '1234'"):
+        estimate_poses(model, [Image.open(files[0])], boxes=["1234"], device="cpu")
+    with pytest.raises(EvalError, match=r"is a file that has a box already"):
+        infer(model, files, tmp_path / "out4", device="cpu", boxes={str(files[0]): [0, 0, 5, 5],
+                                                                    f"{files[0].parent}/./{files[0].name}": [0, 0, 6, 6]})
+    # other boxes into the same folder are refused
     moved = {k: [v[0] + 1, *v[1:]] for k, v in boxes.items()}
     with pytest.raises(EvalError, match=r"infer-settings.json.*'boxes_sha256'"):
         infer(model, files, tmp_path / "out2", pose_config=config, viewport=records[0].viewport, device="cpu",

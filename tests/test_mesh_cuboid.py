@@ -259,10 +259,13 @@ def test_make_cuboids_errors(tmp_path, cad_dir):
     flat = tmp_path / "flat"
     flat.mkdir()
     (flat / "01.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
-    with pytest.raises(ValueError, match=r"flat/01.off: its box holding 0.99 of the vertices is flat .*raise --coverage"):
+    with pytest.raises(ValueError, match=r"flat/01.off: the box holding 0.99 of the vertices is flat .*raise --coverage"):
         make_cuboids(flat, tmp_path / "o", "multi")
-    with pytest.raises(ValueError, match=r"car/01.off: its box holding 0.001 of the vertices is flat"):
+    with pytest.raises(ValueError, match=r"car: the CAD models together: the box holding 0.001 of the vertices is flat"):
         make_cuboids(cad_dir, tmp_path / "o", "single", coverage=0.001)
+    # one flat subtype beside a solid one is fine for the single cuboid over both
+    write_off(box_mesh([0, 0, 0], [1, 2, 1]), flat / "02.off")
+    assert [p.name for p in make_cuboids(flat, tmp_path / "o", "single", 300)] == ["01.off"]
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(ValueError, match=r"empty.*01\.off"):

@@ -248,12 +248,24 @@ def train_command(run_dir, preset, config_file, resume, **options):
     saved = Path(run_dir) / CONFIG_FILE
     if preset is not None and config_file is not None:
         raise click.UsageError("--preset and --config both give the settings to start from; give one of them")
-    if preset is not None and resume and saved.is_file():
-        raise click.UsageError(f"--resume continues with {saved}; --preset does not apply to it (leave it out)")
     try:
         if config_file is not None:
             base = load_config(config_file)
-        elif resume and preset is None and saved.is_file():
+        elif resume and preset is not None and saved.is_file():
+            # a job script that always says --preset: fine while the preset (and flags) give the saved run
+            from .engine.config import RESUMABLE_FIELDS
+
+            stored = load_config(saved)
+            wanted = apply_overrides(_TRAIN_PRESETS[preset], cli_overrides(options))
+            changed = [name for name in wanted.changed_fields(stored) if name not in RESUMABLE_FIELDS]
+            if changed:
+                name = changed[0]
+                raise click.UsageError(
+                    f"--preset {preset} with these flags gives {name} = {getattr(wanted, name)!r}, but the run in {run_dir} "
+                    f"has {getattr(stored, name)!r} ({saved}); leave --preset out to continue that run"
+                )
+            base = stored
+        elif resume and saved.is_file():
             base = load_config(saved)
         elif resume and not options.get("data") and not saved.is_file():
             raise ConfigError(
@@ -610,8 +622,8 @@ def prepare_objectnet3d_command(root, categories, objects, test_list, **common):
     type=click.Path(exists=True, dir_okay=False, path_type=str),
     default=None,
     help="The objects' boxes: CSV with columns file,x1,y1,x2,y2 (.csv) or JSON lines {\"file\", \"box\"}, in image "
-    "pixels; relative files are taken from this file's folder. A boxed image is cropped around its box as the "
-    "training crops frame their objects; others are fitted whole.",
+    "pixels; relative files are taken from this file's folder. A boxed image is cropped around its box, scaled "
+    "to about the training crops' object size; others are fitted whole.",
 )
 @click.option(
     "--object-size",

@@ -114,8 +114,12 @@ def save_checkpoint(path, state: dict) -> Path:
             cause = cause.__context__
         if isinstance(cause, KeyboardInterrupt) and cause is not err:
             raise KeyboardInterrupt from None
-        if isinstance(err, RuntimeError) and (isinstance(cause, OSError) or _disk_nearly_full(path.parent, shutil)):
+        if isinstance(err, RuntimeError) and isinstance(cause, OSError):  # torch's writer hid the system's error
+            raise OSError(cause.errno, f"cannot write the checkpoint {path}: {cause.strerror or cause}") from err
+        if isinstance(err, RuntimeError) and _disk_nearly_full(path.parent, shutil):
             raise OSError(errno.ENOSPC, f"cannot write the checkpoint {path}: no space left on the device ({err})") from err
+        if isinstance(err, OSError) and err.filename is None:  # flush / fsync: no path in the message
+            raise OSError(err.errno, f"cannot write the checkpoint {path}: {err.strerror or err}") from err
         raise
     return path
 

@@ -20,9 +20,11 @@ uint8 arrays) and returns the rows, writing nothing.
 
 A whole photo fits the crop only when it is framed like the training crops. Given the
 object's box (``boxes``: from a detector or drawn by hand), the crop is instead cut
-around it as the training crops frame their objects (:func:`box_crop`): the box centre
-at the crop centre, scaled so that ``sqrt`` of the box area is the training crops'
-median object size (the checkpoint's ``object_size``).
+around it to frame the object about as the training crops do (:func:`box_crop`): the
+box centre at the crop centre, scaled so that ``sqrt`` of the box area is the training
+crops' median object size (the checkpoint's ``object_size``). The training crops are
+centred on the principal point and scaled by the distance, so this is an approximation;
+the solved object centre (``translation``) takes up the difference.
 """
 
 from __future__ import annotations
@@ -169,7 +171,9 @@ def letterbox(image: np.ndarray, size: tuple[int, int]):
 def _check_box(box, where: str) -> tuple[float, float, float, float]:
     """``box`` as four floats ``x1 < x2``, ``y1 < y2``; EvalError naming ``where`` if not."""
     try:
-        values = tuple(float(v) for v in box)
+        values = () if isinstance(box, (str, bytes)) else tuple(float(v) for v in box)
+        if any(isinstance(v, bool) for v in box):
+            values = ()
     except (TypeError, ValueError):
         values = ()
     if len(values) != 4 or not all(math.isfinite(v) for v in values):
@@ -181,7 +185,7 @@ def _check_box(box, where: str) -> tuple[float, float, float, float]:
 
 
 def box_crop(image: np.ndarray, box, size: tuple[int, int], object_size: float):
-    """Cut an (H, W) crop from an (h, w, 3) uint8 image that frames ``box`` as the
+    """Cut an (H, W) crop from an (h, w, 3) uint8 image that frames ``box`` about as the
     training crops frame their objects: the box centre at the crop centre, the image
     scaled so that ``sqrt`` of the box area is ``object_size`` crop pixels; where the crop
     reaches outside the image it is zero.
@@ -204,9 +208,11 @@ def box_crop(image: np.ndarray, box, size: tuple[int, int], object_size: float):
     scale = float(object_size) / math.sqrt((x2 - x1) * (y2 - y1))
     x0, y0 = W / 2 - scale * (x1 + x2) / 2, H / 2 - scale * (y1 + y2) / 2
     out = np.zeros((H, W, 3), dtype=np.float64)
-    # the crop pixels the image covers, whole pixels; the source box is mapped back from them exactly
-    cx0, cy0 = max(0, math.ceil(x0)), max(0, math.ceil(y0))
-    cx1, cy1 = min(W, math.floor(x0 + w * scale)), min(H, math.floor(y0 + h * scale))
+    # the crop pixels the image covers, whole pixels (an edge within rounding of a pixel edge
+    # counts as on it); the source box is mapped back from them exactly
+    eps = 1e-6
+    cx0, cy0 = max(0, math.ceil(x0 - eps)), max(0, math.ceil(y0 - eps))
+    cx1, cy1 = min(W, math.floor(x0 + w * scale + eps)), min(H, math.floor(y0 + h * scale + eps))
     if cx1 > cx0 and cy1 > cy0:
         source = (
             max(0.0, (cx0 - x0) / scale), max(0.0, (cy0 - y0) / scale),
@@ -449,9 +455,10 @@ def estimate_poses(
     from ..pose import PoseConfig
 
     rgb = [_as_rgb(image, k) for k, image in enumerate(images)]  # every image checked before any is solved
-    if boxes is not None and len(boxes) != len(rgb):
+    boxes = [None] * len(rgb) if boxes is None else list(boxes)  # a list, or a detector's (N, 4) array or tensor
+    if len(boxes) != len(rgb):
         raise EvalError(f"boxes: expected one entry per image ({len(rgb)}); got {len(boxes)}")
-    boxes = [None if b is None else _check_box(b, f"boxes[{k}]") for k, b in enumerate(boxes or [None] * len(rgb))]
+    boxes = [None if b is None else _check_box(b, f"boxes[{k}]") for k, b in enumerate(boxes)]
     trained, dev = _load_model(model, device)
     size = _framing_size(trained, object_size) if any(b is not None for b in boxes) else None
     for k, (image, box) in enumerate(zip(rgb, boxes)):
@@ -525,7 +532,11 @@ def infer(
     if boxes is not None and not isinstance(boxes, dict):
         boxes = read_boxes(boxes)
     elif boxes is not None:
-        boxes = {key(f): _check_box(b, f"boxes[{str(f)!r}]") for f, b in boxes.items()}
+        given, boxes = boxes, {}
+        for f, b in given.items():
+            if key(f) in boxes:
+                raise EvalError(f"boxes: {str(f)!r} is a file that has a box already (one object per image)")
+            boxes[key(f)] = _check_box(b, f"boxes[{str(f)!r}]")
     trained, dev = _load_model(checkpoint, device)
     focal, viewport = _inference_camera(trained, focal, viewport)
     files = image_files(inputs)

@@ -191,11 +191,15 @@ def make_cuboids(
     if not files:
         raise ValueError(f"{cad_dir}: expected CAD files named 01.off, 02.off, ... (or 01.obj, ...); found none")
     meshes = [read_mesh(p) for _, p in files]
-    for mesh, (_, path) in zip(meshes, files):  # a flat CAD (or a tiny --coverage) gives a box of no volume
-        box = fit_box(mesh.vertices, coverage)
+    # a flat CAD (or a tiny --coverage) gives a box of no volume: name the file (single: the union's box)
+    if mode == "single":
+        boxes = [(fit_box(torch.cat([m.vertices for m in meshes]), coverage), f"{cad_dir}: the CAD models together")]
+    else:
+        boxes = [(fit_box(m.vertices, coverage), str(p)) for m, (_, p) in zip(meshes, files)]
+    for box, what in boxes:
         if not bool((box[1] > box[0]).all()):
             raise ValueError(
-                f"{path}: its box holding {coverage:g} of the vertices is flat ({box[0].tolist()} to {box[1].tolist()}); "
+                f"{what}: the box holding {coverage:g} of the vertices is flat ({box[0].tolist()} to {box[1].tolist()}); "
                 "a cuboid needs extent on every axis (a flat CAD model, or raise --coverage)"
             )
     if mode == "single":
