@@ -146,8 +146,16 @@ def test_compare_evaluations_errors_name_the_folder(folders, tmp_path):
         split_errors(two_modes, "test")
     broken = tmp_path / "broken"
     _write(broken, "car", "test", "given", [{"id": "a", "split": "test", "category": "car"}])
-    with pytest.raises(EvalError, match=r"test.given.jsonl: prediction 'a' has no finite 'error'"):
+    with pytest.raises(EvalError, match=r"test.given.jsonl: prediction 'a' has no rotation 'error' in \[0, pi\] \(got None\)"):
         split_errors(broken, "test")
+    for error in (-5.0, 100.0):  # radians out of range: -5 would have counted as correct
+        _write(broken, "car", "test", "given", [{"id": "a", "split": "test", "category": "car", "error": error}])
+        with pytest.raises(EvalError, match=rf"prediction 'a' has no rotation 'error' in \[0, pi\] \(got {error}\)"):
+            split_errors(broken, "test")
+    twice = tmp_path / "twice"
+    _write(twice, "car", "test", "given", [{"id": "a", "split": "test", "category": "car", "error": 0.1}] * 2)
+    with pytest.raises(EvalError, match=r"test.given.jsonl: image 'a' has two predictions"):
+        split_errors(twice, "test")
 
 
 def test_compare_command(folders, tmp_path):

@@ -153,10 +153,13 @@ def _split_predictions(eval_dir, split: str, files: dict | None = None) -> dict[
         category = path.parent.name
         for row in read_predictions(path):
             error = row.get("error")
-            if not isinstance(error, (int, float)) or not math.isfinite(error):
-                raise EvalError(f"{path}: prediction {row['id']!r} has no finite 'error'")
+            if isinstance(error, bool) or not isinstance(error, (int, float)) or not 0 <= error <= math.pi + 1e-6:
+                raise EvalError(f"{path}: prediction {row['id']!r} has no rotation 'error' in [0, pi] (got {error!r})")
             gt = tuple(float(row[k]) for k in _GT_FIELDS) if all(k in row for k in _GT_FIELDS) else None
-            errors[(category, str(row["id"]))] = (float(error), gt)
+            key = (category, str(row["id"]))
+            if key in errors:
+                raise EvalError(f"{path}: image {row['id']!r} has two predictions; remove one of the lines")
+            errors[key] = (float(error), gt)
     return errors
 
 
