@@ -226,3 +226,13 @@ def test_load_image_scales_16_bit_grey_and_names_the_record_for_float_images(tmp
     Image.fromarray(np.zeros((2, 3), dtype=np.float32)).save(tmp_path / "f.tif")
     with pytest.raises(PreparedFormatError, match=r"records.jsonl.*f.tif: 32-bit float images are not supported"):
         load_image(tmp_path / "f.tif", record_file=tmp_path / "records.jsonl")
+
+
+def test_a_folder_where_a_file_belongs_is_named_as_such(tmp_path):
+    path = tmp_path / "records.jsonl"
+    path.mkdir()
+    with pytest.raises(PreparedFormatError, match=r"records.jsonl: records file is a folder, not a file"):
+        read_records(path)
+    (tmp_path / "manifest.json").mkdir()
+    with pytest.raises(PreparedFormatError, match=r"manifest.json is a folder, not a file"):
+        read_manifest(tmp_path)

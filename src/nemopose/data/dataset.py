@@ -41,6 +41,7 @@ from .format import (
     NPZ_READ_ERRORS,
     PreparedFormatError,
     Record,
+    absent,
     atomic_write_bytes,
     load_image,
     load_mask,
@@ -204,7 +205,7 @@ class PreparedDataset(torch.utils.data.Dataset):
         if missing:
             n, r, name, path = missing[0]
             more = f" (and {len(missing) - 1} more files of this split)" if len(missing) > 1 else ""
-            raise PreparedFormatError(self.records_file, f"record {r.id!r}: {path} does not exist{more}", name, n + 1)
+            raise PreparedFormatError(self.records_file, f"record {r.id!r}: {path} {absent(path)}{more}", name, n + 1)
 
     # -- meshes ------------------------------------------------------------------------
     def meshes(self, mesh_type: str | None = None) -> list:

@@ -179,6 +179,11 @@ def _encode_image(array: np.ndarray, suffix: str, quality: int = 95) -> bytes:
     return buf.getvalue()
 
 
+def absent(path: Path) -> str:
+    """Why a file that should be there is not: "does not exist" or "is a folder, not a file"."""
+    return "is a folder, not a file" if Path(path).is_dir() else "does not exist"
+
+
 def save_image(path, image: np.ndarray, quality: int = 95) -> None:
     """Atomically save a uint8 RGB image ``(H, W, 3)`` as JPEG (``quality``) or PNG by suffix."""
     image = np.asarray(image)
@@ -219,7 +224,7 @@ def load_image(path, expected_size=None, record_file=None, field_name="image") -
     path = Path(path)
     where = record_file if record_file is not None else path
     if not path.is_file():
-        raise PreparedFormatError(where, f"image file {path} does not exist", field_name)
+        raise PreparedFormatError(where, f"image file {path} {absent(path)}", field_name)
     try:
         with Image.open(path) as pil:
             array = rgb_array(pil)
@@ -237,7 +242,7 @@ def load_mask(path, expected_size=None, record_file=None, field_name="object_mas
     path = Path(path)
     where = record_file if record_file is not None else path
     if not path.is_file():
-        raise PreparedFormatError(where, f"mask file {path} does not exist", field_name)
+        raise PreparedFormatError(where, f"mask file {path} {absent(path)}", field_name)
     try:
         if path.suffix.lower() == ".npz":
             with np.load(path) as data:
@@ -396,7 +401,7 @@ def read_records(path) -> list[Record]:
     """All records of a ``records.jsonl`` file (blank lines skipped); ids must be unique."""
     path = Path(path)
     if not path.is_file():
-        raise PreparedFormatError(path, "records file does not exist")
+        raise PreparedFormatError(path, f"records file {absent(path)}")
     records = []
     seen: dict[str, int] = {}
     with open(path, "rb") as f:
@@ -495,7 +500,7 @@ def read_manifest(root) -> Manifest:
     """Read and validate ``<root>/manifest.json``."""
     path = Path(root) / "manifest.json"
     if not path.is_file():
-        raise PreparedFormatError(path, "manifest.json does not exist (is this a prepared dataset directory?)")
+        raise PreparedFormatError(path, f"manifest.json {absent(path)} (is this a prepared dataset directory?)")
     try:
         obj = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
@@ -599,7 +604,7 @@ def read_category_meshes(root, category: str, mesh_type: str, count: int) -> lis
     meshes = []
     for path in mesh_paths(root, category, mesh_type, count):
         if not path.is_file():
-            raise PreparedFormatError(path, f"mesh file of {category}/{mesh_type} does not exist")
+            raise PreparedFormatError(path, f"mesh file of {category}/{mesh_type} {absent(path)}")
         try:
             meshes.append(read_off(path))
         except (OSError, ValueError) as err:
