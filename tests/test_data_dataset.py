@@ -144,6 +144,24 @@ def test_projection_is_cached_and_invalidated_when_records_change(root, monkeypa
         PreparedDataset(root, "box", "train", mesh_type="multi_cuboid")
 
 
+def test_a_cache_whose_arrays_do_not_fit_is_recomputed(root, caplog, tmp_path):
+    import shutil
+
+    import numpy as np
+
+    copy = shutil.copytree(root, tmp_path / "copy")
+    first = PreparedDataset(copy, "box", "train", mesh_type="multi_cuboid")
+    cache = copy / "box" / "train" / "vertices_multi_cuboid.npz"
+    with np.load(cache) as data:
+        arrays = dict(data)
+    arrays["vertices_2d"] = arrays["vertices_2d"][:, :2]  # the right signature, cut arrays
+    np.savez_compressed(cache, **arrays)
+    caplog.set_level("WARNING", logger="nemopose")
+    again = PreparedDataset(copy, "box", "train", mesh_type="multi_cuboid")
+    assert "ignoring unreadable vertex cache" in caplog.text and "do not fit the records and meshes" in caplog.text
+    assert torch.equal(again[0]["vertices_2d"], first[0]["vertices_2d"])
+
+
 def test_mesh_type_none_skips_vertices(root):
     s = PreparedDataset(root, "box", "train", mesh_type=None)[0]
     assert "vertices_2d" not in s and "visible" not in s and "mesh_index" not in s

@@ -246,10 +246,16 @@ class PreparedDataset(torch.utils.data.Dataset):
                     if str(data["signature"]) == signature:
                         counts = data["num_vertices"]
                         verts, vis, index = data["vertices_2d"], data["visible"], data["mesh_index"]
+                        expected = [meshes[int(i)].num_vertices if 0 <= int(i) < len(meshes) else -1 for i in index]
+                        n = len(self.records)
+                        # a cache of the right signature but the wrong shapes (edited, or half-written by hand)
+                        if len(counts) != n or len(index) != n or counts.tolist() != expected or verts.shape[:2] != vis.shape[:2] \
+                                or verts.shape[0] != n or verts.shape[1] < max(expected, default=0):  # fmt: skip
+                            raise ValueError("its arrays do not fit the records and meshes")
                         return [
-                            (int(index[n]), verts[n, : counts[n]].copy(), vis[n, : counts[n]].copy()) for n in range(len(counts))
+                            (int(index[k]), verts[k, : counts[k]].copy(), vis[k, : counts[k]].copy()) for k in range(n)
                         ]
-            except (KeyError, *NPZ_READ_ERRORS) as err:
+            except (KeyError, ValueError, *NPZ_READ_ERRORS) as err:
                 log.warning("ignoring unreadable vertex cache %s (%s)", cache_file, err)
         projection = project_records(self.records, meshes, self.mesh_type, self.image_size, path=self.records_file, progress=progress)
         if cache:
