@@ -454,3 +454,11 @@ def test_crops_that_are_not_multiples_of_32_are_refused_naming_the_manifest_fiel
     root = write_toy_dataset(tmp_path / "odd", 2, crop_size=(48, 64), num_subtypes=1)
     with pytest.raises(ConfigError, match=r"manifest.json: field 'categories.box.crop_size': \[48, 64\] is not a multiple of 32"):
         train(tiny(root, max_steps=1), tmp_path / "run")
+
+
+def test_a_resume_with_other_settings_names_both_values(toy_root, tmp_path):
+    cfg = tiny(toy_root, max_steps=1)
+    train(cfg, tmp_path / "run")
+    with pytest.raises(ConfigError, match=r"cannot resume .*run with other settings: feature_dim \(saved in step_00000001.pt: "
+                                          r"feature_dim=16; now: feature_dim=8, from the flags or the config file read"):
+        train(replace(cfg, feature_dim=8, max_steps=2), tmp_path / "run", resume=True)

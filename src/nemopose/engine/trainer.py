@@ -299,8 +299,9 @@ class StepTrainer:
         if changed:
             raise ConfigError(
                 f"cannot resume {self.run_dir} with other settings: {', '.join(changed)} "
-                f"(saved: {', '.join(f'{n}={getattr(saved, n)!r}' for n in changed)}); "
-                f"only {', '.join(sorted(resumable))} may change"
+                f"(saved in {latest.name}: {', '.join(f'{n}={getattr(saved, n)!r}' for n in changed)}; "
+                f"now: {', '.join(f'{n}={getattr(config, n)!r}' for n in changed)}, from the flags or the config file "
+                f"read, e.g. an edited config.json); only {', '.join(sorted(resumable))} may change"
             )
         return state
 
