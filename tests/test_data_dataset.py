@@ -243,3 +243,22 @@ def test_file_errors_survive_pickling():
                 PrepareError("root/Images", "missing", reason="missing_image")):
         back = pickle.loads(pickle.dumps(err))
         assert type(back) is type(err) and str(back) == str(err)
+
+
+def test_boxes_outside_the_crop_are_warned_of(root, tmp_path, caplog):
+    import shutil
+    from dataclasses import replace
+
+    from nemopose.data.format import read_records, write_records
+
+    copy = shutil.copytree(root, tmp_path / "copy")
+    path = copy / "box" / "train" / "records.jsonl"
+    records = read_records(path)
+    shifted = replace(records[1], box=tuple(v + 1000 for v in records[1].box))  # written in the photo's pixels, say
+    write_records(path, [records[0], shifted, *records[2:]])
+    caplog.set_level("WARNING", logger="nemopose")
+    PreparedDataset(copy, "box", "train", mesh_type=None)
+    assert f"1 of {len(records)} records have an object box outside the" in caplog.text and "line 2" in caplog.text
+    caplog.clear()
+    PreparedDataset(root, "box", "train", mesh_type=None)
+    assert "outside the" not in caplog.text

@@ -188,10 +188,25 @@ class PreparedDataset(torch.utils.data.Dataset):
                     self.records_file, f"record {r.id!r}: cad_index {r.cad_index} > num_subtypes {info.num_subtypes}", "cad_index", n + 1
                 )
         self._check_files_exist()
+        self._warn_of_boxes_off_the_crop()
         self._meshes: dict[str, list] = {}
         self._projection = None
         if mesh_type is not None:
             self._projection = self._load_projection(cache, progress)
+
+    def _warn_of_boxes_off_the_crop(self) -> None:
+        """Warn of records whose object box does not overlap the crop: they give no
+        visible vertex, so no training signal. Most often the boxes (or principal points)
+        were written in the original photo's pixels instead of the crop's."""
+        H, W = self.image_size
+        off = [(n, r) for n, r in enumerate(self.records) if r.box[2] <= 0 or r.box[3] <= 0 or r.box[0] >= W or r.box[1] >= H]
+        if off:
+            n, r = off[0]
+            log.warning(
+                "%s: %d of %d records have an object box outside the %dx%d crop (first: %r on line %d, box %s); are they "
+                "in the original image's pixels instead of the crop's?", self.records_file, len(off), len(self.records), H, W,
+                r.id, n + 1, list(r.box),
+            )
 
     def _check_files_exist(self) -> None:
         """Every image and mask a record names is there: a missing file is reported
