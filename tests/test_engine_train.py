@@ -250,7 +250,7 @@ def test_nonfinite_loss_stops_naming_the_step(toy_root, tmp_path, monkeypatch):
     # the run folder is protected, a resumed run must keep its settings ...
     with pytest.raises(ConfigError, match="already holds checkpoints"):
         Trainer(cfg, run)
-    with pytest.raises(ConfigError, match=r"lr \(saved: lr=0\.0001\)"):
+    with pytest.raises(ConfigError, match=r"lr \(saved in step_\d+\.pt: lr=0\.0001; now: lr=0\.001,"):
         Trainer(replace(cfg, lr=1e-3), run, resume=True)
     # a damaged latest checkpoint says what a resume would take instead
     latest = run / "checkpoints" / "step_00000002.pt"
