@@ -47,6 +47,7 @@ from ..eval.evaluate import (
     open_splits,
     prediction_dir,
     read_predictions,
+    refuse_foreign_predictions,
     write_reports,
 )
 from ..eval.metrics import pose_errors
@@ -203,12 +204,7 @@ def evaluate_baseline(
             merged, shard = _files(out_dir, category, split)
             done = {r["id"] for r in read_predictions(merged)} | {r["id"] for r in read_predictions(shard)}
             ids = [r.id for r in dataset.records]
-            foreign = sorted(done - set(ids))
-            if foreign:
-                raise EvalError(
-                    f"{merged} (or its shard) holds predictions of ids that {dataset.records_file} does not have "
-                    f"(first: {foreign[0]!r}); remove those lines or use another --out"
-                )
+            refuse_foreign_predictions(done, ids, merged, dataset.records_file)
             todo = [i for i, rid in enumerate(ids) if rid not in done]
             key = f"{category} {split}"
             summary.skipped[key], summary.solved[key] = len(ids) - len(todo), 0

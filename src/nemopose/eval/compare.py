@@ -27,7 +27,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .evaluate import EvalError, prediction_files, read_predictions
+from .evaluate import EvalError, prediction_files, read_predictions, rotation_error_of
 
 __all__ = ["AccuracyDifference", "accuracy_difference", "split_errors", "compare_evaluations", "comparison_markdown"]
 
@@ -152,9 +152,7 @@ def _split_predictions(eval_dir, split: str, files: dict | None = None) -> dict[
     for path in by_mode[mode]:
         category = path.parent.name
         for row in read_predictions(path):
-            error = row.get("error")
-            if isinstance(error, bool) or not isinstance(error, (int, float)) or not 0 <= error <= math.pi + 1e-6:
-                raise EvalError(f"{path}: prediction {row['id']!r} has no rotation 'error' in [0, pi] (got {error!r})")
+            error = rotation_error_of(row, path)
             gt = tuple(float(row[k]) for k in _GT_FIELDS) if all(k in row for k in _GT_FIELDS) else None
             key = (category, str(row["id"]))
             if key in errors:

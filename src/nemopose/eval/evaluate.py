@@ -387,16 +387,35 @@ def check_data(out_dir, category: str, datasets: Sequence, *, in_use: bool | Non
 # -- reports ---------------------------------------------------------------------------------
 
 
-def _check_row(row: dict, path: Path) -> None:
-    """A prediction row that the metrics can count: ``category`` and ``split`` strings
-    and a rotation ``error`` in [0, pi]; EvalError naming the file and the id if not."""
+def rotation_error_of(row: dict, path) -> float:
+    """The row's rotation ``error`` (radians, in [0, pi]); EvalError naming the file and
+    the id when it is missing or out of range. Shared by the reports and ``compare``."""
     error = row.get("error")
-    if not (isinstance(row.get("category"), str) and isinstance(row.get("split"), str)):
-        raise EvalError(f"{path}: prediction {row.get('id')!r} has no 'category' or 'split'; remove the line to solve it again")
     if isinstance(error, bool) or not isinstance(error, (int, float)) or not 0 <= error <= math.pi + 1e-6:
         raise EvalError(
             f"{path}: prediction {row.get('id')!r} has no rotation 'error' in [0, pi] (got {error!r}); remove the line "
             "to solve it again"
+        )
+    return float(error)
+
+
+def _check_row(row: dict, path: Path) -> None:
+    """A prediction row that the metrics can count: ``category`` and ``split`` strings
+    and a rotation error (:func:`rotation_error_of`); EvalError naming the file and the id if not."""
+    if not (isinstance(row.get("category"), str) and isinstance(row.get("split"), str)):
+        raise EvalError(f"{path}: prediction {row.get('id')!r} has no 'category' or 'split'; remove the line to solve it again")
+    rotation_error_of(row, path)
+
+
+def refuse_foreign_predictions(done: set, ids, predictions, records_file) -> None:
+    """EvalError when the predictions file(s) ``predictions`` hold ids (``done``) that the
+    split's records do not have: they would be counted in its metrics. Shared by NeMo's
+    and the baseline's evaluation."""
+    foreign = sorted(set(done) - set(ids))
+    if foreign:
+        raise EvalError(
+            f"{predictions} (or its shards) holds predictions of ids that {records_file} does not have (first: "
+            f"{foreign[0]!r}); remove those lines or use another --out"
         )
 
 
@@ -623,14 +642,8 @@ def evaluate(
             ids = [r.id for r in dataset.records]
             mine = shard_indices(len(dataset), rank, world_size)
             done = {mode: _done_ids(out_dir, category, split, mode) for mode in modes}
-            known = set(ids)
             for mode in modes:
-                foreign = sorted(done[mode] - known)
-                if foreign:
-                    raise EvalError(
-                        f"{_merged_file(out_dir, category, split, mode)} (or its shards) holds predictions of ids that "
-                        f"{dataset.records_file} does not have (first: {foreign[0]!r}); remove those lines or use another --out"
-                    )
+                refuse_foreign_predictions(done[mode], ids, _merged_file(out_dir, category, split, mode), dataset.records_file)
             todo = [i for i in mine if any(ids[i] not in done[mode] for mode in modes)]
             for mode in modes:
                 summary.skipped[f"{split}.{mode}"] = sum(ids[i] in done[mode] for i in mine)
