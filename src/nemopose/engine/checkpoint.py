@@ -32,8 +32,10 @@ so a killed run leaves either the old or the new checkpoint, never a torn one.
 
 from __future__ import annotations
 
+import errno
 import math
 import re
+import shutil
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -101,9 +103,6 @@ def save_checkpoint(path, state: dict) -> Path:
     Returns ``path``. Ctrl-C while writing raises KeyboardInterrupt, not the error that
     torch's zip writer then raises on closing the cut-short file; a full disk raises
     ``OSError(ENOSPC)`` naming the file, where torch reports only a position mismatch."""
-    import errno
-    import shutil
-
     path = Path(path)
     try:
         with atomic_file(path, "wb", fsync=True) as f:
@@ -116,7 +115,7 @@ def save_checkpoint(path, state: dict) -> Path:
             raise KeyboardInterrupt from None
         if isinstance(err, RuntimeError) and isinstance(cause, OSError):  # torch's writer hid the system's error
             raise OSError(cause.errno, f"cannot write the checkpoint {path}: {cause.strerror or cause}") from err
-        if isinstance(err, RuntimeError) and _disk_nearly_full(path.parent, shutil):
+        if isinstance(err, RuntimeError) and _disk_nearly_full(path.parent):
             raise OSError(errno.ENOSPC, f"cannot write the checkpoint {path}: no space left on the device ({err})") from err
         if isinstance(err, OSError) and err.filename is None:  # flush / fsync: no path in the message
             raise OSError(err.errno, f"cannot write the checkpoint {path}: {err.strerror or err}") from err
@@ -124,7 +123,7 @@ def save_checkpoint(path, state: dict) -> Path:
     return path
 
 
-def _disk_nearly_full(folder: Path, shutil) -> bool:
+def _disk_nearly_full(folder: Path) -> bool:
     """Whether the file system of ``folder`` has less than 1 MiB free (torch's zip writer
     reports a full disk as a RuntimeError about file positions)."""
     try:
