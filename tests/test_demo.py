@@ -156,6 +156,20 @@ def test_demo_occluder_patches_reach_nemo_and_the_baseline_alike(tmp_path, monke
     assert CliRunner().invoke(main, ["demo", "--occluder-patches", "1.5", "--out", str(tmp_path)]).exit_code != 0
 
 
+def test_demo_deterministic_reaches_every_training(tmp_path, monkeypatch):
+    import nemopose.demo as demo
+
+    seen = []
+    monkeypatch.setattr(demo, "run_demo", lambda out, settings, **kw: seen.append(kw))
+    assert CliRunner().invoke(main, ["demo", "--preset", "smoke", "--deterministic", "--out", str(tmp_path)]).exit_code == 0
+    assert seen[0]["deterministic"] is True
+    settings = demo.PRESETS["smoke"]
+    for mesh, init_from in (("multi_cuboid", ""), ("single_cuboid", "x.pt")):
+        assert demo._nemo_config(settings, tmp_path, "car", mesh, "train", "cuda", init_from, True).deterministic
+        assert not demo._nemo_config(settings, tmp_path, "car", mesh, "train", "cuda", init_from).deterministic
+    assert demo._baseline_overrides(settings, "train_seen", "cuda", True)["deterministic"] is True
+
+
 def test_a_smaller_preset_into_a_demo_folder_is_refused_in_the_demos_terms(tmp_path, monkeypatch):
     from nemopose.data.synthetic import generate
 

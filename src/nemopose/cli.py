@@ -941,7 +941,11 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
     help="Occlusion augmentation for NeMo and the baseline alike: the chance per training image of patches of "
     "another training image pasted over the object [default: the preset's, 0].",
 )
-def demo_command(out_dir, quick, preset, ablations, device, seed, occluder_patches):
+@click.option(
+    "--deterministic", is_flag=True,
+    help="Deterministic CUDA kernels for every training (slower; CPU training is deterministic anyway).",
+)
+def demo_command(out_dir, quick, preset, ablations, device, seed, occluder_patches, deterministic):
     """The paper's experiments end to end on the embedded synthetic benchmark: data,
     NeMo (MultiCuboid, SingleCuboid) and baseline training, evaluation on L0-L3 and
     seen/unseen poses, tables and figures."""
@@ -958,7 +962,7 @@ def demo_command(out_dir, quick, preset, ablations, device, seed, occluder_patch
     if occluder_patches is not None:
         settings = replace(settings, occluder_patches=occluder_patches)
     try:
-        run_demo(out_dir, settings, ablations=ablations, device=device, note=PRESET_NOTES.get(preset, ""))
+        run_demo(out_dir, settings, ablations=ablations, device=device, deterministic=deterministic, note=PRESET_NOTES.get(preset, ""))
     except ValueError as err:  # every nemopose input error is a ValueError naming its source
         raise click.ClickException(str(err)) from None
 

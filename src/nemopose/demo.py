@@ -168,7 +168,10 @@ def _epochs(settings: DemoSettings, split: str, epochs: int) -> int:
     return settings.seen_epochs if split == "train_seen" and settings.seen_epochs else epochs
 
 
-def _nemo_config(settings: DemoSettings, data: Path, category: str, mesh: str, split: str, device: str, init_from: str = ""):
+def _nemo_config(
+    settings: DemoSettings, data: Path, category: str, mesh: str, split: str, device: str, init_from: str = "",
+    deterministic: bool = False,
+):
     from .engine.config import PRESETS as TRAIN_PRESETS
 
     epochs = settings.single_epochs if init_from else _epochs(settings, split, settings.nemo_epochs)
@@ -192,6 +195,7 @@ def _nemo_config(settings: DemoSettings, data: Path, category: str, mesh: str, s
         occluder_patches=settings.occluder_patches,
         seed=settings.seed,
         device=device,
+        deterministic=deterministic,
         num_workers=1,
         checkpoint_every=0,
         checkpoint_epochs=max(1, epochs // 3),
@@ -199,7 +203,7 @@ def _nemo_config(settings: DemoSettings, data: Path, category: str, mesh: str, s
     )
 
 
-def _baseline_overrides(settings: DemoSettings, split: str, device: str) -> dict:
+def _baseline_overrides(settings: DemoSettings, split: str, device: str, deterministic: bool = False) -> dict:
     epochs = _epochs(settings, split, settings.baseline_epochs)
     return dict(
         split=split,
@@ -213,6 +217,7 @@ def _baseline_overrides(settings: DemoSettings, split: str, device: str) -> dict
         occluder_patches=settings.occluder_patches,
         seed=settings.seed,
         device=device,
+        deterministic=deterministic,
         num_workers=1,
         checkpoint_every=0,
         checkpoint_epochs=max(1, epochs // 3),
@@ -262,6 +267,7 @@ def run_demo(
     *,
     ablations: bool = False,
     device: str = "auto",
+    deterministic: bool = False,
     note: str = "",
     echo: Callable[[str], None] = click.echo,
 ) -> Path:
@@ -310,7 +316,7 @@ def run_demo(
                 init_from = ""
                 if mesh == "single_cuboid" and settings.single_from_multi:
                     init_from = str(out / "runs" / category / f"nemo-multi_cuboid{suffix}")
-                config = _nemo_config(settings, data, category, mesh, split, device, init_from)
+                config = _nemo_config(settings, data, category, mesh, split, device, init_from, deterministic)
                 stages.run(
                     f"train {names[mesh]} {category} ({split})", lambda c=config, r=run_dir: train(c, r, resume=True),
                     outputs=[run_dir / "checkpoints"],
@@ -319,7 +325,7 @@ def run_demo(
             f"train {names['baseline']} ({split})",
             lambda s=split, x=suffix: train_baselines(
                 out / "runs" / f"baseline{x}", str(data), "specific", cats, resume=True,
-                overrides=_baseline_overrides(settings, s, device),
+                overrides=_baseline_overrides(settings, s, device, deterministic),
             ),
             outputs=[out / "runs" / f"baseline{suffix}"],
         )
