@@ -255,10 +255,13 @@ def test_boxes_outside_the_crop_are_warned_of(root, tmp_path, caplog):
     path = copy / "box" / "train" / "records.jsonl"
     records = read_records(path)
     shifted = replace(records[1], box=tuple(v + 1000 for v in records[1].box))  # written in the photo's pixels, say
-    write_records(path, [records[0], shifted, *records[2:]])
+    far = replace(records[2], principal=(records[2].principal[0], 5000.0))
+    write_records(path, [records[0], shifted, far, *records[3:]])
     caplog.set_level("WARNING", logger="nemopose")
     PreparedDataset(copy, "box", "train", mesh_type=None)
     assert f"1 of {len(records)} records have an object box outside the" in caplog.text and "line 2" in caplog.text
+    assert f"1 of {len(records)} records have a principal point more than a crop size outside" in caplog.text
+    assert "line 3, principal" in caplog.text
     caplog.clear()
     PreparedDataset(root, "box", "train", mesh_type=None)
     assert "outside the" not in caplog.text

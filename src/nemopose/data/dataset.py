@@ -207,6 +207,15 @@ class PreparedDataset(torch.utils.data.Dataset):
                 "in the original image's pixels instead of the crop's?", self.records_file, len(off), len(self.records), H, W,
                 r.id, n + 1, list(r.box),
             )
+        # the object's centre projects to the principal point: far outside the crop, it is in another frame too
+        far = [(n, r) for n, r in enumerate(self.records) if not (-W <= r.principal[0] <= 2 * W and -H <= r.principal[1] <= 2 * H)]
+        if far:
+            n, r = far[0]
+            log.warning(
+                "%s: %d of %d records have a principal point more than a crop size outside the %dx%d crop (first: %r on "
+                "line %d, principal %s); is it in the original image's pixels instead of the crop's?", self.records_file,
+                len(far), len(self.records), H, W, r.id, n + 1, list(r.principal),
+            )
 
     def _check_files_exist(self) -> None:
         """Every image and mask a record names is there: a missing file is reported
