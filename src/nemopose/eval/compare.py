@@ -157,7 +157,7 @@ def _split_predictions(eval_dir, split: str, files: dict | None = None) -> dict[
             key = (category, str(row["id"]))
             if key in errors:
                 raise EvalError(f"{path}: image {row['id']!r} has two predictions; remove one of the lines")
-            errors[key] = (float(error), gt)
+            errors[key] = (error, gt)
     return errors
 
 

@@ -264,10 +264,10 @@ def read_boxes(path) -> dict[str, tuple[float, float, float, float]]:
                 raise EvalError(f'{path} line {line}: expected an object with fields "file" and "box"')
             entries.append((line, obj["file"], obj["box"]))
     boxes, first_line = {}, {}
+    field = "columns x1,y1,x2,y2" if path.suffix.lower() == ".csv" else "field 'box'"
     for line, name, box in entries:
         if not isinstance(name, str) or not name.strip():
             raise EvalError(f"{path} line {line}: field 'file': expected an image path; got {name!r}")
-        field = "columns x1,y1,x2,y2" if path.suffix.lower() == ".csv" else "field 'box'"
         values = _check_box(box, f"{path} line {line}: {field}")
         key = str((path.parent / name.strip()).resolve())
         if key in boxes:
