@@ -28,6 +28,7 @@ def test_readme_python_example_runs(tmp_path, monkeypatch):
     (pose,) = names["poses"]
     assert {"azimuth", "elevation", "theta", "distance", "subtype", "centre"} <= set(pose)
     assert np.isfinite(pose["azimuth"]) and len(pose["centre"]) == 2
+    assert [(row["image"], row["object"], row["box"]) for row in names["boxed"]] == [(0, 0, [100, 120, 300, 260]), (0, 1, [350, 200, 600, 400])]
 
 
 DATA_FORMAT = Path(__file__).resolve().parents[1] / "docs" / "data-format.md"

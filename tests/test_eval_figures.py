@@ -167,7 +167,7 @@ def test_estimate_poses_of_in_memory_images_equals_infer_on_their_files(toy, tmp
     arrays = [np.asarray(im.convert("RGBA")) for im in pil]  # (H, W, 4): the alpha is dropped
     for images in (pil, arrays):
         rows = estimate_poses(model, images, pose_config=config, viewport=records[0].viewport, batch_size=2, device="cpu")
-        assert rows == [{k: v for k, v in r.items() if k not in ("file", "overlay")} for r in on_files]
+        assert rows == [dict(image=n, **{k: v for k, v in r.items() if k not in ("file", "overlay")}) for n, r in enumerate(on_files)]
     grey = np.asarray(pil[0].convert("L"))
     from nemopose.eval.visualize import _as_rgb
 
@@ -545,7 +545,7 @@ def test_infer_crops_around_given_boxes(toy, tmp_path, caplog):
     assert [r["azimuth"] for r in memory] == [r["azimuth"] for r in again]
     with pytest.raises(EvalError, match=r"boxes\[0\]: expected a box \[x1, y1, x2, y2\] of four finite numbers; got '1234'"):
         estimate_poses(model, [Image.open(files[0])], boxes=["1234"], device="cpu")
-    with pytest.raises(EvalError, match=r"is a file that has a box already"):
+    with pytest.raises(EvalError, match=r"names a file given already under another name"):
         infer(model, files, tmp_path / "out4", device="cpu", boxes={str(files[0]): [0, 0, 5, 5],
                                                                     f"{files[0].parent}/./{files[0].name}": [0, 0, 6, 6]})
     # other boxes into the same folder are refused
@@ -560,6 +560,90 @@ def test_infer_crops_around_given_boxes(toy, tmp_path, caplog):
                      boxes=csv, object_size=size)) == 1
 
 
+def test_infer_solves_each_of_several_boxes_in_one_image(toy, tmp_path, caplog, monkeypatch):
+    """Two training crops side by side in one photo, a box around each: two rows (objects
+    0 and 1), each the pose of its own crop; a rerun solves nothing again."""
+    import hashlib
+
+    records = read_records(toy / "box" / "train" / "records.jsonl")
+    crops = [np.asarray(Image.open(toy / "box" / "train" / "images" / f"{r.id}.png").convert("RGB")) for r in records]
+    H, W = crops[0].shape[:2]
+    (tmp_path / "photos").mkdir()
+    photo = np.zeros((H + 20, 2 * W + 30, 3), dtype=np.uint8)
+    photo[10 : 10 + H, 10 : 10 + W] = crops[1]  # object 0 on the left
+    photo[10 : 10 + H, 20 + W : 20 + 2 * W] = crops[0]  # object 1 on the right
+    Image.fromarray(photo).save(tmp_path / "photos" / "two.png")
+    shutil.copy(toy / "box" / "train" / "images" / f"{records[2].id}.png", tmp_path / "photos" / "one.png")
+    half = 30.0  # boxes of 60 x 60 around each crop's centre: framed at scale 1, the crop itself
+    box_at = lambda x, y: [x - half, y - half, x + half, y + half]  # noqa: E731
+    left, right = box_at(10 + W / 2, 10 + H / 2), box_at(20 + 1.5 * W, 10 + H / 2)
+    csv = tmp_path / "photos" / "boxes.csv"
+    csv.write_text("file,x1,y1,x2,y2\n" + "".join(f"two.png,{','.join(map(str, b))}\n" for b in (left, right)))
+    model = replace(oracle_model(toy), object_size=2 * half)
+    config = PoseConfig(translation=True, steps=150)
+    caplog.set_level("INFO", logger="nemopose")
+    rows = infer(model, tmp_path / "photos", tmp_path / "out", pose_config=config, viewport=records[0].viewport, device="cpu",
+                 boxes=csv, batch_size=1)  # one object per batch: the photo is read for each
+    assert [(Path(r["file"]).name, r["object"]) for r in rows] == [("one.png", 0), ("two.png", 0), ("two.png", 1)]
+    assert [r["box"] for r in rows] == [None, left, right]
+    assert [r["overlay"] for r in rows] == ["one_overlay.png", "two_obj0_overlay.png", "two_obj1_overlay.png"]
+    assert all((tmp_path / "out" / r["overlay"]).is_file() for r in rows)
+    for row, record in zip(rows, (records[2], records[1], records[0])):
+        err = pose_errors_deg(row, record)
+        assert err < 8.0, (row["object"], err)
+    assert np.allclose(rows[2]["centre"], np.add(records[0].principal, (20 + W, 10)), atol=4.0)
+    # a rerun solves nothing again and returns the same rows
+    lines = (tmp_path / "out" / "poses.jsonl").read_text().count("\n")
+    again = infer(model, tmp_path / "photos", tmp_path / "out", pose_config=config, viewport=records[0].viewport, device="cpu",
+                  boxes=csv)
+    assert again == rows and (tmp_path / "out" / "poses.jsonl").read_text().count("\n") == lines
+    assert "holds the poses of 3 of these 3 objects already; solving the other 0" in caplog.text
+    # the settings' hash of one box per file is the one folders made before several boxes had
+    settings = json.loads((tmp_path / "out" / "infer-settings.json").read_text())
+    single = {str((tmp_path / "photos" / "two.png").resolve()): left}
+    infer(model, tmp_path / "photos" / "two.png", tmp_path / "out1", pose_config=replace(config, steps=0), device="cpu",
+          boxes=single, overlays=False)
+    old_hash = hashlib.sha256(json.dumps(sorted((f, list(b)) for f, b in single.items())).encode()).hexdigest()
+    assert json.loads((tmp_path / "out1" / "infer-settings.json").read_text())["boxes_sha256"] == old_hash != settings["boxes_sha256"]
+    # in memory: an entry per image, each one box, several ((K, 4) arrays) or none (K = 0)
+    images = [Image.open(tmp_path / "photos" / "two.png"), Image.open(tmp_path / "photos" / "one.png")]
+    memory = estimate_poses(model, images, boxes=[np.array([left, right]), np.zeros((0, 4))], pose_config=config,
+                            viewport=records[0].viewport, device="cpu")
+    assert [(r["image"], r["object"]) for r in memory] == [(0, 0), (0, 1)]
+    assert [r["azimuth"] for r in memory] == [r["azimuth"] for r in rows[1:]]
+    whole = estimate_poses(model, images[1:], boxes=[None], pose_config=config, viewport=records[0].viewport, device="cpu")
+    assert [(r["image"], r["object"], r["box"]) for r in whole] == [(0, 0, None)]
+    with pytest.raises(EvalError, match=r"boxes\[0\]\[1\]: expected x2 > x1"):
+        estimate_poses(model, images, boxes=[[left, [5, 5, 1, 9]], None], device="cpu")
+    with pytest.raises(EvalError, match=r"boxes\[0\]\[1\]: box .* does not overlap"):
+        estimate_poses(model, images, boxes=[[left, [900, 0, 999, 9]], None], device="cpu")
+    # a box that misses its image skips that object only; the CLI names the objects and exits with 1
+    mixed = tmp_path / "photos" / "mixed.csv"
+    mixed.write_text(f"file,x1,y1,x2,y2\ntwo.png,{','.join(map(str, left))}\ntwo.png,900,0,999,9\n")
+    kept = infer(model, tmp_path / "photos" / "two.png", tmp_path / "out2", pose_config=replace(config, steps=0), device="cpu",
+                 boxes=mixed, overlays=False)
+    assert [r["object"] for r in kept] == [0]
+    assert "two.png object 1: box [900.0, 0.0, 999.0, 9.0] does not overlap" in caplog.text
+    assert "1 of the 2 objects are not readable images (or their box misses them) and have no pose" in caplog.text
+    # the command line (the oracle model in place of a checkpoint file): objects named, status 1 for the skipped one
+    import importlib
+
+    visualize_module = importlib.import_module("nemopose.eval.visualize")
+    monkeypatch.setattr(visualize_module, "infer", lambda ckpt, inputs, out, **kw: infer(model, inputs, out, **kw))
+    result = CliRunner().invoke(main, ["infer", "--checkpoint", str(csv), str(tmp_path / "photos" / "two.png"), "--out",
+                                       str(tmp_path / "out3"), "--boxes", str(mixed), "--steps", "0", "--no-overlays"])
+    assert result.exit_code == 1, result.output
+    assert "two.png object 0: azimuth" in result.output
+    assert "1 of the 2 objects are not readable images (or their box misses them) and have no pose" in result.output
+
+
+def pose_errors_deg(row: dict, record) -> float:
+    from nemopose.eval.metrics import pose_errors
+
+    err = pose_errors(([row["azimuth"]], [row["elevation"]], [row["theta"]]), ([record.azimuth], [record.elevation], [record.theta]))
+    return math.degrees(err.item())
+
+
 def test_boxes_files_are_checked_naming_the_line_and_field(toy, tmp_path, caplog):
     from nemopose.eval.visualize import read_boxes
 
@@ -571,7 +655,7 @@ def test_boxes_files_are_checked_naming_the_line_and_field(toy, tmp_path, caplog
     cases = [
         ("a.csv", "file,x1,y1,x2\na.png,1,2,3\n", r"a.csv: the header must name the columns file,x1,y1,x2,y2; missing y2"),
         ("b.csv", "file,x1,y1,x2,y2\na.png,1,2,x,4\n", r"b.csv line 2: columns x1,y1,x2,y2: expected a box .*four finite"),
-        ("c.csv", "file,x1,y1,x2,y2\na.png,1,2,3,4\n./a.png,0,0,5,5\n", r"c.csv line 3: ./a.png has a box on line 2 already"),
+        ("c.csv", "file,x1,y1,x2,y2\na.png,1,2,3,4\nb.png,1,2,3,4\n./a.png,1,2,3,4.0\n", r"c.csv line 4: ./a.png has this box on line 2 already"),
         ("d.jsonl", '{"file": "a.png", "box": [1, 2, 3, 4]}\n{"file": "b.png", "box": [1, 2, 3\n', r"d.jsonl line 2: not valid JSON"),
         ("e.jsonl", '{"file": "a.png"}\n', r'e.jsonl line 1: expected an object with fields "file" and "box"'),
         ("f.jsonl", '{"file": 3, "box": [1, 2, 3, 4]}\n', r"f.jsonl line 1: field 'file': expected an image path"),
@@ -585,7 +669,7 @@ def test_boxes_files_are_checked_naming_the_line_and_field(toy, tmp_path, caplog
     records, boxes, size = _photos_of_training_crops(toy, tmp_path / "photos")
     wrong = boxes_file("wrong.csv", "file,x1,y1,x2,y2\n" + "".join(f"{f},{','.join(map(str, b))}\n" for f, b in boxes.items()))
     model = replace(oracle_model(toy), object_size=size)
-    with pytest.raises(EvalError, match=r"none of the 3 boxes names one of the input images .*taken from that file's folder"):
+    with pytest.raises(EvalError, match=r"none of the 3 files that have boxes is one of the input images .*taken from that file's folder"):
         infer(model, tmp_path / "photos", tmp_path / "out", device="cpu", boxes=wrong)
     # some unmatched: a warning; a box that misses its image: that image is skipped like an unreadable one
     name = f"{records[0].id}.png"
@@ -595,7 +679,7 @@ def test_boxes_files_are_checked_naming_the_line_and_field(toy, tmp_path, caplog
     rows = infer(model, tmp_path / "photos", tmp_path / "out", pose_config=PoseConfig(translation=True, steps=0), device="cpu",
                  boxes=mixed)
     assert name not in [Path(r["file"]).name for r in rows] and len(rows) == 2
-    assert "1 of the 4 boxes name files that are not among the inputs" in caplog.text
+    assert "1 of the 4 files that have boxes are not among the inputs" in caplog.text
     assert f"{name}: box [5000.0, 0.0, 5100.0, 50.0] does not overlap the" in caplog.text
     assert "are not readable images (or their box misses them) and have no pose" in caplog.text
     # the CLI: --object-size needs --boxes

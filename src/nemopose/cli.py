@@ -622,8 +622,8 @@ def prepare_objectnet3d_command(root, categories, objects, test_list, **common):
     type=click.Path(exists=True, dir_okay=False, path_type=str),
     default=None,
     help="The objects' boxes: CSV with columns file,x1,y1,x2,y2 (.csv) or JSON lines {\"file\", \"box\"}, in image "
-    "pixels; relative files are taken from this file's folder. A boxed image is cropped around its box, scaled "
-    "to about the training crops' object size; others are fitted whole.",
+    "pixels; relative files are taken from this file's folder, and several lines for one file are several objects. "
+    "Each box is cropped around, scaled to about the training crops' object size; images without a box are fitted whole.",
 )
 @click.option(
     "--object-size",
@@ -642,14 +642,15 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
     as it filled the training crops; or give the objects' boxes (--boxes, e.g. from a
     detector) to have each image cropped around its object.
 
-    Writes OUT/poses.jsonl (angles in radians and degrees; subtype is the 0-based mesh
-    index, cad_index - 1) and OUT/<stem>_overlay.png per image (at crop resolution). A
-    file that is not a readable image, or whose box misses it, is skipped with a warning
-    (and tried again by a rerun); the command then exits with status 1 after solving the
-    others. A rerun into the same OUT solves only the images that are not in poses.jsonl
-    yet.
+    Writes OUT/poses.jsonl (one line per object: per image, or per box; angles in radians
+    and degrees; subtype is the 0-based mesh index, cad_index - 1) and
+    OUT/<stem>_overlay.png per image (<stem>_obj<k>_overlay.png per box of an image with
+    several; at crop resolution). A file that is not a readable image, or a box that
+    misses its image, is skipped with a warning (and tried again by a rerun); the command
+    then exits with status 1 after solving the others. A rerun into the same OUT solves
+    only the objects that are not in poses.jsonl yet.
     """
-    from .eval.visualize import image_files, infer
+    from .eval.visualize import image_files, infer, infer_items, read_boxes
 
     _log_info_to_stderr()
     device, centers = pose.pop("device"), pose.pop("clutter_centers")
@@ -657,6 +658,8 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
         raise click.UsageError("--object-size frames the boxes of --boxes; give --boxes too")
     try:
         files = image_files(list(inputs))  # listed once: infer solves these, the status counts these
+        boxes = read_boxes(boxes) if boxes is not None else None
+        items = infer_items(files, boxes)
         rows = infer(
             checkpoint, files, out_dir, pose_config=_pose_config(**pose), clutter_centers=centers, focal=focal,
             viewport=viewport, batch_size=batch_size, device=device, overlays=overlays, progress=progress,
@@ -664,16 +667,17 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
+    several = len(items) != len(files) or any(obj for _, obj, _ in items)
     for row in rows:
         click.echo(
-            f"{row['file']}: azimuth {row['azimuth_deg']:.1f}, elevation {row['elevation_deg']:.1f}, "
+            f"{row['file']}{' object ' + str(row['object']) if several else ''}: azimuth {row['azimuth_deg']:.1f}, elevation {row['elevation_deg']:.1f}, "
             f"theta {row['theta_deg']:.1f} deg, distance {row['distance']:.2f}, subtype {row['subtype']}"
         )
     click.echo(f"wrote {Path(out_dir) / 'poses.jsonl'}")
-    if len(rows) < len(files):  # the others were named in the warnings
+    if len(rows) < len(items):  # the others were named in the warnings
         raise click.ClickException(
-            f"{len(files) - len(rows)} of the {len(files)} files are not readable images{' (or their box misses them)' if boxes else ''} "
-            "and have no pose (see the warnings above); the others are done"
+            f"{len(items) - len(rows)} of the {len(items)} {'objects' if several else 'files'} are not readable images"
+            f"{' (or their box misses them)' if boxes else ''} and have no pose (see the warnings above); the others are done"
         )
 
 

@@ -12,9 +12,9 @@ where the object is. The subtype is unknown, so every subtype's mesh is tried. T
 camera is the one the model was trained with (the checkpoint's ``camera``: the
 training images' median focal and viewport) unless given, else PASCAL3D+'s (focal 1,
 viewport 3000); a model trained on ``synth --image-scale s`` data expects viewport
-``3000 s``. Output: ``poses.jsonl`` (one line per file, angles in radians and degrees)
+``3000 s``. Output: ``poses.jsonl`` (one line per file, or per box; angles in radians and degrees)
 and ``<stem>_overlay.png`` (the crop with the mesh at the predicted pose, beside the
-occluder map). A rerun into the same folder solves only the images not yet in
+occluder map). A rerun into the same folder solves only the objects not yet in
 ``poses.jsonl``. ``estimate_poses`` does the same for images in memory (PIL images or
 uint8 arrays) and returns the rows, writing nothing.
 
@@ -43,7 +43,7 @@ from .figures import loss_landscapes, mesh_overlay, occluder_image, predicted_of
 
 log = logging.getLogger(__name__)
 
-__all__ = ["visualize", "infer", "estimate_poses", "IMAGE_SUFFIXES", "letterbox", "box_crop", "read_boxes"]
+__all__ = ["visualize", "infer", "estimate_poses", "IMAGE_SUFFIXES", "letterbox", "box_crop", "read_boxes", "infer_items"]
 
 #: the files ``infer`` takes from a folder (a file named on its own may be any format Pillow reads)
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
@@ -223,17 +223,18 @@ def box_crop(image: np.ndarray, box, size: tuple[int, int], object_size: float):
     return out, scale, (x0, y0)
 
 
-def read_boxes(path) -> dict[str, tuple[float, float, float, float]]:
+def read_boxes(path) -> dict[str, list[tuple[float, float, float, float]]]:
     """Object boxes for :func:`infer` from a file: CSV with a header naming the columns
     ``file,x1,y1,x2,y2`` (``.csv``), or JSON lines ``{"file": ..., "box": [x1, y1, x2,
     y2]}`` (any other suffix). Boxes are in the image's pixels, upright as displayed.
-    A relative ``file`` is taken from the boxes file's folder.
+    A relative ``file`` is taken from the boxes file's folder. Several lines for one
+    file are several objects in it, numbered 0, 1, ... in the file's order.
 
     Returns:
-        ``{resolved image path: (x1, y1, x2, y2)}``.
+        ``{resolved image path: [(x1, y1, x2, y2), ...]}``, each image's boxes in order.
     Raises:
         EvalError: naming the file, the line and the field (a missing column, a
-            malformed box, one image named twice).
+            malformed box, one box of an image given twice).
     """
     import csv
     import json
@@ -263,19 +264,45 @@ def read_boxes(path) -> dict[str, tuple[float, float, float, float]]:
             if not isinstance(obj, dict) or "file" not in obj or "box" not in obj:
                 raise EvalError(f'{path} line {line}: expected an object with fields "file" and "box"')
             entries.append((line, obj["file"], obj["box"]))
-    boxes, first_line = {}, {}
+    boxes, line_of = {}, {}
     field = "columns x1,y1,x2,y2" if path.suffix.lower() == ".csv" else "field 'box'"
     for line, name, box in entries:
         if not isinstance(name, str) or not name.strip():
             raise EvalError(f"{path} line {line}: field 'file': expected an image path; got {name!r}")
         values = _check_box(box, f"{path} line {line}: {field}")
         key = str((path.parent / name.strip()).resolve())
-        if key in boxes:
-            raise EvalError(f"{path} line {line}: {name} has a box on line {first_line[key]} already (one object per image)")
-        boxes[key], first_line[key] = values, line
+        if (key, values) in line_of:  # a line pasted twice would solve one object twice
+            raise EvalError(f"{path} line {line}: {name} has this box on line {line_of[key, values]} already")
+        boxes.setdefault(key, []).append(values)
+        line_of[key, values] = line
     if not boxes:
         raise EvalError(f"{path}: no boxes")
     return boxes
+
+
+def _boxes_of(entry, where: str) -> list[tuple[float, float, float, float]]:
+    """One image's boxes: ``entry`` is one box ``[x1, y1, x2, y2]``, or several (a list of
+    boxes, or a detector's (K, 4) array or tensor; K may be 0). EvalError naming ``where``."""
+    if isinstance(entry, torch.Tensor):
+        entry = entry.detach().cpu().numpy()
+    if isinstance(entry, np.ndarray) and entry.ndim == 2:
+        several = list(entry)
+    elif isinstance(entry, (list, tuple)) and all(isinstance(b, (list, tuple, np.ndarray, torch.Tensor)) for b in entry):
+        several = list(entry)  # also [] : no object in this image
+    else:
+        return [_check_box(entry, where)]
+    return [_check_box(b.tolist() if isinstance(b, (np.ndarray, torch.Tensor)) else b, f"{where}[{k}]") for k, b in enumerate(several)]
+
+
+def infer_items(files: Sequence[Path], boxes: dict | None) -> list[tuple[Path, int, tuple | None]]:
+    """What :func:`infer` solves, in order: ``(file, object, box)`` per box of each file
+    (``object`` numbers a file's boxes 0, 1, ...), or ``(file, 0, None)`` for a file
+    without boxes (fitted whole). ``boxes``: ``{resolved path: [box, ...]}``."""
+    items = []
+    for path in files:
+        listed = boxes.get(str(Path(path).resolve())) if boxes else None
+        items += [(path, 0, None)] if listed is None else [(path, k, box) for k, box in enumerate(listed)]
+    return items
 
 
 def _check_overlap(box, image: np.ndarray, where: str) -> None:
@@ -439,37 +466,44 @@ def estimate_poses(
             a config of your own should keep ``translation=True`` unless the objects
             are centred in the crop).
         focal, viewport: the camera (None: the checkpoint's training camera).
-        boxes: None, or one entry per image: None (letterboxed whole) or the object's
-            box ``[x1, y1, x2, y2]`` in that image's pixels, framed as :func:`infer`
-            frames boxes.
+        boxes: None, or one entry per image: None (letterboxed whole), the object's
+            box ``[x1, y1, x2, y2]`` in that image's pixels, or several objects' boxes
+            (a list of boxes, or a detector's (K, 4) array; K = 0: no object, no row),
+            each framed as :func:`infer` frames boxes. A whole (N, 4) array is one box
+            per image.
         object_size: the size to frame boxes to, in crop pixels (None: the checkpoint's).
     Returns:
-        One dict per image, in order, with the fields of ``infer``'s ``poses.jsonl``
-        except ``file`` and ``overlay`` (``docs/outputs.md``): angles in radians and
-        ``*_deg``, ``distance``, ``subtype``, ``loss``, ``principal`` (crop pixels),
-        ``centre`` (the object centre in the image's own pixels), ``focal``, ``viewport``,
-        ``box``.
+        One dict per object (per image, in order; its boxes in order), with ``image``
+        (the index into ``images``), ``object`` (the index among that image's boxes; 0
+        without boxes) and the fields of ``infer``'s ``poses.jsonl`` except ``file`` and
+        ``overlay`` (``docs/outputs.md``): angles in radians and ``*_deg``,
+        ``distance``, ``subtype``, ``loss``, ``principal`` (crop pixels), ``centre`` (the
+        object centre in the image's own pixels), ``focal``, ``viewport``, ``box``.
     Raises:
         EvalError: an image that is neither, or a malformed box, naming its index.
     """
     from ..pose import PoseConfig
 
     rgb = [_as_rgb(image, k) for k, image in enumerate(images)]  # every image checked before any is solved
-    boxes = [None] * len(rgb) if boxes is None else list(boxes)  # a list, or a detector's (N, 4) array or tensor
-    if len(boxes) != len(rgb):
-        raise EvalError(f"boxes: expected one entry per image ({len(rgb)}); got {len(boxes)}")
-    boxes = [None if b is None else _check_box(b, f"boxes[{k}]") for k, b in enumerate(boxes)]
+    entries = [None] * len(rgb) if boxes is None else list(boxes)  # a list, or a detector's (N, 4) array or tensor
+    if len(entries) != len(rgb):
+        raise EvalError(f"boxes: expected one entry per image ({len(rgb)}); got {len(entries)}")
+    items = []  # (image index, object, box)
+    for k, entry in enumerate(entries):
+        listed = [None] if entry is None else _boxes_of(entry, f"boxes[{k}]")
+        for j, box in enumerate(listed):
+            if box is not None:
+                _check_overlap(box, rgb[k], f"boxes[{k}]" + (f"[{j}]" if len(listed) > 1 else ""))
+            items.append((k, j, box))
     trained, dev = _load_model(model, device)
-    size = _framing_size(trained, object_size) if any(b is not None for b in boxes) else None
-    for k, (image, box) in enumerate(zip(rgb, boxes)):
-        if box is not None:
-            _check_overlap(box, image, f"boxes[{k}]")
+    size = _framing_size(trained, object_size) if any(box is not None for *_, box in items) else None
     focal, viewport = _inference_camera(trained, focal, viewport)
     solver = build_solver(trained, pose_config or PoseConfig(translation=True), dev, clutter_centers)
     rows = []
-    for start in range(0, len(rgb), batch_size):
-        part = slice(start, start + batch_size)
-        rows.extend(_solve_rgb(trained, solver, rgb[part], focal, viewport, dev, boxes[part], size)[0])
+    for start in range(0, len(items), batch_size):
+        part = items[start : start + batch_size]
+        solved = _solve_rgb(trained, solver, [rgb[k] for k, _, _ in part], focal, viewport, dev, [box for *_, box in part], size)[0]
+        rows.extend(dict(image=k, object=j, **row) for (k, j, _), row in zip(part, solved))
     return rows
 
 
@@ -491,18 +525,20 @@ def infer(
 ) -> list[dict]:
     """Poses of plain images (files, or folders of JPEG/PNG/BMP/TIFF/WebP) of the model's category.
 
-    Returns one row per readable input file, in input order, as in ``<out_dir>/poses.jsonl``:
-    ``file`` (as given), ``azimuth``, ``elevation``, ``theta`` (radians) and ``*_deg``,
+    Returns one row per object, in input order, as in ``<out_dir>/poses.jsonl``: per
+    readable input file, or per box of it when ``boxes`` gives it several. Fields:
+    ``file`` (as given), ``object`` (the box's index among its file's boxes; 0 for a
+    file with one box or none), ``azimuth``, ``elevation``, ``theta`` (radians) and ``*_deg``,
     ``distance``, ``subtype``, ``loss``, ``principal`` (crop pixels), ``centre`` (the
     object centre in the original image's pixels, upright as displayed), ``focal`` and
-    ``viewport`` (the camera used) and ``overlay`` (its file name, or None).
+    ``viewport`` (the camera used), ``box`` (or None) and ``overlay`` (its file name, or None).
 
     A file that is not a readable image (truncated, or not an image at all) is skipped
     with a warning naming it, and gets no row, so a rerun tries it again; when no input
     is readable, EvalError.
 
     Resumable: rows are appended per finished batch, and a rerun into the same
-    ``out_dir`` solves only the files that have no row yet; ``out_dir/infer-settings.json``
+    ``out_dir`` solves only the objects that have no row yet; ``out_dir/infer-settings.json``
     refuses a rerun with other settings (model, camera, solver).
 
     ``focal`` / ``viewport``: None takes the training camera stored in the checkpoint,
@@ -513,11 +549,13 @@ def infer(
     since nothing says where in a plain image the object is.
 
     ``boxes``: the objects' boxes, as a file for :func:`read_boxes` or a mapping ``{image
-    file: [x1, y1, x2, y2]}`` (image pixels, upright as displayed). An image with a
-    box is framed by :func:`box_crop` to ``object_size`` crop pixels (None: the
-    checkpoint's); one without is letterboxed whole. A box that does not overlap its
-    image is skipped like an unreadable file; boxes of files that are not among the
-    inputs are reported.
+    file: box or list of boxes}`` (a box is ``[x1, y1, x2, y2]`` in image pixels, upright
+    as displayed; a list may be a detector's (K, 4) array, and an empty one gives that
+    image no row). Each box is framed by :func:`box_crop` to ``object_size`` crop pixels
+    (None: the checkpoint's) and solved on its own; an image without boxes is
+    letterboxed whole. A box that does not overlap its image is skipped like an
+    unreadable file; boxes of files that are not among the inputs are reported. The
+    overlay of an image's box ``k`` is ``<stem>_obj<k>_overlay.png`` when it has several.
     """
     import hashlib
     import json
@@ -535,8 +573,9 @@ def infer(
         given, boxes = boxes, {}
         for f, b in given.items():
             if key(f) in boxes:
-                raise EvalError(f"boxes: {str(f)!r} is a file that has a box already (one object per image)")
-            boxes[key(f)] = _check_box(b, f"boxes[{str(f)!r}]")
+                raise EvalError(f"boxes: {str(f)!r} names a file given already under another name; give each file once, "
+                                "with a list of its boxes")
+            boxes[key(f)] = _boxes_of(b, f"boxes[{str(f)!r}]")
     trained, dev = _load_model(checkpoint, device)
     focal, viewport = _inference_camera(trained, focal, viewport)
     files = image_files(inputs)
@@ -552,8 +591,10 @@ def infer(
         weights_sha256=weights_sha256(trained.extractor, trained.mesh_model),  # a retrained run at the same step differs
     )
     if boxes:  # recorded only when given, so a folder made without boxes (or before them) resumes without
-        listed = json.dumps(sorted((f, list(b)) for f, b in boxes.items()))
-        settings.update(boxes_sha256=hashlib.sha256(listed.encode()).hexdigest(), object_size=size)
+        # sorted by file only: a file's boxes keep their order, which numbers its objects
+        entries = sorted((entry for f, bs in boxes.items() for entry in ([(f, list(b)) for b in bs] or [(f, None)])),
+                         key=lambda entry: entry[0])
+        settings.update(boxes_sha256=hashlib.sha256(json.dumps(entries).encode()).hexdigest(), object_size=size)
     in_use = poses_file.is_file() and poses_file.stat().st_size > 0
     if in_use and not (out_dir / "infer-settings.json").is_file():
         raise EvalError(
@@ -566,68 +607,83 @@ def infer(
         unmatched = [f for f in boxes if f not in inputs_known]
         if len(unmatched) == len(boxes):
             raise EvalError(
-                f"none of the {len(boxes)} boxes names one of the input images (first box: {unmatched[0]}; first "
-                f"input: {key(files[0])}); a relative path in a boxes file is taken from that file's folder"
+                f"none of the {len(boxes)} files that have boxes is one of the input images (first box: {unmatched[0]}; "
+                f"first input: {key(files[0])}); a relative path in a boxes file is taken from that file's folder"
             )
         if unmatched:
-            log.warning("%d of the %d boxes name files that are not among the inputs (first: %s)", len(unmatched), len(boxes), unmatched[0])
+            log.warning("%d of the %d files that have boxes are not among the inputs (first: %s)", len(unmatched), len(boxes), unmatched[0])
         without = sum(key(path) not in boxes for path in files)
         if without:
             log.info("%d of the %d images have no box: they are fitted into the crop whole", without, len(files))
-    done = {key(row["file"]): row for row in read_predictions(poses_file, key="file")}
-    todo = [path for path in files if key(path) not in done]
-    if len(todo) < len(files):
-        log.info("%s holds the poses of %d of these %d images already; solving the other %d",
-                 poses_file, len(files) - len(todo), len(files), len(todo))
+        empty = sum(boxes.get(key(path)) == [] for path in files)
+        if empty:
+            log.info("%d of the %d images have an empty list of boxes: they get no pose", empty, len(files))
+    items = infer_items(files, boxes)
+    several = {key(path) for path in files if boxes and len(boxes.get(key(path)) or ()) > 1}  # files of several objects
+    done = {(key(row["file"]), row.get("object", 0)): row for row in read_predictions(poses_file, key="file")}
+    todo = [(path, obj, box) for path, obj, box in items if (key(path), obj) not in done]
+    if len(todo) < len(items):
+        log.info("%s holds the poses of %d of these %d %s already; solving the other %d", poses_file, len(items) - len(todo),
+                 len(items), "objects" if several else "images", len(todo))
     taken = {row["overlay"] for row in done.values() if row.get("overlay")}  # by earlier runs into out_dir
-    names = {}  # overlay names, given as files are read (an unreadable file takes none)
+    names = {}  # (file, object) -> overlay name, given as files are read (an unreadable file takes none)
     H, W = trained.crop_size
     bar = None
     if progress and todo:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(todo), desc="infer", unit="img")
-    unreadable = []
+        bar = tqdm(total=len(todo), desc="infer", unit="obj" if several else "img")
+    unreadable = set()  # files that are not readable images: all their objects are skipped, warned of once
     for start in range(0, len(todo), batch_size):
-        rgb, part, part_boxes = [], [], []
-        for path in todo[start : start + batch_size]:
-            box = boxes.get(key(path)) if boxes else None
-            try:
-                image = _read_rgb(path)
-                if box is not None:
-                    _check_overlap(box, image, str(path))
-            except EvalError as err:
-                log.warning("skipped %s", err)
-                unreadable.append(path)
+        batch = todo[start : start + batch_size]
+        rgb, part, read = [], [], {}  # read: this batch's images, each file read once
+        for path, obj, box in batch:
+            if path in unreadable:
                 continue
-            rgb.append(image)
-            part.append(path)
-            part_boxes.append(box)
-            names[path] = _overlay_name(path.stem, taken)
+            if path not in read:
+                try:
+                    read[path] = _read_rgb(path)
+                except EvalError as err:
+                    log.warning("skipped %s", err)
+                    unreadable.add(path)
+                    continue
+            label = f"{path} object {obj}" if key(path) in several else str(path)
+            if box is not None:
+                try:
+                    _check_overlap(box, read[path], label)
+                except EvalError as err:
+                    log.warning("skipped %s", err)
+                    continue
+            rgb.append(read[path])
+            part.append((path, obj, box))
+            names[path, obj] = _overlay_name(f"{path.stem}_obj{obj}" if key(path) in several else path.stem, taken)
         if bar is not None:
-            bar.update(len(todo[start : start + batch_size]) - len(part))
+            bar.update(len(batch) - len(part))
         if not part:
             continue
-        solved, crops, result = _solve_rgb(trained, solver, rgb, focal, viewport, dev, part_boxes, size)
+        solved, crops, result = _solve_rgb(trained, solver, rgb, focal, viewport, dev, [box for *_, box in part], size)
         rows = []
-        for b, (path, rec) in enumerate(zip(part, solved)):
-            row = dict(file=str(path), **rec, overlay=names[path] if overlays else None)
+        for b, ((path, obj, _), rec) in enumerate(zip(part, solved)):
+            row = dict(file=str(path), object=obj, **rec, overlay=names[path, obj] if overlays else None)
             if overlays:
                 overlay = mesh_overlay(crops[b], trained.meshes[rec["subtype"]], _camera(rec, focal, viewport))
                 occ = occluder_image(result.silhouette[b].numpy(), result.occluder[b].numpy(), (H, W))
-                save_png(out_dir / names[path], np.concatenate([overlay, occ], axis=1))
+                save_png(out_dir / names[path, obj], np.concatenate([overlay, occ], axis=1))
             rows.append(row)
-        # the overlays exist before their rows: a row on file means that image is finished
+        # the overlays exist before their rows: a row on file means that object is finished
         append_rows(poses_file, rows)
-        done.update((key(row["file"]), row) for row in rows)
+        done.update(((key(row["file"]), row["object"]), row) for row in rows)
         if bar is not None:
             bar.update(len(part))
     if bar is not None:
         bar.close()
-    if unreadable:
+    missing = [(path, obj) for path, obj, _ in items if (key(path), obj) not in done]
+    if missing:
         what = "readable images" + (" (or their box misses them)" if boxes else "")
-        if len(unreadable) == len(files):
-            raise EvalError(f"none of the {len(files)} input files got a pose: they are not {what} (first: {unreadable[0]})")
-        listed = ", ".join(str(p) for p in unreadable[:5]) + (f" and {len(unreadable) - 5} more" if len(unreadable) > 5 else "")
-        log.warning("%d of the %d files are not %s and have no pose: %s", len(unreadable), len(files), what, listed)
-    return [done[key(path)] for path in files if key(path) in done]
+        noun = "objects" if several or len(items) != len(files) else "files"
+        name = lambda path, obj: f"{path} object {obj}" if key(path) in several else str(path)  # noqa: E731
+        if len(missing) == len(items):
+            raise EvalError(f"none of the {len(items)} input {noun} got a pose: they are not {what} (first: {name(*missing[0])})")
+        listed = ", ".join(name(*m) for m in missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        log.warning("%d of the %d %s are not %s and have no pose: %s", len(missing), len(items), noun, what, listed)
+    return [done[key(path), obj] for path, obj, _ in items if (key(path), obj) in done]
