@@ -309,3 +309,19 @@ def test_an_output_folder_that_cannot_be_made_is_one_line_naming_it(cad_dir, tmp
         result = CliRunner().invoke(main, args)
         assert result.exit_code == 1 and isinstance(result.exception, SystemExit), (result.exception, result.output)
         assert f"Error: Not a directory: {blocker / 'sub'}" in result.output and "Traceback" not in result.output
+
+
+def test_nemopose_traceback_adds_the_traceback_behind_an_error_line(cad_dir, tmp_path, monkeypatch):
+    (cad_dir / "02.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 9\n")
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    bad_file = ["cuboid", "--cad", str(cad_dir), "--out", str(tmp_path / "o")]
+    bad_out = ["synth", "--out", str(blocker / "sub"), "--n-train", "1", "--n-test", "1", "--no-progress"]
+    for value, shown in (("1", True), ("0", False), ("", False)):
+        monkeypatch.setenv("NEMOPOSE_TRACEBACK", value)
+        for args, error in ((bad_file, "02.off, line 6"), (bad_out, f"Error: Not a directory: {blocker / 'sub'}")):
+            result = CliRunner().invoke(main, args)
+            assert result.exit_code == 1 and error in result.output, result.output
+            assert ("Traceback (most recent call last)" in result.output) == shown, (value, result.output)
+            # the traceback comes before the error line, and the error line is still the last
+            assert result.output.rstrip().splitlines()[-1].startswith("Error:")

@@ -6,7 +6,9 @@ Heavy imports happen inside the commands so that ``nemopose --help`` stays fast.
 from __future__ import annotations
 
 import math
+import os
 import sys
+import traceback
 from pathlib import Path
 
 import click
@@ -54,16 +56,28 @@ def _log_info_to_stderr() -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
 
 
+def _traceback_wanted() -> bool:
+    return os.environ.get("NEMOPOSE_TRACEBACK", "") not in ("", "0")
+
+
 class _Commands(click.Group):
     """The command group; Ctrl-C ends a command with a word on resuming, not just
     "Aborted!"; a rank that stops because rank 0 failed exits with 1 and one line, since
     rank 0 prints the error itself; an OSError (a folder that cannot be written, a full
-    disk) is one line naming the path."""
+    disk) is one line naming the path. With ``NEMOPOSE_TRACEBACK=1`` in the environment an
+    error line is preceded by the Python traceback behind it (for bug reports)."""
 
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
+        except click.ClickException as err:
+            # the commands raise their one-line errors "from None": the library's error is the context
+            if _traceback_wanted() and err.__context__ is not None:
+                traceback.print_exception(err.__context__)
+            raise
         except OSError as err:  # an output folder that cannot be written, a full disk: the path and why
+            if _traceback_wanted():
+                traceback.print_exc()
             where = f": {err.filename}" if err.filename else ""
             raise click.ClickException(f"{err.strerror or err}{where}") from None
         except Exception as err:
@@ -86,7 +100,11 @@ class _Commands(click.Group):
 @click.group(cls=_Commands, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="nemopose")
 def main():
-    """nemopose: robust category-level 3D pose estimation with Neural Mesh Models (NeMo)."""
+    """nemopose: robust category-level 3D pose estimation with Neural Mesh Models (NeMo).
+
+    Errors are one line naming the file and field; set NEMOPOSE_TRACEBACK=1 to have the
+    Python traceback behind one printed too (for a bug report).
+    """
 
 
 @main.command()
