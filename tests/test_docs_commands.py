@@ -1,5 +1,6 @@
 """Every ``nemopose`` command line shown in the README and docs/ names options that exist
-(and choices that the option accepts), so the documentation cannot drift from the CLI."""
+(and choices that the option accepts), and a whole line its required options, so the
+documentation cannot drift from the CLI."""
 
 import re
 import shlex
@@ -73,6 +74,13 @@ def _problems(command: click.Command, args: list[str]) -> list[str]:
                 value, choices = value.lower(), [c.lower() for c in choices]
             if value and not placeholder and value not in choices:
                 problems.append(f"{name} {value}: not one of {list(param.type.choices)}")
+    # a whole command line (three options or more, nothing left out with "...") names the required ones;
+    # shorter spans are fragments of the prose ("`nemopose train --config RUN/config.json`")
+    given = {token.split("=", 1)[0] for token in args if token.startswith("--")}
+    if len(given) >= 3 and "..." not in args and "--help" not in given:
+        for param in command.params:
+            if isinstance(param, click.Option) and param.required and not set(param.opts) & given:
+                problems.append(f"missing the required {param.opts[0]}")
     return problems
 
 
@@ -101,4 +109,9 @@ def test_documented_command_lines_use_options_that_exist(where, line):
 def test_the_check_catches_unknown_options_and_choices():
     command, rest = _resolve(["baseline", "train", "--mode", "generic", "--no-such", "1", "--out=x"])
     assert command is main.commands["baseline"].commands["train"]
-    assert _problems(command, rest) == ["--mode generic: not one of ['specific', 'general']", "no option --no-such"]
+    assert _problems(command, rest) == ["--mode generic: not one of ['specific', 'general']", "no option --no-such",
+                                        "missing the required --data"]
+    # a whole line without a required option (the demo's second draw, documented without --out once)
+    command, rest = _resolve(["synth", "--seed", "1", "--n-train", "0", "--n-test", "300"])
+    assert _problems(command, rest) == ["missing the required --out"]
+    assert not _problems(command, ["--seed", "1"])  # a fragment of the prose

@@ -3,7 +3,7 @@
 NeMo scores a fixed grid of poses, keeps the best one and refines only that one. The
 standard grid (the NeMo release's) has 144 poses: azimuth 0..330 degrees
 in steps of 30 (12), elevation -30, 0, 30, 60 degrees (4), theta -30, 0, 30 degrees (3).
-The paper's sensitivity study (its Table 4) also uses 72, 36, 12, 6 and 1 "uniformly
+The paper's sensitivity study (its Table 5) also uses 72, 36, 12, 6 and 1 "uniformly
 sampled" poses without saying which; the smaller grids here keep the full azimuth ring
 as long as possible, because azimuth is the angle the loss is least sure about:
 
