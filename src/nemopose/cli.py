@@ -699,6 +699,56 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
         )
 
 
+@main.command("detect")
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True, path_type=str), metavar="IMAGE_OR_DIR...")
+@click.option("--category", required=True, help="The model's category (a PASCAL3D+ name such as car, or a COCO class name).")
+@click.option(
+    "--out", "out_file", required=True, type=click.Path(dir_okay=False, path_type=str),
+    help="The boxes file to write (JSON lines, for infer --boxes); a rerun continues it.",
+)
+@click.option(
+    "--coco-class", "coco_classes", default=None, metavar="NAME[,NAME...]",
+    help="The COCO classes to keep (e.g. car,truck). [default: the category's: car -> car, aeroplane -> airplane, "
+    "sofa -> couch, ...]",
+)
+@click.option(
+    "--detector", type=click.Choice(sorted(("fasterrcnn_resnet50_fpn_v2", "fasterrcnn_mobilenet_v3_large_fpn",
+                                           "fasterrcnn_mobilenet_v3_large_320_fpn"))),
+    default="fasterrcnn_resnet50_fpn_v2", show_default=True,
+    help="torchvision's COCO detector (the mobilenet ones are faster on a CPU, and less accurate).",
+)
+@click.option("--min-score", type=_FiniteFloatRange(min=0, max=1), default=0.5, show_default=True, help="The least detection score kept.")
+@click.option("--max-objects", type=click.IntRange(min=1), default=None, help="Keep at most this many boxes per image, the best. [default: all]")
+@click.option("--batch-size", type=click.IntRange(min=1), default=4, show_default=True, help="Images per batch.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="auto: CUDA when available.")
+@click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
+def detect_command(inputs, category, out_file, coco_classes, detector, min_score, max_objects, batch_size, device, progress):
+    """Find the objects of a category in plain images with a COCO-trained detector and
+    write their boxes for `nemopose infer --boxes`.
+
+    One JSON line per image: {"file", "boxes", "scores", "labels"}, best first; an image
+    without detection has "boxes": [] (infer then gives it no pose). The detector's weights
+    come through the torch hub cache (downloaded on first use; on a machine without
+    network, put the file that the error names there). A rerun into the same --out
+    detects only the images it does not list yet.
+    """
+    from .eval.detect import detect_boxes
+
+    _log_info_to_stderr()
+    classes = _names([coco_classes]) if coco_classes else None
+    try:
+        boxes = detect_boxes(
+            list(inputs), out_file, category, coco_classes=classes, detector=detector, min_score=min_score,
+            max_objects=max_objects, batch_size=batch_size, device=device, progress=progress,
+        )
+    except _user_errors() as err:
+        raise click.ClickException(str(err)) from None
+    found = sum(len(b) for b in boxes.values())
+    empty = sum(not b for b in boxes.values())
+    click.echo(f"wrote {out_file}: {found} boxes in {len(boxes) - empty} images; {empty} images without a {category}")
+    click.echo(f"next: nemopose infer --checkpoint RUN {' '.join(inputs)} --boxes {out_file} --out POSES")
+
+
 @main.command("visualize")
 @click.option(
     "--checkpoint",

@@ -226,12 +226,15 @@ def box_crop(image: np.ndarray, box, size: tuple[int, int], object_size: float):
 def read_boxes(path) -> dict[str, list[tuple[float, float, float, float]]]:
     """Object boxes for :func:`infer` from a file: CSV with a header naming the columns
     ``file,x1,y1,x2,y2`` (``.csv``), or JSON lines ``{"file": ..., "box": [x1, y1, x2,
-    y2]}`` (any other suffix). Boxes are in the image's pixels, upright as displayed.
-    A relative ``file`` is taken from the boxes file's folder. Several lines for one
+    y2]}`` or ``{"file": ..., "boxes": [[x1, y1, x2, y2], ...]}`` (any other suffix; other
+    fields are ignored, and an empty ``boxes`` says the image has no object, as
+    ``nemopose detect`` writes). Boxes are in the image's pixels, upright as displayed.
+    A relative ``file`` is taken from the boxes file's folder. Several boxes for one
     file are several objects in it, numbered 0, 1, ... in the file's order.
 
     Returns:
-        ``{resolved image path: [(x1, y1, x2, y2), ...]}``, each image's boxes in order.
+        ``{resolved image path: [(x1, y1, x2, y2), ...]}``, each image's boxes in order
+        ([] for an image said to have none).
     Raises:
         EvalError: naming the file, the line and the field (a missing column, a
             malformed box, one box of an image given twice).
@@ -244,7 +247,7 @@ def read_boxes(path) -> dict[str, list[tuple[float, float, float, float]]]:
         text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as err:
         raise EvalError(f"{path}: cannot read the boxes file ({err})") from err
-    entries = []  # (line number, file, box)
+    entries = []  # (line number, file, box or None: the file is listed without a box, the box's field)
     if path.suffix.lower() == ".csv":
         reader = csv.DictReader(text.splitlines())
         missing = [c for c in ("file", "x1", "y1", "x2", "y2") if c not in (reader.fieldnames or [])]
@@ -252,7 +255,7 @@ def read_boxes(path) -> dict[str, list[tuple[float, float, float, float]]]:
             raise EvalError(f"{path}: the header must name the columns file,x1,y1,x2,y2; missing {', '.join(missing)}")
         for row in reader:
             line = reader.line_num
-            entries.append((line, row["file"], [row[c] for c in ("x1", "y1", "x2", "y2")]))
+            entries.append((line, row["file"], [row[c] for c in ("x1", "y1", "x2", "y2")], "columns x1,y1,x2,y2"))
     else:
         for line, raw in enumerate(text.splitlines(), start=1):
             if not raw.strip():
@@ -261,16 +264,24 @@ def read_boxes(path) -> dict[str, list[tuple[float, float, float, float]]]:
                 obj = json.loads(raw)
             except json.JSONDecodeError as err:
                 raise EvalError(f"{path} line {line}: not valid JSON ({err.msg})") from err
-            if not isinstance(obj, dict) or "file" not in obj or "box" not in obj:
-                raise EvalError(f'{path} line {line}: expected an object with fields "file" and "box"')
-            entries.append((line, obj["file"], obj["box"]))
+            if not isinstance(obj, dict) or "file" not in obj or ("box" in obj) == ("boxes" in obj):
+                raise EvalError(f'{path} line {line}: expected an object with fields "file" and "box" (or "boxes")')
+            if "box" in obj:
+                entries.append((line, obj["file"], obj["box"], "field 'box'"))
+            elif not isinstance(obj["boxes"], list):
+                raise EvalError(f"{path} line {line}: field 'boxes': expected a list of boxes [x1, y1, x2, y2]; got {obj['boxes']!r}")
+            else:
+                entries.append((line, obj["file"], None, ""))
+                entries += [(line, obj["file"], box, f"field 'boxes'[{k}]") for k, box in enumerate(obj["boxes"])]
     boxes, line_of = {}, {}
-    field = "columns x1,y1,x2,y2" if path.suffix.lower() == ".csv" else "field 'box'"
-    for line, name, box in entries:
+    for line, name, box, field in entries:
         if not isinstance(name, str) or not name.strip():
             raise EvalError(f"{path} line {line}: field 'file': expected an image path; got {name!r}")
-        values = _check_box(box, f"{path} line {line}: {field}")
         key = str((path.parent / name.strip()).resolve())
+        if box is None:
+            boxes.setdefault(key, [])
+            continue
+        values = _check_box(box, f"{path} line {line}: {field}")
         if (key, values) in line_of:  # a line pasted twice would solve one object twice
             raise EvalError(f"{path} line {line}: {name} has this box on line {line_of[key, values]} already")
         boxes.setdefault(key, []).append(values)

@@ -60,11 +60,8 @@ class InputSizeError(ValueError):
 
 
 def _torchvision_resnet(backbone: str, pretrained: str, progress: bool) -> nn.Module:
-    """Build a torchvision ResNet, loading ImageNet weights through ``torch.hub``.
-
-    The weights are fetched with ``torch.hub.load_state_dict_from_url``, which reads
-    ``<torch.hub.get_dir()>/checkpoints/<file>`` when it is already there.
-    """
+    """Build a torchvision ResNet, with ImageNet weights unless ``pretrained == "none"``
+    (:func:`load_torchvision_weights`)."""
     import torchvision.models as tvm
 
     if backbone == "resnet50":
@@ -76,30 +73,42 @@ def _torchvision_resnet(backbone: str, pretrained: str, progress: bool) -> nn.Mo
         raise ValueError(backbone)
     if pretrained == "none":
         return net
+    return load_torchvision_weights(
+        net, weights, f"the ImageNet weights of {backbone}", "or train from scratch with --pretrained none.", progress
+    )
+
+
+def load_torchvision_weights(net: nn.Module, weights, what: str, alternative: str, progress: bool = True) -> nn.Module:
+    """Load torchvision's ``weights`` (a ``WeightsEnum`` member) into ``net`` through
+    ``torch.hub``, which reads ``<torch.hub.get_dir()>/checkpoints/<file>`` when it is
+    already there (a machine without network needs the file put there).
+
+    Raises:
+        PretrainedWeightsUnavailable: no network and no cached file, or a cached file that
+            is corrupt or holds other weights; the message names the cache file, the URL
+            and ``alternative`` (what to do without them). ``what`` names the weights.
+    """
     url = weights.url
     cache_file = f"{torch.hub.get_dir()}/checkpoints/{url.rsplit('/', 1)[-1]}"
     advice = (
         f"Download that file on a machine with network access and place it at "
-        f"{cache_file} (the torch hub cache, see torch.hub.get_dir() / $TORCH_HOME), "
-        f"or train from scratch with --pretrained none."
+        f"{cache_file} (the torch hub cache, see torch.hub.get_dir() / $TORCH_HOME), {alternative}"
     )
     try:
         state = torch.hub.load_state_dict_from_url(url, map_location="cpu", progress=progress, check_hash=True)
     except (urllib.error.URLError, OSError) as err:  # no network, or an unwritable cache
-        raise PretrainedWeightsUnavailable(
-            f"could not load ImageNet weights for {backbone} ({weights}) from {url}: {err}. {advice}"
-        ) from err
+        raise PretrainedWeightsUnavailable(f"could not load {what} ({weights}) from {url}: {err}. {advice}") from err
     except (RuntimeError, ValueError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile) as err:
         # a hash mismatch, or a corrupt / foreign cached file that fails to unpickle
         raise PretrainedWeightsUnavailable(
-            f"{cache_file}: not readable as the ImageNet weights of {backbone} ({weights}; "
+            f"{cache_file}: not readable as {what} ({weights}; "
             f"{type(err).__name__}: {err}). Delete it, or replace it with the file from {url}. {advice}"
         ) from err
     try:
         net.load_state_dict(state)
     except RuntimeError as err:  # the file holds other weights (missing keys, other shapes)
         raise PretrainedWeightsUnavailable(
-            f"{cache_file}: does not hold the ImageNet weights of {backbone} ({weights}; {err}). "
+            f"{cache_file}: does not hold {what} ({weights}; {err}). "
             f"Delete it, or replace it with the file from {url}."
         ) from err
     return net
