@@ -482,3 +482,53 @@ def test_a_folder_whose_predictions_were_edited_or_lost_their_settings_is_refuse
     # an infinite step size is refused before it fills a folder with NaN poses
     with pytest.raises(SolverInputError, match=r"lr=inf"):
         PoseConfig(lr=float("inf"))
+
+
+def test_a_folders_categories_must_share_their_settings_and_partial_rows_are_named(toy, unsharded, tmp_path, caplog):
+    """The tables average a model's categories into one row, so one folder's categories
+    must share every setting but their own checkpoints and devices; a row that averages
+    fewer categories than the folder holds is named under the table."""
+    out, _ = unsharded
+    folder = tmp_path / "eval"
+    shutil.copytree(out, folder)
+    bus = folder / "predictions" / "bus"
+    shutil.copytree(folder / "predictions" / "box", bus)
+    for path in bus.glob("*.jsonl"):
+        if ".all." in path.name:
+            path.unlink()  # bus has no "w/o subtype" predictions
+        else:
+            path.write_text("".join(json.dumps({**row, "category": "bus"}) + "\n" for row in read_predictions(path)))
+    settings = json.loads((bus / "settings.json").read_text())
+
+    def bus_settings(**changes):
+        (bus / "settings.json").write_text(json.dumps({**settings, **changes}))
+
+    def run():
+        return evaluate(oracle_model(toy), toy, folder, splits=("test", "test_L1"), pose_config=CONFIG, subtype="both",
+                        num_workers=0, device="cpu", progress=False)
+
+    bus_settings(pose={**settings["pose"], "steps": 5})  # an ablation evaluated into the main folder
+    with pytest.raises(EvalError, match=r"bus/settings.json: this folder's bus predictions were made with other settings "
+                                        r"\(field 'pose.steps': 5 there, 60 now for box\).*another --out"):
+        run()
+    bus_settings(mesh_type="single_cuboid")
+    with pytest.raises(EvalError, match=r"field 'mesh_type': 'single_cuboid' there, 'multi_cuboid' now"):
+        run()
+    # their own checkpoints, weights and devices may differ; another name only warns
+    bus_settings(checkpoint="runs/bus/ckpt.pt", checkpoint_step=3, weights_sha256="0" * 64,
+                 pose={**settings["pose"], "device": "cuda", "backend": "torch"}, model="NeMo")
+    caplog.set_level("WARNING", logger="nemopose")
+    run()
+    assert "this folder's bus predictions are named 'NeMo', these of box 'NeMo-MultiCuboid'" in caplog.text
+    bus_settings(pose={**settings["pose"], "device": "cuda", "backend": "torch"})
+    run()
+    table = (folder / "table.md").read_text()
+    # "w/o subtype" was run on box only: its cells say so; the main rows average both
+    assert "These cells average fewer categories than the folder holds:" in table
+    assert "- NeMo-MultiCuboid w/o subtype, L0 (test): box (of box, bus)" in table
+    assert "- NeMo-MultiCuboid w/o subtype, L1 (test_L1): box (of box, bus)" in table
+    assert "- NeMo-MultiCuboid, " not in table
+    metrics = json.loads((folder / "metrics.json").read_text())
+    assert metrics["NeMo-MultiCuboid"]["test"]["mean"]["count"] == 2 * metrics["NeMo-MultiCuboid"]["test"]["box"]["count"]
+    # the folder as made by one category alone has no such note
+    assert "fewer categories" not in (out / "table.md").read_text()

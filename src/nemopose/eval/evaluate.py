@@ -48,7 +48,7 @@ from typing import Sequence
 import torch
 
 from ..data.format import PreparedFormatError, atomic_write_text, open_for_append
-from .metrics import category_table_markdown, metrics_by_category, pose_errors, table1_markdown
+from .metrics import LEVEL_SPLITS, category_table_markdown, metrics_by_category, pose_errors, table1_markdown
 
 __all__ = [
     "EvalError",
@@ -267,6 +267,53 @@ def check_settings(out_dir, category: str, settings: dict, *, in_use: bool | Non
             "delete the predictions to make them again"
         )
     check_settings_file(folder / "settings.json", settings, in_use=holds if in_use is None else in_use)
+    _check_other_categories(out_dir, category, settings)
+
+
+# What may differ between the categories of one folder: their own checkpoints (and, for the
+# specific baseline, crop layouts) and where each was evaluated; all else is one model's setting.
+_PER_CATEGORY_SETTINGS = ("checkpoint", "checkpoint_step", "weights_sha256", "layout", "device", "pose.device", "pose.backend")
+
+
+def _check_other_categories(out_dir, category: str, settings: dict) -> None:
+    """Refuse settings that differ from those of the folder's other categories (a solver
+    setting, the mesh type, ...): the tables average every category of a model into one
+    row, which must not mix, e.g., an ablation into the main results. Another model name
+    only warns (it gives the category a row of its own), so that a folder can be renamed
+    one category at a time."""
+    def comparable(values: dict) -> dict:
+        values = json.loads(json.dumps(values))
+        for name in _PER_CATEGORY_SETTINGS:
+            outer, _, inner = name.partition(".")
+            holder = values.get(outer) if inner else values
+            if isinstance(holder, dict):
+                holder.pop(inner or outer, None)
+        values.pop("model", None)
+        return values
+
+    mine = comparable(settings)
+    root = Path(out_dir) / "predictions"
+    for folder in sorted(p for p in root.iterdir() if p.is_dir() and p.name != category) if root.is_dir() else []:
+        path = folder / "settings.json"
+        if not (path.is_file() and _holds_predictions(folder)):
+            continue
+        try:
+            theirs = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as err:
+            raise EvalError(f"{path}: not valid JSON ({err.msg})") from err
+        if not isinstance(theirs, dict):
+            raise EvalError(f"{path}: expected a JSON object of settings")
+        changed = _first_difference(comparable(theirs), mine)
+        if changed:
+            name, there, now = changed
+            raise EvalError(
+                f"{path}: this folder's {folder.name} predictions were made with other settings (field {name!r}: "
+                f"{there!r} there, {now!r} now for {category}); the tables would average both into one row: use "
+                "another --out for these settings"
+            )
+        if theirs.get("model") != settings.get("model"):
+            log.warning("%s: this folder's %s predictions are named %r, these of %s %r: the tables give them separate rows",
+                        path, folder.name, theirs.get("model"), category, settings.get("model"))
 
 
 # Settings fields that a later nemopose added: a file written before lacks them
@@ -447,6 +494,10 @@ def write_reports(out_dir, model_name: str | None = None) -> tuple[Path, Path]:
     atomic_write_text(metrics_file, json.dumps(as_json, indent=2, sort_keys=True) + "\n")
     parts = ["# Pose estimation results\n", "Class means (weighted by image count); accuracies in percent, MedErr in degrees.\n"]
     parts.append(table1_markdown({m: {s: cats["mean"] for s, cats in by.items()} for m, by in metrics.items()}))
+    partial = _partial_rows(metrics)
+    if partial:  # a class mean over fewer categories is not comparable with the others
+        log.warning("%s: some rows average fewer categories than the folder holds: %s", out_dir / "table.md", "; ".join(partial))
+        parts.append("\nThese cells average fewer categories than the folder holds:\n\n" + "".join(f"- {p}\n" for p in partial))
     for model, by_split in metrics.items():
         for split, cats in by_split.items():
             parts.append(f"\n## {model}, {split}\n")
@@ -454,6 +505,19 @@ def write_reports(out_dir, model_name: str | None = None) -> tuple[Path, Path]:
     table_file = out_dir / "table.md"
     atomic_write_text(table_file, "\n".join(parts))
     return metrics_file, table_file
+
+
+def _partial_rows(metrics: dict) -> list[str]:
+    """Table 1's (model, level) cells whose class mean covers fewer categories than the
+    folder holds (e.g. "w/o subtype" run on one category only), as readable lines."""
+    every = sorted({c for by in metrics.values() for cats in by.values() for c in cats if c != "mean"})
+    found = []
+    for model, by_split in metrics.items():
+        for level, split in LEVEL_SPLITS.items():
+            cats = sorted(c for c, m in by_split.get(split, {}).items() if c != "mean" and m.count)
+            if cats and cats != every:
+                found.append(f"{model}, {level} ({split}): {', '.join(cats)} (of {', '.join(every)})")
+    return found
 
 
 # -- the run -----------------------------------------------------------------------------------
