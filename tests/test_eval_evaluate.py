@@ -78,7 +78,10 @@ def test_evaluate_recovers_poses_and_writes_the_tables(toy, unsharded):
     table = (out / "table.md").read_text()
     row = next(line for line in table.splitlines() if line.startswith("| NeMo-MultiCuboid |"))
     cells = [c.strip() for c in row.split("|")[1:-1]]
-    assert cells[1:5] == ["100.0", "100.0", "-", "-"]  # Acc pi/6 at L0, L1; no L2, L3 here
+    assert cells[1:3] == ["100.0", "100.0"]  # Acc pi/6 at L0, L1
+    # no L2, L3 here: their columns are left out (an ObjectNet3D table has only L0)
+    header = next(line for line in table.splitlines() if line.startswith("| Model |"))
+    assert "Acc pi/6 ↑ L1" in header and "L2" not in header and len(cells) == 1 + 3 * 2
 
 
 def _killed_run(out, run, file_name: str, count: int):
@@ -532,3 +535,39 @@ def test_a_folders_categories_must_share_their_settings_and_partial_rows_are_nam
     assert metrics["NeMo-MultiCuboid"]["test"]["mean"]["count"] == 2 * metrics["NeMo-MultiCuboid"]["test"]["box"]["count"]
     # the folder as made by one category alone has no such note
     assert "fewer categories" not in (out / "table.md").read_text()
+
+
+def test_nemopose_table_puts_several_folders_models_in_one_table(toy, unsharded, tmp_path):
+    from nemopose.eval.evaluate import combined_tables, read_metrics
+
+    out, _ = unsharded
+    baseline = tmp_path / "res18"
+    baseline.mkdir()
+    entry = lambda acc: {"count": 6, "acc_pi_6": acc, "acc_pi_18": acc / 2, "median_error_deg": 20.0}  # noqa: E731
+    (baseline / "metrics.json").write_text(json.dumps({"Res18-Specific": {
+        "test": {"box": entry(0.5), "mean": entry(0.5)}, "test_L1": {"box": entry(0.25), "mean": entry(0.25)}}}))
+    text = combined_tables([baseline, out], by_category="acc_pi_6")
+    lines = text.splitlines()
+    header = next(line for line in lines if line.startswith("| Model | Acc"))
+    # the levels some model has: the toy data has test and test_L1 only
+    assert "L1" in header and "L2" not in header and "L3" not in header
+    rows = [line.split(" | ")[0].lstrip("| ") for line in lines if line.startswith("| ") and "Acc" not in line and "Model" not in line]
+    assert rows[:3] == ["Res18-Specific", "NeMo-MultiCuboid", "NeMo-MultiCuboid w/o subtype"]
+    assert "| Res18-Specific | 50.0 | 25.0 | 25.0 | 12.5 | 20.0 | 20.0 |" in text
+    ours = read_metrics(out)["NeMo-MultiCuboid"]["test"]["mean"]
+    assert f"| NeMo-MultiCuboid | {100 * ours.acc_pi_6:.1f} |" in text
+    assert "acc_pi_6 on test, per category:" in text and "| Model | box | Mean |" in text
+    # one name in two folders: each row gets its folder's name
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    text = combined_tables([out, again])
+    assert f"| NeMo-MultiCuboid ({out.name}) |" in text and "| NeMo-MultiCuboid (again) |" in text
+    # the command line, and malformed files named by file and entry
+    result = CliRunner().invoke(main, ["table", str(baseline), str(out), "--out", str(tmp_path / "t" / "table1.md")])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "t" / "table1.md").read_text() in result.output
+    (baseline / "metrics.json").write_text(json.dumps({"Res18-Specific": {"test": {"box": {"count": 6, "acc_pi_6": "x"}}}}))
+    result = CliRunner().invoke(main, ["table", str(baseline)])
+    assert result.exit_code == 1 and "metrics.json: Res18-Specific / test / box: expected an object with the fields" in result.output
+    result = CliRunner().invoke(main, ["table", str(tmp_path / "t")])
+    assert result.exit_code == 1 and "metrics.json: no such file" in result.output

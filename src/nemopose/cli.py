@@ -951,6 +951,31 @@ def baseline_evaluate_command(checkpoint, data_root, splits, out_dir, categories
     click.echo(f"wrote {summary.metrics_file} and {summary.table_file}")
 
 
+@main.command("table")
+@click.argument("eval_dirs", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False, path_type=str), metavar="EVAL_DIR...")
+@click.option("--out", "out_file", type=click.Path(dir_okay=False, path_type=str), default=None, help="Also write the tables to this Markdown file.")
+@click.option(
+    "--by-category", type=click.Choice(["acc_pi_6", "acc_pi_18", "median_error_deg"]), default=None,
+    help="Add a table per split with a column per category, of this metric (as the paper reports ObjectNet3D).",
+)
+def table_command(eval_dirs, out_file, by_category):
+    """The models of several evaluation folders (`evaluate` and `baseline evaluate`
+    --out folders) in one table laid out like the paper's Table 1: a row per model, in
+    the order given; columns for the occlusion levels that some model has."""
+    from .data.format import atomic_write_text
+    from .eval.evaluate import EvalError, combined_tables
+
+    try:
+        text = combined_tables(list(eval_dirs), by_category=by_category)
+    except EvalError as err:
+        raise click.ClickException(str(err)) from None
+    click.echo(text, nl=False)
+    if out_file:
+        Path(out_file).parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(Path(out_file), text)
+        click.echo(f"wrote {out_file}", err=True)
+
+
 @main.command("compare")
 @click.argument("eval_a", type=click.Path(exists=True, file_okay=False, path_type=str))
 @click.argument("eval_b", type=click.Path(exists=True, file_okay=False, path_type=str))

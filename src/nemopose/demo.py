@@ -239,7 +239,7 @@ def _metrics_table(models: dict, levels) -> str:
     from .eval.metrics import PoseMetrics, table1_markdown
 
     means = {
-        name: {split: PoseMetrics(**cats["mean"]) for split, cats in by_split.items() if "mean" in cats}
+        name: {split: PoseMetrics.from_json(cats["mean"], f"{name} {split}") for split, cats in by_split.items() if "mean" in cats}
         for name, by_split in models.items()
     }
     return table1_markdown(means, levels=levels)

@@ -10,7 +10,18 @@ The functions ``evaluate`` and ``visualize`` share their modules' names, so
 
 from .compare import AccuracyDifference, accuracy_difference, compare_evaluations
 from .detect import detect_boxes
-from .evaluate import EvalError, EvalSummary, build_solver, evaluate, merge_shards, read_predictions, shard_indices, write_reports
+from .evaluate import (
+    EvalError,
+    EvalSummary,
+    build_solver,
+    combined_tables,
+    evaluate,
+    merge_shards,
+    read_metrics,
+    read_predictions,
+    shard_indices,
+    write_reports,
+)
 from .metrics import (
     LEVEL_SPLITS,
     PoseMetrics,
@@ -43,6 +54,8 @@ __all__ = [
     "read_predictions",
     "shard_indices",
     "write_reports",
+    "read_metrics",
+    "combined_tables",
     "infer",
     "estimate_poses",
     "read_boxes",

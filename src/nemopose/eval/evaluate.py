@@ -48,7 +48,16 @@ from typing import Sequence
 import torch
 
 from ..data.format import PreparedFormatError, atomic_write_text, open_for_append
-from .metrics import LEVEL_SPLITS, category_table_markdown, metrics_by_category, pose_errors, table1_markdown
+from .metrics import (
+    LEVEL_SPLITS,
+    PoseMetrics,
+    category_columns_markdown,
+    category_table_markdown,
+    levels_with_data,
+    metrics_by_category,
+    pose_errors,
+    table1_markdown,
+)
 
 __all__ = [
     "EvalError",
@@ -493,7 +502,8 @@ def write_reports(out_dir, model_name: str | None = None) -> tuple[Path, Path]:
     metrics_file = out_dir / "metrics.json"
     atomic_write_text(metrics_file, json.dumps(as_json, indent=2, sort_keys=True) + "\n")
     parts = ["# Pose estimation results\n", "Class means (weighted by image count); accuracies in percent, MedErr in degrees.\n"]
-    parts.append(table1_markdown({m: {s: cats["mean"] for s, cats in by.items()} for m, by in metrics.items()}))
+    means = {m: {s: cats["mean"] for s, cats in by.items()} for m, by in metrics.items()}
+    parts.append(table1_markdown(means, levels=levels_with_data(means)))
     partial = _partial_rows(metrics)
     if partial:  # a class mean over fewer categories is not comparable with the others
         log.warning("%s: some rows average fewer categories than the folder holds: %s", out_dir / "table.md", "; ".join(partial))
@@ -505,6 +515,62 @@ def write_reports(out_dir, model_name: str | None = None) -> tuple[Path, Path]:
     table_file = out_dir / "table.md"
     atomic_write_text(table_file, "\n".join(parts))
     return metrics_file, table_file
+
+
+def read_metrics(folder) -> dict[str, dict[str, dict[str, PoseMetrics]]]:
+    """``<folder>/metrics.json`` (as :func:`write_reports` writes it) back as
+    ``{model: {split: {category or "mean": PoseMetrics}}}``; EvalError naming the file
+    and the entry when it is missing or malformed."""
+    path = Path(folder) / "metrics.json"
+    if not path.is_file():
+        raise EvalError(f"{path}: no such file (an evaluate or baseline evaluate --out folder holds one)")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise EvalError(f"{path}: not valid JSON ({err})") from err
+    if not isinstance(data, dict):
+        raise EvalError(f"{path}: expected an object {{model: {{split: {{category: metrics}}}}}}")
+    out = {}
+    for model, by_split in data.items():
+        if not isinstance(by_split, dict) or not all(isinstance(cats, dict) for cats in by_split.values()):
+            raise EvalError(f"{path}: model {model!r}: expected {{split: {{category: metrics}}}}")
+        try:
+            out[model] = {split: {cat: PoseMetrics.from_json(m, f"{path}: {model} / {split} / {cat}") for cat, m in cats.items()}
+                          for split, cats in by_split.items()}
+        except ValueError as err:
+            raise EvalError(str(err)) from None
+    return out
+
+
+def combined_tables(folders: Sequence, *, by_category: str | None = None) -> str:
+    """Markdown of several evaluation folders' models in one paper-style Table 1 (class
+    means; the occlusion levels that some model has), a row per model in the order of
+    ``folders``; a name that two folders share gets its folder's name added. With
+    ``by_category`` (a metric: ``acc_pi_6``, ``acc_pi_18``, ``median_error_deg``) also a
+    table per split with a column per category, as the paper reports ObjectNet3D."""
+    models: dict[str, dict] = {}
+    taken = [name for folder in folders for name in read_metrics(folder)]
+    for folder in folders:
+        for name, by_split in read_metrics(folder).items():
+            row = f"{name} ({Path(folder).name})" if taken.count(name) > 1 else name
+            if row in models:
+                raise EvalError(f"{folder}: model {name!r} is in two folders of the same name; rename one folder")
+            models[row] = by_split
+    if not models:
+        raise EvalError(f"{', '.join(map(str, folders))}: the metrics files hold no model")
+    means = {m: {s: cats["mean"] for s, cats in by.items() if "mean" in cats} for m, by in models.items()}
+    parts = ["Class means (weighted by image count); accuracies in percent, MedErr in degrees.\n",
+             table1_markdown(means, levels=levels_with_data(means))]
+    partial = _partial_rows(models)
+    if partial:
+        parts.append("\nThese cells average fewer categories than the tables hold:\n\n" + "".join(f"- {p}\n" for p in partial))
+    if by_category is not None:
+        if by_category not in ("acc_pi_6", "acc_pi_18", "median_error_deg"):
+            raise EvalError(f"by_category must be acc_pi_6, acc_pi_18 or median_error_deg; got {by_category!r}")
+        for split in sorted({s for by in models.values() for s in by}):
+            parts.append(f"\n{by_category} on {split}, per category:\n")
+            parts.append(category_columns_markdown({m: by[split] for m, by in models.items() if split in by}, by_category))
+    return "\n".join(parts)
 
 
 def _partial_rows(metrics: dict) -> list[str]:

@@ -33,6 +33,8 @@ __all__ = [
     "class_mean",
     "table1_markdown",
     "category_table_markdown",
+    "category_columns_markdown",
+    "levels_with_data",
 ]
 
 #: Occlusion level -> split name, the columns L0-L3 of the paper's tables.
@@ -52,6 +54,23 @@ class PoseMetrics:
 
     def to_json(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_json(cls, values, where: str) -> "PoseMetrics":
+        """The metrics of a ``metrics.json`` entry; ValueError naming ``where`` when it is
+        not an object of the four fields with numbers (null for NaN)."""
+        fields = ("count", "acc_pi_6", "acc_pi_18", "median_error_deg")
+        if not isinstance(values, Mapping) or set(values) != set(fields):
+            raise ValueError(f"{where}: expected an object with the fields {', '.join(fields)}; got {values!r}")
+        numbers = {}
+        for name in fields:
+            value = values[name]
+            if value is None and name != "count":
+                value = math.nan  # json.dumps writes NaN; other writers write null
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"{where}: field {name!r}: expected a number; got {value!r}")
+            numbers[name] = value
+        return cls(int(numbers["count"]), float(numbers["acc_pi_6"]), float(numbers["acc_pi_18"]), float(numbers["median_error_deg"]))
 
 
 def pose_errors(pred, gt) -> torch.Tensor:
@@ -143,6 +162,27 @@ def table1_markdown(models: Mapping[str, Mapping[str, PoseMetrics]], levels: Seq
                 m = by_split.get(LEVEL_SPLITS.get(lv, lv))
                 cells.append(_cell(getattr(m, attr), percent) if m is not None and m.count else "-")
         lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def levels_with_data(models: Mapping[str, Mapping[str, PoseMetrics]], levels: Sequence[str] = tuple(LEVEL_SPLITS)) -> tuple[str, ...]:
+    """The ``levels`` that some model has images of (all of them when none has): an
+    ObjectNet3D table has no occluded levels to show."""
+    present = tuple(lv for lv in levels if any((m := by.get(LEVEL_SPLITS.get(lv, lv))) is not None and m.count for by in models.values()))
+    return present or tuple(levels)
+
+
+def category_columns_markdown(models: Mapping[str, Mapping[str, PoseMetrics]], metric: str = "acc_pi_6") -> str:
+    """One split's table as the paper gives ObjectNet3D's: a row per model, a column per
+    category and "Mean", cells of one ``metric`` (``acc_pi_6``, ``acc_pi_18`` or
+    ``median_error_deg``). ``models``: name -> ``{category: PoseMetrics, "mean": ...}``."""
+    cats = sorted({c for by in models.values() for c in by if c != "mean"})
+    percent = metric != "median_error_deg"
+    header = ["Model"] + cats + ["Mean"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] + [":---:"] * (len(header) - 1)) + "|"]
+    for name, by in models.items():
+        cells = [by.get(c) for c in cats] + [by.get("mean")]
+        lines.append("| " + " | ".join([name] + [_cell(getattr(m, metric), percent) if m is not None and m.count else "-" for m in cells]) + " |")
     return "\n".join(lines) + "\n"
 
 
