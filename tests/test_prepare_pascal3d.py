@@ -436,6 +436,32 @@ def test_rerun_with_other_settings_redoes_the_affected_outputs(prepared, tmp_pat
         assert records_path(out, "car", split).read_text() == records_path(prepared["out"], "car", split).read_text()
 
 
+def test_a_rerun_that_would_drop_splits_is_refused_and_other_settings_are_named(prepared, tmp_path, caplog):
+    out = tmp_path / "copy"
+    shutil.copytree(prepared["out"], out)
+    args = [str(out) if a == str(prepared["out"]) else a for a in prepared["args"]]
+    k = args.index("--occluded-root")
+    without_occluded = args[:k] + args[k + 2 :]
+    # a resumed run that forgets --occluded-root would drop test_L1..L3 from the manifest
+    result = CliRunner().invoke(main, ["prepare", "pascal3d", *without_occluded, "--no-progress"])
+    assert result.exit_code == 1
+    assert "an earlier run prepared car's splits test_L1, test_L2, test_L3, which this run would not make" in result.output
+    assert "--occluded-root" in result.output and "Traceback" not in result.output
+    assert "test_L3" in read_manifest(out).categories["car"].splits
+    # the same options resume quietly; another setting is allowed, named, and recorded per category
+    caplog.set_level("WARNING", logger="nemopose")
+    assert run_cli(args).exit_code == 0 and "made again" not in caplog.text
+    assert run_cli(args + ["--jpeg-quality", "80"]).exit_code == 0
+    assert "car was prepared with settings.jpeg_quality 95 before and is made again with 80: its crops are remade" in caplog.text
+    k = args.index("--categories")
+    car_only = args[: k + 1] + ["car"] + args[k + 2 :]
+    assert run_cli(car_only + ["--jpeg-quality", "70"]).exit_code == 0
+    by_category = read_manifest(out).created["by_category"]
+    assert by_category["car"]["settings"]["jpeg_quality"] == 70 and by_category["bus"]["settings"]["jpeg_quality"] == 80
+    assert by_category["car"]["source"]["occluded_root"] == str(prepared["occ"])
+    assert set(read_manifest(out).categories) == {"car", "bus"}
+
+
 def test_strict_stops_at_the_first_problem_and_writes_no_records(prepared, tmp_path):
     out = tmp_path / "strict"
     args = ["--root", str(prepared["root"]), "--out", str(out), "--categories", "car", "--crop-size", "96x128", "--workers", "1"]

@@ -48,6 +48,7 @@ from typing import Sequence
 import torch
 
 from ..data.format import PreparedFormatError, atomic_write_text, open_for_append
+from ..settings import first_difference
 from .metrics import (
     LEVEL_SPLITS,
     PoseMetrics,
@@ -231,20 +232,6 @@ def pose_settings_json(solver) -> dict:
     return settings
 
 
-def _first_difference(old: dict, new: dict, prefix: str = ""):
-    """``(dotted field name, old value, new value)`` of the first field (in sorted order,
-    nested dicts descended into: ``pose.steps``) that differs, or None; a field that one
-    side lacks is None there."""
-    for key in sorted(set(old) | set(new)):
-        a, b = old.get(key), new.get(key)
-        if a == b:
-            continue
-        if isinstance(a, dict) and isinstance(b, dict):
-            return _first_difference(a, b, f"{prefix}{key}.")
-        return f"{prefix}{key}", a, b
-    return None
-
-
 def _holds_predictions(folder: Path, split: str | None = None) -> bool:
     """Whether ``folder`` has a non-empty prediction file (merged or a shard), of
     ``split`` or of any split."""
@@ -312,7 +299,7 @@ def _check_other_categories(out_dir, category: str, settings: dict) -> None:
             raise EvalError(f"{path}: not valid JSON ({err.msg})") from err
         if not isinstance(theirs, dict):
             raise EvalError(f"{path}: expected a JSON object of settings")
-        changed = _first_difference(comparable(theirs), mine)
+        changed = first_difference(comparable(theirs), mine)
         if changed:
             name, there, now = changed
             raise EvalError(
@@ -363,7 +350,7 @@ def check_settings_file(
                 "use another --out"
             )
         upgraded = _upgrade_settings(path, old, settings)
-        changed = _first_difference({k: v for k, v in old.items() if k not in cosmetic},
+        changed = first_difference({k: v for k, v in old.items() if k not in cosmetic},
                                     {k: v for k, v in settings.items() if k not in cosmetic})
         if changed:
             name, there, now = changed

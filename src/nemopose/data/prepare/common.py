@@ -24,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import logging
 import math
 import os
 import re
@@ -52,6 +53,9 @@ from ..format import (
     write_manifest,
     write_records,
 )
+from ...settings import first_difference
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "PrepareError",
@@ -713,6 +717,69 @@ def _check_out(out: Path, kind: str) -> None:
     atomic_write_text(marker, json.dumps({"kind": kind}, indent=2) + "\n")
 
 
+def _derived_splits(splits) -> set[str]:
+    """The splits a category with ``splits`` ends up with: the viewpoint splits follow
+    ``train`` and ``test``."""
+    made = set(splits)
+    made |= {"train_seen"} if "train" in made else set()
+    made |= {"test_seen", "test_unseen"} if "test" in made else set()
+    return made
+
+
+def _check_earlier_run(out: Path, categories: Sequence[CategorySpec], created: dict) -> dict:
+    """Compare this run with what an earlier run into ``out`` made of the same categories.
+
+    A category whose earlier splits this run would not make (PASCAL3D+'s occluded
+    test_L1..L3 when ``--occluded-root`` is left out of a resumed run) is refused: the
+    manifest would drop them silently. Other settings are allowed (a deliberate
+    re-preparation), with a warning naming the first change, since every crop of that
+    category is made again.
+
+    Returns:
+        ``manifest.created["by_category"]`` for this run: per category the ``source``
+        and ``settings`` it was prepared with (earlier runs' entries of categories this
+        run does not redo kept).
+    """
+    def setup(source, settings) -> dict:
+        return {"source": source, "settings": {k: v for k, v in (settings or {}).items() if k != "categories"}}
+
+    mine = setup(created.get("source"), created.get("settings"))
+    earlier: dict = {}
+    previous = None
+    if (out / "manifest.json").is_file():
+        try:
+            previous = read_manifest(out)
+        except PreparedFormatError:
+            previous = None  # rewritten below
+    if previous is not None:
+        earlier = previous.created.get("by_category")
+        if not isinstance(earlier, dict):  # a manifest from before per-category provenance: its one run's settings
+            settings = previous.created.get("settings") if isinstance(previous.created.get("settings"), dict) else {}
+            earlier = {c: setup(previous.created.get("source"), settings) for c in settings.get("categories", [])}
+        for spec in categories:
+            info = previous.categories.get(spec.name)
+            if info is None:
+                continue
+            lost = sorted(set(info.splits) - _derived_splits(spec.splits))
+            if lost:
+                raise PrepareError(
+                    out / "manifest.json",
+                    f"an earlier run prepared {spec.name}'s splits {', '.join(lost)}, which this run would not make "
+                    "(PASCAL3D+'s occluded splits come from --occluded-root); give that run's options again (they are "
+                    "in the manifest's 'created' field), or use another --out",
+                    f"categories.{spec.name}.splits",
+                )
+            before = earlier.get(spec.name)
+            changed = first_difference(before, mine) if isinstance(before, dict) else None
+            if changed:
+                name, there, now = changed
+                log.warning("%s was prepared with %s %r before and is made again with %r: its crops are remade",
+                            spec.name, name, there, now)
+    provenance = {k: v for k, v in earlier.items() if isinstance(v, dict)}
+    provenance.update({spec.name: mine for spec in categories})
+    return provenance
+
+
 def _remove_stale_temporaries(folder: Path) -> None:
     """Remove ``.<name>.<random>.tmp`` files that a killed run left (see ``atomic_write_bytes``)."""
     if not folder.is_dir():
@@ -826,6 +893,7 @@ def run_preparation(
     if strict and problems:
         raise problems[0].error()
     _check_out(out, kind)
+    provenance = _check_earlier_run(out, categories, created)
     for spec in categories:
         _remove_stale_temporaries(out / spec.name)
     mesh_counts = {spec.name: write_meshes(out, spec.name, spec.cad_models, cad_vertices, cuboid_vertices) for spec in categories}
@@ -916,6 +984,7 @@ def run_preparation(
     created = dict(created)
     created.update(
         {
+            "by_category": provenance,
             "tool": f"nemopose prepare {kind}",
             "nemopose_version": __version__,
             "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
