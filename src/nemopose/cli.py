@@ -221,7 +221,7 @@ def synth(out_dir, categories, n_train, n_test, seed, workers, progress, preview
 
 
 # -- nemopose train (engine helper) ---------------------------------------------------------
-from .engine.config import PRESETS as _TRAIN_PRESETS  # noqa: E402 - light module (no torch)
+from .engine.config import DEFAULT_PRESET, PRESETS as _TRAIN_PRESETS  # noqa: E402 - light module (no torch)
 from .engine.config import click_options as _train_config_options  # noqa: E402
 
 
@@ -291,7 +291,7 @@ def train_command(run_dir, preset, config_file, resume, **options):
                 "to start a new run there"
             )
         else:
-            base = _TRAIN_PRESETS[preset or "paper"]
+            base = _TRAIN_PRESETS[preset or DEFAULT_PRESET]
         config = apply_overrides(base, cli_overrides(options))
         result = train(config, run_dir, resume=resume)
     except _user_errors() as err:

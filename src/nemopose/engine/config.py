@@ -30,6 +30,7 @@ __all__ = [
     "TrainConfig",
     "ConfigError",
     "PRESETS",
+    "DEFAULT_PRESET",
     "RESUMABLE_FIELDS",
     "load_config",
     "save_config",
@@ -424,12 +425,15 @@ def click_options(func):
     """
     import click
 
-    defaults = TrainConfig()
+    # what a run without --preset gets is the paper preset; the other presets' values where they differ
+    default, others = PRESETS[DEFAULT_PRESET], {n: p for n, p in PRESETS.items() if n != DEFAULT_PRESET}
     for f in reversed(fields(TrainConfig)):
         kind = _field_type(f)
         origin = typing.get_origin(kind)
         flag = _flag(f)
-        help_text = f"{f.metadata['help']} [default: {_show(getattr(defaults, f.name))}; presets may change it]"
+        value = getattr(default, f.name)
+        differ = "".join(f"; {n}: {_show(getattr(p, f.name))}" for n, p in others.items() if getattr(p, f.name) != value)
+        help_text = f"{f.metadata['help']} [default: {_show(value)}{differ}]"
         kwargs: dict = dict(default=None, help=help_text)
         if origin is Literal:
             option = click.option(flag, f.name, type=click.Choice(list(typing.get_args(kind))), **kwargs)
@@ -485,6 +489,9 @@ RESUMABLE_FIELDS = frozenset(
         "data",
     }
 )
+
+#: The preset of a ``nemopose train`` without ``--preset`` (or ``--config``).
+DEFAULT_PRESET = "paper"
 
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(
