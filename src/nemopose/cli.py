@@ -396,7 +396,7 @@ def _pose_config(init_samples, steps, lr, clutter, translation, solver_batch, ba
     default="test,test_L1,test_L2,test_L3",
     show_default=True,
     metavar="SPLIT[,SPLIT...]",
-    help="Splits of the model's category to evaluate (L0-L3 are test, test_L1, test_L2, test_L3).",
+    help="Splits of the model's category to evaluate (the occlusion levels L0-L3 of the tables are the splits test, test_L1, test_L2, test_L3; give split names).",
 )
 @click.option(
     "--out",
@@ -918,7 +918,7 @@ def baseline_train_command(data, mode, categories, out_dir, resume, **options):
     default="test,test_L1,test_L2,test_L3",
     show_default=True,
     metavar="SPLIT[,SPLIT...]",
-    help="Splits to evaluate for every category (L0-L3 are test, test_L1, test_L2, test_L3).",
+    help="Splits to evaluate for every category (the occlusion levels L0-L3 of the tables are the splits test, test_L1, test_L2, test_L3; give split names).",
 )
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=str), help="Output folder: predictions/, metrics.json, table.md (a rerun resumes).")
 @click.option("--category", "categories", multiple=True, metavar="NAME[,NAME...]", help="Only these categories (default: every category of the checkpoints).")
