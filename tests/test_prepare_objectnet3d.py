@@ -244,4 +244,20 @@ def test_strict_names_the_file(tree, tmp_path):
 def test_unknown_class_is_rejected(tree, tmp_path):
     _, root, _ = tree
     result = CliRunner().invoke(main, ["prepare", "objectnet3d", "--root", str(root), "--out", str(tmp_path / "u"), "--categories", "spaceship"])
-    assert result.exit_code == 1 and "classes.txt: does not list the classes ['spaceship']" in result.output
+    assert result.exit_code == 1 and "classes.txt: does not list the class 'spaceship'\n" in result.output
+    result = CliRunner().invoke(main, ["prepare", "objectnet3d", "--root", str(root), "--out", str(tmp_path / "u"), "--categories", "knif"])
+    assert result.exit_code == 1 and "does not list the class 'knif' (did you mean 'knife'?)" in result.output
+
+
+def test_a_wrong_root_says_which_folder_to_give(tree, tmp_path):
+    base, root, _ = tree
+    out = str(tmp_path / "o")
+    # the folder above the dataset
+    result = CliRunner().invoke(main, ["prepare", "objectnet3d", "--root", str(base), "--out", out, "--categories", "knife"])
+    assert result.exit_code == 1
+    assert "given as --root, but not an ObjectNet3D folder: it has no Annotations" in result.output
+    assert f"{root.resolve()} is one: give --root {root.resolve()}" in result.output
+    # ObjectNet3D has PASCAL3D+'s folders too, but not its lists
+    result = CliRunner().invoke(main, ["prepare", "pascal3d", "--root", str(root), "--out", out, "--categories", "car"])
+    assert result.exit_code == 1
+    assert "this is an ObjectNet3D folder: give it to nemopose prepare objectnet3d --root" in result.output

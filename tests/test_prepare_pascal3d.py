@@ -462,6 +462,24 @@ def test_a_rerun_that_would_drop_splits_is_refused_and_other_settings_are_named(
     assert set(read_manifest(out).categories) == {"car", "bus"}
 
 
+def test_a_wrong_root_or_class_says_what_to_give(prepared, tmp_path):
+    root, occ = prepared["root"].resolve(), prepared["occ"].resolve()
+    out = str(tmp_path / "o")
+
+    def error(*args):
+        result = CliRunner().invoke(main, ["prepare", *args, "--out", out, "--no-progress"])
+        assert result.exit_code == 1 and "Traceback" not in result.output
+        return result.output
+
+    assert f"{root} is one: give --root {root}" in error("pascal3d", "--root", str(root.parent), "--categories", "car")
+    assert f"the folder above it is one: give --occluded-root {occ}" in error(
+        "pascal3d", "--root", str(root), "--occluded-root", str(occ / "images"), "--categories", "car")
+    assert "this is a PASCAL3D+ folder: give it to nemopose prepare pascal3d --root" in error("objectnet3d", "--root", str(root))
+    assert "this is an OccludedPASCAL3D+ folder: give it to nemopose prepare pascal3d --occluded-root" in error(
+        "pascal3d", "--root", str(occ), "--categories", "car")
+    assert "'carr' is not a PASCAL3D+ class (did you mean 'car'?)" in error("pascal3d", "--root", str(root), "--categories", "carr")
+
+
 def test_strict_stops_at_the_first_problem_and_writes_no_records(prepared, tmp_path):
     out = tmp_path / "strict"
     args = ["--root", str(prepared["root"]), "--out", str(out), "--categories", "car", "--crop-size", "96x128", "--workers", "1"]

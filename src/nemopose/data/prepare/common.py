@@ -319,6 +319,59 @@ def check_object(obj, path, num_subtypes: int) -> tuple[tuple[float, float, floa
     return obj.bbox, obj.cad_index
 
 
+#: The source datasets' folders: name -> (the sub-folders preparation needs, the option that takes it).
+SOURCE_LAYOUTS = {
+    "PASCAL3D+": (("Annotations", "Images", "Image_sets", "CAD"), "nemopose prepare pascal3d --root"),
+    "ObjectNet3D": (("Annotations", "Images", "Image_sets", "CAD/off"), "nemopose prepare objectnet3d --root"),
+    "OccludedPASCAL3D+": (("images", "annotations", "lists"), "nemopose prepare pascal3d --occluded-root"),
+}
+
+
+def _looks_like(folder: Path, dataset: str) -> bool:
+    """Whether ``folder`` is ``dataset``'s: its sub-folders, and what tells PASCAL3D+ and
+    ObjectNet3D apart (PASCAL3D+'s per-class ``<cls>_imagenet_train.txt`` lists,
+    ObjectNet3D's ``CAD/off``)."""
+    if not all((folder / sub).is_dir() for sub in SOURCE_LAYOUTS[dataset][0]):
+        return False
+    if dataset == "PASCAL3D+":
+        return any((folder / "Image_sets").glob("*_imagenet_train.txt"))
+    return True
+
+
+def check_source_layout(root: Path, dataset: str, option: str) -> None:
+    """PrepareError unless ``root`` has the sub-folders ``dataset`` needs
+    (:data:`SOURCE_LAYOUTS`; ``option`` is the flag that gave it), saying what it is
+    instead: a folder above the dataset (naming the sub-folder to give), or another
+    dataset's folder (naming its command)."""
+    subs = SOURCE_LAYOUTS[dataset][0]
+    where = root.resolve()
+    missing = [sub for sub in subs if not (root / sub).is_dir()]
+    other = next((name for name in SOURCE_LAYOUTS if name != dataset and _looks_like(where, name)), None)
+    a = lambda name: f"an {name}" if name[0] in "AEIOU" else f"a {name}"  # noqa: E731
+    if not missing:
+        if other is not None and not _looks_like(where, dataset):  # ObjectNet3D has PASCAL3D+'s folders too
+            raise PrepareError(where, f"given as {option}, but this is {a(other)} folder: give it to {SOURCE_LAYOUTS[other][1]}")
+        return
+    children = [c for c in sorted(where.iterdir()) if c.is_dir()] if where.is_dir() else []
+    inside = [c for c in children if _looks_like(c, dataset)]
+    hint = ""
+    if inside:
+        hint = f"; {inside[0]} is one: give {option} {inside[0]}"
+    elif _looks_like(where.parent, dataset):
+        hint = f"; the folder above it is one: give {option} {where.parent}"
+    elif other is not None:
+        hint = f"; this is {a(other)} folder: give it to {SOURCE_LAYOUTS[other][1]}"
+    raise PrepareError(where, f"given as {option}, but not {a(dataset)} folder: it has no {missing[0]} (needs {', '.join(subs)}){hint}")
+
+
+def unknown_name_hint(name: str, known) -> str:
+    """`` (did you mean 'car'?)`` for a close match of ``name`` among ``known``, else ''."""
+    import difflib
+
+    close = difflib.get_close_matches(name, list(known), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
 def default_workers() -> int:
     """``min(4, number of CPUs)``."""
     return max(1, min(4, os.cpu_count() or 1))

@@ -42,9 +42,11 @@ from .common import (
     Skip,
     SourcePose,
     check_object,
+    check_source_layout,
     default_workers,
     load_cad_folder,
     read_id_list,
+    unknown_name_hint,
     run_preparation,
     valid_id,
 )
@@ -257,9 +259,7 @@ def prepare_objectnet3d(
     if objects not in OBJECT_MODES:
         raise ValueError(f"objects must be one of {OBJECT_MODES}; got {objects!r}")
     root = Path(root)
-    for sub in ("Annotations", "Images", "Image_sets", "CAD"):
-        if not (root / sub).is_dir():
-            raise PrepareError(root / sub, "missing: expected the ObjectNet3D layout (Annotations, Images, Image_sets, CAD/off)")
+    check_source_layout(root, "ObjectNet3D", "--root")
     names = tuple(categories) if categories else OBJECTNET3D_CLASSES
     if len(set(names)) != len(names):
         raise ValueError(f"categories repeat a name: {list(names)}")
@@ -268,7 +268,7 @@ def prepare_objectnet3d(
         known = set(read_id_list(classes_file))
         unknown = [n for n in names if n not in known]
         if unknown:
-            raise PrepareError(classes_file, f"does not list the classes {unknown}")
+            raise PrepareError(classes_file, f"does not list the class {unknown[0]!r}{unknown_name_hint(unknown[0], known)}")
     models = {name: load_cad_folder(root / "CAD" / "off" / name) for name in names}
     tasks = []
     for split, list_name in (("train", "train"), ("test", test_list)):

@@ -39,9 +39,11 @@ from .common import (
     SourcePose,
     CropPlan,
     check_object,
+    check_source_layout,
     default_workers,
     load_cad_folder,
     read_id_list,
+    unknown_name_hint,
     run_preparation,
     valid_id,
 )
@@ -333,24 +335,20 @@ def prepare_pascal3d(
             holding something else, or (strict) any skipped item.
     """
     root = Path(root)
-    for sub in ("Annotations", "Images", "Image_sets", "CAD"):
-        if not (root / sub).is_dir():
-            raise PrepareError(root / sub, "missing: expected the PASCAL3D+ release layout (Annotations, Images, Image_sets, CAD)")
+    check_source_layout(root, "PASCAL3D+", "--root")
     names = tuple(categories) if categories else PASCAL3D_CLASSES
     if len(set(names)) != len(names):
         raise ValueError(f"categories repeat a name: {list(names)}")
     occ_root = Path(occluded_root) if occluded_root is not None else None
     if occ_root is not None:
-        for sub in ("images", "annotations", "lists"):
-            if not (occ_root / sub).is_dir():
-                raise PrepareError(occ_root / sub, "missing: expected the OccludedPASCAL3D+ layout (images, annotations, lists)")
+        check_source_layout(occ_root, "OccludedPASCAL3D+", "--occluded-root")
 
     specs, tasks, early_problems, ignored_tasks = [], [], [], []
     for category in names:
         lists = {split: root / "Image_sets" / f"{category}_imagenet_{name}.txt" for split, name in (("train", "train"), ("test", "val"))}
         for path in lists.values():
             if not path.is_file():
-                known = "" if category in PASCAL3D_CLASSES else f" ({category!r} is not a PASCAL3D+ class: {', '.join(PASCAL3D_CLASSES)})"
+                known = "" if category in PASCAL3D_CLASSES else f" ({category!r} is not a PASCAL3D+ class{unknown_name_hint(category, PASCAL3D_CLASSES)}: {', '.join(PASCAL3D_CLASSES)})"
                 raise PrepareError(path, f"image list does not exist{known}")
         models = load_pascal_cad(root, category)
         splits = ["train", "test"]
