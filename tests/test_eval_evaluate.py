@@ -571,3 +571,18 @@ def test_nemopose_table_puts_several_folders_models_in_one_table(toy, unsharded,
     assert result.exit_code == 1 and "metrics.json: Res18-Specific / test / box: expected an object with the fields" in result.output
     result = CliRunner().invoke(main, ["table", str(tmp_path / "t")])
     assert result.exit_code == 1 and "metrics.json: no such file" in result.output
+
+
+def test_an_empty_split_is_evaluated_with_a_warning(toy, tmp_path, caplog):
+    from nemopose.data.format import read_manifest, write_manifest, write_records
+
+    data = tmp_path / "data"
+    shutil.copytree(toy, data)
+    write_records(data / "box" / "test_L2" / "records.jsonl", [])  # e.g. an occlusion level whose list was missing
+    manifest = read_manifest(data)
+    info = manifest.categories["box"]
+    write_manifest(data, replace(manifest, categories={"box": replace(info, splits={**info.splits, "test_L2": 0})}))
+    caplog.set_level("WARNING", logger="nemopose")
+    evaluate(oracle_model(toy), data, tmp_path / "out", splits=("test", "test_L2"), pose_config=replace(CONFIG, steps=0),
+             num_workers=0, device="cpu", progress=False)
+    assert "test_L2/records.jsonl holds no records: split test_L2 of box has nothing to evaluate" in caplog.text

@@ -265,6 +265,10 @@ def test_counts_and_skip_reasons(prepared):
     out = prepared["output"]
     assert "car/train: 3 kept; skipped 8 (bad_image 1, coarse_only 1" in out
     assert "car/test_L2: 1 kept; skipped 2 (bad_occlusion_annotation 1, size_mismatch 1)" in out
+    # splits left empty (missing occlusion lists) are pointed out at the end
+    empty = [f"{c}/{s}" for c in ("bus", "car") for s, v in summary[c].items() if not v["kept"]]
+    assert "bus/test_L1" in empty and "car/test_L3" in empty
+    assert f"warning: {len(empty)} splits hold no images: {', '.join(sorted(empty))}" in out
 
 
 def test_each_skipped_item_is_listed_with_file_and_field(prepared):

@@ -536,6 +536,10 @@ def _run_prepare(prepare, root: str, categories, out_dir: str, **options) -> Non
     click.echo(format_summary(result.summary))
     skipped = len(result.problems)
     click.echo(f"wrote {result.out} ({skipped} skipped items listed in {result.out / 'prepare_problems.jsonl'})")
+    empty = [f"{c}/{s}" for c, splits in sorted(result.summary.items()) for s, item in sorted(splits.items()) if not item.get("kept")]
+    if empty:  # e.g. an occlusion level whose list is missing: training or evaluating it would find nothing
+        click.echo(f"warning: {len(empty)} splits hold no images: {', '.join(empty)} (see the lines above and "
+                   f"{result.out / 'prepare_problems.jsonl'})", err=True)
 
 
 @main.group("prepare")

@@ -385,6 +385,9 @@ def open_splits(data_root, category: str, splits: Sequence[str], crop_size, trai
                 f"{dataset.records_file}: crops are {dataset.image_size[0]}x{dataset.image_size[1]} but the model "
                 f"was trained on {crop_size[0]}x{crop_size[1]} crops{trained_on}"
             )
+        if len(dataset) == 0:  # its table cells stay "-"
+            log.warning("%s holds no records: split %s of %s has nothing to evaluate (see the preparation's summary)",
+                        dataset.records_file, split, category)
         datasets.append(dataset)
     return datasets
 
