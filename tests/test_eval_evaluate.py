@@ -12,6 +12,7 @@ import math
 import os
 import shutil
 import socket
+from pathlib import Path
 from dataclasses import replace
 
 import pytest
@@ -562,6 +563,14 @@ def test_nemopose_table_puts_several_folders_models_in_one_table(toy, unsharded,
     shutil.copytree(out, again)
     text = combined_tables([out, again])
     assert f"| NeMo-MultiCuboid ({out.name}) |" in text and "| NeMo-MultiCuboid (again) |" in text
+    # two demo seeds' folders of the same name: the shortest path tail that tells them apart
+    for seed in ("seed1", "seed2"):
+        shutil.copytree(out, tmp_path / seed / "eval" / "nemo")
+    text = combined_tables([tmp_path / "seed1" / "eval" / "nemo", tmp_path / "seed2" / "eval" / "nemo"])
+    assert "| NeMo-MultiCuboid (seed1/eval/nemo) |" in text and "| NeMo-MultiCuboid (seed2/eval/nemo) |" in text
+    # one folder given twice (another spelling) is one folder
+    text = combined_tables([out, Path(f"{out}/"), out / ".." / out.name])
+    assert "| NeMo-MultiCuboid |" in text and f"({out.name})" not in text
     # the command line, and malformed files named by file and entry
     result = CliRunner().invoke(main, ["table", str(baseline), str(out), "--out", str(tmp_path / "t" / "table1.md")])
     assert result.exit_code == 0, result.output
@@ -586,3 +595,19 @@ def test_an_empty_split_is_evaluated_with_a_warning(toy, tmp_path, caplog):
     evaluate(oracle_model(toy), data, tmp_path / "out", splits=("test", "test_L2"), pose_config=replace(CONFIG, steps=0),
              num_workers=0, device="cpu", progress=False)
     assert "test_L2/records.jsonl holds no records: split test_L2 of box has nothing to evaluate" in caplog.text
+
+
+def test_a_refusal_for_another_categorys_settings_writes_nothing(tmp_path):
+    """A manual shard (in_use=True) refused because another category differs must not
+    leave its own settings.json behind: the corrected rerun would be refused by it."""
+    from nemopose.eval.evaluate import check_settings
+
+    bus = tmp_path / "predictions" / "bus"
+    bus.mkdir(parents=True)
+    (bus / "settings.json").write_text(json.dumps({"model": "NeMo", "pose": {"steps": 5}}))
+    (bus / "test.given.jsonl").write_text('{"id": "a"}\n')
+    with pytest.raises(EvalError, match=r"bus predictions were made with other settings \(field 'pose.steps': 5 there, 60 now"):
+        check_settings(tmp_path, "box", {"model": "NeMo", "pose": {"steps": 60}}, in_use=True)
+    assert not (tmp_path / "predictions" / "box" / "settings.json").exists()
+    check_settings(tmp_path, "box", {"model": "NeMo", "pose": {"steps": 5}}, in_use=True)  # the corrected rerun
+    assert json.loads((tmp_path / "predictions" / "box" / "settings.json").read_text())["pose"]["steps"] == 5

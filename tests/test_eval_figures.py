@@ -550,9 +550,9 @@ def test_infer_crops_around_given_boxes(toy, tmp_path, caplog):
                                                                     f"{files[0].parent}/./{files[0].name}": [0, 0, 6, 6]})
     # other boxes into the same folder are refused
     moved = {k: [v[0] + 1, *v[1:]] for k, v in boxes.items()}
-    with pytest.raises(EvalError, match=r"infer-settings.json.*'boxes_sha256'"):
+    with pytest.raises(EvalError, match=r"poses.jsonl: .* was solved with box \[.*\] there, \[.*\] now; use another --out"):
         infer(model, files, tmp_path / "out2", pose_config=config, viewport=records[0].viewport, device="cpu",
-              boxes={str(tmp_path / "photos" / k): v for k, v in moved.items()})
+              boxes={str(tmp_path / "photos" / k): v for k, v in moved.items()}, overlays=False)
     # a checkpoint without the training object size needs one given
     with pytest.raises(EvalError, match=r"does not record its training crops' object size.*--object-size"):
         infer(oracle_model(toy), files, tmp_path / "out3", pose_config=config, device="cpu", boxes=csv)
@@ -563,8 +563,6 @@ def test_infer_crops_around_given_boxes(toy, tmp_path, caplog):
 def test_infer_solves_each_of_several_boxes_in_one_image(toy, tmp_path, caplog, monkeypatch):
     """Two training crops side by side in one photo, a box around each: two rows (objects
     0 and 1), each the pose of its own crop; a rerun solves nothing again."""
-    import hashlib
-
     records = read_records(toy / "box" / "train" / "records.jsonl")
     crops = [np.asarray(Image.open(toy / "box" / "train" / "images" / f"{r.id}.png").convert("RGB")) for r in records]
     H, W = crops[0].shape[:2]
@@ -598,13 +596,24 @@ def test_infer_solves_each_of_several_boxes_in_one_image(toy, tmp_path, caplog, 
                   boxes=csv)
     assert again == rows and (tmp_path / "out" / "poses.jsonl").read_text().count("\n") == lines
     assert "holds the poses of 3 of these 3 objects already; solving the other 0" in caplog.text
-    # the settings' hash of one box per file is the one folders made before several boxes had
-    settings = json.loads((tmp_path / "out" / "infer-settings.json").read_text())
-    single = {str((tmp_path / "photos" / "two.png").resolve()): left}
-    infer(model, tmp_path / "photos" / "two.png", tmp_path / "out1", pose_config=replace(config, steps=0), device="cpu",
-          boxes=single, overlays=False)
-    old_hash = hashlib.sha256(json.dumps(sorted((f, list(b)) for f, b in single.items())).encode()).hexdigest()
-    assert json.loads((tmp_path / "out1" / "infer-settings.json").read_text())["boxes_sha256"] == old_hash != settings["boxes_sha256"]
+    # a boxes file that grew (a resumed `detect`) resumes: only the new object is solved
+    first = {str((tmp_path / "photos" / "two.png").resolve()): [left]}
+    quick = replace(config, steps=0)
+    infer(model, tmp_path / "photos" / "two.png", tmp_path / "out1", pose_config=quick, device="cpu", boxes=first, overlays=False)
+    grown = {str((tmp_path / "photos" / "two.png").resolve()): [left, right]}
+    rows1 = infer(model, tmp_path / "photos" / "two.png", tmp_path / "out1", pose_config=quick, device="cpu", boxes=grown,
+                  overlays=False)
+    assert [r["object"] for r in rows1] == [0, 1] and (tmp_path / "out1" / "poses.jsonl").read_text().count("\n") == 2
+    # a box that changed under a finished row is refused, naming the row
+    moved = {str((tmp_path / "photos" / "two.png").resolve()): [[left[0] + 1, *left[1:]], right]}
+    with pytest.raises(EvalError, match=r"poses.jsonl: .*two.png object 0 was solved with box \[.*\] there, \[.*\] now"):
+        infer(model, tmp_path / "photos" / "two.png", tmp_path / "out1", pose_config=quick, device="cpu", boxes=moved,
+              overlays=False)
+    # a folder of an earlier version, whose settings hold the whole boxes file's hash, resumes
+    settings_file = tmp_path / "out1" / "infer-settings.json"
+    settings_file.write_text(json.dumps({**json.loads(settings_file.read_text()), "boxes_sha256": "0" * 64}))
+    assert infer(model, tmp_path / "photos" / "two.png", tmp_path / "out1", pose_config=quick, device="cpu", boxes=grown,
+                 overlays=False) == rows1
     # in memory: an entry per image, each one box, several ((K, 4) arrays) or none (K = 0)
     images = [Image.open(tmp_path / "photos" / "two.png"), Image.open(tmp_path / "photos" / "one.png")]
     memory = estimate_poses(model, images, boxes=[np.array([left, right]), np.zeros((0, 4))], pose_config=config,

@@ -262,8 +262,8 @@ def check_settings(out_dir, category: str, settings: dict, *, in_use: bool | Non
             f"{folder} holds predictions but no settings.json, so what made them is unknown; use another --out, or "
             "delete the predictions to make them again"
         )
+    _check_other_categories(out_dir, category, settings)  # first: a refusal must leave nothing written
     check_settings_file(folder / "settings.json", settings, in_use=holds if in_use is None else in_use)
-    _check_other_categories(out_dir, category, settings)
 
 
 # What may differ between the categories of one folder: their own checkpoints (and, for the
@@ -538,14 +538,14 @@ def combined_tables(folders: Sequence, *, by_category: str | None = None) -> str
     ``folders``; a name that two folders share gets its folder's name added. With
     ``by_category`` (a metric: ``acc_pi_6``, ``acc_pi_18``, ``median_error_deg``) also a
     table per split with a column per category, as the paper reports ObjectNet3D."""
+    unique = list({Path(f).resolve(): Path(f) for f in folders}.values())  # a folder given twice counts once
+    read = [(folder, read_metrics(folder)) for folder in unique]
+    taken = [name for _, by_model in read for name in by_model]
+    labels = _distinguishing_labels([folder for folder, _ in read])
     models: dict[str, dict] = {}
-    taken = [name for folder in folders for name in read_metrics(folder)]
-    for folder in folders:
-        for name, by_split in read_metrics(folder).items():
-            row = f"{name} ({Path(folder).name})" if taken.count(name) > 1 else name
-            if row in models:
-                raise EvalError(f"{folder}: model {name!r} is in two folders of the same name; rename one folder")
-            models[row] = by_split
+    for folder, by_model in read:
+        for name, by_split in by_model.items():
+            models[f"{name} ({labels[folder]})" if taken.count(name) > 1 else name] = by_split
     if not models:
         raise EvalError(f"{', '.join(map(str, folders))}: the metrics files hold no model")
     means = {m: {s: cats["mean"] for s, cats in by.items() if "mean" in cats} for m, by in models.items()}
@@ -561,6 +561,19 @@ def combined_tables(folders: Sequence, *, by_category: str | None = None) -> str
             parts.append(f"\n{by_category} on {split}, per category:\n")
             parts.append(category_columns_markdown({m: by[split] for m, by in models.items() if split in by}, by_category))
     return "\n".join(parts)
+
+
+def _distinguishing_labels(folders: Sequence[Path]) -> dict[Path, str]:
+    """Per folder the shortest tail of its path that no other folder shares
+    (``seed1/eval/nemo`` and ``seed2/eval/nemo`` -> ``seed1/eval/nemo``, ...)."""
+    parts = {f: Path(f).resolve().parts for f in folders}
+    labels = {}
+    for folder, mine in parts.items():
+        for k in range(1, len(mine) + 1):
+            if all(other[-k:] != mine[-k:] for f, other in parts.items() if f != folder):
+                break
+        labels[folder] = "/".join(mine[-k:])
+    return labels
 
 
 def _partial_rows(metrics: dict) -> list[str]:

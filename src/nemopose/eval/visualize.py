@@ -568,9 +568,6 @@ def infer(
     unreadable file; boxes of files that are not among the inputs are reported. The
     overlay of an image's box ``k`` is ``<stem>_obj<k>_overlay.png`` when it has several.
     """
-    import hashlib
-    import json
-
     from ..engine.checkpoint import weights_sha256
     from ..pose import PoseConfig
     from .evaluate import append_rows, check_settings_file, pose_settings_json, read_predictions
@@ -602,17 +599,16 @@ def infer(
         weights_sha256=weights_sha256(trained.extractor, trained.mesh_model),  # a retrained run at the same step differs
     )
     if boxes:  # recorded only when given, so a folder made without boxes (or before them) resumes without
-        # sorted by file only: a file's boxes keep their order, which numbers its objects
-        entries = sorted((entry for f, bs in boxes.items() for entry in ([(f, list(b)) for b in bs] or [(f, None)])),
-                         key=lambda entry: entry[0])
-        settings.update(boxes_sha256=hashlib.sha256(json.dumps(entries).encode()).hexdigest(), object_size=size)
+        settings.update(object_size=size)
     in_use = poses_file.is_file() and poses_file.stat().st_size > 0
     if in_use and not (out_dir / "infer-settings.json").is_file():
         raise EvalError(
             f"{poses_file} holds poses but {out_dir / 'infer-settings.json'} is missing, so what made them is unknown; "
             "use another --out, or delete poses.jsonl to solve them again"
         )
-    check_settings_file(out_dir / "infer-settings.json", settings, cosmetic=("checkpoint",), in_use=in_use)
+    # each finished row is checked against its box below (a boxes file may grow between runs, as a resumed
+    # `detect` makes it); boxes_sha256 is the whole-file hash that folders of earlier versions recorded
+    check_settings_file(out_dir / "infer-settings.json", settings, cosmetic=("checkpoint", "boxes_sha256"), in_use=in_use)
     if boxes:
         inputs_known = {key(path) for path in files}
         unmatched = [f for f in boxes if f not in inputs_known]
@@ -632,6 +628,14 @@ def infer(
     items = infer_items(files, boxes)
     several = {key(path) for path in files if boxes and len(boxes.get(key(path)) or ()) > 1}  # files of several objects
     done = {(key(row["file"]), row.get("object", 0)): row for row in read_predictions(poses_file, key="file")}
+    for path, obj, box in items:
+        row = done.get((key(path), obj))
+        if row is not None and row.get("box") != (list(box) if box is not None else None):
+            what = f"{path} object {obj}" if key(path) in several else str(path)
+            raise EvalError(
+                f"{poses_file}: {what} was solved with box {row.get('box')} there, {list(box) if box is not None else None} "
+                "now; use another --out, or delete its line to solve it again"
+            )
     todo = [(path, obj, box) for path, obj, box in items if (key(path), obj) not in done]
     if len(todo) < len(items):
         log.info("%s holds the poses of %d of these %d %s already; solving the other %d", poses_file, len(items) - len(todo),
