@@ -126,10 +126,16 @@ def test_detections_become_a_boxes_file_that_infer_solves(photos, tmp_path, capl
     assert [(Path(r["file"]).name, r["object"]) for r in rows] == [(f"p{k}.png", j) for k in range(3) for j in (0, 1)]
     for k, record in enumerate(records):
         assert _error_deg(rows[2 * k], record) < 8.0
-    # the car class widened to trucks: the truck box is still the car's second look, dropped
-    wide = detect_boxes(folder, tmp_path / "wide.jsonl", "car", coco_classes=["car", "truck"], detector=_fake(folder, truth),
-                        max_objects=1, min_score=0.1)
-    assert all(len(b) == 1 for name, b in wide.items() if not name.endswith("empty.png"))
+    # the car class widened to trucks: the truck box overlaps the car (IoU > 0.7), the same object seen twice,
+    # and is dropped, as is the weak car over it; the far car stays
+    wide = tmp_path / "wide.jsonl"
+    detect_boxes(folder, wide, "car", coco_classes=["car", "truck"], detector=_fake(folder, truth), min_score=0.1)
+    for line in map(json.loads, wide.read_text().splitlines()):
+        if line["boxes"]:
+            assert line["labels"] == ["car", "car"] and line["scores"] == pytest.approx([0.9, 0.6])
+    # at most --max-objects per image, the best
+    top = detect_boxes(folder, tmp_path / "top.jsonl", "car", detector=_fake(folder, truth), max_objects=1)
+    assert all(b == [tuple(truth[Path(name).name])] for name, b in top.items() if not name.endswith("empty.png"))
 
 
 class _KnownOrNoise(torch.nn.Module):

@@ -620,6 +620,10 @@ def test_infer_solves_each_of_several_boxes_in_one_image(toy, tmp_path, caplog, 
                             viewport=records[0].viewport, device="cpu")
     assert [(r["image"], r["object"]) for r in memory] == [(0, 0), (0, 1)]
     assert [r["azimuth"] for r in memory] == [r["azimuth"] for r in rows[1:]]
+    # one box as four 0-d tensors (list(detections["boxes"][0])) is one box, not four
+    as_tensors = estimate_poses(model, images[:1], boxes=[list(torch.tensor(left))], pose_config=replace(config, steps=0),
+                                viewport=records[0].viewport, device="cpu")
+    assert [(r["object"], r["box"]) for r in as_tensors] == [(0, left)]
     whole = estimate_poses(model, images[1:], boxes=[None], pose_config=config, viewport=records[0].viewport, device="cpu")
     assert [(r["image"], r["object"], r["box"]) for r in whole] == [(0, 0, None)]
     with pytest.raises(EvalError, match=r"boxes\[0\]\[1\]: expected x2 > x1"):

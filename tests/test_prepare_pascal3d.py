@@ -456,7 +456,12 @@ def test_a_rerun_that_would_drop_splits_is_refused_and_other_settings_are_named(
     caplog.set_level("WARNING", logger="nemopose")
     assert run_cli(args).exit_code == 0 and "made again" not in caplog.text
     assert run_cli(args + ["--jpeg-quality", "80"]).exit_code == 0
-    assert "car was prepared with settings.jpeg_quality 95 before and is made again with 80: its crops are remade" in caplog.text
+    assert "car was prepared with settings.jpeg_quality 95 before and is prepared again with 80: what depends on it" in caplog.text
+    # the same dataset under another spelling of its path changes nothing made
+    caplog.clear()
+    k = args.index("--root")
+    relative = args[: k + 1] + [os.path.relpath(args[k + 1])] + args[k + 2 :]
+    assert run_cli(relative + ["--jpeg-quality", "80"]).exit_code == 0 and "prepared again" not in caplog.text
     k = args.index("--categories")
     car_only = args[: k + 1] + ["car"] + args[k + 2 :]
     assert run_cli(car_only + ["--jpeg-quality", "70"]).exit_code == 0

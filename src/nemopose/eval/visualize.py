@@ -298,8 +298,10 @@ def _boxes_of(entry, where: str) -> list[tuple[float, float, float, float]]:
         entry = entry.detach().cpu().numpy()
     if isinstance(entry, np.ndarray) and entry.ndim == 2:
         several = list(entry)
-    elif isinstance(entry, (list, tuple)) and all(isinstance(b, (list, tuple, np.ndarray, torch.Tensor)) for b in entry):
-        several = list(entry)  # also [] : no object in this image
+    elif isinstance(entry, (list, tuple)) and all(
+        isinstance(b, (list, tuple)) or (isinstance(b, (np.ndarray, torch.Tensor)) and b.ndim >= 1) for b in entry
+    ):
+        several = list(entry)  # also [] : no object in this image (a box of 0-d tensors is one box)
     else:
         return [_check_box(entry, where)]
     return [_check_box(b.tolist() if isinstance(b, (np.ndarray, torch.Tensor)) else b, f"{where}[{k}]") for k, b in enumerate(several)]

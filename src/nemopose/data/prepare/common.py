@@ -823,14 +823,21 @@ def _check_earlier_run(out: Path, categories: Sequence[CategorySpec], created: d
                     f"categories.{spec.name}.splits",
                 )
             before = earlier.get(spec.name)
-            changed = first_difference(before, mine) if isinstance(before, dict) else None
+            changed = first_difference(_outputs_setup(before), _outputs_setup(mine)) if isinstance(before, dict) else None
             if changed:
                 name, there, now = changed
-                log.warning("%s was prepared with %s %r before and is made again with %r: its crops are remade",
+                log.warning("%s was prepared with %s %r before and is prepared again with %r: what depends on it is made again",
                             spec.name, name, there, now)
     provenance = {k: v for k, v in earlier.items() if isinstance(v, dict)}
     provenance.update({spec.name: mine for spec in categories})
     return provenance
+
+
+def _outputs_setup(setup: dict) -> dict:
+    """A category's ``{"source", "settings"}`` without what leaves its outputs alone
+    (``--strict`` only stops at the first problem)."""
+    settings = {k: v for k, v in (setup.get("settings") or {}).items() if k != "strict"}
+    return {**setup, "settings": settings}
 
 
 def _remove_stale_temporaries(folder: Path) -> None:

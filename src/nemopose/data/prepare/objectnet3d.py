@@ -291,7 +291,7 @@ def prepare_objectnet3d(
         "jpeg_quality": jpeg_quality,
         "strict": strict,
     }
-    created = {"source": {"dataset": "ObjectNet3D", "root": str(root)}, "settings": settings}
+    created = {"source": {"dataset": "ObjectNet3D", "root": str(root.resolve())}, "settings": settings}
     return run_preparation(
         kind="objectnet3d",
         out=out,

@@ -395,7 +395,8 @@ def prepare_pascal3d(
         "jpeg_quality": jpeg_quality,
         "strict": strict,
     }
-    created = {"source": {"dataset": "PASCAL3D+", "root": str(root), "occluded_root": str(occ_root) if occ_root else None}, "settings": settings}
+    source = {"dataset": "PASCAL3D+", "root": str(root.resolve()), "occluded_root": str(occ_root.resolve()) if occ_root else None}
+    created = {"source": source, "settings": settings}
     return run_preparation(
         kind="pascal3d",
         out=out,
