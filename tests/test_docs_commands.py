@@ -92,7 +92,7 @@ def test_the_docs_show_every_command():
     for _, line in COMMANDS:
         words = line.split()
         shown.add(" ".join(words[:2]) if words[0] in ("baseline", "prepare") else words[0])
-    expected = {"synth", "train", "evaluate", "visualize", "infer", "detect", "compare", "demo", "cuboid", "baseline train",
+    expected = {"synth", "train", "evaluate", "visualize", "infer", "detect", "table", "compare", "demo", "cuboid", "baseline train",
                 "baseline evaluate", "prepare pascal3d", "prepare objectnet3d"}
     assert expected <= shown, sorted(expected - shown)
 

@@ -196,6 +196,12 @@ def test_categories_map_to_coco_classes():
         coco_classes_for(category)  # each a real COCO name
 
 
+def test_the_command_offers_exactly_the_known_detectors():
+    # the CLI lists them itself (it does not import torch for --help)
+    option = next(p for p in main.commands["detect"].params if p.name == "detector")
+    assert sorted(option.type.choices) == sorted(DETECTORS)
+
+
 def test_torchvisions_detector_runs_through_the_real_loading_path(photos, tmp_path, monkeypatch):
     """The 320 mobilenet detector with random weights served as if from the hub cache:
     the builder, the weight loading and the output format are torchvision's own."""

@@ -648,6 +648,13 @@ def test_infer_solves_each_of_several_boxes_in_one_image(toy, tmp_path, caplog, 
     assert result.exit_code == 1, result.output
     assert "two.png object 0: azimuth" in result.output
     assert "1 of the 2 objects are not readable images (or their box misses them) and have no pose" in result.output
+    # every image said to hold nothing (as `detect` writes it): nothing to solve, and no file claimed
+    nothing = tmp_path / "photos" / "nothing.jsonl"
+    nothing.write_text('{"file": "two.png", "boxes": [], "scores": [], "labels": []}\n')
+    result = CliRunner().invoke(main, ["infer", "--checkpoint", str(csv), str(tmp_path / "photos" / "two.png"), "--out",
+                                       str(tmp_path / "out4"), "--boxes", str(nothing), "--no-overlays"])
+    assert result.exit_code == 0 and "no objects to solve: every image has an empty list of boxes" in result.output
+    assert not (tmp_path / "out4" / "poses.jsonl").exists()
 
 
 def pose_errors_deg(row: dict, record) -> float:

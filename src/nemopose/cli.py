@@ -643,8 +643,9 @@ def prepare_objectnet3d_command(root, categories, objects, test_list, **common):
     "--boxes",
     type=click.Path(exists=True, dir_okay=False, path_type=str),
     default=None,
-    help="The objects' boxes: CSV with columns file,x1,y1,x2,y2 (.csv) or JSON lines {\"file\", \"box\"}, in image "
-    "pixels; relative files are taken from this file's folder, and several lines for one file are several objects. "
+    help="The objects' boxes: CSV with columns file,x1,y1,x2,y2 (.csv) or JSON lines {\"file\", \"box\"} or "
+    "{\"file\", \"boxes\": [...]} (as `nemopose detect` writes), in image pixels; relative files are taken from this "
+    "file's folder, and several boxes for one file are several objects. "
     "Each box is cropped around, scaled to about the training crops' object size; images without a box are fitted whole.",
 )
 @click.option(
@@ -695,7 +696,10 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
             f"{row['file']}{' object ' + str(row['object']) if several else ''}: azimuth {row['azimuth_deg']:.1f}, elevation {row['elevation_deg']:.1f}, "
             f"theta {row['theta_deg']:.1f} deg, distance {row['distance']:.2f}, subtype {row['subtype']}"
         )
-    click.echo(f"wrote {Path(out_dir) / 'poses.jsonl'}")
+    if items:
+        click.echo(f"wrote {Path(out_dir) / 'poses.jsonl'}")
+    else:
+        click.echo("no objects to solve: every image has an empty list of boxes")
     if len(rows) < len(items):  # the others were named in the warnings
         raise click.ClickException(
             f"{len(items) - len(rows)} of the {len(items)} {'objects' if several else 'files'} are not readable images"

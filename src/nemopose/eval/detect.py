@@ -143,9 +143,9 @@ def detect_boxes(
         category: the model's category; its COCO classes are :data:`COCO_CLASSES`'s
             unless ``coco_classes`` names them.
         detector: a :data:`DETECTORS` name, or a callable with torchvision's detection
-            interface (a list of (3, H, W) float RGB tensors in [0, 1] -> one dict per
-            image with ``boxes`` (K, 4) in pixels, ``scores`` (K,) and ``labels`` (K,)
-            COCO label ids).
+            interface (a list of (3, H, W) float RGB tensors in [0, 1], on ``device``
+            -> one dict per image with ``boxes`` (K, 4) in pixels, ``scores`` (K,) and
+            ``labels`` (K,) COCO label ids); a callable is not moved to ``device``.
         min_score: the detector's least score to keep a box.
         max_objects: at most this many boxes per image (the best ones; None: all).
     Returns:
