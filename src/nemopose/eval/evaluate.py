@@ -232,6 +232,18 @@ def pose_settings_json(solver) -> dict:
     return settings
 
 
+def _read_json_object(path: Path, what: str) -> dict:
+    """The JSON object in ``path``; EvalError naming the file when it is not one (``what``:
+    what the object holds, for the message)."""
+    try:
+        value = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise EvalError(f"{path}: not valid JSON ({getattr(err, 'msg', None) or err})") from err
+    if not isinstance(value, dict):
+        raise EvalError(f"{path}: expected a JSON object of {what}; got {type(value).__name__}")
+    return value
+
+
 def _holds_predictions(folder: Path, split: str | None = None) -> bool:
     """Whether ``folder`` has a non-empty prediction file (merged or a shard), of
     ``split`` or of any split."""
@@ -293,12 +305,7 @@ def _check_other_categories(out_dir, category: str, settings: dict) -> None:
         path = folder / "settings.json"
         if not (path.is_file() and _holds_predictions(folder)):
             continue
-        try:
-            theirs = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as err:
-            raise EvalError(f"{path}: not valid JSON ({err.msg})") from err
-        if not isinstance(theirs, dict):
-            raise EvalError(f"{path}: expected a JSON object of settings")
+        theirs = _read_json_object(path, "settings")
         changed = first_difference(comparable(theirs), mine)
         if changed:
             name, there, now = changed
@@ -339,12 +346,9 @@ def check_settings_file(
     ``in_use``: whether results made with it exist (otherwise it is simply replaced)."""
     path, settings = Path(path), json.loads(json.dumps(settings))  # compared as read back
     if path.is_file() and in_use:
-        try:
-            old = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as err:
-            raise EvalError(f"{path}: not valid JSON ({err.msg})") from err
+        old = _read_json_object(path, "settings")
         kind = lambda d: d.get("method", "render-and-compare (NeMo)" if "mesh_type" in d else None)  # noqa: E731
-        if isinstance(old, dict) and None not in (kind(old), kind(settings)) and kind(old) != kind(settings):
+        if None not in (kind(old), kind(settings)) and kind(old) != kind(settings):
             raise EvalError(
                 f"{path}: this folder holds predictions of another kind of model ({kind(old)}, not {kind(settings)}); "
                 "use another --out"
@@ -404,12 +408,7 @@ def check_data(out_dir, category: str, datasets: Sequence, *, in_use: bool | Non
     path = folder / "data.json"
     old = {}
     if path.is_file():
-        try:
-            old = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as err:
-            raise EvalError(f"{path}: not valid JSON ({err.msg})") from err
-        if not isinstance(old, dict):
-            raise EvalError(f"{path}: expected a JSON object of splits; got {type(old).__name__}")
+        old = _read_json_object(path, "splits")
     merged = dict(old)
     for dataset in datasets:
         entry = {"records": str(Path(dataset.records_file).resolve()), "sha256": dataset.records_digest()}
@@ -514,12 +513,7 @@ def read_metrics(folder) -> dict[str, dict[str, dict[str, PoseMetrics]]]:
     path = Path(folder) / "metrics.json"
     if not path.is_file():
         raise EvalError(f"{path}: no such file (an evaluate or baseline evaluate --out folder holds one)")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise EvalError(f"{path}: not valid JSON ({err})") from err
-    if not isinstance(data, dict):
-        raise EvalError(f"{path}: expected an object {{model: {{split: {{category: metrics}}}}}}")
+    data = _read_json_object(path, "{model: {split: {category: metrics}}}")
     out = {}
     for model, by_split in data.items():
         if not isinstance(by_split, dict) or not all(isinstance(cats, dict) for cats in by_split.values()):
