@@ -266,3 +266,29 @@ def test_boxes_lines_with_a_boxes_list_are_read(tmp_path):
         path.write_text(text)
         with pytest.raises(EvalError, match=needle):
             read_boxes(path)
+
+
+def test_infer_detect_finds_the_boxes_then_solves_them(photos, tmp_path, monkeypatch):
+    import nemopose.engine.checkpoint as checkpoint_module
+    import nemopose.eval.detect as detect_module
+
+    root, folder, records, truth = photos
+    model = replace(oracle_model(root), object_size=2 * HALF)
+    model = replace(model, extractor=_KnownOrNoise(model.extractor))
+    monkeypatch.setattr(checkpoint_module, "load_for_inference", lambda path, device: model)
+    monkeypatch.setattr(detect_module, "build_detector", lambda name, device, progress=False: _fake(folder, truth))
+    out = tmp_path / "poses"
+    args = ["infer", "--checkpoint", str(folder / "p0.png"), str(folder), "--out", str(out), "--detect", "--coco-class", "car",
+            "--steps", "0", "--no-overlays", "--no-progress", "--device", "cpu"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    detections = read_boxes(out / "detections.jsonl")
+    assert detections[str((folder / "p1.png").resolve())][0] == pytest.approx(tuple(truth["p1.png"]))
+    rows = [json.loads(line) for line in (out / "poses.jsonl").read_text().splitlines()]
+    assert sorted((Path(r["file"]).name, r["object"]) for r in rows) == [(f"p{k}.png", j) for k in range(3) for j in (0, 1)]
+    assert "p0.png object 1: azimuth" in result.output
+    for bad, needle in ((["--boxes", str(out / "detections.jsonl")], "--detect finds the boxes that --boxes gives"),):
+        result = CliRunner().invoke(main, args + bad)
+        assert result.exit_code == 2 and needle in result.output
+    result = CliRunner().invoke(main, [a for a in args if a != "--detect"])
+    assert result.exit_code == 2 and "--coco-class chooses what --detect finds" in result.output

@@ -654,16 +654,27 @@ def prepare_objectnet3d_command(root, categories, objects, test_list, **common):
     default=None,
     help="With --boxes: the size sqrt(box area) a box is scaled to, in crop pixels. [default: the training crops' median, stored in the checkpoint]",
 )
+@click.option(
+    "--detect", is_flag=True, default=False,
+    help="Find the boxes first, as `nemopose detect` does with its default detector for the model's category; they "
+    "go to OUT/detections.jsonl (kept for a rerun) and are used as --boxes.",
+)
+@click.option(
+    "--coco-class", "coco_classes", default=None, metavar="NAME[,NAME...]",
+    help="With --detect: the COCO classes to keep. [default: the model's category's]",
+)
 @click.option("--batch-size", type=click.IntRange(min=1), default=8, show_default=True, help="Images per batch.")
 @click.option("--overlays/--no-overlays", default=True, show_default=True, help="Write <stem>_overlay.png per image.")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
 @_pose_options(translation_default=True)
-def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_size, batch_size, overlays, progress, **pose):
+def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_size, detect, coco_classes, batch_size, overlays,
+                  progress, **pose):
     """Poses of plain images (JPEG, PNG, BMP, TIFF, WebP) of the model's category, with overlays.
 
     Each image is fitted into the model's crop whole, so the object should fill it about
-    as it filled the training crops; or give the objects' boxes (--boxes, e.g. from a
-    detector) to have each image cropped around its object.
+    as it filled the training crops; or give the objects' boxes (--boxes, e.g. from
+    `nemopose detect`), or have them found (--detect), to have each image cropped around
+    its objects.
 
     Writes OUT/poses.jsonl (one line per object: per image, or per box; angles in radians
     and degrees; subtype is the 0-based mesh index, cad_index - 1) and
@@ -677,11 +688,25 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
 
     _log_info_to_stderr()
     device, centers = pose.pop("device"), pose.pop("clutter_centers")
-    if object_size is not None and boxes is None:
-        raise click.UsageError("--object-size frames the boxes of --boxes; give --boxes too")
+    if object_size is not None and boxes is None and not detect:
+        raise click.UsageError("--object-size frames the boxes of --boxes or --detect; give one of them too")
+    if detect and boxes is not None:
+        raise click.UsageError("--detect finds the boxes that --boxes gives; give one of them")
+    if coco_classes and not detect:
+        raise click.UsageError("--coco-class chooses what --detect finds; give --detect too")
     try:
         files = image_files(list(inputs))  # listed once: infer solves these, the status counts these
-        boxes = read_boxes(boxes) if boxes is not None else None
+        if detect:
+            from .engine.checkpoint import load_for_inference
+            from .engine.distributed import resolve_device
+            from .eval.detect import detect_boxes
+
+            checkpoint = load_for_inference(checkpoint, resolve_device(device))  # loaded once: its category, then infer
+            Path(out_dir).mkdir(parents=True, exist_ok=True)
+            boxes = detect_boxes(files, Path(out_dir) / "detections.jsonl", checkpoint.category, device=device, progress=progress,
+                                 coco_classes=_names([coco_classes]) if coco_classes else None)
+        else:
+            boxes = read_boxes(boxes) if boxes is not None else None
         items = infer_items(files, boxes)
         rows = infer(
             checkpoint, files, out_dir, pose_config=_pose_config(**pose), clutter_centers=centers, focal=focal,
