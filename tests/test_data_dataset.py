@@ -265,3 +265,33 @@ def test_boxes_outside_the_crop_are_warned_of(root, tmp_path, caplog):
     caplog.clear()
     PreparedDataset(root, "box", "train", mesh_type=None)
     assert "outside the" not in caplog.text
+
+
+def test_meshes_in_other_units_than_the_distance_are_warned_of(root, tmp_path, caplog):
+    """A mesh projected with most records' cameras far larger (or smaller) than their
+    boxes: CAD in millimetres, or a wrong focal; a few cut-off objects are not reported."""
+    import shutil
+    from dataclasses import replace
+
+    from nemopose.data.format import read_records, write_records
+
+    caplog.set_level("WARNING", logger="nemopose")
+    PreparedDataset(root, "box", "train", mesh_type="multi_cuboid", cache=False)
+    assert "unlike the object box" not in caplog.text  # the real thing projects onto its boxes
+    path_of = lambda copy: copy / "box" / "train" / "records.jsonl"  # noqa: E731
+    records = read_records(path_of(root))
+    for name, change in (("mm", lambda r: replace(r, distance=r.distance / 1000)),  # the mesh 1000 times too large
+                         ("focal", lambda r: replace(r, focal=1e-300))):
+        copy = shutil.copytree(root, tmp_path / name)
+        write_records(path_of(copy), [change(r) for r in records])
+        caplog.clear()
+        PreparedDataset(copy, "box", "train", mesh_type="multi_cuboid", cache=False)
+        assert f"for {len(records)} of {len(records)} records the multi_cuboid mesh, projected with the record's camera, is " \
+               "unlike the object box (median size ratio" in caplog.text, caplog.text
+        assert "is the mesh in other units than the distance" in caplog.text
+    # a minority (objects cut off by the image edge) is normal
+    copy = shutil.copytree(root, tmp_path / "few")
+    write_records(path_of(copy), [replace(records[0], distance=records[0].distance / 1000), *records[1:]])
+    caplog.clear()
+    PreparedDataset(copy, "box", "train", mesh_type="multi_cuboid", cache=False)
+    assert "unlike the object box" not in caplog.text

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 from pathlib import Path
 
 import numpy as np
@@ -193,6 +194,7 @@ class PreparedDataset(torch.utils.data.Dataset):
         self._projection = None
         if mesh_type is not None:
             self._projection = self._load_projection(cache, progress)
+            self._warn_of_meshes_unlike_their_boxes()
 
     def _warn_of_boxes_off_the_crop(self) -> None:
         """Warn of records whose object box does not overlap the crop: they give no
@@ -215,6 +217,31 @@ class PreparedDataset(torch.utils.data.Dataset):
                 "%s: %d of %d records have a principal point more than a crop size outside the %dx%d crop (first: %r on "
                 "line %d, principal %s); is it in the original image's pixels instead of the crop's?", self.records_file,
                 len(far), len(self.records), H, W, r.id, n + 1, list(r.principal),
+            )
+
+    def _warn_of_meshes_unlike_their_boxes(self) -> None:
+        """Warn when, for most records, the mesh projected with the record's camera is far
+        larger or smaller than the record's object box (more than 4 times, in sqrt of the
+        area): the CAD is in other units than the distance (millimetres against metres),
+        or focal / viewport / distance are wrong. A few such records are normal (objects
+        cut off by the image edge have smaller boxes), so only a majority is reported."""
+        ratios = []
+        for r, (_, verts, _) in zip(self.records, self._projection):
+            finite = verts[np.isfinite(verts).all(axis=1)]
+            box_size = math.sqrt(max(r.box[2] - r.box[0], 0.0) * max(r.box[3] - r.box[1], 0.0))
+            if len(finite) == 0 or box_size == 0:
+                ratios.append(math.inf)
+                continue
+            spread = np.ptp(finite, axis=0)
+            ratios.append(math.sqrt(float(spread[0]) * float(spread[1])) / box_size)
+        off = [k for k, q in enumerate(ratios) if not 0.25 <= q <= 4.0]
+        if len(off) * 2 > len(ratios):
+            k = off[0]
+            log.warning(
+                "%s: for %d of %d records the %s mesh, projected with the record's camera, is unlike the object box "
+                "(median size ratio %.3g; first: %r on line %d, %.3g); is the mesh in other units than the distance, or "
+                "are focal, viewport or distance wrong?", self.records_file, len(off), len(ratios), self.mesh_type,
+                float(np.median(ratios)), self.records[k].id, k + 1, ratios[k],
             )
 
     def _check_files_exist(self) -> None:
