@@ -191,8 +191,14 @@ def test_an_extractor_that_breaks_its_contract_on_one_rank_stops_every_rank(tmp_
     import torch.multiprocessing as mp
 
     root = write_toy_dataset(tmp_path / "toy", 4)
-    mp.start_processes(_extractor_worker, args=(free_port(), root, tmp_path / "run", tmp_path), nprocs=2, join=True,
-                       start_method="spawn")
+    try:
+        mp.start_processes(_extractor_worker, args=(free_port(), root, tmp_path / "run", tmp_path), nprocs=2, join=True,
+                           start_method="spawn")
+    except mp.ProcessExitedException:
+        # Under load, gloo has (once in many CI runs) aborted a process in the interpreter's
+        # teardown, after its outcome was recorded: what this test checks is that outcome.
+        if not all((tmp_path / f"extractor{r}.json").is_file() for r in (0, 1)):
+            raise
     kind0, msg0 = json.loads((tmp_path / "extractor0.json").read_text())
     kind1, msg1 = json.loads((tmp_path / "extractor1.json").read_text())
     assert kind1 == "ConfigError" and "custom_extractor:unnormalized_on_rank1" in msg1 and "expected unit vectors" in msg1

@@ -38,6 +38,7 @@ states are restored.
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import logging
 import math
@@ -439,6 +440,14 @@ class StepTrainer:
                     self.run_dir.rmdir()
                 except OSError:  # someone started a run there meanwhile
                     pass
+        # The DDP wrapper's reducer holds the process group. Left alive past the group (a
+        # failing run's traceback keeps the trainer), it is torn down with the interpreter,
+        # where gloo can abort the process at exit; so it goes first.
+        model = getattr(self, "model", None)
+        if model is not None and D.unwrap(model) is not model:
+            self.model = D.unwrap(model)
+            del model
+            gc.collect()
         D.shutdown_distributed(self.ctx)
 
 
