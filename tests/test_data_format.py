@@ -211,6 +211,16 @@ def test_masks_load_from_png_and_npz_and_bad_files_name_the_record(tmp_path):
     (tmp_path / "m.png").write_bytes(data[: len(data) // 2])
     with pytest.raises(PreparedFormatError, match=r"m\.png"):
         load_mask(tmp_path / "m.png", (48, 64), records)
+    # a photo named as the mask is refused; a black-and-white mask stored as RGB is a mask
+    from PIL import Image
+
+    photo = (np.random.default_rng(1).random((48, 64, 3)) * 255).astype(np.uint8)
+    Image.fromarray(photo).save(tmp_path / "photo.jpg")
+    with pytest.raises(PreparedFormatError, match=r"photo\.jpg is a colour image, not a mask .*field 'object_mask'|"
+                                                  r"field 'object_mask'.*photo\.jpg is a colour image, not a mask"):
+        load_mask(tmp_path / "photo.jpg", (48, 64), records)
+    Image.fromarray(np.repeat(mask[:, :, None].astype(np.uint8) * 255, 3, axis=2)).save(tmp_path / "rgb-mask.png")
+    assert np.array_equal(load_mask(tmp_path / "rgb-mask.png", (48, 64), records), mask)
 
 
 

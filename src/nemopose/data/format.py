@@ -251,6 +251,11 @@ def load_mask(path, expected_size=None, record_file=None, field_name="object_mas
                 mask = np.asarray(data["mask"]).astype(bool)
         else:
             with Image.open(path) as pil:
+                if pil.mode not in ("1", "L", "I", "I;16", "F"):  # colour bands: a mask has black and white only
+                    rgb = np.asarray(pil.convert("RGB"))
+                    if (rgb[..., 0] != rgb[..., 1]).any() or (rgb[..., 1] != rgb[..., 2]).any():
+                        raise PreparedFormatError(where, f"mask {path} is a colour image, not a mask (black = 0, "
+                                                         "object = non-zero); does the field name the photo?", field_name)
                 mask = np.array(pil.convert("L")) > 0
     except NPZ_READ_ERRORS as err:  # PIL's errors are OSError or ValueError too
         if isinstance(err, PreparedFormatError):
