@@ -57,6 +57,27 @@ def test_mesh_overlay_tints_exactly_the_silhouette():
     assert out.min() >= 0 and out.max() <= 1
 
 
+def test_photo_overlay_draws_each_object_where_its_camera_puts_it_on_the_shrunk_photo():
+    from nemopose.eval.figures import OBJECT_COLOURS, photo_overlay
+
+    mesh = cuboid_mesh(torch.tensor([-0.3, -0.5, -0.2]), torch.tensor([0.3, 0.5, 0.2]), target_vertices=100)
+    at = lambda x, y: PascalCamera(torch.tensor([0.6]), torch.tensor([0.3]), torch.tensor([0.1]), torch.tensor([5.0]),  # noqa: E731
+                                   torch.tensor([[x, y]]), 1.0, 3000.0)
+    photo = np.zeros((1500, 2000, 3), dtype=np.uint8)  # black: whatever is drawn shows
+    boxes = [[500.0, 300.0, 1100.0, 900.0], [1300.0, 800.0, 1900.0, 1400.0]]
+    out = photo_overlay(photo, [(mesh, at(800.0, 600.0), boxes[0]), (mesh, at(1600.0, 1100.0), boxes[1])], max_side=1280)
+    assert out.shape == (960, 1280, 3)  # the longer side shrunk to 1280
+    drawn = (out > 0).any(-1)
+    for camera, colour in ((at(800.0 * 0.64, 600.0 * 0.64), OBJECT_COLOURS[0]), (at(1600.0 * 0.64, 1100.0 * 0.64), OBJECT_COLOURS[1])):
+        shrunk = PascalCamera(camera.azimuth, camera.elevation, camera.theta, camera.distance, camera.principal, 1.0, 3000.0 * 0.64)
+        mask = rasterize_mesh(mesh.vertices.double(), mesh.faces, shrunk.to(torch.float64), (960, 1280)).mask[0].numpy()
+        assert mask.sum() > 1000 and drawn[mask].all()
+        tinted = out[mask]
+        assert np.allclose(tinted / tinted.max(axis=1, keepdims=True), np.array(colour) / max(colour), atol=0.02)
+    # the boxes' outlines in the objects' colours, at the shrunk coordinates
+    assert np.allclose(out[192, 320:704], OBJECT_COLOURS[0]) and np.allclose(out[512:896, 1216], OBJECT_COLOURS[1])
+
+
 def test_figures_and_errors_take_a_pose_on_any_device(device):
     from nemopose.eval.metrics import pose_errors
 
@@ -167,7 +188,7 @@ def test_estimate_poses_of_in_memory_images_equals_infer_on_their_files(toy, tmp
     arrays = [np.asarray(im.convert("RGBA")) for im in pil]  # (H, W, 4): the alpha is dropped
     for images in (pil, arrays):
         rows = estimate_poses(model, images, pose_config=config, viewport=records[0].viewport, batch_size=2, device="cpu")
-        assert rows == [dict(image=n, **{k: v for k, v in r.items() if k not in ("file", "overlay")}) for n, r in enumerate(on_files)]
+        assert rows == [dict(image=n, **{k: v for k, v in r.items() if k not in ("file", "overlay", "photo_overlay")}) for n, r in enumerate(on_files)]
     grey = np.asarray(pil[0].convert("L"))
     from nemopose.eval.visualize import _as_rgb
 
@@ -590,6 +611,25 @@ def test_infer_solves_each_of_several_boxes_in_one_image(toy, tmp_path, caplog, 
         err = pose_errors_deg(row, record)
         assert err < 8.0, (row["object"], err)
     assert np.allclose(rows[2]["centre"], np.add(records[0].principal, (20 + W, 10)), atol=4.0)
+    # the whole photo with both objects: named by both rows of two.png, drawn where their boxes are
+    from nemopose.eval.visualize import _photo_camera
+
+    assert [r["photo_overlay"] for r in rows] == [None, "two_poses.png", "two_poses.png"]
+    drawn = np.asarray(Image.open(tmp_path / "out" / "two_poses.png").convert("RGB"))
+    assert drawn.shape == photo.shape and not np.array_equal(drawn, photo)
+    for row in rows[1:]:
+        camera = _photo_camera(row, 2 * half)
+        mesh = model.meshes[row["subtype"]]
+        points = camera.to_pixels(mesh.vertices.double())[0, :, :2].numpy()
+        centre = camera.to_pixels(torch.zeros(1, 3, dtype=torch.float64))[0, 0, :2].numpy()
+        assert np.allclose(centre, row["centre"], atol=1e-6)  # the object centre projects to its centre in the photo
+        x1, y1, x2, y2 = row["box"]
+        # the mesh's extent in the photo is that of the crop's object: about the size of the pasted crop
+        assert points[:, 0].min() > x1 - W and points[:, 0].max() < x2 + W and points[:, 1].min() > y1 - H
+        assert 0.3 * W < np.ptp(points[:, 0]) < 1.5 * W
+        changed = np.abs(drawn.astype(int) - photo.astype(int)).sum(axis=2) > 0
+        inside = changed[int(y1) : int(y2), int(x1) : int(x2)]
+        assert inside.mean() > 0.5  # the mesh covers the middle of its box
     # a rerun solves nothing again and returns the same rows
     lines = (tmp_path / "out" / "poses.jsonl").read_text().count("\n")
     again = infer(model, tmp_path / "photos", tmp_path / "out", pose_config=config, viewport=records[0].viewport, device="cpu",

@@ -679,7 +679,8 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
     Writes OUT/poses.jsonl (one line per object: per image, or per box; angles in radians
     and degrees; subtype is the 0-based mesh index, cad_index - 1) and
     OUT/<stem>_overlay.png per image (<stem>_obj<k>_overlay.png per box of an image with
-    several; at crop resolution). A file that is not a readable image, or a box that
+    several; at crop resolution), and for a boxed image OUT/<stem>_poses.png, the whole
+    photo with every object's mesh. A file that is not a readable image, or a box that
     misses its image, is skipped with a warning (and tried again by a rerun); the command
     then exits with status 1 after solving the others. A rerun into the same OUT solves
     only the objects that are not in poses.jsonl yet.

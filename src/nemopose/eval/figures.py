@@ -27,6 +27,7 @@ from ..geometry import PascalCamera
 __all__ = [
     "OCCLUDER_COLOURS",
     "mesh_overlay",
+    "photo_overlay",
     "occluder_image",
     "loss_landscapes",
     "figure_panels",
@@ -71,6 +72,44 @@ def mesh_overlay(image: np.ndarray, mesh, camera: PascalCamera, colour=(0.2, 0.5
     edge = covered & ~(_erode(covered))
     out[edge] = 0.6 * np.asarray(colour)
     return np.clip(out, 0.0, 1.0)
+
+
+#: Colours of the objects of one photo in :func:`photo_overlay`, in turn.
+OBJECT_COLOURS = ((0.2, 0.55, 1.0), (1.0, 0.45, 0.1), (0.3, 0.8, 0.3), (0.9, 0.2, 0.7), (0.95, 0.85, 0.1), (0.1, 0.8, 0.85))
+
+
+def photo_overlay(photo: np.ndarray, objects, max_side: int = 1280) -> np.ndarray:
+    """A whole photo with every object's mesh at its pose and its box, each object in its
+    own colour (:data:`OBJECT_COLOURS`), scaled down so that its longer side is at most
+    ``max_side`` pixels.
+
+    Args:
+        photo: (h, w, 3) uint8 RGB.
+        objects: ``(mesh, camera, box)`` per object; ``camera`` in the photo's pixels
+            (one pose), ``box`` ``[x1, y1, x2, y2]`` in them, or None.
+    Returns:
+        (H, W, 3) float RGB in [0, 1].
+    """
+    from PIL import Image
+
+    h, w = photo.shape[:2]
+    shrink = min(1.0, max_side / max(h, w))
+    size = (max(1, round(w * shrink)), max(1, round(h * shrink)))
+    out = np.asarray(Image.fromarray(photo).resize(size, Image.Resampling.BILINEAR), dtype=np.float64) / 255.0
+    sx, sy = size[0] / w, size[1] / h  # the rounded size's own scales
+    for k, (mesh, camera, box) in enumerate(objects):
+        colour = OBJECT_COLOURS[k % len(OBJECT_COLOURS)]
+        camera = camera.to("cpu", torch.float64)
+        scaled = PascalCamera(camera.azimuth, camera.elevation, camera.theta, camera.distance,
+                              camera.principal * torch.tensor([sx, sy], dtype=torch.float64), camera.focal, camera.viewport * sx)
+        out = mesh_overlay(out, mesh, scaled, colour=colour)
+        if box is not None:
+            x1, y1, x2, y2 = (int(round(v)) for v in (box[0] * sx, box[1] * sy, box[2] * sx, box[3] * sy))
+            x1, x2 = sorted((min(max(x1, 0), size[0] - 1), min(max(x2, 0), size[0] - 1)))
+            y1, y2 = sorted((min(max(y1, 0), size[1] - 1), min(max(y2, 0), size[1] - 1)))
+            out[y1 : y2 + 1, [x1, x2]] = colour
+            out[[y1, y2], x1 : x2 + 1] = colour
+    return out
 
 
 def _erode(mask: np.ndarray) -> np.ndarray:

@@ -39,7 +39,7 @@ import torch
 
 from ..geometry import PASCAL3D_FOCAL, PASCAL3D_VIEWPORT, PascalCamera
 from .evaluate import EvalError, build_solver
-from .figures import loss_landscapes, mesh_overlay, occluder_image, predicted_offsets_deg, save_panels, save_png
+from .figures import loss_landscapes, mesh_overlay, occluder_image, photo_overlay, predicted_offsets_deg, save_panels, save_png
 
 log = logging.getLogger(__name__)
 
@@ -365,16 +365,25 @@ def image_files(inputs) -> list[Path]:
     return list(files.values())
 
 
-def _overlay_name(stem: str, taken: set[str]) -> str:
-    """``<stem>_overlay.png``, or ``<stem>-2_overlay.png``, ``-3``, ... when that name is
+def _overlay_name(stem: str, taken: set[str], suffix: str = "_overlay.png") -> str:
+    """``<stem><suffix>``, or ``<stem>-2<suffix>``, ``-3``, ... when that name is
     ``taken`` (files that share a stem, ``a/x.jpg`` and ``b/x.png``, must not overwrite
     each other's overlay); the name is added to ``taken``."""
-    name, k = f"{stem}_overlay.png", 1
+    name, k = f"{stem}{suffix}", 1
     while name in taken:
         k += 1
-        name = f"{stem}-{k}_overlay.png"
+        name = f"{stem}-{k}{suffix}"
     taken.add(name)
     return name
+
+
+def _photo_camera(row: dict, object_size: float) -> PascalCamera:
+    """A boxed row's pose as a camera in the original photo's pixels: the crop was the
+    photo scaled by ``object_size / sqrt(box area)`` (:func:`box_crop`), so the viewport
+    shrinks by that scale and the principal point is the row's ``centre``."""
+    x1, y1, x2, y2 = row["box"]
+    scale = object_size / math.sqrt((x2 - x1) * (y2 - y1))
+    return _camera(dict(row, principal=row["centre"]), row["focal"], row["viewport"] / scale)
 
 
 def _read_rgb(path: Path) -> np.ndarray:
@@ -644,6 +653,10 @@ def infer(
                  len(items), "objects" if several else "images", len(todo))
     taken = {row["overlay"] for row in done.values() if row.get("overlay")}  # by earlier runs into out_dir
     names = {}  # (file, object) -> overlay name, given as files are read (an unreadable file takes none)
+    # a boxed photo also gets the whole photo with all its objects: its name, per file, kept by its rows
+    photo_names = {key(row["file"]): row["photo_overlay"] for row in done.values() if row.get("photo_overlay")}
+    taken |= set(photo_names.values())
+    touched = set()  # boxed files with an object solved by this run: their photo overlay is (re)drawn
     H, W = trained.crop_size
     bar = None
     if progress and todo:
@@ -674,6 +687,8 @@ def infer(
             rgb.append(read[path])
             part.append((path, obj, box))
             names[path, obj] = _overlay_name(f"{path.stem}_obj{obj}" if key(path) in several else path.stem, taken)
+            if box is not None and overlays and key(path) not in photo_names:
+                photo_names[key(path)] = _overlay_name(path.stem, taken, "_poses.png")
         if bar is not None:
             bar.update(len(batch) - len(part))
         if not part:
@@ -681,7 +696,8 @@ def infer(
         solved, crops, result = _solve_rgb(trained, solver, rgb, focal, viewport, dev, [box for *_, box in part], size)
         rows = []
         for b, ((path, obj, _), rec) in enumerate(zip(part, solved)):
-            row = dict(file=str(path), object=obj, **rec, overlay=names[path, obj] if overlays else None)
+            row = dict(file=str(path), object=obj, **rec, overlay=names[path, obj] if overlays else None,
+                       photo_overlay=photo_names.get(key(path)) if overlays and rec["box"] is not None else None)
             if overlays:
                 overlay = mesh_overlay(crops[b], trained.meshes[rec["subtype"]], _camera(rec, focal, viewport))
                 occ = occluder_image(result.silhouette[b].numpy(), result.occluder[b].numpy(), (H, W))
@@ -690,10 +706,20 @@ def infer(
         # the overlays exist before their rows: a row on file means that object is finished
         append_rows(poses_file, rows)
         done.update(((key(row["file"]), row["object"]), row) for row in rows)
+        touched.update(key(row["file"]) for row in rows if row["photo_overlay"])
         if bar is not None:
             bar.update(len(part))
     if bar is not None:
         bar.close()
+    for path in files:  # after the batches: a photo's objects may span several
+        name = photo_names.get(key(path))
+        if name is None or not (key(path) in touched or not (out_dir / name).is_file()):
+            continue
+        solved = [done[key(path), obj] for p, obj, _ in items if p == path and (key(path), obj) in done]
+        solved = [row for row in solved if row.get("box") is not None]
+        if solved:
+            objects = [(trained.meshes[row["subtype"]], _photo_camera(row, size), row["box"]) for row in solved]
+            save_png(out_dir / name, photo_overlay(_read_rgb(path), objects))
     missing = [(path, obj) for path, obj, _ in items if (key(path), obj) not in done]
     if missing:
         what = "readable images" + (" (or their box misses them)" if boxes else "")
