@@ -686,8 +686,11 @@ def test_infer_solves_each_of_several_boxes_in_one_image(toy, tmp_path, caplog, 
     result = CliRunner().invoke(main, ["infer", "--checkpoint", str(csv), str(tmp_path / "photos" / "two.png"), "--out",
                                        str(tmp_path / "out3"), "--boxes", str(mixed), "--steps", "0", "--no-overlays"])
     assert result.exit_code == 1, result.output
-    assert "two.png object 0: azimuth" in result.output
+    assert "two.png object 0: azimuth" in result.output and "earlier run" not in result.output
     assert "1 of the 2 objects are not readable images (or their box misses them) and have no pose" in result.output
+    again = CliRunner().invoke(main, ["infer", "--checkpoint", str(csv), str(tmp_path / "photos" / "two.png"), "--out",
+                                      str(tmp_path / "out3"), "--boxes", str(mixed), "--steps", "0", "--no-overlays"])
+    assert "subtype 0 (solved by an earlier run)" in again.output  # a rerun tells the poses it found on file
     # every image said to hold nothing (as `detect` writes it): nothing to solve, and no file claimed
     nothing = tmp_path / "photos" / "nothing.jsonl"
     nothing.write_text('{"file": "two.png", "boxes": [], "scores": [], "labels": []}\n')

@@ -616,6 +616,17 @@ def prepare_objectnet3d_command(root, categories, objects, test_list, **common):
     _run_prepare(prepare_objectnet3d, root, categories, objects=objects, test_list=test_list, **common)
 
 
+def _rows_on_file(poses_file: Path) -> set:
+    """``(resolved file, object)`` of the rows an infer folder holds already (empty when it
+    has none, or a file ``infer`` itself will report on)."""
+    from .eval.evaluate import EvalError, read_predictions
+
+    try:
+        return {(str(Path(r["file"]).resolve()), r.get("object", 0)) for r in read_predictions(poses_file, key="file")}
+    except (EvalError, OSError, TypeError):
+        return set()
+
+
 @main.command("infer")
 @click.option(
     "--checkpoint",
@@ -709,6 +720,7 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
         else:
             boxes = read_boxes(boxes) if boxes is not None else None
         items = infer_items(files, boxes)
+        earlier = _rows_on_file(Path(out_dir) / "poses.jsonl")  # to tell this run's poses from a resumed folder's
         rows = infer(
             checkpoint, files, out_dir, pose_config=_pose_config(**pose), clutter_centers=centers, focal=focal,
             viewport=viewport, batch_size=batch_size, device=device, overlays=overlays, progress=progress,
@@ -718,9 +730,10 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
         raise click.ClickException(str(err)) from None
     several = len(items) != len(files) or any(obj for _, obj, _ in items)
     for row in rows:
+        old = " (solved by an earlier run)" if (str(Path(row["file"]).resolve()), row.get("object", 0)) in earlier else ""
         click.echo(
             f"{row['file']}{' object ' + str(row['object']) if several else ''}: azimuth {row['azimuth_deg']:.1f}, elevation {row['elevation_deg']:.1f}, "
-            f"theta {row['theta_deg']:.1f} deg, distance {row['distance']:.2f}, subtype {row['subtype']}"
+            f"theta {row['theta_deg']:.1f} deg, distance {row['distance']:.2f}, subtype {row['subtype']}{old}"
         )
     if items:
         click.echo(f"wrote {Path(out_dir) / 'poses.jsonl'}")
