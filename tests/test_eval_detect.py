@@ -179,6 +179,8 @@ def test_detect_resumes_repairs_a_torn_line_and_refuses_other_settings(photos, t
         detect_boxes(folder, out, "car", detector=fake, min_score=0.7)
     with pytest.raises(EvalError, match=r"writes JSON lines"):
         detect_boxes(folder, tmp_path / "boxes.csv", "car", detector=fake)
+    with pytest.raises(EvalError, match=r"detector must be one of fasterrcnn_mobilenet_v3_large_320_fpn, .*; got 'yolo'"):
+        detect_boxes(folder, tmp_path / "other.jsonl", "car", detector="yolo")
 
 
 def test_categories_map_to_coco_classes():

@@ -163,6 +163,8 @@ def detect_boxes(
         raise EvalError(f"min_score must be in [0, 1]; got {min_score!r}")
     if max_objects is not None and int(max_objects) < 1:
         raise EvalError(f"max_objects must be at least 1; got {max_objects!r}")
+    if isinstance(detector, str) and detector not in DETECTORS:
+        raise EvalError(f"detector must be one of {', '.join(sorted(DETECTORS))} (or a callable); got {detector!r}")
     classes = coco_classes_for(category, coco_classes)
     names = _coco_names("fasterrcnn_resnet50_fpn_v2")  # the label ids of every COCO_V1 detector
     wanted = {names.index(c) for c in classes}
