@@ -577,7 +577,9 @@ def infer(
     (None: the checkpoint's) and solved on its own; an image without boxes is
     letterboxed whole. A box that does not overlap its image is skipped like an
     unreadable file; boxes of files that are not among the inputs are reported. The
-    overlay of an image's box ``k`` is ``<stem>_obj<k>_overlay.png`` when it has several.
+    overlay of an image's box ``k`` is ``<stem>_obj<k>_overlay.png`` when it has several,
+    and the whole photo with every object's mesh is ``<stem>_poses.png`` (the rows'
+    ``photo_overlay``; :func:`~nemopose.eval.figures.photo_overlay`).
     """
     from ..engine.checkpoint import weights_sha256
     from ..pose import PoseConfig
