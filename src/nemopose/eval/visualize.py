@@ -713,12 +713,15 @@ def infer(
             bar.update(len(part))
     if bar is not None:
         bar.close()
+    objects_of: dict[Path, list[int]] = {}  # each file's object numbers, in order (one pass, not one per photo)
+    for path, obj, _ in items:
+        objects_of.setdefault(path, []).append(obj)
     for path in files:  # after the batches: a photo's objects may span several
         name = photo_names.get(key(path))
         if name is None or not (key(path) in touched or not (out_dir / name).is_file()):
             continue
-        solved = [done[key(path), obj] for p, obj, _ in items if p == path and (key(path), obj) in done]
-        solved = [row for row in solved if row.get("box") is not None]
+        solved = [done.get((key(path), obj)) for obj in objects_of.get(path, [])]
+        solved = [row for row in solved if row is not None and row.get("box") is not None]
         if solved:
             objects = [(trained.meshes[row["subtype"]], _photo_camera(row, size), row["box"]) for row in solved]
             save_png(out_dir / name, photo_overlay(_read_rgb(path), objects))
