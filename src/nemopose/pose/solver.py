@@ -43,9 +43,9 @@ from typing import Sequence
 import torch
 
 from ..geometry import PASCAL3D_FOCAL, PASCAL3D_VIEWPORT, PascalCamera, camera_position, wrap_angle
-from .grid import INIT_GRIDS, class_distance, init_poses
+from .config import PoseConfig, SolverInputError
+from .grid import class_distance, init_poses
 from .objective import (
-    OBJECTIVE_BACKENDS,
     ImageScores,
     MeshSet,
     covered_sum,
@@ -67,58 +67,6 @@ __all__ = [
 
 #: Pre-rendered initial grids kept (one per mesh, principal point and viewport).
 _GRID_CACHE_SIZE = 32
-
-
-class SolverInputError(ValueError):
-    """Inputs of the pose solver have the wrong shape or meaning."""
-
-
-@dataclass(frozen=True)
-class PoseConfig:
-    """Settings of the render-and-compare search (defaults: the published ones)."""
-
-    init_samples: int = 144
-    """Poses of the initial grid scored before refining the best (1, 6, 12, 36, 72, 144)."""
-    steps: int = 300
-    """Adam steps of the refinement (0: return the best initial pose)."""
-    lr: float = 0.05
-    """Adam learning rate at the start."""
-    betas: tuple[float, float] = (0.4, 0.6)
-    """Adam betas."""
-    eps: float = 1e-8
-    """Adam epsilon."""
-    lr_decay: float = 0.2
-    """The learning rate is multiplied by this every ``lr_decay_every`` steps (compounding)."""
-    lr_decay_every: int = 100
-    """Steps between learning-rate decays."""
-    clutter: bool = True
-    """Use the clutter model (False: the paper's "w/o outlier" ablation, loss 1 - mean s_obj)."""
-    translation: bool = False
-    """Also optimise a 2D shift of the principal point (objects not centred in the crop)."""
-    distance: float | None = None
-    """Start distance at focal 1; None: the category's (``grid.CLASS_DISTANCES``)."""
-    batch_size: int = 32
-    """Elements (image x subtype hypotheses) optimised together; memory ~ 4 B * V * h * w each."""
-    backend: str = "auto"
-    """Objective backend: numba (CPU kernel), torch (any device) or auto."""
-    znear: float = 1e-3
-    """Faces with a corner closer than this (feature-pixel depth units = CAD units) are culled."""
-
-    def __post_init__(self):
-        if self.init_samples not in INIT_GRIDS:
-            raise SolverInputError(f"init_samples must be one of {sorted(INIT_GRIDS)}; got {self.init_samples}")
-        if self.steps < 0 or self.lr_decay_every < 1 or self.batch_size < 1:
-            raise SolverInputError("steps must be >= 0, lr_decay_every and batch_size >= 1")
-        if not (0 < self.lr < math.inf and 0 <= self.betas[0] < 1 and 0 <= self.betas[1] < 1 and 0 < self.lr_decay < math.inf):
-            raise SolverInputError(f"bad Adam settings lr={self.lr}, betas={self.betas}, lr_decay={self.lr_decay} (lr: --lr)")
-        if self.distance is not None and not 0 < self.distance < math.inf:
-            raise SolverInputError(f"distance must be positive; got {self.distance}")
-        if self.backend not in OBJECTIVE_BACKENDS:
-            raise SolverInputError(f"backend must be one of {OBJECTIVE_BACKENDS}; got {self.backend!r}")
-
-    def lr_at(self, step: torch.Tensor) -> torch.Tensor:
-        """Learning rate at (E,) step indices: ``lr * lr_decay ** (step // lr_decay_every)``."""
-        return self.lr * self.lr_decay ** torch.div(step, self.lr_decay_every, rounding_mode="floor").to(torch.float64)
 
 
 @dataclass

@@ -1,0 +1,94 @@
+"""Settings of the render-and-compare search (:class:`PoseConfig`).
+
+Each field carries its help text (and, for the fields the command line sets, its option
+name and range) in its metadata, so that ``nemopose evaluate``, ``infer`` and ``visualize``
+generate their pose options from the fields and the two cannot drift apart
+(``cli._pose_options``).
+
+This module is light (no torch import) so that ``nemopose --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import torch
+
+__all__ = ["PoseConfig", "SolverInputError", "INIT_SAMPLES", "BACKENDS"]
+
+#: The initial-grid sizes there are (the keys of :data:`nemopose.pose.grid.INIT_GRIDS`).
+INIT_SAMPLES = (1, 6, 12, 36, 72, 144)
+#: The objective's backends (:data:`nemopose.pose.objective.OBJECTIVE_BACKENDS`).
+BACKENDS = ("auto", "numba", "torch")
+
+
+class SolverInputError(ValueError):
+    """Inputs of the pose solver have the wrong shape or meaning."""
+
+
+def _f(default, help: str, **cli):
+    """A field with its ``help`` text and, for a command-line option, ``flag`` (the
+    option's name; ``--x/--no-x`` for a bool) and its range (``min``, ``min_open``) or
+    ``choices``, in the metadata."""
+    return field(default=default, metadata={"help": help, **cli})
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """Settings of the render-and-compare search (defaults: the published ones)."""
+
+    init_samples: int = _f(
+        144,
+        "Initial poses scored before refining the best (12 azimuths x 4 elevations x 3 thetas = 144).",
+        flag="--init-samples", choices=INIT_SAMPLES,
+    )
+    steps: int = _f(300, "Adam steps of the refinement (0: return the best initial pose).", flag="--steps", min=0)
+    lr: float = _f(0.05, "Adam learning rate at the start (x0.2 every 100 steps).", flag="--lr", min=0, min_open=True)
+    betas: tuple[float, float] = _f((0.4, 0.6), "Adam betas.")
+    eps: float = _f(1e-8, "Adam epsilon.")
+    lr_decay: float = _f(0.2, "The learning rate is multiplied by this every ``lr_decay_every`` steps (compounding).")
+    lr_decay_every: int = _f(100, "Steps between learning-rate decays.")
+    clutter: bool = _f(
+        True, "Use the clutter model (--no-clutter: the paper's 'w/o outlier' ablation, loss 1 - mean s_obj).",
+        flag="--clutter",
+    )
+    clutter_centers: int = _f(
+        1, "Clutter vectors (1: the normalised mean of the clutter bank; more: k-means centres, best per pixel).",
+        flag="--clutter-centers", min=1,
+    )
+    translation: bool = _f(
+        False, "Also optimise a 2D shift of the object centre (for objects not centred in the crop).", flag="--translation"
+    )
+    distance: float | None = _f(None, "Start distance at focal 1; None: the category's (``grid.CLASS_DISTANCES``).")
+    batch_size: int = _f(
+        32, "Pose hypotheses (image x subtype) optimised together; memory about 4 B x vertices x feature cells each.",
+        flag="--solver-batch", min=1,
+    )
+    backend: str = _f(
+        "auto", "Objective kernel: numba (CPU), torch (any device), auto (numba on CPU, torch on CUDA).",
+        flag="--backend", choices=BACKENDS,
+    )
+    znear: float = _f(1e-3, "Faces with a corner closer than this (feature-pixel depth units = CAD units) are culled.")
+
+    def __post_init__(self):
+        if self.init_samples not in INIT_SAMPLES:
+            raise SolverInputError(f"init_samples must be one of {sorted(INIT_SAMPLES)}; got {self.init_samples}")
+        if self.steps < 0 or self.lr_decay_every < 1 or self.batch_size < 1:
+            raise SolverInputError("steps must be >= 0, lr_decay_every and batch_size >= 1")
+        if not (0 < self.lr < math.inf and 0 <= self.betas[0] < 1 and 0 <= self.betas[1] < 1 and 0 < self.lr_decay < math.inf):
+            raise SolverInputError(f"bad Adam settings lr={self.lr}, betas={self.betas}, lr_decay={self.lr_decay} (lr: --lr)")
+        if self.distance is not None and not 0 < self.distance < math.inf:
+            raise SolverInputError(f"distance must be positive; got {self.distance}")
+        if self.backend not in BACKENDS:
+            raise SolverInputError(f"backend must be one of {BACKENDS}; got {self.backend!r}")
+        if isinstance(self.clutter_centers, bool) or not isinstance(self.clutter_centers, int) or self.clutter_centers < 1:
+            raise SolverInputError(f"clutter_centers must be a whole number >= 1; got {self.clutter_centers!r}")
+
+    def lr_at(self, step: torch.Tensor) -> torch.Tensor:
+        """Learning rate at (E,) step indices: ``lr * lr_decay ** (step // lr_decay_every)``."""
+        import torch  # here, not above: the module stays light for the command line's --help
+
+        return self.lr * self.lr_decay ** torch.div(step, self.lr_decay_every, rounding_mode="floor").to(torch.float64)
