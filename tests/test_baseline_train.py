@@ -24,7 +24,7 @@ from nemopose.engine.checkpoint import CheckpointError, list_checkpoints, save_c
 from nemopose.engine.config import ConfigError
 from nemopose.engine.toydata import write_toy_dataset
 from nemopose.engine.trainer import NonFiniteLossError
-from nemopose.eval.evaluate import EvalError, read_predictions
+from nemopose.eval import EvalError, read_predictions
 
 SIZES = {"box": (32, 32), "wide": (32, 64)}
 
@@ -263,13 +263,7 @@ def test_evaluate_writes_predictions_and_metrics_and_resumes(toy, general_runs, 
     path = out / "predictions" / "wide" / "test.classify.jsonl"
     lines = path.read_text().splitlines()
     path.write_text("\n".join(lines[:2]) + "\n")
-    # ... from a settings file of an older nemopose that recorded no device: taken as this run's
-    settings_file = out / "predictions" / "wide" / "settings.json"
-    old_settings = json.loads(settings_file.read_text())
-    assert old_settings.pop("device") == "cpu"
-    settings_file.write_text(json.dumps(old_settings))
     again = CliRunner().invoke(main, args)
-    assert json.loads(settings_file.read_text())["device"] == "cpu"
     assert again.exit_code == 0, again.output
     assert "wide test: predicted 2, already done 2" in again.output and "box test: predicted 0, already done 4" in again.output
     # the same rows again (up to float noise: the refilled images ran in a smaller batch)

@@ -10,7 +10,7 @@ from click.testing import CliRunner
 
 from nemopose.cli import main
 from nemopose.eval.compare import accuracy_difference, compare_evaluations, comparison_markdown, split_errors
-from nemopose.eval.evaluate import EvalError
+from nemopose.eval import EvalError
 
 PI6 = math.pi / 6
 

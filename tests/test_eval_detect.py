@@ -21,8 +21,7 @@ from nemopose.cli import main
 from nemopose.data.format import read_records
 from nemopose.engine.toydata import write_toy_dataset
 from nemopose.eval.detect import COCO_CLASSES, DETECTORS, coco_classes_for, detect_boxes
-from nemopose.eval.evaluate import EvalError
-from nemopose.eval.visualize import infer, read_boxes
+from nemopose.eval import EvalError, infer, read_boxes
 from nemopose.model import PretrainedWeightsUnavailable
 from nemopose.pose import PoseConfig
 
@@ -89,7 +88,7 @@ def _signature(image: torch.Tensor) -> tuple:
 
 
 def _fake(folder, truth) -> FakeDetector:
-    from nemopose.eval.visualize import _read_rgb
+    from nemopose.eval.inference import _read_rgb
 
     by_signature = {}
     for name, box in truth.items():

@@ -24,7 +24,7 @@ from pose_oracle import add_test_splits, oracle_model
 from nemopose.cli import main
 from nemopose.data.format import read_records
 from nemopose.engine.toydata import write_toy_dataset
-from nemopose.eval.evaluate import EvalError, evaluate, merge_shards, read_predictions, shard_indices, write_reports
+from nemopose.eval import EvalError, PredictionFolder, evaluate, merge_shards, read_predictions, shard_indices, write_reports
 from nemopose.pose import PoseConfig
 
 CONFIG = PoseConfig(init_samples=144, steps=60)
@@ -238,11 +238,9 @@ def test_sharded_equals_unsharded(toy, unsharded, tmp_path):
         evaluate(model, toy, tmp_path, splits=("test",), pose_config=replace(CONFIG, steps=5), subtype="all",
                  num_workers=0, device="cpu", rank=1, world_size=2, progress=False)
     # even before any shard has appended a row: shards start on their own
-    from nemopose.eval.evaluate import check_settings, prediction_dir
-
     fresh = tmp_path / "fresh"
-    check_settings(fresh, "box", {"model": "A", "steps": 60})  # what rank 0 wrote as it started
-    assert not list(prediction_dir(fresh, "box").glob("*.jsonl"))
+    PredictionFolder(fresh, "box").check_settings({"model": "A", "steps": 60})  # what rank 0 wrote as it started
+    assert not list(PredictionFolder(fresh, "box").path.glob("*.jsonl"))
     with pytest.raises(EvalError, match=r"fresh/predictions/box/settings.json: .* made with other settings"):
         evaluate(model, toy, fresh, splits=("test",), pose_config=CONFIG, subtype="all", num_workers=0, device="cpu",
                  rank=1, world_size=2, progress=False)
@@ -308,21 +306,20 @@ def test_a_refusal_on_rank0_stops_every_process(toy, unsharded, tmp_path):
 
 
 def _failing_worker(rank, world, port, root, out):
-    import importlib
+    import nemopose.eval.evaluation as evaluation_module
 
-    evaluate_module = importlib.import_module("nemopose.eval.evaluate")  # the package's name `evaluate` is the function
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
     os.environ["NEMOPOSE_DIST_TIMEOUT"] = "0.5"  # a rank left waiting fails in 30 s instead of hanging the test
     torch.set_num_threads(1)
     if rank == 1:  # rank 1 runs out of memory while solving its shard
-        build = evaluate_module.build_solver
+        build = evaluation_module.build_solver
 
         def failing_solver(*args, **kwargs):
             solver = build(*args, **kwargs)
             solver.solve = lambda *a, **k: (_ for _ in ()).throw(RuntimeError("CUDA out of memory"))
             return solver
 
-        evaluate_module.build_solver = failing_solver
+        evaluation_module.build_solver = failing_solver
     try:
         evaluate(oracle_model(root), root, out, splits=("test",), pose_config=CONFIG, batch_size=2, num_workers=0,
                  device="cpu", progress=False)
@@ -362,57 +359,47 @@ def test_cli_evaluate_with_a_trained_checkpoint(tmp_path):
 
 
 def test_check_settings_refuses_any_changed_field_but_the_cosmetic_ones(tmp_path):
-    from nemopose.eval.evaluate import check_settings, prediction_dir
-
     def predicted(out):  # settings hold a folder once it has predictions
-        (prediction_dir(out, "car") / "test.given.jsonl").write_text('{"id": "a"}\n')
+        (PredictionFolder(out, "car").path / "test.given.jsonl").write_text('{"id": "a"}\n')
 
     base = {"model": "A", "checkpoint": "/x/step_1.pt", "steps": 300}
-    check_settings(tmp_path, "car", base)
+    PredictionFolder(tmp_path, "car").check_settings(base)
     predicted(tmp_path)
-    saved = prediction_dir(tmp_path, "car") / "settings.json"
+    saved = PredictionFolder(tmp_path, "car").path / "settings.json"
     # the model name and the checkpoint's path may change, and are updated
-    check_settings(tmp_path, "car", {**base, "model": "B", "checkpoint": "/y/step_1.pt"})
+    PredictionFolder(tmp_path, "car").check_settings({**base, "model": "B", "checkpoint": "/y/step_1.pt"})
     assert json.loads(saved.read_text())["model"] == "B"
     with pytest.raises(EvalError, match="field 'steps': 300 there, 100 now"):
-        check_settings(tmp_path, "car", {**base, "model": "B", "steps": 100})
+        PredictionFolder(tmp_path, "car").check_settings({**base, "model": "B", "steps": 100})
     # a field only one side has is a change too
     with pytest.raises(EvalError, match="field 'lr'"):
-        check_settings(tmp_path, "car", {**base, "model": "B", "lr": 0.05})
+        PredictionFolder(tmp_path, "car").check_settings({**base, "model": "B", "lr": 0.05})
     with pytest.raises(EvalError, match="field 'steps': 300 there, None now"):
-        check_settings(tmp_path, "car", {"model": "B", "checkpoint": "/y/step_1.pt"})
+        PredictionFolder(tmp_path, "car").check_settings({"model": "B", "checkpoint": "/y/step_1.pt"})
     # a nested setting is named by its path, not by the whole dict around it
-    check_settings(tmp_path / "nested", "car", {**base, "pose": {"lr": 0.05, "steps": 300}})
+    PredictionFolder(tmp_path / "nested", "car").check_settings({**base, "pose": {"lr": 0.05, "steps": 300}})
     predicted(tmp_path / "nested")
     with pytest.raises(EvalError, match=r"field 'pose.steps': 300 there, 100 now\)"):
-        check_settings(tmp_path / "nested", "car", {**base, "pose": {"lr": 0.05, "steps": 100}})
+        PredictionFolder(tmp_path / "nested", "car").check_settings({**base, "pose": {"lr": 0.05, "steps": 100}})
 
 
-def test_what_counts_as_predictions_and_older_settings_files(tmp_path, caplog):
-    from nemopose.eval.evaluate import _holds_predictions, check_settings, prediction_dir, prediction_files
+def test_what_counts_as_predictions(tmp_path):
+    from nemopose.eval.store import prediction_files
 
-    folder = prediction_dir(tmp_path, "car")
+    store = PredictionFolder(tmp_path, "car")
+    folder = store.path
     folder.mkdir(parents=True)
     (folder / "test.given.jsonl").write_text("")  # an empty file is no prediction
     (folder / "notes.jsonl").write_text("x\n")  # nor is a file of another name
-    assert not _holds_predictions(folder)
+    assert not store.holds_predictions()
     (folder / "test_L1.all.rank3.jsonl").write_text('{"id": "a"}\n')  # a shard alone is
-    assert _holds_predictions(folder) and _holds_predictions(folder, "test_L1") and not _holds_predictions(folder, "test")
+    assert store.holds_predictions() and store.holds_predictions("test_L1") and not store.holds_predictions("test")
     assert [(f.split, f.mode, f.rank) for f in prediction_files(folder)] == [("test", "given", None), ("test_L1", "all", 3)]
     # a split's name may hold dots: names are read from the right
     (folder / "test.v2.given.rank0.jsonl").write_text('{"id": "a"}\n')
     (folder / "test.v2.given.jsonl").write_text("")
     dotted = [(f.split, f.mode, f.rank) for f in prediction_files(folder) if f.split == "test.v2"]
-    assert dotted == [("test.v2", "given", None), ("test.v2", "given", 0)] and _holds_predictions(folder, "test.v2")
-    # a settings file of an older nemopose, without the solver's device and backend, still resumes
-    old = {"model": "A", "checkpoint": "x.pt", "pose": {"steps": 300}}
-    (folder / "settings.json").write_text(json.dumps(old))
-    caplog.set_level("WARNING", logger="nemopose")
-    check_settings(tmp_path, "car", {**old, "pose": {"steps": 300, "device": "cpu", "backend": "numba"}})
-    assert "older nemopose that did not record pose.device and pose.backend" in caplog.text
-    assert json.loads((folder / "settings.json").read_text())["pose"] == {"steps": 300, "device": "cpu", "backend": "numba"}
-    with pytest.raises(EvalError, match="'pose.backend': 'numba' there, 'torch' now"):
-        check_settings(tmp_path, "car", {**old, "pose": {"steps": 300, "device": "cpu", "backend": "torch"}})
+    assert dotted == [("test.v2", "given", None), ("test.v2", "given", 0)] and store.holds_predictions("test.v2")
 
 
 def test_split_and_category_lists_drop_repeats():
@@ -466,11 +453,9 @@ def test_a_folder_whose_predictions_were_edited_or_lost_their_settings_is_refuse
     with pytest.raises(EvalError, match=r"holds predictions but no settings.json"):
         run(copy)
     # a baseline evaluated into a NeMo folder: the folder's kind is named, not a field of it
-    from nemopose.eval.evaluate import check_settings
-
     with pytest.raises(EvalError, match=r"settings.json: this folder holds predictions of another kind of model "
                                         r"\(render-and-compare \(NeMo\), not classification\)"):
-        check_settings(out, "box", {"model": "Res18-Specific", "method": "classification", "device": "cpu"})
+        PredictionFolder(out, "box").check_settings({"model": "Res18-Specific", "method": "classification", "device": "cpu"})
     # records edited in place since the predictions were made: said so
     from nemopose.data.format import records_path, write_records
 
@@ -539,7 +524,7 @@ def test_a_folders_categories_must_share_their_settings_and_partial_rows_are_nam
 
 
 def test_nemopose_table_puts_several_folders_models_in_one_table(toy, unsharded, tmp_path):
-    from nemopose.eval.evaluate import combined_tables, read_metrics
+    from nemopose.eval import combined_tables, read_metrics
 
     out, _ = unsharded
     baseline = tmp_path / "res18"
@@ -600,14 +585,12 @@ def test_an_empty_split_is_evaluated_with_a_warning(toy, tmp_path, caplog):
 def test_a_refusal_for_another_categorys_settings_writes_nothing(tmp_path):
     """A manual shard (in_use=True) refused because another category differs must not
     leave its own settings.json behind: the corrected rerun would be refused by it."""
-    from nemopose.eval.evaluate import check_settings
-
     bus = tmp_path / "predictions" / "bus"
     bus.mkdir(parents=True)
     (bus / "settings.json").write_text(json.dumps({"model": "NeMo", "pose": {"steps": 5}}))
     (bus / "test.given.jsonl").write_text('{"id": "a"}\n')
     with pytest.raises(EvalError, match=r"bus predictions were made with other settings \(field 'pose.steps': 5 there, 60 now"):
-        check_settings(tmp_path, "box", {"model": "NeMo", "pose": {"steps": 60}}, in_use=True)
+        PredictionFolder(tmp_path, "box").check_settings({"model": "NeMo", "pose": {"steps": 60}}, in_use=True)
     assert not (tmp_path / "predictions" / "box" / "settings.json").exists()
-    check_settings(tmp_path, "box", {"model": "NeMo", "pose": {"steps": 5}}, in_use=True)  # the corrected rerun
+    PredictionFolder(tmp_path, "box").check_settings({"model": "NeMo", "pose": {"steps": 5}}, in_use=True)  # the corrected rerun
     assert json.loads((tmp_path / "predictions" / "box" / "settings.json").read_text())["pose"]["steps"] == 5

@@ -16,10 +16,8 @@ from pose_oracle import add_test_splits, oracle_model
 from nemopose.cli import main
 from nemopose.data.format import read_records
 from nemopose.engine.toydata import write_toy_dataset
-from nemopose.eval.evaluate import EvalError
+from nemopose.eval import EvalError, build_solver, estimate_poses, infer, letterbox, visualize
 from nemopose.eval.figures import OCCLUDER_COLOURS, loss_landscapes, mesh_overlay, occluder_image
-from nemopose.eval.visualize import estimate_poses, infer, letterbox, visualize
-from nemopose.eval.evaluate import build_solver
 from nemopose.geometry import PascalCamera
 from nemopose.mesh import cuboid_mesh
 from nemopose.pose import PoseConfig
@@ -190,7 +188,7 @@ def test_estimate_poses_of_in_memory_images_equals_infer_on_their_files(toy, tmp
         rows = estimate_poses(model, images, pose_config=config, viewport=records[0].viewport, batch_size=2, device="cpu")
         assert rows == [dict(image=n, **{k: v for k, v in r.items() if k not in ("file", "overlay", "photo_overlay")}) for n, r in enumerate(on_files)]
     grey = np.asarray(pil[0].convert("L"))
-    from nemopose.eval.visualize import _as_rgb
+    from nemopose.eval.inference import _as_rgb
 
     assert np.array_equal(_as_rgb(grey, 0), np.repeat(grey[:, :, None], 3, axis=2))  # (H, W): grey
     for bad, needle in ((grey.astype(np.float32), "images\\[1\\]: .*shape \\(128, 128\\) and dtype float32"),
@@ -227,9 +225,8 @@ def test_infer_assumes_the_training_camera_stored_with_the_model(toy, tmp_path):
 
 def _counting_solver(monkeypatch) -> list[int]:
     """Patch infer's solver so that each solve records how many images it was given."""
-    import importlib
+    import nemopose.eval.inference as inference_module
 
-    visualize_module = importlib.import_module("nemopose.eval.visualize")  # the package exports a function of that name
     solved = []
 
     def build(*args, **kwargs):
@@ -238,7 +235,7 @@ def _counting_solver(monkeypatch) -> list[int]:
         solver.solve = lambda features, *a, **k: solved.append(len(features)) or solve(features, *a, **k)
         return solver
 
-    monkeypatch.setattr(visualize_module, "build_solver", build)
+    monkeypatch.setattr(inference_module, "build_solver", build)
     return solved
 
 
@@ -342,16 +339,17 @@ def test_infer_skips_unreadable_files_and_solves_the_rest_of_their_batch(toy, tm
 
 
 def test_infer_command_exits_with_1_when_files_were_skipped(tmp_path, monkeypatch):
-    import importlib
-
-    visualize_module = importlib.import_module("nemopose.eval.visualize")  # the package's `visualize` is the function
+    import nemopose.eval.inference as inference_module
+    from nemopose.eval import InferRows
 
     photos = tmp_path / "photos"
     photos.mkdir()
     for name in ("a.png", "b.png", "c.png"):
         Image.new("RGB", (8, 8)).save(photos / name)
     row = dict(file="", azimuth_deg=1.0, elevation_deg=2.0, theta_deg=3.0, distance=5.0, subtype=0)
-    monkeypatch.setattr(visualize_module, "infer", lambda ckpt, inputs, out, **kw: [dict(row, file=str(photos / "a.png"))])
+    told = dict(objects=3, files=3, by_object=False, boxed=False)  # what infer tells of the three files
+    monkeypatch.setattr(inference_module, "infer", lambda ckpt, inputs, out, **kw: InferRows(
+        [dict(row, file=str(photos / "a.png"))], earlier=[False], **told))
     ckpt = tmp_path / "model.pt"
     ckpt.write_text("x")
     result = CliRunner().invoke(main, ["infer", "--checkpoint", str(ckpt), str(photos), "--out", str(tmp_path / "o")])
@@ -359,14 +357,14 @@ def test_infer_command_exits_with_1_when_files_were_skipped(tmp_path, monkeypatc
     assert "a.png: azimuth 1.0" in result.output
     assert "2 of the 3 files are not readable images and have no pose" in result.output
     # every file solved: status 0
-    every = [dict(row, file=str(photos / n)) for n in ("a.png", "b.png", "c.png")]
-    monkeypatch.setattr(visualize_module, "infer", lambda ckpt, inputs, out, **kw: every)
+    every = InferRows([dict(row, file=str(photos / n)) for n in ("a.png", "b.png", "c.png")], earlier=[False] * 3, **told)
+    monkeypatch.setattr(inference_module, "infer", lambda ckpt, inputs, out, **kw: every)
     result = CliRunner().invoke(main, ["infer", "--checkpoint", str(ckpt), str(photos), "--out", str(tmp_path / "o")])
     assert result.exit_code == 0 and "not readable" not in result.output, result.output
 
 
 def test_unreadable_images_include_decompression_bombs_and_are_summed_up_briefly(toy, tmp_path, monkeypatch, caplog):
-    from nemopose.eval.visualize import _read_rgb
+    from nemopose.eval.inference import _read_rgb
 
     Image.new("RGB", (40, 40)).save(tmp_path / "big.png")
     monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 10)  # PIL refuses images over twice this
@@ -385,7 +383,7 @@ def test_unreadable_images_include_decompression_bombs_and_are_summed_up_briefly
 
 
 def test_infer_reads_photos_upright_by_their_exif_orientation(tmp_path):
-    from nemopose.eval.visualize import _read_rgb
+    from nemopose.eval.inference import _read_rgb
 
     pixels = np.zeros((10, 20, 3), dtype=np.uint8)
     pixels[:, :5] = 255  # a white band at the left of the stored image
@@ -398,8 +396,7 @@ def test_infer_reads_photos_upright_by_their_exif_orientation(tmp_path):
 
 
 def test_infer_scales_16_bit_grey_images_and_lists_the_common_formats(tmp_path, caplog):
-    from nemopose.eval.evaluate import EvalError
-    from nemopose.eval.visualize import _read_rgb, image_files
+    from nemopose.eval.inference import _read_rgb, image_files
 
     grey = (np.arange(4 * 6, dtype=np.uint16).reshape(4, 6) * 2849)  # 0 .. 65527
     Image.fromarray(grey).save(tmp_path / "depth16.png")
@@ -447,13 +444,13 @@ def test_device_cuda_without_cuda_is_a_one_line_error(tmp_path, command):
 
 def test_a_loaded_model_is_solved_where_its_weights_are(toy, monkeypatch):
     from nemopose.engine import distributed
-    from nemopose.eval.visualize import _load_model
+    from nemopose.eval.nemo import load_model
 
     # as if "auto" meant a GPU: a model loaded on the CPU still runs on the CPU
     monkeypatch.setattr(distributed, "resolve_device", lambda name, local_rank=0: torch.device("meta"))
     model = replace(oracle_model(toy), extractor=torch.nn.Conv2d(3, 8, 1))
-    assert _load_model(model, "auto")[1] == torch.device("cpu")
-    assert _load_model(model, "meta")[1] == torch.device("meta")  # asked for: as asked
+    assert load_model(model, "auto")[1] == torch.device("cpu")
+    assert load_model(model, "meta")[1] == torch.device("meta")  # asked for: as asked
 
 
 def _bilinear_reference(image: np.ndarray, size, scale: float, offset) -> np.ndarray:
@@ -474,7 +471,7 @@ def _bilinear_reference(image: np.ndarray, size, scale: float, offset) -> np.nda
 
 
 def test_box_crop_frames_the_box_at_the_training_object_size():
-    from nemopose.eval.visualize import box_crop
+    from nemopose.eval.inference import box_crop
 
     rng = np.random.default_rng(0)
     image = (rng.random((30, 50, 3)) * 255).astype(np.uint8)
@@ -531,7 +528,7 @@ def _photos_of_training_crops(toy, folder: Path, margin=(25, 13)):
 
 def test_infer_crops_around_given_boxes(toy, tmp_path, caplog):
     from nemopose.eval.metrics import pose_errors
-    from nemopose.eval.visualize import read_boxes
+    from nemopose.eval.inference import read_boxes
 
     records, boxes, size = _photos_of_training_crops(toy, tmp_path / "photos")
     # an image without a box is fitted whole: here a training crop itself, which the oracle knows
@@ -612,7 +609,7 @@ def test_infer_solves_each_of_several_boxes_in_one_image(toy, tmp_path, caplog, 
         assert err < 8.0, (row["object"], err)
     assert np.allclose(rows[2]["centre"], np.add(records[0].principal, (20 + W, 10)), atol=4.0)
     # the whole photo with both objects: named by both rows of two.png, drawn where their boxes are
-    from nemopose.eval.visualize import _photo_camera
+    from nemopose.eval.inference import _photo_camera
 
     assert [r["photo_overlay"] for r in rows] == [None, "two_poses.png", "two_poses.png"]
     drawn = np.asarray(Image.open(tmp_path / "out" / "two_poses.png").convert("RGB"))
@@ -649,11 +646,6 @@ def test_infer_solves_each_of_several_boxes_in_one_image(toy, tmp_path, caplog, 
     with pytest.raises(EvalError, match=r"poses.jsonl: .*two.png object 0 was solved with box \[.*\] there, \[.*\] now"):
         infer(model, tmp_path / "photos" / "two.png", tmp_path / "out1", pose_config=quick, device="cpu", boxes=moved,
               overlays=False)
-    # a folder of an earlier version, whose settings hold the whole boxes file's hash, resumes
-    settings_file = tmp_path / "out1" / "infer-settings.json"
-    settings_file.write_text(json.dumps({**json.loads(settings_file.read_text()), "boxes_sha256": "0" * 64}))
-    assert infer(model, tmp_path / "photos" / "two.png", tmp_path / "out1", pose_config=quick, device="cpu", boxes=grown,
-                 overlays=False) == rows1
     # in memory: an entry per image, each one box, several ((K, 4) arrays) or none (K = 0)
     images = [Image.open(tmp_path / "photos" / "two.png"), Image.open(tmp_path / "photos" / "one.png")]
     memory = estimate_poses(model, images, boxes=[np.array([left, right]), np.zeros((0, 4))], pose_config=config,
@@ -679,10 +671,9 @@ def test_infer_solves_each_of_several_boxes_in_one_image(toy, tmp_path, caplog, 
     assert "two.png object 1: box [900.0, 0.0, 999.0, 9.0] does not overlap" in caplog.text
     assert "1 of the 2 objects are not readable images (or their box misses them) and have no pose" in caplog.text
     # the command line (the oracle model in place of a checkpoint file): objects named, status 1 for the skipped one
-    import importlib
+    import nemopose.eval.inference as inference_module
 
-    visualize_module = importlib.import_module("nemopose.eval.visualize")
-    monkeypatch.setattr(visualize_module, "infer", lambda ckpt, inputs, out, **kw: infer(model, inputs, out, **kw))
+    monkeypatch.setattr(inference_module, "infer", lambda ckpt, inputs, out, **kw: infer(model, inputs, out, **kw))
     result = CliRunner().invoke(main, ["infer", "--checkpoint", str(csv), str(tmp_path / "photos" / "two.png"), "--out",
                                        str(tmp_path / "out3"), "--boxes", str(mixed), "--steps", "0", "--no-overlays"])
     assert result.exit_code == 1, result.output
@@ -708,7 +699,7 @@ def pose_errors_deg(row: dict, record) -> float:
 
 
 def test_boxes_files_are_checked_naming_the_line_and_field(toy, tmp_path, caplog):
-    from nemopose.eval.visualize import read_boxes
+    from nemopose.eval.inference import read_boxes
 
     def boxes_file(name, text):
         path = tmp_path / name

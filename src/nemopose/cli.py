@@ -24,7 +24,7 @@ def _user_errors() -> tuple[type[Exception], ...]:
     from .engine.checkpoint import CheckpointError
     from .engine.config import ConfigError
     from .engine.trainer import NonFiniteLossError
-    from .eval.evaluate import EvalError
+    from .eval.store import EvalError
     from .model import BankInputError, PretrainedWeightsUnavailable
     from .pose import SolverInputError
 
@@ -301,58 +301,39 @@ def train_command(run_dir, preset, config_file, resume, **options):
 
 
 # -- nemopose evaluate / infer / visualize (pose helper) --------------------------------------
-_INIT_SAMPLES = ("1", "6", "12", "36", "72", "144")
+
+
+def _pose_fields():
+    """The :class:`~nemopose.pose.PoseConfig` fields the command line sets (those whose
+    metadata names a ``flag``); ``nemopose.pose.config`` imports no torch."""
+    from dataclasses import fields
+
+    from .pose.config import PoseConfig
+
+    return [f for f in fields(PoseConfig) if "flag" in f.metadata]
 
 
 def _pose_options(translation_default: bool):
-    """The render-and-compare settings shared by evaluate, infer and visualize."""
+    """The render-and-compare settings shared by evaluate, infer and visualize: an option
+    per :func:`_pose_fields` field (its help, default and range are the field's; the
+    keyword is ``pose_<field>``: :func:`_pose_config` reads them), and ``--device``."""
+
+    def option(f):
+        meta, default = f.metadata, translation_default if f.name == "translation" else f.default
+        kwargs = dict(default=default, show_default=True, help=meta["help"])
+        if isinstance(default, bool):
+            return click.option(f"{meta['flag']}/--no-{meta['flag'][2:]}", f"pose_{f.name}", **kwargs)
+        if "choices" in meta:
+            kind = click.Choice([str(c) for c in meta["choices"]])
+            kwargs["default"] = str(default)
+        elif isinstance(default, int):
+            kind = click.IntRange(min=meta.get("min"))
+        else:
+            kind = _FiniteFloatRange(min=meta.get("min"), min_open=meta.get("min_open", False))
+        return click.option(meta["flag"], f"pose_{f.name}", type=kind, **kwargs)
 
     def decorate(func):
-        options = [
-            click.option(
-                "--init-samples",
-                type=click.Choice(_INIT_SAMPLES),
-                default="144",
-                show_default=True,
-                help="Initial poses scored before refining the best (12 azimuths x 4 elevations x 3 thetas = 144).",
-            ),
-            click.option("--steps", type=click.IntRange(min=0), default=300, show_default=True, help="Adam steps of the refinement."),
-            click.option(
-                "--lr", type=_FiniteFloatRange(min=0, min_open=True), default=0.05, show_default=True, help="Adam learning rate (x0.2 every 100 steps)."
-            ),
-            click.option(
-                "--clutter/--no-clutter",
-                default=True,
-                show_default=True,
-                help="Use the clutter model (--no-clutter: the paper's 'w/o outlier' ablation).",
-            ),
-            click.option(
-                "--clutter-centers",
-                type=click.IntRange(min=1),
-                default=1,
-                show_default=True,
-                help="Clutter vectors (1: the normalised mean of the clutter bank; more: k-means centres, best per pixel).",
-            ),
-            click.option(
-                "--translation/--no-translation",
-                default=translation_default,
-                show_default=True,
-                help="Also optimise a 2D shift of the object centre (for objects not centred in the crop).",
-            ),
-            click.option(
-                "--solver-batch",
-                type=click.IntRange(min=1),
-                default=32,
-                show_default=True,
-                help="Pose hypotheses (image x subtype) optimised together.",
-            ),
-            click.option(
-                "--backend",
-                type=click.Choice(["auto", "numba", "torch"]),
-                default="auto",
-                show_default=True,
-                help="Objective kernel: numba (CPU), torch (any device), auto (numba on CPU, torch on CUDA).",
-            ),
+        options = [option(f) for f in _pose_fields()] + [
             click.option(
                 "--device",
                 type=click.Choice(["auto", "cpu", "cuda"]),
@@ -361,20 +342,22 @@ def _pose_options(translation_default: bool):
                 help="Where features and poses are computed (auto: CUDA when available).",
             ),
         ]
-        for option in reversed(options):
-            func = option(func)
+        for option_ in reversed(options):
+            func = option_(func)
         return func
 
     return decorate
 
 
-def _pose_config(init_samples, steps, lr, clutter, translation, solver_batch, backend):
+def _pose_config(options: dict):
+    """The :class:`~nemopose.pose.PoseConfig` of a command's :func:`_pose_options` values."""
     from .pose import PoseConfig
 
-    return PoseConfig(
-        init_samples=int(init_samples), steps=steps, lr=lr, clutter=clutter, translation=translation,
-        batch_size=solver_batch, backend=backend,
-    )
+    def value(f):
+        given = options[f"pose_{f.name}"]
+        return type(f.default)(given) if "choices" in f.metadata else given  # a choice comes as text
+
+    return PoseConfig(**{f.name: value(f) for f in _pose_fields()})
 
 
 @main.command("evaluate")
@@ -423,15 +406,14 @@ def evaluate_command(checkpoint, data_root, splits, out_dir, subtype, batch_size
     Several processes: torchrun --nproc_per_node N -m nemopose evaluate ... (images are
     sharded over the processes, rank 0 merges).
     """
-    from .eval.evaluate import evaluate
+    from .eval.evaluation import evaluate
 
     names = _split_names(splits)
-    device, centers = pose.pop("device"), pose.pop("clutter_centers")
+    device = pose.pop("device")
     try:
         summary = evaluate(
-            checkpoint, data_root, out_dir, splits=names, pose_config=_pose_config(**pose), subtype=subtype,
-            clutter_centers=centers, batch_size=batch_size, num_workers=num_workers, device=device,
-            model_name=model_name, progress=progress,
+            checkpoint, data_root, out_dir, splits=names, pose_config=_pose_config(pose), subtype=subtype,
+            batch_size=batch_size, num_workers=num_workers, device=device, model_name=model_name, progress=progress,
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
@@ -616,17 +598,6 @@ def prepare_objectnet3d_command(root, categories, objects, test_list, **common):
     _run_prepare(prepare_objectnet3d, root, categories, objects=objects, test_list=test_list, **common)
 
 
-def _rows_on_file(poses_file: Path) -> set:
-    """``(resolved file, object)`` of the rows an infer folder holds already (empty when it
-    has none, or a file ``infer`` itself will report on)."""
-    from .eval.evaluate import EvalError, read_predictions
-
-    try:
-        return {(str(Path(r["file"]).resolve()), r.get("object", 0)) for r in read_predictions(poses_file, key="file")}
-    except (EvalError, OSError, TypeError):
-        return set()
-
-
 @main.command("infer")
 @click.option(
     "--checkpoint",
@@ -696,10 +667,10 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
     then exits with status 1 after solving the others. A rerun into the same OUT solves
     only the objects that are not in poses.jsonl yet.
     """
-    from .eval.visualize import image_files, infer, infer_items, read_boxes
+    from .eval.inference import infer
 
     _log_info_to_stderr()
-    device, centers = pose.pop("device"), pose.pop("clutter_centers")
+    device = pose.pop("device")
     if object_size is not None and boxes is None and not detect:
         raise click.UsageError("--object-size frames the boxes of --boxes or --detect; give one of them too")
     if detect and boxes is not None:
@@ -707,42 +678,28 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
     if coco_classes and not detect:
         raise click.UsageError("--coco-class chooses what --detect finds; give --detect too")
     try:
-        files = image_files(list(inputs))  # listed once: infer solves these, the status counts these
-        if detect:
-            from .engine.checkpoint import load_for_inference
-            from .engine.distributed import resolve_device
-            from .eval.detect import detect_boxes
-
-            checkpoint = load_for_inference(checkpoint, resolve_device(device))  # loaded once: its category, then infer
-            Path(out_dir).mkdir(parents=True, exist_ok=True)
-            boxes = detect_boxes(files, Path(out_dir) / "detections.jsonl", checkpoint.category, device=device, progress=progress,
-                                 coco_classes=_names([coco_classes]) if coco_classes else None)
-        else:
-            boxes = read_boxes(boxes) if boxes is not None else None
-        items = infer_items(files, boxes)
-        earlier = _rows_on_file(Path(out_dir) / "poses.jsonl")  # to tell this run's poses from a resumed folder's
         rows = infer(
-            checkpoint, files, out_dir, pose_config=_pose_config(**pose), clutter_centers=centers, focal=focal,
-            viewport=viewport, batch_size=batch_size, device=device, overlays=overlays, progress=progress,
-            boxes=boxes, object_size=object_size,
+            checkpoint, list(inputs), out_dir, pose_config=_pose_config(pose), focal=focal, viewport=viewport,
+            batch_size=batch_size, device=device, overlays=overlays, progress=progress, boxes=boxes,
+            object_size=object_size, detect=detect, coco_classes=_names([coco_classes]) if coco_classes else None,
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
-    several = len(items) != len(files) or any(obj for _, obj, _ in items)
-    for row in rows:
-        old = " (solved by an earlier run)" if (str(Path(row["file"]).resolve()), row.get("object", 0)) in earlier else ""
+    for row, earlier in zip(rows, rows.earlier):
         click.echo(
-            f"{row['file']}{' object ' + str(row['object']) if several else ''}: azimuth {row['azimuth_deg']:.1f}, elevation {row['elevation_deg']:.1f}, "
-            f"theta {row['theta_deg']:.1f} deg, distance {row['distance']:.2f}, subtype {row['subtype']}{old}"
+            f"{row['file']}{' object ' + str(row['object']) if rows.by_object else ''}: azimuth {row['azimuth_deg']:.1f}, "
+            f"elevation {row['elevation_deg']:.1f}, theta {row['theta_deg']:.1f} deg, distance {row['distance']:.2f}, "
+            f"subtype {row['subtype']}{' (solved by an earlier run)' if earlier else ''}"
         )
-    if items:
+    if rows.objects:
         click.echo(f"wrote {Path(out_dir) / 'poses.jsonl'}")
     else:
         click.echo("no objects to solve: every image has an empty list of boxes")
-    if len(rows) < len(items):  # the others were named in the warnings
+    if len(rows) < rows.objects:  # the others were named in the warnings
         raise click.ClickException(
-            f"{len(items) - len(rows)} of the {len(items)} {'objects' if several else 'files'} are not readable images"
-            f"{' (or their box misses them)' if boxes else ''} and have no pose (see the warnings above); the others are done"
+            f"{rows.objects - len(rows)} of the {rows.objects} {'objects' if rows.by_object else 'files'} are not readable "
+            f"images{' (or their box misses them)' if rows.boxed else ''} and have no pose (see the warnings above); the "
+            "others are done"
         )
 
 
@@ -833,13 +790,12 @@ def visualize_command(checkpoint, data_root, split, ids, count, out_dir, subtype
     from .eval.visualize import visualize
 
     _log_info_to_stderr()
-    device, centers = pose.pop("device"), pose.pop("clutter_centers")
+    device = pose.pop("device")
     id_list = [i.strip() for i in ids.split(",") if i.strip()] if ids else None
     try:
         paths = visualize(
-            checkpoint, data_root, split, out_dir, ids=id_list, count=count, pose_config=_pose_config(**pose),
-            subtype=subtype, clutter_centers=centers, landscape=landscape, step_deg=landscape_step, device=device,
-            progress=progress,
+            checkpoint, data_root, split, out_dir, ids=id_list, count=count, pose_config=_pose_config(pose),
+            subtype=subtype, landscape=landscape, step_deg=landscape_step, device=device, progress=progress,
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
@@ -1010,7 +966,8 @@ def table_command(eval_dirs, out_file, by_category):
     --out folders) in one table laid out like the paper's Table 1: a row per model, in
     the order given; columns for the occlusion levels that some model has."""
     from .data.format import atomic_write_text
-    from .eval.evaluate import EvalError, combined_tables
+    from .eval.reports import combined_tables
+    from .eval.store import EvalError
 
     try:
         text = combined_tables(list(eval_dirs), by_category=by_category)
@@ -1048,7 +1005,7 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
     import math
 
     from .eval.compare import compare_evaluations, comparison_markdown
-    from .eval.evaluate import EvalError
+    from .eval.store import EvalError
 
     names = None if splits is None else _split_names(splits)
     try:

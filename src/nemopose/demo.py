@@ -279,7 +279,7 @@ def run_demo(
     from .data.synthetic.generate import SynthConfig, SynthCountsMismatch, generate_synthetic
     from .engine.distributed import resolve_device
     from .engine.trainer import train
-    from .eval.evaluate import evaluate
+    from .eval.evaluation import evaluate
     from .eval.visualize import visualize
     from .pose import PoseConfig
 

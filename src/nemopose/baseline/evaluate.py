@@ -1,9 +1,10 @@
 """``nemopose baseline evaluate``: predictions of a trained classifier, and the tables.
 
-The output folder has the layout of ``nemopose evaluate`` (:mod:`nemopose.eval.evaluate`)
-and its metrics and tables are written by the same code
-(:func:`nemopose.eval.evaluate.write_reports`, which uses :mod:`nemopose.eval.metrics`),
-so NeMo and the baselines are measured identically::
+The output folder is a prediction store like ``nemopose evaluate``'s
+(:mod:`nemopose.eval.store`: the same files, checks, resume and merge), and its metrics
+and tables are written by the same code (:func:`nemopose.eval.reports.write_reports`,
+which uses :mod:`nemopose.eval.metrics`), so NeMo and the baselines are measured
+identically::
 
     <out>/predictions/<category>/settings.json               model name, bins, decoding, checkpoint
     <out>/predictions/<category>/<split>.classify.jsonl      one JSON line per image
@@ -23,7 +24,7 @@ the tables list them under the plain model name.
 
 Resumable: lines are appended per batch (flush + fsync) and a rerun skips every image
 whose id is already there; once a split is complete its lines are merged in dataset
-order (:func:`nemopose.eval.evaluate.merge_shards`, atomic). Predictions made with other
+order (:meth:`nemopose.eval.store.PredictionFolder.merge`, atomic). Predictions made with other
 settings (bins, decoding, checkpoint step) are never mixed into one folder.
 
 One process; a forward pass per image is cheap next to NeMo's render-and-compare.
@@ -33,24 +34,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Sequence
 
 import torch
 
-from ..eval.evaluate import (
-    EvalError,
-    append_rows,
-    check_data,
-    check_settings,
-    merge_shards,
-    open_splits,
-    prediction_dir,
-    read_predictions,
-    refuse_foreign_predictions,
-    write_reports,
-)
 from ..eval.metrics import pose_errors
+from ..eval.reports import write_reports
+from ..eval.store import EvalError, PredictionFolder, PredictionLoop, open_splits
 
 __all__ = ["BaselineEvalSummary", "evaluate_baseline", "default_model_name", "PREDICTION_MODE"]
 
@@ -72,11 +64,6 @@ def default_model_name(backbone: str, mode: str, refine: str = "none") -> str:
     """``Res50-Specific``, ``Res18-General``, ... (`` (soft)`` appended for soft decoding)."""
     depth = backbone.replace("resnet", "")
     return f"Res{depth}-{mode.capitalize()}" + (" (soft)" if refine == "soft" else "")
-
-
-def _files(out_dir, category: str, split: str) -> tuple[Path, Path]:
-    folder = prediction_dir(out_dir, category)
-    return folder / f"{split}.{PREDICTION_MODE}.jsonl", folder / f"{split}.{PREDICTION_MODE}.rank0.jsonl"
 
 
 @torch.no_grad()
@@ -151,25 +138,13 @@ def evaluate_baseline(
     Raises:
         EvalError, CheckpointError, PreparedFormatError: the message names the file/field.
     """
-    from torch.utils.data import DataLoader, Subset
-
-    from ..data import collate
-    from ..engine.checkpoint import weights_sha256
     from ..engine.distributed import resolve_device
     from .binning import REFINE_MODES
-    from .checkpoint import find_runs, load_baseline
 
     if refine not in REFINE_MODES:
         raise EvalError(f"refine must be one of {list(REFINE_MODES)}; got {refine!r}")
     dev = resolve_device(device)
-    out_dir = Path(out_dir)
-    runs = [load_baseline(path, dev) for path in find_runs(checkpoint)]
-    owner: dict[str, object] = {}
-    for trained in runs:
-        for cat in trained.categories:
-            if cat in owner:
-                raise EvalError(f"category {cat!r} is covered by two checkpoints: {owner[cat].path} and {trained.path}")
-            owner[cat] = trained
+    owner = _runs_by_category(checkpoint, dev)
     wanted = list(categories) if categories else sorted(owner)
     unknown = [c for c in wanted if c not in owner]
     if unknown:
@@ -179,54 +154,60 @@ def evaluate_baseline(
     plans = []
     for category in wanted:
         trained = owner[category]
-        cfg = trained.config
-        settings = dict(
-            model=model_name or default_model_name(cfg.backbone, trained.mode, refine),
-            method="classification",
-            mode=trained.mode,
-            backbone=cfg.backbone,
-            bins=trained.bins.to_json(),
-            layout=trained.layout.to_json(),
-            refine=refine,
-            checkpoint=str(trained.path),
-            checkpoint_step=trained.step,
-            weights_sha256=weights_sha256(trained.model),  # a retrained run at the same step differs
-            device=dev.type,  # CPU and CUDA round differently: their predictions are not mixed
-        )
+        folder = PredictionFolder(out_dir, category)
         datasets = open_splits(data_root, category, splits, trained.layout.crop_sizes[category], f" of {category!r}")
-        check_settings(out_dir, category, settings)
-        check_data(out_dir, category, datasets)
-        plans.append((category, trained, datasets))
+        folder.check_settings(_settings(trained, refine, model_name, dev))
+        folder.check_data(datasets)
+        plans.append((folder, trained, datasets))
 
     summary = BaselineEvalSummary()
-    for category, trained, datasets in plans:
+    for folder, trained, datasets in plans:
+        loop = PredictionLoop(folder, batch_size=batch_size, num_workers=num_workers, pin_memory=dev.type == "cuda",
+                              progress=progress)
         for split, dataset in zip(splits, datasets):
-            merged, shard = _files(out_dir, category, split)
-            done = {r["id"] for r in read_predictions(merged)} | {r["id"] for r in read_predictions(shard)}
-            ids = [r.id for r in dataset.records]
-            refuse_foreign_predictions(done, ids, merged, dataset.records_file)
-            todo = [i for i, rid in enumerate(ids) if rid not in done]
-            key = f"{category} {split}"
-            summary.skipped[key], summary.solved[key] = len(ids) - len(todo), 0
-            if todo:
-                loader = DataLoader(
-                    Subset(dataset, todo), batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate,
-                    pin_memory=dev.type == "cuda",
-                )
-                bar = None
-                if progress:
-                    from tqdm import tqdm
-
-                    bar = tqdm(total=len(todo), desc=f"{category} {split}", unit="img")
-                for batch in loader:
-                    angles, bins, conf = _predict(trained, batch["image"], category, refine, dev)
-                    rows = _rows(batch, angles, bins, conf, trained, category, split, refine)
-                    append_rows(shard, rows)
-                    summary.solved[key] += len(rows)
-                    if bar is not None:
-                        bar.update(len(rows))
-                if bar is not None:
-                    bar.close()
-            merge_shards(out_dir, category, split, PREDICTION_MODE, ids)
+            predict = partial(_predict_batch, trained=trained, category=folder.category, split=split, refine=refine, device=dev)
+            counts = loop.run(dataset, (PREDICTION_MODE,), predict)[PREDICTION_MODE]
+            summary.solved[f"{folder.category} {split}"], summary.skipped[f"{folder.category} {split}"] = counts
     summary.metrics_file, summary.table_file = write_reports(out_dir)
     return summary
+
+
+def _runs_by_category(checkpoint, device) -> dict:
+    """``{category: TrainedBaseline}`` of the runs under ``checkpoint``; EvalError when two
+    runs cover one category."""
+    from .checkpoint import find_runs, load_baseline
+
+    owner: dict[str, object] = {}
+    for trained in [load_baseline(path, device) for path in find_runs(checkpoint)]:
+        for cat in trained.categories:
+            if cat in owner:
+                raise EvalError(f"category {cat!r} is covered by two checkpoints: {owner[cat].path} and {trained.path}")
+            owner[cat] = trained
+    return owner
+
+
+def _settings(trained, refine: str, model_name: str | None, device) -> dict:
+    """What made a category's predictions (``settings.json``)."""
+    from ..engine.checkpoint import weights_sha256
+
+    cfg = trained.config
+    return dict(
+        model=model_name or default_model_name(cfg.backbone, trained.mode, refine),
+        method="classification",
+        mode=trained.mode,
+        backbone=cfg.backbone,
+        bins=trained.bins.to_json(),
+        layout=trained.layout.to_json(),
+        refine=refine,
+        checkpoint=str(trained.path),
+        checkpoint_step=trained.step,
+        weights_sha256=weights_sha256(trained.model),  # a retrained run at the same step differs
+        device=device.type,  # CPU and CUDA round differently: their predictions are not mixed
+    )
+
+
+def _predict_batch(batch: dict, todo: dict, *, trained, category: str, split: str, refine: str, device):
+    """:data:`~nemopose.eval.store.Predict` for a classifier: one mode, so every image of
+    the batch lacks it (``todo`` lists them all)."""
+    angles, bins, conf = _predict(trained, batch["image"], category, refine, device)
+    yield PREDICTION_MODE, _rows(batch, angles, bins, conf, trained, category, split, refine)

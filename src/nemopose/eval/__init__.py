@@ -1,27 +1,20 @@
-"""Evaluation: pose metrics and tables (``metrics``), the ``evaluate`` run over prepared
-test splits with resumable, shardable prediction files (``evaluate``), paired accuracy
-differences of two evaluated models with bootstrap intervals (``compare``), the paper's
-figure panels (``figures``), ``visualize`` / ``infer`` / ``estimate_poses`` (``visualize``), and
-object boxes for ``infer`` from torchvision's COCO detectors (``detect``).
+"""Evaluation: pose metrics and tables (``metrics``), the prediction store of evaluation
+folders with its resumable, shardable loop (``store``), NeMo's evaluation over prepared
+test splits (``evaluation``; the baseline's is :mod:`nemopose.baseline.evaluate`), the
+reports and tables of evaluation folders (``reports``), paired accuracy differences of two
+evaluated models with bootstrap intervals (``compare``), the paper's figure panels
+(``figures``, ``visualize``), poses of plain images, ``infer`` / ``estimate_poses``
+(``inference``), object boxes for ``infer`` from torchvision's COCO detectors
+(``detect``), and what they share about a trained NeMo model (``nemo``).
 
-The functions ``evaluate`` and ``visualize`` share their modules' names, so
-``import nemopose.eval.evaluate`` gives the function: import what you need from
-``nemopose.eval`` itself (everything below), e.g. ``from nemopose.eval import build_solver``."""
+Import what you need from ``nemopose.eval`` itself (everything below), e.g.
+``from nemopose.eval import build_solver``; the function ``visualize`` hides the module
+of its name (``import nemopose.eval.visualize`` gives the function)."""
 
 from .compare import AccuracyDifference, accuracy_difference, compare_evaluations
 from .detect import detect_boxes
-from .evaluate import (
-    EvalError,
-    EvalSummary,
-    build_solver,
-    combined_tables,
-    evaluate,
-    merge_shards,
-    read_metrics,
-    read_predictions,
-    shard_indices,
-    write_reports,
-)
+from .evaluation import EvalSummary, evaluate
+from .inference import IMAGE_SUFFIXES, InferRows, estimate_poses, infer, letterbox, read_boxes
 from .metrics import (
     LEVEL_SPLITS,
     PoseMetrics,
@@ -32,7 +25,10 @@ from .metrics import (
     summarize,
     table1_markdown,
 )
-from .visualize import IMAGE_SUFFIXES, estimate_poses, infer, letterbox, read_boxes, visualize
+from .nemo import build_solver
+from .reports import combined_tables, read_metrics, write_reports
+from .store import EvalError, PredictionFolder, merge_shards, read_predictions, shard_indices
+from .visualize import visualize
 
 __all__ = [
     "AccuracyDifference",
@@ -48,6 +44,7 @@ __all__ = [
     "table1_markdown",
     "EvalError",
     "EvalSummary",
+    "PredictionFolder",
     "build_solver",
     "evaluate",
     "merge_shards",
@@ -57,6 +54,7 @@ __all__ = [
     "read_metrics",
     "combined_tables",
     "infer",
+    "InferRows",
     "estimate_poses",
     "read_boxes",
     "detect_boxes",

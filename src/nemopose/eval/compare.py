@@ -27,7 +27,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .evaluate import EvalError, prediction_files, read_predictions, rotation_error_of
+from .reports import rotation_error_of
+from .store import EvalError, prediction_files, read_predictions
 
 __all__ = ["AccuracyDifference", "accuracy_difference", "split_errors", "compare_evaluations", "comparison_markdown"]
 

@@ -1,10 +1,10 @@
 """``nemopose detect``: object boxes for ``infer --boxes`` from torchvision's COCO detectors.
 
 ``infer`` frames an object like the training crops only when it knows the object's box
-(:func:`~nemopose.eval.visualize.box_crop`). For photos without boxes, a COCO-trained
+(:func:`~nemopose.eval.inference.box_crop`). For photos without boxes, a COCO-trained
 Faster R-CNN from torchvision finds them: every PASCAL3D+ category is a COCO class
 (:data:`COCO_CLASSES`; another category names its COCO classes itself). The boxes are
-written as the JSON lines :func:`~nemopose.eval.visualize.read_boxes` reads, one line per
+written as the JSON lines :func:`~nemopose.eval.inference.read_boxes` reads, one line per
 image: ``{"file", "boxes", "scores", "labels"}``, best first. An image without detection
 has ``"boxes": []``, and ``infer`` gives it no pose (an image missing from the file would
 be fitted whole).
@@ -21,12 +21,13 @@ from __future__ import annotations
 
 import logging
 import os
+from functools import partial
 from pathlib import Path
 from typing import Callable, Sequence
 
 import torch
 
-from .evaluate import EvalError
+from .store import EvalError, append_rows, check_settings_file
 
 log = logging.getLogger(__name__)
 
@@ -135,7 +136,7 @@ def detect_boxes(
     progress: bool = False,
 ) -> dict[str, list[tuple[float, float, float, float]]]:
     """Detect the objects of ``category`` in plain images and append them to ``out_file``
-    (JSON lines for :func:`~nemopose.eval.visualize.read_boxes`).
+    (JSON lines for :func:`~nemopose.eval.inference.read_boxes`).
 
     Args:
         inputs: image files or folders (as ``infer`` takes them).
@@ -149,15 +150,14 @@ def detect_boxes(
         min_score: the detector's least score to keep a box.
         max_objects: at most this many boxes per image (the best ones; None: all).
     Returns:
-        What :func:`~nemopose.eval.visualize.read_boxes` returns for ``out_file``: per
+        What :func:`~nemopose.eval.inference.read_boxes` returns for ``out_file``: per
         resolved image path its boxes, best first ([] for an image without detection).
     Raises:
         EvalError: a category without COCO class, settings other than those the file
             was made with, or no readable image.
     """
     from ..engine.distributed import resolve_device
-    from .evaluate import append_rows, check_settings_file
-    from .visualize import _read_rgb, image_files, read_boxes
+    from .inference import image_files, read_boxes
 
     if not (0.0 <= float(min_score) <= 1.0):
         raise EvalError(f"min_score must be in [0, 1]; got {min_score!r}")
@@ -167,26 +167,14 @@ def detect_boxes(
         raise EvalError(f"detector must be one of {', '.join(sorted(DETECTORS))} (or a callable); got {detector!r}")
     classes = coco_classes_for(category, coco_classes)
     names = _coco_names("fasterrcnn_resnet50_fpn_v2")  # the label ids of every COCO_V1 detector
-    wanted = {names.index(c) for c in classes}
+    keep = partial(_keep, wanted={names.index(c) for c in classes}, min_score=float(min_score), max_objects=max_objects)
     files = image_files(inputs)
     out_file = Path(out_file)
-    if out_file.suffix.lower() == ".csv":
-        raise EvalError(f"{out_file}: detect writes JSON lines (with scores); give a file name not ending in .csv")
-    out_file.parent.mkdir(parents=True, exist_ok=True)
-    settings_file = out_file.with_name(f"{out_file.stem}.settings.json")
     settings = dict(
         detector=detector if isinstance(detector, str) else getattr(detector, "__name__", repr(detector)),
         coco_classes=list(classes), min_score=float(min_score), max_objects=max_objects,
     )
-    in_use = out_file.is_file() and out_file.stat().st_size > 0
-    check_settings_file(settings_file, settings, cosmetic=(), in_use=in_use)
-    if in_use:
-        append_rows(out_file, [])  # cuts a torn last line, the image a killed run was writing
-    listed = set(read_boxes(out_file)) if out_file.is_file() and out_file.stat().st_size > 0 else set()
-    todo = [path for path in files if str(path.resolve()) not in listed]
-    if len(todo) < len(files):
-        log.info("%s lists %d of these %d images already; detecting in the other %d", out_file, len(files) - len(todo),
-                 len(files), len(todo))
+    todo = _images_to_do(out_file, files, settings)
     dev = resolve_device(device) if isinstance(device, str) else torch.device(device)
     net = build_detector(detector, dev, progress) if isinstance(detector, str) and todo else detector
     bar = None
@@ -196,27 +184,7 @@ def detect_boxes(
         bar = tqdm(total=len(todo), desc="detect", unit="img")
     unreadable = []
     for start in range(0, len(todo), batch_size):
-        part, images = [], []
-        for path in todo[start : start + batch_size]:
-            try:
-                rgb = _read_rgb(path)
-            except EvalError as err:
-                log.warning("skipped %s", err)
-                unreadable.append(path)
-                continue
-            part.append(path)
-            images.append(torch.from_numpy(rgb).permute(2, 0, 1).float().div(255).to(dev))
-        if part:
-            with torch.no_grad():
-                outputs = net(images)
-            rows = []
-            for path, output in zip(part, outputs):
-                # relative to the boxes file's folder, as read_boxes takes it: the two can move together
-                name = os.path.relpath(path.resolve(), out_file.parent.resolve())
-                found = _keep(output, wanted, float(min_score), max_objects)
-                rows.append(dict(file=name, boxes=[f[0] for f in found], scores=[f[1] for f in found],
-                                 labels=[names[f[2]] for f in found]))
-            append_rows(out_file, rows)
+        unreadable += _detect_batch(todo[start : start + batch_size], net, dev, keep, names, out_file)
         if bar is not None:
             bar.update(len(todo[start : start + batch_size]))
     if bar is not None:
@@ -228,3 +196,52 @@ def detect_boxes(
                     ", ".join(map(str, unreadable[:5])) + (" ..." if len(unreadable) > 5 else ""))
     return read_boxes(out_file) if out_file.is_file() and out_file.stat().st_size > 0 else {}
 
+
+def _images_to_do(out_file: Path, files: Sequence[Path], settings: dict) -> list[Path]:
+    """The ``files`` that the boxes file ``out_file`` does not list yet, after refusing
+    other ``settings`` than those of ``<stem>.settings.json`` beside it (written when new)."""
+    from .inference import read_boxes
+
+    if out_file.suffix.lower() == ".csv":
+        raise EvalError(f"{out_file}: detect writes JSON lines (with scores); give a file name not ending in .csv")
+    out_file.parent.mkdir(parents=True, exist_ok=True)
+    in_use = out_file.is_file() and out_file.stat().st_size > 0
+    check_settings_file(out_file.with_name(f"{out_file.stem}.settings.json"), settings, cosmetic=(), in_use=in_use)
+    if in_use:
+        append_rows(out_file, [])  # cuts a torn last line, the image a killed run was writing
+    listed = set(read_boxes(out_file)) if out_file.is_file() and out_file.stat().st_size > 0 else set()
+    todo = [path for path in files if str(path.resolve()) not in listed]
+    if len(todo) < len(files):
+        log.info("%s lists %d of these %d images already; detecting in the other %d", out_file, len(files) - len(todo),
+                 len(files), len(todo))
+    return todo
+
+
+def _detect_batch(paths: Sequence[Path], net, device, keep: Callable, names: Sequence[str], out_file: Path) -> list[Path]:
+    """Detect in one batch of image files and append their lines to ``out_file`` (``keep``:
+    an output's boxes to keep, :func:`_keep`; ``names``: COCO's class names by label id).
+    Returns the files that are not readable images (skipped with a warning)."""
+    from .inference import _read_rgb
+
+    part, images, unreadable = [], [], []
+    for path in paths:
+        try:
+            rgb = _read_rgb(path)
+        except EvalError as err:
+            log.warning("skipped %s", err)
+            unreadable.append(path)
+            continue
+        part.append(path)
+        images.append(torch.from_numpy(rgb).permute(2, 0, 1).float().div(255).to(device))
+    if part:
+        with torch.no_grad():
+            outputs = net(images)
+        rows = []
+        for path, output in zip(part, outputs):
+            # relative to the boxes file's folder, as read_boxes takes it: the two can move together
+            name = os.path.relpath(path.resolve(), out_file.parent.resolve())
+            found = keep(output)
+            rows.append(dict(file=name, boxes=[f[0] for f in found], scores=[f[1] for f in found],
+                             labels=[names[f[2]] for f in found]))
+        append_rows(out_file, rows)
+    return unreadable
