@@ -686,20 +686,22 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
     for row, earlier in zip(rows, rows.earlier):
+        name = f"{row['file']} object {row['object']}" if rows.by_object else row["file"]
         click.echo(
-            f"{row['file']}{' object ' + str(row['object']) if rows.by_object else ''}: azimuth {row['azimuth_deg']:.1f}, "
-            f"elevation {row['elevation_deg']:.1f}, theta {row['theta_deg']:.1f} deg, distance {row['distance']:.2f}, "
-            f"subtype {row['subtype']}{' (solved by an earlier run)' if earlier else ''}"
+            f"{name}: azimuth {row['azimuth_deg']:.1f}, elevation {row['elevation_deg']:.1f}, "
+            f"theta {row['theta_deg']:.1f} deg, distance {row['distance']:.2f}, subtype {row['subtype']}"
+            + (" (solved by an earlier run)" if earlier else "")
         )
     if rows.objects:
         click.echo(f"wrote {Path(out_dir) / 'poses.jsonl'}")
     else:
         click.echo("no objects to solve: every image has an empty list of boxes")
     if len(rows) < rows.objects:  # the others were named in the warnings
+        what = "objects" if rows.by_object else "files"
         raise click.ClickException(
-            f"{rows.objects - len(rows)} of the {rows.objects} {'objects' if rows.by_object else 'files'} are not readable "
-            f"images{' (or their box misses them)' if rows.boxed else ''} and have no pose (see the warnings above); the "
-            "others are done"
+            f"{rows.objects - len(rows)} of the {rows.objects} {what} are not readable images"
+            f"{' (or their box misses them)' if rows.boxed else ''} and have no pose (see the warnings above); "
+            "the others are done"
         )
 
 

@@ -52,7 +52,9 @@ COCO_CLASSES: dict[str, tuple[str, ...]] = {
 #: ``--detector`` -> (torchvision builder, weights); the 320 variant is the fast one for CPUs.
 DETECTORS = {
     "fasterrcnn_resnet50_fpn_v2": ("fasterrcnn_resnet50_fpn_v2", "FasterRCNN_ResNet50_FPN_V2_Weights"),
-    "fasterrcnn_mobilenet_v3_large_fpn": ("fasterrcnn_mobilenet_v3_large_fpn", "FasterRCNN_MobileNet_V3_Large_FPN_Weights"),
+    "fasterrcnn_mobilenet_v3_large_fpn": (
+        "fasterrcnn_mobilenet_v3_large_fpn", "FasterRCNN_MobileNet_V3_Large_FPN_Weights",
+    ),
     "fasterrcnn_mobilenet_v3_large_320_fpn": (
         "fasterrcnn_mobilenet_v3_large_320_fpn", "FasterRCNN_MobileNet_V3_Large_320_FPN_Weights",
     ),
@@ -101,12 +103,15 @@ def build_detector(name: str, device, progress: bool = False):
     builder, weights_enum = DETECTORS[name]
     weights = getattr(tvd, weights_enum).COCO_V1
     net = getattr(tvd, builder)(weights=None, weights_backbone=None, num_classes=len(weights.meta["categories"]))
-    net = load_torchvision_weights(net, weights, f"the COCO weights of {name}", "or give the boxes to infer --boxes yourself.",
-                                   progress)
+    net = load_torchvision_weights(
+        net, weights, f"the COCO weights of {name}", "or give the boxes to infer --boxes yourself.", progress
+    )
     return net.eval().to(device)
 
 
-def _keep(output: dict, wanted: set[int], min_score: float, max_objects: int | None) -> list[tuple[list[float], float, int]]:
+def _keep(
+    output: dict, wanted: set[int], min_score: float, max_objects: int | None
+) -> list[tuple[list[float], float, int]]:
     """One image's detections of the ``wanted`` label ids scoring at least ``min_score``,
     an object seen as two classes once, best first, at most ``max_objects``:
     ``[(box, score, label id), ...]``."""
@@ -217,7 +222,9 @@ def _images_to_do(out_file: Path, files: Sequence[Path], settings: dict) -> list
     return todo
 
 
-def _detect_batch(paths: Sequence[Path], net, device, keep: Callable, names: Sequence[str], out_file: Path) -> list[Path]:
+def _detect_batch(
+    paths: Sequence[Path], net, device, keep: Callable, names: Sequence[str], out_file: Path
+) -> list[Path]:
     """Detect in one batch of image files and append their lines to ``out_file`` (``keep``:
     an output's boxes to keep, :func:`_keep`; ``names``: COCO's class names by label id).
     Returns the files that are not readable images (skipped with a warning)."""

@@ -158,7 +158,8 @@ def _settings(trained, solver, model_name: str | None) -> dict:
         clutter_centers=solver.config.clutter_centers,
         checkpoint=str(trained.path),
         checkpoint_step=trained.step,
-        weights_sha256=weights_sha256(trained.extractor, trained.mesh_model),  # a retrained run at the same step differs
+        # a retrained run at the same step differs
+        weights_sha256=weights_sha256(trained.extractor, trained.mesh_model),
     )
 
 
@@ -198,7 +199,8 @@ def _rows(batch: dict, result, split: str, mode: str, category: str, gt_sub: tor
         row = dict(id=batch["id"][b], category=category, split=split, level=int(batch["level"][b]), mode=mode, **rec)
         row.update(
             gt_azimuth=float(gt[0][b]), gt_elevation=float(gt[1][b]), gt_theta=float(gt[2][b]),
-            gt_distance=float(batch["distance"][b]), gt_subtype=int(gt_sub[b]), error=error, error_deg=math.degrees(error),
+            gt_distance=float(batch["distance"][b]), gt_subtype=int(gt_sub[b]), error=error,
+            error_deg=math.degrees(error),
         )
         rows.append(row)
     return rows

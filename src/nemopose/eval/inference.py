@@ -138,7 +138,9 @@ def box_crop(image: np.ndarray, box, size: tuple[int, int], object_size: float):
             max(0.0, (cx0 - x0) / scale), max(0.0, (cy0 - y0) / scale),
             min(float(w), (cx1 - x0) / scale), min(float(h), (cy1 - y0) / scale),
         )  # fmt: skip
-        resized = Image.fromarray(image).resize((cx1 - cx0, cy1 - cy0), Image.Resampling.BILINEAR, box=source, reducing_gap=2.0)
+        resized = Image.fromarray(image).resize(
+            (cx1 - cx0, cy1 - cy0), Image.Resampling.BILINEAR, box=source, reducing_gap=2.0
+        )
         out[cy0:cy1, cx0:cx1] = np.asarray(resized) / 255.0
     return out, scale, (x0, y0)
 
@@ -189,7 +191,10 @@ def read_boxes(path) -> dict[str, list[tuple[float, float, float, float]]]:
             if "box" in obj:
                 entries.append((line, obj["file"], obj["box"], "field 'box'"))
             elif not isinstance(obj["boxes"], list):
-                raise EvalError(f"{path} line {line}: field 'boxes': expected a list of boxes [x1, y1, x2, y2]; got {obj['boxes']!r}")
+                raise EvalError(
+                    f"{path} line {line}: field 'boxes': expected a list of boxes [x1, y1, x2, y2]; "
+                    f"got {obj['boxes']!r}"
+                )
             else:
                 entries.append((line, obj["file"], None, ""))
                 entries += [(line, obj["file"], box, f"field 'boxes'[{k}]") for k, box in enumerate(obj["boxes"])]
@@ -224,7 +229,10 @@ def _boxes_of(entry, where: str) -> list[tuple[float, float, float, float]]:
         several = list(entry)  # also [] : no object in this image (a box of 0-d tensors is one box)
     else:
         return [_check_box(entry, where)]
-    return [_check_box(b.tolist() if isinstance(b, (np.ndarray, torch.Tensor)) else b, f"{where}[{k}]") for k, b in enumerate(several)]
+    return [
+        _check_box(b.tolist() if isinstance(b, (np.ndarray, torch.Tensor)) else b, f"{where}[{k}]")
+        for k, b in enumerate(several)
+    ]
 
 
 def infer_items(files: Sequence[Path], boxes: dict | None) -> list[tuple[Path, int, tuple | None]]:
@@ -259,8 +267,8 @@ def image_files(inputs) -> list[Path]:
             found = [q for q in entries if q.suffix.lower() in IMAGE_SUFFIXES]
             others = [q.name for q in entries if q.suffix.lower() not in IMAGE_SUFFIXES and not q.name.startswith(".")]
             if others:  # name them: a photo saved as .jfif or .heic would otherwise vanish unnoticed
-                log.info("%s: left out %d files without an image suffix (%s): %s", p, len(others), " ".join(IMAGE_SUFFIXES),
-                         ", ".join(others[:5]) + (" ..." if len(others) > 5 else ""))
+                log.info("%s: left out %d files without an image suffix (%s): %s", p, len(others),
+                         " ".join(IMAGE_SUFFIXES), ", ".join(others[:5]) + (" ..." if len(others) > 5 else ""))
         elif p.is_file():
             found = [p]
         else:
@@ -317,9 +325,12 @@ def _as_rgb(image, index: int) -> np.ndarray:
     if isinstance(image, Image.Image):
         return rgb_array(ImageOps.exif_transpose(image))
     array = np.asarray(image) if isinstance(image, np.ndarray) else None
-    if array is None or array.dtype != np.uint8 or not (array.ndim == 2 or (array.ndim == 3 and array.shape[2] in (3, 4))):
+    shaped = array is not None and (array.ndim == 2 or (array.ndim == 3 and array.shape[2] in (3, 4)))
+    if not shaped or array.dtype != np.uint8:
         got = f"an array of shape {array.shape} and dtype {array.dtype}" if array is not None else type(image).__name__
-        raise EvalError(f"images[{index}]: expected a PIL image or a uint8 array (H, W), (H, W, 3) or (H, W, 4); got {got}")
+        raise EvalError(
+            f"images[{index}]: expected a PIL image or a uint8 array (H, W), (H, W, 3) or (H, W, 4); got {got}"
+        )
     if array.ndim == 2:
         return np.repeat(array[:, :, None], 3, axis=2)
     return np.ascontiguousarray(array[:, :, :3])
@@ -549,7 +560,6 @@ def infer(
     """
     from ..pose import PoseConfig
 
-    pose_config = pose_config or PoseConfig(translation=True)
     if detect and boxes is not None:
         raise EvalError("detect finds the boxes that boxes gives; give one of them")
     files = image_files(inputs)
@@ -557,26 +567,28 @@ def infer(
     trained, dev = load_model(checkpoint, device)
     out_dir = Path(out_dir)
     if detect:
-        from .detect import detect_boxes
-
-        out_dir.mkdir(parents=True, exist_ok=True)
-        boxes = detect_boxes(files, out_dir / "detections.jsonl", trained.category, coco_classes=coco_classes, device=dev,
-                             progress=progress)
+        boxes = _detect(files, out_dir, trained, dev, coco_classes, progress)
     framing = Framing.of(trained, focal, viewport, object_size, boxed=bool(boxes))
     out_dir.mkdir(parents=True, exist_ok=True)
-    solver = build_solver(trained, pose_config, dev)
+    solver = build_solver(trained, pose_config or PoseConfig(translation=True), dev)
     _check_infer_settings(out_dir, trained, solver, framing, overlays, boxed=bool(boxes))
-    if boxes:
-        _report_boxes(boxes, files)
+    _report_boxes(boxes, files)
     plan = _ResumePlan.of(out_dir / "poses.jsonl", files, boxes)
     names = _OverlayNames(plan.done.values())
     run = _PhotoRun(trained, solver, framing, dev, out_dir, overlays)
     touched = run.solve(plan, names, batch_size, progress)
     run.draw_photos(plan, names, touched, files)
-    rows = plan.finished(files, boxed=bool(boxes))
-    by_object = len(plan.items) != len(files) or any(obj for _, obj, _ in plan.items)
-    return InferRows(rows, earlier=[(_key(r["file"]), r.get("object", 0)) in plan.earlier for r in rows],
-                     objects=len(plan.items), files=len(files), by_object=by_object, boxed=bool(boxes))
+    return plan.finished(files, boxed=bool(boxes))
+
+
+def _detect(files: Sequence[Path], out_dir: Path, trained, device, coco_classes, progress: bool) -> dict:
+    """``infer(detect=True)``'s boxes: :func:`~nemopose.eval.detect.detect_boxes` for the
+    model's category, into ``out_dir/detections.jsonl``."""
+    from .detect import detect_boxes
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return detect_boxes(files, out_dir / "detections.jsonl", trained.category, coco_classes=coco_classes, device=device,
+                        progress=progress)
 
 
 def _boxes_by_file(boxes) -> dict[str, list[tuple[float, float, float, float]]]:
@@ -593,9 +605,11 @@ def _boxes_by_file(boxes) -> dict[str, list[tuple[float, float, float, float]]]:
     return by_file
 
 
-def _report_boxes(boxes: dict, files: Sequence[Path]) -> None:
-    """Say how the boxes meet the inputs: EvalError when no input has one (a path taken
-    from the wrong folder); a warning for boxes of files that are not inputs."""
+def _report_boxes(boxes: dict | None, files: Sequence[Path]) -> None:
+    """Say how the boxes (if any) meet the inputs: EvalError when no input has one (a path
+    taken from the wrong folder); a warning for boxes of files that are not inputs."""
+    if not boxes:
+        return
     inputs_known = {_key(path) for path in files}
     unmatched = [f for f in boxes if f not in inputs_known]
     if len(unmatched) == len(boxes):
@@ -604,8 +618,8 @@ def _report_boxes(boxes: dict, files: Sequence[Path]) -> None:
             f"first input: {_key(files[0])}); a relative path in a boxes file is taken from that file's folder"
         )
     if unmatched:
-        log.warning("%d of the %d files that have boxes are not among the inputs (first: %s)", len(unmatched), len(boxes),
-                    unmatched[0])
+        log.warning("%d of the %d files that have boxes are not among the inputs (first: %s)", len(unmatched),
+                    len(boxes), unmatched[0])
     without = sum(_key(path) not in boxes for path in files)
     if without:
         log.info("%d of the %d images have no box: they are fitted into the crop whole", without, len(files))
@@ -623,7 +637,8 @@ def _check_infer_settings(out_dir: Path, trained, solver, framing: Framing, over
         checkpoint=str(trained.path), checkpoint_step=trained.step, category=trained.category,
         mesh_type=trained.mesh_type, pose=pose_settings_json(solver), clutter_centers=solver.config.clutter_centers,
         focal=framing.focal, viewport=framing.viewport, overlays=overlays,
-        weights_sha256=weights_sha256(trained.extractor, trained.mesh_model),  # a retrained run at the same step differs
+        # a retrained run at the same step differs
+        weights_sha256=weights_sha256(trained.extractor, trained.mesh_model),
     )
     if boxed:  # recorded only when given, so a folder made without boxes resumes without
         settings.update(object_size=framing.object_size)
@@ -663,9 +678,10 @@ class _ResumePlan:
         for path, obj, box in items:
             row = done.get((_key(path), obj))
             if row is not None and row.get("box") != (list(box) if box is not None else None):
+                now = list(box) if box is not None else None
                 raise EvalError(
-                    f"{poses_file}: {plan.label(path, obj)} was solved with box {row.get('box')} there, "
-                    f"{list(box) if box is not None else None} now; use another --out, or delete its line to solve it again"
+                    f"{poses_file}: {plan.label(path, obj)} was solved with box {row.get('box')} there, {now} now; "
+                    "use another --out, or delete its line to solve it again"
                 )
         plan.todo = [(path, obj, box) for path, obj, box in items if (_key(path), obj) not in done]
         if len(plan.todo) < len(items):
@@ -677,7 +693,7 @@ class _ResumePlan:
         """How messages name an object: its file, and its number in a file of several."""
         return f"{path} object {obj}" if _key(path) in self.several else str(path)
 
-    def finished(self, files: Sequence[Path], *, boxed: bool) -> list[dict]:
+    def finished(self, files: Sequence[Path], *, boxed: bool) -> InferRows:
         """The rows of the objects that have one, in input order, after saying which have
         none (a warning; EvalError when none has)."""
         missing = [(path, obj) for path, obj, _ in self.items if (_key(path), obj) not in self.done]
@@ -687,9 +703,14 @@ class _ResumePlan:
             if len(missing) == len(self.items):
                 raise EvalError(f"none of the {len(self.items)} input {noun} got a pose: they are not {what} (first: "
                                 f"{self.label(*missing[0])})")
-            listed = ", ".join(self.label(*m) for m in missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
-            log.warning("%d of the %d %s are not %s and have no pose: %s", len(missing), len(self.items), noun, what, listed)
-        return [self.done[_key(path), obj] for path, obj, _ in self.items if (_key(path), obj) in self.done]
+            listed = ", ".join(self.label(*m) for m in missing[:5])
+            listed += f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+            log.warning("%d of the %d %s are not %s and have no pose: %s", len(missing), len(self.items), noun, what,
+                        listed)
+        keys = [(_key(path), obj) for path, obj, _ in self.items if (_key(path), obj) in self.done]
+        by_object = len(self.items) != len(files) or any(obj for _, obj, _ in self.items)
+        return InferRows([self.done[k] for k in keys], earlier=[k in self.earlier for k in keys],
+                         objects=len(self.items), files=len(files), by_object=by_object, boxed=boxed)
 
 
 class _OverlayNames:
@@ -706,7 +727,8 @@ class _OverlayNames:
 
     def name(self, plan: _ResumePlan, path: Path, obj: int, boxed: bool, photos: bool) -> None:
         """Name the overlays of an object about to be solved (``photos``: also its photo's)."""
-        self.crop[path, obj] = _overlay_name(f"{path.stem}_obj{obj}" if _key(path) in plan.several else path.stem, self.taken)
+        stem = f"{path.stem}_obj{obj}" if _key(path) in plan.several else path.stem
+        self.crop[path, obj] = _overlay_name(stem, self.taken)
         if boxed and photos and _key(path) not in self.photo:
             self.photo[_key(path)] = _overlay_name(path.stem, self.taken, "_poses.png")
 
@@ -778,7 +800,8 @@ class _PhotoRun:
 
     def _solve_batch(self, rgb: list, part: list, names: _OverlayNames) -> list[dict]:
         """The rows of one batch's objects ``part`` (images ``rgb``), their crop overlays saved."""
-        solved, crops, result = _solve_rgb(self.trained, self.solver, rgb, self.framing, self.device, [box for *_, box in part])
+        boxes = [box for *_, box in part]
+        solved, crops, result = _solve_rgb(self.trained, self.solver, rgb, self.framing, self.device, boxes)
         rows = []
         for b, ((path, obj, _), rec) in enumerate(zip(part, solved)):
             row = dict(file=str(path), object=obj, **rec, overlay=names.crop[path, obj] if self.overlays else None,
@@ -786,7 +809,8 @@ class _PhotoRun:
             if self.overlays:
                 mesh = self.trained.meshes[rec["subtype"]]
                 overlay = mesh_overlay(crops[b], mesh, row_camera(rec, self.framing.focal, self.framing.viewport))
-                occ = occluder_image(result.silhouette[b].numpy(), result.occluder[b].numpy(), tuple(self.trained.crop_size))
+                occ = occluder_image(result.silhouette[b].numpy(), result.occluder[b].numpy(),
+                                     tuple(self.trained.crop_size))
                 save_png(self.out_dir / names.crop[path, obj], np.concatenate([overlay, occ], axis=1))
             rows.append(row)
         return rows
@@ -804,6 +828,7 @@ class _PhotoRun:
             solved = [plan.done.get((_key(path), obj)) for obj in objects_of.get(path, [])]
             solved = [row for row in solved if row is not None and row.get("box") is not None]
             if solved:
-                objects = [(self.trained.meshes[row["subtype"]], _photo_camera(row, self.framing.object_size), row["box"])
-                           for row in solved]
+                size = self.framing.object_size
+                meshes = self.trained.meshes
+                objects = [(meshes[row["subtype"]], _photo_camera(row, size), row["box"]) for row in solved]
                 save_png(self.out_dir / name, photo_overlay(_read_rgb(path), objects))

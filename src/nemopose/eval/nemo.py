@@ -23,7 +23,8 @@ def load_model(checkpoint, device):
     from ..engine.distributed import resolve_device
 
     if isinstance(checkpoint, TrainedNeMo) and device == "auto":
-        weights = next(iter(checkpoint.extractor.parameters()), None) if hasattr(checkpoint.extractor, "parameters") else None
+        extractor = checkpoint.extractor
+        weights = next(iter(extractor.parameters()), None) if hasattr(extractor, "parameters") else None
         return checkpoint, weights.device if weights is not None else torch.device("cpu")
     dev = resolve_device(device) if isinstance(device, str) else torch.device(device)
     trained = checkpoint if isinstance(checkpoint, TrainedNeMo) else load_for_inference(checkpoint, dev)

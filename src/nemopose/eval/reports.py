@@ -49,7 +49,9 @@ def _check_row(row: dict, path: Path) -> None:
     """A prediction row that the metrics can count: ``category`` and ``split`` strings
     and a rotation error (:func:`rotation_error_of`); EvalError naming the file and the id if not."""
     if not (isinstance(row.get("category"), str) and isinstance(row.get("split"), str)):
-        raise EvalError(f"{path}: prediction {row.get('id')!r} has no 'category' or 'split'; remove the line to solve it again")
+        raise EvalError(
+            f"{path}: prediction {row.get('id')!r} has no 'category' or 'split'; remove the line to solve it again"
+        )
     rotation_error_of(row, path)
 
 
@@ -79,13 +81,16 @@ def write_reports(out_dir, model_name: str | None = None) -> tuple[Path, Path]:
     as_json = {m: {s: {c: v.to_json() for c, v in cats.items()} for s, cats in by.items()} for m, by in metrics.items()}
     metrics_file = out_dir / "metrics.json"
     atomic_write_text(metrics_file, json.dumps(as_json, indent=2, sort_keys=True) + "\n")
-    parts = ["# Pose estimation results\n", "Class means (weighted by image count); accuracies in percent, MedErr in degrees.\n"]
+    parts = ["# Pose estimation results\n",
+             "Class means (weighted by image count); accuracies in percent, MedErr in degrees.\n"]
     means = {m: {s: cats["mean"] for s, cats in by.items()} for m, by in metrics.items()}
     parts.append(table1_markdown(means, levels=levels_with_data(means)))
     partial = _partial_rows(metrics)
     if partial:  # a class mean over fewer categories is not comparable with the others
-        log.warning("%s: some rows average fewer categories than the folder holds: %s", out_dir / "table.md", "; ".join(partial))
-        parts.append("\nThese cells average fewer categories than the folder holds:\n\n" + "".join(f"- {p}\n" for p in partial))
+        log.warning("%s: some rows average fewer categories than the folder holds: %s", out_dir / "table.md",
+                    "; ".join(partial))
+        parts.append("\nThese cells average fewer categories than the folder holds:\n\n"
+                     + "".join(f"- {p}\n" for p in partial))
     for model, by_split in metrics.items():
         for split, cats in by_split.items():
             parts.append(f"\n## {model}, {split}\n")
@@ -108,8 +113,10 @@ def read_metrics(folder) -> dict[str, dict[str, dict[str, PoseMetrics]]]:
         if not isinstance(by_split, dict) or not all(isinstance(cats, dict) for cats in by_split.values()):
             raise EvalError(f"{path}: model {model!r}: expected {{split: {{category: metrics}}}}")
         try:
-            out[model] = {split: {cat: PoseMetrics.from_json(m, f"{path}: {model} / {split} / {cat}") for cat, m in cats.items()}
-                          for split, cats in by_split.items()}
+            out[model] = {
+                split: {cat: PoseMetrics.from_json(m, f"{path}: {model} / {split} / {cat}") for cat, m in cats.items()}
+                for split, cats in by_split.items()
+            }
         except ValueError as err:
             raise EvalError(str(err)) from None
     return out
@@ -136,13 +143,15 @@ def combined_tables(folders: Sequence, *, by_category: str | None = None) -> str
              table1_markdown(means, levels=levels_with_data(means))]
     partial = _partial_rows(models)
     if partial:
-        parts.append("\nThese cells average fewer categories than the tables hold:\n\n" + "".join(f"- {p}\n" for p in partial))
+        parts.append("\nThese cells average fewer categories than the tables hold:\n\n"
+                     + "".join(f"- {p}\n" for p in partial))
     if by_category is not None:
         if by_category not in ("acc_pi_6", "acc_pi_18", "median_error_deg"):
             raise EvalError(f"by_category must be acc_pi_6, acc_pi_18 or median_error_deg; got {by_category!r}")
         for split in sorted({s for by in models.values() for s in by}):
             parts.append(f"\n{by_category} on {split}, per category:\n")
-            parts.append(category_columns_markdown({m: by[split] for m, by in models.items() if split in by}, by_category))
+            in_split = {m: by[split] for m, by in models.items() if split in by}
+            parts.append(category_columns_markdown(in_split, by_category))
     return "\n".join(parts)
 
 

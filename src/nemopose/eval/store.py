@@ -175,7 +175,9 @@ def prediction_files(folder) -> list[PredictionFile]:
 
 # What may differ between the categories of one folder: their own checkpoints (and, for the
 # specific baseline, crop layouts) and where each was evaluated; all else is one model's setting.
-_PER_CATEGORY_SETTINGS = ("checkpoint", "checkpoint_step", "weights_sha256", "layout", "device", "pose.device", "pose.backend")
+_PER_CATEGORY_SETTINGS = (
+    "checkpoint", "checkpoint_step", "weights_sha256", "layout", "device", "pose.device", "pose.backend",
+)
 
 
 class PredictionFolder:
@@ -194,7 +196,8 @@ class PredictionFolder:
         return self.path / f"{split}.{mode}.rank{rank}.jsonl"
 
     def shard_files(self, split: str, mode: str) -> list[Path]:
-        return [f.path for f in prediction_files(self.path) if (f.split, f.mode) == (split, mode) and f.rank is not None]
+        files = prediction_files(self.path)
+        return [f.path for f in files if (f.split, f.mode) == (split, mode) and f.rank is not None]
 
     def holds_predictions(self, split: str | None = None) -> bool:
         """Whether the folder has a non-empty prediction file (merged or a shard), of
@@ -242,8 +245,8 @@ class PredictionFolder:
         foreign = sorted(set(done) - set(ids))
         if foreign:
             raise EvalError(
-                f"{self.merged_file(split, mode)} (or its shards) holds predictions of ids that {records_file} does not "
-                f"have (first: {foreign[0]!r}); remove those lines or use another --out"
+                f"{self.merged_file(split, mode)} (or its shards) holds predictions of ids that {records_file} does "
+                f"not have (first: {foreign[0]!r}); remove those lines or use another --out"
             )
 
     def check_settings(self, settings: dict, *, in_use: bool | None = None) -> None:
@@ -284,7 +287,8 @@ class PredictionFolder:
 
         mine = comparable(settings)
         root = self.path.parent
-        for folder in sorted(p for p in root.iterdir() if p.is_dir() and p.name != self.category) if root.is_dir() else []:
+        others = sorted(p for p in root.iterdir() if p.is_dir() and p.name != self.category) if root.is_dir() else []
+        for folder in others:
             path = folder / "settings.json"
             if not (path.is_file() and PredictionFolder(self.out_dir, folder.name).holds_predictions()):
                 continue
@@ -294,12 +298,13 @@ class PredictionFolder:
                 name, there, now = changed
                 raise EvalError(
                     f"{path}: this folder's {folder.name} predictions were made with other settings (field {name!r}: "
-                    f"{there!r} there, {now!r} now for {self.category}); the tables would average both into one row: use "
-                    "another --out for these settings"
+                    f"{there!r} there, {now!r} now for {self.category}); the tables would average both into one row: "
+                    "use another --out for these settings"
                 )
             if theirs.get("model") != settings.get("model"):
-                log.warning("%s: this folder's %s predictions are named %r, these of %s %r: the tables give them separate "
-                            "rows", path, folder.name, theirs.get("model"), self.category, settings.get("model"))
+                log.warning("%s: this folder's %s predictions are named %r, these of %s %r: the tables give them "
+                            "separate rows", path, folder.name, theirs.get("model"), self.category,
+                            settings.get("model"))
 
     def check_data(self, datasets: Sequence, *, in_use: bool | None = None) -> None:
         """Refuse to mix predictions made on different data in one folder.
@@ -463,7 +468,7 @@ class PredictionLoop:
             self.shard.on_rank0(lambda: [folder.merge(split, mode, ids) for mode in modes])
         return {mode: Counts(solved[mode], sum(ids[i] in done[mode] for i in mine)) for mode in modes}
 
-    def _predict(self, dataset, todo: list[int], done: dict[str, set], predict: Predict, solved: dict[str, int]) -> None:
+    def _predict(self, dataset, todo: list[int], done: dict[str, set], predict: Predict, solved: dict) -> None:
         """Predict the dataset rows ``todo`` for each mode they lack (``done``: each mode's
         ids on file), appending the rows; counts them in ``solved``."""
         if not todo:

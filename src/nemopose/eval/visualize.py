@@ -83,7 +83,8 @@ def visualize(
         )
         pred = result.records()[0]
         image = sample["image"].permute(1, 2, 0).numpy().astype(np.float64)
-        overlay = mesh_overlay(image, trained.meshes[pred["subtype"]], row_camera(pred, sample["focal"], sample["viewport"]))
+        camera = row_camera(pred, sample["focal"], sample["viewport"])
+        overlay = mesh_overlay(image, trained.meshes[pred["subtype"]], camera)
         occ = occluder_image(result.silhouette[0].numpy(), result.occluder[0].numpy(), image.shape[:2])
         gt = dict(azimuth=sample["azimuth"], elevation=sample["elevation"], theta=sample["theta"])
         scapes = None
@@ -103,4 +104,5 @@ def visualize(
 def _error(pred: dict, gt: dict) -> torch.Tensor:
     from .metrics import pose_errors
 
-    return pose_errors(([pred["azimuth"]], [pred["elevation"]], [pred["theta"]]), ([gt["azimuth"]], [gt["elevation"]], [gt["theta"]]))[0]
+    angles = ("azimuth", "elevation", "theta")
+    return pose_errors(tuple([pred[a]] for a in angles), tuple([gt[a]] for a in angles))[0]

@@ -32,33 +32,25 @@ __all__ = [
     "pose_from_camera_position",
 ]
 
-_LAZY = {
-    "CLASS_DISTANCES": "grid",
-    "DEFAULT_DISTANCE": "grid",
-    "INIT_GRIDS": "grid",
-    "class_distance": "grid",
-    "init_poses": "grid",
-    "ImageScores": "objective",
-    "MeshSet": "objective",
-    "covered_sum": "objective",
-    "dense_loss": "objective",
-    "image_scores": "objective",
-    "loss_from_sum": "objective",
-    "refine_fused": "objective",
-    "score_maps": "objective",
-    "PoseResult": "solver",
-    "PoseSolver": "solver",
-    "adam_update": "solver",
-    "pose_from_camera_position": "solver",
+# the other names, by the module that holds them (imported on first access)
+_LAZY_MODULES = {
+    "grid": ("CLASS_DISTANCES", "DEFAULT_DISTANCE", "INIT_GRIDS", "class_distance", "init_poses"),
+    "objective": (
+        "ImageScores", "MeshSet", "covered_sum", "dense_loss", "image_scores", "loss_from_sum", "refine_fused",
+        "score_maps",
+    ),
+    "solver": ("PoseResult", "PoseSolver", "adam_update", "pose_from_camera_position"),
 }
+_MODULE_OF = {name: module for module, names in _LAZY_MODULES.items() for name in names}
 
 
 def __getattr__(name):
-    if name in _LAZY:
-        import importlib
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
 
-        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f".{module}", __name__), name)
 
 
 def __dir__():

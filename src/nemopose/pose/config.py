@@ -60,7 +60,8 @@ class PoseConfig:
         flag="--clutter-centers", min=1,
     )
     translation: bool = _f(
-        False, "Also optimise a 2D shift of the object centre (for objects not centred in the crop).", flag="--translation"
+        False, "Also optimise a 2D shift of the object centre (for objects not centred in the crop).",
+        flag="--translation",
     )
     distance: float | None = _f(None, "Start distance at focal 1; None: the category's (``grid.CLASS_DISTANCES``).")
     batch_size: int = _f(
@@ -78,13 +79,17 @@ class PoseConfig:
             raise SolverInputError(f"init_samples must be one of {sorted(INIT_SAMPLES)}; got {self.init_samples}")
         if self.steps < 0 or self.lr_decay_every < 1 or self.batch_size < 1:
             raise SolverInputError("steps must be >= 0, lr_decay_every and batch_size >= 1")
-        if not (0 < self.lr < math.inf and 0 <= self.betas[0] < 1 and 0 <= self.betas[1] < 1 and 0 < self.lr_decay < math.inf):
-            raise SolverInputError(f"bad Adam settings lr={self.lr}, betas={self.betas}, lr_decay={self.lr_decay} (lr: --lr)")
+        if not (0 < self.lr < math.inf and 0 <= self.betas[0] < 1 and 0 <= self.betas[1] < 1
+                and 0 < self.lr_decay < math.inf):
+            raise SolverInputError(
+                f"bad Adam settings lr={self.lr}, betas={self.betas}, lr_decay={self.lr_decay} (lr: --lr)"
+            )
         if self.distance is not None and not 0 < self.distance < math.inf:
             raise SolverInputError(f"distance must be positive; got {self.distance}")
         if self.backend not in BACKENDS:
             raise SolverInputError(f"backend must be one of {BACKENDS}; got {self.backend!r}")
-        if isinstance(self.clutter_centers, bool) or not isinstance(self.clutter_centers, int) or self.clutter_centers < 1:
+        centers = self.clutter_centers
+        if isinstance(centers, bool) or not isinstance(centers, int) or centers < 1:
             raise SolverInputError(f"clutter_centers must be a whole number >= 1; got {self.clutter_centers!r}")
 
     def lr_at(self, step: torch.Tensor) -> torch.Tensor:
