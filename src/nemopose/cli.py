@@ -318,7 +318,7 @@ def _pose_options(translation_default: bool):
     per :func:`_pose_fields` field (its help, default and range are the field's; the
     keyword is ``pose_<field>``: :func:`_pose_config` reads them), and ``--device``."""
 
-    def option(f):
+    def field_option(f):
         meta, default = f.metadata, translation_default if f.name == "translation" else f.default
         kwargs = dict(default=default, show_default=True, help=meta["help"])
         if isinstance(default, bool):
@@ -333,7 +333,7 @@ def _pose_options(translation_default: bool):
         return click.option(meta["flag"], f"pose_{f.name}", type=kind, **kwargs)
 
     def decorate(func):
-        options = [option(f) for f in _pose_fields()] + [
+        options = [field_option(f) for f in _pose_fields()] + [
             click.option(
                 "--device",
                 type=click.Choice(["auto", "cpu", "cuda"]),
@@ -342,8 +342,8 @@ def _pose_options(translation_default: bool):
                 help="Where features and poses are computed (auto: CUDA when available).",
             ),
         ]
-        for option_ in reversed(options):
-            func = option_(func)
+        for option in reversed(options):
+            func = option(func)
         return func
 
     return decorate
