@@ -141,3 +141,49 @@ def test_a_corrupt_cached_weights_file_is_named(monkeypatch, tmp_path):
     (tmp_path / "checkpoints" / name).write_text("garbage\n")  # read from the cache: no download, no hash check
     with pytest.raises(PretrainedWeightsUnavailable, match=rf"checkpoints/{name}: not readable as the ImageNet weights"):
         FeatureExtractor("resnet18", "imagenet")
+
+
+# -- the backbone registry -------------------------------------------------------------------
+
+
+def test_every_registry_backbone_has_the_channels_its_row_states():
+    """Each row's stage widths are those of the torchvision network it names, and every
+    table derived from the registry (NeMo's, the baseline's, the configs' choices) agrees."""
+    import typing
+
+    from nemopose.backbones import BACKBONE_NAMES, BACKBONE_SPECS, backbone_label
+    from nemopose.baseline.config import BaselineConfig
+    from nemopose.baseline.model import TRUNK_CHANNELS
+    from nemopose.engine.config import TrainConfig
+    from nemopose.model import BACKBONES
+    from nemopose.model.backbone import torchvision_resnet
+
+    assert BACKBONE_NAMES[0] == "resnet50"  # the paper's, the configs' default
+    for name, spec in BACKBONE_SPECS.items():
+        net = torchvision_resnet(name, "none", progress=False).eval()
+        with torch.no_grad():
+            x = net.layer1(net.maxpool(net.relu(net.bn1(net.conv1(torch.rand(1, 3, 64, 64))))))
+            widths = []
+            for stage in (net.layer2, net.layer3, net.layer4):
+                x = stage(x)
+                widths.append(x.shape[1])
+        assert tuple(widths) == spec.stage_channels, name
+        assert BACKBONES[name] == (spec.stage_channels, spec.decoder_channels)
+        assert TRUNK_CHANNELS[name] == spec.trunk_channels == net.fc.in_features
+        assert backbone_label(name) == spec.label
+    for config in (TrainConfig, BaselineConfig):
+        assert typing.get_args(typing.get_type_hints(config)["backbone"]) == BACKBONE_NAMES
+    assert (backbone_label("resnet50"), backbone_label("resnet18")) == ("Res50", "Res18")
+    with pytest.raises(ValueError, match=r"backbone must be one of \['resnet18', 'resnet50'\]; got 'vgg16'"):
+        backbone_label("vgg16")
+
+
+def test_the_registry_and_the_configs_import_without_torch():
+    """``nemopose --help`` needs the backbone choices; the registry holds strings only."""
+    import subprocess
+    import sys
+
+    code = ("import sys, nemopose.backbones, nemopose.engine.config, nemopose.baseline.config; "
+            "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

@@ -225,8 +225,10 @@ def _baseline_overrides(settings: DemoSettings, split: str, device: str, determi
 
 
 def _model_names(backbone: str) -> dict[str, str]:
-    res = "Res50" if backbone == "resnet50" else "Res18"
-    return {"multi_cuboid": "NeMo-MultiCuboid", "single_cuboid": "NeMo-SingleCuboid", "baseline": f"{res}-Specific"}
+    from .backbones import backbone_label
+
+    baseline = f"{backbone_label(backbone)}-Specific"  # Res18-Specific
+    return {"multi_cuboid": "NeMo-MultiCuboid", "single_cuboid": "NeMo-SingleCuboid", "baseline": baseline}
 
 
 def _read_metrics(eval_dir: Path) -> dict:

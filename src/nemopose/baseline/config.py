@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Literal
 
+from ..backbones import BACKBONE_NAMES
 from ..engine.config import (
     CONFIG_FILE,
     ConfigError,
@@ -64,7 +65,7 @@ class BaselineConfig:
     mode: Literal["specific", "general"] = "specific"
     categories: tuple[str, ...] = field(default=(), metadata={"flag": "category"})
     split: str = "train"
-    backbone: Literal["resnet50", "resnet18"] = "resnet50"
+    backbone: Literal[BACKBONE_NAMES] = "resnet50"
     pretrained: Literal["imagenet", "none"] = "imagenet"
     azimuth_bins: int = 24
     elevation_bins: int = 12

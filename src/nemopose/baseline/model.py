@@ -26,12 +26,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..model.backbone import IMAGENET_MEAN, IMAGENET_STD, _torchvision_resnet
+from ..backbones import BACKBONE_SPECS, backbone_spec
+from ..model.backbone import IMAGENET_MEAN, IMAGENET_STD, torchvision_resnet
 
 __all__ = ["PoseClassifier", "InputLayout", "BaselineInputError", "TRUNK_CHANNELS"]
 
-#: Channels of the pooled trunk feature per backbone.
-TRUNK_CHANNELS = {"resnet50": 2048, "resnet18": 512}
+#: Channels of the pooled trunk feature per backbone (the registry's, :mod:`nemopose.backbones`).
+TRUNK_CHANNELS = {name: spec.trunk_channels for name, spec in BACKBONE_SPECS.items()}
 
 
 class BaselineInputError(ValueError):
@@ -110,7 +111,7 @@ class PoseClassifier(nn.Module):
     """ResNet trunk + global average pool + one linear head per angle.
 
     Args:
-        backbone: ``'resnet50'`` or ``'resnet18'``.
+        backbone: a registry name (:mod:`nemopose.backbones`): ``'resnet50'`` or ``'resnet18'``.
         pretrained: ``'imagenet'`` (torchvision weights via the torch hub cache; raises
             :class:`~nemopose.model.PretrainedWeightsUnavailable` when they cannot be
             loaded) or ``'none'``.
@@ -122,15 +123,14 @@ class PoseClassifier(nn.Module):
 
     def __init__(self, backbone: str = "resnet50", pretrained: str = "imagenet", counts=(24, 12, 24), progress: bool = True):
         super().__init__()
-        if backbone not in TRUNK_CHANNELS:
-            raise ValueError(f"backbone must be one of {sorted(TRUNK_CHANNELS)}; got {backbone!r}")
+        spec = backbone_spec(backbone)  # ValueError naming the known backbones
         if pretrained not in ("imagenet", "none"):
             raise ValueError(f"pretrained must be 'imagenet' or 'none'; got {pretrained!r}")
         if len(counts) != 3 or min(counts) < 1:
             raise ValueError(f"counts must be three positive bin counts; got {counts!r}")
-        net = _torchvision_resnet(backbone, pretrained, progress)
+        net = torchvision_resnet(backbone, pretrained, progress)
         self.trunk = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3, net.layer4)
-        channels = TRUNK_CHANNELS[backbone]
+        channels = spec.trunk_channels
         self.azimuth = nn.Linear(channels, int(counts[0]))
         self.elevation = nn.Linear(channels, int(counts[1]))
         self.theta = nn.Linear(channels, int(counts[2]))

@@ -26,6 +26,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal, Sequence
 
+from ..backbones import BACKBONE_NAMES
+
 __all__ = [
     "TrainConfig",
     "ConfigError",
@@ -73,7 +75,9 @@ class TrainConfig:
     )
     split: str = _f("train", "Split of the prepared dataset to train on (e.g. train, train_seen).")
     # -- model
-    backbone: Literal["resnet50", "resnet18"] = _f("resnet50", "Feature backbone (resnet50 as in the paper; resnet18 for CPU work).")
+    backbone: Literal[BACKBONE_NAMES] = _f(
+        "resnet50", "Feature backbone (resnet50 as in the paper; resnet18 for CPU work)."
+    )
     pretrained: Literal["imagenet", "none"] = _f("imagenet", "Backbone initialisation: torchvision ImageNet weights or random.")
     init_from: str = _f(
         "",

@@ -30,6 +30,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..backbones import BACKBONE_SPECS, backbone_spec
+
 __all__ = [
     "FeatureExtractor",
     "InputSizeError",
@@ -37,17 +39,16 @@ __all__ = [
     "IMAGENET_MEAN",
     "IMAGENET_STD",
     "BACKBONES",
+    "torchvision_resnet",
 ]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
-# name -> (output channels of layer2, layer3, layer4; default decoder widths of stage 1, 2).
-# ResNet50 follows the paper (256 channels at stride 8); ResNet18 (for CPU work) halves
-# the decoder as its layers are 4x narrower.
+#: name -> (output channels of layer2, layer3, layer4; default decoder widths of stage 1, 2),
+#: from the backbone registry (:mod:`nemopose.backbones`, where a backbone is added).
 BACKBONES: dict[str, tuple[tuple[int, int, int], tuple[int, int]]] = {
-    "resnet50": ((512, 1024, 2048), (512, 256)),
-    "resnet18": ((128, 256, 512), (256, 128)),
+    name: (spec.stage_channels, spec.decoder_channels) for name, spec in BACKBONE_SPECS.items()
 }
 
 
@@ -59,20 +60,17 @@ class InputSizeError(ValueError):
     """The image tensor does not have the shape the feature extractor needs."""
 
 
-def _torchvision_resnet(backbone: str, pretrained: str, progress: bool) -> nn.Module:
-    """Build a torchvision ResNet, with ImageNet weights unless ``pretrained == "none"``
-    (:func:`load_torchvision_weights`)."""
+def torchvision_resnet(backbone: str, pretrained: str, progress: bool) -> nn.Module:
+    """Build the torchvision ResNet of a registry backbone (:mod:`nemopose.backbones`),
+    with its ImageNet weights unless ``pretrained == "none"`` (:func:`load_torchvision_weights`)."""
     import torchvision.models as tvm
 
-    if backbone == "resnet50":
-        # V1: the weights of torchvision's old pretrained=True, which the published release used
-        net, weights = tvm.resnet50(weights=None), tvm.ResNet50_Weights.IMAGENET1K_V1
-    elif backbone == "resnet18":
-        net, weights = tvm.resnet18(weights=None), tvm.ResNet18_Weights.IMAGENET1K_V1
-    else:  # pragma: no cover - checked by the caller
-        raise ValueError(backbone)
+    spec = backbone_spec(backbone)
+    net = getattr(tvm, spec.torchvision_model)(weights=None)
     if pretrained == "none":
         return net
+    enum_name, member = spec.imagenet_weights.split(".")
+    weights = getattr(getattr(tvm, enum_name), member)
     return load_torchvision_weights(
         net, weights, f"the ImageNet weights of {backbone}", "or train from scratch with --pretrained none.", progress
     )
@@ -134,14 +132,15 @@ class FeatureExtractor(nn.Module):
     """ResNet + two-stage decoder + linear map + L2 norm; stride 8.
 
     Args:
-        backbone: ``'resnet50'`` (the paper's) or ``'resnet18'`` (small, for CPU work).
+        backbone: a registry name (:mod:`nemopose.backbones`): ``'resnet50'`` (the
+            paper's) or ``'resnet18'`` (small, for CPU work).
         pretrained: ``'imagenet'`` loads torchvision's ImageNet weights (ResNet50:
             ``IMAGENET1K_V1`` each, as the release's ``pretrained=True``) from the torch hub cache or the
             network, raising :class:`PretrainedWeightsUnavailable` when neither works;
             ``'none'`` starts from random weights.
         feature_dim: length of the output feature vectors (128 in the paper).
         decoder_channels: output widths of the two decoder stages (stride 16, stride 8);
-            default ``(512, 256)`` for ResNet50 and ``(256, 128)`` for ResNet18.
+            default the registry's, ``(512, 256)`` for ResNet50 and ``(256, 128)`` for ResNet18.
         progress: show a download progress bar.
 
     Input: (B, 3, H, W) RGB in [0, 1], H and W multiples of 32. The ImageNet mean/std
@@ -153,27 +152,26 @@ class FeatureExtractor(nn.Module):
 
     def __init__(
         self,
-        backbone: Literal["resnet50", "resnet18"] = "resnet50",
+        backbone: str = "resnet50",
         pretrained: Literal["imagenet", "none"] = "imagenet",
         feature_dim: int = 128,
         decoder_channels: Sequence[int] | None = None,
         progress: bool = True,
     ):
         super().__init__()
-        if backbone not in BACKBONES:
-            raise ValueError(f"backbone must be one of {sorted(BACKBONES)}; got {backbone!r}")
+        spec = backbone_spec(backbone)  # ValueError naming the known backbones
         if pretrained not in ("imagenet", "none"):
             raise ValueError(f"pretrained must be 'imagenet' or 'none'; got {pretrained!r}")
         if feature_dim < 1:
             raise ValueError(f"feature_dim must be positive; got {feature_dim}")
-        (c2, c3, c4), default_dec = BACKBONES[backbone]
-        dec = tuple(default_dec if decoder_channels is None else decoder_channels)
+        c2, c3, c4 = spec.stage_channels
+        dec = tuple(spec.decoder_channels if decoder_channels is None else decoder_channels)
         if len(dec) != 2 or min(dec) < 1:
             raise ValueError(f"decoder_channels must be two positive widths; got {decoder_channels!r}")
         self.backbone_name = backbone
         self.feature_dim = feature_dim
 
-        net = _torchvision_resnet(backbone, pretrained, progress)
+        net = torchvision_resnet(backbone, pretrained, progress)
         self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1)  # stride 4
         self.layer2, self.layer3, self.layer4 = net.layer2, net.layer3, net.layer4  # 8, 16, 32
         self.up1 = _UpStage(c4, c3, dec[0])  # -> stride 16
