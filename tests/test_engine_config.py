@@ -117,6 +117,38 @@ def test_every_baseline_field_has_a_flag_that_errors_name():
 @pytest.mark.parametrize(
     "values, message",
     [
+        (dict(epochs=0), "BaselineConfig.epochs (--epochs) must be >= 1; got 0"),
+        (dict(input_scale=0.0), "BaselineConfig.input_scale (--input-scale) must be > 0; got 0.0"),
+        (dict(occluder_patches=2), "BaselineConfig.occluder_patches (--occluder-patches) must be in [0, 1]; got 2.0"),
+        (dict(lr_min=-1.0), "BaselineConfig.lr_min (--lr-min) must be in [0, lr = 0.0001]; got -1.0"),
+        (dict(num_workers=-1), "BaselineConfig.num_workers (--num-workers) must be >= 0; got -1"),
+    ],
+)
+def test_baseline_bounds_declared_with_the_fields_are_checked_by_the_config_and_the_cli(values, message):
+    from nemopose.baseline.config import BaselineConfig
+
+    with pytest.raises(ConfigError) as err:
+        BaselineConfig(**values)
+    assert str(err.value) == message
+    # the same bounds refuse the flag before anything runs (click's usage error)
+    ((name, value),) = values.items()
+    args = ["baseline", "train", "--data", ".", "--mode", "specific", "--out", "x", "--" + name.replace("_", "-"), str(value)]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 2 and f"Invalid value for '--{name.replace('_', '-')}'" in result.output, result.output
+
+
+def test_baseline_help_shows_each_fields_help_and_default():
+    result = CliRunner().invoke(main, ["baseline", "train", "--help"], terminal_width=300)
+    assert "Epochs (passes over the training split). [default: 60]  [x>=1]" in result.output
+    assert "--backbone [resnet50|resnet18]" in result.output and "--lr-milestones N[,N...]" in result.output
+    lr_inf = ["baseline", "train", "--data", ".", "--mode", "general", "--out", "x", "--lr", "inf"]
+    result = CliRunner().invoke(main, lr_inf)
+    assert result.exit_code == 2 and "inf is not a finite number" in result.output
+
+
+@pytest.mark.parametrize(
+    "values, message",
+    [
         (dict(batch_size=0), "TrainConfig.batch_size (--batch-size) must be >= 1; got 0"),
         (dict(occluder_patches=2.0), "TrainConfig.occluder_patches (--occluder-patches) must be in [0, 1]; got 2.0"),
         (dict(mesh_type="x"), "TrainConfig.mesh_type (--mesh) must be one of ['multi_cuboid', 'single_cuboid', 'cad']; got 'x'"),

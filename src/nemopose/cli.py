@@ -849,15 +849,8 @@ def visualize_command(checkpoint, data_root, split, ids, count, out_dir, subtype
 
 
 # -- nemopose baseline train / evaluate (baseline helper) -------------------------------------
-
-
-def _baseline_int_list(ctx, param, value):
-    if value is None:
-        return None
-    try:
-        return tuple(int(v) for v in value.split(",") if v.strip())
-    except ValueError:
-        raise click.BadParameter(f"expected comma-separated integers; got {value!r}") from None
+from .baseline.config import click_options as _baseline_config_options  # noqa: E402 - light module (no torch)
+from .baseline.config import cli_overrides as _baseline_overrides  # noqa: E402
 
 
 @main.group("baseline")
@@ -882,65 +875,15 @@ def baseline_group():
     metavar="NAME[,NAME...]",
     help="Categories to train (repeat or comma-separate; default: every category of the dataset).",
 )
-@click.option("--backbone", type=click.Choice(["resnet50", "resnet18"]), default=None, help="ResNet trunk (resnet18 for CPU runs). [default: resnet50]")
-@click.option(
-    "--pretrained", type=click.Choice(["imagenet", "none"]), default=None, help="Trunk initialisation: torchvision ImageNet weights or random. [default: imagenet]"
-)
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=str), help="Output folder holding one run folder per network.")
-@click.option("--epochs", type=click.IntRange(min=1), default=None, help="Epochs (passes over the training split). [default: 60]")
-@click.option("--max-steps", type=click.IntRange(min=0), default=None, help="Stop after this many optimiser steps per network (0: no limit); the schedule still spans --epochs. [default: 0]")
-@click.option("--batch-size", type=click.IntRange(min=1), default=None, help="Images per optimiser step (over all processes). [default: 64]")
-@click.option("--lr", type=_FiniteFloatRange(min=0, min_open=True), default=None, help="Adam learning rate before the schedule. [default: 1e-4]")
-@click.option("--weight-decay", type=_FiniteFloatRange(min=0), default=None, help="Adam weight decay. [default: 1e-4]")
-@click.option(
-    "--lr-schedule",
-    type=click.Choice(["constant", "step", "cosine"]),
-    default=None,
-    help="constant; step = lr * gamma^(milestones passed); cosine = lr to 0 over --epochs. [default: step]",
-)
-@click.option(
-    "--lr-milestones", type=str, default=None, callback=_baseline_int_list, metavar="N[,N...]", help="Epochs of the step schedule. [default: 40]"
-)
-@click.option("--lr-gamma", type=_FiniteFloatRange(min=0, min_open=True), default=None, help="Factor of the step schedule at each milestone. [default: 0.1]")
-@click.option("--lr-min", type=_FiniteFloatRange(min=0), default=None, help="Learning rate the cosine schedule ends at (at most --lr). [default: 0]")
-@click.option("--azimuth-bins", type=click.IntRange(min=1), default=None, help="Azimuth classes over 360 degrees (bin 0 centred on 0). [default: 24]")
-@click.option("--elevation-bins", type=click.IntRange(min=1), default=None, help="Elevation classes over [-90, 90] degrees. [default: 12]")
-@click.option("--theta-bins", type=click.IntRange(min=1), default=None, help="In-plane rotation classes over 360 degrees (bin 0 centred on 0). [default: 24]")
-@click.option(
-    "--input-scale",
-    type=_FiniteFloatRange(min=0, min_open=True),
-    default=None,
-    help="Resize every crop by this factor (general mode letterboxes all crops into the largest crop size first). [default: 1]",
-)
-@click.option("--augment", type=click.Choice(["none", "photometric"]), default=None, help="Colour jitter, blur and noise (labels stay valid). [default: none]")
-@click.option(
-    "--occluder-patches",
-    type=_FiniteFloatRange(0, 1),
-    default=None,
-    help="Chance per training image of patches of another training image pasted over the object (occlusion augmentation). [default: 0]",
-)
-@click.option("--amp/--no-amp", default=None, help="bfloat16 autocast on CUDA (ignored on CPU). [default: no-amp]")
-@click.option("--split", type=str, default=None, help="Training split (e.g. train, train_seen). [default: train]")
-@click.option("--seed", type=int, default=None, help="Seed of the initialisation, data order and augmentation. [default: 0]")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="auto: CUDA when available. [default: auto]")
-@click.option(
-    "--deterministic/--no-deterministic",
-    default=None,
-    help="Deterministic CUDA kernels (warn-only; cuDNN not benchmarked): a CUDA run repeats its numbers, more slowly. [default: no-deterministic]",
-)
-@click.option("--num-workers", type=click.IntRange(min=0), default=None, help="DataLoader worker processes (0: main process). [default: 4]")
-@click.option("--checkpoint-every", type=click.IntRange(min=0), default=None, help="Checkpoint every this many steps (0: never by count). [default: 500]")
-@click.option("--checkpoint-epochs", type=click.IntRange(min=0), default=None, help="Also checkpoint every this many epochs (0: never by epoch). [default: 1]")
-@click.option("--keep-checkpoints", type=click.IntRange(min=1), default=None, help="Newest checkpoints kept per run. [default: 2]")
-@click.option("--log-every", type=click.IntRange(min=1), default=None, help="A metrics.jsonl line every this many steps. [default: 10]")
-@click.option("--progress/--no-progress", default=None, help="Show a progress bar. [default: progress]")
+@_baseline_config_options
 @click.option("--resume", is_flag=True, default=False, help="Continue every run exactly from its latest checkpoint in --out (finished runs are skipped).")
 def baseline_train_command(data, mode, categories, out_dir, resume, **options):
     """Train pose classifiers (specific: one per category; general: one for all)."""
     from .baseline.train import train_baselines
 
     _log_info_to_stderr()
-    overrides = {k: v for k, v in options.items() if v is not None}
+    overrides = _baseline_overrides(options)
     try:
         results = train_baselines(out_dir, data, mode, _names(categories) or None, resume=resume, overrides=overrides)
     except _user_errors() as err:

@@ -1,10 +1,279 @@
-"""Comparing recorded settings, for the resume checks of every layer (a prepared
-dataset's manifest, evaluation and inference folders): the first field that differs,
-named by its dotted path so that a message can say ``pose.steps: 100 there, 50 now``."""
+"""Settings dataclasses, declared once per field, and what is derived from the declarations.
+
+Every settings dataclass of nemopose (:class:`~nemopose.engine.config.TrainConfig`,
+:class:`~nemopose.baseline.config.BaselineConfig`,
+:class:`~nemopose.data.prepare.PrepareOptions`) declares each field with :func:`setting`:
+its type, its default, one line of help and, for a bounded number, its bounds. From that
+one declaration come
+
+* the checks of a value (:func:`check_types`, :func:`bound_rules`, :func:`check_ranges`),
+  whose :class:`ConfigError` names the field and its flag:
+  ``BaselineConfig.epochs (--epochs) must be >= 1; got 0``;
+* the command-line options (:func:`click_options`): one per field, the help with the
+  default appended, choices from a ``Literal``, and click's range check where the field is
+  bounded;
+* comparing recorded settings, for the resume checks of every layer (a prepared dataset's
+  manifest, evaluation and inference folders): :func:`first_difference` names the first
+  field that differs by its dotted path, so that a message can say
+  ``pose.steps: 100 there, 50 now``.
+
+This module is light (no torch import) so that ``nemopose --help`` stays fast.
+"""
 
 from __future__ import annotations
 
-__all__ = ["first_difference"]
+import functools
+import math
+import os
+import typing
+from dataclasses import field, fields
+from typing import Literal, Sequence
+
+import click
+
+__all__ = [
+    "ConfigError",
+    "DEVICES",
+    "setting",
+    "flag_name",
+    "field_label",
+    "field_types",
+    "check_field_type",
+    "check_types",
+    "bound_rules",
+    "check_ranges",
+    "absolute_paths",
+    "FiniteFloatRange",
+    "parse_int_list",
+    "click_options",
+    "given_options",
+    "first_difference",
+]
+
+#: The ``device`` choices of every setting and command (auto: CUDA when available).
+DEVICES = ("auto", "cpu", "cuda")
+
+
+class ConfigError(ValueError):
+    """A setting is missing, malformed or inconsistent; the message names it."""
+
+
+def setting(default, help: str, *, flag: str | None = None, at_least=None, above=None, at_most=None):
+    """A dataclass field with its command-line help in its metadata.
+
+    Args:
+        default: the field's default.
+        help: one line saying what the field does (the CLI appends ``[default: ...]``).
+        flag: the option name when it is not the field name (``mesh_type`` -> ``mesh``).
+        at_least, above, at_most: bounds of a number (``>= at_least``, ``> above``,
+            ``<= at_most``), checked by :func:`bound_rules` and, on the command line, by
+            the option's click range.
+    """
+    metadata = {"help": help}
+    for key, value in (("flag", flag), ("at_least", at_least), ("above", above), ("at_most", at_most)):
+        if value is not None:
+            metadata[key] = value
+    return field(default=default, metadata=metadata)
+
+
+def flag_name(f) -> str:
+    """The command-line flag of a field: ``--batch-size`` (or its ``flag`` metadata)."""
+    return "--" + f.metadata.get("flag", f.name).replace("_", "-")
+
+
+def field_label(owner: str, f) -> str:
+    """How an error names a config field: ``TrainConfig.batch_size (--batch-size)``, its
+    config key and its command-line flag."""
+    return f"{owner}.{f.name} ({flag_name(f)})"
+
+
+@functools.cache
+def field_types(cls) -> dict:
+    """The resolved type of every field of the dataclass ``cls`` (annotations evaluated)."""
+    return typing.get_type_hints(cls)
+
+
+# -- checks -----------------------------------------------------------------------------------
+
+
+def check_field_type(kind, value, where: str) -> None:
+    """Raise :class:`ConfigError` unless ``value`` fits the field type ``kind`` (a
+    Literal, bool, int, float, str, tuple of ints or tuple of non-empty strings);
+    ``where`` names the field in the message. Shared by every settings dataclass."""
+    origin = typing.get_origin(kind)
+    if origin is Literal:
+        if value not in typing.get_args(kind):
+            raise ConfigError(f"{where} must be one of {list(typing.get_args(kind))}; got {value!r}")
+    elif kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} must be true or false; got {value!r}")
+    elif kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where} must be an integer; got {value!r}")
+    elif kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where} must be a number; got {value!r}")
+        if not math.isfinite(value):  # an infinite lr trains to NaN, and no float field means "unbounded"
+            raise ConfigError(f"{where} must be a finite number; got {value!r}")
+    elif kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} must be a string; got {value!r}")
+    elif kind == tuple[str, ...]:
+        if not isinstance(value, tuple) or any(not isinstance(v, str) or not v for v in value):
+            raise ConfigError(f"{where} must be a list of names; got {value!r}")
+    elif origin is tuple:
+        if not isinstance(value, tuple) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
+            raise ConfigError(f"{where} must be a list of integers; got {value!r}")
+    else:  # pragma: no cover - a new field of an unsupported type
+        raise TypeError(f"unsupported config field type {kind} for {where}")
+
+
+def check_types(config) -> None:
+    """Check every field of a (frozen) settings dataclass against its type
+    (:func:`check_field_type`) and make the float fields floats (JSON and Python may give
+    ints). Called by the configs' ``__post_init__``."""
+    owner, types = type(config).__name__, field_types(type(config))
+    for f in fields(config):
+        check_field_type(types[f.name], getattr(config, f.name), field_label(owner, f))
+        if types[f.name] is float:
+            object.__setattr__(config, f.name, float(getattr(config, f.name)))
+
+
+def _bound_text(f) -> str | None:
+    """The bounds of a field in words (``>= 1``, ``> 0``, ``in [0, 1]``), or None."""
+    low, above, high = (f.metadata.get(key) for key in ("at_least", "above", "at_most"))
+    if low is not None and high is not None:
+        return f"in [{low}, {high}]"
+    if low is not None:
+        return f">= {low}"
+    if above is not None:
+        return f"> {above}"
+    return None if high is None else f"<= {high}"
+
+
+def bound_rules(config) -> dict:
+    """``{field name: (value within its bounds, the bounds in words)}`` for every bounded
+    field of ``config`` (field order), the rules :func:`check_ranges` takes."""
+    rules = {}
+    for f in fields(config):
+        text = _bound_text(f)
+        if text is None:
+            continue
+        value, meta = getattr(config, f.name), f.metadata
+        ok = (
+            ("at_least" not in meta or value >= meta["at_least"])
+            and ("above" not in meta or value > meta["above"])
+            and ("at_most" not in meta or value <= meta["at_most"])
+        )
+        rules[f.name] = (ok, text)
+    return rules
+
+
+def check_ranges(config, rules: dict) -> None:
+    """Raise :class:`ConfigError` for the first field of ``rules`` (name -> (ok, the
+    rule in words)) that is not ok; the message names the field, its flag and the rule."""
+    by_name = {f.name: f for f in fields(config)}
+    for name, (ok, rule) in rules.items():
+        if not ok:
+            where = field_label(type(config).__name__, by_name[name])
+            raise ConfigError(f"{where} must be {rule}; got {getattr(config, name)!r}")
+
+
+def absolute_paths(config, names: Sequence[str]) -> None:
+    """Make the path fields ``names`` of a (frozen) config absolute, against the working
+    directory, so that a saved ``config.json`` still finds them from another one (empty
+    fields stay empty). Called by the configs' ``__post_init__``."""
+    for name in names:
+        value = getattr(config, name)
+        if value:
+            object.__setattr__(config, name, os.path.abspath(value))
+
+
+# -- command-line options -----------------------------------------------------------------
+
+
+class FiniteFloatRange(click.FloatRange):
+    """click's FloatRange without inf and nan (which pass its comparisons), refused
+    naming the option."""
+
+    def convert(self, value, param, ctx):
+        number = super().convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{number} is not a finite number.", param, ctx)
+        return number
+
+
+def parse_int_list(ctx, param, value):
+    """click callback: ``"3,7"`` -> ``(3, 7)``; None stays None (not given)."""
+    if value is None:
+        return None
+    try:
+        return tuple(int(v) for v in value.split(",") if v.strip())
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated integers; got {value!r}") from None
+
+
+def _show(value) -> str:
+    """A default as the help shows it: ``none`` for empty, lists comma-separated."""
+    if isinstance(value, tuple):
+        return ",".join(str(v) for v in value) or "none"
+    if value == "":
+        return "none"
+    return str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def _option_type(f, kind) -> dict:
+    """The click ``type`` (and callback, metavar) of a field's option: a Choice for a
+    Literal, a range for a bounded number, comma-separated integers for a tuple."""
+    meta = f.metadata
+    bounded = any(key in meta for key in ("at_least", "above", "at_most"))
+    low = meta.get("at_least", meta.get("above"))
+    if typing.get_origin(kind) is Literal:
+        return dict(type=click.Choice(list(typing.get_args(kind))))
+    if kind is int:
+        return dict(type=click.IntRange(low, meta.get("at_most"), min_open="above" in meta) if bounded else int)
+    if kind is float:
+        return dict(type=FiniteFloatRange(low, meta.get("at_most"), min_open="above" in meta) if bounded else float)
+    if typing.get_origin(kind) is tuple:
+        return dict(type=str, callback=parse_int_list, metavar="N[,N...]")
+    return dict(type=str)
+
+
+def click_options(cls, defaults, others: dict | None = None, skip: Sequence[str] = ()):
+    """A decorator adding one click option per field of the dataclass ``cls`` (but
+    ``skip``), in field order.
+
+    Every option defaults to None ("not given"; :func:`given_options` collects the given
+    ones); its help is the field's with ``[default: <the value in defaults>]`` and the
+    values of the ``others`` (name -> instance, e.g. presets) where they differ. Option
+    names are the field names with dashes (or the ``flag`` metadata); booleans are
+    ``--x/--no-x`` switches; Literals are choices; bounded numbers are click ranges.
+    """
+    others = others or {}
+
+    def decorate(func):
+        types = field_types(cls)
+        for f in reversed([f for f in fields(cls) if f.name not in skip]):
+            value = getattr(defaults, f.name)
+            differ = "".join(f"; {n}: {_show(getattr(o, f.name))}" for n, o in others.items() if getattr(o, f.name) != value)
+            kwargs: dict = dict(default=None, help=f"{f.metadata['help']} [default: {_show(value)}{differ}]")
+            flag = flag_name(f)
+            if types[f.name] is bool:
+                func = click.option(f"{flag}/--no-{flag[2:]}", f.name, **kwargs)(func)
+            else:
+                func = click.option(flag, f.name, **_option_type(f, types[f.name]), **kwargs)(func)
+        return func
+
+    return decorate
+
+
+def given_options(cls, options: dict) -> dict:
+    """The fields of ``cls`` given on the command line: the non-None ``options``."""
+    names = {f.name for f in fields(cls)}
+    return {k: v for k, v in options.items() if k in names and v is not None}
+
+
+# -- comparing recorded settings ----------------------------------------------------------
 
 
 def first_difference(old: dict, new: dict, prefix: str = ""):

@@ -11,108 +11,109 @@ names and meaning of :class:`~nemopose.engine.config.TrainConfig`'s, so the sche
 
 from __future__ import annotations
 
-import typing
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Literal
 
 from ..backbones import BACKBONE_NAMES
-from ..engine.config import (
-    CONFIG_FILE,
+from ..engine.config import CONFIG_FILE, read_config_file, save_config
+from ..settings import (
+    DEVICES,
     ConfigError,
     absolute_paths,
-    check_field_type,
+    bound_rules,
     check_ranges,
-    field_label,
-    read_config_file,
-    save_config,
+    check_types,
+    given_options,
+    setting,
 )
 
-__all__ = ["BaselineConfig", "RESUMABLE_FIELDS", "CONFIG_FILE", "load_baseline_config", "save_baseline_config", "config_from_json"]
+__all__ = [
+    "BaselineConfig", "RESUMABLE_FIELDS", "CONFIG_FILE", "load_baseline_config", "save_baseline_config", "config_from_json",
+    "click_options", "cli_overrides",
+]  # fmt: skip
+
+#: The fields ``nemopose baseline train`` takes as its own options (``train_baselines``'
+#: arguments: the data, the mode, which runs); every other field is an override.
+COMMAND_FIELDS = ("data", "mode", "categories")
 
 
 @dataclass(frozen=True)
 class BaselineConfig:
     """Settings of one baseline run (defaults: the paper-scale ResNet50 setup).
 
-    Attributes:
-        data: prepared dataset folder.
-        mode: ``specific`` (one category per network) or ``general`` (one for all).
-        categories: the network's categories (exactly one for ``specific``).
-        split: training split.
-        backbone, pretrained: ``resnet50`` / ``resnet18``; ``imagenet`` / ``none``.
-        azimuth_bins, elevation_bins, theta_bins: classes per angle
-            (:meth:`PoseBins.default`; 24 / 12 / 24 = 15 degrees).
-        input_scale: resize factor of every crop (:class:`InputLayout`).
-        epochs, max_steps, batch_size: length of the run and images per optimiser step
-            (over all processes); ``max_steps`` 0 means no limit besides ``epochs``.
-        lr, weight_decay, lr_schedule, lr_milestones, lr_gamma, lr_min: Adam and the
-            schedule (as in :class:`~nemopose.engine.config.TrainConfig`).
-        augment: ``none`` or ``photometric`` (colour jitter, blur, noise; no geometric
-            change, so the pose labels stay valid).
-        occluder_patches: chance per training image of occlusion augmentation (patches
-            of another training image over the object, as for NeMo; the labels stay).
-        amp: bfloat16 autocast on CUDA (ignored on CPU).
-        seed, device, num_workers: data order / initialisation seed, ``auto|cpu|cuda``,
-            DataLoader workers.
-        deterministic: deterministic CUDA kernels (as in
-            :class:`~nemopose.engine.config.TrainConfig`).
-        checkpoint_every, checkpoint_epochs, keep_checkpoints, log_every, progress: as
-            in :class:`~nemopose.engine.config.TrainConfig`.
+    Each field is declared once, with its help and bounds (:func:`nemopose.settings.setting`):
+    ``nemopose baseline train`` makes its options from them
+    (:func:`nemopose.settings.click_options`; ``data``, ``mode`` and ``categories`` are
+    that command's own options), and :meth:`__post_init__` checks them. ``mode`` is
+    ``specific`` (one category per network: ``categories`` holds one) or ``general`` (one
+    network for all of ``categories``). The augmentation changes no geometry, so the pose
+    labels stay valid. The bins are :meth:`PoseBins.default`'s (24 / 12 / 24 = 15 degrees).
     """
 
-    data: str = ""
-    mode: Literal["specific", "general"] = "specific"
-    categories: tuple[str, ...] = field(default=(), metadata={"flag": "category"})
-    split: str = "train"
-    backbone: Literal[BACKBONE_NAMES] = "resnet50"
-    pretrained: Literal["imagenet", "none"] = "imagenet"
-    azimuth_bins: int = 24
-    elevation_bins: int = 12
-    theta_bins: int = 24
-    input_scale: float = 1.0
-    epochs: int = 60
-    max_steps: int = 0
-    batch_size: int = 64
-    lr: float = 1e-4
-    weight_decay: float = 1e-4
-    lr_schedule: Literal["constant", "step", "cosine"] = "step"
-    lr_milestones: tuple[int, ...] = (40,)
-    lr_gamma: float = 0.1
-    lr_min: float = 0.0
-    augment: Literal["none", "photometric"] = "none"
-    occluder_patches: float = 0.0
-    amp: bool = False
-    seed: int = 0
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    deterministic: bool = False
-    num_workers: int = 4
-    checkpoint_every: int = 500
-    checkpoint_epochs: int = 1
-    keep_checkpoints: int = 2
-    log_every: int = 10
-    progress: bool = True
+    data: str = setting("", "Prepared dataset folder (holding manifest.json).")
+    mode: Literal["specific", "general"] = setting(
+        "specific", "specific: one network per category; general: one network for all categories."
+    )
+    categories: tuple[str, ...] = setting((), "The network's categories (one for a specific run).", flag="category")
+    split: str = setting("train", "Training split (e.g. train, train_seen).")
+    backbone: Literal[BACKBONE_NAMES] = setting("resnet50", "ResNet trunk (resnet18 for CPU runs).")
+    pretrained: Literal["imagenet", "none"] = setting(
+        "imagenet", "Trunk initialisation: torchvision ImageNet weights or random."
+    )
+    azimuth_bins: int = setting(24, "Azimuth classes over 360 degrees (bin 0 centred on 0).", at_least=1)
+    elevation_bins: int = setting(12, "Elevation classes over [-90, 90] degrees.", at_least=1)
+    theta_bins: int = setting(24, "In-plane rotation classes over 360 degrees (bin 0 centred on 0).", at_least=1)
+    input_scale: float = setting(
+        1.0,
+        "Resize every crop by this factor (general mode letterboxes all crops into the largest crop size first).",
+        above=0,
+    )
+    epochs: int = setting(60, "Epochs (passes over the training split).", at_least=1)
+    max_steps: int = setting(
+        0,
+        "Stop after this many optimiser steps per network (0: no limit); the schedule still spans --epochs.",
+        at_least=0,
+    )
+    batch_size: int = setting(64, "Images per optimiser step (over all processes).", at_least=1)
+    lr: float = setting(1e-4, "Adam learning rate before the schedule.", above=0)
+    weight_decay: float = setting(1e-4, "Adam weight decay.", at_least=0)
+    lr_schedule: Literal["constant", "step", "cosine"] = setting(
+        "step", "constant; step = lr * gamma^(milestones passed); cosine = lr to --lr-min over --epochs."
+    )
+    lr_milestones: tuple[int, ...] = setting((40,), "Epochs of the step schedule (comma-separated).")
+    lr_gamma: float = setting(0.1, "Factor of the step schedule at each milestone.", above=0)
+    lr_min: float = setting(0.0, "Learning rate the cosine schedule ends at (at most --lr).", at_least=0)
+    augment: Literal["none", "photometric"] = setting("none", "Colour jitter, blur and noise (labels stay valid).")
+    occluder_patches: float = setting(
+        0.0,
+        "Chance per training image of patches of another training image pasted over the object (occlusion "
+        "augmentation, as for NeMo; the labels stay).",
+        at_least=0,
+        at_most=1,
+    )
+    amp: bool = setting(False, "bfloat16 autocast on CUDA (ignored on CPU).")
+    seed: int = setting(0, "Seed of the initialisation, data order and augmentation.")
+    device: Literal[DEVICES] = setting("auto", "auto: CUDA when available.")
+    deterministic: bool = setting(
+        False,
+        "Deterministic CUDA kernels (warn-only; cuDNN not benchmarked): a CUDA run repeats its numbers, more slowly.",
+    )
+    num_workers: int = setting(4, "DataLoader worker processes (0: main process).", at_least=0)
+    checkpoint_every: int = setting(500, "Checkpoint every this many steps (0: never by count).", at_least=0)
+    checkpoint_epochs: int = setting(1, "Also checkpoint every this many epochs (0: never by epoch).", at_least=0)
+    keep_checkpoints: int = setting(2, "Newest checkpoints kept per run.", at_least=1)
+    log_every: int = setting(10, "A metrics.jsonl line every this many steps.", at_least=1)
+    progress: bool = setting(True, "Show a progress bar.")
 
     def __post_init__(self):
-        hints = typing.get_type_hints(BaselineConfig)
-        for f in fields(self):
-            check_field_type(hints[f.name], getattr(self, f.name), field_label("BaselineConfig", f))
-            if hints[f.name] is float:  # JSON and Python may give ints for float fields
-                object.__setattr__(self, f.name, float(getattr(self, f.name)))
+        check_types(self)  # ints given for float fields become floats
         absolute_paths(self, ("data",))
-        at_least_1 = ("azimuth_bins", "elevation_bins", "theta_bins", "epochs", "batch_size", "keep_checkpoints", "log_every")
-        at_least_0 = ("max_steps", "num_workers", "checkpoint_every", "checkpoint_epochs")
         check_ranges(
             self,
             {
-                **{name: (getattr(self, name) >= 1, ">= 1") for name in at_least_1},
-                **{name: (getattr(self, name) >= 0, ">= 0") for name in at_least_0},
-                "input_scale": (self.input_scale > 0, "> 0"),
-                "lr": (self.lr > 0, "> 0"),
-                "weight_decay": (self.weight_decay >= 0, ">= 0"),
-                "lr_gamma": (self.lr_gamma > 0, "> 0"),
+                **bound_rules(self),  # the bounds declared with the fields
                 "lr_min": (0 <= self.lr_min <= self.lr, f"in [0, lr = {self.lr}]"),
-                "occluder_patches": (0.0 <= self.occluder_patches <= 1.0, "in [0, 1]"),
                 "lr_milestones": (
                     all(m >= 0 for m in self.lr_milestones) and list(self.lr_milestones) == sorted(self.lr_milestones),
                     "non-negative epochs in increasing order",
@@ -122,7 +123,10 @@ class BaselineConfig:
         if len(set(self.categories)) != len(self.categories):
             raise ConfigError(f"BaselineConfig.categories has duplicates: {list(self.categories)}")
         if self.mode == "specific" and len(self.categories) > 1:
-            raise ConfigError(f"a specific run trains one category; got {list(self.categories)} (use mode general, or one run per category)")
+            raise ConfigError(
+                f"a specific run trains one category; got {list(self.categories)} (use mode general, or one run per "
+                "category)"
+            )
 
     def check_ready(self) -> None:
         """Raise :class:`ConfigError` unless ``data`` and ``categories`` are set."""
@@ -177,3 +181,17 @@ def load_baseline_config(path) -> BaselineConfig:
     """Read a saved config (a ``config.json`` file or a run folder holding one)."""
     obj, path = read_config_file(path)
     return config_from_json(obj, path)
+
+
+def click_options(func):
+    """Decorate ``nemopose baseline train`` with one option per :class:`BaselineConfig`
+    field but :data:`COMMAND_FIELDS` (:func:`nemopose.settings.click_options`): the
+    field's help with its default, choices, click ranges from its bounds."""
+    from ..settings import click_options as generate
+
+    return generate(BaselineConfig, BaselineConfig(), skip=COMMAND_FIELDS)(func)
+
+
+def cli_overrides(options: dict) -> dict:
+    """The :class:`BaselineConfig` fields given on the command line (non-None values)."""
+    return given_options(BaselineConfig, options)

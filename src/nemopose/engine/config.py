@@ -19,14 +19,24 @@ This module is light (no torch import) so that ``nemopose --help`` stays fast.
 from __future__ import annotations
 
 import json
-import math
-import os
 import typing
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
-from typing import Any, Literal, Sequence
+from typing import Any, Literal
 
 from ..backbones import BACKBONE_NAMES
+from ..settings import (  # noqa: F401 - absolute_paths, check_field_type, check_ranges, field_label: re-exported
+    DEVICES,
+    ConfigError,
+    absolute_paths,
+    check_field_type,
+    check_ranges,
+    check_types,
+    field_label,
+    field_types,
+    given_options,
+    setting,
+)
 
 __all__ = [
     "TrainConfig",
@@ -47,15 +57,6 @@ __all__ = [
 CONFIG_FILE = "config.json"
 
 
-class ConfigError(ValueError):
-    """A training setting is missing, malformed or inconsistent; the message names it."""
-
-
-def _f(default, help: str, **extra):
-    """A dataclass field with CLI help (and optional ``flag`` name) in its metadata."""
-    return field(default=default, metadata={"help": help, **extra})
-
-
 @dataclass(frozen=True)
 class TrainConfig:
     """Settings of one NeMo training run (one category, one mesh type).
@@ -68,23 +69,27 @@ class TrainConfig:
     """
 
     # -- data
-    data: str = _f("", "Prepared dataset folder (holding manifest.json).")
-    category: str = _f("", "Category to train (one model per category).")
-    mesh_type: Literal["multi_cuboid", "single_cuboid", "cad"] = _f(
-        "multi_cuboid", "Mesh of the neural mesh model: one cuboid per subtype, one for all, or the CAD models.", flag="mesh"
+    data: str = setting("", "Prepared dataset folder (holding manifest.json).")
+    category: str = setting("", "Category to train (one model per category).")
+    mesh_type: Literal["multi_cuboid", "single_cuboid", "cad"] = setting(
+        "multi_cuboid",
+        "Mesh of the neural mesh model: one cuboid per subtype, one for all, or the CAD models.",
+        flag="mesh",
     )
-    split: str = _f("train", "Split of the prepared dataset to train on (e.g. train, train_seen).")
+    split: str = setting("train", "Split of the prepared dataset to train on (e.g. train, train_seen).")
     # -- model
-    backbone: Literal[BACKBONE_NAMES] = _f(
+    backbone: Literal[BACKBONE_NAMES] = setting(
         "resnet50", "Feature backbone (resnet50 as in the paper; resnet18 for CPU work)."
     )
-    pretrained: Literal["imagenet", "none"] = _f("imagenet", "Backbone initialisation: torchvision ImageNet weights or random.")
-    init_from: str = _f(
+    pretrained: Literal["imagenet", "none"] = setting(
+        "imagenet", "Backbone initialisation: torchvision ImageNet weights or random."
+    )
+    init_from: str = setting(
         "",
         "Start the backbone from a NeMo checkpoint (file or run folder) instead of --pretrained, e.g. another mesh "
         "type's run; the feature banks start afresh. Empty: no.",
     )
-    extractor: str = _f(
+    extractor: str = setting(
         "",
         "A feature extractor of your own, as 'package.module:function': called as function(config, pretrained) "
         "(pretrained: 'imagenet' or 'none') it returns an nn.Module mapping (B, 3, H, W) RGB in [0, 1] to "
@@ -92,77 +97,84 @@ class TrainConfig:
         "(PYTHONPATH=. for a module in the working directory). --backbone and --decoder-channels are then unused. "
         "Empty: the ResNet of --backbone with its decoder.",
     )
-    feature_dim: int = _f(128, "Length of the unit feature vectors (128 in the paper).")
-    decoder_channels: tuple[int, ...] = _f(
+    feature_dim: int = setting(128, "Length of the unit feature vectors (128 in the paper).")
+    decoder_channels: tuple[int, ...] = setting(
         (), "Widths of the two decoder stages (comma-separated; empty: the backbone's default, 512,256 for resnet50)."
     )
-    batch_norm: Literal["sync", "local", "frozen"] = _f(
+    batch_norm: Literal["sync", "local", "frozen"] = setting(
         "sync",
         "BatchNorm statistics: sync = over the whole (micro-)batch of all processes (equals a single-process run); "
         "local = per process; frozen = running statistics fixed (eval-mode BN), affine parameters trained.",
     )
     # -- feature banks
-    num_clutter: int = _f(2560, "Rows of the clutter (background) feature bank (num_noise * max_group = 5 * 512).")
-    bank_momentum: float = _f(0.9, "Momentum m of the vertex bank update theta <- normalize(m theta + (1 - m) mean f).")
-    vertex_mean: Literal["visible", "batch"] = _f(
+    num_clutter: int = setting(2560, "Rows of the clutter (background) feature bank (num_noise * max_group = 5 * 512).")
+    bank_momentum: float = setting(
+        0.9, "Momentum m of the vertex bank update theta <- normalize(m theta + (1 - m) mean f)."
+    )
+    vertex_mean: Literal["visible", "batch"] = setting(
         "visible", "Vertex bank update mean: over the images where the vertex is visible, or over the batch (release)."
     )
     # -- loss
-    temperature: float = _f(0.07, "Softmax temperature T of the logits f . theta / T.")
-    num_background: int = _f(5, "Background cells sampled per image (see background_cells).")
-    background_cells: Literal["no_vertex", "no_visible_vertex"] = _f(
+    temperature: float = setting(0.07, "Softmax temperature T of the logits f . theta / T.")
+    num_background: int = setting(5, "Background cells sampled per image (see background_cells).")
+    background_cells: Literal["no_vertex", "no_visible_vertex"] = setting(
         "no_visible_vertex",
         "Cells the background cells are drawn from: no_vertex = cells without any projected vertex, visible or "
         "hidden (the release, and the paper presets); no_visible_vertex = cells without a visible vertex.",
     )
-    remove_near_pix: float = _f(48.0, "Vertices closer than this many crop pixels (2D) are not negatives of each other.")
-    clutter_weight: float = _f(0.005, "Weight of the clutter logits inside the softmax denominator.")
-    clutter_reg_weight: float = _f(0.1, "Weight of mean(background feature . vertex bank) in the loss.")
+    remove_near_pix: float = setting(
+        48.0, "Vertices closer than this many crop pixels (2D) are not negatives of each other."
+    )
+    clutter_weight: float = setting(0.005, "Weight of the clutter logits inside the softmax denominator.")
+    clutter_reg_weight: float = setting(0.1, "Weight of mean(background feature . vertex bank) in the loss.")
     # -- optimisation
-    epochs: int = _f(800, "Epochs to train (passes over the training split).")
-    max_steps: int = _f(0, "Stop after this many optimiser steps in total (0: no limit); the schedule still spans --epochs.")
-    batch_size: int = _f(108, "Global batch: images per optimiser step over all processes and accumulation steps.")
-    accumulation_steps: int = _f(1, "Split each batch into this many chunks whose gradients are accumulated.")
-    lr: float = _f(1e-4, "Adam learning rate (before the schedule).")
-    weight_decay: float = _f(1e-4, "Adam weight decay (L2 added to the gradient, as torch.optim.Adam does).")
-    lr_schedule: Literal["constant", "step", "cosine"] = _f(
+    epochs: int = setting(800, "Epochs to train (passes over the training split).")
+    max_steps: int = setting(
+        0, "Stop after this many optimiser steps in total (0: no limit); the schedule still spans --epochs."
+    )
+    batch_size: int = setting(108, "Global batch: images per optimiser step over all processes and accumulation steps.")
+    accumulation_steps: int = setting(1, "Split each batch into this many chunks whose gradients are accumulated.")
+    lr: float = setting(1e-4, "Adam learning rate (before the schedule).")
+    weight_decay: float = setting(1e-4, "Adam weight decay (L2 added to the gradient, as torch.optim.Adam does).")
+    lr_schedule: Literal["constant", "step", "cosine"] = setting(
         "constant",
         "Learning-rate schedule: constant; step = lr * gamma^(number of milestones <= epoch); "
         "cosine = from lr to --lr-min over all steps of --epochs.",
     )
-    lr_milestones: tuple[int, ...] = _f((), "Epochs at which the step schedule multiplies the lr by --lr-gamma (comma-separated).")
-    lr_gamma: float = _f(0.2, "Factor of the step schedule at each milestone (compounding).")
-    lr_min: float = _f(0.0, "Final learning rate of the cosine schedule.")
-    amp: bool = _f(False, "Mixed precision (torch.autocast) on CUDA; the loss stays float32. Ignored on CPU.")
-    amp_dtype: Literal["bfloat16", "float16"] = _f("bfloat16", "Autocast dtype; float16 adds a gradient scaler.")
-    augment: Literal["none", "photometric"] = _f(
+    lr_milestones: tuple[int, ...] = setting(
+        (), "Epochs at which the step schedule multiplies the lr by --lr-gamma (comma-separated)."
+    )
+    lr_gamma: float = setting(0.2, "Factor of the step schedule at each milestone (compounding).")
+    lr_min: float = setting(0.0, "Final learning rate of the cosine schedule.")
+    amp: bool = setting(False, "Mixed precision (torch.autocast) on CUDA; the loss stays float32. Ignored on CPU.")
+    amp_dtype: Literal["bfloat16", "float16"] = setting("bfloat16", "Autocast dtype; float16 adds a gradient scaler.")
+    augment: Literal["none", "photometric"] = setting(
         "none", "Training augmentation: photometric = colour jitter, blur and noise (annotations stay valid)."
     )
-    occluder_patches: float = _f(
+    occluder_patches: float = setting(
         0.0,
         "Chance per training image of occlusion augmentation: patches of another training image pasted over "
         "the object (CutMix-like); the vertices under them count as hidden.",
     )
     # -- runtime
-    seed: int = _f(0, "Seed of the model initialisation, the data order, background cells and augmentation.")
-    device: Literal["auto", "cpu", "cuda"] = _f("auto", "Device: cuda when available (auto), or force cpu / cuda.")
-    deterministic: bool = _f(
+    seed: int = setting(0, "Seed of the model initialisation, the data order, background cells and augmentation.")
+    device: Literal[DEVICES] = setting("auto", "Device: cuda when available (auto), or force cpu / cuda.")
+    deterministic: bool = setting(
         False,
         "Deterministic CUDA kernels (torch.use_deterministic_algorithms, warn-only; cuDNN not benchmarked): "
         "a CUDA run repeats its numbers, more slowly. CPU training is deterministic anyway.",
     )
-    num_workers: int = _f(4, "DataLoader worker processes per training process (0: load in the main process).")
-    checkpoint_every: int = _f(500, "Write a checkpoint every this many steps (0: never by step count).")
-    checkpoint_epochs: int = _f(1, "Also write one at the end of every this many epochs (0: never by epoch); always at the end.")
-    keep_checkpoints: int = _f(2, "How many of the newest checkpoints to keep (older ones are deleted).")
-    log_every: int = _f(10, "Append a line to metrics.jsonl every this many steps (and at the last step).")
-    progress: bool = _f(True, "Show a progress bar (on the main process).")
+    num_workers: int = setting(4, "DataLoader worker processes per training process (0: load in the main process).")
+    checkpoint_every: int = setting(500, "Write a checkpoint every this many steps (0: never by step count).")
+    checkpoint_epochs: int = setting(
+        1, "Also write one at the end of every this many epochs (0: never by epoch); always at the end."
+    )
+    keep_checkpoints: int = setting(2, "How many of the newest checkpoints to keep (older ones are deleted).")
+    log_every: int = setting(10, "Append a line to metrics.jsonl every this many steps (and at the last step).")
+    progress: bool = setting(True, "Show a progress bar (on the main process).")
 
     def __post_init__(self):
-        for f in fields(self):
-            check_field_type(_field_type(f), getattr(self, f.name), field_label("TrainConfig", f))
-            if _field_type(f) is float:  # JSON and Python may give ints for float fields
-                object.__setattr__(self, f.name, float(getattr(self, f.name)))
+        check_types(self)  # ints given for float fields become floats
         absolute_paths(self, ("data", "init_from"))
         at_least_1 = ("feature_dim", "num_clutter", "epochs", "batch_size", "accumulation_steps", "keep_checkpoints", "log_every")
         at_least_0 = ("max_steps", "num_background", "num_workers", "checkpoint_every", "checkpoint_epochs")
@@ -243,64 +255,7 @@ class TrainConfig:
         return [f.name for f in fields(self) if getattr(self, f.name) != getattr(other, f.name)]
 
 
-# -- type checks and JSON -----------------------------------------------------------------
-
-
-_HINTS: dict = {}
-
-
-def _field_type(f):
-    if not _HINTS:
-        _HINTS.update(typing.get_type_hints(TrainConfig))
-    return _HINTS[f.name]
-
-
-def field_label(owner: str, f) -> str:
-    """How an error names a config field: ``TrainConfig.batch_size (--batch-size)``, its
-    config key and its command-line flag."""
-    return f"{owner}.{f.name} ({_flag(f)})"
-
-
-def check_ranges(config, rules: dict) -> None:
-    """Raise :class:`ConfigError` for the first field of ``rules`` (name -> (ok, the
-    rule in words)) that is not ok; the message names the field, its flag and the rule."""
-    by_name = {f.name: f for f in fields(config)}
-    for name, (ok, rule) in rules.items():
-        if not ok:
-            where = field_label(type(config).__name__, by_name[name])
-            raise ConfigError(f"{where} must be {rule}; got {getattr(config, name)!r}")
-
-
-def check_field_type(kind, value, where: str) -> None:
-    """Raise :class:`ConfigError` unless ``value`` fits the field type ``kind`` (a
-    Literal, bool, int, float, str, tuple of ints or tuple of non-empty strings);
-    ``where`` names the field in the message. Shared by the NeMo and baseline configs."""
-    origin = typing.get_origin(kind)
-    if origin is Literal:
-        if value not in typing.get_args(kind):
-            raise ConfigError(f"{where} must be one of {list(typing.get_args(kind))}; got {value!r}")
-    elif kind is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where} must be true or false; got {value!r}")
-    elif kind is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where} must be an integer; got {value!r}")
-    elif kind is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where} must be a number; got {value!r}")
-        if not math.isfinite(value):  # an infinite lr trains to NaN, and no float field means "unbounded"
-            raise ConfigError(f"{where} must be a finite number; got {value!r}")
-    elif kind is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where} must be a string; got {value!r}")
-    elif kind == tuple[str, ...]:
-        if not isinstance(value, tuple) or any(not isinstance(v, str) or not v for v in value):
-            raise ConfigError(f"{where} must be a list of names; got {value!r}")
-    elif origin is tuple:
-        if not isinstance(value, tuple) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
-            raise ConfigError(f"{where} must be a list of integers; got {value!r}")
-    else:  # pragma: no cover - a new field of an unsupported type
-        raise TypeError(f"unsupported config field type {kind} for {where}")
+# -- JSON ---------------------------------------------------------------------------------
 
 
 def _custom_extractor(config: "TrainConfig", pretrained: str):
@@ -353,23 +308,13 @@ def config_from_json(obj: Any, path="<config>") -> TrainConfig:
         raise ConfigError(f"{path}: unknown key '{unknown[0]}' (known keys: {', '.join(sorted(known))})")
     values = {}
     for key, value in obj.items():
-        if typing.get_origin(_field_type(known[key])) is tuple and isinstance(value, list):
+        if typing.get_origin(field_types(TrainConfig)[key]) is tuple and isinstance(value, list):
             value = tuple(value)
         values[key] = value
     try:
         return TrainConfig(**values)
     except ConfigError as err:
         raise ConfigError(f"{path}: {err}") from None
-
-
-def absolute_paths(config, names: Sequence[str]) -> None:
-    """Make the path fields ``names`` of a (frozen) config absolute, against the working
-    directory, so that a saved ``config.json`` still finds them from another one (empty
-    fields stay empty). Called by the configs' ``__post_init__``."""
-    for name in names:
-        value = getattr(config, name)
-        if value:
-            object.__setattr__(config, name, os.path.abspath(value))
 
 
 def save_config(config, run_dir) -> Path:
@@ -405,68 +350,25 @@ def read_config_file(path) -> tuple[Any, Path]:
 # -- CLI options --------------------------------------------------------------------------
 
 
-def _flag(f) -> str:
-    return "--" + f.metadata.get("flag", f.name).replace("_", "-")
-
-
-def _parse_int_list(ctx, param, value):
-    if value is None:
-        return None
-    import click
-
-    try:
-        return tuple(int(v) for v in value.split(",") if v.strip())
-    except ValueError:
-        raise click.BadParameter(f"expected comma-separated integers; got {value!r}") from None
-
-
 def click_options(func):
-    """Decorate a click command with one option per :class:`TrainConfig` field.
+    """Decorate a click command with one option per :class:`TrainConfig` field
+    (:func:`nemopose.settings.click_options`).
 
     Every option defaults to None ("not given"); :func:`cli_overrides` collects the
     given ones. Option names are the field names with dashes (``mesh_type`` is
-    ``--mesh``); booleans are ``--x/--no-x`` switches.
+    ``--mesh``); booleans are ``--x/--no-x`` switches. The help shows the default of a
+    run without ``--preset`` (the paper preset) and the other presets' values where they
+    differ.
     """
-    import click
+    from ..settings import click_options as generate
 
-    # what a run without --preset gets is the paper preset; the other presets' values where they differ
-    default, others = PRESETS[DEFAULT_PRESET], {n: p for n, p in PRESETS.items() if n != DEFAULT_PRESET}
-    for f in reversed(fields(TrainConfig)):
-        kind = _field_type(f)
-        origin = typing.get_origin(kind)
-        flag = _flag(f)
-        value = getattr(default, f.name)
-        differ = "".join(f"; {n}: {_show(getattr(p, f.name))}" for n, p in others.items() if getattr(p, f.name) != value)
-        help_text = f"{f.metadata['help']} [default: {_show(value)}{differ}]"
-        kwargs: dict = dict(default=None, help=help_text)
-        if origin is Literal:
-            option = click.option(flag, f.name, type=click.Choice(list(typing.get_args(kind))), **kwargs)
-        elif kind is bool:
-            option = click.option(f"{flag}/--no-{flag[2:]}", f.name, **kwargs)
-        elif kind is int:
-            option = click.option(flag, f.name, type=int, **kwargs)
-        elif kind is float:
-            option = click.option(flag, f.name, type=float, **kwargs)
-        elif origin is tuple:
-            option = click.option(flag, f.name, type=str, callback=_parse_int_list, metavar="N[,N...]", **kwargs)
-        else:
-            option = click.option(flag, f.name, type=str, **kwargs)
-        func = option(func)
-    return func
-
-
-def _show(value) -> str:
-    if isinstance(value, tuple):
-        return ",".join(str(v) for v in value) or "none"
-    if value == "":
-        return "none"
-    return str(value).lower() if isinstance(value, bool) else str(value)
+    others = {n: p for n, p in PRESETS.items() if n != DEFAULT_PRESET}
+    return generate(TrainConfig, PRESETS[DEFAULT_PRESET], others)(func)
 
 
 def cli_overrides(options: dict) -> dict:
     """The :class:`TrainConfig` fields given on the command line (non-None values)."""
-    names = {f.name for f in fields(TrainConfig)}
-    return {k: v for k, v in options.items() if k in names and v is not None}
+    return given_options(TrainConfig, options)
 
 
 def apply_overrides(base: TrainConfig, overrides: dict) -> TrainConfig:
