@@ -5,7 +5,6 @@ Heavy imports happen inside the commands so that ``nemopose --help`` stays fast.
 
 from __future__ import annotations
 
-import math
 import os
 import sys
 import traceback
@@ -14,6 +13,7 @@ from pathlib import Path
 import click
 
 from . import __version__
+from .settings import FiniteFloatRange as _FiniteFloatRange  # light module (no torch)
 
 
 def _user_errors() -> tuple[type[Exception], ...]:
@@ -36,17 +36,6 @@ def _user_errors() -> tuple[type[Exception], ...]:
 
 # NeMo's cuboids have about 1000 vertices; far more only fills the memory (100 million did)
 _MAX_CUBOID_VERTICES = 100_000
-
-
-class _FiniteFloatRange(click.FloatRange):
-    """click's FloatRange without inf and nan (which pass its comparisons), refused
-    naming the option."""
-
-    def convert(self, value, param, ctx):
-        number = super().convert(value, param, ctx)
-        if not math.isfinite(number):
-            self.fail(f"{number} is not a finite number.", param, ctx)
-        return number
 
 
 def _log_info_to_stderr() -> None:

@@ -255,7 +255,8 @@ def click_options(cls, defaults, others: dict | None = None, skip: Sequence[str]
         types = field_types(cls)
         for f in reversed([f for f in fields(cls) if f.name not in skip]):
             value = getattr(defaults, f.name)
-            differ = "".join(f"; {n}: {_show(getattr(o, f.name))}" for n, o in others.items() if getattr(o, f.name) != value)
+            shown = [(n, getattr(o, f.name)) for n, o in others.items()]
+            differ = "".join(f"; {n}: {_show(v)}" for n, v in shown if v != value)
             kwargs: dict = dict(default=None, help=f"{f.metadata['help']} [default: {_show(value)}{differ}]")
             flag = flag_name(f)
             if types[f.name] is bool:

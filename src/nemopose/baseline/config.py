@@ -29,9 +29,15 @@ from ..settings import (
 )
 
 __all__ = [
-    "BaselineConfig", "RESUMABLE_FIELDS", "CONFIG_FILE", "load_baseline_config", "save_baseline_config", "config_from_json",
-    "click_options", "cli_overrides",
-]  # fmt: skip
+    "BaselineConfig",
+    "RESUMABLE_FIELDS",
+    "CONFIG_FILE",
+    "load_baseline_config",
+    "save_baseline_config",
+    "config_from_json",
+    "click_options",
+    "cli_overrides",
+]
 
 #: The fields ``nemopose baseline train`` takes as its own options (``train_baselines``'
 #: arguments: the data, the mode, which runs); every other field is an override.
@@ -153,8 +159,11 @@ class BaselineConfig:
 
 #: Fields that may change when a run is resumed (they do not change what a step computes).
 RESUMABLE_FIELDS = frozenset(
-    {"data", "epochs", "max_steps", "device", "deterministic", "num_workers", "checkpoint_every", "checkpoint_epochs", "keep_checkpoints", "log_every", "progress"}
-)
+    {
+        "data", "epochs", "max_steps", "device", "deterministic", "num_workers", "checkpoint_every",
+        "checkpoint_epochs", "keep_checkpoints", "log_every", "progress",
+    }
+)  # fmt: skip
 
 
 def config_from_json(obj, path="<config>") -> BaselineConfig:
@@ -165,7 +174,8 @@ def config_from_json(obj, path="<config>") -> BaselineConfig:
     unknown = sorted(set(obj) - known)
     if unknown:
         raise ConfigError(f"{path}: unknown key '{unknown[0]}' (known keys: {', '.join(sorted(known))})")
-    values = {k: (tuple(v) if k in ("categories", "lr_milestones") and isinstance(v, list) else v) for k, v in obj.items()}
+    lists = ("categories", "lr_milestones")
+    values = {k: (tuple(v) if k in lists and isinstance(v, list) else v) for k, v in obj.items()}
     try:
         return BaselineConfig(**values)
     except ConfigError as err:
