@@ -205,6 +205,36 @@ def test_resume_of_a_folder_without_a_run_says_so(tmp_path):
     assert result.exit_code == 2 and "--preset and --config both give the settings to start from" in result.output
 
 
+def test_resolve_config_gives_the_python_api_the_cli_rules(tmp_path):
+    """The base config (preset, config file, or the saved run on resume) with the
+    overrides, and the refusals, as ``nemopose train`` has them."""
+    from nemopose.engine.config import SettingsConflict, resolve_config
+
+    data = str(tmp_path / "d")
+    assert resolve_config(tmp_path / "new", overrides={"data": data, "category": "car"}) == replace(
+        PRESETS["paper"], data=data, category="car")
+    assert resolve_config(tmp_path / "new", preset="cpu-quick", overrides={"epochs": 3}) == replace(
+        PRESETS["cpu-quick"], epochs=3)
+    saved = replace(PRESETS["cpu-quick"], data=data, category="car")
+    save_config(saved, tmp_path / "run")
+    # on resume the saved run is the base; without resume the preset is
+    assert resolve_config(tmp_path / "run", resume=True, overrides={"epochs": 5}) == replace(saved, epochs=5)
+    assert resolve_config(tmp_path / "run", preset="cpu-quick", overrides={"data": data, "category": "car"}) == saved
+    assert resolve_config(tmp_path / "run", preset="cpu-quick", resume=True,
+                          overrides={"data": data, "category": "car", "epochs": 9}) == replace(saved, epochs=9)
+    assert resolve_config(tmp_path / "x", config_file=tmp_path / "run" / "config.json") == saved
+    with pytest.raises(SettingsConflict, match="--preset paper with these flags gives backbone = 'resnet50', but the run in"):
+        resolve_config(tmp_path / "run", preset="paper", resume=True, overrides={"data": data, "category": "car"})
+    with pytest.raises(SettingsConflict, match="--preset and --config both give the settings to start from"):
+        resolve_config(tmp_path / "x", preset="paper", config_file=tmp_path / "run" / "config.json")
+    with pytest.raises(ConfigError, match="holds no run to resume"):
+        resolve_config(tmp_path / "ghost", resume=True)
+    # a resume into an empty folder starts from the preset, with the data given
+    assert resolve_config(tmp_path / "ghost", resume=True, overrides={"data": data}) == replace(PRESETS["paper"], data=data)
+    with pytest.raises(ConfigError, match="unknown preset 'fast'; known presets: cpu-quick, gpu-quick, paper"):
+        resolve_config(tmp_path / "x", preset="fast")
+
+
 # -- learning-rate schedules ----------------------------------------------------------------
 
 

@@ -226,7 +226,7 @@ from .engine.config import click_options as _train_config_options  # noqa: E402
     "--preset",
     type=click.Choice(sorted(_TRAIN_PRESETS)),
     default=None,
-    help="Named settings to start from (default: paper; with --resume: the run's saved config.json).",
+    help=f"Named settings to start from (default: {DEFAULT_PRESET}; with --resume: the run's saved config.json).",
 )
 @click.option(
     "--config",
@@ -248,41 +248,17 @@ def train_command(run_dir, preset, config_file, resume, **options):
 
     Several GPUs or nodes: torchrun --nproc_per_node N -m nemopose train ...
     """
-    from .engine.config import CONFIG_FILE, ConfigError, apply_overrides, cli_overrides, load_config
+    from .engine.config import SettingsConflict, cli_overrides, resolve_config
     from .engine.trainer import train
 
     _log_info_to_stderr()
-    saved = Path(run_dir) / CONFIG_FILE
-    if preset is not None and config_file is not None:
-        raise click.UsageError("--preset and --config both give the settings to start from; give one of them")
     try:
-        if config_file is not None:
-            base = load_config(config_file)
-        elif resume and preset is not None and saved.is_file():
-            # a job script that always says --preset: fine while the preset (and flags) give the saved run
-            from .engine.config import RESUMABLE_FIELDS
-
-            stored = load_config(saved)
-            wanted = apply_overrides(_TRAIN_PRESETS[preset], cli_overrides(options))
-            changed = [name for name in wanted.changed_fields(stored) if name not in RESUMABLE_FIELDS]
-            if changed:
-                name = changed[0]
-                raise click.UsageError(
-                    f"--preset {preset} with these flags gives {name} = {getattr(wanted, name)!r}, but the run in {run_dir} "
-                    f"has {getattr(stored, name)!r} ({saved}); leave --preset out to continue that run"
-                )
-            base = stored
-        elif resume and saved.is_file():
-            base = load_config(saved)
-        elif resume and not options.get("data") and not saved.is_file():
-            raise ConfigError(
-                f"{run_dir} holds no run to resume (no {CONFIG_FILE}); check --out, or pass --data and --category "
-                "to start a new run there"
-            )
-        else:
-            base = _TRAIN_PRESETS[preset or DEFAULT_PRESET]
-        config = apply_overrides(base, cli_overrides(options))
+        config = resolve_config(
+            run_dir, preset=preset, config_file=config_file, resume=resume, overrides=cli_overrides(options)
+        )
         result = train(config, run_dir, resume=resume)
+    except SettingsConflict as err:  # options that disagree: a usage error (exit status 2)
+        raise click.UsageError(str(err)) from None
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
     if result.is_main:

@@ -51,6 +51,8 @@ __all__ = [
     "click_options",
     "cli_overrides",
     "apply_overrides",
+    "resolve_config",
+    "SettingsConflict",
     "CONFIG_FILE",
 ]
 
@@ -377,6 +379,64 @@ def apply_overrides(base: TrainConfig, overrides: dict) -> TrainConfig:
         return replace(base, **overrides)
     except TypeError as err:
         raise ConfigError(str(err)) from None
+
+
+class SettingsConflict(ConfigError):
+    """The settings of a run are asked for in two ways that disagree (a preset and a
+    config file; a preset that does not give the run being resumed). The message names
+    the options; ``nemopose train`` reports it as a usage error."""
+
+
+def resolve_config(run_dir, *, preset: str | None = None, config_file=None, resume: bool = False, overrides=None):
+    """The :class:`TrainConfig` of a training run into ``run_dir``, as ``nemopose train``
+    resolves it: a base config with ``overrides`` (field -> value) applied.
+
+    The base is ``config_file`` (a saved ``config.json``) when given; with ``resume`` and
+    a saved ``<run_dir>/config.json``, that run's settings (a ``preset`` given too must
+    give the same run, but for :data:`RESUMABLE_FIELDS`: a job script that always passes
+    the same ``--preset`` resumes); otherwise the ``preset`` (default
+    :data:`DEFAULT_PRESET`). ``resume`` into a folder without a run starts at step 0 from
+    the preset, which then needs ``overrides`` to give ``data``.
+
+    Raises:
+        SettingsConflict: ``preset`` and ``config_file`` both given, or a ``preset`` (with
+            the overrides) that gives another field than the saved run has.
+        ConfigError: ``resume`` without a saved run and without ``data``; an unknown
+            preset; a bad config file or override (naming the file and field).
+    """
+    saved = Path(run_dir) / CONFIG_FILE
+    overrides = dict(overrides or {})
+    if preset is not None and config_file is not None:
+        raise SettingsConflict("--preset and --config both give the settings to start from; give one of them")
+    if preset is not None and preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; known presets: {', '.join(sorted(PRESETS))}")
+    if config_file is not None:
+        base = load_config(config_file)
+    elif resume and saved.is_file():
+        base = load_config(saved)
+        if preset is not None:
+            _check_preset_gives_the_run(preset, overrides, base, run_dir, saved)
+    elif resume and not overrides.get("data"):
+        raise ConfigError(
+            f"{run_dir} holds no run to resume (no {CONFIG_FILE}); check --out, or pass --data and --category "
+            "to start a new run there"
+        )
+    else:
+        base = PRESETS[preset or DEFAULT_PRESET]
+    return apply_overrides(base, overrides)
+
+
+def _check_preset_gives_the_run(preset: str, overrides: dict, stored: TrainConfig, run_dir, saved: Path) -> None:
+    """SettingsConflict unless ``preset`` with ``overrides`` gives the ``stored`` run (but
+    for the fields a resume may change), naming the first field that differs."""
+    wanted = apply_overrides(PRESETS[preset], overrides)
+    changed = [name for name in wanted.changed_fields(stored) if name not in RESUMABLE_FIELDS]
+    if changed:
+        name = changed[0]
+        raise SettingsConflict(
+            f"--preset {preset} with these flags gives {name} = {getattr(wanted, name)!r}, but the run in {run_dir} "
+            f"has {getattr(stored, name)!r} ({saved}); leave --preset out to continue that run"
+        )
 
 
 #: Fields that may change when a run is resumed (they do not change what a step computes).
