@@ -261,3 +261,33 @@ def test_a_wrong_root_says_which_folder_to_give(tree, tmp_path):
     result = CliRunner().invoke(main, ["prepare", "pascal3d", "--root", str(root), "--out", out, "--categories", "car"])
     assert result.exit_code == 1
     assert "this is an ObjectNet3D folder: give it to nemopose prepare objectnet3d --root" in result.output
+
+
+def test_the_python_api_takes_the_options_object_or_its_fields_as_keywords(tree, prepared, tmp_path):
+    """``prepare_objectnet3d(..., options=PrepareOptions(...))`` and the same fields as
+    keywords make what the command makes, manifest settings included."""
+    from dataclasses import fields
+
+    from nemopose.data.prepare import PrepareOptions, prepare_objectnet3d
+
+    _, root, _ = tree
+    options = PrepareOptions(workers=1, crop_size=(96, 128), progress=False)
+    by_object = prepare_objectnet3d(root, tmp_path / "a", ["knife", "pen"], options=options)
+    by_keywords = prepare_objectnet3d(root, tmp_path / "b", ("knife", "pen"), workers=1, crop_size=(96, 128),
+                                      progress=False)
+    for out in (by_object.out, by_keywords.out):
+        for category in ("knife", "pen"):
+            for split in ("train", "test"):
+                made = records_path(out, category, split).read_bytes()
+                assert made == records_path(prepared, category, split).read_bytes()
+        assert read_manifest(out).created["settings"] == read_manifest(prepared).created["settings"]
+    assert by_object.summary == by_keywords.summary
+    # the keywords override the options object; an unknown one is refused
+    expected = PrepareOptions(workers=1, crop_size=(96, 128), progress=False, jpeg_quality=80)
+    assert PrepareOptions.of(options, jpeg_quality=80) == expected
+    with pytest.raises(TypeError, match="jpeg_qualty"):
+        prepare_objectnet3d(root, tmp_path / "c", ["knife"], jpeg_qualty=80)
+    # every field is a flag of the prepare commands, with its help
+    result = CliRunner().invoke(main, ["prepare", "objectnet3d", "--help"], terminal_width=200)
+    for f in fields(PrepareOptions):
+        assert "--" + f.name.replace("_", "-") in result.output and f.metadata["help"][:30] in result.output

@@ -53,6 +53,7 @@ from ..format import (
     write_manifest,
     write_records,
 )
+from ...prepare_options import PrepareOptions
 from ...settings import first_difference
 
 log = logging.getLogger(__name__)
@@ -66,7 +67,8 @@ __all__ = [
     "CropPlan",
     "PlanBatch",
     "PrepareResult",
-    "CategorySpec",
+    "PrepareOptions",
+    "CategoryPlan",
     "parse_crop_size",
     "auto_crop_size",
     "default_workers",
@@ -245,7 +247,7 @@ class PlanBatch:
 
 
 @dataclass(frozen=True)
-class CategorySpec:
+class CategoryPlan:
     """One category to prepare.
 
     Attributes:
@@ -587,93 +589,127 @@ class ImageJob:
         return _stored_signature(path, plan.crop_size) == _signature("image", self._geometry(plan, size), self.jpeg_quality)
 
     def _crop(self, plan: CropPlan, out: Path, rgb, size, done: bool) -> _Outcome:
-        from .occluded import OcclusionFileError, read_occlusion_file
-
+        """Cut one plan's crop (and masks) from the decoded image ``rgb`` of ``size``
+        (``done``: the crop file is already right) and return its record, or the
+        problem that skips it (nothing is written for a skipped plan)."""
         notes = list(plan.fallbacks)
-        cat = out / plan.category
-        if plan.expected_size is not None and tuple(plan.expected_size) != tuple(size):
+        try:
+            _check_image_size(plan, self.source, size, notes)
+            window = crop_window(size, plan.pose.principal, plan.pose.rate, plan.crop_size)
+            extra = dict(plan.extra)
+            extra.update({"resize_rate": plan.pose.rate, "original_size": [int(size[0]), int(size[1])]})
+            object_rel = occluder_rel = None
+            occlusion = 0.0 if plan.level == 0 else None
             if plan.occlusion_file is not None:
-                # The crop window comes from the original annotation: it must be the same image frame.
-                return _problem(
-                    plan, "size_mismatch", self.source,
-                    f"the occluded image is {size[0]}x{size[1]} but the original annotation says {plan.expected_size[0]}x{plan.expected_size[1]}",
-                    "record.imgsize",
-                )  # fmt: skip
-            notes.append("imgsize_mismatch")  # the annotation's imgsize is informative only
-        window = crop_window(size, plan.pose.principal, plan.pose.rate, plan.crop_size)
-        extra = dict(plan.extra)
-        extra.update({"resize_rate": plan.pose.rate, "original_size": [int(size[0]), int(size[1])]})
-        object_rel = occluder_rel = None
-        occlusion = 0.0 if plan.level == 0 else None
-        if plan.occlusion_file is not None:
-            try:
-                occ = read_occlusion_file(plan.occlusion_file)
-            except OcclusionFileError as err:
-                return _problem(plan, "bad_occlusion_annotation", err.path, err.reason_message, err.field)
-            if occ.occluder_mask.shape != tuple(size):
-                return _problem(
-                    plan, "size_mismatch", plan.occlusion_file,
-                    f"occluder_mask is {occ.occluder_mask.shape[0]}x{occ.occluder_mask.shape[1]} but the image is {size[0]}x{size[1]}",
-                    "occluder_mask",
-                )  # fmt: skip
-            if occ.image_size is not None and occ.image_size != tuple(size):
-                return _problem(
-                    plan, "size_mismatch", plan.occlusion_file,
-                    f"box gives an image of {occ.image_size[0]}x{occ.image_size[1]} but the image is {size[0]}x{size[1]}",
-                    "box",
-                )  # fmt: skip
-            object_mask = occ.object_mask
-            if object_mask is None or object_mask.shape != tuple(size):
-                object_mask = None
-                notes.append("object_mask")  # no usable object mask: the occlusion ratio is unknown
-            occluder = occ.occluder_mask
-            extra["box_occlusion"] = _box_fraction(occluder, plan.bbox)
-            if object_mask is not None and object_mask.any():
-                occlusion = float((object_mask & occluder).sum() / object_mask.sum())
-                background = ~object_mask
-                extra["background_occlusion"] = float((background & occluder).sum() / max(int(background.sum()), 1))
-            if occ.source is not None:
-                extra["occluded_source"] = occ.source
-            # MASK_RULE: how the .npz masks are read (occluded._mask); a change remakes the files
-            mask_sig = _signature("mask", MASK_RULE, self._geometry(plan, size), plan.extra.get("occlusion_annotation"))
-            occluder_rel = mask_name(plan.split, plan.id, "occluder")
-            masks = [(occluder_rel, occluder)]
-            if object_mask is not None:
-                object_rel = mask_name(plan.split, plan.id, "object")
-                masks.append((object_rel, object_mask))
-            for rel, mask in masks:
-                if _stored_signature(cat / rel, plan.crop_size) != mask_sig:
-                    _save_mask(cat / rel, crop_mask(mask, window), mask_sig)
+                object_rel, occluder_rel, occlusion = self._occlusion_masks(plan, out, size, window, extra, notes)
+        except Skip as skip:
+            return _Outcome(plan.key, problem=skip.problem(*plan.key))
         if not done:
             _save_jpeg(
-                cat / image_name(plan.split, plan.id),
+                out / plan.category / image_name(plan.split, plan.id),
                 apply_crop(rgb, window),
                 self.jpeg_quality,
                 _signature("image", self._geometry(plan, size), self.jpeg_quality),
             )
         if notes:
             extra["fallbacks"] = sorted(set(notes))
-        record = Record(
-            id=plan.id,
-            image=image_name(plan.split, plan.id),
-            # the same rotation with the angles in their ranges ([0, 2 pi), (-pi, pi]): an
-            # annotated azimuth of 370 degrees is 10, and records hold at most 2 pi
-            azimuth=_wrapped(plan.pose.azimuth, "0,2pi"),
-            elevation=plan.pose.elevation,
-            theta=_wrapped(plan.pose.theta, "-pi,pi"),
-            distance=plan.pose.distance,
-            principal=window.principal_crop,
-            focal=window.crop_focal(plan.pose.focal),
-            viewport=plan.pose.viewport,
-            cad_index=plan.cad_index,
-            box=tuple(float(v) for v in window.box_to_crop(plan.bbox)),
-            object_mask=object_rel,
-            occluder_mask=occluder_rel,
-            occlusion=occlusion,
-            level=plan.level,
-            extra=extra,
-        )
+        record = _crop_record(plan, window, extra, object_rel, occluder_rel, occlusion)
         return _Outcome(plan.key, record=record.to_json(), notes=tuple(sorted(set(notes))))
+
+    def _occlusion_masks(self, plan: CropPlan, out: Path, size, window, extra: dict, notes: list):
+        """Read an occluded plan's ``.npz``, write its cropped occluder (and object) masks
+        unless they are already right, and add the occlusion measures to ``extra``.
+
+        Returns:
+            ``(object mask path or None, occluder mask path, occlusion ratio or None)``,
+            the paths relative to the category folder.
+        Raises:
+            Skip: an unreadable ``.npz`` or masks of another size than the image.
+        """
+        from .occluded import OcclusionFileError, read_occlusion_file
+
+        try:
+            occ = read_occlusion_file(plan.occlusion_file)
+        except OcclusionFileError as err:
+            raise Skip("bad_occlusion_annotation", err.path, err.reason_message, err.field) from None
+        if occ.occluder_mask.shape != tuple(size):
+            mask_h, mask_w = occ.occluder_mask.shape
+            raise Skip(
+                "size_mismatch", plan.occlusion_file,
+                f"occluder_mask is {mask_h}x{mask_w} but the image is {size[0]}x{size[1]}", "occluder_mask",
+            )  # fmt: skip
+        if occ.image_size is not None and occ.image_size != tuple(size):
+            raise Skip(
+                "size_mismatch", plan.occlusion_file,
+                f"box gives an image of {occ.image_size[0]}x{occ.image_size[1]} but the image is {size[0]}x{size[1]}",
+                "box",
+            )  # fmt: skip
+        occlusion = 0.0 if plan.level == 0 else None  # the ratio, where the object mask gives it
+        object_mask = occ.object_mask
+        if object_mask is None or object_mask.shape != tuple(size):
+            object_mask = None
+            notes.append("object_mask")  # no usable object mask: the occlusion ratio is unknown
+        occluder = occ.occluder_mask
+        extra["box_occlusion"] = _box_fraction(occluder, plan.bbox)
+        if object_mask is not None and object_mask.any():
+            occlusion = float((object_mask & occluder).sum() / object_mask.sum())
+            background = ~object_mask
+            extra["background_occlusion"] = float((background & occluder).sum() / max(int(background.sum()), 1))
+        if occ.source is not None:
+            extra["occluded_source"] = occ.source
+        # MASK_RULE: how the .npz masks are read (occluded._mask); a change remakes the files
+        mask_sig = _signature("mask", MASK_RULE, self._geometry(plan, size), plan.extra.get("occlusion_annotation"))
+        occluder_rel, object_rel = mask_name(plan.split, plan.id, "occluder"), None
+        masks = [(occluder_rel, occluder)]
+        if object_mask is not None:
+            object_rel = mask_name(plan.split, plan.id, "object")
+            masks.append((object_rel, object_mask))
+        cat = out / plan.category
+        for rel, mask in masks:
+            if _stored_signature(cat / rel, plan.crop_size) != mask_sig:
+                _save_mask(cat / rel, crop_mask(mask, window), mask_sig)
+        return object_rel, occluder_rel, occlusion
+
+
+def _check_image_size(plan: CropPlan, source: str, size, notes: list) -> None:
+    """Compare the decoded image's ``size`` with the one the annotation gives: an
+    occluded image must have the original's frame (the crop window comes from the
+    original annotation; :class:`Skip` ``size_mismatch``); elsewhere the annotation's
+    ``imgsize`` is informative only (noted as ``imgsize_mismatch``)."""
+    if plan.expected_size is None or tuple(plan.expected_size) == tuple(size):
+        return
+    if plan.occlusion_file is not None:
+        expected_h, expected_w = plan.expected_size
+        raise Skip(
+            "size_mismatch", source,
+            f"the occluded image is {size[0]}x{size[1]} but the original annotation says {expected_h}x{expected_w}",
+            "record.imgsize",
+        )  # fmt: skip
+    notes.append("imgsize_mismatch")
+
+
+def _crop_record(plan: CropPlan, window, extra: dict, object_rel, occluder_rel, occlusion) -> Record:
+    """The record of a plan's crop, in crop pixels."""
+    return Record(
+        id=plan.id,
+        image=image_name(plan.split, plan.id),
+        # the same rotation with the angles in their ranges ([0, 2 pi), (-pi, pi]): an
+        # annotated azimuth of 370 degrees is 10, and records hold at most 2 pi
+        azimuth=_wrapped(plan.pose.azimuth, "0,2pi"),
+        elevation=plan.pose.elevation,
+        theta=_wrapped(plan.pose.theta, "-pi,pi"),
+        distance=plan.pose.distance,
+        principal=window.principal_crop,
+        focal=window.crop_focal(plan.pose.focal),
+        viewport=plan.pose.viewport,
+        cad_index=plan.cad_index,
+        box=tuple(float(v) for v in window.box_to_crop(plan.bbox)),
+        object_mask=object_rel,
+        occluder_mask=occluder_rel,
+        occlusion=occlusion,
+        level=plan.level,
+        extra=extra,
+    )
 
 
 def _wrapped(angle: float, wrap: str) -> float:
@@ -779,7 +815,7 @@ def _derived_splits(splits) -> set[str]:
     return made
 
 
-def _check_earlier_run(out: Path, categories: Sequence[CategorySpec], created: dict) -> dict:
+def _check_earlier_run(out: Path, categories: Sequence[CategoryPlan], created: dict) -> dict:
     """Compare this run with what an earlier run into ``out`` made of the same categories.
 
     A category whose earlier splits this run would not make (PASCAL3D+'s occluded
@@ -917,15 +953,10 @@ def run_preparation(
     *,
     kind: str,
     out,
-    categories: Sequence[CategorySpec],
+    categories: Sequence[CategoryPlan],
     tasks: Sequence,
     created: dict,
-    workers: int = 1,
-    strict: bool = False,
-    progress: bool = True,
-    jpeg_quality: int = 95,
-    cad_vertices: int = 1700,
-    cuboid_vertices: int = 1000,
+    options: PrepareOptions | None = None,
     problems: Sequence[Problem] = (),
     ignored: Sequence[tuple[str, str, str]] = (),
 ) -> PrepareResult:
@@ -937,79 +968,37 @@ def run_preparation(
         categories: what to prepare.
         tasks: plan tasks, objects with ``run() -> PlanBatch`` (picklable).
         created: provenance for ``manifest.created`` (root, settings).
-        workers: processes (1: in this process).
-        strict: raise :class:`PrepareError` at the first problem.
+        options: the :class:`~nemopose.prepare_options.PrepareOptions` (``workers``: processes,
+            default ``min(4, CPUs)``, 1: in this process; ``strict``: raise
+            :class:`PrepareError` at the first problem; the mesh sizes, the JPEG quality,
+            progress bars). Their ``crop_size`` is the converters' business: the
+            categories carry theirs.
         problems: problems found before planning (e.g. missing occlusion lists).
         ignored: ``(category, split, what)`` items left out before planning.
     Returns:
         :class:`PrepareResult`.
     """
-    from tqdm import tqdm
-
+    options = options if options is not None else PrepareOptions()
+    workers = options.workers or default_workers()
     if workers < 1:
         raise ValueError(f"workers must be >= 1; got {workers}")
     out = Path(out)
     problems = list(problems)
-    if strict and problems:
+    if options.strict and problems:
         raise problems[0].error()
     _check_out(out, kind)
     provenance = _check_earlier_run(out, categories, created)
     for spec in categories:
         _remove_stale_temporaries(out / spec.name)
-    mesh_counts = {spec.name: write_meshes(out, spec.name, spec.cad_models, cad_vertices, cuboid_vertices) for spec in categories}
-
-    plans: list[CropPlan] = []
-    ignored = list(ignored)
-    records: dict = {spec.name: defaultdict(list) for spec in categories}
-    fallbacks: Counter = Counter()
+    mesh_counts = {
+        spec.name: write_meshes(out, spec.name, spec.cad_models, options.cad_vertices, options.cuboid_vertices)
+        for spec in categories
+    }
     with _Runner(workers) as runner:
-        bar = tqdm(total=len(tasks), desc="annotations", unit="file", disable=not progress)
-        for batch in runner.map(list(tasks), chunksize=max(1, min(32, len(tasks) // (4 * workers) or 1))):
-            if strict and batch.problems:
-                raise batch.problems[0].error()
-            plans.extend(batch.plans)
-            problems.extend(batch.problems)
-            ignored.extend(batch.ignored)
-            bar.update(1)
-        bar.close()
+        plans, ignored = _plan_all(runner, tasks, options, problems, list(ignored))
+        crop_sizes, records, fallbacks = _crop_all(runner, plans, categories, out, options, problems)
 
-        crop_sizes = {}
-        for spec in categories:
-            crop_sizes[spec.name] = spec.crop_size or auto_crop_size(
-                p for p in plans if p.category == spec.name and p.split in ("train", "test")
-            )
-        by_source: dict[str, list[CropPlan]] = defaultdict(list)
-        for p in plans:
-            by_source[p.source_image].append(replace(p, crop_size=crop_sizes[p.category]))
-        jobs = [ImageJob(src, tuple(items), str(out), jpeg_quality) for src, items in sorted(by_source.items())]
-        order = {p.key: p.order for p in plans}
-        bar = tqdm(total=len(jobs), desc="images", unit="img", disable=not progress)
-        for outcomes in runner.map(jobs, chunksize=1 if len(jobs) < 64 * workers else 4):
-            for o in outcomes:
-                if o.problem is not None:
-                    if strict:
-                        raise o.problem.error()
-                    problems.append(o.problem)
-                    continue
-                category, split, _ = o.key
-                records[category][split].append((order[o.key], o.record))
-                for note in o.notes:
-                    fallbacks[(category, split, note)] += 1
-            bar.update(1)
-        bar.close()
-
-    # Records (sorted by list order), the derived viewpoint splits, meshes, the manifest.
-    split_records: dict = {}
-    for spec in categories:
-        by_split = {}
-        for split in spec.splits:
-            items = sorted(records[spec.name].get(split, []), key=lambda t: t[0])
-            by_split[split] = [Record.from_json(r, f"<{spec.name}/{split}>") for _, r in items]
-        if "train" in by_split:
-            by_split["train_seen"], _ = split_seen_unseen(by_split["train"])
-        if "test" in by_split:
-            by_split["test_seen"], by_split["test_unseen"] = split_seen_unseen(by_split["test"])
-        split_records[spec.name] = by_split
+    split_records = {spec.name: _split_records(spec, records[spec.name]) for spec in categories}
     summary = _build_summary(
         [replace(spec, splits=tuple(split_records[spec.name])) for spec in categories],
         split_records,
@@ -1021,13 +1010,7 @@ def run_preparation(
         for split, items in split_records[spec.name].items():
             write_records(records_path(out, spec.name, split), items)
     problems.sort(key=lambda p: (p.category, p.split, p.reason, p.path, p.id or ""))
-    lines = [json.dumps(p.to_json(), sort_keys=True) + "\n" for p in problems]
-    # Keep the lines of earlier runs about categories this run did not redo.
-    lines = _earlier_problem_lines(out / _PROBLEMS_FILE, {spec.name for spec in categories} | {"*"}) + lines
-    atomic_write_text(out / _PROBLEMS_FILE, "".join(lines))
-
-    from ... import __version__
-
+    _write_problems(out, categories, problems)
     infos = {
         spec.name: CategoryInfo(
             crop_size=tuple(int(v) for v in crop_sizes[spec.name]),
@@ -1037,6 +1020,97 @@ def run_preparation(
         )
         for spec in categories
     }
+    created = {**created, "by_category": provenance, "tool": f"nemopose prepare {kind}"}
+    manifest = _write_manifest(out, infos, created, summary, problems)
+    return PrepareResult(out=out, manifest=manifest, summary=summary, problems=tuple(problems))
+
+
+def _plan_all(runner: "_Runner", tasks: Sequence, options: PrepareOptions, problems: list, ignored: list):
+    """Phase 1: run every plan task; returns ``(plans, ignored)`` and adds to ``problems``
+    (with ``strict``: raises the first)."""
+    from tqdm import tqdm
+
+    plans: list[CropPlan] = []
+    bar = tqdm(total=len(tasks), desc="annotations", unit="file", disable=not options.progress)
+    chunksize = max(1, min(32, len(tasks) // (4 * runner.workers) or 1))
+    for batch in runner.map(list(tasks), chunksize=chunksize):
+        if options.strict and batch.problems:
+            raise batch.problems[0].error()
+        plans.extend(batch.plans)
+        problems.extend(batch.problems)
+        ignored.extend(batch.ignored)
+        bar.update(1)
+    bar.close()
+    return plans, ignored
+
+
+def _crop_all(runner: "_Runner", plans: list, categories: Sequence[CategoryPlan], out: Path, options, problems: list):
+    """Phase 2: the crop size of every category, then one crop job per source image.
+
+    Returns:
+        ``(crop_sizes, records, fallbacks)``: category -> ``(H, W)``; category -> split ->
+        ``[(order, record JSON)]`` (in completion order); ``(category, split, note)`` ->
+        count. Problems are added to ``problems`` (with ``strict``: the first is raised).
+    """
+    from tqdm import tqdm
+
+    crop_sizes = {}
+    for spec in categories:
+        crop_sizes[spec.name] = spec.crop_size or auto_crop_size(
+            p for p in plans if p.category == spec.name and p.split in ("train", "test")
+        )
+    by_source: dict[str, list[CropPlan]] = defaultdict(list)
+    for p in plans:
+        by_source[p.source_image].append(replace(p, crop_size=crop_sizes[p.category]))
+    jobs = [ImageJob(src, tuple(items), str(out), options.jpeg_quality) for src, items in sorted(by_source.items())]
+    order = {p.key: p.order for p in plans}
+    records: dict = {spec.name: defaultdict(list) for spec in categories}
+    fallbacks: Counter = Counter()
+    bar = tqdm(total=len(jobs), desc="images", unit="img", disable=not options.progress)
+    for outcomes in runner.map(jobs, chunksize=1 if len(jobs) < 64 * runner.workers else 4):
+        for o in outcomes:
+            if o.problem is not None:
+                if options.strict:
+                    raise o.problem.error()
+                problems.append(o.problem)
+                continue
+            category, split, _ = o.key
+            records[category][split].append((order[o.key], o.record))
+            for note in o.notes:
+                fallbacks[(category, split, note)] += 1
+        bar.update(1)
+    bar.close()
+    return crop_sizes, records, fallbacks
+
+
+def _split_records(spec: CategoryPlan, records: dict) -> dict:
+    """A category's records per split, sorted by list order, with the viewpoint splits
+    (``train_seen``, ``test_seen``, ``test_unseen``) derived from ``train`` and ``test``."""
+    by_split = {}
+    for split in spec.splits:
+        items = sorted(records.get(split, []), key=lambda t: t[0])
+        by_split[split] = [Record.from_json(r, f"<{spec.name}/{split}>") for _, r in items]
+    if "train" in by_split:
+        by_split["train_seen"], _ = split_seen_unseen(by_split["train"])
+    if "test" in by_split:
+        by_split["test_seen"], by_split["test_unseen"] = split_seen_unseen(by_split["test"])
+    return by_split
+
+
+def _write_problems(out: Path, categories: Sequence[CategoryPlan], problems: Sequence[Problem]) -> None:
+    """``prepare_problems.jsonl``: this run's problems, after the lines of earlier runs
+    about categories this run did not redo."""
+    lines = [json.dumps(p.to_json(), sort_keys=True) + "\n" for p in problems]
+    lines = _earlier_problem_lines(out / _PROBLEMS_FILE, {spec.name for spec in categories} | {"*"}) + lines
+    atomic_write_text(out / _PROBLEMS_FILE, "".join(lines))
+
+
+def _write_manifest(out: Path, infos: dict, created: dict, summary: dict, problems: Sequence[Problem]) -> Manifest:
+    """Write the manifest (last): this run's categories and provenance (``created`` with
+    the version, date, summary and problem examples added), merged with the categories
+    of earlier runs into ``out`` that this run did not redo."""
+    from ... import __version__
+
     examples: dict = defaultdict(list)
     for p in problems:
         if len(examples[p.reason]) < 10:
@@ -1044,8 +1118,6 @@ def run_preparation(
     created = dict(created)
     created.update(
         {
-            "by_category": provenance,
-            "tool": f"nemopose prepare {kind}",
             "nemopose_version": __version__,
             "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "summary": summary,
@@ -1055,7 +1127,6 @@ def run_preparation(
     )
     manifest = Manifest(categories=infos, created=created)
     if (out / "manifest.json").is_file():
-        # Keep the categories of earlier runs into this folder that this run did not redo.
         try:
             previous = read_manifest(out)
         except PreparedFormatError:
@@ -1067,4 +1138,4 @@ def run_preparation(
             created["summary"] = {**{k: v for k, v in old_summary.items() if k in merged}, **summary}
             manifest = Manifest(categories=merged, created=created)
     write_manifest(out, manifest)
-    return PrepareResult(out=out, manifest=manifest, summary=summary, problems=tuple(problems))
+    return manifest

@@ -32,8 +32,9 @@ from pathlib import Path
 
 from ..crop import REFERENCE_DISTANCE, resize_rate
 from .annotation import AnnotationError, read_annotation
+from ...prepare_options import PrepareOptions
 from .common import (
-    CategorySpec,
+    CategoryPlan,
     CropPlan,
     PlanBatch,
     PrepareError,
@@ -43,11 +44,10 @@ from .common import (
     SourcePose,
     check_object,
     check_source_layout,
-    default_workers,
     load_cad_folder,
     read_id_list,
-    unknown_name_hint,
     run_preparation,
+    unknown_name_hint,
     valid_id,
 )
 
@@ -231,15 +231,10 @@ def prepare_objectnet3d(
     out,
     categories=None,
     *,
-    workers: int | None = None,
-    strict: bool = False,
     objects: str = "first",
     test_list: str = "val",
-    crop_size: tuple[int, int] | None = None,
-    cad_vertices: int = 1700,
-    cuboid_vertices: int = 1000,
-    jpeg_quality: int = 95,
-    progress: bool = True,
+    options: PrepareOptions | None = None,
+    **settings,
 ) -> PrepareResult:
     """Prepare ObjectNet3D classes (default: the 18 of the NeMo paper).
 
@@ -247,15 +242,18 @@ def prepare_objectnet3d(
         root: the ObjectNet3D folder (``Annotations``, ``Images``, ``Image_sets``, ``CAD/off``).
         out: output folder (new, empty, or an earlier run to resume / extend).
         categories: class names (default :data:`OBJECTNET3D_CLASSES`).
-        workers: processes (default ``min(4, CPUs)``).
-        strict: stop at the first problem with a :class:`PrepareError`.
         objects: ``first`` (one object per image and class) or ``all``.
         test_list: the ``Image_sets/<name>.txt`` used as ``test`` (``val`` or ``test``).
-        crop_size: ``(H, W)`` for every class (default: derived from the annotations).
+        options: the :class:`~nemopose.prepare_options.PrepareOptions` of every
+            preparation (workers, strict, crop size, mesh sizes, JPEG quality, progress);
+            ``crop_size`` ``(H, W)`` is used for every class (default: derived from the
+            annotations).
+        settings: fields of ``options`` given as keywords (``workers=8, strict=True``).
     Raises:
         PrepareError: a missing folder or list, an unknown class, unreadable CAD models,
             an output folder holding something else, or (strict) any skipped item.
     """
+    options = PrepareOptions.of(options, **settings)
     if objects not in OBJECT_MODES:
         raise ValueError(f"objects must be one of {OBJECT_MODES}; got {objects!r}")
     root = Path(root)
@@ -280,28 +278,8 @@ def prepare_objectnet3d(
             if rid not in seen:
                 seen.add(rid)
                 tasks.append(ObjectNetTask(str(root), split, rid, n, tuple((c, len(models[c])) for c in names), objects))
-    specs = [CategorySpec(name, tuple(models[name]), ("train", "test"), tuple(crop_size) if crop_size else None) for name in names]
-    settings = {
-        "categories": list(names),
-        "objects": objects,
-        "test_list": test_list,
-        "crop_size": list(crop_size) if crop_size else None,
-        "cad_vertices": cad_vertices,
-        "cuboid_vertices": cuboid_vertices,
-        "jpeg_quality": jpeg_quality,
-        "strict": strict,
-    }
+    crop_size = tuple(options.crop_size) if options.crop_size else None
+    specs = [CategoryPlan(name, tuple(models[name]), ("train", "test"), crop_size) for name in names]
+    settings = {"categories": list(names), "objects": objects, "test_list": test_list, **options.manifest_settings()}
     created = {"source": {"dataset": "ObjectNet3D", "root": str(root.resolve())}, "settings": settings}
-    return run_preparation(
-        kind="objectnet3d",
-        out=out,
-        categories=specs,
-        tasks=tasks,
-        created=created,
-        workers=workers or default_workers(),
-        strict=strict,
-        progress=progress,
-        jpeg_quality=jpeg_quality,
-        cad_vertices=cad_vertices,
-        cuboid_vertices=cuboid_vertices,
-    )
+    return run_preparation(kind="objectnet3d", out=out, categories=specs, tasks=tasks, created=created, options=options)

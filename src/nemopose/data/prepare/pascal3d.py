@@ -29,22 +29,22 @@ from pathlib import Path
 
 from ..crop import REFERENCE_DISTANCE, resize_rate
 from .annotation import AnnotationError, read_annotation
+from ...prepare_options import PrepareOptions
 from .common import (
-    CategorySpec,
+    CategoryPlan,
+    CropPlan,
     PlanBatch,
     PrepareError,
     PrepareResult,
     Problem,
     Skip,
     SourcePose,
-    CropPlan,
     check_object,
     check_source_layout,
-    default_workers,
     load_cad_folder,
     read_id_list,
-    unknown_name_hint,
     run_preparation,
+    unknown_name_hint,
     valid_id,
 )
 from .occluded import OCCLUSION_LEVELS, occluded_folder, read_occluded_list
@@ -107,60 +107,23 @@ def pascal_pose(obj, path, bbox, coarse_fallback: bool = True) -> tuple[SourcePo
     if not obj.has_viewpoint:
         raise Skip("missing_viewpoint", path, "the viewpoint is empty", obj.field_name("viewpoint"))
     vp = obj.viewpoint
-    fallbacks = []
-
-    def required(name):
-        value = vp.get(name)
-        if value is None:
-            raise Skip("missing_field", path, f"viewpoint.{name} is empty", obj.field_name(f"viewpoint.{name}"))
-        return value
-
-    def optional(name, default):
-        value = vp.get(name)
-        if value is None:
-            fallbacks.append(name)
-            return default
-        return value
-
-    distance = required("distance")
-    focal = optional("focal", 1.0)
-    viewport = optional("viewport", PASCAL3D_VIEWPORT)
+    fallbacks: list[str] = []
+    distance = _required(obj, path, "distance")
+    focal = _optional(vp, "focal", 1.0, fallbacks)
+    viewport = _optional(vp, "viewport", PASCAL3D_VIEWPORT, fallbacks)
     if distance <= 0:
         if not coarse_fallback:
             raise Skip(
                 "coarse_only", path, f"distance is {distance}: only the coarse viewpoint is annotated", obj.field_name("viewpoint.distance")
             )
-        # only the coarse fields are valid here, so a focal or viewport of 0 is no error
-        if focal <= 0:
-            focal = 1.0
-            fallbacks.append("focal")
-        if viewport <= 0:
-            viewport = PASCAL3D_VIEWPORT
-            fallbacks.append("viewport")
-        azimuth = required("azimuth_coarse")
-        elevation = required("elevation_coarse")
-        rate = resize_rate(0.0, bbox)
-        x1, y1, x2, y2 = bbox
-        # No continuous fit: the crop's camera is the distance-5 camera the box
-        # normalisation aims at, i.e. crop focal = annotated focal (rate cancels).
-        pose = SourcePose(
-            azimuth=math.radians(azimuth),
-            elevation=math.radians(elevation),
-            theta=0.0,
-            distance=REFERENCE_DISTANCE,
-            focal=focal / rate,
-            viewport=viewport,
-            principal=((x1 + x2) / 2.0, (y1 + y2) / 2.0),
-            rate=rate,
-        )
-        return pose, tuple(fallbacks) + ("coarse_viewpoint",), {"pose_source": "coarse"}
+        return _coarse_pose(obj, path, bbox, focal, viewport, fallbacks)
     if focal <= 0 or viewport <= 0:
         bad = "focal" if focal <= 0 else "viewport"
         raise Skip("missing_field", path, f"viewpoint.{bad} must be positive; got {vp.get(bad)}", obj.field_name(f"viewpoint.{bad}"))
-    azimuth = required("azimuth")
-    elevation = required("elevation")
-    px, py = required("px"), required("py")
-    theta = optional("theta", 0.0)
+    azimuth = _required(obj, path, "azimuth")
+    elevation = _required(obj, path, "elevation")
+    px, py = _required(obj, path, "px"), _required(obj, path, "py")
+    theta = _optional(vp, "theta", 0.0, fallbacks)
     pose = SourcePose(
         azimuth=math.radians(azimuth),
         elevation=math.radians(elevation),
@@ -172,6 +135,52 @@ def pascal_pose(obj, path, bbox, coarse_fallback: bool = True) -> tuple[SourcePo
         rate=resize_rate(distance),
     )
     return pose, tuple(fallbacks), {}
+
+
+def _required(obj, path, name: str):
+    """The viewpoint field ``name``, or :class:`Skip` ``missing_field`` when it is empty."""
+    value = obj.viewpoint.get(name)
+    if value is None:
+        raise Skip("missing_field", path, f"viewpoint.{name} is empty", obj.field_name(f"viewpoint.{name}"))
+    return value
+
+
+def _optional(vp: dict, name: str, default, fallbacks: list):
+    """The viewpoint field ``name``, or ``default`` (noted in ``fallbacks``) when it is empty."""
+    value = vp.get(name)
+    if value is None:
+        fallbacks.append(name)
+        return default
+    return value
+
+
+def _coarse_pose(obj, path, bbox, focal, viewport, fallbacks: list) -> tuple[SourcePose, tuple[str, ...], dict]:
+    """The pose of a ``distance == 0`` object from its coarse viewpoint (see the module
+    docstring): scale ``224 / min(box side)``, principal point at the box centre."""
+    # only the coarse fields are valid here, so a focal or viewport of 0 is no error
+    if focal <= 0:
+        focal = 1.0
+        fallbacks.append("focal")
+    if viewport <= 0:
+        viewport = PASCAL3D_VIEWPORT
+        fallbacks.append("viewport")
+    azimuth = _required(obj, path, "azimuth_coarse")
+    elevation = _required(obj, path, "elevation_coarse")
+    rate = resize_rate(0.0, bbox)
+    x1, y1, x2, y2 = bbox
+    # No continuous fit: the crop's camera is the distance-5 camera the box
+    # normalisation aims at, i.e. crop focal = annotated focal (rate cancels).
+    pose = SourcePose(
+        azimuth=math.radians(azimuth),
+        elevation=math.radians(elevation),
+        theta=0.0,
+        distance=REFERENCE_DISTANCE,
+        focal=focal / rate,
+        viewport=viewport,
+        principal=((x1 + x2) / 2.0, (y1 + y2) / 2.0),
+        rate=rate,
+    )
+    return pose, tuple(fallbacks) + ("coarse_viewpoint",), {"pose_source": "coarse"}
 
 
 def load_pascal_cad(root, category: str) -> list:
@@ -305,14 +314,9 @@ def prepare_pascal3d(
     categories=None,
     *,
     occluded_root=None,
-    workers: int | None = None,
-    strict: bool = False,
     coarse_fallback: bool = True,
-    crop_size: tuple[int, int] | None = None,
-    cad_vertices: int = 1700,
-    cuboid_vertices: int = 1000,
-    jpeg_quality: int = 95,
-    progress: bool = True,
+    options: PrepareOptions | None = None,
+    **settings,
 ) -> PrepareResult:
     """Prepare PASCAL3D+ (ImageNet subset), optionally with OccludedPASCAL3D+.
 
@@ -323,17 +327,18 @@ def prepare_pascal3d(
         categories: class names (default: the 12 PASCAL3D+ classes).
         occluded_root: the OccludedPASCAL3D+ folder (``images``, ``annotations``,
             ``lists``); adds ``test_L1..test_L3``.
-        workers: processes (default ``min(4, CPUs)``).
-        strict: stop at the first problem with a :class:`PrepareError`.
         coarse_fallback: keep ``distance == 0`` objects with their coarse viewpoint.
-        crop_size: ``(H, W)`` for every class instead of the published sizes (classes
-            without a published size get :func:`~nemopose.data.prepare.common.auto_crop_size`).
-        cad_vertices: decimation target of the ``cad`` meshes.
-        cuboid_vertices: target vertex count of the cuboids.
+        options: the :class:`~nemopose.prepare_options.PrepareOptions` of every
+            preparation (workers, strict, crop size, mesh sizes, JPEG quality, progress);
+            ``crop_size`` ``(H, W)`` is used for every class instead of the published
+            sizes (classes without a published size get
+            :func:`~nemopose.data.prepare.common.auto_crop_size`).
+        settings: fields of ``options`` given as keywords (``workers=8, strict=True``).
     Raises:
         PrepareError: a missing folder or list, unreadable CAD models, an output folder
             holding something else, or (strict) any skipped item.
     """
+    options = PrepareOptions.of(options, **settings)
     root = Path(root)
     check_source_layout(root, "PASCAL3D+", "--root")
     names = tuple(categories) if categories else PASCAL3D_CLASSES
@@ -343,72 +348,86 @@ def prepare_pascal3d(
     if occ_root is not None:
         check_source_layout(occ_root, "OccludedPASCAL3D+", "--occluded-root")
 
-    specs, tasks, early_problems, ignored_tasks = [], [], [], []
+    specs, tasks, early_problems, ignored = [], [], [], []
     for category in names:
-        lists = {split: root / "Image_sets" / f"{category}_imagenet_{name}.txt" for split, name in (("train", "train"), ("test", "val"))}
-        for path in lists.values():
-            if not path.is_file():
-                known = "" if category in PASCAL3D_CLASSES else f" ({category!r} is not a PASCAL3D+ class{unknown_name_hint(category, PASCAL3D_CLASSES)}: {', '.join(PASCAL3D_CLASSES)})"
-                raise PrepareError(path, f"image list does not exist{known}")
-        models = load_pascal_cad(root, category)
+        models = _pascal_models(root, category)
         splits = ["train", "test"]
-        for split, path in lists.items():
-            ids, repeats = _list_ids(path)
-            if repeats:
-                ignored_tasks.append((category, split, "repeated_list_line", repeats))
-            tasks.extend(
-                PascalTask(str(root), category, split, rid, (n,), len(models), coarse_fallback) for n, rid in enumerate(ids)
-            )
+        tasks.extend(_listed_tasks(root, category, len(models), coarse_fallback, ignored))
         if occ_root is not None:
             for level in sorted(OCCLUSION_LEVELS):
-                folder = occluded_folder(category, level)
-                split = f"test_L{level}"
-                splits.append(split)
-                list_file = occ_root / "lists" / f"{folder}.txt"
-                if not list_file.is_file():
-                    early_problems.append(Problem("missing_list", str(list_file), "the OccludedPASCAL3D+ list does not exist", None, category, split))
-                    continue
-                seen = set()
-                for n, (rid, name) in enumerate(read_occluded_list(list_file)):
-                    if rid in seen:
-                        ignored_tasks.append((category, split, "repeated_list_line", 1))
-                        continue
-                    seen.add(rid)
-                    tasks.append(
-                        PascalTask(
-                            str(root), category, split, rid, (n,), len(models), coarse_fallback,
-                            occluded_image=str(occ_root / "images" / folder / name),
-                            occlusion_file=str(occ_root / "annotations" / folder / f"{rid}.npz"),
-                            level=level,
-                            occluded_root=str(occ_root),
-                        )
-                    )  # fmt: skip
-        size = crop_size if crop_size is not None else PASCAL3D_CROP_SIZES.get(category)
-        specs.append(CategorySpec(category, tuple(models), tuple(splits), tuple(size) if size else None))
+                splits.append(f"test_L{level}")
+                level_tasks = _occluded_tasks(
+                    root, occ_root, category, level, len(models), coarse_fallback, early_problems, ignored
+                )
+                tasks.extend(level_tasks)
+        size = options.crop_size if options.crop_size is not None else PASCAL3D_CROP_SIZES.get(category)
+        specs.append(CategoryPlan(category, tuple(models), tuple(splits), tuple(size) if size else None))
 
-    settings = {
-        "categories": list(names),
-        "coarse_fallback": coarse_fallback,
-        "crop_size": list(crop_size) if crop_size else None,
-        "cad_vertices": cad_vertices,
-        "cuboid_vertices": cuboid_vertices,
-        "jpeg_quality": jpeg_quality,
-        "strict": strict,
-    }
+    settings = {"categories": list(names), "coarse_fallback": coarse_fallback, **options.manifest_settings()}
     source = {"dataset": "PASCAL3D+", "root": str(root.resolve()), "occluded_root": str(occ_root.resolve()) if occ_root else None}
     created = {"source": source, "settings": settings}
     return run_preparation(
-        kind="pascal3d",
-        out=out,
-        categories=specs,
-        tasks=tasks,
-        created=created,
-        workers=workers or default_workers(),
-        strict=strict,
-        progress=progress,
-        jpeg_quality=jpeg_quality,
-        cad_vertices=cad_vertices,
-        cuboid_vertices=cuboid_vertices,
-        problems=early_problems,
-        ignored=[(c, s, what) for c, s, what, n in ignored_tasks for _ in range(n)],
-    )
+        kind="pascal3d", out=out, categories=specs, tasks=tasks, created=created, options=options,
+        problems=early_problems, ignored=ignored,
+    )  # fmt: skip
+
+
+def _image_lists(root: Path, category: str) -> dict[str, Path]:
+    """``{"train": <cls>_imagenet_train.txt, "test": <cls>_imagenet_val.txt}``."""
+    lists = (("train", "train"), ("test", "val"))
+    return {split: root / "Image_sets" / f"{category}_imagenet_{name}.txt" for split, name in lists}
+
+
+def _pascal_models(root: Path, category: str) -> list:
+    """A class's CAD models, after checking that its image lists exist (PrepareError
+    naming the list, and a close class name for a misspelt one)."""
+    for path in _image_lists(root, category).values():
+        if not path.is_file():
+            known = ""
+            if category not in PASCAL3D_CLASSES:
+                hint = unknown_name_hint(category, PASCAL3D_CLASSES)
+                known = f" ({category!r} is not a PASCAL3D+ class{hint}: {', '.join(PASCAL3D_CLASSES)})"
+            raise PrepareError(path, f"image list does not exist{known}")
+    return load_pascal_cad(root, category)
+
+
+def _listed_tasks(root: Path, category: str, num_subtypes: int, coarse_fallback: bool, ignored: list) -> list:
+    """The plan tasks of a class's ``train`` and ``test`` lists (a repeated id once,
+    the repeats added to ``ignored`` as ``repeated_list_line``)."""
+    tasks = []
+    for split, path in _image_lists(root, category).items():
+        ids, repeats = _list_ids(path)
+        ignored.extend([(category, split, "repeated_list_line")] * repeats)
+        for n, rid in enumerate(ids):
+            tasks.append(PascalTask(str(root), category, split, rid, (n,), num_subtypes, coarse_fallback))
+    return tasks
+
+
+def _occluded_tasks(root: Path, occ_root: Path, category: str, level: int, num_subtypes: int, coarse_fallback: bool,
+                    problems: list, ignored: list) -> list:
+    """The plan tasks of a class's OccludedPASCAL3D+ list of one level (split
+    ``test_L<level>``); a missing list is a ``missing_list`` problem, a repeated id is
+    ignored as ``repeated_list_line``."""
+    folder = occluded_folder(category, level)
+    split = f"test_L{level}"
+    list_file = occ_root / "lists" / f"{folder}.txt"
+    if not list_file.is_file():
+        message = "the OccludedPASCAL3D+ list does not exist"
+        problems.append(Problem("missing_list", str(list_file), message, None, category, split))
+        return []
+    seen, tasks = set(), []
+    for n, (rid, name) in enumerate(read_occluded_list(list_file)):
+        if rid in seen:
+            ignored.append((category, split, "repeated_list_line"))
+            continue
+        seen.add(rid)
+        tasks.append(
+            PascalTask(
+                str(root), category, split, rid, (n,), num_subtypes, coarse_fallback,
+                occluded_image=str(occ_root / "images" / folder / name),
+                occlusion_file=str(occ_root / "annotations" / folder / f"{rid}.npz"),
+                level=level,
+                occluded_root=str(occ_root),
+            )
+        )  # fmt: skip
+    return tasks
