@@ -132,7 +132,8 @@ def test_baseline_bounds_declared_with_the_fields_are_checked_by_the_config_and_
     assert str(err.value) == message
     # the same bounds refuse the flag before anything runs (click's usage error)
     ((name, value),) = values.items()
-    args = ["baseline", "train", "--data", ".", "--mode", "specific", "--out", "x", "--" + name.replace("_", "-"), str(value)]
+    flag = "--" + name.replace("_", "-")
+    args = ["baseline", "train", "--data", ".", "--mode", "specific", "--out", "x", flag, str(value)]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 2 and f"Invalid value for '--{name.replace('_', '-')}'" in result.output, result.output
 
@@ -223,14 +224,15 @@ def test_resolve_config_gives_the_python_api_the_cli_rules(tmp_path):
     assert resolve_config(tmp_path / "run", preset="cpu-quick", resume=True,
                           overrides={"data": data, "category": "car", "epochs": 9}) == replace(saved, epochs=9)
     assert resolve_config(tmp_path / "x", config_file=tmp_path / "run" / "config.json") == saved
-    with pytest.raises(SettingsConflict, match="--preset paper with these flags gives backbone = 'resnet50', but the run in"):
+    with pytest.raises(SettingsConflict, match="--preset paper with these flags gives backbone = 'resnet50', but"):
         resolve_config(tmp_path / "run", preset="paper", resume=True, overrides={"data": data, "category": "car"})
     with pytest.raises(SettingsConflict, match="--preset and --config both give the settings to start from"):
         resolve_config(tmp_path / "x", preset="paper", config_file=tmp_path / "run" / "config.json")
     with pytest.raises(ConfigError, match="holds no run to resume"):
         resolve_config(tmp_path / "ghost", resume=True)
     # a resume into an empty folder starts from the preset, with the data given
-    assert resolve_config(tmp_path / "ghost", resume=True, overrides={"data": data}) == replace(PRESETS["paper"], data=data)
+    started = resolve_config(tmp_path / "ghost", resume=True, overrides={"data": data})
+    assert started == replace(PRESETS["paper"], data=data)
     with pytest.raises(ConfigError, match="unknown preset 'fast'; known presets: cpu-quick, gpu-quick, paper"):
         resolve_config(tmp_path / "x", preset="fast")
 

@@ -13,7 +13,10 @@ from pathlib import Path
 import click
 
 from . import __version__
-from .settings import FiniteFloatRange as _FiniteFloatRange  # light module (no torch)
+from .prepare_options import MAX_CUBOID_VERTICES as _MAX_CUBOID_VERTICES  # light modules (no torch)
+from .prepare_options import PrepareOptions
+from .settings import DEVICES, click_options, given_options
+from .settings import FiniteFloatRange as _FiniteFloatRange
 
 
 def _user_errors() -> tuple[type[Exception], ...]:
@@ -34,8 +37,68 @@ def _user_errors() -> tuple[type[Exception], ...]:
     )
 
 
-# NeMo's cuboids have about 1000 vertices; far more only fills the memory (100 million did)
-_MAX_CUBOID_VERTICES = 100_000
+# -- options shared by several commands: each defined once, its help given where it differs --
+
+_TEST_SPLITS = "test,test_L1,test_L2,test_L3"
+_SPLIT_NAMES_NOTE = (
+    "(the occlusion levels L0-L3 of the tables are the splits test, test_L1, test_L2, test_L3; give split names)"
+)
+
+
+def _checkpoint_option(help: str = "A checkpoint file, or a training run folder (its latest checkpoint)."):
+    """``--checkpoint`` (required, an existing file or folder)."""
+    return click.option("--checkpoint", required=True, type=click.Path(exists=True, path_type=str), help=help)
+
+
+def _data_option(param: str = "data_root"):
+    """``--data``: a prepared dataset folder (required, existing)."""
+    return click.option(
+        "--data",
+        param,
+        required=True,
+        type=click.Path(exists=True, file_okay=False, path_type=str),
+        help="Prepared dataset folder (holding manifest.json).",
+    )
+
+
+def _device_option(help: str = "auto: CUDA when available."):
+    """``--device auto|cpu|cuda`` (default auto)."""
+    return click.option("--device", type=click.Choice(list(DEVICES)), default="auto", show_default=True, help=help)
+
+
+def _progress_option(help: str = "Show a progress bar."):
+    """``--progress/--no-progress`` (default: shown)."""
+    return click.option("--progress/--no-progress", default=True, show_default=True, help=help)
+
+
+def _out_option(help: str, param: str = "out_dir", *, file: bool = False, required: bool = True, **attrs):
+    """``--out``: an output folder (``file``: an output file) that need not exist yet."""
+    kind = click.Path(dir_okay=False, path_type=str) if file else click.Path(file_okay=False, path_type=str)
+    return click.option("--out", param, required=required, type=kind, help=help, **attrs)
+
+
+def _batch_size_option(default: int, help: str):
+    """``--batch-size N`` (N >= 1)."""
+    return click.option("--batch-size", type=click.IntRange(min=1), default=default, show_default=True, help=help)
+
+
+def _num_workers_option():
+    """``--num-workers N``: image loading processes of an evaluation (N >= 0)."""
+    return click.option(
+        "--num-workers", type=click.IntRange(min=0), default=2, show_default=True, help="Image loading processes."
+    )
+
+
+def _splits_option(help: str, default: str | None = _TEST_SPLITS):
+    """``--splits SPLIT[,SPLIT...]`` (parsed by :func:`_split_names`)."""
+    return click.option(
+        "--splits", default=default, show_default=default is not None, metavar="SPLIT[,SPLIT...]", help=help
+    )
+
+
+def _categories_option(help: str, flag: str = "--categories"):
+    """``--categories NAME[,NAME...]`` (or ``--category``), repeatable (parsed by :func:`_names`)."""
+    return click.option(flag, "categories", multiple=True, metavar="NAME[,NAME...]", help=help)
 
 
 def _log_info_to_stderr() -> None:
@@ -104,13 +167,7 @@ def main():
     type=click.Path(exists=True, file_okay=False, path_type=str),
     help="CAD folder of one class (PASCAL3D+: CAD/<cls>/) holding 01.off, 02.off, ... (or .obj files), one per subtype.",
 )
-@click.option(
-    "--out",
-    "out_dir",
-    required=True,
-    type=click.Path(file_okay=False, path_type=str),
-    help="Output folder for the cuboid meshes (created when missing).",
-)
+@_out_option("Output folder for the cuboid meshes (created when missing).")
 @click.option(
     "--mode",
     type=click.Choice(["single", "multi"]),
@@ -147,19 +204,8 @@ def cuboid(cad_dir, out_dir, mode, target_vertices, coverage):
 
 
 @main.command()
-@click.option(
-    "--out",
-    "out_dir",
-    required=True,
-    type=click.Path(file_okay=False, path_type=str),
-    help="Output folder of the prepared dataset (new or empty, or an earlier run to resume).",
-)
-@click.option(
-    "--categories",
-    multiple=True,
-    metavar="NAME[,NAME...]",
-    help="Categories to make (repeat or comma-separate; default: all of car, aeroplane, chair, bottle).",
-)
+@_out_option("Output folder of the prepared dataset (new or empty, or an earlier run to resume).")
+@_categories_option("Categories to make (repeat or comma-separate; default: all of car, aeroplane, chair, bottle).")
 @click.option("--n-train", type=click.IntRange(min=0), default=200, show_default=True, help="Training images per category.")
 @click.option(
     "--n-test",
@@ -172,7 +218,7 @@ def cuboid(cad_dir, out_dir, mode, target_vertices, coverage):
 @click.option(
     "--workers", type=click.IntRange(min=1), default=2, show_default=True, help="Rendering processes (1: no subprocesses)."
 )
-@click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
+@_progress_option()
 @click.option(
     "--preview",
     type=click.Path(dir_okay=False, path_type=str),
@@ -215,13 +261,7 @@ from .engine.config import click_options as _train_config_options  # noqa: E402
 
 
 @main.command("train")
-@click.option(
-    "--out",
-    "run_dir",
-    required=True,
-    type=click.Path(file_okay=False, path_type=str),
-    help="Run folder: config.json, metrics.jsonl and checkpoints/ go here.",
-)
+@_out_option("Run folder: config.json, metrics.jsonl and checkpoints/ go here.", "run_dir")
 @click.option(
     "--preset",
     type=click.Choice(sorted(_TRAIN_PRESETS)),
@@ -343,33 +383,10 @@ def _pose_config(init_samples, steps, lr, clutter, translation, solver_batch, ba
 
 
 @main.command("evaluate")
-@click.option(
-    "--checkpoint",
-    required=True,
-    type=click.Path(exists=True, path_type=str),
-    help="A checkpoint file, or a training run folder (its latest checkpoint).",
-)
-@click.option(
-    "--data",
-    "data_root",
-    required=True,
-    type=click.Path(exists=True, file_okay=False, path_type=str),
-    help="Prepared dataset folder (holding manifest.json).",
-)
-@click.option(
-    "--splits",
-    default="test,test_L1,test_L2,test_L3",
-    show_default=True,
-    metavar="SPLIT[,SPLIT...]",
-    help="Splits of the model's category to evaluate (the occlusion levels L0-L3 of the tables are the splits test, test_L1, test_L2, test_L3; give split names).",
-)
-@click.option(
-    "--out",
-    "out_dir",
-    required=True,
-    type=click.Path(file_okay=False, path_type=str),
-    help="Output folder: predictions/*.jsonl, metrics.json, table.md (a rerun resumes).",
-)
+@_checkpoint_option()
+@_data_option()
+@_splits_option(f"Splits of the model's category to evaluate {_SPLIT_NAMES_NOTE}.")
+@_out_option("Output folder: predictions/*.jsonl, metrics.json, table.md (a rerun resumes).")
 @click.option(
     "--subtype",
     type=click.Choice(["given", "all", "both"]),
@@ -377,10 +394,10 @@ def _pose_config(init_samples, steps, lr, clutter, translation, solver_batch, ba
     show_default=True,
     help="given: the ground-truth subtype's mesh (paper); all: every subtype, lowest loss wins ('w/o subtype'); both.",
 )
-@click.option("--batch-size", type=click.IntRange(min=1), default=32, show_default=True, help="Images per feature-extraction batch.")
-@click.option("--num-workers", type=click.IntRange(min=0), default=2, show_default=True, help="Image loading processes.")
+@_batch_size_option(32, "Images per feature-extraction batch.")
+@_num_workers_option()
 @click.option("--name", "model_name", default=None, help="Model name in the tables (default: from the mesh type, e.g. NeMo-MultiCuboid).")
-@click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
+@_progress_option()
 @_pose_options(translation_default=False)
 def evaluate_command(checkpoint, data_root, splits, out_dir, subtype, batch_size, num_workers, model_name, progress, **pose):
     """Estimate poses on test splits; write predictions, metrics and the paper's Table 1.
@@ -443,59 +460,24 @@ def _crop_size_option(ctx, param, value):
 
 
 def _prepare_common_options(func):
-    """Options shared by every ``nemopose prepare`` command."""
-    options = [
-        click.option(
-            "--out",
-            "out_dir",
-            required=True,
-            type=click.Path(file_okay=False, path_type=str),
-            help="Output folder of the prepared dataset (new or empty, or an earlier run to resume or extend).",
-        ),
-        click.option(
-            "--workers",
-            type=click.IntRange(min=1),
-            default=None,
-            help="Processes reading and cropping images (default: min(4, CPUs); 1: no subprocesses).",
-        ),
-        click.option("--strict", is_flag=True, default=False, help="Stop at the first skipped item, naming the file and field."),
-        click.option(
-            "--crop-size",
-            metavar="HxW",
-            default=None,
-            callback=_crop_size_option,
-            help="Crop size for every category instead of the default ones (e.g. 256x672; use multiples of 32).",
-        ),
-        click.option(
-            "--cad-vertices",
-            type=click.IntRange(min=4),
-            default=1700,
-            show_default=True,
-            help="Decimate each CAD model to about this many vertices (the 'cad' meshes).",
-        ),
-        click.option(
-            "--cuboid-vertices",
-            type=click.IntRange(min=1, max=_MAX_CUBOID_VERTICES),
-            default=1000,
-            show_default=True,
-            help="Target vertex count of the multi_cuboid / single_cuboid meshes.",
-        ),
-        click.option(
-            "--jpeg-quality", type=click.IntRange(1, 100), default=95, show_default=True, help="JPEG quality of the crops."
-        ),
-        click.option("--progress/--no-progress", default=True, show_default=True, help="Show progress bars."),
-    ]
-    for option in reversed(options):
-        func = option(func)
-    return func
+    """Options shared by every ``nemopose prepare`` command: ``--out`` and one option per
+    :class:`~nemopose.prepare_options.PrepareOptions` field (generated)."""
+    crop_size = dict(type=str, metavar="HxW", callback=_crop_size_option)
+    extra = {"strict": dict(is_flag=True), "crop_size": crop_size}
+    func = click_options(PrepareOptions, PrepareOptions(), extra=extra)(func)
+    return _out_option(
+        "Output folder of the prepared dataset (new or empty, or an earlier run to resume or extend)."
+    )(func)
 
 
-def _run_prepare(prepare, root: str, categories, out_dir: str, **options) -> None:
-    """Run a ``prepare_*`` converter with the command's options and print its summary."""
+def _run_prepare(prepare, root: str, categories, out_dir: str, options: dict, **dataset_options) -> None:
+    """Run a ``prepare_*`` converter with the command's options (``options``: the
+    generated ones, None where not given) and print its summary."""
     from .data.prepare import format_summary
 
+    settings = PrepareOptions(**given_options(PrepareOptions, options))
     try:
-        result = prepare(root, out_dir, _names(categories) or None, **options)
+        result = prepare(root, out_dir, _names(categories) or None, options=settings, **dataset_options)
     except ValueError as err:  # PrepareError and bad arguments: the file and field, no traceback
         raise click.ClickException(str(err)) from None
     click.echo(format_summary(result.summary))
@@ -519,12 +501,7 @@ def prepare_group():
     type=click.Path(exists=True, file_okay=False, path_type=str),
     help="The PASCAL3D+_release1.1 folder (Annotations, Images, Image_sets, CAD).",
 )
-@click.option(
-    "--categories",
-    multiple=True,
-    metavar="NAME[,NAME...]",
-    help="Classes to prepare (repeat or comma-separate; default: all 12 PASCAL3D+ classes).",
-)
+@_categories_option("Classes to prepare (repeat or comma-separate; default: all 12 PASCAL3D+ classes).")
 @click.option(
     "--occluded-root",
     type=click.Path(exists=True, file_okay=False, path_type=str),
@@ -539,11 +516,12 @@ def prepare_group():
     "224/min(box side) scale, as the published preparation does, or skip them (reason coarse_only).",
 )
 @_prepare_common_options
-def prepare_pascal3d_command(root, categories, occluded_root, coarse_fallback, **common):
+def prepare_pascal3d_command(root, categories, occluded_root, coarse_fallback, out_dir, **options):
     """PASCAL3D+ ImageNet subset: train from the *_imagenet_train lists, test from *_imagenet_val."""
     from .data.prepare import prepare_pascal3d
 
-    _run_prepare(prepare_pascal3d, root, categories, occluded_root=occluded_root, coarse_fallback=coarse_fallback, **common)
+    dataset_options = dict(occluded_root=occluded_root, coarse_fallback=coarse_fallback)
+    _run_prepare(prepare_pascal3d, root, categories, out_dir, options, **dataset_options)
 
 
 @prepare_group.command("objectnet3d")
@@ -553,12 +531,7 @@ def prepare_pascal3d_command(root, categories, occluded_root, coarse_fallback, *
     type=click.Path(exists=True, file_okay=False, path_type=str),
     help="The ObjectNet3D folder (Annotations, Images, Image_sets, CAD/off).",
 )
-@click.option(
-    "--categories",
-    multiple=True,
-    metavar="NAME[,NAME...]",
-    help="Classes to prepare (repeat or comma-separate; default: the 18 classes reported for NeMo).",
-)
+@_categories_option("Classes to prepare (repeat or comma-separate; default: the 18 classes reported for NeMo).")
 @click.option(
     "--objects",
     type=click.Choice(["first", "all"]),
@@ -574,11 +547,11 @@ def prepare_pascal3d_command(root, categories, occluded_root, coarse_fallback, *
     help="The Image_sets list used as the test split.",
 )
 @_prepare_common_options
-def prepare_objectnet3d_command(root, categories, objects, test_list, **common):
+def prepare_objectnet3d_command(root, categories, objects, test_list, out_dir, **options):
     """ObjectNet3D: train from Image_sets/train.txt, test from val.txt; all objects, occluded and truncated included."""
     from .data.prepare import prepare_objectnet3d
 
-    _run_prepare(prepare_objectnet3d, root, categories, objects=objects, test_list=test_list, **common)
+    _run_prepare(prepare_objectnet3d, root, categories, out_dir, options, objects=objects, test_list=test_list)
 
 
 def _rows_on_file(poses_file: Path) -> set:
@@ -593,16 +566,9 @@ def _rows_on_file(poses_file: Path) -> set:
 
 
 @main.command("infer")
-@click.option(
-    "--checkpoint",
-    required=True,
-    type=click.Path(exists=True, path_type=str),
-    help="A checkpoint file, or a training run folder (its latest checkpoint).",
-)
+@_checkpoint_option()
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True, path_type=str), metavar="IMAGE_OR_DIR...")
-@click.option(
-    "--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=str), help="Output folder: poses.jsonl and overlays."
-)
+@_out_option("Output folder: poses.jsonl and overlays.")
 @click.option(
     "--focal",
     type=_FiniteFloatRange(min=0, min_open=True),
@@ -639,9 +605,9 @@ def _rows_on_file(poses_file: Path) -> set:
     "--coco-class", "coco_classes", default=None, metavar="NAME[,NAME...]",
     help="With --detect: the COCO classes to keep. [default: the model's category's]",
 )
-@click.option("--batch-size", type=click.IntRange(min=1), default=8, show_default=True, help="Images per batch.")
+@_batch_size_option(8, "Images per batch.")
 @click.option("--overlays/--no-overlays", default=True, show_default=True, help="Write <stem>_overlay.png per image.")
-@click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
+@_progress_option()
 @_pose_options(translation_default=True)
 def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_size, detect, coco_classes, batch_size, overlays,
                   progress, **pose):
@@ -714,10 +680,7 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
 @main.command("detect")
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True, path_type=str), metavar="IMAGE_OR_DIR...")
 @click.option("--category", required=True, help="The model's category (a PASCAL3D+ name such as car, or a COCO class name).")
-@click.option(
-    "--out", "out_file", required=True, type=click.Path(dir_okay=False, path_type=str),
-    help="The boxes file to write (JSON lines, for infer --boxes); a rerun continues it.",
-)
+@_out_option("The boxes file to write (JSON lines, for infer --boxes); a rerun continues it.", "out_file", file=True)
 @click.option(
     "--coco-class", "coco_classes", default=None, metavar="NAME[,NAME...]",
     help="The COCO classes to keep (e.g. car,truck). [default: the category's: car -> car, aeroplane -> airplane, "
@@ -731,9 +694,9 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
 )
 @click.option("--min-score", type=_FiniteFloatRange(min=0, max=1), default=0.5, show_default=True, help="The least detection score kept.")
 @click.option("--max-objects", type=click.IntRange(min=1), default=None, help="Keep at most this many boxes per image, the best. [default: all]")
-@click.option("--batch-size", type=click.IntRange(min=1), default=4, show_default=True, help="Images per batch.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="auto: CUDA when available.")
-@click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
+@_batch_size_option(4, "Images per batch.")
+@_device_option()
+@_progress_option()
 def detect_command(inputs, category, out_file, coco_classes, detector, min_score, max_objects, batch_size, device, progress):
     """Find the objects of a category in plain images with a COCO-trained detector and
     write their boxes for `nemopose infer --boxes`.
@@ -762,23 +725,12 @@ def detect_command(inputs, category, out_file, coco_classes, detector, min_score
 
 
 @main.command("visualize")
-@click.option(
-    "--checkpoint",
-    required=True,
-    type=click.Path(exists=True, path_type=str),
-    help="A checkpoint file, or a training run folder (its latest checkpoint).",
-)
-@click.option(
-    "--data",
-    "data_root",
-    required=True,
-    type=click.Path(exists=True, file_okay=False, path_type=str),
-    help="Prepared dataset folder (holding manifest.json).",
-)
+@_checkpoint_option()
+@_data_option()
 @click.option("--split", default="test", show_default=True, help="Split of the model's category.")
 @click.option("--ids", default=None, metavar="ID[,ID...]", help="Record ids to draw (default: the first --count records).")
 @click.option("--count", type=click.IntRange(min=1), default=4, show_default=True, help="Images to draw when --ids is not given.")
-@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=str), help="Output folder for the PNG files.")
+@_out_option("Output folder for the PNG files.")
 @click.option(
     "--subtype",
     type=click.Choice(["given", "all"]),
@@ -790,7 +742,7 @@ def detect_command(inputs, category, out_file, coco_classes, detector, min_score
 @click.option(
     "--landscape-step", type=_FiniteFloatRange(min=0.1), default=5.0, show_default=True, help="Landscape sampling step (degrees; 360 / step losses per angle)."
 )
-@click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
+@_progress_option()
 @_pose_options(translation_default=False)
 def visualize_command(checkpoint, data_root, split, ids, count, out_dir, subtype, landscape, landscape_step, progress, **pose):
     """The paper's figure panels for chosen images: input, mesh at the prediction,
@@ -824,23 +776,17 @@ def baseline_group():
 
 
 @baseline_group.command("train")
-@click.option(
-    "--data", required=True, type=click.Path(exists=True, file_okay=False, path_type=str), help="Prepared dataset folder (holding manifest.json)."
-)
+@_data_option("data")
 @click.option(
     "--mode",
     required=True,
     type=click.Choice(["specific", "general"]),
     help="specific: one network per category (OUT/<category>/); general: one network for all categories (OUT/general/).",
 )
-@click.option(
-    "--category",
-    "categories",
-    multiple=True,
-    metavar="NAME[,NAME...]",
-    help="Categories to train (repeat or comma-separate; default: every category of the dataset).",
+@_categories_option(
+    "Categories to train (repeat or comma-separate; default: every category of the dataset).", "--category"
 )
-@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=str), help="Output folder holding one run folder per network.")
+@_out_option("Output folder holding one run folder per network.")
 @_baseline_config_options
 @click.option("--resume", is_flag=True, default=False, help="Continue every run exactly from its latest checkpoint in --out (finished runs are skipped).")
 def baseline_train_command(data, mode, categories, out_dir, resume, **options):
@@ -859,24 +805,13 @@ def baseline_train_command(data, mode, categories, out_dir, resume, **options):
 
 
 @baseline_group.command("evaluate")
-@click.option(
-    "--checkpoint",
-    required=True,
-    type=click.Path(exists=True, path_type=str),
-    help="A checkpoint file, a run folder (its latest checkpoint), or a 'baseline train --out' folder (all its runs).",
+@_checkpoint_option(
+    "A checkpoint file, a run folder (its latest checkpoint), or a 'baseline train --out' folder (all its runs)."
 )
-@click.option(
-    "--data", "data_root", required=True, type=click.Path(exists=True, file_okay=False, path_type=str), help="Prepared dataset folder (holding manifest.json)."
-)
-@click.option(
-    "--splits",
-    default="test,test_L1,test_L2,test_L3",
-    show_default=True,
-    metavar="SPLIT[,SPLIT...]",
-    help="Splits to evaluate for every category (the occlusion levels L0-L3 of the tables are the splits test, test_L1, test_L2, test_L3; give split names).",
-)
-@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=str), help="Output folder: predictions/, metrics.json, table.md (a rerun resumes).")
-@click.option("--category", "categories", multiple=True, metavar="NAME[,NAME...]", help="Only these categories (default: every category of the checkpoints).")
+@_data_option()
+@_splits_option(f"Splits to evaluate for every category {_SPLIT_NAMES_NOTE}.")
+@_out_option("Output folder: predictions/, metrics.json, table.md (a rerun resumes).")
+@_categories_option("Only these categories (default: every category of the checkpoints).", "--category")
 @click.option(
     "--refine",
     type=click.Choice(["none", "soft"]),
@@ -884,11 +819,11 @@ def baseline_train_command(data, mode, categories, out_dir, resume, **options):
     show_default=True,
     help="none: the arg-max bin's centre; soft: soft-argmax over that bin and its neighbours (stays in the bin).",
 )
-@click.option("--batch-size", type=click.IntRange(min=1), default=32, show_default=True, help="Images per forward pass.")
-@click.option("--num-workers", type=click.IntRange(min=0), default=2, show_default=True, help="Image loading processes.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="auto: CUDA when available.")
+@_batch_size_option(32, "Images per forward pass.")
+@_num_workers_option()
+@_device_option()
 @click.option("--name", "model_name", default=None, help="Model name in the tables (default: e.g. Res50-Specific, Res18-General (soft)).")
-@click.option("--progress/--no-progress", default=True, show_default=True, help="Show a progress bar.")
+@_progress_option()
 def baseline_evaluate_command(checkpoint, data_root, splits, out_dir, categories, refine, batch_size, num_workers, device, model_name, progress):
     """Predict poses with trained classifiers; write predictions, metrics.json and table.md."""
     from .baseline.evaluate import evaluate_baseline
@@ -908,7 +843,7 @@ def baseline_evaluate_command(checkpoint, data_root, splits, out_dir, categories
 
 @main.command("table")
 @click.argument("eval_dirs", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False, path_type=str), metavar="EVAL_DIR...")
-@click.option("--out", "out_file", type=click.Path(dir_okay=False, path_type=str), default=None, help="Also write the tables to this Markdown file.")
+@_out_option("Also write the tables to this Markdown file.", "out_file", file=True, required=False, default=None)
 @click.option(
     "--by-category", type=click.Choice(["acc_pi_6", "acc_pi_18", "median_error_deg"]), default=None,
     help="Add a table per split with a column per category, of this metric (as the paper reports ObjectNet3D).",
@@ -934,10 +869,7 @@ def table_command(eval_dirs, out_file, by_category):
 @main.command("compare")
 @click.argument("eval_a", type=click.Path(exists=True, file_okay=False, path_type=str))
 @click.argument("eval_b", type=click.Path(exists=True, file_okay=False, path_type=str))
-@click.option(
-    "--splits", default=None, metavar="SPLIT[,SPLIT...]",
-    help="Splits to compare (default: every split both folders have).",
-)
+@_splits_option("Splits to compare (default: every split both folders have).", default=None)
 @click.option(
     "--threshold-deg", type=_FiniteFloatRange(0, 180, min_open=True), default=30.0, show_default=True,
     help="An image is right when its rotation error is below this (30: Acc pi/6, 10: Acc pi/18).",
@@ -968,9 +900,9 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
 
 
 @main.command("demo")
-@click.option(
-    "--out", "out_dir", default="demo-out", show_default=True, type=click.Path(file_okay=False, path_type=str),
-    help="Output folder (data, runs, evaluations, figures, results.md); a rerun reuses finished stages.",
+@_out_option(
+    "Output folder (data, runs, evaluations, figures, results.md); a rerun reuses finished stages.",
+    required=False, default="demo-out", show_default=True,
 )
 @click.option(
     "--quick", is_flag=True,
@@ -982,7 +914,7 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
     "default, about 30 minutes on two CPU cores; smoke only proves the pipeline runs).",
 )
 @click.option("--ablations", is_flag=True, help="Also the w/o-outlier, w/o-subtype and initial-pose-count ablations (Tables 4, 5).")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="Device for training and pose solving.")
+@_device_option("Device for training and pose solving.")
 @click.option(
     "--seed", type=click.IntRange(min=0), default=None,
     help="Master seed of the benchmark draw and of every training run [default: the preset's, 0]; another seed "

@@ -25,6 +25,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import types
 import typing
 from dataclasses import field, fields
 from typing import Literal, Sequence
@@ -224,7 +225,12 @@ def _show(value) -> str:
 
 def _option_type(f, kind) -> dict:
     """The click ``type`` (and callback, metavar) of a field's option: a Choice for a
-    Literal, a range for a bounded number, comma-separated integers for a tuple."""
+    Literal, a range for a bounded number, comma-separated integers for a tuple; an
+    optional field (``int | None``) takes its type's."""
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):
+        kind = next(a for a in typing.get_args(kind) if a is not type(None))
+    if kind is bool:
+        return {}  # a switch
     meta = f.metadata
     bounded = any(key in meta for key in ("at_least", "above", "at_most"))
     low = meta.get("at_least", meta.get("above"))
@@ -239,30 +245,36 @@ def _option_type(f, kind) -> dict:
     return dict(type=str)
 
 
-def click_options(cls, defaults, others: dict | None = None, skip: Sequence[str] = ()):
+def click_options(cls, defaults, others: dict | None = None, skip: Sequence[str] = (), extra: dict | None = None):
     """A decorator adding one click option per field of the dataclass ``cls`` (but
     ``skip``), in field order.
 
     Every option defaults to None ("not given"; :func:`given_options` collects the given
     ones); its help is the field's with ``[default: <the value in defaults>]`` and the
-    values of the ``others`` (name -> instance, e.g. presets) where they differ. Option
-    names are the field names with dashes (or the ``flag`` metadata); booleans are
-    ``--x/--no-x`` switches; Literals are choices; bounded numbers are click ranges.
+    values of the ``others`` (name -> instance, e.g. presets) where they differ (no
+    default is shown for a default of None, where the help says what then happens, nor
+    for a plain flag). Option names are the field names with dashes (or the ``flag``
+    metadata); booleans are ``--x/--no-x`` switches (a plain ``--x`` with ``is_flag`` in
+    ``extra``); Literals are choices; bounded numbers are click ranges. ``extra`` (field
+    name -> click option arguments) adds to or replaces what is derived, e.g. a parsing
+    ``callback`` and ``metavar``.
     """
-    others = others or {}
+    others, extra = others or {}, extra or {}
 
     def decorate(func):
-        types = field_types(cls)
+        kinds = field_types(cls)
         for f in reversed([f for f in fields(cls) if f.name not in skip]):
             value = getattr(defaults, f.name)
             shown = [(n, getattr(o, f.name)) for n, o in others.items()]
             differ = "".join(f"; {n}: {_show(v)}" for n, v in shown if v != value)
-            kwargs: dict = dict(default=None, help=f"{f.metadata['help']} [default: {_show(value)}{differ}]")
-            flag = flag_name(f)
-            if types[f.name] is bool:
-                func = click.option(f"{flag}/--no-{flag[2:]}", f.name, **kwargs)(func)
-            else:
-                func = click.option(flag, f.name, **_option_type(f, types[f.name]), **kwargs)(func)
+            flag, attrs = flag_name(f), {**_option_type(f, kinds[f.name]), **extra.get(f.name, {})}
+            switch = kinds[f.name] is bool and not attrs.get("is_flag")
+            # a default of None, or a plain flag's (off), goes without saying
+            quiet = value is None or attrs.get("is_flag")
+            help_text = f.metadata["help"] if quiet else f"{f.metadata['help']} [default: {_show(value)}{differ}]"
+            attrs.update(default=None, help=help_text)
+            decls = (f"{flag}/--no-{flag[2:]}",) if switch else (flag,)
+            func = click.option(*decls, f.name, **attrs)(func)
         return func
 
     return decorate
