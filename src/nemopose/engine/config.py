@@ -2,9 +2,11 @@
 
 The resolved config is written to ``<run_dir>/config.json`` at the start of every run and
 read back with :func:`load_config` (unknown keys, wrong types and out-of-range values
-raise :class:`ConfigError` naming the file and the key). The ``nemopose train`` command
-builds one option per field from the ``help`` metadata (:func:`click_options`), so the
-CLI and the config cannot drift apart.
+raise :class:`ConfigError` naming the file and the key). Each field is declared once
+with :func:`nemopose.settings.setting` (default and help); the ``nemopose train`` command
+builds one option per field from it (:func:`click_options`), so the CLI and the config
+cannot drift apart. Which settings a run starts from (a preset, a config file, or on
+``--resume`` the run's own ``config.json``, then the flags) is :func:`resolve_config`.
 
 Presets (:data:`PRESETS`):
 
