@@ -117,6 +117,39 @@ def test_every_baseline_field_has_a_flag_that_errors_name():
 @pytest.mark.parametrize(
     "values, message",
     [
+        (dict(epochs=0), "BaselineConfig.epochs (--epochs) must be >= 1; got 0"),
+        (dict(input_scale=0.0), "BaselineConfig.input_scale (--input-scale) must be > 0; got 0.0"),
+        (dict(occluder_patches=2), "BaselineConfig.occluder_patches (--occluder-patches) must be in [0, 1]; got 2.0"),
+        (dict(lr_min=-1.0), "BaselineConfig.lr_min (--lr-min) must be in [0, lr = 0.0001]; got -1.0"),
+        (dict(num_workers=-1), "BaselineConfig.num_workers (--num-workers) must be >= 0; got -1"),
+    ],
+)
+def test_baseline_bounds_declared_with_the_fields_are_checked_by_the_config_and_the_cli(values, message):
+    from nemopose.baseline.config import BaselineConfig
+
+    with pytest.raises(ConfigError) as err:
+        BaselineConfig(**values)
+    assert str(err.value) == message
+    # the same bounds refuse the flag before anything runs (click's usage error)
+    ((name, value),) = values.items()
+    flag = "--" + name.replace("_", "-")
+    args = ["baseline", "train", "--data", ".", "--mode", "specific", "--out", "x", flag, str(value)]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 2 and f"Invalid value for '--{name.replace('_', '-')}'" in result.output, result.output
+
+
+def test_baseline_help_shows_each_fields_help_and_default():
+    result = CliRunner().invoke(main, ["baseline", "train", "--help"], terminal_width=300)
+    assert "Epochs (passes over the training split). [default: 60]  [x>=1]" in result.output
+    assert "--backbone [resnet50|resnet18]" in result.output and "--lr-milestones N[,N...]" in result.output
+    lr_inf = ["baseline", "train", "--data", ".", "--mode", "general", "--out", "x", "--lr", "inf"]
+    result = CliRunner().invoke(main, lr_inf)
+    assert result.exit_code == 2 and "inf is not a finite number" in result.output
+
+
+@pytest.mark.parametrize(
+    "values, message",
+    [
         (dict(batch_size=0), "TrainConfig.batch_size (--batch-size) must be >= 1; got 0"),
         (dict(occluder_patches=2.0), "TrainConfig.occluder_patches (--occluder-patches) must be in [0, 1]; got 2.0"),
         (dict(mesh_type="x"), "TrainConfig.mesh_type (--mesh) must be one of ['multi_cuboid', 'single_cuboid', 'cad']; got 'x'"),
@@ -171,6 +204,37 @@ def test_resume_of_a_folder_without_a_run_says_so(tmp_path):
     result = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "new"), "--preset", "cpu-quick", "--config",
                                        str(tmp_path / "real" / "config.json")])
     assert result.exit_code == 2 and "--preset and --config both give the settings to start from" in result.output
+
+
+def test_resolve_config_gives_the_python_api_the_cli_rules(tmp_path):
+    """The base config (preset, config file, or the saved run on resume) with the
+    overrides, and the refusals, as ``nemopose train`` has them."""
+    from nemopose.engine.config import SettingsConflict, resolve_config
+
+    data = str(tmp_path / "d")
+    assert resolve_config(tmp_path / "new", overrides={"data": data, "category": "car"}) == replace(
+        PRESETS["paper"], data=data, category="car")
+    assert resolve_config(tmp_path / "new", preset="cpu-quick", overrides={"epochs": 3}) == replace(
+        PRESETS["cpu-quick"], epochs=3)
+    saved = replace(PRESETS["cpu-quick"], data=data, category="car")
+    save_config(saved, tmp_path / "run")
+    # on resume the saved run is the base; without resume the preset is
+    assert resolve_config(tmp_path / "run", resume=True, overrides={"epochs": 5}) == replace(saved, epochs=5)
+    assert resolve_config(tmp_path / "run", preset="cpu-quick", overrides={"data": data, "category": "car"}) == saved
+    assert resolve_config(tmp_path / "run", preset="cpu-quick", resume=True,
+                          overrides={"data": data, "category": "car", "epochs": 9}) == replace(saved, epochs=9)
+    assert resolve_config(tmp_path / "x", config_file=tmp_path / "run" / "config.json") == saved
+    with pytest.raises(SettingsConflict, match="--preset paper with these flags gives backbone = 'resnet50', but"):
+        resolve_config(tmp_path / "run", preset="paper", resume=True, overrides={"data": data, "category": "car"})
+    with pytest.raises(SettingsConflict, match="--preset and --config both give the settings to start from"):
+        resolve_config(tmp_path / "x", preset="paper", config_file=tmp_path / "run" / "config.json")
+    with pytest.raises(ConfigError, match="holds no run to resume"):
+        resolve_config(tmp_path / "ghost", resume=True)
+    # a resume into an empty folder starts from the preset, with the data given
+    started = resolve_config(tmp_path / "ghost", resume=True, overrides={"data": data})
+    assert started == replace(PRESETS["paper"], data=data)
+    with pytest.raises(ConfigError, match="unknown preset 'fast'; known presets: cpu-quick, gpu-quick, paper"):
+        resolve_config(tmp_path / "x", preset="fast")
 
 
 # -- learning-rate schedules ----------------------------------------------------------------
