@@ -42,6 +42,8 @@ __all__ = [
     "covered_sum",
     "refine_fused",
     "loss_from_sum",
+    "object_score",
+    "covered_terms",
     "score_maps",
     "dense_loss",
     "clutter_score",
@@ -170,6 +172,37 @@ def image_scores(
         s_clu = clutter_score(flat, clutter)[image_index].contiguous()
         base = torch.relu(-s_clu)
     return ImageScores(sim, s_clu, base, base.sum(1).to(torch.float64), (h, w), clutter is not None)
+
+
+def object_score(scores: ImageScores, rows, pix, corners, bary) -> torch.Tensor:
+    """``s_obj`` at covered pixels, ``sum_k bary_k sim[row, corner_k, pix]`` (the rendered
+    vertex features' dot product with ``F``, by linearity; see ``kernels.py``).
+
+    Args:
+        rows: (...) sim row of each entry (broadcast against ``pix``).
+        pix: (...) int64 pixel ``i * w + j`` of each entry.
+        corners: (..., 3) int64 vertex ids of the face drawn there.
+        bary: (..., 3) its perspective-correct barycentrics.
+    Returns:
+        (...) in ``bary``'s dtype.
+    """
+    g = scores.sim[rows[..., None], corners, pix[..., None]].to(bary.dtype)  # (..., 3)
+    return (bary * g).sum(-1)
+
+
+def covered_terms(s_obj: torch.Tensor, scores: ImageScores, rows, pix) -> torch.Tensor:
+    """Each covered pixel's term of ``S``: ``relu(s_obj - s_clu) - relu(-s_clu)``, or
+    ``s_obj`` without the clutter model (the torch form of the objective's per-pixel rule).
+
+    Args:
+        s_obj: (...) object scores at covered pixels (:func:`object_score`).
+        rows, pix: sim row and pixel of each entry, broadcast to ``s_obj``'s shape.
+    Returns:
+        (...) in ``s_obj``'s dtype; ``L = loss_from_sum(sum of the terms, ...)``.
+    """
+    if scores.clutter:
+        return torch.relu(s_obj - scores.s_clu[rows, pix].to(s_obj)) - scores.base[rows, pix].to(s_obj)
+    return s_obj
 
 
 def loss_from_sum(covered: torch.Tensor, scores: ImageScores, sim_index: torch.Tensor) -> torch.Tensor:
@@ -305,15 +338,8 @@ def _covered_terms_torch(camera, mesh_set: MeshSet, mesh_index, scores: ImageSco
     j = pix - i * w
     bary, _, _ = barycentric_and_depth(tri, j.to(tri.dtype) + 0.5, i.to(tri.dtype) + 0.5)
     rows = sim_index.to(b.device)[b]
-    g = scores.sim[rows[:, None], corners, pix[:, None]].to(bary.dtype)  # (P, 3)
-    s_obj = (bary * g).sum(-1)
+    s_obj = object_score(scores, rows, pix, corners, bary)
     return b, rows, pix, pix_to_face.reshape(B, h * w), s_obj
-
-
-def _contributions(s_obj, rows, pix, scores: ImageScores):
-    if scores.clutter:
-        return torch.relu(s_obj - scores.s_clu[rows, pix].to(s_obj)) - scores.base[rows, pix].to(s_obj)
-    return s_obj
 
 
 def covered_sum(
@@ -347,7 +373,7 @@ def covered_sum(
             scores, sim_index, znear, want_grad,
         )
     b, rows, pix, _, s_obj = _covered_terms_torch(camera, mesh_set, mesh_index, scores, sim_index, znear)
-    contrib = _contributions(s_obj, rows, pix, scores)
+    contrib = covered_terms(s_obj, scores, rows, pix)
     return torch.zeros(mesh_index.shape[0], dtype=s_obj.dtype, device=s_obj.device).index_add(0, b, contrib)
 
 
@@ -377,7 +403,7 @@ def score_maps(camera, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_i
         b, rows, pix, p2f, s_obj = _covered_terms_torch(camera, mesh_set, mesh_index, scores, sim_index, znear)
         obj = torch.zeros(B * h * w, dtype=torch.float32, device=s_obj.device)
         obj[b * (h * w) + pix] = s_obj.to(torch.float32)
-        contrib = _contributions(s_obj, rows, pix, scores).to(torch.float64)
+        contrib = covered_terms(s_obj, scores, rows, pix).to(torch.float64)
         total = torch.zeros(B, dtype=torch.float64, device=s_obj.device).index_add(0, b, contrib)
         return (p2f >= 0).reshape(B, h, w), obj.reshape(B, h, w), total
 
