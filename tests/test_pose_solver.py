@@ -1,7 +1,6 @@
 """The batched pose solver on feature maps rendered from a known pose."""
 
 import math
-from dataclasses import replace
 
 import pytest
 import torch
@@ -329,58 +328,6 @@ def test_the_torch_path_on_each_device_equals_the_cpu_kernels(device, translatio
     want = solvers["numba"].losses_at(features[0], sweep, stride=STRIDE)
     got = solvers["torch"].losses_at(features[0].to(device), sweep, stride=STRIDE)
     assert torch.allclose(got.double().cpu(), want.double(), atol=tol) and int(want.argmin()) == 3
-
-
-def test_initial_poses_at_a_whole_cell_shift_equal_a_rendering_at_the_shifted_principal_point():
-    # translation scores the initial poses at each image's own start shift; they are cut
-    # from one rendering on a larger canvas, which must equal rendering them again there
-    from nemopose.pose.solver import _window_pixels
-
-    mesh = _mesh(n=150)
-    solver = PoseSolver([mesh], [_bank(mesh, 51)], CLUTTER, PoseConfig(init_samples=36), category="car")
-    size = (CROP[0] // STRIDE, CROP[1] // STRIDE)
-    pad = solver.shift_range(size)
-    assert pad == size == (16, 42)
-    canvas = solver._grid_fragments(0, size, PRINCIPAL, 3000.0, STRIDE, pad)
-    shifts = [(0, 0), (3, -2), (-30, 10), (30, -9), (-7, 5)]  # beyond half the map too
-    pixels, on = _window_pixels(canvas, size, pad, torch.tensor(shifts))  # every window at once
-    for (dx, dy), pix, keep in zip(shifts, pixels, on):
-        want = solver._grid_fragments(0, size, PRINCIPAL + torch.tensor([dx, dy]) * STRIDE, 3000.0, STRIDE)
-        assert want.pix.numel() > 500
-        # the canvas keeps its (pixel, pose) order, so the window's fragments come in the rendering's order
-        assert torch.equal(pix[keep], want.pix) and torch.equal(canvas.pose_index[keep], want.pose_index), (dx, dy)
-        assert torch.equal(canvas.corners[keep], want.corners) and torch.allclose(canvas.bary[keep], want.bary, atol=1e-5)
-
-
-@pytest.mark.parametrize("clutter", [True, False])
-def test_grid_scores_of_the_torch_path_equal_the_numba_kernel_at_every_shift(clutter, monkeypatch):
-    # the initial-pose sums straight from both implementations, at shifts up to the
-    # canvas's edge in each direction, a repeated one, and without translation
-    from nemopose.pose.objective import image_scores
-
-    mesh = _mesh(n=150)
-    bank = _bank(mesh, 61)
-    config = PoseConfig(init_samples=36, clutter=clutter)
-    solvers = {b: PoseSolver([mesh], [bank], CLUTTER, replace(config, backend=b), category="car") for b in ("numba", "torch")}
-    features = _scene(mesh, bank, [0.3, 2.0, 4.0], [0.2, 0.0, 0.4], [0.0, 0.1, -0.1], [5.0, 5.5, 4.5], seed=8)[0]
-    solver = solvers["numba"]
-    size = tuple(features.shape[-2:])
-    ph, pw = solver.shift_range(size)
-    rows = torch.tensor([0, 1, 2, 2, 1, 0])
-    shifts = torch.tensor([[0, 0], [pw, ph], [-pw, -ph], [pw, -ph], [-pw, ph], [3, -2]])
-    scores = image_scores(features, solver.banks, solver.clutter, torch.arange(3), torch.zeros(3, dtype=torch.long),
-                          solver.mesh_set.max_vertices)
-    G = solver.grid.shape[0]
-    for pad, shift in (((ph, pw), shifts), ((0, 0), torch.zeros_like(shifts))):
-        canvas = solver._grid_fragments(0, size, PRINCIPAL.tolist(), 3000.0, STRIDE, pad)
-        want = solvers["numba"]._grid_sums(scores, rows, canvas, G, pad, shift)
-        got = solvers["torch"]._grid_sums(scores, rows, canvas, G, pad, shift)
-        assert want.abs().max() > 1.0
-        assert torch.allclose(got, want, rtol=1e-5, atol=1e-4), (pad, (got - want).abs().max())
-        # in chunks of one element each, the same numbers
-        with monkeypatch.context() as patch:
-            patch.setattr("nemopose.pose.solver._GATHER_BUDGET", 1)
-            assert torch.equal(solvers["torch"]._grid_sums(scores, rows, canvas, G, pad, shift), got)
 
 
 def test_translation_finds_an_object_far_from_the_principal_point_it_is_given():

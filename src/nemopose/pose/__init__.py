@@ -3,6 +3,11 @@ objective, and the batched optimiser.
 
     PoseSolver(meshes, vertex_banks, clutter, PoseConfig(...)).solve(features, principal, focal, viewport, subtype)
         -> PoseResult (azimuth, elevation, theta, distance, loss, init_index, subtype, occluder map, ...)
+
+Modules: ``grid`` (the table of initial poses and start distances), ``grid_scoring``
+(scoring every initial pose, and the start shift), ``objective`` (the loss: its torch
+form, the dense oracle), ``kernels`` (its numba form), ``solver`` (the search: grid
+scoring, then Adam).
 """
 
 from .grid import CLASS_DISTANCES, DEFAULT_DISTANCE, INIT_GRIDS, class_distance, init_poses

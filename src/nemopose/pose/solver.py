@@ -1,8 +1,11 @@
 """Batched render-and-compare pose estimation (NeMo, ICLR 2021, and its release).
 
 For each image: extract the feature map once (the caller does), score every pose of the
-initial grid (pre-rendered once per mesh and reused for every image), keep the best,
-and refine it with Adam through the rasterizer on the clutter-robust loss.
+initial grid (:class:`~nemopose.pose.grid_scoring.GridScorer`: pre-rendered once per mesh
+and reused for every image), keep the best, and refine it with Adam through the
+rasterizer on the clutter-robust loss (``objective.py``). This module is that search:
+:class:`PoseSolver` orchestrates the grid scoring and the refinement (:func:`adam_update`
+in the torch loop, ``objective.refine_fused`` on the CPU) and returns a :class:`PoseResult`.
 
 Batching: the unit of work is an *element*, one (image, mesh hypothesis) pair. With the
 ground-truth subtype every image is one element; "w/o subtype" makes one element per
@@ -27,11 +30,11 @@ image, whereas ``C`` itself (``|C| = D f``) would turn a crop of a far object (l
 Intrinsics are the annotation's (focal, viewport, principal point), scaled to the
 feature map by ``1 / stride``. The initial grid is rendered once per (mesh, principal
 point, viewport) at focal 1 and the start distance ``D`` of the class (with translation
-on a canvas padded by the map's size on every side, from which each image's whole-cell
-start shift is cut): the crop rule
-shows every object as it appears at focal 1 and distance 5, and a crop whose camera has
-focal ``f`` shows the same image (up to perspective strength) at distance ``D f``, which
-is where the refinement starts, with the exact intrinsics.
+on a larger canvas, from which each image's whole-cell start shift is cut; see
+``grid_scoring.py``): the crop rule shows every object as it appears at focal 1 and
+distance 5, and a crop whose camera has focal ``f`` shows the same image (up to
+perspective strength) at distance ``D f``, which is where the refinement starts, with
+the exact intrinsics.
 """
 
 from __future__ import annotations
@@ -44,16 +47,8 @@ import torch
 
 from ..geometry import PASCAL3D_FOCAL, PASCAL3D_VIEWPORT, PascalCamera, camera_position, wrap_angle
 from .grid import INIT_GRIDS, class_distance, init_poses
-from .objective import (
-    OBJECTIVE_BACKENDS,
-    ImageScores,
-    MeshSet,
-    covered_sum,
-    image_scores,
-    loss_from_sum,
-    refine_fused,
-    score_maps,
-)
+from .grid_scoring import GridScorer, initial_shift, shift_range
+from .objective import OBJECTIVE_BACKENDS, MeshSet, covered_sum, image_scores, loss_from_sum, refine_fused, score_maps
 
 __all__ = [
     "PoseConfig",
@@ -63,10 +58,6 @@ __all__ = [
     "adam_update",
     "pose_from_camera_position",
 ]
-
-
-#: Pre-rendered initial grids kept (one per mesh, principal point and viewport).
-_GRID_CACHE_SIZE = 32
 
 
 class SolverInputError(ValueError):
@@ -212,48 +203,6 @@ def pose_from_camera_position(C: torch.Tensor):
     return torch.atan2(x, -y), torch.atan2(z, horizontal), torch.sqrt(x * x + y * y + z * z)
 
 
-# Values gathered per chunk by the torch grid scoring (bounds its temporary memory).
-_GATHER_BUDGET = 2**24
-
-
-@dataclass
-class _GridFragments:
-    """Covered pixels of every pre-rendered initial pose of one mesh, pose by pose."""
-
-    pose_index: torch.Tensor  # (Q,) entries sorted by pixel
-
-    pix: torch.Tensor  # (Q,)
-    corners: torch.Tensor  # (Q, 3) vertex ids of the mesh
-    bary: torch.Tensor  # (Q, 3) float32
-
-
-def _canvas_cells(canvas: _GridFragments, size, pad) -> tuple[torch.Tensor, torch.Tensor]:
-    """(Q,) row and column on the canvas (the (h, w) = ``size`` map grown by ``pad`` =
-    (ph, pw) on every side) of each of ``canvas``'s fragments."""
-    wc = size[1] + 2 * pad[1]
-    row = torch.div(canvas.pix, wc, rounding_mode="floor")
-    return row, canvas.pix - row * wc
-
-
-def _window_pixels(canvas: _GridFragments, size, pad, shift: torch.Tensor):
-    """Where ``canvas``'s fragments (rendered with ``pad`` = (ph, pw), see
-    :meth:`PoseSolver._grid_fragments`) fall on the (h, w) = ``size`` map of each of n
-    elements whose principal point is moved by ``shift`` (n, 2) = (dx, dy) whole cells:
-    map pixel (i, j) is canvas pixel (i + ph - dy, j + pw - dx). Needs ``|dx| <= pw`` and
-    ``|dy| <= ph``.
-
-    Returns:
-        pix (n, Q) int64 map pixel ``i * w + j`` of each fragment (0 where off the map),
-        on (n, Q) bool: the fragment lies on the map.
-    """
-    (h, w), (ph, pw) = size, pad
-    row, col = _canvas_cells(canvas, size, pad)
-    i = row[None] - (ph - shift[:, 1:2])
-    j = col[None] - (pw - shift[:, 0:1])
-    on = (i >= 0) & (i < h) & (j >= 0) & (j < w)
-    return torch.where(on, i * w + j, torch.zeros_like(i)), on
-
-
 @dataclass
 class _Elements:
     image: torch.Tensor  # (E,) image row
@@ -315,7 +264,9 @@ class PoseSolver:
         self.clutter = clutter.detach().to(self.device, torch.float32) if config.clutter else None
         self.start_distance = float(config.distance if config.distance is not None else class_distance(category))
         self.grid = init_poses(config.init_samples, torch.float64)
-        self._grid_cache: dict[tuple, _GridFragments] = {}
+        self.grid_scorer = GridScorer(
+            self.grid, self.start_distance, self.mesh_set, znear=config.znear, backend=self.backend, device=self.device
+        )
 
     @property
     def num_meshes(self) -> int:
@@ -347,141 +298,11 @@ class PoseSolver:
             raise SolverInputError(f"{name} must be finite")
         return t.to(self.device, self.dtype)
 
-    # ------------------------------------------------------------------ the grid
-    def _grid_fragments(self, mesh: int, size, principal, viewport: float, stride: float, pad=(0, 0)) -> _GridFragments:
-        """The initial poses of ``mesh`` rendered once (cached) on a canvas of the feature
-        map's ``size`` (h, w) grown by ``pad`` (ph, pw) cells on every side, the principal
-        point moved with it; :func:`_window_pixels` places the map in it at a whole-cell shift."""
-        key = (mesh, tuple(size), round(float(principal[0]), 6), round(float(principal[1]), 6), round(viewport, 6), stride,
-               tuple(pad))
-        cached = self._grid_cache.get(key)
-        if cached is not None:
-            return cached
-        from ..render import rasterize
-
-        G = self.grid.shape[0]
-        (h, w), (ph, pw) = size, pad
-        size = (h + 2 * ph, w + 2 * pw)
-        centre = [float(principal[0]) + pw * stride, float(principal[1]) + ph * stride]
-        camera = PascalCamera(
-            self.grid[:, 0], self.grid[:, 1], self.grid[:, 2], torch.full((G,), self.start_distance, dtype=torch.float64),
-            torch.tensor(centre, dtype=torch.float64), 1.0, float(viewport),
-        ).scaled(1.0 / stride)
-        n = int(self.mesh_set.num_vertices[mesh])
-        lo, hi = (int(v) for v in self.mesh_set.face_offsets[mesh : mesh + 2])
-        verts = self.mesh_set.vertices[mesh, :n].detach().cpu().to(torch.float64)
-        faces = self.mesh_set.faces[lo:hi].cpu()
-        with torch.no_grad():
-            frag = rasterize(camera.to_pixels(verts), faces, tuple(size), znear=self.config.znear)
-        flat = frag.pix_to_face.reshape(G, -1)
-        pix, pose_index = torch.nonzero(flat.T >= 0, as_tuple=True)  # sorted by pixel, then pose
-        grid = _GridFragments(
-            pose_index=pose_index.to(self.device),
-            pix=pix.to(self.device),
-            corners=faces[flat[pose_index, pix]].to(self.device),
-            bary=frag.bary.reshape(G, -1, 3)[pose_index, pix].to(self.device, torch.float32),
-        )
-        if len(self._grid_cache) >= _GRID_CACHE_SIZE:  # many principal points or crop sizes: keep it bounded
-            self._grid_cache.pop(next(iter(self._grid_cache)))
-        self._grid_cache[key] = grid
-        return grid
-
-    def _score_grid(self, scores: ImageScores, elements: _Elements, stride: float, shift=None) -> torch.Tensor:
-        """(E, G) loss of every element at every initial pose.
-
-        ``shift``: (E, 2) start shifts ``(dx, dy)`` of each element's principal point in
-        feature cells (``translation``), or None. The poses are scored at the shift
-        rounded to whole cells and clamped to :meth:`shift_range`: a shifted rendering is
-        the unshifted one moved by whole pixels, so every shift is cut from one rendering
-        on a larger canvas instead of rendering the poses again per image.
-        """
-        E, G = elements.image.shape[0], self.grid.shape[0]
-        out = torch.empty(E, G, dtype=torch.float64, device=self.device)
-        pad = self.shift_range(scores.size)
-        if shift is None or not shift.any():
-            shift, pad = torch.zeros(E, 2, device=self.device), (0, 0)
-        else:
-            limit = torch.tensor([pad[1], pad[0]], dtype=shift.dtype, device=shift.device)
-            shift = torch.maximum(torch.minimum(torch.round(shift), limit), -limit)
-        keys = torch.cat([elements.mesh[:, None].to(elements.principal), elements.principal, elements.viewport[:, None]], 1)
-        for key in torch.unique(keys, dim=0):
-            rows = torch.nonzero((keys == key).all(1)).squeeze(1)
-            canvas = self._grid_fragments(int(key[0]), scores.size, key[1:3].tolist(), float(key[3]), stride, pad)
-            out[rows] = self._grid_sums(scores, rows, canvas, G, pad, shift[rows].to(torch.int64))
-        return loss_from_sum(out, scores, torch.arange(E, device=self.device))
-
     @staticmethod
     def shift_range(size) -> tuple[int, int]:
         """(ph, pw) = (h, w): the largest start shift, in feature cells, at which the
-        initial poses are scored (``translation``): the map's size, which reaches every
-        cell from a principal point anywhere in the crop."""
-        h, w = size
-        return h, w
-
-    def _grid_sums(self, scores: ImageScores, rows, canvas: _GridFragments, G: int, pad, shift) -> torch.Tensor:
-        """(n, G) covered-pixel sums of the elements ``rows`` at every initial pose, each
-        cut from ``canvas`` (rendered with ``pad``) at its whole-cell ``shift`` (n, 2)."""
-        (h, w), (ph, pw) = scores.size, pad
-        if self.backend == "numba":
-            from .kernels import grid_scores_kernel, run_in_threads
-
-            canvas_i, canvas_j = _canvas_cells(canvas, scores.size, pad)
-            offset = torch.tensor([ph, pw], dtype=torch.int64) - shift.flip(1)  # (dy, dx) -> canvas - map
-            out = torch.empty(rows.shape[0], G, dtype=torch.float64)
-            run_in_threads(
-                grid_scores_kernel, rows.shape[0],
-                canvas.pose_index.numpy(), canvas_i.numpy(), canvas_j.numpy(), canvas.corners.numpy(),
-                canvas.bary.numpy(), offset.contiguous().numpy(), h, w, scores.sim.numpy(), scores.s_clu.numpy(),
-                scores.base.numpy(), rows.numpy(), scores.clutter, out.numpy(),
-            )
-            return out
-        return self._window_sums_torch(scores, rows, canvas, G, pad, shift)
-
-    def _window_sums_torch(self, scores: ImageScores, rows, canvas: _GridFragments, G: int, pad, shift) -> torch.Tensor:
-        """:meth:`_grid_sums` on any device: gathers (chunk, Q, 3) similarities of a few
-        elements at a time, each at its own window of the canvas (no loop over shifts)."""
-        Q = canvas.pix.shape[0]
-        shifted = tuple(pad) != (0, 0)
-        # about _GATHER_BUDGET gathered values per chunk, counting (n, Q) int64 windows as 3 more
-        chunk = max(1, _GATHER_BUDGET // max((6 if shifted else 3) * Q, 1))
-        sums = []
-        for part, part_shift in zip(rows.split(chunk), shift.split(chunk)):
-            if shifted:
-                pix, on = _window_pixels(canvas, scores.size, pad, part_shift)  # (n, Q)
-            else:  # no translation: the canvas is the map
-                pix, on = canvas.pix.expand(part.shape[0], Q), None
-            g = scores.sim[part[:, None, None], canvas.corners[None], pix[:, :, None]]  # (n, Q, 3)
-            s_obj = (g * canvas.bary[None]).sum(-1)
-            if scores.clutter:
-                at = (part[:, None], pix)
-                contrib = torch.relu(s_obj - scores.s_clu[at]) - scores.base[at]
-            else:
-                contrib = s_obj
-            if on is not None:
-                contrib = torch.where(on, contrib, torch.zeros_like(contrib))
-            total = torch.zeros(part.shape[0], G, dtype=torch.float64, device=self.device)
-            sums.append(total.index_add_(1, canvas.pose_index, contrib.to(torch.float64)))
-        return torch.cat(sums)
-
-    def _initial_shift(self, scores: ImageScores, el: _Elements, stride: float) -> torch.Tensor:
-        """(E, 2) start shift of the principal point, in feature cells, for ``translation``.
-
-        The object is looked for where some vertex explains a cell better than clutter
-        does: the shift moves the principal point onto the centroid of those cells,
-        weighted by the margin. Without such cells (or without clutter) it is zero.
-        """
-        E = el.image.shape[0]
-        if not scores.clutter:
-            return torch.zeros(E, 2, dtype=self.dtype, device=self.device)
-        h, w = scores.size
-        margin = torch.relu(scores.sim.amax(1) - scores.s_clu).reshape(E, h, w).to(self.dtype)  # (E, h, w)
-        total = margin.sum((1, 2))
-        ys = torch.arange(h, dtype=self.dtype, device=self.device) + 0.5
-        xs = torch.arange(w, dtype=self.dtype, device=self.device) + 0.5
-        cx = (margin.sum(1) * xs).sum(1) / total.clamp(min=1e-12)
-        cy = (margin.sum(2) * ys).sum(1) / total.clamp(min=1e-12)
-        shift = torch.stack([cx, cy], 1) - el.principal / stride
-        return torch.where((total > 0)[:, None], shift, torch.zeros_like(shift))
+        initial poses are scored (``translation``); see :func:`.grid_scoring.shift_range`."""
+        return shift_range(size)
 
     # ------------------------------------------------------------------ projection
     def _camera(self, params: torch.Tensor, elements: _Elements, stride: float) -> PascalCamera:
@@ -562,8 +383,8 @@ class PoseSolver:
         E = el.image.shape[0]
         scores = image_scores(features, self.banks, self.clutter, el.image, el.mesh, self.mesh_set.max_vertices)
         sim_index = torch.arange(E, device=self.device)
-        shift = self._initial_shift(scores, el, stride) if cfg.translation else None
-        init_losses = self._score_grid(scores, el, stride, shift)  # (E, G)
+        shift = initial_shift(scores, el.principal, stride) if cfg.translation else None
+        init_losses = self.grid_scorer.losses(scores, el.mesh, el.principal, el.viewport, stride, shift)  # (E, G)
         init_loss, init_index = init_losses.min(dim=1)
         start = self.grid.to(self.device, self.dtype)[init_index]  # (E, 3)
         C = camera_position(start[:, 0], start[:, 1], torch.full_like(el.focal, self.start_distance))  # at focal 1
