@@ -251,35 +251,12 @@ def _objective_element(
 def objective_kernel(
     start,
     stop,
-    vertices,  # (M, Vmax, 3) float64 CAD-frame vertices of every mesh
-    num_vertices,  # (M,) int64
-    mesh_index,  # (B,) int64
-    R,  # (B, 3, 3) float64 R_cam_obj
-    t,  # (B, 3) float64 t_cam_obj
-    principal,  # (B, 2) float64 (px, py) in feature pixels
-    focal_pixels,  # (B,) float64 viewport * focal in feature pixels
-    faces,  # (F, 3) int64, indices into the element's own mesh
-    face_start,  # (B,) int64
-    face_end,  # (B,) int64
-    height,
-    width,
-    znear,
-    min_depth,
-    sim,  # (S, Vmax, H*W) float32: sim[s, v, p]
-    s_clu,  # (S, H*W) float32
-    base,  # (S, H*W) float32: relu(-s_clu) (unused without clutter)
-    sim_index,  # (B,) int64: row of sim / s_clu / base of each element
-    use_clutter,
-    want_grad,
-    want_maps,
-    out_sum,  # (B,) float64: S
-    out_grad_R,  # (B, 3, 3) float64: dS / dR (written when want_grad)
-    out_grad_t,  # (B, 3) float64: dS / dt
-    out_grad_principal,  # (B, 2) float64: dS / dprincipal
-    out_face,  # (B, H*W) int64: winning face or -1 (written when want_maps)
-    out_obj,  # (B, H*W) float32: s_obj, 0 where empty (written when want_maps)
+    vertices, num_vertices, mesh_index, R, t, principal, focal_pixels, faces, face_start, face_end,
+    height, width, znear, min_depth, sim, s_clu, base, sim_index, use_clutter, want_grad, want_maps,
+    out_sum, out_grad_R, out_grad_t, out_grad_principal, out_face, out_obj,
 ):
-    """Elements ``start:stop`` (see the module docstring); releases the GIL, so threads
+    """Elements ``start:stop`` (see the module docstring; the other arguments are
+    :func:`_objective_element`'s, shapes and meanings there); releases the GIL, so threads
     can run disjoint ranges at once (:func:`run_in_threads`)."""
     for b in range(start, stop):
         _objective_element(
