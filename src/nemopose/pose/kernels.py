@@ -17,7 +17,9 @@ and ``s_obj = 0`` where no face covers ``p``. The clutter-robust loss (``objecti
 
 because an uncovered pixel contributes ``max(0, s_clu) - s_clu = relu(-s_clu)``. The
 "w/o outlier" variant drops the clutter model: ``L = 1 - S / N`` with
-``S = sum_{p covered} s_obj(p)``.
+``S = sum_{p covered} s_obj(p)``. ``_covered_term`` is a covered pixel's term of ``S``
+here (the numba form of ``objective.covered_terms``; ``objective.py`` lists every place
+a new loss must change).
 
 ``objective_kernel`` handles one element (image x pose x mesh) per parallel task: it
 projects the mesh exactly as :meth:`nemopose.geometry.PascalCamera.to_pixels` does,
@@ -58,6 +60,16 @@ import numpy as np
 from ..render.threads import kernel_threads
 
 __all__ = ["objective_kernel", "grid_scores_kernel", "refine_kernel", "run_in_threads"]
+
+
+@numba.njit(inline="always", cache=True)
+def _covered_term(s_obj, s_clu, base, use_clutter):
+    """A covered pixel's term of ``S``: ``relu(s_obj - s_clu) - base`` with ``base =
+    relu(-s_clu)``, or ``s_obj`` without the clutter model (the numba form of
+    ``objective.covered_terms``)."""
+    if use_clutter:
+        return max(s_obj - s_clu, 0.0) - base
+    return s_obj
 
 
 @numba.njit(cache=True)
@@ -177,13 +189,9 @@ def _objective_element(
         s_obj = (q0 * g0 + q1 * g1 + q2 * g2) / Q
         if want_maps:
             out_obj[b, n] = s_obj
-        if use_clutter:
-            d = s_obj - s_clu[s, n]
-            total += max(d, 0.0) - base[s, n]
-            active = d > 0.0
-        else:
-            total += s_obj
-            active = True
+        total += _covered_term(s_obj, s_clu[s, n], base[s, n], use_clutter)
+        # the term's slope in s_obj is 1, and 0 where clutter wins (no gradient there)
+        active = s_obj - s_clu[s, n] > 0.0 if use_clutter else True
         if not (want_grad and active):
             continue
         # s_obj = sum_k q_k g_k / Q with q_k = w_k / z_k and w_k = e_k / area, e_k the
@@ -300,10 +308,7 @@ def _grid_element(
             + bary[q, 1] * sim[s, corners[q, 1], n]
             + bary[q, 2] * sim[s, corners[q, 2], n]
         )
-        if use_clutter:
-            acc[pose_index[q]] += max(s_obj - s_clu[s, n], 0.0) - base[s, n]
-        else:
-            acc[pose_index[q]] += s_obj
+        acc[pose_index[q]] += _covered_term(s_obj, s_clu[s, n], base[s, n], use_clutter)
     for g in range(G):
         out[e, g] = acc[g]
 
