@@ -1,5 +1,5 @@
 """The render-and-compare objective: the fused kernel against the torch path, the dense
-formula, a hand-counted case, and finite differences."""
+formula, the grid scoring, a hand-counted case, and finite differences."""
 
 import math
 
@@ -9,6 +9,8 @@ import torch.nn.functional as F
 
 from nemopose.geometry import PascalCamera
 from nemopose.mesh import cuboid_mesh
+from nemopose.pose import init_poses
+from nemopose.pose.grid_scoring import GridScorer
 from nemopose.pose.objective import MeshSet, covered_sum, dense_loss, image_scores, loss_from_sum, score_maps
 from nemopose.render import render_features
 
@@ -70,6 +72,54 @@ def test_fast_paths_equal_the_dense_formula(use_clutter):
         covered, s_obj, total = score_maps(camera, mesh_set, mesh_index, scores, rows, backend=backend)
         assert torch.allclose(total, S.to(total), atol=1e-9)
         assert covered.any() and (s_obj[~covered] == 0).all()
+
+
+@pytest.mark.parametrize("use_clutter", [True, False])
+def test_every_implementation_of_the_objective_agrees(use_clutter):
+    # The places objective.py's docstring says change together for a new loss, on one
+    # random case at the initial grid's own poses: the torch form (covered_sum and
+    # score_maps, backend "torch"), the numba kernels (objective and grid), the dense
+    # oracle, and the grid scoring of both backends, one element at a whole-cell shift
+    # (translation's canvas windows). Changing one of them without the others fails here.
+    meshes, banks, clutter, features, _ = _problem(seed=11, B=3)
+    clutter = clutter if use_clutter else None
+    mesh_index = torch.tensor([0, 1, 0])
+    mesh_set = MeshSet.from_meshes(meshes, dtype=torch.float64)
+    B, stride = 3, 16
+    scores = image_scores(features, banks, clutter, torch.arange(B), mesh_index, mesh_set.max_vertices)
+    poses = init_poses(36)
+    G, distance = poses.shape[0], 5.0
+    principal = torch.tensor([[336.0, 128.0], [320.0, 136.0], [350.0, 120.0]], dtype=torch.float64)
+    viewport = torch.full((B,), 3000.0, dtype=torch.float64)
+    shift = torch.tensor([[0.0, 0.0], [2.0, -1.0], [-3.0, 2.0]], dtype=torch.float64)  # feature cells
+    grid = {}
+    for backend in ("numba", "torch"):
+        scorer = GridScorer(poses, distance, mesh_set, znear=1e-3, backend=backend, device="cpu")
+        grid[backend] = scorer.losses(scores, mesh_index, principal, viewport, stride, shift)  # (B, G)
+    # the same poses as cameras: element b at pose g, row b * G + g, the principal point shifted
+    camera = PascalCamera(
+        poses[:, 0].repeat(B), poses[:, 1].repeat(B), poses[:, 2].repeat(B),
+        torch.full((B * G,), distance, dtype=torch.float64), (principal + shift * stride).repeat_interleave(G, 0),
+        1.0, viewport.repeat_interleave(G),
+    ).scaled(1 / stride)
+    rows, meshes_of_rows = torch.arange(B).repeat_interleave(G), mesh_index.repeat_interleave(G)
+    oracle = torch.cat(
+        [
+            dense_loss(
+                features[b : b + 1].double().expand(G, -1, -1, -1), meshes[m].vertices.double(), meshes[m].faces,
+                banks[m].double(), None if clutter is None else clutter.double(), camera[b * G : (b + 1) * G],
+            )
+            for b, m in enumerate(mesh_index.tolist())
+        ]
+    ).reshape(B, G)
+    assert (oracle.amax(1) - oracle.amin(1) > 0.01).all()  # the poses differ in loss
+    for backend in ("numba", "torch"):
+        S = covered_sum(camera, mesh_set, meshes_of_rows, scores, rows, backend=backend, want_grad=False)
+        assert torch.allclose(loss_from_sum(S, scores, rows).reshape(B, G), oracle, atol=1e-6), backend
+        _, _, total = score_maps(camera, mesh_set, meshes_of_rows, scores, rows, backend=backend)
+        assert torch.allclose(loss_from_sum(total, scores, rows).reshape(B, G), oracle, atol=1e-6), backend
+        # the grid's fragments hold float32 barycentrics
+        assert torch.allclose(grid[backend], oracle, atol=1e-5), (backend, (grid[backend] - oracle).abs().max())
 
 
 def test_hand_counted_loss_and_occluder_pixels():

@@ -12,8 +12,9 @@ and without the clutter model (the paper's "w/o outlier" ablation)
 (``s_clu > s_obj``) are the predicted occluder map.
 
 Everything here works on :class:`ImageScores`, the per-image precomputation
-``sim[v, p] = <theta_v, F_p>``; see ``kernels.py`` for how the loss reduces to a sum
-over covered pixels. Two implementations of the same numbers:
+``sim[v, p] = <theta_v, F_p>``; see ``kernels.py`` for how the loss reduces to
+``L = 1 - (T + S) / N``, a constant ``T`` and a sum ``S`` over covered pixels. Two
+implementations of the same numbers:
 
 * :func:`covered_sum` with ``backend="numba"``: one fused CPU kernel, analytic gradient;
 * ``backend="torch"``: face selection by the renderer's torch kernel (any device), then
@@ -22,6 +23,28 @@ over covered pixels. Two implementations of the same numbers:
 
 :func:`dense_loss` renders the features with :func:`nemopose.render.render_features`
 and applies the formula above literally; the tests use it to pin the decomposition.
+
+A new loss (or a change to this one) changes these places together:
+
+1. the torch form, here: :func:`object_score` and :func:`covered_terms` (a covered
+   pixel's term of ``S``), the constant ``T`` (``ImageScores.base`` and ``total_base``,
+   made by :func:`image_scores`) and :func:`loss_from_sum`. :func:`covered_sum` and
+   :func:`score_maps` (backend "torch") and the torch grid scoring call them;
+2. the numba kernels, ``kernels.py``: ``_covered_term`` (the same term), the slope of
+   that term in ``_objective_element``'s hand-written gradient (which ``refine_kernel``
+   also runs), and ``_grid_element`` (it calls ``_covered_term``);
+3. the oracle: :func:`dense_loss`, the formula written out on rendered features
+   (``tests/pose_oracle.py`` is the evaluation tests' oracle *model*, features rendered
+   at the annotated pose; it holds no loss);
+4. the grid scoring, ``grid_scoring.py``: it calls 1 (torch) and 2 (numba), and its
+   start shift (``initial_shift``) looks for cells where the object beats clutter;
+5. the solver's occluder map (``s_clu > s_obj``, ``solver.py``) and the loss's
+   description in ``docs/outputs.md``.
+
+``tests/test_pose_objective.py::test_every_implementation_of_the_objective_agrees``
+evaluates one random case through 1-4 (both backends of :func:`covered_sum`,
+:func:`score_maps`, :func:`dense_loss`, and the grid scoring at the grid's own poses) and
+asserts they agree, so changing one of them without the others fails.
 """
 
 from __future__ import annotations
