@@ -223,6 +223,10 @@ class PoseSolver:
         config: :class:`PoseConfig`.
         category: picks the start distance when ``config.distance`` is None.
         device: where the work happens ("cpu" or "cuda").
+
+    The initial poses, ``grid`` (G, 3), are scored by ``grid_scorer``
+    (:class:`~nemopose.pose.grid_scoring.GridScorer`, which keeps their renderings); the
+    best one per element is refined by :meth:`_refine`.
     """
 
     def __init__(
