@@ -126,7 +126,8 @@ def _objective_element(
     # The renderer's rules (render/kernels._zbuffer_kernel: near culling, pixel centres
     # at +0.5, perspective-correct depth, first face wins ties), written again here
     # rather than called: numba's on-disk cache does not notice edits to a function of
-    # another module, so a shared helper could leave this kernel stale.
+    # another module, so a shared helper could leave this kernel stale (numba 0.68: a
+    # cached caller kept running an edited helper's old code).
     # tests/test_pose_objective.py::test_fast_paths_equal_the_dense_formula holds the
     # two to the same result.
     zbuf = np.full(n_pix, np.inf)
@@ -317,22 +318,10 @@ def _grid_element(
 def grid_scores_kernel(
     start,
     stop,
-    pose_index,  # (Q,) int64: the pre-rendered pose of each covered-pixel entry
-    canvas_i,  # (Q,) int64 covered pixel's row and column on the canvas the poses were
-    canvas_j,  # (Q,) int64   rendered on (entries sorted by pixel)
-    corners,  # (Q, 3) int64 vertex ids
-    bary,  # (Q, 3) float32
-    offset,  # (E, 2) int64: map pixel (i, j) of element e is canvas pixel (i, j) + offset[e]
-    height,
-    width,  # the feature map's size
-    sim,  # (S, Vmax, H*W) float32
-    s_clu,  # (S, H*W) float32
-    base,  # (S, H*W) float32
-    rows,  # (E,) int64: sim rows to score
-    use_clutter,
-    out,  # (E, G) float64: S of every element at every pre-rendered pose
+    pose_index, canvas_i, canvas_j, corners, bary, offset, height, width, sim, s_clu, base, rows, use_clutter, out,
 ):
-    """Elements ``start:stop`` at every pre-rendered pose (GIL released)."""
+    """Elements ``start:stop`` at every pre-rendered pose (GIL released); the other
+    arguments are :func:`_grid_element`'s, shapes and meanings there."""
     for e in range(start, stop):
         _grid_element(
             e, pose_index, canvas_i, canvas_j, corners, bary, offset, height, width, sim, s_clu, base, rows,
