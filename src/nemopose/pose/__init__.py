@@ -4,8 +4,13 @@ objective, and the batched optimiser.
     PoseSolver(meshes, vertex_banks, clutter, PoseConfig(...)).solve(features, principal, focal, viewport, subtype)
         -> PoseResult (azimuth, elevation, theta, distance, loss, init_index, subtype, occluder map, ...)
 
-Only ``config`` (:class:`PoseConfig`, no torch import) is imported eagerly, so that the
-command line's ``--help`` does not import torch; the other names load on first access.
+Modules: ``config`` (:class:`PoseConfig`), ``grid`` (the table of initial poses and start
+distances), ``grid_scoring`` (scoring every initial pose, and the start shift),
+``objective`` (the loss: its torch form, the dense oracle), ``kernels`` (its numba form),
+``solver`` (the search: grid scoring, then Adam).
+
+Only ``config`` (no torch import) is imported eagerly, so that the command line's
+``--help`` does not import torch; the other names load on first access.
 """
 
 from .config import PoseConfig, SolverInputError

@@ -17,7 +17,9 @@ and ``s_obj = 0`` where no face covers ``p``. The clutter-robust loss (``objecti
 
 because an uncovered pixel contributes ``max(0, s_clu) - s_clu = relu(-s_clu)``. The
 "w/o outlier" variant drops the clutter model: ``L = 1 - S / N`` with
-``S = sum_{p covered} s_obj(p)``.
+``S = sum_{p covered} s_obj(p)``. ``_covered_term`` is a covered pixel's term of ``S``
+here (the numba form of ``objective.covered_terms``; ``objective.py`` lists every place
+a new loss must change).
 
 ``objective_kernel`` handles one element (image x pose x mesh) per parallel task: it
 projects the mesh exactly as :meth:`nemopose.geometry.PascalCamera.to_pixels` does,
@@ -58,6 +60,16 @@ import numpy as np
 from ..render.threads import kernel_threads
 
 __all__ = ["objective_kernel", "grid_scores_kernel", "refine_kernel", "run_in_threads"]
+
+
+@numba.njit(inline="always", cache=True)
+def _covered_term(s_obj, s_clu, base, use_clutter):
+    """A covered pixel's term of ``S``: ``relu(s_obj - s_clu) - base`` with ``base =
+    relu(-s_clu)``, or ``s_obj`` without the clutter model (the numba form of
+    ``objective.covered_terms``)."""
+    if use_clutter:
+        return max(s_obj - s_clu, 0.0) - base
+    return s_obj
 
 
 @numba.njit(cache=True)
@@ -114,7 +126,8 @@ def _objective_element(
     # The renderer's rules (render/kernels._zbuffer_kernel: near culling, pixel centres
     # at +0.5, perspective-correct depth, first face wins ties), written again here
     # rather than called: numba's on-disk cache does not notice edits to a function of
-    # another module, so a shared helper could leave this kernel stale.
+    # another module, so a shared helper could leave this kernel stale (numba 0.68: a
+    # cached caller kept running an edited helper's old code).
     # tests/test_pose_objective.py::test_fast_paths_equal_the_dense_formula holds the
     # two to the same result.
     zbuf = np.full(n_pix, np.inf)
@@ -177,13 +190,9 @@ def _objective_element(
         s_obj = (q0 * g0 + q1 * g1 + q2 * g2) / Q
         if want_maps:
             out_obj[b, n] = s_obj
-        if use_clutter:
-            d = s_obj - s_clu[s, n]
-            total += max(d, 0.0) - base[s, n]
-            active = d > 0.0
-        else:
-            total += s_obj
-            active = True
+        total += _covered_term(s_obj, s_clu[s, n], base[s, n], use_clutter)
+        # the term's slope in s_obj is 1, and 0 where clutter wins (no gradient there)
+        active = s_obj - s_clu[s, n] > 0.0 if use_clutter else True
         if not (want_grad and active):
             continue
         # s_obj = sum_k q_k g_k / Q with q_k = w_k / z_k and w_k = e_k / area, e_k the
@@ -251,35 +260,12 @@ def _objective_element(
 def objective_kernel(
     start,
     stop,
-    vertices,  # (M, Vmax, 3) float64 CAD-frame vertices of every mesh
-    num_vertices,  # (M,) int64
-    mesh_index,  # (B,) int64
-    R,  # (B, 3, 3) float64 R_cam_obj
-    t,  # (B, 3) float64 t_cam_obj
-    principal,  # (B, 2) float64 (px, py) in feature pixels
-    focal_pixels,  # (B,) float64 viewport * focal in feature pixels
-    faces,  # (F, 3) int64, indices into the element's own mesh
-    face_start,  # (B,) int64
-    face_end,  # (B,) int64
-    height,
-    width,
-    znear,
-    min_depth,
-    sim,  # (S, Vmax, H*W) float32: sim[s, v, p]
-    s_clu,  # (S, H*W) float32
-    base,  # (S, H*W) float32: relu(-s_clu) (unused without clutter)
-    sim_index,  # (B,) int64: row of sim / s_clu / base of each element
-    use_clutter,
-    want_grad,
-    want_maps,
-    out_sum,  # (B,) float64: S
-    out_grad_R,  # (B, 3, 3) float64: dS / dR (written when want_grad)
-    out_grad_t,  # (B, 3) float64: dS / dt
-    out_grad_principal,  # (B, 2) float64: dS / dprincipal
-    out_face,  # (B, H*W) int64: winning face or -1 (written when want_maps)
-    out_obj,  # (B, H*W) float32: s_obj, 0 where empty (written when want_maps)
+    vertices, num_vertices, mesh_index, R, t, principal, focal_pixels, faces, face_start, face_end,
+    height, width, znear, min_depth, sim, s_clu, base, sim_index, use_clutter, want_grad, want_maps,
+    out_sum, out_grad_R, out_grad_t, out_grad_principal, out_face, out_obj,
 ):
-    """Elements ``start:stop`` (see the module docstring); releases the GIL, so threads
+    """Elements ``start:stop`` (see the module docstring; the other arguments are
+    :func:`_objective_element`'s, shapes and meanings there); releases the GIL, so threads
     can run disjoint ranges at once (:func:`run_in_threads`)."""
     for b in range(start, stop):
         _objective_element(
@@ -323,10 +309,7 @@ def _grid_element(
             + bary[q, 1] * sim[s, corners[q, 1], n]
             + bary[q, 2] * sim[s, corners[q, 2], n]
         )
-        if use_clutter:
-            acc[pose_index[q]] += max(s_obj - s_clu[s, n], 0.0) - base[s, n]
-        else:
-            acc[pose_index[q]] += s_obj
+        acc[pose_index[q]] += _covered_term(s_obj, s_clu[s, n], base[s, n], use_clutter)
     for g in range(G):
         out[e, g] = acc[g]
 
@@ -335,22 +318,10 @@ def _grid_element(
 def grid_scores_kernel(
     start,
     stop,
-    pose_index,  # (Q,) int64: the pre-rendered pose of each covered-pixel entry
-    canvas_i,  # (Q,) int64 covered pixel's row and column on the canvas the poses were
-    canvas_j,  # (Q,) int64   rendered on (entries sorted by pixel)
-    corners,  # (Q, 3) int64 vertex ids
-    bary,  # (Q, 3) float32
-    offset,  # (E, 2) int64: map pixel (i, j) of element e is canvas pixel (i, j) + offset[e]
-    height,
-    width,  # the feature map's size
-    sim,  # (S, Vmax, H*W) float32
-    s_clu,  # (S, H*W) float32
-    base,  # (S, H*W) float32
-    rows,  # (E,) int64: sim rows to score
-    use_clutter,
-    out,  # (E, G) float64: S of every element at every pre-rendered pose
+    pose_index, canvas_i, canvas_j, corners, bary, offset, height, width, sim, s_clu, base, rows, use_clutter, out,
 ):
-    """Elements ``start:stop`` at every pre-rendered pose (GIL released)."""
+    """Elements ``start:stop`` at every pre-rendered pose (GIL released); the other
+    arguments are :func:`_grid_element`'s, shapes and meanings there."""
     for e in range(start, stop):
         _grid_element(
             e, pose_index, canvas_i, canvas_j, corners, bary, offset, height, width, sim, s_clu, base, rows,

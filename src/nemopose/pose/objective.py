@@ -12,8 +12,9 @@ and without the clutter model (the paper's "w/o outlier" ablation)
 (``s_clu > s_obj``) are the predicted occluder map.
 
 Everything here works on :class:`ImageScores`, the per-image precomputation
-``sim[v, p] = <theta_v, F_p>``; see ``kernels.py`` for how the loss reduces to a sum
-over covered pixels. Two implementations of the same numbers:
+``sim[v, p] = <theta_v, F_p>``; see ``kernels.py`` for how the loss reduces to
+``L = 1 - (T + S) / N``, a constant ``T`` and a sum ``S`` over covered pixels. Two
+implementations of the same numbers:
 
 * :func:`covered_sum` with ``backend="numba"``: one fused CPU kernel, analytic gradient;
 * ``backend="torch"``: face selection by the renderer's torch kernel (any device), then
@@ -22,6 +23,28 @@ over covered pixels. Two implementations of the same numbers:
 
 :func:`dense_loss` renders the features with :func:`nemopose.render.render_features`
 and applies the formula above literally; the tests use it to pin the decomposition.
+
+A new loss (or a change to this one) changes these places together:
+
+1. the torch form, here: :func:`object_score` and :func:`covered_terms` (a covered
+   pixel's term of ``S``), the constant ``T`` (``ImageScores.base`` and ``total_base``,
+   made by :func:`image_scores`) and :func:`loss_from_sum`. :func:`covered_sum` and
+   :func:`score_maps` (backend "torch") and the torch grid scoring call them;
+2. the numba kernels, ``kernels.py``: ``_covered_term`` (the same term), the slope of
+   that term in ``_objective_element``'s hand-written gradient (which ``refine_kernel``
+   also runs), and ``_grid_element`` (it calls ``_covered_term``);
+3. the oracle: :func:`dense_loss`, the formula written out on rendered features
+   (``tests/pose_oracle.py`` is the evaluation tests' oracle *model*, features rendered
+   at the annotated pose; it holds no loss);
+4. the grid scoring, ``grid_scoring.py``: it calls 1 (torch) and 2 (numba), and its
+   start shift (``initial_shift``) looks for cells where the object beats clutter;
+5. the solver's occluder map (``s_clu > s_obj``, ``solver.py``) and the loss's
+   description in ``docs/outputs.md``.
+
+``tests/test_pose_objective.py::test_every_implementation_of_the_objective_agrees``
+evaluates one random case through 1-4 (both backends of :func:`covered_sum`,
+:func:`score_maps`, :func:`dense_loss`, and the grid scoring at the grid's own poses) and
+asserts they agree, so changing one of them without the others fails.
 """
 
 from __future__ import annotations
@@ -42,6 +65,8 @@ __all__ = [
     "covered_sum",
     "refine_fused",
     "loss_from_sum",
+    "object_score",
+    "covered_terms",
     "score_maps",
     "dense_loss",
     "clutter_score",
@@ -170,6 +195,37 @@ def image_scores(
         s_clu = clutter_score(flat, clutter)[image_index].contiguous()
         base = torch.relu(-s_clu)
     return ImageScores(sim, s_clu, base, base.sum(1).to(torch.float64), (h, w), clutter is not None)
+
+
+def object_score(scores: ImageScores, rows, pix, corners, bary) -> torch.Tensor:
+    """``s_obj`` at covered pixels, ``sum_k bary_k sim[row, corner_k, pix]`` (the rendered
+    vertex features' dot product with ``F``, by linearity; see ``kernels.py``).
+
+    Args:
+        rows: (...) sim row of each entry (broadcast against ``pix``).
+        pix: (...) int64 pixel ``i * w + j`` of each entry.
+        corners: (..., 3) int64 vertex ids of the face drawn there.
+        bary: (..., 3) its perspective-correct barycentrics.
+    Returns:
+        (...) in ``bary``'s dtype.
+    """
+    g = scores.sim[rows[..., None], corners, pix[..., None]].to(bary.dtype)  # (..., 3)
+    return (bary * g).sum(-1)
+
+
+def covered_terms(s_obj: torch.Tensor, scores: ImageScores, rows, pix) -> torch.Tensor:
+    """Each covered pixel's term of ``S``: ``relu(s_obj - s_clu) - relu(-s_clu)``, or
+    ``s_obj`` without the clutter model (the torch form of the objective's per-pixel rule).
+
+    Args:
+        s_obj: (...) object scores at covered pixels (:func:`object_score`).
+        rows, pix: sim row and pixel of each entry, broadcast to ``s_obj``'s shape.
+    Returns:
+        (...) in ``s_obj``'s dtype; ``L = loss_from_sum(sum of the terms, ...)``.
+    """
+    if scores.clutter:
+        return torch.relu(s_obj - scores.s_clu[rows, pix].to(s_obj)) - scores.base[rows, pix].to(s_obj)
+    return s_obj
 
 
 def loss_from_sum(covered: torch.Tensor, scores: ImageScores, sim_index: torch.Tensor) -> torch.Tensor:
@@ -305,15 +361,8 @@ def _covered_terms_torch(camera, mesh_set: MeshSet, mesh_index, scores: ImageSco
     j = pix - i * w
     bary, _, _ = barycentric_and_depth(tri, j.to(tri.dtype) + 0.5, i.to(tri.dtype) + 0.5)
     rows = sim_index.to(b.device)[b]
-    g = scores.sim[rows[:, None], corners, pix[:, None]].to(bary.dtype)  # (P, 3)
-    s_obj = (bary * g).sum(-1)
+    s_obj = object_score(scores, rows, pix, corners, bary)
     return b, rows, pix, pix_to_face.reshape(B, h * w), s_obj
-
-
-def _contributions(s_obj, rows, pix, scores: ImageScores):
-    if scores.clutter:
-        return torch.relu(s_obj - scores.s_clu[rows, pix].to(s_obj)) - scores.base[rows, pix].to(s_obj)
-    return s_obj
 
 
 def covered_sum(
@@ -347,7 +396,7 @@ def covered_sum(
             scores, sim_index, znear, want_grad,
         )
     b, rows, pix, _, s_obj = _covered_terms_torch(camera, mesh_set, mesh_index, scores, sim_index, znear)
-    contrib = _contributions(s_obj, rows, pix, scores)
+    contrib = covered_terms(s_obj, scores, rows, pix)
     return torch.zeros(mesh_index.shape[0], dtype=s_obj.dtype, device=s_obj.device).index_add(0, b, contrib)
 
 
@@ -377,7 +426,7 @@ def score_maps(camera, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_i
         b, rows, pix, p2f, s_obj = _covered_terms_torch(camera, mesh_set, mesh_index, scores, sim_index, znear)
         obj = torch.zeros(B * h * w, dtype=torch.float32, device=s_obj.device)
         obj[b * (h * w) + pix] = s_obj.to(torch.float32)
-        contrib = _contributions(s_obj, rows, pix, scores).to(torch.float64)
+        contrib = covered_terms(s_obj, scores, rows, pix).to(torch.float64)
         total = torch.zeros(B, dtype=torch.float64, device=s_obj.device).index_add(0, b, contrib)
         return (p2f >= 0).reshape(B, h, w), obj.reshape(B, h, w), total
 
