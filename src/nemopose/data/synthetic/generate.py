@@ -558,10 +558,6 @@ def generate_synthetic(out, config: SynthConfig = SynthConfig(), workers: int = 
     Raises:
         SynthConfigMismatch: ``out`` holds something else.
     """
-    from tqdm import tqdm
-
-    from .shapes import CATEGORIES, subtype_mesh
-
     if workers < 1:
         raise ValueError(f"workers must be >= 1; got {workers}")
     config = config.resolved()
@@ -570,12 +566,32 @@ def generate_synthetic(out, config: SynthConfig = SynthConfig(), workers: int = 
 
     progress_files = {c: out / c / _PROGRESS_FILE for c in config.categories}
     done = {c: _read_progress(progress_files[c]) for c in config.categories}
+    _make_tasks(out, config, _pending_tasks(config, done), done, progress_files, workers, progress)
+
+    # Meshes, records and the manifest (atomic writes; the manifest last).
+    categories = {c: _write_category(out, config, c, done[c], progress_files[c]) for c in config.categories}
+    return _write_run_manifest(out, config, categories)
+
+
+def _pending_tasks(config: SynthConfig, done: dict) -> list[tuple[str, str, int]]:
+    """``(category, split, index)`` of every image not finished yet (``done``: category ->
+    :func:`_read_progress`), categories interleaved so that the progress bar's rate is
+    representative from the start."""
     tasks = []
     for c in config.categories:
         for split, n in (("train", config.n_train), ("test", config.n_test)):
             tasks.extend((c, split, i) for i in range(n) if (split, i) not in done[c])
-    # Interleave categories so the bar's rate is representative from the start.
     tasks.sort(key=lambda t: (t[2], t[1], t[0]))
+    return tasks
+
+
+def _make_tasks(
+    out: Path, config: SynthConfig, tasks, done: dict, progress_files: dict, workers: int, progress: bool
+) -> None:
+    """Make ``tasks`` in this process or in ``workers`` processes; each finished task is
+    logged to its category's progress file at once (what a resumed run skips) and added to
+    ``done``."""
+    from tqdm import tqdm
 
     handles = {}
     try:
@@ -606,27 +622,36 @@ def generate_synthetic(out, config: SynthConfig = SynthConfig(), workers: int = 
         for h in handles.values():
             h.close()
 
-    # Meshes, records and the manifest (atomic writes; the manifest last).
-    categories = {}
-    for c in config.categories:
-        spec = CATEGORIES[c]
-        cad = [benchmark_instance(subtype_mesh(c, s), c).mesh for s in range(1, spec.num_subtypes + 1)]
-        mesh_counts = write_category_meshes(out, c, cad, config.cuboid_vertices)
-        splits: dict[str, list[Record]] = {name: [] for name in ("train", "test", "test_L1", "test_L2", "test_L3")}
-        for split, n in (("train", config.n_train), ("test", config.n_test)):
-            for i in range(n):
-                for name, rec in done[c][(split, i)].items():
-                    splits[name].append(Record.from_json(rec, progress_files[c]))
-        splits["train_seen"], _ = split_seen_unseen(splits["train"])
-        splits["test_seen"], splits["test_unseen"] = split_seen_unseen(splits["test"])
-        for name, records in splits.items():
-            write_records(out / c / name / "records.jsonl", records)
-        categories[c] = CategoryInfo(
-            crop_size=crop_size_for(spec, config.image_scale),
-            num_subtypes=spec.num_subtypes,
-            meshes=mesh_counts,
-            splits={name: len(r) for name, r in splits.items()},
-        )
+
+def _write_category(out: Path, config: SynthConfig, category: str, done: dict, progress_file: Path) -> CategoryInfo:
+    """Write a category's meshes (its subtype prototypes and the cuboids derived from them)
+    and the records of every split, in index order, from its finished tasks ``done``;
+    returns its manifest entry."""
+    from .shapes import CATEGORIES, subtype_mesh
+
+    spec = CATEGORIES[category]
+    cad = [benchmark_instance(subtype_mesh(category, s), category).mesh for s in range(1, spec.num_subtypes + 1)]
+    mesh_counts = write_category_meshes(out, category, cad, config.cuboid_vertices)
+    splits: dict[str, list[Record]] = {name: [] for name in ("train", "test", "test_L1", "test_L2", "test_L3")}
+    for split, n in (("train", config.n_train), ("test", config.n_test)):
+        for i in range(n):
+            for name, rec in done[(split, i)].items():
+                splits[name].append(Record.from_json(rec, progress_file))
+    splits["train_seen"], _ = split_seen_unseen(splits["train"])
+    splits["test_seen"], splits["test_unseen"] = split_seen_unseen(splits["test"])
+    for name, records in splits.items():
+        write_records(out / category / name / "records.jsonl", records)
+    return CategoryInfo(
+        crop_size=crop_size_for(spec, config.image_scale),
+        num_subtypes=spec.num_subtypes,
+        meshes=mesh_counts,
+        splits={name: len(r) for name, r in splits.items()},
+    )
+
+
+def _write_run_manifest(out: Path, config: SynthConfig, categories: dict[str, CategoryInfo]) -> Manifest:
+    """Write and return the manifest of the run: its ``categories`` and those of earlier
+    runs into the same folder that this run did not list."""
     from ... import __version__
 
     manifest = Manifest(
@@ -639,7 +664,6 @@ def generate_synthetic(out, config: SynthConfig = SynthConfig(), workers: int = 
             "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         },
     )
-    # Keep categories of earlier runs into the same folder that this run did not list.
     if (out / "manifest.json").is_file():
         try:
             previous = read_manifest(out)

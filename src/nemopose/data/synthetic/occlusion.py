@@ -191,23 +191,46 @@ def occlude(
     if level not in (1, 2, 3):
         raise ValueError(f"occlusion level must be 1, 2 or 3; got {level}")
     object_mask = np.asarray(object_mask, dtype=bool)
-    H, W = object_mask.shape
-    area = int(object_mask.sum())
-    if area == 0:
+    if int(object_mask.sum()) == 0:
         raise OcclusionError("the object mask is empty")
-    lo, hi = OCCLUSION_BANDS[level]
-    bg_lo, bg_hi = BACKGROUND_BANDS[level]
-    background = ~object_mask
-    bg_area = int(background.sum())
-    s_max = float(np.hypot(H, W))
-    ys, xs = np.nonzero(object_mask)
-    box_size = float(max(ys.max() - ys.min(), xs.max() - xs.min(), 1))
 
     def new_occluder():
         if cutout_source is not None and rng.random() < cutout_probability:
             return CutoutOccluder(cutout_source(rng))
         return ShapeOccluder(rng)
 
+    union, placed = _cover_object(object_mask, level, rng, new_occluder, max_attempts)
+    union = _cover_background(object_mask, level, rng, new_occluder, max_attempts, union, placed)
+
+    out = np.array(image, dtype=np.uint8, copy=True)
+    for occ, scale, centre, m in placed:
+        occ.paint(out, scale, centre, m)
+    background = ~object_mask
+    bg_area = int(background.sum())
+    return OcclusionResult(
+        image=out,
+        occluder_mask=union,
+        occlusion=occlusion_ratio(union, object_mask),
+        background_occlusion=float(np.logical_and(union, background).sum()) / bg_area if bg_area else 0.0,
+        num_occluders=len(placed),
+    )
+
+
+def _cover_object(object_mask: np.ndarray, level: int, rng: np.random.Generator, new_occluder, max_attempts: int):
+    """Occluders centred on the object until their union covers a share of it inside the
+    level's band: ``(union, placed)``, union bool (H, W) and placed a list of
+    ``(occluder, scale, centre, mask)``.
+
+    Each attempt draws a target share in the band and k = 1-3 occluders that share it;
+    an attempt that misses the band is dropped whole. Raises OcclusionError when all
+    ``max_attempts`` miss.
+    """
+    H, W = object_mask.shape
+    area = int(object_mask.sum())
+    lo, hi = OCCLUSION_BANDS[level]
+    s_max = float(np.hypot(H, W))
+    ys, xs = np.nonzero(object_mask)
+    box_size = float(max(ys.max() - ys.min(), xs.max() - xs.min(), 1))
     for _ in range(max_attempts):
         target = rng.uniform(lo + 0.03, hi - 0.03)
         k = int(rng.integers(1, 4))
@@ -234,38 +257,39 @@ def occlude(
             if j + 1 >= k and ratio >= lo:
                 break
         if lo <= ratio <= hi:
+            return union, placed
+    raise OcclusionError(f"no occluders covering {lo:.0%}-{hi:.0%} of the object found in {max_attempts} attempts")
+
+
+def _cover_background(
+    object_mask: np.ndarray, level: int, rng: np.random.Generator, new_occluder, max_attempts: int, union, placed: list
+) -> np.ndarray:
+    """Best effort towards the level's background share: occluders centred on background
+    pixels, each kept only when the object's share stays in its band. Appends them to
+    ``placed``; returns the new union."""
+    lo, hi = OCCLUSION_BANDS[level]
+    bg_lo, bg_hi = BACKGROUND_BANDS[level]
+    background = ~object_mask
+    bg_area = int(background.sum())
+    if bg_area == 0 or bg_hi <= 0:
+        return union
+    H, W = object_mask.shape
+    s_max = float(np.hypot(H, W))
+    bg_target = rng.uniform(bg_lo + 0.02, bg_hi - 0.02)
+    for _ in range(2 * max_attempts):
+        bg_ratio = float(np.logical_and(union, background).sum()) / bg_area
+        if bg_ratio >= bg_target:
             break
-    else:
-        raise OcclusionError(f"no occluders covering {lo:.0%}-{hi:.0%} of the object found in {max_attempts} attempts")
-
-    # Background occluders (best effort): centred on background pixels, the object ratio
-    # must stay in its band.
-    if bg_area > 0 and bg_hi > 0:
-        bg_target = rng.uniform(bg_lo + 0.02, bg_hi - 0.02)
-        for _ in range(2 * max_attempts):
-            bg_ratio = float(np.logical_and(union, background).sum()) / bg_area
-            if bg_ratio >= bg_target:
-                break
-            by, bx = np.nonzero(background & ~union)
-            if by.size == 0:
-                break
-            pick = rng.integers(by.size)
-            centre = np.array([bx[pick], by[pick]], dtype=np.float64)
-            occ = new_occluder()
-            goal = min(bg_target, bg_ratio + rng.uniform(0.05, 0.25))
-            scale, m, covered = _bisect_scale(occ, centre, (H, W), union, background, goal, bg_area, occ.max_scale(s_max))
-            trial = union | m
-            if lo <= occlusion_ratio(trial, object_mask) <= hi:
-                union = trial
-                placed.append((occ, scale, centre, m))
-
-    out = np.array(image, dtype=np.uint8, copy=True)
-    for occ, scale, centre, m in placed:
-        occ.paint(out, scale, centre, m)
-    return OcclusionResult(
-        image=out,
-        occluder_mask=union,
-        occlusion=occlusion_ratio(union, object_mask),
-        background_occlusion=float(np.logical_and(union, background).sum()) / bg_area if bg_area else 0.0,
-        num_occluders=len(placed),
-    )
+        by, bx = np.nonzero(background & ~union)
+        if by.size == 0:
+            break
+        pick = rng.integers(by.size)
+        centre = np.array([bx[pick], by[pick]], dtype=np.float64)
+        occ = new_occluder()
+        goal = min(bg_target, bg_ratio + rng.uniform(0.05, 0.25))
+        scale, m, covered = _bisect_scale(occ, centre, (H, W), union, background, goal, bg_area, occ.max_scale(s_max))
+        trial = union | m
+        if lo <= occlusion_ratio(trial, object_mask) <= hi:
+            union = trial
+            placed.append((occ, scale, centre, m))
+    return union
