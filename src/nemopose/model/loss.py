@@ -198,9 +198,43 @@ def contrastive_loss(
         :class:`ContrastiveLossOutput`.
     """
     cfg = config or ContrastiveLossConfig()
+    subtype, theta, valid = _checked_banks(features, vertices_pix, visible, subtype, bank)
+    bsz, dim, h, w = features.shape
+    flat_map = features.flatten(2).transpose(1, 2)  # (B, h*w, D)
+    cells, inside = vertex_cells(vertices_pix.detach(), cfg.stride, (h, w))
+    vis = visible & inside
+    f_v = torch.gather(flat_map, 1, cells[..., None].expand(-1, -1, dim))  # (B, V, D)
+    contrastive = _vertex_cross_entropy(features, f_v, vis, vertices_pix, theta, valid, bank, cfg)
+
+    if background_cells is None:
+        blocking = vis if cfg.background_cells == "no_visible_vertex" else valid & inside
+        occupied = torch.zeros(bsz, h * w, dtype=torch.int32, device=features.device)
+        occupied = occupied.scatter_add_(1, cells, blocking.int()) > 0
+        bg_cells = sample_background_cells(occupied, cfg.num_background, generator)
+    else:
+        bg_cells = _checked_background_cells(background_cells, bsz, h * w, features.device)
+    g, clutter_reg = _clutter_regulariser(features, flat_map, bg_cells, subtype, bank)
+
+    loss = contrastive + cfg.clutter_reg_weight * clutter_reg
+    return ContrastiveLossOutput(
+        loss=loss,
+        contrastive=contrastive,
+        clutter_reg=clutter_reg,
+        vertex_features=(f_v * vis[..., None]).detach(),
+        visible=vis,
+        background_features=g.detach(),
+        background_cells=bg_cells,
+    )
+
+
+def _checked_banks(features, vertices_pix, visible, subtype, bank: NeuralMeshModel):
+    """Check the shapes of :func:`contrastive_loss`'s inputs against each other and the
+    banks (BankInputError naming the argument); returns ``subtype`` (B,) on the features'
+    device, ``theta`` (B, V, D) each image's vertex bank in the features' dtype and
+    ``valid`` (B, V) its real rows."""
     if features.dim() != 4 or features.shape[1] != bank.feature_dim:
         raise BankInputError(f"expected features of shape (B, {bank.feature_dim}, h, w); got {tuple(features.shape)}")
-    bsz, dim, h, w = features.shape
+    bsz = features.shape[0]
     if vertices_pix.dim() != 3 or vertices_pix.shape[0] != bsz or vertices_pix.shape[2] != 2:
         raise BankInputError(f"expected vertices_pix of shape (B={bsz}, V, 2); got {tuple(vertices_pix.shape)}")
     nv = vertices_pix.shape[1]
@@ -216,14 +250,14 @@ def contrastive_loss(
             f"vertices_pix has {nv} rows but image {b} (subtype {int(subtype[b])}) needs "
             f"{int(bank.num_vertices[subtype[b]])}"
         )
-    theta = theta.to(features.dtype)
+    return subtype, theta.to(features.dtype), valid
 
-    flat_map = features.flatten(2).transpose(1, 2)  # (B, h*w, D)
-    cells, inside = vertex_cells(vertices_pix.detach(), cfg.stride, (h, w))
-    vis = visible & inside
-    f_v = torch.gather(flat_map, 1, cells[..., None].expand(-1, -1, dim))  # (B, V, D)
 
-    # ---- contrastive cross-entropy over visible vertices
+def _vertex_cross_entropy(features, f_v, vis, vertices_pix, theta, valid, bank: NeuralMeshModel, cfg) -> torch.Tensor:
+    """() mean ``ce_r`` over the visible vertices ``vis`` (B, V) of the batch, ``f_v``
+    (B, V, D) their features (see the module docstring); 0 (with a gradient path) when
+    none is visible."""
+    dim = f_v.shape[2]
     # Only visible rows are loss terms, so they are packed first: row p < counts[b] of
     # image b is vertex rows[b, p]. With ~1000-vertex meshes about half the rows are
     # hidden, and the (rows x vertices) arrays are most of a training step's memory.
@@ -242,21 +276,27 @@ def contrastive_loss(
     masked = logit_v.masked_fill(~keep, torch.finfo(logit_v.dtype).min)
     lse = torch.logaddexp(torch.logsumexp(masked, 2), torch.logsumexp(logit_c, 2))
     ce = lse - torch.gather(logit_v, 2, rows[..., None])[..., 0]  # (B, P): minus the own row's logit
-    contrastive = ce[packed].mean() if vis.any() else features.sum() * 0.0
+    return ce[packed].mean() if vis.any() else features.sum() * 0.0
 
-    # ---- background cells and the clutter regulariser
-    if background_cells is None:
-        blocking = vis if cfg.background_cells == "no_visible_vertex" else valid & inside
-        occupied = torch.zeros(bsz, h * w, dtype=torch.int32, device=features.device).scatter_add_(1, cells, blocking.int()) > 0
-        bg_cells = sample_background_cells(occupied, cfg.num_background, generator)
-    else:
-        bg_cells = torch.as_tensor(background_cells, device=features.device).long()
-        in_range = bg_cells.numel() == 0 or (int(bg_cells.min()) >= -1 and int(bg_cells.max()) < h * w)
-        if bg_cells.dim() != 2 or bg_cells.shape[0] != bsz or not in_range:
-            raise BankInputError(
-                f"expected background_cells of shape (B={bsz}, n) with values in [-1, {h * w}); "
-                f"got {tuple(bg_cells.shape)}"
-            )
+
+def _checked_background_cells(background_cells, bsz: int, num_cells: int, device) -> torch.Tensor:
+    """The caller's background cells as (B, n) int64 on ``device``; BankInputError unless
+    of batch ``bsz`` with values in ``[-1, num_cells)``."""
+    bg_cells = torch.as_tensor(background_cells, device=device).long()
+    in_range = bg_cells.numel() == 0 or (int(bg_cells.min()) >= -1 and int(bg_cells.max()) < num_cells)
+    if bg_cells.dim() != 2 or bg_cells.shape[0] != bsz or not in_range:
+        raise BankInputError(
+            f"expected background_cells of shape (B={bsz}, n) with values in [-1, {num_cells}); "
+            f"got {tuple(bg_cells.shape)}"
+        )
+    return bg_cells
+
+
+def _clutter_regulariser(features, flat_map, bg_cells, subtype, bank: NeuralMeshModel):
+    """``(g, reg)``: g (N, D) the features at the valid background cells ``bg_cells``
+    (B, n) in image order, reg () the mean of ``g_n . mean_j theta_{s_n j}`` (0, with a
+    gradient path, when there is no cell)."""
+    dim = flat_map.shape[2]
     bg_valid = bg_cells >= 0
     g = torch.gather(flat_map, 1, bg_cells.clamp(min=0)[..., None].expand(-1, -1, dim))[bg_valid]  # (N, D)
     if g.shape[0]:
@@ -265,14 +305,4 @@ def contrastive_loss(
         clutter_reg = (g * mean_theta[bg_subtype].to(g)).sum(-1).mean()
     else:
         clutter_reg = features.sum() * 0.0
-
-    loss = contrastive + cfg.clutter_reg_weight * clutter_reg
-    return ContrastiveLossOutput(
-        loss=loss,
-        contrastive=contrastive,
-        clutter_reg=clutter_reg,
-        vertex_features=(f_v * vis[..., None]).detach(),
-        visible=vis,
-        background_features=g.detach(),
-        background_cells=bg_cells,
-    )
+    return g, clutter_reg
