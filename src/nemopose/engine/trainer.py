@@ -145,6 +145,23 @@ def _pad_rows(x: torch.Tensor, rows: int) -> torch.Tensor:
     return torch.cat([x, pad], dim=1)
 
 
+def _phase_clock(timings: dict | None, device: torch.device) -> Callable[[str, float], float]:
+    """``tick(name, since)`` for :meth:`Trainer.train_step`: adds the seconds from ``since``
+    to now to ``timings[name]`` (synchronising CUDA first) and returns now; without
+    ``timings`` it returns ``since`` and measures nothing."""
+
+    def tick(name: str, since: float) -> float:
+        if timings is None:
+            return since
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        now = time.perf_counter()
+        timings[name] = timings.get(name, 0.0) + now - since
+        return now
+
+    return tick
+
+
 def adam_optimizer(parameters, lr: float, weight_decay: float) -> torch.optim.Adam:
     """torch's Adam (L2 weight decay added to the gradient) with its fused kernel: one
     pass over each tensor instead of several, 12 ms instead of 58 ms for a ResNet18 step
@@ -511,8 +528,23 @@ class Trainer(StepTrainer):
             config, resume, lambda path: load_checkpoint(path, map_location="cpu"), config_from_json, RESUMABLE_FIELDS
         )
         self.config = config
+        self._open_dataset(config, dataset)
+        self._plan_steps(config, state)
+        self._build_model(config, state)
+        self.last_checkpoint = Path(state["path"]) if state is not None else None  # read_run_checkpoint adds it
+        self.last_metrics: dict = {}
+        self._features_checked = False
 
-        # Data: rank 0 opens the dataset first so that it writes the vertex cache once.
+        def write_config():
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            save_config(config, self.run_dir)
+            trim_metrics(self.run_dir / METRICS_FILE, self.step)
+
+        D.on_main(write_config)
+
+    def _open_dataset(self, config: TrainConfig, dataset) -> None:
+        """``dataset`` (or the split ``config`` names, opened by rank 0 first so that it
+        writes the vertex cache once), its meshes, crop size and sample count."""
         if dataset is None:
             from ..data import PreparedDataset
 
@@ -532,15 +564,21 @@ class Trainer(StepTrainer):
         self.num_samples = len(dataset)
         if self.num_samples == 0:
             raise ConfigError(f"split {config.split!r} of {config.category!r} is empty")
+
+    def _plan_steps(self, config: TrainConfig, state: dict | None) -> None:
+        """``steps_per_epoch`` and ``total_steps``; ConfigError when the global batch cannot
+        be split over the accumulation chunks and processes, or when the checkpoint resumed
+        was trained on another number of images."""
+        world = self.ctx.world_size
         self.steps_per_epoch = steps_per_epoch(self.num_samples, config.batch_size)
         self.total_steps = config.epochs * self.steps_per_epoch
         if config.max_steps:
             self.total_steps = min(self.total_steps, config.max_steps)
         batch = min(config.batch_size, self.num_samples)
-        if batch < config.accumulation_steps * ctx.world_size:
+        if batch < config.accumulation_steps * world:
             raise ConfigError(
                 f"the global batch ({batch} images) must be at least accumulation_steps * processes "
-                f"({config.accumulation_steps} * {ctx.world_size})"
+                f"({config.accumulation_steps} * {world})"
             )
         if batch < config.batch_size and self.is_main:
             log.warning("the split has only %d images; using a global batch of %d instead of %d", batch, batch, config.batch_size)
@@ -549,7 +587,11 @@ class Trainer(StepTrainer):
                 f"cannot resume: the checkpoint was trained on {state.get('num_samples')} images, the split now has {self.num_samples}"
             )
 
-        # Model and banks.
+    def _build_model(self, config: TrainConfig, state: dict | None) -> None:
+        """The extractor, banks, optimiser and autocast settings: new, from ``init_from``
+        (the backbone) or restored from the checkpoint ``state`` (with the clock and RNG
+        states); last the DDP wrapper ``model``."""
+        ctx = self.ctx
         _seed_everything(config.seed)
         pretrained = "none" if state is not None or config.init_from else config.pretrained
 
@@ -592,16 +634,6 @@ class Trainer(StepTrainer):
             torch.backends.cudnn.benchmark = True
         # With synchronised or frozen BN the buffers agree on every process already.
         self.model = D.wrap_ddp(extractor, ctx, broadcast_buffers=config.batch_norm == "local")
-        self.last_checkpoint = Path(state["path"]) if state is not None else None  # read_run_checkpoint adds it
-        self.last_metrics: dict = {}
-        self._features_checked = False
-
-        def write_config():
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-            save_config(config, self.run_dir)
-            trim_metrics(self.run_dir / METRICS_FILE, self.step)
-
-        D.on_main(write_config)
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -723,35 +755,64 @@ class Trainer(StepTrainer):
         Raises:
             NonFiniteLossError: on every process when any process saw a non-finite loss.
         """
-        cfg, dev = self.config, self.device
-        world = self.ctx.world_size
-
-        def tick(name, since):
-            if timings is None:
-                return since
-            if dev.type == "cuda":
-                torch.cuda.synchronize(dev)
-            now = time.perf_counter()
-            timings[name] = timings.get(name, 0.0) + now - since
-            return now
-
+        cfg = self.config
+        tick = _phase_clock(timings, self.device)
         # The schedule spans the planned epochs; --max-steps only stops early.
         lr = learning_rate(cfg, step, self.steps_per_epoch, cfg.epochs * self.steps_per_epoch)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         self._set_train_mode()
         self.bank.eval()
+        counts, (n_vis, n_bg, n_img) = self._loss_term_counts(micro_batches)
 
-        # Global counts of loss terms (known before the forward pass) -> the weights.
-        # counted on the host (the batches are still there), so reading a weight is no device sync
+        self.optimizer.zero_grad(set_to_none=True)
+        sums, kept, t = self._forward_backward(micro_batches, counts, n_vis, n_bg, tick)
+        contrastive, reg, non_finite = D.all_reduce_sum(sums).tolist()
+        if non_finite > 0:
+            raise self._non_finite_loss(step)
+        if self.scaler is not None:
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+        else:
+            self.optimizer.step()
+        t = tick("optimizer", t)
+        self._update_banks(kept)
+        tick("banks", t)
+
+        return {
+            "loss": contrastive + cfg.clutter_reg_weight * reg,
+            "contrastive": contrastive,
+            "clutter_reg": reg,
+            "lr": lr,
+            "images": int(n_img),
+        }
+
+    def _loss_term_counts(self, micro_batches: list[dict]) -> tuple[torch.Tensor, tuple[float, float, float]]:
+        """``(counts, (n_vis, n_bg, n_img))``: counts (K, 3) float64, this process's visible
+        vertices, background cells and images per micro-batch, and their global totals
+        (each at least 1), the denominators of the loss weights. Counted on the host (the
+        batches are still there), so reading a weight is no device sync."""
         local = torch.tensor(
             [[float(b["visible"].sum()), float((b["background_cells"] >= 0).sum()), float(b["image"].shape[0])] for b in micro_batches],
             dtype=torch.float64,
         )
-        totals = D.all_reduce_sum(local.sum(0).to(dev)) if world > 1 else local.sum(0)
+        totals = D.all_reduce_sum(local.sum(0).to(self.device)) if self.ctx.world_size > 1 else local.sum(0)
         n_vis, n_bg, n_img = (max(1.0, v) for v in totals.tolist())  # one device sync (in a group)
+        return local, (n_vis, n_bg, n_img)
 
-        self.optimizer.zero_grad(set_to_none=True)
+    def _forward_backward(self, micro_batches: list[dict], counts: torch.Tensor, n_vis: float, n_bg: float, tick):
+        """Forward and backward of every micro-batch, its loss weighted by its share
+        ``counts[k] / (n_vis, n_bg)`` of the global batch's terms (times the process count,
+        which DDP's gradient averaging divides out); DDP syncs the gradients at the last one.
+
+        Returns ``(sums, kept, t)``: sums (3,) float64 on the device, the weighted
+        contrastive and regulariser terms of the finite micro-batches and the count of
+        non-finite ones (checked once, after the last); kept, per micro-batch, what the bank
+        update needs (vertex features, visibility, subtypes, background features); t the
+        clock of the last phase (``tick``).
+        """
+        cfg, dev = self.config, self.device
+        world = self.ctx.world_size
         sums = torch.zeros(3, dtype=torch.float64, device=dev)  # weighted contrastive, weighted reg, non-finite
         kept = []
         t = time.perf_counter()
@@ -769,8 +830,8 @@ class Trainer(StepTrainer):
                     D.on_every_rank(lambda: self._check_features(features, images))
                 t = tick("forward", t)
                 out = contrastive_loss(features.float(), verts, visible, subtype, self.bank, self.loss_config, background_cells=cells)
-                w_vis = float(local[k, 0]) / n_vis
-                w_bg = float(local[k, 1]) / n_bg
+                w_vis = float(counts[k, 0]) / n_vis
+                w_bg = float(counts[k, 1]) / n_bg
                 loss = (w_vis * out.contrastive + cfg.clutter_reg_weight * w_bg * out.clutter_reg) * world
                 t = tick("loss", t)
                 (self.scaler.scale(loss) if self.scaler is not None else loss).backward()
@@ -782,26 +843,23 @@ class Trainer(StepTrainer):
             sums[1] += torch.where(finite, w_bg * out.clutter_reg.detach().double(), zero)
             sums[2] += (~finite).double()
             kept.append((out.vertex_features, out.visible, subtype, out.background_features))
+        return sums, kept, t
 
-        contrastive, reg, non_finite = D.all_reduce_sum(sums).tolist()
+    def _non_finite_loss(self, step: int) -> NonFiniteLossError:
+        """The error of a non-finite loss at ``step`` (0-based), naming the last checkpoint."""
         epoch = step // self.steps_per_epoch
-        if non_finite > 0:
-            last = f"; the last checkpoint is {self.last_checkpoint}" if self.last_checkpoint else ""
-            if self.scaler is not None:  # the scaler guards the backward pass, not the forward
-                last += "; float16 autocast can overflow in the forward pass, which bfloat16 (--amp-dtype bfloat16) rarely does"
-            raise NonFiniteLossError(
-                f"non-finite loss at step {step + 1} (epoch {epoch}); stopping before the optimiser step{last}",
-                step=step + 1,
-                epoch=epoch,
-            )
-        if self.scaler is not None:
-            self.scaler.step(self.optimizer)
-            self.scaler.update()
-        else:
-            self.optimizer.step()
-        t = tick("optimizer", t)
+        last = f"; the last checkpoint is {self.last_checkpoint}" if self.last_checkpoint else ""
+        if self.scaler is not None:  # the scaler guards the backward pass, not the forward
+            last += "; float16 autocast can overflow in the forward pass, which bfloat16 (--amp-dtype bfloat16) rarely does"
+        return NonFiniteLossError(
+            f"non-finite loss at step {step + 1} (epoch {epoch}); stopping before the optimiser step{last}",
+            step=step + 1,
+            epoch=epoch,
+        )
 
-        # Bank update from the whole global batch, in global order (chunk, then rank).
+    def _update_banks(self, kept: list) -> None:
+        """Bank update from the whole global batch, in global order (chunk, then rank):
+        every process applies the same update, so the banks stay identical everywhere."""
         vmax = self.bank.max_vertices
         feats, vis, subs, bgs = [], [], [], []
         for f_v, v, s, g in kept:
@@ -811,15 +869,6 @@ class Trainer(StepTrainer):
             bgs.append(D.all_gather_cat(g))
         self.bank.update_vertices(torch.cat(subs), torch.cat(feats), torch.cat(vis))
         self.bank.update_clutter(torch.cat(bgs))
-        tick("banks", t)
-
-        return {
-            "loss": contrastive + cfg.clutter_reg_weight * reg,
-            "contrastive": contrastive,
-            "clutter_reg": reg,
-            "lr": lr,
-            "images": int(n_img),
-        }
 
     # ------------------------------------------------------------------ the loop
     def fit(self) -> TrainResult:
