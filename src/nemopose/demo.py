@@ -21,9 +21,12 @@ import json
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import click
+
+if TYPE_CHECKING:
+    from .pose import PoseConfig
 
 __all__ = ["DemoSettings", "PRESETS", "run_demo"]
 
@@ -261,6 +264,35 @@ def _differences(out: Path, names: dict, suffix: str, splits, labels) -> tuple[s
     return "\n".join(lines) + "\n", as_json
 
 
+@dataclass(frozen=True)
+class _DemoRun:
+    """What every stage of one :func:`run_demo` call shares."""
+
+    out: Path
+    data: Path
+    """The synthetic benchmark (``<out>/data``)."""
+    settings: DemoSettings
+    stages: _Stages
+    names: dict[str, str]
+    """Model labels (:func:`_model_names`)."""
+    pose: PoseConfig
+    """The solver's settings."""
+    device: str
+    deterministic: bool
+
+    @property
+    def categories(self) -> list[str]:
+        return list(self.settings.categories)
+
+    def train_splits(self) -> list[tuple[str, str]]:
+        """``(training split, run-folder suffix)`` of every training round."""
+        return [("train", "")] + ([("train_seen", "-seen")] if self.settings.viewpoint_experiment else [])
+
+    def eval_jobs(self) -> list[tuple[str, tuple[str, ...]]]:
+        """``(run-folder suffix, test splits)`` of every evaluation round."""
+        return [("", TEST_SPLITS)] + ([("-seen", VIEW_SPLITS)] if self.settings.viewpoint_experiment else [])
+
+
 def run_demo(
     out,
     settings: DemoSettings,
@@ -273,183 +305,182 @@ def run_demo(
 ) -> Path:
     """Run (or resume) the demo into ``out``; returns the path of ``results.md``.
     ``note`` (e.g. :data:`PRESET_NOTES`) is written under the results' heading."""
-    from .baseline.evaluate import evaluate_baseline
-    from .baseline.train import train_baselines
-    from .data.format import atomic_write_text
-    from .data.synthetic.generate import SynthConfig, SynthCountsMismatch, generate_synthetic
     from .engine.distributed import resolve_device
-    from .engine.trainer import train
-    from .eval.evaluate import evaluate
-    from .eval.visualize import visualize
     from .pose import PoseConfig
 
     resolve_device(device)  # an unusable --device fails now, not after the benchmark is made
     out = Path(out)
-    data = out / "data"
-    # the fingerprint leaves out --ablations: it only adds stages, and changes none
-    stages = _Stages(out, settings.to_json(), echo)
-    names = _model_names(settings.backbone)
-    pose = PoseConfig(init_samples=settings.init_samples, steps=settings.pose_steps)
-    cats = list(settings.categories)
-    view_experiment = settings.viewpoint_experiment
+    run = _DemoRun(
+        out=out,
+        data=out / "data",
+        settings=settings,
+        # the fingerprint leaves out --ablations: it only adds stages, and changes none
+        stages=_Stages(out, settings.to_json(), echo),
+        names=_model_names(settings.backbone),
+        pose=PoseConfig(init_samples=settings.init_samples, steps=settings.pose_steps),
+        device=device,
+        deterministic=deterministic,
+    )
+    run.stages.run("synthetic benchmark", lambda: _make_benchmark(run), outputs=[run.data / "manifest.json"])
+    _train(run)
+    _evaluate(run)
+    if ablations:
+        _evaluate_ablations(run)
+    _draw_figures(run)
+    return _write_results(run, ablations, note, echo)
 
-    def make_benchmark():
-        config = SynthConfig(
-            categories=settings.categories, n_train=settings.n_train, n_test=settings.n_test, seed=settings.seed,
-            image_scale=settings.image_scale, cuboid_vertices=settings.cuboid_vertices,
-        ).resolved()
-        try:
-            return generate_synthetic(data, config, workers=2)
-        except SynthCountsMismatch:  # its message names synth's options, which the demo does not have
-            raise SynthCountsMismatch(
-                f"{data} holds a larger benchmark, made by another preset; give the demo another --out"
-            ) from None
 
-    stages.run("synthetic benchmark", make_benchmark, outputs=[data / "manifest.json"])
+def _make_benchmark(run: _DemoRun):
+    from .data.synthetic.generate import SynthConfig, SynthCountsMismatch, generate_synthetic
 
-    # -- training ----------------------------------------------------------------------------
-    train_splits = [("train", "")] + ([("train_seen", "-seen")] if view_experiment else [])
-    for split, suffix in train_splits:
-        for category in cats:
+    settings = run.settings
+    config = SynthConfig(
+        categories=settings.categories, n_train=settings.n_train, n_test=settings.n_test, seed=settings.seed,
+        image_scale=settings.image_scale, cuboid_vertices=settings.cuboid_vertices,
+    ).resolved()
+    try:
+        return generate_synthetic(run.data, config, workers=2)
+    except SynthCountsMismatch:  # its message names synth's options, which the demo does not have
+        raise SynthCountsMismatch(
+            f"{run.data} holds a larger benchmark, made by another preset; give the demo another --out"
+        ) from None
+
+
+def _train(run: _DemoRun) -> None:
+    """Train stages: per training split, NeMo with each mesh type per category, then the
+    category-specific baselines."""
+    from .baseline.train import train_baselines
+    from .engine.trainer import train
+
+    out, settings, names = run.out, run.settings, run.names
+    for split, suffix in run.train_splits():
+        for category in run.categories:
             for mesh in MESH_TYPES:
                 run_dir = out / "runs" / category / f"nemo-{mesh}{suffix}"
                 init_from = ""
                 if mesh == "single_cuboid" and settings.single_from_multi:
                     init_from = str(out / "runs" / category / f"nemo-multi_cuboid{suffix}")
-                config = _nemo_config(settings, data, category, mesh, split, device, init_from, deterministic)
-                stages.run(
+                config = _nemo_config(
+                    settings, run.data, category, mesh, split, run.device, init_from, run.deterministic
+                )
+                run.stages.run(
                     f"train {names[mesh]} {category} ({split})", lambda c=config, r=run_dir: train(c, r, resume=True),
                     outputs=[run_dir / "checkpoints"],
                 )
-        stages.run(
+        run.stages.run(
             f"train {names['baseline']} ({split})",
             lambda s=split, x=suffix: train_baselines(
-                out / "runs" / f"baseline{x}", str(data), "specific", cats, resume=True,
-                overrides=_baseline_overrides(settings, s, device, deterministic),
+                out / "runs" / f"baseline{x}", str(run.data), "specific", run.categories, resume=True,
+                overrides=_baseline_overrides(settings, s, run.device, run.deterministic),
             ),
             outputs=[out / "runs" / f"baseline{suffix}"],
         )
 
-    # -- evaluation --------------------------------------------------------------------------
-    eval_jobs = [("", TEST_SPLITS)] + ([("-seen", VIEW_SPLITS)] if view_experiment else [])
-    for suffix, splits in eval_jobs:
+
+def _evaluate(run: _DemoRun) -> None:
+    """Evaluation stages: per round, each NeMo model per category, then the baseline."""
+    from .baseline.evaluate import evaluate_baseline
+    from .eval import evaluate
+
+    out, data, names = run.out, run.data, run.names
+    for suffix, splits in run.eval_jobs():
         for mesh in MESH_TYPES:
             eval_dir = out / "eval" / f"nemo-{mesh}{suffix}"
-            for category in cats:
-                stages.run(
+            for category in run.categories:
+                run.stages.run(
                     f"evaluate {names[mesh]}{suffix} {category}",
                     lambda d=eval_dir, c=category, m=mesh, sp=splits, x=suffix: evaluate(
-                        out / "runs" / c / f"nemo-{m}{x}", data, d, splits=sp, pose_config=pose,
-                        device=device, model_name=names[m], rank=0, world_size=1,
+                        out / "runs" / c / f"nemo-{m}{x}", data, d, splits=sp, pose_config=run.pose,
+                        device=run.device, model_name=names[m], rank=0, world_size=1,
                     ),
                     outputs=[eval_dir / "metrics.json", eval_dir / "predictions" / category],
                 )
-        stages.run(
+        run.stages.run(
             f"evaluate {names['baseline']}{suffix}",
             lambda x=suffix, sp=splits: evaluate_baseline(
-                out / "runs" / f"baseline{x}", data, out / "eval" / f"baseline{x}", splits=sp, device=device,
+                out / "runs" / f"baseline{x}", data, out / "eval" / f"baseline{x}", splits=sp, device=run.device,
                 model_name=names["baseline"],
             ),
             outputs=[out / "eval" / f"baseline{suffix}" / "metrics.json"],
         )
 
-    if ablations:
-        first = cats
-        for mesh in ("multi_cuboid",):
-            for category in first:
-                run_dir = out / "runs" / category / f"nemo-{mesh}"
-                stages.run(
-                    f"ablation w/o outlier {category}",
-                    lambda r=run_dir: evaluate(
-                        r, data, out / "eval" / "ablation-no-outlier", splits=TEST_SPLITS,
-                        pose_config=replace(pose, clutter=False), device=device, model_name="NeMo w/o outlier",
+
+def _evaluate_ablations(run: _DemoRun) -> None:
+    """``--ablations``: NeMo-MultiCuboid without the clutter model, without the subtype,
+    and with fewer initial poses (Tables 4 and 5)."""
+    from .eval import evaluate
+
+    out, data, pose, device = run.out, run.data, run.pose, run.device
+    for mesh in ("multi_cuboid",):
+        for category in run.categories:
+            run_dir = out / "runs" / category / f"nemo-{mesh}"
+            run.stages.run(
+                f"ablation w/o outlier {category}",
+                lambda r=run_dir: evaluate(
+                    r, data, out / "eval" / "ablation-no-outlier", splits=TEST_SPLITS,
+                    pose_config=replace(pose, clutter=False), device=device, model_name="NeMo w/o outlier",
+                    rank=0, world_size=1,
+                ),
+                outputs=[out / "eval" / "ablation-no-outlier" / "metrics.json"],
+            )
+            run.stages.run(
+                f"ablation w/o subtype {category}",
+                lambda r=run_dir: evaluate(
+                    r, data, out / "eval" / "ablation-no-subtype", splits=TEST_SPLITS, pose_config=pose,
+                    subtype="all", device=device, model_name=run.names[mesh], rank=0, world_size=1,
+                ),
+                outputs=[out / "eval" / "ablation-no-subtype" / "metrics.json"],
+            )
+            for n in INIT_ABLATION:
+                run.stages.run(
+                    f"ablation {n} initial poses {category}",
+                    lambda r=run_dir, k=n: evaluate(
+                        r, data, out / "eval" / f"ablation-init-{k}", splits=("test",),
+                        pose_config=replace(pose, init_samples=k), device=device, model_name=f"{k} initial poses",
                         rank=0, world_size=1,
                     ),
-                    outputs=[out / "eval" / "ablation-no-outlier" / "metrics.json"],
+                    outputs=[out / "eval" / f"ablation-init-{n}" / "metrics.json"],
                 )
-                stages.run(
-                    f"ablation w/o subtype {category}",
-                    lambda r=run_dir: evaluate(
-                        r, data, out / "eval" / "ablation-no-subtype", splits=TEST_SPLITS, pose_config=pose,
-                        subtype="all", device=device, model_name=names[mesh], rank=0, world_size=1,
-                    ),
-                    outputs=[out / "eval" / "ablation-no-subtype" / "metrics.json"],
-                )
-                for n in INIT_ABLATION:
-                    stages.run(
-                        f"ablation {n} initial poses {category}",
-                        lambda r=run_dir, k=n: evaluate(
-                            r, data, out / "eval" / f"ablation-init-{k}", splits=("test",),
-                            pose_config=replace(pose, init_samples=k), device=device, model_name=f"{k} initial poses",
-                            rank=0, world_size=1,
-                        ),
-                        outputs=[out / "eval" / f"ablation-init-{n}" / "metrics.json"],
-                    )
 
-    stages.run(
+
+def _draw_figures(run: _DemoRun) -> None:
+    from .eval import visualize
+
+    out = run.out
+    run.stages.run(
         "figures",
         lambda: visualize(
-            out / "runs" / cats[0] / "nemo-multi_cuboid", data, "test_L2", out / "figures", count=settings.figures,
-            pose_config=pose, device=device,
+            out / "runs" / run.categories[0] / "nemo-multi_cuboid", run.data, "test_L2", out / "figures",
+            count=run.settings.figures, pose_config=run.pose, device=run.device,
         ),
         outputs=[out / "figures"],
     )
 
-    # -- tables --------------------------------------------------------------------------------
+
+def _write_results(run: _DemoRun, ablations: bool, note: str, echo: Callable[[str], None]) -> Path:
+    """``results.json`` and ``results.md`` (Tables 1 and 3, the gaps to the baseline, with
+    ``ablations`` Tables 4 and 5, the figures); the text is echoed too."""
+    from .data.format import atomic_write_text
+
+    out, settings = run.out, run.settings
     results: dict = {"settings": settings.to_json(), "ablations": ablations}
-    table1 = {}
-    for key in ("baseline", "nemo-multi_cuboid", "nemo-single_cuboid"):
-        table1.update(_read_metrics(out / "eval" / key))
+    table1 = _read_models(out, ("baseline", "nemo-multi_cuboid", "nemo-single_cuboid"))
     results["table1"] = table1
     parts = [
         "# nemopose demo results\n",
-        f"Synthetic benchmark: categories {', '.join(cats)}; {settings.n_train} training and {settings.n_test} test "
-        f"images per category (each test image also at occlusion levels L1-L3); image scale {settings.image_scale} of "
-        f"PASCAL3D+; backbone {settings.backbone} trained from scratch"
-        + (f" (NeMo-SingleCuboid: fine-tuned for {settings.single_epochs} epoch(s) from the MultiCuboid backbone)"
-           if settings.single_from_multi else "")
-        + f"; master seed {settings.seed} (benchmark draw and training runs)"
-        + (f"; occlusion augmentation (patches of other training images) on {settings.occluder_patches:.0%} of the "
-           "training images of every model" if settings.occluder_patches else "")
-        + ". Class means weighted by image count; accuracies in percent, MedErr in degrees.\n",
+        _benchmark_description(settings),
         *([f"**Note:** {note}\n"] if note else []),
         "## Table 1: pose estimation under occlusion (L0 = no occluder)\n",
         _metrics_table(table1, ("L0", "L1", "L2", "L3")),
     ]
-    if view_experiment:
-        table3 = {}
-        for key in ("baseline-seen", "nemo-multi_cuboid-seen", "nemo-single_cuboid-seen"):
-            table3.update(_read_metrics(out / "eval" / key))
+    if settings.viewpoint_experiment:
+        table3 = _read_models(out, ("baseline-seen", "nemo-multi_cuboid-seen", "nemo-single_cuboid-seen"))
         results["table3"] = table3
         parts += ["\n## Table 3: trained on seen poses (front and rear), tested on seen and unseen\n",
                   _metrics_table(table3, VIEW_SPLITS)]
-    # how much of each gap to the baseline could be chance
-    gap_tables = [("Table 1", "", TEST_SPLITS, ("L0", "L1", "L2", "L3"))]
-    if view_experiment:
-        gap_tables.append(("Table 3", "-seen", VIEW_SPLITS, ("seen", "unseen")))
-    parts += [
-        "\n## How sure these gaps are\n",
-        f"Acc pi/6 of each NeMo model minus {names['baseline']}'s, in points, on the same test images "
-        f"({settings.n_test} per occlusion level{'; seen and unseen split the L0 images' if view_experiment else ''}), "
-        "with the 95 % interval of a paired bootstrap over images (`nemopose compare`). Where the interval "
-        "includes 0, the gap may be chance.\n",
-    ]
-    results["differences"] = {}
-    for title, suffix, splits, labels in gap_tables:
-        table, results["differences"][title] = _differences(out, names, suffix, splits, labels)
-        parts += [f"\n{title}:\n", table]
+    parts += _gap_sections(run, results)
     if ablations:
-        table4 = {**_read_metrics(out / "eval" / "nemo-multi_cuboid"), **_read_metrics(out / "eval" / "ablation-no-outlier")}
-        table4 = {k: v for k, v in table4.items() if k in (names["multi_cuboid"], "NeMo w/o outlier")}
-        subtype = _read_metrics(out / "eval" / "ablation-no-subtype")
-        table5 = {}
-        for n in INIT_ABLATION:
-            table5.update(_read_metrics(out / "eval" / f"ablation-init-{n}"))
-        results.update(table4=table4, table5=table5, without_subtype=subtype)
-        parts += [
-            "\n## Table 4: ablation (NeMo-MultiCuboid)\n", _metrics_table({**table4, **subtype}, ("L0", "L1", "L2", "L3")),
-            "\n## Table 5: number of initial poses (NeMo-MultiCuboid, L0)\n", _metrics_table(table5, ("L0",)),
-        ]
+        parts += _ablation_tables(run, results)
     figures = sorted((out / "figures").glob("*.png"))
     panels = [p for p in figures if not p.stem.endswith(("_input", "_mesh", "_occluder", "_landscape"))]
     if panels:
@@ -461,3 +492,63 @@ def run_demo(
     echo("\n" + text)
     echo(f"wrote {out / 'results.md'}")
     return out / "results.md"
+
+
+def _read_models(out: Path, keys) -> dict:
+    """The models of the evaluation folders ``<out>/eval/<key>``, merged (name -> entry)."""
+    models = {}
+    for key in keys:
+        models.update(_read_metrics(out / "eval" / key))
+    return models
+
+
+def _benchmark_description(settings: DemoSettings) -> str:
+    """The paragraph under the results' heading: benchmark, training and units."""
+    return (
+        f"Synthetic benchmark: categories {', '.join(settings.categories)}; {settings.n_train} training and "
+        f"{settings.n_test} test images per category (each test image also at occlusion levels L1-L3); image scale "
+        f"{settings.image_scale} of PASCAL3D+; backbone {settings.backbone} trained from scratch"
+        + (f" (NeMo-SingleCuboid: fine-tuned for {settings.single_epochs} epoch(s) from the MultiCuboid backbone)"
+           if settings.single_from_multi else "")
+        + f"; master seed {settings.seed} (benchmark draw and training runs)"
+        + (f"; occlusion augmentation (patches of other training images) on {settings.occluder_patches:.0%} of the "
+           "training images of every model" if settings.occluder_patches else "")
+        + ". Class means weighted by image count; accuracies in percent, MedErr in degrees.\n"
+    )
+
+
+def _gap_sections(run: _DemoRun, results: dict) -> list[str]:
+    """"How sure these gaps are": each NeMo model's Acc pi/6 minus the baseline's per table
+    (also stored in ``results['differences']``)."""
+    settings, names = run.settings, run.names
+    view_experiment = settings.viewpoint_experiment
+    gap_tables = [("Table 1", "", TEST_SPLITS, ("L0", "L1", "L2", "L3"))]
+    if view_experiment:
+        gap_tables.append(("Table 3", "-seen", VIEW_SPLITS, ("seen", "unseen")))
+    parts = [
+        "\n## How sure these gaps are\n",
+        f"Acc pi/6 of each NeMo model minus {names['baseline']}'s, in points, on the same test images "
+        f"({settings.n_test} per occlusion level{'; seen and unseen split the L0 images' if view_experiment else ''}), "
+        "with the 95 % interval of a paired bootstrap over images (`nemopose compare`). Where the interval "
+        "includes 0, the gap may be chance.\n",
+    ]
+    results["differences"] = {}
+    for title, suffix, splits, labels in gap_tables:
+        table, results["differences"][title] = _differences(run.out, names, suffix, splits, labels)
+        parts += [f"\n{title}:\n", table]
+    return parts
+
+
+def _ablation_tables(run: _DemoRun, results: dict) -> list[str]:
+    """Tables 4 (without the clutter model, without the subtype) and 5 (initial poses);
+    stored in ``results`` too."""
+    out, names = run.out, run.names
+    table4 = _read_models(out, ("nemo-multi_cuboid", "ablation-no-outlier"))
+    table4 = {k: v for k, v in table4.items() if k in (names["multi_cuboid"], "NeMo w/o outlier")}
+    subtype = _read_metrics(out / "eval" / "ablation-no-subtype")
+    table5 = _read_models(out, [f"ablation-init-{n}" for n in INIT_ABLATION])
+    results.update(table4=table4, table5=table5, without_subtype=subtype)
+    return [
+        "\n## Table 4: ablation (NeMo-MultiCuboid)\n", _metrics_table({**table4, **subtype}, ("L0", "L1", "L2", "L3")),
+        "\n## Table 5: number of initial poses (NeMo-MultiCuboid, L0)\n", _metrics_table(table5, ("L0",)),
+    ]
