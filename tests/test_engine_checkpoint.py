@@ -142,12 +142,18 @@ def test_non_checkpoint_files_get_a_short_message_and_the_camera_field_is_checke
         save_checkpoint(path, {**{k: v for k, v in state.items() if k != "path"}, "camera": bad})
         with pytest.raises(CheckpointError, match=expect):
             load_for_inference(path)
-    old = tmp_path / "old" / "step_00000001.pt"  # written before checkpoints held the camera
-    save_checkpoint(old, {k: v for k, v in state.items() if k not in ("path", "camera")})
-    assert load_for_inference(old).camera is None
-    older = tmp_path / "older" / "step_00000001.pt"  # written before the camera held the object size
-    save_checkpoint(older, {**{k: v for k, v in state.items() if k != "path"}, "camera": {"focal": 1.0, "viewport": 3.0}})
-    assert (load_for_inference(older).camera, load_for_inference(older).object_size) == ((1.0, 3.0), None)
+    # the camera is part of every checkpoint, with its object size; None where the training data had no records
+    no_camera = tmp_path / "no_camera" / "step_00000001.pt"
+    save_checkpoint(no_camera, {k: v for k, v in state.items() if k not in ("path", "camera")})
+    with pytest.raises(CheckpointError, match="checkpoint lacks field 'camera'"):
+        load_for_inference(no_camera)
+    no_size = tmp_path / "no_size" / "step_00000001.pt"
+    save_checkpoint(no_size, {**{k: v for k, v in state.items() if k != "path"}, "camera": {"focal": 1.0, "viewport": 3.0}})
+    with pytest.raises(CheckpointError, match=r"'camera.object_size' must be a positive number; got None"):
+        load_for_inference(no_size)
+    unmeasured = tmp_path / "unmeasured" / "step_00000001.pt"
+    save_checkpoint(unmeasured, {**{k: v for k, v in state.items() if k != "path"}, "camera": None})
+    assert (load_for_inference(unmeasured).camera, load_for_inference(unmeasured).object_size) == (None, None)
     assert load_for_inference(run).object_size == pytest.approx(state["camera"]["object_size"])
 
 

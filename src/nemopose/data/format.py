@@ -361,7 +361,7 @@ class Record:
         for name in cls._FLOATS:
             values[name] = number(name, get(name))
         # Angles written in degrees are refused. The rotations (azimuth, theta) may lie a
-        # turn past their range, as records prepared before the angles were wrapped do.
+        # turn past their range: the format allows 4 pi in size (docs/data-format.md).
         for name, turns in (("azimuth", 2), ("elevation", 1), ("theta", 2)):
             if abs(values[name]) > turns * 2 * math.pi + 1e-6:
                 fail(name, f"expected radians (at most {2 * turns} pi in size); got {values[name]} (degrees? use math.radians)")

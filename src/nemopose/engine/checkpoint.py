@@ -12,8 +12,8 @@ training needs to continue exactly and everything inference needs, with nothing 
 ``crop_size``           ``[H, W]`` of the training crops
 ``camera``              ``{'focal', 'viewport', 'object_size'}``: the training
                         records' median intrinsics and object size (``sqrt`` of the
-                        box area, crop pixels), or None (optional: older checkpoints
-                        lack it, or its ``object_size``)
+                        box area, crop pixels), or None when the training data had
+                        no records to measure (a dataset of your own)
 ``meshes``              list of ``{'vertices': (V, 3) float, 'faces': (F, 3) int64}``,
                         one per subtype (bank), in subtype order
 ``extractor``           ``FeatureExtractor`` state dict
@@ -66,7 +66,7 @@ __all__ = [
 CHECKPOINT_FORMAT = "nemopose-checkpoint"
 CHECKPOINT_VERSION = 1
 _NAME = re.compile(r"^step_(\d{8,})\.pt$")
-_REQUIRED = ("config", "category", "mesh_type", "crop_size", "meshes", "extractor", "banks", "bank_args", "step")
+_REQUIRED = ("config", "category", "mesh_type", "crop_size", "camera", "meshes", "extractor", "banks", "bank_args", "step")
 
 
 class CheckpointError(ValueError):
@@ -257,10 +257,10 @@ class TrainedNeMo:
         category: the category name.
         crop_size: ``(H, W)`` of the training crops (inference uses the same crops).
         camera: ``(focal, viewport)`` of the training images (their median), which
-            ``infer`` assumes for plain images; None when the checkpoint does not say.
+            ``infer`` assumes for plain images; None when the checkpoint's ``camera`` is
+            None (training data without records to measure).
         object_size: the training crops' median object size, ``sqrt`` of the box area
-            in crop pixels (``infer`` frames a given box to it); None when the
-            checkpoint does not say (made by an older nemopose).
+            in crop pixels (``infer`` frames a given box to it); None with ``camera``.
         config: the run's :class:`~nemopose.engine.config.TrainConfig`.
         step: optimiser steps the model was trained for.
         path: the checkpoint file.
@@ -316,7 +316,7 @@ def load_for_inference(path_or_run_dir, device="cpu") -> TrainedNeMo:
     if len(meshes) != bank.num_subtypes or any(m.num_vertices != int(n) for m, n in zip(meshes, bank.num_vertices)):
         raise CheckpointError(f"{path}: field 'meshes' does not match the vertex banks")
     h, w = (int(v) for v in state["crop_size"])
-    camera = state.get("camera")
+    camera = state["camera"]
     if camera is not None:
         try:
             camera = (float(camera["focal"]), float(camera["viewport"]))
@@ -325,10 +325,9 @@ def load_for_inference(path_or_run_dir, device="cpu") -> TrainedNeMo:
         if not (camera[0] > 0 and camera[1] > 0):
             raise CheckpointError(f"{path}: field 'camera' must hold positive focal and viewport; got {camera}")
         object_size = state["camera"].get("object_size")
-        if object_size is not None:
-            if not isinstance(object_size, (int, float)) or not object_size > 0 or not math.isfinite(object_size):
-                raise CheckpointError(f"{path}: field 'camera.object_size' must be a positive number; got {object_size!r}")
-            object_size = float(object_size)
+        if not isinstance(object_size, (int, float)) or not object_size > 0 or not math.isfinite(object_size):
+            raise CheckpointError(f"{path}: field 'camera.object_size' must be a positive number; got {object_size!r}")
+        object_size = float(object_size)
     else:
         object_size = None
     return TrainedNeMo(

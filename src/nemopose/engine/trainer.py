@@ -266,7 +266,7 @@ class StepTrainer:
     def restore_clock(self, state: dict | None) -> None:
         """``step`` and ``elapsed_s`` from the checkpoint ``state`` resumed (None: a new run)."""
         self.step = int(state["step"]) if state is not None else 0
-        self.elapsed_s = float(state.get("elapsed_s", 0.0)) if state is not None else 0.0
+        self.elapsed_s = float(state["elapsed_s"]) if state is not None else 0.0
 
     def open_run(self, config, resume: bool, load: Callable[[Path], dict], config_from_json, resumable) -> dict | None:
         """Take the run folder for this run; the checkpoint state to resume from, or None.
