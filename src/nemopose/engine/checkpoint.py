@@ -66,7 +66,9 @@ __all__ = [
 CHECKPOINT_FORMAT = "nemopose-checkpoint"
 CHECKPOINT_VERSION = 1
 _NAME = re.compile(r"^step_(\d{8,})\.pt$")
-_REQUIRED = ("config", "category", "mesh_type", "crop_size", "camera", "meshes", "extractor", "banks", "bank_args", "step")
+_REQUIRED = (
+    "config", "category", "mesh_type", "crop_size", "camera", "meshes", "extractor", "banks", "bank_args", "step",
+)
 
 
 class CheckpointError(ValueError):
@@ -321,7 +323,9 @@ def load_for_inference(path_or_run_dir, device="cpu") -> TrainedNeMo:
         try:
             camera = (float(camera["focal"]), float(camera["viewport"]))
         except (KeyError, TypeError, ValueError) as err:
-            raise CheckpointError(f"{path}: malformed field 'camera' ({err!r}); expected {{'focal': f, 'viewport': v}}") from err
+            raise CheckpointError(
+                f"{path}: malformed field 'camera' ({err!r}); expected {{'focal': f, 'viewport': v}}"
+            ) from err
         if not (camera[0] > 0 and camera[1] > 0):
             raise CheckpointError(f"{path}: field 'camera' must hold positive focal and viewport; got {camera}")
         object_size = state["camera"].get("object_size")

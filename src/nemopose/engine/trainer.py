@@ -548,10 +548,9 @@ class Trainer(StepTrainer):
         if dataset is None:
             from ..data import PreparedDataset
 
+            progress = self.is_main and config.progress
             dataset = D.main_first(
-                lambda: PreparedDataset(
-                    config.data, config.category, config.split, mesh_type=config.mesh_type, progress=self.is_main and config.progress
-                )
+                lambda: PreparedDataset(config.data, config.category, config.split, mesh_type=config.mesh_type, progress=progress)
             )
         self.dataset = dataset
         self.meshes = list(dataset.meshes(dataset.mesh_type))
@@ -581,10 +580,13 @@ class Trainer(StepTrainer):
                 f"({config.accumulation_steps} * {world})"
             )
         if batch < config.batch_size and self.is_main:
-            log.warning("the split has only %d images; using a global batch of %d instead of %d", batch, batch, config.batch_size)
+            log.warning(
+                "the split has only %d images; using a global batch of %d instead of %d", batch, batch, config.batch_size
+            )
         if state is not None and (int(state.get("num_samples", -1)) != self.num_samples):
             raise ConfigError(
-                f"cannot resume: the checkpoint was trained on {state.get('num_samples')} images, the split now has {self.num_samples}"
+                f"cannot resume: the checkpoint was trained on {state.get('num_samples')} images, "
+                f"the split now has {self.num_samples}"
             )
 
     def _build_model(self, config: TrainConfig, state: dict | None) -> None:
@@ -793,7 +795,10 @@ class Trainer(StepTrainer):
         (each at least 1), the denominators of the loss weights. Counted on the host (the
         batches are still there), so reading a weight is no device sync."""
         local = torch.tensor(
-            [[float(b["visible"].sum()), float((b["background_cells"] >= 0).sum()), float(b["image"].shape[0])] for b in micro_batches],
+            [
+                [float(b["visible"].sum()), float((b["background_cells"] >= 0).sum()), float(b["image"].shape[0])]
+                for b in micro_batches
+            ],
             dtype=torch.float64,
         )
         totals = D.all_reduce_sum(local.sum(0).to(self.device)) if self.ctx.world_size > 1 else local.sum(0)
@@ -829,7 +834,9 @@ class Trainer(StepTrainer):
                 if not self._features_checked:  # once per run: the extractor's contract (--extractor)
                     D.on_every_rank(lambda: self._check_features(features, images))
                 t = tick("forward", t)
-                out = contrastive_loss(features.float(), verts, visible, subtype, self.bank, self.loss_config, background_cells=cells)
+                out = contrastive_loss(
+                    features.float(), verts, visible, subtype, self.bank, self.loss_config, background_cells=cells
+                )
                 w_vis = float(counts[k, 0]) / n_vis
                 w_bg = float(counts[k, 1]) / n_bg
                 loss = (w_vis * out.contrastive + cfg.clutter_reg_weight * w_bg * out.clutter_reg) * world
@@ -850,7 +857,9 @@ class Trainer(StepTrainer):
         epoch = step // self.steps_per_epoch
         last = f"; the last checkpoint is {self.last_checkpoint}" if self.last_checkpoint else ""
         if self.scaler is not None:  # the scaler guards the backward pass, not the forward
-            last += "; float16 autocast can overflow in the forward pass, which bfloat16 (--amp-dtype bfloat16) rarely does"
+            last += (
+                "; float16 autocast can overflow in the forward pass, which bfloat16 (--amp-dtype bfloat16) rarely does"
+            )
         return NonFiniteLossError(
             f"non-finite loss at step {step + 1} (epoch {epoch}); stopping before the optimiser step{last}",
             step=step + 1,
