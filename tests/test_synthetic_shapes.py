@@ -157,6 +157,23 @@ def test_category_table_holds_the_nemo_constants():
             spec.crop_size = (1, 1)  # frozen
 
 
+def test_each_category_module_describes_every_subtype_and_part():
+    """A category module's ShapeFamily (car.py, aeroplane.py, ...) builds every subtype the
+    registry lists and colours every part it names."""
+    from nemopose.data.synthetic.shapes import aeroplane, bottle, car, chair
+
+    modules = {"car": car, "aeroplane": aeroplane, "chair": chair, "bottle": bottle}
+    assert set(modules) == set(CATEGORIES)
+    for name, module in modules.items():
+        family, spec = module.FAMILY, CATEGORIES[name]
+        assert family.part_names == spec.part_names
+        assert tuple(n for n, _ in family.subtypes) == spec.subtype_names
+        assert set(family.builders) == set(spec.subtype_names)
+        assert set(family.palette) == set(spec.part_names)
+        for part, (source, probability) in family.shared_colour.items():
+            assert {part, source} <= set(spec.part_names) and 0 < probability < 1
+
+
 def test_crop_camera_centre_and_scale_by_hand():
     spec = CATEGORIES["car"]
     cam = spec.camera([0.0], 0.0, 0.0, dtype=torch.float64)
