@@ -171,43 +171,8 @@ def _epochs(settings: DemoSettings, split: str, epochs: int) -> int:
     return settings.seen_epochs if split == "train_seen" and settings.seen_epochs else epochs
 
 
-def _nemo_config(
-    settings: DemoSettings, data: Path, category: str, mesh: str, split: str, device: str, init_from: str = "",
-    deterministic: bool = False,
-):
-    from .engine.config import PRESETS as TRAIN_PRESETS
-
-    epochs = settings.single_epochs if init_from else _epochs(settings, split, settings.nemo_epochs)
-    return replace(
-        TRAIN_PRESETS["cpu-quick"],
-        data=str(data),
-        category=category,
-        mesh_type=mesh,
-        split=split,
-        backbone=settings.backbone,
-        decoder_channels=tuple(settings.decoder_channels),
-        pretrained="none",
-        init_from=init_from,
-        epochs=epochs,
-        batch_size=settings.batch_size,
-        lr=settings.lr,
-        lr_schedule="cosine",
-        # "remove near" is 48 pixels at PASCAL3D+ resolution
-        remove_near_pix=48.0 * settings.image_scale,
-        augment="photometric",
-        occluder_patches=settings.occluder_patches,
-        seed=settings.seed,
-        device=device,
-        deterministic=deterministic,
-        num_workers=1,
-        checkpoint_every=0,
-        checkpoint_epochs=max(1, epochs // 3),
-        progress=True,
-    )
-
-
-def _baseline_overrides(settings: DemoSettings, split: str, device: str, deterministic: bool = False) -> dict:
-    epochs = _epochs(settings, split, settings.baseline_epochs)
+def _training(settings: DemoSettings, split: str, epochs: int, device: str, deterministic: bool) -> dict:
+    """The training settings that the demo's NeMo and baseline runs share."""
     return dict(
         split=split,
         backbone=settings.backbone,
@@ -225,6 +190,31 @@ def _baseline_overrides(settings: DemoSettings, split: str, device: str, determi
         checkpoint_every=0,
         checkpoint_epochs=max(1, epochs // 3),
     )
+
+
+def _nemo_config(
+    settings: DemoSettings, data: Path, category: str, mesh: str, split: str, device: str, init_from: str = "",
+    deterministic: bool = False,
+):
+    from .engine.config import PRESETS as TRAIN_PRESETS
+
+    epochs = settings.single_epochs if init_from else _epochs(settings, split, settings.nemo_epochs)
+    return replace(
+        TRAIN_PRESETS["cpu-quick"],
+        **_training(settings, split, epochs, device, deterministic),
+        data=str(data),
+        category=category,
+        mesh_type=mesh,
+        decoder_channels=tuple(settings.decoder_channels),
+        init_from=init_from,
+        # "remove near" is 48 pixels at PASCAL3D+ resolution
+        remove_near_pix=48.0 * settings.image_scale,
+        progress=True,
+    )
+
+
+def _baseline_overrides(settings: DemoSettings, split: str, device: str, deterministic: bool = False) -> dict:
+    return _training(settings, split, _epochs(settings, split, settings.baseline_epochs), device, deterministic)
 
 
 def _model_names(backbone: str) -> dict[str, str]:
