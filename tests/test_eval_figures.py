@@ -240,7 +240,7 @@ def _counting_solver(monkeypatch) -> list[int]:
 
 
 def test_infer_resumes_and_solves_only_images_without_a_row(toy, tmp_path, monkeypatch, caplog):
-    caplog.set_level("INFO", logger="nemopose.eval.visualize")
+    caplog.set_level("INFO", logger="nemopose.eval.inference")
     solved = _counting_solver(monkeypatch)
     images = sorted((toy / "box" / "train" / "images").glob("*.png"))
     config = PoseConfig(translation=True, steps=5)

@@ -35,21 +35,30 @@ def test_the_pose_options_of_the_commands_are_the_config_fields():
     from dataclasses import fields, replace
 
     from nemopose.cli import _pose_config, main
+    from nemopose.settings import flag_name
 
-    flagged = [f for f in fields(PoseConfig) if "flag" in f.metadata]
-    assert [f.metadata["flag"] for f in flagged] == [
+    on_cli = [f for f in fields(PoseConfig) if f.metadata.get("cli", True)]
+    assert [flag_name(f) for f in on_cli] == [
         "--init-samples", "--steps", "--lr", "--clutter", "--clutter-centers", "--translation", "--solver-batch",
         "--backend",
     ]
-    commands = {"evaluate": PoseConfig(), "visualize": PoseConfig(), "infer": PoseConfig(translation=True)}
-    for command, config in commands.items():
+    translation = {"evaluate": False, "visualize": False, "infer": True}
+    for command, default in translation.items():
         params = {p.name: p for p in main.commands[command].params}
-        defaults = {name: p.default for name, p in params.items() if name.startswith("pose_")}
-        assert _pose_config(defaults) == config, command  # the defaults on the command line are the config's
-        for f in flagged:
-            assert params[f"pose_{f.name}"].help == f.metadata["help"]
-    given = {f"pose_{f.name}": f.default for f in flagged} | {"pose_init_samples": "12", "pose_clutter_centers": 3}
+        assert sorted(n for n in params if n.startswith("pose_")) == sorted(f"pose_{f.name}" for f in on_cli)
+        for f in on_cli:
+            assert params[f"pose_{f.name}"].help.startswith(f.metadata["help"]), (command, f.name)
+        shown = params["pose_translation"].help
+        assert shown.endswith(f"[default: {str(default).lower()}]"), command  # the command's own default
+        # nothing given: the config's defaults (and the command's translation)
+        assert _pose_config({n: None for n in params if n.startswith("pose_")}, default) == PoseConfig(translation=default)
+    given = {"pose_init_samples": 12, "pose_clutter_centers": 3, "pose_steps": None}
     assert _pose_config(given) == replace(PoseConfig(), init_samples=12, clutter_centers=3)
+    from click.testing import CliRunner
+
+    # a choice given on the command line comes back in the field's type
+    result = CliRunner().invoke(main, ["evaluate", "--help"])
+    assert "--init-samples [1|6|12|36|72|144]" in result.output and "--solver-batch" in result.output
 
 
 def test_the_command_line_help_imports_no_torch():

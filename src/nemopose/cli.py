@@ -308,61 +308,27 @@ def train_command(run_dir, preset, config_file, resume, **options):
 # -- nemopose evaluate / infer / visualize (pose helper) --------------------------------------
 
 
-def _pose_fields():
-    """The :class:`~nemopose.pose.PoseConfig` fields the command line sets (those whose
-    metadata names a ``flag``); ``nemopose.pose.config`` imports no torch."""
-    from dataclasses import fields
-
-    from .pose.config import PoseConfig
-
-    return [f for f in fields(PoseConfig) if "flag" in f.metadata]
-
-
 def _pose_options(translation_default: bool):
     """The render-and-compare settings shared by evaluate, infer and visualize: an option
-    per :func:`_pose_fields` field (its help, default and range are the field's; the
-    keyword is ``pose_<field>``: :func:`_pose_config` reads them), and ``--device``."""
-
-    def field_option(f):
-        meta, default = f.metadata, translation_default if f.name == "translation" else f.default
-        kwargs = dict(default=default, show_default=True, help=meta["help"])
-        if isinstance(default, bool):
-            return click.option(f"{meta['flag']}/--no-{meta['flag'][2:]}", f"pose_{f.name}", **kwargs)
-        if "choices" in meta:
-            kind = click.Choice([str(c) for c in meta["choices"]])
-            kwargs["default"] = str(default)
-        elif isinstance(default, int):
-            kind = click.IntRange(min=meta.get("min"))
-        else:
-            kind = _FiniteFloatRange(min=meta.get("min"), min_open=meta.get("min_open", False))
-        return click.option(meta["flag"], f"pose_{f.name}", type=kind, **kwargs)
+    per :class:`~nemopose.pose.PoseConfig` field the command line sets, generated from the
+    fields (:func:`nemopose.settings.click_options`; keywords ``pose_<field>``, which
+    :func:`_pose_config` reads), and ``--device``. ``translation_default``: the command's
+    default of ``--translation`` (infer's objects need not be centred)."""
+    from .pose.config import PoseConfig  # no torch
 
     def decorate(func):
-        options = [field_option(f) for f in _pose_fields()] + [
-            click.option(
-                "--device",
-                type=click.Choice(["auto", "cpu", "cuda"]),
-                default="auto",
-                show_default=True,
-                help="Where features and poses are computed (auto: CUDA when available).",
-            ),
-        ]
-        for option in reversed(options):
-            func = option(func)
-        return func
+        func = _device_option("Where features and poses are computed (auto: CUDA when available).")(func)
+        return click_options(PoseConfig, PoseConfig(translation=translation_default), prefix="pose_")(func)
 
     return decorate
 
 
-def _pose_config(options: dict):
-    """The :class:`~nemopose.pose.PoseConfig` of a command's :func:`_pose_options` values."""
+def _pose_config(options: dict, translation_default: bool = False):
+    """The :class:`~nemopose.pose.PoseConfig` of a command's :func:`_pose_options` values
+    (the options not given keep the config's defaults, ``translation`` the command's)."""
     from .pose import PoseConfig
 
-    def value(f):
-        given = options[f"pose_{f.name}"]
-        return type(f.default)(given) if "choices" in f.metadata else given  # a choice comes as text
-
-    return PoseConfig(**{f.name: value(f) for f in _pose_fields()})
+    return PoseConfig(**{"translation": translation_default, **given_options(PoseConfig, options, prefix="pose_")})
 
 
 @main.command("evaluate")
@@ -610,8 +576,8 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
         raise click.UsageError("--coco-class chooses what --detect finds; give --detect too")
     try:
         rows = infer(
-            checkpoint, list(inputs), out_dir, pose_config=_pose_config(pose), focal=focal, viewport=viewport,
-            batch_size=batch_size, device=device, overlays=overlays, progress=progress, boxes=boxes,
+            checkpoint, list(inputs), out_dir, pose_config=_pose_config(pose, translation_default=True), focal=focal,
+            viewport=viewport, batch_size=batch_size, device=device, overlays=overlays, progress=progress, boxes=boxes,
             object_size=object_size, detect=detect, coco_classes=_names([coco_classes]) if coco_classes else None,
         )
     except _user_errors() as err:
@@ -706,7 +672,7 @@ def detect_command(inputs, category, out_file, coco_classes, detector, min_score
 def visualize_command(checkpoint, data_root, split, ids, count, out_dir, subtype, landscape, landscape_step, progress, **pose):
     """The paper's figure panels for chosen images: input, mesh at the prediction,
     occluder localisation and the loss landscape around the ground truth."""
-    from .eval.visualize import visualize
+    from .eval.visualization import visualize
 
     _log_info_to_stderr()
     device = pose.pop("device")

@@ -2,7 +2,7 @@
 
 Every settings dataclass of nemopose (:class:`~nemopose.engine.config.TrainConfig`,
 :class:`~nemopose.baseline.config.BaselineConfig`,
-:class:`~nemopose.data.prepare.PrepareOptions`) declares each field with :func:`setting`:
+:class:`~nemopose.data.prepare.PrepareOptions`, :class:`~nemopose.pose.PoseConfig`) declares each field with :func:`setting`:
 its type, its default, one line of help and, for a bounded number, its bounds. From that
 one declaration come
 
@@ -59,7 +59,10 @@ class ConfigError(ValueError):
     """A setting is missing, malformed or inconsistent; the message names it."""
 
 
-def setting(default, help: str, *, flag: str | None = None, at_least=None, above=None, at_most=None):
+def setting(
+    default, help: str, *, flag: str | None = None, at_least=None, above=None, at_most=None, choices=None,
+    cli: bool = True,
+):
     """A dataclass field with its command-line help in its metadata.
 
     Args:
@@ -69,11 +72,17 @@ def setting(default, help: str, *, flag: str | None = None, at_least=None, above
         at_least, above, at_most: bounds of a number (``>= at_least``, ``> above``,
             ``<= at_most``), checked by :func:`bound_rules` and, on the command line, by
             the option's click range.
+        choices: the values a field that is not a ``Literal`` may take (e.g. the grid
+            sizes of an int); the command line offers them as a choice.
+        cli: False for a field that no command-line option sets (:func:`click_options`
+            leaves it out).
     """
     metadata = {"help": help}
-    for key, value in (("flag", flag), ("at_least", at_least), ("above", above), ("at_most", at_most)):
+    for key, value in (("flag", flag), ("at_least", at_least), ("above", above), ("at_most", at_most), ("choices", choices)):
         if value is not None:
             metadata[key] = value
+    if not cli:
+        metadata["cli"] = False
     return field(default=default, metadata=metadata)
 
 
@@ -236,6 +245,8 @@ def _option_type(f, kind) -> dict:
     low = meta.get("at_least", meta.get("above"))
     if typing.get_origin(kind) is Literal:
         return dict(type=click.Choice(list(typing.get_args(kind))))
+    if "choices" in meta:  # offered as text, given back in the field's type
+        return dict(type=click.Choice([str(c) for c in meta["choices"]]), callback=_as_choice(kind))
     if kind is int:
         return dict(type=click.IntRange(low, meta.get("at_most"), min_open="above" in meta) if bounded else int)
     if kind is float:
@@ -245,9 +256,16 @@ def _option_type(f, kind) -> dict:
     return dict(type=str)
 
 
-def click_options(cls, defaults, others: dict | None = None, skip: Sequence[str] = (), extra: dict | None = None):
+def _as_choice(kind):
+    """click callback: a choice's text back in the field's type (None stays None)."""
+    return lambda ctx, param, value: None if value is None else kind(value)
+
+
+def click_options(
+    cls, defaults, others: dict | None = None, skip: Sequence[str] = (), extra: dict | None = None, prefix: str = ""
+):
     """A decorator adding one click option per field of the dataclass ``cls`` (but
-    ``skip``), in field order.
+    ``skip`` and the fields declared ``cli=False``), in field order.
 
     Every option defaults to None ("not given"; :func:`given_options` collects the given
     ones); its help is the field's with ``[default: <the value in defaults>]`` and the
@@ -257,13 +275,14 @@ def click_options(cls, defaults, others: dict | None = None, skip: Sequence[str]
     metadata); booleans are ``--x/--no-x`` switches (a plain ``--x`` with ``is_flag`` in
     ``extra``); Literals are choices; bounded numbers are click ranges. ``extra`` (field
     name -> click option arguments) adds to or replaces what is derived, e.g. a parsing
-    ``callback`` and ``metavar``.
+    ``callback`` and ``metavar``. ``prefix`` goes before each option's keyword (``pose_steps``),
+    where a command has options of its own of the same names; :func:`given_options` takes it too.
     """
     others, extra = others or {}, extra or {}
 
     def decorate(func):
         kinds = field_types(cls)
-        for f in reversed([f for f in fields(cls) if f.name not in skip]):
+        for f in reversed([f for f in fields(cls) if f.name not in skip and f.metadata.get("cli", True)]):
             value = getattr(defaults, f.name)
             shown = [(n, getattr(o, f.name)) for n, o in others.items()]
             differ = "".join(f"; {n}: {_show(v)}" for n, v in shown if v != value)
@@ -274,16 +293,18 @@ def click_options(cls, defaults, others: dict | None = None, skip: Sequence[str]
             help_text = f.metadata["help"] if quiet else f"{f.metadata['help']} [default: {_show(value)}{differ}]"
             attrs.update(default=None, help=help_text)
             decls = (f"{flag}/--no-{flag[2:]}",) if switch else (flag,)
-            func = click.option(*decls, f.name, **attrs)(func)
+            func = click.option(*decls, prefix + f.name, **attrs)(func)
         return func
 
     return decorate
 
 
-def given_options(cls, options: dict) -> dict:
-    """The fields of ``cls`` given on the command line: the non-None ``options``."""
+def given_options(cls, options: dict, prefix: str = "") -> dict:
+    """The fields of ``cls`` given on the command line: the non-None ``options`` (their
+    keywords ``prefix + field name``, as :func:`click_options` named them), by field name."""
     names = {f.name for f in fields(cls)}
-    return {k: v for k, v in options.items() if k in names and v is not None}
+    given = {k[len(prefix):]: v for k, v in options.items() if k.startswith(prefix) and v is not None}
+    return {k: v for k, v in given.items() if k in names}
 
 
 # -- comparing recorded settings ----------------------------------------------------------

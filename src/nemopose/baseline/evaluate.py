@@ -61,9 +61,11 @@ class BaselineEvalSummary:
 
 
 def default_model_name(backbone: str, mode: str, refine: str = "none") -> str:
-    """``Res50-Specific``, ``Res18-General``, ... (`` (soft)`` appended for soft decoding)."""
-    depth = backbone.replace("resnet", "")
-    return f"Res{depth}-{mode.capitalize()}" + (" (soft)" if refine == "soft" else "")
+    """``Res50-Specific``, ``Res18-General``, ... (the backbone's label, :mod:`nemopose.backbones`;
+    `` (soft)`` appended for soft decoding)."""
+    from ..backbones import backbone_label
+
+    return f"{backbone_label(backbone)}-{mode.capitalize()}" + (" (soft)" if refine == "soft" else "")
 
 
 @torch.no_grad()

@@ -3,13 +3,13 @@ folders with its resumable, shardable loop (``store``), NeMo's evaluation over p
 test splits (``evaluation``; the baseline's is :mod:`nemopose.baseline.evaluate`), the
 reports and tables of evaluation folders (``reports``), paired accuracy differences of two
 evaluated models with bootstrap intervals (``compare``), the paper's figure panels
-(``figures``, ``visualize``), poses of plain images, ``infer`` / ``estimate_poses``
+(``figures``; for dataset images, ``visualize``: ``visualization``), poses of plain images, ``infer`` / ``estimate_poses``
 (``inference``), object boxes for ``infer`` from torchvision's COCO detectors
 (``detect``), and what they share about a trained NeMo model (``nemo``).
 
 Import what you need from ``nemopose.eval`` itself (everything below), e.g.
-``from nemopose.eval import build_solver``; the function ``visualize`` hides the module
-of its name (``import nemopose.eval.visualize`` gives the function)."""
+``from nemopose.eval import build_solver``. Each module is named after what it is, not
+after the function it exports, so that no function hides its module."""
 
 from .compare import AccuracyDifference, accuracy_difference, compare_evaluations
 from .detect import detect_boxes
@@ -28,7 +28,7 @@ from .metrics import (
 from .nemo import build_solver
 from .reports import combined_tables, read_metrics, write_reports
 from .store import EvalError, PredictionFolder, merge_shards, read_predictions, shard_indices
-from .visualize import visualize
+from .visualization import visualize
 
 __all__ = [
     "AccuracyDifference",

@@ -39,9 +39,7 @@ from .figures import mesh_overlay, occluder_image, photo_overlay, save_png
 from .nemo import build_solver, load_model, pose_settings_json, row_camera
 from .store import EvalError, append_rows, check_settings_file, read_predictions
 
-# The command line prints each message with its logger's name; infer's have been named
-# after the module it lived in (visualize) since the first release, so they keep that name.
-log = logging.getLogger("nemopose.eval.visualize")
+log = logging.getLogger(__name__)
 
 __all__ = [
     "infer",

@@ -1,9 +1,10 @@
 """Settings of the render-and-compare search (:class:`PoseConfig`).
 
 Each field carries its help text (and, for the fields the command line sets, its option
-name and range) in its metadata, so that ``nemopose evaluate``, ``infer`` and ``visualize``
-generate their pose options from the fields and the two cannot drift apart
-(``cli._pose_options``).
+name and range) in its metadata (:func:`nemopose.settings.setting`), so that ``nemopose
+evaluate``, ``infer`` and ``visualize`` generate their pose options from the fields with
+the generator every settings class uses (:func:`nemopose.settings.click_options`), and the
+two cannot drift apart.
 
 This module is light (no torch import) so that ``nemopose --help`` stays fast.
 """
@@ -11,8 +12,10 @@ This module is light (no torch import) so that ``nemopose --help`` stays fast.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
+
+from ..settings import setting
 
 if TYPE_CHECKING:
     import torch
@@ -29,50 +32,50 @@ class SolverInputError(ValueError):
     """Inputs of the pose solver have the wrong shape or meaning."""
 
 
-def _f(default, help: str, **cli):
-    """A field with its ``help`` text and, for a command-line option, ``flag`` (the
-    option's name; ``--x/--no-x`` for a bool) and its range (``min``, ``min_open``) or
-    ``choices``, in the metadata."""
-    return field(default=default, metadata={"help": help, **cli})
-
-
 @dataclass(frozen=True)
 class PoseConfig:
-    """Settings of the render-and-compare search (defaults: the published ones)."""
+    """Settings of the render-and-compare search (defaults: the published ones).
 
-    init_samples: int = _f(
-        144,
-        "Initial poses scored before refining the best (12 azimuths x 4 elevations x 3 thetas = 144).",
-        flag="--init-samples", choices=INIT_SAMPLES,
+    Each field is declared once (:func:`nemopose.settings.setting`): its help and, for the
+    fields the command line sets, its option name and range, from which ``evaluate``,
+    ``infer`` and ``visualize`` generate their pose options (``cli._pose_options``)."""
+
+    init_samples: int = setting(
+        144, "Initial poses scored before refining the best (12 azimuths x 4 elevations x 3 thetas = 144).",
+        choices=INIT_SAMPLES,
     )
-    steps: int = _f(300, "Adam steps of the refinement (0: return the best initial pose).", flag="--steps", min=0)
-    lr: float = _f(0.05, "Adam learning rate at the start (x0.2 every 100 steps).", flag="--lr", min=0, min_open=True)
-    betas: tuple[float, float] = _f((0.4, 0.6), "Adam betas.")
-    eps: float = _f(1e-8, "Adam epsilon.")
-    lr_decay: float = _f(0.2, "The learning rate is multiplied by this every ``lr_decay_every`` steps (compounding).")
-    lr_decay_every: int = _f(100, "Steps between learning-rate decays.")
-    clutter: bool = _f(
-        True, "Use the clutter model (--no-clutter: the paper's 'w/o outlier' ablation, loss 1 - mean s_obj).",
-        flag="--clutter",
+    steps: int = setting(300, "Adam steps of the refinement (0: return the best initial pose).", at_least=0)
+    lr: float = setting(0.05, "Adam learning rate at the start (x0.2 every 100 steps).", above=0)
+    betas: tuple[float, float] = setting((0.4, 0.6), "Adam betas.", cli=False)
+    eps: float = setting(1e-8, "Adam epsilon.", cli=False)
+    lr_decay: float = setting(
+        0.2, "The learning rate is multiplied by this every ``lr_decay_every`` steps (compounding).", cli=False
     )
-    clutter_centers: int = _f(
+    lr_decay_every: int = setting(100, "Steps between learning-rate decays.", cli=False)
+    clutter: bool = setting(
+        True, "Use the clutter model (--no-clutter: the paper's 'w/o outlier' ablation, loss 1 - mean s_obj)."
+    )
+    clutter_centers: int = setting(
         1, "Clutter vectors (1: the normalised mean of the clutter bank; more: k-means centres, best per pixel).",
-        flag="--clutter-centers", min=1,
+        at_least=1,
     )
-    translation: bool = _f(
-        False, "Also optimise a 2D shift of the object centre (for objects not centred in the crop).",
-        flag="--translation",
+    translation: bool = setting(
+        False, "Also optimise a 2D shift of the object centre (for objects not centred in the crop)."
     )
-    distance: float | None = _f(None, "Start distance at focal 1; None: the category's (``grid.CLASS_DISTANCES``).")
-    batch_size: int = _f(
+    distance: float | None = setting(
+        None, "Start distance at focal 1; None: the category's (``grid.CLASS_DISTANCES``).", cli=False
+    )
+    batch_size: int = setting(
         32, "Pose hypotheses (image x subtype) optimised together; memory about 4 B x vertices x feature cells each.",
-        flag="--solver-batch", min=1,
+        flag="solver_batch", at_least=1,
     )
-    backend: str = _f(
+    backend: str = setting(
         "auto", "Objective kernel: numba (CPU), torch (any device), auto (numba on CPU, torch on CUDA).",
-        flag="--backend", choices=BACKENDS,
+        choices=BACKENDS,
     )
-    znear: float = _f(1e-3, "Faces with a corner closer than this (feature-pixel depth units = CAD units) are culled.")
+    znear: float = setting(
+        1e-3, "Faces with a corner closer than this (feature-pixel depth units = CAD units) are culled.", cli=False
+    )
 
     def __post_init__(self):
         if self.init_samples not in INIT_SAMPLES:

@@ -842,9 +842,8 @@ def _check_earlier_run(out: Path, categories: Sequence[CategoryPlan], created: d
             previous = None  # rewritten below
     if previous is not None:
         earlier = previous.created.get("by_category")
-        if not isinstance(earlier, dict):  # a manifest from before per-category provenance: its one run's settings
-            settings = previous.created.get("settings") if isinstance(previous.created.get("settings"), dict) else {}
-            earlier = {c: setup(previous.created.get("source"), settings) for c in settings.get("categories", [])}
+        if not isinstance(earlier, dict):  # a manifest that prepare did not write (e.g. synth's): no provenance
+            earlier = {}
         for spec in categories:
             info = previous.categories.get(spec.name)
             if info is None:
