@@ -13,7 +13,18 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from nemopose.cli import main
-from nemopose.mesh import Mesh, cuboid_mesh, fit_box, make_cuboids, multi_cuboid, read_off, single_cuboid, write_off
+from nemopose.mesh import (
+    Mesh,
+    cuboid_mesh,
+    fit_box,
+    fit_box_release,
+    make_cuboids,
+    multi_cuboid,
+    read_off,
+    release_cuboid_mesh,
+    single_cuboid,
+    write_off,
+)
 
 
 def signed_volume(mesh: Mesh) -> float:
@@ -325,3 +336,88 @@ def test_nemopose_traceback_adds_the_traceback_behind_an_error_line(cad_dir, tmp
             assert ("Traceback (most recent call last)" in result.output) == shown, (value, result.output)
             # the traceback comes before the error line, and the error line is still the last
             assert result.output.rstrip().splitlines()[-1].startswith("Error:")
+
+
+# -- the release's rule (docs/release-models.md) ------------------------------------------------
+
+
+def _release_reference(box_min, box_max, target=1000):
+    """The release's cuboid, written out loop by loop from its documented rule."""
+    lo, hi = [float(v) for v in box_min], [float(v) for v in box_max]
+    ext = [h - l for l, h in zip(lo, hi)]
+    e = math.sqrt(2 * (ext[0] * ext[1] + ext[1] * ext[2] + ext[2] * ext[0]) / target)
+    n = [int(x / e + 1) for x in ext]
+    axis = [[lo[a] + (hi[a] - lo[a]) * k / (n[a] - 1) for k in range(n[a])] for a in range(3)]
+    verts, faces = [], []
+
+    def grid(points_rows):  # rows of vertices, each row fastest-varying
+        b, L = len(verts), len(points_rows[0])
+        for row in points_rows:
+            verts.extend(row)
+        for r in range(len(points_rows) - 1):
+            for c in range(L - 1):
+                faces.append((b + r * L + c, b + r * L + c + 1, b + (r + 1) * L + c))
+                faces.append((b + (r + 1) * L + c + 1, b + r * L + c + 1, b + (r + 1) * L + c))
+
+    for z in (lo[2], hi[2]):
+        grid([[(x, y, z) for x in axis[0]] for y in axis[1]])
+    for y in (lo[1], hi[1]):
+        grid([[(x, y, z) for x in axis[0]] for z in axis[2]])
+    for x in (lo[0], hi[0]):
+        grid([[(x, y, z) for y in axis[1]] for z in axis[2]])
+    return torch.tensor(verts, dtype=torch.float64), torch.tensor(faces, dtype=torch.int64)
+
+
+def test_release_cuboid_of_a_unit_cube_with_two_by_two_grids_worked_by_hand():
+    # A = 6, target 6: e = 1, int(1 / 1 + 1) = 2 vertices per edge; 6 grids of 4 vertices, 2 triangles each
+    mesh = release_cuboid_mesh(torch.zeros(3), torch.ones(3), target_vertices=6)
+    assert mesh.vertices[:8].tolist() == [
+        [0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0],  # z = min: x fastest, then y
+        [0, 0, 1], [1, 0, 1], [0, 1, 1], [1, 1, 1],  # z = max
+    ]  # fmt: skip
+    assert mesh.vertices[8:12].tolist() == [[0, 0, 0], [1, 0, 0], [0, 0, 1], [1, 0, 1]]  # y = min: x, then z
+    assert mesh.vertices[16:20].tolist() == [[0, 0, 0], [0, 1, 0], [0, 0, 1], [0, 1, 1]]  # x = min: y, then z
+    assert mesh.faces[:4].tolist() == [[0, 1, 2], [3, 1, 2], [4, 5, 6], [7, 5, 6]]
+    assert mesh.num_vertices == 24 and mesh.num_faces == 12
+
+
+def test_release_cuboid_matches_the_documented_rule_vertex_for_vertex():
+    box_min, box_max = torch.tensor([-0.8, -2.1, 0.0]), torch.tensor([0.75, 2.05, 1.3])
+    mesh = release_cuboid_mesh(box_min, box_max)
+    verts, faces = _release_reference(box_min, box_max)
+    assert mesh.vertices.shape == verts.shape and torch.allclose(mesh.vertices, verts, rtol=0, atol=1e-12)
+    assert torch.equal(mesh.faces, faces)
+
+
+def test_release_box_holds_one_more_vertex_than_the_nemopose_box():
+    # 198 coordinates in [0, 1] and two outliers: the release's window holds int(0.99 * 200) + 1 = 199
+    # of them (so one outlier), nemopose's ceil(0.99 * 200) = 198 (none)
+    x = torch.cat([torch.linspace(0, 1, 198, dtype=torch.float64), torch.tensor([5.0, 10.0], dtype=torch.float64)])
+    v = torch.stack([x, x * 2, -x], dim=1)
+    release, ours = fit_box_release(v), fit_box(v)
+    assert release[:, 0].tolist() == [0.0, 5.0] and release[:, 1].tolist() == [0.0, 10.0]
+    assert release[:, 2].tolist() == [-5.0, 0.0]
+    assert ours[:, 0].tolist() == [0.0, 1.0]
+
+
+def test_make_cuboids_release_rule_writes_the_release_files(tmp_path):
+    cad = tmp_path / "CAD" / "car"
+    cad.mkdir(parents=True)
+    rng = torch.Generator().manual_seed(0)
+    boxes = []
+    for k in (1, 2):
+        v = torch.rand(60, 3, generator=rng, dtype=torch.float64) * torch.tensor([2.0, 1.0, 0.5 * k], dtype=torch.float64)
+        write_off(Mesh(v, torch.tensor([[0, 1, 2]])), cad / f"0{k}.off")
+        boxes.append(fit_box_release(v))
+    multi = make_cuboids(cad, tmp_path / "CAD_multi" / "car", mode="multi", rule="release")
+    single = make_cuboids(cad, tmp_path / "CAD_single" / "car", mode="single", rule="release")
+    assert [p.name for p in multi] == ["01.off", "02.off"] and [p.name for p in single] == ["01.off"]
+    for path, box in zip(multi, boxes):
+        verts, faces = _release_reference(box[0], box[1])
+        mesh = read_off(path)
+        assert torch.equal(mesh.faces, faces) and torch.allclose(mesh.vertices.double(), verts, atol=1e-15)
+        line = path.read_text().splitlines()[2]
+        assert all(len(t.split(".")[1]) == 16 for t in line.split())  # 16 decimals, as the release's files
+    pooled = torch.cat([read_off(cad / "01.off").vertices, read_off(cad / "02.off").vertices]).double()
+    box = fit_box_release(pooled)
+    assert torch.equal(read_off(single[0]).faces, _release_reference(box[0], box[1])[1])

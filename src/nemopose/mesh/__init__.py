@@ -1,6 +1,16 @@
 """Meshes: the container, file I/O, cuboids, decimation."""
 
-from .cuboid import CUBOID_MODES, cuboid_mesh, fit_box, make_cuboids, multi_cuboid, single_cuboid
+from .cuboid import (
+    CUBOID_MODES,
+    CUBOID_RULES,
+    cuboid_mesh,
+    fit_box,
+    fit_box_release,
+    make_cuboids,
+    multi_cuboid,
+    release_cuboid_mesh,
+    single_cuboid,
+)
 from .decimate import compact, decimate
 from .io import MeshFormatError, read_mesh, read_obj, read_off, read_pascal_cad_mat, write_obj, write_off
 from .types import Mesh
@@ -20,6 +30,9 @@ __all__ = [
     "multi_cuboid",
     "make_cuboids",
     "CUBOID_MODES",
+    "CUBOID_RULES",
+    "fit_box_release",
+    "release_cuboid_mesh",
     "decimate",
     "compact",
 ]

@@ -13,6 +13,12 @@ covered by an (approximately) uniform grid of vertices:
 * triangles wind counter-clockwise seen from outside (normals point out).
 
 SingleCuboid uses one box over all CAD subtypes of a class, MultiCuboid one per subtype.
+
+``rule="release"`` (:func:`release_cuboid_mesh`) makes the published release's cuboid files
+instead, vertex for vertex: the feature banks of the release's trained models follow their
+vertex order (``docs/release-models.md``). Its box holds ``int(0.99 V) + 1`` of the ``V``
+vertices per axis, its grids have ``int(L / e + 1)`` vertices along an edge of length ``L``
+(``e = sqrt(A / 1000)``), and its faces come in another order with the release's winding.
 """
 
 from __future__ import annotations
@@ -26,9 +32,22 @@ import torch
 from .io import read_mesh, write_off
 from .types import Mesh
 
-__all__ = ["fit_box", "cuboid_mesh", "single_cuboid", "multi_cuboid", "make_cuboids", "CUBOID_MODES"]
+__all__ = [
+    "fit_box",
+    "cuboid_mesh",
+    "single_cuboid",
+    "multi_cuboid",
+    "make_cuboids",
+    "fit_box_release",
+    "release_cuboid_mesh",
+    "CUBOID_MODES",
+    "CUBOID_RULES",
+]
 
 CUBOID_MODES = ("single", "multi")
+#: ``nemopose``: this project's grid (:func:`cuboid_mesh`); ``release``: the published release's
+#: files, whose vertex order its trained feature banks follow (:func:`release_cuboid_mesh`).
+CUBOID_RULES = ("nemopose", "release")
 
 # For each box face: (normal axis, side (0 = min, 1 = max), axis u, axis w) with
 # u x w = the outward normal, so the cell (u, w) -> (u+1, w) -> (u+1, w+1) is
@@ -132,6 +151,80 @@ def cuboid_mesh(box_min, box_max, target_vertices: int = 1000) -> Mesh:
     return Mesh(torch.cat(vertices).to(dtype), torch.cat(faces))
 
 
+def fit_box_release(vertices: torch.Tensor, coverage: float = 0.99) -> torch.Tensor:
+    """The release's box: per axis, among the sorted coordinates ``v_0 <= ... <= v_{V-1}``
+    and with ``s = int(coverage * V)``, the narrowest interval ``[v_i, v_{i+s}]`` (the first
+    ``i`` on ties). It holds ``s + 1`` vertices, one more than :func:`fit_box`'s
+    ``ceil(coverage * V)`` when ``coverage * V`` is whole.
+
+    Args:
+        vertices: (V, 3) float.
+    Returns:
+        (2, 3) float64: row 0 the box minimum, row 1 the maximum, per axis (x, y, z).
+    """
+    vertices = torch.as_tensor(vertices)
+    if vertices.dim() != 2 or vertices.shape[1] != 3 or vertices.shape[0] == 0:
+        raise ValueError(f"expected vertices of shape (V, 3) with V > 0; got {tuple(vertices.shape)}")
+    if not 0.0 < coverage <= 1.0:
+        raise ValueError(f"expected coverage in (0, 1]; got {coverage}")
+    x = vertices.detach().to(torch.float64).cpu().sort(dim=0).values  # (V, 3), each column sorted
+    n = x.shape[0]
+    s = min(int(coverage * n), n - 1)
+    widths = x[s:] - x[: n - s]  # (n - s, 3): width of [v_i, v_{i+s}]
+    start = widths.argmin(dim=0)  # the first minimum
+    axes = torch.arange(3)
+    return torch.stack([x[start, axes], x[start + s, axes]])
+
+
+# The release's face grids, in its order: (the face's fixed axis, min (0) or max (1), the
+# axis along a row (fastest), the axis across rows).
+_RELEASE_GRIDS = ((2, 0, 0, 1), (2, 1, 0, 1), (1, 0, 0, 2), (1, 1, 0, 2), (0, 0, 1, 2), (0, 1, 1, 2))
+
+
+def release_cuboid_mesh(box_min, box_max, target_vertices: int = 1000) -> Mesh:
+    """The release's cuboid mesh of a box, vertex for vertex and face for face.
+
+    Edge length ``e = sqrt(A / target_vertices)`` (``A`` the box's surface area); along an
+    axis of extent ``L`` the grid has ``int(L / e + 1)`` evenly spaced vertices, both ends
+    included. Six grids, each with its own vertices (corner and edge vertices repeat),
+    in the order z = min, z = max (x fastest, then y), y = min, y = max (x fastest, then
+    z), x = min, x = max (y fastest, then z). In a grid of rows of ``L`` vertices starting
+    at vertex ``b``, cell ``(r, c)`` (rows ``r``, then columns ``c``) gives the triangles
+    ``(b + rL + c, b + rL + c + 1, b + (r+1)L + c)`` and
+    ``(b + (r+1)L + c + 1, b + rL + c + 1, b + (r+1)L + c)``, in that order. (The winding is
+    the release's: not outward on every face; nemopose's rasterizer culls no faces.)
+
+    Args:
+        box_min, box_max: (3,) corners (``box_max > box_min`` on every axis).
+    Returns:
+        float64 :class:`Mesh`.
+    """
+    lo = torch.as_tensor(box_min).detach().to(torch.float64).cpu().reshape(-1)
+    hi = torch.as_tensor(box_max).detach().to(torch.float64).cpu().reshape(-1)
+    if lo.shape != (3,) or hi.shape != (3,) or not bool((hi > lo).all()):
+        raise ValueError(f"expected box corners of shape (3,) with box_max > box_min; got {lo.tolist()}, {hi.tolist()}")
+    extent = hi - lo
+    area = 2.0 * float(extent[0] * extent[1] + extent[1] * extent[2] + extent[2] * extent[0])
+    edge = math.sqrt(area / int(target_vertices))
+    counts = [int(float(extent[a]) / edge + 1) for a in range(3)]
+    ticks = [torch.linspace(float(lo[a]), float(hi[a]), counts[a], dtype=torch.float64) for a in range(3)]
+    vertices, faces, base = [], [], 0
+    for fixed, side, fast, slow in _RELEASE_GRIDS:
+        L, rows = counts[fast], counts[slow]
+        grid = torch.empty(rows, L, 3, dtype=torch.float64)
+        grid[..., fixed] = hi[fixed] if side else lo[fixed]
+        grid[..., fast] = ticks[fast][None, :]
+        grid[..., slow] = ticks[slow][:, None]
+        vertices.append(grid.reshape(-1, 3))
+        r, c = torch.meshgrid(torch.arange(rows - 1), torch.arange(L - 1), indexing="ij")
+        v = base + r.reshape(-1) * L + c.reshape(-1)  # the cell's (r, c) corner
+        first = torch.stack([v, v + 1, v + L], dim=1)
+        second = torch.stack([v + L + 1, v + 1, v + L], dim=1)
+        faces.append(torch.stack([first, second], dim=1).reshape(-1, 3))
+        base += rows * L
+    return Mesh(torch.cat(vertices), torch.cat(faces))
+
+
 def single_cuboid(meshes, target_vertices: int = 1000, coverage: float = 0.99) -> Mesh:
     """SingleCuboid: one box fitted to the vertices of all ``meshes`` together."""
     meshes = list(meshes)
@@ -168,7 +261,7 @@ def _cad_files(cad_dir: Path) -> list[tuple[int, Path]]:
 
 
 def make_cuboids(
-    cad_dir, out_dir, mode: str = "multi", target_vertices: int = 1000, coverage: float = 0.99
+    cad_dir, out_dir, mode: str = "multi", target_vertices: int = 1000, coverage: float = 0.99, rule: str = "nemopose"
 ) -> list[Path]:
     """Build the cuboid meshes of one class from its PASCAL3D+ CAD folder.
 
@@ -176,7 +269,9 @@ def make_cuboids(
     (``CAD/<cls>/``); other files are ignored. ``mode="multi"`` writes one cuboid per
     subtype under the subtype's own number (``out_dir/01.off``, ``02.off``, ...), so
     ``cad_index`` keeps addressing the same subtype; ``mode="single"`` writes one cuboid
-    over all subtypes to ``out_dir/01.off``.
+    over all subtypes to ``out_dir/01.off``. ``rule="release"`` makes the published
+    release's files (:func:`fit_box_release`, :func:`release_cuboid_mesh`, OFF with 16
+    decimals), which the release's trained feature banks need.
     Files are written atomically; ``out_dir`` is created when missing.
 
     Returns:
@@ -184,6 +279,8 @@ def make_cuboids(
     """
     if mode not in CUBOID_MODES:
         raise ValueError(f"expected mode in {CUBOID_MODES}; got {mode!r}")
+    if rule not in CUBOID_RULES:
+        raise ValueError(f"expected rule in {CUBOID_RULES}; got {rule!r}")
     cad_dir, out_dir = Path(cad_dir), Path(out_dir)
     if not cad_dir.is_dir():
         raise ValueError(f"{cad_dir}: expected a CAD folder holding 01.off, 02.off, ... (or .obj); it is not a directory")
@@ -191,17 +288,23 @@ def make_cuboids(
     if not files:
         raise ValueError(f"{cad_dir}: expected CAD files named 01.off, 02.off, ... (or 01.obj, ...); found none")
     meshes = [read_mesh(p) for _, p in files]
+    fit = fit_box_release if rule == "release" else fit_box
     # a flat CAD (or a tiny --coverage) gives a box of no volume: name the file (single: the union's box)
     if mode == "single":
-        boxes = [(fit_box(torch.cat([m.vertices for m in meshes]), coverage), f"{cad_dir}: the CAD models together")]
+        boxes = [(fit(torch.cat([m.vertices for m in meshes]), coverage), f"{cad_dir}: the CAD models together", 1)]
     else:
-        boxes = [(fit_box(m.vertices, coverage), str(p)) for m, (_, p) in zip(meshes, files)]
-    for box, what in boxes:
+        boxes = [(fit(m.vertices, coverage), str(p), number) for m, (number, p) in zip(meshes, files)]
+    for box, what, _ in boxes:
         if not bool((box[1] > box[0]).all()):
             raise ValueError(
                 f"{what}: the box holding {coverage:g} of the vertices is flat ({box[0].tolist()} to {box[1].tolist()}); "
                 "a cuboid needs extent on every axis (a flat CAD model, or raise --coverage)"
             )
+    if rule == "release":
+        return [
+            write_off(release_cuboid_mesh(box[0], box[1], target_vertices), out_dir / f"{number:02d}.off", decimals=16)
+            for box, _, number in boxes
+        ]
     if mode == "single":
         return [write_off(single_cuboid(meshes, target_vertices, coverage), out_dir / "01.off")]
     cuboids = multi_cuboid(meshes, target_vertices, coverage)

@@ -215,9 +215,14 @@ def read_off(path, *, dtype: torch.dtype | None = None) -> Mesh:
     return _to_mesh(vertices, faces, dtype)
 
 
-def write_off(mesh: Mesh, path) -> Path:
-    """Write ``mesh`` as an ``.off`` file (0-based triangles), atomically. Returns the path."""
+def write_off(mesh: Mesh, path, decimals: int | None = None) -> Path:
+    """Write ``mesh`` as an ``.off`` file (0-based triangles), atomically. Returns the path.
+
+    ``decimals``: fixed-point coordinates with this many decimals (the release's cuboid
+    files have 16); None: the shortest text that reads back to the same floats."""
     v, fmt = _format_floats(mesh)
+    if decimals is not None:
+        fmt = f"%.{int(decimals)}f"
     f = mesh.faces.detach().cpu().numpy()
     parts = [f"OFF\n{v.shape[0]} {f.shape[0]} 0\n"]
     parts.extend(f"{fmt % x} {fmt % y} {fmt % z}\n" for x, y, z in v)
