@@ -73,7 +73,11 @@ class TrainConfig:
     )
     split: str = _f("train", "Split of the prepared dataset to train on (e.g. train, train_seen).")
     # -- model
-    backbone: Literal["resnet50", "resnet18"] = _f("resnet50", "Feature backbone (resnet50 as in the paper; resnet18 for CPU work).")
+    backbone: Literal["resnet50", "resnet18", "resnet50-release"] = _f(
+        "resnet50",
+        "Feature backbone (resnet50 as in the paper; resnet18 for CPU work; resnet50-release: the published "
+        "release's network, layer for layer, whose trained models `nemopose import release` reads).",
+    )
     pretrained: Literal["imagenet", "none"] = _f("imagenet", "Backbone initialisation: torchvision ImageNet weights or random.")
     init_from: str = _f(
         "",
@@ -214,6 +218,10 @@ class TrainConfig:
 
         if self.extractor:
             return _custom_extractor(self, pretrained or self.pretrained)
+        if self.backbone == "resnet50-release":
+            from ..model.release import ReleaseFeatureExtractor
+
+            return ReleaseFeatureExtractor(pretrained or self.pretrained, self.feature_dim, progress)
         return FeatureExtractor(
             backbone=self.backbone,
             pretrained=pretrained or self.pretrained,
