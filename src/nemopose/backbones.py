@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["BackboneSpec", "BACKBONE_SPECS", "BACKBONE_NAMES", "backbone_spec", "backbone_label"]
+__all__ = ["BackboneSpec", "BACKBONE_SPECS", "BACKBONE_NAMES", "TRUNK_NAMES", "backbone_spec", "backbone_label"]
 
 
 @dataclass(frozen=True)
@@ -38,6 +38,11 @@ class BackboneSpec:
         stage_channels: output channels of ``layer2``, ``layer3``, ``layer4`` (strides
             8, 16, 32); the last is the width of the pooled trunk feature.
         decoder_channels: default widths of NeMo's two decoder stages (strides 16, 8).
+        network: the feature network on the trunk: ``nemopose`` (NeMo's decoder,
+            :class:`nemopose.model.FeatureExtractor`; also the classification baselines'
+            trunk) or ``release`` (the published release's network, layer for layer,
+            :class:`nemopose.model.release.ReleaseFeatureExtractor`, whose trained models
+            ``nemopose import release`` reads; its decoder widths are fixed).
     """
 
     name: str
@@ -46,6 +51,7 @@ class BackboneSpec:
     imagenet_weights: str
     stage_channels: tuple[int, int, int]
     decoder_channels: tuple[int, int]
+    network: str = "nemopose"
 
     @property
     def trunk_channels(self) -> int:
@@ -61,11 +67,18 @@ BACKBONE_SPECS: dict[str, BackboneSpec] = {
     for spec in (
         BackboneSpec("resnet50", "Res50", "resnet50", "ResNet50_Weights.IMAGENET1K_V1", (512, 1024, 2048), (512, 256)),
         BackboneSpec("resnet18", "Res18", "resnet18", "ResNet18_Weights.IMAGENET1K_V1", (128, 256, 512), (256, 128)),
+        BackboneSpec(
+            "resnet50-release", "Res50", "resnet50", "ResNet50_Weights.IMAGENET1K_V1", (512, 1024, 2048), (512, 256),
+            network="release",
+        ),
     )
 }
 
-#: The backbone names, in registry order (the choices of every ``--backbone``).
+#: The backbone names, in registry order (the choices of ``nemopose train --backbone``).
 BACKBONE_NAMES: tuple[str, ...] = tuple(BACKBONE_SPECS)
+#: The backbones of nemopose's own network (NeMo's decoder on the trunk): those that
+#: :class:`nemopose.model.FeatureExtractor` builds and the baselines' choices.
+TRUNK_NAMES: tuple[str, ...] = tuple(name for name, spec in BACKBONE_SPECS.items() if spec.network == "nemopose")
 
 
 def backbone_spec(name: str) -> BackboneSpec:

@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Literal
 
-from ..backbones import BACKBONE_NAMES
+from ..backbones import TRUNK_NAMES
 from ..engine.config import CONFIG_FILE, read_config_file, save_config
 from ..settings import (
     DEVICES,
@@ -63,7 +63,7 @@ class BaselineConfig:
     )
     categories: tuple[str, ...] = setting((), "The network's categories (one for a specific run).", flag="category")
     split: str = setting("train", "Training split (e.g. train, train_seen).")
-    backbone: Literal[BACKBONE_NAMES] = setting("resnet50", "ResNet trunk (resnet18 for CPU runs).")
+    backbone: Literal[TRUNK_NAMES] = setting("resnet50", "ResNet trunk (resnet18 for CPU runs).")
     pretrained: Literal["imagenet", "none"] = setting(
         "imagenet", "Trunk initialisation: torchvision ImageNet weights or random."
     )

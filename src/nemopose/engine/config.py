@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
-from ..backbones import BACKBONE_NAMES
+from ..backbones import BACKBONE_NAMES, backbone_spec
 from ..settings import (  # noqa: F401 - absolute_paths, check_field_type, check_ranges, field_label: re-exported
     DEVICES,
     ConfigError,
@@ -83,7 +83,9 @@ class TrainConfig:
     split: str = setting("train", "Split of the prepared dataset to train on (e.g. train, train_seen).")
     # -- model
     backbone: Literal[BACKBONE_NAMES] = setting(
-        "resnet50", "Feature backbone (resnet50 as in the paper; resnet18 for CPU work)."
+        "resnet50",
+        "Feature backbone (resnet50 as in the paper; resnet18 for CPU work; resnet50-release: the published "
+        "release's network, layer for layer, whose trained models `nemopose import release` reads).",
     )
     pretrained: Literal["imagenet", "none"] = setting(
         "imagenet", "Backbone initialisation: torchvision ImageNet weights or random."
@@ -228,12 +230,17 @@ class TrainConfig:
 
     def build_extractor(self, pretrained: str | None = None, progress: bool = True):
         """The feature extractor of this config: :class:`nemopose.model.FeatureExtractor`,
+        the release's network for a ``release`` backbone (:mod:`nemopose.model.release`),
         or the ``extractor`` factory's module (``pretrained`` overrides the config's
         initialisation, e.g. ``'none'`` before loading weights)."""
         from ..model import FeatureExtractor
 
         if self.extractor:
             return _custom_extractor(self, pretrained or self.pretrained)
+        if backbone_spec(self.backbone).network == "release":
+            from ..model.release import ReleaseFeatureExtractor
+
+            return ReleaseFeatureExtractor(pretrained or self.pretrained, self.feature_dim, progress)
         return FeatureExtractor(
             backbone=self.backbone,
             pretrained=pretrained or self.pretrained,

@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..backbones import BACKBONE_SPECS, backbone_spec
+from ..backbones import BACKBONE_SPECS, TRUNK_NAMES, backbone_spec
 
 __all__ = [
     "FeatureExtractor",
@@ -48,7 +48,7 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 #: name -> (output channels of layer2, layer3, layer4; default decoder widths of stage 1, 2),
 #: from the backbone registry (:mod:`nemopose.backbones`, where a backbone is added).
 BACKBONES: dict[str, tuple[tuple[int, int, int], tuple[int, int]]] = {
-    name: (spec.stage_channels, spec.decoder_channels) for name, spec in BACKBONE_SPECS.items()
+    name: (BACKBONE_SPECS[name].stage_channels, BACKBONE_SPECS[name].decoder_channels) for name in TRUNK_NAMES
 }
 
 
@@ -160,6 +160,9 @@ class FeatureExtractor(nn.Module):
     ):
         super().__init__()
         spec = backbone_spec(backbone)  # ValueError naming the known backbones
+        if spec.network != "nemopose":
+            raise ValueError(f"backbone {backbone!r} is the release's network: build it with "
+                             "nemopose.model.release.ReleaseFeatureExtractor (TrainConfig.build_extractor does)")
         if pretrained not in ("imagenet", "none"):
             raise ValueError(f"pretrained must be 'imagenet' or 'none'; got {pretrained!r}")
         if feature_dim < 1:
