@@ -462,3 +462,58 @@ def test_a_resume_with_other_settings_names_both_values(toy_root, tmp_path):
     with pytest.raises(ConfigError, match=r"cannot resume .*run with other settings: feature_dim \(saved in step_00000001.pt: "
                                           r"feature_dim=16; now: feature_dim=8, from the flags or the config file read"):
         train(replace(cfg, feature_dim=8, max_steps=2), tmp_path / "run", resume=True)
+
+
+def test_the_release_rules_sum_the_chunks_gradients_and_update_the_banks_after_each_chunk(toy_root, tmp_path, monkeypatch):
+    """accumulate="sum", bank_update="chunk" (the release's training): the optimiser gets the
+    sum of each chunk's own loss gradient, each chunk's loss computed against the banks the
+    chunks before it updated. Checked against the same computation written out by hand."""
+    from nemopose.model import contrastive_loss
+
+    cfg = tiny(toy_root, batch_size=4, accumulation_steps=2, accumulate="sum", bank_update="chunk", lr=1e-3)
+    trainer = Trainer(cfg, tmp_path / "run")
+    try:
+        loader = iter(trainer.make_loader(0, 1))
+        chunks = [next(loader) for _ in range(2)]
+        model, bank = trainer.model, trainer.bank
+        saved = ({k: v.clone() for k, v in model.state_dict().items()}, {k: v.clone() for k, v in bank.state_dict().items()})
+
+        # by hand: chunk 1 against the banks as they are, update them, chunk 2 against the updated ones
+        trainer._set_train_mode()
+        grads = [torch.zeros_like(p) for p in model.parameters()]
+        for batch in chunks:
+            out = contrastive_loss(model(batch["image"]).float(), batch["vertices_2d"], batch["visible"], batch["mesh_index"],
+                                   bank, trainer.loss_config, background_cells=batch["background_cells"])
+            model.zero_grad()
+            (out.contrastive + cfg.clutter_reg_weight * out.clutter_reg).backward()  # the chunk's own mean
+            grads = [g + p.grad for g, p in zip(grads, model.parameters())]
+            bank.update_vertices(batch["mesh_index"], out.vertex_features, out.visible)
+            bank.update_clutter(out.background_features)
+        expected_bank = {k: v.clone() for k, v in bank.state_dict().items()}
+
+        model.load_state_dict(saved[0])
+        bank.load_state_dict(saved[1])
+        seen = {}
+        monkeypatch.setattr(trainer.optimizer, "step", lambda: seen.setdefault("grads", [p.grad.clone() for p in model.parameters()]))
+        trainer.train_step(chunks, 0)
+        for got, want in zip(seen["grads"], grads):
+            torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)
+        for name, value in bank.state_dict().items():
+            torch.testing.assert_close(value, expected_bank[name], rtol=1e-5, atol=1e-6, msg=name)
+    finally:
+        trainer.close()
+
+
+def test_the_release_preset_is_the_release_schedule():
+    from nemopose.engine.config import PRESETS
+    from nemopose.engine.schedule import learning_rate
+
+    release = PRESETS["release"]
+    assert (release.backbone, release.pretrained, release.epochs) == ("resnet50-release", "imagenet", 800)
+    # an optimiser step every 10 batches of 108 images, their gradients summed, the banks updated every batch
+    assert (release.batch_size, release.accumulation_steps, release.accumulate, release.bank_update) == (1080, 10, "sum", "chunk")
+    assert (release.num_clutter, release.temperature, release.clutter_weight, release.remove_near_pix) == (2560, 0.07, 0.005, 48.0)
+    assert (release.weight_decay, release.background_cells, release.vertex_mean) == (1e-4, "no_vertex", "batch")
+    # lr 1e-4 in the first epoch, 1e-4 * 0.2 after, never compounded
+    rates = [learning_rate(release, step, 3, 800 * 3) for step in (0, 2, 3, 5, 300, 2399)]
+    assert rates == pytest.approx([1e-4, 1e-4, 2e-5, 2e-5, 2e-5, 2e-5])

@@ -242,3 +242,20 @@ def test_the_numba_backend_names_the_tensors_off_the_cpu():
     _, camera = _camera(4, seed=6)
     with pytest.raises(ValueError, match="numba objective backend needs CPU tensors .*meshes on meta"):
         covered_sum(camera, mesh_set, mesh_index, scores, torch.arange(4), backend="numba")
+
+
+
+def test_a_clutter_model_per_mesh_scores_each_element_with_its_meshes():
+    from nemopose.pose.objective import clutter_score, image_scores
+
+    gen = torch.Generator().manual_seed(0)
+    features = torch.nn.functional.normalize(torch.randn(2, 8, 3, 4, generator=gen), dim=1)
+    banks = [torch.nn.functional.normalize(torch.randn(5, 8, generator=gen), dim=1) for _ in range(3)]
+    clutter = torch.nn.functional.normalize(torch.randn(3, 2, 8, generator=gen), dim=-1)  # (M, K, D)
+    image, mesh = torch.tensor([0, 1, 1, 0]), torch.tensor([2, 0, 1, 1])
+    scores = image_scores(features, banks, clutter, image, mesh, 5)
+    for e in range(4):
+        want = clutter_score(features[image[e]][None], clutter[mesh[e]])[0]
+        torch.testing.assert_close(scores.s_clu[e], want)
+    shared = image_scores(features, banks, clutter[1], image, mesh, 5)  # one model for all: as before
+    torch.testing.assert_close(shared.s_clu, clutter_score(features, clutter[1])[image])

@@ -134,7 +134,7 @@ def cad_and_meshes(tmp_path_factory):
     cad = root / "CAD" / "car"
     cad.mkdir(parents=True)
     gen = torch.Generator().manual_seed(1)
-    for k, size in ((1, (1.6, 3.9, 1.4)), (2, (1.8, 4.6, 1.7))):
+    for k, size in ((1, (0.4, 0.98, 0.35)), (2, (0.45, 1.15, 0.42))):
         v = (torch.rand(400, 3, generator=gen, dtype=torch.float64) - 0.5) * torch.tensor(size, dtype=torch.float64)
         v[:, 2] += size[2] / 2
         write_off(Mesh(v, torch.tensor([[0, 1, 2]])), cad / f"{k:02d}.off")
@@ -179,6 +179,13 @@ def test_import_writes_a_run_that_nemopose_loads(tmp_path, cad_and_meshes):
     for k, n in enumerate(counts):
         assert torch.equal(trained.mesh_model.vertex_bank(k), memory[k][:n])
         assert torch.equal(trained.meshes[k].faces, read_off(multi / f"{k + 1:02d}.off").faces)
+        assert torch.equal(trained.clutter_by_subtype[k], memory[k][n:])  # each subtype keeps its own clutter bank
+    from nemopose.eval import build_solver
+    from nemopose.pose import PoseConfig
+
+    solver = build_solver(trained, PoseConfig(), torch.device("cpu"))  # the clutter model of each subtype's mesh
+    means = torch.stack([F.normalize(memory[k][n:].mean(0, keepdim=True), dim=1) for k, n in enumerate(counts)])
+    torch.testing.assert_close(solver.clutter, means)
     import json
 
     provenance = json.loads((run / "provenance.json").read_text())
@@ -273,3 +280,86 @@ def test_cad_models_give_the_release_meshes(tmp_path, cad_and_meshes):
     made = read_off(run / "meshes" / "01.off")
     assert torch.equal(made.vertices, read_off(single / "01.off").vertices)
     assert load_for_inference(run).meshes[0].num_vertices == count
+
+
+def _vertex_features(vertices: torch.Tensor, d: int = 128) -> torch.Tensor:
+    """A unit feature per 3D point, a smooth function of where it is: rows that tell the
+    vertices apart by position, so a permuted bank cannot explain a rendering."""
+    gen = torch.Generator().manual_seed(7)
+    w1 = torch.randn(3, 64, generator=gen, dtype=torch.float64) * 4.0
+    w2 = torch.randn(128, d, generator=gen, dtype=torch.float64)
+    h = torch.cat([torch.sin(vertices.double() @ w1), torch.cos(vertices.double() @ w1)], dim=1)
+    return F.normalize(h @ w2, dim=1).float()
+
+
+def test_bank_rows_land_on_their_vertices(tmp_path, cad_and_meshes):
+    """Features rendered at a known pose from the test's own copy of the release's mesh
+    (its documented rule) and vertex features are solved back to that pose by the imported
+    model: the bank rows sit on the vertices the release's files order them by."""
+    from test_mesh_cuboid import _release_reference
+
+    from nemopose.eval import build_solver
+    from nemopose.eval.metrics import pose_errors
+    from nemopose.geometry import PascalCamera
+    from nemopose.mesh import fit_box_release
+    from nemopose.pose import PoseConfig
+    from nemopose.render import render_features
+
+    _, cad, multi, _ = cad_and_meshes
+    gen = torch.Generator().manual_seed(8)
+    memory = []
+    for k in (1, 2):
+        mesh = read_off(multi / f"{k:02d}.off", dtype=torch.float64)
+        memory.append(torch.cat([_vertex_features(mesh.vertices), unit_rows(2560, gen)]))
+    path = tmp_path / "saved_model_car_799.pth"
+    release_file(path, release_state(seed=None), memory)
+    import_release(path, tmp_path / "run", category="car", mesh_type="multi_cuboid", meshes_dir=multi)
+    trained = load_for_inference(tmp_path / "run")
+    solver = build_solver(trained, PoseConfig(), torch.device("cpu"))
+
+    truth = [torch.tensor([v], dtype=torch.float64) for v in (math.radians(40.0), math.radians(15.0), math.radians(5.0))]
+    f64 = lambda *v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
+    camera = PascalCamera(*truth, distance=f64(5.0), principal=f64([336.0, 128.0]), focal=f64(1.0), viewport=f64(3000.0))
+    for subtype in (0, 1):
+        box = fit_box_release(read_off(cad / f"{subtype + 1:02d}.off", dtype=torch.float64).vertices)
+        verts, faces = _release_reference(box[0], box[1])  # the test's own mesh, not the imported one
+        rendered, mask = render_features(verts, faces, _vertex_features(verts).double(), camera.scaled(1 / 8), (32, 84))
+        background = F.normalize(torch.randn(1, 128, 32, 84, generator=gen, dtype=torch.float64), dim=1)
+        features = F.normalize(torch.where(mask[:, None], rendered, background), dim=1).float()
+        result = solver.solve(features, torch.tensor([[336.0, 128.0]]), 1.0, 3000.0, subtype=torch.tensor([subtype]))
+        error = pose_errors((result.azimuth, result.elevation, result.theta), truth)
+        assert math.degrees(float(error[0])) < 2.0, (subtype, math.degrees(float(error[0])))
+
+
+def test_the_commands_import_a_release_model_and_evaluate_it(tmp_path, cad_and_meshes):
+    """``nemopose cuboid --rule release``, ``nemopose import release`` and ``nemopose evaluate``
+    of the imported run, end to end (on a toy split of the car's crop size)."""
+    from click.testing import CliRunner
+
+    from nemopose.cli import main
+    from nemopose.engine.toydata import write_toy_dataset
+
+    _, cad, _, _ = cad_and_meshes
+    runner = CliRunner()
+    result = runner.invoke(main, ["cuboid", "--cad", str(cad), "--out", str(tmp_path / "multi"), "--rule", "release"])
+    assert result.exit_code == 0, result.output
+    counts = [read_off(tmp_path / "multi" / f"{k:02d}.off").num_vertices for k in (1, 2)]
+    gen = torch.Generator().manual_seed(9)
+    path = tmp_path / "saved_model_car_799.pth"
+    release_file(path, release_state(seed=None), [unit_rows(n + 2560, gen) for n in counts])
+    args = ["import", "release", str(path), "--category", "car", "--mesh", "multi_cuboid", "--out", str(tmp_path / "run")]
+    result = runner.invoke(main, args)  # neither --meshes nor --cad
+    assert result.exit_code == 2 and "give the release's cuboid meshes (--meshes) or the class's CAD models" in result.output
+    result = runner.invoke(main, args + ["--meshes", str(tmp_path / "multi")])
+    assert result.exit_code == 0, result.output
+    assert "next: nemopose evaluate --checkpoint" in result.output
+    result = runner.invoke(main, args[:3] + ["--category", "bus", "--mesh", "multi_cuboid", "--out", str(tmp_path / "r2"),
+                                             "--meshes", str(tmp_path / "multi")])
+    assert result.exit_code == 1 and "'args.type_' says category 'car', not 'bus'" in result.output
+
+    data = write_toy_dataset(tmp_path / "data", 2, crop_size=(256, 672), category="car", num_subtypes=2)
+    result = runner.invoke(main, ["evaluate", "--checkpoint", str(tmp_path / "run"), "--data", str(data), "--splits", "train",
+                                  "--out", str(tmp_path / "eval"), "--init-samples", "1", "--steps", "1", "--no-progress",
+                                  "--num-workers", "0", "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "eval" / "metrics.json").is_file() and "car train.given: solved 2" in result.output

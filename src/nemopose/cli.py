@@ -190,17 +190,65 @@ def main():
     show_default=True,
     help="Per axis, the box is the narrowest interval holding this fraction of the CAD vertices.",
 )
-def cuboid(cad_dir, out_dir, mode, target_vertices, coverage):
+@click.option(
+    "--rule",
+    type=click.Choice(["nemopose", "release"]),
+    default="nemopose",
+    show_default=True,
+    help="nemopose: this project's grid; release: the published release's files vertex for vertex (its CAD_single / "
+    "CAD_multi meshes, which its trained feature banks need; docs/release-models.md).",
+)
+def cuboid(cad_dir, out_dir, mode, target_vertices, coverage, rule):
     """Build NeMo cuboid meshes from a class's CAD models."""
     from .mesh import make_cuboids, read_off
 
     try:
-        paths = make_cuboids(cad_dir, out_dir, mode=mode, target_vertices=target_vertices, coverage=coverage)
+        paths = make_cuboids(
+            cad_dir, out_dir, mode=mode, target_vertices=target_vertices, coverage=coverage, rule=rule
+        )
     except ValueError as err:  # bad CAD files: report the file and line, not a traceback
         raise click.ClickException(str(err)) from None
     for path in paths:
         mesh = read_off(path)
         click.echo(f"wrote {path} ({mesh.num_vertices} vertices, {mesh.num_faces} faces)")
+
+
+@main.group("import")
+def import_group():
+    """Trained models from elsewhere, as nemopose runs."""
+
+
+@import_group.command("release")
+@click.argument("checkpoint", type=click.Path(exists=True, dir_okay=False, path_type=str), metavar="CKPT.pth")
+@click.option("--category", required=True, help="The model's PASCAL3D+ class (saved_model_<category>_799.pth).")
+@click.option(
+    "--mesh", "mesh_type", required=True, type=click.Choice(["single_cuboid", "multi_cuboid"]),
+    help="single_cuboid: a NeMo_Single_799.zip model; multi_cuboid: a NeMo_Multi_799.zip model.",
+)
+@click.option(
+    "--meshes", "meshes_dir", type=click.Path(exists=True, file_okay=False, path_type=str), default=None,
+    help="The release's cuboid folder of the class: PASCAL3D+_release1.1/CAD_single/<category> or CAD_multi/<category>.",
+)
+@click.option(
+    "--cad", "cad_dir", type=click.Path(exists=True, file_okay=False, path_type=str), default=None,
+    help="Instead of --meshes: the class's CAD folder (CAD/<category>), from which the release's cuboids are made "
+    "by its rule (as nemopose cuboid --rule release does) into OUT/meshes.",
+)
+@_out_option("The run folder to write: config.json, checkpoints/, provenance.json.")
+def import_release_command(checkpoint, category, mesh_type, meshes_dir, cad_dir, out_dir):
+    """A checkpoint of the published release (NeMo_Single_799.zip / NeMo_Multi_799.zip) as
+    a nemopose run that evaluate, infer and visualize read like any other."""
+    from .engine.release import import_release
+
+    if (meshes_dir is None) == (cad_dir is None):
+        raise click.UsageError("give the release's cuboid meshes (--meshes) or the class's CAD models (--cad), one of them")
+    try:
+        written = import_release(checkpoint, out_dir, category=category, mesh_type=mesh_type, meshes_dir=meshes_dir,
+                                 cad_dir=cad_dir)
+    except _user_errors() as err:
+        raise click.ClickException(str(err)) from None
+    click.echo(f"wrote {written}")
+    click.echo(f"next: nemopose evaluate --checkpoint {out_dir} --data DATA --out EVAL")
 
 
 @main.command()

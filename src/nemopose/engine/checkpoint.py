@@ -264,6 +264,9 @@ class TrainedNeMo:
         object_size: the training crops' median object size, ``sqrt`` of the box area
             in crop pixels (``infer`` frames a given box to it); None with ``camera``.
         config: the run's :class:`~nemopose.engine.config.TrainConfig`.
+        clutter_by_subtype: (S, K, D) a clutter bank per subtype, whose clutter model the
+            solver takes for each subtype's mesh (the release's models keep one per
+            subtype); None: the one shared clutter bank of ``mesh_model``.
         step: optimiser steps the model was trained for.
         path: the checkpoint file.
     """
@@ -279,6 +282,7 @@ class TrainedNeMo:
     path: str = ""
     camera: tuple[float, float] | None = None
     object_size: float | None = None
+    clutter_by_subtype: torch.Tensor | None = None
 
 
 def build_models(state: dict, device="cpu"):
@@ -318,22 +322,7 @@ def load_for_inference(path_or_run_dir, device="cpu") -> TrainedNeMo:
     if len(meshes) != bank.num_subtypes or any(m.num_vertices != int(n) for m, n in zip(meshes, bank.num_vertices)):
         raise CheckpointError(f"{path}: field 'meshes' does not match the vertex banks")
     h, w = (int(v) for v in state["crop_size"])
-    camera = state["camera"]
-    if camera is not None:
-        try:
-            camera = (float(camera["focal"]), float(camera["viewport"]))
-        except (KeyError, TypeError, ValueError) as err:
-            raise CheckpointError(
-                f"{path}: malformed field 'camera' ({err!r}); expected {{'focal': f, 'viewport': v}}"
-            ) from err
-        if not (camera[0] > 0 and camera[1] > 0):
-            raise CheckpointError(f"{path}: field 'camera' must hold positive focal and viewport; got {camera}")
-        object_size = state["camera"].get("object_size")
-        if not isinstance(object_size, (int, float)) or not object_size > 0 or not math.isfinite(object_size):
-            raise CheckpointError(f"{path}: field 'camera.object_size' must be a positive number; got {object_size!r}")
-        object_size = float(object_size)
-    else:
-        object_size = None
+    camera, object_size = _training_camera(state, path)
     return TrainedNeMo(
         extractor=extractor.eval(),
         mesh_model=bank.eval(),
@@ -346,4 +335,36 @@ def load_for_inference(path_or_run_dir, device="cpu") -> TrainedNeMo:
         path=path,
         camera=camera,
         object_size=object_size,
+        clutter_by_subtype=_clutter_by_subtype(state, path, bank, device),
     )
+
+
+def _training_camera(state: dict, path: str) -> tuple:
+    """``((focal, viewport), object_size)`` of the checkpoint's ``camera`` field, or
+    ``(None, None)`` where the training data had no records; CheckpointError naming the field."""
+    camera = state["camera"]
+    if camera is None:
+        return None, None
+    try:
+        focal_viewport = (float(camera["focal"]), float(camera["viewport"]))
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"{path}: malformed field 'camera' ({err!r}); expected {{'focal': f, 'viewport': v}}") from err
+    if not (focal_viewport[0] > 0 and focal_viewport[1] > 0):
+        raise CheckpointError(f"{path}: field 'camera' must hold positive focal and viewport; got {focal_viewport}")
+    object_size = camera.get("object_size")
+    if not isinstance(object_size, (int, float)) or not object_size > 0 or not math.isfinite(object_size):
+        raise CheckpointError(f"{path}: field 'camera.object_size' must be a positive number; got {object_size!r}")
+    return focal_viewport, float(object_size)
+
+
+def _clutter_by_subtype(state: dict, path: str, bank, device):
+    """The optional ``clutter_by_subtype`` field, (S, K, D): a clutter bank per subtype (the
+    release's models keep one per subtype, ``nemopose import release``), or None."""
+    rows = state.get("clutter_by_subtype")
+    if rows is None:
+        return None
+    shape = (bank.num_subtypes, None, bank.feature_dim)
+    if not isinstance(rows, torch.Tensor) or rows.dim() != 3 or rows.shape[0] != shape[0] or rows.shape[2] != shape[2]:
+        got = tuple(rows.shape) if isinstance(rows, torch.Tensor) else type(rows).__name__
+        raise CheckpointError(f"{path}: field 'clutter_by_subtype' must be ({shape[0]}, K, {shape[2]}); got {got}")
+    return rows.to(device, torch.float32)

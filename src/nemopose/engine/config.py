@@ -140,6 +140,17 @@ class TrainConfig:
     )
     batch_size: int = setting(108, "Global batch: images per optimiser step over all processes and accumulation steps.")
     accumulation_steps: int = setting(1, "Split each batch into this many chunks whose gradients are accumulated.")
+    accumulate: Literal["mean", "sum"] = setting(
+        "mean",
+        "How the chunks' gradients add up: mean = the gradient of the whole batch's loss (each chunk weighted by its "
+        "share of the batch's loss terms); sum = the sum of each chunk's own loss gradient (the release, whose "
+        "optimiser stepped on the summed gradients of 10 batches).",
+    )
+    bank_update: Literal["step", "chunk"] = setting(
+        "step",
+        "When the feature banks are updated: step = once per optimiser step, from the whole batch; chunk = after "
+        "each accumulation chunk, so the next chunk's loss sees the updated banks (the release: every batch).",
+    )
     lr: float = setting(1e-4, "Adam learning rate (before the schedule).")
     weight_decay: float = setting(1e-4, "Adam weight decay (L2 added to the gradient, as torch.optim.Adam does).")
     lr_schedule: Literal["constant", "step", "cosine"] = setting(
@@ -472,6 +483,14 @@ PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(
         backbone="resnet50", pretrained="imagenet", lr=1e-4, weight_decay=1e-4, batch_size=108, epochs=800, lr_schedule="constant",
         background_cells="no_vertex", vertex_mean="batch",
+    ),  # fmt: skip
+    # The published release's training (docs/training.md): its network, a step every 10 batches of 108 images
+    # with the batches' gradients summed and the banks updated every batch, lr 1e-4 in the first epoch and 2e-5
+    # after, per-replica BatchNorm statistics (its DataParallel)
+    "release": TrainConfig(
+        backbone="resnet50-release", pretrained="imagenet", lr=1e-4, weight_decay=1e-4, batch_size=1080,
+        accumulation_steps=10, accumulate="sum", bank_update="chunk", epochs=800, lr_schedule="step",
+        lr_milestones=(1,), lr_gamma=0.2, batch_norm="local", background_cells="no_vertex", vertex_mean="batch",
     ),  # fmt: skip
     "gpu-quick": TrainConfig(
         backbone="resnet50", pretrained="imagenet", batch_size=32, epochs=100, amp=True, amp_dtype="bfloat16", checkpoint_every=500,

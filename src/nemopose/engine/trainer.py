@@ -5,7 +5,10 @@ accumulation chunks, see :mod:`nemopose.engine.batches`):
 
 1. for each accumulation chunk ``k``, each process runs the backbone on its part,
    computes :func:`~nemopose.model.contrastive_loss` against the feature banks (which do
-   not change during the step) and back-propagates its share of the global objective;
+   not change during the step, unless ``bank_update="chunk"``: then step 3 follows each
+   chunk, as the release updated its banks every batch) and back-propagates its share of
+   the global objective (``accumulate="sum"``: each chunk's own mean, gradients summed
+   over the chunks, as the release's);
 2. the optimiser (Adam) steps once, with the learning rate of the schedule;
 3. the vertex features, visibility, subtypes and background features of every
    process and chunk are all-gathered in global-batch order and every process applies
@@ -765,10 +768,11 @@ class Trainer(StepTrainer):
             group["lr"] = lr
         self._set_train_mode()
         self.bank.eval()
-        counts, (n_vis, n_bg, n_img) = self._loss_term_counts(micro_batches)
+        counts, chunk_totals, (n_vis, n_bg, n_img) = self._loss_term_counts(micro_batches)
 
         self.optimizer.zero_grad(set_to_none=True)
-        sums, kept, t = self._forward_backward(micro_batches, counts, n_vis, n_bg, tick)
+        totals = chunk_totals[:, :2].tolist() if cfg.accumulate == "sum" else [(n_vis, n_bg)] * len(micro_batches)
+        sums, kept, t = self._forward_backward(micro_batches, counts, totals, tick)
         contrastive, reg, non_finite = D.all_reduce_sum(sums).tolist()
         if non_finite > 0:
             raise self._non_finite_loss(step)
@@ -778,8 +782,11 @@ class Trainer(StepTrainer):
         else:
             self.optimizer.step()
         t = tick("optimizer", t)
-        self._update_banks(kept)
+        if cfg.bank_update == "step":
+            self._update_banks(kept)
         tick("banks", t)
+        if cfg.accumulate == "sum":  # reported as the mean of the chunks' losses, comparable across settings
+            contrastive, reg = contrastive / len(micro_batches), reg / len(micro_batches)
 
         return {
             "loss": contrastive + cfg.clutter_reg_weight * reg,
@@ -789,10 +796,12 @@ class Trainer(StepTrainer):
             "images": int(n_img),
         }
 
-    def _loss_term_counts(self, micro_batches: list[dict]) -> tuple[torch.Tensor, tuple[float, float, float]]:
-        """``(counts, (n_vis, n_bg, n_img))``: counts (K, 3) float64, this process's visible
-        vertices, background cells and images per micro-batch, and their global totals
-        (each at least 1), the denominators of the loss weights. Counted on the host (the
+    def _loss_term_counts(self, micro_batches: list[dict]) -> tuple[torch.Tensor, torch.Tensor, tuple[float, float, float]]:
+        """``(counts, chunk_totals, (n_vis, n_bg, n_img))``: counts (K, 3) float64, this
+        process's visible vertices, background cells and images per micro-batch; chunk_totals
+        (K, 3) the same over all processes (each at least 1, the denominators of
+        ``accumulate="sum"``); and the global batch's totals (each at least 1), the
+        denominators of the loss weights. Counted on the host (the
         batches are still there), so reading a weight is no device sync."""
         local = torch.tensor(
             [
@@ -801,14 +810,17 @@ class Trainer(StepTrainer):
             ],
             dtype=torch.float64,
         )
-        totals = D.all_reduce_sum(local.sum(0).to(self.device)) if self.ctx.world_size > 1 else local.sum(0)
-        n_vis, n_bg, n_img = (max(1.0, v) for v in totals.tolist())  # one device sync (in a group)
-        return local, (n_vis, n_bg, n_img)
+        # per chunk over all processes: one device sync (in a group)
+        per_chunk = D.all_reduce_sum(local.to(self.device)).cpu() if self.ctx.world_size > 1 else local.clone()
+        n_vis, n_bg, n_img = (max(1.0, v) for v in per_chunk.sum(0).tolist())
+        return local, per_chunk.clamp(min=1.0), (n_vis, n_bg, n_img)
 
-    def _forward_backward(self, micro_batches: list[dict], counts: torch.Tensor, n_vis: float, n_bg: float, tick):
+    def _forward_backward(self, micro_batches: list[dict], counts: torch.Tensor, totals: list, tick):
         """Forward and backward of every micro-batch, its loss weighted by its share
-        ``counts[k] / (n_vis, n_bg)`` of the global batch's terms (times the process count,
-        which DDP's gradient averaging divides out); DDP syncs the gradients at the last one.
+        ``counts[k] / totals[k]`` of the terms (``totals[k]``: the visible vertices and
+        background cells of the global batch, or of chunk ``k`` with ``accumulate="sum"``;
+        times the process count, which DDP's gradient averaging divides out); DDP syncs the
+        gradients at the last one; with ``bank_update="chunk"`` the banks are updated after each.
 
         Returns ``(sums, kept, t)``: sums (3,) float64 on the device, the weighted
         contrastive and regulariser terms of the finite micro-batches and the count of
@@ -837,8 +849,8 @@ class Trainer(StepTrainer):
                 out = contrastive_loss(
                     features.float(), verts, visible, subtype, self.bank, self.loss_config, background_cells=cells
                 )
-                w_vis = float(counts[k, 0]) / n_vis
-                w_bg = float(counts[k, 1]) / n_bg
+                w_vis = float(counts[k, 0]) / totals[k][0]
+                w_bg = float(counts[k, 1]) / totals[k][1]
                 loss = (w_vis * out.contrastive + cfg.clutter_reg_weight * w_bg * out.clutter_reg) * world
                 t = tick("loss", t)
                 (self.scaler.scale(loss) if self.scaler is not None else loss).backward()
@@ -850,6 +862,8 @@ class Trainer(StepTrainer):
             sums[1] += torch.where(finite, w_bg * out.clutter_reg.detach().double(), zero)
             sums[2] += (~finite).double()
             kept.append((out.vertex_features, out.visible, subtype, out.background_features))
+            if cfg.bank_update == "chunk":  # the next chunk's loss sees this chunk's bank update
+                self._update_banks(kept[-1:])
         return sums, kept, t
 
     def _non_finite_loss(self, step: int) -> NonFiniteLossError:

@@ -34,12 +34,19 @@ def load_model(checkpoint, device):
 def build_solver(trained, pose_config, device):
     """A :class:`~nemopose.pose.PoseSolver` for a :class:`~nemopose.engine.checkpoint.TrainedNeMo`
     with the settings ``pose_config`` (:class:`~nemopose.pose.PoseConfig`; its
-    ``clutter_centers`` clutter vectors from the model's clutter bank)."""
+    ``clutter_centers`` clutter vectors from the model's clutter bank, or from each
+    subtype's own where the model keeps one per subtype)."""
     from ..pose import PoseSolver
+
+    from ..model.feature_bank import clutter_centers
 
     bank = trained.mesh_model
     banks = [bank.vertex_bank(s) for s in range(bank.num_subtypes)]
-    clutter = bank.clutter_centers(pose_config.clutter_centers) if pose_config.clutter else None
+    clutter = None
+    if pose_config.clutter and getattr(trained, "clutter_by_subtype", None) is not None:  # one clutter model per mesh
+        clutter = torch.stack([clutter_centers(rows, pose_config.clutter_centers) for rows in trained.clutter_by_subtype])
+    elif pose_config.clutter:
+        clutter = bank.clutter_centers(pose_config.clutter_centers)
     return PoseSolver(trained.meshes, banks, clutter, pose_config, category=trained.category, device=device)
 
 

@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["NeuralMeshModel", "BankInputError"]
+__all__ = ["NeuralMeshModel", "BankInputError", "clutter_centers"]
 
 
 class BankInputError(ValueError):
@@ -238,36 +238,42 @@ class NeuralMeshModel(nn.Module):
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
     def clutter_centers(self, k: int = 1, iterations: int = 20) -> torch.Tensor:
-        """(k, D) unit clutter model vectors for render-and-compare.
+        """(k, D) unit clutter model vectors for render-and-compare, of this model's clutter
+        bank (:func:`clutter_centers`)."""
+        return clutter_centers(self.clutter_features, k, iterations)
 
-        ``k = 1``: the normalised mean of the clutter bank (the paper's clutter model).
-        ``k > 1``: spherical k-means on the clutter rows (cosine similarity), initialised
-        deterministically by farthest-point selection starting at the row closest to the
-        mean; the inference then takes the best-matching centre per pixel.
-        """
-        bank = self.clutter_features
-        if not 1 <= k <= bank.shape[0]:
-            raise BankInputError(
-                f"clutter centres (--clutter-centers): k must lie in [1, {bank.shape[0]}], the rows of the model's clutter "
-                f"bank (its num_clutter); got {k}"
-            )
-        mean = F.normalize(bank.mean(0, keepdim=True), dim=-1)
-        if k == 1:
-            return mean
-        chosen = [int((bank @ mean[0]).argmax())]
-        best = bank @ bank[chosen[0]]  # (K,) similarity to the closest chosen centre
-        for _ in range(1, k):
-            nxt = int(best.argmin())
-            chosen.append(nxt)
-            best = torch.maximum(best, bank @ bank[nxt])
-        centers = bank[chosen].clone()
-        for _ in range(iterations):
-            assign = (bank @ centers.T).argmax(1)  # (K,)
-            # a one-hot product, not index_add_: CUDA's atomic adds would make the
-            # centres (and so every pose) differ from run to run in the last bits
-            members = F.one_hot(assign, k).to(bank.dtype)  # (K, k)
-            sums = members.T @ bank
-            count = members.sum(0)
-            # An empty cluster keeps its previous centre.
-            centers = torch.where((count > 0)[:, None], F.normalize(sums, dim=-1), centers)
-        return centers
+
+@torch.no_grad()
+def clutter_centers(bank: torch.Tensor, k: int = 1, iterations: int = 20) -> torch.Tensor:
+    """(k, D) unit clutter model vectors of a clutter bank's (K, D) unit rows.
+
+    ``k = 1``: the normalised mean of the clutter bank (the paper's clutter model).
+    ``k > 1``: spherical k-means on the clutter rows (cosine similarity), initialised
+    deterministically by farthest-point selection starting at the row closest to the
+    mean; the inference then takes the best-matching centre per pixel.
+    """
+    if not 1 <= k <= bank.shape[0]:
+        raise BankInputError(
+            f"clutter centres (--clutter-centers): k must lie in [1, {bank.shape[0]}], the rows of the model's clutter "
+            f"bank (its num_clutter); got {k}"
+        )
+    mean = F.normalize(bank.mean(0, keepdim=True), dim=-1)
+    if k == 1:
+        return mean
+    chosen = [int((bank @ mean[0]).argmax())]
+    best = bank @ bank[chosen[0]]  # (K,) similarity to the closest chosen centre
+    for _ in range(1, k):
+        nxt = int(best.argmin())
+        chosen.append(nxt)
+        best = torch.maximum(best, bank @ bank[nxt])
+    centers = bank[chosen].clone()
+    for _ in range(iterations):
+        assign = (bank @ centers.T).argmax(1)  # (K,)
+        # a one-hot product, not index_add_: CUDA's atomic adds would make the
+        # centres (and so every pose) differ from run to run in the last bits
+        members = F.one_hot(assign, k).to(bank.dtype)  # (K, k)
+        sums = members.T @ bank
+        count = members.sum(0)
+        # An empty cluster keeps its previous centre.
+        centers = torch.where((count > 0)[:, None], F.normalize(sums, dim=-1), centers)
+    return centers

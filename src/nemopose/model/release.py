@@ -94,13 +94,13 @@ class ReleaseFeatureExtractor(nn.Module):
 
     def __init__(self, pretrained: str = "imagenet", feature_dim: int = 128, progress: bool = True):
         super().__init__()
-        from .backbone import _torchvision_resnet
+        from .backbone import torchvision_resnet
 
         if feature_dim < 1:
             raise ValueError(f"feature_dim must be positive; got {feature_dim}")
         self.backbone_name = RELEASE_BACKBONE
         self.feature_dim = feature_dim
-        self.net = _ReleaseNet(_torchvision_resnet("resnet50", pretrained, progress))
+        self.net = _ReleaseNet(torchvision_resnet("resnet50", pretrained, progress))
         self.out_layer = nn.Module()
         self.out_layer.weight = nn.Parameter(torch.empty(feature_dim, 256))
         nn.init.kaiming_uniform_(self.out_layer.weight, a=5**0.5)  # nn.Linear's initialisation

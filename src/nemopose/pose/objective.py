@@ -172,7 +172,8 @@ def image_scores(
     Args:
         features: (B, D, h, w) unit feature maps.
         banks: per mesh ``m`` its vertex features (V_m, D).
-        clutter: (K, D) clutter model, or None for the "w/o outlier" objective.
+        clutter: (K, D) clutter model, (M, K, D) one per mesh (an element takes its
+            mesh's), or None for the "w/o outlier" objective.
         image_index, mesh_index: (E,) int64, the image and mesh of each element.
         max_vertices: Vmax, the padded vertex count.
     """
@@ -191,8 +192,12 @@ def image_scores(
     if clutter is None:
         s_clu = torch.zeros(E, h * w, dtype=torch.float32, device=features.device)
         base = torch.zeros_like(s_clu)
-    else:
+    elif clutter.dim() == 2:
         s_clu = clutter_score(flat, clutter)[image_index].contiguous()
+        base = torch.relu(-s_clu)
+    else:  # each mesh's own clutter model: (M, B, h * w), an element's is its mesh's of its image
+        per_mesh = torch.stack([clutter_score(flat, c) for c in clutter])
+        s_clu = per_mesh[mesh_index, image_index].contiguous()
         base = torch.relu(-s_clu)
     return ImageScores(sim, s_clu, base, base.sum(1).to(torch.float64), (h, w), clutter is not None)
 

@@ -167,8 +167,9 @@ class PoseSolver:
     Args:
         meshes: the category's meshes (``nemopose.mesh.Mesh``), subtype order.
         vertex_banks: per mesh its vertex features (V_m, D), unit rows.
-        clutter: (K, D) clutter model (the best of K vectors per pixel); ignored
-            (may be None) when ``config.clutter`` is False.
+        clutter: (K, D) clutter model (the best of K vectors per pixel), or (M, K, D): one
+            per mesh (the release's models keep a clutter bank per subtype; an element is
+            scored with its mesh's); ignored (may be None) when ``config.clutter`` is False.
         config: :class:`PoseConfig`.
         category: picks the start distance when ``config.distance`` is None.
         device: where the work happens ("cpu" or "cuda").
@@ -200,9 +201,13 @@ class PoseSolver:
             raise SolverInputError(f"vertex banks have different feature lengths {sorted(dims)}")
         self.feature_dim = dims.pop()
         if config.clutter:
-            if clutter is None or clutter.dim() != 2 or clutter.shape[1] != self.feature_dim or clutter.shape[0] < 1:
-                shape = None if clutter is None else tuple(clutter.shape)
-                raise SolverInputError(f"expected clutter of shape (K, {self.feature_dim}); got {shape}")
+            shape = None if clutter is None else tuple(clutter.shape)
+            shared = shape is not None and len(shape) == 2
+            per_mesh = shape is not None and len(shape) == 3 and shape[0] == len(meshes)
+            if not (shared or per_mesh) or shape[-1] != self.feature_dim or shape[-2] < 1:
+                raise SolverInputError(
+                    f"expected clutter of shape (K, {self.feature_dim}) or ({len(meshes)}, K, {self.feature_dim}); got {shape}"
+                )
         self.config = config
         self.device = torch.device(device)
         if config.backend == "numba" and self.device.type != "cpu":
