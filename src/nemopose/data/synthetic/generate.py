@@ -30,6 +30,7 @@ import torch
 
 from ..crop import REFERENCE_DISTANCE, apply_crop, crop_mask, crop_window
 from ..format import (
+    OCCLUSION_BANDS,
     CategoryInfo,
     Manifest,
     PreparedFormatError,
@@ -45,7 +46,7 @@ from ..format import (
     write_records,
 )
 from .background import cluttered_background
-from .occlusion import OcclusionError, occlude
+from .occlusion import OcclusionError, occlude, occlusion_ratio
 from .shading import render_instance, sample_light
 from .viewpoints import Viewpoint, ViewpointDistribution, sample_viewpoint
 
@@ -59,10 +60,20 @@ __all__ = [
     "cad_scale",
     "benchmark_instance",
     "render_cutout",
+    "occluder_categories",
+    "GENERATOR_VERSION",
 ]
 
 VIEWPORT = 3000.0
 FOCAL = 1.0
+#: Version of the image generator, recorded in ``synth_config.json`` and the manifest
+#: (``created.generator_version``); a folder made by another version is not resumed.
+#: 1 (nemopose 0.1.0 before it was numbered): in a one-category benchmark the cut-out
+#: occluders were rendered objects of that same category, and occluders were pasted into
+#: the finished crop, sharp and noise-free. 2: cut-outs are always of other categories,
+#: and occluders are pasted into the scene before the crop's resize, camera response and
+#: noise, as OccludedPASCAL3D+ pastes them into the original photograph.
+GENERATOR_VERSION = 2
 _SPLIT_CODES = {"train": 0, "test": 1}
 _CONFIG_FILE = "synth_config.json"
 _PROGRESS_FILE = ".synth_progress.jsonl"
@@ -142,6 +153,7 @@ class SynthConfig:
     @classmethod
     def from_json(cls, obj: dict) -> "SynthConfig":
         obj = dict(obj)
+        obj.pop("generator_version", None)  # the generator's, not a setting (see GENERATOR_VERSION)
         vp = obj.pop("viewpoints", {})
         vp = {k: tuple(v) if isinstance(v, list) else v for k, v in vp.items()}
         obj = {k: tuple(v) if isinstance(v, list) else v for k, v in obj.items()}
@@ -201,6 +213,12 @@ class SynthSample:
         box: ``[x1, y1, x2, y2]`` object box in crop pixels (the tight box of the object
             in the original image, mapped into the crop; it may reach outside the crop).
         rate: the resize rate ``distance / 5``; original_size: (h, w) of the original.
+        scene: uint8 (h', w', 3) the part of the original image that the crop sees (the
+            object over its background, before the crop's resize and the camera response);
+            scene_mask: bool (h', w') the object's pixels in it.
+        window: the crop's window in ``scene``; photometric: the camera response of the crop.
+        Occluded copies are pasted into ``scene`` and formed like the clean crop
+        (:meth:`form`): resized by the same window, then the same camera response.
     """
 
     image: np.ndarray
@@ -214,6 +232,15 @@ class SynthSample:
     box: tuple[float, float, float, float]
     rate: float
     original_size: tuple[int, int]
+    scene: np.ndarray
+    scene_mask: np.ndarray
+    window: object
+    photometric: Photometric
+
+    def form(self, scene: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The crop of ``scene`` (an edited copy of :attr:`scene`): the window's resize,
+        then the camera response with noise from ``rng``."""
+        return self.photometric.apply(apply_crop(scene, self.window), rng)
 
     def camera(self):
         """The :class:`~nemopose.geometry.PascalCamera` of the crop (float64)."""
@@ -232,20 +259,31 @@ class SynthSample:
         )
 
 
-def _photometric(image: np.ndarray, rng: np.random.Generator, noise_sd) -> np.ndarray:
-    """Camera-like global changes: gamma, contrast, brightness (one lookup table), then
-    Gaussian sensor noise."""
-    gamma = float(np.exp(rng.uniform(-0.15, 0.15)))
-    contrast = float(rng.uniform(0.85, 1.15))
-    brightness = float(rng.uniform(-0.06, 0.06))
-    levels = np.arange(256) / 255.0
-    lut = np.clip(((levels**gamma - 0.5) * contrast + 0.5 + brightness) * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    out = lut[image]
-    sd = float(rng.uniform(*noise_sd))
-    if sd > 0:
-        noisy = out.astype(np.float32) + rng.standard_normal(size=out.shape, dtype=np.float32) * np.float32(sd)
-        out = np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
-    return out
+@dataclass(frozen=True)
+class Photometric:
+    """An image's camera response: gamma, contrast and brightness (one lookup table) and
+    the sd of its Gaussian sensor noise. One draw per scene, applied to the clean crop and
+    to each occluded copy alike, so occluders go through the same image formation."""
+
+    lut: np.ndarray  # (256,) uint8
+    noise_sd: float
+
+    @staticmethod
+    def sample(rng: np.random.Generator, noise_sd) -> "Photometric":
+        gamma = float(np.exp(rng.uniform(-0.15, 0.15)))
+        contrast = float(rng.uniform(0.85, 1.15))
+        brightness = float(rng.uniform(-0.06, 0.06))
+        levels = np.arange(256) / 255.0
+        lut = np.clip(((levels**gamma - 0.5) * contrast + 0.5 + brightness) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        return Photometric(lut, float(rng.uniform(*noise_sd)))
+
+    def apply(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """uint8 ``image`` through the lookup table, then with noise drawn from ``rng``."""
+        out = self.lut[image]
+        if self.noise_sd > 0:
+            noise = rng.standard_normal(size=out.shape, dtype=np.float32) * np.float32(self.noise_sd)
+            out = np.clip(out.astype(np.float32) + noise + 0.5, 0, 255).astype(np.uint8)
+        return out
 
 
 def _footprint(window) -> tuple[int, int, int, int]:
@@ -328,7 +366,8 @@ def synthesize_sample(category: str, rng: np.random.Generator, config: SynthConf
     )
     window = crop_window(sub_size, sub_principal, rate, (Hc, Wc))
     crop = apply_crop(composite, window)
-    crop = _photometric(crop, rng, config.noise_sd)
+    photometric = Photometric.sample(rng, config.noise_sd)
+    crop = photometric.apply(crop, rng)
     object_mask = crop_mask(mask, window)
     return SynthSample(
         image=crop,
@@ -342,6 +381,10 @@ def synthesize_sample(category: str, rng: np.random.Generator, config: SynthConf
         box=tuple(float(v) for v in full_window.box_to_crop(box_orig)),
         rate=rate,
         original_size=(ho, wo),
+        scene=composite,
+        scene_mask=mask,
+        window=window,
+        photometric=photometric,
     )
 
 
@@ -426,37 +469,67 @@ def _make_task(out: Path, config: SynthConfig, category: str, split: str, index:
     save_mask(cat_dir / _mask_name(split, rid, "object"), sample.object_mask)
     records = {split: _record(sample, rid, _image_name(split, rid), _mask_name(split, rid, "object"), occlusion=0.0, level=0)}
     if split == "test":
-        others = [c for c in config.categories if c != category] or [category]
         for level in (1, 2, 3):
-            for attempt in range(3):
-                try:
-                    result = occlude(
-                        sample.image,
-                        sample.object_mask,
-                        level,
-                        image_rng(config.seed, category, split, index, level, attempt),
-                        cutout_source=lambda g: render_cutout(g, others),
-                        cutout_probability=config.cutout_probability,
-                    )
-                    break
-                except OcclusionError as err:
-                    failure = err
-            else:
-                raise OcclusionError(f"{category} {rid} level {level}: {failure}")
+            image, occluder_mask, result = _occluded_copy(sample, config, category, rid, index, level)
             name = f"test_L{level}"
-            save_image(cat_dir / _image_name(name, rid), result.image, config.jpeg_quality)
-            save_mask(cat_dir / _mask_name(name, rid, "occluder"), result.occluder_mask)
+            save_image(cat_dir / _image_name(name, rid), image, config.jpeg_quality)
+            save_mask(cat_dir / _mask_name(name, rid, "occluder"), occluder_mask)
             records[name] = _record(
                 sample,
                 rid,
                 _image_name(name, rid),
                 _mask_name(split, rid, "object"),
                 occluder_mask=_mask_name(name, rid, "occluder"),
-                occlusion=result.occlusion,
+                occlusion=occlusion_ratio(occluder_mask, sample.object_mask),
                 level=level,
                 extra={"background_occlusion": result.background_occlusion, "num_occluders": result.num_occluders},
             )
     return {name: r.to_json() for name, r in records.items()}
+
+
+def occluder_categories(category: str) -> list[str]:
+    """The shape categories whose rendered objects may occlude ``category``: every other
+    one of the shape library (OccludedPASCAL3D+ pastes objects of other classes), whatever
+    the benchmark generates."""
+    from .shapes import CATEGORIES
+
+    return [c for c in CATEGORIES if c != category]
+
+
+def _occluded_copy(sample: SynthSample, config: SynthConfig, category: str, rid: str, index: int, level: int):
+    """The occluded copy of a test image at ``level``, as OccludedPASCAL3D+ makes it: the
+    occluders are pasted into the scene (the original image), whose crop is then formed
+    like the clean one (resize, camera response with its own noise draw, later JPEG).
+
+    Returns the crop (uint8 (H, W, 3)), its occluder mask (bool (H, W), the scene's mask
+    cropped like the image) and the :class:`~.occlusion.OcclusionResult` in the scene.
+    The occluded share of the object is reached in the scene and measured again in the
+    crop, where the record states it (the resize rounds the masks' edges): an arrangement
+    whose crop leaves the level's band is drawn again.
+    """
+    others = occluder_categories(category)
+    lo, hi = OCCLUSION_BANDS[level]
+    for attempt in range(6):
+        rng = image_rng(config.seed, category, "test", index, level, attempt)
+        try:
+            result = occlude(
+                sample.scene,
+                sample.scene_mask,
+                level,
+                rng,
+                cutout_source=lambda g: render_cutout(g, others),
+                cutout_probability=config.cutout_probability,
+            )
+        except OcclusionError as err:
+            failure = err
+            continue
+        occluder_mask = crop_mask(result.occluder_mask, sample.window)
+        in_crop = occlusion_ratio(occluder_mask, sample.object_mask)
+        if not lo <= in_crop <= hi:
+            failure = OcclusionError(f"the occluders cover {in_crop:.1%} of the object in the crop")
+            continue
+        return sample.form(result.image, rng), occluder_mask, result
+    raise OcclusionError(f"{category} {rid} level {level}: {failure}")
 
 
 _WORKER: dict = {}
@@ -529,9 +602,17 @@ def _check_config(out: Path, config: SynthConfig) -> None:
     path = out / _CONFIG_FILE
     if path.is_file():
         try:
-            old = SynthConfig.from_json(json.loads(path.read_text(encoding="utf-8")))
-        except (json.JSONDecodeError, TypeError, ValueError) as err:
+            stored = json.loads(path.read_text(encoding="utf-8"))
+            version = stored.get("generator_version", 1)  # version 1 did not record itself
+            old = SynthConfig.from_json(stored)
+        except (json.JSONDecodeError, TypeError, ValueError, AttributeError) as err:
             raise SynthConfigMismatch(f"{path}: unreadable synth settings ({err}); use a new --out folder") from err
+        if version != GENERATOR_VERSION:
+            raise SynthConfigMismatch(
+                f"{out} holds a synthetic benchmark made by generator version {version!r} (field 'generator_version' "
+                f"of {path}); this nemopose makes version {GENERATOR_VERSION}, whose occluded images differ "
+                "(docs/synthetic-benchmark.md): use a new --out folder"
+            )
         before, now = old.image_settings(), config.image_settings()
         if before != now:
             changed = "; ".join(f"{k}: {before.get(k)!r} there, {v!r} now" for k, v in sorted(now.items()) if before.get(k) != v)
@@ -543,7 +624,8 @@ def _check_config(out: Path, config: SynthConfig) -> None:
     elif (out / "manifest.json").exists() or (out.exists() and any(out.iterdir())):
         raise SynthConfigMismatch(f"{out} is not empty and was not made by 'nemopose synth'; choose an empty or new folder")
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps(config.to_json(), indent=2, sort_keys=True) + "\n")
+    stored = dict(config.to_json(), generator_version=GENERATOR_VERSION)
+    atomic_write_text(path, json.dumps(stored, indent=2, sort_keys=True) + "\n")
 
 
 def generate_synthetic(out, config: SynthConfig = SynthConfig(), workers: int = 2, progress: bool = True) -> Manifest:
@@ -634,6 +716,7 @@ def generate_synthetic(out, config: SynthConfig = SynthConfig(), workers: int = 
         created={
             "tool": "nemopose synth",
             "nemopose_version": __version__,
+            "generator_version": GENERATOR_VERSION,
             "source": "synthetic",
             "settings": config.to_json(),
             "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
