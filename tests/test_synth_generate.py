@@ -250,3 +250,64 @@ def test_preview_sheet_shows_each_level(made, tmp_path):
     # The occluded tiles differ from the clean one, more so at higher levels.
     diffs = [np.abs(t - tiles[0]).mean() for t in tiles[1:]]
     assert min(diffs) > 1.0 and diffs[2] > diffs[0]
+
+
+# -- generator version 2: the occluders of OccludedPASCAL3D+ ----------------------------------
+
+
+def test_cut_out_occluders_are_always_of_other_categories(tmp_path, monkeypatch):
+    assert generate_module.occluder_categories("car") == ["aeroplane", "chair", "bottle"]
+    seen = []
+    original = generate_module.render_cutout
+    monkeypatch.setattr(generate_module, "render_cutout", lambda g, cats, **kw: seen.append(tuple(cats)) or original(g, cats, **kw))
+    # a one-category benchmark: its cut-outs are still of the shape library's other categories
+    generate_synthetic(tmp_path / "c", SynthConfig(categories=("car",), n_train=0, n_test=1, seed=3, cutout_probability=1.0),
+                       workers=1, progress=False)
+    assert seen and set(seen) == {("aeroplane", "chair", "bottle")}
+
+
+def test_occluders_go_through_the_image_formation_of_the_rest(monkeypatch):
+    """The occluders are pasted into the scene, then resized and given the camera response
+    with the clean crop: an occluder of flat grey 200 shows as the response's lut[200] in
+    the crop (not 200), with the resize's soft edges."""
+    from nemopose.data.synthetic.occlusion import OcclusionResult
+
+    def flat_grey(image, object_mask, level, rng, **kwargs):
+        occluder = np.zeros(object_mask.shape, dtype=bool)
+        ys, xs = np.nonzero(object_mask)
+        occluder[:, : (xs.min() + xs.max()) // 2] = True  # the left half of the scene
+        out = np.array(image, copy=True)
+        out[occluder] = 200
+        share = (occluder & object_mask).sum() / object_mask.sum()
+        return OcclusionResult(out, occluder, float(share), 0.0, 1)
+
+    monkeypatch.setattr(generate_module, "occlude", flat_grey)
+    config = SynthConfig(categories=("car",), n_test=1, seed=2, noise_sd=(0.0, 0.0)).resolved()
+    sample = generate_module.synthesize_sample("car", generate_module.image_rng(2, "car", "test", 0), config)
+    lut = sample.photometric.lut
+    assert lut[200] != 200  # this draw's response changes grey 200, so the test can tell
+    for level in (1, 2, 3):
+        try:
+            image, occluder, _ = generate_module._occluded_copy(sample, config, "car", "test_000000", 0, level)
+        except generate_module.OcclusionError:
+            continue  # the half does not fall in this level's band
+        inner = occluder & np.roll(occluder, 2, axis=1) & np.roll(occluder, -2, axis=1)  # away from the edge
+        assert (image[inner] == lut[200]).all()
+        # outside the occluder the crop is the clean one: same scene, window and response
+        clean = ~(occluder | np.roll(occluder, 2, axis=1) | np.roll(occluder, -2, axis=1))
+        assert np.array_equal(image[clean], sample.image[clean])
+        break
+    else:
+        pytest.fail("no level took the half-scene occluder")
+
+
+def test_a_benchmark_of_another_generator_version_is_refused(tmp_path):
+    out = tmp_path / "old"
+    generate_synthetic(out, SynthConfig(n_train=1, **dict(CONFIG, n_test=0)), workers=1, progress=False)
+    stored = json.loads((out / "synth_config.json").read_text())
+    assert stored["generator_version"] == generate_module.GENERATOR_VERSION == 2
+    assert read_manifest(out).created["generator_version"] == 2
+    del stored["generator_version"]  # as version 1 wrote it
+    (out / "synth_config.json").write_text(json.dumps(stored))
+    with pytest.raises(SynthConfigMismatch, match=r"generator version 1 .*this nemopose makes version 2"):
+        generate_synthetic(out, SynthConfig(n_train=1, **dict(CONFIG, n_test=0)), workers=1, progress=False)
