@@ -84,6 +84,14 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
     other = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu", "--seed", "5"])
     assert other.exit_code == 1 and "seed: 0 there, 5 now" in other.output and "Traceback" not in other.output
 
+    # a demo folder whose benchmark an earlier generator made (version 1 recorded no version) is not reused
+    for marker in [*(out / ".stages").glob("*.json"), out / "data" / "synth_config.json"]:
+        recorded = json.loads(marker.read_text())
+        (recorded.get("settings", recorded)).pop("generator_version", None)
+        marker.write_text(json.dumps(recorded))
+    old = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu"])
+    assert old.exit_code == 1 and "made by generator version 1" in old.output and "use a new --out folder" in old.output
+
 
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="needs a machine without CUDA")
 def test_demo_without_cuda_refuses_device_cuda_before_any_stage(tmp_path):

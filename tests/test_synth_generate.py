@@ -311,3 +311,23 @@ def test_a_benchmark_of_another_generator_version_is_refused(tmp_path):
     (out / "synth_config.json").write_text(json.dumps(stored))
     with pytest.raises(SynthConfigMismatch, match=r"generator version 1 .*this nemopose makes version 2"):
         generate_synthetic(out, SynthConfig(n_train=1, **dict(CONFIG, n_test=0)), workers=1, progress=False)
+
+
+
+def test_the_occluded_splits_of_an_older_benchmark_are_flagged_when_loaded(made, tmp_path, caplog):
+    import shutil
+
+    a, _, _ = made
+    old = tmp_path / "old"
+    shutil.copytree(a, old)
+    manifest = json.loads((old / "manifest.json").read_text())
+    assert manifest["created"]["generator_version"] == 2
+    PreparedDataset(old, CATEGORY, "test_L1", mesh_type=None)
+    assert "generator version" not in caplog.text
+    del manifest["created"]["generator_version"]  # as version 1 wrote it
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    caplog.set_level("WARNING", logger="nemopose")
+    PreparedDataset(old, CATEGORY, "test", mesh_type=None)  # the unoccluded split is the same in both versions
+    assert "generator version" not in caplog.text
+    PreparedDataset(old, CATEGORY, "test_L2", mesh_type=None)
+    assert "made by image generator version 1 (field 'created.generator_version'), this nemopose's is 2" in caplog.text

@@ -297,6 +297,7 @@ def run_demo(
 ) -> Path:
     """Run (or resume) the demo into ``out``; returns the path of ``results.md``.
     ``note`` (e.g. :data:`PRESET_NOTES`) is written under the results' heading."""
+    from .data.synthetic.generate import GENERATOR_VERSION
     from .engine.distributed import resolve_device
     from .pose import PoseConfig
 
@@ -306,8 +307,9 @@ def run_demo(
         out=out,
         data=out / "data",
         settings=settings,
-        # the fingerprint leaves out --ablations: it only adds stages, and changes none
-        stages=_Stages(out, settings.to_json(), echo),
+        # the fingerprint leaves out --ablations: it only adds stages, and changes none; it holds the benchmark
+        # generator's version, so that a folder made by another one is not reused (synth then says so)
+        stages=_Stages(out, dict(settings.to_json(), generator_version=GENERATOR_VERSION), echo),
         names=_model_names(settings.backbone),
         pose=PoseConfig(init_samples=settings.init_samples, steps=settings.pose_steps),
         device=device,

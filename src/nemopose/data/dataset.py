@@ -189,12 +189,30 @@ class PreparedDataset(torch.utils.data.Dataset):
                     self.records_file, f"record {r.id!r}: cad_index {r.cad_index} > num_subtypes {info.num_subtypes}", "cad_index", n + 1
                 )
         self._check_files_exist()
+        self._warn_of_an_older_synthetic_benchmark()
         self._warn_of_boxes_off_the_crop()
         self._meshes: dict[str, list] = {}
         self._projection = None
         if mesh_type is not None:
             self._projection = self._load_projection(cache, progress)
             self._warn_of_meshes_unlike_their_boxes()
+
+    def _warn_of_an_older_synthetic_benchmark(self) -> None:
+        """Warn when ``nemopose synth`` made this dataset with an earlier image generator,
+        whose occluded splits are not this version's (its version is in the manifest's
+        ``created.generator_version``; version 1 recorded none)."""
+        from .synthetic.generate import GENERATOR_VERSION
+
+        created = self.manifest.created if isinstance(self.manifest.created, dict) else {}
+        if created.get("tool") != "nemopose synth" or not self.split.startswith("test_L"):
+            return
+        version = created.get("generator_version", 1)
+        if version != GENERATOR_VERSION:
+            log.warning(
+                "%s: the synthetic benchmark was made by image generator version %s (field 'created.generator_version'), "
+                "this nemopose's is %s; its occluded images differ (docs/data-format.md, the synthetic benchmark), so "
+                "its results are not comparable with this version's", self.root / "manifest.json", version, GENERATOR_VERSION,
+            )
 
     def _warn_of_boxes_off_the_crop(self) -> None:
         """Warn of records whose object box does not overlap the crop: they give no

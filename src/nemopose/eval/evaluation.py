@@ -21,7 +21,10 @@ A prediction line holds the predicted pose, the ground truth and the rotation er
      "gt_subtype", "error", "error_deg"}
 
 (angles in radians, ``subtype`` 0-based; ``error`` is the geodesic rotation error;
-every field: ``docs/outputs.md``).
+every field: ``docs/outputs.md``). A line of an occluded image (one with an occluder mask
+and an object mask) also holds the occluder localisation counts of
+:func:`~nemopose.eval.occluders.occluder_counts` (``occluder_pred_px``, ``occluder_true_px``,
+``occluder_hit_px``, ``occluder_gt_clutter_px``), which the reports pool.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from typing import Sequence
 import torch
 
 from .metrics import pose_errors
+from .occluders import occluder_counts
 from .nemo import build_solver, gt_subtype, pose_settings_json
 from .reports import write_reports
 from .store import EvalError, PredictionFolder, PredictionLoop, Shard, open_splits
@@ -175,6 +179,8 @@ def _solve_batch(batch: dict, todo: dict[str, list[int]], *, trained, solver, de
     with torch.no_grad():
         features = trained.extractor(batch["image"].to(device, non_blocking=True))
     gt_sub = gt_subtype(batch["cad_index"], trained.mesh_type, len(trained.meshes), str(dataset.records_file))
+    occluded, wins_at_truth = _truth_clutter_wins(batch, features, solver, gt_sub)
+    stride = batch["image"].shape[-2] // features.shape[-2]
     for mode, keep in todo.items():
         sel = torch.tensor(keep)
         result = solver.solve(
@@ -185,7 +191,30 @@ def _solve_batch(batch: dict, todo: dict[str, list[int]], *, trained, solver, de
             subtype=gt_sub[sel] if mode == "given" else None,
         )
         part = {k: (v[sel] if isinstance(v, torch.Tensor) else [v[b] for b in keep]) for k, v in batch.items()}
-        yield mode, _rows(part, result, dataset.split, mode, trained.category, gt_sub[sel])
+        rows = _rows(part, result, dataset.split, mode, trained.category, gt_sub[sel])
+        if wins_at_truth is not None:  # occluder localisation against the true masks (eval/occluders.py)
+            counts = occluder_counts(result.occluder, part["object_mask"], part["occluder_mask"], wins_at_truth[sel], stride)
+            for row, count, has in zip(rows, counts, occluded[sel].tolist()):
+                if has:
+                    row.update(count)
+        yield mode, rows
+
+
+def _truth_clutter_wins(batch: dict, features, solver, gt_sub):
+    """``(occluded, wins)``: (B,) bool, the images with an object mask and a true occluder,
+    and (B, h, w) where the clutter model wins at each image's true pose and subtype (None
+    when no image of the batch is occluded: nothing to measure)."""
+    from ..geometry import PascalCamera
+
+    has_mask = torch.as_tensor(batch["has_object_mask"], dtype=torch.bool).reshape(-1)
+    occluded = batch["occluder_mask"].flatten(1).any(1) & has_mask
+    if not bool(occluded.any()):
+        return occluded, None
+    f64 = lambda name: batch[name].to(torch.float64)  # noqa: E731
+    truth = PascalCamera(f64("azimuth"), f64("elevation"), f64("theta"), f64("distance"), f64("principal"),
+                         f64("focal"), f64("viewport"))  # fmt: skip
+    stride = batch["image"].shape[-2] / features.shape[-2]
+    return occluded, solver.clutter_wins_at(features, truth, gt_sub, stride=stride)
 
 
 def _rows(batch: dict, result, split: str, mode: str, category: str, gt_sub: torch.Tensor) -> list[dict]:

@@ -17,7 +17,7 @@ paper's appendix) have one row per metric and a column per class plus "Mean".
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Iterable, Mapping, Sequence
 
 import torch
@@ -35,6 +35,8 @@ __all__ = [
     "category_table_markdown",
     "category_columns_markdown",
     "levels_with_data",
+    "occluder_table_markdown",
+    "OCCLUDER_FIELDS",
 ]
 
 #: Occlusion level -> split name, the columns L0-L3 of the paper's tables.
@@ -43,25 +45,37 @@ LEVEL_SPLITS = {"L0": "test", "L1": "test_L1", "L2": "test_L2", "L3": "test_L3"}
 _THRESHOLDS = {"acc_pi_6": math.pi / 6, "acc_pi_18": math.pi / 18}
 
 
+#: The occluder localisation figures of an occluded split (:mod:`nemopose.eval.occluders`).
+OCCLUDER_FIELDS = ("iou", "precision", "recall", "clutter_wins_gt", "images")
+
+
 @dataclass(frozen=True)
 class PoseMetrics:
-    """Metrics of a set of images: accuracies as fractions in [0, 1], MedErr in degrees."""
+    """Metrics of a set of images: accuracies as fractions in [0, 1], MedErr in degrees;
+    ``occluder``: for an occluded split of a model with an occluder map, its localisation
+    (:func:`nemopose.eval.occluders.pooled_occluder_metrics`: ``iou``, ``precision``,
+    ``recall``, ``clutter_wins_gt`` as fractions or None, ``images``), else None."""
 
     count: int
     acc_pi_6: float
     acc_pi_18: float
     median_error_deg: float
+    occluder: dict | None = None
 
     def to_json(self) -> dict:
-        return asdict(self)
+        out = asdict(self)
+        if self.occluder is None:
+            out.pop("occluder")
+        return out
 
     @classmethod
     def from_json(cls, values, where: str) -> "PoseMetrics":
         """The metrics of a ``metrics.json`` entry; ValueError naming ``where`` when it is
-        not an object of the four fields with numbers (null for NaN)."""
+        not an object of the four fields with numbers (null for NaN), and optionally the
+        ``occluder`` object."""
         fields = ("count", "acc_pi_6", "acc_pi_18", "median_error_deg")
-        if not isinstance(values, Mapping) or set(values) != set(fields):
-            raise ValueError(f"{where}: expected an object with the fields {', '.join(fields)}; got {values!r}")
+        if not isinstance(values, Mapping) or not set(fields) <= set(values) <= {*fields, "occluder"}:
+            raise ValueError(f"{where}: expected an object with the fields {', '.join(fields)} (and 'occluder'); got {values!r}")
         numbers = {}
         for name in fields:
             value = values[name]
@@ -70,7 +84,14 @@ class PoseMetrics:
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ValueError(f"{where}: field {name!r}: expected a number; got {value!r}")
             numbers[name] = value
-        return cls(int(numbers["count"]), float(numbers["acc_pi_6"]), float(numbers["acc_pi_18"]), float(numbers["median_error_deg"]))
+        occluder = values.get("occluder")
+        if occluder is not None and not (
+            isinstance(occluder, Mapping) and set(occluder) == set(OCCLUDER_FIELDS)
+            and all(v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)) for v in occluder.values())
+        ):
+            raise ValueError(f"{where}: field 'occluder': expected an object of {', '.join(OCCLUDER_FIELDS)}; got {occluder!r}")
+        return cls(int(numbers["count"]), float(numbers["acc_pi_6"]), float(numbers["acc_pi_18"]),
+                   float(numbers["median_error_deg"]), dict(occluder) if occluder is not None else None)
 
 
 def pose_errors(pred, gt) -> torch.Tensor:
@@ -124,17 +145,25 @@ def metrics_by_category(rows: Iterable[Mapping]) -> dict[str, dict[str, PoseMetr
     """Group prediction rows by category and split and summarise each group.
 
     Args:
-        rows: mappings with ``category``, ``split`` and ``error`` (radians).
+        rows: mappings with ``category``, ``split`` and ``error`` (radians), and for
+            occluded images the occluder counts of :func:`nemopose.eval.occluders.occluder_counts`.
     Returns:
         ``{split: {category: PoseMetrics, ..., "mean": class mean}}``.
     """
-    groups: dict[str, dict[str, list[float]]] = {}
+    from .occluders import pooled_occluder_metrics
+
+    groups: dict[str, dict[str, list[Mapping]]] = {}
     for row in rows:
-        groups.setdefault(row["split"], {}).setdefault(row["category"], []).append(float(row["error"]))
+        groups.setdefault(row["split"], {}).setdefault(row["category"], []).append(row)
     out: dict[str, dict[str, PoseMetrics]] = {}
     for split, by_cat in sorted(groups.items()):
-        table = {cat: summarize(errs) for cat, errs in sorted(by_cat.items())}
-        table["mean"] = class_mean(table.values())
+        table = {
+            cat: replace(summarize([float(r["error"]) for r in cat_rows]), occluder=pooled_occluder_metrics(cat_rows))
+            for cat, cat_rows in sorted(by_cat.items())
+        }
+        # the mean pools the occluder counts of every category (as the accuracies pool their images)
+        everything = [r for cat_rows in by_cat.values() for r in cat_rows]
+        table["mean"] = replace(class_mean(table.values()), occluder=pooled_occluder_metrics(everything))
         out[split] = table
     return out
 
@@ -161,6 +190,28 @@ def table1_markdown(models: Mapping[str, Mapping[str, PoseMetrics]], levels: Seq
             for lv in levels:
                 m = by_split.get(LEVEL_SPLITS.get(lv, lv))
                 cells.append(_cell(getattr(m, attr), percent) if m is not None and m.count else "-")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def occluder_table_markdown(models: Mapping[str, Mapping[str, PoseMetrics]], levels: Sequence[str] = ("L1", "L2", "L3")) -> str:
+    """Occluder localisation per model and occluded level: IoU, precision and recall of the
+    predicted occluder map with the truly occluded part of the object, and the share of
+    that part where the clutter model wins at the true pose (percent); "" when no model
+    has the figures (e.g. only baselines, or no occluded split)."""
+    rows = {name: by for name, by in models.items()
+            if any((m := by.get(LEVEL_SPLITS.get(lv, lv))) is not None and m.occluder for lv in levels)}
+    if not rows:
+        return ""
+    cols = (("IoU", "iou"), ("precision", "precision"), ("recall", "recall"), ("clutter wins at true pose", "clutter_wins_gt"))
+    header = ["Model"] + [f"{title} {lv}" for title, _ in cols for lv in levels]
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] + [":---:"] * (len(header) - 1)) + "|"]
+    for name, by_split in rows.items():
+        cells = [name]
+        for _, key in cols:
+            for lv in levels:
+                m = by_split.get(LEVEL_SPLITS.get(lv, lv))
+                cells.append(_cell(m.occluder[key], True) if m is not None and m.occluder else "-")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

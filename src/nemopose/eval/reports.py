@@ -24,6 +24,7 @@ from .metrics import (
     category_table_markdown,
     levels_with_data,
     metrics_by_category,
+    occluder_table_markdown,
     table1_markdown,
 )
 from .store import EvalError, prediction_files, read_json_object, read_predictions
@@ -85,6 +86,7 @@ def write_reports(out_dir, model_name: str | None = None) -> tuple[Path, Path]:
              "Class means (weighted by image count); accuracies in percent, MedErr in degrees.\n"]
     means = {m: {s: cats["mean"] for s, cats in by.items()} for m, by in metrics.items()}
     parts.append(table1_markdown(means, levels=levels_with_data(means)))
+    parts += _occluder_section(means)
     partial = _partial_rows(metrics)
     if partial:  # a class mean over fewer categories is not comparable with the others
         log.warning("%s: some rows average fewer categories than the folder holds: %s", out_dir / "table.md",
@@ -141,6 +143,7 @@ def combined_tables(folders: Sequence, *, by_category: str | None = None) -> str
     means = {m: {s: cats["mean"] for s, cats in by.items() if "mean" in cats} for m, by in models.items()}
     parts = ["Class means (weighted by image count); accuracies in percent, MedErr in degrees.\n",
              table1_markdown(means, levels=levels_with_data(means))]
+    parts += _occluder_section(means)
     partial = _partial_rows(models)
     if partial:
         parts.append("\nThese cells average fewer categories than the tables hold:\n\n"
@@ -153,6 +156,15 @@ def combined_tables(folders: Sequence, *, by_category: str | None = None) -> str
             in_split = {m: by[split] for m, by in models.items() if split in by}
             parts.append(category_columns_markdown(in_split, by_category))
     return "\n".join(parts)
+
+
+def _occluder_section(means: dict) -> list[str]:
+    """The occluder localisation table of the models that have it (``[]`` when none has)."""
+    table = occluder_table_markdown(means)
+    if not table:
+        return []
+    return ["\nOccluder localisation (percent; pixels of the predicted occluder map against the truly occluded part "
+            "of the object, pooled over the images; the last: where the clutter model wins at the true pose):\n", table]
 
 
 def _distinguishing_labels(folders: Sequence[Path]) -> dict[Path, str]:

@@ -467,3 +467,33 @@ class PoseSolver:
                 cam, self.mesh_set, mesh_index, scores, sim_index, znear=self.config.znear, backend=self.backend
             )
         return loss_from_sum(total.to(torch.float64), scores, sim_index).cpu()
+
+    def clutter_wins_at(
+        self, features: torch.Tensor, camera: PascalCamera, subtype: torch.Tensor, *, stride: float = 8.0
+    ) -> torch.Tensor:
+        """Where the clutter model explains each image's features better than the mesh
+        rendered at a given pose (``s_clu > s_obj``; off the silhouette ``s_obj = 0``), e.g.
+        at the ground-truth pose, which tells the features apart from the search.
+
+        Args:
+            features: (B, D, h, w) unit feature maps.
+            camera: B poses in crop pixels (intrinsics included), one per image.
+            subtype: (B,) 0-based mesh index per image.
+        Returns:
+            (B, h, w) bool on the CPU; all False without the clutter model.
+        """
+        features = self._check_features(features)
+        B, _, h, w = features.shape
+        if camera.batch_size != B:
+            raise SolverInputError(f"expected one pose per image ({B}); got {camera.batch_size}")
+        mesh = torch.as_tensor(subtype, device=self.device).long().reshape(-1)
+        if mesh.shape != (B,) or (B and (int(mesh.min()) < 0 or int(mesh.max()) >= self.num_meshes)):
+            raise SolverInputError(f"expected ({B},) subtype indices in [0, {self.num_meshes}); got {subtype!r}")
+        if not self.config.clutter:
+            return torch.zeros(B, h, w, dtype=torch.bool)
+        image = torch.arange(B, device=self.device)
+        scores = image_scores(features, self.banks, self.clutter, image, mesh, self.mesh_set.max_vertices)
+        cam = camera.to(self.device, self.dtype).scaled(1.0 / stride)
+        with torch.no_grad():
+            _, s_obj, _ = score_maps(cam, self.mesh_set, mesh, scores, image, znear=self.config.znear, backend=self.backend)
+        return (scores.s_clu.reshape(B, h, w) > s_obj.to(scores.s_clu)).cpu()

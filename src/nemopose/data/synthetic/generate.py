@@ -611,7 +611,7 @@ def _check_config(out: Path, config: SynthConfig) -> None:
             raise SynthConfigMismatch(
                 f"{out} holds a synthetic benchmark made by generator version {version!r} (field 'generator_version' "
                 f"of {path}); this nemopose makes version {GENERATOR_VERSION}, whose occluded images differ "
-                "(docs/synthetic-benchmark.md): use a new --out folder"
+                "(docs/data-format.md, the synthetic benchmark): use a new --out folder"
             )
         before, now = old.image_settings(), config.image_settings()
         if before != now:
