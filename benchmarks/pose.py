@@ -56,10 +56,14 @@ def scene(mesh, bank, clutter, n, seed, off_centre: bool = False):
     distance = 4.6 + 0.8 * torch.rand(n, generator=g, dtype=torch.float64)
     principal = torch.tensor([CROP[1] / 2, CROP[0] / 2], dtype=torch.float64).repeat(n, 1)
     if off_centre:
-        principal = principal + (torch.rand(n, 2, generator=g, dtype=torch.float64) * 2 - 1) * torch.tensor([64.0, 32.0])
+        principal = principal + (torch.rand(n, 2, generator=g, dtype=torch.float64) * 2 - 1) * torch.tensor(
+            [64.0, 32.0]
+        )
     camera = PascalCamera(azimuth, elevation, theta, distance, principal)
     h, w = CROP[0] // STRIDE, CROP[1] // STRIDE
-    rendered, mask = render_features(mesh.vertices.double(), mesh.faces, bank.double(), camera.scaled(1 / STRIDE), (h, w))
+    rendered, mask = render_features(
+        mesh.vertices.double(), mesh.faces, bank.double(), camera.scaled(1 / STRIDE), (h, w)
+    )
     noise = torch.randn(n, D, h, w, generator=g, dtype=torch.float64)
     background = F.normalize(1.5 * clutter[0, :, None, None].double() + 0.6 * noise, dim=1)
     features = torch.where(mask[:, None], F.normalize(rendered, dim=1), background).float()
@@ -90,11 +94,17 @@ def run(device: str, batch: int, repeats: int, steps: int, init_samples: int, tr
             torch.cuda.synchronize()
         times.append((time.perf_counter() - t0) / batch)
         R_gt = pose_to_rotation(*gt)
-        errors.extend((rotation_error(pose_to_rotation(result.azimuth, result.elevation, result.theta), R_gt) * 180 / math.pi).tolist())
+        errors.extend(
+            (
+                rotation_error(pose_to_rotation(result.azimuth, result.elevation, result.theta), R_gt) * 180 / math.pi
+            ).tolist()
+        )
         coverage.append(cov)
     return dict(
         device=device,
-        device_name=torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or platform.machine(),
+        device_name=torch.cuda.get_device_name(dev)
+        if dev.type == "cuda"
+        else platform.processor() or platform.machine(),
         batch=batch,
         seconds_per_image=round(statistics.median(times), 4),
         images_timed=batch * repeats,
@@ -111,7 +121,9 @@ def main():
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--init-samples", type=int, default=144)
     parser.add_argument(
-        "--translation", action="store_true", help="also solve the principal point (infer's setting), objects off-centre"
+        "--translation",
+        action="store_true",
+        help="also solve the principal point (infer's setting), objects off-centre",
     )
     args = parser.parse_args()
     results = []

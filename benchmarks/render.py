@@ -75,14 +75,32 @@ def main():
             fwd = time_call(lambda: forward(False), args.repeats, device)
             fwd_bwd = time_call(lambda: forward(True), args.repeats, device)
             results.append(
-                dict(batch=B, height=H, width=W, forward_ms=round(fwd, 3), forward_backward_ms=round(fwd_bwd, 3),
-                     coverage=round(coverage, 3))
+                dict(
+                    batch=B,
+                    height=H,
+                    width=W,
+                    forward_ms=round(fwd, 3),
+                    forward_backward_ms=round(fwd_bwd, 3),
+                    coverage=round(coverage, 3),
+                )
             )
-    print(json.dumps(dict(
-        benchmark="render", backend=args.backend, device=str(device), torch_threads=torch.get_num_threads(),
-        machine=platform.machine(), processor=platform.processor(), vertices=mesh.num_vertices,
-        faces=mesh.num_faces, feature_dim=128, results=results,
-    ), indent=1))
+    print(
+        json.dumps(
+            dict(
+                benchmark="render",
+                backend=args.backend,
+                device=str(device),
+                torch_threads=torch.get_num_threads(),
+                machine=platform.machine(),
+                processor=platform.processor(),
+                vertices=mesh.num_vertices,
+                faces=mesh.num_faces,
+                feature_dim=128,
+                results=results,
+            ),
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

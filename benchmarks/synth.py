@@ -27,7 +27,9 @@ def main():
     parser.add_argument("--train", type=int, default=100, help="training images to make")
     parser.add_argument("--test", type=int, default=20, help="test images to make (each with L1-L3 copies)")
     parser.add_argument("--workers", type=int, default=2, help="rendering processes")
-    parser.add_argument("--cpu", type=int, default=30, help="training images for the single-process CPU-time measurement")
+    parser.add_argument(
+        "--cpu", type=int, default=30, help="training images for the single-process CPU-time measurement"
+    )
     args = parser.parse_args()
 
     from nemopose.data.synthetic.generate import SynthConfig, generate_synthetic
@@ -42,7 +44,9 @@ def main():
     }
     with tempfile.TemporaryDirectory() as tmp:
         # Warm-up: numba kernels loaded from cache, prototypes built (not timed).
-        generate_synthetic(Path(tmp) / "warm", SynthConfig(categories=("car",), n_train=1, n_test=0), workers=1, progress=False)
+        generate_synthetic(
+            Path(tmp) / "warm", SynthConfig(categories=("car",), n_train=1, n_test=0), workers=1, progress=False
+        )
         # CPU time per image in one single-threaded process: independent of what else runs
         # on the machine; 2 / cpu_seconds is the rate two free cores reach.
         import numba
@@ -52,18 +56,33 @@ def main():
         torch.set_num_threads(1)
         numba.set_num_threads(1)
         c0 = time.process_time()
-        generate_synthetic(Path(tmp) / "cpu", SynthConfig(categories=("car",), n_train=args.cpu, n_test=0, seed=1), workers=1, progress=False)
+        generate_synthetic(
+            Path(tmp) / "cpu",
+            SynthConfig(categories=("car",), n_train=args.cpu, n_test=0, seed=1),
+            workers=1,
+            progress=False,
+        )
         cpu_per_image = (time.process_time() - c0) / args.cpu
         torch.set_num_threads(threads[0])
         numba.set_num_threads(threads[1])
         t0 = time.perf_counter()
         r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-        generate_synthetic(Path(tmp) / "train", SynthConfig(categories=("car",), n_train=args.train, n_test=0), workers=args.workers, progress=False)
+        generate_synthetic(
+            Path(tmp) / "train",
+            SynthConfig(categories=("car",), n_train=args.train, n_test=0),
+            workers=args.workers,
+            progress=False,
+        )
         t_train = time.perf_counter() - t0
         r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
         worker_cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
         t0 = time.perf_counter()
-        generate_synthetic(Path(tmp) / "test", SynthConfig(categories=("car",), n_train=0, n_test=args.test), workers=args.workers, progress=False)
+        generate_synthetic(
+            Path(tmp) / "test",
+            SynthConfig(categories=("car",), n_train=0, n_test=args.test),
+            workers=args.workers,
+            progress=False,
+        )
         t_test = time.perf_counter() - t0
     train_rate = args.train / t_train if args.train else None
     test_rate = 4 * args.test / t_test if args.test else None
@@ -76,7 +95,9 @@ def main():
         test_images_per_s=round(test_rate, 2) if test_rate else None,
         seconds_per_1000_train_images=round(1000 / train_rate, 1) if train_rate else None,
         cpu_seconds_per_train_image=round(cpu_per_image, 4),
-        worker_cpu_seconds_per_train_image=round(worker_cpu / args.train, 4) if args.train and args.workers > 1 else None,
+        worker_cpu_seconds_per_train_image=round(worker_cpu / args.train, 4)
+        if args.train and args.workers > 1
+        else None,
         two_free_cores_images_per_s=round(2 / cpu_per_image, 2),
         target_images_per_s=round(1000 / 120, 2),
         note="wall times include starting the worker processes and suffer from other load on the machine; "

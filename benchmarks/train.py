@@ -137,7 +137,11 @@ def main():
     results = []
     with tempfile.TemporaryDirectory() as data_dir:
         root = write_toy_dataset(
-            data_dir, max(8, args.batch_size * (args.steps + 1)), crop_size=args.crop, num_subtypes=2, target_vertices=args.vertices
+            data_dir,
+            max(8, args.batch_size * (args.steps + 1)),
+            crop_size=args.crop,
+            num_subtypes=2,
+            target_vertices=args.vertices,
         )
         for name in args.backbones.split(","):
             results.append(bench_backbone(name.strip(), root, args))

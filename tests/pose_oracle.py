@@ -63,8 +63,13 @@ def oracle_model(root) -> TrainedNeMo:
         s = record.cad_index - 1
         f64 = lambda v: torch.tensor([v], dtype=torch.float64)  # noqa: E731
         camera = PascalCamera(
-            f64(record.azimuth), f64(record.elevation), f64(record.theta), f64(record.distance),
-            torch.tensor([record.principal], dtype=torch.float64), f64(record.focal), f64(record.viewport),
+            f64(record.azimuth),
+            f64(record.elevation),
+            f64(record.theta),
+            f64(record.distance),
+            torch.tensor([record.principal], dtype=torch.float64),
+            f64(record.focal),
+            f64(record.viewport),
         ).scaled(1 / 8)
         vbank = bank.vertex_bank(s).double()
         rendered, mask = render_features(meshes[s].vertices.double(), meshes[s].faces, vbank, camera, (H // 8, W // 8))
@@ -72,6 +77,13 @@ def oracle_model(root) -> TrainedNeMo:
         background = F.normalize(1.5 * clutter[None, :, None, None].double() + 0.6 * noise, dim=1)
         table[_key(sample["image"])] = torch.where(mask[:, None], F.normalize(rendered, dim=1), background)[0].float()
     return TrainedNeMo(
-        extractor=OracleExtractor(table), mesh_model=bank, meshes=meshes, mesh_type="multi_cuboid", category="box",
-        crop_size=(H, W), config=None, step=7, path="oracle",
+        extractor=OracleExtractor(table),
+        mesh_model=bank,
+        meshes=meshes,
+        mesh_type="multi_cuboid",
+        category="box",
+        crop_size=(H, W),
+        config=None,
+        step=7,
+        path="oracle",
     )

@@ -156,7 +156,9 @@ def write_cad(folder_off, mat_path, name: str, meshes: list[Mesh]) -> None:
         scipy.io.savemat(mat_path, {name: array})
 
 
-def write_occlusion_npz(path, occluder_mask, object_mask=None, image_size_hw=None, source="x.JPEG", category="car") -> Path:
+def write_occlusion_npz(
+    path, occluder_mask, object_mask=None, image_size_hw=None, source="x.JPEG", category="car"
+) -> Path:
     """An OccludedPASCAL3D+ annotation (``box`` layout ``[y0, y1, x0, x1, img_h, img_w]``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -201,4 +203,3 @@ def corrupt_middle(path, length: int = 16) -> Path:
     data[middle : middle + length] = b"\xff" * length
     path.write_bytes(bytes(data))
     return path
-

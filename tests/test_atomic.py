@@ -43,8 +43,7 @@ def test_importing_reads_the_real_umask_and_leaves_it_as_it_was():
     import subprocess
     import sys
 
-    code = ("import os; os.umask(0o027); import nemopose.atomic as a; "
-            "print(oct(a._UMASK_AT_IMPORT), oct(os.umask(0)))")
+    code = "import os; os.umask(0o027); import nemopose.atomic as a; print(oct(a._UMASK_AT_IMPORT), oct(os.umask(0)))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == ["0o27", "0o27"]
 

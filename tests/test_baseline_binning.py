@@ -42,7 +42,19 @@ def test_centres_are_in_the_geometry_ranges():
 
 def test_hand_worked_bin_indices_and_wrap_around():
     az = BINS.azimuth
-    cases = {0.0: 0, 7.4: 0, 7.6: 1, 22.4: 1, 352.6: 0, 352.4: 23, 359.99: 0, 360.0: 0, -0.01: 0, -7.6: 23, 720.0 + 16: 1}
+    cases = {
+        0.0: 0,
+        7.4: 0,
+        7.6: 1,
+        22.4: 1,
+        352.6: 0,
+        352.4: 23,
+        359.99: 0,
+        360.0: 0,
+        -0.01: 0,
+        -7.6: 23,
+        720.0 + 16: 1,
+    }
     for deg, k in cases.items():
         assert int(az.index(torch.tensor(deg * DEG))) == k, deg
     th = BINS.theta
@@ -165,7 +177,10 @@ def test_pose_labels_and_decoded_poses_agree_with_the_rotation_metric():
     th = (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * 0.8
     labels = BINS.labels(az, el, th)
     assert labels.shape == (n, 3) and labels.dtype == torch.int64
-    logits = {name: torch.nn.functional.one_hot(labels[:, i], bins.count).double() * 30 for i, (name, bins) in enumerate(BINS.items())}
+    logits = {
+        name: torch.nn.functional.one_hot(labels[:, i], bins.count).double() * 30
+        for i, (name, bins) in enumerate(BINS.items())
+    }
     decoded = BINS.decode(logits, "none")
     # each angle is off by at most half a bin (7.5 deg), so the rotation is off by at most ~3 x 7.5 deg
     errors = pose_errors(decoded, (az, el, th))

@@ -13,8 +13,8 @@ import subprocess
 import sys
 
 import pytest
-from ddp_checks import assert_same_adam_moments, assert_same_weights, free_port
 
+from ddp_checks import assert_same_adam_moments, assert_same_weights, free_port
 from nemopose.baseline.checkpoint import load_baseline_checkpoint
 from nemopose.baseline.config import BaselineConfig
 from nemopose.baseline.train import train_baseline
@@ -25,7 +25,9 @@ LR = 1e-3
 
 
 def test_two_gloo_processes_equal_a_single_process_step(tmp_path):
-    root = write_toy_dataset(tmp_path / "toy", 8, crop_size=(32, 64), category="box", num_subtypes=1, target_vertices=30)
+    root = write_toy_dataset(
+        tmp_path / "toy", 8, crop_size=(32, 64), category="box", num_subtypes=1, target_vertices=30
+    )
     common = ["--mode", "specific", "--category", "box", "--backbone", "resnet18", "--pretrained", "none"]
     common += ["--batch-size", "4", "--max-steps", "1", "--lr", str(LR), "--augment", "photometric", "--device", "cpu"]
     common += ["--num-workers", "0", "--log-every", "1", "--no-progress"]
@@ -38,8 +40,19 @@ def test_two_gloo_processes_equal_a_single_process_step(tmp_path):
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
 
     config = BaselineConfig(
-        data=str(root), mode="specific", categories=("box",), backbone="resnet18", pretrained="none", batch_size=4,
-        max_steps=1, lr=LR, augment="photometric", device="cpu", num_workers=0, log_every=1, progress=False,
+        data=str(root),
+        mode="specific",
+        categories=("box",),
+        backbone="resnet18",
+        pretrained="none",
+        batch_size=4,
+        max_steps=1,
+        lr=LR,
+        augment="photometric",
+        device="cpu",
+        num_workers=0,
+        log_every=1,
+        progress=False,
     )
     train_baseline(config, tmp_path / "single" / "box")
 

@@ -66,7 +66,9 @@ def test_classifier_scores_three_heads_and_normalises_inside():
     assert {k: tuple(v.shape) for k, v in out.items()} == {"azimuth": (2, 24), "elevation": (2, 12), "theta": (2, 6)}
     assert all(torch.isfinite(v).all() for v in out.values())
     # the ImageNet normalisation is inside: feeding the normalised image through the trunk directly
-    x = (images - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)) / torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    x = (images - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)) / torch.tensor([0.229, 0.224, 0.225]).view(
+        1, 3, 1, 1
+    )
     pooled = net.trunk(x).mean(dim=(2, 3))
     assert torch.allclose(net.azimuth(pooled), out["azimuth"], atol=1e-5)
     # each sample is scored independently in eval mode (no batch coupling)
@@ -85,7 +87,9 @@ def test_missing_imagenet_weights_raise_a_clear_error(monkeypatch):
 
 
 def test_config_validation_and_json_round_trip(tmp_path):
-    cfg = BaselineConfig(data="d", mode="general", categories=("a", "b"), backbone="resnet18", lr_milestones=(3, 7), input_scale=1)
+    cfg = BaselineConfig(
+        data="d", mode="general", categories=("a", "b"), backbone="resnet18", lr_milestones=(3, 7), input_scale=1
+    )
     assert isinstance(cfg.input_scale, float)
     save_baseline_config(cfg, tmp_path)
     assert load_baseline_config(tmp_path) == cfg
@@ -116,7 +120,9 @@ def test_checkpoint_errors_name_the_file(tmp_path):
     torn.write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="torn.pt: not a checkpoint file"):
         load_baseline(torn)
-    partial = save_checkpoint(tmp_path / "partial.pt", {"format": "nemopose-baseline-checkpoint", "version": 1, "config": {}})
+    partial = save_checkpoint(
+        tmp_path / "partial.pt", {"format": "nemopose-baseline-checkpoint", "version": 1, "config": {}}
+    )
     with pytest.raises(CheckpointError, match="lacks field 'mode'"):
         load_baseline(partial)
     # find_runs: run folders inside an output folder, in name order

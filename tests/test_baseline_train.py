@@ -11,6 +11,7 @@ import torch
 from click.testing import CliRunner
 
 import nemopose.baseline.train as train_module
+from nemopose.baseline.binning import PoseBins
 from nemopose.baseline.checkpoint import find_runs, load_baseline, load_baseline_checkpoint
 from nemopose.baseline.config import BaselineConfig, load_baseline_config
 from nemopose.baseline.evaluate import evaluate_baseline
@@ -19,7 +20,6 @@ from nemopose.baseline.train import train_baseline
 from nemopose.cli import main
 from nemopose.data import PreparedDataset
 from nemopose.data.format import Manifest, read_manifest, read_records, records_path, write_manifest, write_records
-from nemopose.baseline.binning import PoseBins
 from nemopose.engine.checkpoint import CheckpointError, list_checkpoints, save_checkpoint
 from nemopose.engine.config import ConfigError
 from nemopose.engine.toydata import write_toy_dataset
@@ -48,8 +48,20 @@ def toy(tmp_path_factory):
 
 def tiny(root, **over) -> BaselineConfig:
     values = dict(
-        data=str(root), mode="specific", categories=("box",), backbone="resnet18", pretrained="none", batch_size=2, epochs=50,
-        lr=1e-3, num_workers=0, device="cpu", progress=False, log_every=1, checkpoint_every=0, checkpoint_epochs=1,
+        data=str(root),
+        mode="specific",
+        categories=("box",),
+        backbone="resnet18",
+        pretrained="none",
+        batch_size=2,
+        epochs=50,
+        lr=1e-3,
+        num_workers=0,
+        device="cpu",
+        progress=False,
+        log_every=1,
+        checkpoint_every=0,
+        checkpoint_epochs=1,
     )
     values.update(over)
     return BaselineConfig(**values)
@@ -74,7 +86,18 @@ def read_metrics(run):
 def specific_runs(toy, tmp_path_factory):
     """``baseline train --mode specific`` over both categories, two steps each (CLI)."""
     out = tmp_path_factory.mktemp("specific")
-    args = ["baseline", "train", "--data", str(toy), "--mode", "specific", "--category", "box,wide", "--backbone", "resnet18"]
+    args = [
+        "baseline",
+        "train",
+        "--data",
+        str(toy),
+        "--mode",
+        "specific",
+        "--category",
+        "box,wide",
+        "--backbone",
+        "resnet18",
+    ]
     args += ["--pretrained", "none", "--out", str(out), "--max-steps", "2", "--batch-size", "2", "--device", "cpu"]
     args += ["--num-workers", "1", "--log-every", "1", "--no-progress", "--deterministic"]
     steps_deterministic = []
@@ -100,7 +123,13 @@ def test_cli_smoke_run_of_two_iterations_writes_a_complete_run(specific_runs):
     for cat in SIZES:
         run = out / cat
         config = load_baseline_config(run)
-        assert (config.mode, config.categories, config.backbone, config.max_steps, config.batch_size) == ("specific", (cat,), "resnet18", 2, 2)
+        assert (config.mode, config.categories, config.backbone, config.max_steps, config.batch_size) == (
+            "specific",
+            (cat,),
+            "resnet18",
+            2,
+            2,
+        )
         assert config.deterministic  # --deterministic (held during the steps: the fixture checks)
         metrics = read_metrics(run)
         assert [m["step"] for m in metrics] == [1, 2]
@@ -136,9 +165,43 @@ def general_runs(toy, tmp_path_factory):
     straight (CLI), and 2 steps + resume to 4 (library)."""
     root = tmp_path_factory.mktemp("general")
     straight, split = root / "straight", root / "split"
-    args = ["baseline", "train", "--data", str(toy), "--mode", "general", "--category", "box,wide", "--backbone", "resnet18"]
-    args += ["--pretrained", "none", "--out", str(straight), "--max-steps", "4", "--batch-size", "4", "--device", "cpu", "--lr", "1e-3"]
-    args += ["--num-workers", "0", "--no-progress", "--augment", "photometric", "--lr-schedule", "cosine", "--epochs", "3"]
+    args = [
+        "baseline",
+        "train",
+        "--data",
+        str(toy),
+        "--mode",
+        "general",
+        "--category",
+        "box,wide",
+        "--backbone",
+        "resnet18",
+    ]
+    args += [
+        "--pretrained",
+        "none",
+        "--out",
+        str(straight),
+        "--max-steps",
+        "4",
+        "--batch-size",
+        "4",
+        "--device",
+        "cpu",
+        "--lr",
+        "1e-3",
+    ]
+    args += [
+        "--num-workers",
+        "0",
+        "--no-progress",
+        "--augment",
+        "photometric",
+        "--lr-schedule",
+        "cosine",
+        "--epochs",
+        "3",
+    ]
     args += ["--log-every", "1", "--checkpoint-every", "0", "--input-scale", "1", "--occluder-patches", "0.5"]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
@@ -242,14 +305,23 @@ def test_evaluate_writes_predictions_and_metrics_and_resumes(toy, general_runs, 
                 assert 0 <= row["azimuth"] < 2 * math.pi and -math.pi / 2 <= row["elevation"] <= math.pi / 2
                 assert -math.pi < row["theta"] <= math.pi
                 assert 0 <= row["error"] <= math.pi and row["error_deg"] == pytest.approx(math.degrees(row["error"]))
-                assert row["gt_azimuth"] == pytest.approx(rec.azimuth) and row["gt_bins"] == model.bins.labels(
-                    torch.tensor([rec.azimuth]), torch.tensor([rec.elevation]), torch.tensor([rec.theta])
-                )[0].tolist()
+                assert (
+                    row["gt_azimuth"] == pytest.approx(rec.azimuth)
+                    and row["gt_bins"]
+                    == model.bins.labels(
+                        torch.tensor([rec.azimuth]), torch.tensor([rec.elevation]), torch.tensor([rec.theta])
+                    )[0].tolist()
+                )
                 # bin centres: the predicted angles are exactly the centres of the predicted bins
                 assert row["azimuth"] == pytest.approx(float(model.bins.azimuth.centre(torch.tensor(row["bins"][0]))))
                 assert all(0 < c <= 1 for c in row["confidence"])
         settings = json.loads((out / "predictions" / cat / "settings.json").read_text())
-        assert settings["model"] == "Res18-General" and settings["refine"] == "none" and settings["device"] == "cpu" and len(settings["weights_sha256"]) == 64
+        assert (
+            settings["model"] == "Res18-General"
+            and settings["refine"] == "none"
+            and settings["device"] == "cpu"
+            and len(settings["weights_sha256"]) == 64
+        )
     metrics = json.loads((out / "metrics.json").read_text())
     table = metrics["Res18-General"]
     for split in ("test", "test_L1"):
@@ -265,16 +337,31 @@ def test_evaluate_writes_predictions_and_metrics_and_resumes(toy, general_runs, 
     path.write_text("\n".join(lines[:2]) + "\n")
     again = CliRunner().invoke(main, args)
     assert again.exit_code == 0, again.output
-    assert "wide test: predicted 2, already done 2" in again.output and "box test: predicted 0, already done 4" in again.output
+    assert (
+        "wide test: predicted 2, already done 2" in again.output
+        and "box test: predicted 0, already done 4" in again.output
+    )
     # the same rows again (up to float noise: the refilled images ran in a smaller batch)
     assert_rows_close(read_predictions(path), [json.loads(line) for line in lines])
     again_metrics = json.loads((out / "metrics.json").read_text())
-    assert again_metrics["Res18-General"]["test"]["wide"] == pytest.approx(metrics["Res18-General"]["test"]["wide"], abs=1e-6)
+    assert again_metrics["Res18-General"]["test"]["wide"] == pytest.approx(
+        metrics["Res18-General"]["test"]["wide"], abs=1e-6
+    )
 
     # other decoding into the same folder is refused; into its own folder it works
     soft = CliRunner().invoke(main, args + ["--refine", "soft"])
     assert soft.exit_code != 0 and "other settings" in soft.output and "refine" in soft.output
-    summary = evaluate_baseline(general_run, toy, tmp_path / "soft", splits=("test",), refine="soft", categories=["wide"], device="cpu", num_workers=0, progress=False)
+    summary = evaluate_baseline(
+        general_run,
+        toy,
+        tmp_path / "soft",
+        splits=("test",),
+        refine="soft",
+        categories=["wide"],
+        device="cpu",
+        num_workers=0,
+        progress=False,
+    )
     assert summary.solved == {"wide test": 4}
     soft_rows = read_predictions(tmp_path / "soft" / "predictions" / "wide" / "test.classify.jsonl")
     hard_rows = read_predictions(path)
@@ -288,20 +375,26 @@ def test_evaluate_writes_predictions_and_metrics_and_resumes(toy, general_runs, 
 
 def test_evaluate_specific_runs_of_an_output_folder(toy, specific_runs, tmp_path):
     out = specific_runs[0]
-    summary = evaluate_baseline(out, toy, tmp_path / "eval", splits=("test",), device="cpu", num_workers=0, progress=False)
+    summary = evaluate_baseline(
+        out, toy, tmp_path / "eval", splits=("test",), device="cpu", num_workers=0, progress=False
+    )
     assert summary.solved == {"box test": 4, "wide test": 4}
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert metrics["Res18-Specific"]["test"]["mean"]["count"] == 8
     # a damaged checkpoint names the file and field
     state = {k: v for k, v in load_baseline_checkpoint(out / "box").items() if k != "path"}
-    bad = save_checkpoint(tmp_path / "bad.pt", {**state, "bins": {**state["bins"], "azimuth": {**state["bins"]["azimuth"], "count": 0}}})
+    bad = save_checkpoint(
+        tmp_path / "bad.pt", {**state, "bins": {**state["bins"], "azimuth": {**state["bins"]["azimuth"], "count": 0}}}
+    )
     with pytest.raises(CheckpointError, match="bad.pt, field bins.azimuth: bin count"):
         load_baseline(bad)
     other = save_checkpoint(tmp_path / "other.pt", {**state, "bins": PoseBins.default(12, 12, 24).to_json()})
     with pytest.raises(CheckpointError, match="other.pt: weights do not fit"):
         load_baseline(other)
     with pytest.raises(EvalError, match="knows category 'bus'"):
-        evaluate_baseline(out, toy, tmp_path / "eval2", splits=("test",), categories=["bus"], device="cpu", progress=False)
+        evaluate_baseline(
+            out, toy, tmp_path / "eval2", splits=("test",), categories=["bus"], device="cpu", progress=False
+        )
     with pytest.raises(EvalError, match="test_L3"):
         evaluate_baseline(out, toy, tmp_path / "eval3", splits=("test_L3",), device="cpu", progress=False)
     # every category's splits are opened before any is predicted
@@ -312,17 +405,42 @@ def test_evaluate_specific_runs_of_an_output_folder(toy, specific_runs, tmp_path
     other = shutil.copytree(toy, tmp_path / "other")
     records = read_records(records_path(other, "wide", "test"))
     write_records(records_path(other, "wide", "test"), records[::-1])
-    with pytest.raises(EvalError, match=r"wide.data\.json: the 'test' predictions in this folder were made from other records"):
+    with pytest.raises(
+        EvalError, match=r"wide.data\.json: the 'test' predictions in this folder were made from other records"
+    ):
         evaluate_baseline(out, other, tmp_path / "eval", splits=("test",), device="cpu", num_workers=0, progress=False)
 
 
 def test_cli_errors_are_clear(toy, tmp_path):
-    args = ["baseline", "train", "--data", str(toy), "--mode", "specific", "--category", "bus", "--backbone", "resnet18"]
-    args += ["--pretrained", "none", "--out", str(tmp_path / "x"), "--max-steps", "1", "--device", "cpu", "--no-progress"]
+    args = [
+        "baseline",
+        "train",
+        "--data",
+        str(toy),
+        "--mode",
+        "specific",
+        "--category",
+        "bus",
+        "--backbone",
+        "resnet18",
+    ]
+    args += [
+        "--pretrained",
+        "none",
+        "--out",
+        str(tmp_path / "x"),
+        "--max-steps",
+        "1",
+        "--device",
+        "cpu",
+        "--no-progress",
+    ]
     result = CliRunner().invoke(main, args)
     assert result.exit_code != 0 and "manifest.json" in result.output and "bus" in result.output
     assert "Traceback" not in result.output
-    result = CliRunner().invoke(main, ["baseline", "evaluate", "--checkpoint", str(tmp_path), "--data", str(toy), "--out", str(tmp_path / "o")])
+    result = CliRunner().invoke(
+        main, ["baseline", "evaluate", "--checkpoint", str(tmp_path), "--data", str(toy), "--out", str(tmp_path / "o")]
+    )
     assert result.exit_code != 0 and "no checkpoint" in result.output
     small = [a if a != "bus" else "box" for a in args] + ["--input-scale", "0.01"]
     result = CliRunner().invoke(main, small)

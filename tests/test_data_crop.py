@@ -90,11 +90,16 @@ def test_crop_camera_projects_like_the_cropped_original():
         theta=torch.tensor([-0.1], dtype=torch.float64),
         distance=torch.tensor([6.5], dtype=torch.float64),
     )
-    original = PascalCamera(**pose, principal=torch.tensor([[210.0, 140.0]], dtype=torch.float64), focal=1.0, viewport=3000.0)
+    original = PascalCamera(
+        **pose, principal=torch.tensor([[210.0, 140.0]], dtype=torch.float64), focal=1.0, viewport=3000.0
+    )
     rate = resize_rate(6.5)
     window = crop_window((300, 420), (210.0, 140.0), rate, (256, 672))
     cropped = PascalCamera(
-        **pose, principal=torch.tensor([window.principal_crop], dtype=torch.float64), focal=window.crop_focal(1.0), viewport=3000.0
+        **pose,
+        principal=torch.tensor([window.principal_crop], dtype=torch.float64),
+        focal=window.crop_focal(1.0),
+        viewport=3000.0,
     )
     expected = window.to_crop(original.to_pixels(points)[0, :, :2].numpy())
     np.testing.assert_allclose(cropped.to_pixels(points)[0, :, :2].numpy(), expected, atol=1e-9)

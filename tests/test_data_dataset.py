@@ -66,7 +66,9 @@ def root(tmp_path):
     write_records(tmp_path / "box" / "train" / "records.jsonl", records)
     write_manifest(
         tmp_path,
-        Manifest(categories={"box": CategoryInfo(crop_size=(H, W), num_subtypes=2, meshes=counts, splits={"train": 3})}),
+        Manifest(
+            categories={"box": CategoryInfo(crop_size=(H, W), num_subtypes=2, meshes=counts, splits={"train": 3})}
+        ),
     )
     return tmp_path
 
@@ -85,7 +87,14 @@ def test_samples_carry_the_record_fields_and_files(root):
     mask = np.asarray(Image.open(root / "box" / "train" / "masks" / "r1_object.png")) > 0
     assert s["has_object_mask"] is True and torch.equal(s["object_mask"], torch.from_numpy(mask))
     assert s["occluder_mask"].dtype == torch.bool and not s["occluder_mask"].any()
-    assert (s["azimuth"], s["elevation"], s["viewport"], s["cad_index"], s["level"], s["occlusion"]) == (0.4, 0.3, VIEWPORT, 2, 0, 0.0)
+    assert (s["azimuth"], s["elevation"], s["viewport"], s["cad_index"], s["level"], s["occlusion"]) == (
+        0.4,
+        0.3,
+        VIEWPORT,
+        2,
+        0,
+        0.0,
+    )
     assert s["principal"].tolist() == [W / 2, H / 2] and s["box"].tolist() == [0.0, 0.0, W, H]
     assert s["mesh_index"] == 1
     assert len(ds.meshes("cad")) == 2 and len(ds.meshes("single_cuboid")) == 1
@@ -98,7 +107,14 @@ def test_vertices_2d_match_the_toolkit_projection(root):
             s = ds[i]
             mesh = ds.meshes()[s["mesh_index"]]
             expected = project_points(
-                mesh.vertices.double(), s["azimuth"], s["elevation"], s["theta"], s["distance"], s["principal"].double(), s["focal"], s["viewport"]
+                mesh.vertices.double(),
+                s["azimuth"],
+                s["elevation"],
+                s["theta"],
+                s["distance"],
+                s["principal"].double(),
+                s["focal"],
+                s["viewport"],
             )
             np.testing.assert_allclose(s["vertices_2d"].numpy(), expected.numpy(), atol=1e-3)
         assert ds[1]["mesh_index"] == (0 if mesh_type == "single_cuboid" else 1)
@@ -178,7 +194,7 @@ def test_collate_pads_vertices_and_works_with_a_dataloader(root):
     assert batch["vertices_2d"].shape == (3, vmax, 2) and batch["visible"].shape == (3, vmax)
     assert batch["num_vertices"].tolist() == counts
     for k in range(3):
-        assert not batch["visible"][k, counts[k]:].any()
+        assert not batch["visible"][k, counts[k] :].any()
         assert torch.equal(batch["vertices_2d"][k, : counts[k]], ds[k]["vertices_2d"])
     assert batch["id"] == ["r0", "r1", "r2"] and batch["cad_index"].tolist() == [1, 2, 1]
     assert batch["azimuth"].dtype == torch.float32 and batch["has_object_mask"].dtype == torch.bool
@@ -199,7 +215,9 @@ def test_errors_name_the_file_and_field(root, caplog):
     # a split whose files are missing is refused when it is opened, naming the first
     (root / "box" / "train" / "images" / "r1.png").unlink()
     (root / "box" / "train" / "images" / "r2.png").unlink()
-    with pytest.raises(PreparedFormatError, match=r"records.jsonl, line 2, field 'image'.*r1.png does not exist \(and 1 more"):
+    with pytest.raises(
+        PreparedFormatError, match=r"records.jsonl, line 2, field 'image'.*r1.png does not exist \(and 1 more"
+    ):
         PreparedDataset(root, "box", "train", mesh_type=None)
     write_records(root / "box" / "train" / "records.jsonl", [record("r0", cad_index=3)])
     with pytest.raises(PreparedFormatError, match="cad_index 3 > num_subtypes 2"):
@@ -239,8 +257,11 @@ def test_file_errors_survive_pickling():
     from nemopose.data.prepare.annotation import AnnotationError
     from nemopose.data.prepare.common import PrepareError
 
-    for err in (PreparedFormatError("a/records.jsonl", "bad", "box", line=3), AnnotationError("x.mat", "no field", "objects(1).bbox"),
-                PrepareError("root/Images", "missing", reason="missing_image")):
+    for err in (
+        PreparedFormatError("a/records.jsonl", "bad", "box", line=3),
+        AnnotationError("x.mat", "no field", "objects(1).bbox"),
+        PrepareError("root/Images", "missing", reason="missing_image"),
+    ):
         back = pickle.loads(pickle.dumps(err))
         assert type(back) is type(err) and str(back) == str(err)
 
@@ -280,14 +301,19 @@ def test_meshes_in_other_units_than_the_distance_are_warned_of(root, tmp_path, c
     assert "unlike the object box" not in caplog.text  # the real thing projects onto its boxes
     path_of = lambda copy: copy / "box" / "train" / "records.jsonl"  # noqa: E731
     records = read_records(path_of(root))
-    for name, change in (("mm", lambda r: replace(r, distance=r.distance / 1000)),  # the mesh 1000 times too large
-                         ("focal", lambda r: replace(r, focal=1e-300))):
+    for name, change in (
+        ("mm", lambda r: replace(r, distance=r.distance / 1000)),  # the mesh 1000 times too large
+        ("focal", lambda r: replace(r, focal=1e-300)),
+    ):
         copy = shutil.copytree(root, tmp_path / name)
         write_records(path_of(copy), [change(r) for r in records])
         caplog.clear()
         PreparedDataset(copy, "box", "train", mesh_type="multi_cuboid", cache=False)
-        assert f"for {len(records)} of {len(records)} records the multi_cuboid mesh, projected with the record's camera, is " \
-               "unlike the object box (median size ratio" in caplog.text, caplog.text
+        assert (
+            f"for {len(records)} of {len(records)} records the multi_cuboid mesh, projected with the record's "
+            f"camera, is "
+            "unlike the object box (median size ratio" in caplog.text
+        ), caplog.text
         assert "is the mesh in other units than the distance" in caplog.text
     # a minority (objects cut off by the image edge) is normal
     copy = shutil.copytree(root, tmp_path / "few")

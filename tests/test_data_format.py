@@ -97,9 +97,13 @@ def test_invalid_json_duplicate_ids_and_missing_files(tmp_path):
     with pytest.raises(PreparedFormatError, match="line 2.*not valid JSON"):
         read_records(path)
     path.write_bytes(json.dumps(make_record().to_json()).encode() + b"\n\xff\xfe\n")  # not UTF-8
-    with pytest.raises(PreparedFormatError, match=r"records.jsonl, line 2: not UTF-8 text \(invalid start byte at byte 0\)"):
+    with pytest.raises(
+        PreparedFormatError, match=r"records.jsonl, line 2: not UTF-8 text \(invalid start byte at byte 0\)"
+    ):
         read_records(path)
-    path.write_bytes(b"\xef\xbb\xbf" + json.dumps(make_record().to_json()).encode() + b"\n")  # a BOM, as Windows editors write
+    path.write_bytes(
+        b"\xef\xbb\xbf" + json.dumps(make_record().to_json()).encode() + b"\n"
+    )  # a BOM, as Windows editors write
     assert [r.id for r in read_records(path)] == ["a"]
     path.write_text(json.dumps(make_record().to_json()) + "\n\n" + json.dumps(make_record().to_json()) + "\n")
     with pytest.raises(PreparedFormatError, match="duplicate id 'a'"):
@@ -111,7 +115,9 @@ def test_invalid_json_duplicate_ids_and_missing_files(tmp_path):
 def manifest() -> Manifest:
     return Manifest(
         categories={
-            "car": CategoryInfo(crop_size=(256, 672), num_subtypes=3, meshes={"cad": 3, "single_cuboid": 1}, splits={"train": 4}),
+            "car": CategoryInfo(
+                crop_size=(256, 672), num_subtypes=3, meshes={"cad": 3, "single_cuboid": 1}, splits={"train": 4}
+            ),
         },
         created={"tool": "test"},
     )
@@ -135,8 +141,16 @@ def test_manifest_round_trip(tmp_path):
         (lambda m: m["categories"]["car"].update(num_subtypes=0), "categories.car.num_subtypes", "positive"),
         (lambda m: m["categories"]["car"]["meshes"].update(sphere=1), "categories.car.meshes", "unknown mesh types"),
         (lambda m: m.update(categories={}), "categories", "non-empty"),
-        (lambda m: m["categories"]["car"]["meshes"].update(cad=2), "categories.car.meshes.cad", "2 cad meshes for 3 subtypes"),
-        (lambda m: m["categories"]["car"]["meshes"].update(single_cuboid=3), "categories.car.meshes.single_cuboid", "expected 1"),
+        (
+            lambda m: m["categories"]["car"]["meshes"].update(cad=2),
+            "categories.car.meshes.cad",
+            "2 cad meshes for 3 subtypes",
+        ),
+        (
+            lambda m: m["categories"]["car"]["meshes"].update(single_cuboid=3),
+            "categories.car.meshes.single_cuboid",
+            "expected 1",
+        ),
     ],
 )
 def test_bad_manifests_name_the_field(tmp_path, edit, field, message):
@@ -158,8 +172,23 @@ def test_missing_or_broken_manifest(tmp_path):
 
 @pytest.mark.parametrize(
     "degrees, seen",
-    [(0, True), (44.99, True), (45, False), (90, False), (134.99, False), (135, True), (180, True),
-     (224.99, True), (225, False), (314.99, False), (315, True), (359.99, True), (-10, True), (370, True), (-90, False)],
+    [
+        (0, True),
+        (44.99, True),
+        (45, False),
+        (90, False),
+        (134.99, False),
+        (135, True),
+        (180, True),
+        (224.99, True),
+        (225, False),
+        (314.99, False),
+        (315, True),
+        (359.99, True),
+        (-10, True),
+        (370, True),
+        (-90, False),
+    ],
 )
 def test_azimuth_bins_of_the_unseen_pose_split(degrees, seen):
     assert azimuth_is_seen(math.radians(degrees)) is seen
@@ -216,12 +245,14 @@ def test_masks_load_from_png_and_npz_and_bad_files_name_the_record(tmp_path):
 
     photo = (np.random.default_rng(1).random((48, 64, 3)) * 255).astype(np.uint8)
     Image.fromarray(photo).save(tmp_path / "photo.jpg")
-    with pytest.raises(PreparedFormatError, match=r"photo\.jpg is a colour image, not a mask .*field 'object_mask'|"
-                                                  r"field 'object_mask'.*photo\.jpg is a colour image, not a mask"):
+    with pytest.raises(
+        PreparedFormatError,
+        match=r"photo\.jpg is a colour image, not a mask .*field 'object_mask'|"
+        r"field 'object_mask'.*photo\.jpg is a colour image, not a mask",
+    ):
         load_mask(tmp_path / "photo.jpg", (48, 64), records)
     Image.fromarray(np.repeat(mask[:, :, None].astype(np.uint8) * 255, 3, axis=2)).save(tmp_path / "rgb-mask.png")
     assert np.array_equal(load_mask(tmp_path / "rgb-mask.png", (48, 64), records), mask)
-
 
 
 def test_load_image_scales_16_bit_grey_and_names_the_record_for_float_images(tmp_path):

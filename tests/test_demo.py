@@ -30,7 +30,11 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
         for split in ("test", "test_L1", "test_L2", "test_L3"):
             mean = results["table1"][model][split]["mean"]
             assert mean["count"] == 4 and 0 <= mean["acc_pi_6"] <= 1
-        assert results["table3"][model]["test_seen"]["mean"]["count"] + results["table3"][model]["test_unseen"]["mean"]["count"] == 4
+        assert (
+            results["table3"][model]["test_seen"]["mean"]["count"]
+            + results["table3"][model]["test_unseen"]["mean"]["count"]
+            == 4
+        )
     # each NeMo model's gap to the baseline, with its paired interval, per table column
     assert "## How sure these gaps are" in text
     for table, key, splits in (
@@ -169,7 +173,10 @@ def test_demo_deterministic_reaches_every_training(tmp_path, monkeypatch):
 
     seen = []
     monkeypatch.setattr(demo, "run_demo", lambda out, settings, **kw: seen.append(kw))
-    assert CliRunner().invoke(main, ["demo", "--preset", "smoke", "--deterministic", "--out", str(tmp_path)]).exit_code == 0
+    assert (
+        CliRunner().invoke(main, ["demo", "--preset", "smoke", "--deterministic", "--out", str(tmp_path)]).exit_code
+        == 0
+    )
     assert seen[0]["deterministic"] is True
     settings = demo.PRESETS["smoke"]
     for mesh, init_from in (("multi_cuboid", ""), ("single_cuboid", "x.pt")):
@@ -200,5 +207,7 @@ def test_quick_demo_says_its_models_are_too_briefly_trained(tmp_path, monkeypatc
         result = CliRunner().invoke(main, ["demo", *args, "--out", str(tmp_path)])
         assert result.exit_code == 0, result.output
     quick, default = seen
-    assert "only 36 NeMo-MultiCuboid steps (the default preset: 375)" in quick and "not how the methods compare" in quick
+    assert (
+        "only 36 NeMo-MultiCuboid steps (the default preset: 375)" in quick and "not how the methods compare" in quick
+    )
     assert default == ""

@@ -92,8 +92,22 @@ def test_the_docs_show_every_command():
     for _, line in COMMANDS:
         words = line.split()
         shown.add(" ".join(words[:2]) if words[0] in ("baseline", "prepare") else words[0])
-    expected = {"synth", "train", "evaluate", "visualize", "infer", "detect", "table", "compare", "demo", "cuboid", "baseline train",
-                "baseline evaluate", "prepare pascal3d", "prepare objectnet3d"}
+    expected = {
+        "synth",
+        "train",
+        "evaluate",
+        "visualize",
+        "infer",
+        "detect",
+        "table",
+        "compare",
+        "demo",
+        "cuboid",
+        "baseline train",
+        "baseline evaluate",
+        "prepare pascal3d",
+        "prepare objectnet3d",
+    }
     assert expected <= shown, sorted(expected - shown)
 
 
@@ -109,8 +123,11 @@ def test_documented_command_lines_use_options_that_exist(where, line):
 def test_the_check_catches_unknown_options_and_choices():
     command, rest = _resolve(["baseline", "train", "--mode", "generic", "--no-such", "1", "--out=x"])
     assert command is main.commands["baseline"].commands["train"]
-    assert _problems(command, rest) == ["--mode generic: not one of ['specific', 'general']", "no option --no-such",
-                                        "missing the required --data"]
+    assert _problems(command, rest) == [
+        "--mode generic: not one of ['specific', 'general']",
+        "no option --no-such",
+        "missing the required --data",
+    ]
     # a whole line without a required option (the demo's second draw, documented without --out once)
     command, rest = _resolve(["synth", "--seed", "1", "--n-train", "0", "--n-test", "300"])
     assert _problems(command, rest) == ["missing the required --out"]

@@ -16,8 +16,19 @@ def test_readme_python_example_runs(tmp_path, monkeypatch):
     (example,) = re.findall(r"^```python\n(.*?)^```", README.read_text(encoding="utf-8"), flags=re.S | re.M)
     root = write_toy_dataset(tmp_path / "data", 4, num_subtypes=2)
     config = TrainConfig(
-        data=str(root), category="box", backbone="resnet18", pretrained="none", feature_dim=16, decoder_channels=(32, 16),
-        batch_size=4, max_steps=1, num_workers=0, num_clutter=32, device="cpu", progress=False, checkpoint_every=0,
+        data=str(root),
+        category="box",
+        backbone="resnet18",
+        pretrained="none",
+        feature_dim=16,
+        decoder_channels=(32, 16),
+        batch_size=4,
+        max_steps=1,
+        num_workers=0,
+        num_clutter=32,
+        device="cpu",
+        progress=False,
+        checkpoint_every=0,
     )
     train(config, tmp_path / "runs" / "car")
     monkeypatch.chdir(tmp_path)
@@ -28,7 +39,10 @@ def test_readme_python_example_runs(tmp_path, monkeypatch):
     (pose,) = names["poses"]
     assert {"azimuth", "elevation", "theta", "distance", "subtype", "centre"} <= set(pose)
     assert np.isfinite(pose["azimuth"]) and len(pose["centre"]) == 2
-    assert [(row["image"], row["object"], row["box"]) for row in names["boxed"]] == [(0, 0, [100, 120, 300, 260]), (0, 1, [350, 200, 600, 400])]
+    assert [(row["image"], row["object"], row["box"]) for row in names["boxed"]] == [
+        (0, 0, [100, 120, 300, 260]),
+        (0, 1, [350, 200, 600, 400]),
+    ]
 
 
 DATA_FORMAT = Path(__file__).resolve().parents[1] / "docs" / "data-format.md"
@@ -49,7 +63,10 @@ def test_data_format_example_writes_a_dataset_the_loader_and_trainer_take(tmp_pa
     blocks = re.findall(r"^```python\n(.*?)^```", DATA_FORMAT.read_text(encoding="utf-8"), flags=re.S | re.M)
     (example,) = [b for b in blocks if "write_category_meshes(root" in b]
     monkeypatch.chdir(tmp_path)
-    cad = [cuboid_mesh([-0.35, -0.25, -0.55], [0.35, 0.25, 0.55], 200), cuboid_mesh([-0.6, -0.22, -0.3], [0.6, 0.22, 0.3], 200)]
+    cad = [
+        cuboid_mesh([-0.35, -0.25, -0.55], [0.35, 0.25, 0.55], 200),
+        cuboid_mesh([-0.6, -0.22, -0.3], [0.6, 0.22, 0.3], 200),
+    ]
     rng = np.random.default_rng(0)
     (tmp_path / "photos").mkdir()
     annotations = {}
@@ -58,11 +75,27 @@ def test_data_format_example_writes_a_dataset_the_loader_and_trainer_take(tmp_pa
         for k, az in enumerate(azimuths):
             file = f"photos/{split}{k}.jpg"
             Image.fromarray((rng.random((240, 320, 3)) * 255).astype(np.uint8)).save(file)
-            a = dict(file=file, azimuth_deg=float(az), elevation_deg=10.0, theta_deg=-5.0, distance=6.0, focal=1.0,
-                     viewport=200.0, principal=[150.0 + k, 125.0], cad_index=1 + k % 2)
+            a = dict(
+                file=file,
+                azimuth_deg=float(az),
+                elevation_deg=10.0,
+                theta_deg=-5.0,
+                distance=6.0,
+                focal=1.0,
+                viewport=200.0,
+                principal=[150.0 + k, 125.0],
+                cad_index=1 + k % 2,
+            )
             f64 = lambda v: torch.tensor([float(v)], dtype=torch.float64)  # noqa: E731
-            camera = PascalCamera(f64(math.radians(az)), f64(math.radians(10.0)), f64(math.radians(-5.0)), f64(6.0),
-                                  torch.tensor([a["principal"]], dtype=torch.float64), f64(1.0), f64(200.0))
+            camera = PascalCamera(
+                f64(math.radians(az)),
+                f64(math.radians(10.0)),
+                f64(math.radians(-5.0)),
+                f64(6.0),
+                torch.tensor([a["principal"]], dtype=torch.float64),
+                f64(1.0),
+                f64(200.0),
+            )
             xy = camera.to_pixels(cad[a["cad_index"] - 1].vertices.double())[0, :, :2]
             a["box"] = [*xy.min(0).values.tolist(), *xy.max(0).values.tolist()]
             annotations[split].append(a)
@@ -88,7 +121,18 @@ def test_data_format_example_writes_a_dataset_the_loader_and_trainer_take(tmp_pa
     assert [math.degrees(r.azimuth) for r in unseen.records] == pytest.approx([95, 280])
     # and a model trains on it
     config = TrainConfig(
-        data=str(root), category="speaker", backbone="resnet18", pretrained="none", feature_dim=16, decoder_channels=(32, 16),
-        batch_size=4, max_steps=1, num_workers=0, num_clutter=32, remove_near_pix=12.0, device="cpu", progress=False,
+        data=str(root),
+        category="speaker",
+        backbone="resnet18",
+        pretrained="none",
+        feature_dim=16,
+        decoder_channels=(32, 16),
+        batch_size=4,
+        max_steps=1,
+        num_workers=0,
+        num_clutter=32,
+        remove_near_pix=12.0,
+        device="cpu",
+        progress=False,
     )
     assert train(config, tmp_path / "run").step == 1

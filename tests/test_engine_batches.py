@@ -146,11 +146,17 @@ def test_paste_patches_cover_a_fraction_of_the_box_on_average_and_handle_odd_box
     mean = sum(fractions) / len(fractions)
     # Patches may overlap or reach out of the box (their centres are inside it), so the
     # covered fraction of the box is at most max_cover and, on average, near its middle.
-    assert 0.0 < min(fractions) and max(fractions) <= 0.6 * 1.1 and 0.25 < mean < 0.45, (min(fractions), mean, max(fractions))
+    assert 0.0 < min(fractions) and max(fractions) <= 0.6 * 1.1 and 0.25 < mean < 0.45, (
+        min(fractions),
+        mean,
+        max(fractions),
+    )
     # A box outside the image: nothing to cover. A source smaller than the patch: clipped.
     out, covered = paste_patches(image, (-50.0, -50.0, -10.0, -10.0), source, g)
     assert not covered.any() and torch.equal(out, image)
-    out, covered = paste_patches(image, (0.0, 0.0, 160.0, 64.0), torch.ones(3, 6, 9), g, OccluderPatches(min_cover=0.9, max_cover=0.9))
+    out, covered = paste_patches(
+        image, (0.0, 0.0, 160.0, 64.0), torch.ones(3, 6, 9), g, OccluderPatches(min_cover=0.9, max_cover=0.9)
+    )
     assert covered.any() and bool((out[:, covered] == 1).all())
     with pytest.raises(ValueError, match="equal C"):
         paste_patches(image, box, torch.ones(1, 8, 8), g)
@@ -197,7 +203,12 @@ def test_patches_are_cut_from_the_source_outside_its_object_box():
     for seed in range(20):
         for with_box in (True, False):
             out, covered = paste_patches(
-                image, (20.0, 10.0, 80.0, 30.0), source, torch.Generator().manual_seed(seed), params, source_box if with_box else None
+                image,
+                (20.0, 10.0, 80.0, 30.0),
+                source,
+                torch.Generator().manual_seed(seed),
+                params,
+                source_box if with_box else None,
             )
             from_box[with_box] += int((out[1, covered] < 60).sum())
     assert from_box[True] == 0 and from_box[False] > 0

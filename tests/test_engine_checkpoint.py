@@ -62,11 +62,20 @@ def test_partial_checkpoint_writes_are_removed_and_nothing_else(tmp_path):
     assert remove_partial_checkpoints(tmp_path) == []
     save_checkpoint(checkpoint_path(tmp_path, 3), {"step": 3})
     folder = tmp_path / "checkpoints"
-    for name in (".step_00000004.pt.x1y2.tmp", ".step_00000005.pt.abc.tmp", ".notes.txt.abc.tmp", "step_00000006.pt.tmp"):
+    for name in (
+        ".step_00000004.pt.x1y2.tmp",
+        ".step_00000005.pt.abc.tmp",
+        ".notes.txt.abc.tmp",
+        "step_00000006.pt.tmp",
+    ):
         (folder / name).write_bytes(b"torn")
     removed = remove_partial_checkpoints(tmp_path)
     assert [p.name for p in removed] == [".step_00000004.pt.x1y2.tmp", ".step_00000005.pt.abc.tmp"]
-    assert sorted(p.name for p in folder.iterdir()) == [".notes.txt.abc.tmp", "step_00000003.pt", "step_00000006.pt.tmp"]
+    assert sorted(p.name for p in folder.iterdir()) == [
+        ".notes.txt.abc.tmp",
+        "step_00000003.pt",
+        "step_00000006.pt.tmp",
+    ]
 
 
 def test_latest_ignores_temporary_and_foreign_files_and_prune_keeps_the_newest(tmp_path):
@@ -100,13 +109,22 @@ def test_bad_checkpoints_raise_errors_naming_the_file(tmp_path):
 
     baseline = tmp_path / "baseline.pt"
     torch.save({"format": BASELINE_CHECKPOINT_FORMAT, "version": 1}, baseline)
-    with pytest.raises(CheckpointError, match=r"baseline\.pt: not a nemopose checkpoint .*it is a baseline checkpoint, which the nemopose baseline commands read"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"baseline\.pt: not a nemopose checkpoint .*it is a baseline checkpoint, which the nemopose baseline "
+        r"commands read",
+    ):
         load_checkpoint(baseline)
     nemo = tmp_path / "nemo.pt"
     torch.save({"format": ckpt.CHECKPOINT_FORMAT, "version": ckpt.CHECKPOINT_VERSION}, nemo)
-    with pytest.raises(CheckpointError, match=r"nemo\.pt: not a nemopose baseline checkpoint .*it is a NeMo checkpoint, which nemopose evaluate"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"nemo\.pt: not a nemopose baseline checkpoint .*it is a NeMo checkpoint, which nemopose evaluate",
+    ):
         load_baseline_checkpoint(nemo)
-    with pytest.raises(CheckpointError, match=r"foreign\.pt: not a nemopose baseline checkpoint \(field 'format'[^(]*$"):
+    with pytest.raises(
+        CheckpointError, match=r"foreign\.pt: not a nemopose baseline checkpoint \(field 'format'[^(]*$"
+    ):
         load_baseline_checkpoint(foreign)
     partial = tmp_path / "partial.pt"
     torch.save({"format": ckpt.CHECKPOINT_FORMAT, "version": ckpt.CHECKPOINT_VERSION, "config": {}}, partial)
@@ -128,15 +146,27 @@ def test_non_checkpoint_files_get_a_short_message_and_the_camera_field_is_checke
 
     root = write_toy_dataset(tmp_path / "toy", 4, crop_size=(64, 64), num_subtypes=1, target_vertices=60, seed=0)
     config = replace(
-        PRESETS["cpu-quick"], data=str(root), category="box", mesh_type="single_cuboid", max_steps=1, batch_size=2,
-        num_workers=0, feature_dim=8, decoder_channels=(16, 8), num_clutter=16, progress=False,
+        PRESETS["cpu-quick"],
+        data=str(root),
+        category="box",
+        mesh_type="single_cuboid",
+        max_steps=1,
+        batch_size=2,
+        num_workers=0,
+        feature_dim=8,
+        decoder_channels=(16, 8),
+        num_clutter=16,
+        progress=False,
     )
     run = tmp_path / "run"
     train(config, run)
     state = load_checkpoint(run)
     assert load_for_inference(run).camera == (pytest.approx(1.0), pytest.approx(state["camera"]["viewport"]))
     cases = [({"focal": 1.0}, "malformed field 'camera'"), ({"focal": 1.0, "viewport": -3.0}, "positive")]
-    cases += [({"focal": 1.0, "viewport": 3.0, "object_size": bad}, "'camera.object_size' must be a positive number") for bad in (0.0, "9", float("nan"))]
+    cases += [
+        ({"focal": 1.0, "viewport": 3.0, "object_size": bad}, "'camera.object_size' must be a positive number")
+        for bad in (0.0, "9", float("nan"))
+    ]
     for bad, expect in cases:
         path = tmp_path / "bad" / "step_00000001.pt"
         save_checkpoint(path, {**{k: v for k, v in state.items() if k != "path"}, "camera": bad})
@@ -148,7 +178,9 @@ def test_non_checkpoint_files_get_a_short_message_and_the_camera_field_is_checke
     with pytest.raises(CheckpointError, match="checkpoint lacks field 'camera'"):
         load_for_inference(no_camera)
     no_size = tmp_path / "no_size" / "step_00000001.pt"
-    save_checkpoint(no_size, {**{k: v for k, v in state.items() if k != "path"}, "camera": {"focal": 1.0, "viewport": 3.0}})
+    save_checkpoint(
+        no_size, {**{k: v for k, v in state.items() if k != "path"}, "camera": {"focal": 1.0, "viewport": 3.0}}
+    )
     with pytest.raises(CheckpointError, match=r"'camera.object_size' must be a positive number; got None"):
         load_for_inference(no_size)
     unmeasured = tmp_path / "unmeasured" / "step_00000001.pt"

@@ -22,8 +22,21 @@ from nemopose.engine.schedule import learning_rate
 
 def test_paper_preset_holds_the_published_setup():
     p = PRESETS["paper"]
-    assert (p.backbone, p.pretrained, p.lr, p.weight_decay, p.batch_size, p.epochs) == ("resnet50", "imagenet", 1e-4, 1e-4, 108, 800)
-    assert (p.temperature, p.num_background, p.remove_near_pix, p.clutter_weight, p.clutter_reg_weight) == (0.07, 5, 48.0, 0.005, 0.1)
+    assert (p.backbone, p.pretrained, p.lr, p.weight_decay, p.batch_size, p.epochs) == (
+        "resnet50",
+        "imagenet",
+        1e-4,
+        1e-4,
+        108,
+        800,
+    )
+    assert (p.temperature, p.num_background, p.remove_near_pix, p.clutter_weight, p.clutter_reg_weight) == (
+        0.07,
+        5,
+        48.0,
+        0.005,
+        0.1,
+    )
     assert (p.num_clutter, p.bank_momentum, p.feature_dim) == (2560, 0.9, 128)
     # the release's rules: bank means over the whole batch, background cells off every vertex
     g = PRESETS["gpu-quick"]
@@ -34,7 +47,9 @@ def test_paper_preset_holds_the_published_setup():
 
 
 def test_json_round_trip_and_loss_config(tmp_path):
-    cfg = replace(PRESETS["cpu-quick"], data="/x", category="car", lr_milestones=(3, 7), decoder_channels=(64, 32), amp=True)
+    cfg = replace(
+        PRESETS["cpu-quick"], data="/x", category="car", lr_milestones=(3, 7), decoder_channels=(64, 32), amp=True
+    )
     path = save_config(cfg, tmp_path)
     assert path.name == "config.json"
     back = load_config(tmp_path)
@@ -108,9 +123,13 @@ def test_every_baseline_field_has_a_flag_that_errors_name():
     assert result.exit_code == 0, result.output
     for f in fields(BaselineConfig):
         assert "--" + f.metadata.get("flag", f.name).replace("_", "-") in result.output, f.name
-    with pytest.raises(ConfigError, match=r"^BaselineConfig.lr_min \(--lr-min\) must be in \[0, lr = 0.0001\]; got 1.0$"):
+    with pytest.raises(
+        ConfigError, match=r"^BaselineConfig.lr_min \(--lr-min\) must be in \[0, lr = 0.0001\]; got 1.0$"
+    ):
         BaselineConfig(lr_min=1.0)
-    with pytest.raises(ConfigError, match=r"^BaselineConfig.categories \(--category\) must be a list of names; got \(''"):
+    with pytest.raises(
+        ConfigError, match=r"^BaselineConfig.categories \(--category\) must be a list of names; got \(''"
+    ):
         BaselineConfig(categories=("",))
 
 
@@ -152,7 +171,10 @@ def test_baseline_help_shows_each_fields_help_and_default():
     [
         (dict(batch_size=0), "TrainConfig.batch_size (--batch-size) must be >= 1; got 0"),
         (dict(occluder_patches=2.0), "TrainConfig.occluder_patches (--occluder-patches) must be in [0, 1]; got 2.0"),
-        (dict(mesh_type="x"), "TrainConfig.mesh_type (--mesh) must be one of ['multi_cuboid', 'single_cuboid', 'cad']; got 'x'"),
+        (
+            dict(mesh_type="x"),
+            "TrainConfig.mesh_type (--mesh) must be one of ['multi_cuboid', 'single_cuboid', 'cad']; got 'x'",
+        ),
         (dict(lr=0.01, lr_min=0.1), "TrainConfig.lr_min (--lr-min) must be in [0, lr = 0.01]; got 0.1"),
         (dict(num_workers=-1), "TrainConfig.num_workers (--num-workers) must be >= 0; got -1"),
     ],
@@ -164,10 +186,13 @@ def test_errors_name_the_key_the_flag_and_the_allowed_range(values, message):
 
 
 def test_cli_errors_are_clean(tmp_path):
-    result = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "run"), "--preset", "cpu-quick", "--category", "x"])
+    result = CliRunner().invoke(
+        main, ["train", "--out", str(tmp_path / "run"), "--preset", "cpu-quick", "--category", "x"]
+    )
     assert result.exit_code != 0 and "--data" in result.output and "Traceback" not in result.output
     result = CliRunner().invoke(
-        main, ["train", "--out", str(tmp_path / "run"), "--data", str(tmp_path), "--category", "x", "--lr-milestones", "1,a"]
+        main,
+        ["train", "--out", str(tmp_path / "run"), "--data", str(tmp_path), "--category", "x", "--lr-milestones", "1,a"],
     )
     assert result.exit_code != 0 and "comma-separated integers" in result.output
 
@@ -195,14 +220,39 @@ def test_resume_of_a_folder_without_a_run_says_so(tmp_path):
     save_config(replace(PRESETS["paper"], data=str(tmp_path / "d"), category="car"), tmp_path / "real")
     result = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "real"), "--resume", "--preset", "cpu-quick"])
     assert result.exit_code == 2 and "holds no run" not in result.output
-    assert "--preset cpu-quick with these flags gives category = ''" in result.output and "leave --preset out" in result.output
+    assert (
+        "--preset cpu-quick with these flags gives category = ''" in result.output
+        and "leave --preset out" in result.output
+    )
     # and taken when it does (a job script that always passes the same line): the run starts (here: no data)
-    same = ["train", "--out", str(tmp_path / "real"), "--resume", "--preset", "paper", "--data", str(tmp_path / "d"),
-            "--category", "car", "--epochs", "3"]  # epochs may change on resume
+    same = [
+        "train",
+        "--out",
+        str(tmp_path / "real"),
+        "--resume",
+        "--preset",
+        "paper",
+        "--data",
+        str(tmp_path / "d"),
+        "--category",
+        "car",
+        "--epochs",
+        "3",
+    ]  # epochs may change on resume
     result = CliRunner().invoke(main, same)
     assert "--preset" not in result.output and "manifest.json" in result.output, result.output
-    result = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "new"), "--preset", "cpu-quick", "--config",
-                                       str(tmp_path / "real" / "config.json")])
+    result = CliRunner().invoke(
+        main,
+        [
+            "train",
+            "--out",
+            str(tmp_path / "new"),
+            "--preset",
+            "cpu-quick",
+            "--config",
+            str(tmp_path / "real" / "config.json"),
+        ],
+    )
     assert result.exit_code == 2 and "--preset and --config both give the settings to start from" in result.output
 
 
@@ -213,16 +263,19 @@ def test_resolve_config_gives_the_python_api_the_cli_rules(tmp_path):
 
     data = str(tmp_path / "d")
     assert resolve_config(tmp_path / "new", overrides={"data": data, "category": "car"}) == replace(
-        PRESETS["paper"], data=data, category="car")
+        PRESETS["paper"], data=data, category="car"
+    )
     assert resolve_config(tmp_path / "new", preset="cpu-quick", overrides={"epochs": 3}) == replace(
-        PRESETS["cpu-quick"], epochs=3)
+        PRESETS["cpu-quick"], epochs=3
+    )
     saved = replace(PRESETS["cpu-quick"], data=data, category="car")
     save_config(saved, tmp_path / "run")
     # on resume the saved run is the base; without resume the preset is
     assert resolve_config(tmp_path / "run", resume=True, overrides={"epochs": 5}) == replace(saved, epochs=5)
     assert resolve_config(tmp_path / "run", preset="cpu-quick", overrides={"data": data, "category": "car"}) == saved
-    assert resolve_config(tmp_path / "run", preset="cpu-quick", resume=True,
-                          overrides={"data": data, "category": "car", "epochs": 9}) == replace(saved, epochs=9)
+    assert resolve_config(
+        tmp_path / "run", preset="cpu-quick", resume=True, overrides={"data": data, "category": "car", "epochs": 9}
+    ) == replace(saved, epochs=9)
     assert resolve_config(tmp_path / "x", config_file=tmp_path / "run" / "config.json") == saved
     with pytest.raises(SettingsConflict, match="--preset paper with these flags gives backbone = 'resnet50', but"):
         resolve_config(tmp_path / "run", preset="paper", resume=True, overrides={"data": data, "category": "car"})
@@ -276,7 +329,17 @@ def test_ctrl_c_says_how_to_continue(tmp_path, monkeypatch):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(trainer_module, "train", interrupted)
-    args = ["train", "--preset", "cpu-quick", "--data", str(tmp_path), "--category", "car", "--out", str(tmp_path / "run")]
+    args = [
+        "train",
+        "--preset",
+        "cpu-quick",
+        "--data",
+        str(tmp_path),
+        "--category",
+        "car",
+        "--out",
+        str(tmp_path / "run"),
+    ]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 130 and "Traceback" not in result.output
     assert "Interrupted. Finished work is kept: run the same command again to continue it" in result.output

@@ -18,8 +18,8 @@ from dataclasses import replace
 
 import pytest
 import torch
-from ddp_checks import assert_same_adam_moments, assert_same_weights, free_port
 
+from ddp_checks import assert_same_adam_moments, assert_same_weights, free_port
 from nemopose.engine import TrainConfig
 from nemopose.engine.checkpoint import checkpoint_path, list_checkpoints, load_checkpoint
 from nemopose.engine.toydata import write_toy_dataset
@@ -116,12 +116,37 @@ def test_a_refusal_on_rank0_stops_every_rank_under_a_plain_launcher(tmp_path):
         held.write("process 123 on elsewhere\n")
         held.flush()
         port = free_port()
-        cmd = [sys.executable, "-m", "nemopose", "train", "--data", str(root), "--category", "box", "--out", str(run),
-               "--backbone", "resnet18", "--pretrained", "none", "--device", "cpu", "--no-progress"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "nemopose",
+            "train",
+            "--data",
+            str(root),
+            "--category",
+            "box",
+            "--out",
+            str(run),
+            "--backbone",
+            "resnet18",
+            "--pretrained",
+            "none",
+            "--device",
+            "cpu",
+            "--no-progress",
+        ]
         procs = []
         for rank in (0, 1):
-            env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port),
-                   "RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": "2", "NEMOPOSE_DIST_TIMEOUT": "1"}
+            env = {
+                **os.environ,
+                "OMP_NUM_THREADS": "1",
+                "MASTER_ADDR": "127.0.0.1",
+                "MASTER_PORT": str(port),
+                "RANK": str(rank),
+                "LOCAL_RANK": str(rank),
+                "WORLD_SIZE": "2",
+                "NEMOPOSE_DIST_TIMEOUT": "1",
+            }
             procs.append(subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
         try:
             outputs = [p.communicate(timeout=45) for p in procs]  # the timeout: 60 s
@@ -137,7 +162,9 @@ def test_a_refusal_on_rank0_stops_every_rank_under_a_plain_launcher(tmp_path):
 def _resume_worker(rank, port, root, run, out):
     import nemopose.engine.trainer as trainer_module
 
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE="2", LOCAL_RANK=str(rank))
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE="2", LOCAL_RANK=str(rank)
+    )
     os.environ["NEMOPOSE_DIST_TIMEOUT"] = "0.5"  # a rank left waiting fails in 30 s instead of hanging the test
     torch.set_num_threads(1)
     if rank == 1:  # as if rank 1's node had the run folder on a disk of its own
@@ -151,9 +178,21 @@ def _resume_worker(rank, port, root, run, out):
 
 
 def _tiny(root, **over):
-    values = dict(data=str(root), category="box", backbone="resnet18", pretrained="none", feature_dim=16,
-                  decoder_channels=(32, 16), batch_size=4, num_workers=0, num_clutter=12, remove_near_pix=6.0,
-                  device="cpu", progress=False, checkpoint_every=1)
+    values = dict(
+        data=str(root),
+        category="box",
+        backbone="resnet18",
+        pretrained="none",
+        feature_dim=16,
+        decoder_channels=(32, 16),
+        batch_size=4,
+        num_workers=0,
+        num_clutter=12,
+        remove_near_pix=6.0,
+        device="cpu",
+        progress=False,
+        checkpoint_every=1,
+    )
     values.update(over)
     return TrainConfig(**values)
 
@@ -164,7 +203,9 @@ def test_a_resume_is_refused_when_a_rank_does_not_see_rank0s_checkpoint(tmp_path
     root = write_toy_dataset(tmp_path / "toy", 4)
     run = tmp_path / "run"
     train(_tiny(root, max_steps=1), run)
-    mp.start_processes(_resume_worker, args=(free_port(), root, run, tmp_path), nprocs=2, join=True, start_method="spawn")
+    mp.start_processes(
+        _resume_worker, args=(free_port(), root, run, tmp_path), nprocs=2, join=True, start_method="spawn"
+    )
     kind0, msg0 = json.loads((tmp_path / "outcome0.json").read_text())
     kind1, msg1 = json.loads((tmp_path / "outcome1.json").read_text())
     assert kind1 == "ConfigError" and msg1 == (
@@ -176,7 +217,9 @@ def test_a_resume_is_refused_when_a_rank_does_not_see_rank0s_checkpoint(tmp_path
 
 
 def _extractor_worker(rank, port, root, run, out):
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE="2", LOCAL_RANK=str(rank))
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE="2", LOCAL_RANK=str(rank)
+    )
     os.environ["NEMOPOSE_DIST_TIMEOUT"] = "0.5"  # a rank left waiting fails in 30 s instead of hanging the test
     torch.set_num_threads(1)
     try:
@@ -192,8 +235,13 @@ def test_an_extractor_that_breaks_its_contract_on_one_rank_stops_every_rank(tmp_
 
     root = write_toy_dataset(tmp_path / "toy", 4)
     try:
-        mp.start_processes(_extractor_worker, args=(free_port(), root, tmp_path / "run", tmp_path), nprocs=2, join=True,
-                           start_method="spawn")
+        mp.start_processes(
+            _extractor_worker,
+            args=(free_port(), root, tmp_path / "run", tmp_path),
+            nprocs=2,
+            join=True,
+            start_method="spawn",
+        )
     except mp.ProcessExitedException:
         # Under load, gloo has (once in many CI runs) aborted a process in the interpreter's
         # teardown, after its outcome was recorded: what this test checks is that outcome.
@@ -201,5 +249,7 @@ def test_an_extractor_that_breaks_its_contract_on_one_rank_stops_every_rank(tmp_
             raise
     kind0, msg0 = json.loads((tmp_path / "extractor0.json").read_text())
     kind1, msg1 = json.loads((tmp_path / "extractor1.json").read_text())
-    assert kind1 == "ConfigError" and "custom_extractor:unnormalized_on_rank1" in msg1 and "expected unit vectors" in msg1
+    assert (
+        kind1 == "ConfigError" and "custom_extractor:unnormalized_on_rank1" in msg1 and "expected unit vectors" in msg1
+    )
     assert kind0 == "PeerFailed" and msg0 == f"rank 1 failed: ConfigError: {msg1}"

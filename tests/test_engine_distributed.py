@@ -83,7 +83,9 @@ def test_process_group_timeout_comes_from_the_environment(monkeypatch):
     assert seen[0]["backend"] == "gloo" and seen[0]["rank"] == 1 and seen[0]["world_size"] == 2
     for bad in ("0", "-1", "ten", "nan", "inf"):
         monkeypatch.setenv(D.DIST_TIMEOUT_ENV, bad)
-        with pytest.raises(ValueError, match=f"NEMOPOSE_DIST_TIMEOUT must be a positive number of minutes; got '{bad}'"):
+        with pytest.raises(
+            ValueError, match=f"NEMOPOSE_DIST_TIMEOUT must be a positive number of minutes; got '{bad}'"
+        ):
             D.init_distributed("cpu")
     assert len(seen) == 2  # refused before joining a group
 
@@ -107,7 +109,9 @@ def _free_port() -> int:
 
 
 def _worker(rank: int, world: int, port: int, x_all: torch.Tensor, g_all: torch.Tensor, state: dict, out_dir: str):
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank)
+    )
     torch.set_num_threads(1)
     ctx = D.init_distributed("cpu")
     try:
@@ -173,7 +177,9 @@ def test_gathers_and_global_batchnorm_on_two_gloo_processes(tmp_path):
 
 
 def _outcome_worker(rank: int, world: int, port: int, out_dir: str):
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank)
+    )
     os.environ[D.DIST_TIMEOUT_ENV] = "0.5"  # a rank left waiting fails in 30 s instead of hanging the test
     torch.set_num_threads(1)
     ctx = D.init_distributed("cpu")

@@ -14,7 +14,13 @@ import nemopose.engine.trainer as trainer_module
 from nemopose.cli import main
 from nemopose.data import PreparedDataset
 from nemopose.engine import ConfigError, TrainConfig, load_config
-from nemopose.engine.checkpoint import CheckpointError, latest_checkpoint, list_checkpoints, load_checkpoint, load_for_inference
+from nemopose.engine.checkpoint import (
+    CheckpointError,
+    latest_checkpoint,
+    list_checkpoints,
+    load_checkpoint,
+    load_for_inference,
+)
 from nemopose.engine.diagnostics import vertex_retrieval
 from nemopose.engine.toydata import write_toy_dataset
 from nemopose.engine.trainer import NonFiniteLossError, Trainer, train
@@ -63,7 +69,12 @@ def test_cli_smoke_run_of_two_iterations_writes_a_complete_run(toy_root, tmp_pat
     assert "finished at step 2;" in result.output
 
     config = load_config(run)
-    assert (config.backbone, config.batch_size, config.max_steps, config.decoder_channels) == ("resnet18", 2, 2, (32, 16))
+    assert (config.backbone, config.batch_size, config.max_steps, config.decoder_channels) == (
+        "resnet18",
+        2,
+        2,
+        (32, 16),
+    )
     metrics = read_metrics(run)
     assert [m["step"] for m in metrics] == [1, 2]
     for m in metrics:
@@ -111,7 +122,15 @@ def test_resume_continues_exactly(toy_root, tmp_path):
     # 8 images, batch 3 -> 2 steps per epoch (2 images left out); uneven accumulation
     # chunks (1 + 2 images), augmentation and a step schedule are on, so every stream
     # that could drift is exercised.
-    cfg = tiny(toy_root, batch_size=3, accumulation_steps=2, augment="photometric", lr=1e-3, lr_schedule="step", lr_milestones=(1,))
+    cfg = tiny(
+        toy_root,
+        batch_size=3,
+        accumulation_steps=2,
+        augment="photometric",
+        lr=1e-3,
+        lr_schedule="step",
+        lr_milestones=(1,),
+    )
     straight = tmp_path / "straight"
     train(replace(cfg, max_steps=4, checkpoint_epochs=0), straight)  # checkpoint settings do not change results
 
@@ -153,7 +172,9 @@ def _determinism_state():
     )
 
 
-def test_deterministic_mode_holds_during_the_steps_and_repeats_a_run_on_each_device(toy_root, tmp_path, device, monkeypatch):
+def test_deterministic_mode_holds_during_the_steps_and_repeats_a_run_on_each_device(
+    toy_root, tmp_path, device, monkeypatch
+):
     # --deterministic: deterministic torch ops (warn-only) and cuDNN for the steps, the
     # process-wide settings restored after; on CUDA two runs then agree bit for bit
     monkeypatch.setenv("CUBLAS_WORKSPACE_CONFIG", "")
@@ -284,9 +305,15 @@ def test_a_second_training_into_a_busy_run_folder_is_refused(toy_root, tmp_path)
         first.close()
     # another process holding the lock (and it ends with that process)
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import fcntl, sys, time; f = open(sys.argv[1], 'a+'); fcntl.flock(f, fcntl.LOCK_EX); "
-         "f.write('process 4242 on elsewhere'); f.flush(); print('locked', flush=True); time.sleep(60)", str(run / ".lock")],
-        stdout=subprocess.PIPE, text=True,
+        [
+            sys.executable,
+            "-c",
+            "import fcntl, sys, time; f = open(sys.argv[1], 'a+'); fcntl.flock(f, fcntl.LOCK_EX); "
+            "f.write('process 4242 on elsewhere'); f.flush(); print('locked', flush=True); time.sleep(60)",
+            str(run / ".lock"),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
     )
     try:
         assert holder.stdout.readline().strip() == "locked"
@@ -314,7 +341,9 @@ def test_a_file_system_without_locks_trains_unlocked(toy_root, tmp_path, monkeyp
 def test_trained_tiny_model_features_identify_vertices(tmp_path):
     """A few steps on coloured boxes: the feature at a vertex retrieves its own bank row."""
     root = write_toy_dataset(tmp_path / "toy", 8, num_subtypes=1, seed=1)
-    cfg = tiny(root, feature_dim=32, decoder_channels=(64, 32), batch_size=8, lr=1e-3, bank_momentum=0.5, num_clutter=40)
+    cfg = tiny(
+        root, feature_dim=32, decoder_channels=(64, 32), batch_size=8, lr=1e-3, bank_momentum=0.5, num_clutter=40
+    )
     cfg = replace(cfg, max_steps=6, checkpoint_epochs=0)  # banks with little memory: a short run
     trainer = Trainer(cfg, tmp_path / "run")
     before = vertex_retrieval(trainer.extractor, trainer.bank, trainer.dataset, k=5)
@@ -416,7 +445,6 @@ def test_a_dataset_handed_in_must_be_the_one_the_config_names(toy_root, tmp_path
 
 def test_a_feature_extractor_of_your_own_trains_resumes_and_loads(toy_root, tmp_path):
     from custom_extractor import TinyNet
-
     from nemopose.eval import estimate_poses
     from nemopose.pose import PoseConfig
 
@@ -452,19 +480,26 @@ def test_a_feature_extractor_of_your_own_trains_resumes_and_loads(toy_root, tmp_
 
 def test_crops_that_are_not_multiples_of_32_are_refused_naming_the_manifest_field(tmp_path):
     root = write_toy_dataset(tmp_path / "odd", 2, crop_size=(48, 64), num_subtypes=1)
-    with pytest.raises(ConfigError, match=r"manifest.json: field 'categories.box.crop_size': \[48, 64\] is not a multiple of 32"):
+    with pytest.raises(
+        ConfigError, match=r"manifest.json: field 'categories.box.crop_size': \[48, 64\] is not a multiple of 32"
+    ):
         train(tiny(root, max_steps=1), tmp_path / "run")
 
 
 def test_a_resume_with_other_settings_names_both_values(toy_root, tmp_path):
     cfg = tiny(toy_root, max_steps=1)
     train(cfg, tmp_path / "run")
-    with pytest.raises(ConfigError, match=r"cannot resume .*run with other settings: feature_dim \(saved in step_00000001.pt: "
-                                          r"feature_dim=16; now: feature_dim=8, from the flags or the config file read"):
+    with pytest.raises(
+        ConfigError,
+        match=r"cannot resume .*run with other settings: feature_dim \(saved in step_00000001.pt: "
+        r"feature_dim=16; now: feature_dim=8, from the flags or the config file read",
+    ):
         train(replace(cfg, feature_dim=8, max_steps=2), tmp_path / "run", resume=True)
 
 
-def test_the_release_rules_sum_the_chunks_gradients_and_update_the_banks_after_each_chunk(toy_root, tmp_path, monkeypatch):
+def test_the_release_rules_sum_the_chunks_gradients_and_update_the_banks_after_each_chunk(
+    toy_root, tmp_path, monkeypatch
+):
     """accumulate="sum", bank_update="chunk" (the release's training): the optimiser gets the
     sum of each chunk's own loss gradient, each chunk's loss computed against the banks the
     chunks before it updated. Checked against the same computation written out by hand."""
@@ -476,14 +511,24 @@ def test_the_release_rules_sum_the_chunks_gradients_and_update_the_banks_after_e
         loader = iter(trainer.make_loader(0, 1))
         chunks = [next(loader) for _ in range(2)]
         model, bank = trainer.model, trainer.bank
-        saved = ({k: v.clone() for k, v in model.state_dict().items()}, {k: v.clone() for k, v in bank.state_dict().items()})
+        saved = (
+            {k: v.clone() for k, v in model.state_dict().items()},
+            {k: v.clone() for k, v in bank.state_dict().items()},
+        )
 
         # by hand: chunk 1 against the banks as they are, update them, chunk 2 against the updated ones
         trainer._set_train_mode()
         grads = [torch.zeros_like(p) for p in model.parameters()]
         for batch in chunks:
-            out = contrastive_loss(model(batch["image"]).float(), batch["vertices_2d"], batch["visible"], batch["mesh_index"],
-                                   bank, trainer.loss_config, background_cells=batch["background_cells"])
+            out = contrastive_loss(
+                model(batch["image"]).float(),
+                batch["vertices_2d"],
+                batch["visible"],
+                batch["mesh_index"],
+                bank,
+                trainer.loss_config,
+                background_cells=batch["background_cells"],
+            )
             model.zero_grad()
             (out.contrastive + cfg.clutter_reg_weight * out.clutter_reg).backward()  # the chunk's own mean
             grads = [g + p.grad for g, p in zip(grads, model.parameters())]
@@ -494,7 +539,9 @@ def test_the_release_rules_sum_the_chunks_gradients_and_update_the_banks_after_e
         model.load_state_dict(saved[0])
         bank.load_state_dict(saved[1])
         seen = {}
-        monkeypatch.setattr(trainer.optimizer, "step", lambda: seen.setdefault("grads", [p.grad.clone() for p in model.parameters()]))
+        monkeypatch.setattr(
+            trainer.optimizer, "step", lambda: seen.setdefault("grads", [p.grad.clone() for p in model.parameters()])
+        )
         trainer.train_step(chunks, 0)
         for got, want in zip(seen["grads"], grads):
             torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)
@@ -511,8 +558,18 @@ def test_the_release_preset_is_the_release_schedule():
     release = PRESETS["release"]
     assert (release.backbone, release.pretrained, release.epochs) == ("resnet50-release", "imagenet", 800)
     # an optimiser step every 10 batches of 108 images, their gradients summed, the banks updated every batch
-    assert (release.batch_size, release.accumulation_steps, release.accumulate, release.bank_update) == (1080, 10, "sum", "chunk")
-    assert (release.num_clutter, release.temperature, release.clutter_weight, release.remove_near_pix) == (2560, 0.07, 0.005, 48.0)
+    assert (release.batch_size, release.accumulation_steps, release.accumulate, release.bank_update) == (
+        1080,
+        10,
+        "sum",
+        "chunk",
+    )
+    assert (release.num_clutter, release.temperature, release.clutter_weight, release.remove_near_pix) == (
+        2560,
+        0.07,
+        0.005,
+        48.0,
+    )
     assert (release.weight_decay, release.background_cells, release.vertex_mean) == (1e-4, "no_vertex", "batch")
     # lr 1e-4 in the first epoch, 1e-4 * 0.2 after, never compounded
     rates = [learning_rate(release, step, 3, 800 * 3) for step in (0, 2, 3, 5, 300, 2399)]

@@ -9,8 +9,8 @@ import pytest
 from click.testing import CliRunner
 
 from nemopose.cli import main
-from nemopose.eval.compare import accuracy_difference, compare_evaluations, comparison_markdown, split_errors
 from nemopose.eval import EvalError
+from nemopose.eval.compare import accuracy_difference, compare_evaluations, comparison_markdown, split_errors
 
 PI6 = math.pi / 6
 
@@ -105,8 +105,16 @@ def _write(eval_dir, category, split, mode, rows):
 
 def _rows(split, errors, gt_azimuth=0.5):
     return [
-        {"id": f"{split}_{i:06d}", "split": split, "category": "car", "error": e, "error_deg": math.degrees(e),
-         "gt_azimuth": gt_azimuth + i, "gt_elevation": 0.1, "gt_theta": 0.0}
+        {
+            "id": f"{split}_{i:06d}",
+            "split": split,
+            "category": "car",
+            "error": e,
+            "error_deg": math.degrees(e),
+            "gt_azimuth": gt_azimuth + i,
+            "gt_elevation": 0.1,
+            "gt_theta": 0.0,
+        }
         for i, e in enumerate(errors)
     ]
 
@@ -146,7 +154,9 @@ def test_compare_evaluations_errors_name_the_folder(folders, tmp_path):
         split_errors(two_modes, "test")
     broken = tmp_path / "broken"
     _write(broken, "car", "test", "given", [{"id": "a", "split": "test", "category": "car"}])
-    with pytest.raises(EvalError, match=r"test.given.jsonl: prediction 'a' has no rotation 'error' in \[0, pi\] \(got None\)"):
+    with pytest.raises(
+        EvalError, match=r"test.given.jsonl: prediction 'a' has no rotation 'error' in \[0, pi\] \(got None\)"
+    ):
         split_errors(broken, "test")
     for error in (-5.0, 100.0):  # radians out of range: -5 would have counted as correct
         _write(broken, "car", "test", "given", [{"id": "a", "split": "test", "category": "car", "error": error}])
@@ -160,7 +170,9 @@ def test_compare_evaluations_errors_name_the_folder(folders, tmp_path):
 
 def test_compare_command(folders, tmp_path):
     nemo, base = folders
-    result = CliRunner().invoke(main, ["compare", str(nemo), str(base), "--splits", "test_L3", "--name-a", "NeMo", "--name-b", "Res18"])
+    result = CliRunner().invoke(
+        main, ["compare", str(nemo), str(base), "--splits", "test_L3", "--name-a", "NeMo", "--name-b", "Res18"]
+    )
     assert result.exit_code == 0, result.output
     lines = result.output.strip().splitlines()
     assert lines[0] == "Accuracy (rotation error below 30 degrees), in percent:"

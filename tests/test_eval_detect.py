@@ -15,15 +15,15 @@ import pytest
 import torch
 from click.testing import CliRunner
 from PIL import Image
-from pose_oracle import oracle_model
 
 from nemopose.cli import main
 from nemopose.data.format import read_records
 from nemopose.engine.toydata import write_toy_dataset
-from nemopose.eval.detect import COCO_CLASSES, DETECTORS, coco_classes_for, detect_boxes
 from nemopose.eval import EvalError, infer, read_boxes
+from nemopose.eval.detect import COCO_CLASSES, DETECTORS, coco_classes_for, detect_boxes
 from nemopose.model import PretrainedWeightsUnavailable
 from nemopose.pose import PoseConfig
+from pose_oracle import oracle_model
 
 HALF = 30.0  # the boxes are 60 x 60 around a pasted crop's centre: framed at scale 1, the crop itself
 
@@ -38,7 +38,9 @@ def _coco_id(name: str) -> int:
 def photos(tmp_path_factory):
     """Toy training crops pasted into larger black photos, each at its own place; the
     true object box of each photo (by file name); and an empty photo."""
-    root = write_toy_dataset(tmp_path_factory.mktemp("toy"), 3, crop_size=(128, 128), num_subtypes=1, target_vertices=120, seed=3)
+    root = write_toy_dataset(
+        tmp_path_factory.mktemp("toy"), 3, crop_size=(128, 128), num_subtypes=1, target_vertices=120, seed=3
+    )
     folder = tmp_path_factory.mktemp("photos")
     records = read_records(root / "box" / "train" / "records.jsonl")
     truth = {}
@@ -73,12 +75,16 @@ class FakeDetector:
             assert image.dtype == torch.float32 and 0 <= float(image.min()) and float(image.max()) <= 1
             box = self.truth_by_size.get(_signature(image))
             if box is None:
-                outputs.append(dict(boxes=torch.zeros(0, 4), scores=torch.zeros(0), labels=torch.zeros(0, dtype=torch.int64)))
+                outputs.append(
+                    dict(boxes=torch.zeros(0, 4), scores=torch.zeros(0), labels=torch.zeros(0, dtype=torch.int64))
+                )
                 continue
             x1, y1, x2, y2 = box
             boxes = torch.tensor([[x1 + 1, y1, x2 + 1, y2], box, [x1, y1, x2, y2 + 2], [0, 0, 9, 9], [1, 1, 20, 30]])
             scores = torch.tensor([0.8, 0.9, 0.3, 0.95, 0.6])
-            labels = torch.tensor([_coco_id("truck"), _coco_id("car"), _coco_id("car"), _coco_id("person"), _coco_id("car")])
+            labels = torch.tensor(
+                [_coco_id("truck"), _coco_id("car"), _coco_id("car"), _coco_id("person"), _coco_id("car")]
+            )
             outputs.append(dict(boxes=boxes, scores=scores, labels=labels))
         return outputs
 
@@ -120,8 +126,16 @@ def test_detections_become_a_boxes_file_that_infer_solves(photos, tmp_path, capl
     # infer on it: one pose per box, none for the empty photo; the true box gives the crop's pose
     model = replace(oracle_model(root), object_size=2 * HALF)
     model = replace(model, extractor=_KnownOrNoise(model.extractor))  # the second "car" is no training crop
-    rows = infer(model, folder, tmp_path / "poses", boxes=out, pose_config=PoseConfig(translation=True, steps=100),
-                 viewport=records[0].viewport, device="cpu", overlays=False)
+    rows = infer(
+        model,
+        folder,
+        tmp_path / "poses",
+        boxes=out,
+        pose_config=PoseConfig(translation=True, steps=100),
+        viewport=records[0].viewport,
+        device="cpu",
+        overlays=False,
+    )
     assert [(Path(r["file"]).name, r["object"]) for r in rows] == [(f"p{k}.png", j) for k in range(3) for j in (0, 1)]
     for k, record in enumerate(records):
         assert _error_deg(rows[2 * k], record) < 8.0
@@ -156,7 +170,9 @@ class _KnownOrNoise(torch.nn.Module):
 def _error_deg(row, record) -> float:
     from nemopose.eval.metrics import pose_errors
 
-    err = pose_errors(([row["azimuth"]], [row["elevation"]], [row["theta"]]), ([record.azimuth], [record.elevation], [record.theta]))
+    err = pose_errors(
+        ([row["azimuth"]], [row["elevation"]], [row["theta"]]), ([record.azimuth], [record.elevation], [record.theta])
+    )
     return math.degrees(err.item())
 
 
@@ -178,7 +194,9 @@ def test_detect_resumes_repairs_a_torn_line_and_refuses_other_settings(photos, t
         detect_boxes(folder, out, "car", detector=fake, min_score=0.7)
     with pytest.raises(EvalError, match=r"writes JSON lines"):
         detect_boxes(folder, tmp_path / "boxes.csv", "car", detector=fake)
-    with pytest.raises(EvalError, match=r"detector must be one of fasterrcnn_mobilenet_v3_large_320_fpn, .*; got 'yolo'"):
+    with pytest.raises(
+        EvalError, match=r"detector must be one of fasterrcnn_mobilenet_v3_large_320_fpn, .*; got 'yolo'"
+    ):
         detect_boxes(folder, tmp_path / "other.jsonl", "car", detector="yolo")
 
 
@@ -191,7 +209,20 @@ def test_categories_map_to_coco_classes():
     with pytest.raises(EvalError, match=r"--coco-class: 'lorry' is not a COCO class; the classes are: .*truck"):
         coco_classes_for("car", ["lorry"])
     # every PASCAL3D+ category, and so the synthetic benchmark's, has its COCO class
-    pascal = {"aeroplane", "bicycle", "boat", "bottle", "bus", "car", "chair", "diningtable", "motorbike", "sofa", "train", "tvmonitor"}
+    pascal = {
+        "aeroplane",
+        "bicycle",
+        "boat",
+        "bottle",
+        "bus",
+        "car",
+        "chair",
+        "diningtable",
+        "motorbike",
+        "sofa",
+        "train",
+        "tvmonitor",
+    }
     assert set(COCO_CLASSES) == pascal
     for category in pascal:
         coco_classes_for(category)  # each a real COCO name
@@ -225,9 +256,24 @@ def test_torchvisions_detector_runs_through_the_real_loading_path(photos, tmp_pa
 
     monkeypatch.setattr(torch.hub, "load_state_dict_from_url", from_cache)
     out = tmp_path / "boxes.jsonl"
-    result = CliRunner().invoke(cli, ["detect", str(folder), "--category", "car", "--out", str(out), "--detector",
-                                      "fasterrcnn_mobilenet_v3_large_320_fpn", "--max-objects", "3", "--device", "cpu",
-                                      "--no-progress"])
+    result = CliRunner().invoke(
+        cli,
+        [
+            "detect",
+            str(folder),
+            "--category",
+            "car",
+            "--out",
+            str(out),
+            "--detector",
+            "fasterrcnn_mobilenet_v3_large_320_fpn",
+            "--max-objects",
+            "3",
+            "--device",
+            "cpu",
+            "--no-progress",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert served == [getattr(tvd, weights_enum).COCO_V1.url]
     assert f"wrote {out}: " in result.output and "next: nemopose infer --checkpoint RUN" in result.output
@@ -246,24 +292,36 @@ def test_missing_detector_weights_name_the_cache_file(photos, tmp_path, monkeypa
         raise urllib.error.URLError("no network")
 
     monkeypatch.setattr(torch.hub, "load_state_dict_from_url", offline)
-    with pytest.raises(PretrainedWeightsUnavailable, match=r"COCO weights of fasterrcnn_resnet50_fpn_v2 .*checkpoints/"
-                                                           r"fasterrcnn_resnet50_fpn_v2_coco-.*\.pth .*infer --boxes"):
+    with pytest.raises(
+        PretrainedWeightsUnavailable,
+        match=r"COCO weights of fasterrcnn_resnet50_fpn_v2 .*checkpoints/"
+        r"fasterrcnn_resnet50_fpn_v2_coco-.*\.pth .*infer --boxes",
+    ):
         detect_boxes(folder, tmp_path / "b.jsonl", "car", device="cpu")
-    result = CliRunner().invoke(main, ["detect", str(folder), "--category", "speaker", "--out", str(tmp_path / "c.jsonl")])
+    result = CliRunner().invoke(
+        main, ["detect", str(folder), "--category", "speaker", "--out", str(tmp_path / "c.jsonl")]
+    )
     assert result.exit_code == 1 and "Error: category 'speaker' has no COCO class" in result.output
     assert "Traceback" not in result.output
 
 
 def test_boxes_lines_with_a_boxes_list_are_read(tmp_path):
     path = tmp_path / "b.jsonl"
-    path.write_text('{"file": "a.png", "boxes": [[1, 2, 3, 4], [5, 6, 7, 8]], "scores": [0.9, 0.8]}\n'
-                    '{"file": "b.png", "boxes": []}\n{"file": "c.png", "box": [0, 0, 2, 2]}\n')
+    path.write_text(
+        '{"file": "a.png", "boxes": [[1, 2, 3, 4], [5, 6, 7, 8]], "scores": [0.9, 0.8]}\n'
+        '{"file": "b.png", "boxes": []}\n{"file": "c.png", "box": [0, 0, 2, 2]}\n'
+    )
     boxes = read_boxes(path)
-    assert boxes == {str((tmp_path / "a.png").resolve()): [(1, 2, 3, 4), (5, 6, 7, 8)],
-                     str((tmp_path / "b.png").resolve()): [], str((tmp_path / "c.png").resolve()): [(0, 0, 2, 2)]}
-    for text, needle in (('{"file": "a.png", "boxes": [[1, 2, 3]]}\n', r"line 1: field 'boxes'\[0\]: expected a box"),
-                         ('{"file": "a.png", "boxes": 5}\n', r"line 1: field 'boxes': expected a list of boxes"),
-                         ('{"file": "a.png", "box": [1, 2, 3, 4], "boxes": []}\n', r'line 1: expected an object with fields')):
+    assert boxes == {
+        str((tmp_path / "a.png").resolve()): [(1, 2, 3, 4), (5, 6, 7, 8)],
+        str((tmp_path / "b.png").resolve()): [],
+        str((tmp_path / "c.png").resolve()): [(0, 0, 2, 2)],
+    }
+    for text, needle in (
+        ('{"file": "a.png", "boxes": [[1, 2, 3]]}\n', r"line 1: field 'boxes'\[0\]: expected a box"),
+        ('{"file": "a.png", "boxes": 5}\n', r"line 1: field 'boxes': expected a list of boxes"),
+        ('{"file": "a.png", "box": [1, 2, 3, 4], "boxes": []}\n', r"line 1: expected an object with fields"),
+    ):
         path.write_text(text)
         with pytest.raises(EvalError, match=needle):
             read_boxes(path)
@@ -279,14 +337,31 @@ def test_infer_detect_finds_the_boxes_then_solves_them(photos, tmp_path, monkeyp
     monkeypatch.setattr(checkpoint_module, "load_for_inference", lambda path, device: model)
     monkeypatch.setattr(detect_module, "build_detector", lambda name, device, progress=False: _fake(folder, truth))
     out = tmp_path / "poses"
-    args = ["infer", "--checkpoint", str(folder / "p0.png"), str(folder), "--out", str(out), "--detect", "--coco-class", "car",
-            "--steps", "0", "--no-overlays", "--no-progress", "--device", "cpu"]
+    args = [
+        "infer",
+        "--checkpoint",
+        str(folder / "p0.png"),
+        str(folder),
+        "--out",
+        str(out),
+        "--detect",
+        "--coco-class",
+        "car",
+        "--steps",
+        "0",
+        "--no-overlays",
+        "--no-progress",
+        "--device",
+        "cpu",
+    ]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     detections = read_boxes(out / "detections.jsonl")
     assert detections[str((folder / "p1.png").resolve())][0] == pytest.approx(tuple(truth["p1.png"]))
     rows = [json.loads(line) for line in (out / "poses.jsonl").read_text().splitlines()]
-    assert sorted((Path(r["file"]).name, r["object"]) for r in rows) == [(f"p{k}.png", j) for k in range(3) for j in (0, 1)]
+    assert sorted((Path(r["file"]).name, r["object"]) for r in rows) == [
+        (f"p{k}.png", j) for k in range(3) for j in (0, 1)
+    ]
     assert "p0.png object 1: azimuth" in result.output
     for bad, needle in ((["--boxes", str(out / "detections.jsonl")], "--detect finds the boxes that --boxes gives"),):
         result = CliRunner().invoke(main, args + bad)

@@ -12,27 +12,37 @@ import math
 import os
 import shutil
 import socket
-from pathlib import Path
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 import torch
 import torch.multiprocessing as mp
 from click.testing import CliRunner
-from pose_oracle import add_test_splits, oracle_model
 
 from nemopose.cli import main
 from nemopose.data.format import read_records
 from nemopose.engine.toydata import write_toy_dataset
-from nemopose.eval import EvalError, PredictionFolder, evaluate, merge_shards, read_predictions, shard_indices, write_reports
+from nemopose.eval import (
+    EvalError,
+    PredictionFolder,
+    evaluate,
+    merge_shards,
+    read_predictions,
+    shard_indices,
+    write_reports,
+)
 from nemopose.pose import PoseConfig
+from pose_oracle import add_test_splits, oracle_model
 
 CONFIG = PoseConfig(init_samples=144, steps=60)
 
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory):
-    root = write_toy_dataset(tmp_path_factory.mktemp("toy"), 6, crop_size=(128, 128), num_subtypes=2, target_vertices=120)
+    root = write_toy_dataset(
+        tmp_path_factory.mktemp("toy"), 6, crop_size=(128, 128), num_subtypes=2, target_vertices=120
+    )
     return add_test_splits(root)
 
 
@@ -40,8 +50,18 @@ def toy(tmp_path_factory):
 def unsharded(toy, tmp_path_factory):
     """One full evaluation (both subtype modes, two splits) shared by several tests."""
     out = tmp_path_factory.mktemp("unsharded")
-    summary = evaluate(oracle_model(toy), toy, out, splits=("test", "test_L1"), pose_config=CONFIG, subtype="both",
-                       batch_size=4, num_workers=0, device="cpu", progress=False)
+    summary = evaluate(
+        oracle_model(toy),
+        toy,
+        out,
+        splits=("test", "test_L1"),
+        pose_config=CONFIG,
+        subtype="both",
+        batch_size=4,
+        num_workers=0,
+        device="cpu",
+        progress=False,
+    )
     return out, summary
 
 
@@ -89,7 +109,9 @@ def _killed_run(out, run, file_name: str, count: int):
     """A run folder holding ``out``'s settings and, in ``file_name``, the first ``count``
     of its test predictions followed by a line torn by a killed run."""
     (run / "predictions" / "box").mkdir(parents=True)
-    (run / "predictions" / "box" / "settings.json").write_text((out / "predictions" / "box" / "settings.json").read_text())
+    (run / "predictions" / "box" / "settings.json").write_text(
+        (out / "predictions" / "box" / "settings.json").read_text()
+    )
     lines = [json.dumps(r, sort_keys=True) for r in _rows(out)[:count]]
     (run / "predictions" / "box" / file_name).write_text("\n".join(lines) + "\n" + lines[0][:30])
     return run
@@ -100,8 +122,18 @@ def test_resume_skips_finished_images(toy, unsharded, tmp_path):
     first = _rows(out)
     model = oracle_model(toy)
     run = _killed_run(out, tmp_path / "resume", "test.given.jsonl", 4)  # four finished images
-    summary = evaluate(model, toy, run, splits=("test",), pose_config=CONFIG, subtype="given", batch_size=4,
-                       num_workers=0, device="cpu", progress=False)
+    summary = evaluate(
+        model,
+        toy,
+        run,
+        splits=("test",),
+        pose_config=CONFIG,
+        subtype="given",
+        batch_size=4,
+        num_workers=0,
+        device="cpu",
+        progress=False,
+    )
     assert summary.solved == {"test.given": 2} and summary.skipped == {"test.given": 4}
     assert model.extractor.calls == 2  # only the missing images were even looked at
     again = _rows(run)
@@ -109,8 +141,9 @@ def test_resume_skips_finished_images(toy, unsharded, tmp_path):
     for a, b in zip(again, first):
         assert a["azimuth"] == pytest.approx(b["azimuth"], abs=1e-6) and a["loss"] == pytest.approx(b["loss"], abs=1e-6)
     # a third run has nothing to do
-    summary = evaluate(model, toy, run, splits=("test",), pose_config=CONFIG, batch_size=4, num_workers=0, device="cpu",
-                       progress=False)
+    summary = evaluate(
+        model, toy, run, splits=("test",), pose_config=CONFIG, batch_size=4, num_workers=0, device="cpu", progress=False
+    )
     assert summary.solved == {"test.given": 0} and model.extractor.calls == 2
 
 
@@ -120,8 +153,18 @@ def test_resume_after_a_kill_mid_write_of_the_shard_file(toy, unsharded, tmp_pat
     out, _ = unsharded
     first = _rows(out)
     run = _killed_run(out, tmp_path / "killed", "test.given.rank0.jsonl", 3)
-    summary = evaluate(oracle_model(toy), toy, run, splits=("test",), pose_config=CONFIG, subtype="given", batch_size=4,
-                       num_workers=0, device="cpu", progress=False)
+    summary = evaluate(
+        oracle_model(toy),
+        toy,
+        run,
+        splits=("test",),
+        pose_config=CONFIG,
+        subtype="given",
+        batch_size=4,
+        num_workers=0,
+        device="cpu",
+        progress=False,
+    )
     assert summary.solved == {"test.given": 3} and summary.skipped == {"test.given": 3}
     assert [r["id"] for r in _rows(run)] == [r["id"] for r in first]
 
@@ -129,12 +172,28 @@ def test_resume_after_a_kill_mid_write_of_the_shard_file(toy, unsharded, tmp_pat
 def test_other_settings_in_the_same_folder_are_refused(toy, unsharded):
     out, _ = unsharded
     with pytest.raises(EvalError, match=r"settings\.json.*'pose.steps': 60 there, 5 now"):
-        evaluate(oracle_model(toy), toy, out, splits=("test",), pose_config=replace(CONFIG, steps=5),
-                 num_workers=0, device="cpu", progress=False)
+        evaluate(
+            oracle_model(toy),
+            toy,
+            out,
+            splits=("test",),
+            pose_config=replace(CONFIG, steps=5),
+            num_workers=0,
+            device="cpu",
+            progress=False,
+        )
     # the torch solver (float32, as on CUDA) does not resume the numba kernels' predictions
     with pytest.raises(EvalError, match=r"settings\.json.*'pose.backend': 'numba' there, 'torch' now"):
-        evaluate(oracle_model(toy), toy, out, splits=("test",), pose_config=replace(CONFIG, backend="torch"),
-                 num_workers=0, device="cpu", progress=False)
+        evaluate(
+            oracle_model(toy),
+            toy,
+            out,
+            splits=("test",),
+            pose_config=replace(CONFIG, backend="torch"),
+            num_workers=0,
+            device="cpu",
+            progress=False,
+        )
     # nor other weights under the same checkpoint name and step (a run retrained into its folder)
     retrained = oracle_model(toy)
     with torch.no_grad():
@@ -158,18 +217,42 @@ def test_other_data_in_the_same_folder_is_refused(toy, unsharded, tmp_path):
     assert recorded["test"]["records"] == str(records_path(toy, "box", "test").resolve())
     other = shutil.copytree(toy, tmp_path / "other")
     records = read_records(records_path(other, "box", "test"))
-    write_records(records_path(other, "box", "test"), [replace(records[0], azimuth=records[0].azimuth + 0.5)] + records[1:])
+    write_records(
+        records_path(other, "box", "test"), [replace(records[0], azimuth=records[0].azimuth + 0.5)] + records[1:]
+    )
     model = oracle_model(toy)
-    with pytest.raises(EvalError, match=r"data\.json: the 'test' predictions in this folder were made from other records"):
-        evaluate(model, other, out, splits=("test",), pose_config=CONFIG, subtype="both", num_workers=0, device="cpu",
-                 progress=False)
+    with pytest.raises(
+        EvalError, match=r"data\.json: the 'test' predictions in this folder were made from other records"
+    ):
+        evaluate(
+            model,
+            other,
+            out,
+            splits=("test",),
+            pose_config=CONFIG,
+            subtype="both",
+            num_workers=0,
+            device="cpu",
+            progress=False,
+        )
     assert model.extractor.calls == 0
     # the same records under another path are the same data: all done already
-    summary = evaluate(model, tmp_path / "other", out, splits=("test_L1",), pose_config=CONFIG, subtype="both",
-                       num_workers=0, device="cpu", progress=False)
+    summary = evaluate(
+        model,
+        tmp_path / "other",
+        out,
+        splits=("test_L1",),
+        pose_config=CONFIG,
+        subtype="both",
+        num_workers=0,
+        device="cpu",
+        progress=False,
+    )
     assert summary.solved == {"test_L1.given": 0, "test_L1.all": 0} and model.extractor.calls == 0
-    assert json.loads(data_file.read_text()) == {**recorded, "test_L1": {**recorded["test_L1"], "records": str(
-        records_path(other, "box", "test_L1").resolve())}}
+    assert json.loads(data_file.read_text()) == {
+        **recorded,
+        "test_L1": {**recorded["test_L1"], "records": str(records_path(other, "box", "test_L1").resolve())},
+    }
 
 
 def test_a_folder_whose_first_run_failed_before_any_prediction_takes_new_settings_and_data(toy, tmp_path):
@@ -183,21 +266,40 @@ def test_a_folder_whose_first_run_failed_before_any_prediction_takes_new_setting
     image.write_bytes(good[:40])  # cut short
     out = tmp_path / "out"
     with pytest.raises(Exception, match=image.name):
-        evaluate(oracle_model(toy), data, out, splits=("test",), pose_config=replace(CONFIG, steps=5), num_workers=0,
-                 device="cpu", progress=False)
+        evaluate(
+            oracle_model(toy),
+            data,
+            out,
+            splits=("test",),
+            pose_config=replace(CONFIG, steps=5),
+            num_workers=0,
+            device="cpu",
+            progress=False,
+        )
     folder = out / "predictions" / "box"
     assert (folder / "settings.json").is_file() and not list(folder.glob("*.jsonl"))
     image.write_bytes(good)
     records = read_records(records_path(data, "box", "test"))
-    write_records(records_path(data, "box", "test"), [replace(records[0], azimuth=records[0].azimuth + 0.5)] + records[1:])
-    summary = evaluate(oracle_model(toy), data, out, splits=("test",), pose_config=CONFIG, num_workers=0, device="cpu",
-                       progress=False)
+    write_records(
+        records_path(data, "box", "test"), [replace(records[0], azimuth=records[0].azimuth + 0.5)] + records[1:]
+    )
+    summary = evaluate(
+        oracle_model(toy), data, out, splits=("test",), pose_config=CONFIG, num_workers=0, device="cpu", progress=False
+    )
     assert summary.solved == {"test.given": len(records)}
     assert json.loads((folder / "settings.json").read_text())["pose"]["steps"] == CONFIG.steps
     # with predictions on file, the folder's settings hold again
     with pytest.raises(EvalError, match=r"'pose.steps': 60 there, 5 now"):
-        evaluate(oracle_model(toy), data, out, splits=("test",), pose_config=replace(CONFIG, steps=5), num_workers=0,
-                 device="cpu", progress=False)
+        evaluate(
+            oracle_model(toy),
+            data,
+            out,
+            splits=("test",),
+            pose_config=replace(CONFIG, steps=5),
+            num_workers=0,
+            device="cpu",
+            progress=False,
+        )
 
 
 def test_a_data_json_that_is_not_an_object_is_refused_by_name(toy, tmp_path):
@@ -205,15 +307,31 @@ def test_a_data_json_that_is_not_an_object_is_refused_by_name(toy, tmp_path):
     folder.mkdir(parents=True)
     (folder / "data.json").write_text("[1, 2]")
     with pytest.raises(EvalError, match=r"data\.json: expected a JSON object of splits; got list"):
-        evaluate(oracle_model(toy), toy, tmp_path / "out", splits=("test",), pose_config=CONFIG, num_workers=0,
-                 device="cpu", progress=False)
+        evaluate(
+            oracle_model(toy),
+            toy,
+            tmp_path / "out",
+            splits=("test",),
+            pose_config=CONFIG,
+            num_workers=0,
+            device="cpu",
+            progress=False,
+        )
 
 
 def test_every_split_is_opened_before_any_is_solved(toy, tmp_path):
     model = oracle_model(toy)
     with pytest.raises(EvalError, match=r"category 'box' has no split 'test_L9'"):
-        evaluate(model, toy, tmp_path / "typo", splits=("test", "test_L9"), pose_config=CONFIG, num_workers=0,
-                 device="cpu", progress=False)
+        evaluate(
+            model,
+            toy,
+            tmp_path / "typo",
+            splits=("test", "test_L9"),
+            pose_config=CONFIG,
+            num_workers=0,
+            device="cpu",
+            progress=False,
+        )
     assert model.extractor.calls == 0 and not list((tmp_path / "typo").rglob("*.jsonl"))
 
 
@@ -229,21 +347,55 @@ def test_sharded_equals_unsharded(toy, unsharded, tmp_path):
     out, _ = unsharded
     model = oracle_model(toy)
     for rank in range(2):
-        summary = evaluate(model, toy, tmp_path, splits=("test",), pose_config=CONFIG, subtype="all", batch_size=2,
-                           num_workers=0, device="cpu", rank=rank, world_size=2, progress=False)
+        summary = evaluate(
+            model,
+            toy,
+            tmp_path,
+            splits=("test",),
+            pose_config=CONFIG,
+            subtype="all",
+            batch_size=2,
+            num_workers=0,
+            device="cpu",
+            rank=rank,
+            world_size=2,
+            progress=False,
+        )
         assert summary.solved == {"test.all": 3} and summary.table_file is None
     assert len(list((tmp_path / "predictions" / "box").glob("test.all.rank*.jsonl"))) == 2
     # a manual shard checks the folder itself: rank 1 with other settings is refused
     with pytest.raises(EvalError, match=r"'pose.steps': 60 there, 5 now"):
-        evaluate(model, toy, tmp_path, splits=("test",), pose_config=replace(CONFIG, steps=5), subtype="all",
-                 num_workers=0, device="cpu", rank=1, world_size=2, progress=False)
+        evaluate(
+            model,
+            toy,
+            tmp_path,
+            splits=("test",),
+            pose_config=replace(CONFIG, steps=5),
+            subtype="all",
+            num_workers=0,
+            device="cpu",
+            rank=1,
+            world_size=2,
+            progress=False,
+        )
     # even before any shard has appended a row: shards start on their own
     fresh = tmp_path / "fresh"
     PredictionFolder(fresh, "box").check_settings({"model": "A", "steps": 60})  # what rank 0 wrote as it started
     assert not list(PredictionFolder(fresh, "box").path.glob("*.jsonl"))
     with pytest.raises(EvalError, match=r"fresh/predictions/box/settings.json: .* made with other settings"):
-        evaluate(model, toy, fresh, splits=("test",), pose_config=CONFIG, subtype="all", num_workers=0, device="cpu",
-                 rank=1, world_size=2, progress=False)
+        evaluate(
+            model,
+            toy,
+            fresh,
+            splits=("test",),
+            pose_config=CONFIG,
+            subtype="all",
+            num_workers=0,
+            device="cpu",
+            rank=1,
+            world_size=2,
+            progress=False,
+        )
     ids = [r.id for r in read_records(toy / "box" / "test" / "records.jsonl")]
     merge_shards(tmp_path, "box", "test", "all", ids)
     write_reports(tmp_path)
@@ -261,12 +413,25 @@ def _free_port() -> int:
 
 
 def _worker(rank, world, port, root, out):
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank)
+    )
     torch.set_num_threads(1)
-    summary = evaluate(oracle_model(root), root, out, splits=("test",), pose_config=CONFIG, subtype="given", batch_size=2,
-                       num_workers=0, device="cpu", progress=False)
-    (out / f"summary{rank}.json").write_text(json.dumps({"rank": summary.rank, "solved": summary.solved,
-                                                          "skipped": summary.skipped}))
+    summary = evaluate(
+        oracle_model(root),
+        root,
+        out,
+        splits=("test",),
+        pose_config=CONFIG,
+        subtype="given",
+        batch_size=2,
+        num_workers=0,
+        device="cpu",
+        progress=False,
+    )
+    (out / f"summary{rank}.json").write_text(
+        json.dumps({"rank": summary.rank, "solved": summary.solved, "skipped": summary.skipped})
+    )
 
 
 def test_two_gloo_processes_shard_and_merge(toy, unsharded, tmp_path):
@@ -282,12 +447,23 @@ def test_two_gloo_processes_shard_and_merge(toy, unsharded, tmp_path):
 
 
 def _refused_worker(rank, world, port, root, out):
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank)
+    )
     os.environ["NEMOPOSE_DIST_TIMEOUT"] = "0.5"  # a rank left waiting fails in 30 s instead of hanging the test
     torch.set_num_threads(1)
     try:
-        evaluate(oracle_model(root), root, out, splits=("test",), pose_config=replace(CONFIG, steps=59), batch_size=2,
-                 num_workers=0, device="cpu", progress=False)
+        evaluate(
+            oracle_model(root),
+            root,
+            out,
+            splits=("test",),
+            pose_config=replace(CONFIG, steps=59),
+            batch_size=2,
+            num_workers=0,
+            device="cpu",
+            progress=False,
+        )
         outcome = ["solved"]
     except Exception as err:
         outcome = [type(err).__name__, str(err)]
@@ -298,7 +474,9 @@ def test_a_refusal_on_rank0_stops_every_process(toy, unsharded, tmp_path):
     """Rank 0 alone checks the folder's settings; when it refuses, rank 1 stops too."""
     out, _ = unsharded
     shutil.copytree(out / "predictions", tmp_path / "predictions")  # made with steps=60
-    mp.start_processes(_refused_worker, args=(2, _free_port(), toy, tmp_path), nprocs=2, join=True, start_method="spawn")
+    mp.start_processes(
+        _refused_worker, args=(2, _free_port(), toy, tmp_path), nprocs=2, join=True, start_method="spawn"
+    )
     kind0, msg0 = json.loads((tmp_path / "outcome0.json").read_text())
     kind1, msg1 = json.loads((tmp_path / "outcome1.json").read_text())
     assert kind0 == "EvalError" and "steps" in msg0
@@ -308,7 +486,9 @@ def test_a_refusal_on_rank0_stops_every_process(toy, unsharded, tmp_path):
 def _failing_worker(rank, world, port, root, out):
     import nemopose.eval.evaluation as evaluation_module
 
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank)
+    )
     os.environ["NEMOPOSE_DIST_TIMEOUT"] = "0.5"  # a rank left waiting fails in 30 s instead of hanging the test
     torch.set_num_threads(1)
     if rank == 1:  # rank 1 runs out of memory while solving its shard
@@ -321,8 +501,17 @@ def _failing_worker(rank, world, port, root, out):
 
         evaluation_module.build_solver = failing_solver
     try:
-        evaluate(oracle_model(root), root, out, splits=("test",), pose_config=CONFIG, batch_size=2, num_workers=0,
-                 device="cpu", progress=False)
+        evaluate(
+            oracle_model(root),
+            root,
+            out,
+            splits=("test",),
+            pose_config=CONFIG,
+            batch_size=2,
+            num_workers=0,
+            device="cpu",
+            progress=False,
+        )
         outcome = ["solved"]
     except Exception as err:
         outcome = [type(err).__name__, str(err)]
@@ -330,9 +519,14 @@ def _failing_worker(rank, world, port, root, out):
 
 
 def test_a_failure_while_one_process_solves_stops_every_process(toy, tmp_path):
-    mp.start_processes(_failing_worker, args=(2, _free_port(), toy, tmp_path), nprocs=2, join=True, start_method="spawn")
+    mp.start_processes(
+        _failing_worker, args=(2, _free_port(), toy, tmp_path), nprocs=2, join=True, start_method="spawn"
+    )
     assert json.loads((tmp_path / "outcome1.json").read_text()) == ["RuntimeError", "CUDA out of memory"]
-    assert json.loads((tmp_path / "outcome0.json").read_text()) == ["PeerFailed", "rank 1 failed: RuntimeError: CUDA out of memory"]
+    assert json.loads((tmp_path / "outcome0.json").read_text()) == [
+        "PeerFailed",
+        "rank 1 failed: RuntimeError: CUDA out of memory",
+    ]
     assert not (tmp_path / "predictions" / "box" / "test.given.jsonl").exists()  # nothing merged
 
 
@@ -340,13 +534,50 @@ def test_cli_evaluate_with_a_trained_checkpoint(tmp_path):
     from nemopose.engine import TrainConfig, train
 
     root = add_test_splits(write_toy_dataset(tmp_path / "toy", 4, num_subtypes=2), levels=(("test", 0),))
-    cfg = TrainConfig(data=str(root), category="box", backbone="resnet18", pretrained="none", feature_dim=16,
-                      decoder_channels=(32, 16), batch_size=4, epochs=1, max_steps=1, num_workers=0, num_clutter=32,
-                      remove_near_pix=6.0, device="cpu", progress=False, checkpoint_every=0)
+    cfg = TrainConfig(
+        data=str(root),
+        category="box",
+        backbone="resnet18",
+        pretrained="none",
+        feature_dim=16,
+        decoder_channels=(32, 16),
+        batch_size=4,
+        epochs=1,
+        max_steps=1,
+        num_workers=0,
+        num_clutter=32,
+        remove_near_pix=6.0,
+        device="cpu",
+        progress=False,
+        checkpoint_every=0,
+    )
     train(cfg, tmp_path / "run")
-    args = ["evaluate", "--checkpoint", str(tmp_path / "run"), "--data", str(root), "--splits", "test", "--out",
-            str(tmp_path / "out"), "--subtype", "both", "--init-samples", "6", "--steps", "3", "--batch-size", "2",
-            "--num-workers", "0", "--device", "cpu", "--no-progress", "--name", "Tiny"]
+    args = [
+        "evaluate",
+        "--checkpoint",
+        str(tmp_path / "run"),
+        "--data",
+        str(root),
+        "--splits",
+        "test",
+        "--out",
+        str(tmp_path / "out"),
+        "--subtype",
+        "both",
+        "--init-samples",
+        "6",
+        "--steps",
+        "3",
+        "--batch-size",
+        "2",
+        "--num-workers",
+        "0",
+        "--device",
+        "cpu",
+        "--no-progress",
+        "--name",
+        "Tiny",
+    ]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     assert "box test.given: solved 4, already done 0" in result.output
@@ -394,7 +625,10 @@ def test_what_counts_as_predictions(tmp_path):
     assert not store.holds_predictions()
     (folder / "test_L1.all.rank3.jsonl").write_text('{"id": "a"}\n')  # a shard alone is
     assert store.holds_predictions() and store.holds_predictions("test_L1") and not store.holds_predictions("test")
-    assert [(f.split, f.mode, f.rank) for f in prediction_files(folder)] == [("test", "given", None), ("test_L1", "all", 3)]
+    assert [(f.split, f.mode, f.rank) for f in prediction_files(folder)] == [
+        ("test", "given", None),
+        ("test_L1", "all", 3),
+    ]
     # a split's name may hold dots: names are read from the right
     (folder / "test.v2.given.rank0.jsonl").write_text('{"id": "a"}\n')
     (folder / "test.v2.given.jsonl").write_text("")
@@ -418,13 +652,20 @@ def test_prediction_files_that_are_not_utf8_name_the_line(tmp_path, caplog):
     assert read_predictions(path) == [{"id": "a"}] and "ignoring a torn last line" in caplog.text
 
 
-
 def test_a_folder_whose_predictions_were_edited_or_lost_their_settings_is_refused(toy, unsharded, tmp_path):
     from nemopose.pose import SolverInputError
 
     out, _ = unsharded
-    run = lambda folder: evaluate(oracle_model(toy), toy, folder, splits=("test",), pose_config=CONFIG, num_workers=0,  # noqa: E731
-                                  device="cpu", progress=False)
+    run = lambda folder: evaluate(
+        oracle_model(toy),
+        toy,
+        folder,
+        splits=("test",),
+        pose_config=CONFIG,
+        num_workers=0,
+        device="cpu",
+        progress=False,
+    )
     # a row whose error cannot be counted (missing, text, NaN) stops the tables, naming the file and the image
     for bad in ("drop", "x", float("nan"), 4.0):
         copy = tmp_path / f"bad-{bad}"
@@ -436,7 +677,9 @@ def test_a_folder_whose_predictions_were_edited_or_lost_their_settings_is_refuse
         else:
             rows[0]["error"] = bad
         path.write_text("".join(json.dumps(r) + "\n" for r in rows))
-        with pytest.raises(EvalError, match=rf"test.given.jsonl: prediction '{rows[0]['id']}' has no rotation 'error' in \[0, pi\]"):
+        with pytest.raises(
+            EvalError, match=rf"test.given.jsonl: prediction '{rows[0]['id']}' has no rotation 'error' in \[0, pi\]"
+        ):
             write_reports(copy)
     # a row of an image the split does not have would be counted: refused
     copy = tmp_path / "foreign"
@@ -444,7 +687,9 @@ def test_a_folder_whose_predictions_were_edited_or_lost_their_settings_is_refuse
     path = copy / "predictions" / "box" / "test.given.jsonl"
     lines = path.read_text().splitlines()
     path.write_text("\n".join([lines[0].replace(json.loads(lines[0])["id"], "nosuch"), *lines[1:]]) + "\n")
-    with pytest.raises(EvalError, match=r"holds predictions of ids that .*records.jsonl does not have \(first: 'nosuch'\)"):
+    with pytest.raises(
+        EvalError, match=r"holds predictions of ids that .*records.jsonl does not have \(first: 'nosuch'\)"
+    ):
         run(copy)
     # predictions without their settings.json: what made them is unknown
     copy = tmp_path / "no-settings"
@@ -453,21 +698,44 @@ def test_a_folder_whose_predictions_were_edited_or_lost_their_settings_is_refuse
     with pytest.raises(EvalError, match=r"holds predictions but no settings.json"):
         run(copy)
     # a baseline evaluated into a NeMo folder: the folder's kind is named, not a field of it
-    with pytest.raises(EvalError, match=r"settings.json: this folder holds predictions of another kind of model "
-                                        r"\(render-and-compare \(NeMo\), not classification\)"):
-        PredictionFolder(out, "box").check_settings({"model": "Res18-Specific", "method": "classification", "device": "cpu"})
+    with pytest.raises(
+        EvalError,
+        match=r"settings.json: this folder holds predictions of another kind of model "
+        r"\(render-and-compare \(NeMo\), not classification\)",
+    ):
+        PredictionFolder(out, "box").check_settings(
+            {"model": "Res18-Specific", "method": "classification", "device": "cpu"}
+        )
     # records edited in place since the predictions were made: said so
     from nemopose.data.format import records_path, write_records
 
     data = shutil.copytree(toy, tmp_path / "data")
     quick = replace(CONFIG, init_samples=6, steps=2)
-    evaluate(oracle_model(toy), data, tmp_path / "edited", splits=("test",), pose_config=quick, num_workers=0, device="cpu",
-             progress=False)
+    evaluate(
+        oracle_model(toy),
+        data,
+        tmp_path / "edited",
+        splits=("test",),
+        pose_config=quick,
+        num_workers=0,
+        device="cpu",
+        progress=False,
+    )
     records = read_records(records_path(data, "box", "test"))
-    write_records(records_path(data, "box", "test"), [replace(records[0], azimuth=records[0].azimuth + 0.5)] + records[1:])
+    write_records(
+        records_path(data, "box", "test"), [replace(records[0], azimuth=records[0].azimuth + 0.5)] + records[1:]
+    )
     with pytest.raises(EvalError, match=r"made from another version of .*test/records.jsonl \(it changed since"):
-        evaluate(oracle_model(toy), data, tmp_path / "edited", splits=("test",), pose_config=quick, num_workers=0,
-                 device="cpu", progress=False)
+        evaluate(
+            oracle_model(toy),
+            data,
+            tmp_path / "edited",
+            splits=("test",),
+            pose_config=quick,
+            num_workers=0,
+            device="cpu",
+            progress=False,
+        )
     # an infinite step size is refused before it fills a folder with NaN poses
     with pytest.raises(SolverInputError, match=r"lr=inf"):
         PoseConfig(lr=float("inf"))
@@ -493,19 +761,36 @@ def test_a_folders_categories_must_share_their_settings_and_partial_rows_are_nam
         (bus / "settings.json").write_text(json.dumps({**settings, **changes}))
 
     def run():
-        return evaluate(oracle_model(toy), toy, folder, splits=("test", "test_L1"), pose_config=CONFIG, subtype="both",
-                        num_workers=0, device="cpu", progress=False)
+        return evaluate(
+            oracle_model(toy),
+            toy,
+            folder,
+            splits=("test", "test_L1"),
+            pose_config=CONFIG,
+            subtype="both",
+            num_workers=0,
+            device="cpu",
+            progress=False,
+        )
 
     bus_settings(pose={**settings["pose"], "steps": 5})  # an ablation evaluated into the main folder
-    with pytest.raises(EvalError, match=r"bus/settings.json: this folder's bus predictions were made with other settings "
-                                        r"\(field 'pose.steps': 5 there, 60 now for box\).*another --out"):
+    with pytest.raises(
+        EvalError,
+        match=r"bus/settings.json: this folder's bus predictions were made with other settings "
+        r"\(field 'pose.steps': 5 there, 60 now for box\).*another --out",
+    ):
         run()
     bus_settings(mesh_type="single_cuboid")
     with pytest.raises(EvalError, match=r"field 'mesh_type': 'single_cuboid' there, 'multi_cuboid' now"):
         run()
     # their own checkpoints, weights and devices may differ; another name only warns
-    bus_settings(checkpoint="runs/bus/ckpt.pt", checkpoint_step=3, weights_sha256="0" * 64,
-                 pose={**settings["pose"], "device": "cuda", "backend": "torch"}, model="NeMo")
+    bus_settings(
+        checkpoint="runs/bus/ckpt.pt",
+        checkpoint_step=3,
+        weights_sha256="0" * 64,
+        pose={**settings["pose"], "device": "cuda", "backend": "torch"},
+        model="NeMo",
+    )
     caplog.set_level("WARNING", logger="nemopose")
     run()
     assert "this folder's bus predictions are named 'NeMo', these of box 'NeMo-MultiCuboid'" in caplog.text
@@ -518,7 +803,9 @@ def test_a_folders_categories_must_share_their_settings_and_partial_rows_are_nam
     assert "- NeMo-MultiCuboid w/o subtype, L1 (test_L1): box (of box, bus)" in table
     assert "- NeMo-MultiCuboid, " not in table
     metrics = json.loads((folder / "metrics.json").read_text())
-    assert metrics["NeMo-MultiCuboid"]["test"]["mean"]["count"] == 2 * metrics["NeMo-MultiCuboid"]["test"]["box"]["count"]
+    assert (
+        metrics["NeMo-MultiCuboid"]["test"]["mean"]["count"] == 2 * metrics["NeMo-MultiCuboid"]["test"]["box"]["count"]
+    )
     # the folder as made by one category alone has no such note
     assert "fewer categories" not in (out / "table.md").read_text()
 
@@ -530,14 +817,26 @@ def test_nemopose_table_puts_several_folders_models_in_one_table(toy, unsharded,
     baseline = tmp_path / "res18"
     baseline.mkdir()
     entry = lambda acc: {"count": 6, "acc_pi_6": acc, "acc_pi_18": acc / 2, "median_error_deg": 20.0}  # noqa: E731
-    (baseline / "metrics.json").write_text(json.dumps({"Res18-Specific": {
-        "test": {"box": entry(0.5), "mean": entry(0.5)}, "test_L1": {"box": entry(0.25), "mean": entry(0.25)}}}))
+    (baseline / "metrics.json").write_text(
+        json.dumps(
+            {
+                "Res18-Specific": {
+                    "test": {"box": entry(0.5), "mean": entry(0.5)},
+                    "test_L1": {"box": entry(0.25), "mean": entry(0.25)},
+                }
+            }
+        )
+    )
     text = combined_tables([baseline, out], by_category="acc_pi_6")
     lines = text.splitlines()
     header = next(line for line in lines if line.startswith("| Model | Acc"))
     # the levels some model has: the toy data has test and test_L1 only
     assert "L1" in header and "L2" not in header and "L3" not in header
-    rows = [line.split(" | ")[0].lstrip("| ") for line in lines if line.startswith("| ") and "Acc" not in line and "Model" not in line]
+    rows = [
+        line.split(" | ")[0].lstrip("| ")
+        for line in lines
+        if line.startswith("| ") and "Acc" not in line and "Model" not in line
+    ]
     assert rows[:3] == ["Res18-Specific", "NeMo-MultiCuboid", "NeMo-MultiCuboid w/o subtype"]
     assert "| Res18-Specific | 50.0 | 25.0 | 25.0 | 12.5 | 20.0 | 20.0 |" in text
     ours = read_metrics(out)["NeMo-MultiCuboid"]["test"]["mean"]
@@ -560,9 +859,14 @@ def test_nemopose_table_puts_several_folders_models_in_one_table(toy, unsharded,
     result = CliRunner().invoke(main, ["table", str(baseline), str(out), "--out", str(tmp_path / "t" / "table1.md")])
     assert result.exit_code == 0, result.output
     assert (tmp_path / "t" / "table1.md").read_text() in result.output
-    (baseline / "metrics.json").write_text(json.dumps({"Res18-Specific": {"test": {"box": {"count": 6, "acc_pi_6": "x"}}}}))
+    (baseline / "metrics.json").write_text(
+        json.dumps({"Res18-Specific": {"test": {"box": {"count": 6, "acc_pi_6": "x"}}}})
+    )
     result = CliRunner().invoke(main, ["table", str(baseline)])
-    assert result.exit_code == 1 and "metrics.json: Res18-Specific / test / box: expected an object with the fields" in result.output
+    assert (
+        result.exit_code == 1
+        and "metrics.json: Res18-Specific / test / box: expected an object with the fields" in result.output
+    )
     result = CliRunner().invoke(main, ["table", str(tmp_path / "t")])
     assert result.exit_code == 1 and "metrics.json: no such file" in result.output
 
@@ -577,8 +881,16 @@ def test_an_empty_split_is_evaluated_with_a_warning(toy, tmp_path, caplog):
     info = manifest.categories["box"]
     write_manifest(data, replace(manifest, categories={"box": replace(info, splits={**info.splits, "test_L2": 0})}))
     caplog.set_level("WARNING", logger="nemopose")
-    evaluate(oracle_model(toy), data, tmp_path / "out", splits=("test", "test_L2"), pose_config=replace(CONFIG, steps=0),
-             num_workers=0, device="cpu", progress=False)
+    evaluate(
+        oracle_model(toy),
+        data,
+        tmp_path / "out",
+        splits=("test", "test_L2"),
+        pose_config=replace(CONFIG, steps=0),
+        num_workers=0,
+        device="cpu",
+        progress=False,
+    )
     assert "test_L2/records.jsonl holds no records: split test_L2 of box has nothing to evaluate" in caplog.text
 
 
@@ -589,8 +901,12 @@ def test_a_refusal_for_another_categorys_settings_writes_nothing(tmp_path):
     bus.mkdir(parents=True)
     (bus / "settings.json").write_text(json.dumps({"model": "NeMo", "pose": {"steps": 5}}))
     (bus / "test.given.jsonl").write_text('{"id": "a"}\n')
-    with pytest.raises(EvalError, match=r"bus predictions were made with other settings \(field 'pose.steps': 5 there, 60 now"):
+    with pytest.raises(
+        EvalError, match=r"bus predictions were made with other settings \(field 'pose.steps': 5 there, 60 now"
+    ):
         PredictionFolder(tmp_path, "box").check_settings({"model": "NeMo", "pose": {"steps": 60}}, in_use=True)
     assert not (tmp_path / "predictions" / "box" / "settings.json").exists()
-    PredictionFolder(tmp_path, "box").check_settings({"model": "NeMo", "pose": {"steps": 5}}, in_use=True)  # the corrected rerun
+    PredictionFolder(tmp_path, "box").check_settings(
+        {"model": "NeMo", "pose": {"steps": 5}}, in_use=True
+    )  # the corrected rerun
     assert json.loads((tmp_path / "predictions" / "box" / "settings.json").read_text())["pose"]["steps"] == 5

@@ -11,7 +11,6 @@ import pytest
 import torch
 from click.testing import CliRunner
 from PIL import Image
-from pose_oracle import add_test_splits, oracle_model
 
 from nemopose.cli import main
 from nemopose.data.format import read_records
@@ -22,11 +21,14 @@ from nemopose.geometry import PascalCamera
 from nemopose.mesh import cuboid_mesh
 from nemopose.pose import PoseConfig
 from nemopose.render import rasterize_mesh
+from pose_oracle import add_test_splits, oracle_model
 
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory):
-    return write_toy_dataset(tmp_path_factory.mktemp("toy"), 3, crop_size=(128, 128), num_subtypes=1, target_vertices=120, seed=3)
+    return write_toy_dataset(
+        tmp_path_factory.mktemp("toy"), 3, crop_size=(128, 128), num_subtypes=1, target_vertices=120, seed=3
+    )
 
 
 def test_occluder_image_colours_and_upsampling():
@@ -44,8 +46,15 @@ def test_occluder_image_colours_and_upsampling():
 
 def test_mesh_overlay_tints_exactly_the_silhouette():
     mesh = cuboid_mesh(torch.tensor([-0.3, -0.5, -0.2]), torch.tensor([0.3, 0.5, 0.2]), target_vertices=100)
-    camera = PascalCamera(torch.tensor([0.6]), torch.tensor([0.3]), torch.tensor([0.1]), torch.tensor([5.0]),
-                          torch.tensor([[48.0, 32.0]]), 1.0, 150.0)
+    camera = PascalCamera(
+        torch.tensor([0.6]),
+        torch.tensor([0.3]),
+        torch.tensor([0.1]),
+        torch.tensor([5.0]),
+        torch.tensor([[48.0, 32.0]]),
+        1.0,
+        150.0,
+    )
     image = np.full((64, 96, 3), 0.5)
     out = mesh_overlay(image, mesh, camera)
     mask = rasterize_mesh(mesh.vertices.double(), mesh.faces, camera.to(torch.float64), (64, 96)).mask[0].numpy()
@@ -59,15 +68,29 @@ def test_photo_overlay_draws_each_object_where_its_camera_puts_it_on_the_shrunk_
     from nemopose.eval.figures import OBJECT_COLOURS, photo_overlay
 
     mesh = cuboid_mesh(torch.tensor([-0.3, -0.5, -0.2]), torch.tensor([0.3, 0.5, 0.2]), target_vertices=100)
-    at = lambda x, y: PascalCamera(torch.tensor([0.6]), torch.tensor([0.3]), torch.tensor([0.1]), torch.tensor([5.0]),  # noqa: E731
-                                   torch.tensor([[x, y]]), 1.0, 3000.0)
+    at = lambda x, y: PascalCamera(
+        torch.tensor([0.6]),
+        torch.tensor([0.3]),
+        torch.tensor([0.1]),
+        torch.tensor([5.0]),
+        torch.tensor([[x, y]]),
+        1.0,
+        3000.0,
+    )
     photo = np.zeros((1500, 2000, 3), dtype=np.uint8)  # black: whatever is drawn shows
     boxes = [[500.0, 300.0, 1100.0, 900.0], [1300.0, 800.0, 1900.0, 1400.0]]
-    out = photo_overlay(photo, [(mesh, at(800.0, 600.0), boxes[0]), (mesh, at(1600.0, 1100.0), boxes[1])], max_side=1280)
+    out = photo_overlay(
+        photo, [(mesh, at(800.0, 600.0), boxes[0]), (mesh, at(1600.0, 1100.0), boxes[1])], max_side=1280
+    )
     assert out.shape == (960, 1280, 3)  # the longer side shrunk to 1280
     drawn = (out > 0).any(-1)
-    for camera, colour in ((at(800.0 * 0.64, 600.0 * 0.64), OBJECT_COLOURS[0]), (at(1600.0 * 0.64, 1100.0 * 0.64), OBJECT_COLOURS[1])):
-        shrunk = PascalCamera(camera.azimuth, camera.elevation, camera.theta, camera.distance, camera.principal, 1.0, 3000.0 * 0.64)
+    for camera, colour in (
+        (at(800.0 * 0.64, 600.0 * 0.64), OBJECT_COLOURS[0]),
+        (at(1600.0 * 0.64, 1100.0 * 0.64), OBJECT_COLOURS[1]),
+    ):
+        shrunk = PascalCamera(
+            camera.azimuth, camera.elevation, camera.theta, camera.distance, camera.principal, 1.0, 3000.0 * 0.64
+        )
         mask = rasterize_mesh(mesh.vertices.double(), mesh.faces, shrunk.to(torch.float64), (960, 1280)).mask[0].numpy()
         assert mask.sum() > 1000 and drawn[mask].all()
         tinted = out[mask]
@@ -80,8 +103,15 @@ def test_figures_and_errors_take_a_pose_on_any_device(device):
     from nemopose.eval.metrics import pose_errors
 
     mesh = cuboid_mesh(torch.tensor([-0.3, -0.5, -0.2]), torch.tensor([0.3, 0.5, 0.2]), target_vertices=100)
-    camera = PascalCamera(torch.tensor([0.6]), torch.tensor([0.3]), torch.tensor([0.1]), torch.tensor([5.0]),
-                          torch.tensor([[48.0, 32.0]]), 1.0, 150.0)
+    camera = PascalCamera(
+        torch.tensor([0.6]),
+        torch.tensor([0.3]),
+        torch.tensor([0.1]),
+        torch.tensor([5.0]),
+        torch.tensor([[48.0, 32.0]]),
+        1.0,
+        150.0,
+    )
     image = np.full((64, 96, 3), 0.5)
     assert np.array_equal(mesh_overlay(image, mesh, camera.to(device)), mesh_overlay(image, mesh, camera))
     pred = [torch.tensor([0.1, 0.2], device=device)] * 3
@@ -99,8 +129,15 @@ def test_loss_landscape_is_lowest_at_the_ground_truth(toy):
     sample = PreparedDataset(toy, "box", "train", mesh_type=None)[0]
     features = model.extractor(sample["image"][None])[0]
     f64 = lambda v: torch.tensor([v], dtype=torch.float64)  # noqa: E731
-    camera = PascalCamera(f64(record.azimuth), f64(record.elevation), f64(record.theta), f64(record.distance),
-                          torch.tensor([record.principal], dtype=torch.float64), f64(record.focal), f64(record.viewport))
+    camera = PascalCamera(
+        f64(record.azimuth),
+        f64(record.elevation),
+        f64(record.theta),
+        f64(record.distance),
+        torch.tensor([record.principal], dtype=torch.float64),
+        f64(record.focal),
+        f64(record.viewport),
+    )
     scapes = loss_landscapes(solver, features, camera, 0, step_deg=10.0)
     assert set(scapes) == {"azimuth", "elevation", "theta"}
     for name, (offsets, losses) in scapes.items():
@@ -111,7 +148,9 @@ def test_loss_landscape_is_lowest_at_the_ground_truth(toy):
 def test_visualize_writes_the_four_panels(toy, tmp_path):
     model = oracle_model(toy)
     ids = [r.id for r in read_records(toy / "box" / "train" / "records.jsonl")][1:3]
-    paths = visualize(model, toy, "train", tmp_path, ids=ids, pose_config=PoseConfig(steps=30), step_deg=15.0, device="cpu")
+    paths = visualize(
+        model, toy, "train", tmp_path, ids=ids, pose_config=PoseConfig(steps=30), step_deg=15.0, device="cpu"
+    )
     names = sorted(p.name for p in paths)
     assert names == sorted(f"train-{i}{s}.png" for i in ids for s in ("", "_input", "_mesh", "_occluder"))
     for p in paths:
@@ -122,8 +161,12 @@ def test_visualize_writes_the_four_panels(toy, tmp_path):
     # the same image of another split (test and test_L1 share their ids) does not overwrite them
     add_test_splits(toy)
     shared = read_records(toy / "box" / "test" / "records.jsonl")[0].id
-    first = visualize(model, toy, "test", tmp_path, ids=[shared], pose_config=PoseConfig(steps=3), landscape=False, device="cpu")
-    second = visualize(model, toy, "test_L1", tmp_path, ids=[shared], pose_config=PoseConfig(steps=3), landscape=False, device="cpu")
+    first = visualize(
+        model, toy, "test", tmp_path, ids=[shared], pose_config=PoseConfig(steps=3), landscape=False, device="cpu"
+    )
+    second = visualize(
+        model, toy, "test_L1", tmp_path, ids=[shared], pose_config=PoseConfig(steps=3), landscape=False, device="cpu"
+    )
     assert not set(first) & set(second) and all(p.is_file() for p in first + second)
     with pytest.raises(EvalError, match="no record with id 'nope'"):
         visualize(model, toy, "train", tmp_path, ids=["nope"], device="cpu")
@@ -134,12 +177,42 @@ def test_visualize_command_draws_a_whole_short_split_and_says_so(tmp_path, caplo
     from nemopose.engine.trainer import train
 
     root = write_toy_dataset(tmp_path / "toy", num_images=3)
-    cfg = TrainConfig(data=str(root), category="box", backbone="resnet18", pretrained="none", feature_dim=16,
-                      decoder_channels=(32, 16), batch_size=3, epochs=1, max_steps=1, num_workers=0, num_clutter=32,
-                      device="cpu", progress=False, checkpoint_every=0)
+    cfg = TrainConfig(
+        data=str(root),
+        category="box",
+        backbone="resnet18",
+        pretrained="none",
+        feature_dim=16,
+        decoder_channels=(32, 16),
+        batch_size=3,
+        epochs=1,
+        max_steps=1,
+        num_workers=0,
+        num_clutter=32,
+        device="cpu",
+        progress=False,
+        checkpoint_every=0,
+    )
     train(cfg, tmp_path / "run")
-    args = ["visualize", "--checkpoint", str(tmp_path / "run"), "--data", str(root), "--split", "train", "--count", "7",
-            "--out", str(tmp_path / "v"), "--no-landscape", "--steps", "2", "--no-progress", "--device", "cpu"]
+    args = [
+        "visualize",
+        "--checkpoint",
+        str(tmp_path / "run"),
+        "--data",
+        str(root),
+        "--split",
+        "train",
+        "--count",
+        "7",
+        "--out",
+        str(tmp_path / "v"),
+        "--no-landscape",
+        "--steps",
+        "2",
+        "--no-progress",
+        "--device",
+        "cpu",
+    ]
     caplog.set_level("INFO", logger="nemopose")
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
@@ -159,13 +232,22 @@ def test_letterbox_keeps_the_aspect_and_centres():
 def test_infer_finds_the_poses_of_plain_images(toy, tmp_path):
     model = oracle_model(toy)
     records = read_records(toy / "box" / "train" / "records.jsonl")
-    rows = infer(model, toy / "box" / "train" / "images", tmp_path, pose_config=PoseConfig(translation=True, steps=150),
-                 viewport=records[0].viewport, device="cpu")
+    rows = infer(
+        model,
+        toy / "box" / "train" / "images",
+        tmp_path,
+        pose_config=PoseConfig(translation=True, steps=150),
+        viewport=records[0].viewport,
+        device="cpu",
+    )
     assert [r["file"].split("/")[-1] for r in rows] == [f"{r.id}.png" for r in records]
     from nemopose.eval.metrics import pose_errors
 
     for row, record in zip(rows, records):
-        err = pose_errors(([row["azimuth"]], [row["elevation"]], [row["theta"]]), ([record.azimuth], [record.elevation], [record.theta]))
+        err = pose_errors(
+            ([row["azimuth"]], [row["elevation"]], [row["theta"]]),
+            ([record.azimuth], [record.elevation], [record.theta]),
+        )
         # a 16 x 16 feature map of an object about 10 cells wide, its centre unknown:
         # a few degrees (with the centre given, as in evaluate, it is below 3)
         assert math.degrees(err.item()) < 8.0
@@ -181,18 +263,27 @@ def test_estimate_poses_of_in_memory_images_equals_infer_on_their_files(toy, tmp
     files = sorted((toy / "box" / "train" / "images").iterdir())
     config = PoseConfig(translation=True, steps=20)
     model = oracle_model(toy)
-    on_files = infer(model, files, tmp_path, pose_config=config, viewport=records[0].viewport, device="cpu", overlays=False)
+    on_files = infer(
+        model, files, tmp_path, pose_config=config, viewport=records[0].viewport, device="cpu", overlays=False
+    )
     pil = [Image.open(f) for f in files]
     arrays = [np.asarray(im.convert("RGBA")) for im in pil]  # (H, W, 4): the alpha is dropped
     for images in (pil, arrays):
-        rows = estimate_poses(model, images, pose_config=config, viewport=records[0].viewport, batch_size=2, device="cpu")
-        assert rows == [dict(image=n, **{k: v for k, v in r.items() if k not in ("file", "overlay", "photo_overlay")}) for n, r in enumerate(on_files)]
+        rows = estimate_poses(
+            model, images, pose_config=config, viewport=records[0].viewport, batch_size=2, device="cpu"
+        )
+        assert rows == [
+            dict(image=n, **{k: v for k, v in r.items() if k not in ("file", "overlay", "photo_overlay")})
+            for n, r in enumerate(on_files)
+        ]
     grey = np.asarray(pil[0].convert("L"))
     from nemopose.eval.inference import _as_rgb
 
     assert np.array_equal(_as_rgb(grey, 0), np.repeat(grey[:, :, None], 3, axis=2))  # (H, W): grey
-    for bad, needle in ((grey.astype(np.float32), "images\\[1\\]: .*shape \\(128, 128\\) and dtype float32"),
-                        ("a.png", "images\\[1\\]: .*got str")):
+    for bad, needle in (
+        (grey.astype(np.float32), "images\\[1\\]: .*shape \\(128, 128\\) and dtype float32"),
+        ("a.png", "images\\[1\\]: .*got str"),
+    ):
         with pytest.raises(EvalError, match=needle):
             estimate_poses(model, [grey, bad], device="cpu")
 
@@ -202,7 +293,9 @@ def test_cli_infer_rejects_files_that_are_not_images(tmp_path):
     bad.write_text("not a png")
     ckpt = tmp_path / "fake.pt"
     ckpt.write_text("x")
-    result = CliRunner().invoke(main, ["infer", "--checkpoint", str(ckpt), str(bad), "--out", str(tmp_path / "o"), "--device", "cpu"])
+    result = CliRunner().invoke(
+        main, ["infer", "--checkpoint", str(ckpt), str(bad), "--out", str(tmp_path / "o"), "--device", "cpu"]
+    )
     assert result.exit_code != 0 and "fake.pt" in result.output and "Traceback" not in result.output
 
 
@@ -212,14 +305,23 @@ def test_infer_assumes_the_training_camera_stored_with_the_model(toy, tmp_path):
     records = read_records(toy / "box" / "train" / "records.jsonl")
     images = toy / "box" / "train" / "images"
     config = PoseConfig(translation=True, steps=20)
-    given = infer(oracle_model(toy), images, tmp_path / "a", pose_config=config, viewport=records[0].viewport, device="cpu")
+    given = infer(
+        oracle_model(toy), images, tmp_path / "a", pose_config=config, viewport=records[0].viewport, device="cpu"
+    )
     model = replace(oracle_model(toy), camera=(1.0, records[0].viewport))
     stored = infer(model, images, tmp_path / "b", pose_config=config, device="cpu", overlays=False)
     assert [r["viewport"] for r in stored] == [records[0].viewport] * len(records)
     for a, b in zip(given, stored):
-        assert (a["azimuth"], a["elevation"], a["theta"], a["loss"]) == (b["azimuth"], b["elevation"], b["theta"], b["loss"])
+        assert (a["azimuth"], a["elevation"], a["theta"], a["loss"]) == (
+            b["azimuth"],
+            b["elevation"],
+            b["theta"],
+            b["loss"],
+        )
     # a model that does not say falls back to PASCAL3D+'s camera
-    unknown = infer(oracle_model(toy), images, tmp_path / "c", pose_config=replace(config, steps=0), device="cpu", overlays=False)
+    unknown = infer(
+        oracle_model(toy), images, tmp_path / "c", pose_config=replace(config, steps=0), device="cpu", overlays=False
+    )
     assert {(r["focal"], r["viewport"]) for r in unknown} == {(1.0, 3000.0)}
 
 
@@ -250,7 +352,9 @@ def test_infer_resumes_and_solves_only_images_without_a_row(toy, tmp_path, monke
     # a run killed while writing its last row leaves a torn line: that image is solved again
     text = poses.read_text()
     poses.write_text(text + text.splitlines()[0][:40])
-    again = infer(oracle_model(toy), images[1::-1] + [images[2]], tmp_path, pose_config=config, batch_size=1, device="cpu")
+    again = infer(
+        oracle_model(toy), images[1::-1] + [images[2]], tmp_path, pose_config=config, batch_size=1, device="cpu"
+    )
     assert solved == [1, 1, 1]  # only the third image
     assert "poses.jsonl holds the poses of 2 of these 3 images already; solving the other 1" in caplog.text
     assert [r["file"] for r in again] == [str(images[1]), str(images[0]), str(images[2])]
@@ -258,7 +362,11 @@ def test_infer_resumes_and_solves_only_images_without_a_row(toy, tmp_path, monke
     lines = [json.loads(line) for line in poses.read_text().splitlines() if line.endswith("}")]
     assert [r["file"] for r in lines] == [str(p) for p in images]
     # everything finished: nothing is solved, and the rows come back in input order
-    assert infer(oracle_model(toy), images, tmp_path, pose_config=config, device="cpu") == [again[1], again[0], again[2]]
+    assert infer(oracle_model(toy), images, tmp_path, pose_config=config, device="cpu") == [
+        again[1],
+        again[0],
+        again[2],
+    ]
     # the same file under another spelling of its path is the same image
     monkeypatch.chdir(images[0].parent)
     assert infer(oracle_model(toy), ["./" + images[0].name], tmp_path, pose_config=config, device="cpu") == [first[0]]
@@ -294,14 +402,22 @@ def test_infer_overlays_of_files_with_the_same_stem_do_not_overwrite_each_other(
         (tmp_path / folder).mkdir()
         (tmp_path / folder / "x.png").write_bytes(image.read_bytes())
     inputs = [tmp_path / "a", tmp_path / "b", tmp_path / "a" / "x.png"]  # the last one is a repeat
-    rows = infer(oracle_model(toy), inputs, tmp_path / "out", pose_config=PoseConfig(translation=True, steps=0), device="cpu")
+    rows = infer(
+        oracle_model(toy), inputs, tmp_path / "out", pose_config=PoseConfig(translation=True, steps=0), device="cpu"
+    )
     assert [r["overlay"] for r in rows] == ["x_overlay.png", "x-2_overlay.png"]
     first, second = (np.asarray(Image.open(tmp_path / "out" / r["overlay"])) for r in rows)
     assert first.shape == second.shape and not np.array_equal(first, second)
     # a later run into the same folder does not take the names of the earlier overlays either
     (tmp_path / "c").mkdir()
     (tmp_path / "c" / "x.png").write_bytes(source[2].read_bytes())
-    (later,) = infer(oracle_model(toy), tmp_path / "c", tmp_path / "out", pose_config=PoseConfig(translation=True, steps=0), device="cpu")
+    (later,) = infer(
+        oracle_model(toy),
+        tmp_path / "c",
+        tmp_path / "out",
+        pose_config=PoseConfig(translation=True, steps=0),
+        device="cpu",
+    )
     assert later["overlay"] == "x-3_overlay.png"
     assert np.array_equal(np.asarray(Image.open(tmp_path / "out" / "x_overlay.png")), first)
 
@@ -318,7 +434,9 @@ def test_infer_skips_unreadable_files_and_solves_the_rest_of_their_batch(toy, tm
     caplog.set_level("WARNING", logger="nemopose")
     rows = infer(oracle_model(toy), photos, tmp_path / "out", pose_config=config, batch_size=4, device="cpu")
     assert [Path(r["file"]).name for r in rows] == ["0_good.png", "1_good.png"]
-    assert "skipped " in caplog.text and "1_fake.jpg: not a readable image" in caplog.text and "1_cut.png" in caplog.text
+    assert (
+        "skipped " in caplog.text and "1_fake.jpg: not a readable image" in caplog.text and "1_cut.png" in caplog.text
+    )
     assert "2 of the 4 files are not readable images and have no pose" in caplog.text
     lines = (tmp_path / "out" / "poses.jsonl").read_text().splitlines()
     assert [Path(json.loads(line)["file"]).name for line in lines] == ["0_good.png", "1_good.png"]
@@ -330,11 +448,18 @@ def test_infer_skips_unreadable_files_and_solves_the_rest_of_their_batch(toy, tm
     (photos / "b").mkdir()
     (photos / "a.jpg").write_text("not a JPEG")
     shutil.copy(good[0], photos / "b" / "a.png")
-    (row,) = infer(oracle_model(toy), [photos / "a.jpg", photos / "b" / "a.png"], tmp_path / "out3", pose_config=config,
-                   device="cpu")
+    (row,) = infer(
+        oracle_model(toy),
+        [photos / "a.jpg", photos / "b" / "a.png"],
+        tmp_path / "out3",
+        pose_config=config,
+        device="cpu",
+    )
     assert row["overlay"] == "a_overlay.png"
     # nothing readable at all is an error, not an empty result
-    with pytest.raises(EvalError, match=r"none of the 1 input files got a pose: they are not readable images \(first: .*1_fake.jpg\)"):
+    with pytest.raises(
+        EvalError, match=r"none of the 1 input files got a pose: they are not readable images \(first: .*1_fake.jpg\)"
+    ):
         infer(oracle_model(toy), [photos / "1_fake.jpg"], tmp_path / "out2", pose_config=config, device="cpu")
 
 
@@ -348,8 +473,11 @@ def test_infer_command_exits_with_1_when_files_were_skipped(tmp_path, monkeypatc
         Image.new("RGB", (8, 8)).save(photos / name)
     row = dict(file="", azimuth_deg=1.0, elevation_deg=2.0, theta_deg=3.0, distance=5.0, subtype=0)
     told = dict(objects=3, files=3, by_object=False, boxed=False)  # what infer tells of the three files
-    monkeypatch.setattr(inference_module, "infer", lambda ckpt, inputs, out, **kw: InferRows(
-        [dict(row, file=str(photos / "a.png"))], earlier=[False], **told))
+    monkeypatch.setattr(
+        inference_module,
+        "infer",
+        lambda ckpt, inputs, out, **kw: InferRows([dict(row, file=str(photos / "a.png"))], earlier=[False], **told),
+    )
     ckpt = tmp_path / "model.pt"
     ckpt.write_text("x")
     result = CliRunner().invoke(main, ["infer", "--checkpoint", str(ckpt), str(photos), "--out", str(tmp_path / "o")])
@@ -357,7 +485,9 @@ def test_infer_command_exits_with_1_when_files_were_skipped(tmp_path, monkeypatc
     assert "a.png: azimuth 1.0" in result.output
     assert "2 of the 3 files are not readable images and have no pose" in result.output
     # every file solved: status 0
-    every = InferRows([dict(row, file=str(photos / n)) for n in ("a.png", "b.png", "c.png")], earlier=[False] * 3, **told)
+    every = InferRows(
+        [dict(row, file=str(photos / n)) for n in ("a.png", "b.png", "c.png")], earlier=[False] * 3, **told
+    )
     monkeypatch.setattr(inference_module, "infer", lambda ckpt, inputs, out, **kw: every)
     result = CliRunner().invoke(main, ["infer", "--checkpoint", str(ckpt), str(photos), "--out", str(tmp_path / "o")])
     assert result.exit_code == 0 and "not readable" not in result.output, result.output
@@ -398,7 +528,7 @@ def test_infer_reads_photos_upright_by_their_exif_orientation(tmp_path):
 def test_infer_scales_16_bit_grey_images_and_lists_the_common_formats(tmp_path, caplog):
     from nemopose.eval.inference import _read_rgb, image_files
 
-    grey = (np.arange(4 * 6, dtype=np.uint16).reshape(4, 6) * 2849)  # 0 .. 65527
+    grey = np.arange(4 * 6, dtype=np.uint16).reshape(4, 6) * 2849  # 0 .. 65527
     Image.fromarray(grey).save(tmp_path / "depth16.png")
     assert Image.open(tmp_path / "depth16.png").mode.startswith("I")
     rgb = _read_rgb(tmp_path / "depth16.png")
@@ -417,7 +547,9 @@ def test_infer_scales_16_bit_grey_images_and_lists_the_common_formats(tmp_path, 
     (folder / ".DS_Store").write_text("hidden: not named")
     caplog.set_level("INFO", logger="nemopose")
     assert [q.name for q in image_files(folder)] == ["a.webp", "b.BMP", "c.tiff", "d.jpg"]
-    assert "photos: left out 1 files without an image suffix" in caplog.text and caplog.text.rstrip().endswith("notes.txt")
+    assert "photos: left out 1 files without an image suffix" in caplog.text and caplog.text.rstrip().endswith(
+        "notes.txt"
+    )
     (tmp_path / "empty").mkdir()
     with pytest.raises(EvalError, match=r"empty: no images found \(.jpg, .jpeg, .png"):
         image_files(tmp_path / "empty")
@@ -432,10 +564,35 @@ def test_device_cuda_without_cuda_is_a_one_line_error(tmp_path, command):
     image = tmp_path / "a.png"
     Image.new("RGB", (8, 8)).save(image)
     args = {
-        "evaluate": ["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "data"), "--out", str(tmp_path / "e")],
+        "evaluate": [
+            "evaluate",
+            "--checkpoint",
+            str(ckpt),
+            "--data",
+            str(tmp_path / "data"),
+            "--out",
+            str(tmp_path / "e"),
+        ],
         "infer": ["infer", "--checkpoint", str(ckpt), str(image), "--out", str(tmp_path / "o")],
-        "visualize": ["visualize", "--checkpoint", str(ckpt), "--data", str(tmp_path / "data"), "--out", str(tmp_path / "v")],
-        "baseline evaluate": ["baseline", "evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "data"), "--out", str(tmp_path / "b")],
+        "visualize": [
+            "visualize",
+            "--checkpoint",
+            str(ckpt),
+            "--data",
+            str(tmp_path / "data"),
+            "--out",
+            str(tmp_path / "v"),
+        ],
+        "baseline evaluate": [
+            "baseline",
+            "evaluate",
+            "--checkpoint",
+            str(ckpt),
+            "--data",
+            str(tmp_path / "data"),
+            "--out",
+            str(tmp_path / "b"),
+        ],
     }[command]
     result = CliRunner().invoke(main, args + ["--device", "cuda"])
     assert result.exit_code == 1 and "CUDA is not available" in result.output, result.output
@@ -500,9 +657,13 @@ def test_box_crop_frames_the_box_at_the_training_object_size():
     edge = np.full((100, 50, 3), 200, dtype=np.uint8)  # the image's width fills the crop: x0 = 7e-15
     crop, scale, (x0, y0) = box_crop(edge, [0, 0, 50, 100], (96, 96), object_size=96 / 50 * math.sqrt(50 * 100))
     assert 0 < x0 < 1e-12 and (crop[48, [0, 95]] > 0.7).all()
-    for bad, needle in (([1, 2, 3], "four finite"), ([5, 0, 5, 10], "x2 > x1"), ([0, 0, float("nan"), 1], "four finite"),
-                        ([True, 0, 5, 5], "four finite"),
-                        ([400, 0, 500, 10], "does not overlap the 300 x 200 image")):
+    for bad, needle in (
+        ([1, 2, 3], "four finite"),
+        ([5, 0, 5, 10], "x2 > x1"),
+        ([0, 0, float("nan"), 1], "four finite"),
+        ([True, 0, 5, 5], "four finite"),
+        ([400, 0, 500, 10], "does not overlap the 300 x 200 image"),
+    ):
         with pytest.raises(EvalError, match=needle):
             box_crop(marker, bad, (32, 64), 10.0)
 
@@ -527,8 +688,8 @@ def _photos_of_training_crops(toy, folder: Path, margin=(25, 13)):
 
 
 def test_infer_crops_around_given_boxes(toy, tmp_path, caplog):
-    from nemopose.eval.metrics import pose_errors
     from nemopose.eval.inference import read_boxes
+    from nemopose.eval.metrics import pose_errors
 
     records, boxes, size = _photos_of_training_crops(toy, tmp_path / "photos")
     # an image without a box is fitted whole: here a training crop itself, which the oracle knows
@@ -538,15 +699,25 @@ def test_infer_crops_around_given_boxes(toy, tmp_path, caplog):
     model = replace(oracle_model(toy), object_size=size)
     config = PoseConfig(translation=True, steps=150)
     caplog.set_level("INFO", logger="nemopose")
-    rows = infer(model, tmp_path / "photos", tmp_path / "out", pose_config=config, viewport=records[0].viewport, device="cpu",
-                 boxes=csv)
+    rows = infer(
+        model,
+        tmp_path / "photos",
+        tmp_path / "out",
+        pose_config=config,
+        viewport=records[0].viewport,
+        device="cpu",
+        boxes=csv,
+    )
     assert "1 of the 4 images have no box: they are fitted into the crop whole" in caplog.text
     by_name = {Path(r["file"]).name: r for r in rows}
     assert by_name["extra.png"]["box"] is None
     for record in records:
         row = by_name[f"{record.id}.png"]
         assert row["box"] == boxes[f"{record.id}.png"]
-        err = pose_errors(([row["azimuth"]], [row["elevation"]], [row["theta"]]), ([record.azimuth], [record.elevation], [record.theta]))
+        err = pose_errors(
+            ([row["azimuth"]], [row["elevation"]], [row["theta"]]),
+            ([record.azimuth], [record.elevation], [record.theta]),
+        )
         assert math.degrees(err.item()) < 8.0  # as on the crops themselves (test above): the oracle saw its crop
         # the object centre, in the photo's pixels: the annotated principal point moved by the margin
         assert np.allclose(row["centre"], np.add(record.principal, (25, 13)), atol=4.0)
@@ -555,27 +726,70 @@ def test_infer_crops_around_given_boxes(toy, tmp_path, caplog):
     jsonl.write_text("".join(json.dumps({"file": f"photos/{f}", "box": b}) + "\n" for f, b in boxes.items()))
     assert read_boxes(jsonl) == read_boxes(csv)
     files = [tmp_path / "photos" / f for f in boxes]
-    again = infer(model, files, tmp_path / "out2", pose_config=config, viewport=records[0].viewport, device="cpu", overlays=False,
-                  boxes={str(f): boxes[f.name] for f in files})
+    again = infer(
+        model,
+        files,
+        tmp_path / "out2",
+        pose_config=config,
+        viewport=records[0].viewport,
+        device="cpu",
+        overlays=False,
+        boxes={str(f): boxes[f.name] for f in files},
+    )
     assert [r["azimuth"] for r in again] == [by_name[f.name]["azimuth"] for f in files]
-    memory = estimate_poses(model, [Image.open(f) for f in files], boxes=np.array([boxes[f.name] for f in files]),
-                            pose_config=config, viewport=records[0].viewport, device="cpu")  # a detector's (N, 4) array
+    memory = estimate_poses(
+        model,
+        [Image.open(f) for f in files],
+        boxes=np.array([boxes[f.name] for f in files]),
+        pose_config=config,
+        viewport=records[0].viewport,
+        device="cpu",
+    )  # a detector's (N, 4) array
     assert [r["azimuth"] for r in memory] == [r["azimuth"] for r in again]
-    with pytest.raises(EvalError, match=r"boxes\[0\]: expected a box \[x1, y1, x2, y2\] of four finite numbers; got '1234'"):
+    with pytest.raises(
+        EvalError, match=r"boxes\[0\]: expected a box \[x1, y1, x2, y2\] of four finite numbers; got '1234'"
+    ):
         estimate_poses(model, [Image.open(files[0])], boxes=["1234"], device="cpu")
     with pytest.raises(EvalError, match=r"names a file given already under another name"):
-        infer(model, files, tmp_path / "out4", device="cpu", boxes={str(files[0]): [0, 0, 5, 5],
-                                                                    f"{files[0].parent}/./{files[0].name}": [0, 0, 6, 6]})
+        infer(
+            model,
+            files,
+            tmp_path / "out4",
+            device="cpu",
+            boxes={str(files[0]): [0, 0, 5, 5], f"{files[0].parent}/./{files[0].name}": [0, 0, 6, 6]},
+        )
     # other boxes into the same folder are refused
     moved = {k: [v[0] + 1, *v[1:]] for k, v in boxes.items()}
-    with pytest.raises(EvalError, match=r"poses.jsonl: .* was solved with box \[.*\] there, \[.*\] now; use another --out"):
-        infer(model, files, tmp_path / "out2", pose_config=config, viewport=records[0].viewport, device="cpu",
-              boxes={str(tmp_path / "photos" / k): v for k, v in moved.items()}, overlays=False)
+    with pytest.raises(
+        EvalError, match=r"poses.jsonl: .* was solved with box \[.*\] there, \[.*\] now; use another --out"
+    ):
+        infer(
+            model,
+            files,
+            tmp_path / "out2",
+            pose_config=config,
+            viewport=records[0].viewport,
+            device="cpu",
+            boxes={str(tmp_path / "photos" / k): v for k, v in moved.items()},
+            overlays=False,
+        )
     # a checkpoint without the training object size needs one given
     with pytest.raises(EvalError, match=r"does not record its training crops' object size.*--object-size"):
         infer(oracle_model(toy), files, tmp_path / "out3", pose_config=config, device="cpu", boxes=csv)
-    assert len(infer(oracle_model(toy), files[:1], tmp_path / "out3", pose_config=replace(config, steps=0), device="cpu",
-                     boxes=csv, object_size=size)) == 1
+    assert (
+        len(
+            infer(
+                oracle_model(toy),
+                files[:1],
+                tmp_path / "out3",
+                pose_config=replace(config, steps=0),
+                device="cpu",
+                boxes=csv,
+                object_size=size,
+            )
+        )
+        == 1
+    )
 
 
 def test_infer_solves_each_of_several_boxes_in_one_image(toy, tmp_path, caplog, monkeypatch):
@@ -598,8 +812,16 @@ def test_infer_solves_each_of_several_boxes_in_one_image(toy, tmp_path, caplog, 
     model = replace(oracle_model(toy), object_size=2 * half)
     config = PoseConfig(translation=True, steps=150)
     caplog.set_level("INFO", logger="nemopose")
-    rows = infer(model, tmp_path / "photos", tmp_path / "out", pose_config=config, viewport=records[0].viewport, device="cpu",
-                 boxes=csv, batch_size=1)  # one object per batch: the photo is read for each
+    rows = infer(
+        model,
+        tmp_path / "photos",
+        tmp_path / "out",
+        pose_config=config,
+        viewport=records[0].viewport,
+        device="cpu",
+        boxes=csv,
+        batch_size=1,
+    )  # one object per batch: the photo is read for each
     assert [(Path(r["file"]).name, r["object"]) for r in rows] == [("one.png", 0), ("two.png", 0), ("two.png", 1)]
     assert [r["box"] for r in rows] == [None, left, right]
     assert [r["overlay"] for r in rows] == ["one_overlay.png", "two_obj0_overlay.png", "two_obj1_overlay.png"]
@@ -629,34 +851,79 @@ def test_infer_solves_each_of_several_boxes_in_one_image(toy, tmp_path, caplog, 
         assert inside.mean() > 0.5  # the mesh covers the middle of its box
     # a rerun solves nothing again and returns the same rows
     lines = (tmp_path / "out" / "poses.jsonl").read_text().count("\n")
-    again = infer(model, tmp_path / "photos", tmp_path / "out", pose_config=config, viewport=records[0].viewport, device="cpu",
-                  boxes=csv)
+    again = infer(
+        model,
+        tmp_path / "photos",
+        tmp_path / "out",
+        pose_config=config,
+        viewport=records[0].viewport,
+        device="cpu",
+        boxes=csv,
+    )
     assert again == rows and (tmp_path / "out" / "poses.jsonl").read_text().count("\n") == lines
     assert "holds the poses of 3 of these 3 objects already; solving the other 0" in caplog.text
     # a boxes file that grew (a resumed `detect`) resumes: only the new object is solved
     first = {str((tmp_path / "photos" / "two.png").resolve()): [left]}
     quick = replace(config, steps=0)
-    infer(model, tmp_path / "photos" / "two.png", tmp_path / "out1", pose_config=quick, device="cpu", boxes=first, overlays=False)
+    infer(
+        model,
+        tmp_path / "photos" / "two.png",
+        tmp_path / "out1",
+        pose_config=quick,
+        device="cpu",
+        boxes=first,
+        overlays=False,
+    )
     grown = {str((tmp_path / "photos" / "two.png").resolve()): [left, right]}
-    rows1 = infer(model, tmp_path / "photos" / "two.png", tmp_path / "out1", pose_config=quick, device="cpu", boxes=grown,
-                  overlays=False)
+    rows1 = infer(
+        model,
+        tmp_path / "photos" / "two.png",
+        tmp_path / "out1",
+        pose_config=quick,
+        device="cpu",
+        boxes=grown,
+        overlays=False,
+    )
     assert [r["object"] for r in rows1] == [0, 1] and (tmp_path / "out1" / "poses.jsonl").read_text().count("\n") == 2
     # a box that changed under a finished row is refused, naming the row
     moved = {str((tmp_path / "photos" / "two.png").resolve()): [[left[0] + 1, *left[1:]], right]}
-    with pytest.raises(EvalError, match=r"poses.jsonl: .*two.png object 0 was solved with box \[.*\] there, \[.*\] now"):
-        infer(model, tmp_path / "photos" / "two.png", tmp_path / "out1", pose_config=quick, device="cpu", boxes=moved,
-              overlays=False)
+    with pytest.raises(
+        EvalError, match=r"poses.jsonl: .*two.png object 0 was solved with box \[.*\] there, \[.*\] now"
+    ):
+        infer(
+            model,
+            tmp_path / "photos" / "two.png",
+            tmp_path / "out1",
+            pose_config=quick,
+            device="cpu",
+            boxes=moved,
+            overlays=False,
+        )
     # in memory: an entry per image, each one box, several ((K, 4) arrays) or none (K = 0)
     images = [Image.open(tmp_path / "photos" / "two.png"), Image.open(tmp_path / "photos" / "one.png")]
-    memory = estimate_poses(model, images, boxes=[np.array([left, right]), np.zeros((0, 4))], pose_config=config,
-                            viewport=records[0].viewport, device="cpu")
+    memory = estimate_poses(
+        model,
+        images,
+        boxes=[np.array([left, right]), np.zeros((0, 4))],
+        pose_config=config,
+        viewport=records[0].viewport,
+        device="cpu",
+    )
     assert [(r["image"], r["object"]) for r in memory] == [(0, 0), (0, 1)]
     assert [r["azimuth"] for r in memory] == [r["azimuth"] for r in rows[1:]]
     # one box as four 0-d tensors (list(detections["boxes"][0])) is one box, not four
-    as_tensors = estimate_poses(model, images[:1], boxes=[list(torch.tensor(left))], pose_config=replace(config, steps=0),
-                                viewport=records[0].viewport, device="cpu")
+    as_tensors = estimate_poses(
+        model,
+        images[:1],
+        boxes=[list(torch.tensor(left))],
+        pose_config=replace(config, steps=0),
+        viewport=records[0].viewport,
+        device="cpu",
+    )
     assert [(r["object"], r["box"]) for r in as_tensors] == [(0, left)]
-    whole = estimate_poses(model, images[1:], boxes=[None], pose_config=config, viewport=records[0].viewport, device="cpu")
+    whole = estimate_poses(
+        model, images[1:], boxes=[None], pose_config=config, viewport=records[0].viewport, device="cpu"
+    )
     assert [(r["image"], r["object"], r["box"]) for r in whole] == [(0, 0, None)]
     with pytest.raises(EvalError, match=r"boxes\[0\]\[1\]: expected x2 > x1"):
         estimate_poses(model, images, boxes=[[left, [5, 5, 1, 9]], None], device="cpu")
@@ -665,8 +932,15 @@ def test_infer_solves_each_of_several_boxes_in_one_image(toy, tmp_path, caplog, 
     # a box that misses its image skips that object only; the CLI names the objects and exits with 1
     mixed = tmp_path / "photos" / "mixed.csv"
     mixed.write_text(f"file,x1,y1,x2,y2\ntwo.png,{','.join(map(str, left))}\ntwo.png,900,0,999,9\n")
-    kept = infer(model, tmp_path / "photos" / "two.png", tmp_path / "out2", pose_config=replace(config, steps=0), device="cpu",
-                 boxes=mixed, overlays=False)
+    kept = infer(
+        model,
+        tmp_path / "photos" / "two.png",
+        tmp_path / "out2",
+        pose_config=replace(config, steps=0),
+        device="cpu",
+        boxes=mixed,
+        overlays=False,
+    )
     assert [r["object"] for r in kept] == [0]
     assert "two.png object 1: box [900.0, 0.0, 999.0, 9.0] does not overlap" in caplog.text
     assert "1 of the 2 objects are not readable images (or their box misses them) and have no pose" in caplog.text
@@ -674,19 +948,59 @@ def test_infer_solves_each_of_several_boxes_in_one_image(toy, tmp_path, caplog, 
     import nemopose.eval.inference as inference_module
 
     monkeypatch.setattr(inference_module, "infer", lambda ckpt, inputs, out, **kw: infer(model, inputs, out, **kw))
-    result = CliRunner().invoke(main, ["infer", "--checkpoint", str(csv), str(tmp_path / "photos" / "two.png"), "--out",
-                                       str(tmp_path / "out3"), "--boxes", str(mixed), "--steps", "0", "--no-overlays"])
+    result = CliRunner().invoke(
+        main,
+        [
+            "infer",
+            "--checkpoint",
+            str(csv),
+            str(tmp_path / "photos" / "two.png"),
+            "--out",
+            str(tmp_path / "out3"),
+            "--boxes",
+            str(mixed),
+            "--steps",
+            "0",
+            "--no-overlays",
+        ],
+    )
     assert result.exit_code == 1, result.output
     assert "two.png object 0: azimuth" in result.output and "earlier run" not in result.output
     assert "1 of the 2 objects are not readable images (or their box misses them) and have no pose" in result.output
-    again = CliRunner().invoke(main, ["infer", "--checkpoint", str(csv), str(tmp_path / "photos" / "two.png"), "--out",
-                                      str(tmp_path / "out3"), "--boxes", str(mixed), "--steps", "0", "--no-overlays"])
+    again = CliRunner().invoke(
+        main,
+        [
+            "infer",
+            "--checkpoint",
+            str(csv),
+            str(tmp_path / "photos" / "two.png"),
+            "--out",
+            str(tmp_path / "out3"),
+            "--boxes",
+            str(mixed),
+            "--steps",
+            "0",
+            "--no-overlays",
+        ],
+    )
     assert "subtype 0 (solved by an earlier run)" in again.output  # a rerun tells the poses it found on file
     # every image said to hold nothing (as `detect` writes it): nothing to solve, and no file claimed
     nothing = tmp_path / "photos" / "nothing.jsonl"
     nothing.write_text('{"file": "two.png", "boxes": [], "scores": [], "labels": []}\n')
-    result = CliRunner().invoke(main, ["infer", "--checkpoint", str(csv), str(tmp_path / "photos" / "two.png"), "--out",
-                                       str(tmp_path / "out4"), "--boxes", str(nothing), "--no-overlays"])
+    result = CliRunner().invoke(
+        main,
+        [
+            "infer",
+            "--checkpoint",
+            str(csv),
+            str(tmp_path / "photos" / "two.png"),
+            "--out",
+            str(tmp_path / "out4"),
+            "--boxes",
+            str(nothing),
+            "--no-overlays",
+        ],
+    )
     assert result.exit_code == 0 and "no objects to solve: every image has an empty list of boxes" in result.output
     assert not (tmp_path / "out4" / "poses.jsonl").exists()
 
@@ -694,7 +1008,9 @@ def test_infer_solves_each_of_several_boxes_in_one_image(toy, tmp_path, caplog, 
 def pose_errors_deg(row: dict, record) -> float:
     from nemopose.eval.metrics import pose_errors
 
-    err = pose_errors(([row["azimuth"]], [row["elevation"]], [row["theta"]]), ([record.azimuth], [record.elevation], [record.theta]))
+    err = pose_errors(
+        ([row["azimuth"]], [row["elevation"]], [row["theta"]]), ([record.azimuth], [record.elevation], [record.theta])
+    )
     return math.degrees(err.item())
 
 
@@ -707,10 +1023,26 @@ def test_boxes_files_are_checked_naming_the_line_and_field(toy, tmp_path, caplog
         return path
 
     cases = [
-        ("a.csv", "file,x1,y1,x2\na.png,1,2,3\n", r"a.csv: the header must name the columns file,x1,y1,x2,y2; missing y2"),
-        ("b.csv", "file,x1,y1,x2,y2\na.png,1,2,x,4\n", r"b.csv line 2: columns x1,y1,x2,y2: expected a box .*four finite"),
-        ("c.csv", "file,x1,y1,x2,y2\na.png,1,2,3,4\nb.png,1,2,3,4\n./a.png,1,2,3,4.0\n", r"c.csv line 4: ./a.png has this box on line 2 already"),
-        ("d.jsonl", '{"file": "a.png", "box": [1, 2, 3, 4]}\n{"file": "b.png", "box": [1, 2, 3\n', r"d.jsonl line 2: not valid JSON"),
+        (
+            "a.csv",
+            "file,x1,y1,x2\na.png,1,2,3\n",
+            r"a.csv: the header must name the columns file,x1,y1,x2,y2; missing y2",
+        ),
+        (
+            "b.csv",
+            "file,x1,y1,x2,y2\na.png,1,2,x,4\n",
+            r"b.csv line 2: columns x1,y1,x2,y2: expected a box .*four finite",
+        ),
+        (
+            "c.csv",
+            "file,x1,y1,x2,y2\na.png,1,2,3,4\nb.png,1,2,3,4\n./a.png,1,2,3,4.0\n",
+            r"c.csv line 4: ./a.png has this box on line 2 already",
+        ),
+        (
+            "d.jsonl",
+            '{"file": "a.png", "box": [1, 2, 3, 4]}\n{"file": "b.png", "box": [1, 2, 3\n',
+            r"d.jsonl line 2: not valid JSON",
+        ),
         ("e.jsonl", '{"file": "a.png"}\n', r'e.jsonl line 1: expected an object with fields "file" and "box"'),
         ("f.jsonl", '{"file": 3, "box": [1, 2, 3, 4]}\n', r"f.jsonl line 1: field 'file': expected an image path"),
         ("g.jsonl", '{"file": "a.png", "box": [3, 2, 1, 4]}\n', r"g.jsonl line 1: field 'box': expected x2 > x1"),
@@ -721,24 +1053,46 @@ def test_boxes_files_are_checked_naming_the_line_and_field(toy, tmp_path, caplog
             read_boxes(boxes_file(name, text))
     # boxes that name none of the inputs (a path taken from the wrong folder) stop the run
     records, boxes, size = _photos_of_training_crops(toy, tmp_path / "photos")
-    wrong = boxes_file("wrong.csv", "file,x1,y1,x2,y2\n" + "".join(f"{f},{','.join(map(str, b))}\n" for f, b in boxes.items()))
+    wrong = boxes_file(
+        "wrong.csv", "file,x1,y1,x2,y2\n" + "".join(f"{f},{','.join(map(str, b))}\n" for f, b in boxes.items())
+    )
     model = replace(oracle_model(toy), object_size=size)
-    with pytest.raises(EvalError, match=r"none of the 3 files that have boxes is one of the input images .*taken from that file's folder"):
+    with pytest.raises(
+        EvalError,
+        match=r"none of the 3 files that have boxes is one of the input images .*taken from that file's folder",
+    ):
         infer(model, tmp_path / "photos", tmp_path / "out", device="cpu", boxes=wrong)
     # some unmatched: a warning; a box that misses its image: that image is skipped like an unreadable one
     name = f"{records[0].id}.png"
     rest = "".join(f"{f},{','.join(map(str, b))}\n" for f, b in boxes.items() if f != name)
     mixed = boxes_file("photos/mixed.csv", f"file,x1,y1,x2,y2\n{name},5000,0,5100,50\n{rest}not-there.png,0,0,5,5\n")
     caplog.set_level("INFO", logger="nemopose")
-    rows = infer(model, tmp_path / "photos", tmp_path / "out", pose_config=PoseConfig(translation=True, steps=0), device="cpu",
-                 boxes=mixed)
+    rows = infer(
+        model,
+        tmp_path / "photos",
+        tmp_path / "out",
+        pose_config=PoseConfig(translation=True, steps=0),
+        device="cpu",
+        boxes=mixed,
+    )
     assert name not in [Path(r["file"]).name for r in rows] and len(rows) == 2
     assert "1 of the 4 files that have boxes are not among the inputs" in caplog.text
     assert f"{name}: box [5000.0, 0.0, 5100.0, 50.0] does not overlap the" in caplog.text
     assert "are not readable images (or their box misses them) and have no pose" in caplog.text
     # the CLI: --object-size needs --boxes
-    result = CliRunner().invoke(main, ["infer", "--checkpoint", str(wrong), str(tmp_path / "photos"), "--out", str(tmp_path / "o"),
-                                       "--object-size", "40"])
+    result = CliRunner().invoke(
+        main,
+        [
+            "infer",
+            "--checkpoint",
+            str(wrong),
+            str(tmp_path / "photos"),
+            "--out",
+            str(tmp_path / "o"),
+            "--object-size",
+            "40",
+        ],
+    )
     assert result.exit_code == 2 and "--object-size frames the boxes of --boxes" in result.output
 
 
@@ -747,5 +1101,9 @@ def test_infinite_or_nan_numbers_are_refused_naming_the_option(tmp_path, option)
     ckpt = tmp_path / "model.pt"
     ckpt.write_text("x")
     for value in ("nan", "inf"):
-        result = CliRunner().invoke(main, ["infer", "--checkpoint", str(ckpt), str(ckpt), "--out", str(tmp_path / "o"), option, value])
-        assert result.exit_code == 2 and f"Invalid value for '{option}': {value} is not a finite number" in result.output
+        result = CliRunner().invoke(
+            main, ["infer", "--checkpoint", str(ckpt), str(ckpt), "--out", str(tmp_path / "o"), option, value]
+        )
+        assert (
+            result.exit_code == 2 and f"Invalid value for '{option}': {value} is not a finite number" in result.output
+        )

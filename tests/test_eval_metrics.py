@@ -26,7 +26,9 @@ def test_pose_errors_hand_cases():
     # at elevation 0 an azimuth change is a rotation about the object's up axis
     assert math.degrees(pose_errors(([rad(57)], [0.0], [0.0]), ([rad(20)], [0.0], [0.0])).item()) == pytest.approx(37.0)
     # azimuth 350 vs 10 is 20 degrees, not 340
-    assert math.degrees(pose_errors(([rad(350)], [0.0], [0.0]), ([rad(10)], [0.0], [0.0])).item()) == pytest.approx(20.0)
+    assert math.degrees(pose_errors(([rad(350)], [0.0], [0.0]), ([rad(10)], [0.0], [0.0])).item()) == pytest.approx(
+        20.0
+    )
     # the view from behind is 180 degrees off
     assert math.degrees(pose_errors(([rad(180)], [0.0], [0.0]), ([0.0], [0.0], [0.0])).item()) == pytest.approx(180.0)
     # top view: only theta - azimuth matters

@@ -7,13 +7,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from pose_oracle import _key, add_test_splits, oracle_model
 
 from nemopose.data.format import load_mask, read_records, save_image, save_mask, write_records
 from nemopose.engine.toydata import write_toy_dataset
 from nemopose.eval import combined_tables, evaluate, read_predictions
 from nemopose.eval.occluders import pooled_occluder_metrics
 from nemopose.pose import PoseConfig
+from pose_oracle import _key, add_test_splits, oracle_model
 
 
 @pytest.fixture(scope="module")
@@ -21,13 +21,17 @@ def occluded(tmp_path_factory):
     """The toy images at L1 with their object's left half occluded by a grey patch (its
     mask stored as the record's occluder mask), and an oracle model whose features are the
     mesh's at the true pose, but the clutter model's in the cells the patch mostly covers."""
-    root = write_toy_dataset(tmp_path_factory.mktemp("toy"), 4, crop_size=(128, 128), num_subtypes=2, target_vertices=120)
+    root = write_toy_dataset(
+        tmp_path_factory.mktemp("toy"), 4, crop_size=(128, 128), num_subtypes=2, target_vertices=120
+    )
     add_test_splits(root, levels=(("test", 0), ("test_L1", 1)))
     model = oracle_model(root)
     clutter = model.mesh_model.clutter_features[0]
     records = []
     for r in read_records(root / "box" / "test_L1" / "records.jsonl"):
-        image = np.asarray(__import__("PIL.Image", fromlist=["Image"]).open(root / "box" / r.image).convert("RGB")).copy()
+        image = np.asarray(
+            __import__("PIL.Image", fromlist=["Image"]).open(root / "box" / r.image).convert("RGB")
+        ).copy()
         obj = load_mask(root / "box" / r.object_mask)
         occluder = np.zeros_like(obj)
         occluder[:, : int((r.box[0] + r.box[2]) / 2)] = True  # the left half of the crop, over the object and off it
@@ -40,11 +44,22 @@ def occluded(tmp_path_factory):
         share = torch.nn.functional.avg_pool2d(torch.from_numpy(occluder & obj)[None, None].float(), 8)[0, 0]
         features[:, share >= 0.5] = clutter[:, None]  # the occluder's cells look like clutter
         model.extractor.table[_key(torch.from_numpy(image).permute(2, 0, 1).float() / 255.0)] = features
-        records.append(replace(r, image=name, occluder_mask=mask_name, occlusion=float((occluder & obj).sum() / obj.sum())))
+        records.append(
+            replace(r, image=name, occluder_mask=mask_name, occlusion=float((occluder & obj).sum() / obj.sum()))
+        )
     write_records(root / "box" / "test_L1" / "records.jsonl", records)
     out = tmp_path_factory.mktemp("eval")
-    evaluate(model, root, out, splits=("test", "test_L1"), pose_config=PoseConfig(steps=40), batch_size=4, num_workers=0,
-             device="cpu", progress=False)
+    evaluate(
+        model,
+        root,
+        out,
+        splits=("test", "test_L1"),
+        pose_config=PoseConfig(steps=40),
+        batch_size=4,
+        num_workers=0,
+        device="cpu",
+        progress=False,
+    )
     return root, out
 
 

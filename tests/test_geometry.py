@@ -47,7 +47,9 @@ def test_camera_centre_plain_numbers_follow_the_tensors_device():
 
 def test_object_origin_lands_on_principal_point_at_depth_d():
     c = cam(a=37 * D, e=12 * D, t=5 * D, d=4.0)
-    assert torch.allclose(c.to_camera(torch.zeros(1, 3, dtype=torch.float64))[0, 0], torch.tensor([0, 0, -4.0], dtype=torch.float64))
+    assert torch.allclose(
+        c.to_camera(torch.zeros(1, 3, dtype=torch.float64))[0, 0], torch.tensor([0, 0, -4.0], dtype=torch.float64)
+    )
     assert torch.allclose(pix(c, [0, 0, 0]), torch.tensor([100.0, 50.0, 4.0], dtype=torch.float64))
 
 
@@ -93,13 +95,26 @@ def test_rotation_formula_matches_factors():
 
 @settings(max_examples=40, deadline=None)
 @given(
-    a=st.floats(0, 2 * math.pi), e=st.floats(-1.2, 1.2), t=st.floats(-0.6, 0.6), d=st.floats(2.0, 20.0),
-    px=st.floats(0, 1000), py=st.floats(0, 1000), f=st.floats(0.5, 2.0), m=st.floats(500, 4000),
+    a=st.floats(0, 2 * math.pi),
+    e=st.floats(-1.2, 1.2),
+    t=st.floats(-0.6, 0.6),
+    d=st.floats(2.0, 20.0),
+    px=st.floats(0, 1000),
+    py=st.floats(0, 1000),
+    f=st.floats(0.5, 2.0),
+    m=st.floats(500, 4000),
 )
 def test_project_points_matches_camera(a, e, t, d, px, py, f, m):
     pts = torch.rand(7, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1)) - 0.5
-    c = PascalCamera(torch.tensor([a], dtype=torch.float64), torch.tensor([e]), torch.tensor([t]), torch.tensor([d]),
-                     torch.tensor([[px, py]]), torch.tensor([f]), torch.tensor([m]))
+    c = PascalCamera(
+        torch.tensor([a], dtype=torch.float64),
+        torch.tensor([e]),
+        torch.tensor([t]),
+        torch.tensor([d]),
+        torch.tensor([[px, py]]),
+        torch.tensor([f]),
+        torch.tensor([m]),
+    )
     ours = c.to_pixels(pts)[0, :, :2]
     toolkit = project_points(pts, a, e, t, d, torch.tensor([px, py]), f, m).to(torch.float64)
     assert torch.allclose(ours, toolkit, atol=1e-6 * max(1.0, m * f / d))
@@ -143,7 +158,9 @@ def test_camera_batching_helpers():
 @settings(max_examples=60, deadline=None)
 @given(a=st.floats(0, 2 * math.pi - 1e-6), e=st.floats(-1.5, 1.5), t=st.floats(-3.1, 3.1))
 def test_rotation_to_pose_round_trip(a, e, t):
-    R = pose_to_rotation(torch.tensor(a, dtype=torch.float64), torch.tensor(e, dtype=torch.float64), torch.tensor(t, dtype=torch.float64))
+    R = pose_to_rotation(
+        torch.tensor(a, dtype=torch.float64), torch.tensor(e, dtype=torch.float64), torch.tensor(t, dtype=torch.float64)
+    )
     a2, e2, t2 = rotation_to_pose(R)
     assert 0 <= a2 < 2 * math.pi
     assert torch.allclose(pose_to_rotation(a2, e2, t2), R, atol=1e-9)
@@ -152,7 +169,11 @@ def test_rotation_to_pose_round_trip(a, e, t):
 
 @pytest.mark.parametrize("e", [math.pi / 2, -math.pi / 2])
 def test_rotation_to_pose_gimbal_lock_is_finite_and_consistent(e):
-    R = pose_to_rotation(torch.tensor(0.7, dtype=torch.float64), torch.tensor(e, dtype=torch.float64), torch.tensor(0.2, dtype=torch.float64))
+    R = pose_to_rotation(
+        torch.tensor(0.7, dtype=torch.float64),
+        torch.tensor(e, dtype=torch.float64),
+        torch.tensor(0.2, dtype=torch.float64),
+    )
     a2, e2, t2 = rotation_to_pose(R)
     assert all(torch.isfinite(x) for x in (a2, e2, t2))
     assert t2 == 0.0 and e2 == pytest.approx(e)
@@ -171,7 +192,11 @@ def test_rotation_to_pose_batched_and_float32():
 
 
 @settings(max_examples=80, deadline=None)
-@given(x=st.floats(-50, 50), wrap=st.sampled_from(["0,2pi", "-pi,pi"]), dtype=st.sampled_from([torch.float32, torch.float64]))
+@given(
+    x=st.floats(-50, 50),
+    wrap=st.sampled_from(["0,2pi", "-pi,pi"]),
+    dtype=st.sampled_from([torch.float32, torch.float64]),
+)
 def test_wrap_angle_lands_in_its_interval_and_keeps_the_angle(x, wrap, dtype):
     w = float(wrap_angle(torch.tensor(x, dtype=dtype), wrap))
     assert (0.0 <= w < 2 * math.pi) if wrap == "0,2pi" else (-math.pi < w <= math.pi)
@@ -203,7 +228,11 @@ def _axis_angle(axis, angle):
 
 @pytest.mark.parametrize("angle", [0.0, 1e-7, 1e-3, 0.5, 2.0, math.pi - 1e-3, math.pi - 1e-7])
 def test_rotation_error_accurate_everywhere(angle):
-    R0 = pose_to_rotation(torch.tensor(0.4, dtype=torch.float64), torch.tensor(0.2, dtype=torch.float64), torch.tensor(-0.1, dtype=torch.float64))
+    R0 = pose_to_rotation(
+        torch.tensor(0.4, dtype=torch.float64),
+        torch.tensor(0.2, dtype=torch.float64),
+        torch.tensor(-0.1, dtype=torch.float64),
+    )
     R1 = R0 @ _axis_angle([0.3, -0.5, 0.8], angle)
     assert rotation_error(R0, R1).item() == pytest.approx(angle, abs=1e-12, rel=1e-9)
 
@@ -217,7 +246,9 @@ def test_rotation_error_matches_logm_definition():
         R1 = pose_to_rotation(a, e, t)
         R2 = pose_to_rotation(a + 0.3, e - 0.2, t + 0.1)
         L = scipy.linalg.logm((R1.T @ R2).numpy())
-        assert rotation_error(R1, R2).item() == pytest.approx(float(abs(L).__pow__(2).sum() ** 0.5 / math.sqrt(2)), abs=1e-9)
+        assert rotation_error(R1, R2).item() == pytest.approx(
+            float(abs(L).__pow__(2).sum() ** 0.5 / math.sqrt(2)), abs=1e-9
+        )
 
 
 def test_rotation_error_gradient_finite_at_identity_and_pi():
@@ -237,14 +268,22 @@ def test_gradcheck_pose_to_rotation():
 
 
 def test_gradcheck_rotation_to_pose():
-    R = pose_to_rotation(torch.tensor(1.1, dtype=torch.float64), torch.tensor(0.3, dtype=torch.float64), torch.tensor(0.2, dtype=torch.float64))
+    R = pose_to_rotation(
+        torch.tensor(1.1, dtype=torch.float64),
+        torch.tensor(0.3, dtype=torch.float64),
+        torch.tensor(0.2, dtype=torch.float64),
+    )
     R = R.clone().requires_grad_(True)
     assert torch.autograd.gradcheck(lambda M: torch.stack(rotation_to_pose(M)), (R,))
 
 
 def test_gradcheck_rotation_error():
     x = torch.tensor([0.3, -0.4, 0.2], dtype=torch.float64, requires_grad=True)
-    R_gt = pose_to_rotation(torch.tensor(0.5, dtype=torch.float64), torch.tensor(0.1, dtype=torch.float64), torch.tensor(0.0, dtype=torch.float64))
+    R_gt = pose_to_rotation(
+        torch.tensor(0.5, dtype=torch.float64),
+        torch.tensor(0.1, dtype=torch.float64),
+        torch.tensor(0.0, dtype=torch.float64),
+    )
     assert torch.autograd.gradcheck(lambda v: rotation_error(pose_to_rotation(v[0], v[1], v[2]), R_gt), (x,))
 
 
@@ -270,8 +309,10 @@ def _composed_pixels(c: PascalCamera, v: torch.Tensor, min_depth: float = 1e-6) 
     depth = -cam[..., 2]
     safe = depth.clamp(min=min_depth)
     fp = c.focal_pixels[:, None]
-    return torch.stack([c.principal[:, None, 0] + fp * cam[..., 0] / safe,
-                        c.principal[:, None, 1] - fp * cam[..., 1] / safe, depth], -1)
+    return torch.stack(
+        [c.principal[:, None, 0] + fp * cam[..., 0] / safe, c.principal[:, None, 1] - fp * cam[..., 1] / safe, depth],
+        -1,
+    )
 
 
 @pytest.mark.parametrize("shared_points", [True, False])
@@ -300,7 +341,7 @@ def test_fused_to_pixels_equals_composition_with_gradients(shared_points):
         grads = torch.autograd.grad((out * up).sum(), [v, *leaves.values()])
         results.append((out, grads))
     (out_a, grads_a), (out_b, grads_b) = results
-    assert ((out_b[..., 2] < 1e-6).any()), "the case must include points behind the camera"
+    assert (out_b[..., 2] < 1e-6).any(), "the case must include points behind the camera"
     assert torch.allclose(out_a, out_b, rtol=1e-12, atol=1e-9)
     for ga, gb in zip(grads_a, grads_b):
         assert torch.allclose(ga, gb, rtol=1e-9, atol=1e-9)
@@ -308,8 +349,11 @@ def test_fused_to_pixels_equals_composition_with_gradients(shared_points):
 
 def test_gradcheck_to_pixels_all_fields():
     pts = (torch.rand(5, 3, dtype=torch.float64) - 0.5).requires_grad_(True)
-    pose = torch.tensor([[0.7, 0.2, 0.1, 5.0, 30.0, 20.0, 1.2], [2.0, -0.3, -0.2, 4.0, 10.0, 12.0, 0.8]],
-                        dtype=torch.float64, requires_grad=True)
+    pose = torch.tensor(
+        [[0.7, 0.2, 0.1, 5.0, 30.0, 20.0, 1.2], [2.0, -0.3, -0.2, 4.0, 10.0, 12.0, 0.8]],
+        dtype=torch.float64,
+        requires_grad=True,
+    )
 
     def pixels(p, v):
         c = PascalCamera(p[:, 0], p[:, 1], p[:, 2], p[:, 3], p[:, 4:6], p[:, 6], 100.0)
@@ -321,9 +365,15 @@ def test_gradcheck_to_pixels_all_fields():
 def test_fused_to_pixels_one_camera_many_point_sets():
     # a batch-1 camera broadcast over (B, N, 3) points: every field's gradient keeps its shape
     g = torch.Generator().manual_seed(4)
-    fields = dict(azimuth=torch.tensor([0.4]), elevation=torch.tensor([0.2]), theta=torch.tensor([0.1]),
-                  distance=torch.tensor([5.0]), principal=torch.tensor([[30.0, 20.0]]), focal=torch.tensor([1.1]),
-                  viewport=torch.tensor([300.0]))
+    fields = dict(
+        azimuth=torch.tensor([0.4]),
+        elevation=torch.tensor([0.2]),
+        theta=torch.tensor([0.1]),
+        distance=torch.tensor([5.0]),
+        principal=torch.tensor([[30.0, 20.0]]),
+        focal=torch.tensor([1.1]),
+        viewport=torch.tensor([300.0]),
+    )
     fields = {k: v.double() for k, v in fields.items()}
     pts = torch.randn(3, 6, 3, generator=g, dtype=torch.float64)
     up = torch.randn(3, 6, 3, generator=g, dtype=torch.float64)

@@ -5,7 +5,6 @@ import math
 import shutil
 
 import numpy as np
-
 import pytest
 import torch
 from click.testing import CliRunner
@@ -41,8 +40,22 @@ def face_normals(mesh: Mesh) -> torch.Tensor:
 def box_mesh(lo, hi) -> Mesh:
     """The 8 corners of a box with 12 triangles (winding irrelevant here)."""
     corners = torch.tensor(list(itertools.product(*zip(lo, hi))), dtype=torch.float64)
-    faces = torch.tensor([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                          [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    faces = torch.tensor(
+        [
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],
+        ]
+    )
     return Mesh(corners, faces)
 
 
@@ -270,9 +283,13 @@ def test_make_cuboids_errors(tmp_path, cad_dir):
     flat = tmp_path / "flat"
     flat.mkdir()
     (flat / "01.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
-    with pytest.raises(ValueError, match=r"flat/01.off: the box holding 0.99 of the vertices is flat .*raise --coverage"):
+    with pytest.raises(
+        ValueError, match=r"flat/01.off: the box holding 0.99 of the vertices is flat .*raise --coverage"
+    ):
         make_cuboids(flat, tmp_path / "o", "multi")
-    with pytest.raises(ValueError, match=r"car: the CAD models together: the box holding 0.001 of the vertices is flat"):
+    with pytest.raises(
+        ValueError, match=r"car: the CAD models together: the box holding 0.001 of the vertices is flat"
+    ):
         make_cuboids(cad_dir, tmp_path / "o", "single", coverage=0.001)
     # one flat subtype beside a solid one is fine for the single cuboid over both
     write_off(box_mesh([0, 0, 0], [1, 2, 1]), flat / "02.off")
@@ -315,8 +332,10 @@ def test_an_output_folder_that_cannot_be_made_is_one_line_naming_it(cad_dir, tmp
     # is reported as the path and the reason, not a traceback
     blocker = tmp_path / "a-file"
     blocker.write_text("")
-    for args in (["cuboid", "--cad", str(cad_dir), "--out", str(blocker / "sub")],
-                 ["synth", "--out", str(blocker / "sub"), "--n-train", "1", "--n-test", "1", "--no-progress"]):
+    for args in (
+        ["cuboid", "--cad", str(cad_dir), "--out", str(blocker / "sub")],
+        ["synth", "--out", str(blocker / "sub"), "--n-train", "1", "--n-test", "1", "--no-progress"],
+    ):
         result = CliRunner().invoke(main, args)
         assert result.exit_code == 1 and isinstance(result.exception, SystemExit), (result.exception, result.output)
         assert f"Error: Not a directory: {blocker / 'sub'}" in result.output and "Traceback" not in result.output
@@ -344,7 +363,7 @@ def test_nemopose_traceback_adds_the_traceback_behind_an_error_line(cad_dir, tmp
 def _release_reference(box_min, box_max, target=1000):
     """The release's cuboid, written out loop by loop from its documented rule."""
     lo, hi = [float(v) for v in box_min], [float(v) for v in box_max]
-    ext = [h - l for l, h in zip(lo, hi)]
+    ext = [high - low for low, high in zip(lo, hi)]
     e = math.sqrt(2 * (ext[0] * ext[1] + ext[1] * ext[2] + ext[2] * ext[0]) / target)
     n = [int(x / e + 1) for x in ext]
     axis = [[lo[a] + (hi[a] - lo[a]) * k / (n[a] - 1) for k in range(n[a])] for a in range(3)]
@@ -406,7 +425,9 @@ def test_make_cuboids_release_rule_writes_the_release_files(tmp_path):
     rng = torch.Generator().manual_seed(0)
     boxes = []
     for k in (1, 2):
-        v = torch.rand(60, 3, generator=rng, dtype=torch.float64) * torch.tensor([2.0, 1.0, 0.5 * k], dtype=torch.float64)
+        v = torch.rand(60, 3, generator=rng, dtype=torch.float64) * torch.tensor(
+            [2.0, 1.0, 0.5 * k], dtype=torch.float64
+        )
         write_off(Mesh(v, torch.tensor([[0, 1, 2]])), cad / f"0{k}.off")
         boxes.append(fit_box_release(v))
     multi = make_cuboids(cad, tmp_path / "CAD_multi" / "car", mode="multi", rule="release")

@@ -17,7 +17,6 @@ from nemopose.mesh import (
     write_obj,
     write_off,
 )
-
 from prepare_fixtures import corrupt_middle
 
 
@@ -327,9 +326,13 @@ def test_pascal_cad_mat_errors(tmp_path):
 def test_a_mesh_without_vertices_or_faces_is_refused_naming_the_file(tmp_path):
     from nemopose.mesh import read_mesh
 
-    cases = {"none.off": "OFF\n0 0 0\n", "points.off": "OFF\n1 0 0\n0 0 0\n", "points.obj": "v 0 0 0\nv 1 0 0\n", "empty.obj": "# nothing\n"}
+    cases = {
+        "none.off": "OFF\n0 0 0\n",
+        "points.off": "OFF\n1 0 0\n0 0 0\n",
+        "points.obj": "v 0 0 0\nv 1 0 0\n",
+        "empty.obj": "# nothing\n",
+    }
     for name, text in cases.items():
         (tmp_path / name).write_text(text)
         with pytest.raises(MeshFormatError, match=rf"{name}.*expected a mesh with vertices and faces"):
             read_mesh(tmp_path / name)
-

@@ -129,7 +129,9 @@ def test_pretrained_weights_are_loaded_from_torch_hub(monkeypatch):
 
     requested.clear()
     # resnet50 asks for its own (V1) file; a file holding resnet18's weights is named as such
-    with pytest.raises(PretrainedWeightsUnavailable, match=r"resnet50-.*\.pth: does not hold the ImageNet weights of resnet50"):
+    with pytest.raises(
+        PretrainedWeightsUnavailable, match=r"resnet50-.*\.pth: does not hold the ImageNet weights of resnet50"
+    ):
         FeatureExtractor("resnet50", "imagenet")
     assert requested == [torchvision.models.ResNet50_Weights.IMAGENET1K_V1.url]  # the release's weights
 
@@ -139,7 +141,9 @@ def test_a_corrupt_cached_weights_file_is_named(monkeypatch, tmp_path):
     name = torchvision.models.ResNet18_Weights.IMAGENET1K_V1.url.rsplit("/", 1)[-1]
     (tmp_path / "checkpoints").mkdir()
     (tmp_path / "checkpoints" / name).write_text("garbage\n")  # read from the cache: no download, no hash check
-    with pytest.raises(PretrainedWeightsUnavailable, match=rf"checkpoints/{name}: not readable as the ImageNet weights"):
+    with pytest.raises(
+        PretrainedWeightsUnavailable, match=rf"checkpoints/{name}: not readable as the ImageNet weights"
+    ):
         FeatureExtractor("resnet18", "imagenet")
 
 
@@ -183,7 +187,9 @@ def test_the_registry_and_the_configs_import_without_torch():
     import subprocess
     import sys
 
-    code = ("import sys, nemopose.backbones, nemopose.engine.config, nemopose.baseline.config; "
-            "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.')))")
+    code = (
+        "import sys, nemopose.backbones, nemopose.engine.config, nemopose.baseline.config; "
+        "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.')))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"

@@ -153,7 +153,9 @@ def test_clutter_centers_mean_and_two_clusters():
     order = centers[:, 0].argsort(descending=True)
     torch.testing.assert_close(centers[order[0]], torch.nn.functional.normalize(a.mean(0), dim=0))
     torch.testing.assert_close(centers[order[1]], torch.nn.functional.normalize(b.mean(0), dim=0))
-    with pytest.raises(BankInputError, match=r"--clutter-centers\): k must lie in \[1, 40\], the rows of the model's clutter bank"):
+    with pytest.raises(
+        BankInputError, match=r"--clutter-centers\): k must lie in \[1, 40\], the rows of the model's clutter bank"
+    ):
         bank.clutter_centers(k=41)
 
 

@@ -79,7 +79,11 @@ def tiny_case(seed=0, h=3, w=4, stride=8):
 
 @pytest.mark.parametrize(
     "cfg",
-    [ContrastiveLossConfig(remove_near_pix=10.0), ContrastiveLossConfig(remove_near_pix=20.0, stride=4), ContrastiveLossConfig()],
+    [
+        ContrastiveLossConfig(remove_near_pix=10.0),
+        ContrastiveLossConfig(remove_near_pix=20.0, stride=4),
+        ContrastiveLossConfig(),
+    ],
     ids=["near10", "stride4", "default"],
 )
 def test_loss_matches_per_vertex_reference_float64(cfg):
@@ -110,8 +114,12 @@ def test_loss_matches_per_vertex_reference_float64(cfg):
 def test_remove_near_is_what_changes_the_loss():
     features, vertices_pix, visible, subtype, bank = tiny_case()
     bg = torch.full((3, 5), -1)
-    far = contrastive_loss(features, vertices_pix, visible, subtype, bank, ContrastiveLossConfig(remove_near_pix=0.0), background_cells=bg)
-    near = contrastive_loss(features, vertices_pix, visible, subtype, bank, ContrastiveLossConfig(remove_near_pix=10.0), background_cells=bg)
+    far = contrastive_loss(
+        features, vertices_pix, visible, subtype, bank, ContrastiveLossConfig(remove_near_pix=0.0), background_cells=bg
+    )
+    near = contrastive_loss(
+        features, vertices_pix, visible, subtype, bank, ContrastiveLossConfig(remove_near_pix=10.0), background_cells=bg
+    )
     assert near.contrastive < far.contrastive  # fewer negatives, smaller cross-entropy
     assert far.clutter_reg == 0 and far.background_features.shape == (0, 6)
 
@@ -165,7 +173,9 @@ def test_sampled_background_never_hits_a_blocked_cell(rule):
     real = torch.arange(7)[None, :] < bank.num_vertices[subtype][:, None]  # padding rows are no vertices
     seen = set()
     for seed in range(20):
-        out = contrastive_loss(features, vertices_pix, visible, subtype, bank, cfg, generator=torch.Generator().manual_seed(seed))
+        out = contrastive_loss(
+            features, vertices_pix, visible, subtype, bank, cfg, generator=torch.Generator().manual_seed(seed)
+        )
         for b in range(3):
             blocking = out.visible[b] if rule == "no_visible_vertex" else real[b] & inside[b]
             blocked = set(flat[b][blocking].tolist())
@@ -181,7 +191,9 @@ def test_sampled_background_never_hits_a_blocked_cell(rule):
 
 def test_no_visible_vertex_gives_zero_contrastive_term_and_finite_gradient():
     features, vertices_pix, visible, subtype, bank = tiny_case()
-    out = contrastive_loss(features, vertices_pix, torch.zeros_like(visible), subtype, bank, generator=torch.Generator().manual_seed(0))
+    out = contrastive_loss(
+        features, vertices_pix, torch.zeros_like(visible), subtype, bank, generator=torch.Generator().manual_seed(0)
+    )
     assert out.contrastive == 0 and out.background_features.shape == (15, 6)
     out.loss.backward()
     assert torch.isfinite(features.grad).all()
@@ -217,7 +229,9 @@ def test_few_adam_steps_on_one_image_reduce_the_loss():
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     losses = []
     for step in range(5):
-        out = contrastive_loss(net(image), vertices_pix, visible, subtype, bank, cfg, generator=torch.Generator().manual_seed(step))
+        out = contrastive_loss(
+            net(image), vertices_pix, visible, subtype, bank, cfg, generator=torch.Generator().manual_seed(step)
+        )
         assert torch.isfinite(out.loss)
         opt.zero_grad()
         out.loss.backward()
@@ -240,9 +254,16 @@ def test_loss_and_bank_updates_on_cuda_match_cpu():
     )
     torch.testing.assert_close(gpu.loss.cpu(), cpu.loss)
     sampled = contrastive_loss(
-        features.cuda(), vertices_pix.cuda(), visible.cuda(), subtype.cuda(), bank_gpu,
+        features.cuda(),
+        vertices_pix.cuda(),
+        visible.cuda(),
+        subtype.cuda(),
+        bank_gpu,
         generator=torch.Generator().manual_seed(0),  # a CPU generator works with CUDA inputs
     )
     bank_gpu.update_vertices(subtype.cuda(), sampled.vertex_features, sampled.visible)
     bank_gpu.update_clutter(sampled.background_features)
-    assert bank_gpu.vertex_features.is_cuda and int(bank_gpu.clutter_pointer.cpu()) == sampled.background_features.shape[0] % 4
+    assert (
+        bank_gpu.vertex_features.is_cuda
+        and int(bank_gpu.clutter_pointer.cpu()) == sampled.background_features.shape[0] % 4
+    )

@@ -39,7 +39,13 @@ def test_the_pose_options_of_the_commands_are_the_config_fields():
 
     on_cli = [f for f in fields(PoseConfig) if f.metadata.get("cli", True)]
     assert [flag_name(f) for f in on_cli] == [
-        "--init-samples", "--steps", "--lr", "--clutter", "--clutter-centers", "--translation", "--solver-batch",
+        "--init-samples",
+        "--steps",
+        "--lr",
+        "--clutter",
+        "--clutter-centers",
+        "--translation",
+        "--solver-batch",
         "--backend",
     ]
     translation = {"evaluate": False, "visualize": False, "infer": True}
@@ -51,7 +57,9 @@ def test_the_pose_options_of_the_commands_are_the_config_fields():
         shown = params["pose_translation"].help
         assert shown.endswith(f"[default: {str(default).lower()}]"), command  # the command's own default
         # nothing given: the config's defaults (and the command's translation)
-        assert _pose_config({n: None for n in params if n.startswith("pose_")}, default) == PoseConfig(translation=default)
+        assert _pose_config({n: None for n in params if n.startswith("pose_")}, default) == PoseConfig(
+            translation=default
+        )
     given = {"pose_init_samples": 12, "pose_clutter_centers": 3, "pose_steps": None}
     assert _pose_config(given) == replace(PoseConfig(), init_samples=12, clutter_centers=3)
     from click.testing import CliRunner

@@ -50,8 +50,14 @@ def test_grid_scores_of_the_torch_path_equal_the_numba_kernel_at_every_shift(clu
     ph, pw = solver.shift_range(size)
     rows = torch.tensor([0, 1, 2, 2, 1, 0])
     shifts = torch.tensor([[0, 0], [pw, ph], [-pw, -ph], [pw, -ph], [-pw, ph], [3, -2]])
-    scores = image_scores(features, solver.banks, solver.clutter, torch.arange(3), torch.zeros(3, dtype=torch.long),
-                          solver.mesh_set.max_vertices)
+    scores = image_scores(
+        features,
+        solver.banks,
+        solver.clutter,
+        torch.arange(3),
+        torch.zeros(3, dtype=torch.long),
+        solver.mesh_set.max_vertices,
+    )
     for pad, shift in (((ph, pw), shifts), ((0, 0), torch.zeros_like(shifts))):
         canvas = solver.grid_scorer.fragments(0, size, PRINCIPAL.tolist(), 3000.0, STRIDE, pad)
         want = solvers["numba"].grid_scorer.sums(scores, rows, canvas, pad, shift)

@@ -30,7 +30,8 @@ def _camera(B, seed, dtype=torch.float64, requires_grad=False):
         elevation=(torch.rand(B, generator=g, dtype=dtype) - 0.3) * 1.0,
         theta=(torch.rand(B, generator=g, dtype=dtype) - 0.5) * 0.6,
         distance=4.5 + torch.rand(B, generator=g, dtype=dtype),
-        principal=torch.tensor([[336.0, 128.0]], dtype=dtype).repeat(B, 1) + torch.randn(B, 2, generator=g, dtype=dtype) * 8,
+        principal=torch.tensor([[336.0, 128.0]], dtype=dtype).repeat(B, 1)
+        + torch.randn(B, 2, generator=g, dtype=dtype) * 8,
     )
     if requires_grad:
         values = {k: v.requires_grad_(True) for k, v in values.items()}
@@ -60,8 +61,12 @@ def test_fast_paths_equal_the_dense_formula(use_clutter):
     expected = torch.cat(
         [
             dense_loss(
-                features[b : b + 1].double(), meshes[m].vertices.double(), meshes[m].faces, banks[m].double(),
-                None if clutter is None else clutter.double(), camera[b],
+                features[b : b + 1].double(),
+                meshes[m].vertices.double(),
+                meshes[m].faces,
+                banks[m].double(),
+                None if clutter is None else clutter.double(),
+                camera[b],
             )
             for b, m in enumerate(mesh_index.tolist())
         ]
@@ -98,16 +103,24 @@ def test_every_implementation_of_the_objective_agrees(use_clutter):
         grid[backend] = scorer.losses(scores, mesh_index, principal, viewport, stride, shift)  # (B, G)
     # the same poses as cameras: element b at pose g, row b * G + g, the principal point shifted
     camera = PascalCamera(
-        poses[:, 0].repeat(B), poses[:, 1].repeat(B), poses[:, 2].repeat(B),
-        torch.full((B * G,), distance, dtype=torch.float64), (principal + shift * stride).repeat_interleave(G, 0),
-        1.0, viewport.repeat_interleave(G),
+        poses[:, 0].repeat(B),
+        poses[:, 1].repeat(B),
+        poses[:, 2].repeat(B),
+        torch.full((B * G,), distance, dtype=torch.float64),
+        (principal + shift * stride).repeat_interleave(G, 0),
+        1.0,
+        viewport.repeat_interleave(G),
     ).scaled(1 / stride)
     rows, meshes_of_rows = torch.arange(B).repeat_interleave(G), mesh_index.repeat_interleave(G)
     oracle = torch.cat(
         [
             dense_loss(
-                features[b : b + 1].double().expand(G, -1, -1, -1), meshes[m].vertices.double(), meshes[m].faces,
-                banks[m].double(), None if clutter is None else clutter.double(), camera[b * G : (b + 1) * G],
+                features[b : b + 1].double().expand(G, -1, -1, -1),
+                meshes[m].vertices.double(),
+                meshes[m].faces,
+                banks[m].double(),
+                None if clutter is None else clutter.double(),
+                camera[b * G : (b + 1) * G],
             )
             for b, m in enumerate(mesh_index.tolist())
         ]
@@ -159,7 +172,9 @@ def test_kernel_gradient_equals_autograd_of_the_torch_path(use_clutter):
     meshes, banks, clutter, features, mesh_index = _problem(seed=5)
     mesh_set = MeshSet.from_meshes(meshes, dtype=torch.float64)
     B = features.shape[0]
-    scores = image_scores(features, banks, clutter if use_clutter else None, torch.arange(B), mesh_index, mesh_set.max_vertices)
+    scores = image_scores(
+        features, banks, clutter if use_clutter else None, torch.arange(B), mesh_index, mesh_set.max_vertices
+    )
     weights = torch.tensor([1.0, -2.0, 0.5, 3.0], dtype=torch.float64)
     grads = {}
     for backend in ("numba", "torch"):
@@ -186,7 +201,9 @@ def test_gradient_matches_central_differences():
         minus = {k: v.detach().clone() for k, v in values.items()}
         plus[name] += eps
         minus[name] -= eps
-        f = lambda vals: covered_sum(PascalCamera(**vals).scaled(1 / 16), mesh_set, mesh_index, scores, rows, want_grad=False)  # noqa: E731
+        f = lambda vals: covered_sum(
+            PascalCamera(**vals).scaled(1 / 16), mesh_set, mesh_index, scores, rows, want_grad=False
+        )
         numeric = (f(plus) - f(minus)) / (2 * eps)
         assert torch.allclose(values[name].grad, numeric, rtol=1e-4, atol=1e-6), name
 
@@ -202,8 +219,17 @@ def test_elements_are_independent_and_rows_are_shared():
         alone = covered_sum(camera[b], mesh_set, mesh_index[b : b + 1], scores, torch.tensor([b]), want_grad=False)
         assert alone.item() == together[b].item()
     # several poses may read the same similarity row (loss landscapes)
-    same = covered_sum(camera, mesh_set, torch.zeros(B, dtype=torch.int64), scores, torch.zeros(B, dtype=torch.int64), want_grad=False)
-    first = covered_sum(camera[0], mesh_set, torch.zeros(1, dtype=torch.int64), scores, torch.zeros(1, dtype=torch.int64), want_grad=False)
+    same = covered_sum(
+        camera, mesh_set, torch.zeros(B, dtype=torch.int64), scores, torch.zeros(B, dtype=torch.int64), want_grad=False
+    )
+    first = covered_sum(
+        camera[0],
+        mesh_set,
+        torch.zeros(1, dtype=torch.int64),
+        scores,
+        torch.zeros(1, dtype=torch.int64),
+        want_grad=False,
+    )
     assert same[0].item() == first.item()
 
 
@@ -225,10 +251,13 @@ def test_torch_path_on_each_device_takes_cpu_index_tensors(device):
     rows = torch.arange(B)
     _, camera = _camera(B, seed=6)
     want_scores = image_scores(features, banks, clutter, rows, mesh_index, MeshSet.from_meshes(meshes).max_vertices)
-    want = covered_sum(camera, MeshSet.from_meshes(meshes, dtype=torch.float64), mesh_index, want_scores, rows, backend="numba")
+    want = covered_sum(
+        camera, MeshSet.from_meshes(meshes, dtype=torch.float64), mesh_index, want_scores, rows, backend="numba"
+    )
     mesh_set = MeshSet.from_meshes(meshes, dtype=torch.float64, device=device)
-    scores = image_scores(features.to(device), [b.to(device) for b in banks], clutter.to(device), rows, mesh_index,
-                          mesh_set.max_vertices)
+    scores = image_scores(
+        features.to(device), [b.to(device) for b in banks], clutter.to(device), rows, mesh_index, mesh_set.max_vertices
+    )
     got = covered_sum(camera.to(device), mesh_set, mesh_index, scores, rows, backend="torch")
     assert torch.allclose(got.cpu(), want, atol=1e-5)
     covered, _, total = score_maps(camera.to(device), mesh_set, mesh_index, scores, rows, backend="torch")
@@ -242,7 +271,6 @@ def test_the_numba_backend_names_the_tensors_off_the_cpu():
     _, camera = _camera(4, seed=6)
     with pytest.raises(ValueError, match="numba objective backend needs CPU tensors .*meshes on meta"):
         covered_sum(camera, mesh_set, mesh_index, scores, torch.arange(4), backend="numba")
-
 
 
 def test_a_clutter_model_per_mesh_scores_each_element_with_its_meshes():

@@ -38,7 +38,9 @@ def _scene(mesh, bank, azimuth, elevation, theta, distance, *, principal=PRINCIP
     f64 = lambda x: torch.as_tensor(x, dtype=torch.float64)  # noqa: E731
     camera = PascalCamera(f64(azimuth), f64(elevation), f64(theta), f64(distance), f64(principal))
     h, w = CROP[0] // STRIDE, CROP[1] // STRIDE
-    rendered, mask = render_features(mesh.vertices.double(), mesh.faces, bank.double(), camera.scaled(1 / STRIDE), (h, w))
+    rendered, mask = render_features(
+        mesh.vertices.double(), mesh.faces, bank.double(), camera.scaled(1 / STRIDE), (h, w)
+    )
     B = mask.shape[0]
     noise = torch.randn(B, D, h, w, generator=g, dtype=torch.float64)
     background = F.normalize(1.5 * CLUTTER[0, :, None, None].double() + 0.6 * noise, dim=1)
@@ -105,7 +107,12 @@ def test_start_distance_follows_the_class_and_the_crop_focal():
     mesh = _mesh(n=100)
     bank = _bank(mesh, 41)
     features, _, _ = _scene(mesh, bank, **{k: v[:1] for k, v in POSES.items()}, seed=42)
-    for category, focal, expected in (("car", 1.0, 5.0), ("aeroplane", 1.0, 7.0), ("car", 2.0, 10.0), ("unknown", 0.5, 2.5)):
+    for category, focal, expected in (
+        ("car", 1.0, 5.0),
+        ("aeroplane", 1.0, 7.0),
+        ("car", 2.0, 10.0),
+        ("unknown", 0.5, 2.5),
+    ):
         solver = PoseSolver([mesh], [bank], CLUTTER, PoseConfig(steps=0, init_samples=12), category=category)
         result = solver.solve(features, PRINCIPAL, focal, subtype=torch.zeros(1, dtype=torch.long), stride=STRIDE)
         assert result.distance.item() == pytest.approx(expected)
@@ -122,7 +129,10 @@ def test_adam_update_matches_torch_adam_per_row():
     m, v = torch.zeros_like(p), torch.zeros_like(p)
     step = torch.tensor([0, 5])
     refs = [torch.zeros(3, dtype=torch.float64, requires_grad=True) for _ in range(2)]
-    opts = [torch.optim.Adam([refs[0]], lr=0.05, betas=betas, eps=eps), torch.optim.Adam([refs[1]], lr=0.01, betas=betas, eps=eps)]
+    opts = [
+        torch.optim.Adam([refs[0]], lr=0.05, betas=betas, eps=eps),
+        torch.optim.Adam([refs[1]], lr=0.01, betas=betas, eps=eps),
+    ]
     # row 1 starts 5 steps later in its life: run its torch twin 5 steps first
     for _ in range(5):
         opts[1].zero_grad()
@@ -246,7 +256,9 @@ def test_losses_at_is_lowest_at_the_true_pose():
     features, _, _ = _scene(mesh, bank, [1.0], [0.2], [0.1], [5.0], seed=14)
     solver = PoseSolver([mesh], [bank], CLUTTER, category="car")
     offsets = torch.linspace(-0.6, 0.6, 13, dtype=torch.float64)
-    camera = PascalCamera(1.0 + offsets, torch.full((13,), 0.2), torch.full((13,), 0.1), torch.full((13,), 5.0), PRINCIPAL)
+    camera = PascalCamera(
+        1.0 + offsets, torch.full((13,), 0.2), torch.full((13,), 0.1), torch.full((13,), 5.0), PRINCIPAL
+    )
     losses = solver.losses_at(features[0], camera, stride=STRIDE)
     assert losses.shape == (13,) and int(losses.argmin()) == 6
 
@@ -273,7 +285,9 @@ def test_bad_inputs_name_the_field():
         with pytest.raises(SolverInputError, match=r"unit feature vectors.*672 of 672 cells.*normalize"):
             solver.solve(unit * scale, PRINCIPAL)
         with pytest.raises(SolverInputError, match="unit feature vectors"):
-            solver.losses_at(unit[0] * scale, PascalCamera(*(torch.tensor([v]) for v in (1.0, 0.2, 0.1, 5.0)), PRINCIPAL), stride=8)
+            solver.losses_at(
+                unit[0] * scale, PascalCamera(*(torch.tensor([v]) for v in (1.0, 0.2, 0.1, 5.0)), PRINCIPAL), stride=8
+            )
 
 
 @pytest.mark.parametrize("backend", ["numba", "torch"])
@@ -291,7 +305,9 @@ def test_a_refinement_step_turns_the_camera_alike_whatever_the_crop_focal(backen
         start = solver.grid[result.init_index]  # (1, 3): azimuth, elevation, theta
         before = camera_position(start[:, 0], start[:, 1], torch.tensor([solver.start_distance], dtype=torch.float64))
         after = camera_position(result.azimuth, result.elevation, result.distance / focal)
-        torch.testing.assert_close((after - before).abs(), torch.full((1, 3), config.lr, dtype=torch.float64), rtol=1e-3, atol=1e-6)
+        torch.testing.assert_close(
+            (after - before).abs(), torch.full((1, 3), config.lr, dtype=torch.float64), rtol=1e-3, atol=1e-6
+        )
         assert abs(float(result.theta[0] - start[0, 2])) == pytest.approx(config.lr, rel=1e-3)
 
 
@@ -303,16 +319,20 @@ def test_the_torch_path_on_each_device_equals_the_cpu_kernels(device, translatio
     boxes = [_mesh(n=100), _mesh(lo=(-0.2, -0.25, -0.35), hi=(0.2, 0.25, 0.35), n=100)]
     banks = [_bank(boxes[0], 41), _bank(boxes[1], 42)]
     poses = {k: v[:2] for k, v in POSES.items()}
-    features = torch.cat([
-        _scene(boxes[0], banks[0], **{k: v[:1] for k, v in poses.items()}, seed=43)[0],
-        _scene(boxes[1], banks[1], **{k: v[1:] for k, v in poses.items()}, seed=44)[0],
-    ])
+    features = torch.cat(
+        [
+            _scene(boxes[0], banks[0], **{k: v[:1] for k, v in poses.items()}, seed=43)[0],
+            _scene(boxes[1], banks[1], **{k: v[1:] for k, v in poses.items()}, seed=44)[0],
+        ]
+    )
     subtype = torch.tensor([0, 1]) if given else None
     results, solvers = {}, {}
     for where, backend in (("cpu", "numba"), (device, "torch")):
         config = PoseConfig(steps=30, init_samples=12, translation=translation, clutter=clutter, backend=backend)
         solvers[backend] = PoseSolver(boxes, banks, CLUTTER if clutter else None, config, category="car", device=where)
-        results[backend] = solvers[backend].solve(features.to(where), PRINCIPAL, focal=focal, subtype=subtype, stride=STRIDE)
+        results[backend] = solvers[backend].solve(
+            features.to(where), PRINCIPAL, focal=focal, subtype=subtype, stride=STRIDE
+        )
     fused, loop = results["numba"], results["torch"]
     tol = 1e-8 if device.type == "cpu" else 2e-3  # float64 on the CPU, float32 on CUDA
     assert fused.subtype.tolist() == loop.subtype.tolist() == [0, 1]
@@ -323,8 +343,13 @@ def test_the_torch_path_on_each_device_equals_the_cpu_kernels(device, translatio
     silhouettes_agree = (loop.silhouette.cpu() == fused.silhouette).float().mean()
     assert silhouettes_agree >= (1.0 if device.type == "cpu" else 0.99)
     offsets = torch.linspace(-0.6, 0.6, 7, dtype=torch.float64)
-    sweep = PascalCamera(poses["azimuth"][0] + offsets, torch.full((7,), poses["elevation"][0]),
-                         torch.full((7,), poses["theta"][0]), torch.full((7,), poses["distance"][0]), PRINCIPAL)
+    sweep = PascalCamera(
+        poses["azimuth"][0] + offsets,
+        torch.full((7,), poses["elevation"][0]),
+        torch.full((7,), poses["theta"][0]),
+        torch.full((7,), poses["distance"][0]),
+        PRINCIPAL,
+    )
     want = solvers["numba"].losses_at(features[0], sweep, stride=STRIDE)
     got = solvers["torch"].losses_at(features[0].to(device), sweep, stride=STRIDE)
     assert torch.allclose(got.double().cpu(), want.double(), atol=tol) and int(want.argmin()) == 3

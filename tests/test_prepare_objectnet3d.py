@@ -19,7 +19,6 @@ from nemopose.data import PreparedDataset, read_manifest, read_records
 from nemopose.data.format import records_path
 from nemopose.data.prepare import OBJECTNET3D_CLASSES
 from nemopose.geometry import PascalCamera
-
 from prepare_fixtures import (
     EMPTY,
     OBJECT_RGB,
@@ -39,7 +38,10 @@ from prepare_fixtures import (
 IMAGE = (120, 160)
 CROP = (96, 128)
 KNIFE = [asymmetric_mesh(scale=(0.06, 0.02, 0.015), nose=0.02, subdivisions=2)]
-PEN = [asymmetric_mesh(scale=(0.05, 0.015, 0.015), nose=0.02, subdivisions=2), asymmetric_mesh(scale=(0.04, 0.02, 0.02), subdivisions=2)]
+PEN = [
+    asymmetric_mesh(scale=(0.05, 0.015, 0.015), nose=0.02, subdivisions=2),
+    asymmetric_mesh(scale=(0.04, 0.02, 0.02), subdivisions=2),
+]
 CAR = [asymmetric_mesh(subdivisions=1)]
 
 
@@ -51,7 +53,15 @@ def full_viewpoint(azimuth, elevation, theta, distance, px, py):
 
 
 def obj(cls, bbox, cad, viewpoint):
-    return {"class": cls, "bbox": list(bbox), "cad_index": cad, "truncated": 1, "occluded": 1, "difficult": 0, "viewpoint": viewpoint}
+    return {
+        "class": cls,
+        "bbox": list(bbox),
+        "cad_index": cad,
+        "truncated": 1,
+        "occluded": 1,
+        "difficult": 0,
+        "viewpoint": viewpoint,
+    }
 
 
 def build_tree(base):
@@ -69,19 +79,38 @@ def build_tree(base):
     car = full_viewpoint(0, 0, 0, 5.0, 80, 60)
     image, (m1, m2) = draw([(KNIFE[0], k1), (KNIFE[0], k2)])
     write_jpeg(root / "Images" / "o1.JPEG", image)
-    write_record(root / "Annotations" / "o1.mat", "o1.JPEG", IMAGE, [obj("knife", mask_box(m1), 1, k1), obj("car", (1, 1, 9, 9), 1, car), obj("knife", mask_box(m2), 1, k2)])
+    write_record(
+        root / "Annotations" / "o1.mat",
+        "o1.JPEG",
+        IMAGE,
+        [obj("knife", mask_box(m1), 1, k1), obj("car", (1, 1, 9, 9), 1, car), obj("knife", mask_box(m2), 1, k2)],
+    )
     facts["o1"], facts["o1_2"] = (k1, m1), (k2, m2)
 
     # o2 (train): a pen with only coarse angles, no theta/distance/focal/viewport/px/py.
     # Fallback pose: coarse angles, theta 0, distance 5, focal 1, viewport 2000, principal at the box centre.
     principal = (82.0, 57.0)
-    resolved = {"azimuth": 120, "elevation": 20, "theta": 0.0, "distance": 5.0, "px": principal[0], "py": principal[1], "viewport": 2000.0}
+    resolved = {
+        "azimuth": 120,
+        "elevation": 20,
+        "theta": 0.0,
+        "distance": 5.0,
+        "px": principal[0],
+        "py": principal[1],
+        "viewport": 2000.0,
+    }
     image, (mask,) = draw([(PEN[1], resolved)])
     x1, y1, x2, y2 = mask_box(mask)
     half_w, half_h = max(principal[0] - x1, x2 - principal[0]) + 1, max(principal[1] - y1, y2 - principal[1]) + 1
     box = (principal[0] - half_w, principal[1] - half_h, principal[0] + half_w, principal[1] + half_h)
     write_jpeg(root / "Images" / "o2.JPEG", image)
-    coarse_only = {"azimuth_coarse": 120, "elevation_coarse": 20, "theta": EMPTY, "distance": EMPTY, "px": EMPTY}  # no fine fields at all
+    coarse_only = {
+        "azimuth_coarse": 120,
+        "elevation_coarse": 20,
+        "theta": EMPTY,
+        "distance": EMPTY,
+        "px": EMPTY,
+    }  # no fine fields at all
     write_record(root / "Annotations" / "o2.mat", "o2.JPEG", IMAGE, [obj("pen", box, 2, coarse_only)])
     facts["o2"] = (resolved, mask)
 
@@ -121,7 +150,20 @@ def tree(tmp_path_factory):
 
 
 def run(root, out, *extra):
-    args = ["prepare", "objectnet3d", "--root", str(root), "--out", str(out), "--categories", "knife,pen", "--workers", "1", "--no-progress", *extra]
+    args = [
+        "prepare",
+        "objectnet3d",
+        "--root",
+        str(root),
+        "--out",
+        str(out),
+        "--categories",
+        "knife,pen",
+        "--workers",
+        "1",
+        "--no-progress",
+        *extra,
+    ]
     return CliRunner().invoke(main, args, catch_exceptions=False)
 
 
@@ -136,7 +178,15 @@ def prepared(tree):
 
 def record_camera(r):
     t = lambda v: torch.tensor([v], dtype=torch.float64)  # noqa: E731
-    return PascalCamera(t(r.azimuth), t(r.elevation), t(r.theta), t(r.distance), torch.tensor([r.principal], dtype=torch.float64), t(r.focal), t(r.viewport))
+    return PascalCamera(
+        t(r.azimuth),
+        t(r.elevation),
+        t(r.theta),
+        t(r.distance),
+        torch.tensor([r.principal], dtype=torch.float64),
+        t(r.focal),
+        t(r.viewport),
+    )
 
 
 def test_default_classes_are_the_18_of_the_paper():
@@ -146,11 +196,24 @@ def test_default_classes_are_the_18_of_the_paper():
 
 def test_counts_fallbacks_and_ignored_objects(prepared):
     summary = read_manifest(prepared).created["summary"]
-    assert summary["knife"]["train"] == {"kept": 1, "skipped": {"missing_image": 1}, "fallbacks": {}, "ignored": {"further_object": 1}}
+    assert summary["knife"]["train"] == {
+        "kept": 1,
+        "skipped": {"missing_image": 1},
+        "fallbacks": {},
+        "ignored": {"further_object": 1},
+    }
     assert summary["pen"]["train"] == {
         "kept": 1,
         "skipped": {"bad_cad_index": 1},
-        "fallbacks": {"azimuth": 1, "distance": 1, "elevation": 1, "focal": 1, "principal": 1, "theta": 1, "viewport": 1},
+        "fallbacks": {
+            "azimuth": 1,
+            "distance": 1,
+            "elevation": 1,
+            "focal": 1,
+            "principal": 1,
+            "theta": 1,
+            "viewport": 1,
+        },
         "ignored": {},
     }
     assert summary["knife"]["test"]["skipped"] == {"bad_image": 1}
@@ -172,7 +235,9 @@ def test_fallback_pose_and_principal_at_the_box_centre(tree, prepared):
     assert r.extra["truncated"] is True and r.extra["occluded"] is True  # occluded / truncated objects are kept
 
 
-@pytest.mark.parametrize("category,split,ids", [("knife", "train", ["o1"]), ("pen", "train", ["o2"]), ("pen", "test", ["o6"])])
+@pytest.mark.parametrize(
+    "category,split,ids", [("knife", "train", ["o1"]), ("pen", "train", ["o2"]), ("pen", "test", ["o6"])]
+)
 def test_annotated_pose_projects_the_cad_onto_the_drawn_object(prepared, category, split, ids):
     dataset = PreparedDataset(prepared, category, split, mesh_type="cad", cache=False)
     assert [r.id for r in dataset.records] == ids
@@ -218,7 +283,9 @@ def test_automatic_crop_size_follows_the_boxes(tree, tmp_path):
     assert result.exit_code == 0, result.output
     for category in ("knife", "pen"):
         H, W = read_manifest(tmp_path / "auto").categories[category].crop_size
-        recs = [r for split in ("train", "test") for r in read_records(records_path(tmp_path / "auto", category, split))]
+        recs = [
+            r for split in ("train", "test") for r in read_records(records_path(tmp_path / "auto", category, split))
+        ]
         need_w = [2 * max(r.principal[0] - r.box[0], r.box[2] - r.principal[0]) for r in recs]
         need_h = [2 * max(r.principal[1] - r.box[1], r.box[3] - r.principal[1]) for r in recs]
         if category == "knife":  # o3 (no image) and o7 (bad JPEG): box (10, 10, 50, 50), principal (50, 60), rate 1
@@ -233,7 +300,21 @@ def test_automatic_crop_size_follows_the_boxes(tree, tmp_path):
 def test_strict_names_the_file(tree, tmp_path):
     _, root, _ = tree
     result = CliRunner().invoke(
-        main, ["prepare", "objectnet3d", "--root", str(root), "--out", str(tmp_path / "s"), "--categories", "knife,pen", "--workers", "1", "--strict", "--no-progress"]
+        main,
+        [
+            "prepare",
+            "objectnet3d",
+            "--root",
+            str(root),
+            "--out",
+            str(tmp_path / "s"),
+            "--categories",
+            "knife,pen",
+            "--workers",
+            "1",
+            "--strict",
+            "--no-progress",
+        ],
     )
     assert result.exit_code == 1
     # The first problem in list order: o4 has no annotation (its classes are unknown: "*").
@@ -243,9 +324,13 @@ def test_strict_names_the_file(tree, tmp_path):
 
 def test_unknown_class_is_rejected(tree, tmp_path):
     _, root, _ = tree
-    result = CliRunner().invoke(main, ["prepare", "objectnet3d", "--root", str(root), "--out", str(tmp_path / "u"), "--categories", "spaceship"])
+    result = CliRunner().invoke(
+        main, ["prepare", "objectnet3d", "--root", str(root), "--out", str(tmp_path / "u"), "--categories", "spaceship"]
+    )
     assert result.exit_code == 1 and "classes.txt: does not list the class 'spaceship'\n" in result.output
-    result = CliRunner().invoke(main, ["prepare", "objectnet3d", "--root", str(root), "--out", str(tmp_path / "u"), "--categories", "knif"])
+    result = CliRunner().invoke(
+        main, ["prepare", "objectnet3d", "--root", str(root), "--out", str(tmp_path / "u"), "--categories", "knif"]
+    )
     assert result.exit_code == 1 and "does not list the class 'knif' (did you mean 'knife'?)" in result.output
 
 
@@ -253,7 +338,9 @@ def test_a_wrong_root_says_which_folder_to_give(tree, tmp_path):
     base, root, _ = tree
     out = str(tmp_path / "o")
     # the folder above the dataset
-    result = CliRunner().invoke(main, ["prepare", "objectnet3d", "--root", str(base), "--out", out, "--categories", "knife"])
+    result = CliRunner().invoke(
+        main, ["prepare", "objectnet3d", "--root", str(base), "--out", out, "--categories", "knife"]
+    )
     assert result.exit_code == 1
     assert "given as --root, but not an ObjectNet3D folder: it has no Annotations" in result.output
     assert f"{root.resolve()} is one: give --root {root.resolve()}" in result.output
@@ -273,8 +360,9 @@ def test_the_python_api_takes_the_options_object_or_its_fields_as_keywords(tree,
     _, root, _ = tree
     options = PrepareOptions(workers=1, crop_size=(96, 128), progress=False)
     by_object = prepare_objectnet3d(root, tmp_path / "a", ["knife", "pen"], options=options)
-    by_keywords = prepare_objectnet3d(root, tmp_path / "b", ("knife", "pen"), workers=1, crop_size=(96, 128),
-                                      progress=False)
+    by_keywords = prepare_objectnet3d(
+        root, tmp_path / "b", ("knife", "pen"), workers=1, crop_size=(96, 128), progress=False
+    )
     for out in (by_object.out, by_keywords.out):
         for category in ("knife", "pen"):
             for split in ("train", "test"):

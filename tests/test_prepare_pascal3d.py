@@ -25,20 +25,19 @@ from nemopose.data import PreparedDataset, read_manifest, read_records
 from nemopose.data.format import load_image, load_mask, records_path
 from nemopose.geometry import PascalCamera
 from nemopose.mesh import multi_cuboid, read_off, single_cuboid
-
 from prepare_fixtures import (
     EMPTY,
-    OCCLUDER_RGB,
     OBJECT_RGB,
+    OCCLUDER_RGB,
     asymmetric_mesh,
     blue_pixels,
     camera,
     iou,
+    mask_box,
     paint,
     pascal_object,
     red_pixels,
     silhouette,
-    mask_box,
     write_cad,
     write_jpeg,
     write_occlusion_npz,
@@ -58,7 +57,9 @@ TRAIN = {
     # annotated past a full turn: the records hold azimuth 200 and theta -10, the same rotation
     "n0_good2": dict(azimuth=560, elevation=10, theta=350, distance=4.5, px=50, py=55, cad=2),
     "n0_good3": dict(azimuth=100, elevation=20, theta=EMPTY, distance=5.5, px=95, py=65, cad=1),
-    "n0_coarse": dict(azimuth=0, elevation=0, theta=0, distance=0.0, px=0, py=0, cad=1, azimuth_coarse=45, elevation_coarse=10),
+    "n0_coarse": dict(
+        azimuth=0, elevation=0, theta=0, distance=0.0, px=0, py=0, cad=1, azimuth_coarse=45, elevation_coarse=10
+    ),
     "n0_noaz": dict(azimuth=EMPTY, elevation=10, theta=0, distance=5.0, px=80, py=60, cad=1),
     "n0_nocad": dict(azimuth=40, elevation=10, theta=0, distance=5.0, px=80, py=60, cad=EMPTY),
     "n0_noimg": dict(azimuth=50, elevation=10, theta=0, distance=5.0, px=80, py=60, cad=1),
@@ -76,7 +77,10 @@ TEST = {
 BUS = {"train": {"b_t": dict(azimuth=90, elevation=10, theta=0, distance=5.0, px=80, py=60, cad=1)},
        "val": {"b_v": dict(azimuth=270, elevation=10, theta=0, distance=5.0, px=80, py=60, cad=1)}}  # fmt: skip
 # (rows, cols) of the rectangular occluder pasted per level and id.
-OCCLUDERS = {1: {"v_a": (slice(40, 80), slice(60, 80)), "v_b": (slice(30, 70), slice(70, 90))}, 2: {"v_a": (slice(30, 90), slice(55, 95))}}
+OCCLUDERS = {
+    1: {"v_a": (slice(40, 80), slice(60, 80)), "v_b": (slice(30, 70), slice(70, 90))},
+    2: {"v_a": (slice(30, 90), slice(55, 95))},
+}
 
 
 def drawn_pose(spec: dict) -> dict:
@@ -88,7 +92,12 @@ def drawn_pose(spec: dict) -> dict:
 
 def _viewpoint(spec: dict) -> dict:
     vp = {k: spec[k] for k in ("azimuth", "elevation", "theta", "distance", "px", "py")}
-    vp.update(focal=1.0, viewport=3000.0, azimuth_coarse=spec.get("azimuth_coarse", 0.0), elevation_coarse=spec.get("elevation_coarse", 0.0))
+    vp.update(
+        focal=1.0,
+        viewport=3000.0,
+        azimuth_coarse=spec.get("azimuth_coarse", 0.0),
+        elevation_coarse=spec.get("elevation_coarse", 0.0),
+    )
     return vp
 
 
@@ -152,9 +161,15 @@ def build_tree(base):
             occluder = np.zeros(IMAGE, dtype=bool)
             occluder[rows, cols] = True
             occluders[(level, rid)] = occluder
-            write_jpeg(occ / "images" / folder / f"{rid}.JPEG", paint([(masks[rid], OBJECT_RGB), (occluder, OCCLUDER_RGB)], IMAGE))
+            write_jpeg(
+                occ / "images" / folder / f"{rid}.JPEG",
+                paint([(masks[rid], OBJECT_RGB), (occluder, OCCLUDER_RGB)], IMAGE),
+            )
             write_occlusion_npz(
-                occ / "annotations" / folder / f"{rid}.npz", occluder, masks[rid] if rid != "v_b" else None, source=f"car_imagenet/{rid}.JPEG"
+                occ / "annotations" / folder / f"{rid}.npz",
+                occluder,
+                masks[rid] if rid != "v_b" else None,
+                source=f"car_imagenet/{rid}.JPEG",
             )
     # v_c: level 1 without its .npz; level 2 an occluded image of another size.
     write_jpeg(occ / "images" / "carFGL1_BGL1" / "v_c.JPEG", paint([(masks["v_c"], OBJECT_RGB)], IMAGE))
@@ -180,10 +195,26 @@ def prepared(tmp_path_factory):
     root, occ, masks, occluders = build_tree(base)
     out = base / "prepared"
     args = ["--root", str(root), "--out", str(out), "--occluded-root", str(occ), "--categories", "car,bus"]
-    args += ["--crop-size", f"{CROP[0]}x{CROP[1]}", "--cad-vertices", str(CAD_VERTICES), "--workers", "1", "--skip-coarse"]
+    args += [
+        "--crop-size",
+        f"{CROP[0]}x{CROP[1]}",
+        "--cad-vertices",
+        str(CAD_VERTICES),
+        "--workers",
+        "1",
+        "--skip-coarse",
+    ]
     result = run_cli(args)
     assert result.exit_code == 0, result.output
-    return {"root": root, "occ": occ, "out": out, "masks": masks, "occluders": occluders, "args": args, "output": result.output}
+    return {
+        "root": root,
+        "occ": occ,
+        "out": out,
+        "masks": masks,
+        "occluders": occluders,
+        "args": args,
+        "output": result.output,
+    }
 
 
 def record_camera(r) -> PascalCamera:
@@ -242,8 +273,18 @@ EXPECTED_CAR = {
         "ignored": {"repeated_list_line": 1},
     },
     "test": {"kept": 3, "skipped": {"bad_image": 1}, "fallbacks": {}, "ignored": {}},
-    "test_L1": {"kept": 2, "skipped": {"missing_occlusion_annotation": 1}, "fallbacks": {"object_mask": 1}, "ignored": {}},
-    "test_L2": {"kept": 1, "skipped": {"bad_occlusion_annotation": 1, "size_mismatch": 1}, "fallbacks": {}, "ignored": {}},
+    "test_L1": {
+        "kept": 2,
+        "skipped": {"missing_occlusion_annotation": 1},
+        "fallbacks": {"object_mask": 1},
+        "ignored": {},
+    },
+    "test_L2": {
+        "kept": 1,
+        "skipped": {"bad_occlusion_annotation": 1, "size_mismatch": 1},
+        "fallbacks": {},
+        "ignored": {},
+    },
     "test_L3": {"kept": 0, "skipped": {"missing_list": 1}, "fallbacks": {}, "ignored": {}},
     "train_seen": {"kept": 2, "skipped": {}, "fallbacks": {}, "ignored": {}},
     "test_seen": {"kept": 2, "skipped": {}, "fallbacks": {}, "ignored": {}},
@@ -353,7 +394,17 @@ def test_occluded_splits_keep_the_pose_and_crop_the_masks_alike(prepared):
         assert set(split) == ids
         for rid, r in split.items():
             base = test[rid]
-            for name in ("azimuth", "elevation", "theta", "distance", "principal", "focal", "viewport", "cad_index", "box"):
+            for name in (
+                "azimuth",
+                "elevation",
+                "theta",
+                "distance",
+                "principal",
+                "focal",
+                "viewport",
+                "cad_index",
+                "box",
+            ):
                 assert getattr(r, name) == getattr(base, name)
             assert r.level == level and r.image == f"test_L{level}/images/{rid}.jpg"
             occluder = load_mask(prepared["out"] / "car" / r.occluder_mask)
@@ -366,7 +417,9 @@ def test_occluded_splits_keep_the_pose_and_crop_the_masks_alike(prepared):
             mask = prepared["masks"][rid]
             assert r.occlusion == pytest.approx((mask & full_occluder).sum() / mask.sum())
             obj = load_mask(prepared["out"] / "car" / r.object_mask)
-            rendered = silhouette(read_off(prepared["out"] / "car" / "meshes" / "cad" / "01.off"), record_camera(r), CROP)
+            rendered = silhouette(
+                read_off(prepared["out"] / "car" / "meshes" / "cad" / "01.off"), record_camera(r), CROP
+            )
             assert iou(obj, rendered) > 0.85
     l1, l2 = records(prepared, "car", "test_L1")["v_a"], records(prepared, "car", "test_L2")["v_a"]
     assert 0 < l1.occlusion < l2.occlusion < 1
@@ -449,14 +502,19 @@ def test_a_rerun_that_would_drop_splits_is_refused_and_other_settings_are_named(
     # a resumed run that forgets --occluded-root would drop test_L1..L3 from the manifest
     result = CliRunner().invoke(main, ["prepare", "pascal3d", *without_occluded, "--no-progress"])
     assert result.exit_code == 1
-    assert "an earlier run prepared car's splits test_L1, test_L2, test_L3, which this run would not make" in result.output
+    assert (
+        "an earlier run prepared car's splits test_L1, test_L2, test_L3, which this run would not make" in result.output
+    )
     assert "--occluded-root" in result.output and "Traceback" not in result.output
     assert "test_L3" in read_manifest(out).categories["car"].splits
     # the same options resume quietly; another setting is allowed, named, and recorded per category
     caplog.set_level("WARNING", logger="nemopose")
     assert run_cli(args).exit_code == 0 and "made again" not in caplog.text
     assert run_cli(args + ["--jpeg-quality", "80"]).exit_code == 0
-    assert "car was prepared with settings.jpeg_quality 95 before and is prepared again with 80: what depends on it" in caplog.text
+    assert (
+        "car was prepared with settings.jpeg_quality 95 before and is prepared again with 80: what depends on it"
+        in caplog.text
+    )
     # the same dataset under another spelling of its path changes nothing made
     caplog.clear()
     k = args.index("--root")
@@ -482,16 +540,33 @@ def test_a_wrong_root_or_class_says_what_to_give(prepared, tmp_path):
 
     assert f"{root} is one: give --root {root}" in error("pascal3d", "--root", str(root.parent), "--categories", "car")
     assert f"the folder above it is one: give --occluded-root {occ}" in error(
-        "pascal3d", "--root", str(root), "--occluded-root", str(occ / "images"), "--categories", "car")
-    assert "this is a PASCAL3D+ folder: give it to nemopose prepare pascal3d --root" in error("objectnet3d", "--root", str(root))
+        "pascal3d", "--root", str(root), "--occluded-root", str(occ / "images"), "--categories", "car"
+    )
+    assert "this is a PASCAL3D+ folder: give it to nemopose prepare pascal3d --root" in error(
+        "objectnet3d", "--root", str(root)
+    )
     assert "this is an OccludedPASCAL3D+ folder: give it to nemopose prepare pascal3d --occluded-root" in error(
-        "pascal3d", "--root", str(occ), "--categories", "car")
-    assert "'carr' is not a PASCAL3D+ class (did you mean 'car'?)" in error("pascal3d", "--root", str(root), "--categories", "carr")
+        "pascal3d", "--root", str(occ), "--categories", "car"
+    )
+    assert "'carr' is not a PASCAL3D+ class (did you mean 'car'?)" in error(
+        "pascal3d", "--root", str(root), "--categories", "carr"
+    )
 
 
 def test_strict_stops_at_the_first_problem_and_writes_no_records(prepared, tmp_path):
     out = tmp_path / "strict"
-    args = ["--root", str(prepared["root"]), "--out", str(out), "--categories", "car", "--crop-size", "96x128", "--workers", "1"]
+    args = [
+        "--root",
+        str(prepared["root"]),
+        "--out",
+        str(out),
+        "--categories",
+        "car",
+        "--crop-size",
+        "96x128",
+        "--workers",
+        "1",
+    ]
     args += ["--strict", "--skip-coarse"]
     result = CliRunner().invoke(main, ["prepare", "pascal3d", *args, "--no-progress"])
     assert result.exit_code == 1
@@ -504,11 +579,24 @@ def test_strict_stops_at_the_first_problem_and_writes_no_records(prepared, tmp_p
 
 def test_distance_zero_objects_are_kept_with_their_coarse_viewpoint_by_default(prepared, tmp_path):
     out = tmp_path / "coarse"
-    args = ["--root", str(prepared["root"]), "--out", str(out), "--categories", "car", "--crop-size", "96x128", "--workers", "1"]
+    args = [
+        "--root",
+        str(prepared["root"]),
+        "--out",
+        str(out),
+        "--categories",
+        "car",
+        "--crop-size",
+        "96x128",
+        "--workers",
+        "1",
+    ]
     result = run_cli(args)  # the published preparation: no --skip-coarse
     assert result.exit_code == 0, result.output
     r = records({"out": out}, "car", "train")["n0_coarse"]
-    assert r.azimuth == pytest.approx(math.radians(45)) and r.elevation == pytest.approx(math.radians(10)) and r.theta == 0
+    assert (
+        r.azimuth == pytest.approx(math.radians(45)) and r.elevation == pytest.approx(math.radians(10)) and r.theta == 0
+    )
     assert r.extra["pose_source"] == "coarse" and r.extra["fallbacks"] == ["coarse_viewpoint"]
     # Scale fallback: the shorter box side (40 px) becomes 224 px; the box centre is the crop centre.
     x1, y1, x2, y2 = r.box
@@ -521,8 +609,25 @@ def test_distance_zero_objects_are_kept_with_their_coarse_viewpoint_by_default(p
 
 def test_parallel_workers_give_the_same_records(prepared, tmp_path):
     out = tmp_path / "parallel"
-    args = ["--root", str(prepared["root"]), "--out", str(out), "--occluded-root", str(prepared["occ"]), "--categories", "car,bus"]
-    args += ["--crop-size", f"{CROP[0]}x{CROP[1]}", "--cad-vertices", str(CAD_VERTICES), "--workers", "2", "--skip-coarse"]
+    args = [
+        "--root",
+        str(prepared["root"]),
+        "--out",
+        str(out),
+        "--occluded-root",
+        str(prepared["occ"]),
+        "--categories",
+        "car,bus",
+    ]
+    args += [
+        "--crop-size",
+        f"{CROP[0]}x{CROP[1]}",
+        "--cad-vertices",
+        str(CAD_VERTICES),
+        "--workers",
+        "2",
+        "--skip-coarse",
+    ]
     result = run_cli(args)
     assert result.exit_code == 0, result.output
     for split in EXPECTED_CAR:
@@ -531,7 +636,7 @@ def test_parallel_workers_give_the_same_records(prepared, tmp_path):
 
 
 def test_refuses_a_folder_it_did_not_make(prepared, tmp_path):
-    (tmp_path / "a" ).mkdir()
+    (tmp_path / "a").mkdir()
     (tmp_path / "a" / "other.txt").write_text("someone else's\n")
     base = ["prepare", "pascal3d", "--root", str(prepared["root"]), "--categories", "car", "--no-progress"]
     result = CliRunner().invoke(main, base + ["--out", str(tmp_path / "a")])
@@ -544,7 +649,10 @@ def test_refuses_a_folder_it_did_not_make(prepared, tmp_path):
 
 
 def test_missing_list_of_a_requested_class_is_an_error(prepared, tmp_path):
-    result = CliRunner().invoke(main, ["prepare", "pascal3d", "--root", str(prepared["root"]), "--out", str(tmp_path / "x"), "--categories", "boat"])
+    result = CliRunner().invoke(
+        main,
+        ["prepare", "pascal3d", "--root", str(prepared["root"]), "--out", str(tmp_path / "x"), "--categories", "boat"],
+    )
     assert result.exit_code == 1 and "boat_imagenet_train.txt: image list does not exist" in result.output
 
 

@@ -24,7 +24,6 @@ from nemopose.data.prepare.common import CropPlan, Skip, SourcePose, _box_fracti
 from nemopose.data.prepare.objectnet3d import objectnet_pose
 from nemopose.data.prepare.occluded import read_occluded_list
 from nemopose.data.prepare.pascal3d import PASCAL3D_CROP_SIZES, pascal_pose
-
 from prepare_fixtures import (
     EMPTY,
     asymmetric_mesh,
@@ -38,7 +37,18 @@ from prepare_fixtures import (
 
 
 def full_vp(**kw):
-    vp = dict(azimuth=90.0, elevation=30.0, theta=-45.0, distance=6.0, focal=1.0, px=100.0, py=50.0, viewport=3000.0, azimuth_coarse=90.0, elevation_coarse=30.0)
+    vp = dict(
+        azimuth=90.0,
+        elevation=30.0,
+        theta=-45.0,
+        distance=6.0,
+        focal=1.0,
+        px=100.0,
+        py=50.0,
+        viewport=3000.0,
+        azimuth_coarse=90.0,
+        elevation_coarse=30.0,
+    )
     vp.update(kw)
     return vp
 
@@ -127,7 +137,14 @@ def test_check_object_reasons():
 
 
 def _obj(vp, bbox=(10.0, 20.0, 110.0, 60.0)):
-    return ObjectAnnotation(index=0, class_name="car", bbox=bbox, cad_index=1, viewpoint={**{k: None for k in full_vp()}, **vp}, has_viewpoint=True)
+    return ObjectAnnotation(
+        index=0,
+        class_name="car",
+        bbox=bbox,
+        cad_index=1,
+        viewpoint={**{k: None for k in full_vp()}, **vp},
+        has_viewpoint=True,
+    )
 
 
 def test_pascal_pose_converts_degrees_and_scales_by_distance():
@@ -155,10 +172,14 @@ def test_pascal_pose_skips_coarse_only_and_missing_fields():
 
 def test_pascal_coarse_fallback():
     bbox = (10.0, 20.0, 110.0, 76.0)  # shorter side 56 px -> rate 224 / 56 = 4
-    pose, fallbacks, extra = pascal_pose(_obj(full_vp(distance=0.0, azimuth_coarse=45.0, elevation_coarse=15.0)), "p", bbox)
+    pose, fallbacks, extra = pascal_pose(
+        _obj(full_vp(distance=0.0, azimuth_coarse=45.0, elevation_coarse=15.0)), "p", bbox
+    )
     assert pose.rate == pytest.approx(4.0) and pose.principal == (60.0, 48.0)
     assert (pose.azimuth, pose.elevation, pose.theta) == pytest.approx((math.pi / 4, math.pi / 12, 0.0))
-    assert pose.distance == 5.0 and pose.focal * pose.rate == pytest.approx(1.0)  # the crop's camera: distance 5, focal 1
+    assert pose.distance == 5.0 and pose.focal * pose.rate == pytest.approx(
+        1.0
+    )  # the crop's camera: distance 5, focal 1
     assert fallbacks == ("coarse_viewpoint",) and extra == {"pose_source": "coarse"}
     # with distance 0 only the coarse fields are valid: a focal or viewport of 0 there is
     # no reason to skip the object (it is where a fine fit's camera would be)
@@ -230,8 +251,9 @@ def test_prepare_warns_of_a_crop_size_nemo_cannot_train_on(tmp_path):
     from nemopose.cli import main
 
     for size, warned in (("100x100", True), ("96x128", False)):
-        result = CliRunner().invoke(main, ["prepare", "pascal3d", "--root", str(tmp_path), "--out", str(tmp_path / "o"),
-                                           "--crop-size", size])
+        result = CliRunner().invoke(
+            main, ["prepare", "pascal3d", "--root", str(tmp_path), "--out", str(tmp_path / "o"), "--crop-size", size]
+        )
         assert result.exit_code != 0  # an empty root: the warning comes first, when the option is read
         assert (f"warning: --crop-size {size} is not a multiple of 32" in result.output) == warned, result.output
 
@@ -251,12 +273,16 @@ def test_read_occlusion_file(tmp_path):
     grey[3, 4:12] = 60  # a soft rim row above the object
     grey[0, 0] = 2  # noise
     assert np.array_equal(read_occlusion_file(write_occlusion_npz(tmp_path / "g.npz", occluder, grey)).object_mask, obj)
-    assert np.array_equal(read_occlusion_file(write_occlusion_npz(tmp_path / "h.npz", occluder, obj.astype(np.uint8))).object_mask, obj)
+    assert np.array_equal(
+        read_occlusion_file(write_occlusion_npz(tmp_path / "h.npz", occluder, obj.astype(np.uint8))).object_mask, obj
+    )
     soft = obj * 0.9
     soft[3, 4:12] = 0.2  # a soft float mask: cut at 0.5
     assert np.array_equal(read_occlusion_file(write_occlusion_npz(tmp_path / "s.npz", occluder, soft)).object_mask, obj)
     for labels in (obj.astype(np.uint8) * 2, obj * 0.4):  # label values, a faint mask: nonzero counts
-        assert np.array_equal(read_occlusion_file(write_occlusion_npz(tmp_path / "l.npz", occluder, labels)).object_mask, obj)
+        assert np.array_equal(
+            read_occlusion_file(write_occlusion_npz(tmp_path / "l.npz", occluder, labels)).object_mask, obj
+        )
     np.savez(tmp_path / "c.npz", mask=obj)
     with pytest.raises(OcclusionFileError) as info:
         read_occlusion_file(tmp_path / "c.npz")
@@ -288,7 +314,11 @@ def test_box_fraction_reads_the_box_as_1_based_inclusive_pixels():
 def test_read_occluded_list(tmp_path):
     (tmp_path / "l.txt").write_text("n01_1.JPEG\n\n  n01_2.JPEG \nn01_3\n")
     # a line without an extension is an id (the list's own lines name <id>.JPEG)
-    assert read_occluded_list(tmp_path / "l.txt") == [("n01_1", "n01_1.JPEG"), ("n01_2", "n01_2.JPEG"), ("n01_3", "n01_3.JPEG")]
+    assert read_occluded_list(tmp_path / "l.txt") == [
+        ("n01_1", "n01_1.JPEG"),
+        ("n01_2", "n01_2.JPEG"),
+        ("n01_3", "n01_3.JPEG"),
+    ]
 
 
 def test_cad_folder_rules(tmp_path):
@@ -313,7 +343,18 @@ def test_problem_and_summary_formatting():
         Problem("because", "p", "m")
     error = Problem("bad_image", "/d/a.JPEG", "cannot decode", None, "car", "train", "a").error()
     assert isinstance(error, ValueError) and str(error) == "/d/a.JPEG: car/train a: cannot decode [bad_image]"
-    text = format_summary({"car": {"train": {"kept": 3, "skipped": {"bad_image": 1, "coarse_only": 2}, "fallbacks": {"theta": 1}, "ignored": {}}}})
+    text = format_summary(
+        {
+            "car": {
+                "train": {
+                    "kept": 3,
+                    "skipped": {"bad_image": 1, "coarse_only": 2},
+                    "fallbacks": {"theta": 1},
+                    "ignored": {},
+                }
+            }
+        }
+    )
     assert text == "car/train: 3 kept; skipped 3 (bad_image 1, coarse_only 2); fallbacks 1 (theta 1)"
 
 
@@ -334,7 +375,10 @@ def test_objectnet_first_object_mode_takes_the_first_usable_object(tmp_path):
 
 
 def test_image_size_from_a_voc_style_size_struct(tmp_path):
-    record = {"filename": "a.JPEG", "size": {"width": 160.0, "height": 120.0, "depth": 3.0},
-              "objects": struct_array([pascal_object("car", (1.0, 2.0, 3.0, 4.0), 1, full_vp())])}
+    record = {
+        "filename": "a.JPEG",
+        "size": {"width": 160.0, "height": 120.0, "depth": 3.0},
+        "objects": struct_array([pascal_object("car", (1.0, 2.0, 3.0, 4.0), 1, full_vp())]),
+    }
     scipy.io.savemat(tmp_path / "a.mat", {"record": record})
     assert read_annotation(tmp_path / "a.mat").image_size == (120, 160)  # (H, W)

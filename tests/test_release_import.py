@@ -52,7 +52,7 @@ def _release_state(seed: int | None) -> dict:
     for key, value in trunk.items():
         if key.startswith("fc."):
             continue
-        new = next(v + key[len(k):] for k, v in TRUNK.items() if key.startswith(k))
+        new = next(v + key[len(k) :] for k, v in TRUNK.items() if key.startswith(k))
         if value.is_floating_point():
             if key.endswith("running_var"):
                 value = make(value.shape, 1.0, 0.1).abs() + 0.5
@@ -87,14 +87,14 @@ def release_file(path, state, memory, **args) -> None:
 def reference_forward(state: dict, images: torch.Tensor) -> torch.Tensor:
     """The release's network written out from its documentation: torchvision's ResNet50
     trunk under the documented names, then the decoder and out_layer as plain functions."""
-    s = {k[len("module."):]: v.float() for k, v in state.items()}
+    s = {k[len("module.") :]: v.float() for k, v in state.items()}
     trunk = torchvision.models.resnet50(weights=None)
     back = {}
     for key in trunk.state_dict():
         if key.startswith("fc."):
             back[key] = trunk.state_dict()[key]
             continue
-        back[key] = next(s[v + key[len(k):]] for k, v in TRUNK.items() if key.startswith(k))
+        back[key] = next(s[v + key[len(k) :]] for k, v in TRUNK.items() if key.startswith(k))
     trunk.load_state_dict(back)
     trunk.eval()
     mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
@@ -109,8 +109,15 @@ def reference_forward(state: dict, images: torch.Tensor) -> torch.Tensor:
         p = f"net.{name}.doubleconv"
         for conv, bn in ((0, 1), (3, 4)):
             x = F.conv2d(x, s[f"{p}.{conv}.weight"], s[f"{p}.{conv}.bias"], padding=1)
-            x = F.batch_norm(x, s[f"{p}.{bn}.running_mean"], s[f"{p}.{bn}.running_var"], s[f"{p}.{bn}.weight"],
-                             s[f"{p}.{bn}.bias"], training=False, eps=1e-5)
+            x = F.batch_norm(
+                x,
+                s[f"{p}.{bn}.running_mean"],
+                s[f"{p}.{bn}.running_var"],
+                s[f"{p}.{bn}.weight"],
+                s[f"{p}.{bn}.bias"],
+                training=False,
+                eps=1e-5,
+            )
             x = F.relu(x)
         return x
 
@@ -160,7 +167,9 @@ def test_the_imported_network_equals_the_documented_architecture(tmp_path):
     assert ours.shape == (2, 128, 8, 12)
     assert torch.allclose(ours, theirs, atol=1e-5, rtol=0)
     # the bias is the release's training-time rule: applying it would change the features
-    assert not torch.allclose(F.normalize(theirs * 0 + net.out_layer.bias.view(1, -1, 1, 1) + theirs, dim=1), theirs, atol=1e-3)
+    assert not torch.allclose(
+        F.normalize(theirs * 0 + net.out_layer.bias.view(1, -1, 1, 1) + theirs, dim=1), theirs, atol=1e-3
+    )
 
 
 def test_import_writes_a_run_that_nemopose_loads(tmp_path, cad_and_meshes):
@@ -205,7 +214,9 @@ def _tiny(tmp_path, multi, name="x.pth", memory=None, state=None, **args):
 def test_refusals_name_the_file_and_the_key(tmp_path, cad_and_meshes):
     _, _, multi, single = cad_and_meshes
     run = tmp_path / "run"
-    imp = lambda p, **kw: import_release(p, run, **{**dict(category="car", mesh_type="multi_cuboid", meshes_dir=multi), **kw})  # noqa: E731
+    imp = lambda p, **kw: import_release(
+        p, run, **{**dict(category="car", mesh_type="multi_cuboid", meshes_dir=multi), **kw}
+    )
     # a pickled object other than the Namespace: here one that would run a command when unpickled
     marker = tmp_path / "pwned"
 
@@ -233,9 +244,18 @@ def test_refusals_name_the_file_and_the_key(tmp_path, cad_and_meshes):
     # a missing key, a wrong shape, a key without the DataParallel prefix, an unknown layer
     state = release_state(seed=None)
     for change, pattern in (
-        (lambda s: s.pop("module.net.upsample1.doubleconv.3.weight"), r"'state.module.net.upsample1.doubleconv.3.weight' missing"),
-        (lambda s: s.__setitem__("module.out_layer.weight", torch.zeros(64, 256)), r"'state.module.out_layer.weight': expected shape \(128, 256\); got \(64, 256\)"),
-        (lambda s: s.__setitem__("net.extra", torch.zeros(1)), r"'state.net.extra': expected every key to start with 'module.'"),
+        (
+            lambda s: s.pop("module.net.upsample1.doubleconv.3.weight"),
+            r"'state.module.net.upsample1.doubleconv.3.weight' missing",
+        ),
+        (
+            lambda s: s.__setitem__("module.out_layer.weight", torch.zeros(64, 256)),
+            r"'state.module.out_layer.weight': expected shape \(128, 256\); got \(64, 256\)",
+        ),
+        (
+            lambda s: s.__setitem__("net.extra", torch.zeros(1)),
+            r"'state.net.extra': expected every key to start with 'module.'",
+        ),
         (lambda s: s.__setitem__("module.net.extra", torch.zeros(1)), r"'state.module.net.extra' is not a layer"),
     ):
         broken = dict(state)
@@ -247,7 +267,11 @@ def test_refusals_name_the_file_and_the_key(tmp_path, cad_and_meshes):
     path, counts, memory = _tiny(tmp_path, multi)
     gen = torch.Generator().manual_seed(5)
     for bad, pattern in (
-        ([memory[0], unit_rows(counts[1] + 2560 + 7, gen)], rf"'memory\[1\]' has {counts[1] + 2567} rows, i.e. {counts[1] + 7} vertex rows .*02.off has {counts[1]} vertices"),
+        (
+            [memory[0], unit_rows(counts[1] + 2560 + 7, gen)],
+            rf"'memory\[1\]' has {counts[1] + 2567} rows, i.e. {counts[1] + 7} vertex rows .*02.off has {counts[1]} "
+            rf"vertices",
+        ),
         ([memory[0]], r"'memory' holds 1 feature banks but .* holds 2 multi_cuboid meshes"),
         ([memory[0] * 2, memory[1]], r"'memory\[0\]': row 0 has norm 2"),
         ([memory[0], torch.full_like(memory[1], float("nan"))], r"'memory\[1\]': holds non-finite values"),
@@ -296,14 +320,13 @@ def test_bank_rows_land_on_their_vertices(tmp_path, cad_and_meshes):
     """Features rendered at a known pose from the test's own copy of the release's mesh
     (its documented rule) and vertex features are solved back to that pose by the imported
     model: the bank rows sit on the vertices the release's files order them by."""
-    from test_mesh_cuboid import _release_reference
-
     from nemopose.eval import build_solver
     from nemopose.eval.metrics import pose_errors
     from nemopose.geometry import PascalCamera
     from nemopose.mesh import fit_box_release
     from nemopose.pose import PoseConfig
     from nemopose.render import render_features
+    from test_mesh_cuboid import _release_reference
 
     _, cad, multi, _ = cad_and_meshes
     gen = torch.Generator().manual_seed(8)
@@ -317,9 +340,13 @@ def test_bank_rows_land_on_their_vertices(tmp_path, cad_and_meshes):
     trained = load_for_inference(tmp_path / "run")
     solver = build_solver(trained, PoseConfig(), torch.device("cpu"))
 
-    truth = [torch.tensor([v], dtype=torch.float64) for v in (math.radians(40.0), math.radians(15.0), math.radians(5.0))]
+    truth = [
+        torch.tensor([v], dtype=torch.float64) for v in (math.radians(40.0), math.radians(15.0), math.radians(5.0))
+    ]
     f64 = lambda *v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
-    camera = PascalCamera(*truth, distance=f64(5.0), principal=f64([336.0, 128.0]), focal=f64(1.0), viewport=f64(3000.0))
+    camera = PascalCamera(
+        *truth, distance=f64(5.0), principal=f64([336.0, 128.0]), focal=f64(1.0), viewport=f64(3000.0)
+    )
     for subtype in (0, 1):
         box = fit_box_release(read_off(cad / f"{subtype + 1:02d}.off", dtype=torch.float64).vertices)
         verts, faces = _release_reference(box[0], box[1])  # the test's own mesh, not the imported one
@@ -347,19 +374,64 @@ def test_the_commands_import_a_release_model_and_evaluate_it(tmp_path, cad_and_m
     gen = torch.Generator().manual_seed(9)
     path = tmp_path / "saved_model_car_799.pth"
     release_file(path, release_state(seed=None), [unit_rows(n + 2560, gen) for n in counts])
-    args = ["import", "release", str(path), "--category", "car", "--mesh", "multi_cuboid", "--out", str(tmp_path / "run")]
+    args = [
+        "import",
+        "release",
+        str(path),
+        "--category",
+        "car",
+        "--mesh",
+        "multi_cuboid",
+        "--out",
+        str(tmp_path / "run"),
+    ]
     result = runner.invoke(main, args)  # neither --meshes nor --cad
-    assert result.exit_code == 2 and "give the release's cuboid meshes (--meshes) or the class's CAD models" in result.output
+    assert (
+        result.exit_code == 2
+        and "give the release's cuboid meshes (--meshes) or the class's CAD models" in result.output
+    )
     result = runner.invoke(main, args + ["--meshes", str(tmp_path / "multi")])
     assert result.exit_code == 0, result.output
     assert "next: nemopose evaluate --checkpoint" in result.output
-    result = runner.invoke(main, args[:3] + ["--category", "bus", "--mesh", "multi_cuboid", "--out", str(tmp_path / "r2"),
-                                             "--meshes", str(tmp_path / "multi")])
+    result = runner.invoke(
+        main,
+        args[:3]
+        + [
+            "--category",
+            "bus",
+            "--mesh",
+            "multi_cuboid",
+            "--out",
+            str(tmp_path / "r2"),
+            "--meshes",
+            str(tmp_path / "multi"),
+        ],
+    )
     assert result.exit_code == 1 and "'args.type_' says category 'car', not 'bus'" in result.output
 
     data = write_toy_dataset(tmp_path / "data", 2, crop_size=(256, 672), category="car", num_subtypes=2)
-    result = runner.invoke(main, ["evaluate", "--checkpoint", str(tmp_path / "run"), "--data", str(data), "--splits", "train",
-                                  "--out", str(tmp_path / "eval"), "--init-samples", "1", "--steps", "1", "--no-progress",
-                                  "--num-workers", "0", "--device", "cpu"])
+    result = runner.invoke(
+        main,
+        [
+            "evaluate",
+            "--checkpoint",
+            str(tmp_path / "run"),
+            "--data",
+            str(data),
+            "--splits",
+            "train",
+            "--out",
+            str(tmp_path / "eval"),
+            "--init-samples",
+            "1",
+            "--steps",
+            "1",
+            "--no-progress",
+            "--num-workers",
+            "0",
+            "--device",
+            "cpu",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert (tmp_path / "eval" / "metrics.json").is_file() and "car train.given: solved 2" in result.output

@@ -70,7 +70,11 @@ def test_asymmetric_triangle_hand_raster(device):
     pts = screen([[1.2, 1.3, 2.0], [7.7, 2.1, 3.0], [3.1, 8.6, 4.0]], device)
     faces = torch.tensor([[0, 1, 2]], device=device)
     for backend in _backends(device) + ["reference"]:
-        frag = rasterize_reference(pts, faces, (10, 10)) if backend == "reference" else rasterize(pts, faces, (10, 10), backend=backend)
+        frag = (
+            rasterize_reference(pts, faces, (10, 10))
+            if backend == "reference"
+            else rasterize(pts, faces, (10, 10), backend=backend)
+        )
         assert torch.equal(frag.mask[0].cpu(), expected), backend
     # reversing the winding changes nothing (no backface culling)
     frag = rasterize(pts, faces.flip(1), (10, 10))
@@ -97,7 +101,17 @@ def test_barycentrics_are_perspective_correct():
 
 def _overlapping(device):
     pts = screen(
-        [[2, 2, 5.0], [28, 4, 5.0], [10, 26, 5.0], [1, 20, 3.0], [30, 22, 7.0], [16, 1, 4.0], [5, 5, 6.0], [25, 25, 2.0], [3, 28, 6.0]],
+        [
+            [2, 2, 5.0],
+            [28, 4, 5.0],
+            [10, 26, 5.0],
+            [1, 20, 3.0],
+            [30, 22, 7.0],
+            [16, 1, 4.0],
+            [5, 5, 6.0],
+            [25, 25, 2.0],
+            [3, 28, 6.0],
+        ],
         device,
     )
     faces = torch.tensor([[0, 1, 2], [3, 4, 5], [6, 7, 8]], device=device)
@@ -130,7 +144,11 @@ def _cuboid(device, dtype=torch.float64, target_vertices=300):
 @pytest.mark.parametrize("case", ["single", "overlapping", "sphere", "cuboid"])
 def test_fast_paths_match_reference(case, device):
     if case == "single":
-        pts, faces, size = screen([[1.2, 1.3, 2.0], [17.7, 4.1, 3.0], [6.1, 18.6, 4.0]], device), torch.tensor([[0, 1, 2]], device=device), (20, 21)
+        pts, faces, size = (
+            screen([[1.2, 1.3, 2.0], [17.7, 4.1, 3.0], [6.1, 18.6, 4.0]], device),
+            torch.tensor([[0, 1, 2]], device=device),
+            (20, 21),
+        )
     elif case == "overlapping":
         pts, faces, size = _overlapping(device)
     else:
@@ -153,7 +171,9 @@ def test_overlapping_triangles_nearest_wins():
 
 def test_faces_crossing_near_plane_are_culled(device):
     # face 0 has one corner behind the camera; face 1 lies behind everything but is valid
-    pts = screen([[2, 2, 1.0], [20, 3, -1.0], [5, 18, 2.0], [0.1, 0.2, 9.0], [24.3, 0.1, 9.0], [0.2, 24.4, 9.0]], device)
+    pts = screen(
+        [[2, 2, 1.0], [20, 3, -1.0], [5, 18, 2.0], [0.1, 0.2, 9.0], [24.3, 0.1, 9.0], [0.2, 24.4, 9.0]], device
+    )
     faces = torch.tensor([[0, 1, 2], [3, 4, 5]], device=device)
     ref = rasterize_reference(pts, faces, (24, 24))
     for backend in _backends(device):
@@ -167,8 +187,18 @@ def test_faces_crossing_near_plane_are_culled(device):
 def test_camera_inside_mesh_gives_no_nan(device):
     verts, faces = _sphere(device)
     c = _camera(2, device)
-    c = PascalCamera(c.azimuth, c.elevation, c.theta, torch.full((2,), 0.1, dtype=torch.float64, device=device), c.principal, c.focal, c.viewport)
-    out, mask = render_features(verts, faces, torch.randn(verts.shape[0], 4, dtype=torch.float64, device=device), c, (20, 20))
+    c = PascalCamera(
+        c.azimuth,
+        c.elevation,
+        c.theta,
+        torch.full((2,), 0.1, dtype=torch.float64, device=device),
+        c.principal,
+        c.focal,
+        c.viewport,
+    )
+    out, mask = render_features(
+        verts, faces, torch.randn(verts.shape[0], 4, dtype=torch.float64, device=device), c, (20, 20)
+    )
     assert torch.isfinite(out).all()
 
 
@@ -176,7 +206,9 @@ def test_camera_inside_mesh_gives_no_nan(device):
 def test_random_triangle_soup_matches_reference(seed):
     g = torch.Generator().manual_seed(seed)
     n = 40
-    pts = torch.rand(2, 3 * n, 3, generator=g, dtype=torch.float64) * torch.tensor([40.0, 30.0, 5.0], dtype=torch.float64) + torch.tensor([-4.0, -3.0, 0.5], dtype=torch.float64)
+    pts = torch.rand(2, 3 * n, 3, generator=g, dtype=torch.float64) * torch.tensor(
+        [40.0, 30.0, 5.0], dtype=torch.float64
+    ) + torch.tensor([-4.0, -3.0, 0.5], dtype=torch.float64)
     faces = torch.arange(3 * n).reshape(n, 3)
     ref = rasterize_reference(pts, faces, (30, 36))
     for backend in FAST:
@@ -293,7 +325,12 @@ def test_packed_meshes_equal_separate_renders():
     c = _camera(3, "cpu")
     feats = [torch.randn(v1.shape[0], 4, dtype=torch.float64), torch.randn(v2.shape[0], 4, dtype=torch.float64)]
     out, mask = render_features(
-        packed.vertices, packed.faces, packed.pack_attributes(feats), c, (32, 42), face_range=packed.face_range(mesh_index)
+        packed.vertices,
+        packed.faces,
+        packed.pack_attributes(feats),
+        c,
+        (32, 42),
+        face_range=packed.face_range(mesh_index),
     )
     for b, m in enumerate(mesh_index.tolist()):
         v, f = ((v1, f1), (v2, f2))[m]
@@ -348,7 +385,9 @@ def test_render_on_cuda_with_cpu_faces_and_face_ranges_matches_cpu():
 def test_vertex_visibility_cube_faces():
     m = cuboid_mesh(torch.tensor([-0.5, -0.5, -0.5]), torch.tensor([0.5, 0.5, 0.5]), target_vertices=200)
     # camera on CAD -Y (azimuth 0, elevation 0): the -Y face is seen, the +Y face is not
-    c = PascalCamera(torch.zeros(1), torch.zeros(1), torch.zeros(1), torch.full((1,), 5.0), torch.tensor([[32.0, 32.0]]), 1.0, 200.0)
+    c = PascalCamera(
+        torch.zeros(1), torch.zeros(1), torch.zeros(1), torch.full((1,), 5.0), torch.tensor([[32.0, 32.0]]), 1.0, 200.0
+    )
     vis = vertex_visibility(m.vertices, m.faces, c, (64, 64))[0]
     x, y, z = m.vertices.unbind(-1)
     front = (y < -0.49) & (x.abs() < 0.51) & (z.abs() < 0.51)
@@ -361,7 +400,9 @@ def test_vertex_visibility_occluded_by_another_object():
     front = cuboid_mesh(torch.tensor([-1.0, -2.0, -1.0]), torch.tensor([1.0, -1.8, 1.0]), target_vertices=100)
     back = cuboid_mesh(torch.tensor([-0.2, -0.2, -0.2]), torch.tensor([0.2, 0.2, 0.2]), target_vertices=100)
     packed = pack_meshes([back, front])
-    c = PascalCamera(torch.zeros(1), torch.zeros(1), torch.zeros(1), torch.full((1,), 5.0), torch.tensor([[32.0, 32.0]]), 1.0, 200.0)
+    c = PascalCamera(
+        torch.zeros(1), torch.zeros(1), torch.zeros(1), torch.full((1,), 5.0), torch.tensor([[32.0, 32.0]]), 1.0, 200.0
+    )
     vis = vertex_visibility(packed.vertices, packed.faces, c, (64, 64))[0]
     assert not vis[: back.num_vertices].any()  # the small box is hidden behind the big plate
     assert vis[back.num_vertices :].any()
@@ -369,7 +410,9 @@ def test_vertex_visibility_occluded_by_another_object():
 
 def test_vertices_outside_image_are_not_visible():
     m = cuboid_mesh(torch.tensor([-0.5, -0.5, -0.5]), torch.tensor([0.5, 0.5, 0.5]), target_vertices=200)
-    c = PascalCamera(torch.zeros(1), torch.zeros(1), torch.zeros(1), torch.full((1,), 5.0), torch.tensor([[0.0, 32.0]]), 1.0, 200.0)
+    c = PascalCamera(
+        torch.zeros(1), torch.zeros(1), torch.zeros(1), torch.full((1,), 5.0), torch.tensor([[0.0, 32.0]]), 1.0, 200.0
+    )
     vis = vertex_visibility(m.vertices, m.faces, c, (64, 64))[0]
     assert not vis[m.vertices[:, 0] < -0.1].any()
     assert vis[m.vertices[:, 0] > 0.1].any()
@@ -434,7 +477,8 @@ def test_kernels_keep_to_torchs_thread_count_and_leave_it_unchanged():
                               torch.tensor([16.0, 16.0], dtype=torch.float64), 1.0, 32.0)
         pts = camera.to_pixels(verts).requires_grad_(True)
         frag = rasterize(pts, faces, (32, 32), backend="numba")
-        out = interpolate_channels_first(frag, faces, torch.randn(verts.shape[0], 4, dtype=torch.float64), backend="numba")
+        values = torch.randn(verts.shape[0], 4, dtype=torch.float64)
+        out = interpolate_channels_first(frag, faces, values, backend="numba")
         out.sum().backward()
         print(torch.get_num_threads(), numba.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
         """

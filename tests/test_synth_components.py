@@ -75,7 +75,9 @@ def test_backgrounds_are_cluttered_never_flat():
         # Clutter everywhere: no 32x32 tile is (nearly) constant in all of them.
         gy, gx = np.gradient(bg.astype(np.float32).mean(-1))
         assert np.hypot(gx, gy).mean() > 1.0
-    np.testing.assert_array_equal(cluttered_background(np.random.default_rng(7), 50, 70), cluttered_background(np.random.default_rng(7), 50, 70))
+    np.testing.assert_array_equal(
+        cluttered_background(np.random.default_rng(7), 50, 70), cluttered_background(np.random.default_rng(7), 50, 70)
+    )
 
 
 def ellipse_mask(h, w, cx, cy, rx, ry):

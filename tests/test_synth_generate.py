@@ -64,8 +64,12 @@ def test_fixed_seed_is_deterministic_across_workers_and_resume(made):
         assert fa[name] == fb[name], name
     # A different seed gives different images.
     other = a.parent / "c"
-    generate_synthetic(other, SynthConfig(n_train=1, categories=(CATEGORY,), n_test=0, seed=12), workers=1, progress=False)
-    assert (other / CATEGORY / "train/images/train_000000.jpg").read_bytes() != fa[f"{CATEGORY}/train/images/train_000000.jpg"]
+    generate_synthetic(
+        other, SynthConfig(n_train=1, categories=(CATEGORY,), n_test=0, seed=12), workers=1, progress=False
+    )
+    assert (other / CATEGORY / "train/images/train_000000.jpg").read_bytes() != fa[
+        f"{CATEGORY}/train/images/train_000000.jpg"
+    ]
 
 
 def test_manifest_splits_and_meshes(made):
@@ -84,7 +88,12 @@ def test_manifest_splits_and_meshes(made):
         assert [r.id for r in occluded] == [r.id for r in test]
         for r0, r in zip(test, occluded):
             assert (r.azimuth, r.elevation, r.theta, r.distance, r.cad_index, r.box) == (
-                r0.azimuth, r0.elevation, r0.theta, r0.distance, r0.cad_index, r0.box
+                r0.azimuth,
+                r0.elevation,
+                r0.theta,
+                r0.distance,
+                r0.cad_index,
+                r0.box,
             )
             assert r.level == level and r.image != r0.image and r.object_mask == r0.object_mask
     train = read_records(root / "train/records.jsonl")
@@ -222,14 +231,43 @@ def test_cli_synth(made, tmp_path):
     # Same settings as run A: everything is done already, the command only rewrites the index.
     result = runner.invoke(
         main,
-        ["synth", "--out", str(a), "--categories", CATEGORY, "--n-train", "3", "--n-test", "2", "--seed", "11", "--no-progress", "--workers", "1"],
+        [
+            "synth",
+            "--out",
+            str(a),
+            "--categories",
+            CATEGORY,
+            "--n-train",
+            "3",
+            "--n-test",
+            "2",
+            "--seed",
+            "11",
+            "--no-progress",
+            "--workers",
+            "1",
+        ],
     )
     # Run A used cutout_probability=0, which the CLI does not expose: a settings mismatch.
     assert result.exit_code == 1 and "cutout_probability: 0.0 there, 0.4 now" in result.output
     result = runner.invoke(main, ["synth", "--out", str(tmp_path / "x"), "--categories", "car,spaceship"])
     assert result.exit_code == 1 and "unknown synthetic categories ['spaceship']" in result.output
     result = runner.invoke(
-        main, ["synth", "--out", str(tmp_path / "y"), "--categories", "bottle", "--n-train", "1", "--n-test", "0", "--workers", "1", "--no-progress"]
+        main,
+        [
+            "synth",
+            "--out",
+            str(tmp_path / "y"),
+            "--categories",
+            "bottle",
+            "--n-train",
+            "1",
+            "--n-test",
+            "0",
+            "--workers",
+            "1",
+            "--no-progress",
+        ],
     )
     assert result.exit_code == 0, result.output
     assert "bottle: " in result.output and "train 1" in result.output
@@ -259,10 +297,16 @@ def test_cut_out_occluders_are_always_of_other_categories(tmp_path, monkeypatch)
     assert generate_module.occluder_categories("car") == ["aeroplane", "chair", "bottle"]
     seen = []
     original = generate_module.render_cutout
-    monkeypatch.setattr(generate_module, "render_cutout", lambda g, cats, **kw: seen.append(tuple(cats)) or original(g, cats, **kw))
+    monkeypatch.setattr(
+        generate_module, "render_cutout", lambda g, cats, **kw: seen.append(tuple(cats)) or original(g, cats, **kw)
+    )
     # a one-category benchmark: its cut-outs are still of the shape library's other categories
-    generate_synthetic(tmp_path / "c", SynthConfig(categories=("car",), n_train=0, n_test=1, seed=3, cutout_probability=1.0),
-                       workers=1, progress=False)
+    generate_synthetic(
+        tmp_path / "c",
+        SynthConfig(categories=("car",), n_train=0, n_test=1, seed=3, cutout_probability=1.0),
+        workers=1,
+        progress=False,
+    )
     assert seen and set(seen) == {("aeroplane", "chair", "bottle")}
 
 
@@ -311,7 +355,6 @@ def test_a_benchmark_of_another_generator_version_is_refused(tmp_path):
     (out / "synth_config.json").write_text(json.dumps(stored))
     with pytest.raises(SynthConfigMismatch, match=r"generator version 1 .*this nemopose makes version 2"):
         generate_synthetic(out, SynthConfig(n_train=1, **dict(CONFIG, n_test=0)), workers=1, progress=False)
-
 
 
 def test_the_occluded_splits_of_an_older_benchmark_are_flagged_when_loaded(made, tmp_path, caplog):

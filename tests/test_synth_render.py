@@ -8,10 +8,10 @@ import torch
 
 from nemopose.data.crop import REFERENCE_DISTANCE
 from nemopose.data.synthetic.generate import (
-    crop_size_for,
     SynthConfig,
     benchmark_instance,
     cad_scale,
+    crop_size_for,
     image_rng,
     render_cutout,
     synthesize_sample,
@@ -41,7 +41,9 @@ def front_camera(size=(96, 128), distance=5.0, viewport=300.0):
 
 def light(direction, specular=0.0):
     d = np.asarray(direction, dtype=np.float64)
-    return Light(direction=d / np.linalg.norm(d), color=np.ones(3), ambient=0.2, diffuse=0.8, specular=specular, shininess=20.0)
+    return Light(
+        direction=d / np.linalg.norm(d), color=np.ones(3), ambient=0.2, diffuse=0.8, specular=specular, shininess=20.0
+    )
 
 
 def test_render_instance_mask_is_the_rasterizer_coverage_and_light_matters():

@@ -20,6 +20,7 @@ __all__ = ["atomic_file", "current_umask"]
 
 log = logging.getLogger(__name__)
 
+
 def _umask_at_import() -> int:
     # Reading the umask means setting it for a moment (another thread creating a file
     # then would get 0o022): done once, at import, for systems without /proc/self/status.

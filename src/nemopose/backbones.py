@@ -68,7 +68,12 @@ BACKBONE_SPECS: dict[str, BackboneSpec] = {
         BackboneSpec("resnet50", "Res50", "resnet50", "ResNet50_Weights.IMAGENET1K_V1", (512, 1024, 2048), (512, 256)),
         BackboneSpec("resnet18", "Res18", "resnet18", "ResNet18_Weights.IMAGENET1K_V1", (128, 256, 512), (256, 128)),
         BackboneSpec(
-            "resnet50-release", "Res50", "resnet50", "ResNet50_Weights.IMAGENET1K_V1", (512, 1024, 2048), (512, 256),
+            "resnet50-release",
+            "Res50",
+            "resnet50",
+            "ResNet50_Weights.IMAGENET1K_V1",
+            (512, 1024, 2048),
+            (512, 256),
             network="release",
         ),
     )

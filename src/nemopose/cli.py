@@ -13,6 +13,13 @@ from pathlib import Path
 import click
 
 from . import __version__
+
+# light modules (no torch), so that --help stays fast
+from .baseline.config import cli_overrides as _baseline_overrides
+from .baseline.config import click_options as _baseline_config_options
+from .engine.config import DEFAULT_PRESET
+from .engine.config import PRESETS as _TRAIN_PRESETS
+from .engine.config import click_options as _train_config_options
 from .prepare_options import MAX_CUBOID_VERTICES as _MAX_CUBOID_VERTICES  # light modules (no torch)
 from .prepare_options import PrepareOptions
 from .settings import DEVICES, click_options, given_options
@@ -32,8 +39,15 @@ def _user_errors() -> tuple[type[Exception], ...]:
     from .pose import SolverInputError
 
     return (
-        ConfigError, FileFieldError, CheckpointError, PretrainedWeightsUnavailable, NonFiniteLossError, EvalError,
-        SolverInputError, BankInputError, BaselineInputError,
+        ConfigError,
+        FileFieldError,
+        CheckpointError,
+        PretrainedWeightsUnavailable,
+        NonFiniteLossError,
+        EvalError,
+        SolverInputError,
+        BankInputError,
+        BaselineInputError,
     )
 
 
@@ -165,7 +179,8 @@ def main():
     "cad_dir",
     required=True,
     type=click.Path(exists=True, file_okay=False, path_type=str),
-    help="CAD folder of one class (PASCAL3D+: CAD/<cls>/) holding 01.off, 02.off, ... (or .obj files), one per subtype.",
+    help="CAD folder of one class (PASCAL3D+: CAD/<cls>/) holding 01.off, 02.off, ... (or .obj files), one per "
+    "subtype.",
 )
 @_out_option("Output folder for the cuboid meshes (created when missing).")
 @click.option(
@@ -203,9 +218,7 @@ def cuboid(cad_dir, out_dir, mode, target_vertices, coverage, rule):
     from .mesh import make_cuboids, read_off
 
     try:
-        paths = make_cuboids(
-            cad_dir, out_dir, mode=mode, target_vertices=target_vertices, coverage=coverage, rule=rule
-        )
+        paths = make_cuboids(cad_dir, out_dir, mode=mode, target_vertices=target_vertices, coverage=coverage, rule=rule)
     except ValueError as err:  # bad CAD files: report the file and line, not a traceback
         raise click.ClickException(str(err)) from None
     for path in paths:
@@ -222,15 +235,25 @@ def import_group():
 @click.argument("checkpoint", type=click.Path(exists=True, dir_okay=False, path_type=str), metavar="CKPT.pth")
 @click.option("--category", required=True, help="The model's PASCAL3D+ class (saved_model_<category>_799.pth).")
 @click.option(
-    "--mesh", "mesh_type", required=True, type=click.Choice(["single_cuboid", "multi_cuboid"]),
+    "--mesh",
+    "mesh_type",
+    required=True,
+    type=click.Choice(["single_cuboid", "multi_cuboid"]),
     help="single_cuboid: a NeMo_Single_799.zip model; multi_cuboid: a NeMo_Multi_799.zip model.",
 )
 @click.option(
-    "--meshes", "meshes_dir", type=click.Path(exists=True, file_okay=False, path_type=str), default=None,
-    help="The release's cuboid folder of the class: PASCAL3D+_release1.1/CAD_single/<category> or CAD_multi/<category>.",
+    "--meshes",
+    "meshes_dir",
+    type=click.Path(exists=True, file_okay=False, path_type=str),
+    default=None,
+    help="The release's cuboid folder of the class: PASCAL3D+_release1.1/CAD_single/<category> or "
+    "CAD_multi/<category>.",
 )
 @click.option(
-    "--cad", "cad_dir", type=click.Path(exists=True, file_okay=False, path_type=str), default=None,
+    "--cad",
+    "cad_dir",
+    type=click.Path(exists=True, file_okay=False, path_type=str),
+    default=None,
     help="Instead of --meshes: the class's CAD folder (CAD/<category>), from which the release's cuboids are made "
     "by its rule (as nemopose cuboid --rule release does) into OUT/meshes.",
 )
@@ -241,10 +264,13 @@ def import_release_command(checkpoint, category, mesh_type, meshes_dir, cad_dir,
     from .engine.release import import_release
 
     if (meshes_dir is None) == (cad_dir is None):
-        raise click.UsageError("give the release's cuboid meshes (--meshes) or the class's CAD models (--cad), one of them")
+        raise click.UsageError(
+            "give the release's cuboid meshes (--meshes) or the class's CAD models (--cad), one of them"
+        )
     try:
-        written = import_release(checkpoint, out_dir, category=category, mesh_type=mesh_type, meshes_dir=meshes_dir,
-                                 cad_dir=cad_dir)
+        written = import_release(
+            checkpoint, out_dir, category=category, mesh_type=mesh_type, meshes_dir=meshes_dir, cad_dir=cad_dir
+        )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
     click.echo(f"wrote {written}")
@@ -254,7 +280,9 @@ def import_release_command(checkpoint, category, mesh_type, meshes_dir, cad_dir,
 @main.command()
 @_out_option("Output folder of the prepared dataset (new or empty, or an earlier run to resume).")
 @_categories_option("Categories to make (repeat or comma-separate; default: all of car, aeroplane, chair, bottle).")
-@click.option("--n-train", type=click.IntRange(min=0), default=200, show_default=True, help="Training images per category.")
+@click.option(
+    "--n-train", type=click.IntRange(min=0), default=200, show_default=True, help="Training images per category."
+)
 @click.option(
     "--n-test",
     type=click.IntRange(min=0),
@@ -262,9 +290,15 @@ def import_release_command(checkpoint, category, mesh_type, meshes_dir, cad_dir,
     show_default=True,
     help="Test images per category (each also gets occluded copies L1, L2, L3).",
 )
-@click.option("--seed", type=int, default=0, show_default=True, help="Master seed; the same seed gives the same images.")
 @click.option(
-    "--workers", type=click.IntRange(min=1), default=2, show_default=True, help="Rendering processes (1: no subprocesses)."
+    "--seed", type=int, default=0, show_default=True, help="Master seed; the same seed gives the same images."
+)
+@click.option(
+    "--workers",
+    type=click.IntRange(min=1),
+    default=2,
+    show_default=True,
+    help="Rendering processes (1: no subprocesses).",
 )
 @_progress_option()
 @click.option(
@@ -286,7 +320,9 @@ def synth(out_dir, categories, n_train, n_test, seed, workers, progress, preview
 
     names = tuple(n.strip() for item in categories for n in item.split(",") if n.strip())
     try:
-        config = SynthConfig(categories=names, n_train=n_train, n_test=n_test, seed=seed, image_scale=image_scale).resolved()
+        config = SynthConfig(
+            categories=names, n_train=n_train, n_test=n_test, seed=seed, image_scale=image_scale
+        ).resolved()
         manifest = generate_synthetic(out_dir, config, workers=workers, progress=progress)
     except ValueError as err:  # unknown category, a folder holding something else
         raise click.ClickException(str(err)) from None
@@ -304,8 +340,6 @@ def synth(out_dir, categories, n_train, n_test, seed, workers, progress, preview
 
 
 # -- nemopose train (engine helper) ---------------------------------------------------------
-from .engine.config import DEFAULT_PRESET, PRESETS as _TRAIN_PRESETS  # noqa: E402 - light module (no torch)
-from .engine.config import click_options as _train_config_options  # noqa: E402
 
 
 @main.command("train")
@@ -393,10 +427,17 @@ def _pose_config(options: dict, translation_default: bool = False):
 )
 @_batch_size_option(32, "Images per feature-extraction batch.")
 @_num_workers_option()
-@click.option("--name", "model_name", default=None, help="Model name in the tables (default: from the mesh type, e.g. NeMo-MultiCuboid).")
+@click.option(
+    "--name",
+    "model_name",
+    default=None,
+    help="Model name in the tables (default: from the mesh type, e.g. NeMo-MultiCuboid).",
+)
 @_progress_option()
 @_pose_options(translation_default=False)
-def evaluate_command(checkpoint, data_root, splits, out_dir, subtype, batch_size, num_workers, model_name, progress, **pose):
+def evaluate_command(
+    checkpoint, data_root, splits, out_dir, subtype, batch_size, num_workers, model_name, progress, **pose
+):
     """Estimate poses on test splits; write predictions, metrics and the paper's Table 1.
 
     Several processes: torchrun --nproc_per_node N -m nemopose evaluate ... (images are
@@ -408,8 +449,17 @@ def evaluate_command(checkpoint, data_root, splits, out_dir, subtype, batch_size
     device = pose.pop("device")
     try:
         summary = evaluate(
-            checkpoint, data_root, out_dir, splits=names, pose_config=_pose_config(pose), subtype=subtype,
-            batch_size=batch_size, num_workers=num_workers, device=device, model_name=model_name, progress=progress,
+            checkpoint,
+            data_root,
+            out_dir,
+            splits=names,
+            pose_config=_pose_config(pose),
+            subtype=subtype,
+            batch_size=batch_size,
+            num_workers=num_workers,
+            device=device,
+            model_name=model_name,
+            progress=progress,
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
@@ -461,9 +511,9 @@ def _prepare_common_options(func):
     crop_size = dict(type=str, metavar="HxW", callback=_crop_size_option)
     extra = {"strict": dict(is_flag=True), "crop_size": crop_size}
     func = click_options(PrepareOptions, PrepareOptions(), extra=extra)(func)
-    return _out_option(
-        "Output folder of the prepared dataset (new or empty, or an earlier run to resume or extend)."
-    )(func)
+    return _out_option("Output folder of the prepared dataset (new or empty, or an earlier run to resume or extend).")(
+        func
+    )
 
 
 def _run_prepare(prepare, root: str, categories, out_dir: str, options: dict, **dataset_options) -> None:
@@ -479,10 +529,18 @@ def _run_prepare(prepare, root: str, categories, out_dir: str, options: dict, **
     click.echo(format_summary(result.summary))
     skipped = len(result.problems)
     click.echo(f"wrote {result.out} ({skipped} skipped items listed in {result.out / 'prepare_problems.jsonl'})")
-    empty = [f"{c}/{s}" for c, splits in sorted(result.summary.items()) for s, item in sorted(splits.items()) if not item.get("kept")]
+    empty = [
+        f"{c}/{s}"
+        for c, splits in sorted(result.summary.items())
+        for s, item in sorted(splits.items())
+        if not item.get("kept")
+    ]
     if empty:  # e.g. an occlusion level whose list is missing: training or evaluating it would find nothing
-        click.echo(f"warning: {len(empty)} splits hold no images: {', '.join(empty)} (see the lines above and "
-                   f"{result.out / 'prepare_problems.jsonl'})", err=True)
+        click.echo(
+            f"warning: {len(empty)} splits hold no images: {', '.join(empty)} (see the lines above and "
+            f"{result.out / 'prepare_problems.jsonl'})",
+            err=True,
+        )
 
 
 @main.group("prepare")
@@ -552,7 +610,9 @@ def prepare_objectnet3d_command(root, categories, objects, test_list, out_dir, *
 
 @main.command("infer")
 @_checkpoint_option()
-@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True, path_type=str), metavar="IMAGE_OR_DIR...")
+@click.argument(
+    "inputs", nargs=-1, required=True, type=click.Path(exists=True, path_type=str), metavar="IMAGE_OR_DIR..."
+)
 @_out_option("Output folder: poses.jsonl and overlays.")
 @click.option(
     "--focal",
@@ -564,38 +624,59 @@ def prepare_objectnet3d_command(root, categories, objects, test_list, out_dir, *
     "--viewport",
     type=_FiniteFloatRange(min=0, min_open=True),
     default=None,
-    help="Camera viewport (pixels per focal unit). [default: the training images', stored in the checkpoint; else 3000]",
+    help="Camera viewport (pixels per focal unit). [default: the training images', stored in the checkpoint; else "
+    "3000]",
 )
 @click.option(
     "--boxes",
     type=click.Path(exists=True, dir_okay=False, path_type=str),
     default=None,
-    help="The objects' boxes: CSV with columns file,x1,y1,x2,y2 (.csv) or JSON lines {\"file\", \"box\"} or "
-    "{\"file\", \"boxes\": [...]} (as `nemopose detect` writes), in image pixels; relative files are taken from this "
+    help='The objects\' boxes: CSV with columns file,x1,y1,x2,y2 (.csv) or JSON lines {"file", "box"} or '
+    '{"file", "boxes": [...]} (as `nemopose detect` writes), in image pixels; relative files are taken from this '
     "file's folder, and several boxes for one file are several objects. "
-    "Each box is cropped around, scaled to about the training crops' object size; images without a box are fitted whole.",
+    "Each box is cropped around, scaled to about the training crops' object size; images without a box are fitted "
+    "whole.",
 )
 @click.option(
     "--object-size",
     type=_FiniteFloatRange(min=0, min_open=True),
     default=None,
-    help="With --boxes: the size sqrt(box area) a box is scaled to, in crop pixels. [default: the training crops' median, stored in the checkpoint]",
+    help="With --boxes: the size sqrt(box area) a box is scaled to, in crop pixels. [default: the training crops' "
+    "median, stored in the checkpoint]",
 )
 @click.option(
-    "--detect", is_flag=True, default=False,
+    "--detect",
+    is_flag=True,
+    default=False,
     help="Find the boxes first, as `nemopose detect` does with its default detector for the model's category; they "
     "go to OUT/detections.jsonl (kept for a rerun) and are used as --boxes.",
 )
 @click.option(
-    "--coco-class", "coco_classes", default=None, metavar="NAME[,NAME...]",
+    "--coco-class",
+    "coco_classes",
+    default=None,
+    metavar="NAME[,NAME...]",
     help="With --detect: the COCO classes to keep. [default: the model's category's]",
 )
 @_batch_size_option(8, "Images per batch.")
 @click.option("--overlays/--no-overlays", default=True, show_default=True, help="Write <stem>_overlay.png per image.")
 @_progress_option()
 @_pose_options(translation_default=True)
-def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_size, detect, coco_classes, batch_size, overlays,
-                  progress, **pose):
+def infer_command(
+    checkpoint,
+    inputs,
+    out_dir,
+    focal,
+    viewport,
+    boxes,
+    object_size,
+    detect,
+    coco_classes,
+    batch_size,
+    overlays,
+    progress,
+    **pose,
+):
     """Poses of plain images (JPEG, PNG, BMP, TIFF, WebP) of the model's category, with overlays.
 
     Each image is fitted into the model's crop whole, so the object should fill it about
@@ -624,9 +705,20 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
         raise click.UsageError("--coco-class chooses what --detect finds; give --detect too")
     try:
         rows = infer(
-            checkpoint, list(inputs), out_dir, pose_config=_pose_config(pose, translation_default=True), focal=focal,
-            viewport=viewport, batch_size=batch_size, device=device, overlays=overlays, progress=progress, boxes=boxes,
-            object_size=object_size, detect=detect, coco_classes=_names([coco_classes]) if coco_classes else None,
+            checkpoint,
+            list(inputs),
+            out_dir,
+            pose_config=_pose_config(pose, translation_default=True),
+            focal=focal,
+            viewport=viewport,
+            batch_size=batch_size,
+            device=device,
+            overlays=overlays,
+            progress=progress,
+            boxes=boxes,
+            object_size=object_size,
+            detect=detect,
+            coco_classes=_names([coco_classes]) if coco_classes else None,
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
@@ -651,26 +743,51 @@ def infer_command(checkpoint, inputs, out_dir, focal, viewport, boxes, object_si
 
 
 @main.command("detect")
-@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True, path_type=str), metavar="IMAGE_OR_DIR...")
-@click.option("--category", required=True, help="The model's category (a PASCAL3D+ name such as car, or a COCO class name).")
+@click.argument(
+    "inputs", nargs=-1, required=True, type=click.Path(exists=True, path_type=str), metavar="IMAGE_OR_DIR..."
+)
+@click.option(
+    "--category", required=True, help="The model's category (a PASCAL3D+ name such as car, or a COCO class name)."
+)
 @_out_option("The boxes file to write (JSON lines, for infer --boxes); a rerun continues it.", "out_file", file=True)
 @click.option(
-    "--coco-class", "coco_classes", default=None, metavar="NAME[,NAME...]",
+    "--coco-class",
+    "coco_classes",
+    default=None,
+    metavar="NAME[,NAME...]",
     help="The COCO classes to keep (e.g. car,truck). [default: the category's: car -> car, aeroplane -> airplane, "
     "sofa -> couch, ...]",
 )
 @click.option(
-    "--detector", type=click.Choice(sorted(("fasterrcnn_resnet50_fpn_v2", "fasterrcnn_mobilenet_v3_large_fpn",
-                                           "fasterrcnn_mobilenet_v3_large_320_fpn"))),
-    default="fasterrcnn_resnet50_fpn_v2", show_default=True,
+    "--detector",
+    type=click.Choice(
+        sorted(
+            ("fasterrcnn_resnet50_fpn_v2", "fasterrcnn_mobilenet_v3_large_fpn", "fasterrcnn_mobilenet_v3_large_320_fpn")
+        )
+    ),
+    default="fasterrcnn_resnet50_fpn_v2",
+    show_default=True,
     help="torchvision's COCO detector (the mobilenet ones are faster on a CPU, and less accurate).",
 )
-@click.option("--min-score", type=_FiniteFloatRange(min=0, max=1), default=0.5, show_default=True, help="The least detection score kept.")
-@click.option("--max-objects", type=click.IntRange(min=1), default=None, help="Keep at most this many boxes per image, the best. [default: all]")
+@click.option(
+    "--min-score",
+    type=_FiniteFloatRange(min=0, max=1),
+    default=0.5,
+    show_default=True,
+    help="The least detection score kept.",
+)
+@click.option(
+    "--max-objects",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Keep at most this many boxes per image, the best. [default: all]",
+)
 @_batch_size_option(4, "Images per batch.")
 @_device_option()
 @_progress_option()
-def detect_command(inputs, category, out_file, coco_classes, detector, min_score, max_objects, batch_size, device, progress):
+def detect_command(
+    inputs, category, out_file, coco_classes, detector, min_score, max_objects, batch_size, device, progress
+):
     """Find the objects of a category in plain images with a COCO-trained detector and
     write their boxes for `nemopose infer --boxes`.
 
@@ -686,8 +803,16 @@ def detect_command(inputs, category, out_file, coco_classes, detector, min_score
     classes = _names([coco_classes]) if coco_classes else None
     try:
         boxes = detect_boxes(
-            list(inputs), out_file, category, coco_classes=classes, detector=detector, min_score=min_score,
-            max_objects=max_objects, batch_size=batch_size, device=device, progress=progress,
+            list(inputs),
+            out_file,
+            category,
+            coco_classes=classes,
+            detector=detector,
+            min_score=min_score,
+            max_objects=max_objects,
+            batch_size=batch_size,
+            device=device,
+            progress=progress,
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
@@ -701,8 +826,12 @@ def detect_command(inputs, category, out_file, coco_classes, detector, min_score
 @_checkpoint_option()
 @_data_option()
 @click.option("--split", default="test", show_default=True, help="Split of the model's category.")
-@click.option("--ids", default=None, metavar="ID[,ID...]", help="Record ids to draw (default: the first --count records).")
-@click.option("--count", type=click.IntRange(min=1), default=4, show_default=True, help="Images to draw when --ids is not given.")
+@click.option(
+    "--ids", default=None, metavar="ID[,ID...]", help="Record ids to draw (default: the first --count records)."
+)
+@click.option(
+    "--count", type=click.IntRange(min=1), default=4, show_default=True, help="Images to draw when --ids is not given."
+)
 @_out_option("Output folder for the PNG files.")
 @click.option(
     "--subtype",
@@ -713,11 +842,17 @@ def detect_command(inputs, category, out_file, coco_classes, detector, min_score
 )
 @click.option("--landscape/--no-landscape", default=True, show_default=True, help="Draw the loss landscape panel.")
 @click.option(
-    "--landscape-step", type=_FiniteFloatRange(min=0.1), default=5.0, show_default=True, help="Landscape sampling step (degrees; 360 / step losses per angle)."
+    "--landscape-step",
+    type=_FiniteFloatRange(min=0.1),
+    default=5.0,
+    show_default=True,
+    help="Landscape sampling step (degrees; 360 / step losses per angle).",
 )
 @_progress_option()
 @_pose_options(translation_default=False)
-def visualize_command(checkpoint, data_root, split, ids, count, out_dir, subtype, landscape, landscape_step, progress, **pose):
+def visualize_command(
+    checkpoint, data_root, split, ids, count, out_dir, subtype, landscape, landscape_step, progress, **pose
+):
     """The paper's figure panels for chosen images: input, mesh at the prediction,
     occluder localisation and the loss landscape around the ground truth."""
     from .eval.visualization import visualize
@@ -727,8 +862,18 @@ def visualize_command(checkpoint, data_root, split, ids, count, out_dir, subtype
     id_list = [i.strip() for i in ids.split(",") if i.strip()] if ids else None
     try:
         paths = visualize(
-            checkpoint, data_root, split, out_dir, ids=id_list, count=count, pose_config=_pose_config(pose),
-            subtype=subtype, landscape=landscape, step_deg=landscape_step, device=device, progress=progress,
+            checkpoint,
+            data_root,
+            split,
+            out_dir,
+            ids=id_list,
+            count=count,
+            pose_config=_pose_config(pose),
+            subtype=subtype,
+            landscape=landscape,
+            step_deg=landscape_step,
+            device=device,
+            progress=progress,
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
@@ -738,8 +883,6 @@ def visualize_command(checkpoint, data_root, split, ids, count, out_dir, subtype
 
 
 # -- nemopose baseline train / evaluate (baseline helper) -------------------------------------
-from .baseline.config import click_options as _baseline_config_options  # noqa: E402 - light module (no torch)
-from .baseline.config import cli_overrides as _baseline_overrides  # noqa: E402
 
 
 @main.group("baseline")
@@ -753,14 +896,20 @@ def baseline_group():
     "--mode",
     required=True,
     type=click.Choice(["specific", "general"]),
-    help="specific: one network per category (OUT/<category>/); general: one network for all categories (OUT/general/).",
+    help="specific: one network per category (OUT/<category>/); general: one network for all categories "
+    "(OUT/general/).",
 )
 @_categories_option(
     "Categories to train (repeat or comma-separate; default: every category of the dataset).", "--category"
 )
 @_out_option("Output folder holding one run folder per network.")
 @_baseline_config_options
-@click.option("--resume", is_flag=True, default=False, help="Continue every run exactly from its latest checkpoint in --out (finished runs are skipped).")
+@click.option(
+    "--resume",
+    is_flag=True,
+    default=False,
+    help="Continue every run exactly from its latest checkpoint in --out (finished runs are skipped).",
+)
 def baseline_train_command(data, mode, categories, out_dir, resume, **options):
     """Train pose classifiers (specific: one per category; general: one for all)."""
     from .baseline.train import train_baselines
@@ -794,17 +943,33 @@ def baseline_train_command(data, mode, categories, out_dir, resume, **options):
 @_batch_size_option(32, "Images per forward pass.")
 @_num_workers_option()
 @_device_option()
-@click.option("--name", "model_name", default=None, help="Model name in the tables (default: e.g. Res50-Specific, Res18-General (soft)).")
+@click.option(
+    "--name",
+    "model_name",
+    default=None,
+    help="Model name in the tables (default: e.g. Res50-Specific, Res18-General (soft)).",
+)
 @_progress_option()
-def baseline_evaluate_command(checkpoint, data_root, splits, out_dir, categories, refine, batch_size, num_workers, device, model_name, progress):
+def baseline_evaluate_command(
+    checkpoint, data_root, splits, out_dir, categories, refine, batch_size, num_workers, device, model_name, progress
+):
     """Predict poses with trained classifiers; write predictions, metrics.json and table.md."""
     from .baseline.evaluate import evaluate_baseline
 
     names = _split_names(splits)
     try:
         summary = evaluate_baseline(
-            checkpoint, data_root, out_dir, splits=names, categories=_names(categories) or None, refine=refine,
-            batch_size=batch_size, num_workers=num_workers, device=device, model_name=model_name, progress=progress,
+            checkpoint,
+            data_root,
+            out_dir,
+            splits=names,
+            categories=_names(categories) or None,
+            refine=refine,
+            batch_size=batch_size,
+            num_workers=num_workers,
+            device=device,
+            model_name=model_name,
+            progress=progress,
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
@@ -814,10 +979,18 @@ def baseline_evaluate_command(checkpoint, data_root, splits, out_dir, categories
 
 
 @main.command("table")
-@click.argument("eval_dirs", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False, path_type=str), metavar="EVAL_DIR...")
+@click.argument(
+    "eval_dirs",
+    nargs=-1,
+    required=True,
+    type=click.Path(exists=True, file_okay=False, path_type=str),
+    metavar="EVAL_DIR...",
+)
 @_out_option("Also write the tables to this Markdown file.", "out_file", file=True, required=False, default=None)
 @click.option(
-    "--by-category", type=click.Choice(["acc_pi_6", "acc_pi_18", "median_error_deg"]), default=None,
+    "--by-category",
+    type=click.Choice(["acc_pi_6", "acc_pi_18", "median_error_deg"]),
+    default=None,
     help="Add a table per split with a column per category, of this metric (as the paper reports ObjectNet3D).",
 )
 def table_command(eval_dirs, out_file, by_category):
@@ -844,11 +1017,17 @@ def table_command(eval_dirs, out_file, by_category):
 @click.argument("eval_b", type=click.Path(exists=True, file_okay=False, path_type=str))
 @_splits_option("Splits to compare (default: every split both folders have).", default=None)
 @click.option(
-    "--threshold-deg", type=_FiniteFloatRange(0, 180, min_open=True), default=30.0, show_default=True,
+    "--threshold-deg",
+    type=_FiniteFloatRange(0, 180, min_open=True),
+    default=30.0,
+    show_default=True,
     help="An image is right when its rotation error is below this (30: Acc pi/6, 10: Acc pi/18).",
 )
 @click.option(
-    "--confidence", type=_FiniteFloatRange(0, 1, min_open=True, max_open=True), default=0.95, show_default=True,
+    "--confidence",
+    type=_FiniteFloatRange(0, 1, min_open=True, max_open=True),
+    default=0.95,
+    show_default=True,
     help="Level of the bootstrap interval of the difference.",
 )
 @click.option("--name-a", default="A", show_default=True, help="Column name of EVAL_A's accuracy.")
@@ -875,31 +1054,45 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
 @main.command("demo")
 @_out_option(
     "Output folder (data, runs, evaluations, figures, results.md); a rerun reuses finished stages.",
-    required=False, default="demo-out", show_default=True,
+    required=False,
+    default="demo-out",
+    show_default=True,
 )
 @click.option(
-    "--quick", is_flag=True,
+    "--quick",
+    is_flag=True,
     help="The same pipeline, smaller (under 3 minutes on two CPU cores; too little training for accurate models).",
 )
 @click.option(
-    "--preset", type=click.Choice(["default", "long", "quick", "smoke"]), default=None,
+    "--preset",
+    type=click.Choice(["default", "long", "quick", "smoke"]),
+    default=None,
     help="Sizes by name (--quick = quick; long: twice the training and three times the test images of "
     "default, about 30 minutes on two CPU cores; smoke only proves the pipeline runs).",
 )
-@click.option("--ablations", is_flag=True, help="Also the w/o-outlier, w/o-subtype and initial-pose-count ablations (Tables 4, 5).")
+@click.option(
+    "--ablations",
+    is_flag=True,
+    help="Also the w/o-outlier, w/o-subtype and initial-pose-count ablations (Tables 4, 5).",
+)
 @_device_option("Device for training and pose solving.")
 @click.option(
-    "--seed", type=click.IntRange(min=0), default=None,
+    "--seed",
+    type=click.IntRange(min=0),
+    default=None,
     help="Master seed of the benchmark draw and of every training run [default: the preset's, 0]; another seed "
     "repeats the whole experiment independently (use another --out).",
 )
 @click.option(
-    "--occluder-patches", type=_FiniteFloatRange(0, 1), default=None,
+    "--occluder-patches",
+    type=_FiniteFloatRange(0, 1),
+    default=None,
     help="Occlusion augmentation for NeMo and the baseline alike: the chance per training image of patches of "
     "another training image pasted over the object [default: the preset's, 0].",
 )
 @click.option(
-    "--deterministic", is_flag=True,
+    "--deterministic",
+    is_flag=True,
     help="Deterministic CUDA kernels for every training (slower; CPU training is deterministic anyway).",
 )
 def demo_command(out_dir, quick, preset, ablations, device, seed, occluder_patches, deterministic):
@@ -919,7 +1112,14 @@ def demo_command(out_dir, quick, preset, ablations, device, seed, occluder_patch
     if occluder_patches is not None:
         settings = replace(settings, occluder_patches=occluder_patches)
     try:
-        run_demo(out_dir, settings, ablations=ablations, device=device, deterministic=deterministic, note=PRESET_NOTES.get(preset, ""))
+        run_demo(
+            out_dir,
+            settings,
+            ablations=ablations,
+            device=device,
+            deterministic=deterministic,
+            note=PRESET_NOTES.get(preset, ""),
+        )
     except ValueError as err:  # every nemopose input error is a ValueError naming its source
         raise click.ClickException(str(err)) from None
 

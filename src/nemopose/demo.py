@@ -93,27 +93,66 @@ class DemoSettings:
 PRESETS: dict[str, DemoSettings] = {
     # about 15 minutes on two CPU cores
     "default": DemoSettings(
-        categories=("car",), n_train=1200, n_test=100, image_scale=0.25, cuboid_vertices=480, nemo_epochs=5,
-        baseline_epochs=5, decoder_channels=(128, 64), single_from_multi=True, single_epochs=1, seen_epochs=2,
+        categories=("car",),
+        n_train=1200,
+        n_test=100,
+        image_scale=0.25,
+        cuboid_vertices=480,
+        nemo_epochs=5,
+        baseline_epochs=5,
+        decoder_channels=(128, 64),
+        single_from_multi=True,
+        single_epochs=1,
+        seen_epochs=2,
     ),
     # about 30 minutes on two CPU cores: twice the training of "default", three times the
     # test images (narrower confidence intervals)
     "long": DemoSettings(
-        categories=("car",), n_train=1200, n_test=300, image_scale=0.25, cuboid_vertices=480, nemo_epochs=10,
-        baseline_epochs=10, decoder_channels=(128, 64), single_from_multi=True, single_epochs=2, seen_epochs=4,
+        categories=("car",),
+        n_train=1200,
+        n_test=300,
+        image_scale=0.25,
+        cuboid_vertices=480,
+        nemo_epochs=10,
+        baseline_epochs=10,
+        decoder_channels=(128, 64),
+        single_from_multi=True,
+        single_epochs=2,
+        seen_epochs=4,
     ),
     # about 3 minutes on two CPU cores: the same pipeline, smaller
     "quick": DemoSettings(
-        categories=("car",), n_train=300, n_test=20, image_scale=0.25, cuboid_vertices=480, nemo_epochs=2,
-        baseline_epochs=2, single_from_multi=True, single_epochs=1, seen_epochs=1, pose_steps=100, figures=1,
+        categories=("car",),
+        n_train=300,
+        n_test=20,
+        image_scale=0.25,
+        cuboid_vertices=480,
+        nemo_epochs=2,
+        baseline_epochs=2,
+        single_from_multi=True,
+        single_epochs=1,
+        seen_epochs=1,
+        pose_steps=100,
+        figures=1,
     ),
     # seconds: only proves the pipeline runs (the CI smoke test)
     "smoke": DemoSettings(
-        categories=("car",), n_train=8, n_test=4, image_scale=0.125, cuboid_vertices=60, nemo_epochs=1,
-        baseline_epochs=1, batch_size=4, init_samples=12, pose_steps=3, figures=1, single_from_multi=True,
+        categories=("car",),
+        n_train=8,
+        n_test=4,
+        image_scale=0.125,
+        cuboid_vertices=60,
+        nemo_epochs=1,
+        baseline_epochs=1,
+        batch_size=4,
+        init_samples=12,
+        pose_steps=3,
+        figures=1,
+        single_from_multi=True,
         single_epochs=1,
     ),
 }
+
 
 def _nemo_steps(preset: str) -> int:
     from .engine.batches import steps_per_epoch
@@ -193,7 +232,13 @@ def _training(settings: DemoSettings, split: str, epochs: int, device: str, dete
 
 
 def _nemo_config(
-    settings: DemoSettings, data: Path, category: str, mesh: str, split: str, device: str, init_from: str = "",
+    settings: DemoSettings,
+    data: Path,
+    category: str,
+    mesh: str,
+    split: str,
+    device: str,
+    init_from: str = "",
     deterministic: bool = False,
 ):
     from .engine.config import PRESETS as TRAIN_PRESETS
@@ -234,7 +279,11 @@ def _metrics_table(models: dict, levels) -> str:
     from .eval.metrics import PoseMetrics, table1_markdown
 
     means = {
-        name: {split: PoseMetrics.from_json(cats["mean"], f"{name} {split}") for split, cats in by_split.items() if "mean" in cats}
+        name: {
+            split: PoseMetrics.from_json(cats["mean"], f"{name} {split}")
+            for split, cats in by_split.items()
+            if "mean" in cats
+        }
         for name, by_split in models.items()
     }
     return table1_markdown(means, levels=levels)
@@ -329,8 +378,12 @@ def _make_benchmark(run: _DemoRun):
 
     settings = run.settings
     config = SynthConfig(
-        categories=settings.categories, n_train=settings.n_train, n_test=settings.n_test, seed=settings.seed,
-        image_scale=settings.image_scale, cuboid_vertices=settings.cuboid_vertices,
+        categories=settings.categories,
+        n_train=settings.n_train,
+        n_test=settings.n_test,
+        seed=settings.seed,
+        image_scale=settings.image_scale,
+        cuboid_vertices=settings.cuboid_vertices,
     ).resolved()
     try:
         return generate_synthetic(run.data, config, workers=2)
@@ -358,13 +411,18 @@ def _train(run: _DemoRun) -> None:
                     settings, run.data, category, mesh, split, run.device, init_from, run.deterministic
                 )
                 run.stages.run(
-                    f"train {names[mesh]} {category} ({split})", lambda c=config, r=run_dir: train(c, r, resume=True),
+                    f"train {names[mesh]} {category} ({split})",
+                    lambda c=config, r=run_dir: train(c, r, resume=True),
                     outputs=[run_dir / "checkpoints"],
                 )
         run.stages.run(
             f"train {names['baseline']} ({split})",
             lambda s=split, x=suffix: train_baselines(
-                out / "runs" / f"baseline{x}", str(run.data), "specific", run.categories, resume=True,
+                out / "runs" / f"baseline{x}",
+                str(run.data),
+                "specific",
+                run.categories,
+                resume=True,
                 overrides=_baseline_overrides(settings, s, run.device, run.deterministic),
             ),
             outputs=[out / "runs" / f"baseline{suffix}"],
@@ -384,15 +442,26 @@ def _evaluate(run: _DemoRun) -> None:
                 run.stages.run(
                     f"evaluate {names[mesh]}{suffix} {category}",
                     lambda d=eval_dir, c=category, m=mesh, sp=splits, x=suffix: evaluate(
-                        out / "runs" / c / f"nemo-{m}{x}", data, d, splits=sp, pose_config=run.pose,
-                        device=run.device, model_name=names[m], rank=0, world_size=1,
+                        out / "runs" / c / f"nemo-{m}{x}",
+                        data,
+                        d,
+                        splits=sp,
+                        pose_config=run.pose,
+                        device=run.device,
+                        model_name=names[m],
+                        rank=0,
+                        world_size=1,
                     ),
                     outputs=[eval_dir / "metrics.json", eval_dir / "predictions" / category],
                 )
         run.stages.run(
             f"evaluate {names['baseline']}{suffix}",
             lambda x=suffix, sp=splits: evaluate_baseline(
-                out / "runs" / f"baseline{x}", data, out / "eval" / f"baseline{x}", splits=sp, device=run.device,
+                out / "runs" / f"baseline{x}",
+                data,
+                out / "eval" / f"baseline{x}",
+                splits=sp,
+                device=run.device,
                 model_name=names["baseline"],
             ),
             outputs=[out / "eval" / f"baseline{suffix}" / "metrics.json"],
@@ -411,17 +480,31 @@ def _evaluate_ablations(run: _DemoRun) -> None:
             run.stages.run(
                 f"ablation w/o outlier {category}",
                 lambda r=run_dir: evaluate(
-                    r, data, out / "eval" / "ablation-no-outlier", splits=TEST_SPLITS,
-                    pose_config=replace(pose, clutter=False), device=device, model_name="NeMo w/o outlier",
-                    rank=0, world_size=1,
+                    r,
+                    data,
+                    out / "eval" / "ablation-no-outlier",
+                    splits=TEST_SPLITS,
+                    pose_config=replace(pose, clutter=False),
+                    device=device,
+                    model_name="NeMo w/o outlier",
+                    rank=0,
+                    world_size=1,
                 ),
                 outputs=[out / "eval" / "ablation-no-outlier" / "metrics.json"],
             )
             run.stages.run(
                 f"ablation w/o subtype {category}",
                 lambda r=run_dir: evaluate(
-                    r, data, out / "eval" / "ablation-no-subtype", splits=TEST_SPLITS, pose_config=pose,
-                    subtype="all", device=device, model_name=run.names[mesh], rank=0, world_size=1,
+                    r,
+                    data,
+                    out / "eval" / "ablation-no-subtype",
+                    splits=TEST_SPLITS,
+                    pose_config=pose,
+                    subtype="all",
+                    device=device,
+                    model_name=run.names[mesh],
+                    rank=0,
+                    world_size=1,
                 ),
                 outputs=[out / "eval" / "ablation-no-subtype" / "metrics.json"],
             )
@@ -429,9 +512,15 @@ def _evaluate_ablations(run: _DemoRun) -> None:
                 run.stages.run(
                     f"ablation {n} initial poses {category}",
                     lambda r=run_dir, k=n: evaluate(
-                        r, data, out / "eval" / f"ablation-init-{k}", splits=("test",),
-                        pose_config=replace(pose, init_samples=k), device=device, model_name=f"{k} initial poses",
-                        rank=0, world_size=1,
+                        r,
+                        data,
+                        out / "eval" / f"ablation-init-{k}",
+                        splits=("test",),
+                        pose_config=replace(pose, init_samples=k),
+                        device=device,
+                        model_name=f"{k} initial poses",
+                        rank=0,
+                        world_size=1,
                     ),
                     outputs=[out / "eval" / f"ablation-init-{n}" / "metrics.json"],
                 )
@@ -444,8 +533,13 @@ def _draw_figures(run: _DemoRun) -> None:
     run.stages.run(
         "figures",
         lambda: visualize(
-            out / "runs" / run.categories[0] / "nemo-multi_cuboid", run.data, "test_L2", out / "figures",
-            count=run.settings.figures, pose_config=run.pose, device=run.device,
+            out / "runs" / run.categories[0] / "nemo-multi_cuboid",
+            run.data,
+            "test_L2",
+            out / "figures",
+            count=run.settings.figures,
+            pose_config=run.pose,
+            device=run.device,
         ),
         outputs=[out / "figures"],
     )
@@ -470,8 +564,10 @@ def _write_results(run: _DemoRun, ablations: bool, note: str, echo: Callable[[st
     if settings.viewpoint_experiment:
         table3 = _read_models(out, ("baseline-seen", "nemo-multi_cuboid-seen", "nemo-single_cuboid-seen"))
         results["table3"] = table3
-        parts += ["\n## Table 3: trained on seen poses (front and rear), tested on seen and unseen\n",
-                  _metrics_table(table3, VIEW_SPLITS)]
+        parts += [
+            "\n## Table 3: trained on seen poses (front and rear), tested on seen and unseen\n",
+            _metrics_table(table3, VIEW_SPLITS),
+        ]
     parts += _gap_sections(run, results)
     if ablations:
         parts += _ablation_tables(run, results)
@@ -502,17 +598,24 @@ def _benchmark_description(settings: DemoSettings) -> str:
         f"Synthetic benchmark: categories {', '.join(settings.categories)}; {settings.n_train} training and "
         f"{settings.n_test} test images per category (each test image also at occlusion levels L1-L3); image scale "
         f"{settings.image_scale} of PASCAL3D+; backbone {settings.backbone} trained from scratch"
-        + (f" (NeMo-SingleCuboid: fine-tuned for {settings.single_epochs} epoch(s) from the MultiCuboid backbone)"
-           if settings.single_from_multi else "")
+        + (
+            f" (NeMo-SingleCuboid: fine-tuned for {settings.single_epochs} epoch(s) from the MultiCuboid backbone)"
+            if settings.single_from_multi
+            else ""
+        )
         + f"; master seed {settings.seed} (benchmark draw and training runs)"
-        + (f"; occlusion augmentation (patches of other training images) on {settings.occluder_patches:.0%} of the "
-           "training images of every model" if settings.occluder_patches else "")
+        + (
+            f"; occlusion augmentation (patches of other training images) on {settings.occluder_patches:.0%} of the "
+            "training images of every model"
+            if settings.occluder_patches
+            else ""
+        )
         + ". Class means weighted by image count; accuracies in percent, MedErr in degrees.\n"
     )
 
 
 def _gap_sections(run: _DemoRun, results: dict) -> list[str]:
-    """"How sure these gaps are": each NeMo model's Acc pi/6 minus the baseline's per table
+    """ "How sure these gaps are": each NeMo model's Acc pi/6 minus the baseline's per table
     (also stored in ``results['differences']``)."""
     settings, names = run.settings, run.names
     view_experiment = settings.viewpoint_experiment
@@ -543,6 +646,8 @@ def _ablation_tables(run: _DemoRun, results: dict) -> list[str]:
     table5 = _read_models(out, [f"ablation-init-{n}" for n in INIT_ABLATION])
     results.update(table4=table4, table5=table5, without_subtype=subtype)
     return [
-        "\n## Table 4: ablation (NeMo-MultiCuboid)\n", _metrics_table({**table4, **subtype}, ("L0", "L1", "L2", "L3")),
-        "\n## Table 5: number of initial poses (NeMo-MultiCuboid, L0)\n", _metrics_table(table5, ("L0",)),
+        "\n## Table 4: ablation (NeMo-MultiCuboid)\n",
+        _metrics_table({**table4, **subtype}, ("L0", "L1", "L2", "L3")),
+        "\n## Table 5: number of initial poses (NeMo-MultiCuboid, L0)\n",
+        _metrics_table(table5, ("L0",)),
     ]

@@ -2,8 +2,8 @@
 
 Every settings dataclass of nemopose (:class:`~nemopose.engine.config.TrainConfig`,
 :class:`~nemopose.baseline.config.BaselineConfig`,
-:class:`~nemopose.data.prepare.PrepareOptions`, :class:`~nemopose.pose.PoseConfig`) declares each field with :func:`setting`:
-its type, its default, one line of help and, for a bounded number, its bounds. From that
+:class:`~nemopose.data.prepare.PrepareOptions`, :class:`~nemopose.pose.PoseConfig`) declares each
+field with :func:`setting`: its type, its default, one line of help and, for a bounded number, its bounds. From that
 one declaration come
 
 * the checks of a value (:func:`check_types`, :func:`bound_rules`, :func:`check_ranges`),
@@ -60,7 +60,14 @@ class ConfigError(ValueError):
 
 
 def setting(
-    default, help: str, *, flag: str | None = None, at_least=None, above=None, at_most=None, choices=None,
+    default,
+    help: str,
+    *,
+    flag: str | None = None,
+    at_least=None,
+    above=None,
+    at_most=None,
+    choices=None,
     cli: bool = True,
 ):
     """A dataclass field with its command-line help in its metadata.
@@ -78,7 +85,13 @@ def setting(
             leaves it out).
     """
     metadata = {"help": help}
-    for key, value in (("flag", flag), ("at_least", at_least), ("above", above), ("at_most", at_most), ("choices", choices)):
+    for key, value in (
+        ("flag", flag),
+        ("at_least", at_least),
+        ("above", above),
+        ("at_most", at_most),
+        ("choices", choices),
+    ):
         if value is not None:
             metadata[key] = value
     if not cli:
@@ -303,7 +316,7 @@ def given_options(cls, options: dict, prefix: str = "") -> dict:
     """The fields of ``cls`` given on the command line: the non-None ``options`` (their
     keywords ``prefix + field name``, as :func:`click_options` named them), by field name."""
     names = {f.name for f in fields(cls)}
-    given = {k[len(prefix):]: v for k, v in options.items() if k.startswith(prefix) and v is not None}
+    given = {k[len(prefix) :]: v for k, v in options.items() if k.startswith(prefix) and v is not None}
     return {k: v for k, v in given.items() if k in names}
 
 

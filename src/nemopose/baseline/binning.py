@@ -176,7 +176,9 @@ class PoseBins:
 
     def labels(self, azimuth, elevation, theta) -> torch.Tensor:
         """(N, 3) int64 bin indices of ``(azimuth, elevation, theta)`` (N,) radians."""
-        return torch.stack([self.azimuth.index(azimuth), self.elevation.index(elevation), self.theta.index(theta)], dim=-1)
+        return torch.stack(
+            [self.azimuth.index(azimuth), self.elevation.index(elevation), self.theta.index(theta)], dim=-1
+        )
 
     def decode(self, logits: dict, refine: str = "none") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(azimuth, elevation, theta)`` (N,) float64 radians from

@@ -65,8 +65,12 @@ def load_baseline_checkpoint(path_or_run_dir, map_location="cpu") -> dict:
     """Read and validate a baseline checkpoint (a file, or a run folder's latest); the
     dict gets ``'path'`` added. Errors name the file and the field."""
     return read_run_checkpoint(
-        path_or_run_dir, fmt=BASELINE_CHECKPOINT_FORMAT, version=BASELINE_CHECKPOINT_VERSION, required=_REQUIRED,
-        what="baseline checkpoint", hints={"nemopose-checkpoint": "it is a NeMo checkpoint, which nemopose evaluate, infer and visualize read"},
+        path_or_run_dir,
+        fmt=BASELINE_CHECKPOINT_FORMAT,
+        version=BASELINE_CHECKPOINT_VERSION,
+        required=_REQUIRED,
+        what="baseline checkpoint",
+        hints={"nemopose-checkpoint": "it is a NeMo checkpoint, which nemopose evaluate, infer and visualize read"},
         map_location=map_location,
     )
 

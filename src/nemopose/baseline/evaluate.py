@@ -164,11 +164,13 @@ def evaluate_baseline(
 
     summary = BaselineEvalSummary()
     for folder, trained, datasets in plans:
-        loop = PredictionLoop(folder, batch_size=batch_size, num_workers=num_workers, pin_memory=dev.type == "cuda",
-                              progress=progress)
+        loop = PredictionLoop(
+            folder, batch_size=batch_size, num_workers=num_workers, pin_memory=dev.type == "cuda", progress=progress
+        )
         for split, dataset in zip(splits, datasets):
-            predict = partial(_predict_batch, trained=trained, category=folder.category, split=split, refine=refine,
-                              device=dev)
+            predict = partial(
+                _predict_batch, trained=trained, category=folder.category, split=split, refine=refine, device=dev
+            )
             counts = loop.run(dataset, (PREDICTION_MODE,), predict)[PREDICTION_MODE]
             summary.solved[f"{folder.category} {split}"], summary.skipped[f"{folder.category} {split}"] = counts
     summary.metrics_file, summary.table_file = write_reports(out_dir)

@@ -66,13 +66,17 @@ class InputLayout:
             raise ValueError(f"crop sizes must be positive; got {sizes}")
         canvas = (round(scale * max(h for h, _ in sizes.values())), round(scale * max(w for _, w in sizes.values())))
         if min(canvas) < 32:
-            raise BaselineInputError(f"the network input {canvas[0]}x{canvas[1]} is smaller than 32 pixels (raise --input-scale)")
+            raise BaselineInputError(
+                f"the network input {canvas[0]}x{canvas[1]} is smaller than 32 pixels (raise --input-scale)"
+            )
         return cls(crop_sizes=sizes, scale=float(scale), canvas=canvas)
 
     def placement(self, category: str) -> tuple[int, int, int, int]:
         """``(top, left, height, width)`` of the category's (resized) crop in the canvas."""
         if category not in self.crop_sizes:
-            raise BaselineInputError(f"the model was not trained on category {category!r} (it knows {sorted(self.crop_sizes)})")
+            raise BaselineInputError(
+                f"the model was not trained on category {category!r} (it knows {sorted(self.crop_sizes)})"
+            )
         h, w = self.crop_sizes[category]
         h, w = round(self.scale * h), round(self.scale * w)
         return (self.canvas[0] - h) // 2, (self.canvas[1] - w) // 2, h, w
@@ -86,7 +90,9 @@ class InputLayout:
         top, left, h, w = self.placement(category)
         if tuple(x.shape[-2:]) != tuple(self.crop_sizes[category]):
             ch, cw = self.crop_sizes[category]
-            raise BaselineInputError(f"{category} crops are {ch}x{cw} for this model; got an image of {x.shape[-2]}x{x.shape[-1]}")
+            raise BaselineInputError(
+                f"{category} crops are {ch}x{cw} for this model; got an image of {x.shape[-2]}x{x.shape[-1]}"
+            )
         if (h, w) != tuple(x.shape[-2:]):
             x = F.interpolate(x, size=(h, w), mode="bilinear", align_corners=False, antialias=True)
         out = x.new_zeros((x.shape[0], 3, *self.canvas))
@@ -94,7 +100,11 @@ class InputLayout:
         return out[0] if single else out
 
     def to_json(self) -> dict:
-        return {"crop_sizes": {c: list(s) for c, s in sorted(self.crop_sizes.items())}, "scale": self.scale, "canvas": list(self.canvas)}
+        return {
+            "crop_sizes": {c: list(s) for c, s in sorted(self.crop_sizes.items())},
+            "scale": self.scale,
+            "canvas": list(self.canvas),
+        }
 
     @classmethod
     def from_json(cls, obj, where: str = "<layout>") -> "InputLayout":
@@ -121,7 +131,9 @@ class PoseClassifier(nn.Module):
     Output: ``{'azimuth': (B, n_a), 'elevation': (B, n_e), 'theta': (B, n_t)}`` logits.
     """
 
-    def __init__(self, backbone: str = "resnet50", pretrained: str = "imagenet", counts=(24, 12, 24), progress: bool = True):
+    def __init__(
+        self, backbone: str = "resnet50", pretrained: str = "imagenet", counts=(24, 12, 24), progress: bool = True
+    ):
         super().__init__()
         spec = backbone_spec(backbone)  # ValueError naming the known backbones
         if pretrained not in ("imagenet", "none"):
@@ -129,7 +141,9 @@ class PoseClassifier(nn.Module):
         if len(counts) != 3 or min(counts) < 1:
             raise ValueError(f"counts must be three positive bin counts; got {counts!r}")
         net = torchvision_resnet(backbone, pretrained, progress)
-        self.trunk = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3, net.layer4)
+        self.trunk = nn.Sequential(
+            net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3, net.layer4
+        )
         channels = spec.trunk_channels
         self.azimuth = nn.Linear(channels, int(counts[0]))
         self.elevation = nn.Linear(channels, int(counts[1]))
@@ -139,7 +153,9 @@ class PoseClassifier(nn.Module):
 
     def forward(self, images: torch.Tensor) -> dict:
         if images.dim() != 4 or images.shape[1] != 3 or min(images.shape[-2:]) < 32:
-            raise BaselineInputError(f"expected images of shape (B, 3, H, W) with H, W >= 32; got {tuple(images.shape)}")
+            raise BaselineInputError(
+                f"expected images of shape (B, 3, H, W) with H, W >= 32; got {tuple(images.shape)}"
+            )
         x = (images - self.pixel_mean) / self.pixel_std
         pooled = self.trunk(x).mean(dim=(2, 3))  # (B, C) global average pool
         return {"azimuth": self.azimuth(pooled), "elevation": self.elevation(pooled), "theta": self.theta(pooled)}

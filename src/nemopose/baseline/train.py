@@ -35,7 +35,14 @@ import torch.nn.functional as F
 
 from ..engine import distributed as D
 from ..engine.augment import photometric_jitter
-from ..engine.batches import STREAM_AUGMENT, STREAM_OCCLUDE, StepBatchSampler, occlude_sample, sample_seed, steps_per_epoch
+from ..engine.batches import (
+    STREAM_AUGMENT,
+    STREAM_OCCLUDE,
+    StepBatchSampler,
+    occlude_sample,
+    sample_seed,
+    steps_per_epoch,
+)
 from ..engine.config import ConfigError
 from ..engine.schedule import learning_rate
 from ..engine.trainer import (
@@ -71,7 +78,9 @@ class BaselineSamples(torch.utils.data.Dataset):
     ==================  ==========================================================
     """
 
-    def __init__(self, datasets, layout: InputLayout, bins, seed: int = 0, augment: str = "none", occluder_patches: float = 0.0):
+    def __init__(
+        self, datasets, layout: InputLayout, bins, seed: int = 0, augment: str = "none", occluder_patches: float = 0.0
+    ):
         if augment not in ("none", "photometric"):
             raise ValueError(f"augment must be none or photometric; got {augment!r}")
         self.datasets = list(datasets)
@@ -99,7 +108,12 @@ class BaselineSamples(torch.utils.data.Dataset):
         image = sample["image"]
         # Patches come from another image of the same category, as for NeMo.
         occluded = occlude_sample(
-            image, sample["box"], dataset, local, self.occluder_patches, sample_seed(self.seed, epoch, index, STREAM_OCCLUDE)
+            image,
+            sample["box"],
+            dataset,
+            local,
+            self.occluder_patches,
+            sample_seed(self.seed, epoch, index, STREAM_OCCLUDE),
         )
         if occluded is not None:
             image = occluded[0]
@@ -108,7 +122,12 @@ class BaselineSamples(torch.utils.data.Dataset):
             image = photometric_jitter(image, g)
         pose = [torch.tensor([float(sample[k])], dtype=torch.float64) for k in ("azimuth", "elevation", "theta")]
         labels = self.bins.labels(*pose)[0]
-        return {"image": self.layout.apply(image, dataset.category), "labels": labels, "category_index": k, "index": int(index)}
+        return {
+            "image": self.layout.apply(image, dataset.category),
+            "labels": labels,
+            "category_index": k,
+            "index": int(index),
+        }
 
 
 def _open_datasets(config: BaselineConfig, progress: bool):
@@ -156,21 +175,34 @@ class BaselineTrainer(StepTrainer):
 
         datasets = D.on_every_rank(lambda: _open_datasets(config, progress=self.is_main and config.progress))
         self.layout = InputLayout.build({d.category: d.image_size for d in datasets}, config.input_scale)
-        self.samples = BaselineSamples(datasets, self.layout, self.bins, config.seed, config.augment, config.occluder_patches)
+        self.samples = BaselineSamples(
+            datasets, self.layout, self.bins, config.seed, config.augment, config.occluder_patches
+        )
         self.num_samples = len(self.samples)
         if self.num_samples == 0:
             raise ConfigError(f"split {config.split!r} of {', '.join(config.categories)} is empty")
         if state is not None and int(state.get("num_samples", -1)) != self.num_samples:
             raise ConfigError(
-                f"cannot resume: the checkpoint was trained on {state.get('num_samples')} images, the split now has {self.num_samples}"
+                f"cannot resume: the checkpoint was trained on {state.get('num_samples')} images, the split now has "
+                f"{self.num_samples}"
             )
         if state is not None and state["layout"] != self.layout.to_json():
-            raise ConfigError(f"cannot resume: the crop sizes changed (checkpoint {state['layout']}, data now {self.layout.to_json()})")
+            raise ConfigError(
+                f"cannot resume: the crop sizes changed (checkpoint {state['layout']}, data now "
+                f"{self.layout.to_json()})"
+            )
         batch = min(config.batch_size, self.num_samples)
         if batch < ctx.world_size:
-            raise ConfigError(f"the global batch ({batch} images) must be at least the number of processes ({ctx.world_size})")
+            raise ConfigError(
+                f"the global batch ({batch} images) must be at least the number of processes ({ctx.world_size})"
+            )
         if batch < config.batch_size and self.is_main:
-            log.warning("the split has only %d images; using a global batch of %d instead of %d", batch, batch, config.batch_size)
+            log.warning(
+                "the split has only %d images; using a global batch of %d instead of %d",
+                batch,
+                batch,
+                config.batch_size,
+            )
         self.steps_per_epoch = steps_per_epoch(self.num_samples, config.batch_size)
         self.total_steps = config.epochs * self.steps_per_epoch
         if config.max_steps:
@@ -180,7 +212,9 @@ class BaselineTrainer(StepTrainer):
         pretrained = "none" if state is not None else config.pretrained
 
         def build_model():
-            return PoseClassifier(config.backbone, pretrained, self.bins.counts, progress=self.is_main and config.progress)
+            return PoseClassifier(
+                config.backbone, pretrained, self.bins.counts, progress=self.is_main and config.progress
+            )
 
         # rank 0 fills the torch hub cache first
         model = D.main_first(build_model) if pretrained == "imagenet" else build_model()
@@ -232,9 +266,15 @@ class BaselineTrainer(StepTrainer):
         from ..data import collate
 
         cfg = self.config
-        sampler = StepBatchSampler(self.num_samples, cfg.batch_size, 1, self.ctx.world_size, self.ctx.rank, cfg.seed, start_step, end_step)
+        sampler = StepBatchSampler(
+            self.num_samples, cfg.batch_size, 1, self.ctx.world_size, self.ctx.rank, cfg.seed, start_step, end_step
+        )
         return torch.utils.data.DataLoader(
-            self.samples, batch_sampler=sampler, num_workers=cfg.num_workers, collate_fn=collate, pin_memory=self.device.type == "cuda"
+            self.samples,
+            batch_sampler=sampler,
+            num_workers=cfg.num_workers,
+            collate_fn=collate,
+            pin_memory=self.device.type == "cuda",
         )
 
     # ------------------------------------------------------------------ one step
@@ -264,7 +304,10 @@ class BaselineTrainer(StepTrainer):
         local = torch.stack(sums).sum()
         stats = torch.stack(
             [s.detach().double() for s in sums]
-            + [(logits[name].detach().argmax(1) == labels[:, i]).sum().double() for i, name in enumerate(self.bins.NAMES)]
+            + [
+                (logits[name].detach().argmax(1) == labels[:, i]).sum().double()
+                for i, name in enumerate(self.bins.NAMES)
+            ]
             + [(~torch.isfinite(local.detach())).double()]
         )
         stats = D.all_reduce_sum(stats)
@@ -272,7 +315,9 @@ class BaselineTrainer(StepTrainer):
         if float(stats[-1]) > 0:
             last = f"; the last checkpoint is {self.last_checkpoint}" if self.last_checkpoint else ""
             raise NonFiniteLossError(
-                f"non-finite loss at step {step + 1} (epoch {epoch}); stopping before the optimiser step{last}", step=step + 1, epoch=epoch
+                f"non-finite loss at step {step + 1} (epoch {epoch}); stopping before the optimiser step{last}",
+                step=step + 1,
+                epoch=epoch,
             )
         # DDP averages the gradients over the processes: scale so the result is the
         # gradient of the global batch mean.
@@ -307,7 +352,9 @@ def run_name(mode: str, category: str | None = None) -> str:
     return "general" if mode == "general" else str(category)
 
 
-def train_baselines(out_dir, data: str, mode: str, categories=None, *, resume: bool = False, overrides: dict | None = None) -> list[TrainResult]:
+def train_baselines(
+    out_dir, data: str, mode: str, categories=None, *, resume: bool = False, overrides: dict | None = None
+) -> list[TrainResult]:
     """Train the baseline networks of ``mode`` into ``out_dir``.
 
     ``specific``: one network per category, each in ``out_dir/<category>/`` (one after

@@ -67,12 +67,16 @@ def _mesh_index(record: Record, mesh_type: str, num_meshes: int, path) -> int:
     index = record.cad_index - 1
     if index >= num_meshes:
         raise PreparedFormatError(
-            path, f"record {record.id!r} has cad_index {record.cad_index} but only {num_meshes} {mesh_type} meshes exist", "cad_index"
+            path,
+            f"record {record.id!r} has cad_index {record.cad_index} but only {num_meshes} {mesh_type} meshes exist",
+            "cad_index",
         )
     return index
 
 
-def project_records(records, meshes, mesh_type: str, image_size, chunk: int = 32, path="<records>", progress: bool = False):
+def project_records(
+    records, meshes, mesh_type: str, image_size, chunk: int = 32, path="<records>", progress: bool = False
+):
     """Projected vertices and visibility of each record's mesh at its annotated pose.
 
     Args:
@@ -136,16 +140,22 @@ def check_split(root, category: str, split: str, mesh_type: str | None = None):
     manifest = read_manifest(root)
     manifest_path = root / "manifest.json"
     if category not in manifest.categories:
-        raise PreparedFormatError(manifest_path, f"no category {category!r}; available: {sorted(manifest.categories)}", "categories")
+        raise PreparedFormatError(
+            manifest_path, f"no category {category!r}; available: {sorted(manifest.categories)}", "categories"
+        )
     info = manifest.categories[category]
     if split not in info.splits:
         raise PreparedFormatError(
-            manifest_path, f"category {category!r} has no split {split!r}; available: {sorted(info.splits)}", f"categories.{category}.splits"
+            manifest_path,
+            f"category {category!r} has no split {split!r}; available: {sorted(info.splits)}",
+            f"categories.{category}.splits",
         )
     if mesh_type is not None and mesh_type not in MESH_TYPES:
         raise ValueError(f"unknown mesh_type {mesh_type!r}; expected one of {list(MESH_TYPES)} or None")
     if mesh_type is not None and info.meshes.get(mesh_type, 0) == 0:
-        raise PreparedFormatError(manifest_path, f"category {category!r} has no {mesh_type} meshes", f"categories.{category}.meshes")
+        raise PreparedFormatError(
+            manifest_path, f"category {category!r} has no {mesh_type} meshes", f"categories.{category}.meshes"
+        )
     return manifest
 
 
@@ -168,7 +178,16 @@ class PreparedDataset(torch.utils.data.Dataset):
             message names the file and the field.
     """
 
-    def __init__(self, root, category: str, split: str, mesh_type: str | None = "multi_cuboid", *, cache: bool = True, progress: bool = False):
+    def __init__(
+        self,
+        root,
+        category: str,
+        split: str,
+        mesh_type: str | None = "multi_cuboid",
+        *,
+        cache: bool = True,
+        progress: bool = False,
+    ):
         self.root = Path(root)
         self.manifest = check_split(self.root, category, split, mesh_type)
         info = self.manifest.categories[category]
@@ -181,12 +200,21 @@ class PreparedDataset(torch.utils.data.Dataset):
         self.records = read_records(self.records_file)
         listed = info.splits.get(split)
         if listed is not None and listed != len(self.records):  # the records file is what counts
-            log.warning("%s holds %d records but %s lists %d for split %r; using the records",
-                        self.records_file, len(self.records), self.root / "manifest.json", listed, split)
+            log.warning(
+                "%s holds %d records but %s lists %d for split %r; using the records",
+                self.records_file,
+                len(self.records),
+                self.root / "manifest.json",
+                listed,
+                split,
+            )
         for n, r in enumerate(self.records):
             if r.cad_index > info.num_subtypes:
                 raise PreparedFormatError(
-                    self.records_file, f"record {r.id!r}: cad_index {r.cad_index} > num_subtypes {info.num_subtypes}", "cad_index", n + 1
+                    self.records_file,
+                    f"record {r.id!r}: cad_index {r.cad_index} > num_subtypes {info.num_subtypes}",
+                    "cad_index",
+                    n + 1,
                 )
         self._check_files_exist()
         self._warn_of_an_older_synthetic_benchmark()
@@ -209,9 +237,13 @@ class PreparedDataset(torch.utils.data.Dataset):
         version = created.get("generator_version", 1)
         if version != GENERATOR_VERSION:
             log.warning(
-                "%s: the synthetic benchmark was made by image generator version %s (field 'created.generator_version'), "
+                "%s: the synthetic benchmark was made by image generator version %s (field "
+                "'created.generator_version'), "
                 "this nemopose's is %s; its occluded images differ (docs/data-format.md, the synthetic benchmark), so "
-                "its results are not comparable with this version's", self.root / "manifest.json", version, GENERATOR_VERSION,
+                "its results are not comparable with this version's",
+                self.root / "manifest.json",
+                version,
+                GENERATOR_VERSION,
             )
 
     def _warn_of_boxes_off_the_crop(self) -> None:
@@ -219,22 +251,46 @@ class PreparedDataset(torch.utils.data.Dataset):
         visible vertex, so no training signal. Most often the boxes (or principal points)
         were written in the original photo's pixels instead of the crop's."""
         H, W = self.image_size
-        off = [(n, r) for n, r in enumerate(self.records) if r.box[2] <= 0 or r.box[3] <= 0 or r.box[0] >= W or r.box[1] >= H]
+        off = [
+            (n, r)
+            for n, r in enumerate(self.records)
+            if r.box[2] <= 0 or r.box[3] <= 0 or r.box[0] >= W or r.box[1] >= H
+        ]
         if off:
             n, r = off[0]
             log.warning(
-                "%s: %d of %d records have an object box outside the %dx%d crop (first: %r on line %d, box %s); are they "
-                "in the original image's pixels instead of the crop's?", self.records_file, len(off), len(self.records), H, W,
-                r.id, n + 1, list(r.box),
+                "%s: %d of %d records have an object box outside the %dx%d crop (first: %r on line %d, box %s); are "
+                "they "
+                "in the original image's pixels instead of the crop's?",
+                self.records_file,
+                len(off),
+                len(self.records),
+                H,
+                W,
+                r.id,
+                n + 1,
+                list(r.box),
             )
         # the object's centre projects to the principal point: far outside the crop, it is in another frame too
-        far = [(n, r) for n, r in enumerate(self.records) if not (-W <= r.principal[0] <= 2 * W and -H <= r.principal[1] <= 2 * H)]
+        far = [
+            (n, r)
+            for n, r in enumerate(self.records)
+            if not (-W <= r.principal[0] <= 2 * W and -H <= r.principal[1] <= 2 * H)
+        ]
         if far:
             n, r = far[0]
             log.warning(
-                "%s: %d of %d records have a principal point more than a crop size outside the %dx%d crop (first: %r on "
-                "line %d, principal %s); is it in the original image's pixels instead of the crop's?", self.records_file,
-                len(far), len(self.records), H, W, r.id, n + 1, list(r.principal),
+                "%s: %d of %d records have a principal point more than a crop size outside the %dx%d crop (first: %r "
+                "on "
+                "line %d, principal %s); is it in the original image's pixels instead of the crop's?",
+                self.records_file,
+                len(far),
+                len(self.records),
+                H,
+                W,
+                r.id,
+                n + 1,
+                list(r.principal),
             )
 
     def _warn_of_meshes_unlike_their_boxes(self) -> None:
@@ -257,9 +313,17 @@ class PreparedDataset(torch.utils.data.Dataset):
             k = off[0]
             log.warning(
                 "%s: for %d of %d records the %s mesh, projected with the record's camera, is unlike the object box "
-                "(median size ratio %.3g; first: %r on line %d, %.3g); is the mesh in other units than the distance, or "
-                "are focal, viewport or distance wrong?", self.records_file, len(off), len(ratios), self.mesh_type,
-                float(np.median(ratios)), self.records[k].id, k + 1, ratios[k],
+                "(median size ratio %.3g; first: %r on line %d, %.3g); is the mesh in other units than the distance, "
+                "or "
+                "are focal, viewport or distance wrong?",
+                self.records_file,
+                len(off),
+                len(ratios),
+                self.mesh_type,
+                float(np.median(ratios)),
+                self.records[k].id,
+                k + 1,
+                ratios[k],
             )
 
     def _check_files_exist(self) -> None:
@@ -285,7 +349,9 @@ class PreparedDataset(torch.utils.data.Dataset):
         if mesh_type not in self._meshes:
             count = self.manifest.categories[self.category].meshes.get(mesh_type, 0)
             if count == 0:
-                raise PreparedFormatError(self.root / "manifest.json", f"category {self.category!r} has no {mesh_type} meshes", "meshes")
+                raise PreparedFormatError(
+                    self.root / "manifest.json", f"category {self.category!r} has no {mesh_type} meshes", "meshes"
+                )
             self._meshes[mesh_type] = read_category_meshes(self.root, self.category, mesh_type, count)
         return self._meshes[mesh_type]
 
@@ -318,15 +384,18 @@ class PreparedDataset(torch.utils.data.Dataset):
                         expected = [meshes[int(i)].num_vertices if 0 <= int(i) < len(meshes) else -1 for i in index]
                         n = len(self.records)
                         # a cache of the right signature but the wrong shapes (edited, or half-written by hand)
-                        if len(counts) != n or len(index) != n or counts.tolist() != expected or verts.shape[:2] != vis.shape[:2] \
-                                or verts.shape[0] != n or verts.shape[1] < max(expected, default=0):  # fmt: skip
+                        fits = len(counts) == n and len(index) == n and counts.tolist() == expected
+                        fits = fits and verts.shape[:2] == vis.shape[:2] and verts.shape[0] == n
+                        if not fits or verts.shape[1] < max(expected, default=0):
                             raise ValueError("its arrays do not fit the records and meshes")
                         return [
                             (int(index[k]), verts[k, : counts[k]].copy(), vis[k, : counts[k]].copy()) for k in range(n)
                         ]
             except (KeyError, ValueError, *NPZ_READ_ERRORS) as err:
                 log.warning("ignoring unreadable vertex cache %s (%s)", cache_file, err)
-        projection = project_records(self.records, meshes, self.mesh_type, self.image_size, path=self.records_file, progress=progress)
+        projection = project_records(
+            self.records, meshes, self.mesh_type, self.image_size, path=self.records_file, progress=progress
+        )
         if cache:
             self._write_cache(cache_file, signature, projection)
         return projection
@@ -346,7 +415,9 @@ class PreparedDataset(torch.utils.data.Dataset):
             verts[k, : v.shape[0]] = v
             vis[k, : v.shape[0]] = s
         buf = io.BytesIO()
-        np.savez_compressed(buf, signature=np.array(signature), vertices_2d=verts, visible=vis, num_vertices=counts, mesh_index=index)
+        np.savez_compressed(
+            buf, signature=np.array(signature), vertices_2d=verts, visible=vis, num_vertices=counts, mesh_index=index
+        )
         try:
             atomic_write_bytes(cache_file, buf.getvalue())
         except OSError as err:
@@ -380,13 +451,17 @@ class PreparedDataset(torch.utils.data.Dataset):
             "level": r.level,
         }
         if r.object_mask is not None:
-            sample["object_mask"] = torch.from_numpy(load_mask(self.category_dir / r.object_mask, (H, W), where, "object_mask"))
+            sample["object_mask"] = torch.from_numpy(
+                load_mask(self.category_dir / r.object_mask, (H, W), where, "object_mask")
+            )
             sample["has_object_mask"] = True
         else:
             sample["object_mask"] = torch.zeros(H, W, dtype=torch.bool)
             sample["has_object_mask"] = False
         if r.occluder_mask is not None:
-            sample["occluder_mask"] = torch.from_numpy(load_mask(self.category_dir / r.occluder_mask, (H, W), where, "occluder_mask"))
+            sample["occluder_mask"] = torch.from_numpy(
+                load_mask(self.category_dir / r.occluder_mask, (H, W), where, "occluder_mask")
+            )
         else:
             sample["occluder_mask"] = torch.zeros(H, W, dtype=torch.bool)
         if self._projection is not None:

@@ -232,7 +232,9 @@ def load_image(path, expected_size=None, record_file=None, field_name="image") -
         raise PreparedFormatError(where, f"cannot read image {path}: {err}", field_name) from err
     if expected_size is not None and tuple(array.shape[:2]) != tuple(expected_size):
         raise PreparedFormatError(
-            where, f"image {path} is {array.shape[0]}x{array.shape[1]}, expected {expected_size[0]}x{expected_size[1]}", field_name
+            where,
+            f"image {path} is {array.shape[0]}x{array.shape[1]}, expected {expected_size[0]}x{expected_size[1]}",
+            field_name,
         )
     return array
 
@@ -254,15 +256,21 @@ def load_mask(path, expected_size=None, record_file=None, field_name="object_mas
                 if pil.mode not in ("1", "L", "I", "I;16", "F"):  # colour bands: a mask has black and white only
                     rgb = np.asarray(pil.convert("RGB"))
                     if (rgb[..., 0] != rgb[..., 1]).any() or (rgb[..., 1] != rgb[..., 2]).any():
-                        raise PreparedFormatError(where, f"mask {path} is a colour image, not a mask (black = 0, "
-                                                         "object = non-zero); does the field name the photo?", field_name)
+                        raise PreparedFormatError(
+                            where,
+                            f"mask {path} is a colour image, not a mask (black = 0, "
+                            "object = non-zero); does the field name the photo?",
+                            field_name,
+                        )
                 mask = np.array(pil.convert("L")) > 0
     except NPZ_READ_ERRORS as err:  # PIL's errors are OSError or ValueError too
         if isinstance(err, PreparedFormatError):
             raise
         raise PreparedFormatError(where, f"cannot read mask {path}: {err}", field_name) from err
     if mask.ndim != 2 or (expected_size is not None and tuple(mask.shape) != tuple(expected_size)):
-        raise PreparedFormatError(where, f"mask {path} has shape {mask.shape}, expected {tuple(expected_size)}", field_name)
+        raise PreparedFormatError(
+            where, f"mask {path} has shape {mask.shape}, expected {tuple(expected_size)}", field_name
+        )
     return mask
 
 
@@ -364,7 +372,11 @@ class Record:
         # turn past their range: the format allows 4 pi in size (docs/data-format.md).
         for name, turns in (("azimuth", 2), ("elevation", 1), ("theta", 2)):
             if abs(values[name]) > turns * 2 * math.pi + 1e-6:
-                fail(name, f"expected radians (at most {2 * turns} pi in size); got {values[name]} (degrees? use math.radians)")
+                fail(
+                    name,
+                    f"expected radians (at most {2 * turns} pi in size); got {values[name]} (degrees? use "
+                    f"math.radians)",
+                )
         if values["distance"] <= 0:
             fail("distance", f"must be positive; got {values['distance']}")
         if values["focal"] <= 0 or values["viewport"] <= 0:
@@ -414,7 +426,9 @@ def read_records(path) -> list[Record]:
             try:
                 text = raw.decode("utf-8-sig" if number == 1 else "utf-8")
             except UnicodeDecodeError as err:
-                raise PreparedFormatError(path, f"not UTF-8 text ({err.reason} at byte {err.start})", line=number) from err
+                raise PreparedFormatError(
+                    path, f"not UTF-8 text ({err.reason} at byte {err.start})", line=number
+                ) from err
             if not text.strip():
                 continue
             try:
@@ -423,7 +437,9 @@ def read_records(path) -> list[Record]:
                 raise PreparedFormatError(path, f"not valid JSON ({err.msg})", line=number) from err
             record = Record.from_json(obj, path, number)
             if record.id in seen:
-                raise PreparedFormatError(path, f"duplicate id {record.id!r} (first on line {seen[record.id]})", "id", number)
+                raise PreparedFormatError(
+                    path, f"duplicate id {record.id!r} (first on line {seen[record.id]})", "id", number
+                )
             seen[record.id] = number
             records.append(record)
     return records
@@ -545,12 +561,16 @@ def read_manifest(root) -> Manifest:
                 raise PreparedFormatError(path, f"expected an object of counts; got {value!r}", f"{prefix}.{key}")
         unknown = set(entry["meshes"]) - set(MESH_TYPES)
         if unknown:
-            raise PreparedFormatError(path, f"unknown mesh types {sorted(unknown)} (known: {list(MESH_TYPES)})", f"{prefix}.meshes")
+            raise PreparedFormatError(
+                path, f"unknown mesh types {sorted(unknown)} (known: {list(MESH_TYPES)})", f"{prefix}.meshes"
+            )
         for mesh_type, count in entry["meshes"].items():  # one mesh per subtype; a single cuboid for all
             wanted = 1 if mesh_type == "single_cuboid" else nsub
             if count != wanted:
                 raise PreparedFormatError(
-                    path, f"{count} {mesh_type} meshes for {nsub} subtypes (expected {wanted})", f"{prefix}.meshes.{mesh_type}"
+                    path,
+                    f"{count} {mesh_type} meshes for {nsub} subtypes (expected {wanted})",
+                    f"{prefix}.meshes.{mesh_type}",
                 )
         categories[name] = CategoryInfo(
             crop_size=(size[0], size[1]), num_subtypes=nsub, meshes=dict(entry["meshes"]), splits=dict(entry["splits"])

@@ -66,7 +66,9 @@ def _gaussian_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
     return img[0]
 
 
-def photometric_jitter(image: torch.Tensor, generator: torch.Generator, params: PhotometricJitter = PhotometricJitter()) -> torch.Tensor:
+def photometric_jitter(
+    image: torch.Tensor, generator: torch.Generator, params: PhotometricJitter = PhotometricJitter()
+) -> torch.Tensor:
     """A photometrically changed copy of ``image`` (3, H, W) RGB in [0, 1].
 
     Deterministic for a given generator state; the shape, dtype and value range stay,
@@ -167,7 +169,9 @@ def paste_patches(
     return out, covered
 
 
-def _source_corner(Ws: int, Hs: int, pw: int, ph: int, source_box, tries: int, generator: torch.Generator) -> tuple[int, int]:
+def _source_corner(
+    Ws: int, Hs: int, pw: int, ph: int, source_box, tries: int, generator: torch.Generator
+) -> tuple[int, int]:
     """Top-left corner in the source of a ``pw x ph`` patch: uniform, or the candidate
     (of ``tries`` uniform ones) that overlaps ``source_box`` least (the first on ties)."""
     xs = torch.randint(Ws - pw + 1, (tries if source_box is not None else 1,), generator=generator)

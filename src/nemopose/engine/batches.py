@@ -44,7 +44,9 @@ STREAM_ORDER, STREAM_BACKGROUND, STREAM_AUGMENT, STREAM_OCCLUDE = 0, 1, 2, 3
 
 def sample_seed(seed: int, epoch: int, index: int, stream: int) -> int:
     """A 63-bit seed that depends only on its arguments (``index = -1`` for epoch-wide draws)."""
-    state = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, int(epoch), int(index) + 1, int(stream)]).generate_state(2, np.uint32)
+    state = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, int(epoch), int(index) + 1, int(stream)]).generate_state(
+        2, np.uint32
+    )
     return int((int(state[0]) << 31) ^ int(state[1])) & ((1 << 63) - 1)
 
 
@@ -204,7 +206,12 @@ class TrainingSamples(torch.utils.data.Dataset):
         visible = sample["visible"].to(torch.bool) & inside[0]
         image = sample["image"]
         occluded = occlude_sample(
-            image, sample["box"], self.dataset, index, self.occluder_patches, sample_seed(self.seed, epoch, index, STREAM_OCCLUDE)
+            image,
+            sample["box"],
+            self.dataset,
+            index,
+            self.occluder_patches,
+            sample_seed(self.seed, epoch, index, STREAM_OCCLUDE),
         )
         blocking = inside[0].clone() if self.background_rule == "no_vertex" else visible.clone()
         if occluded is not None:

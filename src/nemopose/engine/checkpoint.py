@@ -67,7 +67,16 @@ CHECKPOINT_FORMAT = "nemopose-checkpoint"
 CHECKPOINT_VERSION = 1
 _NAME = re.compile(r"^step_(\d{8,})\.pt$")
 _REQUIRED = (
-    "config", "category", "mesh_type", "crop_size", "camera", "meshes", "extractor", "banks", "bank_args", "step",
+    "config",
+    "category",
+    "mesh_type",
+    "crop_size",
+    "camera",
+    "meshes",
+    "extractor",
+    "banks",
+    "bank_args",
+    "step",
 )
 
 
@@ -118,7 +127,9 @@ def save_checkpoint(path, state: dict) -> Path:
         if isinstance(err, RuntimeError) and isinstance(cause, OSError):  # torch's writer hid the system's error
             raise OSError(cause.errno, f"cannot write the checkpoint {path}: {cause.strerror or cause}") from err
         if isinstance(err, RuntimeError) and _disk_nearly_full(path.parent):
-            raise OSError(errno.ENOSPC, f"cannot write the checkpoint {path}: no space left on the device ({err})") from err
+            raise OSError(
+                errno.ENOSPC, f"cannot write the checkpoint {path}: no space left on the device ({err})"
+            ) from err
         if isinstance(err, OSError) and err.filename is None:  # flush / fsync: no path in the message
             raise OSError(err.errno, f"cannot write the checkpoint {path}: {err.strerror or err}") from err
         raise
@@ -192,7 +203,8 @@ def read_checkpoint_file(path: Path, map_location="cpu") -> dict:
     the file when the bytes cannot be read."""
     if not zipfile.is_zipfile(path):  # torch.save writes zip archives; anything else is foreign or torn
         raise CheckpointError(
-            f"{path}: not a checkpoint file (checkpoints are torch.save zip archives; this one is not, or it is cut short)"
+            f"{path}: not a checkpoint file (checkpoints are torch.save zip archives; this one is not, or it is cut "
+            f"short)"
         )
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
@@ -221,7 +233,9 @@ def read_run_checkpoint(
     state = read_checkpoint_file(path, map_location)
     if not isinstance(state, dict) or state.get("format") != fmt:
         hint = (hints or {}).get(state.get("format")) if isinstance(state, dict) else None
-        raise CheckpointError(f"{path}: not a nemopose {what} (field 'format' is not {fmt!r}){f' ({hint})' if hint else ''}")
+        raise CheckpointError(
+            f"{path}: not a nemopose {what} (field 'format' is not {fmt!r}){f' ({hint})' if hint else ''}"
+        )
     if state.get("version") != version:
         raise CheckpointError(f"{path}: unsupported {what} version {state.get('version')!r} (field 'version')")
     missing = [k for k in required if k not in state]
@@ -234,8 +248,14 @@ def read_run_checkpoint(
 def load_checkpoint(path_or_run_dir, map_location="cpu") -> dict:
     """Read and validate a NeMo checkpoint (see :func:`read_run_checkpoint`)."""
     return read_run_checkpoint(
-        path_or_run_dir, fmt=CHECKPOINT_FORMAT, version=CHECKPOINT_VERSION, required=_REQUIRED, what="checkpoint",
-        hints={"nemopose-baseline-checkpoint": "it is a baseline checkpoint, which the nemopose baseline commands read"},
+        path_or_run_dir,
+        fmt=CHECKPOINT_FORMAT,
+        version=CHECKPOINT_VERSION,
+        required=_REQUIRED,
+        what="checkpoint",
+        hints={
+            "nemopose-baseline-checkpoint": "it is a baseline checkpoint, which the nemopose baseline commands read"
+        },
         map_location=map_location,
     )
 
@@ -298,7 +318,9 @@ def build_models(state: dict, device="cpu"):
         extractor.load_state_dict(state["extractor"])
         bank.load_state_dict(state["banks"])
     except RuntimeError as err:
-        raise CheckpointError(f"{path}: weights do not fit the model of its config (fields 'extractor'/'banks'): {err}") from err
+        raise CheckpointError(
+            f"{path}: weights do not fit the model of its config (fields 'extractor'/'banks'): {err}"
+        ) from err
     return config, extractor.to(device), bank.to(device)
 
 
@@ -348,7 +370,9 @@ def _training_camera(state: dict, path: str) -> tuple:
     try:
         focal_viewport = (float(camera["focal"]), float(camera["viewport"]))
     except (KeyError, TypeError, ValueError) as err:
-        raise CheckpointError(f"{path}: malformed field 'camera' ({err!r}); expected {{'focal': f, 'viewport': v}}") from err
+        raise CheckpointError(
+            f"{path}: malformed field 'camera' ({err!r}); expected {{'focal': f, 'viewport': v}}"
+        ) from err
     if not (focal_viewport[0] > 0 and focal_viewport[1] > 0):
         raise CheckpointError(f"{path}: field 'camera' must hold positive focal and viewport; got {focal_viewport}")
     object_size = camera.get("object_size")

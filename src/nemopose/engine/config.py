@@ -193,7 +193,15 @@ class TrainConfig:
     def __post_init__(self):
         check_types(self)  # ints given for float fields become floats
         absolute_paths(self, ("data", "init_from"))
-        at_least_1 = ("feature_dim", "num_clutter", "epochs", "batch_size", "accumulation_steps", "keep_checkpoints", "log_every")
+        at_least_1 = (
+            "feature_dim",
+            "num_clutter",
+            "epochs",
+            "batch_size",
+            "accumulation_steps",
+            "keep_checkpoints",
+            "log_every",
+        )
         at_least_0 = ("max_steps", "num_background", "num_workers", "checkpoint_every", "checkpoint_epochs")
         check_ranges(
             self,
@@ -221,7 +229,8 @@ class TrainConfig:
         )
         if self.batch_size < self.accumulation_steps:
             raise ConfigError(
-                f"TrainConfig.batch_size ({self.batch_size}) must be at least accumulation_steps ({self.accumulation_steps})"
+                f"TrainConfig.batch_size ({self.batch_size}) must be at least accumulation_steps "
+                f"({self.accumulation_steps})"
             )
 
     # -- derived settings ----------------------------------------------------------------
@@ -296,7 +305,8 @@ def _custom_extractor(config: "TrainConfig", pretrained: str):
         factory = getattr(importlib.import_module(module_name), function_name)
     except ImportError as err:
         raise ConfigError(
-            f"{where}: cannot import {module_name} ({err}); it must be importable (on PYTHONPATH, e.g. PYTHONPATH=. for a "
+            f"{where}: cannot import {module_name} ({err}); it must be importable (on PYTHONPATH, e.g. PYTHONPATH=. "
+            f"for a "
             "module in the working directory)"
         ) from err
     except AttributeError:
@@ -306,7 +316,9 @@ def _custom_extractor(config: "TrainConfig", pretrained: str):
     try:
         inspect.signature(factory).bind(config, pretrained)
     except TypeError as err:
-        raise ConfigError(f"{where}: must take (config, pretrained); {function_name}{inspect.signature(factory)} does not ({err})") from None
+        raise ConfigError(
+            f"{where}: must take (config, pretrained); {function_name}{inspect.signature(factory)} does not ({err})"
+        ) from None
     except ValueError:  # a builtin without a readable signature: let the call tell
         pass
     extractor = factory(config, pretrained)
@@ -481,20 +493,46 @@ DEFAULT_PRESET = "paper"
 
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(
-        backbone="resnet50", pretrained="imagenet", lr=1e-4, weight_decay=1e-4, batch_size=108, epochs=800, lr_schedule="constant",
-        background_cells="no_vertex", vertex_mean="batch",
+        backbone="resnet50",
+        pretrained="imagenet",
+        lr=1e-4,
+        weight_decay=1e-4,
+        batch_size=108,
+        epochs=800,
+        lr_schedule="constant",
+        background_cells="no_vertex",
+        vertex_mean="batch",
     ),  # fmt: skip
     # The published release's training (docs/training.md): its network, a step every 10 batches of 108 images
     # with the batches' gradients summed and the banks updated every batch, lr 1e-4 in the first epoch and 2e-5
     # after, per-replica BatchNorm statistics (its DataParallel)
     "release": TrainConfig(
-        backbone="resnet50-release", pretrained="imagenet", lr=1e-4, weight_decay=1e-4, batch_size=1080,
-        accumulation_steps=10, accumulate="sum", bank_update="chunk", epochs=800, lr_schedule="step",
-        lr_milestones=(1,), lr_gamma=0.2, batch_norm="local", background_cells="no_vertex", vertex_mean="batch",
+        backbone="resnet50-release",
+        pretrained="imagenet",
+        lr=1e-4,
+        weight_decay=1e-4,
+        batch_size=1080,
+        accumulation_steps=10,
+        accumulate="sum",
+        bank_update="chunk",
+        epochs=800,
+        lr_schedule="step",
+        lr_milestones=(1,),
+        lr_gamma=0.2,
+        batch_norm="local",
+        background_cells="no_vertex",
+        vertex_mean="batch",
     ),  # fmt: skip
     "gpu-quick": TrainConfig(
-        backbone="resnet50", pretrained="imagenet", batch_size=32, epochs=100, amp=True, amp_dtype="bfloat16", checkpoint_every=500,
-        background_cells="no_vertex", vertex_mean="batch",
+        backbone="resnet50",
+        pretrained="imagenet",
+        batch_size=32,
+        epochs=100,
+        amp=True,
+        amp_dtype="bfloat16",
+        checkpoint_every=500,
+        background_cells="no_vertex",
+        vertex_mean="batch",
     ),  # fmt: skip
     "cpu-quick": TrainConfig(
         backbone="resnet18",

@@ -17,7 +17,9 @@ __all__ = ["vertex_retrieval"]
 
 
 @torch.no_grad()
-def vertex_retrieval(extractor, mesh_model, dataset, k: int = 5, batch_size: int = 8, device=None, stride: int = 8) -> dict:
+def vertex_retrieval(
+    extractor, mesh_model, dataset, k: int = 5, batch_size: int = 8, device=None, stride: int = 8
+) -> dict:
     """Top-1 / top-``k`` vertex retrieval accuracy of ``extractor`` features against the banks.
 
     Args:
@@ -49,7 +51,9 @@ def vertex_retrieval(extractor, mesh_model, dataset, k: int = 5, batch_size: int
             f_v = torch.gather(features.flatten(2).transpose(1, 2), 1, cells[..., None].expand(-1, -1, d))  # (B, V, D)
             subtype = batch["mesh_index"].to(device)
             theta, valid = mesh_model.batch_banks(subtype, f_v.shape[1])  # (B, V, D), (B, V) on the banks' device
-            sim = torch.bmm(f_v, theta.to(f_v).transpose(1, 2)).masked_fill(~valid.to(device)[:, None, :], -float("inf"))
+            sim = torch.bmm(f_v, theta.to(f_v).transpose(1, 2)).masked_fill(
+                ~valid.to(device)[:, None, :], -float("inf")
+            )
             own = torch.diagonal(sim, dim1=1, dim2=2)  # (B, V)
             rank = (sim > own[..., None]).sum(-1)  # rows strictly more similar than the own row
             hits1 += int((rank[visible] < 1).sum())

@@ -123,7 +123,9 @@ def dist_timeout() -> timedelta:
     except ValueError:
         minutes = math.nan
     if not (math.isfinite(minutes) and minutes > 0):
-        raise ConfigError(f"environment variable {DIST_TIMEOUT_ENV} must be a positive number of minutes; got {value!r}")
+        raise ConfigError(
+            f"environment variable {DIST_TIMEOUT_ENV} must be a positive number of minutes; got {value!r}"
+        )
     return timedelta(minutes=minutes)
 
 
@@ -142,7 +144,9 @@ def init_distributed(device: str = "auto") -> DistContext:
     if dist.is_available() and dist.is_initialized():
         if dev.type == "cuda":
             torch.cuda.set_device(dev)  # object collectives (broadcast_object) use the current device
-        return DistContext(dist.get_rank(), dist.get_world_size(), local_rank, dev, dist.get_backend(), owns_group=False)
+        return DistContext(
+            dist.get_rank(), dist.get_world_size(), local_rank, dev, dist.get_backend(), owns_group=False
+        )
     if world <= 1:
         return DistContext(0, 1, 0, dev, None)
     if not dist.is_available():  # pragma: no cover - torch builds without distributed
@@ -162,7 +166,9 @@ def init_distributed(device: str = "auto") -> DistContext:
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
     kwargs = {"device_id": dev} if dev.type == "cuda" else {}
-    dist.init_process_group(backend=backend, init_method="env://", rank=rank_, world_size=world, timeout=timeout, **kwargs)
+    dist.init_process_group(
+        backend=backend, init_method="env://", rank=rank_, world_size=world, timeout=timeout, **kwargs
+    )
     return DistContext(rank_, world, local_rank, dev, backend, owns_group=True)
 
 
@@ -419,7 +425,9 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
         if isinstance(module, nn.BatchNorm2d) and not isinstance(module, cls):
             if not (module.affine and module.track_running_stats):
                 raise ValueError("GlobalBatchNorm2d needs affine=True and track_running_stats=True")
-            new = cls(module.num_features, module.eps, module.momentum, device=module.weight.device, dtype=module.weight.dtype)
+            new = cls(
+                module.num_features, module.eps, module.momentum, device=module.weight.device, dtype=module.weight.dtype
+            )
             new.load_state_dict(module.state_dict())
             new.train(module.training)
             return new

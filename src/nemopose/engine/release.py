@@ -37,7 +37,13 @@ import torch
 
 from .checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, CheckpointError, checkpoint_path, save_checkpoint
 
-__all__ = ["ReleaseCheckpoint", "read_release_checkpoint", "import_release", "RELEASE_MESH_TYPES", "release_object_size"]
+__all__ = [
+    "ReleaseCheckpoint",
+    "read_release_checkpoint",
+    "import_release",
+    "RELEASE_MESH_TYPES",
+    "release_object_size",
+]
 
 #: ``--mesh`` choices: the release's two archives.
 RELEASE_MESH_TYPES = ("single_cuboid", "multi_cuboid")
@@ -76,7 +82,9 @@ def _sha256(path: Path) -> str:
 def _load_safely(path: Path) -> object:
     """``torch.load(weights_only=True)`` admitting ``argparse.Namespace`` (as data) and nothing else."""
     if not zipfile.is_zipfile(path):
-        raise CheckpointError(f"{path}: not a torch checkpoint (torch.save writes zip archives; this file is not one, or it is cut short)")
+        raise CheckpointError(
+            f"{path}: not a torch checkpoint (torch.save writes zip archives; this file is not one, or it is cut short)"
+        )
     try:
         with torch.serialization.safe_globals([argparse.Namespace]):
             return torch.load(path, map_location="cpu", weights_only=True)
@@ -86,9 +94,12 @@ def _load_safely(path: Path) -> object:
         if found:
             raise CheckpointError(
                 f"{path}: holds a pickled object of type {found.group(1)}, which a release checkpoint does not (it "
-                "holds tensors, plain data and an argparse.Namespace); nemopose does not unpickle it, as it could run code"
+                "holds tensors, plain data and an argparse.Namespace); nemopose does not unpickle it, as it could "
+                "run code"
             ) from None
-        raise CheckpointError(f"{path}: cannot read it as a torch checkpoint ({type(err).__name__}: {text.split('. ')[0]})") from None
+        raise CheckpointError(
+            f"{path}: cannot read it as a torch checkpoint ({type(err).__name__}: {text.split('. ')[0]})"
+        ) from None
 
 
 def _json_value(value):
@@ -117,9 +128,13 @@ def read_release_checkpoint(path) -> ReleaseCheckpoint:
         raise CheckpointError(f"{path}: expected a dict with keys 'state', 'memory', 'args'; got {type(raw).__name__}")
     for key in ("state", "memory", "args"):
         if key not in raw:
-            raise CheckpointError(f"{path}: key {key!r} missing (a release checkpoint holds 'state', 'memory', 'args', 'timestamp')")
+            raise CheckpointError(
+                f"{path}: key {key!r} missing (a release checkpoint holds 'state', 'memory', 'args', 'timestamp')"
+            )
     if not isinstance(raw["args"], argparse.Namespace):
-        raise CheckpointError(f"{path}: key 'args': expected the training flags (argparse.Namespace); got {type(raw['args']).__name__}")
+        raise CheckpointError(
+            f"{path}: key 'args': expected the training flags (argparse.Namespace); got {type(raw['args']).__name__}"
+        )
     expected = _release_layout()
     state = _strip_prefix(path, raw["state"])
     _check_state(path, state, expected)
@@ -152,10 +167,12 @@ def _strip_prefix(path: Path, state) -> dict:
     out = {}
     for key, value in state.items():
         if not isinstance(key, str) or not key.startswith(_PREFIX):
-            raise CheckpointError(f"{path}: key 'state.{key}': expected every key to start with {_PREFIX!r} (torch.nn.DataParallel)")
+            raise CheckpointError(
+                f"{path}: key 'state.{key}': expected every key to start with {_PREFIX!r} (torch.nn.DataParallel)"
+            )
         if not isinstance(value, torch.Tensor):
             raise CheckpointError(f"{path}: key 'state.{key}': expected a tensor; got {type(value).__name__}")
-        out[key[len(_PREFIX):]] = value
+        out[key[len(_PREFIX) :]] = value
     return out
 
 
@@ -185,7 +202,12 @@ def _check_memory(path: Path, memory, feature_dim: int) -> list:
     banks = []
     for k, bank in enumerate(memory):
         where = f"{path}: key 'memory[{k}]'"
-        if not isinstance(bank, torch.Tensor) or bank.dim() != 2 or bank.shape[1] != feature_dim or not bank.is_floating_point():
+        if (
+            not isinstance(bank, torch.Tensor)
+            or bank.dim() != 2
+            or bank.shape[1] != feature_dim
+            or not bank.is_floating_point()
+        ):
             shape = tuple(bank.shape) if isinstance(bank, torch.Tensor) else type(bank).__name__
             raise CheckpointError(f"{where}: expected a (rows, {feature_dim}) float tensor; got {shape}")
         bank = bank.detach().to(torch.float32)
@@ -206,15 +228,22 @@ def _read_meshes(meshes_dir: Path, mesh_type: str) -> list:
     from ..mesh import read_off
 
     if not meshes_dir.is_dir():
-        raise CheckpointError(f"{meshes_dir}: expected the release's cuboid folder (CAD_single/<category> or CAD_multi/<category>)")
+        raise CheckpointError(
+            f"{meshes_dir}: expected the release's cuboid folder (CAD_single/<category> or CAD_multi/<category>)"
+        )
     files = sorted(p for p in meshes_dir.iterdir() if re.fullmatch(r"\d{2}\.off", p.name, flags=re.ASCII))
     if not files:
         raise CheckpointError(f"{meshes_dir}: no cuboid files named 01.off, 02.off, ...")
     numbers = [int(p.stem) for p in files]
     if numbers != list(range(1, len(files) + 1)):
-        raise CheckpointError(f"{meshes_dir}: the cuboid files must be numbered 01.off .. {len(files):02d}.off without gaps; found {numbers}")
+        raise CheckpointError(
+            f"{meshes_dir}: the cuboid files must be numbered 01.off .. {len(files):02d}.off without gaps; found "
+            f"{numbers}"
+        )
     if mesh_type == "single_cuboid" and len(files) != 1:
-        raise CheckpointError(f"{meshes_dir}: a SingleCuboid model has one mesh (01.off); found {len(files)} (a CAD_multi folder?)")
+        raise CheckpointError(
+            f"{meshes_dir}: a SingleCuboid model has one mesh (01.off); found {len(files)} (a CAD_multi folder?)"
+        )
     return [(p, read_off(p, dtype=torch.float64)) for p in files]
 
 
@@ -228,10 +257,16 @@ def release_object_size(meshes, viewport: float = 3000.0, distance: float = 5.0)
 
     poses = init_poses(144)  # (P, 3) azimuth, elevation, theta
     P = poses.shape[0]
+    full = lambda value: torch.full((P,), float(value), dtype=torch.float64)
     camera = PascalCamera(
-        poses[:, 0], poses[:, 1], poses[:, 2], torch.full((P,), distance, dtype=torch.float64),
-        torch.zeros(P, 2, dtype=torch.float64), torch.ones(P, dtype=torch.float64), torch.full((P,), viewport, dtype=torch.float64),
-    )  # fmt: skip
+        poses[:, 0],
+        poses[:, 1],
+        poses[:, 2],
+        full(distance),
+        torch.zeros(P, 2, dtype=torch.float64),
+        full(1.0),
+        full(viewport),
+    )
     sizes = []
     for mesh in meshes:
         points = camera.to_pixels(mesh.vertices.to(torch.float64))[..., :2]  # (P, V, 2)
@@ -245,19 +280,24 @@ def _check_banks_fit_meshes(release: ReleaseCheckpoint, meshes, mesh_type: str, 
     is one bank per mesh and bank ``k``'s vertex rows are mesh ``k``'s vertex count."""
     if len(release.memory) != len(meshes):
         raise CheckpointError(
-            f"{release.path}: key 'memory' holds {len(release.memory)} feature banks but {meshes_dir} holds {len(meshes)} "
+            f"{release.path}: key 'memory' holds {len(release.memory)} feature banks but {meshes_dir} holds "
+            f"{len(meshes)} "
             f"{mesh_type} meshes (one bank per mesh: a {'NeMo_Multi' if len(release.memory) > 1 else 'NeMo_Single'} "
             "checkpoint goes with CAD_multi / CAD_single meshes)"
         )
     expected = release.args.get("num_noise", 5) * release.args.get("max_group", 512)
     if not isinstance(expected, int) or expected < 1:
-        raise CheckpointError(f"{release.path}: key 'args': num_noise * max_group must be a positive int; got {expected!r}")
+        raise CheckpointError(
+            f"{release.path}: key 'args': num_noise * max_group must be a positive int; got {expected!r}"
+        )
     for k, ((mesh_file, mesh), bank) in enumerate(zip(meshes, release.memory)):
         if bank.shape[0] - expected != mesh.num_vertices:
             raise CheckpointError(
-                f"{release.path}: key 'memory[{k}]' has {bank.shape[0]} rows, i.e. {bank.shape[0] - expected} vertex rows "
+                f"{release.path}: key 'memory[{k}]' has {bank.shape[0]} rows, i.e. {bank.shape[0] - expected} vertex "
+                f"rows "
                 f"before its {expected} clutter rows (num_noise * max_group), but {mesh_file} has {mesh.num_vertices} "
-                "vertices: the bank belongs to other meshes (use the release's own cuboid files, or --cad with its rule)"
+                "vertices: the bank belongs to other meshes (use the release's own cuboid files, or --cad with its "
+                "rule)"
             )
     return expected
 
@@ -298,9 +338,13 @@ def import_release(checkpoint, out_dir, *, category: str, mesh_type: str, meshes
     if mesh_type not in RELEASE_MESH_TYPES:
         raise CheckpointError(f"mesh_type must be one of {RELEASE_MESH_TYPES}; got {mesh_type!r}")
     if category not in PASCAL3D_CROP_SIZES:
-        raise CheckpointError(f"category {category!r}: the release's models are of the PASCAL3D+ classes {sorted(PASCAL3D_CROP_SIZES)}")
+        raise CheckpointError(
+            f"category {category!r}: the release's models are of the PASCAL3D+ classes {sorted(PASCAL3D_CROP_SIZES)}"
+        )
     if (meshes_dir is None) == (cad_dir is None):
-        raise CheckpointError("give the release's cuboid meshes (meshes_dir) or the class's CAD models (cad_dir), one of them")
+        raise CheckpointError(
+            "give the release's cuboid meshes (meshes_dir) or the class's CAD models (cad_dir), one of them"
+        )
     release = read_release_checkpoint(checkpoint)
     _check_identity(release, category, mesh_type)
     out_dir = Path(out_dir)
@@ -311,8 +355,15 @@ def import_release(checkpoint, out_dir, *, category: str, mesh_type: str, meshes
     num_clutter = _check_banks_fit_meshes(release, meshes, mesh_type, meshes_dir)
     feature_dim = release.memory[0].shape[1]
 
-    config = TrainConfig(category=category, mesh_type=mesh_type, backbone=RELEASE_BACKBONE, feature_dim=feature_dim,
-                         num_clutter=num_clutter, vertex_mean="batch", background_cells="no_vertex")
+    config = TrainConfig(
+        category=category,
+        mesh_type=mesh_type,
+        backbone=RELEASE_BACKBONE,
+        feature_dim=feature_dim,
+        num_clutter=num_clutter,
+        vertex_mean="batch",
+        background_cells="no_vertex",
+    )
     counts = [m.num_vertices for _, m in meshes]
     bank = NeuralMeshModel(counts, feature_dim=feature_dim, num_clutter=num_clutter, vertex_mean="batch")
     with torch.no_grad():
@@ -320,7 +371,7 @@ def import_release(checkpoint, out_dir, *, category: str, mesh_type: str, meshes
             bank.vertex_features[k, :n] = rows[:n]
         # the clutter model is each bank's own clutter rows (kept per subtype: the release's inference uses the
         # subtype's); the shared bank holds the first's, which training from this run would continue
-        bank.clutter_features.copy_(release.memory[0][counts[0]:])
+        bank.clutter_features.copy_(release.memory[0][counts[0] :])
     state = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,

@@ -32,7 +32,9 @@ def learning_rate(config, step: int, steps_per_epoch: int, total_steps: int) -> 
         total_steps: steps of the whole run (>= 1; used by ``cosine``).
     """
     if step < 0 or steps_per_epoch < 1 or total_steps < 1:
-        raise ValueError(f"invalid schedule position: step={step}, steps_per_epoch={steps_per_epoch}, total_steps={total_steps}")
+        raise ValueError(
+            f"invalid schedule position: step={step}, steps_per_epoch={steps_per_epoch}, total_steps={total_steps}"
+        )
     base = float(config.lr)
     if config.lr_schedule == "constant":
         return base

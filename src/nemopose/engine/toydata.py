@@ -65,7 +65,16 @@ def write_toy_dataset(
         target_vertices: about how many vertices each cuboid mesh gets.
         fill: the unit box spans about this share of the smaller crop side.
     """
-    from ..data.format import CategoryInfo, Manifest, Record, save_image, save_mask, write_category_meshes, write_manifest, write_records
+    from ..data.format import (
+        CategoryInfo,
+        Manifest,
+        Record,
+        save_image,
+        save_mask,
+        write_category_meshes,
+        write_manifest,
+        write_records,
+    )
     from ..geometry import PascalCamera
     from ..mesh import cuboid_mesh
     from ..render import render_features
@@ -73,7 +82,10 @@ def write_toy_dataset(
     root = Path(root)
     h, w = (int(v) for v in crop_size)
     boxes = toy_boxes(num_subtypes)
-    cad = [cuboid_mesh(torch.tensor(lo, dtype=torch.float64), torch.tensor(hi, dtype=torch.float64), 400) for lo, hi in boxes]
+    cad = [
+        cuboid_mesh(torch.tensor(lo, dtype=torch.float64), torch.tensor(hi, dtype=torch.float64), 400)
+        for lo, hi in boxes
+    ]
     counts = write_category_meshes(root, category, cad, target_vertices)
     distance = 5.0
     viewport = fill * min(h, w) * distance / 1.6  # the box diagonal is about 1.6 units
@@ -102,7 +114,11 @@ def write_toy_dataset(
         image = np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
         rid = f"toy_{i:05d}"
         ys, xs = np.nonzero(mask)
-        box = (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)) if len(xs) else (0.0, 0.0, float(w), float(h))
+        box = (
+            (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
+            if len(xs)
+            else (0.0, 0.0, float(w), float(h))
+        )
         record = Record(
             id=rid,
             image=f"train/images/{rid}.png",
@@ -122,5 +138,7 @@ def write_toy_dataset(
         records.append(record)
     write_records(root / category / "train" / "records.jsonl", records)
     info = CategoryInfo(crop_size=(h, w), num_subtypes=num_subtypes, meshes=counts, splits={"train": len(records)})
-    write_manifest(root, Manifest(categories={category: info}, created={"tool": "nemopose.engine.toydata", "seed": seed}))
+    write_manifest(
+        root, Manifest(categories={category: info}, created={"tool": "nemopose.engine.toydata", "seed": seed})
+    )
     return root

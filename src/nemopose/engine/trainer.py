@@ -294,12 +294,15 @@ class StepTrainer:
         """:meth:`open_run` on one rank, after the lock (no collectives here)."""
         if latest != seen_by_rank0:
             raise ConfigError(
-                f"rank {self.ctx.rank} sees {latest.name if latest else 'no checkpoint'} in {self.run_dir}, rank 0 sees "
+                f"rank {self.ctx.rank} sees {latest.name if latest else 'no checkpoint'} in {self.run_dir}, rank 0 "
+                f"sees "
                 f"{seen_by_rank0.name if seen_by_rank0 else 'none'}: the run folder must be on a file system that "
                 "every node shares"
             )
         if latest is not None and not resume:
-            raise ConfigError(f"{self.run_dir} already holds checkpoints ({latest.name}); pass --resume or choose a new --out")
+            raise ConfigError(
+                f"{self.run_dir} already holds checkpoints ({latest.name}); pass --resume or choose a new --out"
+            )
         if self.is_main:
             for partial in remove_partial_checkpoints(self.run_dir):
                 log.info("removed %s, a checkpoint write cut short by an earlier run", partial.name)
@@ -374,7 +377,14 @@ class StepTrainer:
             return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics, self.is_main)
         spe = self.steps_per_epoch
         loader = iter(self.make_loader(start, end))
-        bar = tqdm(total=end, initial=start, unit="step", desc=desc, disable=not (self.is_main and cfg.progress), dynamic_ncols=True)
+        bar = tqdm(
+            total=end,
+            initial=start,
+            unit="step",
+            desc=desc,
+            disable=not (self.is_main and cfg.progress),
+            dynamic_ncols=True,
+        )
         metrics_file = open(self.run_dir / METRICS_FILE, "a", encoding="utf-8") if self.is_main else None
         t_start = t_log = time.perf_counter()
         elapsed_before = self.elapsed_s  # a resumed run's clock goes on from its checkpoint's
@@ -391,7 +401,13 @@ class StepTrainer:
                         now = time.perf_counter()
                         rate = images_since_log / max(now - t_log, 1e-9)
                         t_log, images_since_log = now, 0
-                        entry = {"step": self.step, "epoch": step // spe, **stats, "images_per_s": rate, "elapsed_s": self.elapsed_s}
+                        entry = {
+                            "step": self.step,
+                            "epoch": step // spe,
+                            **stats,
+                            "images_per_s": rate,
+                            "elapsed_s": self.elapsed_s,
+                        }
                         self.last_metrics = entry
                         if metrics_file is not None:
                             metrics_file.write(json.dumps(entry) + "\n")
@@ -430,7 +446,9 @@ class StepTrainer:
             lines = handle.read().split("\n")
             holder = next((line.strip() for line in reversed(lines) if line.strip()), "another process")
             handle.close()
-            raise ConfigError(f"{self.run_dir} is being trained into by {holder}; wait for it to end or stop it") from None
+            raise ConfigError(
+                f"{self.run_dir} is being trained into by {holder}; wait for it to end or stop it"
+            ) from None
         except OSError as err:  # a file system without flock (some Lustre and FUSE mounts)
             handle.close()
             log.warning("cannot lock %s (%s); training without the lock", self.run_dir / ".lock", err)
@@ -553,7 +571,9 @@ class Trainer(StepTrainer):
 
             progress = self.is_main and config.progress
             dataset = D.main_first(
-                lambda: PreparedDataset(config.data, config.category, config.split, mesh_type=config.mesh_type, progress=progress)
+                lambda: PreparedDataset(
+                    config.data, config.category, config.split, mesh_type=config.mesh_type, progress=progress
+                )
             )
         self.dataset = dataset
         self.meshes = list(dataset.meshes(dataset.mesh_type))
@@ -584,7 +604,10 @@ class Trainer(StepTrainer):
             )
         if batch < config.batch_size and self.is_main:
             log.warning(
-                "the split has only %d images; using a global batch of %d instead of %d", batch, batch, config.batch_size
+                "the split has only %d images; using a global batch of %d instead of %d",
+                batch,
+                batch,
+                config.batch_size,
             )
         if state is not None and (int(state.get("num_samples", -1)) != self.num_samples):
             raise ConfigError(
@@ -650,7 +673,11 @@ class Trainer(StepTrainer):
             raise ConfigError(f"--init-from: {err}") from err
         saved = config_from_json(source["config"], f"{source['path']} (field 'config')")
         # a network of your own ignores backbone and decoder_channels
-        names = ("extractor", "feature_dim") if config.extractor else ("backbone", "extractor", "feature_dim", "decoder_channels")
+        names = (
+            ("extractor", "feature_dim")
+            if config.extractor
+            else ("backbone", "extractor", "feature_dim", "decoder_channels")
+        )
         for name in names:
             if getattr(saved, name) != getattr(config, name):
                 raise ConfigError(
@@ -667,14 +694,19 @@ class Trainer(StepTrainer):
         B, _, H, W = images.shape
         want = (B, cfg.feature_dim, H // stride, W // stride)
         if tuple(features.shape) != want:
-            raise ConfigError(f"{name} gave features of shape {tuple(features.shape)} for images {tuple(images.shape)}; "
-                              f"expected {want} (stride {stride}, feature_dim {cfg.feature_dim})")
+            raise ConfigError(
+                f"{name} gave features of shape {tuple(features.shape)} for images {tuple(images.shape)}; "
+                f"expected {want} (stride {stride}, feature_dim {cfg.feature_dim})"
+            )
         # as the solver: zero cells pass, and NaN is left to the non-finite-loss stop
         norms = features.detach().float().norm(dim=1)
         off = ((norms - 1).abs() > 0.05) & (norms > 1e-6) & torch.isfinite(norms)
         if bool(off.any()):
-            raise ConfigError(f"{name} gave feature vectors of norms in [{float(norms[off].min()):.3g}, {float(norms[off].max()):.3g}]; "
-                              "expected unit vectors (end it with torch.nn.functional.normalize(x, dim=1))")
+            raise ConfigError(
+                f"{name} gave feature vectors of norms in [{float(norms[off].min()):.3g}, "
+                f"{float(norms[off].max()):.3g}]; "
+                "expected unit vectors (end it with torch.nn.functional.normalize(x, dim=1))"
+            )
         self._features_checked = True
 
     def _set_train_mode(self) -> None:
@@ -722,7 +754,9 @@ class Trainer(StepTrainer):
         return {
             "focal": float(np.median([r.focal for r in records])),
             "viewport": float(np.median([r.viewport for r in records])),
-            "object_size": float(np.median([math.sqrt((r.box[2] - r.box[0]) * (r.box[3] - r.box[1])) for r in records])),
+            "object_size": float(
+                np.median([math.sqrt((r.box[2] - r.box[0]) * (r.box[3] - r.box[1])) for r in records])
+            ),
         }
 
     def make_loader(self, start_step: int, end_step: int):
@@ -731,10 +765,23 @@ class Trainer(StepTrainer):
 
         cfg = self.config
         samples = TrainingSamples(
-            self.dataset, cfg.seed, cfg.num_background, self.loss_config.stride, cfg.augment, cfg.occluder_patches, cfg.background_cells
+            self.dataset,
+            cfg.seed,
+            cfg.num_background,
+            self.loss_config.stride,
+            cfg.augment,
+            cfg.occluder_patches,
+            cfg.background_cells,
         )
         sampler = StepBatchSampler(
-            self.num_samples, cfg.batch_size, cfg.accumulation_steps, self.ctx.world_size, self.ctx.rank, cfg.seed, start_step, end_step
+            self.num_samples,
+            cfg.batch_size,
+            cfg.accumulation_steps,
+            self.ctx.world_size,
+            self.ctx.rank,
+            cfg.seed,
+            start_step,
+            end_step,
         )
         return torch.utils.data.DataLoader(
             samples,
@@ -796,7 +843,9 @@ class Trainer(StepTrainer):
             "images": int(n_img),
         }
 
-    def _loss_term_counts(self, micro_batches: list[dict]) -> tuple[torch.Tensor, torch.Tensor, tuple[float, float, float]]:
+    def _loss_term_counts(
+        self, micro_batches: list[dict]
+    ) -> tuple[torch.Tensor, torch.Tensor, tuple[float, float, float]]:
         """``(counts, chunk_totals, (n_vis, n_bg, n_img))``: counts (K, 3) float64, this
         process's visible vertices, background cells and images per micro-batch; chunk_totals
         (K, 3) the same over all processes (each at least 1, the denominators of

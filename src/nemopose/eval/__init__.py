@@ -3,8 +3,8 @@ folders with its resumable, shardable loop (``store``), NeMo's evaluation over p
 test splits (``evaluation``; the baseline's is :mod:`nemopose.baseline.evaluate`), the
 reports and tables of evaluation folders (``reports``), paired accuracy differences of two
 evaluated models with bootstrap intervals (``compare``), the paper's figure panels
-(``figures``; for dataset images, ``visualize``: ``visualization``), poses of plain images, ``infer`` / ``estimate_poses``
-(``inference``), object boxes for ``infer`` from torchvision's COCO detectors
+(``figures``; for dataset images, ``visualize``: ``visualization``), poses of plain images,
+``infer`` / ``estimate_poses`` (``inference``), object boxes for ``infer`` from torchvision's COCO detectors
 (``detect``), and what they share about a trained NeMo model (``nemo``).
 
 Import what you need from ``nemopose.eval`` itself (everything below), e.g.

@@ -62,8 +62,14 @@ class AccuracyDifference:
 
 
 def accuracy_difference(
-    errors_a: Mapping, errors_b: Mapping, *, threshold: float = math.pi / 6, confidence: float = 0.95,
-    split: str = "", n_resamples: int = 9999, seed: int = 0,
+    errors_a: Mapping,
+    errors_b: Mapping,
+    *,
+    threshold: float = math.pi / 6,
+    confidence: float = 0.95,
+    split: str = "",
+    n_resamples: int = 9999,
+    seed: int = 0,
 ) -> AccuracyDifference:
     """Paired accuracy difference of two models with a bootstrap confidence interval.
 
@@ -104,8 +110,12 @@ def accuracy_difference(
         result = bootstrap(
             (right_a, right_b),
             lambda a, b, axis: a.mean(axis=axis) - b.mean(axis=axis),
-            paired=True, vectorized=True, method="percentile", confidence_level=confidence,
-            n_resamples=n_resamples, random_state=np.random.default_rng(seed),
+            paired=True,
+            vectorized=True,
+            method="percentile",
+            confidence_level=confidence,
+            n_resamples=n_resamples,
+            random_state=np.random.default_rng(seed),
         )
         low, high = float(result.confidence_interval.low), float(result.confidence_interval.high)
     return AccuracyDifference(split, n, float(right_a.mean()), float(right_b.mean()), diff, low, high, confidence)
@@ -142,13 +152,17 @@ def _split_predictions(eval_dir, split: str, files: dict | None = None) -> dict[
     eval_dir = Path(eval_dir)
     by_mode = (files if files is not None else _prediction_files(eval_dir)).get(split, {})
     if not by_mode:
-        raise EvalError(f"{eval_dir}: no predictions of split {split!r} (expected predictions/<category>/{split}.<mode>.jsonl)")
+        raise EvalError(
+            f"{eval_dir}: no predictions of split {split!r} (expected predictions/<category>/{split}.<mode>.jsonl)"
+        )
     if "given" in by_mode:
         mode = "given"
     elif len(by_mode) == 1:
         (mode,) = by_mode
     else:
-        raise EvalError(f"{eval_dir}: split {split!r} has predictions in modes {sorted(by_mode)}; cannot tell which to compare")
+        raise EvalError(
+            f"{eval_dir}: split {split!r} has predictions in modes {sorted(by_mode)}; cannot tell which to compare"
+        )
     errors = {}
     for path in by_mode[mode]:
         category = path.parent.name
@@ -167,13 +181,20 @@ def _check_same_images(a: dict, b: dict, where: str) -> None:
     for key in sorted(set(a) & set(b), key=str):
         gt_a, gt_b = a[key][1], b[key][1]
         if gt_a is not None and gt_b is not None and not np.allclose(gt_a, gt_b, atol=1e-5):
-            raise EvalError(f"{where}: image {key[1]!r} ({key[0]}) has different ground-truth poses in the two folders; "
-                            "were they evaluated on different data?")
+            raise EvalError(
+                f"{where}: image {key[1]!r} ({key[0]}) has different ground-truth poses in the two folders; "
+                "were they evaluated on different data?"
+            )
 
 
 def compare_evaluations(
-    eval_a, eval_b, splits: Sequence[str] | None = None, *, threshold: float = math.pi / 6,
-    confidence: float = 0.95, seed: int = 0,
+    eval_a,
+    eval_b,
+    splits: Sequence[str] | None = None,
+    *,
+    threshold: float = math.pi / 6,
+    confidence: float = 0.95,
+    seed: int = 0,
 ) -> list[AccuracyDifference]:
     """:func:`accuracy_difference` of two evaluation folders, split by split.
 
@@ -202,7 +223,11 @@ def compare_evaluations(
         errors_a = {k: e for k, (e, _) in a.items()}
         errors_b = {k: e for k, (e, _) in b.items()}
         try:
-            out.append(accuracy_difference(errors_a, errors_b, threshold=threshold, confidence=confidence, split=split, seed=seed))
+            out.append(
+                accuracy_difference(
+                    errors_a, errors_b, threshold=threshold, confidence=confidence, split=split, seed=seed
+                )
+            )
         except ValueError as err:
             raise EvalError(f"{eval_a} vs {eval_b}: {err}") from err
     return out
@@ -223,7 +248,8 @@ def comparison_markdown(rows: Sequence[AccuracyDifference], name_a: str = "A", n
     ]
     for r in rows:
         lines.append(
-            f"| {r.split} | {r.count} | {_points(r.accuracy_a)} | {_points(r.accuracy_b)} | {_points(r.difference, True)} "
+            f"| {r.split} | {r.count} | {_points(r.accuracy_a)} | {_points(r.accuracy_b)} | "
+            f"{_points(r.difference, True)} "
             f"| {r.interval() or '-'} |"
         )
     return "\n".join(lines) + "\n"

@@ -53,10 +53,12 @@ COCO_CLASSES: dict[str, tuple[str, ...]] = {
 DETECTORS = {
     "fasterrcnn_resnet50_fpn_v2": ("fasterrcnn_resnet50_fpn_v2", "FasterRCNN_ResNet50_FPN_V2_Weights"),
     "fasterrcnn_mobilenet_v3_large_fpn": (
-        "fasterrcnn_mobilenet_v3_large_fpn", "FasterRCNN_MobileNet_V3_Large_FPN_Weights",
+        "fasterrcnn_mobilenet_v3_large_fpn",
+        "FasterRCNN_MobileNet_V3_Large_FPN_Weights",
     ),
     "fasterrcnn_mobilenet_v3_large_320_fpn": (
-        "fasterrcnn_mobilenet_v3_large_320_fpn", "FasterRCNN_MobileNet_V3_Large_320_FPN_Weights",
+        "fasterrcnn_mobilenet_v3_large_320_fpn",
+        "FasterRCNN_MobileNet_V3_Large_320_FPN_Weights",
     ),
 }
 
@@ -177,7 +179,9 @@ def detect_boxes(
     out_file = Path(out_file)
     settings = dict(
         detector=detector if isinstance(detector, str) else getattr(detector, "__name__", repr(detector)),
-        coco_classes=list(classes), min_score=float(min_score), max_objects=max_objects,
+        coco_classes=list(classes),
+        min_score=float(min_score),
+        max_objects=max_objects,
     )
     todo = _images_to_do(out_file, files, settings)
     dev = resolve_device(device) if isinstance(device, str) else torch.device(device)
@@ -197,8 +201,12 @@ def detect_boxes(
     if unreadable and len(unreadable) == len(files):
         raise EvalError(f"none of the {len(files)} input files is a readable image (first: {unreadable[0]})")
     if unreadable:
-        log.warning("%d of the %d files are not readable images and have no boxes: %s", len(unreadable), len(files),
-                    ", ".join(map(str, unreadable[:5])) + (" ..." if len(unreadable) > 5 else ""))
+        log.warning(
+            "%d of the %d files are not readable images and have no boxes: %s",
+            len(unreadable),
+            len(files),
+            ", ".join(map(str, unreadable[:5])) + (" ..." if len(unreadable) > 5 else ""),
+        )
     return read_boxes(out_file) if out_file.is_file() and out_file.stat().st_size > 0 else {}
 
 
@@ -217,8 +225,13 @@ def _images_to_do(out_file: Path, files: Sequence[Path], settings: dict) -> list
     listed = set(read_boxes(out_file)) if out_file.is_file() and out_file.stat().st_size > 0 else set()
     todo = [path for path in files if str(path.resolve()) not in listed]
     if len(todo) < len(files):
-        log.info("%s lists %d of these %d images already; detecting in the other %d", out_file, len(files) - len(todo),
-                 len(files), len(todo))
+        log.info(
+            "%s lists %d of these %d images already; detecting in the other %d",
+            out_file,
+            len(files) - len(todo),
+            len(files),
+            len(todo),
+        )
     return todo
 
 
@@ -248,7 +261,13 @@ def _detect_batch(
             # relative to the boxes file's folder, as read_boxes takes it: the two can move together
             name = os.path.relpath(path.resolve(), out_file.parent.resolve())
             found = keep(output)
-            rows.append(dict(file=name, boxes=[f[0] for f in found], scores=[f[1] for f in found],
-                             labels=[names[f[2]] for f in found]))
+            rows.append(
+                dict(
+                    file=name,
+                    boxes=[f[0] for f in found],
+                    scores=[f[1] for f in found],
+                    labels=[names[f[2]] for f in found],
+                )
+            )
         append_rows(out_file, rows)
     return unreadable

@@ -38,8 +38,8 @@ from typing import Sequence
 import torch
 
 from .metrics import pose_errors
-from .occluders import occluder_counts
 from .nemo import build_solver, gt_subtype, pose_settings_json
+from .occluders import occluder_counts
 from .reports import write_reports
 from .store import EvalError, PredictionFolder, PredictionLoop, Shard, open_splits
 
@@ -193,7 +193,9 @@ def _solve_batch(batch: dict, todo: dict[str, list[int]], *, trained, solver, de
         part = {k: (v[sel] if isinstance(v, torch.Tensor) else [v[b] for b in keep]) for k, v in batch.items()}
         rows = _rows(part, result, dataset.split, mode, trained.category, gt_sub[sel])
         if wins_at_truth is not None:  # occluder localisation against the true masks (eval/occluders.py)
-            counts = occluder_counts(result.occluder, part["object_mask"], part["occluder_mask"], wins_at_truth[sel], stride)
+            counts = occluder_counts(
+                result.occluder, part["object_mask"], part["occluder_mask"], wins_at_truth[sel], stride
+            )
             for row, count, has in zip(rows, counts, occluded[sel].tolist()):
                 if has:
                     row.update(count)
@@ -227,8 +229,12 @@ def _rows(batch: dict, result, split: str, mode: str, category: str, gt_sub: tor
         error = float(errors[b])
         row = dict(id=batch["id"][b], category=category, split=split, level=int(batch["level"][b]), mode=mode, **rec)
         row.update(
-            gt_azimuth=float(gt[0][b]), gt_elevation=float(gt[1][b]), gt_theta=float(gt[2][b]),
-            gt_distance=float(batch["distance"][b]), gt_subtype=int(gt_sub[b]), error=error,
+            gt_azimuth=float(gt[0][b]),
+            gt_elevation=float(gt[1][b]),
+            gt_theta=float(gt[2][b]),
+            gt_distance=float(batch["distance"][b]),
+            gt_subtype=int(gt_sub[b]),
+            error=error,
             error_deg=math.degrees(error),
         )
         rows.append(row)

@@ -40,7 +40,9 @@ OCCLUDER_COLOURS = {"background": (0.98, 0.85, 0.15), "visible": (0.15, 0.7, 0.2
 _LANDSCAPE_COLOURS = {"azimuth": "tab:blue", "elevation": "tab:orange", "theta": "tab:green"}
 
 
-def mesh_overlay(image: np.ndarray, mesh, camera: PascalCamera, colour=(0.2, 0.55, 1.0), alpha: float = 0.55) -> np.ndarray:
+def mesh_overlay(
+    image: np.ndarray, mesh, camera: PascalCamera, colour=(0.2, 0.55, 1.0), alpha: float = 0.55
+) -> np.ndarray:
     """The mesh at ``camera`` (one pose, in the image's pixels) blended over ``image``.
 
     Args:
@@ -75,7 +77,14 @@ def mesh_overlay(image: np.ndarray, mesh, camera: PascalCamera, colour=(0.2, 0.5
 
 
 #: Colours of the objects of one photo in :func:`photo_overlay`, in turn.
-OBJECT_COLOURS = ((0.2, 0.55, 1.0), (1.0, 0.45, 0.1), (0.3, 0.8, 0.3), (0.9, 0.2, 0.7), (0.95, 0.85, 0.1), (0.1, 0.8, 0.85))
+OBJECT_COLOURS = (
+    (0.2, 0.55, 1.0),
+    (1.0, 0.45, 0.1),
+    (0.3, 0.8, 0.3),
+    (0.9, 0.2, 0.7),
+    (0.95, 0.85, 0.1),
+    (0.1, 0.8, 0.85),
+)
 
 
 def photo_overlay(photo: np.ndarray, objects, max_side: int = 1280) -> np.ndarray:
@@ -100,8 +109,15 @@ def photo_overlay(photo: np.ndarray, objects, max_side: int = 1280) -> np.ndarra
     for k, (mesh, camera, box) in enumerate(objects):
         colour = OBJECT_COLOURS[k % len(OBJECT_COLOURS)]
         camera = camera.to("cpu", torch.float64)
-        scaled = PascalCamera(camera.azimuth, camera.elevation, camera.theta, camera.distance,
-                              camera.principal * torch.tensor([sx, sy], dtype=torch.float64), camera.focal, camera.viewport * sx)
+        scaled = PascalCamera(
+            camera.azimuth,
+            camera.elevation,
+            camera.theta,
+            camera.distance,
+            camera.principal * torch.tensor([sx, sy], dtype=torch.float64),
+            camera.focal,
+            camera.viewport * sx,
+        )
         out = mesh_overlay(out, mesh, scaled, colour=colour)
         if box is not None:
             x1, y1, x2, y2 = (int(round(v)) for v in (box[0] * sx, box[1] * sy, box[2] * sx, box[3] * sy))
@@ -140,7 +156,9 @@ def occluder_image(silhouette, occluder, size: tuple[int, int] | None = None) ->
     return out
 
 
-def loss_landscapes(solver, features, camera: PascalCamera, subtype: int = 0, *, stride: float = 8.0, step_deg: float = 5.0):
+def loss_landscapes(
+    solver, features, camera: PascalCamera, subtype: int = 0, *, stride: float = 8.0, step_deg: float = 5.0
+):
     """The loss along each angle around a pose (the paper sweeps around the ground truth).
 
     Args:
@@ -156,7 +174,9 @@ def loss_landscapes(solver, features, camera: PascalCamera, subtype: int = 0, *,
     for name, span in spans.items():
         offsets = np.arange(-span, span + 1e-9, step_deg)
         K = offsets.shape[0]
-        values = {k: getattr(camera, k).reshape(1).expand(K).clone() for k in ("azimuth", "elevation", "theta", "distance")}
+        values = {
+            k: getattr(camera, k).reshape(1).expand(K).clone() for k in ("azimuth", "elevation", "theta", "distance")
+        }
         values[name] = values[name] + torch.as_tensor(np.radians(offsets))
         sweep = PascalCamera(
             **values,
@@ -187,7 +207,9 @@ def figure_panels(image, overlay, occluder_rgb, landscapes=None, predicted_offse
 
     H, W = image.shape[:2]
     fig, axes = plt.subplots(2, 2, figsize=(10, 10 * H / W * 0.55 + 3.5))
-    for ax, picture, label in zip(axes.flat[:3], (image, overlay, occluder_rgb), ("input", "prediction", "occluder localisation")):
+    for ax, picture, label in zip(
+        axes.flat[:3], (image, overlay, occluder_rgb), ("input", "prediction", "occluder localisation")
+    ):
         ax.imshow(np.clip(picture, 0, 1))
         ax.set_title(label)
         ax.axis("off")
@@ -214,11 +236,11 @@ def figure_panels(image, overlay, occluder_rgb, landscapes=None, predicted_offse
 
 def save_png(path, rgb: np.ndarray) -> Path:
     """Write a (H, W, 3) float RGB array in [0, 1] as PNG (atomically)."""
+    import io
+
     from PIL import Image
 
     from ..data.format import atomic_write_bytes
-
-    import io
 
     buf = io.BytesIO()
     Image.fromarray(np.clip(np.asarray(rgb) * 255.0 + 0.5, 0, 255).astype(np.uint8)).save(buf, format="PNG")
@@ -228,7 +250,9 @@ def save_png(path, rgb: np.ndarray) -> Path:
     return path
 
 
-def save_panels(out_dir, stem: str, image, overlay, occluder_rgb, landscapes=None, predicted_offsets=None, title="") -> list[Path]:
+def save_panels(
+    out_dir, stem: str, image, overlay, occluder_rgb, landscapes=None, predicted_offsets=None, title=""
+) -> list[Path]:
     """Write ``<stem>.png`` (the 2 x 2 figure) and the panels ``<stem>_input.png``,
     ``<stem>_mesh.png``, ``<stem>_occluder.png``; returns the paths."""
     import io

@@ -265,8 +265,13 @@ def image_files(inputs) -> list[Path]:
             found = [q for q in entries if q.suffix.lower() in IMAGE_SUFFIXES]
             others = [q.name for q in entries if q.suffix.lower() not in IMAGE_SUFFIXES and not q.name.startswith(".")]
             if others:  # name them: a photo saved as .jfif or .heic would otherwise vanish unnoticed
-                log.info("%s: left out %d files without an image suffix (%s): %s", p, len(others),
-                         " ".join(IMAGE_SUFFIXES), ", ".join(others[:5]) + (" ..." if len(others) > 5 else ""))
+                log.info(
+                    "%s: left out %d files without an image suffix (%s): %s",
+                    p,
+                    len(others),
+                    " ".join(IMAGE_SUFFIXES),
+                    ", ".join(others[:5]) + (" ..." if len(others) > 5 else ""),
+                )
         elif p.is_file():
             found = [p]
         else:
@@ -396,16 +401,18 @@ def _solve_rgb(trained, solver, rgb: list, framing: Framing, device, boxes=None)
     rows = []
     for (scale, (x0, y0)), rec, box in zip(frames, result.records(), boxes):
         px, py = rec["principal"]
-        rows.append(dict(
-            **rec,
-            azimuth_deg=math.degrees(rec["azimuth"]),
-            elevation_deg=math.degrees(rec["elevation"]),
-            theta_deg=math.degrees(rec["theta"]),
-            centre=[(px - x0) / scale, (py - y0) / scale],
-            focal=framing.focal,
-            viewport=framing.viewport,
-            box=list(box) if box is not None else None,
-        ))
+        rows.append(
+            dict(
+                **rec,
+                azimuth_deg=math.degrees(rec["azimuth"]),
+                elevation_deg=math.degrees(rec["elevation"]),
+                theta_deg=math.degrees(rec["theta"]),
+                centre=[(px - x0) / scale, (py - y0) / scale],
+                focal=framing.focal,
+                viewport=framing.viewport,
+                box=list(box) if box is not None else None,
+            )
+        )
     return rows, crops, result
 
 
@@ -585,8 +592,14 @@ def _detect(files: Sequence[Path], out_dir: Path, trained, device, coco_classes,
     from .detect import detect_boxes
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    return detect_boxes(files, out_dir / "detections.jsonl", trained.category, coco_classes=coco_classes, device=device,
-                        progress=progress)
+    return detect_boxes(
+        files,
+        out_dir / "detections.jsonl",
+        trained.category,
+        coco_classes=coco_classes,
+        device=device,
+        progress=progress,
+    )
 
 
 def _boxes_by_file(boxes) -> dict[str, list[tuple[float, float, float, float]]]:
@@ -597,8 +610,10 @@ def _boxes_by_file(boxes) -> dict[str, list[tuple[float, float, float, float]]]:
     by_file = {}
     for f, b in boxes.items():
         if _key(f) in by_file:
-            raise EvalError(f"boxes: {str(f)!r} names a file given already under another name; give each file once, "
-                            "with a list of its boxes")
+            raise EvalError(
+                f"boxes: {str(f)!r} names a file given already under another name; give each file once, "
+                "with a list of its boxes"
+            )
         by_file[_key(f)] = _boxes_of(b, f"boxes[{str(f)!r}]")
     return by_file
 
@@ -616,8 +631,12 @@ def _report_boxes(boxes: dict | None, files: Sequence[Path]) -> None:
             f"first input: {_key(files[0])}); a relative path in a boxes file is taken from that file's folder"
         )
     if unmatched:
-        log.warning("%d of the %d files that have boxes are not among the inputs (first: %s)", len(unmatched),
-                    len(boxes), unmatched[0])
+        log.warning(
+            "%d of the %d files that have boxes are not among the inputs (first: %s)",
+            len(unmatched),
+            len(boxes),
+            unmatched[0],
+        )
     without = sum(_key(path) not in boxes for path in files)
     if without:
         log.info("%d of the %d images have no box: they are fitted into the crop whole", without, len(files))
@@ -632,9 +651,15 @@ def _check_infer_settings(out_dir: Path, trained, solver, framing: Framing, over
     from ..engine.checkpoint import weights_sha256
 
     settings = dict(
-        checkpoint=str(trained.path), checkpoint_step=trained.step, category=trained.category,
-        mesh_type=trained.mesh_type, pose=pose_settings_json(solver), clutter_centers=solver.config.clutter_centers,
-        focal=framing.focal, viewport=framing.viewport, overlays=overlays,
+        checkpoint=str(trained.path),
+        checkpoint_step=trained.step,
+        category=trained.category,
+        mesh_type=trained.mesh_type,
+        pose=pose_settings_json(solver),
+        clutter_centers=solver.config.clutter_centers,
+        focal=framing.focal,
+        viewport=framing.viewport,
+        overlays=overlays,
         # a retrained run at the same step differs
         weights_sha256=weights_sha256(trained.extractor, trained.mesh_model),
     )
@@ -683,8 +708,14 @@ class _ResumePlan:
                 )
         plan.todo = [(path, obj, box) for path, obj, box in items if (_key(path), obj) not in done]
         if len(plan.todo) < len(items):
-            log.info("%s holds the poses of %d of these %d %s already; solving the other %d", poses_file,
-                     len(items) - len(plan.todo), len(items), "objects" if several else "images", len(plan.todo))
+            log.info(
+                "%s holds the poses of %d of these %d %s already; solving the other %d",
+                poses_file,
+                len(items) - len(plan.todo),
+                len(items),
+                "objects" if several else "images",
+                len(plan.todo),
+            )
         return plan
 
     def label(self, path: Path, obj: int) -> str:
@@ -699,16 +730,25 @@ class _ResumePlan:
             what = "readable images" + (" (or their box misses them)" if boxed else "")
             noun = "objects" if self.several or len(self.items) != len(files) else "files"
             if len(missing) == len(self.items):
-                raise EvalError(f"none of the {len(self.items)} input {noun} got a pose: they are not {what} (first: "
-                                f"{self.label(*missing[0])})")
+                raise EvalError(
+                    f"none of the {len(self.items)} input {noun} got a pose: they are not {what} (first: "
+                    f"{self.label(*missing[0])})"
+                )
             listed = ", ".join(self.label(*m) for m in missing[:5])
             listed += f" and {len(missing) - 5} more" if len(missing) > 5 else ""
-            log.warning("%d of the %d %s are not %s and have no pose: %s", len(missing), len(self.items), noun, what,
-                        listed)
+            log.warning(
+                "%d of the %d %s are not %s and have no pose: %s", len(missing), len(self.items), noun, what, listed
+            )
         keys = [(_key(path), obj) for path, obj, _ in self.items if (_key(path), obj) in self.done]
         by_object = len(self.items) != len(files) or any(obj for _, obj, _ in self.items)
-        return InferRows([self.done[k] for k in keys], earlier=[k in self.earlier for k in keys],
-                         objects=len(self.items), files=len(files), by_object=by_object, boxed=boxed)
+        return InferRows(
+            [self.done[k] for k in keys],
+            earlier=[k in self.earlier for k in keys],
+            objects=len(self.items),
+            files=len(files),
+            by_object=by_object,
+            boxed=boxed,
+        )
 
 
 class _OverlayNames:
@@ -802,13 +842,19 @@ class _PhotoRun:
         solved, crops, result = _solve_rgb(self.trained, self.solver, rgb, self.framing, self.device, boxes)
         rows = []
         for b, ((path, obj, _), rec) in enumerate(zip(part, solved)):
-            row = dict(file=str(path), object=obj, **rec, overlay=names.crop[path, obj] if self.overlays else None,
-                       photo_overlay=names.photo.get(_key(path)) if self.overlays and rec["box"] is not None else None)
+            row = dict(
+                file=str(path),
+                object=obj,
+                **rec,
+                overlay=names.crop[path, obj] if self.overlays else None,
+                photo_overlay=names.photo.get(_key(path)) if self.overlays and rec["box"] is not None else None,
+            )
             if self.overlays:
                 mesh = self.trained.meshes[rec["subtype"]]
                 overlay = mesh_overlay(crops[b], mesh, row_camera(rec, self.framing.focal, self.framing.viewport))
-                occ = occluder_image(result.silhouette[b].numpy(), result.occluder[b].numpy(),
-                                     tuple(self.trained.crop_size))
+                occ = occluder_image(
+                    result.silhouette[b].numpy(), result.occluder[b].numpy(), tuple(self.trained.crop_size)
+                )
                 save_png(self.out_dir / names.crop[path, obj], np.concatenate([overlay, occ], axis=1))
             rows.append(row)
         return rows

@@ -75,7 +75,9 @@ class PoseMetrics:
         ``occluder`` object."""
         fields = ("count", "acc_pi_6", "acc_pi_18", "median_error_deg")
         if not isinstance(values, Mapping) or not set(fields) <= set(values) <= {*fields, "occluder"}:
-            raise ValueError(f"{where}: expected an object with the fields {', '.join(fields)} (and 'occluder'); got {values!r}")
+            raise ValueError(
+                f"{where}: expected an object with the fields {', '.join(fields)} (and 'occluder'); got {values!r}"
+            )
         numbers = {}
         for name in fields:
             value = values[name]
@@ -86,12 +88,20 @@ class PoseMetrics:
             numbers[name] = value
         occluder = values.get("occluder")
         if occluder is not None and not (
-            isinstance(occluder, Mapping) and set(occluder) == set(OCCLUDER_FIELDS)
+            isinstance(occluder, Mapping)
+            and set(occluder) == set(OCCLUDER_FIELDS)
             and all(v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)) for v in occluder.values())
         ):
-            raise ValueError(f"{where}: field 'occluder': expected an object of {', '.join(OCCLUDER_FIELDS)}; got {occluder!r}")
-        return cls(int(numbers["count"]), float(numbers["acc_pi_6"]), float(numbers["acc_pi_18"]),
-                   float(numbers["median_error_deg"]), dict(occluder) if occluder is not None else None)
+            raise ValueError(
+                f"{where}: field 'occluder': expected an object of {', '.join(OCCLUDER_FIELDS)}; got {occluder!r}"
+            )
+        return cls(
+            int(numbers["count"]),
+            float(numbers["acc_pi_6"]),
+            float(numbers["acc_pi_18"]),
+            float(numbers["median_error_deg"]),
+            dict(occluder) if occluder is not None else None,
+        )
 
 
 def pose_errors(pred, gt) -> torch.Tensor:
@@ -174,14 +184,20 @@ def _cell(value: float, percent: bool) -> str:
     return f"{100 * value:.1f}" if percent else f"{value:.1f}"
 
 
-def table1_markdown(models: Mapping[str, Mapping[str, PoseMetrics]], levels: Sequence[str] = ("L0", "L1", "L2", "L3")) -> str:
+def table1_markdown(
+    models: Mapping[str, Mapping[str, PoseMetrics]], levels: Sequence[str] = ("L0", "L1", "L2", "L3")
+) -> str:
     """The paper's Table 1: one row per model, Acc pi/6 | Acc pi/18 | MedErr per level.
 
     Args:
         models: model name -> ``{split: PoseMetrics}`` (usually the class means); the
             level columns read the splits of :data:`LEVEL_SPLITS`. Missing cells print "-".
     """
-    metric_cols = (("Acc pi/6 ↑", "acc_pi_6", True), ("Acc pi/18 ↑", "acc_pi_18", True), ("MedErr ↓", "median_error_deg", False))
+    metric_cols = (
+        ("Acc pi/6 ↑", "acc_pi_6", True),
+        ("Acc pi/18 ↑", "acc_pi_18", True),
+        ("MedErr ↓", "median_error_deg", False),
+    )
     header = ["Model"] + [f"{title} {lv}" for title, _, _ in metric_cols for lv in levels]
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] + [":---:"] * (len(header) - 1)) + "|"]
     for name, by_split in models.items():
@@ -194,16 +210,26 @@ def table1_markdown(models: Mapping[str, Mapping[str, PoseMetrics]], levels: Seq
     return "\n".join(lines) + "\n"
 
 
-def occluder_table_markdown(models: Mapping[str, Mapping[str, PoseMetrics]], levels: Sequence[str] = ("L1", "L2", "L3")) -> str:
+def occluder_table_markdown(
+    models: Mapping[str, Mapping[str, PoseMetrics]], levels: Sequence[str] = ("L1", "L2", "L3")
+) -> str:
     """Occluder localisation per model and occluded level: IoU, precision and recall of the
     predicted occluder map with the truly occluded part of the object, and the share of
     that part where the clutter model wins at the true pose (percent); "" when no model
     has the figures (e.g. only baselines, or no occluded split)."""
-    rows = {name: by for name, by in models.items()
-            if any((m := by.get(LEVEL_SPLITS.get(lv, lv))) is not None and m.occluder for lv in levels)}
+    rows = {
+        name: by
+        for name, by in models.items()
+        if any((m := by.get(LEVEL_SPLITS.get(lv, lv))) is not None and m.occluder for lv in levels)
+    }
     if not rows:
         return ""
-    cols = (("IoU", "iou"), ("precision", "precision"), ("recall", "recall"), ("clutter wins at true pose", "clutter_wins_gt"))
+    cols = (
+        ("IoU", "iou"),
+        ("precision", "precision"),
+        ("recall", "recall"),
+        ("clutter wins at true pose", "clutter_wins_gt"),
+    )
     header = ["Model"] + [f"{title} {lv}" for title, _ in cols for lv in levels]
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] + [":---:"] * (len(header) - 1)) + "|"]
     for name, by_split in rows.items():
@@ -216,10 +242,16 @@ def occluder_table_markdown(models: Mapping[str, Mapping[str, PoseMetrics]], lev
     return "\n".join(lines) + "\n"
 
 
-def levels_with_data(models: Mapping[str, Mapping[str, PoseMetrics]], levels: Sequence[str] = tuple(LEVEL_SPLITS)) -> tuple[str, ...]:
+def levels_with_data(
+    models: Mapping[str, Mapping[str, PoseMetrics]], levels: Sequence[str] = tuple(LEVEL_SPLITS)
+) -> tuple[str, ...]:
     """The ``levels`` that some model has images of (all of them when none has): an
     ObjectNet3D table has no occluded levels to show."""
-    present = tuple(lv for lv in levels if any((m := by.get(LEVEL_SPLITS.get(lv, lv))) is not None and m.count for by in models.values()))
+    present = tuple(
+        lv
+        for lv in levels
+        if any((m := by.get(LEVEL_SPLITS.get(lv, lv))) is not None and m.count for by in models.values())
+    )
     return present or tuple(levels)
 
 
@@ -233,7 +265,13 @@ def category_columns_markdown(models: Mapping[str, Mapping[str, PoseMetrics]], m
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] + [":---:"] * (len(header) - 1)) + "|"]
     for name, by in models.items():
         cells = [by.get(c) for c in cats] + [by.get("mean")]
-        lines.append("| " + " | ".join([name] + [_cell(getattr(m, metric), percent) if m is not None and m.count else "-" for m in cells]) + " |")
+        lines.append(
+            "| "
+            + " | ".join(
+                [name] + [_cell(getattr(m, metric), percent) if m is not None and m.count else "-" for m in cells]
+            )
+            + " |"
+        )
     return "\n".join(lines) + "\n"
 
 

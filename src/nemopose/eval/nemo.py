@@ -36,15 +36,16 @@ def build_solver(trained, pose_config, device):
     with the settings ``pose_config`` (:class:`~nemopose.pose.PoseConfig`; its
     ``clutter_centers`` clutter vectors from the model's clutter bank, or from each
     subtype's own where the model keeps one per subtype)."""
-    from ..pose import PoseSolver
-
     from ..model.feature_bank import clutter_centers
+    from ..pose import PoseSolver
 
     bank = trained.mesh_model
     banks = [bank.vertex_bank(s) for s in range(bank.num_subtypes)]
     clutter = None
     if pose_config.clutter and getattr(trained, "clutter_by_subtype", None) is not None:  # one clutter model per mesh
-        clutter = torch.stack([clutter_centers(rows, pose_config.clutter_centers) for rows in trained.clutter_by_subtype])
+        clutter = torch.stack(
+            [clutter_centers(rows, pose_config.clutter_centers) for rows in trained.clutter_by_subtype]
+        )
     elif pose_config.clutter:
         clutter = bank.clutter_centers(pose_config.clutter_centers)
     return PoseSolver(trained.meshes, banks, clutter, pose_config, category=trained.category, device=device)
@@ -71,8 +72,13 @@ def row_camera(row: dict, focal, viewport) -> PascalCamera:
     ``principal``) with the intrinsics ``focal`` and ``viewport``: batch 1, float64."""
     f64 = lambda v: torch.tensor([float(v)], dtype=torch.float64)  # noqa: E731
     return PascalCamera(
-        f64(row["azimuth"]), f64(row["elevation"]), f64(row["theta"]), f64(row["distance"]),
-        torch.tensor([row["principal"]], dtype=torch.float64), f64(focal), f64(viewport),
+        f64(row["azimuth"]),
+        f64(row["elevation"]),
+        f64(row["theta"]),
+        f64(row["distance"]),
+        torch.tensor([row["principal"]], dtype=torch.float64),
+        f64(focal),
+        f64(viewport),
     )
 
 

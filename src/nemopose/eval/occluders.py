@@ -85,7 +85,11 @@ def pooled_occluder_metrics(rows) -> dict | None:
     occluded region; None when no row does (an unoccluded split, a model without an
     occluder map). A ratio whose denominator is 0 is None (e.g. precision when nothing
     was predicted occluded)."""
-    rows = [r for r in rows if all(isinstance(r.get(k), int) for k in OCCLUDER_COUNT_FIELDS[:3]) and r["occluder_true_px"] > 0]
+    rows = [
+        r
+        for r in rows
+        if all(isinstance(r.get(k), int) for k in OCCLUDER_COUNT_FIELDS[:3]) and r["occluder_true_px"] > 0
+    ]
     if not rows:
         return None
     pred = sum(r["occluder_pred_px"] for r in rows)
@@ -98,6 +102,8 @@ def pooled_occluder_metrics(rows) -> dict | None:
         "iou": ratio(hit, union),
         "precision": ratio(hit, pred),
         "recall": ratio(hit, true),
-        "clutter_wins_gt": ratio(sum(r["occluder_gt_clutter_px"] for r in gt_rows), sum(r["occluder_true_px"] for r in gt_rows)),
+        "clutter_wins_gt": ratio(
+            sum(r["occluder_gt_clutter_px"] for r in gt_rows), sum(r["occluder_true_px"] for r in gt_rows)
+        ),
         "images": len(rows),
     }

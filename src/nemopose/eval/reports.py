@@ -82,17 +82,21 @@ def write_reports(out_dir, model_name: str | None = None) -> tuple[Path, Path]:
     as_json = {m: {s: {c: v.to_json() for c, v in cats.items()} for s, cats in by.items()} for m, by in metrics.items()}
     metrics_file = out_dir / "metrics.json"
     atomic_write_text(metrics_file, json.dumps(as_json, indent=2, sort_keys=True) + "\n")
-    parts = ["# Pose estimation results\n",
-             "Class means (weighted by image count); accuracies in percent, MedErr in degrees.\n"]
+    parts = [
+        "# Pose estimation results\n",
+        "Class means (weighted by image count); accuracies in percent, MedErr in degrees.\n",
+    ]
     means = {m: {s: cats["mean"] for s, cats in by.items()} for m, by in metrics.items()}
     parts.append(table1_markdown(means, levels=levels_with_data(means)))
     parts += _occluder_section(means)
     partial = _partial_rows(metrics)
     if partial:  # a class mean over fewer categories is not comparable with the others
-        log.warning("%s: some rows average fewer categories than the folder holds: %s", out_dir / "table.md",
-                    "; ".join(partial))
-        parts.append("\nThese cells average fewer categories than the folder holds:\n\n"
-                     + "".join(f"- {p}\n" for p in partial))
+        log.warning(
+            "%s: some rows average fewer categories than the folder holds: %s", out_dir / "table.md", "; ".join(partial)
+        )
+        parts.append(
+            "\nThese cells average fewer categories than the folder holds:\n\n" + "".join(f"- {p}\n" for p in partial)
+        )
     for model, by_split in metrics.items():
         for split, cats in by_split.items():
             parts.append(f"\n## {model}, {split}\n")
@@ -141,13 +145,16 @@ def combined_tables(folders: Sequence, *, by_category: str | None = None) -> str
     if not models:
         raise EvalError(f"{', '.join(map(str, folders))}: the metrics files hold no model")
     means = {m: {s: cats["mean"] for s, cats in by.items() if "mean" in cats} for m, by in models.items()}
-    parts = ["Class means (weighted by image count); accuracies in percent, MedErr in degrees.\n",
-             table1_markdown(means, levels=levels_with_data(means))]
+    parts = [
+        "Class means (weighted by image count); accuracies in percent, MedErr in degrees.\n",
+        table1_markdown(means, levels=levels_with_data(means)),
+    ]
     parts += _occluder_section(means)
     partial = _partial_rows(models)
     if partial:
-        parts.append("\nThese cells average fewer categories than the tables hold:\n\n"
-                     + "".join(f"- {p}\n" for p in partial))
+        parts.append(
+            "\nThese cells average fewer categories than the tables hold:\n\n" + "".join(f"- {p}\n" for p in partial)
+        )
     if by_category is not None:
         if by_category not in ("acc_pi_6", "acc_pi_18", "median_error_deg"):
             raise EvalError(f"by_category must be acc_pi_6, acc_pi_18 or median_error_deg; got {by_category!r}")
@@ -163,8 +170,11 @@ def _occluder_section(means: dict) -> list[str]:
     table = occluder_table_markdown(means)
     if not table:
         return []
-    return ["\nOccluder localisation (percent; pixels of the predicted occluder map against the truly occluded part "
-            "of the object, pooled over the images; the last: where the clutter model wins at the true pose):\n", table]
+    return [
+        "\nOccluder localisation (percent; pixels of the predicted occluder map against the truly occluded part "
+        "of the object, pooled over the images; the last: where the clutter model wins at the true pose):\n",
+        table,
+    ]
 
 
 def _distinguishing_labels(folders: Sequence[Path]) -> dict[Path, str]:

@@ -129,8 +129,10 @@ def check_settings_file(
                 f"{path}: this folder holds predictions of another kind of model ({kind(old)}, not {kind(settings)}); "
                 "use another --out"
             )
-        changed = first_difference({k: v for k, v in old.items() if k not in cosmetic},
-                                    {k: v for k, v in settings.items() if k not in cosmetic})
+        changed = first_difference(
+            {k: v for k, v in old.items() if k not in cosmetic},
+            {k: v for k, v in settings.items() if k not in cosmetic},
+        )
         if changed:
             name, there, now = changed
             raise EvalError(
@@ -176,7 +178,13 @@ def prediction_files(folder) -> list[PredictionFile]:
 # What may differ between the categories of one folder: their own checkpoints (and, for the
 # specific baseline, crop layouts) and where each was evaluated; all else is one model's setting.
 _PER_CATEGORY_SETTINGS = (
-    "checkpoint", "checkpoint_step", "weights_sha256", "layout", "device", "pose.device", "pose.backend",
+    "checkpoint",
+    "checkpoint_step",
+    "weights_sha256",
+    "layout",
+    "device",
+    "pose.device",
+    "pose.backend",
 )
 
 
@@ -302,9 +310,14 @@ class PredictionFolder:
                     "use another --out for these settings"
                 )
             if theirs.get("model") != settings.get("model"):
-                log.warning("%s: this folder's %s predictions are named %r, these of %s %r: the tables give them "
-                            "separate rows", path, folder.name, theirs.get("model"), self.category,
-                            settings.get("model"))
+                log.warning(
+                    "%s: this folder's %s predictions are named %r, these of %s %r: the tables give them separate rows",
+                    path,
+                    folder.name,
+                    theirs.get("model"),
+                    self.category,
+                    settings.get("model"),
+                )
 
     def check_data(self, datasets: Sequence, *, in_use: bool | None = None) -> None:
         """Refuse to mix predictions made on different data in one folder.
@@ -326,8 +339,11 @@ class PredictionFolder:
                 same_file = before.get("records") == entry["records"]
                 raise EvalError(
                     f"{path}: the {dataset.split!r} predictions in this folder were made from "
-                    + (f"another version of {dataset.records_file} (it changed since: its sha256 differs)" if same_file
-                       else f"other records ({before.get('records')}) than {dataset.records_file}")
+                    + (
+                        f"another version of {dataset.records_file} (it changed since: its sha256 differs)"
+                        if same_file
+                        else f"other records ({before.get('records')}) than {dataset.records_file}"
+                    )
                     + "; use another --out"
                 )
             merged[dataset.split] = entry
@@ -364,8 +380,12 @@ def open_splits(data_root, category: str, splits: Sequence[str], crop_size, trai
                 f"was trained on {crop_size[0]}x{crop_size[1]} crops{trained_on}"
             )
         if len(dataset) == 0:  # its table cells stay "-"
-            log.warning("%s holds no records: split %s of %s has nothing to evaluate (see the preparation's summary)",
-                        dataset.records_file, split, category)
+            log.warning(
+                "%s holds no records: split %s of %s has nothing to evaluate (see the preparation's summary)",
+                dataset.records_file,
+                split,
+                category,
+            )
         datasets.append(dataset)
     return datasets
 
@@ -478,15 +498,23 @@ class PredictionLoop:
         from ..data import collate
 
         loader = DataLoader(
-            Subset(dataset, todo), batch_size=self.batch_size, shuffle=False, num_workers=self.num_workers,
-            collate_fn=collate, pin_memory=self.pin_memory,
+            Subset(dataset, todo),
+            batch_size=self.batch_size,
+            shuffle=False,
+            num_workers=self.num_workers,
+            collate_fn=collate,
+            pin_memory=self.pin_memory,
         )
         bar = None
         if self.progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=len(todo), desc=f"{self.folder.category} {dataset.split}", unit="img",
-                       disable=self.shard.rank != 0)
+            bar = tqdm(
+                total=len(todo),
+                desc=f"{self.folder.category} {dataset.split}",
+                unit="img",
+                disable=self.shard.rank != 0,
+            )
         for batch in loader:
             wanted = {mode: [b for b, rid in enumerate(batch["id"]) if rid not in ids] for mode, ids in done.items()}
             for mode, rows in predict(batch, {mode: positions for mode, positions in wanted.items() if positions}):

@@ -78,7 +78,10 @@ def visualize(
         where = str(dataset.records_file)
         gt_sub = int(gt_subtype(torch.tensor([sample["cad_index"]]), trained.mesh_type, len(trained.meshes), where)[0])
         result = solver.solve(
-            features, sample["principal"], sample["focal"], sample["viewport"],
+            features,
+            sample["principal"],
+            sample["focal"],
+            sample["viewport"],
             subtype=torch.tensor([gt_sub]) if subtype == "given" else None,
         )
         pred = result.records()[0]

@@ -234,7 +234,13 @@ class PascalCamera:
         if points_obj.dim() == 2:
             points_obj = points_obj[None]
         return _ProjectToPixels.apply(
-            points_obj, self.azimuth, self.elevation, self.theta, self.distance, self.focal_pixels, self.principal,
+            points_obj,
+            self.azimuth,
+            self.elevation,
+            self.theta,
+            self.distance,
+            self.focal_pixels,
+            self.principal,
             float(min_depth),
         )
 

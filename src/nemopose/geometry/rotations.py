@@ -142,7 +142,9 @@ def rotation_to_pose(R: torch.Tensor, gimbal_eps: float | None = None):
     azimuth = torch.where(locked, azimuth_locked, azimuth_regular)
     theta = torch.where(locked, torch.zeros_like(theta_regular), theta_regular)
     elevation = torch.where(
-        locked, torch.where(top, torch.full_like(elevation, math.pi / 2), torch.full_like(elevation, -math.pi / 2)), elevation
+        locked,
+        torch.where(top, torch.full_like(elevation, math.pi / 2), torch.full_like(elevation, -math.pi / 2)),
+        elevation,
     )
     return wrap_angle(azimuth), elevation, theta
 
@@ -174,15 +176,11 @@ def rotation_error(R_pred: torch.Tensor, R_gt: torch.Tensor) -> torch.Tensor:
         (...) radians in [0, pi].
     """
     if R_pred.shape[-2:] != (3, 3) or R_gt.shape[-2:] != (3, 3):
-        raise ValueError(
-            f"expected rotations of shape (..., 3, 3); got {tuple(R_pred.shape)} and {tuple(R_gt.shape)}"
-        )
+        raise ValueError(f"expected rotations of shape (..., 3, 3); got {tuple(R_pred.shape)} and {tuple(R_gt.shape)}")
     M = R_pred.transpose(-1, -2) @ R_gt
     trace = M[..., 0, 0] + M[..., 1, 1] + M[..., 2, 2]
     cos_angle = 0.5 * (trace - 1.0)
-    axis = torch.stack(
-        [M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], dim=-1
-    )
+    axis = torch.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], dim=-1)
     sq = (axis * axis).sum(-1)
     tiny = torch.finfo(sq.dtype).tiny
     sin_angle = 0.5 * torch.sqrt(torch.clamp(sq, min=tiny))

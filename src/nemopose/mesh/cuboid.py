@@ -255,7 +255,9 @@ def _cad_files(cad_dir: Path) -> list[tuple[int, Path]]:
         if match and int(match.group(1)) >= 1 and p.is_file():
             number = int(match.group(1))
             if number in found:
-                raise ValueError(f"{cad_dir}: subtype {number:02d} has two CAD files, {found[number].name} and {p.name}; keep one")
+                raise ValueError(
+                    f"{cad_dir}: subtype {number:02d} has two CAD files, {found[number].name} and {p.name}; keep one"
+                )
             found[number] = p
     return sorted(found.items())
 
@@ -283,7 +285,9 @@ def make_cuboids(
         raise ValueError(f"expected rule in {CUBOID_RULES}; got {rule!r}")
     cad_dir, out_dir = Path(cad_dir), Path(out_dir)
     if not cad_dir.is_dir():
-        raise ValueError(f"{cad_dir}: expected a CAD folder holding 01.off, 02.off, ... (or .obj); it is not a directory")
+        raise ValueError(
+            f"{cad_dir}: expected a CAD folder holding 01.off, 02.off, ... (or .obj); it is not a directory"
+        )
     files = _cad_files(cad_dir)
     if not files:
         raise ValueError(f"{cad_dir}: expected CAD files named 01.off, 02.off, ... (or 01.obj, ...); found none")
@@ -297,7 +301,8 @@ def make_cuboids(
     for box, what, _ in boxes:
         if not bool((box[1] > box[0]).all()):
             raise ValueError(
-                f"{what}: the box holding {coverage:g} of the vertices is flat ({box[0].tolist()} to {box[1].tolist()}); "
+                f"{what}: the box holding {coverage:g} of the vertices is flat ({box[0].tolist()} to "
+                f"{box[1].tolist()}); "
                 "a cuboid needs extent on every axis (a flat CAD model, or raise --coverage)"
             )
     if rule == "release":

@@ -180,7 +180,9 @@ def read_off(path, *, dtype: torch.dtype | None = None) -> Mesh:
     if n_vertices < 0 or n_faces < 0:
         raise MeshFormatError(path, f"expected non-negative counts; got {n_vertices} {n_faces}", number)
     if n_vertices == 0 or n_faces == 0:  # nothing to render: a NeMo mesh needs both
-        raise MeshFormatError(path, f"expected a mesh with vertices and faces; the counts are {n_vertices} {n_faces}", number)
+        raise MeshFormatError(
+            path, f"expected a mesh with vertices and faces; the counts are {n_vertices} {n_faces}", number
+        )
 
     vertices: list[tuple[float, float, float]] = []
     for k in range(n_vertices):
@@ -281,11 +283,11 @@ def read_obj(path, *, dtype: torch.dtype | None = None) -> Mesh:
     # Positive indices may in principle refer to vertices defined later; check at the end.
     for tri, number in zip(faces, face_lines):
         if max(tri) >= len(vertices):
-            raise MeshFormatError(
-                path, f"expected face indices in [1, {len(vertices)}]; got {max(tri) + 1}", number
-            )
+            raise MeshFormatError(path, f"expected face indices in [1, {len(vertices)}]; got {max(tri) + 1}", number)
     if not vertices or not faces:
-        raise MeshFormatError(path, f"expected a mesh with vertices and faces; found {len(vertices)} 'v' and {len(faces)} 'f' lines")
+        raise MeshFormatError(
+            path, f"expected a mesh with vertices and faces; found {len(vertices)} 'v' and {len(faces)} 'f' lines"
+        )
     return _to_mesh(vertices, faces, dtype)
 
 

@@ -106,8 +106,7 @@ def load_torchvision_weights(net: nn.Module, weights, what: str, alternative: st
         net.load_state_dict(state)
     except RuntimeError as err:  # the file holds other weights (missing keys, other shapes)
         raise PretrainedWeightsUnavailable(
-            f"{cache_file}: does not hold {what} ({weights}; {err}). "
-            f"Delete it, or replace it with the file from {url}."
+            f"{cache_file}: does not hold {what} ({weights}; {err}). Delete it, or replace it with the file from {url}."
         ) from err
     return net
 
@@ -161,8 +160,10 @@ class FeatureExtractor(nn.Module):
         super().__init__()
         spec = backbone_spec(backbone)  # ValueError naming the known backbones
         if spec.network != "nemopose":
-            raise ValueError(f"backbone {backbone!r} is the release's network: build it with "
-                             "nemopose.model.release.ReleaseFeatureExtractor (TrainConfig.build_extractor does)")
+            raise ValueError(
+                f"backbone {backbone!r} is the release's network: build it with "
+                "nemopose.model.release.ReleaseFeatureExtractor (TrainConfig.build_extractor does)"
+            )
         if pretrained not in ("imagenet", "none"):
             raise ValueError(f"pretrained must be 'imagenet' or 'none'; got {pretrained!r}")
         if feature_dim < 1:

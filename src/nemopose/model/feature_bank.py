@@ -156,11 +156,14 @@ class NeuralMeshModel(nn.Module):
         """Validate a (B,) subtype index tensor; returns it as int64 on the banks' device."""
         subtype = torch.as_tensor(subtype, device=self.vertex_features.device)
         if subtype.dim() != 1 or subtype.dtype.is_floating_point or subtype.dtype == torch.bool:
-            raise BankInputError(f"expected subtype of shape (B,) and an integer dtype; got {tuple(subtype.shape)} {subtype.dtype}")
+            raise BankInputError(
+                f"expected subtype of shape (B,) and an integer dtype; got {tuple(subtype.shape)} {subtype.dtype}"
+            )
         subtype = subtype.long()
         if subtype.numel() and (int(subtype.min()) < 0 or int(subtype.max()) >= self.num_subtypes):
             raise BankInputError(
-                f"subtype indices must lie in [0, {self.num_subtypes}); got [{int(subtype.min())}, {int(subtype.max())}]"
+                f"subtype indices must lie in [0, {self.num_subtypes}); got [{int(subtype.min())}, "
+                f"{int(subtype.max())}]"
             )
         return subtype
 
@@ -225,7 +228,9 @@ class NeuralMeshModel(nn.Module):
                 last ``K`` survive, as if written one by one. The pointer advances by ``N``.
         """
         if features.dim() != 2 or features.shape[1] != self.feature_dim:
-            raise BankInputError(f"expected clutter features of shape (N, {self.feature_dim}); got {tuple(features.shape)}")
+            raise BankInputError(
+                f"expected clutter features of shape (N, {self.feature_dim}); got {tuple(features.shape)}"
+            )
         n, k = features.shape[0], self.num_clutter
         if n == 0:
             return

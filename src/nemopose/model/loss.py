@@ -51,7 +51,9 @@ class ContrastiveLossConfig:
 
     temperature: float = field(default=0.07, metadata={"help": "softmax temperature T of the logits f . theta / T"})
     stride: int = field(default=8, metadata={"help": "crop pixels per feature cell (the backbone's stride)"})
-    num_background: int = field(default=5, metadata={"help": "background cells sampled per image (never a vertex cell)"})
+    num_background: int = field(
+        default=5, metadata={"help": "background cells sampled per image (never a vertex cell)"}
+    )
     background_cells: str = field(
         default="no_vertex",
         metadata={
@@ -103,7 +105,9 @@ class ContrastiveLossOutput:
     background_cells: torch.Tensor
 
 
-def vertex_cells(vertices_pix: torch.Tensor, stride: int, map_size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+def vertex_cells(
+    vertices_pix: torch.Tensor, stride: int, map_size: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Feature cells of projected vertices.
 
     Args:
@@ -144,9 +148,7 @@ def remove_near_mask(vertices_pix: torch.Tensor, threshold: float, rows: torch.T
     return (dx * dx + dy * dy < threshold * threshold) & ~itself
 
 
-def sample_background_cells(
-    occupied: torch.Tensor, num: int, generator: torch.Generator | None = None
-) -> torch.Tensor:
+def sample_background_cells(occupied: torch.Tensor, num: int, generator: torch.Generator | None = None) -> torch.Tensor:
     """Pick ``num`` distinct free cells per image, uniformly at random.
 
     Args:

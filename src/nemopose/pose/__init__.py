@@ -41,7 +41,13 @@ __all__ = [
 _LAZY_MODULES = {
     "grid": ("CLASS_DISTANCES", "DEFAULT_DISTANCE", "INIT_GRIDS", "class_distance", "init_poses"),
     "objective": (
-        "ImageScores", "MeshSet", "covered_sum", "dense_loss", "image_scores", "loss_from_sum", "refine_fused",
+        "ImageScores",
+        "MeshSet",
+        "covered_sum",
+        "dense_loss",
+        "image_scores",
+        "loss_from_sum",
+        "refine_fused",
         "score_maps",
     ),
     "solver": ("PoseResult", "PoseSolver", "adam_update", "pose_from_camera_position"),

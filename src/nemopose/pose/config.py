@@ -41,7 +41,8 @@ class PoseConfig:
     ``infer`` and ``visualize`` generate their pose options (``cli._pose_options``)."""
 
     init_samples: int = setting(
-        144, "Initial poses scored before refining the best (12 azimuths x 4 elevations x 3 thetas = 144).",
+        144,
+        "Initial poses scored before refining the best (12 azimuths x 4 elevations x 3 thetas = 144).",
         choices=INIT_SAMPLES,
     )
     steps: int = setting(300, "Adam steps of the refinement (0: return the best initial pose).", at_least=0)
@@ -56,7 +57,8 @@ class PoseConfig:
         True, "Use the clutter model (--no-clutter: the paper's 'w/o outlier' ablation, loss 1 - mean s_obj)."
     )
     clutter_centers: int = setting(
-        1, "Clutter vectors (1: the normalised mean of the clutter bank; more: k-means centres, best per pixel).",
+        1,
+        "Clutter vectors (1: the normalised mean of the clutter bank; more: k-means centres, best per pixel).",
         at_least=1,
     )
     translation: bool = setting(
@@ -66,11 +68,14 @@ class PoseConfig:
         None, "Start distance at focal 1; None: the category's (``grid.CLASS_DISTANCES``).", cli=False
     )
     batch_size: int = setting(
-        32, "Pose hypotheses (image x subtype) optimised together; memory about 4 B x vertices x feature cells each.",
-        flag="solver_batch", at_least=1,
+        32,
+        "Pose hypotheses (image x subtype) optimised together; memory about 4 B x vertices x feature cells each.",
+        flag="solver_batch",
+        at_least=1,
     )
     backend: str = setting(
-        "auto", "Objective kernel: numba (CPU), torch (any device), auto (numba on CPU, torch on CUDA).",
+        "auto",
+        "Objective kernel: numba (CPU), torch (any device), auto (numba on CPU, torch on CUDA).",
         choices=BACKENDS,
     )
     znear: float = setting(
@@ -82,8 +87,12 @@ class PoseConfig:
             raise SolverInputError(f"init_samples must be one of {sorted(INIT_SAMPLES)}; got {self.init_samples}")
         if self.steps < 0 or self.lr_decay_every < 1 or self.batch_size < 1:
             raise SolverInputError("steps must be >= 0, lr_decay_every and batch_size >= 1")
-        if not (0 < self.lr < math.inf and 0 <= self.betas[0] < 1 and 0 <= self.betas[1] < 1
-                and 0 < self.lr_decay < math.inf):
+        if not (
+            0 < self.lr < math.inf
+            and 0 <= self.betas[0] < 1
+            and 0 <= self.betas[1] < 1
+            and 0 < self.lr_decay < math.inf
+        ):
             raise SolverInputError(
                 f"bad Adam settings lr={self.lr}, betas={self.betas}, lr_decay={self.lr_decay} (lr: --lr)"
             )

@@ -75,7 +75,7 @@ def init_poses(num_poses: int = 144, dtype=torch.float64) -> torch.Tensor:
     if num_poses not in INIT_GRIDS:
         raise ValueError(f"unknown initial-pose grid size {num_poses}; expected one of {sorted(INIT_GRIDS)}")
     azimuths, elevations, thetas = INIT_GRIDS[num_poses]
-    grid = torch.tensor(
-        [[a, e, t] for a in azimuths for e in elevations for t in thetas], dtype=torch.float64
-    ) * (math.pi / 180.0)
+    grid = torch.tensor([[a, e, t] for a in azimuths for e in elevations for t in thetas], dtype=torch.float64) * (
+        math.pi / 180.0
+    )
     return grid.to(dtype)

@@ -126,8 +126,9 @@ class GridScorer:
         device: where the fragments are kept and the scores computed.
     """
 
-    def __init__(self, grid: torch.Tensor, start_distance: float, mesh_set: MeshSet, *, znear: float, backend: str,
-                 device):
+    def __init__(
+        self, grid: torch.Tensor, start_distance: float, mesh_set: MeshSet, *, znear: float, backend: str, device
+    ):
         self.grid = grid
         self.start_distance = start_distance
         self.mesh_set = mesh_set
@@ -159,7 +160,12 @@ class GridScorer:
         centre = [float(principal[0]) + pw * stride, float(principal[1]) + ph * stride]
         distance = torch.full((G,), self.start_distance, dtype=torch.float64)
         camera = PascalCamera(
-            self.grid[:, 0], self.grid[:, 1], self.grid[:, 2], distance, torch.tensor(centre, dtype=torch.float64), 1.0,
+            self.grid[:, 0],
+            self.grid[:, 1],
+            self.grid[:, 2],
+            distance,
+            torch.tensor(centre, dtype=torch.float64),
+            1.0,
             float(viewport),
         ).scaled(1.0 / stride)
         n = int(self.mesh_set.num_vertices[mesh])
@@ -219,10 +225,22 @@ class GridScorer:
         offset = torch.tensor([ph, pw], dtype=torch.int64) - shift.flip(1)  # (dy, dx) -> canvas - map
         out = torch.empty(rows.shape[0], self.num_poses, dtype=torch.float64)
         run_in_threads(
-            grid_scores_kernel, rows.shape[0],
-            canvas.pose_index.numpy(), canvas_i.numpy(), canvas_j.numpy(), canvas.corners.numpy(),
-            canvas.bary.numpy(), offset.contiguous().numpy(), h, w, scores.sim.numpy(), scores.s_clu.numpy(),
-            scores.base.numpy(), rows.numpy(), scores.clutter, out.numpy(),
+            grid_scores_kernel,
+            rows.shape[0],
+            canvas.pose_index.numpy(),
+            canvas_i.numpy(),
+            canvas_j.numpy(),
+            canvas.corners.numpy(),
+            canvas.bary.numpy(),
+            offset.contiguous().numpy(),
+            h,
+            w,
+            scores.sim.numpy(),
+            scores.s_clu.numpy(),
+            scores.base.numpy(),
+            rows.numpy(),
+            scores.clutter,
+            out.numpy(),
         )
         return out
 

@@ -123,7 +123,9 @@ class MeshSet:
         return torch.stack([self.face_offsets[mesh_index], self.face_offsets[mesh_index + 1]], dim=-1)
 
     def to(self, device) -> "MeshSet":
-        return MeshSet(self.vertices.to(device), self.faces.to(device), self.face_offsets.to(device), self.num_vertices.to(device))
+        return MeshSet(
+            self.vertices.to(device), self.faces.to(device), self.face_offsets.to(device), self.num_vertices.to(device)
+        )
 
 
 @dataclass(frozen=True)
@@ -241,7 +243,7 @@ def loss_from_sum(covered: torch.Tensor, scores: ImageScores, sim_index: torch.T
 
 
 def _resolve_backend(backend: str, camera, mesh_set: MeshSet, scores: ImageScores) -> str:
-    """"numba" or "torch": "auto" takes numba when the camera, the meshes and the
+    """ "numba" or "torch": "auto" takes numba when the camera, the meshes and the
     scores are all on the CPU."""
     if backend not in OBJECTIVE_BACKENDS:
         raise ValueError(f"unknown objective backend {backend!r}; expected one of {OBJECTIVE_BACKENDS}")
@@ -251,7 +253,9 @@ def _resolve_backend(backend: str, camera, mesh_set: MeshSet, scores: ImageScore
         return "numba" if on_cpu else "torch"
     if backend == "numba" and not on_cpu:
         found = ", ".join(f"{name} on {device}" for name, device in devices.items())
-        raise ValueError(f"the numba objective backend needs CPU tensors ({found}); use backend='torch' on other devices")
+        raise ValueError(
+            f"the numba objective backend needs CPU tensors ({found}); use backend='torch' on other devices"
+        )
     return backend
 
 
@@ -261,11 +265,25 @@ def _kernel_args(R, t, principal, focal_pixels, mesh_set: MeshSet, mesh_index, s
     f64 = lambda x: x.detach().to(torch.float64).contiguous().numpy()  # noqa: E731
     face_range = mesh_set.face_range(mesh_index)
     return (
-        f64(mesh_set.vertices), mesh_set.num_vertices.contiguous().numpy(), mesh_index.contiguous().numpy(),
-        f64(R), f64(t), f64(principal), f64(focal_pixels),
-        mesh_set.faces.contiguous().numpy(), face_range[:, 0].contiguous().numpy(), face_range[:, 1].contiguous().numpy(),
-        h, w, float(znear), _MIN_DEPTH, scores.sim.numpy(), scores.s_clu.numpy(), scores.base.numpy(),
-        sim_index.contiguous().numpy(), scores.clutter,
+        f64(mesh_set.vertices),
+        mesh_set.num_vertices.contiguous().numpy(),
+        mesh_index.contiguous().numpy(),
+        f64(R),
+        f64(t),
+        f64(principal),
+        f64(focal_pixels),
+        mesh_set.faces.contiguous().numpy(),
+        face_range[:, 0].contiguous().numpy(),
+        face_range[:, 1].contiguous().numpy(),
+        h,
+        w,
+        float(znear),
+        _MIN_DEPTH,
+        scores.sim.numpy(),
+        scores.s_clu.numpy(),
+        scores.base.numpy(),
+        sim_index.contiguous().numpy(),
+        scores.clutter,
     )
 
 
@@ -287,10 +305,17 @@ class _CoveredSumNumba(torch.autograd.Function):
         grad_p = torch.zeros(B, 2, dtype=torch.float64)
         if B:
             run_in_threads(
-                objective_kernel, B,
-                *_kernel_args(R, t, principal, focal_pixels, mesh_set, mesh_index, scores, sim_index, znear), bool(want_grad), False,
-                out_sum.numpy(), grad_R.numpy(), grad_t.numpy(), grad_p.numpy(),
-                np.empty((1, 1), dtype=np.int64), np.empty((1, 1), dtype=np.float32),
+                objective_kernel,
+                B,
+                *_kernel_args(R, t, principal, focal_pixels, mesh_set, mesh_index, scores, sim_index, znear),
+                bool(want_grad),
+                False,
+                out_sum.numpy(),
+                grad_R.numpy(),
+                grad_t.numpy(),
+                grad_p.numpy(),
+                np.empty((1, 1), dtype=np.int64),
+                np.empty((1, 1), dtype=np.float32),
             )
         ctx.want_grad = want_grad
         ctx.save_for_backward(grad_R, grad_t, grad_p)
@@ -307,13 +332,34 @@ class _CoveredSumNumba(torch.autograd.Function):
             (grad_R * g[:, None, None]).to(ctx.dtypes[0]),
             (grad_t * g[:, None]).to(ctx.dtypes[1]),
             (grad_p * g[:, None]).to(ctx.dtypes[2]),
-            None, None, None, None, None, None, None,
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
         )
 
 
-def refine_fused(params, base_principal, camera, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_index, *,
-                 steps: int, lr: float, lr_decay: float, lr_decay_every: int, betas, eps: float, znear=1e-3,
-                 distance_scale=None):
+def refine_fused(
+    params,
+    base_principal,
+    camera,
+    mesh_set: MeshSet,
+    mesh_index,
+    scores: ImageScores,
+    sim_index,
+    *,
+    steps: int,
+    lr: float,
+    lr_decay: float,
+    lr_decay_every: int,
+    betas,
+    eps: float,
+    znear=1e-3,
+    distance_scale=None,
+):
     """The whole Adam refinement in one CPU kernel call (``kernels.refine_kernel``).
 
     Args:
@@ -335,14 +381,38 @@ def refine_fused(params, base_principal, camera, mesh_set: MeshSet, mesh_index, 
         return work
     if distance_scale is None:
         distance_scale = torch.ones(E, dtype=torch.float64)
-    args = _kernel_args(camera.R_cam_obj, camera.t_cam_obj, camera.principal, camera.focal_pixels, mesh_set, mesh_index,
-                        scores, sim_index, znear)
+    args = _kernel_args(
+        camera.R_cam_obj,
+        camera.t_cam_obj,
+        camera.principal,
+        camera.focal_pixels,
+        mesh_set,
+        mesh_index,
+        scores,
+        sim_index,
+        znear,
+    )
     run_in_threads(
-        refine_kernel, E, work.numpy(), base_principal.detach().to(torch.float64).contiguous().numpy(),
-        distance_scale.detach().to(torch.float64).contiguous().numpy(), int(steps), float(lr),
-        float(lr_decay), int(lr_decay_every), float(betas[0]), float(betas[1]), float(eps), -1.0 / scores.num_pixels,
-        *args, np.empty(E), np.empty((E, 3, 3)), np.empty((E, 3)), np.empty((E, 2)),
-        np.empty((1, 1), dtype=np.int64), np.empty((1, 1), dtype=np.float32),
+        refine_kernel,
+        E,
+        work.numpy(),
+        base_principal.detach().to(torch.float64).contiguous().numpy(),
+        distance_scale.detach().to(torch.float64).contiguous().numpy(),
+        int(steps),
+        float(lr),
+        float(lr_decay),
+        int(lr_decay_every),
+        float(betas[0]),
+        float(betas[1]),
+        float(eps),
+        -1.0 / scores.num_pixels,
+        *args,
+        np.empty(E),
+        np.empty((E, 3, 3)),
+        np.empty((E, 3)),
+        np.empty((E, 2)),
+        np.empty((1, 1), dtype=np.int64),
+        np.empty((1, 1), dtype=np.float32),
     )
     return work
 
@@ -397,8 +467,16 @@ def covered_sum(
     backend = _resolve_backend(backend, camera, mesh_set, scores)
     if backend == "numba":
         return _CoveredSumNumba.apply(
-            camera.R_cam_obj, camera.t_cam_obj, camera.principal, camera.focal_pixels, mesh_set, mesh_index,
-            scores, sim_index, znear, want_grad,
+            camera.R_cam_obj,
+            camera.t_cam_obj,
+            camera.principal,
+            camera.focal_pixels,
+            mesh_set,
+            mesh_index,
+            scores,
+            sim_index,
+            znear,
+            want_grad,
         )
     b, rows, pix, _, s_obj = _covered_terms_torch(camera, mesh_set, mesh_index, scores, sim_index, znear)
     contrib = covered_terms(s_obj, scores, rows, pix)
@@ -421,10 +499,27 @@ def score_maps(camera, mesh_set: MeshSet, mesh_index, scores: ImageScores, sim_i
         out_obj = torch.empty(B, h * w, dtype=torch.float32)
         if B:
             run_in_threads(
-                objective_kernel, B,
-                *_kernel_args(camera.R_cam_obj, camera.t_cam_obj, camera.principal, camera.focal_pixels, mesh_set,
-                              mesh_index, scores, sim_index, znear), False, True,
-                out_sum.numpy(), np.empty((1, 3, 3)), np.empty((1, 3)), np.empty((1, 2)), out_face.numpy(), out_obj.numpy(),
+                objective_kernel,
+                B,
+                *_kernel_args(
+                    camera.R_cam_obj,
+                    camera.t_cam_obj,
+                    camera.principal,
+                    camera.focal_pixels,
+                    mesh_set,
+                    mesh_index,
+                    scores,
+                    sim_index,
+                    znear,
+                ),
+                False,
+                True,
+                out_sum.numpy(),
+                np.empty((1, 3, 3)),
+                np.empty((1, 3)),
+                np.empty((1, 2)),
+                out_face.numpy(),
+                out_obj.numpy(),
             )
         return (out_face >= 0).reshape(B, h, w), out_obj.reshape(B, h, w), out_sum
     with torch.no_grad():

@@ -192,11 +192,15 @@ class PoseSolver:
         meshes = list(meshes)
         banks = list(vertex_banks)
         if not meshes or len(banks) != len(meshes):
-            raise SolverInputError(f"expected one vertex bank per mesh; got {len(banks)} banks for {len(meshes)} meshes")
+            raise SolverInputError(
+                f"expected one vertex bank per mesh; got {len(banks)} banks for {len(meshes)} meshes"
+            )
         dims = {b.shape[-1] for b in banks}
         for m, (mesh, bank) in enumerate(zip(meshes, banks)):
             if bank.dim() != 2 or bank.shape[0] != mesh.num_vertices:
-                raise SolverInputError(f"vertex bank {m}: expected shape ({mesh.num_vertices}, D); got {tuple(bank.shape)}")
+                raise SolverInputError(
+                    f"vertex bank {m}: expected shape ({mesh.num_vertices}, D); got {tuple(bank.shape)}"
+                )
         if len(dims) != 1:
             raise SolverInputError(f"vertex banks have different feature lengths {sorted(dims)}")
         self.feature_dim = dims.pop()
@@ -206,14 +210,21 @@ class PoseSolver:
             per_mesh = shape is not None and len(shape) == 3 and shape[0] == len(meshes)
             if not (shared or per_mesh) or shape[-1] != self.feature_dim or shape[-2] < 1:
                 raise SolverInputError(
-                    f"expected clutter of shape (K, {self.feature_dim}) or ({len(meshes)}, K, {self.feature_dim}); got {shape}"
+                    f"expected clutter of shape (K, {self.feature_dim}) or ({len(meshes)}, K, {self.feature_dim}); "
+                    f"got {shape}"
                 )
         self.config = config
         self.device = torch.device(device)
         if config.backend == "numba" and self.device.type != "cpu":
-            raise SolverInputError(f"the numba backend runs on the CPU; got device {self.device} (use backend 'torch' or 'auto')")
+            raise SolverInputError(
+                f"the numba backend runs on the CPU; got device {self.device} (use backend 'torch' or 'auto')"
+            )
         # numba: the fused float64 CPU kernels; torch: a float32 autograd loop (any device)
-        self.backend = "numba" if config.backend == "numba" or (config.backend == "auto" and self.device.type == "cpu") else "torch"
+        self.backend = (
+            "numba"
+            if config.backend == "numba" or (config.backend == "auto" and self.device.type == "cpu")
+            else "torch"
+        )
         # float64 geometry on the CPU (cheap, and the kernel works in float64); float32 elsewhere
         self.dtype = torch.float64 if self.device.type == "cpu" else torch.float32
         self.meshes = meshes
@@ -233,7 +244,9 @@ class PoseSolver:
     # ------------------------------------------------------------------ inputs
     def _check_features(self, features: torch.Tensor) -> torch.Tensor:
         if features.dim() != 4 or features.shape[1] != self.feature_dim:
-            raise SolverInputError(f"expected features of shape (B, {self.feature_dim}, h, w); got {tuple(features.shape)}")
+            raise SolverInputError(
+                f"expected features of shape (B, {self.feature_dim}, h, w); got {tuple(features.shape)}"
+            )
         features = features.detach().to(self.device, torch.float32)
         # The objective compares cosines: other lengths change what it means, silently.
         # Zero vectors (masked cells) pass; the tolerance leaves room for bfloat16 features.
@@ -242,7 +255,8 @@ class PoseSolver:
         if bool(off.any()):  # one device sync per call
             raise SolverInputError(
                 f"expected unit feature vectors along dim 1; {int(off.sum())} of {norms.numel()} cells have norms in "
-                f"[{float(norms.min()):.3g}, {float(norms.max()):.3g}] (apply torch.nn.functional.normalize(features, dim=1))"
+                f"[{float(norms.min()):.3g}, {float(norms.max()):.3g}] (apply "
+                f"torch.nn.functional.normalize(features, dim=1))"
             )
         return features
 
@@ -271,9 +285,9 @@ class PoseSolver:
         principal = elements.principal
         if self.config.translation:
             principal = principal + params[:, 4:6] * stride
-        return PascalCamera(azimuth, elevation, params[:, 3], distance, principal, elements.focal, elements.viewport).scaled(
-            1.0 / stride
-        )
+        return PascalCamera(
+            azimuth, elevation, params[:, 3], distance, principal, elements.focal, elements.viewport
+        ).scaled(1.0 / stride)
 
     # ------------------------------------------------------------------ solving
     def solve(
@@ -316,7 +330,9 @@ class PoseSolver:
             if mesh.shape != (B,):
                 raise SolverInputError(f"expected subtype of shape ({B},); got {tuple(mesh.shape)}")
             if mesh.numel() and (int(mesh.min()) < 0 or int(mesh.max()) >= M):
-                raise SolverInputError(f"subtype indices must lie in [0, {M}); got [{int(mesh.min())}, {int(mesh.max())}]")
+                raise SolverInputError(
+                    f"subtype indices must lie in [0, {M}); got [{int(mesh.min())}, {int(mesh.max())}]"
+                )
             image = torch.arange(B, device=self.device)
         E = image.shape[0]
         parts = []
@@ -361,7 +377,9 @@ class PoseSolver:
             )
             loss = loss_from_sum(total.to(torch.float64), scores, sim_index)
             h, w = scores.size
-            occluder = covered & (scores.s_clu.reshape(E, h, w) > s_obj) if scores.clutter else torch.zeros_like(covered)
+            occluder = (
+                covered & (scores.s_clu.reshape(E, h, w) > s_obj) if scores.clutter else torch.zeros_like(covered)
+            )
             principal = camera.principal * stride
         return dict(
             # wrapped in float64: a float32 remainder on CUDA can round up to 2 pi
@@ -389,9 +407,21 @@ class PoseSolver:
             with torch.no_grad():
                 camera = self._camera(params, el, stride)
             out = refine_fused(
-                params, el.principal / stride, camera, self.mesh_set, el.mesh, scores, sim_index, steps=cfg.steps,
-                lr=cfg.lr, lr_decay=cfg.lr_decay, lr_decay_every=cfg.lr_decay_every, betas=cfg.betas, eps=cfg.eps,
-                znear=cfg.znear, distance_scale=el.focal,
+                params,
+                el.principal / stride,
+                camera,
+                self.mesh_set,
+                el.mesh,
+                scores,
+                sim_index,
+                steps=cfg.steps,
+                lr=cfg.lr,
+                lr_decay=cfg.lr_decay,
+                lr_decay_every=cfg.lr_decay_every,
+                betas=cfg.betas,
+                eps=cfg.eps,
+                znear=cfg.znear,
+                distance_scale=el.focal,
             )
             return out.to(params.dtype)
         m = torch.zeros_like(params)
@@ -495,5 +525,7 @@ class PoseSolver:
         scores = image_scores(features, self.banks, self.clutter, image, mesh, self.mesh_set.max_vertices)
         cam = camera.to(self.device, self.dtype).scaled(1.0 / stride)
         with torch.no_grad():
-            _, s_obj, _ = score_maps(cam, self.mesh_set, mesh, scores, image, znear=self.config.znear, backend=self.backend)
+            _, s_obj, _ = score_maps(
+                cam, self.mesh_set, mesh, scores, image, znear=self.config.znear, backend=self.backend
+            )
         return (scores.s_clu.reshape(B, h, w) > s_obj.to(scores.s_clu)).cpu()

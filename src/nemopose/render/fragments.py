@@ -180,7 +180,9 @@ def interpolate_channels_first(
     elif vertex_attributes.dim() == 2:
         verts_per_image, table = 0, vertex_attributes
     else:
-        raise ValueError(f"expected vertex_attributes of shape (V, D) or (B, V, D); got {tuple(vertex_attributes.shape)}")
+        raise ValueError(
+            f"expected vertex_attributes of shape (V, D) or (B, V, D); got {tuple(vertex_attributes.shape)}"
+        )
     out = interpolate_attributes(
         p2f.reshape(B, H * W), fragments.bary.reshape(B, H * W, 3), faces, table, verts_per_image, backend=backend
     )

@@ -80,7 +80,17 @@ def _forward_kernel(pix_to_face, faces, verts_per_image, bary, table, n_pchunks,
 
 @numba.njit(parallel=True, cache=True, fastmath=_FASTMATH)
 def _backward_kernel(
-    pix_to_face, faces, verts_per_image, bary, table, grad_out, n_pchunks, n_slots, want_bary, want_table, grad_bary,
+    pix_to_face,
+    faces,
+    verts_per_image,
+    bary,
+    table,
+    grad_out,
+    n_pchunks,
+    n_slots,
+    want_bary,
+    want_table,
+    grad_bary,
     grad_table,
 ):
     # Work items are (image, chunk of pixels), dealt round-robin to ``n_slots`` parallel
@@ -173,7 +183,12 @@ class _InterpolateNumba(torch.autograd.Function):
         n_pchunks = max(1, -(-numba.get_num_threads() // max(B, 1)))
         if B and P and D:
             _forward_kernel(
-                pix_to_face.numpy(), faces.numpy(), verts_per_image, bary_c.numpy(), table_c.numpy(), n_pchunks,
+                pix_to_face.numpy(),
+                faces.numpy(),
+                verts_per_image,
+                bary_c.numpy(),
+                table_c.numpy(),
+                n_pchunks,
                 out.numpy(),
             )
         ctx.save_for_backward(pix_to_face, faces, bary_c, table_c)
@@ -203,8 +218,18 @@ class _InterpolateNumba(torch.autograd.Function):
         grad_bary = torch.empty(B, P, 3, dtype=table.dtype) if want_bary else torch.empty(1, 1, 3, dtype=table.dtype)
         if B and P and D:
             _backward_kernel(
-                pix_to_face.numpy(), faces.numpy(), ctx.verts_per_image, bary.numpy(), table.numpy(), grad_out.numpy(),
-                n_pchunks, n_slots, want_bary, want_table, grad_bary.numpy(), table_slots.numpy(),
+                pix_to_face.numpy(),
+                faces.numpy(),
+                ctx.verts_per_image,
+                bary.numpy(),
+                table.numpy(),
+                grad_out.numpy(),
+                n_pchunks,
+                n_slots,
+                want_bary,
+                want_table,
+                grad_bary.numpy(),
+                table_slots.numpy(),
             )
         gb = grad_bary.to(ctx.dtypes[0]) if want_bary else None
         gt = grad_table.sum(0).to(ctx.dtypes[1]) if want_table else None

@@ -30,10 +30,18 @@ def _triangle(points, faces, b, f):
     """Vertex indices and (x, y, depth) corners of face ``f`` in image ``b``."""
     i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
     return (
-        i0, i1, i2,
-        points[b, i0, 0], points[b, i0, 1], points[b, i0, 2],
-        points[b, i1, 0], points[b, i1, 1], points[b, i1, 2],
-        points[b, i2, 0], points[b, i2, 1], points[b, i2, 2],
+        i0,
+        i1,
+        i2,
+        points[b, i0, 0],
+        points[b, i0, 1],
+        points[b, i0, 2],
+        points[b, i1, 0],
+        points[b, i1, 1],
+        points[b, i1, 2],
+        points[b, i2, 0],
+        points[b, i2, 1],
+        points[b, i2, 2],
     )
 
 
@@ -170,8 +178,14 @@ def bary_depth_backward_numba(points_pix, faces, pix_to_face, grad_bary, grad_de
     if B and H and W:
         faces_np = faces.to(device="cpu", dtype=torch.int64).contiguous().numpy()
         _bary_depth_backward_kernel(
-            pts.numpy(), faces_np, pix_to_face.contiguous().numpy(), gb, gd, grad_bary is not None,
-            grad_depth is not None, grad_points.numpy(),
+            pts.numpy(),
+            faces_np,
+            pix_to_face.contiguous().numpy(),
+            gb,
+            gd,
+            grad_bary is not None,
+            grad_depth is not None,
+            grad_points.numpy(),
         )
     return grad_points.to(points_pix.dtype)
 

@@ -12,9 +12,18 @@ evaluation need no dataset-specific code. Skipped items are counted by reason
 ``prepare_problems.jsonl``.
 """
 
-from .annotation import VIEWPOINT_FIELDS, AnnotationError, ImageAnnotation, ObjectAnnotation, read_annotation
 from ...prepare_options import PrepareOptions
-from .common import REASONS, CropPlan, PrepareError, PrepareResult, Problem, auto_crop_size, format_summary, parse_crop_size
+from .annotation import VIEWPOINT_FIELDS, AnnotationError, ImageAnnotation, ObjectAnnotation, read_annotation
+from .common import (
+    REASONS,
+    CropPlan,
+    PrepareError,
+    PrepareResult,
+    Problem,
+    auto_crop_size,
+    format_summary,
+    parse_crop_size,
+)
 from .objectnet3d import OBJECTNET3D_CLASSES, prepare_objectnet3d
 from .occluded import OCCLUSION_LEVELS, OcclusionAnnotation, OcclusionFileError, read_occlusion_file
 from .pascal3d import PASCAL3D_CLASSES, PASCAL3D_CROP_SIZES, PASCAL3D_SUBTYPES, prepare_pascal3d

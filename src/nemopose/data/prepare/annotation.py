@@ -164,7 +164,9 @@ def _string(value, path, name) -> str | None:
             return str(value.reshape(-1)[0]).strip() or None
         if value.dtype == object:
             return _string(value.reshape(-1)[0], path, name)
-    raise AnnotationError(path, f"expected a string; got {type(value).__name__} {getattr(value, 'dtype', '')}".strip(), name)
+    raise AnnotationError(
+        path, f"expected a string; got {type(value).__name__} {getattr(value, 'dtype', '')}".strip(), name
+    )
 
 
 def _vector(value, path, name, length: int) -> tuple | None:
@@ -248,7 +250,9 @@ def parse_record(contents: dict, path) -> ImageAnnotation:
     if size is not None and np.asarray(size).size >= 2:
         wh = np.asarray(size).reshape(-1)
         if np.asarray(size).dtype.kind not in "biuf":
-            raise AnnotationError(path, f"expected [W, H, depth] numbers; got dtype {np.asarray(size).dtype}", "record.imgsize")
+            raise AnnotationError(
+                path, f"expected [W, H, depth] numbers; got dtype {np.asarray(size).dtype}", "record.imgsize"
+            )
         image_size = (int(wh[1]), int(wh[0]))
     elif (size_struct := _struct(_get(rec, "size"))) is not None:
         # the VOC-style record.size.{width, height}, for files without imgsize

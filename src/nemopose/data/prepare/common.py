@@ -36,6 +36,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from ...prepare_options import PrepareOptions
+from ...settings import first_difference
 from ..crop import apply_crop, crop_mask, crop_window
 from ..format import (
     CategoryInfo,
@@ -53,8 +55,6 @@ from ..format import (
     write_manifest,
     write_records,
 )
-from ...prepare_options import PrepareOptions
-from ...settings import first_difference
 
 log = logging.getLogger(__name__)
 
@@ -295,7 +295,9 @@ def mask_name(split: str, rid: str, what: str) -> str:
 
 def read_id_list(path) -> list[str]:
     """Ids of an image list (one per line, blank lines skipped), in order."""
-    return [line.strip() for line in Path(path).read_text(encoding="utf-8", errors="replace").splitlines() if line.strip()]
+    return [
+        line.strip() for line in Path(path).read_text(encoding="utf-8", errors="replace").splitlines() if line.strip()
+    ]
 
 
 def check_object(obj, path, num_subtypes: int) -> tuple[tuple[float, float, float, float], int]:
@@ -317,7 +319,12 @@ def check_object(obj, path, num_subtypes: int) -> tuple[tuple[float, float, floa
     if obj.cad_index is None:
         raise Skip("missing_cad_index", path, "cad_index is empty", obj.field_name("cad_index"))
     if not 1 <= obj.cad_index <= num_subtypes:
-        raise Skip("bad_cad_index", path, f"cad_index {obj.cad_index} is not in 1..{num_subtypes} (the CAD models found)", obj.field_name("cad_index"))
+        raise Skip(
+            "bad_cad_index",
+            path,
+            f"cad_index {obj.cad_index} is not in 1..{num_subtypes} (the CAD models found)",
+            obj.field_name("cad_index"),
+        )
     return obj.bbox, obj.cad_index
 
 
@@ -352,7 +359,9 @@ def check_source_layout(root: Path, dataset: str, option: str) -> None:
     a = lambda name: f"an {name}" if name[0] in "AEIOU" else f"a {name}"  # noqa: E731
     if not missing:
         if other is not None and not _looks_like(where, dataset):  # ObjectNet3D has PASCAL3D+'s folders too
-            raise PrepareError(where, f"given as {option}, but this is {a(other)} folder: give it to {SOURCE_LAYOUTS[other][1]}")
+            raise PrepareError(
+                where, f"given as {option}, but this is {a(other)} folder: give it to {SOURCE_LAYOUTS[other][1]}"
+            )
         return
     children = [c for c in sorted(where.iterdir()) if c.is_dir()] if where.is_dir() else []
     inside = [c for c in children if _looks_like(c, dataset)]
@@ -363,7 +372,9 @@ def check_source_layout(root: Path, dataset: str, option: str) -> None:
         hint = f"; the folder above it is one: give {option} {where.parent}"
     elif other is not None:
         hint = f"; this is {a(other)} folder: give it to {SOURCE_LAYOUTS[other][1]}"
-    raise PrepareError(where, f"given as {option}, but not {a(dataset)} folder: it has no {missing[0]} (needs {', '.join(subs)}){hint}")
+    raise PrepareError(
+        where, f"given as {option}, but not {a(dataset)} folder: it has no {missing[0]} (needs {', '.join(subs)}){hint}"
+    )
 
 
 def unknown_name_hint(name: str, known) -> str:
@@ -390,7 +401,9 @@ def parse_crop_size(text: str) -> tuple[int, int]:
     return h, w
 
 
-def auto_crop_size(plans: Iterable[CropPlan], quantile: float = 0.95, multiple: int = 32, min_side: int = 64, max_side: int = 1024) -> tuple[int, int]:
+def auto_crop_size(
+    plans: Iterable[CropPlan], quantile: float = 0.95, multiple: int = 32, min_side: int = 64, max_side: int = 1024
+) -> tuple[int, int]:
     """A crop size for a class without a published one, from its annotations.
 
     The crop is centred on the principal point, so an object needs, per axis, twice its
@@ -441,7 +454,10 @@ def load_cad_folder(folder) -> list:
         raise PrepareError(folder, "expected CAD models named 01.off, 02.off, ...; found none")
     missing = sorted(set(range(1, max(numbered) + 1)) - set(numbered))
     if missing:
-        raise PrepareError(folder, f"CAD models are numbered 1..{max(numbered)} but {', '.join(f'{m:02d}.off' for m in missing)} is missing")
+        raise PrepareError(
+            folder,
+            f"CAD models are numbered 1..{max(numbered)} but {', '.join(f'{m:02d}.off' for m in missing)} is missing",
+        )
     models = []
     for k in sorted(numbered):
         try:
@@ -453,7 +469,9 @@ def load_cad_folder(folder) -> list:
     return models
 
 
-def write_meshes(out, category: str, cad_models: Sequence, cad_vertices: int = 1700, cuboid_vertices: int = 1000) -> dict[str, int]:
+def write_meshes(
+    out, category: str, cad_models: Sequence, cad_vertices: int = 1700, cuboid_vertices: int = 1000
+) -> dict[str, int]:
     """Write ``cad`` (each model decimated to about ``cad_vertices``), ``multi_cuboid`` and
     ``single_cuboid`` (both fitted to the *undecimated* models) atomically.
 
@@ -540,7 +558,9 @@ def _save_mask(path: Path, mask: np.ndarray, signature: str) -> None:
 
 
 def _problem(plan: CropPlan, reason: str, path, message: str, field_name: str | None = None) -> _Outcome:
-    return _Outcome(plan.key, problem=Problem(reason, str(path), message, field_name, plan.category, plan.split, plan.id))
+    return _Outcome(
+        plan.key, problem=Problem(reason, str(path), message, field_name, plan.category, plan.split, plan.id)
+    )
 
 
 @dataclass(frozen=True)
@@ -568,7 +588,10 @@ class ImageJob:
             with Image.open(source) as im:
                 size = (im.height, im.width)
         except bad as err:
-            return [_problem(p, "bad_image", source, f"cannot decode the image ({type(err).__name__}: {err})") for p in self.plans]
+            return [
+                _problem(p, "bad_image", source, f"cannot decode the image ({type(err).__name__}: {err})")
+                for p in self.plans
+            ]
         out = Path(self.out)
         todo = [not self._image_done(p, out, size) for p in self.plans]
         rgb = None
@@ -578,15 +601,26 @@ class ImageJob:
                     im.load()
                     rgb = rgb_array(im)
             except bad as err:
-                return [_problem(p, "bad_image", source, f"cannot decode the image ({type(err).__name__}: {err})") for p in self.plans]
+                return [
+                    _problem(p, "bad_image", source, f"cannot decode the image ({type(err).__name__}: {err})")
+                    for p in self.plans
+                ]
         return [self._crop(p, out, rgb, size, not t) for p, t in zip(self.plans, todo)]
 
     def _geometry(self, plan: CropPlan, size) -> list:
-        return [plan.extra.get("source_image"), list(size), plan.pose.rate, list(plan.pose.principal), list(plan.crop_size)]
+        return [
+            plan.extra.get("source_image"),
+            list(size),
+            plan.pose.rate,
+            list(plan.pose.principal),
+            list(plan.crop_size),
+        ]
 
     def _image_done(self, plan: CropPlan, out: Path, size) -> bool:
         path = out / plan.category / image_name(plan.split, plan.id)
-        return _stored_signature(path, plan.crop_size) == _signature("image", self._geometry(plan, size), self.jpeg_quality)
+        return _stored_signature(path, plan.crop_size) == _signature(
+            "image", self._geometry(plan, size), self.jpeg_quality
+        )
 
     def _crop(self, plan: CropPlan, out: Path, rgb, size, done: bool) -> _Outcome:
         """Cut one plan's crop (and masks) from the decoded image ``rgb`` of ``size``
@@ -798,7 +832,9 @@ def _check_out(out: Path, kind: str) -> None:
             raise PrepareError(marker, f"unreadable ({err}); use a new --out folder") from None
         if not isinstance(previous, dict) or previous.get("kind") != kind:
             got = previous.get("kind") if isinstance(previous, dict) else None
-            raise PrepareError(marker, f"this folder was prepared from {got!r}, not {kind!r}; use a new --out folder", "kind")
+            raise PrepareError(
+                marker, f"this folder was prepared from {got!r}, not {kind!r}; use a new --out folder", "kind"
+            )
         return
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise PrepareError(out, f"not empty and not made by 'nemopose prepare {kind}'; choose a new or empty folder")
@@ -829,6 +865,7 @@ def _check_earlier_run(out: Path, categories: Sequence[CategoryPlan], created: d
         and ``settings`` it was prepared with (earlier runs' entries of categories this
         run does not redo kept).
     """
+
     def setup(source, settings) -> dict:
         return {"source": source, "settings": {k: v for k, v in (settings or {}).items() if k != "categories"}}
 
@@ -858,11 +895,18 @@ def _check_earlier_run(out: Path, categories: Sequence[CategoryPlan], created: d
                     f"categories.{spec.name}.splits",
                 )
             before = earlier.get(spec.name)
-            changed = first_difference(_outputs_setup(before), _outputs_setup(mine)) if isinstance(before, dict) else None
+            changed = (
+                first_difference(_outputs_setup(before), _outputs_setup(mine)) if isinstance(before, dict) else None
+            )
             if changed:
                 name, there, now = changed
-                log.warning("%s was prepared with %s %r before and is prepared again with %r: what depends on it is made again",
-                            spec.name, name, there, now)
+                log.warning(
+                    "%s was prepared with %s %r before and is prepared again with %r: what depends on it is made again",
+                    spec.name,
+                    name,
+                    there,
+                    now,
+                )
     provenance = {k: v for k, v in earlier.items() if isinstance(v, dict)}
     provenance.update({spec.name: mine for spec in categories})
     return provenance
@@ -1133,7 +1177,9 @@ def _write_manifest(out: Path, infos: dict, created: dict, summary: dict, proble
         if previous is not None:
             merged = {k: v for k, v in previous.categories.items() if k not in infos}
             merged.update(infos)
-            old_summary = previous.created.get("summary", {}) if isinstance(previous.created.get("summary"), dict) else {}
+            old_summary = (
+                previous.created.get("summary", {}) if isinstance(previous.created.get("summary"), dict) else {}
+            )
             created["summary"] = {**{k: v for k, v in old_summary.items() if k in merged}, **summary}
             manifest = Manifest(categories=merged, created=created)
     write_manifest(out, manifest)

@@ -30,9 +30,9 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from ...prepare_options import PrepareOptions
 from ..crop import REFERENCE_DISTANCE, resize_rate
 from .annotation import AnnotationError, read_annotation
-from ...prepare_options import PrepareOptions
 from .common import (
     CategoryPlan,
     CropPlan,
@@ -51,7 +51,14 @@ from .common import (
     valid_id,
 )
 
-__all__ = ["OBJECTNET3D_CLASSES", "OBJECTNET3D_VIEWPORT", "OBJECT_MODES", "objectnet_pose", "ObjectNetTask", "prepare_objectnet3d"]
+__all__ = [
+    "OBJECTNET3D_CLASSES",
+    "OBJECTNET3D_VIEWPORT",
+    "OBJECT_MODES",
+    "objectnet_pose",
+    "ObjectNetTask",
+    "prepare_objectnet3d",
+]
 
 #: The 18 classes reported for NeMo on ObjectNet3D.
 OBJECTNET3D_CLASSES = (
@@ -93,7 +100,12 @@ def objectnet_pose(obj, path, bbox) -> tuple[SourcePose, tuple[str, ...], dict]:
         if coarse is not None:
             fallbacks.append(name)
             return coarse
-        raise Skip("missing_field", path, f"viewpoint.{name} and viewpoint.{name}_coarse are empty", obj.field_name(f"viewpoint.{name}"))
+        raise Skip(
+            "missing_field",
+            path,
+            f"viewpoint.{name} and viewpoint.{name}_coarse are empty",
+            obj.field_name(f"viewpoint.{name}"),
+        )
 
     def positive(name, default):
         value = vp.get(name)
@@ -180,7 +192,9 @@ class ObjectNetTask:
             if category is None:
                 message = obj.error.reason_message if obj.error is not None else "the class is empty"
                 field = obj.error.field if obj.error is not None else obj.field_name("class")
-                batch.problems.append(Problem("bad_annotation", str(annotation), message, field, "*", self.split, self.id))
+                batch.problems.append(
+                    Problem("bad_annotation", str(annotation), message, field, "*", self.split, self.id)
+                )
                 continue
             if category not in subtypes:
                 batch.ignored.append(("*", self.split, "other_class_object"))
@@ -266,7 +280,9 @@ def prepare_objectnet3d(
         known = set(read_id_list(classes_file))
         unknown = [n for n in names if n not in known]
         if unknown:
-            raise PrepareError(classes_file, f"does not list the class {unknown[0]!r}{unknown_name_hint(unknown[0], known)}")
+            raise PrepareError(
+                classes_file, f"does not list the class {unknown[0]!r}{unknown_name_hint(unknown[0], known)}"
+            )
     models = {name: load_cad_folder(root / "CAD" / "off" / name) for name in names}
     tasks = []
     for split, list_name in (("train", "train"), ("test", test_list)):
@@ -277,7 +293,9 @@ def prepare_objectnet3d(
         for n, rid in enumerate(read_id_list(path)):
             if rid not in seen:
                 seen.add(rid)
-                tasks.append(ObjectNetTask(str(root), split, rid, n, tuple((c, len(models[c])) for c in names), objects))
+                tasks.append(
+                    ObjectNetTask(str(root), split, rid, n, tuple((c, len(models[c])) for c in names), objects)
+                )
     crop_size = tuple(options.crop_size) if options.crop_size else None
     specs = [CategoryPlan(name, tuple(models[name]), ("train", "test"), crop_size) for name in names]
     settings = {"categories": list(names), "objects": objects, "test_list": test_list, **options.manifest_settings()}

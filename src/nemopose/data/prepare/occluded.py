@@ -22,7 +22,14 @@ import numpy as np
 
 from ..format import NPZ_READ_ERRORS, FileFieldError
 
-__all__ = ["OCCLUSION_LEVELS", "occluded_folder", "OcclusionFileError", "OcclusionAnnotation", "read_occlusion_file", "read_occluded_list"]
+__all__ = [
+    "OCCLUSION_LEVELS",
+    "occluded_folder",
+    "OcclusionFileError",
+    "OcclusionAnnotation",
+    "read_occlusion_file",
+    "read_occluded_list",
+]
 
 #: level -> folder suffix (FGL<k>_BGL<k>: 20-40 / 40-60 / 60-80 % of the object occluded).
 OCCLUSION_LEVELS = {1: "FGL1_BGL1", 2: "FGL2_BGL2", 3: "FGL3_BGL3"}

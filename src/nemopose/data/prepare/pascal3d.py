@@ -27,9 +27,9 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from ...prepare_options import PrepareOptions
 from ..crop import REFERENCE_DISTANCE, resize_rate
 from .annotation import AnnotationError, read_annotation
-from ...prepare_options import PrepareOptions
 from .common import (
     CategoryPlan,
     CropPlan,
@@ -114,12 +114,20 @@ def pascal_pose(obj, path, bbox, coarse_fallback: bool = True) -> tuple[SourcePo
     if distance <= 0:
         if not coarse_fallback:
             raise Skip(
-                "coarse_only", path, f"distance is {distance}: only the coarse viewpoint is annotated", obj.field_name("viewpoint.distance")
+                "coarse_only",
+                path,
+                f"distance is {distance}: only the coarse viewpoint is annotated",
+                obj.field_name("viewpoint.distance"),
             )
         return _coarse_pose(obj, path, bbox, focal, viewport, fallbacks)
     if focal <= 0 or viewport <= 0:
         bad = "focal" if focal <= 0 else "viewport"
-        raise Skip("missing_field", path, f"viewpoint.{bad} must be positive; got {vp.get(bad)}", obj.field_name(f"viewpoint.{bad}"))
+        raise Skip(
+            "missing_field",
+            path,
+            f"viewpoint.{bad} must be positive; got {vp.get(bad)}",
+            obj.field_name(f"viewpoint.{bad}"),
+        )
     azimuth = _required(obj, path, "azimuth")
     elevation = _required(obj, path, "elevation")
     px, py = _required(obj, path, "px"), _required(obj, path, "py")
@@ -251,13 +259,20 @@ class PascalTask:
             raise Skip("no_objects", annotation, "record.objects is empty", "record.objects")
         obj = ann.objects[0]  # the published preparation uses object 0 only
         if obj.error is None and obj.class_name is not None and obj.class_name != self.category:
-            raise Skip("other_class", annotation, f"object 0 is a {obj.class_name!r}, not a {self.category!r}", obj.field_name("class"))
+            raise Skip(
+                "other_class",
+                annotation,
+                f"object 0 is a {obj.class_name!r}, not a {self.category!r}",
+                obj.field_name("class"),
+            )
         bbox, cad_index = check_object(obj, annotation, self.num_subtypes)
         pose, fallbacks, extra = pascal_pose(obj, annotation, bbox, self.coarse_fallback)
         if self.occluded_image is not None:
             image = Path(self.occluded_image)
             source_rel = _relative(image, Path(self.occluded_root) if self.occluded_root else image.parent)
-            extra["occlusion_annotation"] = _relative(Path(self.occlusion_file), Path(self.occluded_root) if self.occluded_root else image.parent)
+            extra["occlusion_annotation"] = _relative(
+                Path(self.occlusion_file), Path(self.occluded_root) if self.occluded_root else image.parent
+            )
         else:
             image = root / "Images" / folder / f"{self.id}.JPEG"
             if not image.is_file() and ann.filename and (root / "Images" / folder / ann.filename).is_file():
@@ -364,7 +379,11 @@ def prepare_pascal3d(
         specs.append(CategoryPlan(category, tuple(models), tuple(splits), tuple(size) if size else None))
 
     settings = {"categories": list(names), "coarse_fallback": coarse_fallback, **options.manifest_settings()}
-    source = {"dataset": "PASCAL3D+", "root": str(root.resolve()), "occluded_root": str(occ_root.resolve()) if occ_root else None}
+    source = {
+        "dataset": "PASCAL3D+",
+        "root": str(root.resolve()),
+        "occluded_root": str(occ_root.resolve()) if occ_root else None,
+    }
     created = {"source": source, "settings": settings}
     return run_preparation(
         kind="pascal3d", out=out, categories=specs, tasks=tasks, created=created, options=options,
@@ -403,8 +422,16 @@ def _listed_tasks(root: Path, category: str, num_subtypes: int, coarse_fallback:
     return tasks
 
 
-def _occluded_tasks(root: Path, occ_root: Path, category: str, level: int, num_subtypes: int, coarse_fallback: bool,
-                    problems: list, ignored: list) -> list:
+def _occluded_tasks(
+    root: Path,
+    occ_root: Path,
+    category: str,
+    level: int,
+    num_subtypes: int,
+    coarse_fallback: bool,
+    problems: list,
+    ignored: list,
+) -> list:
     """The plan tasks of a class's OccludedPASCAL3D+ list of one level (split
     ``test_L<level>``); a missing list is a ``missing_list`` problem, a repeated id is
     ignored as ``repeated_list_line``."""

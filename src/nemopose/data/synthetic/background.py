@@ -19,7 +19,9 @@ def _rgb255(color: np.ndarray) -> tuple[int, int, int]:
     return tuple(int(v) for v in np.clip(np.asarray(color) * 255.0 + 0.5, 0, 255))
 
 
-def random_polygon(rng: np.random.Generator, cx: float, cy: float, radius: float, n: int | None = None, jitter: float = 0.4):
+def random_polygon(
+    rng: np.random.Generator, cx: float, cy: float, radius: float, n: int | None = None, jitter: float = 0.4
+):
     """A polygon star-shaped about ``(cx, cy)`` (which lies inside it): ``(x, y)`` tuples.
 
     ``n`` corners at jittered, evenly spread angles (gaps below 180 degrees), radius
@@ -67,13 +69,17 @@ def _clutter(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     t = value_noise(rng, max(h // 4, 2), max(w // 4, 2), rng.uniform(2, 6))
     drift = value_noise(rng, max(h // 4, 2), max(w // 4, 2), rng.uniform(2, 5), channels=3) - 0.5
     field = (c1 * (1 - t) + c2 * t + 0.3 * drift).astype(np.float32)
-    base = Image.fromarray(np.clip(field * 255 + 0.5, 0, 255).astype(np.uint8)).resize((w, h), Image.Resampling.BILINEAR)
+    base = Image.fromarray(np.clip(field * 255 + 0.5, 0, 255).astype(np.uint8)).resize(
+        (w, h), Image.Resampling.BILINEAR
+    )
 
     # 2. A few large textured regions (generated at half resolution: cheaper, and the
     # upsampling softens them like out-of-focus surfaces).
     hh, hw = max(h // 2, 1), max(w // 2, 1)
     for _ in range(int(rng.integers(1, 4))):
-        tex = Image.fromarray(random_texture(rng, hh, hw, scale=rng.uniform(0.5, 2.0))).resize((w, h), Image.Resampling.BILINEAR)
+        tex = Image.fromarray(random_texture(rng, hh, hw, scale=rng.uniform(0.5, 2.0))).resize(
+            (w, h), Image.Resampling.BILINEAR
+        )
         mask = Image.new("L", (w, h), 0)
         draw = ImageDraw.Draw(mask)
         if rng.random() < 0.5:  # a half-plane-like region (floor, wall)

@@ -301,7 +301,9 @@ def _footprint(window) -> tuple[int, int, int, int]:
     return x0, y0, max(x1, x0 + 1), max(y1, y0 + 1)
 
 
-def synthesize_sample(category: str, rng: np.random.Generator, config: SynthConfig = SynthConfig(), instance=None, cad_index=None) -> SynthSample:
+def synthesize_sample(
+    category: str, rng: np.random.Generator, config: SynthConfig = SynthConfig(), instance=None, cad_index=None
+) -> SynthSample:
     """Make one prepared synthetic image of ``category``.
 
     Args:
@@ -467,7 +469,9 @@ def _make_task(out: Path, config: SynthConfig, category: str, split: str, index:
     sample = synthesize_sample(category, rng, config)
     save_image(cat_dir / _image_name(split, rid), sample.image, config.jpeg_quality)
     save_mask(cat_dir / _mask_name(split, rid, "object"), sample.object_mask)
-    records = {split: _record(sample, rid, _image_name(split, rid), _mask_name(split, rid, "object"), occlusion=0.0, level=0)}
+    records = {
+        split: _record(sample, rid, _image_name(split, rid), _mask_name(split, rid, "object"), occlusion=0.0, level=0)
+    }
     if split == "test":
         for level in (1, 2, 3):
             image, occluder_mask, result = _occluded_copy(sample, config, category, rid, index, level)
@@ -593,7 +597,8 @@ def _check_counts(out: Path, config: SynthConfig) -> None:
             held = _count_lines(out / c / split / "records.jsonl")  # 0 before the first run's end
             if n < held:
                 raise SynthCountsMismatch(
-                    f"{out / c}: holds {held} {split} images, so --n-{split} {n} would drop {held - n} of them from its "
+                    f"{out / c}: holds {held} {split} images, so --n-{split} {n} would drop {held - n} of them from "
+                    f"its "
                     f"records; use --n-{split} {held} or more, or a new --out folder"
                 )
 
@@ -615,14 +620,18 @@ def _check_config(out: Path, config: SynthConfig) -> None:
             )
         before, now = old.image_settings(), config.image_settings()
         if before != now:
-            changed = "; ".join(f"{k}: {before.get(k)!r} there, {v!r} now" for k, v in sorted(now.items()) if before.get(k) != v)
+            changed = "; ".join(
+                f"{k}: {before.get(k)!r} there, {v!r} now" for k, v in sorted(now.items()) if before.get(k) != v
+            )
             raise SynthConfigMismatch(
                 f"{out} holds a synthetic benchmark made with other settings ({changed}); "
                 "use a new --out folder or the same settings to resume"
             )
         _check_counts(out, config)
     elif (out / "manifest.json").exists() or (out.exists() and any(out.iterdir())):
-        raise SynthConfigMismatch(f"{out} is not empty and was not made by 'nemopose synth'; choose an empty or new folder")
+        raise SynthConfigMismatch(
+            f"{out} is not empty and was not made by 'nemopose synth'; choose an empty or new folder"
+        )
     out.mkdir(parents=True, exist_ok=True)
     stored = dict(config.to_json(), generator_version=GENERATOR_VERSION)
     atomic_write_text(path, json.dumps(stored, indent=2, sort_keys=True) + "\n")

@@ -146,7 +146,9 @@ class OcclusionResult:
     num_occluders: int
 
 
-def _bisect_scale(occluder, centre, size, base: np.ndarray, region: np.ndarray, goal: float, area: int, s_max: float, steps: int = 22):
+def _bisect_scale(
+    occluder, centre, size, base: np.ndarray, region: np.ndarray, goal: float, area: int, s_max: float, steps: int = 22
+):
     """Scale whose mask, united with ``base``, covers about ``goal`` of ``region``.
 
     Returns ``(scale, mask)`` of the closest value found.

@@ -43,7 +43,9 @@ def preview_sheet(root, out_path, index: int = 0, tile_size=(150, 390), outline:
                 image = Image.fromarray(arr)
             th, tw = tile_size
             f = min(th / image.height, tw / image.width)
-            small = image.resize((max(1, round(image.width * f)), max(1, round(image.height * f))), Image.Resampling.BILINEAR)
+            small = image.resize(
+                (max(1, round(image.width * f)), max(1, round(image.height * f))), Image.Resampling.BILINEAR
+            )
             tile = Image.new("RGB", (tw, th), (255, 255, 255))
             tile.paste(small, ((tw - small.width) // 2, (th - small.height) // 2))
             label = f"{category} L{r.level}" + (f" {100 * (r.occlusion or 0):.0f}%" if r.level else "")

@@ -122,9 +122,9 @@ def render_instance(instance, camera, image_size, light: Light) -> RenderedObjec
         if sel.any():
             albedo[sel] = tex.apply(albedo[sel], points_obj[sel])
 
-    l = light.direction.astype(np.float32)
-    lambert = np.clip(n_cam @ l, 0.0, None)
-    half = l[None, :] + view
+    to_light = light.direction.astype(np.float32)
+    lambert = np.clip(n_cam @ to_light, 0.0, None)
+    half = to_light[None, :] + view
     half /= np.maximum(np.sqrt(np.einsum("nd,nd->n", half, half)), 1e-12)[:, None]
     spec = np.clip(np.einsum("nd,nd->n", n_cam, half), 0.0, None) ** np.float32(light.shininess)
     color = light.color.astype(np.float32)[None, :]

@@ -50,7 +50,9 @@ def value_noise(rng: np.random.Generator, h: int, w: int, cells: float, channels
     grid = rng.random((gh, gw, channels)).astype(np.float32)
     out = np.empty((h, w, channels), dtype=np.float32)
     for c in range(channels):
-        out[:, :, c] = np.asarray(Image.fromarray(np.ascontiguousarray(grid[:, :, c])).resize((w, h), Image.Resampling.BICUBIC))
+        out[:, :, c] = np.asarray(
+            Image.fromarray(np.ascontiguousarray(grid[:, :, c])).resize((w, h), Image.Resampling.BICUBIC)
+        )
     return np.clip(out, 0.0, 1.0)
 
 
@@ -137,11 +139,15 @@ class SolidTexture:
     def apply(self, base: np.ndarray, points_obj: np.ndarray) -> np.ndarray:
         """Colours (N, 3) in [0, 1] for base colours (N, 3) at CAD points (N, 3)."""
         freqs = self.freqs.T.astype(points_obj.dtype)
-        waves = np.sin(points_obj @ freqs + self.phases.astype(points_obj.dtype)) @ self.weights.astype(points_obj.dtype)
+        waves = np.sin(points_obj @ freqs + self.phases.astype(points_obj.dtype)) @ self.weights.astype(
+            points_obj.dtype
+        )
         out = base * (1.0 + np.asarray(self.amplitude, dtype=points_obj.dtype) * waves[:, None])
         if self.stripe_color is not None:
             s = np.sin(points_obj @ self.stripe_freq.astype(points_obj.dtype)) > np.cos(np.pi * self.stripe_width)
-            band = self.stripe_color.astype(out.dtype)[None, :] * (1.0 + 0.5 * np.asarray(self.amplitude, dtype=out.dtype) * waves[:, None])
+            band = self.stripe_color.astype(out.dtype)[None, :] * (
+                1.0 + 0.5 * np.asarray(self.amplitude, dtype=out.dtype) * waves[:, None]
+            )
             out = np.where(s[:, None], band, out)
         return np.clip(out, 0.0, 1.0)
 

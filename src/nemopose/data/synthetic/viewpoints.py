@@ -53,12 +53,16 @@ class ViewpointDistribution:
 
     def __post_init__(self):
         if not (0 <= self.low_weight and 0 <= self.high_weight and self.low_weight + self.high_weight <= 1):
-            raise ValueError(f"mixture weights must be in [0, 1] and sum to at most 1; got {self.low_weight}, {self.high_weight}")
+            raise ValueError(
+                f"mixture weights must be in [0, 1] and sum to at most 1; got {self.low_weight}, {self.high_weight}"
+            )
         if not 0 < self.distance_jitter[0] <= self.distance_jitter[1]:
             raise ValueError(f"distance_jitter must be 0 < lo <= hi; got {self.distance_jitter}")
 
 
-def sample_viewpoint(rng: np.random.Generator, distance: float, dist: ViewpointDistribution = ViewpointDistribution()) -> Viewpoint:
+def sample_viewpoint(
+    rng: np.random.Generator, distance: float, dist: ViewpointDistribution = ViewpointDistribution()
+) -> Viewpoint:
     """Draw one viewpoint; ``distance`` is the class's typical camera distance."""
     azimuth = rng.uniform(0.0, 2 * math.pi)
     u = rng.random()

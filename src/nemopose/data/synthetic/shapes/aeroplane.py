@@ -294,9 +294,7 @@ def _prop_plane(p: dict) -> Parts:
     # windscreen and side windows
     P.add(
         "window",
-        ellipsoid(
-            [0.0, y0 + 0.23 * L, 0.6 * hh], [0.85 * R, 0.12 * L, 0.42 * hh], n_lat=6, K=12, rotation=rot_x(-0.5)
-        ),
+        ellipsoid([0.0, y0 + 0.23 * L, 0.6 * hh], [0.85 * R, 0.12 * L, 0.42 * hh], n_lat=6, K=12, rotation=rot_x(-0.5)),
     )
     P.add_mirrored(
         "window",
