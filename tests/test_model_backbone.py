@@ -155,7 +155,7 @@ def test_every_registry_backbone_has_the_channels_its_row_states():
     table derived from the registry (NeMo's, the baseline's, the configs' choices) agrees."""
     import typing
 
-    from nemopose.backbones import BACKBONE_NAMES, BACKBONE_SPECS, backbone_label
+    from nemopose.backbones import BACKBONE_NAMES, BACKBONE_SPECS, TRUNK_NAMES, backbone_label
     from nemopose.baseline.config import BaselineConfig
     from nemopose.baseline.model import TRUNK_CHANNELS
     from nemopose.engine.config import TrainConfig
@@ -172,13 +172,17 @@ def test_every_registry_backbone_has_the_channels_its_row_states():
                 x = stage(x)
                 widths.append(x.shape[1])
         assert tuple(widths) == spec.stage_channels, name
-        assert BACKBONES[name] == (spec.stage_channels, spec.decoder_channels)
         assert TRUNK_CHANNELS[name] == spec.trunk_channels == net.fc.in_features
         assert backbone_label(name) == spec.label
-    for config in (TrainConfig, BaselineConfig):
-        assert typing.get_args(typing.get_type_hints(config)["backbone"]) == BACKBONE_NAMES
+        if spec.network == "nemopose":  # NeMo's decoder on the trunk (the release's network has its own)
+            assert BACKBONES[name] == (spec.stage_channels, spec.decoder_channels)
+    assert set(BACKBONES) == set(TRUNK_NAMES) == {n for n, s in BACKBONE_SPECS.items() if s.network == "nemopose"}
+    assert typing.get_args(typing.get_type_hints(TrainConfig)["backbone"]) == BACKBONE_NAMES
+    assert typing.get_args(typing.get_type_hints(BaselineConfig)["backbone"]) == TRUNK_NAMES
     assert (backbone_label("resnet50"), backbone_label("resnet18")) == ("Res50", "Res18")
-    with pytest.raises(ValueError, match=r"backbone must be one of \['resnet18', 'resnet50'\]; got 'vgg16'"):
+    with pytest.raises(
+        ValueError, match=r"backbone must be one of \['resnet18', 'resnet50', 'resnet50-release'\]; got 'vgg16'"
+    ):
         backbone_label("vgg16")
 
 
