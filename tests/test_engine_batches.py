@@ -195,6 +195,44 @@ def test_occluder_patches_hide_the_covered_vertices_and_free_their_cells(toy):
     assert 6 <= hits <= 30  # about half of 36
 
 
+def test_background_cells_under_the_patch_are_drawn_first(toy):
+    """patch_background="under_patch": a patched image's background cells are cells the
+    patches cover for at least half of their pixels, while there are enough of them; then
+    other free cells. An image without a patch draws as before."""
+    under = TrainingSamples(toy, seed=0, num_background=5, occluder_patches=1.0, patch_background="under_patch")
+    anywhere = TrainingSamples(toy, seed=0, num_background=5, occluder_patches=1.0)
+    drawn_under = 0
+    for index in range(len(toy)):
+        raw, b, a = toy[index], under[(1, index)], anywhere[(1, index)]
+        assert torch.equal(a["image"], b["image"]) and torch.equal(a["visible"], b["visible"])  # only the cells differ
+        covered = torch.any(b["image"] != raw["image"], dim=0)
+        share = torch.nn.functional.avg_pool2d(covered[None, None].float(), 8)[0, 0].reshape(-1)
+        cells = b["background_cells"].tolist()
+        assert len(cells) == 5 and len(set(c for c in cells if c >= 0)) == len([c for c in cells if c >= 0])
+        on = [c for c in cells if c >= 0 and share[c] >= 0.5]
+        assert len(on) == min(5, int((share >= 0.5).sum())) or len(on) == 5  # as many as the patch offers
+        drawn_under += len(on)
+        vcells, inside = vertex_cells(raw["vertices_2d"][None], 8, (8, 8))
+        assert not set(cells) & set(vcells[0][b["visible"]].tolist())  # never on a visible vertex
+    assert drawn_under > sum(
+        int(
+            (
+                torch.nn.functional.avg_pool2d(
+                    torch.any(anywhere[(1, i)]["image"] != toy[i]["image"], 0)[None, None].float(), 8
+                ).reshape(-1)[[c for c in anywhere[(1, i)]["background_cells"].tolist() if c >= 0]]
+                >= 0.5
+            ).sum()
+        )
+        for i in range(len(toy))
+    )  # more of them under the patches than the plain draw puts there
+    plain = TrainingSamples(toy, seed=0, num_background=5, patch_background="under_patch")
+    assert torch.equal(
+        plain[(1, 0)]["background_cells"], TrainingSamples(toy, seed=0, num_background=5)[(1, 0)]["background_cells"]
+    )
+    with pytest.raises(ValueError, match="patch_background must be anywhere or under_patch"):
+        TrainingSamples(toy, seed=0, num_background=5, patch_background="somewhere")
+
+
 def test_patches_are_cut_from_the_source_outside_its_object_box():
     image, source = torch.zeros(3, 40, 100), _coded_image(40, 100, 1)
     params = OccluderPatches(min_cover=0.05, max_cover=0.1, source_tries=32)

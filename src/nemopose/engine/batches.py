@@ -181,6 +181,8 @@ class TrainingSamples(torch.utils.data.Dataset):
         augment: str = "none",
         occluder_patches: float = 0.0,
         background_rule: str = "no_vertex",
+        *,
+        patch_background: str = "anywhere",
     ):
         if getattr(dataset, "mesh_type", None) is None:
             raise ValueError("the training dataset must be opened with a mesh_type")
@@ -188,7 +190,10 @@ class TrainingSamples(torch.utils.data.Dataset):
             raise ValueError(f"augment must be none or photometric; got {augment!r}")
         if background_rule not in BACKGROUND_RULES:
             raise ValueError(f"background_rule must be one of {BACKGROUND_RULES}; got {background_rule!r}")
+        if patch_background not in ("anywhere", "under_patch"):
+            raise ValueError(f"patch_background must be anywhere or under_patch; got {patch_background!r}")
         self.background_rule = background_rule
+        self.patch_background = patch_background
         self.dataset = dataset
         self.seed, self.num_background, self.stride, self.augment = int(seed), int(num_background), int(stride), augment
         self.occluder_patches = float(occluder_patches)
@@ -197,6 +202,23 @@ class TrainingSamples(torch.utils.data.Dataset):
 
     def __len__(self) -> int:
         return len(self.dataset)
+
+    def _cells_under_patch(self, occupied: torch.Tensor, covered: torch.Tensor, generator) -> torch.Tensor:
+        """(num_background,) background cells of a patched image: first free cells that the
+        patches cover for at least half of their pixels, then, where there are too few,
+        other free cells (-1 where none is left)."""
+        share = torch.nn.functional.avg_pool2d(covered[None, None].float(), self.stride)[0, 0]
+        h, w = self.map_size
+        under = torch.zeros(1, h * w, dtype=torch.bool)
+        under[0] = (share[:h, :w] >= 0.5).reshape(-1)
+        first = sample_background_cells(occupied | ~under, self.num_background, generator)[0]
+        missing = first < 0
+        if missing.any():
+            taken = occupied.clone()
+            taken[0, first[~missing]] = True
+            rest = sample_background_cells(taken, int(missing.sum()), generator)[0]
+            first = torch.cat([first[~missing], rest])
+        return first
 
     def __getitem__(self, key) -> dict:
         epoch, index = key
@@ -222,9 +244,11 @@ class TrainingSamples(torch.utils.data.Dataset):
         h, w = self.map_size
         occupied = torch.zeros(1, h * w, dtype=torch.bool)
         occupied[0, cells[0][blocking]] = True
-        background = sample_background_cells(
-            occupied, self.num_background, _generator(sample_seed(self.seed, epoch, index, STREAM_BACKGROUND))
-        )[0]
+        g = _generator(sample_seed(self.seed, epoch, index, STREAM_BACKGROUND))
+        if occluded is not None and self.patch_background == "under_patch":
+            background = self._cells_under_patch(occupied, occluded[1], g)
+        else:
+            background = sample_background_cells(occupied, self.num_background, g)[0]
         if self.augment == "photometric":
             image = photometric_jitter(image, _generator(sample_seed(self.seed, epoch, index, STREAM_AUGMENT)))
         return {

@@ -173,6 +173,12 @@ class TrainConfig:
         "Chance per training image of occlusion augmentation: patches of another training image pasted over "
         "the object (CutMix-like); the vertices under them count as hidden.",
     )
+    patch_background: Literal["anywhere", "under_patch"] = setting(
+        "anywhere",
+        "Where a patched image's background cells are drawn: anywhere = any free cell (a patch's cells are free); "
+        "under_patch = first from the cells the occluder patches mostly cover, so that what an occluder looks like "
+        "is trained as clutter (the rest anywhere free).",
+    )
     # -- runtime
     seed: int = setting(0, "Seed of the model initialisation, the data order, background cells and augmentation.")
     device: Literal[DEVICES] = setting("auto", "Device: cuda when available (auto), or force cpu / cuda.")

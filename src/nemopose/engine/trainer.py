@@ -772,6 +772,7 @@ class Trainer(StepTrainer):
             cfg.augment,
             cfg.occluder_patches,
             cfg.background_cells,
+            patch_background=cfg.patch_background,
         )
         sampler = StepBatchSampler(
             self.num_samples,
