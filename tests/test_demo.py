@@ -51,6 +51,10 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
                 if gap["count"] >= 2:
                     assert gap["low"] <= gap["difference"] <= gap["high"]
     assert list((out / "figures").glob("*.png"))
+    # NeMo's occluder localisation is measured at L1-L3 (the baseline has no occluder map)
+    occluder = text.split("Occluder localisation at L1-L3")[1].split("\n## ")[0]
+    assert _cells(occluder, "NeMo-MultiCuboid") and "| Res18-Specific |" not in occluder
+    assert 0 <= results["table1"]["NeMo-MultiCuboid"]["test_L2"]["mean"]["occluder"]["clutter_wins_gt"] <= 1
     # the smoke preset fine-tunes SingleCuboid from the MultiCuboid backbone of the same split
     for suffix in ("", "-seen"):
         single = json.loads((out / "runs" / "car" / f"nemo-single_cuboid{suffix}" / "config.json").read_text())

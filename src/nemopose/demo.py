@@ -289,6 +289,29 @@ def _metrics_table(models: dict, levels) -> str:
     return table1_markdown(means, levels=levels)
 
 
+def _occluder_table(models: dict) -> list[str]:
+    """The NeMo models' occluder localisation at L1-L3 (``[]`` when none has it)."""
+    from .eval.metrics import PoseMetrics, occluder_table_markdown
+
+    means = {
+        name: {
+            split: PoseMetrics.from_json(cats["mean"], f"{name} {split}")
+            for split, cats in by.items()
+            if "mean" in cats
+        }
+        for name, by in models.items()
+    }
+    table = occluder_table_markdown(means)
+    if not table:
+        return []
+    return [
+        "\nOccluder localisation at L1-L3, in percent: IoU, precision and recall of the predicted occluder map (where "
+        "the clutter model wins inside the mesh's silhouette at the prediction) against the truly occluded part of "
+        "the object, and the share of that part where the clutter model wins at the true pose:\n",
+        table,
+    ]
+
+
 def _differences(out: Path, names: dict, suffix: str, splits, labels) -> tuple[str, dict]:
     """Each NeMo model's Acc pi/6 minus the baseline's on the same images, with paired
     bootstrap intervals: a markdown table (one row per NeMo model, one column per split)
@@ -560,6 +583,7 @@ def _write_results(run: _DemoRun, ablations: bool, note: str, echo: Callable[[st
         *([f"**Note:** {note}\n"] if note else []),
         "## Table 1: pose estimation under occlusion (L0 = no occluder)\n",
         _metrics_table(table1, ("L0", "L1", "L2", "L3")),
+        *_occluder_table(table1),
     ]
     if settings.viewpoint_experiment:
         table3 = _read_models(out, ("baseline-seen", "nemo-multi_cuboid-seen", "nemo-single_cuboid-seen"))
