@@ -286,7 +286,9 @@ def test_resolve_config_gives_the_python_api_the_cli_rules(tmp_path):
     # a resume into an empty folder starts from the preset, with the data given
     started = resolve_config(tmp_path / "ghost", resume=True, overrides={"data": data})
     assert started == replace(PRESETS["paper"], data=data)
-    with pytest.raises(ConfigError, match="unknown preset 'fast'; known presets: cpu-quick, gpu-quick, paper"):
+    with pytest.raises(
+        ConfigError, match="unknown preset 'fast'; known presets: cpu-quick, gpu-quick, no-contrastive, paper, release"
+    ):
         resolve_config(tmp_path / "x", preset="fast")
 
 

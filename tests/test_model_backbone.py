@@ -176,12 +176,16 @@ def test_every_registry_backbone_has_the_channels_its_row_states():
         assert backbone_label(name) == spec.label
         if spec.network == "nemopose":  # NeMo's decoder on the trunk (the release's network has its own)
             assert BACKBONES[name] == (spec.stage_channels, spec.decoder_channels)
+        # only the upsample network's width is fixed by its stages (layer2 + layer3)
+        assert spec.upsampled_dim == (sum(widths[:2]) if spec.network == "upsample" else None), name
     assert set(BACKBONES) == set(TRUNK_NAMES) == {n for n, s in BACKBONE_SPECS.items() if s.network == "nemopose"}
     assert typing.get_args(typing.get_type_hints(TrainConfig)["backbone"]) == BACKBONE_NAMES
     assert typing.get_args(typing.get_type_hints(BaselineConfig)["backbone"]) == TRUNK_NAMES
     assert (backbone_label("resnet50"), backbone_label("resnet18")) == ("Res50", "Res18")
     with pytest.raises(
-        ValueError, match=r"backbone must be one of \['resnet18', 'resnet50', 'resnet50-release'\]; got 'vgg16'"
+        ValueError,
+        match=r"backbone must be one of \['resnet18', 'resnet18-upsample', 'resnet50', 'resnet50-release', "
+        r"'resnet50-upsample'\]; got 'vgg16'",
     ):
         backbone_label("vgg16")
 

@@ -12,7 +12,9 @@ and the label the tables use. Everything else is derived from :data:`BACKBONE_SP
   widths; ``nemopose.model.BACKBONES``) and the trunk it is built on
   (:func:`nemopose.model.backbone.torchvision_resnet`);
 * the classification baseline's pooled width (``nemopose.baseline.model.TRUNK_CHANNELS``);
-* the model names of the tables (``Res18-Specific``: :func:`backbone_label`).
+* the model names of the tables (``Res18-Specific``: :func:`backbone_label`);
+* the width of the ``upsample`` network's features (:attr:`BackboneSpec.upsampled_dim`),
+  which the configs check ``feature_dim`` against.
 
 Adding a backbone is adding a row (a torchvision ResNet: the networks use its ``conv1``,
 ``bn1``, ``relu``, ``maxpool`` and ``layer1`` .. ``layer4``).
@@ -37,12 +39,16 @@ class BackboneSpec:
             ``<WeightsEnum>.<member>`` (``ResNet50_Weights.IMAGENET1K_V1``).
         stage_channels: output channels of ``layer2``, ``layer3``, ``layer4`` (strides
             8, 16, 32); the last is the width of the pooled trunk feature.
-        decoder_channels: default widths of NeMo's two decoder stages (strides 16, 8).
+        decoder_channels: default widths of NeMo's two decoder stages (strides 16, 8);
+            ``(0, 0)`` for the ``upsample`` network, which has no decoder.
         network: the feature network on the trunk: ``nemopose`` (NeMo's decoder,
             :class:`nemopose.model.FeatureExtractor`; also the classification baselines'
-            trunk) or ``release`` (the published release's network, layer for layer,
+            trunk), ``release`` (the published release's network, layer for layer,
             :class:`nemopose.model.release.ReleaseFeatureExtractor`, whose trained models
-            ``nemopose import release`` reads; its decoder widths are fixed).
+            ``nemopose import release`` reads; its decoder widths are fixed) or
+            ``upsample`` (no layer after the trunk: ``layer2`` and ``layer3`` bilinearly
+            upsampled to stride 8, each L2-normalised, concatenated;
+            :class:`nemopose.model.UpsampledResNet`, the paper's "w/o contrastive" features).
     """
 
     name: str
@@ -58,10 +64,18 @@ class BackboneSpec:
         """Channels of the trunk's last stage (stride 32), what global pooling gives."""
         return self.stage_channels[-1]
 
+    @property
+    def upsampled_dim(self) -> int | None:
+        """Feature width of the ``upsample`` network (``layer2`` + ``layer3`` channels:
+        1536 for ResNet50); None for the networks with a head of ``feature_dim`` rows."""
+        return self.stage_channels[0] + self.stage_channels[1] if self.network == "upsample" else None
+
 
 #: The backbones, the default (the paper's) first. ResNet50 follows the paper (V1 weights:
 #: torchvision's old ``pretrained=True``, which the published release used; 256 channels
 #: at stride 8); ResNet18 (for CPU work) halves the decoder as its layers are 4x narrower.
+#: The ``-upsample`` rows are the same trunks without trained layers after them (the ablation
+#: "NeMo w/o contrastive", ``nemopose train --preset no-contrastive``).
 BACKBONE_SPECS: dict[str, BackboneSpec] = {
     spec.name: spec
     for spec in (
@@ -75,6 +89,24 @@ BACKBONE_SPECS: dict[str, BackboneSpec] = {
             (512, 1024, 2048),
             (512, 256),
             network="release",
+        ),
+        BackboneSpec(
+            "resnet50-upsample",
+            "Res50",
+            "resnet50",
+            "ResNet50_Weights.IMAGENET1K_V1",
+            (512, 1024, 2048),
+            (0, 0),
+            network="upsample",
+        ),
+        BackboneSpec(
+            "resnet18-upsample",
+            "Res18",
+            "resnet18",
+            "ResNet18_Weights.IMAGENET1K_V1",
+            (128, 256, 512),
+            (0, 0),
+            network="upsample",
         ),
     )
 }

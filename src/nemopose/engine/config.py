@@ -13,7 +13,10 @@ Presets (:data:`PRESETS`):
 * ``paper``: the published setup (ResNet50, ImageNet weights, Adam lr 1e-4,
   weight decay 1e-4, global batch 108, 800 epochs, constant learning rate);
 * ``gpu-quick``: one GPU, a shorter run (batch 32, 100 epochs, bfloat16 autocast);
-* ``cpu-quick``: a small CPU run (ResNet18 from scratch, batch 8, 2 epochs).
+* ``cpu-quick``: a small CPU run (ResNet18 from scratch, batch 8, 2 epochs);
+* ``no-contrastive``: the paper's ablation "NeMo w/o contrastive": ImageNet ResNet50
+  features without trained layers after the trunk (``resnet50-upsample``), the banks only
+  accumulated over one pass of the training images (``objective="accumulate"``).
 
 This module is light (no torch import) so that ``nemopose --help`` stays fast.
 """
@@ -82,10 +85,19 @@ class TrainConfig:
     )
     split: str = setting("train", "Split of the prepared dataset to train on (e.g. train, train_seen).")
     # -- model
+    objective: Literal["contrastive", "accumulate"] = setting(
+        "contrastive",
+        "What a run trains: contrastive = the backbone by NeMo's contrastive loss, the banks updated after each step; "
+        "accumulate = nothing but the banks (the ablation 'w/o contrastive'): passes over the training images, each "
+        "vertex row the normalised mean of its features over every image where it is visible, the clutter bank the "
+        "background cells; no gradient, no optimiser step, the extractor in eval mode.",
+    )
     backbone: Literal[BACKBONE_NAMES] = setting(
         "resnet50",
         "Feature backbone (resnet50 as in the paper; resnet18 for CPU work; resnet50-release: the published "
-        "release's network, layer for layer, whose trained models `nemopose import release` reads).",
+        "release's network, layer for layer, whose trained models `nemopose import release` reads; "
+        "resnet50-upsample, resnet18-upsample: the trunk's layer2 and layer3 upsampled to stride 8, no layer after "
+        "the trunk, feature_dim its channels: 1536, 384).",
     )
     pretrained: Literal["imagenet", "none"] = setting(
         "imagenet", "Backbone initialisation: torchvision ImageNet weights or random."
@@ -227,10 +239,29 @@ class TrainConfig:
                 ),
             },
         )
+        self._check_upsample_width()
         if self.batch_size < self.accumulation_steps:
             raise ConfigError(
                 f"TrainConfig.batch_size ({self.batch_size}) must be at least accumulation_steps "
                 f"({self.accumulation_steps})"
+            )
+
+    def _check_upsample_width(self) -> None:
+        """An ``upsample`` backbone has no head: ``feature_dim`` must be its stages' width
+        and ``decoder_channels`` empty (ConfigError naming the field otherwise)."""
+        width = backbone_spec(self.backbone).upsampled_dim
+        if self.extractor or width is None:
+            return
+        if self.feature_dim != width:
+            raise ConfigError(
+                f"TrainConfig.feature_dim must be {width} with backbone {self.backbone} (the channels of its layer2 "
+                f"and layer3, which it concatenates without a head); got {self.feature_dim}: pass --feature-dim "
+                f"{width} (the no-contrastive preset does)"
+            )
+        if self.decoder_channels:
+            raise ConfigError(
+                f"TrainConfig.decoder_channels must be empty with backbone {self.backbone} (it has no decoder); "
+                f"got {','.join(map(str, self.decoder_channels))}"
             )
 
     # -- derived settings ----------------------------------------------------------------
@@ -251,16 +282,22 @@ class TrainConfig:
     def build_extractor(self, pretrained: str | None = None, progress: bool = True):
         """The feature extractor of this config: :class:`nemopose.model.FeatureExtractor`,
         the release's network for a ``release`` backbone (:mod:`nemopose.model.release`),
+        :class:`nemopose.model.UpsampledResNet` for an ``upsample`` one,
         or the ``extractor`` factory's module (``pretrained`` overrides the config's
         initialisation, e.g. ``'none'`` before loading weights)."""
         from ..model import FeatureExtractor
 
         if self.extractor:
             return _custom_extractor(self, pretrained or self.pretrained)
-        if backbone_spec(self.backbone).network == "release":
+        network = backbone_spec(self.backbone).network
+        if network == "release":
             from ..model.release import ReleaseFeatureExtractor
 
             return ReleaseFeatureExtractor(pretrained or self.pretrained, self.feature_dim, progress)
+        if network == "upsample":
+            from ..model import UpsampledResNet
+
+            return UpsampledResNet(self.backbone, pretrained or self.pretrained, progress)
         return FeatureExtractor(
             backbone=self.backbone,
             pretrained=pretrained or self.pretrained,
@@ -533,6 +570,17 @@ PRESETS: dict[str, TrainConfig] = {
         checkpoint_every=500,
         background_cells="no_vertex",
         vertex_mean="batch",
+    ),  # fmt: skip
+    # The paper's ablation "NeMo w/o contrastive" (Table 4): ImageNet ResNet50 features without trained layers
+    # after the trunk; one pass over the training images accumulates the banks (the batch only sets the memory)
+    "no-contrastive": TrainConfig(
+        objective="accumulate",
+        backbone="resnet50-upsample",
+        pretrained="imagenet",
+        feature_dim=1536,
+        batch_size=32,
+        epochs=1,
+        background_cells="no_vertex",
     ),  # fmt: skip
     "cpu-quick": TrainConfig(
         backbone="resnet18",

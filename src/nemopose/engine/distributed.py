@@ -57,6 +57,7 @@ __all__ = [
     "all_gather_tensors",
     "all_gather_cat",
     "broadcast_object",
+    "broadcast_module",
     "PeerFailed",
     "on_main",
     "main_first",
@@ -250,6 +251,16 @@ def broadcast_object(obj, src: int = 0):
     box = [obj]
     dist.broadcast_object_list(box, src=src)
     return box[0]
+
+
+def broadcast_module(module: nn.Module, src: int = 0) -> nn.Module:
+    """Copy rank ``src``'s parameters and buffers into ``module`` on every process (in
+    place; what DDP does at construction, for a module that no DDP wrapper holds)."""
+    if is_distributed():
+        with torch.no_grad():
+            for tensor in module.state_dict(keep_vars=True).values():
+                dist.broadcast(tensor.data, src=src)
+    return module
 
 
 class PeerFailed(RuntimeError):

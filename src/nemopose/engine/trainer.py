@@ -523,7 +523,15 @@ class Trainer(StepTrainer):
             a resumed run whose settings changed (other than :data:`RESUMABLE_FIELDS`).
     """
 
+    #: The ``TrainConfig.objective`` this class trains (:func:`train` picks the class).
+    objective = "contrastive"
+
     def __init__(self, config: TrainConfig, run_dir, *, resume: bool = False, dataset=None):
+        if config.objective != self.objective:
+            raise ConfigError(
+                f"{type(self).__name__} trains objective {self.objective!r}, the config says {config.objective!r}; "
+                "nemopose.engine.train picks the trainer of the config's objective"
+            )
         if dataset is None:
             from ..data.dataset import check_split
 
@@ -620,6 +628,31 @@ class Trainer(StepTrainer):
         (the backbone) or restored from the checkpoint ``state`` (with the clock and RNG
         states); last the DDP wrapper ``model``."""
         ctx = self.ctx
+        extractor, bank = self._networks(config, state)
+        extractor = D.convert_batchnorm(extractor, config.batch_norm, ctx).to(self.device)
+        self.extractor = extractor
+        self.bank = bank.to(self.device)
+        self.loss_config = config.loss_config()
+        self.optimizer = adam_optimizer(extractor.parameters(), config.lr, config.weight_decay)
+        self.amp_dtype = torch.bfloat16 if config.amp_dtype == "bfloat16" else torch.float16
+        self.use_amp = self.autocast_enabled(config.amp, self.amp_dtype, "--amp-dtype float16 is faster")
+        self.scaler = torch.amp.GradScaler("cuda") if self.use_amp and self.amp_dtype == torch.float16 else None
+        self.restore_clock(state)
+        if state is not None:
+            self.optimizer.load_state_dict(state["optimizer"])
+            if self.scaler is not None and state.get("scaler"):
+                self.scaler.load_state_dict(state["scaler"])
+            if "rng" in state:
+                _set_rng_state(state["rng"])
+        if self.device.type == "cuda" and not config.deterministic:
+            torch.backends.cudnn.benchmark = True
+        # With synchronised or frozen BN the buffers agree on every process already.
+        self.model = D.wrap_ddp(extractor, ctx, broadcast_buffers=config.batch_norm == "local")
+
+    def _networks(self, config: TrainConfig, state: dict | None) -> tuple[nn.Module, NeuralMeshModel]:
+        """The extractor and the banks (on the CPU; ``bank_args`` set): seeded, built, and
+        their weights loaded from the checkpoint ``state`` or, for a new run, the backbone's
+        from ``init_from``."""
         _seed_everything(config.seed)
         pretrained = "none" if state is not None or config.init_from else config.pretrained
 
@@ -643,25 +676,7 @@ class Trainer(StepTrainer):
             bank.load_state_dict(state["banks"])
         elif config.init_from:
             self._init_backbone(extractor, config)
-        extractor = D.convert_batchnorm(extractor, config.batch_norm, ctx).to(self.device)
-        self.extractor = extractor
-        self.bank = bank.to(self.device)
-        self.loss_config = config.loss_config()
-        self.optimizer = adam_optimizer(extractor.parameters(), config.lr, config.weight_decay)
-        self.amp_dtype = torch.bfloat16 if config.amp_dtype == "bfloat16" else torch.float16
-        self.use_amp = self.autocast_enabled(config.amp, self.amp_dtype, "--amp-dtype float16 is faster")
-        self.scaler = torch.amp.GradScaler("cuda") if self.use_amp and self.amp_dtype == torch.float16 else None
-        self.restore_clock(state)
-        if state is not None:
-            self.optimizer.load_state_dict(state["optimizer"])
-            if self.scaler is not None and state.get("scaler"):
-                self.scaler.load_state_dict(state["scaler"])
-            if "rng" in state:
-                _set_rng_state(state["rng"])
-        if self.device.type == "cuda" and not config.deterministic:
-            torch.backends.cudnn.benchmark = True
-        # With synchronised or frozen BN the buffers agree on every process already.
-        self.model = D.wrap_ddp(extractor, ctx, broadcast_buffers=config.batch_norm == "local")
+        return extractor, bank
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -733,7 +748,7 @@ class Trainer(StepTrainer):
             "extractor": {k: v.detach().cpu() for k, v in D.unwrap(self.model).state_dict().items()},
             "banks": {k: v.detach().cpu() for k, v in self.bank.state_dict().items()},
             "bank_args": dict(self.bank_args),
-            "optimizer": self.optimizer.state_dict(),
+            "optimizer": self.optimizer.state_dict() if self.optimizer is not None else None,
             "scaler": self.scaler.state_dict() if self.scaler is not None else None,
             "step": self.step,
             "elapsed_s": self.elapsed_s,
@@ -952,9 +967,15 @@ class Trainer(StepTrainer):
 def train(config: TrainConfig, run_dir, *, resume: bool = False, dataset=None) -> TrainResult:
     """Train a NeMo model (see :class:`Trainer`); returns a :class:`TrainResult`.
 
-    Under ``torchrun`` every process calls this; rank 0 writes the run folder.
+    Under ``torchrun`` every process calls this; rank 0 writes the run folder. With
+    ``config.objective == "accumulate"`` the run only accumulates the feature banks
+    (:class:`~nemopose.engine.accumulate.AccumulatingTrainer`).
     """
-    trainer = Trainer(config, run_dir, resume=resume, dataset=dataset)
+    if config.objective == "accumulate":
+        from .accumulate import AccumulatingTrainer as trainer_class
+    else:
+        trainer_class = Trainer
+    trainer = trainer_class(config, run_dir, resume=resume, dataset=dataset)
     try:
         return trainer.fit()
     finally:

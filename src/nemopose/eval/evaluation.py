@@ -63,8 +63,11 @@ class EvalSummary:
     rank: int = 0
 
 
-def default_model_name(mesh_type: str) -> str:
-    return _MODEL_NAMES.get(mesh_type, f"NeMo-{mesh_type}")
+def default_model_name(mesh_type: str, objective: str = "contrastive") -> str:
+    """The tables' name of a NeMo model: by its mesh type (``NeMo-MultiCuboid``), with
+    " w/o contrastive" for a run of ``objective="accumulate"`` (the paper's ablation)."""
+    name = _MODEL_NAMES.get(mesh_type, f"NeMo-{mesh_type}")
+    return f"{name} w/o contrastive" if objective == "accumulate" else name
 
 
 def evaluate(
@@ -156,7 +159,7 @@ def _settings(trained, solver, model_name: str | None) -> dict:
     from ..engine.checkpoint import weights_sha256
 
     return dict(
-        model=model_name or default_model_name(trained.mesh_type),
+        model=model_name or default_model_name(trained.mesh_type, getattr(trained.config, "objective", "contrastive")),
         mesh_type=trained.mesh_type,
         pose=pose_settings_json(solver),
         clutter_centers=solver.config.clutter_centers,

@@ -2,6 +2,7 @@
 contrastive training loss.
 
     FeatureExtractor        image (B, 3, H, W) in [0, 1] -> unit features (B, 128, H/8, W/8)
+    UpsampledResNet         the trunk's own features at stride 8, no layer after it ("w/o contrastive")
     NeuralMeshModel         per-subtype vertex banks + shared clutter bank (buffers)
     contrastive_loss        the NeMo training loss; returns the features for bank updates
 """
@@ -13,6 +14,7 @@ from .backbone import (
     FeatureExtractor,
     InputSizeError,
     PretrainedWeightsUnavailable,
+    UpsampledResNet,
 )
 from .feature_bank import BankInputError, NeuralMeshModel
 from .loss import (
@@ -32,6 +34,7 @@ __all__ = [
     "FeatureExtractor",
     "InputSizeError",
     "PretrainedWeightsUnavailable",
+    "UpsampledResNet",
     "BankInputError",
     "NeuralMeshModel",
     "BACKGROUND_RULES",

@@ -17,6 +17,16 @@ crop pixel ``(x, y)`` belongs to cell ``(floor(y / 8), floor(x / 8))``.
 
 The published release applies the final linear layer with its bias while training and
 without it at test time; here one layer (with bias) is used everywhere.
+
+``UpsampledResNet`` is the network of the paper's ablation "NeMo w/o contrastive": the
+trunk alone, without trained layers after it (backbones ``resnet50-upsample``,
+``resnet18-upsample``)::
+
+    image (B, 3, H, W) in [0, 1] -> ImageNet mean/std normalisation
+      -> ResNet stem + layer1, layer2 (stride 8, C2 ch), layer3 (stride 16, C3 ch)
+      -> layer3 bilinearly upsampled x2 to layer2's size
+      -> each of the two L2-normalised per location, concatenated, L2-normalised again
+      -> features (B, C2 + C3, H / 8, W / 8): 512 + 1024 = 1536 for ResNet50
 """
 
 from __future__ import annotations
@@ -34,6 +44,7 @@ from ..backbones import BACKBONE_SPECS, TRUNK_NAMES, backbone_spec
 
 __all__ = [
     "FeatureExtractor",
+    "UpsampledResNet",
     "InputSizeError",
     "PretrainedWeightsUnavailable",
     "IMAGENET_MEAN",
@@ -111,6 +122,17 @@ def load_torchvision_weights(net: nn.Module, weights, what: str, alternative: st
     return net
 
 
+def check_images(images: torch.Tensor) -> None:
+    """Raise :class:`InputSizeError` unless ``images`` is (B, 3, H, W), H, W % 32 == 0."""
+    if images.dim() != 4 or images.shape[1] != 3:
+        raise InputSizeError(f"expected images of shape (B, 3, H, W); got {tuple(images.shape)}")
+    h, w = images.shape[-2:]
+    if h % 32 or w % 32 or h == 0 or w == 0:
+        raise InputSizeError(
+            f"image height and width must be positive multiples of 32 (the ResNet's coarsest stride); got H={h}, W={w}"
+        )
+
+
 def _conv_bn_relu(in_ch: int, out_ch: int) -> list[nn.Module]:
     return [nn.Conv2d(in_ch, out_ch, 3, padding=1, bias=False), nn.BatchNorm2d(out_ch), nn.ReLU(inplace=True)]
 
@@ -160,9 +182,10 @@ class FeatureExtractor(nn.Module):
         super().__init__()
         spec = backbone_spec(backbone)  # ValueError naming the known backbones
         if spec.network != "nemopose":
+            builder = {"release": "nemopose.model.release.ReleaseFeatureExtractor", "upsample": "UpsampledResNet"}
             raise ValueError(
-                f"backbone {backbone!r} is the release's network: build it with "
-                "nemopose.model.release.ReleaseFeatureExtractor (TrainConfig.build_extractor does)"
+                f"backbone {backbone!r} is the {spec.network} network: build it with "
+                f"{builder[spec.network]} (TrainConfig.build_extractor does)"
             )
         if pretrained not in ("imagenet", "none"):
             raise ValueError(f"pretrained must be 'imagenet' or 'none'; got {pretrained!r}")
@@ -189,14 +212,7 @@ class FeatureExtractor(nn.Module):
 
     def check_input(self, images: torch.Tensor) -> None:
         """Raise :class:`InputSizeError` unless ``images`` is (B, 3, H, W), H, W % 32 == 0."""
-        if images.dim() != 4 or images.shape[1] != 3:
-            raise InputSizeError(f"expected images of shape (B, 3, H, W); got {tuple(images.shape)}")
-        h, w = images.shape[-2:]
-        if h % 32 or w % 32 or h == 0 or w == 0:
-            raise InputSizeError(
-                f"image height and width must be positive multiples of 32 (the ResNet's "
-                f"coarsest stride); got H={h}, W={w}"
-            )
+        check_images(images)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) RGB in [0, 1] -> (B, feature_dim, H / 8, W / 8) unit features."""
@@ -208,3 +224,54 @@ class FeatureExtractor(nn.Module):
         x32 = self.layer4(x16)
         y = self.up2(self.up1(x32, x16), x8)
         return F.normalize(self.head(y), dim=1)
+
+
+class UpsampledResNet(nn.Module):
+    """The ResNet trunk's own features at stride 8, without any layer after the trunk (see
+    the module docstring): the features of the paper's ablation "NeMo w/o contrastive".
+
+    Its stages: ``layer2`` (stride 8, the solver's resolution: no upsampling) and
+    ``layer3`` (stride 16, bilinearly upsampled x2), the mid-level stages whose cells
+    describe object parts. ``layer4`` is left out: at stride 32 one feature spans 4 x 4
+    cells, so neighbouring vertices would get nearly the same upsampled feature, and its
+    ImageNet features are the most class-level (least position-specific) of the trunk;
+    ``layer1`` (stride 4) is edge and colour detail that varies between instances. Each
+    stage is L2-normalised on its own before they are concatenated, so that both weigh the
+    same (``layer3``'s activations are larger).
+
+    Args:
+        backbone: an ``upsample`` row of the registry (:mod:`nemopose.backbones`):
+            ``'resnet50-upsample'`` (the paper's) or ``'resnet18-upsample'``.
+        pretrained: ``'imagenet'`` (torchvision's ImageNet weights, as
+            :class:`FeatureExtractor`; :class:`PretrainedWeightsUnavailable` when they
+            cannot be loaded) or ``'none'`` (random weights, for tests).
+        progress: show a download progress bar.
+
+    Input: (B, 3, H, W) RGB in [0, 1], H and W multiples of 32.
+    Output: (B, feature_dim, H / 8, W / 8), ``feature_dim`` = the channels of ``layer2``
+    and ``layer3`` (1536 for ResNet50, 384 for ResNet18), unit L2 norm along dim 1.
+    """
+
+    stride: int = 8
+
+    def __init__(self, backbone: str = "resnet50-upsample", pretrained: str = "imagenet", progress: bool = True):
+        super().__init__()
+        spec = backbone_spec(backbone)
+        if spec.network != "upsample":
+            raise ValueError(f"UpsampledResNet builds the upsample backbones; {backbone!r} is a {spec.network} network")
+        if pretrained not in ("imagenet", "none"):
+            raise ValueError(f"pretrained must be 'imagenet' or 'none'; got {pretrained!r}")
+        self.backbone_name = backbone
+        self.feature_dim = spec.upsampled_dim
+        net = torchvision_resnet(backbone, pretrained, progress)
+        self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1)  # stride 4
+        self.layer2, self.layer3 = net.layer2, net.layer3  # strides 8 and 16; layer4 and fc are dropped
+        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) RGB in [0, 1] -> (B, feature_dim, H / 8, W / 8) unit features."""
+        check_images(images)
+        x8 = self.layer2(self.stem((images - self.pixel_mean) / self.pixel_std))
+        x16 = F.interpolate(self.layer3(x8), size=x8.shape[-2:], mode="bilinear", align_corners=False)
+        return F.normalize(torch.cat([F.normalize(x8, dim=1), F.normalize(x16, dim=1)], dim=1), dim=1)

@@ -14,6 +14,10 @@ optimiser step:
 * clutter rows are overwritten, oldest first, with the batch's background features
   (:meth:`NeuralMeshModel.update_clutter`).
 
+Without contrastive training (``nemopose train --objective accumulate``) the vertex rows
+are instead the normalised means of the summed features (:meth:`NeuralMeshModel.vertex_sums`,
+:meth:`~NeuralMeshModel.set_vertex_means`); the clutter ring is filled as above.
+
 Everything is stored in registered buffers, so it is saved in ``state_dict`` and moved by
 ``.to()``.
 """
@@ -198,6 +202,31 @@ class NeuralMeshModel(nn.Module):
         images of subtype ``s``: ``theta[s, v] <- normalize(m theta[s, v] + (1 - m) mu)``
         with ``mu`` as set by ``vertex_mean``; all other rows stay exactly as they were.
         """
+        sums, seen = self.vertex_sums(subtype, features, visible)
+        vin = sums.shape[1]
+        if self.vertex_mean == "visible":
+            mean = sums / seen.clamp(min=1)[..., None]
+        else:
+            images = F.one_hot(self.check_subtype(subtype), self.num_subtypes).sum(0)  # (S,) images per subtype
+            mean = sums / images.clamp(min=1).to(sums.dtype)[:, None, None]
+        old = self.vertex_features[:, :vin]
+        new = F.normalize(self.momentum * old + (1.0 - self.momentum) * mean, dim=-1)
+        self.vertex_features[:, :vin] = torch.where((seen > 0)[..., None], new, old)
+
+    @torch.no_grad()
+    def vertex_sums(
+        self, subtype: torch.Tensor, features: torch.Tensor, visible: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per subtype and vertex, the sum of a batch's features where the vertex is visible.
+
+        Args:
+            subtype, features, visible: as :meth:`update_vertices` takes them: (B,) int64,
+                (B, Vin, D) and (B, Vin) bool (False for ``v >= V_{subtype[b]}``).
+        Returns:
+            sums (S, V, D) in the banks' dtype, ``sums[s, v] = sum_b [subtype[b] = s]
+            visible[b, v] features[b, v]``, and counts (S, V), the images summed (the
+            number where the vertex is visible); ``V = min(Vin, max_vertices)``.
+        """
         subtype = self.check_subtype(subtype)
         self.check_visible(subtype, visible)
         if features.dim() != 3 or features.shape[:2] != visible.shape or features.shape[2] != self.feature_dim:
@@ -209,14 +238,31 @@ class NeuralMeshModel(nn.Module):
         f = features[:, :vin].detach().to(self.vertex_features.dtype)
         onehot = F.one_hot(subtype, self.num_subtypes).to(vis.dtype)  # (B, S)
         sums = torch.einsum("bs,bv,bvd->svd", onehot, vis, f)  # (S, vin, D)
-        seen = torch.einsum("bs,bv->sv", onehot, vis)  # (S, vin): images where visible
-        if self.vertex_mean == "visible":
-            mean = sums / seen.clamp(min=1)[..., None]
-        else:
-            mean = sums / onehot.sum(0).clamp(min=1)[:, None, None]
+        return sums, torch.einsum("bs,bv->sv", onehot, vis)  # (S, vin): images where visible
+
+    @torch.no_grad()
+    def set_vertex_means(self, sums: torch.Tensor, counts: torch.Tensor) -> None:
+        """Set the vertex rows to the normalised means of summed features (no momentum): the
+        maximum-likelihood rows of the ablation "w/o contrastive" (unit rows, so the mean's
+        direction is all that is kept).
+
+        Args:
+            sums: (S, V, D), any float dtype, per subtype and vertex the sum of its features
+                over the images where it is visible (e.g. :meth:`vertex_sums` over a split).
+            counts: (S, V), the number of those images; ``V <= max_vertices``.
+        Row ``[s, v]`` becomes ``normalize(sums[s, v])`` where ``counts[s, v] > 0``; every
+        other row keeps its value exactly.
+        """
+        S, vin = self.num_subtypes, sums.shape[1] if sums.dim() == 3 else -1
+        if sums.shape != (S, vin, self.feature_dim) or counts.shape != (S, vin) or vin > self.max_vertices:
+            raise BankInputError(
+                f"expected sums of shape ({S}, V <= {self.max_vertices}, {self.feature_dim}) and counts ({S}, V); "
+                f"got {tuple(sums.shape)} and {tuple(counts.shape)}"
+            )
         old = self.vertex_features[:, :vin]
-        new = F.normalize(self.momentum * old + (1.0 - self.momentum) * mean, dim=-1)
-        self.vertex_features[:, :vin] = torch.where((seen > 0)[..., None], new, old)
+        new = F.normalize(sums.to(self.vertex_features.device, torch.float64), dim=-1).to(old.dtype)
+        seen = (counts > 0).to(old.device)[..., None]
+        self.vertex_features[:, :vin] = torch.where(seen & self.vertex_valid(vin)[..., None], new, old)
 
     @torch.no_grad()
     def update_clutter(self, features: torch.Tensor) -> None:
