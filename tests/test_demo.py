@@ -83,6 +83,9 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
     assert "## Table 4" in text and "## Table 5" in text
     for row in ("NeMo w/o outlier", "1 initial poses", "144 initial poses"):
         assert _cells(text.split("## Table 4")[1], row)
+    # the row it cannot show (ImageNet weights) is named, not left out silently
+    assert "NeMo w/o contrastive (the paper: Acc pi/6 69.7" in text.split("## Table 4")[1].split("## Table 5")[0]
+    assert "NeMo w/o contrastive" in json.loads((out / "results.json").read_text())["table4_not_shown"]
 
     # another seed into the same folder is refused, naming it, before any training
     other = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu", "--seed", "5"])

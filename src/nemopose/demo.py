@@ -636,18 +636,31 @@ def _gap_sections(run: _DemoRun, results: dict) -> list[str]:
     return parts
 
 
+#: Table 4's row that the demo cannot show, and why (also ``results.json``'s ``table4_not_shown``).
+NO_CONTRASTIVE_NOTE = (
+    "NeMo w/o contrastive (the paper: Acc pi/6 69.7 / 58.0 / 44.6 / 26.9 at L0-L3) is not shown: its features are "
+    "an ImageNet-pretrained ResNet50's, never trained (only the banks are accumulated; random weights would show "
+    "nothing), and the demo "
+    "uses no ImageNet weights: its models start from random ones, and the weights cannot be downloaded on the "
+    "machines nemopose is built on. With them in the torch hub cache, `nemopose train --preset no-contrastive` trains "
+    "it (docs/real-datasets.md)."
+)
+
+
 def _ablation_tables(run: _DemoRun, results: dict) -> list[str]:
-    """Tables 4 (without the clutter model, without the subtype) and 5 (initial poses);
-    stored in ``results`` too."""
+    """Tables 4 (without the clutter model, without the subtype; a note on the row without
+    contrastive training) and 5 (initial poses); stored in ``results`` too."""
     out, names = run.out, run.names
     table4 = _read_models(out, ("nemo-multi_cuboid", "ablation-no-outlier"))
     table4 = {k: v for k, v in table4.items() if k in (names["multi_cuboid"], "NeMo w/o outlier")}
     subtype = _read_metrics(out / "eval" / "ablation-no-subtype")
     table5 = _read_models(out, [f"ablation-init-{n}" for n in INIT_ABLATION])
     results.update(table4=table4, table5=table5, without_subtype=subtype)
+    results["table4_not_shown"] = {"NeMo w/o contrastive": NO_CONTRASTIVE_NOTE}
     return [
         "\n## Table 4: ablation (NeMo-MultiCuboid)\n",
         _metrics_table({**table4, **subtype}, ("L0", "L1", "L2", "L3")),
+        f"\n{NO_CONTRASTIVE_NOTE}\n",
         "\n## Table 5: number of initial poses (NeMo-MultiCuboid, L0)\n",
         _metrics_table(table5, ("L0",)),
     ]

@@ -19,7 +19,10 @@ training needs to continue exactly and everything inference needs, with nothing 
 ``extractor``           ``FeatureExtractor`` state dict
 ``banks``               ``NeuralMeshModel`` state dict; ``bank_args`` its constructor
                         arguments
-``optimizer``           Adam state dict; ``scaler``: GradScaler state dict or None
+``optimizer``           Adam state dict (None for ``objective="accumulate"``, which
+                        has no optimiser but ``accumulator``, its exact feature sums:
+                        :mod:`nemopose.engine.accumulate`); ``scaler``: GradScaler
+                        state dict or None
 ``step``                optimiser steps done; ``epoch``: epoch of the next step;
                         ``steps_per_epoch``, ``num_samples``: the data order it assumes
 ``rng``                 torch / CUDA / numpy / python RNG states of rank 0
