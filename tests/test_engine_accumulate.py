@@ -236,9 +236,14 @@ def test_an_accumulating_run_resumes_exactly(toy_root, tmp_path):
         train(replace(config, objective="contrastive", epochs=3), tmp_path / "split", resume=True)
 
 
-def test_the_contrastive_trainer_refuses_an_accumulate_config_and_nan_features_stop_the_run(toy_root, tmp_path):
+def test_the_contrastive_trainer_refuses_an_accumulate_config_and_nan_features_stop_the_run(toy_root, tmp_path, caplog):
     with pytest.raises(ConfigError, match="nemopose.engine.train picks the trainer"):
         Trainer(tiny(toy_root), tmp_path / "a")
+    # a network with layers after the trunk: they would stay random, which the run says
+    AccumulatingTrainer(
+        tiny(toy_root, backbone="resnet18", feature_dim=16, decoder_channels=(32, 16)), tmp_path / "c"
+    ).close()
+    assert "the layers of resnet18 after its trunk keep their random start" in caplog.text
     trainer = AccumulatingTrainer(tiny(toy_root, epochs=1), tmp_path / "b")
     banks = _state(trainer.bank)
     trainer.model = lambda images: torch.full((images.shape[0], 384, 8, 8), float("nan"))

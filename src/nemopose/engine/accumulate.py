@@ -41,6 +41,7 @@ import time
 
 import torch
 
+from ..backbones import backbone_spec
 from ..model import vertex_cells
 from . import distributed as D
 from .batches import TrainingSamples, epoch_order, split_step
@@ -124,6 +125,13 @@ class AccumulatingTrainer(Trainer):
         """The extractor (eval mode, no gradients, no DDP wrapper: nothing to synchronise),
         the banks and the sums, new or restored from the checkpoint ``state``; no optimiser."""
         extractor, bank = self._networks(config, state)
+        network = backbone_spec(config.backbone).network
+        if self.is_main and state is None and not (config.extractor or config.init_from) and network != "upsample":
+            log.warning(
+                "--objective accumulate trains nothing but the banks, so the layers of %s after its trunk keep their "
+                "random start; the ablation 'w/o contrastive' uses --backbone resnet50-upsample (no such layers)",
+                config.backbone,
+            )
         self.extractor = extractor.to(self.device).eval().requires_grad_(False)
         self.bank = bank.to(self.device)
         self.loss_config = config.loss_config()
