@@ -411,6 +411,24 @@ def test_evaluate_specific_runs_of_an_output_folder(toy, specific_runs, tmp_path
         evaluate_baseline(out, other, tmp_path / "eval", splits=("test",), device="cpu", num_workers=0, progress=False)
 
 
+def test_baseline_evaluate_and_train_refuse_a_folder_another_process_writes(toy, specific_runs, tmp_path):
+    from lock_holder import hold_in_another_process, stop
+
+    out = specific_runs[0]
+    holder = hold_in_another_process(tmp_path / "eval")
+    try:
+        with pytest.raises(EvalError, match=rf"eval is being written by process {holder.pid} on "):
+            evaluate_baseline(out, toy, tmp_path / "eval", splits=("test",), device="cpu", progress=False)
+    finally:
+        stop(holder)
+    holder = hold_in_another_process(tmp_path / "runs" / "box")
+    try:
+        with pytest.raises(ConfigError, match=rf"box is being trained into by process {holder.pid} on "):
+            train_baseline(tiny(toy, max_steps=1), tmp_path / "runs" / "box")
+    finally:
+        stop(holder)
+
+
 def test_cli_errors_are_clear(toy, tmp_path):
     args = [
         "baseline",

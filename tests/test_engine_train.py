@@ -335,7 +335,7 @@ def test_a_file_system_without_locks_trains_unlocked(toy_root, tmp_path, monkeyp
     monkeypatch.setattr(fcntl, "flock", no_locks)
     with caplog.at_level("WARNING"):
         assert train(tiny(toy_root, max_steps=1), tmp_path / "run").step == 1
-    assert "training without the lock" in caplog.text
+    assert "without the lock" in caplog.text
 
 
 def test_trained_tiny_model_features_identify_vertices(tmp_path):

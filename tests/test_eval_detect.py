@@ -200,6 +200,21 @@ def test_detect_resumes_repairs_a_torn_line_and_refuses_other_settings(photos, t
         detect_boxes(folder, tmp_path / "other.jsonl", "car", detector="yolo")
 
 
+def test_detect_refuses_a_boxes_file_another_process_writes(photos, tmp_path):
+    from lock_holder import hold_in_another_process, stop
+
+    root, folder, records, truth = photos
+    out = tmp_path / "boxes.jsonl"
+    holder = hold_in_another_process(out, file=True)
+    try:
+        with pytest.raises(EvalError, match=rf"boxes.jsonl is being written by process {holder.pid} on "):
+            detect_boxes(folder, out, "car", detector=_fake(folder, truth))
+        assert not out.exists()
+    finally:
+        stop(holder)
+    assert len(detect_boxes(folder, out, "car", detector=_fake(folder, truth))) == 4
+
+
 def test_categories_map_to_coco_classes():
     assert coco_classes_for("car") == ("car",) and coco_classes_for("sofa") == ("couch",)
     assert coco_classes_for("truck") == ("truck",)  # a COCO class is its own name

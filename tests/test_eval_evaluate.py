@@ -406,6 +406,32 @@ def test_sharded_equals_unsharded(toy, unsharded, tmp_path):
         assert sharded["NeMo-MultiCuboid w/o subtype"]["test"][cat] == pytest.approx(values)
 
 
+def test_manual_shards_share_the_folder_lock_a_whole_run_is_refused_while_one_runs(toy, tmp_path):
+    from lock_holder import hold_in_another_process, stop
+
+    model = oracle_model(toy)
+    options = dict(splits=("test",), pose_config=CONFIG, subtype="all", num_workers=0, device="cpu", progress=False)
+    shard0 = hold_in_another_process(tmp_path, shared=True)  # rank 0 of a manual split, still running
+    try:
+        summary = evaluate(model, toy, tmp_path, rank=1, world_size=2, **options)  # its partner runs beside it
+        assert summary.solved == {"test.all": 3}
+        for run in (
+            lambda: evaluate(model, toy, tmp_path, **options),
+            lambda: merge_shards(tmp_path, "box", "test", "all"),
+        ):
+            with pytest.raises(EvalError, match=rf"{tmp_path} is being written by process {shard0.pid} on .*shared"):
+                run()
+    finally:
+        stop(shard0)
+    whole = tmp_path / "whole"
+    holder = hold_in_another_process(whole)  # a whole run: even a manual shard is refused
+    try:
+        with pytest.raises(EvalError, match=f"is being written by process {holder.pid} on "):
+            evaluate(model, toy, whole, rank=1, world_size=2, **options)
+    finally:
+        stop(holder)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -172,6 +172,23 @@ def test_visualize_writes_the_four_panels(toy, tmp_path):
         visualize(model, toy, "train", tmp_path, ids=["nope"], device="cpu")
 
 
+def test_infer_and_visualize_refuse_a_folder_another_process_writes(toy, tmp_path):
+    from lock_holder import hold_in_another_process, stop
+
+    model = oracle_model(toy)
+    holder = hold_in_another_process(tmp_path / "busy")
+    try:
+        for run in (
+            lambda: infer(model, toy / "box" / "train" / "images", tmp_path / "busy", device="cpu"),
+            lambda: visualize(model, toy, "train", tmp_path / "busy", count=1, landscape=False, device="cpu"),
+        ):
+            with pytest.raises(EvalError, match=rf"busy is being written by process {holder.pid} on .*a test holder"):
+                run()
+        assert sorted(p.name for p in (tmp_path / "busy").iterdir()) == [".lock"]  # nothing written
+    finally:
+        stop(holder)
+
+
 def test_visualize_command_draws_a_whole_short_split_and_says_so(tmp_path, caplog):
     from nemopose.engine.config import TrainConfig
     from nemopose.engine.trainer import train

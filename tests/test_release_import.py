@@ -211,6 +211,20 @@ def _tiny(tmp_path, multi, name="x.pth", memory=None, state=None, **args):
     return path, counts, memory
 
 
+def test_import_refuses_a_run_folder_another_process_writes(tmp_path, cad_and_meshes):
+    from lock_holder import hold_in_another_process, stop
+
+    _, _, multi, _ = cad_and_meshes
+    path, _, _ = _tiny(tmp_path, multi)
+    holder = hold_in_another_process(tmp_path / "run")  # e.g. a training into it
+    try:
+        with pytest.raises(CheckpointError, match=rf"run is being written by process {holder.pid} on "):
+            import_release(path, tmp_path / "run", category="car", mesh_type="multi_cuboid", meshes_dir=multi)
+        assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [".lock"]
+    finally:
+        stop(holder)
+
+
 def test_refusals_name_the_file_and_the_key(tmp_path, cad_and_meshes):
     _, _, multi, single = cad_and_meshes
     run = tmp_path / "run"

@@ -25,6 +25,8 @@ from typing import TYPE_CHECKING, Callable, Sequence
 
 import click
 
+from .locks import FolderLock
+
 if TYPE_CHECKING:
     from .pose import PoseConfig
 
@@ -346,12 +348,19 @@ def run_demo(
 ) -> Path:
     """Run (or resume) the demo into ``out``; returns the path of ``results.md``.
     ``note`` (e.g. :data:`PRESET_NOTES`) is written under the results' heading."""
-    from .data.synthetic.generate import GENERATOR_VERSION
     from .engine.distributed import resolve_device
-    from .pose import PoseConfig
 
     resolve_device(device)  # an unusable --device fails now, not after the benchmark is made
     out = Path(out)
+    with FolderLock.acquire(out, what="nemopose demo"):  # one demo per folder (each stage locks its own too)
+        return _run_demo(out, settings, ablations, device, deterministic, note, echo)
+
+
+def _run_demo(out: Path, settings: DemoSettings, ablations: bool, device, deterministic: bool, note: str, echo):
+    """:func:`run_demo` once its folder is locked."""
+    from .data.synthetic.generate import GENERATOR_VERSION
+    from .pose import PoseConfig
+
     run = _DemoRun(
         out=out,
         data=out / "data",

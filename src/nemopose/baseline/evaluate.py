@@ -42,7 +42,7 @@ import torch
 
 from ..eval.metrics import pose_errors
 from ..eval.reports import write_reports
-from ..eval.store import EvalError, PredictionFolder, PredictionLoop, open_splits
+from ..eval.store import EvalError, PredictionFolder, PredictionLoop, lock_out_dir, open_splits
 
 __all__ = ["BaselineEvalSummary", "evaluate_baseline", "default_model_name", "PREDICTION_MODE"]
 
@@ -151,7 +151,14 @@ def evaluate_baseline(
     unknown = [c for c in wanted if c not in owner]
     if unknown:
         raise EvalError(f"no checkpoint under {checkpoint} knows category {unknown[0]!r} (known: {sorted(owner)})")
+    loader = dict(batch_size=batch_size, num_workers=num_workers, pin_memory=dev.type == "cuda", progress=progress)
 
+    with lock_out_dir(out_dir, "nemopose baseline evaluate"):  # one writer per folder, for the whole run
+        return _evaluate_categories(owner, wanted, data_root, out_dir, splits, refine, model_name, dev, loader)
+
+
+def _evaluate_categories(owner, wanted, data_root, out_dir, splits, refine, model_name, dev, loader):
+    """:func:`evaluate_baseline` once the runs are loaded and the folder locked."""
     # every category's splits open (and their folders are checked) before any is evaluated
     plans = []
     for category in wanted:
@@ -164,9 +171,7 @@ def evaluate_baseline(
 
     summary = BaselineEvalSummary()
     for folder, trained, datasets in plans:
-        loop = PredictionLoop(
-            folder, batch_size=batch_size, num_workers=num_workers, pin_memory=dev.type == "cuda", progress=progress
-        )
+        loop = PredictionLoop(folder, **loader)
         for split, dataset in zip(splits, datasets):
             predict = partial(
                 _predict_batch, trained=trained, category=folder.category, split=split, refine=refine, device=dev

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import torch
 
+from ..locks import FolderLock
 from .checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, CheckpointError, checkpoint_path, save_checkpoint
 
 __all__ = [
@@ -328,12 +329,7 @@ def import_release(checkpoint, out_dir, *, category: str, mesh_type: str, meshes
     Raises:
         CheckpointError: naming the file and key of whatever does not fit.
     """
-    from ..data.format import atomic_write_text
     from ..data.prepare.pascal3d import PASCAL3D_CROP_SIZES
-    from ..mesh import make_cuboids
-    from ..model import NeuralMeshModel
-    from ..model.release import RELEASE_BACKBONE
-    from .config import TrainConfig, save_config
 
     if mesh_type not in RELEASE_MESH_TYPES:
         raise CheckpointError(f"mesh_type must be one of {RELEASE_MESH_TYPES}; got {mesh_type!r}")
@@ -348,6 +344,21 @@ def import_release(checkpoint, out_dir, *, category: str, mesh_type: str, meshes
     release = read_release_checkpoint(checkpoint)
     _check_identity(release, category, mesh_type)
     out_dir = Path(out_dir)
+    # one writer per run folder: the lock a training into it takes too
+    with FolderLock.acquire(out_dir, what="nemopose import release", error=CheckpointError):
+        return _write_run(release, out_dir, category, mesh_type, meshes_dir, cad_dir)
+
+
+def _write_run(release: ReleaseCheckpoint, out_dir: Path, category: str, mesh_type: str, meshes_dir, cad_dir) -> Path:
+    """:func:`import_release`'s run folder, once it is locked."""
+    from .. import __version__
+    from ..data.format import atomic_write_text
+    from ..data.prepare.pascal3d import PASCAL3D_CROP_SIZES
+    from ..mesh import make_cuboids
+    from ..model import NeuralMeshModel
+    from ..model.release import RELEASE_BACKBONE
+    from .config import TrainConfig, save_config
+
     if cad_dir is not None:
         meshes_dir = out_dir / "meshes"
         make_cuboids(cad_dir, meshes_dir, mode=mesh_type.split("_")[0], rule="release")
@@ -388,8 +399,6 @@ def import_release(checkpoint, out_dir, *, category: str, mesh_type: str, meshes
         "step": 0,
         "epoch": 0,
     }
-    from .. import __version__
-
     state["nemopose_version"] = __version__
     provenance = {
         "source": str(release.path.resolve()),

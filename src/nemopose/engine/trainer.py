@@ -47,7 +47,6 @@ import logging
 import math
 import os
 import random
-import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,6 +56,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..locks import FolderLock
 from ..model import NeuralMeshModel, contrastive_loss
 from . import distributed as D
 from .batches import StepBatchSampler, TrainingSamples, sample_seed, steps_per_epoch
@@ -203,10 +203,6 @@ def trim_metrics(path: Path, step: int) -> None:
     atomic_write_text(path, "".join(line + "\n" for line in kept))
 
 
-#: Run-folder locks this process holds. A forked child (a DataLoader worker) closes its
-#: copies, so that a worker kept alive by an error's traceback cannot keep a lock.
-_HELD_LOCKS: set = set()
-
 # cuBLAS repeats its results only with a fixed workspace, set before its first call
 # (NVIDIA's cuBLAS documentation, "Results reproducibility").
 CUBLAS_WORKSPACE_CONFIG = ":4096:8"
@@ -238,16 +234,6 @@ def deterministic_algorithms(enabled: bool):
     finally:
         torch.use_deterministic_algorithms(saved[0], warn_only=saved[1])
         cudnn.benchmark, cudnn.deterministic = saved[2], saved[3]
-
-
-def _close_inherited_locks() -> None:
-    for handle in list(_HELD_LOCKS):
-        handle.close()
-    _HELD_LOCKS.clear()
-
-
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_close_inherited_locks)
 
 
 class StepTrainer:
@@ -426,38 +412,12 @@ class StepTrainer:
         return TrainResult(self.run_dir, self.step, self.last_checkpoint, self.last_metrics, self.is_main)
 
     def lock_run_dir(self) -> None:
-        """Hold an exclusive lock on ``<run_dir>/.lock`` until :meth:`close` (or the
-        process ends), so that a second training into the same folder is refused rather
-        than interleaving its checkpoints with this one's; for example a rerun while the
-        workers of a killed ``torchrun`` still run. Rank 0 alone calls it
-        (:meth:`open_run`)."""
-        self._lock = None
-        try:
-            import fcntl
-        except ImportError:  # pragma: no cover - Windows: no advisory locks
-            return
-        self._made_run_dir = not self.run_dir.exists()
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        handle = open(self.run_dir / ".lock", "a+", encoding="utf-8")
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.seek(0)
-            lines = handle.read().split("\n")
-            holder = next((line.strip() for line in reversed(lines) if line.strip()), "another process")
-            handle.close()
-            raise ConfigError(
-                f"{self.run_dir} is being trained into by {holder}; wait for it to end or stop it"
-            ) from None
-        except OSError as err:  # a file system without flock (some Lustre and FUSE mounts)
-            handle.close()
-            log.warning("cannot lock %s (%s); training without the lock", self.run_dir / ".lock", err)
-            return
-        handle.truncate(0)
-        handle.write(f"process {os.getpid()} on {socket.gethostname()}\n")
-        handle.flush()
-        self._lock = handle
-        _HELD_LOCKS.add(handle)
+        """Hold the lock of ``run_dir`` (:class:`nemopose.locks.FolderLock`) until
+        :meth:`close` (or the process ends), so that a second training into the same
+        folder is refused rather than interleaving its checkpoints with this one's; for
+        example a rerun while the workers of a killed ``torchrun`` still run. Rank 0
+        alone calls it (:meth:`open_run`)."""
+        self._lock = FolderLock.acquire(self.run_dir, what="nemopose train", doing="trained into", error=ConfigError)
 
     def close(self) -> None:
         """Release the run folder's lock and leave the process group if this trainer
@@ -465,19 +425,8 @@ class StepTrainer:
         the lock (it failed before writing anything) is removed."""
         lock = getattr(self, "_lock", None)
         if lock is not None:
-            lock_file = self.run_dir / ".lock"
-            empty = getattr(self, "_made_run_dir", False) and [p.name for p in self.run_dir.iterdir()] == [".lock"]
-            if empty:
-                lock_file.unlink()  # while still holding it: a process that opens .lock now makes a new one
-            _HELD_LOCKS.discard(lock)
-            lock.truncate(0)
-            lock.close()  # releases the lock
+            lock.release()
             self._lock = None
-            if empty:
-                try:
-                    self.run_dir.rmdir()
-                except OSError:  # someone started a run there meanwhile
-                    pass
         # The DDP wrapper's reducer holds the process group. Left alive past the group (a
         # failing run's traceback keeps the trainer), it is torn down with the interpreter,
         # where gloo can abort the process at exit; so it goes first.

@@ -27,6 +27,7 @@ from typing import Callable, Sequence
 
 import torch
 
+from ..locks import FolderLock
 from .store import EvalError, append_rows, check_settings_file
 
 log = logging.getLogger(__name__)
@@ -183,21 +184,14 @@ def detect_boxes(
         min_score=float(min_score),
         max_objects=max_objects,
     )
-    todo = _images_to_do(out_file, files, settings)
+    if out_file.suffix.lower() == ".csv":
+        raise EvalError(f"{out_file}: detect writes JSON lines (with scores); give a file name not ending in .csv")
     dev = resolve_device(device) if isinstance(device, str) else torch.device(device)
-    net = build_detector(detector, dev, progress) if isinstance(detector, str) and todo else detector
-    bar = None
-    if progress and todo:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(todo), desc="detect", unit="img")
-    unreadable = []
-    for start in range(0, len(todo), batch_size):
-        unreadable += _detect_batch(todo[start : start + batch_size], net, dev, keep, names, out_file)
-        if bar is not None:
-            bar.update(len(todo[start : start + batch_size]))
-    if bar is not None:
-        bar.close()
+    # one writer per boxes file, for the whole run
+    with FolderLock.acquire(out_file, file=True, what="nemopose detect", error=EvalError):
+        todo = _images_to_do(out_file, files, settings)
+        net = build_detector(detector, dev, progress) if isinstance(detector, str) and todo else detector
+        unreadable = _detect_all(todo, net, dev, keep, names, out_file, batch_size, progress)
     if unreadable and len(unreadable) == len(files):
         raise EvalError(f"none of the {len(files)} input files is a readable image (first: {unreadable[0]})")
     if unreadable:
@@ -210,13 +204,29 @@ def detect_boxes(
     return read_boxes(out_file) if out_file.is_file() and out_file.stat().st_size > 0 else {}
 
 
+def _detect_all(todo: Sequence[Path], net, device, keep, names, out_file: Path, batch_size: int, progress: bool):
+    """Detect in the image files ``todo``, in batches, appending their lines to
+    ``out_file``; returns the files that are not readable images."""
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), desc="detect", unit="img")
+    unreadable = []
+    for start in range(0, len(todo), batch_size):
+        unreadable += _detect_batch(todo[start : start + batch_size], net, device, keep, names, out_file)
+        if bar is not None:
+            bar.update(len(todo[start : start + batch_size]))
+    if bar is not None:
+        bar.close()
+    return unreadable
+
+
 def _images_to_do(out_file: Path, files: Sequence[Path], settings: dict) -> list[Path]:
     """The ``files`` that the boxes file ``out_file`` does not list yet, after refusing
     other ``settings`` than those of ``<stem>.settings.json`` beside it (written when new)."""
     from .inference import read_boxes
 
-    if out_file.suffix.lower() == ".csv":
-        raise EvalError(f"{out_file}: detect writes JSON lines (with scores); give a file name not ending in .csv")
     out_file.parent.mkdir(parents=True, exist_ok=True)
     in_use = out_file.is_file() and out_file.stat().st_size > 0
     check_settings_file(out_file.with_name(f"{out_file.stem}.settings.json"), settings, cosmetic=(), in_use=in_use)

@@ -41,7 +41,7 @@ from .metrics import pose_errors
 from .nemo import build_solver, gt_subtype, pose_settings_json
 from .occluders import occluder_counts
 from .reports import write_reports
-from .store import EvalError, PredictionFolder, PredictionLoop, Shard, open_splits
+from .store import EvalError, PredictionFolder, PredictionLoop, Shard, lock_out_dir, open_splits
 
 __all__ = ["EvalSummary", "SUBTYPE_MODES", "evaluate", "default_model_name"]
 
@@ -116,9 +116,13 @@ def evaluate(
     else:
         shard = Shard(rank, world_size)
         dev = resolve_device(device, rank)  # manual shards on one machine: one GPU each, round robin
+    lock = None
     try:
         trained, solver, datasets = shard.on_every_rank(_load, checkpoint, data_root, splits, pose_config, dev)
         folder = PredictionFolder(out_dir, trained.category)
+        # one writer per folder for the whole run (rank 0 holds it for a torchrun group);
+        # the processes of a manual split share it
+        lock = shard.check(lock_out_dir, out_dir, "nemopose evaluate", shard.manual)
         # Manual shards start on their own: one that has not appended yet must not let
         # another with a typo in its settings take the folder over, so for them the
         # settings on file always hold.
@@ -138,6 +142,8 @@ def evaluate(
             _sum_over_ranks(summary, dev)
         return summary
     finally:
+        if lock is not None:
+            lock.release()
         if ctx is not None:
             shutdown_distributed(ctx)
 

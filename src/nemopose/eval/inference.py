@@ -37,7 +37,7 @@ import torch
 from ..geometry import PASCAL3D_FOCAL, PASCAL3D_VIEWPORT, PascalCamera
 from .figures import mesh_overlay, occluder_image, photo_overlay, save_png
 from .nemo import build_solver, load_model, pose_settings_json, row_camera
-from .store import EvalError, append_rows, check_settings_file, read_predictions
+from .store import EvalError, append_rows, check_settings_file, lock_out_dir, read_predictions
 
 log = logging.getLogger(__name__)
 
@@ -571,19 +571,20 @@ def infer(
     boxes = _boxes_by_file(boxes) if boxes is not None else None
     trained, dev = load_model(checkpoint, device)
     out_dir = Path(out_dir)
-    if detect:
-        boxes = _detect(files, out_dir, trained, dev, coco_classes, progress)
-    framing = Framing.of(trained, focal, viewport, object_size, boxed=bool(boxes))
-    out_dir.mkdir(parents=True, exist_ok=True)
-    solver = build_solver(trained, pose_config or PoseConfig(translation=True), dev)
-    _check_infer_settings(out_dir, trained, solver, framing, overlays, boxed=bool(boxes))
-    _report_boxes(boxes, files)
-    plan = _ResumePlan.of(out_dir / "poses.jsonl", files, boxes)
-    names = _OverlayNames(plan.done.values())
-    run = _PhotoRun(trained, solver, framing, dev, out_dir, overlays)
-    touched = run.solve(plan, names, batch_size, progress)
-    run.draw_photos(plan, names, touched, files)
-    return plan.finished(files, boxed=bool(boxes))
+    with lock_out_dir(out_dir, "nemopose infer"):  # one writer per folder, for the whole run
+        if detect:
+            boxes = _detect(files, out_dir, trained, dev, coco_classes, progress)
+        framing = Framing.of(trained, focal, viewport, object_size, boxed=bool(boxes))
+        out_dir.mkdir(parents=True, exist_ok=True)
+        solver = build_solver(trained, pose_config or PoseConfig(translation=True), dev)
+        _check_infer_settings(out_dir, trained, solver, framing, overlays, boxed=bool(boxes))
+        _report_boxes(boxes, files)
+        plan = _ResumePlan.of(out_dir / "poses.jsonl", files, boxes)
+        names = _OverlayNames(plan.done.values())
+        run = _PhotoRun(trained, solver, framing, dev, out_dir, overlays)
+        touched = run.solve(plan, names, batch_size, progress)
+        run.draw_photos(plan, names, touched, files)
+        return plan.finished(files, boxed=bool(boxes))
 
 
 def _detect(files: Sequence[Path], out_dir: Path, trained, device, coco_classes, progress: bool) -> dict:
@@ -591,7 +592,6 @@ def _detect(files: Sequence[Path], out_dir: Path, trained, device, coco_classes,
     model's category, into ``out_dir/detections.jsonl``."""
     from .detect import detect_boxes
 
-    out_dir.mkdir(parents=True, exist_ok=True)
     return detect_boxes(
         files,
         out_dir / "detections.jsonl",

@@ -47,6 +47,7 @@ __all__ = [
     "append_rows",
     "merge_shards",
     "check_settings_file",
+    "lock_out_dir",
     "open_splits",
     "shard_indices",
 ]
@@ -354,8 +355,19 @@ class PredictionFolder:
 
 def merge_shards(out_dir, category: str, split: str, mode: str, order: Sequence[str] | None = None) -> Path:
     """:meth:`PredictionFolder.merge` of ``<out_dir>/predictions/<category>``: for the
-    shards of a run started with explicit ``rank`` / ``world_size``, once all are done."""
-    return PredictionFolder(out_dir, category).merge(split, mode, order)
+    shards of a run started with explicit ``rank`` / ``world_size``, once all are done
+    (EvalError while one still runs: it holds the folder's lock)."""
+    with lock_out_dir(out_dir, "nemopose merge_shards"):
+        return PredictionFolder(out_dir, category).merge(split, mode, order)
+
+
+def lock_out_dir(out_dir, what: str, shared: bool = False):
+    """The lock of an output folder (:class:`nemopose.locks.FolderLock`), held by one
+    command for its whole run (``shared``: with the other processes of a manual split);
+    EvalError naming the holder when another command writes there."""
+    from ..locks import FolderLock
+
+    return FolderLock.acquire(out_dir, what=what, shared=shared, error=EvalError)
 
 
 def open_splits(data_root, category: str, splits: Sequence[str], crop_size, trained_on: str = "") -> list:

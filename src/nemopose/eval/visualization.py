@@ -18,7 +18,7 @@ import torch
 
 from .figures import loss_landscapes, mesh_overlay, occluder_image, predicted_offsets_deg, save_panels
 from .nemo import build_solver, gt_subtype, load_model, row_camera
-from .store import EvalError
+from .store import EvalError, lock_out_dir
 
 log = logging.getLogger(__name__)
 
@@ -66,42 +66,47 @@ def visualize(
         rows = list(range(min(count, len(dataset))))
         if count > len(dataset):
             log.info("%s holds %d images; drawing all of them", dataset.records_file, len(dataset))
-    paths = []
     if progress:
         from tqdm import tqdm
 
         rows = tqdm(rows, desc=f"visualize {split}", unit="img")
-    for n in rows:
-        sample = dataset[n]
-        with torch.no_grad():
-            features = trained.extractor(sample["image"][None].to(dev))
-        where = str(dataset.records_file)
-        gt_sub = int(gt_subtype(torch.tensor([sample["cad_index"]]), trained.mesh_type, len(trained.meshes), where)[0])
-        result = solver.solve(
-            features,
-            sample["principal"],
-            sample["focal"],
-            sample["viewport"],
-            subtype=torch.tensor([gt_sub]) if subtype == "given" else None,
-        )
-        pred = result.records()[0]
-        image = sample["image"].permute(1, 2, 0).numpy().astype(np.float64)
-        camera = row_camera(pred, sample["focal"], sample["viewport"])
-        overlay = mesh_overlay(image, trained.meshes[pred["subtype"]], camera)
-        occ = occluder_image(result.silhouette[0].numpy(), result.occluder[0].numpy(), image.shape[:2])
-        gt = dict(azimuth=sample["azimuth"], elevation=sample["elevation"], theta=sample["theta"])
-        scapes = None
-        if landscape:
-            gt_row = dict(gt, distance=sample["distance"], principal=sample["principal"].tolist())
-            scapes = loss_landscapes(
-                solver, features[0], row_camera(gt_row, sample["focal"], sample["viewport"]), gt_sub, step_deg=step_deg
-            )
-        error = math.degrees(float(_error(pred, gt)))
-        title = f"{trained.category} {split} {sample['id']}: error {error:.1f} deg, loss {pred['loss']:.3f}"
-        # the split in the name: test and test_L1..L3 share their image ids
-        stem = f"{split}-{sample['id']}".replace("/", "_")
-        paths += save_panels(out_dir, stem, image, overlay, occ, scapes, predicted_offsets_deg(pred, gt), title)
+    paths = []
+    with lock_out_dir(out_dir, "nemopose visualize"):  # one writer per folder, for the whole run
+        for n in rows:
+            paths += _draw(dataset[n], trained, solver, dev, split, out_dir, subtype, landscape, step_deg, dataset)
     return paths
+
+
+def _draw(sample: dict, trained, solver, dev, split: str, out_dir, subtype: str, landscape: bool, step_deg, dataset):
+    """Solve one sample of ``dataset`` and save its figure panels; returns their paths."""
+    with torch.no_grad():
+        features = trained.extractor(sample["image"][None].to(dev))
+    where = str(dataset.records_file)
+    gt_sub = int(gt_subtype(torch.tensor([sample["cad_index"]]), trained.mesh_type, len(trained.meshes), where)[0])
+    result = solver.solve(
+        features,
+        sample["principal"],
+        sample["focal"],
+        sample["viewport"],
+        subtype=torch.tensor([gt_sub]) if subtype == "given" else None,
+    )
+    pred = result.records()[0]
+    image = sample["image"].permute(1, 2, 0).numpy().astype(np.float64)
+    camera = row_camera(pred, sample["focal"], sample["viewport"])
+    overlay = mesh_overlay(image, trained.meshes[pred["subtype"]], camera)
+    occ = occluder_image(result.silhouette[0].numpy(), result.occluder[0].numpy(), image.shape[:2])
+    gt = dict(azimuth=sample["azimuth"], elevation=sample["elevation"], theta=sample["theta"])
+    scapes = None
+    if landscape:
+        gt_row = dict(gt, distance=sample["distance"], principal=sample["principal"].tolist())
+        scapes = loss_landscapes(
+            solver, features[0], row_camera(gt_row, sample["focal"], sample["viewport"]), gt_sub, step_deg=step_deg
+        )
+    error = math.degrees(float(_error(pred, gt)))
+    title = f"{trained.category} {split} {sample['id']}: error {error:.1f} deg, loss {pred['loss']:.3f}"
+    # the split in the name: test and test_L1..L3 share their image ids
+    stem = f"{split}-{sample['id']}".replace("/", "_")
+    return save_panels(out_dir, stem, image, overlay, occ, scapes, predicted_offsets_deg(pred, gt), title)
 
 
 def _error(pred: dict, gt: dict) -> torch.Tensor:

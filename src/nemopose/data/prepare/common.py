@@ -36,6 +36,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from ...locks import LOCK_FILE, FolderLock
 from ...prepare_options import PrepareOptions
 from ...settings import first_difference
 from ..crop import apply_crop, crop_mask, crop_window
@@ -836,7 +837,7 @@ def _check_out(out: Path, kind: str) -> None:
                 marker, f"this folder was prepared from {got!r}, not {kind!r}; use a new --out folder", "kind"
             )
         return
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+    if out.exists() and (not out.is_dir() or any(p.name != LOCK_FILE for p in out.iterdir())):
         raise PrepareError(out, f"not empty and not made by 'nemopose prepare {kind}'; choose a new or empty folder")
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(marker, json.dumps({"kind": kind}, indent=2) + "\n")
@@ -1029,6 +1030,12 @@ def run_preparation(
     problems = list(problems)
     if options.strict and problems:
         raise problems[0].error()
+    with FolderLock.acquire(out, what=f"nemopose prepare {kind}"):  # one writer per folder, for the whole run
+        return _prepare_into(kind, out, categories, tasks, created, options, workers, problems, list(ignored))
+
+
+def _prepare_into(kind, out: Path, categories, tasks, created, options, workers, problems, ignored) -> PrepareResult:
+    """:func:`run_preparation` once the folder is locked."""
     _check_out(out, kind)
     provenance = _check_earlier_run(out, categories, created)
     for spec in categories:
@@ -1038,7 +1045,7 @@ def run_preparation(
         for spec in categories
     }
     with _Runner(workers) as runner:
-        plans, ignored = _plan_all(runner, tasks, options, problems, list(ignored))
+        plans, ignored = _plan_all(runner, tasks, options, problems, ignored)
         crop_sizes, records, fallbacks = _crop_all(runner, plans, categories, out, options, problems)
 
     split_records = {spec.name: _split_records(spec, records[spec.name]) for spec in categories}

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ...locks import LOCK_FILE, FolderLock
 from ..crop import REFERENCE_DISTANCE, apply_crop, crop_mask, crop_window
 from ..format import (
     OCCLUSION_BANDS,
@@ -628,7 +629,7 @@ def _check_config(out: Path, config: SynthConfig) -> None:
                 "use a new --out folder or the same settings to resume"
             )
         _check_counts(out, config)
-    elif (out / "manifest.json").exists() or (out.exists() and any(out.iterdir())):
+    elif (out / "manifest.json").exists() or (out.exists() and any(p.name != LOCK_FILE for p in out.iterdir())):
         raise SynthConfigMismatch(
             f"{out} is not empty and was not made by 'nemopose synth'; choose an empty or new folder"
         )
@@ -653,15 +654,15 @@ def generate_synthetic(out, config: SynthConfig = SynthConfig(), workers: int = 
         raise ValueError(f"workers must be >= 1; got {workers}")
     config = config.resolved()
     out = Path(out)
-    _check_config(out, config)
+    with FolderLock.acquire(out, what="nemopose synth"):  # one writer per folder, for the whole run
+        _check_config(out, config)
+        progress_files = {c: out / c / _PROGRESS_FILE for c in config.categories}
+        done = {c: _read_progress(progress_files[c]) for c in config.categories}
+        _make_tasks(out, config, _pending_tasks(config, done), done, progress_files, workers, progress)
 
-    progress_files = {c: out / c / _PROGRESS_FILE for c in config.categories}
-    done = {c: _read_progress(progress_files[c]) for c in config.categories}
-    _make_tasks(out, config, _pending_tasks(config, done), done, progress_files, workers, progress)
-
-    # Meshes, records and the manifest (atomic writes; the manifest last).
-    categories = {c: _write_category(out, config, c, done[c], progress_files[c]) for c in config.categories}
-    return _write_run_manifest(out, config, categories)
+        # Meshes, records and the manifest (atomic writes; the manifest last).
+        categories = {c: _write_category(out, config, c, done[c], progress_files[c]) for c in config.categories}
+        return _write_run_manifest(out, config, categories)
 
 
 def _pending_tasks(config: SynthConfig, done: dict) -> list[tuple[str, str, int]]:
