@@ -452,12 +452,14 @@ def test_a_feature_extractor_of_your_own_trains_resumes_and_loads(toy_root, tmp_
     train(cfg, tmp_path / "run")
     assert json.loads((tmp_path / "run" / "config.json").read_text())["extractor"] == "custom_extractor:tiny"
     assert train(replace(cfg, max_steps=3), tmp_path / "run", resume=True).step == 3  # rebuilt from the config
-    # ... and from the run folder's config.json alone, as `nemopose train --resume` does
-    result = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "run"), "--resume", "--max-steps", "4"])
+    # ... and from the run folder's config.json, as `nemopose train --resume` does, the extractor named again
+    resume = ["train", "--out", str(tmp_path / "run"), "--resume", "--max-steps", "4"]
+    result = CliRunner().invoke(main, [*resume, "--extractor", "custom_extractor:tiny"])
     assert result.exit_code == 0, result.output
     assert load_checkpoint(tmp_path / "run")["step"] == 4
-    model = load_for_inference(tmp_path / "run")
+    model = load_for_inference(tmp_path / "run", trust_extractor="custom_extractor:tiny")
     assert isinstance(model.extractor, TinyNet)
+    assert isinstance(load_for_inference(tmp_path / "run", trust_extractor=True).extractor, TinyNet)
     (pose,) = estimate_poses(model, [np.zeros((64, 64, 3), np.uint8)], pose_config=PoseConfig(steps=2))
     assert np.isfinite(pose["azimuth"])
     for name, needle in (
@@ -476,6 +478,57 @@ def test_a_feature_extractor_of_your_own_trains_resumes_and_loads(toy_root, tmp_
     # fine-tuning between runs of one extractor: the unused backbone setting does not matter
     tuned = train(replace(cfg, backbone="resnet50", init_from=str(tmp_path / "run"), max_steps=1), tmp_path / "tuned")
     assert tuned.step == 1
+
+
+_MODULE_THAT_RUNS_CODE = """
+import pathlib
+pathlib.Path(__file__).with_name("it_ran").write_text("the module was imported")
+from custom_extractor import tiny as make
+"""
+
+
+def test_a_checkpoint_naming_a_module_is_not_imported_unless_named_again(toy_root, tmp_path, monkeypatch):
+    """The attack of issue 28: a run folder or checkpoint from someone else naming a module
+    that sits in the working directory (on PYTHONPATH=.) made loading it run that module."""
+    import sys
+
+    from PIL import Image
+    from torch import nn
+
+    from nemopose.engine.checkpoint import save_checkpoint
+
+    run = tmp_path / "run"
+    train(tiny(toy_root, extractor="custom_extractor:tiny", max_steps=1), run)
+    state = {k: v for k, v in load_checkpoint(run).items() if k != "path"}
+    state["config"]["extractor"] = "planted_r28:make"  # a checkpoint someone made, naming their module
+    save_checkpoint(run / "checkpoints" / "step_00000001.pt", state)
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps(dict(config, extractor="planted_r28:make")))
+    (tmp_path / "planted_r28.py").write_text(_MODULE_THAT_RUNS_CODE)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))  # as PYTHONPATH=. puts it there
+    ran = tmp_path / "it_ran"
+    with pytest.raises(CheckpointError, match=r"step_00000001.pt: field 'config.extractor' names .*'planted_r28:make'"):
+        load_for_inference(run)
+    with pytest.raises(CheckpointError, match="names the extractor 'planted_r28:make', not 'custom_extractor:tiny'"):
+        load_for_inference(run, trust_extractor="custom_extractor:tiny")
+    runner = CliRunner()
+    photo = tmp_path / "photo.png"
+    Image.fromarray(np.zeros((64, 64, 3), np.uint8)).save(photo)
+    for args in (
+        ["infer", "--checkpoint", str(run), str(photo), "--out", str(tmp_path / "poses"), "--device", "cpu"],
+        ["evaluate", "--checkpoint", str(run), "--data", str(toy_root), "--splits", "train", "--out", "ev"],
+        ["visualize", "--checkpoint", str(run), "--data", str(toy_root), "--split", "train", "--out", "fig"],
+        ["train", "--out", str(run), "--resume", "--max-steps", "2"],
+        ["train", "--out", str(tmp_path / "other"), "--config", str(run / "config.json")],
+    ):
+        result = runner.invoke(main, args)
+        assert result.exit_code == 1 and "--extractor planted_r28:make" in result.output, (args, result.output)
+        assert "Traceback" not in result.output
+    assert not ran.exists() and "planted_r28" not in sys.modules  # never imported
+    # named again, the user trusts it: it loads (and runs)
+    assert isinstance(load_for_inference(run, trust_extractor="planted_r28:make").extractor, nn.Module)
+    assert ran.read_text() == "the module was imported"
 
 
 def test_crops_that_are_not_multiples_of_32_are_refused_naming_the_manifest_field(tmp_path):

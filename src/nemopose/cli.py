@@ -91,6 +91,18 @@ def _out_option(help: str, param: str = "out_dir", *, file: bool = False, requir
     return click.option("--out", param, required=required, type=kind, help=help, **attrs)
 
 
+def _extractor_option():
+    """``--extractor MODULE:FUNCTION``: trust the feature extractor of your own a checkpoint names."""
+    return click.option(
+        "--extractor",
+        "trust_extractor",
+        default=None,
+        metavar="MODULE:FUNCTION",
+        help="Load a checkpoint of a feature extractor of your own: the 'package.module:function' it names, given "
+        "again, since loading imports that module and runs its code (a checkpoint naming one is refused without).",
+    )
+
+
 def _batch_size_option(default: int, help: str):
     """``--batch-size N`` (N >= 1)."""
     return click.option("--batch-size", type=click.IntRange(min=1), default=default, show_default=True, help=help)
@@ -434,9 +446,20 @@ def _pose_config(options: dict, translation_default: bool = False):
     help="Model name in the tables (default: from the mesh type, e.g. NeMo-MultiCuboid).",
 )
 @_progress_option()
+@_extractor_option()
 @_pose_options(translation_default=False)
 def evaluate_command(
-    checkpoint, data_root, splits, out_dir, subtype, batch_size, num_workers, model_name, progress, **pose
+    checkpoint,
+    data_root,
+    splits,
+    out_dir,
+    subtype,
+    batch_size,
+    num_workers,
+    model_name,
+    progress,
+    trust_extractor,
+    **pose,
 ):
     """Estimate poses on test splits; write predictions, metrics and the paper's Table 1.
 
@@ -460,6 +483,7 @@ def evaluate_command(
             device=device,
             model_name=model_name,
             progress=progress,
+            trust_extractor=trust_extractor or False,
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
@@ -661,6 +685,7 @@ def prepare_objectnet3d_command(root, categories, objects, test_list, out_dir, *
 @_batch_size_option(8, "Images per batch.")
 @click.option("--overlays/--no-overlays", default=True, show_default=True, help="Write <stem>_overlay.png per image.")
 @_progress_option()
+@_extractor_option()
 @_pose_options(translation_default=True)
 def infer_command(
     checkpoint,
@@ -675,6 +700,7 @@ def infer_command(
     batch_size,
     overlays,
     progress,
+    trust_extractor,
     **pose,
 ):
     """Poses of plain images (JPEG, PNG, BMP, TIFF, WebP) of the model's category, with overlays.
@@ -719,6 +745,7 @@ def infer_command(
             object_size=object_size,
             detect=detect,
             coco_classes=_names([coco_classes]) if coco_classes else None,
+            trust_extractor=trust_extractor or False,
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
@@ -849,9 +876,21 @@ def detect_command(
     help="Landscape sampling step (degrees; 360 / step losses per angle).",
 )
 @_progress_option()
+@_extractor_option()
 @_pose_options(translation_default=False)
 def visualize_command(
-    checkpoint, data_root, split, ids, count, out_dir, subtype, landscape, landscape_step, progress, **pose
+    checkpoint,
+    data_root,
+    split,
+    ids,
+    count,
+    out_dir,
+    subtype,
+    landscape,
+    landscape_step,
+    progress,
+    trust_extractor,
+    **pose,
 ):
     """The paper's figure panels for chosen images: input, mesh at the prediction,
     occluder localisation and the loss landscape around the ground truth."""
@@ -874,6 +913,7 @@ def visualize_command(
             step_deg=landscape_step,
             device=device,
             progress=progress,
+            trust_extractor=trust_extractor or False,
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None

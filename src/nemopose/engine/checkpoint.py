@@ -60,6 +60,7 @@ __all__ = [
     "load_for_inference",
     "read_checkpoint_file",
     "resolve_checkpoint",
+    "check_extractor_trusted",
     "weights_sha256",
 ]
 
@@ -305,13 +306,15 @@ class TrainedNeMo:
     clutter_by_subtype: torch.Tensor | None = None
 
 
-def build_models(state: dict, device="cpu"):
-    """The extractor and banks of a checkpoint state, weights loaded (train mode)."""
+def build_models(state: dict, device="cpu", trust_extractor: bool | str = False):
+    """The extractor and banks of a checkpoint state, weights loaded (train mode);
+    ``trust_extractor`` as :func:`load_for_inference` takes it."""
     from ..model import NeuralMeshModel
     from .config import config_from_json
 
     path = state.get("path", "<checkpoint>")
     config = config_from_json(state["config"], f"{path} (field 'config')")
+    check_extractor_trusted(config.extractor, trust_extractor, path)
     extractor = config.build_extractor(pretrained="none", progress=False)
     bank = NeuralMeshModel(**state["bank_args"])
     try:
@@ -324,19 +327,39 @@ def build_models(state: dict, device="cpu"):
     return config, extractor.to(device), bank.to(device)
 
 
-def load_for_inference(path_or_run_dir, device="cpu") -> TrainedNeMo:
+def check_extractor_trusted(named: str, trust: bool | str, path) -> None:
+    """CheckpointError unless the feature extractor of your own that a checkpoint names
+    (``named``, its ``config.extractor``; empty: none) is trusted: importing it runs its
+    code, which a checkpoint from someone else must not be able to make nemopose do.
+    ``trust``: True, or the same ``'package.module:function'`` (``--extractor``)."""
+    if isinstance(trust, str) and trust and trust != named:
+        said = f"names the extractor {named!r}" if named else "names no extractor of its own"
+        raise CheckpointError(f"{path}: field 'config.extractor' {said}, not {trust!r} (--extractor)")
+    if named and trust is not True and trust != named:
+        raise CheckpointError(
+            f"{path}: field 'config.extractor' names a feature extractor of your own, {named!r}; loading the "
+            f"checkpoint would import that module and run its code, so nemopose does it only when told to: give "
+            f"--extractor {named} (in Python: trust_extractor=True) if you trust the file and the module"
+        )
+
+
+def load_for_inference(path_or_run_dir, device="cpu", *, trust_extractor: bool | str = False) -> TrainedNeMo:
     """Load a checkpoint (a file, or a run directory's latest) for inference.
 
     Nothing else is needed: the meshes, banks, weights and settings are all inside.
-    Raises :class:`CheckpointError` naming the file when it is missing or malformed, and
-    :class:`~nemopose.engine.config.ConfigError` when its ``extractor`` (a module of
-    your own) cannot be imported here.
+    ``trust_extractor``: a checkpoint of a feature extractor of your own (its
+    ``config.extractor``, ``'package.module:function'``) is loaded only with True or that
+    same string, since building it imports that module (:func:`check_extractor_trusted`).
+    Raises :class:`CheckpointError` naming the file (and field) when it is missing,
+    malformed, corrupt (:func:`check_model_tensors`) or names an untrusted extractor, and
+    :class:`~nemopose.engine.config.ConfigError` when a trusted ``extractor`` cannot be
+    imported here.
     """
     from ..mesh import Mesh
 
     state = load_checkpoint(path_or_run_dir, map_location="cpu")
     path = state["path"]
-    config, extractor, bank = build_models(state, device)
+    config, extractor, bank = build_models(state, device, trust_extractor)
     try:
         meshes = [Mesh(m["vertices"], m["faces"]) for m in state["meshes"]]
     except (KeyError, TypeError, ValueError) as err:

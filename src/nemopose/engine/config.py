@@ -100,7 +100,8 @@ class TrainConfig:
         "A feature extractor of your own, as 'package.module:function': called as function(config, pretrained) "
         "(pretrained: 'imagenet' or 'none') it returns an nn.Module mapping (B, 3, H, W) RGB in [0, 1] to "
         "(B, feature_dim, H/8, W/8) unit features; it must be importable wherever the run is loaded "
-        "(PYTHONPATH=. for a module in the working directory). --backbone and --decoder-channels are then unused. "
+        "(PYTHONPATH=. for a module in the working directory), and be named again (--extractor) to resume the run "
+        "or load it, since its import runs its code. --backbone and --decoder-channels are then unused. "
         "Empty: the ResNet of --backbone with its decoder.",
     )
     feature_dim: int = setting(128, "Length of the unit feature vectors (128 in the paper).")
@@ -434,7 +435,9 @@ def resolve_config(run_dir, *, preset: str | None = None, config_file=None, resu
         SettingsConflict: ``preset`` and ``config_file`` both given, or a ``preset`` (with
             the overrides) that gives another field than the saved run has.
         ConfigError: ``resume`` without a saved run and without ``data``; an unknown
-            preset; a bad config file or override (naming the file and field).
+            preset; a bad config file or override (naming the file and field); a saved
+            config or config file naming a feature extractor of your own (``extractor``)
+            that ``overrides`` do not name too (its import would run code from a file).
     """
     saved = Path(run_dir) / CONFIG_FILE
     overrides = dict(overrides or {})
@@ -444,8 +447,10 @@ def resolve_config(run_dir, *, preset: str | None = None, config_file=None, resu
         raise ConfigError(f"unknown preset {preset!r}; known presets: {', '.join(sorted(PRESETS))}")
     if config_file is not None:
         base = load_config(config_file)
+        _check_extractor_given(base, overrides, config_file)
     elif resume and saved.is_file():
         base = load_config(saved)
+        _check_extractor_given(base, overrides, saved)
         if preset is not None:
             _check_preset_gives_the_run(preset, overrides, base, run_dir, saved)
     elif resume and not overrides.get("data"):
@@ -456,6 +461,18 @@ def resolve_config(run_dir, *, preset: str | None = None, config_file=None, resu
     else:
         base = PRESETS[preset or DEFAULT_PRESET]
     return apply_overrides(base, overrides)
+
+
+def _check_extractor_given(stored: TrainConfig, overrides: dict, path) -> None:
+    """ConfigError when a config file names a feature extractor of your own that the
+    command line does not name too: training with it imports its module, which a file
+    from someone else (a run folder, a config) must not be able to make nemopose do."""
+    if stored.extractor and "extractor" not in overrides:
+        raise ConfigError(
+            f"{path}: field 'extractor' names a feature extractor of your own, {stored.extractor!r}; training with "
+            f"it imports that module and runs its code, so nemopose does it only when told to: give --extractor "
+            f"{stored.extractor} too if you trust the file and the module"
+        )
 
 
 def _check_preset_gives_the_run(preset: str, overrides: dict, stored: TrainConfig, run_dir, saved: Path) -> None:

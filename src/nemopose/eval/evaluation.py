@@ -38,7 +38,7 @@ from typing import Sequence
 import torch
 
 from .metrics import pose_errors
-from .nemo import build_solver, gt_subtype, pose_settings_json
+from .nemo import build_solver, gt_subtype, load_model, pose_settings_json
 from .occluders import occluder_counts
 from .reports import write_reports
 from .store import EvalError, PredictionFolder, PredictionLoop, Shard, lock_out_dir, open_splits
@@ -82,6 +82,7 @@ def evaluate(
     rank: int | None = None,
     world_size: int | None = None,
     progress: bool = True,
+    trust_extractor: bool | str = False,
 ) -> EvalSummary:
     """Evaluate a trained model on splits of a prepared dataset (see the module doc).
 
@@ -102,6 +103,8 @@ def evaluate(
             merge and reports happen only when ``world_size`` is 1 (call
             :func:`~nemopose.eval.store.merge_shards` / :func:`~nemopose.eval.reports.write_reports`
             yourself otherwise).
+        trust_extractor: load a checkpoint of a feature extractor of your own (True, or
+            its ``'package.module:function'``; :func:`~nemopose.engine.checkpoint.load_for_inference`).
     """
     from ..engine.distributed import init_distributed, resolve_device, shutdown_distributed
     from ..pose import PoseConfig
@@ -118,7 +121,9 @@ def evaluate(
         dev = resolve_device(device, rank)  # manual shards on one machine: one GPU each, round robin
     lock = None
     try:
-        trained, solver, datasets = shard.on_every_rank(_load, checkpoint, data_root, splits, pose_config, dev)
+        trained, solver, datasets = shard.on_every_rank(
+            _load, checkpoint, data_root, splits, pose_config, dev, trust_extractor
+        )
         folder = PredictionFolder(out_dir, trained.category)
         # one writer per folder for the whole run (rank 0 holds it for a torchrun group);
         # the processes of a manual split share it
@@ -148,11 +153,9 @@ def evaluate(
             shutdown_distributed(ctx)
 
 
-def _load(checkpoint, data_root, splits, pose_config, device):
+def _load(checkpoint, data_root, splits, pose_config, device, trust_extractor):
     """The model, its solver and every split's dataset (all opened before any is solved)."""
-    from ..engine.checkpoint import TrainedNeMo, load_for_inference
-
-    trained = checkpoint if isinstance(checkpoint, TrainedNeMo) else load_for_inference(checkpoint, device)
+    trained = load_model(checkpoint, device, trust_extractor)[0]
     solver = build_solver(trained, pose_config, device)
     return trained, solver, open_splits(data_root, trained.category, splits, trained.crop_size)
 

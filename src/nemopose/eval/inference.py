@@ -427,6 +427,7 @@ def estimate_poses(
     device: str = "auto",
     boxes: Sequence | None = None,
     object_size: float | None = None,
+    trust_extractor: bool | str = False,
 ) -> list[dict]:
     """Poses of in-memory images (video frames, PIL images): :func:`infer` without files.
 
@@ -447,6 +448,7 @@ def estimate_poses(
             each framed as :func:`infer` frames boxes. A whole (N, 4) array is one box
             per image.
         object_size: the size to frame boxes to, in crop pixels (None: the checkpoint's).
+        trust_extractor: as :func:`~nemopose.engine.checkpoint.load_for_inference` takes it.
     Returns:
         One dict per object (per image, in order; its boxes in order), with ``image``
         (the index into ``images``), ``object`` (the index among that image's boxes; 0
@@ -470,7 +472,7 @@ def estimate_poses(
             if box is not None:
                 _check_overlap(box, rgb[k], f"boxes[{k}]" + (f"[{j}]" if len(listed) > 1 else ""))
             items.append((k, j, box))
-    trained, dev = load_model(model, device)
+    trained, dev = load_model(model, device, trust_extractor)
     framing = Framing.of(trained, focal, viewport, object_size, boxed=any(box is not None for *_, box in items))
     solver = build_solver(trained, pose_config or PoseConfig(translation=True), dev)
     rows = []
@@ -521,6 +523,7 @@ def infer(
     object_size: float | None = None,
     detect: bool = False,
     coco_classes: Sequence[str] | None = None,
+    trust_extractor: bool | str = False,
 ) -> InferRows:
     """Poses of plain images (files, or folders of JPEG/PNG/BMP/TIFF/WebP) of the model's category.
 
@@ -562,6 +565,8 @@ def infer(
     ``detect``: find the boxes first, with :func:`~nemopose.eval.detect.detect_boxes`'s
     default detector for the model's category (or ``coco_classes``), into
     ``out_dir/detections.jsonl`` (kept: a rerun detects only the images it lacks).
+
+    ``trust_extractor``: as :func:`~nemopose.engine.checkpoint.load_for_inference` takes it.
     """
     from ..pose import PoseConfig
 
@@ -569,7 +574,7 @@ def infer(
         raise EvalError("detect finds the boxes that boxes gives; give one of them")
     files = image_files(inputs)
     boxes = _boxes_by_file(boxes) if boxes is not None else None
-    trained, dev = load_model(checkpoint, device)
+    trained, dev = load_model(checkpoint, device, trust_extractor)
     out_dir = Path(out_dir)
     with lock_out_dir(out_dir, "nemopose infer"):  # one writer per folder, for the whole run
         if detect:

@@ -14,11 +14,12 @@ from .store import EvalError
 __all__ = ["load_model", "build_solver", "gt_subtype", "row_camera", "pose_settings_json"]
 
 
-def load_model(checkpoint, device):
+def load_model(checkpoint, device, trust_extractor: bool | str = False):
     """``(TrainedNeMo, torch.device)``: ``checkpoint`` (a checkpoint file, a run folder or a
     loaded :class:`~nemopose.engine.checkpoint.TrainedNeMo`) on ``device`` ("auto", "cpu",
     "cuda" or a torch device). A loaded model with ``device="auto"`` is solved where its
-    weights are."""
+    weights are. ``trust_extractor``: as
+    :func:`~nemopose.engine.checkpoint.load_for_inference` takes it."""
     from ..engine.checkpoint import TrainedNeMo, load_for_inference
     from ..engine.distributed import resolve_device
 
@@ -27,8 +28,9 @@ def load_model(checkpoint, device):
         weights = next(iter(extractor.parameters()), None) if hasattr(extractor, "parameters") else None
         return checkpoint, weights.device if weights is not None else torch.device("cpu")
     dev = resolve_device(device) if isinstance(device, str) else torch.device(device)
-    trained = checkpoint if isinstance(checkpoint, TrainedNeMo) else load_for_inference(checkpoint, dev)
-    return trained, dev
+    if isinstance(checkpoint, TrainedNeMo):
+        return checkpoint, dev
+    return load_for_inference(checkpoint, dev, trust_extractor=trust_extractor), dev
 
 
 def build_solver(trained, pose_config, device):

@@ -39,12 +39,14 @@ def visualize(
     step_deg: float = 5.0,
     device: str = "auto",
     progress: bool = False,
+    trust_extractor: bool | str = False,
 ) -> list[Path]:
     """Figure panels for images of a prepared split (``ids``, or the first ``count``;
     all of them, with a note in the log, when the split has fewer).
 
     ``pose_config``: :class:`~nemopose.pose.PoseConfig` (default: the published settings);
-    ``subtype``: "given" (the ground-truth subtype's mesh) or "all" (every mesh tried).
+    ``subtype``: "given" (the ground-truth subtype's mesh) or "all" (every mesh tried);
+    ``trust_extractor``: as :func:`~nemopose.engine.checkpoint.load_for_inference` takes it.
 
     Returns the paths written: per image ``<split>-<id>.png`` (2 x 2 figure) and its
     panels ``<split>-<id>_input.png``, ``_mesh.png``, ``_occluder.png``.
@@ -53,7 +55,7 @@ def visualize(
     from ..pose import PoseConfig
 
     pose_config = pose_config or PoseConfig()
-    trained, dev = load_model(checkpoint, device)
+    trained, dev = load_model(checkpoint, device, trust_extractor)
     solver = build_solver(trained, pose_config, dev)
     dataset = PreparedDataset(data_root, trained.category, split, mesh_type=None)
     index = {r.id: n for n, r in enumerate(dataset.records)}
