@@ -258,6 +258,37 @@ def test_prepare_warns_of_a_crop_size_nemo_cannot_train_on(tmp_path):
         assert (f"warning: --crop-size {size} is not a multiple of 32" in result.output) == warned, result.output
 
 
+class _RunsACommand:
+    """Unpickled, it runs a shell command (``__reduce__``): what a crafted file can hold."""
+
+    def __init__(self, command: str):
+        self.command = command
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (self.command,))
+
+
+def test_a_crafted_occlusion_file_with_a_pickle_is_refused_and_never_unpickled(tmp_path):
+    occluder = np.zeros((12, 16), dtype=bool)
+    occluder[2:5, 3:9] = True
+    witness = tmp_path / "it_ran"
+    payload = np.array([_RunsACommand(f"touch {witness}")], dtype=object)
+    crafted = tmp_path / "crafted.npz"
+    np.savez(crafted, occluder_mask=occluder, mask=payload, box=np.array([0, 12, 0, 16, 12, 16], np.float32))
+    with pytest.raises(OcclusionFileError, match=r"crafted\.npz, field 'mask': holds pickled Python objects") as info:
+        read_occlusion_file(crafted)
+    assert info.value.field == "mask" and not witness.exists()
+    # a key preparation does not use is not even read
+    np.savez(tmp_path / "other.npz", occluder_mask=occluder, occluder_box=payload)
+    assert read_occlusion_file(tmp_path / "other.npz").object_mask is None and not witness.exists()
+    # the file is a real attack: loading it as the release's own code did runs the command
+    with np.load(crafted, allow_pickle=True) as data:
+        data["mask"]
+    assert witness.exists()
+
+
 def test_read_occlusion_file(tmp_path):
     occluder = np.zeros((12, 16), dtype=bool)
     occluder[2:5, 3:9] = True

@@ -6,11 +6,17 @@ Layout of the release::
     annotations/<cls>FGL<k>_BGL<k>/<id>.npz
     lists/<cls>FGL<k>_BGL<k>.txt            (lines "<id>.JPEG")
 
-``.npz`` keys (loaded with ``allow_pickle=True``): ``source`` (str), ``occluder_mask``
-(bool H x W, full resolution), ``mask`` (the object mask), ``box`` (float32 (6,)
-``[y0, y1, x0, x1, img_h, img_w]``), ``occluder_box`` (k x 6), ``category`` and
-``occluder_level`` (broken in the release, always ``'G'``: ignored; the level comes from
-the folder name). The pose is the original PASCAL3D+ annotation of the same ``<id>``.
+``.npz`` keys: ``source`` (str), ``occluder_mask`` (bool H x W, full resolution),
+``mask`` (the object mask), ``box`` (float32 (6,) ``[y0, y1, x0, x1, img_h, img_w]``),
+``occluder_box`` (k x 6), ``category`` and ``occluder_level`` (broken in the release,
+always ``'G'``: ignored; the level comes from the folder name). The pose is the original
+PASCAL3D+ annotation of the same ``<id>``.
+
+Only the keys preparation uses are read (``occluder_mask``, ``mask``, ``box``, ``source``,
+``category``), with ``allow_pickle=False``: the release's per-image files hold plain arrays
+(its ``Process_anno.py`` saves one element of each grouped array per file), and an array
+of pickled Python objects could run code when unpickled, so one is refused, naming the
+file and the key.
 """
 
 from __future__ import annotations
@@ -75,8 +81,6 @@ def _text(value) -> str | None:
 
 def _mask(value) -> np.ndarray | None:
     array = np.asarray(value)
-    if array.dtype == object and array.size == 1:
-        array = np.asarray(array.reshape(-1)[0])
     if array.ndim == 3 and array.shape[2] == 1:
         array = array[:, :, 0]
     if array.ndim != 2 or array.size == 0 or array.dtype.kind not in "biuf":
@@ -101,13 +105,9 @@ def read_occlusion_file(path) -> OcclusionAnnotation:
     path = Path(path)
     if not path.is_file():
         raise OcclusionFileError(path, "the .npz file does not exist")
-    try:
-        with np.load(path, allow_pickle=True) as data:
-            arrays = {key: data[key] for key in data.files}
-    except NPZ_READ_ERRORS as err:
-        raise OcclusionFileError(path, f"cannot read the .npz file ({type(err).__name__}: {err})") from None
+    arrays, keys = _read_arrays(path, ("occluder_mask", "mask", "box", "source", "category"))
     if "occluder_mask" not in arrays:
-        raise OcclusionFileError(path, f"missing; the file has {sorted(arrays)}", "occluder_mask")
+        raise OcclusionFileError(path, f"missing; the file has {keys}", "occluder_mask")
     occluder = _mask(arrays["occluder_mask"])
     if occluder is None:
         shape = np.asarray(arrays["occluder_mask"]).shape
@@ -126,6 +126,35 @@ def read_occlusion_file(path) -> OcclusionAnnotation:
         source=_text(arrays["source"]) if "source" in arrays else None,
         category=_text(arrays["category"]) if "category" in arrays else None,
     )
+
+
+def _read_arrays(path: Path, wanted: tuple[str, ...]) -> tuple[dict, list[str]]:
+    """The arrays ``wanted`` that the ``.npz`` file holds (others are not read), and all its
+    keys; OcclusionFileError naming the key of an array of pickled objects, which is not
+    unpickled (``allow_pickle=False``: unpickling runs whatever code the pickle names)."""
+    arrays = {}
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            keys = sorted(data.files)
+            for key in wanted:
+                if key not in data.files:
+                    continue
+                try:
+                    arrays[key] = data[key]
+                except ValueError as err:
+                    if "allow_pickle" not in str(err):
+                        raise
+                    raise OcclusionFileError(
+                        path,
+                        "holds pickled Python objects (an object array), which nemopose does not unpickle since "
+                        "unpickling can run code; OccludedPASCAL3D+ files hold plain arrays",
+                        key,
+                    ) from None
+    except OcclusionFileError:
+        raise
+    except NPZ_READ_ERRORS as err:
+        raise OcclusionFileError(path, f"cannot read the .npz file ({type(err).__name__}: {err})") from None
+    return arrays, keys
 
 
 def read_occluded_list(path) -> list[tuple[str, str]]:
