@@ -73,6 +73,14 @@ def test_records_round_trip_keeps_extra_fields(tmp_path):
         ("elevation", 15.0, "radians.*degrees"),  # an angle written in degrees
         ("azimuth", -350.0, "radians"),
         ("theta", 13.0, "at most 4 pi"),
+        # paths that lead out of the dataset (the attack of issue 28: they used to be read)
+        ("image", "/etc/passwd", "relative to the category folder; got the absolute path '/etc/passwd'"),
+        ("image", "../../../secret.png", "inside the category folder; got '../../../secret.png'"),
+        ("image", "train/images/../../../x.png", r"leads out of it \('..'\)"),
+        ("image", "C:\\photos\\x.jpg", "absolute path"),
+        ("image", "..\\..\\x.jpg", "leads out of it"),
+        ("object_mask", "/tmp/mask.png", "absolute path"),
+        ("occluder_mask", "../x_occluder.png", "leads out of it"),
     ],
 )
 def test_malformed_records_name_file_line_and_field(tmp_path, field, value, message):
@@ -151,6 +159,15 @@ def test_manifest_round_trip(tmp_path):
             "categories.car.meshes.single_cuboid",
             "expected 1",
         ),
+        # names that become folder names (the attack of issue 28: "../../x" wrote outside --out)
+        (
+            lambda m: m["categories"].update({"../../x": m["categories"].pop("car")}),
+            "categories",
+            r"'../../x' is not a category or split name .*it names a folder",
+        ),
+        (lambda m: m["categories"].update({"a/b": m["categories"].pop("car")}), "categories", "'a/b' is not"),
+        (lambda m: m["categories"]["car"]["splits"].update({"../test": 1}), "categories.car.splits", "'../test'"),
+        (lambda m: m["categories"]["car"]["splits"].update({".hidden": 1}), "categories.car.splits", "'.hidden'"),
     ],
 )
 def test_bad_manifests_name_the_field(tmp_path, edit, field, message):
@@ -277,3 +294,12 @@ def test_a_folder_where_a_file_belongs_is_named_as_such(tmp_path):
     (tmp_path / "manifest.json").mkdir()
     with pytest.raises(PreparedFormatError, match=r"manifest.json is a folder, not a file"):
         read_manifest(tmp_path)
+
+
+def test_names_that_are_folder_names_of_the_format(tmp_path):
+    from nemopose.settings import name_problem
+
+    for good in ("car", "test_L1", "train_seen", "diningtable", "fire-extinguisher", "v1.2", "sofa+", "voiture_é"):
+        assert name_problem(good) is None, good
+    for bad in ("", "..", ".", "../x", "a/b", "a\\b", ".hidden", "-x", "a..b", "a b", "/abs", "x\n", None, 3):
+        assert name_problem(bad) is not None, bad

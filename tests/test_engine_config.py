@@ -344,3 +344,13 @@ def test_ctrl_c_says_how_to_continue(tmp_path, monkeypatch):
     assert result.exit_code == 130 and "Traceback" not in result.output
     assert "Interrupted. Finished work is kept: run the same command again to continue it" in result.output
     assert "add --resume" in result.output
+
+
+def test_category_and_split_names_that_lead_out_of_the_dataset_are_refused(tmp_path):
+    with pytest.raises(ConfigError, match=r"TrainConfig.category \(--category\): '../../x' is not a category"):
+        TrainConfig(category="../../x")
+    with pytest.raises(ConfigError, match=r"TrainConfig.split \(--split\): 'a/b' is not"):
+        TrainConfig(split="a/b")
+    (tmp_path / "config.json").write_text('{"category": "/etc"}')
+    with pytest.raises(ConfigError, match=r"config.json: TrainConfig.category .*'/etc' is not"):
+        load_config(tmp_path / "config.json")

@@ -669,6 +669,25 @@ def test_split_and_category_lists_drop_repeats():
     assert _names(("test, test_L1", "test,", " test_L1")) == ("test", "test_L1")
 
 
+def test_split_and_category_options_that_lead_out_of_their_folders_are_usage_errors(toy, tmp_path):
+    common = ["--checkpoint", str(toy), "--data", str(toy), "--out", str(tmp_path / "out")]
+    for args, flag in (
+        (["evaluate", *common, "--splits", "test,../../x"], "--splits"),
+        (["visualize", *common, "--split", "/etc"], "--split"),
+        (["baseline", "evaluate", *common, "--splits", "test", "--category", "a/b"], "--category"),
+        (
+            ["prepare", "pascal3d", "--root", str(toy), "--out", str(tmp_path / "p"), "--categories", ".."],
+            "--categories",
+        ),
+    ):
+        result = CliRunner().invoke(main, args)
+        assert result.exit_code == 2 and f"Invalid value for {flag}: " in result.output, (args, result.output)
+        assert "is not a category or split name" in result.output
+    assert not list(tmp_path.iterdir())
+    with pytest.raises(EvalError, match="category: '../x' is not a category or split name"):
+        PredictionFolder(tmp_path, "../x")
+
+
 def test_prediction_files_that_are_not_utf8_name_the_line(tmp_path, caplog):
     path = tmp_path / "test.given.jsonl"
     path.write_bytes(b'{"id": "a"}\n\xff\n{"id": "b"}\n')

@@ -500,9 +500,21 @@ def evaluate_command(
 
 def _split_names(splits: str) -> tuple[str, ...]:
     """``--splits test,test_L1`` -> ``("test", "test_L1")``; an empty list is a usage error."""
-    names = _names((splits,))
+    names = _folder_names((splits,), "--splits")
     if not names:
         raise click.BadParameter("give at least one split", param_hint="--splits")
+    return names
+
+
+def _folder_names(values, flag: str) -> tuple[str, ...]:
+    """:func:`_names` of category or split names, which become folder names: a usage error
+    naming ``flag`` for one with a path separator or ``..`` (:func:`~nemopose.settings.name_problem`)."""
+    from .settings import name_problem
+
+    names = _names(values)
+    for name in names:
+        if name_problem(name):
+            raise click.BadParameter(name_problem(name), param_hint=flag)
     return names
 
 
@@ -547,7 +559,9 @@ def _run_prepare(prepare, root: str, categories, out_dir: str, options: dict, **
 
     settings = PrepareOptions(**given_options(PrepareOptions, options))
     try:
-        result = prepare(root, out_dir, _names(categories) or None, options=settings, **dataset_options)
+        result = prepare(
+            root, out_dir, _folder_names(categories, "--categories") or None, options=settings, **dataset_options
+        )
     except ValueError as err:  # PrepareError and bad arguments: the file and field, no traceback
         raise click.ClickException(str(err)) from None
     click.echo(format_summary(result.summary))
@@ -898,6 +912,7 @@ def visualize_command(
 
     _log_info_to_stderr()
     device = pose.pop("device")
+    _folder_names((split,), "--split")
     id_list = [i.strip() for i in ids.split(",") if i.strip()] if ids else None
     try:
         paths = visualize(
@@ -957,7 +972,8 @@ def baseline_train_command(data, mode, categories, out_dir, resume, **options):
     _log_info_to_stderr()
     overrides = _baseline_overrides(options)
     try:
-        results = train_baselines(out_dir, data, mode, _names(categories) or None, resume=resume, overrides=overrides)
+        categories = _folder_names(categories, "--category") or None
+        results = train_baselines(out_dir, data, mode, categories, resume=resume, overrides=overrides)
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
     if all(result.is_main for result in results):
@@ -1003,7 +1019,7 @@ def baseline_evaluate_command(
             data_root,
             out_dir,
             splits=names,
-            categories=_names(categories) or None,
+            categories=_folder_names(categories, "--category") or None,
             refine=refine,
             batch_size=batch_size,
             num_workers=num_workers,

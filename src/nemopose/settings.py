@@ -25,6 +25,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import re
 import types
 import typing
 from dataclasses import field, fields
@@ -44,6 +45,9 @@ __all__ = [
     "bound_rules",
     "check_ranges",
     "absolute_paths",
+    "NAME_RULE",
+    "name_problem",
+    "check_names",
     "FiniteFloatRange",
     "parse_int_list",
     "click_options",
@@ -210,6 +214,32 @@ def absolute_paths(config, names: Sequence[str]) -> None:
         value = getattr(config, name)
         if value:
             object.__setattr__(config, name, os.path.abspath(value))
+
+
+#: What a category or split name may be: it becomes a folder name (``<root>/<category>/<split>``,
+#: ``<out>/predictions/<category>``), so no path separator, no ``..`` and no leading dot.
+NAME_RULE = "letters, digits and _ - . +, starting with a letter, digit or _, without '..'"
+_NAME = re.compile(r"\w[\w.+-]*")
+
+
+def name_problem(name) -> str | None:
+    """Why ``name`` cannot be a category or split name (:data:`NAME_RULE`), or None."""
+    if not isinstance(name, str) or not _NAME.fullmatch(name) or ".." in name:
+        return f"{name!r} is not a category or split name ({NAME_RULE}): it names a folder"
+    return None
+
+
+def check_names(config, names: Sequence[str]) -> None:
+    """ConfigError naming the field of the first of the name fields ``names`` of a config
+    (a str, or a tuple of them; empty: not set) whose value :func:`name_problem` refuses.
+    Called by the configs' ``__post_init__``."""
+    by_name = {f.name: f for f in fields(config)}
+    for name in names:
+        value = getattr(config, name)
+        for item in value if isinstance(value, tuple) else (value,) if value else ():
+            problem = name_problem(item)
+            if problem:
+                raise ConfigError(f"{field_label(type(config).__name__, by_name[name])}: {problem}")
 
 
 # -- command-line options -----------------------------------------------------------------

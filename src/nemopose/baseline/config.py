@@ -22,6 +22,7 @@ from ..settings import (
     ConfigError,
     absolute_paths,
     bound_rules,
+    check_names,
     check_ranges,
     check_types,
     given_options,
@@ -115,6 +116,7 @@ class BaselineConfig:
     def __post_init__(self):
         check_types(self)  # ints given for float fields become floats
         absolute_paths(self, ("data",))
+        check_names(self, ("categories", "split"))
         check_ranges(
             self,
             {

@@ -11,7 +11,9 @@ interchangeable. Layout of one prepared dataset::
     <root>/<category>/<split>/masks/<id>_object.png, <id>_occluder.png
 
 Paths inside records are relative to ``<root>/<category>`` (so a split may reuse the
-images of another split). All angles are radians.
+images of another split) and stay inside it: an absolute path or a ``..`` is refused
+(:func:`path_problem`), and so is a category or split name that is not a plain folder
+name (:func:`~nemopose.settings.name_problem`). All angles are radians.
 """
 
 from __future__ import annotations
@@ -19,16 +21,18 @@ from __future__ import annotations
 import json
 import math
 import pickle
+import re
 import zipfile
 import zlib
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
+from pathlib import Path, PureWindowsPath
 from typing import Any, Iterable
 
 import numpy as np
 from PIL import Image
 
 from ..atomic import atomic_file
+from ..settings import name_problem
 
 __all__ = [
     "FileFieldError",
@@ -49,6 +53,7 @@ __all__ = [
     "read_records",
     "write_records",
     "records_path",
+    "path_problem",
     "mesh_dir",
     "mesh_paths",
     "write_category_meshes",
@@ -358,14 +363,19 @@ class Record:
                 fail(name, f"expected a list of {n} numbers; got {value!r}")
             return tuple(number(name, v) for v in value)
 
+        def relative_path(name, value):
+            if not isinstance(value, str) or not value:
+                fail(name, f"expected a relative path string; got {value!r}")
+            problem = path_problem(value)
+            if problem:
+                fail(name, problem)
+            return value
+
         rid = get("id")
         if not isinstance(rid, str) or not rid:
             fail("id", f"expected a non-empty string; got {rid!r}")
         values["id"] = rid
-        image = get("image")
-        if not isinstance(image, str) or not image:
-            fail("image", f"expected a relative path string; got {image!r}")
-        values["image"] = image
+        values["image"] = relative_path("image", get("image"))
         for name in cls._FLOATS:
             values[name] = number(name, get(name))
         # Angles written in degrees are refused. The rotations (azimuth, theta) may lie a
@@ -395,7 +405,7 @@ class Record:
             value = get(name, required=False)
             if value is not None and (not isinstance(value, str) or not value):
                 fail(name, f"expected a relative path string or null; got {value!r}")
-            values[name] = value
+            values[name] = None if value is None else relative_path(name, value)
         occ = get("occlusion", required=False)
         if occ is not None:
             occ = number("occlusion", occ)
@@ -408,6 +418,18 @@ class Record:
         values["level"] = level
         values["extra"] = {k: v for k, v in obj.items() if k not in known}
         return cls(**values)
+
+
+def path_problem(path: str) -> str | None:
+    """Why a path of a record (relative to ``<root>/<category>``) may not be read, or None:
+    an absolute path, or one with a ``..`` part (either would read files outside the
+    dataset, which the format does not allow). ``\\`` counts as a separator too."""
+    parts = re.split(r"[\\/]", path)
+    if path.startswith(("/", "\\")) or PureWindowsPath(path).drive:
+        return f"expected a path relative to the category folder; got the absolute path {path!r}"
+    if ".." in parts:
+        return f"expected a path inside the category folder; got {path!r}, which leads out of it ('..')"
+    return None
 
 
 def records_path(root, category: str, split: str) -> Path:
@@ -541,6 +563,8 @@ def read_manifest(root) -> Manifest:
     categories = {}
     for name, entry in cats.items():
         prefix = f"categories.{name}"
+        if name_problem(name):  # it is a folder name: "../x" would lead reads and writes out of the dataset
+            raise PreparedFormatError(path, name_problem(name), "categories")
         if not isinstance(entry, dict):
             raise PreparedFormatError(path, "expected an object", prefix)
         size = entry.get("crop_size")
@@ -559,6 +583,9 @@ def read_manifest(root) -> Manifest:
                 isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in value.values()
             ):
                 raise PreparedFormatError(path, f"expected an object of counts; got {value!r}", f"{prefix}.{key}")
+        bad_split = next((split for split in entry["splits"] if name_problem(split)), None)
+        if bad_split is not None:
+            raise PreparedFormatError(path, name_problem(bad_split), f"{prefix}.splits")
         unknown = set(entry["meshes"]) - set(MESH_TYPES)
         if unknown:
             raise PreparedFormatError(

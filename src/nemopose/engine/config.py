@@ -32,6 +32,7 @@ from ..settings import (  # noqa: F401 - absolute_paths, check_field_type, check
     ConfigError,
     absolute_paths,
     check_field_type,
+    check_names,
     check_ranges,
     check_types,
     field_label,
@@ -194,6 +195,7 @@ class TrainConfig:
     def __post_init__(self):
         check_types(self)  # ints given for float fields become floats
         absolute_paths(self, ("data", "init_from"))
+        check_names(self, ("category", "split"))
         at_least_1 = (
             "feature_dim",
             "num_clutter",

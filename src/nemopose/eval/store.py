@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Callable, Iterable, NamedTuple, Sequence
 
 from ..data.format import PreparedFormatError, atomic_write_text, open_for_append
-from ..settings import first_difference
+from ..settings import first_difference, name_problem
 
 __all__ = [
     "EvalError",
@@ -194,6 +194,8 @@ class PredictionFolder:
     (the module doc), and the checks that keep them to one model and one dataset."""
 
     def __init__(self, out_dir, category: str):
+        if name_problem(category):  # it is a folder name: "../x" would write outside out_dir
+            raise EvalError(f"category: {name_problem(category)}")
         self.out_dir = Path(out_dir)
         self.category = category
         self.path = self.out_dir / "predictions" / category

@@ -38,7 +38,7 @@ import numpy as np
 
 from ...locks import LOCK_FILE, FolderLock
 from ...prepare_options import PrepareOptions
-from ...settings import first_difference
+from ...settings import first_difference, name_problem
 from ..crop import apply_crop, crop_mask, crop_window
 from ..format import (
     CategoryInfo,
@@ -1028,6 +1028,10 @@ def run_preparation(
         raise ValueError(f"workers must be >= 1; got {workers}")
     out = Path(out)
     problems = list(problems)
+    for spec in categories:  # folder names: a class "../x" (from a dataset's class list) would write out of ``out``
+        bad = next((n for n in (spec.name, *spec.splits) if name_problem(n)), None)
+        if bad is not None:
+            raise PrepareError(out, f"cannot prepare category {spec.name!r}: {name_problem(bad)}")
     if options.strict and problems:
         raise problems[0].error()
     with FolderLock.acquire(out, what=f"nemopose prepare {kind}"):  # one writer per folder, for the whole run

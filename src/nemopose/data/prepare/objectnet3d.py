@@ -183,7 +183,9 @@ class ObjectNetTask:
             batch.problems.append(skip.problem("*", self.split, self.id))
             return batch
         image = root / "Images" / f"{self.id}.JPEG"
-        if not image.is_file() and ann.filename and (root / "Images" / ann.filename).is_file():
+        # record.filename is a plain file name of Images/ (a path in it would read outside the dataset)
+        named = ann.filename and Path(ann.filename).name == ann.filename and ann.filename not in (".", "..")
+        if not image.is_file() and named and (root / "Images" / ann.filename).is_file():
             image = root / "Images" / ann.filename
         subtypes = dict(self.subtypes)
         taken = set()
