@@ -429,6 +429,38 @@ def test_baseline_evaluate_and_train_refuse_a_folder_another_process_writes(toy,
         stop(holder)
 
 
+def test_a_category_that_leads_out_of_the_folder_is_refused_and_nothing_is_written_there(toy, tmp_path):
+    """The attack of issue 28: a manifest category "../../x" made the run folders
+    ``OUT/<category>`` land outside --out."""
+    data = shutil.copytree(toy, tmp_path / "data")
+    manifest = json.loads((data / "manifest.json").read_text())
+    manifest["categories"]["../../escaped_r28"] = manifest["categories"].pop("box")
+    (data / "manifest.json").write_text(json.dumps(manifest))
+    out = tmp_path / "a" / "out"
+    args = ["baseline", "train", "--data", str(data), "--mode", "specific", "--out", str(out), "--max-steps", "1"]
+    result = CliRunner().invoke(main, [*args, "--backbone", "resnet18", "--pretrained", "none", "--device", "cpu"])
+    assert result.exit_code == 1 and "manifest.json, field 'categories': '../../escaped_r28' is not" in result.output
+    assert not (tmp_path / "escaped_r28").exists() and not out.exists()
+    result = CliRunner().invoke(main, [*args, "--category", "../../escaped_r28"])  # as an option: a usage error
+    assert result.exit_code == 2 and "Invalid value for --category: '../../escaped_r28' is not" in result.output
+    with pytest.raises(ConfigError, match=r"BaselineConfig.categories \(--category\): '../x' is not"):
+        tiny(toy, categories=("../x",))
+
+
+def test_a_corrupt_baseline_checkpoint_is_refused_naming_the_tensor(specific_runs, tmp_path):
+    state = {k: v for k, v in load_baseline_checkpoint(specific_runs[0] / "box").items() if k != "path"}
+    assert set(state["tensor_sha256"]) >= {f"model.{k}" for k in state["model"]}  # written with checksums
+    name = next(k for k, v in state["model"].items() if v.is_floating_point())
+    broken = state["model"][name].clone()
+    broken.view(-1)[0] = float("nan")
+    path = save_checkpoint(tmp_path / "nan.pt", {**state, "model": {**state["model"], name: broken}})
+    with pytest.raises(CheckpointError, match=rf"nan.pt: tensor 'model.{name}' holds non-finite values"):
+        load_baseline(path)
+    torch.save({**state, "model": {**state["model"], name: broken}}, tmp_path / "changed.pt")  # old checksums
+    with pytest.raises(CheckpointError, match=rf"changed.pt: tensor 'model.{name}' differs from the checksum"):
+        load_baseline(tmp_path / "changed.pt")
+
+
 def test_cli_errors_are_clear(toy, tmp_path):
     args = [
         "baseline",

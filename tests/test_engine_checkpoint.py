@@ -21,6 +21,44 @@ from nemopose.engine.toydata import write_toy_dataset
 from nemopose.engine.trainer import train
 
 
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A toy dataset (with a test split) and a NeMo run trained for one step on it."""
+    from pose_oracle import add_test_splits
+
+    tmp = tmp_path_factory.mktemp("tiny")
+    root = add_test_splits(write_toy_dataset(tmp / "toy", 4, num_subtypes=2), levels=(("test", 0),))
+    config = replace(
+        PRESETS["cpu-quick"], data=str(root), category="box", max_steps=1, batch_size=2, num_workers=0,
+        feature_dim=8, decoder_channels=(16, 8), num_clutter=16, progress=False,
+    )  # fmt: skip
+    train(config, tmp / "run")
+    return root, tmp / "run"
+
+
+def _state(run) -> dict:
+    """A run's latest checkpoint state, to edit and save elsewhere."""
+    return {k: v for k, v in load_checkpoint(run).items() if k != "path"}
+
+
+def test_a_checkpoint_category_that_leads_out_of_the_folder_is_refused(tiny_run, tmp_path):
+    """The attack of issue 28: a checkpoint of category "../../x" made evaluate write
+    ``<out>/predictions/../../x``, outside --out."""
+    from nemopose.engine.config import ConfigError
+    from nemopose.eval import evaluate
+
+    root, run = tiny_run
+    state = _state(run)
+    out = tmp_path / "a" / "out"
+    crafted = save_checkpoint(tmp_path / "category.pt", dict(state, category="../../escaped"))
+    with pytest.raises(CheckpointError, match=r"category.pt: field 'category': '../../escaped' is not a category"):
+        evaluate(crafted, root, out, splits=("test",), num_workers=0, device="cpu", progress=False)
+    config = save_checkpoint(tmp_path / "config.pt", dict(state, config=dict(state["config"], category="../x")))
+    with pytest.raises(ConfigError, match=r"config.pt \(field 'config'\): TrainConfig.category .*'../x' is not"):
+        load_for_inference(config)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["category.pt", "config.pt"]  # nothing written
+
+
 def test_save_is_atomic_and_a_failed_write_keeps_the_old_file(tmp_path, monkeypatch):
     path = tmp_path / "checkpoints" / "step_00000001.pt"
     save_checkpoint(path, {"a": torch.arange(3)})
@@ -209,3 +247,99 @@ def test_a_full_disk_while_writing_a_checkpoint_names_the_file(tmp_path, monkeyp
     monkeypatch.setattr(shutil, "disk_usage", lambda path: namedtuple("usage", "total used free")(10**12, 0, 10**12))
     with pytest.raises(RuntimeError, match="unexpected pos"):
         save_checkpoint(path, {"step": 3})
+
+
+def _flip_bytes_of_the_largest_tensor(path) -> None:
+    """Corrupt a torch.save archive as a bad disk or copy does: flip bytes inside the data
+    of its largest tensor storage (stored raw, ``<name>/data/<key>``), the zip left valid."""
+    import struct
+    import zipfile
+
+    with zipfile.ZipFile(path) as archive:
+        info = max((i for i in archive.infolist() if "/data/" in i.filename), key=lambda i: i.file_size)
+    data = bytearray(path.read_bytes())
+    name_len, extra_len = struct.unpack("<HH", data[info.header_offset + 26 : info.header_offset + 30])
+    start = info.header_offset + 30 + name_len + extra_len
+    for k in range(8):
+        data[start + info.file_size // 2 + k] ^= 0x5A
+    path.write_bytes(bytes(data))
+
+
+def test_flipped_bytes_inside_a_saved_tensor_are_refused_naming_the_tensor(tiny_run, tmp_path):
+    """The attack of issue 28: bytes changed inside a weight tensor loaded silently and
+    evaluate wrote predictions from it (a torch archive has no checksum torch checks)."""
+    from click.testing import CliRunner
+
+    from nemopose.cli import main
+
+    root, run = tiny_run
+    state = _state(run)
+    assert set(state["tensor_sha256"]) == set(ckpt.tensor_digests(state))  # every tensor has its checksum
+    path = save_checkpoint(tmp_path / "run" / "checkpoints" / "step_00000001.pt", state)
+    _flip_bytes_of_the_largest_tensor(path)
+    flipped = torch.load(path, weights_only=True)  # what torch itself makes of it: no complaint
+    changed = [
+        name
+        for (name, before), (_, after) in zip(ckpt._tensors(state), ckpt._tensors(flipped))
+        if not torch.equal(before.view(-1).view(torch.uint8), after.view(-1).view(torch.uint8))
+    ]
+    assert changed  # the flip landed in a tensor
+    with pytest.raises(CheckpointError, match=rf"step_00000001.pt: tensor '{changed[0]}' differs from the checksum"):
+        load_checkpoint(path)
+    args = ["evaluate", "--checkpoint", str(tmp_path / "run"), "--data", str(root), "--splits", "test"]
+    result = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "out"), "--device", "cpu", "--no-progress"])
+    assert result.exit_code == 1 and f"tensor '{changed[0]}' differs from the checksum" in result.output
+    assert not (tmp_path / "out").exists()
+    # a checksum that is missing, or a tensor that is, is refused too; a file without any checksums (written by
+    # an older nemopose) loads, with a warning
+    for edited, message in (
+        ({**state, "extra": torch.ones(2)}, "tensor 'extra' has no checksum"),
+        ({k: v for k, v in state.items() if k != "clutter_by_subtype"} | {"banks": {}}, "is missing from it"),
+    ):
+        torch.save(edited, tmp_path / "edited.pt")
+        with pytest.raises(CheckpointError, match=message):
+            load_checkpoint(tmp_path / "edited.pt")
+    torch.save({k: v for k, v in state.items() if k != "tensor_sha256"}, tmp_path / "old.pt")
+    assert load_for_inference(tmp_path / "old.pt").category == "box"
+
+
+def test_non_finite_or_non_unit_weights_and_banks_are_refused_naming_the_tensor(tiny_run, tmp_path):
+    """NaN feature banks gave exit 0 and NaN losses; such a model is refused when loaded."""
+    state = _state(run := tiny_run[1])
+    banks, extractor = state["banks"], state["extractor"]
+    weight = next(k for k, v in extractor.items() if v.is_floating_point() and v.dim() == 4)
+    nan_vertex, scaled_vertex = banks["vertex_features"].clone(), banks["vertex_features"].clone()
+    nan_vertex[1, 2, 0] = float("nan")
+    scaled_vertex[1, 3] *= 2.0
+    scaled_clutter = banks["clutter_features"].clone()
+    scaled_clutter[5] *= 0.5
+    broken_weight = extractor[weight].clone()
+    broken_weight.view(-1)[7] = float("inf")
+    for edit, message in (
+        ({"banks": {**banks, "vertex_features": nan_vertex}}, "'banks.vertex_features' holds 1 non-finite"),
+        ({"banks": {**banks, "vertex_features": scaled_vertex}}, r"'banks.vertex_features\[1\]' row 3 has norm 2"),
+        ({"banks": {**banks, "clutter_features": scaled_clutter}}, "'banks.clutter_features' row 5 has norm 0.5"),
+        ({"banks": {**banks, "clutter_features": torch.zeros_like(scaled_clutter)}}, ".* row 0 has norm 0"),
+        ({"extractor": {**extractor, weight: broken_weight}}, f"'extractor.{weight}' holds 1 non-finite"),
+    ):
+        path = save_checkpoint(tmp_path / "bad.pt", {**state, **edit})  # written with valid checksums
+        with pytest.raises(CheckpointError, match=rf"bad.pt: tensor {message}"):
+            load_for_inference(path)
+    zero_row = banks["clutter_features"].clone()
+    zero_row[2] = 0.0  # the zero feature an extractor may give at a masked cell: allowed
+    assert load_for_inference(
+        save_checkpoint(tmp_path / "ok.pt", {**state, "banks": {**banks, "clutter_features": zero_row}})
+    )
+    assert load_for_inference(run).category == "box"
+
+
+def test_a_zip_that_is_not_a_torch_archive_gets_a_nemopose_message(tmp_path):
+    import zipfile
+
+    with zipfile.ZipFile(tmp_path / "notes.pt", "w") as archive:
+        archive.writestr("readme.txt", "hello")
+    with pytest.raises(
+        CheckpointError, match=r"notes.pt: not a checkpoint file: a zip archive, but not one torch.save"
+    ) as info:
+        load_checkpoint(tmp_path / "notes.pt")
+    assert "readme.txt" in str(info.value) and "inline_container" not in str(info.value)

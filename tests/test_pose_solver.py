@@ -290,6 +290,41 @@ def test_bad_inputs_name_the_field():
             )
 
 
+def test_non_finite_features_banks_or_losses_are_errors_never_predictions(monkeypatch):
+    """Issue 28: NaN features (a corrupt model's) once gave pose (0, 0, 0) rows with a NaN
+    loss, or a message telling the user to normalise them."""
+    import nemopose.pose.solver as solver_module
+
+    mesh = _mesh(n=150)
+    bank = _bank(mesh, 3)
+    solver = PoseSolver([mesh], [bank], CLUTTER, PoseConfig(steps=2))
+    unit = F.normalize(torch.randn(2, D, 16, 42, generator=torch.Generator().manual_seed(0)), dim=1)
+    broken = unit.clone()
+    broken[1, :, 3, 4] = float("nan")
+    with pytest.raises(SolverInputError, match=r"features are not finite: 1 of 1344 cells hold NaN or inf") as info:
+        solver.solve(broken, PRINCIPAL)
+    assert "normalize" not in str(info.value)
+    for banks, clutter, what in (
+        ([bank.masked_fill(torch.arange(bank.shape[0])[:, None] == 7, float("nan"))], CLUTTER, "vertex bank 0"),
+        ([bank], CLUTTER * float("inf"), "the clutter model"),
+    ):
+        with pytest.raises(SolverInputError, match=f"{what} holds non-finite values"):
+            PoseSolver([mesh], banks, clutter)
+    # a loss that comes out NaN however (here: the objective made to give one) is an error too
+    real = solver_module.loss_from_sum
+
+    def nan_for_the_second(total, scores, index):
+        loss = real(total, scores, index).clone()
+        loss[1:] = float("nan")
+        return loss
+
+    monkeypatch.setattr(solver_module, "loss_from_sum", nan_for_the_second)
+    with pytest.raises(
+        SolverInputError, match=r"pose loss is not finite for 1 of 2 hypotheses \(first: image 1, mesh 0\)"
+    ):
+        solver.solve(unit, PRINCIPAL)
+
+
 @pytest.mark.parametrize("backend", ["numba", "torch"])
 def test_a_refinement_step_turns_the_camera_alike_whatever_the_crop_focal(backend):
     # Adam's first step moves every parameter by lr: the camera centre is held as C / f,

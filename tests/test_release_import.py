@@ -250,7 +250,7 @@ def test_refusals_name_the_file_and_the_key(tmp_path, cad_and_meshes):
 
     with zipfile.ZipFile(tmp_path / "zip.pth", "w") as z:
         z.writestr("hello.txt", "hi")
-    with pytest.raises(CheckpointError, match=r"zip.pth: cannot read it as a torch checkpoint"):
+    with pytest.raises(CheckpointError, match=r"zip.pth: not a torch checkpoint: a zip archive, but not one torch"):
         imp(tmp_path / "zip.pth")
     (tmp_path / "text.pth").write_text("not a checkpoint")
     with pytest.raises(CheckpointError, match=r"text.pth: not a torch checkpoint"):

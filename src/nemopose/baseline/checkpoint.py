@@ -1,7 +1,8 @@
 """Baseline checkpoints: what they hold, loading them, and finding the runs of a folder.
 
 A checkpoint (``<run_dir>/checkpoints/step_00001234.pt``, written atomically by
-:func:`nemopose.engine.checkpoint.save_checkpoint`, read with ``weights_only=True``):
+:func:`nemopose.engine.checkpoint.save_checkpoint` with the sha256 of each tensor, read with
+``weights_only=True`` and checked against them; non-finite weights are refused):
 
 ======================  ===========================================================
 ``format``, ``version`` ``'nemopose-baseline-checkpoint'``, 1
@@ -26,7 +27,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
+
 from ..engine.checkpoint import CheckpointError, latest_checkpoint, read_run_checkpoint
+from ..settings import name_problem
 
 __all__ = [
     "BASELINE_CHECKPOINT_FORMAT",
@@ -112,6 +116,14 @@ def load_baseline(path_or_run_dir, device="cpu") -> TrainedBaseline:
         layout = InputLayout.from_json(state["layout"], f"{path}, field layout")
     except ValueError as err:
         raise CheckpointError(str(err)) from None
+    names = state["categories"] if isinstance(state["categories"], (list, tuple)) else [state["categories"]]
+    problem = next((name_problem(c) for c in names if name_problem(c)), None)
+    if problem:  # folder names of every output (predictions/<category>)
+        raise CheckpointError(f"{path}: field 'categories': {problem}")
+    weights = state["model"] if isinstance(state["model"], dict) else {}
+    for name, value in weights.items():  # a corrupt model is refused, never turned into predictions
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise CheckpointError(f"{path}: tensor 'model.{name}' holds non-finite values (NaN, inf): a corrupt model")
     model = PoseClassifier(config.backbone, "none", bins.counts, progress=False)
     try:
         model.load_state_dict(state["model"])

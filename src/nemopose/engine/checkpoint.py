@@ -24,7 +24,13 @@ training needs to continue exactly and everything inference needs, with nothing 
                         ``steps_per_epoch``, ``num_samples``: the data order it assumes
 ``rng``                 torch / CUDA / numpy / python RNG states of rank 0
 ``nemopose_version``    str
+``tensor_sha256``       ``{field path: sha256}`` of every tensor above, written by
+                        :func:`save_checkpoint` and checked when the file is read
 ======================  ===========================================================
+
+Read back, a checkpoint must match its checksums, and a model's weights, feature banks
+and meshes must be finite and its bank rows unit vectors (:func:`check_model_tensors`):
+a corrupt file is refused naming the tensor, never turned into predictions.
 
 Writes go to a temporary file in the same folder, then ``os.replace`` (atomic on POSIX),
 so a killed run leaves either the old or the new checkpoint, never a torn one.
@@ -33,6 +39,7 @@ so a killed run leaves either the old or the new checkpoint, never a torn one.
 from __future__ import annotations
 
 import errno
+import logging
 import math
 import re
 import shutil
@@ -43,8 +50,13 @@ from pathlib import Path
 import torch
 
 from ..atomic import atomic_file
+from ..settings import name_problem
 
 __all__ = [
+    "DIGESTS_FIELD",
+    "tensor_digests",
+    "check_tensor_digests",
+    "check_model_tensors",
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
     "CheckpointError",
@@ -59,6 +71,7 @@ __all__ = [
     "remove_partial_checkpoints",
     "load_for_inference",
     "read_checkpoint_file",
+    "torch_archive_problem",
     "resolve_checkpoint",
     "check_extractor_trusted",
     "weights_sha256",
@@ -66,6 +79,8 @@ __all__ = [
 
 CHECKPOINT_FORMAT = "nemopose-checkpoint"
 CHECKPOINT_VERSION = 1
+#: The field holding the sha256 of each tensor of a checkpoint (:func:`tensor_digests`).
+DIGESTS_FIELD = "tensor_sha256"
 _NAME = re.compile(r"^step_(\d{8,})\.pt$")
 _REQUIRED = (
     "config",
@@ -79,6 +94,9 @@ _REQUIRED = (
     "bank_args",
     "step",
 )
+
+
+log = logging.getLogger(__name__)
 
 
 class CheckpointError(ValueError):
@@ -109,13 +127,68 @@ def latest_checkpoint(run_dir) -> Path | None:
     return found[-1] if found else None
 
 
+def tensor_digests(state: dict) -> dict[str, str]:
+    """sha256 of every tensor of a checkpoint state (dtype, shape and bytes), by its field
+    path (``extractor.layer1.0.conv1.weight``, ``meshes[0].vertices``, ...); the state's
+    own ``tensor_sha256`` field is left out."""
+    return {name: _tensor_sha256(t) for name, t in _tensors({k: v for k, v in state.items() if k != DIGESTS_FIELD})}
+
+
+def _tensors(value, prefix: str = ""):
+    """``(field path, tensor)`` of every tensor inside nested dicts, lists and tuples."""
+    if isinstance(value, torch.Tensor):
+        yield prefix, value
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            yield from _tensors(item, f"{prefix}.{key}" if prefix else str(key))
+    elif isinstance(value, (list, tuple)):
+        for k, item in enumerate(value):
+            yield from _tensors(item, f"{prefix}[{k}]")
+
+
+def _tensor_sha256(tensor: torch.Tensor) -> str:
+    import hashlib
+
+    value = tensor.detach().cpu().contiguous()
+    digest = hashlib.sha256(f"{value.dtype}|{tuple(value.shape)}|".encode())
+    digest.update(value.reshape(-1).view(torch.uint8).numpy())  # bit for bit, bfloat16 too
+    return digest.hexdigest()
+
+
+def check_tensor_digests(state: dict, path) -> None:
+    """CheckpointError naming the first tensor whose bytes differ from the sha256 written
+    with it (a corrupt file: a flipped bit, a bad copy), or that is missing or new. A
+    checkpoint written without checksums (by an older nemopose) is accepted with a warning."""
+    written = state.get(DIGESTS_FIELD)
+    if written is None:
+        log.warning("%s: written without checksums of its tensors (an older nemopose?): corruption goes unseen", path)
+        return
+    if not isinstance(written, dict):
+        raise CheckpointError(f"{path}: field '{DIGESTS_FIELD}' must be an object of sha256 digests")
+    found = tensor_digests(state)
+    for name, digest in found.items():
+        if name not in written:
+            raise CheckpointError(f"{path}: tensor '{name}' has no checksum in field '{DIGESTS_FIELD}' (edited?)")
+        if written[name] != digest:
+            raise CheckpointError(
+                f"{path}: tensor '{name}' differs from the checksum written with it: the file is corrupt (its bytes "
+                "changed after it was saved); use another copy or checkpoint"
+            )
+    missing = sorted(set(written) - set(found))
+    if missing:
+        raise CheckpointError(f"{path}: tensor '{missing[0]}', saved with the file, is missing from it (edited?)")
+
+
 def save_checkpoint(path, state: dict) -> Path:
     """Write ``state`` with ``torch.save`` to ``path`` atomically (temporary file
     ``.<name>.*.tmp``, fsync, ``os.replace``); the folder is created when missing.
+    The state is saved with the sha256 of each of its tensors (field ``tensor_sha256``:
+    :func:`tensor_digests`), which loading checks (:func:`check_tensor_digests`).
     Returns ``path``. Ctrl-C while writing raises KeyboardInterrupt, not the error that
     torch's zip writer then raises on closing the cut-short file; a full disk raises
     ``OSError(ENOSPC)`` naming the file, where torch reports only a position mismatch."""
     path = Path(path)
+    state = {**state, DIGESTS_FIELD: tensor_digests(state)}
     try:
         with atomic_file(path, "wb", fsync=True) as f:
             torch.save(state, f)
@@ -199,14 +272,29 @@ def resolve_checkpoint(path_or_run_dir) -> Path:
     return path
 
 
+def torch_archive_problem(path: Path) -> str | None:
+    """Why ``path`` is not a ``torch.save`` archive, in words, or None: torch.save writes a
+    zip archive holding ``<name>/data.pkl`` (and the tensors' data) under one folder."""
+    if not zipfile.is_zipfile(path):  # anything else is foreign or torn
+        return "not a zip archive, as torch.save writes, or one cut short"
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = archive.namelist()
+    except (zipfile.BadZipFile, OSError, ValueError) as err:
+        return f"an unreadable zip archive ({err})"
+    folders = {name.split("/", 1)[0] for name in names}
+    if len(folders) != 1 or not any(name.endswith("/data.pkl") and name.count("/") == 1 for name in names):
+        shown = ", ".join(names[:3]) + (" ..." if len(names) > 3 else "")
+        return f"a zip archive, but not one torch.save wrote (no <name>/data.pkl; it holds {shown or 'nothing'})"
+    return None
+
+
 def read_checkpoint_file(path: Path, map_location="cpu") -> dict:
     """``torch.load`` (tensors and plain data only) with a :class:`CheckpointError` naming
-    the file when the bytes cannot be read."""
-    if not zipfile.is_zipfile(path):  # torch.save writes zip archives; anything else is foreign or torn
-        raise CheckpointError(
-            f"{path}: not a checkpoint file (checkpoints are torch.save zip archives; this one is not, or it is cut "
-            f"short)"
-        )
+    the file when the bytes cannot be read (:func:`torch_archive_problem`)."""
+    problem = torch_archive_problem(path)
+    if problem:
+        raise CheckpointError(f"{path}: not a checkpoint file: {problem}")
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # noqa: BLE001 - unpickling foreign or torn bytes can raise almost any error type
@@ -242,6 +330,7 @@ def read_run_checkpoint(
     missing = [k for k in required if k not in state]
     if missing:
         raise CheckpointError(f"{path}: checkpoint lacks field '{missing[0]}'")
+    check_tensor_digests(state, path)
     state["path"] = str(path)
     return state
 
@@ -343,6 +432,49 @@ def check_extractor_trusted(named: str, trust: bool | str, path) -> None:
         )
 
 
+#: A bank row whose norm is further from 1 is not a unit feature (rows of exactly 0 are the
+#: zero features an extractor may give at masked cells).
+UNIT_TOLERANCE = 1e-3
+
+
+def check_model_tensors(state: dict, path) -> None:
+    """CheckpointError naming the tensor: a non-finite weight (``extractor``), bank row
+    (``banks``, ``clutter_by_subtype``) or mesh vertex, or a bank whose rows are not unit
+    vectors (each subtype's vertex rows, the clutter rows; see :data:`UNIT_TOLERANCE`)."""
+    named = [(f"extractor.{k}", v) for k, v in state["extractor"].items()]
+    named += [(f"banks.{k}", v) for k, v in state["banks"].items()]
+    meshes = [(k, m) for k, m in enumerate(state["meshes"]) if isinstance(m, dict)]
+    named += [(f"meshes[{k}].vertices", m.get("vertices")) for k, m in meshes]
+    named.append(("clutter_by_subtype", state.get("clutter_by_subtype")))
+    for name, value in named:
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            bad = int((~torch.isfinite(value)).sum())
+            raise CheckpointError(f"{path}: tensor '{name}' holds {bad} non-finite values (NaN, inf): a corrupt model")
+    banks = state["banks"]
+    vertex, counts = banks.get("vertex_features"), banks.get("num_vertices")
+    if isinstance(vertex, torch.Tensor) and isinstance(counts, torch.Tensor) and vertex.dim() == 3:
+        for s, n in enumerate(counts.tolist()[: vertex.shape[0]]):
+            _check_unit_rows(vertex[s, : int(n)], f"banks.vertex_features[{s}]", path)
+    if isinstance(banks.get("clutter_features"), torch.Tensor):
+        _check_unit_rows(banks["clutter_features"], "banks.clutter_features", path)
+    rows = state.get("clutter_by_subtype")
+    if isinstance(rows, torch.Tensor) and rows.dim() == 3:
+        for s in range(rows.shape[0]):
+            _check_unit_rows(rows[s], f"clutter_by_subtype[{s}]", path)
+
+
+def _check_unit_rows(rows: torch.Tensor, name: str, path) -> None:
+    """CheckpointError unless the (N, D) bank ``rows`` are unit vectors (or exactly zero, but not all)."""
+    norms = rows.detach().double().norm(dim=-1)
+    off = ((norms - 1).abs() > UNIT_TOLERANCE) & (norms != 0)
+    if bool(off.any()) or (norms.numel() and not bool((norms != 0).any())):
+        row = int(off.nonzero()[0, 0]) if bool(off.any()) else 0
+        raise CheckpointError(
+            f"{path}: tensor '{name}' row {row} has norm {float(norms[row]):.6g}; feature bank rows are unit vectors "
+            "(a corrupt model)"
+        )
+
+
 def load_for_inference(path_or_run_dir, device="cpu", *, trust_extractor: bool | str = False) -> TrainedNeMo:
     """Load a checkpoint (a file, or a run directory's latest) for inference.
 
@@ -359,6 +491,12 @@ def load_for_inference(path_or_run_dir, device="cpu", *, trust_extractor: bool |
 
     state = load_checkpoint(path_or_run_dir, map_location="cpu")
     path = state["path"]
+    for key in ("extractor", "banks"):
+        if not isinstance(state[key], dict):
+            raise CheckpointError(f"{path}: field '{key}' must be a state dict; got {type(state[key]).__name__}")
+    if not isinstance(state["meshes"], list):
+        raise CheckpointError(f"{path}: malformed field 'meshes' (expected a list)")
+    check_model_tensors(state, path)
     config, extractor, bank = build_models(state, device, trust_extractor)
     try:
         meshes = [Mesh(m["vertices"], m["faces"]) for m in state["meshes"]]
@@ -366,6 +504,8 @@ def load_for_inference(path_or_run_dir, device="cpu", *, trust_extractor: bool |
         raise CheckpointError(f"{path}: malformed field 'meshes' ({err})") from err
     if len(meshes) != bank.num_subtypes or any(m.num_vertices != int(n) for m, n in zip(meshes, bank.num_vertices)):
         raise CheckpointError(f"{path}: field 'meshes' does not match the vertex banks")
+    if name_problem(state["category"]):  # a folder name of every output (evaluate's predictions/<category>)
+        raise CheckpointError(f"{path}: field 'category': {name_problem(state['category'])}")
     h, w = (int(v) for v in state["crop_size"])
     camera, object_size = _training_camera(state, path)
     return TrainedNeMo(

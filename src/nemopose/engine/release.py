@@ -29,14 +29,20 @@ import hashlib
 import json
 import math
 import re
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from ..locks import FolderLock
-from .checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, CheckpointError, checkpoint_path, save_checkpoint
+from .checkpoint import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    CheckpointError,
+    checkpoint_path,
+    save_checkpoint,
+    torch_archive_problem,
+)
 
 __all__ = [
     "ReleaseCheckpoint",
@@ -82,10 +88,9 @@ def _sha256(path: Path) -> str:
 
 def _load_safely(path: Path) -> object:
     """``torch.load(weights_only=True)`` admitting ``argparse.Namespace`` (as data) and nothing else."""
-    if not zipfile.is_zipfile(path):
-        raise CheckpointError(
-            f"{path}: not a torch checkpoint (torch.save writes zip archives; this file is not one, or it is cut short)"
-        )
+    problem = torch_archive_problem(path)
+    if problem:
+        raise CheckpointError(f"{path}: not a torch checkpoint: {problem}")
     try:
         with torch.serialization.safe_globals([argparse.Namespace]):
             return torch.load(path, map_location="cpu", weights_only=True)

@@ -142,6 +142,18 @@ def adam_update(grad, exp_avg, exp_avg_sq, step, lr, betas, eps) -> torch.Tensor
     return (lr / bias1)[:, None] * exp_avg / denom
 
 
+def _refuse_nonfinite_losses(per_element: dict, image: torch.Tensor, mesh: torch.Tensor) -> None:
+    """SolverInputError when a hypothesis's loss (initial or final) is NaN or inf: such a
+    loss ranks nothing, so its pose must not be reported as a prediction."""
+    bad = ~(torch.isfinite(per_element["loss"]) & torch.isfinite(per_element["init_loss"]))
+    if bool(bad.any()):
+        e = int(bad.nonzero()[0, 0])
+        raise SolverInputError(
+            f"the pose loss is not finite for {int(bad.sum())} of {bad.numel()} hypotheses (first: image "
+            f"{int(image[e])}, mesh {int(mesh[e])}): the features, banks or camera hold values the objective cannot use"
+        )
+
+
 def pose_from_camera_position(C: torch.Tensor):
     """Camera centre (..., 3) in the CAD frame -> (azimuth, elevation, distance), each (...).
 
@@ -203,6 +215,11 @@ class PoseSolver:
                 )
         if len(dims) != 1:
             raise SolverInputError(f"vertex banks have different feature lengths {sorted(dims)}")
+        for m, bank in enumerate(banks):
+            if not bool(torch.isfinite(bank).all()):
+                raise SolverInputError(f"vertex bank {m} holds non-finite values (NaN or inf)")
+        if config.clutter and clutter is not None and not bool(torch.isfinite(clutter).all()):
+            raise SolverInputError("the clutter model holds non-finite values (NaN or inf)")
         self.feature_dim = dims.pop()
         if config.clutter:
             shape = None if clutter is None else tuple(clutter.shape)
@@ -251,8 +268,14 @@ class PoseSolver:
         # The objective compares cosines: other lengths change what it means, silently.
         # Zero vectors (masked cells) pass; the tolerance leaves room for bfloat16 features.
         norms = features.norm(dim=1)
-        off = ~torch.isfinite(norms) | (((norms - 1).abs() > 0.05) & (norms > 1e-6))
+        finite = torch.isfinite(norms)
+        off = ~finite | (((norms - 1).abs() > 0.05) & (norms > 1e-6))
         if bool(off.any()):  # one device sync per call
+            if not bool(finite.all()):  # no normalising mends these: the extractor's weights or the images are bad
+                raise SolverInputError(
+                    f"the features are not finite: {int((~finite).sum())} of {norms.numel()} cells hold NaN or inf "
+                    "(a corrupt model's weights, or images that are not finite)"
+                )
             raise SolverInputError(
                 f"expected unit feature vectors along dim 1; {int(off.sum())} of {norms.numel()} cells have norms in "
                 f"[{float(norms.min()):.3g}, {float(norms.max()):.3g}] (apply "
@@ -350,6 +373,7 @@ class PoseSolver:
         if bar is not None:
             bar.close()
         per_element = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+        _refuse_nonfinite_losses(per_element, image, mesh)
         return self._choose(per_element, image, mesh, B)
 
     def _solve_elements(self, features, el: _Elements, stride: float) -> dict:
