@@ -92,3 +92,18 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary_file(tmp_path):
     with pytest.raises(ValueError, match="mode must be"):
         with atomic_file(path, "a"):
             pass
+
+
+def test_a_full_disk_while_writing_names_the_file(tmp_path):
+    import errno
+
+    path = tmp_path / "metrics.json"
+    path.write_text("old")
+    with pytest.raises(OSError, match=r"No space left on device: '.*metrics\.json'") as info:
+        with atomic_file(path, "w"):
+            raise OSError(errno.ENOSPC, "No space left on device")  # what write() raises on a full disk
+    assert info.value.errno == errno.ENOSPC and info.value.filename == str(path)
+    assert path.read_text() == "old" and os.listdir(tmp_path) == ["metrics.json"]
+    with pytest.raises(FileNotFoundError):  # one that names its file already stays as it is
+        with atomic_file(path, "w"):
+            open(tmp_path / "missing" / "x")

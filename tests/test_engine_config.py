@@ -290,6 +290,25 @@ def test_resolve_config_gives_the_python_api_the_cli_rules(tmp_path):
         resolve_config(tmp_path / "x", preset="fast")
 
 
+def test_a_max_steps_kept_from_an_earlier_resume_does_not_silently_cap_new_epochs(tmp_path):
+    """Issue 28: `train --resume --max-steps 5`, later `train --resume --epochs 9`: the kept
+    max_steps stopped the run at once ("nothing to do", exit 0)."""
+    from nemopose.engine.config import SettingsConflict, resolve_config
+
+    saved = replace(PRESETS["cpu-quick"], data=str(tmp_path / "d"), category="car", max_steps=5)
+    save_config(saved, tmp_path / "run")
+    with pytest.raises(
+        SettingsConflict, match=r"--epochs 9: the run in .*config.json keeps max_steps = 5 \(--max-steps\)"
+    ):
+        resolve_config(tmp_path / "run", resume=True, overrides={"epochs": 9})
+    assert resolve_config(tmp_path / "run", resume=True, overrides={"epochs": 9, "max_steps": 0}).max_steps == 0
+    assert resolve_config(tmp_path / "run", resume=True, overrides={"epochs": 9, "max_steps": 50}).max_steps == 50
+    assert resolve_config(tmp_path / "run", resume=True, overrides={"max_steps": 7}) == replace(saved, max_steps=7)
+    assert resolve_config(tmp_path / "run", resume=True) == saved  # the same run goes on as it was
+    result = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "run"), "--resume", "--epochs", "9"])
+    assert result.exit_code == 2 and "give --max-steps too (0: no limit, train every epoch)" in result.output
+
+
 # -- learning-rate schedules ----------------------------------------------------------------
 
 

@@ -349,7 +349,7 @@ def test_infer_detect_finds_the_boxes_then_solves_them(photos, tmp_path, monkeyp
     root, folder, records, truth = photos
     model = replace(oracle_model(root), object_size=2 * HALF)
     model = replace(model, extractor=_KnownOrNoise(model.extractor))
-    monkeypatch.setattr(checkpoint_module, "load_for_inference", lambda path, device: model)
+    monkeypatch.setattr(checkpoint_module, "load_for_inference", lambda path, device, **trust: model)
     monkeypatch.setattr(detect_module, "build_detector", lambda name, device, progress=False: _fake(folder, truth))
     out = tmp_path / "poses"
     args = [

@@ -432,6 +432,25 @@ def test_manual_shards_share_the_folder_lock_a_whole_run_is_refused_while_one_ru
         stop(holder)
 
 
+def test_a_full_disk_while_appending_predictions_names_the_file(toy, tmp_path, monkeypatch):
+    """Issue 28: evaluate and infer reported a full disk as "No space left on device", no file named."""
+    import errno
+
+    from nemopose.eval import infer
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    model = oracle_model(toy)
+    with pytest.raises(OSError, match=r"No space left on device: '.*test\.given\.rank0\.jsonl'") as info:
+        evaluate(model, toy, tmp_path / "ev", splits=("test",), pose_config=CONFIG, num_workers=0, progress=False)
+    assert info.value.errno == errno.ENOSPC and info.value.filename.endswith("test.given.rank0.jsonl")
+    images = toy / "box" / "train" / "images"
+    with pytest.raises(OSError, match=r"No space left on device: '.*poses\.jsonl'"):
+        infer(model, images, tmp_path / "in", pose_config=PoseConfig(translation=True, steps=2), device="cpu")
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -316,6 +316,66 @@ def test_cli_infer_rejects_files_that_are_not_images(tmp_path):
     assert result.exit_code != 0 and "fake.pt" in result.output and "Traceback" not in result.output
 
 
+class _AnyImageExtractor(torch.nn.Module):
+    """Unit features of any image (a fixed random 1x1 convolution over 8 x 8 cells), for
+    photos the oracle has no table entry for."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv = torch.nn.Conv2d(3, 16, 1)
+        torch.nn.init.normal_(self.conv.weight, generator=torch.Generator().manual_seed(0))
+
+    def forward(self, images):
+        return torch.nn.functional.normalize(self.conv(torch.nn.functional.avg_pool2d(images, 8)) + 1e-3, dim=1)
+
+
+def test_infer_reports_centres_inside_even_very_elongated_photos(toy, tmp_path):
+    """Issue 28: a 4000 x 10 photo, letterboxed 0.3 pixels tall, had its object centre
+    reported hundreds of pixels outside it: the offset was rounded to whole pixels and the
+    object was found in the crop's zero padding."""
+    model = replace(oracle_model(toy), extractor=_AnyImageExtractor())
+    rng = np.random.default_rng(0)
+    for w, h in ((4000, 10), (10, 4000), (333, 77)):
+        path = tmp_path / f"photo_{w}x{h}.png"
+        Image.fromarray(rng.integers(0, 256, (h, w, 3), dtype=np.uint8)).save(path)
+        (row,) = infer(
+            model, [path], tmp_path / f"out_{w}x{h}", pose_config=PoseConfig(translation=True, steps=20), device="cpu"
+        )
+        assert 0 <= row["centre"][0] <= w and 0 <= row["centre"][1] <= h, (w, h, row["centre"])
+        # the crop's centre maps back to the photo's centre exactly, whatever the aspect
+        (still,) = estimate_poses(model, [np.asarray(Image.open(path))], pose_config=PoseConfig(steps=2))
+        assert still["centre"] == pytest.approx([w / 2, h / 2], abs=1e-6) or still["principal"] != [64.0, 64.0]
+        fixed = estimate_poses(
+            model, [np.asarray(Image.open(path))], pose_config=PoseConfig(steps=2, translation=False)
+        )
+        assert fixed[0]["centre"] == pytest.approx([w / 2, h / 2], abs=1e-6)
+
+
+class _BlackLooksLikeTheObject(torch.nn.Module):
+    """Features that make black crop cells (the zero padding beyond a photo) the object's:
+    the mean of its vertex rows there, the clutter direction elsewhere."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.object = torch.nn.functional.normalize(model.mesh_model.vertex_bank(0).mean(0), dim=0)
+        self.clutter = torch.nn.functional.normalize(model.mesh_model.clutter_features.mean(0), dim=0)
+
+    def forward(self, images):
+        black = torch.nn.functional.avg_pool2d(images, 8).sum(1, keepdim=True) < 1e-6  # (B, 1, h, w)
+        return torch.where(black, self.object[None, :, None, None], self.clutter[None, :, None, None])
+
+
+def test_no_object_is_found_in_the_zero_padding_beyond_a_photo(toy, tmp_path):
+    model = oracle_model(toy)
+    model = replace(model, extractor=_BlackLooksLikeTheObject(model))
+    photo = np.full((100, 100, 3), 128, dtype=np.uint8)
+    box = [0, 40, 20, 60]  # at the photo's left edge: its crop reaches beyond it, where the features call the object
+    (row,) = estimate_poses(
+        model, [photo], boxes=[box], object_size=60, pose_config=PoseConfig(translation=True, steps=20)
+    )
+    assert 0 <= row["centre"][0] <= 100 and 0 <= row["centre"][1] <= 100, row["centre"]
+
+
 def test_infer_assumes_the_training_camera_stored_with_the_model(toy, tmp_path):
     from dataclasses import replace
 
@@ -680,9 +740,14 @@ def test_box_crop_frames_the_box_at_the_training_object_size():
         ([0, 0, float("nan"), 1], "four finite"),
         ([True, 0, 5, 5], "four finite"),
         ([400, 0, 500, 10], "does not overlap the 300 x 200 image"),
+        # issue 28: boxes that frame nothing sensible were accepted without a word
+        ([10, 10, 10.001, 10.001], r"box \[10.0, 10.0, 10.001, 10.001\] is 0.001 x 0.001 pixels; .* at least 1 pixel"),
+        ([-1e9, -1e9, 1e9, 1e9], r"reaches more than the image's size beyond the edges of the 300 x 200 image"),
+        ([0, 0, 301, 401], "reaches more than"),
     ):
         with pytest.raises(EvalError, match=needle):
             box_crop(marker, bad, (32, 64), 10.0)
+    box_crop(marker, [-290, -190, 590, 390], (32, 64), 10.0)  # a box a little beyond the edges is a box
 
 
 def _photos_of_training_crops(toy, folder: Path, margin=(25, 13)):

@@ -50,7 +50,8 @@ def atomic_file(path, mode: str = "wb", *, fsync: bool = False):
     """Open a temporary file beside ``path`` (its folder is created when missing); when
     the ``with`` block ends without an error, rename it over ``path`` (after an fsync,
     with ``fsync``). On any error, Ctrl-C included, the temporary file is removed and
-    ``path`` is left as it was.
+    ``path`` is left as it was; an OSError that names no file (a full disk while
+    writing) is raised again naming ``path``.
 
     Args:
         mode: "wb" or "w" (text, UTF-8).
@@ -71,7 +72,9 @@ def atomic_file(path, mode: str = "wb", *, fsync: bool = False):
             if fsync:
                 os.fsync(handle.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(err, OSError) and err.filename is None and err.errno is not None:
+            raise OSError(err.errno, err.strerror or str(err), str(path)) from err
         raise

@@ -435,7 +435,8 @@ def resolve_config(run_dir, *, preset: str | None = None, config_file=None, resu
 
     Raises:
         SettingsConflict: ``preset`` and ``config_file`` both given, or a ``preset`` (with
-            the overrides) that gives another field than the saved run has.
+            the overrides) that gives another field than the saved run has; ``resume``
+            with other ``epochs`` but no ``max_steps`` while the saved run has one.
         ConfigError: ``resume`` without a saved run and without ``data``; an unknown
             preset; a bad config file or override (naming the file and field); a saved
             config or config file naming a feature extractor of your own (``extractor``)
@@ -453,6 +454,7 @@ def resolve_config(run_dir, *, preset: str | None = None, config_file=None, resu
     elif resume and saved.is_file():
         base = load_config(saved)
         _check_extractor_given(base, overrides, saved)
+        _check_epochs_not_capped(base, overrides, saved)
         if preset is not None:
             _check_preset_gives_the_run(preset, overrides, base, run_dir, saved)
     elif resume and not overrides.get("data"):
@@ -474,6 +476,18 @@ def _check_extractor_given(stored: TrainConfig, overrides: dict, path) -> None:
             f"{path}: field 'extractor' names a feature extractor of your own, {stored.extractor!r}; training with "
             f"it imports that module and runs its code, so nemopose does it only when told to: give --extractor "
             f"{stored.extractor} too if you trust the file and the module"
+        )
+
+
+def _check_epochs_not_capped(stored: TrainConfig, overrides: dict, path) -> None:
+    """SettingsConflict when a resume asks for other ``--epochs`` but the saved run keeps a
+    ``--max-steps`` of an earlier resume, which would still stop it (a longer run asked
+    for would end at once with nothing to do)."""
+    if stored.max_steps and "max_steps" not in overrides and overrides.get("epochs", stored.epochs) != stored.epochs:
+        raise SettingsConflict(
+            f"--epochs {overrides['epochs']}: the run in {path} keeps max_steps = {stored.max_steps} (--max-steps) "
+            f"from an earlier run, which stops it at step {stored.max_steps} whatever --epochs says; give --max-steps "
+            "too (0: no limit, train every epoch)"
         )
 
 

@@ -117,12 +117,17 @@ def _keep(
 ) -> list[tuple[list[float], float, int]]:
     """One image's detections of the ``wanted`` label ids scoring at least ``min_score``,
     an object seen as two classes once, best first, at most ``max_objects``:
-    ``[(box, score, label id), ...]``."""
+    ``[(box, score, label id), ...]``. Boxes with a side under a pixel, which ``infer``
+    refuses (:data:`~nemopose.eval.inference.MIN_BOX_SIDE`), are left out."""
     from torchvision.ops import nms
+
+    from .inference import MIN_BOX_SIDE
 
     boxes, scores, labels = (output[k].detach().float().cpu() for k in ("boxes", "scores", "labels"))
     labels = labels.long()
     chosen = torch.tensor([int(label) in wanted for label in labels], dtype=torch.bool) & (scores >= min_score)
+    sides = (boxes[:, 2:] - boxes[:, :2]).reshape(-1, 2)
+    chosen &= (sides >= MIN_BOX_SIDE).all(1)
     boxes, scores, labels = boxes[chosen], scores[chosen], labels[chosen]
     order = nms(boxes, scores, SAME_OBJECT_IOU)  # sorted by score, best first
     if max_objects is not None:

@@ -69,25 +69,64 @@ def _key(file) -> str:
 def letterbox(image: np.ndarray, size: tuple[int, int]):
     """Scale an (h, w, 3) uint8 image to fit (H, W), aspect kept, centred, zero-padded.
 
+    The image is placed exactly (:func:`place_image`): its scaled extent is not rounded to
+    whole pixels, so that the offset maps every crop point back to the image, however
+    elongated the image (a 4000 x 10 photo scaled into a 64-pixel crop is 0.16 pixels tall).
+
     Returns:
         (H, W, 3) float RGB in [0, 1], the scale, and the ``(x0, y0)`` offset of the
         scaled image in the crop (crop pixel = original pixel * scale + offset).
     """
+    H, W = size
+    h, w = image.shape[:2]
+    scale = min(H / h, W / w)
+    x0, y0 = (W - w * scale) / 2, (H - h * scale) / 2
+    return place_image(image, scale, (x0, y0), size), scale, (x0, y0)
+
+
+def image_window(image_hw, scale: float, offset, size) -> tuple[int, int, int, int]:
+    """``(cx0, cy0, cx1, cy1)``: the whole crop pixels that an (h, w) image scaled by
+    ``scale`` and moved by ``offset`` = (x0, y0) covers in an (H, W) crop (empty when
+    ``cx1 <= cx0`` or ``cy1 <= cy0``); an edge within rounding of a pixel edge counts as on it."""
+    (h, w), (H, W), (x0, y0) = image_hw, size, offset
+    eps = 1e-6
+    cx0, cy0 = max(0, math.ceil(x0 - eps)), max(0, math.ceil(y0 - eps))
+    cx1, cy1 = min(W, math.floor(x0 + w * scale + eps)), min(H, math.floor(y0 + h * scale + eps))
+    return cx0, cy0, cx1, cy1
+
+
+def place_image(image: np.ndarray, scale: float, offset, size) -> np.ndarray:
+    """(H, W, 3) float RGB in [0, 1]: the (h, w, 3) uint8 ``image`` scaled by ``scale`` and
+    moved by ``offset`` = (x0, y0) (crop pixel = image pixel * scale + offset), on zeros.
+    The crop pixels it covers (:func:`image_window`) are resampled from the exact source
+    rectangle they map back to."""
     from PIL import Image
 
     H, W = size
     h, w = image.shape[:2]
-    scale = min(H / h, W / w)
-    nh, nw = max(1, round(h * scale)), max(1, round(w * scale))
-    resized = np.asarray(Image.fromarray(image).resize((nw, nh), Image.Resampling.BILINEAR))
+    x0, y0 = offset
     out = np.zeros((H, W, 3), dtype=np.float64)
-    y0, x0 = (H - nh) // 2, (W - nw) // 2
-    out[y0 : y0 + nh, x0 : x0 + nw] = resized / 255.0
-    return out, scale, (x0, y0)
+    cx0, cy0, cx1, cy1 = image_window((h, w), scale, offset, size)
+    if cx1 > cx0 and cy1 > cy0:
+        source = (
+            max(0.0, (cx0 - x0) / scale), max(0.0, (cy0 - y0) / scale),
+            min(float(w), (cx1 - x0) / scale), min(float(h), (cy1 - y0) / scale),
+        )  # fmt: skip
+        resized = Image.fromarray(image).resize(
+            (cx1 - cx0, cy1 - cy0), Image.Resampling.BILINEAR, box=source, reducing_gap=2.0
+        )
+        out[cy0:cy1, cx0:cx1] = np.asarray(resized) / 255.0
+    return out
+
+
+#: The least side of a box, in image pixels: a box is cropped around and scaled to the
+#: training object size, so a 0.001 px box would blow up a fraction of one pixel.
+MIN_BOX_SIDE = 1.0
 
 
 def _check_box(box, where: str) -> tuple[float, float, float, float]:
-    """``box`` as four floats ``x1 < x2``, ``y1 < y2``; EvalError naming ``where`` if not."""
+    """``box`` as four floats ``x1 < x2``, ``y1 < y2``, sides of at least
+    :data:`MIN_BOX_SIDE` pixels; EvalError naming ``where`` if not."""
     try:
         values = () if isinstance(box, (str, bytes)) else tuple(float(v) for v in box)
         if any(isinstance(v, bool) for v in box):
@@ -99,6 +138,11 @@ def _check_box(box, where: str) -> tuple[float, float, float, float]:
     x1, y1, x2, y2 = values
     if not (x2 > x1 and y2 > y1):
         raise EvalError(f"{where}: expected x2 > x1 and y2 > y1; got {list(values)}")
+    if x2 - x1 < MIN_BOX_SIDE or y2 - y1 < MIN_BOX_SIDE:
+        raise EvalError(
+            f"{where}: box {list(values)} is {x2 - x1:.3g} x {y2 - y1:.3g} pixels; a box's sides are at least "
+            f"{MIN_BOX_SIDE:g} pixel (boxes are in image pixels, not fractions of the image)"
+        )
     return values
 
 
@@ -117,30 +161,12 @@ def box_crop(image: np.ndarray, box, size: tuple[int, int], object_size: float):
     Raises:
         EvalError: a malformed box, or one that does not overlap the image.
     """
-    from PIL import Image
-
     H, W = size
-    h, w = image.shape[:2]
     x1, y1, x2, y2 = box = _check_box(box, "box")
     _check_overlap(box, image, "box_crop")
     scale = float(object_size) / math.sqrt((x2 - x1) * (y2 - y1))
     x0, y0 = W / 2 - scale * (x1 + x2) / 2, H / 2 - scale * (y1 + y2) / 2
-    out = np.zeros((H, W, 3), dtype=np.float64)
-    # the crop pixels the image covers, whole pixels (an edge within rounding of a pixel edge
-    # counts as on it); the source box is mapped back from them exactly
-    eps = 1e-6
-    cx0, cy0 = max(0, math.ceil(x0 - eps)), max(0, math.ceil(y0 - eps))
-    cx1, cy1 = min(W, math.floor(x0 + w * scale + eps)), min(H, math.floor(y0 + h * scale + eps))
-    if cx1 > cx0 and cy1 > cy0:
-        source = (
-            max(0.0, (cx0 - x0) / scale), max(0.0, (cy0 - y0) / scale),
-            min(float(w), (cx1 - x0) / scale), min(float(h), (cy1 - y0) / scale),
-        )  # fmt: skip
-        resized = Image.fromarray(image).resize(
-            (cx1 - cx0, cy1 - cy0), Image.Resampling.BILINEAR, box=source, reducing_gap=2.0
-        )
-        out[cy0:cy1, cx0:cx1] = np.asarray(resized) / 255.0
-    return out, scale, (x0, y0)
+    return place_image(image, scale, (x0, y0), size), scale, (x0, y0)
 
 
 def read_boxes(path) -> dict[str, list[tuple[float, float, float, float]]]:
@@ -245,11 +271,18 @@ def infer_items(files: Sequence[Path], boxes: dict | None) -> list[tuple[Path, i
 
 
 def _check_overlap(box, image: np.ndarray, where: str) -> None:
-    """EvalError naming ``where`` when ``box`` does not overlap the (h, w, 3) ``image``."""
+    """EvalError naming ``where`` when ``box`` does not overlap the (h, w, 3) ``image``, or
+    reaches further than the image's own size beyond one of its edges (such a box, e.g.
+    +-1e9, frames nothing of the image)."""
     h, w = image.shape[:2]
     x1, y1, x2, y2 = box
     if x2 <= 0 or y2 <= 0 or x1 >= w or y1 >= h:
         raise EvalError(f"{where}: box {list(box)} does not overlap the {w} x {h} image")
+    if x1 < -w or y1 < -h or x2 > 2 * w or y2 > 2 * h:
+        raise EvalError(
+            f"{where}: box {list(box)} reaches more than the image's size beyond the edges of the {w} x {h} image "
+            f"(coordinates within [{-w}, {2 * w}] x [{-h}, {2 * h}])"
+        )
 
 
 # -- image files and overlay names ------------------------------------------------------------
@@ -397,6 +430,8 @@ def _solve_rgb(trained, solver, rgb: list, framing: Framing, device, boxes=None)
     images = torch.from_numpy(np.stack(crops)).permute(0, 3, 1, 2).float()
     with torch.no_grad():
         features = trained.extractor(images.to(device))
+    windows = [image_window(image.shape[:2], scale, offset, (H, W)) for image, (scale, offset) in zip(rgb, frames)]
+    features = features * _image_cells(windows, (H, W), features.shape[-2:]).to(features)
     result = solver.solve(features, torch.tensor([W / 2, H / 2]), framing.focal, framing.viewport, subtype=None)
     rows = []
     for (scale, (x0, y0)), rec, box in zip(frames, result.records(), boxes):
@@ -414,6 +449,20 @@ def _solve_rgb(trained, solver, rgb: list, framing: Framing, device, boxes=None)
             )
         )
     return rows, crops, result
+
+
+def _image_cells(windows, size, cells) -> torch.Tensor:
+    """(B, 1, h, w) float: 1 for the feature cells of which the image covers at least half,
+    0 for those of the crop's zero padding (around a letterboxed photo, or beyond a photo's
+    edge in a box's crop). The solver takes zero features as cells without evidence, so
+    no object is found (its centre placed) where there is no image: without the mask a
+    4000 x 10 photo, 0.16 pixels tall in the crop, had its object found in the padding,
+    hundreds of pixels outside the photo."""
+    H, W = size
+    covered = torch.zeros(len(windows), 1, H, W)
+    for b, (cx0, cy0, cx1, cy1) in enumerate(windows):
+        covered[b, 0, cy0:cy1, cx0:cx1] = 1.0
+    return (torch.nn.functional.adaptive_avg_pool2d(covered, tuple(cells)) >= 0.5).float()
 
 
 def estimate_poses(

@@ -93,12 +93,20 @@ def read_predictions(path, key: str = "id") -> list[dict]:
 
 
 def append_rows(path: Path, rows: Sequence[dict]) -> None:
-    """Append prediction lines durably (flush + fsync: a killed run keeps what it wrote)."""
-    with open_for_append(path) as f:
-        for row in rows:
-            f.write(json.dumps(row, sort_keys=True) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
+    """Append prediction lines durably (flush + fsync: a killed run keeps what it wrote).
+    An OSError that names no file (a full disk: the write's, flush's or fsync's) is raised
+    again naming ``path``; the rows on file before stay readable (a torn last line is cut
+    by the next append)."""
+    try:
+        with open_for_append(path) as f:
+            for row in rows:
+                f.write(json.dumps(row, sort_keys=True) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as err:
+        if err.filename is not None or err.errno is None:
+            raise
+        raise OSError(err.errno, err.strerror or str(err), str(path)) from err
 
 
 def read_json_object(path: Path, what: str) -> dict:
