@@ -200,6 +200,21 @@ def test_detect_resumes_repairs_a_torn_line_and_refuses_other_settings(photos, t
         detect_boxes(folder, tmp_path / "other.jsonl", "car", detector="yolo")
 
 
+def test_detect_refuses_a_boxes_file_another_process_writes(photos, tmp_path):
+    from lock_holder import hold_in_another_process, stop
+
+    root, folder, records, truth = photos
+    out = tmp_path / "boxes.jsonl"
+    holder = hold_in_another_process(out, file=True)
+    try:
+        with pytest.raises(EvalError, match=rf"boxes.jsonl is being written by process {holder.pid} on "):
+            detect_boxes(folder, out, "car", detector=_fake(folder, truth))
+        assert not out.exists()
+    finally:
+        stop(holder)
+    assert len(detect_boxes(folder, out, "car", detector=_fake(folder, truth))) == 4
+
+
 def test_categories_map_to_coco_classes():
     assert coco_classes_for("car") == ("car",) and coco_classes_for("sofa") == ("couch",)
     assert coco_classes_for("truck") == ("truck",)  # a COCO class is its own name
@@ -334,7 +349,7 @@ def test_infer_detect_finds_the_boxes_then_solves_them(photos, tmp_path, monkeyp
     root, folder, records, truth = photos
     model = replace(oracle_model(root), object_size=2 * HALF)
     model = replace(model, extractor=_KnownOrNoise(model.extractor))
-    monkeypatch.setattr(checkpoint_module, "load_for_inference", lambda path, device: model)
+    monkeypatch.setattr(checkpoint_module, "load_for_inference", lambda path, device, **trust: model)
     monkeypatch.setattr(detect_module, "build_detector", lambda name, device, progress=False: _fake(folder, truth))
     out = tmp_path / "poses"
     args = [

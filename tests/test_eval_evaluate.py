@@ -406,6 +406,51 @@ def test_sharded_equals_unsharded(toy, unsharded, tmp_path):
         assert sharded["NeMo-MultiCuboid w/o subtype"]["test"][cat] == pytest.approx(values)
 
 
+def test_manual_shards_share_the_folder_lock_a_whole_run_is_refused_while_one_runs(toy, tmp_path):
+    from lock_holder import hold_in_another_process, stop
+
+    model = oracle_model(toy)
+    options = dict(splits=("test",), pose_config=CONFIG, subtype="all", num_workers=0, device="cpu", progress=False)
+    shard0 = hold_in_another_process(tmp_path, shared=True)  # rank 0 of a manual split, still running
+    try:
+        summary = evaluate(model, toy, tmp_path, rank=1, world_size=2, **options)  # its partner runs beside it
+        assert summary.solved == {"test.all": 3}
+        for run in (
+            lambda: evaluate(model, toy, tmp_path, **options),
+            lambda: merge_shards(tmp_path, "box", "test", "all"),
+        ):
+            with pytest.raises(EvalError, match=rf"{tmp_path} is being written by process {shard0.pid} on .*shared"):
+                run()
+    finally:
+        stop(shard0)
+    whole = tmp_path / "whole"
+    holder = hold_in_another_process(whole)  # a whole run: even a manual shard is refused
+    try:
+        with pytest.raises(EvalError, match=f"is being written by process {holder.pid} on "):
+            evaluate(model, toy, whole, rank=1, world_size=2, **options)
+    finally:
+        stop(holder)
+
+
+def test_a_full_disk_while_appending_predictions_names_the_file(toy, tmp_path, monkeypatch):
+    """Issue 28: evaluate and infer reported a full disk as "No space left on device", no file named."""
+    import errno
+
+    from nemopose.eval import infer
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    model = oracle_model(toy)
+    with pytest.raises(OSError, match=r"No space left on device: '.*test\.given\.rank0\.jsonl'") as info:
+        evaluate(model, toy, tmp_path / "ev", splits=("test",), pose_config=CONFIG, num_workers=0, progress=False)
+    assert info.value.errno == errno.ENOSPC and info.value.filename.endswith("test.given.rank0.jsonl")
+    images = toy / "box" / "train" / "images"
+    with pytest.raises(OSError, match=r"No space left on device: '.*poses\.jsonl'"):
+        infer(model, images, tmp_path / "in", pose_config=PoseConfig(translation=True, steps=2), device="cpu")
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -641,6 +686,25 @@ def test_split_and_category_lists_drop_repeats():
 
     # `--splits "test, test"` once evaluated test twice and reported the second pass only
     assert _names(("test, test_L1", "test,", " test_L1")) == ("test", "test_L1")
+
+
+def test_split_and_category_options_that_lead_out_of_their_folders_are_usage_errors(toy, tmp_path):
+    common = ["--checkpoint", str(toy), "--data", str(toy), "--out", str(tmp_path / "out")]
+    for args, flag in (
+        (["evaluate", *common, "--splits", "test,../../x"], "--splits"),
+        (["visualize", *common, "--split", "/etc"], "--split"),
+        (["baseline", "evaluate", *common, "--splits", "test", "--category", "a/b"], "--category"),
+        (
+            ["prepare", "pascal3d", "--root", str(toy), "--out", str(tmp_path / "p"), "--categories", ".."],
+            "--categories",
+        ),
+    ):
+        result = CliRunner().invoke(main, args)
+        assert result.exit_code == 2 and f"Invalid value for {flag}: " in result.output, (args, result.output)
+        assert "is not a category or split name" in result.output
+    assert not list(tmp_path.iterdir())
+    with pytest.raises(EvalError, match="category: '../x' is not a category or split name"):
+        PredictionFolder(tmp_path, "../x")
 
 
 def test_prediction_files_that_are_not_utf8_name_the_line(tmp_path, caplog):

@@ -29,13 +29,20 @@ import hashlib
 import json
 import math
 import re
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from .checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, CheckpointError, checkpoint_path, save_checkpoint
+from ..locks import FolderLock
+from .checkpoint import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    CheckpointError,
+    checkpoint_path,
+    save_checkpoint,
+    torch_archive_problem,
+)
 
 __all__ = [
     "ReleaseCheckpoint",
@@ -81,10 +88,9 @@ def _sha256(path: Path) -> str:
 
 def _load_safely(path: Path) -> object:
     """``torch.load(weights_only=True)`` admitting ``argparse.Namespace`` (as data) and nothing else."""
-    if not zipfile.is_zipfile(path):
-        raise CheckpointError(
-            f"{path}: not a torch checkpoint (torch.save writes zip archives; this file is not one, or it is cut short)"
-        )
+    problem = torch_archive_problem(path)
+    if problem:
+        raise CheckpointError(f"{path}: not a torch checkpoint: {problem}")
     try:
         with torch.serialization.safe_globals([argparse.Namespace]):
             return torch.load(path, map_location="cpu", weights_only=True)
@@ -328,12 +334,7 @@ def import_release(checkpoint, out_dir, *, category: str, mesh_type: str, meshes
     Raises:
         CheckpointError: naming the file and key of whatever does not fit.
     """
-    from ..data.format import atomic_write_text
     from ..data.prepare.pascal3d import PASCAL3D_CROP_SIZES
-    from ..mesh import make_cuboids
-    from ..model import NeuralMeshModel
-    from ..model.release import RELEASE_BACKBONE
-    from .config import TrainConfig, save_config
 
     if mesh_type not in RELEASE_MESH_TYPES:
         raise CheckpointError(f"mesh_type must be one of {RELEASE_MESH_TYPES}; got {mesh_type!r}")
@@ -348,6 +349,21 @@ def import_release(checkpoint, out_dir, *, category: str, mesh_type: str, meshes
     release = read_release_checkpoint(checkpoint)
     _check_identity(release, category, mesh_type)
     out_dir = Path(out_dir)
+    # one writer per run folder: the lock a training into it takes too
+    with FolderLock.acquire(out_dir, what="nemopose import release", error=CheckpointError):
+        return _write_run(release, out_dir, category, mesh_type, meshes_dir, cad_dir)
+
+
+def _write_run(release: ReleaseCheckpoint, out_dir: Path, category: str, mesh_type: str, meshes_dir, cad_dir) -> Path:
+    """:func:`import_release`'s run folder, once it is locked."""
+    from .. import __version__
+    from ..data.format import atomic_write_text
+    from ..data.prepare.pascal3d import PASCAL3D_CROP_SIZES
+    from ..mesh import make_cuboids
+    from ..model import NeuralMeshModel
+    from ..model.release import RELEASE_BACKBONE
+    from .config import TrainConfig, save_config
+
     if cad_dir is not None:
         meshes_dir = out_dir / "meshes"
         make_cuboids(cad_dir, meshes_dir, mode=mesh_type.split("_")[0], rule="release")
@@ -388,8 +404,6 @@ def import_release(checkpoint, out_dir, *, category: str, mesh_type: str, meshes
         "step": 0,
         "epoch": 0,
     }
-    from .. import __version__
-
     state["nemopose_version"] = __version__
     provenance = {
         "source": str(release.path.resolve()),

@@ -38,10 +38,10 @@ from typing import Sequence
 import torch
 
 from .metrics import pose_errors
-from .nemo import build_solver, gt_subtype, pose_settings_json
+from .nemo import build_solver, gt_subtype, load_model, pose_settings_json
 from .occluders import occluder_counts
 from .reports import write_reports
-from .store import EvalError, PredictionFolder, PredictionLoop, Shard, open_splits
+from .store import EvalError, PredictionFolder, PredictionLoop, Shard, lock_out_dir, open_splits
 
 __all__ = ["EvalSummary", "SUBTYPE_MODES", "evaluate", "default_model_name"]
 
@@ -85,6 +85,7 @@ def evaluate(
     rank: int | None = None,
     world_size: int | None = None,
     progress: bool = True,
+    trust_extractor: bool | str = False,
 ) -> EvalSummary:
     """Evaluate a trained model on splits of a prepared dataset (see the module doc).
 
@@ -105,6 +106,8 @@ def evaluate(
             merge and reports happen only when ``world_size`` is 1 (call
             :func:`~nemopose.eval.store.merge_shards` / :func:`~nemopose.eval.reports.write_reports`
             yourself otherwise).
+        trust_extractor: load a checkpoint of a feature extractor of your own (True, or
+            its ``'package.module:function'``; :func:`~nemopose.engine.checkpoint.load_for_inference`).
     """
     from ..engine.distributed import init_distributed, resolve_device, shutdown_distributed
     from ..pose import PoseConfig
@@ -119,9 +122,15 @@ def evaluate(
     else:
         shard = Shard(rank, world_size)
         dev = resolve_device(device, rank)  # manual shards on one machine: one GPU each, round robin
+    lock = None
     try:
-        trained, solver, datasets = shard.on_every_rank(_load, checkpoint, data_root, splits, pose_config, dev)
+        trained, solver, datasets = shard.on_every_rank(
+            _load, checkpoint, data_root, splits, pose_config, dev, trust_extractor
+        )
         folder = PredictionFolder(out_dir, trained.category)
+        # one writer per folder for the whole run (rank 0 holds it for a torchrun group);
+        # the processes of a manual split share it
+        lock = shard.check(lock_out_dir, out_dir, "nemopose evaluate", shard.manual)
         # Manual shards start on their own: one that has not appended yet must not let
         # another with a typo in its settings take the folder over, so for them the
         # settings on file always hold.
@@ -141,15 +150,15 @@ def evaluate(
             _sum_over_ranks(summary, dev)
         return summary
     finally:
+        if lock is not None:
+            lock.release()
         if ctx is not None:
             shutdown_distributed(ctx)
 
 
-def _load(checkpoint, data_root, splits, pose_config, device):
+def _load(checkpoint, data_root, splits, pose_config, device, trust_extractor):
     """The model, its solver and every split's dataset (all opened before any is solved)."""
-    from ..engine.checkpoint import TrainedNeMo, load_for_inference
-
-    trained = checkpoint if isinstance(checkpoint, TrainedNeMo) else load_for_inference(checkpoint, device)
+    trained = load_model(checkpoint, device, trust_extractor)[0]
     solver = build_solver(trained, pose_config, device)
     return trained, solver, open_splits(data_root, trained.category, splits, trained.crop_size)
 

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Callable, Iterable, NamedTuple, Sequence
 
 from ..data.format import PreparedFormatError, atomic_write_text, open_for_append
-from ..settings import first_difference
+from ..settings import first_difference, name_problem
 
 __all__ = [
     "EvalError",
@@ -47,6 +47,7 @@ __all__ = [
     "append_rows",
     "merge_shards",
     "check_settings_file",
+    "lock_out_dir",
     "open_splits",
     "shard_indices",
 ]
@@ -92,12 +93,20 @@ def read_predictions(path, key: str = "id") -> list[dict]:
 
 
 def append_rows(path: Path, rows: Sequence[dict]) -> None:
-    """Append prediction lines durably (flush + fsync: a killed run keeps what it wrote)."""
-    with open_for_append(path) as f:
-        for row in rows:
-            f.write(json.dumps(row, sort_keys=True) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
+    """Append prediction lines durably (flush + fsync: a killed run keeps what it wrote).
+    An OSError that names no file (a full disk: the write's, flush's or fsync's) is raised
+    again naming ``path``; the rows on file before stay readable (a torn last line is cut
+    by the next append)."""
+    try:
+        with open_for_append(path) as f:
+            for row in rows:
+                f.write(json.dumps(row, sort_keys=True) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as err:
+        if err.filename is not None or err.errno is None:
+            raise
+        raise OSError(err.errno, err.strerror or str(err), str(path)) from err
 
 
 def read_json_object(path: Path, what: str) -> dict:
@@ -193,6 +202,8 @@ class PredictionFolder:
     (the module doc), and the checks that keep them to one model and one dataset."""
 
     def __init__(self, out_dir, category: str):
+        if name_problem(category):  # it is a folder name: "../x" would write outside out_dir
+            raise EvalError(f"category: {name_problem(category)}")
         self.out_dir = Path(out_dir)
         self.category = category
         self.path = self.out_dir / "predictions" / category
@@ -354,8 +365,19 @@ class PredictionFolder:
 
 def merge_shards(out_dir, category: str, split: str, mode: str, order: Sequence[str] | None = None) -> Path:
     """:meth:`PredictionFolder.merge` of ``<out_dir>/predictions/<category>``: for the
-    shards of a run started with explicit ``rank`` / ``world_size``, once all are done."""
-    return PredictionFolder(out_dir, category).merge(split, mode, order)
+    shards of a run started with explicit ``rank`` / ``world_size``, once all are done
+    (EvalError while one still runs: it holds the folder's lock)."""
+    with lock_out_dir(out_dir, "nemopose merge_shards"):
+        return PredictionFolder(out_dir, category).merge(split, mode, order)
+
+
+def lock_out_dir(out_dir, what: str, shared: bool = False):
+    """The lock of an output folder (:class:`nemopose.locks.FolderLock`), held by one
+    command for its whole run (``shared``: with the other processes of a manual split);
+    EvalError naming the holder when another command writes there."""
+    from ..locks import FolderLock
+
+    return FolderLock.acquire(out_dir, what=what, shared=shared, error=EvalError)
 
 
 def open_splits(data_root, category: str, splits: Sequence[str], crop_size, trained_on: str = "") -> list:
