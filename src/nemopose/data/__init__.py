@@ -11,6 +11,7 @@ from .format import (
     MESH_TYPES,
     STANDARD_SPLITS,
     CategoryInfo,
+    Keypoint,
     Manifest,
     PreparedFormatError,
     Record,
@@ -24,6 +25,7 @@ from .format import (
     write_manifest,
     write_records,
 )
+from .keypoints import CategoryKeypoints, read_category_keypoints, write_category_keypoints
 
 __all__ = [
     "PreparedDataset",
@@ -31,6 +33,10 @@ __all__ = [
     "project_records",
     "PreparedFormatError",
     "Record",
+    "Keypoint",
+    "CategoryKeypoints",
+    "read_category_keypoints",
+    "write_category_keypoints",
     "CategoryInfo",
     "Manifest",
     "read_manifest",

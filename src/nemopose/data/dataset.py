@@ -22,9 +22,16 @@ on them):
 ``visible``             BoolTensor (V,): not hidden in the z-buffer, inside the crop and
                         inside the object box
 ``mesh_index``          int, 0-based row of :meth:`PreparedDataset.meshes` used
+``keypoints_2d``        FloatTensor (K, 2) crop pixels of the category's K keypoints
+                        (``<category>/keypoints.json`` order); 0 where not annotated
+``keypoints_visible``   BoolTensor (K,): annotated and visible in the image
+``keypoints_3d``        FloatTensor (K, 3) the keypoints of the record's CAD subtype (CAD
+                        frame); 0 where the subtype lacks one
+``keypoints_has_3d``    BoolTensor (K,): the subtype has that keypoint
 ======================  ===============================================================
 
-The last three are absent when the dataset is opened with ``mesh_type=None``.
+``vertices_2d``, ``visible`` and ``mesh_index`` are absent when the dataset is opened
+with ``mesh_type=None``; the ``keypoints_*`` keys are there only with ``keypoints=True``.
 """
 
 from __future__ import annotations
@@ -168,6 +175,8 @@ class PreparedDataset(torch.utils.data.Dataset):
         split: a split of that category (e.g. ``train``, ``test_L2``, ``test_unseen``).
         mesh_type: ``cad``, ``multi_cuboid`` or ``single_cuboid``: whose vertices
             ``vertices_2d`` / ``visible`` describe; None to skip them.
+        keypoints: add the ``keypoints_*`` keys; needs ``<category>/keypoints.json`` and
+            keypoints in the records (:mod:`nemopose.data.keypoints`).
         cache: keep projected vertices in ``<split>/vertices_<mesh_type>.npz`` (recomputed
             when the records or meshes change); if the folder is read-only the
             projection is kept in memory only.
@@ -187,6 +196,7 @@ class PreparedDataset(torch.utils.data.Dataset):
         *,
         cache: bool = True,
         progress: bool = False,
+        keypoints: bool = False,
     ):
         self.root = Path(root)
         self.manifest = check_split(self.root, category, split, mesh_type)
@@ -219,11 +229,55 @@ class PreparedDataset(torch.utils.data.Dataset):
         self._check_files_exist()
         self._warn_of_an_older_synthetic_benchmark()
         self._warn_of_boxes_off_the_crop()
+        self.keypoints = self._load_keypoints(info.num_subtypes) if keypoints else None
         self._meshes: dict[str, list] = {}
         self._projection = None
         if mesh_type is not None:
             self._projection = self._load_projection(cache, progress)
             self._warn_of_meshes_unlike_their_boxes()
+
+    def _load_keypoints(self, num_subtypes: int):
+        """The category's :class:`~nemopose.data.keypoints.CategoryKeypoints`, after checking
+        that every record's keypoints are among its names (PreparedFormatError otherwise)."""
+        from .keypoints import keypoints_path, read_category_keypoints
+
+        keypoints = read_category_keypoints(self.root, self.category, num_subtypes)
+        if keypoints is None:
+            path = keypoints_path(self.root, self.category)
+            raise PreparedFormatError(
+                path, "the category has no 3D keypoints (prepare or synthesize the data again with this nemopose)"
+            )
+        if not any(r.keypoints for r in self.records) and self.records:
+            raise PreparedFormatError(
+                self.records_file,
+                "no record has 2D keypoints (prepare or synthesize again with this nemopose)",
+                "keypoints",
+            )
+        names = set(keypoints.names)
+        for n, r in enumerate(self.records):
+            for k, kp in enumerate(r.keypoints or ()):
+                if kp.name not in names:
+                    raise PreparedFormatError(
+                        self.records_file,
+                        f"record {r.id!r}: keypoint {kp.name!r} is not one of the category's ({sorted(names)})",
+                        f"keypoints[{k}].name",
+                        n + 1,
+                    )
+        return keypoints
+
+    def _keypoint_sample(self, record) -> dict:
+        """The ``keypoints_*`` keys of one record (see the module docstring)."""
+        from .keypoints import record_keypoint_arrays
+
+        xy, visible = record_keypoint_arrays(record, self.keypoints.names)
+        xyz = self.keypoints.array(record.cad_index)
+        has_3d = np.isfinite(xyz).all(axis=1)
+        return {
+            "keypoints_2d": torch.from_numpy(np.nan_to_num(xy).astype(np.float32)),
+            "keypoints_visible": torch.from_numpy(visible & np.isfinite(xy).all(axis=1)),
+            "keypoints_3d": torch.from_numpy(np.nan_to_num(xyz).astype(np.float32)),
+            "keypoints_has_3d": torch.from_numpy(has_3d),
+        }
 
     def _warn_of_an_older_synthetic_benchmark(self) -> None:
         """Warn when ``nemopose synth`` made this dataset with an earlier image generator,
@@ -469,6 +523,8 @@ class PreparedDataset(torch.utils.data.Dataset):
             sample["vertices_2d"] = torch.from_numpy(verts)
             sample["visible"] = torch.from_numpy(vis)
             sample["mesh_index"] = m
+        if self.keypoints is not None:
+            sample.update(self._keypoint_sample(r))
         return sample
 
 

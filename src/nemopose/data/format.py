@@ -41,6 +41,7 @@ __all__ = [
     "SEEN_AZIMUTH_BINS_DEG",
     "UNSEEN_AZIMUTH_BINS_DEG",
     "PreparedFormatError",
+    "Keypoint",
     "Record",
     "CategoryInfo",
     "Manifest",
@@ -278,6 +279,51 @@ def load_mask(path, expected_size=None, record_file=None, field_name="object_mas
 
 
 @dataclass(frozen=True)
+class Keypoint:
+    """One annotated 2D keypoint of a record's object.
+
+    Attributes:
+        name: the keypoint's name (one of the category's, ``<category>/keypoints.json``).
+        x, y: crop pixels (x right, y down; may lie outside the crop).
+        visible: seen in the image: not hidden by the object itself and inside the crop.
+    """
+
+    name: str
+    x: float
+    y: float
+    visible: bool
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "x": float(self.x), "y": float(self.y), "visible": bool(self.visible)}
+
+
+def _parse_keypoints(value, fail) -> tuple[Keypoint, ...]:
+    """A record's ``keypoints`` list -> Keypoints; ``fail(field, message)`` raises."""
+    if not isinstance(value, list):
+        fail("keypoints", f"expected a list of {{name, x, y, visible}} objects; got {type(value).__name__}")
+    out, seen = [], set()
+    for k, item in enumerate(value):
+        where = f"keypoints[{k}]"
+        if not isinstance(item, dict) or set(item) != {"name", "x", "y", "visible"}:
+            keys = sorted(item) if isinstance(item, dict) else type(item).__name__
+            fail(where, f"expected an object with keys name, x, y, visible; got {keys}")
+        name = item["name"]
+        if not isinstance(name, str) or not name:
+            fail(f"{where}.name", f"expected a non-empty string; got {name!r}")
+        if name in seen:
+            fail(f"{where}.name", f"keypoint {name!r} is listed twice")
+        seen.add(name)
+        for axis in ("x", "y"):
+            v = item[axis]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                fail(f"{where}.{axis}", f"expected a finite number (crop pixels); got {v!r}")
+        if not isinstance(item["visible"], bool):
+            fail(f"{where}.visible", f"expected true or false; got {item['visible']!r}")
+        out.append(Keypoint(name, float(item["x"]), float(item["y"]), item["visible"]))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
 class Record:
     """One annotated image of a split (one line of ``records.jsonl``).
 
@@ -299,6 +345,9 @@ class Record:
         occlusion: fraction of the object's visible area covered by occluders (0 for L0),
             or None when unknown.
         level: occlusion level 0-3.
+        keypoints: the object's 2D keypoints (:class:`Keypoint`, crop pixels), or None when
+            the record has none (older prepared folders; the category's 3D keypoints are in
+            ``<category>/keypoints.json``, see :mod:`nemopose.data.keypoints`).
         extra: other keys of the line, kept as they are (e.g. ``resize_rate``, ``source``).
     """
 
@@ -317,14 +366,17 @@ class Record:
     occluder_mask: str | None = None
     occlusion: float | None = 0.0
     level: int = 0
+    keypoints: tuple[Keypoint, ...] | None = None
     extra: dict = field(default_factory=dict)
 
     _FLOATS = ("azimuth", "elevation", "theta", "distance", "focal", "viewport")
 
     def to_json(self) -> dict:
-        out = {k: v for k, v in asdict(self).items() if k != "extra"}
+        out = {k: v for k, v in asdict(self).items() if k not in ("extra", "keypoints")}
         out["principal"] = [float(v) for v in self.principal]
         out["box"] = [float(v) for v in self.box]
+        if self.keypoints is not None:  # absent, not null, without keypoints: older files stay as they were
+            out["keypoints"] = [k.to_json() for k in self.keypoints]
         out.update(self.extra)
         return out
 
@@ -406,6 +458,8 @@ class Record:
         if isinstance(level, bool) or not isinstance(level, int) or not 0 <= level <= 3:
             fail("level", f"expected an integer 0-3; got {level!r}")
         values["level"] = level
+        keypoints = get("keypoints", required=False)
+        values["keypoints"] = None if keypoints is None else _parse_keypoints(keypoints, fail)
         values["extra"] = {k: v for k, v in obj.items() if k not in known}
         return cls(**values)
 
