@@ -45,7 +45,9 @@ from ..format import (
     write_manifest,
     write_records,
 )
+from ..keypoints import write_category_keypoints
 from .background import cluttered_background
+from .keypoints import category_keypoints, project_keypoints
 from .occlusion import OcclusionError, occlude, occlusion_ratio
 from .shading import render_instance, sample_light
 from .viewpoints import Viewpoint, ViewpointDistribution, sample_viewpoint
@@ -192,8 +194,9 @@ def benchmark_instance(instance, category: str):
     """``instance`` with its mesh in the benchmark's CAD frame (see :func:`cad_scale`)."""
     from ...mesh import Mesh
 
-    mesh = instance.mesh
-    return replace(instance, mesh=Mesh(mesh.vertices * cad_scale(category), mesh.faces))
+    mesh, scale = instance.mesh, cad_scale(category)
+    keypoints = {n: q * scale for n, q in instance.keypoints.items()}
+    return replace(instance, mesh=Mesh(mesh.vertices * scale, mesh.faces), keypoints=keypoints)
 
 
 def image_rng(seed: int, category: str, split: str, index: int, *extra: int) -> np.random.Generator:
@@ -469,8 +472,18 @@ def _make_task(out: Path, config: SynthConfig, category: str, split: str, index:
     sample = synthesize_sample(category, rng, config)
     save_image(cat_dir / _image_name(split, rid), sample.image, config.jpeg_quality)
     save_mask(cat_dir / _mask_name(split, rid, "object"), sample.object_mask)
+    # the keypoints of the object, shared by the occluded copies (like their pose)
+    keypoints = project_keypoints(sample.instance, sample.camera(), sample.image.shape[:2])
     records = {
-        split: _record(sample, rid, _image_name(split, rid), _mask_name(split, rid, "object"), occlusion=0.0, level=0)
+        split: _record(
+            sample,
+            rid,
+            _image_name(split, rid),
+            _mask_name(split, rid, "object"),
+            occlusion=0.0,
+            level=0,
+            keypoints=keypoints,
+        )
     }
     if split == "test":
         for level in (1, 2, 3):
@@ -486,6 +499,7 @@ def _make_task(out: Path, config: SynthConfig, category: str, split: str, index:
                 occluder_mask=_mask_name(name, rid, "occluder"),
                 occlusion=occlusion_ratio(occluder_mask, sample.object_mask),
                 level=level,
+                keypoints=keypoints,
                 extra={"background_occlusion": result.background_occlusion, "num_occluders": result.num_occluders},
             )
     return {name: r.to_json() for name, r in records.items()}
@@ -554,9 +568,10 @@ def _run_task(task):
 def _read_progress(path: Path) -> dict:
     """Finished tasks ``{(split, index): {split: record}}`` of ``<out>/<category>/.synth_progress.jsonl``.
 
-    A line that cannot be read (torn by a kill, or garbled) and a task whose image or
-    mask files are missing or empty (deleted since) do not count as finished, so a rerun
-    makes them again."""
+    A line that cannot be read (torn by a kill, or garbled), a task whose image or mask
+    files are missing or empty (deleted since) and a task logged without keypoints (by a
+    nemopose before they were added; its images are the same) do not count as finished,
+    so a rerun makes them again."""
     done = {}
     if not path.is_file():
         return done
@@ -568,6 +583,8 @@ def _read_progress(path: Path) -> dict:
                 records = entry["records"]
                 files = [r[k] for r in records.values() for k in ("image", "object_mask", "occluder_mask") if r.get(k)]
                 key = (entry["split"], int(entry["index"]))
+                if not all("keypoints" in r for r in records.values()):
+                    continue
             except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError):
                 continue
             if all(_nonempty_file(category_dir / name) for name in files):
@@ -723,6 +740,7 @@ def _write_category(out: Path, config: SynthConfig, category: str, done: dict, p
     spec = CATEGORIES[category]
     cad = [benchmark_instance(subtype_mesh(category, s), category).mesh for s in range(1, spec.num_subtypes + 1)]
     mesh_counts = write_category_meshes(out, category, cad, config.cuboid_vertices)
+    write_category_keypoints(out, category, category_keypoints(category))
     splits: dict[str, list[Record]] = {name: [] for name in ("train", "test", "test_L1", "test_L2", "test_L3")}
     for split, n in (("train", config.n_train), ("test", config.n_test)):
         for i in range(n):

@@ -15,6 +15,13 @@ import numpy as np
 from .primitives import Parts, Prim, ShapeFamily, box, cylinder, ellipsoid, loft, rot_x, rot_y, superellipse, tube
 
 AEROPLANE_PARTS = ("fuselage", "wing", "tail", "engine", "window", "propeller", "gear")
+#: The aeroplane's keypoints ("left" is its own left, CAD +X): the nose and tail tips, the
+#: leading edges of the wing, stabiliser (elevator) and fin (rudder) tips, and the
+#: engines' intakes (the airliner only).
+AEROPLANE_KEYPOINTS = (
+    "nose", "tail", "left_wing", "right_wing", "left_elevator", "right_elevator", "rudder_upper",
+    "left_engine", "right_engine",
+)  # fmt: skip
 
 
 def _airfoil(K=16, thickness=0.12) -> np.ndarray:
@@ -58,6 +65,18 @@ def _wing(root_le, half_span, root_chord, tip_chord, sweep, dihedral, thickness,
     return _surface(les, chords, thickness, K=K)
 
 
+def _tips(P: Parts, left: str, right: str, root_le, half_span, sweep, dihedral) -> None:
+    """Keypoints at the tip leading edges of a :func:`_wing` with these arguments."""
+    x, y, z = np.asarray(root_le, dtype=np.float64)
+    dy, dz = half_span * math.tan(sweep), half_span * math.tan(dihedral)
+    P.keypoint_pair(left, right, lambda s: (x + s * half_span, y + dy, z + dz))
+
+
+def _fin_top(P: Parts, root_le, height, sweep) -> None:
+    """The ``rudder_upper`` keypoint: the top leading edge of a :func:`_fin`."""
+    P.keypoint("rudder_upper", np.asarray(root_le, dtype=np.float64) + [0.0, height * math.tan(sweep), height])
+
+
 def _fuselage(stations, nose_tip, tail_tip, K=20) -> Prim:
     """Loft along Y of superellipse sections ``(y, z_centre, half_width, half_height, exponent)``."""
     rings = []
@@ -96,8 +115,11 @@ def _airliner(p: dict) -> Parts:
         (y1 - 0.08 * tail, 0.62 * R, 0.22 * R, 0.26 * R, 2),
     ]
     P.add("fuselage", _fuselage(st, [0, y0, -0.2 * R], [0, y1, 0.65 * R]))
+    P.keypoint("nose", [0, y0, -0.2 * R])
+    P.keypoint("tail", [0, y1, 0.65 * R])
     hs = p["span"] / 2
     wle = np.array([0.0, p["wing_y"] * L, -0.55 * R])
+    _tips(P, "left_wing", "right_wing", wle, hs, p["sweep"], p["dihedral"])
     P.add(
         "wing",
         _wing(wle, hs, p["root_chord"] * L, p["tip_chord"] * L, p["sweep"], p["dihedral"], 0.12, root_half=0.8 * R),
@@ -132,6 +154,7 @@ def _airliner_engines(P: Parts, p: dict, wle: np.ndarray, hs: float) -> None:
     ey = wle[1] + ex * math.tan(p["sweep"])
     ez = wle[2] + ex * math.tan(p["dihedral"]) - 1.1 * p["engine_r"]
     el = p["engine_len"] * L
+    P.keypoint_pair("left_engine", "right_engine", lambda s: (s * ex, ey - 0.55 * el, ez))  # the intakes
     for s in (1.0, -1.0):
         P.add(
             "engine",
@@ -153,6 +176,7 @@ def _airliner_tail(P: Parts, p: dict, y1: float, tail: float) -> None:
     cone's length)."""
     L, R = p["length"], p["radius"]
     fy = y1 - p["fin_root"] * L * 1.05
+    _fin_top(P, [0.0, fy, 0.45 * R], p["fin_h"] * L, p["fin_sweep"])
     P.add(
         "tail",
         _fin(
@@ -166,6 +190,7 @@ def _airliner_tail(P: Parts, p: dict, y1: float, tail: float) -> None:
         ),
     )
     sy = y1 - 0.2 * tail - p["stab_root"] * L
+    _tips(P, "left_elevator", "right_elevator", [0.0, sy, 0.35 * R], p["stab_span"] * L / 2, p["fin_sweep"] * 0.8, 0.07)
     P.add(
         "tail",
         _wing(
@@ -198,10 +223,13 @@ def _fighter(p: dict) -> Parts:
         (y1 - 0.02 * L, 0.0, 0.7 * R, 0.7 * R, 2),
     ]
     P.add("fuselage", _fuselage(st, [0, y0, -0.05 * R], None))
+    P.keypoint("nose", [0, y0, -0.05 * R])
+    P.keypoint("tail", [0.0, y1 + 0.04 * L, 0.0])  # the nozzle's end
     # delta wing: long root chord, sharply swept leading edge, tiny tip chord
     hs = p["span"] / 2
     root = p["root_chord"] * L
     le = np.array([0.0, p["wing_y"] * L, -0.1 * R])
+    _tips(P, "left_wing", "right_wing", le, hs, p["sweep"], -0.03)
     P.add("wing", _wing(le, hs, root, p["tip_chord"] * L, p["sweep"], -0.03, 0.05, root_half=0.9 * R, n=2))
     # tail fin and small all-moving stabilisers
     fr = p["fin_root"] * L
@@ -209,6 +237,8 @@ def _fighter(p: dict) -> Parts:
         "tail",
         _fin([0.0, y1 - 1.1 * fr, 0.7 * R], p["fin_h"] * L, fr, 0.3 * fr, p["fin_sweep"], 0.06, root_below=0.5 * R),
     )
+    _fin_top(P, [0.0, y1 - 1.1 * fr, 0.7 * R], p["fin_h"] * L, p["fin_sweep"])
+    _tips(P, "left_elevator", "right_elevator", [0.0, y1 - 0.2 * L, -0.1 * R], p["stab_span"] * L / 2, 0.7, 0.0)
     P.add(
         "tail",
         _wing(
@@ -246,11 +276,14 @@ def _prop_plane(p: dict) -> Parts:
         (y1 - 0.03 * L, 0.45 * R, 0.22 * R, 0.35 * hh, 2.2),
     ]
     P.add("fuselage", _fuselage(st, None, [0, y1, 0.45 * R]))
+    P.keypoint("nose", [0.0, y0 - 0.1 - 0.35 * R, 0.0])  # the spinner's tip
+    P.keypoint("tail", [0, y1, 0.45 * R])
     # high, straight wing on top of the cabin, with struts
     hs = p["span"] / 2
     chord = p["root_chord"] * L
     wz = 0.05 * R + hh
     wy = y0 + p["wing_y"] * L
+    _tips(P, "left_wing", "right_wing", [0.0, wy, wz], hs, 0.0, p["dihedral"])
     P.add("wing", _wing([0.0, wy, wz], hs, chord, 0.8 * chord, 0.0, p["dihedral"], 0.13, root_half=R, n=2))
     P.add_mirrored(
         "wing",
@@ -260,6 +293,8 @@ def _prop_plane(p: dict) -> Parts:
     )
     # tail
     fr = p["fin_root"] * L
+    _fin_top(P, [0.0, y1 - 1.05 * fr, 0.45 * R + 0.25 * hh], p["fin_h"] * L, p["fin_sweep"])
+    _tips(P, "left_elevator", "right_elevator", [0.0, y1 - 0.9 * fr, 0.4 * R], p["stab_span"] * L / 2, 0.1, 0.0)
     P.add(
         "tail",
         _fin(
@@ -322,8 +357,11 @@ def _glider(p: dict) -> Parts:
         (y1 - 0.03 * L, 0.25 * R, boom, boom, 2),
     ]
     P.add("fuselage", _fuselage(st, [0, y0, -0.12 * R], [0, y1, 0.25 * R]))
+    P.keypoint("nose", [0, y0, -0.12 * R])
+    P.keypoint("tail", [0, y1, 0.25 * R])
     hs = p["span"] / 2
     wy = y0 + p["wing_y"] * L
+    _tips(P, "left_wing", "right_wing", [0.0, wy, 0.45 * R], hs, -0.02, p["dihedral"])
     P.add(
         "wing",
         _wing(
@@ -344,6 +382,9 @@ def _glider(p: dict) -> Parts:
     fy = y1 - 1.05 * fr
     P.add("tail", _fin([0.0, fy, 0.25 * R + 0.5 * boom], fh, fr, 0.6 * fr, p["fin_sweep"], 0.1, root_below=0.5 * boom))
     top = 0.25 * R + 0.5 * boom + fh
+    _fin_top(P, [0.0, fy, 0.25 * R + 0.5 * boom], fh, p["fin_sweep"])
+    stab_le = [0.0, fy + fh * math.tan(p["fin_sweep"]) - 0.05 * fr, top - 0.02 * fr]
+    _tips(P, "left_elevator", "right_elevator", stab_le, p["stab_span"] * L / 2, 0.05, 0.0)
     P.add(
         "tail",
         _wing(
@@ -457,4 +498,5 @@ FAMILY = ShapeFamily(
         "gear": ((0.3, 0.3, 0.3), (0.0, 1.0), (0.0, 0.1), (0.1, 0.5)),
     },
     shared_colour={},
+    keypoint_names=AEROPLANE_KEYPOINTS,
 )

@@ -13,7 +13,23 @@ import numpy as np
 from .primitives import Parts, Prim, ShapeFamily, arc_slab, cylinder, loft, tube
 
 BOTTLE_PARTS = ("body", "neck", "cap", "label", "handle")
+#: The bottle's keypoints (front: -Y, "left": the bottle's own left, +X): the mouth, four
+#: points around the shoulder and around the bottom, the label's centre (not on the jug)
+#: and the handle's outermost point (the jug only).
+BOTTLE_KEYPOINTS = (
+    "mouth", "shoulder_front", "shoulder_back", "shoulder_left", "shoulder_right",
+    "bottom_front", "bottom_back", "bottom_left", "bottom_right", "label", "handle",
+)  # fmt: skip
 _BOTTLE_K = 24
+_SIDES = (("front", 0.0), ("left", 0.5 * np.pi), ("back", np.pi), ("right", 1.5 * np.pi))  # phi from -Y towards +X
+
+
+def _ring_keypoints(P: Parts, where: str, radius, zs, i: int) -> None:
+    """``<where>_front|left|back|right``: the points of ring ``i`` of a :func:`_revolve` body
+    (vertices of it, ``K`` being a multiple of 4) at heights ``zs``."""
+    for side, phi in _SIDES:
+        r = float(np.asarray(radius(np.array([phi]), i)).reshape(-1)[0])
+        P.keypoint(f"{where}_{side}", (r * np.sin(phi), -r * np.cos(phi), zs[i]))
 
 
 def _revolve(zs, radius_fn, K=_BOTTLE_K) -> Prim:
@@ -65,11 +81,15 @@ def _wine_bottle(p: dict) -> Parts:
         h,
     ]
     rs = [0.93 * r, r, r, 0.93 * r, 0.7 * r, nr * 1.08, nr, nr, 1.12 * nr, 1.08 * nr]
-    _bottle_body(P, zs, rs, zn)
+    radius = _bottle_body(P, zs, rs, zn)
     P.add("cap", cylinder([0, 0, h - p["capsule"] * h], [0, 0, h + 0.002], 1.14 * nr, K=_BOTTLE_K))
     _label(
         P, lambda phi, z: np.full_like(phi, r), p["label_z"] * zb, (p["label_z"] + p["label_h"]) * zb, p["label_angle"]
     )
+    P.keypoint("mouth", (0.0, 0.0, h + 0.002))
+    _ring_keypoints(P, "shoulder", radius, zs, 3)
+    _ring_keypoints(P, "bottom", radius, zs, 1)
+    P.keypoint("label", (0.0, -(r + 0.0012), (p["label_z"] + 0.5 * p["label_h"]) * zb))
     return P
 
 
@@ -81,9 +101,13 @@ def _water_bottle(p: dict) -> Parts:
     g = p["groove_z"] * zb
     zs = [0.0, 0.005, 0.012, g - 0.006, g, g + 0.006, zb, zb + 0.35 * (zn - zb), zb + 0.75 * (zn - zb), zn, h]
     rs = [0.85 * r, 0.97 * r, r, r, 0.9 * r, r, r, 0.8 * r, 0.5 * r, nr, nr]
-    _bottle_body(P, zs, rs, zb + 0.6 * (zn - zb))
+    radius = _bottle_body(P, zs, rs, zb + 0.6 * (zn - zb))
     P.add("cap", cylinder([0, 0, h - 0.02 * h], [0, 0, h + p["cap_h"] * h], 1.12 * nr, K=_BOTTLE_K))
     _label(P, lambda phi, z: np.full_like(phi, r), g + 0.02 * h, zb - 0.02 * h, p["label_angle"])
+    P.keypoint("mouth", (0.0, 0.0, h + p["cap_h"] * h))
+    _ring_keypoints(P, "shoulder", radius, zs, 7)
+    _ring_keypoints(P, "bottom", radius, zs, 1)
+    P.keypoint("label", (0.0, -(r + 0.0012), 0.5 * (g + zb)))
     return P
 
 
@@ -99,7 +123,11 @@ def _jug(p: dict) -> Parts:
         w = (0.0, 0.0, 0.0, 0.0, 0.0, 0.25, 1.0, 1.0)[i]
         return base * (1.0 + w * spout * np.clip(np.cos(phi), 0.0, None) ** 6)
 
-    _bottle_body(P, zs, rs, 0.86 * h, shape)
+    radius = _bottle_body(P, zs, rs, 0.86 * h, shape)
+    P.keypoint("mouth", (0.0, 0.0, h))
+    _ring_keypoints(P, "shoulder", radius, zs, 4)
+    _ring_keypoints(P, "bottom", radius, zs, 1)
+    P.keypoint("handle", (0.0, 0.82 * r + p["handle_reach"] * r + p["handle_t"] * r, p["handle_z"] * h))
     # handle at the back (+Y): a C-shaped tube whose ends sink into the body
     ang = np.linspace(-1.35, 1.35, 12)
     zc = p["handle_z"] * h
@@ -126,8 +154,12 @@ def _flask(p: dict) -> Parts:
         # morph the flat section into the round neck
         return (1 - neck_w[i]) * scale[i] * flat(phi, a, b) + neck_w[i] * nr * (1.0 + 0.0 * phi)
 
-    _bottle_body(P, zs, np.zeros(len(zs)), zb + 0.06 * h, radius)
+    ring_radius = _bottle_body(P, zs, np.zeros(len(zs)), zb + 0.06 * h, radius)
     P.add("cap", cylinder([0, 0, h - 0.25 * (h - zb)], [0, 0, h + p["cap_h"] * h], 1.25 * nr, K=_BOTTLE_K))
+    P.keypoint("mouth", (0.0, 0.0, h + p["cap_h"] * h))
+    _ring_keypoints(P, "shoulder", ring_radius, zs, 3)
+    _ring_keypoints(P, "bottom", ring_radius, zs, 1)
+    P.keypoint("label", (0.0, -(b + 0.0012), 0.5 * zb))
     P.add(
         "label",
         arc_slab(
@@ -212,4 +244,5 @@ FAMILY = ShapeFamily(
         "handle": ((0.12, 0.36, 0.16), (0.0, 1.0), (0.2, 0.9), (0.15, 0.8)),
     },
     shared_colour={"neck": ("body", 0.8), "handle": ("body", 0.8)},
+    keypoint_names=BOTTLE_KEYPOINTS,
 )

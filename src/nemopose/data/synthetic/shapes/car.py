@@ -13,6 +13,14 @@ import numpy as np
 from .primitives import Parts, ShapeFamily, beam, box, cylinder, loft, superellipse
 
 CAR_PARTS = ("body", "window", "tyre", "rim", "headlight", "taillight", "bumper", "grille")
+#: The car's keypoints (PASCAL3D+'s names where they mean the same point; "left" is the
+#: car's own left, CAD +X): wheel centres (the rims' outer faces), the roof corners above
+#: the windshield and the rear window, the headlights' and taillights' outer faces.
+CAR_KEYPOINTS = (
+    "left_front_wheel", "left_back_wheel", "right_front_wheel", "right_back_wheel",
+    "upper_left_windshield", "upper_right_windshield", "upper_left_rearwindow", "upper_right_rearwindow",
+    "left_front_light", "right_front_light", "left_back_light", "right_back_light",
+)  # fmt: skip
 
 
 def _car(p: dict) -> Parts:
@@ -28,7 +36,24 @@ def _car(p: dict) -> Parts:
         _roof_rails(P, p)
     if p["spare"]:
         _spare_wheel(P, p)
+    _keypoints(P, p)
     return P
+
+
+def _keypoints(P: Parts, p: dict) -> None:
+    """:data:`CAR_KEYPOINTS` on the surfaces the other builders made."""
+    L, W = p["length"], p["width"]
+    rim_out = W / 2 + 0.02 + 0.012  # the outer face of the rim disc (see _wheels)
+    for side, axle in (("front", "axle_f"), ("back", "axle_r")):
+        y = _y_at(p, p[axle])
+        P.keypoint_pair(f"left_{side}_wheel", f"right_{side}_wheel", lambda s: (s * rim_out, y, p["wheel_r"]))
+    ht = p["cab_hw_top"] * W / 2  # the cabin's roof corners (see _cabin)
+    for glass, station in (("windshield", "cab_b"), ("rearwindow", "cab_c")):
+        y = _y_at(p, p[station])
+        P.keypoint_pair(f"upper_left_{glass}", f"upper_right_{glass}", lambda s: (s * ht, y, p["roof"]))
+    yf, yr = -L / 2, L / 2  # the lights' outer faces (see _lights_and_bumpers)
+    P.keypoint_pair("left_front_light", "right_front_light", lambda s: (s * 0.33 * W, yf - 0.01, p["hood"] - 0.11))
+    P.keypoint_pair("left_back_light", "right_back_light", lambda s: (s * 0.38 * W, yr + 0.02, p["deck"] - 0.14))
 
 
 def _y_at(p: dict, t: float) -> float:
@@ -333,4 +358,5 @@ FAMILY = ShapeFamily(
         "grille": ((0.1, 0.1, 0.1), (0.0, 1.0), (0.0, 0.1), (0.05, 0.3)),
     },
     shared_colour={"bumper": ("body", 0.3)},
+    keypoint_names=CAR_KEYPOINTS,
 )

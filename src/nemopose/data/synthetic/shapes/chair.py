@@ -13,6 +13,24 @@ import numpy as np
 from .primitives import Parts, ShapeFamily, arc_slab, beam, box, cylinder, ellipsoid, loft, rot_x, superellipse, tube
 
 CHAIR_PARTS = ("seat", "back", "leg", "arm", "base", "caster")
+#: The chair's keypoints ("left" is its own left, CAD +X; the front at -Y): the back's top
+#: corners, the seat's corners on its top surface and the legs' feet (an office chair has
+#: no legs).
+CHAIR_KEYPOINTS = (
+    "back_upper_left", "back_upper_right", "seat_back_left", "seat_back_right", "seat_front_left", "seat_front_right",
+    "leg_back_left", "leg_back_right", "leg_front_left", "leg_front_right",
+)  # fmt: skip
+
+
+def _seat_and_feet(P: Parts, half_x: float, back_y: float, front_y: float, z: float, feet=None) -> None:
+    """The seat's four top corners at ``(+-half_x, back_y | front_y, z)``, and the feet
+    ``((x, y_back, y_front), ...)`` as ``(+-x, y, 0)`` when given."""
+    for end, y in (("back", back_y), ("front", front_y)):
+        P.keypoint_pair(f"seat_{end}_left", f"seat_{end}_right", lambda s: (s * half_x, y, z))
+    if feet is not None:
+        x, y_back, y_front = feet
+        for end, y in (("back", y_back), ("front", y_front)):
+            P.keypoint_pair(f"leg_{end}_left", f"leg_{end}_right", lambda s: (s * x, y, 0.0))
 
 
 def _four_leg_chair(p: dict) -> Parts:
@@ -28,6 +46,8 @@ def _four_leg_chair(p: dict) -> Parts:
     # back: two posts leaning backwards, a panel and a rail
     tilt, top = p["back_tilt"], p["back_top"]
     dy = (top - sh) * math.tan(tilt)
+    _seat_and_feet(P, sw - 0.01, sd - 0.01, -(sd - 0.01), sh, (sw - lg, sd - lg + 0.015, -(sd - lg) - 0.01))
+    P.keypoint_pair("back_upper_left", "back_upper_right", lambda s: (s * (sw - lg), sd - lg + dy, top))
     for x in (sw - lg, -(sw - lg)):
         P.add("back", beam([x, sd - lg, sh - stk], [x, sd - lg + dy, top], lg, lg, up=(1, 0, 0)))
     ph = p["panel_h"]
@@ -82,6 +102,9 @@ def _office_chair(p: dict) -> Parts:
             up=(0, 1, 0),
         ),
     )
+    _seat_and_feet(P, sw - 0.03, sd - 0.03, -(sd - 0.03), sh + stk / 2)  # a five-star base, no legs
+    back_top_y = by + 0.04 + (bz1 - bz0) * math.tan(tilt)  # the panel's top ring (width factor 0.85)
+    P.keypoint_pair("back_upper_left", "back_upper_right", lambda s: (s * 0.85 * p["back_w"] / 2, back_top_y, bz1))
     ring = superellipse(p["back_w"] / 2, 0.03, 3.0, 16)
     rings = []
     for t in np.linspace(0.0, 1.0, 6):
@@ -105,6 +128,8 @@ def _bar_stool(p: dict) -> Parts:
     sh, sr = p["seat_h"], p["seat_r"]
     P.add("seat", cylinder([0, 0, sh - p["seat_t"]], [0, 0, sh], sr, K=20))
     top_r, foot_r = p["leg_top"], p["leg_foot"]
+    c = math.sqrt(0.5)  # the round seat's points and the legs at the diagonals
+    _seat_and_feet(P, c * sr, c * sr, -c * sr, sh, (c * foot_r, c * foot_r, -c * foot_r))
     for i in range(4):  # splayed legs at the diagonals
         a = math.pi / 4 + i * math.pi / 2
         d = np.array([math.cos(a), math.sin(a), 0.0])
@@ -120,6 +145,10 @@ def _bar_stool(p: dict) -> Parts:
     for s in (1.0, -1.0):
         P.add("back", tube([[s * 0.1, 0.75 * sr, sh - 0.01], [s * 0.11, 0.95 * sr, bt - 0.02]], 0.012, K=6))
     half = p["band_half_angle"]
+    band_r = 0.95 * sr + 0.012 + (bt - sh) * 0.25 + 0.022  # the band's outer face at its top
+    P.keypoint_pair(
+        "back_upper_left", "back_upper_right", lambda s: (s * band_r * math.sin(half), band_r * math.cos(half), bt)
+    )
     P.add(
         "back",
         arc_slab(
@@ -142,6 +171,9 @@ def _armchair(p: dict) -> Parts:
     for x in (W - 0.05, -(W - 0.05)):
         for y in (D - 0.05, -(D - 0.05)):
             P.add("leg", cylinder([x, y, 0.0], [x, y, lh + 0.01], 0.022, 0.03, K=10))
+    seat_y, seat_hx, seat_hy = -0.5 * p["back_d"] + 0.02, W - p["arm_w"] - 0.005 - 0.04, D - 0.5 * p["back_d"] - 0.055
+    seat_z = lh + fh + p["cushion_t"]  # the cushion's top corners, inside its bevel
+    _seat_and_feet(P, seat_hx, seat_y + seat_hy, seat_y - seat_hy, seat_z, (W - 0.05, D - 0.05, -(D - 0.05)))
     P.add("seat", box([0.0, 0.0, lh + fh / 2], [W, D, fh / 2], bevel=0.03))
     at = p["arm_w"]
     bd = p["back_d"]
@@ -153,6 +185,12 @@ def _armchair(p: dict) -> Parts:
     top = p["back_top"]
     tilt = p["back_tilt"]
     zc = 0.5 * (lh + fh + top)
+    back_c = np.array([0.0, D - bd / 2 + 0.5 * (top - lh - fh) * math.tan(tilt) * 0.5, zc])
+    P.keypoint_pair(  # on the back's front face, near its top corners (inside the bevel)
+        "back_upper_left",
+        "back_upper_right",
+        lambda s: back_c + rot_x(-tilt) @ np.array([s * (W - 0.06), -bd / 2, 0.5 * (top - lh - fh) - 0.06]),
+    )
     P.add(
         "back",
         box(
@@ -248,4 +286,5 @@ FAMILY = ShapeFamily(
         "caster": ((0.05, 0.05, 0.05), (0.0, 1.0), (0.0, 0.1), (0.02, 0.2)),
     },
     shared_colour={"back": ("seat", 0.6), "arm": ("seat", 0.6)},
+    keypoint_names=CHAIR_KEYPOINTS,
 )

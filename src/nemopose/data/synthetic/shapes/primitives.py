@@ -237,14 +237,26 @@ def rot_z(a):
 
 
 class Parts:
-    """Accumulates primitives with their part ids into one mesh."""
+    """Accumulates primitives with their part ids into one mesh, and the shape's named
+    3D keypoints (:attr:`keypoints`: name -> (3,) point on or at the surface, in the
+    builder's frame)."""
 
     def __init__(self, part_names: tuple[str, ...]):
         self.part_names = part_names
         self.verts: list[np.ndarray] = []
         self.faces: list[np.ndarray] = []
         self.parts: list[np.ndarray] = []
+        self.keypoints: dict[str, np.ndarray] = {}
         self.n = 0
+
+    def keypoint(self, name: str, point) -> None:
+        """Name a point of the shape (a semantic keypoint: a wheel centre, a wing tip)."""
+        self.keypoints[name] = np.asarray(point, dtype=np.float64).reshape(3)
+
+    def keypoint_pair(self, left: str, right: str, make: Callable[[float], object]) -> None:
+        """``left`` at ``make(+1)`` and ``right`` at ``make(-1)``: CAD +X is the object's own left."""
+        self.keypoint(left, make(1.0))
+        self.keypoint(right, make(-1.0))
 
     def add(self, part, prim: Prim, face_parts: np.ndarray | None = None):
         """Add ``prim``; all faces get ``part`` unless ``face_parts`` (names per face) is given."""
@@ -286,6 +298,8 @@ class ShapeFamily:
         palette: part name -> its :data:`Swatch`.
         shared_colour: part -> ``(source part, probability)``: parts that usually share
             another part's material.
+        keypoint_names: the category's semantic keypoints (8-16), in their fixed order;
+            each builder names those its subtype has (:meth:`Parts.keypoint`).
     """
 
     part_names: tuple[str, ...]
@@ -293,3 +307,4 @@ class ShapeFamily:
     builders: dict[str, Callable[[dict], Parts]]
     palette: dict[str, Swatch]
     shared_colour: dict[str, tuple[str, float]]
+    keypoint_names: tuple[str, ...] = ()

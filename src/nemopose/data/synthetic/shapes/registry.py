@@ -12,7 +12,7 @@ from __future__ import annotations
 import colorsys
 import math
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -39,6 +39,8 @@ class ShapeCategory:
         num_subtypes: number of procedural subtypes; subtypes are 1-based.
         subtype_names: ``subtype_names[s - 1]`` names subtype ``s``.
         part_names: part names; ``Instance.face_part`` indexes this tuple.
+        keypoint_names: the category's semantic 3D keypoints, in their fixed order
+            (``Instance.keypoints`` holds those of a subtype).
         crop_size: ``(H, W)`` of the object crop in pixels (the PASCAL3D+ NeMo crop).
         init_distance: camera distance (CAD units) used for sizing the shapes and as the
             pose optimiser's initial distance.
@@ -63,6 +65,7 @@ class ShapeCategory:
     instance_fill_range: tuple[float, float] = (0.88, 1.0)
     focal: float = 1.0
     viewport: float = 3000.0
+    keypoint_names: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.num_subtypes != len(self.subtype_names):
@@ -111,6 +114,9 @@ class Instance:
         texture_seed: seed for the renderer's procedural texture.
         category: the category name.
         subtype: the 1-based subtype.
+        keypoints: name -> (3,) float64 CAD-frame point, the category's keypoints this
+            subtype has (``ShapeCategory.keypoint_names`` order), moved and scaled with
+            the mesh.
     """
 
     mesh: Mesh
@@ -120,6 +126,7 @@ class Instance:
     texture_seed: int
     category: str = ""
     subtype: int = 0
+    keypoints: dict = field(default_factory=dict)
 
 
 #: How each category's shapes are built and coloured (its module's ``FAMILY``).
@@ -163,6 +170,7 @@ def _spec(name, crop, dist, elev, theta, max_fill) -> ShapeCategory:
         elevation_range=elev,
         theta_range=theta,
         max_fill=max_fill,
+        keypoint_names=family.keypoint_names,
     )
 
 
@@ -217,10 +225,16 @@ def view_fill(verts_obj: torch.Tensor, spec: ShapeCategory, azimuth, elevation, 
     return torch.stack([fx, fy], -1)
 
 
-def _normalise(verts: np.ndarray, spec: ShapeCategory, target: float) -> np.ndarray:
-    """Centre the bounding box at the origin and scale so the extreme design view spans ``target``."""
+def _normalise(verts: np.ndarray, spec: ShapeCategory, target: float, points: dict | None = None):
+    """Centre the bounding box at the origin and scale so the extreme design view spans ``target``.
+
+    ``points`` (name -> (3,), e.g. the keypoints) are moved and scaled alike.
+    Returns ``(vertices, points)``."""
     lo, hi = verts.min(0), verts.max(0)
     verts = (verts - 0.5 * (lo + hi)) / (hi - lo).max()  # largest side 1: camera safely outside
+    points = {
+        n: (np.asarray(q, dtype=np.float64) - 0.5 * (lo + hi)) / (hi - lo).max() for n, q in (points or {}).items()
+    }
     views = _design_views(spec)
     # pixel coordinates are linear-fractional in the point, so their extremes over the
     # shape are reached at vertices of its convex hull: project only those
@@ -239,7 +253,7 @@ def _normalise(verts: np.ndarray, spec: ShapeCategory, target: float) -> np.ndar
         if abs(fill / target - 1.0) < 1e-6:
             break
         scale *= target / fill
-    return verts * scale
+    return verts * scale, {n: q * scale for n, q in points.items()}
 
 
 # ----------------------------------------------------------------------------------------
@@ -266,6 +280,9 @@ def _make(category: str, subtype: int, rng: np.random.Generator | None) -> Insta
         params = {k: float(v[0] * (1.0 + rng.uniform(-v[1], v[1]))) for k, v in table.items()}
     parts = family.builders[name](params)
     verts, faces, face_part = parts.build()
+    unknown = sorted(set(parts.keypoints) - set(family.keypoint_names))
+    if unknown:  # a builder's typo would silently drop a keypoint
+        raise ShapeSpecError(f"{category} {name}: keypoints {unknown} are not among {list(family.keypoint_names)}")
     colours = _part_colours(category, spec.part_names, rng)
     if rng is None:
         target = spec.max_fill
@@ -273,7 +290,7 @@ def _make(category: str, subtype: int, rng: np.random.Generator | None) -> Insta
     else:
         target = spec.max_fill * rng.uniform(*spec.instance_fill_range)
         seed = int(rng.integers(0, 2**31 - 1))
-    verts = _normalise(verts, spec, target)
+    verts, keypoints = _normalise(verts, spec, target, parts.keypoints)
     mesh = Mesh(torch.from_numpy(verts).to(torch.float32), torch.from_numpy(np.ascontiguousarray(faces)))
     return Instance(
         mesh=mesh,
@@ -283,6 +300,7 @@ def _make(category: str, subtype: int, rng: np.random.Generator | None) -> Insta
         texture_seed=seed,
         category=category,
         subtype=int(subtype),
+        keypoints={n: keypoints[n] for n in family.keypoint_names if n in keypoints},
     )
 
 
@@ -312,6 +330,7 @@ def subtype_mesh(category: str, subtype: int) -> Instance:
         texture_seed=proto.texture_seed,
         category=proto.category,
         subtype=proto.subtype,
+        keypoints={n: q.copy() for n, q in proto.keypoints.items()},
     )
 
 
