@@ -77,8 +77,13 @@ def write_record(path, filename: str, image_size_hw, objects: list[dict] | None)
     return path
 
 
-def pascal_object(cls, bbox, cad_index, viewpoint: dict, truncated=0, occluded=0, difficult=0) -> dict:
-    return {
+def pascal_object(
+    cls, bbox, cad_index, viewpoint: dict, truncated=0, occluded=0, difficult=0, anchors: dict | None = None
+) -> dict:
+    """One entry of ``record.objects``; ``anchors``: keypoint name -> ``{"location": (x, y)
+    or EMPTY, "status": int}``, written as the struct of structs PASCAL3D+ has (left out
+    when None)."""
+    obj = {
         "class": cls,
         "bbox": bbox if bbox is EMPTY else list(bbox),
         "cad_index": cad_index,
@@ -87,6 +92,36 @@ def pascal_object(cls, bbox, cad_index, viewpoint: dict, truncated=0, occluded=0
         "difficult": difficult,
         "viewpoint": viewpoint,
     }
+    if anchors is not None:
+        obj["anchors"] = anchors
+    return obj
+
+
+def mesh_keypoints(mesh: Mesh) -> dict:
+    """Named points of a fixture mesh (its extreme vertices: ``nose`` +X, ``tail`` -X,
+    ``top`` +Z, ``left`` +Y, ``right`` -Y), as a CAD model's 3D keypoints."""
+    v = mesh.vertices.double()
+    picks = {"nose": v[:, 0].argmax(), "tail": v[:, 0].argmin(), "top": v[:, 2].argmax()}
+    picks.update(left=v[:, 1].argmax(), right=v[:, 1].argmin())
+    return {name: tuple(float(c) for c in v[int(i)]) for name, i in picks.items()}
+
+
+def anchors_at(mesh: Mesh, cam: PascalCamera, image_size_hw, keypoints: dict, hidden_location=("right",)) -> dict:
+    """The ``anchors`` of an object drawn with ``cam``: each keypoint's projection, status 1
+    where it is not hidden behind the mesh (the z-buffer), else status 2 (self-occluded)
+    with an empty location, but for the names in ``hidden_location``, which keep theirs."""
+    names = list(keypoints)
+    points = torch.tensor([keypoints[n] for n in names], dtype=torch.float64)
+    pix = cam.to_pixels(points)[0]
+    fragments = rasterize_mesh(mesh.vertices.to(torch.float64), mesh.faces, cam, tuple(image_size_hw))
+    h, w = image_size_hw
+    out = {}
+    for name, (x, y, depth) in zip(names, pix.tolist()):
+        i, j = min(max(int(y), 0), h - 1), min(max(int(x), 0), w - 1)
+        seen = not bool(fragments.mask[0, i, j]) or float(fragments.depth[0, i, j]) >= depth - 0.01
+        location = (x, y) if seen or name in hidden_location else EMPTY
+        out[name] = {"location": location, "status": 1 if seen else 2}
+    return out
 
 
 def camera(pose: dict) -> PascalCamera:
@@ -142,16 +177,36 @@ def write_truncated_jpeg(path, image_size_hw=(120, 160)) -> Path:
     return path
 
 
-def write_cad(folder_off, mat_path, name: str, meshes: list[Mesh]) -> None:
-    """``CAD/<cls>/NN.off`` (when ``folder_off``) and ``CAD/<cls>.mat`` (when ``mat_path``)."""
+def write_cad(folder_off, mat_path, name: str, meshes: list[Mesh], keypoints: list[dict] | None = None) -> None:
+    """``CAD/<cls>/NN.off`` (when ``folder_off``) and ``CAD/<cls>.mat`` (when ``mat_path``).
+
+    The ``.mat`` is PASCAL3D+'s: the variable named like the class, a (1, n) struct array
+    with ``vertices``, 1-based ``faces``, ``pnames`` (a cell array of the keypoint names)
+    and one field per keypoint, ``[x, y, z]`` or empty where the model lacks it.
+    ``keypoints`` (one name -> (x, y, z) dict per model) default to
+    :func:`mesh_keypoints`, with ``top`` missing from the second model.
+    """
     if folder_off is not None:
         for k, mesh in enumerate(meshes, start=1):
             write_off(mesh, Path(folder_off) / f"{k:02d}.off")
         (Path(folder_off) / "notes.txt").write_text("not a model\n")  # other files may sit there
     if mat_path is not None:
-        array = np.zeros((1, len(meshes)), dtype=[("vertices", object), ("faces", object), ("pts", object)])
+        if keypoints is None:
+            keypoints = [mesh_keypoints(m) for m in meshes]
+            if len(keypoints) > 1:
+                keypoints[1] = {n: q for n, q in keypoints[1].items() if n != "top"}
+        names = list(dict.fromkeys(n for kp in keypoints for n in kp))
+        fields = [("vertices", object), ("faces", object), ("pnames", object)] + [(n, object) for n in names]
+        array = np.zeros((1, len(meshes)), dtype=fields)
         for k, mesh in enumerate(meshes):
-            array[0, k] = (mesh.vertices.double().numpy(), mesh.faces.numpy().astype(np.float64) + 1, np.zeros((1, 3)))
+            pnames = np.empty((1, len(names)), dtype=object)
+            for j, n in enumerate(names):
+                pnames[0, j] = n
+            points = [
+                np.asarray([keypoints[k][n]], dtype=np.float64) if n in keypoints[k] else np.zeros((0, 0))
+                for n in names
+            ]
+            array[0, k] = (mesh.vertices.double().numpy(), mesh.faces.numpy().astype(np.float64) + 1, pnames, *points)
         Path(mat_path).parent.mkdir(parents=True, exist_ok=True)
         scipy.io.savemat(mat_path, {name: array})
 

@@ -29,11 +29,13 @@ from prepare_fixtures import (
     EMPTY,
     OBJECT_RGB,
     OCCLUDER_RGB,
+    anchors_at,
     asymmetric_mesh,
     blue_pixels,
     camera,
     iou,
     mask_box,
+    mesh_keypoints,
     paint,
     pascal_object,
     red_pixels,
@@ -51,6 +53,8 @@ CAD_VERTICES = 300
 
 CAR_MESHES = [asymmetric_mesh(), asymmetric_mesh(scale=(0.05, 0.035, 0.03), nose=0.015)]
 BUS_MESHES = [asymmetric_mesh(scale=(0.07, 0.03, 0.03), nose=0.01, subdivisions=2)]
+# the CAD models' 3D keypoints, as write_cad puts them into CAD/car.mat (subtype 2 has no "top")
+CAR_KEYPOINTS = [mesh_keypoints(CAR_MESHES[0]), {k: v for k, v in mesh_keypoints(CAR_MESHES[1]).items() if k != "top"}]
 
 TRAIN = {
     "n0_good1": dict(azimuth=30, elevation=15, theta=5, distance=5.0, px=80, py=60, cad=1),
@@ -113,7 +117,10 @@ def _write_item(root, cls, rid, spec, meshes, image=True):
         mask = np.zeros(IMAGE, dtype=bool)
         mask[40:80, 60:110] = True
     if spec is not None:
-        obj = pascal_object(spec.get("cls", cls), bbox, spec["cad"], _viewpoint(spec))
+        anchors = None
+        if cls == "car" and spec["distance"] > 0 and spec["azimuth"] is not EMPTY and spec["cad"] is not EMPTY:
+            anchors = anchors_at(mesh, camera(drawn_pose(spec)), IMAGE, CAR_KEYPOINTS[spec["cad"] - 1])
+        obj = pascal_object(spec.get("cls", cls), bbox, spec["cad"], _viewpoint(spec), anchors=anchors)
         # A second object that must be ignored (only object 0 is used).
         extra = pascal_object(cls, (0.0, 0.0, 5.0, 5.0), EMPTY, {"azimuth": EMPTY})
         write_record(root / "Annotations" / f"{cls}_imagenet" / f"{rid}.mat", f"{rid}.JPEG", IMAGE, [obj, extra])
@@ -448,6 +455,40 @@ def test_meshes_cad_decimated_cuboids_from_the_full_models(prepared):
     assert bus.num_vertices == BUS_MESHES[0].num_vertices
     assert torch.allclose(bus.vertices, BUS_MESHES[0].vertices, atol=1e-6)
     assert read_manifest(out).categories["car"].meshes == {"cad": 2, "multi_cuboid": 2, "single_cuboid": 1}
+
+
+def test_keypoints_are_kept_mapped_into_the_crop(prepared):
+    """The CAD models' 3D keypoints go to keypoints.json; each record's anchors, mapped like
+    its crop, are where the record's camera projects the 3D keypoints of its subtype."""
+    from nemopose.data.keypoints import read_category_keypoints
+
+    out = prepared["out"]
+    stored = read_category_keypoints(out, "car", 2)
+    assert stored.names == ("nose", "tail", "top", "left", "right")
+    for got, want in ((stored.points[1], CAR_KEYPOINTS[0]), (stored.points[2], CAR_KEYPOINTS[1])):
+        assert got.keys() == want.keys() and all(np.allclose(got[n], want[n]) for n in want)
+    bus = read_category_keypoints(out, "bus", 1).points[1]
+    assert all(np.allclose(bus[n], q) for n, q in mesh_keypoints(BUS_MESHES[0]).items())
+    H, W = CROP
+    seen = hidden = 0
+    for split in ("train", "test", "test_L1"):
+        for r in read_records(records_path(out, "car", split)):
+            if r.extra.get("pose_source") == "coarse":
+                continue  # the coarse fallback's camera is not the one the anchors were drawn with
+            assert r.keypoints, r.id
+            for kp in r.keypoints:
+                point = torch.tensor([stored.points[r.cad_index][kp.name]], dtype=torch.float64)
+                x, y = record_camera(r).to_pixels(point)[0, 0, :2].tolist()
+                assert (kp.x, kp.y) == pytest.approx((x, y), abs=1e-3), (split, r.id, kp.name)
+                assert not kp.visible or (0 <= kp.x < W and 0 <= kp.y < H)
+                seen += kp.visible
+                hidden += not kp.visible
+            # self-occluded anchors without a location are left out; those with one stay, not visible
+            names = {kp.name for kp in r.keypoints}
+            assert "right" in names and (r.cad_index == 1 or "top" not in names)
+    assert seen >= 10 and hidden >= 3
+    dataset = PreparedDataset(out, "car", "test", mesh_type=None, keypoints=True)
+    assert dataset[0]["keypoints_visible"].any()
 
 
 # -- reruns, strict mode, parallel -----------------------------------------------------------

@@ -95,6 +95,53 @@ def test_malformed_field_is_kept_per_object_with_its_name(tmp_path):
     assert info.value.reason == "bad_annotation" and info.value.field == "objects(2).bbox"
 
 
+def test_anchors_are_read_with_location_and_status(tmp_path):
+    from nemopose.data.prepare.pascal3d import anchor_keypoints
+
+    anchors = {
+        "left_front_wheel": {"location": (30.5, 41.0), "status": 1},
+        "right_back_wheel": {"location": EMPTY, "status": 2},  # self-occluded: no location
+        "left_back_trunk": {"location": (90.0, 20.0), "status": 3},  # occluded by another object
+        "roof": EMPTY,  # not annotated at all
+    }
+    _, ann = one_object(tmp_path, anchors=anchors)
+    (o,) = ann.objects
+    assert o.error is None
+    assert o.anchors == (
+        ("left_front_wheel", (30.5, 41.0), 1),
+        ("right_back_wheel", None, 2),
+        ("left_back_trunk", (90.0, 20.0), 3),
+        ("roof", None, None),
+    )
+    assert anchor_keypoints(o) == (("left_front_wheel", 30.5, 41.0, True), ("left_back_trunk", 90.0, 20.0, False))
+    _, ann = one_object(tmp_path)
+    assert ann.objects[0].anchors is None and anchor_keypoints(ann.objects[0]) is None
+    _, ann = one_object(tmp_path, anchors={"nose": {"location": (1.0, 2.0, 3.0), "status": 1}})
+    assert ann.objects[0].error.field == "objects(1).anchors.nose.location"
+    assert "expected 2 numbers" in str(ann.objects[0].error)
+
+
+def test_cad_mat_keypoints_read_per_model_and_errors_name_the_field(tmp_path):
+    from nemopose.mesh import MeshFormatError, read_pascal_cad_keypoints
+
+    mesh = asymmetric_mesh(subdivisions=1)
+    path = tmp_path / "car.mat"
+    kp = [{"nose": (1.0, 2.0, 3.0), "tail": (-1.0, 0.0, 0.5)}, {"tail": (-2.0, 0.0, 0.5)}]
+    write_cad(None, path, "car", [mesh, mesh], keypoints=kp)
+    names, per_model = read_pascal_cad_keypoints(path)
+    assert names == ("nose", "tail") and per_model == kp  # the second model lacks the nose
+    # a keypoint field that is not [x, y, z]
+    write_cad(None, path, "car", [mesh], keypoints=[{"nose": (1.0, 2.0)}])
+    with pytest.raises(MeshFormatError, match=r"car\(1\)\.nose to be \[x, y, z\]") as info:
+        read_pascal_cad_keypoints(path)
+    assert str(path) in str(info.value)
+    # without pnames, every field but vertices and faces is a keypoint
+    array = np.zeros((1, 1), dtype=[("vertices", object), ("faces", object), ("wing", object)])
+    array[0, 0] = (mesh.vertices.double().numpy(), mesh.faces.numpy() + 1.0, np.array([[0.0, 1.0, 2.0]]))
+    scipy.io.savemat(path, {"plane": array})
+    assert read_pascal_cad_keypoints(path) == (("wing",), [{"wing": (0.0, 1.0, 2.0)}])
+
+
 def test_unreadable_annotation_files_name_the_file(tmp_path):
     junk = tmp_path / "junk.mat"
     junk.write_bytes(b"not a matlab file at all" * 10)

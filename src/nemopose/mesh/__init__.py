@@ -12,7 +12,16 @@ from .cuboid import (
     single_cuboid,
 )
 from .decimate import compact, decimate
-from .io import MeshFormatError, read_mesh, read_obj, read_off, read_pascal_cad_mat, write_obj, write_off
+from .io import (
+    MeshFormatError,
+    read_mesh,
+    read_obj,
+    read_off,
+    read_pascal_cad_keypoints,
+    read_pascal_cad_mat,
+    write_obj,
+    write_off,
+)
 from .types import Mesh
 
 __all__ = [
@@ -24,6 +33,7 @@ __all__ = [
     "write_obj",
     "read_mesh",
     "read_pascal_cad_mat",
+    "read_pascal_cad_keypoints",
     "fit_box",
     "cuboid_mesh",
     "single_cuboid",

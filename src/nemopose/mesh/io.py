@@ -1,4 +1,4 @@
-"""Mesh files: ``.off`` and ``.obj`` (read and write) and PASCAL3D+ ``CAD/<cls>.mat`` (read).
+"""Mesh files: ``.off`` and ``.obj`` (read and write) and PASCAL3D+ ``CAD/<cls>.mat`` (read, models and 3D keypoints).
 
 Readers are tolerant of the small variations found in the wild (comments, blank lines,
 several spaces, polygons with more than three corners, trailing per-face colours) and
@@ -33,6 +33,7 @@ __all__ = [
     "write_obj",
     "read_mesh",
     "read_pascal_cad_mat",
+    "read_pascal_cad_keypoints",
     "load_mat",
     "UnreadableMatError",
 ]
@@ -317,22 +318,8 @@ def read_mesh(path, *, dtype: torch.dtype | None = None) -> Mesh:
 # --------------------------------------------------------------------------- PASCAL3D+ .mat
 
 
-def read_pascal_cad_mat(path, *, dtype: torch.dtype | None = None) -> list[Mesh]:
-    """Read the CAD subtypes of a PASCAL3D+ ``CAD/<cls>.mat``.
-
-    The file holds one MATLAB struct array (usually in the variable named like the class,
-    e.g. ``car``), one element per subtype, with fields ``vertices`` (N, 3), ``faces``
-    (M, 3) with **1-based** indices, and 3D keypoint fields (ignored here). The variable
-    is found by content: the single non-``__`` struct variable with ``vertices`` and
-    ``faces`` fields (when several exist, the one named like the file wins).
-
-    Returns:
-        One Mesh per subtype in MATLAB order, so ``meshes[cad_index - 1]`` is subtype
-        ``cad_index``; faces converted to 0-based.
-    Raises:
-        MeshFormatError: naming the file and the variable / field that is wrong.
-    """
-    path = Path(path)
+def _cad_struct(path: Path):
+    """``(variable name, struct array)`` of a ``CAD/<cls>.mat`` (see :func:`read_pascal_cad_mat`)."""
     try:
         contents = load_mat(path)
     except UnreadableMatError as err:
@@ -359,7 +346,27 @@ def read_pascal_cad_mat(path, *, dtype: torch.dtype | None = None) -> list[Mesh]
         raise MeshFormatError(
             path, f"expected one struct variable with 'vertices' and 'faces'; found {sorted(candidates)}"
         )
+    return name, struct
 
+
+def read_pascal_cad_mat(path, *, dtype: torch.dtype | None = None) -> list[Mesh]:
+    """Read the CAD subtypes of a PASCAL3D+ ``CAD/<cls>.mat``.
+
+    The file holds one MATLAB struct array (usually in the variable named like the class,
+    e.g. ``car``), one element per subtype, with fields ``vertices`` (N, 3), ``faces``
+    (M, 3) with **1-based** indices, and 3D keypoint fields (read by
+    :func:`read_pascal_cad_keypoints`). The variable
+    is found by content: the single non-``__`` struct variable with ``vertices`` and
+    ``faces`` fields (when several exist, the one named like the file wins).
+
+    Returns:
+        One Mesh per subtype in MATLAB order, so ``meshes[cad_index - 1]`` is subtype
+        ``cad_index``; faces converted to 0-based.
+    Raises:
+        MeshFormatError: naming the file and the variable / field that is wrong.
+    """
+    path = Path(path)
+    name, struct = _cad_struct(path)
     meshes = []
     # MATLAB linear order is column-major; for the usual (1, K) array it is just left to right.
     for k, element in enumerate(struct.reshape(-1, order="F")):
@@ -384,3 +391,59 @@ def read_pascal_cad_mat(path, *, dtype: torch.dtype | None = None) -> list[Mesh]
             )
         meshes.append(_to_mesh(vertices.astype(np.float64), faces_int - 1, dtype))
     return meshes
+
+
+def read_pascal_cad_keypoints(path) -> tuple[tuple[str, ...], list[dict[str, tuple[float, float, float]]]]:
+    """The 3D keypoints of the CAD subtypes of a PASCAL3D+ ``CAD/<cls>.mat``.
+
+    Each element of the struct array names its keypoints in ``pnames`` (a cell array of
+    strings) and holds each as a field of that name: ``[x, y, z]`` in the model's frame,
+    or an empty array where the model lacks it. Without ``pnames`` every field but
+    ``vertices`` and ``faces`` is taken for a keypoint.
+
+    Returns:
+        ``(names, per subtype name -> (x, y, z))``, subtype 1 first (``[]`` per subtype
+        when the file names no keypoints).
+    Raises:
+        MeshFormatError: naming the file and the element / field that is wrong.
+    """
+    path = Path(path)
+    name, struct = _cad_struct(path)
+    fields = [f for f in struct.dtype.names if f not in ("vertices", "faces", "pnames")]
+    names: list[str] = []
+    elements = list(struct.reshape(-1, order="F"))
+    for element in elements:  # the union of the elements' pnames, in order
+        for n in _cell_strings(element["pnames"]) if "pnames" in struct.dtype.names else fields:
+            if n not in names:
+                names.append(n)
+    per_subtype = []
+    for k, element in enumerate(elements):
+        points = {}
+        for n in names:
+            where = f"{name}({k + 1}).{n}"
+            if n not in struct.dtype.names:
+                raise MeshFormatError(path, f"{name}({k + 1}).pnames names {n!r}, which is not a field of the struct")
+            value = np.asarray(element[n])
+            while value.dtype == object and value.size == 1:
+                value = np.asarray(value.reshape(-1)[0])
+            if value.size == 0:
+                continue  # the model lacks this keypoint
+            if value.size != 3 or not np.issubdtype(value.dtype, np.number) or not np.isfinite(value).all():
+                raise MeshFormatError(
+                    path, f"expected {where} to be [x, y, z] (or empty); got {value.shape} {value.dtype}"
+                )
+            points[n] = tuple(float(v) for v in value.reshape(3))
+        per_subtype.append(points)
+    return tuple(names), per_subtype
+
+
+def _cell_strings(value) -> list[str]:
+    """The strings of a MATLAB cell array of strings as loadmat gives it."""
+    out = []
+    for item in np.asarray(value, dtype=object).reshape(-1):
+        item = np.asarray(item)
+        while item.dtype == object and item.size == 1:
+            item = np.asarray(item.reshape(-1)[0])
+        if item.size and item.dtype.kind == "U":
+            out.append(str(item.reshape(-1)[0]).strip())
+    return [s for s in out if s]

@@ -10,6 +10,8 @@ object ``i`` is a small 2-D array::
     objs['bbox'][0, i][0]                   [x1, y1, x2, y2] (pixels of the original image)
     objs['cad_index'][0, i][0, 0]           1-based CAD subtype
     objs['viewpoint'][0, i][0, 0][name][0, 0]  azimuth, elevation, theta (degrees), distance, ...
+    objs['anchors'][0, i][0, 0][kp][0, 0]   keypoint ``kp``: ``location`` (x, y) or empty,
+                                            ``status`` (1 = visible)
 
 Any leaf may be an empty array, a field may be missing altogether, and a struct may be
 empty. This module reads all of that into plain Python values, with ``None`` for
@@ -78,6 +80,9 @@ class ObjectAnnotation:
         viewpoint: every name of :data:`VIEWPOINT_FIELDS` -> float or None; empty when
             the object has no viewpoint struct at all (see ``has_viewpoint``).
         has_viewpoint: False when ``objects(i).viewpoint`` is missing or empty.
+        anchors: the 2D keypoints, ``(name, (x, y) or None, status or None)`` in the
+            struct's field order (original-image pixels, as annotated); None when the
+            object has no ``anchors`` struct.
         error: the first malformed field of this object (the other values are then
             unreliable), or None.
     """
@@ -91,6 +96,7 @@ class ObjectAnnotation:
     difficult: bool | None = None
     viewpoint: dict = field(default_factory=dict)
     has_viewpoint: bool = False
+    anchors: tuple | None = None
     error: AnnotationError | None = None
 
     def field_name(self, name: str) -> str:
@@ -225,6 +231,7 @@ def _read_object(element, index: int, path) -> ObjectAnnotation:
         for flag in ("truncated", "occluded", "difficult"):
             number = _scalar(_get(element, flag), path, fname(flag))
             values[flag] = None if number is None else bool(number)
+        values["anchors"] = _anchors(_struct(_get(element, "anchors")), path, fname("anchors"))
         vp = _struct(_get(element, "viewpoint"))
         if vp is not None:
             values["has_viewpoint"] = True
@@ -235,6 +242,23 @@ def _read_object(element, index: int, path) -> ObjectAnnotation:
         # Keep the class name when it was readable, so the object can still be attributed.
         return ObjectAnnotation(index=index, class_name=values.get("class_name"), error=err)
     return ObjectAnnotation(**values)
+
+
+def _anchors(struct, path, where: str) -> tuple | None:
+    """An object's ``anchors`` struct -> ``((name, (x, y) or None, status or None), ...)``;
+    None without one. Each field is a keypoint holding ``location`` and ``status``."""
+    if struct is None:
+        return None
+    out = []
+    for name in struct.dtype.names:
+        anchor = _struct(struct[name])
+        if anchor is None:  # an empty field: not annotated
+            out.append((name, None, None))
+            continue
+        location = _vector(_get(anchor, "location"), path, f"{where}.{name}.location", 2)
+        status = _scalar(_get(anchor, "status"), path, f"{where}.{name}.status")
+        out.append((name, location, None if status is None else int(status)))
+    return tuple(out)
 
 
 def parse_record(contents: dict, path) -> ImageAnnotation:

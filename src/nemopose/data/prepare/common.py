@@ -209,6 +209,9 @@ class CropPlan:
         occlusion_file: the OccludedPASCAL3D+ ``.npz`` with the occluder and object masks.
         expected_size: ``(H, W)`` the annotation gives for the image, or None.
         crop_size: ``(H, W)`` of the crop, set by the driver before cropping.
+        keypoints: the object's 2D keypoints ``((name, x, y, visible), ...)`` in
+            original-image pixels (mapped into the crop with the image; ``visible`` then
+            also needs the crop to hold the point), or None when it has none.
     """
 
     category: str
@@ -225,6 +228,7 @@ class CropPlan:
     occlusion_file: str | None = None
     expected_size: tuple[int, int] | None = None
     crop_size: tuple[int, int] | None = None
+    keypoints: tuple | None = None
 
     @property
     def key(self) -> tuple[str, str, str]:
@@ -257,12 +261,16 @@ class CategoryPlan:
             derived from ``train``/``test`` and need not be listed).
         crop_size: ``(H, W)``, or None to derive it from the annotations
             (:func:`auto_crop_size`).
+        keypoints: the CAD models' 3D keypoints
+            (:class:`~nemopose.data.keypoints.CategoryKeypoints`), written as
+            ``<category>/keypoints.json``, or None.
     """
 
     name: str
     cad_models: tuple
     splits: tuple[str, ...]
     crop_size: tuple[int, int] | None = None
+    keypoints: object | None = None
 
 
 @dataclass(frozen=True)
@@ -722,6 +730,20 @@ def _check_image_size(plan: CropPlan, source: str, size, notes: list) -> None:
     notes.append("imgsize_mismatch")
 
 
+def _crop_keypoints(plan: CropPlan, window) -> tuple | None:
+    """A plan's keypoints in crop pixels (visible only where the crop holds them)."""
+    from ..format import Keypoint
+
+    if plan.keypoints is None:
+        return None
+    H, W = plan.crop_size
+    out = []
+    for name, x, y, visible in plan.keypoints:
+        cx, cy = (float(v) for v in window.to_crop(np.array([[x, y]], dtype=np.float64))[0])
+        out.append(Keypoint(name, cx, cy, bool(visible) and 0 <= cx < W and 0 <= cy < H))
+    return tuple(out)
+
+
 def _crop_record(plan: CropPlan, window, extra: dict, object_rel, occluder_rel, occlusion) -> Record:
     """The record of a plan's crop, in crop pixels."""
     return Record(
@@ -742,6 +764,7 @@ def _crop_record(plan: CropPlan, window, extra: dict, object_rel, occluder_rel, 
         occluder_mask=occluder_rel,
         occlusion=occlusion,
         level=plan.level,
+        keypoints=_crop_keypoints(plan, window),
         extra=extra,
     )
 
@@ -1037,6 +1060,11 @@ def run_preparation(
         spec.name: write_meshes(out, spec.name, spec.cad_models, options.cad_vertices, options.cuboid_vertices)
         for spec in categories
     }
+    for spec in categories:
+        if spec.keypoints is not None:
+            from ..keypoints import write_category_keypoints
+
+            write_category_keypoints(out, spec.name, spec.keypoints)
     with _Runner(workers) as runner:
         plans, ignored = _plan_all(runner, tasks, options, problems, list(ignored))
         crop_sizes, records, fallbacks = _crop_all(runner, plans, categories, out, options, problems)

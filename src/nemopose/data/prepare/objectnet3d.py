@@ -3,7 +3,7 @@
 Layout of the release::
 
     Images/<id>.JPEG   Annotations/<id>.mat   (one file per image, objects of all classes)
-    Image_sets/{train,val,test}.txt, classes.txt   CAD/off/<cls>/NN.off
+    Image_sets/{train,val,test}.txt, classes.txt   CAD/off/<cls>/NN.off   [CAD/mat/<cls>.mat]
 
 ``Image_sets/train.txt`` -> ``train``, ``Image_sets/val.txt`` (or ``--test-list``) ->
 ``test``. Every listed image is used, occluded and truncated objects included; per image
@@ -19,7 +19,9 @@ PASCAL3D+, that only the coarse viewpoint is valid: the coarse angles, theta 0, 
 5 and the box centre are used (``coarse_viewpoint``), and as in PASCAL3D+ such an object
 is scaled to 224 pixels on its box's shorter side (the crop's focal is the annotated one).
 Otherwise the crop follows the PASCAL3D+ rule (scale ``distance / 5``, centred on the
-principal point). ObjectNet3D has
+principal point). Keypoints, where the release has them: an object's ``anchors`` go into
+its record as PASCAL3D+'s do, and the 3D keypoints of ``CAD/mat/<cls>.mat`` (the PASCAL3D+
+``.mat`` layout) into ``<cls>/keypoints.json``. ObjectNet3D has
 no published crop sizes: they are derived per class from the annotations
 (:func:`~nemopose.data.prepare.common.auto_crop_size`) unless ``crop_size`` is given.
 """
@@ -50,6 +52,7 @@ from .common import (
     unknown_name_hint,
     valid_id,
 )
+from .pascal3d import anchor_keypoints, load_cad_keypoints
 
 __all__ = [
     "OBJECTNET3D_CLASSES",
@@ -235,6 +238,7 @@ class ObjectNetTask:
                     extra=extra,
                     fallbacks=fallbacks,
                     expected_size=ann.image_size,
+                    keypoints=anchor_keypoints(obj),
                 )
             )
         return batch
@@ -297,7 +301,16 @@ def prepare_objectnet3d(
                     ObjectNetTask(str(root), split, rid, n, tuple((c, len(models[c])) for c in names), objects)
                 )
     crop_size = tuple(options.crop_size) if options.crop_size else None
-    specs = [CategoryPlan(name, tuple(models[name]), ("train", "test"), crop_size) for name in names]
+    specs = [
+        CategoryPlan(
+            name,
+            tuple(models[name]),
+            ("train", "test"),
+            crop_size,
+            load_cad_keypoints(root / "CAD" / "mat" / f"{name}.mat", len(models[name])),
+        )
+        for name in names
+    ]
     settings = {"categories": list(names), "objects": objects, "test_list": test_list, **options.manifest_settings()}
     created = {"source": {"dataset": "ObjectNet3D", "root": str(root.resolve())}, "settings": settings}
     return run_preparation(kind="objectnet3d", out=out, categories=specs, tasks=tasks, created=created, options=options)

@@ -11,7 +11,11 @@ The preparation the published NeMo numbers use (the paper's release):
 * with OccludedPASCAL3D+: ``test_L1..test_L3`` from ``FGL1_BGL1..FGL3_BGL3``, the same
   crop applied to the occluded image and to the occluder / object masks, the pose of
   the original annotation of the same id;
-* the unseen-pose splits ``train_seen``, ``test_seen``, ``test_unseen`` from the azimuth bins.
+* the unseen-pose splits ``train_seen``, ``test_seen``, ``test_unseen`` from the azimuth bins;
+* keypoints: each record keeps its object's ``anchors`` (the annotated 2D keypoints with a
+  location, mapped into the crop like the image; visible where ``status`` is 1 and the crop
+  holds the point), and ``CAD/<cls>.mat``'s 3D keypoints of every subtype go to
+  ``<cls>/keypoints.json`` (:func:`load_pascal_cad_keypoints`).
 
 Objects with ``distance == 0`` have only a coarse viewpoint. As in the published
 preparation they are kept (``coarse_fallback``, the default): the coarse azimuth /
@@ -56,6 +60,9 @@ __all__ = [
     "PASCAL3D_VIEWPORT",
     "pascal_pose",
     "load_pascal_cad",
+    "load_pascal_cad_keypoints",
+    "load_cad_keypoints",
+    "anchor_keypoints",
     "PascalTask",
     "prepare_pascal3d",
 ]
@@ -211,6 +218,51 @@ def load_pascal_cad(root, category: str) -> list:
     raise PrepareError(folder, f"no CAD models for {category!r}: expected {folder}/01.off, ... or {mat}")
 
 
+def load_pascal_cad_keypoints(root, category: str, num_models: int):
+    """The 3D keypoints of the class's CAD subtypes from ``CAD/<cls>.mat``
+    (:func:`load_cad_keypoints`)."""
+    return load_cad_keypoints(Path(root) / "CAD" / f"{category}.mat", num_models)
+
+
+def load_cad_keypoints(mat: Path, num_models: int):
+    """The 3D keypoints of the CAD models in a ``.mat`` file of the PASCAL3D+ layout
+    (:func:`nemopose.mesh.read_pascal_cad_keypoints`), as a
+    :class:`~nemopose.data.keypoints.CategoryKeypoints`; None when there is no such file,
+    it names no keypoints, or it holds another number of models than the ``num_models``
+    prepared (from the ``.off`` files; a warning says so)."""
+    import logging
+
+    from ...mesh import MeshFormatError, read_pascal_cad_keypoints
+    from ..keypoints import CategoryKeypoints
+
+    if not mat.is_file():
+        return None
+    try:
+        names, per_subtype = read_pascal_cad_keypoints(mat)
+    except MeshFormatError as err:
+        raise PrepareError(mat, f"cannot read the CAD keypoints: {err}") from None
+    if not names:
+        return None
+    if len(per_subtype) != num_models:
+        logging.getLogger(__name__).warning(
+            "%s holds %d CAD models but %d were prepared: its 3D keypoints are left out",
+            mat,
+            len(per_subtype),
+            num_models,
+        )
+        return None
+    return CategoryKeypoints(names=names, points={k + 1: pts for k, pts in enumerate(per_subtype)})
+
+
+def anchor_keypoints(obj) -> tuple | None:
+    """An object's annotated 2D keypoints for :class:`~.common.CropPlan`: ``(name, x, y,
+    visible)`` in original pixels for each anchor with a location (``visible``: status 1);
+    None when the object has no anchors."""
+    if obj.anchors is None:
+        return None
+    return tuple((name, loc[0], loc[1], status == 1) for name, loc, status in obj.anchors if loc is not None)
+
+
 @dataclass(frozen=True)
 class PascalTask:
     """Plan one listed PASCAL3D+ image (object 0), for ``test``/``train`` or an occluded copy.
@@ -303,6 +355,7 @@ class PascalTask:
             fallbacks=fallbacks,
             occlusion_file=self.occlusion_file,
             expected_size=ann.image_size,
+            keypoints=anchor_keypoints(obj),
         )
 
 
@@ -376,7 +429,8 @@ def prepare_pascal3d(
                 )
                 tasks.extend(level_tasks)
         size = options.crop_size if options.crop_size is not None else PASCAL3D_CROP_SIZES.get(category)
-        specs.append(CategoryPlan(category, tuple(models), tuple(splits), tuple(size) if size else None))
+        keypoints = load_pascal_cad_keypoints(root, category, len(models))
+        specs.append(CategoryPlan(category, tuple(models), tuple(splits), tuple(size) if size else None, keypoints))
 
     settings = {"categories": list(names), "coarse_fallback": coarse_fallback, **options.manifest_settings()}
     source = {
