@@ -887,7 +887,7 @@ def visualize_command(
 
 @main.group("baseline")
 def baseline_group():
-    """Pose-as-classification baselines (Res50-Specific / Res50-General of the paper)."""
+    """The paper's baselines: pose classifiers (Res50-Specific / Res50-General) and StarMap."""
 
 
 @baseline_group.command("train")
@@ -895,9 +895,10 @@ def baseline_group():
 @click.option(
     "--mode",
     required=True,
-    type=click.Choice(["specific", "general"]),
-    help="specific: one network per category (OUT/<category>/); general: one network for all categories "
-    "(OUT/general/).",
+    type=click.Choice(["specific", "general", "starmap"]),
+    help="specific: one classifier per category (OUT/<category>/); general: one classifier for all categories "
+    "(OUT/general/); starmap: one StarMap keypoint network for all categories (OUT/starmap/; needs the data's "
+    "keypoints).",
 )
 @_categories_option(
     "Categories to train (repeat or comma-separate; default: every category of the dataset).", "--category"
@@ -911,7 +912,7 @@ def baseline_group():
     help="Continue every run exactly from its latest checkpoint in --out (finished runs are skipped).",
 )
 def baseline_train_command(data, mode, categories, out_dir, resume, **options):
-    """Train pose classifiers (specific: one per category; general: one for all)."""
+    """Train pose classifiers (specific: one per category; general: one for all) or StarMap."""
     from .baseline.train import train_baselines
 
     _log_info_to_stderr()
@@ -938,7 +939,8 @@ def baseline_train_command(data, mode, categories, out_dir, resume, **options):
     type=click.Choice(["none", "soft"]),
     default="none",
     show_default=True,
-    help="none: the arg-max bin's centre; soft: soft-argmax over that bin and its neighbours (stays in the bin).",
+    help="none: the arg-max bin's centre; soft: soft-argmax over that bin and its neighbours (stays in the bin); "
+    "classifiers only.",
 )
 @_batch_size_option(32, "Images per forward pass.")
 @_num_workers_option()
@@ -947,13 +949,13 @@ def baseline_train_command(data, mode, categories, out_dir, resume, **options):
     "--name",
     "model_name",
     default=None,
-    help="Model name in the tables (default: e.g. Res50-Specific, Res18-General (soft)).",
+    help="Model name in the tables (default: e.g. Res50-Specific, Res18-General (soft), StarMap).",
 )
 @_progress_option()
 def baseline_evaluate_command(
     checkpoint, data_root, splits, out_dir, categories, refine, batch_size, num_workers, device, model_name, progress
 ):
-    """Predict poses with trained classifiers; write predictions, metrics.json and table.md."""
+    """Predict poses with trained classifiers or StarMap; write predictions, metrics.json and table.md."""
     from .baseline.evaluate import evaluate_baseline
 
     names = _split_names(splits)

@@ -6,10 +6,13 @@ A checkpoint (``<run_dir>/checkpoints/step_00001234.pt``, written atomically by
 ======================  ===========================================================
 ``format``, ``version`` ``'nemopose-baseline-checkpoint'``, 1
 ``config``              the run's :class:`BaselineConfig` as a JSON-like dict
-``mode``                ``'specific'`` or ``'general'``; ``categories``: list of str
+``mode``                ``'specific'``, ``'general'`` or ``'starmap'``; ``categories``: list of str
 ``layout``              :class:`InputLayout` as JSON (crop sizes, scale, canvas)
 ``bins``                :class:`PoseBins` as JSON
-``model``               :class:`PoseClassifier` state dict
+``model``               :class:`PoseClassifier` (or, mode ``starmap``,
+                        :class:`~nemopose.baseline.starmap.StarMapNet`) state dict
+``keypoint_scales``     mode ``starmap`` only: category -> the scale of its canonical
+                        coordinates
 ``optimizer``           Adam state dict
 ``step``                optimiser steps done; ``epoch``: epoch of the next step;
                         ``steps_per_epoch``, ``num_samples``: the data order it assumes
@@ -18,7 +21,7 @@ A checkpoint (``<run_dir>/checkpoints/step_00001234.pt``, written atomically by
 
 A ``nemopose baseline train --out DIR`` folder holds one run folder per network:
 ``DIR/<category>/`` for each specific network, ``DIR/general/`` for the general one
-(:func:`find_runs`).
+(:func:`find_runs`), and ``DIR/starmap/`` for a StarMap network.
 """
 
 from __future__ import annotations
@@ -84,8 +87,9 @@ class TrainedBaseline:
         config: the run's :class:`~nemopose.baseline.config.BaselineConfig`.
         bins: its :class:`~nemopose.baseline.binning.PoseBins`.
         layout: its :class:`~nemopose.baseline.model.InputLayout`.
-        mode: ``'specific'`` or ``'general'``; ``categories``: the categories it knows.
+        mode: ``'specific'``, ``'general'`` or ``'starmap'``; ``categories``: the categories it knows.
         step: optimiser steps trained; ``path``: the checkpoint file.
+        keypoint_scales: StarMap's category -> canonical-coordinate scale (None otherwise).
     """
 
     model: object
@@ -96,6 +100,7 @@ class TrainedBaseline:
     categories: list
     step: int = 0
     path: str = ""
+    keypoint_scales: dict | None = None
 
 
 def load_baseline(path_or_run_dir, device="cpu") -> TrainedBaseline:
@@ -112,7 +117,16 @@ def load_baseline(path_or_run_dir, device="cpu") -> TrainedBaseline:
         layout = InputLayout.from_json(state["layout"], f"{path}, field layout")
     except ValueError as err:
         raise CheckpointError(str(err)) from None
-    model = PoseClassifier(config.backbone, "none", bins.counts, progress=False)
+    scales = None
+    if str(state["mode"]) == "starmap":
+        from .starmap import StarMapNet
+
+        scales = state.get("keypoint_scales")
+        if not isinstance(scales, dict) or set(scales) != {str(c) for c in state["categories"]}:
+            raise CheckpointError(f"{path}: field 'keypoint_scales' must give a scale for each of its categories")
+        model = StarMapNet(config.backbone, "none", config.head_channels, progress=False)
+    else:
+        model = PoseClassifier(config.backbone, "none", bins.counts, progress=False)
     try:
         model.load_state_dict(state["model"])
     except RuntimeError as err:
@@ -126,4 +140,5 @@ def load_baseline(path_or_run_dir, device="cpu") -> TrainedBaseline:
         categories=[str(c) for c in state["categories"]],
         step=int(state["step"]),
         path=path,
+        keypoint_scales={str(c): float(v) for c, v in scales.items()} if scales is not None else None,
     )

@@ -52,14 +52,19 @@ class BaselineConfig:
     ``nemopose baseline train`` makes its options from them
     (:func:`nemopose.settings.click_options`; ``data``, ``mode`` and ``categories`` are
     that command's own options), and :meth:`__post_init__` checks them. ``mode`` is
-    ``specific`` (one category per network: ``categories`` holds one) or ``general`` (one
-    network for all of ``categories``). The augmentation changes no geometry, so the pose
-    labels stay valid. The bins are :meth:`PoseBins.default`'s (24 / 12 / 24 = 15 degrees).
+    ``specific`` (one category per network: ``categories`` holds one), ``general`` (one
+    network for all of ``categories``) or ``starmap`` (one StarMap network for all of
+    ``categories``, :mod:`nemopose.baseline.starmap`; the bins are then unused and the
+    ``heatmap_sigma`` .. ``head_channels`` fields are its own). The augmentation changes no
+    geometry, so the pose labels stay valid. The bins are :meth:`PoseBins.default`'s
+    (24 / 12 / 24 = 15 degrees).
     """
 
     data: str = setting("", "Prepared dataset folder (holding manifest.json).")
-    mode: Literal["specific", "general"] = setting(
-        "specific", "specific: one network per category; general: one network for all categories."
+    mode: Literal["specific", "general", "starmap"] = setting(
+        "specific",
+        "specific: one classifier per category; general: one classifier for all categories; starmap: the StarMap "
+        "keypoint network (one for all categories, trained on the keypoint annotations).",
     )
     categories: tuple[str, ...] = setting((), "The network's categories (one for a specific run).", flag="category")
     split: str = setting("train", "Training split (e.g. train, train_seen).")
@@ -98,6 +103,18 @@ class BaselineConfig:
         at_least=0,
         at_most=1,
     )
+    heatmap_sigma: float = setting(1.0, "StarMap: sd of the heatmap's Gaussians, in output cells (stride 4).", above=0)
+    feature_weight: float = setting(
+        1.0, "StarMap: weight of the canonical-coordinate and depth loss against the heatmap loss.", at_least=0
+    )
+    peak_threshold: float = setting(
+        0.1,
+        "StarMap: heatmap value a peak must exceed to be used for the viewpoint (at least 3 peaks are used).",
+        at_least=0,
+    )
+    head_channels: tuple[int, ...] = setting(
+        (256, 128, 64), "StarMap: widths of the three upsampling stages (strides 16, 8, 4; comma-separated)."
+    )
     amp: bool = setting(False, "bfloat16 autocast on CUDA (ignored on CPU).")
     seed: int = setting(0, "Seed of the initialisation, data order and augmentation.")
     device: Literal[DEVICES] = setting("auto", "auto: CUDA when available.")
@@ -123,6 +140,10 @@ class BaselineConfig:
                 "lr_milestones": (
                     all(m >= 0 for m in self.lr_milestones) and list(self.lr_milestones) == sorted(self.lr_milestones),
                     "non-negative epochs in increasing order",
+                ),
+                "head_channels": (
+                    len(self.head_channels) == 3 and all(c >= 1 for c in self.head_channels),
+                    "three positive widths",
                 ),
             },
         )
@@ -151,6 +172,7 @@ class BaselineConfig:
         out = asdict(self)
         out["categories"] = list(self.categories)
         out["lr_milestones"] = list(self.lr_milestones)
+        out["head_channels"] = list(self.head_channels)
         return out
 
     def changed_fields(self, other: "BaselineConfig") -> list[str]:
@@ -174,7 +196,7 @@ def config_from_json(obj, path="<config>") -> BaselineConfig:
     unknown = sorted(set(obj) - known)
     if unknown:
         raise ConfigError(f"{path}: unknown key '{unknown[0]}' (known keys: {', '.join(sorted(known))})")
-    lists = ("categories", "lr_milestones")
+    lists = ("categories", "lr_milestones", "head_channels")
     values = {k: (tuple(v) if k in lists and isinstance(v, list) else v) for k, v in obj.items()}
     try:
         return BaselineConfig(**values)

@@ -46,8 +46,9 @@ from ..eval.store import EvalError, PredictionFolder, PredictionLoop, open_split
 
 __all__ = ["BaselineEvalSummary", "evaluate_baseline", "default_model_name", "PREDICTION_MODE"]
 
-#: The ``<mode>`` part of the prediction file names.
+#: The ``<mode>`` part of the prediction file names (StarMap's: ``starmap``).
 PREDICTION_MODE = "classify"
+STARMAP_MODE = "starmap"
 
 
 @dataclass
@@ -62,9 +63,11 @@ class BaselineEvalSummary:
 
 def default_model_name(backbone: str, mode: str, refine: str = "none") -> str:
     """``Res50-Specific``, ``Res18-General``, ... (the backbone's label, :mod:`nemopose.backbones`;
-    `` (soft)`` appended for soft decoding)."""
+    `` (soft)`` appended for soft decoding); ``StarMap`` for a StarMap network."""
     from ..backbones import backbone_label
 
+    if mode == "starmap":
+        return "StarMap"
     return f"{backbone_label(backbone)}-{mode.capitalize()}" + (" (soft)" if refine == "soft" else "")
 
 
@@ -171,7 +174,8 @@ def evaluate_baseline(
             predict = partial(
                 _predict_batch, trained=trained, category=folder.category, split=split, refine=refine, device=dev
             )
-            counts = loop.run(dataset, (PREDICTION_MODE,), predict)[PREDICTION_MODE]
+            mode = STARMAP_MODE if trained.mode == "starmap" else PREDICTION_MODE
+            counts = loop.run(dataset, (mode,), predict)[mode]
             summary.solved[f"{folder.category} {split}"], summary.skipped[f"{folder.category} {split}"] = counts
     summary.metrics_file, summary.table_file = write_reports(out_dir)
     return summary
@@ -196,6 +200,20 @@ def _settings(trained, refine: str, model_name: str | None, device) -> dict:
     from ..engine.checkpoint import weights_sha256
 
     cfg = trained.config
+    if trained.mode == "starmap":
+        return dict(
+            model=model_name or default_model_name(cfg.backbone, trained.mode),
+            method="starmap",
+            mode=trained.mode,
+            backbone=cfg.backbone,
+            keypoint_scales=trained.keypoint_scales,
+            peak_threshold=cfg.peak_threshold,
+            layout=trained.layout.to_json(),
+            checkpoint=str(trained.path),
+            checkpoint_step=trained.step,
+            weights_sha256=weights_sha256(trained.model),
+            device=device.type,
+        )
     return dict(
         model=model_name or default_model_name(cfg.backbone, trained.mode, refine),
         method="classification",
@@ -212,7 +230,53 @@ def _settings(trained, refine: str, model_name: str | None, device) -> dict:
 
 
 def _predict_batch(batch: dict, todo: dict, *, trained, category: str, split: str, refine: str, device):
-    """:data:`~nemopose.eval.store.Predict` for a classifier: one mode, so every image of
-    the batch lacks it (``todo`` lists them all)."""
+    """:data:`~nemopose.eval.store.Predict` for a classifier or StarMap: one mode, so every
+    image of the batch lacks it (``todo`` lists them all)."""
+    if trained.mode == "starmap":
+        yield STARMAP_MODE, _starmap_rows(batch, trained, category, split, device)
+        return
     angles, bins, conf = _predict(trained, batch["image"], category, refine, device)
     yield PREDICTION_MODE, _rows(batch, angles, bins, conf, trained, category, split, refine)
+
+
+@torch.no_grad()
+def _starmap_rows(batch: dict, trained, category: str, split: str, device) -> list[dict]:
+    """StarMap's prediction lines: the viewpoint of each image from its heatmap's peaks
+    (:func:`~nemopose.baseline.starmap.starmap_rotation`); ``peaks``: how many were used."""
+    from ..geometry import rotation_to_pose
+    from .starmap import starmap_rotation
+
+    output = trained.model(trained.layout.apply(batch["image"], category).to(device)).float().cpu()
+    cfg, layout, scale = trained.config, trained.layout, trained.keypoint_scales[category]
+    rotations, peaks = [], []
+    for b in range(output.shape[0]):
+        camera = {k: batch[k][b].tolist() for k in ("principal", "focal", "viewport", "distance")}
+        R, n = starmap_rotation(
+            output[b], camera, scale, cfg.peak_threshold, to_crop=lambda xy: layout.from_canvas(category, xy)
+        )
+        rotations.append(R)
+        peaks.append(n)
+    angles = rotation_to_pose(torch.stack(rotations))
+    gt = (batch["azimuth"].double(), batch["elevation"].double(), batch["theta"].double())
+    errors = pose_errors(angles, gt)
+    rows = []
+    for b in range(len(batch["id"])):
+        rows.append(
+            {
+                "id": batch["id"][b],
+                "category": category,
+                "split": split,
+                "level": int(batch["level"][b]),
+                "method": "starmap",
+                "azimuth": float(angles[0][b]),
+                "elevation": float(angles[1][b]),
+                "theta": float(angles[2][b]),
+                "peaks": peaks[b],
+                "gt_azimuth": float(gt[0][b]),
+                "gt_elevation": float(gt[1][b]),
+                "gt_theta": float(gt[2][b]),
+                "error": float(errors[b]),
+                "error_deg": math.degrees(float(errors[b])),
+            }
+        )
+    return rows

@@ -81,6 +81,18 @@ class InputLayout:
         h, w = round(self.scale * h), round(self.scale * w)
         return (self.canvas[0] - h) // 2, (self.canvas[1] - w) // 2, h, w
 
+    def to_canvas(self, category: str, xy: torch.Tensor) -> torch.Tensor:
+        """Crop pixels (..., 2) ``(x, y)`` of ``category`` -> the same points in the canvas."""
+        top, left, h, w = self.placement(category)
+        H, W = self.crop_sizes[category]
+        return xy * xy.new_tensor([w / W, h / H]) + xy.new_tensor([left, top])
+
+    def from_canvas(self, category: str, xy: torch.Tensor) -> torch.Tensor:
+        """Canvas pixels (..., 2) -> crop pixels of ``category`` (the inverse of :meth:`to_canvas`)."""
+        top, left, h, w = self.placement(category)
+        H, W = self.crop_sizes[category]
+        return (xy - xy.new_tensor([left, top])) * xy.new_tensor([W / w, H / h])
+
     def apply(self, images: torch.Tensor, category: str) -> torch.Tensor:
         """Crops (3, H, W) or (B, 3, H, W) of ``category`` -> network inputs of the canvas size."""
         single = images.dim() == 3

@@ -130,10 +130,13 @@ class BaselineSamples(torch.utils.data.Dataset):
         }
 
 
-def _open_datasets(config: BaselineConfig, progress: bool):
+def _open_datasets(config: BaselineConfig, progress: bool, keypoints: bool = False):
     from ..data import PreparedDataset
 
-    return [PreparedDataset(config.data, c, config.split, mesh_type=None, progress=progress) for c in config.categories]
+    return [
+        PreparedDataset(config.data, c, config.split, mesh_type=None, progress=progress, keypoints=keypoints)
+        for c in config.categories
+    ]
 
 
 class BaselineTrainer(StepTrainer):
@@ -173,11 +176,10 @@ class BaselineTrainer(StepTrainer):
         self.config = config
         self.bins = config.bins()
 
-        datasets = D.on_every_rank(lambda: _open_datasets(config, progress=self.is_main and config.progress))
+        keypoints = config.mode == "starmap"
+        datasets = D.on_every_rank(lambda: _open_datasets(config, self.is_main and config.progress, keypoints))
         self.layout = InputLayout.build({d.category: d.image_size for d in datasets}, config.input_scale)
-        self.samples = BaselineSamples(
-            datasets, self.layout, self.bins, config.seed, config.augment, config.occluder_patches
-        )
+        self.samples = self.make_samples(datasets)
         self.num_samples = len(self.samples)
         if self.num_samples == 0:
             raise ConfigError(f"split {config.split!r} of {', '.join(config.categories)} is empty")
@@ -212,9 +214,7 @@ class BaselineTrainer(StepTrainer):
         pretrained = "none" if state is not None else config.pretrained
 
         def build_model():
-            return PoseClassifier(
-                config.backbone, pretrained, self.bins.counts, progress=self.is_main and config.progress
-            )
+            return self.make_model(pretrained)
 
         # rank 0 fills the torch hub cache first
         model = D.main_first(build_model) if pretrained == "imagenet" else build_model()
@@ -238,6 +238,17 @@ class BaselineTrainer(StepTrainer):
             trim_metrics(self.run_dir / METRICS_FILE, self.step)
 
         D.on_main(write_config)
+
+    # ------------------------------------------------------------------ what a mode changes
+    def make_samples(self, datasets) -> torch.utils.data.Dataset:
+        """The training samples of the opened ``datasets`` (``self.layout`` is set)."""
+        cfg = self.config
+        return BaselineSamples(datasets, self.layout, self.bins, cfg.seed, cfg.augment, cfg.occluder_patches)
+
+    def make_model(self, pretrained: str) -> torch.nn.Module:
+        """The network, with ``pretrained`` trunk weights (``'none'`` when resuming)."""
+        cfg = self.config
+        return PoseClassifier(cfg.backbone, pretrained, self.bins.counts, progress=self.is_main and cfg.progress)
 
     # ------------------------------------------------------------------ checkpoints
     def checkpoint_state(self) -> dict:
@@ -340,7 +351,12 @@ class BaselineTrainer(StepTrainer):
 
 def train_baseline(config: BaselineConfig, run_dir, *, resume: bool = False) -> TrainResult:
     """Train one baseline network (see :class:`BaselineTrainer`)."""
-    trainer = BaselineTrainer(config, run_dir, resume=resume)
+    if config.mode == "starmap":
+        from .starmap_train import StarMapTrainer
+
+        trainer = StarMapTrainer(config, run_dir, resume=resume)
+    else:
+        trainer = BaselineTrainer(config, run_dir, resume=resume)
     try:
         return trainer.fit()
     finally:
@@ -348,8 +364,9 @@ def train_baseline(config: BaselineConfig, run_dir, *, resume: bool = False) -> 
 
 
 def run_name(mode: str, category: str | None = None) -> str:
-    """The run folder name inside a ``baseline train --out`` folder."""
-    return "general" if mode == "general" else str(category)
+    """The run folder name inside a ``baseline train --out`` folder: ``general``,
+    ``starmap``, or a specific network's category."""
+    return mode if mode in ("general", "starmap") else str(category)
 
 
 def train_baselines(
@@ -358,7 +375,8 @@ def train_baselines(
     """Train the baseline networks of ``mode`` into ``out_dir``.
 
     ``specific``: one network per category, each in ``out_dir/<category>/`` (one after
-    the other); ``general``: one network for all categories in ``out_dir/general/``.
+    the other); ``general``: one network for all categories in ``out_dir/general/``;
+    ``starmap``: one StarMap network for all categories in ``out_dir/starmap/``.
 
     Args:
         data: the prepared dataset folder.
@@ -371,8 +389,8 @@ def train_baselines(
     """
     from ..data import read_manifest
 
-    if mode not in ("specific", "general"):
-        raise ConfigError(f"mode must be specific or general; got {mode!r}")
+    if mode not in ("specific", "general", "starmap"):
+        raise ConfigError(f"mode must be specific, general or starmap; got {mode!r}")
     overrides = dict(overrides or {})
     for key in ("data", "mode", "categories"):
         overrides.pop(key, None)

@@ -8,7 +8,10 @@ so the appearance around a vertex tells which vertex it is; backgrounds are rand
 blotchy noise. It is small enough (64 x 64 crops by default) to train a ResNet18 on a
 CPU in seconds, and its images carry real annotations (the PASCAL3D+ camera), so
 :class:`~nemopose.data.PreparedDataset` projects and z-buffers the vertices exactly as
-for real data. It is not a benchmark: use ``nemopose synth`` for that.
+for real data. With ``keypoints=True`` the boxes' eight corners are the category's 3D
+keypoints (``keypoints.json``) and every record holds them in its crop, visible where
+the box's z-buffer does not hide them (as ``nemopose synth`` does). It is not a
+benchmark: use ``nemopose synth`` for that.
 """
 
 from __future__ import annotations
@@ -19,7 +22,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["write_toy_dataset", "toy_boxes"]
+__all__ = ["write_toy_dataset", "toy_boxes", "corner_names"]
+
+
+def corner_names() -> list[str]:
+    """The toy boxes' keypoints: their corners, ``left`` = CAD +X, ``front`` = -Y, ``top`` = +Z."""
+    return [f"{x}_{y}_{z}" for x in ("left", "right") for y in ("front", "back") for z in ("top", "bottom")]
+
+
+def _corners(lo, hi) -> dict:
+    """name -> (3,) corner of the box ``lo``..``hi`` (:func:`corner_names`)."""
+    out = {}
+    for name in corner_names():
+        x, y, z = name.split("_")
+        out[name] = np.array(
+            [hi[0] if x == "left" else lo[0], lo[1] if y == "front" else hi[1], hi[2] if z == "top" else lo[2]]
+        )
+    return out
 
 
 def toy_boxes(num_subtypes: int) -> list[tuple[tuple[float, float, float], tuple[float, float, float]]]:
@@ -55,6 +74,7 @@ def write_toy_dataset(
     category: str = "box",
     seed: int = 0,
     fill: float = 0.6,
+    keypoints: bool = False,
 ) -> Path:
     """Write a toy prepared dataset into ``root`` (split ``train``); returns ``root``.
 
@@ -64,6 +84,7 @@ def write_toy_dataset(
         num_subtypes: boxes of different proportions (:func:`toy_boxes`).
         target_vertices: about how many vertices each cuboid mesh gets.
         fill: the unit box spans about this share of the smaller crop side.
+        keypoints: add the boxes' corners as keypoints (module docstring).
     """
     from ..data.format import (
         CategoryInfo,
@@ -119,7 +140,16 @@ def write_toy_dataset(
             if len(xs)
             else (0.0, 0.0, float(w), float(h))
         )
+        corners = None
+        if keypoints:
+            from types import SimpleNamespace
+
+            from ..data.synthetic.keypoints import project_keypoints
+
+            box_object = SimpleNamespace(mesh=mesh, keypoints=_corners(*boxes[sub]))
+            corners = project_keypoints(box_object, camera, (h, w))
         record = Record(
+            keypoints=corners,
             id=rid,
             image=f"train/images/{rid}.png",
             azimuth=azimuth,
@@ -137,6 +167,11 @@ def write_toy_dataset(
         save_mask(root / category / record.object_mask, mask)
         records.append(record)
     write_records(root / category / "train" / "records.jsonl", records)
+    if keypoints:
+        from ..data.keypoints import CategoryKeypoints, write_category_keypoints
+
+        points = {s + 1: {n: tuple(float(v) for v in q) for n, q in _corners(*b).items()} for s, b in enumerate(boxes)}
+        write_category_keypoints(root, category, CategoryKeypoints(tuple(corner_names()), points))
     info = CategoryInfo(crop_size=(h, w), num_subtypes=num_subtypes, meshes=counts, splits={"train": len(records)})
     write_manifest(
         root, Manifest(categories={category: info}, created={"tool": "nemopose.engine.toydata", "seed": seed})

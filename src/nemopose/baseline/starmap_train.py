@@ -1,0 +1,148 @@
+"""Training StarMap (``nemopose baseline train --mode starmap``).
+
+The conventions are the classifiers' (:mod:`nemopose.baseline.train`: the same data
+order, augmentation seeds, schedule, checkpoints, resume, DDP); what differs is the
+input (the crops with their keypoint annotations, ``PreparedDataset(keypoints=True)``),
+the network (:class:`~nemopose.baseline.starmap.StarMapNet`) and the loss: per image,
+the squared error of the heatmap summed over its cells, plus ``feature_weight`` times the
+squared error of the canonical coordinates and depth summed over the cells next to the
+visible keypoints (:func:`~nemopose.baseline.starmap.starmap_targets`,
+:func:`~nemopose.baseline.starmap.starmap_loss`), averaged over the batch.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..engine import distributed as D
+from ..engine.augment import photometric_jitter
+from ..engine.batches import STREAM_AUGMENT, STREAM_OCCLUDE, occlude_sample, sample_seed
+from ..engine.schedule import learning_rate
+from ..engine.trainer import NonFiniteLossError
+from .model import InputLayout
+from .starmap import STRIDE, StarMapNet, keypoint_depths, keypoint_scale, starmap_loss, starmap_targets
+from .train import BaselineSamples, BaselineTrainer
+
+__all__ = ["StarMapSamples", "StarMapTrainer"]
+
+
+class StarMapSamples(BaselineSamples):
+    """Training view of :class:`~nemopose.data.PreparedDataset` opened with
+    ``keypoints=True``: ``samples[(epoch, index)]`` is a dict with
+
+    ============  ==================================================================
+    ``image``     (3, Hc, Wc) the crop placed by the layout (augmented when enabled)
+    ``heatmap``   (Hc / 4, Wc / 4) the StarMap heatmap of the visible keypoints
+    ``features``  (4, Hc / 4, Wc / 4) their canonical coordinates and depth (normalised
+                  by the category's keypoint scale) next to them, 0 elsewhere
+    ``mask``      (Hc / 4, Wc / 4) 1 where ``features`` is a target
+    ``index``     int, the index over the concatenation
+    ============  ==================================================================
+    """
+
+    def __init__(self, datasets, layout: InputLayout, scales: dict, sigma: float, seed=0, augment="none", patches=0.0):
+        super().__init__(datasets, layout, None, seed, augment, patches)
+        self.scales, self.sigma = dict(scales), float(sigma)
+
+    def __getitem__(self, key) -> dict:
+        epoch, index = key
+        k, local = self.locate(int(index))
+        dataset = self.datasets[k]
+        sample = dataset[local]
+        image = sample["image"]
+        occluded = occlude_sample(
+            image,
+            sample["box"],
+            dataset,
+            local,
+            self.occluder_patches,
+            sample_seed(self.seed, epoch, index, STREAM_OCCLUDE),
+        )
+        if occluded is not None:
+            image = occluded[0]
+        if self.augment == "photometric":
+            g = torch.Generator().manual_seed(sample_seed(self.seed, epoch, index, STREAM_AUGMENT))
+            image = photometric_jitter(image, g)
+        category, scale = dataset.category, self.scales[dataset.category]
+        points = sample["keypoints_3d"].double()
+        pose = [torch.tensor(float(sample[n]), dtype=torch.float64) for n in ("azimuth", "elevation", "theta")]
+        depth = keypoint_depths(points, *pose)
+        canvas = self.layout.canvas
+        heatmap, features, mask = starmap_targets(
+            self.layout.to_canvas(category, sample["keypoints_2d"].double()),
+            sample["keypoints_visible"] & sample["keypoints_has_3d"],
+            points / scale,
+            depth / scale,
+            (canvas[0] // STRIDE, canvas[1] // STRIDE),
+            self.sigma,
+        )
+        return {
+            "image": self.layout.apply(image, category),
+            "heatmap": heatmap,
+            "features": features,
+            "mask": mask,
+            "index": int(index),
+        }
+
+
+class StarMapTrainer(BaselineTrainer):
+    """:class:`~nemopose.baseline.train.BaselineTrainer` for StarMap (module docstring);
+    the checkpoint adds ``keypoint_scales`` (category -> the scale of its canonical
+    coordinates, :func:`~nemopose.baseline.starmap.keypoint_scale`)."""
+
+    def make_samples(self, datasets):
+        cfg = self.config
+        if min(self.layout.canvas) % 32:
+            raise ValueError(f"StarMap's input {self.layout.canvas} must be multiples of 32 (change --input-scale)")
+        self.keypoint_scales = {d.category: keypoint_scale(d.keypoints) for d in datasets}
+        return StarMapSamples(
+            datasets, self.layout, self.keypoint_scales, cfg.heatmap_sigma, cfg.seed, cfg.augment, cfg.occluder_patches
+        )
+
+    def make_model(self, pretrained: str):
+        cfg = self.config
+        return StarMapNet(cfg.backbone, pretrained, cfg.head_channels, progress=self.is_main and cfg.progress)
+
+    def checkpoint_state(self) -> dict:
+        return {**super().checkpoint_state(), "keypoint_scales": dict(self.keypoint_scales)}
+
+    def train_step(self, batch: dict, step: int) -> dict:
+        """Optimiser step ``step`` on this process's part of the batch; returns ``{'loss',
+        'loss_heatmap', 'loss_features', 'lr', 'images'}`` over the global batch."""
+        cfg, dev, world = self.config, self.device, self.ctx.world_size
+        lr = learning_rate(cfg, step, self.steps_per_epoch, cfg.epochs * self.steps_per_epoch)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        self.model.train()
+        images = batch["image"].to(dev, non_blocking=True)
+        targets = [batch[k].to(dev, non_blocking=True) for k in ("heatmap", "features", "mask")]
+        n_local = images.shape[0]
+        n_global = float(D.all_reduce_sum(torch.tensor([float(n_local)], dtype=torch.float64, device=dev)))
+        self.optimizer.zero_grad(set_to_none=True)
+        with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=self.use_amp):
+            output = self.model(images)
+        loss, hm_term, feat_term = starmap_loss(output.float(), *targets, cfg.feature_weight)
+        # the terms are batch means: sums over the global batch, for the reduction below
+        stats = torch.stack([t.detach().double() * n_local for t in (loss, hm_term, feat_term)])
+        stats = D.all_reduce_sum(torch.cat([stats, (~torch.isfinite(loss.detach())).double()[None]]))
+        if float(stats[-1]) > 0:
+            epoch = step // self.steps_per_epoch
+            last = f"; the last checkpoint is {self.last_checkpoint}" if self.last_checkpoint else ""
+            raise NonFiniteLossError(
+                f"non-finite loss at step {step + 1} (epoch {epoch}); stopping before the optimiser step{last}",
+                step=step + 1,
+                epoch=epoch,
+            )
+        (loss * (n_local * world / n_global)).backward()  # DDP averages: the gradient of the global mean
+        self.optimizer.step()
+        loss_mean, hm_mean, feat_mean = (float(v) / n_global for v in stats[:3])
+        return {
+            "loss": loss_mean,
+            "loss_heatmap": hm_mean,
+            "loss_features": feat_mean,
+            "lr": lr,
+            "images": int(n_global),
+        }
+
+    def fit(self):
+        return self.run_steps(f"starmap {','.join(self.config.categories)}", next)
