@@ -124,7 +124,7 @@ def test_the_check_catches_unknown_options_and_choices():
     command, rest = _resolve(["baseline", "train", "--mode", "generic", "--no-such", "1", "--out=x"])
     assert command is main.commands["baseline"].commands["train"]
     assert _problems(command, rest) == [
-        "--mode generic: not one of ['specific', 'general']",
+        "--mode generic: not one of ['specific', 'general', 'starmap']",
         "no option --no-such",
         "missing the required --data",
     ]
