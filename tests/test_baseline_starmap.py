@@ -146,6 +146,41 @@ def test_the_viewpoint_of_exact_outputs_is_the_true_one(pose):
     assert degrees(R2, R) < 0.05
 
 
+def test_training_targets_decode_to_the_pose_and_flipped_ones_to_the_mirrored_pose(tmp_path):
+    """StarMapSamples on toy boxes: the targets, read as exact outputs, give the annotated
+    rotation; a mirrored sample's (image flipped, canonical x negated) give the rotation of
+    the mirrored scene, ``diag(-1, 1, 1) R diag(-1, 1, 1)``, seen with the mirrored principal point."""
+    from nemopose.baseline.starmap import keypoint_scale
+    from nemopose.baseline.starmap_train import StarMapSamples
+    from nemopose.data import PreparedDataset
+    from nemopose.engine.toydata import write_toy_dataset
+
+    write_toy_dataset(tmp_path, num_images=6, crop_size=(64, 96), num_subtypes=2, keypoints=True, fill=0.7)
+    ds = PreparedDataset(tmp_path, "box", "train", mesh_type=None, keypoints=True)
+    layout = InputLayout.build({"box": ds.image_size})
+    scale = keypoint_scale(ds.keypoints)
+    plain = StarMapSamples([ds], layout, {"box": scale}, sigma=1.0)
+    flipped = StarMapSamples([ds], layout, {"box": scale}, sigma=1.0, flip=True)
+    mirror = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))
+    mirrored_count = 0
+    for i in range(len(ds)):
+        s = ds[i]
+        R_true = pose_to_rotation(*(torch.tensor(s[k], dtype=torch.float64) for k in ("azimuth", "elevation", "theta")))
+        camera = {k: s[k].tolist() if hasattr(s[k], "tolist") else s[k] for k in ("principal", "focal", "viewport")}
+        camera["distance"] = s["distance"]
+        for samples in (plain, flipped):
+            t = samples[(0, i)]
+            mirrored = not torch.equal(t["image"], s["image"])
+            cam = dict(camera, principal=(96 - camera["principal"][0], camera["principal"][1])) if mirrored else camera
+            R, _ = starmap_rotation(torch.cat([t["heatmap"][None], t["features"]]), cam, scale, 0.5)
+            expected = mirror @ R_true @ mirror if mirrored else R_true
+            assert degrees(R, expected) < 1.0, (i, mirrored)
+            if mirrored:
+                assert torch.equal(t["image"], s["image"].flip(-1))
+                mirrored_count += 1
+    assert 0 < mirrored_count < len(ds)  # about half of them
+
+
 def test_the_network_and_loss_have_the_documented_shapes():
     net = StarMapNet("resnet18", "none", (32, 16, 16))
     out = net(torch.rand(2, 3, 64, 96))

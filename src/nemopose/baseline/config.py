@@ -107,6 +107,14 @@ class BaselineConfig:
     feature_weight: float = setting(
         1.0, "StarMap: weight of the canonical-coordinate and depth loss against the heatmap loss.", at_least=0
     )
+    feature_radius: float = setting(
+        1.5, "StarMap: the canonical and depth targets cover the cells within this many cells of a keypoint.", above=0
+    )
+    flip: bool = setting(
+        False,
+        "StarMap: mirror half of the training images left-right, the canonical x negated (for left-right symmetric "
+        "categories, as PASCAL3D+'s and the benchmark's are).",
+    )
     peak_threshold: float = setting(
         0.1,
         "StarMap: heatmap value a peak must exceed to be used for the viewpoint (at least 3 peaks are used).",

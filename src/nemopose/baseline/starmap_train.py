@@ -25,6 +25,9 @@ from .train import BaselineSamples, BaselineTrainer
 
 __all__ = ["StarMapSamples", "StarMapTrainer"]
 
+#: The random stream of the left-right flip (after the engine's streams 0-3, see ``sample_seed``).
+STREAM_FLIP = 4
+
 
 class StarMapSamples(BaselineSamples):
     """Training view of :class:`~nemopose.data.PreparedDataset` opened with
@@ -38,11 +41,19 @@ class StarMapSamples(BaselineSamples):
     ``mask``      (Hc / 4, Wc / 4) 1 where ``features`` is a target
     ``index``     int, the index over the concatenation
     ============  ==================================================================
+
+    With ``flip``, half of the samples (drawn from ``sample_seed(seed, epoch, index,
+    STREAM_FLIP)``) are mirrored left-right: the image and the keypoints' x about the
+    crop's centre, the canonical x negated (a left-right symmetric object's mirror image
+    is the same object seen from the mirrored view); the depths stay.
     """
 
-    def __init__(self, datasets, layout: InputLayout, scales: dict, sigma: float, seed=0, augment="none", patches=0.0):
+    def __init__(
+        self, datasets, layout: InputLayout, scales: dict, sigma: float, seed=0, augment="none", patches=0.0,
+        radius: float = 1.5, flip: bool = False,
+    ):  # fmt: skip
         super().__init__(datasets, layout, None, seed, augment, patches)
-        self.scales, self.sigma = dict(scales), float(sigma)
+        self.scales, self.sigma, self.radius, self.flip = dict(scales), float(sigma), float(radius), bool(flip)
 
     def __getitem__(self, key) -> dict:
         epoch, index = key
@@ -67,14 +78,21 @@ class StarMapSamples(BaselineSamples):
         points = sample["keypoints_3d"].double()
         pose = [torch.tensor(float(sample[n]), dtype=torch.float64) for n in ("azimuth", "elevation", "theta")]
         depth = keypoint_depths(points, *pose)
+        xy = sample["keypoints_2d"].double()
+        g = torch.Generator().manual_seed(sample_seed(self.seed, epoch, index, STREAM_FLIP))
+        if self.flip and float(torch.rand((), generator=g)) < 0.5:
+            image = image.flip(-1)
+            xy = torch.stack([image.shape[-1] - xy[:, 0], xy[:, 1]], dim=1)
+            points = points * points.new_tensor([-1.0, 1.0, 1.0])
         canvas = self.layout.canvas
         heatmap, features, mask = starmap_targets(
-            self.layout.to_canvas(category, sample["keypoints_2d"].double()),
+            self.layout.to_canvas(category, xy),
             sample["keypoints_visible"] & sample["keypoints_has_3d"],
             points / scale,
             depth / scale,
             (canvas[0] // STRIDE, canvas[1] // STRIDE),
             self.sigma,
+            self.radius,
         )
         return {
             "image": self.layout.apply(image, category),
@@ -96,8 +114,9 @@ class StarMapTrainer(BaselineTrainer):
             raise ValueError(f"StarMap's input {self.layout.canvas} must be multiples of 32 (change --input-scale)")
         self.keypoint_scales = {d.category: keypoint_scale(d.keypoints) for d in datasets}
         return StarMapSamples(
-            datasets, self.layout, self.keypoint_scales, cfg.heatmap_sigma, cfg.seed, cfg.augment, cfg.occluder_patches
-        )
+            datasets, self.layout, self.keypoint_scales, cfg.heatmap_sigma, cfg.seed, cfg.augment, cfg.occluder_patches,
+            cfg.feature_radius, cfg.flip,
+        )  # fmt: skip
 
     def make_model(self, pretrained: str):
         cfg = self.config

@@ -458,8 +458,7 @@ class Record:
         if isinstance(level, bool) or not isinstance(level, int) or not 0 <= level <= 3:
             fail("level", f"expected an integer 0-3; got {level!r}")
         values["level"] = level
-        keypoints = get("keypoints", required=False)
-        values["keypoints"] = None if keypoints is None else _parse_keypoints(keypoints, fail)
+        values["keypoints"] = None if (kp := get("keypoints", required=False)) is None else _parse_keypoints(kp, fail)
         values["extra"] = {k: v for k, v in obj.items() if k not in known}
         return cls(**values)
 

@@ -86,19 +86,8 @@ def write_toy_dataset(
         fill: the unit box spans about this share of the smaller crop side.
         keypoints: add the boxes' corners as keypoints (module docstring).
     """
-    from ..data.format import (
-        CategoryInfo,
-        Manifest,
-        Record,
-        save_image,
-        save_mask,
-        write_category_meshes,
-        write_manifest,
-        write_records,
-    )
-    from ..geometry import PascalCamera
+    from ..data.format import CategoryInfo, Manifest, write_category_meshes, write_manifest, write_records
     from ..mesh import cuboid_mesh
-    from ..render import render_features
 
     root = Path(root)
     h, w = (int(v) for v in crop_size)
@@ -108,64 +97,13 @@ def write_toy_dataset(
         for lo, hi in boxes
     ]
     counts = write_category_meshes(root, category, cad, target_vertices)
-    distance = 5.0
-    viewport = fill * min(h, w) * distance / 1.6  # the box diagonal is about 1.6 units
+    viewport = fill * min(h, w) * _DISTANCE / 1.6  # the box diagonal is about 1.6 units
     rng = np.random.default_rng(seed)
     records = []
     for i in range(num_images):
         sub = i % num_subtypes
-        azimuth = float(rng.uniform(0.0, 2.0 * math.pi))
-        elevation = float(rng.uniform(0.1, 0.6))
-        theta = float(rng.uniform(-0.2, 0.2))
-        principal = (w / 2 + float(rng.uniform(-0.08, 0.08)) * w, h / 2 + float(rng.uniform(-0.08, 0.08)) * h)
-        camera = PascalCamera(
-            azimuth=torch.tensor([azimuth], dtype=torch.float64),
-            elevation=torch.tensor([elevation], dtype=torch.float64),
-            theta=torch.tensor([theta], dtype=torch.float64),
-            distance=torch.tensor([distance], dtype=torch.float64),
-            principal=torch.tensor([principal], dtype=torch.float64),
-            focal=1.0,
-            viewport=viewport,
-        )
-        mesh = cad[sub]
-        rgb, mask = render_features(mesh.vertices, mesh.faces, _colours(mesh.vertices), camera, (h, w))
-        rgb = rgb[0].permute(1, 2, 0).numpy()
-        mask = mask[0].numpy()
-        image = np.where(mask[..., None], rgb, _background(rng, h, w))
-        image = np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
-        rid = f"toy_{i:05d}"
-        ys, xs = np.nonzero(mask)
-        box = (
-            (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
-            if len(xs)
-            else (0.0, 0.0, float(w), float(h))
-        )
-        corners = None
-        if keypoints:
-            from types import SimpleNamespace
-
-            from ..data.synthetic.keypoints import project_keypoints
-
-            box_object = SimpleNamespace(mesh=mesh, keypoints=_corners(*boxes[sub]))
-            corners = project_keypoints(box_object, camera, (h, w))
-        record = Record(
-            keypoints=corners,
-            id=rid,
-            image=f"train/images/{rid}.png",
-            azimuth=azimuth,
-            elevation=elevation,
-            theta=theta,
-            distance=distance,
-            principal=principal,
-            focal=1.0,
-            viewport=viewport,
-            cad_index=sub + 1,
-            box=box,
-            object_mask=f"train/masks/{rid}_object.png",
-        )
-        save_image(root / category / record.image, image)
-        save_mask(root / category / record.object_mask, mask)
-        records.append(record)
+        corners = _corners(*boxes[sub]) if keypoints else None
+        records.append(_toy_record(root / category, f"toy_{i:05d}", sub, cad[sub], corners, rng, (h, w), viewport))
     write_records(root / category / "train" / "records.jsonl", records)
     if keypoints:
         from ..data.keypoints import CategoryKeypoints, write_category_keypoints
@@ -177,3 +115,67 @@ def write_toy_dataset(
         root, Manifest(categories={category: info}, created={"tool": "nemopose.engine.toydata", "seed": seed})
     )
     return root
+
+
+_DISTANCE = 5.0
+
+
+def _toy_record(category_dir: Path, rid: str, sub: int, mesh, corners, rng, size, viewport: float):
+    """Draw a pose from ``rng``, render subtype ``sub``'s box over a random background,
+    write the image and mask into ``category_dir/train`` and return the record (with the
+    ``corners`` (name -> point) projected as its keypoints, when given)."""
+    from ..data.format import Record, save_image, save_mask
+    from ..geometry import PascalCamera
+    from ..render import render_features
+
+    h, w = size
+    azimuth = float(rng.uniform(0.0, 2.0 * math.pi))
+    elevation = float(rng.uniform(0.1, 0.6))
+    theta = float(rng.uniform(-0.2, 0.2))
+    principal = (w / 2 + float(rng.uniform(-0.08, 0.08)) * w, h / 2 + float(rng.uniform(-0.08, 0.08)) * h)
+    one = lambda v: torch.tensor([v], dtype=torch.float64)  # noqa: E731
+    camera = PascalCamera(
+        azimuth=one(azimuth),
+        elevation=one(elevation),
+        theta=one(theta),
+        distance=one(_DISTANCE),
+        principal=torch.tensor([principal], dtype=torch.float64),
+        focal=1.0,
+        viewport=viewport,
+    )
+    rgb, mask = render_features(mesh.vertices, mesh.faces, _colours(mesh.vertices), camera, (h, w))
+    rgb = rgb[0].permute(1, 2, 0).numpy()
+    mask = mask[0].numpy()
+    image = np.where(mask[..., None], rgb, _background(rng, h, w))
+    image = np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    ys, xs = np.nonzero(mask)
+    box = (
+        (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
+        if len(xs)
+        else (0.0, 0.0, float(w), float(h))
+    )
+    keypoints = None
+    if corners is not None:
+        from types import SimpleNamespace
+
+        from ..data.synthetic.keypoints import project_keypoints
+
+        keypoints = project_keypoints(SimpleNamespace(mesh=mesh, keypoints=corners), camera, (h, w))
+    record = Record(
+        id=rid,
+        image=f"train/images/{rid}.png",
+        azimuth=azimuth,
+        elevation=elevation,
+        theta=theta,
+        distance=_DISTANCE,
+        principal=principal,
+        focal=1.0,
+        viewport=viewport,
+        cad_index=sub + 1,
+        box=box,
+        object_mask=f"train/masks/{rid}_object.png",
+        keypoints=keypoints,
+    )
+    save_image(category_dir / record.image, image)
+    save_mask(category_dir / record.object_mask, mask)
+    return record
