@@ -21,7 +21,10 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
     assert result.exit_code == 0, result.output
     text = (out / "results.md").read_text()
     results = json.loads((out / "results.json").read_text())
-    for model in ("NeMo-MultiCuboid", "NeMo-SingleCuboid", "Res18-Specific"):
+    models = ("Res18-Specific", "StarMap", "NeMo", "NeMo-MultiCuboid", "NeMo-SingleCuboid")
+    rows = [line.split("|")[1].strip() for line in text.split("## Table 1")[1].split("## Table 3")[0].splitlines()]
+    assert [r for r in rows if r in models] == list(models)  # the paper's order
+    for model in models:
         # Table 1: 12 cells (Acc pi/6, Acc pi/18, MedErr at L0-L3); Table 3: 6 cells
         cells = _cells(text.split("## Table 3")[0], model)
         assert len(cells) == 12
@@ -35,13 +38,14 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
             + results["table3"][model]["test_unseen"]["mean"]["count"]
             == 4
         )
-    # each NeMo model's gap to the baseline, with its paired interval, per table column
+    # each NeMo model's and StarMap's gap to the classifier, with its paired interval, per table column
     assert "## How sure these gaps are" in text
     for table, key, splits in (
         ("Table 1", "table1", ("test", "test_L1", "test_L2", "test_L3")),
         ("Table 3", "table3", ("test_seen", "test_unseen")),
     ):
-        for model in ("NeMo-MultiCuboid", "NeMo-SingleCuboid"):
+        assert sorted(results["differences"][table]) == sorted(models[1:])
+        for model in models[1:]:
             gaps = results["differences"][table][model]
             assert sorted(gaps) == sorted(splits)
             for split, gap in gaps.items():
@@ -51,10 +55,19 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
                 if gap["count"] >= 2:
                     assert gap["low"] <= gap["difference"] <= gap["high"]
     assert list((out / "figures").glob("*.png"))
-    # the smoke preset fine-tunes SingleCuboid from the MultiCuboid backbone of the same split
+    # the smoke preset fine-tunes SingleCuboid and NeMo (CAD) from the MultiCuboid backbone of the same split
     for suffix in ("", "-seen"):
-        single = json.loads((out / "runs" / "car" / f"nemo-single_cuboid{suffix}" / "config.json").read_text())
-        assert single["init_from"] == str(out / "runs" / "car" / f"nemo-multi_cuboid{suffix}")
+        for mesh in ("single_cuboid", "cad"):
+            config = json.loads((out / "runs" / "car" / f"nemo-{mesh}{suffix}" / "config.json").read_text())
+            assert config["init_from"] == str(out / "runs" / "car" / f"nemo-multi_cuboid{suffix}")
+            assert config["mesh_type"] == mesh
+        # StarMap is trained as long as the classifier
+        starmap = json.loads((out / "runs" / f"starmap{suffix}" / "starmap" / "config.json").read_text())
+        classifier = json.loads((out / "runs" / f"baseline{suffix}" / "car" / "config.json").read_text())
+        assert starmap["mode"] == "starmap"
+        assert {k: starmap[k] for k in ("epochs", "batch_size", "split")} == {
+            k: classifier[k] for k in ("epochs", "batch_size", "split")
+        }
     assert "fine-tuned for 1 epoch(s) from the MultiCuboid backbone" in text
     assert "master seed 0 (benchmark draw and training runs)" in text
     # the preset's caveat is printed with its tables

@@ -6,6 +6,7 @@ demo resumes where it stopped)::
     <out>/data/                       the synthetic benchmark (nemopose synth)
     <out>/runs/<category>/nemo-<mesh>[-seen]/   NeMo training runs (train / train_seen)
     <out>/runs/baseline[-seen]/<category>/      pose-as-classification baselines
+    <out>/runs/starmap[-seen]/starmap/          the StarMap keypoint baseline
     <out>/eval/<model>/               predictions, metrics.json, table.md per model
     <out>/figures/                    figure panels (overlay, occluder map, loss landscape)
     <out>/results.md, results.json    Tables 1 and 3 (and 4, 5 with --ablations)
@@ -30,7 +31,8 @@ if TYPE_CHECKING:
 
 __all__ = ["DemoSettings", "PRESETS", "run_demo"]
 
-MESH_TYPES = ("multi_cuboid", "single_cuboid")
+#: NeMo's meshes: the cuboids, and the CAD models (the benchmark's subtype meshes: the paper's "NeMo" row)
+MESH_TYPES = ("multi_cuboid", "single_cuboid", "cad")
 TEST_SPLITS = ("test", "test_L1", "test_L2", "test_L3")
 VIEW_SPLITS = ("test_seen", "test_unseen")
 INIT_ABLATION = (144, 72, 36, 12, 6, 1)
@@ -57,15 +59,16 @@ class DemoSettings:
     """Widths of NeMo's two decoder stages (empty: the backbone's default, 256 / 128 for
     ResNet18); narrower ones train faster on a CPU."""
     nemo_epochs: int = 20
-    """NeMo-MultiCuboid training epochs (and NeMo-SingleCuboid's without ``single_from_multi``)."""
+    """NeMo-MultiCuboid training epochs (and NeMo-SingleCuboid's and NeMo's (CAD meshes) without
+    ``single_from_multi``)."""
     baseline_epochs: int = 20
-    """Baseline training epochs."""
+    """Training epochs of the baselines (Res18-Specific and StarMap: the same budget)."""
     single_from_multi: bool = False
-    """Start NeMo-SingleCuboid from the trained MultiCuboid backbone (``--init-from``) and
-    fine-tune it for ``single_epochs``, instead of training it from scratch: on two CPU
-    cores this buys the main model most of the budget."""
+    """Start NeMo-SingleCuboid and NeMo (CAD meshes) from the trained MultiCuboid backbone
+    (``--init-from``) and fine-tune them for ``single_epochs``, instead of training them from
+    scratch: on two CPU cores this buys the main model most of the budget."""
     single_epochs: int = 0
-    """Fine-tuning epochs of NeMo-SingleCuboid with ``single_from_multi``."""
+    """Fine-tuning epochs of NeMo-SingleCuboid and NeMo (CAD) with ``single_from_multi``."""
     seen_epochs: int = 0
     """Epochs of the NeMo-MultiCuboid and baseline runs on ``train_seen`` (0: as on ``train``)."""
     batch_size: int = 16
@@ -262,11 +265,27 @@ def _baseline_overrides(settings: DemoSettings, split: str, device: str, determi
     return _training(settings, split, _epochs(settings, split, settings.baseline_epochs), device, deterministic)
 
 
+#: StarMap's own settings in the demo (BaselineConfig fields; chosen on a validation split cut
+#: from the default preset's training images, docs/demo-experiments.md).
+STARMAP_SETTINGS = dict(head_channels=(128, 64, 64))
+
+
+def _starmap_overrides(settings: DemoSettings, split: str, device: str, deterministic: bool = False) -> dict:
+    """StarMap's training: the baseline's (the same budget, epochs x images), and its own settings."""
+    return dict(_baseline_overrides(settings, split, device, deterministic), **STARMAP_SETTINGS)
+
+
 def _model_names(backbone: str) -> dict[str, str]:
     from .backbones import backbone_label
 
     baseline = f"{backbone_label(backbone)}-Specific"  # Res18-Specific
-    return {"multi_cuboid": "NeMo-MultiCuboid", "single_cuboid": "NeMo-SingleCuboid", "baseline": baseline}
+    return {
+        "multi_cuboid": "NeMo-MultiCuboid",
+        "single_cuboid": "NeMo-SingleCuboid",
+        "cad": "NeMo",
+        "baseline": baseline,
+        "starmap": "StarMap",
+    }
 
 
 def _read_metrics(eval_dir: Path) -> dict:
@@ -289,19 +308,25 @@ def _metrics_table(models: dict, levels) -> str:
     return table1_markdown(means, levels=levels)
 
 
+#: The evaluation folders of the tables' models (``<out>/eval/<key>[-seen]``), in the paper's
+#: order; a key less its ``nemo-`` is the model's key of :func:`_model_names`.
+TABLE_MODELS = ("baseline", "starmap", "nemo-cad", "nemo-multi_cuboid", "nemo-single_cuboid")
+
+
 def _differences(out: Path, names: dict, suffix: str, splits, labels) -> tuple[str, dict]:
-    """Each NeMo model's Acc pi/6 minus the baseline's on the same images, with paired
-    bootstrap intervals: a markdown table (one row per NeMo model, one column per split)
-    and its JSON."""
+    """Each other model's Acc pi/6 minus the classification baseline's on the same images,
+    with paired bootstrap intervals: a markdown table (one row per NeMo model and StarMap,
+    one column per split) and its JSON."""
     from .eval.compare import compare_evaluations
 
     baseline = out / "eval" / f"baseline{suffix}"
     lines = ["| Model | " + " | ".join(labels) + " |", "|---|" + ":---:|" * len(labels)]
     as_json = {}
-    for mesh in MESH_TYPES:
-        rows = compare_evaluations(out / "eval" / f"nemo-{mesh}{suffix}", baseline, splits)
-        as_json[names[mesh]] = {r.split: r.to_json() for r in rows}
-        lines.append(f"| {names[mesh]} | " + " | ".join(r.summary() for r in rows) + " |")
+    for key in [f"nemo-{mesh}" for mesh in MESH_TYPES] + ["starmap"]:
+        name = names[key.removeprefix("nemo-")]
+        rows = compare_evaluations(out / "eval" / f"{key}{suffix}", baseline, splits)
+        as_json[name] = {r.split: r.to_json() for r in rows}
+        lines.append(f"| {name} | " + " | ".join(r.summary() for r in rows) + " |")
     return "\n".join(lines) + "\n", as_json
 
 
@@ -364,7 +389,11 @@ def run_demo(
         device=device,
         deterministic=deterministic,
     )
-    run.stages.run("synthetic benchmark", lambda: _make_benchmark(run), outputs=[run.data / "manifest.json"])
+    # a benchmark made before keypoints were added lacks keypoints.json: synth then remakes it (the same images)
+    keypoints = [run.data / c / "keypoints.json" for c in run.categories]
+    run.stages.run(
+        "synthetic benchmark", lambda: _make_benchmark(run), outputs=[run.data / "manifest.json", *keypoints]
+    )
     _train(run)
     _evaluate(run)
     if ablations:
@@ -395,7 +424,7 @@ def _make_benchmark(run: _DemoRun):
 
 def _train(run: _DemoRun) -> None:
     """Train stages: per training split, NeMo with each mesh type per category, then the
-    category-specific baselines."""
+    category-specific classifiers and StarMap."""
     from .baseline.train import train_baselines
     from .engine.trainer import train
 
@@ -405,7 +434,7 @@ def _train(run: _DemoRun) -> None:
             for mesh in MESH_TYPES:
                 run_dir = out / "runs" / category / f"nemo-{mesh}{suffix}"
                 init_from = ""
-                if mesh == "single_cuboid" and settings.single_from_multi:
+                if mesh != "multi_cuboid" and settings.single_from_multi:
                     init_from = str(out / "runs" / category / f"nemo-multi_cuboid{suffix}")
                 config = _nemo_config(
                     settings, run.data, category, mesh, split, run.device, init_from, run.deterministic
@@ -427,10 +456,22 @@ def _train(run: _DemoRun) -> None:
             ),
             outputs=[out / "runs" / f"baseline{suffix}"],
         )
+        run.stages.run(
+            f"train {names['starmap']} ({split})",
+            lambda s=split, x=suffix: train_baselines(
+                out / "runs" / f"starmap{x}",
+                str(run.data),
+                "starmap",
+                run.categories,
+                resume=True,
+                overrides=_starmap_overrides(settings, s, run.device, run.deterministic),
+            ),
+            outputs=[out / "runs" / f"starmap{suffix}"],
+        )
 
 
 def _evaluate(run: _DemoRun) -> None:
-    """Evaluation stages: per round, each NeMo model per category, then the baseline."""
+    """Evaluation stages: per round, each NeMo model per category, then the baselines."""
     from .baseline.evaluate import evaluate_baseline
     from .eval import evaluate
 
@@ -454,18 +495,19 @@ def _evaluate(run: _DemoRun) -> None:
                     ),
                     outputs=[eval_dir / "metrics.json", eval_dir / "predictions" / category],
                 )
-        run.stages.run(
-            f"evaluate {names['baseline']}{suffix}",
-            lambda x=suffix, sp=splits: evaluate_baseline(
-                out / "runs" / f"baseline{x}",
-                data,
-                out / "eval" / f"baseline{x}",
-                splits=sp,
-                device=run.device,
-                model_name=names["baseline"],
-            ),
-            outputs=[out / "eval" / f"baseline{suffix}" / "metrics.json"],
-        )
+        for key in ("baseline", "starmap"):
+            run.stages.run(
+                f"evaluate {names[key]}{suffix}",
+                lambda k=key, x=suffix, sp=splits: evaluate_baseline(
+                    out / "runs" / f"{k}{x}",
+                    data,
+                    out / "eval" / f"{k}{x}",
+                    splits=sp,
+                    device=run.device,
+                    model_name=names[k],
+                ),
+                outputs=[out / "eval" / f"{key}{suffix}" / "metrics.json"],
+            )
 
 
 def _evaluate_ablations(run: _DemoRun) -> None:
@@ -552,7 +594,7 @@ def _write_results(run: _DemoRun, ablations: bool, note: str, echo: Callable[[st
 
     out, settings = run.out, run.settings
     results: dict = {"settings": settings.to_json(), "ablations": ablations}
-    table1 = _read_models(out, ("baseline", "nemo-multi_cuboid", "nemo-single_cuboid"))
+    table1 = _read_models(out, TABLE_MODELS)
     results["table1"] = table1
     parts = [
         "# nemopose demo results\n",
@@ -562,7 +604,7 @@ def _write_results(run: _DemoRun, ablations: bool, note: str, echo: Callable[[st
         _metrics_table(table1, ("L0", "L1", "L2", "L3")),
     ]
     if settings.viewpoint_experiment:
-        table3 = _read_models(out, ("baseline-seen", "nemo-multi_cuboid-seen", "nemo-single_cuboid-seen"))
+        table3 = _read_models(out, [f"{key}-seen" for key in TABLE_MODELS])
         results["table3"] = table3
         parts += [
             "\n## Table 3: trained on seen poses (front and rear), tested on seen and unseen\n",
@@ -599,10 +641,13 @@ def _benchmark_description(settings: DemoSettings) -> str:
         f"{settings.n_test} test images per category (each test image also at occlusion levels L1-L3); image scale "
         f"{settings.image_scale} of PASCAL3D+; backbone {settings.backbone} trained from scratch"
         + (
-            f" (NeMo-SingleCuboid: fine-tuned for {settings.single_epochs} epoch(s) from the MultiCuboid backbone)"
+            f" (NeMo-SingleCuboid and NeMo, with the CAD meshes: fine-tuned for {settings.single_epochs} epoch(s) "
+            "from the MultiCuboid backbone)"
             if settings.single_from_multi
             else ""
         )
+        + "; StarMap (a ResNet with an upsampling head in place of the paper's stacked hourglass) trained as long "
+        "as the classifier"
         + f"; master seed {settings.seed} (benchmark draw and training runs)"
         + (
             f"; occlusion augmentation (patches of other training images) on {settings.occluder_patches:.0%} of the "
@@ -624,7 +669,7 @@ def _gap_sections(run: _DemoRun, results: dict) -> list[str]:
         gap_tables.append(("Table 3", "-seen", VIEW_SPLITS, ("seen", "unseen")))
     parts = [
         "\n## How sure these gaps are\n",
-        f"Acc pi/6 of each NeMo model minus {names['baseline']}'s, in points, on the same test images "
+        f"Acc pi/6 of each NeMo model and of StarMap minus {names['baseline']}'s, in points, on the same test images "
         f"({settings.n_test} per occlusion level{'; seen and unseen split the L0 images' if view_experiment else ''}), "
         "with the 95 % interval of a paired bootstrap over images (`nemopose compare`). Where the interval "
         "includes 0, the gap may be chance.\n",
