@@ -22,7 +22,8 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
     text = (out / "results.md").read_text()
     results = json.loads((out / "results.json").read_text())
     models = ("Res18-Specific", "StarMap", "NeMo", "NeMo-MultiCuboid", "NeMo-SingleCuboid")
-    rows = [line.split("|")[1].strip() for line in text.split("## Table 1")[1].split("## Table 3")[0].splitlines()]
+    table1 = text.split("## Table 1")[1].split("\n\n|")[1].split("\n\n")[0]  # its first table (then occluders)
+    rows = [line.split("|")[1].strip() for line in ("|" + table1).splitlines() if line.startswith("|")]
     assert [r for r in rows if r in models] == list(models)  # the paper's order
     for model in models:
         # Table 1: 12 cells (Acc pi/6, Acc pi/18, MedErr at L0-L3); Table 3: 6 cells
