@@ -430,20 +430,7 @@ class Record:
         values["image"] = relative_path("image", get("image"))
         for name in cls._FLOATS:
             values[name] = number(name, get(name))
-        # Angles written in degrees are refused. The rotations (azimuth, theta) may lie a
-        # turn past their range: the format allows 4 pi in size (docs/data-format.md).
-        for name, turns in (("azimuth", 2), ("elevation", 1), ("theta", 2)):
-            if abs(values[name]) > turns * 2 * math.pi + 1e-6:
-                fail(
-                    name,
-                    f"expected radians (at most {2 * turns} pi in size); got {values[name]} (degrees? use "
-                    f"math.radians)",
-                )
-        if values["distance"] <= 0:
-            fail("distance", f"must be positive; got {values['distance']}")
-        if values["focal"] <= 0 or values["viewport"] <= 0:
-            bad = "focal" if values["focal"] <= 0 else "viewport"
-            fail(bad, f"must be positive; got {values[bad]}")
+        _check_camera(values, fail)
         values["principal"] = vector("principal", 2)
         values["box"] = vector("box", 4)
         x1, y1, x2, y2 = values["box"]
@@ -471,6 +458,22 @@ class Record:
         values["keypoints"] = None if (kp := get("keypoints", required=False)) is None else _parse_keypoints(kp, fail)
         values["extra"] = {k: v for k, v in obj.items() if k not in known}
         return cls(**values)
+
+
+def _check_camera(values: dict, fail) -> None:
+    """Refuse a record's angles written in degrees and non-positive distance, focal or viewport
+    (``fail(field, message)`` raises)."""
+    # The rotations (azimuth, theta) may lie a turn past their range: the format allows
+    # 4 pi in size (docs/data-format.md).
+    for name, turns in (("azimuth", 2), ("elevation", 1), ("theta", 2)):
+        if abs(values[name]) > turns * 2 * math.pi + 1e-6:
+            fail(
+                name,
+                f"expected radians (at most {2 * turns} pi in size); got {values[name]} (degrees? use math.radians)",
+            )
+    for name in ("distance", "focal", "viewport"):
+        if values[name] <= 0:
+            fail(name, f"must be positive; got {values[name]}")
 
 
 def path_problem(path: str) -> str | None:

@@ -109,19 +109,13 @@ def evaluate(
         trust_extractor: load a checkpoint of a feature extractor of your own (True, or
             its ``'package.module:function'``; :func:`~nemopose.engine.checkpoint.load_for_inference`).
     """
-    from ..engine.distributed import init_distributed, resolve_device, shutdown_distributed
+    from ..engine.distributed import shutdown_distributed
     from ..pose import PoseConfig
 
     if subtype not in SUBTYPE_MODES:
         raise EvalError(f"subtype must be one of {sorted(SUBTYPE_MODES)}; got {subtype!r}")
     pose_config = pose_config or PoseConfig()
-    ctx = None
-    if rank is None or world_size is None:
-        ctx = init_distributed(device)
-        shard, dev = Shard(ctx.rank, ctx.world_size, group=ctx.world_size > 1), ctx.device
-    else:
-        shard = Shard(rank, world_size)
-        dev = resolve_device(device, rank)  # manual shards on one machine: one GPU each, round robin
+    ctx, shard, dev = _shard_of_this_process(rank, world_size, device)
     lock = None
     try:
         trained, solver, datasets = shard.on_every_rank(
@@ -154,6 +148,18 @@ def evaluate(
             lock.release()
         if ctx is not None:
             shutdown_distributed(ctx)
+
+
+def _shard_of_this_process(rank, world_size, device: str):
+    """``(ctx, shard, device)``: torchrun's process group (``ctx``, None for manual shards)
+    and this process's :class:`Shard` and device."""
+    from ..engine.distributed import init_distributed, resolve_device
+
+    if rank is None or world_size is None:
+        ctx = init_distributed(device)
+        return ctx, Shard(ctx.rank, ctx.world_size, group=ctx.world_size > 1), ctx.device
+    # manual shards on one machine: one GPU each, round robin
+    return None, Shard(rank, world_size), resolve_device(device, rank)
 
 
 def _load(checkpoint, data_root, splits, pose_config, device, trust_extractor):

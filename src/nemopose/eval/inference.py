@@ -600,21 +600,18 @@ def infer(
     config of your own should keep ``translation=True`` (``PoseConfig()`` has it off),
     since nothing says where in a plain image the object is.
 
-    ``boxes``: the objects' boxes, as a file for :func:`read_boxes` or a mapping ``{image
-    file: box or list of boxes}`` (a box is ``[x1, y1, x2, y2]`` in image pixels, upright
-    as displayed; a list may be a detector's (K, 4) array, and an empty one gives that
-    image no row). Each box is framed by :func:`box_crop` to ``object_size`` crop pixels
-    (None: the checkpoint's) and solved on its own; an image without boxes is
-    letterboxed whole. A box that does not overlap its image is skipped like an
-    unreadable file; boxes of files that are not among the inputs are reported. The
-    overlay of an image's box ``k`` is ``<stem>_obj<k>_overlay.png`` when it has several,
-    and the whole photo with every object's mesh is ``<stem>_poses.png`` (the rows'
-    ``photo_overlay``; :func:`~nemopose.eval.figures.photo_overlay`).
+    ``boxes``: a file for :func:`read_boxes` or a mapping ``{image file: box or list of
+    boxes}`` (``[x1, y1, x2, y2]`` in image pixels, upright as displayed; a detector's (K, 4)
+    array; an empty list gives the image no row). Each box is framed by :func:`box_crop` to
+    ``object_size`` crop pixels (None: the checkpoint's) and solved on its own; an image
+    without boxes is letterboxed whole; a box outside its image is skipped like an
+    unreadable file; boxes of files not among the inputs are reported. Overlays:
+    ``<stem>_obj<k>_overlay.png`` per box of an image with several, and ``<stem>_poses.png``
+    with every object's mesh (the rows' ``photo_overlay``).
 
     ``detect``: find the boxes first, with :func:`~nemopose.eval.detect.detect_boxes`'s
     default detector for the model's category (or ``coco_classes``), into
     ``out_dir/detections.jsonl`` (kept: a rerun detects only the images it lacks).
-
     ``trust_extractor``: as :func:`~nemopose.engine.checkpoint.load_for_inference` takes it.
     """
     from ..pose import PoseConfig

@@ -248,18 +248,10 @@ class SynthSample:
 
     def camera(self):
         """The :class:`~nemopose.geometry.PascalCamera` of the crop (float64)."""
-        from ...geometry import PascalCamera
-
         vp = self.viewpoint
-        t = lambda v: torch.tensor([float(v)], dtype=torch.float64)  # noqa: E731
-        return PascalCamera(
-            azimuth=t(vp.azimuth),
-            elevation=t(vp.elevation),
-            theta=t(vp.theta),
-            distance=t(vp.distance),
-            principal=torch.tensor([self.principal], dtype=torch.float64),
-            focal=t(self.focal),
-            viewport=t(self.viewport),
+        one = lambda v: torch.tensor([float(v)], dtype=torch.float64)  # noqa: E731
+        return _pascal_camera(
+            vp.azimuth, vp.elevation, vp.theta, vp.distance, self.principal, one(self.focal), one(self.viewport)
         )
 
 
@@ -315,7 +307,6 @@ def synthesize_sample(
         instance, cad_index: render this instance (in the benchmark's CAD frame, see
             :func:`benchmark_instance`) of this 1-based subtype instead of sampling one.
     """
-    from ...geometry import PascalCamera
     from .shapes import CATEGORIES, sample_instance
 
     spec = CATEGORIES[category]
@@ -342,15 +333,7 @@ def synthesize_sample(
         # reach) is synthesized: the crop is the same, the work is smaller.
         fx0, fy0, fx1, fy1 = _footprint(full_window)
         sub_principal = (principal[0] - fx0, principal[1] - fy0)
-        camera = PascalCamera(
-            azimuth=torch.tensor([vp.azimuth], dtype=torch.float64),
-            elevation=torch.tensor([vp.elevation], dtype=torch.float64),
-            theta=torch.tensor([vp.theta], dtype=torch.float64),
-            distance=torch.tensor([vp.distance], dtype=torch.float64),
-            principal=torch.tensor([sub_principal], dtype=torch.float64),
-            focal=FOCAL,
-            viewport=viewport,
-        )
+        camera = _pascal_camera(vp.azimuth, vp.elevation, vp.theta, vp.distance, sub_principal, FOCAL, viewport)
         light = sample_light(rng)
         sub_size = (fy1 - fy0, fx1 - fx0)
         background = cluttered_background(rng, *sub_size)
@@ -364,12 +347,7 @@ def synthesize_sample(
     # The object box in the original image: the projected mesh (its silhouette is the
     # union of its projected faces), clipped to the image.
     points = camera.to_pixels(instance.mesh.vertices.to(torch.float64))[0, :, :2].numpy() + np.array([fx0, fy0])
-    box_orig = (
-        float(np.clip(points[:, 0].min(), 0, wo)),
-        float(np.clip(points[:, 1].min(), 0, ho)),
-        float(np.clip(points[:, 0].max(), 0, wo)),
-        float(np.clip(points[:, 1].max(), 0, ho)),
-    )
+    box_orig = _clipped_box(points, wo, ho)
     window = crop_window(sub_size, sub_principal, rate, (Hc, Wc))
     crop = apply_crop(composite, window)
     photometric = Photometric.sample(rng, config.noise_sd)
@@ -394,10 +372,38 @@ def synthesize_sample(
     )
 
 
+def _pascal_camera(azimuth, elevation, theta, distance, principal, focal, viewport):
+    """A one-image float64 :class:`~nemopose.geometry.PascalCamera` (angles in radians,
+    ``principal`` the (x, y) principal point in pixels)."""
+    from ...geometry import PascalCamera
+
+    def one(value):
+        return torch.tensor([value], dtype=torch.float64)
+
+    return PascalCamera(
+        azimuth=one(float(azimuth)),
+        elevation=one(float(elevation)),
+        theta=one(float(theta)),
+        distance=one(float(distance)),
+        principal=one([float(v) for v in principal]),
+        focal=focal,
+        viewport=viewport,
+    )
+
+
+def _clipped_box(points: np.ndarray, width: int, height: int) -> tuple[float, float, float, float]:
+    """The box ``(x1, y1, x2, y2)`` of pixel ``points`` (N, 2), clipped to a ``width`` x ``height`` image."""
+    return (
+        float(np.clip(points[:, 0].min(), 0, width)),
+        float(np.clip(points[:, 1].min(), 0, height)),
+        float(np.clip(points[:, 0].max(), 0, width)),
+        float(np.clip(points[:, 1].max(), 0, height)),
+    )
+
+
 def render_cutout(rng: np.random.Generator, categories, size: int = 256) -> np.ndarray:
     """An object-like occluder: a random instance of one of ``categories`` rendered at a
     random viewpoint into an RGBA image (alpha = its mask), long side about ``size``."""
-    from ...geometry import PascalCamera
     from .shapes import CATEGORIES, subtype_mesh
     from .textures import random_color
 
@@ -411,14 +417,9 @@ def render_cutout(rng: np.random.Generator, categories, size: int = 256) -> np.n
     vp = sample_viewpoint(rng, REFERENCE_DISTANCE)
     radius = float(instance.mesh.vertices.norm(dim=1).max())
     focal_pixels = 0.45 * size * vp.distance / max(radius, 1e-6)
-    camera = PascalCamera(
-        azimuth=torch.tensor([vp.azimuth], dtype=torch.float64),
-        elevation=torch.tensor([vp.elevation], dtype=torch.float64),
-        theta=torch.tensor([rng.uniform(-math.pi, math.pi)], dtype=torch.float64),
-        distance=torch.tensor([vp.distance], dtype=torch.float64),
-        principal=torch.tensor([[size / 2.0, size / 2.0]], dtype=torch.float64),
-        focal=focal_pixels / VIEWPORT,
-        viewport=VIEWPORT,
+    theta = rng.uniform(-math.pi, math.pi)
+    camera = _pascal_camera(
+        vp.azimuth, vp.elevation, theta, vp.distance, (size / 2, size / 2), focal_pixels / VIEWPORT, VIEWPORT
     )
     rendered = render_instance(instance, camera, (size, size), sample_light(rng))
     rgba = np.zeros((size, size, 4), dtype=np.uint8)
