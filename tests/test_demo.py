@@ -17,7 +17,8 @@ def _cells(markdown: str, row: str) -> list[float]:
 
 def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
     out = tmp_path / "demo"
-    result = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu"])
+    demo = ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu"]
+    result = CliRunner().invoke(main, [*demo, "--paper-rows"])
     assert result.exit_code == 0, result.output
     text = (out / "results.md").read_text()
     results = json.loads((out / "results.json").read_text())
@@ -79,21 +80,21 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
     assert "**Note:** Toy sizes: these numbers only show that the pipeline runs." in text
 
     # a rerun reuses every finished stage
-    again = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu"])
+    again = CliRunner().invoke(main, [*demo, "--paper-rows"])
     assert again.exit_code == 0, again.output
     stage_lines = [line for line in again.output.splitlines() if line.startswith("[")]
     assert stage_lines and all(line.endswith("done earlier, reused") for line in stage_lines)
 
     # a stage whose outputs were deleted runs again, and only that one
     shutil.rmtree(out / "eval" / "baseline")
-    redo = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu"])
+    redo = CliRunner().invoke(main, [*demo, "--paper-rows"])
     assert redo.exit_code == 0, redo.output
     ran = [line for line in redo.output.splitlines() if line.startswith("[") and line.endswith(" ...")]
     assert len(ran) == 1 and ran[0].endswith("] evaluate Res18-Specific ..."), redo.output
     assert json.loads((out / "results.json").read_text())["table1"] == results["table1"]
 
     # --ablations reuses all of that and only adds its own evaluations (Tables 4 and 5)
-    more = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu", "--ablations"])
+    more = CliRunner().invoke(main, [*demo, "--paper-rows", "--ablations"])
     assert more.exit_code == 0, more.output
     ran = [line for line in more.output.splitlines() if line.startswith("[") and line.endswith(" ...")]
     assert ran and all(" ablation " in line for line in ran)
@@ -104,6 +105,20 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
     # the row it cannot show (ImageNet weights) is named, not left out silently
     assert "NeMo w/o contrastive (the paper: Acc pi/6 69.7" in text.split("## Table 4")[1].split("## Table 5")[0]
     assert "NeMo w/o contrastive" in json.loads((out / "results.json").read_text())["table4_not_shown"]
+
+    # without --paper-rows: the same stages, reused; the tables hold the cuboid NeMo models and the classifier
+    plain = CliRunner().invoke(main, demo)
+    assert plain.exit_code == 0, plain.output
+    assert all(line.endswith("done earlier, reused") for line in plain.output.splitlines() if line.startswith("["))
+    plain_results = json.loads((out / "results.json").read_text())
+    assert (
+        sorted(plain_results["table1"])
+        == sorted(plain_results["table3"])
+        == sorted(m for m in models if m not in ("StarMap", "NeMo"))
+    )
+    assert plain_results["table1"]["NeMo-MultiCuboid"] == results["table1"]["NeMo-MultiCuboid"]
+    assert sorted(plain_results["differences"]["Table 1"]) == ["NeMo-MultiCuboid", "NeMo-SingleCuboid"]
+    assert "StarMap" not in (out / "results.md").read_text()
 
     # another seed into the same folder is refused, naming it, before any training
     other = CliRunner().invoke(main, ["demo", "--preset", "smoke", "--out", str(out), "--device", "cpu", "--seed", "5"])

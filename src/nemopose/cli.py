@@ -1133,6 +1133,11 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
     is_flag=True,
     help="Also the w/o-outlier, w/o-subtype and initial-pose-count ablations (Tables 4, 5).",
 )
+@click.option(
+    "--paper-rows",
+    is_flag=True,
+    help="Also the paper's StarMap (keypoints) and NeMo (CAD meshes) rows of Tables 1 and 3 (about 60 % more time).",
+)
 @_device_option("Device for training and pose solving.")
 @click.option(
     "--seed",
@@ -1153,7 +1158,7 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
     is_flag=True,
     help="Deterministic CUDA kernels for every training (slower; CPU training is deterministic anyway).",
 )
-def demo_command(out_dir, quick, preset, ablations, device, seed, occluder_patches, deterministic):
+def demo_command(out_dir, quick, preset, ablations, paper_rows, device, seed, occluder_patches, deterministic):
     """The paper's experiments end to end on the embedded synthetic benchmark: data,
     NeMo (MultiCuboid, SingleCuboid) and baseline training, evaluation on L0-L3 and
     seen/unseen poses, tables and figures."""
@@ -1174,6 +1179,7 @@ def demo_command(out_dir, quick, preset, ablations, device, seed, occluder_patch
             out_dir,
             settings,
             ablations=ablations,
+            paper_rows=paper_rows,
             device=device,
             deterministic=deterministic,
             note=PRESET_NOTES.get(preset, ""),

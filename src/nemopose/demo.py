@@ -33,8 +33,10 @@ if TYPE_CHECKING:
 
 __all__ = ["DemoSettings", "PRESETS", "run_demo"]
 
-#: NeMo's meshes: the cuboids, and the CAD models (the benchmark's subtype meshes: the paper's "NeMo" row)
+#: NeMo's meshes: the cuboids, and the CAD models (the benchmark's subtype meshes: the paper's "NeMo" row,
+#: trained with ``paper_rows`` only)
 MESH_TYPES = ("multi_cuboid", "single_cuboid", "cad")
+CUBOID_MESH_TYPES = ("multi_cuboid", "single_cuboid")
 TEST_SPLITS = ("test", "test_L1", "test_L2", "test_L3")
 VIEW_SPLITS = ("test_seen", "test_unseen")
 INIT_ABLATION = (144, 72, 36, 12, 6, 1)
@@ -338,16 +340,16 @@ def _occluder_table(models: dict) -> list[str]:
 TABLE_MODELS = ("baseline", "starmap", "nemo-cad", "nemo-multi_cuboid", "nemo-single_cuboid")
 
 
-def _differences(out: Path, names: dict, suffix: str, splits, labels) -> tuple[str, dict]:
+def _differences(out: Path, names: dict, models, suffix: str, splits, labels) -> tuple[str, dict]:
     """Each other model's Acc pi/6 minus the classification baseline's on the same images,
-    with paired bootstrap intervals: a markdown table (one row per NeMo model and StarMap,
-    one column per split) and its JSON."""
+    with paired bootstrap intervals: a markdown table (one row per model of ``models``, keys of
+    :data:`TABLE_MODELS`, but the baseline; one column per split) and its JSON."""
     from .eval.compare import compare_evaluations
 
     baseline = out / "eval" / f"baseline{suffix}"
     lines = ["| Model | " + " | ".join(labels) + " |", "|---|" + ":---:|" * len(labels)]
     as_json = {}
-    for key in [f"nemo-{mesh}" for mesh in MESH_TYPES] + ["starmap"]:
+    for key in [k for k in models if k != "baseline"]:
         name = names[key.removeprefix("nemo-")]
         rows = compare_evaluations(out / "eval" / f"{key}{suffix}", baseline, splits)
         as_json[name] = {r.split: r.to_json() for r in rows}
@@ -370,10 +372,20 @@ class _DemoRun:
     """The solver's settings."""
     device: str
     deterministic: bool
+    paper_rows: bool = False
+    """Also StarMap and NeMo with the CAD meshes (``run_demo(paper_rows=True)``)."""
 
     @property
     def categories(self) -> list[str]:
         return list(self.settings.categories)
+
+    def mesh_types(self) -> tuple[str, ...]:
+        """The meshes NeMo is trained with: the cuboids, and the CAD meshes with ``paper_rows``."""
+        return MESH_TYPES if self.paper_rows else CUBOID_MESH_TYPES
+
+    def table_models(self) -> tuple[str, ...]:
+        """The evaluation folders of the tables (keys of :data:`TABLE_MODELS`), in the paper's order."""
+        return TABLE_MODELS if self.paper_rows else tuple(k for k in TABLE_MODELS if k not in ("starmap", "nemo-cad"))
 
     def train_splits(self) -> list[tuple[str, str]]:
         """``(training split, run-folder suffix)`` of every training round."""
@@ -389,22 +401,25 @@ def run_demo(
     settings: DemoSettings,
     *,
     ablations: bool = False,
+    paper_rows: bool = False,
     device: str = "auto",
     deterministic: bool = False,
     note: str = "",
     echo: Callable[[str], None] = click.echo,
 ) -> Path:
     """Run (or resume) the demo into ``out``; returns the path of ``results.md``.
-    ``note`` (e.g. :data:`PRESET_NOTES`) is written under the results' heading."""
+    ``paper_rows`` adds the paper's StarMap and NeMo (CAD meshes) rows to Tables 1 and 3 (about
+    60 % more time: docs/results.md); ``note`` (e.g. :data:`PRESET_NOTES`) is written under the
+    results' heading."""
     from .engine.distributed import resolve_device
 
     resolve_device(device)  # an unusable --device fails now, not after the benchmark is made
     out = Path(out)
     with FolderLock.acquire(out, what="nemopose demo"):  # one demo per folder (each stage locks its own too)
-        return _run_demo(out, settings, ablations, device, deterministic, note, echo)
+        return _run_demo(out, settings, ablations, paper_rows, device, deterministic, note, echo)
 
 
-def _run_demo(out: Path, settings: DemoSettings, ablations: bool, device, deterministic: bool, note: str, echo):
+def _run_demo(out: Path, settings: DemoSettings, ablations, paper_rows, device, deterministic, note: str, echo):
     """:func:`run_demo` once its folder is locked."""
     from .data.synthetic.generate import GENERATOR_VERSION
     from .pose import PoseConfig
@@ -413,13 +428,14 @@ def _run_demo(out: Path, settings: DemoSettings, ablations: bool, device, determ
         out=out,
         data=out / "data",
         settings=settings,
-        # the fingerprint leaves out --ablations: it only adds stages, and changes none; it holds the benchmark
-        # generator's version, so that a folder made by another one is not reused (synth then says so)
+        # the fingerprint leaves out --ablations and --paper-rows: they only add stages, and change none; it holds the
+        # benchmark generator's version, so that a folder made by another one is not reused (synth then says so)
         stages=_Stages(out, dict(settings.to_json(), generator_version=GENERATOR_VERSION), echo),
         names=_model_names(settings.backbone),
         pose=PoseConfig(init_samples=settings.init_samples, steps=settings.pose_steps),
         device=device,
         deterministic=deterministic,
+        paper_rows=paper_rows,
     )
     # a benchmark made before keypoints were added lacks keypoints.json: synth then remakes it (the same images)
     keypoints = [run.data / c / "keypoints.json" for c in run.categories]
@@ -463,7 +479,7 @@ def _train(run: _DemoRun) -> None:
     out, settings, names = run.out, run.settings, run.names
     for split, suffix in run.train_splits():
         for category in run.categories:
-            for mesh in MESH_TYPES:
+            for mesh in run.mesh_types():
                 run_dir = out / "runs" / category / f"nemo-{mesh}{suffix}"
                 init_from = ""
                 if mesh != "multi_cuboid" and settings.single_from_multi:
@@ -488,6 +504,8 @@ def _train(run: _DemoRun) -> None:
             ),
             outputs=[out / "runs" / f"baseline{suffix}"],
         )
+        if not run.paper_rows:
+            continue
         run.stages.run(
             f"train {names['starmap']} ({split})",
             lambda s=split, x=suffix: train_baselines(
@@ -509,7 +527,7 @@ def _evaluate(run: _DemoRun) -> None:
 
     out, data, names = run.out, run.data, run.names
     for suffix, splits in run.eval_jobs():
-        for mesh in MESH_TYPES:
+        for mesh in run.mesh_types():
             eval_dir = out / "eval" / f"nemo-{mesh}{suffix}"
             for category in run.categories:
                 run.stages.run(
@@ -527,7 +545,7 @@ def _evaluate(run: _DemoRun) -> None:
                     ),
                     outputs=[eval_dir / "metrics.json", eval_dir / "predictions" / category],
                 )
-        for key in ("baseline", "starmap"):
+        for key in ("baseline", "starmap") if run.paper_rows else ("baseline",):
             run.stages.run(
                 f"evaluate {names[key]}{suffix}",
                 lambda k=key, x=suffix, sp=splits: evaluate_baseline(
@@ -625,19 +643,19 @@ def _write_results(run: _DemoRun, ablations: bool, note: str, echo: Callable[[st
     from .data.format import atomic_write_text
 
     out, settings = run.out, run.settings
-    results: dict = {"settings": settings.to_json(), "ablations": ablations}
-    table1 = _read_models(out, TABLE_MODELS)
+    results: dict = {"settings": settings.to_json(), "ablations": ablations, "paper_rows": run.paper_rows}
+    table1 = _read_models(out, run.table_models())
     results["table1"] = table1
     parts = [
         "# nemopose demo results\n",
-        _benchmark_description(settings),
+        _benchmark_description(settings, run.paper_rows),
         *([f"**Note:** {note}\n"] if note else []),
         "## Table 1: pose estimation under occlusion (L0 = no occluder)\n",
         _metrics_table(table1, ("L0", "L1", "L2", "L3")),
         *_occluder_table(table1),
     ]
     if settings.viewpoint_experiment:
-        table3 = _read_models(out, [f"{key}-seen" for key in TABLE_MODELS])
+        table3 = _read_models(out, [f"{key}-seen" for key in run.table_models()])
         results["table3"] = table3
         parts += [
             "\n## Table 3: trained on seen poses (front and rear), tested on seen and unseen\n",
@@ -667,20 +685,24 @@ def _read_models(out: Path, keys) -> dict:
     return models
 
 
-def _benchmark_description(settings: DemoSettings) -> str:
+def _benchmark_description(settings: DemoSettings, paper_rows: bool) -> str:
     """The paragraph under the results' heading: benchmark, training and units."""
     return (
         f"Synthetic benchmark: categories {', '.join(settings.categories)}; {settings.n_train} training and "
         f"{settings.n_test} test images per category (each test image also at occlusion levels L1-L3); image scale "
         f"{settings.image_scale} of PASCAL3D+; backbone {settings.backbone} trained from scratch"
         + (
-            f" (NeMo-SingleCuboid and NeMo, with the CAD meshes: fine-tuned for {settings.single_epochs} epoch(s) "
-            "from the MultiCuboid backbone)"
+            f" ({'NeMo-SingleCuboid and NeMo, with the CAD meshes' if paper_rows else 'NeMo-SingleCuboid'}: "
+            f"fine-tuned for {settings.single_epochs} epoch(s) from the MultiCuboid backbone)"
             if settings.single_from_multi
             else ""
         )
-        + "; StarMap (a ResNet with an upsampling head in place of the paper's stacked hourglass) trained as long "
-        "as the classifier"
+        + (
+            "; StarMap (a ResNet with an upsampling head in place of the paper's stacked hourglass) trained as long "
+            "as the classifier"
+            if paper_rows
+            else ""
+        )
         + f"; master seed {settings.seed} (benchmark draw and training runs)"
         + (
             f"; occlusion augmentation (patches of other training images) on {settings.occluder_patches:.0%} of the "
@@ -702,14 +724,15 @@ def _gap_sections(run: _DemoRun, results: dict) -> list[str]:
         gap_tables.append(("Table 3", "-seen", VIEW_SPLITS, ("seen", "unseen")))
     parts = [
         "\n## How sure these gaps are\n",
-        f"Acc pi/6 of each NeMo model and of StarMap minus {names['baseline']}'s, in points, on the same test images "
+        f"Acc pi/6 of each NeMo model{' and of StarMap' if run.paper_rows else ''} minus {names['baseline']}'s, "
+        "in points, on the same test images "
         f"({settings.n_test} per occlusion level{'; seen and unseen split the L0 images' if view_experiment else ''}), "
         "with the 95 % interval of a paired bootstrap over images (`nemopose compare`). Where the interval "
         "includes 0, the gap may be chance.\n",
     ]
     results["differences"] = {}
     for title, suffix, splits, labels in gap_tables:
-        table, results["differences"][title] = _differences(run.out, names, suffix, splits, labels)
+        table, results["differences"][title] = _differences(run.out, names, run.table_models(), suffix, splits, labels)
         parts += [f"\n{title}:\n", table]
     return parts
 
