@@ -269,9 +269,10 @@ def _baseline_overrides(settings: DemoSettings, split: str, device: str, determi
     return _training(settings, split, _epochs(settings, split, settings.baseline_epochs), device, deterministic)
 
 
-#: StarMap's own settings in the demo (BaselineConfig fields; chosen on a validation split cut
-#: from the default preset's training images, docs/demo-experiments.md).
-STARMAP_SETTINGS = dict(head_channels=(128, 64, 64))
+#: StarMap's own settings in the demo (BaselineConfig fields): the decoder's narrow head, and the
+#: canonical-coordinate and depth loss weighted 10 times (chosen on the L0 images of an independent
+#: draw, never on the demo's own test images or on L1-L3; docs/demo-experiments.md).
+STARMAP_SETTINGS = dict(head_channels=(128, 64, 64), feature_weight=10.0)
 
 
 def _starmap_overrides(settings: DemoSettings, split: str, device: str, deterministic: bool = False) -> dict:

@@ -41,7 +41,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..backbones import backbone_spec
-from ..model.backbone import IMAGENET_MEAN, IMAGENET_STD, torchvision_resnet
+from ..model.backbone import IMAGENET_MEAN, IMAGENET_STD, UpStage, torchvision_resnet
 
 __all__ = [
     "STRIDE",
@@ -58,22 +58,6 @@ __all__ = [
 
 STRIDE = 4
 CHANNELS = 5  # heatmap, canonical x / y / z, depth
-
-
-def _conv_bn_relu(in_ch: int, out_ch: int) -> list[nn.Module]:
-    return [nn.Conv2d(in_ch, out_ch, 3, padding=1, bias=False), nn.BatchNorm2d(out_ch), nn.ReLU(inplace=True)]
-
-
-class _Up(nn.Module):
-    """Bilinear upsampling to the skip's size, concatenation, two conv3x3-BN-ReLU."""
-
-    def __init__(self, in_ch: int, skip_ch: int, out_ch: int):
-        super().__init__()
-        self.convs = nn.Sequential(*_conv_bn_relu(in_ch + skip_ch, out_ch), *_conv_bn_relu(out_ch, out_ch))
-
-    def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
-        x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
-        return self.convs(torch.cat([x, skip], dim=1))
 
 
 class StarMapNet(nn.Module):
@@ -102,7 +86,7 @@ class StarMapNet(nn.Module):
         c2, c3, c4 = spec.stage_channels
         c1 = c2 // 2  # a ResNet's layer1 is half as wide as its layer2
         d1, d2, d3 = (int(c) for c in decoder_channels)
-        self.up1, self.up2, self.up3 = _Up(c4, c3, d1), _Up(d1, c2, d2), _Up(d2, c1, d3)
+        self.up1, self.up2, self.up3 = UpStage(c4, c3, d1), UpStage(d1, c2, d2), UpStage(d2, c1, d3)
         self.head = nn.Conv2d(d3, CHANNELS, 1)
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)

@@ -15,8 +15,7 @@ from __future__ import annotations
 import torch
 
 from ..engine import distributed as D
-from ..engine.augment import photometric_jitter
-from ..engine.batches import STREAM_AUGMENT, STREAM_OCCLUDE, occlude_sample, sample_seed
+from ..engine.batches import sample_seed
 from ..engine.schedule import learning_rate
 from ..engine.trainer import NonFiniteLossError
 from .model import InputLayout
@@ -60,20 +59,7 @@ class StarMapSamples(BaselineSamples):
         k, local = self.locate(int(index))
         dataset = self.datasets[k]
         sample = dataset[local]
-        image = sample["image"]
-        occluded = occlude_sample(
-            image,
-            sample["box"],
-            dataset,
-            local,
-            self.occluder_patches,
-            sample_seed(self.seed, epoch, index, STREAM_OCCLUDE),
-        )
-        if occluded is not None:
-            image = occluded[0]
-        if self.augment == "photometric":
-            g = torch.Generator().manual_seed(sample_seed(self.seed, epoch, index, STREAM_AUGMENT))
-            image = photometric_jitter(image, g)
+        image = self.augmented_image(sample, dataset, local, epoch, index)
         category, scale = dataset.category, self.scales[dataset.category]
         points = sample["keypoints_3d"].double()
         pose = [torch.tensor(float(sample[n]), dtype=torch.float64) for n in ("azimuth", "elevation", "theta")]

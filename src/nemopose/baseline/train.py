@@ -100,11 +100,9 @@ class BaselineSamples(torch.utils.data.Dataset):
         k = bisect.bisect_right(self.offsets, index) - 1
         return k, index - self.offsets[k]
 
-    def __getitem__(self, key) -> dict:
-        epoch, index = key
-        k, local = self.locate(int(index))
-        dataset = self.datasets[k]
-        sample = dataset[local]
+    def augmented_image(self, sample: dict, dataset, local: int, epoch: int, index: int) -> torch.Tensor:
+        """The (3, Hc, Wc) crop of ``sample`` (``dataset[local]``) with this sample's occluder
+        patches and photometric jitter, each drawn from its own stream of ``(seed, epoch, index)``."""
         image = sample["image"]
         # Patches come from another image of the same category, as for NeMo.
         occluded = occlude_sample(
@@ -120,6 +118,14 @@ class BaselineSamples(torch.utils.data.Dataset):
         if self.augment == "photometric":
             g = torch.Generator().manual_seed(sample_seed(self.seed, epoch, index, STREAM_AUGMENT))
             image = photometric_jitter(image, g)
+        return image
+
+    def __getitem__(self, key) -> dict:
+        epoch, index = key
+        k, local = self.locate(int(index))
+        dataset = self.datasets[k]
+        sample = dataset[local]
+        image = self.augmented_image(sample, dataset, local, epoch, index)
         pose = [torch.tensor([float(sample[k])], dtype=torch.float64) for k in ("azimuth", "elevation", "theta")]
         labels = self.bins.labels(*pose)[0]
         return {

@@ -137,8 +137,9 @@ def _conv_bn_relu(in_ch: int, out_ch: int) -> list[nn.Module]:
     return [nn.Conv2d(in_ch, out_ch, 3, padding=1, bias=False), nn.BatchNorm2d(out_ch), nn.ReLU(inplace=True)]
 
 
-class _UpStage(nn.Module):
-    """Bilinear x2 upsample, concatenate the skip, two conv3x3-BN-ReLU."""
+class UpStage(nn.Module):
+    """Bilinear upsampling to the skip's size (x2 in a ResNet), concatenation of the skip, two
+    conv3x3-BN-ReLU (NeMo's decoder, and StarMap's head in :mod:`nemopose.baseline.starmap`)."""
 
     def __init__(self, in_ch: int, skip_ch: int, out_ch: int):
         super().__init__()
@@ -201,8 +202,8 @@ class FeatureExtractor(nn.Module):
         net = torchvision_resnet(backbone, pretrained, progress)
         self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1)  # stride 4
         self.layer2, self.layer3, self.layer4 = net.layer2, net.layer3, net.layer4  # 8, 16, 32
-        self.up1 = _UpStage(c4, c3, dec[0])  # -> stride 16
-        self.up2 = _UpStage(dec[0], c2, dec[1])  # -> stride 8
+        self.up1 = UpStage(c4, c3, dec[0])  # -> stride 16
+        self.up2 = UpStage(dec[0], c2, dec[1])  # -> stride 8
         self.head = nn.Conv2d(dec[1], feature_dim, 1, bias=True)
 
         # Constants, not parameters: non-persistent so checkpoints stay independent of them,
