@@ -232,3 +232,14 @@ def test_a_tiny_training_learns_and_evaluates_through_the_cli(tmp_path):
     assert errors[len(errors) // 2] < 45.0  # a random rotation's median error is about 126 degrees
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert "StarMap" in metrics and (tmp_path / "eval" / "table.md").is_file()
+    # a corrupt keypoint scale (not a tensor, so no checksum covers it) is refused, naming the field
+    from nemopose.baseline.checkpoint import load_baseline
+    from nemopose.engine.checkpoint import CheckpointError
+
+    path = sorted((tmp_path / "runs" / "starmap" / "checkpoints").glob("step_*.pt"))[-1]
+    state = torch.load(path, weights_only=False)
+    for bad in (float("nan"), 0.0, -1.0, "1"):
+        state["keypoint_scales"] = {"box": bad}
+        torch.save(state, tmp_path / "bad.pt")
+        with pytest.raises(CheckpointError, match="keypoint_scales.box' must be a positive number"):
+            load_baseline(tmp_path / "bad.pt")

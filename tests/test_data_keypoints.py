@@ -96,6 +96,8 @@ def test_category_keypoints_round_trip_and_arrays(tmp_path):
         (lambda o: o.update(names="nose"), "names", "list of non-empty strings"),
         (lambda o: o["subtypes"].update({"0": {}}), "subtypes.0", "1-based cad_index"),
         (lambda o: o["subtypes"].update({"3": {}}), "subtypes.3", "num_subtypes 2"),
+        (lambda o: o["subtypes"].update({"01": {}}), "subtypes.01", "1-based cad_index"),
+        (lambda o: o["subtypes"].update({"\u00b2": {}}), "subtypes.\u00b2", "1-based cad_index"),
         (lambda o: o["subtypes"]["1"].update(wheel=[0, 0, 0]), "subtypes.1.wheel", "not one of the names"),
         (lambda o: o["subtypes"]["1"].update(nose=[0, 0]), "subtypes.1.nose", r"\[x, y, z\]"),
         (lambda o: o["subtypes"]["1"].update(nose=[0, 0, True]), "subtypes.1.nose", "finite numbers"),

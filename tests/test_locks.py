@@ -84,6 +84,22 @@ def test_the_error_class_is_the_callers(tmp_path):
             FolderLock.acquire(tmp_path, doing="trained into", error=KeyError)
 
 
+def test_a_lock_file_that_is_a_link_or_a_folder_is_refused_and_its_target_untouched(tmp_path):
+    # a folder from others may hold .lock -> a file of yours; the holder line must not land in it
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me\n")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / LOCK_FILE).symlink_to(victim)
+    with pytest.raises(FolderInUse, match="symbolic link, not a lock file"):
+        FolderLock.acquire(run)
+    assert victim.read_text() == "keep me\n"
+    other = tmp_path / "other"
+    (other / LOCK_FILE).mkdir(parents=True)
+    with pytest.raises(FolderInUse, match="not a regular file"):
+        FolderLock.acquire(other)
+
+
 def test_a_file_system_without_locks_writes_unlocked(tmp_path, monkeypatch, caplog):
     import errno
     import fcntl
@@ -133,8 +149,8 @@ def test_two_evaluate_processes_into_one_folder_the_second_is_refused_naming_the
     common = ["evaluate", "--checkpoint", str(run), "--data", str(root), "--splits", "test", "--out", str(out)]
     common += ["--init-samples", "6", "--batch-size", "1", "--num-workers", "0", "--device", "cpu", "--no-progress"]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
-    first = subprocess.Popen(  # long: 100000 refinement steps per image
-        [sys.executable, "-m", "nemopose", *common, "--steps", "100000"], env=env, stderr=subprocess.PIPE, text=True
+    first = subprocess.Popen(  # long: 10^8 refinement steps per image (it never finishes its first one)
+        [sys.executable, "-m", "nemopose", *common, "--steps", "100000000"], env=env, stderr=subprocess.PIPE, text=True
     )
     try:
         deadline = time.monotonic() + 120

@@ -399,6 +399,14 @@ def test_read_occluded_list(tmp_path):
     ]
 
 
+@pytest.mark.parametrize("line", ["../../../../home/u/n01_1.JPEG", "sub/n01_1.JPEG", "..\\n01_1.JPEG", ".."])
+def test_an_occluded_list_line_that_is_a_path_is_refused_naming_file_and_line(tmp_path, line):
+    # the id part alone would pass, and the image would be read from outside the release
+    (tmp_path / "l.txt").write_text(f"n01_0.JPEG\n{line}\n")
+    with pytest.raises(ValueError, match=r"l.txt, line 2: expected a plain image file name"):
+        read_occluded_list(tmp_path / "l.txt")
+
+
 def test_cad_folder_rules(tmp_path):
     mesh = asymmetric_mesh(subdivisions=1)
     write_cad(tmp_path / "ok", None, "car", [mesh, mesh])

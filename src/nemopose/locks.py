@@ -112,7 +112,12 @@ class FolderLock:
         line = f"process {os.getpid()} on {socket.gethostname()} ({what}{', shared' if shared else ''})\n"
         for _ in range(10):  # until the file locked is the one at the path (a releaser may unlink it)
             target.mkdir(parents=True, exist_ok=True)
-            handle = open(lock_path, "a+", encoding="utf-8")
+            try:
+                handle = _open_lock_file(lock_path)
+            except FileNotFoundError:  # a releaser removed the folder it had made meanwhile
+                continue
+            except _NotALockFile as err:
+                raise error(str(err)) from None
             try:
                 got = _lock(fcntl, handle, shared)
             except OSError as err:  # a file system without flock (some Lustre, NFS and FUSE mounts)
@@ -184,6 +189,31 @@ class FolderLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+class _NotALockFile(OSError):
+    """The lock file's path holds something else (a symbolic link, a folder, a device)."""
+
+
+def _open_lock_file(lock_path: Path):
+    """The lock file opened for reading and appending, made when missing. A symbolic link is
+    never followed (a folder from others may hold ``.lock`` -> a file of yours, which the
+    holder line would overwrite) and only a regular file is taken."""
+    import stat
+
+    flags = os.O_RDWR | os.O_CREAT | os.O_APPEND | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(lock_path, flags, 0o644)
+    except OSError:
+        if lock_path.is_symlink():  # O_NOFOLLOW's ELOOP
+            raise _NotALockFile(f"{lock_path} is a symbolic link, not a lock file; remove it") from None
+        if lock_path.exists() and not lock_path.is_file():
+            raise _NotALockFile(f"{lock_path} is not a regular file; remove it") from None
+        raise
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise _NotALockFile(f"{lock_path} is not a regular file; remove it")
+    return os.fdopen(fd, "a+", encoding="utf-8")
 
 
 def _lock(fcntl, handle, shared: bool, convert: bool = False) -> str | None:

@@ -27,6 +27,7 @@ A ``nemopose baseline train --out DIR`` folder holds one run folder per network:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -136,6 +137,11 @@ def load_baseline(path_or_run_dir, device="cpu") -> TrainedBaseline:
         scales = state.get("keypoint_scales")
         if not isinstance(scales, dict) or set(scales) != {str(c) for c in state["categories"]}:
             raise CheckpointError(f"{path}: field 'keypoint_scales' must give a scale for each of its categories")
+        for name, value in scales.items():  # a corrupt scale would turn every pose into garbage
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise CheckpointError(
+                    f"{path}: field 'keypoint_scales.{name}' must be a positive number; got {value!r}"
+                )
         model = StarMapNet(config.backbone, "none", config.head_channels, progress=False)
     else:
         model = PoseClassifier(config.backbone, "none", bins.counts, progress=False)

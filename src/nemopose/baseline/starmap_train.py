@@ -96,7 +96,7 @@ class StarMapTrainer(BaselineTrainer):
 
     def make_samples(self, datasets):
         cfg = self.config
-        if min(self.layout.canvas) % 32:
+        if any(side % 32 for side in self.layout.canvas):
             raise ValueError(f"StarMap's input {self.layout.canvas} must be multiples of 32 (change --input-scale)")
         self.keypoint_scales = {d.category: keypoint_scale(d.keypoints) for d in datasets}
         return StarMapSamples(

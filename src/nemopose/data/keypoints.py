@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -96,7 +97,8 @@ class CategoryKeypoints:
         points: dict[int, dict] = {}
         for key, named in subtypes.items():
             where = f"subtypes.{key}"
-            if not key.isdigit() or int(key) < 1 or (num_subtypes is not None and int(key) > num_subtypes):
+            # digits only, no leading zero ("01" would overwrite "1"; "²" passes isdigit but not int)
+            if not re.fullmatch(r"[1-9][0-9]*", key) or (num_subtypes is not None and int(key) > num_subtypes):
                 upto = f" up to num_subtypes {num_subtypes}" if num_subtypes is not None else ""
                 fail(where, f"expected a 1-based cad_index{upto}; got {key!r}")
             if not isinstance(named, dict):

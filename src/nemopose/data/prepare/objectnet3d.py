@@ -52,6 +52,7 @@ from .common import (
     unknown_name_hint,
     valid_id,
 )
+from .occluded import is_plain_file_name
 from .pascal3d import anchor_keypoints, load_cad_keypoints
 
 __all__ = [
@@ -187,7 +188,7 @@ class ObjectNetTask:
             return batch
         image = root / "Images" / f"{self.id}.JPEG"
         # record.filename is a plain file name of Images/ (a path in it would read outside the dataset)
-        named = ann.filename and Path(ann.filename).name == ann.filename and ann.filename not in (".", "..")
+        named = bool(ann.filename) and is_plain_file_name(ann.filename)
         if not image.is_file() and named and (root / "Images" / ann.filename).is_file():
             image = root / "Images" / ann.filename
         subtypes = dict(self.subtypes)

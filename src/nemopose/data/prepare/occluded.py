@@ -162,10 +162,21 @@ def read_occluded_list(path) -> list[tuple[str, str]]:
 
     Lines are ``<id>.JPEG``; the id is the name without its extension. A line without an
     extension is taken as an id (``<id>.JPEG``). Blank lines are skipped.
+    A line that is not a plain file name (a path: it would read outside the release) is
+    refused, naming the file and line.
     """
     items = []
-    for line in Path(path).read_text(encoding="utf-8", errors="replace").splitlines():
+    for number, line in enumerate(Path(path).read_text(encoding="utf-8", errors="replace").splitlines(), 1):
         name = line.strip()
-        if name:
-            items.append((Path(name).stem, name) if Path(name).suffix else (name, f"{name}.JPEG"))
+        if not name:
+            continue
+        if not is_plain_file_name(name):
+            raise ValueError(f"{path}, line {number}: expected a plain image file name; got {name!r}")
+        items.append((Path(name).stem, name) if Path(name).suffix else (name, f"{name}.JPEG"))
     return items
+
+
+def is_plain_file_name(name: str) -> bool:
+    """Whether ``name`` names a file inside its folder: no separator (``/`` or ``\\``), not
+    ``.`` or ``..``, not empty."""
+    return bool(name) and "/" not in name and "\\" not in name and name not in (".", "..")

@@ -51,7 +51,7 @@ from .common import (
     unknown_name_hint,
     valid_id,
 )
-from .occluded import OCCLUSION_LEVELS, occluded_folder, read_occluded_list
+from .occluded import OCCLUSION_LEVELS, is_plain_file_name, occluded_folder, read_occluded_list
 
 __all__ = [
     "PASCAL3D_CLASSES",
@@ -327,7 +327,9 @@ class PascalTask:
             )
         else:
             image = root / "Images" / folder / f"{self.id}.JPEG"
-            if not image.is_file() and ann.filename and (root / "Images" / folder / ann.filename).is_file():
+            # record.filename must be a plain file name of Images/<folder> (a path would read outside the dataset)
+            named = bool(ann.filename) and is_plain_file_name(ann.filename)
+            if not image.is_file() and named and (root / "Images" / folder / ann.filename).is_file():
                 image = root / "Images" / folder / ann.filename
             source_rel = _relative(image, root)
         extra.update(
