@@ -493,32 +493,22 @@ def _train(run: _DemoRun) -> None:
                     lambda c=config, r=run_dir: train(c, r, resume=True),
                     outputs=[run_dir / "checkpoints"],
                 )
-        run.stages.run(
-            f"train {names['baseline']} ({split})",
-            lambda s=split, x=suffix: train_baselines(
-                out / "runs" / f"baseline{x}",
-                str(run.data),
-                "specific",
-                run.categories,
-                resume=True,
-                overrides=_baseline_overrides(settings, s, run.device, run.deterministic),
-            ),
-            outputs=[out / "runs" / f"baseline{suffix}"],
-        )
-        if not run.paper_rows:
-            continue
-        run.stages.run(
-            f"train {names['starmap']} ({split})",
-            lambda s=split, x=suffix: train_baselines(
-                out / "runs" / f"starmap{x}",
-                str(run.data),
-                "starmap",
-                run.categories,
-                resume=True,
-                overrides=_starmap_overrides(settings, s, run.device, run.deterministic),
-            ),
-            outputs=[out / "runs" / f"starmap{suffix}"],
-        )
+        baselines = [("baseline", "specific", _baseline_overrides)]
+        if run.paper_rows:
+            baselines.append(("starmap", "starmap", _starmap_overrides))
+        for key, mode, overrides in baselines:
+            run.stages.run(
+                f"train {names[key]} ({split})",
+                lambda s=split, x=suffix, k=key, m=mode, o=overrides: train_baselines(
+                    out / "runs" / f"{k}{x}",
+                    str(run.data),
+                    m,
+                    run.categories,
+                    resume=True,
+                    overrides=o(settings, s, run.device, run.deterministic),
+                ),
+                outputs=[out / "runs" / f"{key}{suffix}"],
+            )
 
 
 def _evaluate(run: _DemoRun) -> None:
