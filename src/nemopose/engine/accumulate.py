@@ -44,7 +44,7 @@ import torch
 from ..backbones import backbone_spec
 from ..model import vertex_cells
 from . import distributed as D
-from .batches import TrainingSamples, epoch_order, split_step
+from .batches import epoch_order, split_step
 from .config import ConfigError, TrainConfig
 from .trainer import NonFiniteLossError, Trainer, _phase_clock, _set_rng_state
 
@@ -174,39 +174,8 @@ class AccumulatingTrainer(Trainer):
         state["accumulator"] = {"vertex_sums": self.vertex_sums.cpu(), "vertex_counts": self.vertex_counts.cpu()}
         return state
 
-    def make_loader(self, start_step: int, end_step: int):
-        """DataLoader yielding this process's ``accumulation_steps`` micro-batches of each
-        step's batch of a pass (:class:`PassBatchSampler`)."""
-        from ..data import collate
-
-        cfg = self.config
-        samples = TrainingSamples(
-            self.dataset,
-            cfg.seed,
-            cfg.num_background,
-            self.loss_config.stride,
-            cfg.augment,
-            cfg.occluder_patches,
-            cfg.background_cells,
-        )
-        sampler = PassBatchSampler(
-            self.num_samples,
-            cfg.batch_size,
-            cfg.accumulation_steps,
-            self.ctx.world_size,
-            self.ctx.rank,
-            cfg.seed,
-            start_step,
-            end_step,
-        )
-        return torch.utils.data.DataLoader(
-            samples,
-            batch_sampler=sampler,
-            num_workers=cfg.num_workers,
-            collate_fn=collate,
-            pin_memory=self.device.type == "cuda",
-            persistent_workers=False,
-        )
+    #: each step's batch of a pass: :meth:`~nemopose.engine.trainer.Trainer.make_loader` with it
+    batch_sampler = PassBatchSampler
 
     @torch.no_grad()
     def train_step(self, micro_batches: list[dict], step: int, timings: dict | None = None) -> dict:

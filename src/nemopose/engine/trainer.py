@@ -723,8 +723,12 @@ class Trainer(StepTrainer):
             ),
         }
 
+    #: The batch sampler of :meth:`make_loader` (the accumulating trainer's walks whole passes).
+    batch_sampler = StepBatchSampler
+
     def make_loader(self, start_step: int, end_step: int):
-        """DataLoader yielding this process's ``accumulation_steps`` micro-batches per step."""
+        """DataLoader yielding this process's ``accumulation_steps`` micro-batches per step
+        (:attr:`batch_sampler`)."""
         from ..data import collate
 
         cfg = self.config
@@ -738,7 +742,7 @@ class Trainer(StepTrainer):
             cfg.background_cells,
             patch_background=cfg.patch_background,
         )
-        sampler = StepBatchSampler(
+        sampler = self.batch_sampler(
             self.num_samples,
             cfg.batch_size,
             cfg.accumulation_steps,
