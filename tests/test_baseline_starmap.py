@@ -16,6 +16,7 @@ from nemopose.baseline.starmap import (
     StarMapNet,
     heatmap_peaks,
     keypoint_depths,
+    ransac_rigid_alignment,
     starmap_loss,
     starmap_rotation,
     starmap_targets,
@@ -70,6 +71,40 @@ def test_alignment_with_outliers_follows_the_weights():
     assert degrees(weighted, R_true) < 0.5 < 5.0 < degrees(plain, R_true)
     with pytest.raises(ValueError, match="all zero"):
         weighted_rigid_alignment(source, target, torch.zeros(12))
+
+
+def test_ransac_alignment_leaves_out_mirrored_correspondences_that_the_weights_trust():
+    """Three of ten peaks with full confidence but the canonical x of the other side (a
+    left wheel taken for a right one): the weighted alignment is pulled off, RANSAC finds
+    the exact transform on the seven right ones and flags exactly the three."""
+    g = torch.Generator().manual_seed(3)
+    R_true, s_true, t_true = random_rotation(g), 1.3, torch.randn(3, generator=g, dtype=torch.float64)
+    canonical = torch.randn(10, 3, generator=g, dtype=torch.float64)
+    canonical[:, 0] = canonical[:, 0].abs() + 1.0  # well away from the mirror plane
+    target = s_true * canonical @ R_true.T + t_true
+    predicted = canonical.clone()
+    predicted[[1, 4, 7], 0] *= -1.0
+    weights = torch.rand(10, generator=g) + 0.5
+    plain, _, _ = weighted_rigid_alignment(predicted, target, weights)
+    R, s, t, inliers = ransac_rigid_alignment(predicted, target, weights, inlier_distance=0.05)
+    assert degrees(plain, R_true) > 2.0
+    assert degrees(R, R_true) < 1e-6 and s == pytest.approx(s_true, rel=1e-9) and torch.allclose(t, t_true)
+    assert inliers.tolist() == [i not in (1, 4, 7) for i in range(10)]
+    # only the heaviest max_points points propose; the refit still uses every inlier
+    R, _, _, inliers = ransac_rigid_alignment(predicted, target, weights, inlier_distance=0.05, max_points=6)
+    assert degrees(R, R_true) < 1e-6 and int(inliers.sum()) == 7
+
+
+def test_ransac_alignment_of_three_points_or_without_a_consensus_is_the_weighted_one():
+    g = torch.Generator().manual_seed(4)
+    source, target = torch.randn(3, 3, generator=g), torch.randn(3, 3, generator=g)
+    weights = torch.tensor([1.0, 2.0, 3.0])
+    R, s, t, inliers = ransac_rigid_alignment(source, target, weights, inlier_distance=0.1)
+    R0, s0, t0 = weighted_rigid_alignment(source, target, weights)
+    assert torch.equal(R, R0) and s == s0 and torch.equal(t, t0) and bool(inliers.all())
+    source, target = torch.randn(8, 3, generator=g), torch.randn(8, 3, generator=g)  # unrelated: no 3 agree
+    R, _, _, inliers = ransac_rigid_alignment(source, target, torch.ones(8), inlier_distance=1e-9)
+    assert torch.equal(R, weighted_rigid_alignment(source, target, torch.ones(8))[0]) and bool(inliers.all())
 
 
 def test_heatmap_targets_and_peak_extraction_agree_on_a_toy_image():

@@ -61,6 +61,7 @@ def test_records_round_trip_keeps_extra_fields(tmp_path):
     [
         ("azimuth", None, "missing"),
         ("azimuth", "0.5", "finite number"),
+        ("azimuth", 10**400, "finite number"),  # too large for a float: no OverflowError
         ("distance", 0.0, "positive"),
         ("distance", math.inf, "finite"),
         ("principal", [1.0], "list of 2"),

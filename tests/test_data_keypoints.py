@@ -49,6 +49,7 @@ def test_record_keypoints_round_trip_and_are_left_out_when_absent(tmp_path):
         ([{"name": "", "x": 1.0, "y": 2.0, "visible": True}], "keypoints[0].name", "non-empty"),
         ([{"name": "nose", "x": "1", "y": 2.0, "visible": True}], "keypoints[0].x", "finite number"),
         ([{"name": "nose", "x": 1.0, "y": float("nan"), "visible": True}], "keypoints[0].y", "finite number"),
+        ([{"name": "nose", "x": 10**400, "y": 2.0, "visible": True}], "keypoints[0].x", "finite number"),
         ([{"name": "nose", "x": 1.0, "y": 2.0, "visible": 1}], "keypoints[0].visible", "true or false"),
         (
             [{"name": "nose", "x": 1.0, "y": 2.0, "visible": True}, {"name": "nose", "x": 1, "y": 2, "visible": False}],
@@ -101,6 +102,7 @@ def test_category_keypoints_round_trip_and_arrays(tmp_path):
         (lambda o: o["subtypes"]["1"].update(wheel=[0, 0, 0]), "subtypes.1.wheel", "not one of the names"),
         (lambda o: o["subtypes"]["1"].update(nose=[0, 0]), "subtypes.1.nose", r"\[x, y, z\]"),
         (lambda o: o["subtypes"]["1"].update(nose=[0, 0, True]), "subtypes.1.nose", "finite numbers"),
+        (lambda o: o["subtypes"]["1"].update(nose=[0, 0, 10**400]), "subtypes.1.nose", "finite numbers"),
     ],
 )
 def test_malformed_category_keypoints_name_file_and_field(tmp_path, edit, field, message):

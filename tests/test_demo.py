@@ -204,6 +204,22 @@ def test_demo_occluder_patches_reach_nemo_and_the_baseline_alike(tmp_path, monke
     assert CliRunner().invoke(main, ["demo", "--occluder-patches", "1.5", "--out", str(tmp_path)]).exit_code != 0
 
 
+def test_demo_photos_reach_the_benchmark(tmp_path, monkeypatch):
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    import nemopose.data.synthetic.generate as generate
+    import nemopose.demo as demo
+
+    settings = _demo_settings_from_cli(monkeypatch, tmp_path, "--photos", "bundled")
+    assert settings == replace(demo.PRESETS["smoke"], photos="bundled")
+    assert demo.PRESETS["default"].photos == ""  # procedural unless asked
+    made = []
+    monkeypatch.setattr(generate, "generate_synthetic", lambda out, config, workers: made.append(config))
+    demo._make_benchmark(SimpleNamespace(settings=settings, data=tmp_path / "data"))
+    assert made[0].photos == "bundled" and made[0].seed == settings.seed
+
+
 def test_demo_deterministic_reaches_every_training(tmp_path, monkeypatch):
     import nemopose.demo as demo
 

@@ -326,14 +326,21 @@ def import_release_command(checkpoint, category, mesh_type, meshes_dir, cad_dir,
     show_default=True,
     help="Resolution relative to PASCAL3D+ (viewport 3000 x scale; class crops scaled, multiples of 32).",
 )
-def synth(out_dir, categories, n_train, n_test, seed, workers, progress, preview, image_scale):
+@click.option(
+    "--photos",
+    default="",
+    metavar="bundled|FOLDER",
+    help="Crop backgrounds and occluder fills from photographs: 'bundled' (scikit-image's sample photos) or a "
+    "folder (train/ and test/ sub-folders, or alternate files). Default: procedural textures.",
+)
+def synth(out_dir, categories, n_train, n_test, seed, workers, progress, preview, image_scale, photos):
     """Make the embedded synthetic benchmark (a PASCAL3D+ stand-in with occlusion levels L0-L3)."""
     from .data.synthetic.generate import SynthConfig, generate_synthetic
 
     names = tuple(n.strip() for item in categories for n in item.split(",") if n.strip())
     try:
         config = SynthConfig(
-            categories=names, n_train=n_train, n_test=n_test, seed=seed, image_scale=image_scale
+            categories=names, n_train=n_train, n_test=n_test, seed=seed, image_scale=image_scale, photos=photos
         ).resolved()
         manifest = generate_synthetic(out_dir, config, workers=workers, progress=progress)
     except ValueError as err:  # unknown category, a folder holding something else
@@ -1007,9 +1014,27 @@ def baseline_train_command(data, mode, categories, out_dir, resume, **options):
     default=None,
     help="Model name in the tables (default: e.g. Res50-Specific, Res18-General (soft), StarMap).",
 )
+@click.option(
+    "--alignment",
+    type=click.Choice(["weighted", "ransac"]),
+    default=None,
+    help="StarMap: the viewpoint from the peaks by the weighted alignment of all or by RANSAC [default: the "
+    "training config's].",
+)
 @_progress_option()
 def baseline_evaluate_command(
-    checkpoint, data_root, splits, out_dir, categories, refine, batch_size, num_workers, device, model_name, progress
+    checkpoint,
+    data_root,
+    splits,
+    out_dir,
+    categories,
+    refine,
+    batch_size,
+    num_workers,
+    device,
+    model_name,
+    alignment,
+    progress,
 ):
     """Predict poses with trained classifiers or StarMap; write predictions, metrics.json and table.md."""
     from .baseline.evaluate import evaluate_baseline
@@ -1028,6 +1053,7 @@ def baseline_evaluate_command(
             device=device,
             model_name=model_name,
             progress=progress,
+            alignment=alignment,
         )
     except _user_errors() as err:
         raise click.ClickException(str(err)) from None
@@ -1154,11 +1180,18 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
     "another training image pasted over the object [default: the preset's, 0].",
 )
 @click.option(
+    "--photos",
+    default=None,
+    metavar="bundled|FOLDER",
+    help="Benchmark backgrounds and occluder fills cropped from photographs ('bundled': scikit-image's sample "
+    "photos; or a folder, as 'nemopose synth --photos') [default: the preset's].",
+)
+@click.option(
     "--deterministic",
     is_flag=True,
     help="Deterministic CUDA kernels for every training (slower; CPU training is deterministic anyway).",
 )
-def demo_command(out_dir, quick, preset, ablations, paper_rows, device, seed, occluder_patches, deterministic):
+def demo_command(out_dir, quick, preset, ablations, paper_rows, device, seed, occluder_patches, photos, deterministic):
     """The paper's experiments end to end on the embedded synthetic benchmark: data,
     NeMo (MultiCuboid, SingleCuboid) and baseline training, evaluation on L0-L3 and
     seen/unseen poses, tables and figures."""
@@ -1174,6 +1207,8 @@ def demo_command(out_dir, quick, preset, ablations, paper_rows, device, seed, oc
         settings = replace(settings, seed=seed)
     if occluder_patches is not None:
         settings = replace(settings, occluder_patches=occluder_patches)
+    if photos is not None:
+        settings = replace(settings, photos=photos)
     try:
         run_demo(
             out_dir,

@@ -92,6 +92,9 @@ class DemoSettings:
     """Images drawn as figure panels."""
     seed: int = 0
     """Master seed of the benchmark and the training runs."""
+    photos: str = ""
+    """Photographs for the benchmark's backgrounds and occluder fills (``SynthConfig.photos``:
+    ``"bundled"`` or a folder); empty: procedural textures."""
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -462,6 +465,7 @@ def _make_benchmark(run: _DemoRun):
         seed=settings.seed,
         image_scale=settings.image_scale,
         cuboid_vertices=settings.cuboid_vertices,
+        photos=settings.photos,
     ).resolved()
     try:
         return generate_synthetic(run.data, config, workers=2)

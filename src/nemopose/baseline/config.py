@@ -121,6 +121,11 @@ class BaselineConfig:
         "StarMap: heatmap value a peak must exceed to be used for the viewpoint (at least 3 peaks are used).",
         at_least=0,
     )
+    alignment: Literal["weighted", "ransac"] = setting(
+        "weighted",
+        "StarMap: the viewpoint from the peaks by the paper's weighted alignment of all of them, or by RANSAC over "
+        "triples of them (robust to peaks with wrong canonical coordinates).",
+    )
     head_channels: tuple[int, ...] = setting(
         (256, 128, 64), "StarMap: widths of the three upsampling stages (strides 16, 8, 4; comma-separated)."
     )

@@ -33,7 +33,7 @@ One process; a forward pass per image is cheap next to NeMo's render-and-compare
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Sequence
@@ -126,6 +126,7 @@ def evaluate_baseline(
     device: str = "auto",
     model_name: str | None = None,
     progress: bool = True,
+    alignment: str | None = None,
 ) -> BaselineEvalSummary:
     """Predict poses with trained baselines on splits of a prepared dataset.
 
@@ -140,6 +141,8 @@ def evaluate_baseline(
             checkpoints); a named category no checkpoint knows is an error.
         refine: ``'none'`` (bin centres) or ``'soft'`` (soft-argmax within the bin).
         model_name: name in the tables (default :func:`default_model_name`).
+        alignment: StarMap's viewpoint solver, ``'weighted'`` or ``'ransac'``, instead of
+            the one its training config names (``BaselineConfig.alignment``).
     Raises:
         EvalError, CheckpointError, PreparedFormatError: the message names the file/field.
     """
@@ -148,8 +151,14 @@ def evaluate_baseline(
 
     if refine not in REFINE_MODES:
         raise EvalError(f"refine must be one of {list(REFINE_MODES)}; got {refine!r}")
+    if alignment not in (None, "weighted", "ransac"):
+        raise EvalError(f"alignment must be 'weighted' or 'ransac'; got {alignment!r}")
     dev = resolve_device(device)
     owner = _runs_by_category(checkpoint, dev)
+    if alignment is not None:
+        for trained in {id(t): t for t in owner.values()}.values():
+            if trained.mode == "starmap":
+                trained.config = replace(trained.config, alignment=alignment)
     wanted = list(categories) if categories else sorted(owner)
     unknown = [c for c in wanted if c not in owner]
     if unknown:
@@ -213,6 +222,7 @@ def _settings(trained, refine: str, model_name: str | None, device) -> dict:
             backbone=cfg.backbone,
             keypoint_scales=trained.keypoint_scales,
             peak_threshold=cfg.peak_threshold,
+            alignment=cfg.alignment,
             layout=trained.layout.to_json(),
             checkpoint=str(trained.path),
             checkpoint_step=trained.step,
@@ -257,7 +267,12 @@ def _starmap_rows(batch: dict, trained, category: str, split: str, device) -> li
     for b in range(output.shape[0]):
         camera = {k: batch[k][b].tolist() for k in ("principal", "focal", "viewport", "distance")}
         R, n = starmap_rotation(
-            output[b], camera, scale, cfg.peak_threshold, to_crop=lambda xy: layout.from_canvas(category, xy)
+            output[b],
+            camera,
+            scale,
+            cfg.peak_threshold,
+            to_crop=lambda xy: layout.from_canvas(category, xy),
+            alignment=cfg.alignment,
         )
         rotations.append(R)
         peaks.append(n)

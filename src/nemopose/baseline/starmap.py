@@ -53,6 +53,7 @@ __all__ = [
     "starmap_loss",
     "heatmap_peaks",
     "weighted_rigid_alignment",
+    "ransac_rigid_alignment",
     "starmap_rotation",
 ]
 
@@ -254,8 +255,70 @@ def weighted_rigid_alignment(source: torch.Tensor, target: torch.Tensor, weights
     return R, s, mu_t - s * (R @ mu_s)
 
 
+def _batched_alignment(src: torch.Tensor, tgt: torch.Tensor, w: torch.Tensor):
+    """:func:`weighted_rigid_alignment` of H problems at once: src, tgt (H, N, 3), w (H, N)
+    positive; returns R (H, 3, 3), s (H,), t (H, 3)."""
+    w = w / w.sum(1, keepdim=True)
+    mu_s, mu_t = (w[..., None] * src).sum(1), (w[..., None] * tgt).sum(1)
+    a, b = src - mu_s[:, None], tgt - mu_t[:, None]
+    cov = torch.einsum("hn,hni,hnj->hij", w, b, a)
+    U, S, Vt = torch.linalg.svd(cov)
+    flip = torch.ones(src.shape[0], 3, dtype=src.dtype)
+    flip[:, 2] = torch.where(torch.det(U @ Vt) < 0, -1.0, 1.0)
+    R = U @ (flip[:, :, None] * Vt)
+    var = (w * (a * a).sum(2)).sum(1)
+    s = (S * flip).sum(1) / var.clamp(min=1e-12)
+    return R, s, mu_t - s[:, None] * torch.einsum("hij,hj->hi", R, mu_s)
+
+
+def ransac_rigid_alignment(
+    source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor, inlier_distance: float, max_points: int = 10
+):
+    """:func:`weighted_rigid_alignment` robust to wrong correspondences (RANSAC, exhaustive
+    and so deterministic): every triple of the ``max_points`` heaviest points proposes a
+    similarity transform (with a positive scale); the one whose inliers (points mapped
+    within ``inlier_distance`` of their target) weigh most wins, ties to the first, and
+    the result is the weighted alignment of its inliers. With fewer than 3 inliers, or
+    fewer than 4 points, it is the plain weighted alignment of all points.
+
+    Args:
+        source, target: (N, 3); weights: (N,) non-negative, not all zero.
+        inlier_distance: in the units of ``target``.
+    Returns:
+        ``(R (3, 3), s, t (3,), inliers (N,) bool)`` in float64.
+    """
+    src, tgt, w = source.double(), target.double(), weights.double().clamp(min=0)
+    R, s, t = weighted_rigid_alignment(src, tgt, w)  # also checks the shapes
+    n = src.shape[0]
+    everything = torch.ones(n, dtype=torch.bool)
+    if n < 4:
+        return R, s, t, everything
+    order = torch.argsort(w, descending=True, stable=True)[:max_points]
+    triples = order[torch.combinations(torch.arange(order.numel()), 3)]  # (H, 3)
+    Rh, sh, th = _batched_alignment(src[triples], tgt[triples], torch.ones(triples.shape, dtype=torch.float64))
+    mapped = sh[:, None, None] * torch.einsum("hij,nj->hni", Rh, src) + th[:, None]  # (H, N, 3)
+    inliers = ((mapped - tgt[None]).norm(dim=2) < inlier_distance) & (sh[:, None] > 0)
+    score = (inliers.double() * w[None]).sum(1)
+    best = inliers[int(torch.argmax(score))]  # argmax: the first of equal scores
+    if int(best.sum()) < 3 or float(w[best].sum()) <= 0:
+        return R, s, t, everything
+    R, s, t = weighted_rigid_alignment(src[best], tgt[best], w[best])
+    return R, s, t, best
+
+
+#: RANSAC's inlier distance (:func:`ransac_rigid_alignment`) in units of the category's
+#: keypoint scale: a quarter of the largest keypoint radius.
+RANSAC_INLIER_SCALE = 0.25
+
+
 def starmap_rotation(
-    output: torch.Tensor, camera: dict, scale: float, threshold: float, min_peaks: int = 3, to_crop=None
+    output: torch.Tensor,
+    camera: dict,
+    scale: float,
+    threshold: float,
+    min_peaks: int = 3,
+    to_crop=None,
+    alignment: str = "weighted",
 ):
     """``R_cam_obj`` (3, 3) float64 from one image's network output (module docstring).
 
@@ -265,6 +328,10 @@ def starmap_rotation(
         threshold, min_peaks: of :func:`heatmap_peaks`.
         to_crop: maps the network input's pixels (N, 2) to the crop's (default: the same;
             :meth:`~nemopose.baseline.model.InputLayout.from_canvas` for a letterboxed input).
+        alignment: ``"weighted"``: the paper's weighted alignment of all peaks;
+            ``"ransac"``: :func:`ransac_rigid_alignment` with an inlier distance of
+            :data:`RANSAC_INLIER_SCALE` times ``scale`` (a peak whose canonical
+            coordinates are wrong, e.g. a left wheel taken for a right one, is left out).
     Returns:
         ``(R, number of peaks used)``.
     """
@@ -282,5 +349,11 @@ def starmap_rotation(
     mf = float(camera["viewport"]) * float(camera["focal"])
     z = float(camera["distance"]) + depth
     q = torch.stack([(x - px) * z / mf, -(y - py) * z / mf, -depth], dim=1)
-    R, _, _ = weighted_rigid_alignment(canonical, q, scores.double().clamp(min=1e-6))
+    weights = scores.double().clamp(min=1e-6)
+    if alignment == "ransac":
+        R, _, _, _ = ransac_rigid_alignment(canonical, q, weights, RANSAC_INLIER_SCALE * scale)
+    elif alignment == "weighted":
+        R, _, _ = weighted_rigid_alignment(canonical, q, weights)
+    else:
+        raise ValueError(f"alignment must be 'weighted' or 'ransac'; got {alignment!r}")
     return R, int(cells.shape[0])

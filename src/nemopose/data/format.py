@@ -302,6 +302,17 @@ class Keypoint:
         return {"name": self.name, "x": float(self.x), "y": float(self.y), "visible": bool(self.visible)}
 
 
+def is_finite_number(value) -> bool:
+    """A JSON number (not a boolean) that is finite as a float: a 400-digit integer is not
+    (``math.isfinite`` would raise OverflowError on it)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
 def _parse_keypoints(value, fail) -> tuple[Keypoint, ...]:
     """A record's ``keypoints`` list -> Keypoints; ``fail(field, message)`` raises."""
     if not isinstance(value, list):
@@ -320,7 +331,7 @@ def _parse_keypoints(value, fail) -> tuple[Keypoint, ...]:
         seen.add(name)
         for axis in ("x", "y"):
             v = item[axis]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            if not is_finite_number(v):
                 fail(f"{where}.{axis}", f"expected a finite number (crop pixels); got {v!r}")
         if not isinstance(item["visible"], bool):
             fail(f"{where}.visible", f"expected true or false; got {item['visible']!r}")
@@ -405,7 +416,7 @@ class Record:
             return obj[name]
 
         def number(name, value):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            if not is_finite_number(value):
                 fail(name, f"expected a finite number; got {value!r}")
             return float(value)
 

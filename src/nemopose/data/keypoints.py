@@ -17,14 +17,13 @@ load as before (:func:`read_category_keypoints` returns None).
 from __future__ import annotations
 
 import json
-import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .format import PreparedFormatError, absent, atomic_write_text
+from .format import PreparedFormatError, absent, atomic_write_text, is_finite_number
 
 __all__ = [
     "KEYPOINTS_FILE",
@@ -108,9 +107,7 @@ class CategoryKeypoints:
                 if name not in names:
                     fail(f"{where}.{name}", f"not one of the names {names}")
                 ok = isinstance(xyz, list) and len(xyz) == 3
-                ok = ok and all(
-                    not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) for v in xyz
-                )
+                ok = ok and all(is_finite_number(v) for v in xyz)
                 if not ok:
                     fail(f"{where}.{name}", f"expected [x, y, z] finite numbers (CAD units); got {xyz!r}")
                 points[int(key)][name] = tuple(float(v) for v in xyz)

@@ -50,6 +50,7 @@ from ..keypoints import write_category_keypoints
 from .background import cluttered_background
 from .keypoints import category_keypoints, project_keypoints
 from .occlusion import OcclusionError, occlude, occlusion_ratio
+from .photos import photo_pools
 from .shading import render_instance, sample_light
 from .viewpoints import Viewpoint, ViewpointDistribution, sample_viewpoint
 
@@ -127,6 +128,7 @@ class SynthConfig:
     noise_sd: tuple[float, float] = (0.0, 4.0)
     cutout_probability: float = 0.4
     image_scale: float = 1.0
+    photos: str = ""
 
     def __post_init__(self):
         if not 0.05 <= self.image_scale <= 4.0:
@@ -157,6 +159,7 @@ class SynthConfig:
     def from_json(cls, obj: dict) -> "SynthConfig":
         obj = dict(obj)
         obj.pop("generator_version", None)  # the generator's, not a setting (see GENERATOR_VERSION)
+        obj.setdefault("photos", "")  # folders from before photo backgrounds are procedural
         vp = obj.pop("viewpoints", {})
         vp = {k: tuple(v) if isinstance(v, list) else v for k, v in vp.items()}
         obj = {k: tuple(v) if isinstance(v, list) else v for k, v in obj.items()}
@@ -298,12 +301,19 @@ def _footprint(window) -> tuple[int, int, int, int]:
 
 
 def synthesize_sample(
-    category: str, rng: np.random.Generator, config: SynthConfig = SynthConfig(), instance=None, cad_index=None
+    category: str,
+    rng: np.random.Generator,
+    config: SynthConfig = SynthConfig(),
+    instance=None,
+    cad_index=None,
+    split: str = "train",
 ) -> SynthSample:
     """Make one prepared synthetic image of ``category``.
 
     Args:
         rng: the image's generator (see :func:`image_rng`).
+        split: ``"train"`` or ``"test"``: which photo pool a photographic background
+            comes from (``config.photos``).
         instance, cad_index: render this instance (in the benchmark's CAD frame, see
             :func:`benchmark_instance`) of this 1-based subtype instead of sampling one.
     """
@@ -336,7 +346,10 @@ def synthesize_sample(
         camera = _pascal_camera(vp.azimuth, vp.elevation, vp.theta, vp.distance, sub_principal, FOCAL, viewport)
         light = sample_light(rng)
         sub_size = (fy1 - fy0, fx1 - fx0)
-        background = cluttered_background(rng, *sub_size)
+        if config.photos:
+            background = photo_pools(config.photos)[split].patch(rng, *sub_size)
+        else:
+            background = cluttered_background(rng, *sub_size)
         rendered = render_instance(instance, camera, sub_size, light)
         if rendered.mask.sum() >= 64:
             break
@@ -471,7 +484,7 @@ def _make_task(out: Path, config: SynthConfig, category: str, split: str, index:
     cat_dir = out / category
     rid = f"{split}_{index:06d}"
     rng = image_rng(config.seed, category, split, index)
-    sample = synthesize_sample(category, rng, config)
+    sample = synthesize_sample(category, rng, config, split=split)
     save_image(cat_dir / _image_name(split, rid), sample.image, config.jpeg_quality)
     save_mask(cat_dir / _mask_name(split, rid, "object"), sample.object_mask)
     # the keypoints of the object, shared by the occluded copies (like their pose)
@@ -539,6 +552,7 @@ def _occluded_copy(sample: SynthSample, config: SynthConfig, category: str, rid:
                 rng,
                 cutout_source=lambda g: render_cutout(g, others),
                 cutout_probability=config.cutout_probability,
+                fill_source=photo_pools(config.photos)["test"].patch if config.photos else None,
             )
         except OcclusionError as err:
             failure = err
@@ -667,10 +681,13 @@ def generate_synthetic(out, config: SynthConfig = SynthConfig(), workers: int = 
         progress: show a tqdm progress bar.
     Raises:
         SynthConfigMismatch: ``out`` holds something else.
+        PhotoSourceError: ``config.photos`` is not a usable photo source.
     """
     if workers < 1:
         raise ValueError(f"workers must be >= 1; got {workers}")
     config = config.resolved()
+    if config.photos:
+        photo_pools(config.photos)  # a bad photo source fails here, naming it, before any image
     out = Path(out)
     with FolderLock.acquire(out, what="nemopose synth"):  # one writer per folder, for the whole run
         _check_config(out, config)

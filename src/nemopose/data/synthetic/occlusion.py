@@ -35,6 +35,10 @@ __all__ = [
 BACKGROUND_BANDS = {0: (0.0, 0.0), 1: (0.0, 0.2), 2: (0.2, 0.4), 3: (0.4, 0.6)}
 
 
+#: ``(rng, h, w) -> uint8 (h, w, 3)``: what fills a polygon or ellipse occluder.
+Fill = Callable[[np.random.Generator, int, int], np.ndarray]
+
+
 class OcclusionError(RuntimeError):
     """No occluder arrangement within the level's band was found (object too small?)."""
 
@@ -53,7 +57,8 @@ class ShapeOccluder:
     Star-shaped about its centre: ``mask(s1)`` is inside ``mask(s2)`` when ``s1 < s2``.
     """
 
-    def __init__(self, rng: np.random.Generator):
+    def __init__(self, rng: np.random.Generator, fill: Fill | None = None):
+        self.fill = fill  # a photo crop (.photos); None: a procedural texture
         self.kind = "ellipse" if rng.random() < 0.3 else "polygon"
         self.angle = rng.uniform(0, np.pi)
         self.aspect = float(np.exp(rng.uniform(np.log(0.35), 0.0)))  # minor / major axis
@@ -85,7 +90,10 @@ class ShapeOccluder:
         if ys.size == 0:
             return
         y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-        tex = random_texture(rng, y1 - y0, x1 - x0, scale=float(rng.uniform(0.5, 2.0))).astype(np.float32)
+        if self.fill is not None:
+            tex = self.fill(rng, y1 - y0, x1 - x0).astype(np.float32)
+        else:
+            tex = random_texture(rng, y1 - y0, x1 - x0, scale=float(rng.uniform(0.5, 2.0))).astype(np.float32)
         # A soft shading gradient so the occluder does not look perfectly flat.
         shade = 0.75 + 0.5 * value_noise(rng, y1 - y0, x1 - x0, rng.uniform(1.5, 3.0))
         tex = np.clip(tex * shade, 0, 255).astype(np.uint8)
@@ -178,6 +186,7 @@ def occlude(
     cutout_source: Callable[[np.random.Generator], np.ndarray] | None = None,
     cutout_probability: float = 0.4,
     max_attempts: int = 8,
+    fill_source: Fill | None = None,
 ) -> OcclusionResult:
     """Paste textured occluders over ``image`` until the object ratio is in the level's band.
 
@@ -187,6 +196,8 @@ def occlude(
         level: 1, 2 or 3.
         cutout_source: optional ``rng -> RGBA (h, w, 4)`` producing object-like cut-outs,
             used for a share ``cutout_probability`` of the occluders.
+        fill_source: optional ``(rng, h, w) -> uint8 (h, w, 3)`` filling the polygon and
+            ellipse occluders (photo crops, :mod:`.photos`) instead of procedural textures.
     Raises:
         OcclusionError: when the object mask is empty or no arrangement hit the band.
     """
@@ -199,7 +210,7 @@ def occlude(
     def new_occluder():
         if cutout_source is not None and rng.random() < cutout_probability:
             return CutoutOccluder(cutout_source(rng))
-        return ShapeOccluder(rng)
+        return ShapeOccluder(rng, fill_source)
 
     union, placed = _cover_object(object_mask, level, rng, new_occluder, max_attempts)
     union = _cover_background(object_mask, level, rng, new_occluder, max_attempts, union, placed)
