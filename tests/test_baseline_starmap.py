@@ -185,7 +185,7 @@ def test_training_targets_decode_to_the_pose_and_flipped_ones_to_the_mirrored_po
     """StarMapSamples on toy boxes: the targets, read as exact outputs, give the annotated
     rotation; a mirrored sample's (image flipped, canonical x negated) give the rotation of
     the mirrored scene, ``diag(-1, 1, 1) R diag(-1, 1, 1)``, seen with the mirrored principal point."""
-    from nemopose.baseline.starmap import keypoint_scale
+    from nemopose.baseline.starmap import canonical_axis_scales, keypoint_scale
     from nemopose.baseline.starmap_train import StarMapSamples
     from nemopose.data import PreparedDataset
     from nemopose.engine.toydata import write_toy_dataset
@@ -196,6 +196,9 @@ def test_training_targets_decode_to_the_pose_and_flipped_ones_to_the_mirrored_po
     scale = keypoint_scale(ds.keypoints)
     plain = StarMapSamples([ds], layout, {"box": scale}, sigma=1.0)
     flipped = StarMapSamples([ds], layout, {"box": scale}, sigma=1.0, flip=True)
+    axes = canonical_axis_scales(ds.keypoints)
+    assert len(set(axes)) > 1 and max(axes) <= scale  # a box with sides of different lengths
+    per_axis = StarMapSamples([ds], layout, {"box": scale}, sigma=1.0, canonical_scales={"box": axes})
     mirror = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))
     mirrored_count = 0
     for i in range(len(ds)):
@@ -213,6 +216,21 @@ def test_training_targets_decode_to_the_pose_and_flipped_ones_to_the_mirrored_po
             if mirrored:
                 assert torch.equal(t["image"], s["image"].flip(-1))
                 mirrored_count += 1
+        # per-axis targets: each canonical channel divided by its axis's extent; decoded with
+        # the same scales they give the pose, decoded isotropically they do not
+        t, t_iso = per_axis[(0, i)], plain[(0, i)]
+        on = t["mask"] > 0
+        ratio = t["features"][:3, on] / t_iso["features"][:3, on]
+        expected_ratio = torch.tensor([scale / a for a in axes], dtype=torch.float32)[:, None].expand_as(ratio)
+        assert torch.allclose(
+            ratio[t_iso["features"][:3, on].abs() > 1e-3],
+            expected_ratio[t_iso["features"][:3, on].abs() > 1e-3],
+            rtol=1e-4,
+        )
+        output = torch.cat([t["heatmap"][None], t["features"]])
+        R, _ = starmap_rotation(output, camera, scale, 0.5, canonical_scale=axes)
+        assert degrees(R, R_true) < 1.0
+        assert degrees(starmap_rotation(output, camera, scale, 0.5)[0], R_true) > 1.0
     assert 0 < mirrored_count < len(ds)  # about half of them
 
 
@@ -273,8 +291,19 @@ def test_a_tiny_training_learns_and_evaluates_through_the_cli(tmp_path):
 
     path = sorted((tmp_path / "runs" / "starmap" / "checkpoints").glob("step_*.pt"))[-1]
     state = torch.load(path, weights_only=False)
+    scales = state["keypoint_scales"]
+    assert state["canonical_scales"] == {"box": [scales["box"]] * 3}  # isotropic: the default
     for bad in (float("nan"), 0.0, -1.0, "1"):
         state["keypoint_scales"] = {"box": bad}
         torch.save(state, tmp_path / "bad.pt")
         with pytest.raises(CheckpointError, match="keypoint_scales.box' must be a positive number"):
             load_baseline(tmp_path / "bad.pt")
+    state["keypoint_scales"] = scales
+    for bad in ([1.0, 1.0], [1.0, 0.0, 1.0], [1.0, float("inf"), 1.0], "1,1,1", [True, 1.0, 1.0]):
+        state["canonical_scales"] = {"box": bad}
+        torch.save(state, tmp_path / "bad.pt")
+        with pytest.raises(CheckpointError, match="canonical_scales.box' must be three positive numbers"):
+            load_baseline(tmp_path / "bad.pt")
+    del state["canonical_scales"]  # a checkpoint from before them: the keypoint scale on every axis
+    torch.save(state, tmp_path / "old.pt")
+    assert load_baseline(tmp_path / "old.pt").canonical_scales == {"box": (scales["box"],) * 3}

@@ -67,13 +67,13 @@ def test_demo_smoke_produces_tables_with_numbers_in_range(tmp_path):
             config = json.loads((out / "runs" / "car" / f"nemo-{mesh}{suffix}" / "config.json").read_text())
             assert config["init_from"] == str(out / "runs" / "car" / f"nemo-multi_cuboid{suffix}")
             assert config["mesh_type"] == mesh
-        # StarMap is trained as long as the classifier
+        # StarMap is trained as long as the classifier (epochs x images), in its own batches
         starmap = json.loads((out / "runs" / f"starmap{suffix}" / "starmap" / "config.json").read_text())
         classifier = json.loads((out / "runs" / f"baseline{suffix}" / "car" / "config.json").read_text())
-        assert starmap["mode"] == "starmap"
-        assert {k: starmap[k] for k in ("epochs", "batch_size", "split")} == {
-            k: classifier[k] for k in ("epochs", "batch_size", "split")
-        }
+        assert starmap["mode"] == "starmap" and starmap["data"] == classifier["data"]
+        assert {k: starmap[k] for k in ("epochs", "split")} == {k: classifier[k] for k in ("epochs", "split")}
+        assert starmap["batch_size"] == 4 and starmap["alignment"] == "ransac"
+        assert starmap["canonical_scale"] == "per_axis"
     assert "fine-tuned for 1 epoch(s) from the MultiCuboid backbone" in text
     assert "master seed 0 (benchmark draw and training runs)" in text
     # the preset's caveat is printed with its tables

@@ -97,7 +97,10 @@ class DemoSettings:
     ``"bundled"`` or a folder); empty: procedural textures."""
 
     def to_json(self) -> dict:
-        return asdict(self)
+        out = asdict(self)
+        if not out["photos"]:  # newer than the first releases: unused, it leaves their stage markers valid
+            del out["photos"]
+        return out
 
 
 PRESETS: dict[str, DemoSettings] = {
@@ -272,10 +275,13 @@ def _baseline_overrides(settings: DemoSettings, split: str, device: str, determi
     return _training(settings, split, _epochs(settings, split, settings.baseline_epochs), device, deterministic)
 
 
-#: StarMap's own settings in the demo (BaselineConfig fields): the decoder's narrow head, and the
-#: canonical-coordinate and depth loss weighted 10 times (chosen on the L0 images of an independent
-#: draw, never on the demo's own test images or on L1-L3; docs/demo-experiments.md).
-STARMAP_SETTINGS = dict(head_channels=(128, 64, 64), feature_weight=10.0)
+#: StarMap's own settings in the demo (BaselineConfig fields): the decoder's narrow head, the
+#: canonical-coordinate and depth loss weighted 10 times, batches of 4 (the same epochs, four times
+#: the steps), per-axis canonical scales and the RANSAC alignment (each chosen on the L0 images of an
+#: independent draw, never on the demo's own test images or on L1-L3; docs/demo-experiments.md).
+STARMAP_SETTINGS = dict(
+    head_channels=(128, 64, 64), feature_weight=10.0, batch_size=4, canonical_scale="per_axis", alignment="ransac"
+)
 
 
 def _starmap_overrides(settings: DemoSettings, split: str, device: str, deterministic: bool = False) -> dict:

@@ -13,7 +13,9 @@ A checkpoint (``<run_dir>/checkpoints/step_00001234.pt``, written atomically by
 ``model``               :class:`PoseClassifier` (or, mode ``starmap``,
                         :class:`~nemopose.baseline.starmap.StarMapNet`) state dict
 ``keypoint_scales``     mode ``starmap`` only: category -> the scale of its canonical
-                        coordinates
+                        coordinates and depths
+``canonical_scales``    mode ``starmap``, optional: category -> [x, y, z] scales of the
+                        canonical coordinates (absent: ``keypoint_scales`` on every axis)
 ``optimizer``           Adam state dict
 ``step``                optimiser steps done; ``epoch``: epoch of the next step;
                         ``steps_per_epoch``, ``num_samples``: the data order it assumes
@@ -33,6 +35,7 @@ from pathlib import Path
 
 import torch
 
+from ..data.format import is_finite_number
 from ..engine.checkpoint import CheckpointError, latest_checkpoint, read_run_checkpoint
 from ..settings import name_problem
 
@@ -95,6 +98,7 @@ class TrainedBaseline:
         mode: ``'specific'``, ``'general'`` or ``'starmap'``; ``categories``: the categories it knows.
         step: optimiser steps trained; ``path``: the checkpoint file.
         keypoint_scales: StarMap's category -> canonical-coordinate scale (None otherwise).
+        canonical_scales: StarMap's category -> (x, y, z) scales of its canonical channels.
     """
 
     model: object
@@ -106,6 +110,7 @@ class TrainedBaseline:
     step: int = 0
     path: str = ""
     keypoint_scales: dict | None = None
+    canonical_scales: dict | None = None
 
 
 def load_baseline(path_or_run_dir, device="cpu") -> TrainedBaseline:
@@ -130,7 +135,7 @@ def load_baseline(path_or_run_dir, device="cpu") -> TrainedBaseline:
     for name, value in weights.items():  # a corrupt model is refused, never turned into predictions
         if isinstance(value, torch.Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
             raise CheckpointError(f"{path}: tensor 'model.{name}' holds non-finite values (NaN, inf): a corrupt model")
-    scales = None
+    scales = axes = None
     if str(state["mode"]) == "starmap":
         from .starmap import StarMapNet
 
@@ -142,6 +147,7 @@ def load_baseline(path_or_run_dir, device="cpu") -> TrainedBaseline:
                 raise CheckpointError(
                     f"{path}: field 'keypoint_scales.{name}' must be a positive number; got {value!r}"
                 )
+        axes = _canonical_scales(state, path, scales)
         model = StarMapNet(config.backbone, "none", config.head_channels, progress=False)
     else:
         model = PoseClassifier(config.backbone, "none", bins.counts, progress=False)
@@ -159,4 +165,22 @@ def load_baseline(path_or_run_dir, device="cpu") -> TrainedBaseline:
         step=int(state["step"]),
         path=path,
         keypoint_scales={str(c): float(v) for c, v in scales.items()} if scales is not None else None,
+        canonical_scales=axes,
     )
+
+
+def _canonical_scales(state: dict, path, scales: dict) -> dict:
+    """The checkpoint's ``canonical_scales``, checked; a checkpoint from before them (none)
+    used the keypoint scale on every axis."""
+    axes = state.get("canonical_scales")
+    if axes is None:
+        return {str(c): (float(v),) * 3 for c, v in scales.items()}
+    if not isinstance(axes, dict) or set(axes) != set(scales):
+        raise CheckpointError(f"{path}: field 'canonical_scales' must give three scales for each of its categories")
+    for name, value in axes.items():
+        ok = isinstance(value, (list, tuple)) and len(value) == 3
+        if not ok or not all(is_finite_number(v) and v > 0 for v in value):
+            raise CheckpointError(
+                f"{path}: field 'canonical_scales.{name}' must be three positive numbers; got {value!r}"
+            )
+    return {str(c): tuple(float(v) for v in value) for c, value in axes.items()}

@@ -121,6 +121,11 @@ class BaselineConfig:
         "StarMap: heatmap value a peak must exceed to be used for the viewpoint (at least 3 peaks are used).",
         at_least=0,
     )
+    canonical_scale: Literal["isotropic", "per_axis"] = setting(
+        "isotropic",
+        "StarMap: canonical coordinates divided by the category's keypoint scale on every axis, or by each axis's "
+        "own extent (so that the narrow lateral axis spans as much as the long one).",
+    )
     alignment: Literal["weighted", "ransac"] = setting(
         "weighted",
         "StarMap: the viewpoint from the peaks by the paper's weighted alignment of all of them, or by RANSAC over "

@@ -221,6 +221,7 @@ def _settings(trained, refine: str, model_name: str | None, device) -> dict:
             mode=trained.mode,
             backbone=cfg.backbone,
             keypoint_scales=trained.keypoint_scales,
+            canonical_scales=trained.canonical_scales,
             peak_threshold=cfg.peak_threshold,
             alignment=cfg.alignment,
             layout=trained.layout.to_json(),
@@ -273,6 +274,7 @@ def _starmap_rows(batch: dict, trained, category: str, split: str, device) -> li
             cfg.peak_threshold,
             to_crop=lambda xy: layout.from_canvas(category, xy),
             alignment=cfg.alignment,
+            canonical_scale=trained.canonical_scales[category],
         )
         rotations.append(R)
         peaks.append(n)

@@ -48,6 +48,7 @@ __all__ = [
     "CHANNELS",
     "StarMapNet",
     "keypoint_scale",
+    "canonical_axis_scales",
     "keypoint_depths",
     "starmap_targets",
     "starmap_loss",
@@ -112,6 +113,23 @@ def keypoint_scale(keypoints) -> float:
     if not norms or max(norms) <= 0:
         raise ValueError("the category's 3D keypoints are empty or all at the origin")
     return max(norms)
+
+
+def canonical_axis_scales(keypoints) -> tuple[float, float, float]:
+    """Per-axis scales of the canonical coordinates (``--canonical-scale per_axis``): on
+    each CAD axis the largest absolute coordinate of a 3D keypoint of any subtype (an
+    axis where all are 0 takes :func:`keypoint_scale`).
+
+    The isotropic scale leaves a car's lateral coordinates within +-0.4 against +-1 along
+    its length, so a network unsure of the side (a left wheel or a right one?) pays
+    little for answering 0 there, and the alignment then cannot tell the car's sides
+    apart; per-axis scales make every axis span +-1."""
+    overall = keypoint_scale(keypoints)
+    out = []
+    for axis in range(3):
+        extent = max(abs(q[axis]) for named in keypoints.points.values() for q in named.values())
+        out.append(float(extent) if extent > 0 else overall)
+    return tuple(out)
 
 
 def keypoint_depths(points_3d: torch.Tensor, azimuth, elevation, theta) -> torch.Tensor:
@@ -319,12 +337,16 @@ def starmap_rotation(
     min_peaks: int = 3,
     to_crop=None,
     alignment: str = "weighted",
+    canonical_scale=None,
 ):
     """``R_cam_obj`` (3, 3) float64 from one image's network output (module docstring).
 
     Args:
         output: (5, h, w); camera: the crop's ``principal`` (px, py), ``focal``,
-            ``viewport`` and the object's ``distance``; scale: the category's keypoint scale.
+            ``viewport`` and the object's ``distance``; scale: the category's keypoint scale
+            (of the depth channel, and of the canonical ones unless ``canonical_scale``).
+        canonical_scale: the canonical channels' per-axis scales (3,) when the network
+            was trained with them (:func:`canonical_axis_scales`); default ``scale``.
         threshold, min_peaks: of :func:`heatmap_peaks`.
         to_crop: maps the network input's pixels (N, 2) to the crop's (default: the same;
             :meth:`~nemopose.baseline.model.InputLayout.from_canvas` for a letterboxed input).
@@ -340,7 +362,8 @@ def starmap_rotation(
     # the canonical and depth channels, bilinearly sampled at the refined positions
     grid = torch.stack([(uv[:, 0] + 0.5) / w * 2 - 1, (uv[:, 1] + 0.5) / h * 2 - 1], dim=-1)
     sampled = F.grid_sample(output[None, 1:].float(), grid[None, None], align_corners=False)[0, :, 0].T  # (N, 4)
-    canonical, depth = sampled[:, :3].double() * scale, sampled[:, 3].double() * scale
+    axes = torch.tensor([scale] * 3 if canonical_scale is None else list(canonical_scale), dtype=torch.float64)
+    canonical, depth = sampled[:, :3].double() * axes, sampled[:, 3].double() * scale
     xy = (uv.double() + 0.5) * STRIDE
     if to_crop is not None:
         xy = to_crop(xy)

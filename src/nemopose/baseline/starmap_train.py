@@ -19,7 +19,15 @@ from ..engine.batches import sample_seed
 from ..engine.schedule import learning_rate
 from ..engine.trainer import NonFiniteLossError
 from .model import InputLayout
-from .starmap import STRIDE, StarMapNet, keypoint_depths, keypoint_scale, starmap_loss, starmap_targets
+from .starmap import (
+    STRIDE,
+    StarMapNet,
+    canonical_axis_scales,
+    keypoint_depths,
+    keypoint_scale,
+    starmap_loss,
+    starmap_targets,
+)
 from .train import BaselineSamples, BaselineTrainer
 
 __all__ = ["StarMapSamples", "StarMapTrainer"]
@@ -36,7 +44,8 @@ class StarMapSamples(BaselineSamples):
     ``image``     (3, Hc, Wc) the crop placed by the layout (augmented when enabled)
     ``heatmap``   (Hc / 4, Wc / 4) the StarMap heatmap of the visible keypoints
     ``features``  (4, Hc / 4, Wc / 4) their canonical coordinates and depth (normalised
-                  by the category's keypoint scale) next to them, 0 elsewhere
+                  by the category's keypoint scale; the canonical ones by its per-axis
+                  scales where ``canonical_scales`` gives them) next to them, 0 elsewhere
     ``mask``      (Hc / 4, Wc / 4) 1 where ``features`` is a target
     ``index``     int, the index over the concatenation
     ============  ==================================================================
@@ -49,10 +58,15 @@ class StarMapSamples(BaselineSamples):
 
     def __init__(
         self, datasets, layout: InputLayout, scales: dict, sigma: float, seed=0, augment="none", patches=0.0,
-        radius: float = 1.5, flip: bool = False,
+        radius: float = 1.5, flip: bool = False, canonical_scales: dict | None = None,
     ):  # fmt: skip
         super().__init__(datasets, layout, None, seed, augment, patches)
         self.scales, self.sigma, self.radius, self.flip = dict(scales), float(sigma), float(radius), bool(flip)
+        # category -> (3,) scales of the canonical targets (default: the keypoint scale on every axis)
+        self.canonical_scales = {
+            c: torch.tensor(list((canonical_scales or {}).get(c, (s,) * 3)), dtype=torch.float64)
+            for c, s in self.scales.items()
+        }
 
     def __getitem__(self, key) -> dict:
         epoch, index = key
@@ -74,7 +88,7 @@ class StarMapSamples(BaselineSamples):
         heatmap, features, mask = starmap_targets(
             self.layout.to_canvas(category, xy),
             sample["keypoints_visible"] & sample["keypoints_has_3d"],
-            points / scale,
+            points / self.canonical_scales[category],
             depth / scale,
             (canvas[0] // STRIDE, canvas[1] // STRIDE),
             self.sigma,
@@ -92,16 +106,25 @@ class StarMapSamples(BaselineSamples):
 class StarMapTrainer(BaselineTrainer):
     """:class:`~nemopose.baseline.train.BaselineTrainer` for StarMap (module docstring);
     the checkpoint adds ``keypoint_scales`` (category -> the scale of its canonical
-    coordinates, :func:`~nemopose.baseline.starmap.keypoint_scale`)."""
+    coordinates and depths, :func:`~nemopose.baseline.starmap.keypoint_scale`) and
+    ``canonical_scales`` (category -> the three scales of the canonical coordinates:
+    that scale on every axis, or :func:`~nemopose.baseline.starmap.canonical_axis_scales`
+    with ``canonical_scale='per_axis'``)."""
 
     def make_samples(self, datasets):
         cfg = self.config
         if any(side % 32 for side in self.layout.canvas):
             raise ValueError(f"StarMap's input {self.layout.canvas} must be multiples of 32 (change --input-scale)")
         self.keypoint_scales = {d.category: keypoint_scale(d.keypoints) for d in datasets}
+        self.canonical_scales = {
+            d.category: canonical_axis_scales(d.keypoints)
+            if cfg.canonical_scale == "per_axis"
+            else (self.keypoint_scales[d.category],) * 3
+            for d in datasets
+        }
         return StarMapSamples(
             datasets, self.layout, self.keypoint_scales, cfg.heatmap_sigma, cfg.seed, cfg.augment, cfg.occluder_patches,
-            cfg.feature_radius, cfg.flip,
+            cfg.feature_radius, cfg.flip, self.canonical_scales,
         )  # fmt: skip
 
     def make_model(self, pretrained: str):
@@ -109,7 +132,11 @@ class StarMapTrainer(BaselineTrainer):
         return StarMapNet(cfg.backbone, pretrained, cfg.head_channels, progress=self.is_main and cfg.progress)
 
     def checkpoint_state(self) -> dict:
-        return {**super().checkpoint_state(), "keypoint_scales": dict(self.keypoint_scales)}
+        return {
+            **super().checkpoint_state(),
+            "keypoint_scales": dict(self.keypoint_scales),
+            "canonical_scales": {c: [float(v) for v in s] for c, s in self.canonical_scales.items()},
+        }
 
     def train_step(self, batch: dict, step: int) -> dict:
         """Optimiser step ``step`` on this process's part of the batch; returns ``{'loss',

@@ -346,10 +346,7 @@ def synthesize_sample(
         camera = _pascal_camera(vp.azimuth, vp.elevation, vp.theta, vp.distance, sub_principal, FOCAL, viewport)
         light = sample_light(rng)
         sub_size = (fy1 - fy0, fx1 - fx0)
-        if config.photos:
-            background = photo_pools(config.photos)[split].patch(rng, *sub_size)
-        else:
-            background = cluttered_background(rng, *sub_size)
+        background = _scene_background(rng, sub_size, config, split)
         rendered = render_instance(instance, camera, sub_size, light)
         if rendered.mask.sum() >= 64:
             break
@@ -383,6 +380,14 @@ def synthesize_sample(
         window=window,
         photometric=photometric,
     )
+
+
+def _scene_background(rng: np.random.Generator, size, config: SynthConfig, split: str) -> np.ndarray:
+    """The original image's background, uint8 (H, W, 3): a crop of a photograph of the
+    split's pool (``config.photos``) or procedural clutter."""
+    if config.photos:
+        return photo_pools(config.photos)[split].patch(rng, *size)
+    return cluttered_background(rng, *size)
 
 
 def _pascal_camera(azimuth, elevation, theta, distance, principal, focal, viewport):
