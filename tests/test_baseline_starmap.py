@@ -107,6 +107,22 @@ def test_ransac_alignment_of_three_points_or_without_a_consensus_is_the_weighted
     assert torch.equal(R, weighted_rigid_alignment(source, target, torch.ones(8))[0]) and bool(inliers.all())
 
 
+def test_ransac_alignment_skips_collinear_triples_and_checks_its_arguments():
+    g = torch.Generator().manual_seed(5)
+    line = torch.linspace(-1, 1, 6, dtype=torch.float64)[:, None] * torch.tensor([[1.0, 2.0, 0.5]], dtype=torch.float64)
+    target = line + 0.01 * torch.randn(6, 3, generator=g, dtype=torch.float64)
+    # every triple is collinear: nothing proposes, so the result is the plain weighted alignment
+    R, _, _, inliers = ransac_rigid_alignment(line, target, torch.ones(6), inlier_distance=1.0)
+    assert torch.equal(R, weighted_rigid_alignment(line, target, torch.ones(6))[0]) and bool(inliers.all())
+    with pytest.raises(ValueError, match="max_points must be at least 3"):
+        ransac_rigid_alignment(line, target, torch.ones(6), inlier_distance=1.0, max_points=2)
+    output = torch.zeros(5, 8, 8)
+    output[0, 2, 2] = output[0, 5, 5] = output[0, 2, 6] = 1.0
+    camera = dict(principal=(16.0, 16.0), focal=1.0, viewport=100.0, distance=5.0)
+    with pytest.raises(ValueError, match="alignment must be 'weighted' or 'ransac'"):
+        starmap_rotation(output, camera, 1.0, 0.5, alignment="median")
+
+
 def test_heatmap_targets_and_peak_extraction_agree_on_a_toy_image():
     xy = torch.tensor([[10.3, 9.1], [41.7, 22.6], [26.0, 40.0], [50.0, 5.0]], dtype=torch.float64)
     visible = torch.tensor([True, True, True, False])  # the last one is hidden: no peak, no target
@@ -285,6 +301,24 @@ def test_a_tiny_training_learns_and_evaluates_through_the_cli(tmp_path):
     assert errors[len(errors) // 2] < 45.0  # a random rotation's median error is about 126 degrees
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert "StarMap" in metrics and (tmp_path / "eval" / "table.md").is_file()
+    # the first release's solver (weighted, isotropic) is not written into settings.json, so
+    # folders made by it still resume; another alignment is recorded, and a bad one refused
+    settings = json.loads((tmp_path / "eval/predictions/box/settings.json").read_text())
+    assert "alignment" not in settings and "canonical_scales" not in settings
+    result = runner.invoke(
+        main,
+        ["baseline", "evaluate", "--checkpoint", str(tmp_path / "runs"), "--data", str(data), "--splits", "test"]
+        + ["--out", str(tmp_path / "eval_ransac"), "--device", "cpu", "--num-workers", "0", "--no-progress"]
+        + ["--alignment", "ransac"],
+        catch_exceptions=False,
+    )
+    assert result.exit_code == 0, result.output
+    assert json.loads((tmp_path / "eval_ransac/predictions/box/settings.json").read_text())["alignment"] == "ransac"
+    from nemopose.baseline.evaluate import evaluate_baseline
+    from nemopose.eval.store import EvalError
+
+    with pytest.raises(EvalError, match="alignment must be 'weighted' or 'ransac'"):
+        evaluate_baseline(tmp_path / "runs", data, tmp_path / "eval_bad", alignment="median")
     # a corrupt keypoint scale (not a tensor, so no checksum covers it) is refused, naming the field
     from nemopose.baseline.checkpoint import load_baseline
     from nemopose.engine.checkpoint import CheckpointError

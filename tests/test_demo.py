@@ -214,6 +214,8 @@ def test_demo_photos_reach_the_benchmark(tmp_path, monkeypatch):
     settings = _demo_settings_from_cli(monkeypatch, tmp_path, "--photos", "bundled")
     assert settings == replace(demo.PRESETS["smoke"], photos="bundled")
     assert demo.PRESETS["default"].photos == ""  # procedural unless asked
+    # unused, the field stays out of the settings (so stage markers of earlier releases stay valid)
+    assert "photos" not in demo.PRESETS["default"].to_json() and settings.to_json()["photos"] == "bundled"
     made = []
     monkeypatch.setattr(generate, "generate_synthetic", lambda out, config, workers: made.append(config))
     demo._make_benchmark(SimpleNamespace(settings=settings, data=tmp_path / "data"))

@@ -118,7 +118,26 @@ def test_a_missing_photo_folder_stops_the_benchmark_before_any_image(tmp_path):
     config = SynthConfig(categories=("car",), n_train=1, n_test=0, photos=str(tmp_path / "nowhere"))
     with pytest.raises(PhotoSourceError, match="nowhere"):
         generate_synthetic(tmp_path / "bench", config, workers=1, progress=False)
-    assert not (tmp_path / "bench" / "car" / "train" / "records.jsonl").exists()
+    assert not (tmp_path / "bench").exists()  # refused before the folder was even locked
+
+
+def test_a_photo_folder_is_recorded_absolute_so_a_resume_elsewhere_finds_it(red_blue, monkeypatch):
+    monkeypatch.chdir(red_blue.parent)
+    config = SynthConfig(categories=("car",), photos=red_blue.name).resolved()
+    assert config.photos == str(red_blue.resolve())
+    assert SynthConfig(photos="bundled").resolved().photos == "bundled"
+
+
+def test_sixteen_bit_photos_are_scaled_and_hidden_files_skipped(tmp_path):
+    folder = tmp_path / "p"
+    folder.mkdir()
+    Image.fromarray((np.arange(64 * 64).reshape(64, 64) * 16).astype(np.uint16)).save(folder / "a16.png")
+    _photo(folder / "b.png", RED)
+    _photo(folder / "._a16.png", BLUE, size=(8, 8))  # a macOS resource file: never read
+    pools = photo_pools(str(folder))
+    grey = pools["train"].photos[0]
+    assert grey.max() == 255 and 100 < grey.mean() < 160  # scaled to 8 bits, not clipped to white
+    assert len(pools["test"].photos) == 1
 
 
 def test_the_bundled_photographs_are_scikit_images_and_split_without_overlap():

@@ -1162,7 +1162,7 @@ def compare_command(eval_a, eval_b, splits, threshold_deg, confidence, name_a, n
 @click.option(
     "--paper-rows",
     is_flag=True,
-    help="Also the paper's StarMap (keypoints) and NeMo (CAD meshes) rows of Tables 1 and 3 (about 60 % more time).",
+    help="Also the paper's StarMap (keypoints) and NeMo (CAD meshes) rows of Tables 1 and 3 (about 80 % more time).",
 )
 @_device_option("Device for training and pose solving.")
 @click.option(

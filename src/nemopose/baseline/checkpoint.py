@@ -29,7 +29,6 @@ A ``nemopose baseline train --out DIR`` folder holds one run folder per network:
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -143,7 +142,7 @@ def load_baseline(path_or_run_dir, device="cpu") -> TrainedBaseline:
         if not isinstance(scales, dict) or set(scales) != {str(c) for c in state["categories"]}:
             raise CheckpointError(f"{path}: field 'keypoint_scales' must give a scale for each of its categories")
         for name, value in scales.items():  # a corrupt scale would turn every pose into garbage
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            if not is_finite_number(value) or value <= 0:
                 raise CheckpointError(
                     f"{path}: field 'keypoint_scales.{name}' must be a positive number; got {value!r}"
                 )

@@ -221,9 +221,8 @@ def _settings(trained, refine: str, model_name: str | None, device) -> dict:
             mode=trained.mode,
             backbone=cfg.backbone,
             keypoint_scales=trained.keypoint_scales,
-            canonical_scales=trained.canonical_scales,
             peak_threshold=cfg.peak_threshold,
-            alignment=cfg.alignment,
+            **_starmap_solver_settings(trained),
             layout=trained.layout.to_json(),
             checkpoint=str(trained.path),
             checkpoint_step=trained.step,
@@ -243,6 +242,18 @@ def _settings(trained, refine: str, model_name: str | None, device) -> dict:
         weights_sha256=weights_sha256(trained.model),  # a retrained run at the same step differs
         device=device.type,  # CPU and CUDA round differently: their predictions are not mixed
     )
+
+
+def _starmap_solver_settings(trained) -> dict:
+    """StarMap's alignment and canonical scales for ``settings.json``, only where they are
+    not the first release's (weighted, isotropic): its prediction folders still resume."""
+    out = {}
+    if trained.config.alignment != "weighted":
+        out["alignment"] = trained.config.alignment
+    isotropic = {c: (float(v),) * 3 for c, v in trained.keypoint_scales.items()}
+    if trained.canonical_scales != isotropic:
+        out["canonical_scales"] = {c: list(v) for c, v in trained.canonical_scales.items()}
+    return out
 
 
 def _predict_batch(batch: dict, todo: dict, *, trained, category: str, split: str, refine: str, device):

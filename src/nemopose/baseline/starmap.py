@@ -281,7 +281,7 @@ def _batched_alignment(src: torch.Tensor, tgt: torch.Tensor, w: torch.Tensor):
     a, b = src - mu_s[:, None], tgt - mu_t[:, None]
     cov = torch.einsum("hn,hni,hnj->hij", w, b, a)
     U, S, Vt = torch.linalg.svd(cov)
-    flip = torch.ones(src.shape[0], 3, dtype=src.dtype)
+    flip = torch.ones(src.shape[0], 3, dtype=src.dtype, device=src.device)
     flip[:, 2] = torch.where(torch.det(U @ Vt) < 0, -1.0, 1.0)
     R = U @ (flip[:, :, None] * Vt)
     var = (w * (a * a).sum(2)).sum(1)
@@ -296,32 +296,46 @@ def ransac_rigid_alignment(
     and so deterministic): every triple of the ``max_points`` heaviest points proposes a
     similarity transform (with a positive scale); the one whose inliers (points mapped
     within ``inlier_distance`` of their target) weigh most wins, ties to the first, and
-    the result is the weighted alignment of its inliers. With fewer than 3 inliers, or
-    fewer than 4 points, it is the plain weighted alignment of all points.
+    the result is the weighted alignment of its inliers. Triples of (nearly) collinear
+    source points propose nothing: the rotation about their line would be arbitrary. With
+    fewer than 4 points, or no winner with 3 inliers that are not collinear, it is the
+    plain weighted alignment of all points.
 
     Args:
         source, target: (N, 3); weights: (N,) non-negative, not all zero.
-        inlier_distance: in the units of ``target``.
+        inlier_distance: in the units of ``target``; max_points: at least 3.
     Returns:
         ``(R (3, 3), s, t (3,), inliers (N,) bool)`` in float64.
     """
+    if max_points < 3:
+        raise ValueError(f"max_points must be at least 3; got {max_points}")
     src, tgt, w = source.double(), target.double(), weights.double().clamp(min=0)
     R, s, t = weighted_rigid_alignment(src, tgt, w)  # also checks the shapes
     n = src.shape[0]
-    everything = torch.ones(n, dtype=torch.bool)
+    everything = torch.ones(n, dtype=torch.bool, device=src.device)
     if n < 4:
         return R, s, t, everything
     order = torch.argsort(w, descending=True, stable=True)[:max_points]
-    triples = order[torch.combinations(torch.arange(order.numel()), 3)]  # (H, 3)
-    Rh, sh, th = _batched_alignment(src[triples], tgt[triples], torch.ones(triples.shape, dtype=torch.float64))
+    triples = order[torch.combinations(torch.arange(order.numel(), device=src.device), 3)]  # (H, 3)
+    corners = src[triples]  # (H, 3, 3)
+    Rh, sh, th = _batched_alignment(corners, tgt[triples], torch.ones_like(corners[..., 0]))
     mapped = sh[:, None, None] * torch.einsum("hij,nj->hni", Rh, src) + th[:, None]  # (H, N, 3)
-    inliers = ((mapped - tgt[None]).norm(dim=2) < inlier_distance) & (sh[:, None] > 0)
+    proposes = (sh > 0) & ~_collinear(corners)
+    inliers = ((mapped - tgt[None]).norm(dim=2) < inlier_distance) & proposes[:, None]
     score = (inliers.double() * w[None]).sum(1)
     best = inliers[int(torch.argmax(score))]  # argmax: the first of equal scores
-    if int(best.sum()) < 3 or float(w[best].sum()) <= 0:
+    if int(best.sum()) < 3 or float(w[best].sum()) <= 0 or bool(_collinear(src[best][None])[0]):
         return R, s, t, everything
     R, s, t = weighted_rigid_alignment(src[best], tgt[best], w[best])
     return R, s, t, best
+
+
+def _collinear(points: torch.Tensor, tolerance: float = 1e-3) -> torch.Tensor:
+    """(H,) bool: whether each set of points (H, K, 3) lies (nearly) on a line, i.e. the
+    second singular value of its centred coordinates is below ``tolerance`` of the first."""
+    centred = points - points.mean(1, keepdim=True)
+    S = torch.linalg.svdvals(centred)  # (H, min(K, 3))
+    return S[:, 1] <= tolerance * S[:, 0].clamp(min=1e-300)
 
 
 #: RANSAC's inlier distance (:func:`ransac_rigid_alignment`) in units of the category's

@@ -148,7 +148,10 @@ class SynthConfig:
             raise ValueError(f"unknown synthetic categories {unknown}; available: {sorted(CATEGORIES)}")
         if len(set(cats)) != len(cats):
             raise ValueError(f"categories listed twice: {list(cats)}")
-        return replace(self, categories=cats)
+        photos = self.photos
+        if photos and photos != "bundled":  # a folder: the same one whatever the working directory of a resume
+            photos = str(Path(photos).expanduser().resolve())
+        return replace(self, categories=cats, photos=photos)
 
     def to_json(self) -> dict:
         out = asdict(self)
@@ -385,6 +388,8 @@ def synthesize_sample(
 def _scene_background(rng: np.random.Generator, size, config: SynthConfig, split: str) -> np.ndarray:
     """The original image's background, uint8 (H, W, 3): a crop of a photograph of the
     split's pool (``config.photos``) or procedural clutter."""
+    if split not in ("train", "test"):
+        raise ValueError(f"split must be 'train' or 'test'; got {split!r}")
     if config.photos:
         return photo_pools(config.photos)[split].patch(rng, *size)
     return cluttered_background(rng, *size)

@@ -17,9 +17,12 @@ Sources:
   images sorted by name, alternately to ``train`` and ``test``. JPEG and PNG files;
   everything else is ignored.
 
-A photo's crop (:meth:`PhotoPool.patch`) has a random position, size (a quarter to the
-whole of the photo's shorter side, at the requested aspect), left-right flip and
-per-channel gain, so a few photographs give many backgrounds.
+A photo's crop (:meth:`PhotoPool.patch`) has the requested aspect, a random size (a
+quarter to the whole of the largest crop of that aspect the photo holds), position,
+left-right flip and per-channel gain, so a few photographs give many backgrounds.
+
+A folder is read when the benchmark starts: add or remove photos only between
+benchmarks, never while one is resumed (the alternate split would shift).
 """
 
 from __future__ import annotations
@@ -102,21 +105,26 @@ class PhotoPool:
 def _load(path: Path) -> np.ndarray:
     try:
         with Image.open(path) as im:
+            if min(im.size) < 16:
+                size = f"{im.width}x{im.height}"
+                raise PhotoSourceError(f"{path}: a photo must be at least 16 pixels on each side; got {size}")
+            if im.mode in ("I;16", "I;16B", "I;16L", "I"):  # 16-bit grey: scale to 8 bits, not clip
+                grey = np.asarray(im, dtype=np.float64)
+                im = Image.fromarray((grey / max(1.0, float(grey.max())) * 255.0).astype(np.uint8))
             im = im.convert("RGB")
             if max(im.size) > _MAX_SIDE:
                 f = _MAX_SIDE / max(im.size)
                 im = im.resize((max(1, round(im.width * f)), max(1, round(im.height * f))), Image.Resampling.LANCZOS)
-            arr = np.asarray(im, dtype=np.uint8).copy()
-    except OSError as err:
+            return np.asarray(im, dtype=np.uint8).copy()
+    except (OSError, Image.DecompressionBombError) as err:
         raise PhotoSourceError(f"{path}: not a readable image ({err})") from None
-    if min(arr.shape[:2]) < 16:
-        size = f"{arr.shape[1]}x{arr.shape[0]}"
-        raise PhotoSourceError(f"{path}: a photo must be at least 16 pixels on each side; got {size}")
-    return arr
 
 
 def _images_in(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in _SUFFIXES)
+    """The folder's JPEG and PNG files by name, without hidden ones (``.x.jpg``, macOS's ``._x.jpg``)."""
+    return sorted(
+        p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in _SUFFIXES and not p.name.startswith(".")
+    )
 
 
 def _bundled_folder() -> Path:
