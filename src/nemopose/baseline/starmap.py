@@ -259,23 +259,14 @@ def weighted_rigid_alignment(source: torch.Tensor, target: torch.Tensor, weights
         raise ValueError(f"expected (N, 3) points and (N,) weights; got {tuple(src.shape)}, {tuple(w.shape)}")
     if float(w.sum()) <= 0:
         raise ValueError("the weights are all zero")
-    w = w / w.sum()
-    mu_s, mu_t = (w[:, None] * src).sum(0), (w[:, None] * tgt).sum(0)
-    a, b = src - mu_s, tgt - mu_t
-    cov = (w[:, None, None] * b[:, :, None] * a[:, None, :]).sum(0)  # sum w b a^T (3, 3)
-    U, S, Vt = torch.linalg.svd(cov)
-    flip = torch.ones(3, dtype=torch.float64)
-    if float(torch.det(U @ Vt)) < 0:
-        flip[2] = -1.0
-    R = U @ torch.diag(flip) @ Vt
-    var = float((w * (a * a).sum(1)).sum())
-    s = float((S * flip).sum()) / var if var > 0 else 1.0
-    return R, s, mu_t - s * (R @ mu_s)
+    R, s, t = _batched_alignment(src[None], tgt[None], w[None])
+    return R[0], float(s[0]), t[0]
 
 
 def _batched_alignment(src: torch.Tensor, tgt: torch.Tensor, w: torch.Tensor):
-    """:func:`weighted_rigid_alignment` of H problems at once: src, tgt (H, N, 3), w (H, N)
-    positive; returns R (H, 3, 3), s (H,), t (H, 3)."""
+    """:func:`weighted_rigid_alignment` of H problems at once, unchecked: src, tgt
+    (H, N, 3), w (H, N) non-negative with a positive sum per problem; returns R (H, 3, 3),
+    s (H,) (1 where the source points all coincide) and t (H, 3)."""
     w = w / w.sum(1, keepdim=True)
     mu_s, mu_t = (w[..., None] * src).sum(1), (w[..., None] * tgt).sum(1)
     a, b = src - mu_s[:, None], tgt - mu_t[:, None]
@@ -285,7 +276,7 @@ def _batched_alignment(src: torch.Tensor, tgt: torch.Tensor, w: torch.Tensor):
     flip[:, 2] = torch.where(torch.det(U @ Vt) < 0, -1.0, 1.0)
     R = U @ (flip[:, :, None] * Vt)
     var = (w * (a * a).sum(2)).sum(1)
-    s = (S * flip).sum(1) / var.clamp(min=1e-12)
+    s = torch.where(var > 0, (S * flip).sum(1) / torch.where(var > 0, var, 1.0), 1.0)
     return R, s, mu_t - s[:, None] * torch.einsum("hij,hj->hi", R, mu_s)
 
 
